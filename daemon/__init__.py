@@ -1,0 +1,1 @@
+"""mocapd's processing side: everything after the camera (see DESIGN.md, "Layout")."""

@@ -1,0 +1,53 @@
+"""The ``mocapd`` command line. Each subcommand lives in its own module, which registers its parser.
+
+Exit codes: 0 success, 1 a mocapd error (bad input, named in the message), 2 bad command-line usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from importlib.metadata import version
+
+from . import config, kinematics, log
+from .errors import MocapError
+
+COMMANDS = (kinematics,)
+
+_log = logging.getLogger(__name__)
+
+
+def _check_config(args: argparse.Namespace) -> int:
+    cfg = config.load(config.DaemonConfig, args.file)
+    print(f"# {args.file}: valid; the effective configuration is:")
+    print(config.dumps(cfg), end="")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mocapd", description="Live marker-based motion capture (mocapd).")
+    p.add_argument("--version", action="version", version=f"mocapd {version('mocapd')}")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in COMMANDS:
+        module.register(commands)
+    check = commands.add_parser("check-config", help="validate a daemon config file and print it")
+    check.add_argument("file")
+    check.set_defaults(func=_check_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    log.configure(args.log_level)
+    try:
+        return args.func(args)
+    except MocapError as e:
+        _log.debug("failed", exc_info=True)
+        print(f"mocapd {args.command}: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,266 @@
+"""Typed TOML files: frozen dataclasses filled from TOML, with every key checked.
+
+Every file mocapd reads that a person writes by hand (the daemon config, marker sets, subject files) goes through
+:func:`from_dict`. An unknown key, a missing required key, a wrong type or a value out of range raises
+:class:`ConfigError` naming the file, the key path and what was expected, for example::
+
+    mocapd.toml: model.min_tracking_markers: expected an integer >= 3, got 2
+
+A dataclass field may carry limits in its metadata with :func:`setting`. Supported field types: ``bool``, ``int``,
+``float`` (an integer is accepted), ``str``, ``Literal[...]``, ``tuple[T, ...]``, fixed ``tuple[T1, T2]``,
+``dict[str, T]`` / ``Mapping[str, T]`` (read-only), ``T | None`` and nested dataclasses (TOML tables; arrays of tables for ``tuple[D, ...]``).
+"""
+
+from __future__ import annotations
+
+import collections.abc
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from .errors import ConfigError
+
+T = TypeVar("T")
+
+
+def setting(default: Any = dataclasses.MISSING, *, ge: float | None = None, le: float | None = None,
+            gt: float | None = None) -> Any:
+    """A dataclass field with a default and optional numeric limits (``ge`` ≤ value ≤ ``le``, value > ``gt``)."""
+    limits = {k: v for k, v in (("ge", ge), ("le", le), ("gt", gt)) if v is not None}
+    if isinstance(default, (list, dict)):
+        raise TypeError("mutable defaults are not allowed: use a tuple")
+    return dataclasses.field(default=default, metadata={"limits": limits})
+
+
+def load(cls: type[T], path: str | Path) -> T:
+    """Read the TOML file at ``path`` into the frozen dataclass ``cls``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
+    return loads(cls, text, source=str(path))
+
+
+def loads(cls: type[T], text: str, *, source: str) -> T:
+    """Parse TOML ``text`` into ``cls``; ``source`` names the text in error messages."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from e
+    return from_dict(cls, data, source=source)
+
+
+def from_dict(cls: type[T], data: Any, *, source: str, path: str = "") -> T:
+    """Build the dataclass ``cls`` from the parsed TOML ``data``; errors name ``source`` and the key path."""
+    return _convert(cls, data, source, path)
+
+
+def _fail(source: str, path: str, expected: str, value: Any) -> typing.NoReturn:
+    where = f"{source}: {path}" if path else source
+    raise ConfigError(f"{where}: expected {expected}, got {_show(value)}")
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _join(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else key
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        return "true or false"
+    if tp is int:
+        return "an integer"
+    if tp is float:
+        return "a number"
+    if tp is str:
+        return "a string"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"an array of {_plural(args[0])}"
+        return f"an array of {len(args)} values"
+    if origin in (dict, collections.abc.Mapping):
+        return "a table"
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp) if a is not type(None))
+    return str(tp)
+
+
+def _plural(tp: Any) -> str:
+    return {bool: "booleans", int: "integers", float: "numbers", str: "strings"}.get(tp, "tables")
+
+
+def _convert(tp: Any, value: Any, source: str, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _dataclass(tp, value, source, path)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        for option in options:
+            try:
+                return _convert(option, value, source, path)
+            except ConfigError:
+                continue
+        _fail(source, path, _describe(tp), value)
+    if origin is Literal:
+        if value in typing.get_args(tp) and type(value) in {type(a) for a in typing.get_args(tp)}:
+            return value
+        _fail(source, path, _describe(tp), value)
+    if origin is tuple:
+        if not isinstance(value, list):
+            _fail(source, path, _describe(tp), value)
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, source, _join(path, i)) for i, v in enumerate(value))
+        if len(value) != len(args):
+            _fail(source, path, _describe(tp), value)
+        return tuple(_convert(a, v, source, _join(path, i)) for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (dict, collections.abc.Mapping):
+        if not isinstance(value, dict):
+            _fail(source, path, "a table", value)
+        key_type, value_type = typing.get_args(tp)
+        return types.MappingProxyType(
+            {k: _convert(value_type, v, source, _join(path, k)) for k, v in value.items()})
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    else:
+        raise TypeError(f"config: unsupported field type {tp!r} at {path}")
+    _fail(source, path, _describe(tp), value)
+
+
+def _dataclass(cls: Any, value: Any, source: str, path: str) -> Any:
+    if not isinstance(value, dict):
+        _fail(source, path, "a table", value)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(value) - set(fields))
+    if unknown:
+        known = ", ".join(sorted(fields))
+        raise ConfigError(f"{source}: {_join(path, unknown[0])}: unknown key (expected one of: {known})")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, f in fields.items():
+        key_path = _join(path, name)
+        if name not in value:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{source}: {key_path}: required key is missing ({_describe(hints[name])})")
+            continue
+        converted = _convert(hints[name], value[name], source, key_path)
+        _check_limits(f.metadata.get("limits", {}), converted, source, key_path, hints[name])
+        kwargs[name] = converted
+    try:
+        return cls(**kwargs)
+    except ValueError as e:  # a dataclass's own __post_init__ check
+        raise ConfigError(f"{source}: {path or 'top level'}: {e}") from e
+
+
+def _check_limits(limits: dict[str, float], value: Any, source: str, path: str, tp: Any) -> None:
+    if not limits or value is None:
+        return
+    numbers = value if isinstance(value, tuple) else (value,)
+    for number in numbers:
+        ok = (number >= limits.get("ge", -math.inf) and number <= limits.get("le", math.inf)
+              and number > limits.get("gt", -math.inf))
+        if not ok:
+            bounds = [f">= {limits['ge']:g}" if "ge" in limits else "", f"> {limits['gt']:g}" if "gt" in limits else "",
+                      f"<= {limits['le']:g}" if "le" in limits else ""]
+            kind = "an integer" if tp is int else "a number"
+            _fail(source, path, f"{kind} " + " and ".join(b for b in bounds if b), number)
+
+
+def dumps(obj: Any) -> str:
+    """Write a config dataclass back as TOML (tables for nested dataclasses); the inverse of :func:`loads`."""
+    lines: list[str] = []
+    _dump_table(obj, "", lines)
+    return "\n".join(lines).strip() + "\n"
+
+
+def _dump_table(obj: Any, prefix: str, lines: list[str]) -> None:
+    nested = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            nested.append((f.name, value))
+        elif value is not None:
+            lines.append(f"{f.name} = {toml_value(value)}")
+    for name, value in nested:
+        lines.append(f"\n[{prefix}{name}]")
+        _dump_table(value, f"{prefix}{name}.", lines)
+
+
+def toml_value(value: Any) -> str:
+    """One TOML value: booleans, numbers (floats written exactly), strings and (nested) arrays."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if hasattr(value, "tolist"):
+        return toml_value(value.tolist())
+    if isinstance(value, (dict, types.MappingProxyType)):
+        return "{ " + ", ".join(f"{_key(k)} = {toml_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def _key(key: str) -> str:
+    return key if key.replace("_", "").replace("-", "").isalnum() else toml_value(key)
+
+
+# --- the daemon's own configuration -------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    """``[log]``: the level of the entry point's log handler."""
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """``[model]``: the marker set, the subject file and how strict the pose fit is."""
+    markerset: str = "lower-extremity"
+    """A bundled marker set name or a path to a marker set TOML file."""
+    subject: str | None = None
+    """Path of the subject file written by the static calibration; None until the subject is calibrated."""
+    min_tracking_markers: int = setting(3, ge=3)
+    """A segment is tracked in a frame only with at least this many of its tracking markers visible."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DaemonConfig:
+    """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
+    log: LogConfig = LogConfig()
+    model: ModelConfig = ModelConfig()

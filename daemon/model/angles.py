@@ -1,0 +1,50 @@
+"""Joint angles: Cardan X-Y-Z angles of the distal segment relative to the proximal one (Grood & Suntay's joint
+coordinate system; conventions in ``docs/kinematics.md``).
+
+``M = R_prox @ R_distᵀ`` holds the distal axes in proximal coordinates. It is decomposed as
+``M = Rx(a) Ry(b) Rz(g)``: flexion about the proximal x, ab/adduction about the floating y, axial rotation about the
+distal z. Decomposing ``R_dist @ R_proxᵀ`` instead gives wrong angles (NOTES.md). With ``s = +1`` on the right and
+``−1`` on the left, the published angles are
+
+- hip   = (a, s·b, s·g): flexion, adduction, internal rotation positive;
+- knee  = (−a, s·b, s·g): knee bend (flexion) positive;
+- ankle = (a, s·b, s·g): dorsiflexion positive; the third angle is positive when the dorsum turns medially.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .markerset import JOINT_KIND, MarkerSet
+from .rigid import Pose
+from .segments import side_sign
+
+COMPONENTS = ("flexion", "adduction", "rotation")
+"""The names of the three angles of every joint, in order."""
+
+
+def cardan_xyz(proximal: np.ndarray, distal: np.ndarray) -> np.ndarray:
+    """Raw Cardan angles ``(F, 3)`` radians ``(a, b, g)`` of ``M = proximal @ distalᵀ = Rx(a) Ry(b) Rz(g)``, from
+    the two ``(F, 3, 3)`` GCS → LCS matrices."""
+    m = proximal @ np.swapaxes(distal, 1, 2)
+    a = np.arctan2(-m[:, 1, 2], m[:, 2, 2])
+    b = np.arcsin(np.clip(m[:, 0, 2], -1.0, 1.0))
+    g = np.arctan2(-m[:, 0, 1], m[:, 0, 0])
+    return np.stack([a, b, g], axis=1)
+
+
+def joint_angles_deg(kind: str, side: str, proximal: Pose, distal: Pose) -> np.ndarray:
+    """``(F, 3)`` degrees (flexion, adduction, rotation) of a ``hip``, ``knee`` or ``ankle`` on ``side``."""
+    s = side_sign(side)
+    signs = np.array([-1.0 if kind == "knee" else 1.0, s, s])
+    return np.degrees(cardan_xyz(proximal.R, distal.R)) * signs
+
+
+def all_joint_angles_deg(markerset: MarkerSet, poses: dict[str, Pose]) -> dict[str, np.ndarray]:
+    """Every joint of the marker set: name → ``(F, 3)`` degrees, NaN where either segment is unknown."""
+    out = {}
+    for name, joint in markerset.joints.items():
+        distal = markerset.segments[joint.distal]
+        out[name] = joint_angles_deg(JOINT_KIND[distal.builder], distal.side, poses[joint.proximal],
+                                     poses[joint.distal])
+    return out

@@ -1,0 +1,226 @@
+"""Marker sets: which markers exist, what other conventions call them, and how they make segments and joints.
+
+A marker set is a TOML file (format in ``docs/markersets.md``). Two are bundled as package data,
+``lower-extremity`` (the seed's names) and ``bmc-cortex`` (the Cortex names of the BMC walking trials). A marker
+set's markers are the model's marker order: :meth:`MarkerSet.positions` turns a :class:`~..trials.Trial` into an
+``(F, M, 3)`` array in that order, whatever the file called them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import logging
+from pathlib import Path
+from typing import Literal, Mapping
+
+import numpy as np
+
+from .. import config
+from ..errors import ConfigError
+from ..trials import Trial, axis_map
+from . import segments
+from .rigid import COLLINEAR_MM, Pose
+from .segments import ROLES
+
+log = logging.getLogger(__name__)
+
+Builder = Literal["pelvis", "thigh", "shank", "foot"]
+JOINT_KIND = {"thigh": "hip", "shank": "knee", "foot": "ankle"}
+"""A joint's kind follows from its distal segment's builder; the kind fixes the sign conventions (angles.py)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerDef:
+    description: str = ""
+    aliases: tuple[str, ...] = ()
+    """Names other conventions give this marker; a trial label matches the name or any alias."""
+    position_mm: tuple[float, float, float] | None = None
+    """Nominal position in the LCS of the segment it tracks (rigid clusters), mm; optional."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentDef:
+    builder: Builder
+    landmarks: Mapping[str, str]
+    """Builder role → marker name (roles in ``segments.ROLES``)."""
+    tracking: tuple[str, ...]
+    """The markers whose rigid fit gives the segment's pose in dynamic trials (three or more, not collinear)."""
+    side: Literal["right", "left"] | None = None
+    markers: tuple[str, ...] = ()
+    """Other markers carried by the segment: their LCS coordinates are stored in the subject too."""
+
+
+@dataclasses.dataclass(frozen=True)
+class JointDef:
+    proximal: str
+    distal: str
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerSet:
+    name: str
+    markers: Mapping[str, MarkerDef]
+    segments: Mapping[str, SegmentDef]
+    joints: Mapping[str, JointDef]
+    description: str = ""
+    lab_axes: tuple[str, str, str] = ("X", "Y", "Z")
+    """How trial files for this set map to the GCS: GCS X, Y, Z are these file axes (see ``trials.axis_map``)."""
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The marker names, in the model's marker order."""
+        return tuple(self.markers)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    @property
+    def axes(self) -> np.ndarray:
+        """``(3, 3)`` file → GCS matrix of :attr:`lab_axes`."""
+        return axis_map(self.lab_axes)
+
+    def segment_markers(self, segment: str) -> tuple[str, ...]:
+        """Every marker whose LCS coordinates the subject stores for ``segment``: landmarks, tracking, others."""
+        seg = self.segments[segment]
+        return tuple(dict.fromkeys((*seg.landmarks.values(), *seg.tracking, *seg.markers)))
+
+    def pelvis_of(self, thigh: str) -> str:
+        """The pelvis a thigh hangs from (its hip joint's proximal segment)."""
+        return next(j.proximal for j in self.joints.values() if j.distal == thigh)
+
+    def order(self) -> tuple[str, ...]:
+        """Segments in build order: pelvises before the thighs that need their hip centres."""
+        return tuple(sorted(self.segments, key=lambda s: self.segments[s].builder != "pelvis"))
+
+    def match(self, labels: tuple[str, ...] | list[str]) -> dict[str, int]:
+        """Map marker names to indices of the trial ``labels`` that match them by name or alias. A Vicon subject
+        prefix (``A22:LASI``) is ignored. Markers the trial lacks are left out."""
+        bare = [lab.rsplit(":", 1)[-1].strip() for lab in labels]
+        where = {}
+        for name, marker in self.markers.items():
+            for candidate in (name, *marker.aliases):
+                if candidate in bare:
+                    where[name] = bare.index(candidate)
+                    break
+        return where
+
+    def positions(self, trial: Trial) -> np.ndarray:
+        """``(F, M, 3)`` mm in the GCS: the trial's markers in this set's order, mapped by :attr:`lab_axes`, NaN for
+        markers the trial lacks."""
+        where = self.match(trial.labels)
+        missing = [n for n in self.names if n not in where]
+        if len(missing) == len(self.names):
+            raise ConfigError(f"marker set {self.name!r} matches none of the markers of {trial.source or 'the trial'}"
+                              f" (it has {', '.join(trial.labels[:8])}...)")
+        if missing:
+            log.info("%s lacks %d markers of %s: %s", trial.source or "trial", len(missing), self.name,
+                     ", ".join(missing))
+        out = np.full((trial.n_frames, len(self.names), 3), np.nan)
+        for name, idx in where.items():
+            out[:, self.index(name)] = trial.markers[:, idx]
+        return out @ self.axes.T
+
+    def build(self, positions: np.ndarray) -> dict[str, Pose]:
+        """Every segment's anatomical LCS from the landmarks: ``positions`` ``(F, M, 3)`` mm in this set's order →
+        a :class:`~.rigid.Pose` per segment (NaN in frames that lack a landmark)."""
+        def at(name: str) -> np.ndarray:
+            return positions[:, self.index(name)]
+
+        poses: dict[str, Pose] = {}
+        for name in self.order():
+            seg = self.segments[name]
+            marks = {role: at(marker) for role, marker in seg.landmarks.items()}
+            if seg.builder == "pelvis":
+                poses[name] = segments.pelvis(**marks)
+            elif seg.builder == "thigh":
+                pelvis = self.pelvis_of(name)
+                asis = self.segments[pelvis].landmarks
+                hip = segments.hip_centre(poses[pelvis], at(asis["right_asis"]), at(asis["left_asis"]), seg.side)
+                poses[name] = segments.thigh(hip, **marks, side=seg.side)
+            else:
+                poses[name] = getattr(segments, seg.builder)(**marks, side=seg.side)
+        return poses
+
+
+def _validate(ms: MarkerSet, source: str) -> None:
+    def fail(path: str, message: str) -> None:
+        raise ConfigError(f"{source}: {path}: {message}")
+
+    try:
+        axis_map(ms.lab_axes)
+    except ValueError as e:
+        fail("lab_axes", str(e))
+    seen_alias: dict[str, str] = {}
+    for name, marker in ms.markers.items():
+        for alias in (name, *marker.aliases):
+            if alias in seen_alias and seen_alias[alias] != name:
+                fail(f"markers.{name}", f"name or alias {alias!r} is also used by marker {seen_alias[alias]!r}")
+            seen_alias[alias] = name
+    if not ms.segments:
+        fail("segments", "a marker set needs at least one segment")
+    for seg_name, seg in ms.segments.items():
+        path = f"segments.{seg_name}"
+        roles = ROLES[seg.builder]
+        if set(seg.landmarks) != set(roles):
+            fail(f"{path}.landmarks", f"the {seg.builder} builder needs exactly the roles {', '.join(roles)}; "
+                                      f"got {', '.join(seg.landmarks) or 'none'}")
+        if (seg.builder == "pelvis") != (seg.side is None):
+            fail(f"{path}.side", "a pelvis has no side" if seg.side else f"a {seg.builder} needs side = "
+                                                                        "\"right\" or \"left\"")
+        for key, names in (("landmarks", seg.landmarks.values()), ("tracking", seg.tracking),
+                           ("markers", seg.markers)):
+            for n in names:
+                if n not in ms.markers:
+                    fail(f"{path}.{key}", f"unknown marker {n!r} (not in [markers])")
+        if len(set(seg.tracking)) < 3:
+            fail(f"{path}.tracking", f"a segment needs at least three distinct tracking markers, got "
+                                     f"{len(set(seg.tracking))}")
+        nominal = [ms.markers[n].position_mm for n in seg.tracking]
+        if all(p is not None for p in nominal):
+            pts = np.array(nominal) - np.mean(nominal, axis=0)
+            off_line = np.sqrt(np.linalg.eigvalsh(pts.T @ pts)[:2].sum() / len(pts))
+            if off_line < COLLINEAR_MM:
+                fail(f"{path}.tracking", f"the tracking markers {', '.join(seg.tracking)} are collinear "
+                                         f"({off_line:.2f} mm off their line): they cannot fix a rotation")
+    for joint_name, joint in ms.joints.items():
+        path = f"joints.{joint_name}"
+        for end in ("proximal", "distal"):
+            if getattr(joint, end) not in ms.segments:
+                fail(f"{path}.{end}", f"unknown segment {getattr(joint, end)!r}")
+        distal = ms.segments[joint.distal].builder
+        if distal not in JOINT_KIND:
+            fail(f"{path}.distal", f"a {distal} cannot be the distal segment of a joint")
+        if distal == "thigh" and ms.segments[joint.proximal].builder != "pelvis":
+            fail(f"{path}.proximal", "a hip's proximal segment must be a pelvis (for Bell's hip centre)")
+    for seg_name, seg in ms.segments.items():
+        if seg.builder == "thigh" and not any(j.distal == seg_name for j in ms.joints.values()):
+            fail(f"segments.{seg_name}", "a thigh needs a hip joint to a pelvis (its origin is the hip centre)")
+
+
+def load_markerset(name_or_path: str | Path) -> MarkerSet:
+    """A bundled marker set by name (``lower-extremity``, ``bmc-cortex``) or one from a TOML file."""
+    path = Path(name_or_path)
+    if path.suffix != ".toml" and not path.exists():
+        bundled = importlib.resources.files("mocapd.daemon") / "markersets" / f"{name_or_path}.toml"
+        if not bundled.is_file():
+            raise ConfigError(f"no marker set {str(name_or_path)!r}: not a file, and the bundled ones are "
+                              f"{', '.join(bundled_markersets())}")
+        return loads_markerset(bundled.read_text(encoding="utf-8"), source=f"markerset {name_or_path}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read marker set: {e.strerror}") from e
+    return loads_markerset(text, source=str(path))
+
+
+def loads_markerset(text: str, *, source: str) -> MarkerSet:
+    """Parse and check marker set TOML ``text``; ``source`` names it in errors."""
+    ms = config.loads(MarkerSet, text, source=source)
+    _validate(ms, source)
+    return ms
+
+
+def bundled_markersets() -> list[str]:
+    folder = importlib.resources.files("mocapd.daemon") / "markersets"
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir() if p.name.endswith(".toml"))

@@ -1,0 +1,1 @@
+"""mocapd's hardware side: camera backends and the serial trigger board."""

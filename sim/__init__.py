@@ -1,0 +1,1 @@
+"""mocapd's simulated world: virtual rig, subjects driven by real trials, emulated trigger board."""
