@@ -222,7 +222,7 @@ def _read_c3d(path: Path) -> Trial:
         residuals = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=float)
         first = int(c3d["header"]["points"]["first_frame"]) + 1
         skip = {str(n).strip() for g in _NON_POSITION_GROUPS if g in point for n in point[g]["value"]}
-    except (RuntimeError, KeyError, IndexError, ValueError) as e:
+    except (OSError, RuntimeError, KeyError, IndexError, ValueError) as e:
         raise TrialError(f"{path}: cannot read C3D file: {e}") from e
     if units not in _UNIT_SCALE_TO_MM:
         raise TrialError(f"{path}: unknown POINT:UNITS {units!r} (expected mm, cm or m)")

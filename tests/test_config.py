@@ -1,0 +1,84 @@
+"""Typed TOML config: every bad key, type and value is named with the file, key path and expectation."""
+
+import dataclasses
+from typing import Literal
+
+import pytest
+
+from mocapd.daemon import config
+from mocapd.daemon.config import DaemonConfig, load, loads
+from mocapd.daemon.errors import ConfigError, MocapError
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    rate_hz: float = config.setting(100.0, gt=0, le=1000)
+    names: tuple[str, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    name: str
+    mode: Literal["a", "b"] = "a"
+    count: int = config.setting(3, ge=1)
+    pair: tuple[int, int] = (1, 2)
+    inner: Inner = Inner()
+    items: tuple[Inner, ...] = ()
+
+
+def test_defaults_and_values_load_into_frozen_dataclasses():
+    out = loads(Outer, 'name = "x"\ncount = 4\n[inner]\nrate_hz = 250\nnames = ["p", "q"]\n', source="t.toml")
+    assert out == Outer(name="x", count=4, inner=Inner(rate_hz=250.0, names=("p", "q")))
+    assert isinstance(out.inner.rate_hz, float)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.count = 5
+
+
+@pytest.mark.parametrize("text, message", [
+    ('name = "x"\ncolour = 1', "t.toml: colour: unknown key"),
+    ('name = "x"\n[inner]\nrate = 5', "t.toml: inner.rate: unknown key"),
+    ('name = 3', "t.toml: name: expected a string, got 3"),
+    ('name = "x"\ncount = "3"', "t.toml: count: expected an integer, got '3'"),
+    ('name = "x"\ncount = true', "t.toml: count: expected an integer"),
+    ('name = "x"\ncount = 0', "t.toml: count: expected an integer >= 1, got 0"),
+    ('name = "x"\n[inner]\nrate_hz = 0', "t.toml: inner.rate_hz: expected a number > 0 and <= 1000, got 0"),
+    ('name = "x"\n[inner]\nrate_hz = 2000.5', "t.toml: inner.rate_hz: expected a number > 0 and <= 1000, got 2000.5"),
+    ('name = "x"\n[inner]\nnames = ["a", 2]', "t.toml: inner.names[1]: expected a string, got 2"),
+    ('name = "x"\nmode = "c"', "t.toml: mode: expected one of 'a', 'b', got 'c'"),
+    ('name = "x"\npair = [1, 2, 3]', "t.toml: pair: expected an array of 2 values"),
+    ('name = "x"\n[[items]]\nrate_hz = -1', "t.toml: items[0].rate_hz: expected a number > 0"),
+    ('name = "x"\ninner = 5', "t.toml: inner: expected a table, got 5"),
+    ('count = 2', "t.toml: name: required key is missing"),
+    ('name = "x"\nname = "y"', "t.toml: not valid TOML"),
+])
+def test_bad_input_names_file_key_and_expectation(text, message):
+    with pytest.raises(ConfigError) as e:
+        loads(Outer, text, source="t.toml")
+    assert message in str(e.value)
+    assert isinstance(e.value, MocapError)
+
+
+def test_files_missing_or_not_text_are_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="nope.toml: cannot read"):
+        load(DaemonConfig, tmp_path / "nope.toml")
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00 = 1")
+    with pytest.raises(ConfigError, match="bin.toml: not UTF-8"):
+        load(DaemonConfig, binary)
+
+
+def test_daemon_config_round_trips_through_dumps(tmp_path):
+    path = tmp_path / "mocapd.toml"
+    path.write_text('[log]\nlevel = "DEBUG"\n[model]\nmarkerset = "bmc-cortex"\nmin_tracking_markers = 4\n')
+    cfg = load(DaemonConfig, path)
+    assert cfg.model.min_tracking_markers == 4 and cfg.log.level == "DEBUG"
+    assert loads(DaemonConfig, config.dumps(cfg), source="again") == cfg
+    path.write_text("[model]\nmin_tracking_markers = 2\n")
+    with pytest.raises(ConfigError, match=r"mocapd.toml: model.min_tracking_markers: expected an integer >= 3, got 2"):
+        load(DaemonConfig, path)
+
+
+def test_example_config_is_valid():
+    from conftest import ROOT
+    cfg = load(DaemonConfig, ROOT / "systemd" / "mocapd.toml")
+    assert cfg.model.markerset == "lower-extremity"

@@ -1,0 +1,92 @@
+"""GCS ↔ LCS transformations and the batched rigid fit (Söderkvist & Wedin)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from mocapd.daemon.model import rigid
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+def random_cloud(rng, n):
+    return rng.uniform(-150, 150, size=(n, 3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=seeds, n=st.integers(3, 12), frames=st.integers(1, 6))
+def test_random_rigid_motion_is_recovered(seed, n, frames):
+    rng = np.random.default_rng(seed)
+    cloud = random_cloud(rng, n)
+    R = Rotation.random(frames, random_state=seed).as_matrix()          # GCS → LCS
+    O = rng.uniform(-2000, 2000, size=(frames, 3))
+    measured = cloud @ R + O[:, None, :]                                  # Rᵀ p' + O, per frame
+    pose, residual = rigid.fit(cloud, measured)
+    np.testing.assert_allclose(pose.R, R, atol=1e-9)
+    np.testing.assert_allclose(pose.O, O, atol=1e-9)
+    assert np.all(residual < 1e-9)
+    np.testing.assert_allclose(np.linalg.det(pose.R), 1.0, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=seeds)
+def test_fit_with_missing_markers_uses_the_visible_ones(seed):
+    rng = np.random.default_rng(seed)
+    cloud = random_cloud(rng, 5)
+    R = Rotation.random(4, random_state=seed).as_matrix()
+    O = rng.uniform(-500, 500, size=(4, 3))
+    measured = cloud @ R + O[:, None, :]
+    measured[0, 1] = np.nan                      # 4 of 5 seen
+    measured[1, :2] = np.nan                     # 3 of 5 seen
+    measured[2, :3] = np.nan                     # 2 of 5: untracked
+    pose, residual = rigid.fit(cloud, measured)
+    np.testing.assert_allclose(pose.R[[0, 1, 3]], R[[0, 1, 3]], atol=1e-9)
+    assert np.isnan(pose.R[2]).all() and np.isnan(pose.O[2]).all() and np.isnan(residual[2])
+    assert pose.valid.tolist() == [True, True, False, True]
+
+
+def test_fit_refuses_collinear_markers_and_honours_min_markers():
+    line = np.array([[0.0, 0, 0], [50, 0, 0], [100, 0, 0.5]])
+    pose, residual = rigid.fit(line, line[None])
+    assert not pose.valid[0] and np.isnan(residual[0])
+    cloud = np.array([[0.0, 0, 0], [50, 0, 0], [0, 60, 0], [10, 10, 40]])
+    measured = np.stack([cloud, cloud])
+    measured[1, 3] = np.nan
+    pose, _ = rigid.fit(cloud, measured, min_markers=4)
+    assert pose.valid.tolist() == [True, False]
+
+
+def test_residual_is_the_rms_distance_in_mm():
+    cloud = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]])
+    measured = cloud.copy()[None]
+    measured[0, :, 2] += np.array([1.0, -1.0, 1.0, -1.0]) * 2.0   # ±2 mm, mean-free along z: not absorbed by O
+    pose, residual = rigid.fit(cloud, measured)
+    assert 0 < residual[0] <= 2.0
+    expected = np.sqrt(np.mean(np.sum((pose.to_gcs(cloud[None]) - measured) ** 2, axis=2)))
+    assert residual[0] == pytest.approx(expected, rel=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=seeds)
+def test_to_lcs_inverts_to_gcs_and_quaternion_is_of_r_transpose(seed):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(3, random_state=seed).as_matrix()
+    pose = rigid.Pose(R, rng.uniform(-1000, 1000, size=(3, 3)))
+    p = rng.uniform(-500, 500, size=(3, 7, 3))
+    np.testing.assert_allclose(pose.to_gcs(pose.to_lcs(p)), p, atol=1e-9)
+    np.testing.assert_allclose(pose.to_lcs(pose.to_gcs(p[:, 0])), p[:, 0], atol=1e-9)
+    q = pose.quaternion_wxyz()
+    assert np.all(q[:, 0] >= 0)
+    back = Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+    np.testing.assert_allclose(back, np.swapaxes(R, 1, 2), atol=1e-12)
+
+
+def test_eq_2_10_by_hand():
+    # A segment turned 90° about Z: its i' is the GCS Y axis, j' is −X, k' is Z.
+    R = np.array([[[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]]])
+    pose = rigid.Pose(R, np.array([[10.0, 20, 30]]))
+    np.testing.assert_allclose(pose.to_gcs([1.0, 0, 0]), [[10, 21, 30]])      # 1 mm along i' is +Y
+    np.testing.assert_allclose(pose.to_lcs(np.array([[10.0, 20, 35]])), [[0, 0, 5]])
+    assert np.isnan(rigid.Pose(np.full((1, 3, 3), np.nan), np.full((1, 3), np.nan)).quaternion_wxyz()).all()
