@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -12,7 +12,11 @@ seeds = st.integers(0, 2**32 - 1)
 
 
 def random_cloud(rng, n):
-    return rng.uniform(-150, 150, size=(n, 3))
+    """N random markers in a 300 mm box; hypothesis discards the rare draws too close to a line to fix a rotation."""
+    cloud = rng.uniform(-150, 150, size=(n, 3))
+    centred = cloud - cloud.mean(axis=0)
+    assume(np.sqrt(np.linalg.eigvalsh(centred.T @ centred)[:2].sum() / n) > 10 * rigid.COLLINEAR_MM)
+    return cloud
 
 
 @settings(max_examples=60, deadline=None)
