@@ -23,13 +23,15 @@ def right_leg(rng, frames=5):
     return {k: np.asarray(v, float) + jitter(25) for k, v in base.items()}
 
 
-def build_right(m):
+def build(m, side):
+    """Pelvis and one leg from landmarks named as in Table 2.1 (R or L prefix by ``side``)."""
+    x = side[0].upper()
     pel = segments.pelvis(m["RASIS"], m["LASIS"], m["RPSIS"], m["LPSIS"])
-    hip = segments.hip_centre(pel, m["RASIS"], m["LASIS"], "right")
+    hip = segments.hip_centre(pel, m["RASIS"], m["LASIS"], side)
     return pel, {
-        "thigh": segments.thigh(hip, m["RLK"], m["RMK"], "right"),
-        "shank": segments.shank(m["RLK"], m["RMK"], m["RLA"], m["RMA"], "right"),
-        "foot": segments.foot(m["RLA"], m["RMA"], m["RMT1"], m["RMT5"], "right"),
+        "thigh": segments.thigh(hip, m[x + "LK"], m[x + "MK"], side),
+        "shank": segments.shank(m[x + "LK"], m[x + "MK"], m[x + "LA"], m[x + "MA"], side),
+        "foot": segments.foot(m[x + "LA"], m[x + "MA"], m[x + "MT1"], m[x + "MT5"], side),
     }
 
 
@@ -40,22 +42,12 @@ def mirrored(m):
             **{k.replace("R", "L", 1): v for k, v in flip.items() if not k.endswith("SIS")}}
 
 
-def build_left(m):
-    pel = segments.pelvis(m["RASIS"], m["LASIS"], m["RPSIS"], m["LPSIS"])
-    hip = segments.hip_centre(pel, m["RASIS"], m["LASIS"], "left")
-    return pel, {
-        "thigh": segments.thigh(hip, m["LLK"], m["LMK"], "left"),
-        "shank": segments.shank(m["LLK"], m["LMK"], m["LLA"], m["LMA"], "left"),
-        "foot": segments.foot(m["LLA"], m["LMA"], m["LMT1"], m["LMT5"], "left"),
-    }
-
-
 @settings(max_examples=50, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_every_built_frame_is_orthonormal_and_right_handed(seed):
     rng = np.random.default_rng(seed)
-    pel, right = build_right(right_leg(rng))
-    _, left = build_left(mirrored(right_leg(rng)))
+    pel, right = build(right_leg(rng), "right")
+    _, left = build(mirrored(right_leg(rng)), "left")
     for pose in (pel, *right.values(), *left.values()):
         np.testing.assert_allclose(pose.R @ np.swapaxes(pose.R, 1, 2), np.broadcast_to(np.eye(3), pose.R.shape),
                                    atol=1e-12)
@@ -67,8 +59,8 @@ def test_every_built_frame_is_orthonormal_and_right_handed(seed):
 @given(seed=st.integers(0, 2**32 - 1))
 def test_a_mirrored_right_side_gives_the_left_sides_mirror_image(seed):
     m = right_leg(np.random.default_rng(seed))
-    pel_r, right = build_right(m)
-    pel_l, left = build_left(mirrored(m))
+    pel_r, right = build(m, "right")
+    pel_l, left = build(mirrored(m), "left")
     for name in right:
         # Origins mirror; the axes mirror too, but x points to the subject's right on both sides, so it flips.
         np.testing.assert_allclose(left[name].O, right[name].O @ MIRROR, atol=1e-9)
@@ -104,7 +96,7 @@ def test_missing_landmark_gives_nan_not_an_exception():
     m = right_leg(np.random.default_rng(1))
     m["RMK"][2] = np.nan
     m["RPSIS"][4] = np.nan
-    pel, right = build_right(m)
+    pel, right = build(m, "right")
     assert pel.valid.tolist() == [True, True, True, True, False]
     assert right["thigh"].valid.tolist() == [True, True, False, True, False]   # needs the pelvis (hip) too
     assert right["shank"].valid.tolist() == [True, True, False, True, True]
@@ -113,7 +105,7 @@ def test_missing_landmark_gives_nan_not_an_exception():
 
 
 def test_standing_foot_axis_points_backwards_and_segments_point_up():
-    pel, right = build_right(right_leg(np.random.default_rng(0), 1))
+    pel, right = build(right_leg(np.random.default_rng(0), 1), "right")
     assert right["foot"].R[0, 2, 1] < -0.7      # foot k' nearly horizontal, pointing back (−Y)
     for name in ("thigh", "shank"):
         assert right[name].R[0, 2, 2] > 0.9      # k' up
