@@ -1,6 +1,7 @@
 """The offline kinematics command: a static calibration and a trial in, segment poses and joint angles out (CSV).
 
 ``mocapd kinematics --markerset NAME|FILE --static STATIC|FIRST-LAST --trial TRIAL --out OUT.csv``
+(or ``--subject SUBJECT.toml`` instead of ``--static``, to reuse an earlier static calibration)
 
 The CSV has one row per frame. Columns (``docs/kinematics.md``): ``frame``, ``time_s`` (s since the trial's first
 frame); per segment ``SEG_ox SEG_oy SEG_oz`` (origin, mm, GCS), ``SEG_ix … SEG_kz`` (the rows i', j', k' of R),
@@ -24,7 +25,7 @@ from .errors import TrialError
 from .model.angles import COMPONENTS
 from .model.markerset import MarkerSet, load_markerset
 from .model.pose import Kinematics, SegmentModel
-from .model.subject import Subject, calibrate, save_subject
+from .model.subject import Subject, calibrate, load_subject, save_subject
 from .trials import Trial, read_trial
 
 log = logging.getLogger(__name__)
@@ -151,13 +152,18 @@ def summary(trial: Trial, kin: Kinematics, subject: Subject) -> str:
 def run(args: argparse.Namespace) -> int:
     markerset = load_markerset(args.markerset)
     trial = open_trial(args.trial)
-    static, described = static_frames(args.static, trial)
-    static_positions = markerset.positions(static)
-    check_handedness(markerset, static_positions, static.source)
-    subject = calibrate(markerset, static_positions, static=described)
+    positions = markerset.positions(trial)
+    if args.subject:
+        subject = load_subject(args.subject, markerset)
+    else:
+        static, described = static_frames(args.static, trial)
+        static_positions = markerset.positions(static)
+        check_handedness(markerset, static_positions, static.source)
+        subject = calibrate(markerset, static_positions, static=described)
+    check_handedness(markerset, positions, trial.source)
     if args.subject_out:
         save_subject(subject, args.subject_out)
-    kin = SegmentModel(markerset, subject, min_markers=args.min_markers).process(markerset.positions(trial))
+    kin = SegmentModel(markerset, subject, min_markers=args.min_markers).process(positions)
     write_csv(Path(args.out), csv_columns(markerset), table(trial, kin, subject))
     print(summary(trial, kin, subject))
     print(f"wrote {args.out}")
@@ -174,8 +180,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     p = commands.add_parser("kinematics", help="segment poses and joint angles of a trial, offline, to CSV",
                             description=__doc__.split("\n\n")[0])
     p.add_argument("--markerset", required=True, help="a bundled marker set name or a marker set TOML file")
-    p.add_argument("--static", required=True,
-                   help="the static (standing) trial, .trc/.c3d, or FIRST-LAST frame numbers of --trial")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--static", help="the static (standing) trial, .trc/.c3d, or FIRST-LAST frame numbers of "
+                                         "--trial, to calibrate the subject from")
+    source.add_argument("--subject", help="a subject file from an earlier static calibration, instead of --static")
     p.add_argument("--trial", required=True, help="the trial, .trc/.c3d, or a bundled trial name (walk1)")
     p.add_argument("--out", required=True, help="the CSV to write")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")

@@ -156,7 +156,12 @@ def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
     assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-5)
     knee = np.array([float(r[header.index("r_knee_flexion")]) for r in rows[1:]])
     assert 48 < knee.max() < 60
-    assert (tmp_path / "s.toml").exists()
+    again = tmp_path / "again.csv"
+    assert cli.main(["kinematics", "--markerset", "bmc-cortex", "--subject", str(tmp_path / "s.toml"),
+                     "--trial", "walk1", "--out", str(again)]) == 0
+    with open(again, newline="") as f:
+        reused = list(csv.reader(f))
+    np.testing.assert_allclose(np.array(reused[1:], dtype=float), np.array(rows[1:], dtype=float), atol=2e-3)
 
 
 def test_kinematics_command_reports_bad_input_without_a_traceback(tmp_path, capsys):
