@@ -1,0 +1,32 @@
+"""Device URLs → camera backends, as pyserial's ``serial_for_url`` does for ports (DESIGN.md, "Conventions").
+
+``camera_for_url("sim://cam3")`` returns an unopened :class:`~.camera.Camera`. Backends are imported only when
+their scheme is used, so that a machine without depthai or Aravis can still run the simulator. A backend module
+provides a ``from_url(url)`` function.
+"""
+
+from __future__ import annotations
+
+import importlib
+from urllib.parse import urlsplit
+
+from mocapd.daemon.errors import DeviceError
+
+from .camera import Camera
+
+CAMERA_BACKENDS: dict[str, str] = {
+    "sim": "mocapd.sim.camera",
+}
+"""URL scheme → module with ``from_url``. Backends add themselves here as they are written."""
+
+
+def camera_for_url(url: str) -> Camera:
+    """An unopened camera for ``url``. Raises DeviceError for an unknown scheme or a backend that cannot load."""
+    scheme = urlsplit(url).scheme
+    if scheme not in CAMERA_BACKENDS:
+        raise DeviceError(f"{url}: unknown camera scheme {scheme!r} (known: {', '.join(sorted(CAMERA_BACKENDS))})")
+    try:
+        module = importlib.import_module(CAMERA_BACKENDS[scheme])
+    except ImportError as e:
+        raise DeviceError(f"{url}: the {scheme} backend is not available: {e}") from e
+    return module.from_url(url)

@@ -1,0 +1,161 @@
+"""A simulated camera, ``sim://camN``: the camera interface of ``mocapd.drivers.camera`` over a :class:`SimWorld`.
+
+In external-trigger mode the camera exposes on every pulse of the world's trigger line; in free-run mode on its own
+clock; in software mode on :meth:`software_trigger`. Its clock has its own offset and drift. ``t_device_ns`` is the
+camera clock at mid-exposure. Faults come from the world's spec, deterministic given the seed: each exposure draws
+the same random numbers whatever the timing of the consumer.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import queue
+import threading
+import time
+from collections.abc import Iterator
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
+from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
+
+from .pulses import Pulse
+from .world import SimWorld, default_world
+
+INCOMPLETE_FRACTION = 0.4
+"""An incomplete frame lacks this lower fraction of its rows."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Exposure:
+    """What the simulator knows of one frame: its session time and the pulse that fired it (None in free run)."""
+    t_s: float
+    pulse: int | None
+
+
+class SimCamera(Camera):
+    def __init__(self, world: SimWorld, index: int):
+        model = world.cameras[index]
+        super().__init__(f"sim://{model.id}")
+        self.world = world
+        self.index = index
+        self.model = model
+        seed = [world.spec.seed, index]
+        clock = np.random.default_rng(seed + [1])
+        self.clock_offset_ns = int(clock.integers(0, 10**12))
+        self.clock_drift = float(clock.uniform(-1, 1) * world.spec.clock_drift_ppm * 1e-6)
+        self._faults = world.faults(model.id)
+        self._fault_rng = np.random.default_rng(seed + [2])
+        self._pulses: queue.SimpleQueue[Pulse] | None = None
+        self._software: queue.SimpleQueue[float] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._frame_id = 0
+        self._started_ns = 0
+        self._free_run_n = 0
+        self.exposures: collections.OrderedDict[int, Exposure] = collections.OrderedDict()
+        """frame_id → :class:`Exposure` of the latest 10 000 frames exposed (for ground-truth look-ups)."""
+
+    @property
+    def info(self) -> CameraInfo:
+        return CameraInfo(self.model.id, self.url, self.model.resolution, "Mono8",
+                          (TriggerMode.FREE_RUN, TriggerMode.EXTERNAL, TriggerMode.SOFTWARE),
+                          vendor="mocapd", model="simulated camera", serial=self.model.id)
+
+    # --- lifecycle -----------------------------------------------------------------------------------------------
+
+    def _vanished(self, t_s: float) -> bool:
+        f = self._faults
+        return f.vanish_at_s is not None and f.vanish_at_s <= t_s < f.vanish_at_s + f.vanish_for_s
+
+    def _open(self) -> None:
+        if self._vanished(self.world.now_s):
+            raise DeviceError(f"{self.url}: no such camera (it vanished at {self._faults.vanish_at_s} s)")
+        self._stop.clear()
+        self._started_ns = time.monotonic_ns()
+        self._free_run_n = 0
+
+    def _close(self) -> None:
+        self._stop.set()
+        if self._pulses is not None:
+            self.world.line.untap(self._pulses)
+            self._pulses = None
+
+    def _apply(self, settings: CameraSettings) -> None:
+        wired = settings.trigger_mode is TriggerMode.EXTERNAL
+        if wired and self._pulses is None:
+            self._pulses = self.world.line.tap()
+        elif not wired and self._pulses is not None:
+            self.world.line.untap(self._pulses)
+            self._pulses = None
+
+    def software_trigger(self) -> None:
+        self._software.put((time.monotonic_ns() - self._started_ns) / 1e9)
+
+    # --- frames --------------------------------------------------------------------------------------------------
+
+    def _next_exposure(self, timeout_s: float) -> Exposure:
+        mode = self.settings.trigger_mode
+        try:
+            if mode is TriggerMode.EXTERNAL:
+                pulse = self._pulses.get(timeout=timeout_s)
+                return Exposure(pulse.t_board_us / 1e6, pulse.index)
+            if mode is TriggerMode.SOFTWARE:
+                return Exposure(self._software.get(timeout=timeout_s), None)
+        except queue.Empty:
+            raise DeviceTimeout(f"{self.url}: no trigger within {timeout_s} s") from None
+        # Free run: exposure n at n periods of the camera's own (drifting) clock.
+        t_s = self._free_run_n / (self.settings.rate_hz * (1 + self.clock_drift))
+        self._free_run_n += 1
+        if self.world.realtime:
+            due = self._started_ns + int(t_s * 1e9)
+            wait = (due - time.monotonic_ns()) / 1e9
+            if wait > timeout_s:
+                raise DeviceTimeout(f"{self.url}: next frame due in {wait:.3f} s, beyond {timeout_s} s")
+            if wait > 0 and self._stop.wait(wait):
+                raise DeviceLost(f"{self.url}: closed")
+        return Exposure(t_s, None)
+
+    def _frames(self, timeout_s: float) -> Iterator[Frame]:
+        while self.is_open:
+            exposure = self._next_exposure(timeout_s)
+            mid_s = exposure.t_s + self.settings.exposure_us / 2e6
+            if self._vanished(mid_s):
+                self.world.now_s = max(self.world.now_s, mid_s)
+                self.stats.lost += 1
+                self.close()
+                raise DeviceLost(f"{self.url}: camera vanished at {mid_s:.3f} s")
+            drop, incomplete, late, miss = self._fault_rng.random(4)
+            f = self._faults
+            if exposure.pulse is not None and miss < f.miss_trigger:
+                continue
+            self._frame_id += 1
+            self.exposures[self._frame_id] = Exposure(mid_s, exposure.pulse)
+            while len(self.exposures) > 10_000:
+                self.exposures.popitem(last=False)
+            if drop < f.drop:
+                continue                       # exposed but lost: the counter shows the gap
+            pixels = self.world.render(self.index, mid_s, exposure_us=self.settings.exposure_us,
+                                       gain_db=self.settings.gain_db)
+            status = FrameStatus.OK
+            if incomplete < f.incomplete:
+                pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
+                status = FrameStatus.INCOMPLETE
+            if late < f.late and self._stop.wait(f.late_ms / 1e3):
+                return
+            t_device_ns = self.clock_offset_ns + int(round(mid_s * (1 + self.clock_drift) * 1e9))
+            trigger = exposure.pulse if self.world.spec.knows_trigger_index else None
+            yield Frame(self.model.id, self._frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
+
+
+def from_url(url: str) -> SimCamera:
+    """``sim://camN``: camera N of the installed world (``mocapd.sim.world.install``)."""
+    parts = urlsplit(url)
+    world = default_world()
+    name = parts.netloc or parts.path.lstrip("/")
+    try:
+        return world.camera(name)
+    except ValueError:
+        raise DeviceError(f"{url}: no camera {name!r} in the simulated rig "
+                          f"({', '.join(c.id for c in world.cameras)})") from None

@@ -1,0 +1,241 @@
+"""The simulated world: a rig, a subject, a trigger line, faults, and the ground truth of every frame.
+
+A session starts with the subject standing still (``static_s``, for the subject calibration), then blends into an
+endless treadmill walk driven by a real trial. At any time ``t_s`` (s since the session started) the world gives
+the true 3-D markers, their projections, which camera sees which marker (in the image, not occluded by the body,
+not removed), and the true segment poses (the model of ``mocapd.daemon.model`` applied to the noise-free markers).
+Each simulated camera renders its own view of that state. Same spec and seed, same frames, bit for bit.
+
+Scenario TOML (``docs/simulator.md``): the keys of :class:`SimSpec`, with ``[rig]`` as in ``sim/rig.py``, and
+``[[faults]]`` / ``[[strays]]`` tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import threading
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon import config
+from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.kinematics import open_trial
+from mocapd.daemon.model.markerset import MarkerSet, load_markerset
+from mocapd.daemon.model.rigid import Pose
+
+from . import motion, occlusion, rig
+from .pulses import PulseLine
+from .render import SpotRenderer
+
+log = logging.getLogger(__name__)
+
+REFERENCE_DEPTH_MM = 3000.0
+REFERENCE_EXPOSURE_US = 500.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultSpec:
+    """Faults of one camera. Probabilities are per frame (per pulse for ``miss_trigger``)."""
+    camera: str
+    drop: float = config.setting(0.0, ge=0, le=1)
+    """The frame is exposed (the counter advances) but never delivered."""
+    incomplete: float = config.setting(0.0, ge=0, le=1)
+    """The frame arrives with its lower part missing (zeros), status INCOMPLETE."""
+    late: float = config.setting(0.0, ge=0, le=1)
+    late_ms: float = config.setting(20.0, ge=0)
+    """A late frame is delivered this long after it was due."""
+    miss_trigger: float = config.setting(0.0, ge=0, le=1)
+    """The camera ignores a trigger pulse: no exposure, no frame."""
+    vanish_at_s: float | None = None
+    """The camera disappears at this session time (frames() raises DeviceLost; open() fails) ..."""
+    vanish_for_s: float = config.setting(1.0, gt=0)
+    """... for this long, then can be opened again."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StraySpec:
+    """A static reflection: a bright spot fixed in one camera's image."""
+    camera: str
+    u_px: float
+    v_px: float
+    diameter_px: float = config.setting(6.0, gt=0)
+    peak_dn: float = config.setting(220.0, gt=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSpec:
+    seed: int = 0
+    rig: rig.RigSpec = rig.RigSpec()
+    trial: str = "walk1"
+    """The trial that drives the subject: a bundled name or a TRC/C3D path."""
+    trial_markerset: str = "bmc-cortex"
+    markerset: str = "lower-extremity"
+    """The marker set the subject wears."""
+    marker_diameter_mm: float = config.setting(14.0, gt=0)
+    static_s: float = config.setting(2.0, ge=0)
+    blend_s: float = config.setting(1.0, ge=0)
+    remove_after_static: tuple[str, ...] = ("RMK", "LMK", "RMA", "LMA")
+    """Markers taken off after the static calibration (the medial knee and ankle markers, as labs do)."""
+    occlusion: bool = True
+    noise: bool = True
+    read_noise_dn: float = config.setting(1.5, ge=0)
+    shot_noise: float = config.setting(0.3, ge=0)
+    psf_sigma_px: float = config.setting(0.7, gt=0)
+    brightness_dn: float = config.setting(200.0, gt=0)
+    """Peak of a marker 3 m away at 500 µs exposure and 0 dB gain; it falls with distance squared (ring light)."""
+    clock_drift_ppm: float = config.setting(20.0, ge=0)
+    """Each camera's clock runs fast or slow by up to this much."""
+    knows_trigger_index: bool = False
+    """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
+    strays: tuple[StraySpec, ...] = ()
+    faults: tuple[FaultSpec, ...] = ()
+
+
+def load_spec(path: str | Path | None = None) -> SimSpec:
+    return config.load(SimSpec, path) if path else SimSpec()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Truth:
+    """The world at one instant. ``markers_mm`` ``(M, 3)`` (every marker, removed ones included),
+    ``projections_px`` ``(C, M, 2)`` (distorted image coordinates, NaN behind a camera), ``visible`` ``(C, M)``
+    (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``."""
+
+    t_s: float
+    markerset: MarkerSet
+    markers_mm: np.ndarray
+    projections_px: np.ndarray
+    visible: np.ndarray
+    diameters_px: np.ndarray
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self.markerset.names
+
+    @functools.cached_property
+    def poses(self) -> dict[str, Pose]:
+        """The true anatomical pose of every segment (one frame), from the noise-free markers."""
+        return self.markerset.build(self.markers_mm[None])
+
+
+class SimWorld:
+    def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False):
+        self.spec = spec
+        self.realtime = realtime
+        self.cameras = rig.build(spec.rig)
+        self.markerset = load_markerset(spec.markerset)
+        trial = open_trial(spec.trial)
+        self.motion = motion.from_trial(trial, load_markerset(spec.trial_markerset), self.markerset)
+        self.standing = motion.standing(self.motion)
+        self.body = occlusion.Body(self.markerset, self.standing)
+        self.line = PulseLine()
+        self._worn_after = np.array([n not in spec.remove_after_static for n in self.markerset.names])
+        unknown = sorted(set(spec.remove_after_static) - set(self.markerset.names))
+        if unknown:
+            raise ConfigError(f"sim: remove_after_static: unknown markers {', '.join(unknown)}")
+        ids = [c.id for c in self.cameras]
+        for item in (*spec.faults, *spec.strays):
+            if item.camera not in ids:
+                raise ConfigError(f"sim: camera {item.camera!r} of a fault or stray is not in the rig "
+                                         f"({', '.join(ids)})")
+        self.renderers = [SpotRenderer(c.resolution, read_noise_dn=spec.read_noise_dn, shot_noise=spec.shot_noise,
+                                       psf_sigma_px=spec.psf_sigma_px, seed=spec.seed * 1000 + i)
+                          for i, c in enumerate(self.cameras)]
+        self._centres = np.array([c.center_mm for c in self.cameras])
+        self._cache: OrderedDict[float, Truth] = OrderedDict()
+        self._lock = threading.Lock()
+        self._sim_cameras: dict[str, object] = {}
+        self.now_s = 0.0
+        """The latest session time any camera or pulse has reached."""
+
+    def index(self, camera_id: str) -> int:
+        return [c.id for c in self.cameras].index(camera_id)
+
+    def markers_at(self, t_s: float) -> np.ndarray:
+        """``(M, 3)`` mm, every marker's true position at session time ``t_s``."""
+        s = self.spec
+        if t_s < s.static_s:
+            return self.standing.copy()
+        walk = self.motion.at(t_s - s.static_s)
+        if t_s < s.static_s + s.blend_s:
+            w = (t_s - s.static_s) / s.blend_s
+            w = w * w * (3 - 2 * w)                      # smooth start and end of the blend
+            return (1 - w) * self.standing + w * walk
+        return walk
+
+    def truth(self, t_s: float) -> Truth:
+        """The world at ``t_s`` (cached: every camera exposed on one pulse asks for the same instant)."""
+        with self._lock:
+            if t_s in self._cache:
+                self._cache.move_to_end(t_s)
+                return self._cache[t_s]
+        markers = self.markers_at(t_s)
+        worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
+        proj = np.stack([c.project(markers) for c in self.cameras])             # (C, M, 2)
+        depth = np.stack([c.depth_mm(markers) for c in self.cameras])           # (C, M)
+        focal = np.array([c.K[0, 0] for c in self.cameras])[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            diameters = np.where(depth > 0, focal * self.spec.marker_diameter_mm / depth, np.nan)
+        w, h = self.spec.rig.resolution
+        inside = ((depth > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] <= w - 0.5)
+                  & (proj[..., 1] >= -0.5) & (proj[..., 1] <= h - 0.5))
+        seen = inside & worn[None, :]
+        if self.spec.occlusion:
+            capsules = self.body.capsules(markers[None])
+            seen &= occlusion.visible(self._centres, markers, capsules, 0,
+                                      marker_radius_mm=self.spec.marker_diameter_mm / 2)
+        truth = Truth(t_s, self.markerset, markers, proj, seen, diameters)
+        with self._lock:
+            self._cache[t_s] = truth
+            while len(self._cache) > 16:
+                self._cache.popitem(last=False)
+            self.now_s = max(self.now_s, t_s)
+        return truth
+
+    def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
+        """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s``."""
+        truth = self.truth(t_s)
+        seen = truth.visible[camera]
+        depth = self.cameras[camera].depth_mm(truth.markers_mm[seen])
+        scale = (exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (gain_db / 20)
+        peaks = self.spec.brightness_dn * scale * (REFERENCE_DEPTH_MM / depth) ** 2
+        centres = truth.projections_px[camera, seen]
+        diameters = truth.diameters_px[camera, seen]
+        strays = [s for s in self.spec.strays if s.camera == self.cameras[camera].id]
+        if strays:
+            centres = np.vstack([centres, [[s.u_px, s.v_px] for s in strays]])
+            diameters = np.concatenate([diameters, [s.diameter_px for s in strays]])
+            peaks = np.concatenate([peaks, [s.peak_dn * scale for s in strays]])
+        return self.renderers[camera].render(centres, diameters, peaks, noise=self.spec.noise)
+
+    def camera(self, camera_id: str):
+        """The simulated camera ``camera_id`` of this world (one object per id)."""
+        from .camera import SimCamera
+
+        if camera_id not in self._sim_cameras:
+            self._sim_cameras[camera_id] = SimCamera(self, self.index(camera_id))
+        return self._sim_cameras[camera_id]
+
+    def faults(self, camera_id: str) -> FaultSpec:
+        return next((f for f in self.spec.faults if f.camera == camera_id), FaultSpec(camera_id))
+
+
+_default: SimWorld | None = None
+
+
+def default_world() -> SimWorld:
+    """The world ``sim://`` URLs resolve against: the default spec, unless :func:`install` set another."""
+    global _default
+    if _default is None:
+        _default = SimWorld(realtime=True)
+    return _default
+
+
+def install(world: SimWorld) -> None:
+    """Make ``world`` the one ``sim://camN`` URLs resolve against."""
+    global _default
+    _default = world

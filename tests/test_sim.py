@@ -1,0 +1,327 @@
+"""The simulator: rig, subject motion, rendering, occlusion, trigger, faults and ground truth."""
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
+from mocapd.daemon.model.angles import all_joint_angles_deg
+from mocapd.drivers.camera import FrameStatus, TriggerMode
+from mocapd.drivers.registry import camera_for_url
+from mocapd.sim import rig, world
+from mocapd.sim.render import SpotRenderer
+from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StraySpec
+
+RATE_HZ = 200
+
+
+@pytest.fixture(scope="module")
+def quiet_world():
+    """The default rig and subject, without noise, for geometry checks."""
+    return SimWorld(SimSpec(noise=False))
+
+
+def centroid(image, u, v, half=10):
+    x0, y0 = int(round(u)) - half, int(round(v)) - half
+    patch = image[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1].astype(float)
+    ys, xs = np.mgrid[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1]
+    return np.array([(patch * xs).sum(), (patch * ys).sum()]) / patch.sum()
+
+
+def triggered(w, camera_ids):
+    cams = [w.camera(i) for i in camera_ids]
+    for c in cams:
+        c.configure(trigger_mode=TriggerMode.EXTERNAL)
+        c.open()
+    return cams
+
+
+def fire(w, k):
+    w.line.fire(k, k * 1_000_000 // RATE_HZ)
+
+
+# --- rig ----------------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n", [2, 8, 16])
+def test_rigs_of_2_8_and_16_cameras_all_look_into_the_volume(n):
+    cams = rig.build(rig.RigSpec(cameras=n))
+    assert [c.id for c in cams] == [f"cam{i}" for i in range(n)]
+    corners = np.array([[x, y, z] for x in (-2000, 2000) for y in (-1500, 1500) for z in (0, 2000)], float)
+    for c in cams:
+        uv = c.project(np.array([[0.0, 0.0, 900.0]]))[0]
+        assert np.allclose(uv, (np.array(c.resolution) - 1) / 2, atol=1e-6)     # the target is at the centre
+        assert np.all(c.depth_mm(corners) > 500)                                  # the volume is in front
+        assert np.any(np.abs(c.center_mm[:2]) > [2000, 1500])                     # from outside it
+        assert abs(c.R[0, 2]) < 1e-12                                             # level: image rows horizontal
+        assert min(abs(c.center_mm[2] - h) for h in (2200.0, 2800.0)) < 1e-9
+
+
+def test_rig_toml_with_explicit_cameras_and_errors(tmp_path):
+    path = tmp_path / "rig.toml"
+    path.write_text('resolution = [640, 480]\n[[camera]]\nid = "front"\nposition_mm = [0.0, 3000.0, 1000.0]\n'
+                    'look_at_mm = [0.0, 0.0, 1000.0]\nfocal_px = 500.0\n')
+    (cam,) = rig.load_rig(path)
+    assert cam.id == "front" and cam.resolution == (640, 480) and cam.K[0, 0] == 500.0
+    np.testing.assert_allclose(cam.center_mm, [0, 3000, 1000], atol=1e-9)
+    path.write_text("cameras = 0\n")
+    with pytest.raises(ConfigError, match=r"rig.toml: cameras: expected an integer >= 1 and <= 64, got 0"):
+        rig.load_rig(path)
+
+
+# --- rendering ------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("diameter", [4.0, 6.0, 10.0, 15.0])
+def test_rendered_spot_centroid_is_the_projected_point(diameter):
+    renderer = SpotRenderer((200, 200))
+    rng = np.random.default_rng(int(diameter))
+    for u, v in rng.uniform(60, 140, size=(20, 2)):
+        image = renderer.render(np.array([[u, v]]), np.array([diameter]), np.array([180.0]), noise=False)
+        np.testing.assert_allclose(centroid(image, u, v, half=int(diameter)), [u, v], atol=0.01)
+
+
+def test_spots_grow_with_diameter_clip_at_the_edge_and_merge():
+    renderer = SpotRenderer((100, 80))
+    small, large = (renderer.render(np.array([[50.0, 40.0]]), np.array([d]), np.array([150.0]), noise=False)
+                    for d in (4.0, 12.0))
+    assert (large > 75).sum() > 4 * (small > 75).sum()
+    cut = renderer.render(np.array([[1.0, 40.0], [200.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2),
+                          noise=False)
+    assert cut[:, :6].max() > 100 and cut[:, 10:].max() == 0          # drawn in part; off-image skipped
+    pair = renderer.render(np.array([[45.0, 40.0], [52.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2),
+                           noise=False)
+    assert pair[40, 45:53].min() > 100                                 # two touching markers merge
+    assert pair.max() <= 255
+
+
+def test_noise_has_the_stated_level():
+    renderer = SpotRenderer((640, 480), dark_dn=6.0, read_noise_dn=1.5)
+    image = renderer.render(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    assert 5.5 < image.mean() < 6.5 and 1.2 < image.std() < 1.8
+
+
+def test_projection_matches_the_calibration_and_spots_land_there(quiet_world):
+    t = 4.0
+    truth = quiet_world.truth(t)
+    for c, cam in enumerate(quiet_world.cameras):
+        np.testing.assert_array_equal(truth.projections_px[c], cam.project(truth.markers_mm))
+    image = quiet_world.render(0, t, exposure_us=500.0, gain_db=0.0)
+    uv = truth.projections_px[0, truth.visible[0]]
+    # Isolated markers only (the nearest other visible marker further than 12 px).
+    gaps = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(uv)) * 1e9
+    isolated = uv[gaps.min(axis=1) > 12]
+    assert len(isolated) >= 5
+    for u, v in isolated:
+        np.testing.assert_allclose(centroid(image, u, v, half=5), [u, v], atol=0.02)
+
+
+# --- subject --------------------------------------------------------------------------------------------------
+
+def test_the_walk_loops_without_a_jump(quiet_world):
+    motion = quiet_world.motion
+    t = np.arange(0, 3 * motion.period_s, 1 / RATE_HZ)
+    steps = np.linalg.norm(np.diff(motion.at(t), axis=0), axis=2).max(axis=1)   # fastest marker, mm per frame
+    wrap = np.searchsorted(t, motion.period_s)
+    assert steps[wrap - 2:wrap + 2].max() < 1.5 * np.percentile(steps, 99)
+    # A treadmill walk: the pelvis stays within a stride of where it starts.
+    pelvis = motion.at(t)[:, quiet_world.markerset.index("RASIS")]
+    assert np.ptp(pelvis[:, 1]) < 300
+
+
+def test_standing_pose_is_upright_with_feet_on_the_floor(quiet_world):
+    ms, pose = quiet_world.markerset, quiet_world.standing
+    angles = all_joint_angles_deg(ms, ms.build(pose[None]))
+    for joint in ("r_hip", "l_hip", "r_knee", "l_knee"):
+        np.testing.assert_allclose(angles[joint][0], 0.0, atol=1e-6)
+    feet = [ms.index(m) for m in ("RHEEL", "RMT1", "RMT5", "LHEEL", "LMT1", "LMT5")]
+    assert pose[feet, 2].min() == pytest.approx(7.0) and pose[feet, 2].max() < 60
+    assert pose[ms.index("RASIS"), 0] > pose[ms.index("LASIS"), 0]               # right is +X
+    assert pose[ms.index("RASIS"), 1] > pose[ms.index("RPSIS"), 1]               # facing +Y
+
+
+def test_clusters_ride_rigidly_on_their_segments(quiet_world):
+    ms = quiet_world.markerset
+    idx = [ms.index(f"RTH{i}") for i in range(1, 5)]
+    frames = quiet_world.motion.positions[:, idx]
+    dists = np.linalg.norm(frames[:, :, None] - frames[:, None, :], axis=3)
+    assert np.ptp(dists, axis=0).max() < 1e-9
+
+
+def test_medial_markers_are_removed_after_the_static_trial(quiet_world):
+    ms = quiet_world.markerset
+    medial = [ms.index(m) for m in ("RMK", "LMK", "RMA", "LMA")]
+    assert quiet_world.truth(1.0).visible[:, medial].any()
+    assert not quiet_world.truth(5.0).visible[:, medial].any()
+
+
+# --- occlusion ------------------------------------------------------------------------------------------------
+
+def test_a_marker_behind_the_pelvis_is_hidden_from_a_camera_behind_the_subject():
+    behind = rig.CameraPlacement("behind", (0.0, -3000.0, 1000.0), (0.0, 0.0, 1000.0))
+    front = rig.CameraPlacement("front", (0.0, 3000.0, 1000.0), (0.0, 0.0, 1000.0))
+    w = SimWorld(SimSpec(noise=False, rig=rig.RigSpec(camera=(behind, front))))
+    ms, truth = w.markerset, w.truth(0.5)
+    asis, psis = ms.index("RASIS"), ms.index("RPSIS")
+    assert truth.visible[0, psis] and not truth.visible[0, asis]
+    assert truth.visible[1, asis] and not truth.visible[1, psis]
+    unoccluded = SimWorld(SimSpec(noise=False, occlusion=False, rig=rig.RigSpec(camera=(behind, front))))
+    assert unoccluded.truth(0.5).visible[0, asis]
+
+
+def test_occlusion_hides_some_markers_while_walking(quiet_world):
+    ts = np.arange(4.0, 5.0, 0.05)
+    hidden = [((t.visible.sum(axis=0) < len(quiet_world.cameras)).sum()) for t in map(quiet_world.truth, ts)]
+    assert np.mean(hidden) > 3
+
+
+# --- cameras, trigger, determinism ----------------------------------------------------------------------------
+
+def test_triggered_cameras_expose_on_every_pulse_with_their_own_clocks():
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3)))
+    cams = triggered(w, ["cam0", "cam1", "cam2"])
+    streams = [c.frames(timeout_s=1.0) for c in cams]
+    frames = []
+    for k in range(10):
+        fire(w, k)
+        frames.append([next(s) for s in streams])
+    for c, cam in enumerate(cams):
+        ids = [f[c].frame_id for f in frames]
+        assert ids == list(range(1, 11))
+        dev = np.array([f[c].t_device_ns for f in frames])
+        expected = cam.clock_offset_ns + ((np.arange(10) / RATE_HZ + 250e-6) * (1 + cam.clock_drift) * 1e9)
+        np.testing.assert_allclose(dev, np.round(expected), atol=1)
+        assert all(f[c].trigger_index is None for f in frames)     # like a GigE camera: the assembler maps k
+        assert [cam.exposures[i].pulse for i in ids] == list(range(10))
+    assert len({c.clock_offset_ns for c in cams}) == 3 and len({c.clock_drift for c in cams}) == 3
+    with pytest.raises(DeviceTimeout):
+        next(streams[0])
+
+
+def test_free_run_camera_runs_on_its_own_drifting_clock():
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1)))
+    cam = w.camera("cam0")
+    cam.configure(rate_hz=100.0)
+    with cam:
+        frames = [f for _, f in zip(range(5), cam.frames(timeout_s=1.0))]
+    np.testing.assert_allclose(np.diff([f.t_device_ns for f in frames]), 1e7, atol=1)
+    times = [cam.exposures[f.frame_id].t_s for f in frames]
+    np.testing.assert_allclose(np.diff(times), 0.01 / (1 + cam.clock_drift), rtol=1e-12)
+
+
+def test_same_seed_same_frames_bit_for_bit():
+    def capture(seed):
+        w = SimWorld(SimSpec(seed=seed, rig=rig.RigSpec(cameras=2),
+                             faults=(FaultSpec("cam1", drop=0.3),)))
+        cams = triggered(w, ["cam0", "cam1"])
+        streams = [c.frames(timeout_s=0.2) for c in cams]
+        out = []
+        for k in range(12):
+            fire(w, k)
+            out.append(next(streams[0]).pixels)
+        return out, [cams[1].exposures[i].pulse for i in cams[1].exposures]
+
+    a, b, c = capture(3), capture(3), capture(4)
+    assert all(np.array_equal(x, y) for x, y in zip(a[0], b[0])) and a[1] == b[1]
+    assert not all(np.array_equal(x, y) for x, y in zip(a[0], c[0]))
+
+
+def test_frames_own_read_only_pixels():
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1)))
+    with w.camera("cam0") as cam:
+        frame = next(cam.frames(timeout_s=1.0))
+    with pytest.raises(ValueError):
+        frame.pixels[0, 0] = 1
+
+
+def test_sim_urls_resolve_through_the_registry():
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=4)))
+    world.install(w)
+    cam = camera_for_url("sim://cam3")
+    assert cam is w.camera("cam3") and cam.info.url == "sim://cam3"
+    assert cam.info.resolution == (1280, 1024) and TriggerMode.EXTERNAL in cam.info.trigger_modes
+    with pytest.raises(DeviceError, match="no camera 'cam9'"):
+        camera_for_url("sim://cam9")
+    with pytest.raises(DeviceError, match="unknown camera scheme 'nope'"):
+        camera_for_url("nope://x")
+
+
+# --- faults ---------------------------------------------------------------------------------------------------
+
+def run_faulty(fault, pulses=40, **spec):
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2), faults=(fault,), **spec))
+    cams = triggered(w, ["cam0", "cam1"])
+    got = [[], []]
+    for k in range(pulses):
+        fire(w, k)
+        for i, cam in enumerate(cams):
+            if cam.is_open:
+                try:
+                    got[i].append(next(cam.frames(timeout_s=0.05)))
+                except (DeviceTimeout, DeviceLost):
+                    pass
+    return w, cams, got
+
+
+def test_dropped_frames_leave_counter_gaps_and_are_counted():
+    _, (good, bad), got = run_faulty(FaultSpec("cam1", drop=0.25))
+    assert len(got[0]) == 40 and good.stats.dropped == 0
+    ids = [f.frame_id for f in got[1]]
+    assert 40 - len(ids) == bad.stats.dropped > 3 and max(ids) <= 40
+
+
+def test_incomplete_frames_are_flagged_and_counted():
+    _, (_, bad), got = run_faulty(FaultSpec("cam1", incomplete=0.3))
+    broken = [f for f in got[1] if f.status is FrameStatus.INCOMPLETE]
+    assert len(got[1]) == 40 and len(broken) == bad.stats.incomplete > 3
+    assert all(f.pixels[-10:].max() == 0 for f in broken)
+    assert all(f.pixels[-10:].max() > 0 for f in got[1] if f.status is FrameStatus.OK)
+
+
+def test_missed_trigger_pulses_give_no_frame():
+    _, (_, bad), got = run_faulty(FaultSpec("cam1", miss_trigger=0.2))
+    pulses = [bad.exposures[f.frame_id].pulse for f in got[1]]
+    assert 20 < len(pulses) < 40 and pulses == sorted(pulses)
+    assert [f.frame_id for f in got[1]] == list(range(1, len(pulses) + 1))   # no exposure, no counter step
+    assert bad.stats.dropped == 0
+
+
+def test_late_frames_arrive_late():
+    _, _, got = run_faulty(FaultSpec("cam1", late=0.3, late_ms=30.0), pulses=12)
+    delays = np.array([b.t_host_ns - a.t_host_ns for a, b in zip(got[0], got[1])]) / 1e6
+    assert (delays > 25).sum() >= 2 and (delays < 10).sum() >= 2
+
+
+def test_a_camera_vanishes_and_comes_back():
+    w, (good, bad), got = run_faulty(FaultSpec("cam1", vanish_at_s=0.05, vanish_for_s=0.05), pulses=12)
+    assert len(got[0]) == 12 and len(got[1]) == 10 and bad.stats.lost == 1 and not bad.is_open
+    with pytest.raises(DeviceError, match="no such camera"):
+        bad.open()
+    # Session time moves on with the pulses; once past the gap, the camera opens again.
+    for k in range(12, 24):
+        fire(w, k)
+        next(good.frames(timeout_s=0.05))
+    bad.open()
+    fire(w, 24)
+    assert bad.exposures[next(bad.frames(timeout_s=0.5)).frame_id].pulse == 24
+
+
+def test_stray_reflections_are_fixed_in_the_image():
+    w = SimWorld(SimSpec(noise=False, rig=rig.RigSpec(cameras=1), strays=(StraySpec("cam0", 100.0, 900.0),)))
+    for t in (0.5, 3.0, 4.0):
+        image = w.render(0, t, exposure_us=500.0, gain_db=0.0)
+        np.testing.assert_allclose(centroid(image, 100, 900, half=6), [100, 900], atol=0.01)
+    with pytest.raises(ConfigError, match="camera 'cam7' of a fault or stray is not in the rig"):
+        SimWorld(SimSpec(rig=rig.RigSpec(cameras=1), strays=(StraySpec("cam7", 1.0, 1.0),)))
+
+
+# --- ground truth ---------------------------------------------------------------------------------------------
+
+def test_ground_truth_poses_are_the_model_of_the_noise_free_markers(quiet_world):
+    truth = quiet_world.truth(3.3)
+    built = quiet_world.markerset.build(truth.markers_mm[None])
+    for seg, pose in truth.poses.items():
+        np.testing.assert_array_equal(pose.R, built[seg].R)
+    assert truth.labels == quiet_world.markerset.names
+    assert truth.visible.shape == (8, len(truth.labels))
+    assert 3.0 < np.nanmin(truth.diameters_px) and np.nanmax(truth.diameters_px) < 8.0
