@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 
+import cv2
 import numpy as np
 from scipy.special import erfc
 
@@ -98,14 +99,12 @@ class SpotRenderer:
             start = int(self._rng.random() * (len(self._unit_noise) - spots.size))
             spots += self.shot_noise * np.sqrt(spots) * self._unit_noise[start:start + spots.size].reshape(spots.shape)
             np.maximum(spots, 0, out=spots)
-        patches = np.rint(spots).astype(np.int16)
+        np.minimum(spots, 255, out=spots)
+        patches = np.rint(spots).astype(np.uint8)
         for i, (x, y) in enumerate(zip(x0.tolist(), y0.tolist())):
             ys, xs, ye, xe = max(y, 0), max(x, 0), min(y + size, h), min(x + size, w)
-            if ys >= ye or xs >= xe:
-                continue
-            region = frame[ys:ye, xs:xe]
-            total = region + patches[i, ys - y:ye - y, xs - x:xe - x]
-            np.minimum(total, 255, out=total)
-            region[...] = total
+            if ys < ye and xs < xe:
+                region = frame[ys:ye, xs:xe]
+                cv2.add(region, patches[i, ys - y:ye - y, xs - x:xe - x], dst=region)   # saturating, in place
         return frame
 
