@@ -22,7 +22,7 @@ from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
 from .pulses import Pulse
-from .world import SimWorld, default_world
+from .world import SimWorld, Truth, default_world
 
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
@@ -89,6 +89,10 @@ class SimCamera(Camera):
         elif not wired and self._pulses is not None:
             self.world.line.untap(self._pulses)
             self._pulses = None
+
+    def truth(self, frame: Frame) -> Truth:
+        """The ground truth of the world when ``frame`` (one of this camera's latest 10 000) was exposed."""
+        return self.world.truth(self.exposures[frame.frame_id].t_s)
 
     def software_trigger(self) -> None:
         self._software.put((time.monotonic_ns() - self._started_ns) / 1e9)

@@ -325,3 +325,37 @@ def test_ground_truth_poses_are_the_model_of_the_noise_free_markers(quiet_world)
     assert truth.labels == quiet_world.markerset.names
     assert truth.visible.shape == (8, len(truth.labels))
     assert 3.0 < np.nanmin(truth.diameters_px) and np.nanmax(truth.diameters_px) < 8.0
+
+
+def test_each_frame_has_its_ground_truth():
+    w = SimWorld(SimSpec(noise=False, rig=rig.RigSpec(cameras=1)))
+    (cam,) = triggered(w, ["cam0"])
+    fire(w, 700)
+    frame = next(cam.frames(timeout_s=1.0))
+    truth = cam.truth(frame)
+    assert truth.t_s == pytest.approx(700 / RATE_HZ + 250e-6)
+    uv = truth.projections_px[0, truth.visible[0]]
+    bright = frame.pixels[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
+    assert bright.min() > 50                                    # every visible marker is drawn where it projects
+
+
+def test_lens_distortion_is_rendered_as_the_calibration_says():
+    w = SimWorld(SimSpec(noise=False, rig=rig.RigSpec(cameras=2, distortion=(-0.2, 0.05, 0.001, -0.001, 0.0))))
+    truth = w.truth(4.0)
+    cam = w.cameras[1]
+    assert cam.distorted
+    np.testing.assert_array_equal(truth.projections_px[1], cam.project(truth.markers_mm))
+    pinhole = dataclasses.replace(cam, dist=np.zeros(5))
+    shift = np.linalg.norm(pinhole.project(truth.markers_mm) - truth.projections_px[1], axis=1)
+    assert np.nanmax(shift) > 2.0
+
+
+def test_scenario_toml_loads_and_names_its_errors(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text('seed = 5\nstatic_s = 1.0\n[rig]\ncameras = 4\n[[faults]]\ncamera = "cam2"\ndrop = 0.1\n'
+                    '[[strays]]\ncamera = "cam0"\nu_px = 10.0\nv_px = 20.0\n')
+    spec = world.load_spec(path)
+    assert spec.seed == 5 and spec.rig.cameras == 4 and spec.faults[0].drop == 0.1 and spec.strays[0].v_px == 20.0
+    path.write_text('[[faults]]\ncamera = "cam2"\ndrop = 1.5\n')
+    with pytest.raises(ConfigError, match=r"scene.toml: faults\[0\].drop: expected a number >= 0 and <= 1, got 1.5"):
+        world.load_spec(path)
