@@ -1,0 +1,63 @@
+"""Marker detection speed on a 1280×1024 frame with 40 markers (4–15 px), against a plain copy of the same frame
+(the floor: every pixel read once) and OpenCV's SimpleBlobDetector set up to find the same blobs, all measured in
+the same run.
+
+    .venv/bin/python bench/bench_detect.py
+
+Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios."""
+
+import time
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.detect import Detector
+from mocapd.sim.render import SpotRenderer
+
+RUNS, CALLS = 9, 100
+
+
+def median_s(fn) -> float:
+    runs = []
+    for _ in range(RUNS):
+        start = time.perf_counter()
+        for _ in range(CALLS):
+            fn()
+        runs.append((time.perf_counter() - start) / CALLS)
+    return float(np.median(runs))
+
+
+def frame_with_40_markers() -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(np.linspace(70, 1210, 8), np.linspace(90, 930, 5)), axis=-1).reshape(-1, 2)
+    centres = grid + rng.uniform(-20, 20, grid.shape)
+    image = SpotRenderer((1280, 1024)).render(centres, rng.uniform(4, 15, 40), rng.uniform(120, 230, 40))
+    return image, centres
+
+
+def blob_detector(threshold_dn: int) -> cv2.SimpleBlobDetector:
+    """SimpleBlobDetector for bright round blobs of 4–15 px, with its default threshold sweep above our threshold."""
+    p = cv2.SimpleBlobDetector_Params()
+    p.blobColor = 255
+    p.minThreshold, p.maxThreshold, p.thresholdStep = threshold_dn, 220, 10
+    p.minArea, p.maxArea = 6, 400
+    p.filterByCircularity = p.filterByConvexity = p.filterByInertia = False
+    return cv2.SimpleBlobDetector_create(p)
+
+
+def main() -> None:
+    image, centres = frame_with_40_markers()
+    detector = Detector()
+    found = detector.blobs(image)[0]
+    sbd = blob_detector(detector.settings.threshold_dn)
+    assert len(found) == 40 and len(sbd.detect(image)) == 40, "both must find the 40 markers"
+    copy_s = median_s(image.copy)
+    ours_s = median_s(lambda: detector.blobs(image))
+    sbd_s = median_s(lambda: sbd.detect(image))
+    print(f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
+          f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
+          f"({sbd_s * 1e3:.2f} ms; target >= 15x)")
+
+
+if __name__ == "__main__":
+    main()

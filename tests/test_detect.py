@@ -1,0 +1,101 @@
+"""Marker detection: sub-pixel centroids on simulated frames, merged and edge blobs, masks, undistortion."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from mocapd.daemon.calibration.cameras import look_at
+from mocapd.daemon.detect import Detector, DetectorConfig, Flag, reflection_mask
+from mocapd.drivers.camera import Frame, FrameStatus
+from mocapd.sim import rig
+from mocapd.sim.render import SpotRenderer
+from mocapd.sim.world import SimSpec, SimWorld, StraySpec
+
+
+def grid(rng, n_rows=5, n_cols=8, jitter=10.0):
+    """40 well-separated marker positions over a 1280×1024 image."""
+    points = np.stack(np.meshgrid(np.linspace(60, 1220, n_cols), np.linspace(80, 940, n_rows)), -1).reshape(-1, 2)
+    return points + rng.uniform(-jitter, jitter, points.shape)
+
+
+def centroid_rms(diameter, read_noise_dn, frames=5):
+    renderer = SpotRenderer((1280, 1024), read_noise_dn=read_noise_dn, shot_noise=0.3, seed=int(diameter))
+    detector, errors = Detector(), []
+    for k in range(frames):
+        rng = np.random.default_rng(k)
+        truth = grid(rng)
+        found = detector.blobs(renderer.render(truth, np.full(len(truth), diameter), rng.uniform(120, 230, 40)))[0]
+        assert len(found) == len(truth)
+        errors.append(cKDTree(found).query(truth)[0])
+    return float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+
+
+@pytest.mark.parametrize("read_noise_dn", [1.5, 3.0])        # the sim's default, and twice it
+@pytest.mark.parametrize("diameter", [4.0, 6.0, 10.0, 15.0])
+def test_centroids_are_within_a_twentieth_of_a_pixel(diameter, read_noise_dn):
+    assert centroid_rms(diameter, read_noise_dn) <= 0.05
+
+
+def test_two_merged_markers_are_split_and_flagged():
+    renderer = SpotRenderer((200, 200))
+    truth = np.array([[95.3, 100.2], [104.1, 101.0]])        # 8.8 px apart, 8 px wide: they touch
+    image = renderer.render(truth, np.array([8.0, 8.0]), np.array([200.0, 200.0]), noise=False)
+    uv, _, _, roundness, flags = Detector().blobs(image)
+    assert len(uv) == 2 and np.all(flags & Flag.SPLIT) and roundness[0] < 0.7
+    np.testing.assert_allclose(uv[np.argsort(uv[:, 0])], truth, atol=0.3)
+    alone = renderer.render(truth[:1], np.array([8.0]), np.array([200.0]), noise=False)
+    assert not Detector().blobs(alone)[4].any()
+
+
+def test_a_blob_cut_by_the_image_edge_is_flagged():
+    renderer = SpotRenderer((200, 200))
+    image = renderer.render(np.array([[1.0, 100.0], [100.0, 100.0]]), np.array([10.0, 10.0]),
+                            np.array([200.0, 200.0]), noise=False)
+    uv, _, _, _, flags = Detector().blobs(image)
+    order = np.argsort(uv[:, 0])
+    assert flags[order].tolist() == [Flag.EDGE, 0]
+    assert uv[order[0], 0] > 1.0                             # pulled inwards, as the flag warns
+
+
+def test_streaks_and_floods_are_not_markers():
+    image = np.zeros((300, 300), np.uint8)
+    image[50:53, 20:200] = 200                               # a cable's glint: a streak
+    image[150:260, 150:260] = 200                            # a window: far too big
+    image[100:106, 100:106] = 200                            # a marker-sized square
+    uv = Detector().blobs(image)[0]
+    np.testing.assert_allclose(uv, [[102.5, 102.5]])
+    assert len(Detector(DetectorConfig(max_diameter_px=200.0)).blobs(image)[0]) == 2
+
+
+def test_empty_frame_gives_no_centroids():
+    found = Detector().blobs(np.full((100, 120), 6, np.uint8))
+    assert all(len(a) == 0 for a in found)
+
+
+def test_a_masked_reflection_is_ignored_and_a_marker_next_to_it_still_found():
+    stray = StraySpec("cam0", 500.0, 400.0, diameter_px=8.0)
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1), strays=(stray,), static_s=100.0))
+    empty = [w.renderers[0].render(np.array([[stray.u_px, stray.v_px]]), np.array([8.0]), np.array([220.0]))
+             for _ in range(5)]                              # the empty volume: only the reflection
+    mask = reflection_mask(empty)
+    assert mask[400, 500] and mask.sum() < 400
+    marker = np.array([[500.0, 400.0], [511.0, 400.0]])     # the reflection, and a marker 11 px from it
+    image = w.renderers[0].render(marker, np.array([8.0, 6.0]), np.array([220.0, 200.0]))
+    unmasked = Detector().blobs(image)[0]
+    masked = Detector(mask=mask).blobs(image)[0]
+    assert len(unmasked) == 2 and len(masked) == 1
+    assert np.linalg.norm(masked[0] - marker[1]) < 1.0
+
+
+def test_centroids_are_undistorted_with_the_calibration():
+    cam = look_at("c", (1280, 1024), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=1200.0,
+                  dist=np.array([-0.2, 0.05, 0.0, 0.0, 0.0]))
+    truth = np.array([[100.0, 100.0], [640.0, 512.0], [1100.0, 900.0]])
+    image = SpotRenderer((1280, 1024)).render(truth, np.full(3, 8.0), np.full(3, 200.0), noise=False)
+    frame = Frame("c", 7, 3, 123, 456, FrameStatus.OK, image)
+    c = Detector(camera=cam).process(frame)
+    assert (c.camera_id, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, len(c)) == ("c", 7, 3, 123, 456, 3)
+    np.testing.assert_allclose(c.uv_px, cam.undistort(c.raw_px))
+    corner = np.argmin(c.raw_px[:, 0])
+    assert np.linalg.norm(c.uv_px[corner] - c.raw_px[corner]) > 5           # the corner moves a lot
+    np.testing.assert_allclose(cam.project(np.zeros((0, 3))).shape, (0, 2))
