@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon import config
+from mocapd.daemon.calibration.calfile import GCS, Calibration, Provenance
 from mocapd.daemon.calibration.cameras import Camera, look_at
 
 
@@ -76,3 +77,10 @@ def ring(spec: RigSpec) -> tuple[CameraPlacement, ...]:
 def load_rig(path: str | Path | None = None) -> list[Camera]:
     """The rig of a TOML file, or the default rig."""
     return build(config.load(RigSpec, path) if path else RigSpec())
+
+
+def calibration(cameras: list[Camera], *, notes: str = "") -> Calibration:
+    """The calibration of a simulated rig, as a calibration of a real rig would give it (write it with
+    ``mocapd.daemon.calibration.calfile.save``: DLT coefficients plus K, R, t and distortion for every camera)."""
+    return Calibration(tuple(cameras), GCS(origin="the centre of the capture volume, on the floor"),
+                       Provenance(method="simulated", software="mocapd sim", notes=notes))

@@ -152,6 +152,10 @@ class SimWorld:
         self.now_s = 0.0
         """The latest session time any camera or pulse has reached."""
 
+    def calibration(self):
+        """The rig's calibration (:func:`mocapd.sim.rig.calibration`): what the rest of mocapd is given."""
+        return rig.calibration(self.cameras, notes=f"seed {self.spec.seed}")
+
     def index(self, camera_id: str) -> int:
         return [c.id for c in self.cameras].index(camera_id)
 

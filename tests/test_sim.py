@@ -70,6 +70,21 @@ def test_rig_toml_with_explicit_cameras_and_errors(tmp_path):
         rig.load_rig(path)
 
 
+def test_the_rig_writes_its_calibration_as_a_real_rig_would(tmp_path):
+    from mocapd.daemon.calibration import calfile
+
+    cams = rig.build(rig.RigSpec(cameras=3, distortion=(-0.1, 0.02, 0.0, 0.0, 0.0)))
+    path = tmp_path / "calibration.toml"
+    calfile.save(rig.calibration(cams), path)
+    text = path.read_text()
+    assert text.count("[[camera]]") == 3 and "dlt = [" in text and "K = [" in text and 'method = "simulated"' in text
+    back = calfile.load(path)
+    points = np.random.default_rng(0).uniform([-2000, -1500, 0], [2000, 1500, 2000], size=(50, 3))
+    for ours, theirs in zip(cams, back.cameras):
+        np.testing.assert_allclose(theirs.project(points), ours.project(points), atol=1e-9)
+        assert back.gcs.up == "+Z" and back.gcs.anterior == "+Y"
+
+
 # --- rendering ------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("diameter", [4.0, 6.0, 10.0, 15.0])
