@@ -269,7 +269,8 @@ METHODS = (_add_dlt, _add_import)
 
 def register(commands: argparse._SubParsersAction) -> None:
     p = commands.add_parser("calibrate", help="make or import a camera calibration file",
-                            description=__doc__.split("\n\n")[0])
+                            description="Make a camera calibration file (docs/calibration.md) from control points, "
+                                        "or import one made by another tool.")
     methods = p.add_subparsers(dest="calibration", required=True, metavar="METHOD")
     for add in METHODS:
         add(methods)

@@ -149,7 +149,8 @@ def apply_lens(uv_ideal: np.ndarray, principal_point_px: np.ndarray, lens: np.nd
 
 def check_control(xyz: np.ndarray, uv: np.ndarray, *, min_points: int = MIN_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """``xyz`` (N, 3) and ``uv`` (N, 2) as float arrays, or CalibrationError saying why they cannot calibrate a
-    camera: wrong shapes, different lengths, NaN, fewer than ``min_points``, coincident, collinear or coplanar points."""
+    camera: wrong shapes, different lengths, NaN, fewer than ``min_points``, coincident, collinear or coplanar control
+    points, coincident image points. (Collinear image points are found when solving: the equations are degenerate.)"""
     try:
         xyz = np.asarray(xyz, dtype=float)
         uv = np.asarray(uv, dtype=float)
@@ -175,6 +176,8 @@ def check_control(xyz: np.ndarray, uv: np.ndarray, *, min_points: int = MIN_POIN
     if spread[2] <= MIN_THICKNESS * spread[0]:
         raise CalibrationError(f"the control points are coplanar (their spread off the best-fitting plane is "
                                f"{spread[2] / spread[0]:.1e} of their extent): the DLT needs points off one plane")
+    if np.all(uv == uv[0]):
+        raise CalibrationError("the image points all coincide")
     return xyz, uv
 
 

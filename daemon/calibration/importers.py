@@ -7,8 +7,8 @@
   rotation of the camera, the intrinsics in 1/64 px of the sensor and the distortion. QTM's camera frame has y up and
   looks along −z; OpenCV's has y down and looks along +z, so R = diag(1, −1, −1) · R_qtm (as Pose2Sim converts it).
   The distortion coefficients are taken as they are, in OpenCV's order (k1, k2, p1, p2, k3). Pose2Sim divides them by
-  64 as well, but its own checkerboard calibration of the demo's cameras (k1 ≈ −0.053, k2 ≈ 0.151) agrees with the
-  unscaled QTM values (k1 ≈ −0.046, k2 ≈ 0.140), not with a 64th of them.
+  64 as well, but its own checkerboard calibration of the demo's four cameras has k1 from −0.031 to −0.053, like the
+  unscaled QTM values (−0.046 to −0.048), not like a 64th of them.
 - caliscope's ``camera_array.toml`` and anipose's / Pose2Sim's calibration TOML (:func:`read_camera_toml`): OpenCV's
   model per camera, R as a 3×3 matrix (caliscope) or a Rodrigues vector (anipose), t in metres by default.
 """

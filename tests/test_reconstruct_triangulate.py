@@ -1,0 +1,214 @@
+"""Batched triangulation: noiseless recovery, agreement with the per-point SVD and cv2, the refinement against
+scipy's least squares, residuals, unseen points, distortion, real data (caliscope)."""
+
+from __future__ import annotations
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+import scipy.optimize
+from calibration_support import FIXTURES, pinhole, random_points, random_rig
+from conftest import shared_file
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mocapd.daemon.calibration import importers
+from mocapd.daemon.calibration.calfile import Calibration
+from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.reconstruct.triangulate import Triangulator, triangulate
+
+
+def svd_loop(points2d: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """The common per-point way (aniposelib's triangulate_simple): stack the DLT rows, take the last singular vector."""
+    out = np.full((points2d.shape[1], 3), np.nan)
+    for n in range(points2d.shape[1]):
+        rows = [r for c in range(len(P)) if np.isfinite(points2d[c, n]).all()
+                for r in (points2d[c, n, 0] * P[c, 2] - P[c, 0], points2d[c, n, 1] * P[c, 2] - P[c, 1])]
+        if len(rows) >= 4:
+            x = np.linalg.svd(np.array(rows))[2][-1]
+            out[n] = x[:3] / x[3]
+    return out
+
+
+def noisy_scene(seed: int, n_cameras: int, n_points: int, sigma_px: float, unseen: float = 0.0):
+    """A random rig, random points, their ideal projections with Gaussian noise, some unseen (keeping 2 or more)."""
+    rng = np.random.default_rng(seed)
+    cameras = random_rig(rng, n_cameras)
+    P = np.stack([c.P for c in cameras])
+    xyz = random_points(rng, n_points)
+    uv = pinhole(P, xyz) + rng.normal(0, sigma_px, (n_cameras, n_points, 2))
+    hide = rng.random((n_cameras, n_points)) < unseen
+    hide[:, hide.sum(axis=0) > n_cameras - 2] = False
+    uv[hide] = np.nan
+    return P, xyz, uv
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_cameras=st.integers(2, 8), n_points=st.integers(1, 60),
+       unseen=st.sampled_from([0.0, 0.3]), refine=st.booleans())
+def test_noiseless_projections_are_recovered(seed, n_cameras, n_points, unseen, refine):
+    P, xyz, uv = noisy_scene(seed, n_cameras, n_points, 0.0, unseen)
+    result = triangulate(uv, P, refine=refine)
+    np.testing.assert_allclose(result.points_mm, xyz, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(result.n_cameras, np.isfinite(uv[..., 0]).sum(axis=0))
+    assert np.all(result.rms_px < 1e-6) and np.all(result.ray_mm < 1e-6)
+
+
+def test_fewer_than_two_cameras_is_nan():
+    P, xyz, uv = noisy_scene(1, 4, 5, 0.3)
+    uv[1:, 0] = np.nan  # point 0: one camera
+    uv[:, 1] = np.nan  # point 1: none
+    uv[2:, 2] = np.nan  # point 2: two
+    for refine in (False, True):
+        result = triangulate(uv, P, refine=refine)
+        assert result.n_cameras.tolist() == [1, 0, 2, 4, 4]
+        assert np.isnan(result.points_mm[:2]).all() and np.isnan(result.rms_px[:2]).all()
+        assert np.isnan(result.ray_mm[:2]).all()
+        assert np.isfinite(result.points_mm[2:]).all() and np.isfinite(result.rms_px[2:]).all()
+    assert triangulate(np.zeros((4, 0, 2)), P).points_mm.shape == (0, 3)
+
+
+@pytest.mark.parametrize("n_cameras, unseen", [(8, 0.2), (3, 0.0), (2, 0.0)])
+def test_linear_solution_is_the_per_point_svd(n_cameras, unseen):
+    P, _, uv = noisy_scene(2, n_cameras, 300, 0.5, unseen)
+    batched = triangulate(uv, P, refine=False).points_mm
+    reference = svd_loop(uv, P)
+    relative = np.linalg.norm(batched - reference, axis=1) / np.linalg.norm(reference, axis=1)
+    assert relative.max() < 1e-9
+
+
+def test_two_view_linear_solution_is_cv2_triangulate_points():
+    P, _, uv = noisy_scene(3, 2, 500, 0.5)
+    X = cv2.triangulatePoints(P[0], P[1], uv[0].T.copy(), uv[1].T.copy())
+    reference = (X[:3] / X[3]).T
+    batched = triangulate(uv, P, refine=False).points_mm
+    relative = np.linalg.norm(batched - reference, axis=1) / np.linalg.norm(reference, axis=1)
+    assert relative.max() < 1e-9
+
+
+def test_refinement_is_the_maximum_likelihood_estimate():
+    """Under Gaussian pixel noise the refined points are scipy's per-point least squares on the reprojection error
+    (its RMS 3-D error within 2 %, in fact to 1e-4 mm per point); the linear estimate's excess error is reported."""
+    P, xyz, uv = noisy_scene(4, 4, 200, 1.0, unseen=0.25)
+    linear = triangulate(uv, P, refine=False)
+    refined = triangulate(uv, P)
+
+    def residuals(x: np.ndarray, n: int) -> np.ndarray:
+        seen = np.isfinite(uv[:, n, 0])
+        return (pinhole(P[seen], x[None])[:, 0] - uv[seen, n]).ravel()
+
+    reference = np.array([scipy.optimize.least_squares(residuals, linear.points_mm[n], args=(n,), method="lm",
+                                                       xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+                          for n in range(uv.shape[1])])
+    rms = {name: np.sqrt(np.mean(np.sum((x - xyz) ** 2, axis=1)))
+           for name, x in (("linear", linear.points_mm), ("refined", refined.points_mm), ("least_squares", reference))}
+    assert abs(rms["refined"] / rms["least_squares"] - 1) < 0.02
+    np.testing.assert_allclose(refined.points_mm, reference, atol=1e-4)
+    assert np.all(refined.rms_px <= linear.rms_px + 1e-12)
+    excess = rms["linear"] / rms["least_squares"] - 1
+    print(f"RMS 3-D error: linear {rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, least_squares "
+          f"{rms['least_squares']:.4f} mm; the linear estimate's excess {100 * excess:.2f} %")
+    assert excess > 0
+
+
+def test_damped_steps_converge_from_a_poor_start():
+    """From starts 300 mm off, the Gauss–Newton steps overshoot; the damped (LM) ones still reach the optimum."""
+    P, xyz, uv = noisy_scene(5, 3, 50, 0.5)
+    triangulator = Triangulator(P, max_iterations=100, tol=1e-9)
+    optimum = triangulator.process(uv).points_mm
+    u, v = uv[..., 0], uv[..., 1]
+    start = (optimum + np.random.default_rng(0).normal(0, 300, optimum.shape)).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X, _ = triangulator._refine(start, u, v, np.ones_like(u))
+    np.testing.assert_allclose(X.T, optimum, atol=1e-6)
+
+
+def test_residuals():
+    P, xyz, uv = noisy_scene(6, 5, 40, 0.8, unseen=0.3)
+    result = triangulate(uv, P)
+    projected = pinhole(P, result.points_mm)
+    error = np.linalg.norm(projected - uv, axis=-1)
+    np.testing.assert_allclose(result.rms_px, np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
+    distances = []
+    for c in range(len(P)):  # each ray: from the camera centre through the observed pixel
+        M, p4 = P[c, :, :3], P[c, :, 3]
+        centre = -np.linalg.solve(M, p4)
+        direction = np.linalg.solve(M, np.column_stack([uv[c], np.ones(uv.shape[1])]).T).T
+        offset = result.points_mm - centre
+        distances.append(np.linalg.norm(np.cross(offset, direction), axis=1) / np.linalg.norm(direction, axis=1))
+    np.testing.assert_allclose(result.ray_mm, np.nanmean(distances, axis=0), rtol=1e-9)
+    assert np.all(result.ray_mm > 0.01)
+
+
+def test_scale_of_the_camera_matrices_only_weights_the_linear_solution():
+    P, xyz, uv = noisy_scene(7, 4, 30, 0.5)
+    scaled = P * np.array([1.0, -3.0, 1e3, 1e-3])[:, None, None]
+    np.testing.assert_allclose(triangulate(uv, scaled).points_mm, triangulate(uv, P).points_mm, atol=1e-4)
+    np.testing.assert_allclose(triangulate(uv, scaled).ray_mm, triangulate(uv, P).ray_mm, rtol=1e-6)
+    assert np.abs(triangulate(uv, scaled, refine=False).points_mm - triangulate(uv, P, refine=False).points_mm
+                  ).max() > 1e-3
+
+
+def test_large_inputs_are_processed_in_blocks():
+    P, xyz, uv = noisy_scene(8, 3, 1000, 0.0)
+    whole = Triangulator(P, block=100_000).process(uv)
+    blocks = Triangulator(P, block=64).process(uv)
+    np.testing.assert_array_equal(blocks.points_mm, whole.points_mm)
+    np.testing.assert_array_equal(blocks.n_cameras, whole.n_cameras)
+
+
+def test_calibration_with_distortion_undistorts_first():
+    rng = np.random.default_rng(9)
+    calibration = Calibration(tuple(random_rig(rng, 4, dist=True)))
+    xyz = random_points(rng, 100)
+    observed = calibration.project(xyz)
+    result = Triangulator.from_calibration(calibration).process(observed)
+    np.testing.assert_allclose(result.points_mm, xyz, atol=1e-5)
+    assert np.abs(triangulate(observed, calibration.P).points_mm - xyz).max() > 1.0  # without undistorting
+
+
+@pytest.mark.parametrize("P, points2d, message", [
+    (np.zeros((1, 3, 4)), np.zeros((1, 1, 2)), "two or more cameras"),
+    (np.full((2, 3, 4), np.nan), np.zeros((2, 1, 2)), "NaN"),
+    (None, np.zeros((3, 1, 2)), r"expected \(2, N, 2\)"),
+    (None, np.zeros((2, 1, 3)), r"expected \(2, N, 2\)"),
+])
+def test_bad_shapes(P, points2d, message):
+    if P is None:
+        P = noisy_scene(0, 2, 1, 0.0)[0]
+    with pytest.raises(CalibrationError, match=message):
+        triangulate(points2d, P)
+
+
+def caliscope_observations(calibration: Calibration, path) -> np.ndarray:
+    """(4, N, 2) px: caliscope's ChArUco corner detections, one column per (sync index, corner)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    keys = sorted({(int(r["sync_index"]), int(r["keypoint_id"])) for r in rows})
+    index = {k: i for i, k in enumerate(keys)}
+    points2d = np.full((len(calibration.cameras), len(keys), 2), np.nan)
+    for r in rows:
+        points2d[calibration.ids.index(r["cam_id"]), index[int(r["sync_index"]), int(r["keypoint_id"])]] = (
+            float(r["img_loc_x"]), float(r["img_loc_y"]))
+    return points2d
+
+
+@pytest.mark.parametrize("source", ["fixture", "shared"])
+def test_caliscope_detections_triangulate_and_reproject_under_a_pixel(source):
+    """Real data: caliscope's reference calibration and its ChArUco detections in 4 cameras. Every corner seen by
+    two or more cameras, triangulated from all of them, reprojects with a median error under 1 px in each camera."""
+    if source == "fixture":
+        calibration = importers.read_camera_toml(FIXTURES / "caliscope_camera_array.toml")
+        points2d = caliscope_observations(calibration, FIXTURES / "caliscope_xy_subset.csv")
+    else:
+        calibration = importers.read_camera_toml(shared_file("caliscope_4cam_charuco/camera_array.toml"))
+        points2d = caliscope_observations(calibration, shared_file("caliscope_4cam_charuco/xy.csv"))
+    result = Triangulator.from_calibration(calibration).process(points2d)
+    triangulated = result.n_cameras >= 2
+    assert triangulated.sum() > 0.5 * points2d.shape[1]
+    error = np.linalg.norm(calibration.project(result.points_mm) - points2d, axis=-1)[:, triangulated]
+    medians = np.nanmedian(error, axis=1)
+    assert np.all(medians < 1.0), medians
+    assert np.nanmedian(result.ray_mm) < 1.0  # mm/ray, with the cameras 1–1.5 m from the board
