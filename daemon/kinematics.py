@@ -14,38 +14,24 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.resources
 import logging
 import re
 from pathlib import Path
 
 import numpy as np
 
+from mocapd.sim.bundled import open_trial
+
 from .errors import TrialError
 from .model.angles import COMPONENTS
 from .model.markerset import MarkerSet, load_markerset
 from .model.pose import Kinematics, SegmentModel
 from .model.subject import Subject, calibrate, load_subject, save_subject
-from .trials import Trial, read_trial
+from .trials import Trial
 
 log = logging.getLogger(__name__)
 
 AXES = ("ix", "iy", "iz", "jx", "jy", "jz", "kx", "ky", "kz")
-
-
-def bundled_trial(name: str) -> Path | None:
-    """The path of a trial bundled with the simulator (``walk1``), or None."""
-    folder = importlib.resources.files("mocapd.sim") / "trials"
-    path = folder / f"{name}.trc"
-    return Path(str(path)) if path.is_file() else None
-
-
-def open_trial(spec: str) -> Trial:
-    """A trial by path, or by the name of a bundled trial."""
-    path = Path(spec)
-    if not path.exists() and (bundled := bundled_trial(spec)) is not None:
-        path = bundled
-    return read_trial(path)
 
 
 def check_handedness(markerset: MarkerSet, positions: np.ndarray, source: str) -> bool:

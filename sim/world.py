@@ -23,11 +23,11 @@ import numpy as np
 
 from mocapd.daemon import config
 from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.kinematics import open_trial
 from mocapd.daemon.model.markerset import MarkerSet, load_markerset
 from mocapd.daemon.model.rigid import Pose
 
 from . import motion, occlusion, rig
+from .bundled import open_trial
 from .pulses import PulseLine
 from .render import SpotRenderer
 

@@ -9,7 +9,8 @@ import pytest
 
 from mocapd.daemon import cli
 from mocapd.daemon.errors import CalibrationError, ConfigError
-from mocapd.daemon.kinematics import bundled_trial, check_handedness, csv_columns
+from mocapd.daemon.kinematics import check_handedness, csv_columns
+from mocapd.sim.bundled import bundled_trial
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate, load_subject, save_subject

@@ -5,7 +5,7 @@ import pytest
 
 from conftest import shared_file
 from mocapd.daemon.errors import TrialError
-from mocapd.daemon.kinematics import bundled_trial
+from mocapd.sim.bundled import bundled_trial
 from mocapd.daemon.trials import Trial, axis_map, read_trial, write_trial
 
 
