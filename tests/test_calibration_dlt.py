@@ -78,7 +78,8 @@ def test_vaila_coefficients_with_the_classic_estimator(camera):
 
 def test_vaila_reconstruction_of_the_control_points():
     """The 25 control points from the 8 cameras. Our classic DLT and vaila's own coefficients give the same points;
-    their error (about 36 mm at 4–6 m) is the cameras' lens distortion, which the 16-parameter DLT removes."""
+    their error (about 36 mm at 4–6 m) is the cameras' lens distortion, which the 16-parameter DLT removes. (With
+    residuals of 5–12 px and the DLT's scaling in mm, the linear solution is the batched SVD fallback.)"""
     views = [vaila(c) for c in VAILA_CAMERAS]
     xyz = views[0][0] * 1000
     uvs = np.stack([uv for _, uv, _ in views])
@@ -89,7 +90,7 @@ def test_vaila_reconstruction_of_the_control_points():
     np.testing.assert_allclose(linear.points_mm, triangulate(uvs, theirs, refine=False).points_mm, atol=0.05)
     assert np.all(linear.n_cameras == 8)
     error_11 = np.linalg.norm(linear.points_mm - xyz, axis=1).mean()
-    assert error_11 == pytest.approx(35.84, abs=0.01)
+    assert error_11 == pytest.approx(36.48, abs=0.01)
     refined = triangulate(uvs, ours)
     assert np.all(refined.rms_px <= linear.rms_px)  # the refinement minimises the reprojection error
 

@@ -70,13 +70,27 @@ def test_fewer_than_two_cameras_is_nan():
     assert triangulate(np.zeros((4, 0, 2)), P).points_mm.shape == (0, 3)
 
 
-@pytest.mark.parametrize("n_cameras, unseen", [(8, 0.2), (3, 0.0), (2, 0.0)])
-def test_linear_solution_is_the_per_point_svd(n_cameras, unseen):
-    P, _, uv = noisy_scene(2, n_cameras, 300, 0.5, unseen)
+@pytest.mark.parametrize("n_cameras, unseen, noise_px, dlt_scale", [
+    (8, 0.2, 0.5, False), (3, 0.0, 0.5, False), (2, 0.0, 0.5, False), (8, 0.2, 0.5, True), (8, 0.0, 8.0, False),
+    (4, 0.2, 30.0, True)])
+def test_linear_solution_is_the_per_point_svd(n_cameras, unseen, noise_px, dlt_scale, monkeypatch):
+    """Also where the Newton solution is not trusted (large residuals) and the batched SVD takes over."""
+    P, _, uv = noisy_scene(2, n_cameras, 300, noise_px, unseen)
+    if dlt_scale:
+        P = P / P[:, 2:, 3:]
+    fallbacks = []
+    svd = Triangulator._svd
+
+    def counted(self, u, v, mask):
+        fallbacks.append(u.shape[1])
+        return svd(self, u, v, mask)
+
+    monkeypatch.setattr(Triangulator, "_svd", counted)
     batched = triangulate(uv, P, refine=False).points_mm
     reference = svd_loop(uv, P)
     relative = np.linalg.norm(batched - reference, axis=1) / np.linalg.norm(reference, axis=1)
     assert relative.max() < 1e-9
+    assert (sum(fallbacks) > 100) == (noise_px > 1)  # at 0.3–0.5 px the Newton solution is always trusted
 
 
 def test_two_view_linear_solution_is_cv2_triangulate_points():

@@ -19,11 +19,17 @@ taken. B = AᵀA (4, 4) is a sum over cameras of terms linear in the monomials (
     S0 = p1p1ᵀ + p2p2ᵀ,  S1 = −(p1p3ᵀ + p3p1ᵀ),  S2 = −(p2p3ᵀ + p3p2ᵀ),  S3 = p3p3ᵀ
 
 so the 10 distinct entries of every point's B are one matrix product (10, 4C) @ (4C, N). With B = [[M, m], [mᵀ, β]],
-the minimiser is X = −(M − λI)⁻¹ m, where λ, the smallest eigenvalue of B, is the root of the secular equation
-g(λ) = β − λ + m·X(λ) = 0, with g′(λ) = −(1 + |X(λ)|²). Newton's method from λ = 0, where X₀ = −M⁻¹ m is the
-inhomogeneous least-squares solution, converges quadratically (λ is of the order of the squared algebraic residual,
-far below M's eigenvalues): two steps reach float64 rounding (with 0.5 px noise, one step leaves 6e-10 relative
-error, two 5e-16, against an 80-bit reference). The 3×3 systems are solved in closed form (cofactors), batched.
+the minimiser is X = −(M − λI)⁻¹ m, where λ, the smallest eigenvalue of B, is the root below M's smallest eigenvalue
+of the secular equation g(λ) = β − λ + m·X(λ) = 0, with g′(λ) = −(1 + |X(λ)|²). g is concave there, so Newton's
+method from λ = 0 (where X₀ = −M⁻¹ m is the inhomogeneous least-squares solution) lands right of the root and then
+converges to it quadratically from the right. When λ is far below M's eigenvalues, as it is with matrices scaled to
+depth (below), two steps reach float64 rounding (with 0.5 px of noise one step leaves 6e-10 relative error, two
+5e-16, against an 80-bit reference); the second is applied to first order, dX/dλ = (M − λI)⁻¹ X. The result is
+checked per point: M − λI must have stayed positive definite (else the first step jumped past M's smallest
+eigenvalue) and the last step must be below 1e-7 relative. Points that fail, with large residuals (several px) or
+badly scaled matrices (a DLT's in mm, whose 3×3 part is of order 0.1), get the SVD of their stacked equations
+instead, batched (np.linalg.svd of (k, 2C, 4)).
+The 3×3 systems are solved in closed form (cofactors), batched.
 
 The algebraic error weights each camera by the scale of its P. ``Calibration.P`` (and :attr:`Camera.P`) are scaled so
 that the homogeneous coordinate is the depth in mm, which makes the weighting independent of where the world origin
@@ -59,15 +65,27 @@ _COF = np.array([1, 0, 0, 4, 3, 3, 2, 2, 1, 5, 5, 4, 5, 4, 3, 3, 4, 0, 5, 4, 3, 
 """The cofactors (same order) of a stored matrix a are a[i]·a[j] − a[k]·a[l], with i, j, k, l these four sixes."""
 _ADJ = np.array([0, 3, 4, 3, 1, 5, 4, 5, 2])
 """The adjugate (3, 3) from the six cofactors."""
+_NEWTON_TOL = 1e-7
+"""The linear solution's Newton iteration is trusted when its last step moves X by at most this, relative; the
+error left is then of the order of its square."""
 
 
-def _solve3(a: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """x (3, N) solving a x = r for N symmetric 3×3 matrices ``a`` (6, N) (stored as :data:`_SYM3`), ``r`` (3, N),
-    by cofactors. A singular matrix gives inf or NaN (call under ``np.errstate``)."""
+def _adjugate(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The adjugates (3, 3, N) and determinants (N,) of N symmetric 3×3 matrices ``a`` (6, N), stored as
+    :data:`_SYM3`, by cofactors: a⁻¹ r = adj r / det. A singular matrix gives inf or NaN (call under np.errstate)."""
     f = a.take(_COF, axis=0).reshape(4, 6, -1)
-    cof = f[0] * f[1] - f[2] * f[3]
-    det = a[0] * cof[0] + a[3] * cof[3] + a[4] * cof[4]
-    return np.einsum("ijn,jn->in", cof.take(_ADJ, axis=0).reshape(3, 3, -1), r) / det
+    cof = f[0] * f[1]
+    cof -= f[2] * f[3]
+    det = a[0] * cof[0]
+    det += a[3] * cof[3]
+    det += a[4] * cof[4]
+    return cof.take(_ADJ, axis=0).reshape(3, 3, -1), det
+
+
+def _apply(inverse: tuple[np.ndarray, np.ndarray], r: np.ndarray) -> np.ndarray:
+    """a⁻¹ r (3, N) for r (3, N), with ``inverse`` = :func:`_adjugate` (a)."""
+    adj, det = inverse
+    return np.einsum("ijn,jn->in", adj, r) / det
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -91,7 +109,7 @@ class Triangulator:
     after ``max_iterations`` steps. Large N are processed in blocks of ``block`` points, which keeps them in cache."""
 
     def __init__(self, P: np.ndarray, *, undistort: Callable[[np.ndarray], np.ndarray] | None = None,
-                 refine: bool = True, max_iterations: int = 10, tol: float = 1e-3, block: int = 4096) -> None:
+                 refine: bool = True, max_iterations: int = 10, tol: float = 1e-3, block: int = 2048) -> None:
         P = np.asarray(P, dtype=float)
         if P.ndim != 3 or P.shape[1:] != (3, 4) or len(P) < 2:
             raise CalibrationError(f"triangulation needs the matrices (C, 3, 4) of two or more cameras, got {P.shape}")
@@ -103,6 +121,7 @@ class Triangulator:
         self.max_iterations = max_iterations
         self.tol = tol
         self.block = block
+        self._P = P
         p1, p2, p3 = P[:, 0], P[:, 1], P[:, 2]
         outer = lambda a, b: np.einsum("ci,cj->cij", a, b)  # noqa: E731
         S = np.stack([outer(p1, p1) + outer(p2, p2), -(outer(p1, p3) + outer(p3, p1)),
@@ -117,6 +136,7 @@ class Triangulator:
         column = lambda a: np.ascontiguousarray(a)[:, None]  # noqa: E731
         self._ifx, self._ify = column(1 / K[:, 0, 0]), column(1 / K[:, 1, 1])
         self._skew, self._cx, self._cy = column(K[:, 0, 1]), column(K[:, 0, 2]), column(K[:, 1, 2])
+        self._skewed = bool(np.any(K[:, 0, 1]))
         self._iscale = column(1 / np.linalg.norm(p3[:, :3], axis=1))  # 1/λ for P = λ K [R | t]
 
     @classmethod
@@ -165,24 +185,48 @@ class Triangulator:
         the inhomogeneous X₀ when ``homogeneous`` is false (a start for the refinement, whose result does not
         depend on it). Inf or NaN where it is undetermined."""
         B = self._G @ np.concatenate([mask, u, v, u * u + v * v])  # (10, N): M (6), −m (3), β
-        M, minus_m = B[:6], B[6:9]
-        X = _solve3(M, minus_m)
+        M, minus_m = B[:6].copy(), B[6:9]
+        X = _apply(_adjugate(M), minus_m)
         if not homogeneous:
             return X
-        lam = np.zeros(X.shape[1])
-        for _ in range(2):  # Newton steps on the secular equation
-            lam += (B[9] - lam - np.einsum("in,in->n", minus_m, X)) / (1.0 + np.einsum("in,in->n", X, X))
-            shifted = M.copy()
-            shifted[:3] -= lam
-            X = _solve3(shifted, minus_m)
+        # Newton on g(λ) = β − λ + m·X(λ): a step from λ = 0, then a second one, applied to first order with
+        # dX/dλ = (M − λI)⁻¹ X, which reuses the first step's inverse.
+        lam = (B[9] - np.einsum("in,in->n", minus_m, X)) / (1.0 + np.einsum("in,in->n", X, X))
+        M[:3] -= lam
+        inverse = _adjugate(M)
+        X = _apply(inverse, minus_m)
+        step = (B[9] - lam - np.einsum("in,in->n", minus_m, X)) / (1.0 + np.einsum("in,in->n", X, X))
+        correction = step * _apply(inverse, X)
+        X += correction
+        # Trust it where λ stayed below M's smallest eigenvalue (M − λI positive definite: its leading minors M00,
+        # the 2×2 one, which is the cofactor of entry 22, and det are > 0) and the last step was negligible.
+        adj, det = inverse
+        trusted = (M[0] > 0) & (adj[2, 2] > 0) & (det > 0)
+        trusted &= np.einsum("in,in->n", correction, correction) <= _NEWTON_TOL ** 2 * np.einsum("in,in->n", X, X)
+        redo = ~trusted & (mask.sum(axis=0) >= 2)
+        if redo.any():
+            X[:, redo] = self._svd(u[:, redo], v[:, redo], mask[:, redo])
         return X
+
+    def _svd(self, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """The homogeneous DLT solution (3, N) by a batched SVD of the stacked equations (N, 2C, 4), the rows of
+        unseen views zeroed: the fallback of the Newton solution. (B's own eigenvectors would be less accurate:
+        forming AᵀA squares the condition number.)"""
+        P = self._P[:, None]
+        rows = np.concatenate([u[..., None] * P[..., 2, :] - P[..., 0, :], v[..., None] * P[..., 2, :] - P[..., 1, :]])
+        x = np.linalg.svd((rows * np.concatenate([mask, mask])[..., None]).transpose(1, 0, 2))[2][:, -1]
+        return (x[:, :3] / x[:, 3:]).T
 
     def _evaluate(self, X: np.ndarray, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, ...]:
         """At the points X (3, N): the projections û, v̂, 1/w and masked residuals du, dv (C, N), and the cost (N,)."""
-        h = (self._A @ X + self._b).reshape(3, self.n_cameras, -1)
+        h = self._A @ X
+        h += self._b
+        h = h.reshape(3, self.n_cameras, -1)
         iw = 1.0 / h[2]
         uh, vh = h[0] * iw, h[1] * iw
-        du, dv = (uh - u) * mask, (vh - v) * mask
+        du, dv = uh - u, vh - v
+        du *= mask
+        dv *= mask
         return uh, vh, iw, du, dv, np.einsum("cn,cn->n", du, du) + np.einsum("cn,cn->n", dv, dv)
 
     def _refine(self, X: np.ndarray, u: np.ndarray, v: np.ndarray, mask: np.ndarray
@@ -198,7 +242,7 @@ class Triangulator:
             g = self._Q @ np.concatenate([mw * du, mw * dv, mw * (uh * du + vh * dv)])
             if damping is not None:
                 H[:3] *= 1.0 + damping
-            step = _solve3(H, -g)
+            step = _apply(_adjugate(H), -g)
             candidate = X + step
             new = self._evaluate(candidate, u, v, mask)
             better = new[-1] <= cost
@@ -223,12 +267,29 @@ class Triangulator:
         is z (d + e) with e = K⁻¹ (du, dv, 0) = (ex, ey, 0); its distance to the ray is z |e × d| / |d|."""
         _, _, iw, du, dv, _ = state
         ey = dv * self._ify
-        ex = (du - self._skew * ey) * self._ifx
         y = (v - self._cy) * self._ify
-        x = (u - self._cx - self._skew * y) * self._ifx
-        cross = ex * y - ey * x
-        distance = np.sqrt((ex * ex + ey * ey + cross * cross) / (x * x + y * y + 1.0)) / np.abs(iw) * self._iscale
-        return distance.sum(axis=0)
+        if self._skewed:
+            ex = (du - self._skew * ey) * self._ifx
+            x = (u - self._cx - self._skew * y) * self._ifx
+        else:
+            ex = du * self._ifx
+            x = (u - self._cx) * self._ifx
+        cross = ex * y
+        cross -= ey * x
+        cross *= cross
+        ex *= ex
+        ey *= ey
+        cross += ex
+        cross += ey  # |e × d|²
+        x *= x
+        y *= y
+        x += y
+        x += 1.0  # |d|²
+        cross /= x
+        np.sqrt(cross, out=cross)
+        cross *= self._iscale
+        cross /= np.abs(iw)
+        return cross.sum(axis=0)
 
 
 def _scatter(values: np.ndarray, where: np.ndarray) -> np.ndarray:
