@@ -145,17 +145,19 @@ def main() -> None:
               f"{t_cv * scale:.1f} {unit} ({t_cv / t_ours:.2f}x); max relative difference "
               f"{relative(ours.points_mm, theirs):.1e}")
 
-    xyz, occluded = scene(P, 2000, np.random.default_rng(1))
-    occluded[np.random.default_rng(2).random(occluded.shape[:2]) < 0.3] = np.nan
-    lin, ref = linear.process(occluded), refined.process(occluded)
-    ok = lin.n_cameras >= 2
-    reference = least_squares_loop(occluded[:, ok], P, lin.points_mm[ok])
-    rms = {name: float(np.sqrt(np.mean(np.sum((x - xyz[ok]) ** 2, axis=1)))) for name, x in
-           (("linear", lin.points_mm[ok]), ("refined", ref.points_mm[ok]), ("least_squares", reference))}
-    print(f"accuracy, 2000 points, 30 % of views unseen: RMS 3-D error linear {rms['linear']:.4f} mm, refined "
-          f"{rms['refined']:.4f} mm, per-point least_squares {rms['least_squares']:.4f} mm (refined/least_squares "
-          f"{rms['refined'] / rms['least_squares']:.4f}, target within 2 %); the linear estimate's excess "
-          f"{100 * (rms['linear'] / rms['least_squares'] - 1):.2f} %")
+    for unseen in (0.0, 0.3):
+        xyz, points2d = scene(P, 2000, np.random.default_rng(1))
+        points2d[np.random.default_rng(2).random(points2d.shape[:2]) < unseen] = np.nan
+        lin, ref = linear.process(points2d), refined.process(points2d)
+        ok = lin.n_cameras >= 2
+        reference = least_squares_loop(points2d[:, ok], P, lin.points_mm[ok])
+        rms = {name: float(np.sqrt(np.mean(np.sum((x - xyz[ok]) ** 2, axis=1)))) for name, x in
+               (("linear", lin.points_mm[ok]), ("refined", ref.points_mm[ok]), ("least_squares", reference))}
+        print(f"accuracy, 2000 points, {100 * unseen:.0f} % of views unseen: RMS 3-D error linear "
+              f"{rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, per-point least_squares "
+              f"{rms['least_squares']:.4f} mm (refined/least_squares {rms['refined'] / rms['least_squares']:.4f}, "
+              f"target within 2 %); the linear estimate's excess "
+              f"{100 * (rms['linear'] / rms['least_squares'] - 1):.1f} %")
     full = recording[:, :2000]
     exact = exact_linear(full, P).astype(float)
     print(f"accuracy of the linear solution against an 80-bit reference, 2000 points x 8 cameras: batched "

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from calibration_support import FIXTURES, fixture_json, random_points, random_rig
 
+from mocapd.daemon import cli
 from mocapd.daemon.calibration import calfile, command
 from mocapd.daemon.errors import CalibrationError
 
@@ -156,3 +157,12 @@ def test_calibrate_has_a_subcommand_per_method(capsys):
     with pytest.raises(SystemExit) as exit:
         run("calibrate")
     assert exit.value.code == 2
+
+
+def test_through_the_mocapd_entry_point(cube, tmp_path, capsys, monkeypatch):
+    if command not in cli.COMMANDS:  # until cli.py lists it
+        monkeypatch.setattr(cli, "COMMANDS", cli.COMMANDS + (command,))
+    assert cli.main(cube_argv(cube, tmp_path, "--lens", "16")) == 1
+    assert "mocapd calibrate: error: camera a: needs at least 9 control points" in capsys.readouterr().err
+    assert cli.main(cube_argv(cube, tmp_path)) == 0
+    assert calfile.load(tmp_path / "x.toml").ids == ("a", "b")

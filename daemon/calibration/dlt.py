@@ -208,14 +208,17 @@ def _residuals(L: np.ndarray, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.linalg.norm(project(L, xyz) - uv, axis=1)
 
 
-def _lstsq(A: np.ndarray, b: np.ndarray, what: str) -> np.ndarray:
+_UNDETERMINED = ("the image points do not determine the camera (the equations are degenerate: are the image points "
+                 "collinear or coincident?)")
+
+
+def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares with column equilibration; CalibrationError when the columns are (nearly) dependent."""
     scale = np.linalg.norm(A, axis=0)
     scale[scale == 0] = 1.0
     x, _, _, s = np.linalg.lstsq(A / scale, b, rcond=None)
     if not s[-1] > 1e-12 * s[0]:
-        raise CalibrationError(f"the image points do not determine the {what} (the equations are degenerate: "
-                               "are the image points collinear or coincident?)")
+        raise CalibrationError(_UNDETERMINED)
     return x / scale
 
 
@@ -230,12 +233,11 @@ def calibrate(xyz: np.ndarray, uv: np.ndarray, method: Method = "normalized") ->
         A = _design(xyz @ Tx[:3, :3].T + Tx[:3, 3], uv @ Tu[:2, :2].T + Tu[:2, 2])
         _, s, Vt = np.linalg.svd(A)
         if not s[-2] > 1e-10 * s[0]:
-            raise CalibrationError("the image points do not determine the camera (the equations are degenerate: "
-                                   "are the image points collinear or coincident?)")
+            raise CalibrationError(_UNDETERMINED)
         L = from_matrix(np.linalg.inv(Tu) @ Vt[-1].reshape(3, 4) @ Tx)
     elif method == "classic":
         A = _design(xyz, uv)
-        L = _lstsq(A[:, :11], -A[:, 11], "camera")
+        L = _lstsq(A[:, :11], -A[:, 11])
     else:
         raise CalibrationError(f"unknown DLT method {method!r} (expected one of {', '.join(METHODS)})")
     return DLTFit(L=L, residuals_px=_residuals(L, xyz, uv), method=method)

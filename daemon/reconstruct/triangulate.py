@@ -12,8 +12,8 @@ Linear solution. Each camera c that sees point n at (u, v) gives two homogeneous
 
 The estimate is the unit vector X̃ minimising |A X̃| for the stacked equations A (2k, 4), the right singular vector of
 the smallest singular value: exactly what BMC's and dltx's DLT reconstruction, aniposelib's ``triangulate_simple`` and
-``cv2.triangulatePoints`` compute, so their results are reproduced (to 1e-9 relative, see ``bench/``). No SVD is
-taken. B = AᵀA (4, 4) is a sum over cameras of terms linear in the monomials (1, u, v, u² + v²)::
+``cv2.triangulatePoints`` compute, so their results are reproduced (to 1e-12 relative, ``bench/``). No SVD is
+taken per point. B = AᵀA (4, 4) is a sum over cameras of terms linear in the monomials (1, u, v, u² + v²)::
 
     B = Σ_c  S0_c + u S1_c + v S2_c + (u² + v²) S3_c
     S0 = p1p1ᵀ + p2p2ᵀ,  S1 = −(p1p3ᵀ + p3p1ᵀ),  S2 = −(p2p3ᵀ + p3p2ᵀ),  S3 = p3p3ᵀ
@@ -28,8 +28,7 @@ depth (below), two steps reach float64 rounding (with 0.5 px of noise one step l
 checked per point: M − λI must have stayed positive definite (else the first step jumped past M's smallest
 eigenvalue) and the last step must be below 1e-7 relative. Points that fail, with large residuals (several px) or
 badly scaled matrices (a DLT's in mm, whose 3×3 part is of order 0.1), get the SVD of their stacked equations
-instead, batched (np.linalg.svd of (k, 2C, 4)).
-The 3×3 systems are solved in closed form (cofactors), batched.
+instead, batched (np.linalg.svd of (k, 2C, 4)). The 3×3 systems are solved in closed form (cofactors), batched.
 
 The algebraic error weights each camera by the scale of its P. ``Calibration.P`` (and :attr:`Camera.P`) are scaled so
 that the homogeneous coordinate is the depth in mm, which makes the weighting independent of where the world origin
