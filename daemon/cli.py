@@ -11,9 +11,10 @@ import sys
 from importlib.metadata import version
 
 from . import config, kinematics, log
+from .calibration import command as calibrate_command
 from .errors import MocapError
 
-COMMANDS = (kinematics,)
+COMMANDS = (kinematics, calibrate_command)
 
 _log = logging.getLogger(__name__)
 
