@@ -116,8 +116,12 @@ class _Board:
     """The firmware's state machine against a board clock in microseconds; no I/O. ``advance(t)`` runs it up to
     board time ``t`` and returns the unsolicited lines due; ``command`` answers one command line."""
 
-    def __init__(self, t_us: int, on_pulse: TriggerListener) -> None:
+    def __init__(
+        self, t_us: int, on_pulse: TriggerListener, version: proto.Version, stall_after: int | None
+    ) -> None:
         self._on_pulse = on_pulse
+        self.version = version
+        self.stall_after = stall_after  # the board falls silent once this pulse's report is out
         self.state = BoardState.IDLE
         self.period_us, self.width_us = timer_settings(proto.DEFAULT_RATE_MHZ, proto.DEFAULT_WIDTH_US) or (0, 0)
         self.phase_us = t_us  # a BOTTOM of the free-running timer
@@ -127,7 +131,8 @@ class _Board:
         self.batch = 1
         self.heartbeat_ms = proto.DEFAULT_HEARTBEAT_MS
         self.next_heartbeat_us = t_us
-        self.silent = False  # stalled: records are dropped, nothing is sent
+        self.silent = False  # stalled: records are dropped, nothing is sent (the emulator ends it)
+        self.stalled = False  # set when a stall begins, for the emulator to time it
         self.silent_drops = 0  # records dropped while silent, not yet accounted by the emulator
         self.heartbeats = 0
         self.run = 0
@@ -139,6 +144,7 @@ class _Board:
         self.t_first_us: int | None = None
         self.last_index: int | None = None
         self.done_at_us: int | None = None
+        self.ended = False  # the run's pulses and windows are over; D follows its last reports
         self.pending: deque[tuple[int, int]] = deque()
         self.window: int | None = None  # index of the pulse whose exposure window is open
         self.exposed = 0
@@ -190,7 +196,7 @@ class _Board:
             self.last_index is not None and self.fired <= self.last_index
         ):
             self.done_at_us = None
-            self._ended = True
+            self.ended = True
         else:
             index = self.fired
             t_pulse = self._pulse_time(index)
@@ -205,14 +211,14 @@ class _Board:
                 self.done_at_us = t_pulse + (self.period_us if self.inputs else self.width_us)
 
     def advance(self, t_us: int) -> list[_Outgoing]:
-        self._ended = False
         while (event := self._next_event()) is not None and event <= t_us:
             self._step(t_us)
-        out: list[_Outgoing] = []
         if self.silent:
+            return []
+        out = self._reports(done=self.ended)
+        if self.silent:  # a stall began with the last of those reports
             return out
-        out += self._reports(done=self._ended)
-        if self._ended and not self.pending:
+        if self.ended and not self.pending:
             out.append(_Outgoing(proto.RunEnded(self.fired, self.dropped).encode(), "D", (self.run,)))
             self.state = BoardState.IDLE
             self._reset_run()
@@ -224,11 +230,14 @@ class _Board:
         return out
 
     def _reports(self, *, done: bool) -> list[_Outgoing]:
+        # Lines of exactly `batch` consecutive records (fewer at a gap or at the end): with no transmit queue to
+        # wait for, the emulator never needs the firmware's catch-up batching, and a seed then always hits the
+        # same pulses whatever the thread timing.
         out = []
         while self.pending and (len(self.pending) >= self.batch or done):
             first, mask = self.pending.popleft()
             masks = [mask]
-            while len(masks) < proto.BATCH_MAX and self.pending and self.pending[0][0] == first + len(masks):
+            while len(masks) < self.batch and self.pending and self.pending[0][0] == first + len(masks):
                 masks.append(self.pending.popleft()[1])
             t_us = self._pulse_time(first)
             if len(masks) == 1:
@@ -236,6 +245,11 @@ class _Board:
             else:
                 line = proto.PulseBatch(first, t_us, tuple(masks)).encode()
             out.append(_Outgoing(line, line[:1].decode(), (self.run, first), len(masks)))
+            if self.stall_after is not None and first <= self.stall_after < first + len(masks):
+                self.silent = self.stalled = True  # what is still queued is lost with the stall
+                while self.pending:
+                    self._record(*self.pending.popleft())
+                break
         return out
 
     # --- commands ---
@@ -255,7 +269,7 @@ class _Board:
             return proto.CommandRefused(code, name, f"{name}: {code.name}")
 
         if name == "HELLO":
-            return proto.Version(proto.PROTOCOL_VERSION, FIRMWARE_ID, proto.INPUT_COUNT).encode()
+            return self.version.encode()
         if name == "CONFIG":
             if self.state is not BoardState.IDLE:
                 raise refuse(ErrorCode.STATE)
@@ -291,6 +305,7 @@ class _Board:
             self._start(args[0], t_us)
         elif name == "STOP":
             self._stop(t_us)
+            return proto.Ack(name, (t_us,)).encode()
         return proto.Ack(name, args).encode()
 
     def _start(self, count: int, t_us: int) -> None:
@@ -324,11 +339,14 @@ class _Board:
 
 class TriggerEmulator:
     """An emulated trigger board on a pseudo-terminal. Use as a context manager, or :meth:`start` and
-    :meth:`close`."""
+    :meth:`close`. ``protocol_version`` emulates a board flashed with another firmware."""
 
-    def __init__(self, *, seed: int = 0, faults: Faults = Faults()) -> None:
+    def __init__(
+        self, *, seed: int = 0, faults: Faults = Faults(), protocol_version: int = proto.PROTOCOL_VERSION
+    ) -> None:
         self.seed = seed
         self.faults = faults
+        self._version = proto.Version(protocol_version, FIRMWARE_ID, proto.INPUT_COUNT)
         self._rate = 1.0 + faults.drift_ppm * 1e-6
         self._dir = tempfile.mkdtemp(prefix="mocapd-trigger-")
         self.port_path = os.path.join(self._dir, "ttyTRIG0")
@@ -345,7 +363,7 @@ class TriggerEmulator:
         self._injected = Injected()
         self.overflowed_lines = 0  # lines dropped because nobody read the terminal
         self._t0_ns = time.monotonic_ns()  # board time 0, reset when the board boots
-        self._board = _Board(0, self._pulse)
+        self._board = _Board(0, self._pulse, self._version, self.faults.stall_after)
 
     # --- clock ---
 
@@ -442,8 +460,8 @@ class TriggerEmulator:
         self._silent_until_ns = 0
         with self._lock:
             self._t0_ns = time.monotonic_ns()
-            self._board = _Board(0, self._pulse)
-        self._write(proto.Version(proto.PROTOCOL_VERSION, FIRMWARE_ID, proto.INPUT_COUNT).encode())
+            self._board = _Board(0, self._pulse, self._version, self.faults.stall_after)
+        self._write(self._version.encode())
 
     def _unplug(self) -> None:
         if os.path.lexists(self.port_path):
@@ -467,16 +485,23 @@ class TriggerEmulator:
                 action()
                 done.set()
             now_ns = time.monotonic_ns()
-            silent = now_ns < self._silent_until_ns
             with self._lock:
-                self._board.silent = silent
-                outgoing = self._board.advance(self.board_us(now_ns)) if self._master is not None else []
-                wakeup_ns = self.host_ns(self._board.next_wakeup_us())
-                if self._board.silent_drops:
-                    self._count(lost=self._board.silent_drops)
-                    self._board.silent_drops = 0
+                board = self._board
+                if board.silent and now_ns >= self._silent_until_ns:
+                    board.silent = False
+                outgoing = board.advance(self.board_us(now_ns)) if self._master is not None else []
+                if board.stalled:
+                    board.stalled = False
+                    self._silent_until_ns = now_ns + int(self.faults.stall_s * 1e9)
+                    self._count(stalls=1)
+                wakeup_ns = self.host_ns(board.next_wakeup_us())
+                silent = board.silent
             for item in outgoing:
                 self._send(item)
+            with self._lock:
+                if board.silent_drops:  # counted after the lines before the stall
+                    self._count(lost=board.silent_drops)
+                    board.silent_drops = 0
             if silent:
                 wakeup_ns = min(wakeup_ns, self._silent_until_ns)
             timeout_s = max(0.0, (wakeup_ns - time.monotonic_ns()) / 1e9)
@@ -519,13 +544,6 @@ class TriggerEmulator:
             self._write(self._garble(item))
         else:
             self._write(item.line)
-        if self.faults.stall_after is not None and item.pulses:
-            first = item.key[1]
-            if first <= self.faults.stall_after < first + item.pulses:
-                self._count(stalls=1)
-                self._silent_until_ns = time.monotonic_ns() + int(self.faults.stall_s * 1e9)
-                with self._lock:
-                    self._board.silent = True  # the pulses of the stall are dropped, not queued
 
     def _garble(self, item: _Outgoing) -> bytes:
         rng = random.Random(f"{self.seed}/garble-byte/{item.kind}/{item.key}")

@@ -107,11 +107,13 @@ class TriggerStats:
 
 @dataclass(frozen=True)
 class RunSummary:
-    """How a run ended: pulses the board fired, and reports lost on the way (board-side drops included)."""
+    """How a run ended: pulses the board fired, reports lost on the way (board-side drops included), and the board
+    time at which a STOP took effect (None when the run ended by its count)."""
 
     run: int
     fired: int
     lost_reports: int
+    t_stop_us: int | None = None
 
 
 _LOST = object()  # put in the reply queue when the connection goes
@@ -544,6 +546,8 @@ class TriggerBoard:
             elif isinstance(message, proto.Ack) and message.command == "START":
                 self._runs += 1
                 self._tracker = RunTracker(self._runs, self.period_us, self.clock.to_host_ns)
+            elif isinstance(message, proto.Ack) and message.command == "STOP" and self._tracker and message.values:
+                self._tracker.t_stop_us = message.values[0]
             elif isinstance(message, proto.Version) and not self._expecting_version and stats.connected:
                 self._board_reset(message)
             self._changed.notify_all()
@@ -613,7 +617,7 @@ class TriggerBoard:
             fired = message.fired
         else:
             fired = tracker.next_index
-        self._summaries[tracker.run] = RunSummary(tracker.run, fired, tracker.lost)
+        self._summaries[tracker.run] = RunSummary(tracker.run, fired, tracker.lost, tracker.t_stop_us)
         if self._wanted is not None and message is not None:
             self._wanted = None
 

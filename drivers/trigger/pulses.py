@@ -113,6 +113,7 @@ class RunTracker:
         self.next_index = 0
         self._t_first_us: int | None = None
         self.lost = 0  # pulses whose report never arrived (filled in, unless no report of the run arrived at all)
+        self.t_stop_us: int | None = None  # board time at which a STOP took effect
         self.out_of_order = 0  # reports for an index already delivered
 
     def _pulse(self, index: int, t_board_us: int, exposed: int | None, reported: bool) -> Pulse:

@@ -152,11 +152,14 @@ static void handle_command(void)
             reply_ok(name, a, 1);
         }
     } else if (strcmp(name, "STOP") == 0) {
-        if (take_args(a, 0))
+        if (take_args(a, 0)) {
             reply_error(ERR_SYNTAX, name);
-        else {
-            pulses_stop();
-            reply_ok(name, a, 0);
+        } else {
+            const uint64_t t_us = pulses_stop() >> 1;
+            wire_begin("K ");
+            wire_word(name);
+            wire_hex(t_us);
+            wire_end();
         }
     } else {
         reply_error(ERR_UNKNOWN, name);

@@ -167,9 +167,11 @@ void pulses_start(uint32_t count)
     }
 }
 
-void pulses_stop(void)
+uint64_t pulses_stop(void)
 {
+    uint64_t now;
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+        now = clock_now_half();
         if (state == STATE_RUNNING) {
             if (start_request) {                 /* not started yet: nothing to end */
                 start_request = 0;
@@ -182,6 +184,7 @@ void pulses_stop(void)
             PORTB &= (uint8_t)~_BV(PB5);
         }
     }
+    return now;
 }
 
 /* Compare match A: the falling edge of a pulse, or the same instant of an idle period. The output is low here

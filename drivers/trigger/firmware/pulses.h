@@ -32,7 +32,9 @@ void pulses_inputs(uint8_t enable, uint8_t active_low);
 
 void pulses_arm(void);                 /* counters to zero, ready to start */
 void pulses_start(uint32_t count);     /* 0: until STOP */
-void pulses_stop(void);                /* ends the train after at most one more pulse */
+/* End the train after at most one more pulse; returns the board time (half µs) at which the request took
+ * effect: the last pulse rises after it minus a width and no later than it plus a period minus a width. */
+uint64_t pulses_stop(void);
 
 /* Take the oldest pulse record; returns 0 when there is none. */
 uint8_t pulses_pop(struct pulse_record *record);
