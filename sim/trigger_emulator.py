@@ -322,7 +322,8 @@ class _Board:
         if self.state is not BoardState.RUNNING:
             self.state = BoardState.IDLE
             return
-        assert self.t_first_us is not None
+        if self.t_first_us is None:  # stopped before its first pulse already
+            return
         p, w = self.period_us, self.width_us
         if t_us < self.t_first_us - p + w:  # not connected yet: no pulse at all
             self.t_first_us = None

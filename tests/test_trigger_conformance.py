@@ -135,6 +135,11 @@ def test_bad_commands_are_refused_alike_and_change_nothing(make_board):
                 assert isinstance(stop, proto.Ack) and stop.command == "STOP" and len(stop.values) == 1
             else:
                 assert answer == expected, line
+        # A run stopped at once, twice: the second STOP is harmless.
+        assert port.ask(proto.encode_command("ARM")) == proto.Ack("ARM").encode()
+        assert port.ask(proto.encode_command("START", 0)) == proto.Ack("START", (0,)).encode()
+        for _ in range(2):
+            assert port.ask(proto.encode_command("STOP")).startswith(b"K STOP ")
         answer = proto.decode_board_line(port.ask(proto.encode_command("HELLO"), answer_types=b"V")[:-1])
         assert isinstance(answer, proto.Version) and answer.protocol == PROTOCOL_VERSION
     finally:
@@ -188,6 +193,21 @@ def test_stop_ends_an_unlimited_run_and_a_new_run_starts_at_zero(make_board):
         board.start(5)
         assert board.wait_run_end(timeout_s=5.0).fired == 5
         assert [(p.run, p.index) for p in stream.drain()] == [(2, k) for k in range(5)]
+
+
+def test_a_new_driver_takes_over_a_board_left_running(make_board):
+    url = make_board()
+    with TriggerBoard(url, TriggerSettings(rate_hz=200, width_us=1000)) as board, board.subscribe() as stream:
+        board.arm()
+        board.start()
+        stream.get(timeout_s=5.0)
+    # The driver is gone, the board still pulses: the next one stops that run before sending its settings.
+    with TriggerBoard(url, TriggerSettings(rate_hz=400, width_us=500)) as board, board.subscribe() as stream:
+        assert board.period_us == 2500
+        board.arm()
+        board.start(3)
+        assert board.wait_run_end(timeout_s=5.0).fired == 3
+        assert [p.index for p in stream.drain()] == [0, 1, 2]
 
 
 def test_settings_are_refused_while_running(make_board):
@@ -285,13 +305,16 @@ def test_200_hz_period_is_cycle_exact_on_both_outputs(firmware, record_property)
 
 
 def test_2_khz_with_every_report_delivered(firmware):
-    pulses, summary, stats, edges = run(firmware, TriggerSettings(rate_hz=2000, width_us=100), 2000)
+    # The narrowest pulse too: 10 µs leaves the overflow ISR just enough time to count each pulse before the
+    # compare ISR decides on the next, so the 2000th is the last.
+    pulses, summary, stats, edges = run(firmware, TriggerSettings(rate_hz=2000, width_us=10), 2000)
     assert (summary.fired, summary.lost_reports, stats.board_dropped, stats.garbled) == (2000, 0, 0, 0)
     assert [p.index for p in pulses] == list(range(2000)) and all(p.reported for p in pulses)
     assert stats.lines < 1000  # the board batched the reports to keep up at 115200 baud
     d9 = rising(edges, 1)
     assert len(d9) == 2000
     assert max(abs(b - a - 500 * CYCLES_PER_US) for a, b in zip(d9, d9[1:])) <= EVENT_SLACK_CYCLES
+    assert all(abs(w - 10 * CYCLES_PER_US) <= EVENT_SLACK_CYCLES for w in widths(edges, 1))
 
 
 @pytest.mark.parametrize(

@@ -322,9 +322,14 @@ class TriggerBoard:
         restarted after a reconnect or a board reset."""
         if count < 0:
             raise ValueError("count must be >= 0")
-        self._command("START", count)
         with self._lock:
-            self._wanted = count
+            self._wanted = count  # before START: a short run may end before its answer is handled
+        try:
+            self._command("START", count)
+        except BaseException:
+            with self._lock:
+                self._wanted = None
+            raise
 
     def stop(self, *, timeout_s: float = 2.0) -> RunSummary | None:
         """End the run (after at most one more pulse) and wait for its end; None when no run was going."""
@@ -404,15 +409,9 @@ class TriggerBoard:
         self._reader = reader
         reader.start()
         self._handshake(deadline)
+        heartbeats = self._settle(deadline)
+        self._wait_heartbeat(heartbeats, deadline)  # HB made the board send one at once
         with self._lock:
-            heartbeats = self._stats.heartbeats
-        self._apply(self._settings)
-        with self._changed:  # HB makes the board send a heartbeat at once
-            while self._stats.heartbeats == heartbeats or not self.clock.ready:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise DeviceTimeout(f"{self.url}: no heartbeat within {timeout_s} s")
-                self._changed.wait(remaining)
             self._stats = dataclasses.replace(self._stats, connected=True, stalled=False)
             self._reset_seen = False
         logger.info(
@@ -441,6 +440,31 @@ class TriggerBoard:
             )
         self.version = version
 
+    def _settle(self, deadline: float) -> int:
+        """End whatever run the board may still be making (the driver was restarted, or the board kept running
+        while its USB link came and went), then send the settings. Returns the heartbeat count before the last
+        setting (HB, which makes the board send a heartbeat)."""
+        self._command("STOP")
+        while True:
+            with self._lock:
+                heartbeats = self._stats.heartbeats
+            try:
+                self._apply(self._settings)
+                return heartbeats
+            except BoardRefused as e:  # the stopped run is still sending its last reports
+                if e.code != proto.ErrorCode.STATE or time.monotonic() >= deadline:
+                    raise
+                self._wait_heartbeat(heartbeats, deadline)
+
+    def _wait_heartbeat(self, seen: int, deadline: float) -> None:
+        """Wait for a heartbeat after the ``seen``-th."""
+        with self._changed:
+            while self._stats.heartbeats == seen or not self.clock.ready:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise DeviceTimeout(f"{self.url}: no heartbeat from the board")
+                self._changed.wait(remaining)
+
     def _disconnect(self) -> None:
         reader, self._reader = self._reader, None
         if reader is not None:
@@ -449,8 +473,7 @@ class TriggerBoard:
             self._stats = dataclasses.replace(self._stats, connected=False)
 
     def _resume(self) -> None:
-        """After a reconnect or a board reset: settings again, and the wanted run if it was unlimited."""
-        self._apply(self._settings)
+        """After a reconnect or a board reset, with the settings sent again: the wanted run, if it was unlimited."""
         with self._lock:
             wanted = self._wanted
             if wanted:  # a finite run cannot be resumed: its count is gone with the board's state
@@ -474,6 +497,7 @@ class TriggerBoard:
                     self._reconnect()
                 elif self._reset_seen:
                     self._reset_seen = False
+                    self._settle(time.monotonic() + max(2.0, 2 * self._command_timeout_s))
                     self._resume()
                 else:
                     self._check_stall(stall_timeout_s)

@@ -1,6 +1,7 @@
 /* See pulses.h. Interrupt order matters: on the ATmega328P the compare-A vector outranks the overflow vector,
  * so the minimum width (WIDTH_MIN_US) guarantees that the overflow ISR, which counts a pulse at its rising
- * edge, has run before the compare ISR, which decides whether the next period carries a pulse. */
+ * edge, has run before the compare ISR, which decides whether the next period carries a pulse. That holds as long
+ * as nothing keeps interrupts off for that long: every ISR and atomic block here is a few dozen cycles. */
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <util/atomic.h>
@@ -307,9 +308,11 @@ uint32_t pulses_lost(void)
 
 uint64_t pulses_time_us(uint32_t index)
 {
-    uint64_t t;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-        t = first_half + (uint64_t)index * period_half;
+    uint64_t first;
+    uint32_t period;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {   /* only the copies: a 64-bit multiply would hold interrupts 30 µs */
+        first = first_half;
+        period = period_half;
     }
-    return t >> 1;
+    return (first + (uint64_t)index * period) >> 1;
 }
