@@ -16,6 +16,9 @@ from .camera import Camera
 
 CAMERA_BACKENDS: dict[str, str] = {
     "sim": "mocapd.sim.camera",
+    "aravis": "mocapd.drivers.aravis",
+    "oak": "mocapd.drivers.oak",
+    "v4l2": "mocapd.drivers.v4l2",
 }
 """URL scheme → module with ``from_url``. Backends add themselves here as they are written."""
 
