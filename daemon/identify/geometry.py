@@ -1,0 +1,78 @@
+"""Rigid geometry shared by the static labelling and the tracker: many small rigid fits at once, and finding a rigid
+marker cluster among unlabelled points."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from ..model import rigid
+
+
+class GroupFit:
+    """Rigid fits of G groups of reference points at once (one group per segment, say), with :func:`rigid.fit`.
+
+    ``groups``: G index arrays into a table of R rows; ``reference`` (R, 3) mm: each row's coordinates in its group's
+    own frame. The groups are stacked as the "frames" of one batched fit, every group seeing only its own rows.
+    """
+
+    def __init__(self, groups: list[np.ndarray], reference: np.ndarray):
+        self.reference = np.asarray(reference, dtype=float)
+        self.mask = np.zeros((len(groups), len(self.reference)), bool)          # (G, R)
+        for g, rows in enumerate(groups):
+            self.mask[g, rows] = True
+
+    def fit(self, measured: np.ndarray) -> tuple[rigid.Pose, np.ndarray]:
+        """``measured`` (R, 3) mm, NaN where unseen → the groups' poses (G frames) and RMS residuals (G,) mm; NaN
+        for a group with fewer than three (non-collinear) seen rows."""
+        stacked = np.where(self.mask[..., None], measured[None], np.nan)         # (G, R, 3)
+        with np.errstate(invalid="ignore"):
+            return rigid.fit(self.reference, stacked)
+
+    def place(self, pose: rigid.Pose) -> np.ndarray:
+        """(G, R, 3) mm: every row placed by every group's pose (use the rows of each group's own)."""
+        return pose.to_gcs(self.reference[None])
+
+
+def triples(n: int) -> np.ndarray:
+    """(T, 3) all ordered triples of distinct indices below ``n``."""
+    return np.array(list(itertools.permutations(range(n), 3)), dtype=int).reshape(-1, 3)
+
+
+def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tuple[np.ndarray, float]:
+    """Find a rigid cluster among unlabelled points.
+
+    ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Every triple of
+    reference markers is tried against every ordered triple of points whose three distances agree within
+    ``tol_mm``; each such match fixes a rigid motion, which places the whole cluster. The match that places the most
+    markers within ``tol_mm`` of a point, then with the smallest RMS error, wins. Returns the point index of each
+    reference marker (k,) (−1: not found) and the RMS error (mm; inf when no three markers match)."""
+    ref = np.asarray(reference, dtype=float)
+    pts = np.asarray(points, dtype=float)
+    none = np.full(len(ref), -1), float("inf")
+    if len(ref) < 3 or len(pts) < 3:
+        return none
+    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
+    pt = triples(len(pts))                                                     # point triples, ordered
+    side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
+    agree = (np.abs(side(ref, rt)[:, None, :] - side(pts, pt)[None, :, :]) <= tol_mm).all(axis=2)
+    r, p = np.nonzero(agree)
+    if not len(r):
+        return none
+    measured = np.full((len(r), len(ref), 3), np.nan)                        # each hypothesis sees its triple
+    measured[np.arange(len(r))[:, None], rt[r]] = pts[pt[p]]
+    pose, _ = rigid.fit(ref, measured)
+    placed = pose.to_gcs(ref[None])                                            # (H, k, 3); NaN: collinear triple
+    d = np.nan_to_num(np.linalg.norm(placed[:, :, None, :] - pts[None, None], axis=3), nan=np.inf)  # (H, k, U)
+    nearest = d.argmin(axis=2)
+    dist = np.take_along_axis(d, nearest[..., None], axis=2)[..., 0]
+    hit = dist <= tol_mm
+    count = hit.sum(axis=1)
+    rms = np.sqrt(np.where(hit, dist ** 2, 0.0).sum(axis=1) / np.maximum(count, 1))
+    best = np.lexsort((rms, -count))[0]
+    idx = np.where(hit[best], nearest[best], -1)
+    if len(set(idx[idx >= 0].tolist())) != int((idx >= 0).sum()):             # two markers on one point
+        return none
+    return idx, float(rms[best])
+

@@ -1,0 +1,259 @@
+"""Automatic labelling of the static pose: unlabelled 3-D points of a subject standing in the standard pose → the
+marker set's labels, with the markers in doubt named. No hand labelling.
+
+The marker set's geometry is a template of where its markers sit on a standing person (:mod:`.atlas`: its rigid
+clusters' ``position_mm``, its landmarks' roles, the names of usual landmarks). The points are labelled by fitting
+that template to them, coarse to fine:
+
+1. **The whole body** — scale from the height of the highest markers (the pelvis), then, for each of eight
+   headings, the template is turned, centred on the points and fitted to them by alternating an optimal assignment
+   (:func:`scipy.optimize.linear_sum_assignment`, gated at ``gate_mm``) with a similarity transform (heading,
+   scale, shift) of the matched pairs. Left/right and up/down order, and the heading, come from this stage: the
+   heading with the smallest matching cost wins.
+2. **Each segment** — each segment's template markers are moved by the rigid fit of those already matched
+   (:func:`mocapd.daemon.model.rigid.fit`), which places the segment's other markers and absorbs the subject's
+   proportions; a segment whose markers all have ``position_mm`` (a rigid cluster) is instead found whole among
+   the points by :func:`.geometry.match_rigid`, so that its inter-marker distances decide. Then the assignment runs
+   again, gated at ``fine_gate_mm``. Three rounds.
+3. **Doubt** — a labelling is in doubt when exchanging two markers' points (or giving a marker an unlabelled point)
+   costs less than ``doubt_mm`` (as the root mean square of the change in squared distance). Markers the atlas
+   cannot place (no position, role or known name) are in doubt when their segment has another such marker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .. import config
+from ..errors import CalibrationError
+from ..model import rigid
+from ..model.markerset import MarkerSet
+from . import atlas
+from .geometry import GroupFit, match_rigid
+
+log = logging.getLogger(__name__)
+
+HEADINGS = 8
+"""Headings tried for the subject, evenly around the vertical."""
+ROUNDS = 3
+"""Rounds of each fitting stage."""
+_UNMATCHED = 1e12
+"""Assignment cost of a pair beyond the gate (such pairs are then dropped)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LabellingConfig:
+    gate_mm: float = config.setting(150.0, gt=0)
+    """In the whole-body stage, a template marker matches points within this (of the reference subject's size)."""
+    fine_gate_mm: float = config.setting(40.0, gt=0)
+    """After the segments are fitted, a marker matches a point within this of its place."""
+    cluster_mm: float = config.setting(8.0, gt=0)
+    """A rigid cluster's inter-marker distances must agree within this."""
+    doubt_mm: float = config.setting(15.0, gt=0)
+    """A labelling that another one beats by less than this is in doubt."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StaticLabels:
+    """The labels of one static frame. ``names`` (M,) the marker set's markers; ``point`` (M,) the index of each
+    marker's point (−1: not found); ``expected_mm`` (M, 3) where the fitted template puts every marker (found or
+    not: a prediction for the missing ones, NaN where it cannot tell); ``error_mm`` (M,) distance from each found
+    marker's point to its place; ``in_doubt`` and ``missing`` name the markers in doubt and those not found;
+    ``heading_deg`` the subject's heading (0: facing +Y, positive counter-clockwise)."""
+
+    names: tuple[str, ...]
+    point: np.ndarray
+    expected_mm: np.ndarray
+    error_mm: np.ndarray
+    in_doubt: tuple[str, ...]
+    missing: tuple[str, ...]
+    heading_deg: float
+
+    @property
+    def unambiguous(self) -> bool:
+        return not self.in_doubt
+
+    def positions(self, points_mm: np.ndarray) -> np.ndarray:
+        """(M, 3) mm: each marker's point among ``points_mm`` (N, 3), NaN where not found."""
+        out = np.full((len(self.names), 3), np.nan)
+        out[self.point >= 0] = np.asarray(points_mm)[self.point[self.point >= 0]]
+        return out
+
+    def check(self) -> None:
+        """CalibrationError naming the markers in doubt, when there are any."""
+        if self.in_doubt:
+            raise CalibrationError(f"the static pose cannot be labelled unambiguously: in doubt are "
+                                   f"{', '.join(self.in_doubt)}" + (f"; not found: {', '.join(self.missing)}"
+                                                                    if self.missing else ""))
+
+
+class StaticLabeller:
+    """The static labelling stage: ``process(points_mm (N, 3)) -> StaticLabels`` (module docstring)."""
+
+    def __init__(self, markerset: MarkerSet, settings: LabellingConfig = LabellingConfig()):
+        self.markerset = markerset
+        self.settings = settings
+        self.template = atlas.template(markerset)                              # (M, 3), NaN: unplaced
+        owner = atlas.owners(markerset)
+        names = markerset.names
+        self._segments = list(markerset.segments)
+        self._members = [np.array([names.index(m) for m in markerset.segment_markers(s)]) for s in self._segments]
+        self._owner = np.array([self._segments.index(owner[n]) if n in owner else -1 for n in names])
+        self._placed = np.isfinite(self.template).all(axis=1)
+        self._clusters = [np.array([names.index(m) for m in d.tracking]) for d in markerset.segments.values()
+                          if all(markerset.markers[m].position_mm is not None for m in d.tracking)]
+        """The tracking markers of the rigid clusters (segments whose tracking markers all have position_mm)."""
+        unplaced = [n for n, ok in zip(names, self._placed) if not ok]
+        if unplaced:
+            log.info("static labelling: no template place for %s (labelled by elimination in their segment)",
+                     ", ".join(unplaced))
+
+    def process(self, points_mm: np.ndarray) -> StaticLabels:
+        points = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+        points = points[np.isfinite(points).all(axis=1)] if not np.isfinite(points).all() else points
+        if len(points) < 3:
+            raise CalibrationError(f"static labelling: {len(points)} points, too few to label")
+        expected, heading = self._body(points)
+        for _ in range(ROUNDS):
+            point = self._assign(expected, points, self.settings.fine_gate_mm)
+            expected = self._segments_fitted(expected, points, point)
+        point = self._assign(expected, points, self.settings.fine_gate_mm)
+        return self._labels(points, expected, point, heading)
+
+    # --- stage 1: the whole body ------------------------------------------------------------------------------
+
+    def _body(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """The template fitted to the points as a whole (M, 3) mm (unplaced markers at their segment's centre),
+        and the heading (degrees)."""
+        t = self.template
+        top = np.sort(points[:, 2])[-3:].mean() / np.sort(t[self._placed, 2])[-3:].mean()
+        best = None
+        for k in range(HEADINGS):
+            heading = 2 * np.pi * k / HEADINGS
+            placed = _similar(t, top, heading, np.zeros(3))
+            placed += points.mean(axis=0) - np.nanmean(placed, axis=0)
+            gate = self.settings.gate_mm * top
+            for _ in range(ROUNDS):
+                point = self._assign(placed, points, gate)
+                ok = point >= 0
+                if ok.sum() < 3:
+                    break
+                scale, heading, shift = _fit_similar(t[ok], points[point[ok]])
+                placed = _similar(t, scale, heading, shift)
+            point = self._assign(placed, points, gate)
+            cost = _cost(placed, points, point, gate)
+            if best is None or cost < best[0]:
+                best = cost, placed, heading
+        _, placed, heading = best
+        return self._unplaced_at_centres(placed), float(np.degrees(heading))
+
+    def _unplaced_at_centres(self, expected: np.ndarray) -> np.ndarray:
+        """Markers without a template place, put at the centre of their segment's placed markers."""
+        out = expected.copy()
+        for i in np.flatnonzero(~self._placed):
+            if self._owner[i] >= 0:
+                members = self._members[self._owner[i]]
+                out[i] = np.nanmean(expected[members[self._placed[members]]], axis=0)
+        return out
+
+    # --- stage 2: segment by segment --------------------------------------------------------------------------
+
+    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray) -> np.ndarray:
+        """Every segment's template markers moved by the rigid fit of its matched ones (rigid clusters: found
+        whole among the points); markers of no fitted segment keep their place."""
+        measured = np.full(expected.shape, np.nan)
+        measured[point >= 0] = points[point[point >= 0]]
+        rows = [m[self._placed[m]] for m in self._members]
+        table = np.concatenate(rows)
+        fitter = GroupFit([np.arange(len(r)) + o for r, o in zip(rows, np.cumsum([0] + [len(r) for r in rows]))],
+                          expected[table])
+        for members in self._clusters:                                         # found whole, near their place
+            near = np.flatnonzero((np.linalg.norm(points[:, None] - expected[members][None], axis=2)
+                                   <= self.settings.fine_gate_mm).any(axis=1))
+            found, _ = match_rigid(self.template[members], points[near], self.settings.cluster_mm)
+            if (found >= 0).sum() >= 3:
+                measured[members] = np.where((found >= 0)[:, None], points[near[np.maximum(found, 0)]], np.nan)
+        pose, _ = fitter.fit(measured[table])
+        placed = fitter.place(pose)                                            # (S, R, 3)
+        out = expected.copy()
+        for s in np.argsort([len(r) for r in rows]):                           # larger segments win shared markers
+            if pose.valid[s]:
+                lo = sum(len(r) for r in rows[:s])
+                mine = self._owner[rows[s]] == s
+                out[rows[s][mine]] = placed[s, lo:lo + len(rows[s])][mine]
+        return self._unplaced_at_centres(out)
+
+    # --- assignment and doubt ---------------------------------------------------------------------------------
+
+    @staticmethod
+    def _assign(expected: np.ndarray, points: np.ndarray, gate_mm: float) -> np.ndarray:
+        """(M,) the point each marker takes (−1: none) by the optimal assignment of squared distances within
+        ``gate_mm``."""
+        d2 = _distance2(expected, points, gate_mm)
+        rows, cols = linear_sum_assignment(d2)
+        point = np.full(len(expected), -1)
+        ok = d2[rows, cols] < _UNMATCHED
+        point[rows[ok]] = cols[ok]
+        return point
+
+    def _labels(self, points: np.ndarray, expected: np.ndarray, point: np.ndarray, heading: float) -> StaticLabels:
+        names = self.markerset.names
+        d2 = _distance2(expected, points, np.inf)                              # (M, N)
+        found = np.flatnonzero(point >= 0)
+        own = d2[found, point[found]]
+        swap = d2[found][:, point[found]]                                      # marker i on marker j's point
+        gain = swap + swap.T - own[:, None] - own[None, :]                     # exchanging i and j
+        np.fill_diagonal(gain, np.inf)
+        free = np.setdiff1d(np.arange(len(points)), point[found])
+        other = d2[found][:, free] - own[:, None] if len(free) else np.full((len(found), 1), np.inf)
+        limit = self.settings.doubt_mm ** 2
+        doubt = np.zeros(len(names), bool)
+        doubt[found] = (gain < 2 * limit).any(axis=1) | (other < limit).any(axis=1)
+        for s, members in enumerate(self._members):                            # two unplaced markers of a segment
+            lost = members[~self._placed[members] & (self._owner[members] == s)]
+            if len(lost) > 1:
+                doubt[lost] = True
+        error = np.full(len(names), np.nan)
+        error[found] = np.sqrt(own)
+        labels = StaticLabels(names, point, expected, error, tuple(n for n, d in zip(names, doubt) if d),
+                              tuple(n for n, p in zip(names, point) if p < 0), heading)
+        log.info("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
+                 len(names), heading, np.median(error[found]) if len(found) else np.nan,
+                 f"; in doubt: {', '.join(labels.in_doubt)}" if labels.in_doubt else "")
+        return labels
+
+
+def _distance2(expected: np.ndarray, points: np.ndarray, gate_mm: float) -> np.ndarray:
+    """(M, N) squared distances, :data:`_UNMATCHED` beyond ``gate_mm`` or for a marker without a place."""
+    d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+    return np.where(np.isfinite(d2) & (d2 <= gate_mm ** 2), d2, _UNMATCHED)
+
+
+def _cost(expected: np.ndarray, points: np.ndarray, point: np.ndarray, gate_mm: float) -> float:
+    """Matching cost: squared distances of the matched markers, ``gate_mm``² for each one not matched."""
+    ok = point >= 0
+    placed = np.isfinite(expected).all(axis=1)
+    return float(((expected[ok] - points[point[ok]]) ** 2).sum() + gate_mm ** 2 * (placed & ~ok).sum())
+
+
+def _similar(template: np.ndarray, scale: float, heading: float, shift: np.ndarray) -> np.ndarray:
+    """The template scaled, turned by ``heading`` (rad) about the vertical and shifted (mm)."""
+    c, s = np.cos(heading), np.sin(heading)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return scale * template @ turn.T + shift
+
+
+def _fit_similar(template: np.ndarray, points: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Scale, heading (rad) and shift (3,) mm of the similarity (turn about the vertical) that best maps
+    ``template`` (K, 3) onto ``points`` (K, 3) in least squares."""
+    a, b = template - template.mean(axis=0), points - points.mean(axis=0)
+    heading = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a[:, :2] * b[:, :2]).sum())
+    c, s = np.cos(heading), np.sin(heading)
+    turned = a @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    scale = float((turned * b).sum() / (turned * turned).sum())
+    return scale, float(heading), points.mean(axis=0) - scale * template.mean(axis=0) @ np.array(
+        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T

@@ -1,0 +1,345 @@
+"""Frame-to-frame tracking of labelled markers: ``process(Markers3D) -> LabelledMarkers``.
+
+Each frame:
+
+1. **Prediction** (:meth:`Tracker.predict`, also handed to the correspondence stage). A marker carried by a segment
+   that was tracked in the last frame is predicted from the segment's motion: its pose extrapolated at constant
+   velocity (``O`` linearly, ``R`` by repeating the last rotation step), applied to the marker's coordinates in the
+   segment (the subject's static calibration). So a rigid cluster predicts its hidden members. Other markers are
+   predicted from their own last velocity, for ``coast_frames`` frames, with a gate growing by ``coast_growth_mm``
+   per frame unseen.
+2. **Assignment**: the labels take points by a global optimal matching of squared distances
+   (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate.
+3. **Rigid check**: the segments are fitted to their assigned markers (:func:`mocapd.daemon.model.rigid.fit`, all
+   segments in one batched call); a marker farther than ``rigid_mm`` from its segment's fit is released (the worst
+   first, while the segment keeps three markers).
+4. **Re-identification**, in the same frame: a released or missing marker whose segment is tracked now is placed by
+   the segment's pose and takes an unlabelled point within ``rigid_mm`` of that place (optimal matching again). A
+   segment with no pose this frame is searched for whole among the unlabelled points near where it was last
+   (:func:`.geometry.match_rigid` on its inter-marker distances), so that a cluster coming back from behind the body
+   is labelled in the frame it reappears.
+5. Points left are **unlabelled**: they are kept, tracked as anonymous trajectories (so that they are predicted
+   too), and published as unlabelled, never forced onto a label.
+
+Without a subject (the static trial, before it is calibrated) only step 2 runs, with predictions from each
+marker's own motion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .. import config
+from ..model.markerset import MarkerSet
+from ..model.rigid import Pose
+from ..model.subject import Subject
+from ..reconstruct.correspond import Markers3D
+from . import atlas
+from .geometry import GroupFit, match_rigid
+
+log = logging.getLogger(__name__)
+
+_UNMATCHED = 1e12
+"""Assignment cost of a pair beyond its gate (such pairs are dropped)."""
+NEVER = 1 << 30
+SPREAD_RATE = 0.05
+"""Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
+"""The age of a marker never seen."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingConfig:
+    gate_mm: float = config.setting(25.0, gt=0)
+    """A marker predicted by its segment takes a point within this of the prediction."""
+    coast_gate_mm: float = config.setting(40.0, gt=0)
+    """A marker predicted from its own motion takes a point within this (plus ``coast_growth_mm`` per frame
+    unseen)."""
+    coast_growth_mm: float = config.setting(5.0, ge=0)
+    coast_frames: int = config.setting(10, ge=0)
+    """A marker unseen for longer than this, and not on a tracked segment, is no longer predicted."""
+    rigid_mm: float = config.setting(10.0, gt=0)
+    """A marker must lie within this of its segment's rigid fit; a re-identified one within this of its place."""
+    reacquire_mm: float = config.setting(400.0, gt=0)
+    """A lost segment is searched for among the points within this of its last position."""
+    track_frames: int = config.setting(10, ge=0)
+    """An unlabelled trajectory is kept (and predicted) for this many frames unseen."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LabelledMarkers:
+    """The labelled markers of one frame set. ``names`` (M,) the marker set's markers; ``positions_mm`` (M, 3), NaN
+    where a marker is not seen; ``point`` (M,) each marker's point in ``markers`` (−1: not seen); ``reidentified``
+    (M,) markers labelled again in this frame by their segment's geometry; ``unlabelled`` (U,) the points that have
+    no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals."""
+
+    names: tuple[str, ...]
+    positions_mm: np.ndarray
+    point: np.ndarray
+    reidentified: np.ndarray
+    unlabelled: np.ndarray
+    markers: Markers3D
+
+
+class Tracker:
+    """The identification stage (module docstring). ``subject``: the static calibration whose per-segment marker
+    coordinates give the rigid geometry (None: own-motion prediction only). Start it with :meth:`start`."""
+
+    def __init__(self, markerset: MarkerSet, subject: Subject | None = None,
+                 settings: TrackingConfig = TrackingConfig()):
+        self.markerset = markerset
+        self.settings = settings
+        self.names = markerset.names
+        M = len(self.names)
+        self.position = np.full((M, 3), np.nan)
+        self.velocity = np.zeros((M, 3))
+        self.age = np.full(M, NEVER)
+        self._tracks = np.zeros((0, 3))                      # anonymous trajectories: position, velocity, age
+        self._track_velocity = np.zeros((0, 3))
+        self._track_age = np.zeros(0, int)
+        self._predicted = np.full((M, 3), np.nan)
+        self._gate = np.full(M, np.nan)
+        self.prediction = np.zeros((0, 3))
+        """The last :meth:`predict`: (M + T, 3) mm, for the correspondence stage."""
+        self._segments: list[str] = []
+        if subject is not None:
+            self._use(subject)
+
+    # --- set-up -------------------------------------------------------------------------------------------------
+
+    def _use(self, subject: Subject) -> None:
+        """Take the rigid geometry of ``subject``: per segment, its markers' coordinates in the segment's LCS."""
+        subject.check(self.markerset, "subject")
+        names = self.names
+        owner = atlas.owners(self.markerset)
+        self._segments = list(subject.segments)
+        rows = [[names.index(m) for m in names if m in cal.markers_mm] for cal in subject.segments.values()]
+        self._row_marker = np.concatenate([np.array(r, dtype=int) for r in rows])
+        self._row_segment = np.repeat(np.arange(len(rows)), [len(r) for r in rows])
+        reference = np.array([subject.segments[self._segments[s]].markers_mm[names[m]]
+                              for s, m in zip(self._row_segment, self._row_marker)], dtype=float)
+        starts = np.cumsum([0] + [len(r) for r in rows])
+        self._fitter = GroupFit([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])], reference)
+        self._reference = reference
+        # Which row predicts each marker: its owner segment's row first, then any other segment carrying it.
+        rank = np.array([0 if owner.get(names[m]) == self._segments[s] else 1
+                         for s, m in zip(self._row_segment, self._row_marker)])
+        self._rows_by_rank = np.lexsort((rank, self._row_marker))
+        self._pose = self._no_pose()
+        self._previous = self._no_pose()
+        self._last_origin = np.full((len(self._segments), 3), np.nan)
+        self._deviation = np.zeros((len(reference), 3))
+        self._spread = np.zeros(len(reference))
+
+    def _no_pose(self) -> Pose:
+        S = len(self._segments)
+        return Pose(np.full((S, 3, 3), np.nan), np.full((S, 3), np.nan))
+
+    def start(self, positions_mm: np.ndarray, subject: Subject | None = None) -> None:
+        """Begin with the markers at ``positions_mm`` (M, 3) (NaN: unknown), at rest; optionally take a subject's
+        geometry now (after the static calibration), keeping the labels."""
+        if subject is not None:
+            self._use(subject)
+        self.position = np.array(positions_mm, dtype=float)
+        self.velocity = np.zeros_like(self.position)
+        self.age = np.where(np.isfinite(self.position).all(axis=1), 0, NEVER)
+        if self._segments:
+            self._previous = self._no_pose()
+            self._pose = self._fit(self.position)[0]
+            self._remember_origins()
+        self.predict()
+
+    # --- prediction -----------------------------------------------------------------------------------------------
+
+    def predict(self) -> np.ndarray:
+        """The predicted positions (M + T, 3) mm for the next frame: the M labels in marker-set order, then the T
+        unlabelled trajectories; NaN where there is none."""
+        s = self.settings
+        pred = np.full(self.position.shape, np.nan)
+        gate = np.full(len(pred), np.nan)
+        if self._segments:
+            placed, spread = self._placed(self._extrapolated())
+            by_segment = np.isfinite(placed).all(axis=1)
+            pred[by_segment], gate[by_segment] = placed[by_segment], s.gate_mm + 2 * spread[by_segment]
+        coast = np.isnan(gate) & (self.age <= s.coast_frames)
+        pred[coast] = self.position[coast] + self.velocity[coast] * (self.age[coast, None] + 1)
+        gate[coast] = s.coast_gate_mm + s.coast_growth_mm * self.age[coast]
+        self._predicted, self._gate = pred, gate
+        tracks = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
+        self.prediction = np.concatenate([pred, tracks])
+        return self.prediction
+
+    def _extrapolated(self) -> Pose:
+        """The segments' poses one frame on, at constant velocity (the current pose where the last is unknown)."""
+        R, O = self._pose.R, self._pose.O
+        both = self._pose.valid & self._previous.valid
+        R_next, O_next = R.copy(), O.copy()
+        if both.any():
+            R_next[both] = R[both] @ np.swapaxes(self._previous.R[both], 1, 2) @ R[both]
+            O_next[both] = 2 * O[both] - self._previous.O[both]
+        return Pose(R_next, O_next)
+
+    def _placed(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) mm: each marker placed by the first segment carrying it whose pose is known (NaN: none), plus its
+        last deviation from that segment's rigid geometry (skin moves); and (M,) the spread of that deviation."""
+        every = self._fitter.place(pose)                                       # (S, R, 3)
+        rows = np.arange(len(self._row_marker))
+        at = every[self._row_segment, rows] + self._deviation                  # (R, 3) each row by its segment
+        ok = np.isfinite(at).all(axis=1)
+        order = self._rows_by_rank[ok[self._rows_by_rank]]
+        out = np.full(self.position.shape, np.nan)
+        spread = np.zeros(len(out))
+        markers = self._row_marker[order]
+        first = order[np.unique(markers, return_index=True)[1]]
+        out[self._row_marker[first]] = at[first]
+        spread[self._row_marker[first]] = self._spread[first]
+        return out, spread
+
+    # --- one frame ------------------------------------------------------------------------------------------------
+
+    def process(self, markers: Markers3D) -> LabelledMarkers:
+        """Label one frame's points (module docstring), given the prediction of the last :meth:`predict`."""
+        X = markers.points_mm
+        point = _assign(self._predicted, X, self._gate, np.ones(len(X), bool))
+        reidentified = np.zeros(len(self.names), bool)
+        if self._segments:
+            point = self._check_rigid(point, X)
+            pose = self._fit(_at(X, point))[0]
+            taken = self._reidentify(point, X, pose)
+            taken |= self._reacquire(point, X, pose)
+            reidentified = taken & (self.age > 0)
+            pose, departure = self._fit(_at(X, point))
+            self._learn(departure)
+            self._previous, self._pose = self._pose, pose
+            self._remember_origins()
+        unlabelled = np.setdiff1d(np.arange(len(X)), point[point >= 0])
+        self._update(_at(X, point))
+        self._follow(X[unlabelled])
+        self.predict()
+        return LabelledMarkers(self.names, _at(X, point), point, reidentified, unlabelled, markers)
+
+    def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """The segments' poses (S frames) and each row's departure (R, 3) mm from its fit and last deviation (NaN:
+        unmeasured or no pose), from the markers ``measured`` (M, 3)."""
+        rows = measured[self._row_marker]
+        pose, _ = self._fitter.fit(rows)
+        placed = self._fitter.place(pose)[self._row_segment, np.arange(len(rows))]
+        return pose, rows - placed
+
+    def _check_rigid(self, point: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Release, segment by segment and the worst first, markers that moved more than ``rigid_mm`` from their
+        place by their segment's fit (and their last deviation from it), while the segment keeps three."""
+        point = point.copy()
+        for _ in range(2):
+            _, departure = self._fit(_at(X, point))
+            error = np.linalg.norm(departure - self._deviation, axis=1)
+            bad = np.nan_to_num(error, nan=0.0) > self.settings.rigid_mm
+            if not bad.any():
+                break
+            for s in np.unique(self._row_segment[bad]):
+                mine = self._row_segment == s
+                seen = mine & np.isfinite(error)
+                if seen.sum() > 3:
+                    worst = np.flatnonzero(mine)[np.nanargmax(np.where(mine, error, np.nan)[mine])]
+                    point[self._row_marker[worst]] = -1
+        return point
+
+    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
+        """Give the unassigned markers of tracked segments the free points within ``rigid_mm`` (plus twice the
+        spread of their deviation) of their place; returns (M,) the markers so labelled."""
+        expected, spread = self._placed(pose)
+        missing = (point < 0) & np.isfinite(expected).all(axis=1)
+        free = np.ones(len(X), bool)
+        free[point[point >= 0]] = False
+        if not missing.any() or not free.any():
+            return np.zeros(len(point), bool)
+        gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
+        found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
+        taken = found >= 0
+        point[taken] = found[taken]
+        return taken
+
+    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
+        """Search lost segments whole among the free points near their last place; returns (M,) the markers
+        labelled so."""
+        taken = np.zeros(len(point), bool)
+        for s in np.flatnonzero(~pose.valid & np.isfinite(self._last_origin).all(axis=1)):
+            rows = np.flatnonzero(self._row_segment == s)
+            members = self._row_marker[rows]
+            free = np.ones(len(X), bool)
+            free[point[point >= 0]] = False
+            near = np.flatnonzero(free & (np.linalg.norm(X - self._last_origin[s], axis=1)
+                                          <= self.settings.reacquire_mm))
+            lost = point[members] < 0
+            if len(near) < 3 or lost.sum() < 3:
+                continue
+            found, _ = match_rigid(self._reference[rows][lost], X[near], self.settings.rigid_mm)
+            if (found >= 0).sum() >= 3:
+                got = members[lost][found >= 0]
+                point[got] = near[found[found >= 0]]
+                taken[got] = True
+        return taken
+
+    def _learn(self, departure: np.ndarray) -> None:
+        """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread."""
+        seen = np.isfinite(departure).all(axis=1)
+        self._deviation[seen] = departure[seen]
+        size2 = (departure[seen] ** 2).sum(axis=1)
+        self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
+
+    def _remember_origins(self) -> None:
+        ok = self._pose.valid
+        self._last_origin[ok] = self._pose.O[ok]
+
+    # --- state --------------------------------------------------------------------------------------------------
+
+    def _update(self, measured: np.ndarray) -> None:
+        """The markers' positions, velocities (mm/frame) and ages after a frame."""
+        seen = np.isfinite(measured).all(axis=1)
+        recent = seen & (self.age <= self.settings.coast_frames)
+        self.velocity[recent] = (measured[recent] - self.position[recent]) / (self.age[recent, None] + 1)
+        self.velocity[seen & ~recent] = 0.0
+        self.position[seen] = measured[seen]
+        self.age = np.where(seen, 0, np.minimum(self.age + 1, NEVER))
+
+    def _follow(self, points: np.ndarray) -> None:
+        """Continue the unlabelled trajectories with the unlabelled ``points`` (K, 3); start new ones."""
+        pred = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
+        gate = self.settings.coast_gate_mm + self.settings.coast_growth_mm * self._track_age
+        j = _assign(pred, points, gate, np.ones(len(points), bool))
+        seen = j >= 0
+        new = np.setdiff1d(np.arange(len(points)), j[seen])
+        step = (points[j[seen]] - self._tracks[seen]) / (self._track_age[seen, None] + 1)
+        self._track_velocity[seen] = step
+        self._tracks[seen] = points[j[seen]]
+        self._track_age = np.where(seen, 0, self._track_age + 1)
+        keep = self._track_age <= self.settings.track_frames
+        self._tracks = np.concatenate([self._tracks[keep], points[new]])
+        self._track_velocity = np.concatenate([self._track_velocity[keep], np.zeros((len(new), 3))])
+        self._track_age = np.concatenate([self._track_age[keep], np.zeros(len(new), int)])
+
+
+def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(M, 3) the points ``point`` (M,) of X, NaN where −1."""
+    out = np.full((len(point), 3), np.nan)
+    out[point >= 0] = X[point[point >= 0]]
+    return out
+
+
+def _assign(expected: np.ndarray, X: np.ndarray, gate_mm: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """(M,) the point of X (N, 3) each expected position (M, 3) takes (−1: none), by the optimal assignment of
+    squared distances, a pair allowed within its row's ``gate_mm`` (M,) and to ``usable`` (N,) points."""
+    point = np.full(len(expected), -1)
+    rows = np.flatnonzero(np.isfinite(expected).all(axis=1) & np.isfinite(gate_mm))
+    cols = np.flatnonzero(usable)
+    if not len(rows) or not len(cols):
+        return point
+    d2 = ((expected[rows, None, :] - X[None, cols, :]) ** 2).sum(axis=2)
+    d2 = np.where(d2 <= gate_mm[rows, None] ** 2, d2, _UNMATCHED)
+    r, c = linear_sum_assignment(d2)
+    ok = d2[r, c] < _UNMATCHED
+    point[rows[r[ok]]] = cols[c[ok]]
+    return point

@@ -1,0 +1,385 @@
+"""Multi-camera correspondence: unlabelled centroids in C cameras → 3-D points, each with its rays.
+
+Input: one frame set, the undistorted centroids of every camera (``Centroids.uv_px``, (n_c, 2) px, in the
+calibration's camera order), and optionally the tracker's predictions for this frame ((L, 3) mm, NaN where a marker
+has none). Output (:class:`Markers3D`): the points (N, 3) mm, the centroid each camera contributed ((N, C), −1
+where none), the camera count, and the residuals (RMS px and mm/ray) of :mod:`.triangulate`.
+
+Two passes, both vectorised over points and cameras:
+
+1. **Predicted** (cheap, and the usual case while tracking). Each prediction is projected into every camera and
+   claims the nearest free centroid within ``prediction_px``, when the two are each other's nearest. The rays are
+   triangulated, a ray whose reprojection error exceeds ``reprojection_px`` is dropped (the worst first), and
+   centroids the point projects onto in cameras it has no ray from yet are added. A predicted point needs two
+   rays: a prediction resolves what two cameras alone cannot.
+2. **Unpredicted**, on the centroids still free. Every camera pair gives candidate pairs of centroids, each within
+   ``epipolar_px`` of the other's epipolar line (x_bᵀ F x_a = 0). Each candidate's two rays meet (nearly) at a seed
+   point, which is projected into every other camera to collect the free centroids it explains. Candidates with the
+   same rays are one hypothesis. Hypotheses are then accepted in rounds: a hypothesis wins when it scores best
+   (more cameras, then a smaller residual) among all hypotheses sharing any of its centroids; winners take their
+   centroids, the losers lose those rays, and the next round runs on what is left. So a ghost — rays of different
+   markers that happen to meet — loses its rays to the real markers, which are seen by more cameras.
+
+Ghost rejection. An unpredicted point must be consistent with every camera that should see it: each camera in
+whose image it lies (in front, inside the border) must either contribute a ray or show a centroid there (one
+taken by another point, for two markers in line). A real marker hidden from a camera by the body fails this, and is
+left to the tracker (which predicts it) — the price of ghosts ≤ 0.05 %. An unpredicted point seen by exactly two
+cameras is accepted only when unambiguous: neither of its centroids is part of any other hypothesis.
+
+Finally all points are triangulated together (maximum likelihood), rays that do not fit are dropped, and an
+unpredicted point closer than ``separation_mm`` to a predicted one (the same marker, from the rays its prediction
+missed) is dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import config
+from ..errors import CalibrationError
+from .triangulate import Triangulator
+
+if TYPE_CHECKING:
+    from ..calibration.calfile import Calibration
+
+log = logging.getLogger(__name__)
+
+MIN_NOISE_RAYS = 20
+"""The centroid noise is estimated from a frame's rays when it has at least this many."""
+SEED_VOXEL_MM = 2.0
+"""Seeds (candidate pairs' ray midpoints) in the same voxel of this size are one: every camera pair that sees a
+marker gives a seed within a fraction of a millimetre of it."""
+_VOXEL_KEY = np.array([1, 1 << 21, 1 << 42])
+"""Packs voxel indices (within ±2²⁰ voxels: ±2 km) into one int64 key."""
+MAX_ROUNDS = 8
+"""Rounds of hypothesis selection (each accepts every local winner; two or three usually settle a frame)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrespondConfig:
+    epipolar_px: float = config.setting(2.0, gt=0)
+    """Two centroids of two cameras may be one marker when each lies within this of the other's epipolar line."""
+    reprojection_px: float = config.setting(2.0, gt=0)
+    """A ray belongs to a point when the point projects within this of the ray's centroid."""
+    prediction_px: float = config.setting(10.0, gt=0)
+    """A prediction claims the nearest centroid within this (the prediction's error, projected)."""
+    separation_mm: float = config.setting(10.0, gt=0)
+    """Two points closer than this are one marker (markers are bigger than this)."""
+    outlier_sigmas: float = config.setting(8.0, gt=0)
+    """A ray whose reprojection error exceeds this many times the frame's centroid noise is dropped (a ray of
+    another marker that passed within ``reprojection_px``)."""
+    border_px: float = config.setting(4.0, ge=0)
+    """A camera should see a point that projects this far inside its image, or further."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Markers3D:
+    """The unlabelled 3-D markers of one frame set.
+
+    ``points_mm`` (N, 3); ``rays`` (N, C) int, the index of the centroid camera c contributed (in that camera's
+    ``uv_px`` order), −1 where it contributed none; ``n_cameras`` (N,); ``rms_px`` (N,) the RMS reprojection error
+    over the rays; ``ray_mm`` (N,) the mean distance from the point to its rays; ``predicted`` (N,) int, the row of
+    the prediction that found the point, −1 for a point found without one. ``camera_ids`` (C,) names the columns."""
+
+    camera_ids: tuple[str, ...]
+    points_mm: np.ndarray
+    rays: np.ndarray
+    n_cameras: np.ndarray
+    rms_px: np.ndarray
+    ray_mm: np.ndarray
+    predicted: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points_mm)
+
+
+def fundamental(Pa: np.ndarray, Pb: np.ndarray) -> np.ndarray:
+    """Fundamental matrices F (K, 3, 3) of camera pairs ``Pa``, ``Pb`` (K, 3, 4): x_bᵀ F x_a = 0 for the images x_a,
+    x_b (homogeneous px) of one point. F = [e_b]ₓ P_b P_a⁺, with e_b = P_b c_a the epipole of a's centre c_a."""
+    centre = np.concatenate([-np.linalg.solve(Pa[:, :, :3], Pa[:, :, 3:]), np.ones((len(Pa), 1, 1))], axis=1)
+    e = (Pb @ centre)[:, :, 0]
+    cross = np.zeros((len(Pa), 3, 3))
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -e[:, 2], e[:, 1], -e[:, 0]
+    cross -= cross.transpose(0, 2, 1)
+    return cross @ Pb @ np.linalg.pinv(Pa)
+
+
+class Reconstructor:
+    """The correspondence stage (see the module docstring): ``process(centroids, predicted_mm) -> Markers3D``.
+
+    ``calibration``: the cameras, in the order the centroids come in."""
+
+    def __init__(self, calibration: Calibration, settings: CorrespondConfig = CorrespondConfig()):
+        if len(calibration.cameras) < 2:
+            raise CalibrationError("correspondence needs two or more cameras")
+        self.settings = settings
+        self.camera_ids = calibration.ids
+        P = calibration.P
+        self.n_cameras = len(P)
+        self._P = P
+        self._triangulator = Triangulator(P)
+        self._linear = Triangulator(P, refine=False)
+        size = np.array([c.resolution for c in calibration.cameras], dtype=float)
+        self._lo = settings.border_px - 0.5
+        self._hi = (size - 0.5 - settings.border_px)[:, None, :]                    # (C, 1, 2)
+        self._Mt = P[:, :, :3].transpose(0, 2, 1).copy()                              # (C, 3, 3)
+        self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
+        self._centre = -np.einsum("cij,cj->ci", self._Minv, P[:, :, 3])            # (C, 3) mm
+        a, b = np.triu_indices(self.n_cameras, 1)
+        self._pair_a, self._pair_b = a, b
+        self._F = fundamental(P[a], P[b])
+
+    # --- public ------------------------------------------------------------------------------------------------
+
+    def process(self, centroids: Sequence, predicted_mm: np.ndarray | None = None) -> Markers3D:
+        """``centroids``: per camera, a :class:`~mocapd.daemon.detect.Centroids` or its ``uv_px`` (n_c, 2) px
+        (undistorted); ``predicted_mm`` (L, 3) mm, NaN rows for markers without a prediction → Markers3D."""
+        uv = self._pad(centroids)
+        seen = np.isfinite(uv[..., 0])
+        free = seen.copy()
+        X, origin = np.zeros((0, 3)), np.zeros(0, int)
+        if predicted_mm is not None and len(predicted_mm):
+            X, origin = self._predicted(uv, free, np.asarray(predicted_mm, dtype=float))
+        cold = self._unpredicted(uv, free)
+        X = np.concatenate([X, cold])
+        origin = np.concatenate([origin, np.full(len(cold), -1)])
+        rays = self._claim(X, uv, seen, self.settings.reprojection_px)
+        tri, rays = self._solve(uv, rays, self._triangulator)
+        keep = (rays >= 0).sum(axis=1) >= 2
+        keep &= ~self._duplicate(tri.points_mm, origin, keep)
+        return Markers3D(self.camera_ids, tri.points_mm[keep], rays[keep], tri.n_cameras[keep], tri.rms_px[keep],
+                         tri.ray_mm[keep], origin[keep])
+
+    # --- helpers -----------------------------------------------------------------------------------------------
+
+    def _pad(self, centroids: Sequence) -> np.ndarray:
+        """(C, n + 1, 2) px, NaN padded (the last row always NaN: index −1 picks it)."""
+        if len(centroids) != self.n_cameras:
+            raise CalibrationError(f"correspondence: {len(centroids)} centroid sets for {self.n_cameras} cameras")
+        arrays = [np.asarray(getattr(c, "uv_px", c), dtype=float).reshape(-1, 2) for c in centroids]
+        out = np.full((self.n_cameras, max(len(a) for a in arrays) + 1, 2), np.nan)
+        for c, a in enumerate(arrays):
+            out[c, :len(a)] = a
+        return out
+
+    def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Projections (C, K, 2) px of X (K, 3) mm, and whether each lies in front and inside the border (C, K)."""
+        h = X @ self._Mt + self._P[:, None, :, 3]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            proj = h[..., :2] / h[..., 2:]
+        inside = (h[..., 2] > 0) & (proj >= self._lo).all(axis=2) & (proj <= self._hi).all(axis=2)
+        return proj, inside
+
+    def _gather(self, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
+        """points2d (C, K, 2) px of ray sets ``rays`` (K, C), NaN where a camera has no ray."""
+        return uv[np.arange(self.n_cameras)[:, None], rays.T]
+
+    def _nearest(self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """For each projection (C, K, 2) where ``usable`` (C, K): the nearest ``free`` (C, n) centroid within
+        ``radius_px`` (C, K) (−1: none) and the squared distance (C, K) px² (inf: none).
+
+        The centroids of all cameras are sorted once by u (offset by camera), so that each projection compares only
+        with the few centroids within ``radius_px`` in u: linear in the number of projections, not quadratic."""
+        C, n = free.shape
+        cam, idx = np.nonzero(free)
+        span = 4.0 * (np.abs(uv[free]).max(initial=0.0) + radius_px) + 1.0     # separates the cameras' u ranges
+        key = uv[cam, idx, 0] + span * cam
+        order = np.argsort(key)
+        key, cam, idx = key[order], cam[order], idx[order]
+        q = np.where(usable, proj[..., 0], np.nan) + span * np.arange(C)[:, None]
+        lo = np.searchsorted(key, q - radius_px)
+        hi = np.searchsorted(key, q + radius_px)
+        best = np.full(q.shape, -1)
+        dist2 = np.full(q.shape, np.inf)
+        for step in range(int((hi - lo).max(initial=0))):
+            at = np.minimum(lo + step, len(key) - 1)
+            d2 = ((proj - uv[cam[at], idx[at]]) ** 2).sum(axis=2)
+            better = (lo + step < hi) & (d2 < dist2)
+            best = np.where(better, idx[at], best)
+            dist2 = np.where(better, d2, dist2)
+        far = dist2 > radius_px ** 2
+        best[far], dist2[far] = -1, np.inf
+        return best, dist2
+
+    def _residuals(self, X: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
+        """Reprojection error (K, C) px of each ray of the points X (K, 3) mm; NaN where there is no ray."""
+        proj, _ = self._project(X)
+        return np.linalg.norm(proj - self._gather(uv, rays), axis=2).T
+
+    def _solve(self, uv: np.ndarray, rays: np.ndarray, triangulator: Triangulator):
+        """Triangulate ray sets (K, C), dropping the worst ray of a point while any is an outlier: its reprojection
+        error exceeds ``reprojection_px``, or ``outlier_sigmas`` times the frame's robust centroid noise (1.4826 ×
+        the median error of all its rays). Returns the Triangulation and the rays kept (a point left with fewer than
+        two rays has NaN coordinates)."""
+        rays = rays.copy()
+        tri = triangulator.process(self._gather(uv, rays))
+        error = self._residuals(tri.points_mm, uv, rays)
+        finite = error[np.isfinite(error)]
+        limit = self.settings.reprojection_px
+        if len(finite) >= MIN_NOISE_RAYS:
+            limit = min(limit, self.settings.outlier_sigmas * 1.4826 * float(np.median(finite)))
+        todo = np.arange(len(rays))
+        for _ in range(self.n_cameras - 2):
+            worst = np.argmax(np.where(np.isfinite(error), error, -1.0), axis=1)
+            bad = np.take_along_axis(error, worst[:, None], axis=1)[:, 0] > limit
+            if not bad.any():
+                break
+            todo, worst = todo[bad], worst[bad]
+            rays[todo, worst] = -1
+            again = triangulator.process(self._gather(uv, rays[todo]))
+            for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
+                getattr(tri, field)[todo] = getattr(again, field)
+            error = self._residuals(again.points_mm, uv, rays[todo])
+        return tri, rays
+
+    # --- pass 1: predictions ----------------------------------------------------------------------------------
+
+    def _claim(self, X: np.ndarray, uv: np.ndarray, usable: np.ndarray, radius_px: float) -> np.ndarray:
+        """Ray sets (K, C): in every camera, each point X (K, 3) mm (NaN: none) takes the ``usable`` (C, n)
+        centroid nearest to its projection, within ``radius_px``, when the point is also the one projecting
+        nearest to that centroid."""
+        proj, inside = self._project(X)
+        d2 = ((proj[:, :, None, :] - uv[:, None, :, :]) ** 2).sum(axis=3)
+        d2 = np.where(inside[:, :, None] & usable[:, None, :], d2, np.inf)               # (C, K, n)
+        best = d2.argmin(axis=2)                                                        # (C, K)
+        mutual = np.take_along_axis(d2.argmin(axis=1), best, axis=1) == np.arange(len(X))
+        near = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= radius_px ** 2
+        return np.where(mutual & near, best, -1).T
+
+    def _predicted(self, uv: np.ndarray, free: np.ndarray, predicted: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """The points (K, 3) mm the predictions found (linear triangulation of the rays they claimed) and their
+        rows in ``predicted``; takes their centroids out of ``free``."""
+        origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
+        rays = self._claim(predicted[origin], uv, free, self.settings.prediction_px)
+        tri, rays = self._solve(uv, rays, self._linear)
+        found = (rays >= 0).sum(axis=1) >= 2
+        rays, origin, X = rays[found], origin[found], tri.points_mm[found]
+        self._take(free, rays)
+        if len(X):                                               # rays the prediction missed, found from the point
+            proj, inside = self._project(X)
+            extra, _ = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
+            self._take(free, extra.T)
+        return X, origin
+
+    @staticmethod
+    def _take(free: np.ndarray, rays: np.ndarray) -> None:
+        """Mark the centroids of ray sets (K, C) as used in ``free`` (C, n + 1)."""
+        cams = np.broadcast_to(np.arange(free.shape[0]), rays.shape)
+        used = rays >= 0
+        free[cams[used], rays[used]] = False
+
+    # --- pass 2: without predictions ----------------------------------------------------------------------------
+
+    def _candidates(self, uv: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidate centroid pairs of every camera pair: (pair index, centroid in a, centroid in b), each (K,)."""
+        x = np.concatenate([np.nan_to_num(uv), np.ones(uv.shape[:2] + (1,))], axis=2)   # (C, n, 3)
+        a, b = self._pair_a, self._pair_b
+        lines_b = x[a] @ self._F.transpose(0, 2, 1)                                      # a's points' lines in b
+        lines_a = x[b] @ self._F                                                         # b's points' lines in a
+        num = np.abs(lines_b @ x[b].transpose(0, 2, 1))                                  # (P, n_a, n_b)
+        norm_b = np.hypot(lines_b[..., 0], lines_b[..., 1])
+        norm_a = np.hypot(lines_a[..., 0], lines_a[..., 1])
+        limit = self.settings.epipolar_px * np.minimum(norm_b[:, :, None], norm_a[:, None, :])
+        ok = (num <= limit) & free[a][:, :, None] & free[b][:, None, :]
+        return np.nonzero(ok)
+
+    def _seeds(self, uv: np.ndarray, pair: np.ndarray, i: np.ndarray, j: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The midpoints (K, 3) mm of the closest approach of the candidates' two rays, and whether both rays
+        reach it forwards (K,)."""
+        a, b = self._pair_a[pair], self._pair_b[pair]
+        x = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=2)
+        da = np.einsum("kij,kj->ki", self._Minv[a], x[a, i])
+        db = np.einsum("kij,kj->ki", self._Minv[b], x[b, j])
+        ca, cb = self._centre[a], self._centre[b]
+        w0 = ca - cb
+        aa, ab, bb = (da * da).sum(1), (da * db).sum(1), (db * db).sum(1)
+        aw, bw = (da * w0).sum(1), (db * w0).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = aa * bb - ab * ab
+            s, t = (ab * bw - bb * aw) / den, (aa * bw - ab * aw) / den
+        return 0.5 * (ca + s[:, None] * da + cb + t[:, None] * db), (s > 0) & (t > 0)
+
+    def _unpredicted(self, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """The points (K, 3) mm found among the ``free`` centroids (see the module docstring), by linear
+        triangulation of their rays."""
+        C = self.n_cameras
+        pair, i, j = self._candidates(uv, free)
+        X, ahead = self._seeds(uv, pair, i, j)
+        pair, i, j, X = pair[ahead], i[ahead], j[ahead], X[ahead]
+        _, first = np.unique(np.floor(X / SEED_VOXEL_MM).astype(np.int64) @ _VOXEL_KEY, return_index=True)
+        pair, i, j, X = pair[first], i[first], j[first], X[first]      # one seed per voxel: a marker's pairs agree
+        if not len(X):
+            return np.zeros((0, 3))
+        proj, inside = self._project(X)
+        support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px)[0].T    # (K, C)
+        k = np.arange(len(X))
+        support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
+        tri, hyp = self._solve(uv, np.unique(support, axis=0), self._linear)
+        count = (hyp >= 0).sum(axis=1)
+        fits = count >= 2
+        hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
+        proj, inside = self._project(X)                                    # (only the two-ray ones need it)
+        explained = count >= 3
+        two = ~explained
+        explained[two] = self._explained(proj[:, two], inside[:, two], uv, hyp[two])
+        quality = -0.5 * rms / self.settings.reprojection_px - 1e-9 * np.arange(len(hyp))
+        return X[self._select(hyp, quality, explained=explained, slots=free.shape[1])]
+
+    def _explained(self, proj: np.ndarray, inside: np.ndarray, uv: np.ndarray, hyp: np.ndarray) -> np.ndarray:
+        """(K,) whether every camera in whose image a hypothesis lies (``proj``, ``inside`` (C, K)) either gives it a
+        ray or shows a centroid (any, used or free) within ``reprojection_px`` of it."""
+        anything = np.isfinite(uv[..., 0])
+        found, _ = self._nearest(proj, inside & (hyp.T < 0), uv, anything, self.settings.reprojection_px)
+        return ((found >= 0) | ~inside | (hyp.T >= 0)).all(axis=0)
+
+    def _select(self, hyp: np.ndarray, quality: np.ndarray, *, explained: np.ndarray, slots: int) -> np.ndarray:
+        """Indices of the hypotheses (K, C) accepted in rounds of local winners (module docstring). A hypothesis
+        scores its number of rays plus ``quality`` (K,) in (−1, 0] (unique: ties are broken by it). One left with
+        two rays is accepted only when ``explained`` (K,) and alone (no other live hypothesis uses its centroids)."""
+        C = self.n_cameras
+        hyp = hyp.copy()
+        alive = np.ones(len(hyp), bool)
+        accepted = []
+        slot = hyp + slots * np.arange(C)                                  # (K, C) a centroid's id over all cameras
+        for _ in range(MAX_ROUNDS):
+            ray = hyp >= 0
+            count = ray.sum(axis=1)
+            alive &= count >= 2
+            if not alive.any():
+                break
+            score = count + quality
+            member = ray & alive[:, None]
+            best = np.full(C * slots, -np.inf)
+            np.maximum.at(best, slot[member], np.broadcast_to(score[:, None], hyp.shape)[member])
+            users = np.bincount(slot[member], minlength=C * slots)
+            wins = alive & np.where(ray, score[:, None] >= best[np.where(ray, slot, 0)], True).all(axis=1)
+            alone = np.where(ray, users[np.where(ray, slot, 0)] == 1, True).all(axis=1)
+            take = wins & ((count >= 3) | (alone & explained))
+            if not take.any():
+                break
+            accepted.append(np.flatnonzero(take))
+            taken = np.zeros(C * slots, bool)
+            taken[slot[take][hyp[take] >= 0]] = True
+            alive &= ~take
+            lost = ray & taken[np.where(ray, slot, 0)]
+            hyp[lost] = -1
+            slot[lost] = -1
+        return np.concatenate(accepted) if accepted else np.zeros(0, int)
+
+    def _duplicate(self, X: np.ndarray, origin: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """(K,) unpredicted points within ``separation_mm`` of a kept predicted point."""
+        cold = keep & (origin < 0)
+        warm = keep & (origin >= 0)
+        out = np.zeros(len(X), bool)
+        if cold.any() and warm.any():
+            d2 = ((X[cold][:, None] - X[warm][None]) ** 2).sum(axis=2)
+            out[cold] = d2.min(axis=1) < self.settings.separation_mm ** 2
+        return out
