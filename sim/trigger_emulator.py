@@ -139,8 +139,13 @@ class _Board:
         self._reset_run()
 
     def _reset_run(self) -> None:
+        """ARM (and power-on): counters to zero."""
         self.fired = 0
         self.dropped = 0
+        self._end_run()
+
+    def _end_run(self) -> None:
+        """The run is over: nothing scheduled any more; its counters stay for the heartbeats until ARM."""
         self.t_first_us: int | None = None
         self.last_index: int | None = None
         self.done_at_us: int | None = None
@@ -221,7 +226,7 @@ class _Board:
         if self.ended and not self.pending:
             out.append(_Outgoing(proto.RunEnded(self.fired, self.dropped).encode(), "D", (self.run,)))
             self.state = BoardState.IDLE
-            self._reset_run()
+            self._end_run()
         if t_us >= self.next_heartbeat_us:
             heartbeat = proto.Heartbeat(t_us, self.state, self.fired, self.dropped)
             self.heartbeats += 1

@@ -8,6 +8,7 @@
  *                  the simulator's cycle-accurate view of the pins (16 cycles per microsecond).
  *   --camera ...   emulate a camera on the next exposure input (A0, A1, ...): DELAY_US after each rising edge of
  *                  D9 its exposure-active signal turns on for EXPOSURE_US; ":low" makes the signal low-active.
+ *                  DELAY_US + EXPOSURE_US must be shorter than the pulse period.
  *   --miss C:K     camera C does not expose on the K-th rising edge of D9 (0-based, counted from power-on).
  *
  * The UART bridge is done here, in the simulation thread (simavr's uart_pty part feeds the UART from its own
@@ -56,9 +57,8 @@ struct bridge {
 };
 
 struct camera {
-    avr_t *avr;
     avr_irq_t *pin;
-    int index, active_low;
+    int active_low;
     avr_cycle_count_t delay_cycles, exposure_cycles;
 };
 
@@ -194,21 +194,24 @@ static void bridge_open(struct bridge *b, avr_t *avr)
 
 /* ---- trigger outputs and emulated cameras ---- */
 
+static void camera_drive(struct camera *c, int exposing)
+{
+    avr_raise_irq(c->pin, exposing ? !c->active_low : c->active_low);
+}
+
 static avr_cycle_count_t camera_on(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr;
     (void)when;
-    struct camera *c = param;
-    avr_raise_irq(c->pin, c->active_low ? 0 : 1);
-    return 0;
+    camera_drive(param, 1);
+    return 0;   /* one shot */
 }
 
 static avr_cycle_count_t camera_off(avr_t *avr, avr_cycle_count_t when, void *param)
 {
     (void)avr;
     (void)when;
-    struct camera *c = param;
-    avr_raise_irq(c->pin, c->active_low ? 1 : 0);
+    camera_drive(param, 0);
     return 0;
 }
 
@@ -234,7 +237,7 @@ static void on_output_pin(struct avr_irq_t *irq, uint32_t value, void *param)
         return;
     for (int i = 0; i < h.camera_count; i++) {
         struct camera *c = &h.cameras[i];
-        camera_off(h.avr, 0, c);   /* a push-pull output drives its idle level (simavr's pull-ups would not) */
+        camera_drive(c, 0);   /* a push-pull output drives its idle level (simavr's pull-ups would not) */
         if (camera_misses(i, h.rising_edges))
             continue;
         avr_cycle_timer_register(h.avr, c->delay_cycles, camera_on, c);
@@ -279,8 +282,7 @@ static void parse_camera(const char *spec)
     const int n = sscanf(spec, "%u:%u:%7s", &delay_us, &exposure_us, polarity);
     if (n < 2 || (n == 3 && strcmp(polarity, "low") != 0) || exposure_us == 0)
         usage();
-    struct camera *c = &h.cameras[h.camera_count];
-    c->index = h.camera_count++;
+    struct camera *c = &h.cameras[h.camera_count++];
     c->active_low = n == 3;
     c->delay_cycles = (avr_cycle_count_t)delay_us * (FREQUENCY_HZ / 1000000u);
     c->exposure_cycles = (avr_cycle_count_t)exposure_us * (FREQUENCY_HZ / 1000000u);
@@ -346,9 +348,8 @@ int main(int argc, char **argv)
                                 (void *)(intptr_t)pin);
     for (int i = 0; i < h.camera_count; i++) {
         struct camera *c = &h.cameras[i];
-        c->avr = h.avr;
         c->pin = avr_io_getirq(h.avr, AVR_IOCTL_IOPORT_GETIRQ('C'), i);
-        camera_off(h.avr, 0, c);
+        camera_drive(c, 0);
     }
     bridge_open(&h.bridge, h.avr);
 
