@@ -4,14 +4,16 @@
 reads frames and checks what each Frame promises: its shape and dtype, read-only pixels that it owns (they do not
 change while the backend goes on filling its buffers), frame ids that only grow (also across a close and an
 open), host times from the monotonic clock, and a DeviceTimeout within the timeout when no frame comes.
-``quiet(camera)`` puts the open camera in a state where no frame comes for more than 0.3 s (usually: external
-trigger mode with nothing wired); :func:`external_trigger` does that.
+``quiet(camera)`` is a context manager in which no frame comes for more than 0.3 s (usually: external trigger
+mode with nothing wired, as :func:`external_trigger` does); without it the timeout is not checked.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import ContextManager
 
 import numpy as np
 import pytest
@@ -53,11 +55,14 @@ def check_frames(camera: Camera, frames: list[Frame], t0_ns: int) -> None:
     assert host == sorted(host)
 
 
-def external_trigger(camera: Camera) -> None:
+@contextlib.contextmanager
+def external_trigger(camera: Camera) -> Iterator[None]:
     camera.configure(trigger_mode=TriggerMode.EXTERNAL)
+    yield
+    camera.configure(trigger_mode=TriggerMode.FREE_RUN)
 
 
-def check_camera(camera: Camera, *, quiet: Callable[[Camera], None], n: int = 12) -> None:
+def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | None, n: int = 12) -> None:
     """Run the whole check on an unopened ``camera``; it is closed again at the end."""
     assert not camera.is_open
     with pytest.raises(RuntimeError):
@@ -88,12 +93,13 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], None], n: int = 12
             camera.configure(trigger_mode=TriggerMode.SOFTWARE)
             check_frames(camera, read(camera, 3), t0_ns)
 
-        quiet(camera)
-        start = time.monotonic()
-        with pytest.raises(DeviceTimeout):
-            for i, _ in enumerate(camera.frames(timeout_s=0.3)):
-                assert i < 50, f"{camera.url}: frames keep coming when quiet"
-        assert time.monotonic() - start < 0.3 + TIMEOUT_S
+        if quiet is not None:
+            with quiet(camera):
+                start = time.monotonic()
+                with pytest.raises(DeviceTimeout):
+                    for i, _ in enumerate(camera.frames(timeout_s=0.3)):
+                        assert i < 50, f"{camera.url}: frames keep coming when quiet"
+                assert time.monotonic() - start < 0.3 + TIMEOUT_S
         camera.configure(trigger_mode=TriggerMode.FREE_RUN)
     assert not camera.is_open
     camera.close()                                    # twice is fine

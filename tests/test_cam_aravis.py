@@ -4,10 +4,12 @@ conformance check on a real camera (give it a free-running camera with no trigge
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +70,13 @@ def fake_device(camera: aravis.AravisCamera) -> Aravis.FakeCamera:
 
 # --- the interface, on both fakes and on a real camera ---------------------------------------------------------
 
-def slow_fake_line(camera: aravis.AravisCamera) -> None:
+@contextlib.contextmanager
+def slow_fake_line(camera: aravis.AravisCamera) -> Iterator[None]:
     """External trigger from the fake's line, pulsed at 2 Hz: no frame for 0.5 s. (The fake sleeps a whole
     period between pulses, so a slower line would make closing the camera wait as long.)"""
-    camera.configure(trigger_mode=TriggerMode.EXTERNAL)
-    fake_device(camera).set_trigger_frequency(2.0)
+    with external_trigger(camera):
+        fake_device(camera).set_trigger_frequency(2.0)
+        yield
 
 
 def test_in_process_fake_passes_the_conformance_check():
