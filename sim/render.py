@@ -10,8 +10,8 @@ centroid is the projected point to far better than 0.01 px (the profile is smoot
 overlap add, as light on a sensor does, so nearby markers merge. The sensor adds read noise and shot noise; values
 clip at 255.
 
-Speed: the background (dark level plus read noise) is drawn once into a buffer larger than the image, and each frame
-copies a window of it at a random offset — one copy, the floor for a frame the camera must hand out. Spots are
+Speed: the background (dark level plus read noise) is drawn once into a buffer taller than the image, and each frame
+copies the rows from a random offset — one contiguous copy, the floor for a frame the camera must hand out. Spots are
 evaluated in small patches only, all at once, and added patch by patch (overlapping spots add up).
 """
 
@@ -49,13 +49,13 @@ class SpotRenderer:
     so that many cameras stay in the processor's cache)."""
 
     def __init__(self, resolution: tuple[int, int], *, dark_dn: float = 6.0, read_noise_dn: float = 1.5,
-                 shot_noise: float = 0.3, psf_sigma_px: float = 0.7, seed: int = 0, pad_px: int = 64):
+                 shot_noise: float = 0.3, psf_sigma_px: float = 0.7, seed: int = 0, pad_rows: int = 256):
         w, h = resolution
         self.resolution = (w, h)
         self.psf_sigma_px = psf_sigma_px
         self.shot_noise = shot_noise
-        self.pad_px = pad_px
-        self._background = _background(w + pad_px, h + pad_px, dark_dn, read_noise_dn)
+        self.pad_rows = pad_rows
+        self._background = _background(w, h + pad_rows, dark_dn, read_noise_dn)
         self._unit_noise = _background(1 << 16, 1, 0.0, 1.0, quantise=False)[0]
         self._rng = np.random.default_rng(seed)
 
@@ -67,8 +67,8 @@ class SpotRenderer:
         and noise-free spots (for tests)."""
         w, h = self.resolution
         if noise:
-            dx, dy = (int(v * self.pad_px) for v in self._rng.random(2))
-            frame = self._background[dy:dy + h, dx:dx + w].copy()
+            dy = int(self._rng.random() * self.pad_rows)
+            frame = self._background[dy:dy + h].copy()           # whole rows: one contiguous copy
         else:
             frame = np.zeros((h, w), np.uint8)
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
