@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
     EDGE = 1
-    """The blob touches the image border: its centroid is biased inwards."""
+    """The blob touches the image border (or comes within a pixel of it): its centroid may be biased inwards."""
     SPLIT = 2
     """One of two centroids split from a merged blob: less accurate than an isolated marker."""
 
@@ -113,17 +113,13 @@ class Detector:
         local_centres, roundness, axis = _moments(weight)
         centres = local_centres + np.column_stack([x0, y0])
         area = np.count_nonzero(weight, axis=(1, 2)).astype(float)
-        n = np.arange(len(boxes))
-        lit_rows, lit_cols = weight.any(axis=2), weight.any(axis=1)                  # (N, S)
-        edge = (((x0 == 0) & lit_cols[:, 0]) | ((y0 == 0) & lit_rows[:, 0])
-                | ((x1 == w) & lit_cols[n, np.minimum(w - 1 - x0, lit_cols.shape[1] - 1)])
-                | ((y1 == h) & lit_rows[n, np.minimum(h - 1 - y0, lit_rows.shape[1] - 1)]))
+        edge = (x0 == 0) | (y0 == 0) | (x1 == w) | (y1 == h)
         diameter = 2 * np.sqrt(area / np.pi)
         ok = (area > 0) & (diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
         plausible = ok & (roundness >= s.min_split_roundness)
         single = plausible & ((roundness >= s.min_roundness) | edge)     # a cut blob is not round, yet one
         merged = plausible & ~single
-        flags = np.where(edge, Flag.EDGE, 0).astype(np.uint8)
+        flags = edge.astype(np.uint8) * np.uint8(Flag.EDGE)
         out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
         if merged.any():
             halves, areas = _split(weight[merged], local_centres[merged], axis[merged])
