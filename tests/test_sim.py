@@ -374,3 +374,27 @@ def test_scenario_toml_loads_and_names_its_errors(tmp_path):
     path.write_text('[[faults]]\ncamera = "cam2"\ndrop = 1.5\n')
     with pytest.raises(ConfigError, match=r"scene.toml: faults\[0\].drop: expected a number >= 0 and <= 1, got 1.5"):
         world.load_spec(path)
+
+
+def test_sim_cameras_expose_on_the_trigger_emulators_pulses():
+    from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
+    from mocapd.sim.trigger_emulator import TriggerEmulator
+
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2)))
+    cams = triggered(w, ["cam0", "cam1"])
+    with TriggerEmulator() as emulator:
+        emulator.add_trigger_listener(w.line.fire)
+        with TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=200)) as board, \
+                board.subscribe() as stream:
+            board.arm()
+            board.start(20)
+            board.wait_run_end(timeout_s=5.0)
+            pulses = stream.drain()
+    assert [p.index for p in pulses] == list(range(20))
+    for cam in cams:
+        frames = [f for _, f in zip(range(20), cam.frames(timeout_s=1.0))]
+        exposures = [cam.exposures[f.frame_id] for f in frames]
+        assert [e.pulse for e in exposures] == list(range(20))
+        # The camera exposes at the board's pulse time (mid-exposure: half of 500 µs later).
+        np.testing.assert_allclose([e.t_s for e in exposures], [p.t_board_us / 1e6 + 250e-6 for p in pulses],
+                                   atol=1e-9)
