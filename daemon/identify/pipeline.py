@@ -43,7 +43,8 @@ class MarkerPipeline:
         self.static_labels: StaticLabels | None = None
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
-        return self.tracker.process(self.reconstructor.process(centroids, self.tracker.prediction))
+        tracker = self.tracker
+        return tracker.process(self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm))
 
     def calibrate_static(self, frame_sets: Sequence[Sequence], *, static: str = "") -> Subject:
         """Label the static pose without help (:mod:`.labelling`), track it through ``frame_sets``, and calibrate

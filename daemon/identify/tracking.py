@@ -103,7 +103,9 @@ class Tracker:
         self._predicted = np.full((M, 3), np.nan)
         self._gate = np.full(M, np.nan)
         self.prediction = np.zeros((0, 3))
-        """The last :meth:`predict`: (M + T, 3) mm, for the correspondence stage."""
+        """The last :meth:`predict`: (M + T, 3) mm, for the correspondence stage ..."""
+        self.prediction_gate_mm = np.zeros(0)
+        """... and how far (M + T,) mm the markers may be from it."""
         self._segments: list[str] = []
         if subject is not None:
             self._use(subject)
@@ -170,6 +172,7 @@ class Tracker:
         self._predicted, self._gate = pred, gate
         tracks = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
         self.prediction = np.concatenate([pred, tracks])
+        self.prediction_gate_mm = np.concatenate([gate, s.coast_gate_mm + s.coast_growth_mm * self._track_age])
         return self.prediction
 
     def _extrapolated(self) -> Pose:
@@ -206,12 +209,12 @@ class Tracker:
         point = _assign(self._predicted, X, self._gate, np.ones(len(X), bool))
         reidentified = np.zeros(len(self.names), bool)
         if self._segments:
-            point = self._check_rigid(point, X)
-            pose = self._fit(_at(X, point))[0]
+            pose, departure = self._check_rigid(point, X)
             taken = self._reidentify(point, X, pose)
             taken |= self._reacquire(point, X, pose)
             reidentified = taken & (self.age > 0)
-            pose, departure = self._fit(_at(X, point))
+            if taken.any():
+                pose, departure = self._fit(_at(X, point))
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
@@ -229,33 +232,35 @@ class Tracker:
         placed = self._fitter.place(pose)[self._row_segment, np.arange(len(rows))]
         return pose, rows - placed
 
-    def _check_rigid(self, point: np.ndarray, X: np.ndarray) -> np.ndarray:
-        """Release, segment by segment and the worst first, markers that moved more than ``rigid_mm`` from their
-        place by their segment's fit (and their last deviation from it), while the segment keeps three."""
-        point = point.copy()
+    def _check_rigid(self, point: np.ndarray, X: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """Fit the segments; release from ``point`` (in place), segment by segment and the worst first, markers
+        that moved more than ``rigid_mm`` from their place by their segment's fit (and their last deviation from
+        it), while the segment keeps three; fit again after a release. Returns the fit (:meth:`_fit`)."""
+        pose, departure = self._fit(_at(X, point))
         for _ in range(2):
-            _, departure = self._fit(_at(X, point))
             error = np.linalg.norm(departure - self._deviation, axis=1)
             bad = np.nan_to_num(error, nan=0.0) > self.settings.rigid_mm
-            if not bad.any():
-                break
+            released = False
             for s in np.unique(self._row_segment[bad]):
                 mine = self._row_segment == s
-                seen = mine & np.isfinite(error)
-                if seen.sum() > 3:
-                    worst = np.flatnonzero(mine)[np.nanargmax(np.where(mine, error, np.nan)[mine])]
+                if (mine & np.isfinite(error)).sum() > 3:
+                    worst = np.flatnonzero(mine)[np.nanargmax(error[mine])]
                     point[self._row_marker[worst]] = -1
-        return point
+                    released = True
+            if not released:
+                break
+            pose, departure = self._fit(_at(X, point))
+        return pose, departure
 
     def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
         """Give the unassigned markers of tracked segments the free points within ``rigid_mm`` (plus twice the
         spread of their deviation) of their place; returns (M,) the markers so labelled."""
-        expected, spread = self._placed(pose)
-        missing = (point < 0) & np.isfinite(expected).all(axis=1)
         free = np.ones(len(X), bool)
         free[point[point >= 0]] = False
-        if not missing.any() or not free.any():
+        if not free.any():
             return np.zeros(len(point), bool)
+        expected, spread = self._placed(pose)
+        missing = (point < 0) & np.isfinite(expected).all(axis=1)
         gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
         found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
         taken = found >= 0
@@ -307,6 +312,8 @@ class Tracker:
 
     def _follow(self, points: np.ndarray) -> None:
         """Continue the unlabelled trajectories with the unlabelled ``points`` (K, 3); start new ones."""
+        if not len(points) and not len(self._tracks):
+            return
         pred = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
         gate = self.settings.coast_gate_mm + self.settings.coast_growth_mm * self._track_age
         j = _assign(pred, points, gate, np.ones(len(points), bool))

@@ -8,7 +8,8 @@ where none), the camera count, and the residuals (RMS px and mm/ray) of :mod:`.t
 Two passes, both vectorised over points and cameras:
 
 1. **Predicted** (cheap, and the usual case while tracking). Each prediction is projected into every camera and
-   claims the nearest free centroid within ``prediction_px``, when the two are each other's nearest. The rays are
+   claims the nearest free centroid within its gate (the tracker's uncertainty in mm, projected), when the two are
+   each other's nearest. The rays are
    triangulated, a ray whose reprojection error exceeds ``reprojection_px`` is dropped (the worst first), and
    centroids the point projects onto in cameras it has no ray from yet are added. A predicted point needs two
    rays: a prediction resolves what two cameras alone cannot.
@@ -67,7 +68,7 @@ class CorrespondConfig:
     reprojection_px: float = config.setting(2.0, gt=0)
     """A ray belongs to a point when the point projects within this of the ray's centroid."""
     prediction_px: float = config.setting(10.0, gt=0)
-    """A prediction claims the nearest centroid within this (the prediction's error, projected)."""
+    """A prediction without a gate of its own claims the nearest centroid within this."""
     separation_mm: float = config.setting(10.0, gt=0)
     """Two points closer than this are one marker (markers are bigger than this)."""
     outlier_sigmas: float = config.setting(8.0, gt=0)
@@ -127,7 +128,8 @@ class Reconstructor:
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
         self._hi = (size - 0.5 - settings.border_px)[:, None, :]                    # (C, 1, 2)
-        self._Mt = P[:, :, :3].transpose(0, 2, 1).copy()                              # (C, 3, 3)
+        self._focal = np.array([c.K[0, 0] for c in calibration.cameras])               # (C,) px
+        self._Pt = P.reshape(-1, 4).T.copy()                                           # (4, 3C): X̃ → all h
         self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
         self._centre = -np.einsum("cij,cj->ci", self._Minv, P[:, :, 3])            # (C, 3) mm
         a, b = np.triu_indices(self.n_cameras, 1)
@@ -136,20 +138,20 @@ class Reconstructor:
 
     # --- public ------------------------------------------------------------------------------------------------
 
-    def process(self, centroids: Sequence, predicted_mm: np.ndarray | None = None) -> Markers3D:
+    def process(self, centroids: Sequence, predicted_mm: np.ndarray | None = None,
+                predicted_gate_mm: np.ndarray | None = None) -> Markers3D:
         """``centroids``: per camera, a :class:`~mocapd.daemon.detect.Centroids` or its ``uv_px`` (n_c, 2) px
-        (undistorted); ``predicted_mm`` (L, 3) mm, NaN rows for markers without a prediction → Markers3D."""
+        (undistorted); ``predicted_mm`` (L, 3) mm, NaN rows for markers without a prediction, and
+        ``predicted_gate_mm`` (L,) their uncertainty (mm; default ``prediction_px`` in every image) → Markers3D."""
         uv = self._pad(centroids)
-        seen = np.isfinite(uv[..., 0])
-        free = seen.copy()
-        X, origin = np.zeros((0, 3)), np.zeros(0, int)
+        free = np.isfinite(uv[..., 0])
+        rays, origin = np.zeros((0, self.n_cameras), int), np.zeros(0, int)
         if predicted_mm is not None and len(predicted_mm):
-            X, origin = self._predicted(uv, free, np.asarray(predicted_mm, dtype=float))
+            rays, origin = self._predicted(uv, free, np.asarray(predicted_mm, dtype=float), predicted_gate_mm)
         cold = self._unpredicted(uv, free)
-        X = np.concatenate([X, cold])
+        rays = np.concatenate([rays, cold])
         origin = np.concatenate([origin, np.full(len(cold), -1)])
-        rays = self._claim(X, uv, seen, self.settings.reprojection_px)
-        tri, rays = self._solve(uv, rays, self._triangulator)
+        tri, rays = self._grow(uv, free, self._solve(uv, rays, self._triangulator))
         keep = (rays >= 0).sum(axis=1) >= 2
         keep &= ~self._duplicate(tri.points_mm, origin, keep)
         return Markers3D(self.camera_ids, tri.points_mm[keep], rays[keep], tri.n_cameras[keep], tri.rms_px[keep],
@@ -169,7 +171,7 @@ class Reconstructor:
 
     def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Projections (C, K, 2) px of X (K, 3) mm, and whether each lies in front and inside the border (C, K)."""
-        h = X @ self._Mt + self._P[:, None, :, 3]
+        h = (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
         with np.errstate(invalid="ignore", divide="ignore"):
             proj = h[..., :2] / h[..., 2:]
         inside = (h[..., 2] > 0) & (proj >= self._lo).all(axis=2) & (proj <= self._hi).all(axis=2)
@@ -179,47 +181,38 @@ class Reconstructor:
         """points2d (C, K, 2) px of ray sets ``rays`` (K, C), NaN where a camera has no ray."""
         return uv[np.arange(self.n_cameras)[:, None], rays.T]
 
+    @staticmethod
+    def _distance2(proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """(C, K, n) squared distances px² from projections (C, K, 2) to centroids (C, n, 2), inf unless the
+        projection is ``usable`` (C, K) and the centroid ``free`` (C, n)."""
+        d2 = np.square(proj[:, :, None, 0] - uv[:, None, :, 0]) + np.square(proj[:, :, None, 1] - uv[:, None, :, 1])
+        return np.where(usable[:, :, None] & free[:, None, :], d2, np.inf)
+
     def _nearest(self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
                  ) -> tuple[np.ndarray, np.ndarray]:
         """For each projection (C, K, 2) where ``usable`` (C, K): the nearest ``free`` (C, n) centroid within
-        ``radius_px`` (C, K) (−1: none) and the squared distance (C, K) px² (inf: none).
+        ``radius_px`` (C, K) (−1: none) and the squared distance (C, K) px² (inf: none)."""
+        d2 = self._distance2(proj, usable, uv, free)
+        best = d2.argmin(axis=2)
+        dist2 = np.take_along_axis(d2, best[..., None], axis=2)[..., 0]
+        near = dist2 <= radius_px ** 2
+        return np.where(near, best, -1), np.where(near, dist2, np.inf)
 
-        The centroids of all cameras are sorted once by u (offset by camera), so that each projection compares only
-        with the few centroids within ``radius_px`` in u: linear in the number of projections, not quadratic."""
-        C, n = free.shape
-        cam, idx = np.nonzero(free)
-        span = 4.0 * (np.abs(uv[free]).max(initial=0.0) + radius_px) + 1.0     # separates the cameras' u ranges
-        key = uv[cam, idx, 0] + span * cam
-        order = np.argsort(key)
-        key, cam, idx = key[order], cam[order], idx[order]
-        q = np.where(usable, proj[..., 0], np.nan) + span * np.arange(C)[:, None]
-        lo = np.searchsorted(key, q - radius_px)
-        hi = np.searchsorted(key, q + radius_px)
-        best = np.full(q.shape, -1)
-        dist2 = np.full(q.shape, np.inf)
-        for step in range(int((hi - lo).max(initial=0))):
-            at = np.minimum(lo + step, len(key) - 1)
-            d2 = ((proj - uv[cam[at], idx[at]]) ** 2).sum(axis=2)
-            better = (lo + step < hi) & (d2 < dist2)
-            best = np.where(better, idx[at], best)
-            dist2 = np.where(better, d2, dist2)
-        far = dist2 > radius_px ** 2
-        best[far], dist2[far] = -1, np.inf
-        return best, dist2
-
-    def _residuals(self, X: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
-        """Reprojection error (K, C) px of each ray of the points X (K, 3) mm; NaN where there is no ray."""
-        proj, _ = self._project(X)
-        return np.linalg.norm(proj - self._gather(uv, rays), axis=2).T
+    def _ray_error(self, proj: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
+        """Reprojection error (K, C) px of each ray of ray sets (K, C), from the points' projections (C, K, 2);
+        NaN where there is no ray."""
+        seen = self._gather(uv, rays)
+        return np.hypot(proj[..., 0] - seen[..., 0], proj[..., 1] - seen[..., 1]).T
 
     def _solve(self, uv: np.ndarray, rays: np.ndarray, triangulator: Triangulator):
         """Triangulate ray sets (K, C), dropping the worst ray of a point while any is an outlier: its reprojection
         error exceeds ``reprojection_px``, or ``outlier_sigmas`` times the frame's robust centroid noise (1.4826 ×
-        the median error of all its rays). Returns the Triangulation and the rays kept (a point left with fewer than
-        two rays has NaN coordinates)."""
+        the median error of all its rays). Returns the Triangulation, the rays kept (a point left with fewer than
+        two rays has NaN coordinates), and the points' projections (C, K, 2) with where they are in view (C, K)."""
         rays = rays.copy()
         tri = triangulator.process(self._gather(uv, rays))
-        error = self._residuals(tri.points_mm, uv, rays)
+        proj, inside = self._project(tri.points_mm)
+        error = self._ray_error(proj, uv, rays)
         finite = error[np.isfinite(error)]
         limit = self.settings.reprojection_px
         if len(finite) >= MIN_NOISE_RAYS:
@@ -235,38 +228,51 @@ class Reconstructor:
             again = triangulator.process(self._gather(uv, rays[todo]))
             for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
                 getattr(tri, field)[todo] = getattr(again, field)
-            error = self._residuals(again.points_mm, uv, rays[todo])
-        return tri, rays
+            proj[:, todo], inside[:, todo] = self._project(again.points_mm)
+            error = self._ray_error(proj[:, todo], uv, rays[todo])
+        return tri, rays, proj, inside
 
     # --- pass 1: predictions ----------------------------------------------------------------------------------
 
-    def _claim(self, X: np.ndarray, uv: np.ndarray, usable: np.ndarray, radius_px: float) -> np.ndarray:
-        """Ray sets (K, C): in every camera, each point X (K, 3) mm (NaN: none) takes the ``usable`` (C, n)
-        centroid nearest to its projection, within ``radius_px``, when the point is also the one projecting
-        nearest to that centroid."""
+    def _predicted(self, uv: np.ndarray, free: np.ndarray, predicted: np.ndarray, gate_mm: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Ray sets (K, C) of the predictions that claimed two or more centroids, and their rows in
+        ``predicted``; takes their centroids out of ``free``. In every camera a prediction claims the free centroid
+        nearest to its projection, within its gate (``gate_mm`` (L,) projected at the prediction's depth, or
+        ``prediction_px``), when it is also the prediction projecting nearest to that centroid."""
+        origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
+        X = predicted[origin]
         proj, inside = self._project(X)
-        d2 = ((proj[:, :, None, :] - uv[:, None, :, :]) ** 2).sum(axis=3)
-        d2 = np.where(inside[:, :, None] & usable[:, None, :], d2, np.inf)               # (C, K, n)
+        d2 = self._distance2(proj, inside, uv, free)                                   # (C, K, n)
         best = d2.argmin(axis=2)                                                        # (C, K)
         mutual = np.take_along_axis(d2.argmin(axis=1), best, axis=1) == np.arange(len(X))
-        near = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= radius_px ** 2
-        return np.where(mutual & near, best, -1).T
-
-    def _predicted(self, uv: np.ndarray, free: np.ndarray, predicted: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-        """The points (K, 3) mm the predictions found (linear triangulation of the rays they claimed) and their
-        rows in ``predicted``; takes their centroids out of ``free``."""
-        origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
-        rays = self._claim(predicted[origin], uv, free, self.settings.prediction_px)
-        tri, rays = self._solve(uv, rays, self._linear)
+        if gate_mm is None:
+            radius = np.full(best.shape, self.settings.prediction_px)
+        else:
+            depth = X @ self._P[:, 2, :3].T + self._P[:, 2, 3]                          # (K, C) mm
+            radius = (self._focal * np.asarray(gate_mm, dtype=float)[origin, None] / depth).T
+        near = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= radius ** 2
+        rays = np.where(mutual & near, best, -1).T
         found = (rays >= 0).sum(axis=1) >= 2
-        rays, origin, X = rays[found], origin[found], tri.points_mm[found]
+        rays, origin = rays[found], origin[found]
         self._take(free, rays)
-        if len(X):                                               # rays the prediction missed, found from the point
-            proj, inside = self._project(X)
-            extra, _ = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
-            self._take(free, extra.T)
-        return X, origin
+        return rays, origin
+
+    def _grow(self, uv: np.ndarray, free: np.ndarray, solved: tuple):
+        """Add to the points of ``solved`` (:meth:`_solve`'s result) the free centroids they project onto (within
+        ``reprojection_px``) in cameras they have no ray from, and triangulate those points again. Returns the
+        Triangulation and the rays."""
+        tri, rays, proj, inside = solved
+        extra, _ = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
+        grown = (extra >= 0).any(axis=0)
+        if not grown.any():
+            return tri, rays
+        rays = np.where(extra.T >= 0, extra.T, rays)
+        again, rays[grown], _, _ = self._solve(uv, rays[grown], self._triangulator)
+        for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
+            getattr(tri, field)[grown] = getattr(again, field)
+        self._take(free, rays)
+        return tri, rays
 
     @staticmethod
     def _take(free: np.ndarray, rays: np.ndarray) -> None:
@@ -308,30 +314,45 @@ class Reconstructor:
         return 0.5 * (ca + s[:, None] * da + cb + t[:, None] * db), (s > 0) & (t > 0)
 
     def _unpredicted(self, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
-        """The points (K, 3) mm found among the ``free`` centroids (see the module docstring), by linear
-        triangulation of their rays."""
+        """Ray sets (K, C) of the points found among the ``free`` centroids (see the module docstring); takes
+        their centroids out of ``free``."""
+        C = self.n_cameras
+        if (free.sum(axis=1) > 0).sum() < 2:
+            return np.zeros((0, C), int)
+        index = np.argsort(~free, axis=1, kind="stable")[:, :free.sum(axis=1).max() + 1]   # free ones first
+        sub = np.take_along_axis(uv, index[..., None], axis=1)
+        sub_free = np.take_along_axis(free, index, axis=1)
+        sub[~sub_free] = np.nan
+        hyp = self._hypotheses(sub, sub_free, uv)
+        rays = np.where(hyp >= 0, index[np.arange(C), np.maximum(hyp, 0)], -1)
+        self._take(free, rays)
+        return rays
+
+    def _hypotheses(self, uv: np.ndarray, free: np.ndarray, everything: np.ndarray) -> np.ndarray:
+        """The accepted hypotheses (K, C) among the free centroids ``uv`` (C, n, 2) (NaN where not ``free``);
+        ``everything``: all the frame's centroids (C, m, 2), for the ghost test."""
         C = self.n_cameras
         pair, i, j = self._candidates(uv, free)
         X, ahead = self._seeds(uv, pair, i, j)
         pair, i, j, X = pair[ahead], i[ahead], j[ahead], X[ahead]
+        if not len(X):
+            return np.zeros((0, C), int)
         _, first = np.unique(np.floor(X / SEED_VOXEL_MM).astype(np.int64) @ _VOXEL_KEY, return_index=True)
         pair, i, j, X = pair[first], i[first], j[first], X[first]      # one seed per voxel: a marker's pairs agree
-        if not len(X):
-            return np.zeros((0, 3))
         proj, inside = self._project(X)
         support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px)[0].T    # (K, C)
         k = np.arange(len(X))
         support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
-        tri, hyp = self._solve(uv, np.unique(support, axis=0), self._linear)
+        tri, hyp, _, _ = self._solve(uv, np.unique(support, axis=0), self._linear)
         count = (hyp >= 0).sum(axis=1)
         fits = count >= 2
         hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
-        proj, inside = self._project(X)                                    # (only the two-ray ones need it)
         explained = count >= 3
-        two = ~explained
-        explained[two] = self._explained(proj[:, two], inside[:, two], uv, hyp[two])
+        two = ~explained                                                   # only two-ray ones need the test
+        proj, inside = self._project(X[two])
+        explained[two] = self._explained(proj, inside, everything, hyp[two])
         quality = -0.5 * rms / self.settings.reprojection_px - 1e-9 * np.arange(len(hyp))
-        return X[self._select(hyp, quality, explained=explained, slots=free.shape[1])]
+        return hyp[self._select(hyp, quality, explained=explained, slots=free.shape[1])]
 
     def _explained(self, proj: np.ndarray, inside: np.ndarray, uv: np.ndarray, hyp: np.ndarray) -> np.ndarray:
         """(K,) whether every camera in whose image a hypothesis lies (``proj``, ``inside`` (C, K)) either gives it a

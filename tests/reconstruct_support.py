@@ -1,0 +1,314 @@
+"""Simulated capture sessions for the reconstruction and identification tests, the benchmark and the quality report
+(docs/reconstruction.md): frame sets of centroids with their ground truth, and the scores against it.
+
+Frames come two ways. Rendered: every camera's image is drawn by the simulator and run through the Detector, as in
+the daemon (the headline figures). Projected: the true projections of the visible markers plus Gaussian pixel
+noise (fast: long runs and the benchmark). Several subjects can share the volume (the benchmark's 80 and 160
+markers): copies of the simulated subject, each turned to its own heading and standing at its own place, with
+their names prefixed ``S1_``, ``S2_``...
+
+    .venv/bin/python tests/reconstruct_support.py      # prints the figures of docs/reconstruction.md
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import SHARED_DATA, TEST_DATA  # noqa: E402
+
+from mocapd.daemon.detect import Detector  # noqa: E402
+from mocapd.daemon.identify.pipeline import MarkerPipeline  # noqa: E402
+from mocapd.daemon.identify.tracking import LabelledMarkers  # noqa: E402
+from mocapd.daemon.model.markerset import JointDef, MarkerDef, MarkerSet, SegmentDef  # noqa: E402
+from mocapd.daemon.reconstruct.correspond import Markers3D  # noqa: E402
+from mocapd.daemon.reconstruct.triangulate import Triangulator  # noqa: E402
+from mocapd.sim import occlusion  # noqa: E402
+from mocapd.sim.rig import RigSpec  # noqa: E402
+from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
+
+MARKERSET_40 = TEST_DATA / "reconstruct" / "lower-extremity-40.toml"
+"""lower-extremity plus eight anatomical markers: 44 markers, 40 worn while walking."""
+RATE_HZ = 100.0
+STATIC_FRAMES = 20
+"""Frames of the standing phase given to the static calibration (evenly over it)."""
+MATCH_MM = 10.0
+"""A point within this of a true marker is that marker; farther from all of them, it is a ghost."""
+TRUE_RAY_PX = 1.0
+"""A detected centroid within this of a visible marker's true projection is that marker's (rendered frames)."""
+SUBJECT_SPACING_MM = 1600.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameSet:
+    """One frame set: ``centroids`` per camera (n_c, 2) undistorted px, in detection order; ``marker_of`` per camera
+    (n_c,) the marker each centroid images (−1: none known); ``truth_mm`` (M, 3); ``visible`` (C, M)."""
+
+    t_s: float
+    centroids: tuple[np.ndarray, ...]
+    marker_of: tuple[np.ndarray, ...]
+    truth_mm: np.ndarray
+    visible: np.ndarray
+
+
+def prefixed(markerset: MarkerSet, copies: int) -> MarkerSet:
+    """``copies`` subjects wearing ``markerset``, in one marker set: names prefixed ``S1_``, ``S2_``..."""
+    def p(k: int, name: str) -> str:
+        return f"S{k + 1}_{name}"
+
+    markers, segments, joints = {}, {}, {}
+    for k in range(copies):
+        markers.update({p(k, n): MarkerDef(m.description, (), m.position_mm) for n, m in markerset.markers.items()})
+        segments.update({p(k, n): SegmentDef(s.builder, {r: p(k, m) for r, m in s.landmarks.items()},
+                                             tuple(p(k, m) for m in s.tracking), s.side,
+                                             tuple(p(k, m) for m in s.markers))
+                         for n, s in markerset.segments.items()})
+        joints.update({p(k, n): JointDef(p(k, j.proximal), p(k, j.distal)) for n, j in markerset.joints.items()})
+    return MarkerSet(f"{copies}x {markerset.name}", markers, segments, joints)
+
+
+class Session:
+    """A simulated session (see the module docstring): ``cameras`` in the simulator's ring, ``subjects`` walking
+    (the volume grows with their number, so that the marker density in the images stays about the same),
+    ``noise`` times the simulator's sensor noise (rendered) or ``pixel_noise_px`` (projected)."""
+
+    def __init__(self, *, cameras: int = 8, subjects: int = 1, render: bool = True, noise: float = 1.0,
+                 pixel_noise_px: float = 0.05, markerset: str | Path = MARKERSET_40, trial: str = "walk1",
+                 trial_markerset: str = "bmc-cortex", occlusion_on: bool = True, seed: int = 0,
+                 rate_hz: float = RATE_HZ):
+        if render and subjects != 1:
+            raise ValueError("rendered sessions have one subject")
+        grid = int(np.ceil(np.sqrt(subjects)))
+        volume = (4000.0 + SUBJECT_SPACING_MM * (grid - 1), 3000.0 + SUBJECT_SPACING_MM * (grid - 1), 2000.0)
+        spec = SimSpec(seed=seed, rig=RigSpec(cameras=cameras, volume_mm=volume), trial=str(trial),
+                       trial_markerset=str(trial_markerset), markerset=str(markerset), occlusion=occlusion_on,
+                       read_noise_dn=1.5 * noise, shot_noise=0.3 * noise)
+        self.world = SimWorld(spec)
+        self.calibration = self.world.calibration()
+        self.render = render
+        self.rate_hz = rate_hz
+        self.pixel_noise_px = pixel_noise_px * noise
+        self.subjects = subjects
+        self.markerset = self.world.markerset if subjects == 1 else prefixed(self.world.markerset, subjects)
+        self._rng = np.random.default_rng(seed)
+        self._detectors = [Detector(camera=c) for c in self.world.cameras]
+        self._triangulator = Triangulator(self.calibration.P)
+        headings = np.pi / 2 * np.arange(subjects)
+        self._turns = [np.array([[np.cos(h), -np.sin(h), 0], [np.sin(h), np.cos(h), 0], [0, 0, 1]])
+                       for h in headings]
+        self._offsets = [np.array([(k % grid - (grid - 1) / 2) * SUBJECT_SPACING_MM,
+                                   (k // grid - (grid - 1) / 2) * SUBJECT_SPACING_MM, 0.0]) for k in range(subjects)]
+
+    # --- frames -------------------------------------------------------------------------------------------------
+
+    def static(self) -> list[FrameSet]:
+        """Frame sets evenly over the standing phase."""
+        s = self.world.spec.static_s
+        return [self.frame(t) for t in np.linspace(0.0, s, STATIC_FRAMES, endpoint=False)]
+
+    def walk(self, seconds: float, start_s: float | None = None) -> Iterator[FrameSet]:
+        """Frame sets at ``rate_hz`` for ``seconds`` from ``start_s`` (default: the end of the standing phase)."""
+        start = self.world.spec.static_s if start_s is None else start_s
+        for k in range(int(round(seconds * self.rate_hz))):
+            yield self.frame(start + k / self.rate_hz)
+
+    def frame(self, t_s: float) -> FrameSet:
+        if self.render:
+            return self._rendered(t_s)
+        truth, visible = self._truth(t_s)
+        cams = self.calibration.cameras
+        centroids, marker_of = [], []
+        for c, cam in enumerate(cams):
+            ids = self._rng.permutation(np.flatnonzero(visible[c]))
+            x = cam.project(truth[ids]) + self._rng.normal(0.0, self.pixel_noise_px, (len(ids), 2))
+            centroids.append(cam.undistort(x))
+            marker_of.append(ids)
+        return FrameSet(t_s, tuple(centroids), tuple(marker_of), truth, visible)
+
+    def _truth(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) mm and (C, M) visibility of every subject at ``t_s``."""
+        one = self.world.truth(t_s)
+        if self.subjects == 1:
+            return one.markers_mm, one.visible
+        worn = ~np.isin(np.array(one.labels), self.world.spec.remove_after_static) | (t_s < self.world.spec.static_s)
+        centres = np.array([c.center_mm for c in self.world.cameras])
+        mean = np.nanmean(one.markers_mm, axis=0) * np.array([1.0, 1.0, 0.0])
+        markers, visible = [], []
+        for turn, offset in zip(self._turns, self._offsets):
+            m = (one.markers_mm - mean) @ turn.T + mean + offset
+            seen = occlusion.visible(centres, m, self.world.body.capsules(m[None]), 0,
+                                     marker_radius_mm=self.world.spec.marker_diameter_mm / 2)
+            proj = self.calibration.project(m)
+            w, h = self.world.spec.rig.resolution
+            inside = (proj[..., 0] >= 0) & (proj[..., 0] <= w - 1) & (proj[..., 1] >= 0) & (proj[..., 1] <= h - 1)
+            markers.append(m)
+            visible.append(seen & inside & worn[None, :])
+        return np.concatenate(markers), np.concatenate(visible, axis=1)
+
+    def _rendered(self, t_s: float) -> FrameSet:
+        truth = self.world.truth(t_s)
+        centroids, marker_of = [], []
+        for c, (cam, detector) in enumerate(zip(self.world.cameras, self._detectors)):
+            image = self.world.render(c, t_s, exposure_us=500, gain_db=0)
+            raw = detector.blobs(image)[0]
+            ids = np.full(len(raw), -1)
+            seen = np.flatnonzero(truth.visible[c])
+            if len(raw) and len(seen):
+                d = np.linalg.norm(raw[:, None] - truth.projections_px[c, seen][None], axis=2)
+                near = d.min(axis=1) <= TRUE_RAY_PX
+                ids[near] = seen[d.argmin(axis=1)[near]]
+            centroids.append(cam.undistort(raw))
+            marker_of.append(ids)
+        return FrameSet(t_s, tuple(centroids), tuple(marker_of), truth.markers_mm, truth.visible)
+
+    # --- the true correspondences --------------------------------------------------------------------------------
+
+    def true_points(self, frame: FrameSet) -> np.ndarray:
+        """(M, 3) mm: each marker triangulated (maximum likelihood) from its true correspondences, the centroids
+        that image it; NaN for markers seen by fewer than two cameras."""
+        points2d = np.full((len(frame.centroids), len(frame.truth_mm), 2), np.nan)
+        for c, (uv, ids) in enumerate(zip(frame.centroids, frame.marker_of)):
+            ok = ids >= 0
+            points2d[c, ids[ok]] = uv[ok]
+        return self._triangulator.process(points2d).points_mm
+
+
+def match(points_mm: np.ndarray, truth_mm: np.ndarray) -> np.ndarray:
+    """(N,) the true marker each point is (within :data:`MATCH_MM`), −1 for a ghost."""
+    if not len(points_mm):
+        return np.zeros(0, int)
+    d = np.linalg.norm(points_mm[:, None] - truth_mm[None], axis=2)
+    d = np.where(np.isfinite(d), d, np.inf)
+    return np.where(d.min(axis=1) <= MATCH_MM, d.argmin(axis=1), -1)
+
+
+@dataclasses.dataclass
+class PointScore:
+    """The correspondence figures, summed over frames."""
+
+    points: int = 0
+    ghosts: int = 0
+    seen3: int = 0
+    found3: int = 0
+    error2: float = 0.0
+    optimal2: float = 0.0
+    compared: int = 0
+
+    def add(self, markers: Markers3D, frame: FrameSet, optimal_mm: np.ndarray) -> None:
+        who = match(markers.points_mm, frame.truth_mm)
+        self.points += len(who)
+        self.ghosts += int((who < 0).sum())
+        found = np.zeros(len(frame.truth_mm), bool)
+        found[who[who >= 0]] = True
+        three = frame.visible.sum(axis=0) >= 3
+        self.seen3 += int(three.sum())
+        self.found3 += int((found & three).sum())
+        real = np.flatnonzero(who >= 0)
+        both = real[np.isfinite(optimal_mm[who[real]]).all(axis=1)]
+        truth = frame.truth_mm[who[both]]
+        self.error2 += float(((markers.points_mm[both] - truth) ** 2).sum())
+        self.optimal2 += float(((optimal_mm[who[both]] - truth) ** 2).sum())
+        self.compared += len(both)
+
+    @property
+    def recall3(self) -> float:
+        return self.found3 / max(self.seen3, 1)
+
+    @property
+    def ghost_rate(self) -> float:
+        return self.ghosts / max(self.points, 1)
+
+    @property
+    def rms_mm(self) -> float:
+        return float(np.sqrt(self.error2 / max(self.compared, 1)))
+
+    @property
+    def optimal_rms_mm(self) -> float:
+        return float(np.sqrt(self.optimal2 / max(self.compared, 1)))
+
+    def line(self) -> str:
+        return (f"recall {100 * self.recall3:.3f} % of {self.seen3} markers seen by 3+ cameras, ghosts "
+                f"{self.ghosts} of {self.points} points ({100 * self.ghost_rate:.3f} %), 3-D RMS {self.rms_mm:.4f} "
+                f"mm vs {self.optimal_rms_mm:.4f} mm from the true correspondences "
+                f"({self.rms_mm / max(self.optimal_rms_mm, 1e-12):.3f}x)")
+
+
+@dataclasses.dataclass
+class LabelScore:
+    """The identification figures, summed over frames. A marker is visible when two or more cameras see it."""
+
+    visible: int = 0
+    labelled: int = 0
+    wrong: int = 0
+    swaps: list = dataclasses.field(default_factory=list)
+    reappeared: int = 0
+    late: int = 0
+    worst_delay: int = 0
+    _hidden_for: np.ndarray | None = None
+    _waiting: np.ndarray | None = None
+
+    def add(self, labels: LabelledMarkers, frame: FrameSet) -> None:
+        who = match(labels.markers.points_mm, frame.truth_mm)
+        visible = frame.visible.sum(axis=0) >= 2
+        has = labels.point >= 0
+        truth_of_label = np.where(has, who[np.maximum(labels.point, 0)] if len(who) else -1, -1)
+        wrong = has & (truth_of_label != np.arange(len(labels.point)))
+        self.wrong += int(wrong.sum())
+        self.swaps += [(frame.t_s, labels.names[m], int(truth_of_label[m])) for m in np.flatnonzero(wrong)]
+        right = has & ~wrong
+        self.visible += int(visible.sum())
+        self.labelled += int((visible & right).sum())
+        if self._hidden_for is None:
+            self._hidden_for = np.zeros(len(visible), int)
+            self._waiting = np.full(len(visible), -1)
+        back = visible & (self._hidden_for > 0)                  # visible again after a frame or more unseen
+        self.reappeared += int(back.sum())
+        self._waiting[back] = 0                                  # frames since it came back, not yet labelled
+        done = (self._waiting >= 0) & right
+        self.worst_delay = max(self.worst_delay, int(self._waiting[done].max(initial=0)))
+        self._waiting[done | ~visible] = -1
+        still = self._waiting >= 0
+        self._waiting[still] += 1
+        self.late += int((still & (self._waiting == 2)).sum())
+        self.worst_delay = max(self.worst_delay, int(self._waiting[still].max(initial=0)))
+        self._hidden_for = np.where(visible, 0, self._hidden_for + 1)
+
+    @property
+    def labelled_rate(self) -> float:
+        return self.labelled / max(self.visible, 1)
+
+    def line(self) -> str:
+        return (f"labelled {100 * self.labelled_rate:.3f} % of {self.visible} visible markers, wrong labels "
+                f"{self.wrong}, reappearances {self.reappeared} ({self.late} not labelled within 1 frame, worst "
+                f"{self.worst_delay} frames)")
+
+
+def run(session: Session, seconds: float, *, start_s: float | None = None) -> tuple[PointScore, LabelScore,
+                                                                                   MarkerPipeline]:
+    """Calibrate a pipeline on the session's standing phase, then score ``seconds`` of walking."""
+    pipeline = MarkerPipeline(session.calibration, session.markerset)
+    pipeline.calibrate_static([f.centroids for f in session.static()])
+    points, labels = PointScore(), LabelScore()
+    for frame in session.walk(seconds, start_s):
+        result = pipeline.process(frame.centroids)
+        points.add(result.markers, frame, session.true_points(frame))
+        labels.add(result, frame)
+    return points, labels, pipeline
+
+
+def main() -> None:
+    """The figures of docs/reconstruction.md."""
+    print("correspondence and identification, walking, occlusion on, 10 s at 100 Hz after a 2 s static:")
+    for name, kwargs in (("8 cameras, rendered", {}), ("4 cameras, rendered", {"cameras": 4}),
+                         ("16 cameras, rendered", {"cameras": 16}), ("8 cameras, rendered, 2x noise", {"noise": 2.0})):
+        points, labels, _ = run(Session(**kwargs), 10.0)
+        print(f"  {name}: {points.line()}\n  {' ' * len(name)}  {labels.line()}")
+
+
+if __name__ == "__main__":
+    main()
