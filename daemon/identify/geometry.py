@@ -20,8 +20,10 @@ class GroupFit:
     def __init__(self, groups: list[np.ndarray], reference: np.ndarray):
         self.reference = np.asarray(reference, dtype=float)
         self.mask = np.zeros((len(groups), len(self.reference)), bool)          # (G, R)
+        self.group = np.full(len(self.reference), -1)                            # (R,) each row's group
         for g, rows in enumerate(groups):
             self.mask[g, rows] = True
+            self.group[rows] = g
 
     def fit(self, measured: np.ndarray) -> tuple[rigid.Pose, np.ndarray]:
         """``measured`` (R, 3) mm, NaN where unseen → the groups' poses (G frames) and RMS residuals (G,) mm; NaN
@@ -36,8 +38,9 @@ class GroupFit:
         return rigid.Pose(R, O), rms
 
     def place(self, pose: rigid.Pose) -> np.ndarray:
-        """(G, R, 3) mm: every row placed by every group's pose (use the rows of each group's own)."""
-        return pose.to_gcs(self.reference[None])
+        """(R, 3) mm: every row placed by its group's pose (NaN where the pose is unknown)."""
+        g = self.group
+        return np.einsum("ri,rij->rj", self.reference, pose.R[g]) + pose.O[g]
 
 
 def triples(n: int) -> np.ndarray:

@@ -178,13 +178,10 @@ class StaticLabeller:
             if (found >= 0).sum() >= 3:
                 measured[members] = np.where((found >= 0)[:, None], points[near[np.maximum(found, 0)]], np.nan)
         pose, _ = fitter.fit(measured[table])
-        placed = fitter.place(pose)                                            # (S, R, 3)
+        placed = fitter.place(pose)                                            # (R, 3)
+        mine = (self._owner[table] == fitter.group) & pose.valid[fitter.group]  # each marker by its owner
         out = expected.copy()
-        for s in np.argsort([len(r) for r in rows]):                           # larger segments win shared markers
-            if pose.valid[s]:
-                lo = sum(len(r) for r in rows[:s])
-                mine = self._owner[rows[s]] == s
-                out[rows[s][mine]] = placed[s, lo:lo + len(rows[s])][mine]
+        out[table[mine]] = placed[mine]
         return self._unplaced_at_centres(out)
 
     # --- assignment and doubt ---------------------------------------------------------------------------------

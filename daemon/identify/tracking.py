@@ -126,10 +126,14 @@ class Tracker:
         starts = np.cumsum([0] + [len(r) for r in rows])
         self._fitter = GroupFit([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])], reference)
         self._reference = reference
-        # Which row predicts each marker: its owner segment's row first, then any other segment carrying it.
+        # Which rows place each marker, best first: its owner segment's row, then the other segments carrying it.
         rank = np.array([0 if owner.get(names[m]) == self._segments[s] else 1
                          for s, m in zip(self._row_segment, self._row_marker)])
-        self._rows_by_rank = np.lexsort((rank, self._row_marker))
+        by_rank = np.lexsort((rank, self._row_marker))
+        per_marker = np.bincount(self._row_marker, minlength=len(names))
+        self._marker_rows = np.full((len(names), max(per_marker.max(initial=0), 1)), -1)
+        slot = np.arange(len(by_rank)) - np.repeat(np.cumsum(per_marker) - per_marker, per_marker)
+        self._marker_rows[self._row_marker[by_rank], slot] = by_rank
         self._pose = self._no_pose()
         self._previous = self._no_pose()
         self._last_origin = np.full((len(self._segments), 3), np.nan)
@@ -160,15 +164,14 @@ class Tracker:
         """The predicted positions (M + T, 3) mm for the next frame: the M labels in marker-set order, then the T
         unlabelled trajectories; NaN where there is none."""
         s = self.settings
-        pred = np.full(self.position.shape, np.nan)
-        gate = np.full(len(pred), np.nan)
+        coast = self.age <= s.coast_frames
+        pred = np.where(coast[:, None], self.position + self.velocity * (self.age[:, None] + 1), np.nan)
+        gate = np.where(coast, s.coast_gate_mm + s.coast_growth_mm * self.age, np.nan)
         if self._segments:
             placed, spread = self._placed(self._extrapolated())
-            by_segment = np.isfinite(placed).all(axis=1)
-            pred[by_segment], gate[by_segment] = placed[by_segment], s.gate_mm + 2 * spread[by_segment]
-        coast = np.isnan(gate) & (self.age <= s.coast_frames)
-        pred[coast] = self.position[coast] + self.velocity[coast] * (self.age[coast, None] + 1)
-        gate[coast] = s.coast_gate_mm + s.coast_growth_mm * self.age[coast]
+            by_segment = np.isfinite(placed[:, 0])
+            pred = np.where(by_segment[:, None], placed, pred)
+            gate = np.where(by_segment, s.gate_mm + 2 * spread, gate)
         self._predicted, self._gate = pred, gate
         tracks = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
         self.prediction = np.concatenate([pred, tracks])
@@ -178,35 +181,27 @@ class Tracker:
     def _extrapolated(self) -> Pose:
         """The segments' poses one frame on, at constant velocity (the current pose where the last is unknown)."""
         R, O = self._pose.R, self._pose.O
-        both = self._pose.valid & self._previous.valid
-        R_next, O_next = R.copy(), O.copy()
-        if both.any():
-            R_next[both] = R[both] @ np.swapaxes(self._previous.R[both], 1, 2) @ R[both]
-            O_next[both] = 2 * O[both] - self._previous.O[both]
-        return Pose(R_next, O_next)
+        both = (self._pose.valid & self._previous.valid)[:, None]
+        R_next = np.where(both[:, :, None], R @ np.swapaxes(self._previous.R, 1, 2) @ R, R)
+        return Pose(R_next, np.where(both, 2 * O - self._previous.O, O))
 
     def _placed(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         """(M, 3) mm: each marker placed by the first segment carrying it whose pose is known (NaN: none), plus its
         last deviation from that segment's rigid geometry (skin moves); and (M,) the spread of that deviation."""
-        every = self._fitter.place(pose)                                       # (S, R, 3)
-        rows = np.arange(len(self._row_marker))
-        at = every[self._row_segment, rows] + self._deviation                  # (R, 3) each row by its segment
-        ok = np.isfinite(at).all(axis=1)
-        order = self._rows_by_rank[ok[self._rows_by_rank]]
+        at = self._fitter.place(pose) + self._deviation                         # (R, 3) each row by its segment
+        usable = np.isfinite(at[:, 0])[self._marker_rows] & (self._marker_rows >= 0)  # (M, k)
+        row = self._marker_rows[np.arange(len(usable)), usable.argmax(axis=1)]
+        has = usable.any(axis=1)
         out = np.full(self.position.shape, np.nan)
-        spread = np.zeros(len(out))
-        markers = self._row_marker[order]
-        first = order[np.unique(markers, return_index=True)[1]]
-        out[self._row_marker[first]] = at[first]
-        spread[self._row_marker[first]] = self._spread[first]
-        return out, spread
+        out[has] = at[row[has]]
+        return out, np.where(has, self._spread[row], 0.0)
 
     # --- one frame ------------------------------------------------------------------------------------------------
 
     def process(self, markers: Markers3D) -> LabelledMarkers:
         """Label one frame's points (module docstring), given the prediction of the last :meth:`predict`."""
         X = markers.points_mm
-        point = _assign(self._predicted, X, self._gate, np.ones(len(X), bool))
+        point = self._assign(markers)
         reidentified = np.zeros(len(self.names), bool)
         if self._segments:
             pose, departure = self._check_rigid(point, X)
@@ -218,19 +213,36 @@ class Tracker:
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
-        unlabelled = np.setdiff1d(np.arange(len(X)), point[point >= 0])
+        labelled = np.zeros(len(X), bool)
+        labelled[point[point >= 0]] = True
+        unlabelled = np.flatnonzero(~labelled)
         self._update(_at(X, point))
         self._follow(X[unlabelled])
         self.predict()
         return LabelledMarkers(self.names, _at(X, point), point, reidentified, unlabelled, markers)
+
+    def _assign(self, markers: Markers3D) -> np.ndarray:
+        """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
+        gate; the other labels and points by the optimal assignment."""
+        X, M = markers.points_mm, len(self.names)
+        point = np.full(M, -1)
+        hinted = np.flatnonzero((markers.predicted >= 0) & (markers.predicted < M))
+        label = markers.predicted[hinted]
+        near = ((X[hinted] - self._predicted[label]) ** 2).sum(axis=1) <= self._gate[label] ** 2
+        point[label[near]] = hinted[near]
+        free = np.ones(len(X), bool)
+        free[hinted[near]] = False
+        if free.any():
+            rest = _assign(np.where((point < 0)[:, None], self._predicted, np.nan), X, self._gate, free)
+            point = np.where(rest >= 0, rest, point)
+        return point
 
     def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray]:
         """The segments' poses (S frames) and each row's departure (R, 3) mm from its fit and last deviation (NaN:
         unmeasured or no pose), from the markers ``measured`` (M, 3)."""
         rows = measured[self._row_marker]
         pose, _ = self._fitter.fit(rows)
-        placed = self._fitter.place(pose)[self._row_segment, np.arange(len(rows))]
-        return pose, rows - placed
+        return pose, rows - self._fitter.place(pose)
 
     def _check_rigid(self, point: np.ndarray, X: np.ndarray) -> tuple[Pose, np.ndarray]:
         """Fit the segments; release from ``point`` (in place), segment by segment and the worst first, markers
@@ -271,10 +283,13 @@ class Tracker:
         """Search lost segments whole among the free points near their last place; returns (M,) the markers
         labelled so."""
         taken = np.zeros(len(point), bool)
+        free = np.ones(len(X), bool)
+        free[point[point >= 0]] = False
+        if free.sum() < 3:
+            return taken
         for s in np.flatnonzero(~pose.valid & np.isfinite(self._last_origin).all(axis=1)):
             rows = np.flatnonzero(self._row_segment == s)
             members = self._row_marker[rows]
-            free = np.ones(len(X), bool)
             free[point[point >= 0]] = False
             near = np.flatnonzero(free & (np.linalg.norm(X - self._last_origin[s], axis=1)
                                           <= self.settings.reacquire_mm))

@@ -50,12 +50,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-MIN_NOISE_RAYS = 20
-"""The centroid noise is estimated from a frame's rays when it has at least this many."""
+MIN_NOISE_POINTS = 8
+"""The frame's median residual sets the outlier limit when it has at least this many points."""
 SEED_VOXEL_MM = 2.0
 """Seeds (candidate pairs' ray midpoints) in the same voxel of this size are one: every camera pair that sees a
 marker gives a seed within a fraction of a millimetre of it."""
 _VOXEL_KEY = np.array([1, 1 << 21, 1 << 42])
+_FAR = 1e9
+"""A coordinate (px) for what may not match: its squared distance to anything real is huge."""
 """Packs voxel indices (within ±2²⁰ voxels: ±2 km) into one int64 key."""
 MAX_ROUNDS = 8
 """Rounds of hypothesis selection (each accepts every local winner; two or three usually settle a frame)."""
@@ -71,9 +73,9 @@ class CorrespondConfig:
     """A prediction without a gate of its own claims the nearest centroid within this."""
     separation_mm: float = config.setting(10.0, gt=0)
     """Two points closer than this are one marker (markers are bigger than this)."""
-    outlier_sigmas: float = config.setting(8.0, gt=0)
-    """A ray whose reprojection error exceeds this many times the frame's centroid noise is dropped (a ray of
-    another marker that passed within ``reprojection_px``)."""
+    outlier_factor: float = config.setting(10.0, gt=0)
+    """A ray whose reprojection error exceeds this many times the median RMS residual of the frame's points is
+    dropped (a ray of another marker, or of two merged ones, that passed within ``reprojection_px``)."""
     border_px: float = config.setting(4.0, ge=0)
     """A camera should see a point that projects this far inside its image, or further."""
 
@@ -127,7 +129,7 @@ class Reconstructor:
         self._linear = Triangulator(P, refine=False)
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
-        self._hi = (size - 0.5 - settings.border_px)[:, None, :]                    # (C, 1, 2)
+        self._hi_u, self._hi_v = (size - 0.5 - settings.border_px).T[:, :, None]    # (C, 1) each
         self._focal = np.array([c.K[0, 0] for c in calibration.cameras])               # (C,) px
         self._Pt = P.reshape(-1, 4).T.copy()                                           # (4, 3C): X̃ → all h
         self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
@@ -172,9 +174,11 @@ class Reconstructor:
     def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Projections (C, K, 2) px of X (K, 3) mm, and whether each lies in front and inside the border (C, K)."""
         h = (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
+        w = h[..., 2]
         with np.errstate(invalid="ignore", divide="ignore"):
-            proj = h[..., :2] / h[..., 2:]
-        inside = (h[..., 2] > 0) & (proj >= self._lo).all(axis=2) & (proj <= self._hi).all(axis=2)
+            proj = h[..., :2] / w[..., None]
+        u, v = proj[..., 0], proj[..., 1]
+        inside = (w > 0) & (u >= self._lo) & (v >= self._lo) & (u <= self._hi_u) & (v <= self._hi_v)
         return proj, inside
 
     def _gather(self, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
@@ -183,20 +187,24 @@ class Reconstructor:
 
     @staticmethod
     def _distance2(proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray) -> np.ndarray:
-        """(C, K, n) squared distances px² from projections (C, K, 2) to centroids (C, n, 2), inf unless the
-        projection is ``usable`` (C, K) and the centroid ``free`` (C, n)."""
-        d2 = np.square(proj[:, :, None, 0] - uv[:, None, :, 0]) + np.square(proj[:, :, None, 1] - uv[:, None, :, 1])
-        return np.where(usable[:, :, None] & free[:, None, :], d2, np.inf)
+        """(C, K, n) squared distances px² from projections (C, K, 2) to centroids (C, n, 2), at least
+        :data:`_FAR` unless the projection is ``usable`` (C, K) and the centroid ``free`` (C, n)."""
+        du = np.where(usable, proj[..., 0], -_FAR)[:, :, None] - np.where(free, uv[..., 0], _FAR)[:, None, :]
+        dv = np.where(usable, proj[..., 1], -_FAR)[:, :, None] - np.where(free, uv[..., 1], _FAR)[:, None, :]
+        du *= du
+        dv *= dv
+        du += dv
+        return du
 
     def _nearest(self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 ) -> np.ndarray:
         """For each projection (C, K, 2) where ``usable`` (C, K): the nearest ``free`` (C, n) centroid within
-        ``radius_px`` (C, K) (−1: none) and the squared distance (C, K) px² (inf: none)."""
+        ``radius_px`` (C, K) (−1: none)."""
         d2 = self._distance2(proj, usable, uv, free)
         best = d2.argmin(axis=2)
-        dist2 = np.take_along_axis(d2, best[..., None], axis=2)[..., 0]
-        near = dist2 <= radius_px ** 2
-        return np.where(near, best, -1), np.where(near, dist2, np.inf)
+        C, K = best.shape
+        near = d2.reshape(C * K, -1)[np.arange(C * K), best.ravel()].reshape(C, K) <= radius_px ** 2
+        return np.where(near, best, -1)
 
     def _ray_error(self, proj: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
         """Reprojection error (K, C) px of each ray of ray sets (K, C), from the points' projections (C, K, 2);
@@ -206,31 +214,29 @@ class Reconstructor:
 
     def _solve(self, uv: np.ndarray, rays: np.ndarray, triangulator: Triangulator):
         """Triangulate ray sets (K, C), dropping the worst ray of a point while any is an outlier: its reprojection
-        error exceeds ``reprojection_px``, or ``outlier_sigmas`` times the frame's robust centroid noise (1.4826 ×
-        the median error of all its rays). Returns the Triangulation, the rays kept (a point left with fewer than
-        two rays has NaN coordinates), and the points' projections (C, K, 2) with where they are in view (C, K)."""
+        error exceeds ``reprojection_px``, or ``outlier_factor`` times the median residual (RMS px) of the frame's
+        points. Only points whose RMS residual allows such a ray (rms·√n above the limit) are looked at. Returns the
+        Triangulation and the rays kept (a point left with fewer than two has NaN coordinates)."""
         rays = rays.copy()
         tri = triangulator.process(self._gather(uv, rays))
-        proj, inside = self._project(tri.points_mm)
-        error = self._ray_error(proj, uv, rays)
-        finite = error[np.isfinite(error)]
         limit = self.settings.reprojection_px
-        if len(finite) >= MIN_NOISE_RAYS:
-            limit = min(limit, self.settings.outlier_sigmas * 1.4826 * float(np.median(finite)))
-        todo = np.arange(len(rays))
+        finite = tri.rms_px[np.isfinite(tri.rms_px)]
+        if len(finite) >= MIN_NOISE_POINTS:
+            limit = min(limit, self.settings.outlier_factor * float(np.median(finite)))
+        with np.errstate(invalid="ignore"):
+            todo = np.flatnonzero(tri.rms_px * np.sqrt(tri.n_cameras) > limit)
         for _ in range(self.n_cameras - 2):
-            worst = np.argmax(np.where(np.isfinite(error), error, -1.0), axis=1)
-            bad = np.take_along_axis(error, worst[:, None], axis=1)[:, 0] > limit
-            if not bad.any():
+            if not len(todo):
                 break
+            error = self._ray_error(self._project(tri.points_mm[todo])[0], uv, rays[todo])
+            worst = np.argmax(np.where(np.isfinite(error), error, -1.0), axis=1)
+            bad = error[np.arange(len(todo)), worst] > limit
             todo, worst = todo[bad], worst[bad]
             rays[todo, worst] = -1
             again = triangulator.process(self._gather(uv, rays[todo]))
             for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
                 getattr(tri, field)[todo] = getattr(again, field)
-            proj[:, todo], inside[:, todo] = self._project(again.points_mm)
-            error = self._ray_error(proj[:, todo], uv, rays[todo])
-        return tri, rays, proj, inside
+        return tri, rays
 
     # --- pass 1: predictions ----------------------------------------------------------------------------------
 
@@ -244,14 +250,16 @@ class Reconstructor:
         X = predicted[origin]
         proj, inside = self._project(X)
         d2 = self._distance2(proj, inside, uv, free)                                   # (C, K, n)
+        C, K, n = d2.shape
         best = d2.argmin(axis=2)                                                        # (C, K)
-        mutual = np.take_along_axis(d2.argmin(axis=1), best, axis=1) == np.arange(len(X))
+        cams = np.arange(C)[:, None]
+        mutual = d2.argmin(axis=1)[cams, best] == np.arange(K)
         if gate_mm is None:
             radius = np.full(best.shape, self.settings.prediction_px)
         else:
             depth = X @ self._P[:, 2, :3].T + self._P[:, 2, 3]                          # (K, C) mm
             radius = (self._focal * np.asarray(gate_mm, dtype=float)[origin, None] / depth).T
-        near = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= radius ** 2
+        near = d2[cams, np.arange(K), best] <= radius * radius
         rays = np.where(mutual & near, best, -1).T
         found = (rays >= 0).sum(axis=1) >= 2
         rays, origin = rays[found], origin[found]
@@ -259,16 +267,19 @@ class Reconstructor:
         return rays, origin
 
     def _grow(self, uv: np.ndarray, free: np.ndarray, solved: tuple):
-        """Add to the points of ``solved`` (:meth:`_solve`'s result) the free centroids they project onto (within
+        """Add to the points of ``solved`` (:meth:`_solve`'s Triangulation and rays) the free centroids they project onto (within
         ``reprojection_px``) in cameras they have no ray from, and triangulate those points again. Returns the
         Triangulation and the rays."""
-        tri, rays, proj, inside = solved
-        extra, _ = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
+        tri, rays = solved
+        if not free.any() or not len(rays):
+            return tri, rays
+        proj, inside = self._project(tri.points_mm)
+        extra = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
         grown = (extra >= 0).any(axis=0)
         if not grown.any():
             return tri, rays
         rays = np.where(extra.T >= 0, extra.T, rays)
-        again, rays[grown], _, _ = self._solve(uv, rays[grown], self._triangulator)
+        again, rays[grown] = self._solve(uv, rays[grown], self._triangulator)
         for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
             getattr(tri, field)[grown] = getattr(again, field)
         self._take(free, rays)
@@ -340,10 +351,10 @@ class Reconstructor:
         _, first = np.unique(np.floor(X / SEED_VOXEL_MM).astype(np.int64) @ _VOXEL_KEY, return_index=True)
         pair, i, j, X = pair[first], i[first], j[first], X[first]      # one seed per voxel: a marker's pairs agree
         proj, inside = self._project(X)
-        support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px)[0].T    # (K, C)
+        support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px).T    # (K, C)
         k = np.arange(len(X))
         support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
-        tri, hyp, _, _ = self._solve(uv, np.unique(support, axis=0), self._linear)
+        tri, hyp = self._solve(uv, np.unique(support, axis=0), self._linear)
         count = (hyp >= 0).sum(axis=1)
         fits = count >= 2
         hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
@@ -358,7 +369,7 @@ class Reconstructor:
         """(K,) whether every camera in whose image a hypothesis lies (``proj``, ``inside`` (C, K)) either gives it a
         ray or shows a centroid (any, used or free) within ``reprojection_px`` of it."""
         anything = np.isfinite(uv[..., 0])
-        found, _ = self._nearest(proj, inside & (hyp.T < 0), uv, anything, self.settings.reprojection_px)
+        found = self._nearest(proj, inside & (hyp.T < 0), uv, anything, self.settings.reprojection_px)
         return ((found >= 0) | ~inside | (hyp.T >= 0)).all(axis=0)
 
     def _select(self, hyp: np.ndarray, quality: np.ndarray, *, explained: np.ndarray, slots: int) -> np.ndarray:
