@@ -1,0 +1,96 @@
+"""``mocapd devices``: the real backends' discovery (Aravis's in-process fake camera is enabled, so that there is a
+camera to find), a backend whose library is missing, one whose discovery fails, and serial ports.
+
+The serial ports come from pyserial's ``comports()``, replaced here by pyserial's own ``ListPortInfo`` records:
+this machine has no USB serial device."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")     # ms: a missing OAK fails fast (depthai reads it once)
+
+import pytest  # noqa: E402
+from serial.tools import list_ports  # noqa: E402
+from serial.tools.list_ports_common import ListPortInfo  # noqa: E402
+
+from mocapd.daemon import devices  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sections():
+    """The camera backends' answers, once (GigE Vision discovery takes a second)."""
+    from mocapd.drivers import aravis
+
+    aravis.Aravis.enable_interface("Fake")
+    return {s.name: s for s in devices.camera_sections()}
+
+
+def test_each_real_backend_answers_and_the_fake_camera_is_found(sections):
+    assert set(sections) == {"aravis", "oak", "v4l2"}                  # sim:// has nothing to discover
+    assert all(not s.unavailable for s in sections.values()), sections
+    fake = next(f for f in sections["aravis"].found if f.url == "aravis://Fake_1")
+    assert fake.description.startswith("Aravis Fake, serial 1")
+
+
+def test_the_listing_names_urls_and_says_where_nothing_was_found(sections):
+    text = devices.report(list(sections.values()))
+    assert "aravis: GenICam cameras (GigE Vision, USB3 Vision), through Aravis:\n  aravis://Fake_1 " in text
+    if not sections["oak"].found:
+        assert "oak: Luxonis OAK cameras, through depthai: no device found" in text
+
+
+def test_a_backend_without_its_library_is_unavailable_and_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "depthai", None)                   # as if depthai were not installed
+    monkeypatch.delitem(sys.modules, "mocapd.drivers.oak", raising=False)
+    monkeypatch.setattr(devices.registry, "CAMERA_BACKENDS", {"oak": "mocapd.drivers.oak"})
+    (section,) = devices.camera_sections()
+    assert section.unavailable.startswith("missing library: import of depthai halted")
+    assert devices.report([section]).endswith("(pip install 'mocapd[oak]')")
+
+
+def test_a_discovery_that_fails_is_reported_not_raised(monkeypatch, tmp_path):
+    from mocapd.drivers import v4l2
+
+    def broken(root="/dev"):
+        raise PermissionError(13, "Permission denied", "/dev/video0")
+
+    monkeypatch.setattr(v4l2, "discover", broken)
+    monkeypatch.setattr(devices.registry, "CAMERA_BACKENDS", {"v4l2": "mocapd.drivers.v4l2"})
+    (section,) = devices.camera_sections()
+    assert section.unavailable == "discovery failed: PermissionError: [Errno 13] Permission denied: '/dev/video0'"
+
+
+def port(device: str, vid: int | None, pid: int | None, **fields) -> ListPortInfo:
+    info = ListPortInfo(device)
+    info.vid, info.pid = vid, pid
+    for name, value in fields.items():
+        setattr(info, name, value)
+    return info
+
+
+def test_arduino_like_serial_ports_are_listed_as_trigger_boards(monkeypatch):
+    monkeypatch.setattr(list_ports, "comports", lambda: [
+        port("/dev/ttyUSB0", 0x1A86, 0x7523, product="USB Serial"),
+        port("/dev/ttyACM0", 0x2341, 0x0043, manufacturer="Arduino (www.arduino.cc)", serial_number="8573"),
+        port("/dev/ttyS0", None, None),
+        port("/dev/ttyUSB1", 0x067B, 0x2303)])                          # a Prolific cable: not a board
+    section = devices.trigger_section()
+    assert [f.url for f in section.found] == ["serial:///dev/ttyACM0", "serial:///dev/ttyUSB0"]
+    assert section.found[0].description == ("Arduino USB serial 2341:0043 on /dev/ttyACM0 "
+                                            "(Arduino (www.arduino.cc), serial 8573)")
+    assert section.found[1].description == "CH340 USB serial 1a86:7523 on /dev/ttyUSB0 (USB Serial)"
+
+
+def test_the_command_registers_and_prints_the_listing(monkeypatch, capsys, sections):
+    monkeypatch.setattr(devices, "camera_sections", lambda: list(sections.values()))
+    monkeypatch.setattr(list_ports, "comports", lambda: [])
+    parser = argparse.ArgumentParser(prog="mocapd")
+    devices.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["devices"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "  aravis://Fake_1 " in out
+    assert out.rstrip().endswith("serial: trigger boards (ATmega328P: Arduino Uno, Nano): no device found")
