@@ -10,11 +10,11 @@ import logging
 import sys
 from importlib.metadata import version
 
-from . import config, kinematics, log
+from . import config, devices, kinematics, log
 from .calibration import command as calibrate_command
 from .errors import MocapError
 
-COMMANDS = (kinematics, calibrate_command)
+COMMANDS = (kinematics, calibrate_command, devices)
 
 _log = logging.getLogger(__name__)
 

@@ -118,9 +118,13 @@ class Camera(abc.ABC):
         """Connect to the device and apply the current settings. Raises DeviceError if it is not there."""
         if not self._open_now:
             self._open()
+            try:
+                self._apply(self.settings)
+            except BaseException:
+                self._close()
+                raise
             self._open_now = True
             self._last_frame_id = None
-            self._apply(self.settings)
         return self
 
     def close(self) -> None:
@@ -137,7 +141,9 @@ class Camera(abc.ABC):
 
     def configure(self, *, exposure_us: float | None = None, gain_db: float | None = None,
                   rate_hz: float | None = None, trigger_mode: TriggerMode | None = None) -> CameraSettings:
-        """Change some settings (the others keep their values); applied now if open, else at ``open()``."""
+        """Change some settings (the others keep their values); applied now if open, else at ``open()`` (where a
+        value the device refuses raises, and the camera stays closed). A refused value leaves the settings as they
+        were."""
         changes = {k: v for k, v in (("exposure_us", exposure_us), ("gain_db", gain_db), ("rate_hz", rate_hz),
                                      ("trigger_mode", trigger_mode)) if v is not None}
         new = dataclasses.replace(self.settings, **changes)
@@ -145,9 +151,9 @@ class Camera(abc.ABC):
             raise ValueError(f"{self.url}: exposure_us and rate_hz must be positive, got {new}")
         if self._open_now and new.trigger_mode not in self.info.trigger_modes:
             raise ValueError(f"{self.url}: trigger mode {new.trigger_mode.value} is not supported")
-        self.settings = new
         if self._open_now:
             self._apply(new)
+        self.settings = new
         return new
 
     def frames(self, *, timeout_s: float) -> Iterator[Frame]:

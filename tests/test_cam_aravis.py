@@ -236,9 +236,7 @@ def test_a_vanished_gige_camera_raises_device_lost_and_can_be_opened_again(gv_fa
     assert statuses[-1] is FrameStatus.OK
 
 
-@pytest.mark.slow
-@pytest.mark.skipif("MOCAPD_TEST_ARAVIS_HEARTBEAT" not in os.environ,
-                    reason="waits up to 15 s for Aravis's heartbeat: set MOCAPD_TEST_ARAVIS_HEARTBEAT=1 to run it")
+@pytest.mark.slow                                          # Aravis's heartbeat takes 5-11 s to notice
 def test_aravis_heartbeat_notices_a_vanished_gige_camera(gv_fake):
     camera = camera_for_url(GV_URL)
     camera.open()
