@@ -25,9 +25,10 @@ from conftest import SHARED_DATA, TEST_DATA  # noqa: E402
 from mocapd.daemon.detect import Detector  # noqa: E402
 from mocapd.daemon.identify.pipeline import MarkerPipeline  # noqa: E402
 from mocapd.daemon.identify.tracking import LabelledMarkers  # noqa: E402
-from mocapd.daemon.model.markerset import JointDef, MarkerDef, MarkerSet, SegmentDef  # noqa: E402
+from mocapd.daemon.model.markerset import JointDef, MarkerDef, MarkerSet, SegmentDef, load_markerset  # noqa: E402
 from mocapd.daemon.reconstruct.correspond import Markers3D  # noqa: E402
 from mocapd.daemon.reconstruct.triangulate import Triangulator  # noqa: E402
+from mocapd.daemon.trials import Trial, axis_map, read_trial, write_trial  # noqa: E402
 from mocapd.sim import occlusion  # noqa: E402
 from mocapd.sim.rig import RigSpec  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
@@ -42,6 +43,22 @@ MATCH_MM = 10.0
 TRUE_RAY_PX = 1.0
 """A detected centroid within this of a visible marker's true projection is that marker's (rendered frames)."""
 SUBJECT_SPACING_MM = 1600.0
+DROPOUT_SPAN_S = 120.0
+"""Dropouts are drawn for this long into the walk."""
+TRIALS = {"walk1": ("walk1", "bmc-cortex", MARKERSET_40, None, ()),
+          "walk2": ("bmc_duarte/walk2.trc", "bmc-cortex", MARKERSET_40, ("Z", "X", "Y"), (("L.MT1", "L.MT2"),)),
+          "c3d.org sample03": ("c3dorg_samples/sample03/gait-pig.c3d", "plug-in gait", "lower-extremity", None, ()),
+          "c3d.org sample09": ("c3dorg_samples/sample09/PlugInC3D.c3d", "plug-in gait", "lower-extremity", None, ())}
+"""The real trials the identification is scored on: the trial (a bundled name or a path in shared/data), the
+marker set it is read with, the marker set the simulated subject wears, the trial's own lab axes where they are
+not its marker set's, and pairs of labels the trial has exchanged.
+
+walk2.trc is right-handed (X anterior, Y up, Z to the right), unlike walk1.trc, which is mirrored and for which
+``bmc-cortex`` maps its axes: read with ``bmc-cortex``'s axes, walk2 is a mirror image and its subject faces
+backwards. Its L.MT1 lies 26 mm lateral of its L.MT2 (on its right foot, and in walk1, the first metatarsal is the
+medial one): the static labelling labels them the other way round, by anatomy, so they are exchanged back. The
+c3d.org gaits are Plug-in Gait trials: :func:`pig_trial` turns them into landmarks first (sample09 is
+VER4C3D.c3d; its processed twin PlugInC3D.c3d holds the same markers plus Plug-in Gait's joint centres)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -54,6 +71,89 @@ class FrameSet:
     marker_of: tuple[np.ndarray, ...]
     truth_mm: np.ndarray
     visible: np.ndarray
+
+
+def session_for(trial: str, folder: Path, **kwargs) -> Session:
+    """A session driven by one of :data:`TRIALS` (``folder``: where a derived trial file may be written)."""
+    source, read_with, worn, axes, exchanged = TRIALS[trial]
+    if read_with == "plug-in gait":
+        source, read_with = str(pig_trial(SHARED_DATA / source, folder)), "bmc-cortex"
+    elif source != "walk1":
+        source = str(bmc_trial(SHARED_DATA / source, folder, axes, exchanged))
+    return Session(trial=source, trial_markerset=read_with, markerset=worn, **kwargs)
+
+
+def bmc_trial(path: Path, folder: Path, axes: tuple[str, str, str] | None,
+              exchanged: tuple[tuple[str, str], ...] = ()) -> Path:
+    """A copy of the Cortex TRC file ``path`` in ``folder`` that the simulator can read with ``bmc-cortex``: only
+    the markers its header counts (NumMarkers: walk2.trc names 27 more, empty V_* virtual markers, and has their
+    columns, which ``read_trial`` refuses), the labels of each ``exchanged`` pair swapped, and, when the file has
+    its own lab ``axes``, in ``bmc-cortex``'s."""
+    lines = path.read_text(encoding="utf-8").splitlines()
+    count = int(dict(zip(lines[1].split("\t"), lines[2].split("\t")))["NumMarkers"])
+    keep = [*lines[:3]] + ["\t".join(line.split("\t")[:2 + 3 * count]) for line in lines[3:]]
+    names = keep[3].split("\t")
+    for a, b in exchanged:
+        i, j = names.index(a), names.index(b)
+        names[i], names[j] = b, a
+    keep[3] = "\t".join(names)
+    trimmed = folder / ("trimmed-" + path.name)
+    trimmed.write_text("\n".join(keep) + "\n", encoding="utf-8")
+    trial = read_trial(trimmed)
+    if axes is not None:                                 # file → GCS by its own axes, GCS → bmc-cortex's file axes
+        gcs = trial.markers @ axis_map(axes).T
+        trial = dataclasses.replace(trial, markers=gcs @ axis_map(load_markerset("bmc-cortex").lab_axes))
+    target = folder / path.name
+    write_trial(dataclasses.replace(trial, source=str(path)), target)
+    return target
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def pig_trial(path: Path, folder: Path) -> Path:
+    """A Plug-in Gait trial (markers plus Plug-in Gait's knee and ankle joint centres, ``*FEO`` and ``*TIO``) as
+    the landmarks the ``bmc-cortex`` set reads (its names and file axes), written as TRC to ``folder``, so that the
+    simulator can build the segments that carry the lower-extremity clusters. Real markers are copied (ASI, KNE,
+    ANK, TOE as the second metatarsal head, HEE); the others are placed from them: a medial epicondyle (malleolus)
+    mirrors the lateral marker through the knee (ankle) joint centre, the first and fifth metatarsal heads sit 30
+    mm either side of the toe marker across the foot, the PSIS 45 mm either side of the sacral marker, and a heel,
+    when the trial has none, 55 mm behind and 45 mm below the ankle joint centre. The walk along the file's +X
+    (right side at −Y) becomes a walk along the GCS's +Y. Only the longest run of frames in which every one of
+    these markers is known is kept (the trials' gaps are at their ends, where the subject leaves the volume)."""
+    trial = read_trial(path)
+    index = {label.rsplit(":", 1)[-1].strip(): i for i, label in enumerate(trial.labels)}
+    gcs = axis_map(("-Y", "X", "Z"))
+
+    def get(name: str) -> np.ndarray:
+        return trial.markers[:, index[name]] @ gcs.T
+
+    out = {}
+    across = _unit(get("RASI") - get("LASI"))
+    out["RPSIS"], out["LPSIS"] = get("SACR") + 45.0 * across, get("SACR") - 45.0 * across
+    for side, sign in (("R", 1.0), ("L", -1.0)):
+        knee, ankle, toe, kjc, ajc = (get(side + n) for n in ("KNE", "ANK", "TOE", "FEO", "TIO"))
+        along = _unit(toe - ajc)
+        lateral = ankle - ajc
+        lateral = _unit(lateral - (lateral * along).sum(axis=1, keepdims=True) * along)
+        up = sign * np.cross(lateral, along)
+        heel = get(side + "HEE") if side + "HEE" in index and np.isfinite(get(side + "HEE")).any() \
+            else ajc - 55.0 * along - 45.0 * up
+        out.update({side + "ASIS": get(side + "ASI"), side + "LK": knee, side + "MK": 2 * kjc - knee,
+                    side + "LA": ankle, side + "MA": 2 * ajc - ankle, side + "MT1": toe - 30.0 * lateral,
+                    side + "MT5": toe + 30.0 * lateral, side + "MT2": toe, side + "HEEL": heel})
+    labels = tuple(out)
+    markers = np.stack([out[n] for n in labels], axis=1)
+    complete = np.concatenate([[0], np.isfinite(markers).all(axis=(1, 2)).astype(int), [0]])
+    starts, ends = np.flatnonzero(np.diff(complete) == 1), np.flatnonzero(np.diff(complete) == -1)
+    longest = np.argmax(ends - starts)
+    first, last = starts[longest], ends[longest]                              # the longest run of whole frames
+    cortex = axis_map(load_markerset("bmc-cortex").lab_axes)                 # its file → GCS map (a reflection)
+    target = folder / (path.stem + "-as-bmc-cortex.trc")
+    write_trial(Trial(labels, markers[first:last] @ cortex, trial.rate_hz, trial.first_frame + int(first),
+                      str(path)), target)
+    return target
 
 
 def prefixed(markerset: MarkerSet, copies: int) -> MarkerSet:
@@ -79,8 +179,8 @@ class Session:
 
     def __init__(self, *, cameras: int = 8, subjects: int = 1, render: bool = True, noise: float = 1.0,
                  pixel_noise_px: float = 0.05, markerset: str | Path = MARKERSET_40, trial: str = "walk1",
-                 trial_markerset: str = "bmc-cortex", occlusion_on: bool = True, seed: int = 0,
-                 rate_hz: float = RATE_HZ):
+                 trial_markerset: str = "bmc-cortex", occlusion_on: bool = True, dropouts_per_s: float = 0.0,
+                 seed: int = 0, rate_hz: float = RATE_HZ):
         if render and subjects != 1:
             raise ValueError("rendered sessions have one subject")
         grid = int(np.ceil(np.sqrt(subjects)))
@@ -103,6 +203,23 @@ class Session:
                        for h in headings]
         self._offsets = [np.array([(k % grid - (grid - 1) / 2) * SUBJECT_SPACING_MM,
                                    (k // grid - (grid - 1) / 2) * SUBJECT_SPACING_MM, 0.0]) for k in range(subjects)]
+        self._dropouts = self._schedule(dropouts_per_s)
+
+    def _schedule(self, per_s: float) -> list[np.ndarray]:
+        """Per marker, the (start, end) s of the times it is hidden from every camera (a hand over it, say): on
+        average ``per_s`` times a second in the walk, for 30-300 ms each."""
+        rng = np.random.default_rng(1000 + self.world.spec.seed)
+        start = self.world.spec.static_s
+        out = []
+        for _ in self.markerset.names:
+            n = rng.poisson(per_s * DROPOUT_SPAN_S)
+            begin = start + np.sort(rng.uniform(0.0, DROPOUT_SPAN_S, n))
+            out.append(np.column_stack([begin, begin + rng.uniform(0.03, 0.3, n)]))
+        return out
+
+    def _hidden(self, t_s: float) -> np.ndarray:
+        """(M,) the markers hidden from every camera at ``t_s`` (:meth:`_schedule`)."""
+        return np.array([bool(((d[:, 0] <= t_s) & (t_s < d[:, 1])).any()) for d in self._dropouts])
 
     # --- frames -------------------------------------------------------------------------------------------------
 
@@ -121,6 +238,7 @@ class Session:
         if self.render:
             return self._rendered(t_s)
         truth, visible = self._truth(t_s)
+        visible = visible & ~self._hidden(t_s)
         cams = self.calibration.cameras
         centroids, marker_of = [], []
         for c, cam in enumerate(cams):
@@ -152,6 +270,7 @@ class Session:
 
     def _rendered(self, t_s: float) -> FrameSet:
         truth = self.world.truth(t_s)
+        hidden = self._hidden(t_s)
         centroids, marker_of = [], []
         for c, (cam, detector) in enumerate(zip(self.world.cameras, self._detectors)):
             image = self.world.render(c, t_s, exposure_us=500, gain_db=0)
@@ -162,9 +281,11 @@ class Session:
                 d = np.linalg.norm(raw[:, None] - truth.projections_px[c, seen][None], axis=2)
                 near = d.min(axis=1) <= TRUE_RAY_PX
                 ids[near] = seen[d.argmin(axis=1)[near]]
-            centroids.append(cam.undistort(raw))
-            marker_of.append(ids)
-        return FrameSet(t_s, tuple(centroids), tuple(marker_of), truth.markers_mm, truth.visible)
+            keep = ids < 0
+            keep[ids >= 0] = ~hidden[ids[ids >= 0]]                  # a hidden marker's spot is taken out
+            centroids.append(cam.undistort(raw[keep]))
+            marker_of.append(ids[keep])
+        return FrameSet(t_s, tuple(centroids), tuple(marker_of), truth.markers_mm, truth.visible & ~hidden)
 
     # --- the true correspondences --------------------------------------------------------------------------------
 

@@ -31,25 +31,30 @@ INTER_ASIS_MM = 240.0
 JOINTS_MM = {"pelvis": (0.0, 0.0, PELVIS_HEIGHT_MM), "knee": (88.0, -10.0, 480.0), "ankle": (88.0, -15.0, 70.0)}
 """Joint centres of the right side (the pelvis: the mid-ASIS point); the hip centre follows from Bell's formula."""
 LANDMARKS_MM = {
-    # name: (joint, offset from it on the right side, mm)
-    "ASIS": ("pelvis", (120.0, 0.0, 0.0)),
-    "PSIS": ("pelvis", (45.0, -160.0, 0.0)),
-    "IC": ("pelvis", (135.0, -70.0, 55.0)),
-    "SACR": ("pelvis", (0.0, -170.0, 0.0)),
-    "GTR": ("hip", (80.0, 0.0, -25.0)),
-    "THI": ("hip", (85.0, 0.0, -230.0)),
-    "LK": ("knee", (50.0, 0.0, 0.0)),
-    "MK": ("knee", (-50.0, 0.0, 0.0)),
-    "HF": ("knee", (45.0, -15.0, -60.0)),
-    "TT": ("knee", (0.0, 45.0, -70.0)),
-    "TIB": ("knee", (80.0, 0.0, -210.0)),
-    "LA": ("ankle", (40.0, -5.0, -5.0)),
-    "MA": ("ankle", (-40.0, 5.0, 10.0)),
-    "HEEL": ("ankle", (0.0, -60.0, -40.0)),
-    "MT1": ("ankle", (-40.0, 140.0, -45.0)),
-    "MT2": ("ankle", (5.0, 145.0, -45.0)),
-    "MT5": ("ankle", (40.0, 120.0, -40.0)),
+    # name: (joint, offset from it on the right side, mm; how much it varies between people and labs, mm)
+    "ASIS": ("pelvis", (120.0, 0.0, 0.0), 25.0),
+    "PSIS": ("pelvis", (45.0, -160.0, 0.0), 25.0),
+    "IC": ("pelvis", (135.0, -70.0, 55.0), 50.0),
+    "SACR": ("pelvis", (0.0, -170.0, 0.0), 30.0),
+    "GTR": ("hip", (80.0, 0.0, -25.0), 60.0),
+    "THI": ("hip", (85.0, 0.0, -230.0), 80.0),
+    "LK": ("knee", (50.0, 0.0, 0.0), 25.0),
+    "MK": ("knee", (-50.0, 0.0, 0.0), 25.0),
+    "HF": ("knee", (45.0, -15.0, -60.0), 30.0),
+    "TT": ("knee", (0.0, 45.0, -70.0), 30.0),
+    "TIB": ("knee", (80.0, 0.0, -210.0), 80.0),
+    "LA": ("ankle", (40.0, -5.0, -5.0), 25.0),
+    "MA": ("ankle", (-40.0, 5.0, 10.0), 25.0),
+    "HEEL": ("ankle", (0.0, -60.0, -40.0), 25.0),
+    "MT1": ("ankle", (-40.0, 140.0, -45.0), 25.0),
+    "MT2": ("ankle", (5.0, 145.0, -45.0), 25.0),
+    "MT5": ("ankle", (40.0, 120.0, -40.0), 25.0),
 }
+CLUSTER_SIGMA_MM = 30.0
+"""How far a rigid cluster's marker may be from its template place before its segment is fitted (the segment's
+place varies between people; the cluster's shape does not)."""
+UNPLACED_SIGMA_MM = 100.0
+"""The spread given to a marker the atlas cannot place (put at its segment's centre)."""
 SYNONYMS = {"KNE": "LK", "KNEE": "LK", "ANK": "LA", "ANKLE": "LA", "HEE": "HEEL", "ASI": "ASIS", "PSI": "PSIS",
             "TOE": "MT2", "ILIACCREST": "IC", "KNEEMEDIAL": "MK", "ANKLEMEDIAL": "MA", "MKNE": "MK", "MED": "MA"}
 """Other names of the landmarks above (upper case, punctuation removed)."""
@@ -64,7 +69,7 @@ _SIDE = re.compile(r"^(?P<side>[RL])(?:[._\s-]?)(?P<rest>.+)$", re.IGNORECASE)
 def landmark_mm(name: str, side: str | None) -> np.ndarray:
     """The reference subject's landmark ``name`` (a key of :data:`LANDMARKS_MM`) on ``side`` (None: the midline),
     (3,) mm in the body frame."""
-    joint, offset = LANDMARKS_MM[name]
+    joint, offset, _ = LANDMARKS_MM[name]
     sign = -1.0 if side == "left" else 1.0
     mirror = np.array([sign, 1.0, 1.0])
     if joint == "pelvis":
@@ -104,32 +109,47 @@ def owners(markerset: MarkerSet) -> dict[str, str]:
     return out
 
 
-def template(markerset: MarkerSet) -> np.ndarray:
+def placers(markerset: MarkerSet) -> dict[str, str]:
+    """For each marker, the segment carrying it whose origin it is nearest to in the reference subject: the one
+    whose fit places it best (a knee marker by the shank, whose origin is the knee, rather than by the thigh)."""
+    poses = _standing_poses(markerset)
+    places = dict(zip(markerset.names, template(markerset)[0]))
+    out = {}
+    for seg in markerset.segments:
+        for m in markerset.segment_markers(seg):
+            d = np.linalg.norm(places[m] - poses[seg].O[0])
+            if m not in out or d < out[m][1]:
+                out[m] = (seg, d)
+    return {m: seg for m, (seg, _) in out.items()}
+
+
+def template(markerset: MarkerSet) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) mm: where the reference subject, standing facing +Y, carries each marker of ``markerset`` (NaN where
-    the atlas cannot tell; see the module docstring)."""
+    the atlas cannot tell; see the module docstring); and (M,) mm how far a person's marker may be from there."""
     owner = owners(markerset)
     out = np.full((len(markerset.names), 3), np.nan)
+    sigma = np.full(len(markerset.names), UNPLACED_SIGMA_MM)
     poses = _standing_poses(markerset)
     for i, name in enumerate(markerset.names):
         marker = markerset.markers[name]
         seg = owner.get(name)
         segdef = markerset.segments[seg] if seg else None
         if marker.position_mm is not None and seg is not None and name in segdef.tracking:
-            out[i] = poses[seg].to_gcs(np.array(marker.position_mm))[0]
+            out[i], sigma[i] = poses[seg].to_gcs(np.array(marker.position_mm))[0], CLUSTER_SIGMA_MM
             continue
         role = next((r for s in markerset.segments.values() for r, m in s.landmarks.items() if m == name), None)
         if role is not None:
             landmark, side = ROLES[role]
             side = side or next(s.side for s in markerset.segments.values() if name in s.landmarks.values())
-            out[i] = landmark_mm(landmark, side)
+            out[i], sigma[i] = landmark_mm(landmark, side), LANDMARKS_MM[landmark][2]
             continue
         for label in (name, *marker.aliases):
             landmark, side = _lookup(label)
             if landmark is not None:
                 side = (segdef.side if segdef is not None and segdef.side else None) or side or _name_side(name)
-                out[i] = landmark_mm(landmark, side)
+                out[i], sigma[i] = landmark_mm(landmark, side), LANDMARKS_MM[landmark][2]
                 break
-    return out
+    return out, sigma
 
 
 def _standing_poses(markerset: MarkerSet):

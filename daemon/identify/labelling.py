@@ -1,9 +1,9 @@
 """Automatic labelling of the static pose: unlabelled 3-D points of a subject standing in the standard pose → the
 marker set's labels, with the markers in doubt named. No hand labelling.
 
-The marker set's geometry is a template of where its markers sit on a standing person (:mod:`.atlas`: its rigid
-clusters' ``position_mm``, its landmarks' roles, the names of usual landmarks). The points are labelled by fitting
-that template to them, coarse to fine:
+The marker set's geometry is a template of where its markers sit on a standing person, each with how far a
+person's marker may be from there, σ (:mod:`.atlas`: its rigid clusters' ``position_mm``, its landmarks' roles, the
+names of usual landmarks). The points are labelled by fitting that template to them, coarse to fine:
 
 1. **The whole body** — scale from the height of the highest markers (the pelvis), then, for each of eight
    headings, the template is turned, centred on the points and fitted to them by alternating an optimal assignment
@@ -12,12 +12,15 @@ that template to them, coarse to fine:
    heading with the smallest matching cost wins.
 2. **Each segment** — each segment's template markers are moved by the rigid fit of those already matched
    (:func:`mocapd.daemon.model.rigid.fit`), which places the segment's other markers and absorbs the subject's
-   proportions; a segment whose markers all have ``position_mm`` (a rigid cluster) is instead found whole among
-   the points by :func:`.geometry.match_rigid`, so that its inter-marker distances decide. Then the assignment runs
-   again, gated at ``fine_gate_mm``. Three rounds.
-3. **Doubt** — a labelling is in doubt when exchanging two markers' points (or giving a marker an unlabelled point)
-   costs less than ``doubt_mm`` (as the root mean square of the change in squared distance). Markers the atlas
-   cannot place (no position, role or known name) are in doubt when their segment has another such marker.
+   proportions; a marker carried by two segments is placed by the one whose origin it is nearest (a knee marker
+   by the shank). A segment whose tracking markers all have ``position_mm`` (a rigid cluster) is found whole among
+   the points by :func:`.geometry.match_rigid` instead, so that its inter-marker distances decide, and its markers'
+   σ drops to ``cluster_mm``. A segment that cannot be fitted moves with the markers it shares with fitted ones.
+   Then the assignment runs again on distances in units of σ, gated at ``gate_sigmas``. Three rounds; markers still
+   unmatched then take the points left over, at the whole-body gate.
+3. **Doubt** — a labelling is in doubt when exchanging two markers' points, or giving a marker a point left
+   unlabelled, costs less than ``doubt_sigmas``² (squared distances in units of σ). Markers the atlas cannot place
+   (no position, role or known name) are in doubt when their segment has another such marker.
 """
 
 from __future__ import annotations
@@ -49,12 +52,12 @@ _UNMATCHED = 1e12
 class LabellingConfig:
     gate_mm: float = config.setting(150.0, gt=0)
     """In the whole-body stage, a template marker matches points within this (of the reference subject's size)."""
-    fine_gate_mm: float = config.setting(40.0, gt=0)
-    """After the segments are fitted, a marker matches a point within this of its place."""
+    gate_sigmas: float = config.setting(3.0, gt=0)
+    """After the segments are fitted, a marker matches a point within this many σ of its place."""
     cluster_mm: float = config.setting(8.0, gt=0)
     """A rigid cluster's inter-marker distances must agree within this."""
-    doubt_mm: float = config.setting(15.0, gt=0)
-    """A labelling that another one beats by less than this is in doubt."""
+    doubt_sigmas: float = config.setting(1.5, gt=0)
+    """A labelling that another one beats by less than this (in σ, as a root sum of squares) is in doubt."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -97,38 +100,53 @@ class StaticLabeller:
     def __init__(self, markerset: MarkerSet, settings: LabellingConfig = LabellingConfig()):
         self.markerset = markerset
         self.settings = settings
-        self.template = atlas.template(markerset)                              # (M, 3), NaN: unplaced
+        self.template, self.sigma = atlas.template(markerset)                  # (M, 3) NaN: unplaced; (M,) mm
         owner = atlas.owners(markerset)
         names = markerset.names
         self._segments = list(markerset.segments)
         self._members = [np.array([names.index(m) for m in markerset.segment_markers(s)]) for s in self._segments]
         self._owner = np.array([self._segments.index(owner[n]) if n in owner else -1 for n in names])
+        placer = atlas.placers(markerset)
+        self._placer = np.array([self._segments.index(placer[n]) if n in placer else -1 for n in names])
+        """The segment whose fit places each marker (:func:`.atlas.placers`)."""
         self._placed = np.isfinite(self.template).all(axis=1)
-        self._clusters = [np.array([names.index(m) for m in d.tracking]) for d in markerset.segments.values()
+        self._clusters = [(s, np.array([names.index(m) for m in d.tracking]))
+                          for s, d in enumerate(markerset.segments.values())
                           if all(markerset.markers[m].position_mm is not None for m in d.tracking)]
-        """The tracking markers of the rigid clusters (segments whose tracking markers all have position_mm)."""
+        """(segment, its tracking markers) of the rigid clusters: segments whose tracking markers all have
+        position_mm."""
         unplaced = [n for n, ok in zip(names, self._placed) if not ok]
         if unplaced:
             log.info("static labelling: no template place for %s (labelled by elimination in their segment)",
                      ", ".join(unplaced))
 
     def process(self, points_mm: np.ndarray) -> StaticLabels:
+        """Label the points (N, 3) mm (NaN rows are ignored); the labels index ``points_mm``."""
         points = np.asarray(points_mm, dtype=float).reshape(-1, 3)
-        points = points[np.isfinite(points).all(axis=1)] if not np.isfinite(points).all() else points
+        rows = np.flatnonzero(np.isfinite(points).all(axis=1))
+        labels = self._process(points[rows])
+        return dataclasses.replace(labels, point=np.where(labels.point >= 0, rows[labels.point], -1))
+
+    def _process(self, points: np.ndarray) -> StaticLabels:
         if len(points) < 3:
             raise CalibrationError(f"static labelling: {len(points)} points, too few to label")
-        expected, heading = self._body(points)
+        expected, heading, point, coarse = self._body(points)
+        radius, sigma = np.full(len(expected), coarse), self.sigma
         for _ in range(ROUNDS):
-            point = self._assign(expected, points, self.settings.fine_gate_mm)
-            expected = self._segments_fitted(expected, points, point)
-        point = self._assign(expected, points, self.settings.fine_gate_mm)
-        return self._labels(points, expected, point, heading)
+            expected, sigma = self._segments_fitted(expected, points, point, radius)
+            point = _assign(expected, points, sigma, self.settings.gate_sigmas)
+            radius = self.settings.gate_sigmas * sigma
+        free = np.ones(len(points), bool)
+        free[point[point >= 0]] = False
+        rest = _assign(np.where((point < 0)[:, None], expected, np.nan), points, 1.0, coarse, free)
+        point = np.where(rest >= 0, rest, point)          # markers still unmatched: the points left, coarsely
+        return self._labels(points, expected, sigma, point, heading)
 
     # --- stage 1: the whole body ------------------------------------------------------------------------------
 
-    def _body(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+    def _body(self, points: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, float]:
         """The template fitted to the points as a whole (M, 3) mm (unplaced markers at their segment's centre),
-        and the heading (degrees)."""
+        the heading (degrees), the assignment (M,) and its gate (mm)."""
         t = self.template
         top = np.sort(points[:, 2])[-3:].mean() / np.sort(t[self._placed, 2])[-3:].mean()
         best = None
@@ -138,18 +156,18 @@ class StaticLabeller:
             placed += points.mean(axis=0) - np.nanmean(placed, axis=0)
             gate = self.settings.gate_mm * top
             for _ in range(ROUNDS):
-                point = self._assign(placed, points, gate)
+                point = _assign(placed, points, 1.0, gate)
                 ok = point >= 0
                 if ok.sum() < 3:
                     break
                 scale, heading, shift = _fit_similar(t[ok], points[point[ok]])
                 placed = _similar(t, scale, heading, shift)
-            point = self._assign(placed, points, gate)
+            point = _assign(placed, points, 1.0, gate)
             cost = _cost(placed, points, point, gate)
             if best is None or cost < best[0]:
-                best = cost, placed, heading
-        _, placed, heading = best
-        return self._unplaced_at_centres(placed), float(np.degrees(heading))
+                best = cost, placed, heading, point
+        _, placed, heading, point = best
+        return self._unplaced_at_centres(placed), float(np.degrees(heading)), point, gate
 
     def _unplaced_at_centres(self, expected: np.ndarray) -> np.ndarray:
         """Markers without a template place, put at the centre of their segment's placed markers."""
@@ -162,60 +180,66 @@ class StaticLabeller:
 
     # --- stage 2: segment by segment --------------------------------------------------------------------------
 
-    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray) -> np.ndarray:
+    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray, radius_mm: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
         """Every segment's template markers moved by the rigid fit of its matched ones (rigid clusters: found
-        whole among the points); markers of no fitted segment keep their place."""
+        whole among the points within ``radius_mm`` (M,) of their places; see the module docstring). Returns the
+        places (M, 3) mm and their σ (M,) mm."""
         measured = np.full(expected.shape, np.nan)
         measured[point >= 0] = points[point[point >= 0]]
         rows = [m[self._placed[m]] for m in self._members]
         table = np.concatenate(rows)
         fitter = GroupFit([np.arange(len(r)) + o for r, o in zip(rows, np.cumsum([0] + [len(r) for r in rows]))],
                           expected[table])
-        for members in self._clusters:                                         # found whole, near their place
+        fit_rows = measured[table]
+        sigma = self.sigma.copy()
+        for s, members in self._clusters:                                      # found whole, near their place
             near = np.flatnonzero((np.linalg.norm(points[:, None] - expected[members][None], axis=2)
-                                   <= self.settings.fine_gate_mm).any(axis=1))
+                                   <= radius_mm[members]).any(axis=1))
             found, _ = match_rigid(self.template[members], points[near], self.settings.cluster_mm)
             if (found >= 0).sum() >= 3:
                 measured[members] = np.where((found >= 0)[:, None], points[near[np.maximum(found, 0)]], np.nan)
-        pose, _ = fitter.fit(measured[table])
+                fit_rows = np.where((fitter.group == s)[:, None], np.nan, fit_rows)  # the cluster alone fixes it
+                cluster = (fitter.group == s) & np.isin(table, members)
+                fit_rows[cluster] = measured[table[cluster]]
+                sigma[members] = self.settings.cluster_mm
+        pose, _ = fitter.fit(fit_rows)
         placed = fitter.place(pose)                                            # (R, 3)
-        mine = (self._owner[table] == fitter.group) & pose.valid[fitter.group]  # each marker by its owner
+        mine = (self._placer[table] == fitter.group) & pose.valid[fitter.group]  # each by its placing segment
         out = expected.copy()
         out[table[mine]] = placed[mine]
-        return self._unplaced_at_centres(out)
+        moved = np.zeros(len(out), bool)
+        moved[table[mine]] = True
+        for s in np.flatnonzero(~pose.valid):
+            members = rows[s]
+            shared = members[moved[members]]
+            if len(shared):
+                out[members[self._placer[members] == s]] += (out[shared] - expected[shared]).mean(axis=0)
+        return self._unplaced_at_centres(out), sigma
 
     # --- assignment and doubt ---------------------------------------------------------------------------------
 
-    @staticmethod
-    def _assign(expected: np.ndarray, points: np.ndarray, gate_mm: float) -> np.ndarray:
-        """(M,) the point each marker takes (−1: none) by the optimal assignment of squared distances within
-        ``gate_mm``."""
-        d2 = _distance2(expected, points, gate_mm)
-        rows, cols = linear_sum_assignment(d2)
-        point = np.full(len(expected), -1)
-        ok = d2[rows, cols] < _UNMATCHED
-        point[rows[ok]] = cols[ok]
-        return point
-
-    def _labels(self, points: np.ndarray, expected: np.ndarray, point: np.ndarray, heading: float) -> StaticLabels:
+    def _labels(self, points: np.ndarray, expected: np.ndarray, sigma: np.ndarray, point: np.ndarray,
+                heading: float) -> StaticLabels:
         names = self.markerset.names
-        d2 = _distance2(expected, points, np.inf)                              # (M, N)
+        d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)   # (M, N) mm², NaN: unplaced
+        cost = d2 / sigma[:, None] ** 2                                        # in σ²
         found = np.flatnonzero(point >= 0)
-        own = d2[found, point[found]]
-        swap = d2[found][:, point[found]]                                      # marker i on marker j's point
+        own = cost[found, point[found]]
+        swap = cost[found][:, point[found]]                                    # marker i on marker j's point
         gain = swap + swap.T - own[:, None] - own[None, :]                     # exchanging i and j
         np.fill_diagonal(gain, np.inf)
         free = np.setdiff1d(np.arange(len(points)), point[found])
-        other = d2[found][:, free] - own[:, None] if len(free) else np.full((len(found), 1), np.inf)
-        limit = self.settings.doubt_mm ** 2
+        other = cost[found][:, free] - own[:, None] if len(free) else np.full((len(found), 1), np.inf)
+        limit = self.settings.doubt_sigmas ** 2
         doubt = np.zeros(len(names), bool)
-        doubt[found] = (gain < 2 * limit).any(axis=1) | (other < limit).any(axis=1)
+        doubt[found] = (gain < limit).any(axis=1) | (other < limit).any(axis=1)
         for s, members in enumerate(self._members):                            # two unplaced markers of a segment
             lost = members[~self._placed[members] & (self._owner[members] == s)]
             if len(lost) > 1:
                 doubt[lost] = True
         error = np.full(len(names), np.nan)
-        error[found] = np.sqrt(own)
+        error[found] = np.sqrt(d2[found, point[found]])
         labels = StaticLabels(names, point, expected, error, tuple(n for n, d in zip(names, doubt) if d),
                               tuple(n for n, p in zip(names, point) if p < 0), heading)
         log.info("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
@@ -224,10 +248,19 @@ class StaticLabeller:
         return labels
 
 
-def _distance2(expected: np.ndarray, points: np.ndarray, gate_mm: float) -> np.ndarray:
-    """(M, N) squared distances, :data:`_UNMATCHED` beyond ``gate_mm`` or for a marker without a place."""
-    d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
-    return np.where(np.isfinite(d2) & (d2 <= gate_mm ** 2), d2, _UNMATCHED)
+def _assign(expected: np.ndarray, points: np.ndarray, scale: np.ndarray | float, gate: float,
+            usable: np.ndarray | None = None) -> np.ndarray:
+    """(M,) the point each marker takes (−1: none) by the optimal assignment of squared distances in units of
+    ``scale`` ((M,) or one, mm), within ``gate`` (same units), among the ``usable`` (N,) points (default all)."""
+    d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2) / np.reshape(scale, (-1, 1)) ** 2
+    d2 = np.where(np.isfinite(d2) & (d2 <= gate ** 2), d2, _UNMATCHED)
+    if usable is not None:
+        d2[:, ~usable] = _UNMATCHED
+    rows, cols = linear_sum_assignment(d2)
+    point = np.full(len(expected), -1)
+    ok = d2[rows, cols] < _UNMATCHED
+    point[rows[ok]] = cols[ok]
+    return point
 
 
 def _cost(expected: np.ndarray, points: np.ndarray, point: np.ndarray, gate_mm: float) -> float:

@@ -223,14 +223,15 @@ class Tracker:
 
     def _assign(self, markers: Markers3D) -> np.ndarray:
         """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
-        gate; the other labels and points by the optimal assignment."""
+        gate; the other labels and points by the optimal assignment, except points an unlabelled trajectory's
+        prediction found (those stay unlabelled here; the segments' geometry may label them next)."""
         X, M = markers.points_mm, len(self.names)
         point = np.full(M, -1)
         hinted = np.flatnonzero((markers.predicted >= 0) & (markers.predicted < M))
         label = markers.predicted[hinted]
         near = ((X[hinted] - self._predicted[label]) ** 2).sum(axis=1) <= self._gate[label] ** 2
         point[label[near]] = hinted[near]
-        free = np.ones(len(X), bool)
+        free = markers.predicted < M
         free[hinted[near]] = False
         if free.any():
             rest = _assign(np.where((point < 0)[:, None], self._predicted, np.nan), X, self._gate, free)
@@ -280,27 +281,31 @@ class Tracker:
         return taken
 
     def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
-        """Search lost segments whole among the free points near their last place; returns (M,) the markers
-        labelled so."""
+        """Find segments that have no pose among the free points near their last place, together with those of
+        their markers still labelled (which keep their points); returns (M,) the markers labelled so."""
         taken = np.zeros(len(point), bool)
         free = np.ones(len(X), bool)
         free[point[point >= 0]] = False
-        if free.sum() < 3:
+        if not free.any():
             return taken
         for s in np.flatnonzero(~pose.valid & np.isfinite(self._last_origin).all(axis=1)):
             rows = np.flatnonzero(self._row_segment == s)
             members = self._row_marker[rows]
-            free[point[point >= 0]] = False
+            held = point[members] >= 0
             near = np.flatnonzero(free & (np.linalg.norm(X - self._last_origin[s], axis=1)
                                           <= self.settings.reacquire_mm))
-            lost = point[members] < 0
-            if len(near) < 3 or lost.sum() < 3:
+            if not len(near) or len(near) + held.sum() < 3:
                 continue
-            found, _ = match_rigid(self._reference[rows][lost], X[near], self.settings.rigid_mm)
-            if (found >= 0).sum() >= 3:
-                got = members[lost][found >= 0]
-                point[got] = near[found[found >= 0]]
-                taken[got] = True
+            candidates = np.concatenate([point[members[held]], near])          # the held points first
+            tol = self.settings.rigid_mm + 2 * self._spread[rows].max()
+            found, _ = match_rigid(self._reference[rows], X[candidates], tol)
+            own = np.flatnonzero(held)
+            if (found >= 0).sum() < 3 or np.any((found[own] >= 0) & (found[own] != np.arange(len(own)))):
+                continue
+            new = ~held & (found >= held.sum())                               # only free points, to lost markers
+            point[members[new]] = candidates[found[new]]
+            taken[members[new]] = True
+            free[candidates[found[new]]] = False
         return taken
 
     def _learn(self, departure: np.ndarray) -> None:

@@ -203,7 +203,7 @@ class Reconstructor:
         d2 = self._distance2(proj, usable, uv, free)
         best = d2.argmin(axis=2)
         C, K = best.shape
-        near = d2.reshape(C * K, -1)[np.arange(C * K), best.ravel()].reshape(C, K) <= radius_px ** 2
+        near = d2[np.arange(C)[:, None], np.arange(K), best] <= radius_px ** 2
         return np.where(near, best, -1)
 
     def _ray_error(self, proj: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
