@@ -3,9 +3,9 @@ further (DESIGN.md, "Data flow").
 
 The method, chosen for speed (``bench/bench_detect.py``):
 
-1. Candidates on a half-resolution view: every second pixel of every second row (``cv2.resize`` nearest),
-   thresholded and traced with ``cv2.findContours``, whose bounding boxes, doubled, hold the blobs. A marker of 4 px
-   or more always covers a sampled pixel above the threshold.
+1. Candidates on every second row (a strided view, no copy), thresholded and traced with ``cv2.findContours``,
+   whose bounding boxes, grown to the rows between, hold the blobs. A marker of 4 px or more always crosses a
+   sampled row above the threshold.
 2. All boxes are gathered at once, in full resolution, into one ``(N, S, S)`` array, where the pixels above the
    threshold weigh ``I − threshold`` (pixels of static-reflection masks weigh 0).
    The intensity-weighted centroid, the area, the equivalent diameter and the roundness (√(λ₂/λ₁) of the weighted
@@ -89,7 +89,7 @@ class Detector:
         self.camera = camera
         self.mask = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
         self._keep = None if mask is None else (~self.mask).astype(np.uint8)
-        self._keep_small = None if mask is None else np.ascontiguousarray(self._keep[::2, ::2])
+        self._keep_rows = None if mask is None else self._keep[::2]
 
     def process(self, frame) -> Centroids:
         """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
@@ -130,31 +130,32 @@ class Detector:
         return tuple(out)
 
     def _candidates(self, pixels: np.ndarray) -> np.ndarray:
-        """``(N, 4)`` boxes ``(y0, y1, x0, x1)`` (ends exclusive) of the blobs, found on the half-resolution view."""
+        """``(N, 4)`` boxes ``(y0, y1, x0, x1)`` (ends exclusive) of the blobs, found on every second row."""
         h, w = pixels.shape
-        small = cv2.resize(pixels, (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)   # pixels (2i, 2j)
+        rows = pixels[::2]                                       # a view: OpenCV takes the row stride as it is
         if self._keep is not None:
-            small *= self._keep_small
-        _, binary = cv2.threshold(small, self.settings.threshold_dn, 255, cv2.THRESH_BINARY)
+            rows = rows * self._keep_rows
+        _, binary = cv2.threshold(rows, self.settings.threshold_dn, 255, cv2.THRESH_BINARY)
         contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         if not contours:
             return np.zeros((0, 4), int)
         points = np.concatenate(contours).reshape(-1, 2)
         starts = np.cumsum([0] + [len(c) for c in contours[:-1]])
         lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
-        # A blob reaches at most one pixel beyond its outermost sampled pixels: the next sampled ones are dark.
-        x0, y0 = np.maximum(2 * lo[:, 0] - 1, 0), np.maximum(2 * lo[:, 1] - 1, 0)
-        x1, y1 = np.minimum(2 * hi[:, 0] + 2, w), np.minimum(2 * hi[:, 1] + 2, h)
+        # A round blob's widest row may be an unsampled one: one pixel more on each side, and one row between
+        # the sampled rows (the next sampled ones are dark).
+        x0, y0 = np.maximum(lo[:, 0] - 1, 0), np.maximum(2 * lo[:, 1] - 1, 0)
+        x1, y1 = np.minimum(hi[:, 0] + 2, w), np.minimum(2 * hi[:, 1] + 2, h)
         big = np.maximum(x1 - x0, y1 - y0) > 2 * self.settings.max_diameter_px + 4
         return np.column_stack([y0, y1, x0, x1])[~big]
 
 
 def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, mask: np.ndarray | None) -> np.ndarray:
-    """``(N, S, S)`` float32: each box's pixels above ``threshold`` minus it, from the box's corner; zero outside
+    """``(N, S, S)`` uint8: each box's pixels above ``threshold`` minus it, from the box's corner; zero outside
     the box and where ``mask`` is True."""
     h, w = pixels.shape
     if not len(boxes):
-        return np.zeros((0, 1, 1), np.float32)
+        return np.zeros((0, 1, 1), np.uint8)
     y0, y1, x0, x1 = boxes.T
     size = int(max((y1 - y0).max(), (x1 - x0).max()))
     steps = np.arange(size)
@@ -163,9 +164,8 @@ def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, mask: np.ndar
     flat = np.minimum(rows, h - 1)[:, :, None] * w + np.minimum(cols, w - 1)[:, None, :]
     if mask is not None:
         inside &= ~mask.reshape(-1).take(flat)
-    weight = pixels.reshape(-1).take(flat).astype(np.float32)
-    weight -= threshold
-    np.maximum(weight, 0.0, out=weight)
+    weight = pixels.reshape(-1).take(flat)
+    cv2.subtract(weight.reshape(len(boxes), -1), threshold, dst=weight.reshape(len(boxes), -1))   # saturates at 0
     weight *= inside
     return weight
 
