@@ -13,14 +13,16 @@ their names prefixed ``S1_``, ``S2_``...
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from conftest import SHARED_DATA, TEST_DATA  # noqa: E402
+from conftest import SHARED_DATA, TEST_DATA, shared_file  # noqa: E402,F401
 
 from mocapd.daemon.detect import Detector  # noqa: E402
 from mocapd.daemon.identify.pipeline import MarkerPipeline  # noqa: E402
@@ -409,8 +411,13 @@ class LabelScore:
                 f"{self.worst_delay} frames)")
 
 
-def run(session: Session, seconds: float, *, start_s: float | None = None) -> tuple[PointScore, LabelScore,
-                                                                                   MarkerPipeline]:
+DROPOUTS_PER_S = 0.3
+"""The quality runs' hand-over-marker occlusions, per marker, on top of the body's (:meth:`Session._schedule`)."""
+WALK_S = 10.0
+
+
+def run(session: Session, seconds: float = WALK_S, *, start_s: float | None = None
+        ) -> tuple[PointScore, LabelScore, MarkerPipeline]:
     """Calibrate a pipeline on the session's standing phase, then score ``seconds`` of walking."""
     pipeline = MarkerPipeline(session.calibration, session.markerset)
     pipeline.calibrate_static([f.centroids for f in session.static()])
@@ -422,13 +429,34 @@ def run(session: Session, seconds: float, *, start_s: float | None = None) -> tu
     return points, labels, pipeline
 
 
+def quality(cameras: int = 8, noise: float = 1.0, render: bool = True, trial: str = "walk1"
+            ) -> tuple[PointScore, LabelScore]:
+    """The scores of a standard quality run (docs/reconstruction.md): walking, the body's occlusion and
+    :data:`DROPOUTS_PER_S`, :data:`WALK_S` at 100 Hz after the static; cached, so that the tests that look at the
+    same run share it."""
+    return _quality(cameras, noise, render, trial)
+
+
+@functools.lru_cache(maxsize=None)
+def _quality(cameras: int, noise: float, render: bool, trial: str) -> tuple[PointScore, LabelScore]:
+    with tempfile.TemporaryDirectory() as folder:
+        session = session_for(trial, Path(folder), cameras=cameras, noise=noise, render=render,
+                              dropouts_per_s=DROPOUTS_PER_S)
+        points, labels, _ = run(session)
+    return points, labels
+
+
 def main() -> None:
     """The figures of docs/reconstruction.md."""
-    print("correspondence and identification, walking, occlusion on, 10 s at 100 Hz after a 2 s static:")
-    for name, kwargs in (("8 cameras, rendered", {}), ("4 cameras, rendered", {"cameras": 4}),
-                         ("16 cameras, rendered", {"cameras": 16}), ("8 cameras, rendered, 2x noise", {"noise": 2.0})):
-        points, labels, _ = run(Session(**kwargs), 10.0)
-        print(f"  {name}: {points.line()}\n  {' ' * len(name)}  {labels.line()}")
+    print(f"walking, occlusion by the body and {DROPOUTS_PER_S}/s hand-over-marker dropouts per marker, "
+          f"{WALK_S:g} s at {RATE_HZ:g} Hz after a {STATIC_FRAMES}-frame static; rendered and detected frames")
+    for label, kwargs in (("8 cameras", {}), ("4 cameras", {"cameras": 4}), ("16 cameras", {"cameras": 16}),
+                          ("8 cameras, 2x noise", {"noise": 2.0})):
+        points, labels = quality(**kwargs)
+        print(f"{label:20s} {points.line()}\n{'':20s} {labels.line()}")
+    for trial in TRIALS:
+        _, labels = quality(trial=trial)
+        print(f"{trial:20s} {labels.line()}")
 
 
 if __name__ == "__main__":

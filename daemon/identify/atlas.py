@@ -47,7 +47,7 @@ LANDMARKS_MM = {
     "MA": ("ankle", (-40.0, 5.0, 10.0), 25.0),
     "HEEL": ("ankle", (0.0, -60.0, -40.0), 25.0),
     "MT1": ("ankle", (-40.0, 140.0, -45.0), 25.0),
-    "MT2": ("ankle", (5.0, 145.0, -45.0), 25.0),
+    "MT2": ("ankle", (-10.0, 150.0, -45.0), 25.0),
     "MT5": ("ankle", (40.0, 120.0, -40.0), 25.0),
 }
 CLUSTER_SIGMA_MM = 30.0
@@ -137,11 +137,11 @@ def template(markerset: MarkerSet) -> tuple[np.ndarray, np.ndarray]:
         if marker.position_mm is not None and seg is not None and name in segdef.tracking:
             out[i], sigma[i] = poses[seg].to_gcs(np.array(marker.position_mm))[0], CLUSTER_SIGMA_MM
             continue
-        role = next((r for s in markerset.segments.values() for r, m in s.landmarks.items() if m == name), None)
-        if role is not None:
-            landmark, side = ROLES[role]
-            side = side or next(s.side for s in markerset.segments.values() if name in s.landmarks.values())
-            out[i], sigma[i] = landmark_mm(landmark, side), LANDMARKS_MM[landmark][2]
+        roles = [(ROLES[r][0], ROLES[r][1] or s.side) for s in markerset.segments.values()
+                 for r, m in s.landmarks.items() if m == name]
+        if roles:                              # (a marker given two roles, both PSIS say, sits between them)
+            out[i] = np.mean([landmark_mm(landmark, side) for landmark, side in roles], axis=0)
+            sigma[i] = max(LANDMARKS_MM[landmark][2] for landmark, _ in roles)
             continue
         for label in (name, *marker.aliases):
             landmark, side = _lookup(label)

@@ -18,8 +18,9 @@ names of usual landmarks). The points are labelled by fitting that template to t
    σ drops to ``cluster_mm``. A segment that cannot be fitted moves with the markers it shares with fitted ones.
    Then the assignment runs again on distances in units of σ, gated at ``gate_sigmas``. Three rounds; markers still
    unmatched then take the points left over, at the whole-body gate.
-3. **Doubt** — a labelling is in doubt when exchanging two markers' points, or giving a marker a point left
-   unlabelled, costs less than ``doubt_sigmas``² (squared distances in units of σ). Markers the atlas cannot place
+3. **Doubt** — a labelling is in doubt when exchanging two markers' points, giving a marker a point left
+   unlabelled, or giving a marker's point to a marker not found instead, costs less than ``doubt_sigmas``²
+   (squared distances in units of σ). Markers the atlas cannot place
    (no position, role or known name) are in doubt when their segment has another such marker.
 """
 
@@ -231,9 +232,12 @@ class StaticLabeller:
         np.fill_diagonal(gain, np.inf)
         free = np.setdiff1d(np.arange(len(points)), point[found])
         other = cost[found][:, free] - own[:, None] if len(free) else np.full((len(found), 1), np.inf)
+        missing = np.flatnonzero((point < 0) & self._placed)
+        instead = cost[missing][:, point[found]] - own[None, :]                # a missing marker on i's point
         limit = self.settings.doubt_sigmas ** 2
         doubt = np.zeros(len(names), bool)
-        doubt[found] = (gain < limit).any(axis=1) | (other < limit).any(axis=1)
+        doubt[found] = (gain < limit).any(axis=1) | (other < limit).any(axis=1) | (instead < limit).any(axis=0)
+        doubt[missing] = (instead < limit).any(axis=1)
         for s, members in enumerate(self._members):                            # two unplaced markers of a segment
             lost = members[~self._placed[members] & (self._owner[members] == s)]
             if len(lost) > 1:

@@ -41,6 +41,9 @@ class MarkerPipeline:
         self.tracker = Tracker(markerset, subject, tracking)
         self.subject = subject
         self.static_labels: StaticLabels | None = None
+        """The labels of the static pose, after :meth:`calibrate_static` ..."""
+        self.static_positions = np.zeros((0, len(markerset.names), 3))
+        """... and the labelled markers (F, M, 3) mm of its frames."""
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
         tracker = self.tracker
@@ -58,6 +61,7 @@ class MarkerPipeline:
         guess = np.where((labels.point >= 0)[:, None], labels.positions(first.points_mm), labels.expected_mm)
         self.tracker.start(guess)
         positions = np.stack([self.process(fs).positions_mm for fs in frame_sets])
+        self.static_positions = positions
         self.subject = calibrate(self.markerset, positions, static=static)
         seen = np.isfinite(positions).all(axis=2)
         last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),

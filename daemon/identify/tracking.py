@@ -73,7 +73,7 @@ class TrackingConfig:
 class LabelledMarkers:
     """The labelled markers of one frame set. ``names`` (M,) the marker set's markers; ``positions_mm`` (M, 3), NaN
     where a marker is not seen; ``point`` (M,) each marker's point in ``markers`` (−1: not seen); ``reidentified``
-    (M,) markers labelled again in this frame by their segment's geometry; ``unlabelled`` (U,) the points that have
+    (M,) markers labelled in this frame after one or more frames unseen; ``unlabelled`` (U,) the points that have
     no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals."""
 
     names: tuple[str, ...]
@@ -202,17 +202,16 @@ class Tracker:
         """Label one frame's points (module docstring), given the prediction of the last :meth:`predict`."""
         X = markers.points_mm
         point = self._assign(markers)
-        reidentified = np.zeros(len(self.names), bool)
         if self._segments:
             pose, departure = self._check_rigid(point, X)
             taken = self._reidentify(point, X, pose)
             taken |= self._reacquire(point, X, pose)
-            reidentified = taken & (self.age > 0)
             if taken.any():
                 pose, departure = self._fit(_at(X, point))
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
+        reidentified = (point >= 0) & (self.age > 0)
         labelled = np.zeros(len(X), bool)
         labelled[point[point >= 0]] = True
         unlabelled = np.flatnonzero(~labelled)

@@ -1,0 +1,169 @@
+"""Correspondence: epipolar geometry, exact recovery of unlabelled points, ghost rejection, the two-camera rule,
+predictions, outlier rays; on random rigs and on simulated walking. The quality targets of issue 6 (rendered
+frames) are the slow tests at the end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import reconstruct_support as support
+from calibration_support import pinhole, random_points, random_rig
+
+from mocapd.daemon.calibration.calfile import Calibration
+from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.reconstruct.correspond import Reconstructor, fundamental
+
+
+def shuffled(uv: np.ndarray, rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per camera, the finite centroids of ``uv`` (C, N, 2) in a random order, and which point each one is."""
+    out, ids = [], []
+    for c in range(len(uv)):
+        seen = np.flatnonzero(np.isfinite(uv[c, :, 0]))
+        order = rng.permutation(seen)
+        out.append(uv[c, order])
+        ids.append(order)
+    return out, ids
+
+
+def rig(n: int, seed: int = 0) -> Calibration:
+    return Calibration(tuple(random_rig(np.random.default_rng(seed), n)))
+
+
+def project(calibration: Calibration, xyz: np.ndarray) -> np.ndarray:
+    """(C, N, 2) ideal projections, NaN outside the image's 4 px border (no camera reports those)."""
+    uv = pinhole(calibration.P, xyz)
+    size = np.array([c.resolution for c in calibration.cameras], dtype=float)[:, None, :]
+    uv[~((uv >= 4) & (uv <= size - 5)).all(axis=2)] = np.nan
+    return uv
+
+
+def test_fundamental_matrix_is_the_epipolar_constraint():
+    rng = np.random.default_rng(3)
+    cal = rig(4, 3)
+    xyz = random_points(rng, 30)
+    uv = np.concatenate([project(cal, xyz), np.ones((4, 30, 1))], axis=2)
+    a, b = np.triu_indices(4, 1)
+    F = fundamental(cal.P[a], cal.P[b])
+    residual = np.einsum("pni,pij,pnj->pn", uv[b], F, uv[a])
+    scale = np.linalg.norm(np.einsum("pij,pnj->pni", F, uv[a])[..., :2], axis=2)
+    assert np.abs(residual / scale).max() < 1e-6                            # px from the epipolar line
+    moved = uv[b] + np.array([0.0, 3.0, 0.0])                                # 3 px down: off the line
+    off = np.abs(np.einsum("pni,pij,pnj->pn", moved, F, uv[a]) / scale)
+    assert off.max() <= 3.0 + 1e-6 and np.median(off) > 0.3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_unlabelled_points_are_recovered_with_their_rays(seed):
+    rng = np.random.default_rng(seed)
+    cal = rig(8, seed)
+    xyz = random_points(rng, 40)
+    uv = project(cal, xyz)
+    hide = rng.random(uv.shape[:2]) < 0.3
+    hide[:, (np.isfinite(uv[..., 0]) & ~hide).sum(axis=0) < 3] = False    # every point stays in 3+ cameras
+    uv[hide] = np.nan
+    centroids, ids = shuffled(uv, rng)
+    result = Reconstructor(cal).process(centroids)
+    assert len(result) == 40
+    who = np.argmin(np.linalg.norm(result.points_mm[:, None] - xyz[None], axis=2), axis=1)
+    np.testing.assert_allclose(result.points_mm, xyz[who], atol=1e-6)
+    assert sorted(who) == list(range(40))
+    for c in range(8):                                                      # each ray is that point's centroid
+        has = result.rays[:, c] >= 0
+        np.testing.assert_array_equal(ids[c][result.rays[has, c]], who[has])
+        assert has.sum() == np.isfinite(uv[c, :, 0]).sum()
+    np.testing.assert_array_equal(result.n_cameras, (result.rays >= 0).sum(axis=1))
+    assert result.rms_px.max() < 1e-6 and result.ray_mm.max() < 1e-6
+    assert np.all(result.predicted == -1) and result.camera_ids == cal.ids
+
+
+def ghost_scene():
+    """Two points A and B in one epipolar plane of cameras 0 and 1 (each centroid of one camera lies on both
+    epipolar lines of the other's): pairs (A0, B1) and (B0, A1) are ghosts."""
+    cal = rig(3, 7)
+    c0, c1 = (c.center_mm for c in cal.cameras[:2])
+    a = np.array([0.0, 0.0, 1000.0])
+    b = a + 0.08 * (a - c0) + 0.05 * (c1 - c0)
+    xyz = np.stack([a, b])
+    uv = project(cal, xyz)
+    return cal, xyz, uv
+
+
+def test_two_cameras_alone_cannot_tell_points_from_ghosts_but_a_third_can():
+    cal, xyz, uv = ghost_scene()
+    two = [uv[0], uv[1], np.zeros((0, 2))]
+    assert len(Reconstructor(cal).process(two)) == 0                        # ambiguous: neither pair accepted
+    three = Reconstructor(cal).process([uv[0], uv[1], uv[2]])
+    assert len(three) == 2
+    np.testing.assert_allclose(np.sort(three.points_mm, axis=0), np.sort(xyz, axis=0), atol=1e-6)
+
+
+def test_predictions_resolve_what_two_cameras_cannot():
+    cal, xyz, uv = ghost_scene()
+    two = [uv[0], uv[1], np.zeros((0, 2))]
+    predicted = xyz + np.array([[3.0, -2.0, 1.0], [-2.0, 2.0, 3.0]])
+    result = Reconstructor(cal).process(two, predicted, np.full(2, 20.0))
+    assert len(result) == 2
+    np.testing.assert_array_equal(result.predicted, [0, 1])
+    np.testing.assert_allclose(result.points_mm, xyz, atol=1e-6)
+
+
+def test_a_two_camera_point_needs_every_camera_that_should_see_it():
+    rng = np.random.default_rng(5)
+    cal = rig(6, 5)
+    xyz = random_points(rng, 1)
+    uv = project(cal, xyz)
+    alone = [uv[0], uv[1]] + [np.zeros((0, 2))] * 4                        # four cameras see nothing there
+    assert len(Reconstructor(cal).process(alone)) == 0
+    pair = Calibration(cal.cameras[:2])                                    # no other camera should see it
+    result = Reconstructor(pair).process([uv[0], uv[1]])
+    assert len(result) == 1
+    np.testing.assert_allclose(result.points_mm, xyz, atol=1e-6)
+
+
+def test_a_ray_that_does_not_fit_is_dropped():
+    rng = np.random.default_rng(11)
+    cal = rig(8, 11)
+    xyz = random_points(rng, 30)
+    uv = project(cal, xyz)
+    uv[3, 0] += [1.2, 0.0]                                  # another marker's spot, 1.2 px off point 0's image
+    result = Reconstructor(cal).process(list(uv))
+    who = np.argmin(np.linalg.norm(result.points_mm[:, None] - xyz[None], axis=2), axis=1)
+    first = np.flatnonzero(who == 0)[0]
+    assert result.rays[first, 3] == -1 and result.n_cameras[first] == 7
+    np.testing.assert_allclose(result.points_mm[first], xyz[0], atol=1e-6)
+
+
+def test_centroid_sets_must_match_the_cameras():
+    cal = rig(3)
+    with pytest.raises(CalibrationError, match="3 cameras"):
+        Reconstructor(cal).process([np.zeros((0, 2))] * 2)
+    with pytest.raises(CalibrationError, match="two or more"):
+        Reconstructor(Calibration(cal.cameras[:1]))
+
+
+def test_simulated_walk_projected_frames():
+    """Walking, the body's occlusion, 0.05 px noise, 8 cameras: every marker seen by 3+ cameras is found, no
+    ghost, sub-millimetre points; without the tracker (every frame from scratch) and with it."""
+    session = support.Session(render=False)
+    pipeline = support.MarkerPipeline(session.calibration, session.markerset)
+    pipeline.calibrate_static([f.centroids for f in session.static()])
+    cold, warm = support.PointScore(), support.PointScore()
+    for frame in session.walk(0.3):
+        true = session.true_points(frame)
+        cold.add(pipeline.reconstructor.process(frame.centroids), frame, true)
+        warm.add(pipeline.process(frame.centroids).markers, frame, true)
+    for score in (cold, warm):
+        assert score.seen3 > 1000 and score.found3 == score.seen3 and score.ghosts == 0
+        assert score.rms_mm < 0.3
+
+
+@pytest.mark.slow
+def test_quality_targets_8_cameras_rendered():
+    """Issue 6, on rendered and detected frames (8 cameras, 40 markers, walking, occlusion): recall ≥ 99.9 % of
+    the markers seen by 3+ cameras, ghosts ≤ 0.05 % of the points, 3-D RMS within 5 % of the true
+    correspondences' maximum-likelihood triangulation."""
+    points, _ = support.quality()
+    assert points.seen3 > 30000
+    assert points.recall3 >= 0.999
+    assert points.ghost_rate <= 0.0005
+    assert points.rms_mm <= 1.05 * points.optimal_rms_mm

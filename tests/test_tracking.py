@@ -1,0 +1,159 @@
+"""Tracking: rigid clusters predict hidden members, markers and whole clusters re-identified in the frame they
+come back, unlabelled points never forced onto labels, walking with dropouts; the rigid-geometry helpers. The
+identification targets of issue 6 per real trial are the slow tests at the end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import reconstruct_support as support
+
+from mocapd.daemon.identify.geometry import GroupFit, match_rigid
+from mocapd.daemon.identify.tracking import Tracker
+from mocapd.daemon.model.subject import calibrate
+from mocapd.daemon.reconstruct.correspond import Markers3D
+
+
+@pytest.fixture(scope="module")
+def walk():
+    """The simulated subject (40-marker set): its markers standing (20 frames), then 2 s of walking at 100 Hz."""
+    world = support.SimWorld(support.SimSpec(markerset=str(support.MARKERSET_40)))
+    names = world.markerset.names
+    worn = ~np.isin(names, world.spec.remove_after_static)
+    standing = np.stack([world.markers_at(t) for t in np.linspace(0.0, 1.9, 20)])
+    walking = np.stack([np.where(worn[:, None], world.markers_at(2.0 + k / 100), np.nan) for k in range(200)])
+    return world.markerset, standing, walking
+
+
+def points(positions: np.ndarray, rng: np.random.Generator, extra: np.ndarray = np.zeros((0, 3))
+           ) -> tuple[Markers3D, np.ndarray]:
+    """The seen markers of ``positions`` (M, 3) (NaN: unseen) plus ``extra`` points, shuffled, with 0.1 mm noise,
+    as a frame's unlabelled points; and the marker of each point (−1: extra)."""
+    seen = np.flatnonzero(np.isfinite(positions).all(axis=1))
+    xyz = np.concatenate([positions[seen], extra])
+    who = np.concatenate([seen, np.full(len(extra), -1)])
+    order = rng.permutation(len(xyz))
+    n = len(xyz)
+    markers = Markers3D((), xyz[order] + rng.normal(0.0, 0.1, (n, 3)), np.zeros((n, 0), int), np.zeros(n, int),
+                        np.zeros(n), np.zeros(n), np.full(n, -1))
+    return markers, who[order]
+
+
+def tracker(markerset, standing):
+    t = Tracker(markerset, calibrate(markerset, standing))
+    t.start(standing[-1])
+    return t
+
+
+def test_a_cluster_predicts_its_hidden_member_and_it_is_labelled_when_it_returns(walk):
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(0)
+    t = tracker(markerset, standing)
+    k = markerset.index("RTH1")
+    errors = []
+    for frame in range(120):
+        positions = walking[frame].copy()
+        hidden = 20 <= frame < 60
+        if hidden:
+            positions[k] = np.nan
+            errors.append(np.linalg.norm(t.prediction[k] - walking[frame, k]))
+        markers, who = points(positions, rng)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        if frame == 60:
+            assert result.point[k] >= 0 and result.reidentified[k]
+    assert max(errors) < 3.0                                        # mm: the plate's other three place it
+
+
+def test_a_whole_cluster_is_found_again_in_the_frame_it_returns(walk):
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(1)
+    t = tracker(markerset, standing)
+    plate = [markerset.index(n) for n in ("LSK1", "LSK2", "LSK3", "LSK4")]
+    for frame in range(100):
+        positions = walking[frame].copy()
+        if 10 <= frame < 50:
+            positions[plate] = np.nan                               # the whole shank plate behind the other leg
+        markers, who = points(positions, rng)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))
+        if frame == 50:
+            assert (result.point[plate] >= 0).all() and result.reidentified[plate].all()
+
+
+def test_unlabelled_points_are_kept_unlabelled(walk):
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(2)
+    t = tracker(markerset, standing)
+    k = markerset.index("RSK2")
+    for frame in range(60):
+        positions = walking[frame].copy()
+        positions[k] = np.nan
+        stray = np.array([walking[frame, k] + [0.0, 0.0, 45.0], [2000.0, 0.0, 500.0]])   # near a lost marker; far
+        markers, who = points(positions, rng, stray)
+        result = t.process(markers)
+        assert set(result.unlabelled) == set(np.flatnonzero(who < 0))
+        assert result.point[k] == -1
+
+
+def test_walking_with_dropouts_through_the_whole_pipeline():
+    points_, labels, _ = support.run(support.Session(render=False, dropouts_per_s=0.5), 3.0)
+    assert labels.reappeared > 30
+    assert labels.wrong == 0 and labels.late == 0
+    assert labels.labelled_rate >= 0.995
+    assert points_.ghosts == 0
+
+
+def test_without_a_subject_labels_follow_their_own_motion(walk):
+    markerset, standing, _ = walk
+    rng = np.random.default_rng(3)
+    t = Tracker(markerset)
+    t.start(standing[0])
+    for frame in standing[1:]:
+        markers, who = points(frame, rng)
+        result = t.process(markers)
+        np.testing.assert_array_equal(who[result.point], np.arange(len(frame)))
+
+
+def test_group_fit_leaves_groups_without_three_points_unposed():
+    rng = np.random.default_rng(4)
+    reference = rng.normal(0.0, 100.0, (7, 3))
+    fit = GroupFit([np.arange(4), np.arange(4, 7)], reference)
+    measured = reference + 5.0
+    measured[4:] = np.nan                                           # the second group sees nothing
+    pose, rms = fit.fit(measured)
+    assert pose.valid.tolist() == [True, False] and np.isnan(rms[1])
+    np.testing.assert_allclose(fit.place(pose)[:4], measured[:4], atol=1e-9)
+    assert np.isnan(fit.place(pose)[4:]).all()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_rigid_cluster_is_found_among_other_points(seed):
+    rng = np.random.default_rng(seed)
+    cluster = np.array([[75.0, 35.0, -170.0], [80.0, -40.0, -185.0], [85.0, 30.0, -255.0], [80.0, -35.0, -280.0]])
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    placed = cluster @ q.T + rng.uniform(-500, 500, 3) + rng.normal(0.0, 0.5, cluster.shape)
+    others = placed.mean(axis=0) + rng.uniform(-200, 200, (8, 3))
+    pts = np.concatenate([others[:4], placed[[2, 0, 3]], others[4:]])   # the second marker is hidden
+    found, rms = match_rigid(cluster, pts, 3.0)
+    np.testing.assert_array_equal(found, [5, -1, 4, 6])
+    assert rms < 1.5
+    assert match_rigid(cluster, others, 3.0)[0].tolist() == [-1] * 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("trial", list(support.TRIALS))
+def test_identification_targets_per_trial(trial):
+    """Issue 6, per real trial replayed by the simulator (walk1 rendered and detected with 8 cameras; the others
+    projected with 0.05 px noise), with the body's occlusion and dropouts: no wrong label, ≥ 99.5 % of the visible
+    markers labelled, every marker that comes back labelled within one frame."""
+    if trial != "walk1":
+        support.shared_file(support.TRIALS[trial][0])
+    _, labels = support.quality(trial=trial, render=trial == "walk1")
+    assert labels.visible > 30000 and labels.reappeared > 50
+    assert labels.wrong == 0, labels.swaps[:5]
+    assert labels.labelled_rate >= 0.995
+    assert labels.late == 0
