@@ -6,25 +6,14 @@ the same run.
 
 Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios."""
 
-import time
-
 import cv2
 import numpy as np
 
 from mocapd.daemon.detect import Detector
 from mocapd.sim.render import SpotRenderer
+from timing import median_s
 
 RUNS, CALLS = 9, 100
-
-
-def median_s(fn) -> float:
-    runs = []
-    for _ in range(RUNS):
-        start = time.perf_counter()
-        for _ in range(CALLS):
-            fn()
-        runs.append((time.perf_counter() - start) / CALLS)
-    return float(np.median(runs))
 
 
 def frame_with_40_markers() -> tuple[np.ndarray, np.ndarray]:
@@ -51,9 +40,9 @@ def main() -> None:
     found = detector.blobs(image)[0]
     sbd = blob_detector(detector.settings.threshold_dn)
     assert len(found) == 40 and len(sbd.detect(image)) == 40, "both must find the 40 markers"
-    copy_s = median_s(image.copy)
-    ours_s = median_s(lambda: detector.blobs(image))
-    sbd_s = median_s(lambda: sbd.detect(image))
+    copy_s = median_s(image.copy, runs=RUNS, calls=CALLS)
+    ours_s = median_s(lambda: detector.blobs(image), runs=RUNS, calls=CALLS)
+    sbd_s = median_s(lambda: sbd.detect(image), runs=RUNS, calls=CALLS)
     print(f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
           f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
           f"({sbd_s * 1e3:.2f} ms; target >= 15x)")

@@ -5,25 +5,13 @@ the same frame measured in the same run, and the cost of a whole 8-camera frame 
 
 Each figure is the median of 7 runs of 200 frames; the machine is shared, so read the ratios."""
 
-import time
-
 import numpy as np
 
 from mocapd.sim.render import SpotRenderer
 from mocapd.sim.world import SimSpec, SimWorld
+from timing import median_s
 
 RUNS, FRAMES = 7, 200
-
-
-def median_s(fn) -> float:
-    """Median seconds per call of ``fn`` over RUNS runs of FRAMES calls."""
-    runs = []
-    for _ in range(RUNS):
-        start = time.perf_counter()
-        for _ in range(FRAMES):
-            fn()
-        runs.append((time.perf_counter() - start) / FRAMES)
-    return float(np.median(runs))
 
 
 def main() -> None:
@@ -32,8 +20,8 @@ def main() -> None:
     centres = np.column_stack([rng.uniform(30, 1250, 40), rng.uniform(30, 994, 40)])
     diameters, peaks = rng.uniform(4, 15, 40), np.full(40, 200.0)
     frame = renderer.render(centres, diameters, peaks)
-    copy_s = median_s(frame.copy)
-    render_s = median_s(lambda: renderer.render(centres, diameters, peaks))
+    copy_s = median_s(frame.copy, runs=RUNS, calls=FRAMES)
+    render_s = median_s(lambda: renderer.render(centres, diameters, peaks), runs=RUNS, calls=FRAMES)
     print(f"render 1280x1024, 40 markers: {1 / render_s:,.0f} frames/s ({render_s * 1e3:.3f} ms; "
           f"{render_s / copy_s:.1f}x a plain copy of {copy_s * 1e3:.3f} ms); target >= 2000 frames/s")
 
@@ -45,7 +33,7 @@ def main() -> None:
         for c in range(len(world.cameras)):
             world.render(c, s, exposure_us=500.0, gain_db=0.0)
 
-    set_s = median_s(frame_set)
+    set_s = median_s(frame_set, runs=RUNS, calls=FRAMES)
     print(f"default world, 8 cameras: one frame set in {set_s * 1e3:.2f} ms "
           f"({set_s * 200 * 100:.0f}% of one core at 200 Hz; {set_s / copy_s / 8:.1f}x a copy per camera)")
 
