@@ -111,6 +111,8 @@ def static_range(spec: str, numbers: np.ndarray) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not (args.rate_hz > 0 and np.isfinite(args.rate_hz)):
+        raise ConfigError(f"--rate-hz: expected a positive frame rate, got {args.rate_hz}")
     calibration = calfile.load(args.calibration)
     markerset = load_markerset(args.markerset)
     numbers, framesets = read_centroids(args.centroids, calibration)
@@ -141,16 +143,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a positive frame rate in Hz, got {text!r}")
-    return value
-
-
 def register(commands: argparse._SubParsersAction) -> None:
     p = commands.add_parser("reconstruct", help="labelled 3-D markers from recorded centroids, offline, to C3D",
                             description=__doc__.split("\n\n")[0])
@@ -160,6 +152,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--static", required=True,
                    help="FIRST-LAST: the frames in which the subject stands still in the standard pose")
     p.add_argument("--out", required=True, help="the C3D (or .trc) file to write")
-    p.add_argument("--rate-hz", type=_rate, default=100.0, help="the frame rate (default 100 Hz)")
+    p.add_argument("--rate-hz", type=float, default=100.0, help="the frame rate (default 100 Hz)")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
     p.set_defaults(func=run)

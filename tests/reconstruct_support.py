@@ -318,6 +318,10 @@ class PointScore:
     ghosts: int = 0
     seen3: int = 0
     found3: int = 0
+    detected3: int = 0
+    """Markers whose own centroids were detected in 3+ cameras (not merged with another's, not lost) ..."""
+    found_detected3: int = 0
+    """... and of those, the ones found: the correspondence's own recall."""
     error2: float = 0.0
     optimal2: float = 0.0
     compared: int = 0
@@ -331,6 +335,9 @@ class PointScore:
         three = frame.visible.sum(axis=0) >= 3
         self.seen3 += int(three.sum())
         self.found3 += int((found & three).sum())
+        detected = sum(np.bincount(ids[ids >= 0], minlength=len(found)) > 0 for ids in frame.marker_of) >= 3
+        self.detected3 += int(detected.sum())
+        self.found_detected3 += int((found & detected).sum())
         real = np.flatnonzero(who >= 0)
         both = real[np.isfinite(optimal_mm[who[real]]).all(axis=1)]
         truth = frame.truth_mm[who[both]]
@@ -355,7 +362,8 @@ class PointScore:
         return float(np.sqrt(self.optimal2 / max(self.compared, 1)))
 
     def line(self) -> str:
-        return (f"recall {100 * self.recall3:.3f} % of {self.seen3} markers seen by 3+ cameras, ghosts "
+        return (f"recall {100 * self.recall3:.3f} % of {self.seen3} markers seen by 3+ cameras "
+                f"({100 * self.found_detected3 / max(self.detected3, 1):.3f} % of those detected in 3+), ghosts "
                 f"{self.ghosts} of {self.points} points ({100 * self.ghost_rate:.3f} %), 3-D RMS {self.rms_mm:.4f} "
                 f"mm vs {self.optimal_rms_mm:.4f} mm from the true correspondences "
                 f"({self.rms_mm / max(self.optimal_rms_mm, 1e-12):.3f}x)")

@@ -181,7 +181,7 @@ class Tracker:
     def _extrapolated(self) -> Pose:
         """The segments' poses one frame on, at constant velocity (the current pose where the last is unknown)."""
         R, O = self._pose.R, self._pose.O
-        both = (self._pose.valid & self._previous.valid)[:, None]
+        both = (_posed(self._pose) & _posed(self._previous))[:, None]
         R_next = np.where(both[:, :, None], R @ np.swapaxes(self._previous.R, 1, 2) @ R, R)
         return Pose(R_next, np.where(both, 2 * O - self._previous.O, O))
 
@@ -287,7 +287,7 @@ class Tracker:
         free[point[point >= 0]] = False
         if not free.any():
             return taken
-        for s in np.flatnonzero(~pose.valid & np.isfinite(self._last_origin).all(axis=1)):
+        for s in np.flatnonzero(~_posed(pose) & np.isfinite(self._last_origin[:, 0])):
             rows = np.flatnonzero(self._row_segment == s)
             members = self._row_marker[rows]
             held = point[members] >= 0
@@ -315,18 +315,17 @@ class Tracker:
         self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
 
     def _remember_origins(self) -> None:
-        ok = self._pose.valid
-        self._last_origin[ok] = self._pose.O[ok]
+        self._last_origin = np.where(_posed(self._pose)[:, None], self._pose.O, self._last_origin)
 
     # --- state --------------------------------------------------------------------------------------------------
 
     def _update(self, measured: np.ndarray) -> None:
         """The markers' positions, velocities (mm/frame) and ages after a frame."""
-        seen = np.isfinite(measured).all(axis=1)
-        recent = seen & (self.age <= self.settings.coast_frames)
-        self.velocity[recent] = (measured[recent] - self.position[recent]) / (self.age[recent, None] + 1)
-        self.velocity[seen & ~recent] = 0.0
-        self.position[seen] = measured[seen]
+        seen = np.isfinite(measured[:, 0])
+        recent = (seen & (self.age <= self.settings.coast_frames))[:, None]
+        step = (measured - self.position) / (self.age[:, None] + 1)
+        self.velocity = np.where(seen[:, None], np.where(recent, step, 0.0), self.velocity)
+        self.position = np.where(seen[:, None], measured, self.position)
         self.age = np.where(seen, 0, np.minimum(self.age + 1, NEVER))
 
     def _follow(self, points: np.ndarray) -> None:
@@ -346,6 +345,11 @@ class Tracker:
         self._tracks = np.concatenate([self._tracks[keep], points[new]])
         self._track_velocity = np.concatenate([self._track_velocity[keep], np.zeros((len(new), 3))])
         self._track_age = np.concatenate([self._track_age[keep], np.zeros(len(new), int)])
+
+
+def _posed(pose: Pose) -> np.ndarray:
+    """(S,) the segments whose pose is known (a fit that failed is NaN throughout)."""
+    return np.isfinite(pose.O[:, 0])
 
 
 def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:

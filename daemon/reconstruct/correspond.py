@@ -2,34 +2,36 @@
 
 Input: one frame set, the undistorted centroids of every camera (``Centroids.uv_px``, (n_c, 2) px, in the
 calibration's camera order), and optionally the tracker's predictions for this frame ((L, 3) mm, NaN where a marker
-has none). Output (:class:`Markers3D`): the points (N, 3) mm, the centroid each camera contributed ((N, C), −1
-where none), the camera count, and the residuals (RMS px and mm/ray) of :mod:`.triangulate`.
-
-Two passes, both vectorised over points and cameras:
+has none) with their uncertainty (L,) mm. Output (:class:`Markers3D`): the points (N, 3) mm, the centroid each
+camera contributed ((N, C), −1 where none), the camera count, the residuals (RMS px and mm/ray) of
+:mod:`.triangulate`, and which prediction found each point. Everything is vectorised over points and cameras.
 
 1. **Predicted** (cheap, and the usual case while tracking). Each prediction is projected into every camera and
-   claims the nearest free centroid within its gate (the tracker's uncertainty in mm, projected), when the two are
-   each other's nearest. The rays are
-   triangulated, a ray whose reprojection error exceeds ``reprojection_px`` is dropped (the worst first), and
-   centroids the point projects onto in cameras it has no ray from yet are added. A predicted point needs two
-   rays: a prediction resolves what two cameras alone cannot.
-2. **Unpredicted**, on the centroids still free. Every camera pair gives candidate pairs of centroids, each within
-   ``epipolar_px`` of the other's epipolar line (x_bᵀ F x_a = 0). Each candidate's two rays meet (nearly) at a seed
-   point, which is projected into every other camera to collect the free centroids it explains. Candidates with the
-   same rays are one hypothesis. Hypotheses are then accepted in rounds: a hypothesis wins when it scores best
-   (more cameras, then a smaller residual) among all hypotheses sharing any of its centroids; winners take their
-   centroids, the losers lose those rays, and the next round runs on what is left. So a ghost — rays of different
-   markers that happen to meet — loses its rays to the real markers, which are seen by more cameras.
+   claims the free centroid nearest to its projection, within its uncertainty projected at its depth, when it is
+   also the prediction projecting nearest to that centroid. Two rays make a predicted point: a prediction resolves
+   what two cameras alone cannot.
+2. **Unpredicted**, on the centroids left. For every camera pair, the pairs of centroids that lie within
+   ``epipolar_px`` of each other's epipolar line (x_bᵀ F x_a = 0) are candidates; their two rays meet, nearly, at
+   a seed point. Every camera pair that sees a marker gives a seed within a fraction of a millimetre of it, so one
+   seed per 2 mm voxel is kept. Each seed is projected into the other cameras and collects the free centroids
+   within ``reprojection_px``; seeds with the same rays are one hypothesis, triangulated (linear DLT) and cleaned
+   of rays that do not fit (below). Hypotheses are accepted in rounds: one wins when it scores best (more rays,
+   then a smaller residual) among all the live hypotheses that share any of its centroids; the winners take their
+   centroids, the others lose those rays and are scored again, until no hypothesis wins.
 
-Ghost rejection. An unpredicted point must be consistent with every camera that should see it: each camera in
-whose image it lies (in front, inside the border) must either contribute a ray or show a centroid there (one
-taken by another point, for two markers in line). A real marker hidden from a camera by the body fails this, and is
-left to the tracker (which predicts it) — the price of ghosts ≤ 0.05 %. An unpredicted point seen by exactly two
-cameras is accepted only when unambiguous: neither of its centroids is part of any other hypothesis.
-
-Finally all points are triangulated together (maximum likelihood), rays that do not fit are dropped, and an
-unpredicted point closer than ``separation_mm`` to a predicted one (the same marker, from the rays its prediction
-missed) is dropped.
+   Ghost rejection. A ghost — rays of different markers that happen to meet — loses its rays to the real markers,
+   which more cameras see, and is left with too few. A hypothesis left with two rays is accepted only when it is
+   unambiguous (no other live hypothesis uses its centroids) and consistent with every camera that should see it:
+   each camera in whose image it lies (in front, ``border_px`` inside the edges) gives it a ray or shows a centroid
+   there (taken by another point, for two markers in line). The same test is not asked of points with three rays
+   or more: the body hides a marker from about a third of the cameras, so a camera's silence is no evidence then,
+   while three rays that meet are. A marker hidden from all but two cameras is left to the tracker's prediction.
+3. **All points** are triangulated together (maximum likelihood, unless ``refine`` is off). A ray is an outlier when its reprojection error
+   exceeds ``reprojection_px``, or ``outlier_factor`` times the median RMS residual of the frame's points (a spot
+   of two merged markers, or another marker's that passed within the radius): the worst is dropped and the point
+   triangulated again, while any is left. Free centroids within ``reprojection_px`` of a point's projection, in
+   cameras it has no ray from, are then added to it. An unpredicted point within ``separation_mm`` of a predicted
+   one (the same marker, from rays its prediction missed) is dropped.
 """
 
 from __future__ import annotations
@@ -56,9 +58,9 @@ SEED_VOXEL_MM = 2.0
 """Seeds (candidate pairs' ray midpoints) in the same voxel of this size are one: every camera pair that sees a
 marker gives a seed within a fraction of a millimetre of it."""
 _VOXEL_KEY = np.array([1, 1 << 21, 1 << 42])
+"""Packs voxel indices (within ±2²⁰ voxels: ±2 km) into one int64 key."""
 _FAR = 1e9
 """A coordinate (px) for what may not match: its squared distance to anything real is huge."""
-"""Packs voxel indices (within ±2²⁰ voxels: ±2 km) into one int64 key."""
 MAX_ROUNDS = 8
 """Rounds of hypothesis selection (each accepts every local winner; two or three usually settle a frame)."""
 
@@ -78,6 +80,9 @@ class CorrespondConfig:
     dropped (a ray of another marker, or of two merged ones, that passed within ``reprojection_px``)."""
     border_px: float = config.setting(4.0, ge=0)
     """A camera should see a point that projects this far inside its image, or further."""
+    refine: bool = True
+    """Triangulate the points by maximum likelihood (:mod:`.triangulate`'s refinement); off, by the linear DLT,
+    which is cheaper and weighs each camera by the depth of the point (docs/reconstruction.md compares them)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -125,8 +130,8 @@ class Reconstructor:
         P = calibration.P
         self.n_cameras = len(P)
         self._P = P
-        self._triangulator = Triangulator(P)
         self._linear = Triangulator(P, refine=False)
+        self._triangulator = Triangulator(P) if settings.refine else self._linear
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
         self._hi_u, self._hi_v = (size - 0.5 - settings.border_px).T[:, :, None]    # (C, 1) each
@@ -198,8 +203,8 @@ class Reconstructor:
 
     def _nearest(self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
                  ) -> np.ndarray:
-        """For each projection (C, K, 2) where ``usable`` (C, K): the nearest ``free`` (C, n) centroid within
-        ``radius_px`` (C, K) (−1: none)."""
+        """(C, K): for each projection (C, K, 2) where ``usable`` (C, K), the nearest ``free`` (C, n) centroid within
+        ``radius_px`` (−1: none)."""
         d2 = self._distance2(proj, usable, uv, free)
         best = d2.argmin(axis=2)
         C, K = best.shape
@@ -267,9 +272,9 @@ class Reconstructor:
         return rays, origin
 
     def _grow(self, uv: np.ndarray, free: np.ndarray, solved: tuple):
-        """Add to the points of ``solved`` (:meth:`_solve`'s Triangulation and rays) the free centroids they project onto (within
-        ``reprojection_px``) in cameras they have no ray from, and triangulate those points again. Returns the
-        Triangulation and the rays."""
+        """Add to the points of ``solved`` (:meth:`_solve`'s Triangulation and rays) the free centroids they project
+        onto (within ``reprojection_px``) in cameras they have no ray from, and triangulate those points again.
+        Returns the Triangulation and the rays."""
         tri, rays = solved
         if not free.any() or not len(rays):
             return tri, rays
