@@ -260,7 +260,60 @@ class ModelConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SyncConfig:
+    """``[sync]``: how the frame-set assembler (``daemon/assemble.py``) groups the cameras' frames."""
+    mode: Literal["hardware", "software"] = "hardware"
+    """``hardware``: by trigger pulse; ``software``: by timestamp (cameras without a trigger input)."""
+    deadline_ms: float = setting(20.0, gt=0, le=1000)
+    """A frame set goes out at the latest this long after its trigger (host time), with the cameras that made it."""
+    tolerance_us: float = setting(500.0, gt=0, le=100_000)
+    """Hardware sync: a frame whose device time is further than this from every pulse is out of sync."""
+    latency_ms: float = setting(2.0, ge=-100, le=1000)
+    """Hardware sync: the shortest delay from a pulse's host time to its frame's arrival, used to anchor a camera
+    until a camera's own delay is measured; it must be right to within half a trigger period."""
+    software_tolerance_ms: float = setting(4.0, gt=0, le=1000)
+    """Software sync: frames of one set lie within this of its first frame."""
+    max_pending: int = setting(256, ge=1, le=100_000)
+    """Frames of one camera waiting for their pulse; beyond this the oldest is dropped and counted."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SocketConfig:
+    """What a ZeroMQ socket of the daemon binds to, and how it is secured (``docs/configuration.md``)."""
+    endpoint: str
+    allow_remote: bool = False
+    """An endpoint that is not loopback (nor ipc:// or inproc://) is refused unless this is true."""
+    curve_secret_key: str | None = None
+    """Path of the server's CURVE key file (``zmq.auth.create_certificates``): clients must know its public key,
+    and traffic is encrypted."""
+    curve_clients: str | None = None
+    """Directory of the public key files of the clients allowed in (needs ``curve_secret_key``); without it, any
+    client that knows the server key may connect."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PublishConfig(SocketConfig):
+    """``[publish]``: the ZeroMQ PUB socket (topics ``pose``, ``markers``, ``status``, ``description``)."""
+    endpoint: str = "tcp://127.0.0.1:5570"
+    send_hwm: int = setting(64, ge=1, le=1_000_000)
+    """Messages queued per subscriber; beyond this, messages to a slow subscriber are dropped and counted."""
+    description_interval_s: float = setting(1.0, gt=0, le=3600)
+    """The ``description`` message is re-sent this often (and at once when it changes)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig(SocketConfig):
+    """``[control]``: the ZeroMQ control socket (JSON requests and replies)."""
+    endpoint: str = "tcp://127.0.0.1:5571"
+    max_request_bytes: int = setting(65536, ge=256, le=16 * 1024 * 1024)
+    """Longer requests are answered with an error, unread."""
+
+
+@dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
     log: LogConfig = LogConfig()
     model: ModelConfig = ModelConfig()
+    sync: SyncConfig = SyncConfig()
+    publish: PublishConfig = PublishConfig()
+    control: ControlConfig = ControlConfig()

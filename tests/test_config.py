@@ -82,3 +82,33 @@ def test_example_config_is_valid():
     from conftest import ROOT
     cfg = load(DaemonConfig, ROOT / "systemd" / "mocapd.toml")
     assert cfg.model.markerset == "lower-extremity"
+
+
+def test_example_config_shows_the_defaults_of_the_daemon_sections():
+    from conftest import ROOT
+    cfg = load(DaemonConfig, ROOT / "systemd" / "mocapd.toml")
+    assert (cfg.sync, cfg.publish, cfg.control) == (DaemonConfig().sync, DaemonConfig().publish,
+                                                     DaemonConfig().control)
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[sync]\nmode = "ptp"', "sync.mode: expected one of 'hardware', 'software'"),
+    ('[sync]\ndeadline_ms = 0', "sync.deadline_ms: expected a number > 0 and <= 1000, got 0"),
+    ('[publish]\nsend_hwm = 0', "publish.send_hwm: expected an integer >= 1"),
+    ('[publish]\nendpoint = 5570', "publish.endpoint: expected a string, got 5570"),
+    ('[control]\nmax_request_bytes = 10', "control.max_request_bytes: expected an integer >= 256"),
+    ('[control]\nport = 1', "control.port: unknown key"),
+])
+def test_daemon_sections_name_their_bad_keys(text, message):
+    with pytest.raises(ConfigError, match=message):
+        loads(DaemonConfig, text, source="mocapd.toml")
+
+
+def test_every_daemon_key_is_documented_and_in_the_example():
+    from conftest import ROOT
+    doc = (ROOT / "docs" / "configuration.md").read_text()
+    example = (ROOT / "systemd" / "mocapd.toml").read_text()
+    for section in dataclasses.fields(DaemonConfig):
+        for key in dataclasses.fields(getattr(DaemonConfig(), section.name)):
+            assert f"`{section.name}.{key.name}`" in doc, f"{section.name}.{key.name} not in configuration.md"
+            assert f"{key.name} =" in example, f"{section.name}.{key.name} not in systemd/mocapd.toml"
