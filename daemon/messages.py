@@ -1,0 +1,318 @@
+"""Every message mocapd puts on the wire, built and parsed here and nowhere else (docs/protocol.md is the spec).
+
+Publishing (ZeroMQ PUB): multipart ``[topic, json]`` with the topics :data:`POSE`, :data:`MARKERS`, :data:`STATUS`
+and :data:`DESCRIPTION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}}`` answered by
+``{"ok": true, "result": ...}`` or ``{"ok": false, "error": {"code": ..., "message": ...}}``. Every JSON object
+mocapd sends carries ``schema_version`` (:data:`SCHEMA_VERSION`, not the package version): a client accepts the
+same major version and ignores keys it does not know.
+
+The builders take the stages' own outputs (:class:`~mocapd.daemon.assemble.FrameSet`, the assembler's
+:class:`~mocapd.daemon.assemble.CameraSyncStats`, :class:`~mocapd.daemon.model.pose.Kinematics`, the identifier's
+``LabelledMarkers``, the :class:`~mocapd.daemon.model.markerset.MarkerSet`) and return bytes; the parsers take
+bytes and return plain JSON values, raising :class:`~mocapd.daemon.errors.ProtocolError` for anything malformed,
+truncated or too long. Positions are mm, angles degrees, times integer ns of the host's ``CLOCK_MONOTONIC``
+(``time.monotonic_ns()``, the same for every process on the host); NaN goes out as ``null``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from .assemble import CameraSyncStats, FrameSet
+from .errors import ProtocolError
+from .model.markerset import MarkerSet
+from .model.pose import Kinematics
+
+SCHEMA_VERSION = "1.0"
+"""``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
+
+POSE, MARKERS, STATUS, DESCRIPTION = b"pose", b"markers", b"status", b"description"
+TOPICS = (POSE, MARKERS, STATUS, DESCRIPTION)
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
+"""A published message longer than this is refused by :func:`parse` (a marker cloud is far smaller)."""
+ANGLE_ORDER = ("flexion", "adduction", "rotation")
+Mode = Literal["live", "replay"]
+
+_REQUIRED = {
+    POSE: ("frame", "trigger_index", "t_trigger_ns", "t_complete_ns", "t_publish_ns", "mode", "recording",
+           "cameras", "segments", "joint_angles_deg"),
+    MARKERS: ("frame", "trigger_index", "t_trigger_ns", "t_publish_ns", "labelled", "unlabelled"),
+    STATUS: ("t_publish_ns", "mode", "recording", "rate_hz", "frames", "cameras", "stages", "latency_ms"),
+    DESCRIPTION: ("markerset", "segments", "joints", "markers", "cameras", "angle_order"),
+}
+
+
+# --- values ---------------------------------------------------------------------------------------------------
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _vec(v: np.ndarray) -> list[float] | None:
+    """A finite array as (nested) lists of floats; None when any element is NaN."""
+    v = np.asarray(v, dtype=float)
+    return v.tolist() if np.isfinite(v).all() else None
+
+
+def _dump(obj: dict[str, Any]) -> bytes:
+    return json.dumps({"schema_version": SCHEMA_VERSION, **obj}, allow_nan=False, separators=(",", ":")).encode()
+
+
+# --- publishing: builders -------------------------------------------------------------------------------------
+
+def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, CameraSyncStats], *, t_publish_ns: int,
+         mode: Mode = "live", recording: bool = False, row: int = 0) -> list[bytes]:
+    """The ``pose`` message of one frame set: its timing, per-camera counters (``stats``, the assembler's), and
+    frame ``row`` of ``kinematics`` (segment poses and joint angles; the live pipeline's has one row)."""
+    present = set(frame_set.present)
+    segments = []
+    for name, fit in kinematics.segments.items():
+        tracked = bool(fit.tracked[row])
+        R = fit.pose.R[row]
+        segments.append({
+            "name": name,
+            "tracked": tracked,
+            "origin_mm": _vec(fit.pose.O[row]) if tracked else None,
+            "R": _vec(R) if tracked else None,
+            "quaternion_wxyz": _vec(fit.pose.quaternion_wxyz()[row]) if tracked else None,
+            "residual_mm": _num(fit.residual_mm[row]) if tracked else None,
+            "markers_used": int(fit.markers_used[row]),
+        })
+    return [POSE, _dump({
+        "frame": frame_set.frame,
+        "run": frame_set.run,
+        "trigger_index": frame_set.index,
+        "t_board_us": frame_set.t_board_us,
+        "t_trigger_ns": frame_set.t_trigger_ns,
+        "t_complete_ns": frame_set.t_complete_ns,
+        "t_publish_ns": t_publish_ns,
+        "skew_ns": frame_set.skew_ns,
+        "mode": mode,
+        "recording": recording,
+        "cameras": {cid: {"present": cid in present, "dropped": stats[cid].dropped,
+                          "out_of_sync": stats[cid].out_of_sync} for cid in frame_set.camera_ids},
+        "segments": segments,
+        "joint_angles_deg": {name: [_num(a) for a in angles[row]] for name, angles in kinematics.angles_deg.items()},
+    })]
+
+
+def markers(frame_set: FrameSet, labelled: Any, *, t_publish_ns: int) -> list[bytes]:
+    """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``,
+    ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), and ``markers``, the
+    frame's :class:`~mocapd.daemon.reconstruct.correspond.Markers3D`). Each marker carries its residual (the mean
+    distance from the point to its rays, mm), the cameras whose rays made it, and flags: ``occluded`` (not seen),
+    ``predicted`` (found from the tracker's prediction), ``reidentified`` (labelled again by its segment's
+    geometry)."""
+    m3 = labelled.markers
+    cams = np.asarray(m3.camera_ids)
+
+    def point(i: int) -> tuple[list[float] | None, float | None, list[str]]:
+        return _vec(m3.points_mm[i]), _num(m3.ray_mm[i]), cams[m3.rays[i] >= 0].tolist()
+
+    out = []
+    for j, name in enumerate(labelled.names):
+        i = int(labelled.point[j])
+        if i < 0:
+            out.append({"name": name, "xyz_mm": None, "residual_mm": None, "cameras": [], "flags": ["occluded"]})
+            continue
+        xyz, residual, seen_by = point(i)
+        flags = (["predicted"] if m3.predicted[i] >= 0 else []) + (["reidentified"] if labelled.reidentified[j]
+                                                                    else [])
+        out.append({"name": name, "xyz_mm": xyz, "residual_mm": residual, "cameras": seen_by, "flags": flags})
+    unlabelled = []
+    for i in np.asarray(labelled.unlabelled, dtype=int):
+        xyz, residual, seen_by = point(int(i))
+        unlabelled.append({"xyz_mm": xyz, "residual_mm": residual, "cameras": seen_by})
+    return [MARKERS, _dump({"frame": frame_set.frame, "trigger_index": frame_set.index,
+                            "t_trigger_ns": frame_set.t_trigger_ns, "t_publish_ns": t_publish_ns,
+                            "labelled": out, "unlabelled": unlabelled})]
+
+
+@dataclasses.dataclass(frozen=True)
+class Latency:
+    """Frames-complete → publish latency over the last status period, ms (None before the first frame)."""
+    p50: float | None = None
+    p99: float | None = None
+    max: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """What the ``status`` message reports (about once a second). ``cameras``: the assembler's counters per
+    camera, and ``lost`` the cameras that are not connected; ``stages``: per pipeline stage or sink, its counters
+    (``dropped`` at least)."""
+    mode: Mode
+    recording: bool
+    rate_hz: float
+    frames: int
+    cameras: Mapping[str, CameraSyncStats]
+    stages: Mapping[str, Mapping[str, int]]
+    lost: frozenset[str] = frozenset()
+    latency_ms: Latency = Latency()
+    trigger: Mapping[str, int | bool] | None = None
+    """The trigger board's counters (``TriggerStats`` as a mapping), when there is one."""
+
+
+def status(s: Status, *, t_publish_ns: int) -> list[bytes]:
+    """The ``status`` message."""
+    return [STATUS, _dump({
+        "t_publish_ns": t_publish_ns,
+        "mode": s.mode,
+        "recording": s.recording,
+        "rate_hz": _num(s.rate_hz),
+        "frames": s.frames,
+        "cameras": {cid: {"connected": cid not in s.lost, **dataclasses.asdict(stats)}
+                    for cid, stats in s.cameras.items()},
+        "stages": {name: dict(counters) for name, counters in s.stages.items()},
+        "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
+        "trigger": None if s.trigger is None else dict(s.trigger),
+    })]
+
+
+def description(markerset: MarkerSet, camera_ids: Sequence[str]) -> list[bytes]:
+    """The ``description`` message: the names a client needs to read the others (segments with their parents in
+    the joint hierarchy, joints, markers, cameras, the order of the angles)."""
+    parent = {j.distal: j.proximal for j in markerset.joints.values()}
+    return [DESCRIPTION, _dump({
+        "markerset": markerset.name,
+        "segments": [{"name": name, "parent": parent.get(name), "side": seg.side}
+                     for name, seg in markerset.segments.items()],
+        "joints": [{"name": name, "proximal": j.proximal, "distal": j.distal} for name, j in markerset.joints.items()],
+        "markers": list(markerset.markers),
+        "cameras": list(camera_ids),
+        "angle_order": list(ANGLE_ORDER),
+    })]
+
+
+# --- publishing: parser ---------------------------------------------------------------------------------------
+
+def parse(frames: Sequence[bytes]) -> tuple[bytes, dict[str, Any]]:
+    """A received PUB message → ``(topic, message)``. ProtocolError when it is not two frames, the topic is
+    unknown, it is longer than :data:`MAX_MESSAGE_BYTES`, not a JSON object, of another major version, or
+    lacks a key of its topic."""
+    if len(frames) != 2:
+        raise ProtocolError(f"a published message has 2 frames [topic, json], got {len(frames)}")
+    topic, body = bytes(frames[0]), frames[1]
+    if topic not in _REQUIRED:
+        raise ProtocolError(f"unknown topic {topic[:40]!r} (expected one of "
+                            f"{', '.join(t.decode() for t in TOPICS)})")
+    message = _load(body, MAX_MESSAGE_BYTES, what=f"{topic.decode()} message")
+    check_version(message, what=f"{topic.decode()} message")
+    missing = [k for k in _REQUIRED[topic] if k not in message]
+    if missing:
+        raise ProtocolError(f"{topic.decode()} message lacks {', '.join(missing)}")
+    return topic, message
+
+
+def check_version(message: Mapping[str, Any], *, what: str) -> None:
+    """ProtocolError unless ``message`` has a ``schema_version`` of our major version."""
+    version = message.get("schema_version")
+    if not isinstance(version, str) or version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+        raise ProtocolError(f"{what}: schema_version {version!r} is not compatible with {SCHEMA_VERSION}")
+
+
+def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
+    if len(body) > max_bytes:
+        raise ProtocolError(f"{what} is {len(body)} bytes, more than {max_bytes}")
+    try:
+        value = json.loads(bytes(body).decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ProtocolError(f"{what} is not UTF-8 ({e.reason} at byte {e.start})") from e
+    except json.JSONDecodeError as e:
+        raise ProtocolError(f"{what} is not valid JSON: {e.msg} at character {e.pos}"
+                            + (" (truncated?)" if e.pos >= len(body) - 1 else "")) from e
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
+    return value
+
+
+# --- control ----------------------------------------------------------------------------------------------------
+
+ERROR_CODES = ("too-large", "bad-json", "bad-request", "unknown-command", "bad-args", "not-available", "failed",
+               "internal")
+"""The ``error.code`` of a failed reply (docs/protocol.md, "Errors")."""
+
+
+class RequestError(ProtocolError):
+    """A control request that cannot be carried out; :attr:`code` is one of :data:`ERROR_CODES`."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclasses.dataclass(frozen=True)
+class Request:
+    cmd: str
+    args: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Reply:
+    """A control reply: ``ok`` and a ``result``, or ``code`` and ``message`` of the error."""
+    ok: bool
+    result: Any = None
+    code: str | None = None
+    message: str | None = None
+
+
+def request(cmd: str, args: Mapping[str, Any] | None = None) -> bytes:
+    """A control request (what ``mocapctl`` sends)."""
+    return _dump({"cmd": cmd, "args": dict(args or {})})
+
+
+def parse_request(body: bytes, *, max_bytes: int) -> Request:
+    """A control request → :class:`Request`; :class:`RequestError` (``too-large``, ``bad-json``,
+    ``bad-request``) when it is not ``{"cmd": str, "args": object}``. A missing ``args`` is ``{}``;
+    ``schema_version`` is optional in requests, and checked when present."""
+    if len(body) > max_bytes:
+        raise RequestError("too-large", f"request is {len(body)} bytes, more than {max_bytes}")
+    try:
+        message = _load(body, max_bytes, what="request")
+    except ProtocolError as e:
+        raise RequestError("bad-json", str(e)) from e
+    if "schema_version" in message:
+        try:
+            check_version(message, what="request")
+        except ProtocolError as e:
+            raise RequestError("bad-request", str(e)) from e
+    cmd, args = message.get("cmd"), message.get("args", {})
+    unknown = sorted(set(message) - {"cmd", "args", "schema_version"})
+    if not isinstance(cmd, str) or not cmd:
+        raise RequestError("bad-request", 'request has no "cmd" string')
+    if not isinstance(args, dict):
+        raise RequestError("bad-request", f'"args" must be an object, got {type(args).__name__}')
+    if unknown:
+        raise RequestError("bad-request", f"request has unknown keys: {', '.join(unknown)[:200]}")
+    return Request(cmd, args)
+
+
+def reply_ok(result: Any = None) -> bytes:
+    return _dump({"ok": True, "result": result})
+
+
+def reply_error(code: str, message: str) -> bytes:
+    if code not in ERROR_CODES:
+        raise ValueError(f"unknown error code {code!r}")
+    return _dump({"ok": False, "error": {"code": code, "message": message}})
+
+
+def parse_reply(body: bytes) -> Reply:
+    """A control reply → :class:`Reply`; ProtocolError when it is malformed."""
+    message = _load(body, MAX_MESSAGE_BYTES, what="reply")
+    check_version(message, what="reply")
+    ok = message.get("ok")
+    if ok is True:
+        return Reply(True, message.get("result"))
+    error = message.get("error")
+    if ok is not False or not isinstance(error, dict) or not isinstance(error.get("code"), str) \
+            or not isinstance(error.get("message"), str):
+        raise ProtocolError('reply is neither {"ok": true, "result": ...} nor {"ok": false, "error": {...}}')
+    return Reply(False, code=error["code"], message=error["message"])

@@ -1,0 +1,171 @@
+"""The wire messages: built from the stages' outputs, valid against docs/schema, round-tripped over a real ZeroMQ
+socket, and every malformed, truncated or oversized input refused with a clear ProtocolError."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import jsonschema
+import numpy as np
+import pytest
+import zmq
+
+from conftest import ROOT
+from message_support import (CAMERAS, MARKERSET, frame_set, kinematics, labelled_markers, stats, status,
+                             validate)
+from mocapd.daemon import messages
+from mocapd.daemon.errors import ProtocolError
+
+
+def test_the_spec_and_the_code_have_the_same_schema_version():
+    doc = (ROOT / "docs" / "protocol.md").read_text()
+    (version,) = re.findall(r"^schema_version: (\S+)$", doc, re.M)
+    assert version == messages.SCHEMA_VERSION
+    common = json.loads((ROOT / "docs" / "schema" / "common.json").read_text())
+    assert re.fullmatch(common["$defs"]["version"]["pattern"], messages.SCHEMA_VERSION)
+
+
+def every_message() -> list[list[bytes]]:
+    k, _ = kinematics()
+    fs = frame_set()
+    return [messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 400_000, recording=True),
+            messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
+            messages.status(status(), t_publish_ns=10**12),
+            messages.description(MARKERSET, CAMERAS)]
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_every_message_fits_its_schema_and_parses_back(index):
+    frames = every_message()[index]
+    topic, message = messages.parse(frames)
+    assert topic == frames[0] and message["schema_version"] == messages.SCHEMA_VERSION
+    validate(topic.decode(), message)
+
+
+def test_pose_carries_timing_counters_and_the_segments_in_the_documented_conventions():
+    k, Rs = kinematics()
+    fs = frame_set()
+    _, m = messages.parse(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 1))
+    assert (m["frame"], m["run"], m["trigger_index"], m["t_board_us"]) == (7, 1, 107, 35_000)
+    assert m["t_complete_ns"] - m["t_trigger_ns"] == 3_000_000 and m["t_publish_ns"] == fs.t_complete_ns + 1
+    assert m["cameras"]["cam2"] == {"present": False, "dropped": 2, "out_of_sync": 4}
+    assert m["cameras"]["cam0"]["present"] and m["mode"] == "live" and m["recording"] is False
+    segs = {s["name"]: s for s in m["segments"]}
+    assert set(segs) == set(MARKERSET.segments)
+    assert segs["l_foot"] == {"name": "l_foot", "tracked": False, "origin_mm": None, "R": None,
+                              "quaternion_wxyz": None, "residual_mm": None, "markers_used": 1}
+    pelvis = segs["pelvis"]
+    np.testing.assert_allclose(pelvis["R"], Rs["pelvis"])
+    # The quaternion [w, x, y, z] rotates LCS vectors into the GCS: it is Rᵀ, with w >= 0.
+    w, x, y, z = pelvis["quaternion_wxyz"]
+    q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(q, Rs["pelvis"].T, atol=1e-12)
+    assert w >= 0 and pelvis["residual_mm"] == 0.4 and pelvis["markers_used"] == 4
+    assert m["joint_angles_deg"]["r_knee"] == [10.0, -2.5, 3.0]
+    assert m["joint_angles_deg"]["l_ankle"] == [10.0, -2.5, None]
+
+
+def test_markers_carry_residuals_cameras_flags_and_the_unlabelled():
+    _, m = messages.parse(messages.markers(frame_set(), labelled_markers(), t_publish_ns=1))
+    first, second, third = m["labelled"][:3]
+    assert first == {"name": MARKERSET.names[0], "xyz_mm": [1.0, 2.0, 3.0], "residual_mm": 0.5,
+                     "cameras": ["cam0", "cam1"], "flags": []}
+    assert second["cameras"] == ["cam0", "cam2"] and second["flags"] == ["predicted", "reidentified"]
+    assert third == {"name": MARKERSET.names[2], "xyz_mm": None, "residual_mm": None, "cameras": [],
+                     "flags": ["occluded"]}
+    assert len(m["labelled"]) == len(MARKERSET.names)
+    assert m["unlabelled"] == [{"xyz_mm": [7.0, 8.0, 9.0], "residual_mm": 0.7, "cameras": ["cam1", "cam2"]}]
+
+
+def test_status_and_description():
+    _, s = messages.parse(messages.status(status(), t_publish_ns=5))
+    assert s["cameras"]["cam2"]["connected"] is False and s["cameras"]["cam0"]["connected"] is True
+    assert s["cameras"]["cam1"]["out_of_sync"] == 2 and s["latency_ms"] == {"p50": 0.8, "p99": 2.5, "max": 3.1}
+    assert s["stages"]["publish"] == {"dropped": 3, "sent": 99} and s["trigger"]["stalled"] is False
+    _, d = messages.parse(messages.description(MARKERSET, CAMERAS))
+    parents = {seg["name"]: seg["parent"] for seg in d["segments"]}
+    assert parents["pelvis"] is None and parents["r_shank"] == "r_thigh" and parents["l_foot"] == "l_shank"
+    assert d["markers"] == list(MARKERSET.names) and d["cameras"] == list(CAMERAS)
+
+
+def test_the_schemas_have_teeth():
+    _, m = messages.parse(every_message()[0])
+    tracked = next(s for s in m["segments"] if s["tracked"])
+    for broken in ({**tracked, "R": None}, {**tracked, "quaternion_wxyz": [1, 0, 0]}, {**tracked, "tracked": "yes"}):
+        with pytest.raises(jsonschema.ValidationError):
+            validate("pose", {**m, "segments": [broken]})
+    with pytest.raises(jsonschema.ValidationError):
+        validate("pose", {**m, "mode": "archive"})
+    with pytest.raises(jsonschema.ValidationError):
+        validate("reply", {"schema_version": "1.0", "ok": False, "error": {"code": "oops", "message": ""}})
+
+
+def test_round_trip_over_a_real_socket():
+    ctx = zmq.Context.instance()
+    with ctx.socket(zmq.PAIR) as a, ctx.socket(zmq.PAIR) as b:
+        a.bind("inproc://messages-round-trip")
+        b.connect("inproc://messages-round-trip")
+        for frames in every_message():
+            a.send_multipart(frames)
+            assert b.poll(1000)
+            topic, message = messages.parse(b.recv_multipart())
+            assert topic == frames[0] and message == json.loads(frames[1])
+
+
+@pytest.mark.parametrize("frames, error", [
+    ([b"pose"], "2 frames"),
+    ([b"pose", b"{}", b"{}"], "2 frames"),
+    ([b"posture", b"{}"], "unknown topic"),
+    ([b"pose", b'{"schema_version": "1.0", "frame": 1'], "not valid JSON.*truncated"),
+    ([b"pose", b"\xff\xfe"], "not UTF-8"),
+    ([b"pose", b"[1, 2]"], "not a JSON object"),
+    ([b"pose", b'{"schema_version": "2.0"}'], "schema_version '2.0' is not compatible"),
+    ([b"pose", b'{"frame": 1}'], "schema_version None"),
+    ([b"status", b'{"schema_version": "1.3", "mode": "live"}'], "status message lacks t_publish_ns"),
+    ([b"pose", b" " * (messages.MAX_MESSAGE_BYTES + 1)], "more than"),
+])
+def test_malformed_truncated_and_oversized_messages_are_protocol_errors(frames, error):
+    with pytest.raises(ProtocolError, match=error):
+        messages.parse(frames)
+
+
+def test_a_newer_minor_version_with_more_keys_is_accepted():
+    frames = messages.description(MARKERSET, CAMERAS)
+    body = json.loads(frames[1])
+    body.update(schema_version="1.9", colour="blue")
+    assert messages.parse([frames[0], json.dumps(body).encode()])[1]["colour"] == "blue"
+
+
+@pytest.mark.parametrize("body, code", [
+    (b"x" * 300, "too-large"),
+    (b"{not json", "bad-json"),
+    (b'"status"', "bad-json"),
+    (b'{"args": {}}', "bad-request"),
+    (b'{"cmd": 3}', "bad-request"),
+    (b'{"cmd": "status", "args": [1]}', "bad-request"),
+    (b'{"cmd": "status", "extra": 1}', "bad-request"),
+    (b'{"cmd": "status", "schema_version": "0.1"}', "bad-request"),
+])
+def test_bad_requests_get_their_error_codes(body, code):
+    with pytest.raises(messages.RequestError) as e:
+        messages.parse_request(body, max_bytes=256)
+    assert e.value.code == code and isinstance(e.value, ProtocolError)
+
+
+def test_requests_and_replies_fit_their_schemas_and_round_trip():
+    body = messages.request("load-subject", {"path": "/tmp/s.toml"})
+    validate("request", json.loads(body))
+    assert messages.parse_request(body, max_bytes=1024) == messages.Request("load-subject", {"path": "/tmp/s.toml"})
+    assert messages.parse_request(b'{"cmd": "status"}', max_bytes=1024).args == {}
+    ok, err = messages.reply_ok({"a": [1, None]}), messages.reply_error("bad-args", "path: expected a string")
+    for body in (ok, err):
+        validate("reply", json.loads(body))
+    assert messages.parse_reply(ok) == messages.Reply(True, {"a": [1, None]})
+    assert messages.parse_reply(err) == messages.Reply(False, code="bad-args", message="path: expected a string")
+    with pytest.raises(ProtocolError, match="neither"):
+        messages.parse_reply(b'{"schema_version": "1.0", "ok": "yes"}')
+    with pytest.raises(ValueError, match="unknown error code"):
+        messages.reply_error("oops", "")
