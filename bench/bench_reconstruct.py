@@ -91,8 +91,8 @@ def main() -> None:
         print(line(f"{cameras} cameras x {worn} markers", times, reference))
     times, worn = timed(support.Session(render=False), predictions=False)
     print(line(f"8 cameras x {worn} markers, no predictions", times, reference))
-    times, worn = timed(support.Session(render=False), settings=CorrespondConfig(refine=False))
-    print(line(f"8 cameras x {worn} markers, linear DLT (refine off)", times, reference))
+    times, worn = timed(support.Session(render=False), settings=CorrespondConfig(refine_steps=0))
+    print(line(f"8 cameras x {worn} markers, linear DLT", times, reference))
 
 
 if __name__ == "__main__":

@@ -34,7 +34,6 @@ from scipy.optimize import linear_sum_assignment
 
 from .. import config
 from ..errors import CalibrationError
-from ..model import rigid
 from ..model.markerset import MarkerSet
 from . import atlas
 from .geometry import GroupFit, match_rigid

@@ -3,26 +3,29 @@
 Each frame:
 
 1. **Prediction** (:meth:`Tracker.predict`, also handed to the correspondence stage). A marker carried by a segment
-   that was tracked in the last frame is predicted from the segment's motion: its pose extrapolated at constant
-   velocity (``O`` linearly, ``R`` by repeating the last rotation step), applied to the marker's coordinates in the
-   segment (the subject's static calibration). So a rigid cluster predicts its hidden members. Other markers are
-   predicted from their own last velocity, for ``coast_frames`` frames, with a gate growing by ``coast_growth_mm``
-   per frame unseen.
-2. **Assignment**: the labels take points by a global optimal matching of squared distances
-   (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate.
+   that was tracked in the last frame is placed by the segment's pose extrapolated at constant velocity (``O``
+   linearly, ``R`` by repeating the last rotation step), with the marker's coordinates in the segment (the
+   subject's static calibration), plus the marker's last deviation from that rigid geometry (skin moves). So a
+   rigid cluster predicts its hidden members. Its gate is ``gate_mm`` plus twice the running RMS of the deviation.
+   Other markers coast on their own last velocity for ``coast_frames`` frames, gated at ``coast_gate_mm``, growing
+   by ``coast_growth_mm`` per frame unseen.
+2. **Assignment**: a label takes the point its own prediction found in the correspondence stage, when within its
+   gate; the other labels take points by a global optimal matching of squared distances
+   (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate, leaving alone the points
+   that an unlabelled trajectory's prediction found.
 3. **Rigid check**: the segments are fitted to their assigned markers (:func:`mocapd.daemon.model.rigid.fit`, all
-   segments in one batched call); a marker farther than ``rigid_mm`` from its segment's fit is released (the worst
-   first, while the segment keeps three markers).
-4. **Re-identification**, in the same frame: a released or missing marker whose segment is tracked now is placed by
-   the segment's pose and takes an unlabelled point within ``rigid_mm`` of that place (optimal matching again). A
-   segment with no pose this frame is searched for whole among the unlabelled points near where it was last
-   (:func:`.geometry.match_rigid` on its inter-marker distances), so that a cluster coming back from behind the body
-   is labelled in the frame it reappears.
-5. Points left are **unlabelled**: they are kept, tracked as anonymous trajectories (so that they are predicted
+   segments in one batched call); a marker that moved more than ``rigid_mm`` from its place by the fit (and its
+   last deviation) is released, the worst first, while its segment keeps three markers.
+4. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
+   pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
+   segment with no pose this frame is searched for whole among the free points near where it was last, together
+   with those of its markers still labelled (:func:`.geometry.match_rigid` on its inter-marker distances), so that
+   a cluster coming back from behind the body is labelled in the frame it reappears.
+5. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
    too), and published as unlabelled, never forced onto a label.
 
-Without a subject (the static trial, before it is calibrated) only step 2 runs, with predictions from each
-marker's own motion.
+Without a subject (the static trial, before it is calibrated) steps 3 and 4 are skipped: predictions come from
+each marker's own motion.
 """
 
 from __future__ import annotations
@@ -46,15 +49,16 @@ log = logging.getLogger(__name__)
 _UNMATCHED = 1e12
 """Assignment cost of a pair beyond its gate (such pairs are dropped)."""
 NEVER = 1 << 30
+"""The age of a marker never seen."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
-"""The age of a marker never seen."""
 
 
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     gate_mm: float = config.setting(25.0, gt=0)
-    """A marker predicted by its segment takes a point within this of the prediction."""
+    """A marker predicted by its segment takes a point within this of the prediction (plus twice the spread of its
+    deviation from the segment's rigid geometry)."""
     coast_gate_mm: float = config.setting(40.0, gt=0)
     """A marker predicted from its own motion takes a point within this (plus ``coast_growth_mm`` per frame
     unseen)."""

@@ -26,7 +26,8 @@ camera contributed ((N, C), −1 where none), the camera count, the residuals (R
    there (taken by another point, for two markers in line). The same test is not asked of points with three rays
    or more: the body hides a marker from about a third of the cameras, so a camera's silence is no evidence then,
    while three rays that meet are. A marker hidden from all but two cameras is left to the tracker's prediction.
-3. **All points** are triangulated together (maximum likelihood, unless ``refine`` is off). A ray is an outlier when its reprojection error
+3. **All points** are triangulated together (maximum likelihood, ``refine_steps`` Gauss–Newton steps from the
+   linear solution; 0: the linear DLT). A ray is an outlier when its reprojection error
    exceeds ``reprojection_px``, or ``outlier_factor`` times the median RMS residual of the frame's points (a spot
    of two merged markers, or another marker's that passed within the radius): the worst is dropped and the point
    triangulated again, while any is left. Free centroids within ``reprojection_px`` of a point's projection, in
@@ -80,9 +81,10 @@ class CorrespondConfig:
     dropped (a ray of another marker, or of two merged ones, that passed within ``reprojection_px``)."""
     border_px: float = config.setting(4.0, ge=0)
     """A camera should see a point that projects this far inside its image, or further."""
-    refine: bool = True
-    """Triangulate the points by maximum likelihood (:mod:`.triangulate`'s refinement); off, by the linear DLT,
-    which is cheaper and weighs each camera by the depth of the point (docs/reconstruction.md compares them)."""
+    refine_steps: int = config.setting(1, ge=0)
+    """Gauss–Newton steps of the maximum-likelihood refinement of the points (:mod:`.triangulate`), from the linear
+    solution: with sub-pixel noise one step lands within 1e-6 mm of where more would. 0: the linear DLT, cheaper,
+    which weighs each camera by the point's depth (docs/reconstruction.md compares them)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -131,7 +133,8 @@ class Reconstructor:
         self.n_cameras = len(P)
         self._P = P
         self._linear = Triangulator(P, refine=False)
-        self._triangulator = Triangulator(P) if settings.refine else self._linear
+        self._triangulator = (Triangulator(P, max_iterations=settings.refine_steps) if settings.refine_steps
+                              else self._linear)
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
         self._hi_u, self._hi_v = (size - 0.5 - settings.border_px).T[:, :, None]    # (C, 1) each
