@@ -133,6 +133,13 @@ def test_a_ray_that_does_not_fit_is_dropped():
     np.testing.assert_allclose(result.points_mm[first], xyz[0], atol=1e-6)
 
 
+def test_nothing_seen_and_nothing_predicted():
+    cal = rig(3)
+    rec = Reconstructor(cal)
+    assert len(rec.process([np.zeros((0, 2))] * 3, np.full((4, 3), np.nan), np.full(4, 20.0))) == 0
+    assert len(rec.process([np.array([[500.0, 400.0]]), np.zeros((0, 2)), np.zeros((0, 2))])) == 0
+
+
 def test_centroid_sets_must_match_the_cameras():
     cal = rig(3)
     with pytest.raises(CalibrationError, match="3 cameras"):

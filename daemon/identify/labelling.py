@@ -173,9 +173,10 @@ class StaticLabeller:
         """Markers without a template place, put at the centre of their segment's placed markers."""
         out = expected.copy()
         for i in np.flatnonzero(~self._placed):
-            if self._owner[i] >= 0:
-                members = self._members[self._owner[i]]
-                out[i] = np.nanmean(expected[members[self._placed[members]]], axis=0)
+            placed = self._members[self._owner[i]][self._placed[self._members[self._owner[i]]]] \
+                if self._owner[i] >= 0 else []
+            if len(placed):                                  # (a segment of unplaced markers only: nowhere)
+                out[i] = expected[placed].mean(axis=0)
         return out
 
     # --- stage 2: segment by segment --------------------------------------------------------------------------

@@ -255,6 +255,8 @@ class Reconstructor:
         nearest to its projection, within its gate (``gate_mm`` (L,) projected at the prediction's depth, or
         ``prediction_px``), when it is also the prediction projecting nearest to that centroid."""
         origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
+        if not len(origin):
+            return np.zeros((0, self.n_cameras), int), origin
         X = predicted[origin]
         proj, inside = self._project(X)
         d2 = self._distance2(proj, inside, uv, free)                                   # (C, K, n)
