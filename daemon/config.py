@@ -295,7 +295,7 @@ class SocketConfig:
 class PublishConfig(SocketConfig):
     """``[publish]``: the ZeroMQ PUB socket (topics ``pose``, ``markers``, ``status``, ``description``)."""
     endpoint: str = "tcp://127.0.0.1:5570"
-    send_hwm: int = setting(64, ge=1, le=1_000_000)
+    send_hwm: int = setting(256, ge=1, le=1_000_000)
     """Messages queued per subscriber; beyond this, messages to a slow subscriber are dropped and counted."""
     description_interval_s: float = setting(1.0, gt=0, le=3600)
     """The ``description`` message is re-sent this often (and at once when it changes)."""

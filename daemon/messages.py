@@ -160,9 +160,9 @@ class Status:
     """The trigger board's counters (``TriggerStats`` as a mapping), when there is one."""
 
 
-def status(s: Status, *, t_publish_ns: int) -> list[bytes]:
-    """The ``status`` message."""
-    return [STATUS, _dump({
+def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
+    """The ``status`` message's object (also the ``status`` command's result)."""
+    return {
         "t_publish_ns": t_publish_ns,
         "mode": s.mode,
         "recording": s.recording,
@@ -173,22 +173,40 @@ def status(s: Status, *, t_publish_ns: int) -> list[bytes]:
         "stages": {name: dict(counters) for name, counters in s.stages.items()},
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
         "trigger": None if s.trigger is None else dict(s.trigger),
-    })]
+    }
 
 
-def description(markerset: MarkerSet, camera_ids: Sequence[str]) -> list[bytes]:
-    """The ``description`` message: the names a client needs to read the others (segments with their parents in
-    the joint hierarchy, joints, markers, cameras, the order of the angles)."""
-    parent = {j.distal: j.proximal for j in markerset.joints.values()}
-    return [DESCRIPTION, _dump({
-        "markerset": markerset.name,
-        "segments": [{"name": name, "parent": parent.get(name), "side": seg.side}
-                     for name, seg in markerset.segments.items()],
-        "joints": [{"name": name, "proximal": j.proximal, "distal": j.distal} for name, j in markerset.joints.items()],
-        "markers": list(markerset.markers),
-        "cameras": list(camera_ids),
+def status(s: Status, *, t_publish_ns: int) -> list[bytes]:
+    """The ``status`` message."""
+    return [STATUS, _dump(status_body(s, t_publish_ns=t_publish_ns))]
+
+
+@dataclasses.dataclass(frozen=True)
+class Description:
+    """What the ``description`` message describes: the marker set and the cameras, in frame-set order."""
+    markerset: MarkerSet
+    camera_ids: tuple[str, ...]
+
+
+def description_body(d: Description) -> dict[str, Any]:
+    """The ``description`` message's object (also the ``description`` command's result): the names a client
+    needs to read the others (segments with their parents in the joint hierarchy, joints, markers, cameras, the
+    order of the angles)."""
+    ms = d.markerset
+    parent = {j.distal: j.proximal for j in ms.joints.values()}
+    return {
+        "markerset": ms.name,
+        "segments": [{"name": name, "parent": parent.get(name), "side": seg.side} for name, seg in ms.segments.items()],
+        "joints": [{"name": name, "proximal": j.proximal, "distal": j.distal} for name, j in ms.joints.items()],
+        "markers": list(ms.markers),
+        "cameras": list(d.camera_ids),
         "angle_order": list(ANGLE_ORDER),
-    })]
+    }
+
+
+def description(d: Description) -> list[bytes]:
+    """The ``description`` message."""
+    return [DESCRIPTION, _dump(description_body(d))]
 
 
 # --- publishing: parser ---------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ def every_message() -> list[list[bytes]]:
     return [messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 400_000, recording=True),
             messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
             messages.status(status(), t_publish_ns=10**12),
-            messages.description(MARKERSET, CAMERAS)]
+            messages.description(messages.Description(MARKERSET, CAMERAS))]
 
 
 @pytest.mark.parametrize("index", range(4))
@@ -85,7 +85,7 @@ def test_status_and_description():
     assert s["cameras"]["cam2"]["connected"] is False and s["cameras"]["cam0"]["connected"] is True
     assert s["cameras"]["cam1"]["out_of_sync"] == 2 and s["latency_ms"] == {"p50": 0.8, "p99": 2.5, "max": 3.1}
     assert s["stages"]["publish"] == {"dropped": 3, "sent": 99} and s["trigger"]["stalled"] is False
-    _, d = messages.parse(messages.description(MARKERSET, CAMERAS))
+    _, d = messages.parse(messages.description(messages.Description(MARKERSET, CAMERAS)))
     parents = {seg["name"]: seg["parent"] for seg in d["segments"]}
     assert parents["pelvis"] is None and parents["r_shank"] == "r_thigh" and parents["l_foot"] == "l_shank"
     assert d["markers"] == list(MARKERSET.names) and d["cameras"] == list(CAMERAS)
@@ -133,7 +133,7 @@ def test_malformed_truncated_and_oversized_messages_are_protocol_errors(frames, 
 
 
 def test_a_newer_minor_version_with_more_keys_is_accepted():
-    frames = messages.description(MARKERSET, CAMERAS)
+    frames = messages.description(messages.Description(MARKERSET, CAMERAS))
     body = json.loads(frames[1])
     body.update(schema_version="1.9", colour="blue")
     assert messages.parse([frames[0], json.dumps(body).encode()])[1]["colour"] == "blue"
