@@ -10,11 +10,11 @@ import logging
 import sys
 from importlib.metadata import version
 
-from . import config, devices, kinematics, log
+from . import config, devices, kinematics, log, reconstruct_cmd
 from .calibration import command as calibrate_command
 from .errors import MocapError
 
-COMMANDS = (kinematics, calibrate_command, devices)
+COMMANDS = (kinematics, calibrate_command, devices, reconstruct_cmd)
 
 _log = logging.getLogger(__name__)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import logging
 import re
 from pathlib import Path
@@ -22,12 +23,12 @@ import numpy as np
 
 from mocapd.sim.bundled import open_trial
 
-from .errors import TrialError
+from .errors import ConfigError, TrialError
 from .model.angles import COMPONENTS
 from .model.markerset import MarkerSet, load_markerset
 from .model.pose import Kinematics, SegmentModel
 from .model.subject import Subject, calibrate, load_subject, save_subject
-from .trials import Trial
+from .trials import Trial, axis_map
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +138,12 @@ def summary(trial: Trial, kin: Kinematics, subject: Subject) -> str:
 
 def run(args: argparse.Namespace) -> int:
     markerset = load_markerset(args.markerset)
+    if args.lab_axes:
+        try:
+            axis_map(args.lab_axes)
+        except ValueError as e:
+            raise ConfigError(f"--lab-axes: {e}") from e
+        markerset = dataclasses.replace(markerset, lab_axes=tuple(args.lab_axes))
     trial = open_trial(args.trial)
     positions = markerset.positions(trial)
     if args.subject:
@@ -173,6 +180,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--trial", required=True, help="the trial, .trc/.c3d, or a bundled trial name (walk1)")
     p.add_argument("--out", required=True, help="the CSV to write")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
+    p.add_argument("--lab-axes", nargs=3, metavar=("X", "Y", "Z"),
+                   help="the trial files' axes that become GCS X, Y, Z (for example -Z X Y), instead of the marker "
+                        "set's lab_axes")
     p.add_argument("--min-markers", type=_at_least_3, default=3,
                    help="tracking markers a segment needs in a frame to be tracked (default 3)")
     p.set_defaults(func=run)

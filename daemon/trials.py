@@ -147,10 +147,12 @@ def _read_trc(path: Path) -> Trial:
         raise TrialError(f"{path}: bad TRC header line 3 ({e})") from e
     if units not in _UNIT_SCALE_TO_MM:
         raise TrialError(f"{path}: unknown TRC units {units!r} (expected mm, cm or m)")
-    names = [n.strip() for n in lines[3].split("\t")[2::3]][:n_markers]
+    names = [n.strip() for n in lines[3].split("\t")[2::3]]
     names = [n for n in names if n]
-    if len(names) != n_markers:
+    declared = n_markers
+    if len(names) < n_markers:
         raise TrialError(f"{path}: header says {n_markers} markers, line 4 names {len(names)}")
+    n_markers = len(names)   # parse every named column; empty extra ones are dropped below
     rows = [(i + 1, ln) for i, ln in enumerate(lines[5:], start=5) if ln.strip()]
     width = 2 + 3 * n_markers
     data = np.full((len(rows), n_markers * 3), np.nan)
@@ -177,6 +179,13 @@ def _read_trc(path: Path) -> Trial:
         bad = int(np.flatnonzero(np.diff(frame_numbers) != 1)[0]) + 1
         raise TrialError(f"{path}: frame numbers are not consecutive at frame {frame_numbers[bad]}")
     markers = data.reshape(len(rows), n_markers, 3) * _UNIT_SCALE_TO_MM[units]
+    if n_markers > declared:
+        # Cortex leaves its empty virtual markers out of NumMarkers (BMC walk2.trc: 28 declared, 55 named).
+        extra_has_data = not np.isnan(markers[:, declared:]).all()
+        log.warning("%s: header says %d markers, line 4 names %d: %s", path, declared, n_markers,
+                    "reading them all" if extra_has_data else "the extra columns are empty and left out")
+        if not extra_has_data:
+            names, markers = names[:declared], markers[:, :declared]
     first = int(frame_numbers[0]) if n_frames else 1
     return _trial(names, markers, rate, first, path)
 

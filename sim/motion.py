@@ -4,7 +4,7 @@ The trial (TRC/C3D, read through its own marker set, e.g. the bundled BMC ``walk
 anatomical landmarks. The segments are built from them frame by frame with the model of ``mocapd.daemon.model``,
 and the markers the trial lacks but the target marker set places on a rigid cluster (``position_mm``: the thigh and
 shank plates of ``lower-extremity``) are attached rigidly to those segments. Markers of the same name (or alias)
-are copied.
+that the trial holds are copied. The walk is turned to face +Y, as the standing pose does.
 
 For hours of live simulation the walk is a treadmill walk: the forward progression is removed and the trial loops
 between the two frames whose postures match best, so the subject stays in the volume and moves continuously. A
@@ -68,7 +68,8 @@ def from_trial(trial: Trial, source: MarkerSet, target: MarkerSet, *, centre_mm=
     owner = {m: seg for seg, s in target.segments.items() for m in s.tracking}
     for i, name in enumerate(target.names):
         aliases = (name, *target.markers[name].aliases)
-        copied = next((source.index(a) for a in aliases if a in source.markers), None)
+        copied = next((source.index(a) for a in aliases
+                       if a in source.markers and np.isfinite(src[:, source.index(a)]).any()), None)
         nominal = target.markers[name].position_mm
         if copied is not None:
             out[:, i] = src[:, copied]
@@ -90,6 +91,12 @@ def from_trial(trial: Trial, source: MarkerSet, target: MarkerSet, *, centre_mm=
         # so that the subject is where it started when the loop wraps.
         residual_drift = np.nanmean(out[b] - out[a], axis=0)
         out[a:b + 1] -= np.linspace(0.0, 1.0, b - a + 1)[:, None, None] * residual_drift
+    # Face +Y, as the standing pose does, so that the blend from standing to walking turns no one round.
+    pelvis = target.build(out[loop[0]:loop[1]])[next(s for s, d in target.segments.items() if d.builder == "pelvis")]
+    heading = np.nanmean(pelvis.R[:, 1, :2], axis=0)                    # the pelvis's anterior axis, (x, y)
+    turn = np.arctan2(heading[0], heading[1])                            # rotate by this about Z to face +Y
+    c, s = np.cos(turn), np.sin(turn)
+    out[..., :2] = out[..., :2] @ np.array([[c, s], [-s, c]])            # row vectors: p @ R(turn)ᵀ
     out[..., :2] += np.array(centre_mm) - np.nanmean(out[loop[0]:loop[1], :, :2], axis=(0, 1))
     log.info("simulated walk from %s: loop over frames %d-%d (%.2f s)", trial.source, *loop,
              (loop[1] - loop[0]) / trial.rate_hz)

@@ -183,3 +183,22 @@ def test_check_config_command(tmp_path, capsys):
     path.write_text("[model]\nmin_tracking_markers = 4\n")
     assert cli.main(["check-config", str(path)]) == 0
     assert "min_tracking_markers = 4" in capsys.readouterr().out
+
+
+def test_lab_axes_can_be_given_for_a_file_stored_otherwise(tmp_path, capsys):
+    """walk2.trc, unlike walk1.trc, is stored right-handed (right side at +Z): it needs Z X Y, not the set's -Z X Y."""
+    from conftest import shared_file
+
+    trial = str(shared_file("bmc_duarte/walk2.trc"))
+    out = tmp_path / "walk2.csv"
+    command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", trial, "--out", str(out)]
+    assert cli.main(command + ["--lab-axes", "Z", "X", "Y"]) == 0
+    assert "look mirrored" not in capsys.readouterr().err      # the entry point logs to stderr
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    knee = np.array([float(r["r_knee_flexion"]) for r in rows])
+    assert 45 < knee.max() < 70 and knee.min() < 15
+    assert cli.main(command) == 0
+    assert "look mirrored" in capsys.readouterr().err
+    assert cli.main(command + ["--lab-axes", "X", "X", "Y"]) == 1
+    assert "--lab-axes: axis map" in capsys.readouterr().err

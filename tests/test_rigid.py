@@ -39,16 +39,17 @@ def test_random_rigid_motion_is_recovered(seed, n, frames):
 def test_fit_with_missing_markers_uses_the_visible_ones(seed):
     rng = np.random.default_rng(seed)
     cloud = random_cloud(rng, 5)
-    R = Rotation.random(4, random_state=seed).as_matrix()
-    O = rng.uniform(-500, 500, size=(4, 3))
+    R = Rotation.random(5, random_state=seed).as_matrix()
+    O = rng.uniform(-500, 500, size=(5, 3))
     measured = cloud @ R + O[:, None, :]
     measured[0, 1] = np.nan                      # 4 of 5 seen
     measured[1, :2] = np.nan                     # 3 of 5 seen
     measured[2, :3] = np.nan                     # 2 of 5: untracked
+    measured[4] = np.nan                         # none seen: untracked, not an error
     pose, residual = rigid.fit(cloud, measured)
     np.testing.assert_allclose(pose.R[[0, 1, 3]], R[[0, 1, 3]], atol=1e-9)
     assert np.isnan(pose.R[2]).all() and np.isnan(pose.O[2]).all() and np.isnan(residual[2])
-    assert pose.valid.tolist() == [True, True, False, True]
+    assert pose.valid.tolist() == [True, True, False, True, False] and np.isnan(residual[4])
 
 
 def test_fit_refuses_collinear_markers_and_honours_min_markers():

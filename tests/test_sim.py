@@ -8,6 +8,7 @@ import pytest
 
 from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
 from mocapd.daemon.model.angles import all_joint_angles_deg
+from mocapd.daemon.model.markerset import load_markerset
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim import rig, world
@@ -142,6 +143,23 @@ def test_the_walk_loops_without_a_jump(quiet_world):
     # A treadmill walk: the pelvis stays within a stride of where it starts.
     pelvis = motion.at(t)[:, quiet_world.markerset.index("RASIS")]
     assert np.ptp(pelvis[:, 1]) < 300
+
+
+def test_a_walk_in_any_direction_is_turned_to_face_plus_y(quiet_world):
+    from mocapd.daemon.trials import Trial
+    from mocapd.sim import motion
+    from mocapd.sim.bundled import open_trial
+
+    walk1 = open_trial("walk1")
+    # Turn the lab 150° about its vertical (file Y) axis: the subject now walks the other way.
+    c, s = np.cos(np.radians(150)), np.sin(np.radians(150))
+    turned = Trial(walk1.labels, walk1.markers @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]).T, walk1.rate_hz)
+    ms, source = quiet_world.markerset, load_markerset("bmc-cortex")
+    walk = motion.from_trial(turned, source, ms)
+    pelvis = ms.build(walk.positions[walk.loop[0]:walk.loop[1]])["pelvis"]
+    heading = np.nanmean(pelvis.R[:, 1, :2], axis=0)                     # the pelvis's anterior axis, level
+    assert abs(np.degrees(np.arctan2(heading[0], heading[1]))) < 1e-6     # faces +Y
+    np.testing.assert_allclose(walk.positions, quiet_world.motion.positions, atol=1e-6)
 
 
 def test_standing_pose_is_upright_with_feet_on_the_floor(quiet_world):

@@ -126,6 +126,13 @@ def test_axis_map_is_a_signed_permutation():
             axis_map(bad)
 
 
+def test_trc_whose_header_miscounts_its_markers_reads_the_named_columns(caplog):
+    trial = read_trial(shared_file("bmc_duarte/walk2.trc"))
+    assert trial.markers.shape == (251, 28, 3) and not np.isnan(trial.markers).any()
+    assert "header says 28 markers, line 4 names 55: the extra columns are empty" in caplog.text
+    assert not any(n.startswith("V_") for n in trial.labels)
+
+
 def test_c3d_reader_keeps_positions_and_drops_model_angles():
     trial = read_trial(shared_file("pycgm_cadop_vicon_pig/Movement_trial.c3d"))
     assert trial.first_frame == 695 and trial.rate_hz == 120.0 and trial.n_frames == 323

@@ -82,10 +82,10 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     seen = np.isfinite(meas).all(axis=2)                                      # (F, N)
     w = seen.astype(float)
     count = w.sum(axis=1)                                                     # (F,)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        safe = np.where(seen[..., None], meas, 0.0)
-        c_meas = (w[..., None] * safe).sum(axis=1) / count[:, None]           # (F, 3)
-        c_ref = (w @ ref) / count[:, None]                                    # (F, 3)
+    safe = np.where(seen[..., None], meas, 0.0)
+    per = 1.0 / np.maximum(count, 1.0)[:, None]                               # no marker seen: centroids 0
+    c_meas = (w[..., None] * safe).sum(axis=1) * per                          # (F, 3)
+    c_ref = (w @ ref) * per                                                   # (F, 3)
     q = (ref[None] - c_ref[:, None]) * w[..., None]                           # (F, N, 3) centred LCS
     p = (safe - c_meas[:, None]) * w[..., None]                               # (F, N, 3) centred GCS
     spread = np.linalg.eigvalsh(np.einsum("fni,fnj->fij", q, q))              # ascending eigenvalues
