@@ -4,6 +4,7 @@ docs/schema/."""
 from __future__ import annotations
 
 import json
+import threading
 import types
 from pathlib import Path
 
@@ -93,3 +94,19 @@ def status(**changes) -> messages.Status:
                 trigger={"pulses": 1234, "garbled": 0, "stalled": False})
     base.update(changes)
     return messages.Status(**base)
+
+
+class FakeDaemon:
+    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers."""
+
+    def __init__(self):
+        self.stopping = threading.Event()
+
+    def status(self) -> messages.Status:
+        return status()
+
+    def description(self) -> messages.Description:
+        return messages.Description(MARKERSET, CAMERAS)
+
+    def shutdown(self) -> None:
+        self.stopping.set()

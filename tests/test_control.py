@@ -10,26 +10,12 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from message_support import CAMERAS, MARKERSET, status, validate
+from message_support import MARKERSET, FakeDaemon, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
 from mocapd.daemon.control import COMMANDS, CommandError, ControlServer, attach
 from mocapd.daemon.errors import CalibrationError
 from zmq_support import LOOPBACK_ANY
-
-
-class FakeDaemon:
-    def __init__(self):
-        self.stopping = threading.Event()
-
-    def status(self) -> messages.Status:
-        return status()
-
-    def description(self) -> messages.Description:
-        return messages.Description(MARKERSET, CAMERAS)
-
-    def shutdown(self) -> None:
-        self.stopping.set()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,163 @@
+"""mocapctl against our own publisher and control server on loopback: every control command, tail as JSON lines,
+the watch view (a pure function of the latest messages), the exit codes, and the installed script."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zmq
+
+from message_support import FakeDaemon, MARKERSET, frame_set, kinematics, stats, status, validate
+from mocapd.daemon import messages
+from mocapd.daemon.config import ControlConfig, PublishConfig
+from mocapd.daemon.control import ControlServer, attach
+from mocapd.daemon.mocapctl import CLEAR, EXIT_ERROR, EXIT_TIMEOUT, WatchState, main, render
+from mocapd.daemon.publish import Publisher
+from zmq_support import LOOPBACK_ANY
+
+
+@pytest.fixture(scope="module")
+def control():
+    server = ControlServer(ControlConfig(endpoint=LOOPBACK_ANY))
+    daemon = FakeDaemon()
+    attach(server, daemon)
+    server.register("load-subject", lambda args: {"loaded": args["path"]})
+    server.register("calibrate-subject", lambda args: {"frames": args.get("frames"), "path": args.get("path")})
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), kwargs={"poll_timeout_s": 0.05}, daemon=True)
+    thread.start()
+    yield server.endpoint, daemon
+    stop.set()
+    thread.join(timeout=2)
+    server.close()
+
+
+@pytest.fixture
+def publishing():
+    """A publisher sending a pose every 5 ms and a status every 50 ms from its own thread (a stand-in for the
+    daemon's loop), until the test ends."""
+    pub = Publisher(PublishConfig(endpoint=LOOPBACK_ANY))
+    stop = threading.Event()
+    k, _ = kinematics()
+
+    def loop():
+        frame = 0
+        while not stop.wait(0.005):
+            fs = frame_set(frame)
+            pub.publish(messages.pose(fs, k, stats(), t_publish_ns=time.monotonic_ns()))
+            if frame % 10 == 0:
+                pub.publish(messages.status(status(), t_publish_ns=time.monotonic_ns()))
+                pub.tick(now_s=time.monotonic())
+            frame += 1
+
+    pub.describe(messages.Description(MARKERSET, ("cam0", "cam1", "cam2")), now_s=time.monotonic())
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    yield pub.endpoint
+    stop.set()
+    thread.join(timeout=2)
+    pub.close()
+
+
+def run(argv: list[str]) -> tuple[int, str]:
+    out = io.StringIO()
+    code = main(argv, out=out)
+    return code, out.getvalue()
+
+
+def test_status_and_description_print_the_results(control):
+    endpoint, _ = control
+    code, out = run(["--control", endpoint, "status"])
+    assert code == 0
+    result = json.loads(out)
+    validate("status", {"schema_version": messages.SCHEMA_VERSION, **result})
+    code, out = run(["--control", endpoint, "description"])
+    assert code == 0 and json.loads(out)["cameras"] == ["cam0", "cam1", "cam2"]
+
+
+def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys):
+    endpoint, daemon = control
+    assert run(["--control", endpoint, "load-subject", "/var/lib/mocapd/s.toml"]) == \
+        (0, json.dumps({"loaded": "/var/lib/mocapd/s.toml"}, indent=2) + "\n")
+    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
+    assert code == 0 and json.loads(out) == {"frames": 50, "path": None}
+    assert run(["--control", endpoint, "record-start"])[0] == EXIT_ERROR
+    assert "record-start: not-available: record-start is not available" in capsys.readouterr().err
+    assert run(["--control", endpoint, "load-calibration", "/c.toml"])[0] == EXIT_ERROR
+    assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
+    with pytest.raises(SystemExit) as e:
+        main(["--control", endpoint, "calibrate-subject", "--frames", "many"])
+    assert e.value.code == 2
+
+
+def test_no_daemon_is_a_timeout():
+    with zmq.Context() as ctx, ctx.socket(zmq.REP) as s:
+        s.bind(LOOPBACK_ANY)
+        endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)       # a free port: nobody will answer there
+        s.unbind(endpoint)
+        assert run(["--control", endpoint, "--timeout-s", "0.2", "status"])[0] == EXIT_TIMEOUT
+
+
+def test_tail_prints_json_lines(publishing):
+    code, out = run(["--publish", publishing, "tail", "pose", "--count", "5"])
+    lines = out.splitlines()
+    assert code == 0 and len(lines) == 5
+    poses = [json.loads(line) for line in lines]
+    for p in poses:
+        validate("pose", p)
+    assert [p["frame"] for p in poses] == list(range(poses[0]["frame"], poses[0]["frame"] + 5))
+
+
+def test_watch_redraws_in_place(publishing):
+    code, out = run(["--publish", publishing, "watch", "--count", "3"])
+    views = out.split(CLEAR)
+    assert code == 0 and views[0] == "" and len(views) == 4
+    assert "pelvis" in views[-1] and "r_knee" in views[-1] and "flexion" in views[-1]
+
+
+def parsed(frames: list[bytes]) -> tuple[bytes, dict]:
+    return messages.parse(frames)
+
+
+def test_the_view_is_a_function_of_the_latest_messages():
+    k, _ = kinematics()
+    state = WatchState()
+    assert "waiting for poses" in render(state, endpoint="tcp://x")
+    t0 = 10**12
+    for n in range(11):                                           # 10 ms apart, frame 5 never arrives
+        if n == 5:
+            continue
+        fs = frame_set(n)
+        state.update(*parsed(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns)),
+                     t_receive_ns=fs.t_complete_ns + 1_250_000)
+    state.update(*parsed(messages.status(status(), t_publish_ns=t0)), t_receive_ns=t0)
+    state.update(*parsed(messages.description(messages.Description(MARKERSET, ("cam0", "cam1", "cam2")))),
+                 t_receive_ns=t0)
+    text = render(state, endpoint="tcp://127.0.0.1:5570")
+    assert text == render(state, endpoint="tcp://127.0.0.1:5570")
+    assert "frame 10" in text and "trigger 1:110" in text and "missed here 1" in text
+    assert "rate 180.0 Hz here, 199.5 Hz in mocapd" in text and "latency 1.25 ms" in text   # 9 in 50 ms
+    assert "p99 2.50" in text and "cam2 lost dropped 2 out-of-sync 4" in text and "cam0 ok" in text
+    (l_foot,) = [line for line in text.splitlines() if line.startswith("l_foot")]
+    assert l_foot.split() == ["l_foot", "no", "-", "-", "-", "-", "1"]
+    (r_knee,) = [line for line in text.splitlines() if line.startswith("r_knee")]
+    assert r_knee.split() == ["r_knee", "10.0", "-2.5", "3.0"]
+    assert "publish dropped 3" in text
+
+
+def test_the_installed_script(control):
+    endpoint, _ = control
+    script = shutil.which("mocapctl", path=os.path.dirname(sys.executable))
+    assert script, "mocapctl is not installed (pip install -e .)"
+    result = subprocess.run([script, "--control", endpoint, "description"], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["markerset"] == MARKERSET.name
