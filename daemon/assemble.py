@@ -570,3 +570,9 @@ class SoftwareAssembler(_Assembler):
             out.append(self._frame_set({cid: c for cid, (_, c) in members.items()}, run=None, index=None,
                                        t_board_us=None, t_trigger_ns=t0, by_deadline=not decided,
                                        skew_ns=max(times) - min(times)))
+
+
+def make_assembler(camera_ids: Sequence[str], settings: SyncConfig) -> HardwareAssembler | SoftwareAssembler:
+    """The assembler of ``settings.mode`` (``[sync]`` of the daemon's config)."""
+    cls = HardwareAssembler if settings.mode == "hardware" else SoftwareAssembler
+    return cls(camera_ids, settings)

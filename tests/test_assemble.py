@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mocapd.daemon.assemble import ANCHOR_FRAMES, FrameSet, HardwareAssembler, SoftwareAssembler
+from mocapd.daemon.assemble import (ANCHOR_FRAMES, FrameSet, HardwareAssembler, SoftwareAssembler,
+                                    make_assembler)
 from mocapd.daemon.config import SyncConfig
 from mocapd.daemon.detect import Centroids
 from mocapd.drivers.trigger import Pulse
@@ -304,6 +305,13 @@ def test_a_camera_idle_at_a_run_start_is_anchored_on_pulse_zero_however_slow():
     assert [fs.centroids[0].frame_id for fs in out] == list(range(1, 21))
 
 
+def test_the_config_picks_the_mode():
+    assert type(make_assembler(["a"], SyncConfig(mode="software"))) is SoftwareAssembler
+    assert type(make_assembler(["a"], SyncConfig())) is HardwareAssembler
+    with pytest.raises(ValueError, match="unique"):
+        make_assembler(["a", "a"], SyncConfig())
+
+
 def test_software_sync_groups_by_time_and_reports_the_skew():
     rng = np.random.default_rng(7)
     phases_ns = [0, 1_200_000, -900_000]
@@ -329,6 +337,19 @@ def test_software_sync_groups_by_time_and_reports_the_skew():
     skews = [fs.skew_ns for fs in sets[20:] if fs.complete]
     assert np.allclose(skews, 2_100_000, atol=200_000)
     assert a.stats["cam0"].dropped == 0 and a.stats["cam2"].dropped == 10
+
+
+def assemble_live(assembler, items: queue.SimpleQueue, n: int, *, timeout_s: float = 10.0) -> list[FrameSet]:
+    """The runtime's loop, in short: feed what the threads put in ``items`` until ``n`` sets are out."""
+    sets: list[FrameSet] = []
+    deadline = time.monotonic() + timeout_s
+    while len(sets) < n and time.monotonic() < deadline:
+        try:
+            item = items.get(timeout=0.05)
+        except queue.Empty:
+            item = None
+        sets += assembler.process(item, now_ns=time.monotonic_ns())
+    return sets
 
 
 def test_sim_cameras_on_the_emulators_pulses_with_faults():
@@ -365,7 +386,6 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
     n = 200
     # A deadline long enough that only the injected lateness makes frames late on this shared machine.
     assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=500.0))
-    sets: list[FrameSet] = []
     with TriggerEmulator() as emulator:
         emulator.add_trigger_listener(w.line.fire)
         with TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=100)) as board, \
@@ -387,13 +407,7 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
             forwarder.start()
             board.arm()
             board.start(n)
-            deadline = time.monotonic() + 10
-            while len(sets) < n and time.monotonic() < deadline:
-                try:
-                    item = items.get(timeout=0.05)
-                except queue.Empty:
-                    item = None
-                sets += assembler.process(item, now_ns=time.monotonic_ns())
+            sets = assemble_live(assembler, items, n)
             stop.set()
             for t in (*threads, forwarder):
                 t.join(timeout=2)
@@ -413,3 +427,49 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
         assert s[cid].unmatched < ANCHOR_FRAMES
     assert s["cam2"].late > 0 and s["cam2"].matched + s["cam2"].late == s["cam2"].frames
     assert all(x.anchors == 1 for x in s.values())
+
+
+def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
+    """Two sim cameras free-running at 100 Hz on their own (drifting) clocks, paced in real time: each set holds
+    one frame of each, and its skew is the true offset of their exposures on the host clock."""
+    from mocapd.daemon.detect import Detector
+    from mocapd.sim import rig
+    from mocapd.sim.world import SimSpec, SimWorld
+
+    w = SimWorld(SimSpec(seed=4, rig=rig.RigSpec(cameras=2, resolution=(160, 128), focal_px=150.0)), realtime=True)
+    cams = [w.camera("cam0"), w.camera("cam1")]
+    items: queue.SimpleQueue = queue.SimpleQueue()
+    stop = threading.Event()
+
+    def capture(cam):
+        detector = Detector()
+        for frame in cam.frames(timeout_s=1.0):
+            items.put(detector.process(frame))
+            if stop.is_set():
+                return
+
+    for cam in cams:
+        cam.configure(rate_hz=100.0)
+        cam.open()
+    threads = [threading.Thread(target=capture, args=(cam,), daemon=True) for cam in cams]
+    for t in threads:
+        t.start()
+    assembler = SoftwareAssembler(["cam0", "cam1"], SyncConfig(software_tolerance_ms=4.0, deadline_ms=50.0))
+    sets = assemble_live(assembler, items, 60)
+    stop.set()
+    for t in threads:
+        t.join(timeout=2)
+    for cam in cams:
+        cam.close()
+    assert len(sets) == 60
+
+    def exposed_ns(cam, c):                   # mid-exposure on the host clock, as the sim paced it
+        return cam._started_ns + int(cam.exposures[c.frame_id].t_s * 1e9)
+
+    settled = [fs for fs in sets[20:] if fs.complete]
+    assert len(settled) >= 35
+    for fs in settled:
+        true_skew = abs(exposed_ns(cams[0], fs.centroids[0]) - exposed_ns(cams[1], fs.centroids[1]))
+        assert true_skew <= 4_000_000
+        assert abs(fs.skew_ns - true_skew) < 1_000_000      # the clock envelope is good to a delivery jitter
+    assert all(s.unmatched == s.out_of_sync == 0 for s in assembler.stats.values())

@@ -169,3 +169,16 @@ def test_requests_and_replies_fit_their_schemas_and_round_trip():
         messages.parse_reply(b'{"schema_version": "1.0", "ok": "yes"}')
     with pytest.raises(ValueError, match="unknown error code"):
         messages.reply_error("oops", "")
+
+
+def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
+    from mocapd.daemon.control import COMMANDS
+
+    doc = (ROOT / "docs" / "protocol.md").read_text()
+    commands = doc[doc.index("### Commands"):doc.index("### Errors")]
+    errors = doc[doc.index("### Errors"):doc.index("## Security")]
+    assert re.findall(r"^\| `([a-z-]+)` \|", commands, re.M) == list(COMMANDS)
+    assert re.findall(r"^\| `([a-z-]+)` \|", errors, re.M) == list(messages.ERROR_CODES)
+    for name, command in COMMANDS.items():
+        row = next(line for line in commands.splitlines() if line.startswith(f"| `{name}` |"))
+        assert all(f"`{arg}`" in row for arg in command.args), row

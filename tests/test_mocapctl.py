@@ -161,3 +161,30 @@ def test_the_installed_script(control):
                             timeout=60)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["markerset"] == MARKERSET.name
+
+
+def test_curve_keys_reach_a_curve_control_server(tmp_path, capsys):
+    import zmq.auth
+
+    (tmp_path / "server").mkdir()
+    (tmp_path / "clients").mkdir()
+    server_public, server_secret = zmq.auth.create_certificates(tmp_path / "server", "server")
+    _, client_secret = zmq.auth.create_certificates(tmp_path / "clients", "mocapctl")
+    settings = ControlConfig(endpoint=LOOPBACK_ANY, curve_secret_key=server_secret,
+                             curve_clients=str(tmp_path / "clients"))
+    with ControlServer(settings) as server:
+        attach(server, FakeDaemon())
+        stop = threading.Event()
+        thread = threading.Thread(target=server.serve, args=(stop,), kwargs={"poll_timeout_s": 0.05}, daemon=True)
+        thread.start()
+        try:
+            keys = ["--curve-server-key", server_public, "--curve-key", client_secret]
+            code, out = run(["--control", server.endpoint, *keys, "description"])
+            assert code == 0 and json.loads(out)["markerset"] == MARKERSET.name
+            # Without keys the handshake never completes: no answer.
+            assert run(["--control", server.endpoint, "--timeout-s", "0.3", "description"])[0] == EXIT_TIMEOUT
+            assert run(["--control", server.endpoint, "--curve-key", client_secret, "status"])[0] == EXIT_ERROR
+            assert "go together" in capsys.readouterr().err
+        finally:
+            stop.set()
+            thread.join(timeout=2)
