@@ -139,7 +139,8 @@ class CameraSyncStats:
     late: int = 0
     """Frames that arrived after their set went out."""
     unmatched: int = 0
-    """Frames whose pulse never came (or too many waited), discarded."""
+    """Frames discarded unplaced: their pulse did not come within a second (or the deadline, if longer), too many
+    waited, or the camera was re-opened while they waited to anchor it."""
     anchors: int = 0
     """Times the camera's clock was anchored to the pulses (1 + re-anchors)."""
 
@@ -379,17 +380,11 @@ class HardwareAssembler(_Assembler):
             if not track.anchored:
                 stats.unmatched += 1
                 return None
-            stats.out_of_sync += 1
-            track.misfits += 1
-            if track.misfits >= MISFITS_TO_REANCHOR:
-                log.warning("%s: %d frames out of sync: anchored again", cid, track.misfits)
-                track.unanchor()
-            return None
+            return self._misfit(cid, track)
         seq, pulse = self._first_seq + i, self._pulses[i]
         if track.last_seq is not None:
             if seq <= track.last_seq:
-                stats.out_of_sync += 1
-                return None
+                return self._misfit(cid, track)           # a pulse the camera already had a frame for
             if track.last_frame_id is not None:
                 pulses_step, counter_step = seq - track.last_seq, c.frame_id - track.last_frame_id
                 if counter_step > pulses_step:
@@ -409,6 +404,14 @@ class HardwareAssembler(_Assembler):
         self._slots[seq - self.released].members[cid] = c
         return None
 
+    def _misfit(self, cid: str, track: _Track) -> None:
+        """Count an out-of-sync frame; the third in a row drops the camera's anchor."""
+        self.stats[cid].out_of_sync += 1
+        track.misfits += 1
+        if track.misfits >= MISFITS_TO_REANCHOR:
+            log.warning("%s: %d frames out of sync: anchored again", cid, track.misfits)
+            track.unanchor()
+
     def _find(self, track: _Track, c: Centroids) -> int | None | object:
         """Index in the pulse history of the pulse of ``c``; None when no pulse fits; _WAIT when it may come."""
         if not self._pulses:
@@ -418,7 +421,10 @@ class HardwareAssembler(_Assembler):
             if c.trigger_index > last.index:
                 return _WAIT
             i = len(self._pulses) - 1 - (last.index - c.trigger_index)
-            return i if i >= 0 and self._pulses[i].run == last.run else None
+            if i < 0 or self._pulses[i].run != last.run:
+                return None
+            # An index of the last run's distant past is more likely pulse k of a run not heard of yet.
+            return _WAIT if c.t_host_ns - self._pulses[i].t_host_ns > self._max_wait_ns else i
         if track.anchored:
             return _nearest(self._board_us, track.board_us(c.t_device_ns), self._tolerance_us)
         start = self._run_start(track, c)

@@ -245,6 +245,22 @@ def test_frames_that_know_their_trigger_index_use_it():
     assert a.stats["cam0"].counter_gaps == 1
 
 
+def test_a_trigger_index_of_a_run_not_heard_of_yet_waits_for_it():
+    a = hardware(cams=1)
+    out = []
+    for run_, start_ns in ((1, HOST0_NS), (2, HOST0_NS + 5 * 10**9)):
+        for k in range(300 if run_ == 1 else 5):
+            p = Pulse(run_, k, (start_ns - HOST0_NS) // 1000 + k * PERIOD_US, start_ns + k * PERIOD_US * 1000, 0,
+                      True)
+            if run_ == 2 and k == 0:      # the frame of run 2's first pulse comes before any report of run 2
+                c = centroids("cam0", 400, 9 * 10**9, p.t_host_ns + 100_000, trigger_index=0)
+                out += a.process(c, now_ns=c.t_host_ns)
+            out += a.process(p, now_ns=p.t_host_ns)
+    out += a.poll(now_ns=HOST0_NS + 10**10)
+    (placed,) = [fs for fs in out if fs.present]
+    assert (placed.run, placed.index) == (2, 0) and a.stats["cam0"].late == 0
+
+
 def test_deadline_lost_camera_and_late_frames():
     a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=10.0))
     pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
