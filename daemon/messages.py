@@ -24,6 +24,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mocapd.drivers.trigger import TriggerStats
+
 from .assemble import CameraSyncStats, FrameSet
 from .errors import ProtocolError
 from .model.markerset import MarkerSet
@@ -156,8 +158,8 @@ class Status:
     stages: Mapping[str, Mapping[str, int]]
     lost: frozenset[str] = frozenset()
     latency_ms: Latency = Latency()
-    trigger: Mapping[str, int | bool] | None = None
-    """The trigger board's counters (``TriggerStats`` as a mapping), when there is one."""
+    trigger: TriggerStats | None = None
+    """The trigger board's counters (``board.stats``), when there is one."""
 
 
 def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
@@ -172,7 +174,7 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
                     for cid, stats in s.cameras.items()},
         "stages": {name: dict(counters) for name, counters in s.stages.items()},
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
-        "trigger": None if s.trigger is None else dict(s.trigger),
+        "trigger": None if s.trigger is None else dataclasses.asdict(s.trigger),
     }
 
 

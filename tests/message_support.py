@@ -19,6 +19,7 @@ from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import Kinematics, SegmentFit
 from mocapd.daemon.reconstruct.correspond import Markers3D
+from mocapd.drivers.trigger import TriggerStats
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "docs" / "schema"
 CAMERAS = ("cam0", "cam1", "cam2")
@@ -91,7 +92,7 @@ def status(**changes) -> messages.Status:
     base = dict(mode="live", recording=False, rate_hz=199.5, frames=1234, cameras=stats(),
                 stages={"assembler": {"dropped": 0}, "publish": {"dropped": 3, "sent": 99}},
                 latency_ms=messages.Latency(0.8, 2.5, 3.1), lost=frozenset({"cam2"}),
-                trigger={"pulses": 1234, "garbled": 0, "stalled": False})
+                trigger=TriggerStats(pulses=1234, garbled=2, missed_exposures=(0, 1, 0, 0), connected=True))
     base.update(changes)
     return messages.Status(**base)
 

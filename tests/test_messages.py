@@ -85,6 +85,7 @@ def test_status_and_description():
     assert s["cameras"]["cam2"]["connected"] is False and s["cameras"]["cam0"]["connected"] is True
     assert s["cameras"]["cam1"]["out_of_sync"] == 2 and s["latency_ms"] == {"p50": 0.8, "p99": 2.5, "max": 3.1}
     assert s["stages"]["publish"] == {"dropped": 3, "sent": 99} and s["trigger"]["stalled"] is False
+    assert s["trigger"]["missed_exposures"] == [0, 1, 0, 0] and s["trigger"]["garbled"] == 2
     _, d = messages.parse(messages.description(messages.Description(MARKERSET, CAMERAS)))
     parents = {seg["name"]: seg["parent"] for seg in d["segments"]}
     assert parents["pelvis"] is None and parents["r_shank"] == "r_thigh" and parents["l_foot"] == "l_shank"
