@@ -20,7 +20,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from .assemble import CameraSyncStats, FrameSet
 from .errors import ProtocolError
 from .model.markerset import MarkerSet
 from .model.pose import Kinematics
+
+if TYPE_CHECKING:
+    from .identify.tracking import LabelledMarkers
 
 SCHEMA_VERSION = "1.0"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
@@ -105,13 +108,13 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     })]
 
 
-def markers(frame_set: FrameSet, labelled: Any, *, t_publish_ns: int) -> list[bytes]:
+def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int) -> list[bytes]:
     """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``,
     ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), and ``markers``, the
     frame's :class:`~mocapd.daemon.reconstruct.correspond.Markers3D`). Each marker carries its residual (the mean
     distance from the point to its rays, mm), the cameras whose rays made it, and flags: ``occluded`` (not seen),
-    ``predicted`` (found from the tracker's prediction), ``reidentified`` (labelled again by its segment's
-    geometry)."""
+    ``predicted`` (found from the tracker's prediction), ``reidentified`` (labelled again after one or more
+    frames unseen)."""
     m3 = labelled.markers
     cams = np.asarray(m3.camera_ids)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import threading
-import types
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.identify.tracking import LabelledMarkers
 from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import Kinematics, SegmentFit
@@ -71,7 +71,7 @@ def kinematics(*, untracked: str = "l_foot", seed: int = 0) -> tuple[Kinematics,
     return Kinematics(fits, angles), Rs
 
 
-def labelled_markers() -> types.SimpleNamespace:
+def labelled_markers() -> LabelledMarkers:
     """An identifier output: 3 points, the first two labelled (the second found from a prediction), the third
     unlabelled; every other marker unseen."""
     names = MARKERSET.names
@@ -84,8 +84,7 @@ def labelled_markers() -> types.SimpleNamespace:
     reid[1] = True
     positions = np.full((len(names), 3), np.nan)
     positions[:2] = m3.points_mm[:2]
-    return types.SimpleNamespace(names=names, positions_mm=positions, point=point, reidentified=reid,
-                                 unlabelled=np.array([2]), markers=m3)
+    return LabelledMarkers(names, positions, point, reid, np.array([2]), m3)
 
 
 def status(**changes) -> messages.Status:
