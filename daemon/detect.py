@@ -105,7 +105,7 @@ class Detector:
         if self.mask is not None and self.mask.shape != (h, w):
             raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {w}×{h}")
         boxes = self._candidates(pixels)
-        weight = _gather(pixels, boxes, s.threshold_dn, self.mask)
+        weight = _gather(pixels, boxes, s.threshold_dn, self._keep)
         if not len(boxes):
             empty = np.zeros(0)
             return np.zeros((0, 2)), empty, empty, empty, np.zeros(0, np.uint8)
@@ -150,23 +150,20 @@ class Detector:
         return np.column_stack([y0, y1, x0, x1])[~big]
 
 
-def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, mask: np.ndarray | None) -> np.ndarray:
+def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndarray | None) -> np.ndarray:
     """``(N, S, S)`` uint8: each box's pixels above ``threshold`` minus it, from the box's corner; zero outside
-    the box and where ``mask`` is True."""
-    h, w = pixels.shape
+    the box and where ``keep`` (``(H, W)`` uint8, 0 under the reflection mask) is 0."""
     if not len(boxes):
         return np.zeros((0, 1, 1), np.uint8)
     y0, y1, x0, x1 = boxes.T
     size = int(max((y1 - y0).max(), (x1 - x0).max()))
-    steps = np.arange(size)
-    rows, cols = y0[:, None] + steps, x0[:, None] + steps                  # (N, S)
-    inside = (rows < y1[:, None])[:, :, None] & (cols < x1[:, None])[:, None, :]
-    flat = np.minimum(rows, h - 1)[:, :, None] * w + np.minimum(cols, w - 1)[:, None, :]
-    if mask is not None:
-        inside &= ~mask.reshape(-1).take(flat)
-    weight = pixels.reshape(-1).take(flat)
-    cv2.subtract(weight.reshape(len(boxes), -1), threshold, dst=weight.reshape(len(boxes), -1))   # saturates at 0
-    weight *= inside
+    weight = np.zeros((len(boxes), size, size), np.uint8)
+    for i, (a, b, c, d) in enumerate(boxes.tolist()):     # a slice copy per box beats one fancy-index gather
+        weight[i, :b - a, :d - c] = pixels[a:b, c:d]
+        if keep is not None:
+            weight[i, :b - a, :d - c] *= keep[a:b, c:d]
+    flat = weight.reshape(len(boxes), -1)
+    cv2.subtract(flat, threshold, dst=flat)                   # saturates at 0
     return weight
 
 
