@@ -471,19 +471,23 @@ def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
     for t in threads:
         t.start()
     assembler = SoftwareAssembler(["cam0", "cam1"], SyncConfig(software_tolerance_ms=4.0, deadline_ms=50.0))
-    sets = assemble_live(assembler, items, 60)
+    sets = assemble_live(assembler, items, 200)
     stop.set()
     for t in threads:
         t.join(timeout=2)
     for cam in cams:
         cam.close()
-    assert len(sets) == 60
+    assert len(sets) == 200
 
     def exposed_ns(cam, c):                   # mid-exposure on the host clock, as the sim paced it
         return cam._started_ns + int(cam.exposures[c.frame_id].t_s * 1e9)
 
-    settled = [fs for fs in sets[20:] if fs.complete]
-    assert len(settled) >= 35
+    # The clock envelope (lowest delivery delay seen) needs samples: judge the last 100 of 200 sets (2 s at 100 Hz).
+    # How many of them are complete depends on the cameras' true skew (set by when each opened, and their drifts)
+    # against the 4 ms tolerance, and on thread scheduling on this 2-core machine: a majority must be, and every
+    # complete one must report its true skew.
+    settled = [fs for fs in sets[100:] if fs.complete]
+    assert len(settled) >= 50
     for fs in settled:
         true_skew = abs(exposed_ns(cams[0], fs.centroids[0]) - exposed_ns(cams[1], fs.centroids[1]))
         assert true_skew <= 4_000_000

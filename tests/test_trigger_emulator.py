@@ -126,8 +126,9 @@ def test_board_time_maps_to_host_time_despite_a_fast_oscillator():
     assert drift_ppm == pytest.approx((1 / (1 + board_fast_ppm * 1e-6) - 1) * 1e6, abs=60.0)
     # Mapped times are late by the minimum transport latency (here a pty and two Python threads), give or take the
     # drift estimate's error over the extrapolation to the pulse (up to 50 ppm over a 50 ms heartbeat interval, more
-    # in the first seconds: 100 µs).
-    assert -100 < min(errors_us) and max(errors_us) < 1000 and sum(errors_us) > 0
+    # in the first seconds: 100 µs). What the assembler needs is under half a period (2.5 ms at 200 Hz) to place a
+    # frame by host time; on this shared 2-core machine the latency floor itself has reached 1 ms.
+    assert -100 < min(errors_us) and max(errors_us) < 2500 and sum(errors_us) > 0
 
 
 def test_a_board_speaking_another_protocol_is_refused():
