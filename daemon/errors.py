@@ -18,6 +18,11 @@ class TrialError(MocapError):
     """A trial file (TRC, C3D) cannot be read or written: the message names the file and the problem."""
 
 
+class SessionError(MocapError):
+    """A recorded session cannot be written or read (a missing manifest, a corrupt or truncated file): the message
+    names the file and the problem."""
+
+
 class CalibrationError(MocapError):
     """A camera or subject calibration cannot be computed or loaded from the data given, and the message says why."""
 
