@@ -16,6 +16,7 @@ import dataclasses
 import logging
 import math
 import re
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -115,14 +116,18 @@ def read_trial(path: str | Path) -> Trial:
     raise TrialError(f"{path}: unknown trial format {suffix!r} (expected .trc or .c3d)")
 
 
-def write_trial(trial: Trial, path: str | Path) -> None:
-    """Write ``trial`` as TRC or C3D, by the suffix of ``path``. Gaps: empty fields in TRC, residual −1 in C3D."""
+def write_trial(trial: Trial, path: str | Path, *, angles: Mapping[str, np.ndarray] | None = None) -> None:
+    """Write ``trial`` as TRC or C3D, by the suffix of ``path``. Gaps: empty fields in TRC, residual −1 in C3D.
+    ``angles`` (C3D only): name → ``(F, 3)`` degrees (NaN for gaps), written after the markers as points that
+    ``POINT:ANGLES`` lists, as Plug-in Gait does (and :func:`read_trial` leaves out)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".trc":
+        if angles:
+            raise TrialError(f"{path}: a TRC file holds markers only, not angles")
         _write_trc(trial, path)
     elif suffix == ".c3d":
-        _write_c3d(trial, path)
+        _write_c3d(trial, path, dict(angles or {}))
     else:
         raise TrialError(f"{path}: unknown trial format {suffix!r} (expected .trc or .c3d)")
 
@@ -244,19 +249,25 @@ def _read_c3d(path: Path) -> Trial:
     return _trial([labels[i] for i in keep], xyz, rate, first, path)
 
 
-def _write_c3d(trial: Trial, path: Path) -> None:
+def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:
     import ezc3d
 
     c3d = ezc3d.c3d()
+    labels = list(trial.labels) + list(angles)
+    xyz = np.concatenate([trial.markers, *(np.asarray(a, float).reshape(trial.n_frames, 1, 3)
+                                           for a in angles.values())], axis=1)
     c3d["parameters"]["POINT"]["RATE"]["value"] = [trial.rate_hz]
-    c3d["parameters"]["POINT"]["LABELS"]["value"] = list(trial.labels)
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = labels
     c3d.add_parameter("POINT", "UNITS", ["mm"])
-    gaps = np.isnan(trial.markers).any(axis=2).T  # (M, F)
-    points = np.ones((4, len(trial.labels), trial.n_frames))
-    points[:3] = np.nan_to_num(trial.markers.transpose(2, 1, 0))
+    if angles:
+        c3d.add_parameter("POINT", "ANGLES", list(angles))
+        c3d.add_parameter("POINT", "ANGLE_UNITS", ["deg"])
+    gaps = np.isnan(xyz).any(axis=2).T  # (M, F)
+    points = np.ones((4, len(labels), trial.n_frames))
+    points[:3] = np.nan_to_num(xyz.transpose(2, 1, 0))
     points[:3, gaps] = 0.0
     c3d["data"]["points"] = points
-    residuals = np.zeros((1, len(trial.labels), trial.n_frames))
+    residuals = np.zeros((1, len(labels), trial.n_frames))
     residuals[0, gaps] = -1.0
     c3d["data"]["meta_points"]["residuals"] = residuals
     c3d["header"]["points"]["first_frame"] = trial.first_frame - 1
