@@ -12,9 +12,10 @@ from importlib.metadata import version
 
 from . import config, devices, kinematics, log, reconstruct_cmd
 from .calibration import command as calibrate_command
+from .record import export as export_command
 from .errors import MocapError
 
-COMMANDS = (kinematics, calibrate_command, devices, reconstruct_cmd)
+COMMANDS = (kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
 
 _log = logging.getLogger(__name__)
 
