@@ -19,6 +19,7 @@ CAMERA_BACKENDS: dict[str, str] = {
     "aravis": "mocapd.drivers.aravis",
     "oak": "mocapd.drivers.oak",
     "v4l2": "mocapd.drivers.v4l2",
+    "file": "mocapd.drivers.file",
 }
 """URL scheme → module with ``from_url``. Backends add themselves here as they are written."""
 

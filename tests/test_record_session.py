@@ -124,7 +124,7 @@ def test_raw_frames_are_lossless_8_and_16_bit(tmp_path):
             have = g.pixels()
             assert have.dtype == want.dtype and np.array_equal(have, want)
     with pytest.raises(SessionError, match="frames/cam1.mcr: no raw frames of camera 'cam1'.*cam0, cam2"):
-        next(r.raw_frames("cam1"))
+        r.raw_frames("cam1")
 
 
 def test_a_capture_of_the_simulator_is_rebuilt_exactly(tmp_path):

@@ -346,7 +346,10 @@ class SessionReader:
         if camera_id not in self.manifest.cameras or not (self.directory / name).is_file():
             raise SessionError(f"{self.directory / name}: no raw frames of camera {camera_id!r} in this session "
                                f"(cameras with frames: {', '.join(self.raw_cameras()) or 'none'})")
-        for kind, payload, offset in self._chunks(ChunkReader(self.directory / name), name):
+        return self._raw_frames(ChunkReader(self.directory / name), name, camera_id)
+
+    def _raw_frames(self, reader: ChunkReader, name: str, camera_id: str) -> Iterator[RawFrame]:
+        for kind, payload, offset in self._chunks(reader, name):
             if kind == Kind.RAW_FRAME:
                 yield self._decode(name, offset, kind, records.unpack_raw, payload, camera_id)
 

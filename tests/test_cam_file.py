@@ -1,0 +1,126 @@
+"""The recorded-file camera, ``file://``: a session's raw frames (with their recorded ids, trigger indices, times
+and status), a lossless FFV1 video and an image sequence, through the registry; looping, pacing, the end of a
+recording and bad URLs."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from camera_conformance import TIMEOUT_S, read
+from mocapd.daemon.errors import ConfigError, DeviceError, DeviceTimeout
+from mocapd.daemon.record.session import SessionWriter
+from mocapd.drivers.camera import FrameStatus, TriggerMode
+from mocapd.drivers.registry import camera_for_url
+from record_support import centroids, manifest
+
+N = 40
+
+
+def picture(i: int, dtype=np.uint8) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    return rng.integers(0, np.iinfo(dtype).max, (24, 32), dtype=dtype)
+
+
+def session(path, *, n: int = N, every: int = 2):
+    """A session whose cam1 kept every ``every``-th frame (ids 100, 100 + every, ...), frame 104 incomplete."""
+    w = SessionWriter(path, manifest())
+    for i in range(n):
+        fid = 100 + every * i
+        w.write_centroids(centroids("cam1", fid, trigger_index=fid - 100),
+                          FrameStatus.INCOMPLETE if fid == 104 else FrameStatus.OK)
+        w.write_raw("cam1", fid, picture(fid))
+    w.close()
+    return path
+
+
+def images(path, n: int = N, dtype=np.uint8):
+    path.mkdir()
+    for i in range(n):
+        assert cv2.imwrite(str(path / f"img{i:04d}.png"), picture(i, dtype))
+    (path / "notes.txt").write_text("not an image")
+    return path
+
+
+def video(path, n: int = N):
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 50, (32, 24), isColor=False)
+    assert w.isOpened()
+    for i in range(n):
+        w.write(picture(i))
+    w.release()
+    return path
+
+
+def test_a_session_camera_gives_the_recorded_frames_ids_and_timing(tmp_path):
+    cam = camera_for_url(f"file://{session(tmp_path / 's')}/cam1")
+    with cam:
+        assert cam.info.camera_id == "cam1" and cam.info.resolution == (32, 24)
+        frames = read(cam, 5)
+    assert [f.frame_id for f in frames] == [100, 102, 104, 106, 108]
+    assert cam.stats.dropped == 4                          # the frames the session did not keep
+    for f in frames:
+        assert np.array_equal(f.pixels, picture(f.frame_id))
+        c = centroids("cam1", f.frame_id)
+        assert f.t_device_ns == c.t_device_ns and f.trigger_index == f.frame_id - 100
+    assert [f.status for f in frames] == [FrameStatus.OK] * 2 + [FrameStatus.INCOMPLETE] + [FrameStatus.OK] * 2
+
+
+def test_an_image_sequence_and_a_video_are_lossless_in_name_and_frame_order(tmp_path):
+    for url, dtype in ((f"file://{images(tmp_path / 'seq16', dtype=np.uint16)}", np.uint16),
+                       (f"file://{video(tmp_path / 'clip.avi')}", np.uint8)):
+        cam = camera_for_url(url)
+        with cam:
+            frames = read(cam, 6)
+        assert [f.frame_id for f in frames] == list(range(6))
+        for f in frames:
+            assert f.pixels.dtype == dtype and np.array_equal(f.pixels, picture(f.frame_id, dtype))
+    assert cam.info.camera_id == "clip" and frames[1].t_device_ns == 20_000_000     # 50 frames/s
+
+
+def test_the_end_of_a_recording_times_out_and_loop_goes_on_with_growing_ids(tmp_path):
+    path = images(tmp_path / "seq", n=3)
+    cam = camera_for_url(f"file://{path}?camera_id=side")
+    with cam:
+        assert [f.frame_id for f in read(cam, 3)] == [0, 1, 2]
+        start = time.monotonic()
+        with pytest.raises(DeviceTimeout, match="the end of the recording"):
+            next(cam.frames(timeout_s=0.2))
+        assert 0.15 < time.monotonic() - start < TIMEOUT_S
+    assert cam.info.camera_id == "side"
+    looping = camera_for_url(f"file://{path}?loop=1")
+    with looping:
+        frames = read(looping, 7)
+    assert [f.frame_id for f in frames] == [0, 1, 2, 3, 4, 5, 6]
+    assert np.array_equal(frames[4].pixels, picture(1))
+
+
+def test_realtime_paces_free_run_frames_at_the_rate(tmp_path):
+    cam = camera_for_url(f"file://{images(tmp_path / 'seq', n=12)}?realtime=1")
+    cam.configure(rate_hz=50.0)
+    with cam:
+        start = time.monotonic()
+        read(cam, 11)
+        elapsed = time.monotonic() - start
+    assert elapsed >= 10 / 50 * 0.95
+
+
+def test_bad_urls_and_recordings_are_device_errors_naming_them(tmp_path):
+    with pytest.raises(DeviceError, match="is neither a video, an image directory nor a camera"):
+        camera_for_url(f"file://{tmp_path}/nothing/cam0").open()
+    s = session(tmp_path / "s", n=2)
+    with pytest.raises(DeviceError, match="frames/cam0.mcr: no raw frames of camera 'cam0'"):
+        camera_for_url(f"file://{s}/cam0").open()
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DeviceError, match="empty: no images"):
+        camera_for_url(f"file://{tmp_path / 'empty'}").open()
+    (tmp_path / "bad.avi").write_bytes(b"not a video")
+    with pytest.raises(DeviceError, match="cannot open this video|holds no frames"):
+        camera_for_url(f"file://{tmp_path / 'bad.avi'}").open()
+    with pytest.raises(ConfigError, match="unknown parameter 'speed'"):
+        camera_for_url(f"file://{s}/cam1?speed=2")
+    cam = camera_for_url(f"file://{s}/cam1")
+    with cam, pytest.raises(ValueError, match="trigger mode external is not supported"):
+        cam.configure(trigger_mode=TriggerMode.EXTERNAL)
