@@ -3,13 +3,16 @@ further (DESIGN.md, "Data flow").
 
 The method, chosen for speed (``bench/bench_detect.py``):
 
-1. Candidates on every second row (a strided view, no copy), thresholded and traced with ``cv2.findContours``,
-   whose bounding boxes, grown to the rows between, hold the blobs. A marker of 4 px or more always crosses a
-   sampled row above the threshold.
-2. All boxes are gathered at once, in full resolution, into one ``(N, S, S)`` array, where the pixels above the
-   threshold weigh ``I − threshold`` (pixels of static-reflection masks weigh 0).
-   The intensity-weighted centroid, the area, the equivalent diameter and the roundness (√(λ₂/λ₁) of the weighted
-   second moments) follow from the moments, vectorised.
+1. Candidates on every second row (a strided view, no copy), thresholded into a buffer kept from frame to frame
+   and traced with ``cv2.findContoursLinkRuns`` (run-based, about twice as fast as ``cv2.findContours``; it also
+   lists the rims of holes, whose rects lie within their blob's and are dropped), whose bounding rects, grown to the
+   rows between, are the blobs' boxes. A blob 2 px tall or more always crosses a sampled row: every marker of 4 px
+   or more, and any compact blob of ``min_diameter_px`` (2 px).
+2. All boxes are gathered at once, in full resolution, by one fancy index into a strided view of the frame's windows,
+   into one ``(N, Sv, Su)`` array, where the pixels above the threshold weigh ``I − threshold`` (pixels outside the
+   box, or under a static-reflection mask, weigh 0). The intensity-weighted centroid, the area, the equivalent
+   diameter and the roundness (√(λ₂/λ₁) of the weighted second moments) follow from the moments, two small matrix
+   products for all blobs.
 3. A blob much longer than wide is two markers merged: it is split in two by a weighted 2-means along its long
    axis, and both halves are flagged ``SPLIT``. A blob touching the image edge is flagged ``EDGE`` (its centroid
    is pulled inwards) and never split. Blobs outside the size limits, or not round enough to be one or two markers, are dropped.
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import logging
 
 import cv2
@@ -89,7 +93,9 @@ class Detector:
         self.camera = camera
         self.mask = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
         self._keep = None if mask is None else (~self.mask).astype(np.uint8)
-        self._keep_rows = None if mask is None else self._keep[::2]
+        self._keep_rows = None if mask is None else self._keep[::2] * np.uint8(255)
+        self._binary = np.zeros((0, 0), np.uint8)
+        """The sampled rows' threshold map, kept from frame to frame (a detector serves one camera's thread)."""
 
     def process(self, frame) -> Centroids:
         """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
@@ -104,93 +110,112 @@ class Detector:
         h, w = pixels.shape
         if self.mask is not None and self.mask.shape != (h, w):
             raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {w}×{h}")
-        boxes = self._candidates(pixels)
-        weight = _gather(pixels, boxes, s.threshold_dn, self._keep)
+        boxes = self._boxes(pixels)
         if not len(boxes):
             empty = np.zeros(0)
             return np.zeros((0, 2)), empty, empty, empty, np.zeros(0, np.uint8)
-        y0, y1, x0, x1 = boxes.T
-        local_centres, roundness, axis = _moments(weight)
-        centres = local_centres + np.column_stack([x0, y0])
-        area = np.count_nonzero(weight, axis=(1, 2)).astype(float)
-        edge = (x0 == 0) | (y0 == 0) | (x1 == w) | (y1 == h)
-        diameter = 2 * np.sqrt(area / np.pi)
-        ok = (area > 0) & (diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
-        plausible = ok & (roundness >= s.min_split_roundness)
+        weight, corners = _gather(pixels, boxes, s.threshold_dn, self._keep)
+        local_centres, area, roundness, angle = _moments(weight)
+        centres = local_centres + corners
+        diameter = np.sqrt(area * (4 / np.pi))
+        edge = (boxes == (0, h, 0, w)).any(axis=1)
+        plausible = (diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px) & (roundness >= s.min_split_roundness)
         single = plausible & ((roundness >= s.min_roundness) | edge)     # a cut blob is not round, yet one
         merged = plausible & ~single
-        flags = edge.astype(np.uint8) * np.uint8(Flag.EDGE)
+        flags = edge * np.uint8(Flag.EDGE)
         out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
         if merged.any():
-            halves, areas = _split(weight[merged], local_centres[merged], axis[merged])
-            halves += np.tile(np.column_stack([x0, y0])[merged], (2, 1))
+            halves, areas = _split(weight[merged], local_centres[merged], angle[merged])
+            halves += np.tile(corners[merged], (2, 1))
             out = [np.concatenate([a, b]) for a, b in zip(out, (
-                halves, areas, 2 * np.sqrt(areas / np.pi), np.tile(roundness[merged], 2),
+                halves, areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
                 np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
         return tuple(out)
 
-    def _candidates(self, pixels: np.ndarray) -> np.ndarray:
-        """``(N, 4)`` boxes ``(y0, y1, x0, x1)`` (ends exclusive) of the blobs, found on every second row."""
+    def _boxes(self, pixels: np.ndarray) -> np.ndarray:
+        """``(N, 4)`` boxes ``(y0, y1, x0, x1)`` px (ends exclusive) of the blobs of the ``(H, W)`` uint8 image,
+        found on every second row."""
         h, w = pixels.shape
-        rows = pixels[::2]                                       # a view: OpenCV takes the row stride as it is
-        if self._keep is not None:
-            rows = rows * self._keep_rows
-        _, binary = cv2.threshold(rows, self.settings.threshold_dn, 255, cv2.THRESH_BINARY)
-        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if self._binary.shape != ((h + 1) // 2, w):
+            self._binary = np.empty(((h + 1) // 2, w), np.uint8)
+        binary = cv2.threshold(pixels[::2], self.settings.threshold_dn, 255, cv2.THRESH_BINARY, dst=self._binary)[1]
+        if self._keep_rows is not None:
+            cv2.bitwise_and(binary, self._keep_rows, dst=binary)
+        contours = cv2.findContoursLinkRuns(binary)[0]
         if not contours:
             return np.zeros((0, 4), int)
-        points = np.concatenate(contours).reshape(-1, 2)
-        starts = np.cumsum([0] + [len(c) for c in contours[:-1]])
-        lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
+        rects = np.array([cv2.boundingRect(c) for c in contours])            # (N, 4) x, y, w, h on the sampled rows
+        x, y, bw, bh = rects.T
+        # A hole's rim is listed as a contour of its own, inside its blob's rect: a blob's rect is within no other.
+        x1, y1 = x + bw, y + bh
+        within = np.count_nonzero((x[:, None] <= x) & (y[:, None] <= y) & (x1[:, None] >= x1) & (y1[:, None] >= y1),
+                                  axis=0) > 1
         # A round blob's widest row may be an unsampled one: one pixel more on each side, and one row between
         # the sampled rows (the next sampled ones are dark).
-        x0, y0 = np.maximum(lo[:, 0] - 1, 0), np.maximum(2 * lo[:, 1] - 1, 0)
-        x1, y1 = np.minimum(hi[:, 0] + 2, w), np.minimum(2 * hi[:, 1] + 2, h)
-        big = np.maximum(x1 - x0, y1 - y0) > 2 * self.settings.max_diameter_px + 4
-        return np.column_stack([y0, y1, x0, x1])[~big]
+        boxes = np.column_stack([2 * y - 1, 2 * (y + bh), x - 1, x + bw + 1])
+        np.clip(boxes, 0, (h, h, w, w), out=boxes)
+        big = (boxes[:, 1::2] - boxes[:, ::2]).max(axis=1) > 2 * self.settings.max_diameter_px + 4
+        return boxes[~(within | big)]
 
 
-def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndarray | None) -> np.ndarray:
-    """``(N, S, S)`` uint8: each box's pixels above ``threshold`` minus it, from the box's corner; zero outside
-    the box and where ``keep`` (``(H, W)`` uint8, 0 under the reflection mask) is 0."""
-    if not len(boxes):
-        return np.zeros((0, 1, 1), np.uint8)
-    y0, y1, x0, x1 = boxes.T
-    size = int(max((y1 - y0).max(), (x1 - x0).max()))
-    weight = np.zeros((len(boxes), size, size), np.uint8)
-    for i, (a, b, c, d) in enumerate(boxes.tolist()):     # a slice copy per box beats one fancy-index gather
-        weight[i, :b - a, :d - c] = pixels[a:b, c:d]
-        if keep is not None:
-            weight[i, :b - a, :d - c] *= keep[a:b, c:d]
+def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndarray | None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(N, 4)`` boxes' pixels at once: ``(N, Sv, Su)`` uint8 weights, each pixel's brightness above
+    ``threshold`` (0 at or below it, outside its box, and where ``keep``, ``(H, W)`` uint8, is 0: under the
+    reflection mask), and the ``(N, 2)`` (u, v) px corners of the patches (a box's own, but for a box near the far
+    edges: its patch ends there)."""
+    h, w = pixels.shape
+    starts, extents = boxes[:, ::2], boxes[:, 1::2] - boxes[:, ::2]           # (N, 2) v, u
+    size = extents.max(axis=0)
+    origins = np.minimum(starts, (h, w) - size)
+    weight = _windows(pixels, *size)[origins[:, 0], origins[:, 1]]            # one gather, in C
+    if keep is not None:
+        weight *= _windows(keep, *size)[origins[:, 0], origins[:, 1]]
     flat = weight.reshape(len(boxes), -1)
-    cv2.subtract(flat, threshold, dst=flat)                   # saturates at 0
-    return weight
+    cv2.subtract(flat, threshold, dst=flat)                                   # saturates at 0
+    steps, first = np.arange(size.max()), (starts - origins)[:, :, None]
+    inside = ((steps >= first) & (steps < first + extents[:, :, None])).view(np.uint8)      # (N, 2, S): v, u
+    weight *= np.einsum("nv,nu->nvu", inside[:, 0, :size[0]], inside[:, 1, :size[1]])
+    return weight, origins[:, ::-1]
 
 
-def _moments(weight: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted centroids ``(N, 2)`` (u, v from each patch's corner), roundness ``(N,)`` (√(λ₂/λ₁) of the weighted
-    second moments) and unit long axes ``(N, 2)`` of ``(N, S, S)`` weights."""
-    steps = np.arange(weight.shape[1], dtype=np.float64)
-    col, row = weight.sum(axis=1, dtype=np.float64), weight.sum(axis=2, dtype=np.float64)    # (N, S)
-    m0 = col.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cu, cv = col @ steps / m0, row @ steps / m0
-        suu = col @ steps ** 2 / m0 - cu ** 2
-        svv = row @ steps ** 2 / m0 - cv ** 2
-        suv = np.einsum("nij,i,j->n", weight, steps, steps, dtype=np.float64) / m0 - cu * cv
-        half_gap = np.sqrt(((suu - svv) / 2) ** 2 + suv ** 2)
-        mean = (suu + svv) / 2
-        roundness = np.sqrt(np.clip((mean - half_gap) / (mean + half_gap), 0.0, 1.0))
-        angle = 0.5 * np.arctan2(2 * suv, suu - svv)
-    return np.column_stack([cu, cv]), np.nan_to_num(roundness), np.column_stack([np.cos(angle), np.sin(angle)])
+def _windows(image: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """``(H − rows + 1, W − cols + 1, rows, cols)`` read-only view: the window of that size at each pixel of
+    ``image``, as its top-left corner."""
+    h, w = image.shape
+    return np.lib.stride_tricks.as_strided(image, (h - rows + 1, w - cols + 1, rows, cols), image.strides * 2,
+                                           writeable=False)
 
 
-def _split(weight: np.ndarray, centres: np.ndarray, axis: np.ndarray, iterations: int = 8
+@functools.lru_cache(maxsize=8)
+def _powers(size: int) -> np.ndarray:
+    """``(3, S)`` float64: 1, k, k² for the pixel offsets k of a patch, for its moments."""
+    return np.arange(size, dtype=np.float64) ** np.arange(3)[:, None]
+
+
+def _moments(weight: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted centroids ``(N, 2)`` (u, v from each patch's corner), areas ``(N,)`` (pixels of non-zero weight),
+    roundness ``(N,)`` (√(λ₂/λ₁) of the weighted second moments, 0 for a single pixel) and the long axes' angles
+    ``(N,)`` (rad, from u towards v) of ``(N, Sv, Su)`` uint8 weights."""
+    n, rows, cols = weight.shape
+    m = _powers(rows) @ weight.astype(np.float64) @ _powers(cols).T                        # (N, 3, 3): Σ vᵖ u^q w
+    m /= m[:, :1, :1]
+    cu, cv = m[:, 0, 1], m[:, 1, 0]
+    suu, svv, suv = m[:, 0, 2] - cu * cu, m[:, 2, 0] - cv * cv, m[:, 1, 1] - cu * cv
+    mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)                        # λ = mean ± half_gap
+    roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
+                                  out=np.zeros(n), where=mean > 0))
+    area = np.sign(weight.reshape(n, -1)).sum(axis=1, dtype=np.int32).astype(np.float64)
+    return np.column_stack([cu, cv]), area, roundness, 0.5 * np.arctan2(2 * suv, suu - svv)
+
+
+def _split(weight: np.ndarray, centres: np.ndarray, angle: np.ndarray, iterations: int = 8
            ) -> tuple[np.ndarray, np.ndarray]:
-    """Two centroids per merged blob by weighted 2-means along its long axis: ``(2K, 2)`` px (from each patch's
-    corner) and their areas ``(2K,)``, the K halves on the positive side of the axis first, then the K others."""
-    steps = np.arange(weight.shape[1], dtype=np.float64)
-    u, v = steps[None, None, :], steps[None, :, None]
+    """Two centroids per merged blob by weighted 2-means along its long axis (at ``angle`` ``(K,)`` rad): ``(2K, 2)``
+    px (from each patch's corner) and their areas ``(2K,)``, the K halves on the positive side of the axis first,
+    then the K others."""
+    axis = np.column_stack([np.cos(angle), np.sin(angle)])
+    v, u = np.arange(weight.shape[1], dtype=np.float64)[:, None], np.arange(weight.shape[2], dtype=np.float64)
     along = (u - centres[:, 0, None, None]) * axis[:, 0, None, None] + (v - centres[:, 1, None, None]) * axis[:, 1, None, None]
     split = np.zeros(len(weight))
     for _ in range(iterations):

@@ -99,3 +99,20 @@ def test_centroids_are_undistorted_with_the_calibration():
     corner = np.argmin(c.raw_px[:, 0])
     assert np.linalg.norm(c.uv_px[corner] - c.raw_px[corner]) > 5           # the corner moves a lot
     np.testing.assert_allclose(cam.project(np.zeros((0, 3))).shape, (0, 2))
+
+
+def test_a_blob_near_the_far_edges_is_measured_in_full():
+    renderer = SpotRenderer((200, 150))
+    truth = np.array([[100.3, 70.6], [190.2, 141.4]])      # the large spot widens every patch past the small one's
+    image = renderer.render(truth, np.array([15.0, 6.0]), np.array([200.0, 200.0]), noise=False)
+    uv, _, _, _, flags = Detector().blobs(image)
+    np.testing.assert_allclose(uv[np.argsort(uv[:, 0])], truth, atol=0.02)
+    assert not flags.any()
+
+
+def test_a_ring_is_one_blob():
+    v, u = np.mgrid[:100, :100]
+    r = np.hypot(u - 50.0, v - 40.0)
+    image = np.where((r < 9) & (r > 4), 200, 6).astype(np.uint8)   # a dark hole inside: its rim is no blob of its own
+    uv = Detector().blobs(image)[0]
+    np.testing.assert_allclose(uv, [[50.0, 40.0]], atol=1e-9)
