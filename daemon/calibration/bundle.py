@@ -49,6 +49,8 @@ LSMR_TOLERANCES = {"atol": 1e-10, "btol": 1e-10}
 8 cameras × 2000 frames)."""
 FIRST_SCALE_PX = 1.0
 """The robust loss's scale in the first pass, px (the starting poses may be a few px off)."""
+UNUSABLE_PX = 1e6
+"""The residual of a marker behind its camera, or of every observation for parameters that make no camera."""
 INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2")
 """The intrinsics refined with ``intrinsics=True``."""
 
@@ -103,11 +105,10 @@ class _Problem:
         self.obs_point = f * M + m
         self.obs_uv = samples.uv[f, c, m]
         self.by_camera = [np.flatnonzero(c == k) for k in range(C)]
-        a, b, d = samples.wand.pairs
-        frames = np.flatnonzero(np.isfinite(points).all(axis=(1, 2)))
-        self.len_a = (frames[:, None] * M + a).ravel()
-        self.len_b = (frames[:, None] * M + b).ravel()
-        self.len_d = np.tile(d, len(frames))
+        a, b, d = samples.target.pairs
+        placed = np.isfinite(points).all(axis=2)                                   # (F, M)
+        frames, pair = np.nonzero(placed[:, a] & placed[:, b])
+        self.len_a, self.len_b, self.len_d = frames * M + a[pair], frames * M + b[pair], d[pair]
         self.x0 = np.concatenate([self._pack(cameras), np.nan_to_num(points.reshape(-1))])
 
     def _pack(self, cameras: list[Camera]) -> np.ndarray:
@@ -135,12 +136,15 @@ class _Problem:
         return cameras, x[self.n_camera_params:].reshape(-1, 3)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        cameras, X = self.unpack(x)
+        try:
+            cameras, X = self.unpack(x)
+        except CalibrationError:              # a step to a focal length ≤ 0: far off, the trust region shrinks
+            return np.full(2 * len(self.obs_uv) + len(self.len_d), UNUSABLE_PX)
         r = np.empty((len(self.obs_uv), 2))
         for camera, rows in zip(cameras, self.by_camera):
             r[rows] = camera.project(X[self.obs_point[rows]]) - self.obs_uv[rows]
         lengths = np.linalg.norm(X[self.len_a] - X[self.len_b], axis=1) - self.len_d
-        return np.concatenate([np.nan_to_num(r.ravel(), nan=1e6), LENGTH_WEIGHT_PX_PER_MM * lengths])
+        return np.concatenate([np.nan_to_num(r.ravel(), nan=UNUSABLE_PX), LENGTH_WEIGHT_PX_PER_MM * lengths])
 
     def sparsity(self) -> scipy.sparse.csr_matrix:
         rows, cols = [], []
@@ -220,7 +224,7 @@ def adjust(cameras: list[Camera], samples: WandSamples, *, fixed: int, intrinsic
     """The bundle adjustment of ``cameras`` (the starting poses) to ``samples``, holding camera ``fixed`` (see the
     module docstring). CalibrationError when too few observations are left."""
     start = time.perf_counter()
-    seen = np.broadcast_to(samples.seen[:, :, None], samples.uv.shape[:3]).copy()
+    seen = samples.observed
     if seen.sum() < 10 * len(cameras):
         raise CalibrationError(f"bundle adjustment: only {int(seen.sum())} wand observations for {len(cameras)} "
                                "cameras")

@@ -5,7 +5,7 @@ which it saw the wand, kept), and its image coverage: the fraction of the cells 
 the image in which it saw a wand marker. For the rig: the wand length's mean and SD (mm) over the frames, the noise
 estimate and the times. A warning names a camera with fewer than :data:`MIN_SAMPLES` samples, an RMS above
 ``warn_px`` or :data:`RELATIVE_WARNING` times the median of the cameras', a coverage below :data:`MIN_COVERAGE`,
-or that was placed again when refining.
+or, refining, that has moved since the earlier calibration.
 
 Pictures (PNG, drawn with OpenCV): ``rig-top.png`` (the X–Y plane from above) and ``rig-side.png`` (X–Z), with the
 cameras (centre, viewing direction, id), the bounding box of the wand samples and the samples themselves, and
@@ -96,11 +96,12 @@ def build(result: WandCalibration, *, warn_px: float = 1.0) -> Report:
         if c.coverage < MIN_COVERAGE:
             warnings.append(f"camera {c.id}: the wand covered only {100 * c.coverage:.0f} % of its image: wave it "
                             "near the edges of its view too")
-    warnings += [f"camera {m}: it had moved since the earlier calibration and was placed again" for m in result.moved]
+    warnings += [f"camera {m}: it has moved by {mm:.1f} mm and {deg:.2f}° since the earlier calibration"
+                 for m, (mm, deg) in result.moved.items()]
     lengths = result.lengths_mm[np.isfinite(result.lengths_mm)]
     grounding = result.grounding
     return Report(cameras, float(np.mean(lengths)), float(np.std(lengths)), len(lengths),
-                  result.samples.wand.length_mm, result.adjustment.sigma_px, int(result.adjustment.outliers.sum()),
+                  result.samples.target.length_mm, result.adjustment.sigma_px, int(result.adjustment.outliers.sum()),
                   result.init_s, result.bundle_s, None if grounding is None else grounding.residual_mm,
                   tuple(warnings))
 

@@ -65,27 +65,63 @@ class Wand:
         return abs(self.offsets_mm[1] - centre) <= ASYMMETRY * self.length_mm
 
     @property
+    def points_mm(self) -> np.ndarray:
+        """(M, 3) mm: the markers in the wand's own frame (along its x axis)."""
+        return np.column_stack([self.offsets_mm, np.zeros((self.n_markers, 2))])
+
+    @property
     def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every pair of markers: first (P,), second (P,) marker index, their distance (P,) mm."""
-        a, b = np.array(list(itertools.combinations(range(self.n_markers), 2))).T
-        s = np.asarray(self.offsets_mm, dtype=float)
-        return a, b, s[b] - s[a]
+        return pairs(self.points_mm)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Board:
+    """A rigid target whose markers are identified in every image by a detector, as a ChArUco board's corners are:
+    ``points_mm`` (M, 3) their positions on the board, mm. Its length is the distance between its first and last
+    markers; it is never ambiguous."""
+
+    points_mm: np.ndarray
+    ambiguous = False
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.points_mm)
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.points_mm[-1] - self.points_mm[0]))
+
+    @property
+    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return pairs(self.points_mm)
+
+
+def pairs(points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair of the markers ``points_mm`` (M, 3): first (P,), second (P,) marker index, their distance (P,)."""
+    a, b = np.array(list(itertools.combinations(range(len(points_mm)), 2))).T
+    return a, b, np.linalg.norm(points_mm[b] - points_mm[a], axis=1)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class WandSamples:
-    """Labelled wand samples: ``uv`` (F, C, M, 2) px observed, NaN where unusable; ``frames`` (F,) the frame numbers;
-    ``camera_ids`` (C,)."""
+    """Labelled samples of a ``target`` (a :class:`Wand` or a :class:`Board`): ``uv`` (F, C, M, 2) px observed, NaN
+    where unseen or unusable; ``frames`` (F,) the frame numbers; ``camera_ids`` (C,)."""
 
-    wand: Wand
+    target: Wand | Board
     camera_ids: tuple[str, ...]
     frames: np.ndarray
     uv: np.ndarray
 
     @property
+    def observed(self) -> np.ndarray:
+        """(F, C, M) bool: the markers each camera saw in each frame."""
+        return np.isfinite(self.uv).all(axis=3)
+
+    @property
     def seen(self) -> np.ndarray:
-        """(F, C) bool: the camera-frames with a labelled wand."""
-        return np.isfinite(self.uv).all(axis=(2, 3))
+        """(F, C) bool: the camera-frames in which the camera saw any of the target's markers."""
+        return self.observed.any(axis=2)
 
 
 def label(wand: Wand, cameras: list[Camera], frames: np.ndarray, centroids: list[list[np.ndarray]]) -> WandSamples:
@@ -120,7 +156,7 @@ def _order(wand: Wand, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     axis = b - a
     span = np.linalg.norm(axis, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        off = np.abs(np.cross(axis, m - a)) / span
+        off = np.abs(axis[:, 0] * (m - a)[:, 1] - axis[:, 1] * (m - a)[:, 0]) / span
         along = np.einsum("ki,ki->k", m - a, axis) / span ** 2
     ok = (span > 0) & (off <= COLLINEAR_PX) & (along > 0) & (along < 1)
     s = np.asarray(wand.offsets_mm)
