@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import CalibrationError
 from ..reconstruct.triangulate import Triangulator
-from . import calfile, dlt, importers, wand_cmd
+from . import calfile, charuco_cmd, dlt, importers, wand_cmd
 from .calfile import GCS, Calibration, Provenance
 from .cameras import Camera
 
@@ -263,7 +263,7 @@ def _add_import(methods: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_import)
 
 
-METHODS = (_add_dlt, _add_import, wand_cmd.add)
+METHODS = (_add_dlt, _add_import, charuco_cmd.add, wand_cmd.add)
 """The functions that add each ``calibrate`` subcommand."""
 
 
