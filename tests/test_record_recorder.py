@@ -61,14 +61,14 @@ def test_what_the_runtime_gives_is_recorded_and_stop_flushes_it(tmp_path):
 
 def test_a_full_queue_drops_and_counts_without_blocking_and_bad_records_are_rejected(tmp_path):
     rec = Recorder(tmp_path / "s", manifest(), queue_records=4, raw_cameras=("cam0",))
+    rec.add_centroids(object())                           # not Centroids: rejected at once
+    rec.add_centroids(centroids("nobody", 1))             # an unknown camera: queued, rejected by the writer
     given = 3000
     slowest = 0.0
     for i in range(given):
         start = time.perf_counter()
         rec.add_centroids(centroids("cam0", i))
         slowest = max(slowest, time.perf_counter() - start)
-    rec.add_centroids(object())                           # not Centroids: rejected at once
-    rec.add_centroids(centroids("nobody", 1))             # an unknown camera: rejected by the writer
     final = rec.stop()
     assert final.state == "stopped" and final.dropped > 0 and final.rejected == 2
     recorded = [r.centroids.frame_id for r in SessionReader(tmp_path / "s").records()
