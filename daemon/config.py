@@ -216,7 +216,8 @@ def _dump_table(obj: Any, prefix: str, lines: list[str]) -> None:
 
 
 def toml_value(value: Any) -> str:
-    """One TOML value: booleans, numbers (floats written exactly), strings and (nested) arrays."""
+    """One TOML value: booleans, numbers (floats written exactly), strings, (nested) arrays, tables and
+    dataclasses (inline tables)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
@@ -233,6 +234,9 @@ def toml_value(value: Any) -> str:
         return toml_value(value.tolist())
     if isinstance(value, (dict, types.MappingProxyType)):
         return "{ " + ", ".join(f"{_key(k)} = {toml_value(v)}" for k, v in value.items()) + " }"
+    if dataclasses.is_dataclass(value):              # an element of an array of tables, written inline
+        return toml_value({f.name: getattr(value, f.name) for f in dataclasses.fields(value)
+                           if getattr(value, f.name) is not None})
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 
@@ -310,6 +314,46 @@ class ControlConfig(SocketConfig):
 
 
 @dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """``[[capture.cameras]]``: one camera, by its id in the calibration file and the URL of its device."""
+    id: str
+    url: str
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptureConfig:
+    """``[capture]``: the calibration, the cameras and the trigger board, and how the cameras expose."""
+    calibration: str | None = None
+    """Path of the calibration file (``docs/calibration.md``); its camera ids name the cameras below."""
+    cameras: tuple[CameraConfig, ...] = ()
+    trigger: str | None = None
+    """URL of the trigger board (``serial:///dev/mocapd-trigger``, ``sim-trigger://``); needed by hardware sync."""
+    rate_hz: float = setting(200.0, gt=0, le=2000)
+    """Trigger rate (hardware sync), or the cameras' own frame rate (software sync)."""
+    exposure_us: float = setting(500.0, gt=0, le=100_000)
+    gain_db: float = setting(0.0, ge=0, le=48)
+    frame_timeout_s: float = setting(1.0, gt=0, le=60)
+    """A camera that delivers no frame for this long is reported as stalled (it is not closed)."""
+    reopen_interval_s: float = setting(0.5, gt=0, le=60)
+    """A camera that vanished is tried again this often."""
+    sim: str | None = None
+    """A simulator scenario file (``docs/simulator.md``) that ``sim://`` cameras and ``sim-trigger://`` live in."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """``[pipeline]``: the bounded queues between the threads, and the static subject calibration."""
+    inbox: int = setting(1024, ge=16, le=1_000_000)
+    """Centroid sets and pulses waiting for the assembler; beyond this, new ones are dropped and counted."""
+    frame_sets: int = setting(64, ge=1, le=100_000)
+    """Frame sets waiting for processing; beyond this, new ones are dropped and counted."""
+    static_frames: int = setting(100, ge=10, le=100_000)
+    """Frame sets a static subject calibration captures, unless the request says otherwise."""
+    calibrate_subject: bool = False
+    """Calibrate the subject from the first ``static_frames`` frame sets at start (the subject stands still)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
     log: LogConfig = LogConfig()
@@ -317,3 +361,5 @@ class DaemonConfig:
     sync: SyncConfig = SyncConfig()
     publish: PublishConfig = PublishConfig()
     control: ControlConfig = ControlConfig()
+    capture: CaptureConfig = CaptureConfig()
+    pipeline: PipelineConfig = PipelineConfig()

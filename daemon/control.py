@@ -3,8 +3,8 @@
 Commands are dispatched by name to handlers the runtime registers (:meth:`ControlServer.register`), each taking
 the request's ``args`` (already checked against the command's :class:`Command` spec) and returning a JSON value.
 Every documented command exists from the start and answers ``not-available`` until a handler is registered;
-:func:`attach` registers ``status``, ``description`` and ``shutdown`` against a :class:`Daemon`, and
-``record-start`` / ``record-stop`` answer ``not-available`` until the recorder exists.
+:func:`attach` registers the others against a :class:`Daemon` (the runtime), and ``record-start`` /
+``record-stop`` answer ``not-available`` until a recorder is attached.
 
 Nothing a client sends stops the server or leaves a request unanswered: malformed JSON, unknown commands, wrong
 argument types and oversized requests get error replies; a handler that raises a
@@ -166,15 +166,25 @@ class Daemon(Protocol):
 
     def description(self) -> messages.Description: ...
 
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> Any:
+        """Capture ``frames`` static frame sets, label them, calibrate and store the subject; return a summary."""
+
+    def load_subject(self, path: str) -> Any: ...
+
+    def load_calibration(self, path: str) -> Any: ...
+
     def shutdown(self) -> None:
         """Begin stopping, as on SIGTERM (return at once: the reply goes out first)."""
 
 
 def attach(server: ControlServer, daemon: Daemon) -> None:
-    """Register ``status``, ``description`` and ``shutdown`` against ``daemon``; ``record-start`` and
-    ``record-stop`` stay ``not-available`` (the recorder comes with the recording issue)."""
+    """Register every command but ``record-start`` and ``record-stop`` against ``daemon``; those stay
+    ``not-available`` until a recorder is attached."""
     server.register("status", lambda args: messages.status_body(daemon.status(), t_publish_ns=time.monotonic_ns()))
     server.register("description", lambda args: messages.description_body(daemon.description()))
+    server.register("calibrate-subject", lambda args: daemon.calibrate_subject(**args))
+    server.register("load-subject", lambda args: daemon.load_subject(**args))
+    server.register("load-calibration", lambda args: daemon.load_calibration(**args))
 
     def shutdown(args: dict[str, Any]) -> dict[str, bool]:
         daemon.shutdown()

@@ -30,6 +30,7 @@ from .assemble import CameraSyncStats, FrameSet
 from .errors import ProtocolError
 from .model.markerset import MarkerSet
 from .model.pose import Kinematics
+from .model.rigid import Pose
 
 if TYPE_CHECKING:
     from .identify.tracking import LabelledMarkers
@@ -77,16 +78,18 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     """The ``pose`` message of one frame set: its timing, per-camera counters (``stats``, the assembler's), and
     frame ``row`` of ``kinematics`` (segment poses and joint angles; the live pipeline's has one row)."""
     present = set(frame_set.present)
+    fits = kinematics.segments
+    poses = Pose(np.stack([f.pose.R[row] for f in fits.values()]), np.stack([f.pose.O[row] for f in fits.values()]))
+    quaternions = poses.quaternion_wxyz()                        # all segments at once
     segments = []
-    for name, fit in kinematics.segments.items():
+    for i, (name, fit) in enumerate(fits.items()):
         tracked = bool(fit.tracked[row])
-        R = fit.pose.R[row]
         segments.append({
             "name": name,
             "tracked": tracked,
-            "origin_mm": _vec(fit.pose.O[row]) if tracked else None,
-            "R": _vec(R) if tracked else None,
-            "quaternion_wxyz": _vec(fit.pose.quaternion_wxyz()[row]) if tracked else None,
+            "origin_mm": _vec(poses.O[i]) if tracked else None,
+            "R": _vec(poses.R[i]) if tracked else None,
+            "quaternion_wxyz": _vec(quaternions[i]) if tracked else None,
             "residual_mm": _num(fit.residual_mm[row]) if tracked else None,
             "markers_used": int(fit.markers_used[row]),
         })

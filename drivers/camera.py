@@ -39,7 +39,9 @@ class FrameStatus(enum.Enum):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Frame:
-    """One image. ``pixels`` is ``(H, W)`` uint8 (or uint16 for 10/12-bit formats), read-only, owned by the Frame.
+    """One image. ``pixels`` is ``(H, W)`` uint8 (or uint16 for 10/12-bit formats), read-only. A backend with a
+    buffer pool may reuse its memory once more frames have been taken (as real drivers do): keep what is found in
+    a frame, not its pixels.
 
     ``frame_id`` is the camera's own counter (unwrapped: it only grows), ``trigger_index`` the trigger pulse index
     when the backend knows it (None otherwise), ``t_device_ns`` the camera's timestamp of mid-exposure in its own

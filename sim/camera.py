@@ -21,7 +21,7 @@ import numpy as np
 from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
-from .pulses import Pulse
+from .pulses import Tap
 from .world import SimWorld, Truth, default_world
 
 INCOMPLETE_FRACTION = 0.4
@@ -30,9 +30,11 @@ INCOMPLETE_FRACTION = 0.4
 
 @dataclasses.dataclass(frozen=True)
 class Exposure:
-    """What the simulator knows of one frame: its session time and the pulse that fired it (None in free run)."""
+    """What the simulator knows of one frame: its session time, the pulse that fired it (None in free run), and
+    whether a buffer was free for it (:class:`~mocapd.sim.pulses.Tap`)."""
     t_s: float
     pulse: int | None
+    kept: bool = True
 
 
 class SimCamera(Camera):
@@ -48,7 +50,7 @@ class SimCamera(Camera):
         self.clock_drift = float(clock.uniform(-1, 1) * world.spec.clock_drift_ppm * 1e-6)
         self._faults = world.faults(model.id)
         self._fault_rng = np.random.default_rng(seed + [2])
-        self._pulses: queue.SimpleQueue[Pulse] | None = None
+        self._pulses: Tap | None = None
         self._software: queue.SimpleQueue[float] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._frame_id = 0
@@ -85,7 +87,7 @@ class SimCamera(Camera):
     def _apply(self, settings: CameraSettings) -> None:
         wired = settings.trigger_mode is TriggerMode.EXTERNAL
         if wired and self._pulses is None:
-            self._pulses = self.world.line.tap()
+            self._pulses = self.world.line.tap(self.world.spec.frame_buffers)
         elif not wired and self._pulses is not None:
             self.world.line.untap(self._pulses)
             self._pulses = None
@@ -103,8 +105,8 @@ class SimCamera(Camera):
         mode = self.settings.trigger_mode
         try:
             if mode is TriggerMode.EXTERNAL:
-                pulse = self._pulses.get(timeout=timeout_s)
-                return Exposure(pulse.t_board_us / 1e6, pulse.index)
+                pulse, kept = self._pulses.get(timeout=timeout_s)
+                return Exposure(pulse.t_board_us / 1e6, pulse.index, kept)
             if mode is TriggerMode.SOFTWARE:
                 return Exposure(self._software.get(timeout=timeout_s), None)
         except queue.Empty:
@@ -138,12 +140,13 @@ class SimCamera(Camera):
             self.exposures[self._frame_id] = Exposure(mid_s, exposure.pulse)
             while len(self.exposures) > 10_000:
                 self.exposures.popitem(last=False)
-            if drop < f.drop:
+            if drop < f.drop or not exposure.kept:
                 continue                       # exposed but lost: the counter shows the gap
             pixels = self.world.render(self.index, mid_s, exposure_us=self.settings.exposure_us,
                                        gain_db=self.settings.gain_db)
             status = FrameStatus.OK
             if incomplete < f.incomplete:
+                pixels = pixels.copy()              # not in the pool's buffer, whose background must stay whole
                 pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
                 status = FrameStatus.INCOMPLETE
             if late < f.late and self._stop.wait(f.late_ms / 1e3):

@@ -57,6 +57,7 @@ class SpotRenderer:
         self.pad_rows = pad_rows
         self._background = _background(w, h + pad_rows, dark_dn, read_noise_dn)
         self._unit_noise = _background(1 << 16, 1, 0.0, 1.0, quantise=False)[0]
+        self.seed = seed
         self._rng = np.random.default_rng(seed)
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
@@ -67,17 +68,28 @@ class SpotRenderer:
         and noise-free spots (for tests)."""
         w, h = self.resolution
         if noise:
-            dy = int(self._rng.random() * self.pad_rows)
-            frame = self._background[dy:dy + h].copy()           # whole rows: one contiguous copy
+            frame = self.background(int(self._rng.random() * self.pad_rows)).copy()   # one contiguous copy
         else:
             frame = np.zeros((h, w), np.uint8)
+        self.paint(frame, centres_px, diameters_px, peaks_dn, noise=noise)
+        return frame
+
+    def background(self, offset: int) -> np.ndarray:
+        """The read-only ``(h, w)`` noise background whose rows start ``offset`` (< ``pad_rows``) down the buffer."""
+        return self._background[offset:offset + self.resolution[1]]
+
+    def paint(self, frame: np.ndarray, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
+              *, noise: bool = True) -> list[tuple[int, int, int, int]]:
+        """Add the spots (as :meth:`render` describes them) to ``frame`` in place; returns the boxes painted,
+        ``(y0, x0, y1, x1)`` px, clipped to the frame."""
+        w, h = self.resolution
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
         d = np.asarray(diameters_px, dtype=np.float64).reshape(-1)
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
         keep = (np.isfinite(c).all(axis=1) & (c[:, 0] + reach > -0.5) & (c[:, 0] - reach < w - 0.5)
                 & (c[:, 1] + reach > -0.5) & (c[:, 1] - reach < h - 0.5) & (d > 0))
         if not keep.any():
-            return frame
+            return []
         c, d, reach = c[keep], d[keep], reach[keep]
         peak = np.asarray(peaks_dn, dtype=np.float64).reshape(-1)[keep]
         size = int(np.ceil(2 * reach.max())) + 2
@@ -101,10 +113,38 @@ class SpotRenderer:
             np.maximum(spots, 0, out=spots)
         np.minimum(spots, 255, out=spots)
         patches = np.rint(spots).astype(np.uint8)
+        boxes = []
         for i, (x, y) in enumerate(zip(x0.tolist(), y0.tolist())):
             ys, xs, ye, xe = max(y, 0), max(x, 0), min(y + size, h), min(x + size, w)
             if ys < ye and xs < xe:
                 region = frame[ys:ye, xs:xe]
                 cv2.add(region, patches[i, ys - y:ye - y, xs - x:xe - x], dst=region)   # saturating, in place
-        return frame
+                boxes.append((ys, xs, ye, xe))
+        return boxes
 
+
+class FramePool:
+    """``size`` frames of one renderer, used in turn, like a camera driver's buffer pool: rendering into a buffer
+    restores only the boxes its last spots covered, so a frame costs what its spots cost, not its pixels. Each
+    buffer keeps its own window of the noise background (so the read noise of a pixel repeats every ``size``
+    frames; the shot noise does not). A frame is valid until ``size`` more have been rendered."""
+
+    def __init__(self, renderer: SpotRenderer, size: int):
+        if size < 1:
+            raise ValueError("a frame pool needs at least one buffer")
+        self.renderer = renderer
+        rng = np.random.default_rng(renderer.seed)
+        self._backgrounds = [renderer.background(int(rng.random() * renderer.pad_rows)) for _ in range(size)]
+        self._frames = [b.copy() for b in self._backgrounds]
+        self._boxes: list[list[tuple[int, int, int, int]]] = [[] for _ in range(size)]
+        self._next = 0
+
+    def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
+        """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
+        i = self._next
+        self._next = (i + 1) % len(self._frames)
+        frame, background = self._frames[i], self._backgrounds[i]
+        for ys, xs, ye, xe in self._boxes[i]:
+            frame[ys:ye, xs:xe] = background[ys:ye, xs:xe]
+        self._boxes[i] = self.renderer.paint(frame, centres_px, diameters_px, peaks_dn)
+        return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer

@@ -40,6 +40,8 @@ from mocapd.drivers.trigger import protocol as proto
 from mocapd.drivers.trigger.protocol import BoardState, ErrorCode
 from mocapd.drivers.trigger.urls import url_query
 
+from .world import fire_installed
+
 logger = logging.getLogger(__name__)
 
 FIRMWARE_ID = "mocapd-trigger-emulator/0.1.0"
@@ -593,11 +595,14 @@ class EmulatorSource:
 
 
 def open_source(url: SplitResult) -> EmulatorSource:
-    """``sim-trigger://?seed=..&garble=..&lose=..&stall_after=..&stall_s=..&drift_ppm=..`` (all optional)."""
+    """``sim-trigger://?seed=..&garble=..&lose=..&stall_after=..&stall_s=..&drift_ppm=..`` (all optional); its
+    pulses expose the cameras of the installed simulated world (``sim://camN``)."""
     query = url_query(url, _QUERY)
     seed = int(query.pop("seed", 0))  # type: ignore[call-overload]
     try:
         faults = Faults(**query)  # type: ignore[arg-type]
     except ValueError as e:
         raise ConfigError(f"{url.geturl()}: {e}") from e
-    return EmulatorSource(TriggerEmulator(seed=seed, faults=faults).start())
+    emulator = TriggerEmulator(seed=seed, faults=faults)
+    emulator.add_trigger_listener(fire_installed)
+    return EmulatorSource(emulator.start())

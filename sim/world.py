@@ -29,7 +29,7 @@ from mocapd.daemon.model.rigid import Pose
 from . import motion, occlusion, rig
 from .bundled import open_trial
 from .pulses import PulseLine
-from .render import SpotRenderer
+from .render import FramePool, SpotRenderer
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,11 @@ class SimSpec:
     """Peak of a marker 3 m away at 500 µs exposure and 0 dB gain; it falls with distance squared (ring light)."""
     clock_drift_ppm: float = config.setting(20.0, ge=0)
     """Each camera's clock runs fast or slow by up to this much."""
+    frame_buffers: int = config.setting(0, ge=0, le=64)
+    """0: every frame is a new array. N: each camera renders into a pool of N buffers in turn, as a driver's buffer
+    pool does (a frame is valid until N more are taken; :class:`~mocapd.sim.render.FramePool`), which costs a
+    fraction of a new frame: what ``mocapd run --sim`` uses. A triggered camera whose consumer falls N frames
+    behind then loses frames (exposed, counted, not delivered), as a real one does when its buffers are full."""
     knows_trigger_index: bool = False
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
     strays: tuple[StraySpec, ...] = ()
@@ -145,6 +150,7 @@ class SimWorld:
         self.renderers = [SpotRenderer(c.resolution, read_noise_dn=spec.read_noise_dn, shot_noise=spec.shot_noise,
                                        psf_sigma_px=spec.psf_sigma_px, seed=spec.seed * 1000 + i)
                           for i, c in enumerate(self.cameras)]
+        self.pools = [FramePool(r, spec.frame_buffers) for r in self.renderers] if spec.frame_buffers else None
         self._centres = np.array([c.center_mm for c in self.cameras])
         self._cache: OrderedDict[float, Truth] = OrderedDict()
         self._lock = threading.Lock()
@@ -172,11 +178,20 @@ class SimWorld:
         return walk
 
     def truth(self, t_s: float) -> Truth:
-        """The world at ``t_s`` (cached: every camera exposed on one pulse asks for the same instant)."""
+        """The world at ``t_s`` (cached: every camera exposed on one pulse asks for the same instant, and the first
+        to ask computes it while the others wait)."""
         with self._lock:
-            if t_s in self._cache:
+            truth = self._cache.get(t_s)
+            if truth is None:
+                truth = self._cache[t_s] = self._truth(t_s)
+                while len(self._cache) > 16:
+                    self._cache.popitem(last=False)
+                self.now_s = max(self.now_s, t_s)
+            else:
                 self._cache.move_to_end(t_s)
-                return self._cache[t_s]
+            return truth
+
+    def _truth(self, t_s: float) -> Truth:
         markers = self.markers_at(t_s)
         worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
         proj = np.stack([c.project(markers) for c in self.cameras])             # (C, M, 2)
@@ -192,16 +207,11 @@ class SimWorld:
             capsules = self.body.capsules(markers[None])
             seen &= occlusion.visible(self._centres, markers, capsules, 0,
                                       marker_radius_mm=self.spec.marker_diameter_mm / 2)
-        truth = Truth(t_s, self.markerset, markers, proj, seen, diameters)
-        with self._lock:
-            self._cache[t_s] = truth
-            while len(self._cache) > 16:
-                self._cache.popitem(last=False)
-            self.now_s = max(self.now_s, t_s)
-        return truth
+        return Truth(t_s, self.markerset, markers, proj, seen, diameters)
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
-        """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s``."""
+        """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
+        one)."""
         truth = self.truth(t_s)
         seen = truth.visible[camera]
         depth = self.cameras[camera].depth_mm(truth.markers_mm[seen])
@@ -214,6 +224,8 @@ class SimWorld:
             centres = np.vstack([centres, [[s.u_px, s.v_px] for s in strays]])
             diameters = np.concatenate([diameters, [s.diameter_px for s in strays]])
             peaks = np.concatenate([peaks, [s.peak_dn * scale for s in strays]])
+        if self.pools is not None and self.spec.noise:
+            return self.pools[camera].render(centres, diameters, peaks)
         return self.renderers[camera].render(centres, diameters, peaks, noise=self.spec.noise)
 
     def camera(self, camera_id: str):
@@ -243,3 +255,10 @@ def install(world: SimWorld) -> None:
     """Make ``world`` the one ``sim://camN`` URLs resolve against."""
     global _default
     _default = world
+
+
+def fire_installed(index: int, t_board_us: int) -> None:
+    """Fire pulse ``index`` on the trigger line of the installed world (what ``sim-trigger://`` boards are wired
+    to, so that they expose ``sim://`` cameras); nothing when no world is installed."""
+    if _default is not None:
+        _default.line.fire(index, t_board_us)

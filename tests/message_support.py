@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.errors import CalibrationError
 from mocapd.daemon.identify.tracking import LabelledMarkers
 from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
@@ -107,6 +108,19 @@ class FakeDaemon:
 
     def description(self) -> messages.Description:
         return messages.Description(MARKERSET, CAMERAS)
+
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict:
+        return {"frames": frames or 200}
+
+    def load_subject(self, path: str) -> dict:
+        if path == "/bad":
+            raise CalibrationError("/bad: no such subject")
+        if path == "/bug":
+            raise RuntimeError("a bug")
+        return {"loaded": path}
+
+    def load_calibration(self, path: str) -> dict:
+        return {"loaded": path}
 
     def shutdown(self) -> None:
         self.stopping.set()

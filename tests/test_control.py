@@ -14,28 +14,17 @@ from message_support import MARKERSET, FakeDaemon, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
 from mocapd.daemon.control import COMMANDS, CommandError, ControlServer, attach
-from mocapd.daemon.errors import CalibrationError
 from zmq_support import LOOPBACK_ANY
 
 
 @pytest.fixture(scope="module")
 def served():
-    """A control server answering in its own thread, with the fake daemon attached and two test handlers; and a
-    REQ socket connected to it."""
+    """A control server answering in its own thread, with the fake daemon attached; and a REQ socket connected to
+    it."""
     ctx = zmq.Context()
     server = ControlServer(ControlConfig(endpoint=LOOPBACK_ANY, max_request_bytes=1024), context=ctx)
     daemon = FakeDaemon()
     attach(server, daemon)
-
-    def load_subject(args):
-        if args["path"] == "/bad":
-            raise CalibrationError("/bad: no such subject")
-        if args["path"] == "/bug":
-            raise RuntimeError("a bug")
-        return {"loaded": args["path"]}
-
-    server.register("load-subject", load_subject)
-    server.register("calibrate-subject", lambda args: {"frames": args.get("frames", 200)})
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), kwargs={"poll_timeout_s": 0.05}, daemon=True)
     thread.start()
@@ -70,10 +59,17 @@ def test_status_description_and_shutdown(served):
     assert ask(client, messages.request("shutdown")).result == {"stopping": True} and daemon.stopping.is_set()
 
 
+def test_the_other_commands_reach_the_daemon_with_their_arguments(served):
+    _, _, client = served
+    assert ask(client, messages.request("load-calibration", {"path": "/c.toml"})).result == {"loaded": "/c.toml"}
+    assert ask(client, messages.request("load-subject", {"path": "/s.toml"})).result == {"loaded": "/s.toml"}
+    assert ask(client, messages.request("calibrate-subject", {"frames": 50})).result == {"frames": 50}
+    assert ask(client, messages.request("calibrate-subject")).result == {"frames": 200}
+
+
 @pytest.mark.parametrize("request_, code, message", [
     (messages.request("record-start", {"path": "/tmp/x"}), "not-available", "record-start is not available"),
     (messages.request("record-stop"), "not-available", "record-stop"),
-    (messages.request("load-calibration", {"path": "/c.toml"}), "not-available", "load-calibration"),
     (messages.request("load-subject"), "bad-args", "argument 'path' is required"),
     (messages.request("load-subject", {"path": 3}), "bad-args", "path: expected a string, got int"),
     (messages.request("calibrate-subject", {"frames": "ten"}), "bad-args", "frames: expected an integer"),

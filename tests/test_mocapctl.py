@@ -29,8 +29,6 @@ def control():
     server = ControlServer(ControlConfig(endpoint=LOOPBACK_ANY))
     daemon = FakeDaemon()
     attach(server, daemon)
-    server.register("load-subject", lambda args: {"loaded": args["path"]})
-    server.register("calibrate-subject", lambda args: {"frames": args.get("frames"), "path": args.get("path")})
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), kwargs={"poll_timeout_s": 0.05}, daemon=True)
     thread.start()
@@ -88,10 +86,10 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
     assert run(["--control", endpoint, "load-subject", "/var/lib/mocapd/s.toml"]) == \
         (0, json.dumps({"loaded": "/var/lib/mocapd/s.toml"}, indent=2) + "\n")
     code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
-    assert code == 0 and json.loads(out) == {"frames": 50, "path": None}
+    assert code == 0 and json.loads(out) == {"frames": 50}
     assert run(["--control", endpoint, "record-start"])[0] == EXIT_ERROR
     assert "record-start: not-available: record-start is not available" in capsys.readouterr().err
-    assert run(["--control", endpoint, "load-calibration", "/c.toml"])[0] == EXIT_ERROR
+    assert run(["--control", endpoint, "load-calibration", "/c.toml"]) == (0, '{\n  "loaded": "/c.toml"\n}\n')
     assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate-subject", "--frames", "many"])

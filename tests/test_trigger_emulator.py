@@ -211,7 +211,7 @@ def test_the_emulator_drives_sim_cameras_and_survives_a_failing_listener():
         emulator.add_trigger_listener(broken)
         pulses, summary, _ = run(emulator, FAST, 10)
     assert failures.is_set() and summary.fired == 10
-    fired = [tap.get(timeout=1.0) for _ in range(10)]
+    fired = [tap.get(timeout=1.0)[0] for _ in range(10)]
     assert [(p.index, p.t_board_us) for p in fired] == [(p.index, p.t_board_us) for p in pulses]
 
 

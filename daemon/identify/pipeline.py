@@ -49,24 +49,41 @@ class MarkerPipeline:
         tracker = self.tracker
         return tracker.process(self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm))
 
-    def calibrate_static(self, frame_sets: Sequence[Sequence], *, static: str = "") -> Subject:
-        """Label the static pose without help (:mod:`.labelling`), track it through ``frame_sets``, and calibrate
-        the subject from the labelled frames (:func:`mocapd.daemon.model.subject.calibrate`). CalibrationError when
-        the pose cannot be labelled unambiguously (naming the markers in doubt) or the calibration fails."""
+    def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
+        """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
+        labelled markers (F, M, 3) mm (also :attr:`static_positions`), and tracking goes on from the last of them,
+        with the subject's geometry when there is one. CalibrationError when the pose cannot be labelled
+        unambiguously (naming the markers in doubt)."""
         candidates = [self.reconstructor.process(fs) for fs in frame_sets[:LABEL_FROM_FRAMES]]
         first = max(candidates, key=len)
         labels = self.labeller.process(first.points_mm)
         labels.check()
         self.static_labels = labels
         guess = np.where((labels.point >= 0)[:, None], labels.positions(first.points_mm), labels.expected_mm)
+        self.tracker = Tracker(self.markerset, None, self.tracker.settings)
         self.tracker.start(guess)
         positions = np.stack([self.process(fs).positions_mm for fs in frame_sets])
         self.static_positions = positions
+        self._go_on(positions)
+        return positions
+
+    def calibrate_static(self, frame_sets: Sequence[Sequence], *, static: str = "") -> Subject:
+        """:meth:`label_static`, then calibrate the subject from the labelled frames
+        (:func:`mocapd.daemon.model.subject.calibrate`) and track with it. CalibrationError when the pose cannot be
+        labelled or the calibration fails."""
+        self.subject = None
+        positions = self.label_static(frame_sets)
         self.subject = calibrate(self.markerset, positions, static=static)
+        self._go_on(positions)
+        seen = np.isfinite(positions).all(axis=2)
+        log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),
+                 len(self.markerset.names))
+        return self.subject
+
+    def _go_on(self, positions: np.ndarray) -> None:
+        """Track on from each marker's last labelled place in ``positions`` (F, M, 3), with the subject's
+        geometry when there is one."""
         seen = np.isfinite(positions).all(axis=2)
         last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
                                                              np.arange(positions.shape[1])], np.nan)
         self.tracker.start(last, self.subject)
-        log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),
-                 len(self.markerset.names))
-        return self.subject

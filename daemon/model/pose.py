@@ -49,15 +49,26 @@ class SegmentModel:
         self.markerset = markerset
         self.subject = subject
         self.min_markers = min_markers
-        self._tracking = {seg: ([markerset.index(m) for m in cal.tracking], cal.reference())
-                          for seg, cal in subject.segments.items()}
+        self._names = list(subject.segments)
+        cals = [subject.segments[seg] for seg in self._names]
+        self._rows = np.concatenate([[markerset.index(m) for m in cal.tracking] for cal in cals]).astype(int)
+        self._reference = np.concatenate([cal.reference() for cal in cals])           # (R, 3) in each LCS
+        sizes = [len(cal.tracking) for cal in cals]
+        self._member = np.repeat(np.eye(len(cals), dtype=bool), sizes, axis=1)         # (G, R)
 
     def process(self, positions: np.ndarray) -> Kinematics:
+        """All segments in all frames in one batched fit: each segment is a "frame" that sees only its own
+        tracking markers."""
+        measured = np.asarray(positions, dtype=float)[:, self._rows]                   # (F, R, 3)
+        F, G = len(measured), len(self._names)
+        stacked = np.where(self._member[None, :, :, None], measured[:, None], np.nan)  # (F, G, R, 3)
+        pose, residual = rigid.fit(self._reference, stacked.reshape(F * G, -1, 3), min_markers=self.min_markers)
+        R, O = pose.R.reshape(F, G, 3, 3), pose.O.reshape(F, G, 3)
+        residual = residual.reshape(F, G)
+        used = np.isfinite(stacked).all(axis=3).sum(axis=2)                            # (F, G)
         fits = {}
-        for seg, (idx, ref) in self._tracking.items():
-            measured = positions[:, idx]
-            pose, residual = rigid.fit(ref, measured, min_markers=self.min_markers)
-            used = np.isfinite(measured).all(axis=2).sum(axis=1)
-            fits[seg] = SegmentFit(pose, residual, np.where(pose.valid, used, 0))
+        for g, seg in enumerate(self._names):
+            p = rigid.Pose(R[:, g], O[:, g])
+            fits[seg] = SegmentFit(p, residual[:, g], np.where(p.valid, used[:, g], 0))
         angles = all_joint_angles_deg(self.markerset, {s: f.pose for s, f in fits.items()})
         return Kinematics(fits, angles)

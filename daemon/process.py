@@ -1,0 +1,90 @@
+"""The processing stage: one :class:`~mocapd.daemon.assemble.FrameSet` → labelled 3-D markers, segment poses and
+joint angles (DESIGN.md: reconstructor → identifier → segment model). A plain object: the live runtime calls it
+from its processing thread, a replay from its own loop, with the same results for the same frame sets.
+
+Until a subject is calibrated (or loaded) the markers are reconstructed and tracked but not labelled, and there are
+no poses: :attr:`Result.kinematics` is None.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+
+from .assemble import FrameSet
+from .calibration.calfile import Calibration
+from .errors import CalibrationError
+from .identify.pipeline import MarkerPipeline
+from .identify.tracking import LabelledMarkers
+from .model.markerset import MarkerSet
+from .model.pose import Kinematics, SegmentModel
+from .model.subject import Subject
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Result:
+    """What one frame set became. ``kinematics`` has one row (the live frame), None without a subject."""
+    frame_set: FrameSet
+    labelled: LabelledMarkers
+    kinematics: Kinematics | None
+
+
+class Processor:
+    """``process(frame_set) -> Result``. ``calibration`` must list the cameras in the frame sets' order;
+    ``min_markers`` is the tracking markers a segment needs in a frame (``model.min_tracking_markers``).
+
+    Markers are labelled once the static pose has been (:meth:`start`); until then they are tracked unlabelled."""
+
+    def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
+                 min_markers: int = 3):
+        self.calibration = calibration
+        self.markerset = markerset
+        self.min_markers = min_markers
+        self.pipeline = MarkerPipeline(calibration, markerset, subject=subject)
+        self.model = self._model(subject)
+        self.labelled = False
+        """Whether the static pose has been labelled (so that there are labels to track)."""
+
+    @property
+    def subject(self) -> Subject | None:
+        return self.pipeline.subject
+
+    def _model(self, subject: Subject | None) -> SegmentModel | None:
+        return None if subject is None else SegmentModel(self.markerset, subject, min_markers=self.min_markers)
+
+    def process(self, frame_set: FrameSet) -> Result:
+        labelled = self.pipeline.process(frame_set.uv_px())
+        kinematics = None if self.model is None else self.model.process(labelled.positions_mm[None])
+        return Result(frame_set, labelled, kinematics)
+
+    def start(self, frame_sets: Sequence[FrameSet], *, calibrate: bool, static: str = "") -> Subject:
+        """Label the static pose in ``frame_sets`` (the subject standing still) without help and track on from it;
+        with ``calibrate``, or without a subject, also calibrate the subject from them. CalibrationError (naming
+        the markers in doubt) leaves the processor as it was."""
+        if not frame_sets:
+            raise CalibrationError("static pose: no frame sets captured")
+        pipeline = MarkerPipeline(self.calibration, self.markerset, subject=self.subject)
+        uv = [fs.uv_px() for fs in frame_sets]
+        if calibrate or self.subject is None:
+            subject = pipeline.calibrate_static(uv, static=static)
+        else:
+            pipeline.label_static(uv)
+            subject = self.subject
+        self.pipeline, self.model, self.labelled = pipeline, self._model(subject), True
+        return subject
+
+    def replace(self, *, calibration: Calibration | None = None, subject: Subject | None = None) -> None:
+        """Go on with another calibration (same cameras, same order) and/or subject, keeping the labels."""
+        calibration = calibration or self.calibration
+        subject = subject or self.subject
+        if calibration.ids != self.calibration.ids:
+            raise CalibrationError(f"the new calibration's cameras ({', '.join(calibration.ids)}) are not the "
+                                   f"running ones ({', '.join(self.calibration.ids)})")
+        model = self._model(subject)
+        pipeline = MarkerPipeline(calibration, self.markerset, subject=subject)
+        if self.labelled:
+            pipeline.tracker.start(self.pipeline.tracker.position, subject)
+        self.pipeline, self.calibration, self.model = pipeline, calibration, model

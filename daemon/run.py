@@ -1,0 +1,127 @@
+"""``mocapd run``: the daemon (:mod:`mocapd.daemon.runtime`), with what a config file names (``--config FILE``) or
+with the embedded simulator (``--sim``: 8 simulated 1280×1024 cameras on the emulated trigger board at 200 Hz, the
+bundled walking trial looping, and the subject calibrated from its static pose at start; no hardware, no file).
+
+Signals: SIGTERM and SIGINT stop cleanly (the trigger stops, the cameras close, the sockets close); SIGHUP loads the
+calibration and subject files of the configuration again. Exit codes: 0 after a clean stop (signal or the
+``shutdown`` command), 1 when the daemon cannot start (a bad config, a device that is not there: the message names
+it), 2 for bad command-line usage, 3 when an internal error stopped it (systemd restarts it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from mocapd.drivers.registry import camera_for_url
+from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
+
+from . import config
+from .calibration import calfile
+from .config import CameraConfig, DaemonConfig
+from .errors import ConfigError
+from .model.markerset import load_markerset
+from .model.subject import load_subject
+from .runtime import Runtime, running_cameras
+
+log = logging.getLogger(__name__)
+
+SWITCH_INTERVAL_S = 0.0005
+"""How long a thread may hold the GIL while others wait (Python's default is 5 ms, which would let one busy
+camera thread delay a frame set by more than a trigger period)."""
+SIM_TRIGGER = "sim-trigger://"
+SIM_STATIC_S = 0.5
+"""The simulated subject stands still for its first 2 s; the static calibration takes this much of it."""
+SIM_FRAME_BUFFERS = 4
+"""Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do."""
+
+
+def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
+    """``base`` with the simulator's cameras, board and calibration (at ``rate_hz``, default
+    ``capture.rate_hz``), and the subject calibrated at start; and the world (installed, so that ``sim://`` and
+    ``sim-trigger://`` resolve to it)."""
+    from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
+
+    rate_hz = rate_hz or base.capture.rate_hz
+    spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(frame_buffers=SIM_FRAME_BUFFERS)
+    world = SimWorld(spec, realtime=True)
+    install(world)
+    capture = dataclasses.replace(
+        base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
+        trigger=SIM_TRIGGER, rate_hz=rate_hz, calibration=None)
+    static_frames = max(10, round(SIM_STATIC_S * rate_hz))
+    pipeline = dataclasses.replace(base.pipeline, calibrate_subject=True, static_frames=static_frames)
+    return dataclasses.replace(base, capture=capture, pipeline=pipeline,
+                               sync=dataclasses.replace(base.sync, mode="hardware")), world
+
+
+def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) -> Runtime:
+    """The runtime for ``cfg`` (nothing opened yet). ConfigError for a config that names no cameras or no
+    calibration; the calibration, marker set and subject files are read here, so that their errors come first."""
+    cap = cfg.capture
+    if not cap.cameras:
+        raise ConfigError("capture.cameras: no camera configured ([[capture.cameras]] with id and url)")
+    if calibration is None:
+        if cap.calibration is None:
+            raise ConfigError("capture.calibration: no calibration file configured")
+        calibration = calfile.load(cap.calibration)
+    calibration = running_cameras(calibration, [c.id for c in cap.cameras], cap.calibration or "the calibration")
+    markerset = load_markerset(cfg.model.markerset)
+    subject = None
+    if cfg.model.subject and not cfg.pipeline.calibrate_subject:
+        subject = load_subject(cfg.model.subject, markerset)
+    board = None
+    if cfg.sync.mode == "hardware":
+        if cap.trigger is None:
+            raise ConfigError("capture.trigger: hardware sync needs the trigger board's URL")
+        board = TriggerBoard(cap.trigger, TriggerSettings(rate_hz=cap.rate_hz))
+    cameras = [camera_for_url(c.url) for c in cap.cameras]
+    return Runtime(cfg, calibration, cameras, markerset, board=board, subject=subject)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if not args.sim and not args.config:
+        raise ConfigError("mocapd run needs --config FILE or --sim")
+    cfg = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
+    calibration = None
+    if args.sim:
+        cfg, world = sim_config(cfg, rate_hz=args.rate)
+        calibration = world.calibration()
+    elif args.rate:
+        cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate))
+    runtime = build(cfg, calibration=calibration)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    hangup = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: runtime.shutdown()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, lambda *_: hangup.set())
+    try:
+        runtime.start()
+        while not runtime.wait(timeout_s=0.2):
+            if hangup.is_set():
+                hangup.clear()
+                log.info("SIGHUP: loading the calibration and the subject again")
+                runtime.reload()
+    finally:
+        runtime.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if runtime.failed:
+        log.error("stopped after an internal error")
+        return 3
+    log.info("stopped")
+    return 0
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    p = commands.add_parser("run", help="run the daemon: capture, reconstruct, publish",
+                            description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, metavar="FILE", help="the daemon's TOML file (docs/configuration.md)")
+    p.add_argument("--sim", action="store_true",
+                   help="run the embedded simulator instead of the cameras and board the config names")
+    p.add_argument("--rate", type=float, metavar="HZ", help="trigger rate, overriding capture.rate_hz")
+    p.set_defaults(func=_run)

@@ -1,0 +1,537 @@
+"""The live runtime: the threads, queues and sockets that wire the stages together (DESIGN.md, "Data flow")::
+
+    camera threads (one per camera: capture, detect) ──┐
+    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame sets ──▶ processing thread
+                                                                                                          (reconstruct, identify,
+                                                                                                           poses, angles; sinks)
+    control thread (the REP socket): status and description at once; the rest runs in the processing thread
+
+Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
+item and counts it — per camera for the inbox, per stage after it — so capture never waits for what comes after it.
+A camera that vanishes is reported lost (the assembler stops waiting for it) and is opened again every
+``capture.reopen_interval_s``; one that stalls is reported, not closed. An error in one frame set's processing is
+logged and counted, and the next frame set goes on.
+
+The processing thread is also where the subject is labelled and calibrated: at start (``pipeline.calibrate_subject``,
+or a subject file, which still needs its static pose labelled), and on the control socket's ``calibrate-subject``.
+It publishes ``pose`` (once there is a subject) and ``markers`` for every frame set, ``status`` every second, and
+the ``description`` when due; and tells systemd (``daemon/notify.py``) it is ready at the first complete frame set,
+and alive while frame sets come.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import logging
+import queue
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zmq
+
+from mocapd.drivers.camera import Camera, FrameStatus, TriggerMode
+from mocapd.drivers.trigger import Pulse, TriggerBoard
+
+from . import messages
+from .assemble import FrameSet, make_assembler
+from .calibration import calfile
+from .calibration.calfile import Calibration
+from .config import DaemonConfig
+from .control import ControlServer, attach
+from .detect import Centroids, Detector
+from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError
+from .model.markerset import MarkerSet
+from .model.subject import Subject, load_subject, save_subject
+from .notify import Notifier, status_line
+from .process import Processor, Result
+from .publish import Publisher
+
+log = logging.getLogger(__name__)
+
+STATUS_INTERVAL_S = 1.0
+"""The ``status`` message is published this often."""
+TICK_S = 0.1
+"""The processing thread wakes at least this often (status, description, control requests) when no frame set comes."""
+REQUEST_TIMEOUT_S = 30.0
+"""A control request that runs in the processing thread is answered with an error after this long (beyond the
+frames it captures)."""
+JOIN_TIMEOUT_S = 5.0
+
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraEvent:
+    """A camera came (``opened``) or went: it goes through the inbox so that the assembler sees it in order."""
+    camera_id: str
+    opened: bool
+
+
+@dataclasses.dataclass
+class CaptureCounters:
+    """One camera thread's counters."""
+    frames: int = 0
+    """Frames detected and handed on."""
+    incomplete: int = 0
+    """Frames the camera delivered incomplete, discarded (a frame set never holds a partial image's centroids)."""
+    dropped: int = 0
+    """Centroid sets dropped because the inbox was full."""
+    errors: int = 0
+    """Times the camera failed (vanished, errored) and was closed to be opened again."""
+    stalls: int = 0
+    """Times the camera delivered nothing for ``capture.frame_timeout_s``."""
+
+
+class _CameraThread(threading.Thread):
+    """Capture and detection of one camera; hands centroids (and its comings and goings) to ``emit``."""
+
+    def __init__(self, camera: Camera, camera_id: str, detector: Detector, runtime: Runtime):
+        super().__init__(name=f"camera-{camera_id}", daemon=True)
+        self.camera = camera
+        self.camera_id = camera_id
+        self.detector = detector
+        """Replaced by the runtime when a new calibration is loaded (read once per frame)."""
+        self.counters = CaptureCounters()
+        self.lost = not camera.is_open
+        self._runtime = runtime
+
+    def run(self) -> None:
+        rt, cam, cfg = self._runtime, self.camera, self._runtime.config.capture
+        while not rt.stopping.is_set():
+            if not cam.is_open:
+                try:
+                    cam.open()
+                except DeviceError as e:
+                    log.debug("%s: not back yet: %s", self.camera_id, e)
+                    rt.stopping.wait(cfg.reopen_interval_s)
+                    continue
+                log.info("%s: camera open again", self.camera_id)
+                self.lost = False
+                rt.event(CameraEvent(self.camera_id, opened=True))
+            try:
+                for frame in cam.frames(timeout_s=cfg.frame_timeout_s):
+                    if rt.stopping.is_set():
+                        return
+                    if frame.status is not FrameStatus.OK:
+                        self.counters.incomplete += 1
+                        continue
+                    centroids = self.detector.process(frame)
+                    self.counters.frames += 1
+                    if not rt.offer(centroids):
+                        self.counters.dropped += 1
+            except DeviceTimeout:
+                if not rt.stopping.is_set():
+                    self.counters.stalls += 1
+                    log.warning("%s: no frame for %.1f s", self.camera_id, cfg.frame_timeout_s)
+            except Exception as e:                  # a camera that fails never takes the daemon with it
+                if rt.stopping.is_set():
+                    return
+                self.counters.errors += 1
+                (log.warning if isinstance(e, MocapError) else log.exception)("%s: lost: %s", self.camera_id, e)
+                cam.close()
+                self.lost = True
+                rt.event(CameraEvent(self.camera_id, opened=False))
+
+
+@dataclasses.dataclass
+class _StaticCapture:
+    """Frame sets being captured for the static pose, and who waits for the outcome."""
+    frames: int
+    calibrate: bool
+    path: str | None
+    automatic: bool
+    sets: list[FrameSet] = dataclasses.field(default_factory=list)
+    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+
+
+class Runtime:
+    """The running daemon. ``calibration`` lists the cameras in frame-set order and ``cameras`` gives their
+    devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
+    of hardware sync, None in software sync. ``mode`` is what the messages say (``live`` or ``replay``).
+
+    :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
+    (from a signal handler, the control socket or another thread) and everything is closed."""
+
+    def __init__(self, config: DaemonConfig, calibration: Calibration, cameras: Sequence[Camera], markerset: MarkerSet,
+                 *, board: TriggerBoard | None = None, subject: Subject | None = None,
+                 notifier: Notifier | None = None, context: zmq.Context | None = None):
+        if len(cameras) != len(calibration.cameras):
+            raise ValueError("one camera device per calibrated camera")
+        if config.sync.mode == "hardware" and board is None:
+            raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
+        self.config = config
+        self.calibration = calibration
+        self.markerset = markerset
+        self.board = board
+        self.notifier = notifier or Notifier()
+        self.camera_ids = calibration.ids
+        self.stopping = threading.Event()
+        self.processor = Processor(calibration, markerset, subject=subject,
+                                   min_markers=config.model.min_tracking_markers)
+        self.assembler = make_assembler(self.camera_ids, config.sync)
+        self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
+        self.frame_sets: queue.Queue[FrameSet] = queue.Queue(config.pipeline.frame_sets)
+        self.cameras = [_CameraThread(cam, cid, Detector(camera=calibration.camera(cid)), self)
+                        for cam, cid in zip(cameras, self.camera_ids)]
+        self._own_context = context is None
+        self._context = zmq.Context() if context is None else context
+        self.publisher = Publisher(config.publish, context=self._context)
+        self.control = ControlServer(config.control, context=self._context)
+        attach(self.control, self)
+        self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
+        self._static: _StaticCapture | None = None
+        self._threads: list[threading.Thread] = []
+        self._pulse_stream = None
+        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0}
+        self._latency_ns: deque[int] = deque(maxlen=100_000)
+        self._latency = messages.Latency()
+        self._rate_hz = 0.0
+        self._frames = 0
+        self._ready = False
+        self._closed = False
+        self.failed = False
+        """Whether a thread of the runtime failed (the daemon then stops, and ``mocapd run`` exits with 3)."""
+
+    # --- life cycle ---------------------------------------------------------------------------------------------
+
+    def start(self) -> Runtime:
+        """Open the board and the cameras, start the threads and the trigger. DeviceError when a camera or the
+        board cannot be opened at start (nothing is left open)."""
+        cfg = self.config.capture
+        hardware = self.config.sync.mode == "hardware"
+        try:
+            if hardware:
+                self.board.open()
+                self._pulse_stream = self.board.subscribe()
+            for t in self.cameras:
+                t.camera.configure(exposure_us=cfg.exposure_us, gain_db=cfg.gain_db, rate_hz=cfg.rate_hz,
+                                   trigger_mode=TriggerMode.EXTERNAL if hardware else TriggerMode.FREE_RUN)
+                t.camera.open()                     # armed before the trigger starts (docs/trigger-protocol.md)
+                t.lost = False
+        except BaseException:
+            self._close_devices()
+            raise
+        loops = {"assembler": self._assemble, "processing": self._process,
+                 "control": lambda: self.control.serve(self.stopping)}
+        if hardware:
+            loops["trigger"] = self._forward_pulses
+        self._threads = [*self.cameras, *(threading.Thread(target=self._guarded, args=(loop,), name=name, daemon=True)
+                                          for name, loop in loops.items())]
+        for t in self._threads:
+            t.start()
+        if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
+            self._static = _StaticCapture(self.config.pipeline.static_frames,
+                                          calibrate=self.config.pipeline.calibrate_subject,
+                                          path=self.config.model.subject, automatic=True)
+        if hardware:
+            self.board.arm()
+            self.board.start()
+        log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
+                 self.config.sync.mode, cfg.rate_hz, self.publisher.endpoint, self.control.endpoint)
+        return self
+
+    def _guarded(self, loop: Callable[[], None]) -> None:
+        """Run one of the runtime's loops; if it fails (a bug), stop the daemon rather than run on without it."""
+        try:
+            loop()
+        except BaseException:
+            log.critical("thread %s failed; stopping", threading.current_thread().name, exc_info=True)
+            self.failed = True
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        """Begin stopping (safe from a signal handler and from any thread)."""
+        self.stopping.set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for :meth:`shutdown`, then stop and close everything; False if ``timeout_s`` passed first."""
+        if not self.stopping.wait(timeout_s):
+            return False
+        self.close()
+        return True
+
+    def close(self) -> None:
+        """Stop the threads, the trigger and the cameras, and close the sockets."""
+        if self._closed:
+            return
+        self._closed = True
+        self.stopping.set()
+        self.notifier.stopping()
+        if self._pulse_stream is not None:         # the board was opened
+            try:
+                self.board.stop()
+            except MocapError as e:
+                log.warning("trigger: %s", e)
+        for t in self._threads:
+            t.join(JOIN_TIMEOUT_S)
+            if t.is_alive():
+                log.error("thread %s did not stop within %.0f s", t.name, JOIN_TIMEOUT_S)
+        self._close_devices()
+        self.control.close()
+        self.publisher.close()
+        if self._own_context:
+            self._context.term()
+        self.notifier.close()
+
+    def _close_devices(self) -> None:
+        for t in self.cameras:
+            t.camera.close()
+        if self._pulse_stream is not None:
+            self._pulse_stream.close()
+        if self.board is not None:
+            self.board.close()
+
+    def __enter__(self) -> Runtime:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- the inbox (camera and trigger threads) -----------------------------------------------------------------
+
+    def offer(self, item: Centroids | Pulse) -> bool:
+        """Hand a camera's centroids or a pulse to the assembler without waiting; False when the inbox is full."""
+        try:
+            self.inbox.put_nowait(item)
+            return True
+        except queue.Full:
+            return False
+
+    def event(self, event: CameraEvent) -> None:
+        """A camera came or went: this one waits for room (it is rare, and must not be lost)."""
+        while not self.stopping.is_set():
+            try:
+                self.inbox.put(event, timeout=TICK_S)
+                return
+            except queue.Full:
+                continue
+
+    def _forward_pulses(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                pulse = self._pulse_stream.get(timeout_s=TICK_S)
+            except DeviceTimeout:
+                continue
+            if not self.offer(pulse):
+                self._counts["trigger"] += 1
+
+    # --- the assembler thread -----------------------------------------------------------------------------------
+
+    def _assemble(self) -> None:
+        assembler = self.assembler
+        while not self.stopping.is_set():
+            due = assembler.next_deadline_ns
+            timeout_s = TICK_S if due is None else min(TICK_S, max(0.0, (due - time.monotonic_ns()) / 1e9))
+            try:
+                item = self.inbox.get(timeout=timeout_s)
+            except queue.Empty:
+                item = None
+            now_ns = time.monotonic_ns()
+            if isinstance(item, CameraEvent):
+                (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
+                item = None
+            if isinstance(item, Pulse):
+                self._counts["pulses"] += 1
+            for frame_set in assembler.process(item, now_ns=now_ns):
+                try:
+                    self.frame_sets.put_nowait(frame_set)
+                except queue.Full:
+                    self._counts["frame_sets"] += 1
+
+    # --- the processing thread ----------------------------------------------------------------------------------
+
+    def _process(self) -> None:
+        status_due_s = time.monotonic() + STATUS_INTERVAL_S
+        self.publisher.describe(self.description(), now_s=time.monotonic())
+        period_start_s, period_frames = time.monotonic(), 0
+        while not self.stopping.is_set():
+            try:
+                frame_set = self.frame_sets.get(timeout=TICK_S)
+            except queue.Empty:
+                frame_set = None
+            if frame_set is not None:
+                self._one(frame_set)
+                period_frames += 1
+                self.notifier.alive(now_s=time.monotonic())
+            while True:
+                try:
+                    job, outcome = self._requests.get_nowait()
+                except queue.Empty:
+                    break
+                self._run(job, outcome)
+            now_s = time.monotonic()
+            self.publisher.tick(now_s=now_s)
+            if now_s >= status_due_s:
+                self._rate_hz = period_frames / (now_s - period_start_s)
+                self._latency = _percentiles(self._latency_ns)
+                self._latency_ns.clear()
+                period_start_s, period_frames, status_due_s = now_s, 0, now_s + STATUS_INTERVAL_S
+                status = self.status()
+                self.publisher.publish(messages.status(status, t_publish_ns=time.monotonic_ns()))
+                self.notifier.status(status_line(rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(),
+                                                 lost_cameras=len(status.lost)))
+
+    def _one(self, frame_set: FrameSet) -> None:
+        try:
+            result = self.processor.process(frame_set)
+        except Exception:                           # one bad frame set never stops the stream
+            self._counts["errors"] += 1
+            if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
+                log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
+            return
+        self._counts["processed"] += 1
+        self._frames += 1
+        self._publish(result)
+        if not self._ready and frame_set.complete:
+            self._ready = True
+            self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
+            log.info("ready: first complete frame set (frame %d)", frame_set.frame)
+        if self._static is not None:
+            self._capture_static(frame_set)
+
+    def _publish(self, result: Result) -> None:
+        fs = result.frame_set
+        if result.kinematics is not None:
+            self.publisher.publish(messages.pose(fs, result.kinematics, self.assembler.stats,
+                                                 t_publish_ns=time.monotonic_ns()))
+        self.publisher.publish(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
+        self._latency_ns.append(time.monotonic_ns() - fs.t_complete_ns)
+
+    def _capture_static(self, frame_set: FrameSet) -> None:
+        capture = self._static
+        capture.sets.append(frame_set)
+        if len(capture.sets) < capture.frames:
+            return
+        self._static = None
+        try:
+            subject = self.processor.start(capture.sets, calibrate=capture.calibrate,
+                                           static=f"{len(capture.sets)} live frame sets from frame "
+                                                  f"{capture.sets[0].frame}")
+            if capture.calibrate and capture.path:
+                save_subject(subject, capture.path)
+        except MocapError as e:
+            capture.outcome.set_exception(e)
+            if capture.automatic:
+                log.warning("static pose not labelled yet (%s); trying again on the next %d frame sets", e,
+                            capture.frames)
+                self._static = dataclasses.replace(capture, sets=[], outcome=concurrent.futures.Future())
+            return
+        labelled = self.processor.pipeline.static_labels
+        result = {"frames": len(capture.sets), "first_frame": capture.sets[0].frame,
+                  "markers": len(self.markerset.names) - len(labelled.missing),
+                  "missing": list(labelled.missing), "calibrated": capture.calibrate,
+                  "path": capture.path if capture.calibrate else None}
+        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", capture.sets[0].frame,
+                 capture.sets[-1].frame, result["markers"], len(self.markerset.names),
+                 "; subject calibrated" if capture.calibrate else "")
+        capture.outcome.set_result(result)
+
+    def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
+        try:
+            outcome.set_result(job())
+        except Exception as e:
+            outcome.set_exception(e)
+
+    def _in_processing(self, job: Callable[[], T], *, timeout_s: float = REQUEST_TIMEOUT_S) -> T:
+        """Run ``job`` in the processing thread, between two frame sets, and return its result."""
+        outcome: concurrent.futures.Future = concurrent.futures.Future()
+        self._requests.put((job, outcome))
+        return _wait(outcome, timeout_s)
+
+    # --- what the control socket asks (control thread) ----------------------------------------------------------
+
+    def status(self) -> messages.Status:
+        stages: dict[str, dict[str, int]] = {}
+        for t in self.cameras:
+            stages[f"capture.{t.camera_id}"] = dataclasses.asdict(t.counters)
+        stages["trigger"] = {"dropped": self._counts["trigger"], "pulses": self._counts["pulses"],
+                             "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0}
+        stages["inbox"] = {"dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
+                           "queued": self.inbox.qsize()}
+        stages["processing"] = {"dropped": self._counts["frame_sets"], "queued": self.frame_sets.qsize(),
+                                "processed": self._counts["processed"], "errors": self._counts["errors"],
+                                "labelled": int(self.processor.labelled),
+                                "subject": int(self.processor.subject is not None)}
+        stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent}
+        return messages.Status(
+            mode="live", recording=False, rate_hz=self._rate_hz, frames=self._frames,
+            cameras={cid: dataclasses.replace(s) for cid, s in self.assembler.stats.items()}, stages=stages,
+            lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
+            trigger=self.board.stats if self.board is not None else None)
+
+    def _dropped_sets(self) -> int:
+        return self._counts["frame_sets"] + self._counts["errors"]
+
+    def description(self) -> messages.Description:
+        return messages.Description(self.markerset, self.camera_ids)
+
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict[str, Any]:
+        """Capture ``frames`` frame sets of the subject standing still, label them, calibrate the subject and save
+        it at ``path`` (default ``model.subject``; not saved when neither is set)."""
+        capture = _StaticCapture(frames or self.config.pipeline.static_frames, calibrate=True,
+                                 path=path or self.config.model.subject, automatic=False)
+
+        def begin() -> None:
+            if self._static is not None and not self._static.automatic:
+                raise MocapError("a static calibration is already being captured")
+            self._static = capture
+
+        self._in_processing(begin)
+        rate = max(self._rate_hz, 1.0)
+        return _wait(capture.outcome, capture.frames / rate + REQUEST_TIMEOUT_S)
+
+    def load_subject(self, path: str) -> dict[str, Any]:
+        subject = load_subject(path, self.markerset)
+        self._in_processing(lambda: self.processor.replace(subject=subject))
+        log.info("subject loaded from %s", path)
+        return {"path": path, "segments": list(subject.segments), "labelled": self.processor.labelled}
+
+    def load_calibration(self, path: str) -> dict[str, Any]:
+        calibration = running_cameras(calfile.load(path), self.camera_ids, path)
+        self._in_processing(lambda: self.processor.replace(calibration=calibration))
+        for t in self.cameras:
+            t.detector = Detector(t.detector.settings, camera=calibration.camera(t.camera_id), mask=t.detector.mask)
+        self.calibration = calibration
+        log.info("calibration loaded from %s", path)
+        return {"path": path, "cameras": list(calibration.ids)}
+
+    def reload(self) -> None:
+        """SIGHUP: load the calibration and subject files of the configuration again (errors are logged; the
+        daemon goes on with what it had)."""
+        for what, path, load in (("calibration", self.config.capture.calibration, self.load_calibration),
+                                 ("subject", self.config.model.subject, self.load_subject)):
+            if path is None:
+                continue
+            try:
+                load(path)
+            except MocapError as e:
+                log.error("reload: %s not loaded: %s", what, e)
+
+
+def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | Path) -> Calibration:
+    """``calibration`` reduced to the cameras ``ids``, in that order; CalibrationError naming any it lacks."""
+    missing = [cid for cid in ids if cid not in calibration.ids]
+    if missing:
+        raise CalibrationError(f"{source}: no camera {', '.join(missing)} in the calibration "
+                               f"(it has {', '.join(calibration.ids)})")
+    return dataclasses.replace(calibration, cameras=tuple(calibration.camera(cid) for cid in ids))
+
+
+def _wait(outcome: concurrent.futures.Future, timeout_s: float) -> Any:
+    try:
+        return outcome.result(timeout=timeout_s)
+    except concurrent.futures.TimeoutError:
+        raise MocapError(f"no answer from the processing thread within {timeout_s:.0f} s") from None
+
+
+def _percentiles(latency_ns: Sequence[int]) -> messages.Latency:
+    if not latency_ns:
+        return messages.Latency()
+    ms = sorted(x / 1e6 for x in latency_ns)
+    return messages.Latency(p50=statistics.median(ms), p99=ms[min(len(ms) - 1, int(0.99 * len(ms)))], max=ms[-1])

@@ -1,0 +1,157 @@
+"""``mocapd run`` in a subprocess for the end-to-end tests: its sockets on ports the system chooses (read back from
+its log), a subscriber that checks every message against the JSON Schemas, and the simulated world it runs, for
+the ground truth."""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zmq
+
+from message_support import validate
+from mocapd.daemon import messages
+from mocapd.daemon.model.pose import SegmentModel
+from mocapd.daemon.model.subject import calibrate
+from mocapd.sim.world import SimWorld, load_spec
+from zmq_support import LOOPBACK_ANY, subscriber
+
+SCENARIO = "frame_buffers = 4\n"
+"""The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools as ``--sim`` has
+them."""
+_BOUND = re.compile(r"(publish|control) bound to (\S+)")
+
+
+class DaemonProcess:
+    """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``. The log
+    goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
+
+    def __init__(self, tmp: Path, *, scenario: str = SCENARIO, extra: str = "", rate_hz: float = 50.0,
+                 trigger: str | None = None):
+        self.scenario_path = tmp / "scenario.toml"
+        self.scenario_path.write_text(scenario)
+        self.config_path = tmp / "mocapd.toml"
+        self.config_path.write_text(f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+                                    f'[capture]\nsim = "{self.scenario_path}"\n'
+                                    + (f'trigger = "{trigger}"\n' if trigger else "") + extra)
+        self.args = [sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config", str(self.config_path),
+                     "--rate", str(rate_hz)]
+        self.endpoints: dict[str, str] = {}
+        self.log_lines: list[str] = []
+        self._lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.process: subprocess.Popen | None = None
+
+    def world(self) -> SimWorld:
+        """The world the daemon simulates (same spec, same seed: the same truth)."""
+        return SimWorld(load_spec(self.scenario_path))
+
+    def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
+        self.process = subprocess.Popen(self.args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        threading.Thread(target=self._read, daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while len(self.endpoints) < 2:
+            try:
+                line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise TimeoutError(f"mocapd did not bind its sockets within {timeout_s} s:\n" + self.log()) from None
+            if self.process.poll() is not None:
+                raise RuntimeError(f"mocapd exited with {self.process.returncode}:\n" + self.log())
+            if m := _BOUND.search(line):
+                self.endpoints[m.group(1)] = m.group(2)
+        return self
+
+    def _read(self) -> None:
+        for line in self.process.stderr:
+            self.log_lines.append(line)
+            self._lines.put(line)
+
+    def log(self) -> str:
+        return "".join(self.log_lines[-60:])
+
+    def request(self, ctx: zmq.Context, cmd: str, args: dict | None = None, *,
+                timeout_s: float = 30.0) -> messages.Reply:
+        """One control request, and its reply."""
+        with ctx.socket(zmq.REQ) as req:
+            req.setsockopt(zmq.LINGER, 0)
+            req.connect(self.endpoints["control"])
+            req.send(messages.request(cmd, args))
+            if not req.poll(int(timeout_s * 1000)):
+                raise TimeoutError(f"no reply to {cmd} within {timeout_s} s:\n" + self.log())
+            return messages.parse_reply(req.recv())
+
+    def stop(self, sig: int = signal.SIGTERM, *, timeout_s: float = 30.0) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+        try:
+            return self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            raise AssertionError(f"mocapd did not stop within {timeout_s} s on signal {sig}:\n" + self.log())
+
+    def __enter__(self) -> DaemonProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+
+def collect(ctx: zmq.Context, endpoint: str, *, until, timeout_s: float) -> dict[bytes, list[dict]]:
+    """Subscribe to every topic and keep each message (checked against its schema) until ``until(got)`` is true."""
+    got: dict[bytes, list[dict]] = {t: [] for t in messages.TOPICS}
+    sub = subscriber(ctx, endpoint, RCVHWM=0)          # the checks are slower than the stream: queue it all
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not until(got):
+            if time.monotonic() > deadline:
+                counts = {t.decode(): len(v) for t, v in got.items()}
+                raise TimeoutError(f"not done within {timeout_s} s: {counts}")
+            if not sub.poll(200):
+                continue
+            topic, message = messages.parse(sub.recv_multipart())
+            validate(topic.decode(), message)
+            got[topic].append(message)
+    finally:
+        sub.close()
+    return got
+
+
+def model_truth(world: SimWorld) -> SegmentModel:
+    """The segment model a perfect measurement would give: the subject calibrated from the true markers of the
+    static pose, to be applied to the true markers the subject wears. (The world's own :attr:`Truth.poses` are the
+    anatomical frames of the real trial's landmarks, frame by frame; the pelvis and feet landmarks of a real trial
+    are not rigid, so that no rigid model follows them to better than about 0.7° and 1.2–1.7°.)"""
+    static_s = world.spec.static_s
+    static = np.stack([world.truth(t).markers_mm for t in np.linspace(0.2 * static_s, 0.8 * static_s, 20)])
+    return SegmentModel(world.markerset, calibrate(world.markerset, static))
+
+
+def pose_errors(world: SimWorld, poses: list[dict], *, exposure_us: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per tracked segment in every pose message after the blend from standing into walking: the orientation error
+    (deg) and origin error (mm) against :func:`model_truth` at mid-exposure of the frame's pulse."""
+    model = model_truth(world)
+    worn = np.array([name not in world.spec.remove_after_static for name in world.markerset.names])
+    angles, origins = [], []
+    for message in poses:
+        t_s = message["t_board_us"] / 1e6 + exposure_us / 2e6
+        if t_s < world.spec.static_s + world.spec.blend_s:
+            continue
+        true = model.process(np.where(worn[:, None], world.truth(t_s).markers_mm, np.nan)[None]).segments
+        for seg in message["segments"]:
+            if not seg["tracked"]:
+                continue
+            fit = true[seg["name"]].pose
+            dR = np.array(seg["R"]) @ fit.R[0].T
+            angles.append(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+            origins.append(np.linalg.norm(np.array(seg["origin_mm"]) - fit.O[0]))
+    return np.array(angles), np.array(origins)
