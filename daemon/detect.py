@@ -5,7 +5,7 @@ The method, chosen for speed (``bench/bench_detect.py``):
 
 1. Candidates on every second row (a strided view, no copy), thresholded into a buffer kept from frame to frame
    and traced with ``cv2.findContoursLinkRuns`` (run-based, about twice as fast as ``cv2.findContours``; it also
-   lists the rims of holes, whose rects lie within their blob's and are dropped), whose bounding rects, grown to the
+   lists the rims of holes, whose boxes lie within their blob's and are dropped), whose bounding rects, grown to the
    rows between, are the blobs' boxes. A blob 2 px tall or more always crosses a sampled row: every marker of 4 px
    or more, and any compact blob of ``min_diameter_px`` (2 px).
 2. All boxes are gathered at once, in full resolution, by one fancy index into a strided view of the frame's windows,
@@ -36,6 +36,13 @@ from .calibration.cameras import Camera
 from .errors import CalibrationError
 
 log = logging.getLogger(__name__)
+
+_GROW = np.array([[0, 0, 1, 1], [2, 2, 0, 0], [0, 0, 0, 1], [0, 2, 0, 0]])
+_GROW_SHIFT = np.array([-1, 0, -1, 1])
+"""A contour's rect ``(x, y, w, h)`` on the sampled rows → its blob's box ``(y0, y1, x0, x1)`` px in the frame (ends
+exclusive), as ``rect @ _GROW + _GROW_SHIFT``: one pixel more on each side, and the rows from the one before the
+first sampled row to the one after the last (a round blob's widest row may be an unsampled one; the next sampled rows
+are dark)."""
 
 
 class Flag(enum.IntFlag):
@@ -144,15 +151,11 @@ class Detector:
         contours = cv2.findContoursLinkRuns(binary)[0]
         if not contours:
             return np.zeros((0, 4), int)
-        rects = np.array([cv2.boundingRect(c) for c in contours])            # (N, 4) x, y, w, h on the sampled rows
-        x, y, bw, bh = rects.T
-        # A hole's rim is listed as a contour of its own, inside its blob's rect: a blob's rect is within no other.
-        x1, y1 = x + bw, y + bh
-        within = np.count_nonzero((x[:, None] <= x) & (y[:, None] <= y) & (x1[:, None] >= x1) & (y1[:, None] >= y1),
+        boxes = np.array([cv2.boundingRect(c) for c in contours]) @ _GROW + _GROW_SHIFT
+        y0, y1, x0, x1 = boxes.T
+        # A hole's rim is listed as a contour of its own, inside its blob's box: a blob's box is within no other.
+        within = np.count_nonzero((y0[:, None] <= y0) & (y1[:, None] >= y1) & (x0[:, None] <= x0) & (x1[:, None] >= x1),
                                   axis=0) > 1
-        # A round blob's widest row may be an unsampled one: one pixel more on each side, and one row between
-        # the sampled rows (the next sampled ones are dark).
-        boxes = np.column_stack([2 * y - 1, 2 * (y + bh), x - 1, x + bw + 1])
         np.clip(boxes, 0, (h, h, w, w), out=boxes)
         big = (boxes[:, 1::2] - boxes[:, ::2]).max(axis=1) > 2 * self.settings.max_diameter_px + 4
         return boxes[~(within | big)]

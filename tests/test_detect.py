@@ -116,3 +116,11 @@ def test_a_ring_is_one_blob():
     image = np.where((r < 9) & (r > 4), 200, 6).astype(np.uint8)   # a dark hole inside: its rim is no blob of its own
     uv = Detector().blobs(image)[0]
     np.testing.assert_allclose(uv, [[50.0, 40.0]], atol=1e-9)
+
+
+@pytest.mark.parametrize("dv", [0, 1])
+@pytest.mark.parametrize("du", [0, 1])
+def test_a_blob_of_2_by_2_pixels_is_found_wherever_it_lies(du, dv):
+    image = np.zeros((60, 60), np.uint8)
+    image[30 + dv:32 + dv, 30 + du:32 + du] = 200            # only every second pixel of every second row is sampled
+    np.testing.assert_allclose(Detector().blobs(image)[0], [[30.5 + du, 30.5 + dv]])
