@@ -4,11 +4,14 @@ the same run.
 
     .venv/bin/python bench/bench_detect.py
 
-Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios."""
+Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios. Then where the time
+goes: the detector's stages, each timed alone on the same frame (so each runs with a warmer cache than in the whole
+pass, whose time is larger than their sum), beside the OpenCV primitives that the first stage is made of."""
 
 import cv2
 import numpy as np
 
+from mocapd.daemon import detect
 from mocapd.daemon.detect import Detector
 from mocapd.sim.render import SpotRenderer
 from timing import median_s
@@ -46,6 +49,25 @@ def main() -> None:
     print(f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
           f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
           f"({sbd_s * 1e3:.2f} ms; target >= 15x)")
+    print(" | ".join(f"{name} {s * 1e3:.3f} ms = {s / copy_s:.2f}x" for name, s in stages(detector, image).items()))
+
+
+def stages(detector: Detector, image: np.ndarray) -> dict[str, float]:
+    """Seconds per call of each stage of ``detector.blobs(image)``, and of the primitives of the first."""
+    t = detector.settings.threshold_dn
+    boxes = detector._boxes(image)
+    weight, _ = detect._gather(image, boxes, t, None)
+    binary = cv2.threshold(image[::2], t, 255, cv2.THRESH_BINARY)[1]
+    contours = cv2.findContoursLinkRuns(binary)[0]
+    steps = {
+        "threshold (sampled rows)": lambda: cv2.threshold(image[::2], t, 255, cv2.THRESH_BINARY, dst=binary),
+        "findContoursLinkRuns": lambda: cv2.findContoursLinkRuns(binary),
+        "boundingRects": lambda: [cv2.boundingRect(c) for c in contours],
+        "_boxes (those three, and the boxes)": lambda: detector._boxes(image),
+        "_gather": lambda: detect._gather(image, boxes, t, None),
+        "_moments": lambda: detect._moments(weight),
+    }
+    return {name: median_s(fn, runs=RUNS, calls=CALLS) for name, fn in steps.items()}
 
 
 if __name__ == "__main__":

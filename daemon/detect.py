@@ -8,11 +8,11 @@ The method, chosen for speed (``bench/bench_detect.py``):
    lists the rims of holes, whose boxes lie within their blob's and are dropped), whose bounding rects, grown to the
    rows between, are the blobs' boxes. A blob 2 px tall or more always crosses a sampled row: every marker of 4 px
    or more, and any compact blob of ``min_diameter_px`` (2 px).
-2. All boxes are gathered at once, in full resolution, by one fancy index into a strided view of the frame's windows,
-   into one ``(N, Sv, Su)`` array, where the pixels above the threshold weigh ``I − threshold`` (pixels outside the
-   box, or under a static-reflection mask, weigh 0). The intensity-weighted centroid, the area, the equivalent
-   diameter and the roundness (√(λ₂/λ₁) of the weighted second moments) follow from the moments, two small matrix
-   products for all blobs.
+2. All boxes are gathered at once, in full resolution, by one fancy index into a strided view of the frame's
+   windows, into one ``(N, Sv, Su)`` array, where the pixels above the threshold weigh ``I − threshold`` (pixels
+   outside the box, or under a static-reflection mask, weigh 0). The intensity-weighted centroid, the area, the
+   equivalent diameter and the roundness (√(λ₂/λ₁) of the weighted second moments) follow from the moments, two
+   small matrix products for all blobs.
 3. A blob much longer than wide is two markers merged: it is split in two by a weighted 2-means along its long
    axis, and both halves are flagged ``SPLIT``. A blob touching the image edge is flagged ``EDGE`` (its centroid
    is pulled inwards) and never split. Blobs outside the size limits, or not round enough to be one or two markers, are dropped.
@@ -126,7 +126,8 @@ class Detector:
         centres = local_centres + corners
         diameter = np.sqrt(area * (4 / np.pi))
         edge = (boxes == (0, h, 0, w)).any(axis=1)
-        plausible = (diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px) & (roundness >= s.min_split_roundness)
+        plausible = ((diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
+                     & (roundness >= s.min_split_roundness))
         single = plausible & ((roundness >= s.min_roundness) | edge)     # a cut blob is not round, yet one
         merged = plausible & ~single
         flags = edge * np.uint8(Flag.EDGE)
@@ -156,7 +157,7 @@ class Detector:
         # A hole's rim is listed as a contour of its own, inside its blob's box: a blob's box is within no other.
         within = np.count_nonzero((y0[:, None] <= y0) & (y1[:, None] >= y1) & (x0[:, None] <= x0) & (x1[:, None] >= x1),
                                   axis=0) > 1
-        np.clip(boxes, 0, (h, h, w, w), out=boxes)
+        np.minimum(np.maximum(boxes, 0, out=boxes), (h, h, w, w), out=boxes)
         big = (boxes[:, 1::2] - boxes[:, ::2]).max(axis=1) > 2 * self.settings.max_diameter_px + 4
         return boxes[~(within | big)]
 
