@@ -10,12 +10,12 @@ import logging
 import sys
 from importlib.metadata import version
 
-from . import config, devices, kinematics, log, reconstruct_cmd, run
+from . import config, devices, kinematics, log, reconstruct_cmd, replay, run
 from .calibration import command as calibrate_command
 from .record import export as export_command
 from .errors import MocapError
 
-COMMANDS = (run, kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
+COMMANDS = (run, replay, kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
 
 _log = logging.getLogger(__name__)
 

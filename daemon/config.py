@@ -354,6 +354,19 @@ class PipelineConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RecordConfig:
+    """``[record]``: where sessions are recorded and what they hold besides the centroids (``docs/recording.md``)."""
+    directory: str = "sessions"
+    """Sessions are directories in here (relative to the daemon's working directory unless absolute)."""
+    fsync_interval_ms: float = setting(500.0, gt=0, le=1000)
+    """Recorded data is flushed to the disk this often: a power cut loses at most about this much."""
+    raw_cameras: tuple[str, ...] = ()
+    """Cameras whose raw frames are recorded too (losslessly, as PNG)."""
+    raw_every: int = setting(10, ge=1)
+    """... every this many frames."""
+
+
+@dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
     log: LogConfig = LogConfig()
@@ -363,3 +376,4 @@ class DaemonConfig:
     control: ControlConfig = ControlConfig()
     capture: CaptureConfig = CaptureConfig()
     pipeline: PipelineConfig = PipelineConfig()
+    record: RecordConfig = RecordConfig()

@@ -3,8 +3,7 @@
 Commands are dispatched by name to handlers the runtime registers (:meth:`ControlServer.register`), each taking
 the request's ``args`` (already checked against the command's :class:`Command` spec) and returning a JSON value.
 Every documented command exists from the start and answers ``not-available`` until a handler is registered;
-:func:`attach` registers the others against a :class:`Daemon` (the runtime), and ``record-start`` /
-``record-stop`` answer ``not-available`` until a recorder is attached.
+:func:`attach` registers them all against a :class:`Daemon` (the runtime).
 
 Nothing a client sends stops the server or leaves a request unanswered: malformed JSON, unknown commands, wrong
 argument types and oversized requests get error replies; a handler that raises a
@@ -72,7 +71,8 @@ COMMANDS = {c.name: c for c in (
             {"frames": int, "path": str}),
     Command("load-subject", "load a subject file", {"path": str}, ("path",)),
     Command("load-calibration", "load a camera calibration file", {"path": str}, ("path",)),
-    Command("record-start", "start recording", {"path": str}),
+    Command("record-start", "start recording a session (named by the date and time unless given a name)",
+            {"name": str}),
     Command("record-stop", "stop recording"),
     Command("shutdown", "stop the daemon"),
 )}
@@ -173,18 +173,23 @@ class Daemon(Protocol):
 
     def load_calibration(self, path: str) -> Any: ...
 
+    def record_start(self, name: str | None = None) -> Any: ...
+
+    def record_stop(self) -> Any: ...
+
     def shutdown(self) -> None:
         """Begin stopping, as on SIGTERM (return at once: the reply goes out first)."""
 
 
 def attach(server: ControlServer, daemon: Daemon) -> None:
-    """Register every command but ``record-start`` and ``record-stop`` against ``daemon``; those stay
-    ``not-available`` until a recorder is attached."""
+    """Register every command against ``daemon``."""
     server.register("status", lambda args: messages.status_body(daemon.status(), t_publish_ns=time.monotonic_ns()))
     server.register("description", lambda args: messages.description_body(daemon.description()))
     server.register("calibrate-subject", lambda args: daemon.calibrate_subject(**args))
     server.register("load-subject", lambda args: daemon.load_subject(**args))
     server.register("load-calibration", lambda args: daemon.load_calibration(**args))
+    server.register("record-start", lambda args: daemon.record_start(**args))
+    server.register("record-stop", lambda args: daemon.record_stop())
 
     def shutdown(args: dict[str, Any]) -> dict[str, bool]:
         daemon.shutdown()

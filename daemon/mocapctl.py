@@ -216,6 +216,9 @@ def parser() -> argparse.ArgumentParser:
             else:
                 sub.add_argument(f"--{flag}", dest=name, type=_ARG_TYPES[kind])
         sub.set_defaults(cmd=command)
+    r = commands.add_parser("record", help="record start [NAME] | record stop: the record-start / record-stop commands")
+    r.add_argument("action", choices=("start", "stop"))
+    r.add_argument("name", nargs="?", help="the session's name (start; default: the date and time)")
     t = commands.add_parser("tail", help="print the messages of a topic as JSON lines")
     t.add_argument("topic", choices=[topic.decode() for topic in messages.TOPICS])
     t.add_argument("--count", type=int, default=0, help="stop after this many (0: never)")
@@ -252,8 +255,14 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
             return tail(conn, ctx, out, args.topic, count=args.count)
         if args.command == "watch":
             return watch(conn, ctx, out, count=args.count)
-        cmd_args = {name: getattr(args, name) for name in args.cmd.args if getattr(args, name) is not None}
-        reply = call(conn, ctx, args.cmd.name, cmd_args)
+        if args.command == "record":
+            cmd = COMMANDS[f"record-{args.action}"]
+            if args.name is not None and args.action == "stop":
+                raise MocapError("record stop takes no name")
+        else:
+            cmd = args.cmd
+        cmd_args = {name: getattr(args, name) for name in cmd.args if getattr(args, name, None) is not None}
+        reply = call(conn, ctx, cmd.name, cmd_args)
         if not reply.ok:
             print(f"mocapctl {args.command}: {reply.code}: {reply.message}", file=sys.stderr)
             return EXIT_ERROR

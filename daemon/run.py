@@ -94,12 +94,20 @@ def _run(args: argparse.Namespace) -> int:
         calibration = world.calibration()
     elif args.rate:
         cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate))
-    runtime = build(cfg, calibration=calibration)
+    return serve(build(cfg, calibration=calibration), record=args.record)
+
+
+def serve(runtime: Runtime, *, record: str | None = None) -> int:
+    """Start ``runtime`` (recording from the start into session ``record``, if given) and run it until a signal,
+    the ``shutdown`` command or (a replay) its end; the exit code. SIGHUP reloads the calibration and subject
+    files."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     hangup = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: runtime.shutdown()) for sig in (signal.SIGTERM, signal.SIGINT)}
     previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, lambda *_: hangup.set())
     try:
+        if record:
+            runtime.record_start(record)
         runtime.start()
         while not runtime.wait(timeout_s=0.2):
             if hangup.is_set():
@@ -124,4 +132,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--sim", action="store_true",
                    help="run the embedded simulator instead of the cameras and board the config names")
     p.add_argument("--rate", type=float, metavar="HZ", help="trigger rate, overriding capture.rate_hz")
+    p.add_argument("--record", metavar="NAME",
+                   help="record from the start into record.directory/NAME (replays it exactly: docs/recording.md)")
     p.set_defaults(func=_run)

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import logging
+import re
 import queue
 import statistics
 import threading
@@ -39,18 +41,20 @@ from mocapd.drivers.camera import Camera, FrameStatus, TriggerMode
 from mocapd.drivers.trigger import Pulse, TriggerBoard
 
 from . import messages
-from .assemble import FrameSet, make_assembler
+from .assemble import CameraSyncStats, FrameSet, make_assembler
 from .calibration import calfile
 from .calibration.calfile import Calibration
-from .config import DaemonConfig
+from .config import DaemonConfig, dumps
 from .control import ControlServer, attach
 from .detect import Centroids, Detector
-from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError
-from .model.markerset import MarkerSet
-from .model.subject import Subject, load_subject, save_subject
+from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
+from .model.markerset import MarkerSet, markerset_text
+from .model.subject import Subject, dumps_subject, load_subject, save_subject
 from .notify import Notifier, status_line
 from .process import Processor, Result
 from .publish import Publisher
+from .record.recorder import Recorder
+from .record.session import Manifest, SessionReader
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +66,9 @@ REQUEST_TIMEOUT_S = 30.0
 """A control request that runs in the processing thread is answered with an error after this long (beyond the
 frames it captures)."""
 JOIN_TIMEOUT_S = 5.0
+SESSION_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
+END = object()
+"""Put in the frame-set queue after the last frame set of a replay."""
 
 T = TypeVar("T")
 
@@ -123,6 +130,11 @@ class _CameraThread(threading.Thread):
                         continue
                     centroids = self.detector.process(frame)
                     self.counters.frames += 1
+                    recorder = rt.recorder
+                    if recorder is not None:
+                        recorder.add_centroids(centroids)
+                        if recorder.wants_raw(self.camera_id, frame.frame_id):   # a copy: buffers are reused
+                            recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
                     if not rt.offer(centroids):
                         self.counters.dropped += 1
             except DeviceTimeout:
@@ -160,11 +172,19 @@ class Runtime:
 
     def __init__(self, config: DaemonConfig, calibration: Calibration, cameras: Sequence[Camera], markerset: MarkerSet,
                  *, board: TriggerBoard | None = None, subject: Subject | None = None,
+                 replay: SessionReader | None = None, speed: float | None = 1.0,
                  notifier: Notifier | None = None, context: zmq.Context | None = None):
-        if len(cameras) != len(calibration.cameras):
+        if replay is None and len(cameras) != len(calibration.cameras):
             raise ValueError("one camera device per calibrated camera")
-        if config.sync.mode == "hardware" and board is None:
+        if replay is None and config.sync.mode == "hardware" and board is None:
             raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
+        self.replay = replay
+        """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
+        fast as the processing goes)."""
+        self.speed = speed
+        self.mode: messages.Mode = "live" if replay is None else "replay"
+        self.recorder: Recorder | None = None
+        self._record_lock = threading.Lock()
         self.config = config
         self.calibration = calibration
         self.markerset = markerset
@@ -195,6 +215,8 @@ class Runtime:
         self._frames = 0
         self._ready = False
         self._closed = False
+        self._replayed: dict[int, dict[str, CameraSyncStats]] = {}
+        """Replay: the recorded per-camera counters of the frame sets waiting to be processed."""
         self.failed = False
         """Whether a thread of the runtime failed (the daemon then stops, and ``mocapd run`` exits with 3)."""
 
@@ -204,7 +226,7 @@ class Runtime:
         """Open the board and the cameras, start the threads and the trigger. DeviceError when a camera or the
         board cannot be opened at start (nothing is left open)."""
         cfg = self.config.capture
-        hardware = self.config.sync.mode == "hardware"
+        hardware = self.replay is None and self.config.sync.mode == "hardware"
         try:
             if hardware:
                 self.board.open()
@@ -217,8 +239,8 @@ class Runtime:
         except BaseException:
             self._close_devices()
             raise
-        loops = {"assembler": self._assemble, "processing": self._process,
-                 "control": lambda: self.control.serve(self.stopping)}
+        loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
+        loops |= {"processing": self._process, "control": lambda: self.control.serve(self.stopping)}
         if hardware:
             loops["trigger"] = self._forward_pulses
         self._threads = [*self.cameras, *(threading.Thread(target=self._guarded, args=(loop,), name=name, daemon=True)
@@ -232,8 +254,13 @@ class Runtime:
         if hardware:
             self.board.arm()
             self.board.start()
-        log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
-                 self.config.sync.mode, cfg.rate_hz, self.publisher.endpoint, self.control.endpoint)
+        if self.replay is not None:
+            log.info("replaying %s at %s; publishing on %s, control on %s", self.replay.directory,
+                     "full speed" if self.speed is None else f"{self.speed:g}x", self.publisher.endpoint,
+                     self.control.endpoint)
+        else:
+            log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
+                     self.config.sync.mode, cfg.rate_hz, self.publisher.endpoint, self.control.endpoint)
         return self
 
     def _guarded(self, loop: Callable[[], None]) -> None:
@@ -273,6 +300,8 @@ class Runtime:
             if t.is_alive():
                 log.error("thread %s did not stop within %.0f s", t.name, JOIN_TIMEOUT_S)
         self._close_devices()
+        if self.recorder is not None:
+            self.recorder.stop()
         self.control.close()
         self.publisher.close()
         if self._own_context:
@@ -338,11 +367,42 @@ class Runtime:
                 item = None
             if isinstance(item, Pulse):
                 self._counts["pulses"] += 1
+                recorder = self.recorder
+                if recorder is not None:
+                    recorder.add_pulse(item)
             for frame_set in assembler.process(item, now_ns=now_ns):
                 try:
                     self.frame_sets.put_nowait(frame_set)
                 except queue.Full:
                     self._counts["frame_sets"] += 1
+
+    # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
+
+    def _feed(self) -> None:
+        """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
+        are processed; none is dropped. When they are all out, :data:`END` follows."""
+        start_ns, first_ns, sent = time.monotonic_ns(), None, 0
+        for frame_set, record in self.replay.frame_sets():
+            first_ns = frame_set.t_trigger_ns if first_ns is None else first_ns
+            if self.speed is not None:
+                due_ns = start_ns + (frame_set.t_trigger_ns - first_ns) / self.speed
+                if self.stopping.wait(max(0.0, (due_ns - time.monotonic_ns()) / 1e9)):
+                    return
+            self._replayed[frame_set.frame] = _recorded_counters(record.published, self.camera_ids)
+            if not self._put(frame_set):
+                return
+            sent += 1
+        self._put(END)
+        log.info("replay: all %d frame sets of %s sent", sent, self.replay.directory)
+
+    def _put(self, item: FrameSet | object) -> bool:
+        while not self.stopping.is_set():
+            try:
+                self.frame_sets.put(item, timeout=TICK_S)
+                return True
+            except queue.Full:
+                continue
+        return False
 
     # --- the processing thread ----------------------------------------------------------------------------------
 
@@ -355,6 +415,10 @@ class Runtime:
                 frame_set = self.frame_sets.get(timeout=TICK_S)
             except queue.Empty:
                 frame_set = None
+            if frame_set is END:
+                log.info("replay finished: %d frame sets", self._frames)
+                self.shutdown()
+                return
             if frame_set is not None:
                 self._one(frame_set)
                 period_frames += 1
@@ -397,11 +461,22 @@ class Runtime:
 
     def _publish(self, result: Result) -> None:
         fs = result.frame_set
+        recorder = self.recorder
+        recording = recorder is not None and recorder.recording
+        published = []
         if result.kinematics is not None:
-            self.publisher.publish(messages.pose(fs, result.kinematics, self.assembler.stats,
-                                                 t_publish_ns=time.monotonic_ns()))
-        self.publisher.publish(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
-        self._latency_ns.append(time.monotonic_ns() - fs.t_complete_ns)
+            counters = self.assembler.stats if self.replay is None else self._replayed.pop(fs.frame)
+            published.append(messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(),
+                                           mode=self.mode, recording=recording))
+        published.append(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
+        for message in published:
+            self.publisher.publish(message)
+        if self.replay is None:
+            self._latency_ns.append(time.monotonic_ns() - fs.t_complete_ns)
+        else:
+            self._replayed.pop(fs.frame, None)
+        if recorder is not None:
+            recorder.add_frame_set(fs, published)
 
     def _capture_static(self, frame_set: FrameSet) -> None:
         capture = self._static
@@ -459,9 +534,16 @@ class Runtime:
                                 "labelled": int(self.processor.labelled),
                                 "subject": int(self.processor.subject is not None)}
         stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent}
+        recorder = self.recorder
+        if recorder is not None:
+            r = recorder.stats()
+            stages["recorder"] = {"dropped": r.dropped, "dropped_raw": r.dropped_raw, "bytes": r.bytes_written,
+                                  "chunks": r.chunks, "durable_chunks": r.durable_chunks, "queued": r.queued,
+                                  "failed": int(r.state == "failed")}
+        cameras = self.assembler.stats if self.replay is None else {cid: CameraSyncStats() for cid in self.camera_ids}
         return messages.Status(
-            mode="live", recording=False, rate_hz=self._rate_hz, frames=self._frames,
-            cameras={cid: dataclasses.replace(s) for cid, s in self.assembler.stats.items()}, stages=stages,
+            mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
+            frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
             lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
             trigger=self.board.stats if self.board is not None else None)
 
@@ -512,6 +594,54 @@ class Runtime:
                 load(path)
             except MocapError as e:
                 log.error("reload: %s not loaded: %s", what, e)
+
+
+    # --- recording (control thread) ------------------------------------------------------------------------------
+
+    def record_start(self, name: str | None = None) -> dict[str, Any]:
+        """Record from now into ``record.directory``/``name`` (default: the local date and time)."""
+        cfg = self.config.record
+        name = name or time.strftime("%Y%m%d-%H%M%S")
+        if not SESSION_NAME.fullmatch(name):
+            raise SessionError(f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-')")
+        with self._record_lock:
+            if self.recorder is not None and self.recorder.recording:
+                raise SessionError(f"already recording into {self.recorder.directory}")
+            if self.recorder is not None:
+                self.recorder.stop()
+            subject = self.processor.subject
+            manifest = Manifest(
+                cameras=self.camera_ids, rate_hz=self.config.capture.rate_hz, config=dumps(self.config),
+                calibration=calfile.dumps(self.calibration), markerset=markerset_text(self.config.model.markerset),
+                subject=None if subject is None else dumps_subject(subject),
+                camera_info={t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url}
+                             for t in self.cameras}, name=name)
+            self.recorder = Recorder(Path(cfg.directory) / name, manifest, fsync_interval_ms=cfg.fsync_interval_ms,
+                                     raw_cameras=[c for c in cfg.raw_cameras if c in self.camera_ids],
+                                     raw_every=cfg.raw_every)
+        log.info("recording into %s", self.recorder.directory)
+        return {"directory": str(self.recorder.directory)}
+
+    def record_stop(self) -> dict[str, Any]:
+        """Stop recording; the recorder's final counters."""
+        with self._record_lock:
+            if self.recorder is None:
+                raise SessionError("record-stop: not recording")
+            stats = self.recorder.stop()
+            self.recorder = None
+        log.info("recorded %s: %d chunks, %d bytes, %d dropped", stats.directory, stats.chunks, stats.bytes_written,
+                 stats.dropped)
+        return dataclasses.asdict(stats)
+
+
+def _recorded_counters(published: Sequence[Sequence[bytes]], camera_ids: Sequence[str]) -> dict[str, CameraSyncStats]:
+    """The per-camera counters a recorded ``pose`` message carried (zeros when the set had no pose)."""
+    stats = {cid: CameraSyncStats() for cid in camera_ids}
+    for topic, body in published:
+        if topic == messages.POSE:
+            for cid, c in json.loads(body)["cameras"].items():
+                stats[cid] = CameraSyncStats(dropped=c["dropped"], out_of_sync=c["out_of_sync"])
+    return stats
 
 
 def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | Path) -> Calibration:

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
-from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.errors import CalibrationError, SessionError
 from mocapd.daemon.identify.tracking import LabelledMarkers
 from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
@@ -102,6 +102,7 @@ class FakeDaemon:
 
     def __init__(self):
         self.stopping = threading.Event()
+        self.recording: str | None = None
 
     def status(self) -> messages.Status:
         return status()
@@ -121,6 +122,16 @@ class FakeDaemon:
 
     def load_calibration(self, path: str) -> dict:
         return {"loaded": path}
+
+    def record_start(self, name: str | None = None) -> dict:
+        self.recording = name or "now"
+        return {"directory": f"/sessions/{self.recording}"}
+
+    def record_stop(self) -> dict:
+        if self.recording is None:
+            raise SessionError("record-stop: not recording")
+        self.recording = None
+        return {"state": "stopped"}
 
     def shutdown(self) -> None:
         self.stopping.set()

@@ -10,6 +10,7 @@ import numpy as np
 from message_support import kinematics, labelled_markers, stats
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import FrameSet, HardwareAssembler
+from mocapd.daemon.config import SyncConfig
 from mocapd.daemon.detect import Centroids, Detector
 from mocapd.daemon.record.session import Manifest
 from mocapd.drivers.camera import Frame, TriggerMode
@@ -79,7 +80,7 @@ def sim_capture(n: int, *, cameras: int = 3, seed: int = 1):
     cams = [world.camera(f"cam{i}") for i in range(cameras)]
     ids = tuple(c.info.camera_id for c in cams)
     detector = Detector()
-    assembler = HardwareAssembler(ids)
+    assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=1000.0))   # a slow frame on a busy machine is not late
     events: list[Pulse | Centroids] = []
     sets: list[FrameSet] = []
     frames: dict[str, list[Frame]] = {cid: [] for cid in ids}

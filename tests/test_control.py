@@ -65,11 +65,19 @@ def test_the_other_commands_reach_the_daemon_with_their_arguments(served):
     assert ask(client, messages.request("load-subject", {"path": "/s.toml"})).result == {"loaded": "/s.toml"}
     assert ask(client, messages.request("calibrate-subject", {"frames": 50})).result == {"frames": 50}
     assert ask(client, messages.request("calibrate-subject")).result == {"frames": 200}
+    assert ask(client, messages.request("record-start", {"name": "walk-3"})).result == {"directory": "/sessions/walk-3"}
+    assert ask(client, messages.request("record-stop")).result == {"state": "stopped"}
+
+
+def test_commands_without_a_handler_are_not_available():
+    with ControlServer(ControlConfig(endpoint=LOOPBACK_ANY)) as server:
+        reply = messages.parse_reply(server.handle(messages.request("record-start")))
+    assert not reply.ok and reply.code == "not-available" and "record-start is not available" in reply.message
 
 
 @pytest.mark.parametrize("request_, code, message", [
-    (messages.request("record-start", {"path": "/tmp/x"}), "not-available", "record-start is not available"),
-    (messages.request("record-stop"), "not-available", "record-stop"),
+    (messages.request("record-start", {"path": "/tmp/x"}), "bad-args", "unknown argument 'path'"),
+    (messages.request("record-stop"), "failed", "record-stop: not recording"),
     (messages.request("load-subject"), "bad-args", "argument 'path' is required"),
     (messages.request("load-subject", {"path": 3}), "bad-args", "path: expected a string, got int"),
     (messages.request("calibrate-subject", {"frames": "ten"}), "bad-args", "frames: expected an integer"),

@@ -87,8 +87,11 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
         (0, json.dumps({"loaded": "/var/lib/mocapd/s.toml"}, indent=2) + "\n")
     code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
     assert code == 0 and json.loads(out) == {"frames": 50}
-    assert run(["--control", endpoint, "record-start"])[0] == EXIT_ERROR
-    assert "record-start: not-available: record-start is not available" in capsys.readouterr().err
+    assert run(["--control", endpoint, "record", "stop"])[0] == EXIT_ERROR
+    assert "mocapctl record: failed: record-stop: not recording" in capsys.readouterr().err
+    assert run(["--control", endpoint, "record", "start", "walk-3"]) == \
+        (0, json.dumps({"directory": "/sessions/walk-3"}, indent=2) + "\n")
+    assert run(["--control", endpoint, "record-stop"])[0] == 0 and daemon.recording is None
     assert run(["--control", endpoint, "load-calibration", "/c.toml"]) == (0, '{\n  "loaded": "/c.toml"\n}\n')
     assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
     with pytest.raises(SystemExit) as e:

@@ -200,18 +200,27 @@ def _validate(ms: MarkerSet, source: str) -> None:
 
 def load_markerset(name_or_path: str | Path) -> MarkerSet:
     """A bundled marker set by name (``lower-extremity``, ``bmc-cortex``) or one from a TOML file."""
+    return loads_markerset(markerset_text(name_or_path), source=_source(name_or_path))
+
+
+def markerset_text(name_or_path: str | Path) -> str:
+    """The TOML text of a bundled marker set (by name) or of a marker set file (what a recording keeps)."""
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
         bundled = importlib.resources.files("mocapd.daemon") / "markersets" / f"{name_or_path}.toml"
         if not bundled.is_file():
             raise ConfigError(f"no marker set {str(name_or_path)!r}: not a file, and the bundled ones are "
                               f"{', '.join(bundled_markersets())}")
-        return loads_markerset(bundled.read_text(encoding="utf-8"), source=f"markerset {name_or_path}")
+        return bundled.read_text(encoding="utf-8")
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"{path}: cannot read marker set: {e.strerror}") from e
-    return loads_markerset(text, source=str(path))
+
+
+def _source(name_or_path: str | Path) -> str:
+    path = Path(name_or_path)
+    return f"markerset {name_or_path}" if path.suffix != ".toml" and not path.exists() else str(path)
 
 
 def loads_markerset(text: str, *, source: str) -> MarkerSet:

@@ -120,8 +120,8 @@ def calibrate(markerset: MarkerSet, positions: np.ndarray, *, static: str = "") 
     return Subject(markerset.name, segments, neutral, static, len(positions))
 
 
-def save_subject(subject: Subject, path: str | Path) -> None:
-    """Write ``subject`` as TOML (positions to 1 µm)."""
+def dumps_subject(subject: Subject) -> str:
+    """``subject`` as the TOML of a subject file (positions to 1 µm)."""
     lines = ["# mocapd subject file: static calibration (docs/subject.md). LCS coordinates in mm, angles in degrees.",
              f"markerset = {config.toml_value(subject.markerset)}",
              f"static = {config.toml_value(subject.static)}",
@@ -132,17 +132,30 @@ def save_subject(subject: Subject, path: str | Path) -> None:
         lines += ["", f"[segments.{seg}]", f"tracking = {config.toml_value(cal.tracking)}",
                   f"[segments.{seg}.markers_mm]"]
         lines += [f"{m} = {config.toml_value([round(v, 3) + 0.0 for v in p])}" for m, p in cal.markers_mm.items()]
+    return "\n".join(lines) + "\n"
+
+
+def save_subject(subject: Subject, path: str | Path) -> None:
+    """Write ``subject`` to a subject file (:func:`dumps_subject`)."""
     try:
-        Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+        Path(path).write_text(dumps_subject(subject), encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"{path}: cannot write subject file: {e.strerror}") from e
 
 
 def load_subject(path: str | Path, markerset: MarkerSet) -> Subject:
     """Read a subject file and check it against ``markerset``."""
-    subject = config.load(Subject, path)
+    return _checked(config.load(Subject, path), markerset, str(path))
+
+
+def loads_subject(text: str, markerset: MarkerSet, *, source: str) -> Subject:
+    """:func:`load_subject` from the file's text (``source`` names it in errors)."""
+    return _checked(config.loads(Subject, text, source=source), markerset, source)
+
+
+def _checked(subject: Subject, markerset: MarkerSet, source: str) -> Subject:
     if subject.markerset != markerset.name:
-        raise ConfigError(f"{path}: markerset: the subject was calibrated with {subject.markerset!r}, "
+        raise ConfigError(f"{source}: markerset: the subject was calibrated with {subject.markerset!r}, "
                           f"not {markerset.name!r}")
-    subject.check(markerset, str(path))
+    subject.check(markerset, source)
     return subject

@@ -105,6 +105,11 @@ class Recorder:
 
     # --- the runtime's side (any thread, never blocks on the disk, never raises) -----------------------------------
 
+    @property
+    def recording(self) -> bool:
+        """Whether records are still being taken (not stopped, not failed)."""
+        return self._state == "recording"
+
     def wants_raw(self, camera_id: str, frame_id: int) -> bool:
         """Whether :meth:`add_raw` would record this frame."""
         return self._state == "recording" and camera_id in self._raw_cameras and frame_id % self._raw_every == 0

@@ -1,0 +1,85 @@
+"""Record ``mocapd run --sim`` from its start, replay the session through the pipeline, and get the same poses and
+markers, bit for bit."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+
+import pytest
+import zmq
+
+from daemon_support import DaemonProcess
+from mocapd.daemon import messages, replay
+from mocapd.daemon.record.session import SessionReader
+from zmq_support import subscriber
+
+pytestmark = pytest.mark.slow
+
+VARYING = ("t_publish_ns", "mode", "recording")
+"""What a replay may say differently: when, and that it is a replay."""
+
+
+def _record(tmp, *, seconds: float) -> SessionReader:
+    extra = f'[record]\ndirectory = "{tmp / "sessions"}"\n'
+    daemon = DaemonProcess(tmp, extra=extra, rate_hz=50.0)
+    daemon.args += ["--record", "walk"]
+    with daemon:
+        time.sleep(seconds)
+        assert daemon.stop() == 0, daemon.log()
+    return SessionReader(tmp / "sessions" / "walk")
+
+
+def _replayed(session_dir, config_path, *, speed: str = "max", subject=None) -> tuple[list[list[bytes]], float]:
+    """Replay in this process; every message published, and how long it took (s)."""
+    args = argparse.Namespace(session=session_dir, speed=speed, config=config_path, calibration=None,
+                              subject=subject)
+    runtime = replay.build(args)
+    ctx = zmq.Context()
+    sub = subscriber(ctx, runtime.publisher.endpoint, messages.POSE, messages.MARKERS, RCVHWM=0)
+    time.sleep(0.3)                                      # let the subscription reach the publisher
+    got: list[list[bytes]] = []
+    start = time.monotonic()
+    runtime.start()
+    done = threading.Event()
+    threading.Thread(target=lambda: (runtime.wait(), done.set()), daemon=True).start()
+    while not done.is_set() or sub.poll(200):
+        if sub.poll(50):
+            got.append(sub.recv_multipart())
+    elapsed = time.monotonic() - start
+    sub.close()
+    ctx.destroy(linger=0)
+    assert not runtime.failed
+    return got, elapsed
+
+
+def _content(frames: list[bytes]) -> tuple[bytes, dict]:
+    topic, body = frames[0], json.loads(frames[1])
+    for key in VARYING:
+        body.pop(key, None)
+    if topic == messages.POSE:
+        body.pop("cameras")                              # the counters are the recorded ones, checked below
+    return topic, body
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("replay")
+    reader = _record(tmp, seconds=6.0)
+    return tmp, reader
+
+
+def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
+    tmp, reader = recorded
+    live = [m for _, r in reader.frame_sets() for m in r.published]
+    assert sum(m[0] == messages.POSE for m in live) > 100, reader.report()
+    got, elapsed = _replayed(reader.directory, tmp / "mocapd.toml")
+    assert [_content(m) for m in got] == [_content(m) for m in live]
+    replayed_pose = [json.loads(m[1]) for m in got if m[0] == messages.POSE]
+    assert all(p["mode"] == "replay" for p in replayed_pose)
+    live_pose = [json.loads(m[1]) for m in live if m[0] == messages.POSE]
+    assert [p["cameras"] for p in replayed_pose] == [p["cameras"] for p in live_pose]
+    print(f"\nreplayed {len(live)} messages of {len(live_pose)} frame sets in {elapsed:.2f} s "
+          f"({len(live_pose) / elapsed:.0f} frame sets/s)")
