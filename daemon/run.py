@@ -42,18 +42,20 @@ SIM_FRAME_BUFFERS = 4
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
-    """``base`` with the simulator's cameras, board and calibration (at ``rate_hz``, default
-    ``capture.rate_hz``), and the subject calibrated at start; and the world (installed, so that ``sim://`` and
+    """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
+    inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), and the subject calibrated at
+    start; and the world (installed, so that ``sim://`` and
     ``sim-trigger://`` resolve to it)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz
+    trigger = base.capture.trigger if (base.capture.trigger or "").startswith(SIM_TRIGGER) else SIM_TRIGGER
     spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(frame_buffers=SIM_FRAME_BUFFERS)
     world = SimWorld(spec, realtime=True)
     install(world)
     capture = dataclasses.replace(
         base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
-        trigger=SIM_TRIGGER, rate_hz=rate_hz, calibration=None)
+        trigger=trigger, rate_hz=rate_hz, calibration=None)
     static_frames = max(10, round(SIM_STATIC_S * rate_hz))
     pipeline = dataclasses.replace(base.pipeline, calibrate_subject=True, static_frames=static_frames)
     return dataclasses.replace(base, capture=capture, pipeline=pipeline,

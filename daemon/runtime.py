@@ -93,6 +93,10 @@ class CaptureCounters:
     """Times the camera failed (vanished, errored) and was closed to be opened again."""
     stalls: int = 0
     """Times the camera delivered nothing for ``capture.frame_timeout_s``."""
+    detect_us: int = 0
+    """Time spent detecting, in all (µs of this thread's CPU) ..."""
+    cpu_us: int = 0
+    """... and all the CPU time of the thread (the rest is the camera's driver: for the simulator, its rendering)."""
 
 
 class _CameraThread(threading.Thread):
@@ -128,7 +132,11 @@ class _CameraThread(threading.Thread):
                     if frame.status is not FrameStatus.OK:
                         self.counters.incomplete += 1
                         continue
+                    started_ns = time.thread_time_ns()
                     centroids = self.detector.process(frame)
+                    done_ns = time.thread_time_ns()
+                    self.counters.detect_us += (done_ns - started_ns) // 1000
+                    self.counters.cpu_us = done_ns // 1000
                     self.counters.frames += 1
                     recorder = rt.recorder
                     if recorder is not None:
@@ -208,7 +216,8 @@ class Runtime:
         self._static: _StaticCapture | None = None
         self._threads: list[threading.Thread] = []
         self._pulse_stream = None
-        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0}
+        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0, "process_us": 0,
+                        "publish_us": 0, "assemble_us": 0}
         self._latency_ns: deque[int] = deque(maxlen=100_000)
         self._latency = messages.Latency()
         self._rate_hz = 0.0
@@ -365,6 +374,7 @@ class Runtime:
             if isinstance(item, CameraEvent):
                 (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
                 item = None
+            started_ns = time.thread_time_ns()
             if isinstance(item, Pulse):
                 self._counts["pulses"] += 1
                 recorder = self.recorder
@@ -375,6 +385,7 @@ class Runtime:
                     self.frame_sets.put_nowait(frame_set)
                 except queue.Full:
                     self._counts["frame_sets"] += 1
+            self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
 
     # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
 
@@ -442,6 +453,7 @@ class Runtime:
                                                  lost_cameras=len(status.lost)))
 
     def _one(self, frame_set: FrameSet) -> None:
+        started_ns = time.thread_time_ns()
         try:
             result = self.processor.process(frame_set)
         except Exception:                           # one bad frame set never stops the stream
@@ -449,9 +461,12 @@ class Runtime:
             if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
                 log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
             return
+        processed_ns = time.thread_time_ns()
         self._counts["processed"] += 1
         self._frames += 1
         self._publish(result)
+        self._counts["process_us"] += (processed_ns - started_ns) // 1000
+        self._counts["publish_us"] += (time.thread_time_ns() - processed_ns) // 1000
         if not self._ready and frame_set.complete:
             self._ready = True
             self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
@@ -529,11 +544,14 @@ class Runtime:
                              "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0}
         stages["inbox"] = {"dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
                            "queued": self.inbox.qsize()}
+        stages["assembler"] = {"dropped": 0, "busy_us": self._counts["assemble_us"]}
         stages["processing"] = {"dropped": self._counts["frame_sets"], "queued": self.frame_sets.qsize(),
                                 "processed": self._counts["processed"], "errors": self._counts["errors"],
                                 "labelled": int(self.processor.labelled),
-                                "subject": int(self.processor.subject is not None)}
-        stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent}
+                                "subject": int(self.processor.subject is not None),
+                                "busy_us": self._counts["process_us"]}
+        stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent,
+                             "busy_us": self._counts["publish_us"]}
         recorder = self.recorder
         if recorder is not None:
             r = recorder.stats()

@@ -251,8 +251,8 @@ def default_world() -> SimWorld:
     return _default
 
 
-def install(world: SimWorld) -> None:
-    """Make ``world`` the one ``sim://camN`` URLs resolve against."""
+def install(world: SimWorld | None) -> None:
+    """Make ``world`` the one ``sim://camN`` URLs resolve against (None: the default one again)."""
     global _default
     _default = world
 

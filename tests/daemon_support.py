@@ -27,6 +27,8 @@ from zmq_support import LOOPBACK_ANY, subscriber
 SCENARIO = "frame_buffers = 4\n"
 """The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools as ``--sim`` has
 them."""
+SMALL = SCENARIO + "[rig]\nresolution = [640, 512]\nfocal_px = 600.0\n"
+"""The same view at half the resolution: a quarter of the pixels, for the tests that are not about accuracy."""
 _BOUND = re.compile(r"(publish|control) bound to (\S+)")
 
 

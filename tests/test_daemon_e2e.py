@@ -1,6 +1,7 @@
 """End to end: ``mocapd run --sim`` in its own process, real sockets, a subscriber that checks every message against
 the schemas, and the poses against the simulator's ground truth; then the faults a lab meets (a camera that goes
-and comes back, a garbled or stalling trigger line, a subscriber that never reads) and the signals."""
+and comes back, a subscriber that never reads) and the signals. (The trigger's faults are in test_runtime.py,
+where the frame sets can be checked against what really exposed each frame.)"""
 
 from __future__ import annotations
 
@@ -11,11 +12,11 @@ import numpy as np
 import pytest
 import zmq
 
-from daemon_support import DaemonProcess, collect, pose_errors
+from daemon_support import SMALL, DaemonProcess, collect, pose_errors
 
 pytestmark = pytest.mark.slow
 
-RATE_HZ = 25.0
+RATE_HZ = 50.0
 EXPOSURE_US = 500.0
 
 
@@ -58,3 +59,68 @@ def test_the_sim_daemon_streams_poses_that_match_the_ground_truth(tmp_path, ctx)
     assert tracked > 0.99
     assert np.sqrt(np.mean(angle ** 2)) <= 0.5
     assert np.sqrt(np.mean(origin ** 2)) <= 2.0
+
+
+def _status(daemon: DaemonProcess, ctx) -> dict:
+    reply = daemon.request(ctx, "status")
+    assert reply.ok, reply
+    return reply.result
+
+
+def _until_status(daemon: DaemonProcess, ctx, predicate, *, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        status = _status(daemon, ctx)
+        if predicate(status):
+            return status
+        time.sleep(0.2)
+    raise AssertionError(f"status never became as expected within {timeout_s} s: {status}\n{daemon.log()}")
+
+
+def test_a_camera_that_vanishes_is_reported_lost_and_taken_back(tmp_path, ctx):
+    scenario = SMALL + "[[faults]]\ncamera = \"cam3\"\nvanish_at_s = 4.0\nvanish_for_s = 1.5\n"
+    with DaemonProcess(tmp_path, scenario=scenario, rate_hz=RATE_HZ) as daemon:
+        lost = _until_status(daemon, ctx, lambda s: not s["cameras"]["cam3"]["connected"], timeout_s=60)
+        assert lost["stages"]["capture.cam3"]["errors"] == 1
+        poses = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)[b"pose"]
+        gone = [p for p in poses if 4.05 <= p["t_board_us"] / 1e6 < 5.5]          # exposed while cam3 was away
+        assert gone and all(not p["cameras"]["cam3"]["present"] for p in gone)
+        _until_status(daemon, ctx, lambda s: s["cameras"]["cam3"]["connected"], timeout_s=30)
+        got = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)
+        back = _status(daemon, ctx)
+        assert daemon.stop() == 0, daemon.log()
+    assert "cam3: lost" in daemon.log() and "cam3: camera open again" in daemon.log()
+    assert back["cameras"]["cam3"]["anchors"] == 2
+    assert sum(p["cameras"]["cam3"]["present"] for p in got[b"pose"]) > 0.5 * len(got[b"pose"])
+
+
+def test_a_subscriber_that_never_reads_does_not_slow_capture(tmp_path, ctx):
+    with DaemonProcess(tmp_path, scenario=SMALL, rate_hz=RATE_HZ) as daemon:
+        idle = ctx.socket(zmq.SUB)
+        idle.setsockopt(zmq.RCVHWM, 10)
+        idle.setsockopt(zmq.SUBSCRIBE, b"")
+        idle.connect(daemon.endpoints["publish"])
+        before = _status(daemon, ctx)
+        time.sleep(6.0)
+        got = collect(ctx, daemon.endpoints["publish"], until=_poses(int(2 * RATE_HZ)), timeout_s=30)
+        after = _status(daemon, ctx)
+        idle.close()
+        assert daemon.stop() == 0, daemon.log()
+    frames = [p["frame"] for p in got[b"pose"]]
+    assert frames == list(range(frames[0], frames[0] + len(frames)))
+    pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
+    processed = after["stages"]["processing"]["processed"] - before["stages"]["processing"]["processed"]
+    assert pulses > 6 * RATE_HZ and processed >= pulses - RATE_HZ      # kept up, but for what was still in flight
+    stages = after["stages"]
+    assert stages["publish"]["dropped"] == stages["inbox"]["dropped"] == stages["processing"]["dropped"] == 0
+
+
+def test_sighup_reloads_and_sigint_stops_cleanly(tmp_path, ctx):
+    with DaemonProcess(tmp_path, scenario=SMALL, rate_hz=RATE_HZ) as daemon:
+        collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 10, timeout_s=60)
+        daemon.process.send_signal(signal.SIGHUP)
+        got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 25, timeout_s=30)
+        assert daemon.process.poll() is None and got[b"markers"]
+        assert daemon.stop(signal.SIGINT) == 0
+    assert "SIGHUP: loading the calibration and the subject again" in daemon.log()
+    assert "stopped" in daemon.log_lines[-1]

@@ -1,0 +1,153 @@
+"""The daemon's headline figures. ``mocapd run --sim`` (8 simulated cameras, 1280×1024, about 40 markers each, the
+emulated trigger board, the bundled walk) runs in its own process at 100, 200 and 250 Hz; a subscriber in this
+process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
+gives the drops and the CPU time of each stage. Then the highest rate sustained for ``--sustain`` seconds with no
+frame set lost or incomplete.
+
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 100 200 250]
+
+The CPU shares are of one core: the daemon process's from /proc, each stage's from the daemon's own counters
+(``*_us``). The simulator's share is the camera threads' time outside detection (exposing and rendering); the
+emulated board, the board's driver and the sockets are in the rest. Both clocks are CLOCK_MONOTONIC, shared by the two processes. The machine is shared: read the shares and
+ratios, not the absolute times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zmq
+
+from mocapd.daemon import messages
+
+BOUND = re.compile(r"(publish|control) bound to (\S+)")
+TICK_S = os.sysconf("SC_CLK_TCK")
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK_S
+
+
+class Daemon:
+    """``mocapd run --sim --rate RATE`` on ports the system picks."""
+
+    def __init__(self, rate_hz: float, tmp: Path):
+        cfg = tmp / "mocapd.toml"
+        cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n')
+        self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
+                                         str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
+        self.endpoints: dict[str, str] = {}
+        for line in self.process.stderr:
+            if m := BOUND.search(line):
+                self.endpoints[m.group(1)] = m.group(2)
+                if len(self.endpoints) == 2:
+                    break
+        threading.Thread(target=lambda: [None for _ in self.process.stderr], daemon=True).start()
+
+    def status(self, ctx: zmq.Context) -> dict:
+        with ctx.socket(zmq.REQ) as req:
+            req.setsockopt(zmq.LINGER, 0)
+            req.connect(self.endpoints["control"])
+            req.send(messages.request("status"))
+            if not req.poll(10_000):
+                raise TimeoutError("no status reply")
+            return messages.parse_reply(req.recv()).result
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(30)
+
+
+def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
+    """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement."""
+    with tempfile.TemporaryDirectory() as tmp:
+        daemon = Daemon(rate_hz, Path(tmp))
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.RCVHWM, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
+        sub.connect(daemon.endpoints["publish"])
+        try:
+            deadline = time.monotonic() + 60
+            while not sub.poll(100):
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{rate_hz} Hz: no pose within 60 s")
+            warm = time.monotonic() + 3.0
+            while time.monotonic() < warm:
+                if sub.poll(100):
+                    sub.recv_multipart()
+            before, cpu0, t0 = daemon.status(ctx), process_cpu_s(daemon.process.pid), time.monotonic()
+            latency_ns, frames, incomplete = [], [], 0
+            while time.monotonic() < t0 + seconds:
+                if not sub.poll(100):
+                    continue
+                frames_ = sub.recv_multipart()
+                received_ns = time.monotonic_ns()
+                pose = json.loads(frames_[1])
+                latency_ns.append(received_ns - pose["t_complete_ns"])
+                frames.append(pose["frame"])
+                incomplete += not all(c["present"] for c in pose["cameras"].values())
+            after, cpu1, elapsed = daemon.status(ctx), process_cpu_s(daemon.process.pid), time.monotonic() - t0
+        finally:
+            sub.close()
+            daemon.stop()
+    def share(stage: str, key: str = "busy_us") -> float:
+        """One core's share of the stages whose name starts with ``stage``, over the measurement."""
+        return sum(after["stages"][k][key] - before["stages"][k][key]
+                   for k in after["stages"] if k.startswith(stage)) / 1e6 / elapsed
+
+    detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
+    pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
+    lat = np.array(latency_ns) / 1e6
+    return {
+        "rate_hz": rate_hz, "pulses": pulses, "poses": len(frames),
+        "lost": max(0, pulses - len(frames)), "gaps": int(np.sum(np.diff(frames) - 1)) if frames else 0,
+        "incomplete": incomplete,
+        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
+        "cpu_total": (cpu1 - cpu0) / elapsed, "sim": cameras - detect, "detect": detect,
+        "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
+    }
+
+
+def line(r: dict) -> str:
+    return (f"{r['rate_hz']:5.0f} Hz, 8 cameras 1280x1024: latency complete->pose received p50 {r['p50']:.2f} ms, "
+            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; {r['poses']} poses of {r['pulses']} pulses "
+            f"({r['lost']} lost, {r['incomplete']} incomplete); CPU {r['cpu_total']:.0%} of a core: simulator "
+            f"{r['sim']:.0%}, detection {r['detect']:.0%}, assembler {r['assemble']:.0%}, processing "
+            f"{r['process']:.0%}, publishing {r['publish']:.0%}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=20.0, help="measurement per rate (s)")
+    p.add_argument("--sustain", type=float, default=60.0, help="length of the sustained-rate runs (s)")
+    p.add_argument("--rates", type=float, nargs="+", default=[100.0, 200.0, 250.0])
+    p.add_argument("--sustain-rates", type=float, nargs="+", default=[250.0, 200.0, 150.0, 100.0, 75.0, 50.0])
+    args = p.parse_args()
+    ctx = zmq.Context()
+    for rate in args.rates:
+        print(line(measure(rate, args.seconds, ctx)), flush=True)
+    if args.sustain > 0:
+        for rate in args.sustain_rates:
+            r = measure(rate, args.sustain, ctx)
+            ok = r["lost"] == r["gaps"] == r["incomplete"] == 0
+            print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: {'yes' if ok else 'no'} ({r['lost']} lost, "
+                  f"{r['incomplete']} incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
+            if ok:
+                break
+    ctx.destroy(linger=0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""The runtime in this process, on the simulator: frame sets checked against what really exposed each frame, while
+the trigger line is garbled and stalls."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from daemon_support import SMALL
+from mocapd.daemon import config, run
+from mocapd.daemon.config import DaemonConfig
+from mocapd.sim import world as sim_world
+from zmq_support import LOOPBACK_ANY
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def sim_runtime(tmp_path):
+    """A runtime of ``mocapd run --sim`` (the small rig at 50 Hz) with a trigger line that garbles 5 % of its
+    lines and stalls for 1.5 s after 150 pulses; every frame set it processes is kept."""
+    (tmp_path / "scenario.toml").write_text(SMALL)
+    cfg = config.loads(DaemonConfig, f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+                                     f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
+                                     'trigger = "sim-trigger://?seed=2&garble=0.05&stall_after=150&stall_s=1.5"\n',
+                       source="test")
+    cfg, world = run.sim_config(cfg, rate_hz=50.0)
+    runtime = run.build(cfg, calibration=world.calibration())
+    sets = []
+    process = runtime.processor.process
+
+    def keep(frame_set):
+        sets.append(frame_set)
+        return process(frame_set)
+
+    runtime.processor.process = keep
+    yield runtime, world, sets
+    runtime.close()
+    sim_world.install(None)
+
+
+def test_a_garbled_and_stalling_trigger_line_is_counted_and_never_mixes_frame_sets(sim_runtime):
+    runtime, world, sets = sim_runtime
+    runtime.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (runtime.board.stats.stalls and len(sets) > 300):
+        time.sleep(0.2)
+    status = runtime.status()
+    runtime.shutdown()
+    runtime.close()
+    trigger = status.trigger
+    assert trigger.stalls == 1 and trigger.garbled > 0 and trigger.lost_reports > 0, trigger
+    assert len(sets) > 300 and [fs.frame for fs in sets] == list(range(sets[0].frame, sets[0].frame + len(sets)))
+    members = 0
+    for fs in sets:
+        for cid, c in zip(fs.camera_ids, fs.centroids):
+            if c is not None:
+                assert world.camera(cid).exposures[c.frame_id].pulse == fs.index, (cid, c.frame_id, fs.frame)
+                members += 1
+    assert members > 0.5 * len(sets) * len(runtime.camera_ids)
+    assert sum(s.out_of_sync for s in status.cameras.values()) == 0
