@@ -196,3 +196,37 @@ def test_refine_finds_a_bumped_camera_and_the_intrinsics():
     focal = np.array([c.K[0, 0] for c in result.calibration.cameras])
     assert np.abs(focal / 1200.0 - 1).max() < 1e-3
     assert angle_deg(result.calibration.cameras[3].R, cameras[3].R) < 0.05
+
+
+def test_a_recorded_session_is_read_as_the_same_capture(tmp_path):
+    """``mocapd calibrate wand SESSION``: the frame sets of a recording give the same frames and observed centroids
+    as the centroid CSV of the same capture."""
+    from mocapd.daemon.assemble import FrameSet
+    from mocapd.daemon.calibration.wand_cmd import read_input
+    from mocapd.daemon.detect import Centroids
+    from mocapd.daemon.record.session import Manifest, SessionWriter
+
+    cameras = ring(3)
+    ids = tuple(c.id for c in cameras)
+    capture = simwand.wand_capture(cameras, simwand.WandSpec(frames=30, seed=2))
+    write_centroids(tmp_path / "wand.csv", ids, range(30), capture.centroids)
+    writer = SessionWriter(tmp_path / "session", Manifest(cameras=ids, rate_hz=100.0))
+    for f, per_camera in enumerate(capture.centroids):
+        members = []
+        for cid, uv in zip(ids, per_camera):
+            n = len(uv)
+            c = Centroids(cid, f + 1, f, 10**9 + f * 10**7, 10**9 + f * 10**7, uv + 0.5, uv, np.zeros(n),
+                          np.zeros(n), np.ones(n), np.zeros(n, np.uint8))
+            writer.write_centroids(c)
+            members.append(c)
+        writer.write_frame_set(FrameSet(f, 1, f, f * 10_000, 10**9 + f * 10**7, 10**9 + f * 10**7 + 1, ids,
+                                        tuple(members)), [])
+    writer.close()
+    intrinsics = calfile.Calibration(tuple(cameras))
+    frames_csv, centroids_csv = read_input(tmp_path / "wand.csv", intrinsics)
+    frames, centroids = read_input(tmp_path / "session", intrinsics)
+    assert list(frames) == list(frames_csv) == list(range(30))
+    for a, b in zip(centroids, centroids_csv):
+        assert all(np.allclose(x, y) for x, y in zip(a, b))
+    with pytest.raises(CalibrationError, match="no camera cam9"):
+        read_input(tmp_path / "session", calfile.Calibration((dataclasses.replace(cameras[0], id="cam9"),)))

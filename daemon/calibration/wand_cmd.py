@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CalibrationError, ConfigError
+from ..errors import CalibrationError, ConfigError, SessionError
+from ..record.session import SessionReader
 from ..reconstruct_cmd import read_centroids
 from . import calfile, wandcal
 from .calfile import Calibration
@@ -30,12 +31,35 @@ log = logging.getLogger(__name__)
 
 def read_input(path: str | Path, intrinsics: Calibration) -> tuple[np.ndarray, list[list[np.ndarray]]]:
     """The frame numbers (F,) and the observed centroids ``[f][c]`` (n, 2) px, per camera of ``intrinsics`` (in its
-    order), of the capture at ``path`` (a centroid CSV). CalibrationError naming the file and line when it is bad."""
+    order), of the capture at ``path``: a centroid CSV, or a recorded session (docs/recording.md), whose frame sets
+    give the frames and whose centroids are taken as observed (``raw_px``, before any undistortion).
+    CalibrationError naming the file (and line) when it is bad."""
+    if Path(path).is_dir():
+        return _session_centroids(Path(path), intrinsics)
     pinhole = Calibration(tuple(dataclasses.replace(c, dist=np.zeros(0), lens=None) for c in intrinsics.cameras))
     try:
         return read_centroids(path, pinhole)           # a calibration without lens model: centroids as observed
     except ConfigError as e:
         raise CalibrationError(str(e)) from e
+
+
+def _session_centroids(path: Path, intrinsics: Calibration) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+    try:
+        reader = SessionReader(path)
+    except SessionError as e:
+        raise CalibrationError(str(e)) from e
+    missing = [cid for cid in intrinsics.ids if cid not in reader.manifest.cameras]
+    if missing:
+        raise CalibrationError(f"{path}: the session has no camera {', '.join(missing)} (it has "
+                               f"{', '.join(reader.manifest.cameras)})")
+    frames, centroids, none = [], [], np.zeros((0, 2))
+    for frame_set, _ in reader.frame_sets():
+        present = {cid: c for cid, c in zip(frame_set.camera_ids, frame_set.centroids) if c is not None}
+        frames.append(frame_set.frame)
+        centroids.append([present[cid].raw_px if cid in present else none for cid in intrinsics.ids])
+    if not frames:
+        raise CalibrationError(f"{path}: the session holds no frame sets")
+    return np.array(frames), centroids
 
 
 def _offsets(text: str) -> Wand:
@@ -84,7 +108,8 @@ def add(methods: argparse._SubParsersAction) -> None:
                            description="Calibrate the rig's camera poses from a wand waved through the volume "
                                        "(bundle adjustment, no starting guess needed), put the floor's L-frame at "
                                        "the GCS, write the calibration and a report.")
-    p.add_argument("input", metavar="INPUT", help="the wand capture: a centroid CSV camera,frame,u_px,v_px")
+    p.add_argument("input", metavar="INPUT", help="the wand capture: a recorded session (a directory) or a centroid "
+                                                  "CSV camera,frame,u_px,v_px")
     p.add_argument("--intrinsics", required=True, help="a calibration file with every camera's K, distortion and "
                                                        "resolution (its poses are not used)")
     p.add_argument("--wand", required=True, type=_offsets, metavar="MM,MM[,MM]",
