@@ -132,9 +132,10 @@ class _CameraThread(threading.Thread):
                     if frame.status is not FrameStatus.OK:
                         self.counters.incomplete += 1
                         continue
-                    started_ns = time.thread_time_ns()
-                    centroids = self.detector.process(frame)
-                    done_ns = time.thread_time_ns()
+                    with rt.detecting:
+                        started_ns = time.thread_time_ns()
+                        centroids = self.detector.process(frame)
+                        done_ns = time.thread_time_ns()
                     self.counters.detect_us += (done_ns - started_ns) // 1000
                     self.counters.cpu_us = done_ns // 1000
                     self.counters.frames += 1
@@ -200,6 +201,10 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.camera_ids = calibration.ids
         self.stopping = threading.Event()
+        self.detecting = threading.Lock()
+        """Held by the camera thread that is detecting: one at a time. Detection is mostly many small numpy and
+        OpenCV calls, each handing the interpreter lock over; eight threads doing that at once ran at half the
+        rate of one (bench/bench_daemon.py's note), so the others wait on this lock instead."""
         self.processor = Processor(calibration, markerset, subject=subject,
                                    min_markers=config.model.min_tracking_markers)
         self.assembler = make_assembler(self.camera_ids, config.sync)

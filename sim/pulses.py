@@ -21,23 +21,40 @@ class Pulse:
     """The board's time of the pulse's rising edge, µs since it started."""
 
 
+RUN_GAP_US = 100_000
+"""Pulses this far apart (µs) or more belong to two runs (or a run and its pause)."""
+
+
 class Tap:
     """The pulses one camera receives, oldest first. With ``buffers`` (a camera's frame buffers), a pulse that
-    comes while that many earlier ones are still waiting for the consumer is *lost*: the camera exposes (its counter
-    advances) but has no buffer to put the frame in, so the newest frames go, as on a real camera; the first frames
-    of a run are always kept. ``buffers=0``: nothing is ever lost."""
+    comes while that many are already waiting for the consumer pushes the oldest waiting one out: that frame is
+    *lost* (the camera exposed, its counter advanced, but the frame is not delivered), as with a driver that keeps
+    the newest frames, so that a consumer that fell behind catches up instead of staying behind. The first pulse
+    of a run (the first, or one after a pause of :data:`RUN_GAP_US`) is never pushed out: the frame-set assembler
+    anchors a camera on it. ``buffers=0``: nothing is ever lost."""
 
     def __init__(self, buffers: int = 0):
         self.buffers = buffers
         self._pending: collections.deque[tuple[Pulse, bool]] = collections.deque()
         self._kept = 0
+        self._last_us: int | None = None
+        self._protected = False
         self._ready = threading.Condition()
 
     def put(self, pulse: Pulse) -> None:
         with self._ready:
-            kept = not self.buffers or self._kept < self.buffers
-            self._pending.append((pulse, kept))
-            self._kept += kept
+            starts_run = self._last_us is None or pulse.t_board_us - self._last_us >= RUN_GAP_US
+            self._last_us = pulse.t_board_us
+            if self.buffers and self._kept >= self.buffers:
+                for i, (old, kept) in enumerate(self._pending):
+                    if kept and not (i == 0 and self._protected):
+                        self._pending[i] = (old, False)
+                        self._kept -= 1
+                        break
+            if starts_run and not self._pending:
+                self._protected = True
+            self._pending.append((pulse, True))
+            self._kept += 1
             self._ready.notify()
 
     def get(self, *, timeout: float) -> tuple[Pulse, bool]:
@@ -47,6 +64,7 @@ class Tap:
                 raise queue.Empty
             pulse, kept = self._pending.popleft()
             self._kept -= kept
+            self._protected = False
             return pulse, kept
 
 

@@ -78,6 +78,8 @@ class SimSpec:
     marker_diameter_mm: float = config.setting(14.0, gt=0)
     static_s: float = config.setting(2.0, ge=0)
     blend_s: float = config.setting(1.0, ge=0)
+    walk_speed: float = config.setting(1.0, gt=0, le=10)
+    """The walk plays at this fraction of the trial's own pace (0.5: half as fast, as if captured at twice the rate)."""
     remove_after_static: tuple[str, ...] = ("RMK", "LMK", "RMA", "LMA")
     """Markers taken off after the static calibration (the medial knee and ankle markers, as labs do)."""
     occlusion: bool = True
@@ -92,8 +94,10 @@ class SimSpec:
     frame_buffers: int = config.setting(0, ge=0, le=64)
     """0: every frame is a new array. N: each camera renders into a pool of N buffers in turn, as a driver's buffer
     pool does (a frame is valid until N more are taken; :class:`~mocapd.sim.render.FramePool`), which costs a
-    fraction of a new frame: what ``mocapd run --sim`` uses. A triggered camera whose consumer falls N frames
-    behind then loses frames (exposed, counted, not delivered), as a real one does when its buffers are full."""
+    fraction of a new frame: what ``mocapd run --sim`` uses. A triggered camera whose consumer has N frames
+    waiting when the next pulse comes then loses the oldest of them (exposed, counted, not delivered;
+    :class:`~mocapd.sim.pulses.Tap`), as a driver that keeps the newest frames does: a consumer that fell behind
+    is never more than N frames late."""
     knows_trigger_index: bool = False
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
     strays: tuple[StraySpec, ...] = ()
@@ -154,6 +158,7 @@ class SimWorld:
         self._centres = np.array([c.center_mm for c in self.cameras])
         self._cache: OrderedDict[float, Truth] = OrderedDict()
         self._lock = threading.Lock()
+        self._rendering = threading.Lock()
         self._sim_cameras: dict[str, object] = {}
         self.now_s = 0.0
         """The latest session time any camera or pulse has reached."""
@@ -170,7 +175,7 @@ class SimWorld:
         s = self.spec
         if t_s < s.static_s:
             return self.standing.copy()
-        walk = self.motion.at(t_s - s.static_s)
+        walk = self.motion.at((t_s - s.static_s) * s.walk_speed)
         if t_s < s.static_s + s.blend_s:
             w = (t_s - s.static_s) / s.blend_s
             w = w * w * (3 - 2 * w)                      # smooth start and end of the blend
@@ -211,7 +216,12 @@ class SimWorld:
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
-        one)."""
+        one). One camera renders at a time: the renders are many small numpy calls, and threads doing them at once
+        only slow each other down."""
+        with self._rendering:
+            return self._render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+
+    def _render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         truth = self.truth(t_s)
         seen = truth.visible[camera]
         depth = self.cameras[camera].depth_mm(truth.markers_mm[seen])

@@ -24,11 +24,17 @@ from mocapd.daemon.model.subject import calibrate
 from mocapd.sim.world import SimWorld, load_spec
 from zmq_support import LOOPBACK_ANY, subscriber
 
-SCENARIO = "frame_buffers = 4\n"
+SCENARIO = "walk_speed = 0.4\nframe_buffers = 4\n"
 """The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools as ``--sim`` has
-them."""
+them, with the walk at 0.4 of its pace: at :data:`RATE_HZ` it moves between frames as much as at 50 Hz."""
 SMALL = SCENARIO + "[rig]\nresolution = [640, 512]\nfocal_px = 600.0\n"
 """The same view at half the resolution: a quarter of the pixels, for the tests that are not about accuracy."""
+RATE_HZ = 20.0
+"""The trigger rate of the end-to-end tests: with every pixel of 8 full-resolution cameras simulated in the
+daemon's own process, what this 2-core machine keeps up with without dropping frames (bench/bench_daemon.py)."""
+SYNC = "[sync]\ndeadline_ms = 500.0\n"
+"""The cameras' frames of a pulse come one after another (detection takes one camera at a time), the last about
+8 × 3 ms after the pulse on this machine: the deadline leaves room for that."""
 _BOUND = re.compile(r"(publish|control) bound to (\S+)")
 
 
@@ -36,7 +42,7 @@ class DaemonProcess:
     """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``. The log
     goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
 
-    def __init__(self, tmp: Path, *, scenario: str = SCENARIO, extra: str = "", rate_hz: float = 50.0,
+    def __init__(self, tmp: Path, *, scenario: str = SCENARIO, extra: str = SYNC, rate_hz: float = RATE_HZ,
                  trigger: str | None = None):
         self.scenario_path = tmp / "scenario.toml"
         self.scenario_path.write_text(scenario)

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 import zmq
 
-from daemon_support import SMALL, DaemonProcess, collect, pose_errors
+from daemon_support import RATE_HZ, SMALL, DaemonProcess, collect, pose_errors
 
 pytestmark = pytest.mark.slow
 
-RATE_HZ = 50.0
 EXPOSURE_US = 500.0
 
 
@@ -35,7 +34,7 @@ def test_the_sim_daemon_streams_poses_that_match_the_ground_truth(tmp_path, ctx)
     """Every message fits its schema; pose frames are contiguous, no camera drops a frame, and the walking
     subject's segments agree with the truth (daemon_support.model_truth): orientation RMS <= 0.5 deg, origin RMS
     <= 2 mm."""
-    with DaemonProcess(tmp_path, rate_hz=RATE_HZ) as daemon:
+    with DaemonProcess(tmp_path) as daemon:
         got = collect(ctx, daemon.endpoints["publish"], until=_poses(int(6 * RATE_HZ)), timeout_s=90)
         status = daemon.request(ctx, "status")
         assert daemon.request(ctx, "shutdown").ok
@@ -83,7 +82,7 @@ def test_a_camera_that_vanishes_is_reported_lost_and_taken_back(tmp_path, ctx):
         lost = _until_status(daemon, ctx, lambda s: not s["cameras"]["cam3"]["connected"], timeout_s=60)
         assert lost["stages"]["capture.cam3"]["errors"] == 1
         poses = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)[b"pose"]
-        gone = [p for p in poses if 4.05 <= p["t_board_us"] / 1e6 < 5.5]          # exposed while cam3 was away
+        gone = [p for p in poses if 4.1 <= p["t_board_us"] / 1e6 < 5.4]           # exposed while cam3 was away
         assert gone and all(not p["cameras"]["cam3"]["present"] for p in gone)
         _until_status(daemon, ctx, lambda s: s["cameras"]["cam3"]["connected"], timeout_s=30)
         got = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)

@@ -11,7 +11,7 @@ import time
 import pytest
 import zmq
 
-from daemon_support import DaemonProcess
+from daemon_support import SMALL, SYNC, DaemonProcess
 from mocapd.daemon import messages, replay
 from mocapd.daemon.record.session import SessionReader
 from zmq_support import subscriber
@@ -23,8 +23,8 @@ VARYING = ("t_publish_ns", "mode", "recording")
 
 
 def _record(tmp, *, seconds: float) -> SessionReader:
-    extra = f'[record]\ndirectory = "{tmp / "sessions"}"\n'
-    daemon = DaemonProcess(tmp, extra=extra, rate_hz=50.0)
+    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\n'
+    daemon = DaemonProcess(tmp, scenario=SMALL, extra=extra)
     daemon.args += ["--record", "walk"]
     with daemon:
         time.sleep(seconds)
@@ -67,7 +67,7 @@ def _content(frames: list[bytes]) -> tuple[bytes, dict]:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replay")
-    reader = _record(tmp, seconds=6.0)
+    reader = _record(tmp, seconds=8.0)
     return tmp, reader
 
 

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from daemon_support import SMALL
+from daemon_support import RATE_HZ, SMALL, SYNC
 from mocapd.daemon import config, run
 from mocapd.daemon.config import DaemonConfig
 from mocapd.sim import world as sim_world
@@ -18,14 +18,14 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture
 def sim_runtime(tmp_path):
-    """A runtime of ``mocapd run --sim`` (the small rig at 50 Hz) with a trigger line that garbles 5 % of its
-    lines and stalls for 1.5 s after 150 pulses; every frame set it processes is kept."""
+    """A runtime of ``mocapd run --sim`` (the small rig) with a trigger line that garbles 5 % of its lines and
+    stalls for 1.5 s after 60 pulses; every frame set it processes is kept."""
     (tmp_path / "scenario.toml").write_text(SMALL)
     cfg = config.loads(DaemonConfig, f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
                                      f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
-                                     'trigger = "sim-trigger://?seed=2&garble=0.05&stall_after=150&stall_s=1.5"\n',
+                                     'trigger = "sim-trigger://?seed=2&garble=0.05&stall_after=60&stall_s=1.5"\n' + SYNC,
                        source="test")
-    cfg, world = run.sim_config(cfg, rate_hz=50.0)
+    cfg, world = run.sim_config(cfg, rate_hz=RATE_HZ)
     runtime = run.build(cfg, calibration=world.calibration())
     sets = []
     process = runtime.processor.process
@@ -44,14 +44,14 @@ def test_a_garbled_and_stalling_trigger_line_is_counted_and_never_mixes_frame_se
     runtime, world, sets = sim_runtime
     runtime.start()
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (runtime.board.stats.stalls and len(sets) > 300):
+    while time.monotonic() < deadline and not (runtime.board.stats.stalls and len(sets) > 8 * RATE_HZ):
         time.sleep(0.2)
     status = runtime.status()
     runtime.shutdown()
     runtime.close()
     trigger = status.trigger
     assert trigger.stalls == 1 and trigger.garbled > 0 and trigger.lost_reports > 0, trigger
-    assert len(sets) > 300 and [fs.frame for fs in sets] == list(range(sets[0].frame, sets[0].frame + len(sets)))
+    assert len(sets) > 8 * RATE_HZ and [fs.frame for fs in sets] == list(range(sets[0].frame, sets[0].frame + len(sets)))
     members = 0
     for fs in sets:
         for cid, c in zip(fs.camera_ids, fs.centroids):

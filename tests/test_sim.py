@@ -416,3 +416,22 @@ def test_sim_cameras_expose_on_the_trigger_emulators_pulses():
         # The camera exposes at the board's pulse time (mid-exposure: half of 500 µs later).
         np.testing.assert_allclose([e.t_s for e in exposures], [p.t_board_us / 1e6 + 250e-6 for p in pulses],
                                    atol=1e-9)
+
+
+def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_first():
+    from mocapd.sim.pulses import RUN_GAP_US, Pulse, Tap
+
+    tap = Tap(2)
+    for k in range(5):
+        tap.put(Pulse(k, 1_000_000 + 5_000 * k))
+    assert [tap.get(timeout=0.1)[1] for _ in range(5)] == [True, False, False, False, True]
+    start = 1_000_000 + RUN_GAP_US + 20_000                    # a new run after a pause
+    for k in range(4):
+        tap.put(Pulse(k, start + 5_000 * k))
+    assert [tap.get(timeout=0.1) for _ in range(4)] == [(Pulse(0, start), True), (Pulse(1, start + 5_000), False),
+                                                        (Pulse(2, start + 10_000), False),
+                                                        (Pulse(3, start + 15_000), True)]
+    unbounded = Tap()
+    for k in range(50):
+        unbounded.put(Pulse(k, 5_000 * k))
+    assert all(unbounded.get(timeout=0.1)[1] for _ in range(50))
