@@ -37,14 +37,17 @@ camera thread delay a frame set by more than a trigger period)."""
 SIM_TRIGGER = "sim-trigger://"
 SIM_STATIC_S = 0.5
 """The simulated subject stands still for its first 2 s; the static calibration takes this much of it."""
+SIM_DEADLINE_MS = 100.0
+"""The simulator's frames of one pulse come one camera after another (it renders and detects them all on this
+machine's cores), the last one well after the 20 ms a set of real cameras waits: the deadline is at least this."""
 SIM_FRAME_BUFFERS = 4
 """Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do."""
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
     """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
-    inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), and the subject calibrated at
-    start; and the world (installed, so that ``sim://`` and
+    inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
+    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start; and the world (installed, so that ``sim://`` and
     ``sim-trigger://`` resolve to it)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
@@ -58,8 +61,8 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
         trigger=trigger, rate_hz=rate_hz, calibration=None)
     static_frames = max(10, round(SIM_STATIC_S * rate_hz))
     pipeline = dataclasses.replace(base.pipeline, calibrate_subject=True, static_frames=static_frames)
-    return dataclasses.replace(base, capture=capture, pipeline=pipeline,
-                               sync=dataclasses.replace(base.sync, mode="hardware")), world
+    sync = dataclasses.replace(base.sync, mode="hardware", deadline_ms=max(base.sync.deadline_ms, SIM_DEADLINE_MS))
+    return dataclasses.replace(base, capture=capture, pipeline=pipeline, sync=sync), world
 
 
 def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) -> Runtime:

@@ -83,3 +83,24 @@ def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
     assert [p["cameras"] for p in replayed_pose] == [p["cameras"] for p in live_pose]
     print(f"\nreplayed {len(live)} messages of {len(live_pose)} frame sets in {elapsed:.2f} s "
           f"({len(live_pose) / elapsed:.0f} frame sets/s)")
+
+
+def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays(tmp_path):
+    """SIGKILL in the middle of a recording: every chunk the recorder had made durable before (its status said
+    how many) is read back intact, the reader says the recording was cut, and the session replays."""
+    extra = SYNC + f'[record]\ndirectory = "{tmp_path / "sessions"}"\nfsync_interval_ms = 200.0\n'
+    daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=extra)
+    daemon.args += ["--record", "cut"]
+    ctx = zmq.Context()
+    with daemon:
+        time.sleep(5.0)
+        durable = daemon.request(ctx, "status").result["stages"]["recorder"]["durable_chunks"]
+        daemon.process.kill()
+        daemon.process.wait(10)
+    ctx.destroy(linger=0)
+    reader = SessionReader(tmp_path / "sessions" / "cut")
+    records = list(reader.records())
+    assert durable > 100 and len(records) >= durable
+    assert reader.end is None and "the recording was cut" in reader.report()
+    got, _ = _replayed(reader.directory, tmp_path / "mocapd.toml")
+    assert sum(m[0] == messages.POSE for m in got) > 0
