@@ -79,10 +79,9 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
         sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
         sub.connect(daemon.endpoints["publish"])
         try:
-            deadline = time.monotonic() + 60
-            while not sub.poll(100):
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"{rate_hz} Hz: no pose within 60 s")
+            deadline = time.monotonic() + 30
+            while not sub.poll(100) and time.monotonic() < deadline:
+                pass                                 # the subject is calibrated first (when the sets allow it)
             warm = time.monotonic() + 3.0
             while time.monotonic() < warm:
                 if sub.poll(100):
@@ -109,12 +108,12 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
 
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
-    lat = np.array(latency_ns) / 1e6
+    lat = np.array(latency_ns or [np.nan]) / 1e6
     return {
         "rate_hz": rate_hz, "pulses": pulses, "poses": len(frames),
         "lost": max(0, pulses - len(frames)), "gaps": int(np.sum(np.diff(frames) - 1)) if frames else 0,
         "incomplete": incomplete,
-        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
+        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         "cpu_total": (cpu1 - cpu0) / elapsed, "sim": cameras - detect, "detect": detect,
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
     }
@@ -133,7 +132,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="measurement per rate (s)")
     p.add_argument("--sustain", type=float, default=60.0, help="length of the sustained-rate runs (s)")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 200.0, 250.0])
-    p.add_argument("--sustain-rates", type=float, nargs="+", default=[250.0, 200.0, 150.0, 100.0, 75.0, 50.0])
+    p.add_argument("--sustain-rates", type=float, nargs="+", default=[250.0, 200.0, 100.0, 50.0, 30.0, 20.0])
     args = p.parse_args()
     ctx = zmq.Context()
     for rate in args.rates:

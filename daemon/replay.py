@@ -1,11 +1,12 @@
 """``mocapd replay SESSION``: a recorded session (docs/recording.md) through the same processing and onto the same
 sockets as a live run, with ``mode`` ``replay`` in every message. At the recorded pace (``--speed 1``, the default),
 another (``--speed 4``) or as fast as it goes (``--speed max``); with the session's own calibration, subject and
-configuration, or another calibration or subject (``--calibration``, ``--subject``). The publishing and control
+configuration, or another calibration or subject (``--calibration``, ``--subject``); from the recorded centroids, or
+(``--frames``) from the recorded raw frames where there are any, detected again. The publishing and control
 sockets are those of ``--config`` (or the defaults), not the recorded ones. It stops at the end of the session.
 
 A session recorded from the start of a run (``mocapd run --record NAME``) replays to the same poses and markers,
-bit for bit: the frame sets are rebuilt exactly and go through the same stages in the same order, from the same
+bit for bit, from its centroids or its raw frames (they are lossless): the frame sets are rebuilt exactly and go through the same stages in the same order, from the same
 start (the static calibration included).
 """
 
@@ -49,7 +50,8 @@ def build(args: argparse.Namespace) -> Runtime:
     elif m.subject and not cfg.pipeline.calibrate_subject:
         subject = loads_subject(m.subject, markerset, source=f"{where}: subject")
     speed = None if args.speed == "max" else float(args.speed)
-    return Runtime(cfg, calibration, (), markerset, subject=subject, replay=reader, speed=speed)
+    return Runtime(cfg, calibration, (), markerset, subject=subject, replay=reader, speed=speed,
+                   redetect=args.frames)
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -76,4 +78,7 @@ def register(commands: argparse._SubParsersAction) -> None:
                                                                "[control]; the rest comes from the session)")
     p.add_argument("--calibration", type=Path, metavar="FILE", help="process with this calibration instead")
     p.add_argument("--subject", type=Path, metavar="FILE", help="process with this subject instead")
+    p.add_argument("--frames", action="store_true",
+                   help="detect the markers in the recorded raw frames again, where there are any, instead of "
+                        "taking the recorded centroids")
     p.set_defaults(func=_replay)

@@ -37,7 +37,7 @@ from typing import Any, TypeVar
 
 import zmq
 
-from mocapd.drivers.camera import Camera, FrameStatus, TriggerMode
+from mocapd.drivers.camera import Camera, Frame, FrameStatus, TriggerMode
 from mocapd.drivers.trigger import Pulse, TriggerBoard
 
 from . import messages
@@ -54,6 +54,7 @@ from .notify import Notifier, status_line
 from .process import Processor, Result
 from .publish import Publisher
 from .record.recorder import Recorder
+from .record.records import RawFrame
 from .record.session import Manifest, SessionReader
 
 log = logging.getLogger(__name__)
@@ -181,7 +182,7 @@ class Runtime:
 
     def __init__(self, config: DaemonConfig, calibration: Calibration, cameras: Sequence[Camera], markerset: MarkerSet,
                  *, board: TriggerBoard | None = None, subject: Subject | None = None,
-                 replay: SessionReader | None = None, speed: float | None = 1.0,
+                 replay: SessionReader | None = None, speed: float | None = 1.0, redetect: bool = False,
                  notifier: Notifier | None = None, context: zmq.Context | None = None):
         if replay is None and len(cameras) != len(calibration.cameras):
             raise ValueError("one camera device per calibrated camera")
@@ -191,6 +192,8 @@ class Runtime:
         """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
         fast as the processing goes)."""
         self.speed = speed
+        self.redetect = redetect
+        """Replay: detect the recorded raw frames again (where there are any) instead of taking their centroids."""
         self.mode: messages.Mode = "live" if replay is None else "replay"
         self.recorder: Recorder | None = None
         self._record_lock = threading.Lock()
@@ -398,7 +401,10 @@ class Runtime:
         """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
         are processed; none is dropped. When they are all out, :data:`END` follows."""
         start_ns, first_ns, sent = time.monotonic_ns(), None, 0
+        raw = _RawFrames(self.replay, self.calibration) if self.redetect else None
         for frame_set, record in self.replay.frame_sets():
+            if raw is not None:
+                frame_set = raw.redetected(frame_set)
             first_ns = frame_set.t_trigger_ns if first_ns is None else first_ns
             if self.speed is not None:
                 due_ns = start_ns + (frame_set.t_trigger_ns - first_ns) / self.speed
@@ -655,6 +661,35 @@ class Runtime:
         log.info("recorded %s: %d chunks, %d bytes, %d dropped", stats.directory, stats.chunks, stats.bytes_written,
                  stats.dropped)
         return dataclasses.asdict(stats)
+
+
+class _RawFrames:
+    """A session's raw frames, read along with its frame sets (in frame-id order per camera), and detected again."""
+
+    def __init__(self, session: SessionReader, calibration: Calibration):
+        self._frames = {cid: session.raw_frames(cid) for cid in session.raw_cameras()}
+        self._next: dict[str, RawFrame | None] = {cid: next(it, None) for cid, it in self._frames.items()}
+        self._detectors = {cid: Detector(camera=calibration.camera(cid)) for cid in self._frames}
+
+    def _frame(self, camera_id: str, frame_id: int) -> RawFrame | None:
+        if camera_id not in self._frames:
+            return None
+        raw = self._next[camera_id]
+        while raw is not None and raw.frame_id < frame_id:
+            raw = self._next[camera_id] = next(self._frames[camera_id], None)
+        return raw if raw is not None and raw.frame_id == frame_id else None
+
+    def redetected(self, frame_set: FrameSet) -> FrameSet:
+        """``frame_set`` with the centroids of every member that has a raw frame found in it again."""
+        centroids = []
+        for cid, c in zip(frame_set.camera_ids, frame_set.centroids):
+            raw = None if c is None else self._frame(cid, c.frame_id)
+            if raw is not None:
+                frame = Frame(cid, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, FrameStatus.OK,
+                              raw.pixels())
+                c = self._detectors[cid].process(frame)
+            centroids.append(c)
+        return dataclasses.replace(frame_set, centroids=tuple(centroids))
 
 
 def _recorded_counters(published: Sequence[Sequence[bytes]], camera_ids: Sequence[str]) -> dict[str, CameraSyncStats]:

@@ -23,7 +23,9 @@ VARYING = ("t_publish_ns", "mode", "recording")
 
 
 def _record(tmp, *, seconds: float) -> SessionReader:
-    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\n'
+    """A session recorded from the start of a run of the simulator, with the raw frames of two cameras, every
+    third."""
+    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\nraw_cameras = ["cam1", "cam6"]\nraw_every = 3\n'
     daemon = DaemonProcess(tmp, scenario=SMALL, extra=extra)
     daemon.args += ["--record", "walk"]
     with daemon:
@@ -32,10 +34,10 @@ def _record(tmp, *, seconds: float) -> SessionReader:
     return SessionReader(tmp / "sessions" / "walk")
 
 
-def _replayed(session_dir, config_path, *, speed: str = "max", subject=None) -> tuple[list[list[bytes]], float]:
+def _replayed(session_dir, config_path, *, speed: str = "max", frames: bool = False) -> tuple[list[list[bytes]], float]:
     """Replay in this process; every message published, and how long it took (s)."""
     args = argparse.Namespace(session=session_dir, speed=speed, config=config_path, calibration=None,
-                              subject=subject)
+                              subject=None, frames=frames)
     runtime = replay.build(args)
     ctx = zmq.Context()
     sub = subscriber(ctx, runtime.publisher.endpoint, messages.POSE, messages.MARKERS, RCVHWM=0)
@@ -83,6 +85,15 @@ def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
     assert [p["cameras"] for p in replayed_pose] == [p["cameras"] for p in live_pose]
     print(f"\nreplayed {len(live)} messages of {len(live_pose)} frame sets in {elapsed:.2f} s "
           f"({len(live_pose) / elapsed:.0f} frame sets/s)")
+
+
+def test_a_replay_from_the_raw_frames_detects_them_again_to_the_same_results(recorded):
+    tmp, reader = recorded
+    raw = {cid: [f.frame_id for f in reader.raw_frames(cid)] for cid in reader.raw_cameras()}
+    assert sorted(raw) == ["cam1", "cam6"] and all(len(ids) > 30 for ids in raw.values())
+    live = [m for _, r in reader.frame_sets() for m in r.published]
+    got, _ = _replayed(reader.directory, tmp / "mocapd.toml", frames=True)
+    assert [_content(m) for m in got] == [_content(m) for m in live]
 
 
 def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays(tmp_path):

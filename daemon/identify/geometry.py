@@ -10,6 +10,11 @@ import numpy as np
 from ..model import rigid
 
 
+REFERENCE_TRIPLES = 4
+"""Reference triples :func:`match_rigid` tries: with a cluster's four least slender triples a cluster seen in part is
+still found, at a fraction of the cost of all of them (35 for seven markers)."""
+
+
 class GroupFit:
     """Rigid fits of G groups of reference points at once (one group per segment, say), with :func:`rigid.fit`.
 
@@ -51,8 +56,9 @@ def triples(n: int) -> np.ndarray:
 def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tuple[np.ndarray, float]:
     """Find a rigid cluster among unlabelled points.
 
-    ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Every triple of
-    reference markers is tried against every ordered triple of points whose three distances agree within
+    ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Each of the
+    :data:`REFERENCE_TRIPLES` triples of reference markers whose shortest side is longest is tried against every
+    ordered triple of points whose three distances agree within
     ``tol_mm``; each such match fixes a rigid motion, which places the whole cluster. The match that places the most
     markers within ``tol_mm`` of a point, then with the smallest RMS error, wins. Returns the point index of each
     reference marker (k,) (−1: not found) and the RMS error (mm; inf when no three markers match)."""
@@ -61,9 +67,10 @@ def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tup
     none = np.full(len(ref), -1), float("inf")
     if len(ref) < 3 or len(pts) < 3:
         return none
-    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
-    pt = triples(len(pts))                                                     # point triples, ordered
     side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
+    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
+    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:REFERENCE_TRIPLES]]   # the least slender
+    pt = triples(len(pts))                                                     # point triples, ordered
     agree = (np.abs(side(ref, rt)[:, None, :] - side(pts, pt)[None, :, :]) <= tol_mm).all(axis=2)
     r, p = np.nonzero(agree)
     if not len(r):

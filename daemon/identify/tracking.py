@@ -50,6 +50,9 @@ _UNMATCHED = 1e12
 """Assignment cost of a pair beyond its gate (such pairs are dropped)."""
 NEVER = 1 << 30
 """The age of a marker never seen."""
+REACQUIRE_POINTS = 10
+"""A lost segment is searched for among at most this many points (its held ones and the nearest free ones): the
+search tries every ordered triple of them, so that its cost stays bounded in a frame crowded with points."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
 
@@ -295,8 +298,9 @@ class Tracker:
             rows = np.flatnonzero(self._row_segment == s)
             members = self._row_marker[rows]
             held = point[members] >= 0
-            near = np.flatnonzero(free & (np.linalg.norm(X - self._last_origin[s], axis=1)
-                                          <= self.settings.reacquire_mm))
+            distance = np.linalg.norm(X - self._last_origin[s], axis=1)
+            near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
+            near = near[np.argsort(distance[near], kind="stable")[:REACQUIRE_POINTS - held.sum()]]
             if not len(near) or len(near) + held.sum() < 3:
                 continue
             candidates = np.concatenate([point[members[held]], near])          # the held points first
