@@ -4,8 +4,9 @@ default simulated world, PNG level 1), written by :class:`SessionWriter` with th
 
     .venv/bin/python bench/bench_record.py [SECONDS]
 
-It builds one second of records beforehand and writes it SECONDS times (default 10) as fast as it can into a temporary directory and reports the bytes per
-second of capture and the writer's CPU time (this thread's) per second of capture, as a share of one core. The
+It builds one second of records beforehand and writes it SECONDS times (default 10) as fast as it can into a
+temporary directory, and reports the bytes per second of capture and the writer's CPU time (this thread's) per
+second of capture, as a share of one core. The
 machine is shared: CPU time is steadier than wall time."""
 
 import sys
