@@ -37,9 +37,13 @@ camera thread delay a frame set by more than a trigger period)."""
 SIM_TRIGGER = "sim-trigger://"
 SIM_STATIC_S = 0.5
 """The simulated subject stands still for its first 2 s; the static calibration takes this much of it."""
-SIM_DEADLINE_MS = 100.0
+SIM_DEADLINE_MS = 250.0
 """The simulator's frames of one pulse come one camera after another (it renders and detects them all on this
 machine's cores), the last one well after the 20 ms a set of real cameras waits: the deadline is at least this."""
+SIM_WALK_RATE_HZ = 50.0
+"""Below this rate the simulated subject walks proportionally slower (``SimSpec.walk_speed``), so that it moves no
+further between two frames than at this rate: tracking a walk needs 50 Hz or more, and the simulator keeps up with
+fewer on a small machine."""
 SIM_FRAME_BUFFERS = 4
 """Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do."""
 
@@ -47,13 +51,15 @@ SIM_FRAME_BUFFERS = 4
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
     """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
     inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
-    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start; and the world (installed, so that ``sim://`` and
+    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start; without a scenario file (``capture.sim``), the
+    default world with buffer pools and a walk slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and
     ``sim-trigger://`` resolve to it)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz
     trigger = base.capture.trigger if (base.capture.trigger or "").startswith(SIM_TRIGGER) else SIM_TRIGGER
-    spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(frame_buffers=SIM_FRAME_BUFFERS)
+    spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(
+        frame_buffers=SIM_FRAME_BUFFERS, walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
     world = SimWorld(spec, realtime=True)
     install(world)
     capture = dataclasses.replace(
