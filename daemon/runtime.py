@@ -206,8 +206,8 @@ class Runtime:
         self.stopping = threading.Event()
         self.detecting = threading.Lock()
         """Held by the camera thread that is detecting: one at a time. Detection is mostly many small numpy and
-        OpenCV calls, each handing the interpreter lock over; eight threads doing that at once ran at half the
-        rate of one (bench/bench_daemon.py's note), so the others wait on this lock instead."""
+        OpenCV calls, each handing the interpreter lock over: eight threads detecting at once managed 645 frames/s
+        where one managed 1,313, so the others wait on this lock instead (docs/daemon.md)."""
         self.processor = Processor(calibration, markerset, subject=subject,
                                    min_markers=config.model.min_tracking_markers)
         self.assembler = make_assembler(self.camera_ids, config.sync)
