@@ -31,7 +31,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -465,6 +465,7 @@ class Runtime:
 
     def _one(self, frame_set: FrameSet) -> None:
         started_ns = time.thread_time_ns()
+        counters = self.assembler.stats if self.replay is None else self._replayed.pop(frame_set.frame, {})
         try:
             result = self.processor.process(frame_set)
         except Exception:                           # one bad frame set never stops the stream
@@ -475,7 +476,7 @@ class Runtime:
         processed_ns = time.thread_time_ns()
         self._counts["processed"] += 1
         self._frames += 1
-        self._publish(result)
+        self._publish(result, counters)
         self._counts["process_us"] += (processed_ns - started_ns) // 1000
         self._counts["publish_us"] += (time.thread_time_ns() - processed_ns) // 1000
         if not self._ready and frame_set.complete:
@@ -485,13 +486,14 @@ class Runtime:
         if self._static is not None:
             self._capture_static(frame_set)
 
-    def _publish(self, result: Result) -> None:
+    def _publish(self, result: Result, counters: Mapping[str, CameraSyncStats]) -> None:
+        """Publish ``result`` (with the per-camera ``counters`` its pose message carries) and hand it to the
+        recorder."""
         fs = result.frame_set
         recorder = self.recorder
         recording = recorder is not None and recorder.recording
         published = []
         if result.kinematics is not None:
-            counters = self.assembler.stats if self.replay is None else self._replayed.pop(fs.frame)
             published.append(messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(),
                                            mode=self.mode, recording=recording))
         published.append(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
@@ -499,8 +501,6 @@ class Runtime:
             self.publisher.publish(message)
         if self.replay is None:
             self._latency_ns.append(time.monotonic_ns() - fs.t_complete_ns)
-        else:
-            self._replayed.pop(fs.frame, None)
         if recorder is not None:
             recorder.add_frame_set(fs, published)
 
