@@ -1,9 +1,11 @@
 """The simulated world: a rig, a subject, a trigger line, faults, and the ground truth of every frame.
 
 A session starts with the subject standing still (``static_s``, for the subject calibration), then blends into an
-endless treadmill walk driven by a real trial. At any time ``t_s`` (s since the session started) the world gives
-the true 3-D markers, their projections, which camera sees which marker (in the image, not occluded by the body,
-not removed), and the true segment poses (the model of ``mocapd.daemon.model`` applied to the noise-free markers).
+endless treadmill walk driven by a real trial. In the ``wand`` scene (``scene = "wand"``, :class:`~.wand.WandScene`)
+there is no subject: an L-frame lies on the floor, then a wand is waved through the volume (``sim/wand.py``). At any
+time ``t_s`` (s since the session started) the world gives the true 3-D markers, their projections, which camera
+sees which marker (in the image, not occluded by the body, not removed), and the true segment poses (the model of
+``mocapd.daemon.model`` applied to the noise-free markers).
 Each simulated camera renders its own view of that state. Same spec and seed, same frames, bit for bit.
 
 Scenario TOML (``docs/simulator.md``): the keys of :class:`SimSpec`, with ``[rig]`` as in ``sim/rig.py``, and
@@ -18,6 +20,7 @@ import logging
 import threading
 from collections import OrderedDict
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -27,6 +30,7 @@ from mocapd.daemon.model.markerset import MarkerSet, load_markerset
 from mocapd.daemon.model.rigid import Pose
 
 from . import motion, occlusion, rig
+from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
 from .render import FramePool, SpotRenderer
@@ -102,6 +106,10 @@ class SimSpec:
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
     strays: tuple[StraySpec, ...] = ()
     faults: tuple[FaultSpec, ...] = ()
+    scene: Literal["walk", "wand"] = "walk"
+    """What the cameras see: the subject (``walk``: standing, then walking), or a wand calibration (``wand``: the
+    L-frame on the floor, then the wand waved through the volume, as ``[wand]`` says; no subject, no body)."""
+    wand: WandScene = WandScene()
 
 
 def load_spec(path: str | Path | None = None) -> SimSpec:
@@ -112,7 +120,8 @@ def load_spec(path: str | Path | None = None) -> SimSpec:
 class Truth:
     """The world at one instant. ``markers_mm`` ``(M, 3)`` (every marker, removed ones included),
     ``projections_px`` ``(C, M, 2)`` (distorted image coordinates, NaN behind a camera), ``visible`` ``(C, M)``
-    (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``."""
+    (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``. In the wand scene ``names`` are the markers'
+    names (the L-frame's, then the wand's) and there are no segments."""
 
     t_s: float
     markerset: MarkerSet
@@ -120,15 +129,17 @@ class Truth:
     projections_px: np.ndarray
     visible: np.ndarray
     diameters_px: np.ndarray
+    names: tuple[str, ...] | None = None
 
     @property
     def labels(self) -> tuple[str, ...]:
-        return self.markerset.names
+        return self.markerset.names if self.names is None else self.names
 
     @functools.cached_property
     def poses(self) -> dict[str, Pose]:
-        """The true anatomical pose of every segment (one frame), from the noise-free markers."""
-        return self.markerset.build(self.markers_mm[None])
+        """The true anatomical pose of every segment (one frame), from the noise-free markers (none in the wand
+        scene)."""
+        return {} if self.names is not None else self.markerset.build(self.markers_mm[None])
 
 
 class SimWorld:
@@ -143,6 +154,8 @@ class SimWorld:
         self.body = occlusion.Body(self.markerset, self.standing)
         self.line = PulseLine()
         self._worn_after = np.array([n not in spec.remove_after_static for n in self.markerset.names])
+        self.wand = LiveWand(spec.wand, seed=spec.seed) if spec.scene == "wand" else None
+        """The wand scene's L-frame and wand (None when the subject walks)."""
         unknown = sorted(set(spec.remove_after_static) - set(self.markerset.names))
         if unknown:
             raise ConfigError(f"sim: remove_after_static: unknown markers {', '.join(unknown)}")
@@ -171,7 +184,10 @@ class SimWorld:
         return [c.id for c in self.cameras].index(camera_id)
 
     def markers_at(self, t_s: float) -> np.ndarray:
-        """``(M, 3)`` mm, every marker's true position at session time ``t_s``."""
+        """``(M, 3)`` mm, every marker's true position at session time ``t_s`` (in the wand scene, the L-frame's
+        and the wand's: :meth:`LiveWand.markers_at`)."""
+        if self.wand is not None:
+            return self.wand.markers_at(t_s)
         s = self.spec
         if t_s < s.static_s:
             return self.standing.copy()
@@ -198,7 +214,10 @@ class SimWorld:
 
     def _truth(self, t_s: float) -> Truth:
         markers = self.markers_at(t_s)
-        worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
+        if self.wand is not None:
+            worn = self.wand.shown(t_s)
+        else:
+            worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
         proj = np.stack([c.project(markers) for c in self.cameras])             # (C, M, 2)
         depth = np.stack([c.depth_mm(markers) for c in self.cameras])           # (C, M)
         focal = np.array([c.K[0, 0] for c in self.cameras])[:, None]
@@ -208,11 +227,12 @@ class SimWorld:
         inside = ((depth > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] <= w - 0.5)
                   & (proj[..., 1] >= -0.5) & (proj[..., 1] <= h - 0.5))
         seen = inside & worn[None, :]
-        if self.spec.occlusion:
+        if self.spec.occlusion and self.wand is None:
             capsules = self.body.capsules(markers[None])
             seen &= occlusion.visible(self._centres, markers, capsules, 0,
                                       marker_radius_mm=self.spec.marker_diameter_mm / 2)
-        return Truth(t_s, self.markerset, markers, proj, seen, diameters)
+        return Truth(t_s, self.markerset, markers, proj, seen, diameters,
+                     names=None if self.wand is None else self.wand.names)
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
