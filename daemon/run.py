@@ -46,20 +46,25 @@ further between two frames than at this rate: tracking a walk needs 50 Hz or mor
 fewer on a small machine."""
 SIM_FRAME_BUFFERS = 4
 """Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do."""
+SIM_RENDER_PROCESSES = 2
+"""The simulated cameras' frames are rendered by this many worker processes (``SimSpec.render_processes``), as a
+real camera's are made outside the daemon's interpreter: one per core of a small machine."""
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
     """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
     inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
     :data:`SIM_DEADLINE_MS`, and the subject calibrated at start; without a scenario file (``capture.sim``), the
-    default world with buffer pools and a walk slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and
-    ``sim-trigger://`` resolve to it)."""
+    default world with buffer pools, render processes and a walk slowed below :data:`SIM_WALK_RATE_HZ`; and the world
+    (installed, so that ``sim://`` and ``sim-trigger://`` resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it
+    after use)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz
     trigger = base.capture.trigger if (base.capture.trigger or "").startswith(SIM_TRIGGER) else SIM_TRIGGER
     spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(
-        frame_buffers=SIM_FRAME_BUFFERS, walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
+        frame_buffers=SIM_FRAME_BUFFERS, render_processes=SIM_RENDER_PROCESSES,
+        walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
     world = SimWorld(spec, realtime=True)
     install(world)
     capture = dataclasses.replace(
@@ -99,13 +104,15 @@ def _run(args: argparse.Namespace) -> int:
     if not args.sim and not args.config:
         raise ConfigError("mocapd run needs --config FILE or --sim")
     cfg = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
-    calibration = None
-    if args.sim:
-        cfg, world = sim_config(cfg, rate_hz=args.rate)
-        calibration = world.calibration()
-    elif args.rate:
-        cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate))
-    return serve(build(cfg, calibration=calibration), record=args.record)
+    if not args.sim:
+        if args.rate:
+            cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate))
+        return serve(build(cfg), record=args.record)
+    cfg, world = sim_config(cfg, rate_hz=args.rate)
+    try:
+        return serve(build(cfg, calibration=world.calibration()), record=args.record)
+    finally:
+        world.close()
 
 
 def serve(runtime: Runtime, *, record: str | None = None) -> int:

@@ -127,21 +127,29 @@ class FramePool:
     """``size`` frames of one renderer, used in turn, like a camera driver's buffer pool: rendering into a buffer
     restores only the boxes its last spots covered, so a frame costs what its spots cost, not its pixels. Each
     buffer keeps its own window of the noise background (so the read noise of a pixel repeats every ``size``
-    frames; the shot noise does not). A frame is valid until ``size`` more have been rendered."""
+    frames; the shot noise does not). A frame is valid until ``size`` more have been rendered. ``buffers``, ``(size,
+    h, w)`` uint8 (shared memory, say), holds the frames; without it the pool allocates its own."""
 
-    def __init__(self, renderer: SpotRenderer, size: int):
+    def __init__(self, renderer: SpotRenderer, size: int, *, buffers: np.ndarray | None = None):
         if size < 1:
             raise ValueError("a frame pool needs at least one buffer")
         self.renderer = renderer
         rng = np.random.default_rng(renderer.seed)
         self._backgrounds = [renderer.background(int(rng.random() * renderer.pad_rows)) for _ in range(size)]
-        self._frames = [b.copy() for b in self._backgrounds]
+        if buffers is None:
+            buffers = np.empty((size, *self._backgrounds[0].shape), np.uint8)
+        elif buffers.shape != (size, *self._backgrounds[0].shape) or buffers.dtype != np.uint8:
+            raise ValueError(f"a frame pool of {size} needs ({size}, h, w) uint8 buffers, got {buffers.shape}")
+        buffers[:] = self._backgrounds
+        self._frames = list(buffers)
         self._boxes: list[list[tuple[int, int, int, int]]] = [[] for _ in range(size)]
         self._next = 0
+        self.latest = -1
+        """The index of the buffer rendered last (−1: none yet)."""
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
         """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
-        i = self._next
+        i = self.latest = self._next
         self._next = (i + 1) % len(self._frames)
         frame, background = self._frames[i], self._backgrounds[i]
         for ys, xs, ye, xe in self._boxes[i]:

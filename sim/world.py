@@ -102,6 +102,11 @@ class SimSpec:
     waiting when the next pulse comes then loses the oldest of them (exposed, counted, not delivered;
     :class:`~mocapd.sim.pulses.Tap`), as a driver that keeps the newest frames does: a consumer that fell behind
     is never more than N frames late."""
+    render_processes: int = config.setting(0, ge=0, le=16)
+    """0: each camera renders its frames in the thread that reads them. N: N worker processes render them into
+    buffer pools in shared memory (:mod:`~mocapd.sim.render_workers`; needs ``frame_buffers`` ≥ 1), so that
+    rendering, like a real camera's sensor and driver, takes no time from the daemon's interpreter: what ``mocapd run
+    --sim`` uses."""
     knows_trigger_index: bool = False
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
     strays: tuple[StraySpec, ...] = ()
@@ -159,6 +164,9 @@ class SimWorld:
         unknown = sorted(set(spec.remove_after_static) - set(self.markerset.names))
         if unknown:
             raise ConfigError(f"sim: remove_after_static: unknown markers {', '.join(unknown)}")
+        if spec.render_processes and not (spec.frame_buffers and spec.noise):
+            raise ConfigError("sim: render_processes needs frame_buffers >= 1 and noise (the workers render into "
+                              "buffer pools)")
         ids = [c.id for c in self.cameras]
         for item in (*spec.faults, *spec.strays):
             if item.camera not in ids:
@@ -175,6 +183,16 @@ class SimWorld:
         self._sim_cameras: dict[str, object] = {}
         self.now_s = 0.0
         """The latest session time any camera or pulse has reached."""
+        self._workers = None
+        if spec.render_processes:
+            from .render_workers import RenderWorkers
+
+            self._workers = RenderWorkers(spec, len(self.cameras))
+
+    def close(self) -> None:
+        """Stop the render workers, if any (the world renders no more)."""
+        if self._workers is not None:
+            self._workers.close()
 
     def calibration(self):
         """The rig's calibration (:func:`mocapd.sim.rig.calibration`): what the rest of mocapd is given."""
@@ -237,7 +255,10 @@ class SimWorld:
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
         one). One camera renders at a time: the renders are many small numpy calls, and threads doing them at once
-        only slow each other down."""
+        only slow each other down; with render workers, each worker renders one at a time, outside this process."""
+        if self._workers is not None:
+            self.now_s = max(self.now_s, t_s)
+            return self._workers.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
         with self._rendering:
             return self._render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
 

@@ -4,6 +4,7 @@ the ground truth."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import queue
 import re
@@ -24,9 +25,10 @@ from mocapd.daemon.model.subject import calibrate
 from mocapd.sim.world import SimWorld, load_spec
 from zmq_support import LOOPBACK_ANY, subscriber
 
-SCENARIO = "walk_speed = 0.4\nframe_buffers = 4\n"
-"""The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools as ``--sim`` has
-them, with the walk at 0.4 of its pace: at :data:`RATE_HZ` it moves between frames as much as at 50 Hz."""
+SCENARIO = "walk_speed = 0.4\nframe_buffers = 4\nrender_processes = 2\n"
+"""The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools in two worker
+processes as ``--sim`` has them, with the walk at 0.4 of its pace: at :data:`RATE_HZ` it moves between frames as
+much as at 50 Hz."""
 SMALL = SCENARIO + "[rig]\nresolution = [640, 512]\nfocal_px = 600.0\n"
 """The same view at half the resolution: a quarter of the pixels, for the tests that are not about accuracy."""
 RATE_HZ = 20.0
@@ -58,8 +60,8 @@ class DaemonProcess:
         self.process: subprocess.Popen | None = None
 
     def world(self) -> SimWorld:
-        """The world the daemon simulates (same spec, same seed: the same truth)."""
-        return SimWorld(load_spec(self.scenario_path))
+        """The world the daemon simulates (same spec, same seed: the same truth; it renders nothing here)."""
+        return SimWorld(dataclasses.replace(load_spec(self.scenario_path), render_processes=0))
 
     def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
         self.process = subprocess.Popen(self.args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,

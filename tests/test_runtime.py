@@ -37,6 +37,7 @@ def sim_runtime(tmp_path):
     runtime.processor.process = keep
     yield runtime, world, sets
     runtime.close()
+    world.close()
     sim_world.install(None)
 
 

@@ -435,3 +435,41 @@ def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_fi
     for k in range(50):
         unbounded.put(Pulse(k, 5_000 * k))
     assert all(unbounded.get(timeout=0.1)[1] for _ in range(50))
+
+
+# --- render processes -----------------------------------------------------------------------------------------
+
+def test_render_processes_give_the_frames_of_the_camera_threads_bit_for_bit():
+    def capture(processes):
+        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2, render_processes=processes,
+                             strays=(StraySpec("cam2", 300.0, 200.0),)))
+        try:
+            cams = triggered(w, ["cam0", "cam1", "cam2"])
+            streams = [c.frames(timeout_s=1.0) for c in cams]
+            out = []
+            for k in range(5):
+                w.line.fire(k, 3_000_000 + 10_000 * k)                         # walking: the spots move
+                out.append([next(s).pixels.copy() for s in streams])
+            return out
+        finally:
+            w.close()
+
+    serial, workers = capture(0), capture(2)
+    assert all(np.array_equal(a, b) for sa, sb in zip(serial, workers) for a, b in zip(sa, sb))
+    assert not np.array_equal(serial[0][0], serial[4][0])
+
+
+def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error():
+    with pytest.raises(ConfigError, match="render_processes needs frame_buffers"):
+        SimWorld(SimSpec(rig=rig.RigSpec(cameras=1), render_processes=1))
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2), frame_buffers=2, render_processes=2))
+    try:
+        frame = w.render(1, 3.0, exposure_us=500, gain_db=0)
+        assert frame.shape == (1024, 1280) and frame.max() > 100 and not frame.flags.writeable
+        w._workers._processes[1].kill()
+        w._workers._processes[1].wait()
+        assert w.render(0, 3.0, exposure_us=500, gain_db=0).max() > 100       # the other worker goes on
+        with pytest.raises(DeviceError, match="render worker 1 has gone"):
+            w.render(1, 3.01, exposure_us=500, gain_db=0)
+    finally:
+        w.close()
