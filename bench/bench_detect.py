@@ -5,13 +5,17 @@ the same run.
     .venv/bin/python bench/bench_detect.py
 
 Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios. Then where the time
-goes: the detector's stages, each timed alone on the same frame (so each runs with a warmer cache than in the whole
-pass, whose time is larger than their sum), beside the OpenCV primitives that the first stage is made of."""
+goes: the detector's two stages, each timed alone on the same frame: the pass in C over the pixels
+(``Detector.scan``) and the numpy calls that turn its records into centroids (``Detector.measure``). Last, frames
+detected per second by 1, 2 and 8 threads at once, each with its own detector (the pass lets the interpreter lock
+go, so threads detect in parallel; the machine has 2 cores)."""
+
+import threading
+import time
 
 import cv2
 import numpy as np
 
-from mocapd.daemon import detect
 from mocapd.daemon.detect import Detector
 from mocapd.sim.render import SpotRenderer
 from timing import median_s
@@ -49,25 +53,37 @@ def main() -> None:
     print(f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
           f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
           f"({sbd_s * 1e3:.2f} ms; target >= 15x)")
-    print(" | ".join(f"{name} {s * 1e3:.3f} ms = {s / copy_s:.2f}x" for name, s in stages(detector, image).items()))
+    print(" | ".join(f"{name} {t * 1e3:.3f} ms = {t / copy_s:.2f}x" for name, t in stages(detector, image).items()))
+    print("frames/s detected by threads at once: " + ", ".join(f"{n}: {frames_per_s(image, n):.0f}" for n in (1, 2, 8)))
 
 
 def stages(detector: Detector, image: np.ndarray) -> dict[str, float]:
-    """Seconds per call of each stage of ``detector.blobs(image)``, and of the primitives of the first."""
-    t = detector.settings.threshold_dn
-    boxes = detector._boxes(image)
-    weight, _ = detect._gather(image, boxes, t, None)
-    binary = cv2.threshold(image[::2], t, 255, cv2.THRESH_BINARY)[1]
-    contours = cv2.findContoursLinkRuns(binary)[0]
+    """Seconds per call of each stage of ``detector.blobs(image)``."""
+    records = detector.scan(image)
     steps = {
-        "threshold (sampled rows)": lambda: cv2.threshold(image[::2], t, 255, cv2.THRESH_BINARY, dst=binary),
-        "findContoursLinkRuns": lambda: cv2.findContoursLinkRuns(binary),
-        "boundingRects": lambda: [cv2.boundingRect(c) for c in contours],
-        "_boxes (those three, and the boxes)": lambda: detector._boxes(image),
-        "_gather": lambda: detect._gather(image, boxes, t, None),
-        "_moments": lambda: detect._moments(weight),
+        "scan (C, one pass over the pixels)": lambda: detector.scan(image),
+        "measure (numpy, records to centroids)": lambda: detector.measure(image, records),
     }
     return {name: median_s(fn, runs=RUNS, calls=CALLS) for name, fn in steps.items()}
+
+
+def frames_per_s(image: np.ndarray, threads: int, frames: int = 2400) -> float:
+    """Frames per second detected by ``threads`` threads at once, each with its own detector, ``frames`` in all
+    (the median of 3 runs)."""
+    def work(detector: Detector) -> None:
+        for _ in range(frames // threads):
+            detector.blobs(image)
+
+    rates = []
+    for _ in range(3):
+        pool = [threading.Thread(target=work, args=(Detector(),)) for _ in range(threads)]
+        start = time.perf_counter()
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join()
+        rates.append(frames / (time.perf_counter() - start))
+    return float(np.median(rates))
 
 
 if __name__ == "__main__":

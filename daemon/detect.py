@@ -3,19 +3,23 @@ further (DESIGN.md, "Data flow").
 
 The method, chosen for speed (``bench/bench_detect.py``):
 
-1. Candidates on every second row (a strided view, no copy), thresholded into a buffer kept from frame to frame
-   and traced with ``cv2.findContoursLinkRuns`` (run-based, about twice as fast as ``cv2.findContours``; it also
-   lists the rims of holes, whose boxes lie within their blob's and are dropped), whose bounding rects, grown to the
-   rows between, are the blobs' boxes. A blob 2 px tall or more always crosses a sampled row: every marker of 4 px
-   or more, and any compact blob of ``min_diameter_px`` (2 px).
-2. All boxes are gathered at once, in full resolution, by one fancy index into a strided view of the frame's
-   windows, into one ``(N, Sv, Su)`` array, where the pixels above the threshold weigh ``I − threshold`` (pixels
-   outside the box, or under a static-reflection mask, weigh 0). The intensity-weighted centroid, the area, the
-   equivalent diameter and the roundness (√(λ₂/λ₁) of the weighted second moments) follow from the moments, two
-   small matrix products for all blobs.
-3. A blob much longer than wide is two markers merged: it is split in two by a weighted 2-means along its long
-   axis, and both halves are flagged ``SPLIT``. A blob touching the image edge is flagged ``EDGE`` (its centroid
-   is pulled inwards) and never split. Blobs outside the size limits, or not round enough to be one or two markers, are dropped.
+1. One pass in C over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are
+   skipped 64 bytes at a time (word arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and
+   outside the static-reflection mask) on each row are joined to those they touch on the row above, diagonals
+   included (8-connectivity), by union-find, so that a blob whose branches meet only lower down (a U, a ring around
+   a dark hole) is one. Each blob accumulates its weighted moments (w = I − threshold) exactly, in integers about a
+   local origin, with its pixel count and bounding box. It comes back as one ``(N, 11)`` float64 record per blob:
+   the intensity-weighted centroid (px), the area (px), the weighted central second moments (px²), the box and
+   whether it touches the image border. Why C: OpenCV's and numpy's stages were each fast, but putting them together
+   took some 80 small calls, most of the time (6× a copy of the frame), and each handed the interpreter lock over,
+   so camera threads detecting at once slowed each other down. The pass costs about a copy, and lets the lock go
+   for its whole length: the cameras' threads detect at the same time.
+2. A few numpy calls over the records: the equivalent diameter, the roundness √(λ₂/λ₁) of the second moments, and
+   the filters.
+3. A blob much longer than wide is two markers merged: only these blobs' boxes are gathered from the frame (rare),
+   and each is split in two by a weighted 2-means along its long axis; both halves are flagged ``SPLIT``. A blob
+   touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs outside
+   the size limits, or not round enough to be one or two markers, are dropped.
 4. Centroids are undistorted with the camera's calibration before they leave the camera thread.
 
 Pixel (u, v) has its centre at integer coordinates (OpenCV).
@@ -25,30 +29,21 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 import logging
 
 import cv2
 import numpy as np
 
-from . import config
+from . import _blobscan, config
 from .calibration.cameras import Camera
 from .errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
-_GROW = np.array([[0, 0, 1, 1], [2, 2, 0, 0], [0, 0, 0, 1], [0, 2, 0, 0]])
-_GROW_SHIFT = np.array([-1, 0, -1, 1])
-"""A contour's rect ``(x, y, w, h)`` on the sampled rows → its blob's box ``(y0, y1, x0, x1)`` px in the frame (ends
-exclusive), as ``rect @ _GROW + _GROW_SHIFT``: one pixel more on each side, and the rows from the one before the
-first sampled row to the one after the last (a round blob's widest row may be an unsampled one; the next sampled rows
-are dark)."""
-
-
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
     EDGE = 1
-    """The blob touches the image border (or comes within a pixel of it): its centroid may be biased inwards."""
+    """The blob touches the image border: it may be cut, and its centroid biased inwards."""
     SPLIT = 2
     """One of two centroids split from a merged blob: less accurate than an isolated marker."""
 
@@ -92,17 +87,15 @@ class Detector:
     """The detection stage of one camera: ``process(frame) -> Centroids``.
 
     ``camera`` (its calibration) undistorts the centroids; without one they are passed on as observed. ``mask`` is an
-    ``(H, W)`` bool array, True where static reflections are to be ignored (see :func:`reflection_mask`)."""
+    ``(H, W)`` bool array, True where static reflections are to be ignored (see :func:`reflection_mask`). A detector
+    keeps nothing from frame to frame: threads may share one."""
 
     def __init__(self, settings: DetectorConfig = DetectorConfig(), *, camera: Camera | None = None,
                  mask: np.ndarray | None = None):
         self.settings = settings
         self.camera = camera
         self.mask = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
-        self._keep = None if mask is None else (~self.mask).astype(np.uint8)
-        self._keep_rows = None if mask is None else self._keep[::2] * np.uint8(255)
-        self._binary = np.zeros((0, 0), np.uint8)
-        """The sampled rows' threshold map, kept from frame to frame (a detector serves one camera's thread)."""
+        self._keep = None if mask is None else (~self.mask).view(np.uint8)
 
     def process(self, frame) -> Centroids:
         """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
@@ -112,20 +105,30 @@ class Detector:
                          uv, raw, area, diameter, roundness, flags)
 
     def blobs(self, pixels: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(raw_px (N, 2), area (N,), diameter (N,), roundness (N,), flags (N,))`` of the ``(H, W)`` uint8 image."""
+        """``(raw_px (N, 2), area (N,), diameter (N,), roundness (N,), flags (N,))`` of the ``(H, W)`` uint8 image
+        (any strides)."""
+        if self.mask is not None and self.mask.shape != pixels.shape:
+            raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {pixels.shape[::-1]}")
+        return self.measure(pixels, self.scan(pixels))
+
+    def scan(self, pixels: np.ndarray) -> np.ndarray:
+        """The ``(N, 11)`` float64 records of the blobs of the ``(H, W)`` uint8 image, in one pass: centroid u, v
+        (px), area (px), weighted central moments uu, vv, uv (px²), box x0, y0, x1, y1 (px, ends exclusive), and 1
+        where the blob touches the border (else 0)."""
+        return np.frombuffer(_blobscan.scan(pixels, self.settings.threshold_dn, self._keep),
+                             np.float64).reshape(-1, 11)
+
+    def measure(self, pixels: np.ndarray, records: np.ndarray) -> tuple[np.ndarray, ...]:
+        """:meth:`blobs` from the ``records`` of :meth:`scan`: the filters, and the split of merged blobs (their
+        boxes read again from ``pixels``)."""
         s = self.settings
-        h, w = pixels.shape
-        if self.mask is not None and self.mask.shape != (h, w):
-            raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {w}×{h}")
-        boxes = self._boxes(pixels)
-        if not len(boxes):
-            empty = np.zeros(0)
-            return np.zeros((0, 2)), empty, empty, empty, np.zeros(0, np.uint8)
-        weight, corners = _gather(pixels, boxes, s.threshold_dn, self._keep)
-        local_centres, area, roundness, angle = _moments(weight)
-        centres = local_centres + corners
+        centres, area = records[:, :2], records[:, 2]
+        suu, svv, suv = records[:, 3], records[:, 4], records[:, 5]
+        mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)                    # λ = mean ± half_gap
+        roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
+                                      out=np.zeros(len(records)), where=mean > 0))     # 0 for a single pixel
         diameter = np.sqrt(area * (4 / np.pi))
-        edge = (boxes == (0, h, 0, w)).any(axis=1)
+        edge = records[:, 10] != 0
         plausible = ((diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
                      & (roundness >= s.min_split_roundness))
         single = plausible & ((roundness >= s.min_roundness) | edge)     # a cut blob is not round, yet one
@@ -133,43 +136,25 @@ class Detector:
         flags = edge * np.uint8(Flag.EDGE)
         out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
         if merged.any():
-            halves, areas = _split(weight[merged], local_centres[merged], angle[merged])
-            halves += np.tile(corners[merged], (2, 1))
+            boxes = records[merged, 6:10].astype(np.intp)
+            weight, corners = _gather(pixels, boxes, s.threshold_dn, self._keep)
+            angle = 0.5 * np.arctan2(2 * suv[merged], suu[merged] - svv[merged])              # the long axis
+            halves, areas = _split(weight, centres[merged] - corners, angle)
+            halves += np.tile(corners, (2, 1))
             out = [np.concatenate([a, b]) for a, b in zip(out, (
                 halves, areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
                 np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
         return tuple(out)
 
-    def _boxes(self, pixels: np.ndarray) -> np.ndarray:
-        """``(N, 4)`` boxes ``(y0, y1, x0, x1)`` px (ends exclusive) of the blobs of the ``(H, W)`` uint8 image,
-        found on every second row."""
-        h, w = pixels.shape
-        if self._binary.shape != ((h + 1) // 2, w):
-            self._binary = np.empty(((h + 1) // 2, w), np.uint8)
-        binary = cv2.threshold(pixels[::2], self.settings.threshold_dn, 255, cv2.THRESH_BINARY, dst=self._binary)[1]
-        if self._keep_rows is not None:
-            cv2.bitwise_and(binary, self._keep_rows, dst=binary)
-        contours = cv2.findContoursLinkRuns(binary)[0]
-        if not contours:
-            return np.zeros((0, 4), int)
-        boxes = np.array([cv2.boundingRect(c) for c in contours]) @ _GROW + _GROW_SHIFT
-        y0, y1, x0, x1 = boxes.T
-        # A hole's rim is listed as a contour of its own, inside its blob's box: a blob's box is within no other.
-        within = np.count_nonzero((y0[:, None] <= y0) & (y1[:, None] >= y1) & (x0[:, None] <= x0) & (x1[:, None] >= x1),
-                                  axis=0) > 1
-        np.minimum(np.maximum(boxes, 0, out=boxes), (h, h, w, w), out=boxes)
-        big = (boxes[:, 1::2] - boxes[:, ::2]).max(axis=1) > 2 * self.settings.max_diameter_px + 4
-        return boxes[~(within | big)]
-
 
 def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndarray | None
             ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``(N, 4)`` boxes' pixels at once: ``(N, Sv, Su)`` uint8 weights, each pixel's brightness above
-    ``threshold`` (0 at or below it, outside its box, and where ``keep``, ``(H, W)`` uint8, is 0: under the
-    reflection mask), and the ``(N, 2)`` (u, v) px corners of the patches (a box's own, but for a box near the far
-    edges: its patch ends there)."""
+    """The ``(K, 4)`` boxes' ``(x0, y0, x1, y1)`` (px, ends exclusive) pixels at once: ``(K, Sv, Su)`` uint8 weights,
+    each pixel's brightness above ``threshold`` (0 at or below it, outside its box, and where ``keep``, ``(H, W)``
+    uint8, is 0: under the reflection mask), and the ``(K, 2)`` (u, v) px corners of the patches (a box's own, but
+    for a box near the far edges: its patch ends there)."""
     h, w = pixels.shape
-    starts, extents = boxes[:, ::2], boxes[:, 1::2] - boxes[:, ::2]           # (N, 2) v, u
+    starts, extents = boxes[:, [1, 0]], boxes[:, [3, 2]] - boxes[:, [1, 0]]    # (K, 2) v, u
     size = extents.max(axis=0)
     origins = np.minimum(starts, (h, w) - size)
     weight = _windows(pixels, *size)[origins[:, 0], origins[:, 1]]            # one gather, in C
@@ -178,7 +163,7 @@ def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndar
     flat = weight.reshape(len(boxes), -1)
     cv2.subtract(flat, threshold, dst=flat)                                   # saturates at 0
     steps, first = np.arange(size.max()), (starts - origins)[:, :, None]
-    inside = ((steps >= first) & (steps < first + extents[:, :, None])).view(np.uint8)      # (N, 2, S): v, u
+    inside = ((steps >= first) & (steps < first + extents[:, :, None])).view(np.uint8)      # (K, 2, S): v, u
     weight *= np.einsum("nv,nu->nvu", inside[:, 0, :size[0]], inside[:, 1, :size[1]])
     return weight, origins[:, ::-1]
 
@@ -189,28 +174,6 @@ def _windows(image: np.ndarray, rows: int, cols: int) -> np.ndarray:
     h, w = image.shape
     return np.lib.stride_tricks.as_strided(image, (h - rows + 1, w - cols + 1, rows, cols), image.strides * 2,
                                            writeable=False)
-
-
-@functools.lru_cache(maxsize=8)
-def _powers(size: int) -> np.ndarray:
-    """``(3, S)`` float64: 1, k, k² for the pixel offsets k of a patch, for its moments."""
-    return np.arange(size, dtype=np.float64) ** np.arange(3)[:, None]
-
-
-def _moments(weight: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted centroids ``(N, 2)`` (u, v from each patch's corner), areas ``(N,)`` (pixels of non-zero weight),
-    roundness ``(N,)`` (√(λ₂/λ₁) of the weighted second moments, 0 for a single pixel) and the long axes' angles
-    ``(N,)`` (rad, from u towards v) of ``(N, Sv, Su)`` uint8 weights."""
-    n, rows, cols = weight.shape
-    m = _powers(rows) @ weight.astype(np.float64) @ _powers(cols).T                        # (N, 3, 3): Σ vᵖ u^q w
-    m /= m[:, :1, :1]
-    cu, cv = m[:, 0, 1], m[:, 1, 0]
-    suu, svv, suv = m[:, 0, 2] - cu * cu, m[:, 2, 0] - cv * cv, m[:, 1, 1] - cu * cv
-    mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)                        # λ = mean ± half_gap
-    roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
-                                  out=np.zeros(n), where=mean > 0))
-    area = np.sign(weight.reshape(n, -1)).sum(axis=1, dtype=np.int32).astype(np.float64)
-    return np.column_stack([cu, cv]), area, roundness, 0.5 * np.arctan2(2 * suv, suu - svv)
 
 
 def _split(weight: np.ndarray, centres: np.ndarray, angle: np.ndarray, iterations: int = 8

@@ -1,4 +1,7 @@
-"""Marker detection: sub-pixel centroids on simulated frames, merged and edge blobs, masks, undistortion."""
+"""Marker detection: sub-pixel centroids on simulated frames, merged and edge blobs, masks, undistortion, views,
+threads."""
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -124,3 +127,43 @@ def test_a_blob_of_2_by_2_pixels_is_found_wherever_it_lies(du, dv):
     image = np.zeros((60, 60), np.uint8)
     image[30 + dv:32 + dv, 30 + du:32 + du] = 200            # only every second pixel of every second row is sampled
     np.testing.assert_allclose(Detector().blobs(image)[0], [[30.5 + du, 30.5 + dv]])
+
+
+@pytest.mark.parametrize("centre", [(1.0, 60.0), (198.0, 60.0), (100.0, 1.0), (100.0, 118.0)])
+def test_a_blob_cut_by_any_border_is_flagged_and_kept_whole(centre):
+    image = SpotRenderer((200, 120)).render(np.array([centre, [100.0, 60.0]]), np.array([10.0, 10.0]),
+                                            np.array([200.0, 200.0]), noise=False)
+    uv, area, _, _, flags = Detector().blobs(image)
+    cut = np.argmax(flags)
+    assert flags.tolist().count(Flag.EDGE) == 1 and len(uv) == 2
+    assert area[cut] < area[1 - cut]                          # what lies beyond the border is missing
+
+
+def test_a_view_into_a_frame_gives_the_centroids_of_its_copy():
+    rng = np.random.default_rng(2)
+    image = SpotRenderer((1280, 1024)).render(grid(rng), np.full(40, 8.0), rng.uniform(120, 230, 40))
+    for view in (image[100:900, 50:1200], image[::-1], image[:, ::-1]):
+        assert not view.flags.c_contiguous
+        found, copied = Detector().blobs(view), Detector().blobs(view.copy())
+        assert len(found[0]) >= 20
+        for a, b in zip(found, copied):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_a_threshold_of_254_keeps_only_saturated_pixels():
+    image = np.full((40, 40), 254, np.uint8)
+    image[10:14, 20:24] = 255
+    uv, area, _, _, _ = Detector(DetectorConfig(threshold_dn=254)).blobs(image)
+    np.testing.assert_allclose(uv, [[21.5, 11.5]])
+    assert area.tolist() == [16.0]
+
+
+def test_threads_sharing_a_detector_each_get_their_own_frame_s_centroids():
+    renderer, detector = SpotRenderer((640, 480)), Detector()
+    frames = [renderer.render(np.array([[100.0 + 30 * k, 200.0]]), np.array([8.0]), np.array([200.0]), noise=False)
+              for k in range(8)]
+    expected = [detector.blobs(f)[0] for f in frames]
+    with ThreadPoolExecutor(4) as pool:
+        found = list(pool.map(lambda k: detector.blobs(frames[k % 8])[0], range(400)))
+    for k, uv in enumerate(found):
+        np.testing.assert_array_equal(uv, expected[k % 8])

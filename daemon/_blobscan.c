@@ -1,0 +1,432 @@
+/* _blobscan: the marker detector's single pass over a camera frame (see daemon/detect.py).
+ *
+ * scan(pixels, threshold, keep=None) -> bytes
+ *
+ * One pass over an (H, W) uint8 image, reading each pixel once. Dark stretches are skipped 64 bytes at a time (the
+ * bitwise OR of 8 words, tested for a byte above the threshold by word arithmetic), and the runs of pixels brighter
+ * than the threshold on each row are joined to the runs they touch on the row above (8-connectivity: overlapping or
+ * diagonal neighbours) by union-find, so that a blob whose branches meet only further down (a U, a ring) is one.
+ * Each blob accumulates, exactly in 64-bit integers about a local origin, the weighted moments Σw, Σw·u, Σw·v,
+ * Σw·u², Σw·v², Σw·u·v of its pixels (w = I − threshold), its pixel count and its bounding box. Pixels where `keep`
+ * is 0 (static reflections) are dark. The interpreter lock is released for the whole pass, so camera threads detect
+ * at the same time.
+ *
+ * The result is N records of RECORD_FIELDS float64, one per blob in the order their first pixel is met (row by row):
+ * the intensity-weighted centroid u, v (px; pixel centres at integer coordinates), the pixel count, the weighted
+ * central second moments uu, vv, uv (px²), the bounding box x0, y0, x1, y1 (px, ends exclusive) and 1.0 where the
+ * blob touches the image border (else 0.0).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <stdint.h>
+#include <string.h>
+
+#define RECORD_FIELDS 11
+
+typedef struct {
+    int64_t s0, su, sv, suu, svv, suv; /* Σw, Σw·du, Σw·dv, Σw·du², Σw·dv², Σw·du·dv with du = u − ou, dv = v − ov */
+    int64_t count;                     /* pixels */
+    int32_t ou, ov;                    /* the local origin: the blob's first pixel */
+    int32_t x0, y0, x1, y1;            /* bounding box, ends exclusive */
+    int32_t parent;                    /* union-find: itself for a blob's root */
+} Blob;
+
+typedef struct {
+    int32_t start, end, label; /* [start, end) on its row; label: a blob, not necessarily its root */
+} Run;
+
+typedef struct {
+    Blob *blob;
+    int32_t n, capacity;
+} Blobs;
+
+/* ---- bright bytes, 8 at a time ---------------------------------------------------------------------------------- */
+
+#define ONES UINT64_C(0x0101010101010101)
+#define HIGH UINT64_C(0x8080808080808080)
+#define LOW7 UINT64_C(0x7f7f7f7f7f7f7f7f)
+
+/* For a threshold t in [0, 254], the high bit of each byte of above(x) is set where that byte of x is > t, exactly:
+ * the low 7 bits plus `add` carry into the high bit when they exceed t (t < 128), or t − 128 (t >= 128, where the
+ * byte's own high bit must also be set). No byte's sum exceeds 254, so nothing carries into the next byte. */
+typedef struct {
+    uint64_t add, or_high, and_high;
+} Above;
+
+static Above above_init(int t)
+{
+    Above a;
+    if (t < 128) {
+        a.add = (uint64_t)(127 - t) * ONES;
+        a.or_high = HIGH; /* a byte >= 128 is above t */
+        a.and_high = HIGH;
+    } else {
+        a.add = (uint64_t)(255 - t) * ONES;
+        a.or_high = 0;
+        a.and_high = 0; /* a byte < 128 is not */
+    }
+    return a;
+}
+
+static inline uint64_t above(uint64_t x, const Above *a)
+{
+    return ((((x & LOW7) + a->add) | (x & a->or_high)) & (x | a->and_high)) & HIGH;
+}
+
+/* The index of the first byte in memory order whose high bit is set in m (m != 0). */
+static inline Py_ssize_t first_byte(uint64_t m)
+{
+#if defined(__GNUC__) || defined(__clang__)
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_BIG_ENDIAN__
+    return __builtin_clzll(m) >> 3;
+#else
+    return __builtin_ctzll(m) >> 3;
+#endif
+#else
+    unsigned char bytes[8];
+    Py_ssize_t i = 0;
+    memcpy(bytes, &m, 8);
+    while (!bytes[i])
+        i++;
+    return i;
+#endif
+}
+
+/* The first x' >= x on the row with a pixel above the threshold, or w. */
+static inline Py_ssize_t next_bright(const uint8_t *row, Py_ssize_t step, Py_ssize_t x, Py_ssize_t w, int t,
+                                     const Above *a)
+{
+    if (step == 1) {
+        while (x + 64 <= w) {
+            uint64_t q[8];
+            memcpy(q, row + x, 64);
+            /* No byte of the block is above t unless one of their bitwise OR is (the OR is at least each of them):
+             * one test for 64 bytes, almost always negative. */
+            if (!above(q[0] | q[1] | q[2] | q[3] | q[4] | q[5] | q[6] | q[7], a)) {
+                x += 64;
+                continue;
+            }
+            for (int i = 0; i < 8; i++, x += 8) {
+                const uint64_t m = above(q[i], a);
+                if (m)
+                    return x + first_byte(m);
+            }
+        }
+        for (; x + 8 <= w; x += 8) {
+            uint64_t word, m;
+            memcpy(&word, row + x, 8);
+            m = above(word, a);
+            if (m)
+                return x + first_byte(m);
+        }
+    }
+    for (; x < w; x++)
+        if (row[x * step] > t)
+            return x;
+    return w;
+}
+
+/* ---- blobs -------------------------------------------------------------------------------------------------------- */
+
+static int32_t find(Blob *b, int32_t i)
+{
+    while (b[i].parent != i) {
+        b[i].parent = b[b[i].parent].parent; /* path halving */
+        i = b[i].parent;
+    }
+    return i;
+}
+
+/* Blob `from` joins blob `into` (both roots): its moments moved to into's origin, exactly. */
+static void merge(Blob *into, Blob *from)
+{
+    const int64_t du = (int64_t)from->ou - into->ou, dv = (int64_t)from->ov - into->ov, s0 = from->s0;
+    into->suu += from->suu + 2 * du * from->su + du * du * s0;
+    into->svv += from->svv + 2 * dv * from->sv + dv * dv * s0;
+    into->suv += from->suv + du * from->sv + dv * from->su + du * dv * s0;
+    into->su += from->su + du * s0;
+    into->sv += from->sv + dv * s0;
+    into->s0 += s0;
+    into->count += from->count;
+    if (from->x0 < into->x0)
+        into->x0 = from->x0;
+    if (from->y0 < into->y0)
+        into->y0 = from->y0;
+    if (from->x1 > into->x1)
+        into->x1 = from->x1;
+    if (from->y1 > into->y1)
+        into->y1 = from->y1;
+}
+
+/* The two roots made one: the older (lower label) stays the root. */
+static int32_t unite(Blob *b, int32_t r, int32_t s)
+{
+    if (s < r) {
+        int32_t tmp = r;
+        r = s;
+        s = tmp;
+    }
+    merge(&b[r], &b[s]);
+    b[s].parent = r;
+    return r;
+}
+
+/* A new blob with its origin at (u, v); -1 when out of memory. Called without the interpreter lock. */
+static int32_t new_blob(Blobs *blobs, int32_t u, int32_t v)
+{
+    Blob *b;
+    if (blobs->n == blobs->capacity) {
+        int32_t capacity = blobs->capacity * 2;
+        Blob *grown = PyMem_RawRealloc(blobs->blob, (size_t)capacity * sizeof(Blob));
+        if (grown == NULL)
+            return -1;
+        blobs->blob = grown;
+        blobs->capacity = capacity;
+    }
+    b = &blobs->blob[blobs->n];
+    memset(b, 0, sizeof(*b));
+    b->ou = b->x0 = b->x1 = u;
+    b->ov = b->y0 = v;
+    b->y1 = v + 1;
+    b->parent = blobs->n;
+    return blobs->n++;
+}
+
+/* The pass itself; 0, or -1 when out of memory. `runs` holds two rows' runs, (w + 1) / 2 + 1 each. Called without the
+ * interpreter lock. */
+static int scan_image(const uint8_t *pixels, Py_ssize_t h, Py_ssize_t w, Py_ssize_t row_step, Py_ssize_t col_step,
+                      const uint8_t *keep, Py_ssize_t keep_row_step, Py_ssize_t keep_col_step, int t, Blobs *blobs,
+                      Run *runs)
+{
+    const Above a = above_init(t);
+    const Py_ssize_t row_runs = (w + 1) / 2 + 1;
+    Run *prev = runs, *cur = runs + row_runs;
+    Py_ssize_t n_prev = 0;
+
+    for (Py_ssize_t y = 0; y < h; y++) {
+        const uint8_t *row = pixels + y * row_step;
+        const uint8_t *keep_row = keep ? keep + y * keep_row_step : NULL;
+        Py_ssize_t n_cur = 0, j = 0, x = 0;
+        for (;;) {
+            Py_ssize_t start;
+            int64_t r0 = 0, r1 = 0, r2 = 0, k = 0;
+            int32_t label = -1;
+            Blob *b;
+            x = next_bright(row, col_step, x, w, t, &a);
+            if (x >= w)
+                break;
+            if (keep_row && !keep_row[x * keep_col_step]) {
+                x++;
+                continue;
+            }
+            start = x;
+            do { /* the run: moments about its first pixel */
+                const int64_t weight = (int64_t)row[x * col_step] - t;
+                r0 += weight;
+                r1 += weight * k;
+                r2 += weight * k * k;
+                k++;
+                x++;
+            } while (x < w && row[x * col_step] > t && !(keep_row && !keep_row[x * keep_col_step]));
+
+            /* The runs above that touch [start, x), diagonals included: prev.start <= x and start <= prev.end. */
+            while (j < n_prev && prev[j].end < start)
+                j++;
+            for (Py_ssize_t i = j; i < n_prev && prev[i].start <= x; i++) {
+                const int32_t root = find(blobs->blob, prev[i].label);
+                if (label < 0)
+                    label = root;
+                else if (root != label)
+                    label = unite(blobs->blob, label, root);
+            }
+            if (label < 0 && (label = new_blob(blobs, (int32_t)start, (int32_t)y)) < 0)
+                return -1;
+
+            b = &blobs->blob[label];
+            {
+                const int64_t du = (int64_t)start - b->ou, dv = (int64_t)y - b->ov;
+                b->s0 += r0;
+                b->su += r1 + du * r0;
+                b->suu += r2 + 2 * du * r1 + du * du * r0;
+                b->sv += dv * r0;
+                b->svv += dv * dv * r0;
+                b->suv += dv * (r1 + du * r0);
+                b->count += k;
+                if (start < b->x0)
+                    b->x0 = (int32_t)start;
+                if (x > b->x1)
+                    b->x1 = (int32_t)x;
+                b->y1 = (int32_t)y + 1;
+            }
+            cur[n_cur].start = (int32_t)start;
+            cur[n_cur].end = (int32_t)x;
+            cur[n_cur].label = label;
+            n_cur++;
+        }
+        {
+            Run *tmp = prev;
+            prev = cur;
+            cur = tmp;
+            n_prev = n_cur;
+        }
+    }
+    return 0;
+}
+
+/* The roots' records (see the top of this file) into out; returns how many. */
+static Py_ssize_t records(const Blobs *blobs, Py_ssize_t h, Py_ssize_t w, double *out)
+{
+    Py_ssize_t n = 0;
+    for (int32_t i = 0; i < blobs->n; i++) {
+        const Blob *b = &blobs->blob[i];
+        double *r = out + n * RECORD_FIELDS;
+        int64_t du, dv, su, sv, suu, svv, suv;
+        double s0, mu, mv;
+        if (b->parent != i)
+            continue;
+        /* The sums moved to the box's corner (exact), then the centroid and central moments in float64. */
+        du = (int64_t)b->ou - b->x0;
+        dv = (int64_t)b->ov - b->y0;
+        su = b->su + du * b->s0;
+        sv = b->sv + dv * b->s0;
+        suu = b->suu + 2 * du * b->su + du * du * b->s0;
+        svv = b->svv + 2 * dv * b->sv + dv * dv * b->s0;
+        suv = b->suv + du * b->sv + dv * b->su + du * dv * b->s0;
+        s0 = (double)b->s0;
+        mu = (double)su / s0;
+        mv = (double)sv / s0;
+        r[0] = b->x0 + mu;
+        r[1] = b->y0 + mv;
+        r[2] = (double)b->count;
+        r[3] = (double)suu / s0 - mu * mu;
+        r[4] = (double)svv / s0 - mv * mv;
+        r[5] = (double)suv / s0 - mu * mv;
+        r[6] = b->x0;
+        r[7] = b->y0;
+        r[8] = b->x1;
+        r[9] = b->y1;
+        r[10] = (b->x0 == 0 || b->y0 == 0 || b->x1 == w || b->y1 == h) ? 1.0 : 0.0;
+        n++;
+    }
+    return n;
+}
+
+/* ---- the Python function ------------------------------------------------------------------------------------------ */
+
+/* A 2-D buffer of one-byte items of one of `formats`; 0, or -1 with an exception set (and the view released). */
+static int get_image(PyObject *obj, Py_buffer *view, const char *name, const char *formats)
+{
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDES | PyBUF_FORMAT) < 0)
+        return -1;
+    if (view->ndim != 2 || view->itemsize != 1 || view->format == NULL || strlen(view->format) != 1 ||
+        strchr(formats, view->format[0]) == NULL) {
+        PyErr_Format(PyExc_TypeError, "scan: %s must be a 2-D array of %s, not %d-D of format '%s'", name,
+                     formats[0] == 'B' && formats[1] == '\0' ? "uint8" : "uint8 or bool", view->ndim,
+                     view->format ? view->format : "B");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(scan_doc,
+             "scan(pixels, threshold, keep=None) -> bytes\n\n"
+             "The blobs of the (H, W) uint8 image `pixels` brighter than `threshold` (0-254), 8-connected, in one "
+             "pass\nwithout the interpreter lock; pixels where the (H, W) uint8 or bool array `keep` is 0 are dark. "
+             "Any strides.\n\n"
+             "Returns N records of 11 float64, one per blob in the order their first pixel is met: the centroid\n"
+             "u, v (px) weighted by I - threshold, the pixel count, the weighted central moments uu, vv, uv (px^2),\n"
+             "the bounding box x0, y0, x1, y1 (px, ends exclusive) and 1.0 where it touches the image border.");
+
+static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"pixels", "threshold", "keep", NULL};
+    PyObject *pixels_obj, *keep_obj = Py_None, *result = NULL;
+    Py_buffer pixels, keep;
+    int threshold, have_keep = 0, failed = 0;
+    Py_ssize_t h, w, n = 0;
+    Blobs blobs = {NULL, 0, 0};
+    Run *runs = NULL;
+    double *out = NULL;
+    (void)module;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "Oi|O:scan", keywords, &pixels_obj, &threshold, &keep_obj))
+        return NULL;
+    if (threshold < 0 || threshold > 254) {
+        PyErr_Format(PyExc_ValueError, "scan: threshold must be within 0-254, not %d", threshold);
+        return NULL;
+    }
+    if (get_image(pixels_obj, &pixels, "pixels", "B") < 0)
+        return NULL;
+    if (keep_obj != Py_None) {
+        if (get_image(keep_obj, &keep, "keep", "B?") < 0)
+            goto done;
+        have_keep = 1;
+        if (keep.shape[0] != pixels.shape[0] || keep.shape[1] != pixels.shape[1]) {
+            PyErr_Format(PyExc_ValueError, "scan: keep is %zdx%zd px, pixels %zdx%zd", keep.shape[1], keep.shape[0],
+                         pixels.shape[1], pixels.shape[0]);
+            goto done;
+        }
+    }
+    h = pixels.shape[0];
+    w = pixels.shape[1];
+    {
+        /* Every sum stays exact in int64 (and every coordinate in int32): 255·m²·H·W, doubled for the merges. */
+        const double m = (double)(h > w ? h : w);
+        if (4.0 * 255.0 * m * m * (double)h * (double)w >= 9.2e18) {
+            PyErr_Format(PyExc_ValueError, "scan: an image of %zdx%zd px is too large for exact moments", w, h);
+            goto done;
+        }
+    }
+
+    Py_BEGIN_ALLOW_THREADS
+    blobs.capacity = 64;
+    blobs.blob = PyMem_RawMalloc((size_t)blobs.capacity * sizeof(Blob));
+    runs = PyMem_RawMalloc(2 * ((size_t)(w + 1) / 2 + 1) * sizeof(Run));
+    failed = blobs.blob == NULL || runs == NULL ||
+             scan_image(pixels.buf, h, w, pixels.strides[0], pixels.strides[1], have_keep ? keep.buf : NULL,
+                        have_keep ? keep.strides[0] : 0, have_keep ? keep.strides[1] : 0, threshold, &blobs, runs) < 0;
+    if (!failed) {
+        out = PyMem_RawMalloc(((size_t)blobs.n * RECORD_FIELDS + 1) * sizeof(double));
+        failed = out == NULL;
+        if (!failed)
+            n = records(&blobs, h, w, out);
+    }
+    Py_END_ALLOW_THREADS
+
+    if (failed)
+        PyErr_NoMemory();
+    else
+        result = PyBytes_FromStringAndSize((const char *)out, n * RECORD_FIELDS * (Py_ssize_t)sizeof(double));
+done:
+    PyMem_RawFree(out);
+    PyMem_RawFree(runs);
+    PyMem_RawFree(blobs.blob);
+    if (have_keep)
+        PyBuffer_Release(&keep);
+    PyBuffer_Release(&pixels);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"scan", (PyCFunction)(void (*)(void))scan, METH_VARARGS | METH_KEYWORDS, scan_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyModuleDef_Slot slots[] = {
+#ifdef Py_GIL_DISABLED
+    {Py_mod_gil, Py_MOD_GIL_NOT_USED}, /* no state of its own */
+#endif
+    {0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_blobscan", "The marker detector's single pass over a camera frame (daemon/detect.py).",
+    0, methods, slots, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__blobscan(void)
+{
+    return PyModuleDef_Init(&module_def);
+}
