@@ -71,6 +71,10 @@ COMMANDS = {c.name: c for c in (
             {"frames": int, "path": str}),
     Command("load-subject", "load a subject file", {"path": str}, ("path",)),
     Command("load-calibration", "load a camera calibration file", {"path": str}, ("path",)),
+    Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
+                              "load it (progress on the calibration topic)",
+            {"seconds": float, "output": str, "report": str, "wand_mm": str, "lframe_mm": str, "refine": bool,
+             "warn_px": float}, ("seconds",)),
     Command("record-start", "start recording a session (named by the date and time unless given a name)",
             {"name": str}),
     Command("record-stop", "stop recording"),
@@ -173,6 +177,9 @@ class Daemon(Protocol):
 
     def load_calibration(self, path: str) -> Any: ...
 
+    def calibrate_wand(self, args: dict[str, Any]) -> Any:
+        """Start a live wand calibration (return at once: its progress and outcome are published)."""
+
     def record_start(self, name: str | None = None) -> Any: ...
 
     def record_stop(self) -> Any: ...
@@ -188,6 +195,7 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
     server.register("calibrate-subject", lambda args: daemon.calibrate_subject(**args))
     server.register("load-subject", lambda args: daemon.load_subject(**args))
     server.register("load-calibration", lambda args: daemon.load_calibration(**args))
+    server.register("calibrate-wand", lambda args: daemon.calibrate_wand(args))
     server.register("record-start", lambda args: daemon.record_start(**args))
     server.register("record-stop", lambda args: daemon.record_stop())
 

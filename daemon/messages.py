@@ -1,7 +1,7 @@
 """Every message mocapd puts on the wire, built and parsed here and nowhere else (docs/protocol.md is the spec).
 
-Publishing (ZeroMQ PUB): multipart ``[topic, json]`` with the topics :data:`POSE`, :data:`MARKERS`, :data:`STATUS`
-and :data:`DESCRIPTION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}}`` answered by
+Publishing (ZeroMQ PUB): multipart ``[topic, json]`` with the topics :data:`POSE`, :data:`MARKERS`, :data:`STATUS`,
+:data:`DESCRIPTION` and :data:`CALIBRATION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}}`` answered by
 ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": {"code": ..., "message": ...}}``. Every JSON object
 mocapd sends carries ``schema_version`` (:data:`SCHEMA_VERSION`, not the package version): a client accepts the
 same major version and ignores keys it does not know.
@@ -35,15 +35,16 @@ from .model.rigid import Pose
 if TYPE_CHECKING:
     from .identify.tracking import LabelledMarkers
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
-POSE, MARKERS, STATUS, DESCRIPTION = b"pose", b"markers", b"status", b"description"
-TOPICS = (POSE, MARKERS, STATUS, DESCRIPTION)
+POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
+TOPICS = (POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION)
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 """A published message longer than this is refused by :func:`parse` (a marker cloud is far smaller)."""
 ANGLE_ORDER = ("flexion", "adduction", "rotation")
 Mode = Literal["live", "replay"]
+Phase = Literal["capturing", "solving", "done", "failed"]
 
 _REQUIRED = {
     POSE: ("frame", "trigger_index", "t_trigger_ns", "t_complete_ns", "t_publish_ns", "mode", "recording",
@@ -51,6 +52,8 @@ _REQUIRED = {
     MARKERS: ("frame", "trigger_index", "t_trigger_ns", "t_publish_ns", "labelled", "unlabelled"),
     STATUS: ("t_publish_ns", "mode", "recording", "rate_hz", "frames", "cameras", "stages", "latency_ms"),
     DESCRIPTION: ("markerset", "segments", "joints", "markers", "cameras", "angle_order"),
+    CALIBRATION: ("t_publish_ns", "run", "method", "phase", "seconds", "elapsed_s", "seconds_left", "frames", "grid",
+                  "cameras", "result", "error"),
 }
 
 
@@ -166,6 +169,8 @@ class Status:
     latency_ms: Latency = Latency()
     trigger: TriggerStats | None = None
     """The trigger board's counters (``board.stats``), when there is one."""
+    calibration: CalibrationProgress | None = None
+    """The latest live calibration's progress or outcome (None when none has run since the daemon started)."""
 
 
 def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
@@ -181,6 +186,7 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
         "stages": {name: dict(counters) for name, counters in s.stages.items()},
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
         "trigger": None if s.trigger is None else dataclasses.asdict(s.trigger),
+        "calibration": None if s.calibration is None else calibration_body(s.calibration),
     }
 
 
@@ -215,6 +221,65 @@ def description_body(d: Description) -> dict[str, Any]:
 def description(d: Description) -> list[bytes]:
     """The ``description`` message."""
     return [DESCRIPTION, _dump(description_body(d))]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CameraCoverage:
+    """One camera's share of a live calibration capture so far: ``samples`` (frames in which it saw the wand, its
+    markers labelled), ``lframe`` (frames in which it saw as many centroids as the L-frame has markers) and
+    ``cells`` ``(rows, columns)`` int, the labelled wand markers it saw in each cell of a grid over its image (row 0
+    at the top, column 0 on the left)."""
+    samples: int
+    lframe: int
+    cells: np.ndarray
+
+    @property
+    def coverage(self) -> float:
+        """The fraction of the cells in which the camera saw a wand marker."""
+        return float(np.mean(self.cells > 0)) if self.cells.size else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationProgress:
+    """A live calibration (``calibrate-wand``): run number ``run`` (counted from 1 since the daemon started), its
+    ``phase``, the ``seconds`` of capture asked for and the ``elapsed_s`` of it, the frame sets captured (``frames``),
+    per camera its :class:`CameraCoverage`, and once over the ``result`` (``done``, a JSON object) or the ``error``
+    (``failed``, a message naming the problem)."""
+    run: int
+    phase: Phase
+    seconds: float
+    elapsed_s: float
+    frames: int
+    cameras: Mapping[str, CameraCoverage]
+    result: Mapping[str, Any] | None = None
+    error: str | None = None
+    method: Literal["wand"] = "wand"
+
+
+def calibration_body(p: CalibrationProgress) -> dict[str, Any]:
+    """The progress's object (the ``calibration`` message without its ``t_publish_ns``; the ``status``'s
+    ``calibration``)."""
+    rows, columns = next(iter(p.cameras.values())).cells.shape if p.cameras else (0, 0)
+    return {
+        "run": p.run,
+        "method": p.method,
+        "phase": p.phase,
+        "seconds": _num(p.seconds),
+        "elapsed_s": _num(p.elapsed_s),
+        "seconds_left": _num(max(0.0, p.seconds - p.elapsed_s)) if p.phase == "capturing" else 0.0,
+        "frames": p.frames,
+        "grid": [columns, rows],
+        "cameras": {cid: {"samples": c.samples, "lframe": c.lframe, "coverage": c.coverage,
+                          "cells": np.asarray(c.cells, dtype=int).tolist()} for cid, c in p.cameras.items()},
+        "result": None if p.result is None else dict(p.result),
+        "error": p.error,
+    }
+
+
+def calibration(p: CalibrationProgress, *, t_publish_ns: int) -> list[bytes]:
+    """The ``calibration`` message: a live calibration's progress (a few times a second while it captures, every
+    second while it solves) and its outcome (once, when it is over)."""
+    return [CALIBRATION, _dump({"t_publish_ns": t_publish_ns, **calibration_body(p)})]
 
 
 # --- publishing: parser ---------------------------------------------------------------------------------------

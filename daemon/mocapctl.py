@@ -5,6 +5,9 @@
   request and prints the result as JSON.
 - ``mocapctl tail pose`` prints every message of a topic as one JSON line.
 - ``mocapctl watch`` is a live view of segments, joint angles, rate, drops and latency, redrawn in place.
+- ``mocapctl calibrate wand --seconds 60`` calibrates the rig live: the daemon captures the wand (and the L-frame)
+  while this shows each camera's samples and image coverage (redrawn in place on a terminal, a plain line a second
+  otherwise), then solves, and this prints the solve's summary and that the daemon loaded the calibration.
 
 The endpoints are the defaults of the daemon's configuration, those of ``--config FILE``, or ``--control`` /
 ``--publish``. For a daemon that uses CURVE, ``--curve-server-key`` names the server's public key file and
@@ -22,6 +25,7 @@ import json
 import sys
 import time
 from collections import deque
+from pathlib import Path
 from collections.abc import Iterator, Sequence
 from typing import Any, TextIO
 
@@ -33,6 +37,13 @@ from .control import COMMANDS
 from .errors import MocapError
 
 EXIT_ERROR, EXIT_USAGE, EXIT_TIMEOUT = 1, 2, 3
+TERMINAL = ("done", "failed")
+"""The phases of a live calibration that end it."""
+STATUS_POLL_S = 1.0
+"""``calibrate wand`` asks for the status this often, whose ``calibration`` has the outcome even if the published
+message was missed (a subscriber that joined late, or a full queue)."""
+PLAIN_EVERY_S = 1.0
+"""``calibrate wand`` writes a plain progress line this often when its output is not a terminal."""
 CLEAR = "\x1b[H\x1b[2J"
 """Cursor home and clear screen: each view of ``watch`` is drawn over the last."""
 REDRAW_S = 0.1
@@ -190,6 +201,142 @@ def tail(conn: Connection, ctx: zmq.Context, out: TextIO, topic: str, *, count: 
             return 0
 
 
+# --- calibrate wand ---------------------------------------------------------------------------------------------
+
+def _cell(count: int) -> str:
+    return "." if count == 0 else "+" if count < 10 else "#"
+
+
+def render_calibration(progress: dict) -> str:
+    """The live view of a ``calibration`` message's ``progress`` (a pure function of it): the phase and the time
+    left, per camera its wand samples, L-frame frames and coverage, and the coverage grids side by side."""
+    phase = progress["phase"]
+    if phase == "capturing":
+        state = (f"capturing: {progress['elapsed_s']:.1f} of {progress['seconds']:g} s "
+                 f"({progress['seconds_left']:.1f} s left), {progress['frames']} frame sets")
+    elif phase == "solving":
+        state = f"solving {progress['frames']} frame sets (the daemon goes on publishing)"
+    else:
+        state = f"{phase} after {progress['frames']} frame sets"
+    lines = [f"mocapd calibrate wand  run {progress['run']}  {state}", "",
+             f"{'camera':<10} {'samples':>7} {'L-frame':>7} {'coverage':>8}"]
+    cameras = progress["cameras"]
+    for cid, c in cameras.items():
+        lines.append(f"{cid:<10} {c['samples']:>7} {c['lframe']:>7} {100 * c['coverage']:>7.0f}%")
+    columns, rows = progress["grid"]
+    lines += ["", f"where each camera saw the wand ({columns}×{rows} cells of its image: . none, + fewer than 10, "
+                  "# 10 or more)"]
+    width = max(columns, max((len(cid) for cid in cameras), default=0)) + 2
+    ids = list(cameras)
+    for first in range(0, len(ids), 4):
+        group = ids[first:first + 4]
+        lines.append("".join(f"{cid:<{width}}" for cid in group).rstrip())
+        for r in range(rows):
+            lines.append("".join(f"{''.join(_cell(n) for n in cameras[cid]['cells'][r]):<{width}}"
+                                 for cid in group).rstrip())
+    return "\n".join(lines) + "\n"
+
+
+def progress_line(progress: dict) -> str:
+    """One plain line of a ``calibration`` message's ``progress`` (for an output that is not a terminal)."""
+    cams = ", ".join(f"{cid} {c['samples']} ({100 * c['coverage']:.0f} %)" for cid, c in progress["cameras"].items())
+    if progress["phase"] == "capturing":
+        head = f"capturing {progress['elapsed_s']:.1f}/{progress['seconds']:g} s, {progress['seconds_left']:.1f} s left"
+    else:
+        head = progress["phase"]
+    return (f"calibrate wand run {progress['run']}: {head}, {progress['frames']} frame sets; samples (coverage): "
+            f"{cams}\n")
+
+
+def summary_text(result: dict) -> str:
+    """The summary of a solved live calibration (the ``result`` of a ``done`` outcome)."""
+    lines = [f"{'camera':<12} {'samples':>7} {'rms px':>8} {'coverage':>8}"]
+    for cid, c in result["cameras"].items():
+        coverage = None if c["coverage"] is None else 100 * c["coverage"]
+        lines.append(f"{cid:<12} {c['samples']:>7} {_f(c['rms_px'], '8.3f')} {_f(coverage, '7.0f')}%")
+    lines.append(f"wand length {_f(result['wand_mean_mm'], '.3f')} ± {_f(result['wand_sd_mm'], '.3f')} mm (SD) over "
+                 f"{result['wand_frames']} frames, nominal {result['wand_length_mm']:g} mm; noise σ "
+                 f"{_f(result['sigma_px'], '.3f')} px; {result['outliers']} observations dropped as outliers")
+    gcs = result["gcs"]
+    if result["lframe_rms_mm"] is not None:
+        lines.append(f"L-frame found in {result['lframe_frames']} frame sets, fitted with an RMS of "
+                     f"{result['lframe_rms_mm']:.2f} mm: up {gcs['up']}, anterior {gcs['anterior']}")
+    else:
+        lines.append(f"no L-frame: the origin is {gcs['origin']} (up {gcs['up']})")
+    for cid, m in result["moved"].items():
+        lines.append(f"camera {cid} has moved by {_f(m['mm'], '.1f')} mm and {_f(m['deg'], '.2f')}° since the "
+                     "running calibration")
+    lines.append(f"solved {result['frames']} frame sets in {_f(result['solve_s'], '.1f')} s (initialisation "
+                 f"{_f(result['init_s'], '.1f')} s, bundle adjustment {_f(result['bundle_s'], '.1f')} s)")
+    lines += [f"warning: {w}" for w in result["warnings"]]
+    loaded = "loaded by the daemon" if result["loaded"] else "NOT loaded"
+    lines.append(f"calibration written to {result['path']} and {loaded}; the report is in {result['report']} "
+                 f"({', '.join(result['files'])})")
+    return "\n".join(lines) + "\n"
+
+
+def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[str, Any], *, tty: bool,
+                   outcome_timeout_s: float) -> int:
+    """Start ``calibrate-wand`` with ``args``, show its progress until its outcome (redrawn in place when ``tty``,
+    else a plain line every :data:`PLAIN_EVERY_S`), print the summary; the exit code (0 when the calibration was
+    solved and loaded, 1 when it failed, 3 when the daemon stopped answering or no outcome came within
+    ``outcome_timeout_s`` after the capture)."""
+    with conn.socket(ctx, zmq.SUB) as sub:
+        sub.setsockopt(zmq.SUBSCRIBE, messages.CALIBRATION)
+        sub.connect(conn.publish)
+        reply = call(conn, ctx, "calibrate-wand", args)
+        if not reply.ok:
+            print(f"mocapctl calibrate wand: {reply.code}: {reply.message}", file=sys.stderr)
+            return EXIT_ERROR
+        run, seconds = reply.result["run"], reply.result["seconds"]
+        out.write(f"calibrate wand run {run}: capturing for {seconds:g} s: lay the L-frame on the floor, take it "
+                  "away, wave the wand through the volume\n")
+        out.flush()
+        latest: dict | None = None
+        deadline = time.monotonic() + seconds + outcome_timeout_s
+        next_poll = next_draw = next_line = 0.0
+        shown_phase = None
+        while latest is None or latest["phase"] not in TERMINAL:
+            now = time.monotonic()
+            if now > deadline:
+                print(f"mocapctl calibrate wand: no outcome within {outcome_timeout_s:g} s after the capture",
+                      file=sys.stderr)
+                return EXIT_TIMEOUT
+            changed = False
+            if sub.poll(100):
+                _, message = messages.parse(sub.recv_multipart())
+                if message["run"] == run:
+                    latest, changed = message, True
+            if now >= next_poll:                       # the outcome, even if its message was missed
+                status = call(conn, ctx, "status", {})
+                if not status.ok:
+                    print(f"mocapctl calibrate wand: status: {status.code}: {status.message}", file=sys.stderr)
+                    return EXIT_ERROR
+                progress = status.result.get("calibration")
+                if progress is not None and progress["run"] == run and (latest is None
+                                                                        or progress["phase"] in TERMINAL):
+                    latest, changed = progress, True
+                next_poll = now + STATUS_POLL_S
+            if latest is None or not changed:
+                continue
+            final = latest["phase"] in TERMINAL
+            if tty and (now >= next_draw or final):
+                out.write(CLEAR + render_calibration(latest))
+                next_draw = now + REDRAW_S
+            elif not tty and (now >= next_line or latest["phase"] != shown_phase):
+                out.write(progress_line(latest))
+                next_line = now + PLAIN_EVERY_S
+            shown_phase = latest["phase"]
+            out.flush()
+    if latest["phase"] == "failed":
+        print(f"mocapctl calibrate wand: failed: {latest['error']} (the daemon keeps its calibration)",
+              file=sys.stderr)
+        return EXIT_ERROR
+    out.write(summary_text(latest["result"]))
+    out.flush()
+    return 0
+
+
 # --- command line -------------------------------------------------------------------------------------------------
 
 _ARG_TYPES = {str: str, int: int, float: float}
@@ -224,6 +371,32 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--count", type=int, default=0, help="stop after this many (0: never)")
     w = commands.add_parser("watch", help="a live view of segments, joint angles, rate, drops and latency")
     w.add_argument("--count", type=int, default=0, help="stop after this many views (0: never)")
+    c = commands.add_parser("calibrate", help="calibrate wand: the rig's calibration, live (the calibrate-wand "
+                                              "command, with its progress shown)")
+    methods = c.add_subparsers(dest="method", required=True, metavar="METHOD")
+    cw = methods.add_parser("wand", help="capture the wand live, solve the rig's calibration and load it",
+                            description="The daemon captures the L-frame on the floor and the wand waved through "
+                                        "the volume for --seconds, showing each camera's samples and coverage, then "
+                                        "solves the rig's calibration (docs/calibration.md), writes it and the report, "
+                                        "and loads it without restarting.")
+    cw.add_argument("--seconds", type=float, required=True, help="how long to capture (s)")
+    cw.add_argument("--output", help="the calibration file to write, relative to here (default: "
+                                     "calibration-wand-<date>-<time>.toml beside the daemon's capture.calibration, or "
+                                     "in its working directory)")
+    cw.add_argument("--report", help="the report's folder, relative to here (default: beside --output, named after "
+                                     "it)")
+    cw.add_argument("--wand", dest="wand_mm", metavar="MM,MM[,MM]",
+                    help="the wand's 2 or 3 marker positions along it, mm (default 0,150,500)")
+    cw.add_argument("--lframe", dest="lframe_mm", metavar="X,Y,Z;X,Y,Z;...",
+                    help="the L-frame's marker centres in the GCS, mm (default 0,0,7;400,0,7;0,300,7;0,750,7), or "
+                         "none")
+    cw.add_argument("--refine", action="store_true", default=None,
+                    help="start from the running calibration (and keep its frame without an L-frame)")
+    cw.add_argument("--warn-px", dest="warn_px", type=float, help="warn about cameras whose RMS is above this (px, "
+                                                                   "default 1)")
+    cw.add_argument("--plain", action="store_true", help="plain progress lines even on a terminal")
+    cw.add_argument("--outcome-timeout-s", type=float, default=600.0,
+                    help="how long to wait for the solve after the capture (s, default 600)")
     return p
 
 
@@ -255,6 +428,14 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
             return tail(conn, ctx, out, args.topic, count=args.count)
         if args.command == "watch":
             return watch(conn, ctx, out, count=args.count)
+        if args.command == "calibrate":
+            wanted = {name: getattr(args, name) for name in COMMANDS["calibrate-wand"].args
+                      if getattr(args, name, None) is not None}
+            for name in ("output", "report"):        # the daemon runs elsewhere: paths from here, made absolute
+                if name in wanted:
+                    wanted[name] = str(Path(wanted[name]).absolute())
+            return calibrate_wand(conn, ctx, out, wanted, tty=out.isatty() and not args.plain,
+                                  outcome_timeout_s=args.outcome_timeout_s)
         if args.command == "record":
             cmd = COMMANDS[f"record-{args.action}"]
             if args.name is not None and args.action == "stop":

@@ -133,10 +133,9 @@ class _CameraThread(threading.Thread):
                     if frame.status is not FrameStatus.OK:
                         self.counters.incomplete += 1
                         continue
-                    with rt.detecting:
-                        started_ns = time.thread_time_ns()
-                        centroids = self.detector.process(frame)
-                        done_ns = time.thread_time_ns()
+                    started_ns = time.thread_time_ns()
+                    centroids = self.detector.process(frame)
+                    done_ns = time.thread_time_ns()
                     self.counters.detect_us += (done_ns - started_ns) // 1000
                     self.counters.cpu_us = done_ns // 1000
                     self.counters.frames += 1
@@ -204,10 +203,6 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.camera_ids = calibration.ids
         self.stopping = threading.Event()
-        self.detecting = threading.Lock()
-        """Held by the camera thread that is detecting: one at a time. Detection is mostly many small numpy and
-        OpenCV calls, each handing the interpreter lock over: eight threads detecting at once managed 645 frames/s
-        where one managed 1,313, so the others wait on this lock instead (docs/daemon.md)."""
         self.processor = Processor(calibration, markerset, subject=subject,
                                    min_markers=config.model.min_tracking_markers)
         self.assembler = make_assembler(self.camera_ids, config.sync)

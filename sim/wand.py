@@ -28,14 +28,15 @@ import numpy as np
 
 from mocapd.daemon import config
 from mocapd.daemon.calibration.cameras import Camera
-from mocapd.daemon.calibration.wand import Wand
+from mocapd.daemon.calibration import ground
+from mocapd.daemon.calibration.wand import DEFAULT_OFFSETS_MM, Wand
 from mocapd.daemon.errors import CalibrationError, ConfigError
 
-DEFAULT_WAND_MM = (0.0, 150.0, 500.0)
-"""Marker positions along the default wand, mm."""
-DEFAULT_LFRAME_MM = ((0.0, 0.0, 7.0), (400.0, 0.0, 7.0), (0.0, 300.0, 7.0), (0.0, 750.0, 7.0))
-"""The default L-frame's marker centres in the GCS, mm: the corner at the origin, the short arm along +X (right),
-the long arm along +Y (anterior), 7 mm up (the marker radius). Its six distances are all different."""
+DEFAULT_WAND_MM = DEFAULT_OFFSETS_MM
+"""Marker positions along the default wand, mm (:data:`mocapd.daemon.calibration.wand.DEFAULT_OFFSETS_MM`)."""
+DEFAULT_LFRAME_MM = ground.DEFAULT_LFRAME_MM
+"""The default L-frame's marker centres in the GCS, mm (:data:`mocapd.daemon.calibration.ground.DEFAULT_LFRAME_MM`:
+the corner at the origin, the short arm along +X, the long arm along +Y, 7 mm up)."""
 
 
 @dataclasses.dataclass(frozen=True)

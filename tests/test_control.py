@@ -110,7 +110,7 @@ def test_only_protocol_commands_and_codes_can_be_registered():
     with pytest.raises(ValueError, match="unknown error code"):
         CommandError("sorry", "")
     assert set(COMMANDS) == {"status", "description", "calibrate-subject", "load-subject", "load-calibration",
-                             "record-start", "record-stop", "shutdown"}
+                             "calibrate-wand", "record-start", "record-stop", "shutdown"}
 
 
 json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(),

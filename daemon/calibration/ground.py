@@ -30,6 +30,9 @@ MATCH_MM = 10.0
 """Triangulated points match the L-frame when every pairwise distance is within this of the geometry's (mm)."""
 MAX_POINTS = 8
 """An L-frame frame with more triangulated points than this is left out (too many assignments to try)."""
+DEFAULT_LFRAME_MM = ((0.0, 0.0, 7.0), (400.0, 0.0, 7.0), (0.0, 300.0, 7.0), (0.0, 750.0, 7.0))
+"""The default L-frame's marker centres in the GCS, mm: the corner at the origin, the short arm along +X (right),
+the long arm along +Y (anterior), 7 mm up (the marker radius). Its six distances are all different."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

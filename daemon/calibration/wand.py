@@ -33,6 +33,8 @@ COLLINEAR_PX = 3.0
 """The middle centroid of a 3-marker wand must lie within this (px, undistorted) of the line through the ends."""
 ASYMMETRY = 0.1
 """A middle marker further than this fraction of the length from the wand's centre tells the ends apart."""
+DEFAULT_OFFSETS_MM = (0.0, 150.0, 500.0)
+"""The default wand's marker positions along it, mm (what the simulator waves, and ``calibrate-wand`` assumes)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,16 +131,25 @@ def label(wand: Wand, cameras: list[Camera], frames: np.ndarray, centroids: list
     F, C, M = len(frames), len(cameras), wand.n_markers
     uv = np.full((F, C, M, 2), np.nan)
     for c, camera in enumerate(cameras):
-        rows = [f for f in range(F) if len(centroids[f][c]) == M]
-        if not rows:
-            continue
-        observed = np.stack([np.asarray(centroids[f][c], dtype=float) for f in rows])      # (K, M, 2)
-        order, ok = _order(wand, camera.undistort(observed.reshape(-1, 2)).reshape(observed.shape))
-        picked = np.take_along_axis(observed, order[..., None], axis=1)
-        uv[np.array(rows)[ok], c] = picked[ok]
+        uv[:, c] = label_camera(wand, camera, [centroids[f][c] for f in range(F)])
     samples = WandSamples(wand, tuple(c.id for c in cameras), np.asarray(frames), uv)
     log.info("wand samples: %s", ", ".join(f"{i} {n}" for i, n in zip(samples.camera_ids, samples.seen.sum(axis=0))))
     return samples
+
+
+def label_camera(wand: Wand, camera: Camera, centroids: list[np.ndarray]) -> np.ndarray:
+    """(F, M, 2) px: one camera's observed ``centroids[f]`` (n, 2) px of F frames, labelled as the wand's M markers
+    (NaN where the frame is left out; module docstring)."""
+    M = wand.n_markers
+    uv = np.full((len(centroids), M, 2), np.nan)
+    rows = [f for f in range(len(centroids)) if len(centroids[f]) == M]
+    if not rows:
+        return uv
+    observed = np.stack([np.asarray(centroids[f], dtype=float) for f in rows])          # (K, M, 2)
+    order, ok = _order(wand, camera.undistort(observed.reshape(-1, 2)).reshape(observed.shape))
+    picked = np.take_along_axis(observed, order[..., None], axis=1)
+    uv[np.array(rows)[ok]] = picked[ok]
+    return uv
 
 
 def _order(wand: Wand, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
