@@ -62,12 +62,16 @@ def test_the_blobs_are_those_of_an_8_connected_labelling(pixels, threshold, mask
                                rtol=1e-12, atol=1e-9)
 
 
-def test_a_noisy_frame_of_many_blobs_matches_the_labelling():
-    rng = np.random.default_rng(3)
-    pixels = (rng.integers(0, 256, (301, 517)) * (rng.random((301, 517)) < 0.4)).astype(np.uint8)
-    records = scan(pixels, 100)
-    assert len(records) > 3000
-    np.testing.assert_allclose(records, reference(pixels, 100), rtol=1e-12, atol=1e-9)
+@pytest.mark.parametrize("density", [0.1, 0.3, 0.45, 0.7])     # 0.45: near 8-connected percolation, tangled blobs
+def test_random_frames_of_many_blobs_match_the_labelling(density):
+    rng = np.random.default_rng(int(density * 100))
+    bright = rng.random((301, 517)) < density
+    pixels = np.where(bright, rng.integers(101, 256, bright.shape), rng.integers(0, 101, bright.shape)).astype(np.uint8)
+    keep = rng.random(pixels.shape) < 0.9
+    for mask in (None, keep):
+        records = scan(pixels, 100, mask)
+        assert len(records) > 5
+        np.testing.assert_allclose(records, reference(pixels, 100, mask), rtol=1e-12, atol=1e-9)
 
 
 def shape_image(rows: list[str]) -> np.ndarray:
