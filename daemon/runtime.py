@@ -13,7 +13,10 @@ A camera that vanishes is reported lost (the assembler stops waiting for it) and
 logged and counted, and the next frame set goes on.
 
 The processing thread is also where the subject is labelled and calibrated: at start (``pipeline.calibrate_subject``,
-or a subject file, which still needs its static pose labelled), and on the control socket's ``calibrate-subject``.
+or a subject file, which still needs its static pose labelled), and on the control socket's ``calibrate-subject``;
+and where a live wand calibration (``calibrate-wand``, :mod:`.calibration.live`) captures its frame sets' centroids,
+publishing its progress on the ``calibration`` topic, before a thread of its own solves it, and loads the result as
+``load-calibration`` does while the frame sets go on.
 It publishes ``pose`` (once there is a subject) and ``markers`` for every frame set, ``status`` every second, and
 the ``description`` when due; and tells systemd (``daemon/notify.py``) it is ready at the first complete frame set,
 and alive while frame sets come.
@@ -42,7 +45,7 @@ from mocapd.drivers.trigger import Pulse, TriggerBoard
 
 from . import messages
 from .assemble import CameraSyncStats, FrameSet, make_assembler
-from .calibration import calfile
+from .calibration import calfile, live
 from .calibration.calfile import Calibration
 from .config import DaemonConfig, dumps
 from .control import ControlServer, attach
@@ -61,6 +64,12 @@ log = logging.getLogger(__name__)
 
 STATUS_INTERVAL_S = 1.0
 """The ``status`` message is published this often."""
+PROGRESS_INTERVAL_S = 0.25
+"""A live calibration publishes its progress this often while it captures (every ``STATUS_INTERVAL_S`` while it
+solves)."""
+CAPTURE_GRACE_S = 1.0
+"""A live capture's last frame sets may still be in the pipeline when its time is up: it waits for one triggered
+after its end, or for the sync deadline and this long, whichever comes first."""
 TICK_S = 0.1
 """The processing thread wakes at least this often (status, description, control requests) when no frame set comes."""
 REQUEST_TIMEOUT_S = 30.0
@@ -169,6 +178,20 @@ class _StaticCapture:
     automatic: bool
     sets: list[FrameSet] = dataclasses.field(default_factory=list)
     outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    failures: int = 0
+    """Automatic attempts that failed so far (the first is a warning, the next ones are logged at debug level)."""
+
+
+@dataclasses.dataclass
+class _WandJob:
+    """A live wand calibration: its capture (fed and counted in the processing thread), then the solve's ``outcome``
+    (the solving thread's result: the summary, the calibration loaded), and when its progress is next due."""
+    capture: live.WandCapture
+    earlier: Calibration
+    phase: messages.Phase = "capturing"
+    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    due_s: float = 0.0
+    last_trigger_ns: int = 0
 
 
 class Runtime:
@@ -217,6 +240,11 @@ class Runtime:
         attach(self.control, self)
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._static: _StaticCapture | None = None
+        self._wand: _WandJob | None = None
+        """The live wand calibration under way (processing thread)."""
+        self._wand_runs = 0
+        self.calibration_progress: messages.CalibrationProgress | None = None
+        """The latest progress (or outcome) of a live calibration that was published, for ``status``."""
         self._threads: list[threading.Thread] = []
         self._pulse_stream = None
         self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0, "process_us": 0,
@@ -447,6 +475,8 @@ class Runtime:
                     break
                 self._run(job, outcome)
             now_s = time.monotonic()
+            if self._wand is not None:
+                self._wand_tick(now_s)
             self.publisher.tick(now_s=now_s)
             if now_s >= status_due_s:
                 self._rate_hz = period_frames / (now_s - period_start_s)
@@ -460,6 +490,10 @@ class Runtime:
 
     def _one(self, frame_set: FrameSet) -> None:
         started_ns = time.thread_time_ns()
+        wand = self._wand
+        if wand is not None and wand.phase == "capturing":
+            wand.capture.add(frame_set)
+            wand.last_trigger_ns = max(wand.last_trigger_ns, frame_set.t_trigger_ns)
         counters = self.assembler.stats if self.replay is None else self._replayed.pop(frame_set.frame, {})
         try:
             result = self.processor.process(frame_set)
@@ -514,9 +548,11 @@ class Runtime:
         except MocapError as e:
             capture.outcome.set_exception(e)
             if capture.automatic:
-                log.warning("static pose not labelled yet (%s); trying again on the next %d frame sets", e,
-                            capture.frames)
-                self._static = dataclasses.replace(capture, sets=[], outcome=concurrent.futures.Future())
+                (log.warning if capture.failures == 0 else log.debug)(
+                    "static pose not labelled yet (%s); trying again on the next %d frame sets%s", e, capture.frames,
+                    " (until it is, further attempts are logged at debug level)" if capture.failures == 0 else "")
+                self._static = dataclasses.replace(capture, sets=[], outcome=concurrent.futures.Future(),
+                                                   failures=capture.failures + 1)
             return
         labelled = self.processor.pipeline.static_labels
         result = {"frames": len(capture.sets), "first_frame": capture.sets[0].frame,
@@ -527,6 +563,56 @@ class Runtime:
                  capture.sets[-1].frame, result["markers"], len(self.markerset.names),
                  "; subject calibrated" if capture.calibrate else "")
         capture.outcome.set_result(result)
+
+    def _wand_tick(self, now_s: float) -> None:
+        """Move the live wand calibration on: publish its progress when due; end its capture when its time is up and
+        start the solving thread; publish its outcome when that thread is done (processing thread)."""
+        job, now_ns = self._wand, time.monotonic_ns()
+        capture = job.capture
+        if job.phase == "capturing":
+            grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
+            if job.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
+                job.phase = "solving"
+                log.info("calibrate-wand: run %d captured %d frame sets in %g s; solving", capture.run,
+                         len(capture.frames), capture.request.seconds)
+                threading.Thread(target=self._solve_wand, args=(job,), name=f"calibrate-wand-{capture.run}",
+                                 daemon=True).start()
+                job.due_s = 0.0
+        elif job.outcome.done():
+            error = job.outcome.exception()
+            if error is None:
+                progress = capture.progress("done", now_ns, result=job.outcome.result())
+            else:
+                progress = capture.progress("failed", now_ns, error=live.failure(error))
+            self._wand = None
+            self._publish_progress(progress)
+            return
+        if now_s >= job.due_s:
+            self._publish_progress(capture.progress(job.phase, now_ns))
+            job.due_s = now_s + (PROGRESS_INTERVAL_S if job.phase == "capturing" else STATUS_INTERVAL_S)
+
+    def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
+        self.calibration_progress = progress
+        self.publisher.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
+
+    def _solve_wand(self, job: _WandJob) -> None:
+        """The solving thread of a live wand calibration: solve, write the files, load the calibration (through the
+        processing thread, as ``load-calibration`` does); the outcome goes to ``job.outcome``. On any failure the
+        running calibration stays."""
+        capture = job.capture
+        try:
+            result = live.solve(capture.request, capture.cameras, capture.frames, capture.centroids,
+                                earlier=job.earlier)
+            self.load_calibration(result["path"])
+            job.outcome.set_result({**result, "loaded": True})
+            log.info("calibrate-wand: run %d: calibration solved in %.1f s, written to %s and loaded", capture.run,
+                     result["solve_s"], result["path"])
+        except Exception as e:                      # reported to the client; the daemon goes on either way
+            if isinstance(e, MocapError):
+                log.warning("calibrate-wand: run %d failed: %s; the running calibration stays", capture.run, e)
+            else:
+                log.exception("calibrate-wand: run %d failed", capture.run)
+            job.outcome.set_exception(e)
 
     def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
         try:
@@ -569,7 +655,7 @@ class Runtime:
             mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
             frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
             lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
-            trigger=self.board.stats if self.board is not None else None)
+            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress)
 
     def _dropped_sets(self) -> int:
         return self._counts["frame_sets"] + self._counts["errors"]
@@ -591,6 +677,29 @@ class Runtime:
         self._in_processing(begin)
         rate = max(self._rate_hz, 1.0)
         return _wait(capture.outcome, capture.frames / rate + REQUEST_TIMEOUT_S)
+
+    def calibrate_wand(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the
+        ``calibrate-wand`` command's); answer at once with the run number and the request. The capture runs in the
+        processing thread, the solve in a thread of its own; the progress and the outcome are published."""
+        if self.replay is not None:
+            raise MocapError("calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
+                             "(mocapd calibrate wand SESSION)")
+        folder = Path(self.config.capture.calibration).parent if self.config.capture.calibration else Path(".")
+        wand_request = live.request(args, directory=folder)
+
+        def begin() -> int:
+            if self._wand is not None:
+                raise MocapError(f"calibrate-wand: run {self._wand.capture.run} is still {self._wand.phase}")
+            self._wand_runs += 1
+            capture = live.WandCapture(wand_request, self.calibration.cameras, run=self._wand_runs,
+                                       start_ns=time.monotonic_ns())
+            self._wand = _WandJob(capture, self.calibration)
+            return capture.run
+
+        run = self._in_processing(begin)
+        log.info("calibrate-wand: run %d: capturing for %g s", run, wand_request.seconds)
+        return {"run": run, "cameras": list(self.camera_ids), **wand_request.describe()}
 
     def load_subject(self, path: str) -> dict[str, Any]:
         subject = load_subject(path, self.markerset)
