@@ -34,6 +34,7 @@ from .model.rigid import Pose
 
 if TYPE_CHECKING:
     from .identify.tracking import LabelledMarkers
+    from .reconstruct.correspond import Markers3D
 
 SCHEMA_VERSION = "1.1"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
@@ -68,6 +69,19 @@ def _vec(v: np.ndarray) -> list[float] | None:
     """A finite array as (nested) lists of floats; None when any element is NaN."""
     v = np.asarray(v, dtype=float)
     return v.tolist() if np.isfinite(v).all() else None
+
+
+def _points(m3: Markers3D) -> tuple[list, list, list]:
+    """Per point of ``m3``, all at once: its position (a list, mm; None when not finite), its residual (mm; None
+    when NaN) and the ids of the cameras whose rays made it (points seen by the same cameras share one list)."""
+    finite = np.isfinite(m3.points_mm).all(axis=1).tolist()
+    xyz = [p if ok else None for p, ok in zip(m3.points_mm.tolist(), finite)]
+    residual = [r if math.isfinite(r) else None for r in m3.ray_mm.tolist()]
+    codes = ((m3.rays >= 0) << np.arange(m3.rays.shape[1])).sum(axis=1).tolist()          # a bit per camera
+    named: dict[int, list[str]] = {}
+    for code in set(codes):
+        named[code] = [cid for k, cid in enumerate(m3.camera_ids) if code >> k & 1]
+    return xyz, residual, [named[code] for code in codes]
 
 
 def _dump(obj: dict[str, Any]) -> bytes:
@@ -121,26 +135,17 @@ def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int
     distance from the point to its rays, mm), the cameras whose rays made it, and flags: ``occluded`` (not seen),
     ``predicted`` (found from the tracker's prediction), ``reidentified`` (labelled again after one or more
     frames unseen)."""
-    m3 = labelled.markers
-    cams = np.asarray(m3.camera_ids)
-
-    def point(i: int) -> tuple[list[float] | None, float | None, list[str]]:
-        return _vec(m3.points_mm[i]), _num(m3.ray_mm[i]), cams[m3.rays[i] >= 0].tolist()
-
+    xyz, residual, seen_by = _points(labelled.markers)
+    predicted = (labelled.markers.predicted >= 0).tolist()
     out = []
-    for j, name in enumerate(labelled.names):
-        i = int(labelled.point[j])
+    for name, i, again in zip(labelled.names, labelled.point.tolist(), labelled.reidentified.tolist()):
         if i < 0:
             out.append({"name": name, "xyz_mm": None, "residual_mm": None, "cameras": [], "flags": ["occluded"]})
             continue
-        xyz, residual, seen_by = point(i)
-        flags = (["predicted"] if m3.predicted[i] >= 0 else []) + (["reidentified"] if labelled.reidentified[j]
-                                                                    else [])
-        out.append({"name": name, "xyz_mm": xyz, "residual_mm": residual, "cameras": seen_by, "flags": flags})
-    unlabelled = []
-    for i in np.asarray(labelled.unlabelled, dtype=int):
-        xyz, residual, seen_by = point(int(i))
-        unlabelled.append({"xyz_mm": xyz, "residual_mm": residual, "cameras": seen_by})
+        flags = (["predicted"] if predicted[i] else []) + (["reidentified"] if again else [])
+        out.append({"name": name, "xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i], "flags": flags})
+    unlabelled = [{"xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i]}
+                  for i in np.asarray(labelled.unlabelled, dtype=int).tolist()]
     return [MARKERS, _dump({"frame": frame_set.frame, "trigger_index": frame_set.index,
                             "t_trigger_ns": frame_set.t_trigger_ns, "t_publish_ns": t_publish_ns,
                             "labelled": out, "unlabelled": unlabelled})]
