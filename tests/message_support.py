@@ -88,6 +88,30 @@ def labelled_markers() -> LabelledMarkers:
     return LabelledMarkers(names, positions, point, reid, np.array([2]), m3)
 
 
+def calibration_progress(phase: str = "capturing", *, run: int = 1) -> messages.CalibrationProgress:
+    """A live wand calibration of the three cameras, 4.5 s into a 10 s capture (``done``: with a result;
+    ``failed``: with an error); cam2 has seen nothing."""
+    cells = np.zeros((6, 8), int)
+    cells[2:4, 1:7] = 12
+    cells[0, 0] = 3
+    cameras = {"cam0": messages.CameraCoverage(140, 30, cells), "cam1": messages.CameraCoverage(120, 30, cells // 2),
+               "cam2": messages.CameraCoverage(0, 0, np.zeros((6, 8), int))}
+    result = error = None
+    if phase == "done":
+        result = {"path": "/cal/wand.toml", "report": "/cal/wand-report", "files": ["report.txt", "coverage.png"],
+                  "frames": 900, "cameras": {cid: {"samples": c.samples, "rms_px": 0.125 if c.samples else None,
+                                                   "coverage": c.coverage} for cid, c in cameras.items()},
+                  "wand_length_mm": 500.0, "wand_mean_mm": 500.012, "wand_sd_mm": 0.241, "wand_frames": 700,
+                  "sigma_px": 0.11, "outliers": 4, "lframe_rms_mm": 0.42, "lframe_frames": 60,
+                  "gcs": {"origin": "the L-frame's origin", "up": "+Z", "anterior": "+Y"},
+                  "moved": {"cam1": {"mm": 40.1, "deg": 10.01}}, "init_s": 0.5, "bundle_s": 3.1, "solve_s": 3.9,
+                  "warnings": ["camera cam2: only 0 wand samples"], "loaded": True}
+    elif phase == "failed":
+        error = "too few wand samples in 20 frame sets: cam2 0"
+    return messages.CalibrationProgress(run, phase, 10.0, 10.0 if phase != "capturing" else 4.5,
+                                        900 if phase != "capturing" else 405, cameras, result, error)
+
+
 def status(**changes) -> messages.Status:
     base = dict(mode="live", recording=False, rate_hz=199.5, frames=1234, cameras=stats(),
                 stages={"assembler": {"dropped": 0}, "publish": {"dropped": 3, "sent": 99}},
@@ -105,7 +129,7 @@ class FakeDaemon:
         self.recording: str | None = None
 
     def status(self) -> messages.Status:
-        return status()
+        return status(calibration=self.calibration)
 
     def description(self) -> messages.Description:
         return messages.Description(MARKERSET, CAMERAS)
@@ -122,6 +146,16 @@ class FakeDaemon:
 
     def load_calibration(self, path: str) -> dict:
         return {"loaded": path}
+
+    calibration: messages.CalibrationProgress | None = None
+    """What ``status`` gives as the live calibration's progress (the tests set it)."""
+    wand_args: dict | None = None
+
+    def calibrate_wand(self, args: dict) -> dict:
+        if args["seconds"] <= 0:
+            raise messages.RequestError("bad-args", "calibrate-wand: seconds: expected more than 0")
+        self.wand_args = args
+        return {"run": 1 if self.calibration is None else self.calibration.run, "seconds": args["seconds"]}
 
     def record_start(self, name: str | None = None) -> dict:
         self.recording = name or "now"

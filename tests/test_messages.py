@@ -12,8 +12,8 @@ import pytest
 import zmq
 
 from conftest import ROOT
-from message_support import (CAMERAS, MARKERSET, frame_set, kinematics, labelled_markers, stats, status,
-                             validate)
+from message_support import (CAMERAS, MARKERSET, calibration_progress, frame_set, kinematics, labelled_markers,
+                             stats, status, validate)
 from mocapd.daemon import messages
 from mocapd.daemon.errors import ProtocolError
 
@@ -32,10 +32,13 @@ def every_message() -> list[list[bytes]]:
     return [messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 400_000, recording=True),
             messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
             messages.status(status(), t_publish_ns=10**12),
-            messages.description(messages.Description(MARKERSET, CAMERAS))]
+            messages.description(messages.Description(MARKERSET, CAMERAS)),
+            messages.status(status(calibration=calibration_progress("done")), t_publish_ns=10**12),
+            *(messages.calibration(calibration_progress(phase), t_publish_ns=10**12)
+              for phase in ("capturing", "solving", "done", "failed"))]
 
 
-@pytest.mark.parametrize("index", range(4))
+@pytest.mark.parametrize("index", range(9))
 def test_every_message_fits_its_schema_and_parses_back(index):
     frames = every_message()[index]
     topic, message = messages.parse(frames)
@@ -92,6 +95,22 @@ def test_status_and_description():
     assert d["markers"] == list(MARKERSET.names) and d["cameras"] == list(CAMERAS)
 
 
+def test_calibration_progress_carries_coverage_time_left_and_the_outcome():
+    _, m = messages.parse(messages.calibration(calibration_progress(), t_publish_ns=7))
+    assert (m["run"], m["method"], m["phase"], m["t_publish_ns"]) == (1, "wand", "capturing", 7)
+    assert (m["seconds"], m["elapsed_s"], m["seconds_left"], m["frames"], m["grid"]) == (10.0, 4.5, 5.5, 405, [8, 6])
+    cam0 = m["cameras"]["cam0"]
+    assert (cam0["samples"], cam0["lframe"], cam0["coverage"]) == (140, 30, 13 / 48)
+    assert cam0["cells"][2] == [0, 12, 12, 12, 12, 12, 12, 0] and cam0["cells"][0][0] == 3 and len(cam0["cells"]) == 6
+    assert m["cameras"]["cam2"]["coverage"] == 0.0 and m["result"] is None and m["error"] is None
+    _, done = messages.parse(messages.calibration(calibration_progress("done"), t_publish_ns=8))
+    assert done["seconds_left"] == 0.0 and done["result"]["loaded"] is True and done["error"] is None
+    _, s = messages.parse(messages.status(status(calibration=calibration_progress("failed")), t_publish_ns=9))
+    assert s["calibration"]["error"].startswith("too few wand samples") and "t_publish_ns" not in s["calibration"]
+    _, s = messages.parse(messages.status(status(), t_publish_ns=9))
+    assert s["calibration"] is None
+
+
 def test_the_schemas_have_teeth():
     _, m = messages.parse(every_message()[0])
     tracked = next(s for s in m["segments"] if s["tracked"])
@@ -102,6 +121,13 @@ def test_the_schemas_have_teeth():
         validate("pose", {**m, "mode": "archive"})
     with pytest.raises(jsonschema.ValidationError):
         validate("reply", {"schema_version": "1.0", "ok": False, "error": {"code": "oops", "message": ""}})
+    _, done = messages.parse(messages.calibration(calibration_progress("done"), t_publish_ns=1))
+    _, failed = messages.parse(messages.calibration(calibration_progress("failed"), t_publish_ns=1))
+    for broken in ({**done, "result": None}, {**failed, "error": None}, {**done, "phase": "finished"},
+                   {**done, "result": {k: v for k, v in done["result"].items() if k != "loaded"}},
+                   {**failed, "cameras": {"cam0": {**failed["cameras"]["cam0"], "coverage": 1.5}}}):
+        with pytest.raises(jsonschema.ValidationError):
+            validate("calibration", broken)
 
 
 def test_round_trip_over_a_real_socket():

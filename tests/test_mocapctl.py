@@ -15,11 +15,13 @@ import time
 import pytest
 import zmq
 
-from message_support import FakeDaemon, MARKERSET, frame_set, kinematics, stats, status, validate
+from message_support import (FakeDaemon, MARKERSET, calibration_progress, frame_set, kinematics, stats, status,
+                             validate)
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig, PublishConfig
 from mocapd.daemon.control import ControlServer, attach
-from mocapd.daemon.mocapctl import CLEAR, EXIT_ERROR, EXIT_TIMEOUT, WatchState, main, render
+from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, WatchState, main, progress_line, render,
+                                    render_calibration)
 from mocapd.daemon.publish import Publisher
 from zmq_support import LOOPBACK_ANY
 
@@ -189,3 +191,89 @@ def test_curve_keys_reach_a_curve_control_server(tmp_path, capsys):
         finally:
             stop.set()
             thread.join(timeout=2)
+
+
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _silent_publisher() -> str:
+    """An endpoint where nothing publishes (calibrate wand then learns the outcome from the status alone)."""
+    with zmq.Context() as ctx, ctx.socket(zmq.REP) as s:
+        s.bind(LOOPBACK_ANY)
+        endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)
+        s.unbind(endpoint)
+    return endpoint
+
+
+def test_the_calibration_view_shows_samples_time_left_and_where_each_camera_saw_the_wand():
+    _, progress = messages.parse(messages.calibration(calibration_progress(), t_publish_ns=1))
+    text = render_calibration(progress)
+    lines = text.splitlines()
+    assert lines[0] == "mocapd calibrate wand  run 1  capturing: 4.5 of 10 s (5.5 s left), 405 frame sets"
+    assert lines[3].split() == ["cam0", "140", "30", "27%"] and lines[5].split() == ["cam2", "0", "0", "0%"]
+    grid = lines.index("cam0      cam1      cam2")
+    assert lines[grid + 1] == "+.......  +.......  ........"              # 3 markers in the top left cell
+    assert lines[grid + 3] == ".######.  .++++++.  ........"             # 12 (cam1: 6) in the middle
+    assert len(lines) == grid + 7
+    line = progress_line(progress)
+    assert line.startswith("calibrate wand run 1: capturing 4.5/10 s, 5.5 s left, 405 frame sets")
+    assert "cam0 140 (27 %), cam1 120 (27 %), cam2 0 (0 %)" in line and line.count("\n") == 1
+
+
+def test_calibrate_wand_prints_the_summary_and_that_the_calibration_was_loaded(control, tmp_path, monkeypatch):
+    endpoint, daemon = control
+    daemon.calibration = calibration_progress("done")
+    monkeypatch.chdir(tmp_path)
+    try:
+        code, out = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds",
+                         "10", "--output", "wand.toml", "--lframe", "none", "--refine"])
+    finally:
+        daemon.calibration = None
+    assert code == 0, out
+    assert daemon.wand_args == {"seconds": 10.0, "output": str(tmp_path / "wand.toml"), "lframe_mm": "none",
+                                "refine": True}
+    lines = out.splitlines()
+    assert lines[0].startswith("calibrate wand run 1: capturing for 10 s")
+    assert lines[1].startswith("calibrate wand run 1: done, 900 frame sets")
+    assert lines[3].split() == ["cam0", "140", "0.125", "27%"] and lines[5].split() == ["cam2", "0", "-", "0%"]
+    assert "wand length 500.012 ± 0.241 mm (SD) over 700 frames, nominal 500 mm; noise σ 0.110 px" in out
+    assert "L-frame found in 60 frame sets, fitted with an RMS of 0.42 mm: up +Z, anterior +Y" in out
+    assert "camera cam1 has moved by 40.1 mm and 10.01° since the running calibration" in out
+    assert "warning: camera cam2: only 0 wand samples" in out
+    assert lines[-1] == ("calibration written to /cal/wand.toml and loaded by the daemon; the report is in "
+                         "/cal/wand-report (report.txt, coverage.png)")
+
+
+def test_calibrate_wand_on_a_terminal_redraws_in_place(control):
+    endpoint, daemon = control
+    daemon.calibration = calibration_progress("done")
+    out = Terminal()
+    try:
+        code = main(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "10"],
+                    out=out)
+    finally:
+        daemon.calibration = None
+    views = out.getvalue().split(CLEAR)
+    assert code == 0 and len(views) == 2
+    assert views[1].startswith("mocapd calibrate wand  run 1  done after 900 frame sets")
+    assert "calibration written to /cal/wand.toml and loaded by the daemon" in views[1]
+
+
+def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(control, capsys):
+    endpoint, daemon = control
+    daemon.calibration = calibration_progress("failed")
+    try:
+        code, out = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "1"])
+    finally:
+        daemon.calibration = None
+    assert code == EXIT_ERROR and "summary" not in out
+    assert capsys.readouterr().err == ("mocapctl calibrate wand: failed: too few wand samples in 20 frame sets: cam2 0 "
+                                       "(the daemon keeps its calibration)\n")
+    code, _ = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "0"])
+    assert code == EXIT_ERROR
+    assert "mocapctl calibrate wand: bad-args: calibrate-wand: seconds: expected more than 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--control", endpoint, "calibrate", "wand"])
+    assert e.value.code == 2
