@@ -41,7 +41,7 @@ typedef struct {
     int32_t n, capacity;
 } Blobs;
 
-/* ---- bright bytes, 8 at a time ---------------------------------------------------------------------------------- */
+/* ---- bright bytes, 8 at a time ----------------------------------------------------------------------------------- */
 
 #define ONES UINT64_C(0x0101010101010101)
 #define HIGH UINT64_C(0x8080808080808080)
@@ -127,7 +127,7 @@ static inline Py_ssize_t next_bright(const uint8_t *row, Py_ssize_t step, Py_ssi
     return w;
 }
 
-/* ---- blobs -------------------------------------------------------------------------------------------------------- */
+/* ---- blobs ------------------------------------------------------------------------------------------------------- */
 
 static int32_t find(Blob *b, int32_t i)
 {
@@ -312,7 +312,7 @@ static Py_ssize_t records(const Blobs *blobs, Py_ssize_t h, Py_ssize_t w, double
     return n;
 }
 
-/* ---- the Python function ------------------------------------------------------------------------------------------ */
+/* ---- the Python function ----------------------------------------------------------------------------------------- */
 
 /* A 2-D buffer of one-byte items of one of `formats`; 0, or -1 with an exception set (and the view released). */
 static int get_image(PyObject *obj, Py_buffer *view, const char *name, const char *formats)
