@@ -292,42 +292,16 @@ def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[s
         out.write(f"calibrate wand run {run}: capturing for {seconds:g} s: lay the L-frame on the floor, take it "
                   "away, wave the wand through the volume\n")
         out.flush()
-        latest: dict | None = None
-        deadline = time.monotonic() + seconds + outcome_timeout_s
-        next_poll = next_draw = next_line = 0.0
-        shown_phase = None
-        while latest is None or latest["phase"] not in TERMINAL:
-            now = time.monotonic()
-            if now > deadline:
-                print(f"mocapctl calibrate wand: no outcome within {outcome_timeout_s:g} s after the capture",
-                      file=sys.stderr)
-                return EXIT_TIMEOUT
-            changed = False
-            if sub.poll(100):
-                _, message = messages.parse(sub.recv_multipart())
-                if message["run"] == run:
-                    latest, changed = message, True
-            if now >= next_poll:                       # the outcome, even if its message was missed
-                status = call(conn, ctx, "status", {})
-                if not status.ok:
-                    print(f"mocapctl calibrate wand: status: {status.code}: {status.message}", file=sys.stderr)
-                    return EXIT_ERROR
-                progress = status.result.get("calibration")
-                if progress is not None and progress["run"] == run and (latest is None
-                                                                        or progress["phase"] in TERMINAL):
-                    latest, changed = progress, True
-                next_poll = now + STATUS_POLL_S
-            if latest is None or not changed:
-                continue
-            final = latest["phase"] in TERMINAL
-            if tty and (now >= next_draw or final):
-                out.write(CLEAR + render_calibration(latest))
-                next_draw = now + REDRAW_S
-            elif not tty and (now >= next_line or latest["phase"] != shown_phase):
-                out.write(progress_line(latest))
-                next_line = now + PLAIN_EVERY_S
-            shown_phase = latest["phase"]
-            out.flush()
+        try:
+            latest = _follow(conn, ctx, out, sub, run, tty=tty,
+                             deadline=time.monotonic() + seconds + outcome_timeout_s)
+        except KeyboardInterrupt:
+            print(f"\nmocapctl calibrate wand: interrupted; the daemon goes on with run {run} (its outcome will be in "
+                  "mocapctl status, calibration)", file=sys.stderr)
+            raise
+    if latest is None:
+        print(f"mocapctl calibrate wand: no outcome within {outcome_timeout_s:g} s after the capture", file=sys.stderr)
+        return EXIT_TIMEOUT
     if latest["phase"] == "failed":
         print(f"mocapctl calibrate wand: failed: {latest['error']} (the daemon keeps its calibration)",
               file=sys.stderr)
@@ -335,6 +309,45 @@ def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[s
     out.write(summary_text(latest["result"]))
     out.flush()
     return 0
+
+
+def _follow(conn: Connection, ctx: zmq.Context, out: TextIO, sub: zmq.Socket, run: int, *, tty: bool,
+            deadline: float) -> dict | None:
+    """Show the progress of calibration ``run`` until its outcome (the last progress, ``done`` or ``failed``), from
+    the ``calibration`` messages and the status; None when ``deadline`` (monotonic s) passes first."""
+    latest: dict | None = None
+    next_poll = next_draw = next_line = 0.0
+    shown_phase = None
+    while latest is None or latest["phase"] not in TERMINAL:
+        now = time.monotonic()
+        if now > deadline:
+            return None
+        changed = False
+        if sub.poll(100):
+            _, message = messages.parse(sub.recv_multipart())
+            if message["run"] == run:
+                latest, changed = message, True
+        if now >= next_poll:                       # the outcome, even if its message was missed
+            status = call(conn, ctx, "status", {})
+            if not status.ok:
+                raise MocapError(f"status: {status.code}: {status.message}")
+            progress = status.result.get("calibration")
+            if progress is not None and progress["run"] == run and (latest is None
+                                                                    or progress["phase"] in TERMINAL):
+                latest, changed = progress, True
+            next_poll = now + STATUS_POLL_S
+        if latest is None or not changed:
+            continue
+        final = latest["phase"] in TERMINAL
+        if tty and (now >= next_draw or final):
+            out.write(CLEAR + render_calibration(latest))
+            next_draw = now + REDRAW_S
+        elif not tty and (now >= next_line or latest["phase"] != shown_phase):
+            out.write(progress_line(latest))
+            next_line = now + PLAIN_EVERY_S
+        shown_phase = latest["phase"]
+        out.flush()
+    return latest
 
 
 # --- command line -------------------------------------------------------------------------------------------------

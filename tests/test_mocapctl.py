@@ -277,3 +277,9 @@ def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(con
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate", "wand"])
     assert e.value.code == 2
+    # A daemon that never tells the outcome: given up on after the capture and --outcome-timeout-s.
+    started = time.monotonic()
+    code, _ = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "0.5",
+                   "--outcome-timeout-s", "0.5"])
+    assert code == EXIT_TIMEOUT and 1.0 <= time.monotonic() - started < 5
+    assert "no outcome within 0.5 s after the capture" in capsys.readouterr().err
