@@ -16,8 +16,10 @@ The method, chosen for speed (``bench/bench_detect.py``):
    for its whole length: the cameras' threads detect at the same time.
 2. A few numpy calls over the records: the equivalent diameter, the roundness √(λ₂/λ₁) of the second moments, and
    the filters.
-3. A blob much longer than wide is two markers merged: only these blobs' boxes are gathered from the frame (rare),
-   and each is split in two by a weighted 2-means along its long axis; both halves are flagged ``SPLIT``. A blob
+3. A blob much longer than wide is two markers merged: only these blobs' boxes are gathered from the frame (in the
+   simulator's walk, one camera frame in two or three has one), and each is split in two by the exact weighted
+   2-means of its pixels along its long axis (all cuts scored at once, no iterations); both halves are flagged
+   ``SPLIT``. A blob
    touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs outside
    the size limits, or not round enough to be one or two markers, are dropped.
 4. Centroids are undistorted with the camera's calibration before they leave the camera thread.
@@ -176,28 +178,32 @@ def _windows(image: np.ndarray, rows: int, cols: int) -> np.ndarray:
                                            writeable=False)
 
 
-def _split(weight: np.ndarray, centres: np.ndarray, angle: np.ndarray, iterations: int = 8
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Two centroids per merged blob by weighted 2-means along its long axis (at ``angle`` ``(K,)`` rad): ``(2K, 2)``
-    px (from each patch's corner) and their areas ``(2K,)``, the K halves on the positive side of the axis first,
-    then the K others."""
-    axis = np.column_stack([np.cos(angle), np.sin(angle)])
-    v, u = np.arange(weight.shape[1], dtype=np.float64)[:, None], np.arange(weight.shape[2], dtype=np.float64)
-    along = (u - centres[:, 0, None, None]) * axis[:, 0, None, None] + (v - centres[:, 1, None, None]) * axis[:, 1, None, None]
-    split = np.zeros(len(weight))
-    for _ in range(iterations):
-        upper = np.where(along > split[:, None, None], weight, 0.0)
-        lower = weight - upper
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mid = 0.5 * ((upper * along).sum(axis=(1, 2)) / upper.sum(axis=(1, 2))
-                         + (lower * along).sum(axis=(1, 2)) / lower.sum(axis=(1, 2)))
-        split = np.nan_to_num(mid)
+def _split(weight: np.ndarray, centres: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two centroids per merged blob, split across its long axis (at ``angle`` ``(K,)`` rad, through its weighted
+    centroid ``centres`` ``(K, 2)`` px from each patch's corner) by the exact weighted 2-means of the pixels'
+    positions along that axis: of every cut between consecutive positions, the one with the largest
+    between-halves variance, W₁W₂(m₂ − m₁)², found for all cuts at once from cumulative sums. ``weight`` is
+    ``(K, Sv, Su)``. Returns the halves' centroids ``(2K, 2)`` px (from each patch's corner) and areas ``(2K,)``, the
+    K halves on the positive side of the axis first, then the K others."""
+    k, rows, cols = weight.shape
+    w = weight.reshape(k, -1).astype(np.float64)
+    v, u = np.divmod(np.arange(rows * cols, dtype=np.float64), cols)
+    along = (u - centres[:, :1]) * np.cos(angle)[:, None] + (v - centres[:, 1:]) * np.sin(angle)[:, None]   # (K, P)
+    order = np.argsort(along, axis=1)
+    position, w_sorted = np.take_along_axis(along, order, axis=1), np.take_along_axis(w, order, axis=1)
+    w_low, s_low = np.cumsum(w_sorted, axis=1), np.cumsum(w_sorted * position, axis=1)   # the lower half: up to here
+    w_high, s_high = w_low[:, -1:] - w_low, s_low[:, -1:] - s_low
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gap = s_high / w_high - s_low / w_low
+        between = np.nan_to_num(w_low * w_high * gap * gap)
+    cut = np.take_along_axis(position, between.argmax(axis=1)[:, None], axis=1)     # the lower half's last position
+    upper = along > cut
     cents, areas = [], []
-    for part in (upper, lower):
-        m0 = part.sum(axis=(1, 2))
+    for part in (np.where(upper, w, 0.0), np.where(upper, 0.0, w)):
+        m0 = part.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            cents.append(np.column_stack([(part * u).sum(axis=(1, 2)) / m0, (part * v).sum(axis=(1, 2)) / m0]))
-        areas.append(np.count_nonzero(part, axis=(1, 2)).astype(float))
+            cents.append(np.column_stack([part @ u / m0, part @ v / m0]))
+        areas.append(np.count_nonzero(part, axis=1).astype(float))
     return np.concatenate(cents), np.concatenate(areas)
 
 
