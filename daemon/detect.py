@@ -17,7 +17,7 @@ The method, chosen for speed (``bench/bench_detect.py``):
 2. A few numpy calls over the records: the equivalent diameter, the roundness √(λ₂/λ₁) of the second moments, and
    the filters.
 3. A blob much longer than wide is two markers merged: only these blobs' boxes are gathered from the frame (in the
-   simulator's walk, one camera frame in two or three has one), and each is split in two by the exact weighted
+   simulator's walk, 55 % of the camera frames have one), and each is split in two by the exact weighted
    2-means of its pixels along its long axis (all cuts scored at once, no iterations); both halves are flagged
    ``SPLIT``. A blob
    touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs outside
