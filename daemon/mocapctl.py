@@ -262,7 +262,7 @@ def summary_text(result: dict) -> str:
         lines.append(f"L-frame found in {result['lframe_frames']} frame sets, fitted with an RMS of "
                      f"{result['lframe_rms_mm']:.2f} mm: up {gcs['up']}, anterior {gcs['anterior']}")
     else:
-        lines.append(f"no L-frame: the origin is {gcs['origin']} (up {gcs['up']})")
+        lines.append(f"without an L-frame: origin: {gcs['origin']}; up: {gcs['up']}, anterior: {gcs['anterior']}")
     for cid, m in result["moved"].items():
         lines.append(f"camera {cid} has moved by {_f(m['mm'], '.1f')} mm and {_f(m['deg'], '.2f')}° since the "
                      "running calibration")
