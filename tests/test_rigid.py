@@ -11,11 +11,16 @@ from mocapd.daemon.model import rigid
 seeds = st.integers(0, 2**32 - 1)
 
 
+def assume_not_collinear(points):
+    """Hypothesis discards the rare draws of markers too close to a line to fix a rotation."""
+    centred = points - points.mean(axis=0)
+    assume(np.sqrt(np.linalg.eigvalsh(centred.T @ centred)[:2].sum() / len(points)) > 10 * rigid.COLLINEAR_MM)
+
+
 def random_cloud(rng, n):
-    """N random markers in a 300 mm box; hypothesis discards the rare draws too close to a line to fix a rotation."""
+    """N random markers in a 300 mm box, not (nearly) collinear."""
     cloud = rng.uniform(-150, 150, size=(n, 3))
-    centred = cloud - cloud.mean(axis=0)
-    assume(np.sqrt(np.linalg.eigvalsh(centred.T @ centred)[:2].sum() / n) > 10 * rigid.COLLINEAR_MM)
+    assume_not_collinear(cloud)
     return cloud
 
 
@@ -39,6 +44,7 @@ def test_random_rigid_motion_is_recovered(seed, n, frames):
 def test_fit_with_missing_markers_uses_the_visible_ones(seed):
     rng = np.random.default_rng(seed)
     cloud = random_cloud(rng, 5)
+    assume_not_collinear(cloud[2:])                  # the three that frame 1 sees
     R = Rotation.random(5, random_state=seed).as_matrix()
     O = rng.uniform(-500, 500, size=(5, 3))
     measured = cloud @ R + O[:, None, :]
