@@ -8,8 +8,8 @@ of ``frame_buffers`` buffers in shared memory, which the camera hands out as a d
 is valid until ``frame_buffers`` more of its camera's have been rendered.
 
 Each worker builds the same world from the same spec (the truth of an instant is computed in each worker that renders
-it), so the frames are bit for bit those rendered in process. A request is ``(camera, t_s, exposure_us, gain_db)``,
-the reply the index of the buffer rendered, or the text of the worker's error.
+it), so the frames are bit for bit those rendered in process. A request is ``(t_s, exposure_us, gain_db)``,
+sent on the camera's own link, the reply the index of the buffer rendered, or the text of the worker's error.
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ import os
 import socket
 import subprocess
 import sys
-import threading
-from multiprocessing.connection import Connection
+from multiprocessing.connection import Connection, wait
 
 import numpy as np
 
@@ -36,8 +35,10 @@ START_TIMEOUT_S = 60.0
 
 class RenderWorkers:
     """``spec.render_processes`` worker processes rendering the frames of a world of ``spec`` (a
-    :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 1). :meth:`render` is safe from many threads;
-    :meth:`close` stops the workers and frees the shared memory."""
+    :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 1), for ``cameras`` cameras. Each camera has its
+    own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it back to back,
+    and no camera waits for another's reply. :meth:`render` is for one thread per camera; :meth:`close` stops the
+    workers and frees the shared memory."""
 
     def __init__(self, spec, cameras: int):
         w, h = spec.rig.resolution
@@ -48,19 +49,27 @@ class RenderWorkers:
             os.ftruncate(fd, int(np.prod(shape)))
         self._buffers = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(shape) for fd in self._files]
         serial = dataclasses.replace(spec, render_processes=0)
-        self._links: list[Connection] = []
-        self._locks = [threading.Lock() for _ in range(n)]
+        self._links: list[Connection | None] = [None] * cameras
+        self._control: list[Connection] = []
         self._processes: list[subprocess.Popen] = []
         try:
             for k in range(n):
-                mine, theirs = socket.socketpair()
-                files = {i: self._files[i] for i in range(k, cameras, n)}
+                control, theirs = socket.socketpair()
+                inherited, mine = [theirs], {}
+                for i in range(k, cameras, n):
+                    mine[i], inherited_link = socket.socketpair()
+                    inherited.append(inherited_link)
+                cameras_of_k = {i: (self._files[i], link.fileno()) for i, link in zip(mine, inherited[1:])}
                 self._processes.append(subprocess.Popen(
-                    [sys.executable, "-m", __name__, str(theirs.fileno())], pass_fds=[theirs.fileno(), *files.values()]))
-                theirs.close()
-                self._links.append(Connection(mine.detach()))
-                self._links[-1].send((serial, files))
-            for k, link in enumerate(self._links):
+                    [sys.executable, "-m", __name__, str(theirs.fileno())],
+                    pass_fds=[*(x.fileno() for x in inherited), *(f for f, _ in cameras_of_k.values())]))
+                for x in inherited:
+                    x.close()
+                self._control.append(Connection(control.detach()))
+                for i, link in mine.items():
+                    self._links[i] = Connection(link.detach())
+                self._control[-1].send((serial, cameras_of_k))
+            for k, link in enumerate(self._control):
                 try:
                     if not link.poll(START_TIMEOUT_S):
                         raise DeviceError(f"sim: render worker {k} did not start within {START_TIMEOUT_S:.0f} s")
@@ -75,13 +84,12 @@ class RenderWorkers:
         log.info("sim: %d cameras rendered by %d worker processes", cameras, n)
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
-        """Camera ``camera``'s ``(h, w)`` uint8 frame at ``t_s``: a read-only view of its buffer in shared memory.
-        DeviceError when its worker has gone."""
-        k = camera % len(self._links)
+        """Camera ``camera``'s ``(h, w)`` uint8 frame at ``t_s``: a read-only view of its buffer in shared memory
+        (the interpreter lock is free while the worker renders). DeviceError when its worker has gone."""
+        k = camera % len(self._control)
         try:
-            with self._locks[k]:                  # one request at a time on a worker's pipe (the GIL is free meanwhile)
-                self._links[k].send((camera, t_s, exposure_us, gain_db))
-                reply = self._links[k].recv()
+            self._links[camera].send((t_s, exposure_us, gain_db))
+            reply = self._links[camera].recv()
         except (EOFError, OSError) as e:
             raise DeviceError(f"sim: render worker {k} has gone ({e or type(e).__name__})") from e
         if isinstance(reply, str):
@@ -91,56 +99,67 @@ class RenderWorkers:
         return frame
 
     def close(self) -> None:
-        for link in self._links:
+        for link in self._control:
             try:
                 link.send(None)
             except OSError:
                 pass
-            link.close()
+        for link in (*self._control, *self._links):
+            if link is not None:
+                link.close()
         for process in self._processes:
             try:
                 process.wait(timeout=2.0)
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
-        self._links, self._processes = [], []
+        self._control, self._links, self._processes = [], [], []
         self._buffers = []                          # the mappings go with the last frame a consumer holds
         for fd in self._files:
             os.close(fd)
         self._files = []
 
 
-def _serve(link: Connection) -> None:
-    """A worker: given ``(spec, files)`` first, the world of ``spec``, rendering the cameras of ``files`` (camera
-    index → the file descriptor of its buffers' shared memory, inherited) into them until told to stop (None) or
-    the link closes."""
+def _serve(control: Connection) -> None:
+    """A worker: given ``(spec, cameras)`` first (camera index → the inherited file descriptors of its buffers'
+    shared memory and of its link), the world of ``spec``, rendering each camera's frames into its buffers as its
+    link asks, until told to stop (None) or the control link closes."""
     from .render import FramePool
     from .world import SimWorld
 
-    spec, files = link.recv()
+    spec, cameras = control.recv()
     try:
         world = SimWorld(spec)
         w, h = spec.rig.resolution
-        for i, fd in files.items():
-            buffers = np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
+        links = {}
+        for i, (buffers_fd, link_fd) in cameras.items():
+            buffers = np.frombuffer(mmap.mmap(buffers_fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
             world.pools[i] = FramePool(world.renderers[i], spec.frame_buffers, buffers=buffers)
+            links[Connection(link_fd)] = i
     except Exception as e:                          # the parent says which worker and why
-        link.send(f"{type(e).__name__}: {e}")
+        control.send(f"{type(e).__name__}: {e}")
         return
-    link.send("ready")
-    while True:
-        try:
-            request = link.recv()
-        except (EOFError, OSError):
-            break
-        if request is None:
-            break
-        camera, t_s, exposure_us, gain_db = request
-        try:
-            world.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
-            link.send(world.pools[camera].latest)
-        except Exception as e:                      # a request that fails is answered, and the worker goes on
-            link.send(f"{type(e).__name__}: {e}")
+    control.send("ready")
+    while links:
+        for link in wait([control, *links]):
+            if link is control:
+                try:
+                    if control.recv() is None:
+                        return
+                except (EOFError, OSError):
+                    return
+                continue
+            camera = links[link]
+            try:
+                t_s, exposure_us, gain_db = link.recv()
+            except (EOFError, OSError):
+                del links[link]
+                continue
+            try:
+                world.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+                link.send(world.pools[camera].latest)
+            except Exception as e:                  # a request that fails is answered, and the worker goes on
+                link.send(f"{type(e).__name__}: {e}")
 
 
 if __name__ == "__main__":
