@@ -1,4 +1,4 @@
-/* _blobscan: the marker detector's single pass over a camera frame (see daemon/detect.py).
+/* _blobscan: the marker detector's passes over a camera frame (see daemon/detect.py).
  *
  * scan(pixels, threshold, keep=None) -> bytes
  *
@@ -15,14 +15,26 @@
  * the intensity-weighted centroid u, v (px; pixel centres at integer coordinates), the pixel count, the weighted
  * central second moments uu, vv, uv (px²), the bounding box x0, y0, x1, y1 (px, ends exclusive) and 1.0 where the
  * blob touches the image border (else 0.0).
+ *
+ * split(pixels, threshold, boxes, centres, angles, keep=None) -> bytes
+ *
+ * Each of K merged blobs (two markers seen as one) cut in two across its long axis: the pixels of its box brighter
+ * than the threshold and kept, weighing w = I − threshold as in scan, are read once, projected on the axis at its
+ * angle through its centroid and sorted by that position (a stable merge sort); of the cuts between consecutive
+ * distinct positions, the one with the largest between-halves variance W₁·W₂·(m₂ − m₁)² is the exact weighted
+ * 2-means of the positions. The result is 2K records of HALF_FIELDS float64: the K halves on the positive side of
+ * the axis, then the K others, each its weighted centroid u, v (px) and its pixel count. Without the interpreter
+ * lock too.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 
 #define RECORD_FIELDS 11
+#define HALF_FIELDS 3
 
 typedef struct {
     int64_t s0, su, sv, suu, svv, suv; /* Σw, Σw·du, Σw·dv, Σw·du², Σw·dv², Σw·du·dv with du = u − ou, dv = v − ov */
@@ -312,22 +324,177 @@ static Py_ssize_t records(const Blobs *blobs, Py_ssize_t h, Py_ssize_t w, double
     return n;
 }
 
-/* ---- the Python function ----------------------------------------------------------------------------------------- */
+/* ---- the split of merged blobs ---------------------------------------------------------------------------------- */
 
-/* A 2-D buffer of one-byte items of one of `formats`; 0, or -1 with an exception set (and the view released). */
-static int get_image(PyObject *obj, Py_buffer *view, const char *name, const char *formats)
+typedef struct {
+    double along;   /* px along the long axis, from the blob's centroid */
+    int32_t du, dv; /* px from the box's corner */
+    int32_t w;      /* I − threshold */
+} Pixel;
+
+/* p[0, n) sorted by `along`, stably (ties stay in row order): runs of 8 by insertion, then merged bottom-up between
+ * p and `scratch` (n more). Returns whichever of the two holds the result. */
+static Pixel *sort_along(Pixel *p, Pixel *scratch, Py_ssize_t n)
+{
+    Pixel *from = p, *to = scratch;
+    for (Py_ssize_t lo = 0; lo < n; lo += 8) {
+        const Py_ssize_t hi = lo + 8 < n ? lo + 8 : n;
+        for (Py_ssize_t i = lo + 1; i < hi; i++) {
+            const Pixel x = p[i];
+            Py_ssize_t j = i;
+            for (; j > lo && p[j - 1].along > x.along; j--)
+                p[j] = p[j - 1];
+            p[j] = x;
+        }
+    }
+    for (Py_ssize_t width = 8; width < n; width *= 2) {
+        Pixel *tmp;
+        for (Py_ssize_t lo = 0; lo < n; lo += 2 * width) {
+            const Py_ssize_t mid = lo + width < n ? lo + width : n, hi = lo + 2 * width < n ? lo + 2 * width : n;
+            Py_ssize_t a = lo, b = mid, k = lo;
+            while (a < mid && b < hi)
+                to[k++] = from[b].along < from[a].along ? from[b++] : from[a++]; /* the left one first on a tie */
+            while (a < mid)
+                to[k++] = from[a++];
+            while (b < hi)
+                to[k++] = from[b++];
+        }
+        tmp = from;
+        from = to;
+        to = tmp;
+    }
+    return from;
+}
+
+/* One half's record from its sums Σw, Σw·du, Σw·dv and pixel count: u, v (px) and the count; NaN, NaN, 0 if empty. */
+static void half_record(const int64_t sums[4], Py_ssize_t x0, Py_ssize_t y0, double *out)
+{
+    const double s0 = (double)sums[0];
+    out[0] = sums[0] ? (double)x0 + (double)sums[1] / s0 : Py_NAN;
+    out[1] = sums[0] ? (double)y0 + (double)sums[2] / s0 : Py_NAN;
+    out[2] = (double)sums[3];
+}
+
+/* One merged blob: the pixels of its box [x0, x1) × [y0, y1) brighter than t (and kept), projected on the axis at
+ * `angle` (rad) through (cu, cv) (px, from the box's corner), and cut at the exact weighted 2-means of those
+ * positions. Its halves' records go to upper (the positive side) and lower. `p` and `scratch` hold the box's area.
+ * Called without the interpreter lock. */
+static void split_blob(const uint8_t *pixels, Py_ssize_t row_step, Py_ssize_t col_step, const uint8_t *keep,
+                       Py_ssize_t keep_row_step, Py_ssize_t keep_col_step, int t, Py_ssize_t x0, Py_ssize_t y0,
+                       Py_ssize_t x1, Py_ssize_t y1, double cu, double cv, double angle, Pixel *p, Pixel *scratch,
+                       double *upper, double *lower)
+{
+    const double c = cos(angle), s = sin(angle);
+    double total_w = 0, total_s = 0, low_w = 0, low_s = 0, best = -1.0;
+    int64_t sums[2][4] = {{0, 0, 0, 0}, {0, 0, 0, 0}}; /* the lower half's and the upper's */
+    Py_ssize_t n = 0, cut;
+
+    for (Py_ssize_t y = y0; y < y1; y++) {
+        const uint8_t *row = pixels + y * row_step;
+        const uint8_t *keep_row = keep ? keep + y * keep_row_step : NULL;
+        for (Py_ssize_t x = x0; x < x1; x++) {
+            const int value = row[x * col_step];
+            if (value <= t || (keep_row && !keep_row[x * keep_col_step]))
+                continue;
+            p[n].du = (int32_t)(x - x0);
+            p[n].dv = (int32_t)(y - y0);
+            p[n].w = value - t;
+            p[n].along = ((double)p[n].du - cu) * c + ((double)p[n].dv - cv) * s;
+            n++;
+        }
+    }
+    p = sort_along(p, scratch, n);
+
+    /* A cut after p[i] (the lower half: p[0..i]) is scored only where the next position differs, so the halves are
+     * those on either side of a position; the first of the best is kept. Sums in sorted order, as cumulative sums
+     * would make them. No cut (fewer than two distinct positions): all in the lower half. */
+    for (Py_ssize_t i = 0; i < n; i++) {
+        total_w += p[i].w;
+        total_s += (double)p[i].w * p[i].along;
+    }
+    cut = n - 1;
+    for (Py_ssize_t i = 0; i + 1 < n; i++) {
+        low_w += p[i].w;
+        low_s += (double)p[i].w * p[i].along;
+        if (p[i + 1].along > p[i].along) {
+            const double high_w = total_w - low_w, high_s = total_s - low_s;
+            const double gap = high_s / high_w - low_s / low_w;
+            const double between = low_w * high_w * gap * gap;
+            if (between > best) {
+                best = between;
+                cut = i;
+            }
+        }
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        int64_t *h = sums[i > cut];
+        h[0] += p[i].w;
+        h[1] += (int64_t)p[i].w * p[i].du;
+        h[2] += (int64_t)p[i].w * p[i].dv;
+        h[3]++;
+    }
+    half_record(sums[1], x0, y0, upper);
+    half_record(sums[0], x0, y0, lower);
+}
+
+/* ---- the Python functions ---------------------------------------------------------------------------------------- */
+
+/* A 2-D buffer of one-byte items of one of `formats`; 0, or -1 with an exception set (and the view released). `func`
+ * names the caller in the error. */
+static int get_image(PyObject *obj, Py_buffer *view, const char *func, const char *name, const char *formats)
 {
     if (PyObject_GetBuffer(obj, view, PyBUF_STRIDES | PyBUF_FORMAT) < 0)
         return -1;
     if (view->ndim != 2 || view->itemsize != 1 || view->format == NULL || strlen(view->format) != 1 ||
         strchr(formats, view->format[0]) == NULL) {
-        PyErr_Format(PyExc_TypeError, "scan: %s must be a 2-D array of %s, not %d-D of format '%s'", name,
+        PyErr_Format(PyExc_TypeError, "%s: %s must be a 2-D array of %s, not %d-D of format '%s'", func, name,
                      formats[0] == 'B' && formats[1] == '\0' ? "uint8" : "uint8 or bool", view->ndim,
                      view->format ? view->format : "B");
         PyBuffer_Release(view);
         return -1;
     }
     return 0;
+}
+
+/* The frame arguments of scan and split: the (H, W) uint8 `pixels`, a `threshold` within 0-254 and `keep`, None or
+ * an (H, W) uint8 or bool array, of an image small enough for exact moments. 0, or -1 with an exception set and no
+ * view held; on success the caller releases `pixels`, and `keep` where *have_keep. */
+static int get_frame(const char *func, PyObject *pixels_obj, int threshold, PyObject *keep_obj, Py_buffer *pixels,
+                     Py_buffer *keep, int *have_keep)
+{
+    *have_keep = 0;
+    if (threshold < 0 || threshold > 254) {
+        PyErr_Format(PyExc_ValueError, "%s: threshold must be within 0-254, not %d", func, threshold);
+        return -1;
+    }
+    if (get_image(pixels_obj, pixels, func, "pixels", "B") < 0)
+        return -1;
+    if (keep_obj != Py_None) {
+        if (get_image(keep_obj, keep, func, "keep", "B?") < 0)
+            goto fail;
+        *have_keep = 1;
+        if (keep->shape[0] != pixels->shape[0] || keep->shape[1] != pixels->shape[1]) {
+            PyErr_Format(PyExc_ValueError, "%s: keep is %zdx%zd px, pixels %zdx%zd", func, keep->shape[1],
+                         keep->shape[0], pixels->shape[1], pixels->shape[0]);
+            goto fail;
+        }
+    }
+    {
+        /* Every sum stays exact in int64 (and every coordinate in int32): 255·m²·H·W, doubled for the merges. */
+        const Py_ssize_t h = pixels->shape[0], w = pixels->shape[1];
+        const double m = (double)(h > w ? h : w);
+        if (4.0 * 255.0 * m * m * (double)h * (double)w >= 9.2e18) {
+            PyErr_Format(PyExc_ValueError, "%s: an image of %zdx%zd px is too large for exact moments", func, w, h);
+            goto fail;
+        }
+    }
+    return 0;
+fail:
+    if (*have_keep)
+        PyBuffer_Release(keep);
+    *have_keep = 0;
+    PyBuffer_Release(pixels);
+    return -1;
 }
 
 PyDoc_STRVAR(scan_doc,
@@ -344,7 +511,7 @@ static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
     static char *keywords[] = {"pixels", "threshold", "keep", NULL};
     PyObject *pixels_obj, *keep_obj = Py_None, *result = NULL;
     Py_buffer pixels, keep;
-    int threshold, have_keep = 0, failed = 0;
+    int threshold, have_keep, failed = 0;
     Py_ssize_t h, w, n = 0;
     Blobs blobs = {NULL, 0, 0};
     Run *runs = NULL;
@@ -353,32 +520,10 @@ static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
 
     if (!PyArg_ParseTupleAndKeywords(args, kwargs, "Oi|O:scan", keywords, &pixels_obj, &threshold, &keep_obj))
         return NULL;
-    if (threshold < 0 || threshold > 254) {
-        PyErr_Format(PyExc_ValueError, "scan: threshold must be within 0-254, not %d", threshold);
+    if (get_frame("scan", pixels_obj, threshold, keep_obj, &pixels, &keep, &have_keep) < 0)
         return NULL;
-    }
-    if (get_image(pixels_obj, &pixels, "pixels", "B") < 0)
-        return NULL;
-    if (keep_obj != Py_None) {
-        if (get_image(keep_obj, &keep, "keep", "B?") < 0)
-            goto done;
-        have_keep = 1;
-        if (keep.shape[0] != pixels.shape[0] || keep.shape[1] != pixels.shape[1]) {
-            PyErr_Format(PyExc_ValueError, "scan: keep is %zdx%zd px, pixels %zdx%zd", keep.shape[1], keep.shape[0],
-                         pixels.shape[1], pixels.shape[0]);
-            goto done;
-        }
-    }
     h = pixels.shape[0];
     w = pixels.shape[1];
-    {
-        /* Every sum stays exact in int64 (and every coordinate in int32): 255·m²·H·W, doubled for the merges. */
-        const double m = (double)(h > w ? h : w);
-        if (4.0 * 255.0 * m * m * (double)h * (double)w >= 9.2e18) {
-            PyErr_Format(PyExc_ValueError, "scan: an image of %zdx%zd px is too large for exact moments", w, h);
-            goto done;
-        }
-    }
 
     Py_BEGIN_ALLOW_THREADS
     blobs.capacity = 64;
@@ -399,7 +544,6 @@ static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
         PyErr_NoMemory();
     else
         result = PyBytes_FromStringAndSize((const char *)out, n * RECORD_FIELDS * (Py_ssize_t)sizeof(double));
-done:
     PyMem_RawFree(out);
     PyMem_RawFree(runs);
     PyMem_RawFree(blobs.blob);
@@ -409,8 +553,141 @@ done:
     return result;
 }
 
+/* A float64 buffer of `ndim` dimensions (any strides), the second of `cols` items; 0, or -1 with an exception set
+ * (and the view released). */
+static int get_doubles(PyObject *obj, Py_buffer *view, const char *name, int ndim, Py_ssize_t cols)
+{
+    if (PyObject_GetBuffer(obj, view, PyBUF_STRIDES | PyBUF_FORMAT) < 0)
+        return -1;
+    if (view->ndim != ndim || view->format == NULL || strcmp(view->format, "d") != 0 ||
+        (ndim == 2 && view->shape[1] != cols)) {
+        if (ndim == 2)
+            PyErr_Format(PyExc_TypeError, "split: %s must be a (K, %zd) array of float64, not %d-D of format '%s'",
+                         name, cols, view->ndim, view->format ? view->format : "B");
+        else
+            PyErr_Format(PyExc_TypeError, "split: %s must be a (K,) array of float64, not %d-D of format '%s'", name,
+                         view->ndim, view->format ? view->format : "B");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* Item (i, j) of a float64 buffer from get_doubles (j = 0 for a 1-D one). */
+static inline double item(const Py_buffer *view, Py_ssize_t i, Py_ssize_t j)
+{
+    double x;
+    memcpy(&x, (const char *)view->buf + i * view->strides[0] + (view->ndim == 2 ? j * view->strides[1] : 0), sizeof x);
+    return x;
+}
+
+PyDoc_STRVAR(split_doc,
+             "split(pixels, threshold, boxes, centres, angles, keep=None) -> bytes\n\n"
+             "Each of K merged blobs of the (H, W) uint8 image `pixels` cut in two across its long axis, without the\n"
+             "interpreter lock. `boxes` (K, 4) float64: x0, y0, x1, y1 (whole px, ends exclusive, within the image),\n"
+             "as scan gives them; `centres` (K, 2) float64: the blobs' centroids u, v (px); `angles` (K,) float64:\n"
+             "their long axes (rad, from the u axis towards v). The pixels of a box brighter than `threshold` (0-254)\n"
+             "and not where `keep` (as for scan) is 0, weighing I - threshold, are projected on the axis through the\n"
+             "centroid and cut where the between-halves variance W1*W2*(m2 - m1)^2 is largest: the exact weighted\n"
+             "2-means of their positions, cut only between distinct positions (the first of equal best cuts).\n\n"
+             "Returns 2K records of 3 float64: the K halves on the positive side of the axis, then the K others,\n"
+             "each its weighted centroid u, v (px) and its pixel count. A box with fewer than two distinct positions\n"
+             "is not cut: its positive half is NaN, NaN, 0 and the other holds all its pixels (NaN, NaN, 0 if none).");
+
+static PyObject *split(PyObject *module, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"pixels", "threshold", "boxes", "centres", "angles", "keep", NULL};
+    PyObject *pixels_obj, *boxes_obj, *centres_obj, *angles_obj, *keep_obj = Py_None, *result = NULL;
+    Py_buffer pixels, keep, boxes, centres, angles;
+    int threshold, have_keep, views = 0, failed = 0;
+    Py_ssize_t h, w, k, largest = 0;
+    Pixel *p = NULL, *scratch = NULL;
+    double *out;
+    (void)module;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OiOOO|O:split", keywords, &pixels_obj, &threshold, &boxes_obj,
+                                     &centres_obj, &angles_obj, &keep_obj))
+        return NULL;
+    if (get_frame("split", pixels_obj, threshold, keep_obj, &pixels, &keep, &have_keep) < 0)
+        return NULL;
+    if (get_doubles(boxes_obj, &boxes, "boxes", 2, 4) < 0)
+        goto done;
+    views++;
+    if (get_doubles(centres_obj, &centres, "centres", 2, 2) < 0)
+        goto done;
+    views++;
+    if (get_doubles(angles_obj, &angles, "angles", 1, 0) < 0)
+        goto done;
+    views++;
+    k = boxes.shape[0];
+    if (centres.shape[0] != k || angles.shape[0] != k) {
+        PyErr_Format(PyExc_ValueError, "split: %zd boxes, %zd centres and %zd angles", k, centres.shape[0],
+                     angles.shape[0]);
+        goto done;
+    }
+    h = pixels.shape[0];
+    w = pixels.shape[1];
+    for (Py_ssize_t i = 0; i < k; i++) {
+        const double x0 = item(&boxes, i, 0), y0 = item(&boxes, i, 1), x1 = item(&boxes, i, 2),
+                     y1 = item(&boxes, i, 3);
+        if (!(0 <= x0 && x0 <= x1 && x1 <= (double)w && 0 <= y0 && y0 <= y1 && y1 <= (double)h) ||
+            x0 != floor(x0) || y0 != floor(y0) || x1 != floor(x1) || y1 != floor(y1)) {
+            PyObject *box = Py_BuildValue("(dddd)", x0, y0, x1, y1);
+            if (box != NULL) {
+                PyErr_Format(PyExc_ValueError, "split: box %zd is %R, not whole pixels within the %zdx%zd image", i,
+                             box, w, h);
+                Py_DECREF(box);
+            }
+            goto done;
+        }
+        if (!isfinite(item(&centres, i, 0)) || !isfinite(item(&centres, i, 1)) || !isfinite(item(&angles, i, 0))) {
+            PyErr_Format(PyExc_ValueError, "split: the centre or the angle of blob %zd is not finite", i);
+            goto done;
+        }
+        if ((Py_ssize_t)((x1 - x0) * (y1 - y0)) > largest)
+            largest = (Py_ssize_t)((x1 - x0) * (y1 - y0));
+    }
+    result = PyBytes_FromStringAndSize(NULL, 2 * k * HALF_FIELDS * (Py_ssize_t)sizeof(double));
+    if (result == NULL)
+        goto done;
+    out = (double *)PyBytes_AS_STRING(result); /* not yet seen by anyone else: written without the lock */
+
+    Py_BEGIN_ALLOW_THREADS
+    p = PyMem_RawMalloc(((size_t)largest + 1) * sizeof(Pixel));
+    scratch = PyMem_RawMalloc(((size_t)largest + 1) * sizeof(Pixel));
+    failed = p == NULL || scratch == NULL;
+    for (Py_ssize_t i = 0; i < k && !failed; i++) {
+        const Py_ssize_t x0 = (Py_ssize_t)item(&boxes, i, 0), y0 = (Py_ssize_t)item(&boxes, i, 1);
+        split_blob(pixels.buf, pixels.strides[0], pixels.strides[1], have_keep ? keep.buf : NULL,
+                   have_keep ? keep.strides[0] : 0, have_keep ? keep.strides[1] : 0, threshold, x0, y0,
+                   (Py_ssize_t)item(&boxes, i, 2), (Py_ssize_t)item(&boxes, i, 3), item(&centres, i, 0) - (double)x0,
+                   item(&centres, i, 1) - (double)y0, item(&angles, i, 0), p, scratch, out + i * HALF_FIELDS,
+                   out + (k + i) * HALF_FIELDS);
+    }
+    Py_END_ALLOW_THREADS
+
+    if (failed) {
+        Py_CLEAR(result);
+        PyErr_NoMemory();
+    }
+done:
+    PyMem_RawFree(scratch);
+    PyMem_RawFree(p);
+    if (views > 2)
+        PyBuffer_Release(&angles);
+    if (views > 1)
+        PyBuffer_Release(&centres);
+    if (views > 0)
+        PyBuffer_Release(&boxes);
+    if (have_keep)
+        PyBuffer_Release(&keep);
+    PyBuffer_Release(&pixels);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"scan", (PyCFunction)(void (*)(void))scan, METH_VARARGS | METH_KEYWORDS, scan_doc},
+    {"split", (PyCFunction)(void (*)(void))split, METH_VARARGS | METH_KEYWORDS, split_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -422,7 +699,7 @@ static PyModuleDef_Slot slots[] = {
 };
 
 static struct PyModuleDef module_def = {
-    PyModuleDef_HEAD_INIT, "_blobscan", "The marker detector's single pass over a camera frame (daemon/detect.py).",
+    PyModuleDef_HEAD_INIT, "_blobscan", "The marker detector's passes over a camera frame (daemon/detect.py).",
     0, methods, slots, NULL, NULL, NULL,
 };
 

@@ -16,12 +16,12 @@ The method, chosen for speed (``bench/bench_detect.py``):
    for its whole length: the cameras' threads detect at the same time.
 2. A few numpy calls over the records: the equivalent diameter, the roundness √(λ₂/λ₁) of the second moments, and
    the filters.
-3. A blob much longer than wide is two markers merged: only these blobs' boxes are gathered from the frame (in the
-   simulator's walk, 55 % of the camera frames have one), and each is split in two by the exact weighted
-   2-means of its pixels along its long axis (all cuts scored at once, no iterations); both halves are flagged
-   ``SPLIT``. A blob
-   touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs outside
-   the size limits, or not round enough to be one or two markers, are dropped.
+3. A blob much longer than wide is two markers merged (in the simulator's walk, 55 % of the camera frames have one):
+   it is split in two by a second function in C (``_blobscan.split``, also without the lock) that reads only these
+   blobs' boxes, projects their pixels on the long axis and cuts them at the exact weighted 2-means of those
+   positions (the pixels sorted along the axis, every cut scored, no iterations); both halves are flagged ``SPLIT``.
+   A blob touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs
+   outside the size limits, or not round enough to be one or two markers, are dropped.
 4. Centroids are undistorted with the camera's calibration before they leave the camera thread.
 
 Pixel (u, v) has its centre at integer coordinates (OpenCV).
@@ -122,7 +122,7 @@ class Detector:
 
     def measure(self, pixels: np.ndarray, records: np.ndarray) -> tuple[np.ndarray, ...]:
         """:meth:`blobs` from the ``records`` of :meth:`scan`: the filters, and the split of merged blobs (their
-        boxes read again from ``pixels``)."""
+        boxes read again from ``pixels``: the positive side's halves first, then the others)."""
         s = self.settings
         centres, area = records[:, :2], records[:, 2]
         suu, svv, suv = records[:, 3], records[:, 4], records[:, 5]
@@ -138,73 +138,14 @@ class Detector:
         flags = edge * np.uint8(Flag.EDGE)
         out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
         if merged.any():
-            boxes = records[merged, 6:10].astype(np.intp)
-            weight, corners = _gather(pixels, boxes, s.threshold_dn, self._keep)
             angle = 0.5 * np.arctan2(2 * suv[merged], suu[merged] - svv[merged])              # the long axis
-            halves, areas = _split(weight, centres[merged] - corners, angle)
-            halves += np.tile(corners, (2, 1))
+            halves = np.frombuffer(_blobscan.split(pixels, s.threshold_dn, records[merged, 6:10], centres[merged],
+                                                   angle, self._keep), np.float64).reshape(-1, 3)
+            areas = halves[:, 2]
             out = [np.concatenate([a, b]) for a, b in zip(out, (
-                halves, areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
+                halves[:, :2], areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
                 np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
         return tuple(out)
-
-
-def _gather(pixels: np.ndarray, boxes: np.ndarray, threshold: int, keep: np.ndarray | None
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``(K, 4)`` boxes' ``(x0, y0, x1, y1)`` (px, ends exclusive) pixels at once: ``(K, Sv, Su)`` uint8 weights,
-    each pixel's brightness above ``threshold`` (0 at or below it, outside its box, and where ``keep``, ``(H, W)``
-    uint8, is 0: under the reflection mask), and the ``(K, 2)`` (u, v) px corners of the patches (a box's own, but
-    for a box near the far edges: its patch ends there)."""
-    h, w = pixels.shape
-    starts, extents = boxes[:, [1, 0]], boxes[:, [3, 2]] - boxes[:, [1, 0]]    # (K, 2) v, u
-    size = extents.max(axis=0)
-    origins = np.minimum(starts, (h, w) - size)
-    weight = _windows(pixels, *size)[origins[:, 0], origins[:, 1]]            # one gather, in C
-    if keep is not None:
-        weight *= _windows(keep, *size)[origins[:, 0], origins[:, 1]]
-    flat = weight.reshape(len(boxes), -1)
-    cv2.subtract(flat, threshold, dst=flat)                                   # saturates at 0
-    steps, first = np.arange(size.max()), (starts - origins)[:, :, None]
-    inside = ((steps >= first) & (steps < first + extents[:, :, None])).view(np.uint8)      # (K, 2, S): v, u
-    weight *= np.einsum("nv,nu->nvu", inside[:, 0, :size[0]], inside[:, 1, :size[1]])
-    return weight, origins[:, ::-1]
-
-
-def _windows(image: np.ndarray, rows: int, cols: int) -> np.ndarray:
-    """``(H − rows + 1, W − cols + 1, rows, cols)`` read-only view: the window of that size at each pixel of
-    ``image``, as its top-left corner."""
-    h, w = image.shape
-    return np.lib.stride_tricks.as_strided(image, (h - rows + 1, w - cols + 1, rows, cols), image.strides * 2,
-                                           writeable=False)
-
-
-def _split(weight: np.ndarray, centres: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two centroids per merged blob, split across its long axis (at ``angle`` ``(K,)`` rad, through its weighted
-    centroid ``centres`` ``(K, 2)`` px from each patch's corner) by the exact weighted 2-means of the pixels'
-    positions along that axis: of every cut between consecutive positions, the one with the largest
-    between-halves variance, W₁W₂(m₂ − m₁)², found for all cuts at once from cumulative sums. ``weight`` is
-    ``(K, Sv, Su)``. Returns the halves' centroids ``(2K, 2)`` px (from each patch's corner) and areas ``(2K,)``, the
-    K halves on the positive side of the axis first, then the K others."""
-    k, rows, cols = weight.shape
-    w = weight.reshape(k, -1).astype(np.float64)
-    v, u = np.divmod(np.arange(rows * cols, dtype=np.float64), cols)
-    along = (u - centres[:, :1]) * np.cos(angle)[:, None] + (v - centres[:, 1:]) * np.sin(angle)[:, None]   # (K, P)
-    order = np.argsort(along, axis=1)
-    position, w_sorted = np.take_along_axis(along, order, axis=1), np.take_along_axis(w, order, axis=1)
-    w_low, s_low = np.cumsum(w_sorted, axis=1), np.cumsum(w_sorted * position, axis=1)   # the lower half: up to here
-    w_high, s_high = w_low[:, -1:] - w_low, s_low[:, -1:] - s_low
-    with np.errstate(invalid="ignore", divide="ignore"):
-        gap = s_high / w_high - s_low / w_low
-        between = np.nan_to_num(w_low * w_high * gap * gap)
-    cut = np.take_along_axis(position, between.argmax(axis=1)[:, None], axis=1)     # the lower half's last position
-    upper = along > cut
-    cents, areas = [], []
-    for part in (np.where(upper, w, 0.0), np.where(upper, 0.0, w)):
-        m0 = part.sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cents.append(np.column_stack([part @ u / m0, part @ v / m0]))
-        areas.append(np.count_nonzero(part, axis=1).astype(float))
-    return np.concatenate(cents), np.concatenate(areas)
 
 
 def reflection_mask(frames: list[np.ndarray], *, threshold_dn: int = 40, grow_px: int = 3) -> np.ndarray:

@@ -1,5 +1,6 @@
-"""The detector's single pass in C (``mocapd.daemon._blobscan``): blobs against scipy's 8-connected labelling, the
-shapes that union-find must join, borders, masks, thresholds, strides, exactness, and the interpreter lock."""
+"""The detector's passes in C (``mocapd.daemon._blobscan``). ``scan``: blobs against scipy's 8-connected labelling, the
+shapes that union-find must join, borders, masks, thresholds, strides, exactness, and the interpreter lock. ``split``:
+merged blobs' halves against the same weighted 2-means in numpy, ties, masks, borders, bad arguments, the lock."""
 
 import sys
 import threading
@@ -12,6 +13,7 @@ from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
 from mocapd.daemon import _blobscan
+from mocapd.sim.render import SpotRenderer
 
 FIELDS = ("u", "v", "area", "uu", "vv", "uv", "x0", "y0", "x1", "y1", "edge")
 
@@ -242,5 +244,224 @@ def test_the_pass_lets_other_threads_run():
         sys.setswitchinterval(interval)
     ticks = np.array(ticks)
     # Ticks in the middle third of a pass: none could happen there if the pass held the lock.
+    inside = [np.count_nonzero((ticks > a + (b - a) / 3) & (ticks < b - (b - a) / 3)) for a, b in windows]
+    assert max(inside) > 10, inside
+
+
+# ---- split -----------------------------------------------------------------------------------------------------------
+
+def split(pixels, threshold, boxes, centres, angles, keep=None) -> np.ndarray:
+    """The ``(2K, 3)`` halves: u, v (px) and pixel count, the K positive-side halves first."""
+    out = _blobscan.split(pixels, threshold, np.asarray(boxes, np.float64), np.asarray(centres, np.float64),
+                          np.asarray(angles, np.float64), keep)
+    return np.frombuffer(out, np.float64).reshape(-1, 3)
+
+
+def reference_split(pixels, threshold, boxes, centres, angles, keep=None) -> np.ndarray:
+    """The same halves in numpy, one blob at a time: the detector's former ``_split``. Each pixel of the box weighs
+    its brightness above the threshold (0 at or below it, or masked); every cut between consecutive positions along
+    the axis is scored W₁W₂(m₂ − m₁)² from cumulative sums, and the halves are either side of the best one's
+    position."""
+    halves = np.zeros((2, len(boxes), 3))
+    for k, ((x0, y0, x1, y1), (cu, cv), angle) in enumerate(zip(np.asarray(boxes, int), centres, angles)):
+        patch = pixels[y0:y1, x0:x1].astype(np.float64)
+        bright = patch > threshold
+        if keep is not None:
+            bright &= keep[y0:y1, x0:x1].astype(bool)
+        w = np.where(bright, patch - threshold, 0.0).ravel()
+        v, u = np.divmod(np.arange(w.size, dtype=np.float64), max(x1 - x0, 1))
+        along = (u - (cu - x0)) * np.cos(angle) + (v - (cv - y0)) * np.sin(angle)
+        order = np.argsort(along, kind="stable")
+        position, w_sorted = along[order], w[order]
+        w_low, s_low = np.cumsum(w_sorted), np.cumsum(w_sorted * position)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w_high, s_high = w_low[-1:] - w_low, s_low[-1:] - s_low
+            gap = s_high / w_high - s_low / w_low
+            between = np.nan_to_num(w_low * w_high * gap * gap)
+            upper = along > (position[between.argmax()] if w.size else 0.0)
+            for side, part in enumerate((np.where(upper, w, 0.0), np.where(upper, 0.0, w))):
+                halves[side, k] = part @ u / part.sum() + x0, part @ v / part.sum() + y0, np.count_nonzero(part)
+    return halves.reshape(-1, 3)
+
+
+def long_axes(records: np.ndarray) -> np.ndarray:
+    """The long axes (rad) of scan's records, as the detector takes them."""
+    return 0.5 * np.arctan2(2 * records[:, 5], records[:, 3] - records[:, 4])
+
+
+def merged_pairs(seed: int, pairs: int = 12, size=(640, 480)) -> np.ndarray:
+    """A noisy frame of ``pairs`` touching pairs of markers (3–14 px, any direction, their brightness unequal)."""
+    rng = np.random.default_rng(seed)
+    grid = np.stack(np.meshgrid(np.linspace(50, size[0] - 50, 4), np.linspace(50, size[1] - 50, 3)), -1)
+    first = grid.reshape(-1, 2)[:pairs] + rng.uniform(-10, 10, (pairs, 2))
+    diameters = rng.uniform(3, 14, (pairs, 2))
+    direction = rng.uniform(0, 2 * np.pi, pairs)
+    gap = diameters.mean(axis=1) * rng.uniform(0.6, 1.1, pairs)
+    second = first + gap[:, None] * np.column_stack([np.cos(direction), np.sin(direction)])
+    renderer = SpotRenderer(size, read_noise_dn=3.0, shot_noise=0.3, seed=seed)
+    return renderer.render(np.concatenate([first, second]), diameters.T.ravel(), rng.uniform(100, 250, 2 * pairs))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_merged_pairs_split_as_the_numpy_2_means_does(seed):
+    image = merged_pairs(seed)
+    records = scan(image, 40)
+    blobs = records[records[:, 2] >= 12]             # the pairs, not the noise's specks
+    assert len(blobs) >= 10
+    boxes, centres, angles = blobs[:, 6:10], blobs[:, :2], long_axes(blobs)
+    halves = split(image, 40, boxes, centres, angles)
+    np.testing.assert_allclose(halves, reference_split(image, 40, boxes, centres, angles), rtol=0, atol=1e-9)
+    k = len(blobs)
+    assert np.all(halves[:, 2] > 0)
+    # Every pixel of the box above the threshold is in one half or the other; the positive side's half comes first.
+    bright = [np.count_nonzero(image[int(y0):int(y1), int(x0):int(x1)] > 40) for x0, y0, x1, y1 in boxes]
+    np.testing.assert_array_equal(halves[:k, 2] + halves[k:, 2], bright)
+    axis = np.column_stack([np.cos(angles), np.sin(angles)])
+    assert np.all(np.sum((halves[:k, :2] - centres) * axis, axis=1) > 0)
+    assert np.all(np.sum((halves[k:, :2] - centres) * axis, axis=1) < 0)
+    # One blob at a time gives the same halves as all at once.
+    for i in range(k):
+        np.testing.assert_array_equal(split(image, 40, boxes[i:i + 1], centres[i:i + 1], angles[i:i + 1]),
+                                      halves[[i, k + i]])
+
+
+def test_two_equal_squares_side_by_side_are_cut_between_them():
+    """On the u axis every column is a tie: the cut falls between columns, the best one between the squares."""
+    image = np.zeros((12, 20), np.uint8)
+    image[3:9, 3:9] = 140
+    image[3:9, 9:15] = 90
+    (record,) = scan(image, 40)
+    assert long_axes(record[None])[0] == 0.0
+    halves = split(image, 40, record[None, 6:10], record[None, :2], [0.0])
+    np.testing.assert_allclose(halves, [[11.5, 5.5, 36], [5.5, 5.5, 36]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(halves, reference_split(image, 40, record[None, 6:10], record[None, :2], [0.0]),
+                               rtol=0, atol=1e-12)
+    turned = split(image.T.copy(), 40, [record[[7, 6, 9, 8]]], [record[[1, 0]]], [np.pi / 2])
+    np.testing.assert_allclose(turned, [[5.5, 11.5, 36], [5.5, 5.5, 36]], rtol=0, atol=1e-12)
+
+
+def test_fewer_than_two_positions_are_not_cut():
+    image = np.zeros((5, 5), np.uint8)
+    image[2, 1] = 90
+    image[2, 3] = 60
+    column = image.T.copy()                          # two pixels, one position along the u axis
+    np.testing.assert_allclose(split(column, 40, [[0, 0, 5, 5]], [[2, 2]], [0.0]), [[np.nan, np.nan, 0],
+                                                                                   [2, 11 / 7, 2]])
+    halves = split(image, 40, [[0, 0, 5, 5], [1, 1, 1, 4], [0, 0, 1, 1]], [[2, 2]] * 3, [0.0] * 3)
+    np.testing.assert_allclose(halves, [[3, 2, 1], [np.nan, np.nan, 0], [np.nan, np.nan, 0],
+                                        [1, 2, 1], [np.nan, np.nan, 0], [np.nan, np.nan, 0]])
+    single = split(image, 40, [[2, 1, 4, 4]], [[3, 2]], [0.3])
+    np.testing.assert_allclose(single, [[np.nan, np.nan, 0], [3, 2, 1]])
+    assert _blobscan.split(image, 40, np.zeros((0, 4)), np.zeros((0, 2)), np.zeros(0)) == b""
+
+
+def test_the_mask_cuts_a_blob_and_its_pixels_weigh_nothing():
+    image = merged_pairs(3, pairs=1, size=(120, 100))
+    records = scan(image, 40)
+    (blob,) = records[records[:, 2] >= 12]
+    x0, y0, x1, y1 = blob[6:10].astype(int)
+    keep = np.ones(image.shape, bool)
+    keep[:, (x0 + x1) // 2 - 1:(x0 + x1) // 2 + 1] = False     # a masked stripe across the box
+    keep[y0 + 1, x0:x1] = False                                  # and along it
+    args = blob[None, 6:10], blob[None, :2], long_axes(blob[None])
+    masked = split(image, 40, *args, keep)
+    np.testing.assert_allclose(masked, reference_split(image, 40, *args, keep), rtol=0, atol=1e-9)
+    assert masked[:, 2].sum() == np.count_nonzero((image > 40) & keep & box_mask(image.shape, blob[6:10]))
+    dark = np.where(keep, image, 255).astype(np.uint8)          # masked pixels as bright as can be: still nothing
+    np.testing.assert_array_equal(split(dark, 40, *args, keep.view(np.uint8)), masked)
+    np.testing.assert_array_equal(split(np.where(keep, image, 0).astype(np.uint8), 40, *args), masked)
+    none = split(image, 40, *args, np.zeros(image.shape, bool))
+    np.testing.assert_array_equal(none[:, 2], [0, 0])
+
+
+def box_mask(shape, box) -> np.ndarray:
+    inside = np.zeros(shape, bool)
+    x0, y0, x1, y1 = np.asarray(box, int)
+    inside[y0:y1, x0:x1] = True
+    return inside
+
+
+@pytest.mark.parametrize("where", [(0.8, 30.0), (59.2, 30.0), (40.0, 0.5), (40.0, 47.3), (1.0, 1.0), (58.5, 46.6)])
+def test_boxes_at_the_image_border(where):
+    renderer = SpotRenderer((60, 48), read_noise_dn=2.0, seed=1)
+    u, v = where
+    image = renderer.render(np.array([[u, v], [u + 5 * np.sign(30 - u), v + 4 * np.sign(24 - v)]]),
+                            np.array([8.0, 7.0]), np.array([220.0, 160.0]))
+    records = scan(image, 40)
+    blob = records[np.argmax(records[:, 2])]
+    assert blob[10] == 1                             # it touches the border
+    x0, y0, x1, y1 = blob[6:10]
+    assert x0 == 0 or y0 == 0 or x1 == 60 or y1 == 48
+    for boxes in (blob[None, 6:10], np.array([[0, 0, 60, 48]])):        # its box, and the whole image
+        args = boxes, blob[None, :2], long_axes(blob[None])
+        np.testing.assert_allclose(split(image, 40, *args), reference_split(image, 40, *args), rtol=0, atol=1e-9)
+
+
+def test_views_with_any_strides_split_as_their_copies():
+    image = merged_pairs(5)
+    records = scan(image, 40)
+    blobs = records[records[:, 2] >= 12]
+    angles = long_axes(blobs)
+    expected = split(image, 40, blobs[:, 6:10], blobs[:, :2], angles)
+    seen = np.ascontiguousarray(image.T).T                       # the same pixels, column by column
+    keep = np.ones(image.shape[::-1], bool).T
+    halves = _blobscan.split(seen, 40, blobs[:, 6:10], blobs[:, :2], angles[::-1].copy()[::-1], keep)
+    np.testing.assert_array_equal(np.frombuffer(halves, np.float64).reshape(-1, 3), expected)
+
+
+def test_bad_split_arguments_are_refused_clearly():
+    image = np.zeros((10, 20), np.uint8)
+    boxes, centres, angles = np.array([[2.0, 3, 8, 7]]), np.array([[5.0, 5]]), np.array([0.1])
+    with pytest.raises(ValueError, match="split: threshold must be within 0-254, not 255"):
+        _blobscan.split(image, 255, boxes, centres, angles)
+    with pytest.raises(TypeError, match="split: pixels must be a 2-D array of uint8"):
+        _blobscan.split(image.astype(np.int16), 40, boxes, centres, angles)
+    with pytest.raises(ValueError, match="split: keep is 20x9 px, pixels 20x10"):
+        _blobscan.split(image, 40, boxes, centres, angles, np.ones((9, 20), bool))
+    with pytest.raises(TypeError, match=r"split: boxes must be a \(K, 4\) array of float64, not 2-D of format '[lq]'"):
+        _blobscan.split(image, 40, boxes.astype(np.int64), centres, angles)
+    with pytest.raises(TypeError, match=r"split: boxes must be a \(K, 4\) array of float64, not 2-D"):
+        _blobscan.split(image, 40, boxes[:, :3], centres, angles)
+    with pytest.raises(TypeError, match=r"split: centres must be a \(K, 2\) array of float64, not 1-D"):
+        _blobscan.split(image, 40, boxes, centres[0], angles)
+    with pytest.raises(TypeError, match=r"split: angles must be a \(K,\) array of float64, not 2-D"):
+        _blobscan.split(image, 40, boxes, centres, angles[:, None])
+    with pytest.raises(ValueError, match="split: 1 boxes, 2 centres and 1 angles"):
+        _blobscan.split(image, 40, boxes, np.tile(centres, (2, 1)), angles)
+    for box in ([2, 3, 21, 7], [-1, 3, 8, 7], [2, 3, 8, 11], [8, 3, 2, 7], [2, 3.5, 8, 7], [2, 3, 8, np.nan]):
+        with pytest.raises(ValueError, match=r"split: box 0 is \(.*\), not whole pixels within the 20x10 image"):
+            _blobscan.split(image, 40, np.array([box], np.float64), centres, angles)
+    for centre, angle in (([np.nan, 5.0], 0.1), ([5.0, 5.0], np.inf)):
+        with pytest.raises(ValueError, match="split: the centre or the angle of blob 0 is not finite"):
+            _blobscan.split(image, 40, boxes, np.array([centre]), np.array([angle]))
+    with pytest.raises(ValueError, match="split: an image of 20000x20000 px is too large for exact moments"):
+        _blobscan.split(np.lib.stride_tricks.as_strided(np.zeros(1, np.uint8), (20000, 20000), (0, 0)), 40,
+                        boxes, centres, angles)
+
+
+def test_the_split_lets_other_threads_run():
+    """While one thread splits a very large blob, another runs Python: the split holds no interpreter lock."""
+    rng = np.random.default_rng(2)
+    image = rng.integers(41, 256, (700, 700), dtype=np.uint8)     # 490,000 pixels to sort: some 30 ms a split
+    args = np.array([[0.0, 0, 700, 700]]), np.array([[350.0, 350]]), np.array([0.3])
+    windows, ticks = [], []
+
+    def worker():
+        for _ in range(4):
+            start = time.perf_counter()
+            _blobscan.split(image, 40, *args)
+            windows.append((start, time.perf_counter()))
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    try:
+        thread = threading.Thread(target=worker)
+        thread.start()
+        while thread.is_alive():
+            ticks.append(time.perf_counter())
+        thread.join()
+    finally:
+        sys.setswitchinterval(interval)
+    ticks = np.array(ticks)
     inside = [np.count_nonzero((ticks > a + (b - a) / 3) & (ticks < b - (b - a) / 3)) for a, b in windows]
     assert max(inside) > 10, inside
