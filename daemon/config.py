@@ -14,6 +14,7 @@ A dataclass field may carry limits in its metadata with :func:`setting`. Support
 from __future__ import annotations
 
 import collections.abc
+import copyreg
 import dataclasses
 import math
 import tomllib
@@ -23,6 +24,16 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 from .errors import ConfigError
+
+
+
+def _read_only(table: dict) -> types.MappingProxyType:
+    return types.MappingProxyType(table)
+
+
+# The tables of a loaded file are read-only mapping proxies; they pickle as their contents, so that whatever holds
+# them (a calibration, a marker set) can go to a worker process (.worker).
+copyreg.pickle(types.MappingProxyType, lambda proxy: (_read_only, (dict(proxy),)))
 
 T = TypeVar("T")
 
@@ -137,8 +148,7 @@ def _convert(tp: Any, value: Any, source: str, path: str) -> Any:
         if not isinstance(value, dict):
             _fail(source, path, "a table", value)
         key_type, value_type = typing.get_args(tp)
-        return types.MappingProxyType(
-            {k: _convert(value_type, v, source, _join(path, k)) for k, v in value.items()})
+        return _read_only({k: _convert(value_type, v, source, _join(path, k)) for k, v in value.items()})
     if tp is bool:
         if isinstance(value, bool):
             return value

@@ -1,6 +1,6 @@
 """The processing stage: one :class:`~mocapd.daemon.assemble.FrameSet` → labelled 3-D markers, segment poses and
-joint angles (DESIGN.md: reconstructor → identifier → segment model). A plain object: the live runtime calls it
-from its processing thread, a replay from its own loop, with the same results for the same frame sets.
+joint angles (DESIGN.md: reconstructor → identifier → segment model). A plain object: the runtime runs it in a process of its own
+(:mod:`.process_worker`), live and in a replay, with the same results for the same frame sets.
 
 Until a subject is calibrated (or loaded) the markers are reconstructed and tracked but not labelled, and there are
 no poses: :attr:`Result.kinematics` is None.
@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+import time
+from collections.abc import Mapping, Sequence
 
-from .assemble import FrameSet
+from . import messages
+from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
 from .errors import CalibrationError
 from .identify.pipeline import MarkerPipeline
@@ -30,6 +32,19 @@ class Result:
     frame_set: FrameSet
     labelled: LabelledMarkers
     kinematics: Kinematics | None
+
+
+def messages_of(result: Result, counters: Mapping[str, CameraSyncStats], *, mode: messages.Mode,
+                recording: bool) -> list[list[bytes]]:
+    """The messages of ``result``, ready to publish: ``pose`` (with the per-camera ``counters``; once there is a
+    subject) and ``markers``, stamped with the time they are made."""
+    fs = result.frame_set
+    out = []
+    if result.kinematics is not None:
+        out.append(messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(), mode=mode,
+                                 recording=recording))
+    out.append(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
+    return out
 
 
 class Processor:

@@ -54,7 +54,8 @@ from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, Se
 from .model.markerset import MarkerSet, markerset_text
 from .model.subject import Subject, dumps_subject, load_subject, save_subject
 from .notify import Notifier, status_line
-from .process import Processor, Result
+from .process_worker import ProcessWorker
+from .worker import WorkerLost
 from .publish import Publisher
 from .record.recorder import Recorder
 from .record.records import RawFrame
@@ -226,8 +227,6 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.camera_ids = calibration.ids
         self.stopping = threading.Event()
-        self.processor = Processor(calibration, markerset, subject=subject,
-                                   min_markers=config.model.min_tracking_markers)
         self.assembler = make_assembler(self.camera_ids, config.sync)
         self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
         self.frame_sets: queue.Queue[FrameSet] = queue.Queue(config.pipeline.frame_sets)
@@ -238,6 +237,9 @@ class Runtime:
         self.publisher = Publisher(config.publish, context=self._context)
         self.control = ControlServer(config.control, context=self._context)
         attach(self.control, self)
+        self.processor = ProcessWorker(calibration, markerset, subject=subject,
+                                       min_markers=config.model.min_tracking_markers)
+        """The processing stage, in a worker process of its own (:mod:`.process_worker`)."""
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._static: _StaticCapture | None = None
         self._wand: _WandJob | None = None
@@ -247,7 +249,7 @@ class Runtime:
         """The latest progress (or outcome) of a live calibration that was published, for ``status``."""
         self._threads: list[threading.Thread] = []
         self._pulse_stream = None
-        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0, "process_us": 0,
+        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0,
                         "publish_us": 0, "assemble_us": 0}
         self._latency_ns: deque[int] = deque(maxlen=100_000)
         self._latency = messages.Latency()
@@ -340,6 +342,7 @@ class Runtime:
             if t.is_alive():
                 log.error("thread %s did not stop within %.0f s", t.name, JOIN_TIMEOUT_S)
         self._close_devices()
+        self.processor.close()
         if self.recorder is not None:
             self.recorder.stop()
         self.control.close()
@@ -495,43 +498,32 @@ class Runtime:
             wand.capture.add(frame_set)
             wand.last_trigger_ns = max(wand.last_trigger_ns, frame_set.t_trigger_ns)
         counters = self.assembler.stats if self.replay is None else self._replayed.pop(frame_set.frame, {})
+        recorder = self.recorder
         try:
-            result = self.processor.process(frame_set)
+            published = self.processor.messages(frame_set, counters, mode=self.mode,
+                                                recording=recorder is not None and recorder.recording)
+        except WorkerLost:
+            raise
         except Exception:                           # one bad frame set never stops the stream
             self._counts["errors"] += 1
             if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
                 log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
             return
-        processed_ns = time.thread_time_ns()
         self._counts["processed"] += 1
         self._frames += 1
-        self._publish(result, counters)
-        self._counts["process_us"] += (processed_ns - started_ns) // 1000
-        self._counts["publish_us"] += (time.thread_time_ns() - processed_ns) // 1000
+        for message in published:
+            self.publisher.publish(message)
+        if self.replay is None:
+            self._latency_ns.append(time.monotonic_ns() - frame_set.t_complete_ns)
+        if recorder is not None:
+            recorder.add_frame_set(frame_set, published)
+        self._counts["publish_us"] += (time.thread_time_ns() - started_ns) // 1000
         if not self._ready and frame_set.complete:
             self._ready = True
             self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
             log.info("ready: first complete frame set (frame %d)", frame_set.frame)
         if self._static is not None:
             self._capture_static(frame_set)
-
-    def _publish(self, result: Result, counters: Mapping[str, CameraSyncStats]) -> None:
-        """Publish ``result`` (with the per-camera ``counters`` its pose message carries) and hand it to the
-        recorder."""
-        fs = result.frame_set
-        recorder = self.recorder
-        recording = recorder is not None and recorder.recording
-        published = []
-        if result.kinematics is not None:
-            published.append(messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(),
-                                           mode=self.mode, recording=recording))
-        published.append(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
-        for message in published:
-            self.publisher.publish(message)
-        if self.replay is None:
-            self._latency_ns.append(time.monotonic_ns() - fs.t_complete_ns)
-        if recorder is not None:
-            recorder.add_frame_set(fs, published)
 
     def _capture_static(self, frame_set: FrameSet) -> None:
         capture = self._static
@@ -554,11 +546,10 @@ class Runtime:
                 self._static = dataclasses.replace(capture, sets=[], outcome=concurrent.futures.Future(),
                                                    failures=capture.failures + 1)
             return
-        labelled = self.processor.pipeline.static_labels
+        missing = self.processor.static_missing
         result = {"frames": len(capture.sets), "first_frame": capture.sets[0].frame,
-                  "markers": len(self.markerset.names) - len(labelled.missing),
-                  "missing": list(labelled.missing), "calibrated": capture.calibrate,
-                  "path": capture.path if capture.calibrate else None}
+                  "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
+                  "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
         log.info("static pose labelled from frames %d-%d: %d of %d markers%s", capture.sets[0].frame,
                  capture.sets[-1].frame, result["markers"], len(self.markerset.names),
                  "; subject calibrated" if capture.calibrate else "")
@@ -641,7 +632,7 @@ class Runtime:
                                 "processed": self._counts["processed"], "errors": self._counts["errors"],
                                 "labelled": int(self.processor.labelled),
                                 "subject": int(self.processor.subject is not None),
-                                "busy_us": self._counts["process_us"]}
+                                "busy_us": self.processor.cpu_us}
         stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent,
                              "busy_us": self._counts["publish_us"]}
         recorder = self.recorder

@@ -19,18 +19,14 @@ import logging
 import mmap
 import os
 import socket
-import subprocess
-import sys
 from multiprocessing.connection import Connection, wait
 
 import numpy as np
 
+from mocapd.daemon import worker
 from mocapd.daemon.errors import DeviceError
 
 log = logging.getLogger(__name__)
-
-START_TIMEOUT_S = 60.0
-"""A worker starts a fresh interpreter and imports numpy, OpenCV and SciPy: on a busy 2-core machine, seconds."""
 
 
 class RenderWorkers:
@@ -51,33 +47,23 @@ class RenderWorkers:
         serial = dataclasses.replace(spec, render_processes=0)
         self._links: list[Connection | None] = [None] * cameras
         self._control: list[Connection] = []
-        self._processes: list[subprocess.Popen] = []
+        self._processes = []
         try:
             for k in range(n):
-                control, theirs = socket.socketpair()
-                inherited, mine = [theirs], {}
+                mine, theirs = {}, {}
                 for i in range(k, cameras, n):
-                    mine[i], inherited_link = socket.socketpair()
-                    inherited.append(inherited_link)
-                cameras_of_k = {i: (self._files[i], link.fileno()) for i, link in zip(mine, inherited[1:])}
-                self._processes.append(subprocess.Popen(
-                    [sys.executable, "-m", __name__, str(theirs.fileno())],
-                    pass_fds=[*(x.fileno() for x in inherited), *(f for f, _ in cameras_of_k.values())]))
-                for x in inherited:
-                    x.close()
-                self._control.append(Connection(control.detach()))
+                    mine[i], theirs[i] = socket.socketpair()
+                cameras_of_k = {i: (self._files[i], link.fileno()) for i, link in theirs.items()}
+                process, control = worker.spawn(__name__, inherit=[fd for pair in cameras_of_k.values() for fd in pair])
+                for link in theirs.values():
+                    link.close()
+                self._processes.append(process)
+                self._control.append(control)
                 for i, link in mine.items():
                     self._links[i] = Connection(link.detach())
-                self._control[-1].send((serial, cameras_of_k))
-            for k, link in enumerate(self._control):
-                try:
-                    if not link.poll(START_TIMEOUT_S):
-                        raise DeviceError(f"sim: render worker {k} did not start within {START_TIMEOUT_S:.0f} s")
-                    reply = link.recv()
-                except (EOFError, OSError) as e:
-                    raise DeviceError(f"sim: render worker {k} exited while starting") from e
-                if reply != "ready":
-                    raise DeviceError(f"sim: render worker {k} failed to start: {reply}")
+                control.send((serial, cameras_of_k))
+            for k, control in enumerate(self._control):
+                worker.started(control, f"sim: render worker {k}")
         except BaseException:
             self.close()
             raise
@@ -99,20 +85,11 @@ class RenderWorkers:
         return frame
 
     def close(self) -> None:
-        for link in self._control:
-            try:
-                link.send(None)
-            except OSError:
-                pass
-        for link in (*self._control, *self._links):
+        for link in self._links:
             if link is not None:
                 link.close()
-        for process in self._processes:
-            try:
-                process.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        for process, control in zip(self._processes, self._control):
+            worker.stop(process, control)
         self._control, self._links, self._processes = [], [], []
         self._buffers = []                          # the mappings go with the last frame a consumer holds
         for fd in self._files:
@@ -163,4 +140,4 @@ def _serve(control: Connection) -> None:
 
 
 if __name__ == "__main__":
-    _serve(Connection(int(sys.argv[1])))
+    _serve(worker.parent_link())

@@ -1,0 +1,74 @@
+"""Worker processes: a module of mocapd run as ``python -m MODULE FD`` in a process of its own, linked to its parent
+by a socket pair (a :class:`multiprocessing.connection.Connection`: pickled messages both ways).
+
+The daemon's threads share one interpreter lock. Work that is mostly Python and numpy, and that need not share the
+daemon's objects, runs faster in a process of its own, with its own lock: the processing stage
+(:mod:`.process_worker`) and the simulator's rendering (:mod:`mocapd.sim.render_workers`). A worker is started with
+a fresh interpreter (not forked from the daemon's threads), answers ``"ready"`` (or the text of what stopped it)
+once it is set up, and stops when it is sent None or its link closes.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import subprocess
+import sys
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+
+from .errors import MocapError
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT_S = 60.0
+"""A worker starts a fresh interpreter and imports numpy, OpenCV and SciPy: on a busy 2-core machine, seconds."""
+STOP_TIMEOUT_S = 2.0
+
+
+class WorkerLost(MocapError):
+    """A worker process has gone (it exited, was killed, or its link broke)."""
+
+
+def spawn(module: str, *, inherit: Sequence[int] = ()) -> tuple[subprocess.Popen, Connection]:
+    """Start ``python -m module FD``, FD being its end of a new link, with the file descriptors ``inherit`` too
+    (under the same numbers); the process and the parent's end of the link."""
+    mine, theirs = socket.socketpair()
+    try:
+        process = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno())],
+                                   pass_fds=[theirs.fileno(), *inherit])
+    finally:
+        theirs.close()
+    return process, Connection(mine.detach())
+
+
+def started(link: Connection, name: str, *, timeout_s: float = START_TIMEOUT_S) -> None:
+    """Wait for the worker ``name`` on ``link`` to say it is ready; WorkerLost naming it, and why, otherwise."""
+    try:
+        if not link.poll(timeout_s):
+            raise WorkerLost(f"{name} did not start within {timeout_s:.0f} s")
+        reply = link.recv()
+    except (EOFError, OSError) as e:
+        raise WorkerLost(f"{name} exited while starting") from e
+    if reply != "ready":
+        raise WorkerLost(f"{name} failed to start: {reply}")
+
+
+def stop(process: subprocess.Popen, link: Connection) -> None:
+    """Tell the worker to stop, close its link, and wait for it (killing it after :data:`STOP_TIMEOUT_S`)."""
+    try:
+        link.send(None)
+    except OSError:
+        pass
+    link.close()
+    try:
+        process.wait(timeout=STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        log.warning("worker %d did not stop within %.0f s: killed", process.pid, STOP_TIMEOUT_S)
+        process.kill()
+        process.wait()
+
+
+def parent_link() -> Connection:
+    """In a worker's ``__main__``: its end of the link, from its command line."""
+    return Connection(int(sys.argv[1]))
