@@ -47,7 +47,9 @@ takes, per camera, its oldest frame within ``sync.software_tolerance_ms``; the s
 ``skew_ns``.
 
 Either way a set goes out, in order, as soon as every camera that is not lost (:meth:`~_Assembler.camera_lost`) has
-its frame, or at its deadline (``sync.deadline_ms`` after its trigger) with the cameras that made it. A frame for a
+its frame, or at its deadline (``sync.deadline_ms`` after its trigger) with the cameras that made it. In hardware
+sync a set also goes out as soon as each camera it lacks has a frame on a later pulse (a camera's frames come in
+order: the frame it lacks was lost), so that a dropped frame costs one trigger period, not the deadline. A frame for a
 set already gone out is counted ``late``. Every set a camera misses counts in its ``dropped``.
 """
 
@@ -179,15 +181,21 @@ class _Assembler:
             raise ValueError(f"assembler: unknown camera {camera_id!r} (cameras: {', '.join(self.camera_ids)})")
 
     def _frame_set(self, members: dict[str, Centroids], *, run: int | None, index: int | None,
-                   t_board_us: int | None, t_trigger_ns: int, by_deadline: bool, skew_ns: int | None = None
-                   ) -> FrameSet:
+                   t_board_us: int | None, t_trigger_ns: int, by_deadline: bool, skew_ns: int | None = None,
+                   t_final_ns: int | None = None) -> FrameSet:
+        """The set of ``members``, final at its deadline (``by_deadline``), at ``t_final_ns`` (when it was known
+        that the missing cameras' frames would not come), or else at its last member's arrival."""
         for cid, stats in self.stats.items():
             if cid in members:
                 stats.matched += 1
             else:
                 stats.dropped += 1
-        t_complete = t_trigger_ns + self._deadline_ns if by_deadline or not members else \
-            max(c.t_host_ns for c in members.values())
+        if by_deadline or not members:
+            t_complete = t_trigger_ns + self._deadline_ns
+        elif t_final_ns is not None:
+            t_complete = t_final_ns
+        else:
+            t_complete = max(c.t_host_ns for c in members.values())
         fs = FrameSet(self.released, run, index, t_board_us, t_trigger_ns, t_complete, self.camera_ids,
                       tuple(members.get(cid) for cid in self.camera_ids), skew_ns)
         self.released += 1
@@ -304,14 +312,22 @@ class HardwareAssembler(_Assembler):
         out = []
         while self._slots:
             slot = self._slots[0]
-            by_deadline = now_ns >= slot.deadline_ns
-            if not (by_deadline or self._has_all(slot.members)):
+            missing = self.expected - slot.members.keys()
+            waiting = {cid for cid in missing if not self._past(cid, self.released)}
+            if waiting and now_ns < slot.deadline_ns:
                 break
             self._slots.popleft()
             p = slot.pulse
             out.append(self._frame_set(slot.members, run=p.run, index=p.index, t_board_us=p.t_board_us,
-                                       t_trigger_ns=p.t_host_ns, by_deadline=not self._has_all(slot.members)))
+                                       t_trigger_ns=p.t_host_ns, by_deadline=bool(waiting),
+                                       t_final_ns=now_ns if missing else None))
         return out
+
+    def _past(self, camera_id: str, seq: int) -> bool:
+        """Whether the camera has a frame on a later pulse than ``seq``: its frame for ``seq`` will never come
+        (a camera's frames come in order), and the set need not wait for it."""
+        last = self._tracks[camera_id].last_seq
+        return last is not None and last > seq
 
     # --- pulses ----------------------------------------------------------------------------------------------------
 

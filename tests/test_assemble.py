@@ -289,6 +289,25 @@ def test_deadline_lost_camera_and_late_frames():
         a.camera_lost("cam9")
 
 
+def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
+    a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=100.0))
+    pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
+
+    def frame(cid, k):
+        return centroids(cid, k + 1, 10**9 + k * PERIOD_US * 1000, pulses[k].t_host_ns + 2_000_000)
+
+    for k in range(3):
+        a.process(pulses[k], now_ns=pulses[k].t_host_ns)
+    got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 1), frame("cam0", 2))
+           for fs in a.process(item, now_ns=item.t_host_ns)]
+    assert [fs.index for fs in got] == [0]                  # set 1 waits: cam1 may still bring its frame
+    later = frame("cam1", 2)                                # cam1's frame of pulse 1 was lost (its counter skips)
+    got = a.process(later, now_ns=later.t_host_ns + 1000)
+    assert [(fs.index, fs.present) for fs in got] == [(1, ("cam0",)), (2, ("cam0", "cam1"))]
+    assert got[0].t_complete_ns == later.t_host_ns + 1000 < pulses[1].t_host_ns + 100_000_000
+    assert a.stats["cam1"].counter_gaps == 1 and a.stats["cam1"].dropped == 1
+
+
 def test_a_camera_opened_mid_run_is_anchored_by_host_time_despite_a_slow_first_frame():
     """Opened at pulse 10, its first frame arrives three periods late (a busy start); the anchoring window finds
     the fast ones."""
