@@ -1,15 +1,18 @@
 """The daemon's headline figures. ``mocapd run --sim`` (8 simulated cameras, 1280×1024, about 40 markers each, the
-emulated trigger board, the bundled walk) runs in its own process at 100, 200 and 250 Hz; a subscriber in this
+emulated trigger board, the bundled walk) runs in its own process at each of ``--rates``; a subscriber in this
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
 gives the drops and the CPU time of each stage. Then the highest rate sustained for ``--sustain`` seconds with no
 frame set lost or incomplete.
 
-    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 100 200 250]
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
 
-The CPU shares are of one core: the daemon process's from /proc, each stage's from the daemon's own counters
-(``*_us``). The simulator's share is the camera threads' time outside detection (exposing and rendering); the
-emulated board, the board's driver and the sockets are in the rest. Both clocks are CLOCK_MONOTONIC, shared by the two processes. The machine is shared: read the shares and
-ratios, not the absolute times.
+CPU is in cores (1.00: one core busy all the time; the machine has 2): the daemon process's, its processing
+worker's and the simulator's render workers' from /proc, and within the daemon each stage's from its own counters
+(``*_us``): detection, the camera threads' other work (the simulated cameras' exposures, the requests to the render
+workers, the frames' and centroids' objects), the assembler, and publishing (handing each frame set to the
+processing worker, sending its messages, recording). The emulated board, the board's driver and the sockets are in
+the rest of the daemon's. Both clocks are CLOCK_MONOTONIC, shared by the processes. The machine is shared: read the
+shares and ratios, not the absolute times.
 """
 
 from __future__ import annotations
@@ -38,6 +41,19 @@ def process_cpu_s(pid: int) -> float:
     """CPU seconds (user + system) of process ``pid`` so far."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICK_S
+
+
+def cpu_by_process(pid: int) -> dict[str, float]:
+    """CPU seconds so far of the daemon (``pid``) and of its worker processes, by kind: ``daemon``, ``render`` (the
+    simulator's render workers), ``processing`` (the processing worker)."""
+    out = {"daemon": process_cpu_s(pid), "render": 0.0, "processing": 0.0}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            command = Path(f"/proc/{child}/cmdline").read_bytes()
+            kind = "render" if b"render_workers" in command else "processing" if b"process_worker" in command else None
+            if kind:
+                out[kind] += process_cpu_s(int(child))
+    return out
 
 
 class Daemon:
@@ -86,7 +102,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
             while time.monotonic() < warm:
                 if sub.poll(100):
                     sub.recv_multipart()
-            before, cpu0, t0 = daemon.status(ctx), process_cpu_s(daemon.process.pid), time.monotonic()
+            before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
             latency_ns, frames, incomplete = [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
@@ -97,7 +113,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
                 latency_ns.append(received_ns - pose["t_complete_ns"])
                 frames.append(pose["frame"])
                 incomplete += not all(c["present"] for c in pose["cameras"].values())
-            after, cpu1, elapsed = daemon.status(ctx), process_cpu_s(daemon.process.pid), time.monotonic() - t0
+            after, cpu1, elapsed = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic() - t0
         finally:
             sub.close()
             daemon.stop()
@@ -114,7 +130,8 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
         "lost": max(0, pulses - len(frames)), "gaps": int(np.sum(np.diff(frames) - 1)) if frames else 0,
         "incomplete": incomplete,
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
-        "cpu_total": (cpu1 - cpu0) / elapsed, "sim": cameras - detect, "detect": detect,
+        **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
+        "cameras": cameras - detect, "detect": detect,
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
     }
 
@@ -122,17 +139,18 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
 def line(r: dict) -> str:
     return (f"{r['rate_hz']:5.0f} Hz, 8 cameras 1280x1024: latency complete->pose received p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; {r['poses']} poses of {r['pulses']} pulses "
-            f"({r['lost']} lost, {r['incomplete']} incomplete); CPU {r['cpu_total']:.0%} of a core: simulator "
-            f"{r['sim']:.0%}, detection {r['detect']:.0%}, assembler {r['assemble']:.0%}, processing "
-            f"{r['process']:.0%}, publishing {r['publish']:.0%}")
+            f"({r['lost']} lost, {r['incomplete']} incomplete); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
+            f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
+            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f}, "
+            f"simulator's render workers {r['cpu_render']:.2f}")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=20.0, help="measurement per rate (s)")
     p.add_argument("--sustain", type=float, default=60.0, help="length of the sustained-rate runs (s)")
-    p.add_argument("--rates", type=float, nargs="+", default=[100.0, 200.0, 250.0])
-    p.add_argument("--sustain-rates", type=float, nargs="+", default=[250.0, 200.0, 100.0, 50.0, 30.0, 20.0])
+    p.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0, 200.0, 250.0])
+    p.add_argument("--sustain-rates", type=float, nargs="+", default=[200.0, 150.0, 100.0, 80.0, 60.0, 50.0])
     args = p.parse_args()
     ctx = zmq.Context()
     for rate in args.rates:
