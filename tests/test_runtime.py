@@ -61,3 +61,14 @@ def test_a_garbled_and_stalling_trigger_line_is_counted_and_never_mixes_frame_se
                 members += 1
     assert members > 0.5 * len(sets) * len(runtime.camera_ids)
     assert sum(s.out_of_sync for s in status.cameras.values()) == 0
+
+
+def test_a_processing_worker_that_dies_stops_the_daemon_as_a_failure(sim_runtime):
+    runtime, _, sets = sim_runtime
+    runtime.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(sets) < 5:
+        time.sleep(0.1)
+    assert len(sets) >= 5
+    runtime.processor._process.kill()
+    assert runtime.wait(timeout_s=30) and runtime.failed

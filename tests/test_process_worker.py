@@ -1,0 +1,80 @@
+"""The processing stage in a worker process: the same messages as the stage in process, its errors raised again in
+the daemon, and a worker that has gone reported as such."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.detect import Centroids
+from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.model.markerset import load_markerset
+from mocapd.daemon.process import Processor, messages_of
+from mocapd.daemon.process_worker import ProcessWorker
+from mocapd.daemon.worker import WorkerLost
+from mocapd.sim import rig
+from mocapd.sim.world import SimSpec, SimWorld
+
+
+@pytest.fixture(scope="module")
+def world():
+    return SimWorld(SimSpec(rig=rig.RigSpec(cameras=4), occlusion=False))
+
+
+def frame_set(world: SimWorld, k: int) -> FrameSet:
+    """The true projections of the markers the cameras see at 1.0 + k/100 s, as the cameras' centroids."""
+    truth = world.truth(1.0 + k / 100)
+    cal = world.calibration()
+    members = []
+    for c, cam in enumerate(cal.cameras):
+        raw = truth.projections_px[c, truth.visible[c]]
+        ones = np.ones(len(raw))
+        members.append(Centroids(cam.id, k, k, k * 10**7, k * 10**7, cam.undistort(raw), raw, ones * 50, ones * 8,
+                                 ones, np.zeros(len(raw), np.uint8)))
+    return FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
+
+
+def test_the_worker_sends_the_messages_the_stage_makes(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    sets = [frame_set(world, k) for k in range(12)]
+    counters = {cid: CameraSyncStats() for cid in cal.ids}
+    local = Processor(cal, markerset)
+    remote = ProcessWorker(cal, markerset)
+    try:
+        assert remote.subject is None and not remote.labelled
+        subject = remote.start(sets[:10], calibrate=True)
+        assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
+        assert remote.subject is subject and remote.labelled and remote.static_missing == ()
+        for fs in sets[10:]:
+            got = remote.messages(fs, counters, mode="live", recording=False)
+            want = messages_of(local.process(fs), counters, mode="live", recording=False)
+            assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
+            for a, b in zip(got, want):
+                a, b = json.loads(a[1]), json.loads(b[1])
+                a.pop("t_publish_ns"), b.pop("t_publish_ns")
+                assert a == b
+        assert remote.cpu_us > 0
+    finally:
+        remote.close()
+
+
+def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    remote = ProcessWorker(cal, markerset)
+    try:
+        with pytest.raises(CalibrationError, match="no frame sets captured"):
+            remote.start([], calibrate=True)
+        assert not remote.labelled
+        with pytest.raises(RuntimeError, match="AttributeError"):                # not one of ours: its text
+            remote.messages(None, {}, mode="live", recording=False)
+        remote.messages(frame_set(world, 0), {cid: CameraSyncStats() for cid in cal.ids}, mode="live",
+                        recording=False)                                      # the worker went on
+        remote._process.kill()
+        remote._process.wait()
+        with pytest.raises(WorkerLost, match="the processing worker has gone"):
+            remote.messages(frame_set(world, 1), {}, mode="live", recording=False)
+    finally:
+        remote.close()
