@@ -32,8 +32,9 @@ much as at 50 Hz."""
 SMALL = SCENARIO + "[rig]\nresolution = [640, 512]\nfocal_px = 600.0\n"
 """The same view at half the resolution: a quarter of the pixels, for the tests that are not about accuracy."""
 RATE_HZ = 20.0
-"""The trigger rate of the end-to-end tests: with every pixel of 8 full-resolution cameras simulated in the
-daemon's own process, what this 2-core machine keeps up with without dropping frames (bench/bench_daemon.py)."""
+"""The trigger rate of the end-to-end tests: well below what this 2-core machine keeps up with when it does nothing
+else (bench/bench_daemon.py), so that the tests, which check that no frame is dropped, hold while the test process
+(and CI's other work) share the cores."""
 SYNC = "[sync]\ndeadline_ms = 500.0\n"
 """The cameras' frames of a pulse come one after another (detection takes one camera at a time), the last about
 8 × 3 ms after the pulse on this machine: the deadline leaves room for that."""
