@@ -220,16 +220,15 @@ def test_moments_far_from_the_origin_are_exact():
                                             (w * (u - cu) * (v - cv)).sum() / w.sum()], rtol=1e-13, atol=1e-12)
 
 
-def test_the_pass_lets_other_threads_run():
-    """While one thread scans a large frame, another runs Python: the pass holds no interpreter lock."""
-    image = np.zeros((8192, 4096), np.uint8)         # untouched pages, read fast: a few ms a pass
-    image[::64, ::64] = 200
+def assert_runs_without_the_lock(call, times: int) -> None:
+    """While another thread makes ``call()`` ``times`` times, this one runs Python in the middle third of a call:
+    none could if the call held the interpreter lock."""
     windows, ticks = [], []
 
     def worker():
-        for _ in range(8):
+        for _ in range(times):
             start = time.perf_counter()
-            _blobscan.scan(image, 40)
+            call()
             windows.append((start, time.perf_counter()))
 
     interval = sys.getswitchinterval()
@@ -243,9 +242,15 @@ def test_the_pass_lets_other_threads_run():
     finally:
         sys.setswitchinterval(interval)
     ticks = np.array(ticks)
-    # Ticks in the middle third of a pass: none could happen there if the pass held the lock.
     inside = [np.count_nonzero((ticks > a + (b - a) / 3) & (ticks < b - (b - a) / 3)) for a, b in windows]
     assert max(inside) > 10, inside
+
+
+def test_the_pass_lets_other_threads_run():
+    """While one thread scans a large frame, another runs Python: the pass holds no interpreter lock."""
+    image = np.zeros((8192, 4096), np.uint8)         # untouched pages, read fast: a few ms a pass
+    image[::64, ::64] = 200
+    assert_runs_without_the_lock(lambda: _blobscan.scan(image, 40), 8)
 
 
 # ---- split -----------------------------------------------------------------------------------------------------------
@@ -444,24 +449,4 @@ def test_the_split_lets_other_threads_run():
     rng = np.random.default_rng(2)
     image = rng.integers(41, 256, (700, 700), dtype=np.uint8)     # 490,000 pixels to sort: some 30 ms a split
     args = np.array([[0.0, 0, 700, 700]]), np.array([[350.0, 350]]), np.array([0.3])
-    windows, ticks = [], []
-
-    def worker():
-        for _ in range(4):
-            start = time.perf_counter()
-            _blobscan.split(image, 40, *args)
-            windows.append((start, time.perf_counter()))
-
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)
-    try:
-        thread = threading.Thread(target=worker)
-        thread.start()
-        while thread.is_alive():
-            ticks.append(time.perf_counter())
-        thread.join()
-    finally:
-        sys.setswitchinterval(interval)
-    ticks = np.array(ticks)
-    inside = [np.count_nonzero((ticks > a + (b - a) / 3) & (ticks < b - (b - a) / 3)) for a, b in windows]
-    assert max(inside) > 10, inside
+    assert_runs_without_the_lock(lambda: _blobscan.split(image, 40, *args), 4)
