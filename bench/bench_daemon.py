@@ -1,8 +1,9 @@
 """The daemon's headline figures. ``mocapd run --sim`` (8 simulated cameras, 1280×1024, about 40 markers each, the
 emulated trigger board, the bundled walk) runs in its own process at each of ``--rates``; a subscriber in this
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
-gives the drops and the CPU time of each stage. Then the highest rate sustained for ``--sustain`` seconds with no
-frame set lost or incomplete.
+gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
+received (frame numbers have no gaps by design) or a stage counted it dropped; it is incomplete when a camera is
+missing from it. Then the highest rate sustained for ``--sustain`` seconds with no frame set lost or incomplete.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
 
@@ -125,9 +126,10 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     lat = np.array(latency_ns or [np.nan]) / 1e6
+    dropped = sum(after["stages"][k]["dropped"] - before["stages"][k]["dropped"] for k in after["stages"])
     return {
         "rate_hz": rate_hz, "pulses": pulses, "poses": len(frames),
-        "lost": max(0, pulses - len(frames)), "gaps": int(np.sum(np.diff(frames) - 1)) if frames else 0,
+        "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
         "incomplete": incomplete,
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
@@ -158,7 +160,7 @@ def main() -> None:
     if args.sustain > 0:
         for rate in args.sustain_rates:
             r = measure(rate, args.sustain, ctx)
-            ok = r["lost"] == r["gaps"] == r["incomplete"] == 0
+            ok = r["lost"] == r["incomplete"] == 0
             print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: {'yes' if ok else 'no'} ({r['lost']} lost, "
                   f"{r['incomplete']} incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
             if ok:
