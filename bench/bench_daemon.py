@@ -2,8 +2,8 @@
 emulated trigger board, the bundled walk) runs in its own process at each of ``--rates``; a subscriber in this
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
 gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
-received (frame numbers have no gaps by design) or a stage counted it dropped; it is incomplete when a camera is
-missing from it. Then the highest rate sustained for ``--sustain`` seconds with no frame set lost or incomplete.
+received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
+assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Then the highest rate sustained for ``--sustain`` seconds with no frame set lost or incomplete.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
 
@@ -126,7 +126,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     lat = np.array(latency_ns or [np.nan]) / 1e6
-    dropped = sum(after["stages"][k]["dropped"] - before["stages"][k]["dropped"] for k in after["stages"])
+    dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
         "rate_hz": rate_hz, "pulses": pulses, "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,

@@ -44,8 +44,10 @@ SIM_WALK_RATE_HZ = 50.0
 """Below this rate the simulated subject walks proportionally slower (``SimSpec.walk_speed``), so that it moves no
 further between two frames than at this rate: tracking a walk needs 50 Hz or more, and the simulator keeps up with
 fewer on a small machine."""
-SIM_FRAME_BUFFERS = 4
-"""Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do."""
+SIM_FRAME_BUFFERS = 8
+"""Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do: enough
+for a camera thread to fall 80 ms behind at 100 Hz without losing a frame (with 4, a 40 s run at 100 Hz lost 189
+frames to the machine's hiccups; with 8, none)."""
 SIM_RENDER_PROCESSES = 2
 """The simulated cameras' frames are rendered by this many worker processes (``SimSpec.render_processes``), as a
 real camera's are made outside the daemon's interpreter: one per core of a small machine."""
