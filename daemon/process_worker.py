@@ -111,6 +111,7 @@ def _serve(link) -> None:
     except Exception as e:                          # the daemon says why it cannot start
         link.send(f"{type(e).__name__}: {e}")
         return
+    worker.settled()
     link.send("ready")
     while True:
         try:

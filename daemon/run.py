@@ -21,7 +21,7 @@ from pathlib import Path
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
-from . import config
+from . import config, worker
 from .calibration import calfile
 from .config import CameraConfig, DaemonConfig
 from .errors import ConfigError
@@ -129,6 +129,7 @@ def serve(runtime: Runtime, *, record: str | None = None) -> int:
         if record:
             runtime.record_start(record)
         runtime.start()
+        worker.settled()
         while not runtime.wait(timeout_s=0.2):
             if hangup.is_set():
                 hangup.clear()

@@ -10,6 +10,7 @@ once it is set up, and stops when it is sent None or its link closes.
 
 from __future__ import annotations
 
+import gc
 import logging
 import socket
 import subprocess
@@ -67,6 +68,13 @@ def stop(process: subprocess.Popen, link: Connection) -> None:
         log.warning("worker %d did not stop within %.0f s: killed", process.pid, STOP_TIMEOUT_S)
         process.kill()
         process.wait()
+
+
+def settled() -> None:
+    """Set up: what exists now lives as long as the process, so the collector of reference cycles stops scanning it
+    (``gc.freeze``). A full collection of everything a daemon holds takes tens of milliseconds, a frame set's time
+    many times over; after this one it only looks at what came later."""
+    gc.freeze()
 
 
 def parent_link() -> Connection:

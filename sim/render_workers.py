@@ -116,6 +116,7 @@ def _serve(control: Connection) -> None:
     except Exception as e:                          # the parent says which worker and why
         control.send(f"{type(e).__name__}: {e}")
         return
+    worker.settled()
     control.send("ready")
     while links:
         for link in wait([control, *links]):
