@@ -58,11 +58,13 @@ def cpu_by_process(pid: int) -> dict[str, float]:
 
 
 class Daemon:
-    """``mocapd run --sim --rate RATE`` on ports the system picks."""
+    """``mocapd run --sim --rate RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
+    TOML file; None: ``--sim``'s own)."""
 
-    def __init__(self, rate_hz: float, tmp: Path):
+    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None):
         cfg = tmp / "mocapd.toml"
-        cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n')
+        cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
+                       + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else ""))
         self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
         self.endpoints: dict[str, str] = {}
@@ -87,10 +89,10 @@ class Daemon:
         self.process.wait(30)
 
 
-def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
+def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None) -> dict:
     """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement."""
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(rate_hz, Path(tmp))
+        daemon = Daemon(rate_hz, Path(tmp), scenario)
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.RCVHWM, 0)
         sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
@@ -128,7 +130,8 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
     lat = np.array(latency_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
-        "rate_hz": rate_hz, "pulses": pulses, "poses": len(frames),
+        "rate_hz": rate_hz, "world": f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
+        "pulses": pulses, "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
         "incomplete": incomplete,
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
@@ -139,7 +142,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context) -> dict:
 
 
 def line(r: dict) -> str:
-    return (f"{r['rate_hz']:5.0f} Hz, 8 cameras 1280x1024: latency complete->pose received p50 {r['p50']:.2f} ms, "
+    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
@@ -152,14 +155,16 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="measurement per rate (s)")
     p.add_argument("--sustain", type=float, default=60.0, help="length of the sustained-rate runs (s)")
     p.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0, 200.0, 250.0])
+    p.add_argument("--scenario", type=Path, metavar="TOML",
+                   help="another simulated world (docs/simulator.md), e.g. fewer pixels: its cost apart from the daemon's")
     p.add_argument("--sustain-rates", type=float, nargs="+", default=[200.0, 150.0, 100.0, 80.0, 60.0, 50.0])
     args = p.parse_args()
     ctx = zmq.Context()
     for rate in args.rates:
-        print(line(measure(rate, args.seconds, ctx)), flush=True)
+        print(line(measure(rate, args.seconds, ctx, args.scenario)), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
-            r = measure(rate, args.sustain, ctx)
+            r = measure(rate, args.sustain, ctx, args.scenario)
             ok = r["lost"] == r["incomplete"] == 0
             print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: {'yes' if ok else 'no'} ({r['lost']} lost, "
                   f"{r['incomplete']} incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
