@@ -79,7 +79,7 @@ def test_board_errors():
 
 def test_the_command(tmp_path, capsys):
     """``mocapd calibrate charuco`` on image files adds the camera to an intrinsics file, keeping the others."""
-    board, image = SPEC.board(), board_image()
+    image = board_image()
     paths = []
     for i, (r, t) in enumerate(poses(np.random.default_rng(4), 8, 0.55)):
         paths.append(str(tmp_path / f"view{i}.png"))

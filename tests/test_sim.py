@@ -1,7 +1,6 @@
 """The simulator: rig, subject motion, rendering, occlusion, trigger, faults and ground truth."""
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest

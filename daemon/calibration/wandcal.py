@@ -144,7 +144,7 @@ def calibrate(intrinsics: list[Camera], samples: WandSamples, *, lframe: tuple[l
     notes = (f"{type(samples.target).__name__.lower()} {samples.target.length_mm:g} mm ({samples.target.n_markers} "
              f"markers); triangulated length "
              f"{np.nanmean(lengths):.3f} ± {np.nanstd(lengths):.3f} mm; σ {adjustment.sigma_px:.3f} px"
-             + (f"; intrinsics refined" if refine_intrinsics else "")
+             + ("; intrinsics refined" if refine_intrinsics else "")
              + (f"; moved since the earlier calibration: {', '.join(moved)}" if moved else ""))
     for camera_id, (mm, deg) in moved.items():
         log.warning("camera %s has moved by %.1f mm and %.2f° since the earlier calibration", camera_id, mm, deg)
