@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from collections import deque
@@ -469,6 +470,9 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
         print(f"mocapctl {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
+        return 0
+    except BrokenPipeError:                         # `mocapctl tail pose | head`: the reader has all it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # nothing more to flush at exit
         return 0
     finally:
         ctx.destroy(linger=0)

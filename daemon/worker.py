@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import signal
 import socket
 import subprocess
 import sys
@@ -78,5 +79,10 @@ def settled() -> None:
 
 
 def parent_link() -> Connection:
-    """In a worker's ``__main__``: its end of the link, from its command line."""
+    """In a worker's ``__main__``: its end of the link, from its command line. The worker ignores SIGINT and
+    SIGTERM from here on: Ctrl-C at a terminal and systemd's stop reach every process of the daemon, and the daemon
+    stops its workers itself, once its threads are done with them (a worker that died first would look like a
+    failure). A daemon that is killed closes the link, which stops the worker."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     return Connection(int(sys.argv[1]))

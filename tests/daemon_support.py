@@ -66,7 +66,7 @@ class DaemonProcess:
 
     def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
         self.process = subprocess.Popen(self.args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + timeout_s
         while len(self.endpoints) < 2:
@@ -99,9 +99,14 @@ class DaemonProcess:
                 raise TimeoutError(f"no reply to {cmd} within {timeout_s} s:\n" + self.log())
             return messages.parse_reply(req.recv())
 
-    def stop(self, sig: int = signal.SIGTERM, *, timeout_s: float = 30.0) -> int:
+    def stop(self, sig: int = signal.SIGTERM, *, group: bool = False, timeout_s: float = 30.0) -> int:
+        """Send ``sig`` to the daemon (``group``: to all its processes, as Ctrl-C at a terminal does; the daemon
+        runs in a session of its own) and wait for its exit code."""
         if self.process.poll() is None:
-            self.process.send_signal(sig)
+            if group:
+                os.killpg(self.process.pid, sig)
+            else:
+                self.process.send_signal(sig)
         try:
             return self.process.wait(timeout_s)
         except subprocess.TimeoutExpired:

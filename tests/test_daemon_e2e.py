@@ -5,8 +5,10 @@ where the frame sets can be checked against what really exposed each frame.)"""
 
 from __future__ import annotations
 
+import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -114,12 +116,20 @@ def test_a_subscriber_that_never_reads_does_not_slow_capture(tmp_path, ctx):
     assert stages["publish"]["dropped"] == stages["inbox"]["dropped"] == stages["processing"]["dropped"] == 0
 
 
-def test_sighup_reloads_and_sigint_stops_cleanly(tmp_path, ctx):
+def test_sighup_reloads_and_ctrl_c_stops_cleanly(tmp_path, ctx):
     with DaemonProcess(tmp_path, scenario=SMALL, rate_hz=RATE_HZ) as daemon:
         collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 10, timeout_s=60)
         daemon.process.send_signal(signal.SIGHUP)
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 25, timeout_s=30)
         assert daemon.process.poll() is None and got[b"markers"]
-        assert daemon.stop(signal.SIGINT) == 0
+        workers = [int(pid) for task in Path(f"/proc/{daemon.process.pid}/task").iterdir()
+                   for pid in (task / "children").read_text().split()]
+        assert len(workers) == 3                                          # two render workers, one processing
+        for pid in workers:                                               # Ctrl-C reaches them too: they wait
+            os.kill(pid, signal.SIGINT)                                   # for the daemon to stop them
+        got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 10, timeout_s=30)
+        assert got[b"markers"] and all(Path(f"/proc/{pid}").exists() for pid in workers)
+        assert daemon.stop(signal.SIGINT, group=True) == 0
     assert "SIGHUP: loading the calibration and the subject again" in daemon.log()
     assert "stopped" in daemon.log_lines[-1]
+    assert not [line for line in daemon.log_lines if "has gone" in line or "lost:" in line], daemon.log()

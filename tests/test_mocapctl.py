@@ -119,6 +119,16 @@ def test_tail_prints_json_lines(publishing):
     assert [p["frame"] for p in poses] == list(range(poses[0]["frame"], poses[0]["frame"] + 5))
 
 
+def test_tail_into_a_pipe_closed_early_ends_quietly(publishing):
+    """``mocapctl tail pose | head -n 2``: the reader goes, mocapctl ends with 0 and no traceback."""
+    tail = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.mocapctl", "--publish", publishing, "tail", "pose"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert tail.stdout.readline() and tail.stdout.readline()
+    tail.stdout.close()
+    assert tail.wait(timeout=30) == 0
+    assert tail.stderr.read() == b""
+
+
 def test_watch_redraws_in_place(publishing):
     code, out = run(["--publish", publishing, "watch", "--count", "3"])
     views = out.split(CLEAR)
