@@ -73,10 +73,12 @@ class ProcessWorker:
             self._link = None
 
     def _call(self, request: str, *args: Any) -> Any:
+        if self._link is None:
+            raise worker.WorkerLost(f"{NAME} was stopped")
         try:
             self._link.send((request, args))
             ok, value, cpu_us = self._link.recv()
-        except (EOFError, OSError, AttributeError) as e:
+        except (EOFError, OSError) as e:
             raise worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})") from e
         self.cpu_us += cpu_us
         if not ok:
@@ -106,14 +108,9 @@ def _serve(link) -> None:
     """The worker: a Processor of what the first message gives, answering ``(request, args)`` with ``(ok, value,
     cpu_us)`` until told to stop (None) or the link closes."""
     calibration, markerset, subject, min_markers = link.recv()
-    try:
-        processor = Processor(calibration, markerset, subject=subject, min_markers=min_markers)
-    except Exception as e:                          # the daemon says why it cannot start
-        link.send(f"{type(e).__name__}: {e}")
-        return
-    worker.settled()
-    link.send("ready")
-    while True:
+    processor = worker.set_up(link, lambda: Processor(calibration, markerset, subject=subject,
+                                                      min_markers=min_markers))
+    while processor is not None:
         try:
             request = link.recv()
         except (EOFError, OSError):

@@ -16,12 +16,15 @@ import signal
 import socket
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
+from typing import TypeVar
 
 from .errors import MocapError
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 START_TIMEOUT_S = 60.0
 """A worker starts a fresh interpreter and imports numpy, OpenCV and SciPy: on a busy 2-core machine, seconds."""
@@ -76,6 +79,19 @@ def settled() -> None:
     (``gc.freeze``). A full collection of everything a daemon holds takes tens of milliseconds, a frame set's time
     many times over; after this one it only looks at what came later."""
     gc.freeze()
+
+
+def set_up(link: Connection, make: Callable[[], T]) -> T | None:
+    """In a worker: ``make()`` what it serves with, then tell the parent it is ready (:func:`started`); when that
+    fails, tell the parent why instead and return None (the worker then ends)."""
+    try:
+        made = make()
+    except Exception as e:                          # the parent raises WorkerLost with this text
+        link.send(f"{type(e).__name__}: {e}")
+        return None
+    settled()
+    link.send("ready")
+    return made
 
 
 def parent_link() -> Connection:

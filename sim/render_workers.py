@@ -105,19 +105,15 @@ def _serve(control: Connection) -> None:
     from .world import SimWorld
 
     spec, cameras = control.recv()
-    try:
-        world = SimWorld(spec)
-        w, h = spec.rig.resolution
-        links = {}
-        for i, (buffers_fd, link_fd) in cameras.items():
+
+    def make() -> tuple[SimWorld, dict[Connection, int]]:
+        world, (w, h) = SimWorld(spec), spec.rig.resolution
+        for i, (buffers_fd, _) in cameras.items():
             buffers = np.frombuffer(mmap.mmap(buffers_fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
             world.pools[i] = FramePool(world.renderers[i], spec.frame_buffers, buffers=buffers)
-            links[Connection(link_fd)] = i
-    except Exception as e:                          # the parent says which worker and why
-        control.send(f"{type(e).__name__}: {e}")
-        return
-    worker.settled()
-    control.send("ready")
+        return world, {Connection(link_fd): i for i, (_, link_fd) in cameras.items()}
+
+    world, links = worker.set_up(control, make) or (None, {})
     while links:
         for link in wait([control, *links]):
             if link is control:

@@ -78,3 +78,10 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
             remote.messages(frame_set(world, 1), {}, mode="live", recording=False)
     finally:
         remote.close()
+
+
+def test_a_worker_that_cannot_set_up_says_why(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    subject = Processor(cal, markerset).start([frame_set(world, k) for k in range(10)], calibrate=True)
+    with pytest.raises(WorkerLost, match="the processing worker failed to start: ConfigError: .*subject"):
+        ProcessWorker(cal, load_markerset("bmc-cortex"), subject=subject)
