@@ -1,0 +1,199 @@
+"""The processing worker's cost per frame set (daemon/process_worker.py), while tracking the walking subject of the
+default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends it:
+
+- transfer: the request's pickle round trip (the frame set and the per-camera counters, as the daemon sends them and
+  the worker unpickles them) and the reply's (the two messages);
+- pipeline: correspondence, triangulation, tracking and identification (``MarkerPipeline.process``);
+- segment model: segment poses and joint angles (``SegmentModel.process``);
+- messages: the ``pose`` and ``markers`` messages (``messages_of``);
+
+and their sum; then a real worker (:class:`~mocapd.daemon.process_worker.ProcessWorker`): the CPU it reports per
+call (its ``cpu_us``, the requests' work without the link), the worker process's whole CPU per frame set (from
+/proc, with the link's receiving, unpickling and sending), and the round trip seen by the daemon.
+
+    .venv/bin/python bench/bench_process.py [--passes 5] [--seconds 4]
+
+Frame sets are the true projections of the markers each camera sees (the body's occlusion on), with 0.05 px of noise,
+in a random order, at 100 Hz; the subject is calibrated on the standing phase, as the daemon does it
+(``Processor.start``), and each pass tracks the walk from its start with a fresh processor, after a warm-up. Each
+figure is the median and p99 of the frame sets of every pass, and its median's ratio to that of a reference job
+measured before each pass (a fixed mix of small numpy calls and JSON that only the machine's speed changes): the
+machine is shared, so compare the ratios between runs, not the times.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")                                        # one core, as in the worker
+
+import argparse  # noqa: E402
+import gc  # noqa: E402
+import json  # noqa: E402
+import pickle  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from bench_daemon import process_cpu_s  # noqa: E402
+from mocapd.daemon.assemble import CameraSyncStats, FrameSet  # noqa: E402
+from mocapd.daemon.detect import Centroids  # noqa: E402
+from mocapd.daemon.process import Processor, Result, messages_of  # noqa: E402
+from mocapd.daemon.process_worker import ProcessWorker  # noqa: E402
+from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
+
+RATE_HZ = 100.0
+NOISE_PX = 0.05
+STATIC_SETS = 20
+"""Frame sets of the standing phase the subject is calibrated on (evenly over it)."""
+WARM_UP = 50
+"""Frame sets processed before timing starts (the tracker settles into walking)."""
+STEPS = ("transfer", "pipeline", "segment model", "messages")
+
+
+class Frames:
+    """The simulated world's frame sets (module docstring), numbered from 0 in the order they are asked for."""
+
+    def __init__(self, world: SimWorld, *, seed: int = 0):
+        self.world = world
+        self.calibration = world.calibration()
+        self._rng = np.random.default_rng(seed)
+        self._frame = 0
+
+    def at(self, t_s: float) -> FrameSet:
+        truth = self.world.truth(t_s)
+        k, t_ns = self._frame, round(t_s * 1e9)
+        self._frame += 1
+        members = []
+        for c, cam in enumerate(self.calibration.cameras):
+            ids = self._rng.permutation(np.flatnonzero(truth.visible[c]))
+            raw = truth.projections_px[c, ids] + self._rng.normal(0.0, NOISE_PX, (len(ids), 2))
+            diameter = truth.diameters_px[c, ids]
+            members.append(Centroids(cam.id, k, k, t_ns, t_ns + 2_000_000, cam.undistort(raw), raw,
+                                     np.pi / 4 * diameter ** 2, diameter, np.full(len(ids), 0.95),
+                                     np.zeros(len(ids), np.uint8)))
+        return FrameSet(k, 1, k, k * 10_000, t_ns, t_ns + 3_000_000, self.calibration.ids, tuple(members))
+
+    def static(self) -> list[FrameSet]:
+        return [self.at(t) for t in np.linspace(0.0, self.world.spec.static_s, STATIC_SETS, endpoint=False)]
+
+    def walk(self, seconds: float) -> list[FrameSet]:
+        start = self.world.spec.static_s
+        return [self.at(start + k / RATE_HZ) for k in range(round(seconds * RATE_HZ))]
+
+
+def reference_s(runs: int = 9, calls: int = 200) -> float:
+    """Seconds per call of the reference job (median of ``runs`` runs of ``calls`` calls): 20 small numpy calls and
+    the JSON round trip of 40 markers, the kind of work the worker does."""
+    a, b = np.arange(3.0), np.ones(3)
+    doc = {"markers": [{"name": f"M{i}", "xyz_mm": [i * 1.5, -2.25, 1000.125], "flags": []} for i in range(40)]}
+
+    def job() -> None:
+        for _ in range(10):
+            np.sqrt(a * b + a)
+        json.loads(json.dumps(doc))
+
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        for _ in range(calls):
+            job()
+        times.append((time.perf_counter() - start) / calls)
+    return float(np.median(times))
+
+
+def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncStats]) -> tuple[float, ...]:
+    """Seconds of each of :data:`STEPS` for one frame set."""
+    t0 = time.perf_counter()
+    request = pickle.loads(pickle.dumps(("messages", (fs, counters, "live", False)), pickle.HIGHEST_PROTOCOL))
+    fs, counters = request[1][:2]
+    t1 = time.perf_counter()
+    labelled = processor.pipeline.process(fs.uv_px())
+    t2 = time.perf_counter()
+    kinematics = processor.model.process(labelled.positions_mm[None])
+    t3 = time.perf_counter()
+    out = messages_of(Result(fs, labelled, kinematics), counters, mode="live", recording=False)
+    t4 = time.perf_counter()
+    pickle.loads(pickle.dumps((True, out, 0), pickle.HIGHEST_PROTOCOL))
+    t5 = time.perf_counter()
+    return t1 - t0 + t5 - t4, t2 - t1, t3 - t2, t4 - t3
+
+
+def in_process(frames: Frames, static: list[FrameSet], walk: list[FrameSet], passes: int, references: list[float]
+               ) -> np.ndarray:
+    """(passes × timed frame sets, len(STEPS)) seconds; the reference job is measured before each pass (appended
+    to ``references``)."""
+    counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
+    rows = []
+    for _ in range(passes):
+        references.append(reference_s())
+        processor = Processor(frames.calibration, frames.world.markerset)
+        processor.start(static, calibrate=True)
+        gc.collect()
+        for k, fs in enumerate(walk):
+            times = steps_of(processor, fs, counters)
+            if k >= WARM_UP:
+                rows.append(times)
+    return np.array(rows)
+
+
+def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet], passes: int, references: list[float]
+              ) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """A real worker's reported CPU per call (s), the round trips seen by the caller (s), and per pass the worker
+    process's whole CPU per timed frame set (s); the reference job is measured before each pass."""
+    counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
+    cpu, trips, whole = [], [], []
+    for _ in range(passes):
+        references.append(reference_s())
+        remote = ProcessWorker(frames.calibration, frames.world.markerset)
+        try:
+            remote.start(static, calibrate=True)
+            for k, fs in enumerate(walk):
+                if k == WARM_UP:
+                    before = process_cpu_s(remote._process.pid)
+                cpu_us, start = remote.cpu_us, time.perf_counter()
+                remote.messages(fs, counters, mode="live", recording=False)
+                if k >= WARM_UP:
+                    trips.append(time.perf_counter() - start)
+                    cpu.append((remote.cpu_us - cpu_us) * 1e-6)
+            whole.append((process_cpu_s(remote._process.pid) - before) / (len(walk) - WARM_UP))
+        finally:
+            remote.close()
+    return np.array(cpu), np.array(trips), whole
+
+
+def line(label: str, seconds: np.ndarray, reference: float) -> str:
+    p50, p99 = float(np.median(seconds)), float(np.percentile(seconds, 99))
+    return (f"{label:52s} p50 {p50 * 1e3:6.3f} ms  p99 {p99 * 1e3:6.3f} ms  "
+            f"(p50 {p50 / reference:5.2f}x the reference) over {len(seconds)} frame sets")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--passes", type=int, default=5, help="walks per figure (default 5)")
+    parser.add_argument("--seconds", type=float, default=4.0, help="of walk per pass, at 100 Hz (default 4)")
+    args = parser.parse_args()
+    frames = Frames(SimWorld(SimSpec()))
+    static, walk = frames.static(), frames.walk(args.seconds)
+    markers = np.mean([max(len(c) for c in fs.centroids) for fs in walk])
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {len(frames.calibration.ids)} cameras, "
+          f"{markers:.1f} centroids per camera on average")
+    references: list[float] = []
+    steps = in_process(frames, static, walk, args.passes, references)
+    cpu, trips, whole = in_worker(frames, static, walk, args.passes, references)
+    reference = float(np.median(references))
+    print(f"{'reference job, before each pass':52s} p50 {reference * 1e3:6.3f} ms  (from "
+          f"{min(references) * 1e3:.3f} to {max(references) * 1e3:.3f} ms)")
+    for i, name in enumerate(STEPS):
+        print(line(f"in process: {name}", steps[:, i], reference))
+    print(line("in process: sum", steps.sum(axis=1), reference))
+    print(line("worker: its CPU per call (cpu_us)", cpu, reference))
+    print(f"{'worker: process CPU per frame set, per pass (/proc)':52s} "
+          + " ".join(f"{w * 1e3:.2f}" for w in whole) + f" ms (median {np.median(whole) * 1e3:.2f} ms "
+          f"= {np.median(whole) / reference:.2f}x the reference)")
+    print(line("worker: round trip seen by the daemon", trips, reference))
+
+
+if __name__ == "__main__":
+    main()
