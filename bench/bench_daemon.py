@@ -106,7 +106,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 if sub.poll(100):
                     sub.recv_multipart()
             before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
-            latency_ns, frames, incomplete = [], [], 0
+            latency_ns, made_ns, frames, incomplete = [], [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
                     continue
@@ -114,6 +114,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 received_ns = time.monotonic_ns()
                 pose = json.loads(frames_[1])
                 latency_ns.append(received_ns - pose["t_complete_ns"])
+                made_ns.append(pose["t_publish_ns"] - pose["t_complete_ns"])
                 frames.append(pose["frame"])
                 incomplete += not all(c["present"] for c in pose["cameras"].values())
             after, cpu1, elapsed = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic() - t0
@@ -128,6 +129,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     lat = np.array(latency_ns or [np.nan]) / 1e6
+    made = np.array(made_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
         "rate_hz": rate_hz, "world": f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
@@ -135,6 +137,8 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
         "incomplete": incomplete,
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
+        "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
+        "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
         "cameras": cameras - detect, "detect": detect,
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
@@ -143,7 +147,8 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
 
 def line(r: dict) -> str:
     return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received p50 {r['p50']:.2f} ms, "
-            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; {r['poses']} poses of {r['pulses']} pulses "
+            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
+            f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f}, "
