@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from conftest import shared_file
 from mocapd.daemon.model import segments
-from mocapd.daemon.model.angles import cardan_xyz, joint_angles_deg
+from mocapd.daemon.model.angles import all_joint_angles_deg, cardan_xyz, joint_angles_deg
+from mocapd.daemon.model.markerset import JOINT_KIND, load_markerset
 from mocapd.daemon.model.rigid import Pose, unit
 from mocapd.daemon.trials import read_trial
 
@@ -118,3 +119,19 @@ def test_marker_built_frames_follow_plug_in_gait_flexion(relative, _, side):
         r = np.corrcoef(ours[ok, 0], theirs[ok, 0])[0, 1]
         rms = np.sqrt(np.mean((ours[ok, 0] - theirs[ok, 0]) ** 2))
         assert r > 0.99 and rms < 5.0, (r, rms)
+
+
+def test_all_joints_at_once_are_each_joint_on_its_own():
+    ms = load_markerset("lower-extremity")
+    rng = np.random.default_rng(4)
+    poses = {name: Pose(Rotation.random(5, random_state=rng.integers(1 << 30)).as_matrix(), np.zeros((5, 3)))
+             for name in ms.segments}
+    poses["l_shank"].R[2] = np.nan                                            # unknown in frame 2
+    angles = all_joint_angles_deg(ms, poses)
+    assert list(angles) == list(ms.joints)
+    for name, joint in ms.joints.items():
+        distal = ms.segments[joint.distal]
+        alone = joint_angles_deg(JOINT_KIND[distal.builder], distal.side, poses[joint.proximal], poses[joint.distal])
+        np.testing.assert_array_equal(angles[name], alone)
+    assert np.isnan(angles["l_knee"][2]).all() and np.isnan(angles["l_ankle"][2]).all()
+    assert np.isfinite(angles["l_knee"][[0, 1, 3, 4]]).all()

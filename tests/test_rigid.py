@@ -101,3 +101,46 @@ def test_eq_2_10_by_hand():
     np.testing.assert_allclose(pose.to_gcs([1.0, 0, 0]), [[10, 21, 30]])      # 1 mm along i' is +Y
     np.testing.assert_allclose(pose.to_lcs(np.array([[10.0, 20, 35]])), [[0, 0, 5]])
     assert np.isnan(rigid.Pose(np.full((1, 3, 3), np.nan), np.full((1, 3), np.nan)).quaternion_wxyz()).all()
+
+
+def test_quaternion_takes_each_of_shepperds_four_pivots_as_scipy_does():
+    # Half turns about x, y and z make x, y or z the largest component (the pivot), a small turn w; near a half
+    # turn the pivot's neighbours are tiny, where a pivot chosen badly would lose digits.
+    turns = [[0.1, 0.2, -0.3], [np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [np.pi - 1e-6, 1e-7, 0],
+             [0, -np.pi + 1e-9, 1e-9], [1, 1, 1], [-2, 1.5, 0.5]]
+    to_gcs = Rotation.from_rotvec(turns).as_matrix()                          # Rᵀ, LCS → GCS
+    pose = rigid.Pose(np.swapaxes(to_gcs, 1, 2), np.zeros((len(turns), 3)))
+    q = pose.quaternion_wxyz()
+    expected = Rotation.from_matrix(to_gcs).as_quat(scalar_first=True)
+    expected *= np.where(expected[:, :1] < 0, -1.0, 1.0)
+    np.testing.assert_allclose(q, expected, rtol=0, atol=2e-16 * 4)
+    assert {int(np.argmax(np.abs(row))) for row in q} == {0, 1, 2, 3}       # every pivot was taken
+
+
+def test_quaternion_is_nan_where_the_pose_is_unknown():
+    R = np.stack([np.eye(3)] * 3)
+    R[1, 2, 0] = np.nan
+    O = np.zeros((3, 3))
+    O[2, 1] = np.nan
+    q = rigid.Pose(R, O).quaternion_wxyz()
+    assert q[0].tolist() == [1.0, 0.0, 0.0, 0.0] and np.isnan(q[1:]).all()
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=seeds, n=st.integers(4, 8))
+def test_a_mirrored_cloud_gets_the_best_proper_rotation(seed, n):
+    # The unconstrained best orthogonal fit of a mirror image is a reflection; the fit must take the best rotation:
+    # det +1, and no nearby rotation fits better.
+    rng = np.random.default_rng(seed)
+    cloud = random_cloud(rng, n)
+    measured = (cloud * [1.0, 1.0, -1.0]) @ Rotation.random(random_state=seed).as_matrix() + [100.0, -50, 900]
+    pose, residual = rigid.fit(cloud, measured[None])
+    np.testing.assert_allclose(np.linalg.det(pose.R), 1.0, atol=1e-12)
+
+    def rms(R: np.ndarray) -> float:
+        placed = cloud @ R
+        return float(np.sqrt(np.mean(np.sum((placed + (measured - placed).mean(axis=0) - measured) ** 2, axis=1))))
+
+    assert residual[0] == pytest.approx(rms(pose.R[0]), rel=1e-9)
+    for turn in Rotation.random(20, random_state=seed + 1).as_rotvec() * 1e-3:
+        assert rms(pose.R[0] @ Rotation.from_rotvec(turn).as_matrix()) >= residual[0] * (1 - 1e-12)

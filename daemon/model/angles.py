@@ -33,18 +33,26 @@ def cardan_xyz(proximal: np.ndarray, distal: np.ndarray) -> np.ndarray:
     return np.stack([a, b, g], axis=1)
 
 
+def signs(kind: str, side: str) -> np.ndarray:
+    """``(3,)`` the signs that turn the raw Cardan angles of a ``hip``, ``knee`` or ``ankle`` on ``side`` into the
+    published ones (module docstring)."""
+    s = side_sign(side)
+    return np.array([-1.0 if kind == "knee" else 1.0, s, s])
+
+
 def joint_angles_deg(kind: str, side: str, proximal: Pose, distal: Pose) -> np.ndarray:
     """``(F, 3)`` degrees (flexion, adduction, rotation) of a ``hip``, ``knee`` or ``ankle`` on ``side``."""
-    s = side_sign(side)
-    signs = np.array([-1.0 if kind == "knee" else 1.0, s, s])
-    return np.degrees(cardan_xyz(proximal.R, distal.R)) * signs
+    return np.degrees(cardan_xyz(proximal.R, distal.R)) * signs(kind, side)
 
 
 def all_joint_angles_deg(markerset: MarkerSet, poses: dict[str, Pose]) -> dict[str, np.ndarray]:
-    """Every joint of the marker set: name → ``(F, 3)`` degrees, NaN where either segment is unknown."""
-    out = {}
-    for name, joint in markerset.joints.items():
-        distal = markerset.segments[joint.distal]
-        out[name] = joint_angles_deg(JOINT_KIND[distal.builder], distal.side, poses[joint.proximal],
-                                     poses[joint.distal])
-    return out
+    """Every joint of the marker set: name → ``(F, 3)`` degrees, NaN where either segment is unknown (all joints
+    in one batched :func:`cardan_xyz`)."""
+    joints = markerset.joints
+    proximal = np.stack([poses[j.proximal].R for j in joints.values()])         # (J, F, 3, 3)
+    distal = np.stack([poses[j.distal].R for j in joints.values()])
+    J, F = proximal.shape[:2]
+    raw = np.degrees(cardan_xyz(proximal.reshape(J * F, 3, 3), distal.reshape(J * F, 3, 3))).reshape(J, F, 3)
+    kinds = [(JOINT_KIND[markerset.segments[j.distal].builder], markerset.segments[j.distal].side)
+             for j in joints.values()]
+    return dict(zip(joints, raw * np.stack([signs(kind, side) for kind, side in kinds])[:, None]))

@@ -65,10 +65,9 @@ class SegmentModel:
         pose, residual = rigid.fit(self._reference, stacked.reshape(F * G, -1, 3), min_markers=self.min_markers)
         R, O = pose.R.reshape(F, G, 3, 3), pose.O.reshape(F, G, 3)
         residual = residual.reshape(F, G)
-        used = np.isfinite(stacked).all(axis=3).sum(axis=2)                            # (F, G)
-        fits = {}
-        for g, seg in enumerate(self._names):
-            p = rigid.Pose(R[:, g], O[:, g])
-            fits[seg] = SegmentFit(p, residual[:, g], np.where(p.valid, used[:, g], 0))
+        seen = np.isfinite(measured.sum(axis=2)).astype(float)                         # (F, R)
+        used = np.where(pose.valid.reshape(F, G), seen @ self._member.T, 0).astype(int)  # (F, G)
+        fits = {seg: SegmentFit(rigid.Pose(R[:, g], O[:, g]), residual[:, g], used[:, g])
+                for g, seg in enumerate(self._names)}
         angles = all_joint_angles_deg(self.markerset, {s: f.pose for s, f in fits.items()})
         return Kinematics(fits, angles)

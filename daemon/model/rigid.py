@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 COLLINEAR_MM = 2.0
 """Markers whose RMS distance from their best-fit line is below this (mm) fix no rotation about that line: a fit to
@@ -52,13 +51,42 @@ class Pose:
 
     def quaternion_wxyz(self) -> np.ndarray:
         """``(F, 4)`` unit quaternions ``[w, x, y, z]`` of ``Rᵀ`` (LCS → GCS, the orientation of the segment in the
-        world), with ``w >= 0``; NaN where the pose is unknown."""
-        q = np.full((len(self.R), 4), np.nan)
-        ok = self.valid
-        if ok.any():
-            q[ok] = Rotation.from_matrix(np.swapaxes(self.R[ok], 1, 2)).as_quat(scalar_first=True)
-            q[ok] *= np.where(q[ok, :1] < 0, -1.0, 1.0)
+        world), with ``w >= 0``; NaN where the pose is unknown. Shepperd's method, as SciPy's
+        ``Rotation.from_matrix``, for all frames at once: of the four ways to build the quaternion from the matrix's
+        entries, each frame takes the one whose pivot (4 w², 4 x², 4 y² or 4 z²) is largest."""
+        candidates = (self.R.reshape(-1, 9) @ _SHEPPERD + _SHEPPERD_ONE).reshape(-1, 4, 4)   # (F, pivot, wxyz)
+        pivot = np.argmax(candidates[:, _PIVOT_AXIS, _PIVOT_AXIS], axis=1)
+        q = candidates[np.arange(len(candidates)), pivot]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.sqrt(np.einsum("fi,fi->f", q, q))[:, None]
+        q[~self.valid] = np.nan
         return q
+
+
+def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
+    """The linear maps of Shepperd's method (:meth:`Pose.quaternion_wxyz`): ``R.reshape(9) @ A + b`` (16,) holds,
+    for each pivot w, x, y, z in turn, the quaternion ``q = [w, x, y, z]`` of ``M = Rᵀ`` times four times its pivot:
+    with the pivot w, ``4 w q = [1 + tr M, M21 − M12, M02 − M20, M10 − M01]``; with the pivot x, ``4 x q = [M21 −
+    M12, 1 + M00 − M11 − M22, M01 + M10, M02 + M20]``; and so on round x, y, z."""
+    A, b = np.zeros((9, 4, 4)), np.zeros((4, 4))
+    m = lambda i, j: 3 * j + i  # noqa: E731   (M_ij = R_ji, at R.reshape(9)[3 j + i])
+    b[0, 0] = 1.0
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        A[m(i, i), 0, 0] = 1.0                                     # w pivot: 1 + tr M
+        A[m(k, j), 0, 1 + i], A[m(j, k), 0, 1 + i] = 1.0, -1.0     # and (M_kj − M_jk) for the i-th of x, y, z
+        b[1 + i, 1 + i] = 1.0                                      # pivot i: 1 + 2 M_ii − tr M
+        A[[m(i, i), m(j, j), m(k, k)], 1 + i, 1 + i] = 1.0, -1.0, -1.0
+        A[m(k, j), 1 + i, 0], A[m(j, k), 1 + i, 0] = 1.0, -1.0     # w: M_kj − M_jk
+        A[m(i, j), 1 + i, 1 + j] = A[m(j, i), 1 + i, 1 + j] = 1.0  # j: M_ij + M_ji
+        A[m(i, k), 1 + i, 1 + k] = A[m(k, i), 1 + i, 1 + k] = 1.0  # k: M_ik + M_ki
+    return A.reshape(9, 16), b.reshape(16)
+
+
+_SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
+_PIVOT_AXIS = np.arange(4)
+_ONES = np.ones(3)
+"""``points @ _ONES`` is not finite where a point (..., 3) has a coordinate that is not."""
 
 
 def unit(v: np.ndarray) -> np.ndarray:
@@ -79,30 +107,31 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     """
     ref = np.asarray(reference, dtype=float)
     meas = np.asarray(measured, dtype=float)
-    seen = np.isfinite(meas).all(axis=2)                                      # (F, N)
+    seen = np.isfinite(meas @ _ONES)                                          # (F, N)
     w = seen.astype(float)
     count = w.sum(axis=1)                                                     # (F,)
     safe = np.where(seen[..., None], meas, 0.0)
     per = 1.0 / np.maximum(count, 1.0)[:, None]                               # no marker seen: centroids 0
-    c_meas = (w[..., None] * safe).sum(axis=1) * per                          # (F, 3)
+    c_meas = (w[:, None] @ safe)[:, 0] * per                                  # (F, 3)
     c_ref = (w @ ref) * per                                                   # (F, 3)
-    q = (ref[None] - c_ref[:, None]) * w[..., None]                           # (F, N, 3) centred LCS
-    p = (safe - c_meas[:, None]) * w[..., None]                               # (F, N, 3) centred GCS
-    spread = np.linalg.eigvalsh(np.einsum("fni,fnj->fij", q, q))              # ascending eigenvalues
+    q = (ref - c_ref[:, None]) * w[..., None]                                 # (F, N, 3) centred LCS, 0 where unseen
+    # Σ q qᵀ and Σ q pᵀ in one product; p need not be centred, as Σ q = 0.
+    moments = np.swapaxes(q, 1, 2) @ np.concatenate([q, safe], axis=2)        # (F, 3, 6)
+    spread = np.linalg.eigvalsh(moments[:, :, :3])                            # ascending eigenvalues
     with np.errstate(invalid="ignore", divide="ignore"):
-        off_line = np.sqrt(np.clip(spread[:, 0] + spread[:, 1], 0, None) / count)
+        off_line = np.sqrt(np.maximum(spread[:, 0] + spread[:, 1], 0.0) / count)
     ok = (count >= max(min_markers, 3)) & (off_line >= COLLINEAR_MM)
-    h = np.einsum("fni,fnj->fij", q, p)                                       # Σ q pᵀ
-    u, _, vt = np.linalg.svd(np.where(ok[:, None, None], h, np.eye(3)))
-    d = np.sign(np.linalg.det(u @ vt))
-    u[:, :, 2] *= d[:, None]
+    h = moments[:, :, 3:]                                                     # Σ q pᵀ
+    h[~ok] = np.eye(3)
+    u, _, vt = np.linalg.svd(h)
     rot = u @ vt                              # maps LCS to GCS columns: p ≈ rotᵀ q, so rot is the seed's R
-    origin = c_meas - np.einsum("fji,fj->fi", rot, c_ref)
+    mirrored = np.linalg.det(rot) < 0                                         # a reflection: flip the last axis
+    if mirrored.any():
+        rot[mirrored] -= 2 * u[mirrored, :, 2:] * vt[mirrored, 2:, :]
+    origin = c_meas - (c_ref[:, None] @ rot)[:, 0]
     rot[~ok] = np.nan
     origin[~ok] = np.nan
-    pose = Pose(rot, origin)
+    error = ref @ rot + origin[:, None] - safe                                # (F, N, 3) where seen
     with np.errstate(invalid="ignore"):
-        err = np.where(seen, np.linalg.norm(pose.to_gcs(ref[None]) - safe, axis=2), 0.0)
-        residual = np.sqrt((err ** 2).sum(axis=1) / count)
-    residual[~ok] = np.nan
-    return pose, residual
+        residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error) / count)
+    return Pose(rot, origin), residual
