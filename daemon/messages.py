@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import orjson
 
 from mocapd.drivers.trigger import TriggerStats
 
@@ -65,10 +66,9 @@ def _num(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _vec(v: np.ndarray) -> list[float] | None:
-    """A finite array as (nested) lists of floats; None when any element is NaN."""
-    v = np.asarray(v, dtype=float)
-    return v.tolist() if np.isfinite(v).all() else None
+def _nums(a: np.ndarray) -> list[list[float | None]]:
+    """The rows of a 2-D array as lists of floats, None for each element that is not finite."""
+    return [[x if math.isfinite(x) else None for x in r] for r in a.tolist()]
 
 
 def _points(m3: Markers3D) -> tuple[list, list, list]:
@@ -85,10 +85,49 @@ def _points(m3: Markers3D) -> tuple[list, list, list]:
 
 
 def _dump(obj: dict[str, Any]) -> bytes:
-    return json.dumps({"schema_version": SCHEMA_VERSION, **obj}, allow_nan=False, separators=(",", ":")).encode()
+    """``obj`` with the :data:`SCHEMA_VERSION` as compact JSON (orjson: a tenth of the time of :mod:`json` for a pose
+    or a markers message; keys that are not strings are written as :mod:`json` writes them). ValueError for a float
+    that is not finite (:func:`_refuse_non_finite`): the builders turn NaN into None where the protocol allows it."""
+    message = {"schema_version": SCHEMA_VERSION, **obj}
+    _refuse_non_finite(message)
+    return orjson.dumps(message, default=_plain, option=orjson.OPT_NON_STR_KEYS)
+
+
+def _refuse_non_finite(obj: Any) -> None:
+    """ValueError when a float in ``obj`` (dicts' values, lists and tuples, to any depth) is NaN or infinite, as
+    ``json.dumps(allow_nan=False)`` refuses them: orjson would write them as null, silently."""
+    stack = [obj]
+    pop, extend, isfinite = stack.pop, stack.extend, math.isfinite
+    while stack:
+        x = pop()
+        kind = type(x)
+        if kind is str:                                       # the commonest first: camera and marker names
+            continue
+        if kind is float:
+            if not isfinite(x):
+                raise ValueError(f"a message holds the float {x!r}, which JSON cannot carry")
+        elif kind is list or kind is tuple:
+            extend(x)
+        elif kind is dict:
+            extend(x.values())
+        elif kind is not int and kind is not bool and x is not None:
+            stack.append(_plain(x))
+
+
+def _plain(x: Any) -> Any:
+    """A subclass of float, dict, list or tuple (``numpy.float64``, a named tuple) as that type, which :mod:`json`
+    writes as such; TypeError for anything else, as :mod:`json` (also orjson's ``default``)."""
+    for kind in (float, dict, list, tuple):
+        if isinstance(x, kind):
+            return kind(x)
+    raise TypeError(f"{type(x).__name__} is not JSON serializable")
 
 
 # --- publishing: builders -------------------------------------------------------------------------------------
+
+_POSE_BLOCKS = np.array([0, 3, 12, 16])
+"""Where a segment's origin (3), R (9), quaternion (4) and residual (1) start in its row of :func:`pose`'s numbers."""
+
 
 def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, CameraSyncStats], *, t_publish_ns: int,
          mode: Mode = "live", recording: bool = False, row: int = 0) -> list[bytes]:
@@ -97,19 +136,23 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     present = set(frame_set.present)
     fits = kinematics.segments
     poses = Pose(np.stack([f.pose.R[row] for f in fits.values()]), np.stack([f.pose.O[row] for f in fits.values()]))
-    quaternions = poses.quaternion_wxyz()                        # all segments at once
+    residual = np.array([f.residual_mm[row] for f in fits.values()], dtype=float)
+    numbers = np.concatenate([poses.O, poses.R.reshape(-1, 9), poses.quaternion_wxyz(), residual[:, None]], axis=1)
+    tracked = poses.valid
+    shown = np.logical_and.reduceat(np.isfinite(numbers), _POSE_BLOCKS, axis=1) & tracked[:, None]     # (S, 4)
     segments = []
-    for i, (name, fit) in enumerate(fits.items()):
-        tracked = bool(fit.tracked[row])
+    for (name, fit), is_tracked, v, (origin, rot, quaternion, rms) in zip(fits.items(), tracked.tolist(),
+                                                                         numbers.tolist(), shown.tolist()):
         segments.append({
             "name": name,
-            "tracked": tracked,
-            "origin_mm": _vec(poses.O[i]) if tracked else None,
-            "R": _vec(poses.R[i]) if tracked else None,
-            "quaternion_wxyz": _vec(quaternions[i]) if tracked else None,
-            "residual_mm": _num(fit.residual_mm[row]) if tracked else None,
+            "tracked": is_tracked,
+            "origin_mm": v[0:3] if origin else None,
+            "R": [v[3:6], v[6:9], v[9:12]] if rot else None,
+            "quaternion_wxyz": v[12:16] if quaternion else None,
+            "residual_mm": v[16] if rms else None,
             "markers_used": int(fit.markers_used[row]),
         })
+    angles = kinematics.angles_deg
     return [POSE, _dump({
         "frame": frame_set.frame,
         "run": frame_set.run,
@@ -124,7 +167,7 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
         "cameras": {cid: {"present": cid in present, "dropped": stats[cid].dropped,
                           "out_of_sync": stats[cid].out_of_sync} for cid in frame_set.camera_ids},
         "segments": segments,
-        "joint_angles_deg": {name: [_num(a) for a in angles[row]] for name, angles in kinematics.angles_deg.items()},
+        "joint_angles_deg": dict(zip(angles, _nums(np.array([a[row] for a in angles.values()]).reshape(-1, 3)))),
     })]
 
 

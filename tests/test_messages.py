@@ -3,6 +3,8 @@ socket, and every malformed, truncated or oversized input refused with a clear P
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import json
 import re
 
@@ -209,3 +211,32 @@ def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
     for name, command in COMMANDS.items():
         row = next(line for line in commands.splitlines() if line.startswith(f"| `{name}` |"))
         assert all(f"`{arg}`" in row for arg in command.args), row
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), np.float64("nan")])
+@pytest.mark.parametrize("where", [lambda v: {"a": v}, lambda v: {"a": [1.0, [2.0, v]]}, lambda v: {"a": ({"b": v},)},
+                                   lambda v: {"a": [{"b": [None, "x", v]}]}])
+def test_a_float_that_json_cannot_carry_is_refused_wherever_it_is(value, where):
+    with pytest.raises(ValueError, match="which JSON cannot carry"):
+        messages.reply_ok(where(value))
+
+
+def test_a_pose_whose_builder_let_a_nan_through_is_refused():
+    k, _ = kinematics()
+    fs = frame_set()
+    ok = messages.pose(fs, k, stats(), t_publish_ns=1)
+    broken = dataclasses.replace(fs, t_trigger_ns=float("nan"))              # no builder checks an int field
+    with pytest.raises(ValueError, match="which JSON cannot carry"):
+        messages.pose(broken, k, stats(), t_publish_ns=1)
+    assert messages.parse(ok)[1]["t_trigger_ns"] == fs.t_trigger_ns
+
+
+def test_values_are_written_as_the_json_module_writes_them():
+    Point = collections.namedtuple("Point", "x y")
+    result = {"numpy": np.float64(0.25), "named": Point(1, 2.5), "tuple": (1, None), 3: "int key", "text": "µs ±",
+              "tiny": 1e-5, "huge": 1e300, "negative zero": -0.0}
+    body = messages.reply_ok(result)
+    assert json.loads(body) == json.loads(json.dumps({"schema_version": messages.SCHEMA_VERSION, "ok": True,
+                                                      "result": result}))
+    with pytest.raises(TypeError, match="int64 is not JSON serializable"):
+        messages.reply_ok({"count": np.int64(3)})
