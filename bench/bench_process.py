@@ -1,8 +1,9 @@
 """The processing worker's cost per frame set (daemon/process_worker.py), while tracking the walking subject of the
 default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends it:
 
-- transfer: the request's pickle round trip (the frame set and the per-camera counters, as the daemon sends them and
-  the worker unpickles them) and the reply's (the two messages);
+- transfer: the request's round trip (the frame set packed and the per-camera counters, as the daemon pickles them,
+  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.process_worker.pack`) and the reply's (the two
+  messages);
 - pipeline: correspondence, triangulation, tracking and identification (``MarkerPipeline.process``);
 - segment model: segment poses and joint angles (``SegmentModel.process``);
 - messages: the ``pose`` and ``markers`` messages (``messages_of``);
@@ -16,9 +17,10 @@ call (its ``cpu_us``, the requests' work without the link), the worker process's
 Frame sets are the true projections of the markers each camera sees (the body's occlusion on), with 0.05 px of noise,
 in a random order, at 100 Hz; the subject is calibrated on the standing phase, as the daemon does it
 (``Processor.start``), and each pass tracks the walk from its start with a fresh processor, after a warm-up. Each
-figure is the median and p99 of the frame sets of every pass, and its median's ratio to that of a reference job
-measured before each pass (a fixed mix of small numpy calls and JSON that only the machine's speed changes): the
-machine is shared, so compare the ratios between runs, not the times.
+figure is the median and p99 over the frame sets of every pass, and the median over the passes of the pass's median
+over a reference job measured just before it (a fixed mix of small numpy calls and JSON that only the machine's
+speed changes): the machine is shared and its speed varies by tens of percent from minute to minute, so compare
+the ratios between runs, not the times.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from bench_daemon import process_cpu_s  # noqa: E402
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet  # noqa: E402
 from mocapd.daemon.detect import Centroids  # noqa: E402
 from mocapd.daemon.process import Processor, Result, messages_of  # noqa: E402
-from mocapd.daemon.process_worker import ProcessWorker  # noqa: E402
+from mocapd.daemon.process_worker import ProcessWorker, pack, unpack  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 
 RATE_HZ = 100.0
@@ -106,8 +108,8 @@ def reference_s(runs: int = 9, calls: int = 200) -> float:
 def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncStats]) -> tuple[float, ...]:
     """Seconds of each of :data:`STEPS` for one frame set."""
     t0 = time.perf_counter()
-    request = pickle.loads(pickle.dumps(("messages", (fs, counters, "live", False)), pickle.HIGHEST_PROTOCOL))
-    fs, counters = request[1][:2]
+    request = pickle.loads(pickle.dumps(("messages", (pack(fs), counters, "live", False)), pickle.HIGHEST_PROTOCOL))
+    fs, counters = unpack(request[1][0]), request[1][1]
     t1 = time.perf_counter()
     labelled = processor.pipeline.process(fs.uv_px())
     t2 = time.perf_counter()
@@ -120,53 +122,44 @@ def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncS
     return t1 - t0 + t5 - t4, t2 - t1, t3 - t2, t4 - t3
 
 
-def in_process(frames: Frames, static: list[FrameSet], walk: list[FrameSet], passes: int, references: list[float]
-               ) -> np.ndarray:
-    """(passes × timed frame sets, len(STEPS)) seconds; the reference job is measured before each pass (appended
-    to ``references``)."""
+def in_process(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> np.ndarray:
+    """One pass: (timed frame sets, len(STEPS)) seconds."""
     counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
-    rows = []
-    for _ in range(passes):
-        references.append(reference_s())
-        processor = Processor(frames.calibration, frames.world.markerset)
-        processor.start(static, calibrate=True)
-        gc.collect()
+    processor = Processor(frames.calibration, frames.world.markerset)
+    processor.start(static, calibrate=True)
+    gc.collect()
+    return np.array([steps_of(processor, fs, counters) for fs in walk])[WARM_UP:]
+
+
+def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> tuple[np.ndarray, np.ndarray, float]:
+    """One pass through a real worker: its reported CPU per call (s), the round trips seen by the caller (s), and
+    the worker process's whole CPU per timed frame set (s)."""
+    counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
+    cpu, trips = [], []
+    remote = ProcessWorker(frames.calibration, frames.world.markerset)
+    try:
+        remote.start(static, calibrate=True)
         for k, fs in enumerate(walk):
-            times = steps_of(processor, fs, counters)
-            if k >= WARM_UP:
-                rows.append(times)
-    return np.array(rows)
+            if k == WARM_UP:
+                before = process_cpu_s(remote._process.pid)
+            cpu_us, start = remote.cpu_us, time.perf_counter()
+            remote.messages(fs, counters, mode="live", recording=False)
+            trips.append(time.perf_counter() - start)
+            cpu.append((remote.cpu_us - cpu_us) * 1e-6)
+        whole = (process_cpu_s(remote._process.pid) - before) / (len(walk) - WARM_UP)
+    finally:
+        remote.close()
+    return np.array(cpu[WARM_UP:]), np.array(trips[WARM_UP:]), whole
 
 
-def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet], passes: int, references: list[float]
-              ) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """A real worker's reported CPU per call (s), the round trips seen by the caller (s), and per pass the worker
-    process's whole CPU per timed frame set (s); the reference job is measured before each pass."""
-    counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
-    cpu, trips, whole = [], [], []
-    for _ in range(passes):
-        references.append(reference_s())
-        remote = ProcessWorker(frames.calibration, frames.world.markerset)
-        try:
-            remote.start(static, calibrate=True)
-            for k, fs in enumerate(walk):
-                if k == WARM_UP:
-                    before = process_cpu_s(remote._process.pid)
-                cpu_us, start = remote.cpu_us, time.perf_counter()
-                remote.messages(fs, counters, mode="live", recording=False)
-                if k >= WARM_UP:
-                    trips.append(time.perf_counter() - start)
-                    cpu.append((remote.cpu_us - cpu_us) * 1e-6)
-            whole.append((process_cpu_s(remote._process.pid) - before) / (len(walk) - WARM_UP))
-        finally:
-            remote.close()
-    return np.array(cpu), np.array(trips), whole
-
-
-def line(label: str, seconds: np.ndarray, reference: float) -> str:
-    p50, p99 = float(np.median(seconds)), float(np.percentile(seconds, 99))
-    return (f"{label:52s} p50 {p50 * 1e3:6.3f} ms  p99 {p99 * 1e3:6.3f} ms  "
-            f"(p50 {p50 / reference:5.2f}x the reference) over {len(seconds)} frame sets")
+def line(label: str, passes: list[np.ndarray], references: list[float]) -> str:
+    """One figure: p50 and p99 over the frame sets of all ``passes`` (seconds), and the median over the passes of
+    each pass's p50 over the reference measured just before it."""
+    every = np.concatenate(passes)
+    p50, p99 = float(np.median(every)), float(np.percentile(every, 99))
+    ratio = float(np.median([np.median(t) / r for t, r in zip(passes, references)]))
+    return (f"{label:46s} p50 {p50 * 1e3:6.3f} ms  p99 {p99 * 1e3:6.3f} ms  = {ratio:5.2f}x the reference "
+            f"(over {len(every)} frame sets)")
 
 
 def main() -> None:
@@ -179,20 +172,24 @@ def main() -> None:
     markers = np.mean([max(len(c) for c in fs.centroids) for fs in walk])
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {len(frames.calibration.ids)} cameras, "
           f"{markers:.1f} centroids per camera on average")
-    references: list[float] = []
-    steps = in_process(frames, static, walk, args.passes, references)
-    cpu, trips, whole = in_worker(frames, static, walk, args.passes, references)
-    reference = float(np.median(references))
-    print(f"{'reference job, before each pass':52s} p50 {reference * 1e3:6.3f} ms  (from "
+    local, remote, local_refs, remote_refs = [], [], [], []
+    for _ in range(args.passes):                          # in process and in the worker in turn, each after the job
+        local_refs.append(reference_s())
+        local.append(in_process(frames, static, walk))
+        remote_refs.append(reference_s())
+        remote.append(in_worker(frames, static, walk))
+    references = local_refs + remote_refs
+    print(f"{'reference job, before each pass':46s} p50 {np.median(references) * 1e3:6.3f} ms  (from "
           f"{min(references) * 1e3:.3f} to {max(references) * 1e3:.3f} ms)")
     for i, name in enumerate(STEPS):
-        print(line(f"in process: {name}", steps[:, i], reference))
-    print(line("in process: sum", steps.sum(axis=1), reference))
-    print(line("worker: its CPU per call (cpu_us)", cpu, reference))
-    print(f"{'worker: process CPU per frame set, per pass (/proc)':52s} "
-          + " ".join(f"{w * 1e3:.2f}" for w in whole) + f" ms (median {np.median(whole) * 1e3:.2f} ms "
-          f"= {np.median(whole) / reference:.2f}x the reference)")
-    print(line("worker: round trip seen by the daemon", trips, reference))
+        print(line(f"in process: {name}", [steps[:, i] for steps in local], local_refs))
+    print(line("in process: sum", [steps.sum(axis=1) for steps in local], local_refs))
+    print(line("worker: its CPU per call (cpu_us)", [cpu for cpu, _, _ in remote], remote_refs))
+    whole = [w for _, _, w in remote]
+    print(f"{'worker: process CPU per frame set (/proc)':46s} p50 {np.median(whole) * 1e3:6.3f} ms  "
+          f"= {np.median([w / r for w, r in zip(whole, remote_refs)]):5.2f}x the reference (per pass: "
+          + " ".join(f"{w * 1e3:.2f}" for w in whole) + " ms)")
+    print(line("worker: round trip seen by the daemon", [trips for _, trips, _ in remote], remote_refs))
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@ the daemon, and a worker that has gone reported as such."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from mocapd.daemon.detect import Centroids
 from mocapd.daemon.errors import CalibrationError
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.process import Processor, messages_of
-from mocapd.daemon.process_worker import ProcessWorker
+from mocapd.daemon.process_worker import ProcessWorker, pack, unpack
 from mocapd.daemon.worker import WorkerLost
 from mocapd.sim import rig
 from mocapd.sim.world import SimSpec, SimWorld
@@ -68,8 +70,8 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
         with pytest.raises(CalibrationError, match="no frame sets captured"):
             remote.start([], calibrate=True)
         assert not remote.labelled
-        with pytest.raises(RuntimeError, match="AttributeError"):                # not one of ours: its text
-            remote.messages(None, {}, mode="live", recording=False)
+        with pytest.raises(RuntimeError, match="TypeError"):                     # not one of ours: its text
+            remote._call("messages", None, {}, "live", False)                  # (not a packed frame set)
         remote.messages(frame_set(world, 0), {cid: CameraSyncStats() for cid in cal.ids}, mode="live",
                         recording=False)                                      # the worker went on
         remote._process.kill()
@@ -85,3 +87,28 @@ def test_a_worker_that_cannot_set_up_says_why(world):
     subject = Processor(cal, markerset).start([frame_set(world, k) for k in range(10)], calibrate=True)
     with pytest.raises(WorkerLost, match="the processing worker failed to start: ConfigError: .*subject"):
         ProcessWorker(cal, load_markerset("bmc-cortex"), subject=subject)
+
+
+def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
+    fs = frame_set(world, 3)
+    cams = list(fs.centroids)
+    cams[1] = None                                                               # a camera missing
+    cams[2] = dataclasses.replace(cams[2], **{name: getattr(cams[2], name)[:0] for name in  # one that saw nothing
+                                              ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags")})
+    cams[3] = dataclasses.replace(cams[3], flags=np.arange(len(cams[3]), dtype=np.uint8), trigger_index=None)
+    fs = dataclasses.replace(fs, centroids=tuple(cams), skew_ns=1234)
+    back = unpack(pickle.loads(pickle.dumps(pack(fs))))
+    assert [getattr(back, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"] == \
+        [getattr(fs, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"]
+    assert [c is None for c in back.centroids] == [False, True, False, False]
+    for got, want in zip(back.centroids, fs.centroids):
+        if want is None:
+            continue
+        for field in dataclasses.fields(Centroids):
+            a, b = getattr(got, field.name), getattr(want, field.name)
+            if isinstance(b, np.ndarray):
+                assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), field.name
+            else:
+                assert a == b, field.name
+    nobody = unpack(pack(dataclasses.replace(fs, centroids=(None,) * 4)))               # every camera missing
+    assert nobody.centroids == (None,) * 4 and [len(uv) for uv in nobody.uv_px()] == [0, 0, 0, 0]
