@@ -17,6 +17,7 @@ truncated or too long. Positions are mm, angles degrees, times integer ns of the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -73,15 +74,20 @@ def _nums(a: np.ndarray) -> list[list[float | None]]:
 
 def _points(m3: Markers3D) -> tuple[list, list, list]:
     """Per point of ``m3``, all at once: its position (a list, mm; None when not finite), its residual (mm; None
-    when NaN) and the ids of the cameras whose rays made it (points seen by the same cameras share one list)."""
+    when NaN) and the ids of the cameras whose rays made it (points seen by the same cameras share one tuple)."""
     finite = np.isfinite(m3.points_mm).all(axis=1).tolist()
     xyz = [p if ok else None for p, ok in zip(m3.points_mm.tolist(), finite)]
     residual = [r if math.isfinite(r) else None for r in m3.ray_mm.tolist()]
     codes = ((m3.rays >= 0) << np.arange(m3.rays.shape[1])).sum(axis=1).tolist()          # a bit per camera
-    named: dict[int, list[str]] = {}
-    for code in set(codes):
-        named[code] = [cid for k, cid in enumerate(m3.camera_ids) if code >> k & 1]
+    named = {code: _cameras_of(m3.camera_ids, code) for code in set(codes)}
     return xyz, residual, [named[code] for code in codes]
+
+
+@functools.lru_cache(maxsize=4096)
+def _cameras_of(camera_ids: tuple[str, ...], code: int) -> tuple[str, ...]:
+    """The ids of the cameras whose bits are set in ``code`` (bit k: camera k); the same few sets come back frame
+    after frame."""
+    return tuple(cid for k, cid in enumerate(camera_ids) if code >> k & 1)
 
 
 def _dump(obj: dict[str, Any]) -> bytes:

@@ -11,6 +11,7 @@ from calibration_support import pinhole, random_points, random_rig
 
 from mocapd.daemon.calibration.calfile import Calibration
 from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.reconstruct import correspond
 from mocapd.daemon.reconstruct.correspond import Reconstructor, fundamental
 
 
@@ -174,3 +175,10 @@ def test_quality_targets_8_cameras_rendered():
     assert points.recall3 >= 0.999
     assert points.ghost_rate <= 0.0005
     assert points.rms_mm <= 1.05 * points.optimal_rms_mm
+
+
+def test_the_frames_median_residual_is_numpys():
+    rng = np.random.default_rng(8)
+    for n in (1, 2, 3, 8, 9, 40):
+        values = rng.exponential(size=n)
+        assert correspond._median(values) == float(np.median(values))

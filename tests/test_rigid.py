@@ -142,5 +142,5 @@ def test_a_mirrored_cloud_gets_the_best_proper_rotation(seed, n):
         return float(np.sqrt(np.mean(np.sum((placed + (measured - placed).mean(axis=0) - measured) ** 2, axis=1))))
 
     assert residual[0] == pytest.approx(rms(pose.R[0]), rel=1e-9)
-    for turn in Rotation.random(20, random_state=seed + 1).as_rotvec() * 1e-3:
+    for turn in Rotation.random(20, random_state=rng).as_rotvec() * 1e-3:
         assert rms(pose.R[0] @ Rotation.from_rotvec(turn).as_matrix()) >= residual[0] * (1 - 1e-12)

@@ -33,14 +33,7 @@ class GroupFit:
     def fit(self, measured: np.ndarray) -> tuple[rigid.Pose, np.ndarray]:
         """``measured`` (R, 3) mm, NaN where unseen → the groups' poses (G frames) and RMS residuals (G,) mm; NaN
         for a group with fewer than three (non-collinear) seen rows."""
-        seen = self.mask & np.isfinite(measured).all(axis=1)                     # (G, R)
-        fit = np.flatnonzero(seen.sum(axis=1) >= 3)          # (rigid.fit fails on a frame that sees nothing)
-        R, O, rms = np.full((len(seen), 3, 3), np.nan), np.full((len(seen), 3), np.nan), np.full(len(seen), np.nan)
-        if len(fit):
-            stacked = np.where(seen[fit, :, None], measured[None], np.nan)       # (g, R, 3)
-            pose, rms[fit] = rigid.fit(self.reference, stacked)
-            R[fit], O[fit] = pose.R, pose.O
-        return rigid.Pose(R, O), rms
+        return rigid.fit(self.reference, np.where(self.mask[:, :, None], measured[None], np.nan))
 
     def place(self, pose: rigid.Pose) -> np.ndarray:
         """(R, 3) mm: every row placed by its group's pose (NaN where the pose is unknown)."""

@@ -258,7 +258,9 @@ class Tracker:
         pose, departure = self._fit(_at(X, point))
         for _ in range(2):
             error = np.linalg.norm(departure - self._deviation, axis=1)
-            bad = np.nan_to_num(error, nan=0.0) > self.settings.rigid_mm
+            bad = error > self.settings.rigid_mm                                # (NaN: unmeasured, not bad)
+            if not bad.any():
+                break
             released = False
             for s in np.unique(self._row_segment[bad]):
                 mine = self._row_segment == s

@@ -13,6 +13,8 @@ distal z. Decomposing ``R_dist @ R_proxᵀ`` instead gives wrong angles (NOTES.m
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import numpy as np
 
 from .markerset import JOINT_KIND, MarkerSet
@@ -45,14 +47,27 @@ def joint_angles_deg(kind: str, side: str, proximal: Pose, distal: Pose) -> np.n
     return np.degrees(cardan_xyz(proximal.R, distal.R)) * signs(kind, side)
 
 
-def all_joint_angles_deg(markerset: MarkerSet, poses: dict[str, Pose]) -> dict[str, np.ndarray]:
-    """Every joint of the marker set: name → ``(F, 3)`` degrees, NaN where either segment is unknown (all joints
-    in one batched :func:`cardan_xyz`)."""
-    joints = markerset.joints
-    proximal = np.stack([poses[j.proximal].R for j in joints.values()])         # (J, F, 3, 3)
-    distal = np.stack([poses[j.distal].R for j in joints.values()])
-    J, F = proximal.shape[:2]
-    raw = np.degrees(cardan_xyz(proximal.reshape(J * F, 3, 3), distal.reshape(J * F, 3, 3))).reshape(J, F, 3)
-    kinds = [(JOINT_KIND[markerset.segments[j.distal].builder], markerset.segments[j.distal].side)
-             for j in joints.values()]
-    return dict(zip(joints, raw * np.stack([signs(kind, side) for kind, side in kinds])[:, None]))
+class JointAngles:
+    """Every joint of ``markerset`` from the poses of ``segments`` (which must include every joint's two): called
+    with their ``R`` ``(F, G, 3, 3)`` (G in the order of ``segments``), name → ``(F, 3)`` degrees, NaN where either
+    segment is unknown; all joints in one batched :func:`cardan_xyz`."""
+
+    def __init__(self, markerset: MarkerSet, segments: Sequence[str]):
+        joints = markerset.joints
+        self.names = tuple(joints)
+        order = list(segments)
+        self._proximal = np.array([order.index(j.proximal) for j in joints.values()], dtype=int)
+        self._distal = np.array([order.index(j.distal) for j in joints.values()], dtype=int)
+        distal = [markerset.segments[j.distal] for j in joints.values()]
+        self._signs = np.array([signs(JOINT_KIND[d.builder], d.side) for d in distal]).reshape(-1, 3)   # (J, 3)
+
+    def __call__(self, R: np.ndarray) -> dict[str, np.ndarray]:
+        F, J = len(R), len(self.names)
+        raw = cardan_xyz(R[:, self._proximal].reshape(F * J, 3, 3), R[:, self._distal].reshape(F * J, 3, 3))
+        degrees = np.degrees(raw).reshape(F, J, 3) * self._signs
+        return {name: degrees[:, j] for j, name in enumerate(self.names)}
+
+
+def all_joint_angles_deg(markerset: MarkerSet, poses: Mapping[str, Pose]) -> dict[str, np.ndarray]:
+    """Every joint of the marker set (:class:`JointAngles`) from the segments' ``poses``."""
+    return JointAngles(markerset, list(poses))(np.stack([p.R for p in poses.values()], axis=1))

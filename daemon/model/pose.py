@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 
 from . import rigid
-from .angles import all_joint_angles_deg
+from .angles import JointAngles
 from .markerset import MarkerSet
 from .subject import Subject
 
@@ -55,6 +55,7 @@ class SegmentModel:
         self._reference = np.concatenate([cal.reference() for cal in cals])           # (R, 3) in each LCS
         sizes = [len(cal.tracking) for cal in cals]
         self._member = np.repeat(np.eye(len(cals), dtype=bool), sizes, axis=1)         # (G, R)
+        self._angles = JointAngles(markerset, self._names)
 
     def process(self, positions: np.ndarray) -> Kinematics:
         """All segments in all frames in one batched fit: each segment is a "frame" that sees only its own
@@ -69,5 +70,4 @@ class SegmentModel:
         used = np.where(pose.valid.reshape(F, G), seen @ self._member.T, 0).astype(int)  # (F, G)
         fits = {seg: SegmentFit(rigid.Pose(R[:, g], O[:, g]), residual[:, g], used[:, g])
                 for g, seg in enumerate(self._names)}
-        angles = all_joint_angles_deg(self.markerset, {s: f.pose for s, f in fits.items()})
-        return Kinematics(fits, angles)
+        return Kinematics(fits, self._angles(R))

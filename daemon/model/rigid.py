@@ -110,28 +110,26 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     seen = np.isfinite(meas @ _ONES)                                          # (F, N)
     w = seen.astype(float)
     count = w.sum(axis=1)                                                     # (F,)
+    per = 1.0 / np.maximum(count, 1.0)                                        # no marker seen: centroids 0
     safe = np.where(seen[..., None], meas, 0.0)
-    per = 1.0 / np.maximum(count, 1.0)[:, None]                               # no marker seen: centroids 0
-    c_meas = (w[:, None] @ safe)[:, 0] * per                                  # (F, 3)
-    c_ref = (w @ ref) * per                                                   # (F, 3)
+    c_meas = (w[:, None] @ safe)[:, 0] * per[:, None]                         # (F, 3)
+    c_ref = (w @ ref) * per[:, None]                                          # (F, 3)
     q = (ref - c_ref[:, None]) * w[..., None]                                 # (F, N, 3) centred LCS, 0 where unseen
     # Σ q qᵀ and Σ q pᵀ in one product; p need not be centred, as Σ q = 0.
     moments = np.swapaxes(q, 1, 2) @ np.concatenate([q, safe], axis=2)        # (F, 3, 6)
     spread = np.linalg.eigvalsh(moments[:, :, :3])                            # ascending eigenvalues
-    with np.errstate(invalid="ignore", divide="ignore"):
-        off_line = np.sqrt(np.maximum(spread[:, 0] + spread[:, 1], 0.0) / count)
-    ok = (count >= max(min_markers, 3)) & (off_line >= COLLINEAR_MM)
+    # The markers' RMS distance from their best-fit line is √((λ₀ + λ₁) / count).
+    bad = (count < max(min_markers, 3)) | ~((spread[:, 0] + spread[:, 1]) * per >= COLLINEAR_MM ** 2)
     h = moments[:, :, 3:]                                                     # Σ q pᵀ
-    h[~ok] = np.eye(3)
+    h[bad] = np.eye(3)
     u, _, vt = np.linalg.svd(h)
     rot = u @ vt                              # maps LCS to GCS columns: p ≈ rotᵀ q, so rot is the seed's R
     mirrored = np.linalg.det(rot) < 0                                         # a reflection: flip the last axis
     if mirrored.any():
         rot[mirrored] -= 2 * u[mirrored, :, 2:] * vt[mirrored, 2:, :]
     origin = c_meas - (c_ref[:, None] @ rot)[:, 0]
-    rot[~ok] = np.nan
-    origin[~ok] = np.nan
+    rot[bad] = np.nan
+    origin[bad] = np.nan
     error = ref @ rot + origin[:, None] - safe                                # (F, N, 3) where seen
-    with np.errstate(invalid="ignore"):
-        residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error) / count)
+    residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error) * per)    # NaN where there is no fit
     return Pose(rot, origin), residual

@@ -230,7 +230,7 @@ class Reconstructor:
         limit = self.settings.reprojection_px
         finite = tri.rms_px[np.isfinite(tri.rms_px)]
         if len(finite) >= MIN_NOISE_POINTS:
-            limit = min(limit, self.settings.outlier_factor * float(np.median(finite)))
+            limit = min(limit, self.settings.outlier_factor * _median(finite))
         with np.errstate(invalid="ignore"):
             todo = np.flatnonzero(tri.rms_px * np.sqrt(tri.n_cameras) > limit)
         for _ in range(self.n_cameras - 2):
@@ -298,9 +298,8 @@ class Reconstructor:
     @staticmethod
     def _take(free: np.ndarray, rays: np.ndarray) -> None:
         """Mark the centroids of ray sets (K, C) as used in ``free`` (C, n + 1)."""
-        cams = np.broadcast_to(np.arange(free.shape[0]), rays.shape)
-        used = rays >= 0
-        free[cams[used], rays[used]] = False
+        point, camera = np.nonzero(rays >= 0)
+        free[camera, rays[point, camera]] = False
 
     # --- pass 2: without predictions ----------------------------------------------------------------------------
 
@@ -425,3 +424,11 @@ class Reconstructor:
             d2 = ((X[cold][:, None] - X[warm][None]) ** 2).sum(axis=2)
             out[cold] = d2.min(axis=1) < self.settings.separation_mm ** 2
         return out
+
+
+def _median(values: np.ndarray) -> float:
+    """The median of a non-empty 1-D array, as ``np.median`` gives it (the mean of the two middle values of an even
+    count), at a fraction of its cost for a frame's few dozen residuals."""
+    ordered = np.sort(values)
+    middle = len(ordered) // 2
+    return float((ordered[middle] + ordered[-middle - 1]) / 2)
