@@ -126,15 +126,7 @@ def test_quaternion_is_nan_where_the_pose_is_unknown():
     assert q[0].tolist() == [1.0, 0.0, 0.0, 0.0] and np.isnan(q[1:]).all()
 
 
-@settings(max_examples=30, deadline=None)
-@given(seed=seeds, n=st.integers(4, 8))
-def test_a_mirrored_cloud_gets_the_best_proper_rotation(seed, n):
-    # The unconstrained best orthogonal fit of a mirror image is a reflection; the fit must take the best rotation:
-    # det +1, and no nearby rotation fits better.
-    rng = np.random.default_rng(seed)
-    cloud = random_cloud(rng, n)
-    measured = (cloud * [1.0, 1.0, -1.0]) @ Rotation.random(random_state=seed).as_matrix() + [100.0, -50, 900]
-    pose, residual = rigid.fit(cloud, measured[None])
+def assert_no_nearby_rotation_fits_better(rng, cloud, measured, pose, residual):
     np.testing.assert_allclose(np.linalg.det(pose.R), 1.0, atol=1e-12)
 
     def rms(R: np.ndarray) -> float:
@@ -144,3 +136,25 @@ def test_a_mirrored_cloud_gets_the_best_proper_rotation(seed, n):
     assert residual[0] == pytest.approx(rms(pose.R[0]), rel=1e-9)
     for turn in Rotation.random(20, random_state=rng).as_rotvec() * 1e-3:
         assert rms(pose.R[0] @ Rotation.from_rotvec(turn).as_matrix()) >= residual[0] * (1 - 1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=seeds, n=st.integers(4, 8))
+def test_a_mirrored_cloud_gets_the_best_proper_rotation(seed, n):
+    # The unconstrained best orthogonal fit of a mirror image is a reflection; the fit must take the best rotation.
+    rng = np.random.default_rng(seed)
+    cloud = random_cloud(rng, n)
+    measured = (cloud * [1.0, 1.0, -1.0]) @ Rotation.random(random_state=seed).as_matrix() + [100.0, -50, 900]
+    pose, residual = rigid.fit(cloud, measured[None])
+    assert_no_nearby_rotation_fits_better(rng, cloud, measured, pose, residual)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=seeds, n=st.integers(3, 6))
+def test_a_noisy_cloud_gets_the_least_squares_rotation(seed, n):
+    # Three markers (always in a plane) are the tracker's usual case.
+    rng = np.random.default_rng(seed)
+    cloud = random_cloud(rng, n)
+    measured = cloud @ Rotation.random(random_state=seed).as_matrix() + rng.normal(0, 2.0, (n, 3)) + [10.0, 20, 30]
+    pose, residual = rigid.fit(cloud, measured[None])
+    assert_no_nearby_rotation_fits_better(rng, cloud, measured, pose, residual)

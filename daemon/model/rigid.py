@@ -85,6 +85,33 @@ def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
 
 _SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
 _PIVOT_AXIS = np.arange(4)
+def _horn_tables() -> tuple[np.ndarray, np.ndarray]:
+    """The linear maps of :func:`fit`: ``S.reshape(9) @ H`` (16,) is Horn's symmetric matrix N (4, 4) of ``S = Σ q pᵀ``
+    (q in the LCS, p in the GCS), whose top eigenvector is the unit quaternion ``[w, x, y, z]`` of the rotation Q
+    maximising ``Σ p · Q q``; and ``(u uᵀ).reshape(16) @ T`` (9,) is ``Qᵀ``, the seed's R, of the unit quaternion
+    u."""
+    H = np.zeros((3, 3, 4, 4))
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        H[i, i, 0, 0] = 1.0                                                   # N00 = Sxx + Syy + Szz
+        H[i, i, 1 + i, 1 + i], H[j, j, 1 + i, 1 + i], H[k, k, 1 + i, 1 + i] = 1.0, -1.0, -1.0    # Nii = Sii − Sjj − Skk
+        for a, b in ((0, 1 + i), (1 + i, 0)):                                 # N0i = Njk − Skj
+            H[j, k, a, b], H[k, j, a, b] = 1.0, -1.0
+        for a, b in ((1 + i, 1 + j), (1 + j, 1 + i)):                         # Nij = Sij + Sji
+            H[i, j, a, b] = H[j, i, a, b] = 1.0
+    T = np.zeros((4, 4, 3, 3))                                                # Q from u = (w, x, y, z), then R = Qᵀ
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        T[0, 0, i, i] = T[1 + i, 1 + i, i, i] = 1.0                           # Qii = w² + i² − j² − k²
+        T[1 + j, 1 + j, i, i] = T[1 + k, 1 + k, i, i] = -1.0
+        T[1 + i, 1 + j, j, i] = T[1 + j, 1 + i, j, i] = 1.0                   # Qij = 2 (i j − w k), so R_ji
+        T[0, 1 + k, j, i] = T[1 + k, 0, j, i] = -1.0
+        T[1 + i, 1 + j, i, j] = T[1 + j, 1 + i, i, j] = 1.0                   # Qji = 2 (i j + w k), so R_ij
+        T[0, 1 + k, i, j] = T[1 + k, 0, i, j] = 1.0
+    return H.reshape(9, 16), T.reshape(16, 9)
+
+
+_HORN, _ROTATION = _horn_tables()
 _ONES = np.ones(3)
 """``points @ _ONES`` is not finite where a point (..., 3) has a coordinate that is not."""
 
@@ -97,7 +124,8 @@ def unit(v: np.ndarray) -> np.ndarray:
 
 
 def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) -> tuple[Pose, np.ndarray]:
-    """Least-squares rigid fit of a marker cluster, batched over frames (Söderkvist & Wedin 1993).
+    """Least-squares rigid fit of a marker cluster, batched over frames (Horn 1987's closed form by unit quaternions:
+    the optimum of Söderkvist & Wedin 1993's SVD, always a proper rotation).
 
     ``reference`` ``(N, 3)`` mm: the markers in the LCS. ``measured`` ``(F, N, 3)`` mm: the same markers in the GCS,
     NaN where unseen. Finds, per frame, ``R`` and ``O`` minimising ``Σ |Rᵀ p'_m + O − p_m|²`` over the visible
@@ -117,16 +145,19 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     q = (ref - c_ref[:, None]) * w[..., None]                                 # (F, N, 3) centred LCS, 0 where unseen
     # Σ q qᵀ and Σ q pᵀ in one product; p need not be centred, as Σ q = 0.
     moments = np.swapaxes(q, 1, 2) @ np.concatenate([q, safe], axis=2)        # (F, 3, 6)
-    spread = np.linalg.eigvalsh(moments[:, :, :3])                            # ascending eigenvalues
-    # The markers' RMS distance from their best-fit line is √((λ₀ + λ₁) / count).
-    bad = (count < max(min_markers, 3)) | ~((spread[:, 0] + spread[:, 1]) * per >= COLLINEAR_MM ** 2)
-    h = moments[:, :, 3:]                                                     # Σ q pᵀ
-    h[bad] = np.eye(3)
-    u, _, vt = np.linalg.svd(h)
-    rot = u @ vt                              # maps LCS to GCS columns: p ≈ rotᵀ q, so rot is the seed's R
-    mirrored = np.linalg.det(rot) < 0                                         # a reflection: flip the last axis
-    if mirrored.any():
-        rot[mirrored] -= 2 * u[mirrored, :, 2:] * vt[mirrored, 2:, :]
+    # One batched symmetric eigenproblem answers both questions. Horn's 4×4 matrix of Σ q pᵀ: its top eigenvector is
+    # the quaternion of the best rotation (a proper one, with no reflection to mend). Σ q qᵀ, padded to 4×4: its
+    # eigenvalues are its own three and 0, and the markers' RMS distance from their best-fit line is
+    # √((λ₀ + λ₁) / count), the three less the largest.
+    F = len(q)
+    problems = np.zeros((2, F, 4, 4))
+    problems[0] = (moments[:, :, 3:].reshape(F, 9) @ _HORN).reshape(F, 4, 4)
+    problems[1, :, :3, :3] = moments[:, :, :3]
+    values, vectors = np.linalg.eigh(problems)
+    off_line2 = (values[1].sum(axis=1) - values[1, :, 3]) * per
+    bad = (count < max(min_markers, 3)) | ~(off_line2 >= COLLINEAR_MM ** 2)
+    best = vectors[0, :, :, 3]                                               # (F, 4) unit quaternions w, x, y, z
+    rot = ((best[:, :, None] * best[:, None, :]).reshape(F, 16) @ _ROTATION).reshape(F, 3, 3)
     origin = c_meas - (c_ref[:, None] @ rot)[:, 0]
     rot[bad] = np.nan
     origin[bad] = np.nan
