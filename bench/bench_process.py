@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 
 from bench_daemon import process_cpu_s  # noqa: E402
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet  # noqa: E402
+from mocapd.daemon.config import PublishConfig  # noqa: E402
 from mocapd.daemon.detect import Centroids  # noqa: E402
 from mocapd.daemon.process import Processor, Result, messages_of  # noqa: E402
 from mocapd.daemon.process_worker import ProcessWorker, pack, unpack  # noqa: E402
@@ -115,7 +116,7 @@ def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncS
     t2 = time.perf_counter()
     kinematics = processor.model.process(labelled.positions_mm[None])
     t3 = time.perf_counter()
-    out = messages_of(Result(fs, labelled, kinematics), counters, mode="live", recording=False)
+    out = list(messages_of(Result(fs, labelled, kinematics), counters, mode="live", recording=False))
     t4 = time.perf_counter()
     pickle.loads(pickle.dumps((True, out, 0), pickle.HIGHEST_PROTOCOL))
     t5 = time.perf_counter()
@@ -136,7 +137,8 @@ def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> t
     the worker process's whole CPU per timed frame set (s)."""
     counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
     cpu, trips = [], []
-    remote = ProcessWorker(frames.calibration, frames.world.markerset)
+    remote = ProcessWorker(frames.calibration, frames.world.markerset,
+                           publish=PublishConfig(endpoint="tcp://127.0.0.1:*"))
     try:
         remote.start(static, calibrate=True)
         for k, fs in enumerate(walk):

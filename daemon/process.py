@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 from . import messages
 from .assemble import CameraSyncStats, FrameSet
@@ -35,16 +35,15 @@ class Result:
 
 
 def messages_of(result: Result, counters: Mapping[str, CameraSyncStats], *, mode: messages.Mode,
-                recording: bool) -> list[list[bytes]]:
-    """The messages of ``result``, ready to publish: ``pose`` (with the per-camera ``counters``; once there is a
-    subject) and ``markers``, stamped with the time they are made."""
+                recording: bool) -> Iterator[list[bytes]]:
+    """The messages of ``result``, ready to publish, each made when the one before has been taken (so that the
+    ``pose`` can go out before the ``markers`` are made): ``pose`` (with the per-camera ``counters``; once there is
+    a subject) and ``markers``, stamped with the time they are made."""
     fs = result.frame_set
-    out = []
     if result.kinematics is not None:
-        out.append(messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(), mode=mode,
-                                 recording=recording))
-    out.append(messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns()))
-    return out
+        yield messages.pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(), mode=mode,
+                            recording=recording)
+    yield messages.markers(fs, result.labelled, t_publish_ns=time.monotonic_ns())
 
 
 class Processor:

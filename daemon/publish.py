@@ -6,8 +6,8 @@ the others nothing. ZeroMQ does not say when it drops for a subscriber: a subscr
 in ``frame``. What the socket refuses outright is counted in :attr:`Publisher.dropped`.
 
 The ``description`` message is sent at once when it changes and again every ``publish.description_interval_s``,
-so that a subscriber that joins late learns the names within that time: the runtime calls :meth:`Publisher.tick`
-from its loop.
+so that a subscriber that joins late learns the names within that time: its owner, the processing worker
+(:mod:`.process_worker`), calls :meth:`Publisher.tick` between requests.
 """
 
 from __future__ import annotations

@@ -56,7 +56,6 @@ from .model.subject import Subject, dumps_subject, load_subject, save_subject
 from .notify import Notifier, status_line
 from .process_worker import ProcessWorker
 from .worker import WorkerLost
-from .publish import Publisher
 from .record.recorder import Recorder
 from .record.records import RawFrame
 from .record.session import Manifest, SessionReader
@@ -234,12 +233,15 @@ class Runtime:
                         for cam, cid in zip(cameras, self.camera_ids)]
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
-        self.publisher = Publisher(config.publish, context=self._context)
         self.control = ControlServer(config.control, context=self._context)
         attach(self.control, self)
-        self.processor = ProcessWorker(calibration, markerset, subject=subject,
-                                       min_markers=config.model.min_tracking_markers)
-        """The processing stage, in a worker process of its own (:mod:`.process_worker`)."""
+        try:
+            self.processor = ProcessWorker(calibration, markerset, subject=subject,
+                                           min_markers=config.model.min_tracking_markers, publish=config.publish)
+            """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
+        except BaseException:
+            self.control.close()
+            raise
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._static: _StaticCapture | None = None
         self._wand: _WandJob | None = None
@@ -298,11 +300,11 @@ class Runtime:
             self.board.start()
         if self.replay is not None:
             log.info("replaying %s at %s; publishing on %s, control on %s", self.replay.directory,
-                     "full speed" if self.speed is None else f"{self.speed:g}x", self.publisher.endpoint,
+                     "full speed" if self.speed is None else f"{self.speed:g}x", self.processor.endpoint,
                      self.control.endpoint)
         else:
             log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
-                     self.config.sync.mode, cfg.rate_hz, self.publisher.endpoint, self.control.endpoint)
+                     self.config.sync.mode, cfg.rate_hz, self.processor.endpoint, self.control.endpoint)
         return self
 
     def _guarded(self, loop: Callable[[], None]) -> None:
@@ -346,7 +348,6 @@ class Runtime:
         if self.recorder is not None:
             self.recorder.stop()
         self.control.close()
-        self.publisher.close()
         if self._own_context:
             self._context.term()
         self.notifier.close()
@@ -456,7 +457,7 @@ class Runtime:
 
     def _process(self) -> None:
         status_due_s = time.monotonic() + STATUS_INTERVAL_S
-        self.publisher.describe(self.description(), now_s=time.monotonic())
+        self.processor.describe(self.description())
         period_start_s, period_frames = time.monotonic(), 0
         while not self.stopping.is_set():
             try:
@@ -480,14 +481,13 @@ class Runtime:
             now_s = time.monotonic()
             if self._wand is not None:
                 self._wand_tick(now_s)
-            self.publisher.tick(now_s=now_s)
             if now_s >= status_due_s:
                 self._rate_hz = period_frames / (now_s - period_start_s)
                 self._latency = _percentiles(self._latency_ns)
                 self._latency_ns.clear()
                 period_start_s, period_frames, status_due_s = now_s, 0, now_s + STATUS_INTERVAL_S
                 status = self.status()
-                self.publisher.publish(messages.status(status, t_publish_ns=time.monotonic_ns()))
+                self.processor.publish(messages.status(status, t_publish_ns=time.monotonic_ns()))
                 self.notifier.status(status_line(rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(),
                                                  lost_cameras=len(status.lost)))
 
@@ -511,8 +511,6 @@ class Runtime:
             return
         self._counts["processed"] += 1
         self._frames += 1
-        for message in published:
-            self.publisher.publish(message)
         if self.replay is None:
             self._latency_ns.append(time.monotonic_ns() - frame_set.t_complete_ns)
         if recorder is not None:
@@ -584,7 +582,7 @@ class Runtime:
 
     def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
         self.calibration_progress = progress
-        self.publisher.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
+        self.processor.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
 
     def _solve_wand(self, job: _WandJob) -> None:
         """The solving thread of a live wand calibration: solve, write the files, load the calibration (through the
@@ -633,7 +631,8 @@ class Runtime:
                                 "labelled": int(self.processor.labelled),
                                 "subject": int(self.processor.subject is not None),
                                 "busy_us": self.processor.cpu_us}
-        stages["publish"] = {"dropped": self.publisher.dropped, "sent": self.publisher.sent,
+        published = self.processor.published
+        stages["publish"] = {"dropped": published.dropped, "sent": published.sent,
                              "busy_us": self._counts["publish_us"]}
         recorder = self.recorder
         if recorder is not None:

@@ -48,13 +48,16 @@ def spawn(module: str, *, inherit: Sequence[int] = ()) -> tuple[subprocess.Popen
 
 
 def started(link: Connection, name: str, *, timeout_s: float = START_TIMEOUT_S) -> None:
-    """Wait for the worker ``name`` on ``link`` to say it is ready; WorkerLost naming it, and why, otherwise."""
+    """Wait for the worker ``name`` on ``link`` to say it is ready. What stopped it: one of mocapd's errors as
+    raised there (a ConfigError, say), or WorkerLost naming the worker and saying why."""
     try:
         if not link.poll(timeout_s):
             raise WorkerLost(f"{name} did not start within {timeout_s:.0f} s")
         reply = link.recv()
     except (EOFError, OSError) as e:
         raise WorkerLost(f"{name} exited while starting") from e
+    if isinstance(reply, MocapError):
+        raise reply
     if reply != "ready":
         raise WorkerLost(f"{name} failed to start: {reply}")
 
@@ -86,6 +89,9 @@ def set_up(link: Connection, make: Callable[[], T]) -> T | None:
     fails, tell the parent why instead and return None (the worker then ends)."""
     try:
         made = make()
+    except MocapError as e:                         # the parent raises it again
+        link.send(e)
+        return None
     except Exception as e:                          # the parent raises WorkerLost with this text
         link.send(f"{type(e).__name__}: {e}")
         return None

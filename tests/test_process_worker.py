@@ -6,19 +6,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+import time
 
 import numpy as np
 import pytest
+import zmq
 
+from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.detect import Centroids
-from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.config import PublishConfig
+from mocapd.daemon.errors import CalibrationError, ConfigError
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.process import Processor, messages_of
 from mocapd.daemon.process_worker import ProcessWorker, pack, unpack
 from mocapd.daemon.worker import WorkerLost
 from mocapd.sim import rig
 from mocapd.sim.world import SimSpec, SimWorld
+from zmq_support import subscriber, until_subscribed
+
+PROBE = b"probe"
+ANY_PORT = PublishConfig(endpoint="tcp://127.0.0.1:*")
 
 
 @pytest.fixture(scope="module")
@@ -39,33 +47,63 @@ def frame_set(world: SimWorld, k: int) -> FrameSet:
     return FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
 
 
-def test_the_worker_sends_the_messages_the_stage_makes(world):
+def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     sets = [frame_set(world, k) for k in range(12)]
     counters = {cid: CameraSyncStats() for cid in cal.ids}
     local = Processor(cal, markerset)
-    remote = ProcessWorker(cal, markerset)
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
+    ctx = zmq.Context()
+    sub = subscriber(ctx, remote.endpoint, messages.POSE, messages.MARKERS, PROBE, RCVHWM=0)
     try:
+        until_subscribed(lambda: remote.publish([PROBE, b"{}"]), sub, timeout_s=30)
+        sub.setsockopt(zmq.UNSUBSCRIBE, PROBE)
+        while sub.poll(100):
+            assert sub.recv_multipart()[0] == PROBE
         assert remote.subject is None and not remote.labelled
         subject = remote.start(sets[:10], calibrate=True)
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
         assert remote.subject is subject and remote.labelled and remote.static_missing == ()
         for fs in sets[10:]:
             got = remote.messages(fs, counters, mode="live", recording=False)
-            want = messages_of(local.process(fs), counters, mode="live", recording=False)
+            want = list(messages_of(local.process(fs), counters, mode="live", recording=False))
             assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
             for a, b in zip(got, want):
+                assert sub.poll(5000) and sub.recv_multipart() == a                 # published as returned
                 a, b = json.loads(a[1]), json.loads(b[1])
                 a.pop("t_publish_ns"), b.pop("t_publish_ns")
                 assert a == b
         assert remote.cpu_us > 0
+        assert remote.published.dropped == 0 and remote.published.sent >= 4
     finally:
+        sub.close()
+        ctx.term()
+        remote.close()
+
+
+def test_the_worker_resends_the_description_when_due(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    remote = ProcessWorker(cal, markerset, publish=PublishConfig(endpoint="tcp://127.0.0.1:*",
+                                                                 description_interval_s=0.2))
+    ctx = zmq.Context()
+    sub = subscriber(ctx, remote.endpoint, messages.DESCRIPTION)
+    try:
+        description = messages.Description(markerset, cal.ids)
+        remote.describe(description)
+        want = messages.description(description)
+        assert sub.poll(5000) and sub.recv_multipart() == want                  # the first (or, joined late, the next)
+        start = time.monotonic()
+        assert sub.poll(5000) and sub.recv_multipart() == want                  # ... with no call in between
+        assert 0.1 < time.monotonic() - start < 1.0
+    finally:
+        sub.close()
+        ctx.term()
         remote.close()
 
 
 def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
-    remote = ProcessWorker(cal, markerset)
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
     try:
         with pytest.raises(CalibrationError, match="no frame sets captured"):
             remote.start([], calibrate=True)
@@ -85,8 +123,12 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
 def test_a_worker_that_cannot_set_up_says_why(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     subject = Processor(cal, markerset).start([frame_set(world, k) for k in range(10)], calibrate=True)
-    with pytest.raises(WorkerLost, match="the processing worker failed to start: ConfigError: .*subject"):
-        ProcessWorker(cal, load_markerset("bmc-cortex"), subject=subject)
+    with pytest.raises(ConfigError, match="subject"):                        # raised as it was in the worker
+        ProcessWorker(cal, load_markerset("bmc-cortex"), subject=subject, publish=ANY_PORT)
+    with zmq.Context() as ctx, ctx.socket(zmq.PUB) as taken:
+        taken.bind("tcp://127.0.0.1:*")
+        with pytest.raises(ConfigError, match="publish.endpoint: cannot bind"):
+            ProcessWorker(cal, markerset, publish=PublishConfig(endpoint=taken.getsockopt_string(zmq.LAST_ENDPOINT)))
 
 
 def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):

@@ -43,8 +43,8 @@ def _replayed(session_dir, config_path, *, speed: str = "max", frames: bool = Fa
                               subject=None, frames=frames)
     runtime = replay.build(args)
     ctx = zmq.Context()
-    sub = subscriber(ctx, runtime.publisher.endpoint, messages.POSE, messages.MARKERS, PROBE, RCVHWM=0)
-    until_subscribed(lambda: runtime.publisher.publish([PROBE, b"{}"]), sub, timeout_s=30)
+    sub = subscriber(ctx, runtime.processor.endpoint, messages.POSE, messages.MARKERS, PROBE, RCVHWM=0)
+    until_subscribed(lambda: runtime.processor.publish([PROBE, b"{}"]), sub, timeout_s=30)
     sub.setsockopt(zmq.UNSUBSCRIBE, PROBE)
     while sub.poll(100):                                 # the probes still on their way
         assert sub.recv_multipart()[0] == PROBE
