@@ -33,17 +33,21 @@ class Capsules:
     radius_mm: np.ndarray
 
 
-def _axes(markerset: MarkerSet, positions: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Capsule axes per segment, name → (start, end), each ``(F, 3)`` mm: joint centres from the landmarks, and the
-    pelvis LCS for the hip centres (where the thighs start) and the trunk."""
-    def at(m: str) -> np.ndarray:
-        return positions[:, markerset.index(m)]
+def _landmarks(markerset: MarkerSet) -> dict[str, dict[str, int]]:
+    """Segment name → its landmarks' roles → their markers' indices."""
+    return {name: {role: markerset.index(m) for role, m in seg.landmarks.items()}
+            for name, seg in markerset.segments.items()}
 
+
+def _axes(markerset: MarkerSet, landmarks: dict[str, dict[str, int]],
+          positions: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Capsule axes per segment, name → (start, end), each ``(F, 3)`` mm: joint centres from the landmarks (as
+    :func:`_landmarks` gives them), and the pelvis LCS for the hip centres (where the thighs start) and the trunk."""
     out = {}
     hips: dict[str, np.ndarray] = {}
     for name, seg in markerset.segments.items():
         if seg.builder == "pelvis":
-            lm = {role: at(m) for role, m in seg.landmarks.items()}
+            lm = {role: positions[:, i] for role, i in landmarks[name].items()}
             pelvis = segments.pelvis(**lm)
             for side in ("right", "left"):
                 hips[side] = segments.hip_centre(pelvis, lm["right_asis"], lm["left_asis"], side)
@@ -51,7 +55,7 @@ def _axes(markerset: MarkerSet, positions: np.ndarray) -> dict[str, tuple[np.nda
             out["trunk"] = (pelvis.to_gcs(np.array([0.0, 0.0, TRUNK_MM[0]])),
                             pelvis.to_gcs(np.array([0.0, 0.0, TRUNK_MM[1]])))
     for name, seg in markerset.segments.items():
-        lm = {role: at(m) for role, m in seg.landmarks.items()}
+        lm = {role: positions[:, i] for role, i in landmarks[name].items()}
         if seg.builder == "thigh":
             out[name] = (hips[seg.side], 0.5 * (lm["lateral_epicondyle"] + lm["medial_epicondyle"]))
         elif seg.builder == "shank":
@@ -68,7 +72,8 @@ class Body:
 
     def __init__(self, markerset: MarkerSet, standing: np.ndarray):
         self.markerset = markerset
-        still = _axes(markerset, standing[None])
+        self._landmarks = _landmarks(markerset)
+        still = _axes(markerset, self._landmarks, standing[None])
         radius = {"trunk": TRUNK_MM[2]}
         for name in markerset.segments:
             a, b = still[name]
@@ -79,7 +84,7 @@ class Body:
 
     def capsules(self, positions: np.ndarray) -> Capsules:
         """The capsules over the frames of ``positions`` ``(F, M, 3)`` mm."""
-        axes = _axes(self.markerset, positions)
+        axes = _axes(self.markerset, self._landmarks, positions)
         return Capsules(self.names, np.stack([axes[n][0] for n in self.names], axis=1),
                         np.stack([axes[n][1] for n in self.names], axis=1), self.radius_mm)
 
@@ -91,35 +96,43 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
-def segment_segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-    """Closest distance between segments p0–p1 and q0–q1, all ``(..., 3)`` broadcast together, mm."""
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    a = np.sum(d1 * d1, axis=-1)
-    e = np.sum(d2 * d2, axis=-1)
-    f = np.sum(d2 * r, axis=-1)
-    c = np.sum(d1 * r, axis=-1)
-    b = np.sum(d1 * d2, axis=-1)
-    denom = a * e - b * b
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(denom > 1e-9 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
-        t = (b * s + f) / e
-        s = np.where(t < 0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1, np.clip((b - c) / a, 0.0, 1.0), s))
-        t = np.clip(t, 0.0, 1.0)
-    return np.linalg.norm(p0 + s[..., None] * d1 - (q0 + t[..., None] * d2), axis=-1)
-
-
 def visible(camera_centres: np.ndarray, markers: np.ndarray, capsules: Capsules, frame: int,
             *, marker_radius_mm: float = 7.0) -> np.ndarray:
-    """``(C, M)`` bool: marker m is visible from camera c in ``frame``: no capsule comes within its radius of the
-    line of sight (which stops one marker radius short of the marker's centre). NaN markers are not visible."""
-    cams = camera_centres[:, None, None, :]                    # (C, 1, 1, 3)
-    pts = markers[None, :, None, :]                            # (1, M, 1, 3)
-    sight = pts - cams
-    length = np.linalg.norm(sight, axis=-1, keepdims=True)
+    """``(C, M)`` bool: marker m is visible from camera c (centres ``(C, 3)`` mm; ``markers`` ``(M, 3)`` mm) in
+    ``frame``: no capsule comes within its radius of the line of sight (which stops one marker radius short of the
+    marker's centre). NaN markers are not visible. The lines of sight and the capsules' axes meet only through their
+    dot products, ``(C, M, K)`` numbers, never ``(C, M, K, 3)`` vectors."""
+    sight = markers[None] - camera_centres[:, None]           # (C, M, 3)
+    length = np.sqrt(np.einsum("cmi,cmi->cm", sight, sight))
     with np.errstate(invalid="ignore", divide="ignore"):
-        near_end = pts - sight * (marker_radius_mm / length)
-    a = capsules.start[frame][None, None]                      # (1, 1, K, 3)
-    b = capsules.end[frame][None, None]
-    gap = segment_segment_distance(cams, near_end, a, b)       # (C, M, K)
-    hidden = (gap < capsules.radius_mm).any(axis=-1)
+        d1 = sight * (1 - marker_radius_mm / length)[..., None]   # from the camera to the marker's near side
+    q0 = capsules.start[frame]                                 # (K, 3)
+    d2 = capsules.end[frame] - q0
+    r = camera_centres[:, None] - q0                           # (C, K, 3)
+    gap_sq = closest_approach_sq(
+        a=np.square(length - marker_radius_mm)[..., None],    # d1·d1, (C, M, 1)
+        b=d1 @ d2.T,                                           # d1·d2, (C, M, K)
+        c=d1 @ r.transpose(0, 2, 1),                           # d1·r, (C, M, K)
+        e=np.einsum("ki,ki->k", d2, d2),                       # d2·d2, (K,)
+        f=np.einsum("cki,ki->ck", r, d2)[:, None],             # d2·r, (C, 1, K)
+        rr=np.einsum("cki,cki->ck", r, r)[:, None])            # r·r, (C, 1, K)
+    hidden = (gap_sq < np.square(capsules.radius_mm)).any(axis=-1)
     return ~hidden & np.isfinite(markers).all(axis=1)[None, :]
+
+
+def closest_approach_sq(*, a, b, c, e, f, rr) -> np.ndarray:
+    """The squared closest distance (mm²) between the segments ``p0 + s·d1`` and ``q0 + t·d2`` (s, t in [0, 1]),
+    from the dot products ``a = d1·d1``, ``b = d1·d2``, ``c = d1·r``, ``e = d2·d2``, ``f = d2·r``, ``rr = r·r``
+    with ``r = p0 − q0`` (arrays broadcast together; Ericson, *Real-Time Collision Detection*, 5.1.9)."""
+    denom = a * e - b * b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = _unit_interval(np.where(denom > 1e-9 * a * e, (b * f - c * e) / denom, 0.0))   # the lines' closest
+        t = (b * s + f) / e
+        t_in = _unit_interval(t)
+        s = np.where(t_in != t, _unit_interval((t_in * b - c) / a), s)    # t off the segment: s for its end
+    return rr + s * (s * a + 2 * (c - t_in * b)) + t_in * (t_in * e - 2 * f)
+
+
+def _unit_interval(x: np.ndarray) -> np.ndarray:
+    """``x`` clipped to [0, 1] (NaN stays NaN)."""
+    return np.minimum(np.maximum(x, 0.0), 1.0)

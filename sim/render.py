@@ -12,12 +12,15 @@ clip at 255.
 
 Speed: the background (dark level plus read noise) is drawn once into a buffer taller than the image, and each frame
 copies the rows from a random offset — one contiguous copy, the floor for a frame the camera must hand out. Spots are
-evaluated in small patches only, all at once, and added patch by patch (overlapping spots add up).
+evaluated in small patches of one size only, all at once, and added in a few whole-array calls: the patches that
+overlap no other at once, those that do in further layers (overlapping spots add up).
 """
 
 from __future__ import annotations
 
 import functools
+import math
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -42,6 +45,75 @@ def _background(w: int, h: int, level: float, noise_sd: float, *, quantise: bool
     return out
 
 
+class Boxes(NamedTuple):
+    """Boxes of one size wholly inside a frame: their top-left pixels ``corners`` ``(N, 2)`` (x, y) px and their
+    ``size`` ``(h, w)`` px."""
+
+    corners: np.ndarray
+    size: tuple[int, int]
+
+    def copy(self, source: np.ndarray, target: np.ndarray) -> None:
+        """Copy these boxes of ``source`` into ``target`` (frames of one shape)."""
+        if len(self.corners):
+            x, y = self.corners.T
+            _windows(target, self.size)[y, x] = _windows(source, self.size)[y, x]
+
+    def add(self, patches: np.ndarray, frame: np.ndarray) -> None:
+        """Add ``patches`` ``(N, h, w)`` float32 DN ≥ 0, one per box, to ``frame`` ``(H, W)`` uint8 in place,
+        rounded and saturating at 255 (patches that overlap add): a few whole-array calls per layer of boxes that do
+        not overlap."""
+        windows = _windows(frame, self.size)
+        for layer in _layers(self):
+            x, y = self.corners[layer].T
+            region = windows[y, x]                  # (L, h, w): a copy, added to and written back
+            rows = region.reshape(-1, self.size[1])
+            cv2.add(rows, patches[layer].reshape(rows.shape), dst=rows, dtype=cv2.CV_8U)   # rounds, saturates
+            windows[y, x] = region
+
+
+NO_BOXES = Boxes(np.zeros((0, 2), np.intp), (1, 1))
+
+
+def _windows(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``(H − h + 1, W − w + 1, h, w)``: the view of ``frame`` ``(H, W)`` whose ``[y, x]`` is its box of ``size``
+    ``(h, w)`` px at ``(x, y)``. Windows overlap: of two that overlap and are written at once, one's values stay."""
+    (frame_h, frame_w), (h, w) = frame.shape, size
+    return np.lib.stride_tricks.as_strided(frame, (frame_h - h + 1, frame_w - w + 1, h, w), frame.strides * 2)
+
+
+def _layers(boxes: Boxes) -> list[slice | np.ndarray]:
+    """The boxes split into layers of boxes that do not overlap, as indices into ``boxes``: the first layer has
+    every box that overlaps no box before it, the next every box left that overlaps none left before it, ..."""
+    (x, y), (h, w) = boxes.corners.T, boxes.size
+    clash = (np.abs(x[:, None] - x) < w) & (np.abs(y[:, None] - y) < h)
+    clash &= _before(len(x))                        # (N, N): box i overlaps box j, which comes before it
+    left = clash.any(axis=1)
+    if not left.any():
+        return [slice(None)]
+    layers = [np.flatnonzero(~left)]
+    while left.any():
+        blocked = (clash & left).any(axis=1)
+        layers.append(np.flatnonzero(left & ~blocked))
+        left &= blocked
+    return layers
+
+
+@functools.lru_cache(maxsize=64)
+def _before(n: int) -> np.ndarray:
+    """``(n, n)`` bool, read-only: ``[i, j]`` is whether j < i."""
+    out = np.tri(n, k=-1, dtype=bool)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _steps(n: int, scale: float) -> np.ndarray:
+    """``(n,)`` float32, read-only: ``0, scale, 2·scale, ...``."""
+    out = (np.arange(n) * scale).astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
 class SpotRenderer:
     """Renders frames of ``resolution`` (w, h) px. ``dark_dn`` is the background level, ``read_noise_dn`` the sensor's
     read noise (SD, DN), ``shot_noise`` scales photon noise (SD = ``shot_noise·√I``), ``psf_sigma_px`` is the
@@ -56,7 +128,10 @@ class SpotRenderer:
         self.shot_noise = shot_noise
         self.pad_rows = pad_rows
         self._background = _background(w, h + pad_rows, dark_dn, read_noise_dn)
-        self._unit_noise = _background(1 << 16, 1, 0.0, 1.0, quantise=False)[0]
+        self._shot_noise = _background(1 << 16, 1, 0.0, shot_noise, quantise=False)[0]
+        self._middle, self._half = np.array([(w - 1) / 2, (h - 1) / 2]), np.array([w / 2, h / 2])
+        self._scale = _TABLE_STEPS / (np.sqrt(2) * psf_sigma_px)
+        """Steps of the edge profile's table per px."""
         self.seed = seed
         self._rng = np.random.default_rng(seed)
 
@@ -79,48 +154,60 @@ class SpotRenderer:
         return self._background[offset:offset + self.resolution[1]]
 
     def paint(self, frame: np.ndarray, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
-              *, noise: bool = True) -> list[tuple[int, int, int, int]]:
-        """Add the spots (as :meth:`render` describes them) to ``frame`` in place; returns the boxes painted,
-        ``(y0, x0, y1, x1)`` px, clipped to the frame."""
-        w, h = self.resolution
+              *, noise: bool = True) -> Boxes:
+        """Add the spots (as :meth:`render` describes them) to ``frame`` ``(h, w)`` uint8 in place, saturating
+        at 255; returns the boxes painted. Each spot is a patch of one size for all, inside the frame, that holds
+        the spot's part in the frame; the patches are computed together and added by :meth:`Boxes.add`."""
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
         d = np.asarray(diameters_px, dtype=np.float64).reshape(-1)
+        peaks = np.asarray(peaks_dn, dtype=np.float64).reshape(-1)
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
-        keep = (np.isfinite(c).all(axis=1) & (c[:, 0] + reach > -0.5) & (c[:, 0] - reach < w - 0.5)
-                & (c[:, 1] + reach > -0.5) & (c[:, 1] - reach < h - 0.5) & (d > 0))
+        keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)   # NaN: False
         if not keep.any():
-            return []
-        c, d, reach = c[keep], d[keep], reach[keep]
-        peak = np.asarray(peaks_dn, dtype=np.float64).reshape(-1)[keep]
-        size = int(np.ceil(2 * reach.max())) + 2
-        x0 = np.floor(c[:, 0] - size / 2).astype(int) + 1
-        y0 = np.floor(c[:, 1] - size / 2).astype(int) + 1
-        steps = np.arange(size)
-        du = ((x0[:, None] + steps) - c[:, :1]).astype(np.float32)   # (N, S) pixel-centre offsets, px
-        dv = ((y0[:, None] + steps) - c[:, 1:]).astype(np.float32)
-        scale = np.float32(_TABLE_STEPS / (np.sqrt(2) * self.psf_sigma_px))
-        arg = np.sqrt(np.square(du)[:, None, :] + np.square(dv)[:, :, None])   # (N, S, S) ρ: rows v, columns u
-        arg -= (d / 2).astype(np.float32)[:, None, None]
-        arg *= scale
-        arg += np.float32(_TABLE_REACH * _TABLE_STEPS)
-        index = arg.astype(np.intp)
-        np.clip(index, 0, len(_EDGE) - 1, out=index)
-        spots = _EDGE.take(index)
-        spots *= peak.astype(np.float32)[:, None, None]
-        if noise and self.shot_noise > 0:
-            start = int(self._rng.random() * (len(self._unit_noise) - spots.size))
-            spots += self.shot_noise * np.sqrt(spots) * self._unit_noise[start:start + spots.size].reshape(spots.shape)
-            np.maximum(spots, 0, out=spots)
-        np.minimum(spots, 255, out=spots)
-        patches = np.rint(spots).astype(np.uint8)
-        boxes = []
-        for i, (x, y) in enumerate(zip(x0.tolist(), y0.tolist())):
-            ys, xs, ye, xe = max(y, 0), max(x, 0), min(y + size, h), min(x + size, w)
-            if ys < ye and xs < xe:
-                region = frame[ys:ye, xs:xe]
-                cv2.add(region, patches[i, ys - y:ye - y, xs - x:xe - x], dst=region)   # saturating, in place
-                boxes.append((ys, xs, ye, xe))
+            return NO_BOXES
+        if not keep.all():
+            c, d, peaks, reach = c[keep], d[keep], peaks[keep], reach[keep]
+        boxes = self._boxes(c, math.ceil(2 * reach.max()) + 1)
+        boxes.add(self._spots(c, d, peaks, boxes, noise=noise), frame)
         return boxes
+
+    def _boxes(self, centres_px: np.ndarray, size: int) -> Boxes:
+        """The patches of side ``size`` px (at most the frame's) around ``centres_px`` ``(N, 2)`` (u, v) px: each
+        holds every pixel whose centre is within ``(size − 1) / 2`` of its spot's. A patch that crosses the frame's
+        edge is moved inside (it still holds its spot's part in the frame)."""
+        w, h = self.resolution
+        box_w, box_h = min(size, w), min(size, h)
+        corners = np.ceil(centres_px - (size - 1) / 2).astype(np.intp)
+        return Boxes(np.minimum(np.maximum(corners, 0), (w - box_w, h - box_h)), (box_h, box_w))
+
+    def _spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, boxes: Boxes,
+               *, noise: bool) -> np.ndarray:
+        """``(N, h, w)`` float32 DN ≥ 0: the spots of ``centres_px`` ``(N, 2)`` (u, v) px, ``diameters_px`` and
+        ``peaks_dn`` ``(N,)`` sampled at the pixel centres of ``boxes``, with shot noise if ``noise``."""
+        (box_h, box_w), scale = boxes.size, self._scale
+        steps = _steps(max(box_h, box_w), scale)
+        offsets = ((boxes.corners - centres_px) * scale).astype(np.float32)[:, :, None] + steps   # (N, 2, max(h, w))
+        np.square(offsets, out=offsets)             # (u, v)² of the boxes' pixels from their spots' centres, steps²
+        arg = offsets[:, 1, :box_h, None] + offsets[:, 0, None, :box_w]
+        np.sqrt(arg, out=arg)                       # ρ in steps: rows v, columns u
+        arg += (_TABLE_REACH * _TABLE_STEPS - scale / 2 * diameters_px).astype(np.float32)[:, None, None]
+        spots = _EDGE.take(arg.astype(np.intp), mode="clip")
+        spots *= peaks_dn.astype(np.float32)[:, None, None]
+        if noise and self.shot_noise > 0:
+            shot = np.sqrt(spots)
+            shot *= self._shot_noise_window(spots.shape)
+            spots += shot
+            np.maximum(spots, 0, out=spots)
+        return spots
+
+    def _shot_noise_window(self, shape: tuple[int, ...]) -> np.ndarray:
+        """``shape`` float32 of Gaussian noise of SD ``shot_noise``: a random window of the shared buffer, or new
+        draws when it is too short."""
+        size = math.prod(shape)
+        if size > len(self._shot_noise):
+            return self.shot_noise * self._rng.standard_normal(shape, dtype=np.float32)
+        start = int(self._rng.random() * (len(self._shot_noise) - size))
+        return self._shot_noise[start:start + size].reshape(shape)
 
 
 class FramePool:
@@ -142,7 +229,7 @@ class FramePool:
             raise ValueError(f"a frame pool of {size} needs ({size}, h, w) uint8 buffers, got {buffers.shape}")
         buffers[:] = self._backgrounds
         self._frames = list(buffers)
-        self._boxes: list[list[tuple[int, int, int, int]]] = [[] for _ in range(size)]
+        self._boxes = [NO_BOXES] * size
         self._next = 0
         self.latest = -1
         """The index of the buffer rendered last (−1: none yet)."""
@@ -152,7 +239,6 @@ class FramePool:
         i = self.latest = self._next
         self._next = (i + 1) % len(self._frames)
         frame, background = self._frames[i], self._backgrounds[i]
-        for ys, xs, ye, xe in self._boxes[i]:
-            frame[ys:ye, xs:xe] = background[ys:ye, xs:xe]
+        self._boxes[i].copy(background, frame)
         self._boxes[i] = self.renderer.paint(frame, centres_px, diameters_px, peaks_dn)
         return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer

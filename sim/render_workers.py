@@ -7,9 +7,11 @@ outside Python. With ``SimSpec.render_processes = N``, camera ``i`` is rendered 
 of ``frame_buffers`` buffers in shared memory, which the camera hands out as a driver hands out its buffers: a frame
 is valid until ``frame_buffers`` more of its camera's have been rendered.
 
-Each worker builds the same world from the same spec (the truth of an instant is computed in each worker that renders
-it), so the frames are bit for bit those rendered in process. A request is ``(t_s, exposure_us, gain_db)``,
-sent on the camera's own link, the reply the index of the buffer rendered, or the text of the worker's error.
+Each worker builds the same world from the same spec, and computes the truth of an instant for its own cameras only
+(:meth:`~mocapd.sim.world.SimWorld.truth`), so the frames are bit for bit those rendered in process. Each camera has
+its own link to its worker, a ``SOCK_SEQPACKET`` socket pair, on which a frame costs one fixed-size message each way
+(:data:`REQUEST`, :data:`REPLY`: a quarter of the CPU time of pickled :class:`~multiprocessing.connection.Connection`
+messages, on either side).
 """
 
 from __future__ import annotations
@@ -18,15 +20,28 @@ import dataclasses
 import logging
 import mmap
 import os
+import selectors
 import socket
-from multiprocessing.connection import Connection, wait
+import struct
+from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mocapd.daemon import worker
 from mocapd.daemon.errors import DeviceError
 
+if TYPE_CHECKING:
+    from .world import SimWorld
+
 log = logging.getLogger(__name__)
+
+REQUEST = struct.Struct("<ddd")
+"""A camera's request, one message: ``t_s`` (s), ``exposure_us``, ``gain_db``."""
+REPLY = struct.Struct("<i")
+"""The worker's reply, one message: the index of the buffer rendered, or −1 followed by the UTF-8 text of the
+worker's error (the whole message at most :data:`MAX_REPLY` bytes)."""
+MAX_REPLY = 4096
 
 
 class RenderWorkers:
@@ -45,14 +60,15 @@ class RenderWorkers:
             os.ftruncate(fd, int(np.prod(shape)))
         self._buffers = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(shape) for fd in self._files]
         serial = dataclasses.replace(spec, render_processes=0)
-        self._links: list[Connection | None] = [None] * cameras
+        self._links: list[socket.socket | None] = [None] * cameras
+        self._replies = [bytearray(MAX_REPLY) for _ in range(cameras)]
         self._control: list[Connection] = []
         self._processes = []
         try:
             for k in range(n):
                 mine, theirs = {}, {}
                 for i in range(k, cameras, n):
-                    mine[i], theirs[i] = socket.socketpair()
+                    mine[i], theirs[i] = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
                 cameras_of_k = {i: (self._files[i], link.fileno()) for i, link in theirs.items()}
                 process, control = worker.spawn(__name__, inherit=[fd for pair in cameras_of_k.values() for fd in pair])
                 for link in theirs.values():
@@ -60,7 +76,7 @@ class RenderWorkers:
                 self._processes.append(process)
                 self._control.append(control)
                 for i, link in mine.items():
-                    self._links[i] = Connection(link.detach())
+                    self._links[i] = link
                 control.send((serial, cameras_of_k))
             for k, control in enumerate(self._control):
                 worker.started(control, f"sim: render worker {k}")
@@ -72,15 +88,18 @@ class RenderWorkers:
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 frame at ``t_s``: a read-only view of its buffer in shared memory
         (the interpreter lock is free while the worker renders). DeviceError when its worker has gone."""
-        k = camera % len(self._control)
+        k, link, reply = camera % len(self._control), self._links[camera], self._replies[camera]
         try:
-            self._links[camera].send((t_s, exposure_us, gain_db))
-            reply = self._links[camera].recv()
-        except (EOFError, OSError) as e:
-            raise DeviceError(f"sim: render worker {k} has gone ({e or type(e).__name__})") from e
-        if isinstance(reply, str):
-            raise DeviceError(f"sim: render worker {k}: {reply}")
-        frame = self._buffers[camera][reply].view()
+            link.send(REQUEST.pack(t_s, exposure_us, gain_db))
+            size = link.recv_into(reply)
+        except OSError as e:
+            raise DeviceError(f"sim: render worker {k} has gone ({e})") from e
+        if size == 0:
+            raise DeviceError(f"sim: render worker {k} has gone (its end of the link closed)")
+        (index,) = REPLY.unpack_from(reply)
+        if index < 0:
+            raise DeviceError(f"sim: render worker {k}: {reply[REPLY.size:size].decode(errors='replace')}")
+        frame = self._buffers[camera][index].view()
         frame.flags.writeable = False
         return frame
 
@@ -101,39 +120,53 @@ def _serve(control: Connection) -> None:
     """A worker: given ``(spec, cameras)`` first (camera index → the inherited file descriptors of its buffers'
     shared memory and of its link), the world of ``spec``, rendering each camera's frames into its buffers as its
     link asks, until told to stop (None) or the control link closes."""
-    from .render import FramePool
     from .world import SimWorld
 
     spec, cameras = control.recv()
 
-    def make() -> tuple[SimWorld, dict[Connection, int]]:
-        world, (w, h) = SimWorld(spec), spec.rig.resolution
-        for i, (buffers_fd, _) in cameras.items():
-            buffers = np.frombuffer(mmap.mmap(buffers_fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
-            world.pools[i] = FramePool(world.renderers[i], spec.frame_buffers, buffers=buffers)
-        return world, {Connection(link_fd): i for i, (_, link_fd) in cameras.items()}
+    def make() -> tuple[SimWorld, dict[socket.socket, int]]:
+        w, h = spec.rig.resolution
+        buffers = {i: np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
+                   for i, (fd, _) in cameras.items()}
+        return SimWorld(spec, buffers=buffers), {socket.socket(fileno=fd): i for i, (_, fd) in cameras.items()}
 
     world, links = worker.set_up(control, make) or (None, {})
-    while links:
-        for link in wait([control, *links]):
-            if link is control:
-                try:
-                    if control.recv() is None:
+    request = bytearray(REQUEST.size + 1)            # a longer message shows as one, and is answered as wrong
+    with selectors.DefaultSelector() as selector:
+        selector.register(control, selectors.EVENT_READ)
+        for link, camera in links.items():
+            selector.register(link, selectors.EVENT_READ, camera)
+        while links:
+            for key, _ in selector.select():
+                if key.fileobj is control:
+                    try:
+                        if control.recv() is None:
+                            return
+                    except (EOFError, OSError):
                         return
-                except (EOFError, OSError):
-                    return
-                continue
-            camera = links[link]
-            try:
-                t_s, exposure_us, gain_db = link.recv()
-            except (EOFError, OSError):
-                del links[link]
-                continue
-            try:
-                world.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
-                link.send(world.pools[camera].latest)
-            except Exception as e:                  # a request that fails is answered, and the worker goes on
-                link.send(f"{type(e).__name__}: {e}")
+                    continue
+                link = key.fileobj
+                try:
+                    size = link.recv_into(request)
+                    if size:
+                        link.send(_answer(world, key.data, request[:size]))
+                except OSError:
+                    size = 0
+                if not size:                        # the camera's end has closed
+                    selector.unregister(link)
+                    del links[link]
+                    link.close()
+
+
+def _answer(world: SimWorld, camera: int, request: bytes) -> bytes:
+    """The :data:`REPLY` to camera ``camera``'s :data:`REQUEST`, once its frame is rendered (a request that fails is
+    answered with the error, and the worker goes on)."""
+    try:
+        t_s, exposure_us, gain_db = REQUEST.unpack(request)
+        world.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+        return REPLY.pack(world.pools[camera].latest)
+    except Exception as e:
+        return (REPLY.pack(-1) + f"{type(e).__name__}: {e}".encode())[:MAX_REPLY]
 
 
 if __name__ == "__main__":

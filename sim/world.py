@@ -19,6 +19,7 @@ import functools
 import logging
 import threading
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -123,10 +124,12 @@ def load_spec(path: str | Path | None = None) -> SimSpec:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Truth:
-    """The world at one instant. ``markers_mm`` ``(M, 3)`` (every marker, removed ones included),
+    """The world at one instant, seen by C cameras: those of the rig whose indices are ``cameras`` (every one, in
+    order, unless asked otherwise). ``markers_mm`` ``(M, 3)`` (every marker, removed ones included),
     ``projections_px`` ``(C, M, 2)`` (distorted image coordinates, NaN behind a camera), ``visible`` ``(C, M)``
-    (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``. In the wand scene ``names`` are the markers'
-    names (the L-frame's, then the wand's) and there are no segments."""
+    (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``, ``depth_mm`` ``(C, M)`` (along each camera's
+    optical axis). In the wand scene ``names`` are the markers' names (the L-frame's, then the wand's) and there are
+    no segments."""
 
     t_s: float
     markerset: MarkerSet
@@ -134,6 +137,8 @@ class Truth:
     projections_px: np.ndarray
     visible: np.ndarray
     diameters_px: np.ndarray
+    depth_mm: np.ndarray
+    cameras: tuple[int, ...]
     names: tuple[str, ...] | None = None
 
     @property
@@ -148,7 +153,12 @@ class Truth:
 
 
 class SimWorld:
-    def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False):
+    """The world of ``spec``. ``buffers`` (camera index → its pool's ``(frame_buffers, h, w)`` uint8 buffers, in
+    shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
+    it renders every camera (into pools of its own with ``frame_buffers``), or none when render workers do."""
+
+    def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False,
+                 buffers: Mapping[int, np.ndarray] | None = None):
         self.spec = spec
         self.realtime = realtime
         self.cameras = rig.build(spec.rig)
@@ -175,9 +185,17 @@ class SimWorld:
         self.renderers = [SpotRenderer(c.resolution, read_noise_dn=spec.read_noise_dn, shot_noise=spec.shot_noise,
                                        psf_sigma_px=spec.psf_sigma_px, seed=spec.seed * 1000 + i)
                           for i, c in enumerate(self.cameras)]
-        self.pools = [FramePool(r, spec.frame_buffers) for r in self.renderers] if spec.frame_buffers else None
+        self._every = tuple(range(len(self.cameras)))
+        if buffers is not None:
+            self.renders = tuple(sorted(buffers))
+        else:
+            self.renders = () if spec.render_processes else self._every
+        """The indices of the cameras whose frames this world renders, in this process."""
+        self.pools = {i: FramePool(self.renderers[i], spec.frame_buffers, buffers=(buffers or {}).get(i))
+                      for i in self.renders} if spec.frame_buffers else None
         self._centres = np.array([c.center_mm for c in self.cameras])
-        self._cache: OrderedDict[float, Truth] = OrderedDict()
+        self._focal = np.array([c.K[0, 0] for c in self.cameras])
+        self._cache: OrderedDict[tuple[float, tuple[int, ...]], Truth] = OrderedDict()
         self._lock = threading.Lock()
         self._rendering = threading.Lock()
         self._sim_cameras: dict[str, object] = {}
@@ -216,29 +234,32 @@ class SimWorld:
             return (1 - w) * self.standing + w * walk
         return walk
 
-    def truth(self, t_s: float) -> Truth:
-        """The world at ``t_s`` (cached: every camera exposed on one pulse asks for the same instant, and the first
-        to ask computes it while the others wait)."""
+    def truth(self, t_s: float, cameras: tuple[int, ...] | None = None) -> Truth:
+        """The world at ``t_s`` seen by the cameras of indices ``cameras`` (default: every one). Cached: every camera
+        exposed on one pulse asks for the same instant, and the first to ask computes it while the others wait; a
+        world renders with the truth of the cameras it renders (:attr:`renders`) only."""
+        key = (t_s, self._every if cameras is None else cameras)
         with self._lock:
-            truth = self._cache.get(t_s)
+            truth = self._cache.get(key)
             if truth is None:
-                truth = self._cache[t_s] = self._truth(t_s)
+                truth = self._cache[key] = self._truth(*key)
                 while len(self._cache) > 16:
                     self._cache.popitem(last=False)
                 self.now_s = max(self.now_s, t_s)
             else:
-                self._cache.move_to_end(t_s)
+                self._cache.move_to_end(key)
             return truth
 
-    def _truth(self, t_s: float) -> Truth:
+    def _truth(self, t_s: float, cameras: tuple[int, ...]) -> Truth:
         markers = self.markers_at(t_s)
         if self.wand is not None:
             worn = self.wand.shown(t_s)
         else:
             worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
-        proj = np.stack([c.project(markers) for c in self.cameras])             # (C, M, 2)
-        depth = np.stack([c.depth_mm(markers) for c in self.cameras])           # (C, M)
-        focal = np.array([c.K[0, 0] for c in self.cameras])[:, None]
+        rig = [self.cameras[i] for i in cameras]
+        proj = np.stack([c.project(markers) for c in rig])                      # (C, M, 2)
+        depth = np.stack([c.depth_mm(markers) for c in rig])                    # (C, M)
+        focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):
             diameters = np.where(depth > 0, focal * self.spec.marker_diameter_mm / depth, np.nan)
         w, h = self.spec.rig.resolution
@@ -247,9 +268,9 @@ class SimWorld:
         seen = inside & worn[None, :]
         if self.spec.occlusion and self.wand is None:
             capsules = self.body.capsules(markers[None])
-            seen &= occlusion.visible(self._centres, markers, capsules, 0,
+            seen &= occlusion.visible(self._centres[list(cameras)], markers, capsules, 0,
                                       marker_radius_mm=self.spec.marker_diameter_mm / 2)
-        return Truth(t_s, self.markerset, markers, proj, seen, diameters,
+        return Truth(t_s, self.markerset, markers, proj, seen, diameters, depth, cameras,
                      names=None if self.wand is None else self.wand.names)
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
@@ -263,13 +284,13 @@ class SimWorld:
             return self._render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
 
     def _render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
-        truth = self.truth(t_s)
-        seen = truth.visible[camera]
-        depth = self.cameras[camera].depth_mm(truth.markers_mm[seen])
+        truth = self.truth(t_s, self.renders)
+        row = truth.cameras.index(camera)
+        seen = truth.visible[row]
         scale = (exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (gain_db / 20)
-        peaks = self.spec.brightness_dn * scale * (REFERENCE_DEPTH_MM / depth) ** 2
-        centres = truth.projections_px[camera, seen]
-        diameters = truth.diameters_px[camera, seen]
+        peaks = self.spec.brightness_dn * scale * (REFERENCE_DEPTH_MM / truth.depth_mm[row, seen]) ** 2
+        centres = truth.projections_px[row, seen]
+        diameters = truth.diameters_px[row, seen]
         strays = [s for s in self.spec.strays if s.camera == self.cameras[camera].id]
         if strays:
             centres = np.vstack([centres, [[s.u_px, s.v_px] for s in strays]])

@@ -10,8 +10,8 @@ from mocapd.daemon.model.angles import all_joint_angles_deg
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
-from mocapd.sim import rig, world
-from mocapd.sim.render import SpotRenderer
+from mocapd.sim import occlusion, rig, world
+from mocapd.sim.render import FramePool, SpotRenderer
 from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StraySpec
 
 RATE_HZ = 200
@@ -116,6 +116,35 @@ def test_noise_has_the_stated_level():
     assert 5.5 < image.mean() < 6.5 and 1.2 < image.std() < 1.8
 
 
+def test_overlapping_spots_add_as_light_does_and_saturate():
+    renderer = SpotRenderer((120, 100))
+    rng = np.random.default_rng(3)
+    centres = np.vstack([rng.uniform(45, 60, size=(12, 2)), [[1.0, 3.0], [-2.0, 5.0], [4.0, -1.0]]])
+    peaks = rng.uniform(40, 120, len(centres))          # a cluster where most spots overlap, and three at a corner
+    alone = sum(renderer.render(c[None], np.array([6.0]), p[None], noise=False).astype(int)
+                for c, p in zip(centres, peaks))
+    together = renderer.render(centres, np.full(len(centres), 6.0), peaks, noise=False)
+    assert alone.max() > 255 and together[:8, :8].max() > 100
+    np.testing.assert_array_equal(together, np.minimum(alone, 255))
+
+
+def test_many_large_spots_are_drawn_with_their_shot_noise_deterministically():
+    centres = np.stack(np.meshgrid(np.arange(40, 1280, 100), np.arange(40, 1024, 100)), -1).reshape(-1, 2)
+    frames = [SpotRenderer((1280, 1024), seed=5).render(centres, np.full(len(centres), 30.0), np.full(len(centres),
+                                                                                                    150.0))
+              for _ in range(2)]                       # more patch pixels than the shared shot noise buffer holds
+    np.testing.assert_array_equal(frames[0], frames[1])
+    assert (frames[0][30:50, 30:50] > 120).all()
+
+
+def test_a_frame_pool_gives_back_the_background_its_spots_covered():
+    pool = FramePool(SpotRenderer((200, 150)), 1)
+    empty = pool.render(np.zeros((0, 2)), np.zeros(0), np.zeros(0)).copy()
+    spots = pool.render(np.array([[50.0, 60.0], [55.0, 62.0], [1.0, 148.0]]), np.full(3, 8.0), np.full(3, 250.0))
+    assert (spots != empty).sum() > 100
+    np.testing.assert_array_equal(pool.render(np.zeros((0, 2)), np.zeros(0), np.zeros(0)), empty)
+
+
 def test_projection_matches_the_calibration_and_spots_land_there(quiet_world):
     t = 4.0
     truth = quiet_world.truth(t)
@@ -199,6 +228,20 @@ def test_a_marker_behind_the_pelvis_is_hidden_from_a_camera_behind_the_subject()
     assert truth.visible[1, asis] and not truth.visible[1, psis]
     unoccluded = SimWorld(SimSpec(noise=False, occlusion=False, rig=rig.RigSpec(camera=(behind, front))))
     assert unoccluded.truth(0.5).visible[0, asis]
+
+
+def test_closest_approach_of_two_segments_is_the_least_distance_between_their_points():
+    rng = np.random.default_rng(4)
+    p0, p1, q0, q1 = rng.normal(0, 100, size=(4, 200, 3))
+    q1[:50] = q0[:50] + 0.5 * (p1[:50] - p0[:50])                # parallel pairs too
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    got = np.sqrt(occlusion.closest_approach_sq(
+        a=np.sum(d1 * d1, -1), b=np.sum(d1 * d2, -1), c=np.sum(d1 * r, -1), e=np.sum(d2 * d2, -1),
+        f=np.sum(d2 * r, -1), rr=np.sum(r * r, -1)))
+    s = np.linspace(0, 1, 401)
+    points_p, points_q = p0[:, None] + s[:, None] * d1[:, None], q0[:, None] + s[:, None] * d2[:, None]
+    brute = np.linalg.norm(points_p[:, :, None] - points_q[:, None], axis=-1).min(axis=(1, 2))
+    assert np.all(got <= brute + 1e-9) and np.all(brute - got < 1.0)   # the grid's step is under 2 mm
 
 
 def test_occlusion_hides_some_markers_while_walking(quiet_world):
@@ -349,6 +392,14 @@ def test_stray_reflections_are_fixed_in_the_image():
 
 # --- ground truth ---------------------------------------------------------------------------------------------
 
+def test_the_truth_of_some_cameras_is_their_rows_of_the_truth_of_all(quiet_world):
+    every, some = quiet_world.truth(4.2), quiet_world.truth(4.2, (5, 2))
+    assert every.cameras == tuple(range(8)) and some.cameras == (5, 2)
+    for name in ("projections_px", "visible", "diameters_px", "depth_mm"):
+        np.testing.assert_array_equal(getattr(some, name), getattr(every, name)[[5, 2]])
+    assert (~every.visible).any()                      # some markers hidden: the rows say something
+
+
 def test_ground_truth_poses_are_the_model_of_the_noise_free_markers(quiet_world):
     truth = quiet_world.truth(3.3)
     built = quiet_world.markerset.build(truth.markers_mm[None])
@@ -465,6 +516,9 @@ def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error(
     try:
         frame = w.render(1, 3.0, exposure_us=500, gain_db=0)
         assert frame.shape == (1024, 1280) and frame.max() > 100 and not frame.flags.writeable
+        with pytest.raises(DeviceError, match="render worker 1: IndexError"):
+            w.render(1, float("inf"), exposure_us=500, gain_db=0)           # the worker answers its error ...
+        assert w.render(1, 3.0, exposure_us=500, gain_db=0).max() > 100       # ... and goes on
         w._workers._processes[1].kill()
         w._workers._processes[1].wait()
         assert w.render(0, 3.0, exposure_us=500, gain_db=0).max() > 100       # the other worker goes on
