@@ -1,12 +1,15 @@
-"""Simulator rendering speed: frames per second of 1280×1024 with 40 markers on one core, against a plain copy of
-the same frame measured in the same run, and the cost of a whole 8-camera frame set of the default world.
+"""Simulator rendering speed on one core: a 1280×1024 frame with 40 markers, against a plain copy of the same frame
+measured in the same run; a whole 8-camera frame set of the default world in process, with new frames and with buffer
+pools (as ``mocapd run --sim`` has them); and what one of ``mocapd run --sim``'s render workers pays per 8-camera
+frame set: the truth of its own cameras at that instant, and their frames (the messages to and from it aside).
 
     .venv/bin/python bench/bench_render.py
 
-Each figure is the median of 7 runs of 200 frames; the machine is shared, so read the ratios."""
+Each figure is the median of 7 runs of 200 frames or frame sets; the machine is shared, so read the ratios."""
 
 import numpy as np
 
+from mocapd.daemon.run import SIM_FRAME_BUFFERS, SIM_RENDER_PROCESSES
 from mocapd.sim.render import SpotRenderer
 from mocapd.sim.world import SimSpec, SimWorld
 from timing import median_s
@@ -25,17 +28,30 @@ def main() -> None:
     print(f"render 1280x1024, 40 markers: {1 / render_s:,.0f} frames/s ({render_s * 1e3:.3f} ms; "
           f"{render_s / copy_s:.1f}x a plain copy of {copy_s * 1e3:.3f} ms); target >= 2000 frames/s")
 
-    world = SimWorld(SimSpec())
-    t = iter(np.arange(10_000) / 200 + 4.0)
+    instants = iter(np.arange(1_000_000) / 200 + 4.0)
 
-    def frame_set() -> None:
-        s = float(next(t))
-        for c in range(len(world.cameras)):
-            world.render(c, s, exposure_us=500.0, gain_db=0.0)
+    def frame_set(world: SimWorld, cameras) -> None:
+        t = float(next(instants))
+        for c in cameras:
+            world.render(c, t, exposure_us=500.0, gain_db=0.0)
 
-    set_s = median_s(frame_set, runs=RUNS, calls=FRAMES)
-    print(f"default world, 8 cameras: one frame set in {set_s * 1e3:.2f} ms "
-          f"({set_s * 200 * 100:.0f}% of one core at 200 Hz; {set_s / copy_s / 8:.1f}x a copy per camera)")
+    new, pooled = SimWorld(SimSpec()), SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS))
+    every = range(len(new.cameras))
+    new_s = median_s(lambda: frame_set(new, every), runs=RUNS, calls=FRAMES)
+    pooled_s = median_s(lambda: frame_set(pooled, every), runs=RUNS, calls=FRAMES)
+    print(f"default world, 8 cameras: one frame set in {new_s * 1e3:.2f} ms with new frames "
+          f"({new_s * 200 * 100:.0f}% of one core at 200 Hz; {new_s / copy_s / 8:.1f}x a copy per camera), "
+          f"{pooled_s * 1e3:.2f} ms with buffer pools of {SIM_FRAME_BUFFERS}")
+
+    w, h = new.spec.rig.resolution
+    own = range(0, len(new.cameras), SIM_RENDER_PROCESSES)          # render worker 0's cameras
+    worker = SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS),
+                      buffers={i: np.empty((SIM_FRAME_BUFFERS, h, w), np.uint8) for i in own})
+    share_s = median_s(lambda: frame_set(worker, own), runs=RUNS, calls=FRAMES)
+    truth_s = median_s(lambda: worker.truth(float(next(instants)), worker.renders), runs=RUNS, calls=FRAMES)
+    print(f"a render worker of mocapd run --sim (cameras {', '.join(map(str, own))}): {share_s * 1e3:.2f} ms per "
+          f"frame set (the truth of its cameras {truth_s * 1e3:.2f} ms, their frames {(share_s - truth_s) * 1e3:.2f} "
+          f"ms; {share_s * 100 * 100:.0f}% of one core at 100 Hz)")
 
 
 if __name__ == "__main__":
