@@ -141,7 +141,7 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     frame ``row`` of ``kinematics`` (segment poses and joint angles; the live pipeline's has one row)."""
     present = set(frame_set.present)
     fits = kinematics.segments
-    poses = Pose(np.stack([f.pose.R[row] for f in fits.values()]), np.stack([f.pose.O[row] for f in fits.values()]))
+    poses = Pose(np.array([f.pose.R[row] for f in fits.values()]), np.array([f.pose.O[row] for f in fits.values()]))
     residual = np.array([f.residual_mm[row] for f in fits.values()], dtype=float)
     numbers = np.concatenate([poses.O, poses.R.reshape(-1, 9), poses.quaternion_wxyz(), residual[:, None]], axis=1)
     tracked = poses.valid

@@ -83,6 +83,28 @@ def test_a_whole_cluster_is_found_again_in_the_frame_it_returns(walk):
             assert (result.point[plate] >= 0).all() and result.reidentified[plate].all()
 
 
+def test_a_marker_and_a_whole_cluster_coming_back_in_one_frame_are_both_labelled(walk):
+    # The marker is re-identified by its tracked segment and the cluster found again among the points left free,
+    # in the same frame: no point may go to two labels.
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(3)
+    t = tracker(markerset, standing)
+    k = markerset.index("RTH1")
+    plate = [markerset.index(n) for n in ("LSK1", "LSK2", "LSK3", "LSK4")]
+    for frame in range(70):
+        positions = walking[frame].copy()
+        if 10 <= frame < 50:
+            positions[[k, *plate]] = np.nan
+        markers, who = points(positions, rng)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        assert len(set(result.point[labelled].tolist())) == labelled.sum()
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))
+        if frame == 50:
+            assert result.point[k] >= 0 and (result.point[plate] >= 0).all()
+            assert result.reidentified[[k, *plate]].all()
+
+
 def test_unlabelled_points_are_kept_unlabelled(walk):
     markerset, standing, walking = walk
     rng = np.random.default_rng(2)

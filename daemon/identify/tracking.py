@@ -141,6 +141,7 @@ class Tracker:
         self._marker_rows = np.full((len(names), max(per_marker.max(initial=0), 1)), -1)
         slot = np.arange(len(by_rank)) - np.repeat(np.cumsum(per_marker) - per_marker, per_marker)
         self._marker_rows[self._row_marker[by_rank], slot] = by_rank
+        self._has_row = self._marker_rows >= 0
         self._pose = self._no_pose()
         self._previous = self._no_pose()
         self._last_origin = np.full((len(self._segments), 3), np.nan)
@@ -196,7 +197,7 @@ class Tracker:
         """(M, 3) mm: each marker placed by the first segment carrying it whose pose is known (NaN: none), plus its
         last deviation from that segment's rigid geometry (skin moves); and (M,) the spread of that deviation."""
         at = self._fitter.place(pose) + self._deviation                         # (R, 3) each row by its segment
-        usable = np.isfinite(at[:, 0])[self._marker_rows] & (self._marker_rows >= 0)  # (M, k)
+        usable = np.isfinite(at[:, 0])[self._marker_rows] & self._has_row       # (M, k)
         row = self._marker_rows[np.arange(len(usable)), usable.argmax(axis=1)]
         has = usable.any(axis=1)
         out = np.full(self.position.shape, np.nan)
@@ -211,21 +212,22 @@ class Tracker:
         point = self._assign(markers)
         if self._segments:
             pose, departure = self._check_rigid(point, X)
-            taken = self._reidentify(point, X, pose)
-            taken |= self._reacquire(point, X, pose)
-            if taken.any():
-                pose, departure = self._fit(_at(X, point))
+            free = _free(point, len(X))
+            if free.any():
+                taken = self._reidentify(point, X, pose, free)
+                taken |= self._reacquire(point, X, pose, free)
+                if taken.any():
+                    pose, departure = self._fit(_at(X, point))
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
         reidentified = (point >= 0) & (self.age > 0)
-        labelled = np.zeros(len(X), bool)
-        labelled[point[point >= 0]] = True
-        unlabelled = np.flatnonzero(~labelled)
-        self._update(_at(X, point))
+        unlabelled = np.flatnonzero(_free(point, len(X)))
+        measured = _at(X, point)
+        self._update(measured)
         self._follow(X[unlabelled])
         self.predict()
-        return LabelledMarkers(self.names, _at(X, point), point, reidentified, unlabelled, markers)
+        return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers)
 
     def _assign(self, markers: Markers3D) -> np.ndarray:
         """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
@@ -257,7 +259,8 @@ class Tracker:
         it), while the segment keeps three; fit again after a release. Returns the fit (:meth:`_fit`)."""
         pose, departure = self._fit(_at(X, point))
         for _ in range(2):
-            error = np.linalg.norm(departure - self._deviation, axis=1)
+            off = departure - self._deviation
+            error = np.sqrt(np.einsum("ri,ri->r", off, off))
             bad = error > self.settings.rigid_mm                                # (NaN: unmeasured, not bad)
             if not bad.any():
                 break
@@ -273,27 +276,24 @@ class Tracker:
             pose, departure = self._fit(_at(X, point))
         return pose, departure
 
-    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
-        """Give the unassigned markers of tracked segments the free points within ``rigid_mm`` (plus twice the
-        spread of their deviation) of their place; returns (M,) the markers so labelled."""
-        free = np.ones(len(X), bool)
-        free[point[point >= 0]] = False
-        if not free.any():
-            return np.zeros(len(point), bool)
+    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
+        """Give the unassigned markers of tracked segments the ``free`` points (N,) within ``rigid_mm`` (plus twice
+        the spread of their deviation) of their place (``point`` and ``free`` updated); returns (M,) the markers so
+        labelled."""
         expected, spread = self._placed(pose)
         missing = (point < 0) & np.isfinite(expected).all(axis=1)
         gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
         found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
         taken = found >= 0
         point[taken] = found[taken]
+        free[found[taken]] = False
         return taken
 
-    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose) -> np.ndarray:
-        """Find segments that have no pose among the free points near their last place, together with those of
-        their markers still labelled (which keep their points); returns (M,) the markers labelled so."""
+    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
+        """Find segments that have no pose among the ``free`` points (N,) near their last place, together with those
+        of their markers still labelled, which keep their points (``point`` and ``free`` updated); returns (M,) the
+        markers labelled so."""
         taken = np.zeros(len(point), bool)
-        free = np.ones(len(X), bool)
-        free[point[point >= 0]] = False
         if not free.any():
             return taken
         for s in np.flatnonzero(~_posed(pose) & np.isfinite(self._last_origin[:, 0])):
@@ -360,6 +360,13 @@ class Tracker:
 def _posed(pose: Pose) -> np.ndarray:
     """(S,) the segments whose pose is known (a fit that failed is NaN throughout)."""
     return np.isfinite(pose.O[:, 0])
+
+
+def _free(point: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the points that no label's ``point`` (M,) takes."""
+    free = np.ones(n, bool)
+    free[point[point >= 0]] = False
+    return free
 
 
 def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:

@@ -29,10 +29,11 @@ def cardan_xyz(proximal: np.ndarray, distal: np.ndarray) -> np.ndarray:
     """Raw Cardan angles ``(F, 3)`` radians ``(a, b, g)`` of ``M = proximal @ distalᵀ = Rx(a) Ry(b) Rz(g)``, from
     the two ``(F, 3, 3)`` GCS → LCS matrices."""
     m = proximal @ np.swapaxes(distal, 1, 2)
-    a = np.arctan2(-m[:, 1, 2], m[:, 2, 2])
-    b = np.arcsin(np.clip(m[:, 0, 2], -1.0, 1.0))
-    g = np.arctan2(-m[:, 0, 1], m[:, 0, 0])
-    return np.stack([a, b, g], axis=1)
+    out = np.empty((len(m), 3))
+    np.arctan2(-m[:, 1, 2], m[:, 2, 2], out=out[:, 0])
+    np.arcsin(np.minimum(np.maximum(m[:, 0, 2], -1.0), 1.0), out=out[:, 1])
+    np.arctan2(-m[:, 0, 1], m[:, 0, 0], out=out[:, 2])
+    return out
 
 
 def signs(kind: str, side: str) -> np.ndarray:
@@ -59,12 +60,13 @@ class JointAngles:
         self._proximal = np.array([order.index(j.proximal) for j in joints.values()], dtype=int)
         self._distal = np.array([order.index(j.distal) for j in joints.values()], dtype=int)
         distal = [markerset.segments[j.distal] for j in joints.values()]
-        self._signs = np.array([signs(JOINT_KIND[d.builder], d.side) for d in distal]).reshape(-1, 3)   # (J, 3)
+        signed = np.array([signs(JOINT_KIND[d.builder], d.side) for d in distal]).reshape(-1, 3)   # (J, 3)
+        self._degrees = np.degrees(signed)                                     # radians to signed degrees
 
     def __call__(self, R: np.ndarray) -> dict[str, np.ndarray]:
         F, J = len(R), len(self.names)
         raw = cardan_xyz(R[:, self._proximal].reshape(F * J, 3, 3), R[:, self._distal].reshape(F * J, 3, 3))
-        degrees = np.degrees(raw).reshape(F, J, 3) * self._signs
+        degrees = raw.reshape(F, J, 3) * self._degrees
         return {name: degrees[:, j] for j, name in enumerate(self.names)}
 
 

@@ -67,7 +67,7 @@ class SegmentModel:
         R, O = pose.R.reshape(F, G, 3, 3), pose.O.reshape(F, G, 3)
         residual = residual.reshape(F, G)
         seen = np.isfinite(measured.sum(axis=2)).astype(float)                         # (F, R)
-        used = np.where(pose.valid.reshape(F, G), seen @ self._member.T, 0).astype(int)  # (F, G)
+        used = np.where(np.isfinite(residual), seen @ self._member.T, 0).astype(int)  # (F, G); NaN: no pose
         fits = {seg: SegmentFit(rigid.Pose(R[:, g], O[:, g]), residual[:, g], used[:, g])
                 for g, seg in enumerate(self._names)}
         return Kinematics(fits, self._angles(R))

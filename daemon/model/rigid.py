@@ -55,7 +55,7 @@ class Pose:
         ``Rotation.from_matrix``, for all frames at once: of the four ways to build the quaternion from the matrix's
         entries, each frame takes the one whose pivot (4 w², 4 x², 4 y² or 4 z²) is largest."""
         candidates = (self.R.reshape(-1, 9) @ _SHEPPERD + _SHEPPERD_ONE).reshape(-1, 4, 4)   # (F, pivot, wxyz)
-        pivot = np.argmax(candidates[:, _PIVOT_AXIS, _PIVOT_AXIS], axis=1)
+        pivot = np.argmax(candidates.reshape(-1, 16)[:, ::5], axis=1)                     # the diagonal
         q = candidates[np.arange(len(candidates)), pivot]
         with np.errstate(invalid="ignore", divide="ignore"):
             q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.sqrt(np.einsum("fi,fi->f", q, q))[:, None]
@@ -84,7 +84,6 @@ def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
 
 
 _SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
-_PIVOT_AXIS = np.arange(4)
 def _horn_tables() -> tuple[np.ndarray, np.ndarray]:
     """The linear maps of :func:`fit`: ``S.reshape(9) @ H`` (16,) is Horn's symmetric matrix N (4, 4) of ``S = Σ q pᵀ``
     (q in the LCS, p in the GCS), whose top eigenvector is the unit quaternion ``[w, x, y, z]`` of the rotation Q
