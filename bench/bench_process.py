@@ -8,9 +8,10 @@ default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn
 - segment model: segment poses and joint angles (``SegmentModel.process``);
 - messages: the ``pose`` and ``markers`` messages (``messages_of``);
 
-and their sum; then a real worker (:class:`~mocapd.daemon.process_worker.ProcessWorker`): the CPU it reports per
-call (its ``cpu_us``, the requests' work without the link), the worker process's whole CPU per frame set (from
-/proc, with the link's receiving, unpickling and sending), and the round trip seen by the daemon.
+and their sum; then a real worker (:class:`~mocapd.daemon.process_worker.ProcessWorker`, publishing on a loopback
+port nobody subscribes to): the CPU it reports per call (its ``cpu_us``: the request's work, publishing included,
+without the link), the worker process's whole CPU per frame set (from /proc: with the link's receiving, unpickling
+and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
 
     .venv/bin/python bench/bench_process.py [--passes 5] [--seconds 4]
 
