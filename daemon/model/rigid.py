@@ -84,17 +84,19 @@ def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
 
 
 _SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
+
+
 def _horn_tables() -> tuple[np.ndarray, np.ndarray]:
-    """The linear maps of :func:`fit`: ``S.reshape(9) @ H`` (16,) is Horn's symmetric matrix N (4, 4) of ``S = Σ q pᵀ``
-    (q in the LCS, p in the GCS), whose top eigenvector is the unit quaternion ``[w, x, y, z]`` of the rotation Q
-    maximising ``Σ p · Q q``; and ``(u uᵀ).reshape(16) @ T`` (9,) is ``Qᵀ``, the seed's R, of the unit quaternion
-    u."""
+    """The linear maps of :func:`fit`: ``S.reshape(9) @ H`` (16,) is Horn's symmetric matrix N (4, 4) of
+    ``S = Σ q pᵀ`` (q in the LCS, p in the GCS), whose top eigenvector is the unit quaternion ``[w, x, y, z]`` of the
+    rotation Q maximising ``Σ p · Q q``; and ``(u uᵀ).reshape(16) @ T`` (9,) is ``Qᵀ``, the seed's R, of the unit
+    quaternion u."""
     H = np.zeros((3, 3, 4, 4))
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
         H[i, i, 0, 0] = 1.0                                                   # N00 = Sxx + Syy + Szz
-        H[i, i, 1 + i, 1 + i], H[j, j, 1 + i, 1 + i], H[k, k, 1 + i, 1 + i] = 1.0, -1.0, -1.0    # Nii = Sii − Sjj − Skk
-        for a, b in ((0, 1 + i), (1 + i, 0)):                                 # N0i = Njk − Skj
+        H[i, i, 1 + i, 1 + i], H[j, j, 1 + i, 1 + i], H[k, k, 1 + i, 1 + i] = 1.0, -1.0, -1.0   # Nii = Sii − Sjj − Skk
+        for a, b in ((0, 1 + i), (1 + i, 0)):                                 # N0i = Sjk − Skj
             H[j, k, a, b], H[k, j, a, b] = 1.0, -1.0
         for a, b in ((1 + i, 1 + j), (1 + j, 1 + i)):                         # Nij = Sij + Sji
             H[i, j, a, b] = H[j, i, a, b] = 1.0
