@@ -151,7 +151,7 @@ def line(r: dict) -> str:
             f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
-            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f}, "
+            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
             f"simulator's render workers {r['cpu_render']:.2f}")
 
 

@@ -3,14 +3,15 @@
 Processor itself, makes the frame set's messages and publishes them on the PUB socket
 (:class:`~mocapd.daemon.publish.Publisher`), which it binds.
 
-Why: processing a frame set is a couple of milliseconds of Python and small numpy calls. In the daemon's process it
-shares one interpreter lock with eight camera threads, the trigger's threads and the assembler, each waking hundreds
-of times a second; on this 2-core machine at 100 Hz that left it a tenth of a core, 19 frame sets a second, while the
-same work in a process of its own, on the same loaded machine, took 3.7 ms a set. Only frame sets (centroids) go to
-the worker: pixels never leave the camera threads. The messages go out from where they are made: handing them back
-to the daemon's processing thread to publish cost 1.2 ms of the latency (median, at 50 Hz), the time that thread
-took to get the interpreter lock back from the camera threads. The daemon's own messages (``status``,
-``description``, ``calibration``) go to the worker to be published; the worker re-sends the description when due.
+Why: processing a frame set is about 1.4 ms of Python and small numpy calls (``bench/bench_process.py``). In the
+daemon's process it shares one interpreter lock with eight camera threads, the trigger's threads and the assembler,
+each waking hundreds of times a second; on this 2-core machine at 100 Hz that left it a tenth of a core, 19 frame
+sets a second, while the same work (then 2.7 ms) in a process of its own, on the same loaded machine, took 3.7 ms a
+set. Only frame sets (centroids) go to the worker: pixels never leave the camera threads. The messages go out from
+where they are made: handing them back to the daemon's processing thread to publish cost 1.2 ms of the latency
+(median, at 50 Hz), the time that thread took to get the interpreter lock back from the camera threads. The daemon's
+own messages (``status``, ``description``, ``calibration``) go to the worker to be published; the worker re-sends
+the description when due.
 
 Each call sends its arguments and waits for the answer (the daemon's interpreter lock is free meanwhile); an error
 raised by the stage comes back and is raised again; a worker that has gone is :class:`~mocapd.daemon.worker.WorkerLost`.
