@@ -2,8 +2,10 @@
 
     camera threads (one per camera: capture, detect) ──┐
     trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame sets ──▶ processing thread
-                                                                                                          (reconstruct, identify,
-                                                                                                           poses, angles; sinks)
+                                                                                                          ▲    │ frame set
+                                                                                                messages  │    ▼
+                                                                          processing worker (a process: reconstruct, identify,
+                                                                          poses, angles; the PUB socket)
     control thread (the REP socket): status and description at once; the rest runs in the processing thread
 
 Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
@@ -17,8 +19,9 @@ or a subject file, which still needs its static pose labelled), and on the contr
 and where a live wand calibration (``calibrate-wand``, :mod:`.calibration.live`) captures its frame sets' centroids,
 publishing its progress on the ``calibration`` topic, before a thread of its own solves it, and loads the result as
 ``load-calibration`` does while the frame sets go on.
-It publishes ``pose`` (once there is a subject) and ``markers`` for every frame set, ``status`` every second, and
-the ``description`` when due; and tells systemd (``daemon/notify.py``) it is ready at the first complete frame set,
+Through the processing worker (:mod:`.process_worker`), which publishes ``pose`` (once there is a subject) and
+``markers`` for every frame set as it makes them, it publishes ``status`` every second and the ``description``; and
+it tells systemd (``daemon/notify.py``) it is ready at the first complete frame set,
 and alive while frame sets come.
 """
 
