@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
+from mocapd.daemon.identify import tracking
 from mocapd.daemon.identify.geometry import GroupFit, match_rigid
 from mocapd.daemon.identify.tracking import Tracker
 from mocapd.daemon.model.subject import calibrate
@@ -103,6 +104,31 @@ def test_a_marker_and_a_whole_cluster_coming_back_in_one_frame_are_both_labelled
         if frame == 50:
             assert result.point[k] >= 0 and (result.point[plate] >= 0).all()
             assert result.reidentified[[k, *plate]].all()
+
+
+def test_lost_segments_are_searched_for_a_few_at_a_time_in_turn(walk, monkeypatch):
+    # Three whole segments hidden for longer than their markers coast, then back in one frame: REACQUIRE_SEGMENTS
+    # of them are searched for (and found) in that frame, the third in the next, so that a frame's cost stays bounded
+    # when much is lost (a daemon that falls behind drops frame sets, then labels).
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(4)
+    t = tracker(markerset, standing)
+    lost = [markerset.index(n) for n in ("RLK", "RTH1", "RTH2", "RTH3", "RTH4", "RGTR", "LLK", "LTH1", "LTH2", "LTH3",
+                                          "LTH4", "LGTR", "RASIS", "LASIS", "RPSIS", "LPSIS", "RIC", "LIC")]
+    searches: list[int] = []
+    monkeypatch.setattr(tracking, "match_rigid", lambda *a: searches.append(frame) or match_rigid(*a))
+    found = {}
+    for frame in range(53):
+        positions = walking[frame].copy()
+        if 35 <= frame < 50:
+            positions[lost] = np.nan                                # both thighs and the pelvis
+        markers, who = points(positions, rng)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        found[frame] = int(labelled[lost].sum())
+    assert np.bincount(searches).tolist()[50:] == [tracking.REACQUIRE_SEGMENTS, 1] and tracking.REACQUIRE_SEGMENTS == 2
+    assert found[49] == 0 and 0 < found[50] < len(lost) and found[51] == found[52] == len(lost)
 
 
 def test_unlabelled_points_are_kept_unlabelled(walk):

@@ -53,6 +53,11 @@ NEVER = 1 << 30
 REACQUIRE_POINTS = 10
 """A lost segment is searched for among at most this many points (its held ones and the nearest free ones): the
 search tries every ordered triple of them, so that its cost stays bounded in a frame crowded with points."""
+REACQUIRE_SEGMENTS = 2
+"""At most this many lost segments are searched for in a frame, in turn. A search costs milliseconds when much is
+lost, and a daemon that falls behind drops frame sets, then loses labels: searching for every lost segment in every
+frame would make it fall further behind (processing every other set of a live 50 Hz walk, 14 ms a set; so bounded,
+6 ms)."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
 
@@ -145,6 +150,7 @@ class Tracker:
         self._pose = self._no_pose()
         self._previous = self._no_pose()
         self._last_origin = np.full((len(self._segments), 3), np.nan)
+        self._reacquire_turn = 0
         self._deviation = np.zeros((len(reference), 3))
         self._spread = np.zeros(len(reference))
 
@@ -290,13 +296,17 @@ class Tracker:
         return taken
 
     def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
-        """Find segments that have no pose among the ``free`` points (N,) near their last place, together with those
-        of their markers still labelled, which keep their points (``point`` and ``free`` updated); returns (M,) the
-        markers labelled so."""
+        """Find segments that have no pose (:data:`REACQUIRE_SEGMENTS` of them at most, in turn) among the ``free``
+        points (N,) near their last place, together with those of their markers still labelled, which keep their
+        points (``point`` and ``free`` updated); returns (M,) the markers labelled so."""
         taken = np.zeros(len(point), bool)
         if not free.any():
             return taken
-        for s in np.flatnonzero(~_posed(pose) & np.isfinite(self._last_origin[:, 0])):
+        lost = np.flatnonzero(~_posed(pose) & np.isfinite(self._last_origin[:, 0]))
+        if len(lost) > REACQUIRE_SEGMENTS:
+            lost = np.roll(lost, -(self._reacquire_turn % len(lost)))[:REACQUIRE_SEGMENTS]
+            self._reacquire_turn += REACQUIRE_SEGMENTS
+        for s in lost:
             rows = np.flatnonzero(self._row_segment == s)
             members = self._row_marker[rows]
             held = point[members] >= 0
