@@ -3,7 +3,9 @@ emulated trigger board, the bundled walk) runs in its own process at each of ``-
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
 gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
 received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
-assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Then the highest rate sustained for ``--sustain`` seconds with no frame set lost or incomplete.
+assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Then, from the highest of
+``--sustain-rates`` down, whether each rate is sustained for ``--sustain`` seconds with no frame set dropped (the
+issue's test), and with none incomplete either (no frame of any camera lost), until one is both.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
 
@@ -170,10 +172,11 @@ def main() -> None:
     if args.sustain > 0:
         for rate in args.sustain_rates:
             r = measure(rate, args.sustain, ctx, args.scenario)
-            ok = r["lost"] == r["incomplete"] == 0
-            print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: {'yes' if ok else 'no'} ({r['lost']} lost, "
-                  f"{r['incomplete']} incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
-            if ok:
+            kept, whole = r["lost"] == 0, r["lost"] == r["incomplete"] == 0
+            print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "
+                  f"none incomplete either {'yes' if whole else 'no'} ({r['lost']} lost, {r['incomplete']} "
+                  f"incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
+            if whole:
                 break
     ctx.destroy(linger=0)
 
