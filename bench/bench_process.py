@@ -46,6 +46,7 @@ from mocapd.daemon.detect import Centroids  # noqa: E402
 from mocapd.daemon.process import Processor, Result, messages_of  # noqa: E402
 from mocapd.daemon.process_worker import ProcessWorker, pack, unpack  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
+from timing import median_s  # noqa: E402
 
 RATE_HZ = 100.0
 NOISE_PX = 0.05
@@ -98,13 +99,7 @@ def reference_s(runs: int = 9, calls: int = 200) -> float:
             np.sqrt(a * b + a)
         json.loads(json.dumps(doc))
 
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        for _ in range(calls):
-            job()
-        times.append((time.perf_counter() - start) / calls)
-    return float(np.median(times))
+    return median_s(job, runs=runs, calls=calls)
 
 
 def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncStats]) -> tuple[float, ...]:
