@@ -17,8 +17,7 @@ Each call sends its arguments and waits for the answer (the daemon's interpreter
 raised by the stage comes back and is raised again; a worker that has gone is :class:`~mocapd.daemon.worker.WorkerLost`.
 Frame sets cross the link packed (:func:`pack`, :func:`unpack`), each field of the centroids as one array over all
 cameras: eight cameras' frame set is packed and pickled in 0.035 ms instead of 0.09 (eight Centroids of six arrays
-each), and unpickled and unpacked in 0.035 ms instead of 0.06.
-One thread makes the calls.
+each), and unpickled and unpacked in 0.035 ms instead of 0.06. One thread makes the calls.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ by a socket pair (a :class:`multiprocessing.connection.Connection`: pickled mess
 The daemon's threads share one interpreter lock. Work that is mostly Python and numpy, and that need not share the
 daemon's objects, runs faster in a process of its own, with its own lock: the processing stage
 (:mod:`.process_worker`) and the simulator's rendering (:mod:`mocapd.sim.render_workers`). A worker is started with
-a fresh interpreter (not forked from the daemon's threads), answers ``"ready"`` (or the text of what stopped it)
-once it is set up, and stops when it is sent None or its link closes.
+a fresh interpreter (not forked from the daemon's threads), answers ``"ready"`` once it is set up (or what stopped
+it: one of mocapd's errors, or the text of another), and stops when it is sent None or its link closes.
 """
 
 from __future__ import annotations

@@ -23,9 +23,8 @@ from mocapd.daemon.process_worker import ProcessWorker, pack, unpack
 from mocapd.daemon.worker import WorkerLost
 from mocapd.sim import rig
 from mocapd.sim.world import SimSpec, SimWorld
-from zmq_support import subscriber, until_subscribed
+from zmq_support import probed, subscriber
 
-PROBE = b"probe"
 ANY_PORT = PublishConfig(endpoint="tcp://127.0.0.1:*")
 
 
@@ -54,12 +53,8 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     local = Processor(cal, markerset)
     remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
     ctx = zmq.Context()
-    sub = subscriber(ctx, remote.endpoint, messages.POSE, messages.MARKERS, PROBE, RCVHWM=0)
+    sub = probed(ctx, remote.endpoint, remote.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     try:
-        until_subscribed(lambda: remote.publish([PROBE, b"{}"]), sub, timeout_s=30)
-        sub.setsockopt(zmq.UNSUBSCRIBE, PROBE)
-        while sub.poll(100):
-            assert sub.recv_multipart()[0] == PROBE
         assert remote.subject is None and not remote.labelled
         subject = remote.start(sets[:10], calibrate=True)
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()

@@ -14,15 +14,12 @@ import zmq
 from daemon_support import SMALL, SYNC, DaemonProcess
 from mocapd.daemon import messages, replay
 from mocapd.daemon.record.session import SessionReader
-from zmq_support import subscriber, until_subscribed
+from zmq_support import probed
 
 pytestmark = pytest.mark.slow
 
 VARYING = ("t_publish_ns", "mode", "recording")
 """What a replay may say differently: when, and that it is a replay."""
-PROBE = b"probe"
-"""A topic of the test's own, published until the subscription has reached the replay's publisher (a replay as
-fast as it goes would otherwise publish its first sets before a subscriber on a busy machine is connected)."""
 
 
 def _record(tmp, *, seconds: float) -> SessionReader:
@@ -43,11 +40,8 @@ def _replayed(session_dir, config_path, *, speed: str = "max", frames: bool = Fa
                               subject=None, frames=frames)
     runtime = replay.build(args)
     ctx = zmq.Context()
-    sub = subscriber(ctx, runtime.processor.endpoint, messages.POSE, messages.MARKERS, PROBE, RCVHWM=0)
-    until_subscribed(lambda: runtime.processor.publish([PROBE, b"{}"]), sub, timeout_s=30)
-    sub.setsockopt(zmq.UNSUBSCRIBE, PROBE)
-    while sub.poll(100):                                 # the probes still on their way
-        assert sub.recv_multipart()[0] == PROBE
+    sub = probed(ctx, runtime.processor.endpoint, runtime.processor.publish, messages.POSE, messages.MARKERS,
+                 RCVHWM=0)
     got: list[list[bytes]] = []
     start = time.monotonic()
     runtime.start()

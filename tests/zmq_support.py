@@ -29,3 +29,21 @@ def until_subscribed(publish, sub: zmq.Socket, *, timeout_s: float) -> list[byte
         if sub.poll(20):
             return sub.recv_multipart()
     raise TimeoutError(f"no message within {timeout_s} s")
+
+
+PROBE = b"probe"
+"""A topic of the tests' own, published until a subscription has reached the publisher (:func:`probed`)."""
+
+
+def probed(ctx: zmq.Context, endpoint: str, publish, *topics: bytes, timeout_s: float = 30.0,
+           **options: int) -> zmq.Socket:
+    """A :func:`subscriber` to ``topics`` whose subscription has reached the publisher at ``endpoint``: probe
+    messages go out through ``publish(message)`` until one arrives, then the probe topic is dropped and the probes
+    still on their way are read, so that what comes next is the publisher's own (a publisher that starts at once, as
+    a replay as fast as it goes, would otherwise send its first messages before the subscriber is connected)."""
+    sub = subscriber(ctx, endpoint, *topics, PROBE, **options)
+    until_subscribed(lambda: publish([PROBE, b"{}"]), sub, timeout_s=timeout_s)
+    sub.setsockopt(zmq.UNSUBSCRIBE, PROBE)
+    while sub.poll(100):
+        assert sub.recv_multipart()[0] == PROBE
+    return sub
