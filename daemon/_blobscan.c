@@ -25,6 +25,17 @@
  * 2-means of the positions. The result is 2K records of HALF_FIELDS float64: the K halves on the positive side of
  * the axis, then the K others, each its weighted centroid u, v (px) and its pixel count. Without the interpreter
  * lock too.
+ *
+ * detect(pixels, threshold, min_diameter, max_diameter, min_roundness, min_split_roundness, keep=None) -> bytes
+ *
+ * A frame's centroids in one call, the interpreter lock released once: scan's pass, then for each blob the roundness
+ * √(λ₂/λ₁) of its second moments (0 for a single pixel) and its diameter √(4·area/π). Blobs outside the diameters,
+ * or less round than min_split_roundness, are dropped. Of the others, one that touches the border (flagged EDGE) or
+ * is at least min_roundness round is one marker; the rest are two merged markers, cut as split cuts them, across the
+ * long axis ½·atan2(2·uv, uu − vv) (both halves flagged SPLIT). The result is N centroids, field after field: u, v
+ * (N × 2 float64, px), the pixel count (N float64), the diameter (N float64, px), the roundness (N float64; a half
+ * has its blob's) and the flags (N uint8); the markers in scan's order first, then the merged blobs' halves on the
+ * positive side of the axis, then their other halves.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -35,6 +46,9 @@
 
 #define RECORD_FIELDS 11
 #define HALF_FIELDS 3
+#define CENTROID_BYTES (5 * sizeof(double) + 1) /* detect's u, v, area, diameter, roundness, flags */
+#define EDGE 1                                  /* detect's flags, as mocapd.daemon.detect.Flag */
+#define SPLIT 2
 
 typedef struct {
     int64_t s0, su, sv, suu, svv, suv; /* Σw, Σw·du, Σw·dv, Σw·du², Σw·dv², Σw·du·dv with du = u − ou, dv = v − ov */
@@ -324,6 +338,33 @@ static Py_ssize_t records(const Blobs *blobs, Py_ssize_t h, Py_ssize_t w, double
     return n;
 }
 
+/* scan's records of the frame `pixels` (and `keep`, or NULL) into *out, allocated here (the caller frees it, even
+ * on failure), and their number into *n; 0, or -1 when out of memory. Called without the interpreter lock. */
+static int scan_frame(const Py_buffer *pixels, const Py_buffer *keep, int t, double **out, Py_ssize_t *n)
+{
+    const Py_ssize_t h = pixels->shape[0], w = pixels->shape[1];
+    Blobs blobs = {NULL, 0, 64};
+    Run *runs;
+    int failed;
+
+    *out = NULL;
+    *n = 0;
+    blobs.blob = PyMem_RawMalloc((size_t)blobs.capacity * sizeof(Blob));
+    runs = PyMem_RawMalloc(2 * ((size_t)(w + 1) / 2 + 1) * sizeof(Run));
+    failed = blobs.blob == NULL || runs == NULL ||
+             scan_image(pixels->buf, h, w, pixels->strides[0], pixels->strides[1], keep ? keep->buf : NULL,
+                        keep ? keep->strides[0] : 0, keep ? keep->strides[1] : 0, t, &blobs, runs) < 0;
+    if (!failed) {
+        *out = PyMem_RawMalloc(((size_t)blobs.n * RECORD_FIELDS + 1) * sizeof(double));
+        failed = *out == NULL;
+        if (!failed)
+            *n = records(&blobs, h, w, *out);
+    }
+    PyMem_RawFree(runs);
+    PyMem_RawFree(blobs.blob);
+    return failed ? -1 : 0;
+}
+
 /* ---- the split of merged blobs ---------------------------------------------------------------------------------- */
 
 typedef struct {
@@ -437,6 +478,117 @@ static void split_blob(const uint8_t *pixels, Py_ssize_t row_step, Py_ssize_t co
     half_record(sums[0], x0, y0, lower);
 }
 
+/* ---- a frame's centroids ----------------------------------------------------------------------------------------- */
+
+typedef struct {
+    double min_diameter, max_diameter, min_roundness, min_split_roundness;
+} Limits;
+
+/* detect's result, field after field (see the top of this file), n centroids. */
+typedef struct {
+    double *uv, *area, *diameter, *roundness;
+    uint8_t *flags;
+} Centroids;
+
+/* The diameter (px) of a disk of `area` px. */
+static inline double diameter_of(double area)
+{
+    return sqrt(area * (4 / Py_MATH_PI));
+}
+
+/* √(λ₂/λ₁) of the central second moments uu, vv, uv (px²), λ = mean ± half_gap; 0 for a single pixel (no spread). */
+static inline double roundness_of(double uu, double vv, double uv)
+{
+    const double mean = (uu + vv) / 2, half_gap = hypot((uu - vv) / 2, uv), low = mean - half_gap;
+    return mean > 0 ? sqrt((low < 0 ? 0.0 : low) / (mean + half_gap)) : 0.0;
+}
+
+static void put(const Centroids *c, Py_ssize_t i, double u, double v, double area, double roundness, uint8_t flags)
+{
+    c->uv[2 * i] = u;
+    c->uv[2 * i + 1] = v;
+    c->area[i] = area;
+    c->diameter[i] = diameter_of(area);
+    c->roundness[i] = roundness;
+    c->flags[i] = flags;
+}
+
+/* detect's centroids (see the top of this file) of the frame `pixels` (and `keep`, or NULL) into *out, allocated
+ * here (the caller frees it, even on failure), and their number into *n; 0, or -1 when out of memory. Called without
+ * the interpreter lock. */
+static int detect_frame(const Py_buffer *pixels, const Py_buffer *keep, int t, const Limits *limits, char **out,
+                        Py_ssize_t *n)
+{
+    double *record = NULL, *roundness = NULL;
+    char *kind = NULL; /* per blob: 0 dropped, 1 one marker, 2 two merged */
+    Pixel *p = NULL, *scratch = NULL;
+    Py_ssize_t blobs, singles = 0, merged = 0, largest = 0, s = 0, m = 0;
+    Centroids c;
+    int failed = 1;
+
+    *out = NULL;
+    *n = 0;
+    if (scan_frame(pixels, keep, t, &record, &blobs) < 0)
+        goto done;
+    roundness = PyMem_RawMalloc(((size_t)blobs + 1) * sizeof(double));
+    kind = PyMem_RawMalloc((size_t)blobs + 1);
+    if (roundness == NULL || kind == NULL)
+        goto done;
+    for (Py_ssize_t i = 0; i < blobs; i++) {
+        const double *r = record + i * RECORD_FIELDS, diameter = diameter_of(r[2]);
+        roundness[i] = roundness_of(r[3], r[4], r[5]);
+        kind[i] = 0;
+        if (diameter >= limits->min_diameter && diameter <= limits->max_diameter &&
+            roundness[i] >= limits->min_split_roundness)
+            kind[i] = roundness[i] >= limits->min_roundness || r[10] != 0 ? 1 : 2; /* a cut blob is not round, yet one */
+        if (kind[i] == 1)
+            singles++;
+        if (kind[i] == 2) {
+            const Py_ssize_t box = (Py_ssize_t)((r[8] - r[6]) * (r[9] - r[7]));
+            merged++;
+            if (box > largest)
+                largest = box;
+        }
+    }
+    *n = singles + 2 * merged;
+    *out = PyMem_RawMalloc((size_t)*n * CENTROID_BYTES + 1);
+    p = PyMem_RawMalloc(((size_t)largest + 1) * sizeof(Pixel));
+    scratch = PyMem_RawMalloc(((size_t)largest + 1) * sizeof(Pixel));
+    if (*out == NULL || p == NULL || scratch == NULL)
+        goto done;
+    c.uv = (double *)*out;
+    c.area = c.uv + 2 * *n;
+    c.diameter = c.area + *n;
+    c.roundness = c.diameter + *n;
+    c.flags = (uint8_t *)(c.roundness + *n);
+    for (Py_ssize_t i = 0; i < blobs; i++) {
+        const double *r = record + i * RECORD_FIELDS;
+        const uint8_t flags = r[10] != 0 ? EDGE : 0;
+        if (kind[i] == 1)
+            put(&c, s++, r[0], r[1], r[2], roundness[i], flags);
+        if (kind[i] == 2) {
+            const Py_ssize_t x0 = (Py_ssize_t)r[6], y0 = (Py_ssize_t)r[7];
+            double halves[2][HALF_FIELDS]; /* the positive side's, the other */
+            split_blob(pixels->buf, pixels->strides[0], pixels->strides[1], keep ? keep->buf : NULL,
+                       keep ? keep->strides[0] : 0, keep ? keep->strides[1] : 0, t, x0, y0, (Py_ssize_t)r[8],
+                       (Py_ssize_t)r[9], r[0] - (double)x0, r[1] - (double)y0, 0.5 * atan2(2 * r[5], r[3] - r[4]), p,
+                       scratch, halves[0], halves[1]);
+            for (int side = 0; side < 2; side++)
+                put(&c, singles + side * merged + m, halves[side][0], halves[side][1], halves[side][2], roundness[i],
+                    flags | SPLIT);
+            m++;
+        }
+    }
+    failed = 0;
+done:
+    PyMem_RawFree(scratch);
+    PyMem_RawFree(p);
+    PyMem_RawFree(kind);
+    PyMem_RawFree(roundness);
+    PyMem_RawFree(record);
+    return failed ? -1 : 0;
+}
+
 /* ---- the Python functions ---------------------------------------------------------------------------------------- */
 
 /* A 2-D buffer of one-byte items of one of `formats`; 0, or -1 with an exception set (and the view released). `func`
@@ -511,33 +663,18 @@ static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
     static char *keywords[] = {"pixels", "threshold", "keep", NULL};
     PyObject *pixels_obj, *keep_obj = Py_None, *result = NULL;
     Py_buffer pixels, keep;
-    int threshold, have_keep, failed = 0;
-    Py_ssize_t h, w, n = 0;
-    Blobs blobs = {NULL, 0, 0};
-    Run *runs = NULL;
-    double *out = NULL;
+    int threshold, have_keep, failed;
+    Py_ssize_t n;
+    double *out;
     (void)module;
 
     if (!PyArg_ParseTupleAndKeywords(args, kwargs, "Oi|O:scan", keywords, &pixels_obj, &threshold, &keep_obj))
         return NULL;
     if (get_frame("scan", pixels_obj, threshold, keep_obj, &pixels, &keep, &have_keep) < 0)
         return NULL;
-    h = pixels.shape[0];
-    w = pixels.shape[1];
 
     Py_BEGIN_ALLOW_THREADS
-    blobs.capacity = 64;
-    blobs.blob = PyMem_RawMalloc((size_t)blobs.capacity * sizeof(Blob));
-    runs = PyMem_RawMalloc(2 * ((size_t)(w + 1) / 2 + 1) * sizeof(Run));
-    failed = blobs.blob == NULL || runs == NULL ||
-             scan_image(pixels.buf, h, w, pixels.strides[0], pixels.strides[1], have_keep ? keep.buf : NULL,
-                        have_keep ? keep.strides[0] : 0, have_keep ? keep.strides[1] : 0, threshold, &blobs, runs) < 0;
-    if (!failed) {
-        out = PyMem_RawMalloc(((size_t)blobs.n * RECORD_FIELDS + 1) * sizeof(double));
-        failed = out == NULL;
-        if (!failed)
-            n = records(&blobs, h, w, out);
-    }
+    failed = scan_frame(&pixels, have_keep ? &keep : NULL, threshold, &out, &n) < 0;
     Py_END_ALLOW_THREADS
 
     if (failed)
@@ -545,8 +682,6 @@ static PyObject *scan(PyObject *module, PyObject *args, PyObject *kwargs)
     else
         result = PyBytes_FromStringAndSize((const char *)out, n * RECORD_FIELDS * (Py_ssize_t)sizeof(double));
     PyMem_RawFree(out);
-    PyMem_RawFree(runs);
-    PyMem_RawFree(blobs.blob);
     if (have_keep)
         PyBuffer_Release(&keep);
     PyBuffer_Release(&pixels);
@@ -685,9 +820,77 @@ done:
     return result;
 }
 
+/* A limit of detect within [lo, hi] (NaN is not); 0, or -1 with an exception set. */
+static int check_limit(const char *name, double x, double lo, double hi, const char *range)
+{
+    PyObject *value;
+    if (x >= lo && x <= hi)
+        return 0;
+    value = PyFloat_FromDouble(x);
+    if (value != NULL) {
+        PyErr_Format(PyExc_ValueError, "detect: %s must be %s, not %R", name, range, value);
+        Py_DECREF(value);
+    }
+    return -1;
+}
+
+PyDoc_STRVAR(detect_doc,
+             "detect(pixels, threshold, min_diameter, max_diameter, min_roundness, min_split_roundness, keep=None)\n"
+             "-> bytes\n\n"
+             "The marker centroids of the (H, W) uint8 image `pixels` in one call without the interpreter lock:\n"
+             "scan's blobs (`threshold` 0-254 and `keep` as for scan), each with its roundness sqrt(l2/l1) of its\n"
+             "second moments (0 for a single pixel) and its diameter sqrt(4 area / pi) (px). Blobs whose diameter\n"
+             "is outside [min_diameter, max_diameter] (px, >= 0) or whose roundness is below min_split_roundness\n"
+             "(0-1) are dropped; of the others, one touching the border (flag 1, EDGE) or at least min_roundness\n"
+             "(0-1) round is one marker, and the rest are two merged markers, each cut in two as split cuts it\n"
+             "across its long axis 0.5 atan2(2 uv, uu - vv) (flag 2, SPLIT; a half keeps its blob's roundness).\n\n"
+             "Returns N centroids, field after field: u, v (N x 2 float64, px), the pixel count (N float64), the\n"
+             "diameter (N float64, px), the roundness (N float64) and the flags (N uint8), 41 N bytes; the markers\n"
+             "in scan's order first, then the merged blobs' halves on the positive side of the axis, then the others.");
+
+static PyObject *detect(PyObject *module, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"pixels", "threshold", "min_diameter", "max_diameter", "min_roundness",
+                               "min_split_roundness", "keep", NULL};
+    PyObject *pixels_obj, *keep_obj = Py_None, *result = NULL;
+    Py_buffer pixels, keep;
+    Limits limits;
+    int threshold, have_keep, failed;
+    Py_ssize_t n;
+    char *out;
+    (void)module;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "Oidddd|O:detect", keywords, &pixels_obj, &threshold,
+                                     &limits.min_diameter, &limits.max_diameter, &limits.min_roundness,
+                                     &limits.min_split_roundness, &keep_obj))
+        return NULL;
+    if (check_limit("min_diameter", limits.min_diameter, 0, INFINITY, "a number >= 0") < 0 ||
+        check_limit("max_diameter", limits.max_diameter, 0, INFINITY, "a number >= 0") < 0 ||
+        check_limit("min_roundness", limits.min_roundness, 0, 1, "within 0-1") < 0 ||
+        check_limit("min_split_roundness", limits.min_split_roundness, 0, 1, "within 0-1") < 0)
+        return NULL;
+    if (get_frame("detect", pixels_obj, threshold, keep_obj, &pixels, &keep, &have_keep) < 0)
+        return NULL;
+
+    Py_BEGIN_ALLOW_THREADS
+    failed = detect_frame(&pixels, have_keep ? &keep : NULL, threshold, &limits, &out, &n) < 0;
+    Py_END_ALLOW_THREADS
+
+    if (failed)
+        PyErr_NoMemory();
+    else
+        result = PyBytes_FromStringAndSize(out, n * (Py_ssize_t)CENTROID_BYTES);
+    PyMem_RawFree(out);
+    if (have_keep)
+        PyBuffer_Release(&keep);
+    PyBuffer_Release(&pixels);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"scan", (PyCFunction)(void (*)(void))scan, METH_VARARGS | METH_KEYWORDS, scan_doc},
     {"split", (PyCFunction)(void (*)(void))split, METH_VARARGS | METH_KEYWORDS, split_doc},
+    {"detect", (PyCFunction)(void (*)(void))detect, METH_VARARGS | METH_KEYWORDS, detect_doc},
     {NULL, NULL, 0, NULL},
 };
 

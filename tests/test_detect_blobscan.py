@@ -1,6 +1,8 @@
 """The detector's passes in C (``mocapd.daemon._blobscan``). ``scan``: blobs against scipy's 8-connected labelling, the
 shapes that union-find must join, borders, masks, thresholds, strides, exactness, and the interpreter lock. ``split``:
-merged blobs' halves against the same weighted 2-means in numpy, ties, masks, borders, bad arguments, the lock."""
+merged blobs' halves against the same weighted 2-means in numpy, ties, masks, borders, bad arguments, the lock.
+``detect`` (both, and the classification between them: against numpy in ``test_detect.py``): its result's layout, bad
+arguments, the lock."""
 
 import sys
 import threading
@@ -450,3 +452,55 @@ def test_the_split_lets_other_threads_run():
     image = rng.integers(41, 256, (700, 700), dtype=np.uint8)     # 490,000 pixels to sort: some 30 ms a split
     args = np.array([[0.0, 0, 700, 700]]), np.array([[350.0, 350]]), np.array([0.3])
     assert_runs_without_the_lock(lambda: _blobscan.split(image, 40, *args), 4)
+
+# ---- detect ----------------------------------------------------------------------------------------------------------
+
+def test_detect_gives_its_centroids_field_after_field():
+    image = np.zeros((30, 40), np.uint8)
+    image[5:9, 5:9] = 140                            # a marker
+    image[20:24, 10:22] = 90                         # two merged
+    image[0:3, 30:33] = 200                          # one at the border
+    image[14, 30] = 200                              # a single pixel: too small
+    found = _blobscan.detect(image, 40, 2.0, 40.0, 0.7, 0.3)
+    n = len(found) // 41
+    assert n * 41 == len(found) and n == 4
+    uv = np.frombuffer(found, np.float64, 2 * n).reshape(n, 2)
+    area, diameter, roundness = np.frombuffer(found, np.float64, 3 * n, 16 * n).reshape(3, n)
+    flags = np.frombuffer(found, np.uint8, n, 40 * n)
+    # The markers in the order of their first pixel, then the halves: the bar's axis is u, its positive side right.
+    np.testing.assert_allclose(uv, [[31, 1], [6.5, 6.5], [18.5, 21.5], [12.5, 21.5]], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(area, [9, 16, 24, 24])
+    np.testing.assert_allclose(diameter, np.sqrt(area * 4 / np.pi), rtol=1e-15)
+    bar = np.sqrt((4 ** 2 - 1) / (12 ** 2 - 1))      # √(λ₂/λ₁) of a uniform 12 × 4 px bar
+    np.testing.assert_allclose(roundness, [1, 1, bar, bar], rtol=1e-12)
+    assert flags.tolist() == [1, 0, 2, 2]
+    assert _blobscan.detect(np.zeros((3, 3), np.uint8), 40, 2.0, 40.0, 0.7, 0.3) == b""
+
+
+def test_bad_detect_arguments_are_refused_clearly():
+    image = np.zeros((10, 20), np.uint8)
+    limits = {"min_diameter": 2.0, "max_diameter": 40.0, "min_roundness": 0.7, "min_split_roundness": 0.3}
+    with pytest.raises(ValueError, match="detect: threshold must be within 0-254, not -1"):
+        _blobscan.detect(image, -1, **limits)
+    with pytest.raises(TypeError, match="detect: pixels must be a 2-D array of uint8"):
+        _blobscan.detect(image.astype(np.float32), 40, **limits)
+    with pytest.raises(ValueError, match="detect: keep is 20x9 px, pixels 20x10"):
+        _blobscan.detect(image, 40, **limits, keep=np.ones((9, 20), bool))
+    for name, value, expected in (("min_diameter", -1.0, "a number >= 0, not -1.0"),
+                                  ("max_diameter", np.nan, "a number >= 0, not nan"),
+                                  ("min_roundness", 1.5, "within 0-1, not 1.5"),
+                                  ("min_split_roundness", -0.1, "within 0-1, not -0.1")):
+        with pytest.raises(ValueError, match=f"detect: {name} must be {expected}"):
+            _blobscan.detect(image, 40, **{**limits, name: value})
+    with pytest.raises(TypeError, match="must be real number"):
+        _blobscan.detect(image, 40, **{**limits, "min_roundness": "0.7"})
+    with pytest.raises(ValueError, match="detect: an image of 20000x20000 px is too large for exact moments"):
+        _blobscan.detect(np.lib.stride_tricks.as_strided(np.zeros(1, np.uint8), (20000, 20000), (0, 0)), 40,
+                         **limits)
+
+
+def test_detect_lets_other_threads_run():
+    """While one thread detects in a large frame (its spots all merged pairs, to be split), another runs Python."""
+    image = np.zeros((8192, 4096), np.uint8)
+    image[::64, ::64] = image[::64, 1::64] = 200
+    assert_runs_without_the_lock(lambda: _blobscan.detect(image, 40, 1.0, 40.0, 0.7, 0.0), 8)
