@@ -3,7 +3,9 @@ emulated trigger board, the bundled walk) runs in its own process at each of ``-
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
 gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
 received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
-assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Then, from the highest of
+assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. The share of the segments
+tracked in each pose (its median) tells whether identification kept up: a daemon that falls behind skips frame sets,
+and its tracker may lose the subject. Then, from the highest of
 ``--sustain-rates`` down, whether each rate is sustained for ``--sustain`` seconds with no frame set dropped (the
 issue's test), and with none incomplete either (no frame of any camera lost), until one is both.
 
@@ -108,7 +110,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 if sub.poll(100):
                     sub.recv_multipart()
             before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
-            latency_ns, made_ns, frames, incomplete = [], [], [], 0
+            latency_ns, made_ns, frames, tracked, incomplete = [], [], [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
                     continue
@@ -118,6 +120,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 latency_ns.append(received_ns - pose["t_complete_ns"])
                 made_ns.append(pose["t_publish_ns"] - pose["t_complete_ns"])
                 frames.append(pose["frame"])
+                tracked.append(sum(s["tracked"] for s in pose["segments"]) / len(pose["segments"]))
                 incomplete += not all(c["present"] for c in pose["cameras"].values())
             after, cpu1, elapsed = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic() - t0
         finally:
@@ -137,7 +140,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "rate_hz": rate_hz, "world": f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
         "pulses": pulses, "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
-        "incomplete": incomplete,
+        "incomplete": incomplete, "tracked": float(np.median(tracked)) if tracked else float("nan"),
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
@@ -151,7 +154,7 @@ def line(r: dict) -> str:
     return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
             f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}); {r['poses']} poses of {r['pulses']} pulses "
-            f"({r['lost']} lost, {r['incomplete']} incomplete); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
+            f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
             f"simulator's render workers {r['cpu_render']:.2f}")
