@@ -1,17 +1,21 @@
 """Simulator rendering speed on one core: a 1280×1024 frame with 40 markers, against a plain copy of the same frame
 measured in the same run; a whole 8-camera frame set of the default world in process, with new frames and with buffer
 pools (as ``mocapd run --sim`` has them); and what one of ``mocapd run --sim``'s render workers pays per 8-camera
-frame set: the truth of its own cameras at that instant, and their frames (the messages to and from it aside).
+frame set: the truth of its own cameras at that instant, and their frames (the messages to and from it aside); and
+what both workers pay per 8-camera frame set, each rendering its cameras' requests one at a time or in one batch
+(``SimWorld.render_many``: the cameras exposed on one pulse, waiting together).
 
     .venv/bin/python bench/bench_render.py
 
 Each figure is the median of 7 runs of 200 frames or frame sets; the machine is shared, so read the ratios."""
 
+import time
+
 import numpy as np
 
 from mocapd.daemon.run import SIM_FRAME_BUFFERS, SIM_RENDER_PROCESSES
 from mocapd.sim.render import SpotRenderer
-from mocapd.sim.world import SimSpec, SimWorld
+from mocapd.sim.world import RenderRequest, SimSpec, SimWorld
 from timing import median_s
 
 RUNS, FRAMES = 7, 200
@@ -52,6 +56,34 @@ def main() -> None:
     print(f"a render worker of mocapd run --sim (cameras {', '.join(map(str, own))}): {share_s * 1e3:.2f} ms per "
           f"frame set (the truth of its cameras {truth_s * 1e3:.2f} ms, their frames {(share_s - truth_s) * 1e3:.2f} "
           f"ms; {share_s * 100 * 100:.0f}% of one core at 100 Hz)")
+
+    workers = [SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS), buffers={
+        i: np.empty((SIM_FRAME_BUFFERS, h, w), np.uint8) for i in range(k, len(new.cameras), SIM_RENDER_PROCESSES)})
+        for k in range(SIM_RENDER_PROCESSES)]
+
+    def batches() -> None:
+        t = float(next(instants))
+        for each in workers:
+            each.render_many([RenderRequest(c, t, 500.0, 0.0) for c in each.renders])
+
+    batch_s, singly_s = alternating_cpu_s([batches, lambda: [frame_set(each, each.renders) for each in workers]],
+                                          runs=2 * RUNS, calls=FRAMES // 2)
+    print(f"the {SIM_RENDER_PROCESSES} render workers of mocapd run --sim, per 8-camera frame set (messages aside; CPU "
+          f"time): {batch_s * 1e3:.2f} ms rendering each worker's cameras in one batch, {singly_s * 1e3:.2f} ms one at "
+          f"a time ({batch_s / singly_s:.2f}x; {batch_s * 200 * 100:.0f}% of one core at 200 Hz)")
+
+
+def alternating_cpu_s(fns, *, runs: int, calls: int) -> list[float]:
+    """The median over ``runs`` rounds of each of ``fns``' mean CPU seconds (this thread's) per call over ``calls``
+    calls, the functions taking turns in each round: on a shared machine, each is measured under the same load."""
+    times = [[] for _ in fns]
+    for _ in range(runs):
+        for fn, out in zip(fns, times):
+            start = time.thread_time()
+            for _ in range(calls):
+                fn()
+            out.append((time.thread_time() - start) / calls)
+    return [float(np.median(t)) for t in times]
 
 
 if __name__ == "__main__":

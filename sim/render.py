@@ -12,14 +12,16 @@ clip at 255.
 
 Speed: the background (dark level plus read noise) is drawn once into a buffer taller than the image, and each frame
 copies the rows from a random offset — one contiguous copy, the floor for a frame the camera must hand out. Spots are
-evaluated in small patches of one size only, all at once, and added in a few whole-array calls: the patches that
-overlap no other at once, those that do in further layers (overlapping spots add up).
+evaluated in small patches of one size per frame, all at once — and those of many frames (:func:`paint`, a render
+worker's cameras exposed on one pulse) together, a group per patch size — and added in a few whole-array calls per
+frame: the patches that overlap no other at once, those that do in further layers (overlapping spots add up).
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import cv2
@@ -78,7 +80,10 @@ def _windows(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``(H − h + 1, W − w + 1, h, w)``: the view of ``frame`` ``(H, W)`` whose ``[y, x]`` is its box of ``size``
     ``(h, w)`` px at ``(x, y)``. Windows overlap: of two that overlap and are written at once, one's values stay."""
     (frame_h, frame_w), (h, w) = frame.shape, size
-    return np.lib.stride_tricks.as_strided(frame, (frame_h - h + 1, frame_w - w + 1, h, w), frame.strides * 2)
+    shape = (frame_h - h + 1, frame_w - w + 1, h, w)
+    if frame.flags.c_contiguous:                    # a fifth of as_strided's cost, which builds it through Python
+        return np.ndarray(shape, frame.dtype, frame, strides=frame.strides * 2)
+    return np.lib.stride_tricks.as_strided(frame, shape, frame.strides * 2)
 
 
 def _layers(boxes: Boxes) -> list[slice | np.ndarray]:
@@ -141,13 +146,17 @@ class SpotRenderer:
         ``diameters_px`` ``(N,)`` and peak brightness ``peaks_dn`` ``(N,)`` DN. Spots off the image, or with NaN
         centres, are skipped; spots cut by the edge are drawn in part. ``noise=False`` gives a black background
         and noise-free spots (for tests)."""
-        w, h = self.resolution
-        if noise:
-            frame = self.background(int(self._rng.random() * self.pad_rows)).copy()   # one contiguous copy
-        else:
-            frame = np.zeros((h, w), np.uint8)
+        frame = self.blank(noise=noise)
         self.paint(frame, centres_px, diameters_px, peaks_dn, noise=noise)
         return frame
+
+    def blank(self, *, noise: bool = True) -> np.ndarray:
+        """A new ``(h, w)`` uint8 frame without spots: a random window of the noise background (one contiguous
+        copy), or black without ``noise``."""
+        if noise:
+            return self.background(int(self._rng.random() * self.pad_rows)).copy()
+        w, h = self.resolution
+        return np.zeros((h, w), np.uint8)
 
     def background(self, offset: int) -> np.ndarray:
         """The read-only ``(h, w)`` noise background whose rows start ``offset`` (< ``pad_rows``) down the buffer."""
@@ -156,20 +165,28 @@ class SpotRenderer:
     def paint(self, frame: np.ndarray, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
               *, noise: bool = True) -> Boxes:
         """Add the spots (as :meth:`render` describes them) to ``frame`` ``(h, w)`` uint8 in place, saturating
-        at 255; returns the boxes painted. Each spot is a patch of one size for all, inside the frame, that holds
-        the spot's part in the frame; the patches are computed together and added by :meth:`Boxes.add`."""
+        at 255; returns the boxes painted (:meth:`spots`, then :func:`paint`)."""
+        spots = self.spots(centres_px, diameters_px, peaks_dn, noise=noise)
+        paint([(frame, spots)])
+        return spots.boxes
+
+    def spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
+              *, noise: bool = True) -> Spots:
+        """The spots of one frame (as :meth:`render` describes them), ready for :func:`paint`: each is a patch of
+        one size for all, inside the frame, that holds the spot's part in the frame. With noise, the shot noise's
+        random numbers are drawn here (one draw of this renderer's generator per frame with spots)."""
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
         d = np.asarray(diameters_px, dtype=np.float64).reshape(-1)
         peaks = np.asarray(peaks_dn, dtype=np.float64).reshape(-1)
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
         keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)   # NaN: False
         if not keep.any():
-            return NO_BOXES
+            return Spots(c[:0], d[:0], peaks[:0], NO_BOXES, self._scale, None)
         if not keep.all():
             c, d, peaks, reach = c[keep], d[keep], peaks[keep], reach[keep]
         boxes = self._boxes(c, math.ceil(2 * reach.max()) + 1)
-        boxes.add(self._spots(c, d, peaks, boxes, noise=noise), frame)
-        return boxes
+        shot = self._shot_noise_window((len(c), *boxes.size)) if noise and self.shot_noise > 0 else None
+        return Spots(c, d, peaks, boxes, self._scale, shot)
 
     def _boxes(self, centres_px: np.ndarray, size: int) -> Boxes:
         """The patches of side ``size`` px (at most the frame's) around ``centres_px`` ``(N, 2)`` (u, v) px: each
@@ -180,34 +197,75 @@ class SpotRenderer:
         corners = np.ceil(centres_px - (size - 1) / 2).astype(np.intp)
         return Boxes(np.minimum(np.maximum(corners, 0), (w - box_w, h - box_h)), (box_h, box_w))
 
-    def _spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, boxes: Boxes,
-               *, noise: bool) -> np.ndarray:
-        """``(N, h, w)`` float32 DN ≥ 0: the spots of ``centres_px`` ``(N, 2)`` (u, v) px, ``diameters_px`` and
-        ``peaks_dn`` ``(N,)`` sampled at the pixel centres of ``boxes``, with shot noise if ``noise``."""
-        (box_h, box_w), scale = boxes.size, self._scale
-        steps = _steps(max(box_h, box_w), scale)
-        offsets = ((boxes.corners - centres_px) * scale).astype(np.float32)[:, :, None] + steps   # (N, 2, max(h, w))
-        np.square(offsets, out=offsets)             # (u, v)² of the boxes' pixels from their spots' centres, steps²
-        arg = offsets[:, 1, :box_h, None] + offsets[:, 0, None, :box_w]
-        np.sqrt(arg, out=arg)                       # ρ in steps: rows v, columns u
-        arg += (_TABLE_REACH * _TABLE_STEPS - scale / 2 * diameters_px).astype(np.float32)[:, None, None]
-        spots = _EDGE.take(arg.astype(np.intp), mode="clip")
-        spots *= peaks_dn.astype(np.float32)[:, None, None]
-        if noise and self.shot_noise > 0:
-            shot = np.sqrt(spots)
-            shot *= self._shot_noise_window(spots.shape)
-            spots += shot
-            np.maximum(spots, 0, out=spots)
-        return spots
-
     def _shot_noise_window(self, shape: tuple[int, ...]) -> np.ndarray:
-        """``shape`` float32 of Gaussian noise of SD ``shot_noise``: a random window of the shared buffer, or new
-        draws when it is too short."""
+        """``(prod(shape),)`` float32 of Gaussian noise of SD ``shot_noise``: a random window of the shared buffer,
+        or new draws when it is too short."""
         size = math.prod(shape)
         if size > len(self._shot_noise):
-            return self.shot_noise * self._rng.standard_normal(shape, dtype=np.float32)
+            return self.shot_noise * self._rng.standard_normal(size, dtype=np.float32)
         start = int(self._rng.random() * (len(self._shot_noise) - size))
-        return self._shot_noise[start:start + size].reshape(shape)
+        return self._shot_noise[start:start + size]
+
+
+class Spots(NamedTuple):
+    """The spots of one frame, ready to paint (:meth:`SpotRenderer.spots`): ``centres_px`` ``(N, 2)`` (u, v) px,
+    ``diameters_px`` and ``peaks_dn`` ``(N,)``, their ``boxes``, the renderer's edge-profile ``scale`` (table steps
+    per px) and ``shot``, the shot noise's ``(N·h·w,)`` standard normal numbers times its SD (None: no noise)."""
+
+    centres_px: np.ndarray
+    diameters_px: np.ndarray
+    peaks_dn: np.ndarray
+    boxes: Boxes
+    scale: float
+    shot: np.ndarray | None
+
+
+def paint(jobs: Sequence[tuple[np.ndarray, Spots]]) -> None:
+    """Paint each job's spots into its frame ``(h, w)`` uint8, in place, saturating at 255. The patches of all the
+    jobs' frames are computed together, in one group per patch size (and edge profile, and noise or not), then
+    added to each frame by :meth:`Boxes.add`: each frame's pixels are those it would get painted alone, bit for
+    bit (the same float32 operations on each number)."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (_, s) in enumerate(jobs):
+        if len(s.boxes.corners):
+            groups.setdefault((s.boxes.size, s.scale, s.shot is not None), []).append(i)
+    for (size, scale, noisy), members in groups.items():
+        parts = [jobs[i][1] for i in members]
+        if len(parts) == 1:
+            (s,) = parts
+            c, d, peaks, corners, shot = s.centres_px, s.diameters_px, s.peaks_dn, s.boxes.corners, s.shot
+        else:
+            c, d, peaks, corners = (np.concatenate(a) for a in zip(*(s[:3] + (s.boxes.corners,) for s in parts)))
+            shot = np.concatenate([s.shot for s in parts]) if noisy else None
+        spots = _spots(c, d, peaks, corners, size, scale, shot)
+        start = 0
+        for i, s in zip(members, parts):
+            n = len(s.boxes.corners)
+            s.boxes.add(spots[start:start + n], jobs[i][0])
+            start += n
+
+
+def _spots(centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, corners: np.ndarray,
+           size: tuple[int, int], scale: float, shot: np.ndarray | None) -> np.ndarray:
+    """``(N, h, w)`` float32 DN ≥ 0: the spots of ``centres_px`` ``(N, 2)`` (u, v) px, ``diameters_px`` and
+    ``peaks_dn`` ``(N,)`` sampled at the pixel centres of their boxes of ``size`` at ``corners`` ``(N, 2)``, with
+    the edge profile's table at ``scale`` steps per px, and the shot noise ``shot`` ``(N·h·w,)`` (as
+    :class:`Spots` has them) unless None."""
+    box_h, box_w = size
+    steps = _steps(max(box_h, box_w), scale)
+    offsets = ((corners - centres_px) * scale).astype(np.float32)[:, :, None] + steps   # (N, 2, max(h, w))
+    np.square(offsets, out=offsets)                 # (u, v)² of the boxes' pixels from their spots' centres, steps²
+    arg = offsets[:, 1, :box_h, None] + offsets[:, 0, None, :box_w]
+    np.sqrt(arg, out=arg)                           # ρ in steps: rows v, columns u
+    arg += (_TABLE_REACH * _TABLE_STEPS - scale / 2 * diameters_px).astype(np.float32)[:, None, None]
+    spots = _EDGE.take(arg.astype(np.intp), mode="clip")
+    spots *= peaks_dn.astype(np.float32)[:, None, None]
+    if shot is not None:
+        noise = np.sqrt(spots)
+        noise *= shot.reshape(spots.shape)
+        spots += noise
+        np.maximum(spots, 0, out=spots)
+    return spots
 
 
 class FramePool:
@@ -236,9 +294,17 @@ class FramePool:
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
         """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
+        spots = self.renderer.spots(centres_px, diameters_px, peaks_dn)
+        frame = self.take(spots.boxes)
+        paint([(frame, spots)])
+        return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer
+
+    def take(self, boxes: Boxes) -> np.ndarray:
+        """The next buffer (it becomes :attr:`latest`), given back its background, to be painted with spots in
+        ``boxes`` (:func:`paint`): the boxes its next turn restores."""
         i = self.latest = self._next
         self._next = (i + 1) % len(self._frames)
-        frame, background = self._frames[i], self._backgrounds[i]
-        self._boxes[i].copy(background, frame)
-        self._boxes[i] = self.renderer.paint(frame, centres_px, diameters_px, peaks_dn)
-        return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer
+        frame = self._frames[i]
+        self._boxes[i].copy(self._backgrounds[i], frame)
+        self._boxes[i] = boxes
+        return frame

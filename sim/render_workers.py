@@ -32,7 +32,7 @@ from mocapd.daemon import worker
 from mocapd.daemon.errors import DeviceError
 
 if TYPE_CHECKING:
-    from .world import SimWorld
+    from .world import RenderRequest, SimWorld
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +119,10 @@ class RenderWorkers:
 def _serve(control: Connection) -> None:
     """A worker: given ``(spec, cameras)`` first (camera index → the inherited file descriptors of its buffers'
     shared memory and of its link), the world of ``spec``, rendering each camera's frames into its buffers as its
-    link asks, until told to stop (None) or the control link closes."""
-    from .world import SimWorld
+    link asks, until told to stop (None) or the control link closes. The requests waiting when it wakes are
+    rendered in one batch (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it computed
+    the truth of their instant: the cameras exposed on one pulse ask for their frames within a millisecond or so."""
+    from .world import RenderRequest, SimWorld
 
     spec, cameras = control.recv()
 
@@ -131,42 +133,78 @@ def _serve(control: Connection) -> None:
         return SimWorld(spec, buffers=buffers), {socket.socket(fileno=fd): i for i, (_, fd) in cameras.items()}
 
     world, links = worker.set_up(control, make) or (None, {})
-    request = bytearray(REQUEST.size + 1)            # a longer message shows as one, and is answered as wrong
+    message = bytearray(REQUEST.size + 1)           # a longer message shows as one, and is answered as wrong
+
+    def drop(link: socket.socket) -> None:          # the camera's end has closed
+        selector.unregister(link)
+        del links[link]
+        link.close()
+
+    def receive(events, batch: dict[socket.socket, RenderRequest | Exception]) -> bool:
+        """Add the requests of the links among ``events`` to ``batch`` (one per link); False: stop."""
+        for key, _ in events:
+            if key.fileobj is control:
+                try:
+                    if control.recv() is None:
+                        return False
+                except (EOFError, OSError):
+                    return False
+            elif key.fileobj not in batch:
+                link = key.fileobj
+                try:
+                    size = link.recv_into(message)
+                except OSError:
+                    size = 0
+                if not size:
+                    drop(link)
+                    continue
+                try:
+                    batch[link] = RenderRequest(key.data, *REQUEST.unpack(message[:size]))
+                except struct.error as e:
+                    batch[link] = e
+        return True
+
     with selectors.DefaultSelector() as selector:
         selector.register(control, selectors.EVENT_READ)
         for link, camera in links.items():
             selector.register(link, selectors.EVENT_READ, camera)
         while links:
-            for key, _ in selector.select():
-                if key.fileobj is control:
-                    try:
-                        if control.recv() is None:
-                            return
-                    except (EOFError, OSError):
-                        return
-                    continue
-                link = key.fileobj
+            batch: dict[socket.socket, RenderRequest | Exception] = {}
+            if not receive(selector.select(), batch):
+                return
+            if not batch:
+                continue
+            for t_s in {r.t_s for r in batch.values() if isinstance(r, RenderRequest)}:
                 try:
-                    size = link.recv_into(request)
-                    if size:
-                        link.send(_answer(world, key.data, request[:size]))
+                    world.truth(t_s, world.renders)  # cached for render_many; meanwhile more requests come
+                except Exception:                   # answered by render_many, which meets it again
+                    pass
+            if not receive(selector.select(0), batch):
+                return
+            for link, reply in zip(list(batch), _answer(world, list(batch.values()))):
+                try:
+                    link.send(reply)
                 except OSError:
-                    size = 0
-                if not size:                        # the camera's end has closed
-                    selector.unregister(link)
-                    del links[link]
-                    link.close()
+                    drop(link)
 
 
-def _answer(world: SimWorld, camera: int, request: bytes) -> bytes:
-    """The :data:`REPLY` to camera ``camera``'s :data:`REQUEST`, once its frame is rendered (a request that fails is
-    answered with the error, and the worker goes on)."""
+def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[bytes]:
+    """The :data:`REPLY` to each request of ``requests`` (one per camera; an error: a message that was not a
+    :data:`REQUEST`), once their frames are rendered together. A request that fails is answered with its error,
+    and the others as if it had not come."""
+    valid = [r for r in requests if not isinstance(r, Exception)]
     try:
-        t_s, exposure_us, gain_db = REQUEST.unpack(request)
-        world.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
-        return REPLY.pack(world.pools[camera].latest)
-    except Exception as e:
-        return (REPLY.pack(-1) + f"{type(e).__name__}: {e}".encode())[:MAX_REPLY]
+        frames = iter(world.render_many(valid))
+    except Exception as e:                          # painting them together failed: none is rendered
+        frames = iter([e] * len(valid))
+    replies = []
+    for r in requests:
+        result = r if isinstance(r, Exception) else next(frames)
+        if isinstance(result, Exception):
+            replies.append((REPLY.pack(-1) + f"{type(result).__name__}: {result}".encode())[:MAX_REPLY])
+        else:
+            replies.append(REPLY.pack(world.pools[r.camera].latest))
+    return replies
 
 
 if __name__ == "__main__":

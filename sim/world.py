@@ -19,9 +19,9 @@ import functools
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from . import motion, occlusion, rig
 from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
-from .render import FramePool, SpotRenderer
+from .render import FramePool, SpotRenderer, Spots, paint
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +150,16 @@ class Truth:
         """The true anatomical pose of every segment (one frame), from the noise-free markers (none in the wand
         scene)."""
         return {} if self.names is not None else self.markerset.build(self.markers_mm[None])
+
+
+class RenderRequest(NamedTuple):
+    """A frame to render: camera ``camera``'s (its index in the rig) at session time ``t_s``, exposed
+    ``exposure_us`` with a gain of ``gain_db``."""
+
+    camera: int
+    t_s: float
+    exposure_us: float
+    gain_db: float
 
 
 class SimWorld:
@@ -276,18 +286,49 @@ class SimWorld:
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
         one). One camera renders at a time: the renders are many small numpy calls, and threads doing them at once
-        only slow each other down; with render workers, each worker renders one at a time, outside this process."""
+        only slow each other down; with render workers, each worker renders one batch at a time, outside this
+        process."""
         if self._workers is not None:
             self.now_s = max(self.now_s, t_s)
             return self._workers.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
         with self._rendering:
-            return self._render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+            (frame,) = self.render_many([RenderRequest(camera, t_s, exposure_us, gain_db)])
+        if isinstance(frame, Exception):
+            raise frame
+        return frame
 
-    def _render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
-        truth = self.truth(t_s, self.renders)
+    def render_many(self, requests: Sequence[RenderRequest]) -> list[np.ndarray | Exception]:
+        """The frames of ``requests`` (of cameras this world renders, :attr:`renders`), in order, or for a request
+        that failed its error, which leaves the others as they would be without it. Their spots are painted
+        together (:func:`~.render.paint`: the truth of an instant once, every patch of one size in one go), and
+        each frame is the one :meth:`render` gives alone, bit for bit: each camera's renderer draws its random
+        numbers in the order of its requests. What a render worker does with the requests waiting for it."""
+        frames: list[np.ndarray | Exception] = []
+        jobs: list[tuple[np.ndarray, Spots]] = []
+        cameras: set[int] = set()
+        for r in requests:
+            if r.camera in cameras:                 # its second frame here: the first painted before, into its buffer
+                paint(jobs)
+                jobs, cameras = [], set()
+            try:
+                job = self._spots(r)
+            except Exception as e:
+                frames.append(e)
+                continue
+            jobs.append(job)
+            cameras.add(r.camera)
+            frames.append(job[0].view())            # the consumer's Frame makes its view read-only, not the buffer
+        paint(jobs)
+        return frames
+
+    def _spots(self, r: RenderRequest) -> tuple[np.ndarray, Spots]:
+        """The frame that request ``r`` is to be painted into (a buffer of its camera's pool given back its
+        background, or a new one), and its spots."""
+        camera = r.camera
+        truth = self.truth(r.t_s, self.renders)
         row = truth.cameras.index(camera)
         seen = truth.visible[row]
-        scale = (exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (gain_db / 20)
+        scale = (r.exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (r.gain_db / 20)
         peaks = self.spec.brightness_dn * scale * (REFERENCE_DEPTH_MM / truth.depth_mm[row, seen]) ** 2
         centres = truth.projections_px[row, seen]
         diameters = truth.diameters_px[row, seen]
@@ -296,9 +337,12 @@ class SimWorld:
             centres = np.vstack([centres, [[s.u_px, s.v_px] for s in strays]])
             diameters = np.concatenate([diameters, [s.diameter_px for s in strays]])
             peaks = np.concatenate([peaks, [s.peak_dn * scale for s in strays]])
+        renderer = self.renderers[camera]
         if self.pools is not None and self.spec.noise:
-            return self.pools[camera].render(centres, diameters, peaks)
-        return self.renderers[camera].render(centres, diameters, peaks, noise=self.spec.noise)
+            spots = renderer.spots(centres, diameters, peaks)
+            return self.pools[camera].take(spots.boxes), spots
+        frame = renderer.blank(noise=self.spec.noise)
+        return frame, renderer.spots(centres, diameters, peaks, noise=self.spec.noise)
 
     def camera(self, camera_id: str):
         """The simulated camera ``camera_id`` of this world (one object per id)."""

@@ -526,3 +526,58 @@ def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error(
             w.render(1, 3.01, exposure_us=500, gain_db=0)
     finally:
         w.close()
+
+
+def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
+    spec = SimSpec(rig=rig.RigSpec(cameras=4), frame_buffers=2, strays=(StraySpec("cam2", 300.0, 200.0),))
+    alone, together = SimWorld(spec), SimWorld(spec)
+    batches = [[(0, 3.0, 500.0, 0.0), (1, 3.0, 800.0, 6.0), (2, 3.0, 200.0, 0.0), (3, 3.005, 500.0, 3.0)],
+               [(3, 3.01, 500.0, 0.0), (1, float("inf"), 500.0, 0.0), (0, 1.0, 500.0, 0.0), (2, 3.01, 500.0, 0.0)],
+               [(2, 3.02, 500.0, 0.0), (2, 3.025, 500.0, 0.0), (1, 3.02, 300.0, 12.0)]]   # a camera twice
+    for batch in batches:
+        frames = together.render_many([world.RenderRequest(*r) for r in batch])
+        for (camera, t_s, exposure_us, gain_db), frame in zip(batch, frames):
+            if t_s == float("inf"):
+                assert isinstance(frame, Exception)             # its error, and the others rendered
+                with pytest.raises(type(frame)):
+                    alone.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+                continue
+            expected = alone.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+            assert np.array_equal(frame, expected), (camera, t_s)
+    assert not np.array_equal(frames[0], frames[1])              # the camera's two frames: two buffers
+
+
+def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_others_alone():
+    from mocapd.sim.render_workers import REPLY, _answer
+
+    spec = SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2)
+    alone = SimWorld(spec)
+    worker = SimWorld(spec, buffers={i: np.zeros((2, 1024, 1280), np.uint8) for i in range(3)})
+    for k, t_bad in enumerate([float("inf"), 3.0]):
+        replies = _answer(worker, [world.RenderRequest(0, 3.0 + k / 100, 500.0, 0.0),
+                                   world.RenderRequest(1, t_bad, 700.0, 0.0), ValueError("not a request")])
+        (index,) = REPLY.unpack_from(replies[0])
+        assert index == k and np.array_equal(worker.pools[0]._frames[index],
+                                             alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0))
+        assert replies[2] == REPLY.pack(-1) + b"ValueError: not a request"
+        assert replies[1].startswith(REPLY.pack(-1)) if k == 0 else replies[1] == REPLY.pack(0)                          # camera 1's first frame, at its second request
+    assert np.array_equal(worker.pools[1]._frames[0], alone.render(1, 3.0, exposure_us=700.0, gain_db=0.0))
+
+
+def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
+    from mocapd.sim.render_workers import REPLY, REQUEST
+
+    spec = SimSpec(rig=rig.RigSpec(cameras=4), frame_buffers=2, render_processes=1)
+    w, alone = SimWorld(spec), SimWorld(dataclasses.replace(spec, render_processes=0))
+    try:
+        workers = w._workers
+        for k in range(4):
+            requests = [(c, 3.0 + k / 100 + c / 1000, 300.0 + 100 * c, 2.0 * c) for c in range(4)]
+            for c, t_s, exposure_us, gain_db in requests:           # all four sent before any reply is read
+                workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db))
+            for c, t_s, exposure_us, gain_db in requests:
+                (index,) = REPLY.unpack(workers._links[c].recv(64))
+                assert np.array_equal(workers._buffers[c][index],
+                                      alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db))
+    finally:
+        w.close()
