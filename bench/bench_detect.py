@@ -5,10 +5,11 @@ the same run.
     .venv/bin/python bench/bench_detect.py
 
 Each time is the median of 9 runs of 100 calls; the machine is shared, so read the ratios. Then where the time
-goes: the detector's two stages, each timed alone on the same frame: the pass in C over the pixels
-(``Detector.scan``) and the numpy calls that turn its records into centroids (``Detector.measure``). Last, frames
-detected per second by 1, 2 and 8 threads at once, each with its own detector (the pass lets the interpreter lock
-go, so threads detect in parallel; the machine has 2 cores)."""
+goes, each part timed alone on the same frame: the one call in C (``Detector.detect``: the pass over the pixels, the
+classification of the blobs and the split of merged ones, all without the interpreter lock) and the Python that
+remains around it, wrapping its result as numpy arrays (``centroid_views``). Last, frames detected per second by 1,
+2 and 8 threads at once, each with its own detector (the call lets the interpreter lock go, so threads detect in
+parallel; the machine has 2 cores)."""
 
 import threading
 import time
@@ -16,7 +17,7 @@ import time
 import cv2
 import numpy as np
 
-from mocapd.daemon.detect import Detector
+from mocapd.daemon.detect import Detector, centroid_views
 from mocapd.sim.render import SpotRenderer
 from timing import median_s
 
@@ -58,11 +59,11 @@ def main() -> None:
 
 
 def stages(detector: Detector, image: np.ndarray) -> dict[str, float]:
-    """Seconds per call of each stage of ``detector.blobs(image)``."""
-    records = detector.scan(image)
+    """Seconds per call of each part of ``detector.blobs(image)``."""
+    found = detector.detect(image)
     steps = {
-        "scan (C, one pass over the pixels)": lambda: detector.scan(image),
-        "measure (numpy, records to centroids)": lambda: detector.measure(image, records),
+        "detect (C, without the lock: pass, classification, splits)": lambda: detector.detect(image),
+        "views (numpy, its result wrapped as 5 arrays)": lambda: centroid_views(found),
     }
     return {name: median_s(fn, runs=RUNS, calls=CALLS) for name, fn in steps.items()}
 

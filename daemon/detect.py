@@ -1,28 +1,36 @@
 """Marker detection: a camera frame → sub-pixel marker centroids. Runs in each camera's own thread; pixels go no
 further (DESIGN.md, "Data flow").
 
-The method, chosen for speed (``bench/bench_detect.py``):
+The method, chosen for speed (``bench/bench_detect.py``), is one call in C (``_blobscan.detect``) that lets the
+interpreter lock go once, for the whole frame, and returns the final centroids:
 
-1. One pass in C over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are
-   skipped 64 bytes at a time (word arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and
-   outside the static-reflection mask) on each row are joined to those they touch on the row above, diagonals
-   included (8-connectivity), by union-find, so that a blob whose branches meet only lower down (a U, a ring around
-   a dark hole) is one. Each blob accumulates its weighted moments (w = I − threshold) exactly, in integers about a
-   local origin, with its pixel count and bounding box. It comes back as one ``(N, 11)`` float64 record per blob:
-   the intensity-weighted centroid (px), the area (px), the weighted central second moments (px²), the box and
-   whether it touches the image border. Why C: OpenCV's and numpy's stages were each fast, but putting them together
-   took some 80 small calls, most of the time (6× a copy of the frame), and each handed the interpreter lock over,
-   so camera threads detecting at once slowed each other down. The pass costs about a copy, and lets the lock go
-   for its whole length: the cameras' threads detect at the same time.
-2. A few numpy calls over the records: the equivalent diameter, the roundness √(λ₂/λ₁) of the second moments, and
-   the filters.
-3. A blob much longer than wide is two markers merged (in the simulator's walk, 55 % of the camera frames have one):
-   it is split in two by a second function in C (``_blobscan.split``, also without the lock) that reads only these
-   blobs' boxes, projects their pixels on the long axis and cuts them at the exact weighted 2-means of those
-   positions (the pixels sorted along the axis, every cut scored, no iterations); both halves are flagged ``SPLIT``.
-   A blob touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split. Blobs
-   outside the size limits, or not round enough to be one or two markers, are dropped.
-4. Centroids are undistorted with the camera's calibration before they leave the camera thread.
+1. One pass over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are skipped
+   64 bytes at a time (word arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and outside
+   the static-reflection mask) on each row are joined to those they touch on the row above, diagonals included
+   (8-connectivity), by union-find, so that a blob whose branches meet only lower down (a U, a ring around a dark
+   hole) is one. Each blob accumulates its weighted moments (w = I − threshold) exactly, in integers about a local
+   origin, with its pixel count and bounding box: its intensity-weighted centroid (px), its area (px), its weighted
+   central second moments (px²), its box and whether it touches the image border (``_blobscan.scan`` gives these
+   records alone).
+2. Each blob's equivalent diameter √(4·area/π), its roundness √(λ₂/λ₁) of the second moments (0 for a single
+   pixel), and the filters: blobs outside the size limits, or not round enough to be one or two markers
+   (``min_split_roundness``), are dropped.
+3. A blob much longer than wide (below ``min_roundness``) is two markers merged (in the simulator's walk, 55 % of
+   the camera frames have one): its box is read again, its pixels projected on the long axis and cut at the exact
+   weighted 2-means of those positions (the pixels sorted along the axis, every cut scored, no iterations;
+   ``_blobscan.split`` does this alone); both halves are flagged ``SPLIT`` and keep the blob's roundness. A blob
+   touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split.
+4. The result, one buffer (the markers in the order their first pixel is met, then the merged blobs' halves on the
+   positive side of the axis, then their other halves), is wrapped as numpy arrays without a copy
+   (:func:`centroid_views`), and the centroids are undistorted with the camera's calibration before they leave
+   the camera thread.
+
+Why one call in C: OpenCV's and numpy's stages were each fast, but putting them together took some 80 small calls,
+most of the time (6× a copy of the frame), and each handed the interpreter lock over, so camera threads detecting
+at once slowed each other down. The pass alone costs about a copy, but the 20 numpy calls that then classified its
+records, 0.02 ms a frame alone, took 0.10–0.14 ms a frame in the daemon (8 camera threads at 100 Hz), each of them
+taking the lock back from the other threads. In the one call they cost nothing beside the pass, and what Python
+remains (the views, the undistortion, the :class:`Centroids`) is some 0.04 ms a frame in the daemon.
 
 Pixel (u, v) has its centre at integer coordinates (OpenCV).
 """
@@ -41,6 +49,9 @@ from .calibration.cameras import Camera
 from .errors import CalibrationError
 
 log = logging.getLogger(__name__)
+
+_CENTROID_BYTES = 41
+"""Bytes per centroid in :func:`_blobscan.detect`'s result: u, v, area, diameter, roundness (float64), flags (uint8)."""
 
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
@@ -108,44 +119,29 @@ class Detector:
 
     def blobs(self, pixels: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(raw_px (N, 2), area (N,), diameter (N,), roundness (N,), flags (N,))`` of the ``(H, W)`` uint8 image
-        (any strides)."""
+        (any strides), as :func:`centroid_views` gives them."""
+        return centroid_views(self.detect(pixels))
+
+    def detect(self, pixels: np.ndarray) -> bytes:
+        """The centroids of the ``(H, W)`` uint8 image (any strides) in :func:`_blobscan.detect`'s layout: one call in
+        C, without the interpreter lock."""
         if self.mask is not None and self.mask.shape != pixels.shape:
             raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {pixels.shape[::-1]}")
-        return self.measure(pixels, self.scan(pixels))
-
-    def scan(self, pixels: np.ndarray) -> np.ndarray:
-        """The ``(N, 11)`` float64 records of the blobs of the ``(H, W)`` uint8 image, in one pass: centroid u, v
-        (px), area (px), weighted central moments uu, vv, uv (px²), box x0, y0, x1, y1 (px, ends exclusive), and 1
-        where the blob touches the border (else 0)."""
-        return np.frombuffer(_blobscan.scan(pixels, self.settings.threshold_dn, self._keep),
-                             np.float64).reshape(-1, 11)
-
-    def measure(self, pixels: np.ndarray, records: np.ndarray) -> tuple[np.ndarray, ...]:
-        """:meth:`blobs` from the ``records`` of :meth:`scan`: the filters, and the split of merged blobs (their
-        boxes read again from ``pixels``: the positive side's halves first, then the others)."""
         s = self.settings
-        centres, area = records[:, :2], records[:, 2]
-        suu, svv, suv = records[:, 3], records[:, 4], records[:, 5]
-        mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)                    # λ = mean ± half_gap
-        roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
-                                      out=np.zeros(len(records)), where=mean > 0))     # 0 for a single pixel
-        diameter = np.sqrt(area * (4 / np.pi))
-        edge = records[:, 10] != 0
-        plausible = ((diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
-                     & (roundness >= s.min_split_roundness))
-        single = plausible & ((roundness >= s.min_roundness) | edge)     # a cut blob is not round, yet one
-        merged = plausible & ~single
-        flags = edge * np.uint8(Flag.EDGE)
-        out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
-        if merged.any():
-            angle = 0.5 * np.arctan2(2 * suv[merged], suu[merged] - svv[merged])              # the long axis
-            halves = np.frombuffer(_blobscan.split(pixels, s.threshold_dn, records[merged, 6:10], centres[merged],
-                                                   angle, self._keep), np.float64).reshape(-1, 3)
-            areas = halves[:, 2]
-            out = [np.concatenate([a, b]) for a, b in zip(out, (
-                halves[:, :2], areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
-                np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
-        return tuple(out)
+        return _blobscan.detect(pixels, s.threshold_dn, s.min_diameter_px, s.max_diameter_px, s.min_roundness,
+                                s.min_split_roundness, self._keep)
+
+
+def centroid_views(found: bytes) -> tuple[np.ndarray, ...]:
+    """The N centroids of :func:`_blobscan.detect`'s result ``found`` as read-only views of it: ``raw_px`` (N, 2)
+    float64 observed centroids (px), ``area`` (N,) float64 pixels above the threshold, ``diameter`` (N,) float64 of
+    a disk of that area (px), ``roundness`` (N,) float64 √(λ₂/λ₁) in [0, 1] and ``flags`` (N,) uint8 :class:`Flag`
+    bits; the markers in the order their first pixel is met (row by row), then the positive-side halves of the merged
+    blobs, then their other halves (NaN, NaN, 0 px where a blob had nothing to cut)."""
+    n = len(found) // _CENTROID_BYTES
+    fields = np.frombuffer(found, np.float64, 5 * n)
+    return (fields[:2 * n].reshape(n, 2), fields[2 * n:3 * n], fields[3 * n:4 * n], fields[4 * n:],
+            np.frombuffer(found, np.uint8, n, 40 * n))
 
 
 def reflection_mask(frames: list[np.ndarray], *, threshold_dn: int = 40, grow_px: int = 3) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Marker detection: sub-pixel centroids on simulated frames, merged and edge blobs, masks, undistortion, views,
-threads."""
+threads; the one call in C against the former numpy classification of the pass's records."""
 
 from concurrent.futures import ThreadPoolExecutor
 
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from mocapd.daemon import _blobscan
 from mocapd.daemon.calibration.cameras import look_at
 from mocapd.daemon.detect import Detector, DetectorConfig, Flag, reflection_mask
 from mocapd.drivers.camera import Frame, FrameStatus
@@ -167,3 +168,94 @@ def test_threads_sharing_a_detector_each_get_their_own_frame_s_centroids():
         found = list(pool.map(lambda k: detector.blobs(frames[k % 8])[0], range(400)))
     for k, uv in enumerate(found):
         np.testing.assert_array_equal(uv, expected[k % 8])
+
+
+def reference_blobs(pixels, s: DetectorConfig, keep=None) -> tuple[np.ndarray, ...]:
+    """``Detector.blobs`` as it was before it became one call in C: ``_blobscan.scan``'s records, classified by numpy,
+    and the merged blobs cut by ``_blobscan.split``."""
+    records = np.frombuffer(_blobscan.scan(pixels, s.threshold_dn, keep), np.float64).reshape(-1, 11)
+    centres, area = records[:, :2], records[:, 2]
+    suu, svv, suv = records[:, 3], records[:, 4], records[:, 5]
+    mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)
+    roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
+                                  out=np.zeros(len(records)), where=mean > 0))
+    diameter = np.sqrt(area * (4 / np.pi))
+    edge = records[:, 10] != 0
+    plausible = ((diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
+                 & (roundness >= s.min_split_roundness))
+    single = plausible & ((roundness >= s.min_roundness) | edge)
+    merged = plausible & ~single
+    flags = edge * np.uint8(Flag.EDGE)
+    out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
+    if merged.any():
+        angle = 0.5 * np.arctan2(2 * suv[merged], suu[merged] - svv[merged])
+        halves = np.frombuffer(_blobscan.split(pixels, s.threshold_dn, records[merged, 6:10], centres[merged],
+                                               angle, keep), np.float64).reshape(-1, 3)
+        areas = halves[:, 2]
+        out = [np.concatenate([a, b]) for a, b in zip(out, (
+            halves[:, :2], areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
+            np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
+    return tuple(out)
+
+
+def walk_frames():
+    """Frames of the simulator's walk, all 8 cameras of the default rig, standing and walking."""
+    w = SimWorld(SimSpec(seed=4))
+    return [w.render(c, t_s, exposure_us=500, gain_db=0) for t_s in (1.0, 3.3, 4.1, 5.6) for c in range(8)]
+
+
+def spot_frames():
+    """Spots of 1–20 px: pairs that touch, spots cut by every border and in the corners, near and far apart."""
+    frames = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        first = grid(rng, 4, 6, jitter=15)
+        second = first + rng.uniform(3, 12, first.shape) * rng.choice([-1, 1], first.shape)
+        border = np.array([[0.5, 300], [1279.2, 600], [640, 0.3], [700, 1023.6], [1, 1], [1278, 1022],
+                           [-3, 500], [400, 1026]]) + rng.uniform(-1, 1, (8, 2))
+        centres = np.concatenate([first, second, border])
+        frames.append(SpotRenderer((1280, 1024), read_noise_dn=2.0 + seed % 3, seed=seed).render(
+            centres, rng.uniform(1, 20, len(centres)), rng.uniform(60, 255, len(centres)), noise=seed % 4 != 3))
+    return frames
+
+
+SETTINGS = [DetectorConfig(), DetectorConfig(min_split_roundness=0.0), DetectorConfig(threshold_dn=1),
+            DetectorConfig(threshold_dn=128, min_diameter_px=0.5, min_split_roundness=0.0),
+            DetectorConfig(threshold_dn=200, min_roundness=1.0), DetectorConfig(min_roundness=0.0),
+            DetectorConfig(min_diameter_px=1.0, max_diameter_px=1e9, min_roundness=0.9, min_split_roundness=0.05)]
+
+
+def test_one_call_gives_the_centroids_of_the_numpy_classification():
+    """Every field of every centroid, and their order, as the pass's records classified by numpy and the merged
+    blobs split: on the simulator's walk and on spot frames, with and without masks, for several settings."""
+    frames, rng = walk_frames() + spot_frames(), np.random.default_rng(7)
+    seen = dict.fromkeys(("centroids", "edge", "split", "unsplittable", "masked"), 0)
+    for k, pixels in enumerate(frames):
+        keep = None
+        if k % 3 == 1:                                   # masked squares, some across blobs
+            mask = np.zeros(pixels.shape, bool)
+            for u, v in rng.uniform(0, 1, (60, 2)) * pixels.shape[::-1]:
+                mask[int(v):int(v) + 9, int(u):int(u) + 5] = True
+            keep = (~mask).view(np.uint8)
+        for s in SETTINGS:
+            found = Detector(s, mask=None if keep is None else keep == 0).blobs(pixels)
+            expected = reference_blobs(pixels, s, keep)
+            for a, b in zip(found, expected):       # bit for bit (NaN where a merged blob could not be cut)
+                assert a.dtype == b.dtype
+                np.testing.assert_array_equal(a, b, strict=True)
+            flags = found[4]
+            seen["centroids"] += len(flags)
+            seen["edge"] += np.count_nonzero(flags & Flag.EDGE)
+            seen["split"] += np.count_nonzero(flags & Flag.SPLIT)
+            seen["unsplittable"] += np.count_nonzero(np.isnan(found[0][:, 0]))
+            seen["masked"] += keep is not None
+    assert seen["split"] > 1000 and seen["edge"] > 100 and seen["unsplittable"] > 10, seen
+
+
+def test_the_centroids_are_read_only_arrays():
+    rng = np.random.default_rng(3)
+    image = SpotRenderer((640, 480)).render(grid(rng, 3, 4, 5) / 2, np.full(12, 8.0), np.full(12, 200.0))
+    fields = Detector().blobs(image)
+    assert [a.shape for a in fields] == [(12, 2)] + [(12,)] * 4
+    assert [a.dtype for a in fields] == [np.float64] * 4 + [np.uint8]
+    assert all(not a.flags.writeable and a.flags.c_contiguous for a in fields)
