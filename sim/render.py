@@ -172,30 +172,52 @@ class SpotRenderer:
 
     def spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
               *, noise: bool = True) -> Spots:
-        """The spots of one frame (as :meth:`render` describes them), ready for :func:`paint`: each is a patch of
-        one size for all, inside the frame, that holds the spot's part in the frame. With noise, the shot noise's
-        random numbers are drawn here (one draw of this renderer's generator per frame with spots)."""
+        """The spots of one frame (as :meth:`render` describes them), ready for :func:`paint` (:meth:`layout`,
+        then :meth:`spots_in`)."""
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
         d = np.asarray(diameters_px, dtype=np.float64).reshape(-1)
         peaks = np.asarray(peaks_dn, dtype=np.float64).reshape(-1)
+        where = self.layout([len(d)], c, d)
+        return self.spots_in(where.boxes[0], where.centres_px, where.diameters_px, peaks[where.keep], noise=noise)
+
+    def layout(self, counts: Sequence[int], centres_px: np.ndarray, diameters_px: np.ndarray) -> Layout:
+        """Where the spots of ``len(counts)`` frames go, frames of this renderer's resolution and PSF (or of any
+        renderer like it), all at once: frame f's spots are the next ``counts[f]`` rows of ``centres_px`` ``(K,
+        2)`` (u, v) px and ``diameters_px`` ``(K,)`` px, float64 (as :meth:`render` has them). A frame's spots go
+        in patches of one size for all of them, the largest spot's, inside the frame: each holds every pixel whose
+        centre is within ``(size − 1) / 2`` of its spot's (a patch that crosses the frame's edge is moved inside;
+        it still holds its spot's part in the frame)."""
+        c, d = centres_px, diameters_px
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
         keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)   # NaN: False
-        if not keep.any():
-            return Spots(c[:0], d[:0], peaks[:0], NO_BOXES, self._scale, None)
-        if not keep.all():
-            c, d, peaks, reach = c[keep], d[keep], peaks[keep], reach[keep]
-        boxes = self._boxes(c, math.ceil(2 * reach.max()) + 1)
-        shot = self._shot_noise_window((len(c), *boxes.size)) if noise and self.shot_noise > 0 else None
-        return Spots(c, d, peaks, boxes, self._scale, shot)
-
-    def _boxes(self, centres_px: np.ndarray, size: int) -> Boxes:
-        """The patches of side ``size`` px (at most the frame's) around ``centres_px`` ``(N, 2)`` (u, v) px: each
-        holds every pixel whose centre is within ``(size − 1) / 2`` of its spot's. A patch that crosses the frame's
-        edge is moved inside (it still holds its spot's part in the frame)."""
+        kept = np.zeros(len(d) + 1, np.intp)
+        np.cumsum(keep, out=kept[1:])
+        starts = kept[np.cumsum([0, *counts])].tolist()
+        if starts[-1] < len(d):
+            c, d, reach = c[keep], d[keep], reach[keep]
         w, h = self.resolution
-        box_w, box_h = min(size, w), min(size, h)
-        corners = np.ceil(centres_px - (size - 1) / 2).astype(np.intp)
-        return Boxes(np.minimum(np.maximum(corners, 0), (w - box_w, h - box_h)), (box_h, box_w))
+        boxes = [NO_BOXES] * len(counts)
+        full = [f for f in range(len(counts)) if starts[f + 1] > starts[f]]
+        if full:
+            sizes = [math.ceil(2 * m) + 1 for m in np.maximum.reduceat(reach, [starts[f] for f in full]).tolist()]
+            lengths = [starts[f + 1] - starts[f] for f in full]
+            half = np.repeat([(size - 1) / 2 for size in sizes], lengths)
+            shapes = [(min(size, h), min(size, w)) for size in sizes]
+            room = np.repeat([(w - box_w, h - box_h) for box_h, box_w in shapes], lengths, axis=0)
+            corners = np.minimum(np.maximum(np.ceil(c - half[:, None]).astype(np.intp), 0), room)
+            for f, shape in zip(full, shapes):
+                boxes[f] = Boxes(corners[starts[f]:starts[f + 1]], shape)
+        return Layout(keep, c, d, starts, boxes)
+
+    def spots_in(self, boxes: Boxes, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
+                 *, noise: bool = True) -> Spots:
+        """The spots of one frame, one per box of ``boxes`` (of :meth:`layout`), of ``centres_px`` ``(N, 2)``,
+        ``diameters_px`` and ``peaks_dn`` ``(N,)``, ready for :func:`paint`. With noise, the shot noise's random
+        numbers are drawn here: one draw of this renderer's generator per frame with spots."""
+        if not len(boxes.corners) or not noise or self.shot_noise <= 0:
+            return Spots(centres_px, diameters_px, peaks_dn, boxes, self._scale, None)
+        shot = self._shot_noise_window((len(boxes.corners), *boxes.size))
+        return Spots(centres_px, diameters_px, peaks_dn, boxes, self._scale, shot)
 
     def _shot_noise_window(self, shape: tuple[int, ...]) -> np.ndarray:
         """``(prod(shape),)`` float32 of Gaussian noise of SD ``shot_noise``: a random window of the shared buffer,
@@ -205,6 +227,18 @@ class SpotRenderer:
             return self.shot_noise * self._rng.standard_normal(size, dtype=np.float32)
         start = int(self._rng.random() * (len(self._shot_noise) - size))
         return self._shot_noise[start:start + size]
+
+
+class Layout(NamedTuple):
+    """Where the spots of F frames go (:meth:`SpotRenderer.layout`): ``keep`` ``(K,)`` bool, the spots given that
+    are drawn (in their frame, of a diameter > 0), whose ``centres_px`` ``(N, 2)`` and ``diameters_px`` ``(N,)``
+    follow; frame f's are those from ``starts[f]`` to ``starts[f + 1]``, in its ``boxes[f]``."""
+
+    keep: np.ndarray
+    centres_px: np.ndarray
+    diameters_px: np.ndarray
+    starts: list[int]
+    boxes: list[Boxes]
 
 
 class Spots(NamedTuple):

@@ -34,7 +34,7 @@ from . import motion, occlusion, rig
 from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
-from .render import FramePool, SpotRenderer, Spots, paint
+from .render import FramePool, Layout, SpotRenderer, Spots, paint
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +162,17 @@ class RenderRequest(NamedTuple):
     gain_db: float
 
 
+class _Scene(NamedTuple):
+    """The spots of the cameras a world renders at one instant (:meth:`SimWorld.prepare`): their ``layout`` in the
+    frames, and each spot's brightness ``factors``: the marker's (reference depth / depth)², which the peak
+    brightness of the exposure and gain multiplies, or where ``stray`` (None: none) the stray's peak, which the
+    exposure and gain's scale multiplies."""
+
+    layout: Layout
+    factors: np.ndarray
+    stray: np.ndarray | None
+
+
 class SimWorld:
     """The world of ``spec``. ``buffers`` (camera index → its pool's ``(frame_buffers, h, w)`` uint8 buffers, in
     shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
@@ -206,6 +217,15 @@ class SimWorld:
         self._centres = np.array([c.center_mm for c in self.cameras])
         self._focal = np.array([c.K[0, 0] for c in self.cameras])
         self._cache: OrderedDict[tuple[float, tuple[int, ...]], Truth] = OrderedDict()
+        self._scenes: OrderedDict[float, _Scene] = OrderedDict()
+        self._rows = {camera: row for row, camera in enumerate(self.renders)}
+        """Camera index → its row in the truth of the cameras this world renders."""
+        strays = [[s for s in spec.strays if s.camera == self.cameras[i].id] for i in self.renders]
+        self._strays = None if not any(strays) else (
+            np.array([len(s) for s in strays]), np.array([(s.u_px, s.v_px) for each in strays for s in each]),
+            np.array([s.diameter_px for each in strays for s in each]),
+            np.array([s.peak_dn for each in strays for s in each]))
+        """The strays of the cameras this world renders: how many each, their centres, diameters and peaks."""
         self._lock = threading.Lock()
         self._rendering = threading.Lock()
         self._sim_cameras: dict[str, object] = {}
@@ -291,58 +311,80 @@ class SimWorld:
         if self._workers is not None:
             self.now_s = max(self.now_s, t_s)
             return self._workers.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
-        with self._rendering:
-            (frame,) = self.render_many([RenderRequest(camera, t_s, exposure_us, gain_db)])
+        (frame,) = self.render_many([RenderRequest(camera, t_s, exposure_us, gain_db)])
         if isinstance(frame, Exception):
             raise frame
         return frame
 
     def render_many(self, requests: Sequence[RenderRequest]) -> list[np.ndarray | Exception]:
         """The frames of ``requests`` (of cameras this world renders, :attr:`renders`), in order, or for a request
-        that failed its error, which leaves the others as they would be without it. Their spots are painted
-        together (:func:`~.render.paint`: the truth of an instant once, every patch of one size in one go), and
-        each frame is the one :meth:`render` gives alone, bit for bit: each camera's renderer draws its random
-        numbers in the order of its requests. What a render worker does with the requests waiting for it."""
+        that failed its error, which leaves the others as they would be without it. Their spots are laid out once
+        per instant for all the cameras (:meth:`prepare`) and painted together (:func:`~.render.paint`: every
+        patch of one size in one go), and each frame is the one :meth:`render` gives alone, bit for bit: each
+        camera's renderer draws its random numbers in the order of its requests. What a render worker does with
+        the requests waiting for it."""
         frames: list[np.ndarray | Exception] = []
         jobs: list[tuple[np.ndarray, Spots]] = []
         cameras: set[int] = set()
-        for r in requests:
-            if r.camera in cameras:                 # its second frame here: the first painted before, into its buffer
-                paint(jobs)
-                jobs, cameras = [], set()
-            try:
-                job = self._spots(r)
-            except Exception as e:
-                frames.append(e)
-                continue
-            jobs.append(job)
-            cameras.add(r.camera)
-            frames.append(job[0].view())            # the consumer's Frame makes its view read-only, not the buffer
-        paint(jobs)
+        with self._rendering:
+            for r in requests:
+                if r.camera in cameras:             # its second frame here: the first painted before, into its buffer
+                    paint(jobs)
+                    jobs, cameras = [], set()
+                try:
+                    job = self._spots(r)
+                except Exception as e:
+                    frames.append(e)
+                    continue
+                jobs.append(job)
+                cameras.add(r.camera)
+                frames.append(job[0].view())        # the consumer's Frame makes its view read-only, not the buffer
+            paint(jobs)
         return frames
+
+    def prepare(self, t_s: float) -> _Scene:
+        """The spots of every camera this world renders at ``t_s``, laid out in their frames (cached): all that
+        their frames need but the brightness (the exposure and gain) and the noise."""
+        scene = self._scenes.get(t_s)
+        if scene is not None:
+            return scene
+        truth = self.truth(t_s, self.renders)
+        seen = truth.visible
+        centres, diameters = truth.projections_px[seen], truth.diameters_px[seen]
+        factors = (REFERENCE_DEPTH_MM / truth.depth_mm[seen]) ** 2
+        counts = seen.sum(axis=1)
+        stray = None
+        if self._strays is not None:                # each camera's strays after its markers
+            per_camera, stray_centres, stray_diameters, stray_peaks = self._strays
+            at = np.repeat(np.cumsum(counts), per_camera)
+            stray = np.insert(np.zeros(len(factors), bool), at, True)
+            centres = np.insert(centres, at, stray_centres, axis=0)
+            diameters = np.insert(diameters, at, stray_diameters)
+            factors = np.insert(factors, at, stray_peaks)
+            counts = counts + per_camera
+        where = self.renderers[self.renders[0]].layout(counts.tolist(), centres, diameters)
+        if len(where.centres_px) < len(centres):
+            factors = factors[where.keep]
+            stray = None if stray is None else stray[where.keep]
+        scene = self._scenes[t_s] = _Scene(where, factors, stray)
+        while len(self._scenes) > 16:
+            self._scenes.popitem(last=False)
+        return scene
 
     def _spots(self, r: RenderRequest) -> tuple[np.ndarray, Spots]:
         """The frame that request ``r`` is to be painted into (a buffer of its camera's pool given back its
         background, or a new one), and its spots."""
-        camera = r.camera
-        truth = self.truth(r.t_s, self.renders)
-        row = truth.cameras.index(camera)
-        seen = truth.visible[row]
+        where, factors, stray = self.prepare(r.t_s)
+        row = self._rows[r.camera]
+        a, b = where.starts[row], where.starts[row + 1]
         scale = (r.exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (r.gain_db / 20)
-        peaks = self.spec.brightness_dn * scale * (REFERENCE_DEPTH_MM / truth.depth_mm[row, seen]) ** 2
-        centres = truth.projections_px[row, seen]
-        diameters = truth.diameters_px[row, seen]
-        strays = [s for s in self.spec.strays if s.camera == self.cameras[camera].id]
-        if strays:
-            centres = np.vstack([centres, [[s.u_px, s.v_px] for s in strays]])
-            diameters = np.concatenate([diameters, [s.diameter_px for s in strays]])
-            peaks = np.concatenate([peaks, [s.peak_dn * scale for s in strays]])
-        renderer = self.renderers[camera]
-        if self.pools is not None and self.spec.noise:
-            spots = renderer.spots(centres, diameters, peaks)
-            return self.pools[camera].take(spots.boxes), spots
-        frame = renderer.blank(noise=self.spec.noise)
-        return frame, renderer.spots(centres, diameters, peaks, noise=self.spec.noise)
+        marker = self.spec.brightness_dn * scale
+        peaks = factors[a:b] * (marker if stray is None else np.where(stray[a:b], scale, marker))
+        renderer, pooled = self.renderers[r.camera], self.pools is not None and self.spec.noise
+        frame = None if pooled else renderer.blank(noise=self.spec.noise)
+        spots = renderer.spots_in(where.boxes[row], where.centres_px[a:b], where.diameters_px[a:b], peaks,
+                                  noise=self.spec.noise)
+        return (self.pools[r.camera].take(spots.boxes) if pooled else frame), spots
 
     def camera(self, camera_id: str):
         """The simulated camera ``camera_id`` of this world (one object per id)."""
