@@ -131,6 +131,33 @@ def test_lost_segments_are_searched_for_a_few_at_a_time_in_turn(walk, monkeypatc
     assert found[49] == 0 and 0 < found[50] < len(lost) and found[51] == found[52] == len(lost)
 
 
+@pytest.mark.parametrize("segments", [("r_thigh", "pelvis", "l_shank"), ("l_thigh", "l_shank"), ("r_foot",)])
+def test_segments_hidden_among_stray_points_get_no_wrong_label_and_are_found_again(walk, segments):
+    # Whole segments hidden for 15 frames (beyond their markers' coasting) while ten stray points show, each 250 mm
+    # from one of the hidden markers: no marker takes a stray or a neighbour's point (coasting alone labels
+    # nothing, a lost segment needs four of its cluster's markers to match), and once back, every marker is
+    # labelled again. The feet, shanks and thighs are found by their tracking clusters: their medial knee and ankle
+    # markers are off after the static trial.
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(0)
+    t = tracker(markerset, standing)
+    subject = calibrate(markerset, standing)
+    hidden = sorted({markerset.index(m) for seg in segments for m in subject.segments[seg].markers_mm}
+                    & set(np.flatnonzero(np.isfinite(walking[0, :, 0])).tolist()))
+    for frame in range(60):
+        positions, strays = walking[frame].copy(), np.zeros((0, 3))
+        if 20 <= frame < 35:
+            positions[hidden] = np.nan
+            near = walking[frame, hidden][rng.choice(len(hidden), 10)]
+            away = rng.normal(size=(10, 3))
+            strays = near + 250.0 * away / np.linalg.norm(away, axis=1, keepdims=True)
+        markers, who = points(positions, rng, strays)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+    assert labelled[np.isfinite(walking[59, :, 0])].all()
+
+
 def test_unlabelled_points_are_kept_unlabelled(walk):
     markerset, standing, walking = walk
     rng = np.random.default_rng(2)

@@ -18,13 +18,17 @@ Each frame:
    last deviation) is released, the worst first, while its segment keeps three markers.
 4. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
    pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
-   segment with no pose this frame is searched for whole among the free points near where it was last, together
-   with those of its markers still labelled (:func:`.geometry.match_rigid` on its inter-marker distances), so that
-   a cluster coming back from behind the body is labelled in the frame it reappears.
-5. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
+   segment with no pose this frame is searched for among the free points near where it was last, together with
+   those of its markers still labelled (:func:`.geometry.match_rigid` on the inter-marker distances of its
+   tracking cluster, the markers worn in dynamic trials), found when :data:`REACQUIRE_MARKERS` of them match, and
+   its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
+   frame it reappears.
+5. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
+   gate grown, is not evidence enough for a label.
+6. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
    too), and published as unlabelled, never forced onto a label.
 
-Without a subject (the static trial, before it is calibrated) steps 3 and 4 are skipped: predictions come from
+Without a subject (the static trial, before it is calibrated) steps 3 to 5 are skipped: predictions come from
 each marker's own motion.
 """
 
@@ -58,6 +62,10 @@ REACQUIRE_SEGMENTS = 2
 lost, and a daemon that falls behind drops frame sets, then loses labels: searching for every lost segment in every
 frame would make it fall further behind (processing every other set of a live 50 Hz walk, 14 ms a set; so bounded,
 6 ms)."""
+REACQUIRE_MARKERS = 4
+"""A lost segment is found again when this many markers of its tracking cluster match (all of a smaller
+cluster's): three agree with some triple of unrelated points too often (ten stray points near a hidden pelvis gave
+it a false pose)."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
 
@@ -133,6 +141,8 @@ class Tracker:
         rows = [[names.index(m) for m in names if m in cal.markers_mm] for cal in subject.segments.values()]
         self._row_marker = np.concatenate([np.array(r, dtype=int) for r in rows])
         self._row_segment = np.repeat(np.arange(len(rows)), [len(r) for r in rows])
+        self._tracking_row = np.array([names[m] in subject.segments[self._segments[s]].tracking
+                                       for s, m in zip(self._row_segment, self._row_marker)], dtype=bool)
         reference = np.array([subject.segments[self._segments[s]].markers_mm[names[m]]
                               for s, m in zip(self._row_segment, self._row_marker)], dtype=float)
         starts = np.cumsum([0] + [len(r) for r in rows])
@@ -221,9 +231,13 @@ class Tracker:
             free = _free(point, len(X))
             if free.any():
                 taken = self._reidentify(point, X, pose, free)
-                taken |= self._reacquire(point, X, pose, free)
+                found = self._reacquire(point, X, pose, free)
+                if found.any():                     # the segments found again place their other markers
+                    pose = self._fit(_at(X, point))[0]
+                    taken |= found | self._reidentify(point, X, pose, free)
                 if taken.any():
                     pose, departure = self._fit(_at(X, point))
+            self._release_unconfirmed(point, pose)
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
@@ -282,6 +296,13 @@ class Tracker:
             pose, departure = self._fit(_at(X, point))
         return pose, departure
 
+    def _release_unconfirmed(self, point: np.ndarray, pose: Pose) -> None:
+        """Release from ``point`` (in place) the markers labelled after frames unseen by their own motion alone:
+        every segment carrying them is without a pose, so nothing but their coasting placed them."""
+        posed = _posed(pose)[self._row_segment[self._marker_rows]] & self._has_row        # (M, k)
+        unconfirmed = (point >= 0) & (self.age > 0) & self._has_row.any(axis=1) & ~posed.any(axis=1)
+        point[unconfirmed] = -1
+
     def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
         """Give the unassigned markers of tracked segments the ``free`` points (N,) within ``rigid_mm`` (plus twice
         the spread of their deviation) of their place (``point`` and ``free`` updated); returns (M,) the markers so
@@ -297,8 +318,9 @@ class Tracker:
 
     def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
         """Find segments that have no pose (:data:`REACQUIRE_SEGMENTS` of them at most, in turn) among the ``free``
-        points (N,) near their last place, together with those of their markers still labelled, which keep their
-        points (``point`` and ``free`` updated); returns (M,) the markers labelled so."""
+        points (N,) near their last place, by their tracking clusters, together with those of the clusters' markers
+        still labelled, which keep their points (``point`` and ``free`` updated); returns (M,) the markers labelled
+        so."""
         taken = np.zeros(len(point), bool)
         if not free.any():
             return taken
@@ -307,19 +329,20 @@ class Tracker:
             lost = np.roll(lost, -(self._reacquire_turn % len(lost)))[:REACQUIRE_SEGMENTS]
             self._reacquire_turn += REACQUIRE_SEGMENTS
         for s in lost:
-            rows = np.flatnonzero(self._row_segment == s)
+            rows = np.flatnonzero((self._row_segment == s) & self._tracking_row)
             members = self._row_marker[rows]
             held = point[members] >= 0
+            need = min(REACQUIRE_MARKERS, len(rows))
             distance = np.linalg.norm(X - self._last_origin[s], axis=1)
             near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
             near = near[np.argsort(distance[near], kind="stable")[:REACQUIRE_POINTS - held.sum()]]
-            if not len(near) or len(near) + held.sum() < 3:
+            if not len(near) or len(near) + held.sum() < need:
                 continue
             candidates = np.concatenate([point[members[held]], near])          # the held points first
             tol = self.settings.rigid_mm + 2 * self._spread[rows].max()
             found, _ = match_rigid(self._reference[rows], X[candidates], tol)
             own = np.flatnonzero(held)
-            if (found >= 0).sum() < 3 or np.any((found[own] >= 0) & (found[own] != np.arange(len(own)))):
+            if (found >= 0).sum() < need or np.any((found[own] >= 0) & (found[own] != np.arange(len(own)))):
                 continue
             new = ~held & (found >= held.sum())                               # only free points, to lost markers
             point[members[new]] = candidates[found[new]]
