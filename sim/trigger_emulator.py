@@ -533,8 +533,11 @@ class TriggerEmulator:
                 reply = self._board.command(line, self.board_us(time.monotonic_ns()))
             self._write(reply)
 
-    def _decide(self, what: str, item: _Outgoing) -> float:
-        return random.Random(f"{self.seed}/{what}/{item.kind}/{item.key}").random()
+    def _faulted(self, what: str, item: _Outgoing, probability: float) -> bool:
+        """Whether ``item`` gets fault ``what``, of ``probability``: decided by its own seeded draw, so the same
+        items are faulted whatever the timing (and no draw is made for a fault that is off: seeding one costs
+        more than the rest of a pulse's line)."""
+        return probability > 0 and random.Random(f"{self.seed}/{what}/{item.kind}/{item.key}").random() < probability
 
     def _count(self, *, garbled: int = 0, lost: int = 0, stalls: int = 0) -> None:
         with self._lock:
@@ -545,9 +548,9 @@ class TriggerEmulator:
         if item.kind not in "PBH":  # answers, boot banner and run end are never faulted
             self._write(item.line)
             return
-        if item.pulses and self._decide("lose", item) < self.faults.lose:
+        if item.pulses and self._faulted("lose", item, self.faults.lose):
             self._count(lost=item.pulses)
-        elif self._decide("garble", item) < self.faults.garble:
+        elif self._faulted("garble", item, self.faults.garble):
             self._count(garbled=1, lost=item.pulses)
             self._write(self._garble(item))
         else:
