@@ -48,18 +48,23 @@ def main() -> None:
           f"{pooled_s * 1e3:.2f} ms with buffer pools of {SIM_FRAME_BUFFERS}")
 
     w, h = new.spec.rig.resolution
+
+    def pools(cameras: range) -> dict[int, np.ndarray]:
+        """A render worker's cameras' pools, in one block as ``RenderWorkers`` has them."""
+        return dict(zip(cameras, np.empty((len(cameras), SIM_FRAME_BUFFERS, h, w), np.uint8)))
+
     own = range(0, len(new.cameras), SIM_RENDER_PROCESSES)          # render worker 0's cameras
     worker = SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS),
-                      buffers={i: np.empty((SIM_FRAME_BUFFERS, h, w), np.uint8) for i in own})
+                      buffers=pools(own))
     share_s = median_s(lambda: frame_set(worker, own), runs=RUNS, calls=FRAMES)
     truth_s = median_s(lambda: worker.truth(float(next(instants)), worker.renders), runs=RUNS, calls=FRAMES)
     print(f"a render worker of mocapd run --sim (cameras {', '.join(map(str, own))}): {share_s * 1e3:.2f} ms per "
           f"frame set (the truth of its cameras {truth_s * 1e3:.2f} ms, their frames {(share_s - truth_s) * 1e3:.2f} "
           f"ms; {share_s * 100 * 100:.0f}% of one core at 100 Hz)")
 
-    workers = [SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS), buffers={
-        i: np.empty((SIM_FRAME_BUFFERS, h, w), np.uint8) for i in range(k, len(new.cameras), SIM_RENDER_PROCESSES)})
-        for k in range(SIM_RENDER_PROCESSES)]
+    workers = [SimWorld(SimSpec(frame_buffers=SIM_FRAME_BUFFERS),
+                        buffers=pools(range(k, len(new.cameras), SIM_RENDER_PROCESSES)))
+               for k in range(SIM_RENDER_PROCESSES)]
 
     def batches() -> None:
         t = float(next(instants))

@@ -20,6 +20,7 @@ frame: the patches that overlap no other at once, those that do in further layer
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -53,12 +54,6 @@ class Boxes(NamedTuple):
 
     corners: np.ndarray
     size: tuple[int, int]
-
-    def copy(self, source: np.ndarray, target: np.ndarray) -> None:
-        """Copy these boxes of ``source`` into ``target`` (frames of one shape)."""
-        if len(self.corners):
-            x, y = self.corners.T
-            _windows(target, self.size)[y, x] = _windows(source, self.size)[y, x]
 
     def add(self, patches: np.ndarray, frame: np.ndarray) -> None:
         """Add ``patches`` ``(N, h, w)`` float32 DN ≥ 0, one per box, to ``frame`` ``(H, W)`` uint8 in place,
@@ -167,7 +162,7 @@ class SpotRenderer:
         """Add the spots (as :meth:`render` describes them) to ``frame`` ``(h, w)`` uint8 in place, saturating
         at 255; returns the boxes painted (:meth:`spots`, then :func:`paint`)."""
         spots = self.spots(centres_px, diameters_px, peaks_dn, noise=noise)
-        paint([(frame, spots)])
+        paint([Job(rows(frame), spots)])
         return spots.boxes
 
     def spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
@@ -190,23 +185,32 @@ class SpotRenderer:
         c, d = centres_px, diameters_px
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
         keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)   # NaN: False
-        kept = np.zeros(len(d) + 1, np.intp)
-        np.cumsum(keep, out=kept[1:])
-        starts = kept[np.cumsum([0, *counts])].tolist()
+        if len(counts) == 1:
+            starts = [0, int(np.count_nonzero(keep))]
+        else:
+            kept = np.zeros(len(d) + 1, np.intp)
+            np.cumsum(keep, out=kept[1:])
+            starts = kept[list(itertools.accumulate(counts, initial=0))].tolist()
         if starts[-1] < len(d):
             c, d, reach = c[keep], d[keep], reach[keep]
         w, h = self.resolution
         boxes = [NO_BOXES] * len(counts)
         full = [f for f in range(len(counts)) if starts[f + 1] > starts[f]]
-        if full:
+        if not full:
+            return Layout(keep, c, d, starts, boxes)
+        if len(full) == 1:                          # one frame's spots: one size, one room for all
+            sizes = [math.ceil(2 * reach.max()) + 1]
+            shapes = [(min(sizes[0], h), min(sizes[0], w))]
+            half, room = (sizes[0] - 1) / 2, (w - shapes[0][1], h - shapes[0][0])
+        else:                                       # each spot's frame's
             sizes = [math.ceil(2 * m) + 1 for m in np.maximum.reduceat(reach, [starts[f] for f in full]).tolist()]
-            lengths = [starts[f + 1] - starts[f] for f in full]
-            half = np.repeat([(size - 1) / 2 for size in sizes], lengths)
             shapes = [(min(size, h), min(size, w)) for size in sizes]
+            lengths = [starts[f + 1] - starts[f] for f in full]
+            half = np.repeat([(size - 1) / 2 for size in sizes], lengths)[:, None]
             room = np.repeat([(w - box_w, h - box_h) for box_h, box_w in shapes], lengths, axis=0)
-            corners = np.minimum(np.maximum(np.ceil(c - half[:, None]).astype(np.intp), 0), room)
-            for f, shape in zip(full, shapes):
-                boxes[f] = Boxes(corners[starts[f]:starts[f + 1]], shape)
+        corners = np.minimum(np.maximum(np.ceil(c - half).astype(np.intp), 0), room)
+        for f, shape in zip(full, shapes):
+            boxes[f] = Boxes(corners[starts[f]:starts[f + 1]], shape)
         return Layout(keep, c, d, starts, boxes)
 
     def spots_in(self, boxes: Boxes, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
@@ -254,17 +258,63 @@ class Spots(NamedTuple):
     shot: np.ndarray | None
 
 
-def paint(jobs: Sequence[tuple[np.ndarray, Spots]]) -> None:
-    """Paint each job's spots into its frame ``(h, w)`` uint8, in place, saturating at 255. The patches of all the
-    jobs' frames are computed together, in one group per patch size (and edge profile, and noise or not), then
-    added to each frame by :meth:`Boxes.add`: each frame's pixels are those it would get painted alone, bit for
-    bit (the same float32 operations on each number)."""
-    groups: dict[tuple, list[int]] = {}
-    for i, (_, s) in enumerate(jobs):
+class Rows(NamedTuple):
+    """A frame ``(h, w)`` as the rows from ``row`` of ``canvas`` ``(R, w)``, an array of the memory that holds it
+    (:func:`rows`), which ``key`` names: the boxes of frames on one canvas are copied and painted together."""
+
+    canvas: np.ndarray
+    row: int
+    key: tuple[int, int]
+
+
+def rows(frame: np.ndarray) -> Rows:
+    """``frame`` ``(h, w)`` as rows of the C-contiguous array that holds it (the buffers of many frame pools in one
+    block of memory, say), or of itself."""
+    root, at = frame, frame.__array_interface__["data"][0]
+    while isinstance(root.base, np.ndarray):
+        root = root.base
+    if root is not frame and root.flags.c_contiguous and root.dtype == frame.dtype:
+        pitch, start = frame.strides[0], at - root.__array_interface__["data"][0]
+        rows_only = frame.strides == (frame.shape[1] * frame.itemsize, frame.itemsize)
+        if rows_only and not root.nbytes % pitch and not start % pitch:
+            canvas = root.reshape(-1, frame.shape[1])
+            return Rows(canvas, start // pitch, (at - start, len(canvas)))
+    return Rows(frame, 0, (at, len(frame)))
+
+
+class Job(NamedTuple):
+    """A frame to paint (:func:`paint`): the ``target`` rows that it is, its ``spots``, and ``restore``: boxes to
+    copy first into it from their source rows (a pool's buffer given back its background; None: nothing)."""
+
+    target: Rows
+    spots: Spots
+    restore: tuple[Rows, Boxes] | None = None
+
+
+def paint(jobs: Sequence[Job]) -> None:
+    """Paint each job's spots into its frame ``(h, w)`` uint8, in place, saturating at 255, once its boxes to
+    restore are restored. All the jobs' boxes of one size on one canvas are restored together, their patches are
+    computed together (one group per patch size, edge profile, noise or not, and canvas), and added together by
+    :meth:`Boxes.add` (boxes in two frames never overlap): each frame's pixels are those it would get painted alone,
+    bit for bit (the same float32 operations on each number, the same additions on each pixel)."""
+    restores: dict[tuple, list[Job]] = {}
+    groups: dict[tuple, list[Job]] = {}
+    for job in jobs:
+        if job.restore is not None and len(job.restore[1].corners):
+            source, boxes = job.restore
+            restores.setdefault((source.key, job.target.key, boxes.size), []).append(job)
+        s = job.spots
         if len(s.boxes.corners):
-            groups.setdefault((s.boxes.size, s.scale, s.shot is not None), []).append(i)
-    for (size, scale, noisy), members in groups.items():
-        parts = [jobs[i][1] for i in members]
+            groups.setdefault((s.boxes.size, s.scale, s.shot is not None, job.target.key), []).append(job)
+    for (_, _, size), members in restores.items():
+        boxes = [j.restore[1] for j in members]
+        x, y = _on_canvas(boxes, [0] * len(members)).T
+        source_y = y + _row_of_each(boxes, [j.restore[0].row for j in members])
+        target_y = y + _row_of_each(boxes, [j.target.row for j in members])
+        source, target = members[0].restore[0].canvas, members[0].target.canvas
+        _windows(target, size)[target_y, x] = _windows(source, size)[source_y, x]
+    for (size, scale, noisy, _), members in groups.items():
+        parts = [j.spots for j in members]
         if len(parts) == 1:
             (s,) = parts
             c, d, peaks, corners, shot = s.centres_px, s.diameters_px, s.peaks_dn, s.boxes.corners, s.shot
@@ -272,11 +322,25 @@ def paint(jobs: Sequence[tuple[np.ndarray, Spots]]) -> None:
             c, d, peaks, corners = (np.concatenate(a) for a in zip(*(s[:3] + (s.boxes.corners,) for s in parts)))
             shot = np.concatenate([s.shot for s in parts]) if noisy else None
         spots = _spots(c, d, peaks, corners, size, scale, shot)
-        start = 0
-        for i, s in zip(members, parts):
-            n = len(s.boxes.corners)
-            s.boxes.add(spots[start:start + n], jobs[i][0])
-            start += n
+        on_canvas = _on_canvas([s.boxes for s in parts], [j.target.row for j in members])
+        Boxes(on_canvas, size).add(spots, members[0].target.canvas)
+
+
+def _on_canvas(boxes: Sequence[Boxes], rows: Sequence[int]) -> np.ndarray:
+    """The corners ``(N, 2)`` of all ``boxes``, each moved down by its frame's first row on their canvas."""
+    if len(boxes) == 1:
+        return boxes[0].corners + (0, rows[0]) if rows[0] else boxes[0].corners
+    corners = np.concatenate([b.corners for b in boxes])
+    if any(rows):
+        corners[:, 1] += _row_of_each(boxes, rows)
+    return corners
+
+
+def _row_of_each(boxes: Sequence[Boxes], rows: Sequence[int]) -> np.ndarray | int:
+    """``rows[i]`` for each box of ``boxes[i]``, ``(N,)`` (or the one row of one set of boxes)."""
+    if len(boxes) == 1:
+        return rows[0]
+    return np.repeat(rows, [len(b.corners) for b in boxes])
 
 
 def _spots(centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, corners: np.ndarray,
@@ -321,6 +385,8 @@ class FramePool:
             raise ValueError(f"a frame pool of {size} needs ({size}, h, w) uint8 buffers, got {buffers.shape}")
         buffers[:] = self._backgrounds
         self._frames = list(buffers)
+        self._rows = [rows(f) for f in self._frames]
+        self._background_rows = [rows(b) for b in self._backgrounds]
         self._boxes = [NO_BOXES] * size
         self._next = 0
         self.latest = -1
@@ -328,17 +394,16 @@ class FramePool:
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
         """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
-        spots = self.renderer.spots(centres_px, diameters_px, peaks_dn)
-        frame = self.take(spots.boxes)
-        paint([(frame, spots)])
+        frame, job = self.take(self.renderer.spots(centres_px, diameters_px, peaks_dn))
+        paint([job])
         return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer
 
-    def take(self, boxes: Boxes) -> np.ndarray:
-        """The next buffer (it becomes :attr:`latest`), given back its background, to be painted with spots in
-        ``boxes`` (:func:`paint`): the boxes its next turn restores."""
+    def take(self, spots: Spots) -> tuple[np.ndarray, Job]:
+        """The next buffer (it becomes :attr:`latest`), and the job that paints ``spots`` into it once the boxes of
+        its last spots are given back their background (:func:`paint`, which must do it before this buffer's next
+        turn)."""
         i = self.latest = self._next
         self._next = (i + 1) % len(self._frames)
-        frame = self._frames[i]
-        self._boxes[i].copy(self._backgrounds[i], frame)
-        self._boxes[i] = boxes
-        return frame
+        job = Job(self._rows[i], spots, (self._background_rows[i], self._boxes[i]))
+        self._boxes[i] = spots.boxes
+        return self._frames[i], job

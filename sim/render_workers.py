@@ -55,10 +55,11 @@ class RenderWorkers:
         w, h = spec.rig.resolution
         n = spec.render_processes
         shape = (spec.frame_buffers, h, w)
-        self._files = [os.memfd_create(f"mocapd-sim-camera-{i}") for i in range(cameras)]
-        for fd in self._files:
-            os.ftruncate(fd, int(np.prod(shape)))
-        self._buffers = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(shape) for fd in self._files]
+        self._files = [os.memfd_create(f"mocapd-sim-render-worker-{k}") for k in range(n)]
+        for k, fd in enumerate(self._files):        # the pools of worker k's cameras, in one block
+            os.ftruncate(fd, max(len(range(k, cameras, n)), 1) * int(np.prod(shape)))
+        blocks = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(-1, *shape) for fd in self._files]
+        self._buffers = [blocks[i % n][i // n] for i in range(cameras)]
         serial = dataclasses.replace(spec, render_processes=0)
         self._links: list[socket.socket | None] = [None] * cameras
         self._replies = [bytearray(MAX_REPLY) for _ in range(cameras)]
@@ -69,15 +70,16 @@ class RenderWorkers:
                 mine, theirs = {}, {}
                 for i in range(k, cameras, n):
                     mine[i], theirs[i] = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-                cameras_of_k = {i: (self._files[i], link.fileno()) for i, link in theirs.items()}
-                process, control = worker.spawn(__name__, inherit=[fd for pair in cameras_of_k.values() for fd in pair])
+                cameras_of_k = {i: (i // n, link.fileno()) for i, link in theirs.items()}
+                links_of_k = [link.fileno() for link in theirs.values()]
+                process, control = worker.spawn(__name__, inherit=[self._files[k], *links_of_k])
                 for link in theirs.values():
                     link.close()
                 self._processes.append(process)
                 self._control.append(control)
                 for i, link in mine.items():
                     self._links[i] = link
-                control.send((serial, cameras_of_k))
+                control.send((serial, self._files[k], cameras_of_k))
             for k, control in enumerate(self._control):
                 worker.started(control, f"sim: render worker {k}")
         except BaseException:
@@ -117,19 +119,20 @@ class RenderWorkers:
 
 
 def _serve(control: Connection) -> None:
-    """A worker: given ``(spec, cameras)`` first (camera index → the inherited file descriptors of its buffers'
-    shared memory and of its link), the world of ``spec``, rendering each camera's frames into its buffers as its
-    link asks, until told to stop (None) or the control link closes. The requests waiting when it wakes are
-    rendered in one batch (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it computed
-    the truth of their instant: the cameras exposed on one pulse ask for their frames within a millisecond or so."""
+    """A worker: given ``(spec, memory, cameras)`` first (the inherited file descriptor of the shared memory of its
+    cameras' pools, and camera index → its pool's place in that memory and the inherited file descriptor of its
+    link), the world of ``spec``, rendering each camera's frames into its buffers as its link asks, until told to
+    stop (None) or the control link closes. The requests waiting when it wakes are rendered in one batch
+    (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it prepared their instant (its
+    truth, its spots): the cameras exposed on one pulse ask for their frames within a millisecond or so."""
     from .world import RenderRequest, SimWorld
 
-    spec, cameras = control.recv()
+    spec, memory, cameras = control.recv()
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:
         w, h = spec.rig.resolution
-        buffers = {i: np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(spec.frame_buffers, h, w)
-                   for i, (fd, _) in cameras.items()}
+        block = np.frombuffer(mmap.mmap(memory, 0), np.uint8).reshape(-1, spec.frame_buffers, h, w)
+        buffers = {i: block[place] for i, (place, _) in cameras.items()}   # one block: painted together
         return SimWorld(spec, buffers=buffers), {socket.socket(fileno=fd): i for i, (_, fd) in cameras.items()}
 
     world, links = worker.set_up(control, make) or (None, {})
@@ -176,7 +179,7 @@ def _serve(control: Connection) -> None:
                 continue
             for t_s in {r.t_s for r in batch.values() if isinstance(r, RenderRequest)}:
                 try:
-                    world.truth(t_s, world.renders)  # cached for render_many; meanwhile more requests come
+                    world.prepare(t_s)              # cached for render_many; meanwhile more requests come
                 except Exception:                   # answered by render_many, which meets it again
                     pass
             if not receive(selector.select(0), batch):

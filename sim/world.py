@@ -34,7 +34,7 @@ from . import motion, occlusion, rig
 from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
-from .render import FramePool, Layout, SpotRenderer, Spots, paint
+from .render import FramePool, Job, Layout, SpotRenderer, paint, rows
 
 log = logging.getLogger(__name__)
 
@@ -212,8 +212,12 @@ class SimWorld:
         else:
             self.renders = () if spec.render_processes else self._every
         """The indices of the cameras whose frames this world renders, in this process."""
-        self.pools = {i: FramePool(self.renderers[i], spec.frame_buffers, buffers=(buffers or {}).get(i))
-                      for i in self.renders} if spec.frame_buffers else None
+        self.pools = None
+        if spec.frame_buffers:
+            if buffers is None:                     # one block: the boxes of its frames are painted together
+                w, h = spec.rig.resolution
+                buffers = dict(zip(self.renders, np.empty((len(self.renders), spec.frame_buffers, h, w), np.uint8)))
+            self.pools = {i: FramePool(self.renderers[i], spec.frame_buffers, buffers=buffers[i]) for i in self.renders}
         self._centres = np.array([c.center_mm for c in self.cameras])
         self._focal = np.array([c.K[0, 0] for c in self.cameras])
         self._cache: OrderedDict[tuple[float, tuple[int, ...]], Truth] = OrderedDict()
@@ -324,7 +328,7 @@ class SimWorld:
         camera's renderer draws its random numbers in the order of its requests. What a render worker does with
         the requests waiting for it."""
         frames: list[np.ndarray | Exception] = []
-        jobs: list[tuple[np.ndarray, Spots]] = []
+        jobs: list[Job] = []
         cameras: set[int] = set()
         with self._rendering:
             for r in requests:
@@ -332,13 +336,13 @@ class SimWorld:
                     paint(jobs)
                     jobs, cameras = [], set()
                 try:
-                    job = self._spots(r)
+                    frame, job = self._job(r)
                 except Exception as e:
                     frames.append(e)
                     continue
                 jobs.append(job)
                 cameras.add(r.camera)
-                frames.append(job[0].view())        # the consumer's Frame makes its view read-only, not the buffer
+                frames.append(frame.view())         # the consumer's Frame makes its view read-only, not the buffer
             paint(jobs)
         return frames
 
@@ -371,9 +375,8 @@ class SimWorld:
             self._scenes.popitem(last=False)
         return scene
 
-    def _spots(self, r: RenderRequest) -> tuple[np.ndarray, Spots]:
-        """The frame that request ``r`` is to be painted into (a buffer of its camera's pool given back its
-        background, or a new one), and its spots."""
+    def _job(self, r: RenderRequest) -> tuple[np.ndarray, Job]:
+        """The frame of request ``r`` (a buffer of its camera's pool, or a new one) and the job that paints it."""
         where, factors, stray = self.prepare(r.t_s)
         row = self._rows[r.camera]
         a, b = where.starts[row], where.starts[row + 1]
@@ -384,7 +387,7 @@ class SimWorld:
         frame = None if pooled else renderer.blank(noise=self.spec.noise)
         spots = renderer.spots_in(where.boxes[row], where.centres_px[a:b], where.diameters_px[a:b], peaks,
                                   noise=self.spec.noise)
-        return (self.pools[r.camera].take(spots.boxes) if pooled else frame), spots
+        return self.pools[r.camera].take(spots) if pooled else (frame, Job(rows(frame), spots))
 
     def camera(self, camera_id: str):
         """The simulated camera ``camera_id`` of this world (one object per id)."""

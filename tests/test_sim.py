@@ -534,6 +534,8 @@ def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
     batches = [[(0, 3.0, 500.0, 0.0), (1, 3.0, 800.0, 6.0), (2, 3.0, 200.0, 0.0), (3, 3.005, 500.0, 3.0)],
                [(3, 3.01, 500.0, 0.0), (1, float("inf"), 500.0, 0.0), (0, 1.0, 500.0, 0.0), (2, 3.01, 500.0, 0.0)],
                [(2, 3.02, 500.0, 0.0), (2, 3.025, 500.0, 0.0), (1, 3.02, 300.0, 12.0)]]   # a camera twice
+    twice = batches[2]
+    batches += [[(c, 3.03 + k / 100, 500.0, 0.0) for c in range(4)] for k in range(3)]   # each buffer restored
     for batch in batches:
         frames = together.render_many([world.RenderRequest(*r) for r in batch])
         for (camera, t_s, exposure_us, gain_db), frame in zip(batch, frames):
@@ -544,6 +546,7 @@ def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
                 continue
             expected = alone.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
             assert np.array_equal(frame, expected), (camera, t_s)
+    frames = together.render_many([world.RenderRequest(*r) for r in twice])
     assert not np.array_equal(frames[0], frames[1])              # the camera's two frames: two buffers
 
 
@@ -552,7 +555,7 @@ def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_other
 
     spec = SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2)
     alone = SimWorld(spec)
-    worker = SimWorld(spec, buffers={i: np.zeros((2, 1024, 1280), np.uint8) for i in range(3)})
+    worker = SimWorld(spec, buffers=dict(zip(range(3), np.zeros((3, 2, 1024, 1280), np.uint8))))   # one block
     for k, t_bad in enumerate([float("inf"), 3.0]):
         replies = _answer(worker, [world.RenderRequest(0, 3.0 + k / 100, 500.0, 0.0),
                                    world.RenderRequest(1, t_bad, 700.0, 0.0), ValueError("not a request")])
@@ -560,7 +563,8 @@ def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_other
         assert index == k and np.array_equal(worker.pools[0]._frames[index],
                                              alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0))
         assert replies[2] == REPLY.pack(-1) + b"ValueError: not a request"
-        assert replies[1].startswith(REPLY.pack(-1)) if k == 0 else replies[1] == REPLY.pack(0)                          # camera 1's first frame, at its second request
+        # camera 1's first frame comes at its second request
+        assert replies[1].startswith(REPLY.pack(-1)) if k == 0 else replies[1] == REPLY.pack(0)
     assert np.array_equal(worker.pools[1]._frames[0], alone.render(1, 3.0, exposure_us=700.0, gain_db=0.0))
 
 
