@@ -124,6 +124,7 @@ class Camera:
             raise CalibrationError(f"camera {self.id}: dist: expected 4, 5, 8, 12 or 14 numbers in OpenCV's order "
                                    f"(k1, k2, p1, p2, k3, ...) or none, got {dist.tolist()}")
         object.__setattr__(self, "dist", dist)
+        object.__setattr__(self, "_has_dist", bool(np.any(dist)))     # asked per frame: np.any costs 2 µs
         if self.lens is not None:
             lens = _readonly(self.lens)
             if lens.shape != (5,) or not np.all(np.isfinite(lens)):
@@ -177,7 +178,7 @@ class Camera:
     @property
     def distorted(self) -> bool:
         """Whether the camera has a lens model (non-zero ``dist`` or ``lens``)."""
-        return self.lens is not None or bool(np.any(self.dist))
+        return self.lens is not None or self._has_dist
 
     def depth_mm(self, xyz_mm: np.ndarray) -> np.ndarray:
         """The depth (N,) mm of the world points ``xyz_mm`` (N, 3) along the optical axis (> 0 in front)."""
@@ -190,7 +191,7 @@ class Camera:
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.where(xc[:, 2:] > 0, xc[:, :2] / xc[:, 2:], np.nan)
         seen = np.isfinite(x).all(axis=1)
-        if np.any(self.dist) and seen.any():
+        if self._has_dist and seen.any():
             rays = np.column_stack([x[seen], np.ones(seen.sum())])
             x[seen] = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), np.eye(3), self.dist)[0].reshape(-1, 2)
         uv = x @ self.K[:2, :2].T + self.K[:2, 2]
@@ -203,7 +204,7 @@ class Camera:
         uv = np.asarray(uv, dtype=float)
         if self.lens is not None:
             return uv + dlt.lens_offset(uv, self.K[:2, 2], self.lens)
-        if not np.any(self.dist):
+        if not self._has_dist:
             return uv.copy()
         seen = np.isfinite(uv).all(axis=1)
         out = np.full_like(uv, np.nan)
