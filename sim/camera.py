@@ -26,6 +26,8 @@ from .world import SimWorld, Truth, default_world
 
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
+_NO_FAULT = [1.0] * 4
+"""The fault draws of a camera with no random fault: none is below its probability (0)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +51,11 @@ class SimCamera(Camera):
         self.clock_offset_ns = int(clock.integers(0, 10**12))
         self.clock_drift = float(clock.uniform(-1, 1) * world.spec.clock_drift_ppm * 1e-6)
         self._faults = world.faults(model.id)
-        self._fault_rng = np.random.default_rng(seed + [2])
+        f = self._faults
+        self._fault_rng = np.random.default_rng(seed + [2]) if f.drop or f.incomplete or f.late or f.miss_trigger \
+            else None
+        """The random numbers of the faults (None: the camera has no random fault, so they would change nothing)."""
+        self._fault_numbers: list[list[float]] = []
         self._pulses: Tap | None = None
         self._software: queue.SimpleQueue[float] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -101,14 +107,15 @@ class SimCamera(Camera):
 
     # --- frames --------------------------------------------------------------------------------------------------
 
-    def _next_exposure(self, timeout_s: float) -> Exposure:
+    def _next_exposure(self, timeout_s: float) -> tuple[float, int | None, bool]:
+        """The next exposure's session time, pulse and whether a buffer was free for it (as :class:`Exposure`)."""
         mode = self.settings.trigger_mode
         try:
             if mode is TriggerMode.EXTERNAL:
                 pulse, kept = self._pulses.get(timeout=timeout_s)
-                return Exposure(pulse.t_board_us / 1e6, pulse.index, kept)
+                return pulse.t_board_us / 1e6, pulse.index, kept
             if mode is TriggerMode.SOFTWARE:
-                return Exposure(self._software.get(timeout=timeout_s), None)
+                return self._software.get(timeout=timeout_s), None, True
         except queue.Empty:
             raise DeviceTimeout(f"{self.url}: no trigger within {timeout_s} s") from None
         # Free run: exposure n at n periods of the camera's own (drifting) clock.
@@ -121,26 +128,36 @@ class SimCamera(Camera):
                 raise DeviceTimeout(f"{self.url}: next frame due in {wait:.3f} s, beyond {timeout_s} s")
             if wait > 0 and self._stop.wait(wait):
                 raise DeviceLost(f"{self.url}: closed")
-        return Exposure(t_s, None)
+        return t_s, None, True
+
+    def _fault_draws(self) -> list[float]:
+        """The exposure's four random numbers for the faults (drop, incomplete, late, missed trigger): the next
+        four of the camera's generator, drawn 256 exposures at a time (the same numbers as four at a time), or
+        ones when it has no random fault."""
+        if self._fault_rng is None:
+            return _NO_FAULT
+        if not self._fault_numbers:
+            self._fault_numbers = self._fault_rng.random((256, 4)).tolist()[::-1]
+        return self._fault_numbers.pop()
 
     def _frames(self, timeout_s: float) -> Iterator[Frame]:
         while self.is_open:
-            exposure = self._next_exposure(timeout_s)
-            mid_s = exposure.t_s + self.settings.exposure_us / 2e6
+            t_s, pulse, kept = self._next_exposure(timeout_s)
+            mid_s = t_s + self.settings.exposure_us / 2e6
             if self._vanished(mid_s):
                 self.world.now_s = max(self.world.now_s, mid_s)
                 self.stats.lost += 1
                 self.close()
                 raise DeviceLost(f"{self.url}: camera vanished at {mid_s:.3f} s")
-            drop, incomplete, late, miss = self._fault_rng.random(4)
+            drop, incomplete, late, miss = self._fault_draws()
             f = self._faults
-            if exposure.pulse is not None and miss < f.miss_trigger:
+            if pulse is not None and miss < f.miss_trigger:
                 continue
             self._frame_id += 1
-            self.exposures[self._frame_id] = Exposure(mid_s, exposure.pulse)
+            self.exposures[self._frame_id] = Exposure(mid_s, pulse)
             while len(self.exposures) > 10_000:
                 self.exposures.popitem(last=False)
-            if drop < f.drop or not exposure.kept:
+            if drop < f.drop or not kept:
                 continue                       # exposed but lost: the counter shows the gap
             pixels = self.world.render(self.index, mid_s, exposure_us=self.settings.exposure_us,
                                        gain_db=self.settings.gain_db)
@@ -152,7 +169,7 @@ class SimCamera(Camera):
             if late < f.late and self._stop.wait(f.late_ms / 1e3):
                 return
             t_device_ns = self.clock_offset_ns + int(round(mid_s * (1 + self.clock_drift) * 1e9))
-            trigger = exposure.pulse if self.world.spec.knows_trigger_index else None
+            trigger = pulse if self.world.spec.knows_trigger_index else None
             yield Frame(self.model.id, self._frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
 
 
