@@ -7,7 +7,8 @@ what both workers pay per 8-camera frame set, each rendering its cameras' reques
 
     .venv/bin/python bench/bench_render.py
 
-Each figure is the median of 7 runs of 200 frames or frame sets; the machine is shared, so read the ratios."""
+Each figure is the median of 7 runs of 200 frames or frame sets (the last: of 14 rounds of 100 sets, the batched and
+the one-at-a-time taking turns, in CPU time); the machine is shared, so read the ratios."""
 
 import time
 

@@ -49,8 +49,8 @@ def _background(w: int, h: int, level: float, noise_sd: float, *, quantise: bool
 
 
 class Boxes(NamedTuple):
-    """Boxes of one size wholly inside a frame: their top-left pixels ``corners`` ``(N, 2)`` (x, y) px and their
-    ``size`` ``(h, w)`` px."""
+    """Boxes of one size wholly inside a frame (or each inside one of the frames that are rows of one canvas,
+    :class:`Rows`): their top-left pixels ``corners`` ``(N, 2)`` (x, y) px and their ``size`` ``(h, w)`` px."""
 
     corners: np.ndarray
     size: tuple[int, int]
@@ -63,8 +63,8 @@ class Boxes(NamedTuple):
         for layer in _layers(self):
             x, y = self.corners[layer].T
             region = windows[y, x]                  # (L, h, w): a copy, added to and written back
-            rows = region.reshape(-1, self.size[1])
-            cv2.add(rows, patches[layer].reshape(rows.shape), dst=rows, dtype=cv2.CV_8U)   # rounds, saturates
+            lines = region.reshape(-1, self.size[1])
+            cv2.add(lines, patches[layer].reshape(lines.shape), dst=lines, dtype=cv2.CV_8U)   # rounds, saturates
             windows[y, x] = region
 
 

@@ -346,9 +346,14 @@ class SimWorld:
             paint(jobs)
         return frames
 
-    def prepare(self, t_s: float) -> _Scene:
-        """The spots of every camera this world renders at ``t_s``, laid out in their frames (cached): all that
-        their frames need but the brightness (the exposure and gain) and the noise."""
+    def prepare(self, t_s: float) -> None:
+        """Lay out the spots of every camera this world renders at ``t_s`` in their frames (cached: all that their
+        frames need but the brightness, from the exposure and gain, and the noise)."""
+        with self._rendering:
+            self._scene(t_s)
+
+    def _scene(self, t_s: float) -> _Scene:
+        """The spots of :meth:`prepare` (the caller holds ``_rendering``)."""
         scene = self._scenes.get(t_s)
         if scene is not None:
             return scene
@@ -377,14 +382,14 @@ class SimWorld:
 
     def _job(self, r: RenderRequest) -> tuple[np.ndarray, Job]:
         """The frame of request ``r`` (a buffer of its camera's pool, or a new one) and the job that paints it."""
-        where, factors, stray = self.prepare(r.t_s)
+        where, factors, stray = self._scene(r.t_s)
         row = self._rows[r.camera]
         a, b = where.starts[row], where.starts[row + 1]
         scale = (r.exposure_us / REFERENCE_EXPOSURE_US) * 10 ** (r.gain_db / 20)
         marker = self.spec.brightness_dn * scale
         peaks = factors[a:b] * (marker if stray is None else np.where(stray[a:b], scale, marker))
         renderer, pooled = self.renderers[r.camera], self.pools is not None and self.spec.noise
-        frame = None if pooled else renderer.blank(noise=self.spec.noise)
+        frame = None if pooled else renderer.blank(noise=self.spec.noise)   # its draw first, as in render
         spots = renderer.spots_in(where.boxes[row], where.centres_px[a:b], where.diameters_px[a:b], peaks,
                                   noise=self.spec.noise)
         return self.pools[r.camera].take(spots) if pooled else (frame, Job(rows(frame), spots))
