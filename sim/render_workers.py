@@ -4,14 +4,15 @@ A frame is rendered by about sixty small numpy calls, each of which holds the in
 rendering in the daemon's own process take that lock from the pipeline, which no real camera does: a real camera's
 frame lands in a buffer that its driver (Aravis's stream thread, the kernel's V4L2 DMA, depthai's device) filled
 outside Python. With ``SimSpec.render_processes = N``, camera ``i`` is rendered by worker ``i mod N`` into a pool
-of ``frame_buffers`` buffers in shared memory, which the camera hands out as a driver hands out its buffers: a frame
-is valid until ``frame_buffers`` more of its camera's have been rendered.
+of ``frame_buffers`` buffers in shared memory (one block for all of a worker's cameras), which the camera hands out
+as a driver hands out its buffers: a frame is valid until ``frame_buffers`` more of its camera's have been rendered.
 
 Each worker builds the same world from the same spec, and computes the truth of an instant for its own cameras only
 (:meth:`~mocapd.sim.world.SimWorld.truth`), so the frames are bit for bit those rendered in process. Each camera has
 its own link to its worker, a ``SOCK_SEQPACKET`` socket pair, on which a frame costs one fixed-size message each way
 (:data:`REQUEST`, :data:`REPLY`: a quarter of the CPU time of pickled :class:`~multiprocessing.connection.Connection`
-messages, on either side).
+messages, on either side). A worker renders the requests waiting for it in one batch
+(:meth:`~mocapd.sim.world.SimWorld.render_many`).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ MAX_REPLY = 4096
 class RenderWorkers:
     """``spec.render_processes`` worker processes rendering the frames of a world of ``spec`` (a
     :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 1), for ``cameras`` cameras. Each camera has its
-    own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it back to back,
+    own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
     and no camera waits for another's reply. :meth:`render` is for one thread per camera; :meth:`close` stops the
     workers and frees the shared memory."""
 
