@@ -48,9 +48,11 @@ SIM_FRAME_BUFFERS = 8
 """Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do: enough
 for a camera thread to fall 80 ms behind at 100 Hz without losing a frame (with 4, a 40 s run at 100 Hz lost 189
 frames to the machine's hiccups; with 8, none)."""
-SIM_RENDER_PROCESSES = 2
+SIM_RENDER_PROCESSES = 1
 """The simulated cameras' frames are rendered by this many worker processes (``SimSpec.render_processes``), as a
-real camera's are made outside the daemon's interpreter: one per core of a small machine."""
+real camera's are made outside the daemon's interpreter. One: it computes each instant's truth once for all the
+cameras and renders the requests waiting for it together (two, each with half the cameras, took 0.56-0.65 cores at
+150-200 Hz here, against 0.39-0.50 for one, in alternated runs of ``bench/bench_daemon.py``)."""
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
