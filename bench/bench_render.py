@@ -74,7 +74,8 @@ def main() -> None:
 
     batch_s, singly_s = alternating_cpu_s([batches, lambda: [frame_set(each, each.renders) for each in workers]],
                                           runs=2 * RUNS, calls=FRAMES // 2)
-    print(f"the {SIM_RENDER_PROCESSES} render workers of mocapd run --sim, per 8-camera frame set (messages aside; CPU "
+    workers_of = "its render worker" if SIM_RENDER_PROCESSES == 1 else f"its {SIM_RENDER_PROCESSES} render workers"
+    print(f"mocapd run --sim, {workers_of}, per 8-camera frame set (messages aside; CPU "
           f"time): {batch_s * 1e3:.2f} ms rendering each worker's cameras in one batch, {singly_s * 1e3:.2f} ms one at "
           f"a time ({batch_s / singly_s:.2f}x; {batch_s * 200 * 100:.0f}% of one core at 200 Hz)")
 

@@ -44,10 +44,11 @@ SIM_WALK_RATE_HZ = 50.0
 """Below this rate the simulated subject walks proportionally slower (``SimSpec.walk_speed``), so that it moves no
 further between two frames than at this rate: tracking a walk needs 50 Hz or more, and the simulator keeps up with
 fewer on a small machine."""
-SIM_FRAME_BUFFERS = 8
-"""Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do: enough
-for a camera thread to fall 80 ms behind at 100 Hz without losing a frame (with 4, a 40 s run at 100 Hz lost 189
-frames to the machine's hiccups; with 8, none)."""
+SIM_FRAME_BUFFERS = 16
+"""Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do (the
+Aravis driver's default is 16 too): enough for a camera thread to fall 80 ms behind at 200 Hz without losing a frame
+(with 4, a 40 s run at 100 Hz lost 189 frames to the machine's hiccups; with 8, none; at 200 Hz, four 30 s runs
+alternated with 8 and 16 sent 2-992 frame sets out with a camera missing with 8, 0-496 with 16)."""
 SIM_RENDER_PROCESSES = 1
 """The simulated cameras' frames are rendered by this many worker processes (``SimSpec.render_processes``), as a
 real camera's are made outside the daemon's interpreter. One: it computes each instant's truth once for all the
