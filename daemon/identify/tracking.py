@@ -157,6 +157,9 @@ class Tracker:
         slot = np.arange(len(by_rank)) - np.repeat(np.cumsum(per_marker) - per_marker, per_marker)
         self._marker_rows[self._row_marker[by_rank], slot] = by_rank
         self._has_row = self._marker_rows >= 0
+        self._on_segment = self._has_row.any(axis=1)
+        self._marker_segments = np.where(self._has_row, self._row_segment[self._marker_rows], len(rows))
+        """(M, k) the segments carrying each marker; ``len(rows)`` (no segment) pads."""
         self._pose = self._no_pose()
         self._previous = self._no_pose()
         self._last_origin = np.full((len(self._segments), 3), np.nan)
@@ -232,10 +235,9 @@ class Tracker:
             if free.any():
                 taken = self._reidentify(point, X, pose, free)
                 found = self._reacquire(point, X, pose, free)
-                if found.any():                     # the segments found again place their other markers
-                    pose = self._fit(_at(X, point))[0]
-                    taken |= found | self._reidentify(point, X, pose, free)
-                if taken.any():
+                if taken.any() or found.any():
+                    pose, departure = self._fit(_at(X, point))
+                if found.any() and self._reidentify(point, X, pose, free).any():    # placed by the new poses
                     pose, departure = self._fit(_at(X, point))
             self._release_unconfirmed(point, pose)
             self._learn(departure)
@@ -299,8 +301,8 @@ class Tracker:
     def _release_unconfirmed(self, point: np.ndarray, pose: Pose) -> None:
         """Release from ``point`` (in place) the markers labelled after frames unseen by their own motion alone:
         every segment carrying them is without a pose, so nothing but their coasting placed them."""
-        posed = _posed(pose)[self._row_segment[self._marker_rows]] & self._has_row        # (M, k)
-        unconfirmed = (point >= 0) & (self.age > 0) & self._has_row.any(axis=1) & ~posed.any(axis=1)
+        posed = np.append(_posed(pose), False)[self._marker_segments]                    # (M, k)
+        unconfirmed = (point >= 0) & (self.age > 0) & self._on_segment & ~posed.any(axis=1)
         point[unconfirmed] = -1
 
     def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
