@@ -32,11 +32,9 @@ _NO_FAULT = [1.0] * 4
 
 @dataclasses.dataclass(frozen=True)
 class Exposure:
-    """What the simulator knows of one frame: its session time, the pulse that fired it (None in free run), and
-    whether a buffer was free for it (:class:`~mocapd.sim.pulses.Tap`)."""
+    """What the simulator knows of one frame: its session time and the pulse that fired it (None in free run)."""
     t_s: float
     pulse: int | None
-    kept: bool = True
 
 
 class SimCamera(Camera):
@@ -108,7 +106,8 @@ class SimCamera(Camera):
     # --- frames --------------------------------------------------------------------------------------------------
 
     def _next_exposure(self, timeout_s: float) -> tuple[float, int | None, bool]:
-        """The next exposure's session time, pulse and whether a buffer was free for it (as :class:`Exposure`)."""
+        """The next exposure's session time, pulse (None in free run) and whether a buffer was free for it
+        (:class:`~mocapd.sim.pulses.Tap`)."""
         mode = self.settings.trigger_mode
         try:
             if mode is TriggerMode.EXTERNAL:

@@ -126,13 +126,8 @@ def closest_approach_sq(*, a, b, c, e, f, rr) -> np.ndarray:
     with ``r = p0 − q0`` (arrays broadcast together; Ericson, *Real-Time Collision Detection*, 5.1.9)."""
     denom = a * e - b * b
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = _unit_interval(np.where(denom > 1e-9 * a * e, (b * f - c * e) / denom, 0.0))   # the lines' closest
+        s = np.clip(np.where(denom > 1e-9 * a * e, (b * f - c * e) / denom, 0.0), 0.0, 1.0)   # the lines' closest
         t = (b * s + f) / e
-        t_in = _unit_interval(t)
-        s = np.where(t_in != t, _unit_interval((t_in * b - c) / a), s)    # t off the segment: s for its end
+        t_in = np.clip(t, 0.0, 1.0)
+        s = np.where(t_in != t, np.clip((t_in * b - c) / a, 0.0, 1.0), s)    # t off the segment: s for its end
     return rr + s * (s * a + 2 * (c - t_in * b)) + t_in * (t_in * e - 2 * f)
-
-
-def _unit_interval(x: np.ndarray) -> np.ndarray:
-    """``x`` clipped to [0, 1] (NaN stays NaN)."""
-    return np.minimum(np.maximum(x, 0.0), 1.0)

@@ -290,9 +290,9 @@ class SimWorld:
             worn = self.wand.shown(t_s)
         else:
             worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
-        rig = [self.cameras[i] for i in cameras]
-        proj = np.stack([c.project(markers) for c in rig])                      # (C, M, 2)
-        depth = np.stack([c.depth_mm(markers) for c in rig])                    # (C, M)
+        models = [self.cameras[i] for i in cameras]
+        proj = np.stack([c.project(markers) for c in models])                      # (C, M, 2)
+        depth = np.stack([c.depth_mm(markers) for c in models])                    # (C, M)
         focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):
             diameters = np.where(depth > 0, focal * self.spec.marker_diameter_mm / depth, np.nan)

@@ -134,7 +134,8 @@ def test_many_large_spots_are_drawn_with_their_shot_noise_deterministically():
                                                                                                     150.0))
               for _ in range(2)]                       # more patch pixels than the shared shot noise buffer holds
     np.testing.assert_array_equal(frames[0], frames[1])
-    assert (frames[0][30:50, 30:50] > 120).all()
+    top = frames[0][30:50, 30:50]
+    assert (top > 120).all() and top.std() > 2.0          # shot noise 0.3·√150 ≈ 3.7 DN (0.9 without noise)
 
 
 def test_a_frame_pool_gives_back_the_background_its_spots_covered():
