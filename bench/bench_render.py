@@ -17,7 +17,7 @@ import numpy as np
 from mocapd.daemon.run import SIM_FRAME_BUFFERS, SIM_RENDER_PROCESSES
 from mocapd.sim.render import SpotRenderer
 from mocapd.sim.world import RenderRequest, SimSpec, SimWorld
-from timing import median_s
+from timing import median_s, medians_s
 
 RUNS, FRAMES = 7, 200
 
@@ -72,25 +72,12 @@ def main() -> None:
         for each in workers:
             each.render_many([RenderRequest(c, t, 500.0, 0.0) for c in each.renders])
 
-    batch_s, singly_s = alternating_cpu_s([batches, lambda: [frame_set(each, each.renders) for each in workers]],
-                                          runs=2 * RUNS, calls=FRAMES // 2)
+    batch_s, singly_s = medians_s([batches, lambda: [frame_set(each, each.renders) for each in workers]],
+                                  runs=2 * RUNS, calls=FRAMES // 2, clock=time.thread_time)
     workers_of = "its render worker" if SIM_RENDER_PROCESSES == 1 else f"its {SIM_RENDER_PROCESSES} render workers"
     print(f"mocapd run --sim, {workers_of}, per 8-camera frame set (messages aside; CPU "
           f"time): {batch_s * 1e3:.2f} ms rendering each worker's cameras in one batch, {singly_s * 1e3:.2f} ms one at "
           f"a time ({batch_s / singly_s:.2f}x; {batch_s * 200 * 100:.0f}% of one core at 200 Hz)")
-
-
-def alternating_cpu_s(fns, *, runs: int, calls: int) -> list[float]:
-    """The median over ``runs`` rounds of each of ``fns``' mean CPU seconds (this thread's) per call over ``calls``
-    calls, the functions taking turns in each round: on a shared machine, each is measured under the same load."""
-    times = [[] for _ in fns]
-    for _ in range(runs):
-        for fn, out in zip(fns, times):
-            start = time.thread_time()
-            for _ in range(calls):
-                fn()
-            out.append((time.thread_time() - start) / calls)
-    return [float(np.median(t)) for t in times]
 
 
 if __name__ == "__main__":

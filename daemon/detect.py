@@ -50,8 +50,9 @@ from .errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
-_CENTROID_BYTES = 41
-"""Bytes per centroid in :func:`_blobscan.detect`'s result: u, v, area, diameter, roundness (float64), flags (uint8)."""
+_CENTROID_FLOATS = 5
+"""float64 per centroid in :func:`_blobscan.detect`'s result (u, v, area, diameter, roundness), then one uint8
+(flags)."""
 
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
@@ -138,10 +139,10 @@ def centroid_views(found: bytes) -> tuple[np.ndarray, ...]:
     a disk of that area (px), ``roundness`` (N,) float64 √(λ₂/λ₁) in [0, 1] and ``flags`` (N,) uint8 :class:`Flag`
     bits; the markers in the order their first pixel is met (row by row), then the positive-side halves of the merged
     blobs, then their other halves (NaN, NaN, 0 px where a blob had nothing to cut)."""
-    n = len(found) // _CENTROID_BYTES
-    fields = np.frombuffer(found, np.float64, 5 * n)
+    n = len(found) // (_CENTROID_FLOATS * 8 + 1)
+    fields = np.frombuffer(found, np.float64, _CENTROID_FLOATS * n)
     return (fields[:2 * n].reshape(n, 2), fields[2 * n:3 * n], fields[3 * n:4 * n], fields[4 * n:],
-            np.frombuffer(found, np.uint8, n, 40 * n))
+            np.frombuffer(found, np.uint8, n, fields.nbytes))
 
 
 def reflection_mask(frames: list[np.ndarray], *, threshold_dn: int = 40, grow_px: int = 3) -> np.ndarray:
