@@ -182,3 +182,47 @@ def test_the_frames_median_residual_is_numpys():
     for n in (1, 2, 3, 8, 9, 40):
         values = rng.exponential(size=n)
         assert correspond._median(values) == float(np.median(values))
+
+
+def claims(centroids_px, free, predictions_mm, gate_mm=None, radius_px=10.0):
+    """``_claim.claim`` for one camera (focal 1000 px, principal point (500, 500), at the origin looking along +Z,
+    1000×1000 px less a 4 px border): the centroid each prediction claims (−1: none)."""
+    P = np.array([[[1000.0, 0.0, 500.0, 0.0], [0.0, 1000.0, 500.0, 0.0], [0.0, 0.0, 1.0, 0.0]]])
+    uv = np.array([centroids_px], dtype=float)
+    gate = None if gate_mm is None else np.array(gate_mm, dtype=float)
+    out = correspond._claim.claim(uv, np.array([free]), np.array(predictions_mm, dtype=float), P, 3.5,
+                                  np.array([[995.5, 995.5]]), np.array([1000.0]), gate, radius_px)
+    return np.frombuffer(out, dtype=np.int64).tolist()
+
+
+def test_a_prediction_claims_its_nearest_centroid_only_when_it_is_that_centroids_nearest_and_within_its_gate():
+    at = lambda u, v, z=1000.0: [(u - 500.0) * z / 1000.0, (v - 500.0) * z / 1000.0, z]  # noqa: E731 (px → mm)
+    # A at 500 px, B at 503: both nearest to the centroid at 501, which is A's; B claims nothing, not even the
+    # centroid at 520, whose nearest prediction B is but which is not B's nearest. With the one at 501 taken, B
+    # claims the one at 520 (17 px away).
+    assert claims([[501, 500], [520, 500]], [True, True], [at(500, 500), at(503, 500)]) == [0, -1]
+    assert claims([[501, 500], [520, 500]], [False, True], [at(500, 500), at(503, 500)], radius_px=20) == [-1, 1]
+    # The gate is seen at the prediction's depth: 1 px off is within 2 mm at 1 m (2 px), not within 0.5 mm, and at
+    # 4 m 2 mm is 0.5 px. A NaN gate claims nothing; without gates every claim has the radius.
+    assert claims([[501, 500]], [True], [at(500, 500)], [2.0]) == [0]
+    assert claims([[501, 500]], [True], [at(500, 500)], [0.5]) == [-1]
+    assert claims([[501, 500]], [True], [at(500, 500, 4000.0)], [2.0]) == [-1]
+    assert claims([[501, 500]], [True], [at(500, 500)], [np.nan]) == [-1]
+    assert claims([[509, 500]], [True], [at(500, 500)], radius_px=10.0) == [0]
+    assert claims([[511, 500]], [True], [at(500, 500)], radius_px=10.0) == [-1]
+    # Equal distances: the first centroid, and the first prediction.
+    assert claims([[499, 500], [501, 500]], [True, True], [at(500, 500)]) == [0]
+    assert claims([[500, 500]], [True], [at(499, 500), at(501, 500)]) == [0, -1]
+    # Behind the camera, or outside the image less its border, a prediction claims nothing.
+    assert claims([[500, 500]], [True], [[0.0, 0.0, -1000.0]]) == [-1]
+    assert claims([[2, 500]], [True], [at(2, 500)]) == [-1]
+    assert claims([[4, 500]], [True], [at(4, 500)]) == [0]
+
+
+def test_claims_refuse_arrays_of_the_wrong_shape_or_type():
+    with pytest.raises(ValueError, match="shapes disagree"):
+        correspond._claim.claim(np.zeros((2, 3, 2)), np.ones((2, 4), bool), np.zeros((1, 3)), np.zeros((2, 3, 4)),
+                                0.0, np.zeros((2, 2)), np.ones(2), None, 1.0)
+    with pytest.raises(TypeError, match="uv must be a 3-D C-contiguous array of float64"):
+        correspond._claim.claim(np.zeros((2, 3, 2), np.float32), np.ones((2, 3), bool), np.zeros((1, 3)),
+                                np.zeros((2, 3, 4)), 0.0, np.zeros((2, 2)), np.ones(2), None, 1.0)

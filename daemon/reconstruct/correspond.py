@@ -4,7 +4,8 @@ Input: one frame set, the undistorted centroids of every camera (``Centroids.uv_
 calibration's camera order), and optionally the tracker's predictions for this frame ((L, 3) mm, NaN where a marker
 has none) with their uncertainty (L,) mm. Output (:class:`Markers3D`): the points (N, 3) mm, the centroid each
 camera contributed ((N, C), −1 where none), the camera count, the residuals (RMS px and mm/ray) of
-:mod:`.triangulate`, and which prediction found each point. Everything is vectorised over points and cameras.
+:mod:`.triangulate`, and which prediction found each point. Everything is vectorised over points and cameras; pass
+1, the usual case while tracking, is one call in C (:mod:`._claim`).
 
 1. **Predicted** (cheap, and the usual case while tracking). Each prediction is projected into every camera and
    claims the free centroid nearest to its projection, within its uncertainty projected at its depth, when it is
@@ -46,6 +47,7 @@ import numpy as np
 
 from .. import config
 from ..errors import CalibrationError
+from . import _claim
 from .triangulate import Triangulator
 
 if TYPE_CHECKING:
@@ -131,13 +133,14 @@ class Reconstructor:
         self.camera_ids = calibration.ids
         P = calibration.P
         self.n_cameras = len(P)
-        self._P = P
+        self._P = np.ascontiguousarray(P)
         self._linear = Triangulator(P, refine=False)
         self._triangulator = (Triangulator(P, max_iterations=settings.refine_steps) if settings.refine_steps
                               else self._linear)
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
-        self._hi_u, self._hi_v = (size - 0.5 - settings.border_px).T[:, :, None]    # (C, 1) each
+        self._hi = size - 0.5 - settings.border_px                                     # (C, 2) px
+        self._hi_u, self._hi_v = self._hi.T[:, :, None]                                # (C, 1) each
         self._focal = np.array([c.K[0, 0] for c in calibration.cameras])               # (C,) px
         self._Pt = P.reshape(-1, 4).T.copy()                                           # (4, 3C): X̃ → all h
         self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
@@ -253,24 +256,15 @@ class Reconstructor:
         """Ray sets (K, C) of the predictions that claimed two or more centroids, and their rows in
         ``predicted``; takes their centroids out of ``free``. In every camera a prediction claims the free centroid
         nearest to its projection, within its gate (``gate_mm`` (L,) projected at the prediction's depth, or
-        ``prediction_px``), when it is also the prediction projecting nearest to that centroid."""
+        ``prediction_px``), when it is also the prediction projecting nearest to that centroid (in C,
+        :mod:`._claim`: the numpy form's (C, K, n) distances cost more than the rest of the stage while tracking)."""
         origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
         if not len(origin):
             return np.zeros((0, self.n_cameras), int), origin
-        X = predicted[origin]
-        proj, inside = self._project(X)
-        d2 = self._distance2(proj, inside, uv, free)                                   # (C, K, n)
-        C, K, n = d2.shape
-        best = d2.argmin(axis=2)                                                        # (C, K)
-        cams = np.arange(C)[:, None]
-        mutual = d2.argmin(axis=1)[cams, best] == np.arange(K)
-        if gate_mm is None:
-            radius = np.full(best.shape, self.settings.prediction_px)
-        else:
-            depth = X @ self._P[:, 2, :3].T + self._P[:, 2, 3]                          # (K, C) mm
-            radius = (self._focal * np.asarray(gate_mm, dtype=float)[origin, None] / depth).T
-        near = d2[cams, np.arange(K), best] <= radius * radius
-        rays = np.where(mutual & near, best, -1).T
+        gate = None if gate_mm is None else np.ascontiguousarray(np.asarray(gate_mm, dtype=float)[origin])
+        claimed = _claim.claim(uv, free, predicted[origin], self._P, self._lo, self._hi, self._focal, gate,
+                               self.settings.prediction_px)
+        rays = np.frombuffer(claimed, dtype=np.int64).reshape(len(origin), self.n_cameras)
         found = (rays >= 0).sum(axis=1) >= 2
         rays, origin = rays[found], origin[found]
         self._take(free, rays)
