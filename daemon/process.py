@@ -74,6 +74,12 @@ class Processor:
         kinematics = None if self.model is None else self.model.process(labelled.positions_mm[None])
         return Result(frame_set, labelled, kinematics)
 
+    def predict(self) -> None:
+        """Make the next frame set's predictions now (:meth:`~.identify.tracking.Tracker.predict`), between two
+        frame sets: the worker does it once a set's messages are out, so that the next set's pose does not wait
+        for it. Without this call :meth:`process` makes them when it needs them."""
+        self.pipeline.tracker.predict()
+
     def start(self, frame_sets: Sequence[FrameSet], *, calibrate: bool, static: str = "") -> Subject:
         """Label the static pose in ``frame_sets`` (the subject standing still) without help and track on from it;
         with ``calibrate``, or without a subject, also calibrate the subject from them. CalibrationError (naming

@@ -159,6 +159,7 @@ def _messages(processor: Processor, publisher: Publisher, frame_set: tuple,
     for message in messages_of(processor.process(unpack(frame_set)), counters, mode=mode, recording=recording):
         publisher.publish(message)
         made.append(message)
+    processor.predict()
     return made
 
 

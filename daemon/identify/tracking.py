@@ -122,10 +122,10 @@ class Tracker:
         self._track_age = np.zeros(0, int)
         self._predicted = np.full((M, 3), np.nan)
         self._gate = np.full(M, np.nan)
-        self.prediction = np.zeros((0, 3))
-        """The last :meth:`predict`: (M + T, 3) mm, for the correspondence stage ..."""
-        self.prediction_gate_mm = np.zeros(0)
-        """... and how far (M + T,) mm the markers may be from it."""
+        self._prediction = np.zeros((0, 3))
+        self._prediction_gate_mm = np.zeros(0)
+        self._stale = False
+        """Whether a frame has been processed since the last :meth:`predict`."""
         self._segments: list[str] = []
         if subject is not None:
             self._use(subject)
@@ -187,9 +187,24 @@ class Tracker:
 
     # --- prediction -----------------------------------------------------------------------------------------------
 
+    @property
+    def prediction(self) -> np.ndarray:
+        """The predicted positions (M + T, 3) mm for the next frame (:meth:`predict`), for the correspondence
+        stage ..."""
+        return self.predict() if self._stale else self._prediction
+
+    @property
+    def prediction_gate_mm(self) -> np.ndarray:
+        """... and how far (M + T,) mm the markers may be from them."""
+        if self._stale:
+            self.predict()
+        return self._prediction_gate_mm
+
     def predict(self) -> np.ndarray:
         """The predicted positions (M + T, 3) mm for the next frame: the M labels in marker-set order, then the T
-        unlabelled trajectories; NaN where there is none."""
+        unlabelled trajectories; NaN where there is none. A frame's :meth:`process` leaves it to be made when it is
+        first needed (:attr:`prediction`, or the next frame's :meth:`process`): called between frames, it is off
+        the next frame's time, as the live worker does once a frame's messages are out."""
         s = self.settings
         coast = self.age <= s.coast_frames
         pred = np.where(coast[:, None], self.position + self.velocity * (self.age[:, None] + 1), np.nan)
@@ -201,9 +216,10 @@ class Tracker:
             gate = np.where(by_segment, s.gate_mm + 2 * spread, gate)
         self._predicted, self._gate = pred, gate
         tracks = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
-        self.prediction = np.concatenate([pred, tracks])
-        self.prediction_gate_mm = np.concatenate([gate, s.coast_gate_mm + s.coast_growth_mm * self._track_age])
-        return self.prediction
+        self._prediction = np.concatenate([pred, tracks])
+        self._prediction_gate_mm = np.concatenate([gate, s.coast_gate_mm + s.coast_growth_mm * self._track_age])
+        self._stale = False
+        return self._prediction
 
     def _extrapolated(self) -> Pose:
         """The segments' poses one frame on, at constant velocity (the current pose where the last is unknown)."""
@@ -226,7 +242,10 @@ class Tracker:
     # --- one frame ------------------------------------------------------------------------------------------------
 
     def process(self, markers: Markers3D) -> LabelledMarkers:
-        """Label one frame's points (module docstring), given the prediction of the last :meth:`predict`."""
+        """Label one frame's points (module docstring), given the prediction of the last :meth:`predict` (made now
+        if it is due)."""
+        if self._stale:
+            self.predict()
         X = markers.points_mm
         point = self._assign(markers)
         if self._segments:
@@ -248,7 +267,7 @@ class Tracker:
         measured = _at(X, point)
         self._update(measured)
         self._follow(X[unlabelled])
-        self.predict()
+        self._stale = True
         return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers)
 
     def _assign(self, markers: Markers3D) -> np.ndarray:
