@@ -158,3 +158,96 @@ def test_a_noisy_cloud_gets_the_least_squares_rotation(seed, n):
     measured = cloud @ Rotation.random(random_state=seed).as_matrix() + rng.normal(0, 2.0, (n, 3)) + [10.0, 20, 30]
     pose, residual = rigid.fit(cloud, measured[None])
     assert_no_nearby_rotation_fits_better(rng, cloud, measured, pose, residual)
+
+
+def kabsch(reference, measured):
+    """The independent check of :func:`rigid.fit`: the SVD solution (Kabsch; Söderkvist & Wedin) with its sign mended
+    to a proper rotation, batched with ``np.linalg.svd``. ``reference`` (N, 3), ``measured`` (F, N, 3) NaN where
+    unseen → R (F, 3, 3) GCS → LCS, O (F, 3) and the RMS residual (F,) over the seen markers."""
+    seen = np.isfinite(measured).all(axis=2)
+    w = seen / np.maximum(seen.sum(axis=1, keepdims=True), 1)                 # (F, N) weights summing to 1
+    p = np.where(seen[..., None], measured, 0.0)
+    c_ref, c_meas = w @ reference, np.einsum("fn,fni->fi", w, p)
+    q = reference[None] - c_ref[:, None]
+    d = np.where(seen[..., None], p - c_meas[:, None], 0.0)
+    U, _, Vt = np.linalg.svd(np.einsum("fn,fni,fnj->fij", w, q, d))           # Σ q dᵀ = U S Vᵀ; d ≈ Q q, Q = V Uᵀ
+    D = np.ones((len(U), 3))
+    D[:, 2] = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
+    R = (U * D[:, None, :]) @ Vt                                               # R = Qᵀ = U D Vᵀ
+    O = c_meas - np.einsum("fi,fij->fj", c_ref, R)
+    error = np.einsum("ni,fij->fnj", reference, R) + O[:, None] - p
+    residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error))
+    return R, O, residual
+
+
+def assert_fits_like_kabsch(cloud, measured, fitted):
+    pose, residual = rigid.fit(cloud, measured)
+    assert pose.valid.tolist() == fitted.tolist() and (np.isfinite(residual) == fitted).all()
+    R, O, expected = kabsch(cloud, measured[fitted])
+    np.testing.assert_allclose(pose.R[fitted], R, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pose.O[fitted], O, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(residual[fitted], expected, rtol=1e-9, atol=1e-9)
+    assert np.isnan(pose.R[~fitted]).all() and np.isnan(pose.O[~fitted]).all()
+
+
+def test_a_large_batch_matches_kabsch_with_noise_gaps_and_half_turns():
+    # 10 000 frames of 6 markers 1.5 m from the origin, 1 mm of noise, a third of them unseen at random (some frames
+    # see 0 to 2: no fit), a tenth of the frames half turns (the quaternion's w is 0) and a tenth mirrored (the SVD's
+    # best orthogonal fit is then a reflection, which Kabsch's sign mends). Far from the origin, O is within 1e-9 mm
+    # only if the moments are taken about the centroids.
+    rng = np.random.default_rng(7)
+    F, n = 10_000, 6
+    cloud = rng.uniform(-150, 150, size=(n, 3)) + [400.0, -900, 1200]
+    turns = Rotation.random(F, random_state=7).as_rotvec()
+    axes = turns[: F // 10] / np.linalg.norm(turns[: F // 10], axis=1)[:, None]
+    turns[: F // 10] = axes * np.pi
+    R = Rotation.from_rotvec(turns).as_matrix()
+    mirror = np.ones((F, 1, 3))
+    mirror[F // 10: F // 5, :, 2] = -1.0
+    measured = (cloud * mirror) @ R + rng.uniform(-2000, 2000, size=(F, 1, 3)) + rng.normal(0, 1.0, (F, n, 3))
+    measured[rng.random((F, n)) < 0.35] = np.nan
+    measured[::97, 0, 2] = np.nan                                              # one coordinate lost: unseen too
+    seen = np.isfinite(measured).all(axis=2).sum(axis=1)
+    assert {0, 1, 2} <= set(seen.tolist())
+    assert_fits_like_kabsch(cloud, measured, seen >= 3)
+    exact = cloud @ R[: F // 10] + 5.0                                         # the half turns, without noise
+    pose, residual = rigid.fit(cloud, exact)
+    np.testing.assert_allclose(pose.R, R[: F // 10], rtol=0, atol=1e-12)
+    assert np.all(residual < 1e-9)
+
+
+def test_min_markers_below_three_still_needs_three():
+    cloud = np.array([[0.0, 0, 0], [80, 0, 0], [0, 90, 0], [10, 20, 70]])
+    measured = np.repeat(cloud[None], 4, axis=0)
+    for f in range(3):
+        measured[f, f + 1:] = np.nan                                          # 1, 2 and 3 markers seen
+    measured[3] = np.nan
+    pose, residual = rigid.fit(cloud, measured, min_markers=1)
+    assert pose.valid.tolist() == [False, False, True, False]
+    assert np.isnan(residual).tolist() == [True, True, False, True]
+
+
+@pytest.mark.parametrize("side", [-1, 1])
+def test_the_collinear_threshold_on_both_sides(side):
+    # Four markers along x whose RMS distance from their best-fit line (the x axis: Σ x y = 0) is exactly a.
+    a = rigid.COLLINEAR_MM * (1 + side * 1e-6)
+    line = np.array([[-90.0, a, 0], [-30, -a, 0], [30, -a, 0], [90, a, 0]]) + [300.0, -40, 25]
+    R = Rotation.random(20, random_state=5).as_matrix()
+    measured = line @ R + [[[10.0, 20, 30]]]
+    assert_fits_like_kabsch(line, measured, np.full(20, side > 0))
+
+
+def test_fit_names_bad_shapes_and_a_reference_that_is_not_finite():
+    cloud = np.zeros((4, 3))
+    with pytest.raises(ValueError, match=r"measured \(F, N, 3\).*\(4, 3\) and \(4, 3\)"):
+        rigid.fit(cloud, cloud)                                               # one frame without its axis
+    with pytest.raises(ValueError, match=r"\(4, 3\) and \(2, 5, 3\)"):
+        rigid.fit(cloud, np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match=r"\(4, 2\)"):
+        rigid.fit(cloud[:, :2], np.zeros((2, 4, 2)))
+    bad = cloud.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="reference marker 2 is not finite"):
+        rigid.fit(bad, np.zeros((1, 4, 3)))
+    pose, residual = rigid.fit(cloud, np.zeros((0, 4, 3)))
+    assert pose.R.shape == (0, 3, 3) and pose.O.shape == (0, 3) and residual.shape == (0,)

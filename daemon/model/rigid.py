@@ -16,6 +16,8 @@ import dataclasses
 
 import numpy as np
 
+from . import _rigidfit
+
 COLLINEAR_MM = 2.0
 """Markers whose RMS distance from their best-fit line is below this (mm) fix no rotation about that line: a fit to
 them is refused."""
@@ -86,37 +88,6 @@ def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
 _SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
 
 
-def _horn_tables() -> tuple[np.ndarray, np.ndarray]:
-    """The linear maps of :func:`fit`: ``S.reshape(9) @ H`` (16,) is Horn's symmetric matrix N (4, 4) of
-    ``S = Σ q pᵀ`` (q in the LCS, p in the GCS), whose top eigenvector is the unit quaternion ``[w, x, y, z]`` of the
-    rotation Q maximising ``Σ p · Q q``; and ``(u uᵀ).reshape(16) @ T`` (9,) is ``Qᵀ``, the seed's R, of the unit
-    quaternion u."""
-    H = np.zeros((3, 3, 4, 4))
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        H[i, i, 0, 0] = 1.0                                                   # N00 = Sxx + Syy + Szz
-        H[i, i, 1 + i, 1 + i], H[j, j, 1 + i, 1 + i], H[k, k, 1 + i, 1 + i] = 1.0, -1.0, -1.0   # Nii = Sii − Sjj − Skk
-        for a, b in ((0, 1 + i), (1 + i, 0)):                                 # N0i = Sjk − Skj
-            H[j, k, a, b], H[k, j, a, b] = 1.0, -1.0
-        for a, b in ((1 + i, 1 + j), (1 + j, 1 + i)):                         # Nij = Sij + Sji
-            H[i, j, a, b] = H[j, i, a, b] = 1.0
-    T = np.zeros((4, 4, 3, 3))                                                # Q from u = (w, x, y, z), then R = Qᵀ
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        T[0, 0, i, i] = T[1 + i, 1 + i, i, i] = 1.0                           # Qii = w² + i² − j² − k²
-        T[1 + j, 1 + j, i, i] = T[1 + k, 1 + k, i, i] = -1.0
-        T[1 + i, 1 + j, j, i] = T[1 + j, 1 + i, j, i] = 1.0                   # Qij = 2 (i j − w k), so R_ji
-        T[0, 1 + k, j, i] = T[1 + k, 0, j, i] = -1.0
-        T[1 + i, 1 + j, i, j] = T[1 + j, 1 + i, i, j] = 1.0                   # Qji = 2 (i j + w k), so R_ij
-        T[0, 1 + k, i, j] = T[1 + k, 0, i, j] = 1.0
-    return H.reshape(9, 16), T.reshape(16, 9)
-
-
-_HORN, _ROTATION = _horn_tables()
-_ONES = np.ones(3)
-"""``points @ _ONES`` is not finite where a point (..., 3) has a coordinate that is not."""
-
-
 def unit(v: np.ndarray) -> np.ndarray:
     """``(..., 3)`` → unit vectors along the last axis; zero-length or NaN vectors give NaN."""
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -128,40 +99,23 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     """Least-squares rigid fit of a marker cluster, batched over frames (Horn 1987's closed form by unit quaternions:
     the optimum of Söderkvist & Wedin 1993's SVD, always a proper rotation).
 
-    ``reference`` ``(N, 3)`` mm: the markers in the LCS. ``measured`` ``(F, N, 3)`` mm: the same markers in the GCS,
-    NaN where unseen. Finds, per frame, ``R`` and ``O`` minimising ``Σ |Rᵀ p'_m + O − p_m|²`` over the visible
-    markers, with ``det R = +1``. Returns the :class:`Pose` and the RMS residual ``(F,)`` mm. A frame with fewer than
-    ``min_markers`` visible markers, or with visible markers that are (nearly) collinear (:data:`COLLINEAR_MM`),
-    gets a NaN pose and a NaN residual.
+    ``reference`` ``(N, 3)`` mm: the markers in the LCS (finite). ``measured`` ``(F, N, 3)`` mm: the same markers in
+    the GCS, NaN where unseen. Finds, per frame, ``R`` and ``O`` minimising ``Σ |Rᵀ p'_m + O − p_m|²`` over the
+    visible markers, with ``det R = +1``. Returns the :class:`Pose` and the RMS residual ``(F,)`` mm. A frame with
+    fewer than ``min_markers`` (and 3) visible markers, or with visible markers that are (nearly) collinear (their
+    RMS distance from their best-fit line, from the eigenvalues of their centred scatter ``Σ q qᵀ``, below
+    :data:`COLLINEAR_MM`), gets a NaN pose and a NaN residual.
+
+    Per frame: the visible markers' centroids are taken out, and the top eigenvector of Horn's symmetric 4×4 matrix
+    of ``Σ q pᵀ`` (q in the LCS, p in the GCS, both centred) is the unit quaternion of ``Rᵀ``. The loop over frames
+    is in C (``_rigidfit.c``, one pass, the 3×3 and 4×4 eigenproblems by cyclic Jacobi, without the interpreter
+    lock): the daemon fits 8 segments twice per frame set, where NumPy's many small calls on a handful of markers
+    cost more than the arithmetic.
     """
-    ref = np.asarray(reference, dtype=float)
-    meas = np.asarray(measured, dtype=float)
-    seen = np.isfinite(meas @ _ONES)                                          # (F, N)
-    w = seen.astype(float)
-    count = w.sum(axis=1)                                                     # (F,)
-    per = 1.0 / np.maximum(count, 1.0)                                        # no marker seen: centroids 0
-    safe = np.where(seen[..., None], meas, 0.0)
-    c_meas = (w[:, None] @ safe)[:, 0] * per[:, None]                         # (F, 3)
-    c_ref = (w @ ref) * per[:, None]                                          # (F, 3)
-    q = (ref - c_ref[:, None]) * w[..., None]                                 # (F, N, 3) centred LCS, 0 where unseen
-    # Σ q qᵀ and Σ q pᵀ in one product; p need not be centred, as Σ q = 0.
-    moments = np.swapaxes(q, 1, 2) @ np.concatenate([q, safe], axis=2)        # (F, 3, 6)
-    # One batched symmetric eigenproblem answers both questions. Horn's 4×4 matrix of Σ q pᵀ: its top eigenvector is
-    # the quaternion of the best rotation (a proper one, with no reflection to mend). Σ q qᵀ, padded to 4×4: its
-    # eigenvalues are its own three and 0, and the markers' RMS distance from their best-fit line is
-    # √((λ₀ + λ₁) / count), the three less the largest.
-    F = len(q)
-    problems = np.zeros((2, F, 4, 4))
-    problems[0] = (moments[:, :, 3:].reshape(F, 9) @ _HORN).reshape(F, 4, 4)
-    problems[1, :, :3, :3] = moments[:, :, :3]
-    values, vectors = np.linalg.eigh(problems)
-    off_line2 = (values[1].sum(axis=1) - values[1, :, 3]) * per
-    bad = (count < max(min_markers, 3)) | ~(off_line2 >= COLLINEAR_MM ** 2)
-    best = vectors[0, :, :, 3]                                               # (F, 4) unit quaternions w, x, y, z
-    rot = ((best[:, :, None] * best[:, None, :]).reshape(F, 16) @ _ROTATION).reshape(F, 3, 3)
-    origin = c_meas - (c_ref[:, None] @ rot)[:, 0]
-    rot[bad] = np.nan
-    origin[bad] = np.nan
-    error = ref @ rot + origin[:, None] - safe                                # (F, N, 3) where seen
-    residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error) * per)    # NaN where there is no fit
-    return Pose(rot, origin), residual
+    ref = np.ascontiguousarray(reference, dtype=float)
+    meas = np.ascontiguousarray(measured, dtype=float)
+    if ref.ndim != 2 or ref.shape[1] != 3 or meas.ndim != 3 or meas.shape[1:] != ref.shape:
+        raise ValueError(f"fit: reference must be (N, 3) and measured (F, N, 3) mm, not {ref.shape} and {meas.shape}")
+    F = len(meas)
+    out = np.frombuffer(_rigidfit.fit(ref, meas, min_markers, COLLINEAR_MM))        # R, O, residual, field by field
+    return Pose(out[:9 * F].reshape(F, 3, 3), out[9 * F:12 * F].reshape(F, 3)), out[12 * F:]
