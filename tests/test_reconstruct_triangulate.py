@@ -132,10 +132,8 @@ def test_damped_steps_converge_from_a_poor_start():
     P, xyz, uv = noisy_scene(5, 3, 50, 0.5)
     triangulator = Triangulator(P, max_iterations=100, tol=1e-9)
     optimum = triangulator.process(uv).points_mm
-    u, v = uv[..., 0], uv[..., 1]
-    start = (optimum + np.random.default_rng(0).normal(0, 300, optimum.shape)).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X, _ = triangulator._refine(start, u, v, np.ones_like(u))
+    start = optimum + np.random.default_rng(0).normal(0, 300, optimum.shape)
+    X = triangulator._solve(uv, start)[0][:3]
     np.testing.assert_allclose(X.T, optimum, atol=1e-6)
 
 
@@ -165,12 +163,14 @@ def test_scale_of_the_camera_matrices_only_weights_the_linear_solution():
                   ).max() > 1e-3
 
 
-def test_large_inputs_are_processed_in_blocks():
+def test_large_inputs_equal_their_parts():
+    """The points of one call are those of calls on its parts (strided views of it)."""
     P, xyz, uv = noisy_scene(8, 3, 1000, 0.0)
-    whole = Triangulator(P, block=100_000).process(uv)
-    blocks = Triangulator(P, block=64).process(uv)
-    np.testing.assert_array_equal(blocks.points_mm, whole.points_mm)
-    np.testing.assert_array_equal(blocks.n_cameras, whole.n_cameras)
+    triangulator = Triangulator(P)
+    whole = triangulator.process(uv)
+    parts = [triangulator.process(uv[:, i:i + 64]) for i in range(0, 1000, 64)]
+    np.testing.assert_array_equal(np.concatenate([p.points_mm for p in parts]), whole.points_mm)
+    np.testing.assert_array_equal(np.concatenate([p.n_cameras for p in parts]), whole.n_cameras)
 
 
 def test_calibration_with_distortion_undistorts_first():
@@ -226,3 +226,171 @@ def test_caliscope_detections_triangulate_and_reproject_under_a_pixel(source):
     medians = np.nanmedian(error, axis=1)
     assert np.all(medians < 1.0), medians
     assert np.nanmedian(result.ray_mm) < 1.0  # mm/ray, with the cameras 1–1.5 m from the board
+
+
+def per_point_gauss_newton(P: np.ndarray, uv: np.ndarray, start: np.ndarray, steps: int):
+    """A reference, point by point: ``steps`` Gauss–Newton steps on the reprojection error of each point from
+    ``start`` (N, 3), a step that increases the cost undone and damped (the normal matrix's diagonal times 1 + d, d
+    0.1 d after a step taken, max(10 d, 1e-3) after one undone). The points (N, 3), NaN where fewer than two cameras
+    see them, and whether a first step was undone (N,)."""
+    X, undone = np.array(start, dtype=float), np.zeros(len(start), bool)
+    for n in range(len(X)):
+        seen = np.isfinite(uv[:, n]).all(axis=1)
+        if seen.sum() < 2:
+            X[n] = np.nan
+            continue
+        Ps, observed = P[seen], uv[seen, n]
+
+        def residuals(x):
+            h = Ps[:, :, :3] @ x + Ps[:, :, 3]
+            return (h[:, :2] / h[:, 2:] - observed).ravel()
+
+        damping = 0.0
+        for step in range(steps):
+            h = Ps[:, :, :3] @ X[n] + Ps[:, :, 3]
+            J = ((Ps[:, :2, :3] - (h[:, :2] / h[:, 2:])[:, :, None] * Ps[:, 2:, :3]) / h[:, 2:, None]).reshape(-1, 3)
+            r = residuals(X[n])
+            A = J.T @ J
+            A[np.diag_indices(3)] *= 1 + damping
+            candidate = X[n] + np.linalg.solve(A, -J.T @ r)
+            if np.sum(residuals(candidate) ** 2) <= r @ r:
+                X[n], damping = candidate, 0.1 * damping
+            else:
+                damping = max(10 * damping, 1e-3)
+                undone[n] |= step == 0
+    return X, undone
+
+
+def ray_distances(P: np.ndarray, uv: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(C, N): the distance from each point X (N, 3) to each camera's ray through its observation uv (C, N, 2),
+    from the camera centre and the ray's direction (P's left 3×3 block), without K; NaN where unseen."""
+    distances = []
+    for c in range(len(P)):
+        centre = -np.linalg.solve(P[c, :, :3], P[c, :, 3])
+        direction = np.linalg.solve(P[c, :, :3], np.column_stack([uv[c], np.ones(uv.shape[1])]).T).T
+        distances.append(np.linalg.norm(np.cross(X - centre, direction), axis=1) / np.linalg.norm(direction, axis=1))
+    return np.array(distances)
+
+
+@pytest.mark.parametrize("n_cameras, skew", [(2, False), (5, True)])
+def test_refinement_steps_are_those_of_a_per_point_reference(n_cameras, skew):
+    """Step by step, from starts up to metres off (where some first steps overshoot and are undone), the refined
+    points, their RMS residuals and ray distances are those of a per-point Gauss–Newton in numpy. With skewed K."""
+    rng = np.random.default_rng(10 + n_cameras)
+    P = np.stack([c.P for c in random_rig(rng, n_cameras, skew=skew)])
+    xyz = random_points(rng, 3000)
+    uv = pinhole(P, xyz) + rng.normal(0, 0.5, (n_cameras, 3000, 2))
+    start = xyz + rng.normal(0, 2500, xyz.shape)
+    depth = np.einsum("cj,nj->cn", P[:, 2, :3], start) + P[:, 2, 3:]
+    near = depth.min(axis=0) > 1500  # starts 1.5 m or more in front of every camera: no step crosses one
+    uv, start = uv[:, near][:, :400], start[near][:400]
+    if n_cameras > 2:
+        uv[rng.random(uv.shape[:2]) < 0.3] = np.nan  # 0 to 5 cameras a point; fewer than 2 is NaN
+    seen = np.isfinite(uv[..., 0]).sum(axis=0)
+    for steps in (1, 2, 4):  # (more, and the converged points' steps are accepted or not by the cost's rounding)
+        triangulator = Triangulator(P, max_iterations=steps, tol=0.0)  # no early stop: every point takes its steps
+        out, n_cameras_seen = triangulator._solve(uv, start)
+        X, rms, ray = out[:3].T, out[3], out[4]
+        reference, undone = per_point_gauss_newton(P, uv, start, steps)
+        np.testing.assert_array_equal(n_cameras_seen, seen)
+        assert np.isnan(X[seen < 2]).all() and np.isnan(rms[seen < 2]).all() and np.isnan(ray[seen < 2]).all()
+        ok = seen >= 2
+        np.testing.assert_allclose(X, reference, rtol=0, atol=1e-8)
+        error = np.linalg.norm(pinhole(P, reference[ok]) - uv[:, ok], axis=-1)
+        np.testing.assert_allclose(rms[ok], np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
+        np.testing.assert_allclose(ray[ok], np.nanmean(ray_distances(P, uv[:, ok], reference[ok]), axis=0), rtol=1e-9)
+        assert undone.sum() >= 10  # damped steps were taken
+        if steps == 1:
+            np.testing.assert_array_equal(X[undone], start[undone])
+
+
+@pytest.mark.parametrize("skew", [False, True])
+def test_without_steps_the_start_is_the_inhomogeneous_least_squares_solution(skew):
+    """max_iterations=0: X₀, the least-squares solution of the DLT equations in X (the start of the refinement),
+    with its residuals; points seen by 0 to 6 cameras."""
+    rng = np.random.default_rng(12)
+    P = np.stack([c.P for c in random_rig(rng, 6, skew=skew)])
+    xyz = random_points(rng, 300)
+    uv = pinhole(P, xyz) + rng.normal(0, 1.0, (6, 300, 2))
+    k = rng.integers(0, 7, 300)
+    uv[np.argsort(rng.random((6, 300)), axis=0) >= k] = np.nan
+    result = Triangulator(P, max_iterations=0).process(uv)
+    np.testing.assert_array_equal(result.n_cameras, k)
+    assert np.isnan(result.points_mm[k < 2]).all() and np.isnan(result.ray_mm[k < 2]).all()
+    reference = np.full((300, 3), np.nan)
+    for n in np.flatnonzero(k >= 2):
+        seen = np.isfinite(uv[:, n, 0])
+        rows = (uv[seen, n, :, None] * P[seen, 2, None, :] - P[seen, :2]).reshape(-1, 4)
+        reference[n] = np.linalg.lstsq(rows[:, :3], -rows[:, 3], rcond=None)[0]
+    np.testing.assert_allclose(result.points_mm, reference, rtol=1e-12, atol=0)
+    ok = k >= 2
+    error = np.linalg.norm(pinhole(P, reference[ok]) - uv[:, ok], axis=-1)
+    np.testing.assert_allclose(result.rms_px[ok], np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
+    np.testing.assert_allclose(result.ray_mm[ok], np.nanmean(ray_distances(P, uv[:, ok], reference[ok]), axis=0),
+                               rtol=1e-9)
+
+
+def test_the_points_stop_together():
+    """The refinement stops after the first iteration in which no point's step exceeds ``tol``: every point has
+    then taken the same number of steps, those near their optimum as many as those that started far from it."""
+    P, xyz, uv = noisy_scene(13, 4, 200, 0.5, unseen=0.2)
+    start = xyz + np.random.default_rng(13).normal(0, 300, xyz.shape) * (np.arange(200) % 2)[:, None]
+    stepped = [Triangulator(P, max_iterations=k, tol=0.0)._solve(uv, start)[0] for k in range(1, 9)]
+    taken = {}
+    for tol in (1e9, 1.0, 1e-6):
+        out = Triangulator(P, max_iterations=8, tol=tol)._solve(uv, start)[0]
+        taken[tol] = [k for k, s in enumerate(stepped, 1) if np.array_equal(out, s, equal_nan=True)]
+    assert taken[1e9] == [1]
+    assert 1 < min(taken[1.0]) < min(taken[1e-6]) < 8, taken
+
+
+def test_bad_types_and_arguments():
+    P = noisy_scene(0, 2, 1, 0.0)[0]
+    for points2d in (np.zeros((2, 1, 2), complex), np.full((2, 1, 2), "1")):
+        with pytest.raises(CalibrationError, match="expected real numbers"):
+            triangulate(points2d, P)
+    with pytest.raises(ValueError, match="max_iterations must be a whole number >= 0"):
+        Triangulator(P, max_iterations=-1)
+    with pytest.raises(ValueError, match="tol must be a number >= 0"):
+        Triangulator(P, tol=np.nan)
+
+
+def test_the_c_solve_checks_its_buffers():
+    """The C function checks what the wrapper hands it, and names the argument at fault."""
+    from mocapd.daemon.reconstruct import _triangulate
+
+    triangulator = Triangulator(noisy_scene(0, 3, 1, 0.0)[0])
+    cameras, uv, out, counts = triangulator._cameras, np.zeros((3, 4, 2)), np.empty((5, 4)), np.empty(4, np.int64)
+    assert _triangulate.solve(uv, cameras, out, counts, False, 1, 1e-3) == 0
+    bad = [
+        (dict(points2d=uv.astype(np.float32)), TypeError, "points2d must be a .C, N, 2. array of float64"),
+        (dict(points2d=uv[..., :1]), ValueError, r"points2d must be .*not of shape \(3, 4, 1\)"),
+        (dict(cameras=cameras[:2]), ValueError, r"cameras must be .*not of shape \(2, 18\)"),
+        (dict(cameras=cameras[:, ::2]), ValueError, "contiguous"),
+        (dict(out=np.empty((4, 5))), ValueError, r"out must be .*\(5, N\).*not of shape \(4, 5\)"),
+        (dict(out=np.empty((5, 4), np.float32)), TypeError, "out must be"),
+        (dict(counts=np.empty(4)), TypeError, "counts must be .* int64"),
+        (dict(counts=np.empty(3, np.int64)), ValueError, r"counts must be .*not of shape \(3\)"),
+        (dict(start=np.zeros((4, 2))), ValueError, r"start must be .*not of shape \(4, 2\)"),
+        (dict(start=np.zeros((4, 3)), homogeneous=True), ValueError, "homogeneous must be false"),
+        (dict(max_iterations=-1), ValueError, "max_iterations must be >= 0"),
+        (dict(tol=np.nan), ValueError, "tol must be a number >= 0"),
+    ]
+    for change, error, message in bad:
+        arguments = dict(points2d=uv, cameras=cameras, out=out, counts=counts, homogeneous=False, max_iterations=1,
+                         tol=1e-3) | change
+        with pytest.raises(error, match=message):
+            _triangulate.solve(**arguments)
+    read_only = np.empty((5, 4))
+    read_only.flags.writeable = False
+    with pytest.raises((BufferError, ValueError)):
+        _triangulate.solve(uv, cameras, read_only, counts, False, 1, 1e-3)
+
+
+def test_the_solve_lets_other_threads_run():
+    """While one thread triangulates many points, another runs Python: the C solve holds no interpreter lock."""
+    from test_detect_blobscan import assert_runs_without_the_lock
+
+    P, _, uv = noisy_scene(14, 8, 100_000, 0.5)
+    triangulator = Triangulator(P, max_iterations=3, tol=0.0)
+    assert_runs_without_the_lock(lambda: triangulator.process(uv), 4)
