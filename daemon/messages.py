@@ -93,10 +93,16 @@ def _cameras_of(camera_ids: tuple[str, ...], code: int) -> tuple[str, ...]:
 def _dump(obj: dict[str, Any]) -> bytes:
     """``obj`` with the :data:`SCHEMA_VERSION` as compact JSON (orjson: a tenth of the time of :mod:`json` for a pose
     or a markers message; keys that are not strings are written as :mod:`json` writes them). ValueError for a float
-    that is not finite (:func:`_refuse_non_finite`): the builders turn NaN into None where the protocol allows it."""
+    that is not finite (:func:`_refuse_non_finite`, looked for only in a message whose JSON has a null, as orjson
+    writes them): the builders turn NaN into None where the protocol allows it."""
     message = {"schema_version": SCHEMA_VERSION, **obj}
-    _refuse_non_finite(message)
-    return orjson.dumps(message, default=_plain, option=orjson.OPT_NON_STR_KEYS)
+    try:
+        out = orjson.dumps(message, default=_plain, option=orjson.OPT_NON_STR_KEYS)
+    except TypeError as e:                                    # what _plain refused, in its words
+        raise (e.__cause__ or e) from None
+    if b"null" in out:                  # orjson writes NaN and infinity as null: a message without one holds neither
+        _refuse_non_finite(message)
+    return out
 
 
 def _refuse_non_finite(obj: Any) -> None:
