@@ -1,5 +1,5 @@
 """Batched triangulation: noiseless recovery, agreement with the per-point SVD and cv2, the refinement against
-scipy's least squares, residuals, unseen points, distortion, real data (caliscope)."""
+scipy's least squares, residuals, unseen points, distortion, real data (caliscope); outlier rays dropped."""
 
 from __future__ import annotations
 
@@ -9,14 +9,16 @@ import cv2
 import numpy as np
 import pytest
 import scipy.optimize
-from calibration_support import FIXTURES, pinhole, random_points, random_rig
+from calibration_support import CENTRE_MM, FIXTURES, pinhole, random_points, random_rig
 from conftest import shared_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocapd.daemon.calibration import importers
 from mocapd.daemon.calibration.calfile import Calibration
+from mocapd.daemon.calibration.cameras import look_at
 from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.reconstruct import triangulate as triangulate_module
 from mocapd.daemon.reconstruct.triangulate import Triangulator, triangulate
 
 
@@ -394,3 +396,154 @@ def test_the_solve_lets_other_threads_run():
     P, _, uv = noisy_scene(14, 8, 100_000, 0.5)
     triangulator = Triangulator(P, max_iterations=3, tol=0.0)
     assert_runs_without_the_lock(lambda: triangulator.process(uv), 4)
+
+
+def ring(n_cameras: int) -> np.ndarray:
+    """P (C, 3, 4) of ``n_cameras`` evenly round the volume, 4 m from its centre and 30° up, aimed at it, f 1400 px:
+    a rig like the daemon's, whose cameras weigh alike in the triangulation."""
+    up = np.radians(30)
+    return np.stack([look_at(f"cam{i}", (1920, 1080), CENTRE_MM + 4000 * np.array(
+        [np.cos(a) * np.cos(up), np.sin(a) * np.cos(up), np.sin(up)]), CENTRE_MM, f_px=1400).P
+                     for i, a in enumerate(2 * np.pi * np.arange(n_cameras) / n_cameras)])
+
+
+def planted_outliers(seed: int, n_cameras: int, n_points: int, most: int):
+    """Points seen by every camera of a :func:`ring`, with 0.1 px of noise, and 0 to ``most`` of each point's rays
+    (cycling) moved 5-8 px: P, the points2d (C, N, 2) and the rays moved (N, C)."""
+    rng = np.random.default_rng(seed)
+    P = ring(n_cameras)
+    uv = pinhole(P, CENTRE_MM + rng.uniform(-600, 600, (n_points, 3))) + rng.normal(0, 0.1, (n_cameras, n_points, 2))
+    planted = np.zeros((n_points, n_cameras), bool)
+    for n in range(n_points):
+        planted[n, rng.choice(n_cameras, n % (most + 1), replace=False)] = True
+    angle = rng.uniform(0, 2 * np.pi, planted.sum())
+    uv[planted.T] += rng.uniform(5, 8, len(angle))[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    return P, uv, planted
+
+
+@pytest.mark.parametrize("n_cameras, most, refine", [(6, 1, True), (8, 2, True), (6, 1, False), (8, 2, False)])
+def test_planted_outlier_rays_are_dropped(n_cameras, most, refine):
+    """One ray 5-8 px off among 6 cameras, or one or two among 8 (0.1 px of noise): exactly those are dropped, and
+    each point is then the triangulation of its good rays alone, residuals and camera count included; points
+    without an outlier are left as they were. (With fewer good rays, or cameras that weigh unlike, an outlier can
+    pull the first solution so far that a good ray is the worst: the rule is greedy.) The limit, 2.5 px, is above
+    the RMS residual of many points with an outlier: the points looked at are those whose RMS × √n exceeds it."""
+    P, uv, planted = planted_outliers(20 + n_cameras, n_cameras, 300, most)
+    triangulator = Triangulator(P, refine=refine, max_iterations=2, tol=0.0)   # no early stop: per point as batched
+    tri = triangulator.process(uv)
+    result, dropped = triangulator.drop_outliers(uv, tri, 2.5)
+    np.testing.assert_array_equal(dropped, planted)
+    good = triangulator.process(np.where(planted.T[..., None], np.nan, uv))
+    for field in ("points_mm", "rms_px", "ray_mm"):
+        np.testing.assert_allclose(getattr(result, field), getattr(good, field), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(result.n_cameras, n_cameras - planted.sum(axis=1))
+    clean = ~planted.any(axis=1)
+    np.testing.assert_array_equal(result.points_mm[clean], tri.points_mm[clean])
+    assert np.all(result.rms_px < 0.5) and (tri.rms_px[~clean] < 2.5).sum() > 50
+
+
+def test_dropping_stops_after_c_minus_2_rays_or_below_two():
+    """With a limit below the noise, every ray is an outlier while more than one is left: a point seen by all 8
+    cameras keeps 2 (after C − 2 = 6 drops) and is their two-view triangulation; one seen by 3 is dropped to 1 and
+    is NaN. A limit no ray exceeds drops nothing and changes nothing."""
+    P, xyz, uv = noisy_scene(31, 8, 40, 0.5)
+    uv[3:, 20:] = np.nan                                                   # points 20-39: cameras 0-2 only
+    triangulator = Triangulator(P, max_iterations=2, tol=0.0)
+    tri = triangulator.process(uv)
+    result, dropped = triangulator.drop_outliers(uv, tri, 1e-6)
+    np.testing.assert_array_equal(dropped.sum(axis=1), [6] * 20 + [2] * 20)
+    np.testing.assert_array_equal(result.n_cameras, [2] * 20 + [1] * 20)
+    kept = triangulator.process(np.where(dropped.T[..., None], np.nan, uv))
+    np.testing.assert_allclose(result.points_mm[:20], kept.points_mm[:20], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(result.rms_px[:20], kept.rms_px[:20], rtol=1e-12, atol=0)
+    assert np.isnan(result.points_mm[20:]).all() and np.isnan(result.rms_px[20:]).all()
+    assert np.isnan(result.ray_mm[20:]).all()
+    same, nothing = triangulator.drop_outliers(uv, tri, 1e3)
+    assert not nothing.any()
+    for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
+        np.testing.assert_array_equal(getattr(same, field), getattr(tri, field))
+
+
+def drop_reference(triangulator: Triangulator, P: np.ndarray, uv: np.ndarray, limit_px: float):
+    """Point by point in numpy: triangulate the point, and while its ray of the largest reprojection error is over
+    ``limit_px`` (at most C − 2 times), drop that ray and triangulate it again. The points (N, 3), their RMS
+    residuals (N,) and the rays dropped (N, C)."""
+    C, N = uv.shape[:2]
+    X, rms, dropped = np.full((N, 3), np.nan), np.full(N, np.nan), np.zeros((N, C), bool)
+    for n in range(N):
+        part = uv[:, n:n + 1].copy()
+        for drops in range(C - 1):
+            tri = triangulator.process(part)
+            X[n], rms[n] = tri.points_mm[0], tri.rms_px[0]
+            error = np.linalg.norm(pinhole(P, X[n:n + 1]) - part, axis=-1)[:, 0]
+            if drops == C - 2 or not np.isfinite(X[n]).all() or not np.nanmax(error) > limit_px:
+                break
+            worst = np.nanargmax(error)
+            part[worst], dropped[n, worst] = np.nan, True
+    return X, rms, dropped
+
+
+@pytest.mark.parametrize("refine", [True, False])
+def test_dropping_is_the_per_point_reference(refine, monkeypatch):
+    """Rays 10-40 px off among 30 px of noise, 2-8 cameras a point: the rays dropped and the points are those of
+    dropping ray by ray, point by point, in numpy. The linear solution on DLT-scaled matrices is often not trusted
+    with such residuals: those points are solved by the SVD and looked at again (a second C call)."""
+    rng = np.random.default_rng(32)
+    P, _, uv = noisy_scene(32, 8, 400, 30.0, unseen=0.4)
+    P = P / P[:, 2:, 3:]
+    uv += rng.uniform(10, 40, uv.shape) * (rng.random(uv.shape[:2]) < 0.15)[..., None]
+    calls = []
+    drop = triangulate_module._triangulate.drop
+
+    def counted(*args):
+        calls.append(len(args))
+        return drop(*args)
+
+    monkeypatch.setattr(triangulate_module._triangulate, "drop", counted)
+    triangulator = Triangulator(P, refine=refine, max_iterations=3, tol=0.0)
+    result, dropped = triangulator.drop_outliers(uv, triangulator.process(uv), 50.0)
+    reference, rms, reference_dropped = drop_reference(triangulator, P, uv, 50.0)
+    np.testing.assert_array_equal(dropped, reference_dropped)
+    np.testing.assert_array_equal(np.isnan(result.points_mm), np.isnan(reference))
+    ok = np.isfinite(reference[:, 0])
+    relative = np.linalg.norm(result.points_mm[ok] - reference[ok], axis=1) / np.linalg.norm(reference[ok], axis=1)
+    assert relative.max() < 1e-12
+    np.testing.assert_allclose(result.rms_px, rms, rtol=1e-9, atol=0)
+    assert 50 < dropped.sum() < 400 and (~ok).sum() > 0
+    assert (calls.count(10) > 0) == (not refine), calls       # the resumed call, with the points to look at again
+
+
+def test_the_c_drop_checks_its_buffers():
+    from mocapd.daemon.reconstruct import _triangulate
+
+    triangulator = Triangulator(noisy_scene(0, 3, 1, 0.0)[0])
+    cameras, uv, out, counts = triangulator._cameras, np.zeros((3, 4, 2)), np.zeros((5, 4)), np.zeros(4, np.int64)
+    dropped = np.zeros((4, 3), bool)
+    assert _triangulate.drop(uv, cameras, out, counts, dropped, False, 1, 1e-3, 1.0) == []
+    bad = [
+        (dict(dropped=np.zeros((4, 3), np.uint8)), TypeError, "dropped must be .* of bool"),
+        (dict(dropped=np.zeros((3, 4), bool)), ValueError, r"dropped must be .*not of shape \(3, 4\)"),
+        (dict(dropped=np.zeros((4, 6), bool)[:, ::2]), ValueError, "contiguous"),
+        (dict(points=np.array([0, 4])), IndexError, "points.1. is 4, not one of the 4 points"),
+        (dict(points=np.array([0.0])), TypeError, "points must be None or .* int64"),
+        (dict(limit=np.nan), ValueError, "limit must be a number >= 0"),
+        (dict(out=np.zeros((5, 3))), ValueError, r"drop: out must be .*not of shape \(5, 3\)"),
+        (dict(max_iterations=-1), ValueError, "drop: max_iterations must be >= 0"),
+    ]
+    for change, error, message in bad:
+        arguments = dict(points2d=uv, cameras=cameras, out=out, counts=counts, dropped=dropped, homogeneous=False,
+                         max_iterations=1, tol=1e-3, limit=1.0) | change
+        with pytest.raises(error, match=message):
+            _triangulate.drop(**arguments)
+    with pytest.raises(ValueError, match="a triangulation of 1 points for 4 points"):
+        triangulator.drop_outliers(uv, triangulator.process(uv[:, :1]), 1.0)
+
+
+def test_the_drop_lets_other_threads_run():
+    """The C dropping, like the solve, holds no interpreter lock."""
+    from test_detect_blobscan import assert_runs_without_the_lock
+
+    P, _, uv = noisy_scene(33, 8, 20_000, 0.5)
+    triangulator = Triangulator(P, max_iterations=3, tol=0.0)
+    tri = triangulator.process(uv)
+    assert_runs_without_the_lock(lambda: triangulator.drop_outliers(uv, tri, 0.0), 4)

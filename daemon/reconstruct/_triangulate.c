@@ -1,6 +1,7 @@
 /* _triangulate: the per-point work of the batched triangulation (see daemon/reconstruct/triangulate.py).
  *
  * solve(points2d, cameras, out, counts, homogeneous, max_iterations, tol, start=None) -> int
+ * drop(points2d, cameras, out, counts, dropped, homogeneous, max_iterations, tol, limit, points=None) -> list
  *
  * N points seen by C cameras. `points2d` (C, N, 2) float64, any strides: the ideal image points u, v (px), NaN where
  * a camera does not see a point. `cameras` (C, CAMERA_FIELDS) float64, C-contiguous, a row per camera: its matrix P
@@ -31,6 +32,18 @@
  * NaN for a point left NaN; `counts` (N,) int64, C-contiguous and writable, the number of cameras that saw each
  * point. Returns how many points seen by two or more cameras have an untrusted homogeneous solution (left NaN): the
  * caller solves them otherwise (an SVD) and passes its solutions as `start`.
+ *
+ * drop takes solve's arguments and results (`out`, `counts`, in and out), and:
+ *
+ * 4. Outlier rays, point by point. While the largest reprojection error hypot(du, dv) of a point's rays (at the X of
+ *    step 3; the first camera of equal ones) exceeds `limit` px, and at most C − 2 times, that ray is dropped and the
+ *    point solved again, steps 1-3, from its remaining rays (alone: its refinement stops on its own steps). A point
+ *    left with fewer than two rays is NaN. `dropped` (N, C) bool, C-contiguous and writable: the rays dropped, in
+ *    and out; those marked on entry are taken as unseen and count against the C − 2. Looked at are the points whose
+ *    residuals allow such a ray, RMS × √count > limit (as max |r| ≤ √(Σ |r|²)), or, when `points` ((K,) int64
+ *    indices) is given, every one of those, from the X, Y, Z in `out` (their residuals are computed there; a
+ *    non-finite X leaves the point NaN). Returns the indices of the points left NaN because a solution from fewer
+ *    rays was an untrusted homogeneous one: the caller solves them otherwise and passes them as `points`.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -50,12 +63,23 @@ typedef struct {
     Py_ssize_t n_cameras;
     const char *uv; /* points2d's items, and its strides (bytes) */
     Py_ssize_t camera_stride, point_stride, coordinate_stride;
+    const unsigned char *dropped; /* (N, n_cameras): the rays dropped as outliers, taken as unseen; or NULL */
 } Views;
 
-/* Camera c's observation u, v of point n; whether it sees it (both finite). */
+/* The rays of a point at X, from evaluate: how many cameras see it, and the one whose reprojection error is the
+ * largest (the first of equals; -1 if none is a number) with that error (px; -1 then). */
+typedef struct {
+    int64_t seen;
+    Py_ssize_t worst;
+    double worst_px;
+} Rays;
+
+/* Camera c's observation u, v of point n; whether it sees it (both finite, and the ray not dropped). */
 static inline int observed(const Views *views, Py_ssize_t c, Py_ssize_t n, double *u, double *v)
 {
     const char *at = views->uv + c * views->camera_stride + n * views->point_stride;
+    if (views->dropped != NULL && views->dropped[n * views->n_cameras + c])
+        return 0;
     memcpy(u, at, sizeof *u);
     memcpy(v, at + views->coordinate_stride, sizeof *v);
     return isfinite(*u) && isfinite(*v);
@@ -141,8 +165,10 @@ static int linear(const Views *views, Py_ssize_t n, int homogeneous, double X[3]
 
 /* The cost Σ du² + dv² of point n at X over the cameras that see it, (du, dv) the reprojection residuals (px). When
  * H is not NULL, also the Gauss–Newton normal equations there: JᵀJ into H (stored as for cofactors) and Jᵀr into g;
- * when ray is not NULL, the sum over those cameras of X's distance to the ray through the observation. */
-static double evaluate(const Views *views, Py_ssize_t n, const double X[3], double H[6], double g[3], double *ray)
+ * when ray is not NULL, the sum over those cameras of X's distance to the ray through the observation; when rays is
+ * not NULL, those cameras' count and the worst of them (hypot(du, dv) the error). */
+static double evaluate(const Views *views, Py_ssize_t n, const double X[3], double H[6], double g[3], double *ray,
+                       Rays *rays)
 {
     double cost = 0.0, u, v;
 
@@ -152,6 +178,8 @@ static double evaluate(const Views *views, Py_ssize_t n, const double X[3], doub
     }
     if (ray != NULL)
         *ray = 0.0;
+    if (rays != NULL)
+        *rays = (Rays){0, -1, -1.0};
     for (Py_ssize_t c = 0; c < views->n_cameras; c++) {
         const double *p = views->camera + c * CAMERA_FIELDS;
         double iw, uh, vh, du, dv;
@@ -163,6 +191,14 @@ static double evaluate(const Views *views, Py_ssize_t n, const double X[3], doub
         du = uh - u;
         dv = vh - v;
         cost += du * du + dv * dv;
+        if (rays != NULL) {
+            const double error = hypot(du, dv);
+            rays->seen++;
+            if (error > rays->worst_px) {
+                rays->worst = c;
+                rays->worst_px = error;
+            }
+        }
         if (H != NULL) {
             double ju[3], jv[3]; /* the derivatives of uh and vh by X */
             for (int i = 0; i < 3; i++) {
@@ -185,9 +221,11 @@ static double evaluate(const Views *views, Py_ssize_t n, const double X[3], doub
 }
 
 /* Steps 1-3 of the header for all N points; `start` NULL for the linear solution, `damping` N zeros (NULL when
- * max_iterations is 0). Returns the number of untrusted homogeneous solutions. */
+ * max_iterations is 0), `rays` NULL or N Rays for the points' final rays (left as they are for a NaN point). Returns
+ * the number of untrusted homogeneous solutions. */
 static Py_ssize_t solve_points(const Views *views, Py_ssize_t N, int homogeneous, const Py_buffer *start,
-                               int max_iterations, double tol, double *out, int64_t *counts, double *damping)
+                               int max_iterations, double tol, double *out, int64_t *counts, double *damping,
+                               Rays *rays)
 {
     double *x = out, *y = out + N, *z = out + 2 * N, *rms = out + 3 * N, *ray = out + 4 * N;
     Py_ssize_t untrusted = 0;
@@ -218,7 +256,7 @@ static Py_ssize_t solve_points(const Views *views, Py_ssize_t N, int homogeneous
             double X[3] = {x[n], y[n], z[n]}, H[6], g[3], cof[6], det, step[3], candidate[3], cost;
             if (isnan(X[0]))
                 continue;
-            cost = evaluate(views, n, X, H, g, NULL);
+            cost = evaluate(views, n, X, H, g, NULL, NULL);
             for (int i = 0; i < 3; i++) {
                 H[i] *= 1.0 + damping[n];
                 g[i] = -g[i];
@@ -229,7 +267,7 @@ static Py_ssize_t solve_points(const Views *views, Py_ssize_t N, int homogeneous
                 small &= fabs(step[i]) <= tol;
                 candidate[i] = X[i] + step[i];
             }
-            if (evaluate(views, n, candidate, NULL, NULL, NULL) <= cost) {
+            if (evaluate(views, n, candidate, NULL, NULL, NULL, NULL) <= cost) {
                 x[n] = candidate[0];
                 y[n] = candidate[1];
                 z[n] = candidate[2];
@@ -249,36 +287,78 @@ static Py_ssize_t solve_points(const Views *views, Py_ssize_t N, int homogeneous
             rms[n] = ray[n] = NAN;
             continue;
         }
-        cost = evaluate(views, n, X, NULL, NULL, &distances);
+        cost = evaluate(views, n, X, NULL, NULL, &distances, rays != NULL ? rays + n : NULL);
         rms[n] = sqrt(cost / (double)counts[n]);
         ray[n] = distances / (double)counts[n];
     }
     return untrusted;
 }
 
-/* Whether a buffer's items are float64 (`integer` 0) or int64 (`integer` 1), in native order. */
-static int has_format(const Py_buffer *view, int integer)
+/* Step 4 of the header for point n of N, solved in `out` and `counts` from its rays not `dropped` ((N, C), in and
+ * out). Returns 1 when a solution from fewer rays was an untrusted homogeneous one (the point is left NaN), else 0. */
+static int drop_point(const Views *views, Py_ssize_t N, Py_ssize_t n, int homogeneous, int max_iterations, double tol,
+                      double limit, double *out, int64_t *counts, unsigned char *dropped)
+{
+    const Py_ssize_t C = views->n_cameras;
+    double X[3] = {out[n], out[N + n], out[2 * N + n]}, distances, cost;
+    Views one = *views; /* point n alone */
+    unsigned char *mine = dropped + n * C;
+    Py_ssize_t drops = 0;
+    Rays rays;
+
+    for (Py_ssize_t c = 0; c < C; c++)
+        drops += mine[c] != 0;
+    if (!(isfinite(X[0]) && isfinite(X[1]) && isfinite(X[2]))) {
+        for (int k = 0; k < OUT_FIELDS; k++)
+            out[k * N + n] = NAN;
+        return 0;
+    }
+    cost = evaluate(views, n, X, NULL, NULL, &distances, &rays);
+    counts[n] = rays.seen;
+    out[3 * N + n] = sqrt(cost / (double)rays.seen);
+    out[4 * N + n] = distances / (double)rays.seen;
+    one.uv += n * views->point_stride;
+    one.dropped = mine;
+    for (; drops < C - 2 && rays.worst_px > limit; drops++) {
+        double solved[OUT_FIELDS], damping = 0.0;
+        Py_ssize_t untrusted;
+        mine[rays.worst] = 1;
+        untrusted = solve_points(&one, 1, homogeneous, NULL, max_iterations, tol, solved, &counts[n], &damping, &rays);
+        for (int k = 0; k < OUT_FIELDS; k++)
+            out[k * N + n] = solved[k];
+        if (isnan(solved[0]))
+            return untrusted > 0;
+    }
+    return 0;
+}
+
+enum Items { FLOAT64, INT64, BOOL };
+
+/* Whether a buffer's items are `items` (float64, int64 or bool), in native order. */
+static int has_format(const Py_buffer *view, enum Items items)
 {
     const char *f = view->format != NULL ? view->format : "B";
     if (*f == '@' || *f == '=')
         f++;
-    if (!integer)
+    if (items == FLOAT64)
         return strcmp(f, "d") == 0;
+    if (items == BOOL)
+        return view->itemsize == 1 && strcmp(f, "?") == 0;
     return view->itemsize == 8 && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0);
 }
 
-/* A view of `obj` (with `flags`) of `ndim` dimensions, `shape` (-1: any length), and float64 items (int64 with
- * `integer`); `expected` describes that to a reader. 0, or -1 with an exception set (and no view held). */
-static int get_array(PyObject *obj, Py_buffer *view, int flags, const char *name, int ndim, const Py_ssize_t *shape,
-                     int integer, const char *expected)
+/* A view of `obj` (with `flags`) of `ndim` dimensions, `shape` (-1: any length), and `items`; `expected` describes
+ * that to a reader, and `function` names the caller. 0, or -1 with an exception set (and no view held). */
+static int get_array(const char *function, PyObject *obj, Py_buffer *view, int flags, const char *name, int ndim,
+                     const Py_ssize_t *shape, enum Items items, const char *expected)
 {
     char got[96];
     int length, matches = 1;
     if (PyObject_GetBuffer(obj, view, flags | PyBUF_FORMAT) < 0)
         return -1;
-    if (view->ndim != ndim || !has_format(view, integer)) {
-        PyErr_Format(PyExc_TypeError, "solve: %s must be %s, not %d-D of format '%s'", name, expected, view->ndim,
-                     view->format != NULL ? view->format : "B");
+    if (view->ndim != ndim || !has_format(view, items)) {
+        PyErr_Format(PyExc_TypeError, "%s: %s must be %s, not %d-D of format '%s'", function, name, expected,
+                     view->ndim, view->format != NULL ? view->format : "B");
         PyBuffer_Release(view);
         return -1;
     }
@@ -289,8 +369,80 @@ static int get_array(PyObject *obj, Py_buffer *view, int flags, const char *name
     length = snprintf(got, sizeof got, "(");
     for (int i = 0; i < ndim && length > 0 && length < (int)sizeof got; i++)
         length += snprintf(got + length, sizeof got - (size_t)length, i ? ", %zd" : "%zd", view->shape[i]);
-    PyErr_Format(PyExc_ValueError, "solve: %s must be %s, not of shape %s)", name, expected, got);
+    PyErr_Format(PyExc_ValueError, "%s: %s must be %s, not of shape %s)", function, name, expected, got);
     PyBuffer_Release(view);
+    return -1;
+}
+
+enum { POINTS, CAMERAS, OUT, COUNTS, COMMON }; /* the buffers that solve and drop both take, then their own */
+
+static void release(Py_buffer *view, int held)
+{
+    while (held > 0)
+        PyBuffer_Release(&view[--held]);
+}
+
+/* Whether max_iterations and tol are valid; else an exception is set. */
+static int check_steps(const char *function, int max_iterations, double tol)
+{
+    if (max_iterations < 0) {
+        PyErr_Format(PyExc_ValueError, "%s: max_iterations must be >= 0, not %d", function, max_iterations);
+        return 0;
+    }
+    if (!(tol >= 0)) {
+        PyErr_Format(PyExc_ValueError, "%s: tol must be a number >= 0", function);
+        return 0;
+    }
+    return 1;
+}
+
+/* The COMMON buffers of `function` (points2d, cameras, out, counts) checked into `view`, and `views` on them,
+ * after its max_iterations and tol, and `invalid`: NULL, or what else is wrong with its arguments (a ValueError).
+ * 0, or -1 with an exception set (and none held). */
+static int get_common(const char *function, PyObject *const obj[COMMON], Py_buffer view[COMMON], Views *views,
+                      int max_iterations, double tol, const char *invalid)
+{
+    const Py_ssize_t any[3] = {-1, -1, 2};
+    Py_ssize_t n;
+    if (!check_steps(function, max_iterations, tol))
+        return -1;
+    if (invalid != NULL) {
+        PyErr_Format(PyExc_ValueError, "%s: %s", function, invalid);
+        return -1;
+    }
+    if (get_array(function, obj[POINTS], &view[POINTS], PyBUF_STRIDES, "points2d", 3, any, FLOAT64,
+                  "a (C, N, 2) array of float64") < 0)
+        return -1;
+    n = view[POINTS].shape[1];
+    {
+        const Py_ssize_t shape[2] = {view[POINTS].shape[0], CAMERA_FIELDS};
+        if (get_array(function, obj[CAMERAS], &view[CAMERAS], PyBUF_C_CONTIGUOUS, "cameras", 2, shape, FLOAT64,
+                      "a C-contiguous (C, 18) array of float64, C the cameras of points2d") < 0)
+            goto fail_points;
+    }
+    {
+        const Py_ssize_t shape[2] = {OUT_FIELDS, n};
+        if (get_array(function, obj[OUT], &view[OUT], PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, "out", 2, shape, FLOAT64,
+                      "a writable C-contiguous (5, N) array of float64, N the points of points2d") < 0)
+            goto fail_cameras;
+    }
+    if (get_array(function, obj[COUNTS], &view[COUNTS], PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, "counts", 1, &n, INT64,
+                  "a writable C-contiguous (N,) array of int64, N the points of points2d") < 0)
+        goto fail_out;
+    views->camera = view[CAMERAS].buf;
+    views->n_cameras = view[POINTS].shape[0];
+    views->uv = view[POINTS].buf;
+    views->camera_stride = view[POINTS].strides[0];
+    views->point_stride = view[POINTS].strides[1];
+    views->coordinate_stride = view[POINTS].strides[2];
+    views->dropped = NULL;
+    return 0;
+fail_out:
+    PyBuffer_Release(&view[OUT]);
+fail_cameras:
+    PyBuffer_Release(&view[CAMERAS]);
+fail_points:
+    PyBuffer_Release(&view[POINTS]);
     return -1;
 }
 
@@ -311,68 +463,29 @@ static PyObject *solve(PyObject *module, PyObject *args, PyObject *kwargs)
 {
     static char *keywords[] = {"points2d", "cameras", "out", "counts", "homogeneous", "max_iterations", "tol",
                                "start", NULL};
-    PyObject *points_obj, *cameras_obj, *out_obj, *counts_obj, *start_obj = Py_None, *result = NULL;
-    Py_buffer points, cameras, out, counts, start;
-    int homogeneous, max_iterations, views_held = 0, failed = 0;
+    PyObject *obj[COMMON], *start_obj = Py_None, *result = NULL;
+    Py_buffer view[COMMON + 1];
+    int homogeneous, max_iterations, held, failed = 0;
     double tol, *damping = NULL;
-    Py_ssize_t n_cameras, n, untrusted = 0;
+    Py_ssize_t n, untrusted = 0;
     Views views;
     (void)module;
 
-    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOpid|O:solve", keywords, &points_obj, &cameras_obj, &out_obj,
-                                     &counts_obj, &homogeneous, &max_iterations, &tol, &start_obj))
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOpid|O:solve", keywords, &obj[POINTS], &obj[CAMERAS],
+                                     &obj[OUT], &obj[COUNTS], &homogeneous, &max_iterations, &tol, &start_obj))
         return NULL;
-    if (max_iterations < 0) {
-        PyErr_Format(PyExc_ValueError, "solve: max_iterations must be >= 0, not %d", max_iterations);
+    if (get_common("solve", obj, view, &views, max_iterations, tol,
+                   homogeneous && start_obj != Py_None ? "a start is given, so homogeneous must be false" : NULL) < 0)
         return NULL;
-    }
-    if (!(tol >= 0)) {
-        PyErr_SetString(PyExc_ValueError, "solve: tol must be a number >= 0");
-        return NULL;
-    }
-    if (homogeneous && start_obj != Py_None) {
-        PyErr_SetString(PyExc_ValueError, "solve: a start is given, so homogeneous must be false");
-        return NULL;
-    }
-    {
-        const Py_ssize_t any[3] = {-1, -1, 2};
-        if (get_array(points_obj, &points, PyBUF_STRIDES, "points2d", 3, any, 0, "a (C, N, 2) array of float64") < 0)
-            return NULL;
-    }
-    views_held++;
-    n_cameras = points.shape[0];
-    n = points.shape[1];
-    {
-        const Py_ssize_t shape[2] = {n_cameras, CAMERA_FIELDS};
-        if (get_array(cameras_obj, &cameras, PyBUF_C_CONTIGUOUS, "cameras", 2, shape, 0,
-                      "a C-contiguous (C, 18) array of float64, C the cameras of points2d") < 0)
-            goto done;
-    }
-    views_held++;
-    {
-        const Py_ssize_t shape[2] = {OUT_FIELDS, n};
-        if (get_array(out_obj, &out, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, "out", 2, shape, 0,
-                      "a writable C-contiguous (5, N) array of float64, N the points of points2d") < 0)
-            goto done;
-    }
-    views_held++;
-    if (get_array(counts_obj, &counts, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, "counts", 1, &n, 1,
-                  "a writable C-contiguous (N,) array of int64, N the points of points2d") < 0)
-        goto done;
-    views_held++;
+    held = COMMON;
+    n = view[POINTS].shape[1];
     if (start_obj != Py_None) {
         const Py_ssize_t shape[2] = {n, 3};
-        if (get_array(start_obj, &start, PyBUF_STRIDES, "start", 2, shape, 0,
+        if (get_array("solve", start_obj, &view[COMMON], PyBUF_STRIDES, "start", 2, shape, FLOAT64,
                       "None or an (N, 3) array of float64, N the points of points2d") < 0)
             goto done;
-        views_held++;
+        held++;
     }
-    views.camera = cameras.buf;
-    views.n_cameras = n_cameras;
-    views.uv = points.buf;
-    views.camera_stride = points.strides[0];
-    views.point_stride = points.strides[1];
-    views.coordinate_stride = points.strides[2];
 
     Py_BEGIN_ALLOW_THREADS
     if (max_iterations > 0 && n > 0) {
@@ -380,27 +493,119 @@ static PyObject *solve(PyObject *module, PyObject *args, PyObject *kwargs)
         failed = damping == NULL;
     }
     if (!failed)
-        untrusted = solve_points(&views, n, homogeneous, views_held > 4 ? &start : NULL, max_iterations, tol, out.buf,
-                                 counts.buf, damping);
+        untrusted = solve_points(&views, n, homogeneous, held > COMMON ? &view[COMMON] : NULL, max_iterations, tol,
+                                 view[OUT].buf, view[COUNTS].buf, damping, NULL);
     PyMem_RawFree(damping);
     Py_END_ALLOW_THREADS
 
     result = failed ? PyErr_NoMemory() : PyLong_FromSsize_t(untrusted);
 done:
-    if (views_held > 4)
-        PyBuffer_Release(&start);
-    if (views_held > 3)
-        PyBuffer_Release(&counts);
-    if (views_held > 2)
-        PyBuffer_Release(&out);
-    if (views_held > 1)
-        PyBuffer_Release(&cameras);
-    PyBuffer_Release(&points);
+    release(view, held);
+    return result;
+}
+
+PyDoc_STRVAR(drop_doc,
+             "drop(points2d, cameras, out, counts, dropped, homogeneous, max_iterations, tol, limit, points=None)\n"
+             "    -> list\n\n"
+             "Drop outlier rays of N points solved by `solve` (the same first eight arguments; `out` and `counts`\n"
+             "its results, in and out), point by point without the interpreter lock: while the largest reprojection\n"
+             "error of a point's rays exceeds `limit` (px), at most C - 2 times a point, that ray is marked in\n"
+             "`dropped` ((N, C) bool, C-contiguous, in and out: rays marked are taken as unseen and count against\n"
+             "the C - 2) and the point solved again from its other rays as `solve` would. The points looked at are\n"
+             "those whose residuals allow such a ray (RMS x sqrt(count) > limit), or every one of `points` ((K,)\n"
+             "int64 indices), whose rows of `out` need only hold X, Y, Z (its residuals are computed there). Returns\n"
+             "the indices of the points left NaN because the homogeneous solution from their remaining rays was not\n"
+             "trusted: the caller solves them otherwise and passes them as `points`.");
+
+static PyObject *drop(PyObject *module, PyObject *args, PyObject *kwargs)
+{
+    enum { DROPPED = COMMON, POINT_INDICES };
+    static char *keywords[] = {"points2d", "cameras", "out", "counts", "dropped", "homogeneous", "max_iterations",
+                               "tol", "limit", "points", NULL};
+    PyObject *obj[COMMON], *dropped_obj, *points_obj = Py_None, *result = NULL;
+    Py_buffer view[COMMON + 2];
+    int homogeneous, max_iterations, held, failed = 0;
+    double tol, limit;
+    Py_ssize_t n, k = 0, n_pending = 0;
+    const int64_t *points = NULL;
+    int64_t *pending = NULL;
+    Views views;
+    (void)module;
+
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOOOOpidd|O:drop", keywords, &obj[POINTS], &obj[CAMERAS],
+                                     &obj[OUT], &obj[COUNTS], &dropped_obj, &homogeneous, &max_iterations, &tol,
+                                     &limit, &points_obj))
+        return NULL;
+    if (get_common("drop", obj, view, &views, max_iterations, tol,
+                   limit >= 0 ? NULL : "limit must be a number >= 0") < 0)
+        return NULL;
+    held = COMMON;
+    n = view[POINTS].shape[1];
+    {
+        const Py_ssize_t shape[2] = {n, views.n_cameras};
+        if (get_array("drop", dropped_obj, &view[DROPPED], PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE, "dropped", 2, shape,
+                      BOOL, "a writable C-contiguous (N, C) array of bool, N the points and C the cameras of "
+                      "points2d") < 0)
+            goto done;
+    }
+    held++;
+    if (points_obj != Py_None) {
+        const Py_ssize_t any = -1;
+        if (get_array("drop", points_obj, &view[POINT_INDICES], PyBUF_C_CONTIGUOUS, "points", 1, &any, INT64,
+                      "None or a C-contiguous (K,) array of int64") < 0)
+            goto done;
+        held++;
+        points = view[POINT_INDICES].buf;
+        k = view[POINT_INDICES].shape[0];
+        for (Py_ssize_t i = 0; i < k; i++)
+            if (points[i] < 0 || points[i] >= n) {
+                PyErr_Format(PyExc_IndexError, "drop: points[%zd] is %lld, not one of the %zd points", i,
+                             (long long)points[i], n);
+                goto done;
+            }
+    }
+
+    views.dropped = view[DROPPED].buf;
+    Py_BEGIN_ALLOW_THREADS
+    if (n > 0) {
+        pending = PyMem_RawMalloc((size_t)n * sizeof *pending);
+        failed = pending == NULL;
+    }
+    if (!failed) {
+        double *out = view[OUT].buf;
+        const int64_t *counts = view[COUNTS].buf;
+        for (Py_ssize_t i = 0; i < (points != NULL ? k : n); i++) {
+            const Py_ssize_t p = points != NULL ? (Py_ssize_t)points[i] : i;
+            if (points == NULL && !(out[3 * n + p] * sqrt((double)counts[p]) > limit))
+                continue; /* its rays' errors are all within the limit (or it is NaN) */
+            if (drop_point(&views, n, p, homogeneous, max_iterations, tol, limit, out, view[COUNTS].buf,
+                           view[DROPPED].buf))
+                pending[n_pending++] = p;
+        }
+    }
+    Py_END_ALLOW_THREADS
+
+    if (failed) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    result = PyList_New(n_pending);
+    for (Py_ssize_t i = 0; result != NULL && i < n_pending; i++) {
+        PyObject *index = PyLong_FromLongLong((long long)pending[i]);
+        if (index == NULL)
+            Py_CLEAR(result);
+        else
+            PyList_SET_ITEM(result, i, index);
+    }
+done:
+    PyMem_RawFree(pending);
+    release(view, held);
     return result;
 }
 
 static PyMethodDef methods[] = {
     {"solve", (PyCFunction)(void (*)(void))solve, METH_VARARGS | METH_KEYWORDS, solve_doc},
+    {"drop", (PyCFunction)(void (*)(void))drop, METH_VARARGS | METH_KEYWORDS, drop_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -413,7 +618,8 @@ static PyModuleDef_Slot slots[] = {
 
 static struct PyModuleDef module_def = {
     PyModuleDef_HEAD_INIT, "_triangulate",
-    "The triangulation's per-point work: start, refinement and residuals (daemon/reconstruct/triangulate.py).",
+    "The triangulation's per-point work: start, refinement, residuals and outlier rays "
+    "(daemon/reconstruct/triangulate.py).",
     0, methods, slots, NULL, NULL, NULL,
 };
 

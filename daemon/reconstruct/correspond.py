@@ -217,37 +217,21 @@ class Reconstructor:
         near = d2[np.arange(C)[:, None], np.arange(K), best] <= radius_px ** 2
         return np.where(near, best, -1)
 
-    def _ray_error(self, proj: np.ndarray, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
-        """Reprojection error (K, C) px of each ray of ray sets (K, C), from the points' projections (C, K, 2);
-        NaN where there is no ray."""
-        seen = self._gather(uv, rays)
-        return np.hypot(proj[..., 0] - seen[..., 0], proj[..., 1] - seen[..., 1]).T
-
     def _solve(self, uv: np.ndarray, rays: np.ndarray, triangulator: Triangulator):
-        """Triangulate ray sets (K, C), dropping the worst ray of a point while any is an outlier: its reprojection
-        error exceeds ``reprojection_px``, or ``outlier_factor`` times the median residual (RMS px) of the frame's
-        points. Only points whose RMS residual allows such a ray (rms·√n above the limit) are looked at. Returns the
-        Triangulation and the rays kept (a point left with fewer than two has NaN coordinates)."""
-        rays = rays.copy()
-        tri = triangulator.process(self._gather(uv, rays))
+        """Triangulate ray sets (K, C), then drop the worst ray of a point while it is an outlier (at most C − 2
+        times): its reprojection error exceeds ``reprojection_px``, or ``outlier_factor`` times the median residual
+        (RMS px) of the frame's points, and triangulate the point again from the rest. The dropping is one C call,
+        point by point (:meth:`Triangulator.drop_outliers`), which looks only at points whose RMS residual allows
+        such a ray (rms·√n above the limit). Returns the Triangulation and the rays kept (a new (K, C) array; a
+        point left with fewer than two has NaN coordinates)."""
+        points2d = self._gather(uv, rays)
+        tri = triangulator.process(points2d)
         limit = self.settings.reprojection_px
         finite = tri.rms_px[np.isfinite(tri.rms_px)]
         if len(finite) >= MIN_NOISE_POINTS:
             limit = min(limit, self.settings.outlier_factor * _median(finite))
-        with np.errstate(invalid="ignore"):
-            todo = np.flatnonzero(tri.rms_px * np.sqrt(tri.n_cameras) > limit)
-        for _ in range(self.n_cameras - 2):
-            if not len(todo):
-                break
-            error = self._ray_error(self._project(tri.points_mm[todo])[0], uv, rays[todo])
-            worst = np.argmax(np.where(np.isfinite(error), error, -1.0), axis=1)
-            bad = error[np.arange(len(todo)), worst] > limit
-            todo, worst = todo[bad], worst[bad]
-            rays[todo, worst] = -1
-            again = triangulator.process(self._gather(uv, rays[todo]))
-            for field in ("points_mm", "n_cameras", "rms_px", "ray_mm"):
-                getattr(tri, field)[todo] = getattr(again, field)
-        return tri, rays
+        tri, dropped = triangulator.drop_outliers(points2d, tri, limit)
+        return tri, np.where(dropped, -1, rays)
 
     # --- pass 1: predictions ----------------------------------------------------------------------------------
 

@@ -45,6 +45,14 @@ point's step exceeds ``tol`` (world units), after at most ``max_iterations`` ste
 Residuals, at the final points: the RMS reprojection error, and the distance to each ray, z |e × d| / |d| in the
 camera's normalised coordinates (d = K⁻¹ (u, v, 1) the ray, e = K⁻¹ (du, dv, 0) the reprojection residual, z the
 point's depth; K with its skew).
+
+Outlier rays (:meth:`Triangulator.drop_outliers`, given a limit in px): point by point, while the largest
+reprojection error of a point's rays exceeds the limit, at most C − 2 times, that ray is dropped and the point
+solved again from the others (start, refinement and residuals as above; its refinement then stops on its own
+steps). Only points whose RMS × √n exceeds the limit can have such a ray, and only they are looked at. This too is
+one C call (a second one, rarely, for points whose homogeneous solution from fewer rays needs the SVD). As rounds
+of numpy calls over the points, for the ~2 points with an outlier ray of a detected 8-camera frame set, it cost
+the correspondence stage ~70 µs a set warm.
 """
 
 from __future__ import annotations
@@ -117,6 +125,33 @@ class Triangulator:
 
     def process(self, points2d: np.ndarray) -> Triangulation:
         """``points2d`` (C, N, 2) px, NaN where unseen (observed when the triangulator undistorts) → Triangulation."""
+        out, n_cameras = self._solve(self._ideal(points2d))
+        return Triangulation(out[:3].T, n_cameras, out[3], out[4])
+
+    def drop_outliers(self, points2d: np.ndarray, triangulation: Triangulation, limit_px: float
+                      ) -> tuple[Triangulation, np.ndarray]:
+        """Drop outlier rays from ``triangulation``, :meth:`process`'s of ``points2d`` (C, N, 2) px: point by point,
+        while the largest reprojection error of its rays exceeds ``limit_px``, at most C − 2 times, that ray is
+        dropped and the point triangulated again from the others (NaN when fewer than two are left). Returns the
+        Triangulation of the N points from the rays kept, and the rays dropped (N, C) bool. One C call; points whose
+        homogeneous solution from fewer rays is not trusted are solved by the SVD and then looked at again."""
+        points2d = self._ideal(points2d)
+        if len(triangulation.points_mm) != points2d.shape[1]:
+            raise ValueError(f"drop_outliers: a triangulation of {len(triangulation.points_mm)} points for "
+                             f"{points2d.shape[1]} points")
+        out = np.vstack([triangulation.points_mm.T, triangulation.rms_px, triangulation.ray_mm])
+        counts = np.array(triangulation.n_cameras, dtype=np.int64)
+        dropped = np.zeros((points2d.shape[1], self.n_cameras), bool)
+        steps = (not self.refine, self.max_iterations if self.refine else 0, self.tol, limit_px)
+        pending = _triangulate.drop(points2d, self._cameras, out, counts, dropped, *steps)
+        while pending:
+            redo = np.array(pending, dtype=np.int64)
+            out[:3, redo] = self._fallback(np.where(dropped[redo].T[..., None], np.nan, points2d[:, redo]))
+            pending = _triangulate.drop(points2d, self._cameras, out, counts, dropped, *steps, redo)
+        return Triangulation(out[:3].T, counts, out[3], out[4]), dropped
+
+    def _ideal(self, points2d: np.ndarray) -> np.ndarray:
+        """``points2d`` (C, N, 2) px checked, as float64, and undistorted when the triangulator undistorts."""
         points2d = np.asarray(points2d)
         if points2d.dtype.kind not in "iuf":
             raise CalibrationError(f"points2d: expected real numbers (px), got an array of {points2d.dtype}")
@@ -124,10 +159,7 @@ class Triangulator:
             raise CalibrationError(f"points2d: expected ({self.n_cameras}, N, 2) for {self.n_cameras} cameras, "
                                    f"got {points2d.shape}")
         points2d = points2d.astype(float, copy=False)
-        if self.undistort is not None:
-            points2d = self.undistort(points2d)
-        out, n_cameras = self._solve(points2d)
-        return Triangulation(out[:3].T, n_cameras, out[3], out[4])
+        return points2d if self.undistort is None else self.undistort(points2d)
 
     def _solve(self, points2d: np.ndarray, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The C solve of ideal ``points2d`` (C, N, 2) px, from the linear solution or from ``start`` (N, 3):
@@ -140,12 +172,15 @@ class Triangulator:
                               self.max_iterations if self.refine else 0, self.tol, start):
             redo = np.flatnonzero(np.isnan(out[0]) & (n_cameras >= 2))
             part = points2d[:, redo]
-            seen = np.isfinite(part).all(axis=2)
-            u, v = np.where(seen, part[..., 0], 0.0), np.where(seen, part[..., 1], 0.0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                X = self._svd(u, v, seen.astype(float))
-            out[:, redo] = self._solve(part, X.T)[0]
+            out[:, redo] = self._solve(part, self._fallback(part).T)[0]
         return out, n_cameras
+
+    def _fallback(self, points2d: np.ndarray) -> np.ndarray:
+        """The homogeneous DLT solution (3, N) of ideal ``points2d`` (C, N, 2) px, NaN where unseen, by the SVD."""
+        seen = np.isfinite(points2d).all(axis=2)
+        u, v = np.where(seen, points2d[..., 0], 0.0), np.where(seen, points2d[..., 1], 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self._svd(u, v, seen.astype(float))
 
     def _svd(self, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """The homogeneous DLT solution (3, N) by a batched SVD of the stacked equations (N, 2C, 4), the rows of
