@@ -90,18 +90,19 @@ def _cameras_of(camera_ids: tuple[str, ...], code: int) -> tuple[str, ...]:
     return tuple(cid for k, cid in enumerate(camera_ids) if code >> k & 1)
 
 
-def _dump(obj: dict[str, Any]) -> bytes:
+def _dump(obj: dict[str, Any], *, finite: tuple[str, ...] = ()) -> bytes:
     """``obj`` with the :data:`SCHEMA_VERSION` as compact JSON (orjson: a tenth of the time of :mod:`json` for a pose
     or a markers message; keys that are not strings are written as :mod:`json` writes them). ValueError for a float
-    that is not finite (:func:`_refuse_non_finite`, looked for only in a message whose JSON has a null, as orjson
-    writes them): the builders turn NaN into None where the protocol allows it."""
+    that is not finite (:func:`_refuse_non_finite`): orjson would write it as null, so only a message whose JSON has
+    a null is looked at, and in it not the values of the keys in ``finite``, which their builder made from arrays
+    whose entries that are not finite it turned into None (a pose's segments, a markers message's markers)."""
     message = {"schema_version": SCHEMA_VERSION, **obj}
     try:
         out = orjson.dumps(message, default=_plain, option=orjson.OPT_NON_STR_KEYS)
     except TypeError as e:                                    # what _plain refused, in its words
         raise (e.__cause__ or e) from None
-    if b"null" in out:                  # orjson writes NaN and infinity as null: a message without one holds neither
-        _refuse_non_finite(message)
+    if b"null" in out:
+        _refuse_non_finite([v for k, v in message.items() if k not in finite])
     return out
 
 
@@ -180,7 +181,7 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
                           "out_of_sync": stats[cid].out_of_sync} for cid in frame_set.camera_ids},
         "segments": segments,
         "joint_angles_deg": dict(zip(angles, _nums(np.array([a[row] for a in angles.values()]).reshape(-1, 3)))),
-    })]
+    }, finite=("segments", "joint_angles_deg"))]
 
 
 def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int) -> list[bytes]:
@@ -203,7 +204,7 @@ def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int
                   for i in np.asarray(labelled.unlabelled, dtype=int).tolist()]
     return [MARKERS, _dump({"frame": frame_set.frame, "trigger_index": frame_set.index,
                             "t_trigger_ns": frame_set.t_trigger_ns, "t_publish_ns": t_publish_ns,
-                            "labelled": out, "unlabelled": unlabelled})]
+                            "labelled": out, "unlabelled": unlabelled}, finite=("labelled", "unlabelled"))]
 
 
 @dataclasses.dataclass(frozen=True)
