@@ -20,6 +20,13 @@
  * The residual is the RMS over the seen markers of |Rᵀ p' + O − p| (mm). The result is 13 F float64, field after
  * field: R (F × 9, row-major), O (F × 3) and the residual (F); all NaN in a frame with no fit. A bytearray, so that
  * NumPy's views of it are writable.
+ *
+ * quaternions(R, O) -> bytearray
+ *
+ * The unit quaternions [w, x, y, z] of Rᵀ (LCS → GCS) of F poses, R (F, 3, 3) and O (F, 3), by Shepperd's method, as
+ * SciPy's Rotation.from_matrix: of the four ways to build the quaternion from M = Rᵀ's entries, each frame takes the
+ * one whose pivot (4w², 4x², 4y² or 4z², the first of the largest) is largest, then scales it to unit length with
+ * w ≥ 0. F × 4 float64; NaN where R or O has an entry that is not finite (the pose is unknown).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -254,17 +261,57 @@ static void fit_frames(const double *ref, const double *meas, Py_ssize_t frames,
         }
 }
 
+/* Shepperd's quaternions (module comment) of F rotations R (F × 9, row-major, GCS → LCS) into q (F × 4). */
+static void shepperd(const double *R, const double *O, Py_ssize_t frames, double *q)
+{
+    for (Py_ssize_t f = 0; f < frames; f++, R += 9, O += 3, q += 4) {
+        int known = isfinite(O[0]) && isfinite(O[1]) && isfinite(O[2]);
+        for (int i = 0; i < 9; i++)
+            known = known && isfinite(R[i]);
+        if (!known) {
+            q[0] = q[1] = q[2] = q[3] = NAN;
+            continue;
+        }
+#define M(i, j) R[3 * (j) + (i)] /* M = Rᵀ */
+        const double pivots[4] = {1 + M(0, 0) + M(1, 1) + M(2, 2), 1 + M(0, 0) - M(1, 1) - M(2, 2),
+                                  1 - M(0, 0) + M(1, 1) - M(2, 2), 1 - M(0, 0) - M(1, 1) + M(2, 2)};
+        int p = 0;
+        for (int k = 1; k < 4; k++)
+            if (pivots[k] > pivots[p])
+                p = k;
+        double v[4];
+        switch (p) { /* 4 × the pivot component × q */
+        case 0:
+            v[0] = pivots[0], v[1] = M(2, 1) - M(1, 2), v[2] = M(0, 2) - M(2, 0), v[3] = M(1, 0) - M(0, 1);
+            break;
+        case 1:
+            v[0] = M(2, 1) - M(1, 2), v[1] = pivots[1], v[2] = M(0, 1) + M(1, 0), v[3] = M(0, 2) + M(2, 0);
+            break;
+        case 2:
+            v[0] = M(0, 2) - M(2, 0), v[1] = M(0, 1) + M(1, 0), v[2] = pivots[2], v[3] = M(1, 2) + M(2, 1);
+            break;
+        default:
+            v[0] = M(1, 0) - M(0, 1), v[1] = M(0, 2) + M(2, 0), v[2] = M(1, 2) + M(2, 1), v[3] = pivots[3];
+        }
+#undef M
+        const double scale = (v[0] < 0 ? -1.0 : 1.0) / sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]);
+        for (int k = 0; k < 4; k++)
+            q[k] = v[k] * scale;
+    }
+}
+
 /* ---- the Python function ----------------------------------------------------------------------------------------- */
 
 /* A C-contiguous float64 buffer of `ndim` dimensions, the last of 3 items; 0, or -1 with an exception set (and the
- * view released). */
-static int get_points(PyObject *obj, Py_buffer *view, const char *name, int ndim, const char *shape)
+ * view released). `func` names the caller in the error. */
+static int get_points(const char *func, PyObject *obj, Py_buffer *view, const char *name, int ndim,
+                      const char *shape)
 {
     if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return -1;
     if (view->ndim != ndim || view->format == NULL || strcmp(view->format, "d") != 0 || view->shape[ndim - 1] != 3) {
-        PyErr_Format(PyExc_TypeError, "fit: %s must be a C-contiguous %s array of float64, not %d-D of format '%s'",
-                     name, shape, view->ndim, view->format ? view->format : "B");
+        PyErr_Format(PyExc_TypeError, "%s: %s must be a C-contiguous %s array of float64, not %d-D of format '%s'",
+                     func, name, shape, view->ndim, view->format ? view->format : "B");
         PyBuffer_Release(view);
         return -1;
     }
@@ -296,9 +343,9 @@ static PyObject *fit(PyObject *module, PyObject *args, PyObject *kwargs)
         PyErr_SetString(PyExc_ValueError, "fit: collinear_mm must be a number >= 0");
         return NULL;
     }
-    if (get_points(ref_obj, &ref, "reference", 2, "(N, 3)") < 0)
+    if (get_points("fit", ref_obj, &ref, "reference", 2, "(N, 3)") < 0)
         return NULL;
-    if (get_points(meas_obj, &meas, "measured", 3, "(F, N, 3)") < 0)
+    if (get_points("fit", meas_obj, &meas, "measured", 3, "(F, N, 3)") < 0)
         goto release_ref;
     n = ref.shape[0];
     frames = meas.shape[0];
@@ -332,8 +379,42 @@ release_ref:
     return result;
 }
 
+PyDoc_STRVAR(quaternions_doc,
+             "quaternions(R, O) -> bytearray\n\n"
+             "The unit quaternions [w, x, y, z], w >= 0, of R^T (LCS -> GCS) for the (F, 3, 3) float64 R and (F, 3)\n"
+             "float64 O (mm) of F poses, both C-contiguous, by Shepperd's method: F x 4 float64, NaN where the pose\n"
+             "has an entry that is not finite.");
+
+static PyObject *quaternions(PyObject *module, PyObject *args)
+{
+    PyObject *R_obj, *O_obj, *result = NULL;
+    Py_buffer R, O;
+    (void)module;
+
+    if (!PyArg_ParseTuple(args, "OO:quaternions", &R_obj, &O_obj))
+        return NULL;
+    if (get_points("quaternions", R_obj, &R, "R", 3, "(F, 3, 3)") < 0)
+        return NULL;
+    if (get_points("quaternions", O_obj, &O, "O", 2, "(F, 3)") < 0)
+        goto release_R;
+    if (R.shape[1] != 3 || O.shape[0] != R.shape[0]) {
+        PyErr_Format(PyExc_ValueError, "quaternions: R must be (F, 3, 3) and O (F, 3), not (%zd, %zd, 3) and (%zd, 3)",
+                     R.shape[0], R.shape[1], O.shape[0]);
+        goto release;
+    }
+    result = PyByteArray_FromStringAndSize(NULL, R.shape[0] * 4 * (Py_ssize_t)sizeof(double));
+    if (result != NULL)
+        shepperd(R.buf, O.buf, R.shape[0], (double *)PyByteArray_AS_STRING(result));
+release:
+    PyBuffer_Release(&O);
+release_R:
+    PyBuffer_Release(&R);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"fit", (PyCFunction)(void (*)(void))fit, METH_VARARGS | METH_KEYWORDS, fit_doc},
+    {"quaternions", quaternions, METH_VARARGS, quaternions_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -54,38 +54,12 @@ class Pose:
     def quaternion_wxyz(self) -> np.ndarray:
         """``(F, 4)`` unit quaternions ``[w, x, y, z]`` of ``Rᵀ`` (LCS → GCS, the orientation of the segment in the
         world), with ``w >= 0``; NaN where the pose is unknown. Shepperd's method, as SciPy's
-        ``Rotation.from_matrix``, for all frames at once: of the four ways to build the quaternion from the matrix's
-        entries, each frame takes the one whose pivot (4 w², 4 x², 4 y² or 4 z²) is largest."""
-        candidates = (self.R.reshape(-1, 9) @ _SHEPPERD + _SHEPPERD_ONE).reshape(-1, 4, 4)   # (F, pivot, wxyz)
-        pivot = np.argmax(candidates.reshape(-1, 16)[:, ::5], axis=1)                     # the diagonal
-        q = candidates[np.arange(len(candidates)), pivot]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.sqrt(np.einsum("fi,fi->f", q, q))[:, None]
-        q[~self.valid] = np.nan
-        return q
-
-
-def _shepperd_tables() -> tuple[np.ndarray, np.ndarray]:
-    """The linear maps of Shepperd's method (:meth:`Pose.quaternion_wxyz`): ``R.reshape(9) @ A + b`` (16,) holds,
-    for each pivot w, x, y, z in turn, the quaternion ``q = [w, x, y, z]`` of ``M = Rᵀ`` times four times its pivot:
-    with the pivot w, ``4 w q = [1 + tr M, M21 − M12, M02 − M20, M10 − M01]``; with the pivot x, ``4 x q = [M21 −
-    M12, 1 + M00 − M11 − M22, M01 + M10, M02 + M20]``; and so on round x, y, z."""
-    A, b = np.zeros((9, 4, 4)), np.zeros((4, 4))
-    m = lambda i, j: 3 * j + i  # noqa: E731   (M_ij = R_ji, at R.reshape(9)[3 j + i])
-    b[0, 0] = 1.0
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        A[m(i, i), 0, 0] = 1.0                                     # w pivot: 1 + tr M
-        A[m(k, j), 0, 1 + i], A[m(j, k), 0, 1 + i] = 1.0, -1.0     # and (M_kj − M_jk) for the i-th of x, y, z
-        b[1 + i, 1 + i] = 1.0                                      # pivot i: 1 + 2 M_ii − tr M
-        A[[m(i, i), m(j, j), m(k, k)], 1 + i, 1 + i] = 1.0, -1.0, -1.0
-        A[m(k, j), 1 + i, 0], A[m(j, k), 1 + i, 0] = 1.0, -1.0     # w: M_kj − M_jk
-        A[m(i, j), 1 + i, 1 + j] = A[m(j, i), 1 + i, 1 + j] = 1.0  # j: M_ij + M_ji
-        A[m(i, k), 1 + i, 1 + k] = A[m(k, i), 1 + i, 1 + k] = 1.0  # k: M_ik + M_ki
-    return A.reshape(9, 16), b.reshape(16)
-
-
-_SHEPPERD, _SHEPPERD_ONE = _shepperd_tables()
+        ``Rotation.from_matrix``: of the four ways to build the quaternion from the matrix's entries, each frame
+        takes the one whose pivot (4 w², 4 x², 4 y² or 4 z²) is largest. One call in C (``_rigidfit.c``): as numpy
+        it was six calls, a fifth of a pose message's time."""
+        R = np.ascontiguousarray(self.R, dtype=float)
+        O = np.ascontiguousarray(self.O, dtype=float)
+        return np.frombuffer(_rigidfit.quaternions(R.reshape(-1, 3, 3), O.reshape(-1, 3))).reshape(-1, 4)
 
 
 def unit(v: np.ndarray) -> np.ndarray:
