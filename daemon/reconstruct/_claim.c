@@ -41,8 +41,9 @@ static int get_array(PyObject *obj, Py_buffer *view, const char *name, int ndim,
     return 0;
 }
 
-/* The claims (module comment) into rays (K × C, −1 where none); scratch holds K doubles of projections' u, v, w and
- * usability per camera, and m best distances and indices per centroid. Needs no interpreter lock. */
+/* The claims (module comment) into rays (K × C, −1 where none). Scratch, per camera: each projection's u, v and w
+ * (NaN where it is not usable) and its nearest free centroid's squared distance and index (K each), and each free
+ * centroid's nearest usable projection's (m each). Needs no interpreter lock. */
 static void claim_all(const double *uv, const uint8_t *free, const double *X, const double *P, double lo,
                       const double *hi, const double *focal, const double *gate, double radius, Py_ssize_t C,
                       Py_ssize_t m, Py_ssize_t K, int64_t *rays, double *pu, double *pv, double *pw, double *row_d,
