@@ -158,6 +158,23 @@ def test_segments_hidden_among_stray_points_get_no_wrong_label_and_are_found_aga
     assert labelled[np.isfinite(walking[59, :, 0])].all()
 
 
+def test_the_next_prediction_made_between_frames_is_the_one_made_when_needed(walk):
+    # The worker makes it once a frame's messages are out; a tracker left alone makes it when it is asked for.
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(4)
+    between, when_needed = tracker(markerset, standing), tracker(markerset, standing)
+    for frame in range(0, 120, 2):                                  # every other frame: larger steps to predict
+        positions = walking[frame].copy()
+        positions[rng.random(len(positions)) < 0.1] = np.nan
+        markers, _ = points(positions, rng, extra=rng.uniform(-500, 500, (3, 3)) + walking[frame, 0])
+        a, b = between.process(markers), when_needed.process(markers)          # b's is made here, when needed
+        np.testing.assert_array_equal(a.point, b.point)
+        assert (a.point >= 0).sum() >= 30
+        between.predict()
+    np.testing.assert_array_equal(between.prediction, when_needed.prediction)
+    np.testing.assert_array_equal(between.prediction_gate_mm, when_needed.prediction_gate_mm)
+
+
 def test_unlabelled_points_are_kept_unlabelled(walk):
     markerset, standing, walking = walk
     rng = np.random.default_rng(2)
