@@ -59,7 +59,7 @@ class Pose:
         it was six calls, a fifth of a pose message's time."""
         R = np.ascontiguousarray(self.R, dtype=float)
         O = np.ascontiguousarray(self.O, dtype=float)
-        return np.frombuffer(_rigidfit.quaternions(R.reshape(-1, 3, 3), O.reshape(-1, 3))).reshape(-1, 4)
+        return np.frombuffer(_rigidfit.quaternions(R, O)).reshape(-1, 4)
 
 
 def unit(v: np.ndarray) -> np.ndarray:

@@ -14,8 +14,8 @@
  * The result is K × C int64, row k the centroid index prediction k claimed in each camera, −1 where none: the same
  * claims as the numpy formulation in the module's history (distances from the projections to the free centroids,
  * argmin both ways), in one pass without the interpreter lock and without its (C, K, m) temporaries. Arguments must
- * be C-contiguous float64 arrays (free: uint8 or bool); the caller (correspond.py) checks the shapes it builds, and
- * this module checks them again.
+ * be C-contiguous float64 arrays (free: uint8 or bool); the caller (correspond.py) builds them, and this module
+ * checks their shapes.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

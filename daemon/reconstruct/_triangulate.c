@@ -507,9 +507,10 @@ done:
 PyDoc_STRVAR(drop_doc,
              "drop(points2d, cameras, out, counts, dropped, homogeneous, max_iterations, tol, limit, points=None)\n"
              "    -> list\n\n"
-             "Drop outlier rays of N points solved by `solve` (the same first eight arguments; `out` and `counts`\n"
-             "its results, in and out), point by point without the interpreter lock: while the largest reprojection\n"
-             "error of a point's rays exceeds `limit` (px), at most C - 2 times a point, that ray is marked in\n"
+             "Drop outlier rays of N points solved by `solve` (its arguments, with `dropped` after `counts` and no\n"
+             "`start`; `out` and `counts` its results, in and out), point by point without the interpreter lock:\n"
+             "while the largest reprojection error of a point's rays exceeds `limit` (px), at most C - 2 times a\n"
+             "point, that ray is marked in\n"
              "`dropped` ((N, C) bool, C-contiguous, in and out: rays marked are taken as unseen and count against\n"
              "the C - 2) and the point solved again from its other rays as `solve` would. The points looked at are\n"
              "those whose residuals allow such a ray (RMS x sqrt(count) > limit), or every one of `points` ((K,)\n"

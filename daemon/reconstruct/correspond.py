@@ -133,14 +133,13 @@ class Reconstructor:
         self.camera_ids = calibration.ids
         P = calibration.P
         self.n_cameras = len(P)
-        self._P = np.ascontiguousarray(P)
+        self._P = np.ascontiguousarray(P, dtype=float)                                  # as _claim reads it
         self._linear = Triangulator(P, refine=False)
         self._triangulator = (Triangulator(P, max_iterations=settings.refine_steps) if settings.refine_steps
                               else self._linear)
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
         self._hi = size - 0.5 - settings.border_px                                     # (C, 2) px
-        self._hi_u, self._hi_v = self._hi.T[:, :, None]                                # (C, 1) each
         self._focal = np.array([c.K[0, 0] for c in calibration.cameras])               # (C,) px
         self._Pt = P.reshape(-1, 4).T.copy()                                           # (4, 3C): X̃ → all h
         self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
@@ -189,7 +188,7 @@ class Reconstructor:
         with np.errstate(invalid="ignore", divide="ignore"):
             proj = h[..., :2] / w[..., None]
         u, v = proj[..., 0], proj[..., 1]
-        inside = (w > 0) & (u >= self._lo) & (v >= self._lo) & (u <= self._hi_u) & (v <= self._hi_v)
+        inside = (w > 0) & (u >= self._lo) & (v >= self._lo) & (u <= self._hi[:, :1]) & (v <= self._hi[:, 1:])
         return proj, inside
 
     def _gather(self, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
@@ -245,7 +244,7 @@ class Reconstructor:
         origin = np.flatnonzero(np.isfinite(predicted).all(axis=1))
         if not len(origin):
             return np.zeros((0, self.n_cameras), int), origin
-        gate = None if gate_mm is None else np.ascontiguousarray(np.asarray(gate_mm, dtype=float)[origin])
+        gate = None if gate_mm is None else np.asarray(gate_mm, dtype=float)[origin]
         claimed = _claim.claim(uv, free, predicted[origin], self._P, self._lo, self._hi, self._focal, gate,
                                self.settings.prediction_px)
         rays = np.frombuffer(claimed, dtype=np.int64).reshape(len(origin), self.n_cameras)

@@ -110,6 +110,8 @@ class Triangulator:
         self.refine = refine
         self.max_iterations = int(max_iterations)
         self.tol = float(tol)
+        self._steps = self.max_iterations if refine else 0
+        """The refinement's steps the C solve takes (none without the refinement)."""
         self._P = P
         K = np.stack([decompose(p)[0] for p in P])  # the intrinsics, for the ray distance
         # One row per camera for the C code: P row after row, 1/fx, 1/fy, skew, cx, cy, and 1/|p3'| (1/λ for
@@ -142,7 +144,7 @@ class Triangulator:
         out = np.vstack([triangulation.points_mm.T, triangulation.rms_px, triangulation.ray_mm])
         counts = np.array(triangulation.n_cameras, dtype=np.int64)
         dropped = np.zeros((points2d.shape[1], self.n_cameras), bool)
-        steps = (not self.refine, self.max_iterations if self.refine else 0, self.tol, limit_px)
+        steps = (not self.refine, self._steps, self.tol, limit_px)
         pending = _triangulate.drop(points2d, self._cameras, out, counts, dropped, *steps)
         while pending:
             redo = np.array(pending, dtype=np.int64)
@@ -168,8 +170,7 @@ class Triangulator:
         n = points2d.shape[1]
         out, n_cameras = np.empty((5, n)), np.empty(n, np.int64)
         homogeneous = not self.refine and start is None
-        if _triangulate.solve(points2d, self._cameras, out, n_cameras, homogeneous,
-                              self.max_iterations if self.refine else 0, self.tol, start):
+        if _triangulate.solve(points2d, self._cameras, out, n_cameras, homogeneous, self._steps, self.tol, start):
             redo = np.flatnonzero(np.isnan(out[0]) & (n_cameras >= 2))
             part = points2d[:, redo]
             out[:, redo] = self._solve(part, self._fallback(part).T)[0]
