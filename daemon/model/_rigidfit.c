@@ -35,6 +35,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "../_arrays.h"
+
 #define FIELDS 13      /* per frame: R (9), O (3), residual */
 #define MAX_SWEEPS 30  /* a guard: 3 to 5 sweeps are needed */
 
@@ -302,20 +304,16 @@ static void shepperd(const double *R, const double *O, Py_ssize_t frames, double
 
 /* ---- the Python function ----------------------------------------------------------------------------------------- */
 
-/* A C-contiguous float64 buffer of `ndim` dimensions, the last of 3 items; 0, or -1 with an exception set (and the
- * view released). `func` names the caller in the error. */
+/* A C-contiguous float64 buffer of `ndim` dimensions (at most 3), the last of 3 items, `shape` as a reader sees it
+ * ("(F, N, 3)"): get_array's, whose 0 or -1 it returns. */
 static int get_points(const char *func, PyObject *obj, Py_buffer *view, const char *name, int ndim,
                       const char *shape)
 {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
-        return -1;
-    if (view->ndim != ndim || view->format == NULL || strcmp(view->format, "d") != 0 || view->shape[ndim - 1] != 3) {
-        PyErr_Format(PyExc_TypeError, "%s: %s must be a C-contiguous %s array of float64, not %d-D of format '%s'",
-                     func, name, shape, view->ndim, view->format ? view->format : "B");
-        PyBuffer_Release(view);
-        return -1;
-    }
-    return 0;
+    Py_ssize_t lengths[3] = {-1, -1, -1};
+    char expected[64];
+    lengths[ndim - 1] = 3;
+    snprintf(expected, sizeof expected, "a C-contiguous %s array of float64", shape);
+    return get_array(func, obj, view, PyBUF_C_CONTIGUOUS, name, ndim, lengths, FLOAT64, expected);
 }
 
 PyDoc_STRVAR(fit_doc,

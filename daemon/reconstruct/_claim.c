@@ -14,7 +14,7 @@
  * The result is K × C int64, row k the centroid index prediction k claimed in each camera, −1 where none: the same
  * claims as the numpy formulation in the module's history (distances from the projections to the free centroids,
  * argmin both ways), in one pass without the interpreter lock and without its (C, K, m) temporaries. Arguments must
- * be C-contiguous float64 arrays (free: uint8 or bool); the caller (correspond.py) builds them, and this module
+ * be C-contiguous float64 arrays (free: bool); the caller (correspond.py) builds them, and this module
  * checks their shapes.
  */
 #define PY_SSIZE_T_CLEAN
@@ -22,24 +22,8 @@
 
 #include <math.h>
 #include <stdint.h>
-#include <string.h>
 
-/* A C-contiguous buffer of `ndim` dimensions whose items have format `format` ("d", or "B?" for either); 0, or -1
- * with an exception set (and the view released). */
-static int get_array(PyObject *obj, Py_buffer *view, const char *name, int ndim, const char *formats)
-{
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
-        return -1;
-    if (view->ndim != ndim || view->format == NULL || strlen(view->format) != 1 ||
-        strchr(formats, view->format[0]) == NULL) {
-        PyErr_Format(PyExc_TypeError, "claim: %s must be a %d-D C-contiguous array of %s, not %d-D of format '%s'",
-                     name, ndim, formats[0] == 'd' ? "float64" : "uint8 or bool", view->ndim,
-                     view->format ? view->format : "B");
-        PyBuffer_Release(view);
-        return -1;
-    }
-    return 0;
-}
+#include "../_arrays.h"
 
 /* The claims (module comment) into rays (K × C, −1 where none). Scratch, per camera: each projection's u, v and w
  * (NaN where it is not usable) and its nearest free centroid's squared distance and index (K each), and each free
@@ -105,6 +89,11 @@ static PyObject *claim(PyObject *module, PyObject *args)
     enum { UV, FREE, X, P, HI, FOCAL, GATE, ARRAYS };
     static const char *names[ARRAYS] = {"uv", "free", "X", "P", "hi", "focal", "gate"};
     static const int ndims[ARRAYS] = {3, 2, 2, 3, 2, 1, 1};
+    static const char *expected[ARRAYS] = {"a 3-D C-contiguous array of float64", "a 2-D C-contiguous array of bool",
+                                           "a 2-D C-contiguous array of float64", "a 3-D C-contiguous array of float64",
+                                           "a 2-D C-contiguous array of float64", "a 1-D C-contiguous array of float64",
+                                           "a 1-D C-contiguous array of float64"};
+    const Py_ssize_t any[3] = {-1, -1, -1};
     PyObject *obj[ARRAYS], *result = NULL;
     Py_buffer a[ARRAYS];
     int held = 0;
@@ -116,7 +105,8 @@ static PyObject *claim(PyObject *module, PyObject *args)
         return NULL;
     const int given = obj[GATE] == Py_None ? GATE : ARRAYS; /* the arrays passed: gate may be None */
     for (; held < given; held++)
-        if (get_array(obj[held], &a[held], names[held], ndims[held], held == FREE ? "B?" : "d") < 0)
+        if (get_array("claim", obj[held], &a[held], PyBUF_C_CONTIGUOUS, names[held], ndims[held], any,
+                      held == FREE ? BOOL : FLOAT64, expected[held]) < 0)
             goto done;
     const Py_ssize_t C = a[UV].shape[0], m = a[UV].shape[1], K = a[X].shape[0];
     if (a[UV].shape[2] != 2 || a[FREE].shape[0] != C || a[FREE].shape[1] != m || a[X].shape[1] != 3 ||
@@ -144,8 +134,7 @@ static PyObject *claim(PyObject *module, PyObject *args)
     PyMem_RawFree(scratch);
     PyMem_RawFree(index);
 done:
-    while (held > 0)
-        PyBuffer_Release(&a[--held]);
+    release(a, held);
     return result;
 }
 
