@@ -42,22 +42,42 @@ BOUND = re.compile(r"(publish|control) bound to (\S+)")
 TICK_S = os.sysconf("SC_CLK_TCK")
 
 
+def stat(pid: int) -> list[str]:
+    """The fields of ``/proc/PID/stat`` from the third (the state) on."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
 def process_cpu_s(pid: int) -> float:
     """CPU seconds (user + system) of process ``pid`` so far."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    fields = stat(pid)
     return (int(fields[11]) + int(fields[12])) / TICK_S
 
 
-def cpu_by_process(pid: int) -> dict[str, float]:
-    """CPU seconds so far of the daemon (``pid``) and of its worker processes, by kind: ``daemon``, ``render`` (the
-    simulator's render workers), ``processing`` (the processing worker)."""
-    out = {"daemon": process_cpu_s(pid), "render": 0.0, "processing": 0.0}
+def scheduling(pid: int) -> str:
+    """The scheduling of process ``pid``'s main thread: ``normal``, or ``SCHED_FIFO`` and its priority."""
+    fields = stat(pid)
+    priority, policy = int(fields[37]), int(fields[38])
+    return "normal" if policy == os.SCHED_OTHER else f"{'SCHED_FIFO' if policy == os.SCHED_FIFO else policy} {priority}"
+
+
+def processes(pid: int) -> list[tuple[str, int]]:
+    """The daemon (``pid``) and its worker processes, by kind: ``daemon``, ``render`` (the simulator's render
+    workers), ``processing`` (the processing worker)."""
+    out = [("daemon", pid)]
     for task in Path(f"/proc/{pid}/task").iterdir():
         for child in (task / "children").read_text().split():
             command = Path(f"/proc/{child}/cmdline").read_bytes()
             kind = "render" if b"render_workers" in command else "processing" if b"process_worker" in command else None
             if kind:
-                out[kind] += process_cpu_s(int(child))
+                out.append((kind, int(child)))
+    return out
+
+
+def cpu_by_process(pid: int) -> dict[str, float]:
+    """CPU seconds so far of the daemon (``pid``) and of its worker processes, by kind (:func:`processes`)."""
+    out = {"daemon": 0.0, "render": 0.0, "processing": 0.0}
+    for kind, p in processes(pid):
+        out[kind] += process_cpu_s(p)
     return out
 
 
@@ -65,9 +85,10 @@ class Daemon:
     """``mocapd run --sim --rate RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
     TOML file; None: ``--sim``'s own)."""
 
-    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None):
+    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, priority: int = 0):
         cfg = tmp / "mocapd.toml"
         cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
+                       f'[pipeline]\nrealtime_priority = {priority}\n'
                        + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else ""))
         self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
@@ -93,10 +114,10 @@ class Daemon:
         self.process.wait(30)
 
 
-def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None) -> dict:
+def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, priority: int = 0) -> dict:
     """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement."""
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(rate_hz, Path(tmp), scenario)
+        daemon = Daemon(rate_hz, Path(tmp), scenario, priority)
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.RCVHWM, 0)
         sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
@@ -110,6 +131,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 if sub.poll(100):
                     sub.recv_multipart()
             before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
+            scheduled = {kind: scheduling(p) for kind, p in processes(daemon.process.pid)}
             latency_ns, made_ns, frames, tracked, incomplete = [], [], [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
@@ -145,7 +167,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
-        "cameras": cameras - detect, "detect": detect,
+        "cameras": cameras - detect, "detect": detect, "scheduled": scheduled,
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
     }
 
@@ -157,7 +179,8 @@ def line(r: dict) -> str:
             f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
-            f"simulator's render workers {r['cpu_render']:.2f}")
+            f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
+            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, render workers {r['scheduled']['render']}")
 
 
 def main() -> None:
@@ -168,13 +191,15 @@ def main() -> None:
     p.add_argument("--scenario", type=Path, metavar="TOML",
                    help="another simulated world (docs/simulator.md), e.g. fewer pixels: its cost apart from the daemon's")
     p.add_argument("--sustain-rates", type=float, nargs="+", default=[200.0, 150.0, 100.0, 80.0, 60.0, 50.0])
+    p.add_argument("--realtime-priority", type=int, default=20, metavar="N",
+                   help="the daemon's pipeline.realtime_priority (default 20, as systemd/mocapd.toml; 0: normal)")
     args = p.parse_args()
     ctx = zmq.Context()
     for rate in args.rates:
-        print(line(measure(rate, args.seconds, ctx, args.scenario)), flush=True)
+        print(line(measure(rate, args.seconds, ctx, args.scenario, args.realtime_priority)), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
-            r = measure(rate, args.sustain, ctx, args.scenario)
+            r = measure(rate, args.sustain, ctx, args.scenario, args.realtime_priority)
             kept, whole = r["lost"] == 0, r["lost"] == r["incomplete"] == 0
             print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "
                   f"none incomplete either {'yes' if whole else 'no'} ({r['lost']} lost, {r['incomplete']} "

@@ -136,12 +136,17 @@ def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> t
     remote = ProcessWorker(frames.calibration, frames.world.markerset,
                            publish=PublishConfig(endpoint="tcp://127.0.0.1:*"))
     try:
-        remote.start(static, calibrate=True)
+        remote.capture_static(len(static), calibrate=True, retry=False)
+        for fs in static:
+            remote.submit(fs, counters, mode="live", recording=False)
+        if not isinstance([remote.collect() for _ in static][-1].static.labelled, tuple):
+            raise SystemExit("bench_process: the static pose was not labelled")
         for k, fs in enumerate(walk):
             if k == WARM_UP:
                 before = process_cpu_s(remote._process.pid)
             cpu_us, start = remote.cpu_us, time.perf_counter()
-            remote.messages(fs, counters, mode="live", recording=False)
+            remote.submit(fs, counters, mode="live", recording=False)
+            remote.collect()
             trips.append(time.perf_counter() - start)
             cpu.append((remote.cpu_us - cpu_us) * 1e-6)
         whole = (process_cpu_s(remote._process.pid) - before) / (len(walk) - WARM_UP)

@@ -361,6 +361,9 @@ class PipelineConfig:
     """Frame sets a static subject calibration captures, unless the request says otherwise."""
     calibrate_subject: bool = False
     """Calibrate the subject from the first ``static_frames`` frame sets at start (the subject stands still)."""
+    realtime_priority: int = setting(0, ge=0, le=99)
+    """Run the daemon's threads and its processing worker under SCHED_FIFO at this priority (0: the normal
+    scheduler); it needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)."""
 
 
 @dataclasses.dataclass(frozen=True)

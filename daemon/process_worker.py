@@ -13,11 +13,15 @@ where they are made: handing them back to the daemon's processing thread to publ
 own messages (``status``, ``description``, ``calibration``) go to the worker to be published; the worker re-sends
 the description when due.
 
-Each call sends its arguments and waits for the answer (the daemon's interpreter lock is free meanwhile); an error
-raised by the stage comes back and is raised again; a worker that has gone is :class:`~mocapd.daemon.worker.WorkerLost`.
-Frame sets cross the link packed (:func:`pack`, :func:`unpack`), each field of the centroids as one array over all
-cameras: eight cameras' frame set is packed and pickled in 0.035 ms instead of 0.09 (eight Centroids of six arrays
-each), and unpickled and unpacked in 0.035 ms instead of 0.06. One thread makes the calls.
+Frame sets go to the worker without waiting (:meth:`ProcessWorker.submit`, from the assembler thread): the worker
+takes each as soon as it is free, so neither the processing thread's wake-up nor the answer's trip back stands
+between a frame set and its pose. Their answers (:class:`Processed`) are collected in the order submitted
+(:meth:`ProcessWorker.collect`, by the processing thread). Every other call sends its arguments and waits for its
+answer, which comes after those of the frame sets sent before it: it applies from the next frame set on. An error
+raised by the stage comes back and is raised again; a worker that has gone is
+:class:`~mocapd.daemon.worker.WorkerLost`. Frame sets cross the link packed (:func:`pack`, :func:`unpack`), each
+field of the centroids as one array over all cameras: eight cameras' frame set is packed and pickled in 0.035 ms
+instead of 0.09 (eight Centroids of six arrays each), and unpickled and unpacked in 0.035 ms instead of 0.06.
 """
 
 from __future__ import annotations
@@ -25,14 +29,19 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import pickle
+import queue
+import socket
+import threading
 import time
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections import deque
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from . import log as logs
-from . import messages, worker
+from . import messages, realtime, worker
 from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
 from .config import PublishConfig
@@ -44,6 +53,8 @@ from .process import Processor, messages_of
 from .publish import Publisher
 
 NAME = "the processing worker"
+LINK_BUFFER_BYTES = 4 << 20
+"""The send buffer asked for on the daemon's end of the link (the kernel grants at most ``net.core.wmem_max``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,23 +64,68 @@ class Published:
     dropped: int = 0
 
 
+class StaticOutcome(NamedTuple):
+    """How static capture ``run`` (:meth:`ProcessWorker.capture_static`) ended, on the ``frames`` frame sets from
+    frame ``first_frame``: the subject and the markers not found, or the error (a MocapError: the pose was not
+    labelled)."""
+    run: int
+    first_frame: int
+    frames: int
+    labelled: tuple[Subject, tuple[str, ...]] | MocapError
+
+
+class Processed(NamedTuple):
+    """What the worker did with one frame set: when its first message had been published (CLOCK_MONOTONIC, ns),
+    the messages (``[topic, json]``) for the recorder when it was submitted ``recording`` (none otherwise: they
+    would cross the link for nothing), and the outcome of the static capture it ended, if any."""
+    t_published_ns: int
+    messages: list[list[bytes]]
+    static: StaticOutcome | None = None
+
+
 class ProcessWorker:
     """A :class:`~mocapd.daemon.process.Processor` of ``calibration``, ``markerset``, ``subject`` and
-    ``min_markers``, and a :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process.
+    ``min_markers``, and a :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process
+    (under SCHED_FIFO at ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
     :attr:`subject`, :attr:`labelled` and :attr:`static_missing` mirror the worker's, :attr:`published` its
-    publisher's counters as of the last call. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
+    publisher's counters as of the last answer. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
     CPU time spent on the calls so far (µs). A binding that fails is the ConfigError of
-    :func:`~mocapd.daemon.sockets.bind`. :meth:`close` stops the worker (and closes the socket)."""
+    :func:`~mocapd.daemon.sockets.bind`. :meth:`close` stops the worker (and closes the socket).
+
+    A thread of its own reads the worker's answers as they come, so that the worker never waits to send one.
+    :meth:`submit` may be called from any thread; :meth:`collect` and the calls from one thread only (the processing
+    thread)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 min_markers: int = 3, publish: PublishConfig):
+                 min_markers: int = 3, publish: PublishConfig, realtime_priority: int = 0):
         self._process, self._link = worker.spawn(__name__)
+        with socket.socket(fileno=self._link.fileno()) as end:
+            end.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, LINK_BUFFER_BYTES)
+            self.budget_bytes = end.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
+            """The bytes of frame sets not answered yet that the link may hold (half its send buffer, so that a send
+            never waits): beyond them, :meth:`submit` refuses the frame set."""
+            end.detach()
+        self._send_lock = threading.Lock()
+        self._sent: deque[int] = deque()
+        """The requests sent and not answered yet, in order: each frame set's size (bytes), 0 for a call (appended
+        under the send lock, taken by the reader)."""
+        self._sent_bytes = self._answered_bytes = 0
+        """The frame sets' bytes sent (under the send lock) and answered (by the reader)."""
+        self._answers: queue.SimpleQueue[tuple | worker.WorkerLost] = queue.SimpleQueue()
+        """The frame sets' answers, for :meth:`collect`."""
+        self._replies: queue.SimpleQueue[tuple | worker.WorkerLost] = queue.SimpleQueue()
+        """The other calls' answers."""
+        self._captures = 0
         self.cpu_us = 0
         self.published = Published()
+        self._reader: threading.Thread | None = None
         try:
-            self._link.send((calibration, markerset, subject, min_markers, publish,
+            self._link.send((calibration, markerset, subject, min_markers, publish, realtime_priority,
                              logging.getLevelName(logging.getLogger().getEffectiveLevel())))
             worker.started(self._link, NAME)
+            self._reader = threading.Thread(target=self._read, args=(self._link,), name="processing-answers",
+                                            daemon=True)
+            self._reader.start()
             self.endpoint: str = self._call("endpoint")
         except BaseException:
             self.close()
@@ -79,11 +135,24 @@ class ProcessWorker:
         self.static_missing: tuple[str, ...] = ()
         """The markers the last static labelling did not find."""
 
-    def messages(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, mode: str,
-                 recording: bool) -> list[list[bytes]]:
-        """Process ``frame_set`` and publish its messages (:func:`~mocapd.daemon.process.messages_of`); those
-        messages, for the recorder."""
-        return self._call("messages", pack(frame_set), counters, mode, recording)
+    def submit(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, mode: str, recording: bool,
+               wait: bool = False) -> bool:
+        """Send ``frame_set`` to be processed and its messages published (:func:`~mocapd.daemon.process.messages_of`),
+        without waiting for that; :meth:`collect` gives what came of it. False, and nothing sent, when the worker
+        has :attr:`budget_bytes` of frame sets to answer already (``wait``: send anyway, waiting for room on the
+        link if need be, as a replay does)."""
+        return self._send("messages", (pack(frame_set), counters, mode, recording), frame_set=True, wait=wait)
+
+    def collect(self) -> Processed:
+        """What came of the oldest frame set submitted and not collected yet (waiting for it); its processing error
+        raised again."""
+        t_published_ns, made, static = self._value(self._answers)
+        if static is None:
+            return Processed(t_published_ns, made)
+        static = StaticOutcome(*static)
+        if not isinstance(static.labelled, MocapError):
+            (self.subject, self.static_missing), self.labelled = static.labelled, True
+        return Processed(t_published_ns, made, static)
 
     def publish(self, message: list[bytes]) -> None:
         """Publish one of the daemon's own messages (``[topic, json]``)."""
@@ -93,33 +162,75 @@ class ProcessWorker:
         """Set the description the worker publishes (:meth:`~mocapd.daemon.publish.Publisher.describe`)."""
         self._call("describe", description)
 
-    def start(self, frame_sets: Sequence[FrameSet], *, calibrate: bool, static: str = "") -> Subject:
-        """As :meth:`Processor.start`."""
-        self.subject, self.static_missing = self._call("start", [pack(fs) for fs in frame_sets], calibrate, static)
-        self.labelled = True
-        return self.subject
+    def capture_static(self, frames: int, *, calibrate: bool, retry: bool) -> int:
+        """Label the static pose from the next ``frames`` frame sets submitted (the subject standing still), and
+        with ``calibrate`` (or without a subject) calibrate the subject from them, as :meth:`Processor.start` does;
+        with ``retry``, on the next ones again until that succeeds. Another capture under way is given up. The
+        capture's number: the :class:`StaticOutcome` of the frame set that ends it says how it went."""
+        self._captures += 1
+        self._call("capture_static", self._captures, frames, calibrate, retry)
+        return self._captures
 
     def replace(self, *, calibration: Calibration | None = None, subject: Subject | None = None) -> None:
-        """As :meth:`Processor.replace`."""
+        """As :meth:`Processor.replace`, from the next frame set submitted."""
         self._call("replace", calibration, subject)
         if subject is not None:
             self.subject = subject
 
     def close(self) -> None:
-        if self._link is not None:
-            worker.stop(self._process, self._link)
-            self._link = None
+        with self._send_lock:
+            link, self._link = self._link, None
+        if link is not None:
+            worker.stop(self._process, link, reader=self._reader)
 
     def _call(self, request: str, *args: Any) -> Any:
-        if self._link is None:
-            raise worker.WorkerLost(f"{NAME} was stopped")
-        try:
-            self._link.send((request, args))
-            ok, value, cpu_us, published = self._link.recv()
-        except (EOFError, OSError) as e:
-            raise worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})") from e
-        self.cpu_us += cpu_us
-        self.published = Published(*published)
+        self._send(request, args, frame_set=False, wait=True)
+        return self._value(self._replies)
+
+    def _send(self, request: str, args: tuple, *, frame_set: bool, wait: bool) -> bool:
+        data = pickle.dumps((request, args), pickle.HIGHEST_PROTOCOL)
+        with self._send_lock:
+            if self._link is None:
+                raise worker.WorkerLost(f"{NAME} was stopped")
+            if frame_set:
+                if not wait and self._sent_bytes - self._answered_bytes + len(data) > self.budget_bytes:
+                    return False
+                self._sent_bytes += len(data)
+            self._sent.append(len(data) if frame_set else 0)
+            try:
+                self._link.send_bytes(data)
+            except OSError as e:
+                raise worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})") from e
+        return True
+
+    def _read(self, link) -> None:
+        """The reader thread: each answer to the queue of its kind, until the link ends; then WorkerLost to both."""
+        while True:
+            try:
+                answer = link.recv()
+            except (EOFError, OSError) as e:
+                lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
+                self._answers.put(lost)
+                self._replies.put(lost)
+                return
+            except Exception as e:                  # read whole, but did not unpickle: that request failed
+                answer = (False, RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"), 0,
+                          tuple(dataclasses.astuple(self.published)))
+            size = self._sent.popleft()
+            self._answered_bytes += size
+            self.cpu_us += answer[2]
+            self.published = Published(*answer[3])
+            (self._answers if size else self._replies).put(answer)
+
+    @staticmethod
+    def _value(answers: queue.SimpleQueue) -> Any:
+        """The next answer's value (waiting for it); the error it carries raised again. WorkerLost stays in the
+        queue, for whoever waits next."""
+        answer = answers.get()
+        if isinstance(answer, worker.WorkerLost):
+            answers.put(answer)
+            raise answer
+        ok, value = answer[:2]
         if not ok:
             raise value
         return value
@@ -153,54 +264,88 @@ def unpack(packed: tuple) -> FrameSet:
     return FrameSet(**dict(zip(_HEADER, header)), centroids=tuple(next(members) if p else None for p in present))
 
 
-def _messages(processor: Processor, publisher: Publisher, frame_set: tuple,
-              counters: Mapping[str, CameraSyncStats], mode: str, recording: bool) -> list[list[bytes]]:
-    made = []
-    for message in messages_of(processor.process(unpack(frame_set)), counters, mode=mode, recording=recording):
-        publisher.publish(message)
-        made.append(message)
-    processor.predict()
-    return made
+@dataclasses.dataclass
+class _Capture:
+    """A static capture under way in the worker: the next ``frames`` frame sets, labelled (and with ``calibrate``,
+    the subject calibrated from them) once they are all in; tried again on the next ones when that fails (``retry``).
+    ``run`` names it in the outcome."""
+    run: int
+    frames: int
+    calibrate: bool
+    retry: bool
+    sets: list[FrameSet] = dataclasses.field(default_factory=list)
 
 
-def _start(processor: Processor, publisher: Publisher, frame_sets: Sequence[tuple], calibrate: bool, static: str
-           ) -> tuple[Subject, tuple[str, ...]]:
-    subject = processor.start([unpack(fs) for fs in frame_sets], calibrate=calibrate, static=static)
-    return subject, tuple(processor.pipeline.static_labels.missing)
+class _Worker:
+    """What the worker serves: a Processor, a Publisher and the static capture under way, if any. Each request
+    (:data:`REQUESTS`) is the method of its name."""
+
+    def __init__(self, processor: Processor, publisher: Publisher):
+        self.processor, self.publisher = processor, publisher
+        self.capture: _Capture | None = None
+
+    def messages(self, frame_set: tuple, counters: Mapping[str, CameraSyncStats], mode: str, recording: bool
+                 ) -> tuple[int, list[list[bytes]], tuple | None]:
+        """The fields of a :class:`Processed` (this module is ``__main__`` here: the daemon makes it)."""
+        fs = unpack(frame_set)
+        made, t_published_ns = [], 0
+        for message in messages_of(self.processor.process(fs), counters, mode=mode, recording=recording):
+            self.publisher.publish(message)
+            made.append(message)
+            t_published_ns = t_published_ns or time.monotonic_ns()
+        static = None if self.capture is None else self._static(fs)
+        self.processor.predict()
+        return t_published_ns, made if recording else [], static
+
+    def _static(self, frame_set: FrameSet) -> tuple | None:
+        """Add ``frame_set`` to the capture; once it has them all, label them: the fields of a
+        :class:`StaticOutcome`."""
+        capture = self.capture
+        capture.sets.append(frame_set)
+        if len(capture.sets) < capture.frames:
+            return None
+        sets, first = capture.sets, capture.sets[0].frame
+        capture.sets = []
+        if not capture.retry:
+            self.capture = None
+        try:
+            subject = self.processor.start(sets, calibrate=capture.calibrate,
+                                           static=f"{len(sets)} live frame sets from frame {first}")
+        except MocapError as e:
+            return capture.run, first, len(sets), e
+        self.capture = None
+        return capture.run, first, len(sets), (subject, tuple(self.processor.pipeline.static_labels.missing))
+
+    def capture_static(self, run: int, frames: int, calibrate: bool, retry: bool) -> None:
+        self.capture = _Capture(run, frames, calibrate, retry)
+
+    def replace(self, calibration: Calibration | None, subject: Subject | None) -> None:
+        self.processor.replace(calibration=calibration, subject=subject)
+
+    def publish(self, message: list[bytes]) -> None:
+        self.publisher.publish(message)
+
+    def describe(self, description: messages.Description) -> None:
+        self.publisher.describe(description, now_s=time.monotonic())
+
+    def endpoint(self) -> str:
+        return self.publisher.endpoint
 
 
-def _replace(processor: Processor, publisher: Publisher, calibration: Calibration | None,
-             subject: Subject | None) -> None:
-    processor.replace(calibration=calibration, subject=subject)
-
-
-def _publish(processor: Processor, publisher: Publisher, message: list[bytes]) -> None:
-    publisher.publish(message)
-
-
-def _describe(processor: Processor, publisher: Publisher, description: messages.Description) -> None:
-    publisher.describe(description, now_s=time.monotonic())
-
-
-def _endpoint(processor: Processor, publisher: Publisher) -> str:
-    return publisher.endpoint
-
-
-REQUESTS = {"messages": _messages, "start": _start, "replace": _replace, "publish": _publish,
-            "describe": _describe, "endpoint": _endpoint}
+REQUESTS = frozenset({"messages", "capture_static", "replace", "publish", "describe", "endpoint"})
 
 
 def _serve(link) -> None:
     """The worker: a Processor and a Publisher of what the first message gives (with the daemon's log level),
     answering ``(request, args)`` with ``(ok, value, cpu_us, (sent, dropped))`` until told to stop (None) or the link
     closes; between requests, the description is re-sent when due."""
-    calibration, markerset, subject, min_markers, publish, level = link.recv()
+    calibration, markerset, subject, min_markers, publish, priority, level = link.recv()
     logs.configure(level)
-    made = worker.set_up(link, lambda: (Processor(calibration, markerset, subject=subject, min_markers=min_markers),
-                                        Publisher(publish)))
-    if made is None:
+    realtime.use(priority, who=NAME)                # before the publisher's socket starts libzmq's threads
+    served = worker.set_up(link, lambda: _Worker(Processor(calibration, markerset, subject=subject,
+                                                           min_markers=min_markers), Publisher(publish)))
+    if served is None:
         return
-    processor, publisher = made
     try:
         while True:
             try:
@@ -210,20 +355,23 @@ def _serve(link) -> None:
             if request is None:
                 return
             if request:
-                _answer(link, processor, publisher, *request)
-            publisher.tick(now_s=time.monotonic())
+                _answer(link, served, *request)
+            served.publisher.tick(now_s=time.monotonic())
     finally:
-        publisher.close()
+        served.publisher.close()
 
 
-def _answer(link, processor: Processor, publisher: Publisher, name: str, args: tuple) -> None:
+def _answer(link, served: _Worker, name: str, args: tuple) -> None:
     started_ns = time.thread_time_ns()
     try:
-        reply = (True, REQUESTS[name](processor, publisher, *args))
+        if name not in REQUESTS:
+            raise ValueError(f"no request {name!r}")
+        reply = (True, getattr(served, name)(*args))
     except MocapError as e:
         reply = (False, e)
     except Exception as e:                          # the daemon counts it and goes on; it may not unpickle, so text
         reply = (False, RuntimeError(f"{type(e).__name__}: {e}"))
+    publisher = served.publisher
     link.send((*reply, (time.thread_time_ns() - started_ns) // 1000, (publisher.sent, publisher.dropped)))
 
 

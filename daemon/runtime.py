@@ -1,11 +1,10 @@
 """The live runtime: the threads, queues and sockets that wire the stages together (DESIGN.md, "Data flow")::
 
     camera threads (one per camera: capture, detect) ──┐
-    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame sets ──▶ processing thread
-                                                                                                          ▲    │ frame set
-                                                                                                messages  │    ▼
-                                                                          processing worker (a process: reconstruct, identify,
-                                                                          poses, angles; the PUB socket)
+    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame set ──▶ processing worker
+                                                                            │ the frame set              (a process: reconstruct,
+                                                                            ▼                            identify, poses, angles;
+                                                                   processing thread ◀── its messages ── the PUB socket)
     control thread (the REP socket): status and description at once; the rest runs in the processing thread
 
 Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
@@ -14,15 +13,17 @@ A camera that vanishes is reported lost (the assembler stops waiting for it) and
 ``capture.reopen_interval_s``; one that stalls is reported, not closed. An error in one frame set's processing is
 logged and counted, and the next frame set goes on.
 
-The processing thread is also where the subject is labelled and calibrated: at start (``pipeline.calibrate_subject``,
-or a subject file, which still needs its static pose labelled), and on the control socket's ``calibrate-subject``;
-and where a live wand calibration (``calibrate-wand``, :mod:`.calibration.live`) captures its frame sets' centroids,
-publishing its progress on the ``calibration`` topic, before a thread of its own solves it, and loads the result as
-``load-calibration`` does while the frame sets go on.
-Through the processing worker (:mod:`.process_worker`), which publishes ``pose`` (once there is a subject) and
-``markers`` for every frame set as it makes them, it publishes ``status`` every second and the ``description``; and
-it tells systemd (``daemon/notify.py``) it is ready at the first complete frame set,
-and alive while frame sets come.
+The assembler sends each frame set to the processing worker (:mod:`.process_worker`) without waiting, and the
+processing thread takes what came of it, in order: the messages for the recorder, and the outcome of a static
+capture. The subject is labelled and calibrated in the worker, from the frame sets a static capture asks for: at start
+(``pipeline.calibrate_subject``, or a subject file, which still needs its static pose labelled), and on the control
+socket's ``calibrate-subject``. The processing thread is where a live wand calibration (``calibrate-wand``,
+:mod:`.calibration.live`) captures its frame sets' centroids, publishing its progress on the ``calibration`` topic,
+before a thread of its own solves it, and loads the result as ``load-calibration`` does while the frame sets go on.
+Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
+set as it makes them, it publishes ``status`` every second and the ``description``; and it tells systemd
+(``daemon/notify.py``) it is ready at the first complete frame set, and alive while frame sets come. With
+``pipeline.realtime_priority`` the runtime's threads and the worker run under SCHED_FIFO (:mod:`.realtime`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -46,7 +47,7 @@ import zmq
 from mocapd.drivers.camera import Camera, Frame, FrameStatus, TriggerMode
 from mocapd.drivers.trigger import Pulse, TriggerBoard
 
-from . import messages
+from . import messages, realtime
 from .assemble import CameraSyncStats, FrameSet, make_assembler
 from .calibration import calfile, live
 from .calibration.calfile import Calibration
@@ -57,7 +58,7 @@ from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, Se
 from .model.markerset import MarkerSet, markerset_text
 from .model.subject import Subject, dumps_subject, load_subject, save_subject
 from .notify import Notifier, status_line
-from .process_worker import ProcessWorker
+from .process_worker import ProcessWorker, StaticOutcome
 from .worker import WorkerLost
 from .record.recorder import Recorder
 from .record.records import RawFrame
@@ -174,12 +175,13 @@ class _CameraThread(threading.Thread):
 
 @dataclasses.dataclass
 class _StaticCapture:
-    """Frame sets being captured for the static pose, and who waits for the outcome."""
+    """A static capture asked of the processing worker (its number there, ``run``), and who waits for the
+    outcome."""
+    run: int
     frames: int
     calibrate: bool
     path: str | None
     automatic: bool
-    sets: list[FrameSet] = dataclasses.field(default_factory=list)
     outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
     failures: int = 0
     """Automatic attempts that failed so far (the first is a warning, the next ones are logged at debug level)."""
@@ -213,6 +215,7 @@ class Runtime:
             raise ValueError("one camera device per calibrated camera")
         if replay is None and config.sync.mode == "hardware" and board is None:
             raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
+        realtime.use(config.pipeline.realtime_priority)     # before any thread of the runtime starts
         self.replay = replay
         """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
         fast as the processing goes)."""
@@ -231,7 +234,9 @@ class Runtime:
         self.stopping = threading.Event()
         self.assembler = make_assembler(self.camera_ids, config.sync)
         self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
-        self.frame_sets: queue.Queue[FrameSet] = queue.Queue(config.pipeline.frame_sets)
+        self.frame_sets: queue.Queue[tuple[FrameSet, Recorder | None]] = queue.Queue(config.pipeline.frame_sets)
+        """The frame sets submitted to the processing worker, for the processing thread, each with the recorder it
+        was submitted for (the one recording then)."""
         self.cameras = [_CameraThread(cam, cid, Detector(camera=calibration.camera(cid)), self)
                         for cam, cid in zip(cameras, self.camera_ids)]
         self._own_context = context is None
@@ -240,7 +245,8 @@ class Runtime:
         attach(self.control, self)
         try:
             self.processor = ProcessWorker(calibration, markerset, subject=subject,
-                                           min_markers=config.model.min_tracking_markers, publish=config.publish)
+                                           min_markers=config.model.min_tracking_markers, publish=config.publish,
+                                           realtime_priority=config.pipeline.realtime_priority)
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
             self.control.close()
@@ -262,8 +268,6 @@ class Runtime:
         self._frames = 0
         self._ready = False
         self._closed = False
-        self._replayed: dict[int, dict[str, CameraSyncStats]] = {}
-        """Replay: the recorded per-camera counters of the frame sets waiting to be processed."""
         self.failed = False
         """Whether a thread of the runtime failed (the daemon then stops, and ``mocapd run`` exits with 3)."""
 
@@ -286,6 +290,9 @@ class Runtime:
         except BaseException:
             self._close_devices()
             raise
+        if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
+            self._capture_static(self.config.pipeline.static_frames, calibrate=self.config.pipeline.calibrate_subject,
+                                 path=self.config.model.subject, automatic=True)      # from the first frame set
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
         loops |= {"processing": self._process, "control": lambda: self.control.serve(self.stopping)}
         if hardware:
@@ -294,10 +301,6 @@ class Runtime:
                                           for name, loop in loops.items())]
         for t in self._threads:
             t.start()
-        if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
-            self._static = _StaticCapture(self.config.pipeline.static_frames,
-                                          calibrate=self.config.pipeline.calibrate_subject,
-                                          path=self.config.model.subject, automatic=True)
         if hardware:
             self.board.arm()
             self.board.start()
@@ -419,9 +422,7 @@ class Runtime:
                 if recorder is not None:
                     recorder.add_pulse(item)
             for frame_set in assembler.process(item, now_ns=now_ns):
-                try:
-                    self.frame_sets.put_nowait(frame_set)
-                except queue.Full:
+                if not self._dispatch(frame_set, assembler.stats):
                     self._counts["frame_sets"] += 1
             self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
 
@@ -440,14 +441,29 @@ class Runtime:
                 due_ns = start_ns + (frame_set.t_trigger_ns - first_ns) / self.speed
                 if self.stopping.wait(max(0.0, (due_ns - time.monotonic_ns()) / 1e9)):
                     return
-            self._replayed[frame_set.frame] = _recorded_counters(record.published, self.camera_ids)
-            if not self._put(frame_set):
+            if not self._dispatch(frame_set, _recorded_counters(record.published, self.camera_ids), wait=True):
                 return
             sent += 1
         self._put(END)
         log.info("replay: all %d frame sets of %s sent", sent, self.replay.directory)
 
-    def _put(self, item: FrameSet | object) -> bool:
+    def _dispatch(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, wait: bool = False) -> bool:
+        """Submit ``frame_set`` to the processing worker, and queue it, with the recorder it was submitted for, for
+        the processing thread; False, and neither done, when the queue or the worker's link is full (``wait``: wait
+        for room instead, and False only when the daemon stops first)."""
+        if not wait and self.frame_sets.full():     # this thread alone fills it
+            return False
+        recorder = self.recorder
+        recording = recorder is not None and recorder.recording
+        if not self.processor.submit(frame_set, counters, mode=self.mode, recording=recording, wait=wait):
+            return False
+        item = (frame_set, recorder if recording else None)
+        if wait:
+            return self._put(item)
+        self.frame_sets.put_nowait(item)
+        return True
+
+    def _put(self, item: tuple[FrameSet, Recorder | None] | object) -> bool:
         while not self.stopping.is_set():
             try:
                 self.frame_sets.put(item, timeout=TICK_S)
@@ -464,15 +480,15 @@ class Runtime:
         period_start_s, period_frames = time.monotonic(), 0
         while not self.stopping.is_set():
             try:
-                frame_set = self.frame_sets.get(timeout=TICK_S)
+                item = self.frame_sets.get(timeout=TICK_S)
             except queue.Empty:
-                frame_set = None
-            if frame_set is END:
+                item = None
+            if item is END:
                 log.info("replay finished: %d frame sets", self._frames)
                 self.shutdown()
                 return
-            if frame_set is not None:
-                self._one(frame_set)
+            if item is not None:
+                self._one(*item)
                 period_frames += 1
                 self.notifier.alive(now_s=time.monotonic())
             while True:
@@ -494,17 +510,15 @@ class Runtime:
                 self.notifier.status(status_line(rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(),
                                                  lost_cameras=len(status.lost)))
 
-    def _one(self, frame_set: FrameSet) -> None:
+    def _one(self, frame_set: FrameSet, recorder: Recorder | None) -> None:
+        """What the processing thread does with a frame set submitted (for ``recorder``, if not None)."""
         started_ns = time.thread_time_ns()
         wand = self._wand
         if wand is not None and wand.phase == "capturing":
             wand.capture.add(frame_set)
             wand.last_trigger_ns = max(wand.last_trigger_ns, frame_set.t_trigger_ns)
-        counters = self.assembler.stats if self.replay is None else self._replayed.pop(frame_set.frame, {})
-        recorder = self.recorder
         try:
-            published = self.processor.messages(frame_set, counters, mode=self.mode,
-                                                recording=recorder is not None and recorder.recording)
+            processed = self.processor.collect()
         except WorkerLost:
             raise
         except Exception:                           # one bad frame set never stops the stream
@@ -515,45 +529,53 @@ class Runtime:
         self._counts["processed"] += 1
         self._frames += 1
         if self.replay is None:
-            self._latency_ns.append(time.monotonic_ns() - frame_set.t_complete_ns)
+            self._latency_ns.append(processed.t_published_ns - frame_set.t_complete_ns)
         if recorder is not None:
-            recorder.add_frame_set(frame_set, published)
+            recorder.add_frame_set(frame_set, processed.messages)
         self._counts["publish_us"] += (time.thread_time_ns() - started_ns) // 1000
         if not self._ready and frame_set.complete:
             self._ready = True
             self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
             log.info("ready: first complete frame set (frame %d)", frame_set.frame)
-        if self._static is not None:
-            self._capture_static(frame_set)
+        if processed.static is not None:
+            self._static_outcome(processed.static)
 
-    def _capture_static(self, frame_set: FrameSet) -> None:
+    def _capture_static(self, frames: int, *, calibrate: bool, path: str | None, automatic: bool) -> _StaticCapture:
+        """Have the processing worker label the static pose (and with ``calibrate``, calibrate the subject and save
+        it at ``path``) from the next ``frames`` frame sets; ``automatic``: until it succeeds."""
+        run = self.processor.capture_static(frames, calibrate=calibrate, retry=automatic)
+        self._static = _StaticCapture(run, frames, calibrate, path, automatic)
+        return self._static
+
+    def _static_outcome(self, outcome: StaticOutcome) -> None:
         capture = self._static
-        capture.sets.append(frame_set)
-        if len(capture.sets) < capture.frames:
+        if capture is None or capture.run != outcome.run:
+            return                                  # a capture given up for another (its labels stand)
+        last = outcome.first_frame + outcome.frames - 1
+        if isinstance(outcome.labelled, MocapError):
+            if not capture.automatic:
+                self._static = None
+                capture.outcome.set_exception(outcome.labelled)
+                return
+            (log.warning if capture.failures == 0 else log.debug)(
+                "static pose not labelled yet (%s); trying again on the next %d frame sets%s", outcome.labelled,
+                capture.frames, " (until it is, further attempts are logged at debug level)" if capture.failures == 0
+                else "")
+            capture.failures += 1
             return
         self._static = None
-        try:
-            subject = self.processor.start(capture.sets, calibrate=capture.calibrate,
-                                           static=f"{len(capture.sets)} live frame sets from frame "
-                                                  f"{capture.sets[0].frame}")
-            if capture.calibrate and capture.path:
+        subject, missing = outcome.labelled
+        if capture.calibrate and capture.path:
+            try:
                 save_subject(subject, capture.path)
-        except MocapError as e:
-            capture.outcome.set_exception(e)
-            if capture.automatic:
-                (log.warning if capture.failures == 0 else log.debug)(
-                    "static pose not labelled yet (%s); trying again on the next %d frame sets%s", e, capture.frames,
-                    " (until it is, further attempts are logged at debug level)" if capture.failures == 0 else "")
-                self._static = dataclasses.replace(capture, sets=[], outcome=concurrent.futures.Future(),
-                                                   failures=capture.failures + 1)
-            return
-        missing = self.processor.static_missing
-        result = {"frames": len(capture.sets), "first_frame": capture.sets[0].frame,
+            except MocapError as e:
+                capture.outcome.set_exception(e)
+                return
+        result = {"frames": outcome.frames, "first_frame": outcome.first_frame,
                   "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
                   "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
-        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", capture.sets[0].frame,
-                 capture.sets[-1].frame, result["markers"], len(self.markerset.names),
-                 "; subject calibrated" if capture.calibrate else "")
+        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, last,
+                 result["markers"], len(self.markerset.names), "; subject calibrated" if capture.calibrate else "")
         capture.outcome.set_result(result)
 
     def _wand_tick(self, now_s: float) -> None:
@@ -592,6 +614,7 @@ class Runtime:
         processing thread, as ``load-calibration`` does); the outcome goes to ``job.outcome``. On any failure the
         running calibration stays."""
         capture = job.capture
+        realtime.normal()                           # seconds of work, off the frame path
         try:
             result = live.solve(capture.request, capture.cameras, capture.frames, capture.centroids,
                                 earlier=job.earlier)
@@ -659,17 +682,17 @@ class Runtime:
     def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict[str, Any]:
         """Capture ``frames`` frame sets of the subject standing still, label them, calibrate the subject and save
         it at ``path`` (default ``model.subject``; not saved when neither is set)."""
-        capture = _StaticCapture(frames or self.config.pipeline.static_frames, calibrate=True,
-                                 path=path or self.config.model.subject, automatic=False)
+        frames = frames or self.config.pipeline.static_frames
 
-        def begin() -> None:
+        def begin() -> _StaticCapture:
             if self._static is not None and not self._static.automatic:
                 raise MocapError("a static calibration is already being captured")
-            self._static = capture
+            return self._capture_static(frames, calibrate=True, path=path or self.config.model.subject,
+                                        automatic=False)
 
-        self._in_processing(begin)
+        capture = self._in_processing(begin)
         rate = max(self._rate_hz, 1.0)
-        return _wait(capture.outcome, capture.frames / rate + REQUEST_TIMEOUT_S)
+        return _wait(capture.outcome, frames / rate + REQUEST_TIMEOUT_S)
 
     def calibrate_wand(self, args: dict[str, Any]) -> dict[str, Any]:
         """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the

@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from typing import TypeVar
@@ -62,19 +63,22 @@ def started(link: Connection, name: str, *, timeout_s: float = START_TIMEOUT_S) 
         raise WorkerLost(f"{name} failed to start: {reply}")
 
 
-def stop(process: subprocess.Popen, link: Connection) -> None:
-    """Tell the worker to stop, close its link, and wait for it (killing it after :data:`STOP_TIMEOUT_S`)."""
+def stop(process: subprocess.Popen, link: Connection, *, reader: threading.Thread | None = None) -> None:
+    """Tell the worker to stop and wait for it (killing it after :data:`STOP_TIMEOUT_S`); then for ``reader``, a
+    thread of the parent's reading the link, which the worker's end closing has ended; then close the link."""
     try:
         link.send(None)
     except OSError:
         pass
-    link.close()
     try:
         process.wait(timeout=STOP_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         log.warning("worker %d did not stop within %.0f s: killed", process.pid, STOP_TIMEOUT_S)
         process.kill()
         process.wait()
+    if reader is not None:
+        reader.join()
+    link.close()
 
 
 def settled() -> None:

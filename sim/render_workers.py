@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mocapd.daemon import worker
+from mocapd.daemon import realtime, worker
 from mocapd.daemon.errors import DeviceError
 
 if TYPE_CHECKING:
@@ -128,6 +128,7 @@ def _serve(control: Connection) -> None:
     truth, its spots): the cameras exposed on one pulse ask for their frames within a millisecond or so."""
     from .world import RenderRequest, SimWorld
 
+    realtime.normal()                               # the cameras' electronics, not the daemon's frame path
     spec, memory, cameras = control.recv()
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:

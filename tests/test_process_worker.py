@@ -56,12 +56,26 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     sub = probed(ctx, remote.endpoint, remote.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     try:
         assert remote.subject is None and not remote.labelled
-        subject = remote.start(sets[:10], calibrate=True)
+        run = remote.capture_static(10, calibrate=True, retry=False)
+        for fs in sets[:10]:
+            assert remote.submit(fs, counters, mode="live", recording=False)
+        processed = [remote.collect() for _ in sets[:10]]
+        assert all(p.messages == [] for p in processed)                         # not recording: not sent back
+        outcomes = [p.static for p in processed]
+        assert outcomes[:9] == [None] * 9                                       # the capture ends with its last set
+        assert outcomes[9][:3] == (run, 0, 10)
+        subject, missing = outcomes[9].labelled
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
-        assert remote.subject is subject and remote.labelled and remote.static_missing == ()
+        assert remote.subject is subject and remote.labelled and remote.static_missing == missing == ()
+        for _ in sets[:10]:                                                     # not labelled yet: no pose
+            assert sub.poll(5000) and sub.recv_multipart()[0] == b"markers"
+        for fs in sets[10:]:                                                   # all sent before any is collected
+            assert remote.submit(fs, counters, mode="live", recording=True)
         for fs in sets[10:]:
-            got = remote.messages(fs, counters, mode="live", recording=False)
-            want = list(messages_of(local.process(fs), counters, mode="live", recording=False))
+            processed = remote.collect()
+            got = processed.messages
+            want = list(messages_of(local.process(fs), counters, mode="live", recording=True))
+            assert fs.t_complete_ns < processed.t_published_ns <= time.monotonic_ns()
             assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
             for a, b in zip(got, want):
                 assert sub.poll(5000) and sub.recv_multipart() == a                 # published as returned
@@ -100,17 +114,44 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
     try:
-        with pytest.raises(CalibrationError, match="no frame sets captured"):
-            remote.start([], calibrate=True)
+        counters = {cid: CameraSyncStats() for cid in cal.ids}
+        blank = dataclasses.replace(frame_set(world, 0), centroids=(None,) * len(cal.ids))
+        run = remote.capture_static(2, calibrate=True, retry=True)
+        for _ in range(4):
+            remote.submit(blank, counters, mode="live", recording=False)
+        outcomes = [remote.collect().static for _ in range(4)]
+        assert outcomes[0] is None is outcomes[2]
+        for outcome in outcomes[1::2]:                                          # failed, and tried again
+            assert outcome[:3] == (run, 0, 2) and isinstance(outcome.labelled, CalibrationError)
         assert not remote.labelled
         with pytest.raises(RuntimeError, match="TypeError"):                     # not one of ours: its text
             remote._call("messages", None, {}, "live", False)                  # (not a packed frame set)
-        remote.messages(frame_set(world, 0), {cid: CameraSyncStats() for cid in cal.ids}, mode="live",
-                        recording=False)                                      # the worker went on
+        remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
+        assert [m[0] for m in remote.collect().messages] == [b"markers"]     # the worker went on
         remote._process.kill()
         remote._process.wait()
         with pytest.raises(WorkerLost, match="the processing worker has gone"):
-            remote.messages(frame_set(world, 1), {}, mode="live", recording=False)
+            remote.submit(frame_set(world, 1), {}, mode="live", recording=False)
+            remote.collect()
+        with pytest.raises(WorkerLost, match="the processing worker has gone"):   # and stays gone
+            remote.publish([b"status", b"{}"])
+    finally:
+        remote.close()
+
+
+def test_a_frame_set_beyond_the_links_budget_is_refused_unless_the_caller_waits(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    counters = {cid: CameraSyncStats() for cid in cal.ids}
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
+    try:
+        assert remote.budget_bytes >= 200_000                                   # the kernel's least, or more
+        budget, remote.budget_bytes = remote.budget_bytes, len(pickle.dumps(pack(frame_set(world, 0)))) // 2
+        assert not remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
+        assert remote.submit(frame_set(world, 1), counters, mode="live", recording=True, wait=True)
+        remote.budget_bytes = budget
+        assert remote.submit(frame_set(world, 2), counters, mode="live", recording=True)
+        frames = [json.loads(remote.collect().messages[0][1])["frame"] for _ in range(2)]
+        assert frames == [1, 2]                                                 # the refused one was never sent
     finally:
         remote.close()
 

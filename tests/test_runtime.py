@@ -28,13 +28,13 @@ def sim_runtime(tmp_path):
     cfg, world = run.sim_config(cfg, rate_hz=RATE_HZ)
     runtime = run.build(cfg, calibration=world.calibration())
     sets = []
-    process = runtime.processor.messages
+    submit = runtime.processor.submit
 
     def keep(frame_set, *args, **kwargs):
         sets.append(frame_set)
-        return process(frame_set, *args, **kwargs)
+        return submit(frame_set, *args, **kwargs)
 
-    runtime.processor.messages = keep
+    runtime.processor.submit = keep
     yield runtime, world, sets
     runtime.close()
     world.close()

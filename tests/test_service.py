@@ -14,6 +14,7 @@ import uuid
 import pytest
 
 from conftest import ROOT
+from mocapd.daemon.config import DaemonConfig, load
 from mocapd.daemon.notify import Notifier, status_line
 
 SYSTEMD = ROOT / "systemd"
@@ -112,6 +113,9 @@ def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     for key, value in expected.items():
         assert settings.get(key) == [value], key
     assert float(settings["WatchdogSec"][0]) > 0
+    example = load(DaemonConfig, SYSTEMD / "mocapd.toml")                  # the real-time priority it may take
+    assert int(settings["LimitRTPRIO"][0]) >= example.pipeline.realtime_priority > 0
+    assert "RestrictRealtime" not in settings
     assert set(settings["SupplementaryGroups"][0].split()) == {"video", "dialout"}
     assert {"char-video4linux rw", "char-ttyACM rw"} <= set(settings["DeviceAllow"])
     sysusers = (SYSTEMD / "mocapd.sysusers").read_text()

@@ -1,0 +1,47 @@
+"""Real-time scheduling for the daemon's threads and its processing worker (``pipeline.realtime_priority``).
+
+On a loaded machine the kernel's fair scheduler lets other work run between a frame set's last frame and its pose:
+at 200 Hz on this 2-core machine the simulator's rendering of the next pulse, the next frames' detection and the
+worker's processing take about 1.5 cores, and the pose's 99th percentile was 7–10 ms against 1.6–2.2 ms for its
+median. Under ``SCHED_FIFO`` the daemon's threads and the worker run as soon as they are woken, ahead of every
+normal process, until they wait again (``bench/bench_daemon.py --realtime-priority``; docs/daemon.md).
+
+The policy is set on the calling thread, and threads and processes inherit it from the thread that starts them
+(libzmq's I/O threads too), so :func:`use` comes first, before the runtime starts any. What does long work off the
+frame path goes back with :func:`normal`: a wand calibration's solving thread, and the simulator's render workers,
+which stand in for the cameras' own electronics. The processing worker calls :func:`use` itself.
+
+Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
+``systemd/mocapd.service``). Without either the daemon says so and runs at normal priority. The kernel keeps 5 % of
+each second for normal processes whatever real-time threads do (``kernel.sched_rt_runtime_us``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+
+def use(priority: int, *, who: str = "the daemon") -> bool:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1–99; 0: leave it as it is), and with it the
+    threads and processes it starts from now on. Whether that took; when it is not permitted, a warning naming what
+    would permit it."""
+    if priority == 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        log.warning("pipeline.realtime_priority = %d: %s may not use real-time scheduling (it needs CAP_SYS_NICE, "
+                    "or an RLIMIT_RTPRIO of at least %d: LimitRTPRIO= under systemd); it runs at normal priority",
+                    priority, who, priority)
+        return False
+    log.info("%s runs under SCHED_FIFO at priority %d", who, priority)
+    return True
+
+
+def normal() -> None:
+    """Put the calling thread back under the normal scheduler, if it is under SCHED_FIFO (which may always do so)."""
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

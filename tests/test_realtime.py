@@ -1,0 +1,106 @@
+"""Real-time scheduling (``pipeline.realtime_priority``): what the kernel says of the threads and processes, in
+this process and in a daemon; and, where it is not permitted, a warning and normal priority."""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from daemon_support import SMALL, SYNC, DaemonProcess
+from mocapd.daemon import realtime
+
+
+def permitted() -> bool:
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 5
+
+
+needs_rt = pytest.mark.skipif(not permitted(), reason="real-time scheduling is not permitted here (not root, and "
+                                                      "RLIMIT_RTPRIO is below 5)")
+
+
+def policy_of(pid: int, tid: int | None = None) -> tuple[int, int]:
+    """``(policy, real-time priority)`` of a process's main thread, or of its thread ``tid``."""
+    path = Path(f"/proc/{pid}") / ("" if tid is None else f"task/{tid}") / "stat"
+    fields = path.read_text().rsplit(")", 1)[1].split()
+    return int(fields[38]), int(fields[37])
+
+
+def in_thread(job):
+    """``job()`` in a new thread (which the test can put under SCHED_FIFO without touching pytest's own); its
+    result."""
+    out = []
+    t = threading.Thread(target=lambda: out.append(job()))
+    t.start()
+    t.join()
+    return out[0]
+
+
+@needs_rt
+def test_the_thread_and_what_it_starts_go_fifo_and_normal_takes_it_back():
+    def job():
+        assert realtime.use(5)
+        mine = policy_of(os.getpid(), threading.get_native_id())
+        started = in_thread(lambda: policy_of(os.getpid(), threading.get_native_id()))
+        child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        realtime.normal()
+        back = policy_of(os.getpid(), threading.get_native_id())
+        return mine, started, int(child), back
+
+    mine, started, child, back = in_thread(job)
+    assert mine == started == (os.SCHED_FIFO, 5) and child == os.SCHED_FIFO
+    assert back == (os.SCHED_OTHER, 0)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER                  # pytest's own thread untouched
+
+
+def test_priority_0_leaves_the_thread_as_it_is():
+    assert in_thread(lambda: (realtime.use(0), os.sched_getscheduler(0))) == (False, os.SCHED_OTHER)
+
+
+@pytest.mark.skipif(not shutil.which("setpriv"), reason="no setpriv (util-linux), to take CAP_SYS_NICE away")
+def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
+    code = ("import logging, os, resource; from mocapd.daemon import realtime; logging.basicConfig(); "
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); print(realtime.use(7), os.sched_getscheduler(0))")
+    result = subprocess.run(["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", sys.executable,
+                             "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["False", str(os.SCHED_OTHER)]
+    assert "pipeline.realtime_priority = 7" in result.stderr and "LimitRTPRIO=" in result.stderr
+
+
+@needs_rt
+@pytest.mark.slow
+def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_workers_normally(tmp_path):
+    daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=SYNC + "[pipeline]\nrealtime_priority = 3\n")
+    with daemon:
+        pid = daemon.process.pid
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any("running:" in line for line in daemon.log_lines):
+            time.sleep(0.1)
+        assert any("the daemon runs under SCHED_FIFO at priority 3" in line for line in daemon.log_lines)
+        threads = {Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip() + f" {tid}": policy_of(pid, int(tid))
+                   for tid in os.listdir(f"/proc/{pid}/task")}
+        children = [int(c) for t in os.listdir(f"/proc/{pid}/task")
+                    for c in Path(f"/proc/{pid}/task/{t}/children").read_text().split()]
+        kinds = {c: Path(f"/proc/{c}/cmdline").read_bytes() for c in children}
+        workers = [c for c, cmd in kinds.items() if b"process_worker" in cmd]
+        renderers = [c for c, cmd in kinds.items() if b"render_workers" in cmd]
+        worker_threads = [policy_of(workers[0], int(t)) for t in os.listdir(f"/proc/{workers[0]}/task")]
+        renderer_policies = [policy_of(c) for c in renderers]
+    fifo = [name for name, policy in threads.items() if policy == (os.SCHED_FIFO, 3)]
+    assert set(threads.values()) <= {(os.SCHED_FIFO, 3), (os.SCHED_OTHER, 0)}
+    # the main thread, the runtime's (8 cameras, assembler, processing, control, trigger, the worker's answers, the
+    # emulated board's 3) and libzmq's 2; the pools native libraries start at import (OpenBLAS's, OpenCV's) stay
+    # normal, and idle: the frame path does not use them
+    assert len(fifo) >= 1 + 13 + 3 + 2 and sum(name.startswith("ZMQbg") for name in fifo) == 2, sorted(threads.items())
+    assert len(workers) == 1 and set(worker_threads) == {(os.SCHED_FIFO, 3)}
+    assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_OTHER, 0)}
