@@ -10,6 +10,12 @@ and its tracker may lose the subject. Then, from the highest of
 issue's test), and with none incomplete either (no frame of any camera lost), until one is both.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
+        [--realtime-priority 20] [--subscriber-priority 0]
+
+The daemon runs with ``pipeline.realtime_priority`` 20, as the example configuration has it (docs/daemon.md, "Real-time
+scheduling"; ``--realtime-priority 0``: the normal scheduler), and the line says how its processes were scheduled.
+The subscriber runs at normal priority, as a display in a desktop session does, unless ``--subscriber-priority``
+puts it under SCHED_FIFO too: on this 2-core machine a normal process waits, now and then, for the daemon's threads.
 
 CPU is in cores (1.00: one core busy all the time; the machine has 2): the daemon process's, its processing
 worker's and the simulator's render workers' from /proc, and within the daemon each stage's from its own counters
@@ -36,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from mocapd.daemon import messages
+from mocapd.daemon import messages, realtime
 
 BOUND = re.compile(r"(publish|control) bound to (\S+)")
 TICK_S = os.sysconf("SC_CLK_TCK")
@@ -168,12 +174,14 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
         "cameras": cameras - detect, "detect": detect, "scheduled": scheduled,
+        "subscriber": "normal" if os.sched_getscheduler(0) == os.SCHED_OTHER else "real-time",
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
     }
 
 
 def line(r: dict) -> str:
-    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received p50 {r['p50']:.2f} ms, "
+    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received ({r['subscriber']} subscriber) "
+            f"p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
             f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
@@ -193,8 +201,13 @@ def main() -> None:
     p.add_argument("--sustain-rates", type=float, nargs="+", default=[200.0, 150.0, 100.0, 80.0, 60.0, 50.0])
     p.add_argument("--realtime-priority", type=int, default=20, metavar="N",
                    help="the daemon's pipeline.realtime_priority (default 20, as systemd/mocapd.toml; 0: normal)")
+    p.add_argument("--subscriber-priority", type=int, default=0, metavar="N",
+                   help="run this process, the subscriber, under SCHED_FIFO at N, as a real-time client would "
+                        "(default 0: normal)")
     args = p.parse_args()
-    ctx = zmq.Context()
+    if args.subscriber_priority and not realtime.use(args.subscriber_priority, who="the subscriber"):
+        raise SystemExit("bench_daemon: the subscriber may not use real-time scheduling here")
+    ctx = zmq.Context()                             # after: libzmq's threads inherit the scheduling
     for rate in args.rates:
         print(line(measure(rate, args.seconds, ctx, args.scenario, args.realtime_priority)), flush=True)
     if args.sustain > 0:

@@ -4,7 +4,6 @@ this process and in a daemon; and, where it is not permitted, a warning and norm
 from __future__ import annotations
 
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -16,15 +15,6 @@ import pytest
 
 from daemon_support import SMALL, SYNC, DaemonProcess
 from mocapd.daemon import realtime
-
-
-def permitted() -> bool:
-    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-    return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= 5
-
-
-needs_rt = pytest.mark.skipif(not permitted(), reason="real-time scheduling is not permitted here (not root, and "
-                                                      "RLIMIT_RTPRIO is below 5)")
 
 
 def policy_of(pid: int, tid: int | None = None) -> tuple[int, int]:
@@ -42,6 +32,22 @@ def in_thread(job):
     t.start()
     t.join()
     return out[0]
+
+
+def permitted() -> bool:
+    """Whether a thread here may go under SCHED_FIFO (tried in a thread of its own, which then ends)."""
+    def attempt() -> bool:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        except PermissionError:
+            return False
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    return in_thread(attempt)
+
+
+needs_rt = pytest.mark.skipif(not permitted(), reason="real-time scheduling is not permitted here (no CAP_SYS_NICE, "
+                                                      "and RLIMIT_RTPRIO is below 5)")
 
 
 @needs_rt
@@ -66,12 +72,13 @@ def test_priority_0_leaves_the_thread_as_it_is():
     assert in_thread(lambda: (realtime.use(0), os.sched_getscheduler(0))) == (False, os.SCHED_OTHER)
 
 
-@pytest.mark.skipif(not shutil.which("setpriv"), reason="no setpriv (util-linux), to take CAP_SYS_NICE away")
+@pytest.mark.skipif(os.geteuid() == 0 and not shutil.which("setpriv"),
+                    reason="no setpriv (util-linux), to take CAP_SYS_NICE away from root")
 def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
     code = ("import logging, os, resource; from mocapd.daemon import realtime; logging.basicConfig(); "
             "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); print(realtime.use(7), os.sched_getscheduler(0))")
-    result = subprocess.run(["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", sys.executable,
-                             "-c", code], capture_output=True, text=True)
+    without_cap = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"] if os.geteuid() == 0 else []
+    result = subprocess.run([*without_cap, sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.split() == ["False", str(os.SCHED_OTHER)]
     assert "pipeline.realtime_priority = 7" in result.stderr and "LimitRTPRIO=" in result.stderr
