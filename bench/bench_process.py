@@ -138,14 +138,16 @@ def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> t
     try:
         remote.capture_static(len(static), calibrate=True, retry=False)
         for fs in static:
-            remote.submit(fs, counters, mode="live", recording=False)
+            if not remote.submit(fs, counters, mode="live", recording=False):
+                raise SystemExit("bench_process: the worker refused a frame set")
         if not isinstance([remote.collect() for _ in static][-1].static.labelled, tuple):
             raise SystemExit("bench_process: the static pose was not labelled")
         for k, fs in enumerate(walk):
             if k == WARM_UP:
                 before = process_cpu_s(remote._process.pid)
             cpu_us, start = remote.cpu_us, time.perf_counter()
-            remote.submit(fs, counters, mode="live", recording=False)
+            if not remote.submit(fs, counters, mode="live", recording=False):
+                raise SystemExit("bench_process: the worker refused a frame set")
             remote.collect()
             trips.append(time.perf_counter() - start)
             cpu.append((remote.cpu_us - cpu_us) * 1e-6)

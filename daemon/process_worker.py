@@ -53,8 +53,11 @@ from .process import Processor, messages_of
 from .publish import Publisher
 
 NAME = "the processing worker"
+log = logging.getLogger(__name__)
 LINK_BUFFER_BYTES = 4 << 20
 """The send buffer asked for on the daemon's end of the link (the kernel grants at most ``net.core.wmem_max``)."""
+MESSAGE_OVERHEAD_BYTES = 1024
+"""What the kernel charges a message on the link beyond its bytes (its buffer's bookkeeping), at most."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,12 +69,13 @@ class Published:
 
 class StaticOutcome(NamedTuple):
     """How static capture ``run`` (:meth:`ProcessWorker.capture_static`) ended, on the ``frames`` frame sets from
-    frame ``first_frame``: the subject and the markers not found, or the error (a MocapError: the pose was not
-    labelled)."""
+    frame ``first_frame`` to ``last_frame``: the subject and the markers not found, or the error (the pose was not
+    labelled: a MocapError, or a RuntimeError with the text of another)."""
     run: int
     first_frame: int
+    last_frame: int
     frames: int
-    labelled: tuple[Subject, tuple[str, ...]] | MocapError
+    labelled: tuple[Subject, tuple[str, ...]] | Exception
 
 
 class Processed(NamedTuple):
@@ -99,12 +103,11 @@ class ProcessWorker:
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, publish: PublishConfig, realtime_priority: int = 0):
         self._process, self._link = worker.spawn(__name__)
-        with socket.socket(fileno=self._link.fileno()) as end:
-            end.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, LINK_BUFFER_BYTES)
-            self.budget_bytes = end.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
-            """The bytes of frame sets not answered yet that the link may hold (half its send buffer, so that a send
-            never waits): beyond them, :meth:`submit` refuses the frame set."""
-            end.detach()
+        self.budget_bytes = 0
+        """The bytes of frame sets not answered yet that the link may hold, each counted with
+        :data:`MESSAGE_OVERHEAD_BYTES`: half its send buffer, so that a frame set's send does not wait for the
+        worker (the daemon's own calls, a few kilobytes, are not counted). Beyond them :meth:`submit` refuses the
+        frame set."""
         self._send_lock = threading.Lock()
         self._sent: deque[int] = deque()
         """The requests sent and not answered yet, in order: each frame set's size (bytes), 0 for a call (appended
@@ -120,6 +123,12 @@ class ProcessWorker:
         self.published = Published()
         self._reader: threading.Thread | None = None
         try:
+            end = socket.socket(fileno=self._link.fileno())
+            try:
+                end.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, LINK_BUFFER_BYTES)
+                self.budget_bytes = end.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
+            finally:
+                end.detach()                        # the link keeps the descriptor
             self._link.send((calibration, markerset, subject, min_markers, publish, realtime_priority,
                              logging.getLevelName(logging.getLogger().getEffectiveLevel())))
             worker.started(self._link, NAME)
@@ -150,7 +159,7 @@ class ProcessWorker:
         if static is None:
             return Processed(t_published_ns, made)
         static = StaticOutcome(*static)
-        if not isinstance(static.labelled, MocapError):
+        if not isinstance(static.labelled, Exception):
             (self.subject, self.static_missing), self.labelled = static.labelled, True
         return Processed(t_published_ns, made, static)
 
@@ -178,8 +187,11 @@ class ProcessWorker:
             self.subject = subject
 
     def close(self) -> None:
-        with self._send_lock:
-            link, self._link = self._link, None
+        if not self._send_lock.acquire(timeout=worker.STOP_TIMEOUT_S):
+            self._process.kill()                    # a send waits on a worker that does not read: it fails now
+            self._send_lock.acquire()
+        link, self._link = self._link, None
+        self._send_lock.release()
         if link is not None:
             worker.stop(self._process, link, reader=self._reader)
 
@@ -192,11 +204,12 @@ class ProcessWorker:
         with self._send_lock:
             if self._link is None:
                 raise worker.WorkerLost(f"{NAME} was stopped")
-            if frame_set:
-                if not wait and self._sent_bytes - self._answered_bytes + len(data) > self.budget_bytes:
+            size = len(data) + MESSAGE_OVERHEAD_BYTES if frame_set else 0
+            if size:
+                if not wait and self._sent_bytes - self._answered_bytes + size > self.budget_bytes:
                     return False
-                self._sent_bytes += len(data)
-            self._sent.append(len(data) if frame_set else 0)
+                self._sent_bytes += size
+            self._sent.append(size)
             try:
                 self._link.send_bytes(data)
             except OSError as e:
@@ -204,23 +217,26 @@ class ProcessWorker:
         return True
 
     def _read(self, link) -> None:
-        """The reader thread: each answer to the queue of its kind, until the link ends; then WorkerLost to both."""
-        while True:
-            try:
-                answer = link.recv()
-            except (EOFError, OSError) as e:
-                lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
-                self._answers.put(lost)
-                self._replies.put(lost)
-                return
-            except Exception as e:                  # read whole, but did not unpickle: that request failed
-                answer = (False, RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"), 0,
-                          tuple(dataclasses.astuple(self.published)))
-            size = self._sent.popleft()
-            self._answered_bytes += size
-            self.cpu_us += answer[2]
-            self.published = Published(*answer[3])
-            (self._answers if size else self._replies).put(answer)
+        """The reader thread: each answer to the queue of its kind, until the link ends, or anything else stops it;
+        then WorkerLost to both queues."""
+        try:
+            while True:
+                try:
+                    answer = link.recv()
+                except (EOFError, OSError):
+                    raise
+                except Exception as e:              # read whole, but did not unpickle: that request failed
+                    answer = (False, RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"), 0,
+                              tuple(dataclasses.astuple(self.published)))
+                size = self._sent.popleft()
+                self._answered_bytes += size
+                self.cpu_us += answer[2]
+                self.published = Published(*answer[3])
+                (self._answers if size else self._replies).put(answer)
+        except Exception as e:
+            lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
+            self._answers.put(lost)
+            self._replies.put(lost)
 
     @staticmethod
     def _value(answers: queue.SimpleQueue) -> Any:
@@ -304,7 +320,7 @@ class _Worker:
         capture.sets.append(frame_set)
         if len(capture.sets) < capture.frames:
             return None
-        sets, first = capture.sets, capture.sets[0].frame
+        sets, first, last = capture.sets, capture.sets[0].frame, frame_set.frame
         capture.sets = []
         if not capture.retry:
             self.capture = None
@@ -312,9 +328,12 @@ class _Worker:
             subject = self.processor.start(sets, calibrate=capture.calibrate,
                                            static=f"{len(sets)} live frame sets from frame {first}")
         except MocapError as e:
-            return capture.run, first, len(sets), e
+            return capture.run, first, last, len(sets), e
+        except Exception as e:                      # a bug: the capture ends all the same, and says why
+            log.exception("static capture %d failed", capture.run)
+            return capture.run, first, last, len(sets), RuntimeError(f"{type(e).__name__}: {e}")
         self.capture = None
-        return capture.run, first, len(sets), (subject, tuple(self.processor.pipeline.static_labels.missing))
+        return capture.run, first, last, len(sets), (subject, tuple(self.processor.pipeline.static_labels.missing))
 
     def capture_static(self, run: int, frames: int, calibrate: bool, retry: bool) -> None:
         self.capture = _Capture(run, frames, calibrate, retry)

@@ -7,9 +7,12 @@ median. Under ``SCHED_FIFO`` the daemon's threads and the worker run as soon as 
 normal process, until they wait again (``bench/bench_daemon.py --realtime-priority``; docs/daemon.md).
 
 The policy is set on the calling thread, and threads and processes inherit it from the thread that starts them
-(libzmq's I/O threads too), so :func:`use` comes first, before the runtime starts any. What does long work off the
-frame path goes back with :func:`normal`: a wand calibration's solving thread, and the simulator's render workers,
-which stand in for the cameras' own electronics. The processing worker calls :func:`use` itself.
+(libzmq's I/O threads too, and the pools a worker's native libraries start at import), so :func:`use` comes first,
+before the runtime starts any; the pools the daemon's libraries started at import stay normal, and idle: the frame
+path does not use them. What does long work off the frame path goes back with :func:`normal`: a wand calibration's
+solving thread, the recorder's writing thread (encoding, fsync) and the simulator's render workers, which stand in
+for the cameras' own electronics. The processing worker calls :func:`use` itself. A replay runs at the priority of
+its own ``--config`` (none by default), not of the session's.
 
 Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
 ``systemd/mocapd.service``). Without either the daemon says so and runs at normal priority. The kernel keeps 5 % of

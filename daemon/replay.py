@@ -33,7 +33,9 @@ def build(args: argparse.Namespace) -> Runtime:
     where = f"{args.session}/manifest.json"
     recorded = config.loads(DaemonConfig, m.config, source=f"{where}: config")
     base = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
-    cfg = dataclasses.replace(recorded, log=base.log, publish=base.publish, control=base.control)
+    cfg = dataclasses.replace(recorded, log=base.log, publish=base.publish, control=base.control,
+                              pipeline=dataclasses.replace(recorded.pipeline,
+                                                           realtime_priority=base.pipeline.realtime_priority))
     if args.calibration:
         calibration = calfile.load(args.calibration)
     elif m.calibration:

@@ -317,7 +317,9 @@ class Runtime:
         """Run one of the runtime's loops; if it fails (a bug), stop the daemon rather than run on without it."""
         try:
             loop()
-        except BaseException:
+        except BaseException as e:
+            if isinstance(e, WorkerLost) and self.stopping.is_set():
+                return                              # the worker was stopped under it, as the daemon stops
             log.critical("thread %s failed; stopping", threading.current_thread().name, exc_info=True)
             self.failed = True
             self.shutdown()
@@ -450,7 +452,7 @@ class Runtime:
     def _dispatch(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, wait: bool = False) -> bool:
         """Submit ``frame_set`` to the processing worker, and queue it, with the recorder it was submitted for, for
         the processing thread; False, and neither done, when the queue or the worker's link is full (``wait``: wait
-        for room instead, and False only when the daemon stops first)."""
+        for room instead, and False only when the daemon stops first, the set sent but not queued)."""
         if not wait and self.frame_sets.full():     # this thread alone fills it
             return False
         recorder = self.recorder
@@ -551,8 +553,7 @@ class Runtime:
         capture = self._static
         if capture is None or capture.run != outcome.run:
             return                                  # a capture given up for another (its labels stand)
-        last = outcome.first_frame + outcome.frames - 1
-        if isinstance(outcome.labelled, MocapError):
+        if isinstance(outcome.labelled, Exception):
             if not capture.automatic:
                 self._static = None
                 capture.outcome.set_exception(outcome.labelled)
@@ -569,12 +570,14 @@ class Runtime:
             try:
                 save_subject(subject, capture.path)
             except MocapError as e:
+                if capture.automatic:
+                    log.warning("subject calibrated but not saved: %s", e)
                 capture.outcome.set_exception(e)
                 return
         result = {"frames": outcome.frames, "first_frame": outcome.first_frame,
                   "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
                   "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
-        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, last,
+        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, outcome.last_frame,
                  result["markers"], len(self.markerset.names), "; subject calibrated" if capture.calibrate else "")
         capture.outcome.set_result(result)
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import pickle
+import signal
+import threading
 import time
 
 import numpy as np
@@ -20,6 +22,7 @@ from mocapd.daemon.errors import CalibrationError, ConfigError
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.process import Processor, messages_of
 from mocapd.daemon.process_worker import ProcessWorker, pack, unpack
+from mocapd.daemon import worker
 from mocapd.daemon.worker import WorkerLost
 from mocapd.sim import rig
 from mocapd.sim.world import SimSpec, SimWorld
@@ -63,7 +66,7 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
         assert all(p.messages == [] for p in processed)                         # not recording: not sent back
         outcomes = [p.static for p in processed]
         assert outcomes[:9] == [None] * 9                                       # the capture ends with its last set
-        assert outcomes[9][:3] == (run, 0, 10)
+        assert outcomes[9][:4] == (run, 0, 9, 10)
         subject, missing = outcomes[9].labelled
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
         assert remote.subject is subject and remote.labelled and remote.static_missing == missing == ()
@@ -122,7 +125,7 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
         outcomes = [remote.collect().static for _ in range(4)]
         assert outcomes[0] is None is outcomes[2]
         for outcome in outcomes[1::2]:                                          # failed, and tried again
-            assert outcome[:3] == (run, 0, 2) and isinstance(outcome.labelled, CalibrationError)
+            assert outcome[:4] == (run, 0, 0, 2) and isinstance(outcome.labelled, CalibrationError)
         assert not remote.labelled
         with pytest.raises(RuntimeError, match="TypeError"):                     # not one of ours: its text
             remote._call("messages", None, {}, "live", False)                  # (not a packed frame set)
@@ -154,6 +157,28 @@ def test_a_frame_set_beyond_the_links_budget_is_refused_unless_the_caller_waits(
         assert frames == [1, 2]                                                 # the refused one was never sent
     finally:
         remote.close()
+
+
+def test_closing_a_worker_that_no_longer_reads_does_not_wait_for_ever(world):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
+    remote._process.send_signal(signal.SIGSTOP)                                # alive, but reading nothing
+    failed = []
+
+    def publish_more_than_the_link_holds():
+        try:
+            remote.publish([b"status", bytes(64 << 20)])
+        except WorkerLost as e:
+            failed.append(e)
+
+    sender = threading.Thread(target=publish_more_than_the_link_holds, daemon=True)
+    sender.start()
+    time.sleep(0.5)                                                              # blocked in its send, holding the link
+    start = time.monotonic()
+    remote.close()
+    sender.join(10)
+    assert time.monotonic() - start < worker.STOP_TIMEOUT_S + 5
+    assert remote._process.poll() is not None and not sender.is_alive() and failed
 
 
 def test_a_worker_that_cannot_set_up_says_why(world):

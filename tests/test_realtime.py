@@ -15,6 +15,9 @@ import pytest
 
 from daemon_support import SMALL, SYNC, DaemonProcess
 from mocapd.daemon import realtime
+from mocapd.sim import rig
+from mocapd.sim.render_workers import RenderWorkers
+from mocapd.sim.world import SimSpec
 
 
 def policy_of(pid: int, tid: int | None = None) -> tuple[int, int]:
@@ -106,8 +109,25 @@ def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_wor
     fifo = [name for name, policy in threads.items() if policy == (os.SCHED_FIFO, 3)]
     assert set(threads.values()) <= {(os.SCHED_FIFO, 3), (os.SCHED_OTHER, 0)}
     # the main thread, the runtime's (8 cameras, assembler, processing, control, trigger, the worker's answers, the
-    # emulated board's 3) and libzmq's 2; the pools native libraries start at import (OpenBLAS's, OpenCV's) stay
-    # normal, and idle: the frame path does not use them
+    # emulated board's 3) and libzmq's 2; the pools the daemon's native libraries started at import (OpenBLAS's,
+    # OpenCV's) stay normal, and idle; the worker's, started after, inherit it
     assert len(fifo) >= 1 + 13 + 3 + 2 and sum(name.startswith("ZMQbg") for name in fifo) == 2, sorted(threads.items())
     assert len(workers) == 1 and set(worker_threads) == {(os.SCHED_FIFO, 3)}
     assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_OTHER, 0)}
+
+
+@needs_rt
+def test_render_workers_started_by_a_real_time_thread_go_back_to_normal():
+    spec = SimSpec(rig=rig.RigSpec(cameras=2, resolution=(64, 48)), render_processes=1, frame_buffers=2)
+
+    def job():
+        assert realtime.use(4)
+        return RenderWorkers(spec, 2)
+
+    workers = in_thread(job)
+    try:
+        frame = workers.render(0, 1.0, exposure_us=500.0, gain_db=0.0)      # set up and serving
+        assert frame.shape == (48, 64)
+        assert [policy_of(p.pid) for p in workers._processes] == [(os.SCHED_OTHER, 0)]
+    finally:
+        workers.close()

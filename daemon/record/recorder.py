@@ -29,6 +29,7 @@ import numpy as np
 from mocapd.drivers.camera import FrameStatus
 from mocapd.drivers.trigger import Pulse
 
+from .. import realtime
 from ..assemble import FrameSet
 from ..detect import Centroids
 from .session import Manifest, SessionWriter
@@ -190,6 +191,7 @@ class Recorder:
             return batch, self._stopping and not batch
 
     def _run(self) -> None:
+        realtime.normal()                           # encoding and fsync, off the frame path
         try:
             while True:
                 batch, done = self._take()
