@@ -44,6 +44,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_module.h"
+
 #define RECORD_FIELDS 11
 #define HALF_FIELDS 3
 #define CENTROID_BYTES (5 * sizeof(double) + 1) /* detect's u, v, area, diameter, roundness, flags */
@@ -894,19 +896,4 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyModuleDef_Slot slots[] = {
-#ifdef Py_GIL_DISABLED
-    {Py_mod_gil, Py_MOD_GIL_NOT_USED}, /* no state of its own */
-#endif
-    {0, NULL},
-};
-
-static struct PyModuleDef module_def = {
-    PyModuleDef_HEAD_INIT, "_blobscan", "The marker detector's passes over a camera frame (daemon/detect.py).",
-    0, methods, slots, NULL, NULL, NULL,
-};
-
-PyMODINIT_FUNC PyInit__blobscan(void)
-{
-    return PyModuleDef_Init(&module_def);
-}
+MOCAPD_MODULE(_blobscan, "The marker detector's passes over a camera frame (daemon/detect.py).")

@@ -81,13 +81,13 @@ def test_linear_solution_is_the_per_point_svd(n_cameras, unseen, noise_px, dlt_s
     if dlt_scale:
         P = P / P[:, 2:, 3:]
     fallbacks = []
-    svd = Triangulator._svd
+    svd = Triangulator._fallback
 
-    def counted(self, u, v, mask):
-        fallbacks.append(u.shape[1])
-        return svd(self, u, v, mask)
+    def counted(self, points2d):
+        fallbacks.append(points2d.shape[1])
+        return svd(self, points2d)
 
-    monkeypatch.setattr(Triangulator, "_svd", counted)
+    monkeypatch.setattr(Triangulator, "_fallback", counted)
     batched = triangulate(uv, P, refine=False).points_mm
     reference = svd_loop(uv, P)
     relative = np.linalg.norm(batched - reference, axis=1) / np.linalg.norm(reference, axis=1)

@@ -36,6 +36,7 @@
 #include <string.h>
 
 #include "../_arrays.h"
+#include "../_module.h"
 
 #define FIELDS 13      /* per frame: R (9), O (3), residual */
 #define MAX_SWEEPS 30  /* a guard: 3 to 5 sweeps are needed */
@@ -416,19 +417,4 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyModuleDef_Slot slots[] = {
-#ifdef Py_GIL_DISABLED
-    {Py_mod_gil, Py_MOD_GIL_NOT_USED}, /* no state of its own */
-#endif
-    {0, NULL},
-};
-
-static struct PyModuleDef module_def = {
-    PyModuleDef_HEAD_INIT, "_rigidfit", "The batched least-squares rigid fit (daemon/model/rigid.py).",
-    0, methods, slots, NULL, NULL, NULL,
-};
-
-PyMODINIT_FUNC PyInit__rigidfit(void)
-{
-    return PyModuleDef_Init(&module_def);
-}
+MOCAPD_MODULE(_rigidfit, "The batched least-squares rigid fit (daemon/model/rigid.py).")

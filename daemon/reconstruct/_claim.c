@@ -24,6 +24,7 @@
 #include <stdint.h>
 
 #include "../_arrays.h"
+#include "../_module.h"
 
 /* The claims (module comment) into rays (K × C, −1 where none). Scratch, per camera: each projection's u, v and w
  * (NaN where it is not usable) and its nearest free centroid's squared distance and index (K each), and each free
@@ -143,19 +144,4 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyModuleDef_Slot slots[] = {
-#ifdef Py_GIL_DISABLED
-    {Py_mod_gil, Py_MOD_GIL_NOT_USED}, /* no state of its own */
-#endif
-    {0, NULL},
-};
-
-static struct PyModuleDef module_def = {
-    PyModuleDef_HEAD_INIT, "_claim", "The tracker's predictions claiming centroids, in one pass (correspond.py).", 0,
-    methods, slots, NULL, NULL, NULL,
-};
-
-PyMODINIT_FUNC PyInit__claim(void)
-{
-    return PyModuleDef_Init(&module_def);
-}
+MOCAPD_MODULE(_claim, "The tracker's predictions claiming centroids, in one pass (correspond.py).")

@@ -53,6 +53,7 @@
 #include <string.h>
 
 #include "../_arrays.h"
+#include "../_module.h"
 
 #define CAMERA_FIELDS 18 /* P (12), then 1/fx, 1/fy, skew, cx, cy, 1/|p3'| */
 #define INTRINSICS 12    /* where 1/fx is in a camera's row */
@@ -563,21 +564,5 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static PyModuleDef_Slot slots[] = {
-#ifdef Py_GIL_DISABLED
-    {Py_mod_gil, Py_MOD_GIL_NOT_USED}, /* no state of its own */
-#endif
-    {0, NULL},
-};
-
-static struct PyModuleDef module_def = {
-    PyModuleDef_HEAD_INIT, "_triangulate",
-    "The triangulation's per-point work: start, refinement, residuals and outlier rays "
-    "(daemon/reconstruct/triangulate.py).",
-    0, methods, slots, NULL, NULL, NULL,
-};
-
-PyMODINIT_FUNC PyInit__triangulate(void)
-{
-    return PyModuleDef_Init(&module_def);
-}
+MOCAPD_MODULE(_triangulate, "The triangulation's per-point work: start, refinement, residuals and outlier rays "
+               "(daemon/reconstruct/triangulate.py).")

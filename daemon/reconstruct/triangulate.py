@@ -177,20 +177,17 @@ class Triangulator:
         return out, n_cameras
 
     def _fallback(self, points2d: np.ndarray) -> np.ndarray:
-        """The homogeneous DLT solution (3, N) of ideal ``points2d`` (C, N, 2) px, NaN where unseen, by the SVD."""
+        """The homogeneous DLT solution (3, N) of ideal ``points2d`` (C, N, 2) px, NaN where unseen, by a batched SVD
+        of the stacked equations (N, 2C, 4), the rows of unseen views zeroed: the fallback of the Newton solution.
+        (B's own eigenvectors would be less accurate: forming AᵀA squares the condition number.)"""
         seen = np.isfinite(points2d).all(axis=2)
         u, v = np.where(seen, points2d[..., 0], 0.0), np.where(seen, points2d[..., 1], 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return self._svd(u, v, seen.astype(float))
-
-    def _svd(self, u: np.ndarray, v: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """The homogeneous DLT solution (3, N) by a batched SVD of the stacked equations (N, 2C, 4), the rows of
-        unseen views zeroed: the fallback of the Newton solution. (B's own eigenvectors would be less accurate:
-        forming AᵀA squares the condition number.)"""
         P = self._P[:, None]
         rows = np.concatenate([u[..., None] * P[..., 2, :] - P[..., 0, :], v[..., None] * P[..., 2, :] - P[..., 1, :]])
-        x = np.linalg.svd((rows * np.concatenate([mask, mask])[..., None]).transpose(1, 0, 2))[2][:, -1]
-        return (x[:, :3] / x[:, 3:]).T
+        mask = np.concatenate([seen, seen]).astype(float)
+        x = np.linalg.svd((rows * mask[..., None]).transpose(1, 0, 2))[2][:, -1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (x[:, :3] / x[:, 3:]).T
 
 
 def triangulate(points2d: np.ndarray, P: np.ndarray, *, refine: bool = True) -> Triangulation:
