@@ -1,5 +1,5 @@
 /* _arrays.h: the checks of the arrays that mocapd's C extensions take through the buffer protocol (included by
- * daemon/reconstruct/_claim.c, daemon/reconstruct/_triangulate.c and daemon/model/_rigidfit.c). */
+ * daemon/reconstruct/_claim.c, daemon/reconstruct/_triangulate.c, daemon/model/_rigidfit.c and sim/_boxes.c). */
 #ifndef MOCAPD_ARRAYS_H
 #define MOCAPD_ARRAYS_H
 
@@ -9,9 +9,9 @@
 #include <stdio.h>
 #include <string.h>
 
-enum Items { FLOAT64, INT64, BOOL };
+enum Items { FLOAT64, FLOAT32, INT64, BOOL };
 
-/* Whether a buffer's items are `items` (float64, int64 or bool), in native order. */
+/* Whether a buffer's items are `items` (float64, float32, int64 or bool), in native order. */
 static inline int has_format(const Py_buffer *view, enum Items items)
 {
     const char *f = view->format != NULL ? view->format : "B";
@@ -19,6 +19,8 @@ static inline int has_format(const Py_buffer *view, enum Items items)
         f++;
     if (items == FLOAT64)
         return strcmp(f, "d") == 0;
+    if (items == FLOAT32)
+        return strcmp(f, "f") == 0;
     if (items == BOOL)
         return view->itemsize == 1 && strcmp(f, "?") == 0;
     return view->itemsize == 8 && (strcmp(f, "q") == 0 || strcmp(f, "l") == 0);

@@ -1,5 +1,5 @@
 /* _module.h: the module definition every one of mocapd's C extensions ends with (daemon/_blobscan.c,
- * daemon/reconstruct/_claim.c, daemon/reconstruct/_triangulate.c, daemon/model/_rigidfit.c). */
+ * daemon/reconstruct/_claim.c, daemon/reconstruct/_triangulate.c, daemon/model/_rigidfit.c, sim/_boxes.c). */
 #ifndef MOCAPD_MODULE_H
 #define MOCAPD_MODULE_H
 

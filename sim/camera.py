@@ -13,7 +13,7 @@ import dataclasses
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -140,14 +140,46 @@ class SimCamera(Camera):
         return self._fault_numbers.pop()
 
     def _frames(self, timeout_s: float) -> Iterator[Frame]:
-        while self.is_open:
+        ahead: _Shot | None = None
+        """The next exposure, taken while the consumer reads this one: a camera whose consumer is behind exposes and
+        reads out its next frame meanwhile, as a real one does, instead of after the consumer asks for it."""
+        try:
+            while self.is_open:
+                shot, ahead = ahead or self._shoot(timeout_s), None
+                if shot.vanished:
+                    self.world.now_s = max(self.world.now_s, shot.mid_s)
+                    self.stats.lost += 1
+                    self.close()
+                    raise DeviceLost(f"{self.url}: camera vanished at {shot.mid_s:.3f} s")
+                if shot.develop is None:
+                    continue                       # exposed but lost: the counter shows the gap
+                pixels = shot.develop()
+                if self._pulses is not None and self._pulses.waiting():
+                    ahead = self._shoot(timeout_s)
+                status = FrameStatus.OK
+                if shot.incomplete:
+                    pixels = pixels.copy()          # not in the pool's buffer, whose background must stay whole
+                    pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
+                    status = FrameStatus.INCOMPLETE
+                if shot.late and self._stop.wait(self._faults.late_ms / 1e3):
+                    return
+                t_device_ns = self.clock_offset_ns + int(round(shot.mid_s * (1 + self.clock_drift) * 1e9))
+                trigger = shot.pulse if self.world.spec.knows_trigger_index else None
+                yield Frame(self.model.id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
+        finally:
+            if ahead is not None and ahead.develop is not None:
+                try:
+                    ahead.develop()                 # its render's answer, so that the next one is the next frame's
+                except DeviceError:
+                    pass
+
+    def _shoot(self, timeout_s: float) -> _Shot:
+        """The next exposure (the first that is not a missed trigger), its frame rendering unless it is lost."""
+        while True:
             t_s, pulse, kept = self._next_exposure(timeout_s)
             mid_s = t_s + self.settings.exposure_us / 2e6
             if self._vanished(mid_s):
-                self.world.now_s = max(self.world.now_s, mid_s)
-                self.stats.lost += 1
-                self.close()
-                raise DeviceLost(f"{self.url}: camera vanished at {mid_s:.3f} s")
+                return _Shot(mid_s, pulse, 0, vanished=True)
             drop, incomplete, late, miss = self._fault_draws()
             f = self._faults
             if pulse is not None and miss < f.miss_trigger:
@@ -157,19 +189,24 @@ class SimCamera(Camera):
             while len(self.exposures) > 10_000:
                 self.exposures.popitem(last=False)
             if drop < f.drop or not kept:
-                continue                       # exposed but lost: the counter shows the gap
-            pixels = self.world.render(self.index, mid_s, exposure_us=self.settings.exposure_us,
-                                       gain_db=self.settings.gain_db)
-            status = FrameStatus.OK
-            if incomplete < f.incomplete:
-                pixels = pixels.copy()              # not in the pool's buffer, whose background must stay whole
-                pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
-                status = FrameStatus.INCOMPLETE
-            if late < f.late and self._stop.wait(f.late_ms / 1e3):
-                return
-            t_device_ns = self.clock_offset_ns + int(round(mid_s * (1 + self.clock_drift) * 1e9))
-            trigger = pulse if self.world.spec.knows_trigger_index else None
-            yield Frame(self.model.id, self._frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
+                return _Shot(mid_s, pulse, self._frame_id)
+            develop = self.world.expose(self.index, mid_s, exposure_us=self.settings.exposure_us,
+                                        gain_db=self.settings.gain_db)
+            return _Shot(mid_s, pulse, self._frame_id, develop, incomplete < f.incomplete, late < f.late)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Shot:
+    """One exposure of a camera: at ``mid_s`` (session time), fired by ``pulse``, counted as ``frame_id``;
+    ``develop`` gives its frame (None: exposed but lost), which is ``incomplete`` or ``late`` by the faults; or the
+    camera ``vanished`` before it."""
+    mid_s: float
+    pulse: int | None
+    frame_id: int
+    develop: Callable[[], np.ndarray] | None = None
+    incomplete: bool = False
+    late: bool = False
+    vanished: bool = False
 
 
 def from_url(url: str) -> SimCamera:

@@ -48,14 +48,20 @@ class Motion:
     def at(self, t_s: float | np.ndarray) -> np.ndarray:
         """Marker positions at time ``t_s`` (s; scalar → ``(M, 3)``, ``(T,)`` → ``(T, M, 3)``), linearly
         interpolated between frames, looping."""
+        return self.sample(self.positions, t_s)
+
+    def sample(self, values: np.ndarray, t_s: float | np.ndarray) -> np.ndarray:
+        """``values`` ``(F, ...)``, one per frame of this motion (its positions, or what is computed from them), at
+        time ``t_s`` (s; scalar → ``(...)``, ``(T,)`` → ``(T, ...)``), linearly interpolated between frames,
+        looping."""
         t = np.asarray(t_s, dtype=float)
         a, b = self.loop
         phase = np.mod(t * self.rate_hz, b - a)
         lo = np.floor(phase).astype(int)
-        frac = (phase - lo)[..., None, None]
+        frac = (phase - lo).reshape(t.shape + (1,) * (values.ndim - 1))
         i0 = a + lo
         i1 = np.where(lo + 1 >= b - a, a, i0 + 1)     # the loop's last frame blends into its first
-        return (1 - frac) * self.positions[i0] + frac * self.positions[i1]
+        return (1 - frac) * values[i0] + frac * values[i1]
 
 
 def from_trial(trial: Trial, source: MarkerSet, target: MarkerSet, *, centre_mm=(0.0, 0.0),

@@ -57,6 +57,10 @@ class Tap:
             self._kept += 1
             self._ready.notify()
 
+    def waiting(self) -> bool:
+        """Whether a pulse is waiting for :meth:`get`."""
+        return bool(self._pending)
+
     def get(self, *, timeout: float) -> tuple[Pulse, bool]:
         """The next pulse, and whether its frame was kept; queue.Empty when none comes within ``timeout`` s."""
         with self._ready:

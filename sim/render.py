@@ -13,8 +13,9 @@ clip at 255.
 Speed: the background (dark level plus read noise) is drawn once into a buffer taller than the image, and each frame
 copies the rows from a random offset — one contiguous copy, the floor for a frame the camera must hand out. Spots are
 evaluated in small patches of one size per frame, all at once — and those of many frames (:func:`paint`, a render
-worker's cameras exposed on one pulse) together, a group per patch size — and added in a few whole-array calls per
-frame: the patches that overlap no other at once, those that do in further layers (overlapping spots add up).
+worker's cameras exposed on one pulse) together, a group per patch size — and added box after box in C
+(``sim/_boxes.c``: overlapping spots add up, as light does), which also gives a pooled frame its background back
+where its last spots were.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 from scipy.special import erfc
+
+from . import _boxes
 
 MARGIN_PX = 3
 """Patch margin beyond the spot's radius, in PSF sigmas (the profile is < 0.2 % of peak there)."""
@@ -57,53 +59,11 @@ class Boxes(NamedTuple):
 
     def add(self, patches: np.ndarray, frame: np.ndarray) -> None:
         """Add ``patches`` ``(N, h, w)`` float32 DN ≥ 0, one per box, to ``frame`` ``(H, W)`` uint8 in place,
-        rounded and saturating at 255 (patches that overlap add): a few whole-array calls per layer of boxes that do
-        not overlap."""
-        windows = _windows(frame, self.size)
-        for layer in _layers(self):
-            x, y = self.corners[layer].T
-            region = windows[y, x]                  # (L, h, w): a copy, added to and written back
-            lines = region.reshape(-1, self.size[1])
-            cv2.add(lines, patches[layer].reshape(lines.shape), dst=lines, dtype=cv2.CV_8U)   # rounds, saturates
-            windows[y, x] = region
+        rounded and saturating at 255; where boxes overlap, each patch adds to the sum of those before it."""
+        _boxes.add(frame, self.corners, patches)
 
 
-NO_BOXES = Boxes(np.zeros((0, 2), np.intp), (1, 1))
-
-
-def _windows(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``(H − h + 1, W − w + 1, h, w)``: the view of ``frame`` ``(H, W)`` whose ``[y, x]`` is its box of ``size``
-    ``(h, w)`` px at ``(x, y)``. Windows overlap: of two that overlap and are written at once, one's values stay."""
-    (frame_h, frame_w), (h, w) = frame.shape, size
-    shape = (frame_h - h + 1, frame_w - w + 1, h, w)
-    if frame.flags.c_contiguous:                    # a fifth of as_strided's cost, which builds it through Python
-        return np.ndarray(shape, frame.dtype, frame, strides=frame.strides * 2)
-    return np.lib.stride_tricks.as_strided(frame, shape, frame.strides * 2)
-
-
-def _layers(boxes: Boxes) -> list[slice | np.ndarray]:
-    """The boxes split into layers of boxes that do not overlap, as indices into ``boxes``: the first layer has
-    every box that overlaps no box before it, the next every box left that overlaps none left before it, ..."""
-    (x, y), (h, w) = boxes.corners.T, boxes.size
-    clash = (np.abs(x[:, None] - x) < w) & (np.abs(y[:, None] - y) < h)
-    clash &= _before(len(x))                        # (N, N): box i overlaps box j, which comes before it
-    left = clash.any(axis=1)
-    if not left.any():
-        return [slice(None)]
-    layers = [np.flatnonzero(~left)]
-    while left.any():
-        blocked = (clash & left).any(axis=1)
-        layers.append(np.flatnonzero(left & ~blocked))
-        left &= blocked
-    return layers
-
-
-@functools.lru_cache(maxsize=64)
-def _before(n: int) -> np.ndarray:
-    """``(n, n)`` bool, read-only: ``[i, j]`` is whether j < i."""
-    out = np.tri(n, k=-1, dtype=bool)
-    out.flags.writeable = False
-    return out
+NO_BOXES = Boxes(np.zeros((0, 2), np.int64), (1, 1))
 
 
 @functools.lru_cache(maxsize=64)
@@ -295,8 +255,9 @@ def paint(jobs: Sequence[Job]) -> None:
     """Paint each job's spots into its frame ``(h, w)`` uint8, in place, saturating at 255, once its boxes to
     restore are restored. All the jobs' boxes of one size on one canvas are restored together, their patches are
     computed together (one group per patch size, edge profile, noise or not, and canvas), and added together by
-    :meth:`Boxes.add` (boxes in two frames never overlap): each frame's pixels are those it would get painted alone,
-    bit for bit (the same float32 operations on each number, the same additions on each pixel)."""
+    :meth:`Boxes.add` (boxes in two frames never overlap, and a frame's boxes are added in their order): each frame's
+    pixels are those it would get painted alone, bit for bit (the same float32 operations on each number, the same
+    additions on each pixel)."""
     restores: dict[tuple, list[Job]] = {}
     groups: dict[tuple, list[Job]] = {}
     for job in jobs:
@@ -312,7 +273,7 @@ def paint(jobs: Sequence[Job]) -> None:
         source_y = y + _row_of_each(boxes, [j.restore[0].row for j in members])
         target_y = y + _row_of_each(boxes, [j.target.row for j in members])
         source, target = members[0].restore[0].canvas, members[0].target.canvas
-        _windows(target, size)[target_y, x] = _windows(source, size)[source_y, x]
+        _boxes.copy(target, np.column_stack([x, target_y]), source, np.column_stack([x, source_y]), size)
     for (size, scale, noisy, _), members in groups.items():
         parts = [j.spots for j in members]
         if len(parts) == 1:

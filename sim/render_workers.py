@@ -18,12 +18,14 @@ messages, on either side). A worker renders the requests waiting for it in one b
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import mmap
 import os
 import selectors
 import socket
 import struct
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
 
@@ -88,12 +90,19 @@ class RenderWorkers:
             raise
         log.info("sim: %d cameras rendered by %d worker processes", cameras, n)
 
-    def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
-        """Camera ``camera``'s ``(h, w)`` uint8 frame at ``t_s``: a read-only view of its buffer in shared memory
-        (the interpreter lock is free while the worker renders). DeviceError when its worker has gone."""
+    def expose(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> Callable[[], np.ndarray]:
+        """Ask for camera ``camera``'s ``(h, w)`` uint8 frame at ``t_s``; calling what this returns waits for it: a
+        read-only view of its buffer in shared memory (the interpreter lock is free while the worker renders). Each
+        camera's frames come in the order asked. DeviceError when its worker has gone."""
+        try:
+            self._links[camera].send(REQUEST.pack(t_s, exposure_us, gain_db))
+        except OSError as e:
+            raise DeviceError(f"sim: render worker {camera % len(self._control)} has gone ({e})") from e
+        return functools.partial(self._frame, camera)
+
+    def _frame(self, camera: int) -> np.ndarray:
         k, link, reply = camera % len(self._control), self._links[camera], self._replies[camera]
         try:
-            link.send(REQUEST.pack(t_s, exposure_us, gain_db))
             size = link.recv_into(reply)
         except OSError as e:
             raise DeviceError(f"sim: render worker {k} has gone ({e})") from e

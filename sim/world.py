@@ -19,7 +19,7 @@ import functools
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -98,14 +98,15 @@ class SimSpec:
     """Each camera's clock runs fast or slow by up to this much."""
     frame_buffers: int = config.setting(0, ge=0, le=64)
     """0: every frame is a new array. N: each camera renders into a pool of N buffers in turn, as a driver's buffer
-    pool does (a frame is valid until N more are taken; :class:`~mocapd.sim.render.FramePool`), which costs a
+    pool does (a frame is valid until N more are taken, N − 1 with render workers, which render the next frame
+    ahead for a consumer that is behind; :class:`~mocapd.sim.render.FramePool`), which costs a
     fraction of a new frame: what ``mocapd run --sim`` uses. A triggered camera whose consumer has N frames
     waiting when the next pulse comes then loses the oldest of them (exposed, counted, not delivered;
     :class:`~mocapd.sim.pulses.Tap`), as a driver that keeps the newest frames does: a consumer that fell behind
     is never more than N frames late."""
     render_processes: int = config.setting(0, ge=0, le=16)
     """0: each camera renders its frames in the thread that reads them. N: N worker processes render them into
-    buffer pools in shared memory (:mod:`~mocapd.sim.render_workers`; needs ``frame_buffers`` ≥ 1), so that
+    buffer pools in shared memory (:mod:`~mocapd.sim.render_workers`; needs ``frame_buffers`` ≥ 2), so that
     rendering, like a real camera's sensor and driver, takes no time from the daemon's interpreter: what ``mocapd run
     --sim`` uses."""
     knows_trigger_index: bool = False
@@ -188,6 +189,12 @@ class SimWorld:
         self.motion = motion.from_trial(trial, load_markerset(spec.trial_markerset), self.markerset)
         self.standing = motion.standing(self.motion)
         self.body = occlusion.Body(self.markerset, self.standing)
+        figures = [np.concatenate([m, c.start, c.end], axis=-2) for m in (self.standing[None], self.motion.positions)
+                   for c in [self.body.capsules(m)]]
+        self._standing_figure, self._walking_figure = figures[0][0], figures[1]
+        """The subject's markers ``(M, 3)`` mm, then the starts and the ends of its K capsules' axes ``(K, 3)``
+        each, standing, and at each frame of the walk ``(F, M + 2K, 3)``: the capsules are interpolated with the
+        markers."""
         self.line = PulseLine()
         self._worn_after = np.array([n not in spec.remove_after_static for n in self.markerset.names])
         self.wand = LiveWand(spec.wand, seed=spec.seed) if spec.scene == "wand" else None
@@ -195,8 +202,8 @@ class SimWorld:
         unknown = sorted(set(spec.remove_after_static) - set(self.markerset.names))
         if unknown:
             raise ConfigError(f"sim: remove_after_static: unknown markers {', '.join(unknown)}")
-        if spec.render_processes and not (spec.frame_buffers and spec.noise):
-            raise ConfigError("sim: render_processes needs frame_buffers >= 1 and noise (the workers render into "
+        if spec.render_processes and not (spec.frame_buffers >= 2 and spec.noise):
+            raise ConfigError("sim: render_processes needs frame_buffers >= 2 and noise (the workers render into "
                               "buffer pools)")
         ids = [c.id for c in self.cameras]
         for item in (*spec.faults, *spec.strays):
@@ -219,6 +226,9 @@ class SimWorld:
                 buffers = dict(zip(self.renders, np.empty((len(self.renders), spec.frame_buffers, h, w), np.uint8)))
             self.pools = {i: FramePool(self.renderers[i], spec.frame_buffers, buffers=buffers[i]) for i in self.renders}
         self._centres = np.array([c.center_mm for c in self.cameras])
+        self._P = None if any(c.distorted for c in self.cameras) else np.stack([c.P for c in self.cameras])
+        """The cameras' matrices K [R | t] ``(C, 3, 4)``, which project them all at once (None: one has a lens
+        model, and each projects through its own)."""
         self._focal = np.array([c.K[0, 0] for c in self.cameras])
         self._cache: OrderedDict[tuple[float, tuple[int, ...]], Truth] = OrderedDict()
         self._scenes: OrderedDict[float, _Scene] = OrderedDict()
@@ -258,14 +268,19 @@ class SimWorld:
         and the wand's: :meth:`LiveWand.markers_at`)."""
         if self.wand is not None:
             return self.wand.markers_at(t_s)
+        return self._figure_at(t_s)[:len(self.markerset.names)]
+
+    def _figure_at(self, t_s: float) -> np.ndarray:
+        """A new ``(M + 2K, 3)`` mm: the subject's markers and its capsules' axes (as ``_walking_figure``) at
+        session time ``t_s``: standing, blending into the walk, walking."""
         s = self.spec
         if t_s < s.static_s:
-            return self.standing.copy()
-        walk = self.motion.at((t_s - s.static_s) * s.walk_speed)
+            return self._standing_figure.copy()
+        walk = self.motion.sample(self._walking_figure, (t_s - s.static_s) * s.walk_speed)
         if t_s < s.static_s + s.blend_s:
             w = (t_s - s.static_s) / s.blend_s
             w = w * w * (3 - 2 * w)                      # smooth start and end of the blend
-            return (1 - w) * self.standing + w * walk
+            return (1 - w) * self._standing_figure + w * walk
         return walk
 
     def truth(self, t_s: float, cameras: tuple[int, ...] | None = None) -> Truth:
@@ -285,14 +300,13 @@ class SimWorld:
             return truth
 
     def _truth(self, t_s: float, cameras: tuple[int, ...]) -> Truth:
-        markers = self.markers_at(t_s)
         if self.wand is not None:
-            worn = self.wand.shown(t_s)
+            markers, worn = self.wand.markers_at(t_s), self.wand.shown(t_s)
         else:
-            worn = self._worn_after if t_s >= self.spec.static_s else np.ones(len(markers), bool)
-        models = [self.cameras[i] for i in cameras]
-        proj = np.stack([c.project(markers) for c in models])                      # (C, M, 2)
-        depth = np.stack([c.depth_mm(markers) for c in models])                    # (C, M)
+            figure, m, k = self._figure_at(t_s), len(self.markerset.names), len(self.body.names)
+            markers = figure[:m]
+            worn = self._worn_after if t_s >= self.spec.static_s else np.ones(m, bool)
+        proj, depth = self._project(markers, cameras)
         focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):
             diameters = np.where(depth > 0, focal * self.spec.marker_diameter_mm / depth, np.nan)
@@ -301,21 +315,44 @@ class SimWorld:
                   & (proj[..., 1] >= -0.5) & (proj[..., 1] <= h - 0.5))
         seen = inside & worn[None, :]
         if self.spec.occlusion and self.wand is None:
-            capsules = self.body.capsules(markers[None])
+            capsules = occlusion.Capsules(self.body.names, figure[None, m:m + k], figure[None, m + k:],
+                                          self.body.radius_mm)
             seen &= occlusion.visible(self._centres[list(cameras)], markers, capsules, 0,
                                       marker_radius_mm=self.spec.marker_diameter_mm / 2)
         return Truth(t_s, self.markerset, markers, proj, seen, diameters, depth, cameras,
                      names=None if self.wand is None else self.wand.names)
+
+    def _project(self, markers: np.ndarray, cameras: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The image points ``(C, M, 2)`` px of ``markers`` ``(M, 3)`` mm in the cameras of indices ``cameras`` (NaN
+        behind a camera, as :meth:`~mocapd.daemon.calibration.cameras.Camera.project` has them) and their depths
+        ``(C, M)`` mm."""
+        if self._P is None:
+            models = [self.cameras[i] for i in cameras]
+            return np.stack([c.project(markers) for c in models]), np.stack([c.depth_mm(markers) for c in models])
+        P = self._P[list(cameras)]
+        image = markers @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]     # (C, M, 3): (z·u, z·v, z)
+        depth = image[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(depth[..., None] > 0, image[..., :2] / image[..., 2:], np.nan), depth
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
         one). One camera renders at a time: the renders are many small numpy calls, and threads doing them at once
         only slow each other down; with render workers, each worker renders one batch at a time, outside this
         process."""
+        return self.expose(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)()
+
+    def expose(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> Callable[[], np.ndarray]:
+        """:meth:`render`'s frame in two steps: this call starts it, and calling what it returns gives it (with
+        render workers, the frame is rendered in between, outside this process; in process, by that call). The
+        frames of one camera are given in the order they are exposed."""
         if self._workers is not None:
             self.now_s = max(self.now_s, t_s)
-            return self._workers.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
-        (frame,) = self.render_many([RenderRequest(camera, t_s, exposure_us, gain_db)])
+            return self._workers.expose(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
+        return functools.partial(self._render_here, RenderRequest(camera, t_s, exposure_us, gain_db))
+
+    def _render_here(self, request: RenderRequest) -> np.ndarray:
+        (frame,) = self.render_many([request])
         if isinstance(frame, Exception):
             raise frame
         return frame

@@ -126,7 +126,7 @@ def test_render_workers_started_by_a_real_time_thread_go_back_to_normal():
 
     workers = in_thread(job)
     try:
-        frame = workers.render(0, 1.0, exposure_us=500.0, gain_db=0.0)      # set up and serving
+        frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()    # set up and serving
         assert frame.shape == (48, 64)
         assert [policy_of(p.pid) for p in workers._processes] == [(os.SCHED_OTHER, 0)]
     finally:

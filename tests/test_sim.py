@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -10,7 +11,7 @@ from mocapd.daemon.model.angles import all_joint_angles_deg
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
-from mocapd.sim import occlusion, rig, world
+from mocapd.sim import _boxes, occlusion, rig, world
 from mocapd.sim.render import FramePool, SpotRenderer
 from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StraySpec
 
@@ -150,7 +151,8 @@ def test_projection_matches_the_calibration_and_spots_land_there(quiet_world):
     t = 4.0
     truth = quiet_world.truth(t)
     for c, cam in enumerate(quiet_world.cameras):
-        np.testing.assert_array_equal(truth.projections_px[c], cam.project(truth.markers_mm))
+        # The world projects every camera in one product: the same model, rounded in another order.
+        np.testing.assert_allclose(truth.projections_px[c], cam.project(truth.markers_mm), rtol=0, atol=1e-9)
     image = quiet_world.render(0, t, exposure_us=500.0, gain_db=0.0)
     uv = truth.projections_px[0, truth.visible[0]]
     # Isolated markers only (the nearest other visible marker further than 12 px).
@@ -527,6 +529,86 @@ def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error(
             w.render(1, 3.01, exposure_us=500, gain_db=0)
     finally:
         w.close()
+
+
+def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last_is_read():
+    def capture(processes, behind):
+        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2), frame_buffers=4, render_processes=processes))
+        exposed, expose = [], w.expose
+        w.expose = lambda camera, t_s, **kw: exposed.append(round(t_s, 4)) or expose(camera, t_s, **kw)
+        try:
+            (cam,) = triggered(w, ["cam1"])
+            stream = cam.frames(timeout_s=1.0)
+            frames, seen = [], []
+            for k in range(4):
+                for j in ([k] if not behind else range(4) if k == 0 else []):   # behind: all four pulses first
+                    w.line.fire(j, 3_000_000 + 10_000 * j)
+                frames.append(next(stream).pixels.copy())
+                seen.append(len(exposed))
+            return frames, seen
+        finally:
+            w.close()
+
+    in_step, _ = capture(0, behind=False)
+    for processes in (0, 1):
+        frames, seen = capture(processes, behind=True)
+        assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))      # the same frames, in order
+        assert seen == [2, 3, 4, 4]             # the next one exposed before this one is handed out, while any waits
+    _, seen = capture(1, behind=False)
+    assert seen == [1, 2, 3, 4]                 # a consumer in step: each exposed on its pulse
+
+
+def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_render_worker():
+    spec = SimSpec(rig=rig.RigSpec(cameras=1), frame_buffers=2, render_processes=1)
+    w, alone = SimWorld(spec), SimWorld(dataclasses.replace(spec, render_processes=0))
+    try:
+        (cam,) = triggered(w, ["cam0"])
+        for j in range(2):
+            w.line.fire(j, 3_000_000 + 10_000 * j)
+        stream = cam.frames(timeout_s=1.0)
+        next(stream)                            # pulse 1's frame is exposed meanwhile ...
+        stream.close()                          # ... and lost with the stream: counted, never handed out
+        w.line.fire(2, 3_020_000)
+        frame = next(cam.frames(timeout_s=1.0))
+        rendered = [alone.render(0, cam.exposures[i].t_s, exposure_us=500.0, gain_db=0.0) for i in (1, 2, 3)]
+        assert frame.frame_id == 3 and np.array_equal(frame.pixels, rendered[2])   # not pulse 1's, left behind
+        assert not np.array_equal(rendered[1], rendered[2])
+    finally:
+        w.close()
+
+
+def test_boxes_add_patches_one_after_another_as_cv2_add_rounds_and_saturates():
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 256, (40, 50), dtype=np.uint8)
+    patches = (rng.standard_normal((30, 7, 9)) * 100).astype(np.float32)
+    patches.reshape(-1)[:12] = [0.5, 1.5, 2.5, -0.5, 254.5, 300, -300, 0.49999997, 1e9, -1e9, 255.5, -0.0]
+    corners = np.column_stack([rng.integers(0, 50 - 9, 30), rng.integers(0, 40 - 7, 30)])   # many overlap
+    expected = frame.copy()
+    for (x, y), patch in zip(corners, patches):
+        box = expected[y:y + 7, x:x + 9].copy()
+        cv2.add(box, patch, dst=box, dtype=cv2.CV_8U)
+        expected[y:y + 7, x:x + 9] = box
+    _boxes.add(frame, corners, patches)
+    np.testing.assert_array_equal(frame, expected)
+
+
+def test_boxes_copy_and_refuse_a_box_outside_or_arrays_of_the_wrong_kind():
+    source, target = np.arange(60, dtype=np.uint8).reshape(6, 10), np.zeros((4, 10), np.uint8)
+    _boxes.copy(target, np.array([[0, 0], [7, 2]]), source, np.array([[1, 3], [0, 0]]), (2, 3))
+    assert (target[:2, :3] == source[3:5, 1:4]).all() and (target[2:, 7:] == source[:2, :3]).all()
+    assert np.count_nonzero(target) == np.count_nonzero(source[3:5, 1:4]) + np.count_nonzero(source[:2, :3])
+    before = target.copy()
+    with pytest.raises(ValueError, match=r"box 1 at \(8, 2\) of 3 x 2 px is not inside the target of 10 x 4"):
+        _boxes.copy(target, np.array([[0, 0], [8, 2]]), source, np.array([[0, 0], [0, 0]]), (2, 3))
+    with pytest.raises(ValueError, match="box 0 at .* not inside the frame"):
+        _boxes.add(target, np.array([[-1, 0]]), np.ones((1, 2, 2), np.float32))
+    np.testing.assert_array_equal(target, before)                 # nothing written
+    with pytest.raises(TypeError, match="patches must be \\(N, h, w\\) float32"):
+        _boxes.add(target, np.array([[0, 0]]), np.ones((1, 2, 2)))
+    with pytest.raises(TypeError, match="frame must be a 2-D uint8 image"):
+        _boxes.add(target.astype(np.int16), np.array([[0, 0]]), np.ones((1, 2, 2), np.float32))
+    with pytest.raises(ValueError, match="patches must be .* one per corner"):
+        _boxes.add(target, np.array([[0, 0], [1, 1]]), np.ones((1, 2, 2), np.float32))
 
 
 def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
