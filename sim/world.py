@@ -189,9 +189,12 @@ class SimWorld:
         self.motion = motion.from_trial(trial, load_markerset(spec.trial_markerset), self.markerset)
         self.standing = motion.standing(self.motion)
         self.body = occlusion.Body(self.markerset, self.standing)
-        figures = [np.concatenate([m, c.start, c.end], axis=-2) for m in (self.standing[None], self.motion.positions)
-                   for c in [self.body.capsules(m)]]
-        self._standing_figure, self._walking_figure = figures[0][0], figures[1]
+
+        def figure(positions: np.ndarray) -> np.ndarray:
+            capsules = self.body.capsules(positions)
+            return np.concatenate([positions, capsules.start, capsules.end], axis=1)
+
+        self._standing_figure, self._walking_figure = figure(self.standing[None])[0], figure(self.motion.positions)
         """The subject's markers ``(M, 3)`` mm, then the starts and the ends of its K capsules' axes ``(K, 3)``
         each, standing, and at each frame of the walk ``(F, M + 2K, 3)``: the capsules are interpolated with the
         markers."""
