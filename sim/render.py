@@ -168,7 +168,7 @@ class SpotRenderer:
             lengths = [starts[f + 1] - starts[f] for f in full]
             half = np.repeat([(size - 1) / 2 for size in sizes], lengths)[:, None]
             room = np.repeat([(w - box_w, h - box_h) for box_h, box_w in shapes], lengths, axis=0)
-        corners = np.minimum(np.maximum(np.ceil(c - half).astype(np.intp), 0), room)
+        corners = np.minimum(np.maximum(np.ceil(c - half).astype(np.int64), 0), room)
         for f, shape in zip(full, shapes):
             boxes[f] = Boxes(corners[starts[f]:starts[f + 1]], shape)
         return Layout(keep, c, d, starts, boxes)
