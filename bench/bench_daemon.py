@@ -60,10 +60,12 @@ def process_cpu_s(pid: int) -> float:
 
 
 def scheduling(pid: int) -> str:
-    """The scheduling of process ``pid``'s main thread: ``normal``, or ``SCHED_FIFO`` and its priority."""
+    """The scheduling of process ``pid``'s main thread: ``normal``, ``SCHED_IDLE``, or ``SCHED_FIFO`` and its
+    priority."""
     fields = stat(pid)
     priority, policy = int(fields[37]), int(fields[38])
-    return "normal" if policy == os.SCHED_OTHER else f"{'SCHED_FIFO' if policy == os.SCHED_FIFO else policy} {priority}"
+    named = {os.SCHED_OTHER: "normal", os.SCHED_IDLE: "SCHED_IDLE"}
+    return named.get(policy) or f"{'SCHED_FIFO' if policy == os.SCHED_FIFO else policy} {priority}"
 
 
 def processes(pid: int) -> list[tuple[str, int]]:

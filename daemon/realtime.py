@@ -10,8 +10,9 @@ The policy is set on the calling thread, and threads and processes inherit it fr
 (libzmq's I/O threads too, and the pools a worker's native libraries start at import), so :func:`use` comes first,
 before the runtime starts any; the pools the daemon's libraries started at import stay normal, and idle: the frame
 path does not use them. What does long work off the frame path goes back with :func:`normal`: a wand calibration's
-solving thread, the recorder's writing thread (encoding, fsync) and the simulator's render workers, which stand in
-for the cameras' own electronics. The processing worker calls :func:`use` itself. A replay runs at the priority of
+solving thread and the recorder's writing thread (encoding, fsync). The simulator's render workers, which stand in
+for the cameras' own electronics and so should take from the host only what nothing else wants, go to
+``SCHED_IDLE`` with :func:`idle`. The processing worker calls :func:`use` itself. A replay runs at the priority of
 its own ``--config`` (none by default), not of the session's.
 
 Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
@@ -48,3 +49,10 @@ def normal() -> None:
     """Put the calling thread back under the normal scheduler, if it is under SCHED_FIFO (which may always do so)."""
     if os.sched_getscheduler(0) == os.SCHED_FIFO:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def idle() -> None:
+    """Put the calling thread under ``SCHED_IDLE``, from any policy (lowering needs no permission): it runs only on a
+    core that no other thread wants, a normal process's included, and a thread woken on its core takes the core at
+    once. The kernel places a woken thread on such a core as on an idle one."""
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))

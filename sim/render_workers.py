@@ -137,7 +137,7 @@ def _serve(control: Connection) -> None:
     truth, its spots): the cameras exposed on one pulse ask for their frames within a millisecond or so."""
     from .world import RenderRequest, SimWorld
 
-    realtime.normal()                               # the cameras' electronics, not the daemon's frame path
+    realtime.idle()                                 # the cameras' electronics: only what nothing else wants
     spec, memory, cameras = control.recv()
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:

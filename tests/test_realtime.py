@@ -89,7 +89,7 @@ def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
 
 @needs_rt
 @pytest.mark.slow
-def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_workers_normally(tmp_path):
+def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_workers_idle(tmp_path):
     daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=SYNC + "[pipeline]\nrealtime_priority = 3\n")
     with daemon:
         pid = daemon.process.pid
@@ -113,21 +113,21 @@ def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_wor
     # OpenCV's) stay normal, and idle; the worker's, started after, inherit it
     assert len(fifo) >= 1 + 13 + 3 + 2 and sum(name.startswith("ZMQbg") for name in fifo) == 2, sorted(threads.items())
     assert len(workers) == 1 and set(worker_threads) == {(os.SCHED_FIFO, 3)}
-    assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_OTHER, 0)}
+    assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_IDLE, 0)}
 
 
-@needs_rt
-def test_render_workers_started_by_a_real_time_thread_go_back_to_normal():
+@pytest.mark.parametrize("priority", [0, pytest.param(4, marks=needs_rt)])
+def test_render_workers_run_idle_whether_a_normal_or_a_real_time_thread_starts_them(priority):
     spec = SimSpec(rig=rig.RigSpec(cameras=2, resolution=(64, 48)), render_processes=1, frame_buffers=2)
 
     def job():
-        assert realtime.use(4)
+        assert realtime.use(priority) == bool(priority)
         return RenderWorkers(spec, 2)
 
     workers = in_thread(job)
     try:
         frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()    # set up and serving
         assert frame.shape == (48, 64)
-        assert [policy_of(p.pid) for p in workers._processes] == [(os.SCHED_OTHER, 0)]
+        assert [policy_of(p.pid) for p in workers._processes] == [(os.SCHED_IDLE, 0)]
     finally:
         workers.close()
