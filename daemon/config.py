@@ -362,8 +362,19 @@ class PipelineConfig:
     calibrate_subject: bool = False
     """Calibrate the subject from the first ``static_frames`` frame sets at start (the subject stands still)."""
     realtime_priority: int = setting(0, ge=0, le=99)
-    """Run the daemon's threads and its processing worker under SCHED_FIFO at this priority (0: the normal
-    scheduler); it needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)."""
+    """Run the processing worker under SCHED_FIFO at this priority, 2–99, and the daemon's threads one below
+    (:attr:`thread_priority`); 0: the normal scheduler. It needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)."""
+
+    def __post_init__(self) -> None:
+        if self.realtime_priority == 1:
+            raise ValueError("realtime_priority = 1: expected 0 (the normal scheduler) or 2–99 (the processing "
+                             "worker's priority; the daemon's threads run one below it, and SCHED_FIFO starts at 1)")
+
+    @property
+    def thread_priority(self) -> int:
+        """The daemon's threads' SCHED_FIFO priority: one below the processing worker's, so that a frame set's
+        pose goes out before the next frames' detection takes the core; 0 (the normal scheduler) with it."""
+        return self.realtime_priority - 1 if self.realtime_priority else 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,6 +6,12 @@ worker's processing take about 1.5 cores, and the pose's 99th percentile was 7�
 median. Under ``SCHED_FIFO`` the daemon's threads and the worker run as soon as they are woken, ahead of every
 normal process, until they wait again (``bench/bench_daemon.py --realtime-priority``; docs/daemon.md).
 
+The processing worker runs one priority above the daemon's threads (``PipelineConfig.thread_priority``): a frame
+set's last stage goes first, so that its pose, and the worker's libzmq thread that sends it, do not wait behind the
+next pulse's detection, which has a whole trigger period for itself. In alternated 20 s runs at 200 and 250 Hz the
+99th percentile fell from 4.3–6.2 to 3.4–4.7 ms (three pairs of four), most of it in the pose's hop to the
+subscriber (docs/daemon.md).
+
 The policy is set on the calling thread, and threads and processes inherit it from the thread that starts them
 (libzmq's I/O threads too, and the pools a worker's native libraries start at import), so :func:`use` comes first,
 before the runtime starts any; the pools the daemon's libraries started at import stay normal, and idle: the frame

@@ -23,7 +23,8 @@ before a thread of its own solves it, and loads the result as ``load-calibration
 Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
 set as it makes them, it publishes ``status`` every second and the ``description``; and it tells systemd
 (``daemon/notify.py``) it is ready at the first complete frame set, and alive while frame sets come. With
-``pipeline.realtime_priority`` the runtime's threads and the worker run under SCHED_FIFO (:mod:`.realtime`).
+``pipeline.realtime_priority`` the worker runs under SCHED_FIFO at that priority and the runtime's threads one below
+(:mod:`.realtime`).
 """
 
 from __future__ import annotations
@@ -215,7 +216,7 @@ class Runtime:
             raise ValueError("one camera device per calibrated camera")
         if replay is None and config.sync.mode == "hardware" and board is None:
             raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
-        realtime.use(config.pipeline.realtime_priority)     # before any thread of the runtime starts
+        realtime.use(config.pipeline.thread_priority)       # before any thread of the runtime starts
         self.replay = replay
         """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
         fast as the processing goes)."""

@@ -98,6 +98,8 @@ def test_example_config_shows_the_defaults_of_the_daemon_sections():
     ('[publish]\nendpoint = 5570', "publish.endpoint: expected a string, got 5570"),
     ('[control]\nmax_request_bytes = 10', "control.max_request_bytes: expected an integer >= 256"),
     ('[control]\nport = 1', "control.port: unknown key"),
+    ('[pipeline]\nrealtime_priority = 1', "pipeline: realtime_priority = 1: expected 0 .* or 2–99"),
+    ('[pipeline]\nrealtime_priority = 100', "pipeline.realtime_priority: expected an integer >= 0 and <= 99"),
 ])
 def test_daemon_sections_name_their_bad_keys(text, message):
     with pytest.raises(ConfigError, match=message):

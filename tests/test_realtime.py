@@ -89,14 +89,14 @@ def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
 
 @needs_rt
 @pytest.mark.slow
-def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_workers_idle(tmp_path):
+def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_render_workers_idle(tmp_path):
     daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=SYNC + "[pipeline]\nrealtime_priority = 3\n")
     with daemon:
         pid = daemon.process.pid
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not any("running:" in line for line in daemon.log_lines):
             time.sleep(0.1)
-        assert any("the daemon runs under SCHED_FIFO at priority 3" in line for line in daemon.log_lines)
+        assert any("the daemon runs under SCHED_FIFO at priority 2" in line for line in daemon.log_lines)
         threads = {Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip() + f" {tid}": policy_of(pid, int(tid))
                    for tid in os.listdir(f"/proc/{pid}/task")}
         children = [int(c) for t in os.listdir(f"/proc/{pid}/task")
@@ -104,15 +104,20 @@ def test_a_daemon_runs_its_threads_and_processing_worker_fifo_and_the_render_wor
         kinds = {c: Path(f"/proc/{c}/cmdline").read_bytes() for c in children}
         workers = [c for c, cmd in kinds.items() if b"process_worker" in cmd]
         renderers = [c for c, cmd in kinds.items() if b"render_workers" in cmd]
-        worker_threads = [policy_of(workers[0], int(t)) for t in os.listdir(f"/proc/{workers[0]}/task")]
+        worker_threads = {Path(f"/proc/{workers[0]}/task/{t}/comm").read_text().strip() + f" {t}":
+                          policy_of(workers[0], int(t)) for t in os.listdir(f"/proc/{workers[0]}/task")}
         renderer_policies = [policy_of(c) for c in renderers]
-    fifo = [name for name, policy in threads.items() if policy == (os.SCHED_FIFO, 3)]
-    assert set(threads.values()) <= {(os.SCHED_FIFO, 3), (os.SCHED_OTHER, 0)}
+    fifo = [name for name, policy in threads.items() if policy == (os.SCHED_FIFO, 2)]
+    assert set(threads.values()) <= {(os.SCHED_FIFO, 2), (os.SCHED_OTHER, 0)}
     # the main thread, the runtime's (8 cameras, assembler, processing, control, trigger, the worker's answers, the
     # emulated board's 3) and libzmq's 2; the pools the daemon's native libraries started at import (OpenBLAS's,
     # OpenCV's) stay normal, and idle; the worker's, started after, inherit it
     assert len(fifo) >= 1 + 13 + 3 + 2 and sum(name.startswith("ZMQbg") for name in fifo) == 2, sorted(threads.items())
-    assert len(workers) == 1 and set(worker_threads) == {(os.SCHED_FIFO, 3)}
+    # the worker one above, the frame set's last stage first: its main thread and libzmq's; the pools its libraries
+    # started at import, before it raised its own priority, stay at the daemon's, and idle
+    assert len(workers) == 1 and set(worker_threads.values()) <= {(os.SCHED_FIFO, 2), (os.SCHED_FIFO, 3)}
+    raised = [name for name, policy in worker_threads.items() if policy == (os.SCHED_FIFO, 3)]
+    assert len(raised) == 1 + 2 and sum(name.startswith("ZMQbg") for name in raised) == 2, sorted(worker_threads.items())
     assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_IDLE, 0)}
 
 
