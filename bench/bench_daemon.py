@@ -3,7 +3,10 @@ emulated trigger board, the bundled walk) runs in its own process at each of ``-
 process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
 gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
 received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
-assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. The share of the segments
+assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Before frames-complete, the
+time from the trigger pulse (``t_trigger_ns``) is the simulated cameras' exposure, rendering and detection: a few
+milliseconds while the simulator keeps up (5 at 100 Hz), and a trigger period more for each pulse its cameras have
+waiting when it does not (a camera loses the oldest of 16). The share of the segments
 tracked in each pose (its median) tells whether identification kept up: a daemon that falls behind skips frame sets,
 and its tracker may lose the subject. Then, from the highest of
 ``--sustain-rates`` down, whether each rate is sustained for ``--sustain`` seconds with no frame set dropped (the
@@ -140,7 +143,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                     sub.recv_multipart()
             before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
             scheduled = {kind: scheduling(p) for kind, p in processes(daemon.process.pid)}
-            latency_ns, made_ns, frames, tracked, incomplete = [], [], [], [], 0
+            latency_ns, made_ns, exposed_ns, frames, tracked, incomplete = [], [], [], [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
                     continue
@@ -149,6 +152,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                 pose = json.loads(frames_[1])
                 latency_ns.append(received_ns - pose["t_complete_ns"])
                 made_ns.append(pose["t_publish_ns"] - pose["t_complete_ns"])
+                exposed_ns.append(pose["t_complete_ns"] - pose["t_trigger_ns"])
                 frames.append(pose["frame"])
                 tracked.append(sum(s["tracked"] for s in pose["segments"]) / len(pose["segments"]))
                 incomplete += not all(c["present"] for c in pose["cameras"].values())
@@ -165,6 +169,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     lat = np.array(latency_ns or [np.nan]) / 1e6
     made = np.array(made_ns or [np.nan]) / 1e6
+    exposed = np.array(exposed_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
         "rate_hz": rate_hz, "world": f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
@@ -174,6 +179,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
+        "exposed_p50": float(np.percentile(exposed, 50)), "exposed_p99": float(np.percentile(exposed, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
         "cameras": cameras - detect, "detect": detect, "scheduled": scheduled,
         "subscriber": "normal" if os.sched_getscheduler(0) == os.SCHED_OTHER else "real-time",
@@ -185,7 +191,8 @@ def line(r: dict) -> str:
     return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received ({r['subscriber']} subscriber) "
             f"p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
-            f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}); {r['poses']} poses of {r['pulses']} pulses "
+            f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}; before it, trigger->"
+            f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
