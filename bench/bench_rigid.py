@@ -33,8 +33,11 @@ RUNS = 9
 def module_at(rev: str) -> types.ModuleType:
     """daemon/model/rigid.py as it was at ``rev``."""
     root = pathlib.Path(__file__).resolve().parent.parent
-    source = subprocess.run(["git", "show", f"{rev}:daemon/model/rigid.py"], cwd=root, check=True,
-                            capture_output=True, text=True).stdout
+    shown = subprocess.run(["git", "show", f"{rev}:daemon/model/rigid.py"], cwd=root, capture_output=True, text=True)
+    if shown.returncode:
+        raise SystemExit(f"bench_rigid: git cannot show daemon/model/rigid.py at {rev} ({shown.stderr.strip()}); "
+                         "it needs the repository's history: in a shallow clone, `git fetch --unshallow` first")
+    source = shown.stdout
     module = types.ModuleType(f"rigid_at_{rev[:8]}")
     exec(compile(source, module.__name__, "exec"), module.__dict__)
     return module
