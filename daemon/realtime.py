@@ -18,7 +18,7 @@ before the runtime starts any; the pools the daemon's libraries started at impor
 path does not use them. What does long work off the frame path goes back with :func:`normal`: a wand calibration's
 solving thread and the recorder's writing thread (encoding, fsync). The simulator's render workers, which stand in
 for the cameras' own electronics and so should take from the host only what nothing else wants, go to
-``SCHED_IDLE`` with :func:`idle`. The processing worker calls :func:`use` itself. A replay runs at the priority of
+``SCHED_IDLE`` with :func:`idle` beside a real-time frame path (:func:`permitted`), and back to normal otherwise. The processing worker calls :func:`use` itself. A replay runs at the priority of
 its own ``--config`` (none by default), not of the session's.
 
 Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,27 @@ def use(priority: int, *, who: str = "the daemon") -> bool:
         return False
     log.info("%s runs under SCHED_FIFO at priority %d", who, priority)
     return True
+
+
+def permitted(priority: int) -> bool:
+    """Whether a thread here may go under ``SCHED_FIFO`` at ``priority`` (False for 0), as :func:`use` would:
+    tried in a thread of its own, which then ends."""
+    if priority == 0:
+        return False
+    outcome = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError:
+            outcome.append(False)
+        else:
+            outcome.append(True)
+
+    trial = threading.Thread(target=attempt, name="realtime-permitted")
+    trial.start()
+    trial.join()
+    return outcome[0]
 
 
 def normal() -> None:

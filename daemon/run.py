@@ -21,7 +21,7 @@ from pathlib import Path
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
-from . import config, worker
+from . import config, realtime, worker
 from .calibration import calfile
 from .config import CameraConfig, DaemonConfig
 from .errors import ConfigError
@@ -62,7 +62,9 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
     :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in the walk; the wand scene has no subject);
     without a scenario file (``capture.sim``), the default world with buffer pools, render processes and a walk
     slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and ``sim-trigger://``
-    resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use)."""
+    resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use), whose render workers run under
+    ``SCHED_IDLE`` when the frame path is real-time (``pipeline.realtime_priority``, if it is permitted), and at
+    normal priority beside a daemon at normal priority, whose threads would starve them (docs/daemon.md)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz
@@ -70,7 +72,7 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
     spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(
         frame_buffers=SIM_FRAME_BUFFERS, render_processes=SIM_RENDER_PROCESSES,
         walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
-    world = SimWorld(spec, realtime=True)
+    world = SimWorld(spec, realtime=True, idle_workers=realtime.permitted(base.pipeline.realtime_priority))
     install(world)
     capture = dataclasses.replace(
         base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),

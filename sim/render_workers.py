@@ -52,9 +52,10 @@ class RenderWorkers:
     :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 1), for ``cameras`` cameras. Each camera has its
     own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
     and no camera waits for another's reply. :meth:`render` is for one thread per camera; :meth:`close` stops the
-    workers and frees the shared memory."""
+    workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at normal priority
+    otherwise (:mod:`mocapd.daemon.realtime`), whatever the scheduling of the thread that starts them."""
 
-    def __init__(self, spec, cameras: int):
+    def __init__(self, spec, cameras: int, *, idle: bool = False):
         w, h = spec.rig.resolution
         n = spec.render_processes
         shape = (spec.frame_buffers, h, w)
@@ -82,7 +83,7 @@ class RenderWorkers:
                 self._control.append(control)
                 for i, link in mine.items():
                     self._links[i] = link
-                control.send((serial, self._files[k], cameras_of_k))
+                control.send((serial, self._files[k], cameras_of_k, idle))
             for k, control in enumerate(self._control):
                 worker.started(control, f"sim: render worker {k}")
         except BaseException:
@@ -129,16 +130,16 @@ class RenderWorkers:
 
 
 def _serve(control: Connection) -> None:
-    """A worker: given ``(spec, memory, cameras)`` first (the inherited file descriptor of the shared memory of its
-    cameras' pools, and camera index → its pool's place in that memory and the inherited file descriptor of its
-    link), the world of ``spec``, rendering each camera's frames into its buffers as its link asks, until told to
+    """A worker: given ``(spec, memory, cameras, idle)`` first (the inherited file descriptor of the shared memory of
+    its cameras' pools, camera index → its pool's place in that memory and the inherited file descriptor of its
+    link, and whether to run under ``SCHED_IDLE``), the world of ``spec``, rendering each camera's frames into its buffers as its link asks, until told to
     stop (None) or the control link closes. The requests waiting when it wakes are rendered in one batch
     (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it prepared their instant (its
     truth, its spots): the cameras exposed on one pulse ask for their frames within a millisecond or so."""
     from .world import RenderRequest, SimWorld
 
-    realtime.idle()                                 # the cameras' electronics: only what nothing else wants
-    spec, memory, cameras = control.recv()
+    spec, memory, cameras, idle = control.recv()
+    (realtime.idle if idle else realtime.normal)()  # the cameras' electronics, not the daemon's frame path
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:
         w, h = spec.rig.resolution

@@ -177,10 +177,13 @@ class _Scene(NamedTuple):
 class SimWorld:
     """The world of ``spec``. ``buffers`` (camera index → its pool's ``(frame_buffers, h, w)`` uint8 buffers, in
     shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
-    it renders every camera (into pools of its own with ``frame_buffers``), or none when render workers do."""
+    it renders every camera (into pools of its own with ``frame_buffers``), or none when render workers do, which
+    run under ``SCHED_IDLE`` with ``idle_workers`` (for a daemon whose frame path is real-time: they then take only
+    the CPU it leaves) and at normal priority otherwise (sharing the cores fairly with a daemon at normal priority,
+    whose threads would starve them)."""
 
     def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False,
-                 buffers: Mapping[int, np.ndarray] | None = None):
+                 buffers: Mapping[int, np.ndarray] | None = None, idle_workers: bool = False):
         self.spec = spec
         self.realtime = realtime
         self.cameras = rig.build(spec.rig)
@@ -252,7 +255,7 @@ class SimWorld:
         if spec.render_processes:
             from .render_workers import RenderWorkers
 
-            self._workers = RenderWorkers(spec, len(self.cameras))
+            self._workers = RenderWorkers(spec, len(self.cameras), idle=idle_workers)
 
     def close(self) -> None:
         """Stop the render workers, if any (the world renders no more)."""

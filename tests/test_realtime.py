@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import realtime
+from mocapd.daemon import config, realtime, run
+from mocapd.daemon.config import DaemonConfig
 from mocapd.sim import rig
 from mocapd.sim.render_workers import RenderWorkers
 from mocapd.sim.world import SimSpec
@@ -37,20 +38,8 @@ def in_thread(job):
     return out[0]
 
 
-def permitted() -> bool:
-    """Whether a thread here may go under SCHED_FIFO (tried in a thread of its own, which then ends)."""
-    def attempt() -> bool:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
-        except PermissionError:
-            return False
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        return True
-    return in_thread(attempt)
-
-
-needs_rt = pytest.mark.skipif(not permitted(), reason="real-time scheduling is not permitted here (no CAP_SYS_NICE, "
-                                                      "and RLIMIT_RTPRIO is below 5)")
+needs_rt = pytest.mark.skipif(not realtime.permitted(5), reason="real-time scheduling is not permitted here (no "
+                                                                "CAP_SYS_NICE, and RLIMIT_RTPRIO is below 5)")
 
 
 @needs_rt
@@ -79,11 +68,12 @@ def test_priority_0_leaves_the_thread_as_it_is():
                     reason="no setpriv (util-linux), to take CAP_SYS_NICE away from root")
 def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
     code = ("import logging, os, resource; from mocapd.daemon import realtime; logging.basicConfig(); "
-            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); print(realtime.use(7), os.sched_getscheduler(0))")
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
+            "print(realtime.permitted(7), realtime.use(7), os.sched_getscheduler(0))")
     without_cap = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"] if os.geteuid() == 0 else []
     result = subprocess.run([*without_cap, sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["False", str(os.SCHED_OTHER)]
+    assert result.stdout.split() == ["False", "False", str(os.SCHED_OTHER)]
     assert "pipeline.realtime_priority = 7" in result.stderr and "LimitRTPRIO=" in result.stderr
 
 
@@ -122,17 +112,35 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
 
 
 @pytest.mark.parametrize("priority", [0, pytest.param(4, marks=needs_rt)])
-def test_render_workers_run_idle_whether_a_normal_or_a_real_time_thread_starts_them(priority):
+@pytest.mark.parametrize("idle, policy", [(True, os.SCHED_IDLE), (False, os.SCHED_OTHER)])
+def test_render_workers_run_idle_or_normal_as_asked_whoever_starts_them(priority, idle, policy):
     spec = SimSpec(rig=rig.RigSpec(cameras=2, resolution=(64, 48)), render_processes=1, frame_buffers=2)
 
     def job():
         assert realtime.use(priority) == bool(priority)
-        return RenderWorkers(spec, 2)
+        return RenderWorkers(spec, 2, idle=idle)
 
     workers = in_thread(job)
     try:
         frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()    # set up and serving
         assert frame.shape == (48, 64)
-        assert [policy_of(p.pid) for p in workers._processes] == [(os.SCHED_IDLE, 0)]
+        assert [policy_of(p.pid) for p in workers._processes] == [(policy, 0)]
     finally:
         workers.close()
+
+
+@pytest.mark.parametrize("priority, policy", [
+    pytest.param(20, os.SCHED_IDLE, marks=pytest.mark.skipif(not realtime.permitted(20), reason="real-time "
+                 "scheduling at 20 is not permitted here (no CAP_SYS_NICE, and RLIMIT_RTPRIO is below 20)")),
+    (0, os.SCHED_OTHER)])
+def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only(tmp_path, priority, policy):
+    """Beside a daemon at normal priority, SCHED_IDLE render workers would wait for its threads and lose frames
+    (and a priority that is not permitted leaves the daemon at normal priority: realtime.permitted)."""
+    (tmp_path / "scenario.toml").write_text(SMALL)
+    cfg = config.loads(DaemonConfig, f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
+                                     f'[pipeline]\nrealtime_priority = {priority}\n', source="test")
+    _, world = run.sim_config(cfg, rate_hz=20.0)
+    try:
+        assert [policy_of(p.pid) for p in world._workers._processes] == [(policy, 0)] * 2
+    finally:
+        world.close()
