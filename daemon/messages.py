@@ -26,16 +26,16 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import orjson
 
-from mocapd.drivers.trigger import TriggerStats
-
-from .assemble import CameraSyncStats, FrameSet
 from .errors import ProtocolError
-from .model.markerset import MarkerSet
-from .model.pose import Kinematics
 from .model.rigid import Pose
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:                                   # the stages' types: a client (mocapctl) needs none of them
+    from mocapd.drivers.trigger import TriggerStats
+
+    from .assemble import CameraSyncStats, FrameSet
     from .identify.tracking import LabelledMarkers
+    from .model.markerset import MarkerSet
+    from .model.pose import Kinematics
     from .reconstruct.correspond import Markers3D
 
 SCHEMA_VERSION = "1.1"

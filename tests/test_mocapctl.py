@@ -293,3 +293,11 @@ def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(con
                    "--outcome-timeout-s", "0.5"])
     assert code == EXIT_TIMEOUT and 1.0 <= time.monotonic() - started < 5
     assert "no outcome within 0.5 s after the capture" in capsys.readouterr().err
+
+
+def test_the_client_starts_without_the_daemons_numerical_libraries():
+    """mocapctl imports the wire's messages, not the stages behind them: a `mocapctl status` typed in a shell
+    should not wait for SciPy and OpenCV to load (they took 0.9 s of its 1.1 s start-up here)."""
+    code = "import sys, mocapd.daemon.mocapctl; print(sorted({'scipy', 'cv2'} & set(sys.modules)))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
