@@ -76,26 +76,25 @@ class Collector(threading.Thread):
         self.join(5)
         self.sub.close()
 
-    def wait_for(self, predicate, *, timeout_s: float) -> int:
-        """The index in :attr:`got` of the first message for which ``predicate(topic, message)``, once it came."""
+    def wait_for(self, predicate, *, timeout_s: float, after: int = -1) -> int:
+        """The index in :attr:`got` of the first message after message ``after`` for which ``predicate(topic,
+        message)``, once it came."""
         deadline = time.monotonic() + timeout_s
         while True:
-            found = next((i for i, (t, m, _) in enumerate(list(self.got)) if predicate(t, m)), None)
+            got = list(self.got)
+            found = next((i for i in range(after + 1, len(got)) if predicate(*got[i][:2])), None)
             if found is not None:
                 return found
             if time.monotonic() > deadline:
-                raise TimeoutError(f"no such message within {timeout_s} s ({len(self.got)} messages)")
+                raise TimeoutError(f"no such message within {timeout_s} s ({len(got)} messages)")
             time.sleep(0.05)
 
     def markers_after(self, index: int, *, seconds: float) -> list[dict]:
         """The ``markers`` messages after message ``index``, once ``seconds`` of frame sets have come after it."""
-        first = next((m["frame"] for t, m, _ in self.got[index:] if t == messages.MARKERS), None)
-        if first is None:
-            self.wait_for(lambda t, m: t == messages.MARKERS, timeout_s=10)
-            return self.markers_after(index, seconds=seconds)
+        first = self.got[self.wait_for(lambda t, m: t == messages.MARKERS, timeout_s=10, after=index)][1]["frame"]
         self.wait_for(lambda t, m: t == messages.MARKERS and m["frame"] >= first + seconds * RATE_HZ,
-                      timeout_s=seconds + 20)
-        return [m for t, m, _ in self.got[index:] if t == messages.MARKERS]
+                      timeout_s=seconds + 20, after=index)
+        return [m for t, m, _ in self.got[index + 1:] if t == messages.MARKERS]
 
     def markers(self) -> list[dict]:
         return [m for t, m, _ in self.got if t == messages.MARKERS]
