@@ -18,8 +18,9 @@ before the runtime starts any; the pools the daemon's libraries started at impor
 path does not use them. What does long work off the frame path goes back with :func:`normal`: a wand calibration's
 solving thread and the recorder's writing thread (encoding, fsync). The simulator's render workers, which stand in
 for the cameras' own electronics and so should take from the host only what nothing else wants, go to
-``SCHED_IDLE`` with :func:`idle` beside a real-time frame path (:func:`permitted`), and back to normal otherwise. The processing worker calls :func:`use` itself. A replay runs at the priority of
-its own ``--config`` (none by default), not of the session's.
+``SCHED_IDLE`` with :func:`idle` beside a real-time frame path (:func:`permitted`), and back to normal otherwise.
+The processing worker calls :func:`use` itself. A replay runs at the priority of its own ``--config`` (none by
+default), not of the session's.
 
 Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
 ``systemd/mocapd.service``). Without either the daemon says so and runs at normal priority. The kernel keeps 5 % of

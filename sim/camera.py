@@ -140,9 +140,9 @@ class SimCamera(Camera):
         return self._fault_numbers.pop()
 
     def _frames(self, timeout_s: float) -> Iterator[Frame]:
+        # The next exposure, taken while the consumer reads this one: a camera whose consumer is behind exposes and
+        # reads out its next frame meanwhile, as a real one does, instead of after the consumer asks for it.
         ahead: _Shot | None = None
-        """The next exposure, taken while the consumer reads this one: a camera whose consumer is behind exposes and
-        reads out its next frame meanwhile, as a real one does, instead of after the consumer asks for it."""
         try:
             while self.is_open:
                 shot, ahead = ahead or self._shoot(timeout_s), None

@@ -49,9 +49,9 @@ MAX_REPLY = 4096
 
 class RenderWorkers:
     """``spec.render_processes`` worker processes rendering the frames of a world of ``spec`` (a
-    :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 1), for ``cameras`` cameras. Each camera has its
+    :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 2), for ``cameras`` cameras. Each camera has its
     own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
-    and no camera waits for another's reply. :meth:`render` is for one thread per camera; :meth:`close` stops the
+    and no camera waits for another's reply. :meth:`expose` is for one thread per camera; :meth:`close` stops the
     workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at normal priority
     otherwise (:mod:`mocapd.daemon.realtime`), whatever the scheduling of the thread that starts them."""
 
@@ -132,10 +132,11 @@ class RenderWorkers:
 def _serve(control: Connection) -> None:
     """A worker: given ``(spec, memory, cameras, idle)`` first (the inherited file descriptor of the shared memory of
     its cameras' pools, camera index → its pool's place in that memory and the inherited file descriptor of its
-    link, and whether to run under ``SCHED_IDLE``), the world of ``spec``, rendering each camera's frames into its buffers as its link asks, until told to
-    stop (None) or the control link closes. The requests waiting when it wakes are rendered in one batch
-    (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it prepared their instant (its
-    truth, its spots): the cameras exposed on one pulse ask for their frames within a millisecond or so."""
+    link, and whether to run under ``SCHED_IDLE``), the world of ``spec``, rendering each camera's frames into its
+    buffers as its link asks, until told to stop (None) or the control link closes. The requests waiting when it
+    wakes are rendered in one batch (:meth:`~mocapd.sim.world.SimWorld.render_many`), with those that came while it
+    prepared their instant (its truth, its spots): the cameras exposed on one pulse ask for their frames within a
+    millisecond or so."""
     from .world import RenderRequest, SimWorld
 
     spec, memory, cameras, idle = control.recv()

@@ -107,7 +107,8 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
     # started at import, before it raised its own priority, stay at the daemon's, and idle
     assert len(workers) == 1 and set(worker_threads.values()) <= {(os.SCHED_FIFO, 2), (os.SCHED_FIFO, 3)}
     raised = [name for name, policy in worker_threads.items() if policy == (os.SCHED_FIFO, 3)]
-    assert len(raised) == 1 + 2 and sum(name.startswith("ZMQbg") for name in raised) == 2, sorted(worker_threads.items())
+    assert len(raised) == 1 + 2 and sum(name.startswith("ZMQbg") for name in raised) == 2, \
+        sorted(worker_threads.items())
     assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_IDLE, 0)}
 
 

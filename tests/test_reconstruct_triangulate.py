@@ -81,11 +81,11 @@ def test_linear_solution_is_the_per_point_svd(n_cameras, unseen, noise_px, dlt_s
     if dlt_scale:
         P = P / P[:, 2:, 3:]
     fallbacks = []
-    svd = Triangulator._fallback
+    fallback = Triangulator._fallback
 
     def counted(self, points2d):
         fallbacks.append(points2d.shape[1])
-        return svd(self, points2d)
+        return fallback(self, points2d)
 
     monkeypatch.setattr(Triangulator, "_fallback", counted)
     batched = triangulate(uv, P, refine=False).points_mm
