@@ -13,10 +13,12 @@ and its tracker may lose the subject. Then, from the highest of
 issue's test), and with none incomplete either (no frame of any camera lost), until one is both.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
-        [--realtime-priority 20] [--subscriber-priority 0]
+        [--realtime-priority 20] [--cpu-latency-us 0] [--subscriber-priority 0]
 
-The daemon runs with ``pipeline.realtime_priority`` 20, as the example configuration has it (docs/daemon.md, "Real-time
-scheduling"; ``--realtime-priority 0``: the normal scheduler), and the line says how its processes were scheduled.
+The daemon runs with ``pipeline.realtime_priority`` 20 and ``pipeline.cpu_latency_us`` 0, as the example
+configuration has them (docs/daemon.md, "Real-time scheduling"; ``--realtime-priority 0``: the normal scheduler;
+``--cpu-latency-us -1``: no wake-up bound), and the line says how its processes were scheduled and what bound the
+processors' wake-up had during the run (read from the kernel: another process may hold a tighter one).
 The subscriber runs at normal priority, as a display in a desktop session does, unless ``--subscriber-priority``
 puts it under SCHED_FIFO too: on this 2-core machine a normal process waits, now and then, for the daemon's threads.
 
@@ -35,6 +37,7 @@ import argparse
 import json
 import os
 import re
+import struct
 import subprocess
 import sys
 import tempfile
@@ -71,6 +74,16 @@ def scheduling(pid: int) -> str:
     return named.get(policy) or f"{'SCHED_FIFO' if policy == os.SCHED_FIFO else policy} {priority}"
 
 
+def cpu_latency() -> str:
+    """What the kernel's CPU latency QoS holds the processors' wake-up to now (``/dev/cpu_dma_latency``, which root
+    alone may read unless a udev rule says otherwise)."""
+    try:
+        (us,) = struct.unpack("=i", Path(realtime.CPU_LATENCY).read_bytes()[:4])
+    except (OSError, struct.error) as e:
+        return f"processors' wake-up bound unknown ({getattr(e, 'strerror', None) or e})"
+    return f"processors wake within {us} µs" if us < 2_000_000_000 else "processors sleep as deep as they like"
+
+
 def processes(pid: int) -> list[tuple[str, int]]:
     """The daemon (``pid``) and its worker processes, by kind: ``daemon``, ``render`` (the simulator's render
     workers), ``processing`` (the processing worker)."""
@@ -94,12 +107,12 @@ def cpu_by_process(pid: int) -> dict[str, float]:
 
 class Daemon:
     """``mocapd run --sim --rate RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
-    TOML file; None: ``--sim``'s own)."""
+    TOML file; None: ``--sim``'s own), with the ``[pipeline]`` settings ``pipeline`` (TOML lines)."""
 
-    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, priority: int = 0):
+    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, pipeline: str = ""):
         cfg = tmp / "mocapd.toml"
         cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
-                       f'[pipeline]\nrealtime_priority = {priority}\n'
+                       f'[pipeline]\n{pipeline}'
                        + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else ""))
         self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
@@ -125,10 +138,10 @@ class Daemon:
         self.process.wait(30)
 
 
-def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, priority: int = 0) -> dict:
+def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, pipeline: str = "") -> dict:
     """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement."""
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(rate_hz, Path(tmp), scenario, priority)
+        daemon = Daemon(rate_hz, Path(tmp), scenario, pipeline)
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.RCVHWM, 0)
         sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
@@ -143,6 +156,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
                     sub.recv_multipart()
             before, cpu0, t0 = daemon.status(ctx), cpu_by_process(daemon.process.pid), time.monotonic()
             scheduled = {kind: scheduling(p) for kind, p in processes(daemon.process.pid)}
+            latency_bound = cpu_latency()
             latency_ns, made_ns, exposed_ns, frames, tracked, incomplete = [], [], [], [], [], 0
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
@@ -181,7 +195,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
         "exposed_p50": float(np.percentile(exposed, 50)), "exposed_p99": float(np.percentile(exposed, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
-        "cameras": cameras - detect, "detect": detect, "scheduled": scheduled,
+        "cameras": cameras - detect, "detect": detect, "scheduled": scheduled, "cpu_latency": latency_bound,
         "subscriber": "normal" if os.sched_getscheduler(0) == os.SCHED_OTHER else "real-time",
         "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
     }
@@ -197,7 +211,8 @@ def line(r: dict) -> str:
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
             f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
-            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, render workers {r['scheduled']['render']}")
+            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, render workers {r['scheduled']['render']}; "
+            f"{r['cpu_latency']}")
 
 
 def main() -> None:
@@ -213,15 +228,19 @@ def main() -> None:
     p.add_argument("--subscriber-priority", type=int, default=0, metavar="N",
                    help="run this process, the subscriber, under SCHED_FIFO at N, as a real-time client would "
                         "(default 0: normal)")
+    p.add_argument("--cpu-latency-us", type=int, default=0, metavar="US",
+                   help="the daemon's pipeline.cpu_latency_us (default 0, as systemd/mocapd.toml; -1: none)")
     args = p.parse_args()
+    pipeline = f"realtime_priority = {args.realtime_priority}\n" + \
+        (f"cpu_latency_us = {args.cpu_latency_us}\n" if args.cpu_latency_us >= 0 else "")
     if args.subscriber_priority and not realtime.use(args.subscriber_priority, who="the subscriber"):
         raise SystemExit("bench_daemon: the subscriber may not use real-time scheduling here")
     ctx = zmq.Context()                             # after: libzmq's threads inherit the scheduling
     for rate in args.rates:
-        print(line(measure(rate, args.seconds, ctx, args.scenario, args.realtime_priority)), flush=True)
+        print(line(measure(rate, args.seconds, ctx, args.scenario, pipeline)), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
-            r = measure(rate, args.sustain, ctx, args.scenario, args.realtime_priority)
+            r = measure(rate, args.sustain, ctx, args.scenario, pipeline)
             kept, whole = r["lost"] == 0, r["lost"] == r["incomplete"] == 0
             print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "
                   f"none incomplete either {'yes' if whole else 'no'} ({r['lost']} lost, {r['incomplete']} "

@@ -201,7 +201,7 @@ def _check_limits(limits: dict[str, float], value: Any, source: str, path: str, 
         if not ok:
             bounds = [f">= {limits['ge']:g}" if "ge" in limits else "", f"> {limits['gt']:g}" if "gt" in limits else "",
                       f"<= {limits['le']:g}" if "le" in limits else ""]
-            kind = "an integer" if tp is int else "a number"
+            kind = "an integer" if int in (tp, *typing.get_args(tp)) else "a number"
             _fail(source, path, f"{kind} " + " and ".join(b for b in bounds if b), number)
 
 
@@ -364,6 +364,10 @@ class PipelineConfig:
     realtime_priority: int = setting(0, ge=0, le=99)
     """Run the processing worker under SCHED_FIFO at this priority, 2–99, and the daemon's threads one below
     (:attr:`thread_priority`); 0: the normal scheduler. It needs CAP_SYS_NICE or LimitRTPRIO= (docs/daemon.md)."""
+    cpu_latency_us: int | None = setting(None, ge=0, le=100_000)
+    """While the daemon runs, no processor takes longer than this to wake from idle, µs (the kernel's CPU latency
+    QoS, ``/dev/cpu_dma_latency``); 0: they poll instead of sleeping, at the cost of their power. Absent: the
+    processors sleep as deep as their idle governor likes. It needs write access to the device (docs/daemon.md)."""
 
     def __post_init__(self) -> None:
         if self.realtime_priority == 1:

@@ -1,4 +1,5 @@
-"""Real-time scheduling for the daemon's threads and its processing worker (``pipeline.realtime_priority``).
+"""Real-time scheduling for the daemon's threads and its processing worker (``pipeline.realtime_priority``), and a bound
+on the processors' wake-up from idle (``pipeline.cpu_latency_us``).
 
 On a loaded machine the kernel's fair scheduler lets other work run between a frame set's last frame and its pose:
 at 200 Hz on this 2-core machine the simulator's rendering of the next pulse, the next frames' detection and the
@@ -25,15 +26,28 @@ default), not of the session's.
 Setting it needs ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` of at least the priority (systemd: ``LimitRTPRIO=``;
 ``systemd/mocapd.service``). Without either the daemon says so and runs at normal priority. The kernel keeps 5 % of
 each second for normal processes whatever real-time threads do (``kernel.sched_rt_runtime_us``).
+
+A processor with nothing to run sleeps, and the deeper it sleeps the longer it takes to wake, and the colder its
+caches are then (a lab PC's deepest C-states take 100 µs and more to leave; a virtual machine's processor may be
+handed to another guest meanwhile). The frame path sleeps and wakes several times per frame set, on both cores.
+:func:`hold_cpu_latency` asks the kernel's CPU latency QoS (``/dev/cpu_dma_latency``, as ``cyclictest`` and tuned's
+latency-performance profile do) to keep every processor's wake-up within a bound while the daemon runs; 0 keeps
+them polling when idle, at the cost of their power (``pipeline.cpu_latency_us``; the figures are in
+docs/daemon.md). The device is root's alone unless a udev rule gives it to the daemon's group
+(``systemd/99-mocapd.rules``); without it the daemon says so and runs on.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import struct
 import threading
 
 log = logging.getLogger(__name__)
+
+CPU_LATENCY = "/dev/cpu_dma_latency"
+"""The kernel's CPU latency QoS: a request holds while its file is open (Documentation/power/pm_qos_interface.rst)."""
 
 
 def use(priority: int, *, who: str = "the daemon") -> bool:
@@ -51,6 +65,26 @@ def use(priority: int, *, who: str = "the daemon") -> bool:
         return False
     log.info("%s runs under SCHED_FIFO at priority %d", who, priority)
     return True
+
+
+def hold_cpu_latency(us: int, *, device: str = CPU_LATENCY) -> int | None:
+    """Ask that no processor take more than ``us`` µs (≥ 0) to wake from idle, for as long as the file descriptor
+    returned is open (close it to let go; the kernel lets go when the process ends). None, with a warning naming
+    what would permit it, when ``device`` may not be opened or written."""
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as e:
+        log.warning("pipeline.cpu_latency_us = %d: cannot open %s (%s; a udev rule gives it to the daemon's group: "
+                    "systemd/99-mocapd.rules); the processors sleep as deep as they like", us, device, e.strerror)
+        return None
+    try:
+        os.write(fd, struct.pack("=i", us))
+    except OSError as e:
+        os.close(fd)
+        log.warning("pipeline.cpu_latency_us = %d: %s refused it (%s)", us, device, e.strerror)
+        return None
+    log.info("the processors wake from idle within %d µs while the daemon runs (%s)", us, device)
+    return fd
 
 
 def permitted(priority: int) -> bool:

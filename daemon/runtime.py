@@ -33,6 +33,7 @@ import concurrent.futures
 import dataclasses
 import json
 import logging
+import os
 import re
 import queue
 import statistics
@@ -261,6 +262,8 @@ class Runtime:
         """The latest progress (or outcome) of a live calibration that was published, for ``status``."""
         self._threads: list[threading.Thread] = []
         self._pulse_stream = None
+        self._cpu_latency: int | None = None
+        """The file descriptor of the daemon's CPU latency request while it holds one (``pipeline.cpu_latency_us``)."""
         self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0,
                         "publish_us": 0, "assemble_us": 0}
         self._latency_ns: deque[int] = deque(maxlen=100_000)
@@ -294,6 +297,8 @@ class Runtime:
         if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
             self._capture_static(self.config.pipeline.static_frames, calibrate=self.config.pipeline.calibrate_subject,
                                  path=self.config.model.subject, automatic=True)      # from the first frame set
+        if self.config.pipeline.cpu_latency_us is not None:
+            self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
         loops |= {"processing": self._process, "control": lambda: self.control.serve(self.stopping)}
         if hardware:
@@ -359,6 +364,9 @@ class Runtime:
         self.control.close()
         if self._own_context:
             self._context.term()
+        if self._cpu_latency is not None:
+            os.close(self._cpu_latency)
+            self._cpu_latency = None
         self.notifier.close()
 
     def _close_devices(self) -> None:

@@ -100,6 +100,7 @@ def test_example_config_shows_the_defaults_of_the_daemon_sections():
     ('[control]\nport = 1', "control.port: unknown key"),
     ('[pipeline]\nrealtime_priority = 1', "pipeline: realtime_priority = 1: expected 0 .* or 2–99"),
     ('[pipeline]\nrealtime_priority = 100', "pipeline.realtime_priority: expected an integer >= 0 and <= 99"),
+    ('[pipeline]\ncpu_latency_us = -1', "pipeline.cpu_latency_us: expected an integer >= 0 and <= 100000, got -1"),
 ])
 def test_daemon_sections_name_their_bad_keys(text, message):
     with pytest.raises(ConfigError, match=message):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import struct
 import subprocess
 import sys
 import threading
@@ -145,3 +146,60 @@ def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only
         assert [policy_of(p.pid) for p in world._workers._processes] == [(policy, 0)] * 2
     finally:
         world.close()
+
+
+# --- the CPU latency QoS (pipeline.cpu_latency_us) -------------------------------------------------------------
+
+def cpu_latency_now() -> int:
+    """The kernel's bound on the processors' wake-up now, µs: the tightest request held (2000 s when none is)."""
+    (us,) = struct.unpack("=i", Path(realtime.CPU_LATENCY).read_bytes()[:4])
+    return us
+
+
+def loosest_held() -> int:
+    """:func:`cpu_latency_now`, skipping the test when another process already holds the processors at 0 or 1 µs,
+    which leaves no tighter bound to ask for."""
+    before = cpu_latency_now()
+    if before <= 1:
+        pytest.skip(f"another process holds the processors' wake-up at {before} µs")
+    return before
+
+
+needs_qos = pytest.mark.skipif(not os.access(realtime.CPU_LATENCY, os.R_OK | os.W_OK),
+                               reason=f"{realtime.CPU_LATENCY} is missing or not this user's to read and write "
+                                      "(root's, unless a udev rule says otherwise)")
+
+
+@needs_qos
+def test_a_cpu_latency_request_holds_while_its_file_is_open():
+    before = loosest_held()
+    target = min(before - 1, 1234)
+    fd = realtime.hold_cpu_latency(target)
+    try:
+        assert cpu_latency_now() == target
+    finally:
+        os.close(fd)
+    assert cpu_latency_now() == before
+
+
+def test_without_the_device_a_warning_says_what_would_permit_it(tmp_path, caplog):
+    assert realtime.hold_cpu_latency(0, device=str(tmp_path / "cpu_dma_latency")) is None
+    assert "pipeline.cpu_latency_us = 0: cannot open" in caplog.text and "99-mocapd.rules" in caplog.text
+
+
+@needs_qos
+@pytest.mark.slow
+def test_a_daemon_holds_its_cpu_latency_request_while_it_runs_and_lets_go_when_it_stops(tmp_path):
+    before = loosest_held()
+    target = min(before - 1, 7)
+    daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=SYNC + f"[pipeline]\ncpu_latency_us = {target}\n")
+    with daemon:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any("running:" in line for line in daemon.log_lines):
+            time.sleep(0.1)
+        fds = Path(f"/proc/{daemon.process.pid}/fd")
+        held = [fd for fd in fds.iterdir() if os.readlink(fd) == realtime.CPU_LATENCY]
+        running = cpu_latency_now()
+        assert daemon.stop() == 0, daemon.log()
+    assert len(held) == 1 and running == target
+    assert cpu_latency_now() == before

@@ -118,6 +118,7 @@ def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     assert "RestrictRealtime" not in settings
     assert set(settings["SupplementaryGroups"][0].split()) == {"video", "dialout"}
     assert {"char-video4linux rw", "char-ttyACM rw"} <= set(settings["DeviceAllow"])
+    assert example.pipeline.cpu_latency_us == 0 and "/dev/cpu_dma_latency w" in settings["DeviceAllow"]
     sysusers = (SYSTEMD / "mocapd.sysusers").read_text()
     assert re.search(r"^u mocapd ", sysusers, re.M)
     assert {m.group(1) for m in re.finditer(r"^m mocapd (\w+)$", sysusers, re.M)} == {"video", "dialout"}
@@ -146,3 +147,5 @@ def test_the_udev_rules_parse_and_name_the_trigger_board_and_the_cameras():
                r[("SYMLINK", None)][1].startswith("mocapd/v4l2-$env{ID_SERIAL_SHORT}") for r in rules)
     cameras = [r for r in rules if r.get(("GROUP", None)) == ("=", "video")]
     assert len(cameras) >= 3 and all(r[("MODE", None)] == ("=", "0660") for r in cameras)
+    assert {"KERNEL": ("==", "cpu_dma_latency"), "SUBSYSTEM": ("==", "misc"), "GROUP": ("=", "mocapd"),
+            "MODE": ("=", "0660")} in [{key: value for (key, _), value in r.items()} for r in rules]
