@@ -2,8 +2,9 @@
  *
  * scan(pixels, threshold, keep=None) -> bytes
  *
- * One pass over an (H, W) uint8 image, reading each pixel once. Dark stretches are skipped 64 bytes at a time (the
- * bitwise OR of 8 words, tested for a byte above the threshold by word arithmetic), and the runs of pixels brighter
+ * One pass over an (H, W) uint8 image, reading each pixel once. Dark stretches are skipped 64 bytes at a time (their
+ * bytewise maximum in four SSE2 registers, compared with the threshold; without SSE2, the bitwise OR of 8 words,
+ * tested for a byte above the threshold by word arithmetic), and the runs of pixels brighter
  * than the threshold on each row are joined to the runs they touch on the row above (8-connectivity: overlapping or
  * diagonal neighbours) by union-find, so that a blob whose branches meet only further down (a U, a ring) is one.
  * Each blob accumulates, exactly in 64-bit integers about a local origin, the weighted moments Σw, Σw·u, Σw·v,
@@ -43,6 +44,9 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#ifdef __SSE2__
+#include <emmintrin.h>
+#endif
 
 #include "_module.h"
 
@@ -126,6 +130,18 @@ static inline Py_ssize_t next_bright(const uint8_t *row, Py_ssize_t step, Py_ssi
                                      const Above *a)
 {
     if (step == 1) {
+#ifdef __SSE2__
+        /* 64 bytes at a time in four 16-byte registers (SSE2, which every x86-64 has): their bytewise maximum is
+         * at most t, exactly, unless one of them is above it; then the word loop below finds which, within them. */
+        const __m128i tv = _mm_set1_epi8((char)t);
+        for (; x + 64 <= w; x += 64) {
+            const __m128i *p = (const __m128i *)(row + x);
+            const __m128i m = _mm_max_epu8(_mm_max_epu8(_mm_loadu_si128(p), _mm_loadu_si128(p + 1)),
+                                           _mm_max_epu8(_mm_loadu_si128(p + 2), _mm_loadu_si128(p + 3)));
+            if (_mm_movemask_epi8(_mm_cmpeq_epi8(_mm_max_epu8(m, tv), tv)) != 0xFFFF)
+                break;
+        }
+#else
         while (x + 64 <= w) {
             uint64_t q[8];
             memcpy(q, row + x, 64);
@@ -141,6 +157,7 @@ static inline Py_ssize_t next_bright(const uint8_t *row, Py_ssize_t step, Py_ssi
                     return x + first_byte(m);
             }
         }
+#endif
         for (; x + 8 <= w; x += 8) {
             uint64_t word, m;
             memcpy(&word, row + x, 8);

@@ -4,14 +4,14 @@ further (DESIGN.md, "Data flow").
 The method, chosen for speed (``bench/bench_detect.py``), is one call in C (``_blobscan.detect``) that lets the
 interpreter lock go once, for the whole frame, and returns the final centroids:
 
-1. One pass over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are skipped
-   64 bytes at a time (word arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and outside
-   the static-reflection mask) on each row are joined to those they touch on the row above, diagonals included
-   (8-connectivity), by union-find, so that a blob whose branches meet only lower down (a U, a ring around a dark
-   hole) is one. Each blob accumulates its weighted moments (w = I − threshold) exactly, in integers about a local
-   origin, with its pixel count and bounding box: its intensity-weighted centroid (px), its area (px), its weighted
-   central second moments (px²), its box and whether it touches the image border (``_blobscan.scan`` gives these
-   records alone).
+1. One pass over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are skipped 64
+   bytes at a time (SSE2, 16 bytes at once; 0.036 ms for a frame the cache holds, against 0.068 ms with word
+   arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and outside the static-reflection mask)
+   on each row are joined to those they touch on the row above, diagonals included (8-connectivity), by union-find,
+   so that a blob whose branches meet only lower down (a U, a ring around a dark hole) is one. Each blob accumulates
+   its weighted moments (w = I − threshold) exactly, in integers about a local origin, with its pixel count and
+   bounding box: its intensity-weighted centroid (px), its area (px), its weighted central second moments (px²), its
+   box and whether it touches the image border (``_blobscan.scan`` gives these records alone).
 2. Each blob's equivalent diameter √(4·area/π), its roundness √(λ₂/λ₁) of the second moments (0 for a single
    pixel), and the filters: blobs outside the size limits, or not round enough to be one or two markers
    (``min_split_roundness``), are dropped.
