@@ -5,7 +5,7 @@ gives the drops and the CPU time of each stage. A frame set is lost when its fra
 received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
 assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Before frames-complete, the
 time from the trigger pulse (``t_trigger_ns``) is the simulated cameras' exposure, rendering and detection: a few
-milliseconds while the simulator keeps up (5 at 100 Hz), and a trigger period more for each pulse its cameras have
+milliseconds while the simulator keeps up (3–4 at 100 Hz), and a trigger period more for each pulse its cameras have
 waiting when it does not (a camera loses the oldest of 16). The share of the segments
 tracked in each pose (its median) tells whether identification kept up: a daemon that falls behind skips frame sets,
 and its tracker may lose the subject. Then, from the highest of
