@@ -105,7 +105,7 @@ def test_origin_in_a_principal_plane_is_written_without_dlt():
     ('version = 2\n[[camera]]\nid = "a"\nresolution = [1, 1]\n', "version: expected one of 1"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\n', "camera[0]: expected dlt"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\ndlt = [1.0, 2.0]\n', "camera[0]: dlt: expected the 11"),
-    ('[[camera]]\nid = "a"\nresolution = [0, 480]\ndlt = []\n', "camera[0].resolution: expected a number > 0, got 0"),
+    ('[[camera]]\nid = "a"\nresolution = [0, 480]\ndlt = []\n', "camera[0].resolution: expected an integer > 0, got 0"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\nfocal = 3\n', "camera[0].focal: unknown key"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\nK = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n',
      "camera[0]: K, R and t go together: R, t missing"),
