@@ -37,7 +37,6 @@ import argparse
 import json
 import os
 import re
-import struct
 import subprocess
 import sys
 import tempfile
@@ -75,13 +74,13 @@ def scheduling(pid: int) -> str:
 
 
 def cpu_latency() -> str:
-    """What the kernel's CPU latency QoS holds the processors' wake-up to now (``/dev/cpu_dma_latency``, which root
-    alone may read unless a udev rule says otherwise)."""
+    """What the kernel's CPU latency QoS holds the processors' wake-up to now (:func:`realtime.cpu_latency_bound_us`)."""
     try:
-        (us,) = struct.unpack("=i", Path(realtime.CPU_LATENCY).read_bytes()[:4])
-    except (OSError, struct.error) as e:
-        return f"processors' wake-up bound unknown ({getattr(e, 'strerror', None) or e})"
-    return f"processors wake within {us} µs" if us < 2_000_000_000 else "processors sleep as deep as they like"
+        us = realtime.cpu_latency_bound_us()
+    except OSError as e:
+        return f"processors' wake-up bound unknown ({e.strerror})"
+    return "processors sleep as deep as they like" if us == realtime.NO_CPU_LATENCY_BOUND_US else \
+        f"processors wake within {us} µs"
 
 
 def processes(pid: int) -> list[tuple[str, int]]:

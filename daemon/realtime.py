@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 
 CPU_LATENCY = "/dev/cpu_dma_latency"
 """The kernel's CPU latency QoS: a request holds while its file is open (Documentation/power/pm_qos_interface.rst)."""
+NO_CPU_LATENCY_BOUND_US = 2_000_000_000
+"""What :func:`cpu_latency_bound_us` reads while no request is held (the kernel's default, 2000 s)."""
 
 
 def use(priority: int, *, who: str = "the daemon") -> bool:
@@ -56,14 +58,21 @@ def use(priority: int, *, who: str = "the daemon") -> bool:
     would permit it."""
     if priority == 0:
         return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except PermissionError:
+    if not _fifo(priority):
         log.warning("pipeline.realtime_priority = %d: %s may not use real-time scheduling (it needs CAP_SYS_NICE, "
                     "or an RLIMIT_RTPRIO of at least %d: LimitRTPRIO= under systemd); it runs at normal priority",
                     priority, who, priority)
         return False
     log.info("%s runs under SCHED_FIFO at priority %d", who, priority)
+    return True
+
+
+def _fifo(priority: int) -> bool:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1–99); whether it was permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return False
     return True
 
 
@@ -87,22 +96,22 @@ def hold_cpu_latency(us: int, *, device: str = CPU_LATENCY) -> int | None:
     return fd
 
 
+def cpu_latency_bound_us(*, device: str = CPU_LATENCY) -> int:
+    """The bound the kernel holds the processors' wake-up to now, µs: the tightest request held, by any process
+    (:data:`NO_CPU_LATENCY_BOUND_US` when none is). OSError when ``device`` may not be read (root's alone, unless
+    a udev rule says otherwise)."""
+    with open(device, "rb") as f:
+        (us,) = struct.unpack("=i", f.read(4))
+    return us
+
+
 def permitted(priority: int) -> bool:
     """Whether a thread here may go under ``SCHED_FIFO`` at ``priority`` (False for 0), as :func:`use` would:
     tried in a thread of its own, which then ends."""
     if priority == 0:
         return False
     outcome = []
-
-    def attempt() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except PermissionError:
-            outcome.append(False)
-        else:
-            outcome.append(True)
-
-    trial = threading.Thread(target=attempt, name="realtime-permitted")
+    trial = threading.Thread(target=lambda: outcome.append(_fifo(priority)), name="realtime-permitted")
     trial.start()
     trial.join()
     return outcome[0]

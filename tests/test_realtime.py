@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import struct
 import subprocess
 import sys
 import threading
@@ -150,16 +149,10 @@ def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only
 
 # --- the CPU latency QoS (pipeline.cpu_latency_us) -------------------------------------------------------------
 
-def cpu_latency_now() -> int:
-    """The kernel's bound on the processors' wake-up now, µs: the tightest request held (2000 s when none is)."""
-    (us,) = struct.unpack("=i", Path(realtime.CPU_LATENCY).read_bytes()[:4])
-    return us
-
-
 def loosest_held() -> int:
-    """:func:`cpu_latency_now`, skipping the test when another process already holds the processors at 0 or 1 µs,
-    which leaves no tighter bound to ask for."""
-    before = cpu_latency_now()
+    """:func:`realtime.cpu_latency_bound_us`, skipping the test when another process already holds the processors
+    at 0 or 1 µs, which leaves no tighter bound to ask for."""
+    before = realtime.cpu_latency_bound_us()
     if before <= 1:
         pytest.skip(f"another process holds the processors' wake-up at {before} µs")
     return before
@@ -176,10 +169,10 @@ def test_a_cpu_latency_request_holds_while_its_file_is_open():
     target = min(before - 1, 1234)
     fd = realtime.hold_cpu_latency(target)
     try:
-        assert cpu_latency_now() == target
+        assert realtime.cpu_latency_bound_us() == target
     finally:
         os.close(fd)
-    assert cpu_latency_now() == before
+    assert realtime.cpu_latency_bound_us() == before
 
 
 def test_without_the_device_a_warning_says_what_would_permit_it(tmp_path, caplog):
@@ -199,7 +192,7 @@ def test_a_daemon_holds_its_cpu_latency_request_while_it_runs_and_lets_go_when_i
             time.sleep(0.1)
         fds = Path(f"/proc/{daemon.process.pid}/fd")
         held = [fd for fd in fds.iterdir() if os.readlink(fd) == realtime.CPU_LATENCY]
-        running = cpu_latency_now()
+        running = realtime.cpu_latency_bound_us()
         assert daemon.stop() == 0, daemon.log()
     assert len(held) == 1 and running == target
-    assert cpu_latency_now() == before
+    assert realtime.cpu_latency_bound_us() == before
