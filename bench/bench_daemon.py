@@ -74,7 +74,8 @@ def scheduling(pid: int) -> str:
 
 
 def cpu_latency() -> str:
-    """What the kernel's CPU latency QoS holds the processors' wake-up to now (:func:`realtime.cpu_latency_bound_us`)."""
+    """What the kernel's CPU latency QoS holds the processors' wake-up to now
+    (:func:`~mocapd.daemon.realtime.cpu_latency_bound_us`)."""
     try:
         us = realtime.cpu_latency_bound_us()
     except OSError as e:
