@@ -1,5 +1,6 @@
 """``mocapd export``: the recorded pose and markers messages to C3D (read back by ezc3d and by the ``c3d``
-package to the same numbers), TRC (gaps as empty fields) and CSV, with the frame rate and the first frame."""
+package to the same numbers), TRC (read back by OpenSim and by ``read_trial``, gaps and all) and CSV, with the
+frame rate and the first frame; a session with no labelled marker is an error."""
 
 from __future__ import annotations
 
@@ -8,10 +9,13 @@ import csv
 import c3d
 import ezc3d
 import numpy as np
+import opensim
 import pytest
 
 from message_support import MARKERSET
-from mocapd.daemon import cli
+from mocapd.daemon import cli, messages
+from mocapd.daemon.identify.tracking import LabelledMarkers
+from mocapd.daemon.reconstruct.correspond import Markers3D
 from mocapd.daemon.record.export import AXIS_MM, csv_columns, read_results
 from mocapd.daemon.record.session import SessionReader, SessionWriter
 from mocapd.daemon.trials import read_trial
@@ -29,6 +33,31 @@ def session(tmp_path_factory):
         fs = frame_set(k, (centroids("cam0", k),), ("cam0",))
         if k != SKIPPED:
             w.write_frame_set(fs, published(fs, seed=k))
+    w.close()
+    return path
+
+
+def _labelled(positions_mm: np.ndarray, unlabelled_mm: np.ndarray) -> LabelledMarkers:
+    """The marker set's markers at ``positions_mm`` (M, 3), NaN where unseen, and unlabelled points (U, 3) mm."""
+    seen = ~np.isnan(positions_mm).any(axis=1)
+    points = np.concatenate([positions_mm[seen], unlabelled_mm])
+    n = len(points)
+    point = np.full(len(seen), -1)
+    point[seen] = np.arange(seen.sum())
+    m3 = Markers3D(("cam0",), points, np.zeros((n, 1), int), np.full(n, 2), np.full(n, 0.1), np.full(n, 0.5),
+                   np.full(n, -1))
+    return LabelledMarkers(MARKERSET.names, positions_mm, point, np.zeros(len(seen), bool),
+                           np.arange(seen.sum(), n), m3)
+
+
+def _record(path, positions_mm: np.ndarray, unlabelled_mm: np.ndarray = np.empty((0, 3))):
+    """A session of frame sets FIRST, FIRST + 1, ... whose markers messages label ``positions_mm`` (F, M, 3) mm."""
+    w = SessionWriter(path, manifest(("cam0",)))
+    for k, xyz in enumerate(positions_mm, start=FIRST):
+        fs = frame_set(k, (centroids("cam0", k),), ("cam0",))
+        pose, _ = published(fs, seed=k)
+        markers = messages.markers(fs, _labelled(xyz, unlabelled_mm), t_publish_ns=fs.t_complete_ns)
+        w.write_frame_set(fs, [pose, markers])
     w.close()
     return path
 
@@ -81,16 +110,27 @@ def test_the_c3d_reads_back_the_same_in_ezc3d_and_the_c3d_package(session, tmp_p
     assert np.array_equal(points[:, :, :3][~gaps], xyz[~gaps])                          # the same numbers
 
 
-def test_the_trc_has_the_markers_with_empty_fields_for_gaps(session, tmp_path):
+def test_the_trc_reads_back_the_same_in_opensim_and_read_trial_gaps_and_all(tmp_path):
+    xyz = np.random.default_rng(21).uniform(-2000, 2000, (6, len(MARKERSET.names), 3))
+    xyz[1, -1] = np.nan                 # a row ending in a gap: OpenSim refused it when gaps were empty fields
+    xyz[2, 0] = np.nan                  # one starting with a gap
+    xyz[3, [0, 5, -1]] = np.nan
+    xyz[4] = np.nan                     # recorded, nothing seen
     out = tmp_path / "out.trc"
-    assert cli.main(["export", str(session), "--trc", str(out)]) == 0
-    text = out.read_text()
-    assert "nan" not in text.lower()
-    t = read_trial(out)
-    r = read_results(SessionReader(session))
-    assert t.labels == r.marker_names and t.first_frame == FIRST + 1 and t.rate_hz == 100.0
-    np.testing.assert_allclose(t.markers, r.markers_mm, atol=5e-6)
-    assert np.array_equal(np.isnan(t.markers), np.isnan(r.markers_mm))
+    assert cli.main(["export", str(_record(tmp_path / "s", xyz)), "--trc", str(out)]) == 0
+    table = opensim.TimeSeriesTableVec3(str(out))
+    flat = table.flatten()                            # held: the matrix below is a view into it
+    fields = [f for line in out.read_text().splitlines()[6:] for f in line.split("\t")[2:]]
+    assert len(fields) == xyz.size
+    decimals = {len(f.partition(".")[2]) for f in fields if f.lower() != "nan"}
+    assert len(decimals) == 1
+    atol = 0.5 * 10.0 ** -decimals.pop() + 1e-9       # half the last digit written, and parsing's rounding
+    assert list(table.getColumnLabels()) == list(MARKERSET.names) and table.getTableMetaDataString("Units") == "mm"
+    np.testing.assert_allclose(list(table.getIndependentColumn()), np.arange(len(xyz)) / 100.0, rtol=0, atol=5e-7)
+    trial = read_trial(out)
+    assert trial.labels == MARKERSET.names and trial.first_frame == FIRST + 1 and trial.rate_hz == 100.0
+    for back in (flat.getMatrix().to_numpy().reshape(xyz.shape), trial.markers):
+        np.testing.assert_allclose(back, xyz, rtol=0, atol=atol)                       # NaN exactly where xyz is
 
 
 def test_the_csv_has_one_row_of_poses_per_frame(session, tmp_path):
@@ -120,3 +160,13 @@ def test_bad_sessions_and_usage_are_errors_naming_the_problem(tmp_path, capsys, 
     SessionWriter(tmp_path / "empty", manifest()).close()
     assert cli.main(["export", str(tmp_path / "empty"), "--trc", str(tmp_path / "x.trc")]) == 1
     assert "empty: no published results were recorded" in capsys.readouterr().err
+
+
+def test_a_session_with_no_labelled_marker_is_an_error_and_writes_nothing(tmp_path, capsys):
+    session = _record(tmp_path / "unlabelled", np.full((3, len(MARKERSET.names), 3), np.nan),
+                      unlabelled_mm=np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]))
+    outs = [tmp_path / f"out.{kind}" for kind in ("c3d", "trc", "csv")]
+    assert cli.main(["export", str(session), *(f"--{p.suffix[1:]}={p}" for p in outs)]) == 1
+    assert ("unlabelled: no marker was labelled in its 3 frame sets with results (6 unlabelled points): nothing "
+            "to export") in capsys.readouterr().err
+    assert not any(p.exists() for p in outs)

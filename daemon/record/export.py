@@ -10,8 +10,8 @@ rate is the manifest's ``rate_hz``.
   :data:`AXIS_MM`, ``<segment>_X``, ``_Y``, ``_Z`` (``O + AXIS_MM · i'``...), all mm; the joint angles as points
   ``<joint>_angles`` (flexion, adduction, rotation, degrees) listed in ``POINT:ANGLES``. Gaps: residual −1 and
   coordinates 0, as the C3D format says.
-- TRC: the labelled markers (mm), for OpenSim. Gaps are empty fields, never the text ``nan``, which OpenSim's
-  TRC reader cannot parse (Pose2Sim issue #143).
+- TRC: the labelled markers (mm), for OpenSim. Gaps are ``nan``, as OpenSim writes them: its reader drops
+  trailing empty fields, so a row ending in a gap written empty has too few columns for it.
 - CSV: the poses, one row per frame: ``frame, time_s``, then per segment ``tracked``, the origin, the quaternion
   ``[w, x, y, z]`` of ``R.T`` and the residual, then per joint the three angles. Gaps are empty fields.
 """
@@ -105,8 +105,9 @@ def _messages(reader: SessionReader) -> list[tuple[int, dict, dict]]:
 
 
 def read_results(reader: SessionReader) -> Results:
-    """The results of the session that ``reader`` opens. SessionError when it holds none, or a recorded message
-    is malformed."""
+    """The results of the session that ``reader`` opens. SessionError when it holds none, when no marker was
+    labelled in it (its unlabelled points have no identity from frame to frame, so no trajectory to export), or
+    when a recorded message is malformed."""
     rows = _messages(reader)
     if not rows:
         raise SessionError(f"{reader.directory}: no published results were recorded (nothing to export)")
@@ -139,6 +140,10 @@ def read_results(reader: SessionReader) -> Results:
             residual[row, i] = _values(s["residual_mm"], ())
         for name, values in pose.get("joint_angles_deg", {}).items():
             angles[row, j_at[name]] = _values(values, (3,))
+    if not np.isfinite(xyz).any():
+        unlabelled = sum(len(mk.get("unlabelled", ())) for _, _, mk in rows)
+        raise SessionError(f"{reader.directory}: no marker was labelled in its {len(rows)} frame sets with results "
+                           f"({unlabelled} unlabelled points): nothing to export")
     return Results(frames, reader.manifest.rate_hz, tuple(markers), xyz, tuple(segments), tracked, origin, R,
                    quat, residual, tuple(joints), angles, len(rows))
 
