@@ -103,7 +103,7 @@ def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) 
         if cap.trigger is None:
             raise ConfigError("capture.trigger: hardware sync needs the trigger board's URL")
         board = TriggerBoard(cap.trigger, TriggerSettings(rate_hz=cap.rate_hz))
-    cameras = [camera_for_url(c.url) for c in cap.cameras]
+    cameras = [camera_for_url(c.url, camera_id=c.id) for c in cap.cameras]
     return Runtime(cfg, calibration, cameras, markerset, board=board, subject=subject)
 
 

@@ -291,6 +291,10 @@ class Runtime:
                                    trigger_mode=TriggerMode.EXTERNAL if hardware else TriggerMode.FREE_RUN)
                 t.camera.open()                     # armed before the trigger starts (docs/trigger-protocol.md)
                 t.lost = False
+                if t.camera.camera_id != t.camera_id:
+                    raise DeviceError(f"{t.camera.url}: its frames are named {t.camera.camera_id!r}, not "
+                                      f"{t.camera_id!r} as the calibration's camera in its place "
+                                      "(mocapd.drivers.registry.camera_for_url names them)")
         except BaseException:
             self._close_devices()
             raise

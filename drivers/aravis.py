@@ -352,7 +352,7 @@ class AravisCamera(Camera):
         now_ns = time.monotonic_ns()
         arrived_ns = buffer.get_system_timestamp()
         t_host_ns = min(now_ns, arrived_ns - (time.time_ns() - now_ns)) if arrived_ns else now_ns
-        return Frame(self.device_id, frame_id, None, t_device_ns, t_host_ns,
+        return Frame(self.camera_id, frame_id, None, t_device_ns, t_host_ns,
                      FrameStatus.OK if ok else FrameStatus.INCOMPLETE, pixels)
 
 

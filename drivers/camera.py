@@ -64,7 +64,9 @@ class Frame:
 
 @dataclasses.dataclass(frozen=True)
 class CameraInfo:
-    camera_id: str
+    """What the device says it is. ``device_id`` is its own name (``Fake_1``, ``video0``, an OAK's mxid and
+    socket), which is not the id the configuration gives it (:attr:`Camera.camera_id`)."""
+    device_id: str
     url: str
     resolution: tuple[int, int]
     """``(width, height)`` px."""
@@ -102,6 +104,8 @@ class Camera(abc.ABC):
 
     def __init__(self, url: str):
         self.url = url
+        self.configured_id: str | None = None
+        """The id the configuration names the camera by (:func:`.registry.camera_for_url`); None: the device's."""
         self.settings = CameraSettings()
         self.stats = CameraStats()
         self._open_now = False
@@ -111,6 +115,12 @@ class Camera(abc.ABC):
     @abc.abstractmethod
     def info(self) -> CameraInfo:
         """What the camera is; valid once open."""
+
+    @property
+    def camera_id(self) -> str:
+        """The id that names the camera's frames, and so its centroids, status and recordings: the configured one,
+        else the device's own (``info.device_id``, known once open)."""
+        return self.info.device_id if self.configured_id is None else self.configured_id
 
     @property
     def is_open(self) -> bool:

@@ -10,8 +10,8 @@
 
 ``file://relative/path`` (two slashes) is a path relative to the working directory. Parameters: ``loop=1`` starts
 again at the end (frame ids go on growing); ``realtime=1`` paces free-run frames at ``rate_hz`` (by default they
-come as fast as they are read); ``camera_id=NAME`` overrides the id (by default the session's camera, or the file or
-directory name). Trigger modes: free run and software. The position in the recording is kept across ``close()`` and
+come as fast as they are read). The device id (``CameraInfo.device_id``) is the session's camera, or the file or
+directory name; the configuration's id names the frames. Trigger modes: free run and software. The position in the recording is kept across ``close()`` and
 ``open()``. At the end of the recording (without ``loop``), ``frames()`` raises DeviceTimeout after ``timeout_s``.
 ``t_host_ns`` is when the frame was read, as for a live camera.
 """
@@ -41,13 +41,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm", ".jpg", ".jpeg")
 
 
-def _camera_id(text: str) -> str:
-    if not text:
-        raise ValueError("expected a camera id")
-    return text
-
-
-PARAMS = {"loop": flag, "realtime": flag, "camera_id": _camera_id}
+PARAMS = {"loop": flag, "realtime": flag}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,7 +161,7 @@ class FileCamera(Camera):
         height, width = first.pixels.shape
         pixel_format = "Mono16" if first.pixels.dtype == np.uint16 else "Mono8"
         self._source = source
-        self._info = CameraInfo(self.params.get("camera_id", name), self.url, (width, height), pixel_format,
+        self._info = CameraInfo(name, self.url, (width, height), pixel_format,
                                 (TriggerMode.FREE_RUN, TriggerMode.SOFTWARE), model="recorded file",
                                 serial=str(path))
 
@@ -222,7 +216,7 @@ class FileCamera(Camera):
         while self.is_open:
             self._wait_turn(timeout_s)
             item = self._next(timeout_s)
-            yield Frame(self.info.camera_id, self._offset + item.frame_id, item.trigger_index, item.t_device_ns,
+            yield Frame(self.camera_id, self._offset + item.frame_id, item.trigger_index, item.t_device_ns,
                         time.monotonic_ns(), item.status, item.pixels)
 
 

@@ -180,7 +180,7 @@ class OakCamera(Camera):
             pixels = data[:height * stride].reshape(height, stride)[:, :width].copy()
         else:
             complete, pixels = False, np.zeros((height, width), np.uint8)
-        return Frame(self.info.camera_id, frame_id, None,
+        return Frame(self.camera_id, frame_id, None,
                      timedelta_ns(img.getTimestampDevice(dai.CameraExposureOffset.MIDDLE)), time.monotonic_ns(),
                      FrameStatus.OK if complete else FrameStatus.INCOMPLETE, pixels)
 

@@ -219,7 +219,7 @@ class V4L2Camera(Camera):
         fmt, (width, height) = self._format, self.info.resolution
         complete = buff.bytesused >= height * fmt.bytes_per_line and not buff.flags & v4l2.BufferFlag.ERROR
         pixels = mono(bytes(data), self.info.pixel_format, width, height, fmt.bytes_per_line)   # bytes: a copy
-        return Frame(self.info.camera_id, frame_id, None, self._mid_exposure_ns(buff), time.monotonic_ns(),
+        return Frame(self.camera_id, frame_id, None, self._mid_exposure_ns(buff), time.monotonic_ns(),
                      FrameStatus.OK if complete else FrameStatus.INCOMPLETE, pixels)
 
     def _mid_exposure_ns(self, buff: v4l2.raw.v4l2_buffer) -> int:

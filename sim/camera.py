@@ -165,7 +165,7 @@ class SimCamera(Camera):
                     return
                 t_device_ns = self.clock_offset_ns + int(round(shot.mid_s * (1 + self.clock_drift) * 1e9))
                 trigger = shot.pulse if self.world.spec.knows_trigger_index else None
-                yield Frame(self.model.id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
+                yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
         finally:
             if ahead is not None and ahead.develop is not None:
                 try:

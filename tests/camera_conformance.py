@@ -41,7 +41,7 @@ def read(camera: Camera, n: int) -> list[Frame]:
 def check_frames(camera: Camera, frames: list[Frame], t0_ns: int) -> None:
     width, height = camera.info.resolution
     for f in frames:
-        assert f.camera_id == camera.info.camera_id
+        assert f.camera_id == camera.camera_id
         assert f.pixels.shape == (height, width)
         assert f.pixels.dtype in (np.uint8, np.uint16)
         assert not f.pixels.flags.writeable

@@ -122,6 +122,20 @@ class DaemonProcess:
             self.process.wait()
 
 
+def keep_frame_sets(runtime) -> list:
+    """The frame sets ``runtime`` (a :class:`~mocapd.daemon.runtime.Runtime`) submits to its processing worker from
+    now on: the list grows as they go."""
+    kept = []
+    submit = runtime.processor.submit
+
+    def keep(frame_set, *args, **kwargs):
+        kept.append(frame_set)
+        return submit(frame_set, *args, **kwargs)
+
+    runtime.processor.submit = keep
+    return kept
+
+
 def collect(ctx: zmq.Context, endpoint: str, *, until, timeout_s: float) -> dict[bytes, list[dict]]:
     """Subscribe to every topic and keep each message (checked against its schema) until ``until(got)`` is true."""
     got: dict[bytes, list[dict]] = {t: [] for t in messages.TOPICS}

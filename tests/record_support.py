@@ -78,7 +78,7 @@ def sim_capture(n: int, *, cameras: int = 3, seed: int = 1):
     world = SimWorld(SimSpec(seed=seed, rig=rig.RigSpec(cameras=cameras, resolution=(320, 256), focal_px=300.0),
                              knows_trigger_index=True))
     cams = [world.camera(f"cam{i}") for i in range(cameras)]
-    ids = tuple(c.info.camera_id for c in cams)
+    ids = tuple(c.camera_id for c in cams)
     detector = Detector()
     assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=1000.0))   # a slow frame on a busy machine is not late
     events: list[Pulse | Centroids] = []

@@ -5,12 +5,9 @@ conformance check on a real camera (give it a free-running camera with no trigge
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
-import tempfile
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,43 +17,11 @@ aravis = pytest.importorskip("mocapd.drivers.aravis", reason="Aravis 0.8 is not 
 
 from gi.repository import Aravis  # noqa: E402
 
+from aravis_support import GV_URL, gv_fake  # noqa: E402,F401 -- gv_fake is a fixture
 from camera_conformance import check_camera, external_trigger  # noqa: E402
 from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
 from mocapd.drivers.camera import FrameStatus, TriggerMode  # noqa: E402
 from mocapd.drivers.registry import camera_for_url  # noqa: E402
-
-GV_LOCK = Path(tempfile.gettempdir()) / "mocapd-test-aravis-gv-fake.lock"
-GV_URL = "aravis://127.0.0.1"
-
-
-class GvFake:
-    """Aravis's GigE Vision fake camera on 127.0.0.1, in this process, started and stopped by the test."""
-
-    def __init__(self) -> None:
-        self.camera: Aravis.GvFakeCamera | None = None
-
-    def start(self) -> None:
-        self.camera = Aravis.GvFakeCamera.new("127.0.0.1", "GV01")
-        assert self.camera.is_running(), "the GigE Vision fake camera could not bind 127.0.0.1"
-        self.camera.get_fake_camera().set_trigger_frequency(1000.0)   # it polls for software triggers this often
-
-    def stop(self) -> None:
-        self.camera = None                             # the last reference: Aravis stops its threads
-
-
-@pytest.fixture
-def gv_fake():
-    """A running GigE Vision fake. Its GVCP port (3956) is one per address, so test runs on this machine take
-    turns through a lock file."""
-    with open(GV_LOCK, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        fake = GvFake()
-        fake.start()
-        try:
-            yield fake
-        finally:
-            fake.stop()
-
 
 def fake_1(query: str = "") -> aravis.AravisCamera:
     camera = camera_for_url(f"aravis://Fake_1{query}")

@@ -57,7 +57,7 @@ def video(path, n: int = N):
 def test_a_session_camera_gives_the_recorded_frames_ids_and_timing(tmp_path):
     cam = camera_for_url(f"file://{session(tmp_path / 's')}/cam1")
     with cam:
-        assert cam.info.camera_id == "cam1" and cam.info.resolution == (32, 24)
+        assert cam.camera_id == cam.info.device_id == "cam1" and cam.info.resolution == (32, 24)
         frames = read(cam, 5)
     assert [f.frame_id for f in frames] == [100, 102, 104, 106, 108]
     assert cam.stats.dropped == 4                          # the frames the session did not keep
@@ -77,19 +77,20 @@ def test_an_image_sequence_and_a_video_are_lossless_in_name_and_frame_order(tmp_
         assert [f.frame_id for f in frames] == list(range(6))
         for f in frames:
             assert f.pixels.dtype == dtype and np.array_equal(f.pixels, picture(f.frame_id, dtype))
-    assert cam.info.camera_id == "clip" and frames[1].t_device_ns == 20_000_000     # 50 frames/s
+    assert cam.info.device_id == "clip" and frames[1].t_device_ns == 20_000_000     # 50 frames/s
 
 
 def test_the_end_of_a_recording_times_out_and_loop_goes_on_with_growing_ids(tmp_path):
     path = images(tmp_path / "seq", n=3)
-    cam = camera_for_url(f"file://{path}?camera_id=side")
+    cam = camera_for_url(f"file://{path}", camera_id="side")
     with cam:
-        assert [f.frame_id for f in read(cam, 3)] == [0, 1, 2]
+        frames = read(cam, 3)
+        assert [(f.camera_id, f.frame_id) for f in frames] == [("side", 0), ("side", 1), ("side", 2)]
         start = time.monotonic()
         with pytest.raises(DeviceTimeout, match="the end of the recording"):
             next(cam.frames(timeout_s=0.2))
         assert 0.15 < time.monotonic() - start < TIMEOUT_S
-    assert cam.info.camera_id == "side"
+    assert cam.camera_id == "side" and cam.info.device_id == "seq"
     looping = camera_for_url(f"file://{path}?loop=1")
     with looping:
         frames = read(looping, 7)

@@ -102,6 +102,16 @@ def test_the_frame_consuming_side_passes_the_conformance_check():
     check_camera(camera, quiet=external_trigger)
 
 
+def test_frames_carry_the_configured_id_and_the_info_the_devices():
+    camera = host_camera(f"?size={W}x{H}")
+    camera.configured_id = "front-left"                   # as camera_for_url(url, camera_id=...) names it
+    camera.configure(rate_hz=500.0, exposure_us=1000.0)
+    with camera:
+        frames = [f for f, _ in zip(camera.frames(timeout_s=5.0), range(3))]
+    assert {f.camera_id for f in frames} == {"front-left"}
+    assert camera.info.device_id == "HOST-CAM_B" and camera.info.serial == "HOST"
+
+
 @pytest.mark.skipif("MOCAPD_TEST_OAK" not in os.environ,
                     reason="no OAK device here: set MOCAPD_TEST_OAK=MXID to test one (it must run free)")
 def test_real_oak_passes_the_conformance_check():

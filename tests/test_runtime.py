@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from daemon_support import RATE_HZ, SMALL, SYNC
+from daemon_support import RATE_HZ, SMALL, SYNC, keep_frame_sets
 from mocapd.daemon import config, run
 from mocapd.daemon.config import DaemonConfig
 from mocapd.sim import world as sim_world
@@ -27,14 +27,7 @@ def sim_runtime(tmp_path):
                        source="test")
     cfg, world = run.sim_config(cfg, rate_hz=RATE_HZ)
     runtime = run.build(cfg, calibration=world.calibration())
-    sets = []
-    submit = runtime.processor.submit
-
-    def keep(frame_set, *args, **kwargs):
-        sets.append(frame_set)
-        return submit(frame_set, *args, **kwargs)
-
-    runtime.processor.submit = keep
+    sets = keep_frame_sets(runtime)
     yield runtime, world, sets
     runtime.close()
     world.close()
