@@ -6,6 +6,10 @@ Every file mocapd reads that a person writes by hand (the daemon config, marker 
 
     mocapd.toml: model.min_tracking_markers: expected an integer >= 3, got 2
 
+A file other tools write too (the calibration) may be read with ``ignored``, a list: an unknown key is then left out
+and its key path appended to the list, unless it is a near miss of a known key. A near miss is an error in every
+file, and its message names the known key: ``camera[0].dsit: unknown key (did you mean 'dist'?)``.
+
 A dataclass field may carry limits in its metadata with :func:`setting`. Supported field types: ``bool``, ``int``,
 ``float`` (an integer is accepted), ``str``, ``Literal[...]``, ``tuple[T, ...]``, fixed ``tuple[T1, T2]``,
 ``dict[str, T]`` / ``Mapping[str, T]`` (read-only), ``T | None`` and nested dataclasses (TOML tables; arrays of tables for ``tuple[D, ...]``).
@@ -16,6 +20,7 @@ from __future__ import annotations
 import collections.abc
 import copyreg
 import dataclasses
+import difflib
 import math
 import tomllib
 import types
@@ -25,6 +30,12 @@ from typing import Any, Literal, TypeVar
 
 from .errors import ConfigError
 
+NEAR_MISS = 0.75
+"""An unknown key is a near miss of the known key it matches at this ratio or better (:mod:`difflib`, both keys
+compared in lower case). One swap in a four-letter key (``dsit``) scores 0.75 and a letter off in a longer one
+(``resolutoin``) 0.9; words of other tools' calibrations (``rotation``, ``translation``, ``rms``, ``k1``) at most
+0.67, so they are not near misses. A one-letter key is a near miss only of the same letter in the other case
+(``T`` of ``t``, ``k`` of ``K``). A swap in a three-letter key (``dtl``, 0.67) is not caught."""
 
 
 def _read_only(table: dict) -> types.MappingProxyType:
@@ -47,8 +58,8 @@ def setting(default: Any = dataclasses.MISSING, *, ge: float | None = None, le: 
     return dataclasses.field(default=default, metadata={"limits": limits})
 
 
-def load(cls: type[T], path: str | Path) -> T:
-    """Read the TOML file at ``path`` into the frozen dataclass ``cls``."""
+def load(cls: type[T], path: str | Path, *, ignored: list[str] | None = None) -> T:
+    """Read the TOML file at ``path`` into the frozen dataclass ``cls`` (``ignored``: as in :func:`from_dict`)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -56,21 +67,25 @@ def load(cls: type[T], path: str | Path) -> T:
         raise ConfigError(f"{path}: cannot read: {e.strerror}") from e
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
-    return loads(cls, text, source=str(path))
+    return loads(cls, text, source=str(path), ignored=ignored)
 
 
-def loads(cls: type[T], text: str, *, source: str) -> T:
-    """Parse TOML ``text`` into ``cls``; ``source`` names the text in error messages."""
+def loads(cls: type[T], text: str, *, source: str, ignored: list[str] | None = None) -> T:
+    """Parse TOML ``text`` into ``cls``; ``source`` names the text in error messages (``ignored``: as in
+    :func:`from_dict`)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from e
-    return from_dict(cls, data, source=source)
+    return from_dict(cls, data, source=source, ignored=ignored)
 
 
-def from_dict(cls: type[T], data: Any, *, source: str, path: str = "") -> T:
-    """Build the dataclass ``cls`` from the parsed TOML ``data``; errors name ``source`` and the key path."""
-    return _convert(cls, data, source, path)
+def from_dict(cls: type[T], data: Any, *, source: str, path: str = "", ignored: list[str] | None = None) -> T:
+    """Build the dataclass ``cls`` from the parsed TOML ``data``; errors name ``source`` and the key path.
+
+    With ``ignored`` None an unknown key is an error; with a list, the key paths of the unknown keys that are not
+    near misses (:data:`NEAR_MISS`) are appended to it, in the file's order, and those keys are left out."""
+    return _convert(cls, data, source, path, ignored)
 
 
 def _fail(source: str, path: str, expected: str, value: Any) -> typing.NoReturn:
@@ -119,15 +134,15 @@ def _plural(tp: Any) -> str:
     return {bool: "booleans", int: "integers", float: "numbers", str: "strings"}.get(tp, "tables")
 
 
-def _convert(tp: Any, value: Any, source: str, path: str) -> Any:
+def _convert(tp: Any, value: Any, source: str, path: str, ignored: list[str] | None) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        return _dataclass(tp, value, source, path)
+        return _dataclass(tp, value, source, path, ignored)
     if origin in (typing.Union, types.UnionType):
         options = [a for a in typing.get_args(tp) if a is not type(None)]
         for option in options:
             try:
-                return _convert(option, value, source, path)
+                return _convert(option, value, source, path, ignored)
             except ConfigError:
                 continue
         _fail(source, path, _describe(tp), value)
@@ -140,15 +155,15 @@ def _convert(tp: Any, value: Any, source: str, path: str) -> Any:
             _fail(source, path, _describe(tp), value)
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, source, _join(path, i)) for i, v in enumerate(value))
+            return tuple(_convert(args[0], v, source, _join(path, i), ignored) for i, v in enumerate(value))
         if len(value) != len(args):
             _fail(source, path, _describe(tp), value)
-        return tuple(_convert(a, v, source, _join(path, i)) for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(_convert(a, v, source, _join(path, i), ignored) for i, (a, v) in enumerate(zip(args, value)))
     if origin in (dict, collections.abc.Mapping):
         if not isinstance(value, dict):
             _fail(source, path, "a table", value)
         key_type, value_type = typing.get_args(tp)
-        return _read_only({k: _convert(value_type, v, source, _join(path, k)) for k, v in value.items()})
+        return _read_only({k: _convert(value_type, v, source, _join(path, k), ignored) for k, v in value.items()})
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -166,14 +181,18 @@ def _convert(tp: Any, value: Any, source: str, path: str) -> Any:
     _fail(source, path, _describe(tp), value)
 
 
-def _dataclass(cls: Any, value: Any, source: str, path: str) -> Any:
+def _dataclass(cls: Any, value: Any, source: str, path: str, ignored: list[str] | None) -> Any:
     if not isinstance(value, dict):
         _fail(source, path, "a table", value)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(value) - set(fields))
-    if unknown:
-        known = ", ".join(sorted(fields))
-        raise ConfigError(f"{source}: {_join(path, unknown[0])}: unknown key (expected one of: {known})")
+    unknown = [key for key in value if key not in fields]
+    for key in unknown:
+        near = _near_miss(key, fields)
+        if near is not None or ignored is None:
+            hint = f"did you mean {near!r}?" if near else f"expected one of: {', '.join(sorted(fields))}"
+            raise ConfigError(f"{source}: {_join(path, key)}: unknown key ({hint})")
+    if unknown:  # and so ignored is a list
+        ignored.extend(_join(path, key) for key in unknown)
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, f in fields.items():
@@ -182,13 +201,20 @@ def _dataclass(cls: Any, value: Any, source: str, path: str) -> Any:
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise ConfigError(f"{source}: {key_path}: required key is missing ({_describe(hints[name])})")
             continue
-        converted = _convert(hints[name], value[name], source, key_path)
+        converted = _convert(hints[name], value[name], source, key_path, ignored)
         _check_limits(f.metadata.get("limits", {}), converted, source, key_path, hints[name])
         kwargs[name] = converted
     try:
         return cls(**kwargs)
     except ValueError as e:  # a dataclass's own __post_init__ check
         raise ConfigError(f"{source}: {path or 'top level'}: {e}") from e
+
+
+def _near_miss(key: str, known: collections.abc.Iterable[str]) -> str | None:
+    """The known key that ``key`` is a near miss of (:data:`NEAR_MISS`), or None."""
+    by_lower = {k.lower(): k for k in known}
+    match = difflib.get_close_matches(key.lower(), by_lower, n=1, cutoff=NEAR_MISS)
+    return by_lower[match[0]] if match else None
 
 
 def _check_limits(limits: dict[str, float], value: Any, source: str, path: str, tp: Any) -> None:

@@ -35,8 +35,10 @@ def test_defaults_and_values_load_into_frozen_dataclasses():
 
 
 @pytest.mark.parametrize("text, message", [
-    ('name = "x"\ncolour = 1', "t.toml: colour: unknown key"),
-    ('name = "x"\n[inner]\nrate = 5', "t.toml: inner.rate: unknown key"),
+    ('name = "x"\ncolour = 1', "t.toml: colour: unknown key (expected one of: count, inner, items, mode, name, pair)"),
+    ('name = "x"\n[inner]\nrate = 5', "t.toml: inner.rate: unknown key (expected one of: names, rate_hz)"),
+    ('name = "x"\n[inner]\nrate_hx = 5', "t.toml: inner.rate_hx: unknown key (did you mean 'rate_hz'?)"),
+    ('name = "x"\nMODE = "b"', "t.toml: MODE: unknown key (did you mean 'mode'?)"),
     ('name = 3', "t.toml: name: expected a string, got 3"),
     ('name = "x"\ncount = "3"', "t.toml: count: expected an integer, got '3'"),
     ('name = "x"\ncount = true', "t.toml: count: expected an integer"),
@@ -56,6 +58,16 @@ def test_bad_input_names_file_key_and_expectation(text, message):
         loads(Outer, text, source="t.toml")
     assert message in str(e.value)
     assert isinstance(e.value, MocapError)
+
+
+def test_ignored_collects_unknown_keys_but_near_misses_stay_errors():
+    text = 'name = "x"\ncolour = 1\n[inner]\nrate = 5\n[[items]]\n[[items]]\nrate_hz = 7\nunit = "Hz"\n'
+    ignored: list[str] = []
+    out = loads(Outer, text, source="t.toml", ignored=ignored)
+    assert ignored == ["colour", "inner.rate", "items[1].unit"]
+    assert out == Outer(name="x", items=(Inner(), Inner(rate_hz=7.0)))
+    with pytest.raises(ConfigError, match=r"t.toml: items\[0\].NAMES: unknown key \(did you mean 'names'\?\)"):
+        loads(Outer, 'name = "x"\n[[items]]\nNAMES = []\n', source="t.toml", ignored=[])
 
 
 def test_files_missing_or_not_text_are_config_errors(tmp_path):
@@ -98,6 +110,8 @@ def test_example_config_shows_the_defaults_of_the_daemon_sections():
     ('[publish]\nendpoint = 5570', "publish.endpoint: expected a string, got 5570"),
     ('[control]\nmax_request_bytes = 10', "control.max_request_bytes: expected an integer >= 256"),
     ('[control]\nport = 1', "control.port: unknown key"),
+    ('[contrl]\nport = 1', r"contrl: unknown key \(did you mean 'control'\?\)"),
+    ('[sync]\ndeadline_sm = 5', r"sync.deadline_sm: unknown key \(did you mean 'deadline_ms'\?\)"),
     ('[pipeline]\nrealtime_priority = 1', "pipeline: realtime_priority = 1: expected 0 .* or 2–99"),
     ('[pipeline]\nrealtime_priority = 100', "pipeline.realtime_priority: expected an integer >= 0 and <= 99"),
     ('[pipeline]\ncpu_latency_us = -1', "pipeline.cpu_latency_us: expected an integer >= 0 and <= 100000, got -1"),
