@@ -1,6 +1,9 @@
-"""The calibration file: round trip, hand-written forms (dlt only, K R t only), validation messages."""
+"""The calibration file: round trip, hand-written forms (dlt only, K R t only), other tools' keys, validation
+messages."""
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 import pytest
@@ -44,11 +47,16 @@ def sample_calibration() -> Calibration:
         notes='a "quoted" note', residuals_px={"cam0": {"p1": 0.25, "point 2": 1.5}, "dlt cam": {"p1": 0.1}}))
 
 
-def test_round_trip_is_exact(tmp_path):
+def calfile_warnings(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == calfile.__name__ and r.levelno == logging.WARNING]
+
+
+def test_round_trip_is_exact(tmp_path, caplog):
     original = sample_calibration()
     path = tmp_path / "calibration.toml"
     calfile.save(original, path)
     loaded = calfile.load(path)
+    assert calfile_warnings(caplog) == []  # the writer writes no key that the reader leaves out
     assert loaded.ids == original.ids
     for a, b in zip(original.cameras, loaded.cameras):
         assert a.resolution == b.resolution and a.rms_px == b.rms_px
@@ -90,6 +98,24 @@ def test_k_r_t_only_file_derives_the_dlt():
     np.testing.assert_array_equal(calfile.loads(both, source="both.toml").cameras[0].K, c.K)
 
 
+def test_keys_of_other_tools_are_left_out_with_one_warning(caplog):
+    # as another tool writes it: units at the top, each camera's position (mm) and Rodrigues rotation, OpenCV's k1
+    other = 'units = "mm"\n' + KRT_ONLY.replace("dist =", "position = [0.0, -4000.0, 1000.0]\n"
+                                                          "rotation = [1.5708, 0.0, 0.0]\nk1 = -0.1\ndist =")
+    loaded = calfile.loads(other, source="cal.toml")
+    assert calfile_warnings(caplog) == [
+        "cal.toml: ignoring keys mocapd does not use: units, camera[0].position, camera[0].rotation, camera[0].k1"]
+    plain = calfile.loads(KRT_ONLY, source="plain.toml")
+    assert calfile.dumps(loaded) == calfile.dumps(plain)
+
+
+def test_ignored_keys_are_named_when_the_file_then_fails(caplog):
+    # a swap in a three-letter key is no near miss (config.NEAR_MISS): dtl is ignored, and the warning says so
+    with pytest.raises(ConfigError, match=r"rig.toml: camera\[0\]: expected dlt"):
+        calfile.loads('[[camera]]\nid = "a"\nresolution = [640, 480]\ndtl = []\n', source="rig.toml")
+    assert calfile_warnings(caplog) == ["rig.toml: ignoring keys mocapd does not use: camera[0].dtl"]
+
+
 def test_origin_in_a_principal_plane_is_written_without_dlt():
     camera = Camera("origin", (640, 480), np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), np.eye(3),
                     np.array([10.0, 20.0, 0.0]))
@@ -106,7 +132,13 @@ def test_origin_in_a_principal_plane_is_written_without_dlt():
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\n', "camera[0]: expected dlt"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\ndlt = [1.0, 2.0]\n', "camera[0]: dlt: expected the 11"),
     ('[[camera]]\nid = "a"\nresolution = [0, 480]\ndlt = []\n', "camera[0].resolution: expected an integer > 0, got 0"),
-    ('[[camera]]\nid = "a"\nresolution = [640, 480]\nfocal = 3\n', "camera[0].focal: unknown key"),
+    (KRT_ONLY.replace("dist =", "dsit ="), "camera[0].dsit: unknown key (did you mean 'dist'?)"),
+    (KRT_ONLY.replace("resolution =", "resolutoin ="),
+     "camera[0].resolutoin: unknown key (did you mean 'resolution'?)"),
+    (KRT_ONLY.replace("\nt =", "\nT ="), "camera[0].T: unknown key (did you mean 't'?)"),
+    (KRT_ONLY.replace("K =", "k ="), "camera[0].k: unknown key (did you mean 'K'?)"),
+    (KRT_ONLY.replace("origin =", "orgin ="), "gcs.orgin: unknown key (did you mean 'origin'?)"),
+    ('Version = 1\n' + KRT_ONLY, "Version: unknown key (did you mean 'version'?)"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\nK = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n',
      "camera[0]: K, R and t go together: R, t missing"),
     ('[[camera]]\nid = "a"\nresolution = [640, 480]\nK = [[1.0, 0.0], [0.0, 1.0]]\n', "camera[0].K: expected"),

@@ -8,18 +8,22 @@ coefficients, ``lens`` Marzan & Karara's DLT lens terms L12..L16, ``rms_px`` the
 says how the world frame lies in the lab and ``[provenance]`` how the calibration was made: method, date, software,
 source files, notes, and the residual of each control point in each camera (``[provenance.residuals_px.CAMERA]``).
 
-The file is read with :mod:`mocapd.daemon.config`, so that an unknown key, a wrong type or a bad value is a
-ConfigError naming the file, the key path and what was expected, like every other mocapd file.
+The file is read with :mod:`mocapd.daemon.config`, so that a wrong type or a bad value is a ConfigError naming the
+file, the key path and what was expected, like every other mocapd file. Other tools write keys of their own
+(``units``, a camera's ``position``): unlike the other mocapd files, a calibration file may hold keys mocapd does not
+use, and loading it logs one warning naming them all; a near miss of a known key (``dsit``, ``T`` for ``t``:
+:data:`mocapd.daemon.config.NEAR_MISS`) is still an error, which names the key meant.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import logging
 import re
 import types
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -194,15 +198,23 @@ class Calibration:
 
 def load(path: str | Path) -> Calibration:
     """Read a calibration file; ConfigError naming the file and key when it is invalid."""
-    return _calibration(config.load(CalibrationTable, path))
+    return _calibration(functools.partial(config.load, CalibrationTable, path), str(path))
 
 
 def loads(text: str, *, source: str) -> Calibration:
     """Parse calibration TOML ``text``; ``source`` names it in error messages."""
-    return _calibration(config.loads(CalibrationTable, text, source=source))
+    return _calibration(functools.partial(config.loads, CalibrationTable, text, source=source), source)
 
 
-def _calibration(table: CalibrationTable) -> Calibration:
+def _calibration(read: Callable[..., CalibrationTable], source: str) -> Calibration:
+    """The calibration that ``read(ignored=[])`` gives; the keys it ignored are logged even when it then fails, as
+    a key that was meant for mocapd (a misspelt ``dlt``) may be the cause."""
+    ignored: list[str] = []
+    try:
+        table = read(ignored=ignored)
+    finally:
+        if ignored:
+            log.warning("%s: ignoring keys mocapd does not use: %s", source, ", ".join(ignored))
     return Calibration(tuple(t.camera for t in table.camera), table.gcs, table.provenance)
 
 
