@@ -46,7 +46,12 @@ transport delay is noise; its minimum is a constant of the camera). A set starts
 takes, per camera, its oldest frame within ``sync.software_tolerance_ms``; the spread of their times is the set's
 ``skew_ns``.
 
-Either way a set goes out, in order, as soon as every camera that is not lost (:meth:`~_Assembler.camera_lost`) has
+Index sync (:class:`IndexAssembler`), for recordings (``file://`` cameras), whose frames carry their index in the
+recording as ``trigger_index``: set k holds every camera's frame of index k, whenever each camera was opened or
+read. It goes out once every camera that is not lost has delivered index k or a later one (a camera's frames come
+in order), with no deadline: a recording loses nothing by being waited for, and a camera at its end is lost.
+
+In hardware and software sync a set goes out, in order, as soon as every camera that is not lost (:meth:`~_Assembler.camera_lost`) has
 its frame, or at its deadline (``sync.deadline_ms`` after its trigger) with the cameras that made it. In hardware
 sync a set also goes out as soon as each camera it lacks has a frame on a later pulse (a camera's frames come in
 order: the frame it lacks was lost), so that a dropped frame costs one trigger period, not the deadline. A frame for a
@@ -175,6 +180,12 @@ class _Assembler:
         """The camera was (re)opened: sets wait for it again, and its clock is anchored afresh."""
         self._check(camera_id)
         self._lost.discard(camera_id)
+
+    def process(self, item: Centroids | None, *, now_ns: int) -> list[FrameSet]:
+        """Take a camera's centroids (or nothing), and return the sets due at ``now_ns``."""
+        if item is not None:
+            self._add_frame(item)
+        return self.poll(now_ns=now_ns)
 
     def _check(self, camera_id: str) -> None:
         if camera_id not in self.stats:
@@ -549,12 +560,6 @@ class SoftwareAssembler(_Assembler):
         self._clocks[camera_id] = _Envelope()
         self._last_frame_id.pop(camera_id, None)
 
-    def process(self, item: Centroids | None, *, now_ns: int) -> list[FrameSet]:
-        """Take a camera's centroids (or nothing), and return the sets due at ``now_ns``."""
-        if item is not None:
-            self._add_frame(item)
-        return self.poll(now_ns=now_ns)
-
     def _add_frame(self, c: Centroids) -> None:
         self._check(c.camera_id)
         stats = self.stats[c.camera_id]
@@ -594,7 +599,60 @@ class SoftwareAssembler(_Assembler):
                                        skew_ns=max(times) - min(times)))
 
 
-def make_assembler(camera_ids: Sequence[str], settings: SyncConfig) -> HardwareAssembler | SoftwareAssembler:
+# --- index sync ---------------------------------------------------------------------------------------------------
+
+class IndexAssembler(_Assembler):
+    """Index sync (module docstring): ``process(centroids, now_ns=...) -> [FrameSet, ...]``. A frame without a
+    trigger index, or with one at or below the camera's last, is counted out of sync and discarded."""
+
+    def __init__(self, camera_ids: Sequence[str], settings: SyncConfig = SyncConfig()):
+        super().__init__(camera_ids, settings)
+        self._pending: dict[str, deque[Centroids]] = {cid: deque() for cid in self.camera_ids}
+        self._last: dict[str, int] = {}
+        """Per camera, the last index it delivered."""
+        self._next_index: int | None = None
+        """The index of the next set to go out (None before the first frame)."""
+
+    @property
+    def next_deadline_ns(self) -> None:
+        return None
+
+    def _add_frame(self, c: Centroids) -> None:
+        self._check(c.camera_id)
+        stats = self.stats[c.camera_id]
+        stats.frames += 1
+        last = self._last.get(c.camera_id)
+        if c.trigger_index is None or (last is not None and c.trigger_index <= last) or \
+                (self._next_index is not None and c.trigger_index < self._next_index):
+            stats.out_of_sync += 1
+            return
+        if last is not None:
+            stats.counter_gaps += c.trigger_index - last - 1
+        self._last[c.camera_id] = c.trigger_index
+        queue = self._pending[c.camera_id]
+        queue.append(c)
+        if len(queue) > self.settings.max_pending:
+            queue.popleft()
+            stats.unmatched += 1
+
+    def poll(self, *, now_ns: int) -> list[FrameSet]:
+        out = []
+        while True:
+            heads = [q[0].trigger_index for q in self._pending.values() if q]
+            if not heads:
+                return out
+            k = min(heads) if self._next_index is None else self._next_index     # an index no camera has: a set
+            if any(self._last.get(cid, -1) < k for cid in self.expected):
+                return out                          # a camera has yet to deliver index k (or past it)
+            members = {cid: q.popleft() for cid, q in self._pending.items() if q and q[0].trigger_index == k}
+            self._next_index = k + 1
+            t_trigger_ns = min((c.t_host_ns for c in members.values()), default=now_ns)
+            out.append(self._frame_set(members, run=None, index=k, t_board_us=None, t_trigger_ns=t_trigger_ns,
+                                       by_deadline=False))
+
+
+def make_assembler(camera_ids: Sequence[str],
+                   settings: SyncConfig) -> HardwareAssembler | SoftwareAssembler | IndexAssembler:
     """The assembler of ``settings.mode`` (``[sync]`` of the daemon's config)."""
-    cls = HardwareAssembler if settings.mode == "hardware" else SoftwareAssembler
+    cls = {"hardware": HardwareAssembler, "software": SoftwareAssembler, "index": IndexAssembler}[settings.mode]
     return cls(camera_ids, settings)

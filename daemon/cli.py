@@ -10,12 +10,12 @@ import logging
 import sys
 from importlib.metadata import version
 
-from . import config, devices, kinematics, log, reconstruct_cmd, replay, run
+from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run
 from .calibration import command as calibrate_command
 from .record import export as export_command
 from .errors import MocapError
 
-COMMANDS = (run, replay, kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
+COMMANDS = (run, replay, process_cmd, kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
 
 _log = logging.getLogger(__name__)
 

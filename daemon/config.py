@@ -302,8 +302,9 @@ class ModelConfig:
 @dataclasses.dataclass(frozen=True)
 class SyncConfig:
     """``[sync]``: how the frame-set assembler (``daemon/assemble.py``) groups the cameras' frames."""
-    mode: Literal["hardware", "software"] = "hardware"
-    """``hardware``: by trigger pulse; ``software``: by timestamp (cameras without a trigger input)."""
+    mode: Literal["hardware", "software", "index"] = "hardware"
+    """``hardware``: by trigger pulse; ``software``: by timestamp (cameras without a trigger input); ``index``: by
+    the frames' index in their recordings (``file://`` cameras; a rig of recordings always runs so)."""
     deadline_ms: float = setting(20.0, gt=0, le=1000)
     """A frame set goes out at the latest this long after its trigger (host time), with the cameras that made it."""
     tolerance_us: float = setting(500.0, gt=0, le=100_000)

@@ -16,8 +16,10 @@ import logging
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
+from mocapd.drivers.camera import Camera
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
@@ -98,13 +100,36 @@ def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) 
     subject = None
     if cfg.model.subject and not cfg.pipeline.calibrate_subject:
         subject = load_subject(cfg.model.subject, markerset)
+    cameras = [camera_for_url(c.url, camera_id=c.id) for c in cap.cameras]
+    if any(c.finite for c in cameras):
+        cfg = recorded_rig(cfg, cameras)
     board = None
     if cfg.sync.mode == "hardware":
         if cap.trigger is None:
             raise ConfigError("capture.trigger: hardware sync needs the trigger board's URL")
         board = TriggerBoard(cap.trigger, TriggerSettings(rate_hz=cap.rate_hz))
-    cameras = [camera_for_url(c.url, camera_id=c.id) for c in cap.cameras]
     return Runtime(cfg, calibration, cameras, markerset, board=board, subject=subject)
+
+
+def recorded_rig(cfg: DaemonConfig, cameras: Sequence[Camera]) -> DaemonConfig:
+    """``cfg`` for a rig of recordings (``file://`` cameras, none looping): frame sets by the frames' index in the
+    recordings (``sync.mode = "index"``), at the recordings' own rate (``capture.rate_hz`` for image sequences that
+    give none). ConfigError when live cameras are among them, or when the recordings' rates differ."""
+    live = [c.url for c in cameras if not c.finite]
+    if live:
+        raise ConfigError(f"capture.cameras: recordings (file://, without loop) cannot run beside live cameras: "
+                          f"{', '.join(live)}")
+    for c in cameras:
+        c.configure(rate_hz=cfg.capture.rate_hz)
+    rates = {c.camera_id: c.rate_hz for c in cameras}
+    if len(set(rates.values())) > 1:
+        raise ConfigError("capture.cameras: the recordings' rates differ: "
+                          + ", ".join(f"{cid} {rate:g} Hz" for cid, rate in rates.items()))
+    rate_hz = rates[cameras[0].camera_id]
+    log.info("%d recordings at %g Hz: frame sets by their frames' index (sync.mode = \"index\")", len(cameras),
+             rate_hz)
+    return dataclasses.replace(cfg, sync=dataclasses.replace(cfg.sync, mode="index"),
+                               capture=dataclasses.replace(cfg.capture, rate_hz=rate_hz))
 
 
 def _run(args: argparse.Namespace) -> int:

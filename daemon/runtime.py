@@ -84,16 +84,18 @@ frames it captures)."""
 JOIN_TIMEOUT_S = 5.0
 SESSION_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
 END = object()
-"""Put in the frame-set queue after the last frame set of a replay."""
+"""Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
 
 T = TypeVar("T")
 
 
 @dataclasses.dataclass(frozen=True)
 class CameraEvent:
-    """A camera came (``opened``) or went: it goes through the inbox so that the assembler sees it in order."""
+    """A camera came (``opened``) or went (``ended``: at the end of its recording, for good): it goes through the
+    inbox so that the assembler sees it in order."""
     camera_id: str
     opened: bool
+    ended: bool = False
 
 
 @dataclasses.dataclass
@@ -161,6 +163,10 @@ class _CameraThread(threading.Thread):
                             recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
                     if not rt.offer(centroids):
                         self.counters.dropped += 1
+                if cam.finite:
+                    log.info("%s: the end of its recording (%d frames)", self.camera_id, self.counters.frames)
+                    rt.event(CameraEvent(self.camera_id, opened=False, ended=True))
+                    return
             except DeviceTimeout:
                 if not rt.stopping.is_set():
                     self.counters.stalls += 1
@@ -233,6 +239,9 @@ class Runtime:
         self.board = board
         self.notifier = notifier or Notifier()
         self.camera_ids = calibration.ids
+        self.recorded = bool(cameras) and all(c.finite for c in cameras)
+        """Every camera is a recording (``file://``): nothing is dropped (the threads wait for room instead), and the
+        run stops once every recording has ended and its frame sets are processed."""
         self.stopping = threading.Event()
         self.assembler = make_assembler(self.camera_ids, config.sync)
         self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
@@ -390,7 +399,10 @@ class Runtime:
     # --- the inbox (camera and trigger threads) -----------------------------------------------------------------
 
     def offer(self, item: Centroids | Pulse) -> bool:
-        """Hand a camera's centroids or a pulse to the assembler without waiting; False when the inbox is full."""
+        """Hand a camera's centroids or a pulse to the assembler without waiting (recordings: once there is room);
+        False when the inbox is full (recordings: when the daemon stops first)."""
+        if self.recorded:
+            return self._wait_room(self.inbox, item)
         try:
             self.inbox.put_nowait(item)
             return True
@@ -401,12 +413,17 @@ class Runtime:
         """A camera came or went: this one waits for room (it is rare, and must not be lost)."""
         while not self.stopping.is_set():
             try:
-                self.inbox.put(event, timeout=TICK_S)
-                return
+        self._wait_room(self.inbox, event)
+
+    def _wait_room(self, into: queue.Queue, item: object) -> bool:
+        """Put ``item`` in ``into`` once there is room; False when the daemon stops first."""
+                into.put(item, timeout=TICK_S)
+                return True
             except queue.Full:
                 continue
 
     def _forward_pulses(self) -> None:
+        return False
         while not self.stopping.is_set():
             try:
                 pulse = self._pulse_stream.get(timeout_s=TICK_S)
@@ -418,7 +435,7 @@ class Runtime:
     # --- the assembler thread -----------------------------------------------------------------------------------
 
     def _assemble(self) -> None:
-        assembler = self.assembler
+        assembler, ended = self.assembler, set()
         while not self.stopping.is_set():
             due = assembler.next_deadline_ns
             timeout_s = TICK_S if due is None else min(TICK_S, max(0.0, (due - time.monotonic_ns()) / 1e9))
@@ -431,17 +448,23 @@ class Runtime:
                 (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
                 item = None
             started_ns = time.thread_time_ns()
+                if item.ended:
+                    ended.add(item.camera_id)
             if isinstance(item, Pulse):
                 self._counts["pulses"] += 1
                 recorder = self.recorder
                 if recorder is not None:
                     recorder.add_pulse(item)
             for frame_set in assembler.process(item, now_ns=now_ns):
-                if not self._dispatch(frame_set, assembler.stats):
+                if not self._dispatch(frame_set, assembler.stats, wait=self.recorded):
                     self._counts["frame_sets"] += 1
             self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
 
     # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
+            if ended and len(ended) == len(self.cameras) and self.inbox.empty():
+                log.info("every recording has ended: %d frame sets", assembler.released)
+                self._put(END)
+                return
 
     def _feed(self) -> None:
         """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
@@ -479,13 +502,7 @@ class Runtime:
         return True
 
     def _put(self, item: tuple[FrameSet, Recorder | None] | object) -> bool:
-        while not self.stopping.is_set():
-            try:
-                self.frame_sets.put(item, timeout=TICK_S)
-                return True
-            except queue.Full:
-                continue
-        return False
+        return self._wait_room(self.frame_sets, item)
 
     # --- the processing thread ----------------------------------------------------------------------------------
 
@@ -499,7 +516,7 @@ class Runtime:
             except queue.Empty:
                 item = None
             if item is END:
-                log.info("replay finished: %d frame sets", self._frames)
+                log.info("finished: %d frame sets processed", self._frames)
                 self.shutdown()
                 return
             if item is not None:

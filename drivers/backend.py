@@ -46,6 +46,13 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_number(text: str) -> float:
+    value = float(text)
+    if not value > 0 or value == float("inf"):
+        raise ValueError("expected a positive number")
+    return value
+
+
 def size_px(text: str) -> tuple[int, int]:
     """``"640x480"`` → ``(640, 480)`` (width, height) px."""
     width, sep, height = text.partition("x")

@@ -102,6 +102,10 @@ class Camera(abc.ABC):
     """Base of every camera backend. Subclasses implement the ``_open``, ``_close``, ``_apply`` and ``_frames``
     hooks; this class keeps the state, the settings and the counters, and the context-manager protocol."""
 
+    finite = False
+    """A recording, not a live device: ``frames()`` ends at its end, and nothing is lost by waiting for it (so the
+    runtime waits for such cameras rather than drop what they give)."""
+
     def __init__(self, url: str):
         self.url = url
         self.configured_id: str | None = None
@@ -121,6 +125,11 @@ class Camera(abc.ABC):
         """The id that names the camera's frames, and so its centroids, status and recordings: the configured one,
         else the device's own (``info.device_id``, known once open)."""
         return self.info.device_id if self.configured_id is None else self.configured_id
+
+    @property
+    def rate_hz(self) -> float:
+        """The rate the camera delivers at, Hz: its settings' (a recording's own, where it has one)."""
+        return self.settings.rate_hz
 
     @property
     def is_open(self) -> bool:
@@ -171,7 +180,8 @@ class Camera(abc.ABC):
     def frames(self, *, timeout_s: float) -> Iterator[Frame]:
         """Yield frames as they arrive. Raises DeviceTimeout when none arrives within ``timeout_s`` and DeviceLost
         when the device vanishes; either ends the iteration, and ``frames()`` may be called again (after ``open()``
-        for a lost device). Gaps in ``frame_id`` since ``open()`` are counted as dropped. The camera must be open."""
+        for a lost device). A :attr:`finite` camera's iteration ends at the end of its recording. Gaps in
+        ``frame_id`` since ``open()`` are counted as dropped. The camera must be open."""
         if not self._open_now:
             raise RuntimeError(f"{self.url}: frames() on a closed camera")
         for frame in self._frames(timeout_s):

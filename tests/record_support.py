@@ -20,8 +20,8 @@ CAMERAS = ("cam0", "cam1", "cam2")
 PERIOD_US = 10_000
 
 
-def manifest(cameras: tuple[str, ...] = CAMERAS, **changes) -> Manifest:
-    return Manifest(cameras, 100.0, config="[sync]\nmode = \"hardware\"\n", name="test", **changes)
+def manifest(cameras: tuple[str, ...] = CAMERAS, *, rate_hz: float = 100.0, **changes) -> Manifest:
+    return Manifest(cameras, rate_hz, config="[sync]\nmode = \"hardware\"\n", name="test", **changes)
 
 
 def centroids(camera_id: str, frame_id: int, *, trigger_index: int | None = None) -> Centroids:

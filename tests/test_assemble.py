@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mocapd.daemon.assemble import (ANCHOR_FRAMES, FrameSet, HardwareAssembler, SoftwareAssembler,
+from mocapd.daemon.assemble import (ANCHOR_FRAMES, FrameSet, HardwareAssembler, IndexAssembler, SoftwareAssembler,
                                     make_assembler)
 from mocapd.daemon.config import SyncConfig
 from mocapd.daemon.detect import Centroids
@@ -512,3 +512,48 @@ def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
         assert true_skew <= 4_000_000
         assert abs(fs.skew_ns - true_skew) < 1_000_000      # the clock envelope is good to a delivery jitter
     assert all(s.unmatched == s.out_of_sync == 0 for s in assembler.stats.values())
+
+
+# --- index sync ------------------------------------------------------------------------------------------------
+
+@given(st.randoms(use_true_random=False), st.integers(0, 3))
+@settings(max_examples=50, deadline=None)
+def test_index_sync_groups_by_index_whatever_order_and_pace_the_cameras_come_in(rnd, lost_at):
+    """Three recordings, one lacking index 5, read in a random interleaving (as camera threads opened at any time
+    and reading at any pace deliver them): every set holds exactly the frames of its index, in order, none is
+    mixed or lost; a camera at its end (lost) is no longer waited for."""
+    ids = ("side", "front", "overhead")
+    n = 12
+    streams = {cid: [k for k in range(n) if not (cid == "front" and k == 5)] for cid in ids}
+    streams["overhead"] = streams["overhead"][:n - lost_at]               # ends early
+    assembler = IndexAssembler(ids)
+    order = [cid for cid, ks in streams.items() for _ in ks]
+    rnd.shuffle(order)
+    position = dict.fromkeys(ids, 0)
+    sets = []
+    for cid in order:
+        k = streams[cid][position[cid]]
+        position[cid] += 1
+        sets += assembler.process(centroids(cid, 1000 + k, 0, k, trigger_index=k), now_ns=0)
+    assembler.camera_lost("overhead")                                     # the end of its recording
+    sets += assembler.process(None, now_ns=0)
+    assembler.camera_lost("side")
+    assembler.camera_lost("front")
+    sets += assembler.process(None, now_ns=0)
+    assert [fs.index for fs in sets] == list(range(n)) == [fs.frame for fs in sets]
+    for fs in sets:
+        assert {cid for cid in fs.present} == {cid for cid in ids if fs.index in streams[cid]}
+        assert all(c.trigger_index == fs.index and c.frame_id == 1000 + fs.index for c in fs.centroids if c)
+    assert assembler.stats["front"].dropped == 1 and assembler.stats["front"].counter_gaps == 1
+    assert assembler.next_deadline_ns is None
+
+
+def test_index_sync_discards_frames_without_an_index_or_going_back():
+    assembler = IndexAssembler(("a", "b"))
+    assert assembler.process(centroids("a", 0, 0, 0, trigger_index=None), now_ns=0) == []
+    assembler.process(centroids("a", 1, 0, 0, trigger_index=3), now_ns=0)
+    assembler.process(centroids("a", 2, 0, 0, trigger_index=3), now_ns=0)
+    (fs,) = assembler.process(centroids("b", 1, 0, 0, trigger_index=3), now_ns=0)
+    assert fs.index == 3 and fs.complete
+    assembler.process(centroids("b", 2, 0, 0, trigger_index=2), now_ns=0)
+    assert assembler.stats["a"].out_of_sync == 2 and assembler.stats["b"].out_of_sync == 1

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from camera_conformance import TIMEOUT_S, read
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceTimeout
+from mocapd.daemon.errors import ConfigError, DeviceError
 from mocapd.daemon.record.session import SessionWriter
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
 from record_support import centroids, manifest
 
 N = 40
+SESSION_RATE_HZ = 120.0
 
 
 def picture(i: int, dtype=np.uint8) -> np.ndarray:
@@ -27,7 +28,7 @@ def picture(i: int, dtype=np.uint8) -> np.ndarray:
 
 def session(path, *, n: int = N, every: int = 2):
     """A session whose cam1 kept every ``every``-th frame (ids 100, 100 + every, ...), frame 104 incomplete."""
-    w = SessionWriter(path, manifest())
+    w = SessionWriter(path, manifest(rate_hz=SESSION_RATE_HZ))
     for i in range(n):
         fid = 100 + every * i
         w.write_centroids(centroids("cam1", fid, trigger_index=fid - 100),
@@ -80,22 +81,39 @@ def test_an_image_sequence_and_a_video_are_lossless_in_name_and_frame_order(tmp_
     assert cam.info.device_id == "clip" and frames[1].t_device_ns == 20_000_000     # 50 frames/s
 
 
-def test_the_end_of_a_recording_times_out_and_loop_goes_on_with_growing_ids(tmp_path):
+def test_a_recording_ends_its_frames_at_its_end_and_loop_goes_on_with_growing_ids(tmp_path):
     path = images(tmp_path / "seq", n=3)
     cam = camera_for_url(f"file://{path}", camera_id="side")
+    assert cam.finite
     with cam:
-        frames = read(cam, 3)
-        assert [(f.camera_id, f.frame_id) for f in frames] == [("side", 0), ("side", 1), ("side", 2)]
-        start = time.monotonic()
-        with pytest.raises(DeviceTimeout, match="the end of the recording"):
-            next(cam.frames(timeout_s=0.2))
-        assert 0.15 < time.monotonic() - start < TIMEOUT_S
+        frames = list(cam.frames(timeout_s=TIMEOUT_S))      # ends, without waiting for the timeout
+        assert [(f.camera_id, f.frame_id, f.trigger_index) for f in frames] == [("side", i, i) for i in range(3)]
+        assert list(cam.frames(timeout_s=TIMEOUT_S)) == []
     assert cam.camera_id == "side" and cam.info.device_id == "seq"
     looping = camera_for_url(f"file://{path}?loop=1")
+    assert not looping.finite
     with looping:
         frames = read(looping, 7)
     assert [f.frame_id for f in frames] == [0, 1, 2, 3, 4, 5, 6]
     assert np.array_equal(frames[4].pixels, picture(1))
+
+
+def test_the_rate_is_the_recordings_own(tmp_path):
+    """A video's rate is its own, a session's the recorded one, images' the URL's ``rate_hz`` (else the
+    configured rate); device times follow it, and the rate is known before the camera is opened."""
+    clip = camera_for_url(f"file://{video(tmp_path / 'clip.avi')}")
+    assert clip.rate_hz == 50.0
+    recorded = camera_for_url(f"file://{session(tmp_path / 's')}/cam1")
+    assert recorded.rate_hz == SESSION_RATE_HZ
+    given = camera_for_url(f"file://{images(tmp_path / 'seq', n=3)}?rate_hz=250")
+    assert given.rate_hz == 250.0
+    with given:
+        assert [f.t_device_ns for f in given.frames(timeout_s=TIMEOUT_S)] == [0, 4_000_000, 8_000_000]
+    configured = camera_for_url(f"file://{tmp_path / 'seq'}")
+    configured.configure(rate_hz=40.0)
+    assert configured.rate_hz == 40.0
+    with pytest.raises(ConfigError, match="rate_hz='0': expected a positive number"):
+        camera_for_url(f"file://{tmp_path / 'seq'}?rate_hz=0")
 
 
 def test_realtime_paces_free_run_frames_at_the_rate(tmp_path):

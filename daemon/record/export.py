@@ -203,14 +203,21 @@ def _field(v: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not (args.c3d or args.trc or args.csv):
+    export(args.session, c3d=args.c3d, trc=args.trc, csv=args.csv)
+    return 0
+
+
+def export(session: str | Path, *, c3d: str | Path | None = None, trc: str | Path | None = None,
+           csv: str | Path | None = None) -> None:
+    """Write the results of the session at ``session`` to the files named, and say what they hold."""
+    if not (c3d or trc or csv):
         raise SessionError("export: name at least one output: --c3d, --trc or --csv")
-    reader = SessionReader(args.session)
+    reader = SessionReader(session)
     results = read_results(reader)
-    source = Path(args.session)
-    for path, write in ((args.c3d, lambda p: write_c3d(results, p, source=source)),
-                        (args.trc, lambda p: write_trc(results, p, source=source)),
-                        (args.csv, lambda p: write_csv(results, p))):
+    source = Path(session)
+    for path, write in ((c3d, lambda p: write_c3d(results, p, source=source)),
+                        (trc, lambda p: write_trc(results, p, source=source)),
+                        (csv, lambda p: write_csv(results, p))):
         if path:
             write(path)
             print(f"wrote {path}")
@@ -220,7 +227,6 @@ def run(args: argparse.Namespace) -> int:
           f"({100 * seen.mean() if seen.size else 0:.0f} % seen), {len(results.segments)} segments, "
           f"{len(results.joints)} joints")
     print(reader.report())
-    return 0
 
 
 def register(commands: argparse._SubParsersAction) -> None:
