@@ -18,7 +18,8 @@ frames at the recording's rate (by default they come as fast as they are read). 
 (``CameraInfo.device_id``) is the session's camera, or the file or directory name; the configuration's id names the
 frames. Trigger modes: free run and software. The position in the recording is kept across ``close()`` and
 ``open()``. The camera is :attr:`~.camera.Camera.finite` (without ``loop``): ``frames()`` ends at the end of the
-recording. ``t_host_ns`` is when the frame was read, as for a live camera.
+recording. ``t_host_ns`` is when the frame was read, as for a live camera. Each frame's pixels are its own, read
+anew from the file: releasing the frame (:meth:`~.camera.Frame.release`) only makes them unreadable.
 """
 
 from __future__ import annotations
