@@ -135,3 +135,16 @@ tracking = ["RASI", "LASI", "SACR"]
 def test_too_few_points():
     with pytest.raises(CalibrationError, match="too few"):
         StaticLabeller(load_markerset("lower-extremity")).process(np.zeros((2, 3)))
+
+
+def test_each_attempt_is_logged_at_debug_level_only(forty, caplog):
+    """A daemon waiting for a standing pose tries every few frame sets: the runtime says once that it is trying
+    (and that further attempts go to the debug log); the labeller's own line for each attempt is at debug level."""
+    markerset, points = forty
+    labeller = StaticLabeller(markerset)
+    caplog.set_level("DEBUG", logger="mocapd.daemon.identify.labelling")
+    caplog.clear()
+    for seed in range(3):
+        labeller.process(moved(points, np.random.default_rng(seed), 0.3 * seed))
+    attempts = [r for r in caplog.records if "markers found" in r.getMessage()]
+    assert len(attempts) == 3 and {r.levelname for r in attempts} == {"DEBUG"}

@@ -246,7 +246,7 @@ class StaticLabeller:
         error[found] = np.sqrt(d2[found, point[found]])
         labels = StaticLabels(names, point, expected, error, tuple(n for n, d in zip(names, doubt) if d),
                               tuple(n for n, p in zip(names, point) if p < 0), heading)
-        log.info("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
+        log.debug("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
                  len(names), heading, np.median(error[found]) if len(found) else np.nan,
                  f"; in doubt: {', '.join(labels.in_doubt)}" if labels.in_doubt else "")
         return labels
