@@ -64,7 +64,8 @@ def check_handedness(markerset: MarkerSet, positions: np.ndarray, source: str) -
 
 
 def static_frames(spec: str, trial: Trial) -> tuple[Trial, str]:
-    """The static trial: a file, or ``FIRST-LAST`` frame numbers of ``trial``. Returns it and a description."""
+    """The static trial: a file, or ``FIRST-LAST`` frame numbers of ``trial`` (the file's own, as
+    :attr:`Trial.frame_numbers`). Returns it and a description."""
     m = re.fullmatch(r"(\d+)-(\d+)", spec.strip())
     if m and not Path(spec).exists():
         first, last = int(m.group(1)), int(m.group(2))
@@ -175,7 +176,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--markerset", required=True, help="a bundled marker set name or a marker set TOML file")
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--static", help="the static (standing) trial, .trc/.c3d, or FIRST-LAST frame numbers of "
-                                         "--trial, to calibrate the subject from")
+                                         "--trial, to calibrate the subject from: the file's own numbers (TRC: its "
+                                         "Frame# column; C3D: from its header's first frame, 1-based, as Mokka and "
+                                         "Nexus number them)")
     source.add_argument("--subject", help="a subject file from an earlier static calibration, instead of --static")
     p.add_argument("--trial", required=True, help="the trial, .trc/.c3d, or a bundled trial name (walk1)")
     p.add_argument("--out", required=True, help="the CSV to write")
@@ -183,6 +186,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument("--lab-axes", nargs=3, metavar=("X", "Y", "Z"),
                    help="the trial files' axes that become GCS X, Y, Z (for example -Z X Y), instead of the marker "
                         "set's lab_axes")
+    # argparse takes a value such as -Y for an option, and has no public switch against it: it is told that -X, -Y
+    # and -Z look like negative numbers, which it takes as values where the parser has no option that looks so.
+    p._negative_number_matcher = re.compile(rf"{p._negative_number_matcher.pattern}|^-[XYZxyz]$")
     p.add_argument("--min-markers", type=_at_least_3, default=3,
                    help="tracking markers a segment needs in a frame to be tracked (default 3)")
     p.set_defaults(func=run)

@@ -1,9 +1,10 @@
 """Trial files: marker trajectories from TRC and C3D files, and back.
 
 A :class:`Trial` holds what the model needs: marker labels, positions ``(F, M, 3)`` in mm with NaN for gaps, the
-frame rate and the file's first frame number. C3D goes through ezc3d. Only position points are read from a C3D; the
-points that its ``POINT:ANGLES``, ``FORCES``, ``MOMENTS``, ``POWERS``, ``REACTIONS`` and ``SCALARS`` parameters list
-(model outputs in degrees, N, N·mm, W) are left out.
+frame rate and the file's first frame number: a TRC's first Frame#, a C3D's header first frame (1-based, as Mokka
+and Nexus number the frames; ezc3d gives it 0-based). C3D goes through ezc3d, in mm where POINT:UNITS is missing or
+empty. Only position points are read from a C3D; the points that its ``POINT:ANGLES``, ``FORCES``, ``MOMENTS``,
+``POWERS``, ``REACTIONS`` and ``SCALARS`` parameters list (model outputs in degrees, N, N·mm, W) are left out.
 
 Trial files come in their lab's axes. :func:`axis_map` turns a spec such as ``("-Z", "X", "Y")`` ("GCS X is the
 file's −Z, GCS Y is its X, GCS Z is its Y") into the matrix that takes them to the seed's GCS (Z up, Y anterior,
@@ -231,7 +232,7 @@ def _read_c3d(path: Path) -> Trial:
         for extra in ("LABELS2", "LABELS3", "LABELS4"):
             labels += list(point[extra]["value"]) if extra in point else []
         rate = float(np.asarray(point["RATE"]["value"]).ravel()[0])
-        units = str(point["UNITS"]["value"][0]).strip().lower() if "UNITS" in point else "mm"
+        units = str(point["UNITS"]["value"][0]).strip().lower() if point.get("UNITS", {}).get("value") else "mm"
         points = np.asarray(c3d["data"]["points"], dtype=float)
         residuals = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=float)
         first = int(c3d["header"]["points"]["first_frame"]) + 1

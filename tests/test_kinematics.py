@@ -3,18 +3,19 @@
 import csv
 import dataclasses
 import logging
+import struct
 
 import numpy as np
 import pytest
 
 from mocapd.daemon import cli
-from mocapd.daemon.errors import CalibrationError, ConfigError
-from mocapd.daemon.kinematics import check_handedness, csv_columns
+from mocapd.daemon.errors import CalibrationError, ConfigError, TrialError
+from mocapd.daemon.kinematics import check_handedness, csv_columns, static_frames
 from mocapd.sim.bundled import bundled_trial
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate, load_subject, save_subject
-from mocapd.daemon.trials import read_trial
+from mocapd.daemon.trials import read_trial, write_trial
 
 
 @pytest.fixture(scope="module")
@@ -202,3 +203,72 @@ def test_lab_axes_can_be_given_for_a_file_stored_otherwise(tmp_path, capsys):
     assert "look mirrored" in capsys.readouterr().err
     assert cli.main(command + ["--lab-axes", "X", "X", "Y"]) == 1
     assert "--lab-axes: axis map" in capsys.readouterr().err
+
+
+def test_lab_axes_take_negative_axes_as_values(tmp_path):
+    """``--lab-axes -Z X Y`` is bmc-cortex's own map spelled out: the same CSV as without it (argparse alone would
+    take -Z for an option and refuse the three values)."""
+    command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", "walk1"]
+    assert cli.main(command + ["--out", str(tmp_path / "set.csv")]) == 0
+    assert cli.main(command + ["--out", str(tmp_path / "given.csv"), "--lab-axes", "-Z", "X", "Y"]) == 0
+    assert (tmp_path / "given.csv").read_text() == (tmp_path / "set.csv").read_text()
+    assert cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-x", "-Y", "-z"]).lab_axes == [
+        "-x", "-Y", "-z"]
+    with pytest.raises(SystemExit):
+        cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-Z", "X"])
+
+
+def ezc3d_file(trial, path, first_frame):
+    """``trial``'s markers written by ezc3d itself (not by mocapd), the file's first frame numbered ``first_frame``;
+    its POINT:UNITS left empty, as ezc3d leaves it (mm)."""
+    import ezc3d
+
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [trial.rate_hz]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = list(trial.labels)
+    xyz = trial.markers.transpose(2, 1, 0)
+    c3d["data"]["points"] = np.concatenate([xyz, np.ones((1, *xyz.shape[1:]))])
+    c3d["header"]["points"]["first_frame"] = first_frame - 1   # ezc3d counts from 0; the file, from 1
+    c3d.write(str(path))
+
+
+@pytest.mark.parametrize("suffix", [".c3d", ".trc"])
+def test_static_frames_are_the_files_own_frame_numbers(tmp_path, suffix):
+    """``--static 101-130`` of a file whose frames are numbered from 101 (a C3D's header word 4, as Mokka and Nexus
+    number them; a TRC's Frame# column) are its first 30 frames: the CSV is walk1's with ``--static 1-30``."""
+    walk1 = read_trial(bundled_trial("walk1")).frames(1, 60)
+    path = tmp_path / f"walk1{suffix}"
+    if suffix == ".c3d":
+        ezc3d_file(walk1, path, 101)
+        assert struct.unpack_from("<H", path.read_bytes(), 6) == (101,)   # the header's first frame, 1-based
+    else:
+        write_trial(dataclasses.replace(walk1, first_frame=101), path)
+    write_trial(walk1, tmp_path / "reference.trc")
+    rows = {}
+    for name, trial, static in (("file", path, "101-130"), ("reference", tmp_path / "reference.trc", "1-30")):
+        out = tmp_path / f"{name}.csv"
+        assert cli.main(["kinematics", "--markerset", "bmc-cortex", "--static", static, "--trial", str(trial),
+                         "--out", str(out), "--subject-out", str(tmp_path / f"{name}.toml")]) == 0
+        with open(out, newline="") as f:
+            rows[name] = np.array(list(csv.reader(f))[1:], dtype=float)
+    assert load_subject(tmp_path / "file.toml", load_markerset("bmc-cortex")).static == f"walk1{suffix}, frames 101-130"
+    np.testing.assert_array_equal(rows["file"][:, 0], np.arange(101, 161))
+    # The C3D's float32 moves a position by up to 6e-8 of 1.6 m, 1e-4 mm (the TRC's 5 decimals, 5e-6 mm): 1e-4 mm
+    # in an origin or a residual, and over the markers' lever arms (50 mm and more) 2e-6 rad, 1.2e-4°, in an angle;
+    # then the CSV rounds both sides to 1e-4 (5e-5 each).
+    np.testing.assert_allclose(rows["file"][:, 1:], rows["reference"][:, 1:], rtol=0, atol=1.2e-4 + 1e-4)
+
+
+def test_static_frames_of_a_real_c3d_are_numbered_as_nexus_numbers_them():
+    """Movement_trial.c3d (Vicon Nexus) starts at frame 695, its TRIAL:ACTUAL_START_FIELD: 695-700 are its first six."""
+    import ezc3d
+    from conftest import shared_file
+
+    path = shared_file("pycgm_cadop_vicon_pig/Movement_trial.c3d")
+    nexus_first = int(ezc3d.c3d(str(path))["parameters"]["TRIAL"]["ACTUAL_START_FIELD"]["value"][0])
+    trial = read_trial(path)
+    static, described = static_frames(f"{nexus_first}-{nexus_first + 5}", trial)
+    assert nexus_first == 695 and described == "Movement_trial.c3d, frames 695-700"
+    np.testing.assert_array_equal(static.markers, trial.markers[:6])
+    with pytest.raises(TrialError, match="outside the trial's 695-1017"):
+        static_frames("694-700", trial)
