@@ -27,7 +27,8 @@ def run_for(camera: AravisCamera, seconds: float) -> float:
         if software:
             camera.software_trigger()
         try:
-            for _frame in camera.frames(timeout_s=1.0):
+            for frame in camera.frames(timeout_s=1.0):
+                frame.release()
                 if software or time.monotonic() - t0 >= seconds:
                     break
         except DeviceTimeout:

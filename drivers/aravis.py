@@ -15,7 +15,8 @@ of a GigE Vision camera (``aravis://192.168.1.20``), or ``Fake_1``, Aravis's in-
 Exposure (µs) and gain (dB, or the camera's raw gain units where it has no ``Gain`` in dB) go through Aravis's
 helpers, which know the feature names of each vendor (``ExposureTime`` vs ``ExposureTimeAbs``); automatic exposure
 and gain are turned off. A pool of buffers is pushed to the stream; :meth:`frames` pops them with a timeout,
-copies the pixels out and pushes every buffer back at once. A buffer whose status is not SUCCESS is counted in
+copies the pixels out (PyGObject's ``Buffer.get_data`` does) and pushes every buffer back at once: a frame's pixels
+are its own, and releasing it only makes them unreadable. A buffer whose status is not SUCCESS is counted in
 :attr:`AravisCamera.buffer_errors` by status and re-queued; if it carries a new frame id it is also yielded as an
 INCOMPLETE frame (its missing parts hold whatever the buffer held before).
 

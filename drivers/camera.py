@@ -1,8 +1,18 @@
 """The camera interface every backend implements (simulated, Aravis, depthai, V4L2, recorded files).
 
 A camera is opened and closed (also as a context manager), configured, and then yields frozen :class:`Frame`
-objects from :meth:`Camera.frames`. A Frame owns its pixels: the backend copies them out of its driver buffer (or
-the buffer is never re-queued while the Frame lives), and the array is read-only. Every buffer goes back to the
+objects from :meth:`Camera.frames`.
+
+One rule holds a frame's pixels: they are valid until the frame is released (``with frame: ...``, or
+:meth:`Frame.release`), and until then they never change, whatever the camera delivers meanwhile. Releasing gives
+them back: a backend that lends its driver's buffer re-queues it then; one that copies the pixels out of its buffer
+just forgets them. Reading ``frame.pixels`` after the release raises :class:`FrameReleased`, and arrays taken from
+them before are not valid any more. Whoever keeps pixels past the release keeps :meth:`Frame.copy` (a frame with its
+own pixels) or ``np.array(frame.pixels)``. Dropping a frame does not release it.
+
+A lending backend never blocks and never fills a buffer a frame still holds. When its consumer holds all of its
+buffers but one (frames it did not release), each frame comes as a copy and its buffer goes back at once (counted
+in :attr:`CameraStats.dry_copies`, and logged) until frames are released again. Every buffer goes back to the
 driver on every path; an incomplete frame is yielded with ``status=INCOMPLETE`` and counted, never raised. A gap in
 the frame counter is counted as dropped. A camera that vanishes raises :class:`~mocapd.daemon.errors.DeviceLost`
 from ``frames()``; the caller may ``open()`` it again once it is back.
@@ -14,9 +24,11 @@ import abc
 import dataclasses
 import enum
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
+
+from mocapd.daemon.errors import MocapError
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +49,14 @@ class FrameStatus(enum.Enum):
     not be trusted for detection."""
 
 
+class FrameReleased(MocapError):
+    """The pixels of a released frame were read."""
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Frame:
-    """One image. ``pixels`` is ``(H, W)`` uint8 (or uint16 for 10/12-bit formats), read-only. A backend with a
-    buffer pool may reuse its memory once more frames have been taken (as real drivers do): keep what is found in
-    a frame, not its pixels.
+    """One image. ``pixels`` is ``(H, W)`` uint8 (or uint16 for 10/12-bit formats), read-only, and valid until the
+    frame is released (``with frame:`` or :meth:`release`; the module's docstring has the rule).
 
     ``frame_id`` is the camera's own counter (unwrapped: it only grows), ``trigger_index`` the trigger pulse index
     when the backend knows it (None otherwise), ``t_device_ns`` the camera's timestamp of mid-exposure in its own
@@ -54,12 +69,40 @@ class Frame:
     t_device_ns: int
     t_host_ns: int
     status: FrameStatus
-    pixels: np.ndarray
+    pixels: np.ndarray = dataclasses.field(repr=False)
+    on_release: Callable[[], object] | None = dataclasses.field(default=None, repr=False)
+    """What :meth:`release` calls, once: the backend re-queues the buffer of the pixels (None: they are the
+    frame's own)."""
 
     def __post_init__(self) -> None:
         if self.pixels.ndim != 2:
             raise ValueError(f"{self.camera_id}: pixels must be (H, W), got {self.pixels.shape}")
         self.pixels.flags.writeable = False
+
+    def __getattr__(self, name: str) -> object:
+        # Called only for an attribute that is not there: the pixels, once release() has taken them.
+        if name == "pixels":
+            raise FrameReleased(f"{self.camera_id}: frame {self.frame_id} was released, its pixels are gone "
+                                "(keep frame.copy() to read them after the release)")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def release(self) -> None:
+        """Give the pixels back to the camera, which may fill their buffer with another frame: reading
+        :attr:`pixels` raises :class:`FrameReleased` from now on. Safe to call twice."""
+        if "pixels" in self.__dict__:
+            object.__delattr__(self, "pixels")          # a frozen dataclass's own __delattr__ refuses
+            if self.on_release is not None:
+                self.on_release()
+
+    def copy(self) -> Frame:
+        """This frame with a copy of its pixels, its own: valid after this one is released."""
+        return dataclasses.replace(self, pixels=self.pixels.copy(), on_release=None)
+
+    def __enter__(self) -> Frame:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +131,8 @@ class CameraStats:
     timeouts: int = 0
     lost: int = 0
     """Times the device vanished."""
+    dry_copies: int = 0
+    """Frames a lending backend handed out as copies, because its consumer held all of its buffers but one."""
 
 
 @dataclasses.dataclass(frozen=True)

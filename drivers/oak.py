@@ -14,7 +14,8 @@ exposure or gain is sent to the running sensor; a change of rate or trigger mode
 
 The frame id is depthai's sequence number; ``t_device_ns`` the device's monotonic clock at mid-exposure
 (``getTimestampDevice(MIDDLE)``: depthai stamps the end of exposure and moves it back half the exposure);
-``t_host_ns`` is ``time.monotonic_ns()`` when the frame was taken off the queue.
+``t_host_ns`` is ``time.monotonic_ns()`` when the frame was taken off the queue. The pixels are copied out of the
+``ImgFrame``: a frame's pixels are its own, and releasing it only makes them unreadable.
 
 The camera works on a :class:`Sensor`: depthai's own output ``MessageQueue`` of ``ImgFrame`` messages and the
 input queue of the sensor's ``CameraControl`` messages. :func:`device_sensor` builds it on a device; depthai 3

@@ -15,7 +15,8 @@ The frame id is the buffer's 32-bit sequence number, unwrapped, so that the fram
 ``t_device_ns`` is the buffer's kernel timestamp on the monotonic clock (the same clock as ``t_host_ns``), moved
 to mid-exposure: forward half the exposure when the driver stamps the start of exposure, back half the exposure
 when it stamps the end of the frame (the readout time is not known). A buffer the driver flags as erroneous, or
-shorter than an image, is yielded INCOMPLETE.
+shorter than an image, is yielded INCOMPLETE. linuxpy copies each frame out of its memory-mapped buffer and queues
+the buffer again at once: a frame's pixels are its own, and releasing it only makes them unreadable.
 """
 
 from __future__ import annotations

@@ -4,12 +4,18 @@ In external-trigger mode the camera exposes on every pulse of the world's trigge
 clock; in software mode on :meth:`software_trigger`. Its clock has its own offset and drift. ``t_device_ns`` is the
 camera clock at mid-exposure. Faults come from the world's spec, deterministic given the seed: each exposure draws
 the same random numbers whatever the timing of the consumer.
+
+With ``SimSpec.frame_buffers``, the camera lends the buffers of its pool (rendered in this process or by a render
+worker) until its frames are released, as :mod:`mocapd.drivers.camera` says: while its frames hold all of them but
+one, each frame comes as a copy. Without, each frame is a new array of its own.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
+import logging
 import queue
 import threading
 import time
@@ -22,7 +28,10 @@ from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
 from .pulses import Tap
+from .render import Lending
 from .world import SimWorld, Truth, default_world
+
+log = logging.getLogger(__name__)
 
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
@@ -54,6 +63,9 @@ class SimCamera(Camera):
             else None
         """The random numbers of the faults (None: the camera has no random fault, so they would change nothing)."""
         self._fault_numbers: list[list[float]] = []
+        self._lending = _lending(world, index)
+        self._dry = False
+        """Whether the last frame came as a copy, its frames holding all of the pool's buffers but one."""
         self._pulses: Tap | None = None
         self._software: queue.SimpleQueue[float] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -153,25 +165,49 @@ class SimCamera(Camera):
                     raise DeviceLost(f"{self.url}: camera vanished at {shot.mid_s:.3f} s")
                 if shot.develop is None:
                     continue                       # exposed but lost: the counter shows the gap
-                pixels = shot.develop()
-                if self._pulses is not None and self._pulses.waiting():
-                    ahead = self._shoot(timeout_s)
-                status = FrameStatus.OK
-                if shot.incomplete:
-                    pixels = pixels.copy()          # not in the pool's buffer, whose background must stay whole
-                    pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
-                    status = FrameStatus.INCOMPLETE
-                if shot.late and self._stop.wait(self._faults.late_ms / 1e3):
-                    return
+                pixels, give_back = self._lend(shot.develop(), shot.incomplete)
+                handed = False
+                try:                                # lent first: the next exposure is rendered into another buffer
+                    if self._pulses is not None and self._pulses.waiting():
+                        ahead = self._shoot(timeout_s)
+                    if shot.late and self._stop.wait(self._faults.late_ms / 1e3):
+                        return
+                    handed = True
+                finally:
+                    if not handed and give_back is not None:
+                        give_back()
+                status = FrameStatus.INCOMPLETE if shot.incomplete else FrameStatus.OK
                 t_device_ns = self.clock_offset_ns + int(round(shot.mid_s * (1 + self.clock_drift) * 1e9))
                 trigger = shot.pulse if self.world.spec.knows_trigger_index else None
-                yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels)
+                yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels,
+                            give_back)
         finally:
             if ahead is not None and ahead.develop is not None:
                 try:
                     ahead.develop()                 # its render's answer, so that the next one is the next frame's
                 except DeviceError:
                     pass
+
+    def _lend(self, pixels: np.ndarray, incomplete: bool) -> tuple[np.ndarray, Callable[[], None] | None]:
+        """The pixels a developed frame gets, and what gives their buffer back when it is released (None: they are
+        its own, a copy or a new array). A buffer is lent while another stays free for the next frame."""
+        lending = self._lending
+        if incomplete:
+            pixels = pixels.copy()                  # not in the pool's buffer, whose background must stay whole
+            pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
+            return pixels, None
+        if lending is None:
+            return pixels, None
+        if len(lending.held) < lending.size - 1:
+            self._dry = False
+            lending.held.add(lending.latest)
+            return pixels, functools.partial(lending.held.discard, lending.latest)
+        if not self._dry:
+            log.warning("%s: its frames hold %d of its %d buffers: the next ones come as copies until frames are "
+                        "released", self.url, len(lending.held), lending.size)
+        self._dry = True
+        self.stats.dry_copies += 1
+        return pixels.copy(), None
 
     def _shoot(self, timeout_s: float) -> _Shot:
         """The next exposure (the first that is not a missed trigger), its frame rendering unless it is lost."""
@@ -207,6 +243,15 @@ class _Shot:
     incomplete: bool = False
     late: bool = False
     vanished: bool = False
+
+
+def _lending(world: SimWorld, index: int) -> Lending | None:
+    """How camera ``index`` of ``world`` lends its pool's buffers (in this process, or its render worker's), None
+    when each of its frames is a new array."""
+    if not (world.spec.frame_buffers and world.spec.noise):
+        return None
+    workers = world._workers
+    return world.pools[index].lending if workers is None else workers.lending[index]
 
 
 def from_url(url: str) -> SimCamera:

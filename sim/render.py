@@ -20,6 +20,7 @@ where its last spots were.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -327,12 +328,25 @@ def _spots(centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarra
     return spots
 
 
+@dataclasses.dataclass(eq=False)
+class Lending:
+    """How a camera lends the ``size`` buffers of its pool (:mod:`mocapd.drivers.camera` has the rule): ``held``, the
+    buffers of the frames it handed out and that were not released yet, into which no frame is rendered; ``latest``,
+    the buffer of the frame rendered last (−1: none yet)."""
+
+    size: int
+    held: set[int] = dataclasses.field(default_factory=set)
+    latest: int = -1
+
+
 class FramePool:
-    """``size`` frames of one renderer, used in turn, like a camera driver's buffer pool: rendering into a buffer
-    restores only the boxes its last spots covered, so a frame costs what its spots cost, not its pixels. Each
-    buffer keeps its own window of the noise background (so the read noise of a pixel repeats every ``size``
-    frames; the shot noise does not). A frame is valid until ``size`` more have been rendered. ``buffers``, ``(size,
-    h, w)`` uint8 (shared memory, say), holds the frames; without it the pool allocates its own."""
+    """``size`` frames of one renderer, like a camera driver's buffer pool. Frame k (from 0) gets window k mod
+    ``size`` of the noise background (so the read noise of a pixel repeats every ``size`` frames; the shot noise
+    does not) and goes into buffer k mod ``size``, or into the first free one while a frame handed out holds that
+    (:attr:`lending`). A buffer that holds the frame's window already gets back only the boxes its last spots
+    covered, so that a frame costs what its spots cost, not its pixels; another one gets the whole window. A frame
+    that no one holds is valid until ``size`` more have been rendered. ``buffers``, ``(size, h, w)`` uint8 (shared
+    memory, say), holds the frames; without it the pool allocates its own."""
 
     def __init__(self, renderer: SpotRenderer, size: int, *, buffers: np.ndarray | None = None):
         if size < 1:
@@ -349,9 +363,10 @@ class FramePool:
         self._rows = [rows(f) for f in self._frames]
         self._background_rows = [rows(b) for b in self._backgrounds]
         self._boxes = [NO_BOXES] * size
-        self._next = 0
-        self.latest = -1
-        """The index of the buffer rendered last (−1: none yet)."""
+        self._windows = list(range(size))
+        """The window of the noise background in each buffer."""
+        self._rendered = 0
+        self.lending = Lending(size)
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
         """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
@@ -360,11 +375,15 @@ class FramePool:
         return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer
 
     def take(self, spots: Spots) -> tuple[np.ndarray, Job]:
-        """The next buffer (it becomes :attr:`latest`), and the job that paints ``spots`` into it once the boxes of
-        its last spots are given back their background (:func:`paint`, which must do it before this buffer's next
-        turn)."""
-        i = self.latest = self._next
-        self._next = (i + 1) % len(self._frames)
-        job = Job(self._rows[i], spots, (self._background_rows[i], self._boxes[i]))
+        """The next frame's buffer (it becomes ``lending.latest``), and the job that paints ``spots`` into it once
+        the boxes of its last spots are given back their background (:func:`paint`, which must run before this
+        pool's next take)."""
+        turn, held = self._rendered % len(self._frames), self.lending.held
+        i = self.lending.latest = turn if turn not in held else min(set(range(len(self._frames))) - held)
+        self._rendered += 1
+        restore = (self._background_rows[turn], self._boxes[i])
+        if self._windows[i] != turn:                # off its turn: the background of this frame's, whole
+            self._frames[i][:] = self._backgrounds[turn]
+            self._windows[i], restore = turn, None
         self._boxes[i] = spots.boxes
-        return self._frames[i], job
+        return self._frames[i], Job(self._rows[i], spots, restore)

@@ -4,8 +4,9 @@ A frame is rendered by about sixty small numpy calls, each of which holds the in
 rendering in the daemon's own process take that lock from the pipeline, which no real camera does: a real camera's
 frame lands in a buffer that its driver (Aravis's stream thread, the kernel's V4L2 DMA, depthai's device) filled
 outside Python. With ``SimSpec.render_processes = N``, camera ``i`` is rendered by worker ``i mod N`` into a pool
-of ``frame_buffers`` buffers in shared memory (one block for all of a worker's cameras), which the camera hands out
-as a driver hands out its buffers: a frame is valid until ``frame_buffers`` more of its camera's have been rendered.
+of ``frame_buffers`` buffers in shared memory (one block for all of a worker's cameras), which the camera lends as
+a driver lends its buffers: each request names the buffers that its frames still hold (:class:`~.render.Lending`),
+into which the worker renders nothing.
 
 Each worker builds the same world from the same spec, and computes the truth of an instant for its own cameras only
 (:meth:`~mocapd.sim.world.SimWorld.truth`), so the frames are bit for bit those rendered in process. Each camera has
@@ -34,13 +35,16 @@ import numpy as np
 from mocapd.daemon import realtime, worker
 from mocapd.daemon.errors import DeviceError
 
+from .render import Lending
+
 if TYPE_CHECKING:
     from .world import RenderRequest, SimWorld
 
 log = logging.getLogger(__name__)
 
-REQUEST = struct.Struct("<ddd")
-"""A camera's request, one message: ``t_s`` (s), ``exposure_us``, ``gain_db``."""
+REQUEST = struct.Struct("<dddQ")
+"""A camera's request, one message: ``t_s`` (s), ``exposure_us``, ``gain_db`` and the buffers of its pool that its
+frames hold (bit i: buffer i)."""
 REPLY = struct.Struct("<i")
 """The worker's reply, one message: the index of the buffer rendered, or −1 followed by the UTF-8 text of the
 worker's error (the whole message at most :data:`MAX_REPLY` bytes)."""
@@ -64,6 +68,8 @@ class RenderWorkers:
             os.ftruncate(fd, max(len(range(k, cameras, n)), 1) * int(np.prod(shape)))
         blocks = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(-1, *shape) for fd in self._files]
         self._buffers = [blocks[i % n][i // n] for i in range(cameras)]
+        self.lending = [Lending(spec.frame_buffers) for _ in range(cameras)]
+        """Camera index → how its pool is lent (``latest``: the buffer of the frame it was given last)."""
         serial = dataclasses.replace(spec, render_processes=0)
         self._links: list[socket.socket | None] = [None] * cameras
         self._replies = [bytearray(MAX_REPLY) for _ in range(cameras)]
@@ -96,7 +102,8 @@ class RenderWorkers:
         read-only view of its buffer in shared memory (the interpreter lock is free while the worker renders). Each
         camera's frames come in the order asked. DeviceError when its worker has gone."""
         try:
-            self._links[camera].send(REQUEST.pack(t_s, exposure_us, gain_db))
+            held = sum(1 << i for i in tuple(self.lending[camera].held))   # tuple(): in one step, whatever is released
+            self._links[camera].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
         except OSError as e:
             raise DeviceError(f"sim: render worker {camera % len(self._control)} has gone ({e})") from e
         return functools.partial(self._frame, camera)
@@ -112,6 +119,7 @@ class RenderWorkers:
         (index,) = REPLY.unpack_from(reply)
         if index < 0:
             raise DeviceError(f"sim: render worker {k}: {reply[REPLY.size:size].decode(errors='replace')}")
+        self.lending[camera].latest = index
         frame = self._buffers[camera][index].view()
         frame.flags.writeable = False
         return frame
@@ -175,9 +183,12 @@ def _serve(control: Connection) -> None:
                     drop(link)
                     continue
                 try:
-                    batch[link] = RenderRequest(key.data, *REQUEST.unpack(message[:size]))
+                    t_s, exposure_us, gain_db, held = REQUEST.unpack(message[:size])
                 except struct.error as e:
                     batch[link] = e
+                    continue
+                batch[link] = RenderRequest(key.data, t_s, exposure_us, gain_db)
+                world.pools[key.data].lending.held = {i for i in range(spec.frame_buffers) if held >> i & 1}
         return True
 
     with selectors.DefaultSelector() as selector:
@@ -219,7 +230,7 @@ def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[
         if isinstance(result, Exception):
             replies.append((REPLY.pack(-1) + f"{type(result).__name__}: {result}".encode())[:MAX_REPLY])
         else:
-            replies.append(REPLY.pack(world.pools[r.camera].latest))
+            replies.append(REPLY.pack(world.pools[r.camera].lending.latest))
     return replies
 
 

@@ -1,11 +1,13 @@
 """One conformance check of the camera interface (``mocapd.drivers.camera``) that every backend's camera passes.
 
 ``check_camera(camera, quiet=...)`` opens and closes the camera (also as a context manager), configures it,
-reads frames and checks what each Frame promises: its shape and dtype, read-only pixels that it owns (they do not
-change while the backend goes on filling its buffers), frame ids that only grow (also across a close and an
-open), host times from the monotonic clock, and a DeviceTimeout within the timeout when no frame comes.
-``quiet(camera)`` is a context manager in which no frame comes for more than 0.3 s (usually: external trigger
-mode with nothing wired, as :func:`external_trigger` does); without it the timeout is not checked.
+reads frames and checks what each Frame promises: its shape and dtype, read-only pixels that never change until the
+frame is released (while the backend fills its buffers again and again, and across a close and an open), and can no
+longer be read once it is, frame ids that only grow (also across a close and an open), host times from the
+monotonic clock, and a DeviceTimeout within the timeout when no frame comes. Give a camera that has a pool of
+buffers a small one (2 to 4), which the check goes round many times. ``quiet(camera)`` is a context manager in
+which no frame comes for more than 0.3 s (usually: external trigger mode with nothing wired, as
+:func:`external_trigger` does); without it the timeout is not checked.
 """
 
 from __future__ import annotations
@@ -19,23 +21,37 @@ import numpy as np
 import pytest
 
 from mocapd.daemon.errors import DeviceTimeout
-from mocapd.drivers.camera import Camera, Frame, TriggerMode
+from mocapd.drivers.camera import Camera, Frame, FrameReleased, TriggerMode
 
 TIMEOUT_S = 2.0
+ROUND = 4
+"""Frames that go round a small pool."""
 
 
-def read(camera: Camera, n: int) -> list[Frame]:
-    """``n`` frames, triggering the camera in software mode."""
+def read(camera: Camera, n: int, *, release: bool = False) -> list[Frame]:
+    """``n`` frames, triggering the camera in software mode. With ``release``: their copies, each frame released
+    (and checked to be) before the next comes."""
     frames = []
     software = camera.settings.trigger_mode is TriggerMode.SOFTWARE
     while len(frames) < n:
         if software:
             camera.software_trigger()
         for frame in camera.frames(timeout_s=TIMEOUT_S):
+            if release:
+                with frame:
+                    copy = frame.copy()
+                assert_released([frame])
+                frame = copy
             frames.append(frame)
             if software or len(frames) == n:
                 break
     return frames
+
+
+def assert_released(frames: list[Frame]) -> None:
+    for f in frames:
+        with pytest.raises(FrameReleased, match=f"frame {f.frame_id} was released"):
+            f.pixels
 
 
 def check_frames(camera: Camera, frames: list[Frame], t0_ns: int) -> None:
@@ -53,6 +69,11 @@ def check_frames(camera: Camera, frames: list[Frame], t0_ns: int) -> None:
     assert all(b > a for a, b in zip(ids, ids[1:])), ids
     host = [f.t_host_ns for f in frames]
     assert host == sorted(host)
+
+
+def assert_unchanged(frames: list[Frame], pixels: list[np.ndarray]) -> None:
+    for f, p in zip(frames, pixels, strict=True):
+        np.testing.assert_array_equal(f.pixels, p, err_msg=f"{f.camera_id}: frame {f.frame_id} changed")
 
 
 @contextlib.contextmanager
@@ -76,28 +97,40 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | 
     t0_ns = time.monotonic_ns()
     with camera as same:
         assert same is camera and camera.is_open
-        first = read(camera, n)
-        kept = [f.pixels.copy() for f in first]
-        later = read(camera, n)                       # the backend refills its buffers meanwhile
-        for f, copy in zip(first, kept):
-            np.testing.assert_array_equal(f.pixels, copy)
+        first = read(camera, n)                       # none released: a pool runs dry
+        kept = [np.array(f.pixels) for f in first]
+        later = read(camera, n)                       # the backend fills its buffers meanwhile
+        assert_unchanged(first, kept)
         check_frames(camera, first + later, t0_ns)
         assert camera.stats.frames == 2 * n
         assert camera.stats.dropped == later[-1].frame_id - first[0].frame_id + 1 - 2 * n
 
+        copies = [f.copy() for f in first]
+        assert not any(np.shares_memory(c.pixels, f.pixels) for c, f in zip(copies, first))
+        for f in first + later + first[:1]:           # twice is fine
+            f.release()
+        assert_released(first + later)
+        dry = camera.stats.dry_copies
+        check_frames(camera, read(camera, ROUND, release=True), t0_ns)
+        assert camera.stats.dry_copies == dry         # a consumer that releases each frame never runs a pool dry
+        assert_unchanged(copies, kept)
+
+        (held,) = read(camera, 1)                     # held while more than a pool come, across a close and an open
+        held_pixels = np.array(held.pixels)
         camera.configure(exposure_us=1200.0)
         assert camera.settings.exposure_us == 1200.0
-        check_frames(camera, read(camera, 2), t0_ns)
+        check_frames(camera, read(camera, 2, release=True), t0_ns)
 
         if TriggerMode.SOFTWARE in camera.info.trigger_modes:
             camera.configure(trigger_mode=TriggerMode.SOFTWARE)
-            check_frames(camera, read(camera, 3), t0_ns)
+            check_frames(camera, read(camera, 3, release=True), t0_ns)
 
         if quiet is not None:
             with quiet(camera):
                 start = time.monotonic()
                 with pytest.raises(DeviceTimeout):
-                    for i, _ in enumerate(camera.frames(timeout_s=0.3)):
+                    for i, frame in enumerate(camera.frames(timeout_s=0.3)):
+                        frame.release()
                         assert i < 50, f"{camera.url}: frames keep coming when quiet"
                 assert time.monotonic() - start < 0.3 + TIMEOUT_S
         camera.configure(trigger_mode=TriggerMode.FREE_RUN)
@@ -106,8 +139,10 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | 
 
     camera.open()
     try:
-        again = read(camera, 3)
+        again = read(camera, 3, release=True)
         assert again[0].frame_id > later[-1].frame_id
         check_frames(camera, again, t0_ns)
+        assert_unchanged([held], [held_pixels])
     finally:
+        held.release()
         camera.close()

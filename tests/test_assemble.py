@@ -413,7 +413,8 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
         while not stop.is_set():
             try:
                 for frame in cam.frames(timeout_s=0.2):
-                    items.put(detector.process(frame))
+                    with frame:
+                        items.put(detector.process(frame))
             except Exception as e:   # DeviceTimeout between runs ends one frames() call
                 if not stop.is_set() and type(e).__name__ != "DeviceTimeout":
                     raise
@@ -479,7 +480,8 @@ def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
     def capture(cam):
         detector = Detector()
         for frame in cam.frames(timeout_s=1.0):
-            items.put(detector.process(frame))
+            with frame:
+                items.put(detector.process(frame))
             if stop.is_set():
                 return
 

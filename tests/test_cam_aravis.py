@@ -45,13 +45,13 @@ def slow_fake_line(camera: aravis.AravisCamera) -> Iterator[None]:
 
 
 def test_in_process_fake_passes_the_conformance_check():
-    camera = fake_1("?roi=0,0,256,192")
+    camera = fake_1("?roi=0,0,256,192&buffers=2")          # a small pool, which the check goes round
     camera.configure(gain_db=2.0)
     check_camera(camera, quiet=slow_fake_line)
 
 
 def test_gige_vision_fake_passes_the_conformance_check(gv_fake):
-    check_camera(camera_for_url(GV_URL), quiet=external_trigger)
+    check_camera(camera_for_url(f"{GV_URL}?buffers=2"), quiet=external_trigger)
 
 
 @pytest.mark.skipif("MOCAPD_TEST_ARAVIS" not in os.environ,

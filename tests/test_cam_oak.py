@@ -97,7 +97,7 @@ def host_camera(query: str = "", **sensor) -> oak.OakCamera:
 
 
 def test_the_frame_consuming_side_passes_the_conformance_check():
-    camera = host_camera(f"?size={W}x{H}")
+    camera = host_camera(f"?size={W}x{H}&queue=2")
     camera.configure(rate_hz=500.0, exposure_us=1000.0)
     check_camera(camera, quiet=external_trigger)
 

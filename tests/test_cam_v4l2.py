@@ -74,7 +74,7 @@ def feeder(kernel):
 
 
 def test_v4l2_camera_passes_the_conformance_check(kernel, feeder):
-    check_camera(camera_for_url(url(kernel)), quiet=feeder.paused)
+    check_camera(camera_for_url(url(kernel, "?buffers=2")), quiet=feeder.paused)
 
 
 @pytest.mark.skipif("MOCAPD_TEST_V4L2" not in os.environ,

@@ -1,14 +1,26 @@
 """The conformance check of the camera interface on the simulated camera, the reference backend (the real
 backends run the same check in their own test modules)."""
 
+import pytest
+
 from camera_conformance import check_camera, external_trigger
 from mocapd.sim.rig import RigSpec
 from mocapd.sim.world import SimSpec, SimWorld
 
 
-def test_simulated_camera_passes_the_conformance_check():
-    world = SimWorld(SimSpec(rig=RigSpec(cameras=1, resolution=(320, 240)), noise=False))
-    check_camera(world.camera("cam0"), quiet=external_trigger)
+@pytest.mark.parametrize("frame_buffers, render_processes", [(0, 0), (3, 0), (2, 1)],
+                         ids=["new arrays", "a pool of 3", "a pool of 2 in a render worker"])
+def test_simulated_camera_passes_the_conformance_check(frame_buffers, render_processes):
+    """Each frame a new array, or lent from a pool of buffers, which the check runs dry (then frames come as
+    copies)."""
+    world = SimWorld(SimSpec(rig=RigSpec(cameras=1, resolution=(320, 240)), frame_buffers=frame_buffers,
+                             render_processes=render_processes))
+    try:
+        camera = world.camera("cam0")
+        check_camera(camera, quiet=external_trigger)
+        assert (camera.stats.dry_copies > 0) == (frame_buffers > 0)
+    finally:
+        world.close()
 
 
 def test_recorded_file_cameras_pass_the_conformance_check(tmp_path):

@@ -43,6 +43,12 @@ def fire(w, k):
     w.line.fire(k, k * 1_000_000 // RATE_HZ)
 
 
+def pixels_of(stream):
+    """A copy of the pixels of the stream's next frame, which is released."""
+    with next(stream) as frame:
+        return np.array(frame.pixels)
+
+
 # --- rig ----------------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("n", [2, 8, 16])
@@ -502,7 +508,7 @@ def test_render_processes_give_the_frames_of_the_camera_threads_bit_for_bit():
             out = []
             for k in range(5):
                 w.line.fire(k, 3_000_000 + 10_000 * k)                         # walking: the spots move
-                out.append([next(s).pixels.copy() for s in streams])
+                out.append([pixels_of(s) for s in streams])
             return out
         finally:
             w.close()
@@ -543,7 +549,7 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
             for k in range(4):
                 for j in ([k] if not behind else range(4) if k == 0 else []):   # behind: all four pulses first
                     w.line.fire(j, 3_000_000 + 10_000 * j)
-                frames.append(next(stream).pixels.copy())
+                frames.append(pixels_of(stream))
                 seen.append(len(exposed))
             return frames, seen
         finally:
@@ -566,7 +572,7 @@ def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_rende
         for j in range(2):
             w.line.fire(j, 3_000_000 + 10_000 * j)
         stream = cam.frames(timeout_s=1.0)
-        next(stream)                            # pulse 1's frame is exposed meanwhile ...
+        next(stream).release()                  # pulse 1's frame is exposed meanwhile ...
         stream.close()                          # ... and lost with the stream: counted, never handed out
         w.line.fire(2, 3_020_000)
         frame = next(cam.frames(timeout_s=1.0))
@@ -575,6 +581,68 @@ def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_rende
         assert not np.array_equal(rendered[1], rendered[2])
     finally:
         w.close()
+
+
+# --- lending the buffers of a pool ----------------------------------------------------------------------------
+
+def lent_capture(processes, keep):
+    """12 frames of a camera with a pool of 3 buffers (rendered in ``processes`` render workers), two pulses fired
+    at a time (so that, with a worker, the next frame is rendered while one is handed out): a copy of each one's
+    pixels, the address of the pixels it was handed, and the camera's dry copies. The frames whose places are in
+    ``keep`` are held to the end, the others released at once."""
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1, resolution=(320, 240)), frame_buffers=3,
+                         render_processes=processes))
+    try:
+        (cam,) = triggered(w, ["cam0"])
+        stream = cam.frames(timeout_s=1.0)
+        pixels, where, held = [], [], []
+        for k in range(12):
+            if k % 2 == 0:
+                for j in (k, k + 1):
+                    w.line.fire(j, 3_000_000 + 10_000 * j)
+            frame = next(stream)
+            pixels.append(np.array(frame.pixels))
+            where.append(frame.pixels.__array_interface__["data"][0])
+            if k in keep:
+                held.append(frame)
+            else:
+                frame.release()
+        assert all(np.array_equal(f.pixels, pixels[k]) for k, f in zip(sorted(keep), held))
+        return pixels, where, cam.stats.dry_copies
+    finally:
+        w.close()
+
+
+@pytest.mark.parametrize("processes", [0, 1])
+def test_a_pool_lends_its_buffers_until_the_frames_are_released_whatever_the_consumer_holds(processes):
+    alone, _, _ = lent_capture(0, keep=())
+    pixels, where, dry = lent_capture(processes, keep=())
+    assert len(set(where)) == 3 and dry == 0                      # released at once: round the pool, no copy
+    assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
+    pixels, where, dry = lent_capture(processes, keep={1})
+    assert where[1] not in where[2:] and len(set(where)) == 3 and dry == 0     # one held: round the other two
+    assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
+    pixels, where, dry = lent_capture(processes, keep=set(range(12)))
+    assert len(set(where)) == 12 and dry == 10                    # all held: two lent, then copies
+    assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
+    assert not any(np.array_equal(a, b) for a, b in zip(pixels, pixels[3:]))   # each frame its own noise
+
+
+def test_a_camera_whose_frames_hold_its_pool_warns_once_and_lends_again_once_they_are_released(caplog):
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1, resolution=(160, 120)), frame_buffers=2))
+    with w.camera("cam0") as cam:
+        stream = cam.frames(timeout_s=1.0)
+        held = [next(stream) for _ in range(4)]
+        assert cam.stats.dry_copies == 3
+        assert [r.getMessage() for r in caplog.records] == [
+            "sim://cam0: its frames hold 1 of its 2 buffers: the next ones come as copies until frames are released"]
+        held[0].release()                                          # the lent one: its buffer comes back ...
+        for _ in range(3):
+            pixels_of(stream)
+        assert cam.stats.dry_copies == 3                           # ... and is lent again, and again
+        held.append(next(stream))
+        next(stream).release()
+        assert cam.stats.dry_copies == 4 and len(caplog.records) == 2      # dry again: warned again
 
 
 def test_boxes_add_patches_one_after_another_as_cv2_add_rounds_and_saturates():
@@ -660,10 +728,12 @@ def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
         workers = w._workers
         for k in range(4):
             requests = [(c, 3.0 + k / 100 + c / 1000, 300.0 + 100 * c, 2.0 * c) for c in range(4)]
+            held = 1 << k % 2 if k >= 2 else 0                      # then the buffer of its turn is held
             for c, t_s, exposure_us, gain_db in requests:           # all four sent before any reply is read
-                workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db))
+                workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
             for c, t_s, exposure_us, gain_db in requests:
                 (index,) = REPLY.unpack(workers._links[c].recv(64))
+                assert index == (k + (k >= 2)) % 2                  # not into a held one, the same pixels
                 assert np.array_equal(workers._buffers[c][index],
                                       alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db))
     finally:
