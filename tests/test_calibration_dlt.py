@@ -70,8 +70,10 @@ def test_dltx_two_camera_query_point():
 def test_vaila_coefficients_with_the_classic_estimator(camera):
     xyz, uv, published = vaila(camera)
     fit = dlt.calibrate(xyz, uv, "classic")
-    np.testing.assert_allclose(fit.L, published, rtol=1e-4)
-    np.testing.assert_array_equal(np.round(fit.L, 6), published)  # vaila writes 6 decimals
+    # vaila writes 6 decimals: ours are within half a unit of the last (5e-7), give or take the rounding of our
+    # least squares, at most m·n·κ·eps of the largest coefficient (50·11·55·2.2e-16·1.6e3 ≈ 1e-8; κ ≤ 55,
+    # equilibrated).
+    np.testing.assert_allclose(fit.L, published, rtol=0, atol=5e-7 + 1e-8)
     normalized = dlt.calibrate(xyz, uv)
     assert np.max(np.abs(normalized.L - published) / np.abs(published)) > 1e-3  # the two estimators differ
 

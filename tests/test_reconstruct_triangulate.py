@@ -142,17 +142,7 @@ def test_damped_steps_converge_from_a_poor_start():
 def test_residuals():
     P, xyz, uv = noisy_scene(6, 5, 40, 0.8, unseen=0.3)
     result = triangulate(uv, P)
-    projected = pinhole(P, result.points_mm)
-    error = np.linalg.norm(projected - uv, axis=-1)
-    np.testing.assert_allclose(result.rms_px, np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
-    distances = []
-    for c in range(len(P)):  # each ray: from the camera centre through the observed pixel
-        M, p4 = P[c, :, :3], P[c, :, 3]
-        centre = -np.linalg.solve(M, p4)
-        direction = np.linalg.solve(M, np.column_stack([uv[c], np.ones(uv.shape[1])]).T).T
-        offset = result.points_mm - centre
-        distances.append(np.linalg.norm(np.cross(offset, direction), axis=1) / np.linalg.norm(direction, axis=1))
-    np.testing.assert_allclose(result.ray_mm, np.nanmean(distances, axis=0), rtol=1e-9)
+    assert_residuals_of(P, uv, result.points_mm, result.rms_px, result.ray_mm)
     assert np.all(result.ray_mm > 0.01)
 
 
@@ -274,6 +264,23 @@ def ray_distances(P: np.ndarray, uv: np.ndarray, X: np.ndarray) -> np.ndarray:
     return np.array(distances)
 
 
+def assert_residuals_of(P: np.ndarray, uv: np.ndarray, X: np.ndarray, rms_px: np.ndarray, ray_mm: np.ndarray):
+    """``rms_px`` and ``ray_mm`` (N,) are the RMS reprojection error and mean ray distance of the points ``X`` (N, 3)
+    seen at ``uv`` (C, N, 2) px, NaN where unseen, as :func:`pinhole` and :func:`ray_distances` compute them.
+
+    Absolute tolerances, as residuals come near zero, from the rounding of each way of computing them: a reprojection
+    error is a projection (4-term dot products, a division) less the observation, a few ulps of the pixel coordinates
+    each; a ray distance is a cross product with X − C (or z |e × d| / |d|), a few ulps of the point's distance to
+    the camera. 16 ulps of the largest of those covers both ways."""
+    error = np.linalg.norm(pinhole(P, X) - uv, axis=-1)
+    eps = np.finfo(float).eps
+    np.testing.assert_allclose(rms_px, np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=0,
+                               atol=16 * eps * np.nanmax(np.abs(uv)))
+    centres = np.stack([-np.linalg.solve(p[:, :3], p[:, 3]) for p in P])
+    far = np.nanmax(np.linalg.norm(X - centres[:, None], axis=-1))
+    np.testing.assert_allclose(ray_mm, np.nanmean(ray_distances(P, uv, X), axis=0), rtol=0, atol=16 * eps * far)
+
+
 @pytest.mark.parametrize("n_cameras, skew", [(2, False), (5, True)])
 def test_refinement_steps_are_those_of_a_per_point_reference(n_cameras, skew):
     """Step by step, from starts up to metres off (where some first steps overshoot and are undone), the refined
@@ -297,10 +304,10 @@ def test_refinement_steps_are_those_of_a_per_point_reference(n_cameras, skew):
         np.testing.assert_array_equal(n_cameras_seen, seen)
         assert np.isnan(X[seen < 2]).all() and np.isnan(rms[seen < 2]).all() and np.isnan(ray[seen < 2]).all()
         ok = seen >= 2
+        # Steps of up to 9 m through 3×3 normal matrices of condition up to 1e3 (two cameras): either solver rounds
+        # a step by about 1e3 · eps · 9e3 mm = 2e-9 mm.
         np.testing.assert_allclose(X, reference, rtol=0, atol=1e-8)
-        error = np.linalg.norm(pinhole(P, reference[ok]) - uv[:, ok], axis=-1)
-        np.testing.assert_allclose(rms[ok], np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
-        np.testing.assert_allclose(ray[ok], np.nanmean(ray_distances(P, uv[:, ok], reference[ok]), axis=0), rtol=1e-9)
+        assert_residuals_of(P, uv[:, ok], X[ok], rms[ok], ray[ok])   # at the points returned
         assert undone.sum() >= 10  # damped steps were taken
         if steps == 1:
             np.testing.assert_array_equal(X[undone], start[undone])
@@ -324,12 +331,13 @@ def test_without_steps_the_start_is_the_inhomogeneous_least_squares_solution(ske
         seen = np.isfinite(uv[:, n, 0])
         rows = (uv[seen, n, :, None] * P[seen, 2, None, :] - P[seen, :2]).reshape(-1, 4)
         reference[n] = np.linalg.lstsq(rows[:, :3], -rows[:, 3], rcond=None)[0]
-    np.testing.assert_allclose(result.points_mm, reference, rtol=1e-12, atol=0)
     ok = k >= 2
-    error = np.linalg.norm(pinhole(P, reference[ok]) - uv[:, ok], axis=-1)
-    np.testing.assert_allclose(result.rms_px[ok], np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=1e-9)
-    np.testing.assert_allclose(result.ray_mm[ok], np.nanmean(ray_distances(P, uv[:, ok], reference[ok]), axis=0),
-                               rtol=1e-9)
+    # Per point, relative to its distance from the origin (a coordinate can be near zero): the C code solves the
+    # normal equations, lstsq by the SVD, within some κ² eps and κ eps of it; κ ≤ 5 for these rows (1e-13 is 18 κ²
+    # eps).
+    relative = np.linalg.norm(result.points_mm - reference, axis=1)[ok] / np.linalg.norm(reference[ok], axis=1)
+    assert relative.max() < 1e-13
+    assert_residuals_of(P, uv[:, ok], result.points_mm[ok], result.rms_px[ok], result.ray_mm[ok])
 
 
 def test_the_points_stop_together():
