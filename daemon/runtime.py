@@ -145,22 +145,23 @@ class _CameraThread(threading.Thread):
                 rt.event(CameraEvent(self.camera_id, opened=True))
             try:
                 for frame in cam.frames(timeout_s=cfg.frame_timeout_s):
-                    if rt.stopping.is_set():
-                        return
-                    if frame.status is not FrameStatus.OK:
-                        self.counters.incomplete += 1
-                        continue
-                    started_ns = time.thread_time_ns()
-                    centroids = self.detector.process(frame)
-                    done_ns = time.thread_time_ns()
-                    self.counters.detect_us += (done_ns - started_ns) // 1000
-                    self.counters.cpu_us = done_ns // 1000
-                    self.counters.frames += 1
-                    recorder = rt.recorder
-                    if recorder is not None:
-                        recorder.add_centroids(centroids)
-                        if recorder.wants_raw(self.camera_id, frame.frame_id):   # a copy: buffers are reused
-                            recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
+                    with frame:                         # its pixels go back to the camera once detected
+                        if rt.stopping.is_set():
+                            return
+                        if frame.status is not FrameStatus.OK:
+                            self.counters.incomplete += 1
+                            continue
+                        started_ns = time.thread_time_ns()
+                        centroids = self.detector.process(frame)
+                        done_ns = time.thread_time_ns()
+                        self.counters.detect_us += (done_ns - started_ns) // 1000
+                        self.counters.cpu_us = done_ns // 1000
+                        self.counters.frames += 1
+                        recorder = rt.recorder
+                        if recorder is not None:
+                            recorder.add_centroids(centroids)
+                            if recorder.wants_raw(self.camera_id, frame.frame_id):   # a copy: kept past the release
+                                recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
                     if not rt.offer(centroids):
                         self.counters.dropped += 1
                 if cam.finite:
@@ -411,14 +412,14 @@ class Runtime:
 
     def event(self, event: CameraEvent) -> None:
         """A camera came or went: this one waits for room (it is rare, and must not be lost)."""
-        while not self.stopping.is_set():
-            try:
         self._wait_room(self.inbox, event)
 
     def _wait_room(self, into: queue.Queue, item: object) -> bool:
         """Put ``item`` in ``into`` once there is room; False when the daemon stops first."""
                 into.put(item, timeout=TICK_S)
                 return True
+        while not self.stopping.is_set():
+            try:
             except queue.Full:
                 continue
 
@@ -446,12 +447,12 @@ class Runtime:
             now_ns = time.monotonic_ns()
             if isinstance(item, CameraEvent):
                 (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
-                item = None
-            started_ns = time.thread_time_ns()
                 if item.ended:
                     ended.add(item.camera_id)
             if isinstance(item, Pulse):
                 self._counts["pulses"] += 1
+                item = None
+            started_ns = time.thread_time_ns()
                 recorder = self.recorder
                 if recorder is not None:
                     recorder.add_pulse(item)
@@ -459,8 +460,6 @@ class Runtime:
                 if not self._dispatch(frame_set, assembler.stats, wait=self.recorded):
                     self._counts["frame_sets"] += 1
             self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
-
-    # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
             if ended and len(ended) == len(self.cameras) and self.inbox.empty():
                 log.info("every recording has ended: %d frame sets", assembler.released)
                 self._put(END)
@@ -468,6 +467,8 @@ class Runtime:
 
     def _feed(self) -> None:
         """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
+    # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
+
         are processed; none is dropped. When they are all out, :data:`END` follows."""
         start_ns, first_ns, sent = time.monotonic_ns(), None, 0
         raw = _RawFrames(self.replay, self.calibration) if self.redetect else None

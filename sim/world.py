@@ -98,8 +98,8 @@ class SimSpec:
     """Each camera's clock runs fast or slow by up to this much."""
     frame_buffers: int = config.setting(0, ge=0, le=64)
     """0: every frame is a new array. N: each camera renders into a pool of N buffers in turn, as a driver's buffer
-    pool does (a frame is valid until N more are taken, N − 1 with render workers, which render the next frame
-    ahead for a consumer that is behind; :class:`~mocapd.sim.render.FramePool`), which costs a
+    pool does (a frame's buffer is lent until the frame is released, as :mod:`mocapd.drivers.camera` says; while
+    its frames hold all of them but one, frames come as copies; :class:`~mocapd.sim.render.FramePool`), which costs a
     fraction of a new frame: what ``mocapd run --sim`` uses. A triggered camera whose consumer has N frames
     waiting when the next pulse comes then loses the oldest of them (exposed, counted, not delivered;
     :class:`~mocapd.sim.pulses.Tap`), as a driver that keeps the newest frames does: a consumer that fell behind
