@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import typing
 from importlib.metadata import version
 
 from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run
@@ -30,7 +31,8 @@ def _check_config(args: argparse.Namespace) -> int:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mocapd", description="Live marker-based motion capture (mocapd).")
     p.add_argument("--version", action="version", version=f"mocapd {version('mocapd')}")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--log-level", choices=typing.get_args(typing.get_type_hints(config.LogConfig)["level"]),
+                   help="the log level (default: the [log] level of the config file, else INFO)")
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMANDS:
         module.register(commands)
@@ -40,10 +42,19 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def log_level(args: argparse.Namespace) -> str:
+    """The level of the log handler: ``--log-level`` if given, else the ``[log] level`` of the daemon's config file
+    when the command reads one (``--config FILE``: run, replay, process), else that section's default."""
+    if args.log_level is not None:
+        return args.log_level
+    path = getattr(args, "config", None)
+    return config.load(config.DaemonConfig, path).log.level if path else config.LogConfig().level
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    log.configure(args.log_level)
     try:
+        log.configure(log_level(args))
         return args.func(args)
     except MocapError as e:
         _log.debug("failed", exc_info=True)

@@ -422,6 +422,101 @@ class RecordConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DetectorConfig:
+    """How the detector (:mod:`.detect`) reduces a camera's frames to marker centroids."""
+    threshold_dn: int = setting(40, ge=1, le=254)
+    """Pixels brighter than this belong to a marker; they weigh their brightness above it."""
+    min_diameter_px: float = setting(2.0, gt=0)
+    """Blobs smaller than this (the diameter of a disk of their area) are dropped ..."""
+    max_diameter_px: float = setting(40.0, gt=0)
+    """... and so are blobs bigger than this."""
+    min_roundness: float = setting(0.7, ge=0, le=1)
+    """A blob rounder than this (√(λ₂/λ₁)) is one marker; below it, one of two merged markers is assumed."""
+    min_split_roundness: float = setting(0.3, ge=0, le=1)
+    """A blob less round than this is neither one marker nor two: it is dropped (a streak, a cable)."""
+
+
+def _overrides(cls: type) -> type:
+    """A frozen dataclass of the fields of the dataclass ``cls``, each of them optional (None: as ``cls`` has it),
+    within the same limits."""
+    hints = typing.get_type_hints(cls)
+    return dataclasses.make_dataclass(
+        f"{cls.__name__}Overrides", [(f.name, hints[f.name] | None, setting(None, **f.metadata["limits"]))
+                                      for f in dataclasses.fields(cls)], frozen=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraDetectConfig(_overrides(DetectorConfig)):
+    """``[detect.cameras.<id>]``: what differs for one camera, by its id in ``capture.cameras``: any key of
+    ``[detect]`` (absent: as there), and its mask."""
+    mask: str | None = None
+    """Path of an image of the camera's resolution (PNG, 8-bit grey), white (≥ 128) where reflections that do not
+    move are to be ignored: the camera finds no marker there."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectConfig(DetectorConfig):
+    """``[detect]``: the detection settings of every camera, and per camera what differs."""
+    cameras: collections.abc.Mapping[str, CameraDetectConfig] = dataclasses.field(
+        default_factory=lambda: _read_only({}))
+
+
+@dataclasses.dataclass(frozen=True)
+class CorrespondConfig:
+    """``[correspond]``: how the cameras' centroids are matched into 3-D points (:mod:`.reconstruct.correspond`)."""
+    epipolar_px: float = setting(2.0, gt=0)
+    """Two centroids of two cameras may be one marker when each lies within this of the other's epipolar line."""
+    reprojection_px: float = setting(2.0, gt=0)
+    """A ray belongs to a point when the point projects within this of the ray's centroid."""
+    prediction_px: float = setting(10.0, gt=0)
+    """A prediction without a gate of its own claims the nearest centroid within this."""
+    separation_mm: float = setting(10.0, gt=0)
+    """Two points closer than this are one marker (markers are bigger than this)."""
+    outlier_factor: float = setting(10.0, gt=0)
+    """A ray whose reprojection error exceeds this many times the median RMS residual of the frame's points is
+    dropped (a ray of another marker, or of two merged ones, that passed within ``reprojection_px``)."""
+    border_px: float = setting(4.0, ge=0)
+    """A camera should see a point that projects this far inside its image, or further."""
+    refine_steps: int = setting(1, ge=0)
+    """Gauss–Newton steps of the maximum-likelihood refinement of the points (:mod:`.reconstruct.triangulate`), from
+    the linear solution: with sub-pixel noise one step lands within 1e-6 mm of where more would. 0: the linear DLT,
+    cheaper, which weighs each camera by the point's depth (docs/reconstruction.md compares them)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LabellingConfig:
+    """``[labelling]``: how the static pose is labelled without help (:mod:`.identify.labelling`)."""
+    gate_mm: float = setting(150.0, gt=0)
+    """In the whole-body stage, a template marker matches points within this (of the reference subject's size)."""
+    gate_sigmas: float = setting(3.0, gt=0)
+    """After the segments are fitted, a marker matches a point within this many σ of its place."""
+    cluster_mm: float = setting(8.0, gt=0)
+    """A rigid cluster's inter-marker distances must agree within this."""
+    doubt_sigmas: float = setting(1.5, gt=0)
+    """A labelling that another one beats by less than this (in σ, as a root sum of squares) is in doubt."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingConfig:
+    """``[tracking]``: how labelled markers are followed from frame to frame (:mod:`.identify.tracking`)."""
+    gate_mm: float = setting(25.0, gt=0)
+    """A marker predicted by its segment takes a point within this of the prediction (plus twice the spread of its
+    deviation from the segment's rigid geometry)."""
+    coast_gate_mm: float = setting(40.0, gt=0)
+    """A marker predicted from its own motion takes a point within this (plus ``coast_growth_mm`` per frame
+    unseen)."""
+    coast_growth_mm: float = setting(5.0, ge=0)
+    coast_frames: int = setting(10, ge=0)
+    """A marker unseen for longer than this, and not on a tracked segment, is no longer predicted."""
+    rigid_mm: float = setting(10.0, gt=0)
+    """A marker must lie within this of its segment's rigid fit; a re-identified one within this of its place."""
+    reacquire_mm: float = setting(400.0, gt=0)
+    """A lost segment is searched for among the points within this of its last position."""
+    track_frames: int = setting(10, ge=0)
+    """An unlabelled trajectory is kept (and predicted) for this many frames unseen."""
+
+
+@dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
     log: LogConfig = LogConfig()
@@ -432,3 +527,14 @@ class DaemonConfig:
     capture: CaptureConfig = CaptureConfig()
     pipeline: PipelineConfig = PipelineConfig()
     record: RecordConfig = RecordConfig()
+    detect: DetectConfig = DetectConfig()
+    correspond: CorrespondConfig = CorrespondConfig()
+    labelling: LabellingConfig = LabellingConfig()
+    tracking: TrackingConfig = TrackingConfig()
+
+    def __post_init__(self) -> None:
+        configured = [c.id for c in self.capture.cameras]
+        unknown = [cid for cid in self.detect.cameras if cid not in configured]
+        if unknown:
+            raise ValueError(f"detect.cameras.{unknown[0]}: no camera {unknown[0]!r} in capture.cameras "
+                             f"(configured: {', '.join(configured) or 'none'})")

@@ -40,13 +40,15 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from . import _blobscan, config
+from . import _blobscan
 from .calibration.cameras import Camera
-from .errors import CalibrationError
+from .config import CameraDetectConfig, DetectConfig, DetectorConfig
+from .errors import CalibrationError, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -54,24 +56,16 @@ _CENTROID_FLOATS = 5
 """float64 per centroid in :func:`_blobscan.detect`'s result (u, v, area, diameter, roundness), then one uint8
 (flags)."""
 
+MASK_WHITE = 128
+"""A mask file's pixels this bright or brighter are ignored (:func:`read_mask`)."""
+
+
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
     EDGE = 1
     """The blob touches the image border: it may be cut, and its centroid biased inwards."""
     SPLIT = 2
     """One of two centroids split from a merged blob: less accurate than an isolated marker."""
-
-
-@dataclasses.dataclass(frozen=True)
-class DetectorConfig:
-    threshold_dn: int = config.setting(40, ge=1, le=254)
-    """Pixels brighter than this belong to a marker; they weigh their brightness above it."""
-    min_diameter_px: float = config.setting(2.0, gt=0)
-    max_diameter_px: float = config.setting(40.0, gt=0)
-    min_roundness: float = config.setting(0.7, ge=0, le=1)
-    """A blob rounder than this (√(λ₂/λ₁)) is one marker; below it, one of two merged markers is assumed."""
-    min_split_roundness: float = config.setting(0.3, ge=0, le=1)
-    """A blob less round than this is neither one marker nor two: it is dropped (a streak, a cable)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,8 +95,9 @@ class Detector:
     """The detection stage of one camera: ``process(frame) -> Centroids``.
 
     ``camera`` (its calibration) undistorts the centroids; without one they are passed on as observed. ``mask`` is an
-    ``(H, W)`` bool array, True where static reflections are to be ignored (see :func:`reflection_mask`). A detector
-    keeps nothing from frame to frame: threads may share one."""
+    ``(H, W)`` bool array, True where static reflections are to be ignored (see :func:`reflection_mask`, and
+    :func:`read_mask` for a mask file). :meth:`configured` makes a camera's detector as the daemon's config sets it.
+    A detector keeps nothing from frame to frame: threads may share one."""
 
     def __init__(self, settings: DetectorConfig = DetectorConfig(), *, camera: Camera | None = None,
                  mask: np.ndarray | None = None):
@@ -110,6 +105,18 @@ class Detector:
         self.camera = camera
         self.mask = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
         self._keep = None if mask is None else (~self.mask).view(np.uint8)
+
+    @classmethod
+    def configured(cls, detect: DetectConfig, camera: Camera) -> Detector:
+        """The detector of ``camera`` (its calibration) as ``[detect]`` sets it: the settings there, but those
+        ``[detect.cameras.<camera id>]`` sets, and the mask file named there. ConfigError for a mask file that
+        cannot be read or is not of the camera's resolution."""
+        own = detect.cameras.get(camera.id, CameraDetectConfig())
+        settings = DetectorConfig(**{f.name: getattr(detect, f.name) if getattr(own, f.name) is None
+                                     else getattr(own, f.name) for f in dataclasses.fields(DetectorConfig)})
+        mask = None if own.mask is None else read_mask(own.mask, camera.resolution,
+                                                       key=f"detect.cameras.{camera.id}.mask")
+        return cls(settings, camera=camera, mask=mask)
 
     def process(self, frame) -> Centroids:
         """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
@@ -143,6 +150,23 @@ def centroid_views(found: bytes) -> tuple[np.ndarray, ...]:
     fields = np.frombuffer(found, np.float64, _CENTROID_FLOATS * n)
     return (fields[:2 * n].reshape(n, 2), fields[2 * n:3 * n], fields[3 * n:4 * n], fields[4 * n:],
             np.frombuffer(found, np.uint8, n, fields.nbytes))
+
+
+def read_mask(path: str, resolution: tuple[int, int], *, key: str) -> np.ndarray:
+    """The mask in the image file at ``path`` (PNG, grey or colour, read as 8-bit grey), ``(H, W)`` bool, True where
+    it is white (:data:`MASK_WHITE` or brighter), for a camera of ``resolution`` ``(W, H)`` px. ConfigError naming the config ``key`` and the
+    file when it cannot be read, is not an image or has another size."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{key}: cannot read {path}: {e.strerror}") from e
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise ConfigError(f"{key}: {path} is not an image (expected a PNG file, white where to ignore)")
+    if image.shape[::-1] != tuple(resolution):
+        raise ConfigError(f"{key}: {path} is {image.shape[1]}×{image.shape[0]} px, expected the camera's "
+                          f"{resolution[0]}×{resolution[1]}")
+    return image >= MASK_WHITE
 
 
 def reflection_mask(frames: list[np.ndarray], *, threshold_dn: int = 40, grow_px: int = 3) -> np.ndarray:

@@ -16,6 +16,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from . import messages
 from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
+from .config import CorrespondConfig, LabellingConfig, TrackingConfig
 from .errors import CalibrationError
 from .identify.pipeline import MarkerPipeline
 from .identify.tracking import LabelledMarkers
@@ -48,16 +49,21 @@ def messages_of(result: Result, counters: Mapping[str, CameraSyncStats], *, mode
 
 class Processor:
     """``process(frame_set) -> Result``. ``calibration`` must list the cameras in the frame sets' order;
-    ``min_markers`` is the tracking markers a segment needs in a frame (``model.min_tracking_markers``).
+    ``min_markers`` is the tracking markers a segment needs in a frame (``model.min_tracking_markers``);
+    ``correspond``, ``labelling`` and ``tracking`` set the stages of :class:`~.identify.pipeline.MarkerPipeline`
+    (the config's sections of those names).
 
     Markers are labelled once the static pose has been (:meth:`start`); until then they are tracked unlabelled."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 min_markers: int = 3):
+                 min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
+                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig()):
         self.calibration = calibration
         self.markerset = markerset
         self.min_markers = min_markers
-        self.pipeline = MarkerPipeline(calibration, markerset, subject=subject)
+        self.stages = {"correspond": correspond, "labelling": labelling, "tracking": tracking}
+        """The settings of the pipeline's stages, as :class:`~.identify.pipeline.MarkerPipeline` takes them."""
+        self.pipeline = self._pipeline(calibration, subject)
         self.model = self._model(subject)
         self.labelled = False
         """Whether the static pose has been labelled (so that there are labels to track)."""
@@ -65,6 +71,9 @@ class Processor:
     @property
     def subject(self) -> Subject | None:
         return self.pipeline.subject
+
+    def _pipeline(self, calibration: Calibration, subject: Subject | None) -> MarkerPipeline:
+        return MarkerPipeline(calibration, self.markerset, subject=subject, **self.stages)
 
     def _model(self, subject: Subject | None) -> SegmentModel | None:
         return None if subject is None else SegmentModel(self.markerset, subject, min_markers=self.min_markers)
@@ -86,7 +95,7 @@ class Processor:
         the markers in doubt) leaves the processor as it was."""
         if not frame_sets:
             raise CalibrationError("static pose: no frame sets captured")
-        pipeline = MarkerPipeline(self.calibration, self.markerset, subject=self.subject)
+        pipeline = self._pipeline(self.calibration, self.subject)
         uv = [fs.uv_px() for fs in frame_sets]
         if calibrate or self.subject is None:
             subject = pipeline.calibrate_static(uv, static=static)
@@ -104,7 +113,7 @@ class Processor:
             raise CalibrationError(f"the new calibration's cameras ({', '.join(calibration.ids)}) are not the "
                                    f"running ones ({', '.join(self.calibration.ids)})")
         model = self._model(subject)
-        pipeline = MarkerPipeline(calibration, self.markerset, subject=subject)
+        pipeline = self._pipeline(calibration, subject)
         if self.labelled:
             pipeline.tracker.start(self.pipeline.tracker.position, subject)
         self.pipeline, self.calibration, self.model = pipeline, calibration, model

@@ -44,7 +44,7 @@ from . import log as logs
 from . import messages, realtime, worker
 from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
-from .config import PublishConfig
+from .config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
 from .detect import Centroids
 from .errors import MocapError
 from .model.markerset import MarkerSet
@@ -88,9 +88,10 @@ class Processed(NamedTuple):
 
 
 class ProcessWorker:
-    """A :class:`~mocapd.daemon.process.Processor` of ``calibration``, ``markerset``, ``subject`` and
-    ``min_markers``, and a :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process
-    (under SCHED_FIFO at ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
+    """A :class:`~mocapd.daemon.process.Processor` of ``calibration``, ``markerset``, ``subject``, ``min_markers``
+    and the stages' settings ``correspond``, ``labelling`` and ``tracking``, and a
+    :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO at
+    ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
     :attr:`subject`, :attr:`labelled` and :attr:`static_missing` mirror the worker's, :attr:`published` its
     publisher's counters as of the last answer. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
     CPU time spent on the calls so far (µs). A binding that fails is the ConfigError of
@@ -101,7 +102,9 @@ class ProcessWorker:
     thread)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 min_markers: int = 3, publish: PublishConfig, realtime_priority: int = 0):
+                 min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
+                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
+                 publish: PublishConfig, realtime_priority: int = 0):
         self._process, self._link = worker.spawn(__name__)
         self.budget_bytes = 0
         """The bytes of frame sets not answered yet that the link may hold, each counted with
@@ -129,7 +132,9 @@ class ProcessWorker:
                 self.budget_bytes = end.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
             finally:
                 end.detach()                        # the link keeps the descriptor
-            self._link.send((calibration, markerset, subject, min_markers, publish, realtime_priority,
+            self._link.send(((calibration, markerset), {"subject": subject, "min_markers": min_markers,
+                                                        "correspond": correspond, "labelling": labelling,
+                                                        "tracking": tracking}, publish, realtime_priority,
                              logging.getLevelName(logging.getLogger().getEffectiveLevel())))
             worker.started(self._link, NAME)
             self._reader = threading.Thread(target=self._read, args=(self._link,), name="processing-answers",
@@ -355,14 +360,14 @@ REQUESTS = frozenset({"messages", "capture_static", "replace", "publish", "descr
 
 
 def _serve(link) -> None:
-    """The worker: a Processor and a Publisher of what the first message gives (with the daemon's log level),
-    answering ``(request, args)`` with ``(ok, value, cpu_us, (sent, dropped))`` until told to stop (None) or the link
-    closes; between requests, the description is re-sent when due."""
-    calibration, markerset, subject, min_markers, publish, priority, level = link.recv()
+    """The worker: a Processor and a Publisher of what the first message gives (the Processor's arguments, the
+    publisher's settings, the priority and the daemon's log level), answering ``(request, args)`` with ``(ok, value,
+    cpu_us, (sent, dropped))`` until told to stop (None) or the link closes; between requests, the description is
+    re-sent when due."""
+    args, kwargs, publish, priority, level = link.recv()
     logs.configure(level)
     realtime.use(priority, who=NAME)                # before the publisher's socket starts libzmq's threads
-    served = worker.set_up(link, lambda: _Worker(Processor(calibration, markerset, subject=subject,
-                                                           min_markers=min_markers), Publisher(publish)))
+    served = worker.set_up(link, lambda: _Worker(Processor(*args, **kwargs), Publisher(publish)))
     if served is None:
         return
     try:

@@ -1,11 +1,13 @@
 """Typed TOML config: every bad key, type and value is named with the file, key path and expectation."""
 
 import dataclasses
+import logging
 from typing import Literal
 
 import pytest
 
-from mocapd.daemon import config
+from config_support import CAMERA, leaves
+from mocapd.daemon import cli, config, replay, run
 from mocapd.daemon.config import DaemonConfig, load, loads
 from mocapd.daemon.errors import ConfigError, MocapError
 
@@ -99,8 +101,8 @@ def test_example_config_is_valid():
 def test_example_config_shows_the_defaults_of_the_daemon_sections():
     from conftest import ROOT
     cfg = load(DaemonConfig, ROOT / "systemd" / "mocapd.toml")
-    assert (cfg.sync, cfg.publish, cfg.control) == (DaemonConfig().sync, DaemonConfig().publish,
-                                                     DaemonConfig().control)
+    sections = ("sync", "publish", "control", "detect", "correspond", "labelling", "tracking")
+    assert [getattr(cfg, s) for s in sections] == [getattr(DaemonConfig(), s) for s in sections]
 
 
 @pytest.mark.parametrize("text, message", [
@@ -115,6 +117,13 @@ def test_example_config_shows_the_defaults_of_the_daemon_sections():
     ('[pipeline]\nrealtime_priority = 1', "pipeline: realtime_priority = 1: expected 0 .* or 2–99"),
     ('[pipeline]\nrealtime_priority = 100', "pipeline.realtime_priority: expected an integer >= 0 and <= 99"),
     ('[pipeline]\ncpu_latency_us = -1', "pipeline.cpu_latency_us: expected an integer >= 0 and <= 100000, got -1"),
+    ('[detect]\nthreshold_dn = 0', "detect.threshold_dn: expected an integer >= 1 and <= 254, got 0"),
+    ('[detect]\nmask = "m.png"', "detect.mask: unknown key"),                   # a mask is one camera's
+    ('[detect.cameras.cam0]\nmin_roundness = 1.5', "detect.cameras.cam0.min_roundness: expected a number >= 0 and <= 1"),
+    ('[correspond]\nepipolar_px = 0', "correspond.epipolar_px: expected a number > 0, got 0"),
+    ('[correspond]\nrefine_steps = 0.5', "correspond.refine_steps: expected an integer, got 0.5"),
+    ('[labelling]\ndoubt_sigma = 2', r"labelling.doubt_sigma: unknown key \(did you mean 'doubt_sigmas'\?\)"),
+    ('[tracking]\ncoast_frames = -1', "tracking.coast_frames: expected an integer >= 0, got -1"),
 ])
 def test_daemon_sections_name_their_bad_keys(text, message):
     with pytest.raises(ConfigError, match=message):
@@ -125,7 +134,51 @@ def test_every_daemon_key_is_documented_and_in_the_example():
     from conftest import ROOT
     doc = (ROOT / "docs" / "configuration.md").read_text()
     example = (ROOT / "systemd" / "mocapd.toml").read_text()
-    for section in dataclasses.fields(DaemonConfig):
-        for key in dataclasses.fields(getattr(DaemonConfig(), section.name)):
-            assert f"`{section.name}.{key.name}`" in doc, f"{section.name}.{key.name} not in configuration.md"
-            assert f"{key.name} =" in example, f"{section.name}.{key.name} not in systemd/mocapd.toml"
+    for path, _, name in leaves(DaemonConfig):
+        documented = path.split("[]")[0]                                   # an array of tables has one row
+        assert f"`{documented}`" in doc, f"{documented} not in configuration.md"
+        assert f"{name} =" in example, f"{path} not in systemd/mocapd.toml"
+        if CAMERA in path:                                                 # shown as a table of its own
+            assert f"[{path.split(CAMERA)[0]}" in example, f"{path}: no such table in systemd/mocapd.toml"
+
+
+def test_detect_takes_tables_of_the_configured_cameras_only():
+    cameras = '[[capture.cameras]]\nid = "left"\nurl = "sim://cam0"\n[[capture.cameras]]\nid = "right"\nurl = "x://"\n'
+    cfg = loads(DaemonConfig, cameras + '[detect]\nthreshold_dn = 50\n[detect.cameras.left]\nthreshold_dn = 60\n'
+                                        'mask = "left.png"\n', source="mocapd.toml")
+    assert cfg.detect.threshold_dn == 50 and set(cfg.detect.cameras) == {"left"}
+    assert cfg.detect.cameras["left"] == config.CameraDetectConfig(threshold_dn=60, mask="left.png")
+    assert loads(DaemonConfig, config.dumps(cfg), source="again") == cfg
+    with pytest.raises(ConfigError, match=r"^mocapd.toml: top level: detect.cameras.centre: no camera 'centre' in "
+                                          r"capture.cameras \(configured: left, right\)$"):
+        loads(DaemonConfig, cameras + "[detect.cameras.centre]\nthreshold_dn = 60\n", source="mocapd.toml")
+    with pytest.raises(ConfigError, match=r"mocapd.toml: detect.cameras.left.threshold_dn: expected an integer >= 1 "
+                                          r"and <= 254, got 255"):
+        loads(DaemonConfig, cameras + "[detect.cameras.left]\nthreshold_dn = 255\n", source="mocapd.toml")
+
+
+@pytest.fixture
+def root_logging():
+    """The root logger's handlers and level put back after the test (the entry point sets them)."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield root
+    root.handlers[:], root.level = handlers, level
+
+
+@pytest.mark.parametrize("command, module, function", [(["run"], run, "_run"), (["replay", "session"], replay, "_replay")])
+def test_the_log_level_is_the_configs_unless_the_command_line_gives_one(tmp_path, monkeypatch, root_logging, capsys,
+                                                                        command, module, function):
+    levels = []
+    monkeypatch.setattr(module, function, lambda args: levels.append(root_logging.level) or 0)
+    path = tmp_path / "mocapd.toml"
+    path.write_text('[log]\nlevel = "WARNING"\n')
+    assert cli.main([*command, "--config", str(path)]) == 0
+    assert cli.main(["--log-level", "DEBUG", *command, "--config", str(path)]) == 0
+    assert cli.main(["--log-level", "ERROR", *command]) == 0
+    assert cli.main(command) == 0
+    assert levels == [logging.WARNING, logging.DEBUG, logging.ERROR, logging.INFO]
+    path.write_text('[log]\nlevel = "LOUD"\n')
+    assert cli.main([*command, "--config", str(path)]) == 1 and levels == levels[:4]
+    assert "mocapd.toml: log.level: expected one of 'DEBUG', 'INFO', 'WARNING', 'ERROR', got 'LOUD'" in \
+        capsys.readouterr().err

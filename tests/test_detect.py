@@ -3,13 +3,17 @@ threads; the one call in C against the former numpy classification of the pass's
 
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
 from mocapd.daemon import _blobscan
+from mocapd.daemon import config
 from mocapd.daemon.calibration.cameras import look_at
+from mocapd.daemon.config import DaemonConfig
 from mocapd.daemon.detect import Detector, DetectorConfig, Flag, reflection_mask
+from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.drivers.camera import Frame, FrameStatus
 from mocapd.sim import rig
 from mocapd.sim.render import SpotRenderer
@@ -89,6 +93,54 @@ def test_a_masked_reflection_is_ignored_and_a_marker_next_to_it_still_found():
     masked = Detector(mask=mask).blobs(image)[0]
     assert len(unmasked) == 2 and len(masked) == 1
     assert np.linalg.norm(masked[0] - marker[1]) < 1.0
+
+
+def two_cameras(detect: str) -> tuple[DaemonConfig, list]:
+    """A config of cameras ``left`` and ``right`` with ``detect`` (TOML text, from ``[detect]`` on), and the two
+    cameras' calibrations (320×240 px)."""
+    cfg = config.loads(DaemonConfig, '[[capture.cameras]]\nid = "left"\nurl = "sim://cam0"\n'
+                                     '[[capture.cameras]]\nid = "right"\nurl = "sim://cam1"\n' + detect, source="t.toml")
+    return cfg, [look_at(cid, (320, 240), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=300.0)
+                 for cid in ("left", "right")]
+
+
+SPOTS = np.array([[60.5, 120.5], [160.5, 120.5], [260.5, 120.5]])
+"""A dim marker (peak 120 DN), then two bright ones (220 DN), 100 px apart in a 320×240 image."""
+
+
+def test_each_camera_detects_with_the_detect_section_and_its_own_table_and_mask(tmp_path):
+    mask = np.zeros((240, 320), np.uint8)
+    mask[100:141, 140:181] = 255                                                 # over the middle marker
+    cv2.imwrite(str(tmp_path / "left.png"), mask)
+    cfg, (left, right) = two_cameras(f'[detect]\nthreshold_dn = 50\nmax_diameter_px = 30.0\n'
+                                     f'[detect.cameras.left]\nthreshold_dn = 150\nmask = "{tmp_path / "left.png"}"\n')
+    image = SpotRenderer((320, 240)).render(SPOTS, np.full(3, 8.0), np.array([120.0, 220.0, 220.0]), noise=False)
+    found = {}
+    for camera in (left, right):
+        detector = Detector.configured(cfg.detect, camera)
+        found[camera.id] = detector.process(Frame(camera.id, 0, 0, 0, 0, FrameStatus.OK, image)).raw_px
+        assert detector.camera is camera
+    assert Detector.configured(cfg.detect, right).settings == DetectorConfig(threshold_dn=50, max_diameter_px=30.0)
+    assert Detector.configured(cfg.detect, right).mask is None
+    assert Detector.configured(cfg.detect, left).settings == DetectorConfig(threshold_dn=150, max_diameter_px=30.0)
+    np.testing.assert_allclose(found["right"], SPOTS, atol=0.1)                  # all three
+    np.testing.assert_allclose(found["left"], SPOTS[2:], atol=0.1)               # not the dim one, nor the masked one
+
+
+@pytest.mark.parametrize("write, message", [
+    (lambda path: cv2.imwrite(str(path), np.zeros((100, 100), np.uint8)),
+     "is 100×100 px, expected the camera's 320×240"),
+    (lambda path: path.write_text("not an image"), "is not an image (expected a PNG file"),
+    (lambda path: None, ": No such file or directory"),
+])
+def test_a_mask_file_that_is_unreadable_or_of_another_size_is_a_config_error_naming_key_and_file(tmp_path, write,
+                                                                                                 message):
+    path = tmp_path / "right.png"
+    write(path)
+    cfg, (_, right) = two_cameras(f'[detect.cameras.right]\nmask = "{path}"\n')
+    with pytest.raises(ConfigError, match="^detect.cameras.right.mask: ") as e:
+        Detector.configured(cfg.detect, right)
+    assert str(path) in str(e.value) and message in str(e.value) and isinstance(e.value, MocapError)
 
 
 def test_centroids_are_undistorted_with_the_calibration():

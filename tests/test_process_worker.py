@@ -17,7 +17,7 @@ import zmq
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.detect import Centroids
-from mocapd.daemon.config import PublishConfig
+from mocapd.daemon.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
 from mocapd.daemon.errors import CalibrationError, ConfigError
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.process import Processor, messages_of
@@ -90,6 +90,52 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     finally:
         sub.close()
         ctx.term()
+        remote.close()
+
+
+def _bodies(made: list[list[bytes]]) -> list[dict]:
+    """The messages ``made`` as JSON, without the time each was made."""
+    bodies = [json.loads(body) for _, body in made]
+    for body in bodies:
+        body.pop("t_publish_ns")
+    return bodies
+
+
+def processed_locally(cal, markerset, sets: list[FrameSet], counters, **settings) -> tuple[object, list[dict]]:
+    """What a Processor of ``settings`` makes of ``sets`` as the worker does: the first ten processed, then the
+    static pose labelled from them (the subject's segments, or the text of the error), and the messages of the
+    others (:func:`_bodies`)."""
+    local = Processor(cal, markerset, **settings)
+    for fs in sets[:10]:
+        local.process(fs)
+    try:
+        static = tuple(local.start(sets[:10], calibrate=True).segments)
+    except CalibrationError as e:
+        static = str(e)
+    return static, _bodies([m for fs in sets[10:] for m in messages_of(local.process(fs), counters, mode="live",
+                                                                        recording=True)])
+
+
+@pytest.mark.parametrize("settings", [{"correspond": CorrespondConfig(refine_steps=0)},
+                                      {"labelling": LabellingConfig(doubt_sigmas=50.0)},
+                                      {"tracking": TrackingConfig(gate_mm=0.5, coast_gate_mm=0.5)}],
+                         ids=["correspond", "labelling", "tracking"])
+def test_the_stages_settings_reach_the_workers_processor(world, settings):
+    cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
+    sets = [frame_set(world, k) for k in range(10)] + [frame_set(world, k) for k in range(150, 156)]  # then walking
+    counters = {cid: CameraSyncStats() for cid in cal.ids}
+    want = processed_locally(cal, markerset, sets, counters, **settings)
+    assert want != processed_locally(cal, markerset, sets, counters)          # the setting makes a difference here
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT, **settings)
+    try:
+        remote.capture_static(10, calibrate=True, retry=False)
+        for fs in sets:
+            assert remote.submit(fs, counters, mode="live", recording=True, wait=True)
+        processed = [remote.collect() for _ in sets]
+        labelled = processed[9].static.labelled
+        static = str(labelled) if isinstance(labelled, Exception) else tuple(labelled[0].segments)
+        assert (static, _bodies([m for p in processed[10:] for m in p.messages])) == want
+    finally:
         remote.close()
 
 

@@ -32,7 +32,7 @@ import logging
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .. import config
+from ..config import LabellingConfig
 from ..errors import CalibrationError
 from ..model.markerset import MarkerSet
 from . import atlas
@@ -46,18 +46,6 @@ ROUNDS = 3
 """Rounds of each fitting stage."""
 _UNMATCHED = 1e12
 """Assignment cost of a pair beyond the gate (such pairs are then dropped)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class LabellingConfig:
-    gate_mm: float = config.setting(150.0, gt=0)
-    """In the whole-body stage, a template marker matches points within this (of the reference subject's size)."""
-    gate_sigmas: float = config.setting(3.0, gt=0)
-    """After the segments are fitted, a marker matches a point within this many σ of its place."""
-    cluster_mm: float = config.setting(8.0, gt=0)
-    """A rigid cluster's inter-marker distances must agree within this."""
-    doubt_sigmas: float = config.setting(1.5, gt=0)
-    """A labelling that another one beats by less than this (in σ, as a root sum of squares) is in doubt."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -13,11 +13,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..calibration.calfile import Calibration
+from ..config import CorrespondConfig, LabellingConfig, TrackingConfig
 from ..model.markerset import MarkerSet
 from ..model.subject import Subject, calibrate
-from ..reconstruct.correspond import CorrespondConfig, Reconstructor
-from .labelling import LabellingConfig, StaticLabeller, StaticLabels
-from .tracking import LabelledMarkers, Tracker, TrackingConfig
+from ..reconstruct.correspond import Reconstructor
+from .labelling import StaticLabeller, StaticLabels
+from .tracking import LabelledMarkers, Tracker
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ import logging
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .. import config
+from ..config import TrackingConfig
 from ..model.markerset import MarkerSet
 from ..model.rigid import Pose
 from ..model.subject import Subject
@@ -68,25 +68,6 @@ cluster's): three agree with some triple of unrelated points too often (ten stra
 it a false pose)."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
-
-
-@dataclasses.dataclass(frozen=True)
-class TrackingConfig:
-    gate_mm: float = config.setting(25.0, gt=0)
-    """A marker predicted by its segment takes a point within this of the prediction (plus twice the spread of its
-    deviation from the segment's rigid geometry)."""
-    coast_gate_mm: float = config.setting(40.0, gt=0)
-    """A marker predicted from its own motion takes a point within this (plus ``coast_growth_mm`` per frame
-    unseen)."""
-    coast_growth_mm: float = config.setting(5.0, ge=0)
-    coast_frames: int = config.setting(10, ge=0)
-    """A marker unseen for longer than this, and not on a tracked segment, is no longer predicted."""
-    rigid_mm: float = config.setting(10.0, gt=0)
-    """A marker must lie within this of its segment's rigid fit; a re-identified one within this of its place."""
-    reacquire_mm: float = config.setting(400.0, gt=0)
-    """A lost segment is searched for among the points within this of its last position."""
-    track_frames: int = config.setting(10, ge=0)
-    """An unlabelled trajectory is kept (and predicted) for this many frames unseen."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

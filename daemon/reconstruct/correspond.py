@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import config
+from ..config import CorrespondConfig
 from ..errors import CalibrationError
 from . import _claim
 from .triangulate import Triangulator
@@ -66,27 +66,6 @@ _FAR = 1e9
 """A coordinate (px) for what may not match: its squared distance to anything real is huge."""
 MAX_ROUNDS = 8
 """Rounds of hypothesis selection (each accepts every local winner; two or three usually settle a frame)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class CorrespondConfig:
-    epipolar_px: float = config.setting(2.0, gt=0)
-    """Two centroids of two cameras may be one marker when each lies within this of the other's epipolar line."""
-    reprojection_px: float = config.setting(2.0, gt=0)
-    """A ray belongs to a point when the point projects within this of the ray's centroid."""
-    prediction_px: float = config.setting(10.0, gt=0)
-    """A prediction without a gate of its own claims the nearest centroid within this."""
-    separation_mm: float = config.setting(10.0, gt=0)
-    """Two points closer than this are one marker (markers are bigger than this)."""
-    outlier_factor: float = config.setting(10.0, gt=0)
-    """A ray whose reprojection error exceeds this many times the median RMS residual of the frame's points is
-    dropped (a ray of another marker, or of two merged ones, that passed within ``reprojection_px``)."""
-    border_px: float = config.setting(4.0, ge=0)
-    """A camera should see a point that projects this far inside its image, or further."""
-    refine_steps: int = config.setting(1, ge=0)
-    """Gauss–Newton steps of the maximum-likelihood refinement of the points (:mod:`.triangulate`), from the linear
-    solution: with sub-pixel noise one step lands within 1e-6 mm of where more would. 0: the linear DLT, cheaper,
-    which weighs each camera by the point's depth (docs/reconstruction.md compares them)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
