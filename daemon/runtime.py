@@ -249,7 +249,7 @@ class Runtime:
         self.frame_sets: queue.Queue[tuple[FrameSet, Recorder | None]] = queue.Queue(config.pipeline.frame_sets)
         """The frame sets submitted to the processing worker, for the processing thread, each with the recorder it
         was submitted for (the one recording then)."""
-        self.cameras = [_CameraThread(cam, cid, Detector(camera=calibration.camera(cid)), self)
+        self.cameras = [_CameraThread(cam, cid, Detector.configured(config.detect, calibration.camera(cid)), self)
                         for cam, cid in zip(cameras, self.camera_ids)]
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
@@ -257,7 +257,9 @@ class Runtime:
         attach(self.control, self)
         try:
             self.processor = ProcessWorker(calibration, markerset, subject=subject,
-                                           min_markers=config.model.min_tracking_markers, publish=config.publish,
+                                           min_markers=config.model.min_tracking_markers,
+                                           correspond=config.correspond, labelling=config.labelling,
+                                           tracking=config.tracking, publish=config.publish,
                                            realtime_priority=config.pipeline.realtime_priority)
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
@@ -416,15 +418,15 @@ class Runtime:
 
     def _wait_room(self, into: queue.Queue, item: object) -> bool:
         """Put ``item`` in ``into`` once there is room; False when the daemon stops first."""
-                into.put(item, timeout=TICK_S)
-                return True
         while not self.stopping.is_set():
             try:
+                into.put(item, timeout=TICK_S)
+                return True
             except queue.Full:
                 continue
+        return False
 
     def _forward_pulses(self) -> None:
-        return False
         while not self.stopping.is_set():
             try:
                 pulse = self._pulse_stream.get(timeout_s=TICK_S)
@@ -449,10 +451,10 @@ class Runtime:
                 (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
                 if item.ended:
                     ended.add(item.camera_id)
-            if isinstance(item, Pulse):
-                self._counts["pulses"] += 1
                 item = None
             started_ns = time.thread_time_ns()
+            if isinstance(item, Pulse):
+                self._counts["pulses"] += 1
                 recorder = self.recorder
                 if recorder is not None:
                     recorder.add_pulse(item)
@@ -465,10 +467,10 @@ class Runtime:
                 self._put(END)
                 return
 
-    def _feed(self) -> None:
-        """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
     # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
 
+    def _feed(self) -> None:
+        """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
         are processed; none is dropped. When they are all out, :data:`END` follows."""
         start_ns, first_ns, sent = time.monotonic_ns(), None, 0
         raw = _RawFrames(self.replay, self.calibration) if self.redetect else None
