@@ -118,7 +118,7 @@ def read_trial(path: str | Path) -> Trial:
 
 
 def write_trial(trial: Trial, path: str | Path, *, angles: Mapping[str, np.ndarray] | None = None) -> None:
-    """Write ``trial`` as TRC or C3D, by the suffix of ``path``. Gaps: empty fields in TRC, residual −1 in C3D.
+    """Write ``trial`` as TRC or C3D, by the suffix of ``path``. Gaps: ``nan`` in TRC, residual −1 in C3D.
     ``angles`` (C3D only): name → ``(F, 3)`` degrees (NaN for gaps), written after the markers as points that
     ``POINT:ANGLES`` lists, as Plug-in Gait does (and :func:`read_trial` leaves out)."""
     path = Path(path)
@@ -210,7 +210,7 @@ def _write_trc(trial: Trial, path: Path) -> None:
     flat = trial.markers.reshape(trial.n_frames, 3 * m)
     body = []
     for frame, t, row in zip(trial.frame_numbers, trial.times_s, flat):
-        values = "\t".join("" if np.isnan(v) else f"{v:.5f}" for v in row)
+        values = "\t".join(f"{v:.5f}" for v in row)      # a gap is "nan", as OpenSim writes it
         body.append(f"{frame}\t{t:.6f}\t{values}")
     try:
         path.write_text("\n".join(head + body) + "\n", encoding="utf-8")
