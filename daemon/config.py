@@ -535,6 +535,6 @@ class DaemonConfig:
     def __post_init__(self) -> None:
         configured = [c.id for c in self.capture.cameras]
         unknown = [cid for cid in self.detect.cameras if cid not in configured]
-        if unknown:
+        if configured and unknown:              # none configured: the simulator's (mocapd run --sim) are checked there
             raise ValueError(f"detect.cameras.{unknown[0]}: no camera {unknown[0]!r} in capture.cameras "
                              f"(configured: {', '.join(configured) or 'none'})")

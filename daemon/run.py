@@ -75,6 +75,11 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
         frame_buffers=SIM_FRAME_BUFFERS, render_processes=SIM_RENDER_PROCESSES,
         walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
     world = SimWorld(spec, realtime=True, idle_workers=realtime.permitted(base.pipeline.realtime_priority))
+    unknown = [cid for cid in base.detect.cameras if cid not in [c.id for c in world.cameras]]
+    if unknown:
+        world.close()
+        raise ConfigError(f"detect.cameras.{unknown[0]}: the simulator has no camera {unknown[0]!r} (it has "
+                          f"{', '.join(c.id for c in world.cameras)})")
     install(world)
     capture = dataclasses.replace(
         base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),

@@ -53,7 +53,7 @@ from . import messages, realtime
 from .assemble import CameraSyncStats, FrameSet, make_assembler
 from .calibration import calfile, live
 from .calibration.calfile import Calibration
-from .config import DaemonConfig, dumps
+from .config import DaemonConfig, DetectConfig, dumps
 from .control import ControlServer, attach
 from .detect import Centroids, Detector
 from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
@@ -473,7 +473,7 @@ class Runtime:
         """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
         are processed; none is dropped. When they are all out, :data:`END` follows."""
         start_ns, first_ns, sent = time.monotonic_ns(), None, 0
-        raw = _RawFrames(self.replay, self.calibration) if self.redetect else None
+        raw = _RawFrames(self.replay, self.calibration, self.config.detect) if self.redetect else None
         for frame_set, record in self.replay.frame_sets():
             if raw is not None:
                 frame_set = raw.redetected(frame_set)
@@ -820,12 +820,13 @@ class Runtime:
 
 
 class _RawFrames:
-    """A session's raw frames, read along with its frame sets (in frame-id order per camera), and detected again."""
+    """A session's raw frames, read along with its frame sets (in frame-id order per camera), and detected again as
+    ``detect`` (the session's ``[detect]``) has it."""
 
-    def __init__(self, session: SessionReader, calibration: Calibration):
+    def __init__(self, session: SessionReader, calibration: Calibration, detect: DetectConfig):
         self._frames = {cid: session.raw_frames(cid) for cid in session.raw_cameras()}
         self._next: dict[str, RawFrame | None] = {cid: next(it, None) for cid, it in self._frames.items()}
-        self._detectors = {cid: Detector(camera=calibration.camera(cid)) for cid in self._frames}
+        self._detectors = {cid: Detector.configured(detect, calibration.camera(cid)) for cid in self._frames}
 
     def _frame(self, camera_id: str, frame_id: int) -> RawFrame | None:
         if camera_id not in self._frames:

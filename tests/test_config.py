@@ -182,3 +182,19 @@ def test_the_log_level_is_the_configs_unless_the_command_line_gives_one(tmp_path
     assert cli.main([*command, "--config", str(path)]) == 1 and levels == levels[:4]
     assert "mocapd.toml: log.level: expected one of 'DEBUG', 'INFO', 'WARNING', 'ERROR', got 'LOUD'" in \
         capsys.readouterr().err
+
+
+def test_the_simulators_cameras_take_detect_tables_by_their_ids():
+    """``mocapd run --sim`` with a config that names no cameras: its [detect.cameras.*] are the simulator's, checked
+    when the simulator is set up (a ConfigError, not a traceback)."""
+    from mocapd.daemon import run
+    from mocapd.sim import world as sim_world
+
+    cfg, world = run.sim_config(loads(DaemonConfig, "[detect.cameras.cam3]\nthreshold_dn = 60\n", source="sim.toml"))
+    try:
+        assert cfg.detect.cameras["cam3"].threshold_dn == 60 and "cam3" in [c.id for c in cfg.capture.cameras]
+    finally:
+        world.close()
+        sim_world.install(None)
+    with pytest.raises(ConfigError, match="detect.cameras.left: the simulator has no camera 'left'"):
+        run.sim_config(loads(DaemonConfig, "[detect.cameras.left]\nthreshold_dn = 60\n", source="sim.toml"))

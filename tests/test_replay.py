@@ -24,8 +24,9 @@ VARYING = ("t_publish_ns", "mode", "recording")
 
 def _record(tmp, *, seconds: float) -> SessionReader:
     """A session recorded from the start of a run of the simulator, with the raw frames of two cameras, every
-    third."""
-    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\nraw_cameras = ["cam1", "cam6"]\nraw_every = 3\n'
+    third, detected at a threshold of the lab's (which a re-detection must use too)."""
+    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\nraw_cameras = ["cam1", "cam6"]\nraw_every = 3\n' \
+        + "[detect]\nthreshold_dn = 55\n"
     daemon = DaemonProcess(tmp, scenario=SMALL, extra=extra)
     daemon.args += ["--record", "walk"]
     with daemon:
