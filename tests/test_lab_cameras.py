@@ -5,6 +5,7 @@ the V4L2 kernel stand-in all take part; every frame set it submits is kept and c
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import threading
 import time
@@ -14,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon_support import keep_frame_sets
+from daemon_support import SMALL, keep_frame_sets
 from mocapd.daemon import config, run
 from mocapd.daemon.calibration.calfile import Calibration, dumps
 from mocapd.daemon.calibration.cameras import Camera as CalibratedCamera
@@ -22,6 +23,8 @@ from mocapd.daemon.config import DaemonConfig
 from mocapd.daemon.errors import DeviceError
 from mocapd.daemon.runtime import Runtime
 from mocapd.drivers.registry import camera_for_url
+from mocapd.sim import world as sim_world
+from mocapd.sim.world import SimWorld, load_spec
 from zmq_support import LOOPBACK_ANY
 
 pytestmark = pytest.mark.slow
@@ -138,3 +141,37 @@ def test_a_camera_whose_frames_carry_another_name_is_refused_at_start(tmp_path):
                       run.load_markerset(cfg.model.markerset))
     with runtime, pytest.raises(DeviceError, match="its frames are named 'side', not 'front'"):
         runtime.start()
+
+
+def test_a_simulated_and_a_genicam_camera_under_the_labs_ids_in_hardware_sync_on_the_trigger_emulator(tmp_path):
+    """Hardware sync: the trigger board is the emulator on a pseudo-terminal, driven through the real host driver,
+    and wired to the simulated camera (named ``left`` here, not ``cam2``); Aravis's fake (``right``) exposes on its
+    trigger line, which the fake fires itself at the trigger's rate (no wire reaches it from the emulator, and
+    Aravis's GigE Vision fake takes no line trigger at all), so the pulse its frames are placed on is the
+    assembler's estimate."""
+    pytest.importorskip("gi", reason="PyGObject is not installed (pip install 'mocapd[aravis]')")
+    pytest.importorskip("mocapd.drivers.aravis", reason="Aravis 0.8 is not installed (gir1.2-aravis-0.8)")
+    size = (640, 512)
+    (tmp_path / "scenario.toml").write_text(SMALL)
+    world = SimWorld(dataclasses.replace(load_spec(tmp_path / "scenario.toml"), render_processes=0), realtime=True)
+    sim_world.install(world)
+    cameras = {"left": "sim://cam2", "right": f"aravis://Fake_1?roi=0,0,{size[0]},{size[1]}"}
+    cfg = lab_config(tmp_path, cameras, size)
+    cfg = dataclasses.replace(cfg, sync=dataclasses.replace(cfg.sync, mode="hardware", tolerance_us=0.5e6 / RATE_HZ),
+                              capture=dataclasses.replace(cfg.capture, trigger="sim-trigger://"))
+    try:
+        runtime = run.build(cfg)
+        kept = keep_frame_sets(runtime)
+        with runtime:
+            runtime.start()
+            runtime.cameras[1].camera.aravis_camera.get_device().get_fake_camera().set_trigger_frequency(RATE_HZ)
+            deadline = time.monotonic() + 30
+            while sum(fs.complete for fs in kept) < 2 * RATE_HZ and time.monotonic() < deadline:
+                time.sleep(0.05)
+            status = runtime.status()
+    finally:
+        world.close()
+        sim_world.install(None)
+    assert not runtime.failed and status.trigger is not None
+    check_named(kept, status, list(cameras))
+    assert sum(fs.complete for fs in kept) >= 2 * RATE_HZ and all(fs.index is not None for fs in kept)
