@@ -1,5 +1,6 @@
 """Shared test helpers: where the real public data lives, and skipping cleanly when it does not."""
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -15,3 +16,15 @@ def shared_file(relative: str) -> Path:
     if not path.exists():
         pytest.skip(f"shared data not present: {path}")
     return path
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_restored():
+    """A test that runs an entry point in this process (``cli.main``) points the root logger at the stderr pytest
+    captured for that test: put the root logger back afterwards, so that later tests do not log into a closed
+    stream."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)

@@ -628,13 +628,18 @@ def test_a_pool_lends_its_buffers_until_the_frames_are_released_whatever_the_con
     assert not any(np.array_equal(a, b) for a, b in zip(pixels, pixels[3:]))   # each frame its own noise
 
 
+def dry_warnings(caplog) -> list[str]:
+    """What the simulated cameras warned (the world's own log, of the trial it loads, is left out)."""
+    return [r.getMessage() for r in caplog.records if r.name == "mocapd.sim.camera"]
+
+
 def test_a_camera_whose_frames_hold_its_pool_warns_once_and_lends_again_once_they_are_released(caplog):
     w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1, resolution=(160, 120)), frame_buffers=2))
     with w.camera("cam0") as cam:
         stream = cam.frames(timeout_s=1.0)
         held = [next(stream) for _ in range(4)]
         assert cam.stats.dry_copies == 3
-        assert [r.getMessage() for r in caplog.records] == [
+        assert dry_warnings(caplog) == [
             "sim://cam0: its frames hold 1 of its 2 buffers: the next ones come as copies until frames are released"]
         held[0].release()                                          # the lent one: its buffer comes back ...
         for _ in range(3):
@@ -642,7 +647,7 @@ def test_a_camera_whose_frames_hold_its_pool_warns_once_and_lends_again_once_the
         assert cam.stats.dry_copies == 3                           # ... and is lent again, and again
         held.append(next(stream))
         next(stream).release()
-        assert cam.stats.dry_copies == 4 and len(caplog.records) == 2      # dry again: warned again
+        assert cam.stats.dry_copies == 4 and len(dry_warnings(caplog)) == 2      # dry again: warned again
 
 
 def test_boxes_add_patches_one_after_another_as_cv2_add_rounds_and_saturates():
