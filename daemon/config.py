@@ -22,6 +22,7 @@ import copyreg
 import dataclasses
 import difflib
 import math
+import re
 import tomllib
 import types
 import typing
@@ -276,8 +277,16 @@ def toml_value(value: Any) -> str:
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 
-def _key(key: str) -> str:
-    return key if key.replace("_", "").replace("-", "").isalnum() else toml_value(key)
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def toml_key(key: str) -> str:
+    """One TOML key: bare when TOML allows it (ASCII letters, digits, ``_`` and ``-``), else quoted, so that any
+    name (``R.ASIS``, ``V Sacral``, ``Ünterschenkel``) is one key and never a dotted path."""
+    return key if _BARE_KEY.fullmatch(key) else toml_value(key)
+
+
+_key = toml_key
 
 
 # --- the daemon's own configuration -------------------------------------------------------------------------------

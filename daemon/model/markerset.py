@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import logging
+import tomllib
 from pathlib import Path
 from typing import Literal, Mapping
 
@@ -224,10 +225,39 @@ def _source(name_or_path: str | Path) -> str:
 
 
 def loads_markerset(text: str, *, source: str) -> MarkerSet:
-    """Parse and check marker set TOML ``text``; ``source`` names it in errors."""
-    ms = config.loads(MarkerSet, text, source=source)
+    """Parse and check marker set TOML ``text``; ``source`` names it in errors. A marker's name is data: quoted
+    (``[markers."R.ASIS"]``) or not (``[markers.R.ASIS]``, which TOML reads as a table in a table), a dotted name
+    is one marker (:func:`dotted_names`)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from e
+    if isinstance(data.get("markers"), dict):
+        data["markers"] = dotted_names(data["markers"], leaf=lambda v: any(not isinstance(x, dict)
+                                                                             for x in v.values()) or not v)
+    ms = config.from_dict(MarkerSet, data, source=source)
     _validate(ms, source)
     return ms
+
+
+def dotted_names(table: dict, *, leaf) -> dict:
+    """``table`` with the tables TOML made of unquoted dotted names joined back into dotted names:
+    ``{"R": {"ASIS": x}}`` → ``{"R.ASIS": x}`` wherever ``leaf(x)`` is false for the inner table (a marker's own
+    table has fields that are not tables; its array of coordinates is not a table). Order is kept."""
+    out: dict = {}
+    for key, value in table.items():
+        if isinstance(value, dict) and not leaf(value):
+            for sub, inner in dotted_names(value, leaf=leaf).items():
+                out[f"{key}.{sub}"] = inner
+        elif isinstance(value, dict) and any(isinstance(x, dict) for x in value.values()):
+            own = {k: v for k, v in value.items() if not isinstance(v, dict)}       # a marker, and markers below it
+            out[key] = own
+            for sub, inner in dotted_names({k: v for k, v in value.items() if isinstance(v, dict)},
+                                           leaf=leaf).items():
+                out[f"{key}.{sub}"] = inner
+        else:
+            out[key] = value
+    return out
 
 
 def bundled_markersets() -> list[str]:

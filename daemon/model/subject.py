@@ -25,6 +25,7 @@ The subject file is TOML (format in ``docs/subject.md``)::
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from pathlib import Path
 from typing import Mapping
 
@@ -33,7 +34,7 @@ import numpy as np
 from .. import config
 from ..errors import CalibrationError, ConfigError
 from .angles import all_joint_angles_deg
-from .markerset import MarkerSet
+from .markerset import MarkerSet, dotted_names
 from .rigid import COLLINEAR_MM
 
 
@@ -127,11 +128,13 @@ def dumps_subject(subject: Subject) -> str:
              f"static = {config.toml_value(subject.static)}",
              f"static_frames = {subject.static_frames}",
              "", "[neutral_deg]"]
-    lines += [f"{j} = {config.toml_value([round(v, 4) + 0.0 for v in a])}" for j, a in subject.neutral_deg.items()]
+    key = config.toml_key                                   # names are data: R.ASIS is one key, not a path
+    lines += [f"{key(j)} = {config.toml_value([round(v, 4) + 0.0 for v in a])}"
+              for j, a in subject.neutral_deg.items()]
     for seg, cal in subject.segments.items():
-        lines += ["", f"[segments.{seg}]", f"tracking = {config.toml_value(cal.tracking)}",
-                  f"[segments.{seg}.markers_mm]"]
-        lines += [f"{m} = {config.toml_value([round(v, 3) + 0.0 for v in p])}" for m, p in cal.markers_mm.items()]
+        lines += ["", f"[segments.{key(seg)}]", f"tracking = {config.toml_value(cal.tracking)}",
+                  f"[segments.{key(seg)}.markers_mm]"]
+        lines += [f"{key(m)} = {config.toml_value([round(v, 3) + 0.0 for v in p])}" for m, p in cal.markers_mm.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -145,12 +148,28 @@ def save_subject(subject: Subject, path: str | Path) -> None:
 
 def load_subject(path: str | Path, markerset: MarkerSet) -> Subject:
     """Read a subject file and check it against ``markerset``."""
-    return _checked(config.load(Subject, path), markerset, str(path))
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
+    return loads_subject(text, markerset, source=str(path))
 
 
 def loads_subject(text: str, markerset: MarkerSet, *, source: str) -> Subject:
-    """:func:`load_subject` from the file's text (``source`` names it in errors)."""
-    return _checked(config.loads(Subject, text, source=source), markerset, source)
+    """:func:`load_subject` from the file's text (``source`` names it in errors). Marker names written as bare
+    dotted keys (``R.ASIS = [...]``, as subject files before names were quoted had them) are read as one name."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from e
+    for cal in (data.get("segments") or {}).values() if isinstance(data.get("segments"), dict) else ():
+        if isinstance(cal, dict) and isinstance(cal.get("markers_mm"), dict):
+            cal["markers_mm"] = dotted_names(cal["markers_mm"], leaf=lambda v: False)
+    if isinstance(data.get("neutral_deg"), dict):
+        data["neutral_deg"] = dotted_names(data["neutral_deg"], leaf=lambda v: False)
+    return _checked(config.from_dict(Subject, data, source=source), markerset, source)
 
 
 def _checked(subject: Subject, markerset: MarkerSet, source: str) -> Subject:
