@@ -11,10 +11,11 @@ import sys
 import typing
 from importlib.metadata import version
 
-from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run
+from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run, sockets
 from .calibration import command as calibrate_command
 from .record import export as export_command
-from .errors import MocapError
+from .errors import ConfigError, MocapError
+from .model.markerset import load_markerset
 
 COMMANDS = (run, replay, process_cmd, kinematics, calibrate_command, devices, reconstruct_cmd, export_command)
 
@@ -22,7 +23,20 @@ _log = logging.getLogger(__name__)
 
 
 def _check_config(args: argparse.Namespace) -> int:
+    """What ``run`` refuses before it opens anything, refused here too: the file's keys and values, an endpoint
+    that is not loopback without ``allow_remote``, CURVE clients without a server key, and a marker set that does
+    not exist. The calibration, the subject and the devices are not opened (they may live on another host)."""
     cfg = config.load(config.DaemonConfig, args.file)
+    for section, settings in (("publish", cfg.publish), ("control", cfg.control)):
+        if not sockets.is_local(settings.endpoint) and not settings.allow_remote:
+            raise ConfigError(f"{args.file}: {section}.endpoint: {settings.endpoint} is not loopback; set "
+                              f"{section}.allow_remote = true to expose it (and use CURVE: docs/configuration.md)")
+        if settings.curve_clients is not None and settings.curve_secret_key is None:
+            raise ConfigError(f"{args.file}: {section}.curve_clients needs {section}.curve_secret_key")
+    try:
+        load_markerset(cfg.model.markerset)
+    except ConfigError as e:
+        raise ConfigError(f"{args.file}: model.markerset: {e}") from e
     print(f"# {args.file}: valid; the effective configuration is:")
     print(config.dumps(cfg), end="")
     return 0

@@ -22,13 +22,20 @@ from .config import DaemonConfig
 from .errors import SessionError
 from .model.markerset import load_markerset, loads_markerset
 from .model.subject import load_subject, loads_subject
-from .record.session import SessionReader
+from .record.records import FrameSetRecord
+from .record.session import DATA, SessionReader
 from .run import serve
 from .runtime import Runtime, running_cameras
 
 
 def build(args: argparse.Namespace) -> Runtime:
+    """The runtime replaying ``args.session``. SessionError when the session cannot be read or holds no frame set
+    (as ``mocapd export`` refuses one with no results): nothing would be replayed."""
     reader = SessionReader(args.session)
+    records = SessionReader(args.session).records()
+    if not any(isinstance(r, FrameSetRecord) for r in records):
+        raise SessionError(f"{reader.directory / DATA}: no frame set was recorded (nothing to replay)")
+    records.close()
     m = reader.manifest
     where = f"{args.session}/manifest.json"
     recorded = config.loads(DaemonConfig, m.config, source=f"{where}: config")

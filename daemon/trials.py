@@ -5,6 +5,8 @@ frame rate and the file's first frame number: a TRC's first Frame#, a C3D's head
 and Nexus number the frames; ezc3d gives it 0-based). C3D goes through ezc3d, in mm where POINT:UNITS is missing or
 empty. Only position points are read from a C3D; the points that its ``POINT:ANGLES``, ``FORCES``, ``MOMENTS``,
 ``POWERS``, ``REACTIONS`` and ``SCALARS`` parameters list (model outputs in degrees, N, N·mm, W) are left out.
+A file cut short is an error naming what is missing, for TRC (rows, or header lines) as for C3D (fewer bytes than
+its header's frames need, which ezc3d would read as fewer frames).
 
 Trial files come in their lab's axes. :func:`axis_map` turns a spec such as ``("-Z", "X", "Y")`` ("GCS X is the
 file's −Z, GCS Y is its X, GCS Z is its Y") into the matrix that takes them to the seed's GCS (Z up, Y anterior,
@@ -16,7 +18,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import re
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -140,8 +144,11 @@ def _read_trc(path: Path) -> Trial:
         lines = path.read_text(encoding="utf-8", errors="strict").splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise TrialError(f"{path}: cannot read TRC file: {e}") from e
-    if len(lines) < 5 or not lines[0].startswith("PathFileType"):
+    if not lines or not lines[0].startswith("PathFileType"):
         raise TrialError(f"{path}: not a TRC file (no PathFileType header)")
+    if len(lines) < 5:
+        raise TrialError(f"{path}: the file is cut after line {len(lines)}: a TRC file has 5 header lines, then "
+                         "its rows (truncated?)")
     keys, values = lines[1].split("\t"), lines[2].split("\t")
     header = {k.strip(): v.strip() for k, v in zip(keys, values)}
     try:
@@ -225,6 +232,9 @@ def _read_c3d(path: Path) -> Trial:
 
     if not path.is_file():
         raise TrialError(f"{path}: no such file")
+    cut = _c3d_cut(path)
+    if cut:
+        raise TrialError(f"{path}: the file is cut: {cut} (truncated?)")
     try:
         c3d = ezc3d.c3d(str(path))
         point = c3d["parameters"]["POINT"]
@@ -248,6 +258,46 @@ def _read_c3d(path: Path) -> Trial:
     xyz = points[:3, keep, :].transpose(2, 1, 0) * _UNIT_SCALE_TO_MM[units]
     xyz[residuals[0, keep, :].T < 0] = np.nan
     return _trial([labels[i] for i in keep], xyz, rate, first, path)
+
+
+def _c3d_cut(path: Path) -> str:
+    """What the C3D file at ``path`` lacks of what its own header promises, or ``""``. ezc3d reads a file cut
+    inside its data as fewer frames, and rewrites its header to match; this reads the header itself: the
+    parameter block (word 1), points (2) and analog samples (3) per frame, first and last frame (4, 5), the scale
+    factor (words 7-8; negative: 4-byte floats, else 2-byte integers) and the data block (9), in the byte order of
+    the processor named in the parameter section (84 Intel, 85 DEC: little endian; 86 MIPS: big endian). A header
+    that is not a C3D one is left to ezc3d to refuse. The frame count of the header is a 16-bit word, so a file
+    of more frames is checked for the first 65535 of them only."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(512)
+            if len(head) < 20 or head[1] != 0x50 or head[0] < 2:
+                return "" if len(head) >= 20 else f"it is {size} bytes, less than its 512-byte header"
+            parameters = head[0] - 1
+            f.seek(512 * parameters)
+            start = f.read(4)
+    except OSError as e:
+        raise TrialError(f"{path}: cannot read C3D file: {e.strerror}") from e
+    if len(start) < 4:
+        return f"it is {size} bytes and ends before its parameter section (at byte {512 * parameters})"
+    processor = start[3] - 83
+    order, sign_byte = {1: ("<", 15), 2: ("<", 13), 3: (">", 12)}.get(processor, ("<", 15))
+    n_points, analog, first, last = struct.unpack_from(order + "4H", head, 2)
+    (data_block,) = struct.unpack_from(order + "H", head, 16)
+    value_bytes = 4 if head[sign_byte] & 0x80 else 2
+    frames = max(0, last - first + 1)
+    frame_bytes = (4 * n_points + analog) * value_bytes
+    data_start = 512 * max(data_block - 1, 0)
+    need = data_start + frames * frame_bytes
+    if size >= need or not frame_bytes:
+        return ""
+    if size <= data_start:
+        return (f"it is {size} bytes and ends before its frame data (at byte {data_start}): none of the "
+                f"{frames} frames of its header is there")
+    whole = (size - data_start) // frame_bytes
+    return (f"it is {size} bytes, its header's {frames} frames ({first}-{last}) of {n_points} points and {analog} "
+            f"analog samples need {need}: only {whole} whole frames are there")
 
 
 def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:

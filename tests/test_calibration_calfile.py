@@ -152,6 +152,9 @@ def test_origin_in_a_principal_plane_is_written_without_dlt():
     ('[gcs]\nup = "+Y"\n' + KRT_ONLY.split("\n\n")[1], "gcs: up (+Y) and anterior (+Y) must be different axes"),
     ('[provenance]\ndate = "yesterday"\n' + KRT_ONLY.split("\n\n")[1], "provenance: date: expected an ISO 8601"),
     ('[[camera]\n', "not valid TOML"),
+    (KRT_ONLY.replace("t = [0.0, 1000.0, 4000.0]", "t = [0.0, nan, 4000.0]"),
+     "camera[0].t[1]: nan is not a finite number"),
+    (KRT_ONLY.replace("[0.0, 1200.0, 511.5]", "[0.0, -inf, 511.5]"), "camera[0].K[1][1]: -inf is not a finite number"),
 ])
 def test_invalid_files_name_the_file_and_key(text, message):
     with pytest.raises(ConfigError) as error:

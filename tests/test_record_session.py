@@ -10,8 +10,9 @@ import json
 import numpy as np
 import pytest
 
-from mocapd.daemon import messages
+from mocapd.daemon import cli, messages
 from mocapd.daemon.errors import SessionError
+from mocapd.daemon.record.container import FILE_HEADER_BYTES, SYNC
 from mocapd.daemon.record.records import CentroidsRecord, End, FrameSetRecord
 from mocapd.daemon.record.session import DATA, MANIFEST, SessionReader, SessionWriter
 from mocapd.drivers.camera import FrameStatus
@@ -155,6 +156,48 @@ def test_a_session_cut_short_keeps_what_was_written(tmp_path):
     report = r.report()
     assert "unfinished chunk" in report and "no end record: the recording was cut" in report
     assert len(list(SessionReader(tmp_path / "s").frame_sets())) == len(sets) - 1
+
+
+def test_a_session_cut_at_a_chunk_boundary_is_read_with_a_warning_that_it_was_cut(tmp_path, caplog):
+    """kill -9 after an fsync leaves whole chunks and no end record: nothing is damaged, but the reader (and so a
+    replay) says the recording was cut."""
+    sets, written = record(tmp_path / "s")
+    path = tmp_path / "s" / DATA
+    data = path.read_bytes()
+    path.write_bytes(data[:data.rindex(SYNC)])      # the end record, whole, taken away
+    with caplog.at_level("WARNING", logger="mocapd.daemon.record.session"):
+        rebuilt = list(SessionReader(tmp_path / "s").frame_sets())
+    assert len(rebuilt) == len(sets)
+    assert any("session.mcr: no end record: the recording was cut" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        list(SessionReader(tmp_path / "s").records())
+        record(tmp_path / "clean")
+        list(SessionReader(tmp_path / "clean").records())
+    assert ["cut" in r.getMessage() for r in caplog.records] == [True]
+
+
+def test_a_header_only_session_file_is_the_same_error_for_the_reader_replay_and_export(tmp_path, capsys):
+    """The daemon killed before the first write reached the disk leaves session.mcr with its 16-byte header only."""
+    record(tmp_path / "s")
+    path = tmp_path / "s" / DATA
+    path.write_bytes(path.read_bytes()[:FILE_HEADER_BYTES])
+    problem = "session.mcr: holds no record, only its file header"
+    with pytest.raises(SessionError, match=problem):
+        SessionReader(tmp_path / "s")
+    assert cli.main(["replay", str(tmp_path / "s")]) == 1
+    assert problem in capsys.readouterr().err
+    assert cli.main(["export", str(tmp_path / "s"), "--csv", str(tmp_path / "x.csv")]) == 1
+    assert problem in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_a_session_with_no_frame_set_is_refused_by_replay_as_by_export(tmp_path, capsys):
+    SessionWriter(tmp_path / "empty", manifest()).close()
+    assert cli.main(["replay", str(tmp_path / "empty")]) == 1
+    assert "empty/session.mcr: no frame set was recorded (nothing to replay)" in capsys.readouterr().err
+    assert cli.main(["export", str(tmp_path / "empty"), "--csv", str(tmp_path / "x.csv")]) == 1
+    assert "empty: no published results were recorded" in capsys.readouterr().err
 
 
 def test_a_flipped_byte_in_a_centroid_record_is_reported_and_that_record_skipped(tmp_path):

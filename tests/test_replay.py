@@ -97,9 +97,10 @@ def test_a_replay_from_the_raw_frames_detects_them_again_to_the_same_results(rec
     assert [_content(m) for m in got] == [_content(m) for m in live]
 
 
-def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays(tmp_path):
+def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays(tmp_path, caplog):
     """SIGKILL in the middle of a recording: every chunk the recorder had made durable before (its status said
-    how many) is read back intact, the reader says the recording was cut, and the session replays."""
+    how many) is read back intact, the reader says the recording was cut, and the session replays, with a
+    warning that it was cut."""
     extra = SYNC + f'[record]\ndirectory = "{tmp_path / "sessions"}"\nfsync_interval_ms = 200.0\n'
     daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=extra)
     daemon.args += ["--record", "cut"]
@@ -114,5 +115,8 @@ def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays
     records = list(reader.records())
     assert durable > 100 and len(records) >= durable
     assert reader.end is None and "the recording was cut" in reader.report()
-    got, _ = _replayed(reader.directory, tmp_path / "mocapd.toml")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mocapd.daemon.record.session"):
+        got, _ = _replayed(reader.directory, tmp_path / "mocapd.toml")
     assert sum(m[0] == messages.POSE for m in got) > 0
+    assert any("no end record: the recording was cut" in r.getMessage() for r in caplog.records)

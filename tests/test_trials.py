@@ -99,6 +99,39 @@ def test_corrupt_c3d_is_named(walk1, tmp_path, damage):
         read_trial(path)
 
 
+def test_trc_cut_after_its_third_line_is_reported_as_cut(walk1, tmp_path):
+    path = tmp_path / "cut3.trc"
+    write_trial(walk1.frames(1, 20), path)
+    path.write_text("\n".join(path.read_text().splitlines()[:3]) + "\n")
+    with pytest.raises(TrialError, match=r"cut3.trc: the file is cut after line 3.*truncated"):
+        read_trial(path)
+
+
+@pytest.mark.parametrize("name", ["pycgm_cadop_vicon_pig/Movement_trial.c3d",   # Intel, float
+                                  "c3dorg_samples/sample03/gait-raw.c3d"])       # DEC, 16-bit integers
+@pytest.mark.parametrize("cut", ["half", "5 KB"])
+def test_real_c3d_cut_is_an_error_naming_the_file_and_what_is_missing(tmp_path, name, cut):
+    """ezc3d reads a cut C3D as fewer frames (and rewrites its header to match): the reader checks the size its
+    own header needs."""
+    data = shared_file(name).read_bytes()
+    assert read_trial(shared_file(name)).n_frames > 100
+    path = tmp_path / "cut.c3d"
+    path.write_bytes(data[: len(data) // 2 if cut == "half" else 5120])
+    missing = r"only \d+ whole frames are there" if cut == "half" else r"ends before its frame data"
+    with pytest.raises(TrialError, match=rf"cut.c3d: the file is cut: it is {path.stat().st_size} bytes.*{missing}"):
+        read_trial(path)
+
+
+def test_c3d_written_by_ezc3d_and_cut_is_an_error(walk1, tmp_path):
+    path = tmp_path / "ours.c3d"
+    write_trial(walk1.frames(1, 200), path)
+    assert read_trial(path).n_frames == 200
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 1000])
+    with pytest.raises(TrialError, match=r"ours.c3d: the file is cut: .*200 frames \(1-200\).*whole frames"):
+        read_trial(path)
+
+
 def test_unknown_format_and_missing_file(tmp_path):
     with pytest.raises(TrialError, match=r"x.csv: unknown trial format"):
         read_trial(tmp_path / "x.csv")

@@ -21,7 +21,9 @@ import dataclasses
 import datetime
 import functools
 import logging
+import math
 import re
+import tomllib
 import types
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -198,20 +200,44 @@ class Calibration:
 
 def load(path: str | Path) -> Calibration:
     """Read a calibration file; ConfigError naming the file and key when it is invalid."""
-    return _calibration(functools.partial(config.load, CalibrationTable, path), str(path))
+    return _calibration(functools.partial(config.load, CalibrationTable, path), str(path),
+                        lambda: Path(path).read_text(encoding="utf-8"))
 
 
 def loads(text: str, *, source: str) -> Calibration:
     """Parse calibration TOML ``text``; ``source`` names it in error messages."""
-    return _calibration(functools.partial(config.loads, CalibrationTable, text, source=source), source)
+    return _calibration(functools.partial(config.loads, CalibrationTable, text, source=source), source,
+                        lambda: text)
 
 
-def _calibration(read: Callable[..., CalibrationTable], source: str) -> Calibration:
+def _non_finite(value: object, path: str = "") -> tuple[str, float] | None:
+    """The key path (``camera[0].t[1]``) and value of the first NaN or infinity in parsed TOML ``value``."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path, value
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = _non_finite(item, f"{path}[{key}]" if isinstance(key, int) else f"{path}.{key}" if path else key)
+        if found:
+            return found
+    return None
+
+
+def _calibration(read: Callable[..., CalibrationTable], source: str, text: Callable[[], str]) -> Calibration:
     """The calibration that ``read(ignored=[])`` gives; the keys it ignored are logged even when it then fails, as
-    a key that was meant for mocapd (a misspelt ``dlt``) may be the cause."""
+    a key that was meant for mocapd (a misspelt ``dlt``) may be the cause. A NaN or an infinity (TOML has them)
+    is named as such, rather than as the array around it being of the wrong shape."""
     ignored: list[str] = []
     try:
         table = read(ignored=ignored)
+    except ConfigError as e:
+        try:
+            found = _non_finite(tomllib.loads(text()))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            found = None
+        if found is None:
+            raise
+        raise ConfigError(f"{source}: {found[0]}: {found[1]} is not a finite number (a calibration holds finite "
+                          "numbers only)") from e
     finally:
         if ignored:
             log.warning("%s: ignoring keys mocapd does not use: %s", source, ", ".join(ignored))

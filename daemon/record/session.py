@@ -36,7 +36,7 @@ from ..detect import Centroids
 from ..errors import SessionError
 from ..messages import SCHEMA_VERSION
 from . import records
-from .container import ChunkReader, ChunkWriter, Recovery
+from .container import FILE_HEADER_BYTES, ChunkReader, ChunkWriter, Recovery
 from .records import CentroidsRecord, End, FrameSetRecord, Kind, RawFrame
 
 log = logging.getLogger(__name__)
@@ -252,8 +252,9 @@ class SessionWriter:
 
 
 class SessionReader:
-    """Reads a session directory. SessionError naming the file for a missing or bad manifest or data file; damage
-    inside the data is skipped and reported (:attr:`recovery`, :meth:`report`)."""
+    """Reads a session directory. SessionError naming the file for a missing or bad manifest or data file, or one
+    that holds no record at all (its file header only); damage inside the data is skipped and reported
+    (:attr:`recovery`, :meth:`report`, and a warning when the records end without the end record)."""
 
     def __init__(self, directory: str | Path):
         self.directory = Path(directory)
@@ -268,6 +269,9 @@ class SessionReader:
             raise SessionError(f"{path}: cannot read the manifest: {e}") from e
         self.manifest = Manifest.from_json(text, source=str(path))
         self._data = ChunkReader(self.directory / DATA)
+        if (self.directory / DATA).stat().st_size == FILE_HEADER_BYTES:
+            raise SessionError(f"{self.directory / DATA}: holds no record, only its file header (the recording was "
+                               "cut before its first write reached the disk): nothing to read")
         self.recovery: dict[str, Recovery] = {}
         """Relative path → what reading it found, for the files read so far."""
         self.unmatched_members = 0
@@ -300,6 +304,9 @@ class SessionReader:
             if isinstance(record, End):
                 self.end = record
             yield record
+        if self.end is None:
+            log.warning("%s: no end record: the recording was cut (a crash or power cut); read up to its last "
+                        "durable record", self.directory / DATA)
 
     def frame_sets(self, *, window: int = 4096) -> Iterator[tuple[FrameSet, FrameSetRecord]]:
         """Every recorded frame set rebuilt with its cameras' recorded Centroids, in recorded order, with its
