@@ -9,7 +9,7 @@ import pytest
 import reconstruct_support as support
 
 from mocapd.daemon.identify import tracking
-from mocapd.daemon.identify.geometry import GroupFit, match_rigid
+from mocapd.daemon.identify.geometry import GroupFit, match_rigid, rigid_matches
 from mocapd.daemon.identify.tracking import Tracker
 from mocapd.daemon.model.subject import calibrate
 from mocapd.daemon.reconstruct.correspond import Markers3D
@@ -116,7 +116,7 @@ def test_lost_segments_are_searched_for_a_few_at_a_time_in_turn(walk, monkeypatc
     lost = [markerset.index(n) for n in ("RLK", "RTH1", "RTH2", "RTH3", "RTH4", "RGTR", "LLK", "LTH1", "LTH2", "LTH3",
                                           "LTH4", "LGTR", "RASIS", "LASIS", "RPSIS", "LPSIS", "RIC", "LIC")]
     searches: list[int] = []
-    monkeypatch.setattr(tracking, "match_rigid", lambda *a: searches.append(frame) or match_rigid(*a))
+    monkeypatch.setattr(tracking, "rigid_matches", lambda *a: searches.append(frame) or rigid_matches(*a))
     found = {}
     for frame in range(53):
         positions = walking[frame].copy()

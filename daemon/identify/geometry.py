@@ -47,19 +47,27 @@ def triples(n: int) -> np.ndarray:
 
 
 def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tuple[np.ndarray, float]:
-    """Find a rigid cluster among unlabelled points.
+    """Find a rigid cluster among unlabelled points: the first (best) of :func:`rigid_matches`, or no marker found
+    (all −1) and an RMS of inf when nothing matches."""
+    matches = rigid_matches(reference, points, tol_mm)
+    return matches[0] if matches else (np.full(len(reference), -1), float("inf"))
+
+
+def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> list[tuple[np.ndarray, float]]:
+    """Every way a rigid cluster fits among unlabelled points, best first.
 
     ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Each of the
     :data:`REFERENCE_TRIPLES` triples of reference markers whose shortest side is longest is tried against every
-    ordered triple of points whose three distances agree within
-    ``tol_mm``; each such match fixes a rigid motion, which places the whole cluster. The match that places the most
-    markers within ``tol_mm`` of a point, then with the smallest RMS error, wins. Returns the point index of each
-    reference marker (k,) (−1: not found) and the RMS error (mm; inf when no three markers match)."""
+    ordered triple of points whose three distances agree within ``tol_mm``; each such match fixes a rigid motion,
+    which places the whole cluster. The matches that place the most markers within ``tol_mm`` of a point (each on
+    its own point) are returned, each once: the point index of each reference marker (k,) (−1: not found) and the
+    RMS error (mm), by increasing RMS. More than one means the cluster fits its points in more than one way within
+    the tolerance (a symmetric plate: a half turn exchanges its markers): its geometry alone cannot tell which
+    marker is which."""
     ref = np.asarray(reference, dtype=float)
     pts = np.asarray(points, dtype=float)
-    none = np.full(len(ref), -1), float("inf")
     if len(ref) < 3 or len(pts) < 3:
-        return none
+        return []
     side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
     rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
     rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:REFERENCE_TRIPLES]]   # the least slender
@@ -67,7 +75,7 @@ def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tup
     agree = (np.abs(side(ref, rt)[:, None, :] - side(pts, pt)[None, :, :]) <= tol_mm).all(axis=2)
     r, p = np.nonzero(agree)
     if not len(r):
-        return none
+        return []
     measured = np.full((len(r), len(ref), 3), np.nan)                        # each hypothesis sees its triple
     measured[np.arange(len(r))[:, None], rt[r]] = pts[pt[p]]
     pose, _ = rigid.fit(ref, measured)
@@ -76,11 +84,19 @@ def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tup
     nearest = d.argmin(axis=2)
     dist = np.take_along_axis(d, nearest[..., None], axis=2)[..., 0]
     hit = dist <= tol_mm
+    idx = np.where(hit, nearest, -1)                                           # (H, k)
+    found = np.sort(np.where(hit, nearest, -1 - np.arange(len(ref))), axis=1)
+    hit &= (np.diff(found, axis=1) != 0).all(axis=1)[:, None]                  # two markers on one point: no match
     count = hit.sum(axis=1)
+    if count.max() < 3:
+        return []
     rms = np.sqrt(np.where(hit, dist ** 2, 0.0).sum(axis=1) / np.maximum(count, 1))
-    best = np.lexsort((rms, -count))[0]
-    idx = np.where(hit[best], nearest[best], -1)
-    if len(set(idx[idx >= 0].tolist())) != int((idx >= 0).sum()):             # two markers on one point
-        return none
-    return idx, float(rms[best])
-
+    best = np.flatnonzero(count == count.max())
+    best = best[np.argsort(rms[best], kind="stable")]
+    out, seen = [], set()
+    for h in best:
+        key = tuple(idx[h].tolist())
+        if key not in seen:
+            seen.add(key)
+            out.append((idx[h].copy(), float(rms[h])))
+    return out

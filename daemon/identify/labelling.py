@@ -14,14 +14,19 @@ names of usual landmarks). The points are labelled by fitting that template to t
    (:func:`mocapd.daemon.model.rigid.fit`), which places the segment's other markers and absorbs the subject's
    proportions; a marker carried by two segments is placed by the one whose origin it is nearest (a knee marker
    by the shank). A segment whose tracking markers all have ``position_mm`` (a rigid cluster) is found whole among
-   the points by :func:`.geometry.match_rigid` instead, so that its inter-marker distances decide, and its markers'
-   σ drops to ``cluster_mm``. A segment that cannot be fitted moves with the markers it shares with fitted ones.
+   the points by :func:`.geometry.rigid_matches` instead, so that its inter-marker distances decide, and its
+   markers' σ drops to ``cluster_mm``. A cluster that fits its points more than one way (a symmetric plate: a half
+   turn exchanges its markers) is told apart by the whole-body fit of stage 1 alone, which no choice of the cluster
+   has moved: the way closest to it (in σ) is taken, and the markers the others put elsewhere are in doubt unless
+   it wins by ``doubt_sigmas``² or more. A segment that cannot be fitted moves with the markers it shares with fitted ones.
    Then the assignment runs again on distances in units of σ, gated at ``gate_sigmas``. Three rounds; markers still
    unmatched then take the points left over, at the whole-body gate.
 3. **Doubt** — a labelling is in doubt when exchanging two markers' points, giving a marker a point left
    unlabelled, or giving a marker's point to a marker not found instead, costs less than ``doubt_sigmas``²
    (squared distances in units of σ). Markers the atlas cannot place
-   (no position, role or known name) are in doubt when their segment has another such marker.
+   (no position, role or known name) are in doubt when their segment has another such marker. The markers of a
+   cluster in doubt are left unlabelled (``point`` −1, named in ``in_doubt`` and not in ``missing``): a swap on a
+   cluster turns its segment's pose half round without a trace.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ from ..config import LabellingConfig
 from ..errors import CalibrationError
 from ..model.markerset import MarkerSet
 from . import atlas
-from .geometry import GroupFit, match_rigid
+from .geometry import GroupFit, rigid_matches
 
 log = logging.getLogger(__name__)
 
@@ -119,16 +124,17 @@ class StaticLabeller:
         if len(points) < 3:
             raise CalibrationError(f"static labelling: {len(points)} points, too few to label")
         expected, heading, point, coarse = self._body(points)
+        body = expected
         radius, sigma = np.full(len(expected), coarse), self.sigma
         for _ in range(ROUNDS):
-            expected, sigma = self._segments_fitted(expected, points, point, radius)
+            expected, sigma, ambiguous = self._segments_fitted(expected, points, point, radius, body)
             point = _assign(expected, points, sigma, self.settings.gate_sigmas)
             radius = self.settings.gate_sigmas * sigma
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
         rest = _assign(np.where((point < 0)[:, None], expected, np.nan), points, 1.0, coarse, free)
         point = np.where(rest >= 0, rest, point)          # markers still unmatched: the points left, coarsely
-        return self._labels(points, expected, sigma, point, heading)
+        return self._labels(points, expected, sigma, point, heading, ambiguous)
 
     # --- stage 1: the whole body ------------------------------------------------------------------------------
 
@@ -169,11 +175,13 @@ class StaticLabeller:
 
     # --- stage 2: segment by segment --------------------------------------------------------------------------
 
-    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray, radius_mm: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
+    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray, radius_mm: np.ndarray,
+                         body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every segment's template markers moved by the rigid fit of its matched ones (rigid clusters: found
-        whole among the points within ``radius_mm`` (M,) of their places; see the module docstring). Returns the
-        places (M, 3) mm and their σ (M,) mm."""
+        whole among the points within ``radius_mm`` (M,) of their places, the way that fits ``body`` (M, 3) mm,
+        the whole-body fit, clearly best; see the module docstring). Returns the places (M, 3) mm, their σ (M,)
+        mm and which markers are ambiguous (M,) bool: cluster markers whose points another way of fitting the
+        cluster exchanges, and that the body cannot tell apart."""
         measured = np.full(expected.shape, np.nan)
         measured[point >= 0] = points[point[point >= 0]]
         rows = [m[self._placed[m]] for m in self._members]
@@ -182,10 +190,12 @@ class StaticLabeller:
                           expected[table])
         fit_rows = measured[table]
         sigma = self.sigma.copy()
+        ambiguous = np.zeros(len(expected), bool)
         for s, members in self._clusters:                                      # found whole, near their place
             near = np.flatnonzero((np.linalg.norm(points[:, None] - expected[members][None], axis=2)
                                    <= radius_mm[members]).any(axis=1))
-            found, _ = match_rigid(self.template[members], points[near], self.settings.cluster_mm)
+            found, doubt = self._cluster(members, points[near], body)
+            ambiguous[members] = doubt
             if (found >= 0).sum() >= 3:
                 measured[members] = np.where((found >= 0)[:, None], points[near[np.maximum(found, 0)]], np.nan)
                 fit_rows = np.where((fitter.group == s)[:, None], np.nan, fit_rows)  # the cluster alone fixes it
@@ -204,12 +214,46 @@ class StaticLabeller:
             shared = members[moved[members]]
             if len(shared):
                 out[members[self._placer[members] == s]] += (out[shared] - expected[shared]).mean(axis=0)
-        return self._unplaced_at_centres(out), sigma
+        return self._unplaced_at_centres(out), sigma, ambiguous
+
+    def _cluster(self, members: np.ndarray, points: np.ndarray, body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A rigid cluster (its ``members``, marker indices) among ``points`` (U, 3) mm: each marker's point (−1: not
+        found), and (k,) bool the markers in doubt.
+
+        Every way the cluster's shape fits the points within ``cluster_mm`` (:func:`.geometry.rigid_matches`: a
+        symmetric plate fits several ways) is scored against the whole-body fit ``body`` (M, 3) mm, in units of the
+        template's σ: the cluster's shape cannot tell its markers apart then, only where they sit on the body can.
+        The best way is taken; the markers another way puts elsewhere are in doubt unless the best beats it by
+        ``doubt_sigmas``² or more."""
+        matches = rigid_matches(self.template[members], points, self.settings.cluster_mm)
+        doubt = np.zeros(len(members), bool)
+        if not matches:
+            return np.full(len(members), -1), doubt
+        if len(matches) == 1:
+            return matches[0][0], doubt
+        sigma = self.sigma[members]
+
+        def score(found: np.ndarray) -> float:
+            ok = found >= 0
+            d2 = ((body[members[ok]] - points[found[ok]]) ** 2).sum(axis=1) / sigma[ok] ** 2
+            return float(np.nansum(d2) + self.settings.gate_sigmas ** 2 * (~ok).sum())
+
+        costs = np.array([score(found) for found, _ in matches])
+        order = np.argsort(costs, kind="stable")
+        best = matches[order[0]][0]
+        for other in order[1:]:
+            if costs[other] - costs[order[0]] < self.settings.doubt_sigmas ** 2:
+                doubt |= matches[other][0] != best
+        if doubt.any():
+            log.debug("static labelling: the cluster %s fits its points %d ways; in doubt: %s",
+                      ", ".join(self.markerset.names[m] for m in members), len(matches),
+                      ", ".join(self.markerset.names[m] for m in members[doubt]))
+        return best, doubt
 
     # --- assignment and doubt ---------------------------------------------------------------------------------
 
     def _labels(self, points: np.ndarray, expected: np.ndarray, sigma: np.ndarray, point: np.ndarray,
-                heading: float) -> StaticLabels:
+                heading: float, ambiguous: np.ndarray) -> StaticLabels:
         names = self.markerset.names
         d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)   # (M, N) mm², NaN: unplaced
         cost = d2 / sigma[:, None] ** 2                                        # in σ²
@@ -230,10 +274,13 @@ class StaticLabeller:
             lost = members[~self._placed[members] & (self._owner[members] == s)]
             if len(lost) > 1:
                 doubt[lost] = True
+        doubt |= ambiguous
+        point = np.where(ambiguous, -1, point)          # a cluster that fits either way: left unlabelled
+        found = np.flatnonzero(point >= 0)
         error = np.full(len(names), np.nan)
         error[found] = np.sqrt(d2[found, point[found]])
         labels = StaticLabels(names, point, expected, error, tuple(n for n, d in zip(names, doubt) if d),
-                              tuple(n for n, p in zip(names, point) if p < 0), heading)
+                              tuple(n for n, p, a in zip(names, point, ambiguous) if p < 0 and not a), heading)
         log.debug("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
                  len(names), heading, np.median(error[found]) if len(found) else np.nan,
                  f"; in doubt: {', '.join(labels.in_doubt)}" if labels.in_doubt else "")

@@ -20,7 +20,8 @@ Each frame:
    pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
    segment with no pose this frame is searched for among the free points near where it was last, together with
    those of its markers still labelled (:func:`.geometry.match_rigid` on the inter-marker distances of its
-   tracking cluster, the markers worn in dynamic trials), found when :data:`REACQUIRE_MARKERS` of them match, and
+   tracking cluster, the markers worn in dynamic trials), found when :data:`REACQUIRE_MARKERS` of them match in one
+   way only (a symmetric cluster that fits its points either way, with no held marker to tell, waits), and
    its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
    frame it reappears.
 5. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
@@ -46,7 +47,7 @@ from ..model.rigid import Pose
 from ..model.subject import Subject
 from ..reconstruct.correspond import Markers3D
 from . import atlas
-from .geometry import GroupFit, match_rigid
+from .geometry import GroupFit, rigid_matches
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,11 @@ REACQUIRE_MARKERS = 4
 """A lost segment is found again when this many markers of its tracking cluster match (all of a smaller
 cluster's): three agree with some triple of unrelated points too often (ten stray points near a hidden pelvis gave
 it a false pose)."""
+DOUBT_SIGMAS = 3.0
+NOISE_FLOOR_MM = 1.0
+"""A lost cluster found among free points is taken only when its fit beats every other way the cluster fits them
+by ``DOUBT_SIGMAS``² in units of its markers' spread (their running RMS deviation from the rigid geometry, at least
+``NOISE_FLOOR_MM``): the sum of squared errors of the other way exceeds the best's by that much."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
 
@@ -342,10 +348,16 @@ class Tracker:
                 continue
             candidates = np.concatenate([point[members[held]], near])          # the held points first
             tol = self.settings.rigid_mm + 2 * self._spread[rows].max()
-            found, _ = match_rigid(self._reference[rows], X[candidates], tol)
             own = np.flatnonzero(held)
-            if (found >= 0).sum() < need or np.any((found[own] >= 0) & (found[own] != np.arange(len(own)))):
+            ways = [(found, (found >= 0).sum() * rms ** 2) for found, rms in
+                    rigid_matches(self._reference[rows], X[candidates], tol) if (found >= 0).sum() >= need
+                    and not np.any((found[own] >= 0) & (found[own] != np.arange(len(own))))]
+            if not ways:
                 continue
+            found, best = ways[0]
+            noise2 = max(float(self._spread[rows].max()), NOISE_FLOOR_MM) ** 2
+            if any(np.any(w != found) and sse - best < DOUBT_SIGMAS ** 2 * noise2 for w, sse in ways[1:]):
+                continue            # a cluster that fits about as well another way (symmetric): left unlabelled
             new = ~held & (found >= held.sum())                               # only free points, to lost markers
             point[members[new]] = candidates[found[new]]
             taken[members[new]] = True
