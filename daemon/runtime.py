@@ -179,7 +179,10 @@ class _CameraThread(threading.Thread):
                 (log.warning if isinstance(e, MocapError) else log.exception)("%s: lost: %s", self.camera_id, e)
                 cam.close()
                 self.lost = True
-                rt.event(CameraEvent(self.camera_id, opened=False))
+                rt.event(CameraEvent(self.camera_id, opened=False, ended=cam.finite))
+                if cam.finite:                      # a recording that fails would fail again where it stopped
+                    log.error("%s: the rest of its recording is left out", self.camera_id)
+                    return
 
 
 @dataclasses.dataclass

@@ -8,7 +8,7 @@
   the video's own rate; ``t_device_ns`` is the frame's position in the video;
 - ``file:///path/to/directory``: an image sequence, the directory's PNG, TIFF, BMP, PGM and JPEG files in name
   order (8- or 16-bit, colour reduced to grey), at ``rate_hz=`` (else the configured rate); ``t_device_ns`` is the
-  frame index over the rate.
+  frame index over the rate. An image that cannot be read after the first is an incomplete frame (logged).
 
 In a video or an image sequence, frame ids and trigger indices are the frame's index in the recording, from 0, so
 that the frames of several recordings are grouped by it whenever each was opened (the assembler's index sync).
@@ -124,11 +124,18 @@ def _images(path: Path, period_ns: Callable[[], int]) -> _Recording:
         raise DeviceError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this directory")
 
     def frames(start: int) -> Iterator[_Item]:
+        shape: tuple[tuple[int, int], np.dtype] | None = None
         for index, file in enumerate(files[start:], start):
             pixels = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
-            if pixels is None:
+            if pixels is None and shape is None:
                 raise DeviceError(f"{file}: OpenCV cannot read this image")
-            yield _Item(index, index, index * period_ns(), FrameStatus.OK, _grey(pixels))
+            if pixels is None:              # a frame that did not arrive: the recording goes on without it
+                log.warning("%s: OpenCV cannot read this image: frame %d is incomplete", file, index)
+                yield _Item(index, index, index * period_ns(), FrameStatus.INCOMPLETE, np.zeros(*shape))
+                continue
+            pixels = _grey(pixels)
+            shape = (pixels.shape, pixels.dtype)
+            yield _Item(index, index, index * period_ns(), FrameStatus.OK, pixels)
     return _Recording(frames, path.name, None)
 
 

@@ -143,3 +143,18 @@ def test_bad_urls_and_recordings_are_device_errors_naming_them(tmp_path):
     cam = camera_for_url(f"file://{s}/cam1")
     with cam, pytest.raises(ValueError, match="trigger mode external is not supported"):
         cam.configure(trigger_mode=TriggerMode.EXTERNAL)
+
+
+def test_an_unreadable_image_in_a_sequence_is_an_incomplete_frame_and_the_sequence_goes_on(tmp_path, caplog):
+    path = images(tmp_path / "seq", n=5)
+    (path / "img0002.png").write_bytes(b"\x89PNG cut short")
+    with camera_for_url(f"file://{path}") as cam:
+        frames = list(cam.frames(timeout_s=TIMEOUT_S))
+        assert [(f.frame_id, f.status) for f in frames] == [
+            (0, FrameStatus.OK), (1, FrameStatus.OK), (2, FrameStatus.INCOMPLETE), (3, FrameStatus.OK),
+            (4, FrameStatus.OK)]
+        assert cam.stats.incomplete == 1 and np.array_equal(frames[3].pixels, picture(3))
+    assert "img0002.png: OpenCV cannot read this image: frame 2 is incomplete" in caplog.text
+    (path / "img0000.png").write_bytes(b"")
+    with pytest.raises(DeviceError, match="img0000.png: OpenCV cannot read this image"):
+        camera_for_url(f"file://{path}").open()

@@ -6,6 +6,7 @@ fastest, nothing is dropped, the run ends by itself, and two runs give the same 
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 
 import cv2
@@ -17,7 +18,7 @@ from daemon_support import SMALL, keep_frame_sets
 from mocapd.daemon import config, run
 from mocapd.daemon.calibration.calfile import Calibration, dumps
 from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.errors import ConfigError, DeviceError
 from mocapd.daemon.process_cmd import process
 from mocapd.drivers import file as file_camera
 from mocapd.sim.world import SimWorld, load_spec
@@ -119,3 +120,28 @@ def test_recordings_beside_a_live_camera_or_at_other_rates_are_refused(tmp_path,
     other = [*cameras[:-1], dataclasses.replace(cameras[-1], url=f"file://{dirs[-1][1]}?rate_hz=100")]
     with pytest.raises(ConfigError, match=r"rates differ: NW-low 50 Hz, .* W-high 100 Hz"):
         run.build(dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, cameras=tuple(other))))
+
+
+def test_a_recording_that_fails_midway_leaves_the_rest_out_and_the_run_still_ends(tmp_path, recordings,
+                                                                                   monkeypatch):
+    cfg = lab_config(tmp_path, recordings)
+    cfg = dataclasses.replace(cfg, publish=dataclasses.replace(cfg.publish, endpoint="tcp://127.0.0.1:*"),
+                              control=dataclasses.replace(cfg.control, endpoint="tcp://127.0.0.1:*"))
+    read_next = file_camera.FileCamera._next
+
+    def failing(self):
+        if self.camera_id == LAB_IDS[3] and self._position == 10:
+            raise DeviceError(f"{self.url}: the disk went away")
+        return read_next(self)
+
+    monkeypatch.setattr(file_camera.FileCamera, "_next", failing)
+    runtime = run.build(cfg)
+    sets = keep_frame_sets(runtime)
+    watchdog = threading.Timer(60.0, runtime.shutdown)      # a run that waits for the failed camera for ever
+    watchdog.start()
+    assert run.serve(runtime) == 0
+    assert watchdog.is_alive(), "the run did not end by itself"
+    watchdog.cancel()
+    assert [fs.index for fs in sets] == list(range(FRAMES))
+    assert [LAB_IDS[3] in fs.present for fs in sets] == [k < 10 for k in range(FRAMES)]
+    assert all(len(fs.present) == len(LAB_IDS) - (k >= 10) for k, fs in enumerate(sets))
