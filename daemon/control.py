@@ -1,4 +1,4 @@
-"""The control server: a ZeroMQ REP socket that answers every request (docs/protocol.md, "Control socket").
+"""The control server: a ZeroMQ ROUTER socket that answers every request (docs/protocol.md, "Control socket").
 
 Commands are dispatched by name to handlers the runtime registers (:meth:`ControlServer.register`), each taking
 the request's ``args`` (already checked against the command's :class:`Command` spec) and returning a JSON value.
@@ -6,16 +6,19 @@ Every documented command exists from the start and answers ``not-available`` unt
 :func:`attach` registers them all against a :class:`Daemon` (the runtime).
 
 Nothing a client sends stops the server or leaves a request unanswered: malformed JSON, unknown commands, wrong
-argument types and oversized requests get error replies; a handler that raises a
-:class:`~mocapd.daemon.errors.MocapError` gets a ``failed`` reply, and any other exception an ``internal`` one
-(with its traceback in the log). Requests beyond 16 × ``control.max_request_bytes`` (at least 16 MiB) are cut off by
-ZeroMQ itself, which drops that connection instead of reading them.
+argument types, arguments out of their limits (:class:`Arg`, checked before any handler runs), JSON nested too
+deep, oversized requests and envelopes without their empty delimiter frame get error replies; a handler that raises
+a :class:`~mocapd.daemon.errors.MocapError` gets a ``failed`` reply, and any other exception an ``internal`` one
+(with its traceback in the log). A frame beyond :data:`MAX_FRAME_BYTES` (or 16 × ``control.max_request_bytes``) is
+cut off by ZeroMQ itself, which drops that connection instead of reading it: there is no one left to answer.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import stat
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -33,19 +36,58 @@ log = logging.getLogger(__name__)
 
 Handler = Callable[[dict[str, Any]], Any]
 _JSON_TYPES = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+MAX_PATH_CHARS = 4096
+"""A path argument is at most this long (Linux's PATH_MAX)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Arg:
+    """A command's argument: the Python type of its JSON value (``str``, ``int``, ``float`` (an integer is
+    accepted) or ``bool``) and its limits, checked before any handler runs: a number from ``low`` (excluded when
+    ``low_open``) to ``high``; a string of ``low`` to ``high`` characters."""
+    type: type
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+
+    def describe(self) -> str:
+        """What the argument must be, as the error replies and docs/protocol.md say it."""
+        what = _JSON_TYPES[self.type]
+        if self.type is str:
+            return f"{what} of {self.low:g} to {self.high:g} characters"
+        if self.low is None:
+            return what
+        low = f"more than {self.low:g}" if self.low_open else f"from {self.low:g}"
+        return f"{what} {low} {'and at most' if self.low_open else 'to'} {self.high:g}"
+
+    def of_type(self, value: Any) -> bool:
+        if self.type is bool:
+            return isinstance(value, bool)
+        return isinstance(value, (int, float) if self.type is float else self.type) and not isinstance(value, bool)
+
+    def within(self, value: Any) -> bool:
+        """Whether ``value`` (of the type) is within the limits; NaN never is."""
+        if self.low is None:
+            return True
+        size = len(value) if self.type is str else value
+        return (size > self.low if self.low_open else size >= self.low) and size <= self.high
+
+
+PATH = Arg(str, 1, MAX_PATH_CHARS)
+"""A path argument."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Command:
-    """A control command: its arguments (name → Python type of the JSON value: ``str``, ``int``, ``float``
-    (an integer is accepted) or ``bool``), which of them are required, and a line of help."""
+    """A control command: its arguments (name → :class:`Arg`), which of them are required, and a line of help."""
     name: str
     help: str
-    args: Mapping[str, type] = dataclasses.field(default_factory=dict)
+    args: Mapping[str, Arg] = dataclasses.field(default_factory=dict)
     required: tuple[str, ...] = ()
 
     def check(self, args: dict[str, Any]) -> dict[str, Any]:
-        """``args`` if they fit the spec; RequestError ``bad-args`` naming the first that does not."""
+        """``args`` if they fit the spec; RequestError ``bad-args`` naming the first that does not, and its
+        limits."""
         for name in sorted(set(args) - set(self.args)):
             known = ", ".join(self.args) or "none"
             raise RequestError("bad-args", f"{self.name}: unknown argument {name[:40]!r} (arguments: {known})")
@@ -53,30 +95,36 @@ class Command:
             if name not in args:
                 raise RequestError("bad-args", f"{self.name}: argument {name!r} is required")
         for name, value in args.items():
-            want = self.args[name]
-            if want is bool:
-                ok = isinstance(value, bool)
-            else:                                      # JSON true/false is not a number here
-                ok = isinstance(value, (int, float) if want is float else want) and not isinstance(value, bool)
-            if not ok:
-                raise RequestError("bad-args", f"{self.name}: {name}: expected {_JSON_TYPES[want]}, got "
+            arg = self.args[name]
+            if not arg.of_type(value):
+                raise RequestError("bad-args", f"{self.name}: {name}: expected {_JSON_TYPES[arg.type]}, got "
                                                f"{type(value).__name__}")
+            if not arg.within(value):
+                raise RequestError("bad-args", f"{self.name}: {name}: expected {arg.describe()}, got "
+                                               f"{_shown(value)}")
         return args
+
+
+def _shown(value: int | float | str) -> str:
+    """A number or string of a request in an error reply: no longer than 40 characters."""
+    text = f"a string of {len(value)} characters" if isinstance(value, str) else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 COMMANDS = {c.name: c for c in (
     Command("status", "the daemon's status (rates, drops, latency, cameras)"),
     Command("description", "segment, joint, marker and camera names"),
     Command("calibrate-subject", "capture static frames, auto-label them and store the subject",
-            {"frames": int, "path": str}),
-    Command("load-subject", "load a subject file", {"path": str}, ("path",)),
-    Command("load-calibration", "load a camera calibration file", {"path": str}, ("path",)),
+            {"frames": Arg(int, 1, 2000), "path": PATH}),
+    Command("load-subject", "load a subject file", {"path": PATH}, ("path",)),
+    Command("load-calibration", "load a camera calibration file", {"path": PATH}, ("path",)),
     Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
                               "load it (progress on the calibration topic)",
-            {"seconds": float, "output": str, "report": str, "wand_mm": str, "lframe_mm": str, "refine": bool,
-             "warn_px": float}, ("seconds",)),
+            {"seconds": Arg(float, 0, 600, low_open=True), "output": PATH, "report": PATH,
+             "wand_mm": Arg(str, 1, 1000), "lframe_mm": Arg(str, 1, 1000), "refine": Arg(bool),
+             "warn_px": Arg(float, 0, 1000, low_open=True)}, ("seconds",)),
     Command("record-start", "start recording a session (named by the date and time unless given a name)",
-            {"name": str}),
+            {"name": Arg(str, 1, 255)}),
     Command("record-stop", "stop recording"),
     Command("shutdown", "stop the daemon"),
 )}
@@ -100,13 +148,47 @@ def not_available(name: str) -> Handler:
     return handler
 
 
+MAX_FILE_BYTES = 16 << 20
+"""A file a control command reads (a subject, a calibration) is at most this long: both are a few kB."""
+
+
+def readable_file(path: str, *, what: str, max_bytes: int = MAX_FILE_BYTES) -> str:
+    """``path``, once it is known to be a ``what`` (``subject file``...) that a control command may read: a regular
+    file of at most ``max_bytes``. CommandError ``failed`` naming the file otherwise. It is opened without blocking
+    (``O_NONBLOCK``), so that a named pipe, a device or a socket is refused at once instead of holding the control
+    thread until something writes to it, and a huge file is refused before anything reads it."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except OSError as e:
+        raise CommandError("failed", f"{path}: cannot open the {what}: {e.strerror}") from e
+    except ValueError as e:                              # a NUL, or a lone surrogate that names no file
+        raise CommandError("failed", f"{path!r}: not a file name: {e}") from e
+    try:
+        info = os.fstat(fd)
+    finally:
+        os.close(fd)
+    if not stat.S_ISREG(info.st_mode):
+        kind = ("a folder" if stat.S_ISDIR(info.st_mode) else "a named pipe" if stat.S_ISFIFO(info.st_mode) else
+                "a socket" if stat.S_ISSOCK(info.st_mode) else "a device")
+        raise CommandError("failed", f"{path}: the {what} is {kind}, not a regular file")
+    if info.st_size > max_bytes:
+        raise CommandError("failed", f"{path}: the {what} is {info.st_size} bytes, more than {max_bytes}")
+    return path
+
+
+MAX_FRAME_BYTES = 64 << 20
+"""ZeroMQ drops a connection that sends a frame longer than this (or 16 × ``control.max_request_bytes``, if more)
+without reading it, so that no peer makes the daemon hold more; up to it, a request too long gets ``too-large``."""
+
+
 class ControlServer(BoundSocket):
-    """The REP socket and its handlers (:class:`~mocapd.daemon.sockets.BoundSocket`: ``context``, ``close()``,
-    ``with``). Serve it from one thread: :meth:`serve` until an event is set, or :meth:`serve_once`."""
+    """The control socket (a ROUTER, so that a request in a broken envelope is answered too) and its handlers
+    (:class:`~mocapd.daemon.sockets.BoundSocket`: ``context``, ``close()``, ``with``). Serve it from one thread:
+    :meth:`serve` until an event is set, or :meth:`serve_once`."""
 
     def __init__(self, settings: ControlConfig = ControlConfig(), *, context: zmq.Context | None = None):
-        super().__init__(zmq.REP, settings, section="control", context=context,
-                         options={zmq.MAXMSGSIZE: max(16 * settings.max_request_bytes, 16 << 20)})
+        super().__init__(zmq.ROUTER, settings, section="control", context=context,
+                         options={zmq.MAXMSGSIZE: max(16 * settings.max_request_bytes, MAX_FRAME_BYTES)})
         self.max_request_bytes = settings.max_request_bytes
         self._handlers: dict[str, Handler] = {name: not_available(name) for name in COMMANDS}
         self.requests = 0
@@ -142,19 +224,35 @@ class ControlServer(BoundSocket):
 
     def _error(self, code: str, message: str) -> bytes:
         self.errors += 1
+        # A request's string may hold a lone surrogate (JSON's "\udbff"), which UTF-8 cannot carry back.
+        message = message.encode("utf-8", "backslashreplace").decode("utf-8")
         log.debug("control: %s: %s", code, message)
         return messages.reply_error(code, message)
 
     def serve_once(self, *, timeout_s: float) -> bool:
-        """Answer one request if one comes within ``timeout_s``; False when none came."""
+        """Answer one request if one comes within ``timeout_s``; False when none came.
+
+        A REQ peer's message is ``[empty, request]`` (a DEALER's should be the same): the reply goes back in the
+        same envelope, the frames up to and including the first empty one. A message with no empty frame (a DEALER
+        that left the delimiter out) is answered with ``bad-request`` as one frame, which is what such a peer
+        reads; one with other than one frame after the delimiter, with one ``bad-request``. ROUTER never blocks on
+        a peer: a reply to one that is gone, or that does not read its replies, is dropped."""
         if not self.socket.poll(int(timeout_s * 1000)):
             return False
-        frames = self.socket.recv_multipart(copy=True)
-        if len(frames) != 1:
-            reply = self._error("bad-request", f"a request is one frame, got {len(frames)}")
+        peer, *frames = self.socket.recv_multipart(copy=True)
+        if b"" not in frames:
+            self.requests += 1
+            envelope, reply = [], self._error("bad-request", "the request has no empty delimiter frame before it "
+                                                             "(a DEALER sends an empty frame, then the request)")
         else:
-            reply = self.handle(frames[0])
-        self.socket.send(reply)
+            split = frames.index(b"") + 1
+            envelope, body = frames[:split], frames[split:]
+            if len(body) != 1:
+                self.requests += 1
+                reply = self._error("bad-request", f"a request is one frame, got {len(body)}")
+            else:
+                reply = self.handle(body[0])
+        self.socket.send_multipart([peer, *envelope, reply])
         return True
 
     def serve(self, stop: threading.Event, *, poll_timeout_s: float = 0.1) -> None:
@@ -193,8 +291,10 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
     server.register("status", lambda args: messages.status_body(daemon.status(), t_publish_ns=time.monotonic_ns()))
     server.register("description", lambda args: messages.description_body(daemon.description()))
     server.register("calibrate-subject", lambda args: daemon.calibrate_subject(**args))
-    server.register("load-subject", lambda args: daemon.load_subject(**args))
-    server.register("load-calibration", lambda args: daemon.load_calibration(**args))
+    server.register("load-subject",
+                    lambda args: daemon.load_subject(readable_file(args["path"], what="subject file")))
+    server.register("load-calibration",
+                    lambda args: daemon.load_calibration(readable_file(args["path"], what="calibration file")))
     server.register("calibrate-wand", lambda args: daemon.calibrate_wand(args))
     server.register("record-start", lambda args: daemon.record_start(**args))
     server.register("record-stop", lambda args: daemon.record_stop())

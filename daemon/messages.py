@@ -370,16 +370,22 @@ def check_version(message: Mapping[str, Any], *, what: str) -> None:
         raise ProtocolError(f"{what}: schema_version {version!r} is not compatible with {SCHEMA_VERSION}")
 
 
+def _not_json(constant: str) -> None:
+    raise ValueError(f"{constant} is not JSON (a number that is not finite is sent as null)")
+
+
 def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
     if len(body) > max_bytes:
         raise ProtocolError(f"{what} is {len(body)} bytes, more than {max_bytes}")
     try:
-        value = json.loads(bytes(body).decode("utf-8"))
+        value = json.loads(bytes(body).decode("utf-8"), parse_constant=_not_json)
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{what} is not UTF-8 ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
         raise ProtocolError(f"{what} is not valid JSON: {e.msg} at character {e.pos}"
                             + (" (truncated?)" if e.pos >= len(body) - 1 else "")) from e
+    except (ValueError, RecursionError) as e:           # NaN, an integer of more than 4300 digits, deep nesting
+        raise ProtocolError(f"{what} is not valid JSON: {str(e)[:200]}") from e
     if not isinstance(value, dict):
         raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
     return value
@@ -420,16 +426,40 @@ def request(cmd: str, args: Mapping[str, Any] | None = None) -> bytes:
     return _dump({"cmd": cmd, "args": dict(args or {})})
 
 
+MAX_REQUEST_DEPTH = 16
+"""A request's JSON nests arrays and objects at most this deep (``{"cmd": ..., "args": {...}}`` is 2)."""
+
+
+def json_depth(value: Any) -> int:
+    """How deep the lists and dicts of parsed JSON ``value`` nest (0 for a scalar), without recursion."""
+    depth, level = 0, [(value, 1)]
+    while level:
+        item, d = level.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is not None:
+            depth = max(depth, d)
+            level.extend((c, d + 1) for c in children)
+    return depth
+
+
 def parse_request(body: bytes, *, max_bytes: int) -> Request:
     """A control request → :class:`Request`; :class:`RequestError` (``too-large``, ``bad-json``,
-    ``bad-request``) when it is not ``{"cmd": str, "args": object}``. A missing ``args`` is ``{}``;
-    ``schema_version`` is optional in requests, and checked when present."""
+    ``bad-request``) when it is not ``{"cmd": str, "args": object}``, or nests deeper than
+    :data:`MAX_REQUEST_DEPTH`. A missing ``args`` is ``{}``; ``schema_version`` is optional in requests, and checked
+    when present."""
     if len(body) > max_bytes:
         raise RequestError("too-large", f"request is {len(body)} bytes, more than {max_bytes}")
     try:
         message = _load(body, max_bytes, what="request")
     except ProtocolError as e:
+        if isinstance(e.__cause__, RecursionError):
+            raise RequestError("bad-json", f"request nests arrays and objects deeper than {MAX_REQUEST_DEPTH} "
+                                           "(deeper than the parser goes)") from e
         raise RequestError("bad-json", str(e)) from e
+    depth = json_depth(message)
+    if depth > MAX_REQUEST_DEPTH:
+        raise RequestError("bad-json", f"request nests arrays and objects {depth} deep, more than "
+                                       f"{MAX_REQUEST_DEPTH}")
     if "schema_version" in message:
         try:
             check_version(message, what="request")

@@ -368,8 +368,8 @@ def parser() -> argparse.ArgumentParser:
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS.values():
         sub = commands.add_parser(command.name, help=command.help)
-        for name, kind in command.args.items():
-            flag = name.replace("_", "-")
+        for name, arg in command.args.items():
+            flag, kind = name.replace("_", "-"), arg.type
             if kind is bool:
                 sub.add_argument(f"--{flag}", dest=name, action="store_true", default=None)
             elif name in command.required:

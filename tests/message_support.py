@@ -138,9 +138,9 @@ class FakeDaemon:
         return {"frames": frames or 200}
 
     def load_subject(self, path: str) -> dict:
-        if path == "/bad":
-            raise CalibrationError("/bad: no such subject")
-        if path == "/bug":
+        if path.endswith("/bad"):
+            raise CalibrationError(f"{path}: no such subject")
+        if path.endswith("/bug"):
             raise RuntimeError("a bug")
         return {"loaded": path}
 

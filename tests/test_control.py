@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from message_support import MARKERSET, FakeDaemon, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
-from mocapd.daemon.control import COMMANDS, CommandError, ControlServer, attach
+from mocapd.daemon.control import MAX_FILE_BYTES, MAX_FRAME_BYTES, COMMANDS, CommandError, ControlServer, attach
 from zmq_support import LOOPBACK_ANY
 
 
@@ -59,10 +59,20 @@ def test_status_description_and_shutdown(served):
     assert ask(client, messages.request("shutdown")).result == {"stopping": True} and daemon.stopping.is_set()
 
 
-def test_the_other_commands_reach_the_daemon_with_their_arguments(served):
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A folder of the (regular, empty) files the control commands are asked to read."""
+    folder = tmp_path_factory.mktemp("files")
+    for name in ("c.toml", "s.toml", "bad", "bug"):
+        (folder / name).write_text("")
+    return folder
+
+
+def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files):
     _, _, client = served
-    assert ask(client, messages.request("load-calibration", {"path": "/c.toml"})).result == {"loaded": "/c.toml"}
-    assert ask(client, messages.request("load-subject", {"path": "/s.toml"})).result == {"loaded": "/s.toml"}
+    for cmd, name in (("load-calibration", "c.toml"), ("load-subject", "s.toml")):
+        path = str(files / name)
+        assert ask(client, messages.request(cmd, {"path": path})).result == {"loaded": path}
     assert ask(client, messages.request("calibrate-subject", {"frames": 50})).result == {"frames": 50}
     assert ask(client, messages.request("calibrate-subject")).result == {"frames": 200}
     assert ask(client, messages.request("record-start", {"name": "walk-3"})).result == {"directory": "/sessions/walk-3"}
@@ -84,15 +94,21 @@ def test_commands_without_a_handler_are_not_available():
     (messages.request("calibrate-subject", {"frames": True}), "bad-args", "frames: expected an integer, got bool"),
     (messages.request("status", {"verbose": True}), "bad-args", "unknown argument 'verbose'"),
     (messages.request("reboot"), "unknown-command", "unknown command 'reboot'"),
-    (messages.request("load-subject", {"path": "/bad"}), "failed", "/bad: no such subject"),
-    (messages.request("load-subject", {"path": "/bug"}), "internal", "RuntimeError: a bug"),
+    (messages.request("load-subject", {"path": "{files}/bad"}), "failed", "/bad: no such subject"),
+    (messages.request("load-subject", {"path": "{files}/bug"}), "internal", "RuntimeError: a bug"),
+    (messages.request("load-subject", {"path": "{files}/none"}), "failed",
+     "/none: cannot open the subject file: No such file or directory"),
+    (messages.request("load-calibration", {"path": "{files}"}), "failed",
+     "the calibration file is a folder, not a regular file"),
+    (b'{"cmd": "load-subject", "args": {"path": "\\udbff"}}', "failed", "'\\udbff': not a file name"),
+    (b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}}', "failed", "'a\\x00b': not a file name"),
     (b"{", "bad-json", "not valid JSON"),
     (b'{"cmd": "status", "args": "all"}', "bad-request", "must be an object"),
     (b'{"cmd": "status", "pad": "' + b"x" * 1100 + b'"}', "too-large", "more than 1024"),
 ])
-def test_bad_requests_get_error_replies(served, request_, code, message):
+def test_bad_requests_get_error_replies(served, files, request_, code, message):
     _, _, client = served
-    reply = ask(client, request_)
+    reply = ask(client, request_.replace(b"{files}", str(files).encode()))
     assert not reply.ok and reply.code == code and message in reply.message
 
 
@@ -137,3 +153,139 @@ def test_fuzzed_requests_always_get_a_reply_and_the_server_stays_up(served, fram
     if not reply.ok:
         assert reply.code in messages.ERROR_CODES and reply.code != "internal"
     assert ask(client, messages.request("description")).ok
+
+
+class _Spy(FakeDaemon):
+    """The fake daemon, counting the calls that reach it."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: list[str] = []
+
+    def __getattribute__(self, name):
+        value = object.__getattribute__(self, name)
+        if callable(value) and not name.startswith("_") and name not in ("status", "description"):
+            object.__getattribute__(self, "calls").append(name)
+        return value
+
+
+@pytest.mark.parametrize("cmd, name, value, limits", [
+    ("calibrate-subject", "frames", -5, "an integer from 1 to 2000, got -5"),
+    ("calibrate-subject", "frames", 0, "an integer from 1 to 2000, got 0"),
+    ("calibrate-subject", "frames", 10 ** 9, "an integer from 1 to 2000, got 1000000000"),
+    ("calibrate-subject", "frames", 99999999999999999999999, "from 1 to 2000, got 99999999999999999999999"),
+    ("calibrate-subject", "frames", 10 ** 100, "from 1 to 2000, got 1000000000000000000"),
+    ("calibrate-subject", "frames", 1e9, "an integer, got float"),
+    ("calibrate-subject", "path", "", "a string of 1 to 4096 characters, got a string of 0 characters"),
+    ("load-subject", "path", "x" * 5000, "a string of 1 to 4096 characters, got a string of 5000 characters"),
+    ("load-calibration", "path", "", "a string of 1 to 4096 characters"),
+    ("record-start", "name", "", "a string of 1 to 255 characters, got a string of 0 characters"),
+    ("record-start", "name", "n" * 256, "a string of 1 to 255 characters"),
+    ("calibrate-wand", "seconds", 0, "a number more than 0 and at most 600, got 0"),
+    ("calibrate-wand", "seconds", 1e9, "a number more than 0 and at most 600, got 1000000000.0"),
+    ("calibrate-wand", "seconds", 10 ** 400, "more than 0 and at most 600, got 100000000000000000000"),
+    ("calibrate-wand", "warn_px", -1, "a number more than 0 and at most 1000, got -1"),
+    ("calibrate-wand", "wand_mm", "0," * 600, "a string of 1 to 1000 characters"),
+])
+def test_out_of_range_arguments_are_refused_naming_the_argument_and_its_limits_and_nothing_starts(
+        cmd, name, value, limits):
+    daemon = _Spy()
+    with ControlServer(ControlConfig(endpoint="inproc://limits")) as server:
+        attach(server, daemon)
+        args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else {name: value}
+        reply = messages.parse_reply(server.handle(json.dumps({"cmd": cmd, "args": args}).encode()))
+    assert (reply.ok, reply.code) == (False, "bad-args")
+    assert reply.message.startswith(f"{cmd}: {name}: expected ") and limits in reply.message, reply.message
+    assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None
+
+
+def test_the_spec_gives_the_limits_of_every_argument():
+    from pathlib import Path
+    doc = (Path(__file__).parent.parent / "docs" / "protocol.md").read_text()
+    table = doc[doc.index("### Limits"):doc.index("### Errors")]
+    for command in COMMANDS.values():
+        for name, arg in command.args.items():
+            assert f"| `{command.name}.{name}` | {arg.describe()} |" in table, (command.name, name)
+    assert f"objects more than {messages.MAX_REQUEST_DEPTH} deep" in doc and f"({MAX_FILE_BYTES} bytes)" in doc
+    assert f"a frame longer than {MAX_FRAME_BYTES >> 20} MiB" in doc
+
+
+@pytest.mark.parametrize("body, message", [
+    (b'{"cmd": "status", "args": {"x": ' + b"[" * 15 + b"]" * 15 + b"}}", "17 deep, more than 16"),
+    (b"[" * 2000 + b"]" * 2000, "deeper than 16"),
+    (b'{"cmd": "calibrate-subject", "args": {"frames": ' + b"[" * 30000 + b"}}", "deeper than 16"),
+    (b'{"cmd": "calibrate-wand", "args": {"seconds": NaN}}', "NaN is not JSON"),
+    (b'{"cmd": "calibrate-wand", "args": {"seconds": -Infinity}}', "-Infinity is not JSON"),
+    (b'{"cmd": "calibrate-subject", "args": {"frames": ' + b"9" * 5000 + b"}}", "Exceeds the limit (4300 digits)"),
+])
+def test_deep_non_finite_and_enormous_json_is_bad_json(body, message):
+    daemon = _Spy()
+    with ControlServer(ControlConfig(endpoint="inproc://deep", max_request_bytes=65536)) as server:
+        attach(server, daemon)
+        reply = messages.parse_reply(server.handle(body))
+    assert (reply.ok, reply.code) == (False, "bad-json") and message in reply.message, reply.message
+    assert daemon.calls == []
+    assert messages.parse_request(b'{"cmd": "status", "args": {"x": ' + b"[" * 14 + b"]" * 14 + b"}}",
+                                  max_bytes=1024).cmd == "status"
+
+
+def test_files_to_load_must_be_regular_files_under_the_limit_and_a_named_pipe_is_refused_at_once(served, tmp_path):
+    """A named pipe with no writer would block a plain open() for ever; /dev/zero would be read for ever."""
+    import os
+    import time
+
+    _, daemon, client = served
+    os.mkfifo(tmp_path / "pipe")
+    with open(tmp_path / "huge.toml", "wb") as f:
+        f.truncate(MAX_FILE_BYTES + 1)                 # sparse: no disk used
+    for cmd, path, message in [
+            ("load-subject", tmp_path / "pipe", "the subject file is a named pipe, not a regular file"),
+            ("load-calibration", tmp_path / "pipe", "the calibration file is a named pipe, not a regular file"),
+            ("load-subject", "/dev/zero", "the subject file is a device, not a regular file"),
+            ("load-calibration", tmp_path / "huge.toml", f"is {MAX_FILE_BYTES + 1} bytes, more than {MAX_FILE_BYTES}")]:
+        start = time.monotonic()
+        reply = ask(client, messages.request(cmd, {"path": str(path)}))
+        assert time.monotonic() - start < 0.5
+        assert (reply.ok, reply.code) == (False, "failed") and reply.message.startswith(f"{path}: ") \
+            and message in reply.message, reply.message
+    assert ask(client, messages.request("status")).ok
+
+
+def test_a_dealer_without_the_empty_delimiter_and_a_17_mb_request_get_their_error_replies(served):
+    server, _, _ = served
+    ctx = zmq.Context.instance()
+    with ctx.socket(zmq.DEALER) as dealer:
+        dealer.setsockopt(zmq.LINGER, 0)
+        dealer.connect(server.endpoint)
+        dealer.send(messages.request("status"))                       # no empty frame first
+        assert dealer.poll(2000), "no reply"
+        reply = dealer.recv_multipart()
+        assert len(reply) == 1
+        reply = messages.parse_reply(reply[0])
+        assert (reply.ok, reply.code) == (False, "bad-request") and "no empty delimiter frame" in reply.message
+        dealer.send_multipart([b"", messages.request("status")])       # as a REQ sends it
+        assert dealer.poll(2000)
+        empty, body = dealer.recv_multipart()
+        assert empty == b"" and messages.parse_reply(body).ok
+        dealer.send_multipart([b"", b"{", b"x"])
+        assert dealer.poll(2000)
+        assert messages.parse_reply(dealer.recv_multipart()[1]).code == "bad-request"
+    with ctx.socket(zmq.REQ) as req:
+        req.setsockopt(zmq.LINGER, 0)
+        req.connect(server.endpoint)
+        req.send(b'{"cmd": "status", "pad": "' + b"x" * (17 << 20) + b'"}')
+        assert req.poll(5000), "no reply to a 17 MB request"
+        reply = messages.parse_reply(req.recv())
+        assert (reply.ok, reply.code) == (False, "too-large") and "more than 1024" in reply.message
+
+
+def test_a_lone_surrogate_echoed_in_an_error_is_answered_and_the_server_stays_up(tmp_path):
+    """JSON may carry a lone surrogate ("\\udbff") that UTF-8 cannot: the live calibration's own check of ``output``
+    echoes it, and the reply used to raise in the control thread, which then stopped answering."""
+    from mocapd.daemon.calibration import live
+
+    with ControlServer(ControlConfig(endpoint="inproc://surrogate")) as server:
+        server.register("calibrate-wand", lambda args: live.request(args, directory=tmp_path))
+        body = b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}}'
+        reply = messages.parse_reply(server.handle(body))
+    assert (reply.ok, reply.code) == (False, "bad-args") and "the folder \\udbff does not exist" in reply.message

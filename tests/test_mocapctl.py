@@ -83,10 +83,13 @@ def test_status_and_description_print_the_results(control):
     assert code == 0 and json.loads(out)["cameras"] == ["cam0", "cam1", "cam2"]
 
 
-def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys):
+def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys, tmp_path):
     endpoint, daemon = control
-    assert run(["--control", endpoint, "load-subject", "/var/lib/mocapd/s.toml"]) == \
-        (0, json.dumps({"loaded": "/var/lib/mocapd/s.toml"}, indent=2) + "\n")
+    subject, calibration = tmp_path / "s.toml", tmp_path / "c.toml"
+    subject.write_text("")
+    calibration.write_text("")
+    assert run(["--control", endpoint, "load-subject", str(subject)]) == \
+        (0, json.dumps({"loaded": str(subject)}, indent=2) + "\n")
     code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
     assert code == 0 and json.loads(out) == {"frames": 50}
     assert run(["--control", endpoint, "record", "stop"])[0] == EXIT_ERROR
@@ -94,7 +97,8 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
     assert run(["--control", endpoint, "record", "start", "walk-3"]) == \
         (0, json.dumps({"directory": "/sessions/walk-3"}, indent=2) + "\n")
     assert run(["--control", endpoint, "record-stop"])[0] == 0 and daemon.recording is None
-    assert run(["--control", endpoint, "load-calibration", "/c.toml"]) == (0, '{\n  "loaded": "/c.toml"\n}\n')
+    assert run(["--control", endpoint, "load-calibration", str(calibration)]) == \
+        (0, json.dumps({"loaded": str(calibration)}, indent=2) + "\n")
     assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate-subject", "--frames", "many"])
@@ -283,7 +287,7 @@ def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(con
                                        "(the daemon keeps its calibration)\n")
     code, _ = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "0"])
     assert code == EXIT_ERROR
-    assert "mocapctl calibrate wand: bad-args: calibrate-wand: seconds: expected more than 0" in capsys.readouterr().err
+    assert "mocapctl calibrate wand: bad-args: calibrate-wand: seconds: expected a number more than 0 and at most 600" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate", "wand"])
     assert e.value.code == 2
