@@ -3,7 +3,7 @@ joint angles (DESIGN.md: reconstructor → identifier → segment model). A plai
 (:mod:`.process_worker`), live and in a replay, with the same results for the same frame sets.
 
 Until a subject is calibrated (or loaded) the markers are reconstructed and tracked but not labelled, and there are
-no poses: :attr:`Result.kinematics` is None.
+no poses: :attr:`Result.kinematics` is None. A loaded subject is identified in whatever posture it is in.
 """
 
 from __future__ import annotations
@@ -53,7 +53,9 @@ class Processor:
     ``correspond``, ``labelling`` and ``tracking`` set the stages of :class:`~.identify.pipeline.MarkerPipeline`
     (the config's sections of those names).
 
-    Markers are labelled once the static pose has been (:meth:`start`); until then they are tracked unlabelled."""
+    Markers are labelled once the static pose has been (:meth:`start`), or, with a subject, once the subject has
+    been identified in any posture from its own geometry (:mod:`.identify.acquire`, in the frame sets as they come);
+    until then they are tracked unlabelled."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
@@ -80,6 +82,7 @@ class Processor:
 
     def process(self, frame_set: FrameSet) -> Result:
         labelled = self.pipeline.process(frame_set.uv_px())
+        self.labelled = self.labelled or self.pipeline.identified       # (a subject identified in any posture)
         kinematics = None if self.model is None else self.model.process(labelled.positions_mm[None])
         return Result(frame_set, labelled, kinematics)
 

@@ -40,6 +40,9 @@ class Motion:
     positions: np.ndarray
     rate_hz: float
     loop: tuple[int, int]
+    progression_mm_s: float = 0.0
+    """The walking speed the treadmill took out (mm/s, along +Y once turned): what a walk through the volume adds
+    back."""
 
     @property
     def period_s(self) -> float:
@@ -85,11 +88,13 @@ def from_trial(trial: Trial, source: MarkerSet, target: MarkerSet, *, centre_mm=
             raise ConfigError(f"simulated subject: marker {name} of {target.name} is neither in {source.name} nor "
                               f"placed on a segment (position_mm)")
     loop = (0, trial.n_frames)
+    speed = 0.0
     if treadmill:
         pelvis = next(s for s, d in source.segments.items() if d.builder == "pelvis")
         origin = poses[pelvis].O
         ok = np.isfinite(origin).all(axis=1)
         slope = np.polyfit(trial.times_s[ok], origin[ok, :2], 1)[0]         # (2,) mm/s of progression
+        speed = float(np.linalg.norm(slope))
         out[..., :2] -= trial.times_s[:, None, None] * slope
         loop = best_loop(out, int(np.ceil(MIN_LOOP_S * trial.rate_hz)))
         a, b = loop
@@ -106,7 +111,7 @@ def from_trial(trial: Trial, source: MarkerSet, target: MarkerSet, *, centre_mm=
     out[..., :2] += np.array(centre_mm) - np.nanmean(out[loop[0]:loop[1], :, :2], axis=(0, 1))
     log.info("simulated walk from %s: loop over frames %d-%d (%.2f s)", trial.source, *loop,
              (loop[1] - loop[0]) / trial.rate_hz)
-    return Motion(target, out, trial.rate_hz, loop)
+    return Motion(target, out, trial.rate_hz, loop, speed)
 
 
 def best_loop(positions: np.ndarray, min_frames: int) -> tuple[int, int]:

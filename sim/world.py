@@ -111,6 +111,10 @@ class SimSpec:
     --sim`` uses."""
     knows_trigger_index: bool = False
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
+    walk_in_mm: float = config.setting(0.0, ge=0)
+    """0: the subject stands for ``static_s``, then walks on the spot (a treadmill). More: no standing start — the
+    subject walks from the first frame, at the trial's own pace forward (+Y), starting this far behind the middle of
+    the volume: it walks in from outside (issue 22's scenarios)."""
     strays: tuple[StraySpec, ...] = ()
     faults: tuple[FaultSpec, ...] = ()
     scene: Literal["walk", "wand"] = "walk"
@@ -280,6 +284,10 @@ class SimWorld:
         """A new ``(M + 2K, 3)`` mm: the subject's markers and its capsules' axes (as ``_walking_figure``) at
         session time ``t_s``: standing, blending into the walk, walking."""
         s = self.spec
+        if s.walk_in_mm:
+            walk = self.motion.sample(self._walking_figure, t_s * s.walk_speed)
+            walk[:, 1] += self.motion.progression_mm_s * s.walk_speed * t_s - s.walk_in_mm
+            return walk
         if t_s < s.static_s:
             return self._standing_figure.copy()
         walk = self.motion.sample(self._walking_figure, (t_s - s.static_s) * s.walk_speed)
@@ -311,7 +319,7 @@ class SimWorld:
         else:
             figure, m, k = self._figure_at(t_s), len(self.markerset.names), len(self.body.names)
             markers = figure[:m]
-            worn = self._worn_after if t_s >= self.spec.static_s else np.ones(m, bool)
+            worn = self._worn_after if t_s >= self.spec.static_s or self.spec.walk_in_mm else np.ones(m, bool)
         proj, depth = self._project(markers, cameras)
         focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):

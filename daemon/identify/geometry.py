@@ -53,15 +53,18 @@ def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tup
     return matches[0] if matches else (np.full(len(reference), -1), float("inf"))
 
 
-def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> list[tuple[np.ndarray, float]]:
+def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float, *,
+                  reference_triples: int = REFERENCE_TRIPLES,
+                  distances: np.ndarray | None = None) -> list[tuple[np.ndarray, float]]:
     """Every way a rigid cluster fits among unlabelled points, best first.
 
     ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Each of the
-    :data:`REFERENCE_TRIPLES` triples of reference markers whose shortest side is longest is tried against every
+    ``reference_triples`` triples of reference markers whose shortest side is longest is tried against every
     ordered triple of points whose three distances agree within ``tol_mm``; each such match fixes a rigid motion,
     which places the whole cluster. The matches that place the most markers within ``tol_mm`` of a point (each on
     its own point) are returned, each once: the point index of each reference marker (k,) (−1: not found) and the
-    RMS error (mm), by increasing RMS. More than one means the cluster fits its points in more than one way within
+    RMS error (mm), by increasing RMS (``distances`` (U, U) mm: the points' distances, when the caller has them).
+    More than one means the cluster fits its points in more than one way within
     the tolerance (a symmetric plate: a half turn exchanges its markers): its geometry alone cannot tell which
     marker is which."""
     ref = np.asarray(reference, dtype=float)
@@ -70,14 +73,12 @@ def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> l
         return []
     side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
     rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
-    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:REFERENCE_TRIPLES]]   # the least slender
-    pt = triples(len(pts))                                                     # point triples, ordered
-    agree = (np.abs(side(ref, rt)[:, None, :] - side(pts, pt)[None, :, :]) <= tol_mm).all(axis=2)
-    r, p = np.nonzero(agree)
+    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:reference_triples]]   # the least slender
+    r, found = _agreeing_triples(side(ref, rt), pts, tol_mm, distances)
     if not len(r):
         return []
     measured = np.full((len(r), len(ref), 3), np.nan)                        # each hypothesis sees its triple
-    measured[np.arange(len(r))[:, None], rt[r]] = pts[pt[p]]
+    measured[np.arange(len(r))[:, None], rt[r]] = pts[found]
     pose, _ = rigid.fit(ref, measured)
     placed = pose.to_gcs(ref[None])                                            # (H, k, 3); NaN: collinear triple
     d = np.nan_to_num(np.linalg.norm(placed[:, :, None, :] - pts[None, None], axis=3), nan=np.inf)  # (H, k, U)
@@ -100,3 +101,18 @@ def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> l
             seen.add(key)
             out.append((idx[h].copy(), float(rms[h])))
     return out
+
+
+def _agreeing_triples(sides: np.ndarray, pts: np.ndarray, tol_mm: float,
+                      distances: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The ordered triples (i, j, k) of ``pts`` (U, 3) whose sides |ij|, |jk|, |ki| agree within ``tol_mm`` with
+    those of a reference triple, for each row of ``sides`` (T, 3) mm: (H,) the reference triple of each match and
+    (H, 3) its points. By pairs first (the pairs of points as far apart as a triple's first side), then the third
+    point of each pair: a cost in the number of pairs that agree, not in every ordered triple of points.
+    ``distances`` (U, U) mm: the points' distances, when the caller has them."""
+    D = np.linalg.norm(pts[:, None] - pts[None], axis=2) if distances is None else distances.copy()
+    np.fill_diagonal(D, np.inf)
+    t, i, j = np.nonzero(np.abs(D[None] - sides[:, 0, None, None]) <= tol_mm)     # (P,) pairs per triple
+    ok = (np.abs(D[j] - sides[t, 1, None]) <= tol_mm) & (np.abs(D[i] - sides[t, 2, None]) <= tol_mm)   # (P, U)
+    p, k = np.nonzero(ok)
+    return t[p], np.column_stack([i[p], j[p], k])

@@ -18,9 +18,9 @@ names of usual landmarks). The points are labelled by fitting that template to t
    markers' σ drops to ``cluster_mm``. A cluster that fits its points more than one way (a symmetric plate: a half
    turn exchanges its markers) is told apart by the whole-body fit of stage 1 alone, which no choice of the cluster
    has moved: the way closest to it (in σ) is taken, and the markers the others put elsewhere are in doubt unless
-   it wins by ``doubt_sigmas``² or more. A segment that cannot be fitted moves with the markers it shares with fitted ones.
-   Then the assignment runs again on distances in units of σ, gated at ``gate_sigmas``. Three rounds; markers still
-   unmatched then take the points left over, at the whole-body gate.
+   it wins by ``doubt_sigmas``² or more. A segment that cannot be fitted moves with the markers it shares with
+   fitted ones. Then the assignment runs again on distances in units of σ, gated at ``gate_sigmas``. Three rounds;
+   markers still unmatched then take the points left over, at the whole-body gate.
 3. **Doubt** — a labelling is in doubt when exchanging two markers' points, giving a marker a point left
    unlabelled, or giving a marker's point to a marker not found instead, costs less than ``doubt_sigmas``²
    (squared distances in units of σ). Markers the atlas cannot place

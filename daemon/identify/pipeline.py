@@ -17,6 +17,7 @@ from ..config import CorrespondConfig, LabellingConfig, TrackingConfig
 from ..model.markerset import MarkerSet
 from ..model.subject import Subject, calibrate
 from ..reconstruct.correspond import Reconstructor
+from .acquire import Identification, SubjectIdentifier
 from .labelling import StaticLabeller, StaticLabels
 from .tracking import LabelledMarkers, Tracker
 
@@ -24,6 +25,14 @@ log = logging.getLogger(__name__)
 
 LABEL_FROM_FRAMES = 10
 """The static pose is labelled in the frame with the most points among its first frames, this many."""
+LOST_FRACTION = 0.5
+"""With a subject, a frame set in which fewer than this fraction of its segments are tracked is identified from
+nothing (:mod:`.acquire`): at start, when the subject walks in, after a loss."""
+MIN_SEGMENTS = 2
+"""An identification is taken when it finds at least this many segments, and more labels than the tracker has."""
+RETRY_FRAMES = 5
+"""While the subject is tracked but some of its segments are not, they are identified every this many frame sets
+(their labels taken where the tracker has left the points free)."""
 
 
 class MarkerPipeline:
@@ -31,7 +40,9 @@ class MarkerPipeline:
     :class:`~mocapd.daemon.detect.Centroids` or its ``uv_px``, in the calibration's camera order).
 
     Start it with a subject (an earlier static calibration), or with :meth:`calibrate_static` on the frame sets of a
-    static trial."""
+    static trial. With a subject, a frame set in which the subject is not tracked (:data:`LOST_FRACTION`) is
+    identified from the subject's own geometry in any posture (:class:`.acquire.SubjectIdentifier`), and tracking
+    goes on from there: no standing start is needed."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
@@ -45,10 +56,76 @@ class MarkerPipeline:
         """The labels of the static pose, after :meth:`calibrate_static` ..."""
         self.static_positions = np.zeros((0, len(markerset.names), 3))
         """... and the labelled markers (F, M, 3) mm of its frames."""
+        self.identifier = None if subject is None else SubjectIdentifier(markerset, subject)
+        self.acquisitions = 0
+        """How many times the subject was identified from nothing (:attr:`identifier`)."""
+        self.last_identification: Identification | None = None
+        self._since_try = 0
+
+    @property
+    def identified(self) -> bool:
+        """Whether there are labels to track: the static pose labelled, or the subject identified."""
+        return self.static_labels is not None or self.acquisitions > 0
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
         tracker = self.tracker
-        return tracker.process(self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm))
+        markers = self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm)
+        labelled = tracker.process(markers)
+        if self.identifier is None or len(markers) < 3:
+            return labelled
+        tracked = tracker.tracked
+        self._since_try += 1
+        if tracked.sum() < LOST_FRACTION * len(tracked):
+            labelled = self._identify(labelled)
+        elif not tracked.all() and self._since_try >= RETRY_FRAMES:
+            labelled = self._identify_lost(labelled, tracked)
+        return labelled
+
+    def _identify_lost(self, labelled: LabelledMarkers, tracked: np.ndarray) -> LabelledMarkers:
+        """Identify the frame's points, and take the labels of the segments the tracker has no pose for, where it
+        left both the marker and its point free."""
+        self._since_try = 0
+        points = labelled.markers.points_mm
+        found = self.identifier.process(points)
+        lost = [s for s, t in zip(self.tracker.segments, tracked) if not t]
+        mine = np.zeros(len(found.point), bool)
+        for s in lost:
+            if s in found.segments:
+                mine[[self.markerset.index(m) for m in self.subject.segments[s].markers_mm]] = True
+        busy = np.zeros(len(points), bool)
+        busy[labelled.point[labelled.point >= 0]] = True
+        take = mine & (found.point >= 0) & (labelled.point < 0)
+        take[take] = ~busy[found.point[take]]
+        if not take.any():
+            return labelled
+        point = np.where(take, found.point, labelled.point)
+        positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
+        self.tracker.adopt(np.where(take[:, None], positions, np.nan))
+        log.debug("segments %s identified again (%d markers)", ", ".join(lost), take.sum())
+        free = np.ones(len(points), bool)
+        free[point[point >= 0]] = False
+        return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
+                               labelled.markers)
+
+    def _identify(self, labelled: LabelledMarkers) -> LabelledMarkers:
+        """Identify the frame's points from nothing; take the result when it finds :data:`MIN_SEGMENTS` segments
+        and more labels than the tracker has, and track on from it."""
+        points = labelled.markers.points_mm
+        self._since_try = 0
+        found = self.identifier.process(points)
+        self.last_identification = found
+        if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
+            return labelled
+        positions = found.positions(points)
+        self.tracker.restart(positions)
+        self.acquisitions += 1
+        log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
+                 (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
+                 f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
+        free = np.ones(len(points), bool)
+        free[found.point[found.point >= 0]] = False
+        return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
+                               labelled.markers)
 
     def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
         """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
@@ -75,6 +152,7 @@ class MarkerPipeline:
         self.subject = None
         positions = self.label_static(frame_sets)
         self.subject = calibrate(self.markerset, positions, static=static)
+        self.identifier = SubjectIdentifier(self.markerset, self.subject)
         self._go_on(positions)
         seen = np.isfinite(positions).all(axis=2)
         log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),

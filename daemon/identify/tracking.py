@@ -172,6 +172,38 @@ class Tracker:
             self._remember_origins()
         self.predict()
 
+    def restart(self, positions_mm: np.ndarray) -> None:
+        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, and forget
+        the unlabelled trajectories (their points are labelled now): after an identification from nothing."""
+        self._tracks = np.zeros((0, 3))
+        self._track_velocity = np.zeros((0, 3))
+        self._track_age = np.zeros(0, int)
+        self.start(positions_mm)
+
+    def adopt(self, positions_mm: np.ndarray) -> None:
+        """Take the markers with finite ``positions_mm`` (M, 3) as seen in the last frame (their labels found by an
+        identification, for segments the tracker had lost), keeping the others' state; the segments' poses are
+        fitted again. Call it after :meth:`process`, before the next prediction."""
+        new = np.isfinite(positions_mm).all(axis=1)
+        self.position = np.where(new[:, None], positions_mm, self.position)
+        self.velocity = np.where(new[:, None], 0.0, self.velocity)
+        self.age = np.where(new, 0, self.age)
+        if self._segments:
+            seen = np.where((self.age == 0)[:, None], self.position, np.nan)
+            self._pose = self._fit(seen)[0]
+            self._remember_origins()
+        self._stale = True
+
+    @property
+    def segments(self) -> tuple[str, ...]:
+        """The subject's segments, in the order of :attr:`tracked`."""
+        return tuple(self._segments)
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """(S,) bool: the segments of the subject with a pose in the last frame (none without a subject)."""
+        return _posed(self._pose) if self._segments else np.zeros(0, bool)
+
     # --- prediction -----------------------------------------------------------------------------------------------
 
     @property
