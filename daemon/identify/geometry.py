@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..model import rigid
 
@@ -81,10 +82,13 @@ def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float, *,
     measured[np.arange(len(r))[:, None], rt[r]] = pts[found]
     pose, _ = rigid.fit(ref, measured)
     placed = pose.to_gcs(ref[None])                                            # (H, k, 3); NaN: collinear triple
-    d = np.nan_to_num(np.linalg.norm(placed[:, :, None, :] - pts[None, None], axis=3), nan=np.inf)  # (H, k, U)
-    nearest = d.argmin(axis=2)
-    dist = np.take_along_axis(d, nearest[..., None], axis=2)[..., 0]
-    hit = dist <= tol_mm
+    flat = placed.reshape(-1, 3)
+    ok = np.isfinite(flat).all(axis=1)
+    dist = np.full(len(flat), np.inf)
+    nearest = np.zeros(len(flat), int)
+    dist[ok], nearest[ok] = cKDTree(pts).query(flat[ok], distance_upper_bound=tol_mm)   # (each placed marker's
+    dist, nearest = dist.reshape(placed.shape[:2]), np.minimum(nearest, len(pts) - 1).reshape(placed.shape[:2])
+    hit = dist <= tol_mm                                                       # nearest point, within tol_mm)
     idx = np.where(hit, nearest, -1)                                           # (H, k)
     found = np.sort(np.where(hit, nearest, -1 - np.arange(len(ref))), axis=1)
     hit &= (np.diff(found, axis=1) != 0).all(axis=1)[:, None]                  # two markers on one point: no match
