@@ -3,8 +3,10 @@
 - ``mocapctl status`` (and one subcommand per control command: ``description``, ``calibrate-subject``,
   ``load-subject PATH``, ``load-calibration PATH``, ``record-start``, ``record-stop``, ``shutdown``) sends the
   request and prints the result as JSON.
-- ``mocapctl tail pose`` prints every message of a topic as one JSON line.
-- ``mocapctl watch`` is a live view of segments, joint angles, rate, drops and latency, redrawn in place.
+- ``mocapctl tail pose`` prints every message of a topic as one JSON line (and, on stderr, each gap in the frame
+  numbers of ``pose`` or ``markers``: the messages this subscriber lost, which the daemon cannot count).
+- ``mocapctl watch`` is a live view of segments, joint angles, rate, drops and latency, redrawn in place, with the
+  poses missed here. ``mocapctl status --listen-s 2`` adds what a subscriber received and missed in 2 s.
 - ``mocapctl calibrate wand --seconds 60`` calibrates the rig live: the daemon captures the wand (and the L-frame)
   while this shows each camera's samples and image coverage (redrawn in place on a terminal, a plain line a second
   otherwise), then solves, and this prints the solve's summary and that the daemon loaded the calibration.
@@ -99,6 +101,43 @@ def subscribe(conn: Connection, ctx: zmq.Context, topics: Sequence[bytes]) -> It
             yield topic, message, t_receive_ns
 
 
+# --- gaps: what this subscriber lost -------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class FrameGaps:
+    """The frame numbers of one topic (``pose`` or ``markers``) as this subscriber received them. The daemon numbers
+    its frame sets from 0 without a gap, so a number further on than the next means the ones between never arrived
+    here: dropped in the daemon (its ``processing`` stage's ``dropped`` and ``errors``, which it counts) or by
+    ZeroMQ for this subscriber alone, when it fell ``publish.send_hwm`` messages behind (which only the subscriber
+    can count: the daemon's ``publish.dropped`` does not see it, docs/protocol.md). A lower number is a new run of
+    the daemon (counted in ``restarts``; not a gap)."""
+    received: int = 0
+    missed: int = 0
+    """Frames never received between two that were."""
+    gaps: int = 0
+    """Runs of missed frames."""
+    restarts: int = 0
+    last: int | None = None
+
+    def see(self, frame: int) -> int:
+        """Count ``frame``; the frames missed just before it (0 when none)."""
+        missed = frame - self.last - 1 if self.last is not None and frame > self.last + 1 else 0
+        if self.last is not None and frame <= self.last:
+            self.restarts += 1
+        self.received += 1
+        self.missed += missed
+        self.gaps += missed > 0
+        self.last = frame
+        return missed
+
+    def summary(self) -> dict[str, int]:
+        return {"received": self.received, "missed": self.missed, "gaps": self.gaps, "restarts": self.restarts}
+
+    def line(self, topic: str) -> str:
+        return (f"{topic}: {self.received} received here, {self.missed} missed in {self.gaps} gaps"
+                + (f", {self.restarts} restarts of the frame numbers" if self.restarts else ""))
+
+
 # --- the watch view -----------------------------------------------------------------------------------------------
 
 @dataclasses.dataclass
@@ -111,13 +150,16 @@ class WatchState:
     arrivals_ns: deque = dataclasses.field(default_factory=lambda: deque(maxlen=RATE_WINDOW))
     latency_ns: int | None = None
     """Frames complete → received here, for the latest pose (the daemon's and the client's clocks are one)."""
-    missed: int = 0
+    gaps: FrameGaps = dataclasses.field(default_factory=FrameGaps)
     """Poses that never arrived here (gaps in ``frame``)."""
+
+    @property
+    def missed(self) -> int:
+        return self.gaps.missed
 
     def update(self, topic: bytes, message: dict, *, t_receive_ns: int) -> None:
         if topic == messages.POSE:
-            if self.pose is not None and message["frame"] > self.pose["frame"] + 1:
-                self.missed += message["frame"] - self.pose["frame"] - 1
+            self.gaps.see(message["frame"])
             self.pose = message
             self.poses += 1
             self.arrivals_ns.append(t_receive_ns)
@@ -152,7 +194,9 @@ def render(state: WatchState, *, endpoint: str) -> str:
             f"{pose['mode']}  recording {'yes' if pose['recording'] else 'no'}  frame {pose['frame']}  "
             f"trigger {trigger}",
             f"rate {_f(rate, '.1f')} Hz here, {_f(daemon_rate, '.1f')} Hz in mocapd  latency {_f(latency, '.2f')} ms "
-            f"(frames complete to here)  missed here {state.missed}",
+            f"(frames complete to here)",
+            f"missed here {state.gaps.missed} poses in {state.gaps.gaps} gaps of {state.gaps.received} received"
+            + (f", mocapd dropped {_daemon_dropped(status)} frame sets" if status else ""),
         ]
         if status is not None:
             lat = status["latency_ms"]
@@ -178,6 +222,12 @@ def render(state: WatchState, *, endpoint: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _daemon_dropped(status: dict) -> int:
+    """The frame sets the daemon dropped itself (they are gaps in ``frame`` for every subscriber)."""
+    processing = status["stages"].get("processing", {})
+    return processing.get("dropped", 0) + processing.get("errors", 0)
+
+
 def watch(conn: Connection, ctx: zmq.Context, out: TextIO, *, count: int) -> int | None:
     """Redraw the view at most every ``REDRAW_S`` (``count`` views, 0: until interrupted)."""
     state = WatchState()
@@ -193,13 +243,41 @@ def watch(conn: Connection, ctx: zmq.Context, out: TextIO, *, count: int) -> int
                 return 0
 
 
-def tail(conn: Connection, ctx: zmq.Context, out: TextIO, topic: str, *, count: int) -> int | None:
-    """Print each message of ``topic`` as a JSON line (``count`` of them, 0: until interrupted)."""
-    for n, (_, message, _) in enumerate(subscribe(conn, ctx, (topic.encode(),)), 1):
-        out.write(json.dumps(message, separators=(",", ":")) + "\n")
-        out.flush()
-        if n == count:
-            return 0
+def tail(conn: Connection, ctx: zmq.Context, out: TextIO, topic: str, *, count: int) -> int:
+    """Print each message of ``topic`` as a JSON line (``count`` of them, 0: until interrupted). For ``pose`` and
+    ``markers``, each gap in ``frame`` (frames that never arrived here) is a line on stderr, as is the tally at the
+    end; the JSON lines on ``out`` stay as they came."""
+    gaps = FrameGaps() if topic.encode() in (messages.POSE, messages.MARKERS) else None
+    try:
+        for n, (_, message, _) in enumerate(subscribe(conn, ctx, (topic.encode(),)), 1):
+            if gaps is not None:
+                missed = gaps.see(message["frame"])
+                if missed:
+                    print(f"mocapctl tail: {topic}: frames {message['frame'] - missed}-{message['frame'] - 1} "
+                          f"missed here ({missed})", file=sys.stderr, flush=True)
+            out.write(json.dumps(message, separators=(",", ":")) + "\n")
+            out.flush()
+            if n == count:
+                break
+    except KeyboardInterrupt:                        # (a BrokenPipeError, ``| head``, ends quietly: main)
+        pass
+    if gaps is not None:
+        print(f"mocapctl tail: {gaps.line(topic)}", file=sys.stderr, flush=True)
+    return 0
+
+
+def listen(conn: Connection, ctx: zmq.Context, seconds: float) -> dict[str, int]:
+    """Subscribe to ``pose`` for ``seconds`` and count what arrives (:class:`FrameGaps`)."""
+    gaps = FrameGaps()
+    with conn.socket(ctx, zmq.SUB) as s:
+        s.setsockopt(zmq.SUBSCRIBE, messages.POSE)
+        s.connect(conn.publish)
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            if s.poll(int(left * 1000) + 1):
+                _, message = messages.parse(s.recv_multipart())
+                gaps.see(message["frame"])
+    return {"listened_s": seconds, **gaps.summary()}
 
 
 # --- calibrate wand ---------------------------------------------------------------------------------------------
@@ -368,6 +446,10 @@ def parser() -> argparse.ArgumentParser:
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS.values():
         sub = commands.add_parser(command.name, help=command.help)
+        if command.name == "status":
+            sub.add_argument("--listen-s", type=float, default=0.0, metavar="S",
+                             help="also subscribe to pose for S seconds first, and add what arrived here as "
+                                  "\"subscriber\": received, missed (gaps in frame), gaps (default 0: not)")
         for name, arg in command.args.items():
             flag, kind = name.replace("_", "-"), arg.type
             if kind is bool:
@@ -457,11 +539,13 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
         else:
             cmd = args.cmd
         cmd_args = {name: getattr(args, name) for name in cmd.args if getattr(args, name, None) is not None}
+        heard = listen(conn, ctx, args.listen_s) if getattr(args, "listen_s", 0) > 0 else None
         reply = call(conn, ctx, cmd.name, cmd_args)
         if not reply.ok:
             print(f"mocapctl {args.command}: {reply.code}: {reply.message}", file=sys.stderr)
             return EXIT_ERROR
-        out.write(json.dumps(reply.result, indent=2) + "\n")
+        result = reply.result if heard is None else {**reply.result, "subscriber": heard}
+        out.write(json.dumps(result, indent=2) + "\n")
         return 0
     except NoAnswer as e:
         print(f"mocapctl {args.command}: {e}", file=sys.stderr)

@@ -20,8 +20,8 @@ from message_support import (FakeDaemon, MARKERSET, calibration_progress, frame_
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig, PublishConfig
 from mocapd.daemon.control import ControlServer, attach
-from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, WatchState, main, progress_line, render,
-                                    render_calibration)
+from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, FrameGaps, WatchState, main, progress_line,
+                                    render, render_calibration)
 from mocapd.daemon.publish import Publisher
 from zmq_support import LOOPBACK_ANY
 
@@ -160,7 +160,8 @@ def test_the_view_is_a_function_of_the_latest_messages():
                  t_receive_ns=t0)
     text = render(state, endpoint="tcp://127.0.0.1:5570")
     assert text == render(state, endpoint="tcp://127.0.0.1:5570")
-    assert "frame 10" in text and "trigger 1:110" in text and "missed here 1" in text
+    assert "frame 10" in text and "trigger 1:110" in text
+    assert "missed here 1 poses in 1 gaps of 10 received, mocapd dropped" in text
     assert "rate 180.0 Hz here, 199.5 Hz in mocapd" in text and "latency 1.25 ms" in text   # 9 in 50 ms
     assert "p99 2.50" in text and "cam2 lost dropped 2 out-of-sync 4" in text and "cam0 ok" in text
     (l_foot,) = [line for line in text.splitlines() if line.startswith("l_foot")]
@@ -305,3 +306,67 @@ def test_the_client_starts_without_the_daemons_numerical_libraries():
     code = "import sys, mocapd.daemon.mocapctl; print(sorted({'scipy', 'cv2'} & set(sys.modules)))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
+
+
+def test_frame_gaps_count_the_frames_missed_the_gaps_and_restarts():
+    gaps = FrameGaps()
+    assert [gaps.see(f) for f in (0, 1, 2, 5, 6, 10, 0, 1, 3)] == [0, 0, 0, 2, 0, 3, 0, 0, 1]
+    assert gaps.summary() == {"received": 9, "missed": 6, "gaps": 3, "restarts": 1}
+    assert gaps.line("pose") == "pose: 9 received here, 6 missed in 3 gaps, 1 restarts of the frame numbers"
+
+
+class _SlowOut(io.StringIO):
+    """A terminal that stops reading for ``stall_s`` after the first line: the subscriber falls behind."""
+
+    def __init__(self, stall_s: float):
+        super().__init__()
+        self.stall_s = stall_s
+
+    def write(self, text: str) -> int:
+        if self.stall_s and self.tell():
+            time.sleep(self.stall_s)
+            self.stall_s = 0
+        return super().write(text)
+
+
+def test_a_subscriber_that_falls_behind_sees_its_losses_as_gaps_that_publish_dropped_does_not_count(capsys):
+    """ZeroMQ's PUB drops for a subscriber that is send_hwm messages behind and says nothing: the publisher's
+    ``dropped`` stays 0, and ``mocapctl tail`` reports the gaps it saw on stderr."""
+    pub = Publisher(PublishConfig(endpoint=LOOPBACK_ANY, send_hwm=4))
+    stop = threading.Event()
+    k, _ = kinematics()
+
+    def loop():
+        frame = 0
+        while not stop.is_set():
+            pub.publish(messages.pose(frame_set(frame), k, stats(), t_publish_ns=time.monotonic_ns()))
+            frame += 1
+            time.sleep(0.0002)
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        out = _SlowOut(stall_s=1.5)
+        assert main(["--publish", pub.endpoint, "tail", "pose", "--count", "3000"], out=out) == 0
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        sent, dropped = pub.sent, pub.dropped
+        pub.close()
+    frames = [json.loads(line)["frame"] for line in out.getvalue().splitlines()]
+    missed = sum(b - a - 1 for a, b in zip(frames, frames[1:]))
+    err = capsys.readouterr().err.splitlines()
+    assert missed > 0 and dropped == 0 and sent > len(frames)
+    assert err[-1] == f"mocapctl tail: pose: 3000 received here, {missed} missed in {len(err) - 1} gaps"
+    assert all(" missed here (" in line for line in err[:-1])
+    print(f"\n{sent} poses published, {len(frames)} received, {missed} missed here; publish.dropped {dropped}")
+
+
+def test_status_can_say_what_a_subscriber_received_and_missed(control, publishing):
+    endpoint, _ = control
+    code, out = run(["--control", endpoint, "--publish", publishing, "status", "--listen-s", "0.5"])
+    heard = json.loads(out)["subscriber"]
+    assert code == 0 and heard["listened_s"] == 0.5 and heard["received"] > 20
+    assert heard["missed"] == heard["gaps"] == 0
+    code, out = run(["--control", endpoint, "status"])
+    assert "subscriber" not in json.loads(out)
