@@ -124,6 +124,31 @@ def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     assert {m.group(1) for m in re.finditer(r"^m mocapd (\w+)$", sysusers, re.M)} == {"video", "dialout"}
 
 
+def test_the_ip_allow_list_holds_every_host_of_the_example_config():
+    """IPAddressDeny=any: the sockets' endpoints and the GigE cameras' addresses of mocapd.toml must be allowed."""
+    import ipaddress
+    from urllib.parse import urlsplit
+
+    settings = [line.split("=", 1)[1] for line in unit_text().splitlines() if line.startswith("IPAddress")]
+    assert settings[0] == "any"
+    allowed = [ipaddress.ip_network("127.0.0.0/8"), ipaddress.ip_network("::1/128")] + [
+        ipaddress.ip_network(a) for a in settings[1].split() if a != "localhost"]
+    example = load(DaemonConfig, SYSTEMD / "mocapd.toml")
+    hosts = [urlsplit(example.publish.endpoint).hostname, urlsplit(example.control.endpoint).hostname] + [
+        urlsplit(c.url).netloc for c in example.capture.cameras if c.url.startswith("aravis://")]
+    assert len(hosts) > 2
+    for host in hosts:
+        assert any(ipaddress.ip_address(host) in net for net in allowed), host
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_the_unit_exposure_is_at_most_1_6():
+    result = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "mocapd.service")],
+                            capture_output=True, text=True, timeout=60)
+    level = re.search(r"Overall exposure level for mocapd.service: ([0-9.]+)", result.stdout)
+    assert level and float(level.group(1)) <= 1.6, result.stdout[-2000:]
+
+
 RULE_ITEM = re.compile(r'(?P<key>[A-Z_]+)(\{(?P<attr>[^}]+)\})?(?P<op>==|!=|\+=|:=|=)"(?P<value>[^"]*)"')
 
 
