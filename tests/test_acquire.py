@@ -5,6 +5,8 @@ in view (rendered frames, 8 cameras), for the 40-marker set and a CAST-style set
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import reconstruct_support as support
@@ -78,35 +80,55 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
     assert (found.point < 0).all()
 
 
-def walk_in(key: str, seconds: float = 4.0) -> dict:
-    """A subject calibrated from a rendered static trial walks in from 3 m behind the middle of the volume, with no
-    standing start, through a pipeline given the subject file's geometry (rendered frames, 8 cameras, 100 Hz).
-    Returns the scenario's figures (docs/reconstruction.md)."""
+def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seconds: float = 4.0,
+             blackout_s: tuple[float, float] | None = None) -> dict:
+    """A subject calibrated from a rendered static trial, then a session with no standing start given to a pipeline
+    with the subject file's geometry (rendered frames, 8 cameras, 100 Hz, 0.3/s hand-over-marker dropouts): the
+    subject walks in from ``walk_in_mm`` behind the middle of the volume (0: walks on the spot from ``start_s``,
+    mid-stride), and in ``blackout_s`` (from, to; s after the start) every camera sees nothing. The figures of
+    docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and
+    the labels of the frames after that (blackout and frames before identification left out)."""
     path, medial = SETS[key]
     extra = {} if medial is None else {"remove_after_static": medial}
     static = support.Session(markerset=path, **extra)
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
         [f.centroids for f in static.static()])
-    session = support.Session(markerset=path, walk_in_mm=3000.0, dropouts_per_s=0.3, **extra)
+    session = support.Session(markerset=path, walk_in_mm=walk_in_mm, dropouts_per_s=0.3, **extra)
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
     worn = np.array([n not in session.world.spec.remove_after_static for n in session.markerset.names])
-    in_view = first = None
+    in_view = first = back = again = None
     score = support.LabelScore()
-    early_labels = 0
-    for k, frame in enumerate(session.walk(seconds, start_s=0.0)):
+    wrong_before = 0
+    for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
+        dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
+        if dark:
+            frame = dataclasses.replace(frame, centroids=tuple(np.zeros((0, 2)) for _ in frame.centroids),
+                                        marker_of=tuple(np.zeros(0, int) for _ in frame.marker_of),
+                                        visible=np.zeros_like(frame.visible))
         result = pipeline.process(frame.centroids)
         if in_view is None and (frame.visible.sum(axis=0) >= 3)[worn].mean() >= IN_VIEW:
             in_view = k
+        one = support.LabelScore()
+        one.add(result, frame)
+        good = one.wrong == 0 and one.visible and one.labelled_rate >= IDENTIFIED
+        if blackout_s is not None and back is None and not dark and k / support.RATE_HZ >= blackout_s[1]:
+            back = k
         if first is None:
-            one = support.LabelScore()
-            one.add(result, frame)
-            early_labels += one.wrong
-            if one.wrong == 0 and one.visible and one.labelled_rate >= IDENTIFIED:
-                first = k
-        if first is not None and in_view is not None:
+            wrong_before += one.wrong
+            first = k if good else None
+        elif back is not None and again is None:
+            again = k if good else None
+            wrong_before += one.wrong if again is None else 0
+            if again is not None:
+                score.add(result, frame)
+        elif not dark and in_view is not None:
             score.add(result, frame)
-    return {"in_view": in_view, "first": first, "score": score, "early_wrong": early_labels,
-            "acquisitions": pipeline.acquisitions}
+    return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
+            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions}
+
+
+def walk_in(key: str) -> dict:
+    return scenario(key)
 
 
 @pytest.mark.parametrize("key", sorted(SETS))
@@ -115,8 +137,23 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
     score = figures["score"]
     assert figures["in_view"] is not None and figures["first"] is not None
     assert figures["first"] - figures["in_view"] <= 0.25 * support.RATE_HZ, figures
-    assert figures["early_wrong"] == 0 and score.wrong == 0, score.swaps[:5]
+    assert figures["wrong_before"] == 0 and score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.line()
+
+
+def test_a_trial_that_starts_mid_stride_is_labelled_at_once():
+    figures = scenario("40", walk_in_mm=0.0, start_s=4.0, seconds=2.0)
+    assert figures["first"] is not None and figures["first"] <= 0.25 * support.RATE_HZ, figures
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0
+    assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
+
+
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_after_a_second_with_every_camera_blocked_the_labels_come_back_within_a_quarter_second(key):
+    figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=3.0, blackout_s=(1.0, 2.0))
+    assert figures["again"] is not None and figures["again"] - figures["back"] <= 0.25 * support.RATE_HZ, figures
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
+    assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
 
 
 def test_a_processor_with_a_subject_labels_without_a_static_capture():

@@ -23,10 +23,9 @@ distances between the markers of one segment are known, and hardly change as the
    its parent at their joint (the root: with ``SUPPORTED_MARKERS`` markers, or a child agreeing): left and right
    come from the pelvis — a flat cluster's mirror image fits it as well as the cluster, so a right thigh fits the
    left thigh's plate — and three points alone fit a small segment's distances by chance too often. A marker is
-   left unlabelled, and named in doubt, when a way of its segment that gives it another point
-   (or none: the segment unfound) costs less than ``DOUBT_SIGMAS``² more than the best: a symmetric cluster, a
-   segment of mirror-image geometry whose side the chain cannot tell, a match that is hardly better than nothing.
-   A point that two segments' ways give to different markers is left unlabelled as well.
+   left unlabelled, and named in doubt, when a way of its segment that gives it another point costs less than
+   ``DOUBT_SIGMAS``² more than the best: a symmetric cluster, a segment of mirror-image geometry whose side the
+   chain cannot tell. A point that two segments' ways give to different markers is left unlabelled as well.
 """
 
 from __future__ import annotations
@@ -96,6 +95,8 @@ class _Ways:
     cost: np.ndarray
     origin: np.ndarray
     R: np.ndarray
+    placed: np.ndarray
+    """(W, k, 3) mm: where each way puts each of the segment's markers."""
 
 
 class SubjectIdentifier:
@@ -158,7 +159,7 @@ class SubjectIdentifier:
         X = points[rows]
         D = np.linalg.norm(X[:, None] - X[None], axis=2)
         ways = {s: self._ways(s, X, D) for s in self.segments}
-        pair = {c: self._pair(p, c, place, ways) for c, (p, place) in self._parent.items()}
+        pair = {c: self._pair(p, c, place, ways, X) for c, (p, place) in self._parent.items()}
         up = {}
         for s in reversed(self.segments):                       # children before parents
             up[s] = ways[s].cost + sum(np.min(pair[c] + up[c][None, :], axis=1) for c in self._children[s])
@@ -193,8 +194,8 @@ class SubjectIdentifier:
             chosen = ways[s].point[best[s]]
             close = marginal - marginal[best[s]] < DOUBT_SIGMAS ** 2
             close[best[s]] = False
-            differs = (ways[s].point[close] != chosen[None, :]).any(axis=0) if close.any() else \
-                np.zeros(len(chosen), bool)
+            other = ways[s].point[close]                    # (a way that finds fewer markers is no other point)
+            differs = ((other >= 0) & (other != chosen[None, :])).any(axis=0)
             members = self._markers[s]
             doubt[members[differs & (chosen >= 0)]] = True
             if (chosen >= 0).any():
@@ -221,7 +222,8 @@ class SubjectIdentifier:
         ref, tracking = self._reference[segment], self._tracking[segment]
         k = len(ref)
         missing = MISSING_SIGMAS ** 2
-        nothing = (np.full((1, k), -1), np.array([k * missing]), np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan))
+        nothing = (np.full((1, k), -1), np.array([k * missing]), np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan),
+                   np.full((1, k, 3), np.nan))
         ways = []
         for use in (tracking, np.ones(k, bool)) if not tracking.all() else (tracking,):
             for found, _ in rigid_matches(ref[use], X, self.tol_mm, reference_triples=REFERENCE_TRIPLES,
@@ -247,11 +249,15 @@ class SubjectIdentifier:
         keep = np.argsort(cost, kind="stable")[:MAX_WAYS]
         keep = keep[np.isfinite(cost[keep])]
         return _Ways(np.concatenate([point[keep], nothing[0]]), np.concatenate([cost[keep], nothing[1]]),
-                     np.concatenate([pose.O[keep], nothing[2]]), np.concatenate([pose.R[keep], nothing[3]]))
+                     np.concatenate([pose.O[keep], nothing[2]]), np.concatenate([pose.R[keep], nothing[3]]),
+                     np.concatenate([placed[keep], nothing[4]]))
 
-    def _pair(self, proximal: str, distal: str, place: np.ndarray, ways: dict[str, _Ways]) -> np.ndarray:
+    def _pair(self, proximal: str, distal: str, place: np.ndarray, ways: dict[str, _Ways], X: np.ndarray
+              ) -> np.ndarray:
         """(Wp, Wd) the joint's cost of each pair of ways (σ²; inf: impossible); "not found" pairs with anything at
-        no cost."""
+        no cost. A marker the two segments share must be on one point by both, and where one gives it a point the
+        other places it near, counted as the joint is (a flat cluster's mirror image, on the other leg, places it
+        elsewhere)."""
         p, d = ways[proximal], ways[distal]
         at = np.einsum("j,wjk->wk", place, p.R) + p.origin                    # (Wp, 3) Rᵀ place + O
         gap2 = ((at[:, None, :] - d.origin[None, :, :]) ** 2).sum(axis=2) / self.joint_mm ** 2
@@ -260,6 +266,10 @@ class SubjectIdentifier:
         for i, j in zip(*np.nonzero(pm[:, None] == dm[None, :])):            # markers the two segments share
             a, b = p.point[:, i][:, None], d.point[:, j][None, :]
             cost = np.where((a >= 0) & (b >= 0) & (a != b), np.inf, cost)
+            for got, placed in ((a, d.placed[None, :, j]), (b, p.placed[:, None, i])):    # (Wp, Wd) each
+                off2 = np.nan_to_num(((X[np.maximum(got, 0)] - placed) ** 2).sum(axis=2)) / self.joint_mm ** 2
+                off2 = np.where(got >= 0, off2, 0.0)            # one way's point, where the other places it
+                cost = np.where(off2 <= JOINT_GATE ** 2, cost + off2, np.inf)
         cost[-1, :] = 0.0
         cost[:, -1] = 0.0
         return cost

@@ -19,7 +19,7 @@ Each frame:
 4. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
    pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
    segment with no pose this frame is searched for among the free points near where it was last, together with
-   those of its markers still labelled (:func:`.geometry.match_rigid` on the inter-marker distances of its
+   those of its markers still labelled (:func:`.geometry.rigid_matches` on the inter-marker distances of its
    tracking cluster, the markers worn in dynamic trials), found when :data:`REACQUIRE_MARKERS` of them match in one
    way only (a symmetric cluster that fits its points either way, with no held marker to tell, waits), and
    its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
@@ -64,9 +64,11 @@ lost, and a daemon that falls behind drops frame sets, then loses labels: search
 frame would make it fall further behind (processing every other set of a live 50 Hz walk, 14 ms a set; so bounded,
 6 ms)."""
 REACQUIRE_MARKERS = 4
-"""A lost segment is found again when this many markers of its tracking cluster match (all of a smaller
-cluster's): three agree with some triple of unrelated points too often (ten stray points near a hidden pelvis gave
-it a false pose)."""
+"""A lost segment is found again when this many markers of its tracking cluster match: three agree with some triple
+of unrelated points too often (ten stray points near a hidden pelvis gave it a false pose), and three markers fit
+their own mirror image (a left foot of three tracking markers fits the right foot). A segment of fewer tracking
+markers is left to the identification from the subject's geometry (:mod:`.acquire`), which checks it against the
+chain."""
 DOUBT_SIGMAS = 3.0
 NOISE_FLOOR_MM = 1.0
 """A lost cluster found among free points is taken only when its fit beats every other way the cluster fits them
@@ -185,12 +187,28 @@ class Tracker:
         identification, for segments the tracker had lost), keeping the others' state; the segments' poses are
         fitted again. Call it after :meth:`process`, before the next prediction."""
         new = np.isfinite(positions_mm).all(axis=1)
+        velocity = np.zeros((len(new), 3))
+        if len(self._tracks) and new.any():              # their points were followed unlabelled: their motion
+            d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
+            nearest = np.argmin(d, axis=1)
+            same = d[np.arange(len(nearest)), nearest] < 1e-6
+            rows = np.flatnonzero(new)
+            velocity[rows[same]] = self._track_velocity[nearest[same]]
+            keep = np.ones(len(self._tracks), bool)
+            keep[nearest[same]] = False
+            self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
+            self._track_age = self._track_age[keep]
         self.position = np.where(new[:, None], positions_mm, self.position)
-        self.velocity = np.where(new[:, None], 0.0, self.velocity)
+        self.velocity = np.where(new[:, None], velocity, self.velocity)
         self.age = np.where(new, 0, self.age)
         if self._segments:
             seen = np.where((self.age == 0)[:, None], self.position, np.nan)
-            self._pose = self._fit(seen)[0]
+            pose = self._fit(seen)[0]
+            before = self._fit(seen - self.velocity)[0]             # a frame ago, by the markers' own motion
+            fresh = _posed(pose) & ~_posed(self._pose)
+            self._previous = Pose(np.where(fresh[:, None, None], before.R, self._previous.R),
+                                  np.where(fresh[:, None], before.O, self._previous.O))
+            self._pose = pose
             self._remember_origins()
         self._stale = True
 
@@ -372,7 +390,9 @@ class Tracker:
             rows = np.flatnonzero((self._row_segment == s) & self._tracking_row)
             members = self._row_marker[rows]
             held = point[members] >= 0
-            need = min(REACQUIRE_MARKERS, len(rows))
+            need = REACQUIRE_MARKERS
+            if len(rows) < need:
+                continue        # three markers fit their mirror image too (the other foot): left to the identifier
             distance = np.linalg.norm(X - self._last_origin[s], axis=1)
             near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
             near = near[np.argsort(distance[near], kind="stable")[:REACQUIRE_POINTS - held.sum()]]
