@@ -54,7 +54,7 @@ from .assemble import CameraSyncStats, FrameSet, make_assembler
 from .calibration import calfile, live
 from .calibration.calfile import Calibration
 from .config import DaemonConfig, DetectConfig, dumps
-from .control import ControlServer, attach
+from .control import CommandError, ControlServer, attach
 from .detect import Centroids, Detector
 from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
 from .model.markerset import MarkerSet, markerset_text
@@ -81,6 +81,9 @@ TICK_S = 0.1
 REQUEST_TIMEOUT_S = 30.0
 """A control request that runs in the processing thread is answered with an error after this long (beyond the
 frames it captures)."""
+STATIC_REQUEST_MAX_S = 30.0
+"""``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): the control socket waits
+for its outcome."""
 JOIN_TIMEOUT_S = 5.0
 SESSION_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
 END = object()
@@ -722,6 +725,11 @@ class Runtime:
         """Capture ``frames`` frame sets of the subject standing still, label them, calibrate the subject and save
         it at ``path`` (default ``model.subject``; not saved when neither is set)."""
         frames = frames or self.config.pipeline.static_frames
+        rate = self._rate_hz or self.config.capture.rate_hz
+        if frames / rate > STATIC_REQUEST_MAX_S:
+            raise CommandError("bad-args", f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
+                                           f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
+                                           f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)")
 
         def begin() -> _StaticCapture:
             if self._static is not None and not self._static.automatic:
@@ -730,8 +738,15 @@ class Runtime:
                                         automatic=False)
 
         capture = self._in_processing(begin)
-        rate = max(self._rate_hz, 1.0)
-        return _wait(capture.outcome, frames / rate + REQUEST_TIMEOUT_S)
+        try:
+            return _wait(capture.outcome, frames / rate + REQUEST_TIMEOUT_S)
+        except MocapError:                          # answered as an error: its outcome, when it comes, is dropped
+
+            def give_up() -> None:
+                if self._static is capture:
+                    self._static = None
+            self._requests.put((give_up, concurrent.futures.Future()))
+            raise
 
     def calibrate_wand(self, args: dict[str, Any]) -> dict[str, Any]:
         """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the

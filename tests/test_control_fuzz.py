@@ -146,6 +146,15 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         t = time.monotonic()
         assert daemon.request(ctx, "status", timeout_s=REPLY_S).ok
         status_s.append(time.monotonic() - t)
+        # within its limits, but 100 s of frame sets at 20 Hz: refused before it starts, not waited for
+        t = time.monotonic()
+        reply = daemon.request(ctx, "calibrate-subject", {"frames": 2000}, timeout_s=REPLY_S)
+        assert time.monotonic() - t < 1.0 and (reply.ok, reply.code) == (False, "bad-args"), reply
+        assert reply.message.startswith("calibrate-subject: frames: 2000 frame sets take ") and \
+            "at most 30 s of them" in reply.message, reply.message
+        reply = daemon.request(ctx, "calibrate-subject", {"frames": 20}, timeout_s=REPLY_S + 20 / 20)
+        assert reply.ok or reply.code == "failed", reply          # one second of a walk: labelled, or said why
+        print(f"\ncalibrate-subject frames=20: {reply.result if reply.ok else reply.message}")
         stalled.close()
         dealer.close()
         frames = poses.stop()
