@@ -3,11 +3,12 @@ protocol.md with wrong types, numbers out of range, huge and deeply nested JSON,
 from REQ and DEALER clients, and raw TCP clients that do not speak ZMTP. Every request is answered (none with
 ``internal``), ``status`` keeps answering meanwhile, and the daemon stays up and stops cleanly. Bounded in time:
 every reply within :data:`REPLY_S`, the whole within two minutes. An independent subscriber checks that the poses
-keep coming, with no gap in their frame numbers."""
+keep coming, with no gap in their frame numbers, and no process of the daemon grows by more than 10 %."""
 
 from __future__ import annotations
 
 import json
+import os
 import random
 import socket
 import statistics
@@ -100,6 +101,8 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         endpoint = daemon.endpoints["control"]
         poses = _Poses(ctx, daemon.endpoints["publish"])
         assert poses.first.wait(60), "no pose within 60 s:\n" + daemon.log()
+        time.sleep(2.0)                                # past the first allocations
+        rss_before = _rss_kb(daemon.process.pid)
         start = time.monotonic()
         dealer = ctx.socket(zmq.DEALER)
         dealer.setsockopt(zmq.LINGER, 0)
@@ -159,6 +162,7 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         dealer.close()
         frames = poses.stop()
         elapsed = time.monotonic() - start
+        rss_after = _rss_kb(daemon.process.pid)
         assert daemon.process.poll() is None, daemon.log()
         assert daemon.stop() == 0, daemon.log()
     ctx.destroy(linger=0)
@@ -171,6 +175,33 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
     gaps = [(a, b) for a, b in zip(frames, frames[1:]) if b != a + 1]
     assert not gaps, f"the subscriber saw gaps in the frame numbers: {gaps[:5]}"
     print(f"an independent subscriber saw {len(frames)} poses, frames {frames[0]}-{frames[-1]}, no gap")
+    print("RSS before → after the fuzz, MB: " + ", ".join(
+        f"{name}[{pid}] {kb / 1024:.0f} → {rss_after.get(pid, ('', 0))[1] / 1024:.0f}"
+        for pid, (name, kb) in rss_before.items()))
+    grown = {pid: rss_after[pid][1] / kb for pid, (_, kb) in rss_before.items() if pid in rss_after}
+    assert len(grown) == len(rss_before) and max(grown.values()) <= 1.10, grown
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            kids += [int(k) for k in open(f"/proc/{pid}/task/{task}/children").read().split()]
+        except OSError:
+            continue
+    return kids + [g for k in kids for g in _children(k)]
+
+
+def _rss_kb(pid: int) -> dict[int, tuple[str, int]]:
+    """Name and VmRSS (kB) of ``pid`` and of every process below it."""
+    out = {}
+    for p in [pid] + _children(pid):
+        try:
+            status = open(f"/proc/{p}/status").read()
+        except OSError:
+            continue
+        out[p] = (status.split("Name:")[1].split()[0], int(status.split("VmRSS:")[1].split()[0]))
+    return out
 
 
 class _Poses(threading.Thread):
