@@ -22,6 +22,7 @@ import stat
 import threading
 import time
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, Protocol
 
 import zmq
@@ -115,14 +116,14 @@ COMMANDS = {c.name: c for c in (
     Command("status", "the daemon's status (rates, drops, latency, cameras)"),
     Command("description", "segment, joint, marker and camera names"),
     Command("calibrate-subject", "capture static frames, auto-label them and store the subject",
-            {"frames": Arg(int, 1, 2000), "path": PATH}),
+            {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool)}),
     Command("load-subject", "load a subject file", {"path": PATH}, ("path",)),
     Command("load-calibration", "load a camera calibration file", {"path": PATH}, ("path",)),
     Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
                               "load it (progress on the calibration topic)",
             {"seconds": Arg(float, 0, 600, low_open=True), "output": PATH, "report": PATH,
              "wand_mm": Arg(str, 1, 1000), "lframe_mm": Arg(str, 1, 1000), "refine": Arg(bool),
-             "warn_px": Arg(float, 0, 1000, low_open=True)}, ("seconds",)),
+             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool)}, ("seconds",)),
     Command("record-start", "start recording a session (named by the date and time unless given a name)",
             {"name": Arg(str, 1, 255)}),
     Command("record-stop", "stop recording"),
@@ -173,6 +174,27 @@ def readable_file(path: str, *, what: str, max_bytes: int = MAX_FILE_BYTES) -> s
         raise CommandError("failed", f"{path}: the {what} is {kind}, not a regular file")
     if info.st_size > max_bytes:
         raise CommandError("failed", f"{path}: the {what} is {info.st_size} bytes, more than {max_bytes}")
+    return path
+
+
+def new_path(command: str, name: str, path: str, *, overwrite: bool, folder: bool = False) -> str:
+    """``path`` (the argument ``name`` of ``command``), once the command may write there: no ``..`` in it, its
+    folder exists (nothing is created above it), and nothing is there yet, unless ``overwrite``; then what is there
+    must be a regular file (with ``folder``: a folder), not a symbolic link. RequestError ``bad-args`` otherwise."""
+    where = Path(path)
+    problem = None
+    if ".." in where.parts:
+        problem = f"{path} goes up a folder ('..'): give it without"
+    elif not where.parent.is_dir():
+        problem = f"the folder {where.parent} does not exist"
+    elif os.path.lexists(where):
+        kind = "folder" if folder else "regular file"
+        if not overwrite:
+            problem = f"{path} exists: give overwrite: true to replace it"
+        elif where.is_symlink() or not (where.is_dir() if folder else where.is_file()):
+            problem = f"{path} is not a {kind} (a symbolic link, or something else), so it is not replaced"
+    if problem:
+        raise RequestError("bad-args", f"{command}: {name}: {problem}")
     return path
 
 
@@ -290,12 +312,27 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
     """Register every command against ``daemon``."""
     server.register("status", lambda args: messages.status_body(daemon.status(), t_publish_ns=time.monotonic_ns()))
     server.register("description", lambda args: messages.description_body(daemon.description()))
-    server.register("calibrate-subject", lambda args: daemon.calibrate_subject(**args))
+    def calibrate_subject(args: dict[str, Any]) -> Any:
+        args = dict(args)
+        overwrite = args.pop("overwrite", False)
+        if "path" in args:                 # the configured model.subject is the daemon's own to replace
+            new_path("calibrate-subject", "path", args["path"], overwrite=overwrite)
+        return daemon.calibrate_subject(**args)
+
+    def calibrate_wand(args: dict[str, Any]) -> Any:
+        args = dict(args)
+        overwrite = args.pop("overwrite", False)
+        for name, folder in (("output", False), ("report", True)):
+            if name in args:
+                new_path("calibrate-wand", name, args[name], overwrite=overwrite, folder=folder)
+        return daemon.calibrate_wand(args)
+
+    server.register("calibrate-subject", calibrate_subject)
     server.register("load-subject",
                     lambda args: daemon.load_subject(readable_file(args["path"], what="subject file")))
     server.register("load-calibration",
                     lambda args: daemon.load_calibration(readable_file(args["path"], what="calibration file")))
-    server.register("calibrate-wand", lambda args: daemon.calibrate_wand(args))
+    server.register("calibrate-wand", calibrate_wand)
     server.register("record-start", lambda args: daemon.record_start(**args))
     server.register("record-stop", lambda args: daemon.record_stop())
 

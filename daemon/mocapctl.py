@@ -490,6 +490,8 @@ def parser() -> argparse.ArgumentParser:
                     help="start from the running calibration (and keep its frame without an L-frame)")
     cw.add_argument("--warn-px", dest="warn_px", type=float, help="warn about cameras whose RMS is above this (px, "
                                                                    "default 1)")
+    cw.add_argument("--overwrite", action="store_true", default=None,
+                    help="replace --output (and --report) if they exist (without it, an existing one is refused)")
     cw.add_argument("--plain", action="store_true", help="plain progress lines even on a terminal")
     cw.add_argument("--outcome-timeout-s", type=float, default=600.0,
                     help="how long to wait for the solve after the capture (s, default 600)")

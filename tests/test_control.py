@@ -289,3 +289,42 @@ def test_a_lone_surrogate_echoed_in_an_error_is_answered_and_the_server_stays_up
         body = b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}}'
         reply = messages.parse_reply(server.handle(body))
     assert (reply.ok, reply.code) == (False, "bad-args") and "the folder \\udbff does not exist" in reply.message
+
+
+def test_paths_to_write_are_confined_and_nothing_is_overwritten_unless_asked(tmp_path):
+    """The issue's probes: calibrate-subject path over an existing file, ../elsewhere/trav.toml, and a
+    calibrate-wand report that would create elsewhere/any/deep/report/."""
+    (tmp_path / "existing.toml").write_text("kept")
+    (tmp_path / "reports").mkdir()
+    (tmp_path / "target").write_text("")
+    (tmp_path / "link.toml").symlink_to(tmp_path / "target")
+    daemon = _Spy()
+    bad = [
+        ("calibrate-subject", {"path": f"{tmp_path}/existing.toml"}, "existing.toml exists: give overwrite: true"),
+        ("calibrate-subject", {"path": f"{tmp_path}/sub/../../elsewhere/trav.toml"}, "goes up a folder ('..')"),
+        ("calibrate-subject", {"path": f"{tmp_path}/link.toml", "overwrite": True}, "is not a regular file"),
+        ("calibrate-subject", {"path": f"{tmp_path}/reports", "overwrite": True}, "is not a regular file"),
+        ("calibrate-wand", {"seconds": 5, "report": f"{tmp_path}/elsewhere/any/deep/report"},
+         f"report: the folder {tmp_path}/elsewhere/any/deep does not exist"),
+        ("calibrate-wand", {"seconds": 5, "output": f"{tmp_path}/existing.toml"}, "output: "),
+        ("calibrate-wand", {"seconds": 5, "report": f"{tmp_path}/reports"}, "reports exists: give overwrite"),
+        ("calibrate-wand", {"seconds": 5, "report": f"{tmp_path}/existing.toml", "overwrite": True},
+         "is not a folder"),
+    ]
+    with ControlServer(ControlConfig(endpoint="inproc://paths")) as server:
+        attach(server, daemon)
+        for cmd, args, message in bad:
+            reply = messages.parse_reply(server.handle(messages.request(cmd, args)))
+            assert (reply.ok, reply.code) == (False, "bad-args") and message in reply.message, (args, reply)
+            assert reply.message.startswith(f"{cmd}: ")
+        assert daemon.calls == [] and daemon.wand_args is None
+        assert (tmp_path / "existing.toml").read_text() == "kept" and not (tmp_path / "elsewhere").exists()
+        ok = [("calibrate-subject", {"path": f"{tmp_path}/new.toml"}),
+              ("calibrate-subject", {"path": f"{tmp_path}/existing.toml", "overwrite": True}),
+              ("calibrate-wand", {"seconds": 5, "output": f"{tmp_path}/existing.toml", "report": f"{tmp_path}/reports",
+                                  "overwrite": True}),
+              ("calibrate-wand", {"seconds": 5, "output": f"{tmp_path}/w.toml", "report": f"{tmp_path}/new-report"})]
+        for cmd, args in ok:
+            assert messages.parse_reply(server.handle(messages.request(cmd, args))).ok, (cmd, args)
+    assert daemon.calls == ["calibrate_subject"] * 2 + ["calibrate_wand"] * 2
+    assert "overwrite" not in daemon.wand_args
