@@ -129,6 +129,11 @@ class SubjectIdentifier:
             order += [c for c in self._children[s] if c not in order]
         self.segments = order + [s for s in self.segments if s not in order]   # (a cycle: no joint tie)
 
+    @property
+    def parents(self) -> dict[str, str]:
+        """Each segment's parent on the joint tree (the root has none)."""
+        return {c: p for c, (p, _) in self._parent.items()}
+
     def _joint_place(self, proximal: str, distal: str) -> np.ndarray | None:
         """Where the distal segment's origin sits in the proximal segment's LCS (mm), or None when the subject does
         not tell."""

@@ -82,12 +82,22 @@ class MarkerPipeline:
         return labelled
 
     def _identify_lost(self, labelled: LabelledMarkers, tracked: np.ndarray) -> LabelledMarkers:
-        """Identify the frame's points, and take the labels of the segments the tracker has no pose for, where it
-        left both the marker and its point free."""
+        """Identify the frame's free points with those of the lost segments' chains to the root (the chain must be
+        found for a segment to be labelled; the other points would only cost time), and take the labels of the
+        segments the tracker has no pose for, where it left both the marker and its point free."""
         self._since_try = 0
         points = labelled.markers.points_mm
-        found = self.identifier.process(points)
         lost = [s for s, t in zip(self.tracker.segments, tracked) if not t]
+        chain = set(lost)                               # the lost segments and their chains to the pelvis
+        for s in lost:
+            while s in self.identifier.parents:
+                s = self.identifier.parents[s]
+                chain.add(s)
+        held = [self.markerset.index(m) for s in chain for m in self.subject.segments[s].markers_mm]
+        near = np.ones(len(points), bool)               # the free points, and those of the chains' markers
+        near[labelled.point[labelled.point >= 0]] = False
+        near[labelled.point[held][labelled.point[held] >= 0]] = True
+        found = self.identifier.process(np.where(near[:, None], points, np.nan))
         mine = np.zeros(len(found.point), bool)
         for s in lost:
             if s in found.segments:
