@@ -6,6 +6,7 @@ apart by the body around them, or report them in doubt and leave them unlabelled
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 
 import numpy as np
 import pytest
@@ -100,3 +101,15 @@ def test_a_rendered_static_trial_and_walk_with_the_cast_set_has_no_swap():
         walk.add(pipeline.process(frame.centroids), frame)
     assert static.wrong == 0 and walk.wrong == 0, walk.swaps[:5]
     assert walk.labelled_rate >= 0.99, walk.line()
+
+
+def test_the_cast_example_of_docs_markersets_md_is_the_test_set():
+    """docs/markersets.md shows the right leg of this set: the same markers, plates, landmarks and tracking."""
+    ms = load_markerset(CAST)
+    doc = (support.TEST_DATA.parent.parent / "docs" / "markersets.md").read_text(encoding="utf-8")
+    example = tomllib.loads(doc.split("## A CAST/ISB-style set with clusters")[1].split("```toml")[1].split("```")[0])
+    for name, marker in example["markers"].items():
+        assert ms.markers[name].position_mm == (tuple(marker["position_mm"]) if "position_mm" in marker else None)
+    for name, seg in example["segments"].items():
+        assert tuple(seg["tracking"]) == ms.segments[name].tracking
+        assert seg["landmarks"] == dict(ms.segments[name].landmarks)
