@@ -95,9 +95,15 @@ class Processor:
     def start(self, frame_sets: Sequence[FrameSet], *, calibrate: bool, static: str = "") -> Subject:
         """Label the static pose in ``frame_sets`` (the subject standing still) without help and track on from it;
         with ``calibrate``, or without a subject, also calibrate the subject from them. CalibrationError (naming
-        the markers in doubt) leaves the processor as it was."""
+        the markers in doubt) leaves the processor as it was. Without ``calibrate``, a subject already identified
+        in its own posture (:mod:`.identify.acquire`) is kept as it is tracked: the frame sets are not labelled."""
         if not frame_sets:
             raise CalibrationError("static pose: no frame sets captured")
+        if not calibrate and self.subject is not None and self.pipeline.acquisitions:
+            # Identified in its own posture already: a "static" pose of a subject who is walking could only be
+            # labelled wrong by the standing-pose labeller, and would replace right labels with it.
+            log.info("static pose not labelled: the subject is identified from its own geometry already")
+            return self.subject
         pipeline = self._pipeline(self.calibration, self.subject)
         uv = [fs.uv_px() for fs in frame_sets]
         if calibrate or self.subject is None:
@@ -107,6 +113,10 @@ class Processor:
             subject = self.subject
         self.pipeline, self.model, self.labelled = pipeline, self._model(subject), True
         return subject
+
+    def unlabelled(self) -> tuple[str, ...]:
+        """The markers without a label in the last frame set."""
+        return tuple(n for n, age in zip(self.markerset.names, self.pipeline.tracker.age) if age > 0)
 
     def replace(self, *, calibration: Calibration | None = None, subject: Subject | None = None) -> None:
         """Go on with another calibration (same cameras, same order) and/or subject, keeping the labels."""

@@ -338,7 +338,9 @@ class _Worker:
             log.exception("static capture %d failed", capture.run)
             return capture.run, first, last, len(sets), RuntimeError(f"{type(e).__name__}: {e}")
         self.capture = None
-        return capture.run, first, last, len(sets), (subject, tuple(self.processor.pipeline.static_labels.missing))
+        labels = self.processor.pipeline.static_labels          # (None: identified in its own posture already)
+        missing = tuple(labels.missing) if labels is not None else self.processor.unlabelled()
+        return capture.run, first, last, len(sets), (subject, missing)
 
     def capture_static(self, run: int, frames: int, calibrate: bool, retry: bool) -> None:
         self.capture = _Capture(run, frames, calibrate, retry)

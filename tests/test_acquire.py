@@ -172,6 +172,11 @@ def test_a_processor_with_a_subject_labels_without_a_static_capture():
             ones = np.ones(len(raw))
             members.append(Centroids(cam.id, k, k, k * 10**7, k * 10**7, cam.undistort(raw), raw, ones * 50,
                                      ones * 8, ones, np.zeros(len(raw), np.uint8)))
-        result = processor.process(FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members)))
+        fs = FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
+        result = processor.process(fs)
     assert processor.labelled and processor.pipeline.acquisitions == 1
     assert (result.labelled.point >= 0).sum() >= 30 and result.kinematics is not None
+    pipeline = processor.pipeline                  # a static capture then (the daemon's, at start) keeps it
+    assert processor.start([fs] * 3, calibrate=False) is subject and processor.pipeline is pipeline
+    assert set(processor.unlabelled()) == set(world.spec.remove_after_static) | {
+        n for n, p in zip(world.markerset.names, result.labelled.point) if p < 0}
