@@ -15,6 +15,7 @@ from mocapd.daemon.assemble import FrameSet
 from mocapd.daemon.detect import Centroids
 from mocapd.daemon.identify.acquire import SubjectIdentifier
 from mocapd.daemon.identify.pipeline import MarkerPipeline
+from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate
 from mocapd.daemon.process import Processor
 from mocapd.sim.world import SimSpec, SimWorld
@@ -95,8 +96,10 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
         [f.centroids for f in static.static()])
     session = support.Session(markerset=path, walk_in_mm=walk_in_mm, dropouts_per_s=0.3, **extra)
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
+    model = SegmentModel(session.markerset, subject)
     worn = np.array([n not in session.world.spec.remove_after_static for n in session.markerset.names])
     in_view = first = back = again = None
+    origin_mm, angle_deg = [], []
     score = support.LabelScore()
     wrong_before = 0
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
@@ -123,8 +126,16 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
                 score.add(result, frame)
         elif not dark and in_view is not None:
             score.add(result, frame)
+            fits = model.process(result.positions_mm[None]).segments
+            truth = session.world.truth(frame.t_s).poses
+            for name, fit in fits.items():
+                if fit.tracked[0] and truth[name].valid[0]:
+                    origin_mm.append(float(np.linalg.norm(fit.pose.O[0] - truth[name].O[0])))
+                    turn = fit.pose.R[0] @ truth[name].R[0].T
+                    angle_deg.append(float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1)))))
     return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
-            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions}
+            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions,
+            "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
 
 def walk_in(key: str) -> dict:
@@ -139,6 +150,7 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
     assert figures["first"] - figures["in_view"] <= 0.25 * support.RATE_HZ, figures
     assert figures["wrong_before"] == 0 and score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.line()
+    assert figures["pose_error"][0] <= 2.0 and figures["pose_error"][1] <= 1.0, figures["pose_error"]
 
 
 def test_a_trial_that_starts_mid_stride_is_labelled_at_once():
