@@ -97,12 +97,9 @@ class Command:
                 raise RequestError("bad-args", f"{self.name}: argument {name!r} is required")
         for name, value in args.items():
             arg = self.args[name]
-            if not arg.of_type(value):
-                raise RequestError("bad-args", f"{self.name}: {name}: expected {_JSON_TYPES[arg.type]}, got "
-                                               f"{type(value).__name__}")
-            if not arg.within(value):
-                raise RequestError("bad-args", f"{self.name}: {name}: expected {arg.describe()}, got "
-                                               f"{_shown(value)}")
+            if not (arg.of_type(value) and arg.within(value)):
+                got = _shown(value) if arg.of_type(value) else type(value).__name__
+                raise RequestError("bad-args", f"{self.name}: {name}: expected {arg.describe()}, got {got}")
         return args
 
 
@@ -157,7 +154,8 @@ def readable_file(path: str, *, what: str, max_bytes: int = MAX_FILE_BYTES) -> s
     """``path``, once it is known to be a ``what`` (``subject file``...) that a control command may read: a regular
     file of at most ``max_bytes``. CommandError ``failed`` naming the file otherwise. It is opened without blocking
     (``O_NONBLOCK``), so that a named pipe, a device or a socket is refused at once instead of holding the control
-    thread until something writes to it, and a huge file is refused before anything reads it."""
+    thread until something writes to it, and a huge file is refused before anything reads it. The daemon then reads
+    the file by its path: one swapped for a pipe in between (by someone who may write in its folder) is not caught."""
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except OSError as e:
