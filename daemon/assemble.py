@@ -187,6 +187,14 @@ class _Assembler:
             self._add_frame(item)
         return self.poll(now_ns=now_ns)
 
+    def _wait(self, queue: deque, item: object, stats: CameraSyncStats) -> None:
+        """Put a camera's frame ``item`` at the end of its ``queue``; beyond ``sync.max_pending`` the oldest is
+        dropped and counted ``unmatched``."""
+        queue.append(item)
+        if len(queue) > self.settings.max_pending:
+            queue.popleft()
+            stats.unmatched += 1
+
     def _check(self, camera_id: str) -> None:
         if camera_id not in self.stats:
             raise ValueError(f"assembler: unknown camera {camera_id!r} (cameras: {', '.join(self.camera_ids)})")
@@ -375,11 +383,7 @@ class HardwareAssembler(_Assembler):
     def _add_frame(self, c: Centroids) -> None:
         self._check(c.camera_id)
         self.stats[c.camera_id].frames += 1
-        track = self._tracks[c.camera_id]
-        track.pending.append(c)
-        if len(track.pending) > self.settings.max_pending:
-            track.pending.popleft()
-            self.stats[c.camera_id].unmatched += 1
+        self._wait(self._tracks[c.camera_id].pending, c, self.stats[c.camera_id])
         self._resolve(c.camera_id)
 
     def _resolve(self, cid: str) -> None:
@@ -572,11 +576,7 @@ class SoftwareAssembler(_Assembler):
         if self._released_until_ns is not None and t <= self._released_until_ns:
             stats.late += 1
             return
-        queue = self._pending[c.camera_id]
-        queue.append((t, c))
-        if len(queue) > self.settings.max_pending:
-            queue.popleft()
-            stats.unmatched += 1
+        self._wait(self._pending[c.camera_id], (t, c), stats)
 
     def poll(self, *, now_ns: int) -> list[FrameSet]:
         out = []
@@ -629,11 +629,7 @@ class IndexAssembler(_Assembler):
         if last is not None:
             stats.counter_gaps += c.trigger_index - last - 1
         self._last[c.camera_id] = c.trigger_index
-        queue = self._pending[c.camera_id]
-        queue.append(c)
-        if len(queue) > self.settings.max_pending:
-            queue.popleft()
-            stats.unmatched += 1
+        self._wait(self._pending[c.camera_id], c, stats)
 
     def poll(self, *, now_ns: int) -> list[FrameSet]:
         out = []
