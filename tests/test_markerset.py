@@ -1,12 +1,15 @@
 """Marker set files: the bundled sets load, and bad ones are rejected with the key and the reason."""
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mocapd.daemon.config import LabellingConfig, TrackingConfig
 from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.model.markerset import bundled_markersets, load_markerset, loads_markerset
+from mocapd.daemon.identify import acquire
+from mocapd.daemon.model.markerset import CONFUSABLE_MM, bundled_markersets, load_markerset, loads_markerset
 from mocapd.daemon.trials import Trial
 
 SEGMENTS = ("pelvis", "r_thigh", "l_thigh", "r_shank", "l_shank", "r_foot", "l_foot")
@@ -112,3 +115,59 @@ def test_collinear_nominal_cluster_is_rejected():
 def test_unknown_bundled_name_lists_the_bundled_ones():
     with pytest.raises(ConfigError, match="bundled ones are bmc-cortex, lower-extremity"):
         load_markerset("nonexistent")
+
+
+CAST = Path(__file__).parent / "data" / "markersets" / "cast-clusters.toml"
+THIGH_LIKE_SHANK = {                  # the right thigh's rhombic plate, moved: the same geometry in another order
+    f'"R.Shank.{m}" = {{ position_mm = [{old}] }}': f'"R.Shank.{m}" = {{ position_mm = [{new}] }}'
+    for m, old, new in (("Upper", "65.0, 30.0, -110.0", "70.0, 0.0, -100.0"),
+                        ("Rear", "72.0, -38.0, -150.0", "70.0, 45.0, -160.0"),
+                        ("Front", "62.0, 22.0, -205.0", "70.0, -45.0, -160.0"),
+                        ("Lower", "68.0, -25.0, -240.0", "70.0, 0.0, -220.0"))}
+
+
+def cast_with(changes: dict[str, str]) -> str:
+    text = CAST.read_text(encoding="utf-8")
+    for old, new in changes.items():
+        assert old in text
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.mark.parametrize("name", [*bundled_markersets(), *(str(p) for p in sorted(
+    (Path(__file__).parent / "data").glob("*/*.toml")) if "[segments." in p.read_text(encoding="utf-8"))])
+def test_every_bundled_and_test_set_loads(name):
+    """Their left and right plates are mirror images (cast-clusters: the same rhombus), told apart by the pelvis;
+    lower-extremity's thigh and shank plates differ by 10.7 mm in a distance, beyond the tolerance."""
+    assert load_markerset(name).segments
+
+
+def test_the_tolerance_is_the_tightest_the_identification_holds_a_cluster_to():
+    assert CONFUSABLE_MM == min(LabellingConfig().cluster_mm, TrackingConfig().rigid_mm) == 8.0
+    assert CONFUSABLE_MM <= acquire.TOL_MM
+
+
+def test_two_segments_of_the_same_geometry_are_refused_naming_them_and_their_markers():
+    with pytest.raises(ConfigError) as err:
+        loads_markerset(cast_with(THIGH_LIKE_SHANK), source="lab.toml")
+    message = str(err.value)
+    assert message.startswith("lab.toml: segments.r_thigh.tracking: the r_thigh and r_shank segments cannot be "
+                              "told apart")
+    assert "within 8 mm" in message and "move or add a marker" in message
+    pairs = re.findall(r"(R\.Thigh\.\w+) ~ (R\.Shank\.\w+)", message)
+    assert sorted(a for a, _ in pairs) == ["R.Thigh.Front", "R.Thigh.Lower", "R.Thigh.Rear", "R.Thigh.Upper"]
+    assert sorted(b for _, b in pairs) == ["R.Shank.Front", "R.Shank.Lower", "R.Shank.Rear", "R.Shank.Upper"]
+
+
+def test_a_distance_beyond_the_tolerance_tells_two_segments_apart():
+    apart = dict(THIGH_LIKE_SHANK)
+    key = '"R.Shank.Lower" = { position_mm = [68.0, -25.0, -240.0] }'
+    apart[key] = apart[key].replace("-220.0", "-232.0")           # its diagonal 12 mm longer than the thigh's
+    assert loads_markerset(cast_with(apart), source="lab.toml").segments["r_shank"]
+
+
+def test_a_segment_with_fewer_than_three_tracking_markers_is_refused_naming_them():
+    with pytest.raises(ConfigError, match=re.escape(
+            "mini.toml: segments.pelvis.tracking: a segment needs at least three distinct tracking markers, got 2 "
+            "(A, B): a rigid fit of fewer cannot fix the pelvis segment's pose; list three or more")):
+        loads_markerset(bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "A"]'), source="mini.toml")

@@ -19,6 +19,7 @@ import numpy as np
 
 from .. import config
 from ..errors import ConfigError
+from ..identify.geometry import rigid_matches
 from ..trials import Trial, axis_map
 from . import segments
 from .rigid import COLLINEAR_MM, Pose
@@ -29,6 +30,14 @@ log = logging.getLogger(__name__)
 Builder = Literal["pelvis", "thigh", "shank", "foot"]
 JOINT_KIND = {"thigh": "hip", "shank": "knee", "foot": "ankle"}
 """A joint's kind follows from its distal segment's builder; the kind fixes the sign conventions (angles.py)."""
+CONFUSABLE_MM = min(config.LabellingConfig().cluster_mm, config.TrackingConfig().rigid_mm)
+"""Two rigid clusters whose nominal geometries fit each other within this (every inter-marker distance, and every
+marker placed by the rigid motion of three) cannot be told apart by their geometry in any stage of the
+identification: it is the tightest tolerance the identification holds a cluster's geometry to (the static
+labelling's ``cluster_mm``, the tracker's ``rigid_mm``, at their defaults; the acquisition's ``TOL_MM``, 12 mm, is
+looser), so within it each cluster fits the other's points as well as its own in every stage. Clusters further
+apart than this but within ``TOL_MM`` (the bundled ``lower-extremity`` thigh and shank plates, 10.7 mm) are told
+apart by the static labelling's distances, and then by the joints."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,8 +184,11 @@ def _validate(ms: MarkerSet, source: str) -> None:
                 if n not in ms.markers:
                     fail(f"{path}.{key}", f"unknown marker {n!r} (not in [markers])")
         if len(set(seg.tracking)) < 3:
+            distinct = tuple(dict.fromkeys(seg.tracking))
             fail(f"{path}.tracking", f"a segment needs at least three distinct tracking markers, got "
-                                     f"{len(set(seg.tracking))}")
+                                     f"{len(distinct)} ({', '.join(distinct) or 'none'}): a rigid fit of fewer "
+                                     f"cannot fix the {seg_name} segment's pose; list three or more markers it "
+                                     f"carries (not collinear) in tracking")
         nominal = [ms.markers[n].position_mm for n in seg.tracking]
         if all(p is not None for p in nominal):
             pts = np.array(nominal) - np.mean(nominal, axis=0)
@@ -184,6 +196,14 @@ def _validate(ms: MarkerSet, source: str) -> None:
             if off_line < COLLINEAR_MM:
                 fail(f"{path}.tracking", f"the tracking markers {', '.join(seg.tracking)} are collinear "
                                          f"({off_line:.2f} mm off their line): they cannot fix a rotation")
+    for first, second, pairs in _confusable(ms):
+        fail(f"segments.{first}.tracking", f"the {first} and {second} segments cannot be told apart: their tracking "
+                                           f"markers have the same geometry within {CONFUSABLE_MM:g} mm ("
+                                           + ", ".join(f"{a} ~ {b}" for a, b in pairs) + "), so the "
+                                           f"identification cannot tell by their geometry which cluster is which "
+                                           f"segment (each fits the other's points as well as its own); move "
+                                           f"or add a marker on one of the two plates so that some inter-marker "
+                                           f"distance differs by more than {CONFUSABLE_MM:g} mm")
     for joint_name, joint in ms.joints.items():
         path = f"joints.{joint_name}"
         for end in ("proximal", "distal"):
@@ -197,6 +217,32 @@ def _validate(ms: MarkerSet, source: str) -> None:
     for seg_name, seg in ms.segments.items():
         if seg.builder == "thigh" and not any(j.distal == seg_name for j in ms.joints.values()):
             fail(f"segments.{seg_name}", "a thigh needs a hip joint to a pelvis (its origin is the hip centre)")
+
+
+def _confusable(ms: MarkerSet) -> list[tuple[str, str, tuple[tuple[str, str], ...]]]:
+    """The pairs of rigid clusters (segments whose tracking markers all have ``position_mm``) with the same number
+    of tracking markers that fit each other one to one within :data:`CONFUSABLE_MM`, as the identification fits a
+    cluster to points (:func:`..identify.geometry.rigid_matches`, every reference triple tried): (segment, segment,
+    (its marker, the other's marker) each). Not counted: a segment and its other-side counterpart (same builder,
+    opposite side), which the joint to the pelvis tells apart by design (a flat plate fits its mirror image), and
+    a correspondence of each marker with itself (two segments tracked by the same markers)."""
+    clusters = {name: tuple(dict.fromkeys(seg.tracking)) for name, seg in ms.segments.items()
+                if all(ms.markers[m].position_mm is not None for m in seg.tracking)}
+    out = []
+    names = list(clusters)
+    for i, first in enumerate(names):
+        for second in names[i + 1:]:
+            a, b = ms.segments[first], ms.segments[second]
+            if len(clusters[first]) != len(clusters[second]) or (a.builder == b.builder and a.side != b.side):
+                continue
+            ref = np.array([ms.markers[m].position_mm for m in clusters[first]], dtype=float)
+            pts = np.array([ms.markers[m].position_mm for m in clusters[second]], dtype=float)
+            for found, _ in rigid_matches(ref, pts, CONFUSABLE_MM, reference_triples=len(ref) ** 3):
+                pairs = tuple((m, clusters[second][j]) for m, j in zip(clusters[first], found))
+                if (found >= 0).all() and any(x != y for x, y in pairs):
+                    out.append((first, second, pairs))
+                    break
+    return out
 
 
 def load_markerset(name_or_path: str | Path) -> MarkerSet:
