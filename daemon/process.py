@@ -18,6 +18,7 @@ from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
 from .config import CorrespondConfig, LabellingConfig, TrackingConfig
 from .errors import CalibrationError
+from .identify.background import InProcess, InWorker
 from .identify.pipeline import MarkerPipeline
 from .identify.tracking import LabelledMarkers
 from .model.markerset import MarkerSet
@@ -55,11 +56,18 @@ class Processor:
 
     Markers are labelled once the static pose has been (:meth:`start`), or, with a subject, once the subject has
     been identified in any posture from its own geometry (:mod:`.identify.acquire`, in the frame sets as they come);
-    until then they are tracked unlabelled."""
+    until then they are tracked unlabelled. With ``identify_in_worker`` that identification runs in a worker process
+    (:mod:`.identify.background`: the live daemon, whose frame sets do not wait for it; :meth:`close` stops it);
+    without, in the frame set that asks for it (the same labels for the same frame sets, every time)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
-                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig()):
+                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
+                 identify_in_worker: bool = False):
+        self.identify_in_worker = identify_in_worker
+        self._identification_worker: InWorker | None = None
+        """The worker that identifies the subject when :attr:`identify_in_worker`, once there is a subject (one for
+        every pipeline the processor makes)."""
         self.calibration = calibration
         self.markerset = markerset
         self.min_markers = min_markers
@@ -75,7 +83,21 @@ class Processor:
         return self.pipeline.subject
 
     def _pipeline(self, calibration: Calibration, subject: Subject | None) -> MarkerPipeline:
-        return MarkerPipeline(calibration, self.markerset, subject=subject, **self.stages)
+        return MarkerPipeline(calibration, self.markerset, subject=subject, **self.stages,
+                              identifiers=self._worker if self.identify_in_worker else InProcess)
+
+    def _worker(self, markerset: MarkerSet, subject: Subject) -> InWorker:
+        """The identification worker, started for ``subject`` (:mod:`.identify.background`), or told of it."""
+        if self._identification_worker is None or self._identification_worker.process.poll() is not None:
+            self._identification_worker = InWorker(markerset, subject)
+        else:
+            self._identification_worker.use(subject)
+        return self._identification_worker
+
+    def close(self) -> None:
+        """Stop the identification worker, if there is one."""
+        if self._identification_worker is not None:
+            self._identification_worker.close()
 
     def _model(self, subject: Subject | None) -> SegmentModel | None:
         return None if subject is None else SegmentModel(self.markerset, subject, min_markers=self.min_markers)

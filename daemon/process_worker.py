@@ -99,12 +99,16 @@ class ProcessWorker:
 
     A thread of its own reads the worker's answers as they come, so that the worker never waits to send one.
     :meth:`submit` may be called from any thread; :meth:`collect` and the calls from one thread only (the processing
-    thread)."""
+    thread).
+
+    The subject is identified from its geometry in a worker of the worker's (``identify_in_worker``, the daemon's
+    way: the frame sets do not wait for it; :mod:`.identify.background`), or in the frame set that asks for it (the
+    labels a :class:`~mocapd.daemon.process.Processor` in this process would give)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
                  labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
-                 publish: PublishConfig, realtime_priority: int = 0):
+                 publish: PublishConfig, realtime_priority: int = 0, identify_in_worker: bool = True):
         self._process, self._link = worker.spawn(__name__)
         self.budget_bytes = 0
         """The bytes of frame sets not answered yet that the link may hold, each counted with
@@ -134,7 +138,9 @@ class ProcessWorker:
                 end.detach()                        # the link keeps the descriptor
             self._link.send(((calibration, markerset), {"subject": subject, "min_markers": min_markers,
                                                         "correspond": correspond, "labelling": labelling,
-                                                        "tracking": tracking}, publish, realtime_priority,
+                                                        "tracking": tracking,
+                                                        "identify_in_worker": identify_in_worker},
+                             publish, realtime_priority,
                              logging.getLevelName(logging.getLogger().getEffectiveLevel())))
             worker.started(self._link, NAME)
             self._reader = threading.Thread(target=self._read, args=(self._link,), name="processing-answers",
@@ -385,6 +391,7 @@ def _serve(link) -> None:
             served.publisher.tick(now_s=time.monotonic())
     finally:
         served.publisher.close()
+        served.processor.close()
 
 
 def _answer(link, served: _Worker, name: str, args: tuple) -> None:

@@ -117,10 +117,11 @@ def permitted(priority: int) -> bool:
     return outcome[0]
 
 
-def normal() -> None:
-    """Put the calling thread back under the normal scheduler, if it is under SCHED_FIFO (which may always do so)."""
-    if os.sched_getscheduler(0) == os.SCHED_FIFO:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+def normal(pid: int = 0) -> None:
+    """Put the calling thread (or the process ``pid``'s main thread) back under the normal scheduler, if it is under
+    SCHED_FIFO (which may always be done)."""
+    if os.sched_getscheduler(pid) == os.SCHED_FIFO:
+        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
 
 
 def idle() -> None:

@@ -126,7 +126,7 @@ def test_the_stages_settings_reach_the_workers_processor(world, settings):
     counters = {cid: CameraSyncStats() for cid in cal.ids}
     want = processed_locally(cal, markerset, sets, counters, **settings)
     assert want != processed_locally(cal, markerset, sets, counters)          # the setting makes a difference here
-    remote = ProcessWorker(cal, markerset, publish=ANY_PORT, **settings)
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT, identify_in_worker=False, **settings)   # as local
     try:
         remote.capture_static(10, calibrate=True, retry=False)
         for fs in sets:

@@ -7,8 +7,10 @@ prediction resolves what two cameras alone cannot (:mod:`mocapd.daemon.reconstru
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -16,8 +18,10 @@ from ..calibration.calfile import Calibration
 from ..config import CorrespondConfig, LabellingConfig, TrackingConfig
 from ..model.markerset import MarkerSet
 from ..model.subject import Subject, calibrate
-from ..reconstruct.correspond import Reconstructor
+from ..reconstruct.correspond import Markers3D, Reconstructor
+from ..worker import WorkerLost
 from .acquire import Identification, SubjectIdentifier
+from .background import Ask, Identifiers, InProcess
 from .labelling import StaticLabeller, StaticLabels
 from .tracking import LabelledMarkers, Tracker
 
@@ -33,6 +37,21 @@ MIN_SEGMENTS = 2
 RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
+MAX_BEHIND = 50
+"""An identification that comes more frame sets than this after it was asked is dropped (tracking those again
+would hold up the frame set it comes in: 0.25 s at 200 Hz)."""
+
+
+@dataclasses.dataclass(eq=False)
+class _Question:
+    """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
+    (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
+    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
+    tag: int
+    tracker: Tracker
+    labelled: LabelledMarkers
+    lost: list[str] | None
+    since: list[Markers3D] = dataclasses.field(default_factory=list)
 
 
 class MarkerPipeline:
@@ -42,11 +61,18 @@ class MarkerPipeline:
     Start it with a subject (an earlier static calibration), or with :meth:`calibrate_static` on the frame sets of a
     static trial. With a subject, a frame set in which the subject is not tracked (:data:`LOST_FRACTION`) is
     identified from the subject's own geometry in any posture (:class:`.acquire.SubjectIdentifier`), and tracking
-    goes on from there: no standing start is needed."""
+    goes on from there: no standing start is needed.
+
+    The identification is asked of ``identifiers(markerset, subject)`` (:mod:`.background`; default:
+    :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An identifier in a worker process
+    answers some frame sets later, while these go on being tracked: the answer is then taken in the frame it was
+    asked for, and the frame sets since are tracked again from there (at most :data:`MAX_BEHIND`; a later answer is
+    dropped and asked again)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
-                 tracking: TrackingConfig = TrackingConfig()):
+                 tracking: TrackingConfig = TrackingConfig(),
+                 identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess):
         self.markerset = markerset
         self.reconstructor = Reconstructor(calibration, correspond)
         self.labeller = StaticLabeller(markerset, labelling)
@@ -56,11 +82,31 @@ class MarkerPipeline:
         """The labels of the static pose, after :meth:`calibrate_static` ..."""
         self.static_positions = np.zeros((0, len(markerset.names), 3))
         """... and the labelled markers (F, M, 3) mm of its frames."""
-        self.identifier = None if subject is None else SubjectIdentifier(markerset, subject)
         self.acquisitions = 0
         """How many times the subject was identified from nothing (:attr:`identifier`)."""
         self.last_identification: Identification | None = None
+        self.late_answers = 0
+        """Identifications that came more than :data:`MAX_BEHIND` frame sets after they were asked (dropped)."""
         self._since_try = 0
+        self._frame = 0
+        self._question: _Question | None = None
+        self._identifiers = identifiers
+        self.identifiers: Identifiers | None = None
+        """Who identifies the subject (:mod:`.background`), once there is one."""
+        self.identifier: SubjectIdentifier | None = None
+        self._use(subject)
+
+    def _use(self, subject: Subject | None) -> None:
+        """Identify ``subject`` from now on (the joint tree of :attr:`identifier`, the questions to
+        :attr:`identifiers`)."""
+        if subject is None:
+            return
+        self.identifier = SubjectIdentifier(self.markerset, subject)
+        if self.identifiers is None:
+            self.identifiers = self._identifiers(self.markerset, subject)
+        else:
+            self.identifiers.use(subject)
+        self._question = None
 
     @property
     def identified(self) -> bool:
@@ -68,38 +114,117 @@ class MarkerPipeline:
         return self.static_labels is not None or self.acquisitions > 0
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
-        tracker = self.tracker
-        markers = self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm)
-        labelled = tracker.process(markers)
-        if self.identifier is None or len(markers) < 3:
+        self._frame += 1
+        markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
+        try:
+            taken = self._answered()
+        except WorkerLost as e:
+            taken = self._in_process(e)
+        if taken is not None:                       # found with the predictions of the tracker replaced
+            markers = _unhinted(markers)
+        labelled = self.tracker.process(markers)
+        if taken is not None:
+            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | (taken & (labelled.point >= 0)))
+        if self._question is not None:
+            self._question.since.append(markers)
             return labelled
-        tracked = tracker.tracked
+        try:
+            if self.identifier is None or len(markers) < 3 or self.identifiers.busy:    # (busy: a worker starting)
+                return labelled
+        except WorkerLost as e:
+            self._in_process(e)
+        tracked = self.tracker.tracked
         self._since_try += 1
         if tracked.sum() < LOST_FRACTION * len(tracked):
-            labelled = self._identify(labelled)
-        elif not tracked.all() and self._since_try >= RETRY_FRAMES:
-            labelled = self._identify_lost(labelled, tracked)
+            return self._ask(labelled, None)
+        if not tracked.all() and self._since_try >= RETRY_FRAMES:
+            return self._ask(labelled, [s for s, t in zip(self.tracker.segments, tracked) if not t])
         return labelled
 
-    def _identify_lost(self, labelled: LabelledMarkers, tracked: np.ndarray) -> LabelledMarkers:
-        """Identify the frame's free points with those of the lost segments' chains to the root (the chain must be
-        found for a segment to be labelled; the other points would only cost time), and take the labels of the
-        segments the tracker has no pose for, where it left both the marker and its point free."""
+    def _ask(self, labelled: LabelledMarkers, lost: list[str] | None) -> LabelledMarkers:
+        """Ask for this frame's identification: of every point (``lost`` None), or of the free points and those of
+        the ``lost`` segments' chains to the root (the chain must be found for a segment to be labelled; the other
+        points would only cost time). The frame's labels: with the answer, when it comes at once."""
         self._since_try = 0
         points = labelled.markers.points_mm
-        lost = [s for s, t in zip(self.tracker.segments, tracked) if not t]
-        chain = set(lost)                               # the lost segments and their chains to the pelvis
-        for s in lost:
-            while s in self.identifier.parents:
-                s = self.identifier.parents[s]
-                chain.add(s)
-        held = [self.markerset.index(m) for s in chain for m in self.subject.segments[s].markers_mm]
-        near = np.ones(len(points), bool)               # the free points, and those of the chains' markers
-        near[labelled.point[labelled.point >= 0]] = False
-        near[labelled.point[held][labelled.point[held] >= 0]] = True
-        found = self.identifier.process(np.where(near[:, None], points, np.nan))
+        if lost is not None:
+            chain = set(lost)                           # the lost segments and their chains to the pelvis
+            for s in lost:
+                while s in self.identifier.parents:
+                    s = self.identifier.parents[s]
+                    chain.add(s)
+            held = [self.markerset.index(m) for s in chain for m in self.subject.segments[s].markers_mm]
+            near = np.ones(len(points), bool)           # the free points, and those of the chains' markers
+            near[labelled.point[labelled.point >= 0]] = False
+            near[labelled.point[held][labelled.point[held] >= 0]] = True
+            points = np.where(near[:, None], points, np.nan)
+        try:
+            self.identifiers.ask(Ask(self._frame, points))
+        except WorkerLost as e:
+            self._in_process(e).ask(Ask(self._frame, points))
+        question = _Question(self._frame, self.tracker, labelled, lost)
+        if (answer := self.identifiers.answer()) is not None:
+            return self._take(question, answer.found)[0]
+        question.tracker = copy.deepcopy(self.tracker)      # as it is now, to take the answer in when it comes
+        self._question = question
+        return labelled
+
+    def _answered(self) -> np.ndarray | None:
+        """Take the answer to the question out, if it has come: in the frame it was asked for, on the tracker as it
+        was then, which then tracks the frames since again and replaces :attr:`tracker`. The markers labelled by
+        the answer (M,) bool; None when none came or none was taken."""
+        if self._question is None or (answer := self.identifiers.answer()) is None:
+            return None
+        question, self._question = self._question, None
+        if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
+            log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
+            return None
+        if len(question.since) > MAX_BEHIND:
+            self.late_answers += 1
+            log.debug("identification of frame %d came %d frame sets later: dropped", question.tag,
+                      len(question.since))
+            return None
+        taken = self._take(question, answer.found)[1]
+        if not taken.any():
+            return None
+        for markers in question.since:
+            question.tracker.process(_unhinted(markers))
+        self.tracker = question.tracker
+        return taken
+
+    def _in_process(self, lost: WorkerLost) -> InProcess:
+        """The identification worker has gone (``lost``): identify in this process from now on (the question out,
+        if any, is forgotten); the identifier."""
+        log.error("%s; the subject is identified in the processing stage itself from now on", lost)
+        self.identifiers, self._question = InProcess(self.markerset, self.subject), None
+        return self.identifiers
+
+    def _take(self, question: _Question, found: Identification) -> tuple[LabelledMarkers, np.ndarray]:
+        """Take ``found`` (the answer to ``question``) into the question's tracker (as it was after that frame): the
+        frame's labels, and which markers the answer labelled (M,) bool (none when it was not taken).
+
+        The whole subject: taken when it finds :data:`MIN_SEGMENTS` segments and more labels than the tracker had,
+        and tracked on from. Lost segments: the labels of the segments the tracker had no pose for, where it left
+        both the marker and its point free."""
+        labelled = question.labelled
+        points = labelled.markers.points_mm
+        none = np.zeros(len(found.point), bool)
+        if question.lost is None:
+            self.last_identification = found
+            if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
+                return labelled, none
+            positions = found.positions(points)
+            question.tracker.restart(positions)
+            self.acquisitions += 1
+            log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
+                     (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
+                     f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
+            free = np.ones(len(points), bool)
+            free[found.point[found.point >= 0]] = False
+            return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
+                                   labelled.markers), found.point >= 0
         mine = np.zeros(len(found.point), bool)
-        for s in lost:
+        for s in question.lost:
             if s in found.segments:
                 mine[[self.markerset.index(m) for m in self.subject.segments[s].markers_mm]] = True
         busy = np.zeros(len(points), bool)
@@ -107,35 +232,15 @@ class MarkerPipeline:
         take = mine & (found.point >= 0) & (labelled.point < 0)
         take[take] = ~busy[found.point[take]]
         if not take.any():
-            return labelled
+            return labelled, none
         point = np.where(take, found.point, labelled.point)
         positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
-        self.tracker.adopt(np.where(take[:, None], positions, np.nan))
-        log.debug("segments %s identified again (%d markers)", ", ".join(lost), take.sum())
+        question.tracker.adopt(np.where(take[:, None], positions, np.nan))
+        log.debug("segments %s identified again (%d markers)", ", ".join(question.lost), take.sum())
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
         return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
-                               labelled.markers)
-
-    def _identify(self, labelled: LabelledMarkers) -> LabelledMarkers:
-        """Identify the frame's points from nothing; take the result when it finds :data:`MIN_SEGMENTS` segments
-        and more labels than the tracker has, and track on from it."""
-        points = labelled.markers.points_mm
-        self._since_try = 0
-        found = self.identifier.process(points)
-        self.last_identification = found
-        if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
-            return labelled
-        positions = found.positions(points)
-        self.tracker.restart(positions)
-        self.acquisitions += 1
-        log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
-                 (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
-                 f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
-        free = np.ones(len(points), bool)
-        free[found.point[found.point >= 0]] = False
-        return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
-                               labelled.markers)
+                               labelled.markers), take
 
     def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
         """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
@@ -162,7 +267,7 @@ class MarkerPipeline:
         self.subject = None
         positions = self.label_static(frame_sets)
         self.subject = calibrate(self.markerset, positions, static=static)
-        self.identifier = SubjectIdentifier(self.markerset, self.subject)
+        self._use(self.subject)
         self._go_on(positions)
         seen = np.isfinite(positions).all(axis=2)
         log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),
@@ -176,3 +281,9 @@ class MarkerPipeline:
         last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
                                                              np.arange(positions.shape[1])], np.nan)
         self.tracker.start(last, self.subject)
+
+
+def _unhinted(markers: Markers3D) -> Markers3D:
+    """``markers`` as if found without predictions: those that found them were another tracker's, whose rows mean
+    nothing to the one that takes the points now."""
+    return dataclasses.replace(markers, predicted=np.full(len(markers), -1))

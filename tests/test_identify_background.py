@@ -1,0 +1,191 @@
+"""Identification off the frame path (:mod:`mocapd.daemon.identify.background`): the worker process gives the same
+labels as the identifier called in process, for a walking frame of the CAST-style set (names with dots), answers
+one question at a time without making the asker wait, and a worker that has gone is reported, not waited for."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import reconstruct_support as support
+from test_acquire import CAST, CAST_MEDIAL, turned, world_of
+
+from mocapd.daemon.identify.background import Ask, InProcess, InWorker
+from mocapd.daemon.identify.pipeline import MAX_BEHIND, MarkerPipeline
+from mocapd.daemon.model.subject import calibrate
+from mocapd.daemon.worker import WorkerLost
+
+
+@pytest.fixture(scope="module")
+def cast():
+    world = world_of("cast")
+    return world, calibrate(world.markerset, world.standing[None])
+
+
+@pytest.fixture
+def there(cast):
+    """The worker for the CAST-style subject, started."""
+    world, subject = cast
+    worker = InWorker(world.markerset, subject)
+    try:
+        assert worker.ready()
+        yield worker
+    finally:
+        worker.close()
+
+
+def _walking_points(world) -> tuple[np.ndarray, np.ndarray]:
+    truth = world.truth(5.0)
+    markers = np.where((truth.visible.sum(axis=0) >= 2)[:, None], truth.markers_mm, np.nan)
+    return turned(markers, np.random.default_rng(22))
+
+
+def _answered(identifier, timeout_s: float = 30.0):
+    deadline = time.monotonic() + timeout_s
+    while (answer := identifier.answer()) is None:
+        assert time.monotonic() < deadline, "no answer"
+        time.sleep(0.005)
+    return answer
+
+
+def test_the_worker_labels_a_walking_frame_as_the_identifier_in_process_does(cast, there):
+    world, subject = cast
+    points, where = _walking_points(world)
+    here = InProcess(world.markerset, subject)
+    here.ask(Ask("k", points))
+    expected = here.answer()
+    assert not here.busy and (expected.found.point >= 0).sum() >= 0.9 * (where >= 0).sum()
+    there.ask(Ask(("frame", 7), points))
+    assert there.busy
+    with pytest.raises(ValueError, match="a question is out already"):
+        there.ask(Ask(("frame", 8), points))
+    answer = _answered(there)
+    assert answer.tag == ("frame", 7) and not there.busy and answer.seconds > 0
+    np.testing.assert_array_equal(answer.found.point, expected.found.point)
+    assert answer.found.names == expected.found.names and "Femur.Ep.Lat.R" in answer.found.names
+    assert there.answer() is None                       # nothing asked since
+
+
+def test_asking_returns_before_the_answer_is_made(cast, there):
+    """The worker is busy for the identification's whole time; :meth:`ask` only sends."""
+    points, _ = _walking_points(cast[0])
+    start = time.perf_counter()
+    there.ask(Ask(1, points))
+    asked_s = time.perf_counter() - start
+    answer = _answered(there)
+    assert asked_s < answer.seconds, (asked_s, answer.seconds)
+
+
+def test_a_worker_that_has_gone_is_reported(cast, there):
+    points, _ = _walking_points(cast[0])
+    there.process.kill()
+    there.process.wait()
+    with pytest.raises(WorkerLost, match="the identification worker"):
+        there.ask(Ask(1, points))
+        _answered(there, timeout_s=5.0)
+
+
+class _Later:
+    """The identifier in process, its answer held back until it has been looked for ``polls`` times: a worker
+    that takes that many frame sets (deterministic, unlike a process on a shared machine)."""
+
+    def __init__(self, markerset, subject, polls: int):
+        self.inner, self.polls, self._looked = InProcess(markerset, subject), polls, 0
+
+    @property
+    def busy(self) -> bool:
+        return self.inner.busy
+
+    def ask(self, question) -> None:
+        self.inner.ask(question)
+        self._looked = 0
+
+    def answer(self):
+        self._looked += 1
+        return self.inner.answer() if self._looked > self.polls else None
+
+    def use(self, subject) -> None:
+        self.inner.use(subject)
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def walk_in():
+    """A CAST-style subject calibrated from its static trial, then 2.5 s of a walk into the volume from 2.5 m
+    outside, projected (8 cameras, 100 Hz)."""
+    extra = {"markerset": CAST, "render": False, "remove_after_static": CAST_MEDIAL}
+    static = support.Session(**extra)
+    subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
+        [f.centroids for f in static.static()])
+    session = support.Session(walk_in_mm=2500.0, **extra)
+    return session, subject, list(session.walk(2.5, start_s=0.0))
+
+
+def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
+    """The pipeline over ``frames`` (with ``identifiers``, default in process): the first frame with labels, and the
+    labels' score from then on."""
+    pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject,
+                              **({} if identifiers is None else {"identifiers": lambda markerset, subject: identifiers}))
+    first, score = None, support.LabelScore()
+    for k, frame in enumerate(frames):
+        labelled = pipeline.process(frame.centroids)
+        if first is None and (labelled.point >= 0).any():
+            first = k
+        if first is not None:
+            score.add(labelled, frame)
+    return pipeline, first, score
+
+
+def test_a_late_identification_is_taken_in_its_frame_and_tracked_on_to_the_present(walk_in):
+    session, subject, frames = walk_in
+    _, at_once, now = _run(session, subject, frames)
+    pipeline, later, score = _run(session, subject, frames, _Later(session.markerset, subject, polls=6))
+    assert at_once is not None and later is not None
+    assert later >= at_once + 6                      # the answer came 6 frame sets after it was asked ...
+    assert score.wrong == 0 and now.wrong == 0, score.swaps[:5]
+    assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
+    assert pipeline.acquisitions >= 1 and pipeline.late_answers == 0
+
+
+def test_an_identification_later_than_max_behind_is_dropped_and_asked_again(walk_in):
+    session, subject, frames = walk_in
+    # (the answer is looked for once as it is asked, then once a frame set: it comes MAX_BEHIND + 1 sets later)
+    pipeline, first, _ = _run(session, subject, frames[:2 * (MAX_BEHIND + 3)],
+                              _Later(session.markerset, subject, polls=MAX_BEHIND + 2))
+    assert pipeline.late_answers >= 1 and first is None and pipeline.acquisitions == 0
+
+
+def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):
+    """The worker is not asked while it starts (the frame sets go on unlabelled), and labels the walk once it has."""
+    session, subject, frames = walk_in
+    worker = InWorker(session.markerset, subject)
+    try:
+        pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject,
+                                  identifiers=lambda markerset, subject: worker)
+        for frame in frames[:3]:
+            assert worker.busy and (pipeline.process(frame.centroids).point < 0).all()
+        assert worker.ready() and not worker.busy
+        pipeline, first, score = _run(session, subject, frames, worker)
+    finally:
+        worker.close()
+    assert first is not None and pipeline.acquisitions >= 1, pipeline.late_answers
+    assert score.wrong == 0, score.swaps[:5]
+    assert score.labelled_rate >= 0.99, score.labelled_rate
+
+
+def test_a_pipeline_whose_worker_has_gone_identifies_in_process(walk_in, caplog):
+    session, subject, frames = walk_in
+    worker = InWorker(session.markerset, subject)
+    try:
+        assert worker.ready()
+        worker.process.kill()
+        worker.process.wait()
+        pipeline, first, score = _run(session, subject, frames, worker)
+    finally:
+        worker.close()
+    assert isinstance(pipeline.identifiers, InProcess)
+    assert "the identification worker has gone; the subject is identified in the processing stage" in caplog.text
+    assert first is not None and score.wrong == 0 and score.labelled_rate >= 0.99
