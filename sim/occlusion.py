@@ -5,6 +5,9 @@ the middle of the right ASIS and PSIS to that of the left ones, a thigh from hip
 plus a trunk above the pelvis. A capsule's radius is a fraction of the distance from its axis to the nearest marker
 the segment carries, measured in the standing pose, so that markers sit outside the body and are hidden only by
 what really lies between them and a camera.
+
+An occluder (:class:`OccluderSpec`) is another person walking through the volume: one upright capsule, which hides
+what is behind it as the body's capsules do and reflects nothing.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import dataclasses
 
 import numpy as np
 
+from mocapd.daemon import config
 from mocapd.daemon.model.markerset import MarkerSet
 from mocapd.daemon.model import segments
 
@@ -31,6 +35,58 @@ class Capsules:
     start: np.ndarray
     end: np.ndarray
     radius_mm: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class OccluderSpec:
+    """A person walking through the volume (``[[occluders]]``): an upright capsule ``radius_mm`` round and
+    ``height_mm`` tall, round ends included, standing on the floor, whose axis walks in a straight line from
+    ``from_mm`` to ``to_mm`` (x, y on the floor, mm) at ``speed_mm_s``, from session time ``start_s`` until it gets
+    there (:attr:`window_s`); before and after, it is not in the volume. The default path is 1 m behind the middle
+    of the volume (y = −1 m), across it from x = −2.5 m to +2.5 m: on the default rig it passes between the subject
+    at the middle and cam7, cam0, cam1 (``docs/simulator.md``)."""
+
+    start_s: float = config.setting(0.0, ge=0)
+    from_mm: tuple[float, float] = (-2500.0, -1000.0)
+    to_mm: tuple[float, float] = (2500.0, -1000.0)
+    speed_mm_s: float = config.setting(1300.0, gt=0)
+    """Walking pace."""
+    radius_mm: float = config.setting(250.0, gt=0)
+    """Half a person's shoulder width."""
+    height_mm: float = config.setting(1800.0, gt=0)
+
+    @property
+    def window_s(self) -> tuple[float, float]:
+        """The session times (s) at which it sets off from ``from_mm`` and reaches ``to_mm``."""
+        length = float(np.hypot(self.to_mm[0] - self.from_mm[0], self.to_mm[1] - self.from_mm[1]))
+        return self.start_s, self.start_s + length / self.speed_mm_s
+
+
+def occluders_at(occluders: tuple[OccluderSpec, ...], t_s: float) -> Capsules:
+    """The capsules ``(1, K, 3)`` of the K ``occluders`` that are in the volume at session time ``t_s`` (K may be
+    0), named ``occluder0``... by their place in ``occluders``."""
+    names, start, end, radius = [], [], [], []
+    for i, o in enumerate(occluders):
+        first, last = o.window_s
+        if not first <= t_s <= last:
+            continue
+        w = (t_s - first) / (last - first) if last > first else 1.0
+        x, y = (1 - w) * np.array(o.from_mm) + w * np.array(o.to_mm)
+        names.append(f"occluder{i}")
+        start.append((x, y, o.radius_mm))
+        end.append((x, y, o.height_mm - o.radius_mm))
+        radius.append(o.radius_mm)
+    return Capsules(tuple(names), np.array(start, float).reshape(1, -1, 3), np.array(end, float).reshape(1, -1, 3),
+                    np.array(radius, float))
+
+
+def joined(first: Capsules, *more: Capsules) -> Capsules:
+    """The capsules of ``first`` and then of each of ``more`` (over the same frames)."""
+    if not more:
+        return first
+    every = (first, *more)
+    return Capsules(sum((c.names for c in every), ()), np.concatenate([c.start for c in every], axis=1),
+                    np.concatenate([c.end for c in every], axis=1), np.concatenate([c.radius_mm for c in every]))
 
 
 def _landmarks(markerset: MarkerSet) -> dict[str, dict[str, int]]:
@@ -97,11 +153,12 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
 
 
 def visible(camera_centres: np.ndarray, markers: np.ndarray, capsules: Capsules, frame: int,
-            *, marker_radius_mm: float = 7.0) -> np.ndarray:
+            *, marker_radius_mm: float | np.ndarray = 7.0) -> np.ndarray:
     """``(C, M)`` bool: marker m is visible from camera c (centres ``(C, 3)`` mm; ``markers`` ``(M, 3)`` mm) in
     ``frame``: no capsule comes within its radius of the line of sight (which stops one marker radius short of the
-    marker's centre). NaN markers are not visible. The lines of sight and the capsules' axes meet only through their
-    dot products, ``(C, M, K)`` numbers, never ``(C, M, K, 3)`` vectors."""
+    marker's centre; ``marker_radius_mm`` one for all, or ``(M,)`` mm each). NaN markers are not visible. The lines
+    of sight and the capsules' axes meet only through their dot products, ``(C, M, K)`` numbers, never
+    ``(C, M, K, 3)`` vectors."""
     sight = markers[None] - camera_centres[:, None]           # (C, M, 3)
     length = np.sqrt(np.einsum("cmi,cmi->cm", sight, sight))
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -9,7 +9,7 @@ sees which marker (in the image, not occluded by the body, not removed), and the
 Each simulated camera renders its own view of that state. Same spec and seed, same frames, bit for bit.
 
 Scenario TOML (``docs/simulator.md``): the keys of :class:`SimSpec`, with ``[rig]`` as in ``sim/rig.py``, and
-``[[faults]]`` / ``[[strays]]`` tables.
+``[[faults]]`` / ``[[strays]]`` / ``[[stray_markers]]`` / ``[[occluders]]`` tables.
 """
 
 from __future__ import annotations
@@ -72,6 +72,18 @@ class StraySpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class StrayMarkerSpec:
+    """Something round and reflective that is not a marker of the marker set, seen by every camera that sees it
+    (hidden by the body and occluders as markers are): fixed on a segment of the subject (``segment``: a marker on a
+    shoe, moving with the foot), at ``position_mm`` in that segment's anatomical frame, or fixed in the lab
+    (``segment`` None: a reflection on the floor, say), at ``position_mm`` in the GCS."""
+    position_mm: tuple[float, float, float]
+    segment: str | None = None
+    diameter_mm: float | None = config.setting(None, gt=0)
+    """None: the markers' (``marker_diameter_mm``). Its spot is as bright as a marker's at its depth."""
+
+
+@dataclasses.dataclass(frozen=True)
 class SimSpec:
     seed: int = 0
     rig: rig.RigSpec = rig.RigSpec()
@@ -88,6 +100,7 @@ class SimSpec:
     remove_after_static: tuple[str, ...] = ("RMK", "LMK", "RMA", "LMA")
     """Markers taken off after the static calibration (the medial knee and ankle markers, as labs do)."""
     occlusion: bool = True
+    """Markers hidden by the subject's own body (:mod:`~mocapd.sim.occlusion`)."""
     noise: bool = True
     read_noise_dn: float = config.setting(1.5, ge=0)
     shot_noise: float = config.setting(0.3, ge=0)
@@ -116,6 +129,11 @@ class SimSpec:
     subject walks from the first frame, at the trial's own pace forward (+Y), starting this far behind the middle of
     the volume: it walks in from outside (issue 22's scenarios)."""
     strays: tuple[StraySpec, ...] = ()
+    stray_markers: tuple[StrayMarkerSpec, ...] = ()
+    """3-D strays (walk scene): not in the marker set nor its arrays (:attr:`Truth.strays`), drawn as markers are."""
+    occluders: tuple[occlusion.OccluderSpec, ...] = ()
+    """People walking through the volume (walk scene), hiding markers and strays whether or not ``occlusion``
+    (the subject's own body) is on."""
     faults: tuple[FaultSpec, ...] = ()
     scene: Literal["walk", "wand"] = "walk"
     """What the cameras see: the subject (``walk``: standing, then walking), or a wand calibration (``wand``: the
@@ -128,13 +146,26 @@ def load_spec(path: str | Path | None = None) -> SimSpec:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class StrayTruth:
+    """The S stray markers of :attr:`SimSpec.stray_markers` at one instant, in its order, seen by the C cameras of
+    their :class:`Truth`: ``positions_mm`` ``(S, 3)``, ``projections_px`` ``(C, S, 2)``, ``visible`` ``(C, S)``,
+    ``diameters_px`` ``(C, S)``, ``depth_mm`` ``(C, S)``, as the truth's arrays of the markers."""
+
+    positions_mm: np.ndarray
+    projections_px: np.ndarray
+    visible: np.ndarray
+    diameters_px: np.ndarray
+    depth_mm: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Truth:
     """The world at one instant, seen by C cameras: those of the rig whose indices are ``cameras`` (every one, in
     order, unless asked otherwise). ``markers_mm`` ``(M, 3)`` (every marker, removed ones included),
     ``projections_px`` ``(C, M, 2)`` (distorted image coordinates, NaN behind a camera), ``visible`` ``(C, M)``
     (in the image, not occluded, worn), ``diameters_px`` ``(C, M)``, ``depth_mm`` ``(C, M)`` (along each camera's
-    optical axis). In the wand scene ``names`` are the markers' names (the L-frame's, then the wand's) and there are
-    no segments."""
+    optical axis). ``strays`` are the stray markers, which are not markers of the set. In the wand scene ``names``
+    are the markers' names (the L-frame's, then the wand's) and there are no segments."""
 
     t_s: float
     markerset: MarkerSet
@@ -144,6 +175,7 @@ class Truth:
     diameters_px: np.ndarray
     depth_mm: np.ndarray
     cameras: tuple[int, ...]
+    strays: StrayTruth
     names: tuple[str, ...] | None = None
 
     @property
@@ -196,15 +228,30 @@ class SimWorld:
         self.motion = motion.from_trial(trial, load_markerset(spec.trial_markerset), self.markerset)
         self.standing = motion.standing(self.motion)
         self.body = occlusion.Body(self.markerset, self.standing)
+        carried = [s for s in spec.stray_markers if s.segment is not None]
+        unknown = sorted({s.segment for s in carried} - set(self.markerset.segments))
+        if unknown:
+            raise ConfigError(f"sim: stray_markers: no segment {', '.join(map(repr, unknown))} in the marker set "
+                              f"{self.markerset.name!r} (its segments: {', '.join(self.markerset.segments)})")
 
         def figure(positions: np.ndarray) -> np.ndarray:
             capsules = self.body.capsules(positions)
-            return np.concatenate([positions, capsules.start, capsules.end], axis=1)
+            poses = self.markerset.build(positions) if carried else {}
+            on = [poses[s.segment].to_gcs(np.array(s.position_mm, float))[:, None] for s in carried]
+            return np.concatenate([positions, capsules.start, capsules.end, *on], axis=1)
 
         self._standing_figure, self._walking_figure = figure(self.standing[None])[0], figure(self.motion.positions)
         """The subject's markers ``(M, 3)`` mm, then the starts and the ends of its K capsules' axes ``(K, 3)``
-        each, standing, and at each frame of the walk ``(F, M + 2K, 3)``: the capsules are interpolated with the
-        markers."""
+        each, then the stray markers carried by its segments, standing, and at each frame of the walk
+        ``(F, M + 2K + S', 3)``: the capsules and those strays are interpolated with the markers."""
+        lab = [s for s in spec.stray_markers if s.segment is None]
+        self._lab_strays = np.array([s.position_mm for s in lab], float).reshape(-1, 3)
+        self._stray_order = np.argsort([i for on in (True, False) for i, s in enumerate(spec.stray_markers)
+                                        if (s.segment is not None) == on])
+        """Where each of ``spec.stray_markers`` is among the carried ones, then those fixed in the lab."""
+        self._point_radius_mm = 0.5 * np.array([spec.marker_diameter_mm] * len(self.markerset.names) + [
+            spec.marker_diameter_mm if s.diameter_mm is None else s.diameter_mm for s in spec.stray_markers])
+        """The radius of each marker, then of each stray marker, mm."""
         self.line = PulseLine()
         self._worn_after = np.array([n not in spec.remove_after_static for n in self.markerset.names])
         self.wand = LiveWand(spec.wand, seed=spec.seed) if spec.scene == "wand" else None
@@ -212,6 +259,12 @@ class SimWorld:
         unknown = sorted(set(spec.remove_after_static) - set(self.markerset.names))
         if unknown:
             raise ConfigError(f"sim: remove_after_static: unknown markers {', '.join(unknown)}")
+        if self.wand is not None and (spec.stray_markers or spec.occluders):
+            raise ConfigError('sim: stray_markers and occluders are for the walk scene, not scene = "wand"')
+        for i, o in enumerate(spec.occluders):
+            if o.height_mm < 2 * o.radius_mm:
+                raise ConfigError(f"sim: occluders[{i}]: height_mm {o.height_mm:g} is less than twice its "
+                                  f"radius_mm {o.radius_mm:g}")
         if spec.render_processes and not (spec.frame_buffers >= 2 and spec.noise):
             raise ConfigError("sim: render_processes needs frame_buffers >= 2 and noise (the workers render into "
                               "buffer pools)")
@@ -315,26 +368,35 @@ class SimWorld:
 
     def _truth(self, t_s: float, cameras: tuple[int, ...]) -> Truth:
         if self.wand is not None:
-            markers, worn = self.wand.markers_at(t_s), self.wand.shown(t_s)
+            points, worn = self.wand.markers_at(t_s), self.wand.shown(t_s)
+            m = len(points)
         else:
             figure, m, k = self._figure_at(t_s), len(self.markerset.names), len(self.body.names)
-            markers = figure[:m]
+            points = figure[:m]
+            if self.spec.stray_markers:             # then the strays: those carried, those in the lab, in order
+                strays = np.concatenate([figure[m + 2 * k:], self._lab_strays])[self._stray_order]
+                points = np.concatenate([points, strays])
             worn = self._worn_after if t_s >= self.spec.static_s or self.spec.walk_in_mm else np.ones(m, bool)
-        proj, depth = self._project(markers, cameras)
+            worn = np.append(worn, np.ones(len(points) - m, bool))       # strays are always there
+        radius = self.spec.marker_diameter_mm / 2 if self.wand is not None else self._point_radius_mm
+        proj, depth = self._project(points, cameras)
         focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):
-            diameters = np.where(depth > 0, focal * self.spec.marker_diameter_mm / depth, np.nan)
+            diameters = np.where(depth > 0, focal * 2 * radius / depth, np.nan)
         w, h = self.spec.rig.resolution
         inside = ((depth > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] <= w - 0.5)
                   & (proj[..., 1] >= -0.5) & (proj[..., 1] <= h - 0.5))
         seen = inside & worn[None, :]
-        if self.spec.occlusion and self.wand is None:
-            capsules = occlusion.Capsules(self.body.names, figure[None, m:m + k], figure[None, m + k:],
-                                          self.body.radius_mm)
-            seen &= occlusion.visible(self._centres[list(cameras)], markers, capsules, 0,
-                                      marker_radius_mm=self.spec.marker_diameter_mm / 2)
-        return Truth(t_s, self.markerset, markers, proj, seen, diameters, depth, cameras,
-                     names=None if self.wand is None else self.wand.names)
+        if self.wand is None and (self.spec.occlusion or self.spec.occluders):
+            capsules = [occlusion.Capsules(self.body.names, figure[None, m:m + k], figure[None, m + k:m + 2 * k],
+                                           self.body.radius_mm)] if self.spec.occlusion else []
+            if self.spec.occluders:
+                capsules.append(occlusion.occluders_at(self.spec.occluders, t_s))
+            seen &= occlusion.visible(self._centres[list(cameras)], points, occlusion.joined(*capsules), 0,
+                                      marker_radius_mm=radius)
+        strays = StrayTruth(points[m:], proj[:, m:], seen[:, m:], diameters[:, m:], depth[:, m:])
+        return Truth(t_s, self.markerset, points[:m], proj[:, :m], seen[:, :m], diameters[:, :m], depth[:, :m],
+                     cameras, strays, names=None if self.wand is None else self.wand.names)
 
     def _project(self, markers: np.ndarray, cameras: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The image points ``(C, M, 2)`` px of ``markers`` ``(M, 3)`` mm in the cameras of indices ``cameras`` (NaN
@@ -409,9 +471,14 @@ class SimWorld:
         if scene is not None:
             return scene
         truth = self.truth(t_s, self.renders)
-        seen = truth.visible
-        centres, diameters = truth.projections_px[seen], truth.diameters_px[seen]
-        factors = (REFERENCE_DEPTH_MM / truth.depth_mm[seen]) ** 2
+        seen, centres, diameters, depth = truth.visible, truth.projections_px, truth.diameters_px, truth.depth_mm
+        if self.spec.stray_markers:                 # drawn as markers are, each camera's after its markers
+            more = truth.strays
+            seen, centres, diameters, depth = (np.concatenate(pair, axis=1) for pair in (
+                (seen, more.visible), (centres, more.projections_px), (diameters, more.diameters_px),
+                (depth, more.depth_mm)))
+        centres, diameters = centres[seen], diameters[seen]
+        factors = (REFERENCE_DEPTH_MM / depth[seen]) ** 2
         counts = seen.sum(axis=1)
         stray = None
         if self._strays is not None:                # each camera's strays after its markers

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mocapd.daemon.detect import Detector
 from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
 from mocapd.daemon.model.angles import all_joint_angles_deg
 from mocapd.daemon.model.markerset import load_markerset
@@ -13,7 +14,7 @@ from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim import _boxes, occlusion, rig, world
 from mocapd.sim.render import FramePool, SpotRenderer
-from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StraySpec
+from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StrayMarkerSpec, StraySpec
 
 RATE_HZ = 200
 
@@ -259,6 +260,75 @@ def test_occlusion_hides_some_markers_while_walking(quiet_world):
     assert np.mean(hidden) > 3
 
 
+def test_an_occluder_hides_markers_from_the_cameras_behind_it_and_only_while_it_crosses(quiet_world):
+    """A person crossing 1 m in front of the subject (+Y), from +X to −X, at a pace of its own: between the subject
+    and cam3, cam4, cam5 of the default ring in turn, never between it and the others."""
+    walker = occlusion.OccluderSpec(start_s=4.0, from_mm=(2400.0, 1000.0), to_mm=(-2400.0, 1000.0),
+                                    speed_mm_s=1600.0, radius_mm=230.0, height_mm=1750.0)
+    w = SimWorld(SimSpec(noise=False, occluders=(walker,)))
+    first, last = walker.window_s
+    assert (first, last) == (4.0, pytest.approx(7.0))
+    for t in (first - 0.01, last + 0.01, last + 1.0):                 # not in the volume before and after
+        np.testing.assert_array_equal(w.truth(t).visible, quiet_world.truth(t).visible)
+    lost = []
+    for t in np.arange(first, last, 0.05):
+        clear, seen = quiet_world.truth(t).visible, w.truth(t).visible
+        assert not (seen & ~clear).any()                               # it never shows a hidden marker
+        lost.append((clear & ~seen).sum(axis=1) / clear.sum(axis=1))
+    most = np.max(lost, axis=0)
+    assert (most[[3, 4, 5]] > 0.8).all() and (most[[0, 1, 2, 6, 7]] == 0).all(), most
+    middle = first + 0.5 * (last - first)                              # in front of cam4, which sees little
+    truth = w.truth(middle)
+    assert truth.visible[4].sum() < 0.2 * quiet_world.truth(middle).visible[4].sum()
+    for c in (3, 4, 5, 0):                                             # what it hides is not drawn, and it
+        lit = np.argwhere(w.render(c, middle, exposure_us=500.0, gain_db=0.0) > 20)[:, ::-1]   # reflects nothing
+        spots = truth.projections_px[c, truth.visible[c]]
+        assert len(lit) == 0 if not len(spots) else (
+            np.linalg.norm(lit[:, None] - spots[None], axis=2).min(axis=1) < 6).all()
+    assert truth.visible[0].sum() > 20                               # (cam0 drew its markers)
+
+
+def test_an_occluder_must_be_taller_than_it_is_wide_and_walk_where_a_subject_is():
+    with pytest.raises(ConfigError, match=r"occluders\[1\]: height_mm 400 is less than twice its radius_mm 250"):
+        SimWorld(SimSpec(occluders=(occlusion.OccluderSpec(), occlusion.OccluderSpec(height_mm=400.0))))
+    with pytest.raises(ConfigError, match="for the walk scene"):
+        SimWorld(SimSpec(scene="wand", occluders=(occlusion.OccluderSpec(),)))
+
+
+def test_stray_markers_are_drawn_where_they_are_seen_and_are_not_markers_of_the_set(quiet_world):
+    """A marker on the left shoe that the set does not have, and a small reflection on the floor."""
+    shoe = StrayMarkerSpec((-50.0, -30.0, -70.0), segment="l_foot")   # the left foot's i is medial: lateral
+    floor = StrayMarkerSpec((300.0, 200.0, 5.0), diameter_mm=10.0)
+    w = SimWorld(SimSpec(noise=False, stray_markers=(floor, shoe)))
+    assert w.markerset.names == quiet_world.markerset.names
+    path = []
+    for t in (0.5, 2.5, 3.0, 3.37, 4.0):                              # standing, blending, walking
+        truth = w.truth(t)
+        np.testing.assert_array_equal(truth.markers_mm, quiet_world.truth(t).markers_mm)
+        np.testing.assert_array_equal(truth.visible, quiet_world.truth(t).visible)   # the set's arrays as before
+        assert truth.strays.positions_mm.shape == (2, 3) and truth.strays.visible.shape == (8, 2)
+        np.testing.assert_array_equal(truth.strays.positions_mm[0], floor.position_mm)
+        on_foot = truth.poses["l_foot"].to_lcs(truth.strays.positions_mm[None, 1])[0]
+        np.testing.assert_allclose(on_foot, shoe.position_mm, atol=1.0)   # it moves with the foot ...
+        path.append(truth.strays.positions_mm[1])
+    assert np.ptp(np.array(path)[:, 1]) > 300                          # ... which walks
+    truth = w.truth(4.0)
+    for c, camera in enumerate(w.cameras):
+        found = Detector(camera=camera).blobs(w.render(c, 4.0, exposure_us=500.0, gain_db=0.0))[0]
+        gap = np.linalg.norm(found[:, None] - truth.strays.projections_px[c][None], axis=2).min(axis=0)
+        seen = truth.strays.visible[c]
+        assert (gap[seen] < 0.25).all() and (gap[~seen] > 2.0).all(), (camera.id, gap, seen)
+    assert truth.strays.visible.any(axis=1).all() and not truth.strays.visible.all()   # some hidden by the body
+    dot = w.cameras[0].K[0, 0] * np.array([10.0, 14.0]) / truth.strays.depth_mm[0]
+    np.testing.assert_allclose(truth.strays.diameters_px[0], dot)
+
+
+def test_a_stray_marker_on_a_segment_the_set_does_not_have_is_an_error():
+    with pytest.raises(ConfigError, match=r"stray_markers: no segment 'r_shoe' in the marker set 'lower-extremity' "
+                                          r"\(its segments: pelvis, "):
+        SimWorld(SimSpec(stray_markers=(StrayMarkerSpec((0.0, 0.0, 0.0), segment="r_shoe"),)))
+
+
 # --- cameras, trigger, determinism ----------------------------------------------------------------------------
 
 def test_triggered_cameras_expose_on_every_pulse_with_their_own_clocks():
@@ -445,9 +515,16 @@ def test_lens_distortion_is_rendered_as_the_calibration_says():
 def test_scenario_toml_loads_and_names_its_errors(tmp_path):
     path = tmp_path / "scene.toml"
     path.write_text('seed = 5\nstatic_s = 1.0\n[rig]\ncameras = 4\n[[faults]]\ncamera = "cam2"\ndrop = 0.1\n'
-                    '[[strays]]\ncamera = "cam0"\nu_px = 10.0\nv_px = 20.0\n')
+                    '[[strays]]\ncamera = "cam0"\nu_px = 10.0\nv_px = 20.0\n'
+                    '[[stray_markers]]\nsegment = "r_foot"\nposition_mm = [50.0, -30.0, -70.0]\n'
+                    '[[occluders]]\nstart_s = 3.0\nfrom_mm = [0.0, -2000.0]\nto_mm = [0.0, 2000.0]\n')
     spec = world.load_spec(path)
     assert spec.seed == 5 and spec.rig.cameras == 4 and spec.faults[0].drop == 0.1 and spec.strays[0].v_px == 20.0
+    assert spec.stray_markers == (StrayMarkerSpec((50.0, -30.0, -70.0), "r_foot"),)
+    assert spec.occluders == (occlusion.OccluderSpec(3.0, (0.0, -2000.0), (0.0, 2000.0)),)
+    path.write_text('[[stray_markers]]\nsegment = "r_foot"\nposition_mm = [50.0, -30.0]\n')
+    with pytest.raises(ConfigError, match=r"scene.toml: stray_markers\[0\].position_mm: "):
+        world.load_spec(path)
     path.write_text('[[faults]]\ncamera = "cam2"\ndrop = 1.5\n')
     with pytest.raises(ConfigError, match=r"scene.toml: faults\[0\].drop: expected a number >= 0 and <= 1, got 1.5"):
         world.load_spec(path)
@@ -501,7 +578,8 @@ def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_fi
 def test_render_processes_give_the_frames_of_the_camera_threads_bit_for_bit():
     def capture(processes):
         w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2, render_processes=processes,
-                             strays=(StraySpec("cam2", 300.0, 200.0),)))
+                             strays=(StraySpec("cam2", 300.0, 200.0),), occluders=(occlusion.OccluderSpec(2.0),),
+                             stray_markers=(StrayMarkerSpec((0.0, 0.0, 0.0), segment="r_foot"),)))
         try:
             cams = triggered(w, ["cam0", "cam1", "cam2"])
             streams = [c.frames(timeout_s=1.0) for c in cams]
