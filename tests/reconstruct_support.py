@@ -177,23 +177,24 @@ def prefixed(markerset: MarkerSet, copies: int) -> MarkerSet:
 class Session:
     """A simulated session (see the module docstring): ``cameras`` in the simulator's ring, ``subjects`` walking
     (the volume grows with their number, so that the marker density in the images stays about the same),
-    ``noise`` times the simulator's sensor noise (rendered) or ``pixel_noise_px`` (projected)."""
+    ``noise`` times the simulator's sensor noise (rendered) or ``pixel_noise_px`` (projected); ``spec``: further keys
+    of :class:`~mocapd.sim.world.SimSpec` (``walk_in_mm``, ``occluders``, ``stray_markers``...)."""
 
     def __init__(self, *, cameras: int = 8, subjects: int = 1, render: bool = True, noise: float = 1.0,
                  pixel_noise_px: float = 0.05, markerset: str | Path = MARKERSET_40, trial: str = "walk1",
                  trial_markerset: str = "bmc-cortex", occlusion_on: bool = True, dropouts_per_s: float = 0.0,
                  seed: int = 0, rate_hz: float = RATE_HZ, remove_after_static: tuple[str, ...] | None = None,
-                 walk_in_mm: float = 0.0):
+                 **spec):
         if render and subjects != 1:
             raise ValueError("rendered sessions have one subject")
         grid = int(np.ceil(np.sqrt(subjects)))
         volume = (4000.0 + SUBJECT_SPACING_MM * (grid - 1), 3000.0 + SUBJECT_SPACING_MM * (grid - 1), 2000.0)
-        spec = SimSpec(seed=seed, rig=RigSpec(cameras=cameras, volume_mm=volume), trial=str(trial),
-                       trial_markerset=str(trial_markerset), markerset=str(markerset), occlusion=occlusion_on,
-                       read_noise_dn=1.5 * noise, shot_noise=0.3 * noise, walk_in_mm=walk_in_mm)
         if remove_after_static is not None:                  # (a marker set of other names than the default's)
-            spec = dataclasses.replace(spec, remove_after_static=remove_after_static)
-        self.world = SimWorld(spec)
+            spec["remove_after_static"] = remove_after_static
+        self.world = SimWorld(SimSpec(seed=seed, rig=RigSpec(cameras=cameras, volume_mm=volume), trial=str(trial),
+                                      trial_markerset=str(trial_markerset), markerset=str(markerset),
+                                      occlusion=occlusion_on, read_noise_dn=1.5 * noise, shot_noise=0.3 * noise,
+                                      **spec))
         self.calibration = self.world.calibration()
         self.render = render
         self.rate_hz = rate_hz

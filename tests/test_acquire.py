@@ -1,11 +1,15 @@
 """Identification in any posture from the subject's own geometry (issue 22, :mod:`mocapd.daemon.identify.acquire`):
 walking frames at any heading labelled from nothing, with 0 swaps; a cluster that fits either way left unlabelled;
 a calibrated subject who walks in from outside the volume, with no standing start, labelled within 0.25 s of being
-in view (rendered frames, 8 cameras), for the 40-marker set and a CAST-style set of other names."""
+in view, and kept labelled while a person crosses between it and three cameras and beside two stray markers near
+its feet, which take no label (rendered frames, 8 cameras), for the 40-marker set and a CAST-style set of other
+names. ``pytest -s -m slow tests/test_acquire.py -k "crossing or stray"`` prints the rows of docs/reconstruction.md
+of the last two."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -18,7 +22,8 @@ from mocapd.daemon.identify.pipeline import MarkerPipeline
 from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate
 from mocapd.daemon.process import Processor
-from mocapd.sim.world import SimSpec, SimWorld
+from mocapd.sim.occlusion import OccluderSpec
+from mocapd.sim.world import SimSpec, SimWorld, StrayMarkerSpec
 
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
 CAST_MEDIAL = ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L")
@@ -82,26 +87,33 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
 
 
 def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seconds: float = 4.0,
-             blackout_s: tuple[float, float] | None = None) -> dict:
+             blackout_s: tuple[float, float] | None = None, occluders: tuple[OccluderSpec, ...] = (),
+             stray_markers: tuple[StrayMarkerSpec, ...] = ()) -> dict:
     """A subject calibrated from a rendered static trial, then a session with no standing start given to a pipeline
     with the subject file's geometry (rendered frames, 8 cameras, 100 Hz, 0.3/s hand-over-marker dropouts): the
     subject walks in from ``walk_in_mm`` behind the middle of the volume (0: walks on the spot from ``start_s``,
-    mid-stride), and in ``blackout_s`` (from, to; s after the start) every camera sees nothing. The figures of
-    docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and
-    the labels of the frames after that (blackout and frames before identification left out)."""
+    mid-stride), in ``blackout_s`` (from, to; s after the start) every camera sees nothing, and the walk has the
+    simulator's ``occluders`` and ``stray_markers``. The figures of docs/reconstruction.md: frames from in view to
+    identified, from the blackout's end to identified again, and the labels of the frames after that (blackout and
+    frames before identification left out); ``crossed``: the labels of the frames from identification on while an
+    occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a marker took to be labelled after
+    it was visible again; ``on_strays``: labels given to a point within 10 mm of a stray marker, and
+    ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D point for."""
     path, medial = SETS[key]
     extra = {} if medial is None else {"remove_after_static": medial}
     static = support.Session(markerset=path, **extra)
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
         [f.centroids for f in static.static()])
-    session = support.Session(markerset=path, walk_in_mm=walk_in_mm, dropouts_per_s=0.3, **extra)
+    session = support.Session(markerset=path, walk_in_mm=walk_in_mm, dropouts_per_s=0.3, occluders=occluders,
+                              stray_markers=stray_markers, **extra)
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
     model = SegmentModel(session.markerset, subject)
     worn = np.array([n not in session.world.spec.remove_after_static for n in session.markerset.names])
     in_view = first = back = again = None
     origin_mm, angle_deg = [], []
-    score = support.LabelScore()
-    wrong_before = 0
+    score, crossed = support.LabelScore(), support.LabelScore()
+    crossings = [o.window_s for o in occluders]
+    wrong_before = on_strays = stray_points = 0
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
         dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
         if dark:
@@ -109,6 +121,11 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
                                         marker_of=tuple(np.zeros(0, int) for _ in frame.marker_of),
                                         visible=np.zeros_like(frame.visible))
         result = pipeline.process(frame.centroids)
+        if stray_markers:
+            near = support.match(result.markers.points_mm, session.world.truth(frame.t_s).strays.positions_mm)
+            labelled = result.point[result.point >= 0]
+            on_strays += int((near[labelled] >= 0).sum())
+            stray_points += len(np.unique(near[near >= 0]))
         if in_view is None and (frame.visible.sum(axis=0) >= 3)[worn].mean() >= IN_VIEW:
             in_view = k
         one = support.LabelScore()
@@ -133,8 +150,11 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
                     origin_mm.append(float(np.linalg.norm(fit.pose.O[0] - truth[name].O[0])))
                     turn = fit.pose.R[0] @ truth[name].R[0].T
                     angle_deg.append(float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1)))))
+        if first is not None and any(a <= frame.t_s <= b + 0.25 for a, b in crossings):
+            crossed.add(result, frame)
     return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
-            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions,
+            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "crossed": crossed,
+            "on_strays": on_strays, "stray_points": stray_points,
             "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
 
@@ -166,6 +186,84 @@ def test_after_a_second_with_every_camera_blocked_the_labels_come_back_within_a_
     assert figures["again"] is not None and figures["again"] - figures["back"] <= 0.25 * support.RATE_HZ, figures
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
     assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
+
+
+WALKER = OccluderSpec(start_s=5.0)
+"""A person walking across the volume 1 m behind the subject (the simulator's default path), from 1 s into the
+walk, for 3.85 s: between the subject and cam7, cam0 and cam1 in turn (docs/simulator.md)."""
+SHOE = StrayMarkerSpec((50.0, -30.0, -70.0), segment="r_foot")
+"""A marker on the outside of the right shoe that the set does not have (60-70 mm from the foot's markers)."""
+FLOOR = StrayMarkerSpec((250.0, 100.0, 5.0), diameter_mm=10.0)
+"""A reflection on the floor beside the right foot's path."""
+QUARTER_S = int(0.25 * support.RATE_HZ)
+GOAL = 0.995
+"""Issue 22's goal: visible markers labelled after acquisition."""
+
+
+def row(label: str, key: str, figures: dict, *, again: object = "", wrong: str = "") -> str:
+    """The scenario's row of the table in docs/reconstruction.md (``again``: its frames to re-acquired; ``wrong``:
+    said after its wrong labels)."""
+    score, error = figures["score"], figures["pose_error"]
+    return (f"| {label} | {key} | {figures['first']} (in view: {figures['in_view']}) | {again} | "
+            f"{100 * score.labelled_rate:.2f} % of {score.visible} | {figures['wrong_before'] + score.wrong}{wrong} | "
+            f"{error[0]:.1f} mm, {error[1]:.2f}° | {figures['acquisitions']} |")
+
+
+@functools.lru_cache(maxsize=None)
+def crossing(key: str) -> dict:
+    figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=5.5, occluders=(WALKER,))
+    print("\n" + row("a person crossing between the subject and 3 cameras, mid-walk", key, figures,
+                      again=f"{figures['crossed'].worst_delay} (worst marker)"))
+    return figures
+
+
+@functools.lru_cache(maxsize=None)
+def strays(key: str) -> dict:
+    figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=4.0, stray_markers=(SHOE, FLOOR))
+    print("\n" + row("two stray markers near the feet, the whole walk", key, figures,
+                      wrong=f" ({figures['on_strays']} on a stray)")
+          + f" stray points {figures['stray_points']} of {2 * 4 * int(support.RATE_HZ)}")
+    return figures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_a_person_crossing_between_the_subject_and_three_cameras_makes_no_wrong_label(key):
+    figures = crossing(key)
+    assert figures["first"] is not None and figures["first"] <= QUARTER_S, figures
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
+    assert figures["crossed"].reappeared > 0                         # markers did come back while it crossed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_markers_the_crossing_person_hid_are_labelled_within_a_quarter_second_of_being_visible_again(key):
+    crossed = crossing(key)["crossed"]
+    assert crossed.worst_delay <= QUARTER_S, crossed.line()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_with_a_person_crossing_the_visible_markers_are_labelled_as_the_goal_says(key):
+    score = crossing(key)["score"]
+    assert score.labelled_rate >= GOAL, score.line()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_two_stray_markers_near_the_feet_never_take_a_label(key):
+    figures = strays(key)
+    assert figures["stray_points"] > 4 * support.RATE_HZ              # they are in the pipeline's 3-D points
+    assert figures["first"] is not None and figures["first"] <= QUARTER_S, figures
+    assert figures["on_strays"] == 0
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", sorted(SETS))
+def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_as_the_goal_says(key):
+    score = strays(key)["score"]
+    assert score.labelled_rate >= GOAL, score.line()
 
 
 def test_a_processor_with_a_subject_labels_without_a_static_capture():
