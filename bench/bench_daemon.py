@@ -34,6 +34,7 @@ shares and ratios, not the absolute times.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -107,13 +108,14 @@ def cpu_by_process(pid: int) -> dict[str, float]:
 
 class Daemon:
     """``mocapd run --sim --rate RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
-    TOML file; None: ``--sim``'s own), with the ``[pipeline]`` settings ``pipeline`` (TOML lines)."""
+    TOML file; None: ``--sim``'s own), with the ``[pipeline]`` settings ``pipeline`` (TOML lines) and the config
+    tables ``extra`` (TOML)."""
 
-    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, pipeline: str = ""):
+    def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, pipeline: str = "", extra: str = ""):
         cfg = tmp / "mocapd.toml"
         cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
                        f'[pipeline]\n{pipeline}'
-                       + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else ""))
+                       + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else "") + extra)
         self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
         self.endpoints: dict[str, str] = {}
@@ -138,10 +140,18 @@ class Daemon:
         self.process.wait(30)
 
 
-def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, pipeline: str = "") -> dict:
-    """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement."""
+def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, pipeline: str = "",
+            walk_in_mm: float = 0.0) -> dict:
+    """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement. With
+    ``walk_in_mm``, the subject walks in from that far behind the middle of the volume (and out again), and the
+    daemon is given its subject file: it is identified in any posture while the frame sets go on (and again after it
+    has left), instead of being calibrated standing at start."""
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(rate_hz, Path(tmp), scenario, pipeline)
+        extra = ""
+        if walk_in_mm:
+            scenario, subject = walk_in_world(Path(tmp), rate_hz, walk_in_mm)
+            extra = f'[model]\nsubject = "{subject}"\n'
+        daemon = Daemon(rate_hz, Path(tmp), scenario, pipeline, extra)
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.RCVHWM, 0)
         sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
@@ -186,10 +196,13 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
     exposed = np.array(exposed_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
-        "rate_hz": rate_hz, "world": f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
+        "rate_hz": rate_hz,
+        "world": f"8 cameras 1280x1024, the subject walking in from {walk_in_mm / 1000:g} m, identified from its file"
+        if walk_in_mm else f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
         "pulses": pulses, "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
         "incomplete": incomplete, "tracked": float(np.median(tracked)) if tracked else float("nan"),
+        "some_tracked": float(np.mean(np.array(tracked) > 0)) if tracked else float("nan"),
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
@@ -201,13 +214,28 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
     }
 
 
+def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, Path]:
+    """A scenario file of ``--sim``'s world at ``rate_hz`` in which the subject walks in from ``walk_in_mm``, and
+    the subject's file (calibrated from the world's standing pose)."""
+    from mocapd.daemon import run
+    from mocapd.daemon.model.subject import calibrate, save_subject
+    from mocapd.sim.world import SimWorld, load_spec
+
+    scenario, subject = tmp / "walk-in.toml", tmp / "subject.toml"
+    scenario.write_text(f"frame_buffers = {run.SIM_FRAME_BUFFERS}\nrender_processes = {run.SIM_RENDER_PROCESSES}\n"
+                        f"walk_speed = {min(1.0, rate_hz / run.SIM_WALK_RATE_HZ)}\nwalk_in_mm = {walk_in_mm}\n")
+    world = SimWorld(dataclasses.replace(load_spec(scenario), render_processes=0))
+    save_subject(calibrate(world.markerset, world.standing[None]), subject)
+    return scenario, subject
+
+
 def line(r: dict) -> str:
     return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received ({r['subscriber']} subscriber) "
             f"p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
             f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}; before it, trigger->"
             f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
-            f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
+            f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, some in {r['some_tracked']:.0%} of the poses); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
             f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
             f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
@@ -228,6 +256,9 @@ def main() -> None:
     p.add_argument("--subscriber-priority", type=int, default=0, metavar="N",
                    help="run this process, the subscriber, under SCHED_FIFO at N, as a real-time client would "
                         "(default 0: normal)")
+    p.add_argument("--walk-in", type=float, default=0.0, metavar="MM",
+                   help="the subject walks in from MM behind the middle of the volume, and the daemon identifies it "
+                        "from its subject file while the frame sets go on (default 0: calibrated standing at start)")
     p.add_argument("--cpu-latency-us", type=int, default=0, metavar="US",
                    help="the daemon's pipeline.cpu_latency_us (default 0, as systemd/mocapd.toml; -1: none)")
     args = p.parse_args()
@@ -237,7 +268,7 @@ def main() -> None:
         raise SystemExit("bench_daemon: the subscriber may not use real-time scheduling here")
     ctx = zmq.Context()                             # after: libzmq's threads inherit the scheduling
     for rate in args.rates:
-        print(line(measure(rate, args.seconds, ctx, args.scenario, pipeline)), flush=True)
+        print(line(measure(rate, args.seconds, ctx, args.scenario, pipeline, args.walk_in)), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
             r = measure(rate, args.sustain, ctx, args.scenario, pipeline)

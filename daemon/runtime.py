@@ -16,8 +16,8 @@ logged and counted, and the next frame set goes on.
 The assembler sends each frame set to the processing worker (:mod:`.process_worker`) without waiting, and the
 processing thread takes what came of it, in order: the messages for the recorder, and the outcome of a static
 capture. The subject is labelled and calibrated in the worker, from the frame sets a static capture asks for: at start
-(``pipeline.calibrate_subject``, or a subject file, which still needs its static pose labelled), and on the control
-socket's ``calibrate-subject``. The processing thread is where a live wand calibration (``calibrate-wand``,
+(``pipeline.calibrate_subject``), and on the control socket's ``calibrate-subject``; a subject loaded from its file is
+identified from its own geometry in any posture instead (:mod:`.identify.acquire`). The processing thread is where a live wand calibration (``calibrate-wand``,
 :mod:`.calibration.live`) captures its frame sets' centroids, publishing its progress on the ``calibration`` topic,
 before a thread of its own solves it, and loads the result as ``load-calibration`` does while the frame sets go on.
 Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
@@ -316,9 +316,9 @@ class Runtime:
         except BaseException:
             self._close_devices()
             raise
-        if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
-            self._capture_static(self.config.pipeline.static_frames, calibrate=self.config.pipeline.calibrate_subject,
-                                 path=self.config.model.subject, automatic=True)      # from the first frame set
+        if self.config.pipeline.calibrate_subject:          # (a subject file's subject is identified in any posture)
+            self._capture_static(self.config.pipeline.static_frames, calibrate=True, path=self.config.model.subject,
+                                 automatic=True)                                     # from the first frame set
         if self.config.pipeline.cpu_latency_us is not None:
             self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}

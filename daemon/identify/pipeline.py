@@ -67,7 +67,7 @@ class MarkerPipeline:
     :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An identifier in a worker process
     answers some frame sets later, while these go on being tracked: the answer is then taken in the frame it was
     asked for, and the frame sets since are tracked again from there (at most :data:`MAX_BEHIND`; a later answer is
-    dropped and asked again)."""
+    dropped and asked again). The next question waits as many frame sets as the last answer took."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
@@ -90,6 +90,9 @@ class MarkerPipeline:
         self._since_try = 0
         self._frame = 0
         self._question: _Question | None = None
+        self._rest = 0
+        """Frame sets to go before the next question: as many as the last answer took to come, so that a worker
+        identifies at most half the time (and leaves the rest of its core to the others)."""
         self._identifiers = identifiers
         self.identifiers: Identifiers | None = None
         """Who identifies the subject (:mod:`.background`), once there is one."""
@@ -133,6 +136,9 @@ class MarkerPipeline:
                 return labelled
         except WorkerLost as e:
             self._in_process(e)
+        if self._rest:
+            self._rest -= 1
+            return labelled
         tracked = self.tracker.tracked
         self._since_try += 1
         if tracked.sum() < LOST_FRACTION * len(tracked):
@@ -176,6 +182,7 @@ class MarkerPipeline:
         if self._question is None or (answer := self.identifiers.answer()) is None:
             return None
         question, self._question = self._question, None
+        self._rest = len(question.since)
         if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
             log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
             return None

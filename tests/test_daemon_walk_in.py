@@ -1,0 +1,59 @@
+"""End to end, a lab's subject with no standing start: ``mocapd run --sim`` given a subject file (``model.subject``)
+of a CAST-style marker set (names with dots, rhombic thigh plates), while the simulated subject walks into the
+volume from 1.5 m outside it. The daemon does not wait for a static pose: the subject is identified from its own
+geometry as it comes into view (in the identification worker, :mod:`mocapd.daemon.identify.background`), and the
+poses published from then on match the truth, with no frame set dropped while it was acquired."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zmq
+
+from daemon_support import SMALL, SYNC, DaemonProcess, collect, pose_errors
+from mocapd.daemon.model.subject import calibrate, save_subject
+from reconstruct_support import TEST_DATA
+
+pytestmark = pytest.mark.slow
+
+CAST = TEST_DATA / "markersets" / "cast-clusters.toml"
+MEDIAL = '["Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L"]'
+TRACKED_POSES = 40
+"""Poses in a row with every segment tracked, after which the run is stopped."""
+
+
+def _tracked_in_a_row(got) -> bool:
+    poses = got[b"pose"][-TRACKED_POSES:]
+    return len(poses) == TRACKED_POSES and all(s["tracked"] for p in poses for s in p["segments"])
+
+
+def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(tmp_path):
+    scenario = f'markerset = "{CAST}"\nremove_after_static = {MEDIAL}\nwalk_in_mm = 1500.0\n' + SMALL
+    subject_path = tmp_path / "subject.toml"
+    daemon = DaemonProcess(tmp_path, scenario=scenario,
+                           extra=SYNC + f'[model]\nmarkerset = "{CAST}"\nsubject = "{subject_path}"\n')
+    world = daemon.world()
+    save_subject(calibrate(world.markerset, world.standing[None], static="the simulator's standing pose"),
+                 subject_path)
+    ctx = zmq.Context()
+    try:
+        with daemon:
+            got = collect(ctx, daemon.endpoints["publish"], until=_tracked_in_a_row, timeout_s=120)
+            status = daemon.request(ctx, "status").result
+            assert daemon.stop() == 0, daemon.log()
+    finally:
+        ctx.destroy(linger=0)
+    log = "".join(daemon.log_lines)
+    assert "subject identified from its own geometry" in log, daemon.log()
+    assert "static pose" not in log and "static calibration" not in log, daemon.log()
+    poses = got[b"pose"]
+    first = next(k for k, p in enumerate(poses) if any(s["tracked"] for s in p["segments"]))
+    assert first > 0, "tracked from the first pose: the subject did not walk in"
+    frames = [p["frame"] for p in poses]
+    assert frames == list(range(frames[0], frames[0] + len(frames))), "a frame set was dropped"
+    assert status["stages"]["processing"]["dropped"] == 0 and status["stages"]["processing"]["errors"] == 0
+    angle, origin = pose_errors(world, poses[first:], exposure_us=500.0)
+    print(f"\nidentified at pose {first} of {len(poses)}; then {len(angle)} segment poses: orientation median "
+          f"{np.median(angle):.2f} deg, origin median {np.median(origin):.2f} mm (max {angle.max():.2f} deg, "
+          f"{origin.max():.2f} mm)")
+    assert np.median(angle) <= 0.5 and np.median(origin) <= 2.0       # a wrong label is tens of mm and degrees
