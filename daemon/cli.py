@@ -11,7 +11,7 @@ import sys
 import typing
 from importlib.metadata import version
 
-from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run, sockets
+from . import config, devices, kinematics, log, process_cmd, reconstruct_cmd, replay, run
 from .calibration import command as calibrate_command
 from .record import export as export_command
 from .errors import ConfigError, MocapError
@@ -24,11 +24,11 @@ _log = logging.getLogger(__name__)
 
 def _check_config(args: argparse.Namespace) -> int:
     """What ``run`` refuses before it opens anything, refused here too: the file's keys and values, an endpoint
-    that is not loopback without ``allow_remote``, CURVE clients without a server key, and a marker set that does
-    not exist. The calibration, the subject and the devices are not opened (they may live on another host)."""
+    that is not loopback without ``allow_remote`` (and without CURVE or ``insecure_remote``: refused as the file is
+    loaded), CURVE clients without a server key, and a marker set that does not exist. The calibration, the subject and the devices are not opened (they may live on another host)."""
     cfg = config.load(config.DaemonConfig, args.file)
     for section, settings in (("publish", cfg.publish), ("control", cfg.control)):
-        if not sockets.is_local(settings.endpoint) and not settings.allow_remote:
+        if not config.is_local(settings.endpoint) and not settings.allow_remote:
             raise ConfigError(f"{args.file}: {section}.endpoint: {settings.endpoint} is not loopback; set "
                               f"{section}.allow_remote = true to expose it (and use CURVE: docs/configuration.md)")
         if settings.curve_clients is not None and settings.curve_secret_key is None:

@@ -21,6 +21,7 @@ import collections.abc
 import copyreg
 import dataclasses
 import difflib
+import ipaddress
 import math
 import re
 import tomllib
@@ -28,6 +29,7 @@ import types
 import typing
 from pathlib import Path
 from typing import Any, Literal, TypeVar
+from urllib.parse import urlsplit
 
 from .errors import ConfigError
 
@@ -304,6 +306,9 @@ class ModelConfig:
     """A bundled marker set name or a path to a marker set TOML file."""
     subject: str | None = None
     """Path of the subject file written by the static calibration; None until the subject is calibrated."""
+    subjects: str | None = None
+    """The folder the control socket may write subject files in (``calibrate-subject path``); None: the folder of
+    ``subject``, or the daemon's working directory without one."""
     min_tracking_markers: int = setting(3, ge=3)
     """A segment is tracked in a frame only with at least this many of its tracking markers visible."""
 
@@ -327,6 +332,21 @@ class SyncConfig:
     """Frames of one camera waiting for their pulse; beyond this the oldest is dropped and counted."""
 
 
+def is_local(endpoint: str) -> bool:
+    """Whether ``endpoint`` can only be reached from this host: ipc://, inproc://, or tcp:// on a loopback
+    address (127.0.0.0/8, ::1, localhost)."""
+    scheme = endpoint.split("://", 1)[0]
+    if scheme in ("ipc", "inproc"):
+        return True
+    host = urlsplit(endpoint.replace(":*", ":0")).hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False                                  # a wildcard, an interface name or another host
+
+
 @dataclasses.dataclass(frozen=True)
 class SocketConfig:
     """What a ZeroMQ socket of the daemon binds to, and how it is secured (``docs/configuration.md``)."""
@@ -339,6 +359,16 @@ class SocketConfig:
     curve_clients: str | None = None
     """Directory of the public key files of the clients allowed in (needs ``curve_secret_key``); without it, any
     client that knows the server key may connect."""
+    insecure_remote: bool = False
+    """A non-loopback endpoint without ``curve_secret_key`` is refused unless this is true: the socket is then open,
+    unencrypted, to anyone who can reach it."""
+
+    def __post_init__(self) -> None:
+        if self.allow_remote and not is_local(self.endpoint) and self.curve_secret_key is None \
+                and not self.insecure_remote:
+            raise ValueError(f"endpoint {self.endpoint} is not loopback and has no CURVE key: set curve_secret_key "
+                             "(docs/configuration.md), or insecure_remote = true to serve it unencrypted to anyone "
+                             "who can reach it")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,6 +387,11 @@ class ControlConfig(SocketConfig):
     endpoint: str = "tcp://127.0.0.1:5571"
     max_request_bytes: int = setting(65536, ge=256, le=16 * 1024 * 1024)
     """Longer requests are answered with an error, unread."""
+    token_file: str | None = None
+    """The file the daemon writes its control token into at start (mode 0640) and removes at stop: the commands
+    that act on the daemon need it (docs/protocol.md). None: ``/run/mocapd/control.token`` under systemd
+    (``$RUNTIME_DIRECTORY``), else ``$XDG_RUNTIME_DIR/mocapd-control.token``, else
+    ``/tmp/mocapd-control-<uid>.token`` (:mod:`.token_file`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,6 +406,9 @@ class CaptureConfig:
     """``[capture]``: the calibration, the cameras and the trigger board, and how the cameras expose."""
     calibration: str | None = None
     """Path of the calibration file (``docs/calibration.md``); its camera ids name the cameras below."""
+    calibrations: str | None = None
+    """The folder the control socket may write calibrations and their reports in (``calibrate-wand``); None: the
+    folder of ``calibration``, or the daemon's working directory without one."""
     cameras: tuple[CameraConfig, ...] = ()
     trigger: str | None = None
     """URL of the trigger board (``serial:///dev/mocapd-trigger``, ``sim-trigger://``); needed by hardware sync."""
@@ -421,7 +459,8 @@ class PipelineConfig:
 class RecordConfig:
     """``[record]``: where sessions are recorded and what they hold besides the centroids (``docs/recording.md``)."""
     directory: str = "sessions"
-    """Sessions are directories in here (relative to the daemon's working directory unless absolute)."""
+    """Sessions are directories in here (relative to the daemon's working directory unless absolute); the control
+    socket's ``record-start`` writes nowhere else."""
     fsync_interval_ms: float = setting(500.0, gt=0, le=1000)
     """Recorded data is flushed to the disk this often: a power cut loses at most about this much."""
     raw_cameras: tuple[str, ...] = ()

@@ -2,6 +2,8 @@
 
 Commands are dispatched by name to handlers the runtime registers (:meth:`ControlServer.register`), each taking
 the request's ``args`` (already checked against the command's :class:`Command` spec) and returning a JSON value.
+A command that acts on the daemon (:attr:`Command.act`) runs only for a request that carries the server's token
+(:mod:`.token_file`); one without it, or with another, gets ``unauthorized`` and nothing runs.
 Every documented command exists from the start and answers ``not-available`` until a handler is registered;
 :func:`attach` registers them all against a :class:`Daemon` (the runtime).
 
@@ -16,6 +18,7 @@ cut off by ZeroMQ itself, which drops that connection instead of reading it: the
 from __future__ import annotations
 
 import dataclasses
+import hmac
 import logging
 import os
 import stat
@@ -27,7 +30,7 @@ from typing import Any, Protocol
 
 import zmq
 
-from . import messages
+from . import messages, token_file
 from .config import ControlConfig
 from .errors import MocapError
 from .messages import RequestError
@@ -80,11 +83,14 @@ PATH = Arg(str, 1, MAX_PATH_CHARS)
 
 @dataclasses.dataclass(frozen=True)
 class Command:
-    """A control command: its arguments (name → :class:`Arg`), which of them are required, and a line of help."""
+    """A control command: its arguments (name → :class:`Arg`), which of them are required, a line of help, and
+    whether it acts on the daemon (``act``: it needs the token; a command that only reports, ``act=False``, needs
+    none)."""
     name: str
     help: str
     args: Mapping[str, Arg] = dataclasses.field(default_factory=dict)
     required: tuple[str, ...] = ()
+    act: bool = True
 
     def check(self, args: dict[str, Any]) -> dict[str, Any]:
         """``args`` if they fit the spec; RequestError ``bad-args`` naming the first that does not, and its
@@ -110,21 +116,21 @@ def _shown(value: int | float | str) -> str:
 
 
 COMMANDS = {c.name: c for c in (
-    Command("status", "the daemon's status (rates, drops, latency, cameras)"),
-    Command("description", "segment, joint, marker and camera names"),
+    Command("status", "the daemon's status (rates, drops, latency, cameras)", act=False),
+    Command("description", "segment, joint, marker and camera names", act=False),
     Command("calibrate-subject", "capture static frames, auto-label them and store the subject",
-            {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool)}),
-    Command("load-subject", "load a subject file", {"path": PATH}, ("path",)),
-    Command("load-calibration", "load a camera calibration file", {"path": PATH}, ("path",)),
+            {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool)}, act=True),
+    Command("load-subject", "load a subject file", {"path": PATH}, ("path",), act=True),
+    Command("load-calibration", "load a camera calibration file", {"path": PATH}, ("path",), act=True),
     Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
                               "load it (progress on the calibration topic)",
             {"seconds": Arg(float, 0, 600, low_open=True), "output": PATH, "report": PATH,
              "wand_mm": Arg(str, 1, 1000), "lframe_mm": Arg(str, 1, 1000), "refine": Arg(bool),
-             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool)}, ("seconds",)),
+             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool)}, ("seconds",), act=True),
     Command("record-start", "start recording a session (named by the date and time unless given a name)",
-            {"name": Arg(str, 1, 255)}),
-    Command("record-stop", "stop recording"),
-    Command("shutdown", "stop the daemon"),
+            {"name": Arg(str, 1, 255)}, act=True),
+    Command("record-stop", "stop recording", act=True),
+    Command("shutdown", "stop the daemon", act=True),
 )}
 """Every command of the protocol, by name (docs/protocol.md, "Commands")."""
 
@@ -175,16 +181,21 @@ def readable_file(path: str, *, what: str, max_bytes: int = MAX_FILE_BYTES) -> s
     return path
 
 
-def new_path(command: str, name: str, path: str, *, overwrite: bool, folder: bool = False) -> str:
-    """``path`` (the argument ``name`` of ``command``), once the command may write there: no ``..`` in it, its
-    folder exists (nothing is created above it), and nothing is there yet, unless ``overwrite``; then what is there
-    must be a regular file (with ``folder``: a folder), not a symbolic link. RequestError ``bad-args`` otherwise."""
-    where = Path(path)
+def new_path(command: str, name: str, path: str, *, within: Path, setting: str, overwrite: bool,
+             folder: bool = False) -> str:
+    """Where the command may write for ``path`` (the argument ``name`` of ``command``): ``path`` taken inside the
+    folder ``within`` (the setting ``setting``) when relative, once it is known to have no ``..`` in it, a folder
+    that exists (nothing is created above it) and resolves (symbolic links followed) inside ``within``, and nothing
+    there yet, unless ``overwrite``; then what is there must be a regular file (with ``folder``: a folder), not a
+    symbolic link. RequestError ``bad-args`` otherwise."""
+    where = within / path                              # an absolute path stays as it is
     problem = None
-    if ".." in where.parts:
+    if ".." in Path(path).parts:
         problem = f"{path} goes up a folder ('..'): give it without"
     elif not where.parent.is_dir():
         problem = f"the folder {where.parent} does not exist"
+    elif not where.parent.resolve().is_relative_to(within.resolve()):
+        problem = f"{path} is outside {within.resolve()} ({setting}), the folder it may write in"
     elif os.path.lexists(where):
         kind = "folder" if folder else "regular file"
         if not overwrite:
@@ -193,7 +204,7 @@ def new_path(command: str, name: str, path: str, *, overwrite: bool, folder: boo
             problem = f"{path} is not a {kind} (a symbolic link, or something else), so it is not replaced"
     if problem:
         raise RequestError("bad-args", f"{command}: {name}: {problem}")
-    return path
+    return str(where)
 
 
 MAX_FRAME_BYTES = 64 << 20
@@ -204,16 +215,22 @@ without reading it, so that no peer makes the daemon hold more; up to it, a requ
 class ControlServer(BoundSocket):
     """The control socket (a ROUTER, so that a request in a broken envelope is answered too) and its handlers
     (:class:`~mocapd.daemon.sockets.BoundSocket`: ``context``, ``close()``, ``with``). Serve it from one thread:
-    :meth:`serve` until an event is set, or :meth:`serve_once`."""
+    :meth:`serve` until an event is set, or :meth:`serve_once`. :attr:`token` is a fresh one, which act commands
+    need; whoever starts the server publishes it in :attr:`token_file` (``control.token_file``: ``mocapd run`` and
+    ``replay`` do, :func:`~mocapd.daemon.run.serve`)."""
 
     def __init__(self, settings: ControlConfig = ControlConfig(), *, context: zmq.Context | None = None):
         super().__init__(zmq.ROUTER, settings, section="control", context=context,
                          options={zmq.MAXMSGSIZE: max(16 * settings.max_request_bytes, MAX_FRAME_BYTES)})
         self.max_request_bytes = settings.max_request_bytes
         self._handlers: dict[str, Handler] = {name: not_available(name) for name in COMMANDS}
+        self.token = token_file.new_token()
+        self.token_file = token_file.configured(settings.token_file)
         self.requests = 0
         self.errors = 0
         """Requests answered with an error."""
+        self.unauthorized = 0
+        """Requests of act commands refused for want of the token (among :attr:`errors`)."""
 
     def register(self, name: str, handler: Handler) -> None:
         """Let ``handler(args) -> result`` answer the command ``name`` (one of :data:`COMMANDS`)."""
@@ -230,6 +247,8 @@ class ControlServer(BoundSocket):
             if command is None:
                 raise RequestError("unknown-command", f"unknown command {request.cmd[:40]!r} (commands: "
                                                       f"{', '.join(COMMANDS)})")
+            if command.act:
+                self._authorise(command, request.token)
             result = self._handlers[command.name](command.check(request.args))
             return messages.reply_ok(result)
         except RequestError as e:
@@ -241,6 +260,16 @@ class ControlServer(BoundSocket):
         except Exception as e:                        # a bug in a handler: answer, log, and stay up
             log.exception("control: %s failed", body[:80])
             return self._error("internal", f"internal error: {type(e).__name__}: {e}")
+
+    def _authorise(self, command: Command, token: str | None) -> None:
+        """RequestError ``unauthorized`` unless ``token`` is the server's (compared in constant time)."""
+        if token is not None and hmac.compare_digest(token.encode("utf-8", "surrogatepass"), self.token.encode()):
+            return
+        self.unauthorized += 1
+        given = "has no token" if token is None else "has another token than the daemon's"
+        raise RequestError("unauthorized", f"{command.name} acts on the daemon and needs its token: the request "
+                                           f"{given}; send \"token\": the contents of {self.token_file} (mocapctl "
+                                           "reads it)")
 
     def _error(self, code: str, message: str) -> bytes:
         self.errors += 1
@@ -300,6 +329,11 @@ class Daemon(Protocol):
 
     def record_start(self, name: str | None = None) -> Any: ...
 
+    subjects_folder: Path
+    """The folder ``calibrate-subject`` may write in (``model.subjects``)."""
+    calibrations_folder: Path
+    """The folder ``calibrate-wand`` may write in (``capture.calibrations``)."""
+
     def record_stop(self) -> Any: ...
 
     def shutdown(self) -> None:
@@ -314,7 +348,8 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
         args = dict(args)
         overwrite = args.pop("overwrite", False)
         if "path" in args:                 # the configured model.subject is the daemon's own to replace
-            new_path("calibrate-subject", "path", args["path"], overwrite=overwrite)
+            args["path"] = new_path("calibrate-subject", "path", args["path"], within=daemon.subjects_folder,
+                                    setting="model.subjects", overwrite=overwrite)
         return daemon.calibrate_subject(**args)
 
     def calibrate_wand(args: dict[str, Any]) -> Any:
@@ -322,7 +357,8 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
         overwrite = args.pop("overwrite", False)
         for name, folder in (("output", False), ("report", True)):
             if name in args:
-                new_path("calibrate-wand", name, args[name], overwrite=overwrite, folder=folder)
+                args[name] = new_path("calibrate-wand", name, args[name], within=daemon.calibrations_folder,
+                                      setting="capture.calibrations", overwrite=overwrite, folder=folder)
         return daemon.calibrate_wand(args)
 
     server.register("calibrate-subject", calibrate_subject)

@@ -1,7 +1,7 @@
 """Every message mocapd puts on the wire, built and parsed here and nowhere else (docs/protocol.md is the spec).
 
 Publishing (ZeroMQ PUB): multipart ``[topic, json]`` with the topics :data:`POSE`, :data:`MARKERS`, :data:`STATUS`,
-:data:`DESCRIPTION` and :data:`CALIBRATION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}}`` answered by
+:data:`DESCRIPTION` and :data:`CALIBRATION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}, "token": ...}`` answered by
 ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": {"code": ..., "message": ...}}``. Every JSON object
 mocapd sends carries ``schema_version`` (:data:`SCHEMA_VERSION`, not the package version): a client accepts the
 same major version and ignores keys it does not know.
@@ -38,7 +38,7 @@ if TYPE_CHECKING:                                   # the stages' types: a clien
     from .model.pose import Kinematics
     from .reconstruct.correspond import Markers3D
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
@@ -393,8 +393,8 @@ def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
 
 # --- control ----------------------------------------------------------------------------------------------------
 
-ERROR_CODES = ("too-large", "bad-json", "bad-request", "unknown-command", "bad-args", "not-available", "failed",
-               "internal")
+ERROR_CODES = ("too-large", "bad-json", "bad-request", "unknown-command", "unauthorized", "bad-args", "not-available",
+               "failed", "internal")
 """The ``error.code`` of a failed reply (docs/protocol.md, "Errors")."""
 
 
@@ -410,6 +410,8 @@ class RequestError(ProtocolError):
 class Request:
     cmd: str
     args: dict[str, Any]
+    token: str | None = None
+    """The control token, which commands that act on the daemon need (None: none given)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -421,9 +423,9 @@ class Reply:
     message: str | None = None
 
 
-def request(cmd: str, args: Mapping[str, Any] | None = None) -> bytes:
-    """A control request (what ``mocapctl`` sends)."""
-    return _dump({"cmd": cmd, "args": dict(args or {})})
+def request(cmd: str, args: Mapping[str, Any] | None = None, *, token: str | None = None) -> bytes:
+    """A control request (what ``mocapctl`` sends), with the control ``token`` if given."""
+    return _dump({"cmd": cmd, "args": dict(args or {}), **({} if token is None else {"token": token})})
 
 
 MAX_REQUEST_DEPTH = 16
@@ -444,9 +446,9 @@ def json_depth(value: Any) -> int:
 
 def parse_request(body: bytes, *, max_bytes: int) -> Request:
     """A control request → :class:`Request`; :class:`RequestError` (``too-large``, ``bad-json``,
-    ``bad-request``) when it is not ``{"cmd": str, "args": object}``, or nests deeper than
-    :data:`MAX_REQUEST_DEPTH`. A missing ``args`` is ``{}``; ``schema_version`` is optional in requests, and checked
-    when present."""
+    ``bad-request``) when it is not ``{"cmd": str, "args": object, "token": str}``, or nests deeper than
+    :data:`MAX_REQUEST_DEPTH`. A missing ``args`` is ``{}``, a missing ``token`` None (whether the command needs it is
+    the server's to say); ``schema_version`` is optional in requests, and checked when present."""
     if len(body) > max_bytes:
         raise RequestError("too-large", f"request is {len(body)} bytes, more than {max_bytes}")
     try:
@@ -465,15 +467,17 @@ def parse_request(body: bytes, *, max_bytes: int) -> Request:
             check_version(message, what="request")
         except ProtocolError as e:
             raise RequestError("bad-request", str(e)) from e
-    cmd, args = message.get("cmd"), message.get("args", {})
-    unknown = sorted(set(message) - {"cmd", "args", "schema_version"})
+    cmd, args, token = message.get("cmd"), message.get("args", {}), message.get("token")
+    unknown = sorted(set(message) - {"cmd", "args", "token", "schema_version"})
     if not isinstance(cmd, str) or not cmd:
         raise RequestError("bad-request", 'request has no "cmd" string')
     if not isinstance(args, dict):
         raise RequestError("bad-request", f'"args" must be an object, got {type(args).__name__}')
+    if token is not None and not isinstance(token, str):
+        raise RequestError("bad-request", f'"token" must be a string, got {type(token).__name__}')
     if unknown:
         raise RequestError("bad-request", f"request has unknown keys: {', '.join(unknown)[:200]}")
-    return Request(cmd, args)
+    return Request(cmd, args, token)
 
 
 def reply_ok(result: Any = None) -> bytes:

@@ -15,6 +15,13 @@ The endpoints are the defaults of the daemon's configuration, those of ``--confi
 ``--publish``. For a daemon that uses CURVE, ``--curve-server-key`` names the server's public key file and
 ``--curve-key`` the client's secret key file.
 
+The commands that act on the daemon (all but ``status``, ``description``, ``tail`` and ``watch``) send the daemon's
+control token (docs/protocol.md, "Authorisation"), read from the first of: ``--token-file PATH``; the
+``control.token_file`` of ``--config FILE``, if it sets one; ``$MOCAPD_TOKEN_FILE``; the default, the first that
+exists of ``$XDG_RUNTIME_DIR/mocapd-control.token`` (or without that variable ``/tmp/mocapd-control-<uid>.token``: a
+daemon run by hand by the same user) and ``/run/mocapd/control.token`` (the systemd service's: readable by the
+``mocapd`` group).
+
 Exit codes: 0 success, 1 the daemon answered with an error (or a message was malformed), 2 bad command-line usage,
 3 no answer within ``--timeout-s``.
 """
@@ -29,17 +36,19 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, TextIO
 
 import zmq
 import zmq.auth
 
-from . import config, messages
+from . import config, messages, token_file
 from .control import COMMANDS
 from .errors import MocapError
 
 EXIT_ERROR, EXIT_USAGE, EXIT_TIMEOUT = 1, 2, 3
+TOKEN_FILE_ENV = "MOCAPD_TOKEN_FILE"
+"""The environment variable that names the token file (after ``--token-file`` and ``--config``)."""
 TERMINAL = ("done", "failed")
 """The phases of a live calibration that end it."""
 STATUS_POLL_S = 1.0
@@ -62,12 +71,29 @@ class NoAnswer(MocapError):
 
 @dataclasses.dataclass(frozen=True)
 class Connection:
-    """Where the daemon is, and the CURVE keys to reach it (None: plain)."""
+    """Where the daemon is, the CURVE keys to reach it (None: plain), and where its control token may be (the
+    first of ``token_files`` that exists)."""
     control: str
     publish: str
     timeout_s: float
     server_key: bytes | None = None
     client_keys: tuple[bytes, bytes] | None = None
+    token_files: tuple[Path, ...] = dataclasses.field(default_factory=token_file.default_paths)
+
+    @property
+    def token_file(self) -> Path:
+        """The first of :attr:`token_files` that exists (else the first)."""
+        return next((p for p in self.token_files if p.exists()), self.token_files[0])
+
+    def token(self, cmd: str) -> str:
+        """The control token, which ``cmd`` needs; MocapError naming where it was looked for when it cannot be
+        read."""
+        try:
+            return token_file.read(self.token_file)
+        except MocapError as e:
+            tried = f" (looked for {', '.join(map(str, self.token_files))})" if len(self.token_files) > 1 else ""
+            raise MocapError(f"{cmd} needs the daemon's control token: {e}{tried}; is mocapd running, and may you "
+                             f"read it (the mocapd group)? Or give --token-file, or ${TOKEN_FILE_ENV}") from e
 
     def socket(self, ctx: zmq.Context, kind: int) -> zmq.Socket:
         s = ctx.socket(kind)
@@ -79,13 +105,22 @@ class Connection:
 
 
 def call(conn: Connection, ctx: zmq.Context, cmd: str, args: dict[str, Any]) -> messages.Reply:
-    """Send one control request and wait for its reply (NoAnswer after ``conn.timeout_s``)."""
+    """Send one control request (with the token, for a command that acts) and wait for its reply (NoAnswer after
+    ``conn.timeout_s``)."""
+    token = conn.token(cmd) if COMMANDS[cmd].act else None
     with conn.socket(ctx, zmq.REQ) as s:
         s.connect(conn.control)
-        s.send(messages.request(cmd, args))
+        s.send(messages.request(cmd, args, token=token))
         if not s.poll(int(conn.timeout_s * 1000)):
             raise NoAnswer(f"no reply from {conn.control} within {conn.timeout_s} s (is mocapd running?)")
         return messages.parse_reply(s.recv())
+
+
+def refusal(conn: Connection, reply: messages.Reply) -> str:
+    """The error of ``reply`` as mocapctl says it: its code and message, and for ``unauthorized`` which token file
+    the token sent came from."""
+    sent = f" (mocapctl sent the token of {conn.token_file})" if reply.code == "unauthorized" else ""
+    return f"{reply.code}: {reply.message}{sent}"
 
 
 def subscribe(conn: Connection, ctx: zmq.Context, topics: Sequence[bytes]) -> Iterator[tuple[bytes, dict, int]]:
@@ -365,7 +400,7 @@ def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[s
         sub.connect(conn.publish)
         reply = call(conn, ctx, "calibrate-wand", args)
         if not reply.ok:
-            print(f"mocapctl calibrate wand: {reply.code}: {reply.message}", file=sys.stderr)
+            print(f"mocapctl calibrate wand: {refusal(conn, reply)}", file=sys.stderr)
             return EXIT_ERROR
         run, seconds = reply.result["run"], reply.result["seconds"]
         out.write(f"calibrate wand run {run}: capturing for {seconds:g} s: lay the L-frame on the floor, take it "
@@ -443,6 +478,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=5.0, help="how long to wait for a reply (s)")
     p.add_argument("--curve-server-key", help="the server's public CURVE key file")
     p.add_argument("--curve-key", help="this client's secret CURVE key file")
+    p.add_argument("--token-file", type=Path, help="the daemon's control token, which the commands that act need "
+                                                   f"(default: the config's control.token_file, ${TOKEN_FILE_ENV}, "
+                                                   "else the first of $XDG_RUNTIME_DIR/mocapd-control.token (or "
+                                                   "/tmp/mocapd-control-<uid>.token) and "
+                                                   f"{token_file.SERVICE_PATH} that exists)")
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS.values():
         sub = commands.add_parser(command.name, help=command.help)
@@ -476,11 +516,10 @@ def parser() -> argparse.ArgumentParser:
                                         "solves the rig's calibration (docs/calibration.md), writes it and the report, "
                                         "and loads it without restarting.")
     cw.add_argument("--seconds", type=float, required=True, help="how long to capture (s)")
-    cw.add_argument("--output", help="the calibration file to write, relative to here (default: "
-                                     "calibration-wand-<date>-<time>.toml beside the daemon's capture.calibration, or "
-                                     "in its working directory)")
-    cw.add_argument("--report", help="the report's folder, relative to here (default: beside --output, named after "
-                                     "it)")
+    cw.add_argument("--output", help="the calibration file to write, in the daemon's capture.calibrations folder "
+                                     "(a relative path is taken there; default: calibration-wand-<date>-<time>.toml)")
+    cw.add_argument("--report", help="the report's folder, in the same folder (default: beside --output, named "
+                                     "after it)")
     cw.add_argument("--wand", dest="wand_mm", metavar="MM,MM[,MM]",
                     help="the wand's 2 or 3 marker positions along it, mm (default 0,150,500)")
     cw.add_argument("--lframe", dest="lframe_mm", metavar="X,Y,Z;X,Y,Z;...",
@@ -513,7 +552,15 @@ def connection(args: argparse.Namespace) -> Connection:
             raise MocapError(f"{args.curve_key} holds no secret key (the *.key_secret file is needed)")
         client_keys = (public, secret)
     return Connection(args.control or cfg.control.endpoint, args.publish or cfg.publish.endpoint, args.timeout_s,
-                      server_key, client_keys)
+                      server_key, client_keys, token_files(args.token_file, cfg.control.token_file))
+
+
+def token_files(given: Path | None, configured: str | None,
+                environ: Mapping[str, str] = os.environ) -> tuple[Path, ...]:
+    """Where to look for the token (the module's docstring): ``given`` (``--token-file``), else ``configured`` (the
+    ``control.token_file`` of ``--config``), else ``$MOCAPD_TOKEN_FILE``, else the defaults."""
+    chosen = given or configured or environ.get(TOKEN_FILE_ENV)
+    return (Path(chosen),) if chosen else token_file.default_paths(environ)
 
 
 def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
@@ -529,9 +576,6 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
         if args.command == "calibrate":
             wanted = {name: getattr(args, name) for name in COMMANDS["calibrate-wand"].args
                       if getattr(args, name, None) is not None}
-            for name in ("output", "report"):        # the daemon runs elsewhere: paths from here, made absolute
-                if name in wanted:
-                    wanted[name] = str(Path(wanted[name]).absolute())
             return calibrate_wand(conn, ctx, out, wanted, tty=out.isatty() and not args.plain,
                                   outcome_timeout_s=args.outcome_timeout_s)
         if args.command == "record":
@@ -544,7 +588,7 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
         heard = listen(conn, ctx, args.listen_s) if getattr(args, "listen_s", 0) > 0 else None
         reply = call(conn, ctx, cmd.name, cmd_args)
         if not reply.ok:
-            print(f"mocapctl {args.command}: {reply.code}: {reply.message}", file=sys.stderr)
+            print(f"mocapctl {args.command}: {refusal(conn, reply)}", file=sys.stderr)
             return EXIT_ERROR
         result = reply.result if heard is None else {**reply.result, "subscriber": heard}
         out.write(json.dumps(result, indent=2) + "\n")

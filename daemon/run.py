@@ -23,7 +23,7 @@ from mocapd.drivers.camera import Camera
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
-from . import config, realtime, worker
+from . import config, realtime, token_file, worker
 from .calibration import calfile
 from .config import CameraConfig, DaemonConfig
 from .errors import ConfigError
@@ -155,12 +155,16 @@ def _run(args: argparse.Namespace) -> int:
 def serve(runtime: Runtime, *, record: str | None = None) -> int:
     """Start ``runtime`` (recording from the start into session ``record``, if given) and run it until a signal,
     the ``shutdown`` command or (a replay) its end; the exit code. SIGHUP reloads the calibration and subject
-    files."""
+    files. The control token is in ``control.token_file`` from before the control socket answers until the daemon
+    has stopped."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     hangup = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: runtime.shutdown()) for sig in (signal.SIGTERM, signal.SIGINT)}
     previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, lambda *_: hangup.set())
+    control = runtime.control
     try:
+        token_file.create(control.token_file, control.token)
+        log.info("control token in %s", control.token_file)
         if record:
             runtime.record_start(record)
         runtime.start()
@@ -172,6 +176,7 @@ def serve(runtime: Runtime, *, record: str | None = None) -> int:
                 runtime.reload()
     finally:
         runtime.close()
+        token_file.remove(control.token_file, control.token)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if runtime.failed:

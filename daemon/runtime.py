@@ -85,7 +85,8 @@ STATIC_REQUEST_MAX_S = 30.0
 """``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): the control socket waits
 for its outcome."""
 JOIN_TIMEOUT_S = 5.0
-SESSION_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
+SESSION_NAME = re.compile(r"(?!\.+$)[A-Za-z0-9_.-]{1,200}")
+"""A session's name: one folder inside ``record.directory`` (not ``.`` nor ``..``)."""
 END = object()
 """Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
 
@@ -339,6 +340,8 @@ class Runtime:
         else:
             log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
                      self.config.sync.mode, cfg.rate_hz, self.processor.endpoint, self.control.endpoint)
+        log.info("control requests may write sessions in %s, subjects in %s, calibrations in %s",
+                 self.config.record.directory, self.subjects_folder, self.calibrations_folder)
         return self
 
     def _guarded(self, loop: Callable[[], None]) -> None:
@@ -699,6 +702,8 @@ class Runtime:
                                 "labelled": int(self.processor.labelled),
                                 "subject": int(self.processor.subject is not None),
                                 "busy_us": self.processor.cpu_us}
+        stages["control"] = {"dropped": 0, "requests": self.control.requests, "errors": self.control.errors,
+                             "unauthorized": self.control.unauthorized}
         published = self.processor.published
         stages["publish"] = {"dropped": published.dropped, "sent": published.sent,
                              "busy_us": self._counts["publish_us"]}
@@ -720,6 +725,16 @@ class Runtime:
 
     def description(self) -> messages.Description:
         return messages.Description(self.markerset, self.camera_ids)
+
+    @property
+    def subjects_folder(self) -> Path:
+        """Where ``calibrate-subject`` may write: ``model.subjects``, else the folder of ``model.subject``."""
+        return _folder(self.config.model.subjects, self.config.model.subject)
+
+    @property
+    def calibrations_folder(self) -> Path:
+        """Where ``calibrate-wand`` may write: ``capture.calibrations``, else the folder of ``capture.calibration``."""
+        return _folder(self.config.capture.calibrations, self.config.capture.calibration)
 
     def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict[str, Any]:
         """Capture ``frames`` frame sets of the subject standing still, label them, calibrate the subject and save
@@ -755,8 +770,7 @@ class Runtime:
         if self.replay is not None:
             raise MocapError("calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
                              "(mocapd calibrate wand SESSION)")
-        folder = Path(self.config.capture.calibration).parent if self.config.capture.calibration else Path(".")
-        wand_request = live.request(args, directory=folder)
+        wand_request = live.request(args, directory=self.calibrations_folder)
 
         def begin() -> int:
             if self._wand is not None:
@@ -806,7 +820,8 @@ class Runtime:
         cfg = self.config.record
         name = name or time.strftime("%Y%m%d-%H%M%S")
         if not SESSION_NAME.fullmatch(name):
-            raise SessionError(f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-')")
+            raise SessionError(f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
+                               f"only dots): a folder inside {cfg.directory} (record.directory)")
         with self._record_lock:
             if self.recorder is not None and self.recorder.recording:
                 raise SessionError(f"already recording into {self.recorder.directory}")
@@ -884,6 +899,11 @@ def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | 
         raise CalibrationError(f"{source}: no camera {', '.join(missing)} in the calibration "
                                f"(it has {', '.join(calibration.ids)})")
     return dataclasses.replace(calibration, cameras=tuple(calibration.camera(cid) for cid in ids))
+
+
+def _folder(folder: str | None, file: str | None) -> Path:
+    """``folder``, else the folder of ``file``, else the working directory."""
+    return Path(folder) if folder is not None else Path(file).parent if file is not None else Path(".")
 
 
 def _wait(outcome: concurrent.futures.Future, timeout_s: float) -> Any:

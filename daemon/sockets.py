@@ -3,46 +3,32 @@
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from .config import SocketConfig
+from .config import SocketConfig, is_local
 from .errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-def is_local(endpoint: str) -> bool:
-    """Whether ``endpoint`` can only be reached from this host: ipc://, inproc://, or tcp:// on a loopback
-    address (127.0.0.0/8, ::1, localhost)."""
-    scheme = endpoint.split("://", 1)[0]
-    if scheme in ("ipc", "inproc"):
-        return True
-    host = urlsplit(endpoint.replace(":*", ":0")).hostname or ""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False                                  # a wildcard, an interface name or another host
 
 
 def bind(socket: zmq.Socket, settings: SocketConfig, *, section: str) -> tuple[str, ThreadAuthenticator | None]:
     """Bind ``socket`` as ``settings`` say. Returns the endpoint it is bound to (with the port chosen, for a
     ``tcp://127.0.0.1:*`` endpoint) and the ZAP authenticator started for ``curve_clients`` (one per context: the
     caller stops it before closing the context), or None. ConfigError, naming ``section``'s key, for a
-    non-loopback endpoint without ``allow_remote``, an unreadable CURVE key, or an endpoint that cannot be bound."""
+    non-loopback endpoint without ``allow_remote``, an unreadable CURVE key, or an endpoint that cannot be bound
+    (one without CURVE is refused as the config is loaded, unless ``insecure_remote``: :class:`SocketConfig`)."""
     if not is_local(settings.endpoint):
         if not settings.allow_remote:
             raise ConfigError(f"{section}.endpoint: {settings.endpoint} is not loopback; set {section}.allow_remote "
                               "= true to expose it (and use CURVE: docs/configuration.md)")
-        if settings.curve_secret_key is None:
-            log.warning("%s: %s is reachable from the network without CURVE encryption", section, settings.endpoint)
+        if settings.insecure_remote and settings.curve_secret_key is None:
+            log.warning("%s: %s is reachable from the network without CURVE encryption (insecure_remote)", section,
+                        settings.endpoint)
     if settings.curve_clients is not None and settings.curve_secret_key is None:
         raise ConfigError(f"{section}.curve_clients needs {section}.curve_secret_key")
     auth = _curve_server(socket, settings, section) if settings.curve_secret_key is not None else None

@@ -19,7 +19,8 @@ import numpy as np
 import zmq
 
 from message_support import validate
-from mocapd.daemon import messages
+from mocapd.daemon import messages, token_file
+from mocapd.daemon.control import COMMANDS
 from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate
 from mocapd.sim.world import SimWorld, load_spec
@@ -41,8 +42,13 @@ SYNC = "[sync]\ndeadline_ms = 500.0\n"
 _BOUND = re.compile(r"(publish|control) bound to (\S+)")
 
 
+TOKEN_NAME = "lab-control.secret"
+"""The daemons of the tests write their control token into ``tmp/TOKEN_NAME`` (not the default place)."""
+
+
 class DaemonProcess:
-    """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``. The log
+    """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``, which is
+    also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into. The log
     goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
 
     def __init__(self, tmp: Path, *, scenario: str = SCENARIO, extra: str = SYNC, rate_hz: float = RATE_HZ,
@@ -50,8 +56,10 @@ class DaemonProcess:
         self.scenario_path = tmp / "scenario.toml"
         self.scenario_path.write_text(scenario)
         self.config_path = tmp / "mocapd.toml"
+        self.token_path = tmp / TOKEN_NAME
         self.config_path.write_text(f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
-                                    f'[capture]\nsim = "{self.scenario_path}"\n'
+                                    f'token_file = "{self.token_path}"\n'
+                                    f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
                                     + (f'trigger = "{trigger}"\n' if trigger else "") + extra)
         self.args = [sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config", str(self.config_path),
                      "--rate", str(rate_hz)]
@@ -69,15 +77,18 @@ class DaemonProcess:
                                         env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + timeout_s
-        while len(self.endpoints) < 2:
+        token = False                                  # written once the sockets are bound
+        while len(self.endpoints) < 2 or not token:
             try:
                 line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
-                raise TimeoutError(f"mocapd did not bind its sockets within {timeout_s} s:\n" + self.log()) from None
+                raise TimeoutError(f"mocapd did not bind its sockets and write its token within {timeout_s} s:\n"
+                                   + self.log()) from None
             if self.process.poll() is not None:
                 raise RuntimeError(f"mocapd exited with {self.process.returncode}:\n" + self.log())
             if m := _BOUND.search(line):
                 self.endpoints[m.group(1)] = m.group(2)
+            token = token or "control token in " in line
         return self
 
     def _read(self) -> None:
@@ -88,13 +99,16 @@ class DaemonProcess:
     def log(self) -> str:
         return "".join(self.log_lines[-60:])
 
-    def request(self, ctx: zmq.Context, cmd: str, args: dict | None = None, *,
+    def request(self, ctx: zmq.Context, cmd: str, args: dict | None = None, *, token: str | bool | None = True,
                 timeout_s: float = 30.0) -> messages.Reply:
-        """One control request, and its reply."""
+        """One control request, and its reply. It carries ``token``: by default (True) the daemon's when ``cmd``
+        acts, read from its token file as mocapctl does; None: no token."""
+        if token is True:
+            token = token_file.read(self.token_path) if COMMANDS[cmd].act else None
         with ctx.socket(zmq.REQ) as req:
             req.setsockopt(zmq.LINGER, 0)
             req.connect(self.endpoints["control"])
-            req.send(messages.request(cmd, args))
+            req.send(messages.request(cmd, args, token=token))
             if not req.poll(int(timeout_s * 1000)):
                 raise TimeoutError(f"no reply to {cmd} within {timeout_s} s:\n" + self.log())
             return messages.parse_reply(req.recv())

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.control import COMMANDS
 from mocapd.daemon.errors import CalibrationError, SessionError
 from mocapd.daemon.identify.tracking import LabelledMarkers
 from mocapd.daemon.model import rigid
@@ -121,12 +122,19 @@ def status(**changes) -> messages.Status:
     return messages.Status(**base)
 
 
-class FakeDaemon:
-    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers."""
+def request(cmd: str, args: dict | None = None, *, token: str) -> bytes:
+    """A control request as mocapctl sends it: with ``token`` when ``cmd`` acts on the daemon."""
+    return messages.request(cmd, args, token=token if COMMANDS[cmd].act else None)
 
-    def __init__(self):
+
+class FakeDaemon:
+    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers; it may write
+    subjects and calibrations in ``folder`` (default: the working directory)."""
+
+    def __init__(self, folder: Path = Path(".")):
         self.stopping = threading.Event()
         self.recording: str | None = None
+        self.subjects_folder = self.calibrations_folder = folder
 
     def status(self) -> messages.Status:
         return status(calibration=self.calibration)
@@ -134,7 +142,11 @@ class FakeDaemon:
     def description(self) -> messages.Description:
         return messages.Description(MARKERSET, CAMERAS)
 
+    subject_path: str | None = None
+    """Where the latest ``calibrate-subject`` was to write."""
+
     def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict:
+        self.subject_path = path
         return {"frames": frames or 200}
 
     def load_subject(self, path: str) -> dict:

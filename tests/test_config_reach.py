@@ -107,7 +107,7 @@ def full_config(tmp: Path) -> str:
     mask = np.zeros((512, 640), np.uint8)
     mask[:16, :16] = 255
     cv2.imwrite(str(tmp / "cam1.png"), mask)
-    sockets = {side: f'endpoint = "tcp://0.0.0.0:*"\nallow_remote = true\n'
+    sockets = {side: f'endpoint = "tcp://0.0.0.0:*"\nallow_remote = true\ninsecure_remote = true\n'
                      f'curve_secret_key = "{tmp / side / "server.key_secret"}"\ncurve_clients = "{tmp / side / "clients"}"'
                for side in ("publish", "control")}
     return f"""
@@ -116,6 +116,7 @@ level = "DEBUG"
 [model]
 markerset = "{ROOT / "daemon" / "markersets" / "lower-extremity.toml"}"
 subject = "{tmp / "subject.toml"}"
+subjects = "{tmp / "subjects"}"
 min_tracking_markers = 4
 [sync]
 mode = "software"
@@ -131,8 +132,10 @@ description_interval_s = 0.5
 [control]
 {sockets["control"]}
 max_request_bytes = 4096
+token_file = "{tmp / "reach.token"}"
 [capture]
 calibration = "{tmp / "calibration.toml"}"
+calibrations = "{tmp / "calibrations"}"
 cameras = [{{ id = "cam0", url = "sim://cam0" }}, {{ id = "cam1", url = "sim://cam1" }}]
 trigger = "sim-trigger://?seed=5"
 rate_hz = 20.0

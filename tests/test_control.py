@@ -1,16 +1,20 @@
 """The control server over a real loopback REQ/REP pair: the commands, every kind of bad request answered with its
-error code, and a fuzz test after which the server still answers."""
+error code, the token that act commands need, the folders they may write in, and a fuzz test after which the server
+still answers."""
 
 from __future__ import annotations
 
 import json
+import os
+import stat
 import threading
+from pathlib import Path
 
 import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from message_support import MARKERSET, FakeDaemon, validate
+from message_support import MARKERSET, FakeDaemon, request, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
 from mocapd.daemon.control import MAX_FILE_BYTES, MAX_FRAME_BYTES, COMMANDS, CommandError, ControlServer, attach
@@ -56,7 +60,8 @@ def test_status_description_and_shutdown(served):
     reply = ask(client, messages.request("description"))
     validate("description", {"schema_version": messages.SCHEMA_VERSION, **reply.result})
     assert reply.result["markers"] == list(MARKERSET.names)
-    assert ask(client, messages.request("shutdown")).result == {"stopping": True} and daemon.stopping.is_set()
+    assert ask(client, request("shutdown", token=server.token)).result == {"stopping": True}
+    assert daemon.stopping.is_set()
 
 
 @pytest.fixture(scope="module")
@@ -69,54 +74,64 @@ def files(tmp_path_factory):
 
 
 def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files):
-    _, _, client = served
+    server, _, client = served
+    token = server.token
     for cmd, name in (("load-calibration", "c.toml"), ("load-subject", "s.toml")):
         path = str(files / name)
-        assert ask(client, messages.request(cmd, {"path": path})).result == {"loaded": path}
-    assert ask(client, messages.request("calibrate-subject", {"frames": 50})).result == {"frames": 50}
-    assert ask(client, messages.request("calibrate-subject")).result == {"frames": 200}
-    assert ask(client, messages.request("record-start", {"name": "walk-3"})).result == {"directory": "/sessions/walk-3"}
-    assert ask(client, messages.request("record-stop")).result == {"state": "stopped"}
+        assert ask(client, request(cmd, {"path": path}, token=token)).result == {"loaded": path}
+    assert ask(client, request("calibrate-subject", {"frames": 50}, token=token)).result == {"frames": 50}
+    assert ask(client, request("calibrate-subject", token=token)).result == {"frames": 200}
+    assert ask(client, request("record-start", {"name": "walk-3"}, token=token)).result == \
+        {"directory": "/sessions/walk-3"}
+    assert ask(client, request("record-stop", token=token)).result == {"state": "stopped"}
 
 
 def test_commands_without_a_handler_are_not_available():
     with ControlServer(ControlConfig(endpoint=LOOPBACK_ANY)) as server:
-        reply = messages.parse_reply(server.handle(messages.request("record-start")))
+        reply = messages.parse_reply(server.handle(request("record-start", token=server.token)))
     assert not reply.ok and reply.code == "not-available" and "record-start is not available" in reply.message
 
 
+def signed(cmd: str, args: dict | None = None) -> bytes:
+    """A request with the token of whichever server gets it (:func:`test_bad_requests_get_error_replies`)."""
+    return request(cmd, args, token="{token}")
+
+
 @pytest.mark.parametrize("request_, code, message", [
-    (messages.request("record-start", {"path": "/tmp/x"}), "bad-args", "unknown argument 'path'"),
-    (messages.request("record-stop"), "failed", "record-stop: not recording"),
-    (messages.request("load-subject"), "bad-args", "argument 'path' is required"),
-    (messages.request("load-subject", {"path": 3}), "bad-args", "path: expected a string of 1 to 4096 characters, got int"),
-    (messages.request("calibrate-subject", {"frames": "ten"}), "bad-args", "frames: expected an integer from 1 to 2000, got str"),
-    (messages.request("calibrate-subject", {"frames": True}), "bad-args", "frames: expected an integer from 1 to 2000, got bool"),
-    (messages.request("status", {"verbose": True}), "bad-args", "unknown argument 'verbose'"),
+    (signed("record-start", {"path": "/tmp/x"}), "bad-args", "unknown argument 'path'"),
+    (signed("record-stop"), "failed", "record-stop: not recording"),
+    (signed("load-subject"), "bad-args", "argument 'path' is required"),
+    (signed("load-subject", {"path": 3}), "bad-args", "path: expected a string of 1 to 4096 characters, got int"),
+    (signed("calibrate-subject", {"frames": "ten"}), "bad-args", "frames: expected an integer from 1 to 2000, got str"),
+    (signed("calibrate-subject", {"frames": True}), "bad-args", "frames: expected an integer from 1 to 2000, got bool"),
+    (signed("status", {"verbose": True}), "bad-args", "unknown argument 'verbose'"),
     (messages.request("reboot"), "unknown-command", "unknown command 'reboot'"),
-    (messages.request("load-subject", {"path": "{files}/bad"}), "failed", "/bad: no such subject"),
-    (messages.request("load-subject", {"path": "{files}/bug"}), "internal", "RuntimeError: a bug"),
-    (messages.request("load-subject", {"path": "{files}/none"}), "failed",
+    (signed("load-subject", {"path": "{files}/bad"}), "failed", "/bad: no such subject"),
+    (signed("load-subject", {"path": "{files}/bug"}), "internal", "RuntimeError: a bug"),
+    (signed("load-subject", {"path": "{files}/none"}), "failed",
      "/none: cannot open the subject file: No such file or directory"),
-    (messages.request("load-calibration", {"path": "{files}"}), "failed",
+    (signed("load-calibration", {"path": "{files}"}), "failed",
      "the calibration file is a folder, not a regular file"),
-    (b'{"cmd": "load-subject", "args": {"path": "\\udbff"}}', "failed", "'\\udbff': not a file name"),
-    (b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}}', "failed", "'a\\x00b': not a file name"),
+    (b'{"cmd": "load-subject", "args": {"path": "\\udbff"}, "token": "{token}"}', "failed",
+     "'\\udbff': not a file name"),
+    (b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}, "token": "{token}"}', "failed",
+     "'a\\x00b': not a file name"),
+    (b'{"cmd": "status", "token": 7}', "bad-request", '"token" must be a string, got int'),
     (b"{", "bad-json", "not valid JSON"),
     (b'{"cmd": "status", "args": "all"}', "bad-request", "must be an object"),
     (b'{"cmd": "status", "pad": "' + b"x" * 1100 + b'"}', "too-large", "more than 1024"),
 ])
 def test_bad_requests_get_error_replies(served, files, request_, code, message):
-    _, _, client = served
-    reply = ask(client, request_.replace(b"{files}", str(files).encode()))
+    server, _, client = served
+    reply = ask(client, request_.replace(b"{files}", str(files).encode()).replace(b"{token}", server.token.encode()))
     assert not reply.ok and reply.code == code and message in reply.message
 
 
 def test_multi_frame_requests_get_one_reply(served):
-    _, _, client = served
+    server, _, client = served
     reply = ask(client, messages.request("status"), b"more")
     assert (reply.ok, reply.code) == (False, "bad-request")
-    assert ask(client, messages.request("calibrate-subject", {"frames": 20})).result == {"frames": 20}
+    assert ask(client, request("calibrate-subject", {"frames": 20}, token=server.token)).result == {"frames": 20}
 
 
 def test_only_protocol_commands_and_codes_can_be_registered():
@@ -139,7 +154,8 @@ requests = st.one_of(
     st.fixed_dictionaries({"cmd": st.sampled_from(sorted(COMMANDS)) | st.text(max_size=12)},
                           optional={"args": st.dictionaries(st.sampled_from(["path", "frames", "x"]), json_values,
                                                             max_size=3),
-                                    "schema_version": st.sampled_from(["1.0", "2.0", "x"])}
+                                    "schema_version": st.sampled_from(["1.0", "2.0", "x"]),
+                                    "token": st.sampled_from(["{token}", "wrong"]) | json_values}
                           ).filter(lambda r: r.get("cmd") != "shutdown").map(lambda r: json.dumps(r).encode()),
 )
 
@@ -148,7 +164,7 @@ requests = st.one_of(
 @given(frames=st.lists(requests, min_size=1, max_size=3))
 def test_fuzzed_requests_always_get_a_reply_and_the_server_stays_up(served, frames):
     server, _, client = served
-    reply = ask(client, *frames)
+    reply = ask(client, *(f.replace(b"{token}", server.token.encode()) for f in frames))
     assert isinstance(reply, messages.Reply)
     if not reply.ok:
         assert reply.code in messages.ERROR_CODES and reply.code != "internal"
@@ -158,8 +174,8 @@ def test_fuzzed_requests_always_get_a_reply_and_the_server_stays_up(served, fram
 class _Spy(FakeDaemon):
     """The fake daemon, counting the calls that reach it."""
 
-    def __init__(self):
-        super().__init__()
+    def __init__(self, folder: Path = Path(".")):
+        super().__init__(folder)
         self.calls: list[str] = []
 
     def __getattribute__(self, name):
@@ -193,14 +209,14 @@ def test_out_of_range_arguments_are_refused_naming_the_argument_and_its_limits_a
     with ControlServer(ControlConfig(endpoint="inproc://limits")) as server:
         attach(server, daemon)
         args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else {name: value}
-        reply = messages.parse_reply(server.handle(json.dumps({"cmd": cmd, "args": args}).encode()))
+        body = json.dumps({"cmd": cmd, "args": args, "token": server.token}).encode()
+        reply = messages.parse_reply(server.handle(body))
     assert (reply.ok, reply.code) == (False, "bad-args")
     assert reply.message.startswith(f"{cmd}: {name}: expected ") and limits in reply.message, reply.message
     assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None
 
 
 def test_the_spec_gives_the_limits_of_every_argument():
-    from pathlib import Path
     doc = (Path(__file__).parent.parent / "docs" / "protocol.md").read_text()
     table = doc[doc.index("### Limits"):doc.index("### Errors")]
     for command in COMMANDS.values():
@@ -231,10 +247,9 @@ def test_deep_non_finite_and_enormous_json_is_bad_json(body, message):
 
 def test_files_to_load_must_be_regular_files_under_the_limit_and_a_named_pipe_is_refused_at_once(served, tmp_path):
     """A named pipe with no writer would block a plain open() for ever; /dev/zero would be read for ever."""
-    import os
     import time
 
-    _, daemon, client = served
+    server, daemon, client = served
     os.mkfifo(tmp_path / "pipe")
     with open(tmp_path / "huge.toml", "wb") as f:
         f.truncate(MAX_FILE_BYTES + 1)                 # sparse: no disk used
@@ -244,7 +259,7 @@ def test_files_to_load_must_be_regular_files_under_the_limit_and_a_named_pipe_is
             ("load-subject", "/dev/zero", "the subject file is a device, not a regular file"),
             ("load-calibration", tmp_path / "huge.toml", f"is {MAX_FILE_BYTES + 1} bytes, more than {MAX_FILE_BYTES}")]:
         start = time.monotonic()
-        reply = ask(client, messages.request(cmd, {"path": str(path)}))
+        reply = ask(client, request(cmd, {"path": str(path)}, token=server.token))
         assert time.monotonic() - start < 0.5
         assert (reply.ok, reply.code) == (False, "failed") and reply.message.startswith(f"{path}: ") \
             and message in reply.message, reply.message
@@ -286,8 +301,8 @@ def test_a_lone_surrogate_echoed_in_an_error_is_answered_and_the_server_stays_up
 
     with ControlServer(ControlConfig(endpoint="inproc://surrogate")) as server:
         server.register("calibrate-wand", lambda args: live.request(args, directory=tmp_path))
-        body = b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}}'
-        reply = messages.parse_reply(server.handle(body))
+        body = b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}, "token": "%s"}'
+        reply = messages.parse_reply(server.handle(body % server.token.encode()))
     assert (reply.ok, reply.code) == (False, "bad-args") and "the folder \\udbff does not exist" in reply.message
 
 
@@ -298,7 +313,7 @@ def test_paths_to_write_are_confined_and_nothing_is_overwritten_unless_asked(tmp
     (tmp_path / "reports").mkdir()
     (tmp_path / "target").write_text("")
     (tmp_path / "link.toml").symlink_to(tmp_path / "target")
-    daemon = _Spy()
+    daemon = _Spy(tmp_path)
     bad = [
         ("calibrate-subject", {"path": f"{tmp_path}/existing.toml"}, "existing.toml exists: give overwrite: true"),
         ("calibrate-subject", {"path": f"{tmp_path}/sub/../../elsewhere/trav.toml"}, "goes up a folder ('..')"),
@@ -314,7 +329,7 @@ def test_paths_to_write_are_confined_and_nothing_is_overwritten_unless_asked(tmp
     with ControlServer(ControlConfig(endpoint="inproc://paths")) as server:
         attach(server, daemon)
         for cmd, args, message in bad:
-            reply = messages.parse_reply(server.handle(messages.request(cmd, args)))
+            reply = messages.parse_reply(server.handle(request(cmd, args, token=server.token)))
             assert (reply.ok, reply.code) == (False, "bad-args") and message in reply.message, (args, reply)
             assert reply.message.startswith(f"{cmd}: ")
         assert daemon.calls == [] and daemon.wand_args is None
@@ -325,6 +340,115 @@ def test_paths_to_write_are_confined_and_nothing_is_overwritten_unless_asked(tmp
                                   "overwrite": True}),
               ("calibrate-wand", {"seconds": 5, "output": f"{tmp_path}/w.toml", "report": f"{tmp_path}/new-report"})]
         for cmd, args in ok:
-            assert messages.parse_reply(server.handle(messages.request(cmd, args))).ok, (cmd, args)
+            assert messages.parse_reply(server.handle(request(cmd, args, token=server.token))).ok, (cmd, args)
     assert daemon.calls == ["calibrate_subject"] * 2 + ["calibrate_wand"] * 2
     assert "overwrite" not in daemon.wand_args
+
+
+def test_paths_outside_their_folder_are_refused_naming_it_and_relative_ones_are_taken_inside(tmp_path):
+    """A path given to write is inside its configured folder (model.subjects, capture.calibrations) once every
+    symbolic link is followed: an absolute path elsewhere, a folder inside that links out, and a link to the folder
+    itself from outside are told apart."""
+    lab, elsewhere = tmp_path / "lab-7", tmp_path / "elsewhere"
+    for folder in (lab, elsewhere, lab / "day2"):
+        folder.mkdir()
+    (lab / "out").symlink_to(elsewhere)                 # inside the folder, pointing out of it
+    (tmp_path / "into-lab").symlink_to(lab)             # outside the folder, pointing into it
+    daemon = _Spy(lab)
+    with ControlServer(ControlConfig(endpoint="inproc://confined")) as server:
+        attach(server, daemon)
+
+        def send(cmd: str, args: dict) -> messages.Reply:
+            return messages.parse_reply(server.handle(request(cmd, args, token=server.token)))
+
+        for cmd, args, name in [
+                ("calibrate-subject", {"path": f"{elsewhere}/anna.toml"}, "path"),
+                ("calibrate-subject", {"path": "out/anna.toml"}, "path"),
+                ("calibrate-subject", {"path": f"{lab}/out/anna.toml"}, "path"),
+                ("calibrate-wand", {"seconds": 5, "output": f"{elsewhere}/rig.toml"}, "output"),
+                ("calibrate-wand", {"seconds": 5, "output": "day2/rig.toml", "report": "out/report"}, "report"),
+                ("calibrate-wand", {"seconds": 5, "output": f"{tmp_path}/rig.toml"}, "output")]:
+            reply = send(cmd, args)
+            assert (reply.ok, reply.code) == (False, "bad-args"), (args, reply)
+            assert reply.message.startswith(f"{cmd}: {name}: ") and f"is outside {lab.resolve()} (" in reply.message
+            assert ("model.subjects" if cmd == "calibrate-subject" else "capture.calibrations") in reply.message
+        assert daemon.calls == [] and list(elsewhere.iterdir()) == []
+
+        assert send("calibrate-subject", {"path": "day2/anna.toml"}).ok
+        assert daemon.subject_path == str(lab / "day2" / "anna.toml")
+        assert send("calibrate-subject", {"path": f"{tmp_path}/into-lab/ben.toml"}).ok      # resolves inside
+        assert send("calibrate-wand", {"seconds": 5, "output": "rig.toml", "report": "day2/rig-report"}).ok
+        assert daemon.wand_args == {"seconds": 5, "output": str(lab / "rig.toml"),
+                                    "report": str(lab / "day2" / "rig-report")}
+
+
+def test_act_commands_need_the_token_and_read_commands_do_not(tmp_path):
+    """Without the token, or with another, a command that acts gets ``unauthorized`` naming the command and the token
+    file, and nothing of it runs (shutdown included); the refusals are counted."""
+    where = tmp_path / "run" / "ctl-4.token"
+    daemon = _Spy(tmp_path)
+    with ControlServer(ControlConfig(endpoint="inproc://auth", token_file=str(where))) as server, \
+            ControlServer(ControlConfig(endpoint="inproc://auth-other")) as other:
+        attach(server, daemon)
+        assert server.token_file == where and server.token != other.token and len(server.token) >= 43
+        acts = [c for c in COMMANDS.values() if c.act]
+        assert {c.name for c in COMMANDS.values() if not c.act} == {"status", "description"}
+        for command in acts:
+            args = {"seconds": 5.0} if command.name == "calibrate-wand" else {"path": str(tmp_path)} \
+                if command.required else {}
+            for token, given in ((None, "has no token"), (other.token, "has another token"), ("", "another"),
+                                 (server.token[:-1], "another"), ("\udbff", "another")):
+                body = json.dumps({"cmd": command.name, "args": args,
+                                   **({} if token is None else {"token": token})}).encode()
+                reply = messages.parse_reply(server.handle(body))
+                assert (reply.ok, reply.code) == (False, "unauthorized"), (command.name, token, reply)
+                assert reply.message.startswith(f"{command.name} acts on the daemon and needs its token: ")
+                assert given in reply.message and str(where) in reply.message
+        assert daemon.calls == [] and not daemon.stopping.is_set() and daemon.recording is None
+        assert server.unauthorized == 5 * len(acts) and server.errors == server.unauthorized
+        for cmd in ("status", "description"):                          # no token, or any: answered
+            assert messages.parse_reply(server.handle(messages.request(cmd))).ok
+            assert messages.parse_reply(server.handle(messages.request(cmd, token="nonsense"))).ok
+        assert messages.parse_reply(server.handle(request("shutdown", token=server.token))).ok
+        assert daemon.stopping.is_set() and server.unauthorized == 5 * len(acts)
+
+
+def test_the_token_file_is_written_atomically_group_readable_and_removed_only_while_it_is_ours(tmp_path):
+    from mocapd.daemon import token_file
+    from mocapd.daemon.errors import ConfigError
+
+    path = tmp_path / "ctl.secret"
+    target = tmp_path / "not-the-token"
+    target.write_text("kept")
+    path.symlink_to(target)                                   # replaced, not followed
+    old = os.umask(0o002)                                     # a umask that would leave it world-readable
+    try:
+        token_file.create(path, "first-token")
+    finally:
+        os.umask(old)
+    assert not path.is_symlink() and target.read_text() == "kept"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o640 and token_file.read(path) == "first-token"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ctl.secret", "not-the-token"]     # no temporary left
+    token_file.create(path, "second-token")                   # another daemon's, since
+    token_file.remove(path, "first-token")
+    assert token_file.read(path) == "second-token"
+    token_file.remove(path, "second-token")
+    assert not path.exists()
+    token_file.remove(path, "second-token")                   # gone already: nothing to do
+    with pytest.raises(ConfigError, match=f"control.token_file: cannot write {tmp_path}/no-such-folder/t: "):
+        token_file.create(tmp_path / "no-such-folder" / "t", "x")
+
+
+def test_the_default_token_file_is_systemds_runtime_directory_or_the_users():
+    import tempfile
+
+    from mocapd.daemon import token_file
+
+    assert token_file.default_path({"RUNTIME_DIRECTORY": "/run/lab", "XDG_RUNTIME_DIR": "/run/user/7"}) == \
+        Path("/run/lab/control.token")
+    assert token_file.default_path({"XDG_RUNTIME_DIR": "/run/user/7"}) == Path("/run/user/7/mocapd-control.token")
+    alone = Path(tempfile.gettempdir()) / f"mocapd-control-{os.getuid()}.token"
+    assert token_file.default_path({}) == alone
+    assert token_file.default_paths({"XDG_RUNTIME_DIR": "/run/user/7"}) == (
+        Path("/run/user/7/mocapd-control.token"), Path("/run/mocapd/control.token"))
+    assert token_file.default_paths({}) == (alone, token_file.SERVICE_PATH)

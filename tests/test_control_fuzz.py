@@ -1,7 +1,7 @@
 """The control socket of a running ``mocapd run --sim`` under abuse, over real loopback sockets: every command of
 protocol.md with wrong types, numbers out of range, huge and deeply nested JSON, garbage bytes and multipart junk,
-from REQ and DEALER clients, and raw TCP clients that do not speak ZMTP. Every request is answered (none with
-``internal``), ``status`` keeps answering meanwhile, and the daemon stays up and stops cleanly. Bounded in time:
+from REQ and DEALER clients, and raw TCP clients that do not speak ZMTP, the act commands with the daemon's token
+(and ``shutdown`` without it, or with another). Every request is answered (none with ``internal``), ``status`` keeps answering meanwhile, and the daemon stays up and stops cleanly. Bounded in time:
 every reply within :data:`REPLY_S`, the whole within two minutes. An independent subscriber checks that the poses
 keep coming, with no gap in their frame numbers, and no process of the daemon grows by more than 10 %."""
 
@@ -14,13 +14,14 @@ import socket
 import statistics
 import threading
 import time
+from pathlib import Path
 from urllib.parse import urlsplit
 
 import pytest
 import zmq
 
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import messages
+from mocapd.daemon import messages, token_file
 from mocapd.daemon.control import COMMANDS
 from zmq_support import subscriber
 
@@ -39,27 +40,34 @@ def _bad_values(rng: random.Random) -> list:
             [], {}, [[[[1]]]], rng.random() * 1e6]
 
 
-def _requests(rng: random.Random) -> list[list[bytes]]:
-    """Multipart bodies (what follows the delimiter), each of which must get an error reply."""
+def _requests(rng: random.Random, token: str) -> list[list[bytes]]:
+    """Multipart bodies (what follows the delimiter), each of which must get an error reply; the act commands'
+    carry ``token``."""
     out: list[list[bytes]] = []
+
+    def body(cmd: str, args: dict | None = None) -> list[bytes]:
+        signed = {"token": token} if COMMANDS[cmd].act else {}
+        return [json.dumps({"cmd": cmd, **({} if args is None else {"args": args}), **signed}).encode()]
+
     for command in COMMANDS.values():
-        if command.name in ("status", "description"):
-            out.append([json.dumps({"cmd": command.name, "args": {"verbose": 1}}).encode()])
+        if not command.act:
+            out.append(body(command.name, {"verbose": 1}))
             continue
         if not command.args:                           # record-stop (not recording: failed), shutdown: skipped
             if command.name == "record-stop":
-                out.append([messages.request(command.name)])
-            out.append([json.dumps({"cmd": command.name, "args": {"x": 1}}).encode()])
+                out.append(body(command.name, {}))
+            out.append(body(command.name, {"x": 1}))
             continue
         for name, arg in command.args.items():
             for value in _bad_values(rng):
                 if arg.of_type(value) and arg.within(value):
                     continue                           # a valid value would start the command
                 args = {"seconds": 5.0} if command.name == "calibrate-wand" and name != "seconds" else {}
-                out.append([json.dumps({"cmd": command.name, "args": {**args, name: value}}).encode()])
-        out.append([json.dumps({"cmd": command.name, "args": {"nope": 1}}).encode()])
+                out.append(body(command.name, {**args, name: value}))
+        out.append(body(command.name, {"nope": 1}))
         if command.required:
-            out.append([json.dumps({"cmd": command.name}).encode()])
+            out.append(body(command.name))
+    signed = token.encode()
     deep = b'{"cmd": "status", "args": {"a": ' + b"[" * 2000 + b"]" * 2000 + b"}}"
     out += [
         [deep], [b"[" * 50000], [b'{"cmd": "calibrate-subject", "args": {"frames": NaN}}'],
@@ -69,11 +77,17 @@ def _requests(rng: random.Random) -> list[list[bytes]]:
         [b""], [b"\xff\xfe\x00garbage"], [bytes(rng.getrandbits(8) for _ in range(300))], [b"null"], [b'"status"'],
         [b'{"cmd": 7}'], [b'{"cmd": "status", "args": []}'], [b'{"cmd": "status", "schema_version": "9.0"}'],
         [b'{"cmd": "reboot"}'], [messages.request("status"), b"junk"], [b"a", b"b", b"c"],
-        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}}'],      # a lone surrogate: no file name
-        [b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}}'],  # a NUL in a path
-        [b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}}'],   # echoed back
-        [messages.request("load-subject", {"path": "/dev/zero"})],
-        [messages.request("load-calibration", {"path": "/nonexistent/c.toml"})],
+        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}, "token": "%s"}' % signed],   # a lone surrogate
+        [b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}, "token": "%s"}' % signed],  # a NUL in a path
+        [b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}, "token": "%s"}'
+         % signed],                                                                              # echoed back
+        [messages.request("load-subject", {"path": "/dev/zero"}, token=token)],
+        [messages.request("load-calibration", {"path": "/nonexistent/c.toml"}, token=token)],
+        [messages.request("shutdown")], [messages.request("shutdown", token=token[::-1])],     # unauthorized
+        [messages.request("record-start", {"name": "fuzz"}, token="")],
+        [messages.request("calibrate-wand", {"seconds": 5, "output": "../up.toml"}, token=token)],
+        [messages.request("calibrate-wand", {"seconds": 5, "output": "/etc/mocapd-fuzz.toml"}, token=token)],
+        [messages.request("record-start", {"name": ".."}, token=token)],
     ]
     rng.shuffle(out)
     return out
@@ -109,8 +123,9 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         dealer.connect(endpoint)
         host, port = urlsplit(endpoint).hostname, urlsplit(endpoint).port
         n = 0
+        token = token_file.read(daemon.token_path)
         while time.monotonic() - start < FUZZ_S:
-            for body in _requests(rng):
+            for body in _requests(rng, token):
                 n += 1
                 bare = b"" not in body                   # an empty frame would be the delimiter
                 kind = ("req", "dealer", "dealer-bare")[n % 3] if bare else ("req", "dealer")[n % 2]
@@ -158,6 +173,9 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         reply = daemon.request(ctx, "calibrate-subject", {"frames": 20}, timeout_s=REPLY_S + 20 / 20)
         assert reply.ok or reply.code == "failed", reply          # one second of a walk: labelled, or said why
         print(f"\ncalibrate-subject frames=20: {reply.result if reply.ok else reply.message}")
+        after = _status(daemon, ctx)
+        assert after["stages"]["control"]["unauthorized"] == codes["unauthorized"] > 0 and not after["recording"]
+        assert not Path("/etc/mocapd-fuzz.toml").exists() and not (tmp_path.parent / "up.toml").exists()
         stalled.close()
         dealer.close()
         frames = poses.stop()
@@ -180,6 +198,12 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         for pid, (name, kb) in rss_before.items()))
     grown = {pid: rss_after[pid][1] / kb for pid, (_, kb) in rss_before.items() if pid in rss_after}
     assert len(grown) == len(rss_before) and max(grown.values()) <= 1.10, grown
+
+
+def _status(daemon: DaemonProcess, ctx: zmq.Context) -> dict:
+    reply = daemon.request(ctx, "status", timeout_s=REPLY_S)
+    assert reply.ok, reply
+    return reply.result
 
 
 def _children(pid: int) -> list[int]:

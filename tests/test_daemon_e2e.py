@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import stat
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 import zmq
 
 from daemon_support import RATE_HZ, SMALL, DaemonProcess, collect, pose_errors
+from mocapd.daemon import token_file
 
 pytestmark = pytest.mark.slow
 
@@ -133,3 +135,27 @@ def test_sighup_reloads_and_ctrl_c_stops_cleanly(tmp_path, ctx):
     assert "SIGHUP: loading the calibration and the subject again" in daemon.log()
     assert "stopped" in daemon.log_lines[-1]
     assert not [line for line in daemon.log_lines if "has gone" in line or "lost:" in line], daemon.log()
+
+
+def test_act_commands_need_the_token_of_the_file_the_daemon_writes_and_removes(tmp_path, ctx):
+    """The token file is there, mode 0640, while the daemon runs, and gone after it stops; record-start and shutdown
+    without the token, or with another, are refused and nothing happens (no session, the daemon stays up); status
+    needs none; the refusals are counted."""
+    with DaemonProcess(tmp_path, scenario=SMALL, rate_hz=RATE_HZ) as daemon:
+        path = daemon.token_path
+        assert stat.S_IMODE(path.stat().st_mode) == 0o640 and path.name == "lab-control.secret"
+        token = token_file.read(path)
+        assert len(token) == 43 and f"control token in {path}" in daemon.log()
+        for cmd, args in (("record-start", {"name": "intruder-1"}), ("shutdown", None)):
+            for wrong in (None, token[:-1] + ("A" if token[-1] != "A" else "B")):
+                reply = daemon.request(ctx, cmd, args, token=wrong)
+                assert (reply.ok, reply.code) == (False, "unauthorized"), reply
+                assert reply.message.startswith(f"{cmd} acts on the daemon") and str(path) in reply.message
+        time.sleep(0.5)
+        status = _status(daemon, ctx)
+        assert daemon.process.poll() is None and not status["recording"]
+        assert status["stages"]["control"]["unauthorized"] == 4 and status["stages"]["control"]["requests"] >= 5
+        assert not Path("sessions", "intruder-1").exists()                   # record.directory: its default
+        assert daemon.request(ctx, "shutdown", token=token).ok
+        assert daemon.process.wait(30) == 0, daemon.log()
+    assert not path.exists() and list(tmp_path.glob(".lab-control.secret.*")) == []

@@ -211,6 +211,7 @@ def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
     for name, command in COMMANDS.items():
         row = next(line for line in commands.splitlines() if line.startswith(f"| `{name}` |"))
         assert all(f"`{arg}`" in row for arg in command.args), row
+        assert row.split(" | ")[1] == ("act" if command.act else "read"), row
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), np.float64("nan")])

@@ -11,30 +11,37 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zmq
 
 from message_support import (FakeDaemon, MARKERSET, calibration_progress, frame_set, kinematics, stats, status,
                              validate)
-from mocapd.daemon import messages
+from mocapd.daemon import messages, token_file
 from mocapd.daemon.config import ControlConfig, PublishConfig
 from mocapd.daemon.control import ControlServer, attach
-from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, FrameGaps, WatchState, main, progress_line,
-                                    render, render_calibration)
+from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, TOKEN_FILE_ENV, FrameGaps, WatchState, main,
+                                    progress_line, render, render_calibration)
 from mocapd.daemon.publish import Publisher
 from zmq_support import LOOPBACK_ANY
 
 
 @pytest.fixture(scope="module")
-def control():
-    server = ControlServer(ControlConfig(endpoint=LOOPBACK_ANY))
+def control(tmp_path_factory):
+    """A control server with the fake daemon, its token in a file that ``$MOCAPD_TOKEN_FILE`` names (the tests of the
+    other ways to find it unset it)."""
+    folder = tmp_path_factory.mktemp("control")
+    server = ControlServer(ControlConfig(endpoint=LOOPBACK_ANY, token_file=str(folder / "fake-daemon.token")))
+    token_file.create(server.token_file, server.token)
     daemon = FakeDaemon()
     attach(server, daemon)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop,), kwargs={"poll_timeout_s": 0.05}, daemon=True)
     thread.start()
-    yield server.endpoint, daemon
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv(TOKEN_FILE_ENV, str(server.token_file))
+        yield server.endpoint, daemon
     stop.set()
     thread.join(timeout=2)
     server.close()
@@ -247,8 +254,7 @@ def test_calibrate_wand_prints_the_summary_and_that_the_calibration_was_loaded(c
     finally:
         daemon.calibration = None
     assert code == 0, out
-    assert daemon.wand_args == {"seconds": 10.0, "output": str(tmp_path / "wand.toml"), "lframe_mm": "none",
-                                "refine": True}
+    assert daemon.wand_args == {"seconds": 10.0, "output": "wand.toml", "lframe_mm": "none", "refine": True}
     lines = out.splitlines()
     assert lines[0].startswith("calibrate wand run 1: capturing for 10 s")
     assert lines[1].startswith("calibrate wand run 1: done, 900 frame sets")
@@ -370,3 +376,54 @@ def test_status_can_say_what_a_subscriber_received_and_missed(control, publishin
     assert heard["missed"] == heard["gaps"] == 0
     code, out = run(["--control", endpoint, "status"])
     assert "subscriber" not in json.loads(out)
+
+
+def test_act_commands_find_the_token_by_each_route_and_read_commands_need_none(control, monkeypatch, tmp_path,
+                                                                              capsys):
+    """--token-file, then the control.token_file of --config, then $MOCAPD_TOKEN_FILE, then the defaults
+    ($XDG_RUNTIME_DIR/mocapd-control.token, /run/mocapd/control.token); a token file that is missing or holds
+    another token is an error naming it, and nothing is done."""
+    endpoint, daemon = control
+    token = token_file.read(Path(os.environ[TOKEN_FILE_ENV]))
+    right, wrong = tmp_path / "right.secret", tmp_path / "wrong.secret"
+    right.write_text(token + "\n")
+    wrong.write_text("not-the-daemons\n")
+    config = tmp_path / "lab.toml"
+    config.write_text(f'[control]\nendpoint = "{endpoint}"\ntoken_file = "{right}"\n')
+    plain = tmp_path / "plain.toml"
+    plain.write_text(f'[control]\nendpoint = "{endpoint}"\n')
+    session = tmp_path / "xdg"
+    session.mkdir()
+
+    def record(*options: str) -> int:
+        daemon.recording = None
+        return run(["--control", endpoint, *options, "record", "start", "route-3"])[0]
+
+    assert record("--token-file", str(right)) == 0 and daemon.recording == "route-3"
+    assert record("--token-file", str(wrong), "--config", str(config)) == EXIT_ERROR      # the option comes first
+    assert "record-start acts on the daemon and needs its token" in capsys.readouterr().err
+    monkeypatch.setenv(TOKEN_FILE_ENV, str(wrong))
+    assert record("--config", str(config)) == 0                         # the config's comes before the variable
+    assert record("--config", str(plain)) == EXIT_ERROR                 # a config without one: the variable's
+    assert daemon.recording is None and str(wrong) in capsys.readouterr().err
+    monkeypatch.setenv(TOKEN_FILE_ENV, str(right))
+    assert record() == 0
+    monkeypatch.delenv(TOKEN_FILE_ENV)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(session))                  # a daemon run by hand by this user
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    if not token_file.SERVICE_PATH.exists():
+        assert record() == EXIT_ERROR
+        err = capsys.readouterr().err
+        assert err.startswith("mocapctl record: error: record-start needs the daemon's control token: cannot read "
+                              f"the control token from {session}/mocapd-control.token: No such file or directory")
+        assert f"(looked for {session}/mocapd-control.token, /run/mocapd/control.token)" in err
+    (session / "mocapd-control.token").write_text(token)
+    assert record() == 0 and daemon.recording == "route-3"
+    (session / "mocapd-control.token").unlink()
+    monkeypatch.setenv(TOKEN_FILE_ENV, str(tmp_path / "missing.token"))
+    daemon.stopping.clear()
+    assert run(["--control", endpoint, "status"])[0] == 0                 # status needs none
+    assert run(["--control", endpoint, "description"])[0] == 0
+    assert run(["--control", endpoint, "shutdown"])[0] == EXIT_ERROR and not daemon.stopping.is_set()
+    assert f"shutdown needs the daemon's control token: cannot read the control token from {tmp_path}/missing.token" \
+        in capsys.readouterr().err

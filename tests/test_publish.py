@@ -14,7 +14,7 @@ from mocapd.daemon import messages
 from mocapd.daemon.config import PublishConfig
 from mocapd.daemon.errors import ConfigError
 from mocapd.daemon.publish import Publisher
-from mocapd.daemon.sockets import is_local
+from mocapd.daemon.config import is_local
 from zmq_support import LOOPBACK_ANY, subscriber, until_subscribed
 
 DESCRIPTION = messages.Description(MARKERSET, CAMERAS)

@@ -110,8 +110,8 @@ def _points(markers: list[dict]) -> np.ndarray:
 
 
 def _mocapctl(daemon: DaemonProcess, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mocapd.daemon.mocapctl", "--control", daemon.endpoints["control"],
-                           "--publish", daemon.endpoints["publish"], *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "mocapd.daemon.mocapctl", "--config", str(daemon.config_path),
+                           "--control", daemon.endpoints["control"], "--publish", daemon.endpoints["publish"], *args], capture_output=True, text=True,
                           timeout=180)
 
 
