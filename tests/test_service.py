@@ -1,5 +1,6 @@
 """The systemd side: sd_notify messages on a real NOTIFY_SOCKET datagram socket, the unit file verified by
-systemd-analyze, the sysusers file and the udev rules."""
+systemd-analyze, what its hardening takes away tried on the daemon (no writable executable memory, a private user
+namespace), the sysusers file and the udev rules."""
 
 from __future__ import annotations
 
@@ -86,6 +87,16 @@ def unit_text() -> str:
     return (SYSTEMD / "mocapd.service").read_text()
 
 
+def unit_settings(text: str) -> dict[str, list[str]]:
+    """Every ``Key=value`` of a unit file or drop-in, by key, in order."""
+    settings: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        if "=" in line and not line.startswith("#"):
+            key, value = line.split("=", 1)
+            settings.setdefault(key, []).append(value)
+    return settings
+
+
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None,
                     reason="systemd-analyze is not installed (Debian package systemd; .ci/setup installs it)")
 def test_the_unit_passes_systemd_analyze_verify(tmp_path):
@@ -102,14 +113,11 @@ def test_the_unit_passes_systemd_analyze_verify(tmp_path):
 
 
 def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
-    settings: dict[str, list[str]] = {}
-    for line in unit_text().splitlines():
-        if "=" in line and not line.startswith("#"):
-            key, value = line.split("=", 1)
-            settings.setdefault(key, []).append(value)
+    settings = unit_settings(unit_text())
     expected = {"Type": "notify", "Restart": "on-failure", "User": "mocapd", "ProtectSystem": "strict",
                 "NoNewPrivileges": "true", "ReadWritePaths": "/var/lib/mocapd", "StateDirectory": "mocapd",
-                "DevicePolicy": "closed"}
+                "DevicePolicy": "closed", "PrivateUsers": "true", "MemoryDenyWriteExecute": "true",
+                "RuntimeDirectory": "mocapd", "RuntimeDirectoryMode": "0750"}
     for key, value in expected.items():
         assert settings.get(key) == [value], key
     assert float(settings["WatchdogSec"][0]) > 0
@@ -117,36 +125,178 @@ def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     assert int(settings["LimitRTPRIO"][0]) >= example.pipeline.realtime_priority > 0
     assert "RestrictRealtime" not in settings
     assert set(settings["SupplementaryGroups"][0].split()) == {"video", "dialout"}
-    assert {"char-video4linux rw", "char-ttyACM rw"} <= set(settings["DeviceAllow"])
-    assert example.pipeline.cpu_latency_us == 0 and "/dev/cpu_dma_latency w" in settings["DeviceAllow"]
+    assert settings["DeviceAllow"] == ["char-video4linux rw", "char-ttyACM rw", "char-ttyUSB rw", "char-usb_device rw",
+                                       "/dev/cpu_dma_latency w"]        # cameras, trigger, libusb cameras, QoS
+    assert example.pipeline.cpu_latency_us == 0
+    from mocapd.daemon import token_file
+    assert token_file.default_path({"RUNTIME_DIRECTORY": "/run/mocapd"}) == token_file.SERVICE_PATH
+    assert example.control.token_file in (None, str(token_file.SERVICE_PATH))
     sysusers = (SYSTEMD / "mocapd.sysusers").read_text()
     assert re.search(r"^u mocapd ", sysusers, re.M)
     assert {m.group(1) for m in re.finditer(r"^m mocapd (\w+)$", sysusers, re.M)} == {"video", "dialout"}
 
 
-def test_the_ip_allow_list_holds_every_host_of_the_example_config():
-    """IPAddressDeny=any: the sockets' endpoints and the GigE cameras' addresses of mocapd.toml must be allowed."""
+def _allowed(settings: list[str]) -> list:
+    import ipaddress
+
+    loopback = [ipaddress.ip_network("127.0.0.0/8"), ipaddress.ip_network("::1/128")]
+    return [net for line in settings for a in line.split()
+            for net in (loopback if a == "localhost" else [ipaddress.ip_network(a)])]
+
+
+def test_the_ip_allow_list_is_this_host_and_the_network_drop_in_holds_the_example_configs_hosts():
+    """IPAddressDeny=any and IPAddressAllow=localhost: the sockets' endpoints of mocapd.toml are reachable with the
+    unit alone, its GigE cameras (and their discovery broadcast) with systemd/mocapd-network.conf."""
     import ipaddress
     from urllib.parse import urlsplit
 
-    settings = [line.split("=", 1)[1] for line in unit_text().splitlines() if line.startswith("IPAddress")]
-    assert settings[0] == "any"
-    allowed = [ipaddress.ip_network("127.0.0.0/8"), ipaddress.ip_network("::1/128")] + [
-        ipaddress.ip_network(a) for a in settings[1].split() if a != "localhost"]
+    unit = unit_settings(unit_text())
+    drop_in = unit_settings((SYSTEMD / "mocapd-network.conf").read_text())
+    assert unit["IPAddressDeny"] == ["any"] and unit["IPAddressAllow"] == ["localhost"]
+    assert set(drop_in) == {"IPAddressAllow"} and "[Service]" in (SYSTEMD / "mocapd-network.conf").read_text()
     example = load(DaemonConfig, SYSTEMD / "mocapd.toml")
-    hosts = [urlsplit(example.publish.endpoint).hostname, urlsplit(example.control.endpoint).hostname] + [
-        urlsplit(c.url).netloc for c in example.capture.cameras if c.url.startswith("aravis://")]
-    assert len(hosts) > 2
-    for host in hosts:
-        assert any(ipaddress.ip_address(host) in net for net in allowed), host
+    sockets = [urlsplit(example.publish.endpoint).hostname, urlsplit(example.control.endpoint).hostname]
+    cameras = [urlsplit(c.url).netloc for c in example.capture.cameras if c.url.startswith("aravis://")]
+    assert cameras
+    for host in sockets:
+        assert any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"])), host
+    for host in cameras + ["255.255.255.255"]:
+        assert not any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"])), host
+        assert any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"]
+                                                                          + drop_in["IPAddressAllow"])), host
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
-def test_the_unit_exposure_is_at_most_1_6():
+def test_the_unit_exposure_is_at_most_1_4():
     result = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "mocapd.service")],
                             capture_output=True, text=True, timeout=60)
     level = re.search(r"Overall exposure level for mocapd.service: ([0-9.]+)", result.stdout)
-    assert level and float(level.group(1)) <= 1.6, result.stdout[-2000:]
+    assert level and float(level.group(1)) <= 1.4, result.stdout[-2000:]
+
+
+MDWE = """# Runs the rest of the command line with no writable executable memory (the kernel's PR_SET_MDWE, which
+# MemoryDenyWriteExecute= does with seccomp), for this process and every one it starts.
+import ctypes
+import os
+import sys
+
+if ctypes.CDLL(None, use_errno=True).prctl(65, 1, 0, 0, 0) != 0:       # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN
+    sys.exit(f"PR_SET_MDWE: {os.strerror(ctypes.get_errno())}")
+os.execv(sys.executable, [sys.executable, *sys.argv[1:]])
+"""
+"""A launcher (python MDWE script args...)."""
+
+LIBRARIES = """
+import ctypes, mmap
+import numpy as np, scipy.optimize, cv2, zmq, orjson
+from mocapd.daemon import _blobscan
+try:
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+    raise SystemExit("a writable executable mapping was allowed: no MDWE")
+except PermissionError:
+    pass
+np.linalg.svd(np.random.default_rng(3).random((120, 90)))
+scipy.optimize.least_squares(lambda x: x - 2.0, np.zeros(4))
+image = (np.random.default_rng(4).random((240, 320)) * 255).astype(np.uint8)
+cv2.connectedComponentsWithStats(cv2.threshold(cv2.GaussianBlur(image, (5, 5), 0), 128, 255, cv2.THRESH_BINARY)[1])
+with zmq.Context() as ctx, ctx.socket(zmq.PAIR) as a, ctx.socket(zmq.PAIR) as b:
+    a.bind("inproc://mdwe"); b.connect("inproc://mdwe"); a.send(orjson.dumps({"x": 1})); assert b.recv() == b'{"x":1}'
+assert ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int)(lambda x: x + 1)(41) == 42      # a libffi closure
+found = []
+try:
+    from gi.repository import GLib, GObject                   # PyGObject, as the Aravis driver's callbacks
+    class Emitter(GObject.Object):
+        __gsignals__ = {"frame": (GObject.SignalFlags.RUN_FIRST, None, (int,))}
+    emitter = Emitter()
+    emitter.connect("frame", lambda _, n: found.append(n))
+    emitter.emit("frame", 7)
+    assert found == [7]
+except ImportError:
+    pass
+try:
+    import depthai
+    depthai.Device.getAllAvailableDevices()
+except ImportError:
+    pass
+print("ok", "gi" if found else "without gi")
+"""
+
+
+def _mdwe_launcher(tmp_path) -> list[str]:
+    launcher = tmp_path / "mdwe.py"
+    launcher.write_text(MDWE)
+    probe = subprocess.run([sys.executable, str(launcher), "-c", "pass"], capture_output=True, text=True, timeout=30)
+    if probe.returncode != 0:
+        pytest.skip(f"this kernel cannot refuse writable executable memory: {probe.stderr.strip()}")
+    return [sys.executable, str(launcher)]
+
+
+def test_the_daemons_libraries_need_no_writable_executable_memory(tmp_path):
+    """MemoryDenyWriteExecute=true: NumPy, SciPy, OpenCV, the C extension, ZeroMQ, orjson, libffi closures (ctypes,
+    PyGObject's signals) and depthai, used under the kernel's refusal of writable executable memory."""
+    result = subprocess.run([*_mdwe_launcher(tmp_path), "-c", LIBRARIES], capture_output=True, text=True, timeout=120)
+    import importlib.util
+
+    expected = "ok gi" if importlib.util.find_spec("gi") else "ok without gi"
+    assert result.returncode == 0 and result.stdout.splitlines()[-1] == expected, result.stdout + result.stderr
+
+
+@pytest.mark.slow
+def test_the_sim_daemon_runs_without_writable_executable_memory(tmp_path):
+    """The whole daemon (its processing worker and the simulator's render workers too) streams poses and answers
+    its control socket with writable executable memory refused."""
+    import zmq
+
+    from daemon_support import RATE_HZ, SMALL, DaemonProcess, collect
+
+    launcher = _mdwe_launcher(tmp_path)
+    daemon = DaemonProcess(tmp_path, scenario=SMALL)
+    daemon.args = [*launcher, *daemon.args[1:]]
+    ctx = zmq.Context()
+    try:
+        with daemon:
+            got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 2 * RATE_HZ,
+                          timeout_s=90)
+            status = daemon.request(ctx, "status")
+            assert daemon.request(ctx, "shutdown").ok
+            assert daemon.process.wait(30) == 0, daemon.log()
+    finally:
+        ctx.destroy(linger=0)
+    assert status.ok and status.result["stages"]["processing"]["errors"] == 0
+    assert all(p["segments"] for p in got[b"pose"]) and "Traceback" not in "".join(daemon.log_lines)
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None or shutil.which("unshare") is None,
+                    reason="needs root, setpriv and unshare (util-linux) to make the service's user namespace")
+def test_a_private_user_namespace_keeps_the_devices_of_the_supplementary_groups():
+    """PrivateUsers=true: the daemon's user, in the groups of a device (video), in a user namespace that maps only
+    its own user and group (as systemd makes it, after setting the groups), still opens the device's node (here a
+    file of that group, mode 0660); without the group it does not."""
+    import grp
+    import pwd
+    import tempfile
+    from pathlib import Path
+
+    nobody, nogroup = pwd.getpwnam("nobody").pw_uid, grp.getgrnam("nogroup").gr_gid
+    device_group = grp.getgrnam("video").gr_gid
+    folder = Path(tempfile.mkdtemp(prefix="mocapd-userns-"))          # pytest's own folder is root's alone
+    folder.chmod(0o755)
+    node = folder / "video-node"
+    node.write_text("frame\n")
+    os.chown(node, 0, device_group)
+    node.chmod(0o660)
+
+    def read(*groups: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["setpriv", f"--reuid={nobody}", f"--regid={nogroup}", *groups, "unshare", "--user",
+                               f"--map-user={nobody}", f"--map-group={nogroup}", "cat", str(node)],
+                              capture_output=True, text=True, timeout=30)
+
+    try:
+        inside, without = read(f"--groups={device_group}"), read("--clear-groups")
+    finally:
+        shutil.rmtree(folder)
+    assert inside.returncode == 0 and inside.stdout == "frame\n", inside.stderr
+    assert without.returncode != 0 and "Permission denied" in without.stderr
 
 
 RULE_ITEM = re.compile(r'(?P<key>[A-Z_]+)(\{(?P<attr>[^}]+)\})?(?P<op>==|!=|\+=|:=|=)"(?P<value>[^"]*)"')
