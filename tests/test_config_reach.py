@@ -8,6 +8,7 @@ stops the daemon as it is built, before any device is opened."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -207,7 +208,8 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
     (tmp_path / "hook").mkdir()
     (tmp_path / "hook" / "sitecustomize.py").write_text(HOOK)
     (tmp_path / "reads").mkdir()
-    monkeypatch.setenv("PYTHONPATH", f"{tmp_path / 'hook'}:{ROOT / 'tests'}")
+    monkeypatch.setenv("PYTHONPATH", ":".join([str(tmp_path / "hook"), str(ROOT / "tests"),
+                                               *filter(None, [os.environ.get("PYTHONPATH")])]))
     monkeypatch.setenv(READS, str(tmp_path / "reads"))
     keys = {(owner.__qualname__, name): path for path, owner, name in leaves(DaemonConfig)}
     wanted = {key for key, path in keys.items() if path not in UNREACHED}
