@@ -25,7 +25,8 @@ _log = logging.getLogger(__name__)
 def _check_config(args: argparse.Namespace) -> int:
     """What ``run`` refuses before it opens anything, refused here too: the file's keys and values, an endpoint
     that is not loopback without ``allow_remote`` (and without CURVE or ``insecure_remote``: refused as the file is
-    loaded), CURVE clients without a server key, and a marker set that does not exist. The calibration, the subject and the devices are not opened (they may live on another host)."""
+    loaded), CURVE clients without a server key, and a marker set that does not exist. The calibration, the subject
+    and the devices are not opened (they may live on another host)."""
     cfg = config.load(config.DaemonConfig, args.file)
     for section, settings in (("publish", cfg.publish), ("control", cfg.control)):
         if not config.is_local(settings.endpoint) and not settings.allow_remote:

@@ -187,7 +187,8 @@ def new_path(command: str, name: str, path: str, *, within: Path, setting: str, 
     folder ``within`` (the setting ``setting``) when relative, once it is known to have no ``..`` in it, a folder
     that exists (nothing is created above it) and resolves (symbolic links followed) inside ``within``, and nothing
     there yet, unless ``overwrite``; then what is there must be a regular file (with ``folder``: a folder), not a
-    symbolic link. RequestError ``bad-args`` otherwise."""
+    symbolic link. RequestError ``bad-args`` otherwise. The daemon then writes by the path: a folder swapped for a
+    symbolic link in between (by someone who may write in ``within``) is not caught."""
     where = within / path                              # an absolute path stays as it is
     problem = None
     if ".." in Path(path).parts:

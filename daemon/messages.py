@@ -1,7 +1,8 @@
 """Every message mocapd puts on the wire, built and parsed here and nowhere else (docs/protocol.md is the spec).
 
 Publishing (ZeroMQ PUB): multipart ``[topic, json]`` with the topics :data:`POSE`, :data:`MARKERS`, :data:`STATUS`,
-:data:`DESCRIPTION` and :data:`CALIBRATION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}, "token": ...}`` answered by
+:data:`DESCRIPTION` and :data:`CALIBRATION`. Control (ZeroMQ REP): a request ``{"cmd": ..., "args": {...}}`` (and the
+``token`` of the commands that act) answered by
 ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": {"code": ..., "message": ...}}``. Every JSON object
 mocapd sends carries ``schema_version`` (:data:`SCHEMA_VERSION`, not the package version): a client accepts the
 same major version and ignores keys it does not know.

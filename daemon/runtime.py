@@ -341,7 +341,8 @@ class Runtime:
             log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
                      self.config.sync.mode, cfg.rate_hz, self.processor.endpoint, self.control.endpoint)
         log.info("control requests may write sessions in %s, subjects in %s, calibrations in %s",
-                 self.config.record.directory, self.subjects_folder, self.calibrations_folder)
+                 Path(self.config.record.directory).resolve(), self.subjects_folder.resolve(),
+                 self.calibrations_folder.resolve())
         return self
 
     def _guarded(self, loop: Callable[[], None]) -> None:
