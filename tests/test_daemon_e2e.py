@@ -140,7 +140,7 @@ def test_sighup_reloads_and_ctrl_c_stops_cleanly(tmp_path, ctx):
 def test_act_commands_need_the_token_of_the_file_the_daemon_writes_and_removes(tmp_path, ctx):
     """The token file is there, mode 0640, while the daemon runs, and gone after it stops; record-start and shutdown
     without the token, or with another, are refused and nothing happens (no session, the daemon stays up); status
-    needs none; the refusals are counted."""
+    needs none; the refusals are counted. A session named ``..`` is refused even with the token."""
     with DaemonProcess(tmp_path, scenario=SMALL, rate_hz=RATE_HZ) as daemon:
         path = daemon.token_path
         assert stat.S_IMODE(path.stat().st_mode) == 0o640 and path.name == "lab-control.secret"
@@ -156,6 +156,9 @@ def test_act_commands_need_the_token_of_the_file_the_daemon_writes_and_removes(t
         assert daemon.process.poll() is None and not status["recording"]
         assert status["stages"]["control"]["unauthorized"] == 4 and status["stages"]["control"]["requests"] >= 5
         assert not Path("sessions", "intruder-1").exists()                   # record.directory: its default
+        for name in ("..", "."):                                           # with the token: still one folder in it
+            reply = daemon.request(ctx, "record-start", {"name": name})
+            assert (reply.ok, reply.code) == (False, "failed") and "is not a session name" in reply.message, reply
         assert daemon.request(ctx, "shutdown", token=token).ok
         assert daemon.process.wait(30) == 0, daemon.log()
     assert not path.exists() and list(tmp_path.glob(".lab-control.secret.*")) == []
