@@ -113,8 +113,9 @@ class Daemon:
 
     def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, pipeline: str = "", extra: str = ""):
         cfg = tmp / "mocapd.toml"
+        self.token_path = tmp / "control.token"
         cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
-                       f'[pipeline]\n{pipeline}'
+                       f'token_file = "{self.token_path}"\n[pipeline]\n{pipeline}'
                        + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else "") + extra)
         self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)

@@ -33,7 +33,7 @@ from bench_daemon import Daemon, processes  # noqa: E402  (bench/ is on the path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from abuse_support import Abuser, broken_requests, rss_kb  # noqa: E402
 
-from mocapd.daemon import messages  # noqa: E402
+from mocapd.daemon import messages, token_file  # noqa: E402
 
 REPLY_S = 5.0
 """The longest the fuzzer waits for a reply (a longer wait is a hang: the run stops with it)."""
@@ -108,14 +108,15 @@ class _Measured(threading.Thread):
         self.sub.close()
 
 
-def _fuzz(abuser: Abuser, rate: float, stop: threading.Event, failure: list[BaseException]) -> None:
-    """Broken requests at about ``rate`` a second until ``stop``; the first assertion that fails (a reply missing,
-    wrong or ``internal``) goes into ``failure`` and ends the fuzz."""
+def _fuzz(abuser: Abuser, token: str, rate: float, stop: threading.Event, failure: list[BaseException]) -> None:
+    """Broken requests (the act commands' with the daemon's ``token``, and some with a wrong one) at about ``rate`` a
+    second until ``stop``; the first assertion that fails (a reply missing, wrong or ``internal``) goes into
+    ``failure`` and ends the fuzz."""
     rng = random.Random(23)
     period, due = 1.0 / rate, time.monotonic()
     try:
         while not stop.is_set():
-            for body in broken_requests(rng):
+            for body in broken_requests(rng, token):
                 if stop.is_set():
                     break
                 abuser.send(body)
@@ -156,7 +157,9 @@ def soak(args: argparse.Namespace) -> str:
             kinds = {pid: kind for kind, pid in processes(daemon.process.pid)}
             measured.measuring.set()
             abuser = Abuser(ctx, daemon.endpoints["control"], reply_s=REPLY_S)
-            threads = [threading.Thread(target=_fuzz, args=(abuser, args.fuzz_rate, stop, failure), daemon=True),
+            token = token_file.read(daemon.token_path)
+            threads = [threading.Thread(target=_fuzz, args=(abuser, token, args.fuzz_rate, stop, failure),
+                                        daemon=True),
                        threading.Thread(target=_probe, args=(daemon, ctx, stop, status_s), daemon=True)]
             for t in threads:
                 t.start()

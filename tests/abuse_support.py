@@ -1,7 +1,8 @@
 """Abuse of the control socket, for the fuzz test (tests/test_control_fuzz.py) and the soak benchmark
 (bench/bench_soak.py): every command of protocol.md with wrong types, numbers out of range, huge and deeply nested
-JSON, garbage bytes and multipart junk, sent from REQ and DEALER clients (and DEALERs that leave out the delimiter),
-and raw TCP clients that do not speak ZMTP; and the memory of the daemon's processes."""
+JSON, garbage bytes and multipart junk, wrong tokens and writes outside the daemon's folders, sent from REQ and
+DEALER clients (and DEALERs that leave out the delimiter), and raw TCP clients that do not speak ZMTP; and the memory
+of the daemon's processes."""
 
 from __future__ import annotations
 
@@ -25,27 +26,34 @@ def _bad_values(rng: random.Random) -> list:
             [], {}, [[[[1]]]], rng.random() * 1e6]
 
 
-def broken_requests(rng: random.Random) -> list[list[bytes]]:
-    """Multipart bodies (what follows the delimiter), each of which must get an error reply, in ``rng``'s order."""
+def broken_requests(rng: random.Random, token: str) -> list[list[bytes]]:
+    """Multipart bodies (what follows the delimiter), each of which must get an error reply, in ``rng``'s order; the
+    act commands' carry ``token`` (the daemon's: they get as far as their arguments), and some a wrong one or none."""
     out: list[list[bytes]] = []
+
+    def body(cmd: str, args: dict | None = None) -> list[bytes]:
+        signed = {"token": token} if COMMANDS[cmd].act else {}
+        return [json.dumps({"cmd": cmd, **({} if args is None else {"args": args}), **signed}).encode()]
+
     for command in COMMANDS.values():
-        if command.name in ("status", "description"):
-            out.append([json.dumps({"cmd": command.name, "args": {"verbose": 1}}).encode()])
+        if not command.act:
+            out.append(body(command.name, {"verbose": 1}))
             continue
         if not command.args:                           # record-stop (not recording: failed), shutdown: skipped
             if command.name == "record-stop":
-                out.append([messages.request(command.name)])
-            out.append([json.dumps({"cmd": command.name, "args": {"x": 1}}).encode()])
+                out.append(body(command.name, {}))
+            out.append(body(command.name, {"x": 1}))
             continue
         for name, arg in command.args.items():
             for value in _bad_values(rng):
                 if arg.of_type(value) and arg.within(value):
                     continue                           # a valid value would start the command
                 args = {"seconds": 5.0} if command.name == "calibrate-wand" and name != "seconds" else {}
-                out.append([json.dumps({"cmd": command.name, "args": {**args, name: value}}).encode()])
-        out.append([json.dumps({"cmd": command.name, "args": {"nope": 1}}).encode()])
+                out.append(body(command.name, {**args, name: value}))
+        out.append(body(command.name, {"nope": 1}))
         if command.required:
-            out.append([json.dumps({"cmd": command.name}).encode()])
+            out.append(body(command.name))
+    signed = token.encode()
     deep = b'{"cmd": "status", "args": {"a": ' + b"[" * 2000 + b"]" * 2000 + b"}}"
     out += [
         [deep], [b"[" * 50000], [b'{"cmd": "calibrate-subject", "args": {"frames": NaN}}'],
@@ -55,11 +63,17 @@ def broken_requests(rng: random.Random) -> list[list[bytes]]:
         [b""], [b"\xff\xfe\x00garbage"], [bytes(rng.getrandbits(8) for _ in range(300))], [b"null"], [b'"status"'],
         [b'{"cmd": 7}'], [b'{"cmd": "status", "args": []}'], [b'{"cmd": "status", "schema_version": "9.0"}'],
         [b'{"cmd": "reboot"}'], [messages.request("status"), b"junk"], [b"a", b"b", b"c"],
-        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}}'],      # a lone surrogate: no file name
-        [b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}}'],  # a NUL in a path
-        [b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}}'],   # echoed back
-        [messages.request("load-subject", {"path": "/dev/zero"})],
-        [messages.request("load-calibration", {"path": "/nonexistent/c.toml"})],
+        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}, "token": "%s"}' % signed],   # a lone surrogate
+        [b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}, "token": "%s"}' % signed],  # a NUL in a path
+        [b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}, "token": "%s"}'
+         % signed],                                                                              # echoed back
+        [messages.request("load-subject", {"path": "/dev/zero"}, token=token)],
+        [messages.request("load-calibration", {"path": "/nonexistent/c.toml"}, token=token)],
+        [messages.request("shutdown")], [messages.request("shutdown", token=token[::-1])],     # unauthorized
+        [messages.request("record-start", {"name": "fuzz"}, token="")],
+        [messages.request("calibrate-wand", {"seconds": 5, "output": "../up.toml"}, token=token)],
+        [messages.request("calibrate-wand", {"seconds": 5, "output": "/etc/mocapd-fuzz.toml"}, token=token)],
+        [messages.request("record-start", {"name": ".."}, token=token)],
     ]
     rng.shuffle(out)
     return out

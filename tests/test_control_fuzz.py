@@ -12,6 +12,7 @@ import random
 import socket
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ import zmq
 
 from abuse_support import Abuser, broken_requests, rss_kb
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import messages
+from mocapd.daemon import messages, token_file
 from zmq_support import subscriber
 
 pytestmark = pytest.mark.slow
@@ -47,8 +48,9 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         start = time.monotonic()
         abuser = Abuser(ctx, daemon.endpoints["control"], reply_s=REPLY_S)
         host, port = abuser.host, abuser.port
+        token = token_file.read(daemon.token_path)
         while time.monotonic() - start < FUZZ_S:
-            for body in broken_requests(rng):
+            for body in broken_requests(rng, token):
                 abuser.send(body)
                 if abuser.sent % 10 == 0:
                     abuser.raw_garbage(rng)
@@ -75,6 +77,9 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         reply = daemon.request(ctx, "calibrate-subject", {"frames": 20}, timeout_s=REPLY_S + 20 / 20)
         assert reply.ok or reply.code == "failed", reply          # one second of a walk: labelled, or said why
         print(f"\ncalibrate-subject frames=20: {reply.result if reply.ok else reply.message}")
+        after = daemon.request(ctx, "status", timeout_s=REPLY_S).result
+        assert after["stages"]["control"]["unauthorized"] == abuser.codes["unauthorized"] > 0 and not after["recording"]
+        assert not Path("/etc/mocapd-fuzz.toml").exists() and not (tmp_path.parent / "up.toml").exists()
         stalled.close()
         abuser.close()
         frames = poses.stop()
