@@ -203,17 +203,18 @@ class _Assembler:
                    t_board_us: int | None, t_trigger_ns: int, by_deadline: bool, skew_ns: int | None = None,
                    t_final_ns: int | None = None) -> FrameSet:
         """The set of ``members``, final at its deadline (``by_deadline``), at ``t_final_ns`` (when it was known
-        that the missing cameras' frames would not come), or else at its last member's arrival."""
+        that the missing cameras' frames would not come: given for a set with no member that is not final by its
+        deadline), or else at its last member's arrival."""
         for cid, stats in self.stats.items():
             if cid in members:
                 stats.matched += 1
             else:
                 stats.dropped += 1
-        if by_deadline or not members:
+        if by_deadline:
             t_complete = t_trigger_ns + self._deadline_ns
         elif t_final_ns is not None:
             t_complete = t_final_ns
-        else:
+        else:                                       # (a set with no member is final by its deadline or at a time)
             t_complete = max(c.t_host_ns for c in members.values())
         fs = FrameSet(self.released, run, index, t_board_us, t_trigger_ns, t_complete, self.camera_ids,
                       tuple(members.get(cid) for cid in self.camera_ids), skew_ns)
@@ -644,7 +645,7 @@ class IndexAssembler(_Assembler):
             self._next_index = k + 1
             t_trigger_ns = min((c.t_host_ns for c in members.values()), default=now_ns)
             out.append(self._frame_set(members, run=None, index=k, t_board_us=None, t_trigger_ns=t_trigger_ns,
-                                       by_deadline=False))
+                                       by_deadline=False, t_final_ns=None if members else now_ns))
 
 
 def make_assembler(camera_ids: Sequence[str],

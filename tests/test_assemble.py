@@ -308,6 +308,27 @@ def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
     assert a.stats["cam1"].counter_gaps == 1 and a.stats["cam1"].dropped == 1
 
 
+def test_a_set_no_camera_made_is_final_when_every_camera_went_past_it():
+    """Its completion time is when that was known, not its deadline: a time still to come would be a lie (the
+    subscriber's latency came out negative)."""
+    a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=100.0))
+    pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
+
+    def frame(cid, k):
+        return centroids(cid, k + 1, 10**9 + k * PERIOD_US * 1000, pulses[k].t_host_ns + 2_000_000)
+
+    for k in range(3):
+        a.process(pulses[k], now_ns=pulses[k].t_host_ns)
+    got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 2)) for fs in
+           a.process(item, now_ns=item.t_host_ns)]
+    assert [fs.index for fs in got] == [0]
+    later = frame("cam1", 2)                                # neither camera made pulse 1
+    now_ns = later.t_host_ns + 1000
+    got = a.process(later, now_ns=now_ns)
+    assert [(fs.index, fs.present) for fs in got] == [(1, ()), (2, ("cam0", "cam1"))]
+    assert got[0].t_complete_ns == now_ns < pulses[1].t_host_ns + 100_000_000
+
+
 def test_a_camera_opened_mid_run_is_anchored_by_host_time_despite_a_slow_first_frame():
     """Opened at pulse 10, its first frame arrives three periods late (a busy start); the anchoring window finds
     the fast ones."""
@@ -548,6 +569,16 @@ def test_index_sync_groups_by_index_whatever_order_and_pace_the_cameras_come_in(
         assert all(c.trigger_index == fs.index and c.frame_id == 1000 + fs.index for c in fs.centroids if c)
     assert assembler.stats["front"].dropped == 1 and assembler.stats["front"].counter_gaps == 1
     assert assembler.next_deadline_ns is None
+
+
+def test_index_sync_gives_an_index_no_recording_has_as_an_empty_set_final_when_known():
+    assembler = IndexAssembler(("a", "b"))
+    sets = []
+    for k in (0, 1, 3):
+        for cid in ("a", "b"):
+            sets += assembler.process(centroids(cid, k, 0, 10 * k, trigger_index=k), now_ns=1000 + k)
+    assert [(fs.index, fs.present) for fs in sets] == [(0, ("a", "b")), (1, ("a", "b")), (2, ()), (3, ("a", "b"))]
+    assert sets[2].t_complete_ns == 1003                    # when index 3 came from both: not a deadline to come
 
 
 def test_index_sync_discards_frames_without_an_index_or_going_back():
