@@ -289,7 +289,9 @@ def test_deadline_lost_camera_and_late_frames():
         a.camera_lost("cam9")
 
 
-def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
+def _three_pulses_heard():
+    """Two cameras whose three pulses the assembler has heard (deadline 100 ms); the pulses; and each camera's frame
+    of pulse k, 2 ms after it."""
     a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=100.0))
     pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
 
@@ -298,6 +300,11 @@ def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
 
     for k in range(3):
         a.process(pulses[k], now_ns=pulses[k].t_host_ns)
+    return a, pulses, frame
+
+
+def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
+    a, pulses, frame = _three_pulses_heard()
     got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 1), frame("cam0", 2))
            for fs in a.process(item, now_ns=item.t_host_ns)]
     assert [fs.index for fs in got] == [0]                  # set 1 waits: cam1 may still bring its frame
@@ -311,14 +318,7 @@ def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
 def test_a_set_no_camera_made_is_final_when_every_camera_went_past_it():
     """Its completion time is when that was known, not its deadline: a time still to come would be a lie (the
     subscriber's latency came out negative)."""
-    a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=100.0))
-    pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
-
-    def frame(cid, k):
-        return centroids(cid, k + 1, 10**9 + k * PERIOD_US * 1000, pulses[k].t_host_ns + 2_000_000)
-
-    for k in range(3):
-        a.process(pulses[k], now_ns=pulses[k].t_host_ns)
+    a, pulses, frame = _three_pulses_heard()
     got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 2)) for fs in
            a.process(item, now_ns=item.t_host_ns)]
     assert [fs.index for fs in got] == [0]
