@@ -76,6 +76,10 @@ class Arg:
 
 PATH = Arg(str, 1, MAX_PATH_CHARS)
 """A path argument."""
+JOB_TIMEOUT = Arg(float, 0, 3600, low_open=True)
+"""A job's ``job_timeout_s``: it fails with ``timeout`` when it is not over this long after it started."""
+JOB_ID = Arg(int, 1, 10 ** 15)
+"""A job's ``id``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,21 +116,27 @@ def _shown(value: int | float | str) -> str:
 COMMANDS = {c.name: c for c in (
     Command("status", "the daemon's status (rates, drops, latency, cameras)"),
     Command("description", "segment, joint, marker and camera names"),
-    Command("calibrate-subject", "capture static frames, auto-label them and store the subject",
-            {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool)}),
-    Command("load-subject", "load a subject file", {"path": PATH}, ("path",)),
-    Command("load-calibration", "load a camera calibration file", {"path": PATH}, ("path",)),
+    Command("calibrate-subject", "capture static frames, auto-label them and store the subject (a job)",
+            {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool), "job_timeout_s": JOB_TIMEOUT}),
+    Command("load-subject", "load a subject file (a job)", {"path": PATH, "job_timeout_s": JOB_TIMEOUT}, ("path",)),
+    Command("load-calibration", "load a camera calibration file (a job)", {"path": PATH, "job_timeout_s": JOB_TIMEOUT},
+            ("path",)),
     Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
-                              "load it (progress on the calibration topic)",
+                              "load it (a job; progress on the calibration topic)",
             {"seconds": Arg(float, 0, 600, low_open=True), "output": PATH, "report": PATH,
              "wand_mm": Arg(str, 1, 1000), "lframe_mm": Arg(str, 1, 1000), "refine": Arg(bool),
-             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool)}, ("seconds",)),
+             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool), "job_timeout_s": JOB_TIMEOUT},
+            ("seconds",)),
+    Command("job", "a job: its state, and once it is over its result or error", {"id": JOB_ID}, ("id",)),
+    Command("cancel", "cancel a running job, releasing what it holds", {"id": JOB_ID}, ("id",)),
     Command("record-start", "start recording a session (named by the date and time unless given a name)",
             {"name": Arg(str, 1, 255)}),
     Command("record-stop", "stop recording"),
     Command("shutdown", "stop the daemon"),
 )}
 """Every command of the protocol, by name (docs/protocol.md, "Commands")."""
+JOB_COMMANDS = ("calibrate-subject", "calibrate-wand", "load-subject", "load-calibration")
+"""The commands that start a job and answer with it at once (``{"job": ...}``; docs/protocol.md, "Jobs")."""
 
 
 class CommandError(MocapError):
@@ -288,15 +298,26 @@ class Daemon(Protocol):
 
     def description(self) -> messages.Description: ...
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> Any:
-        """Capture ``frames`` static frame sets, label them, calibrate and store the subject; return a summary."""
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
+                          job_timeout_s: float | None = None) -> Any:
+        """Start the job of capturing ``frames`` static frame sets, labelling them, calibrating and storing the
+        subject; return ``{"job": ...}`` at once."""
 
-    def load_subject(self, path: str) -> Any: ...
+    def load_subject(self, path: str, job_timeout_s: float | None = None) -> Any:
+        """Start the job of loading a subject file; return ``{"job": ...}`` at once."""
 
-    def load_calibration(self, path: str) -> Any: ...
+    def load_calibration(self, path: str, job_timeout_s: float | None = None) -> Any:
+        """Start the job of loading a calibration file; return ``{"job": ...}`` at once."""
 
-    def calibrate_wand(self, args: dict[str, Any]) -> Any:
-        """Start a live wand calibration (return at once: its progress and outcome are published)."""
+    def calibrate_wand(self, args: dict[str, Any], job_timeout_s: float | None = None) -> Any:
+        """Start the job of a live wand calibration; return ``{"job": ...}`` and the run at once (its progress and
+        outcome are published too)."""
+
+    def job(self, job_id: int) -> Any:
+        """``{"job": ...}``: job ``job_id`` as it is now."""
+
+    def cancel(self, job_id: int) -> Any:
+        """Cancel job ``job_id``, releasing what it holds; ``{"job": ...}`` as it ended."""
 
     def record_start(self, name: str | None = None) -> Any: ...
 
@@ -319,18 +340,20 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
 
     def calibrate_wand(args: dict[str, Any]) -> Any:
         args = dict(args)
-        overwrite = args.pop("overwrite", False)
+        overwrite, timeout_s = args.pop("overwrite", False), args.pop("job_timeout_s", None)
         for name, folder in (("output", False), ("report", True)):
             if name in args:
                 new_path("calibrate-wand", name, args[name], overwrite=overwrite, folder=folder)
-        return daemon.calibrate_wand(args)
+        return daemon.calibrate_wand(args, job_timeout_s=timeout_s)
 
     server.register("calibrate-subject", calibrate_subject)
-    server.register("load-subject",
-                    lambda args: daemon.load_subject(readable_file(args["path"], what="subject file")))
-    server.register("load-calibration",
-                    lambda args: daemon.load_calibration(readable_file(args["path"], what="calibration file")))
+    server.register("load-subject", lambda args: daemon.load_subject(
+        readable_file(args["path"], what="subject file"), job_timeout_s=args.get("job_timeout_s")))
+    server.register("load-calibration", lambda args: daemon.load_calibration(
+        readable_file(args["path"], what="calibration file"), job_timeout_s=args.get("job_timeout_s")))
     server.register("calibrate-wand", calibrate_wand)
+    server.register("job", lambda args: daemon.job(args["id"]))
+    server.register("cancel", lambda args: daemon.cancel(args["id"]))
     server.register("record-start", lambda args: daemon.record_start(**args))
     server.register("record-stop", lambda args: daemon.record_stop())
 

@@ -38,7 +38,7 @@ if TYPE_CHECKING:                                   # the stages' types: a clien
     from .model.pose import Kinematics
     from .reconstruct.correspond import Markers3D
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
@@ -48,6 +48,10 @@ MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 ANGLE_ORDER = ("flexion", "adduction", "rotation")
 Mode = Literal["live", "replay"]
 Phase = Literal["capturing", "solving", "done", "failed"]
+JobState = Literal["running", "done", "failed", "cancelled"]
+JOB_ERROR_CODES = ("failed", "internal", "timeout", "cancelled")
+"""A finished job's ``error.code``: the work failed (the message says why), a bug in the daemon, its timeout
+passed, it was cancelled."""
 
 _REQUIRED = {
     POSE: ("frame", "trigger_index", "t_trigger_ns", "t_complete_ns", "t_publish_ns", "mode", "recording",
@@ -232,6 +236,8 @@ class Status:
     """The trigger board's counters (``board.stats``), when there is one."""
     calibration: CalibrationProgress | None = None
     """The latest live calibration's progress or outcome (None when none has run since the daemon started)."""
+    jobs: tuple[Job, ...] = ()
+    """The running jobs and the latest finished ones, by id."""
 
 
 def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
@@ -248,6 +254,7 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
         "trigger": None if s.trigger is None else dataclasses.asdict(s.trigger),
         "calibration": None if s.calibration is None else calibration_body(s.calibration),
+        "jobs": [job_body(j) for j in s.jobs],
     }
 
 
@@ -341,6 +348,31 @@ def calibration(p: CalibrationProgress, *, t_publish_ns: int) -> list[bytes]:
     """The ``calibration`` message: a live calibration's progress (a few times a second while it captures, every
     second while it solves) and its outcome (once, when it is over)."""
     return [CALIBRATION, _dump({"t_publish_ns": t_publish_ns, **calibration_body(p)})]
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """A job of the control socket (:mod:`~mocapd.daemon.jobs`): number ``id`` (counted from 1 since the daemon
+    started), ``kind`` (the command that started it), the ``args`` it runs with, when it started and when its
+    timeout passes (``t_start_ns``, ``t_deadline_ns``: host ``CLOCK_MONOTONIC`` ns), its ``state``, and once it is
+    over, when it ended (``t_end_ns``) and its ``result`` (``done``: a JSON value) or its ``error`` ``(code,
+    message)``, ``code`` one of :data:`JOB_ERROR_CODES`."""
+    id: int
+    kind: str
+    args: Mapping[str, Any]
+    t_start_ns: int
+    t_deadline_ns: int
+    state: JobState = "running"
+    t_end_ns: int | None = None
+    result: Any = None
+    error: tuple[str, str] | None = None
+
+
+def job_body(j: Job) -> dict[str, Any]:
+    """The job's object (the ``job`` command's ``job``, an item of the ``status``'s ``jobs``)."""
+    return {"id": j.id, "kind": j.kind, "state": j.state, "args": dict(j.args), "t_start_ns": j.t_start_ns,
+            "t_deadline_ns": j.t_deadline_ns, "t_end_ns": j.t_end_ns, "result": j.result,
+            "error": None if j.error is None else {"code": j.error[0], "message": j.error[1]}}
 
 
 # --- publishing: parser ---------------------------------------------------------------------------------------

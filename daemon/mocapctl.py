@@ -1,8 +1,12 @@
 """``mocapctl``: the command-line client of a running mocapd (docs/protocol.md).
 
 - ``mocapctl status`` (and one subcommand per control command: ``description``, ``calibrate-subject``,
-  ``load-subject PATH``, ``load-calibration PATH``, ``record-start``, ``record-stop``, ``shutdown``) sends the
-  request and prints the result as JSON.
+  ``load-subject PATH``, ``load-calibration PATH``, ``calibrate-wand``, ``record-start``, ``record-stop``,
+  ``job ID``, ``cancel ID``, ``shutdown``) sends the request and prints the result as JSON. The commands that start
+  a job in the daemon (``calibrate-subject``, ``load-subject``, ``load-calibration``, ``calibrate-wand``) wait for
+  it, asking the daemon how it goes every :data:`JOB_POLL_S`, and print its result (or its error, on stderr); with
+  ``--no-wait`` they print the job as started and return. Ctrl-C while waiting leaves the job running in the
+  daemon, and says how to cancel it.
 - ``mocapctl tail pose`` prints every message of a topic as one JSON line (and, on stderr, each gap in the frame
   numbers of ``pose`` or ``markers``: the messages this subscriber lost, which the daemon cannot count).
 - ``mocapctl watch`` is a live view of segments, joint angles, rate, drops and latency, redrawn in place, with the
@@ -15,8 +19,9 @@ The endpoints are the defaults of the daemon's configuration, those of ``--confi
 ``--publish``. For a daemon that uses CURVE, ``--curve-server-key`` names the server's public key file and
 ``--curve-key`` the client's secret key file.
 
-Exit codes: 0 success, 1 the daemon answered with an error (or a message was malformed), 2 bad command-line usage,
-3 no answer within ``--timeout-s``.
+Exit codes: 0 success, 1 the daemon answered with an error, or the job failed, timed out or was cancelled (or a
+message was malformed), 2 bad command-line usage, 3 no answer within ``--timeout-s``, 130 interrupted (Ctrl-C)
+while waiting for a job (it goes on in the daemon).
 """
 
 from __future__ import annotations
@@ -36,15 +41,17 @@ import zmq
 import zmq.auth
 
 from . import config, messages
-from .control import COMMANDS
+from .control import COMMANDS, JOB_COMMANDS
 from .errors import MocapError
 
-EXIT_ERROR, EXIT_USAGE, EXIT_TIMEOUT = 1, 2, 3
+EXIT_ERROR, EXIT_USAGE, EXIT_TIMEOUT, EXIT_INTERRUPTED = 1, 2, 3, 130
 TERMINAL = ("done", "failed")
 """The phases of a live calibration that end it."""
 STATUS_POLL_S = 1.0
 """``calibrate wand`` asks for the status this often, whose ``calibration`` has the outcome even if the published
 message was missed (a subscriber that joined late, or a full queue)."""
+JOB_POLL_S = 0.2
+"""A command that waits for its job asks the daemon for it (``job``) this often."""
 PLAIN_EVERY_S = 1.0
 """``calibrate wand`` writes a plain progress line this often when its output is not a terminal."""
 CLEAR = "\x1b[H\x1b[2J"
@@ -86,6 +93,27 @@ def call(conn: Connection, ctx: zmq.Context, cmd: str, args: dict[str, Any]) -> 
         if not s.poll(int(conn.timeout_s * 1000)):
             raise NoAnswer(f"no reply from {conn.control} within {conn.timeout_s} s (is mocapd running?)")
         return messages.parse_reply(s.recv())
+
+
+def wait_job(conn: Connection, ctx: zmq.Context, job: dict[str, Any], *, command: str) -> dict[str, Any] | None:
+    """Wait for the daemon's ``job`` (a job object, as a command answered it) to end, asking for it every
+    :data:`JOB_POLL_S` (each request waits ``conn.timeout_s`` at most: NoAnswer); the job as it ended. None when
+    interrupted (Ctrl-C), having said on stderr that the job goes on and how to cancel it."""
+    job_id = job["id"]
+    print(f"mocapctl {command}: job {job_id} started; waiting for it to end (Ctrl-C leaves it running)",
+          file=sys.stderr, flush=True)
+    try:
+        while job["state"] == "running":
+            time.sleep(JOB_POLL_S)
+            reply = call(conn, ctx, "job", {"id": job_id})
+            if not reply.ok:
+                raise MocapError(f"job {job_id}: {reply.code}: {reply.message}")
+            job = reply.result["job"]
+    except KeyboardInterrupt:
+        print(f"\nmocapctl {command}: interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows "
+              f"it, mocapctl cancel {job_id} stops it)", file=sys.stderr, flush=True)
+        return None
+    return job
 
 
 def subscribe(conn: Connection, ctx: zmq.Context, topics: Sequence[bytes]) -> Iterator[tuple[bytes, dict, int]]:
@@ -375,8 +403,9 @@ def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[s
             latest = _follow(conn, ctx, out, sub, run, tty=tty,
                              deadline=time.monotonic() + seconds + outcome_timeout_s)
         except KeyboardInterrupt:
-            print(f"\nmocapctl calibrate wand: interrupted; the daemon goes on with run {run} (its outcome will be in "
-                  "mocapctl status, calibration)", file=sys.stderr)
+            job = reply.result["job"]["id"]
+            print(f"\nmocapctl calibrate wand: interrupted; the daemon goes on with run {run}, job {job} (its outcome "
+                  f"will be in mocapctl job {job}; mocapctl cancel {job} stops it)", file=sys.stderr)
             raise
     if latest is None:
         print(f"mocapctl calibrate wand: no outcome within {outcome_timeout_s:g} s after the capture", file=sys.stderr)
@@ -450,6 +479,9 @@ def parser() -> argparse.ArgumentParser:
             sub.add_argument("--listen-s", type=float, default=0.0, metavar="S",
                              help="also subscribe to pose for S seconds first, and add what arrived here as "
                                   "\"subscriber\": received, missed (gaps in frame), gaps (default 0: not)")
+        if command.name in JOB_COMMANDS:
+            sub.add_argument("--no-wait", action="store_true",
+                             help="print the job as started and return, instead of waiting for it to end")
         for name, arg in command.args.items():
             flag, kind = name.replace("_", "-"), arg.type
             if kind is bool:
@@ -547,6 +579,15 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
             print(f"mocapctl {args.command}: {reply.code}: {reply.message}", file=sys.stderr)
             return EXIT_ERROR
         result = reply.result if heard is None else {**reply.result, "subscriber": heard}
+        if cmd.name in JOB_COMMANDS and not args.no_wait:
+            job = wait_job(conn, ctx, reply.result["job"], command=args.command)
+            if job is None:
+                return EXIT_INTERRUPTED
+            if job["state"] != "done":
+                print(f"mocapctl {args.command}: job {job['id']} {job['state']}: {job['error']['code']}: "
+                      f"{job['error']['message']}", file=sys.stderr)
+                return EXIT_ERROR
+            result = job["result"]
         out.write(json.dumps(result, indent=2) + "\n")
         return 0
     except NoAnswer as e:

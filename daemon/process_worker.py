@@ -81,10 +81,12 @@ class StaticOutcome(NamedTuple):
 class Processed(NamedTuple):
     """What the worker did with one frame set: when its first message had been published (CLOCK_MONOTONIC, ns),
     the messages (``[topic, json]``) for the recorder when it was submitted ``recording`` (none otherwise: they
-    would cross the link for nothing), and the outcome of the static capture it ended, if any."""
+    would cross the link for nothing), the outcome of the static capture it ended, if any, and the frame sets the
+    static capture under way holds after it (0: none is)."""
     t_published_ns: int
     messages: list[list[bytes]]
     static: StaticOutcome | None = None
+    static_frames: int = 0
 
 
 class ProcessWorker:
@@ -92,9 +94,9 @@ class ProcessWorker:
     and the stages' settings ``correspond``, ``labelling`` and ``tracking``, and a
     :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO at
     ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
-    :attr:`subject`, :attr:`labelled` and :attr:`static_missing` mirror the worker's, :attr:`published` its
-    publisher's counters as of the last answer. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
-    CPU time spent on the calls so far (µs). A binding that fails is the ConfigError of
+    :attr:`subject`, :attr:`labelled`, :attr:`static_missing` and :attr:`static_frames` mirror the worker's,
+    :attr:`published` its publisher's counters as of the last answer. :attr:`endpoint` is the PUB socket's.
+    :attr:`cpu_us` is the worker's CPU time spent on the calls so far (µs). A binding that fails is the ConfigError of
     :func:`~mocapd.daemon.sockets.bind`. :meth:`close` stops the worker (and closes the socket).
 
     A thread of its own reads the worker's answers as they come, so that the worker never waits to send one.
@@ -148,6 +150,9 @@ class ProcessWorker:
         self.labelled = False
         self.static_missing: tuple[str, ...] = ()
         """The markers the last static labelling did not find."""
+        self.static_frames = 0
+        """The frame sets the worker's static capture under way holds, as of the last frame set collected (0: no
+        capture is under way)."""
 
     def submit(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, mode: str, recording: bool,
                wait: bool = False) -> bool:
@@ -160,13 +165,13 @@ class ProcessWorker:
     def collect(self) -> Processed:
         """What came of the oldest frame set submitted and not collected yet (waiting for it); its processing error
         raised again."""
-        t_published_ns, made, static = self._value(self._answers)
+        t_published_ns, made, static, self.static_frames = self._value(self._answers)
         if static is None:
-            return Processed(t_published_ns, made)
+            return Processed(t_published_ns, made, None, self.static_frames)
         static = StaticOutcome(*static)
         if not isinstance(static.labelled, Exception):
             (self.subject, self.static_missing), self.labelled = static.labelled, True
-        return Processed(t_published_ns, made, static)
+        return Processed(t_published_ns, made, static, self.static_frames)
 
     def publish(self, message: list[bytes]) -> None:
         """Publish one of the daemon's own messages (``[topic, json]``)."""
@@ -184,6 +189,11 @@ class ProcessWorker:
         self._captures += 1
         self._call("capture_static", self._captures, frames, calibrate, retry)
         return self._captures
+
+    def end_static(self, run: int) -> None:
+        """Give up static capture ``run`` (:meth:`capture_static`) if it is still under way: from the next frame set
+        submitted, none is kept for it, and it has no outcome."""
+        self._call("end_static", run)
 
     def replace(self, *, calibration: Calibration | None = None, subject: Subject | None = None) -> None:
         """As :meth:`Processor.replace`, from the next frame set submitted."""
@@ -306,7 +316,7 @@ class _Worker:
         self.capture: _Capture | None = None
 
     def messages(self, frame_set: tuple, counters: Mapping[str, CameraSyncStats], mode: str, recording: bool
-                 ) -> tuple[int, list[list[bytes]], tuple | None]:
+                 ) -> tuple[int, list[list[bytes]], tuple | None, int]:
         """The fields of a :class:`Processed` (this module is ``__main__`` here: the daemon makes it)."""
         fs = unpack(frame_set)
         made, t_published_ns = [], 0
@@ -316,7 +326,8 @@ class _Worker:
             t_published_ns = t_published_ns or time.monotonic_ns()
         static = None if self.capture is None else self._static(fs)
         self.processor.predict()
-        return t_published_ns, made if recording else [], static
+        held = 0 if self.capture is None else len(self.capture.sets)
+        return t_published_ns, made if recording else [], static, held
 
     def _static(self, frame_set: FrameSet) -> tuple | None:
         """Add ``frame_set`` to the capture; once it has them all, label them: the fields of a
@@ -345,6 +356,10 @@ class _Worker:
     def capture_static(self, run: int, frames: int, calibrate: bool, retry: bool) -> None:
         self.capture = _Capture(run, frames, calibrate, retry)
 
+    def end_static(self, run: int) -> None:
+        if self.capture is not None and self.capture.run == run:
+            self.capture = None
+
     def replace(self, calibration: Calibration | None, subject: Subject | None) -> None:
         self.processor.replace(calibration=calibration, subject=subject)
 
@@ -358,7 +373,7 @@ class _Worker:
         return self.publisher.endpoint
 
 
-REQUESTS = frozenset({"messages", "capture_static", "replace", "publish", "describe", "endpoint"})
+REQUESTS = frozenset({"messages", "capture_static", "end_static", "replace", "publish", "describe", "endpoint"})
 
 
 def _serve(link) -> None:

@@ -5,7 +5,7 @@
                                                                             │ the frame set              (a process: reconstruct,
                                                                             ▼                            identify, poses, angles;
                                                                    processing thread ◀── its messages ── the PUB socket)
-    control thread (the REP socket): status and description at once; the rest runs in the processing thread
+    control thread (the ROUTER socket): answers at once; long work becomes a job (:mod:`.jobs`) for the others
 
 Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
 item and counts it — per camera for the inbox, per stage after it — so capture never waits for what comes after it.
@@ -20,6 +20,10 @@ capture. The subject is labelled and calibrated in the worker, from the frame se
 socket's ``calibrate-subject``. The processing thread is where a live wand calibration (``calibrate-wand``,
 :mod:`.calibration.live`) captures its frame sets' centroids, publishing its progress on the ``calibration`` topic,
 before a thread of its own solves it, and loads the result as ``load-calibration`` does while the frame sets go on.
+The control thread never waits for any of that: ``calibrate-subject``, ``calibrate-wand``, ``load-subject`` and
+``load-calibration`` start a job in the runtime's job table (:attr:`Runtime.jobs`) and are answered with it; a file
+load reads its file in a thread of its own. A job that is cancelled or times out (the processing thread expires them)
+gives up its static capture in the worker, drops its wand capture, or drops the solve's result unloaded.
 Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
 set as it makes them, it publishes ``status`` every second and the ``description``; and it tells systemd
 (``daemon/notify.py``) it is ready at the first complete frame set, and alive while frame sets come. With
@@ -57,6 +61,7 @@ from .config import DaemonConfig, DetectConfig, dumps
 from .control import CommandError, ControlServer, attach
 from .detect import Centroids, Detector
 from .errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
+from .jobs import Jobs
 from .model.markerset import MarkerSet, markerset_text
 from .model.subject import Subject, dumps_subject, load_subject, save_subject
 from .notify import Notifier, status_line
@@ -79,11 +84,16 @@ after its end, or for the sync deadline and this long, whichever comes first."""
 TICK_S = 0.1
 """The processing thread wakes at least this often (status, description, control requests) when no frame set comes."""
 REQUEST_TIMEOUT_S = 30.0
-"""A control request that runs in the processing thread is answered with an error after this long (beyond the
-frames it captures)."""
+"""What is handed to the processing thread to run there fails after this long without an answer."""
+JOB_TIMEOUT_S = 30.0
+"""A job's default timeout (a request's ``job_timeout_s`` instead): a file load's whole, a static capture's beyond
+the time its frames take."""
+SOLVE_TIMEOUT_S = 600.0
+"""A ``calibrate-wand`` job's default time for its solve, beyond its capture (``mocapctl calibrate wand``'s
+``--outcome-timeout-s`` too)."""
 STATIC_REQUEST_MAX_S = 30.0
-"""``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): the control socket waits
-for its outcome."""
+"""``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): a subject stands still
+for no longer."""
 JOIN_TIMEOUT_S = 5.0
 SESSION_NAME = re.compile(r"[A-Za-z0-9_.-]{1,200}")
 END = object()
@@ -190,24 +200,25 @@ class _CameraThread(threading.Thread):
 
 @dataclasses.dataclass
 class _StaticCapture:
-    """A static capture asked of the processing worker (its number there, ``run``), and who waits for the
-    outcome."""
+    """A static capture asked of the processing worker (its number there, ``run``), for the ``calibrate-subject``
+    job ``job`` (None: an automatic one, tried again until it succeeds)."""
     run: int
     frames: int
     calibrate: bool
     path: str | None
-    automatic: bool
-    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    job: int | None
     failures: int = 0
     """Automatic attempts that failed so far (the first is a warning, the next ones are logged at debug level)."""
 
 
 @dataclasses.dataclass
-class _WandJob:
-    """A live wand calibration: its capture (fed and counted in the processing thread), then the solve's ``outcome``
-    (the solving thread's result: the summary, the calibration loaded), and when its progress is next due."""
+class _WandRun:
+    """A live wand calibration, for the ``calibrate-wand`` job ``job``: its capture (fed and counted in the
+    processing thread), then the solve's ``outcome`` (the solving thread's: the summary and the calibration solved,
+    written but not loaded yet), and when its progress is next due."""
     capture: live.WandCapture
     earlier: Calibration
+    job: int
     phase: messages.Phase = "capturing"
     outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
     due_s: float = 0.0
@@ -273,7 +284,9 @@ class Runtime:
             raise
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
         self._static: _StaticCapture | None = None
-        self._wand: _WandJob | None = None
+        self.jobs = Jobs()
+        """The control socket's jobs (:mod:`.jobs`): each command that starts work answers with one at once."""
+        self._wand: _WandRun | None = None
         """The live wand calibration under way (processing thread)."""
         self._wand_runs = 0
         self.calibration_progress: messages.CalibrationProgress | None = None
@@ -318,7 +331,7 @@ class Runtime:
             raise
         if self.config.pipeline.calibrate_subject or self.processor.subject is not None:
             self._capture_static(self.config.pipeline.static_frames, calibrate=self.config.pipeline.calibrate_subject,
-                                 path=self.config.model.subject, automatic=True)      # from the first frame set
+                                 path=self.config.model.subject, job=None)      # from the first frame set
         if self.config.pipeline.cpu_latency_us is not None:
             self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
@@ -538,6 +551,7 @@ class Runtime:
                 except queue.Empty:
                     break
                 self._run(job, outcome)
+            self.jobs.expire()
             now_s = time.monotonic()
             if self._wand is not None:
                 self._wand_tick(now_s)
@@ -581,21 +595,21 @@ class Runtime:
         if processed.static is not None:
             self._static_outcome(processed.static)
 
-    def _capture_static(self, frames: int, *, calibrate: bool, path: str | None, automatic: bool) -> _StaticCapture:
+    def _capture_static(self, frames: int, *, calibrate: bool, path: str | None, job: int | None) -> None:
         """Have the processing worker label the static pose (and with ``calibrate``, calibrate the subject and save
-        it at ``path``) from the next ``frames`` frame sets; ``automatic``: until it succeeds."""
-        run = self.processor.capture_static(frames, calibrate=calibrate, retry=automatic)
-        self._static = _StaticCapture(run, frames, calibrate, path, automatic)
-        return self._static
+        it at ``path``) from the next ``frames`` frame sets, for the ``calibrate-subject`` job ``job`` (None: an
+        automatic capture, until it succeeds). A capture under way is given up for it."""
+        run = self.processor.capture_static(frames, calibrate=calibrate, retry=job is None)
+        self._static = _StaticCapture(run, frames, calibrate, path, job)
 
     def _static_outcome(self, outcome: StaticOutcome) -> None:
         capture = self._static
         if capture is None or capture.run != outcome.run:
             return                                  # a capture given up for another (its labels stand)
         if isinstance(outcome.labelled, Exception):
-            if not capture.automatic:
+            if capture.job is not None:
                 self._static = None
-                capture.outcome.set_exception(outcome.labelled)
+                self.jobs.fail(capture.job, outcome.labelled)
                 return
             (log.warning if capture.failures == 0 else log.debug)(
                 "static pose not labelled yet (%s); trying again on the next %d frame sets%s", outcome.labelled,
@@ -604,72 +618,124 @@ class Runtime:
             capture.failures += 1
             return
         self._static = None
+        if capture.job is None:
+            try:
+                self._static_labelled(capture, outcome)
+            except MocapError as e:
+                log.warning("subject calibrated but not saved: %s", e)
+        elif self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
+            log.warning("job %d: its static pose was labelled after it had ended: the subject is not saved",
+                        capture.job)
+
+    def _static_labelled(self, capture: _StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
+        """Save the subject of a static capture that succeeded (with ``calibrate`` and a ``path``: a MocapError when
+        that fails); its summary."""
         subject, missing = outcome.labelled
         if capture.calibrate and capture.path:
-            try:
-                save_subject(subject, capture.path)
-            except MocapError as e:
-                if capture.automatic:
-                    log.warning("subject calibrated but not saved: %s", e)
-                capture.outcome.set_exception(e)
-                return
+            save_subject(subject, capture.path)
         result = {"frames": outcome.frames, "first_frame": outcome.first_frame,
                   "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
                   "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
         log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, outcome.last_frame,
                  result["markers"], len(self.markerset.names), "; subject calibrated" if capture.calibrate else "")
-        capture.outcome.set_result(result)
+        return result
+
+    def _begin_static(self, job_id: int, frames: int, path: str | None) -> None:
+        """Start the static capture of ``calibrate-subject`` job ``job_id``, unless the job has ended already
+        (processing thread)."""
+        if self.jobs.running(job_id):
+            self._capture_static(frames, calibrate=True, path=path, job=job_id)
+
+    def _end_static(self, job: messages.Job) -> None:
+        """Give up the static capture of ``calibrate-subject`` job ``job`` (cancelled, timed out), in the worker
+        too, so that it keeps no more frame sets (processing thread)."""
+        capture = self._static
+        if capture is not None and capture.job == job.id:
+            self._static = None
+            self.processor.end_static(capture.run)
+            log.info("job %d: static capture %d given up (%s)", job.id, capture.run, job.state)
 
     def _wand_tick(self, now_s: float) -> None:
         """Move the live wand calibration on: publish its progress when due; end its capture when its time is up and
-        start the solving thread; publish its outcome when that thread is done (processing thread)."""
-        job, now_ns = self._wand, time.monotonic_ns()
-        capture = job.capture
-        if job.phase == "capturing":
+        start the solving thread; when that thread is done, end the job, loading the calibration, and publish the
+        outcome (processing thread)."""
+        wand, now_ns = self._wand, time.monotonic_ns()
+        capture = wand.capture
+        if wand.phase == "capturing":
             grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
-            if job.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
-                job.phase = "solving"
+            if wand.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
+                wand.phase = "solving"
                 log.info("calibrate-wand: run %d captured %d frame sets in %g s; solving", capture.run,
                          len(capture.frames), capture.request.seconds)
-                threading.Thread(target=self._solve_wand, args=(job,), name=f"calibrate-wand-{capture.run}",
+                threading.Thread(target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}",
                                  daemon=True).start()
-                job.due_s = 0.0
-        elif job.outcome.done():
-            error = job.outcome.exception()
-            if error is None:
-                progress = capture.progress("done", now_ns, result=job.outcome.result())
-            else:
-                progress = capture.progress("failed", now_ns, error=live.failure(error))
+                wand.due_s = 0.0
+        elif wand.outcome.done():
             self._wand = None
+            error = wand.outcome.exception()
+            if error is None:
+                result, calibration = wand.outcome.result()
+                job = self.jobs.settle(wand.job, lambda: self._wand_loaded(result, calibration))
+            else:
+                job = self.jobs.fail(wand.job, error)
+            if job is None:                         # it ended meanwhile: its release found the run solving still
+                progress = capture.progress("failed", now_ns, error=f"job {wand.job} had ended before the solve: its "
+                                                                    "calibration is not loaded")
+            elif job.state == "done":
+                progress = capture.progress("done", now_ns, result=job.result)
+            else:
+                progress = capture.progress("failed", now_ns, error=job.error[1])
             self._publish_progress(progress)
             return
-        if now_s >= job.due_s:
-            self._publish_progress(capture.progress(job.phase, now_ns))
-            job.due_s = now_s + (PROGRESS_INTERVAL_S if job.phase == "capturing" else STATUS_INTERVAL_S)
+        if now_s >= wand.due_s:
+            self._publish_progress(capture.progress(wand.phase, now_ns))
+            wand.due_s = now_s + (PROGRESS_INTERVAL_S if wand.phase == "capturing" else STATUS_INTERVAL_S)
 
     def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
         self.calibration_progress = progress
         self.processor.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
 
-    def _solve_wand(self, job: _WandJob) -> None:
-        """The solving thread of a live wand calibration: solve, write the files, load the calibration (through the
-        processing thread, as ``load-calibration`` does); the outcome goes to ``job.outcome``. On any failure the
-        running calibration stays."""
-        capture = job.capture
+    def _solve_wand(self, wand: _WandRun) -> None:
+        """The solving thread of a live wand calibration: solve, write the files and read the calibration back; the
+        outcome goes to ``wand.outcome``, for the processing thread to load it. The running calibration stays until
+        then, and on any failure."""
+        capture = wand.capture
         realtime.normal()                           # seconds of work, off the frame path
         try:
             result = live.solve(capture.request, capture.cameras, capture.frames, capture.centroids,
-                                earlier=job.earlier)
-            self.load_calibration(result["path"])
-            job.outcome.set_result({**result, "loaded": True})
-            log.info("calibrate-wand: run %d: calibration solved in %.1f s, written to %s and loaded", capture.run,
+                                earlier=wand.earlier)
+            wand.outcome.set_result((result, self._read_calibration(result["path"])))
+            log.info("calibrate-wand: run %d: calibration solved in %.1f s, written to %s", capture.run,
                      result["solve_s"], result["path"])
         except Exception as e:                      # reported to the client; the daemon goes on either way
             if isinstance(e, MocapError):
                 log.warning("calibrate-wand: run %d failed: %s; the running calibration stays", capture.run, e)
             else:
                 log.exception("calibrate-wand: run %d failed", capture.run)
-            job.outcome.set_exception(e)
+            wand.outcome.set_exception(e)
+
+    def _wand_loaded(self, result: dict[str, Any], calibration: Calibration) -> dict[str, Any]:
+        self._calibration_loaded(result["path"], calibration)
+        return {**result, "loaded": True}
+
+    def _begin_wand(self, job_id: int, run: int, request: live.WandRequest) -> None:
+        """Start capturing live wand calibration ``run`` of ``calibrate-wand`` job ``job_id``, unless the job has
+        ended already (processing thread)."""
+        if self.jobs.running(job_id):
+            capture = live.WandCapture(request, self.calibration.cameras, run=run, start_ns=time.monotonic_ns())
+            self._wand = _WandRun(capture, self.calibration, job_id)
+
+    def _end_wand(self, job: messages.Job) -> None:
+        """Drop the live wand calibration of ``calibrate-wand`` job ``job`` (cancelled, timed out): its capture, or
+        the solve's outcome when it comes, which is not loaded; its outcome is published as ``failed`` (processing
+        thread)."""
+        wand = self._wand
+        if wand is not None and wand.job == job.id:
+            self._wand = None
+            error = f"job {job.id} {'was cancelled' if job.state == 'cancelled' else 'timed out'}" + (
+                ": the solve's result is not loaded" if wand.phase == "solving" else "")
+            self._publish_progress(wand.capture.progress("failed", time.monotonic_ns(), error=error))
+            log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, error)
 
     def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
         try:
@@ -682,6 +748,16 @@ class Runtime:
         outcome: concurrent.futures.Future = concurrent.futures.Future()
         self._requests.put((job, outcome))
         return _wait(outcome, timeout_s)
+
+    def _later(self, job: Callable[[], Any]) -> None:
+        """Have ``job`` run in the processing thread, between two frame sets, without waiting for it (what it
+        raises is logged)."""
+        def logged() -> None:
+            try:
+                job()
+            except Exception:
+                log.exception("the processing thread's %s failed", getattr(job, "__qualname__", "job"))
+        self._requests.put((logged, concurrent.futures.Future()))
 
     # --- what the control socket asks (control thread) ----------------------------------------------------------
 
@@ -698,7 +774,7 @@ class Runtime:
                                 "processed": self._counts["processed"], "errors": self._counts["errors"],
                                 "labelled": int(self.processor.labelled),
                                 "subject": int(self.processor.subject is not None),
-                                "busy_us": self.processor.cpu_us}
+                                "static_frames": self.processor.static_frames, "busy_us": self.processor.cpu_us}
         published = self.processor.published
         stages["publish"] = {"dropped": published.dropped, "sent": published.sent,
                              "busy_us": self._counts["publish_us"]}
@@ -713,7 +789,8 @@ class Runtime:
             mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
             frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
             lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
-            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress)
+            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress,
+            jobs=self.jobs.jobs())
 
     def _dropped_sets(self) -> int:
         return self._counts["frame_sets"] + self._counts["errors"]
@@ -721,83 +798,109 @@ class Runtime:
     def description(self) -> messages.Description:
         return messages.Description(self.markerset, self.camera_ids)
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict[str, Any]:
-        """Capture ``frames`` frame sets of the subject standing still, label them, calibrate the subject and save
-        it at ``path`` (default ``model.subject``; not saved when neither is set)."""
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
+                          job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of capturing ``frames`` frame sets of the subject standing still,
+        labelling them, calibrating the subject and saving it at ``path`` (default ``model.subject``; not saved
+        when neither is set); its result is the capture's summary. The capture runs in the processing worker."""
         frames = frames or self.config.pipeline.static_frames
         rate = self._rate_hz or self.config.capture.rate_hz
         if frames / rate > STATIC_REQUEST_MAX_S:
             raise CommandError("bad-args", f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
                                            f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
                                            f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)")
+        path = path or self.config.model.subject
+        job = self.jobs.start("calibrate-subject", {"frames": frames, "path": path},
+                              timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
+                              release=lambda ended: self._later(lambda: self._end_static(ended)), exclusive=True)
+        self._later(lambda: self._begin_static(job.id, frames, path))
+        return {"job": messages.job_body(job)}
 
-        def begin() -> _StaticCapture:
-            if self._static is not None and not self._static.automatic:
-                raise MocapError("a static calibration is already being captured")
-            return self._capture_static(frames, calibrate=True, path=path or self.config.model.subject,
-                                        automatic=False)
-
-        capture = self._in_processing(begin)
-        try:
-            return _wait(capture.outcome, frames / rate + REQUEST_TIMEOUT_S)
-        except MocapError:                          # answered as an error: its outcome, when it comes, is dropped
-
-            def give_up() -> None:
-                if self._static is capture:
-                    self._static = None
-            self._requests.put((give_up, concurrent.futures.Future()))
-            raise
-
-    def calibrate_wand(self, args: dict[str, Any]) -> dict[str, Any]:
+    def calibrate_wand(self, args: dict[str, Any], job_timeout_s: float | None = None) -> dict[str, Any]:
         """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the
-        ``calibrate-wand`` command's); answer at once with the run number and the request. The capture runs in the
-        processing thread, the solve in a thread of its own; the progress and the outcome are published."""
+        ``calibrate-wand`` command's) as a job; answer at once with it, the run number and the request. The capture
+        runs in the processing thread, the solve in a thread of its own; the progress and the outcome are
+        published, and the outcome is the job's too."""
         if self.replay is not None:
             raise MocapError("calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
                              "(mocapd calibrate wand SESSION)")
         folder = Path(self.config.capture.calibration).parent if self.config.capture.calibration else Path(".")
         wand_request = live.request(args, directory=folder)
+        timeout_s = job_timeout_s or (wand_request.seconds + self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S
+                                      + SOLVE_TIMEOUT_S)
+        job = self.jobs.start("calibrate-wand", wand_request.describe(), timeout_s=timeout_s,
+                              release=lambda ended: self._later(lambda: self._end_wand(ended)), exclusive=True)
+        self._wand_runs += 1                        # (the control thread's alone)
+        run = self._wand_runs
+        self._later(lambda: self._begin_wand(job.id, run, wand_request))
+        log.info("calibrate-wand: run %d (job %d): capturing for %g s", run, job.id, wand_request.seconds)
+        return {"job": messages.job_body(job), "run": run, "cameras": list(self.camera_ids), **wand_request.describe()}
 
-        def begin() -> int:
-            if self._wand is not None:
-                raise MocapError(f"calibrate-wand: run {self._wand.capture.run} is still {self._wand.phase}")
-            self._wand_runs += 1
-            capture = live.WandCapture(wand_request, self.calibration.cameras, run=self._wand_runs,
-                                       start_ns=time.monotonic_ns())
-            self._wand = _WandJob(capture, self.calibration)
-            return capture.run
+    def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of loading the subject file ``path`` and tracking on with it."""
+        return self._load("load-subject", path, self._read_subject, self._subject_loaded, job_timeout_s)
 
-        run = self._in_processing(begin)
-        log.info("calibrate-wand: run %d: capturing for %g s", run, wand_request.seconds)
-        return {"run": run, "cameras": list(self.camera_ids), **wand_request.describe()}
+    def load_calibration(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of loading the calibration file ``path`` and going on with it."""
+        return self._load("load-calibration", path, self._read_calibration, self._calibration_loaded, job_timeout_s)
 
-    def load_subject(self, path: str) -> dict[str, Any]:
-        subject = load_subject(path, self.markerset)
-        self._in_processing(lambda: self.processor.replace(subject=subject))
+    def _load(self, kind: str, path: str, read: Callable[[str], T], use: Callable[[str, T], dict[str, Any]],
+              job_timeout_s: float | None) -> dict[str, Any]:
+        """Start job ``kind``: in a thread of its own, ``read(path)`` (its error fails the job), then ``use(path,
+        what was read)`` in the processing thread, which gives the job's result."""
+        job = self.jobs.start(kind, {"path": path}, timeout_s=job_timeout_s or JOB_TIMEOUT_S, exclusive=True)
+
+        def load() -> None:
+            try:
+                loaded = read(path)
+            except Exception as e:
+                self.jobs.fail(job.id, e)
+                return
+            self.jobs.settle(job.id, lambda: self._in_processing(lambda: use(path, loaded)))
+
+        threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
+        return {"job": messages.job_body(job)}
+
+    def _read_subject(self, path: str) -> Subject:
+        return load_subject(path, self.markerset)
+
+    def _subject_loaded(self, path: str, subject: Subject) -> dict[str, Any]:
+        """Go on with ``subject``, read from ``path`` (processing thread)."""
+        self.processor.replace(subject=subject)
         log.info("subject loaded from %s", path)
         return {"path": path, "segments": list(subject.segments), "labelled": self.processor.labelled}
 
-    def load_calibration(self, path: str) -> dict[str, Any]:
-        calibration = running_cameras(calfile.load(path), self.camera_ids, path)
-        self._in_processing(lambda: self.processor.replace(calibration=calibration))
+    def _read_calibration(self, path: str) -> Calibration:
+        return running_cameras(calfile.load(path), self.camera_ids, path)
+
+    def _calibration_loaded(self, path: str, calibration: Calibration) -> dict[str, Any]:
+        """Go on with ``calibration``, read from ``path`` (processing thread)."""
+        self.processor.replace(calibration=calibration)
         for t in self.cameras:
             t.detector = Detector(t.detector.settings, camera=calibration.camera(t.camera_id), mask=t.detector.mask)
         self.calibration = calibration
         log.info("calibration loaded from %s", path)
         return {"path": path, "cameras": list(calibration.ids)}
 
+    def job(self, job_id: int) -> dict[str, Any]:
+        return {"job": messages.job_body(self.jobs.get(job_id))}
+
+    def cancel(self, job_id: int) -> dict[str, Any]:
+        return {"job": messages.job_body(self.jobs.cancel(job_id))}
+
     def reload(self) -> None:
         """SIGHUP: load the calibration and subject files of the configuration again (errors are logged; the
         daemon goes on with what it had)."""
-        for what, path, load in (("calibration", self.config.capture.calibration, self.load_calibration),
-                                 ("subject", self.config.model.subject, self.load_subject)):
+        for what, path, read, use in (
+                ("calibration", self.config.capture.calibration, self._read_calibration, self._calibration_loaded),
+                ("subject", self.config.model.subject, self._read_subject, self._subject_loaded)):
             if path is None:
                 continue
             try:
-                load(path)
+                loaded = read(path)
+                self._in_processing(lambda: use(path, loaded))
             except MocapError as e:
                 log.error("reload: %s not loaded: %s", what, e)
-
 
     # --- recording (control thread) ------------------------------------------------------------------------------
 

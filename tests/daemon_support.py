@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from message_support import validate
+from message_support import job_outcome, validate
 from mocapd.daemon import messages
 from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate
@@ -98,6 +98,11 @@ class DaemonProcess:
             if not req.poll(int(timeout_s * 1000)):
                 raise TimeoutError(f"no reply to {cmd} within {timeout_s} s:\n" + self.log())
             return messages.parse_reply(req.recv())
+
+    def job(self, ctx: zmq.Context, cmd: str, args: dict | None = None, *, timeout_s: float = 60.0) -> dict:
+        """Start the job of command ``cmd`` and wait for it to end (:func:`~message_support.job_outcome`): the job
+        as it ended."""
+        return job_outcome(lambda c, a: self.request(ctx, c, a), self.request(ctx, cmd, args), timeout_s=timeout_s)
 
     def stop(self, sig: int = signal.SIGTERM, *, group: bool = False, timeout_s: float = 30.0) -> int:
         """Send ``sig`` to the daemon (``group``: to all its processes, as Ctrl-C at a terminal does; the daemon

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from jsonschema import Draft202012Validator
@@ -16,6 +19,7 @@ from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.errors import CalibrationError, SessionError
 from mocapd.daemon.identify.tracking import LabelledMarkers
+from mocapd.daemon.jobs import Jobs
 from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import Kinematics, SegmentFit
@@ -122,40 +126,64 @@ def status(**changes) -> messages.Status:
 
 
 class FakeDaemon:
-    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers."""
+    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers. Its jobs are in a
+    real job table (:attr:`jobs`): each ends as soon as it started, with a fixed outcome, except a
+    ``calibrate-subject`` of 1000 frames or more, which runs until it is cancelled or times out (:attr:`released`
+    lists the jobs released so)."""
 
     def __init__(self):
         self.stopping = threading.Event()
         self.recording: str | None = None
+        self.jobs = Jobs()
+        self.released: list[int] = []
+
+    def _job(self, kind: str, args: dict, outcome: Callable[[], Any] | None, timeout_s: float | None) -> dict:
+        job = self.jobs.start(kind, args, timeout_s=timeout_s or 60.0, release=lambda j: self.released.append(j.id))
+        if outcome is not None:
+            self.jobs.settle(job.id, outcome)
+        return {"job": messages.job_body(job)}
 
     def status(self) -> messages.Status:
-        return status(calibration=self.calibration)
+        return status(calibration=self.calibration, jobs=self.jobs.jobs())
 
     def description(self) -> messages.Description:
         return messages.Description(MARKERSET, CAMERAS)
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None) -> dict:
-        return {"frames": frames or 200}
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
+                          job_timeout_s: float | None = None) -> dict:
+        frames = frames or 200
+        return self._job("calibrate-subject", {"frames": frames, "path": path},
+                         None if frames >= 1000 else lambda: {"frames": frames}, job_timeout_s)
 
-    def load_subject(self, path: str) -> dict:
-        if path.endswith("/bad"):
-            raise CalibrationError(f"{path}: no such subject")
-        if path.endswith("/bug"):
-            raise RuntimeError("a bug")
-        return {"loaded": path}
+    def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict:
+        def load() -> dict:
+            if path.endswith("/bad"):
+                raise CalibrationError(f"{path}: no such subject")
+            if path.endswith("/bug"):
+                raise RuntimeError("a bug")
+            return {"loaded": path}
+        return self._job("load-subject", {"path": path}, load, job_timeout_s)
 
-    def load_calibration(self, path: str) -> dict:
-        return {"loaded": path}
+    def load_calibration(self, path: str, job_timeout_s: float | None = None) -> dict:
+        return self._job("load-calibration", {"path": path}, lambda: {"loaded": path}, job_timeout_s)
 
     calibration: messages.CalibrationProgress | None = None
     """What ``status`` gives as the live calibration's progress (the tests set it)."""
     wand_args: dict | None = None
 
-    def calibrate_wand(self, args: dict) -> dict:
+    def calibrate_wand(self, args: dict, job_timeout_s: float | None = None) -> dict:
         if args["seconds"] <= 0:
             raise messages.RequestError("bad-args", "calibrate-wand: seconds: expected more than 0")
         self.wand_args = args
-        return {"run": 1 if self.calibration is None else self.calibration.run, "seconds": args["seconds"]}
+        run = 1 if self.calibration is None else self.calibration.run
+        return {**self._job("calibrate-wand", args, lambda: {"run": run}, job_timeout_s), "run": run,
+                "seconds": args["seconds"]}
+
+    def job(self, job_id: int) -> dict:
+        return {"job": messages.job_body(self.jobs.get(job_id))}
+
+    def cancel(self, job_id: int) -> dict:
+        return {"job": messages.job_body(self.jobs.cancel(job_id))}
 
     def record_start(self, name: str | None = None) -> dict:
         self.recording = name or "now"
@@ -169,3 +197,21 @@ class FakeDaemon:
 
     def shutdown(self) -> None:
         self.stopping.set()
+
+
+def job_outcome(request: Callable[[str, dict], messages.Reply], reply: messages.Reply, *,
+                timeout_s: float = 60.0) -> dict:
+    """The job that ``reply`` (a command's ``{"job": ...}``) started, once it has ended, asked for with
+    ``request(cmd, args)`` every 0.05 s; AssertionError when the reply is an error or the job runs on past
+    ``timeout_s``."""
+    assert reply.ok, reply
+    job = reply.result["job"]
+    deadline = time.monotonic() + timeout_s
+    while job["state"] == "running":
+        assert time.monotonic() < deadline, f"job {job['id']} still running after {timeout_s} s: {job}"
+        time.sleep(0.05)
+        answer = request("job", {"id": job["id"]})
+        assert answer.ok, answer
+        job = answer.result["job"]
+    validate("job", job)
+    return job

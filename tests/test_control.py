@@ -10,7 +10,7 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from message_support import MARKERSET, FakeDaemon, validate
+from message_support import MARKERSET, FakeDaemon, job_outcome, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
 from mocapd.daemon.control import MAX_FILE_BYTES, MAX_FRAME_BYTES, COMMANDS, CommandError, ControlServer, attach
@@ -68,13 +68,20 @@ def files(tmp_path_factory):
     return folder
 
 
+def outcome(client: zmq.Socket, cmd: str, args: dict | None = None) -> dict:
+    """The job that ``cmd`` started, once it has ended."""
+    return job_outcome(lambda c, a: ask(client, messages.request(c, a)), ask(client, messages.request(cmd, args)))
+
+
 def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files):
     _, _, client = served
     for cmd, name in (("load-calibration", "c.toml"), ("load-subject", "s.toml")):
         path = str(files / name)
-        assert ask(client, messages.request(cmd, {"path": path})).result == {"loaded": path}
-    assert ask(client, messages.request("calibrate-subject", {"frames": 50})).result == {"frames": 50}
-    assert ask(client, messages.request("calibrate-subject")).result == {"frames": 200}
+        job = outcome(client, cmd, {"path": path})
+        assert (job["kind"], job["state"], job["result"]) == (cmd, "done", {"loaded": path})
+        assert job["args"] == {"path": path}
+    assert outcome(client, "calibrate-subject", {"frames": 50})["result"] == {"frames": 50}
+    assert outcome(client, "calibrate-subject")["result"] == {"frames": 200}
     assert ask(client, messages.request("record-start", {"name": "walk-3"})).result == {"directory": "/sessions/walk-3"}
     assert ask(client, messages.request("record-stop")).result == {"state": "stopped"}
 
@@ -94,8 +101,6 @@ def test_commands_without_a_handler_are_not_available():
     (messages.request("calibrate-subject", {"frames": True}), "bad-args", "frames: expected an integer from 1 to 2000, got bool"),
     (messages.request("status", {"verbose": True}), "bad-args", "unknown argument 'verbose'"),
     (messages.request("reboot"), "unknown-command", "unknown command 'reboot'"),
-    (messages.request("load-subject", {"path": "{files}/bad"}), "failed", "/bad: no such subject"),
-    (messages.request("load-subject", {"path": "{files}/bug"}), "internal", "RuntimeError: a bug"),
     (messages.request("load-subject", {"path": "{files}/none"}), "failed",
      "/none: cannot open the subject file: No such file or directory"),
     (messages.request("load-calibration", {"path": "{files}"}), "failed",
@@ -116,7 +121,7 @@ def test_multi_frame_requests_get_one_reply(served):
     _, _, client = served
     reply = ask(client, messages.request("status"), b"more")
     assert (reply.ok, reply.code) == (False, "bad-request")
-    assert ask(client, messages.request("calibrate-subject", {"frames": 20})).result == {"frames": 20}
+    assert outcome(client, "calibrate-subject", {"frames": 20})["result"] == {"frames": 20}
 
 
 def test_only_protocol_commands_and_codes_can_be_registered():
@@ -126,7 +131,7 @@ def test_only_protocol_commands_and_codes_can_be_registered():
     with pytest.raises(ValueError, match="unknown error code"):
         CommandError("sorry", "")
     assert set(COMMANDS) == {"status", "description", "calibrate-subject", "load-subject", "load-calibration",
-                             "calibrate-wand", "record-start", "record-stop", "shutdown"}
+                             "calibrate-wand", "job", "cancel", "record-start", "record-stop", "shutdown"}
 
 
 json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(),
@@ -186,17 +191,77 @@ class _Spy(FakeDaemon):
     ("calibrate-wand", "seconds", 10 ** 400, "more than 0 and at most 600, got 100000000000000000000"),
     ("calibrate-wand", "warn_px", -1, "a number more than 0 and at most 1000, got -1"),
     ("calibrate-wand", "wand_mm", "0," * 600, "a string of 1 to 1000 characters"),
+    ("calibrate-wand", "job_timeout_s", 0, "a number more than 0 and at most 3600, got 0"),
+    ("load-subject", "job_timeout_s", 1e6, "a number more than 0 and at most 3600, got 1000000.0"),
+    ("calibrate-subject", "job_timeout_s", "5", "a number more than 0 and at most 3600, got str"),
+    ("job", "id", 0, "an integer from 1 to 1e+15, got 0"),
+    ("cancel", "id", 1.5, "an integer from 1 to 1e+15, got float"),
+    ("cancel", "id", 10 ** 20, "an integer from 1 to 1e+15, got 100000000000000000000"),
 ])
 def test_out_of_range_arguments_are_refused_naming_the_argument_and_its_limits_and_nothing_starts(
         cmd, name, value, limits):
     daemon = _Spy()
     with ControlServer(ControlConfig(endpoint="inproc://limits")) as server:
         attach(server, daemon)
-        args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else {name: value}
+        args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else \
+            {"path": "/etc/hostname", name: value} if cmd == "load-subject" and name != "path" else {name: value}
         reply = messages.parse_reply(server.handle(json.dumps({"cmd": cmd, "args": args}).encode()))
     assert (reply.ok, reply.code) == (False, "bad-args")
     assert reply.message.startswith(f"{cmd}: {name}: expected ") and limits in reply.message, reply.message
-    assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None
+    assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None and not daemon.jobs.jobs()
+
+
+def test_a_job_is_answered_at_once_then_asked_for_and_its_failure_named(served, files):
+    _, daemon, client = served
+    reply = ask(client, messages.request("load-subject", {"path": f"{files}/bad"}))
+    started = reply.result["job"]
+    validate("job", started)
+    assert (started["kind"], started["state"], started["result"], started["error"]) == ("load-subject", "running",
+                                                                                        None, None)
+    assert started["t_deadline_ns"] - started["t_start_ns"] == 60 * 10**9       # the fake daemon's default timeout
+    job = job_outcome(lambda c, a: ask(client, messages.request(c, a)), reply)
+    assert (job["id"], job["state"]) == (started["id"], "failed") and job["t_end_ns"] >= job["t_start_ns"]
+    assert job["error"] == {"code": "failed", "message": f"{files}/bad: no such subject"}
+    job = outcome(client, "load-subject", {"path": f"{files}/bug"})
+    assert job["state"] == "failed" and job["error"] == {"code": "internal",
+                                                         "message": "internal error: RuntimeError: a bug"}
+    listed = ask(client, messages.request("status")).result["jobs"]
+    assert [j["id"] for j in listed][-2:] == [started["id"], job["id"]] and listed[-1] == job
+
+
+def test_cancel_releases_a_running_job_once_and_a_job_that_is_over_or_unknown_is_a_clear_error(served):
+    _, daemon, client = served
+    running = ask(client, messages.request("calibrate-subject", {"frames": 1500})).result["job"]
+    assert ask(client, messages.request("job", {"id": running["id"]})).result["job"]["state"] == "running"
+    assert running in ask(client, messages.request("status")).result["jobs"]
+    cancelled = ask(client, messages.request("cancel", {"id": running["id"]})).result["job"]
+    validate("job", cancelled)
+    assert (cancelled["state"], cancelled["error"]["code"]) == ("cancelled", "cancelled")
+    assert daemon.released.count(running["id"]) == 1
+    again = ask(client, messages.request("cancel", {"id": running["id"]}))
+    assert (again.ok, again.code) == (False, "failed") and again.message == \
+        f"cancel: job {running['id']} (calibrate-subject) is over: cancelled (cancelled)", again.message
+    done = outcome(client, "load-calibration", {"path": "/etc/hostname"})
+    reply = ask(client, messages.request("cancel", {"id": done["id"]}))
+    assert (reply.ok, reply.code) == (False, "failed") and "(load-calibration) is over: done" in reply.message
+    assert done["id"] not in daemon.released
+    unknown = done["id"] + 100
+    for cmd in ("cancel", "job"):
+        reply = ask(client, messages.request(cmd, {"id": unknown}))
+        assert (reply.ok, reply.code) == (False, "failed") and reply.message == \
+            f"{cmd}: no job {unknown}: the last one started is job {done['id']}", reply.message
+
+
+def test_a_job_past_its_timeout_is_failed_with_timeout_and_released(served):
+    _, daemon, client = served
+    reply = ask(client, messages.request("calibrate-subject", {"frames": 1200, "job_timeout_s": 0.2}))
+    job = job_outcome(lambda c, a: ask(client, messages.request(c, a)), reply)
+    assert job["state"] == "failed" and job["error"] == {
+        "code": "timeout", "message": "calibrate-subject: not over within its timeout of 0.2 s"}
+    assert job["t_deadline_ns"] - job["t_start_ns"] == 200_000_000 and job["t_end_ns"] >= job["t_deadline_ns"]
+    assert daemon.released.count(job["id"]) == 1
+    reply = ask(client, messages.request("cancel", {"id": job["id"]}))
+    assert not reply.ok and "is over: failed (timeout)" in reply.message
 
 
 def test_the_spec_gives_the_limits_of_every_argument():

@@ -155,9 +155,9 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         assert time.monotonic() - t < 1.0 and (reply.ok, reply.code) == (False, "bad-args"), reply
         assert reply.message.startswith("calibrate-subject: frames: 2000 frame sets take ") and \
             "at most 30 s of them" in reply.message, reply.message
-        reply = daemon.request(ctx, "calibrate-subject", {"frames": 20}, timeout_s=REPLY_S + 20 / 20)
-        assert reply.ok or reply.code == "failed", reply          # one second of a walk: labelled, or said why
-        print(f"\ncalibrate-subject frames=20: {reply.result if reply.ok else reply.message}")
+        job = daemon.job(ctx, "calibrate-subject", {"frames": 20})
+        assert job["state"] in ("done", "failed"), job          # one second of a walk: labelled, or said why
+        print(f"\ncalibrate-subject frames=20: {job['result'] or job['error']}")
         stalled.close()
         dealer.close()
         frames = poses.stop()

@@ -240,3 +240,21 @@ def test_values_are_written_as_the_json_module_writes_them():
                                                       "result": result}))
     with pytest.raises(TypeError, match="int64 is not JSON serializable"):
         messages.reply_ok({"count": np.int64(3)})
+
+
+def test_a_job_fits_its_schema_in_every_state_and_the_spec_names_its_keys():
+    doc = (ROOT / "docs" / "protocol.md").read_text()
+    jobs = doc[doc.index("### Jobs"):doc.index("### Limits")]
+    started = messages.Job(7, "load-calibration", {"path": "/lab/rig-b.toml"}, 10**12, 10**12 + 30 * 10**9)
+    ended = [dataclasses.replace(started, state="done", t_end_ns=10**12 + 5, result={"cameras": ["north", "east"]}),
+             dataclasses.replace(started, state="failed", t_end_ns=10**12 + 5, error=("timeout", "not over")),
+             dataclasses.replace(started, state="cancelled", t_end_ns=10**12 + 5, error=("cancelled", "cancelled"))]
+    for job in (started, *ended):
+        body = messages.job_body(job)
+        validate("job", body)
+        assert all(f"`{key}`" in jobs for key in body)
+    assert messages.job_body(ended[1])["error"] == {"code": "timeout", "message": "not over"}
+    assert all(f"`{code}`" in jobs for code in messages.JOB_ERROR_CODES)
+    with pytest.raises(jsonschema.ValidationError):           # a running job has no outcome yet
+        validate("job", messages.job_body(dataclasses.replace(started, result={"cameras": []})))
+    validate("status", json.loads(messages.status(status(jobs=(started, *ended)), t_publish_ns=1)[1]))

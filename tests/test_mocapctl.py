@@ -6,7 +6,9 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -20,8 +22,8 @@ from message_support import (FakeDaemon, MARKERSET, calibration_progress, frame_
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig, PublishConfig
 from mocapd.daemon.control import ControlServer, attach
-from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_TIMEOUT, FrameGaps, WatchState, main, progress_line,
-                                    render, render_calibration)
+from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_TIMEOUT, FrameGaps, WatchState, main,
+                                    progress_line, render, render_calibration)
 from mocapd.daemon.publish import Publisher
 from zmq_support import LOOPBACK_ANY
 
@@ -103,6 +105,49 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate-subject", "--frames", "many"])
     assert e.value.code == 2
+
+
+def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, capsys, tmp_path):
+    endpoint, daemon = control
+    bad = tmp_path / "lab" / "bad"
+    bad.parent.mkdir()
+    bad.write_text("")
+    assert run(["--control", endpoint, "load-subject", str(bad)])[0] == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert re.search(r"job (\d+) started; waiting for it to end", err), err
+    assert err.splitlines()[-1] == f"mocapctl load-subject: job {daemon.jobs.jobs()[-1].id} failed: failed: {bad}: " \
+                                   "no such subject"
+    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "1200", "--no-wait"])
+    started = json.loads(out)["job"]
+    assert code == 0 and (started["kind"], started["state"], started["args"]["frames"]) == ("calibrate-subject",
+                                                                                           "running", 1200)
+    code, out = run(["--control", endpoint, "job", str(started["id"])])
+    assert code == 0 and json.loads(out)["job"]["state"] == "running"
+    code, out = run(["--control", endpoint, "cancel", str(started["id"])])
+    assert code == 0 and json.loads(out)["job"]["state"] == "cancelled" and started["id"] in daemon.released
+    assert run(["--control", endpoint, "cancel", str(started["id"])])[0] == EXIT_ERROR
+    assert f"cancel: job {started['id']} (calibrate-subject) is over: cancelled" in capsys.readouterr().err
+    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "1100", "--job-timeout-s", "0.3"])
+    assert code == EXIT_ERROR and out == ""
+    assert "failed: timeout: calibrate-subject: not over within its timeout of 0.3 s" in capsys.readouterr().err
+
+
+def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(control):
+    endpoint, daemon = control
+    waiting = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.mocapctl", "--control", endpoint,
+                                "calibrate-subject", "--frames", "1500"], stderr=subprocess.PIPE, text=True)
+    try:
+        first = waiting.stderr.readline()
+        job_id = int(re.search(r"job (\d+) started; waiting", first).group(1))
+        waiting.send_signal(signal.SIGINT)
+        _, err = waiting.communicate(timeout=30)
+    finally:
+        waiting.kill()
+    assert waiting.returncode == EXIT_INTERRUPTED, err
+    assert f"interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows it, mocapctl cancel " \
+           f"{job_id} stops it)" in err
+    assert daemon.jobs.get(job_id).state == "running"
+    assert run(["--control", endpoint, "cancel", str(job_id)])[0] == 0 and daemon.jobs.get(job_id).state == "cancelled"
 
 
 def test_no_daemon_is_a_timeout():

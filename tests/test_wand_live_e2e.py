@@ -130,7 +130,7 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
                              GCS(origin="2 m right, 1 m forward, 2.5 m up of the volume's floor centre"),
                              Provenance(method="simulated", notes="the truth, its origin moved")), old)
     with DaemonProcess(tmp_path, scenario=WAND_SCENE, extra=CONFIG, rate_hz=RATE_HZ) as daemon:
-        assert daemon.request(ctx, "load-calibration", {"path": str(old)}).ok
+        assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
         collector = Collector(ctx, daemon.endpoints["publish"])
         try:
             run = _mocapctl(daemon, "calibrate", "wand", "--seconds", str(SECONDS), "--output",
@@ -141,7 +141,7 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
             after_load = collector.markers_after(done_at, seconds=2.0)
 
             # The error case: the old calibration again, and a capture too short for any camera to be calibrated.
-            assert daemon.request(ctx, "load-calibration", {"path": str(old)}).ok
+            assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
             short = _mocapctl(daemon, "calibrate", "wand", "--seconds", "0.3", "--output", str(tmp_path / "no.toml"))
             failed_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["phase"] == "failed",
                                            timeout_s=10)
