@@ -1,7 +1,8 @@
 """End to end: the live wand calibration. ``mocapd run --sim`` in its own process on the simulator's wand scene
 (an L-frame on the floor, then the wand waved through the volume), ``mocapctl calibrate wand`` as a subprocess, real
 sockets; the calibration it solves against the simulated rig's truth, the daemon's publishing while it solves, the
-calibration the daemon then reconstructs with, and a calibration that fails while the old one stays.
+calibration the daemon then reconstructs with, a calibration that fails while the old one stays, and one cancelled
+while it solves, which is not loaded.
 
 The daemon starts on the truth's calibration moved by :data:`OFFSET_MM` (as if calibrated with another origin), so
 that which calibration it reconstructs with shows in the published markers: with the old one the wand is more than
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -109,6 +111,15 @@ def _points(markers: list[dict]) -> np.ndarray:
     return np.array(points).reshape(-1, 3)
 
 
+def _old_calibration(tmp_path, world_cameras) -> Path:
+    """The truth's calibration with its origin moved by :data:`OFFSET_MM`, written in ``tmp_path``."""
+    old = tmp_path / "old.toml"
+    calfile.save(Calibration(tuple(transform(world_cameras, np.eye(3), OFFSET_MM)),
+                             GCS(origin="2 m right, 1 m forward, 2.5 m up of the volume's floor centre"),
+                             Provenance(method="simulated", notes="the truth, its origin moved")), old)
+    return old
+
+
 def _mocapctl(daemon: DaemonProcess, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mocapd.daemon.mocapctl", "--control", daemon.endpoints["control"],
                            "--publish", daemon.endpoints["publish"], *args], capture_output=True, text=True,
@@ -125,10 +136,7 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
     a run happens to capture on a loaded machine, while a calibration off by a marker's radius (7 mm) or one
     camera turned by a tenth of a degree fails."""
     world_cameras = DaemonProcess(tmp_path, scenario=WAND_SCENE).world().cameras
-    old = tmp_path / "old.toml"
-    calfile.save(Calibration(tuple(transform(world_cameras, np.eye(3), OFFSET_MM)),
-                             GCS(origin="2 m right, 1 m forward, 2.5 m up of the volume's floor centre"),
-                             Provenance(method="simulated", notes="the truth, its origin moved")), old)
+    old = _old_calibration(tmp_path, world_cameras)
     with DaemonProcess(tmp_path, scenario=WAND_SCENE, extra=CONFIG, rate_hz=RATE_HZ) as daemon:
         assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
         collector = Collector(ctx, daemon.endpoints["publish"])
@@ -215,3 +223,41 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
     kept = _points(after_failure)
     assert len(kept) and kept[:, 2].max() < -400
     assert not (tmp_path / "no.toml").exists()
+
+
+def test_a_wand_calibration_cancelled_while_it_solves_is_not_loaded(tmp_path, ctx):
+    """The same capture as above, cancelled once its solve has begun: the job is cancelled, the ``calibration``
+    topic says so, and the solve, which goes on to write its file, does not change the calibration the daemon
+    reconstructs with (the wand stays below the floor)."""
+    old = _old_calibration(tmp_path, DaemonProcess(tmp_path, scenario=WAND_SCENE).world().cameras)
+    output = tmp_path / "cancelled.toml"
+    with DaemonProcess(tmp_path, scenario=WAND_SCENE, extra=CONFIG, rate_hz=RATE_HZ) as daemon:
+        assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
+        collector = Collector(ctx, daemon.endpoints["publish"])
+        try:
+            reply = daemon.request(ctx, "calibrate-wand", {"seconds": SECONDS, "output": str(output)})
+            assert reply.ok, reply
+            job, run = reply.result["job"]["id"], reply.result["run"]
+            solving = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["run"] == run
+                                         and m["phase"] == "solving", timeout_s=SECONDS + 30)
+            cancelled = daemon.request(ctx, "cancel", {"id": job})
+            assert cancelled.ok and cancelled.result["job"]["state"] == "cancelled", cancelled
+            failed_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["run"] == run
+                                           and m["phase"] != "solving", timeout_s=10, after=solving)
+            deadline = time.monotonic() + 120
+            while f"written to {output}" not in "".join(daemon.log_lines):      # the solve went on to its end
+                assert time.monotonic() < deadline, "the solve did not end within 120 s:\n" + daemon.log()
+                time.sleep(0.2)
+            after_solve = collector.markers_after(len(collector.got) - 1, seconds=2.0)
+            status = daemon.request(ctx, "status").result
+        finally:
+            collector.stop()
+        assert daemon.request(ctx, "shutdown").ok
+        assert daemon.process.wait(30) == 0, daemon.log()
+    outcome = collector.got[failed_at][1]
+    assert (outcome["phase"], outcome["error"]) == ("failed", f"job {job} was cancelled: the solve's result is not "
+                                                              "loaded")
+    assert status["calibration"]["phase"] == "failed" and \
+        next(j for j in status["jobs"] if j["id"] == job)["state"] == "cancelled"
+    kept = _points(after_solve)
+    assert len(kept) and kept[:, 2].max() < -400, kept[:, 2].max()
