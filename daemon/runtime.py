@@ -858,7 +858,11 @@ class Runtime:
                 return
             self.jobs.settle(job.id, lambda: self._in_processing(lambda: use(path, loaded)))
 
-        threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
+        try:
+            threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
+        except RuntimeError as e:                   # no thread to be had: answered as an error, the job failed
+            self.jobs.fail(job.id, e)
+            raise
         return {"job": messages.job_body(job)}
 
     def _read_subject(self, path: str) -> Subject:

@@ -1,5 +1,5 @@
 """Jobs: the job table on its own, and the long commands of a running daemon (the runtime of ``mocapd run --sim`` in
-this process, on a rig of six cameras named for where they stand) over its real control socket: the control thread
+this process, on a rig of cameras named for where they stand) over its real control socket: the control thread
 answers while a job runs, ``cancel`` releases what the job holds (the worker's static capture stops keeping frame
 sets, a wand capture is dropped and said so on the ``calibration`` topic), a job past its timeout fails with
 ``timeout`` and is released the same way, and a file that does not load fails its job naming the file."""
@@ -24,8 +24,8 @@ from mocapd.sim import world as sim_world
 from mocapd.sim.rig import RigSpec, ring
 from zmq_support import LOOPBACK_ANY, subscriber
 
-NAMES = ("north", "north-east", "south-east", "south", "south-west", "north-west")
-"""The rig's cameras: not the simulator's default ids (cam0...)."""
+NAMES = ("south", "south-east", "east", "north-east", "north", "north-west", "west", "south-west")
+"""The rig's cameras, where they stand around the volume: not the simulator's default ids (cam0...)."""
 
 
 # --- the job table ---------------------------------------------------------------------------------------------------
@@ -98,15 +98,16 @@ def test_many_threads_starting_and_ending_jobs_get_distinct_ids_and_a_bounded_hi
 # --- the daemon ------------------------------------------------------------------------------------------------------
 
 def _rig() -> str:
-    """The small scenario, its six cameras named :data:`NAMES`, where the ring would put them."""
+    """The small scenario, its cameras named :data:`NAMES`, where the ring puts them, and the subject
+    standing still all along (so that every static capture can be labelled)."""
     tables = "".join(f'[[rig.camera]]\nid = "{name}"\nposition_mm = {list(p.position_mm)}\n'
-                     f"look_at_mm = {list(p.look_at_mm)}\n" for name, p in zip(NAMES, ring(RigSpec(cameras=6))))
-    return SMALL + tables
+                     f"look_at_mm = {list(p.look_at_mm)}\n" for name, p in zip(NAMES, ring(RigSpec())))
+    return "static_s = 3600.0\n" + SMALL + tables
 
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
-    """The runtime of ``mocapd run --sim`` on the six-camera rig, started, with its subject calibrated at start;
+    """The runtime of ``mocapd run --sim`` on that rig, started, with its subject calibrated at start;
     a function that sends one control request and returns its reply; and its folder."""
     tmp = tmp_path_factory.mktemp("jobs")
     (tmp / "scenario.toml").write_text(_rig())
@@ -158,11 +159,26 @@ def _listed(status: dict, job_id: int) -> dict:
 
 
 @pytest.mark.slow
+def test_a_static_capture_job_ends_with_its_capture_and_its_subject_saved_where_asked(daemon):
+    runtime, ask, tmp, _ = daemon
+    subject = tmp / "subjects-a" / "lab-subject-a.toml"
+    subject.parent.mkdir()
+    job = job_outcome(ask, ask("calibrate-subject", {"frames": 30, "path": str(subject)}))
+    assert job["state"] == "done", job
+    result = job["result"]
+    assert (result["frames"], result["calibrated"], result["path"], result["missing"]) == (30, True, str(subject), [])
+    assert result["markers"] == len(runtime.markerset.names) and subject.exists()
+    loaded = job_outcome(ask, ask("load-subject", {"path": str(subject)}))
+    assert loaded["state"] == "done" and loaded["result"]["path"] == str(subject) and loaded["result"]["labelled"]
+    assert _status(ask)["stages"]["processing"]["static_frames"] == 0
+
+
+@pytest.mark.slow
 def test_control_answers_while_a_static_capture_runs_and_cancel_stops_the_workers_capture(daemon):
     runtime, ask, tmp, _ = daemon
     subject = tmp / "subjects" / "lab-subject-b.toml"
     subject.parent.mkdir()
-    frames = int(15 * RATE_HZ)                       # 15 s standing still: far longer than what follows takes
+    frames = int(8 * RATE_HZ)                        # 8 s standing still: far longer than what follows takes
     reply = ask("calibrate-subject", {"frames": frames, "path": str(subject)})
     assert reply.ok, reply
     job = reply.result["job"]
@@ -185,7 +201,7 @@ def test_control_answers_while_a_static_capture_runs_and_cancel_stops_the_worker
     assert (cancelled["state"], cancelled["error"]["code"]) == ("cancelled", "cancelled")
     _until(lambda: _status(ask)["stages"]["processing"]["static_frames"] == 0, what="the worker's capture given up")
     after = _status(ask)["frames"]
-    status = _until(lambda: (s := _status(ask))["frames"] >= after + 2 * frames // 25 and s,
+    status = _until(lambda: (s := _status(ask))["frames"] >= after + 2 * RATE_HZ and s,   # 2 s of frame sets
                     what="frame sets going on")
     assert status["stages"]["processing"]["static_frames"] == 0, "the worker kept capturing after the cancel"
     assert _listed(status, job["id"])["state"] == "cancelled" and not subject.exists()
@@ -196,7 +212,7 @@ def test_control_answers_while_a_static_capture_runs_and_cancel_stops_the_worker
 @pytest.mark.slow
 def test_a_job_past_its_timeout_fails_with_timeout_and_its_capture_is_given_up(daemon):
     _, ask, _, _ = daemon
-    reply = ask("calibrate-subject", {"frames": int(10 * RATE_HZ), "job_timeout_s": 1.5})
+    reply = ask("calibrate-subject", {"frames": int(5 * RATE_HZ), "job_timeout_s": 1.5})
     job = job_outcome(ask, reply)
     assert job["state"] == "failed" and job["error"] == {
         "code": "timeout", "message": "calibrate-subject: not over within its timeout of 1.5 s"}
