@@ -14,7 +14,7 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from message_support import MARKERSET, FakeDaemon, request, validate
+from message_support import MARKERSET, FakeDaemon, job_outcome, request, validate
 from mocapd.daemon import messages
 from mocapd.daemon.config import ControlConfig
 from mocapd.daemon.control import MAX_FILE_BYTES, MAX_FRAME_BYTES, COMMANDS, CommandError, ControlServer, attach
@@ -73,14 +73,22 @@ def files(tmp_path_factory):
     return folder
 
 
+def outcome(client: zmq.Socket, token: str, cmd: str, args: dict | None = None) -> dict:
+    """The job that ``cmd`` started (sent with ``token``), once it has ended."""
+    return job_outcome(lambda c, a: ask(client, request(c, a, token=token)),
+                       ask(client, request(cmd, args, token=token)))
+
+
 def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files):
     server, _, client = served
     token = server.token
     for cmd, name in (("load-calibration", "c.toml"), ("load-subject", "s.toml")):
         path = str(files / name)
-        assert ask(client, request(cmd, {"path": path}, token=token)).result == {"loaded": path}
-    assert ask(client, request("calibrate-subject", {"frames": 50}, token=token)).result == {"frames": 50}
-    assert ask(client, request("calibrate-subject", token=token)).result == {"frames": 200}
+        job = outcome(client, token, cmd, {"path": path})
+        assert (job["kind"], job["state"], job["result"]) == (cmd, "done", {"loaded": path})
+        assert job["args"] == {"path": path}
+    assert outcome(client, token, "calibrate-subject", {"frames": 50})["result"] == {"frames": 50}
+    assert outcome(client, token, "calibrate-subject")["result"] == {"frames": 200}
     assert ask(client, request("record-start", {"name": "walk-3"}, token=token)).result == \
         {"directory": "/sessions/walk-3"}
     assert ask(client, request("record-stop", token=token)).result == {"state": "stopped"}
@@ -106,8 +114,6 @@ def signed(cmd: str, args: dict | None = None) -> bytes:
     (signed("calibrate-subject", {"frames": True}), "bad-args", "frames: expected an integer from 1 to 2000, got bool"),
     (signed("status", {"verbose": True}), "bad-args", "unknown argument 'verbose'"),
     (messages.request("reboot"), "unknown-command", "unknown command 'reboot'"),
-    (signed("load-subject", {"path": "{files}/bad"}), "failed", "/bad: no such subject"),
-    (signed("load-subject", {"path": "{files}/bug"}), "internal", "RuntimeError: a bug"),
     (signed("load-subject", {"path": "{files}/none"}), "failed",
      "/none: cannot open the subject file: No such file or directory"),
     (signed("load-calibration", {"path": "{files}"}), "failed",
@@ -131,7 +137,7 @@ def test_multi_frame_requests_get_one_reply(served):
     server, _, client = served
     reply = ask(client, messages.request("status"), b"more")
     assert (reply.ok, reply.code) == (False, "bad-request")
-    assert ask(client, request("calibrate-subject", {"frames": 20}, token=server.token)).result == {"frames": 20}
+    assert outcome(client, server.token, "calibrate-subject", {"frames": 20})["result"] == {"frames": 20}
 
 
 def test_only_protocol_commands_and_codes_can_be_registered():
@@ -141,7 +147,7 @@ def test_only_protocol_commands_and_codes_can_be_registered():
     with pytest.raises(ValueError, match="unknown error code"):
         CommandError("sorry", "")
     assert set(COMMANDS) == {"status", "description", "calibrate-subject", "load-subject", "load-calibration",
-                             "calibrate-wand", "record-start", "record-stop", "shutdown"}
+                             "calibrate-wand", "job", "cancel", "record-start", "record-stop", "shutdown"}
 
 
 json_values = st.recursive(st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(),
@@ -202,18 +208,78 @@ class _Spy(FakeDaemon):
     ("calibrate-wand", "seconds", 10 ** 400, "more than 0 and at most 600, got 100000000000000000000"),
     ("calibrate-wand", "warn_px", -1, "a number more than 0 and at most 1000, got -1"),
     ("calibrate-wand", "wand_mm", "0," * 600, "a string of 1 to 1000 characters"),
+    ("calibrate-wand", "job_timeout_s", 0, "a number more than 0 and at most 3600, got 0"),
+    ("load-subject", "job_timeout_s", 1e6, "a number more than 0 and at most 3600, got 1000000.0"),
+    ("calibrate-subject", "job_timeout_s", "5", "a number more than 0 and at most 3600, got str"),
+    ("job", "id", 0, "an integer from 1 to 1e+15, got 0"),
+    ("cancel", "id", 1.5, "an integer from 1 to 1e+15, got float"),
+    ("cancel", "id", 10 ** 20, "an integer from 1 to 1e+15, got 100000000000000000000"),
 ])
 def test_out_of_range_arguments_are_refused_naming_the_argument_and_its_limits_and_nothing_starts(
         cmd, name, value, limits):
     daemon = _Spy()
     with ControlServer(ControlConfig(endpoint="inproc://limits")) as server:
         attach(server, daemon)
-        args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else {name: value}
+        args = {"seconds": 5.0, name: value} if cmd == "calibrate-wand" else \
+            {"path": "/etc/hostname", name: value} if cmd == "load-subject" and name != "path" else {name: value}
         body = json.dumps({"cmd": cmd, "args": args, "token": server.token}).encode()
         reply = messages.parse_reply(server.handle(body))
     assert (reply.ok, reply.code) == (False, "bad-args")
     assert reply.message.startswith(f"{cmd}: {name}: expected ") and limits in reply.message, reply.message
-    assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None
+    assert daemon.calls == [] and daemon.recording is None and daemon.wand_args is None and not daemon.jobs.jobs()
+
+
+def test_a_job_is_answered_at_once_then_asked_for_and_its_failure_named(served, files):
+    server, daemon, client = served
+    reply = ask(client, request("load-subject", {"path": f"{files}/bad"}, token=server.token))
+    started = reply.result["job"]
+    validate("job", started)
+    assert (started["kind"], started["state"], started["result"], started["error"]) == ("load-subject", "running",
+                                                                                        None, None)
+    assert started["t_deadline_ns"] - started["t_start_ns"] == 60 * 10**9       # the fake daemon's default timeout
+    job = job_outcome(lambda c, a: ask(client, request(c, a, token=server.token)), reply)
+    assert (job["id"], job["state"]) == (started["id"], "failed") and job["t_end_ns"] >= job["t_start_ns"]
+    assert job["error"] == {"code": "failed", "message": f"{files}/bad: no such subject"}
+    job = outcome(client, server.token, "load-subject", {"path": f"{files}/bug"})
+    assert job["state"] == "failed" and job["error"] == {"code": "internal",
+                                                         "message": "internal error: RuntimeError: a bug"}
+    listed = ask(client, request("status", token=server.token)).result["jobs"]
+    assert [j["id"] for j in listed][-2:] == [started["id"], job["id"]] and listed[-1] == job
+
+
+def test_cancel_releases_a_running_job_once_and_a_job_that_is_over_or_unknown_is_a_clear_error(served):
+    server, daemon, client = served
+    running = ask(client, request("calibrate-subject", {"frames": 1500}, token=server.token)).result["job"]
+    assert ask(client, request("job", {"id": running["id"]}, token=server.token)).result["job"]["state"] == "running"
+    assert running in ask(client, request("status", token=server.token)).result["jobs"]
+    cancelled = ask(client, request("cancel", {"id": running["id"]}, token=server.token)).result["job"]
+    validate("job", cancelled)
+    assert (cancelled["state"], cancelled["error"]["code"]) == ("cancelled", "cancelled")
+    assert daemon.released.count(running["id"]) == 1
+    again = ask(client, request("cancel", {"id": running["id"]}, token=server.token))
+    assert (again.ok, again.code) == (False, "failed") and again.message == \
+        f"cancel: job {running['id']} (calibrate-subject) is over: cancelled (cancelled)", again.message
+    done = outcome(client, server.token, "load-calibration", {"path": "/etc/hostname"})
+    reply = ask(client, request("cancel", {"id": done["id"]}, token=server.token))
+    assert (reply.ok, reply.code) == (False, "failed") and "(load-calibration) is over: done" in reply.message
+    assert done["id"] not in daemon.released
+    unknown = done["id"] + 100
+    for cmd in ("cancel", "job"):
+        reply = ask(client, request(cmd, {"id": unknown}, token=server.token))
+        assert (reply.ok, reply.code) == (False, "failed") and reply.message == \
+            f"{cmd}: no job {unknown}: the last one started is job {done['id']}", reply.message
+
+
+def test_a_job_past_its_timeout_is_failed_with_timeout_and_released(served):
+    server, daemon, client = served
+    reply = ask(client, request("calibrate-subject", {"frames": 1200, "job_timeout_s": 0.2}, token=server.token))
+    job = job_outcome(lambda c, a: ask(client, request(c, a, token=server.token)), reply)
+    assert job["state"] == "failed" and job["error"] == {
+        "code": "timeout", "message": "calibrate-subject: not over within its timeout of 0.2 s"}
+    assert job["t_deadline_ns"] - job["t_start_ns"] == 200_000_000 and job["t_end_ns"] >= job["t_deadline_ns"]
+    assert daemon.released.count(job["id"]) == 1
+    reply = ask(client, request("cancel", {"id": job["id"]}, token=server.token))
+    assert not reply.ok and "is over: failed (timeout)" in reply.message
 
 
 def test_the_spec_gives_the_limits_of_every_argument():
@@ -392,7 +458,7 @@ def test_act_commands_need_the_token_and_read_commands_do_not(tmp_path):
         attach(server, daemon)
         assert server.token_file == where and server.token != other.token and len(server.token) >= 43
         acts = [c for c in COMMANDS.values() if c.act]
-        assert {c.name for c in COMMANDS.values() if not c.act} == {"status", "description"}
+        assert {c.name for c in COMMANDS.values() if not c.act} == {"status", "description", "job"}
         for command in acts:
             args = {"seconds": 5.0} if command.name == "calibrate-wand" else {"path": str(tmp_path)} \
                 if command.required else {}
@@ -409,6 +475,8 @@ def test_act_commands_need_the_token_and_read_commands_do_not(tmp_path):
         for cmd in ("status", "description"):                          # no token, or any: answered
             assert messages.parse_reply(server.handle(messages.request(cmd))).ok
             assert messages.parse_reply(server.handle(messages.request(cmd, token="nonsense"))).ok
+        reply = messages.parse_reply(server.handle(messages.request("job", {"id": 1})))
+        assert (reply.ok, reply.code) == (False, "failed") and "no job 1" in reply.message     # answered, not refused
         assert messages.parse_reply(server.handle(request("shutdown", token=server.token))).ok
         assert daemon.stopping.is_set() and server.unauthorized == 5 * len(acts)
 
