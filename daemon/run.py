@@ -61,8 +61,9 @@ cameras and renders the requests waiting for it together (two, each with half th
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
     """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
     inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
-    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in the walk, unless ``model.subject`` names a
-    subject file to identify it by; the wand scene has no subject);
+    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in the walk, and written to ``model.subject`` when
+    it is set, unless ``model.subject`` is set without ``pipeline.calibrate_subject``: then it names the subject
+    file to identify the subject by; the wand scene has no subject);
     without a scenario file (``capture.sim``), the default world with buffer pools, render processes and a walk
     slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and ``sim-trigger://``
     resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use), whose render workers run under
@@ -86,8 +87,8 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
         base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
         trigger=trigger, rate_hz=rate_hz, calibration=None)
     static_frames = max(10, round(SIM_STATIC_S * rate_hz))
-    pipeline = dataclasses.replace(base.pipeline, calibrate_subject=spec.scene == "walk" and not base.model.subject,
-                                   static_frames=static_frames)
+    calibrate = spec.scene == "walk" and (base.pipeline.calibrate_subject or not base.model.subject)
+    pipeline = dataclasses.replace(base.pipeline, calibrate_subject=calibrate, static_frames=static_frames)
     sync = dataclasses.replace(base.sync, mode="hardware", deadline_ms=max(base.sync.deadline_ms, SIM_DEADLINE_MS))
     return dataclasses.replace(base, capture=capture, pipeline=pipeline, sync=sync), world
 
