@@ -38,7 +38,7 @@ if TYPE_CHECKING:                                   # the stages' types: a clien
     from .model.pose import Kinematics
     from .reconstruct.correspond import Markers3D
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
@@ -184,27 +184,39 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     }, finite=("segments", "joint_angles_deg"))]
 
 
+CONFIDENCE_DECIMALS = 3
+"""A segment's confidence goes out rounded to this many decimals."""
+
+
 def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int) -> list[bytes]:
     """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``,
-    ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), and ``markers``, the
-    frame's :class:`~mocapd.daemon.reconstruct.correspond.Markers3D`). Each marker carries its residual (the mean
-    distance from the point to its rays, mm), the cameras whose rays made it, and flags: ``occluded`` (not seen),
-    ``predicted`` (found from the tracker's prediction), ``reidentified`` (labelled again after one or more
-    frames unseen)."""
+    ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), ``markers``, the
+    frame's :class:`~mocapd.daemon.reconstruct.correspond.Markers3D`, ``source`` (M,), and ``segments`` with their
+    ``confidence`` (S,)). Each marker carries its residual (the mean distance from the point to its rays, mm), the
+    cameras whose rays made it, flags: ``occluded`` (not seen), ``predicted`` (found from the tracker's
+    prediction), ``reidentified`` (labelled again after one or more frames unseen), and how its label was obtained
+    (``source``, :data:`~mocapd.daemon.identify.tracking.SOURCES`; None when not seen); each segment its
+    confidence."""
     xyz, residual, seen_by = _points(labelled.markers)
     predicted = (labelled.markers.predicted >= 0).tolist()
     out = []
-    for name, i, again in zip(labelled.names, labelled.point.tolist(), labelled.reidentified.tolist()):
+    for name, i, again, source in zip(labelled.names, labelled.point.tolist(), labelled.reidentified.tolist(),
+                                      labelled.source.tolist()):
         if i < 0:
-            out.append({"name": name, "xyz_mm": None, "residual_mm": None, "cameras": [], "flags": ["occluded"]})
+            out.append({"name": name, "xyz_mm": None, "residual_mm": None, "cameras": [], "flags": ["occluded"],
+                        "source": None})
             continue
         flags = (["predicted"] if predicted[i] else []) + (["reidentified"] if again else [])
-        out.append({"name": name, "xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i], "flags": flags})
+        out.append({"name": name, "xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i], "flags": flags,
+                    "source": source})
     unlabelled = [{"xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i]}
                   for i in np.asarray(labelled.unlabelled, dtype=int).tolist()]
+    confidence = np.round(labelled.confidence, CONFIDENCE_DECIMALS).tolist()
     return [MARKERS, _dump({"frame": frame_set.frame, "trigger_index": frame_set.index,
                             "t_trigger_ns": frame_set.t_trigger_ns, "t_publish_ns": t_publish_ns,
-                            "labelled": out, "unlabelled": unlabelled}, finite=("labelled", "unlabelled"))]
+                            "labelled": out, "unlabelled": unlabelled,
+                            "confidence": dict(zip(labelled.segments, confidence))},
+                           finite=("labelled", "unlabelled"))]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,6 +244,36 @@ class Status:
     """The trigger board's counters (``board.stats``), when there is one."""
     calibration: CalibrationProgress | None = None
     """The latest live calibration's progress or outcome (None when none has run since the daemon started)."""
+    identification: IdentificationStatus | None = None
+    """The subject's identification (None before the processing stage has answered)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentificationStatus:
+    """How the subject is identified (the processing stage's; counted since its labels were last set up: a static
+    capture, a subject loaded): whether its labels are held now (``identified``: identified, and a segment of it
+    tracked in the last frame set), how they were obtained at first (``source``: ``static``, ``subject`` or
+    ``template``; None before), the identifications from nothing (``acquisitions``), those of them after the subject
+    had been identified (``reacquisitions``: after a loss), lost segments found again while others were tracked
+    (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), and the
+    tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``)."""
+    identified: bool = False
+    source: str | None = None
+    acquisitions: int = 0
+    reacquisitions: int = 0
+    segments_reacquired: int = 0
+    in_doubt: tuple[str, ...] = ()
+    swaps_detected: int = 0
+    swaps_corrected: int = 0
+    swaps_dropped: int = 0
+
+
+def identification_body(i: IdentificationStatus) -> dict[str, Any]:
+    """The ``status``'s ``identification``."""
+    return {"identified": i.identified, "source": i.source, "acquisitions": i.acquisitions,
+            "reacquisitions": i.reacquisitions, "segments_reacquired": i.segments_reacquired,
+            "in_doubt": list(i.in_doubt),
+            "swaps": {"detected": i.swaps_detected, "corrected": i.swaps_corrected, "dropped": i.swaps_dropped}}
 
 
 def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
@@ -248,6 +290,7 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
         "trigger": None if s.trigger is None else dataclasses.asdict(s.trigger),
         "calibration": None if s.calibration is None else calibration_body(s.calibration),
+        "identification": None if s.identification is None else identification_body(s.identification),
     }
 
 

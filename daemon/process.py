@@ -114,6 +114,16 @@ class Processor:
         self.pipeline, self.model, self.labelled = pipeline, self._model(subject), True
         return subject
 
+    def identification(self) -> messages.IdentificationStatus:
+        """How the subject is identified (``status``'s ``identification``), since the pipeline was last made
+        (:meth:`start`, :meth:`replace`)."""
+        p = self.pipeline
+        swaps = p.tracker.swaps
+        doubt = p.last_identification.in_doubt if p.last_identification is not None else ()
+        return messages.IdentificationStatus(p.held, p.source, p.acquisitions, p.reacquisitions,
+                                             p.segments_reacquired + p.tracker.reacquired, doubt, swaps.detected,
+                                             swaps.corrected, swaps.dropped)
+
     def unlabelled(self) -> tuple[str, ...]:
         """The markers without a label in the last frame set."""
         return tuple(n for n, age in zip(self.markerset.names, self.pipeline.tracker.age) if age > 0)

@@ -93,7 +93,8 @@ class ProcessWorker:
     :class:`~mocapd.daemon.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO at
     ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
     :attr:`subject`, :attr:`labelled` and :attr:`static_missing` mirror the worker's, :attr:`published` its
-    publisher's counters as of the last answer. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
+    publisher's counters and :attr:`identification` its processor's (:meth:`Processor.identification`, None before
+    the first answer) as of the last answer. :attr:`endpoint` is the PUB socket's. :attr:`cpu_us` is the worker's
     CPU time spent on the calls so far (µs). A binding that fails is the ConfigError of
     :func:`~mocapd.daemon.sockets.bind`. :meth:`close` stops the worker (and closes the socket).
 
@@ -124,6 +125,8 @@ class ProcessWorker:
         self._captures = 0
         self.cpu_us = 0
         self.published = Published()
+        self.identification: messages.IdentificationStatus | None = None
+        self.labelled = False
         self._reader: threading.Thread | None = None
         try:
             end = socket.socket(fileno=self._link.fileno())
@@ -145,7 +148,6 @@ class ProcessWorker:
             self.close()
             raise
         self.subject = subject
-        self.labelled = False
         self.static_missing: tuple[str, ...] = ()
         """The markers the last static labelling did not find."""
 
@@ -232,11 +234,14 @@ class ProcessWorker:
                     raise
                 except Exception as e:              # read whole, but did not unpickle: that request failed
                     answer = (False, RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"), 0,
-                              tuple(dataclasses.astuple(self.published)))
+                              tuple(dataclasses.astuple(self.published)), self.identification)
                 size = self._sent.popleft()
                 self._answered_bytes += size
                 self.cpu_us += answer[2]
                 self.published = Published(*answer[3])
+                if answer[4] is not None:
+                    self.identification = answer[4]
+                    self.labelled = self.labelled or answer[4].acquisitions > 0     # identified in its own posture
                 (self._answers if size else self._replies).put(answer)
         except Exception as e:
             lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
@@ -364,8 +369,8 @@ REQUESTS = frozenset({"messages", "capture_static", "replace", "publish", "descr
 def _serve(link) -> None:
     """The worker: a Processor and a Publisher of what the first message gives (the Processor's arguments, the
     publisher's settings, the priority and the daemon's log level), answering ``(request, args)`` with ``(ok, value,
-    cpu_us, (sent, dropped))`` until told to stop (None) or the link closes; between requests, the description is
-    re-sent when due."""
+    cpu_us, (sent, dropped), identification)`` until told to stop (None) or the link closes; between requests, the
+    description is re-sent when due."""
     args, kwargs, publish, priority, level = link.recv()
     logs.configure(level)
     realtime.use(priority, who=NAME)                # before the publisher's socket starts libzmq's threads
@@ -398,7 +403,8 @@ def _answer(link, served: _Worker, name: str, args: tuple) -> None:
     except Exception as e:                          # the daemon counts it and goes on; it may not unpickle, so text
         reply = (False, RuntimeError(f"{type(e).__name__}: {e}"))
     publisher = served.publisher
-    link.send((*reply, (time.thread_time_ns() - started_ns) // 1000, (publisher.sent, publisher.dropped)))
+    link.send((*reply, (time.thread_time_ns() - started_ns) // 1000, (publisher.sent, publisher.dropped),
+               served.processor.identification()))
 
 
 if __name__ == "__main__":

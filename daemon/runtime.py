@@ -713,7 +713,8 @@ class Runtime:
             mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
             frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
             lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
-            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress)
+            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress,
+            identification=self.processor.identification)
 
     def _dropped_sets(self) -> int:
         return self._counts["frame_sets"] + self._counts["errors"]

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from mocapd.daemon import messages
 from mocapd.daemon.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.errors import CalibrationError, SessionError
-from mocapd.daemon.identify.tracking import LabelledMarkers
+from mocapd.daemon.identify.tracking import LabelledMarkers, sources
 from mocapd.daemon.model import rigid
 from mocapd.daemon.model.markerset import load_markerset
 from mocapd.daemon.model.pose import Kinematics, SegmentFit
@@ -73,8 +73,9 @@ def kinematics(*, untracked: str = "l_foot", seed: int = 0) -> tuple[Kinematics,
 
 
 def labelled_markers() -> LabelledMarkers:
-    """An identifier output: 3 points, the first two labelled (the second found from a prediction), the third
-    unlabelled; every other marker unseen."""
+    """An identifier output: 3 points, the first two labelled (the first identified from the subject's geometry in
+    this frame, the second tracked and found from a prediction), the third unlabelled; every other marker unseen;
+    two segments, the second untracked."""
     names = MARKERSET.names
     m3 = Markers3D(CAMERAS, np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]]),
                    np.array([[0, 3, -1], [1, -1, 2], [-1, 0, 1]]), np.array([2, 2, 2]), np.array([0.1, 0.2, 0.3]),
@@ -85,7 +86,10 @@ def labelled_markers() -> LabelledMarkers:
     reid[1] = True
     positions = np.full((len(names), 3), np.nan)
     positions[:2] = m3.points_mm[:2]
-    return LabelledMarkers(names, positions, point, reid, np.array([2]), m3)
+    source = sources(point)
+    source[0] = "subject"
+    return LabelledMarkers(names, positions, point, reid, np.array([2]), m3, source, ("pelvis", "r_thigh"),
+                           np.array([0.97654, 0.0]))
 
 
 def calibration_progress(phase: str = "capturing", *, run: int = 1) -> messages.CalibrationProgress:

@@ -88,7 +88,8 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     subject walks in from ``walk_in_mm`` behind the middle of the volume (0: walks on the spot from ``start_s``,
     mid-stride), and in ``blackout_s`` (from, to; s after the start) every camera sees nothing. The figures of
     docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and
-    the labels of the frames after that (blackout and frames before identification left out)."""
+    the labels of the frames after that (blackout and frames before identification left out); per frame the
+    sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
     path, medial = SETS[key]
     extra = {} if medial is None else {"remove_after_static": medial}
     static = support.Session(markerset=path, **extra)
@@ -102,6 +103,7 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     origin_mm, angle_deg = [], []
     score = support.LabelScore()
     wrong_before = 0
+    sources = []
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
         dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
         if dark:
@@ -109,6 +111,7 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
                                         marker_of=tuple(np.zeros(0, int) for _ in frame.marker_of),
                                         visible=np.zeros_like(frame.visible))
         result = pipeline.process(frame.centroids)
+        sources.append((k, set(result.source[result.point >= 0].tolist())))
         if in_view is None and (frame.visible.sum(axis=0) >= 3)[worn].mean() >= IN_VIEW:
             in_view = k
         one = support.LabelScore()
@@ -134,12 +137,18 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
                     turn = fit.pose.R[0] @ truth[name].R[0].T
                     angle_deg.append(float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1)))))
     return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
-            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions,
+            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "sources": sources,
+            "pipeline": pipeline,
             "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
 
 def walk_in(key: str) -> dict:
     return scenario(key)
+
+
+def whole(figures: dict, source: str) -> list[int]:
+    """The frames whose every label has ``source``."""
+    return [k for k, given in figures["sources"] if given == {source}]
 
 
 @pytest.mark.parametrize("key", sorted(SETS))
@@ -151,6 +160,9 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
     assert figures["wrong_before"] == 0 and score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.line()
     assert figures["pose_error"][0] <= 2.0 and figures["pose_error"][1] <= 1.0, figures["pose_error"]
+    subject = [k for k, given in figures["sources"] if "subject" in given]     # the labels say how they came
+    assert whole(figures, "subject") == subject and len(subject) == 1 and subject[0] <= figures["first"]
+    assert figures["pipeline"].source == "subject" and figures["pipeline"].reacquisitions == 0
 
 
 def test_a_trial_that_starts_mid_stride_is_labelled_at_once():
@@ -166,6 +178,10 @@ def test_after_a_second_with_every_camera_blocked_the_labels_come_back_within_a_
     assert figures["again"] is not None and figures["again"] - figures["back"] <= 0.25 * support.RATE_HZ, figures
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
     assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
+    assert len(whole(figures, "subject")) == 1 and whole(figures, "subject")[0] < figures["back"]
+    again = [k for k in whole(figures, "reacquired") if k >= figures["back"]]      # the whole subject, once
+    assert len(again) == 1 and again[0] <= figures["again"], figures["sources"][figures["back"]:]
+    assert figures["pipeline"].reacquisitions == 1 and figures["pipeline"].source == "subject"
 
 
 def test_a_processor_with_a_subject_labels_without_a_static_capture():

@@ -57,6 +57,13 @@ def test_the_sim_daemon_streams_poses_that_match_the_ground_truth(tmp_path, ctx)
         assert p["t_trigger_ns"] <= p["t_complete_ns"] <= p["t_publish_ns"]
     assert status.ok and all(s["dropped"] == 0 for s in status.result["stages"].values()), status
     assert got[b"description"] and got[b"status"] and len(got[b"markers"]) >= len(poses)
+    identification = status.result["identification"]                  # the static capture's labels, tracked since
+    assert identification["identified"] and identification["source"] == "static", identification
+    swaps = identification["swaps"]
+    assert swaps["detected"] == swaps["corrected"] + swaps["dropped"]
+    sources = [{m["source"] for m in markers["labelled"]} - {None} for markers in got[b"markers"]]
+    first = next(k for k, s in enumerate(sources) if s)
+    assert sources[first] == {"static"} and {"static"} not in sources[first + 1:]
     assert tracked > 0.99
     assert np.sqrt(np.mean(angle ** 2)) <= 0.5
     assert np.sqrt(np.mean(origin ** 2)) <= 2.0

@@ -36,11 +36,12 @@ def every_message() -> list[list[bytes]]:
             messages.status(status(), t_publish_ns=10**12),
             messages.description(messages.Description(MARKERSET, CAMERAS)),
             messages.status(status(calibration=calibration_progress("done")), t_publish_ns=10**12),
+            messages.status(status(identification=identification()), t_publish_ns=10**12),
             *(messages.calibration(calibration_progress(phase), t_publish_ns=10**12)
               for phase in ("capturing", "solving", "done", "failed"))]
 
 
-@pytest.mark.parametrize("index", range(9))
+@pytest.mark.parametrize("index", range(10))
 def test_every_message_fits_its_schema_and_parses_back(index):
     frames = every_message()[index]
     topic, message = messages.parse(frames)
@@ -73,14 +74,16 @@ def test_pose_carries_timing_counters_and_the_segments_in_the_documented_convent
     assert m["joint_angles_deg"]["l_ankle"] == [10.0, -2.5, None]
 
 
-def test_markers_carry_residuals_cameras_flags_and_the_unlabelled():
+def test_markers_carry_residuals_cameras_flags_sources_confidence_and_the_unlabelled():
     _, m = messages.parse(messages.markers(frame_set(), labelled_markers(), t_publish_ns=1))
     first, second, third = m["labelled"][:3]
     assert first == {"name": MARKERSET.names[0], "xyz_mm": [1.0, 2.0, 3.0], "residual_mm": 0.5,
-                     "cameras": ["cam0", "cam1"], "flags": []}
+                     "cameras": ["cam0", "cam1"], "flags": [], "source": "subject"}
     assert second["cameras"] == ["cam0", "cam2"] and second["flags"] == ["predicted", "reidentified"]
+    assert second["source"] == "tracked"
     assert third == {"name": MARKERSET.names[2], "xyz_mm": None, "residual_mm": None, "cameras": [],
-                     "flags": ["occluded"]}
+                     "flags": ["occluded"], "source": None}
+    assert m["confidence"] == {"pelvis": 0.977, "r_thigh": 0.0}
     assert len(m["labelled"]) == len(MARKERSET.names)
     assert m["unlabelled"] == [{"xyz_mm": [7.0, 8.0, 9.0], "residual_mm": 0.7, "cameras": ["cam1", "cam2"]}]
 
@@ -95,6 +98,21 @@ def test_status_and_description():
     parents = {seg["name"]: seg["parent"] for seg in d["segments"]}
     assert parents["pelvis"] is None and parents["r_shank"] == "r_thigh" and parents["l_foot"] == "l_shank"
     assert d["markers"] == list(MARKERSET.names) and d["cameras"] == list(CAMERAS)
+
+
+def identification() -> messages.IdentificationStatus:
+    """A subject identified from its geometry twice (once after a loss), a segment found again, a marker in doubt,
+    three swaps (two corrected)."""
+    return messages.IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1)
+
+
+def test_status_says_how_the_subject_is_identified():
+    _, s = messages.parse(messages.status(status(identification=identification()), t_publish_ns=9))
+    assert s["identification"] == {"identified": True, "source": "subject", "acquisitions": 2, "reacquisitions": 1,
+                                   "segments_reacquired": 1, "in_doubt": ["R.Thigh Front"],
+                                   "swaps": {"detected": 3, "corrected": 2, "dropped": 1}}
+    _, s = messages.parse(messages.status(status(), t_publish_ns=9))
+    assert s["identification"] is None
 
 
 def test_calibration_progress_carries_coverage_time_left_and_the_outcome():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mocapd.daemon import cli, config, messages
-from mocapd.daemon.identify.tracking import LabelledMarkers
+from mocapd.daemon.identify.tracking import LabelledMarkers, sources
 from mocapd.daemon.model.markerset import MarkerDef, MarkerSet, load_markerset, loads_markerset
 from mocapd.daemon.model.subject import calibrate, dumps_subject, loads_subject
 from mocapd.daemon.reconstruct.correspond import Markers3D
@@ -142,7 +142,8 @@ def test_a_recording_exports_the_names(make, tmp_path):
         pose, _ = published(fs, seed=k)
         m3 = Markers3D(("cam0",), frame, np.zeros((n, 1), int), np.full(n, 2), np.full(n, 0.1), np.full(n, 0.5),
                        np.full(n, -1))
-        labelled = LabelledMarkers(ms.names, frame, np.arange(n), np.zeros(n, bool), np.arange(0), m3)
+        labelled = LabelledMarkers(ms.names, frame, np.arange(n), np.zeros(n, bool), np.arange(0), m3,
+                                   sources(np.arange(n)))
         w.write_frame_set(fs, [pose, messages.markers(fs, labelled, t_publish_ns=fs.t_complete_ns)])
     w.close()
     for suffix in (".trc", ".c3d"):

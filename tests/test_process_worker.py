@@ -59,6 +59,7 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     sub = probed(ctx, remote.endpoint, remote.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     try:
         assert remote.subject is None and not remote.labelled
+        assert remote.identification == messages.IdentificationStatus()          # (the endpoint's answer)
         run = remote.capture_static(10, calibrate=True, retry=False)
         for fs in sets[:10]:
             assert remote.submit(fs, counters, mode="live", recording=False)
@@ -70,13 +71,16 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
         subject, missing = outcomes[9].labelled
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
         assert remote.subject is subject and remote.labelled and remote.static_missing == missing == ()
+        assert remote.identification.source == "static" and remote.identification.acquisitions == 0
         for _ in sets[:10]:                                                     # not labelled yet: no pose
             assert sub.poll(5000) and sub.recv_multipart()[0] == b"markers"
         for fs in sets[10:]:                                                   # all sent before any is collected
             assert remote.submit(fs, counters, mode="live", recording=True)
+        sources = []
         for fs in sets[10:]:
             processed = remote.collect()
             got = processed.messages
+            sources.append({m["source"] for m in json.loads(got[1][1])["labelled"]} - {None})
             want = list(messages_of(local.process(fs), counters, mode="live", recording=True))
             assert fs.t_complete_ns < processed.t_published_ns <= time.monotonic_ns()
             assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
@@ -85,6 +89,10 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
                 a, b = json.loads(a[1]), json.loads(b[1])
                 a.pop("t_publish_ns"), b.pop("t_publish_ns")
                 assert a == b
+        assert sources[0] == {"static"} and sources[1] == {"tracked"}           # new in the first set after it
+        identification = remote.identification
+        assert identification.identified and identification.source == "static"
+        assert identification == local.identification()
         assert remote.cpu_us > 0
         assert remote.published.dropped == 0 and remote.published.sent >= 4
     finally:

@@ -14,7 +14,7 @@ import pytest
 
 from message_support import MARKERSET
 from mocapd.daemon import cli, messages
-from mocapd.daemon.identify.tracking import LabelledMarkers
+from mocapd.daemon.identify.tracking import LabelledMarkers, sources
 from mocapd.daemon.reconstruct.correspond import Markers3D
 from mocapd.daemon.record.export import AXIS_MM, csv_columns, read_results
 from mocapd.daemon.record.session import SessionReader, SessionWriter
@@ -47,7 +47,7 @@ def _labelled(positions_mm: np.ndarray, unlabelled_mm: np.ndarray) -> LabelledMa
     m3 = Markers3D(("cam0",), points, np.zeros((n, 1), int), np.full(n, 2), np.full(n, 0.1), np.full(n, 0.5),
                    np.full(n, -1))
     return LabelledMarkers(MARKERSET.names, positions_mm, point, np.zeros(len(seen), bool),
-                           np.arange(seen.sum(), n), m3)
+                           np.arange(seen.sum(), n), m3, sources(point))
 
 
 def _record(path, positions_mm: np.ndarray, unlabelled_mm: np.ndarray = np.empty((0, 3))):

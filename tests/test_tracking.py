@@ -4,15 +4,20 @@ identification targets of issue 6 per real trial are the slow tests at the end."
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import numpy as np
 import pytest
 import reconstruct_support as support
 
 from mocapd.daemon.identify import tracking
 from mocapd.daemon.identify.geometry import GroupFit, match_rigid, rigid_matches
-from mocapd.daemon.identify.tracking import Tracker
+from mocapd.daemon.identify.tracking import SwapCounts, Tracker
+from mocapd.daemon.model.pose import SegmentModel
 from mocapd.daemon.model.subject import calibrate
 from mocapd.daemon.reconstruct.correspond import Markers3D
+from mocapd.sim.world import SimSpec, SimWorld
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +122,7 @@ def test_lost_segments_are_searched_for_a_few_at_a_time_in_turn(walk, monkeypatc
                                           "LTH4", "LGTR", "RASIS", "LASIS", "RPSIS", "LPSIS", "RIC", "LIC")]
     searches: list[int] = []
     monkeypatch.setattr(tracking, "rigid_matches", lambda *a: searches.append(frame) or rigid_matches(*a))
+    monkeypatch.setattr(tracking, "SWAP_SEGMENTS", 0)             # the swap check's searches are not counted here
     found = {}
     for frame in range(53):
         positions = walking[frame].copy()
@@ -249,3 +255,138 @@ def test_identification_targets_per_trial(trial):
     assert labels.wrong == 0, labels.swaps[:5]
     assert labels.labelled_rate >= 0.995
     assert labels.late == 0
+
+
+CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
+CAST_MEDIAL = ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L")
+
+
+@pytest.fixture(scope="module")
+def cast_walk():
+    """The simulated subject wearing the CAST-style set (OpenSim-style names, rhombic thigh plates; the medial
+    markers off after the static trial): its subject calibrated standing, then 1.2 s of walking at 100 Hz."""
+    world = SimWorld(SimSpec(markerset=str(CAST), remove_after_static=CAST_MEDIAL))
+    ms = world.markerset
+    worn = ~np.isin(ms.names, CAST_MEDIAL)
+    standing = np.stack([world.markers_at(t) for t in np.linspace(0.0, 1.9, 20)])
+    times = 2.0 + np.arange(120) / 100
+    walking = np.stack([np.where(worn[:, None], world.markers_at(t), np.nan) for t in times])
+    return world, calibrate(ms, standing), standing, times, walking
+
+
+class FaultyTracker(Tracker):
+    """A tracker whose assignment is made wrong in one frame, as a swap would make it: :attr:`fault`, when set, is
+    given the assignment's labels (M,) to change in place, then cleared."""
+
+    fault = None
+
+    def _assign(self, markers):
+        point = super()._assign(markers)
+        if self.fault is not None:
+            self.fault(point)
+            self.fault = None
+        return point
+
+
+def track_with_faults(cast_walk, faults: dict, stray_mm: float) -> tuple[list, SwapCounts]:
+    """Track the CAST walk (Calc.L hidden in frame 90) with ``faults`` {frame: (fault (``FaultyTracker.fault``), how
+    it ends)} and a stray reflection ``stray_mm`` in front of R.Shank.Front in frame 70 and of Calc.L in frame 90
+    (each frame's points shuffled and given their noise alike whatever the faults and strays). After each frame
+    it checks that every label is right; that the swap counters changed as ``faults`` says (how it ends:
+    "corrected" or "dropped"; a fault of None: the strays alone make the swap), and not in the other frames; that
+    only a correction's labels are ``corrected``; and that every marker seen is labelled unless a label was dropped.
+    Returns per frame the segment poses' errors against the truth ((S,) mm, (S,) degrees), and the counters."""
+    world, subject, standing, times, walking = cast_walk
+    ms = world.markerset
+    t = FaultyTracker(ms, subject)
+    t.start(standing[-1])
+    model = SegmentModel(ms, subject)
+    errors = []
+    for frame, positions in enumerate(walking):
+        rng = np.random.default_rng((7, frame))
+        positions = positions.copy()
+        positions[ms.index("Calc.L")] = np.nan if frame == 90 else positions[ms.index("Calc.L")]
+        near = {70: "R.Shank.Front", 90: "Calc.L"}.get(frame)
+        extra = np.zeros((0, 3)) if near is None else \
+            world.markers_at(times[frame])[[ms.index(near)]] + [0.0, stray_mm, 0.0]
+        markers, who = points(positions, rng, extra)
+        before = dataclasses.replace(t.swaps)
+        fault, outcome = faults.get(frame, (None, None))
+        t.fault = None if fault is None else functools.partial(fault, ms, who)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        counted = dataclasses.astuple(t.swaps)
+        counted = tuple(a - b for a, b in zip(counted, dataclasses.astuple(before)))
+        assert counted == ((0, 0, 0) if outcome is None else (1, outcome == "corrected", outcome == "dropped")), frame
+        if outcome != "dropped":
+            assert labelled.sum() == np.isfinite(positions[:, 0]).sum(), frame
+        assert (result.source == "corrected").any() == (outcome == "corrected"), frame
+        truth = ms.build(world.markers_at(times[frame])[None])
+        fits = model.process(result.positions_mm[None]).segments
+        errors.append((np.array([np.linalg.norm(fit.pose.O[0] - truth[name].O[0]) for name, fit in fits.items()]),
+                       np.array([np.degrees(np.arccos(np.clip((np.trace(fit.pose.R[0] @ truth[name].R[0].T) - 1) / 2,
+                                                              -1, 1))) for name, fit in fits.items()])))
+    return errors, t.swaps
+
+
+def exchanged(a: str, b: str):
+    """A fault: labels ``a`` and ``b`` exchange their points."""
+    def fault(ms, who, point):
+        point[[ms.index(a), ms.index(b)]] = point[[ms.index(b), ms.index(a)]]
+    return fault
+
+
+def onto_stray(name: str):
+    """A fault: label ``name`` takes the frame's stray point."""
+    def fault(ms, who, point):
+        point[ms.index(name)] = np.flatnonzero(who < 0)[0]
+    return fault
+
+
+def test_a_swap_that_appears_is_detected_corrected_or_dropped_and_counted(cast_walk):
+    # In one frame each: two thigh-plate labels exchanged (a rhombus with the epicondyle in its plane of symmetry:
+    # the exchange is its mirror image, which only the rigid fit tells, by 9 mm), a thigh and a shank label
+    # exchanged across the knee, and a shank label moved onto a stray reflection 40 mm from its marker (beyond its
+    # gate: only a fault puts it there); and with no fault, a stray 40 mm from the hidden heel (its skin moves, and
+    # its gate is wide), which the heel's label takes. The first three are corrected in that frame, the heel's label
+    # dropped; every label stays right, and every segment's pose as far from the truth as without the faults and
+    # strays (within 0.01 mm and 0.01°; the heel's segment untracked in both). Without them (the strays 2 m away)
+    # nothing is counted.
+    clean, counts = track_with_faults(cast_walk, {}, 2000.0)
+    assert counts == SwapCounts()
+    assert np.nanmedian([e[0] for e in clean]) <= 2.0 and np.nanmedian([e[1] for e in clean]) <= 1.0
+    faults = {30: (exchanged("R.Thigh.Front", "R.Thigh.Rear"), "corrected"),
+              50: (exchanged("L.Thigh.Lower", "L.Shank.Upper"), "corrected"),
+              70: (onto_stray("R.Shank.Front"), "corrected"),
+              90: (None, "dropped")}
+    faulty, counts = track_with_faults(cast_walk, faults, 40.0)
+    assert counts == SwapCounts(detected=4, corrected=3, dropped=1)
+    for (mm, deg), (clean_mm, clean_deg) in zip(faulty, clean):
+        finite = np.isfinite(clean_mm)
+        np.testing.assert_array_equal(np.isfinite(mm), finite)
+        assert (mm[finite] <= clean_mm[finite] + 0.01).all() and (deg[finite] <= clean_deg[finite] + 0.01).all()
+
+
+def test_each_segments_confidence_is_the_share_of_its_tracking_markers_labelled_times_its_fit(cast_walk):
+    world, subject, standing, times, walking = cast_walk
+    ms = world.markerset
+    t = Tracker(ms, subject)
+    t.start(standing[-1])
+    rng = np.random.default_rng(3)
+    plate = list(subject.segments["r_thigh"].tracking)
+    shank = list(subject.segments["l_shank"].markers_mm)
+    for frame, positions in enumerate(walking[:40]):
+        positions = positions.copy()
+        if frame >= 30:
+            positions[ms.index(plate[0])] = np.nan                  # one of the thigh's tracking markers hidden
+            positions[[ms.index(m) for m in shank]] = np.nan        # the whole shank hidden
+        result = t.process(points(positions, rng)[0])
+        confidence = dict(zip(result.segments, result.confidence))
+        assert result.segments == tuple(subject.segments) and all(0.0 <= c <= 1.0 for c in confidence.values())
+        if frame == 29:
+            seen = confidence
+    f = (len(plate) - 1) / len(plate)
+    assert min(seen.values()) > 0.8, seen                           # every marker seen, fitting within 2 mm
+    assert confidence["l_shank"] == 0.0 and 0.6 * f < confidence["r_thigh"] <= f
+    assert abs(confidence["pelvis"] - seen["pelvis"]) < 0.2

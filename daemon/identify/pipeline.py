@@ -7,6 +7,7 @@ prediction resolves what two cameras alone cannot (:mod:`mocapd.daemon.reconstru
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 
@@ -19,7 +20,7 @@ from ..model.subject import Subject, calibrate
 from ..reconstruct.correspond import Reconstructor
 from .acquire import Identification, SubjectIdentifier
 from .labelling import StaticLabeller, StaticLabels
-from .tracking import LabelledMarkers, Tracker
+from .tracking import LabelledMarkers, Tracker, sources
 
 log = logging.getLogger(__name__)
 
@@ -58,19 +59,37 @@ class MarkerPipeline:
         """... and the labelled markers (F, M, 3) mm of its frames."""
         self.identifier = None if subject is None else SubjectIdentifier(markerset, subject)
         self.acquisitions = 0
-        """How many times the subject was identified from nothing (:attr:`identifier`)."""
+        """How many times the subject was identified from nothing (:attr:`identifier`) ..."""
+        self.reacquisitions = 0
+        """... of them after it had been identified (after a loss) ..."""
+        self.segments_reacquired = 0
+        """... and how many times a segment lost while others were tracked was identified again."""
+        self.source: str | None = None
+        """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`) or ``subject`` (from the
+        subject's geometry); None before."""
         self.last_identification: Identification | None = None
         self._since_try = 0
+        self._new_source: str | None = None
+        """The source of the labels the next frame set carries over from outside it (``static``)."""
 
     @property
     def identified(self) -> bool:
         """Whether there are labels to track: the static pose labelled, or the subject identified."""
         return self.static_labels is not None or self.acquisitions > 0
 
+    @property
+    def held(self) -> bool:
+        """Whether the subject's labels are held now: identified (:attr:`identified`), and with a subject, a segment
+        of it tracked in the last frame set."""
+        return self.identified and (self.subject is None or bool(self.tracker.tracked.any()))
+
     def process(self, centroids: Sequence) -> LabelledMarkers:
         tracker = self.tracker
         markers = self.reconstructor.process(centroids, tracker.prediction, tracker.prediction_gate_mm)
         labelled = tracker.process(markers)
+        if self._new_source is not None:
+            labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
+            self._new_source = None
         if self.identifier is None or len(markers) < 3:
             return labelled
         tracked = tracker.tracked
@@ -111,11 +130,15 @@ class MarkerPipeline:
         point = np.where(take, found.point, labelled.point)
         positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
         self.tracker.adopt(np.where(take[:, None], positions, np.nan))
-        log.debug("segments %s identified again (%d markers)", ", ".join(lost), take.sum())
+        found_again = [s for s in lost if s in found.segments and take[[self.markerset.index(m) for m in
+                                                                         self.subject.segments[s].markers_mm]].any()]
+        self.segments_reacquired += len(found_again)
+        log.debug("segments %s identified again (%d markers)", ", ".join(found_again), take.sum())
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
-        return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
-                               labelled.markers)
+        return dataclasses.replace(labelled, positions_mm=positions, point=point,
+                                   reidentified=labelled.reidentified | take, unlabelled=np.flatnonzero(free),
+                                   confidence=self.tracker.confidence(positions)).with_source("reacquired", take)
 
     def _identify(self, labelled: LabelledMarkers) -> LabelledMarkers:
         """Identify the frame's points from nothing; take the result when it finds :data:`MIN_SEGMENTS` segments
@@ -128,14 +151,18 @@ class MarkerPipeline:
             return labelled
         positions = found.positions(points)
         self.tracker.restart(positions)
+        again = self.identified
         self.acquisitions += 1
+        self.reacquisitions += again
+        self.source = "subject"
         log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
                  (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
                  f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
         free = np.ones(len(points), bool)
         free[found.point[found.point >= 0]] = False
         return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
-                               labelled.markers)
+                               labelled.markers, sources(found.point, "reacquired" if again else "subject"),
+                               labelled.segments, self.tracker.confidence(positions))
 
     def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
         """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
@@ -176,3 +203,4 @@ class MarkerPipeline:
         last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
                                                              np.arange(positions.shape[1])], np.nan)
         self.tracker.start(last, self.subject)
+        self.source = self._new_source = "static"

@@ -13,10 +13,22 @@ Each frame:
    gate; the other labels take points by a global optimal matching of squared distances
    (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate, leaving alone the points
    that an unlabelled trajectory's prediction found.
-3. **Rigid check**: the segments are fitted to their assigned markers (:func:`mocapd.daemon.model.rigid.fit`, all
-   segments in one batched call); a marker that moved more than ``rigid_mm`` from its place by the fit (and its
-   last deviation) is released, the worst first, while its segment keeps three markers.
-4. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
+3. **Swap check** (:meth:`Tracker._check_swaps`): the segments are fitted to their assigned markers
+   (:func:`mocapd.daemon.model.rigid.fit`, all segments in one batched call), and each segment's labelled markers are
+   checked against its rigid geometry (the subject's, with each marker's last deviation): each marker's distance
+   from its place by the fit, and every distance between two of its markers. A segment off in either by more than
+   :data:`QUESTION_FRACTION` of ``rigid_mm`` is in question (:data:`SWAP_SEGMENTS` of them at most in a frame):
+   every way its labelled markers fit within ``rigid_mm`` among the points they hold and those within their gates
+   (:func:`.geometry.rigid_matches`, other segments' points included) is found. When the best way gives a label
+   another point, or leaves out one that is more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`):
+   it is corrected (the labels moved to the best way's points, a label of another segment on one of them released)
+   when the best way beats every other by ``DOUBT_SIGMAS``² in units of its own RMS error (at least
+   ``NOISE_FLOOR_MM``), as a lost cluster must to be found again, and places every label in question; otherwise
+   those labels and those the near ways give other points are dropped, and not given a point again in that
+   frame.
+4. **Rigid check**: a marker that moved more than ``rigid_mm`` from its place by the fit (and its last deviation) is
+   released, the worst first, while its segment keeps three markers.
+5. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
    pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
    segment with no pose this frame is searched for among the free points near where it was last, together with
    those of its markers still labelled (:func:`.geometry.rigid_matches` on the inter-marker distances of its
@@ -24,13 +36,16 @@ Each frame:
    way only (a symmetric cluster that fits its points either way, with no held marker to tell, waits), and
    its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
    frame it reappears.
-5. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
+6. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
    gate grown, is not evidence enough for a label.
-6. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
+7. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
    too), and published as unlabelled, never forced onto a label.
 
-Without a subject (the static trial, before it is calibrated) steps 3 to 5 are skipped: predictions come from
+Without a subject (the static trial, before it is calibrated) steps 3 to 6 are skipped: predictions come from
 each marker's own motion.
+
+Each frame's labels say how each was obtained (``source``, one of :data:`SOURCES`), and each segment how far its
+labels are to be trusted (``confidence``, :meth:`Tracker._confidence`).
 """
 
 from __future__ import annotations
@@ -76,6 +91,36 @@ by ``DOUBT_SIGMAS``² in units of its markers' spread (their running RMS deviati
 ``NOISE_FLOOR_MM``): the sum of squared errors of the other way exceeds the best's by that much."""
 SPREAD_RATE = 0.05
 """Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
+QUESTION_FRACTION = 0.5
+"""A segment is in question (checked for a swap) when a marker is more than this fraction of ``rigid_mm`` from its
+place by the fit, or two markers' distance is off by as much. Less than the rigid check's ``rigid_mm``: a cluster
+whose two markers are exchanged may fit its points almost as well as their mirror image (the CAST thigh plate, its
+front and rear markers exchanged, with the epicondyle in its plane of symmetry: 9 mm at most), and a segment in
+question whose labels fit best costs only the search."""
+SWAP_SEGMENTS = 3
+"""At most this many segments in question are checked for a swap in a frame (each search costs about as much as a
+lost segment's); the others' markers off their geometry are released by the rigid check, as a swap dropped is."""
+
+SOURCES = ("tracked", "static", "subject", "template", "reacquired", "corrected")
+"""How a label was obtained (``LabelledMarkers.source``; the ``markers`` message's ``source``): ``tracked`` from the
+frame before (re-identified by its segment's pose after frames unseen included); in this frame by the standing-pose
+labeller (``static``), by the identification from the subject's geometry (``subject``: the subject's first), from
+the marker set's template (``template``), again after its subject or segment was lost (``reacquired``: an
+identification after the first, a lost segment's, a lost cluster found again), or by the swap check
+(``corrected``)."""
+
+
+_SOURCE_DTYPE = f"U{max(map(len, SOURCES))}"
+
+
+@dataclasses.dataclass
+class SwapCounts:
+    """The swap check's counters since the tracker was made: segments whose labels were found swapped
+    (``detected``: the best way its markers fit the points gives a label another point, or leaves out one that is
+    off), then ``corrected`` or their doubtful labels ``dropped``; ``detected = corrected + dropped``."""
+    detected: int = 0
+    corrected: int = 0
+    dropped: int = 0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -83,7 +128,9 @@ class LabelledMarkers:
     """The labelled markers of one frame set. ``names`` (M,) the marker set's markers; ``positions_mm`` (M, 3), NaN
     where a marker is not seen; ``point`` (M,) each marker's point in ``markers`` (−1: not seen); ``reidentified``
     (M,) markers labelled in this frame after one or more frames unseen; ``unlabelled`` (U,) the points that have
-    no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals."""
+    no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals; ``source`` (M,) str how
+    each label was obtained (one of :data:`SOURCES`; "" where not labelled); ``confidence`` (S,) per segment of
+    ``segments`` (the subject's; none without one), in [0, 1] (:meth:`Tracker._confidence`)."""
 
     names: tuple[str, ...]
     positions_mm: np.ndarray
@@ -91,6 +138,21 @@ class LabelledMarkers:
     reidentified: np.ndarray
     unlabelled: np.ndarray
     markers: Markers3D
+    source: np.ndarray
+    segments: tuple[str, ...] = ()
+    confidence: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    def with_source(self, source: str, where: np.ndarray) -> LabelledMarkers:
+        """These labels, the source of those labelled ``where`` (M,) bool set to ``source``."""
+        return dataclasses.replace(self, source=np.where(where & (self.point >= 0), source, self.source))
+
+
+def sources(point: np.ndarray, source: str = "tracked") -> np.ndarray:
+    """(M,) str: ``source`` for each marker labelled in ``point`` (M,), "" for the others (room for any of
+    :data:`SOURCES`)."""
+    out = np.full(len(point), "", dtype=_SOURCE_DTYPE)
+    out[point >= 0] = source
+    return out
 
 
 class Tracker:
@@ -115,6 +177,9 @@ class Tracker:
         self._prediction_gate_mm = np.zeros(0)
         self._stale = False
         """Whether a frame has been processed since the last :meth:`predict`."""
+        self.swaps = SwapCounts()
+        self.reacquired = 0
+        """Lost segments found again by their clusters (:meth:`_reacquire`) since the tracker was made."""
         self._segments: list[str] = []
         if subject is not None:
             self._use(subject)
@@ -137,6 +202,14 @@ class Tracker:
         starts = np.cumsum([0] + [len(r) for r in rows])
         self._fitter = GroupFit([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])], reference)
         self._reference = reference
+        a, b = np.triu_indices(len(reference), 1)
+        same = self._row_segment[a] == self._row_segment[b]
+        self._pairs = (a[same], b[same])
+        """Every two rows of one segment."""
+        self._segment_rows = (self._row_segment[None] == np.arange(len(rows))[:, None]).astype(float)
+        """(S, R) 1 where a row is the segment's: sums over each segment's rows are one product."""
+        self._segment_tracking = self._segment_rows * self._tracking_row
+        self._tracking_rows = np.maximum(self._segment_tracking.sum(axis=1), 1)
         # Which rows place each marker, best first: its owner segment's row, then the other segments carrying it.
         rank = np.array([0 if owner.get(names[m]) == self._segments[s] else 1
                          for s, m in zip(self._row_segment, self._row_marker)])
@@ -212,6 +285,11 @@ class Tracker:
             self._remember_origins()
         self._stale = True
 
+    def confidence(self, positions_mm: np.ndarray) -> np.ndarray:
+        """(S,) each segment's confidence (:meth:`_confidence`) with the markers at ``positions_mm`` (M, 3) (NaN:
+        not labelled): for labels found outside :meth:`process` (an identification)."""
+        return self._confidence(*self._fit(positions_mm)) if self._segments else np.zeros(0)
+
     @property
     def segments(self) -> tuple[str, ...]:
         """The subject's segments, in the order of :attr:`tracked`."""
@@ -285,17 +363,24 @@ class Tracker:
             self.predict()
         X = markers.points_mm
         point = self._assign(markers)
+        source = np.full(len(point), "tracked", dtype=_SOURCE_DTYPE)
+        confidence = np.zeros(0)
         if self._segments:
-            pose, departure = self._check_rigid(point, X)
+            pose, departure = self._fit(_at(X, point))
+            doubt = np.zeros(len(point), bool)
+            pose, departure = self._check_swaps(point, X, pose, departure, source, doubt)
+            pose, departure = self._check_rigid(point, X, pose, departure)
             free = _free(point, len(X))
             if free.any():
-                taken = self._reidentify(point, X, pose, free)
-                found = self._reacquire(point, X, pose, free)
+                taken = self._reidentify(point, X, pose, free, doubt)
+                found = self._reacquire(point, X, pose, free, doubt)
                 if taken.any() or found.any():
                     pose, departure = self._fit(_at(X, point))
-                if found.any() and self._reidentify(point, X, pose, free).any():    # placed by the new poses
+                if found.any() and self._reidentify(point, X, pose, free, doubt).any():   # placed by the new poses
                     pose, departure = self._fit(_at(X, point))
+                source[found] = "reacquired"
             self._release_unconfirmed(point, pose)
+            confidence = self._confidence(pose, departure)
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
@@ -305,7 +390,9 @@ class Tracker:
         self._update(measured)
         self._follow(X[unlabelled])
         self._stale = True
-        return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers)
+        source[point < 0] = ""
+        return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers, source, self.segments,
+                               confidence)
 
     def _assign(self, markers: Markers3D) -> np.ndarray:
         """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
@@ -331,11 +418,87 @@ class Tracker:
         pose, _ = self._fitter.fit(rows)
         return pose, rows - self._fitter.place(pose)
 
-    def _check_rigid(self, point: np.ndarray, X: np.ndarray) -> tuple[Pose, np.ndarray]:
-        """Fit the segments; release from ``point`` (in place), segment by segment and the worst first, markers
-        that moved more than ``rigid_mm`` from their place by their segment's fit (and their last deviation from
-        it), while the segment keeps three; fit again after a release. Returns the fit (:meth:`_fit`)."""
-        pose, departure = self._fit(_at(X, point))
+    def _check_swaps(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray, source: np.ndarray,
+                     doubt: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
+        X (N, 3): ``point`` corrected or its doubtful labels dropped (in place), the labels corrected marked in
+        ``source`` (M,) and those dropped in ``doubt`` (M,) bool; the fit again when anything changed."""
+        tol = QUESTION_FRACTION * self.settings.rigid_mm
+        off = departure - self._deviation
+        error = np.sqrt(np.einsum("ri,ri->r", off, off))                        # (R,) NaN: unmeasured or no pose
+        if not np.any(error > tol / 2):             # two markers' distance is off by at most the sum of their errors
+            return pose, departure
+        rows = departure + self._fitter.place(pose)
+        expected = rows - off                                   # each row's place by the fit, and its last deviation
+        a, b = self._pairs
+        stretch = np.abs(np.sqrt(np.einsum("pi,pi->p", rows[a] - rows[b], rows[a] - rows[b]))
+                         - np.sqrt(np.einsum("pi,pi->p", expected[a] - expected[b], expected[a] - expected[b])))
+        bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
+        if not len(bad):
+            return pose, departure
+        changed = False
+        for s in np.unique(bad)[:SWAP_SEGMENTS]:
+            changed |= self._resolve_swap(int(s), point, X, error, source, doubt)
+        return self._fit(_at(X, point)) if changed else (pose, departure)
+
+    def _resolve_swap(self, s: int, point: np.ndarray, X: np.ndarray, error: np.ndarray, source: np.ndarray,
+                      doubt: np.ndarray) -> bool:
+        """Check segment ``s``'s labels (in question) against every way its markers fit among the points its labels
+        hold and those within its markers' gates, and correct them or drop the doubtful ones (:meth:`_check_swaps`;
+        ``error`` (R,) mm each row's distance from its place by the fit and its last deviation); whether ``point``
+        changed. A label the best way leaves out is wrong when the rigid check would release it (``error`` beyond
+        ``rigid_mm``): a 3-marker way holds a marker whose skin moves to less than the fit of all does."""
+        rows = np.flatnonzero(self._row_segment == s)
+        rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
+        if len(rows) < 3:
+            return False
+        members = self._row_marker[rows]
+        held = point[members]
+        predicted, gate = self._predicted[members], self._gate[members]
+        with np.errstate(invalid="ignore"):
+            reach = np.nanmin(np.linalg.norm(X[None] - predicted[:, None], axis=2) - gate[:, None], axis=0) \
+                if np.isfinite(gate).any() else np.full(len(X), np.inf)
+        near = np.flatnonzero(reach <= 0)
+        near = near[np.argsort(reach[near], kind="stable")]
+        candidates = np.concatenate([held[held >= 0], near[~np.isin(near, held)]])[:REACQUIRE_POINTS]
+        reference = self._reference[rows]
+        if _posed(self._pose)[s]:                                   # with their last deviations, in the segment
+            reference = reference + (self._deviation[rows] @ self._pose.R[s].T)
+        ways = rigid_matches(reference, X[candidates], self.settings.rigid_mm)
+        if not ways:
+            return False                                            # nothing fits: left to the rigid check
+        way = [np.where(found >= 0, candidates[np.maximum(found, 0)], -1) for found, _ in ways]
+        sse = [(found >= 0).sum() * rms ** 2 for found, rms in ways]
+        best = way[0]
+        moved = (best >= 0) & (best != held)                        # labels the best way gives another point
+        far = (best < 0) & (error[rows] > self.settings.rigid_mm)
+        differs = moved | far
+        if not differs.any():
+            return False                                            # its labels fit: an outlier, for the rigid check
+        self.swaps.detected += 1
+        noise2 = max(ways[0][1], NOISE_FLOOR_MM) ** 2                # the best way's own RMS error
+        near_ways = [w for w, e in zip(way[1:], sse[1:]) if e - sse[0] < DOUBT_SIGMAS ** 2 * noise2]
+        if not near_ways and not far.any():
+            point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
+            point[members[moved]] = best[moved]
+            source[members[moved]] = "corrected"
+            self.swaps.corrected += 1
+            log.debug("segment %s: labels swapped, corrected: %s", self._segments[s],
+                      ", ".join(self.names[m] for m in members[moved]))
+            return True
+        unsure = differs | np.any([(w >= 0) & (w != held) for w in near_ways], axis=0) if near_ways else differs
+        point[members[unsure]] = -1
+        doubt[members[unsure]] = True
+        self.swaps.dropped += 1
+        log.debug("segment %s: labels swapped, dropped: %s", self._segments[s],
+                  ", ".join(self.names[m] for m in members[unsure]))
+        return True
+
+    def _check_rigid(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray
+                     ) -> tuple[Pose, np.ndarray]:
+        """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
+        worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
+        last deviation from it), while the segment keeps three; fit again after a release. Returns the fit."""
         for _ in range(2):
             off = departure - self._deviation
             error = np.sqrt(np.einsum("ri,ri->r", off, off))
@@ -361,12 +524,13 @@ class Tracker:
         unconfirmed = (point >= 0) & (self.age > 0) & self._on_segment & ~posed.any(axis=1)
         point[unconfirmed] = -1
 
-    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
-        """Give the unassigned markers of tracked segments the ``free`` points (N,) within ``rigid_mm`` (plus twice
-        the spread of their deviation) of their place (``point`` and ``free`` updated); returns (M,) the markers so
-        labelled."""
+    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+                    ) -> np.ndarray:
+        """Give the unassigned markers of tracked segments, but those in ``doubt`` (M,), the ``free`` points (N,)
+        within ``rigid_mm`` (plus twice the spread of their deviation) of their place (``point`` and ``free``
+        updated); returns (M,) the markers so labelled."""
         expected, spread = self._placed(pose)
-        missing = (point < 0) & np.isfinite(expected).all(axis=1)
+        missing = (point < 0) & ~doubt & np.isfinite(expected).all(axis=1)
         gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
         found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
         taken = found >= 0
@@ -374,11 +538,12 @@ class Tracker:
         free[found[taken]] = False
         return taken
 
-    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray) -> np.ndarray:
+    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+                   ) -> np.ndarray:
         """Find segments that have no pose (:data:`REACQUIRE_SEGMENTS` of them at most, in turn) among the ``free``
         points (N,) near their last place, by their tracking clusters, together with those of the clusters' markers
-        still labelled, which keep their points (``point`` and ``free`` updated); returns (M,) the markers labelled
-        so."""
+        still labelled, which keep their points (``point`` and ``free`` updated), and label their markers but those
+        in ``doubt`` (M,); returns (M,) the markers labelled so."""
         taken = np.zeros(len(point), bool)
         if not free.any():
             return taken
@@ -410,11 +575,24 @@ class Tracker:
             noise2 = max(float(self._spread[rows].max()), NOISE_FLOOR_MM) ** 2
             if any(np.any(w != found) and sse - best < DOUBT_SIGMAS ** 2 * noise2 for w, sse in ways[1:]):
                 continue            # a cluster that fits about as well another way (symmetric): left unlabelled
-            new = ~held & (found >= held.sum())                               # only free points, to lost markers
+            new = ~held & (found >= held.sum()) & ~doubt[members]             # only free points, to lost markers
             point[members[new]] = candidates[found[new]]
             taken[members[new]] = True
             free[candidates[found[new]]] = False
+            self.reacquired += 1
         return taken
+
+    def _confidence(self, pose: Pose, departure: np.ndarray) -> np.ndarray:
+        """(S,) each segment's confidence in [0, 1]: the fraction of its tracking markers labelled, times
+        ``max(0, 1 − rms / rigid_mm)``, rms the RMS distance (mm) of its labelled markers from their places by its
+        rigid fit and their last deviations (``departure`` (R, 3) mm, :meth:`_fit`; the rigid check's measure); 0
+        without a pose."""
+        off = departure - self._deviation
+        square = np.einsum("ri,ri->r", off, off)
+        seen = (square == square).astype(float)                                # not NaN
+        rms = np.sqrt(self._segment_rows @ np.where(seen > 0, square, 0.0) / np.maximum(self._segment_rows @ seen, 1))
+        fit = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
+        return np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
 
     def _learn(self, departure: np.ndarray) -> None:
         """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread."""
