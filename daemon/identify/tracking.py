@@ -57,6 +57,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..config import TrackingConfig
+from ..model import rigid
 from ..model.markerset import MarkerSet
 from ..model.rigid import Pose
 from ..model.subject import Subject
@@ -98,8 +99,9 @@ whose two markers are exchanged may fit its points almost as well as their mirro
 front and rear markers exchanged, with the epicondyle in its plane of symmetry: 9 mm at most), and a segment in
 question whose labels fit best costs only the search."""
 SWAP_SEGMENTS = 3
-"""At most this many segments in question are checked for a swap in a frame (each search costs about as much as a
-lost segment's); the others' markers off their geometry are released by the rigid check, as a swap dropped is."""
+"""At most this many segments in question are checked for a swap in a frame, those whose markers are the furthest
+off first (each search costs about as much as a lost segment's); the others' markers off their geometry by more
+than ``rigid_mm`` are released by the rigid check."""
 
 SOURCES = ("tracked", "static", "subject", "template", "reacquired", "corrected")
 """How a label was obtained (``LabelledMarkers.source``; the ``markers`` message's ``source``): ``tracked`` from the
@@ -436,8 +438,11 @@ class Tracker:
         bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
         if not len(bad):
             return pose, departure
+        worst = np.zeros(len(self._segments))
+        np.maximum.at(worst, self._row_segment, np.nan_to_num(error))
+        bad = np.unique(bad)
         changed = False
-        for s in np.unique(bad)[:SWAP_SEGMENTS]:
+        for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:         # the worst first
             changed |= self._resolve_swap(int(s), point, X, error, source, doubt)
         return self._fit(_at(X, point)) if changed else (pose, departure)
 
@@ -447,7 +452,9 @@ class Tracker:
         hold and those within its markers' gates, and correct them or drop the doubtful ones (:meth:`_check_swaps`;
         ``error`` (R,) mm each row's distance from its place by the fit and its last deviation); whether ``point``
         changed. A label the best way leaves out is wrong when the rigid check would release it (``error`` beyond
-        ``rigid_mm``): a 3-marker way holds a marker whose skin moves to less than the fit of all does."""
+        ``rigid_mm``) and the re-identification not take it back (its point beyond ``rigid_mm`` plus twice its
+        spread from its place by the best way): a way of three markers holds a marker whose skin moves to less than
+        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation."""
         rows = np.flatnonzero(self._row_segment == s)
         rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
         if len(rows) < 3:
@@ -472,6 +479,10 @@ class Tracker:
         best = way[0]
         moved = (best >= 0) & (best != held)                        # labels the best way gives another point
         far = (best < 0) & (error[rows] > self.settings.rigid_mm)
+        if far.any():                                               # ... or leaves out, beyond re-identification
+            pose, _ = rigid.fit(reference, np.where((best >= 0)[:, None], X[np.maximum(best, 0)], np.nan)[None])
+            away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
+            far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
         differs = moved | far
         if not differs.any():
             return False                                            # its labels fit: an outlier, for the rigid check
