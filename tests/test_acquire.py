@@ -98,7 +98,8 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     frames before identification left out); ``crossed``: the labels of the frames from identification on while an
     occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a marker took to be labelled after
     it was visible again; ``on_strays``: labels given to a point within 10 mm of a stray marker, and
-    ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D point for."""
+    ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D point for; per frame
+    the sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
     path, medial = SETS[key]
     extra = {} if medial is None else {"remove_after_static": medial}
     static = support.Session(markerset=path, **extra)
@@ -114,6 +115,7 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     score, crossed = support.LabelScore(), support.LabelScore()
     crossings = [o.window_s for o in occluders]
     wrong_before = on_strays = stray_points = 0
+    sources = []
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
         dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
         if dark:
@@ -126,6 +128,7 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
             labelled = result.point[result.point >= 0]
             on_strays += int((near[labelled] >= 0).sum())
             stray_points += len(np.unique(near[near >= 0]))
+        sources.append((k, set(result.source[result.point >= 0].tolist())))
         if in_view is None and (frame.visible.sum(axis=0) >= 3)[worn].mean() >= IN_VIEW:
             in_view = k
         one = support.LabelScore()
@@ -155,11 +158,18 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
             "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "crossed": crossed,
             "on_strays": on_strays, "stray_points": stray_points,
+            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "sources": sources,
+            "pipeline": pipeline,
             "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
 
 def walk_in(key: str) -> dict:
     return scenario(key)
+
+
+def whole(figures: dict, source: str) -> list[int]:
+    """The frames whose every label has ``source``."""
+    return [k for k, given in figures["sources"] if given == {source}]
 
 
 @pytest.mark.parametrize("key", sorted(SETS))
@@ -171,6 +181,9 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
     assert figures["wrong_before"] == 0 and score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.line()
     assert figures["pose_error"][0] <= 2.0 and figures["pose_error"][1] <= 1.0, figures["pose_error"]
+    subject = [k for k, given in figures["sources"] if "subject" in given]     # the labels say how they came
+    assert whole(figures, "subject") == subject and len(subject) == 1 and subject[0] <= figures["first"]
+    assert figures["pipeline"].source == "subject" and figures["pipeline"].reacquisitions == 0
 
 
 def test_a_trial_that_starts_mid_stride_is_labelled_at_once():
@@ -186,6 +199,10 @@ def test_after_a_second_with_every_camera_blocked_the_labels_come_back_within_a_
     assert figures["again"] is not None and figures["again"] - figures["back"] <= 0.25 * support.RATE_HZ, figures
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
     assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
+    assert len(whole(figures, "subject")) == 1 and whole(figures, "subject")[0] < figures["back"]
+    again = [k for k in whole(figures, "reacquired") if k >= figures["back"]]      # the whole subject, once
+    assert len(again) == 1 and again[0] <= figures["again"], figures["sources"][figures["back"]:]
+    assert figures["pipeline"].reacquisitions == 1 and figures["pipeline"].source == "subject"
 
 
 WALKER = OccluderSpec(start_s=5.0)

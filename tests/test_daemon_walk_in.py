@@ -52,6 +52,11 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
     frames = [p["frame"] for p in poses]
     assert frames == list(range(frames[0], frames[0] + len(frames))), "a frame set was dropped"
     assert status["stages"]["processing"]["dropped"] == 0 and status["stages"]["processing"]["errors"] == 0
+    identification = status["identification"]
+    assert identification["identified"] and identification["source"] == "subject", identification
+    assert identification["acquisitions"] >= 1 and status["stages"]["processing"]["labelled"] == 1
+    sources = {m["source"] for message in got[b"markers"] for m in message["labelled"]}
+    assert "subject" in sources and "static" not in sources, sources
     angle, origin = pose_errors(world, poses[first:], exposure_us=500.0)
     print(f"\nidentified at pose {first} of {len(poses)}; then {len(angle)} segment poses: orientation median "
           f"{np.median(angle):.2f} deg, origin median {np.median(origin):.2f} mm (max {angle.max():.2f} deg, "

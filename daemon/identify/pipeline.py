@@ -23,7 +23,7 @@ from ..worker import WorkerLost
 from .acquire import Identification, SubjectIdentifier
 from .background import Ask, Identifiers, InProcess
 from .labelling import StaticLabeller, StaticLabels
-from .tracking import LabelledMarkers, Tracker
+from .tracking import LabelledMarkers, Tracker, sources
 
 log = logging.getLogger(__name__)
 
@@ -64,8 +64,8 @@ class MarkerPipeline:
     goes on from there: no standing start is needed.
 
     The identification is asked of ``identifiers(markerset, subject)`` (:mod:`.background`; default:
-    :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An identifier in a worker process
-    answers some frame sets later, while these go on being tracked: the answer is then taken in the frame it was
+    :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An
+    identifier in a worker process answers some frame sets later, while these go on being tracked: the answer is then taken in the frame it was
     asked for, and the frame sets since are tracked again from there (at most :data:`MAX_BEHIND`; a later answer is
     dropped and asked again). The next question waits as many frame sets as the last answer took."""
 
@@ -83,7 +83,14 @@ class MarkerPipeline:
         self.static_positions = np.zeros((0, len(markerset.names), 3))
         """... and the labelled markers (F, M, 3) mm of its frames."""
         self.acquisitions = 0
-        """How many times the subject was identified from nothing (:attr:`identifier`)."""
+        """How many times the subject was identified from nothing (:attr:`identifier`) ..."""
+        self.reacquisitions = 0
+        """... of them after it had been identified (after a loss) ..."""
+        self.segments_reacquired = 0
+        """... and how many times a segment lost while others were tracked was identified again."""
+        self.source: str | None = None
+        """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`) or ``subject`` (from the
+        subject's geometry); None before."""
         self.last_identification: Identification | None = None
         self.late_answers = 0
         """Identifications that came more than :data:`MAX_BEHIND` frame sets after they were asked (dropped)."""
@@ -93,6 +100,8 @@ class MarkerPipeline:
         self._rest = 0
         """Frame sets to go before the next question: as many as the last answer took to come, so that a worker
         identifies at most half the time (and leaves the rest of its core to the others)."""
+        self._new_source: str | None = None
+        """The source of the labels the next frame set carries over from outside it (``static``)."""
         self._identifiers = identifiers
         self.identifiers: Identifiers | None = None
         """Who identifies the subject (:mod:`.background`), once there is one."""
@@ -116,18 +125,31 @@ class MarkerPipeline:
         """Whether there are labels to track: the static pose labelled, or the subject identified."""
         return self.static_labels is not None or self.acquisitions > 0
 
+    @property
+    def held(self) -> bool:
+        """Whether the subject's labels are held now: identified (:attr:`identified`), and with a subject, a segment
+        of it tracked in the last frame set."""
+        return self.identified and (self.subject is None or bool(self.tracker.tracked.any()))
+
     def process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
         markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
         try:
             taken = self._answered()
-        except WorkerLost as e:
-            taken = self._in_process(e)
+        except WorkerLost as e:                     # (its question is forgotten: asked again in process)
+            self._in_process(e)
+            taken = None
         if taken is not None:                       # found with the predictions of the tracker replaced
             markers = _unhinted(markers)
         labelled = self.tracker.process(markers)
         if taken is not None:
-            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | (taken & (labelled.point >= 0)))
+            where, source = taken
+            where = where & (labelled.point >= 0)
+            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(source,
+                                                                                                              where)
+        if self._new_source is not None:
+            labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
+            self._new_source = None
         if self._question is not None:
             self._question.since.append(markers)
             return labelled
@@ -175,10 +197,10 @@ class MarkerPipeline:
         self._question = question
         return labelled
 
-    def _answered(self) -> np.ndarray | None:
+    def _answered(self) -> tuple[np.ndarray, str] | None:
         """Take the answer to the question out, if it has come: in the frame it was asked for, on the tracker as it
         was then, which then tracks the frames since again and replaces :attr:`tracker`. The markers labelled by
-        the answer (M,) bool; None when none came or none was taken."""
+        the answer (M,) bool and how (their ``source``); None when none came or none was taken."""
         if self._question is None or (answer := self.identifiers.answer()) is None:
             return None
         question, self._question = self._question, None
@@ -191,13 +213,13 @@ class MarkerPipeline:
             log.debug("identification of frame %d came %d frame sets later: dropped", question.tag,
                       len(question.since))
             return None
-        taken = self._take(question, answer.found)[1]
+        _, taken, source = self._take(question, answer.found)
         if not taken.any():
             return None
         for markers in question.since:
             question.tracker.process(_unhinted(markers))
         self.tracker = question.tracker
-        return taken
+        return taken, source
 
     def _in_process(self, lost: WorkerLost) -> InProcess:
         """The identification worker has gone (``lost``): identify in this process from now on (the question out,
@@ -206,9 +228,10 @@ class MarkerPipeline:
         self.identifiers, self._question = InProcess(self.markerset, self.subject), None
         return self.identifiers
 
-    def _take(self, question: _Question, found: Identification) -> tuple[LabelledMarkers, np.ndarray]:
+    def _take(self, question: _Question, found: Identification) -> tuple[LabelledMarkers, np.ndarray, str]:
         """Take ``found`` (the answer to ``question``) into the question's tracker (as it was after that frame): the
-        frame's labels, and which markers the answer labelled (M,) bool (none when it was not taken).
+        frame's labels, which markers the answer labelled (M,) bool (none when it was not taken), and how they were
+        obtained (their ``source``).
 
         The whole subject: taken when it finds :data:`MIN_SEGMENTS` segments and more labels than the tracker had,
         and tracked on from. Lost segments: the labels of the segments the tracker had no pose for, where it left
@@ -219,17 +242,21 @@ class MarkerPipeline:
         if question.lost is None:
             self.last_identification = found
             if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
-                return labelled, none
+                return labelled, none, ""
             positions = found.positions(points)
             question.tracker.restart(positions)
+            source = "reacquired" if self.identified else "subject"
             self.acquisitions += 1
+            self.reacquisitions += source == "reacquired"
+            self.source = "subject"
             log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
                      (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
                      f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
             free = np.ones(len(points), bool)
             free[found.point[found.point >= 0]] = False
             return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
-                                   labelled.markers), found.point >= 0
+                                   labelled.markers, sources(found.point, source), labelled.segments,
+                                   question.tracker.confidence(positions)), found.point >= 0, source
         mine = np.zeros(len(found.point), bool)
         for s in question.lost:
             if s in found.segments:
@@ -239,15 +266,20 @@ class MarkerPipeline:
         take = mine & (found.point >= 0) & (labelled.point < 0)
         take[take] = ~busy[found.point[take]]
         if not take.any():
-            return labelled, none
+            return labelled, none, ""
         point = np.where(take, found.point, labelled.point)
         positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
         question.tracker.adopt(np.where(take[:, None], positions, np.nan))
-        log.debug("segments %s identified again (%d markers)", ", ".join(question.lost), take.sum())
+        found_again = [s for s in question.lost if s in found.segments and take[
+            [self.markerset.index(m) for m in self.subject.segments[s].markers_mm]].any()]
+        self.segments_reacquired += len(found_again)
+        log.debug("segments %s identified again (%d markers)", ", ".join(found_again), take.sum())
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
-        return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
-                               labelled.markers), take
+        return dataclasses.replace(labelled, positions_mm=positions, point=point,
+                                   reidentified=labelled.reidentified | take, unlabelled=np.flatnonzero(free),
+                                   confidence=question.tracker.confidence(positions)).with_source("reacquired", take), \
+            take, "reacquired"
 
     def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
         """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
@@ -288,6 +320,7 @@ class MarkerPipeline:
         last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
                                                              np.arange(positions.shape[1])], np.nan)
         self.tracker.start(last, self.subject)
+        self.source = self._new_source = "static"
 
 
 def _unhinted(markers: Markers3D) -> Markers3D:
