@@ -141,8 +141,10 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
 
 def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(control):
     endpoint, daemon = control
+    # (SIGINT as at a terminal: a test run in the background of a shell inherits it ignored, and so would mocapctl)
     waiting = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.mocapctl", "--control", endpoint,
-                                "calibrate-subject", "--frames", "1500"], stderr=subprocess.PIPE, text=True)
+                                "calibrate-subject", "--frames", "1500"], stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         first = waiting.stderr.readline()
         job_id = int(re.search(r"job (\d+) started; waiting", first).group(1))
