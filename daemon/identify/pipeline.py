@@ -23,6 +23,7 @@ from ..worker import WorkerLost
 from .acquire import Identification, SubjectIdentifier
 from .background import Ask, Identifiers, InProcess
 from .labelling import StaticLabeller, StaticLabels
+from .template import SelfCalibration
 from .tracking import LabelledMarkers, Tracker
 
 log = logging.getLogger(__name__)
@@ -67,12 +68,16 @@ class MarkerPipeline:
     :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An identifier in a worker process
     answers some frame sets later, while these go on being tracked: the answer is then taken in the frame it was
     asked for, and the frame sets since are tracked again from there (at most :data:`MAX_BEHIND`; a later answer is
-    dropped and asked again). The next question waits as many frame sets as the last answer took."""
+    dropped and asked again). The next question waits as many frame sets as the last answer took.
+
+    Without a subject, with ``template``: the subject is identified from the marker set's template, tracked, and
+    calibrated from its own walking, then identified and tracked with its own geometry (:mod:`.template`;
+    :attr:`template` holds the state)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
                  tracking: TrackingConfig = TrackingConfig(),
-                 identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess):
+                 identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess, template: bool = False):
         self.markerset = markerset
         self.reconstructor = Reconstructor(calibration, correspond)
         self.labeller = StaticLabeller(markerset, labelling)
@@ -98,6 +103,13 @@ class MarkerPipeline:
         """Who identifies the subject (:mod:`.background`), once there is one."""
         self.identifier: SubjectIdentifier | None = None
         self._use(subject)
+        self.template: SelfCalibration | None = None
+        """With ``template`` and no subject: the template identification and self-calibration, whose ``source``,
+        ``frames`` and ``waiting_for`` say where the subject's geometry comes from."""
+        if template and subject is None:
+            self.template = SelfCalibration(markerset)
+            self.tracker = Tracker(markerset, self.template.subject, tracking)
+            self.identifier, self.identifiers = self.template.identifiers.identifier, self.template.identifiers
 
     def _use(self, subject: Subject | None) -> None:
         """Identify ``subject`` from now on (the joint tree of :attr:`identifier`, the questions to
@@ -117,6 +129,12 @@ class MarkerPipeline:
         return self.static_labels is not None or self.acquisitions > 0
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
+        if self.template is None or self.subject is not None:
+            return self._process(centroids)
+        self._calibrate_self()
+        return self.template.published(self._process(centroids))    # from the template: the confirmed labels
+
+    def _process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
         markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
         try:
@@ -141,8 +159,9 @@ class MarkerPipeline:
             return labelled
         tracked = self.tracker.tracked
         self._since_try += 1
-        if tracked.sum() < LOST_FRACTION * len(tracked):
-            return self._ask(labelled, None)
+        if tracked.sum() < LOST_FRACTION * len(tracked) or (self.template is not None and self.subject is None
+                                                            and self._since_try >= RETRY_FRAMES):
+            return self._ask(labelled, None)       # (from the template: again and again, to confirm the labels)
         if not tracked.all() and self._since_try >= RETRY_FRAMES:
             return self._ask(labelled, [s for s, t in zip(self.tracker.segments, tracked) if not t])
         return labelled
@@ -159,7 +178,7 @@ class MarkerPipeline:
                 while s in self.identifier.parents:
                     s = self.identifier.parents[s]
                     chain.add(s)
-            held = [self.markerset.index(m) for s in chain for m in self.subject.segments[s].markers_mm]
+            held = [self.markerset.index(m) for s in chain for m in self.identifier.subject.segments[s].markers_mm]
             near = np.ones(len(points), bool)           # the free points, and those of the chains' markers
             near[labelled.point[labelled.point >= 0]] = False
             near[labelled.point[held][labelled.point[held] >= 0]] = True
@@ -233,7 +252,7 @@ class MarkerPipeline:
         mine = np.zeros(len(found.point), bool)
         for s in question.lost:
             if s in found.segments:
-                mine[[self.markerset.index(m) for m in self.subject.segments[s].markers_mm]] = True
+                mine[[self.markerset.index(m) for m in self.identifier.subject.segments[s].markers_mm]] = True
         busy = np.zeros(len(points), bool)
         busy[labelled.point[labelled.point >= 0]] = True
         take = mine & (found.point >= 0) & (labelled.point < 0)
@@ -248,6 +267,20 @@ class MarkerPipeline:
         free[point[point >= 0]] = False
         return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
                                labelled.markers), take
+
+    def _calibrate_self(self) -> None:
+        """Give the last frame set's labels to the self-calibration (:mod:`.template`); track with the geometry it
+        gives (the template's, grown by the markers seen so far), and once it has calibrated the subject, track and
+        identify with the subject's own, the labels kept."""
+        seen = self.tracker.age == 0
+        positions = np.where(seen[:, None], self.tracker.position, np.nan)
+        subject = self.template.add(self._frame, positions, self.acquisitions)
+        if subject is None:
+            return
+        if self.template.source == "self-calibrated":
+            self.subject, self.identifiers = subject, None
+            self._use(subject)
+        self.tracker.start(positions, subject)
 
     def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
         """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
@@ -272,6 +305,8 @@ class MarkerPipeline:
         (:func:`mocapd.daemon.model.subject.calibrate`) and track with it. CalibrationError when the pose cannot be
         labelled or the calibration fails."""
         self.subject = None
+        if self.template is not None:               # a static trial: its subject's geometry, not the template's
+            self.template = self.identifier = self.identifiers = None
         positions = self.label_static(frame_sets)
         self.subject = calibrate(self.markerset, positions, static=static)
         self._use(self.subject)
