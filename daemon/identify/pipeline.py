@@ -129,10 +129,24 @@ class MarkerPipeline:
         return self.static_labels is not None or self.acquisitions > 0
 
     def process(self, centroids: Sequence) -> LabelledMarkers:
-        if self.template is None or self.subject is not None:
+        if self.template is None or self.template.settled(self._frame):
             return self._process(centroids)
         self._calibrate_self()
-        return self.template.published(self._process(centroids))    # from the template: the confirmed labels
+        labelled = self._process(centroids)
+        if self.subject is not None:                # just calibrated: a segment the new start lost (no velocity yet)
+            lost = [s for s, t in zip(self.tracker.segments, self.tracker.tracked) if not t]
+            if not lost:                            # is found again at once, from all the points
+                return labelled
+            return self._take(_Question(self._frame, self.tracker, labelled, lost),
+                              self.identifier.process(labelled.markers.points_mm))[0]
+        checked = self.template.check(self._frame, labelled)
+        if checked is not None:                     # identified from the template again: start from it, or take
+            found, again = checked                  # the markers the tracker had not labelled
+            if again:
+                self.tracker.restart(found)
+            else:
+                self.tracker.adopt(found)
+        return self.template.published(labelled)    # from the template: the confirmed labels only
 
     def _process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
@@ -159,9 +173,8 @@ class MarkerPipeline:
             return labelled
         tracked = self.tracker.tracked
         self._since_try += 1
-        if tracked.sum() < LOST_FRACTION * len(tracked) or (self.template is not None and self.subject is None
-                                                            and self._since_try >= RETRY_FRAMES):
-            return self._ask(labelled, None)       # (from the template: again and again, to confirm the labels)
+        if tracked.sum() < LOST_FRACTION * len(tracked):
+            return self._ask(labelled, None)
         if not tracked.all() and self._since_try >= RETRY_FRAMES:
             return self._ask(labelled, [s for s, t in zip(self.tracker.segments, tracked) if not t])
         return labelled

@@ -20,17 +20,31 @@ which :class:`.acquire.SubjectIdentifier` can identify in any posture. A real su
   unit of the fit costs. A joint centre of the template (Bell's hip centre, the epicondyles' and malleoli's
   midpoints) is off by two landmarks' errors and the segment's refit: :data:`JOINT_MM`, 40 mm.
 
-The no-silent-swap rule holds as it does with a subject file: the wider tolerances make more ways fit, and a marker
-another way gives another point at nearly the same cost stays unlabelled, named in doubt (:mod:`.acquire`). The
-wider σ also makes the doubt margin (3 σ) wider in millimetres: a template identification labels fewer markers than
-a subject file's, never more wrongly.
+Three more tests keep the no-silent-swap rule with these wider tolerances, under which more wrong ways fit:
 
-**Self-calibration** (:class:`SelfCalibration`): once identified from the template, the subject is tracked (with
-the template's geometry, whose misfit the tracker's per-marker deviation absorbs), and as soon as
-:data:`WINDOW_FRAMES` frame sets since the identification have every marker the segment model needs
-(:func:`needed`: each segment's landmarks and tracking markers) labelled in most of them (:data:`SEEN_FRACTION`),
-the subject is calibrated from that window, checked for rigidity (:data:`RIGID_MM`: a label that changed hands in
-the window would break it), and tracking and identification go on with the subject's own geometry.
+- a marker another way gives another point at nearly the same cost stays unlabelled, named in doubt, as with a
+  subject file (:mod:`.acquire`; the 3 σ margin is 30 mm here);
+- two neighbouring segments' ways go together only when the child is turned by at most :data:`MAX_TURN_DEG` from
+  its standing orientation relative to the parent (:class:`TemplateIdentifier`): the joint gate (4 ×
+  :data:`JOINT_MM`) lets a foot turned heel for toe put its ankle near the shank's, no joint turns a segment half
+  round;
+- a segment keeps its labels only with :data:`SUPPORTED_MARKERS` of them left after the doubt, and its chain to
+  the root kept (:meth:`TemplateIdentifiers._supported`).
+
+**Self-calibration** (:class:`SelfCalibration`, driven by :class:`.pipeline.MarkerPipeline` with ``template``).
+Once identified from the template, the subject is tracked with the template's geometry, each marker's replaced by
+where it is seen the first time its segment has a pose (:meth:`SelfCalibration._grown`: the template's places are
+centimetres off, and the tracker's rigid check would drop every marker so far from them). The pipeline asks the
+template identification again every few frame sets; a label is published only once identifications
+:data:`CONFIRM_FRAMES` frame sets apart, in other postures, both agree with it (a wrong way fits by chance in one
+posture, not in the next), and an identification that disagrees starts its confirmation again. As soon as
+:data:`WINDOW_FRAMES` frame sets have every marker the segment model needs (:func:`needed`: each segment's landmarks
+and tracking markers) confirmed and labelled in most of them (:data:`SEEN_FRACTION`), the subject is calibrated from
+that window (:func:`mocapd.daemon.model.subject.calibrate`), checked for rigidity (:data:`RIGID_MM`), and tracking
+and identification go on with its own geometry, the labels kept.
+
+The template identification is answered in process (:class:`TemplateIdentifiers`: 20-45 ms a frame set for 34-44
+markers), and only until the subject is calibrated.
 """
 
 from __future__ import annotations
@@ -62,10 +76,14 @@ JOINT_MM = 40.0
 SUPPORTED_MARKERS = 3
 """A segment found from the template keeps its labels only with this many left after the doubt (and its chain to
 the root kept): fewer fix no pose of their own."""
+ROOT_MARKERS = 4
+"""... and the root (the pelvis) only when found with this many (some may be in doubt), or with two of its children
+(both thighs) kept: three of its markers with one thigh joined fitted a walking-in subject's knee and shank markers
+by chance, in frame after frame (the rendered CAST walk-in)."""
 MAX_TURN_DEG = 120.0
-"""Two neighbouring segments' ways go together only when the child is turned from its standing pose relative to the
-parent by at most this (knee flexion in gait reaches 70°, in a deep squat 140° about one axis... see
-:class:`TemplateIdentifier`)."""
+"""Two neighbouring segments' ways go together only when the child is turned from its standing orientation relative
+to the parent by at most this (:class:`TemplateIdentifier`): knee flexion reaches 70° in gait and 100° on stairs, a
+segment fitted heel for toe or upside down is turned 150-180°."""
 SCALES = (0.8, 1.25)
 """The template is scaled to the points within these (a 1.40-2.19 m adult)."""
 SCALE_STEP = 0.025
@@ -75,6 +93,9 @@ WINDOW_FRAMES = 50
 SEEN_FRACTION = 0.5
 """In the window, each marker the segment model needs is labelled in at least this fraction of the frame sets,
 and each segment's landmarks together in as many."""
+CHECK_FRAMES = 5
+"""While the subject is tracked from the template, every this many frame sets it is identified from the template
+again, to confirm the labels."""
 CONFIRM_FRAMES = 10
 """A label is confirmed when template identifications this many frame sets apart or more (other postures) both
 agree with the tracker's label: a wrong way of a segment fits by chance, in one posture and not the next."""
@@ -142,23 +163,19 @@ class TemplateIdentifier(SubjectIdentifier):
 
 class TemplateIdentifiers:
     """The template's identification, in process (:class:`.background.Identifiers`): each :class:`Ask` answered at
-    once by a :class:`.acquire.SubjectIdentifier` of the template scaled to its points, with the template's
-    tolerances. :attr:`identifier` is the template's at scale 1 (its joint tree and markers are every scale's)."""
+    once by the :class:`TemplateIdentifier` of the template scaled to its points (:func:`scale_of`), its segments
+    kept as :meth:`_supported` says. :attr:`identifier` is the one at scale 1 (its joint tree and markers are every
+    scale's)."""
 
     def __init__(self, markerset: MarkerSet):
         self.markerset = markerset
-        self.identifier = self._scaled(1.0)
+        self.identifier = TemplateIdentifier(markerset)
         self.template_mm = atlas.template(markerset)[0]
         self._identifiers = {1.0: self.identifier}
         self._answer: Answer | None = None
         self.busy = False
         self.scale = 1.0
-        """The scale of the last identification ..."""
-        self.last: tuple[object, np.ndarray] | None = None
-        """... its question's tag and the labelled markers (M, 3) mm (NaN: not labelled)."""
-
-    def _scaled(self, scale: float) -> TemplateIdentifier:
-        return TemplateIdentifier(self.markerset, scale)
+        """The scale of the last identification."""
 
     def ask(self, question: Ask) -> None:
         if self.busy:
@@ -166,22 +183,27 @@ class TemplateIdentifiers:
         start = time.perf_counter()
         self.scale = scale_of(question.points_mm, self.template_mm)
         if self.scale not in self._identifiers:
-            self._identifiers[self.scale] = self._scaled(self.scale)
+            self._identifiers[self.scale] = TemplateIdentifier(self.markerset, self.scale)
         found = self._supported(self._identifiers[self.scale].process(question.points_mm))
-        self.last = question.tag, found.positions(question.points_mm)
         self._answer, self.busy = Answer(question.tag, found, time.perf_counter() - start), True
 
     def _supported(self, found: Identification) -> Identification:
         """``found`` with only the segments that keep :data:`SUPPORTED_MARKERS` labels after the doubt, each with
-        its chain to the root: with the template's tolerances a segment's way fits wrongly more often, and a
-        segment whose ways disagree on most of its markers is one whose remaining labels are luck."""
+        its chain to the root, and the root only when found with :data:`ROOT_MARKERS` markers (in doubt or not) or
+        with two of its children kept: with the template's tolerances a segment's way fits wrongly more often."""
         names, parents = self.markerset.names, self.identifier.parents
         members = {s: [names.index(m) for m in self.identifier.subject.segments[s].markers_mm]
                    for s in self.identifier.segments}
+        labelled = {s: int((found.point[members[s]] >= 0).sum()) for s in members}
+        fits = {s: s in found.segments and labelled[s] >= SUPPORTED_MARKERS for s in members}
         kept: list[str] = []
         for s in self.identifier.segments:                       # parents before children
-            if s in found.segments and (found.point[members[s]] >= 0).sum() >= SUPPORTED_MARKERS \
-                    and (s not in parents or parents[s] in kept):
+            if s in parents:
+                ok = fits[s] and parents[s] in kept
+            else:
+                placed = labelled[s] + sum(names[m] in found.in_doubt for m in members[s])
+                ok = fits[s] and (placed >= ROOT_MARKERS or sum(fits[c] for c, p in parents.items() if p == s) >= 2)
+            if ok:
                 kept.append(s)
         keep = np.zeros(len(names), bool)
         for s in kept:
@@ -221,6 +243,7 @@ class SelfCalibration:
         """(segment, marker) whose place in :attr:`subject` was seen, not the template's."""
         self._window: list[np.ndarray] = []
         self._first = 0
+        self._acquisition = 0
         self._agreed = np.full((len(markerset.names), 2), -1)
         """Per marker, the first and last frame set in which a template identification agreed with its label."""
 
@@ -232,7 +255,9 @@ class SelfCalibration:
         if self.source != "template" or acquisition == 0:
             return None
         positions = np.array(positions_mm, dtype=float)
-        self._confirm(frame, positions)
+        if acquisition != self._acquisition:      # identified from nothing again: other labels, none confirmed
+            self._acquisition, self._window = acquisition, []
+            self._agreed[:] = -1
         if not self._window:
             self._first = frame
         self._window.append(positions)
@@ -260,6 +285,11 @@ class SelfCalibration:
         log.info("subject calibrated from frames %d-%d of the walk, template identification", self._first, frame)
         return subject
 
+    def settled(self, frame: int) -> bool:
+        """Whether frame set ``frame`` is :data:`CHECK_FRAMES` or more past the window calibrated from (until
+        then, the pipeline looks at once for a segment lost when the tracker started on the subject's geometry)."""
+        return self.frames is not None and frame >= self.frames[1] + CHECK_FRAMES
+
     @property
     def confirmed(self) -> np.ndarray:
         """(M,) bool: the markers whose labels template identifications :data:`CONFIRM_FRAMES` apart agreed with."""
@@ -275,25 +305,38 @@ class SelfCalibration:
         return LabelledMarkers(labelled.names, np.where(ok[:, None], labelled.positions_mm, np.nan), point,
                                labelled.reidentified & ok, np.flatnonzero(free), labelled.markers)
 
-    def _confirm(self, frame: int, positions: np.ndarray) -> None:
-        """Compare the labels ``positions`` (M, 3) mm of frame set ``frame`` with the template identification of
-        that frame, if one was made: the markers it labels on the same point agree; a marker it puts on another
-        point, or whose point it gives another marker, disagrees: its confirmation starts again, and the window."""
-        if self.identifiers.last is None or self.identifiers.last[0] != frame:
-            return
-        found = self.identifiers.last[1]
-        both = np.isfinite(found).all(axis=1) & np.isfinite(positions).all(axis=1)
-        same = both & (np.linalg.norm(found - positions, axis=1) < 1e-6)
-        gap = np.linalg.norm(found[:, None] - positions[None], axis=2)          # (M, M) identification vs tracker
-        taken = (gap < 1e-6) & ~np.eye(len(found), dtype=bool)                  # another marker's point
-        differs = (both & ~same) | taken.any(axis=1) | taken.any(axis=0)
+    def check(self, frame: int, labelled: LabelledMarkers) -> tuple[np.ndarray, bool] | None:
+        """Every :data:`CHECK_FRAMES` frame sets, identify frame set ``frame`` from the template again and compare
+        with the tracker's ``labelled``: the markers it labels on the same point agree; a marker it puts on another
+        point, or whose point it gives another marker, disagrees: its confirmation starts again, its place in
+        :attr:`subject` is learnt again, and so is the window. Returns None, or the identification's labelled
+        markers (M, 3) mm and whether the tracker starts again from them (it disagrees: the tracker's geometry is
+        partly the template's, the identification checks the whole chain) or only takes those it had not labelled,
+        on points it left free (NaN elsewhere)."""
+        if self.source != "template" or self._acquisition == 0 or frame % CHECK_FRAMES:
+            return None
+        points = labelled.markers.points_mm
+        self.identifiers.ask(Ask(frame, points))
+        found = self.identifiers.answer().found
+        ours, theirs = labelled.point, found.point
+        same = (ours >= 0) & (ours == theirs)
+        taken = np.zeros(len(points) + 1, int)              # the tracker's marker on each point, +1 (0: none)
+        taken[ours[ours >= 0]] = np.flatnonzero(ours >= 0) + 1
+        other = np.where(theirs >= 0, taken[np.maximum(theirs, 0)] - 1, -1)          # (M,) the tracker's marker there
+        differs = ((ours >= 0) & (theirs >= 0) & ~same) | ((other >= 0) & (other != np.arange(len(ours))))
+        differs[other[(other >= 0) & (other != np.arange(len(ours)))]] = True
         self._agreed[same & (self._agreed[:, 0] < 0), 0] = frame
         self._agreed[same, 1] = frame
         if differs.any():
+            names = [n for n, d in zip(self.markerset.names, differs) if d]
             self._agreed[differs] = -1
             self._window = []
+            self._seen = {(s, m) for s, m in self._seen if m not in names}
             log.info("template identification of frame %d disagrees with the labels of %s: not confirmed", frame,
-                     ", ".join(n for n, d in zip(self.markerset.names, differs) if d))
+                     ", ".join(names))
+            return found.positions(points), True
+        new = (ours < 0) & (theirs >= 0) & (other < 0)
+        return (np.where(new[:, None], found.positions(points), np.nan), False) if new.any() else None
 
     def _grown(self, positions: np.ndarray) -> Subject | None:
         """:attr:`subject` with the markers labelled in ``positions`` (M, 3) mm for the first time on a segment
