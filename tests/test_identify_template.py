@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import reconstruct_support as support
-from test_acquire import turned
+from test_acquire import IN_VIEW, turned
 
 from mocapd.daemon.errors import ConfigError
 from mocapd.daemon.identify.background import Ask
@@ -112,19 +112,22 @@ def walk_in(key: str) -> dict:
     log.addHandler(messages)
     log.setLevel(logging.INFO)
     before, after = support.LabelScore(), support.LabelScore()
-    first = None
+    first = in_view = None
     try:
         for k, frame in enumerate(session.walk(4.0, start_s=0.0)):
             result = pipeline.process(frame.centroids)
             first = k if first is None and (result.point >= 0).any() else first
+            if in_view is None and (frame.visible.sum(axis=0) >= 3).mean() >= IN_VIEW:
+                in_view = k
             (after if pipeline.template.source == "self-calibrated" else before).add(result, frame)
     finally:
         log.removeHandler(messages)
         log.setLevel(level)
     figures = {"pipeline": pipeline, "truth": truth, "before": before, "after": after, "first": first,
                "messages": messages.lines, "world": session.world}
-    print(f"\n{key}: first labels at frame {first}; self-calibrated from frames {pipeline.template.frames}; "
-          f"before: {before.line()}; after: {after.line()}")
+    print(f"\n{key}: in view (test_acquire's IN_VIEW) at frame {in_view}, first labels at frame {first}; "
+          f"self-calibrated from frames {pipeline.template.frames} (counted from 1); before: {before.line()}; "
+          f"after: {after.line()}")
     return figures
 
 
