@@ -131,22 +131,7 @@ class MarkerPipeline:
     def process(self, centroids: Sequence) -> LabelledMarkers:
         if self.template is None or self.template.settled(self._frame):
             return self._process(centroids)
-        self._calibrate_self()
-        labelled = self._process(centroids)
-        if self.subject is not None:                # just calibrated: a segment the new start lost (no velocity yet)
-            lost = [s for s, t in zip(self.tracker.segments, self.tracker.tracked) if not t]
-            if not lost:                            # is found again at once, from all the points
-                return labelled
-            return self._take(_Question(self._frame, self.tracker, labelled, lost),
-                              self.identifier.process(labelled.markers.points_mm))[0]
-        checked = self.template.check(self._frame, labelled)
-        if checked is not None:                     # identified from the template again: start from it, or take
-            found, again = checked                  # the markers the tracker had not labelled
-            if again:
-                self.tracker.restart(found)
-            else:
-                self.tracker.adopt(found)
-        return self.template.published(labelled)    # from the template: the confirmed labels only
+        return self._from_template(centroids)
 
     def _process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
@@ -280,6 +265,26 @@ class MarkerPipeline:
         free[point[point >= 0]] = False
         return LabelledMarkers(labelled.names, positions, point, labelled.reidentified | take, np.flatnonzero(free),
                                labelled.markers), take
+
+    def _from_template(self, centroids: Sequence) -> LabelledMarkers:
+        """:meth:`process` while the subject's geometry comes from the template (:mod:`.template`), and for a few
+        frame sets after it is calibrated."""
+        self._calibrate_self()
+        labelled = self._process(centroids)
+        if self.subject is not None:                # just calibrated: a segment the new start lost (no velocity yet)
+            lost = [s for s, t in zip(self.tracker.segments, self.tracker.tracked) if not t]
+            if not lost:                            # is found again at once, from all the points
+                return labelled
+            return self._take(_Question(self._frame, self.tracker, labelled, lost),
+                              self.identifier.process(labelled.markers.points_mm))[0]
+        checked = self.template.check(self._frame, labelled)
+        if checked is not None:                     # identified from the template again: start from it, or take
+            found, again = checked                  # the markers the tracker had not labelled
+            if again:
+                self.tracker.restart(found)
+            else:
+                self.tracker.adopt(found)
+        return self.template.published(labelled)    # from the template: the confirmed labels only
 
     def _calibrate_self(self) -> None:
         """Give the last frame set's labels to the self-calibration (:mod:`.template`); track with the geometry it
