@@ -237,7 +237,7 @@ class SelfCalibration:
         self.frames: tuple[int, int] | None = None
         """The first and last frame set (the pipeline's count, from 1) of the window calibrated from."""
         self.waiting_for: tuple[str, ...] = needed(markerset)
-        """The markers the segment model needs that the window so far has too seldom labelled."""
+        """The markers the segment model needs that the window so far has too seldom labelled, or not confirmed."""
         self._needed = np.array([n in needed(markerset) for n in markerset.names])
         self._seen: set[tuple[str, str]] = set()
         """(segment, marker) whose place in :attr:`subject` was seen, not the template's."""
