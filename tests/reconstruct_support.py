@@ -61,6 +61,15 @@ backwards. Its L.MT1 lies 26 mm lateral of its L.MT2 (on its right foot, and in 
 medial one): the static labelling labels them the other way round, by anatomy, so they are exchanged back. The
 c3d.org gaits are Plug-in Gait trials: :func:`pig_trial` turns them into landmarks first (sample09 is
 VER4C3D.c3d; its processed twin PlugInC3D.c3d holds the same markers plus Plug-in Gait's joint centres)."""
+SCENARIO_TRIALS = {**TRIALS, "cadop step descent": ("pycgm_cadop_vicon_pig/Movement_trial.c3d", "plug-in gait",
+                                                    "lower-extremity", None, ())}
+"""The trials the identification scenarios of tests/test_acquire.py run on, as :data:`TRIALS`: those, and cadop's
+Movement_trial.c3d, a Plug-in Gait descent from a platform at 120 Hz with PSIS markers and a right heel marker
+only. The treadmill loops 1.05 s of it (frames 56-182 of 323, in which the pelvis drops 380 mm) at 486 mm/s, the
+drop taken out of the loop, so that the subject steps down on the spot about 0.6 m above the simulator's floor. It
+is not among :data:`TRIALS`, whose targets test_tracking.py checks: in its :func:`quality` run, from the frame
+the right lateral malleolus comes back from a dropout (4.39 s), RMT5 is on RTOE's marker and RTOE on RMT1's for
+the rest of the walk (2850 wrong labels in 10 s; none without dropouts)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -75,14 +84,16 @@ class FrameSet:
     visible: np.ndarray
 
 
-def session_for(trial: str, folder: Path, **kwargs) -> Session:
-    """A session driven by one of :data:`TRIALS` (``folder``: where a derived trial file may be written)."""
-    source, read_with, worn, axes, exchanged = TRIALS[trial]
+def session_for(trial: str, folder: Path, *, markerset: str | Path | None = None, **kwargs) -> Session:
+    """A session driven by one of :data:`SCENARIO_TRIALS` (``folder``: where a derived trial file may be written), the
+    subject wearing ``markerset`` (default: the trial's)."""
+    source, read_with, worn, axes, exchanged = SCENARIO_TRIALS[trial]
     if read_with == "plug-in gait":
         source, read_with = str(pig_trial(SHARED_DATA / source, folder)), "bmc-cortex"
     elif source != "walk1":
         source = str(bmc_trial(SHARED_DATA / source, folder, axes, exchanged))
-    return Session(trial=source, trial_markerset=read_with, markerset=worn, **kwargs)
+    return Session(trial=source, trial_markerset=read_with, markerset=worn if markerset is None else markerset,
+                   **kwargs)
 
 
 def bmc_trial(path: Path, folder: Path, axes: tuple[str, str, str] | None,
@@ -117,13 +128,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def pig_trial(path: Path, folder: Path) -> Path:
     """A Plug-in Gait trial (markers plus Plug-in Gait's knee and ankle joint centres, ``*FEO`` and ``*TIO``) as
     the landmarks the ``bmc-cortex`` set reads (its names and file axes), written as TRC to ``folder``, so that the
-    simulator can build the segments that carry the lower-extremity clusters. Real markers are copied (ASI, KNE,
-    ANK, TOE as the second metatarsal head, HEE); the others are placed from them: a medial epicondyle (malleolus)
-    mirrors the lateral marker through the knee (ankle) joint centre, the first and fifth metatarsal heads sit 30
-    mm either side of the toe marker across the foot, the PSIS 45 mm either side of the sacral marker, and a heel,
-    when the trial has none, 55 mm behind and 45 mm below the ankle joint centre. The walk along the file's +X
-    (right side at −Y) becomes a walk along the GCS's +Y. Only the longest run of frames in which every one of
-    these markers is known is kept (the trials' gaps are at their ends, where the subject leaves the volume)."""
+    simulator can build the segments that carry the lower-extremity clusters. Real markers are copied (ASI, PSI,
+    KNE, ANK, TOE as the second metatarsal head, HEE); the others are placed from them: a medial epicondyle
+    (malleolus) mirrors the lateral marker through the knee (ankle) joint centre, the first and fifth metatarsal
+    heads sit 30 mm either side of the toe marker across the foot, the PSIS, when the trial has none, 45 mm either
+    side of the sacral marker, and a heel, when the trial has none, 55 mm behind and 45 mm below the ankle joint
+    centre. The walk along the file's +X (right side at −Y) becomes a walk along the GCS's +Y. Only the longest run
+    of frames in which every one of these markers is known is kept (the trials' gaps are at their ends, where the
+    subject leaves the volume)."""
     trial = read_trial(path)
     index = {label.rsplit(":", 1)[-1].strip(): i for i, label in enumerate(trial.labels)}
     gcs = axis_map(("-Y", "X", "Z"))
@@ -132,8 +144,11 @@ def pig_trial(path: Path, folder: Path) -> Path:
         return trial.markers[:, index[name]] @ gcs.T
 
     out = {}
-    across = _unit(get("RASI") - get("LASI"))
-    out["RPSIS"], out["LPSIS"] = get("SACR") + 45.0 * across, get("SACR") - 45.0 * across
+    if "RPSI" in index and "LPSI" in index:
+        out["RPSIS"], out["LPSIS"] = get("RPSI"), get("LPSI")
+    else:
+        across = _unit(get("RASI") - get("LASI"))
+        out["RPSIS"], out["LPSIS"] = get("SACR") + 45.0 * across, get("SACR") - 45.0 * across
     for side, sign in (("R", 1.0), ("L", -1.0)):
         knee, ankle, toe, kjc, ajc = (get(side + n) for n in ("KNE", "ANK", "TOE", "FEO", "TIO"))
         along = _unit(toe - ajc)

@@ -3,13 +3,17 @@ walking frames at any heading labelled from nothing, with 0 swaps; a cluster tha
 a calibrated subject who walks in from outside the volume, with no standing start, labelled within 0.25 s of being
 in view, and kept labelled while a person crosses between it and three cameras and beside two stray markers near
 its feet, which take no label (rendered frames, 8 cameras), for the 40-marker set and a CAST-style set of other
-names. ``pytest -s -m slow tests/test_acquire.py -k "crossing or stray"`` prints the rows of docs/reconstruction.md
-of the last two."""
+names; and the walk-in and the mid-stride start driven by the real trials of ../shared/data (BMC walk2, the c3d.org
+Plug-in Gait gaits, cadop's Plug-in Gait step descent), each with the set it is replayed with, where the goals the
+pipeline does not meet yet are expected failures that name what it got. ``pytest -s -m slow tests/test_acquire.py
+-k "crossing or stray or real_trial"`` prints the rows of docs/reconstruction.md of those."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,6 +32,9 @@ from mocapd.sim.world import SimSpec, SimWorld, StrayMarkerSpec
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
 CAST_MEDIAL = ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L")
 SETS = {"40": (support.MARKERSET_40, None), "cast": (CAST, CAST_MEDIAL)}
+WORN = {**SETS, "lower-extremity": ("lower-extremity", None)}
+"""The sets a scenario's subject may wear: :data:`SETS`, and the one reconstruct_support.SCENARIO_TRIALS gives the
+c3d.org and cadop trials."""
 IN_VIEW = 0.9
 """The subject is in view once this fraction of its worn markers is seen by 3 or more cameras ..."""
 IDENTIFIED = 0.95
@@ -86,27 +93,32 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
     assert (found.point < 0).all()
 
 
-def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seconds: float = 4.0,
-             blackout_s: tuple[float, float] | None = None, occluders: tuple[OccluderSpec, ...] = (),
-             stray_markers: tuple[StrayMarkerSpec, ...] = ()) -> dict:
-    """A subject calibrated from a rendered static trial, then a session with no standing start given to a pipeline
-    with the subject file's geometry (rendered frames, 8 cameras, 100 Hz, 0.3/s hand-over-marker dropouts): the
-    subject walks in from ``walk_in_mm`` behind the middle of the volume (0: walks on the spot from ``start_s``,
-    mid-stride), in ``blackout_s`` (from, to; s after the start) every camera sees nothing, and the walk has the
-    simulator's ``occluders`` and ``stray_markers``. The figures of docs/reconstruction.md: frames from in view to
-    identified, from the blackout's end to identified again, and the labels of the frames after that (blackout and
-    frames before identification left out); ``crossed``: the labels of the frames from identification on while an
-    occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a marker took to be labelled after
-    it was visible again; ``on_strays``: labels given to a point within 10 mm of a stray marker, and
-    ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D point for; per frame
-    the sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
-    path, medial = SETS[key]
+def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, start_s: float = 0.0,
+             seconds: float = 4.0, blackout_s: tuple[float, float] | None = None,
+             occluders: tuple[OccluderSpec, ...] = (), stray_markers: tuple[StrayMarkerSpec, ...] = ()) -> dict:
+    """A subject wearing the set ``key`` of :data:`WORN`, calibrated from a rendered static trial, then a session
+    with no standing start given to a pipeline with the subject file's geometry (rendered frames, 8 cameras, 100 Hz,
+    0.3/s hand-over-marker dropouts), both driven by ``trial`` (a key of reconstruct_support.SCENARIO_TRIALS;
+    skipped when it is in an absent ../shared/data): the subject walks in from ``walk_in_mm`` behind the middle of
+    the volume (0: walks on the spot from ``start_s``, mid-stride), in ``blackout_s`` (from, to; s after the start)
+    every camera sees nothing, and the walk has the simulator's ``occluders`` and ``stray_markers``. The figures of
+    docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and the
+    labels of the frames after that (blackout and frames before identification left out; ``swaps_before``: the
+    wrong labels given before identification, as LabelScore's ``swaps``); ``crossed``: the labels of the frames
+    from identification on while an occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a
+    marker took to be labelled after it was visible again; ``on_strays``: labels given to a point within 10 mm of a
+    stray marker, and ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D
+    point for; per frame the sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
+    path, medial = WORN[key]
     extra = {} if medial is None else {"remove_after_static": medial}
-    static = support.Session(markerset=path, **extra)
+    if trial != "walk1":
+        support.shared_file(support.SCENARIO_TRIALS[trial][0])
+    with tempfile.TemporaryDirectory() as folder:                 # (the sessions read a derived trial file here)
+        static = support.session_for(trial, Path(folder), markerset=path, **extra)
+        session = support.session_for(trial, Path(folder), markerset=path, walk_in_mm=walk_in_mm,
+                                      dropouts_per_s=0.3, occluders=occluders, stray_markers=stray_markers, **extra)
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
         [f.centroids for f in static.static()])
-    session = support.Session(markerset=path, walk_in_mm=walk_in_mm, dropouts_per_s=0.3, occluders=occluders,
-                              stray_markers=stray_markers, **extra)
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
     model = SegmentModel(session.markerset, subject)
     worn = np.array([n not in session.world.spec.remove_after_static for n in session.markerset.names])
@@ -114,7 +126,8 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
     origin_mm, angle_deg = [], []
     score, crossed = support.LabelScore(), support.LabelScore()
     crossings = [o.window_s for o in occluders]
-    wrong_before = on_strays = stray_points = 0
+    on_strays = stray_points = 0
+    before = []
     sources = []
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
         dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
@@ -137,11 +150,11 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
         if blackout_s is not None and back is None and not dark and k / support.RATE_HZ >= blackout_s[1]:
             back = k
         if first is None:
-            wrong_before += one.wrong
+            before += one.swaps
             first = k if good else None
         elif back is not None and again is None:
             again = k if good else None
-            wrong_before += one.wrong if again is None else 0
+            before += one.swaps if again is None else []
             if again is not None:
                 score.add(result, frame)
         elif not dark and in_view is not None:
@@ -156,9 +169,8 @@ def scenario(key: str, *, walk_in_mm: float = 3000.0, start_s: float = 0.0, seco
         if first is not None and any(a <= frame.t_s <= b + 0.25 for a, b in crossings):
             crossed.add(result, frame)
     return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
-            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "crossed": crossed,
-            "on_strays": on_strays, "stray_points": stray_points,
-            "wrong_before": wrong_before, "acquisitions": pipeline.acquisitions, "sources": sources,
+            "wrong_before": len(before), "swaps_before": before, "acquisitions": pipeline.acquisitions,
+            "crossed": crossed, "on_strays": on_strays, "stray_points": stray_points, "sources": sources,
             "pipeline": pipeline,
             "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
@@ -217,11 +229,11 @@ GOAL = 0.995
 """Issue 22's goal: visible markers labelled after acquisition."""
 
 
-def row(label: str, key: str, figures: dict, *, again: object = "", wrong: str = "") -> str:
+def row(label: str, trial: str, key: str, figures: dict, *, again: object = "", wrong: str = "") -> str:
     """The scenario's row of the table in docs/reconstruction.md (``again``: its frames to re-acquired; ``wrong``:
     said after its wrong labels)."""
     score, error = figures["score"], figures["pose_error"]
-    return (f"| {label} | {key} | {figures['first']} (in view: {figures['in_view']}) | {again} | "
+    return (f"| {label} | {trial} | {key} | {figures['first']} (in view: {figures['in_view']}) | {again} | "
             f"{100 * score.labelled_rate:.2f} % of {score.visible} | {figures['wrong_before'] + score.wrong}{wrong} | "
             f"{error[0]:.1f} mm, {error[1]:.2f}° | {figures['acquisitions']} |")
 
@@ -229,7 +241,7 @@ def row(label: str, key: str, figures: dict, *, again: object = "", wrong: str =
 @functools.lru_cache(maxsize=None)
 def crossing(key: str) -> dict:
     figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=5.5, occluders=(WALKER,))
-    print("\n" + row("a person crossing between the subject and 3 cameras, mid-walk", key, figures,
+    print("\n" + row("a person crossing between the subject and 3 cameras, mid-walk", "walk1", key, figures,
                       again=f"{figures['crossed'].worst_delay} (worst marker)"))
     return figures
 
@@ -237,7 +249,7 @@ def crossing(key: str) -> dict:
 @functools.lru_cache(maxsize=None)
 def strays(key: str) -> dict:
     figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=4.0, stray_markers=(SHOE, FLOOR))
-    print("\n" + row("two stray markers near the feet, the whole walk", key, figures,
+    print("\n" + row("two stray markers near the feet, the whole walk", "walk1", key, figures,
                       wrong=f" ({figures['on_strays']} on a stray)")
           + f" stray points {figures['stray_points']} of {2 * 4 * int(support.RATE_HZ)}")
     return figures
@@ -280,6 +292,61 @@ def test_two_stray_markers_near_the_feet_never_take_a_label(key):
 @pytest.mark.parametrize("key", sorted(SETS))
 def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_as_the_goal_says(key):
     score = strays(key)["score"]
+    assert score.labelled_rate >= GOAL, score.line()
+
+
+KINDS = {"walks in": {}, "mid-stride": {"walk_in_mm": 0.0, "start_s": 4.0, "seconds": 2.0}}
+"""The scenarios run on every real trial: walking in from 3 m outside the volume, and starting mid-stride."""
+REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
+SHORT = {("walk2", "walks in", "wrong"): "1 wrong label before identification: LTH2 on a ghost at 0.15 s, the "
+                                         "subject still outside the volume",
+         ("c3d.org sample03", "walks in", "labelled"): "99.42 % of 9487 visible markers labelled",
+         ("c3d.org sample09", "walks in", "wrong"): "1 wrong label: RTOE on a ghost at 1.19 s",
+         ("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view",
+         ("cadop step descent", "walks in", "labelled"): "96.07 % of 3158 visible markers labelled",
+         ("cadop step descent", "mid-stride", "wrong"): "304 wrong labels: from 4.39 s, as the right lateral malleolus "
+                                                        "comes back from a dropout, RMT5 on RTOE's marker and RTOE on "
+                                                        "RMT1's",
+         ("cadop step descent", "mid-stride", "labelled"): "88.45 % of 5708 visible markers labelled"}
+"""Where the pipeline misses a goal of issue 22 on a real trial, (trial, kind, goal): what it got."""
+
+
+def real_cases(goal: str) -> list:
+    """:data:`REAL`, the ones in :data:`SHORT` for ``goal`` expected to fail."""
+    return [pytest.param(trial, kind, marks=pytest.mark.xfail(strict=True, reason=SHORT[trial, kind, goal]))
+            if (trial, kind, goal) in SHORT else pytest.param(trial, kind) for trial, kind in REAL]
+
+
+@functools.lru_cache(maxsize=None)
+def on_trial(trial: str, kind: str) -> dict:
+    """The scenario ``kind`` driven by ``trial``, its subject wearing the trial's set."""
+    worn = support.SCENARIO_TRIALS[trial][2]
+    key = next(k for k, (path, _) in WORN.items() if path == worn)
+    figures = scenario(key, trial=trial, **KINDS[kind])
+    print("\n" + row(kind, trial, key, figures))
+    return figures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("trial", "kind"), real_cases("wrong"))
+def test_on_a_real_trial_no_label_is_wrong(trial, kind):
+    figures = on_trial(trial, kind)
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, (figures["swaps_before"][:5],
+                                                                          figures["score"].swaps[:5])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("trial", "kind"), real_cases("identified"))
+def test_on_a_real_trial_the_subject_is_identified_within_a_quarter_second_of_being_in_view(trial, kind):
+    figures = on_trial(trial, kind)
+    assert figures["in_view"] is not None and figures["first"] is not None, figures
+    assert figures["first"] - figures["in_view"] <= QUARTER_S, figures
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("trial", "kind"), real_cases("labelled"))
+def test_on_a_real_trial_the_visible_markers_are_labelled_as_the_goal_says(trial, kind):
+    score = on_trial(trial, kind)["score"]
     assert score.labelled_rate >= GOAL, score.line()
 
 
