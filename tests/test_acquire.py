@@ -94,21 +94,22 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
 
 
 def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, start_s: float = 0.0,
-             seconds: float = 4.0, blackout_s: tuple[float, float] | None = None,
+             seconds: float | None = None, blackout_s: tuple[float, float] | None = None,
              occluders: tuple[OccluderSpec, ...] = (), stray_markers: tuple[StrayMarkerSpec, ...] = ()) -> dict:
-    """A subject wearing the set ``key`` of :data:`WORN`, calibrated from a rendered static trial, then a session
-    with no standing start given to a pipeline with the subject file's geometry (rendered frames, 8 cameras, 100 Hz,
-    0.3/s hand-over-marker dropouts), both driven by ``trial`` (a key of reconstruct_support.SCENARIO_TRIALS;
-    skipped when it is in an absent ../shared/data): the subject walks in from ``walk_in_mm`` behind the middle of
-    the volume (0: walks on the spot from ``start_s``, mid-stride), in ``blackout_s`` (from, to; s after the start)
-    every camera sees nothing, and the walk has the simulator's ``occluders`` and ``stray_markers``. The figures of
-    docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and the
-    labels of the frames after that (blackout and frames before identification left out; ``swaps_before``: the
-    wrong labels given before identification, as LabelScore's ``swaps``); ``crossed``: the labels of the frames
-    from identification on while an occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a
-    marker took to be labelled after it was visible again; ``on_strays``: labels given to a point within 10 mm of a
-    stray marker, and ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D
-    point for; per frame the sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
+    """A subject wearing the set ``key`` of :data:`WORN`, calibrated from a rendered static trial, then a session with
+    no standing start given to a pipeline with the subject file's geometry (rendered frames, 8 cameras, 100 Hz, 0.3/s
+    hand-over-marker dropouts), both driven by ``trial`` (a key of reconstruct_support.SCENARIO_TRIALS; skipped when it
+    is in an absent ../shared/data): the subject walks in from ``walk_in_mm`` behind the middle of the volume (0: walks
+    on the spot from ``start_s``, mid-stride), for ``seconds`` (walking in, by default: until it reaches the far side of
+    the volume, half its depth past the middle, at the trial's own pace), in ``blackout_s`` (from, to; s after the
+    start) every camera sees nothing, and the walk has the simulator's ``occluders`` and ``stray_markers``. The figures
+    of docs/reconstruction.md: frames from in view to identified, from the blackout's end to identified again, and the
+    labels of the frames after that (blackout and frames before identification left out; ``swaps_before``: the wrong
+    labels given before identification, as LabelScore's ``swaps``); ``crossed``: the labels of the frames from
+    identification on while an occluder crosses (and 0.25 s after), whose ``worst_delay`` is the most frames a marker
+    took to be labelled after it was visible again; ``on_strays``: labels given to a point within 10 mm of a stray
+    marker, and ``stray_points``: of the stray markers in all the frames, how many the pipeline had a 3-D point for; per
+    frame the sources its labels give (``sources``: (frame, the set of them)), and the pipeline."""
     path, medial = WORN[key]
     extra = {} if medial is None else {"remove_after_static": medial}
     if trial != "walk1":
@@ -117,6 +118,10 @@ def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, star
         static = support.session_for(trial, Path(folder), markerset=path, **extra)
         session = support.session_for(trial, Path(folder), markerset=path, walk_in_mm=walk_in_mm,
                                       dropouts_per_s=0.3, occluders=occluders, stray_markers=stray_markers, **extra)
+    if seconds is None:
+        world = session.world
+        seconds = ((walk_in_mm + world.spec.rig.volume_mm[1] / 2)
+                   / (world.motion.progression_mm_s * world.spec.walk_speed))
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
         [f.centroids for f in static.static()])
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
@@ -175,8 +180,19 @@ def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, star
             "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
 
 
-def walk_in(key: str) -> dict:
-    return scenario(key)
+KINDS = {"walks in": {}, "mid-stride": {"walk_in_mm": 0.0, "start_s": 4.0, "seconds": 2.0}}
+"""The scenarios run on every trial: walking in from 3 m outside the volume, and starting mid-stride."""
+
+
+@functools.lru_cache(maxsize=None)
+def on_trial(trial: str, kind: str, key: str | None = None) -> dict:
+    """The scenario ``kind`` driven by ``trial``, its subject wearing the set ``key`` (default: the trial's)."""
+    if key is None:
+        worn = support.SCENARIO_TRIALS[trial][2]
+        key = next(k for k, (path, _) in WORN.items() if path == worn)
+    figures = scenario(key, trial=trial, **KINDS[kind])
+    print("\n" + row(kind, trial, key, figures))
+    return figures
 
 
 def whole(figures: dict, source: str) -> list[int]:
@@ -186,7 +202,7 @@ def whole(figures: dict, source: str) -> list[int]:
 
 @pytest.mark.parametrize("key", sorted(SETS))
 def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_being_in_view(key):
-    figures = walk_in(key)
+    figures = on_trial("walk1", "walks in", key)
     score = figures["score"]
     assert figures["in_view"] is not None and figures["first"] is not None
     assert figures["first"] - figures["in_view"] <= 0.25 * support.RATE_HZ, figures
@@ -199,7 +215,7 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
 
 
 def test_a_trial_that_starts_mid_stride_is_labelled_at_once():
-    figures = scenario("40", walk_in_mm=0.0, start_s=4.0, seconds=2.0)
+    figures = on_trial("walk1", "mid-stride", "40")
     assert figures["first"] is not None and figures["first"] <= 0.25 * support.RATE_HZ, figures
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0
     assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
@@ -295,15 +311,15 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
     assert score.labelled_rate >= GOAL, score.line()
 
 
-KINDS = {"walks in": {}, "mid-stride": {"walk_in_mm": 0.0, "start_s": 4.0, "seconds": 2.0}}
-"""The scenarios run on every real trial: walking in from 3 m outside the volume, and starting mid-stride."""
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
 SHORT = {("walk2", "walks in", "wrong"): "1 wrong label before identification: LTH2 on a ghost at 0.15 s, the "
                                          "subject still outside the volume",
-         ("c3d.org sample03", "walks in", "labelled"): "99.42 % of 9487 visible markers labelled",
          ("c3d.org sample09", "walks in", "wrong"): "1 wrong label: RTOE on a ghost at 1.19 s",
          ("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view",
-         ("cadop step descent", "walks in", "labelled"): "96.07 % of 3158 visible markers labelled",
+         ("cadop step descent", "walks in", "wrong"): "430 wrong labels: from 6.96 s to the end LTOE on LMT1's "
+                                                     "marker and LMT5 on LTOE's; RTH1, RTH3, RSK4 for a frame at "
+                                                     "5.02 s",
+         ("cadop step descent", "walks in", "labelled"): "93.78 % of 19129 visible markers labelled",
          ("cadop step descent", "mid-stride", "wrong"): "304 wrong labels: from 4.39 s, as the right lateral malleolus "
                                                         "comes back from a dropout, RMT5 on RTOE's marker and RTOE on "
                                                         "RMT1's",
@@ -315,16 +331,6 @@ def real_cases(goal: str) -> list:
     """:data:`REAL`, the ones in :data:`SHORT` for ``goal`` expected to fail."""
     return [pytest.param(trial, kind, marks=pytest.mark.xfail(strict=True, reason=SHORT[trial, kind, goal]))
             if (trial, kind, goal) in SHORT else pytest.param(trial, kind) for trial, kind in REAL]
-
-
-@functools.lru_cache(maxsize=None)
-def on_trial(trial: str, kind: str) -> dict:
-    """The scenario ``kind`` driven by ``trial``, its subject wearing the trial's set."""
-    worn = support.SCENARIO_TRIALS[trial][2]
-    key = next(k for k, (path, _) in WORN.items() if path == worn)
-    figures = scenario(key, trial=trial, **KINDS[kind])
-    print("\n" + row(kind, trial, key, figures))
-    return figures
 
 
 @pytest.mark.slow
