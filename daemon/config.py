@@ -311,6 +311,10 @@ class ModelConfig:
     ``subject``, or the daemon's working directory without one."""
     min_tracking_markers: int = setting(3, ge=3)
     """A segment is tracked in a frame only with at least this many of its tracking markers visible."""
+    template: bool = False
+    """Without a subject (no ``subject`` file, no ``pipeline.calibrate_subject``): identify the subject from the
+    marker set's template in any posture, then calibrate it from its own walking (docs/reconstruction.md, "Without
+    a subject file: the template"). Until it is calibrated, its identifications run in the processing stage."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -63,8 +63,11 @@ class Processor:
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
                  labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
-                 identify_in_worker: bool = False):
+                 identify_in_worker: bool = False, template: bool = False):
         self.identify_in_worker = identify_in_worker
+        self.template = template
+        """Without a subject, identify it from the marker set's template and calibrate it from its walking
+        (``model.template``, :mod:`.identify.template`)."""
         self._identification_worker: InWorker | None = None
         """The worker that identifies the subject when :attr:`identify_in_worker`, once there is a subject (one for
         every pipeline the processor makes)."""
@@ -84,7 +87,8 @@ class Processor:
 
     def _pipeline(self, calibration: Calibration, subject: Subject | None) -> MarkerPipeline:
         return MarkerPipeline(calibration, self.markerset, subject=subject, **self.stages,
-                              identifiers=self._worker if self.identify_in_worker else InProcess)
+                              identifiers=self._worker if self.identify_in_worker else InProcess,
+                              template=self.template)
 
     def _worker(self, markerset: MarkerSet, subject: Subject) -> InWorker:
         """The identification worker, started for ``subject`` (:mod:`.identify.background`), or told of it."""

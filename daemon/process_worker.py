@@ -106,12 +106,14 @@ class ProcessWorker:
 
     The subject is identified from its geometry in a worker of the worker's (``identify_in_worker``, the daemon's
     way: the frame sets do not wait for it; :mod:`.identify.background`), or in the frame set that asks for it (the
-    labels a :class:`~mocapd.daemon.process.Processor` in this process would give)."""
+    labels a :class:`~mocapd.daemon.process.Processor` in this process would give); without a subject, with
+    ``template``, from the marker set's template until it is calibrated from its walking (``model.template``)."""
 
     def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
                  min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
                  labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
-                 publish: PublishConfig, realtime_priority: int = 0, identify_in_worker: bool = True):
+                 publish: PublishConfig, realtime_priority: int = 0, identify_in_worker: bool = True,
+                 template: bool = False):
         self._process, self._link = worker.spawn(__name__)
         self.budget_bytes = 0
         """The bytes of frame sets not answered yet that the link may hold, each counted with
@@ -144,7 +146,8 @@ class ProcessWorker:
             self._link.send(((calibration, markerset), {"subject": subject, "min_markers": min_markers,
                                                         "correspond": correspond, "labelling": labelling,
                                                         "tracking": tracking,
-                                                        "identify_in_worker": identify_in_worker},
+                                                        "identify_in_worker": identify_in_worker,
+                                                        "template": template},
                              publish, realtime_priority,
                              logging.getLevelName(logging.getLogger().getEffectiveLevel())))
             worker.started(self._link, NAME)

@@ -63,7 +63,7 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
     inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
     :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in the walk, and written to ``model.subject`` when
     it is set, unless ``model.subject`` is set without ``pipeline.calibrate_subject``: then it names the subject
-    file to identify the subject by; the wand scene has no subject);
+    file to identify the subject by; nor with ``model.template``; the wand scene has no subject);
     without a scenario file (``capture.sim``), the default world with buffer pools, render processes and a walk
     slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and ``sim-trigger://``
     resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use), whose render workers run under
@@ -87,7 +87,8 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
         base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
         trigger=trigger, rate_hz=rate_hz, calibration=None)
     static_frames = max(10, round(SIM_STATIC_S * rate_hz))
-    calibrate = spec.scene == "walk" and (base.pipeline.calibrate_subject or not base.model.subject)
+    calibrate = spec.scene == "walk" and (base.pipeline.calibrate_subject
+                                          or not (base.model.subject or base.model.template))
     pipeline = dataclasses.replace(base.pipeline, calibrate_subject=calibrate, static_frames=static_frames)
     sync = dataclasses.replace(base.sync, mode="hardware", deadline_ms=max(base.sync.deadline_ms, SIM_DEADLINE_MS))
     return dataclasses.replace(base, capture=capture, pipeline=pipeline, sync=sync), world

@@ -278,7 +278,8 @@ class Runtime:
                                            min_markers=config.model.min_tracking_markers,
                                            correspond=config.correspond, labelling=config.labelling,
                                            tracking=config.tracking, publish=config.publish,
-                                           realtime_priority=config.pipeline.realtime_priority)
+                                           realtime_priority=config.pipeline.realtime_priority,
+                                           template=config.model.template)
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
             self.control.close()

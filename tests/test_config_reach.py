@@ -119,6 +119,7 @@ markerset = "{ROOT / "daemon" / "markersets" / "lower-extremity.toml"}"
 subject = "{tmp / "subject.toml"}"
 subjects = "{tmp / "subjects"}"
 min_tracking_markers = 4
+template = true
 [sync]
 mode = "software"
 deadline_ms = 400.0

@@ -2,7 +2,8 @@
 of a CAST-style marker set (names with dots, rhombic thigh plates), while the simulated subject walks into the
 volume from 1.5 m outside it. The daemon does not wait for a static pose: the subject is identified from its own
 geometry as it comes into view (in the identification worker, :mod:`mocapd.daemon.identify.background`), and the
-poses published from then on match the truth, with no frame set dropped while it was acquired."""
+poses published from then on match the truth, with no frame set dropped while it was acquired. Without a subject
+file, with ``model.template``: identified from the marker set's template, then calibrated from its walking."""
 
 from __future__ import annotations
 
@@ -62,3 +63,30 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
           f"{np.median(angle):.2f} deg, origin median {np.median(origin):.2f} mm (max {angle.max():.2f} deg, "
           f"{origin.max():.2f} mm)")
     assert np.median(angle) <= 0.5 and np.median(origin) <= 2.0       # a wrong label is tens of mm and degrees
+
+
+def test_a_subject_walking_in_with_no_subject_file_is_identified_from_the_template_and_calibrated(tmp_path):
+    """``model.template``: no subject file, no static capture; every marker worn (the segment model needs the
+    medial ones). The status says the labels came from the template, then that the subject calibrated itself."""
+    scenario = f'markerset = "{CAST}"\nremove_after_static = []\nwalk_in_mm = 1000.0\n' + SMALL
+    daemon = DaemonProcess(tmp_path, scenario=scenario,
+                           extra=SYNC + f'[model]\nmarkerset = "{CAST}"\ntemplate = true\n')
+
+    def calibrated(got) -> bool:
+        return bool(got[b"status"]) and (got[b"status"][-1]["identification"] or {}).get("source") == \
+            "self-calibrated"
+
+    ctx = zmq.Context()
+    try:
+        with daemon:
+            got = collect(ctx, daemon.endpoints["publish"], until=calibrated, timeout_s=120)
+            assert daemon.stop() == 0, daemon.log()
+    finally:
+        ctx.destroy(linger=0)
+    log = "".join(daemon.log_lines)
+    assert "template identification" in log and "subject calibrated from frames" in log, daemon.log()
+    assert "static pose" not in log, daemon.log()
+    sources = [(s["identification"] or {}).get("source") for s in got[b"status"]]
+    assert "template" in sources and sources.index("template") < sources.index("self-calibrated"), sources
+    labels = {m["source"] for message in got[b"markers"] for m in message["labelled"]}
+    assert "template" in labels, labels

@@ -95,8 +95,9 @@ class MarkerPipeline:
         self.segments_reacquired = 0
         """... and how many times a segment lost while others were tracked was identified again."""
         self.source: str | None = None
-        """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`) or ``subject`` (from the
-        subject's geometry); None before."""
+        """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`), ``subject`` (from the
+        subject's geometry), ``template`` (from the marker set's template, :attr:`template`) or ``self-calibrated``
+        (from the subject's geometry calibrated from its walking, then); None before."""
         self.last_identification: Identification | None = None
         self.late_answers = 0
         """Identifications that came more than :data:`MAX_BEHIND` frame sets after they were asked (dropped)."""
@@ -266,7 +267,7 @@ class MarkerPipeline:
             source = "reacquired" if self.identified else "subject"
             self.acquisitions += 1
             self.reacquisitions += source == "reacquired"
-            self.source = "subject"
+            self.source = "template" if self.template is not None and self.subject is None else "subject"
             log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
                      (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
                      f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
@@ -329,7 +330,7 @@ class MarkerPipeline:
         if subject is None:
             return
         if self.template.source == "self-calibrated":
-            self.subject, self.identifiers = subject, None
+            self.subject, self.identifiers, self.source = subject, None, "self-calibrated"
             self._use(subject)
         self.tracker.start(positions, subject)
 
