@@ -4,6 +4,7 @@ identification targets of issue 6 per real trial are the slow tests at the end."
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 
@@ -179,6 +180,31 @@ def test_the_next_prediction_made_between_frames_is_the_one_made_when_needed(wal
         between.predict()
     np.testing.assert_array_equal(between.prediction, when_needed.prediction)
     np.testing.assert_array_equal(between.prediction_gate_mm, when_needed.prediction_gate_mm)
+
+
+def test_a_copy_goes_on_on_its_own_as_the_tracker_would_have(walk):
+    """The pipeline takes a late identification on a copy of the tracker as it was (MarkerPipeline): the copy must
+    go on from that state whatever the tracker does meanwhile, and as the tracker itself would have."""
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(8)
+    frames = []
+    for frame in range(100):
+        positions = walking[frame].copy()
+        positions[rng.random(len(positions)) < 0.15] = np.nan          # dropouts: the deviations and tracks move
+        frames.append(points(positions, rng, extra=rng.uniform(-300, 300, (2, 3)) + walking[frame, 0])[0])
+    t = tracker(markerset, standing)
+    for markers in frames[:40]:
+        t.process(markers)
+    kept, twin = t.copy(), copy.deepcopy(t)
+    for markers in frames[40:70]:                                         # the tracker goes on meanwhile
+        t.process(markers)
+    for markers in frames[40:]:
+        a, b = kept.process(markers), twin.process(markers)
+        np.testing.assert_array_equal(a.point, b.point)
+        np.testing.assert_array_equal(a.positions_mm, b.positions_mm)
+    np.testing.assert_array_equal(kept.prediction, twin.prediction)
+    np.testing.assert_array_equal(kept.prediction_gate_mm, twin.prediction_gate_mm)     # (the markers' spread)
+    assert kept.swaps == twin.swaps
 
 
 def test_unlabelled_points_are_kept_unlabelled(walk):

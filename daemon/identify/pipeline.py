@@ -7,9 +7,9 @@ prediction resolves what two cameras alone cannot (:mod:`mocapd.daemon.reconstru
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -39,20 +39,28 @@ RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
 MAX_BEHIND = 50
-"""An identification that comes more frame sets than this after it was asked is dropped (tracking those again
-would hold up the frame set it comes in: 0.25 s at 200 Hz)."""
+"""An identification that comes more frame sets than this after it was asked is dropped (0.25 s at 200 Hz: the
+subject has moved on, and the frame sets since would take as long again to track once more)."""
+CATCH_UP_FRAMES = 2
+"""An identification that came late is taken in the frame set it was asked for, and tracked on to the present this
+many frame sets at a time (each frame set's own included: it catches up one a frame set), so that no frame set
+waits for more than that: about 0.8 ms each."""
 
 
 @dataclasses.dataclass(eq=False)
 class _Question:
     """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
     (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
-    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
+    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes.
+    Once it has come and been taken in ``tracker``: the markers it labelled (``taken`` (M,) bool) and how
+    (``source``), while ``tracker`` catches up with the frames since."""
     tag: int
     tracker: Tracker
     labelled: LabelledMarkers
     lost: list[str] | None
-    since: list[Markers3D] = dataclasses.field(default_factory=list)
+    since: deque[Markers3D] = dataclasses.field(default_factory=deque)
+    taken: np.ndarray | None = None
+    source: str = ""
 
 
 class MarkerPipeline:
@@ -154,24 +162,16 @@ class MarkerPipeline:
         self._frame += 1
         markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
         try:
-            taken = self._answered()
+            self._answered()
         except WorkerLost as e:                     # (its question is forgotten: asked again in process)
             self._in_process(e)
-            taken = None
-        if taken is not None:                       # found with the predictions of the tracker replaced
-            markers = _unhinted(markers)
         labelled = self.tracker.process(markers)
-        if taken is not None:
-            where, source = taken
-            where = where & (labelled.point >= 0)
-            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(source,
-                                                                                                              where)
         if self._new_source is not None:
             labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
             self._new_source = None
         if self._question is not None:
             self._question.since.append(markers)
-            return labelled
+            return labelled if self._question.taken is None else self._catch_up() or labelled
         try:
             if self.identifier is None or len(markers) < 3 or self.identifiers.busy:    # (busy: a worker starting)
                 return labelled
@@ -212,33 +212,49 @@ class MarkerPipeline:
         question = _Question(self._frame, self.tracker, labelled, lost)
         if (answer := self.identifiers.answer()) is not None:
             return self._take(question, answer.found)[0]
-        question.tracker = copy.deepcopy(self.tracker)      # as it is now, to take the answer in when it comes
+        question.tracker = self.tracker.copy()      # as it is now, to take the answer in when it comes
         self._question = question
         return labelled
 
-    def _answered(self) -> tuple[np.ndarray, str] | None:
+    def _answered(self) -> None:
         """Take the answer to the question out, if it has come: in the frame it was asked for, on the tracker as it
-        was then, which then tracks the frames since again and replaces :attr:`tracker`. The markers labelled by
-        the answer (M,) bool and how (their ``source``); None when none came or none was taken."""
-        if self._question is None or (answer := self.identifiers.answer()) is None:
-            return None
-        question, self._question = self._question, None
+        was then, which then catches up with the frames since (:meth:`_catch_up`) before it replaces
+        :attr:`tracker`."""
+        question = self._question
+        if question is None or question.taken is not None or (answer := self.identifiers.answer()) is None:
+            return
         self._rest = len(question.since)
         if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
             log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
-            return None
+            self._question = None
+            return
         if len(question.since) > MAX_BEHIND:
             self.late_answers += 1
             log.debug("identification of frame %d came %d frame sets later: dropped", question.tag,
                       len(question.since))
-            return None
+            self._question = None
+            return
         _, taken, source = self._take(question, answer.found)
         if not taken.any():
+            self._question = None
+            return
+        question.taken, question.source = taken, source
+
+    def _catch_up(self) -> LabelledMarkers | None:
+        """Track :data:`CATCH_UP_FRAMES` more of the frames since the question's on its tracker; once it has
+        tracked this frame set's too, it replaces :attr:`tracker`, and its labels of this frame set are the ones
+        given (those the answer brought marked reidentified, of its source); None until then."""
+        question = self._question
+        for _ in range(CATCH_UP_FRAMES):
+            labelled = question.tracker.process(_unhinted(question.since.popleft()))
+            if not question.since:
+                break
+        if question.since:
             return None
-        for markers in question.since:
-            question.tracker.process(_unhinted(markers))
-        self.tracker = question.tracker
-        return taken, source
+        self.tracker, self._question = question.tracker, None
+        where = question.taken & (labelled.point >= 0)
+        return dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(question.source,
+                                                                                                      where)
 
     def _in_process(self, lost: WorkerLost) -> InProcess:
         """The identification worker has gone (``lost``): identify in this process from now on (the question out,

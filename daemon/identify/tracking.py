@@ -50,6 +50,7 @@ labels are to be trusted (``confidence``, :meth:`Tracker._confidence`).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 
@@ -286,6 +287,17 @@ class Tracker:
             self._pose = pose
             self._remember_origins()
         self._stale = True
+
+    def copy(self) -> Tracker:
+        """A tracker in this one's state that goes on on its own: what changes in place is copied (the learnt
+        deviations and their spread, the unlabelled trajectories, the swap counts); the rest is replaced, never
+        changed, from frame to frame, and shared (the subject's geometry above all)."""
+        other = copy.copy(self)
+        for name in ("_deviation", "_spread", "_tracks", "_track_velocity"):
+            if name in vars(self):                  # (the first two once there is a subject)
+                setattr(other, name, getattr(self, name).copy())
+        other.swaps = dataclasses.replace(self.swaps)
+        return other
 
     def confidence(self, positions_mm: np.ndarray) -> np.ndarray:
         """(S,) each segment's confidence (:meth:`_confidence`) with the markers at ``positions_mm`` (M, 3) (NaN:
