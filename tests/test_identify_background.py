@@ -12,7 +12,7 @@ import reconstruct_support as support
 from test_acquire import CAST, CAST_MEDIAL, turned, world_of
 
 from mocapd.daemon.identify.background import Ask, InProcess, InWorker
-from mocapd.daemon.identify.pipeline import MAX_BEHIND, MarkerPipeline
+from mocapd.daemon.identify.pipeline import MarkerPipeline
 from mocapd.daemon.model.subject import calibrate
 from mocapd.daemon.worker import WorkerLost
 
@@ -86,30 +86,13 @@ def test_a_worker_that_has_gone_is_reported(cast, there):
         _answered(there, timeout_s=5.0)
 
 
-class _Later:
-    """The identifier in process, its answer held back until it has been looked for ``polls`` times: a worker
-    that takes that many frame sets (deterministic, unlike a process on a shared machine)."""
+class _Later(InProcess):
+    """The identifier in process, its answers taken ``frames`` frame sets after their questions (a worker's delay,
+    with the answer there in time)."""
 
-    def __init__(self, markerset, subject, polls: int):
-        self.inner, self.polls, self._looked = InProcess(markerset, subject), polls, 0
-
-    @property
-    def busy(self) -> bool:
-        return self.inner.busy
-
-    def ask(self, question) -> None:
-        self.inner.ask(question)
-        self._looked = 0
-
-    def answer(self):
-        self._looked += 1
-        return self.inner.answer() if self._looked > self.polls else None
-
-    def use(self, subject) -> None:
-        self.inner.use(subject)
-
-    def close(self) -> None:
-        pass
+    def __init__(self, markerset, subject, frames: int):
+        super().__init__(markerset, subject)
+        self.delay_frames = frames
 
 
 @pytest.fixture(scope="module")
@@ -142,20 +125,34 @@ def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, in
 def test_a_late_identification_is_taken_in_its_frame_and_tracked_on_to_the_present(walk_in):
     session, subject, frames = walk_in
     _, at_once, now = _run(session, subject, frames)
-    pipeline, later, score = _run(session, subject, frames, _Later(session.markerset, subject, polls=6))
+    pipeline, later, score = _run(session, subject, frames, _Later(session.markerset, subject, 6))
     assert at_once is not None and later is not None
     assert later >= at_once + 6                      # the answer came 6 frame sets after it was asked ...
     assert score.wrong == 0 and now.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
-    assert pipeline.acquisitions >= 1 and pipeline.late_answers == 0
+    assert pipeline.acquisitions >= 1
 
 
-def test_an_identification_later_than_max_behind_is_dropped_and_asked_again(walk_in):
+def test_a_worker_slower_than_its_delay_is_waited_for_and_labels_as_one_in_time(walk_in):
+    """The answer is taken in the frame set its delay says, however long the worker took: the labels depend on the
+    frame sets alone (a replay gives the live run's). A worker asked to answer in the next frame set, which takes
+    far longer than the loop here, labels every frame set as an identifier in process taken a frame set later."""
     session, subject, frames = walk_in
-    # (the answer is looked for once as it is asked, then once a frame set: it comes MAX_BEHIND + 1 sets later)
-    pipeline, first, _ = _run(session, subject, frames[:2 * (MAX_BEHIND + 3)],
-                              _Later(session.markerset, subject, polls=MAX_BEHIND + 2))
-    assert pipeline.late_answers >= 1 and first is None and pipeline.acquisitions == 0
+    worker = InWorker(session.markerset, subject)
+    try:
+        assert worker.ready()
+        worker.delay_frames = 1
+        live = MarkerPipeline(session.calibration, session.markerset, subject=subject,
+                              identifiers=lambda markerset, subject: worker)
+        here = MarkerPipeline(session.calibration, session.markerset, subject=subject,
+                              identifiers=lambda markerset, subject: _Later(markerset, subject, 1))
+        for frame in frames:
+            a, b = live.process(frame.centroids), here.process(frame.centroids)
+            np.testing.assert_array_equal(a.point, b.point)
+            np.testing.assert_array_equal(a.source, b.source)
+        assert live.acquisitions == here.acquisitions >= 1
+    finally:
+        worker.close()
 
 
 def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):
@@ -171,7 +168,7 @@ def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk
         pipeline, first, score = _run(session, subject, frames, worker)
     finally:
         worker.close()
-    assert first is not None and pipeline.acquisitions >= 1, pipeline.late_answers
+    assert first is not None and pipeline.acquisitions >= 1
     assert score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.labelled_rate
 

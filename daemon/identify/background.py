@@ -5,9 +5,9 @@ processing worker keeps publishing every frame set while a subject is acquired.
 :class:`Identifiers` hands the points of one frame to the identifier and gives its labels back later, tagged with
 what was asked: :class:`InProcess` at once (the offline commands and the tests, where every frame set waits for its
 labels and the result is the same for the same frames), :class:`InWorker` from ``python -m`` this module, one
-request at a time, under the normal scheduler (its work is behind the frame path's, never before it). The pipeline
-(:class:`.pipeline.MarkerPipeline`) takes a late answer on to the frame it has reached by tracking the frames in
-between again.
+request at a time, under the normal scheduler (its work is behind the frame path's, never before it), its answer
+taken :data:`DELAY_FRAMES` frame sets after the question. The pipeline (:class:`.pipeline.MarkerPipeline`) takes it
+on to the frame it has reached by tracking the frames in between again.
 """
 
 from __future__ import annotations
@@ -28,6 +28,9 @@ from .acquire import Identification, SubjectIdentifier
 log = logging.getLogger(__name__)
 
 NAME = "the identification worker"
+DELAY_FRAMES = 4
+"""A worker's answer is taken this many frame sets after its question: at 200 Hz 20 ms, about what an
+identification of 40 markers takes on one core (10-20 ms), so that the processing stage seldom waits for it."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -50,12 +53,15 @@ class Identifiers(Protocol):
 
     busy: bool
     """An :class:`Ask` is out and not answered yet (:meth:`ask` refuses another)."""
+    delay_frames: int
+    """The frame sets after a question in which its answer is taken (0: in the question's own)."""
 
     def ask(self, question: Ask) -> None:
         """Start identifying; ValueError when :attr:`busy`."""
 
-    def answer(self) -> Answer | None:
-        """The answer to the question out, once there is one (then no longer :attr:`busy`); else None."""
+    def answer(self, wait_s: float = 0.0) -> Answer | None:
+        """The answer to the question out, once there is one, waiting up to ``wait_s`` for it (then no longer
+        :attr:`busy`); else None."""
 
     def use(self, subject: Subject) -> None:
         """Identify ``subject`` from now on (a question out is answered first, and its answer dropped)."""
@@ -71,6 +77,7 @@ class InProcess:
         self.identifier = SubjectIdentifier(markerset, subject)
         self._answer: Answer | None = None
         self.busy = False
+        self.delay_frames = 0
 
     def use(self, subject: Subject) -> None:
         self.identifier, self._answer, self.busy = SubjectIdentifier(self.markerset, subject), None, False
@@ -82,7 +89,7 @@ class InProcess:
         found = self.identifier.process(question.points_mm)
         self._answer, self.busy = Answer(question.tag, found, time.perf_counter() - start), True
 
-    def answer(self) -> Answer | None:
+    def answer(self, wait_s: float = 0.0) -> Answer | None:
         answer, self._answer, self.busy = self._answer, None, False
         return answer
 
@@ -101,6 +108,7 @@ class InWorker:
         self.process, self.link = worker.spawn(__name__)
         realtime.normal(self.process.pid)          # spawned by a real-time process: behind the frame path
         self._starting, self._out = True, False
+        self.delay_frames = DELAY_FRAMES
         try:
             self._send((markerset, subject))
         except BaseException:
@@ -129,9 +137,9 @@ class InWorker:
             self.answer()
         self._send(subject)
 
-    def answer(self) -> Answer | None:
+    def answer(self, wait_s: float = 0.0) -> Answer | None:
         try:
-            if not self._out or not self.link.poll(0):
+            if not self._out or not self.link.poll(wait_s):
                 return None
             reply = self.link.recv()
         except (EOFError, OSError) as e:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -38,29 +37,20 @@ MIN_SEGMENTS = 2
 RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
-MAX_BEHIND = 50
-"""An identification that comes more frame sets than this after it was asked is dropped (0.25 s at 200 Hz: the
-subject has moved on, and the frame sets since would take as long again to track once more)."""
-CATCH_UP_FRAMES = 2
-"""An identification that came late is taken in the frame set it was asked for, and tracked on to the present this
-many frame sets at a time (each frame set's own included: it catches up one a frame set), so that no frame set
-waits for more than that: about 0.8 ms each."""
+ANSWER_WAIT_S = 5.0
+"""An identifier that has not answered this long after the answer's frame set is taken for gone."""
 
 
 @dataclasses.dataclass(eq=False)
 class _Question:
     """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
     (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
-    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes.
-    Once it has come and been taken in ``tracker``: the markers it labelled (``taken`` (M,) bool) and how
-    (``source``), while ``tracker`` catches up with the frames since."""
+    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
     tag: int
     tracker: Tracker
     labelled: LabelledMarkers
     lost: list[str] | None
-    since: deque[Markers3D] = dataclasses.field(default_factory=deque)
-    taken: np.ndarray | None = None
-    source: str = ""
+    since: list[Markers3D] = dataclasses.field(default_factory=list)
 
 
 class MarkerPipeline:
@@ -74,10 +64,10 @@ class MarkerPipeline:
 
     The identification is asked of ``identifiers(markerset, subject)`` (:mod:`.background`; default:
     :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An
-    identifier in a worker process answers some frame sets later, while these go on being tracked: the answer is
-    then taken in the frame it was asked for, and the frame sets since are tracked again from there (at most
-    :data:`MAX_BEHIND`; a later answer is dropped and asked again). The next question waits as many frame sets as
-    the last answer took.
+    identifier in a worker process answers its ``delay_frames`` frame sets later, while these go on being tracked
+    (waited for if it is slower: the labels then depend on the frame sets alone, and a replay gives the live run's):
+    the answer is then taken in the frame it was asked for, and the frame sets since are tracked again from there.
+    The next question waits as many frame sets again.
 
     Without a subject, with ``template``: the subject is identified from the marker set's template, tracked, and
     calibrated from its own walking, then identified and tracked with its own geometry (:mod:`.template`;
@@ -107,8 +97,6 @@ class MarkerPipeline:
         subject's geometry), ``template`` (from the marker set's template, :attr:`template`) or ``self-calibrated``
         (from the subject's geometry calibrated from its walking, then); None before."""
         self.last_identification: Identification | None = None
-        self.late_answers = 0
-        """Identifications that came more than :data:`MAX_BEHIND` frame sets after they were asked (dropped)."""
         self._since_try = 0
         self._frame = 0
         self._question: _Question | None = None
@@ -162,16 +150,24 @@ class MarkerPipeline:
         self._frame += 1
         markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
         try:
-            self._answered()
+            taken = self._answered()
         except WorkerLost as e:                     # (its question is forgotten: asked again in process)
             self._in_process(e)
+            taken = None
+        if taken is not None:                       # found with the predictions of the tracker replaced
+            markers = _unhinted(markers)
         labelled = self.tracker.process(markers)
+        if taken is not None:
+            where, source = taken
+            where = where & (labelled.point >= 0)
+            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(source,
+                                                                                                              where)
         if self._new_source is not None:
             labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
             self._new_source = None
         if self._question is not None:
             self._question.since.append(markers)
-            return labelled if self._question.taken is None else self._catch_up() or labelled
+            return labelled
         try:
             if self.identifier is None or len(markers) < 3 or self.identifiers.busy:    # (busy: a worker starting)
                 return labelled
@@ -191,7 +187,7 @@ class MarkerPipeline:
     def _ask(self, labelled: LabelledMarkers, lost: list[str] | None) -> LabelledMarkers:
         """Ask for this frame's identification: of every point (``lost`` None), or of the free points and those of
         the ``lost`` segments' chains to the root (the chain must be found for a segment to be labelled; the other
-        points would only cost time). The frame's labels: with the answer, when it comes at once."""
+        points would only cost time). The frame's labels: with the answer, when it is taken at once."""
         self._since_try = 0
         points = labelled.markers.points_mm
         if lost is not None:
@@ -210,51 +206,36 @@ class MarkerPipeline:
         except WorkerLost as e:
             self._in_process(e).ask(Ask(self._frame, points))
         question = _Question(self._frame, self.tracker, labelled, lost)
-        if (answer := self.identifiers.answer()) is not None:
+        if not self.identifiers.delay_frames and (answer := self.identifiers.answer()) is not None:
             return self._take(question, answer.found)[0]
         question.tracker = self.tracker.copy()      # as it is now, to take the answer in when it comes
         self._question = question
         return labelled
 
-    def _answered(self) -> None:
-        """Take the answer to the question out, if it has come: in the frame it was asked for, on the tracker as it
-        was then, which then catches up with the frames since (:meth:`_catch_up`) before it replaces
-        :attr:`tracker`."""
+    def _answered(self) -> tuple[np.ndarray, str] | None:
+        """Take the answer to the question out in the frame set :attr:`~.background.Identifiers.delay_frames`
+        after it was asked, waiting for it if it has not come yet (the same frame set live and in a replay, however
+        fast each identifier was): in the frame it was asked for, on the tracker as it was then, which then tracks
+        the frames since again and replaces :attr:`tracker`. The markers labelled by the answer (M,) bool and how
+        (their ``source``); None when none was due or taken. WorkerLost when none comes in :data:`ANSWER_WAIT_S`."""
         question = self._question
-        if question is None or question.taken is not None or (answer := self.identifiers.answer()) is None:
-            return
+        if question is None or self._frame - question.tag < self.identifiers.delay_frames:
+            return None
+        answer = self.identifiers.answer(wait_s=ANSWER_WAIT_S)
+        if answer is None:
+            raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
+        self._question = None
         self._rest = len(question.since)
         if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
             log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
-            self._question = None
-            return
-        if len(question.since) > MAX_BEHIND:
-            self.late_answers += 1
-            log.debug("identification of frame %d came %d frame sets later: dropped", question.tag,
-                      len(question.since))
-            self._question = None
-            return
+            return None
         _, taken, source = self._take(question, answer.found)
         if not taken.any():
-            self._question = None
-            return
-        question.taken, question.source = taken, source
-
-    def _catch_up(self) -> LabelledMarkers | None:
-        """Track :data:`CATCH_UP_FRAMES` more of the frames since the question's on its tracker; once it has
-        tracked this frame set's too, it replaces :attr:`tracker`, and its labels of this frame set are the ones
-        given (those the answer brought marked reidentified, of its source); None until then."""
-        question = self._question
-        for _ in range(CATCH_UP_FRAMES):
-            labelled = question.tracker.process(_unhinted(question.since.popleft()))
-            if not question.since:
-                break
-        if question.since:
             return None
-        self.tracker, self._question = question.tracker, None
-        where = question.taken & (labelled.point >= 0)
-        return dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(question.source,
-                                                                                                      where)
+        for markers in question.since:
+            question.tracker.process(_unhinted(markers))
+        self.tracker = question.tracker
+        return taken, source
 
     def _in_process(self, lost: WorkerLost) -> InProcess:
         """The identification worker has gone (``lost``): identify in this process from now on (the question out,

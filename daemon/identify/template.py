@@ -174,6 +174,7 @@ class TemplateIdentifiers:
         self._identifiers = {1.0: self.identifier}
         self._answer: Answer | None = None
         self.busy = False
+        self.delay_frames = 0
         self.scale = 1.0
         """The scale of the last identification."""
 
@@ -210,7 +211,7 @@ class TemplateIdentifiers:
             keep[members[s]] = True
         return dataclasses.replace(found, point=np.where(keep, found.point, -1), segments=tuple(kept))
 
-    def answer(self) -> Answer | None:
+    def answer(self, wait_s: float = 0.0) -> Answer | None:
         answer, self._answer, self.busy = self._answer, None, False
         return answer
 
