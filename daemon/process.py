@@ -13,7 +13,7 @@ import logging
 import time
 from collections.abc import Iterator, Mapping, Sequence
 
-from . import messages
+from . import messages, worker
 from .assemble import CameraSyncStats, FrameSet
 from .calibration.calfile import Calibration
 from .config import CorrespondConfig, LabellingConfig, TrackingConfig
@@ -69,8 +69,11 @@ class Processor:
         """Without a subject, identify it from the marker set's template and calibrate it from its walking
         (``model.template``, :mod:`.identify.template`)."""
         self._identification_worker: InWorker | None = None
-        """The worker that identifies the subject when :attr:`identify_in_worker`, once there is a subject (one for
-        every pipeline the processor makes)."""
+        """The worker that identifies the subject when :attr:`identify_in_worker` (one for every pipeline the
+        processor makes), started here and waited for: it is ready before the first frame set (a worker that became
+        ready in the middle of the frame sets would make their labels depend on when)."""
+        if identify_in_worker:
+            self._identification_worker = self._started(markerset, subject)
         self.calibration = calibration
         self.markerset = markerset
         self.min_markers = min_markers
@@ -91,12 +94,25 @@ class Processor:
                               template=self.template)
 
     def _worker(self, markerset: MarkerSet, subject: Subject) -> InWorker:
-        """The identification worker, started for ``subject`` (:mod:`.identify.background`), or told of it."""
-        if self._identification_worker is None or self._identification_worker.process.poll() is not None:
-            self._identification_worker = InWorker(markerset, subject)
-        else:
-            self._identification_worker.use(subject)
+        """The identification worker, told of ``subject`` (:mod:`.identify.background`; started again if it has
+        gone)."""
+        if self._identification_worker.process.poll() is not None:
+            self._identification_worker.close()
+            self._identification_worker = self._started(markerset, subject)
+        self._identification_worker.use(subject)
         return self._identification_worker
+
+    @staticmethod
+    def _started(markerset: MarkerSet, subject: Subject | None) -> InWorker:
+        """An identification worker for ``subject`` (None: none yet), ready."""
+        identification = InWorker(markerset, subject)
+        try:
+            if not identification.ready():
+                raise worker.WorkerLost(f"the identification worker did not start within {worker.START_TIMEOUT_S:g} s")
+        except BaseException:
+            identification.close()
+            raise
+        return identification
 
     def close(self) -> None:
         """Stop the identification worker, if there is one."""

@@ -101,10 +101,10 @@ class InWorker:
     """A :class:`SubjectIdentifier` in a worker process (this module run with ``python -m``), under the normal
     scheduler: :meth:`ask` sends the points and returns, :meth:`answer` looks for the reply without waiting. The
     worker starts without making anyone wait (a fresh interpreter: seconds); until it is ready it is :attr:`busy`
-    (:meth:`ready` waits for it). :class:`~mocapd.daemon.worker.WorkerLost` when the worker has gone or could not
-    start."""
+    (:meth:`ready` waits for it). It may start with no subject (None), to be told of one (:meth:`use`) before it is
+    asked. :class:`~mocapd.daemon.worker.WorkerLost` when the worker has gone or could not start."""
 
-    def __init__(self, markerset: MarkerSet, subject: Subject):
+    def __init__(self, markerset: MarkerSet, subject: Subject | None):
         self.process, self.link = worker.spawn(__name__)
         realtime.normal(self.process.pid)          # spawned by a real-time process: behind the frame path
         self._starting, self._out = True, False
@@ -160,13 +160,14 @@ class InWorker:
 
 
 def _serve(link) -> None:
-    """The worker: a SubjectIdentifier of the first message's (marker set, subject), answering each :class:`Ask`
-    with its :class:`Answer` (or the text of what failed, as a RuntimeError), identifying the subject of each
-    Subject sent from then on, until None or the link closes."""
+    """The worker: a SubjectIdentifier of the first message's (marker set, subject; None: none until one is sent),
+    answering each :class:`Ask` with its :class:`Answer` (or the text of what failed, as a RuntimeError),
+    identifying the subject of each Subject sent from then on, until None or the link closes."""
     markerset, subject = link.recv()
-    identifier = worker.set_up(link, lambda: SubjectIdentifier(markerset, subject))
-    if identifier is None:
+    made = worker.set_up(link, lambda: [None if subject is None else SubjectIdentifier(markerset, subject)])
+    if made is None:
         return
+    identifier = made[0]
     while True:
         try:
             question = link.recv()
