@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zmq
 
-from daemon_support import SMALL, SYNC, DaemonProcess, collect, pose_errors
+from daemon_support import RATE_HZ, SMALL, SYNC, DaemonProcess, collect, pose_errors
 from mocapd.daemon.model.subject import calibrate, save_subject
 from reconstruct_support import TEST_DATA
 
@@ -36,10 +36,12 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
     world = daemon.world()
     save_subject(calibrate(world.markerset, world.standing[None], static="the simulator's standing pose"),
                  subject_path)
+    walking_s = world.spec.static_s + world.spec.blend_s     # the poses pose_errors scores start here
     ctx = zmq.Context()
     try:
         with daemon:
-            got = collect(ctx, daemon.endpoints["publish"], until=_tracked_in_a_row, timeout_s=120)
+            got = collect(ctx, daemon.endpoints["publish"], until=lambda got: _tracked_in_a_row(got) and (
+                got[b"pose"][-1]["t_board_us"] / 1e6 > walking_s + TRACKED_POSES / RATE_HZ), timeout_s=120)
             status = daemon.request(ctx, "status").result
             assert daemon.stop() == 0, daemon.log()
     finally:
