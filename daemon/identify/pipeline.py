@@ -101,8 +101,9 @@ class MarkerPipeline:
         self._frame = 0
         self._question: _Question | None = None
         self._rest = 0
-        """Frame sets to go before the next question: as many as the last answer took to come, so that a worker
-        identifies at most half the time (and leaves the rest of its core to the others)."""
+        """Frame sets to go before the next question: as many as were tracked while the last one was out (its
+        identifier's ``delay_frames`` less one), so that a worker identifies at most half the time (and leaves the
+        rest of its core to the others)."""
         self._new_source: str | None = None
         """The source of the labels the next frame set carries over from outside it (``static``)."""
         self._identifiers = identifiers
