@@ -1,18 +1,22 @@
 """The daemon's headline figures. ``mocapd run --sim`` (8 simulated cameras, 1280×1024, about 40 markers each, the
-emulated trigger board, the bundled walk) runs in its own process at each of ``--rates``; a subscriber in this
-process measures the latency from frames-complete (``t_complete_ns``) to the pose received, and the daemon's status
-gives the drops and the CPU time of each stage. A frame set is lost when its frame number is missing from the poses
-received (frame numbers have no gaps by design: a set dropped on the way leaves one) or its pulse never reached the
-assembler (the trigger stage's drops); it is incomplete when a camera is missing from it. Before frames-complete, the
-time from the trigger pulse (``t_trigger_ns``) is the simulated cameras' exposure, rendering and detection: a few
-milliseconds while the simulator keeps up (3–4 at 100 Hz), and a trigger period more for each pulse its cameras have
-waiting when it does not (a camera loses the oldest of 16). The share of the segments
-tracked in each pose (its median) tells whether identification kept up: a daemon that falls behind skips frame sets,
-and its tracker may lose the subject. Then, from the highest of
-``--sustain-rates`` down, whether each rate is sustained for ``--sustain`` seconds with no frame set dropped (the
-issue's test), and with none incomplete either (no frame of any camera lost), until one is both.
+emulated trigger board, the bundled walk) runs in its own process at each of ``--rates``, ``--runs`` times; a
+subscriber in this process measures the latency from mid-exposure to the pose received, as OptiTrack and Qualisys
+state theirs: the pulse's host time (``t_trigger_ns``) plus half the exposure, to the pose's arrival. The simulated
+cameras deliver each frame when a real GigE Vision camera would (``mocapd.sim.timing``: 3.15 ms after mid-exposure
+on average), and count the frames their renderer could not make by then (``late``). The line says how the median
+divides: mid-exposure → delivered (the cameras' timing), delivered → complete (detection, and waiting for the
+last camera's centroids), complete → made (the assembler's release, reconstruction, identification, poses and the
+messages), made → received (publishing and the transport); and beside it the latency from frames-complete
+(``t_complete_ns``) as before. After a rate's runs, one line gives the median and the worst run's p99, and the poses
+later than 20 ms in all (the goal: at most 1 in 10,000). The daemon's status gives the drops and the CPU time of
+each stage. A frame set is lost when its frame number is missing from the poses received (frame numbers have no gaps
+by design: a set dropped on the way leaves one) or its pulse never reached the assembler (the trigger stage's
+drops); it is incomplete when a camera is missing from it. The share of the segments tracked in each pose (its
+median) tells whether identification kept up: a daemon that falls behind skips frame sets, and its tracker may lose
+the subject. Then, from the highest of ``--sustain-rates`` down, whether each rate is sustained for ``--sustain``
+seconds with no frame set dropped, and with none incomplete either (no frame of any camera lost), until one is both.
 
-    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--sustain 60] [--rates 50 100 200 250]
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--runs 3] [--sustain 60] [--rates 50 100 200 250]
         [--realtime-priority 20] [--cpu-latency-us 0] [--subscriber-priority 0]
 
 The daemon runs with ``pipeline.realtime_priority`` 20 and ``pipeline.cpu_latency_us`` 0, as the example
@@ -20,9 +24,10 @@ configuration has them (docs/daemon.md, "Real-time scheduling"; ``--realtime-pri
 ``--cpu-latency-us -1``: no wake-up bound), and the line says how its processes were scheduled and what bound the
 processors' wake-up had during the run (read from the kernel: another process may hold a tighter one).
 The subscriber runs at normal priority, as a display in a desktop session does, unless ``--subscriber-priority``
-puts it under SCHED_FIFO too: on this 2-core machine a normal process waits, now and then, for the daemon's threads.
+puts it under SCHED_FIFO too: on a machine of few cores a normal process waits, now and then, for the daemon's
+threads.
 
-CPU is in cores (1.00: one core busy all the time; the machine has 2): the daemon process's, its processing
+CPU is in cores (1.00: one core busy all the time): the daemon process's, its processing
 worker's and the simulator's render workers' from /proc, and within the daemon each stage's from its own counters
 (``*_us``): detection, the camera threads' other work (the simulated cameras' exposures, the requests to the render
 workers, the frames' and centroids' objects), the assembler, and publishing (handing each frame set to the
@@ -49,8 +54,15 @@ import numpy as np
 import zmq
 
 from mocapd.daemon import messages, realtime
+from mocapd.daemon.config import CaptureConfig
+from mocapd.sim.world import SimSpec
 
 BOUND = re.compile(r"(publish|control) bound to (\S+)")
+EXPOSURE_US = CaptureConfig().exposure_us
+"""The simulated cameras' exposure (``capture.exposure_us``, which the benchmark leaves as it is): the pulse's
+time (``t_trigger_ns``) plus half of it is mid-exposure."""
+DELIVERED_MS = SimSpec().timing.mean_delay_us(SimSpec().rig.resolution, EXPOSURE_US) / 1e3
+"""From mid-exposure to the frame delivered, on average, by the simulator's camera timing (:mod:`mocapd.sim.timing`)."""
 TICK_S = os.sysconf("SC_CLK_TCK")
 
 
@@ -169,12 +181,14 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
             scheduled = {kind: scheduling(p) for kind, p in processes(daemon.process.pid)}
             latency_bound = cpu_latency()
             latency_ns, made_ns, exposed_ns, frames, tracked, incomplete = [], [], [], [], [], 0
+            from_mid_ns = []
             while time.monotonic() < t0 + seconds:
                 if not sub.poll(100):
                     continue
                 frames_ = sub.recv_multipart()
                 received_ns = time.monotonic_ns()
                 pose = json.loads(frames_[1])
+                from_mid_ns.append(received_ns - pose["t_trigger_ns"] - round(EXPOSURE_US * 500))
                 latency_ns.append(received_ns - pose["t_complete_ns"])
                 made_ns.append(pose["t_publish_ns"] - pose["t_complete_ns"])
                 exposed_ns.append(pose["t_complete_ns"] - pose["t_trigger_ns"])
@@ -190,9 +204,15 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         return sum(after["stages"][k][key] - before["stages"][k][key]
                    for k in after["stages"] if k.startswith(stage)) / 1e6 / elapsed
 
+    def delta(stage: str, key: str) -> int:
+        """The growth over the measurement of the counter ``key`` of the stages whose name starts with ``stage``."""
+        return sum(after["stages"][k].get(key, 0) - before["stages"][k].get(key, 0)
+                   for k in after["stages"] if k.startswith(stage))
+
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     lat = np.array(latency_ns or [np.nan]) / 1e6
+    from_mid = np.array(from_mid_ns or [np.nan]) / 1e6
     made = np.array(made_ns or [np.nan]) / 1e6
     exposed = np.array(exposed_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
@@ -204,6 +224,10 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
         "incomplete": incomplete, "tracked": float(np.median(tracked)) if tracked else float("nan"),
         "some_tracked": float(np.mean(np.array(tracked) > 0)) if tracked else float("nan"),
+        "mid_p50": float(np.percentile(from_mid, 50)), "mid_p99": float(np.percentile(from_mid, 99)),
+        "mid_max": float(np.max(from_mid)), "over_20": int(np.sum(from_mid > 20.0)),
+        "late": delta("capture.", "late"), "detect_ms": delta("capture.", "detect_us") / 1e3 /
+        max(delta("capture.", "frames"), 1),
         "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
         "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
         "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
@@ -231,10 +255,16 @@ def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, P
 
 
 def line(r: dict) -> str:
-    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency complete->pose received ({r['subscriber']} subscriber) "
-            f"p50 {r['p50']:.2f} ms, "
-            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p50 {r['made_p50']:.2f} p99 "
-            f"{r['made_p99']:.2f}, made->received p50 {r['sent_p50']:.2f} p99 {r['sent_p99']:.2f}; before it, trigger->"
+    delivered = DELIVERED_MS
+    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency mid-exposure->pose received ({r['subscriber']} "
+            f"subscriber) p50 {r['mid_p50']:.2f} ms, p99 {r['mid_p99']:.2f} ms, max {r['mid_max']:.1f} ms, "
+            f"{r['over_20']} later than 20 ms; of it, p50: mid-exposure->delivered {delivered:.2f} (the simulated "
+            f"cameras' timing; {r['late']} frames late), delivered->complete "
+            f"{r['exposed_p50'] - EXPOSURE_US / 2e3 - delivered:.2f} (detection {r['detect_ms']:.3f} a frame), "
+            f"complete->made {r['made_p50']:.2f}, made->received {r['sent_p50']:.2f}; "
+            f"complete->pose received p50 {r['p50']:.2f} ms, "
+            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p99 "
+            f"{r['made_p99']:.2f}, made->received p99 {r['sent_p99']:.2f}; before it, trigger->"
             f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, some in {r['some_tracked']:.0%} of the poses); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
@@ -242,6 +272,17 @@ def line(r: dict) -> str:
             f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
             f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, render workers {r['scheduled']['render']}; "
             f"{r['cpu_latency']}")
+
+
+def stability(runs: list[dict]) -> str:
+    """One line on the runs of one rate: the median and the worst run's mid-exposure -> received p99, and the frame
+    sets later than 20 ms in all (the goal: at most 1 in 10,000)."""
+    p99 = sorted(r["mid_p99"] for r in runs)
+    late, poses = sum(r["over_20"] for r in runs), sum(r["poses"] for r in runs)
+    return (f"{runs[0]['rate_hz']:5.0f} Hz, {len(runs)} runs: mid-exposure->pose received p99 median "
+            f"{float(np.median(p99)):.2f} ms, worst {p99[-1]:.2f} ms (each: {', '.join(f'{v:.2f}' for v in p99)}); "
+            f"{late} of {poses} poses later than 20 ms ({late / max(poses, 1) * 1e4:.1f} in 10,000); "
+            f"{sum(r['lost'] for r in runs)} lost, {sum(r['late'] for r in runs)} frames late at the cameras")
 
 
 def main() -> None:
@@ -260,6 +301,8 @@ def main() -> None:
     p.add_argument("--walk-in", type=float, default=0.0, metavar="MM",
                    help="the subject walks in from MM behind the middle of the volume, and the daemon identifies it "
                         "from its subject file while the frame sets go on (default 0: calibrated standing at start)")
+    p.add_argument("--runs", type=int, default=3, metavar="N",
+                   help="runs of --seconds at each rate, for their median and worst (default 3)")
     p.add_argument("--cpu-latency-us", type=int, default=0, metavar="US",
                    help="the daemon's pipeline.cpu_latency_us (default 0, as systemd/mocapd.toml; -1: none)")
     args = p.parse_args()
@@ -269,7 +312,12 @@ def main() -> None:
         raise SystemExit("bench_daemon: the subscriber may not use real-time scheduling here")
     ctx = zmq.Context()                             # after: libzmq's threads inherit the scheduling
     for rate in args.rates:
-        print(line(measure(rate, args.seconds, ctx, args.scenario, pipeline, args.walk_in)), flush=True)
+        runs = []
+        for _ in range(args.runs):
+            runs.append(measure(rate, args.seconds, ctx, args.scenario, pipeline, args.walk_in))
+            print(line(runs[-1]), flush=True)
+        if args.runs > 1:
+            print(stability(runs), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
             r = measure(rate, args.sustain, ctx, args.scenario, pipeline)

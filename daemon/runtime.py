@@ -769,7 +769,7 @@ class Runtime:
     def status(self) -> messages.Status:
         stages: dict[str, dict[str, int]] = {}
         for t in self.cameras:
-            stages[f"capture.{t.camera_id}"] = dataclasses.asdict(t.counters)
+            stages[f"capture.{t.camera_id}"] = {**dataclasses.asdict(t.counters), "late": t.camera.stats.late}
         stages["trigger"] = {"dropped": self._counts["trigger"], "pulses": self._counts["pulses"],
                              "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0}
         stages["inbox"] = {"dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],

@@ -133,6 +133,9 @@ class CameraStats:
     """Times the device vanished."""
     dry_copies: int = 0
     """Frames a lending backend handed out as copies, because its consumer held all of its buffers but one."""
+    late: int = 0
+    """Frames delivered after the time the device should have delivered them (a backend that knows it: the
+    simulator, whose renderer may fall behind its cameras' timing)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,6 +8,14 @@ the same random numbers whatever the timing of the consumer.
 With ``SimSpec.frame_buffers``, the camera lends the buffers of its pool (rendered in this process or by a render
 worker) until its frames are released, as :mod:`mocapd.drivers.camera` says: while its frames hold all of them but
 one, each frame comes as a copy. Without, each frame is a new array of its own.
+
+A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timing`): from the host time of its
+exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
+With render workers, a triggered camera asks for the frame of the next pulse as soon as it has handed one on (the
+pulses come at the board's period, and the subject's motion is known ahead), so that it is rendered by the time the
+pulse comes. A pulse that is not the one foreseen (the first of a run, another rate, a frame pushed out) throws that
+render away: its noise draws go with it, so the frames after differ from those of a camera that did not look ahead.
+A frame rendered after its delivery time is counted late (``stats.late``) and delivered at once.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import numpy as np
 from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
-from .pulses import Tap
+from .pulses import RUN_GAP_US, Pulse, Tap
 from .render import Lending
 from .world import SimWorld, Truth, default_world
 
@@ -67,8 +75,15 @@ class SimCamera(Camera):
         self._dry = False
         """Whether the last frame came as a copy, its frames holding all of the pool's buffers but one."""
         self._pulses: Tap | None = None
-        self._software: queue.SimpleQueue[float] = queue.SimpleQueue()
+        self._software: queue.SimpleQueue[tuple[float, int]] = queue.SimpleQueue()
         self._stop = threading.Event()
+        self._delays = np.random.default_rng(seed + [3])
+        """The random numbers of the delivery's jitter."""
+        self._last_pulse: Pulse | None = None
+        self._period_us: int | None = None
+        """The time between the last two pulses (µs; None: they were not of one run)."""
+        self._foreseen: _Render | None = None
+        """The frame asked for ahead, of the pulse foreseen (not taken yet)."""
         self._frame_id = 0
         self._started_ns = 0
         self._free_run_n = 0
@@ -113,43 +128,50 @@ class SimCamera(Camera):
         return self.world.truth(self.exposures[frame.frame_id].t_s)
 
     def software_trigger(self) -> None:
-        self._software.put((time.monotonic_ns() - self._started_ns) / 1e9)
+        now_ns = time.monotonic_ns()
+        self._software.put(((now_ns - self._started_ns) / 1e9, now_ns))
 
     # --- frames --------------------------------------------------------------------------------------------------
 
-    def _next_exposure(self, timeout_s: float) -> tuple[float, int | None, bool]:
-        """The next exposure's session time, pulse (None in free run) and whether a buffer was free for it
-        (:class:`~mocapd.sim.pulses.Tap`)."""
+    def _next_exposure(self, timeout_s: float) -> tuple[float, int | None, bool, int | None]:
+        """The next exposure's session time, pulse (None in free run), whether a buffer was free for it
+        (:class:`~mocapd.sim.pulses.Tap`), and its host time (ns; None in free run out of real time: as soon as the
+        consumer asks)."""
         mode = self.settings.trigger_mode
         try:
             if mode is TriggerMode.EXTERNAL:
                 pulse, kept = self._pulses.get(timeout=timeout_s)
-                return pulse.t_board_us / 1e6, pulse.index, kept
+                last, self._last_pulse = self._last_pulse, pulse
+                gap = None if last is None else pulse.t_board_us - last.t_board_us
+                self._period_us = gap if gap is not None and 0 < gap < RUN_GAP_US else None
+                return pulse.t_board_us / 1e6, pulse.index, kept, pulse.t_host_ns
             if mode is TriggerMode.SOFTWARE:
-                return self._software.get(timeout=timeout_s), None, True
+                t_s, t_host_ns = self._software.get(timeout=timeout_s)
+                return t_s, None, True, t_host_ns
         except queue.Empty:
             raise DeviceTimeout(f"{self.url}: no trigger within {timeout_s} s") from None
         # Free run: exposure n at n periods of the camera's own (drifting) clock.
         t_s = self._free_run_n / (self.settings.rate_hz * (1 + self.clock_drift))
         self._free_run_n += 1
-        if self.world.realtime:
-            due = self._started_ns + int(t_s * 1e9)
-            wait = (due - time.monotonic_ns()) / 1e9
-            if wait > timeout_s:
-                raise DeviceTimeout(f"{self.url}: next frame due in {wait:.3f} s, beyond {timeout_s} s")
-            if wait > 0 and self._stop.wait(wait):
-                raise DeviceLost(f"{self.url}: closed")
-        return t_s, None, True
+        if not self.world.realtime:
+            return t_s, None, True, None
+        due = self._started_ns + int(t_s * 1e9)
+        wait = (due - time.monotonic_ns()) / 1e9
+        if wait > timeout_s:
+            raise DeviceTimeout(f"{self.url}: next frame due in {wait:.3f} s, beyond {timeout_s} s")
+        if wait > 0 and self._stop.wait(wait):
+            raise DeviceLost(f"{self.url}: closed")
+        return t_s, None, True, due
 
-    def _fault_draws(self) -> list[float]:
+    def _fault_draws(self, *, peek: bool = False) -> list[float]:
         """The exposure's four random numbers for the faults (drop, incomplete, late, missed trigger): the next
         four of the camera's generator, drawn 256 exposures at a time (the same numbers as four at a time), or
-        ones when it has no random fault."""
+        ones when it has no random fault. ``peek``: the next exposure's, left for it."""
         if self._fault_rng is None:
             return _NO_FAULT
         if not self._fault_numbers:
             self._fault_numbers = self._fault_rng.random((256, 4)).tolist()[::-1]
-        return self._fault_numbers.pop()
+        return self._fault_numbers[-1] if peek else self._fault_numbers.pop()
 
     def _frames(self, timeout_s: float) -> Iterator[Frame]:
         # The next exposure, taken while the consumer reads this one: a camera whose consumer is behind exposes and
@@ -166,11 +188,18 @@ class SimCamera(Camera):
                 if shot.develop is None:
                     continue                       # exposed but lost: the counter shows the gap
                 pixels, give_back = self._lend(shot.develop(), shot.incomplete)
+                if shot.due_ns is not None and self.world.painted_ns(self.index) > shot.due_ns:
+                    self.stats.late += 1
                 handed = False
                 try:                                # lent first: the next exposure is rendered into another buffer
                     if self._pulses is not None and self._pulses.waiting():
                         ahead = self._shoot(timeout_s)
-                    if shot.late and self._stop.wait(self._faults.late_ms / 1e3):
+                    else:
+                        self._foresee()
+                    due_ns = shot.due_ns
+                    if shot.late:
+                        due_ns = (time.monotonic_ns() if due_ns is None else due_ns) + int(self._faults.late_ms * 1e6)
+                    if due_ns is not None and self._stop.wait(max(0, due_ns - time.monotonic_ns()) / 1e9):
                         return
                     handed = True
                 finally:
@@ -182,11 +211,14 @@ class SimCamera(Camera):
                 yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels,
                             give_back)
         finally:
-            if ahead is not None and ahead.develop is not None:
-                try:
-                    ahead.develop()                 # its render's answer, so that the next one is the next frame's
-                except DeviceError:
-                    pass
+            for develop in (ahead.develop if ahead is not None else None,
+                            self._foreseen.develop if self._foreseen is not None else None):
+                if develop is not None:
+                    try:
+                        develop()                   # its render's answer, so that the next one is the next frame's
+                    except DeviceError:
+                        pass
+            self._foreseen = None
 
     def _lend(self, pixels: np.ndarray, incomplete: bool) -> tuple[np.ndarray, Callable[[], None] | None]:
         """The pixels a developed frame gets, and what gives their buffer back when it is released (None: they are
@@ -212,7 +244,7 @@ class SimCamera(Camera):
     def _shoot(self, timeout_s: float) -> _Shot:
         """The next exposure (the first that is not a missed trigger), its frame rendering unless it is lost."""
         while True:
-            t_s, pulse, kept = self._next_exposure(timeout_s)
+            t_s, pulse, kept, t_host_ns = self._next_exposure(timeout_s)
             mid_s = t_s + self.settings.exposure_us / 2e6
             if self._vanished(mid_s):
                 return _Shot(mid_s, pulse, 0, vanished=True)
@@ -224,25 +256,76 @@ class SimCamera(Camera):
             self.exposures[self._frame_id] = Exposure(mid_s, pulse)
             while len(self.exposures) > 10_000:
                 self.exposures.popitem(last=False)
+            exposure_us = self.settings.exposure_us
+            due_ns = None if t_host_ns is None else t_host_ns + round(exposure_us * 500) + \
+                self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
             if drop < f.drop or not kept:
-                return _Shot(mid_s, pulse, self._frame_id)
-            develop = self.world.expose(self.index, mid_s, exposure_us=self.settings.exposure_us,
-                                        gain_db=self.settings.gain_db)
-            return _Shot(mid_s, pulse, self._frame_id, develop, incomplete < f.incomplete, late < f.late)
+                self._render(None)
+                return _Shot(mid_s, pulse, self._frame_id, due_ns)
+            return _Shot(mid_s, pulse, self._frame_id, due_ns, self._render(mid_s), incomplete < f.incomplete,
+                         late < f.late)
+
+    def _render(self, mid_s: float | None) -> Callable[[], np.ndarray] | None:
+        """What gives the frame exposed at ``mid_s`` (session time): the render asked for ahead, if it was of that
+        instant and these settings, or a new one (None: no frame, and the render asked for ahead is thrown away)."""
+        foreseen, self._foreseen = self._foreseen, None
+        wanted = None if mid_s is None else _Render(mid_s, self.settings.exposure_us, self.settings.gain_db)
+        if foreseen is not None:
+            if wanted is not None and foreseen.instant == wanted.instant:
+                return foreseen.develop
+            try:
+                foreseen.develop()                  # its answer comes first on the link: taken, and dropped
+            except DeviceError:
+                pass
+        if wanted is None:
+            return None
+        return self.world.expose(self.index, mid_s, exposure_us=wanted.exposure_us, gain_db=wanted.gain_db)
+
+    def _foresee(self) -> None:
+        """Ask the render workers for the frame of the pulse that should come next (the last one plus the board's
+        period), unless no pulse is foreseen (none yet, or the last one began a run), it would not be exposed or not
+        kept by the faults' next draws, or frames are rendered in this process (on the call that takes them)."""
+        if self._foreseen is not None or self._period_us is None or self._pulses is None \
+                or self.world._workers is None:
+            return
+        drop, _, _, miss = self._fault_draws(peek=True)
+        if drop < self._faults.drop or miss < self._faults.miss_trigger:
+            return
+        mid_s = (self._last_pulse.t_board_us + self._period_us) / 1e6 + self.settings.exposure_us / 2e6
+        exposure_us, gain_db = self.settings.exposure_us, self.settings.gain_db
+        self._foreseen = _Render(mid_s, exposure_us, gain_db, self.world.expose(self.index, mid_s,
+                                                                                exposure_us=exposure_us,
+                                                                                gain_db=gain_db))
 
 
 @dataclasses.dataclass(frozen=True)
 class _Shot:
-    """One exposure of a camera: at ``mid_s`` (session time), fired by ``pulse``, counted as ``frame_id``;
-    ``develop`` gives its frame (None: exposed but lost), which is ``incomplete`` or ``late`` by the faults; or the
-    camera ``vanished`` before it."""
+    """One exposure of a camera: at ``mid_s`` (session time), fired by ``pulse``, counted as ``frame_id``, due at
+    the host at ``due_ns`` (None: when the consumer asks); ``develop`` gives its frame (None: exposed but lost),
+    which is ``incomplete`` or ``late`` by the faults; or the camera ``vanished`` before it."""
     mid_s: float
     pulse: int | None
     frame_id: int
+    due_ns: int | None = None
     develop: Callable[[], np.ndarray] | None = None
     incomplete: bool = False
     late: bool = False
     vanished: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class _Render:
+    """A frame asked of the renderer: of the instant ``mid_s`` (session time) at these settings; ``develop`` gives
+    it."""
+    mid_s: float
+    exposure_us: float
+    gain_db: float
+    develop: Callable[[], np.ndarray] | None = None
+    """None: a frame wanted, not asked for yet."""
+
+    @property
+    def instant(self) -> tuple[float, float, float]:
+        return self.mid_s, self.exposure_us, self.gain_db
 
 
 def _lending(world: SimWorld, index: int) -> Lending | None:

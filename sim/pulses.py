@@ -1,6 +1,7 @@
 """An in-process trigger line: pulses fanned out to the simulated cameras wired to it.
 
-The trigger board emulator (or a test) calls :meth:`PulseLine.fire` for pulse k at board time ``t_board_us``; every
+The trigger board emulator (or a test) calls :meth:`PulseLine.fire` for pulse k at board time ``t_board_us`` (and
+the host time of its edge, which the emulator knows from its clock); every
 camera in external-trigger mode that is open and wired to the line receives it on its own queue, as cameras on one
 trigger cable all see the same edge.
 """
@@ -11,6 +12,7 @@ import collections
 import dataclasses
 import queue
 import threading
+import time
 
 
 @dataclasses.dataclass(frozen=True)
@@ -19,6 +21,8 @@ class Pulse:
     """The board's pulse counter k."""
     t_board_us: int
     """The board's time of the pulse's rising edge, µs since it started."""
+    t_host_ns: int
+    """The host's time (``time.monotonic_ns``) of that edge."""
 
 
 RUN_GAP_US = 100_000
@@ -89,8 +93,9 @@ class PulseLine:
             if tap in self._taps:
                 self._taps.remove(tap)
 
-    def fire(self, index: int, t_board_us: int) -> None:
-        pulse = Pulse(index, t_board_us)
+    def fire(self, index: int, t_board_us: int, t_host_ns: int | None = None) -> None:
+        """Fire pulse ``index``, its edge at board time ``t_board_us`` and host time ``t_host_ns`` (default: now)."""
+        pulse = Pulse(index, t_board_us, time.monotonic_ns() if t_host_ns is None else t_host_ns)
         with self._lock:
             taps = list(self._taps)
         for tap in taps:

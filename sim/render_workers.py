@@ -26,6 +26,7 @@ import os
 import selectors
 import socket
 import struct
+import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
@@ -45,9 +46,10 @@ log = logging.getLogger(__name__)
 REQUEST = struct.Struct("<dddQ")
 """A camera's request, one message: ``t_s`` (s), ``exposure_us``, ``gain_db`` and the buffers of its pool that its
 frames hold (bit i: buffer i)."""
-REPLY = struct.Struct("<i")
-"""The worker's reply, one message: the index of the buffer rendered, or −1 followed by the UTF-8 text of the
-worker's error (the whole message at most :data:`MAX_REPLY` bytes)."""
+REPLY = struct.Struct("<iq")
+"""The worker's reply, one message: the index of the buffer rendered and when it was painted (host
+``time.monotonic_ns``), or −1 and 0 followed by the UTF-8 text of the worker's error (the whole message at most
+:data:`MAX_REPLY` bytes)."""
 MAX_REPLY = 4096
 
 
@@ -70,6 +72,8 @@ class RenderWorkers:
         self._buffers = [blocks[i % n][i // n] for i in range(cameras)]
         self.lending = [Lending(spec.frame_buffers) for _ in range(cameras)]
         """Camera index → how its pool is lent (``latest``: the buffer of the frame it was given last)."""
+        self.painted_ns = [0] * cameras
+        """Camera index → when the frame it was given last was painted (host ``time.monotonic_ns``)."""
         serial = dataclasses.replace(spec, render_processes=0)
         self._links: list[socket.socket | None] = [None] * cameras
         self._replies = [bytearray(MAX_REPLY) for _ in range(cameras)]
@@ -109,6 +113,8 @@ class RenderWorkers:
         return functools.partial(self._frame, camera)
 
     def _frame(self, camera: int) -> np.ndarray:
+        if not self._control:
+            raise DeviceError("sim: the render workers are closed")
         k, link, reply = camera % len(self._control), self._links[camera], self._replies[camera]
         try:
             size = link.recv_into(reply)
@@ -116,10 +122,10 @@ class RenderWorkers:
             raise DeviceError(f"sim: render worker {k} has gone ({e})") from e
         if size == 0:
             raise DeviceError(f"sim: render worker {k} has gone (its end of the link closed)")
-        (index,) = REPLY.unpack_from(reply)
+        index, painted_ns = REPLY.unpack_from(reply)
         if index < 0:
             raise DeviceError(f"sim: render worker {k}: {reply[REPLY.size:size].decode(errors='replace')}")
-        self.lending[camera].latest = index
+        self.lending[camera].latest, self.painted_ns[camera] = index, painted_ns
         frame = self._buffers[camera][index].view()
         frame.flags.writeable = False
         return frame
@@ -224,13 +230,14 @@ def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[
         frames = iter(world.render_many(valid))
     except Exception as e:                          # painting them together failed: none is rendered
         frames = iter([e] * len(valid))
+    painted_ns = time.monotonic_ns()
     replies = []
     for r in requests:
         result = r if isinstance(r, Exception) else next(frames)
         if isinstance(result, Exception):
-            replies.append((REPLY.pack(-1) + f"{type(result).__name__}: {result}".encode())[:MAX_REPLY])
+            replies.append((REPLY.pack(-1, 0) + f"{type(result).__name__}: {result}".encode())[:MAX_REPLY])
         else:
-            replies.append(REPLY.pack(world.pools[r.camera].lending.latest))
+            replies.append(REPLY.pack(world.pools[r.camera].lending.latest, painted_ns))
     return replies
 
 

@@ -607,5 +607,6 @@ def open_source(url: SplitResult) -> EmulatorSource:
     except ValueError as e:
         raise ConfigError(f"{url.geturl()}: {e}") from e
     emulator = TriggerEmulator(seed=seed, faults=faults)
-    emulator.add_trigger_listener(fire_installed)
+    emulator.add_trigger_listener(lambda index, t_board_us: fire_installed(index, t_board_us,
+                                                                       emulator.host_ns(t_board_us)))
     return EmulatorSource(emulator.start())

@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import logging
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -34,6 +35,7 @@ from . import motion, occlusion, rig
 from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
+from .timing import CameraTiming
 from .render import FramePool, Job, Layout, SpotRenderer, paint, rows
 
 log = logging.getLogger(__name__)
@@ -135,6 +137,8 @@ class SimSpec:
     """People walking through the volume (walk scene), hiding markers and strays whether or not ``occlusion``
     (the subject's own body) is on."""
     faults: tuple[FaultSpec, ...] = ()
+    timing: CameraTiming = CameraTiming()
+    """When each camera delivers its frames (:mod:`~mocapd.sim.timing`)."""
     scene: Literal["walk", "wand"] = "walk"
     """What the cameras see: the subject (``walk``: standing, then walking), or a wand calibration (``wand``: the
     L-frame on the floor, then the wand waved through the volume, as ``[wand]`` says; no subject, no body)."""
@@ -308,6 +312,7 @@ class SimWorld:
         self._sim_cameras: dict[str, object] = {}
         self.now_s = 0.0
         """The latest session time any camera or pulse has reached."""
+        self._painted_ns: dict[int, int] = {}
         self._workers = None
         if spec.render_processes:
             from .render_workers import RenderWorkers
@@ -431,7 +436,13 @@ class SimWorld:
         (frame,) = self.render_many([request])
         if isinstance(frame, Exception):
             raise frame
+        self._painted_ns[request.camera] = time.monotonic_ns()
         return frame
+
+    def painted_ns(self, camera: int) -> int:
+        """When the frame that camera ``camera`` was given last (by what :meth:`expose` returned) was painted (host
+        ``time.monotonic_ns``; 0: none yet)."""
+        return self._painted_ns.get(camera, 0) if self._workers is None else self._workers.painted_ns[camera]
 
     def render_many(self, requests: Sequence[RenderRequest]) -> list[np.ndarray | Exception]:
         """The frames of ``requests`` (of cameras this world renders, :attr:`renders`), in order, or for a request
@@ -541,8 +552,8 @@ def install(world: SimWorld | None) -> None:
     _default = world
 
 
-def fire_installed(index: int, t_board_us: int) -> None:
+def fire_installed(index: int, t_board_us: int, t_host_ns: int | None = None) -> None:
     """Fire pulse ``index`` on the trigger line of the installed world (what ``sim-trigger://`` boards are wired
     to, so that they expose ``sim://`` cameras); nothing when no world is installed."""
     if _default is not None:
-        _default.line.fire(index, t_board_us)
+        _default.line.fire(index, t_board_us, t_host_ns)

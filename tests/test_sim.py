@@ -1,6 +1,7 @@
 """The simulator: rig, subject motion, rendering, occlusion, trigger, faults and ground truth."""
 
 import dataclasses
+import time
 
 import cv2
 import numpy as np
@@ -557,20 +558,65 @@ def test_sim_cameras_expose_on_the_trigger_emulators_pulses():
 def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_first():
     from mocapd.sim.pulses import RUN_GAP_US, Pulse, Tap
 
+    def pulse(k: int, t_board_us: int) -> Pulse:
+        return Pulse(k, t_board_us, 7_000_000_000 + t_board_us * 1000)      # the host clock: another origin
+
     tap = Tap(2)
     for k in range(5):
-        tap.put(Pulse(k, 1_000_000 + 5_000 * k))
+        tap.put(pulse(k, 1_000_000 + 5_000 * k))
     assert [tap.get(timeout=0.1)[1] for _ in range(5)] == [True, False, False, False, True]
     start = 1_000_000 + RUN_GAP_US + 20_000                    # a new run after a pause
     for k in range(4):
-        tap.put(Pulse(k, start + 5_000 * k))
-    assert [tap.get(timeout=0.1) for _ in range(4)] == [(Pulse(0, start), True), (Pulse(1, start + 5_000), False),
-                                                        (Pulse(2, start + 10_000), False),
-                                                        (Pulse(3, start + 15_000), True)]
+        tap.put(pulse(k, start + 5_000 * k))
+    assert [tap.get(timeout=0.1) for _ in range(4)] == [(pulse(0, start), True), (pulse(1, start + 5_000), False),
+                                                        (pulse(2, start + 10_000), False),
+                                                        (pulse(3, start + 15_000), True)]
     unbounded = Tap()
     for k in range(50):
-        unbounded.put(Pulse(k, 5_000 * k))
+        unbounded.put(pulse(k, 5_000 * k))
     assert all(unbounded.get(timeout=0.1)[1] for _ in range(50))
+
+
+def test_a_triggered_camera_delivers_at_its_timing_and_counts_a_frame_it_could_not_render_in_time_as_late():
+    from mocapd.sim.timing import CameraTiming
+
+    timing = CameraTiming(row_us=40.0, host_us=300.0, jitter_us=0.0)       # a slow sensor: 41 ms to read out
+    delay_ns = round((400.0 / 2 + 1024 * 40.0 + 300.0) * 1000)
+    assert timing.delay_ns((1280, 1024), 400.0, np.random.default_rng(0)) == delay_ns
+    for processes in (0, 2):
+        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=4, render_processes=processes,
+                             timing=timing))
+        try:
+            cam = w.camera("cam2")
+            cam.configure(trigger_mode=TriggerMode.EXTERNAL, exposure_us=400.0)
+            cam.open()
+            stream = cam.frames(timeout_s=1.0)
+            edges = []
+            for k in range(3):                  # pulses whose edges are 20 ms ahead of the host's clock
+                edges.append(time.monotonic_ns() + 20_000_000)
+                w.line.fire(k, 3_000_000 + 5_000 * k, edges[-1])
+                with next(stream) as frame:
+                    assert frame.t_host_ns >= edges[-1] + 400 * 1000 // 2 + delay_ns   # from mid-exposure
+            assert cam.stats.late == 0
+            w.line.fire(3, 3_015_000, time.monotonic_ns() - 10**9)   # its frame was due nearly a second ago
+            with next(stream) as frame:
+                assert frame.frame_id == 4
+            assert cam.stats.late == 1, processes
+        finally:
+            w.close()
+
+
+def test_the_camera_timing_of_a_scenario_is_read_and_says_what_a_1_gige_link_costs(tmp_path):
+    from mocapd.sim.world import load_spec
+
+    path = tmp_path / "scenario.toml"
+    path.write_text("[timing]\nlink_mb_s = 124.0\njitter_us = 0\n")
+    timing = load_spec(path).timing
+    assert timing.readout_us((1280, 1024)) == pytest.approx(1280 * 1024 / 124.0)   # the transfer, not the rows
+    assert SimSpec().timing.readout_us((1280, 1024)) == pytest.approx(1024 * 2.7)   # 10GigE: the rows
+    path.write_text("[timing]\nrow_us = -1\n")
+    with pytest.raises(ConfigError, match="row_us"):
+        load_spec(path)
 
 
 # --- render processes -----------------------------------------------------------------------------------------
@@ -637,9 +683,12 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
     for processes in (0, 1):
         frames, seen = capture(processes, behind=True)
         assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))      # the same frames, in order
-        assert seen == [2, 3, 4, 4]             # the next one exposed before this one is handed out, while any waits
-    _, seen = capture(1, behind=False)
-    assert seen == [1, 2, 3, 4]                 # a consumer in step: each exposed on its pulse
+        # the next one exposed before this one is handed out, while any waits; with render workers, then the
+        # frame of the pulse foreseen (the last one's period after it) is asked for too
+        assert seen == [2, 3, 4, 4 + processes]
+    frames, seen = capture(1, behind=False)
+    assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))          # the renders asked ahead were used
+    assert seen == [1, 3, 4, 5]                 # in step: the first two on their pulses, then each a pulse ahead
 
 
 def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_render_worker():
@@ -791,14 +840,16 @@ def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_other
     alone = SimWorld(spec)
     worker = SimWorld(spec, buffers=dict(zip(range(3), np.zeros((3, 2, 1024, 1280), np.uint8))))   # one block
     for k, t_bad in enumerate([float("inf"), 3.0]):
+        asked_ns = time.monotonic_ns()
         replies = _answer(worker, [world.RenderRequest(0, 3.0 + k / 100, 500.0, 0.0),
                                    world.RenderRequest(1, t_bad, 700.0, 0.0), ValueError("not a request")])
-        (index,) = REPLY.unpack_from(replies[0])
+        index, painted_ns = REPLY.unpack_from(replies[0])
         assert index == k and np.array_equal(worker.pools[0]._frames[index],
                                              alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0))
-        assert replies[2] == REPLY.pack(-1) + b"ValueError: not a request"
+        assert asked_ns < painted_ns <= time.monotonic_ns()       # when it was painted, for the camera's timing
+        assert replies[2] == REPLY.pack(-1, 0) + b"ValueError: not a request"
         # camera 1's first frame comes at its second request
-        assert replies[1].startswith(REPLY.pack(-1)) if k == 0 else replies[1] == REPLY.pack(0)
+        assert replies[1].startswith(REPLY.pack(-1, 0)) if k == 0 else replies[1] == REPLY.pack(0, painted_ns)
     assert np.array_equal(worker.pools[1]._frames[0], alone.render(1, 3.0, exposure_us=700.0, gain_db=0.0))
 
 
@@ -815,7 +866,7 @@ def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
             for c, t_s, exposure_us, gain_db in requests:           # all four sent before any reply is read
                 workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
             for c, t_s, exposure_us, gain_db in requests:
-                (index,) = REPLY.unpack(workers._links[c].recv(64))
+                index, _ = REPLY.unpack(workers._links[c].recv(64))
                 assert index == (k + (k >= 2)) % 2                  # not into a held one, the same pixels
                 assert np.array_equal(workers._buffers[c][index],
                                       alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db))
