@@ -41,6 +41,10 @@ from .world import SimWorld, Truth, default_world
 
 log = logging.getLogger(__name__)
 
+RENDER_AHEAD = 3
+"""A triggered camera with render workers asks for the frames of this many pulses ahead of them (three periods for
+the renderer to meet each frame's time, 15 ms at 200 Hz), and of at most as many as its pool has buffers less two
+(the frame its consumer holds, and one free)."""
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
 _NO_FAULT = [1.0] * 4
@@ -82,8 +86,8 @@ class SimCamera(Camera):
         self._last_pulse: Pulse | None = None
         self._period_us: int | None = None
         """The time between the last two pulses (µs; None: they were not of one run)."""
-        self._foreseen: _Render | None = None
-        """The frame asked for ahead, of the pulse foreseen (not taken yet)."""
+        self._foreseen: collections.deque[_Render] = collections.deque()
+        """The frames asked for ahead, of the pulses foreseen, in their order (not taken yet)."""
         self._frame_id = 0
         self._started_ns = 0
         self._free_run_n = 0
@@ -163,15 +167,16 @@ class SimCamera(Camera):
             raise DeviceLost(f"{self.url}: closed")
         return t_s, None, True, due
 
-    def _fault_draws(self, *, peek: bool = False) -> list[float]:
+    def _fault_draws(self, *, peek: int | None = None) -> list[float]:
         """The exposure's four random numbers for the faults (drop, incomplete, late, missed trigger): the next
         four of the camera's generator, drawn 256 exposures at a time (the same numbers as four at a time), or
-        ones when it has no random fault. ``peek``: the next exposure's, left for it."""
+        ones when it has no random fault. ``peek``: those of the exposure ``peek`` after the next (0: the next),
+        left for it."""
         if self._fault_rng is None:
             return _NO_FAULT
-        if not self._fault_numbers:
-            self._fault_numbers = self._fault_rng.random((256, 4)).tolist()[::-1]
-        return self._fault_numbers[-1] if peek else self._fault_numbers.pop()
+        while len(self._fault_numbers) <= (peek or 0):  # the next ones last, as pop() takes them
+            self._fault_numbers[:0] = self._fault_rng.random((256, 4)).tolist()[::-1]
+        return self._fault_numbers.pop() if peek is None else self._fault_numbers[-1 - peek]
 
     def _frames(self, timeout_s: float) -> Iterator[Frame]:
         # The next exposure, taken while the consumer reads this one: a camera whose consumer is behind exposes and
@@ -194,8 +199,7 @@ class SimCamera(Camera):
                 try:                                # lent first: the next exposure is rendered into another buffer
                     if self._pulses is not None and self._pulses.waiting():
                         ahead = self._shoot(timeout_s)
-                    else:
-                        self._foresee()
+                    self._foresee()
                     due_ns = shot.due_ns
                     if shot.late:
                         due_ns = (time.monotonic_ns() if due_ns is None else due_ns) + int(self._faults.late_ms * 1e6)
@@ -211,14 +215,9 @@ class SimCamera(Camera):
                 yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels,
                             give_back)
         finally:
-            for develop in (ahead.develop if ahead is not None else None,
-                            self._foreseen.develop if self._foreseen is not None else None):
-                if develop is not None:
-                    try:
-                        develop()                   # its render's answer, so that the next one is the next frame's
-                    except DeviceError:
-                        pass
-            self._foreseen = None
+            if ahead is not None and ahead.develop is not None:
+                _drop(ahead.develop)
+            self._forget(len(self._foreseen))
 
     def _lend(self, pixels: np.ndarray, incomplete: bool) -> tuple[np.ndarray, Callable[[], None] | None]:
         """The pixels a developed frame gets, and what gives their buffer back when it is released (None: they are
@@ -260,42 +259,58 @@ class SimCamera(Camera):
             due_ns = None if t_host_ns is None else t_host_ns + round(exposure_us * 500) + \
                 self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
             if drop < f.drop or not kept:
-                self._render(None)
+                self._render(mid_s, wanted=False)
                 return _Shot(mid_s, pulse, self._frame_id, due_ns)
             return _Shot(mid_s, pulse, self._frame_id, due_ns, self._render(mid_s), incomplete < f.incomplete,
                          late < f.late)
 
-    def _render(self, mid_s: float | None) -> Callable[[], np.ndarray] | None:
-        """What gives the frame exposed at ``mid_s`` (session time): the render asked for ahead, if it was of that
-        instant and these settings, or a new one (None: no frame, and the render asked for ahead is thrown away)."""
-        foreseen, self._foreseen = self._foreseen, None
-        wanted = None if mid_s is None else _Render(mid_s, self.settings.exposure_us, self.settings.gain_db)
-        if foreseen is not None:
-            if wanted is not None and foreseen.instant == wanted.instant:
-                return foreseen.develop
-            try:
-                foreseen.develop()                  # its answer comes first on the link: taken, and dropped
-            except DeviceError:
-                pass
-        if wanted is None:
+    def _render(self, mid_s: float, *, wanted: bool = True) -> Callable[[], np.ndarray] | None:
+        """What gives the frame exposed at ``mid_s`` (session time): the first render asked for ahead, if it was of
+        that instant at these settings, or a new one; the renders ahead of another instant are thrown away. Not
+        ``wanted`` (a frame lost): None, and the render of that instant too."""
+        instant = (mid_s, self.settings.exposure_us, self.settings.gain_db)
+        if self._foreseen and self._foreseen[0].instant == instant:
+            develop = self._foreseen.popleft().develop
+            if wanted:
+                return develop
+            _drop(develop)
             return None
-        return self.world.expose(self.index, mid_s, exposure_us=wanted.exposure_us, gain_db=wanted.gain_db)
+        self._forget(len(self._foreseen))
+        if not wanted:
+            return None
+        return self.world.expose(self.index, mid_s, exposure_us=instant[1], gain_db=instant[2])
+
+    def _forget(self, n: int) -> None:
+        """Throw away the first ``n`` renders asked for ahead (their answers come first on the link: taken, and
+        dropped)."""
+        for _ in range(n):
+            _drop(self._foreseen.popleft().develop)
 
     def _foresee(self) -> None:
-        """Ask the render workers for the frame of the pulse that should come next (the last one plus the board's
-        period), unless no pulse is foreseen (none yet, or the last one began a run), it would not be exposed or not
-        kept by the faults' next draws, or frames are rendered in this process (on the call that takes them)."""
-        if self._foreseen is not None or self._period_us is None or self._pulses is None \
-                or self.world._workers is None:
+        """Ask the render workers for the frames of the next :data:`RENDER_AHEAD` pulses that should come (the last
+        one plus the board's period, and so on; fewer in a small pool), as far as the faults' next draws would
+        expose and keep them;
+        none when no pulse is foreseen (none yet, or the last one began a run) or frames are rendered in this
+        process (on the call that takes them)."""
+        if self._period_us is None or self._pulses is None or self.world._workers is None:
             return
-        drop, _, _, miss = self._fault_draws(peek=True)
-        if drop < self._faults.drop or miss < self._faults.miss_trigger:
-            return
-        mid_s = (self._last_pulse.t_board_us + self._period_us) / 1e6 + self.settings.exposure_us / 2e6
         exposure_us, gain_db = self.settings.exposure_us, self.settings.gain_db
-        self._foreseen = _Render(mid_s, exposure_us, gain_db, self.world.expose(self.index, mid_s,
-                                                                                exposure_us=exposure_us,
-                                                                                gain_db=gain_db))
+        while len(self._foreseen) < min(RENDER_AHEAD, self.world.spec.frame_buffers - 2):
+            j = len(self._foreseen)
+            drop, _, _, miss = self._fault_draws(peek=j)
+            if drop < self._faults.drop or miss < self._faults.miss_trigger:
+                return
+            mid_s = (self._last_pulse.t_board_us + (j + 1) * self._period_us) / 1e6 + exposure_us / 2e6
+            self._foreseen.append(_Render(mid_s, exposure_us, gain_db, self.world.expose(
+                self.index, mid_s, exposure_us=exposure_us, gain_db=gain_db)))
+
+
+def _drop(develop: Callable[[], np.ndarray]) -> None:
+    """Take a render's answer and drop its frame (so that the next answer on the link is the next frame's)."""
+    try:
+        develop()
+    except DeviceError:
+        pass
 
 
 @dataclasses.dataclass(frozen=True)
@@ -320,8 +335,7 @@ class _Render:
     mid_s: float
     exposure_us: float
     gain_db: float
-    develop: Callable[[], np.ndarray] | None = None
-    """None: a frame wanted, not asked for yet."""
+    develop: Callable[[], np.ndarray]
 
     @property
     def instant(self) -> tuple[float, float, float]:

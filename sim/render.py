@@ -342,10 +342,11 @@ class Lending:
 class FramePool:
     """``size`` frames of one renderer, like a camera driver's buffer pool. Frame k (from 0) gets window k mod
     ``size`` of the noise background (so the read noise of a pixel repeats every ``size`` frames; the shot noise
-    does not) and goes into buffer k mod ``size``, or into the first free one while a frame handed out holds that
-    (:attr:`lending`). A buffer that holds the frame's window already gets back only the boxes its last spots
-    covered, so that a frame costs what its spots cost, not its pixels; another one gets the whole window. A frame
-    that no one holds is valid until ``size`` more have been rendered. ``buffers``, ``(size, h, w)`` uint8 (shared
+    does not) and goes into buffer k mod ``size``, or, while a frame handed out holds that (:attr:`lending`), into
+    the free one painted longest ago (not one of the frames rendered ahead of their pulse, which are the latest). A
+    buffer that holds the frame's window already gets back only the boxes its last spots covered, so that a frame
+    costs what its spots cost, not its pixels; another one gets the whole window. A frame that no one holds is valid
+    until ``size`` more have been rendered. ``buffers``, ``(size, h, w)`` uint8 (shared
     memory, say), holds the frames; without it the pool allocates its own."""
 
     def __init__(self, renderer: SpotRenderer, size: int, *, buffers: np.ndarray | None = None):
@@ -366,6 +367,8 @@ class FramePool:
         self._windows = list(range(size))
         """The window of the noise background in each buffer."""
         self._rendered = 0
+        self._painted = list(range(-size, 0))
+        """The take that painted each buffer last (before the first, in their order)."""
         self.lending = Lending(size)
 
     def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray) -> np.ndarray:
@@ -379,7 +382,9 @@ class FramePool:
         the boxes of its last spots are given back their background (:func:`paint`, which must run before this
         pool's next take)."""
         turn, held = self._rendered % len(self._frames), self.lending.held
-        i = self.lending.latest = turn if turn not in held else min(set(range(len(self._frames))) - held)
+        i = self.lending.latest = turn if turn not in held else \
+            min(set(range(len(self._frames))) - held, key=self._painted.__getitem__)
+        self._painted[i] = self._rendered
         self._rendered += 1
         restore = (self._background_rows[turn], self._boxes[i])
         if self._windows[i] != turn:                # off its turn: the background of this frame's, whole

@@ -642,6 +642,32 @@ def test_render_processes_give_the_frames_of_the_camera_threads_bit_for_bit():
     assert not np.array_equal(serial[0][0], serial[4][0])
 
 
+def test_frames_rendered_ahead_of_pulses_that_come_otherwise_are_thrown_away_and_each_frame_is_of_its_pulse():
+    spec = SimSpec(rig=rig.RigSpec(cameras=2), frame_buffers=6, render_processes=1)
+    w, alone = SimWorld(spec), SimWorld(dataclasses.replace(spec, render_processes=0))
+    try:
+        (cam,) = triggered(w, ["cam1"])
+        stream = cam.frames(timeout_s=1.0)
+        t_us = [3_000_000 + 10_000 * k for k in range(4)]            # a run at 100 Hz,
+        t_us += [t_us[-1] + 300_000 + 5_000 * k for k in range(4)]   # a pause, then 200 Hz,
+        t_us += [t_us[-1] + 7_000, t_us[-1] + 14_000]                # then 143 Hz
+        for k, t in enumerate(t_us):
+            w.line.fire(k, t)
+            with next(stream) as frame:
+                mid_s = t / 1e6 + 500.0 / 2e6
+                assert cam.exposures[frame.frame_id].t_s == mid_s
+                expected = alone.render(1, mid_s, exposure_us=500.0, gain_db=0.0)
+                if k < 4:                       # before any render ahead was thrown away: the same noise too
+                    assert np.array_equal(frame.pixels, expected), k
+                # after: the same spots in other noise, which moves a tenth of their pixels across 100 DN at most;
+                # the instant foreseen instead (10 ms on, 300 ms early) would move twice as many as there are
+                spots, there = frame.pixels > 100, expected > 100
+                assert there.sum() > 50 and (spots ^ there).sum() <= 0.25 * there.sum(), k
+        assert cam.stats.frames == len(t_us) and cam.stats.dropped == 0
+    finally:
+        w.close()
+
+
 def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error():
     with pytest.raises(ConfigError, match="render_processes needs frame_buffers"):
         SimWorld(SimSpec(rig=rig.RigSpec(cameras=1), render_processes=1))
@@ -683,12 +709,12 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
     for processes in (0, 1):
         frames, seen = capture(processes, behind=True)
         assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))      # the same frames, in order
-        # the next one exposed before this one is handed out, while any waits; with render workers, then the
-        # frame of the pulse foreseen (the last one's period after it) is asked for too
-        assert seen == [2, 3, 4, 4 + processes]
+        # the next one exposed before this one is handed out, while any waits; with render workers, the frames of
+        # the pulses foreseen after it too (the last one's period on, and twice that: a pool of 4 less 2)
+        assert seen == ([2, 3, 4, 4] if processes == 0 else [4, 5, 6, 6])
     frames, seen = capture(1, behind=False)
     assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))          # the renders asked ahead were used
-    assert seen == [1, 3, 4, 5]                 # in step: the first two on their pulses, then each a pulse ahead
+    assert seen == [1, 4, 5, 6]                 # in step: the first on its pulse, then each two pulses ahead
 
 
 def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_render_worker():
