@@ -487,7 +487,9 @@ class Tracker:
         if not ways:
             return False                                            # nothing fits: left to the rigid check
         way = [np.where(found >= 0, candidates[np.maximum(found, 0)], -1) for found, _ in ways]
-        sse = [(found >= 0).sum() * rms ** 2 for found, rms in ways]
+        cost, rms = _way_costs(reference, X, np.array([held, *way]), self.settings.rigid_mm)
+        held_cost, order = cost[0], 1 + np.argsort(cost[1:], kind="stable")     # the labels it has, then the ways
+        way, cost, rms = [way[i - 1] for i in order], cost[order], rms[order]
         best = way[0]
         moved = (best >= 0) & (best != held)                        # labels the best way gives another point
         far = (best < 0) & (error[rows] > self.settings.rigid_mm)
@@ -496,12 +498,12 @@ class Tracker:
             away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
             far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
         differs = moved | far
-        if not differs.any():
-            return False                                            # its labels fit: an outlier, for the rigid check
+        if not differs.any() or (moved.any() and held_cost <= cost[0]):
+            return False                    # its labels fit as well as any other way: an outlier, for the rigid check
         self.swaps.detected += 1
-        noise2 = max(ways[0][1], NOISE_FLOOR_MM) ** 2                # the best way's own RMS error
-        near_ways = [w for w, e in zip(way[1:], sse[1:]) if e - sse[0] < DOUBT_SIGMAS ** 2 * noise2]
-        if not near_ways and not far.any():
+        margin = DOUBT_SIGMAS ** 2 * max(rms[0], NOISE_FLOOR_MM) ** 2    # in the best way's own RMS error
+        near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
+        if not near_ways and not far.any() and held_cost - cost[0] >= margin:
             point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
             point[members[moved]] = best[moved]
             source[members[moved]] = "corrected"
@@ -674,6 +676,30 @@ def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:
     out = np.full((len(point), 3), np.nan)
     out[point >= 0] = X[point[point >= 0]]
     return out
+
+
+def _way_costs(reference: np.ndarray, X: np.ndarray, ways: np.ndarray, limit_mm: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """How well each way (W, k) of labelling the points X (N, 3) mm with the k markers at ``reference`` (k, 3) mm
+    (each marker's point, −1: none) fits: refitted on its points, the worst of them left out while one is more than
+    ``limit_mm`` from its place and more than three are left, as the rigid check releases them (a marker seen again
+    after frames unseen is off by its stale deviation, and would tilt the fit of the others); (W,) the squared
+    errors (mm²) of its markers within ``limit_mm`` of the last fit, plus ``limit_mm``² for each other marker (not
+    found, or beyond), so that ways of different markers compare; and (W,) the RMS error (mm) of those within."""
+    measured = np.where((ways >= 0)[..., None], X[np.maximum(ways, 0)], np.nan)      # (W, k, 3)
+    use = ways >= 0
+    while True:
+        pose, _ = rigid.fit(reference, np.where(use[..., None], measured, np.nan))
+        err2 = np.nan_to_num(((pose.to_gcs(reference[None]) - measured) ** 2).sum(axis=2), nan=np.inf)
+        used = np.where(use, err2, -1.0)
+        drop = np.flatnonzero((used.max(axis=1) > limit_mm ** 2) & (use.sum(axis=1) > 3))
+        if not len(drop):
+            break
+        use[drop, used[drop].argmax(axis=1)] = False
+    inside = err2 <= limit_mm ** 2
+    within = np.where(inside, err2, 0.0)
+    return (within.sum(axis=1) + limit_mm ** 2 * (~inside).sum(axis=1),
+            np.sqrt(within.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)))
 
 
 def _assign(expected: np.ndarray, X: np.ndarray, gate_mm: np.ndarray, usable: np.ndarray) -> np.ndarray:
