@@ -498,12 +498,12 @@ class Tracker:
             away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
             far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
         differs = moved | far
-        if not differs.any() or (moved.any() and held_cost <= cost[0]):
-            return False                    # its labels fit as well as any other way: an outlier, for the rigid check
-        self.swaps.detected += 1
         margin = DOUBT_SIGMAS ** 2 * max(rms[0], NOISE_FLOOR_MM) ** 2    # in the best way's own RMS error
+        if not differs.any() or (moved.any() and held_cost - cost[0] < margin):
+            return False            # no way beats the labels it has clearly: an outlier at most, for the rigid check
+        self.swaps.detected += 1
         near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
-        if not near_ways and not far.any() and held_cost - cost[0] >= margin:
+        if not near_ways and not far.any():
             point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
             point[members[moved]] = best[moved]
             source[members[moved]] = "corrected"
