@@ -251,29 +251,27 @@ class Tracker:
         self.predict()
 
     def restart(self, positions_mm: np.ndarray) -> None:
-        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, and forget
-        the unlabelled trajectories (their points are labelled now): after an identification from nothing."""
+        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, but with the
+        motion of the unlabelled trajectories their points had, and forget the others (their points are labelled
+        now): after an identification from nothing, so that a foot identified in swing is predicted where it swings
+        to, not where it was (at rest, its next point is beyond its gate, and a ghost within it may take the label)."""
+        new = np.isfinite(positions_mm).all(axis=1)
+        velocity = self._followed(positions_mm, new)
         self._tracks = np.zeros((0, 3))
         self._track_velocity = np.zeros((0, 3))
         self._track_age = np.zeros(0, int)
         self.start(positions_mm)
+        self.velocity = velocity
+        if self._segments:
+            self._previous = self._fit(self.position - velocity)[0]            # a frame ago, by their own motion
+        self._stale = True
 
     def adopt(self, positions_mm: np.ndarray) -> None:
         """Take the markers with finite ``positions_mm`` (M, 3) as seen in the last frame (their labels found by an
         identification, for segments the tracker had lost), keeping the others' state; the segments' poses are
         fitted again. Call it after :meth:`process`, before the next prediction."""
         new = np.isfinite(positions_mm).all(axis=1)
-        velocity = np.zeros((len(new), 3))
-        if len(self._tracks) and new.any():              # their points were followed unlabelled: their motion
-            d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
-            nearest = np.argmin(d, axis=1)
-            same = d[np.arange(len(nearest)), nearest] < 1e-6
-            rows = np.flatnonzero(new)
-            velocity[rows[same]] = self._track_velocity[nearest[same]]
-            keep = np.ones(len(self._tracks), bool)
-            keep[nearest[same]] = False
-            self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
-            self._track_age = self._track_age[keep]
+        velocity = self._followed(positions_mm, new)
         self.position = np.where(new[:, None], positions_mm, self.position)
         self.velocity = np.where(new[:, None], velocity, self.velocity)
         self.age = np.where(new, 0, self.age)
@@ -287,6 +285,22 @@ class Tracker:
             self._pose = pose
             self._remember_origins()
         self._stale = True
+
+    def _followed(self, positions_mm: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """(M, 3) mm/frame: for each ``new`` (M,) marker, the velocity of the unlabelled trajectory its point in
+        ``positions_mm`` (M, 3) was followed on in the last frame (0 where none was), those trajectories taken out."""
+        velocity = np.zeros((len(new), 3))
+        if not len(self._tracks) or not new.any():
+            return velocity
+        d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
+        nearest = np.argmin(d, axis=1)
+        same = d[np.arange(len(nearest)), nearest] < 1e-6
+        velocity[np.flatnonzero(new)[same]] = self._track_velocity[nearest[same]]
+        keep = np.ones(len(self._tracks), bool)
+        keep[nearest[same]] = False
+        self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
+        self._track_age = self._track_age[keep]
+        return velocity
 
     def copy(self) -> Tracker:
         """A tracker in this one's state that goes on on its own: what changes in place is copied (the learnt
