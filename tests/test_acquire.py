@@ -312,18 +312,16 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
 
 
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
-SHORT = {("walk2", "walks in", "wrong"): "1 wrong label before identification: LTH2 on a ghost at 0.15 s, the "
-                                         "subject still outside the volume",
-         ("c3d.org sample09", "walks in", "wrong"): "1 wrong label: RTOE on a ghost at 1.19 s",
-         ("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view",
-         ("cadop step descent", "walks in", "wrong"): "430 wrong labels: from 6.96 s to the end LTOE on LMT1's "
-                                                     "marker and LMT5 on LTOE's; RTH1, RTH3, RSK4 for a frame at "
-                                                     "5.02 s",
-         ("cadop step descent", "walks in", "labelled"): "93.78 % of 19129 visible markers labelled",
-         ("cadop step descent", "mid-stride", "wrong"): "304 wrong labels: from 4.39 s, as the right lateral malleolus "
-                                                        "comes back from a dropout, RMT5 on RTOE's marker and RTOE on "
-                                                        "RMT1's",
-         ("cadop step descent", "mid-stride", "labelled"): "88.45 % of 5708 visible markers labelled"}
+SHORT = {("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view: its PSIS, "
+                                                          "seen by one camera or none as it walks in towards them, "
+                                                          "leave the pelvis (the root of the joint tree, without "
+                                                          "which no segment is labelled) two markers until 2.64 s",
+         ("cadop step descent", "walks in", "wrong"): "2 wrong labels: RMT1 at 5.19 and 5.20 s on a ghost 10 mm from "
+                                                     "it towards RTOE, the point two cameras' merged forefoot spots "
+                                                     "make as a dropout hides RMT1 from the others",
+         ("cadop step descent", "mid-stride", "wrong"): "1 wrong label: LMT1, back from a dropout at 5.31 s, on a "
+                                                        "ghost 10.5 mm from it that two cameras' merged forefoot "
+                                                        "spots make"}
 """Where the pipeline misses a goal of issue 22 on a real trial, (trial, kind, goal): what it got."""
 
 

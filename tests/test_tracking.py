@@ -283,6 +283,35 @@ def test_identification_targets_per_trial(trial):
     assert labels.late == 0
 
 
+def test_the_swap_check_costs_a_marker_beyond_rigid_mm_as_one_missing():
+    """The swap check's costs (tracking._way_costs): each way fitted again without its worst marker while one is
+    beyond the limit, so that one marker off its place (a malleolus back from a dropout, off by its stale deviation)
+    neither tilts the others nor costs more than one missing; a forefoot of three markers in a line, shifted one place
+    along it, then costs more than the labels it has."""
+    foot = np.array([[0.0, 0.0, 0.0], [-30.0, 240.0, 0.0], [0.0, 240.0, 0.0], [30.0, 240.0, 0.0], [40.0, 60.0, 80.0]])
+    X = foot + [100.0, 200.0, 50.0]                 # heel, MT1, TOE, MT5 on their places, the malleolus 25 mm off
+    X[4] += [0.0, 25.0, 0.0]
+    held, shifted, without = [0, 1, 2, 3, 4], [0, -1, 1, 2, 4], [0, 1, 2, 3, -1]
+    cost, rms = tracking._way_costs(foot, X, np.array([held, shifted, without]), 10.0)
+    assert cost[0] == pytest.approx(100.0) and cost[2] == pytest.approx(100.0) and rms[0] < 1e-6
+    assert cost[1] > cost[0] + tracking.DOUBT_SIGMAS ** 2
+
+
+@pytest.mark.slow
+def test_a_forefoot_of_three_markers_in_a_line_keeps_its_labels():
+    """cadop's step descent (reconstruct_support.SCENARIO_TRIALS), in the quality run of the trials above: its
+    forefoot is three markers 30 mm apart on one line, the heel about as far from each, so that the forefoot shifted
+    one place along the line, or with its ends exchanged, fits nearly as well (issue 22; 2850 wrong labels from the
+    frame a malleolus came back from a dropout, before). No label is wrong, and 99.5 % of the visible markers are
+    labelled (a malleolus back from a dropout, off its place on the shank by more than its gate, waits up to 19
+    frames: not among the trials above)."""
+    support.shared_file(support.SCENARIO_TRIALS["cadop step descent"][0])
+    _, labels = support.quality(trial="cadop step descent", render=False)
+    assert labels.visible > 30000 and labels.reappeared > 50
+    assert labels.wrong == 0, labels.swaps[:5]
+    assert labels.labelled_rate >= 0.995
+
+
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
 CAST_MEDIAL = ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L")
 

@@ -38,10 +38,12 @@ RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
 FROM_NOTHING_CAMERAS = 3
-"""The subject is identified from nothing among the points this many cameras or more see: two cameras place a
-point along their rays only as well as the angle between them allows (walk2's LTH2, seen by two cameras 2.8 m out
-of the middle, was 12 mm off, taken from nothing, and wrong); the tracker then labels the points of two cameras by
-the segments' poses."""
+"""With a subject's own geometry, the subject is identified from nothing among the points this many cameras or more
+see: two cameras place a point along their rays only as well as the angle between them allows (walk2's LTH2, seen
+by two cameras 2.8 m out of the middle, was 12 mm off, within the subject's tolerances, and wrong); the tracker then
+labels the points of two cameras by the segments' poses. From the template (tolerances of centimetres, labels
+published once identifications in other postures agree), from all points: it needs them to see every marker the
+subject is calibrated from."""
 ANSWER_WAIT_S = 5.0
 """An identifier that has not answered this long after the answer's frame set is taken for gone."""
 
@@ -191,15 +193,15 @@ class MarkerPipeline:
         return labelled
 
     def _ask(self, labelled: LabelledMarkers, lost: list[str] | None) -> LabelledMarkers:
-        """Ask for this frame's identification: of every point :data:`FROM_NOTHING_CAMERAS` see (``lost`` None), or
-        of the free points and those of the ``lost`` segments' chains to the root (the chain must be found for a
-        segment to be labelled; the other points would only cost time). The frame's labels: with the answer, when
-        it is taken at once."""
+        """Ask for this frame's identification: of every point (``lost`` None; with a subject, those
+        :data:`FROM_NOTHING_CAMERAS` see), or of the free points and those of the ``lost`` segments' chains to the
+        root (the chain must be found for a segment to be labelled; the other points would only cost time). The
+        frame's labels: with the answer, when it is taken at once."""
         self._since_try = 0
         points = labelled.markers.points_mm
-        if lost is None:
+        if lost is None and self.subject is not None:
             points = np.where((labelled.markers.n_cameras >= FROM_NOTHING_CAMERAS)[:, None], points, np.nan)
-        else:
+        if lost is not None:
             chain = set(lost)                           # the lost segments and their chains to the pelvis
             for s in lost:
                 while s in self.identifier.parents:

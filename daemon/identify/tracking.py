@@ -19,13 +19,17 @@ Each frame:
    from its place by the fit, and every distance between two of its markers. A segment off in either by more than
    :data:`QUESTION_FRACTION` of ``rigid_mm`` is in question (:data:`SWAP_SEGMENTS` of them at most in a frame):
    every way its labelled markers fit within ``rigid_mm`` among the points they hold and those within their gates
-   (:func:`.geometry.rigid_matches`, other segments' points included) is found. When the best way gives a label
-   another point, or leaves out one that is more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`):
-   it is corrected (the labels moved to the best way's points, a label of another segment on one of them released)
-   when the best way beats every other by ``DOUBT_SIGMAS``² in units of its own RMS error (at least
-   ``NOISE_FLOOR_MM``), as a lost cluster must to be found again, and places every label in question; otherwise
-   those labels and those the near ways give other points are dropped, and not given a point again in that
-   frame.
+   (:func:`.geometry.rigid_matches`, other segments' points included) is found. Each way, and the labels the
+   segment has, is fitted again and costed alike (:func:`_way_costs`: a marker not found or beyond ``rigid_mm``
+   counts as one at ``rigid_mm``). When the best way gives a label another point, and beats the labels the segment
+   has by ``DOUBT_SIGMAS``² in units of its own RMS error (at least ``NOISE_FLOOR_MM``), or leaves out one that is
+   more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`): it is corrected (the labels moved to the
+   best way's points, a label of another segment on one of them released) when the best way beats every other way
+   by as much, as a lost cluster must to be found again, and places every label in question; otherwise those
+   labels and those the near ways give other points are dropped, and not given a point again in that frame. A
+   way that fits no better than the labels the segment has is no evidence against them: they were assigned by
+   prediction, and a segment whose markers fit another way about as well (cadop's forefoot, three markers in a
+   line with the heel as far from each: shifted one place, or its ends exchanged) keeps them.
 4. **Rigid check**: a marker that moved more than ``rigid_mm`` from its place by the fit (and its last deviation) is
    released, the worst first, while its segment keeps three markers.
 5. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
@@ -480,7 +484,10 @@ class Tracker:
         changed. A label the best way leaves out is wrong when the rigid check would release it (``error`` beyond
         ``rigid_mm``) and the re-identification not take it back (its point beyond ``rigid_mm`` plus twice its
         spread from its place by the best way): a way of three markers holds a marker whose skin moves to less than
-        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation."""
+        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation. The labels it
+        has are one of the ways, and a label is moved only when a way beats them clearly: a malleolus back from a
+        dropout, off by its stale deviation, was in every reference triple :func:`.geometry.rigid_matches` tried,
+        so that the one way found was cadop's forefoot shifted one place along its line."""
         rows = np.flatnonzero(self._row_segment == s)
         rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
         if len(rows) < 3:
