@@ -313,9 +313,10 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
 
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
 SHORT = {("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view: its PSIS, "
-                                                          "seen by one camera or none as it walks in towards them, "
+                                                          "seen by one camera or none as it walks in towards them "
+                                                          "until 2.46 and 2.63 s (by three from 2.81 and 2.86 s), "
                                                           "leave the pelvis (the root of the joint tree, without "
-                                                          "which no segment is labelled) two markers until 2.64 s",
+                                                          "which no segment is labelled) two markers",
          ("cadop step descent", "walks in", "wrong"): "2 wrong labels: RMT1 at 5.19 and 5.20 s on a ghost 10 mm from "
                                                      "it towards RTOE, the point two cameras' merged forefoot spots "
                                                      "make as a dropout hides RMT1 from the others",
