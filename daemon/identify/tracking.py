@@ -19,13 +19,17 @@ Each frame:
    from its place by the fit, and every distance between two of its markers. A segment off in either by more than
    :data:`QUESTION_FRACTION` of ``rigid_mm`` is in question (:data:`SWAP_SEGMENTS` of them at most in a frame):
    every way its labelled markers fit within ``rigid_mm`` among the points they hold and those within their gates
-   (:func:`.geometry.rigid_matches`, other segments' points included) is found. When the best way gives a label
-   another point, or leaves out one that is more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`):
-   it is corrected (the labels moved to the best way's points, a label of another segment on one of them released)
-   when the best way beats every other by ``DOUBT_SIGMAS``² in units of its own RMS error (at least
-   ``NOISE_FLOOR_MM``), as a lost cluster must to be found again, and places every label in question; otherwise
-   those labels and those the near ways give other points are dropped, and not given a point again in that
-   frame.
+   (:func:`.geometry.rigid_matches`, other segments' points included) is found. Each way, and the labels the
+   segment has, is fitted again and costed alike (:func:`_way_costs`: a marker not found or beyond ``rigid_mm``
+   counts as one at ``rigid_mm``). When the best way gives a label another point, and beats the labels the segment
+   has by ``DOUBT_SIGMAS``² in units of its own RMS error (at least ``NOISE_FLOOR_MM``), or leaves out one that is
+   more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`): it is corrected (the labels moved to the
+   best way's points, a label of another segment on one of them released) when the best way beats every other way
+   by as much, as a lost cluster must to be found again, and places every label in question; otherwise those
+   labels and those the near ways give other points are dropped, and not given a point again in that frame. A
+   way that fits no better than the labels the segment has is no evidence against them: they were assigned by
+   prediction, and a segment whose markers fit another way about as well (cadop's forefoot, three markers in a
+   line with the heel as far from each: shifted one place, or its ends exchanged) keeps them.
 4. **Rigid check**: a marker that moved more than ``rigid_mm`` from its place by the fit (and its last deviation) is
    released, the worst first, while its segment keeps three markers.
 5. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
@@ -251,29 +255,27 @@ class Tracker:
         self.predict()
 
     def restart(self, positions_mm: np.ndarray) -> None:
-        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, and forget
-        the unlabelled trajectories (their points are labelled now): after an identification from nothing."""
+        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, but with the
+        motion of the unlabelled trajectories their points had, and forget the others (their points are labelled
+        now): after an identification from nothing, so that a foot identified in swing is predicted where it swings
+        to, not where it was (at rest, its next point is beyond its gate, and a ghost within it may take the label)."""
+        new = np.isfinite(positions_mm).all(axis=1)
+        velocity = self._followed(positions_mm, new)
         self._tracks = np.zeros((0, 3))
         self._track_velocity = np.zeros((0, 3))
         self._track_age = np.zeros(0, int)
         self.start(positions_mm)
+        self.velocity = velocity
+        if self._segments:
+            self._previous = self._fit(self.position - velocity)[0]            # a frame ago, by their own motion
+        self._stale = True
 
     def adopt(self, positions_mm: np.ndarray) -> None:
         """Take the markers with finite ``positions_mm`` (M, 3) as seen in the last frame (their labels found by an
         identification, for segments the tracker had lost), keeping the others' state; the segments' poses are
         fitted again. Call it after :meth:`process`, before the next prediction."""
         new = np.isfinite(positions_mm).all(axis=1)
-        velocity = np.zeros((len(new), 3))
-        if len(self._tracks) and new.any():              # their points were followed unlabelled: their motion
-            d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
-            nearest = np.argmin(d, axis=1)
-            same = d[np.arange(len(nearest)), nearest] < 1e-6
-            rows = np.flatnonzero(new)
-            velocity[rows[same]] = self._track_velocity[nearest[same]]
-            keep = np.ones(len(self._tracks), bool)
-            keep[nearest[same]] = False
-            self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
-            self._track_age = self._track_age[keep]
+        velocity = self._followed(positions_mm, new)
         self.position = np.where(new[:, None], positions_mm, self.position)
         self.velocity = np.where(new[:, None], velocity, self.velocity)
         self.age = np.where(new, 0, self.age)
@@ -287,6 +289,22 @@ class Tracker:
             self._pose = pose
             self._remember_origins()
         self._stale = True
+
+    def _followed(self, positions_mm: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """(M, 3) mm/frame: for each ``new`` (M,) marker, the velocity of the unlabelled trajectory its point in
+        ``positions_mm`` (M, 3) was followed on in the last frame (0 where none was), those trajectories taken out."""
+        velocity = np.zeros((len(new), 3))
+        if not len(self._tracks) or not new.any():
+            return velocity
+        d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
+        nearest = np.argmin(d, axis=1)
+        same = d[np.arange(len(nearest)), nearest] < 1e-6
+        velocity[np.flatnonzero(new)[same]] = self._track_velocity[nearest[same]]
+        keep = np.ones(len(self._tracks), bool)
+        keep[nearest[same]] = False
+        self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
+        self._track_age = self._track_age[keep]
+        return velocity
 
     def copy(self) -> Tracker:
         """A tracker in this one's state that goes on on its own: what changes in place is copied (the learnt
@@ -466,7 +484,10 @@ class Tracker:
         changed. A label the best way leaves out is wrong when the rigid check would release it (``error`` beyond
         ``rigid_mm``) and the re-identification not take it back (its point beyond ``rigid_mm`` plus twice its
         spread from its place by the best way): a way of three markers holds a marker whose skin moves to less than
-        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation."""
+        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation. The labels it
+        has are one of the ways, and a label is moved only when a way beats them clearly: a malleolus back from a
+        dropout, off by its stale deviation, was in every reference triple :func:`.geometry.rigid_matches` tried,
+        so that the one way found was cadop's forefoot shifted one place along its line."""
         rows = np.flatnonzero(self._row_segment == s)
         rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
         if len(rows) < 3:
@@ -487,7 +508,9 @@ class Tracker:
         if not ways:
             return False                                            # nothing fits: left to the rigid check
         way = [np.where(found >= 0, candidates[np.maximum(found, 0)], -1) for found, _ in ways]
-        sse = [(found >= 0).sum() * rms ** 2 for found, rms in ways]
+        cost, rms = _way_costs(reference, X, np.array([held, *way]), self.settings.rigid_mm)
+        held_cost, order = cost[0], 1 + np.argsort(cost[1:], kind="stable")     # the labels it has, then the ways
+        way, cost, rms = [way[i - 1] for i in order], cost[order], rms[order]
         best = way[0]
         moved = (best >= 0) & (best != held)                        # labels the best way gives another point
         far = (best < 0) & (error[rows] > self.settings.rigid_mm)
@@ -496,11 +519,11 @@ class Tracker:
             away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
             far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
         differs = moved | far
-        if not differs.any():
-            return False                                            # its labels fit: an outlier, for the rigid check
+        margin = DOUBT_SIGMAS ** 2 * max(rms[0], NOISE_FLOOR_MM) ** 2    # in the best way's own RMS error
+        if not differs.any() or (moved.any() and held_cost - cost[0] < margin):
+            return False            # no way beats the labels it has clearly: an outlier at most, for the rigid check
         self.swaps.detected += 1
-        noise2 = max(ways[0][1], NOISE_FLOOR_MM) ** 2                # the best way's own RMS error
-        near_ways = [w for w, e in zip(way[1:], sse[1:]) if e - sse[0] < DOUBT_SIGMAS ** 2 * noise2]
+        near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
         if not near_ways and not far.any():
             point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
             point[members[moved]] = best[moved]
@@ -674,6 +697,30 @@ def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:
     out = np.full((len(point), 3), np.nan)
     out[point >= 0] = X[point[point >= 0]]
     return out
+
+
+def _way_costs(reference: np.ndarray, X: np.ndarray, ways: np.ndarray, limit_mm: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """How well each way (W, k) of labelling the points X (N, 3) mm with the k markers at ``reference`` (k, 3) mm
+    (each marker's point, −1: none) fits: refitted on its points, the worst of them left out while one is more than
+    ``limit_mm`` from its place and more than three are left, as the rigid check releases them (a marker seen again
+    after frames unseen is off by its stale deviation, and would tilt the fit of the others); (W,) the squared
+    errors (mm²) of its markers within ``limit_mm`` of the last fit, plus ``limit_mm``² for each other marker (not
+    found, or beyond), so that ways of different markers compare; and (W,) the RMS error (mm) of those within."""
+    measured = np.where((ways >= 0)[..., None], X[np.maximum(ways, 0)], np.nan)      # (W, k, 3)
+    use = ways >= 0
+    while True:
+        pose, _ = rigid.fit(reference, np.where(use[..., None], measured, np.nan))
+        err2 = np.nan_to_num(((pose.to_gcs(reference[None]) - measured) ** 2).sum(axis=2), nan=np.inf)
+        used = np.where(use, err2, -1.0)
+        drop = np.flatnonzero((used.max(axis=1) > limit_mm ** 2) & (use.sum(axis=1) > 3))
+        if not len(drop):
+            break
+        use[drop, used[drop].argmax(axis=1)] = False
+    inside = err2 <= limit_mm ** 2
+    within = np.where(inside, err2, 0.0)
+    return (within.sum(axis=1) + limit_mm ** 2 * (~inside).sum(axis=1),
+            np.sqrt(within.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)))
 
 
 def _assign(expected: np.ndarray, X: np.ndarray, gate_mm: np.ndarray, usable: np.ndarray) -> np.ndarray:
