@@ -67,9 +67,10 @@ SCENARIO_TRIALS = {**TRIALS, "cadop step descent": ("pycgm_cadop_vicon_pig/Movem
 Movement_trial.c3d, a Plug-in Gait descent from a platform at 120 Hz with PSIS markers and a right heel marker
 only. The treadmill loops 1.05 s of it (frames 56-182 of 323, in which the pelvis drops 380 mm) at 486 mm/s, the
 drop taken out of the loop, so that the subject steps down on the spot about 0.6 m above the simulator's floor. It
-is not among :data:`TRIALS`, whose targets test_tracking.py checks: in its :func:`quality` run, from the frame
-the right lateral malleolus comes back from a dropout (4.39 s), RMT5 is on RTOE's marker and RTOE on RMT1's for
-the rest of the walk (2850 wrong labels in 10 s; none without dropouts)."""
+is not among :data:`TRIALS`, whose identification targets test_tracking.py checks per trial; test_tracking.py
+runs its :func:`quality` run on its own (no wrong label: 2850 before the swap check weighed the labels a segment
+has, from the frame the right lateral malleolus came back from a dropout, RMT5 on RTOE's marker and RTOE on
+RMT1's)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
