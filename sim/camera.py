@@ -28,6 +28,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import NamedTuple
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -43,19 +44,38 @@ log = logging.getLogger(__name__)
 
 RENDER_AHEAD = 3
 """A triggered camera with render workers asks for the frames of this many pulses ahead of them (three periods for
-the renderer to meet each frame's time, 15 ms at 200 Hz), and of at most as many as its pool has buffers less two
-(the frame its consumer holds, and one free)."""
+the renderer to meet each frame's time, 15 ms at 200 Hz), fewer when its pool has no room for them
+(:meth:`SimCamera._foresee`)."""
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
 _NO_FAULT = [1.0] * 4
 """The fault draws of a camera with no random fault: none is below its probability (0)."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Exposure:
+class Exposure(NamedTuple):
     """What the simulator knows of one frame: its session time and the pulse that fired it (None in free run)."""
     t_s: float
     pulse: int | None
+
+
+class Exposures(collections.OrderedDict):
+    """frame_id → :class:`Exposure` of a camera's latest :data:`KEPT_EXPOSURES` frames. Each is kept as a plain
+    tuple of numbers, which the collector of reference cycles stops tracking (a named tuple it tracks for ever):
+    eight cameras' worth of objects it tracked made each full collection hold the daemon's threads for 15-27 ms."""
+
+    def add(self, frame_id: int, t_s: float, pulse: int | None) -> None:
+        self[frame_id] = (t_s, pulse)
+        while len(self) > KEPT_EXPOSURES:
+            self.popitem(last=False)
+
+    def __getitem__(self, frame_id: int) -> Exposure:
+        return Exposure(*super().__getitem__(frame_id))
+
+    def values(self) -> Iterator[Exposure]:
+        return (Exposure(*v) for v in super().values())
+
+
+KEPT_EXPOSURES = 10_000
 
 
 class SimCamera(Camera):
@@ -91,8 +111,8 @@ class SimCamera(Camera):
         self._frame_id = 0
         self._started_ns = 0
         self._free_run_n = 0
-        self.exposures: collections.OrderedDict[int, Exposure] = collections.OrderedDict()
-        """frame_id → :class:`Exposure` of the latest 10 000 frames exposed (for ground-truth look-ups)."""
+        self.exposures = Exposures()
+        """Of the latest frames exposed, for ground-truth look-ups."""
 
     @property
     def info(self) -> CameraInfo:
@@ -128,7 +148,8 @@ class SimCamera(Camera):
             self._pulses = None
 
     def truth(self, frame: Frame) -> Truth:
-        """The ground truth of the world when ``frame`` (one of this camera's latest 10 000) was exposed."""
+        """The ground truth of the world when ``frame`` (one of this camera's latest :data:`KEPT_EXPOSURES`) was
+        exposed."""
         return self.world.truth(self.exposures[frame.frame_id].t_s)
 
     def software_trigger(self) -> None:
@@ -199,7 +220,7 @@ class SimCamera(Camera):
                 try:                                # lent first: the next exposure is rendered into another buffer
                     if self._pulses is not None and self._pulses.waiting():
                         ahead = self._shoot(timeout_s)
-                    self._foresee()
+                    self._foresee(asked=ahead is not None and ahead.develop is not None)
                     due_ns = shot.due_ns
                     if shot.late:
                         due_ns = (time.monotonic_ns() if due_ns is None else due_ns) + int(self._faults.late_ms * 1e6)
@@ -252,9 +273,7 @@ class SimCamera(Camera):
             if pulse is not None and miss < f.miss_trigger:
                 continue
             self._frame_id += 1
-            self.exposures[self._frame_id] = Exposure(mid_s, pulse)
-            while len(self.exposures) > 10_000:
-                self.exposures.popitem(last=False)
+            self.exposures.add(self._frame_id, mid_s, pulse)
             exposure_us = self.settings.exposure_us
             due_ns = None if t_host_ns is None else t_host_ns + round(exposure_us * 500) + \
                 self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
@@ -286,16 +305,17 @@ class SimCamera(Camera):
         for _ in range(n):
             _drop(self._foreseen.popleft().develop)
 
-    def _foresee(self) -> None:
+    def _foresee(self, *, asked: bool) -> None:
         """Ask the render workers for the frames of the next :data:`RENDER_AHEAD` pulses that should come (the last
-        one plus the board's period, and so on; fewer in a small pool), as far as the faults' next draws would
-        expose and keep them;
-        none when no pulse is foreseen (none yet, or the last one began a run) or frames are rendered in this
-        process (on the call that takes them)."""
+        one plus the board's period, and so on), as far as the faults' next draws would expose and keep them, and
+        as the pool has room: a buffer for each, beside those its consumer's frames hold, the one of the next frame
+        if it was ``asked`` for already, and one free. None when no pulse is foreseen (none yet, or the last one
+        began a run) or frames are rendered in this process (on the call that takes them)."""
         if self._period_us is None or self._pulses is None or self.world._workers is None:
             return
+        room = self.world.spec.frame_buffers - len(self._lending.held) - asked - 1
         exposure_us, gain_db = self.settings.exposure_us, self.settings.gain_db
-        while len(self._foreseen) < min(RENDER_AHEAD, self.world.spec.frame_buffers - 2):
+        while len(self._foreseen) < min(RENDER_AHEAD, room):
             j = len(self._foreseen)
             drop, _, _, miss = self._fault_draws(peek=j)
             if drop < self._faults.drop or miss < self._faults.miss_trigger:

@@ -342,8 +342,8 @@ class Lending:
 class FramePool:
     """``size`` frames of one renderer, like a camera driver's buffer pool. Frame k (from 0) gets window k mod
     ``size`` of the noise background (so the read noise of a pixel repeats every ``size`` frames; the shot noise
-    does not) and goes into buffer k mod ``size``, or, while a frame handed out holds that (:attr:`lending`), into
-    the free one painted longest ago (not one of the frames rendered ahead of their pulse, which are the latest). A
+    does not) and goes into the buffer painted longest ago that no frame handed out holds (:attr:`lending`): buffer
+    k mod ``size`` while none is held, and never one of the frames rendered ahead of their pulse, the latest. A
     buffer that holds the frame's window already gets back only the boxes its last spots covered, so that a frame
     costs what its spots cost, not its pixels; another one gets the whole window. A frame that no one holds is valid
     until ``size`` more have been rendered. ``buffers``, ``(size, h, w)`` uint8 (shared
@@ -382,8 +382,7 @@ class FramePool:
         the boxes of its last spots are given back their background (:func:`paint`, which must run before this
         pool's next take)."""
         turn, held = self._rendered % len(self._frames), self.lending.held
-        i = self.lending.latest = turn if turn not in held else \
-            min(set(range(len(self._frames))) - held, key=self._painted.__getitem__)
+        i = self.lending.latest = min(set(range(len(self._frames))) - held, key=self._painted.__getitem__)
         self._painted[i] = self._rendered
         self._rendered += 1
         restore = (self._background_rows[turn], self._boxes[i])
