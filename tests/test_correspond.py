@@ -134,6 +134,41 @@ def test_a_ray_that_does_not_fit_is_dropped():
     np.testing.assert_allclose(result.points_mm[first], xyz[0], atol=1e-6)
 
 
+def merged_scene(merged: bool):
+    """Markers A and B 12 mm apart, square to cameras 0 and 1's rays (f 800-2500 px, 3.5-5 m away: their images 2-9
+    px apart there), both predicted: B seen
+    by the cameras in whose image it lies, A by cameras 0 and 1 only; with ``merged``, in those two A's and B's spots are one, its
+    centroid 40 % of the way from A's image to B's (nearer A's: A's prediction claims it)."""
+    rng = np.random.default_rng(5)
+    cal = rig(6, 5)
+    a = random_points(rng, 1)[0]
+    across = np.cross(a - cal.cameras[0].center_mm, a - cal.cameras[1].center_mm)     # square to both their rays
+    xyz = np.stack([a, a + 12.0 * across / np.linalg.norm(across)])
+    uv = project(cal, xyz)
+    uv[2:, 0] = np.nan                                                      # A hidden from cameras 2-5
+    if merged:
+        uv[:2, 0] = 0.6 * uv[:2, 0] + 0.4 * uv[:2, 1]
+        uv[:2, 1] = np.nan
+    return cal, xyz, [u[np.isfinite(u[:, 0])] for u in uv]
+
+
+def test_a_two_camera_point_of_spots_merged_with_another_markers_is_dropped():
+    """Two cameras' merged spots place A only as far as their blend (cadop's forefoot: 10 mm off a marker hidden from
+    the others, which took its label): A is not made of them, and B is found by the cameras where it is alone."""
+    cal, xyz, centroids = merged_scene(merged=True)
+    predicted = xyz + np.array([1.0, -1.0, 0.5])
+    result = Reconstructor(cal).process(centroids, predicted, np.full(2, 20.0))
+    np.testing.assert_array_equal(result.predicted, [1])
+    np.testing.assert_array_equal(result.rays[0, :2], [-1, -1])
+    np.testing.assert_allclose(result.points_mm[0], xyz[1], atol=1e-6)
+    alone = result.n_cameras[0]
+    cal, xyz, centroids = merged_scene(merged=False)                        # A's own spots: a point of two rays
+    result = Reconstructor(cal).process(centroids, predicted, np.full(2, 20.0))
+    np.testing.assert_array_equal(result.predicted, [0, 1])
+    np.testing.assert_array_equal(result.n_cameras, [2, alone + 2])
+    np.testing.assert_allclose(result.points_mm, xyz, atol=1e-6)
+
+
 def test_nothing_seen_and_nothing_predicted():
     cal = rig(3)
     rec = Reconstructor(cal)

@@ -33,7 +33,11 @@ camera contributed ((N, C), −1 where none), the camera count, the residuals (R
    of two merged markers, or another marker's that passed within the radius): the worst is dropped and the point
    triangulated again, while any is left. Free centroids within ``reprojection_px`` of a point's projection, in
    cameras it has no ray from, are then added to it. An unpredicted point within ``separation_mm`` of a predicted
-   one (the same marker, from rays its prediction missed) is dropped.
+   one (the same marker, from rays its prediction missed) is dropped. So is a point of two rays whose centroid in
+   each of its cameras lies within a marker's image (``separation_mm`` at its depth) of another point that camera
+   has no ray from: the spots may be that marker's merged with it, or its alone, and two rays cannot tell (a
+   prediction claimed them: cadop's forefoot, a first metatarsal head hidden from the others, took a point 10 mm off
+   it that two cameras' spots merged with the toe marker's made, within the tracker's gates).
 """
 
 from __future__ import annotations
@@ -145,6 +149,7 @@ class Reconstructor:
         tri, rays = self._grow(uv, free, self._solve(uv, rays, self._triangulator))
         keep = (rays >= 0).sum(axis=1) >= 2
         keep &= ~self._duplicate(tri.points_mm, origin, keep)
+        keep &= ~self._merged(uv, tri.points_mm, rays, keep)
         return Markers3D(self.camera_ids, tri.points_mm[keep], rays[keep], tri.n_cameras[keep], tri.rms_px[keep],
                          tri.ray_mm[keep], origin[keep])
 
@@ -160,9 +165,13 @@ class Reconstructor:
             out[c, :len(a)] = a
         return out
 
+    def _homogeneous(self, X: np.ndarray) -> np.ndarray:
+        """(C, K, 3) the homogeneous images of X (K, 3) mm in every camera; the last coordinate is the depth, mm."""
+        return (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
+
     def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Projections (C, K, 2) px of X (K, 3) mm, and whether each lies in front and inside the border (C, K)."""
-        h = (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
+        h = self._homogeneous(X)
         w = h[..., 2]
         with np.errstate(invalid="ignore", divide="ignore"):
             proj = h[..., :2] / w[..., None]
@@ -379,6 +388,26 @@ class Reconstructor:
         if cold.any() and warm.any():
             d2 = ((X[cold][:, None] - X[warm][None]) ** 2).sum(axis=2)
             out[cold] = d2.min(axis=1) < self.settings.separation_mm ** 2
+        return out
+
+    def _merged(self, uv: np.ndarray, X: np.ndarray, rays: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """(K,) the ``keep`` points of two rays whose centroid, in each of their two cameras, may be another kept
+        point's spot: one that lies in that camera's image, has no ray from it, and projects within a marker's image
+        of the centroid (``separation_mm`` seen at its depth), its spot merged with this one's or taken for it.
+        ``uv`` (C, n + 1, 2) px the centroids, X (K, 3) mm the points, ``rays`` (K, C) theirs."""
+        two = np.flatnonzero(keep & ((rays >= 0).sum(axis=1) == 2))
+        out = np.zeros(len(X), bool)
+        if not len(two):
+            return out
+        proj, inside = self._project(X)
+        depth = self._homogeneous(X)[..., 2]
+        unseen = inside & keep & (rays.T < 0)                      # (C, K): a point's spot not its own there
+        camera = np.nonzero(rays[two] >= 0)[1].reshape(len(two), 2)                                    # (T, 2)
+        centroid = uv[camera, rays[two[:, None], camera]]                                              # (T, 2, 2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            reach = self.settings.separation_mm * self._focal[camera][..., None] / depth[camera]      # (T, 2, K) px
+        near = ((proj[camera] - centroid[:, :, None]) ** 2).sum(axis=3) <= reach ** 2
+        out[two] = (near & unseen[camera]).any(axis=2).all(axis=1)
         return out
 
 
