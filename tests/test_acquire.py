@@ -314,15 +314,15 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
 SHORT = {("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view: its PSIS, "
                                                           "seen by one camera or none as it walks in towards them "
-                                                          "until 2.46 and 2.63 s (by three from 2.81 and 2.86 s), "
-                                                          "leave the pelvis (the root of the joint tree, without "
-                                                          "which no segment is labelled) two markers",
-         ("cadop step descent", "walks in", "wrong"): "2 wrong labels: RMT1 at 5.19 and 5.20 s on a ghost 10 mm from "
-                                                     "it towards RTOE, the point two cameras' merged forefoot spots "
-                                                     "make as a dropout hides RMT1 from the others",
-         ("cadop step descent", "mid-stride", "wrong"): "1 wrong label: LMT1, back from a dropout at 5.31 s, on a "
-                                                        "ghost 10.5 mm from it that two cameras' merged forefoot "
-                                                        "spots make"}
+                                                          "until 2.46 and 2.63 s (no 3-D point; by three from 2.81 "
+                                                          "and 2.86 s), leave the pelvis (the root of the joint "
+                                                          "tree, without which no segment is labelled) two markers "
+                                                          "until it is identified at 2.81 s; then its left foot, "
+                                                          "whose heel three cameras see in 16 frames of 1.89-2.95 s, "
+                                                          "has its three forefoot markers on one line (no pose) and "
+                                                          "a lateral malleolus whose distances to them are 9-34 mm "
+                                                          "off the calibrated ones as the ankle flexes (beyond the "
+                                                          "12 mm tolerance), and is found at 2.96 s"}
 """Where the pipeline misses a goal of issue 22 on a real trial, (trial, kind, goal): what it got."""
 
 
