@@ -401,7 +401,7 @@ class Reconstructor:
             return out
         proj, inside = self._project(X)
         depth = self._homogeneous(X)[..., 2]
-        unseen = inside & keep & (rays.T < 0)                      # (C, K): a point's spot not its own there
+        unseen = inside & keep & (rays.T < 0)                      # (C, K): in the image, and no ray from it
         camera = np.nonzero(rays[two] >= 0)[1].reshape(len(two), 2)                                    # (T, 2)
         centroid = uv[camera, rays[two[:, None], camera]]                                              # (T, 2, 2)
         with np.errstate(invalid="ignore", divide="ignore"):
