@@ -1,6 +1,6 @@
 """Correspondence: epipolar geometry, exact recovery of unlabelled points, ghost rejection, the two-camera rule,
-predictions, outlier rays; on random rigs and on simulated walking. The quality targets of issue 6 (rendered
-frames) are the slow tests at the end."""
+predictions, outlier rays, two-ray points of merged spots; on random rigs and on simulated walking. The quality
+targets of issue 6 (rendered frames) are the slow tests at the end."""
 
 from __future__ import annotations
 
