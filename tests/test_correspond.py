@@ -136,9 +136,9 @@ def test_a_ray_that_does_not_fit_is_dropped():
 
 def merged_scene(merged: bool):
     """Markers A and B 12 mm apart, square to cameras 0 and 1's rays (f 800-2500 px, 3.5-5 m away: their images 2-9
-    px apart there), both predicted: B seen
-    by the cameras in whose image it lies, A by cameras 0 and 1 only; with ``merged``, in those two A's and B's spots are one, its
-    centroid 40 % of the way from A's image to B's (nearer A's: A's prediction claims it)."""
+    px apart there), both predicted: B seen by the cameras in whose image it lies, A by cameras 0 and 1 only; with
+    ``merged``, in those two A's and B's spots are one, its centroid 40 % of the way from A's image to B's (nearer
+    A's: A's prediction claims it). The calibration, the true points (2, 3) mm and each camera's centroids."""
     rng = np.random.default_rng(5)
     cal = rig(6, 5)
     a = random_points(rng, 1)[0]
