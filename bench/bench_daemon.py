@@ -97,22 +97,27 @@ def cpu_latency() -> str:
         f"processors wake within {us} µs"
 
 
+WORKERS = {b"render_workers": "render", b"process_worker": "processing", b"identify.background": "identification"}
+"""What a worker process's command line names → its kind."""
+
+
 def processes(pid: int) -> list[tuple[str, int]]:
-    """The daemon (``pid``) and its worker processes, by kind: ``daemon``, ``render`` (the simulator's render
-    workers), ``processing`` (the processing worker)."""
+    """The daemon (``pid``) and its worker processes and theirs, by kind: ``daemon``, ``render`` (the simulator's
+    render workers), ``processing`` (the processing worker), ``identification`` (the processing worker's)."""
     out = [("daemon", pid)]
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            command = Path(f"/proc/{child}/cmdline").read_bytes()
-            kind = "render" if b"render_workers" in command else "processing" if b"process_worker" in command else None
-            if kind:
-                out.append((kind, int(child)))
+    for _, parent in out:                           # the workers found are looked into in their turn
+        for task in Path(f"/proc/{parent}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                command = Path(f"/proc/{child}/cmdline").read_bytes()
+                kind = next((k for name, k in WORKERS.items() if name in command), None)
+                if kind:
+                    out.append((kind, int(child)))
     return out
 
 
 def cpu_by_process(pid: int) -> dict[str, float]:
     """CPU seconds so far of the daemon (``pid``) and of its worker processes, by kind (:func:`processes`)."""
-    out = {"daemon": 0.0, "render": 0.0, "processing": 0.0}
+    out = {"daemon": 0.0, "render": 0.0, "processing": 0.0, "identification": 0.0}
     for kind, p in processes(pid):
         out[kind] += process_cpu_s(p)
     return out
@@ -268,9 +273,11 @@ def line(r: dict) -> str:
             f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
             f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, some in {r['some_tracked']:.0%} of the poses); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
             f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
-            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}), "
+            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}; its "
+            f"identification worker {r['cpu_identification']:.2f}), "
             f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
-            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, render workers {r['scheduled']['render']}; "
+            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, identification worker "
+            f"{r['scheduled'].get('identification', 'none')}, render workers {r['scheduled']['render']}; "
             f"{r['cpu_latency']}")
 
 

@@ -5,7 +5,7 @@ subject file labelled from the template, calibrated from its own walking, then l
 with the calibrated geometry within skin motion of the static trial's; a marker set the template cannot place
 refused with the markers named.
 
-``PYTHONPATH=$PWD .venv/bin/python -m pytest -s tests/test_identify_template.py`` prints the figures of
+``.venv/bin/python -m pytest -s tests/test_identify_template.py`` prints the figures of
 docs/reconstruction.md ("Without a subject file: the template")."""
 
 from __future__ import annotations
