@@ -19,7 +19,8 @@ before the runtime starts any; the pools the daemon's libraries started at impor
 path does not use them. What does long work off the frame path goes back with :func:`normal`: a wand calibration's
 solving thread and the recorder's writing thread (encoding, fsync). The simulator's render workers, which stand in
 for the cameras' own electronics and so should take from the host only what nothing else wants, go to
-``SCHED_IDLE`` with :func:`idle` beside a real-time frame path (:func:`permitted`), and back to normal otherwise.
+``SCHED_IDLE`` with :func:`idle` beside a real-time frame path (:func:`permitted`), and to :func:`background`
+(nice 10) beside a frame path at normal priority, whose threads would starve them under ``SCHED_IDLE``.
 The processing worker calls :func:`use` itself. A replay runs at the priority of its own ``--config`` (none by
 default), not of the session's.
 
@@ -122,6 +123,19 @@ def normal(pid: int = 0) -> None:
     SCHED_FIFO (which may always be done)."""
     if os.sched_getscheduler(pid) == os.SCHED_FIFO:
         os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+
+
+BACKGROUND_NICE = 10
+"""The nice value of :func:`background` work: beside threads at 0 it gets about a tenth of their share of a core
+they keep busy (the kernel's weights, 110 against 1024)."""
+
+
+def background() -> None:
+    """Put the calling thread under the normal scheduler at nice :data:`BACKGROUND_NICE` (raising it needs no
+    permission): it gives way to the normal threads woken beside it, but, unlike under ``SCHED_IDLE``, is not
+    starved while they keep the cores busy."""
+    normal()
+    os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0), BACKGROUND_NICE))
 
 
 def idle() -> None:

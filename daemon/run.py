@@ -68,7 +68,8 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
     slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and ``sim-trigger://``
     resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use), whose render workers run under
     ``SCHED_IDLE`` when the frame path is real-time (``pipeline.realtime_priority``, if it is permitted), and at
-    normal priority beside a daemon at normal priority, whose threads would starve them (docs/daemon.md)."""
+    nice 10 beside a daemon at normal priority, whose threads would starve them under ``SCHED_IDLE``
+    (docs/daemon.md)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz

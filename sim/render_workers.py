@@ -58,8 +58,8 @@ class RenderWorkers:
     :class:`~mocapd.sim.world.SimSpec` with ``frame_buffers`` ≥ 2), for ``cameras`` cameras. Each camera has its
     own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
     and no camera waits for another's reply. :meth:`expose` is for one thread per camera; :meth:`close` stops the
-    workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at normal priority
-    otherwise (:mod:`mocapd.daemon.realtime`), whatever the scheduling of the thread that starts them."""
+    workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at nice 10
+    otherwise (:func:`mocapd.daemon.realtime.background`), whatever the scheduling of the thread that starts them."""
 
     def __init__(self, spec, cameras: int, *, idle: bool = False):
         w, h = spec.rig.resolution
@@ -154,7 +154,7 @@ def _serve(control: Connection) -> None:
     from .world import RenderRequest, SimWorld
 
     spec, memory, cameras, idle = control.recv()
-    (realtime.idle if idle else realtime.normal)()  # the cameras' electronics, not the daemon's frame path
+    (realtime.idle if idle else realtime.background)()     # the cameras' electronics, not the daemon's frame path
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:
         w, h = spec.rig.resolution

@@ -219,8 +219,8 @@ class SimWorld:
     shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
     it renders every camera (into pools of its own with ``frame_buffers``), or none when render workers do, which
     run under ``SCHED_IDLE`` with ``idle_workers`` (for a daemon whose frame path is real-time: they then take only
-    the CPU it leaves) and at normal priority otherwise (sharing the cores fairly with a daemon at normal priority,
-    whose threads would starve them)."""
+    the CPU it leaves) and at nice 10 otherwise (beside a daemon at normal priority, whose threads would starve
+    them under ``SCHED_IDLE``)."""
 
     def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False,
                  buffers: Mapping[int, np.ndarray] | None = None, idle_workers: bool = False):

@@ -113,8 +113,8 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
 
 
 @pytest.mark.parametrize("priority", [0, pytest.param(4, marks=needs_rt)])
-@pytest.mark.parametrize("idle, policy", [(True, os.SCHED_IDLE), (False, os.SCHED_OTHER)])
-def test_render_workers_run_idle_or_normal_as_asked_whoever_starts_them(priority, idle, policy):
+@pytest.mark.parametrize("idle, policy, nice", [(True, os.SCHED_IDLE, 0), (False, os.SCHED_OTHER, 10)])
+def test_render_workers_run_idle_or_in_the_background_as_asked_whoever_starts_them(priority, idle, policy, nice):
     spec = SimSpec(rig=rig.RigSpec(cameras=2, resolution=(64, 48)), render_processes=1, frame_buffers=2)
 
     def job():
@@ -126,6 +126,7 @@ def test_render_workers_run_idle_or_normal_as_asked_whoever_starts_them(priority
         frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()    # set up and serving
         assert frame.shape == (48, 64)
         assert [policy_of(p.pid) for p in workers._processes] == [(policy, 0)]
+        assert [os.getpriority(os.PRIO_PROCESS, p.pid) for p in workers._processes] == [nice]
     finally:
         workers.close()
 
@@ -135,8 +136,9 @@ def test_render_workers_run_idle_or_normal_as_asked_whoever_starts_them(priority
                  "scheduling at 20 is not permitted here (no CAP_SYS_NICE, and RLIMIT_RTPRIO is below 20)")),
     (0, os.SCHED_OTHER)])
 def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only(tmp_path, priority, policy):
-    """Beside a daemon at normal priority, SCHED_IDLE render workers would wait for its threads and lose frames
-    (and a priority that is not permitted leaves the daemon at normal priority: realtime.permitted)."""
+    """Beside a daemon at normal priority, SCHED_IDLE render workers would wait for its threads and lose frames:
+    they run at nice 10 (and a priority that is not permitted leaves the daemon at normal priority:
+    realtime.permitted)."""
     (tmp_path / "scenario.toml").write_text(SMALL)
     cfg = config.loads(DaemonConfig, f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
                                      f'[pipeline]\nrealtime_priority = {priority}\n', source="test")
