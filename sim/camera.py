@@ -220,7 +220,8 @@ class SimCamera(Camera):
                 try:                                # lent first: the next exposure is rendered into another buffer
                     if self._pulses is not None and self._pulses.waiting():
                         ahead = self._shoot(timeout_s)
-                    self._foresee(asked=ahead is not None and ahead.develop is not None)
+                    else:                           # behind, the frames foreseen would be pushed out unseen
+                        self._foresee()
                     due_ns = shot.due_ns
                     if shot.late:
                         due_ns = (time.monotonic_ns() if due_ns is None else due_ns) + int(self._faults.late_ms * 1e6)
@@ -305,15 +306,15 @@ class SimCamera(Camera):
         for _ in range(n):
             _drop(self._foreseen.popleft().develop)
 
-    def _foresee(self, *, asked: bool) -> None:
+    def _foresee(self) -> None:
         """Ask the render workers for the frames of the next :data:`RENDER_AHEAD` pulses that should come (the last
         one plus the board's period, and so on), as far as the faults' next draws would expose and keep them, and
-        as the pool has room: a buffer for each, beside those its consumer's frames hold, the one of the next frame
-        if it was ``asked`` for already, and one free. None when no pulse is foreseen (none yet, or the last one
-        began a run) or frames are rendered in this process (on the call that takes them)."""
+        as the pool has room: a buffer for each, beside those its consumer's frames hold, and one free. None when no
+        pulse is foreseen (none yet, or the last one began a run) or frames are rendered in this process (on the
+        call that takes them)."""
         if self._period_us is None or self._pulses is None or self.world._workers is None:
             return
-        room = self.world.spec.frame_buffers - len(self._lending.held) - asked - 1
+        room = self.world.spec.frame_buffers - len(self._lending.held) - 1
         exposure_us, gain_db = self.settings.exposure_us, self.settings.gain_db
         while len(self._foreseen) < min(RENDER_AHEAD, room):
             j = len(self._foreseen)

@@ -709,10 +709,10 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
     for processes in (0, 1):
         frames, seen = capture(processes, behind=True)
         assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))      # the same frames, in order
-        # the next one exposed before this one is handed out, while any waits; with render workers, the frames of
-        # the pulses foreseen after it too, as many as the pool of 4 has room for: 1 beside the frame handed out,
-        # the one asked for and one free; 2 once none is asked for
-        assert seen == ([2, 3, 4, 4] if processes == 0 else [3, 4, 5, 6])
+        # the next one exposed before this one is handed out, while any waits; with render workers, once none
+        # waits, the frames of the pulses foreseen too, as many as the pool of 4 has room for beside the frame
+        # handed out and one free
+        assert seen == [2, 3, 4, 4 + 2 * processes]
     frames, seen = capture(1, behind=False)
     assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))          # the renders asked ahead were used
     assert seen == [1, 4, 5, 6]                 # in step: the first on its pulse, then each two pulses ahead
