@@ -260,12 +260,11 @@ def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, P
 
 
 def line(r: dict) -> str:
-    delivered = DELIVERED_MS
     return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency mid-exposure->pose received ({r['subscriber']} "
             f"subscriber) p50 {r['mid_p50']:.2f} ms, p99 {r['mid_p99']:.2f} ms, max {r['mid_max']:.1f} ms, "
-            f"{r['over_20']} later than 20 ms; of it, p50: mid-exposure->delivered {delivered:.2f} (the simulated "
+            f"{r['over_20']} later than 20 ms; of it, p50: mid-exposure->delivered {DELIVERED_MS:.2f} (the simulated "
             f"cameras' timing; {r['late']} frames late), delivered->complete "
-            f"{r['exposed_p50'] - EXPOSURE_US / 2e3 - delivered:.2f} (detection {r['detect_ms']:.3f} a frame), "
+            f"{r['exposed_p50'] - EXPOSURE_US / 2e3 - DELIVERED_MS:.2f} (detection {r['detect_ms']:.3f} a frame), "
             f"complete->made {r['made_p50']:.2f}, made->received {r['sent_p50']:.2f}; "
             f"complete->pose received p50 {r['p50']:.2f} ms, "
             f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p99 "

@@ -11,9 +11,9 @@ one, each frame comes as a copy. Without, each frame is a new array of its own.
 
 A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timing`): from the host time of its
 exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
-With render workers, a triggered camera asks for the frame of the next pulse as soon as it has handed one on (the
-pulses come at the board's period, and the subject's motion is known ahead), so that it is rendered by the time the
-pulse comes. A pulse that is not the one foreseen (the first of a run, another rate, a frame pushed out) throws that
+With render workers, a triggered camera in step with its pulses asks for the frames of the next ones as soon as it
+has handed one on (:data:`RENDER_AHEAD`: the pulses come at the board's period, and the subject's motion is known
+ahead), so that each is rendered by the time its pulse comes. A pulse that is not the one foreseen (the first of a run, another rate, a frame pushed out) throws that
 render away: its noise draws go with it, so the frames after differ from those of a camera that did not look ahead.
 A frame rendered after its delivery time is counted late (``stats.late``) and delivered at once.
 """
@@ -58,6 +58,9 @@ class Exposure(NamedTuple):
     pulse: int | None
 
 
+KEPT_EXPOSURES = 10_000
+
+
 class Exposures(collections.OrderedDict):
     """frame_id → :class:`Exposure` of a camera's latest :data:`KEPT_EXPOSURES` frames. Each is kept as a plain
     tuple of numbers, which the collector of reference cycles stops tracking (a named tuple it tracks for ever):
@@ -73,9 +76,6 @@ class Exposures(collections.OrderedDict):
 
     def values(self) -> Iterator[Exposure]:
         return (Exposure(*v) for v in super().values())
-
-
-KEPT_EXPOSURES = 10_000
 
 
 class SimCamera(Camera):
@@ -239,7 +239,7 @@ class SimCamera(Camera):
         finally:
             if ahead is not None and ahead.develop is not None:
                 _drop(ahead.develop)
-            self._forget(len(self._foreseen))
+            self._forget()
 
     def _lend(self, pixels: np.ndarray, incomplete: bool) -> tuple[np.ndarray, Callable[[], None] | None]:
         """The pixels a developed frame gets, and what gives their buffer back when it is released (None: they are
@@ -295,15 +295,14 @@ class SimCamera(Camera):
                 return develop
             _drop(develop)
             return None
-        self._forget(len(self._foreseen))
+        self._forget()
         if not wanted:
             return None
         return self.world.expose(self.index, mid_s, exposure_us=instant[1], gain_db=instant[2])
 
-    def _forget(self, n: int) -> None:
-        """Throw away the first ``n`` renders asked for ahead (their answers come first on the link: taken, and
-        dropped)."""
-        for _ in range(n):
+    def _forget(self) -> None:
+        """Throw away the renders asked for ahead (their answers come first on the link: taken, and dropped)."""
+        while self._foreseen:
             _drop(self._foreseen.popleft().develop)
 
     def _foresee(self) -> None:
