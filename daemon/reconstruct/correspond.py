@@ -165,19 +165,16 @@ class Reconstructor:
             out[c, :len(a)] = a
         return out
 
-    def _homogeneous(self, X: np.ndarray) -> np.ndarray:
-        """(C, K, 3) the homogeneous images of X (K, 3) mm in every camera; the last coordinate is the depth, mm."""
-        return (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
-
-    def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Projections (C, K, 2) px of X (K, 3) mm, and whether each lies in front and inside the border (C, K)."""
-        h = self._homogeneous(X)
+    def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Projections (C, K, 2) px of X (K, 3) mm, whether each lies in front and inside the border (C, K), and its
+        depth (C, K) mm."""
+        h = (X @ self._Pt[:3] + self._Pt[3]).reshape(len(X), self.n_cameras, 3).transpose(1, 0, 2)
         w = h[..., 2]
         with np.errstate(invalid="ignore", divide="ignore"):
             proj = h[..., :2] / w[..., None]
         u, v = proj[..., 0], proj[..., 1]
         inside = (w > 0) & (u >= self._lo) & (v >= self._lo) & (u <= self._hi[:, :1]) & (v <= self._hi[:, 1:])
-        return proj, inside
+        return proj, inside, w
 
     def _gather(self, uv: np.ndarray, rays: np.ndarray) -> np.ndarray:
         """points2d (C, K, 2) px of ray sets ``rays`` (K, C), NaN where a camera has no ray."""
@@ -248,7 +245,7 @@ class Reconstructor:
         tri, rays = solved
         if not free.any() or not len(rays):
             return tri, rays
-        proj, inside = self._project(tri.points_mm)
+        proj, inside, _ = self._project(tri.points_mm)
         extra = self._nearest(proj, inside & (rays.T < 0), uv, free, self.settings.reprojection_px)
         grown = (extra >= 0).any(axis=0)
         if not grown.any():
@@ -324,7 +321,7 @@ class Reconstructor:
             return np.zeros((0, C), int)
         _, first = np.unique(np.floor(X / SEED_VOXEL_MM).astype(np.int64) @ _VOXEL_KEY, return_index=True)
         pair, i, j, X = pair[first], i[first], j[first], X[first]      # one seed per voxel: a marker's pairs agree
-        proj, inside = self._project(X)
+        proj, inside, _ = self._project(X)
         support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px).T    # (K, C)
         k = np.arange(len(X))
         support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
@@ -334,7 +331,7 @@ class Reconstructor:
         hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
         explained = count >= 3
         two = ~explained                                                   # only two-ray ones need the test
-        proj, inside = self._project(X[two])
+        proj, inside, _ = self._project(X[two])
         explained[two] = self._explained(proj, inside, everything, hyp[two])
         quality = -0.5 * rms / self.settings.reprojection_px - 1e-9 * np.arange(len(hyp))
         return hyp[self._select(hyp, quality, explained=explained, slots=free.shape[1])]
@@ -399,8 +396,7 @@ class Reconstructor:
         out = np.zeros(len(X), bool)
         if not len(two):
             return out
-        proj, inside = self._project(X)
-        depth = self._homogeneous(X)[..., 2]
+        proj, inside, depth = self._project(X)
         unseen = inside & keep & (rays.T < 0)                      # (C, K): in the image, and no ray from it
         camera = np.nonzero(rays[two] >= 0)[1].reshape(len(two), 2)                                    # (T, 2)
         centroid = uv[camera, rays[two[:, None], camera]]                                              # (T, 2, 2)
