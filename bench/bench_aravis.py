@@ -14,7 +14,7 @@ import gi
 gi.require_version("Aravis", "0.8")
 from gi.repository import Aravis  # noqa: E402
 
-from mocapd.daemon.errors import DeviceTimeout  # noqa: E402
+from mocapd.daemon.core.errors import DeviceTimeout  # noqa: E402
 from mocapd.drivers.aravis import AravisCamera  # noqa: E402
 from mocapd.drivers.camera import TriggerMode  # noqa: E402
 

@@ -53,8 +53,9 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from mocapd.daemon import messages, realtime
-from mocapd.daemon.config import CaptureConfig
+from mocapd.daemon.core import realtime
+from mocapd.daemon.core.config import CaptureConfig
+from mocapd.daemon.wire import messages
 from mocapd.sim.world import SimSpec
 
 BOUND = re.compile(r"(publish|control) bound to (\S+)")
@@ -88,7 +89,7 @@ def scheduling(pid: int) -> str:
 
 def cpu_latency() -> str:
     """What the kernel's CPU latency QoS holds the processors' wake-up to now
-    (:func:`~mocapd.daemon.realtime.cpu_latency_bound_us`)."""
+    (:func:`~mocapd.daemon.core.realtime.cpu_latency_bound_us`)."""
     try:
         us = realtime.cpu_latency_bound_us()
     except OSError as e:
@@ -134,7 +135,7 @@ class Daemon:
         cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
                        f'token_file = "{self.token_path}"\n[pipeline]\n{pipeline}'
                        + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else "") + extra)
-        self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config",
+        self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config",
                                          str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
         self.endpoints: dict[str, str] = {}
         for line in self.process.stderr:
@@ -247,8 +248,8 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
 def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, Path]:
     """A scenario file of ``--sim``'s world at ``rate_hz`` in which the subject walks in from ``walk_in_mm``, and
     the subject's file (calibrated from the world's standing pose)."""
-    from mocapd.daemon import run
-    from mocapd.daemon.model.subject import calibrate, save_subject
+    from mocapd.daemon.cli import run
+    from mocapd.daemon.stages.model.subject import calibrate, save_subject
     from mocapd.sim.world import SimWorld, load_spec
 
     scenario, subject = tmp / "walk-in.toml", tmp / "subject.toml"

@@ -16,10 +16,10 @@ import time
 
 import cv2
 import numpy as np
-
-from mocapd.daemon.detect import Detector, centroid_views
-from mocapd.sim.render import SpotRenderer
 from timing import median_s
+
+from mocapd.daemon.stages.detect import Detector, centroid_views
+from mocapd.sim.render import SpotRenderer
 
 RUNS, CALLS = 9, 100
 

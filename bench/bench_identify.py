@@ -19,12 +19,12 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import pathlib  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-from mocapd.daemon.identify.acquire import SubjectIdentifier  # noqa: E402
-from mocapd.daemon.identify.labelling import StaticLabeller  # noqa: E402
-from mocapd.daemon.model.subject import calibrate  # noqa: E402
-from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 from timing import medians_s  # noqa: E402
+
+from mocapd.daemon.stages.identify.acquire import SubjectIdentifier  # noqa: E402
+from mocapd.daemon.stages.identify.labelling import StaticLabeller  # noqa: E402
+from mocapd.daemon.stages.model.subject import calibrate  # noqa: E402
+from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 
 MARKERSET = pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "reconstruct" / "lower-extremity-40.toml"
 RUNS = 9

@@ -1,14 +1,14 @@
-"""The processing worker's cost per frame set (daemon/process_worker.py), while tracking the walking subject of the
+"""The processing worker's cost per frame set (daemon/service/process_worker.py), while tracking the walking subject of the
 default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends it:
 
 - transfer: the request's round trip (the frame set packed and the per-camera counters, as the daemon pickles them,
-  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.process_worker.pack`) and the reply's (the two
+  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.service.process_worker.pack`) and the reply's (the two
   messages);
 - pipeline: correspondence, triangulation, tracking and identification (``MarkerPipeline.process``);
 - segment model: segment poses and joint angles (``SegmentModel.process``);
-- messages: the ``pose`` and ``markers`` messages (``messages_of``);
+- messages: the ``pose`` and ``markers`` messages (``messages.of_result``);
 
-and their sum; then a real worker (:class:`~mocapd.daemon.process_worker.ProcessWorker`, publishing on a loopback
+and their sum; then a real worker (:class:`~mocapd.daemon.service.process_worker.ProcessWorker`, publishing on a loopback
 port nobody subscribes to): the CPU it reports per call (its ``cpu_us``: the request's work, publishing included,
 without the link), the worker process's whole CPU per frame set (from /proc: with the link's receiving, unpickling
 and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
@@ -38,15 +38,16 @@ import pickle  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-
 from bench_daemon import process_cpu_s  # noqa: E402
-from mocapd.daemon.assemble import CameraSyncStats, FrameSet  # noqa: E402
-from mocapd.daemon.config import PublishConfig  # noqa: E402
-from mocapd.daemon.detect import Centroids  # noqa: E402
-from mocapd.daemon.process import Processor, Result, messages_of  # noqa: E402
-from mocapd.daemon.process_worker import ProcessWorker, pack, unpack  # noqa: E402
-from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 from timing import median_s  # noqa: E402
+
+from mocapd.daemon.core.config import PublishConfig  # noqa: E402
+from mocapd.daemon.service.process_worker import ProcessWorker, pack, unpack  # noqa: E402
+from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet  # noqa: E402
+from mocapd.daemon.stages.detect import Centroids  # noqa: E402
+from mocapd.daemon.stages.process import Processor, Result  # noqa: E402
+from mocapd.daemon.wire import messages  # noqa: E402
+from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 
 RATE_HZ = 100.0
 NOISE_PX = 0.05
@@ -112,7 +113,7 @@ def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncS
     t2 = time.perf_counter()
     kinematics = processor.model.process(labelled.positions_mm[None])
     t3 = time.perf_counter()
-    out = list(messages_of(Result(fs, labelled, kinematics), counters, mode="live", recording=False))
+    out = list(messages.of_result(Result(fs, labelled, kinematics), counters, mode="live", recording=False))
     t4 = time.perf_counter()
     pickle.loads(pickle.dumps((True, out, 0), pickle.HIGHEST_PROTOCOL))
     t5 = time.perf_counter()

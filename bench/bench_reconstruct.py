@@ -29,9 +29,9 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import reconstruct_support as support  # noqa: E402
 
-from mocapd.daemon.identify.pipeline import MarkerPipeline  # noqa: E402
-from mocapd.daemon.model.subject import calibrate  # noqa: E402
-from mocapd.daemon.reconstruct.correspond import CorrespondConfig  # noqa: E402
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline  # noqa: E402
+from mocapd.daemon.stages.model.subject import calibrate  # noqa: E402
+from mocapd.daemon.stages.reconstruct.correspond import CorrespondConfig  # noqa: E402
 
 WALK_S = 5.0
 PASSES = 3

@@ -19,10 +19,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from message_support import kinematics, labelled_markers, stats  # noqa: E402
-from mocapd.daemon import messages  # noqa: E402
-from mocapd.daemon.assemble import FrameSet  # noqa: E402
-from mocapd.daemon.detect import Centroids  # noqa: E402
-from mocapd.daemon.record.session import Manifest, SessionWriter  # noqa: E402
+
+from mocapd.daemon.io.record.session import Manifest, SessionWriter  # noqa: E402
+from mocapd.daemon.stages.assemble import FrameSet  # noqa: E402
+from mocapd.daemon.stages.detect import Centroids  # noqa: E402
+from mocapd.daemon.wire import messages  # noqa: E402
 from mocapd.drivers.trigger import Pulse  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 

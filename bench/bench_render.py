@@ -13,11 +13,11 @@ the one-at-a-time taking turns, in CPU time); the machine is shared, so read the
 import time
 
 import numpy as np
+from timing import median_s, medians_s
 
-from mocapd.daemon.run import SIM_FRAME_BUFFERS, SIM_RENDER_PROCESSES
+from mocapd.daemon.cli.run import SIM_FRAME_BUFFERS, SIM_RENDER_PROCESSES
 from mocapd.sim.render import SpotRenderer
 from mocapd.sim.world import RenderRequest, SimSpec, SimWorld
-from timing import median_s, medians_s
 
 RUNS, FRAMES = 7, 200
 

@@ -21,9 +21,9 @@ import types  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
-
-from mocapd.daemon.model import rigid  # noqa: E402
 from timing import medians_s  # noqa: E402
+
+from mocapd.daemon.stages.model import rigid  # noqa: E402
 
 BEFORE = "226198a8f756c75d29d879dee1262c29d24ce806"
 """The last commit of the NumPy version of ``rigid.fit``."""
@@ -31,11 +31,11 @@ RUNS = 9
 
 
 def module_at(rev: str) -> types.ModuleType:
-    """daemon/model/rigid.py as it was at ``rev``."""
+    """daemon/stages/model/rigid.py as it was at ``rev``."""
     root = pathlib.Path(__file__).resolve().parent.parent
-    shown = subprocess.run(["git", "show", f"{rev}:daemon/model/rigid.py"], cwd=root, capture_output=True, text=True)
+    shown = subprocess.run(["git", "show", f"{rev}:daemon/stages/model/rigid.py"], cwd=root, capture_output=True, text=True)
     if shown.returncode:
-        raise SystemExit(f"bench_rigid: git cannot show daemon/model/rigid.py at {rev} ({shown.stderr.strip()}); "
+        raise SystemExit(f"bench_rigid: git cannot show daemon/stages/model/rigid.py at {rev} ({shown.stderr.strip()}); "
                          "it needs the repository's history: in a shallow clone, `git fetch --unshallow` first")
     source = shown.stdout
     module = types.ModuleType(f"rigid_at_{rev[:8]}")

@@ -21,13 +21,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mocapd.daemon import replay
-from mocapd.daemon.record import export
-from mocapd.daemon.record.session import SessionReader
-from mocapd.daemon.trials import read_trial
-from mocapd.sim.world import SimWorld, load_spec
 from timing import median_s
+
+from mocapd.daemon.cli import export, replay
+from mocapd.daemon.io.record.session import SessionReader
+from mocapd.daemon.io.trials import read_trial
+from mocapd.sim.world import SimWorld, load_spec
 
 SCENARIO = "walk_speed = {speed}\nframe_buffers = 4\n"
 CONFIG = ('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
@@ -38,7 +37,7 @@ def record(tmp: Path, *, seconds: float, rate_hz: float) -> tuple[Path, Path, Pa
     scenario, cfg = tmp / "scenario.toml", tmp / "mocapd.toml"
     scenario.write_text(SCENARIO.format(speed=rate_hz / 50.0))
     cfg.write_text(CONFIG.format(scenario=scenario, sessions=tmp / "sessions"))
-    daemon = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config", str(cfg),
+    daemon = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config", str(cfg),
                                "--rate", str(rate_hz), "--record", "bench"], stderr=subprocess.PIPE, text=True)
     for line in daemon.stderr:
         if re.search("running:", line):

@@ -27,13 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import zmq
-
 from bench_daemon import Daemon, processes  # noqa: E402  (bench/ is on the path when run as a script)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from abuse_support import Abuser, broken_requests, rss_kb  # noqa: E402
 
-from mocapd.daemon import messages, token_file  # noqa: E402
+from mocapd.daemon.wire import messages, token_file  # noqa: E402
 
 REPLY_S = 5.0
 """The longest the fuzzer waits for a reply (a longer wait is a hang: the run stops with it)."""

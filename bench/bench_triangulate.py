@@ -21,7 +21,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
-from mocapd.daemon.reconstruct.triangulate import Triangulator  # noqa: E402
+from mocapd.daemon.stages.reconstruct.triangulate import Triangulator  # noqa: E402
 from mocapd.sim.rig import RigSpec, load_rig  # noqa: E402
 
 NOISE_PX = 0.3

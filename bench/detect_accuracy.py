@@ -6,7 +6,7 @@ table of marker diameter and read noise (shot noise on), 40 isolated markers × 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mocapd.daemon.detect import Detector
+from mocapd.daemon.stages.detect import Detector
 from mocapd.sim.render import SpotRenderer
 
 DIAMETERS_PX = (4, 6, 8, 10, 12, 15)

@@ -44,7 +44,7 @@ except ValueError as e:
     raise ImportError(f"Aravis 0.8 introspection data is missing (Debian: gir1.2-aravis-0.8): {e}") from e
 from gi.repository import Aravis, GLib  # noqa: E402
 
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
 
 from .backend import Found, FrameCounter, flag, positive_int, url_params  # noqa: E402
 from .camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode  # noqa: E402

@@ -9,7 +9,7 @@ import logging
 from collections.abc import Callable, Mapping
 from urllib.parse import parse_qsl, urlsplit
 
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

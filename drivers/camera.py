@@ -14,7 +14,7 @@ A lending backend never blocks and never fills a buffer a frame still holds. Whe
 buffers but one (frames it did not release), each frame comes as a copy and its buffer goes back at once (counted
 in :attr:`CameraStats.dry_copies`, and logged) until frames are released again. Every buffer goes back to the
 driver on every path; an incomplete frame is yielded with ``status=INCOMPLETE`` and counted, never raised. A gap in
-the frame counter is counted as dropped. A camera that vanishes raises :class:`~mocapd.daemon.errors.DeviceLost`
+the frame counter is counted as dropped. A camera that vanishes raises :class:`~mocapd.daemon.core.errors.DeviceLost`
 from ``frames()``; the caller may ``open()`` it again once it is back.
 """
 
@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from mocapd.daemon.errors import MocapError
+from mocapd.daemon.core.errors import MocapError
 
 log = logging.getLogger(__name__)
 

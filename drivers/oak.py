@@ -34,7 +34,7 @@ from urllib.parse import urlsplit
 import depthai as dai
 import numpy as np
 
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
 
 from .backend import Found, FrameCounter, positive_int, size_px, url_params
 from .camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode

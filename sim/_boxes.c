@@ -21,8 +21,8 @@
 #include <stdint.h>
 #include <string.h>
 
-#include "../daemon/_arrays.h"
-#include "../daemon/_module.h"
+#include "../daemon/core/_arrays.h"
+#include "../daemon/core/_module.h"
 
 /* 1.5 · 2^23: a float32 in [0, 2^22) plus this has no fraction bits left, so the sum is rounded to an integer as the
  * processor rounds (to the nearest, ties to even), and taking it away again is exact. */

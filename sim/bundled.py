@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-from mocapd.daemon.trials import Trial, read_trial
+from mocapd.daemon.io.trials import Trial, read_trial
 
 
 def bundled_trial(name: str) -> Path | None:

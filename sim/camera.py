@@ -33,7 +33,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout
+from mocapd.daemon.core.errors import DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
 from .pulses import RUN_GAP_US, Pulse, Tap

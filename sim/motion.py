@@ -1,7 +1,7 @@
 """A simulated subject: the markers of a marker set, moved by a real recorded trial.
 
 The trial (TRC/C3D, read through its own marker set, e.g. the bundled BMC ``walk1`` with ``bmc-cortex``) gives the
-anatomical landmarks. The segments are built from them frame by frame with the model of ``mocapd.daemon.model``,
+anatomical landmarks. The segments are built from them frame by frame with the model of ``mocapd.daemon.stages.model``,
 and the markers the trial lacks but the target marker set places on a rigid cluster (``position_mm``: the thigh and
 shank plates of ``lower-extremity``) are attached rigidly to those segments. Markers of the same name (or alias)
 that the trial holds are copied. The walk is turned to face +Y, as the standing pose does.
@@ -18,12 +18,12 @@ import logging
 
 import numpy as np
 
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.model.markerset import MarkerSet
-from mocapd.daemon.model.rigid import Pose
-from mocapd.daemon.model.segments import BELL_HIP_CENTRE, side_sign
-from mocapd.daemon.model.subject import calibrate
-from mocapd.daemon.trials import Trial
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.io.trials import Trial
+from mocapd.daemon.stages.model.markerset import MarkerSet
+from mocapd.daemon.stages.model.rigid import Pose
+from mocapd.daemon.stages.model.segments import BELL_HIP_CENTRE, side_sign
+from mocapd.daemon.stages.model.subject import calibrate
 
 log = logging.getLogger(__name__)
 

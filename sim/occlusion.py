@@ -16,9 +16,9 @@ import dataclasses
 
 import numpy as np
 
-from mocapd.daemon import config
-from mocapd.daemon.model.markerset import MarkerSet
-from mocapd.daemon.model import segments
+from mocapd.daemon.core import config
+from mocapd.daemon.stages.model import segments
+from mocapd.daemon.stages.model.markerset import MarkerSet
 
 RADIUS_FRACTION = 0.8
 """A capsule's radius as a fraction of its nearest marker's distance from the axis."""

@@ -33,8 +33,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mocapd.daemon import realtime, worker
-from mocapd.daemon.errors import DeviceError
+from mocapd.daemon.core import realtime, worker
+from mocapd.daemon.core.errors import DeviceError
 
 from .render import Lending
 
@@ -59,7 +59,7 @@ class RenderWorkers:
     own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
     and no camera waits for another's reply. :meth:`expose` is for one thread per camera; :meth:`close` stops the
     workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at nice 10
-    otherwise (:func:`mocapd.daemon.realtime.background`), whatever the scheduling of the thread that starts them."""
+    otherwise (:func:`mocapd.daemon.core.realtime.background`), whatever the scheduling of the thread that starts them."""
 
     def __init__(self, spec, cameras: int, *, idle: bool = False):
         w, h = spec.rig.resolution

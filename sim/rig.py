@@ -1,7 +1,7 @@
 """A virtual camera rig: N cameras ringed around a capture volume, all looking into it.
 
 A rig is described in TOML (``docs/simulator.md``) and built into calibrated cameras
-(:class:`mocapd.daemon.calibration.cameras.Camera`: K, world → camera R, t in mm, OpenCV distortion), exactly what a
+(:class:`mocapd.daemon.rig.cameras.Camera`: K, world → camera R, t in mm, OpenCV distortion), exactly what a
 calibration of a real rig gives. The default is 8 cameras of 1280×1024 px around a 4 m × 3 m × 2 m volume, Z up, at two heights, with
 1200 px focal length (a 6 mm lens on 5 µm pixels: about 56° across).
 
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon import config
-from mocapd.daemon.calibration.calfile import GCS, Calibration, Provenance
-from mocapd.daemon.calibration.cameras import Camera, look_at
+from mocapd.daemon.core import config
+from mocapd.daemon.rig.calfile import GCS, Calibration, Provenance
+from mocapd.daemon.rig.cameras import Camera, look_at
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +81,6 @@ def load_rig(path: str | Path | None = None) -> list[Camera]:
 
 def calibration(cameras: list[Camera], *, notes: str = "") -> Calibration:
     """The calibration of a simulated rig, as a calibration of a real rig would give it (write it with
-    ``mocapd.daemon.calibration.calfile.save``: DLT coefficients plus K, R, t and distortion for every camera)."""
+    ``mocapd.daemon.rig.calfile.save``: DLT coefficients plus K, R, t and distortion for every camera)."""
     return Calibration(tuple(cameras), GCS(origin="the centre of the capture volume, on the floor"),
                        Provenance(method="simulated", software="mocapd sim", notes=notes))

@@ -25,7 +25,7 @@ import dataclasses
 
 import numpy as np
 
-from mocapd.daemon import config
+from mocapd.daemon.core import config
 
 
 @dataclasses.dataclass(frozen=True)

@@ -35,7 +35,7 @@ from urllib.parse import SplitResult
 
 import serial
 
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
 from mocapd.drivers.trigger import protocol as proto
 from mocapd.drivers.trigger.protocol import BoardState, ErrorCode
 from mocapd.drivers.trigger.urls import url_query

@@ -26,11 +26,11 @@ import dataclasses
 
 import numpy as np
 
-from mocapd.daemon import config
-from mocapd.daemon.calibration.cameras import Camera
 from mocapd.daemon.calibration import ground
 from mocapd.daemon.calibration.wand import DEFAULT_OFFSETS_MM, Wand
-from mocapd.daemon.errors import CalibrationError, ConfigError
+from mocapd.daemon.core import config
+from mocapd.daemon.core.errors import CalibrationError, ConfigError
+from mocapd.daemon.rig.cameras import Camera
 
 DEFAULT_WAND_MM = DEFAULT_OFFSETS_MM
 """Marker positions along the default wand, mm (:data:`mocapd.daemon.calibration.wand.DEFAULT_OFFSETS_MM`)."""

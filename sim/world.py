@@ -5,7 +5,7 @@ endless treadmill walk driven by a real trial. In the ``wand`` scene (``scene = 
 there is no subject: an L-frame lies on the floor, then a wand is waved through the volume (``sim/wand.py``). At any
 time ``t_s`` (s since the session started) the world gives the true 3-D markers, their projections, which camera
 sees which marker (in the image, not occluded by the body, not removed), and the true segment poses (the model of
-``mocapd.daemon.model`` applied to the noise-free markers).
+``mocapd.daemon.stages.model`` applied to the noise-free markers).
 Each simulated camera renders its own view of that state. Same spec and seed, same frames, bit for bit.
 
 Scenario TOML (``docs/simulator.md``): the keys of :class:`SimSpec`, with ``[rig]`` as in ``sim/rig.py``, and
@@ -26,17 +26,17 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from mocapd.daemon import config
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.model.markerset import MarkerSet, load_markerset
-from mocapd.daemon.model.rigid import Pose
+from mocapd.daemon.core import config
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.stages.model.markerset import MarkerSet, load_markerset
+from mocapd.daemon.stages.model.rigid import Pose
 
 from . import motion, occlusion, rig
-from .wand import LiveWand, WandScene
 from .bundled import open_trial
 from .pulses import PulseLine
-from .timing import CameraTiming
 from .render import FramePool, Job, Layout, SpotRenderer, paint, rows
+from .timing import CameraTiming
+from .wand import LiveWand, WandScene
 
 log = logging.getLogger(__name__)
 
@@ -405,7 +405,7 @@ class SimWorld:
 
     def _project(self, markers: np.ndarray, cameras: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The image points ``(C, M, 2)`` px of ``markers`` ``(M, 3)`` mm in the cameras of indices ``cameras`` (NaN
-        behind a camera, as :meth:`~mocapd.daemon.calibration.cameras.Camera.project` has them) and their depths
+        behind a camera, as :meth:`~mocapd.daemon.rig.cameras.Camera.project` has them) and their depths
         ``(C, M)`` mm."""
         if self._P is None:
             models = [self.cameras[i] for i in cameras]

@@ -14,8 +14,8 @@ from urllib.parse import urlsplit
 
 import zmq
 
-from mocapd.daemon import messages
-from mocapd.daemon.control import COMMANDS
+from mocapd.daemon.service.control import COMMANDS
+from mocapd.daemon.wire import messages
 
 MAX_REQUEST_BYTES = 65536
 """``control.max_request_bytes`` (its default)."""

@@ -7,7 +7,7 @@ import json
 import numpy as np
 from conftest import TEST_DATA
 
-from mocapd.daemon.calibration.cameras import Camera, look_at
+from mocapd.daemon.rig.cameras import Camera, look_at
 
 FIXTURES = TEST_DATA / "calibration"
 CENTRE_MM = np.array([0.0, 0.0, 1000.0])

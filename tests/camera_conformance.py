@@ -20,7 +20,7 @@ from typing import ContextManager
 import numpy as np
 import pytest
 
-from mocapd.daemon.errors import DeviceTimeout
+from mocapd.daemon.core.errors import DeviceTimeout
 from mocapd.drivers.camera import Camera, Frame, FrameReleased, TriggerMode
 
 TIMEOUT_S = 2.0

@@ -17,14 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import zmq
-
 from message_support import job_outcome, validate
-from mocapd.daemon import messages, token_file
-from mocapd.daemon.control import COMMANDS
-from mocapd.daemon.model.pose import SegmentModel
-from mocapd.daemon.model.subject import calibrate
-from mocapd.sim.world import SimWorld, load_spec
 from zmq_support import LOOPBACK_ANY, subscriber
+
+from mocapd.daemon.service.control import COMMANDS
+from mocapd.daemon.stages.model.pose import SegmentModel
+from mocapd.daemon.stages.model.subject import calibrate
+from mocapd.daemon.wire import messages, token_file
+from mocapd.sim.world import SimWorld, load_spec
 
 SCENARIO = "walk_speed = 0.4\nframe_buffers = 4\nrender_processes = 2\n"
 """The default simulated world (8 cameras, 1280×1024), its cameras rendering into buffer pools in two worker
@@ -61,7 +61,7 @@ class DaemonProcess:
                                     f'token_file = "{self.token_path}"\n'
                                     f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
                                     + (f'trigger = "{trigger}"\n' if trigger else "") + extra)
-        self.args = [sys.executable, "-m", "mocapd.daemon.cli", "run", "--sim", "--config", str(self.config_path),
+        self.args = [sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config", str(self.config_path),
                      "--rate", str(rate_hz)]
         self.endpoints: dict[str, str] = {}
         self.log_lines: list[str] = []
@@ -142,7 +142,7 @@ class DaemonProcess:
 
 
 def keep_frame_sets(runtime) -> list:
-    """The frame sets ``runtime`` (a :class:`~mocapd.daemon.runtime.Runtime`) submits to its processing worker from
+    """The frame sets ``runtime`` (a :class:`~mocapd.daemon.service.runtime.Runtime`) submits to its processing worker from
     now on: the list grows as they go."""
     kept = []
     submit = runtime.processor.submit

@@ -15,16 +15,16 @@ from jsonschema import Draft202012Validator
 from referencing import Registry, Resource
 from scipy.spatial.transform import Rotation
 
-from mocapd.daemon import messages
-from mocapd.daemon.assemble import CameraSyncStats, FrameSet
-from mocapd.daemon.control import COMMANDS
-from mocapd.daemon.errors import CalibrationError, SessionError
-from mocapd.daemon.identify.tracking import LabelledMarkers, sources
-from mocapd.daemon.jobs import Jobs
-from mocapd.daemon.model import rigid
-from mocapd.daemon.model.markerset import load_markerset
-from mocapd.daemon.model.pose import Kinematics, SegmentFit
-from mocapd.daemon.reconstruct.correspond import Markers3D
+from mocapd.daemon.core.errors import CalibrationError, SessionError
+from mocapd.daemon.service.control import COMMANDS
+from mocapd.daemon.service.jobs import Jobs
+from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.stages.identify.tracking import LabelledMarkers, sources
+from mocapd.daemon.stages.model import rigid
+from mocapd.daemon.stages.model.markerset import load_markerset
+from mocapd.daemon.stages.model.pose import Kinematics, SegmentFit
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D
+from mocapd.daemon.wire import messages
 from mocapd.drivers.trigger import TriggerStats
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "docs" / "schema"
@@ -136,7 +136,7 @@ def request(cmd: str, args: dict | None = None, *, token: str) -> bytes:
 
 
 class FakeDaemon:
-    """What the control server's :func:`~mocapd.daemon.control.attach` needs, with fixed answers; it may write
+    """What the control server's :func:`~mocapd.daemon.service.control.attach` needs, with fixed answers; it may write
     subjects and calibrations in ``folder`` (default: the working directory). Its jobs are in a real job table
     (:attr:`jobs`): each ends as soon as it started, with a fixed outcome, except a ``calibrate-subject`` of 1000
     frames or more, which runs until it is cancelled or times out (:attr:`released` lists the jobs released so)."""

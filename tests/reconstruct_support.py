@@ -24,13 +24,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from conftest import SHARED_DATA, TEST_DATA, shared_file  # noqa: E402,F401
 
-from mocapd.daemon.detect import Detector  # noqa: E402
-from mocapd.daemon.identify.pipeline import MarkerPipeline  # noqa: E402
-from mocapd.daemon.identify.tracking import LabelledMarkers  # noqa: E402
-from mocapd.daemon.model.markerset import JointDef, MarkerDef, MarkerSet, SegmentDef, load_markerset  # noqa: E402
-from mocapd.daemon.reconstruct.correspond import Markers3D  # noqa: E402
-from mocapd.daemon.reconstruct.triangulate import Triangulator  # noqa: E402
-from mocapd.daemon.trials import Trial, axis_map, read_trial, write_trial  # noqa: E402
+from mocapd.daemon.io.trials import Trial, read_trial, write_trial  # noqa: E402
+from mocapd.daemon.stages.detect import Detector  # noqa: E402
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline  # noqa: E402
+from mocapd.daemon.stages.identify.tracking import LabelledMarkers  # noqa: E402
+from mocapd.daemon.stages.model.markerset import (  # noqa: E402
+    JointDef,
+    MarkerDef,
+    MarkerSet,
+    SegmentDef,
+    axis_map,  # noqa: E402
+    load_markerset,
+)
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D  # noqa: E402
+from mocapd.daemon.stages.reconstruct.triangulate import Triangulator  # noqa: E402
 from mocapd.sim import occlusion  # noqa: E402
 from mocapd.sim.rig import RigSpec  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402

@@ -6,13 +6,13 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from message_support import kinematics, labelled_markers, stats
-from mocapd.daemon import messages
-from mocapd.daemon.assemble import FrameSet, HardwareAssembler
-from mocapd.daemon.config import SyncConfig
-from mocapd.daemon.detect import Centroids, Detector
-from mocapd.daemon.record.session import Manifest
+
+from mocapd.daemon.core.config import SyncConfig
+from mocapd.daemon.io.record.session import Manifest
+from mocapd.daemon.stages.assemble import FrameSet, HardwareAssembler
+from mocapd.daemon.stages.detect import Centroids, Detector
+from mocapd.daemon.wire import messages
 from mocapd.drivers.camera import Frame, TriggerMode
 from mocapd.drivers.trigger import Pulse
 

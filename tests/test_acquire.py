@@ -1,4 +1,4 @@
-"""Identification in any posture from the subject's own geometry (issue 22, :mod:`mocapd.daemon.identify.acquire`):
+"""Identification in any posture from the subject's own geometry (issue 22, :mod:`mocapd.daemon.stages.identify.acquire`):
 walking frames at any heading labelled from nothing, with 0 swaps; a cluster that fits either way left unlabelled;
 a calibrated subject who walks in from outside the volume, with no standing start, labelled within 0.25 s of being
 in view, and kept labelled while a person crosses between it and three cameras and beside two stray markers near
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon.assemble import FrameSet
-from mocapd.daemon.detect import Centroids
-from mocapd.daemon.identify.acquire import SubjectIdentifier
-from mocapd.daemon.identify.pipeline import MarkerPipeline
-from mocapd.daemon.model.pose import SegmentModel
-from mocapd.daemon.model.subject import calibrate
-from mocapd.daemon.process import Processor
+from mocapd.daemon.stages.assemble import FrameSet
+from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.stages.identify.acquire import SubjectIdentifier
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
+from mocapd.daemon.stages.model.pose import SegmentModel
+from mocapd.daemon.stages.model.subject import calibrate
+from mocapd.daemon.stages.process import Processor
 from mocapd.sim.occlusion import OccluderSpec
 from mocapd.sim.world import SimSpec, SimWorld, StrayMarkerSpec
 
@@ -357,7 +357,7 @@ def test_on_a_real_trial_the_visible_markers_are_labelled_as_the_goal_says(trial
 
 def test_a_processor_with_a_subject_labels_without_a_static_capture():
     """A processor given a subject file labels a walking subject from its first frame sets, with no static capture
-    (:meth:`~mocapd.daemon.process.Processor.start` never called), and gives poses."""
+    (:meth:`~mocapd.daemon.stages.process.Processor.start` never called), and gives poses."""
     world = world_of("40", walk_in_mm=0.0)
     subject = calibrate(world.markerset, world.standing[None])
     cal = world.calibration()

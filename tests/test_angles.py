@@ -3,16 +3,16 @@
 import ezc3d
 import numpy as np
 import pytest
+from conftest import shared_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from conftest import shared_file
-from mocapd.daemon.model import segments
-from mocapd.daemon.model.angles import all_joint_angles_deg, cardan_xyz, joint_angles_deg
-from mocapd.daemon.model.markerset import JOINT_KIND, load_markerset
-from mocapd.daemon.model.rigid import Pose, unit
-from mocapd.daemon.trials import read_trial
+from mocapd.daemon.io.trials import read_trial
+from mocapd.daemon.stages.model import segments
+from mocapd.daemon.stages.model.angles import all_joint_angles_deg, cardan_xyz, joint_angles_deg
+from mocapd.daemon.stages.model.markerset import JOINT_KIND, load_markerset
+from mocapd.daemon.stages.model.rigid import Pose, unit
 
 
 @settings(max_examples=60, deadline=None)

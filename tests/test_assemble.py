@@ -10,12 +10,19 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mocapd.daemon.assemble import (ANCHOR_FRAMES, FrameSet, HardwareAssembler, IndexAssembler, SoftwareAssembler,
-                                    make_assembler)
-from mocapd.daemon.config import SyncConfig
-from mocapd.daemon.detect import Centroids
+from mocapd.daemon.core.config import SyncConfig
+from mocapd.daemon.stages.assemble import (
+    ANCHOR_FRAMES,
+    FrameSet,
+    HardwareAssembler,
+    IndexAssembler,
+    SoftwareAssembler,
+    make_assembler,
+)
+from mocapd.daemon.stages.detect import Centroids
 from mocapd.drivers.trigger import Pulse
 
 PERIOD_US = 5000
@@ -412,7 +419,7 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
     """Sim cameras (no trigger index, like GigE) exposed by the trigger emulator through the host driver, each in
     its own thread with detection, as the runtime will run them: every placed frame is on the pulse that really
     exposed it (``camera.exposures``), and the counters tell the injected faults apart."""
-    from mocapd.daemon.detect import Detector
+    from mocapd.daemon.stages.detect import Detector
     from mocapd.drivers.camera import TriggerMode
     from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
     from mocapd.sim import rig
@@ -489,7 +496,7 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
 def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
     """Two sim cameras free-running at 100 Hz on their own (drifting) clocks, paced in real time: each set holds
     one frame of each, and its skew is the true offset of their exposures on the host clock."""
-    from mocapd.daemon.detect import Detector
+    from mocapd.daemon.stages.detect import Detector
     from mocapd.sim import rig
     from mocapd.sim.world import SimSpec, SimWorld
 

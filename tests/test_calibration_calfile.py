@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 from calibration_support import random_points, random_rig
 
-from mocapd.daemon import config
-from mocapd.daemon.calibration import calfile
-from mocapd.daemon.calibration.calfile import GCS, Calibration, Provenance
-from mocapd.daemon.calibration.cameras import Camera, decompose
-from mocapd.daemon.calibration import dlt
-from mocapd.daemon.errors import CalibrationError, ConfigError
+from mocapd.daemon.core import config
+from mocapd.daemon.core.errors import CalibrationError, ConfigError
+from mocapd.daemon.rig import calfile, dlt
+from mocapd.daemon.rig.calfile import GCS, Calibration, Provenance
+from mocapd.daemon.rig.cameras import Camera, decompose
 
 DLT_ONLY = """
 [[camera]]

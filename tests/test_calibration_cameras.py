@@ -9,9 +9,9 @@ from calibration_support import CENTRE_MM, random_points, random_rig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapd.daemon.calibration import dlt
-from mocapd.daemon.calibration.cameras import Camera, compose, decompose, look_at
-from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import dlt
+from mocapd.daemon.rig.cameras import Camera, compose, decompose, look_at
 
 seeds = st.integers(0, 2**32 - 1)
 

@@ -10,9 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mocapd.daemon import cli
-from mocapd.daemon.calibration import calfile, charuco
-from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.calibration import charuco
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import calfile
 
 SPEC = charuco.BoardSpec((7, 5), 40.0, 30.0, "DICT_4X4_50")
 PX_PER_MM = 4

@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 from calibration_support import FIXTURES, fixture_json, random_points, random_rig
 
-from mocapd.daemon import cli
-from mocapd.daemon.calibration import calfile, command
-from mocapd.daemon.errors import CalibrationError
+from mocapd.daemon.cli import calibrate
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import calfile
 
 
 def run(*argv: str) -> int:
     parser = argparse.ArgumentParser(prog="mocapd")
-    command.register(parser.add_subparsers(dest="command", required=True))
+    calibrate.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return args.func(args)
 
@@ -159,9 +160,7 @@ def test_calibrate_has_a_subcommand_per_method(capsys):
     assert exit.value.code == 2
 
 
-def test_through_the_mocapd_entry_point(cube, tmp_path, capsys, monkeypatch):
-    if command not in cli.COMMANDS:  # until cli.py lists it
-        monkeypatch.setattr(cli, "COMMANDS", cli.COMMANDS + (command,))
+def test_through_the_mocapd_entry_point(cube, tmp_path, capsys):
     assert cli.main(cube_argv(cube, tmp_path, "--lens", "16")) == 1
     assert "mocapd calibrate: error: camera a: needs at least 9 control points" in capsys.readouterr().err
     assert cli.main(cube_argv(cube, tmp_path)) == 0

@@ -10,11 +10,11 @@ from conftest import shared_file
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapd.daemon.calibration import dlt
-from mocapd.daemon.calibration.calfile import Calibration
-from mocapd.daemon.calibration.cameras import Camera
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.reconstruct.triangulate import Triangulator, triangulate
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import dlt
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.rig.cameras import Camera
+from mocapd.daemon.stages.reconstruct.triangulate import Triangulator, triangulate
 
 VAILA_CAMERAS = [f"c0{i}" for i in range(1, 9)]
 

@@ -11,8 +11,9 @@ import pytest
 from calibration_support import FIXTURES, fixture_json
 from conftest import shared_file
 
-from mocapd.daemon.calibration import dlt, importers
-from mocapd.daemon.errors import CalibrationError, ConfigError
+from mocapd.daemon.calibration import importers
+from mocapd.daemon.core.errors import CalibrationError, ConfigError
+from mocapd.daemon.rig import dlt
 
 QCA = FIXTURES / "pose2sim_Calib.qca.txt"
 SCENE = FIXTURES / "pose2sim_Calib_scene_ec32f66.toml"

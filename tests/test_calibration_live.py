@@ -1,4 +1,4 @@
-"""The live wand calibration's stages without a daemon (daemon/calibration/live.py): the command's arguments, the
+"""The live wand calibration's stages without a daemon (daemon/service/wand_capture.py): the command's arguments, the
 capture fed frame set by frame set with sim/wand.py's centroids and its progress, the solve to files, and the
 errors that name the problem."""
 
@@ -6,15 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from mocapd.daemon.assemble import FrameSet
-from mocapd.daemon.calibration import calfile, live
-from mocapd.daemon.calibration.wand import Wand, label
-from mocapd.daemon.detect import Centroids
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.messages import RequestError
-from mocapd.sim import wand as simwand
 from wand_support import pose_errors, ring
+
+from mocapd.daemon.calibration.wand import Wand, label
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.service import wand_capture as live
+from mocapd.daemon.stages.assemble import FrameSet
+from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.wire.messages import RequestError
+from mocapd.sim import wand as simwand
 
 PERIOD_NS = 10_000_000
 START_NS = 10**12

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from wand_support import angle_deg, pose_errors, relative_errors, ring, samples
 
-from mocapd.daemon import cli
-from mocapd.daemon.calibration import calfile, extrinsics, ground, report, wandcal
+from mocapd.daemon.calibration import extrinsics, ground, report, wandcal
 from mocapd.daemon.calibration.wand import Wand, label
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.reconstruct_cmd import write_centroids
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.cli.reconstruct import write_centroids
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig import calfile
 from mocapd.sim import wand as simwand
 
 LFRAME = np.array(simwand.DEFAULT_LFRAME_MM)
@@ -201,10 +202,10 @@ def test_refine_finds_a_bumped_camera_and_the_intrinsics():
 def test_a_recorded_session_is_read_as_the_same_capture(tmp_path):
     """``mocapd calibrate wand SESSION``: the frame sets of a recording give the same frames and observed centroids
     as the centroid CSV of the same capture."""
-    from mocapd.daemon.assemble import FrameSet
-    from mocapd.daemon.calibration.wand_cmd import read_input
-    from mocapd.daemon.detect import Centroids
-    from mocapd.daemon.record.session import Manifest, SessionWriter
+    from mocapd.daemon.cli.calibrate.wand import read_input
+    from mocapd.daemon.io.record.session import Manifest, SessionWriter
+    from mocapd.daemon.stages.assemble import FrameSet
+    from mocapd.daemon.stages.detect import Centroids
 
     cameras = ring(3)
     ids = tuple(c.id for c in cameras)

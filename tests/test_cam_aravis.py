@@ -15,13 +15,14 @@ import pytest
 pytest.importorskip("gi", reason="PyGObject is not installed (pip install 'mocapd[aravis]')")
 aravis = pytest.importorskip("mocapd.drivers.aravis", reason="Aravis 0.8 is not installed (gir1.2-aravis-0.8)")
 
-from gi.repository import Aravis  # noqa: E402
-
 from aravis_support import GV_URL, gv_fake  # noqa: E402,F401 -- gv_fake is a fixture
 from camera_conformance import check_camera, external_trigger  # noqa: E402
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
+from gi.repository import Aravis  # noqa: E402
+
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
 from mocapd.drivers.camera import FrameStatus, TriggerMode  # noqa: E402
 from mocapd.drivers.registry import camera_for_url  # noqa: E402
+
 
 def fake_1(query: str = "") -> aravis.AravisCamera:
     camera = camera_for_url(f"aravis://Fake_1{query}")

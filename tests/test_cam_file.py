@@ -9,13 +9,13 @@ import time
 import cv2
 import numpy as np
 import pytest
-
 from camera_conformance import TIMEOUT_S, read
-from mocapd.daemon.errors import ConfigError, DeviceError
-from mocapd.daemon.record.session import SessionWriter
+from record_support import centroids, manifest
+
+from mocapd.daemon.core.errors import ConfigError, DeviceError
+from mocapd.daemon.io.record.session import SessionWriter
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
-from record_support import centroids, manifest
 
 N = 40
 SESSION_RATE_HZ = 120.0

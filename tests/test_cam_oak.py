@@ -17,7 +17,8 @@ import pytest  # noqa: E402
 dai = pytest.importorskip("depthai", reason="depthai is not installed (pip install 'mocapd[oak]')")
 
 from camera_conformance import check_camera, external_trigger  # noqa: E402
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
+
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
 from mocapd.drivers import oak  # noqa: E402
 from mocapd.drivers.camera import CameraSettings, FrameStatus, TriggerMode  # noqa: E402
 from mocapd.drivers.registry import camera_for_url  # noqa: E402

@@ -19,7 +19,8 @@ pytest.importorskip("linuxpy", reason="linuxpy is not installed (pip install 'mo
 from camera_conformance import check_camera  # noqa: E402
 from fake_v4l2 import FakeKernel  # noqa: E402
 from linuxpy.video.device import BufferFlag  # noqa: E402
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
+
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout  # noqa: E402
 from mocapd.drivers import v4l2  # noqa: E402
 from mocapd.drivers.camera import FrameStatus, TriggerMode  # noqa: E402
 from mocapd.drivers.registry import camera_for_url  # noqa: E402

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.core.errors import ConfigError
 from mocapd.drivers.backend import FrameCounter, flag, positive_int, size_px, url_params
 
 

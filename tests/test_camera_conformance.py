@@ -2,8 +2,8 @@
 backends run the same check in their own test modules)."""
 
 import pytest
-
 from camera_conformance import check_camera, external_trigger
+
 from mocapd.sim.rig import RigSpec
 from mocapd.sim.world import SimSpec, SimWorld
 
@@ -29,6 +29,7 @@ def test_recorded_file_cameras_pass_the_conformance_check(tmp_path):
     import contextlib
 
     from test_cam_file import images, session, video
+
     from mocapd.drivers.camera import TriggerMode
     from mocapd.drivers.registry import camera_for_url
 

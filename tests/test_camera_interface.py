@@ -4,7 +4,7 @@ is released."""
 import numpy as np
 import pytest
 
-from mocapd.daemon.errors import DeviceError
+from mocapd.daemon.core.errors import DeviceError
 from mocapd.drivers.camera import Camera, CameraInfo, Frame, FrameReleased, FrameStatus, TriggerMode
 
 

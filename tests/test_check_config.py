@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from mocapd.daemon import cli
+from mocapd.daemon.cli import main as cli
 
 
 @pytest.mark.parametrize("section", ["publish", "control"])
@@ -23,8 +23,8 @@ def test_a_wildcard_endpoint_without_allow_remote_is_refused(tmp_path, capsys, s
 @pytest.mark.parametrize("section", ["publish", "control"])
 def test_a_network_endpoint_without_curve_is_refused_at_load_unless_insecure_remote_says_so(tmp_path, capsys,
                                                                                            section):
-    from mocapd.daemon.config import DaemonConfig, loads
-    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.core.config import DaemonConfig, loads
+    from mocapd.daemon.core.errors import ConfigError
 
     path = tmp_path / "lab-3.toml"
     remote = f'[{section}]\nendpoint = "tcp://192.168.7.4:6001"\nallow_remote = true\n'

@@ -5,11 +5,13 @@ import logging
 from typing import Literal
 
 import pytest
-
 from config_support import CAMERA, leaves
-from mocapd.daemon import cli, config, replay, run
-from mocapd.daemon.config import DaemonConfig, load, loads
-from mocapd.daemon.errors import ConfigError, MocapError
+
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.cli import replay, run
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig, load, loads
+from mocapd.daemon.core.errors import ConfigError, MocapError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,7 +189,7 @@ def test_the_log_level_is_the_configs_unless_the_command_line_gives_one(tmp_path
 def test_the_simulators_cameras_take_detect_tables_by_their_ids():
     """``mocapd run --sim`` with a config that names no cameras: its [detect.cameras.*] are the simulator's, checked
     when the simulator is set up (a ConfigError, not a traceback)."""
-    from mocapd.daemon import run
+    from mocapd.daemon.cli import run
     from mocapd.sim import world as sim_world
 
     cfg, world = run.sim_config(loads(DaemonConfig, "[detect.cameras.cam3]\nthreshold_dn = 60\n", source="sim.toml"))

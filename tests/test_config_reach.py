@@ -16,13 +16,14 @@ import cv2
 import numpy as np
 import pytest
 import zmq.auth
-
 from config_support import leaves, values
 from conftest import ROOT
 from daemon_support import SMALL, DaemonProcess
-from mocapd.daemon import config, run, worker
-from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.errors import ConfigError
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.core import config, worker
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.core.errors import ConfigError
 from mocapd.sim import rig
 from mocapd.sim import world as sim_world
 
@@ -47,9 +48,9 @@ if os.environ.get("{READS}"):
     from pathlib import Path
 
     from config_support import tables
-    from mocapd.daemon import config
+    from mocapd.daemon.core import config
 
-    _code = tuple(str(Path(config.__file__).parents[1] / d) + os.sep for d in ("daemon", "drivers", "sim"))
+    _code = tuple(str(Path(config.__file__).parents[2] / d) + os.sep for d in ("daemon", "drivers", "sim"))
     _loader = config.__file__
     _seen = set()
     _out = open(Path(os.environ["{READS}"]) / f"{{os.getpid()}}.reads", "a", buffering=1)
@@ -115,7 +116,7 @@ def full_config(tmp: Path) -> str:
 [log]
 level = "DEBUG"
 [model]
-markerset = "{ROOT / "daemon" / "markersets" / "lower-extremity.toml"}"
+markerset = "{ROOT / "daemon" / "stages" / "model" / "markersets" / "lower-extremity.toml"}"
 subject = "{tmp / "subject.toml"}"
 subjects = "{tmp / "subjects"}"
 min_tracking_markers = 4

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import pytest
 import zmq
-from hypothesis import HealthCheck, given, settings, strategies as st
-
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from message_support import MARKERSET, FakeDaemon, job_outcome, request, validate
-from mocapd.daemon import messages
-from mocapd.daemon.config import ControlConfig
-from mocapd.daemon.control import MAX_FILE_BYTES, MAX_FRAME_BYTES, COMMANDS, CommandError, ControlServer, attach
 from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.core.config import ControlConfig
+from mocapd.daemon.service.control import COMMANDS, MAX_FILE_BYTES, MAX_FRAME_BYTES, CommandError, ControlServer, attach
+from mocapd.daemon.wire import messages
 
 
 @pytest.fixture(scope="module")
@@ -363,7 +364,7 @@ def test_a_dealer_without_the_empty_delimiter_and_a_17_mb_request_get_their_erro
 def test_a_lone_surrogate_echoed_in_an_error_is_answered_and_the_server_stays_up(tmp_path):
     """JSON may carry a lone surrogate ("\\udbff") that UTF-8 cannot: the live calibration's own check of ``output``
     echoes it, and the reply used to raise in the control thread, which then stopped answering."""
-    from mocapd.daemon.calibration import live
+    from mocapd.daemon.service import wand_capture as live
 
     with ControlServer(ControlConfig(endpoint="inproc://surrogate")) as server:
         server.register("calibrate-wand", lambda args: live.request(args, directory=tmp_path))
@@ -462,14 +463,14 @@ def test_act_commands_need_the_token_and_read_commands_do_not(tmp_path):
         for command in acts:
             args = {"seconds": 5.0} if command.name == "calibrate-wand" else {"path": str(tmp_path)} \
                 if command.required else {}
-            for token, given in ((None, "has no token"), (other.token, "has another token"), ("", "another"),
+            for token, held in ((None, "has no token"), (other.token, "has another token"), ("", "another"),
                                  (server.token[:-1], "another"), ("\udbff", "another")):
                 body = json.dumps({"cmd": command.name, "args": args,
                                    **({} if token is None else {"token": token})}).encode()
                 reply = messages.parse_reply(server.handle(body))
                 assert (reply.ok, reply.code) == (False, "unauthorized"), (command.name, token, reply)
                 assert reply.message.startswith(f"{command.name} acts on the daemon and needs its token: ")
-                assert given in reply.message and str(where) in reply.message
+                assert held in reply.message and str(where) in reply.message
         assert daemon.calls == [] and not daemon.stopping.is_set() and daemon.recording is None
         assert server.unauthorized == 5 * len(acts) and server.errors == server.unauthorized
         for cmd in ("status", "description"):                          # no token, or any: answered
@@ -482,8 +483,8 @@ def test_act_commands_need_the_token_and_read_commands_do_not(tmp_path):
 
 
 def test_the_token_file_is_written_atomically_group_readable_and_removed_only_while_it_is_ours(tmp_path):
-    from mocapd.daemon import token_file
-    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.core.errors import ConfigError
+    from mocapd.daemon.wire import token_file
 
     path = tmp_path / "ctl.secret"
     target = tmp_path / "not-the-token"
@@ -510,7 +511,7 @@ def test_the_token_file_is_written_atomically_group_readable_and_removed_only_wh
 def test_the_default_token_file_is_systemds_runtime_directory_or_the_users():
     import tempfile
 
-    from mocapd.daemon import token_file
+    from mocapd.daemon.wire import token_file
 
     assert token_file.default_path({"RUNTIME_DIRECTORY": "/run/lab", "XDG_RUNTIME_DIR": "/run/user/7"}) == \
         Path("/run/lab/control.token")

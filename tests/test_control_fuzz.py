@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-
 from abuse_support import Abuser, broken_requests, rss_kb
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import messages, token_file
 from zmq_support import subscriber
+
+from mocapd.daemon.wire import messages, token_file
 
 pytestmark = pytest.mark.slow
 

@@ -9,10 +9,10 @@ import pytest
 import reconstruct_support as support
 from calibration_support import pinhole, random_points, random_rig
 
-from mocapd.daemon.calibration.calfile import Calibration
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.reconstruct import correspond
-from mocapd.daemon.reconstruct.correspond import Reconstructor, fundamental
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.stages.reconstruct import correspond
+from mocapd.daemon.stages.reconstruct.correspond import Reconstructor, fundamental
 
 
 def shuffled(uv: np.ndarray, rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-
 from daemon_support import RATE_HZ, SMALL, DaemonProcess, collect, pose_errors
-from mocapd.daemon import token_file
+
+from mocapd.daemon.wire import token_file
 
 pytestmark = pytest.mark.slow
 

@@ -1,7 +1,7 @@
 """End to end, a lab's subject with no standing start: ``mocapd run --sim`` given a subject file (``model.subject``)
 of a CAST-style marker set (names with dots, rhombic thigh plates), while the simulated subject walks into the
 volume from 1.5 m outside it. The daemon does not wait for a static pose: the subject is identified from its own
-geometry as it comes into view (in the identification worker, :mod:`mocapd.daemon.identify.background`), and the
+geometry as it comes into view (in the identification worker, :mod:`mocapd.daemon.stages.identify.background`), and the
 poses published from then on match the truth, with no frame set dropped while it was acquired. Without a subject
 file, with ``model.template``: identified from the marker set's template, then calibrated from its walking."""
 
@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zmq
-
 from daemon_support import RATE_HZ, SMALL, SYNC, DaemonProcess, collect, pose_errors
-from mocapd.daemon.model.subject import calibrate, save_subject
 from reconstruct_support import TEST_DATA
+
+from mocapd.daemon.stages.model.subject import calibrate, save_subject
 
 pytestmark = pytest.mark.slow
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from mocapd.daemon import _blobscan
-from mocapd.daemon import config
-from mocapd.daemon.calibration.cameras import look_at
-from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.detect import Detector, DetectorConfig, Flag, reflection_mask
-from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.core.errors import ConfigError, MocapError
+from mocapd.daemon.rig.cameras import look_at
+from mocapd.daemon.stages import _blobscan
+from mocapd.daemon.stages.detect import Detector, DetectorConfig, Flag, reflection_mask
 from mocapd.drivers.camera import Frame, FrameStatus
 from mocapd.sim import rig
 from mocapd.sim.render import SpotRenderer

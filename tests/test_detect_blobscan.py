@@ -1,4 +1,4 @@
-"""The detector's passes in C (``mocapd.daemon._blobscan``). ``scan``: blobs against scipy's 8-connected labelling, the
+"""The detector's passes in C (``mocapd.daemon.stages._blobscan``). ``scan``: blobs against scipy's 8-connected labelling, the
 shapes that union-find must join, borders, masks, thresholds, strides, exactness, and the interpreter lock. ``split``:
 merged blobs' halves against the same weighted 2-means in numpy, ties, masks, borders, bad arguments, the lock.
 ``detect`` (both, and the classification between them: against numpy in ``test_detect.py``): its result's layout, bad
@@ -10,11 +10,12 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
-from mocapd.daemon import _blobscan
+from mocapd.daemon.stages import _blobscan
 from mocapd.sim.render import SpotRenderer
 
 FIELDS = ("u", "v", "area", "uu", "vv", "uv", "x0", "y0", "x1", "y1", "edge")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from importlib.metadata import EntryPoint
 
 os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")     # ms: a missing OAK fails fast (depthai reads it once)
 
@@ -16,7 +17,7 @@ import pytest  # noqa: E402
 from serial.tools import list_ports  # noqa: E402
 from serial.tools.list_ports_common import ListPortInfo  # noqa: E402
 
-from mocapd.daemon import devices  # noqa: E402
+from mocapd.daemon.cli import devices  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +43,15 @@ def test_the_listing_names_urls_and_says_where_nothing_was_found(sections):
         assert "oak: Luxonis OAK cameras, through depthai: no device found" in text
 
 
+def backend(scheme: str, module: str) -> EntryPoint:
+    """A camera backend's entry point, as the registry lists them."""
+    return EntryPoint(scheme, module, devices.registry.CAMERAS)
+
+
 def test_a_backend_without_its_library_is_unavailable_and_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "depthai", None)                   # as if depthai were not installed
     monkeypatch.delitem(sys.modules, "mocapd.drivers.oak", raising=False)
-    monkeypatch.setattr(devices.registry, "CAMERA_BACKENDS", {"oak": "mocapd.drivers.oak"})
+    monkeypatch.setattr(devices.registry, "registered", lambda group: {"oak": backend("oak", "mocapd.drivers.oak")})
     (section,) = devices.camera_sections()
     assert section.unavailable.startswith("missing library: import of depthai halted")
     assert devices.report([section]).endswith("(pip install 'mocapd[oak]')")
@@ -58,7 +64,7 @@ def test_a_discovery_that_fails_is_reported_not_raised(monkeypatch, tmp_path):
         raise PermissionError(13, "Permission denied", "/dev/video0")
 
     monkeypatch.setattr(v4l2, "discover", broken)
-    monkeypatch.setattr(devices.registry, "CAMERA_BACKENDS", {"v4l2": "mocapd.drivers.v4l2"})
+    monkeypatch.setattr(devices.registry, "registered", lambda group: {"v4l2": backend("v4l2", "mocapd.drivers.v4l2")})
     (section,) = devices.camera_sections()
     assert section.unavailable == "discovery failed: PermissionError: [Errno 13] Permission denied: '/dev/video0'"
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.identify import atlas
-from mocapd.daemon.identify.labelling import StaticLabeller
-from mocapd.daemon.model.markerset import load_markerset, loads_markerset
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.stages.identify import atlas
+from mocapd.daemon.stages.identify.labelling import StaticLabeller
+from mocapd.daemon.stages.model.markerset import load_markerset, loads_markerset
 from mocapd.sim.world import SimSpec, SimWorld
 
 
@@ -142,7 +142,7 @@ def test_each_attempt_is_logged_at_debug_level_only(forty, caplog):
     (and that further attempts go to the debug log); the labeller's own line for each attempt is at debug level."""
     markerset, points = forty
     labeller = StaticLabeller(markerset)
-    caplog.set_level("DEBUG", logger="mocapd.daemon.identify.labelling")
+    caplog.set_level("DEBUG", logger="mocapd.daemon.stages.identify.labelling")
     caplog.clear()
     for seed in range(3):
         labeller.process(moved(points, np.random.default_rng(seed), 0.3 * seed))

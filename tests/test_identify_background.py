@@ -1,4 +1,4 @@
-"""Identification off the frame path (:mod:`mocapd.daemon.identify.background`): the worker process gives the same
+"""Identification off the frame path (:mod:`mocapd.daemon.stages.identify.background`): the worker process gives the same
 labels as the identifier called in process, for a walking frame of the CAST-style set (names with dots), answers
 one question at a time without making the asker wait, and a worker that has gone is reported, not waited for."""
 
@@ -11,10 +11,10 @@ import pytest
 import reconstruct_support as support
 from test_acquire import CAST, CAST_MEDIAL, turned, world_of
 
-from mocapd.daemon.identify.background import Ask, InProcess, InWorker
-from mocapd.daemon.identify.pipeline import MarkerPipeline
-from mocapd.daemon.model.subject import calibrate
-from mocapd.daemon.worker import WorkerLost
+from mocapd.daemon.core.worker import WorkerLost
+from mocapd.daemon.stages.identify.background import Ask, InProcess, InWorker
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
+from mocapd.daemon.stages.model.subject import calibrate
 
 
 @pytest.fixture(scope="module")

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.identify.geometry import rigid_matches
-from mocapd.daemon.identify.labelling import StaticLabeller
-from mocapd.daemon.identify.pipeline import MarkerPipeline
-from mocapd.daemon.model.markerset import MarkerSet, load_markerset, loads_markerset
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.stages.identify.labelling import StaticLabeller
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
+from mocapd.daemon.stages.model.geometry import rigid_matches
+from mocapd.daemon.stages.model.markerset import MarkerSet, load_markerset, loads_markerset
 from mocapd.sim.world import SimSpec, SimWorld
 
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"

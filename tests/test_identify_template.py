@@ -1,4 +1,4 @@
-"""Without a subject file (issue 22, "two sources of geometry", the second; :mod:`mocapd.daemon.identify.template`):
+"""Without a subject file (issue 22, "two sources of geometry", the second; :mod:`mocapd.daemon.stages.identify.template`):
 walking frames at any heading labelled from the marker set's template with no wrong label, for the 40-marker set, a
 CAST-style set of dotted names and a c3d.org Plug-in Gait subject of other proportions; a subject walking in with no
 subject file labelled from the template, calibrated from its own walking, then labelled as with a subject file,
@@ -20,12 +20,12 @@ import pytest
 import reconstruct_support as support
 from test_acquire import IN_VIEW, turned
 
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.identify.background import Ask
-from mocapd.daemon.identify.pipeline import MarkerPipeline
-from mocapd.daemon.identify.template import TemplateIdentifiers, needed
-from mocapd.daemon.model.markerset import load_markerset, loads_markerset, markerset_text
-from mocapd.daemon.model.subject import calibrate
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.stages.identify.background import Ask
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
+from mocapd.daemon.stages.identify.template import TemplateIdentifiers, needed
+from mocapd.daemon.stages.model.markerset import load_markerset, loads_markerset, markerset_text
+from mocapd.daemon.stages.model.subject import calibrate
 from mocapd.sim.world import SimSpec, SimWorld
 
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
@@ -107,7 +107,7 @@ def walk_in(key: str) -> dict:
     session = support.Session(markerset=path, render=False, walk_in_mm=3000.0, dropouts_per_s=0.3,
                               remove_after_static=())
     pipeline = MarkerPipeline(session.calibration, session.markerset, template=True)
-    messages, log = Messages(), logging.getLogger("mocapd.daemon.identify.template")
+    messages, log = Messages(), logging.getLogger("mocapd.daemon.stages.identify.template")
     level = log.level
     log.addHandler(messages)
     log.setLevel(logging.INFO)

@@ -12,17 +12,19 @@ import time
 
 import pytest
 import zmq
-
 from daemon_support import RATE_HZ, SMALL, SYNC
 from message_support import job_outcome, request, validate
-from mocapd.daemon import config, messages, run
-from mocapd.daemon.calibration import calfile
-from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.control import CommandError
-from mocapd.daemon.jobs import HISTORY, Jobs
+from zmq_support import LOOPBACK_ANY, subscriber
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.service.control import CommandError
+from mocapd.daemon.service.jobs import HISTORY, Jobs
+from mocapd.daemon.wire import messages
 from mocapd.sim import world as sim_world
 from mocapd.sim.rig import RigSpec, ring
-from zmq_support import LOOPBACK_ANY, subscriber
 
 NAMES = ("south", "south-east", "east", "north-east", "north", "north-west", "west", "south-west")
 """The rig's cameras, where they stand around the volume: not the simulator's default ids (cam0...)."""

@@ -8,14 +8,14 @@ import struct
 import numpy as np
 import pytest
 
-from mocapd.daemon import cli
-from mocapd.daemon.errors import CalibrationError, ConfigError, TrialError
-from mocapd.daemon.kinematics import check_handedness, csv_columns, static_frames
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.cli.kinematics import check_handedness, csv_columns, static_frames
+from mocapd.daemon.core.errors import CalibrationError, ConfigError, TrialError
+from mocapd.daemon.io.trials import read_trial, write_trial
+from mocapd.daemon.stages.model.markerset import load_markerset
+from mocapd.daemon.stages.model.pose import SegmentModel
+from mocapd.daemon.stages.model.subject import calibrate, load_subject, save_subject
 from mocapd.sim.bundled import bundled_trial
-from mocapd.daemon.model.markerset import load_markerset
-from mocapd.daemon.model.pose import SegmentModel
-from mocapd.daemon.model.subject import calibrate, load_subject, save_subject
-from mocapd.daemon.trials import read_trial, write_trial
 
 
 @pytest.fixture(scope="module")

@@ -14,18 +14,19 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 import pytest
-
 from daemon_support import SMALL, keep_frame_sets
-from mocapd.daemon import config, run
-from mocapd.daemon.calibration.calfile import Calibration, dumps
-from mocapd.daemon.calibration.cameras import Camera as CalibratedCamera
-from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.errors import DeviceError
-from mocapd.daemon.runtime import Runtime
+from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.core.errors import DeviceError
+from mocapd.daemon.rig.calfile import Calibration, dumps
+from mocapd.daemon.rig.cameras import Camera as CalibratedCamera
+from mocapd.daemon.service.runtime import Runtime
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim import world as sim_world
 from mocapd.sim.world import SimWorld, load_spec
-from zmq_support import LOOPBACK_ANY
 
 pytestmark = pytest.mark.slow
 

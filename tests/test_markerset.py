@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.daemon.config import LabellingConfig, TrackingConfig
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.identify import acquire
-from mocapd.daemon.model.markerset import CONFUSABLE_MM, bundled_markersets, load_markerset, loads_markerset
-from mocapd.daemon.trials import Trial
+from mocapd.daemon.core.config import LabellingConfig, TrackingConfig
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.io.trials import Trial
+from mocapd.daemon.stages.identify import acquire
+from mocapd.daemon.stages.model.markerset import CONFUSABLE_MM, bundled_markersets, load_markerset, loads_markerset
 
 SEGMENTS = ("pelvis", "r_thigh", "l_thigh", "r_shank", "l_shank", "r_foot", "l_foot")
 JOINTS = ("r_hip", "l_hip", "r_knee", "l_knee", "r_ankle", "l_ankle")

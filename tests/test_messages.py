@@ -12,12 +12,22 @@ import jsonschema
 import numpy as np
 import pytest
 import zmq
-
 from conftest import ROOT
-from message_support import (CAMERAS, MARKERSET, calibration_progress, frame_set, kinematics, labelled_markers,
-                             stats, status, validate)
-from mocapd.daemon import messages
-from mocapd.daemon.errors import ProtocolError
+from message_support import (
+    CAMERAS,
+    MARKERSET,
+    calibration_progress,
+    frame_set,
+    kinematics,
+    labelled_markers,
+    stats,
+    status,
+    validate,
+)
+
+from mocapd.daemon.core.errors import ProtocolError
+from mocapd.daemon.stages.process import IdentificationStatus
+from mocapd.daemon.wire import messages
 
 
 def test_the_spec_and_the_code_have_the_same_schema_version():
@@ -100,10 +110,10 @@ def test_status_and_description():
     assert d["markers"] == list(MARKERSET.names) and d["cameras"] == list(CAMERAS)
 
 
-def identification() -> messages.IdentificationStatus:
+def identification() -> IdentificationStatus:
     """A subject identified from its geometry twice (once after a loss), a segment found again, a marker in doubt,
     three swaps (two corrected)."""
-    return messages.IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1)
+    return IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1)
 
 
 def test_status_says_how_the_subject_is_identified():
@@ -219,7 +229,7 @@ def test_requests_and_replies_fit_their_schemas_and_round_trip():
 
 
 def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
-    from mocapd.daemon.control import COMMANDS
+    from mocapd.daemon.service.control import COMMANDS
 
     doc = (ROOT / "docs" / "protocol.md").read_text()
     commands = doc[doc.index("### Commands"):doc.index("### Errors")]

@@ -17,16 +17,26 @@ from pathlib import Path
 
 import pytest
 import zmq
-
-from message_support import (FakeDaemon, MARKERSET, calibration_progress, frame_set, kinematics, stats, status,
-                             validate)
-from mocapd.daemon import messages, token_file
-from mocapd.daemon.config import ControlConfig, PublishConfig
-from mocapd.daemon.control import ControlServer, attach
-from mocapd.daemon.mocapctl import (CLEAR, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_TIMEOUT, TOKEN_FILE_ENV, FrameGaps,
-                                    WatchState, main, progress_line, render, render_calibration)
-from mocapd.daemon.publish import Publisher
+from message_support import MARKERSET, FakeDaemon, calibration_progress, frame_set, kinematics, stats, status, validate
 from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.cli.mocapctl import (
+    CLEAR,
+    EXIT_ERROR,
+    EXIT_INTERRUPTED,
+    EXIT_TIMEOUT,
+    TOKEN_FILE_ENV,
+    FrameGaps,
+    WatchState,
+    main,
+    progress_line,
+    render,
+    render_calibration,
+)
+from mocapd.daemon.core.config import ControlConfig, PublishConfig
+from mocapd.daemon.service.control import ControlServer, attach
+from mocapd.daemon.service.publish import Publisher
+from mocapd.daemon.wire import messages, token_file
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +152,7 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
 def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(control):
     endpoint, daemon = control
     # (SIGINT as at a terminal: a test run in the background of a shell inherits it ignored, and so would mocapctl)
-    waiting = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.mocapctl", "--control", endpoint,
+    waiting = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--control", endpoint,
                                 "calibrate-subject", "--frames", "1500"], stderr=subprocess.PIPE, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
@@ -179,7 +189,7 @@ def test_tail_prints_json_lines(publishing):
 
 def test_tail_into_a_pipe_closed_early_ends_quietly(publishing):
     """``mocapctl tail pose | head -n 2``: the reader goes, mocapctl ends with 0 and no traceback."""
-    tail = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.mocapctl", "--publish", publishing, "tail", "pose"],
+    tail = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--publish", publishing, "tail", "pose"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert tail.stdout.readline() and tail.stdout.readline()
     tail.stdout.close()
@@ -356,7 +366,7 @@ def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(con
 def test_the_client_starts_without_the_daemons_numerical_libraries():
     """mocapctl imports the wire's messages, not the stages behind them: a `mocapctl status` typed in a shell
     should not wait for SciPy and OpenCV to load (they took 0.9 s of its 1.1 s start-up here)."""
-    code = "import sys, mocapd.daemon.mocapctl; print(sorted({'scipy', 'cv2'} & set(sys.modules)))"
+    code = "import sys, mocapd.daemon.cli.mocapctl; print(sorted({'scipy', 'cv2'} & set(sys.modules)))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 

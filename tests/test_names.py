@@ -8,16 +8,18 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from mocapd.daemon import cli, config, messages
-from mocapd.daemon.identify.tracking import LabelledMarkers, sources
-from mocapd.daemon.model.markerset import MarkerDef, MarkerSet, load_markerset, loads_markerset
-from mocapd.daemon.model.subject import calibrate, dumps_subject, loads_subject
-from mocapd.daemon.reconstruct.correspond import Markers3D
-from mocapd.daemon.record.session import SessionWriter
-from mocapd.daemon.trials import read_trial, write_trial
-from mocapd.sim.bundled import bundled_trial
 from record_support import centroids, frame_set, manifest, published
+
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.core import config
+from mocapd.daemon.io.record.session import SessionWriter
+from mocapd.daemon.io.trials import read_trial, write_trial
+from mocapd.daemon.stages.identify.tracking import LabelledMarkers, sources
+from mocapd.daemon.stages.model.markerset import MarkerDef, MarkerSet, load_markerset, loads_markerset
+from mocapd.daemon.stages.model.subject import calibrate, dumps_subject, loads_subject
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D
+from mocapd.daemon.wire import messages
+from mocapd.sim.bundled import bundled_trial
 
 ODD = {"RIC": "R Iliac-Crest", "LIC": "L.Iliac crest #2", "RMT2": "R.Toe'2\"", "LMT2": "Zeh.links.Ä"}
 """Beyond the OpenSim names: spaces, hyphens, quotes and a non-ASCII letter."""

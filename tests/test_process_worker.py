@@ -13,20 +13,20 @@ import time
 import numpy as np
 import pytest
 import zmq
+from zmq_support import probed, subscriber
 
-from mocapd.daemon import messages
-from mocapd.daemon.assemble import CameraSyncStats, FrameSet
-from mocapd.daemon.detect import Centroids
-from mocapd.daemon.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
-from mocapd.daemon.errors import CalibrationError, ConfigError
-from mocapd.daemon.model.markerset import load_markerset
-from mocapd.daemon.process import Processor, messages_of
-from mocapd.daemon.process_worker import ProcessWorker, pack, unpack
-from mocapd.daemon import worker
-from mocapd.daemon.worker import WorkerLost
+from mocapd.daemon.core import worker
+from mocapd.daemon.core.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
+from mocapd.daemon.core.errors import CalibrationError, ConfigError
+from mocapd.daemon.core.worker import WorkerLost
+from mocapd.daemon.service.process_worker import ProcessWorker, pack, unpack
+from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
+from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.stages.model.markerset import load_markerset
+from mocapd.daemon.stages.process import IdentificationStatus, Processor
+from mocapd.daemon.wire import messages
 from mocapd.sim import rig
 from mocapd.sim.world import SimSpec, SimWorld
-from zmq_support import probed, subscriber
 
 ANY_PORT = PublishConfig(endpoint="tcp://127.0.0.1:*")
 
@@ -59,7 +59,7 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     sub = probed(ctx, remote.endpoint, remote.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     try:
         assert remote.subject is None and not remote.labelled
-        assert remote.identification == messages.IdentificationStatus()          # (the endpoint's answer)
+        assert remote.identification == IdentificationStatus()          # (the endpoint's answer)
         run = remote.capture_static(10, calibrate=True, retry=False)
         for fs in sets[:10]:
             assert remote.submit(fs, counters, mode="live", recording=False)
@@ -81,7 +81,7 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
             processed = remote.collect()
             got = processed.messages
             sources.append({m["source"] for m in json.loads(got[1][1])["labelled"]} - {None})
-            want = list(messages_of(local.process(fs), counters, mode="live", recording=True))
+            want = list(messages.of_result(local.process(fs), counters, mode="live", recording=True))
             assert fs.t_complete_ns < processed.t_published_ns <= time.monotonic_ns()
             assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
             for a, b in zip(got, want):
@@ -120,7 +120,7 @@ def processed_locally(cal, markerset, sets: list[FrameSet], counters, **settings
         static = tuple(local.start(sets[:10], calibrate=True).segments)
     except CalibrationError as e:
         static = str(e)
-    return static, _bodies([m for fs in sets[10:] for m in messages_of(local.process(fs), counters, mode="live",
+    return static, _bodies([m for fs in sets[10:] for m in messages.of_result(local.process(fs), counters, mode="live",
                                                                         recording=True)])
 
 

@@ -8,14 +8,13 @@ import time
 import pytest
 import zmq
 import zmq.auth
-
 from message_support import CAMERAS, MARKERSET, frame_set, kinematics, stats, validate
-from mocapd.daemon import messages
-from mocapd.daemon.config import PublishConfig
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.publish import Publisher
-from mocapd.daemon.config import is_local
 from zmq_support import LOOPBACK_ANY, subscriber, until_subscribed
+
+from mocapd.daemon.core.config import PublishConfig, is_local
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.service.publish import Publisher
+from mocapd.daemon.wire import messages
 
 DESCRIPTION = messages.Description(MARKERSET, CAMERAS)
 

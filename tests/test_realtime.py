@@ -12,10 +12,11 @@ import time
 from pathlib import Path
 
 import pytest
-
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import config, realtime, run
-from mocapd.daemon.config import DaemonConfig
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.core import config, realtime
+from mocapd.daemon.core.config import DaemonConfig
 from mocapd.sim import rig
 from mocapd.sim.render_workers import RenderWorkers
 from mocapd.sim.world import SimSpec
@@ -67,7 +68,7 @@ def test_priority_0_leaves_the_thread_as_it_is():
 @pytest.mark.skipif(os.geteuid() == 0 and not shutil.which("setpriv"),
                     reason="no setpriv (util-linux), to take CAP_SYS_NICE away from root")
 def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
-    code = ("import logging, os, resource; from mocapd.daemon import realtime; logging.basicConfig(); "
+    code = ("import logging, os, resource; from mocapd.daemon.core import realtime; logging.basicConfig(); "
             "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
             "print(realtime.permitted(7), realtime.use(7), os.sched_getscheduler(0))")
     without_cap = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"] if os.geteuid() == 0 else []

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon import reconstruct_cmd
-from mocapd.daemon.calibration import calfile
-from mocapd.daemon.calibration.calfile import Calibration
-from mocapd.daemon.calibration.cameras import look_at
-from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.model.subject import load_subject
-from mocapd.daemon.model.markerset import load_markerset
-from mocapd.daemon.trials import read_trial
+from mocapd.daemon.cli import reconstruct as reconstruct_cmd
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.io.trials import read_trial
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.rig.cameras import look_at
+from mocapd.daemon.stages.model.markerset import load_markerset
+from mocapd.daemon.stages.model.subject import load_subject
 
 
 def two_cameras(dist=()) -> Calibration:

@@ -15,11 +15,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mocapd.daemon.calibration import importers
-from mocapd.daemon.calibration.calfile import Calibration
-from mocapd.daemon.calibration.cameras import look_at
-from mocapd.daemon.errors import CalibrationError
-from mocapd.daemon.reconstruct import triangulate as triangulate_module
-from mocapd.daemon.reconstruct.triangulate import Triangulator, triangulate
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.rig.cameras import look_at
+from mocapd.daemon.stages.reconstruct import triangulate as triangulate_module
+from mocapd.daemon.stages.reconstruct.triangulate import Triangulator, triangulate
 
 
 def svd_loop(points2d: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -367,7 +367,7 @@ def test_bad_types_and_arguments():
 
 def test_the_c_solve_checks_its_buffers():
     """The C function checks what the wrapper hands it, and names the argument at fault."""
-    from mocapd.daemon.reconstruct import _triangulate
+    from mocapd.daemon.stages.reconstruct import _triangulate
 
     triangulator = Triangulator(noisy_scene(0, 3, 1, 0.0)[0])
     cameras, uv, out, counts = triangulator._cameras, np.zeros((3, 4, 2)), np.empty((5, 4)), np.empty(4, np.int64)
@@ -522,7 +522,7 @@ def test_dropping_is_the_per_point_reference(refine, monkeypatch):
 
 
 def test_the_c_drop_checks_its_buffers():
-    from mocapd.daemon.reconstruct import _triangulate
+    from mocapd.daemon.stages.reconstruct import _triangulate
 
     triangulator = Triangulator(noisy_scene(0, 3, 1, 0.0)[0])
     cameras, uv, out, counts = triangulator._cameras, np.zeros((3, 4, 2)), np.zeros((5, 4)), np.zeros(4, np.int64)

@@ -6,11 +6,17 @@ from __future__ import annotations
 import os
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from mocapd.daemon.errors import SessionError
-from mocapd.daemon.record.container import (CHUNK_HEADER_BYTES, CHUNK_OVERHEAD_BYTES, FILE_HEADER_BYTES,
-                                            ChunkReader, ChunkWriter)
+from mocapd.daemon.core.errors import SessionError
+from mocapd.daemon.io.record.container import (
+    CHUNK_HEADER_BYTES,
+    CHUNK_OVERHEAD_BYTES,
+    FILE_HEADER_BYTES,
+    ChunkReader,
+    ChunkWriter,
+)
 
 
 def payloads(n: int = 6) -> list[bytes]:

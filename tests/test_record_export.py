@@ -11,15 +11,16 @@ import ezc3d
 import numpy as np
 import opensim
 import pytest
-
 from message_support import MARKERSET
-from mocapd.daemon import cli, messages
-from mocapd.daemon.identify.tracking import LabelledMarkers, sources
-from mocapd.daemon.reconstruct.correspond import Markers3D
-from mocapd.daemon.record.export import AXIS_MM, csv_columns, read_results
-from mocapd.daemon.record.session import SessionReader, SessionWriter
-from mocapd.daemon.trials import read_trial
 from record_support import centroids, frame_set, manifest, published
+
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.cli.export import AXIS_MM, csv_columns, read_results
+from mocapd.daemon.io.record.session import SessionReader, SessionWriter
+from mocapd.daemon.io.trials import read_trial
+from mocapd.daemon.stages.identify.tracking import LabelledMarkers, sources
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D
+from mocapd.daemon.wire import messages
 
 FIRST, LAST, SKIPPED = 40, 49, 44
 """The recorded frame sets are 40 to 49 but for 44, whose record was dropped."""

@@ -15,13 +15,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from record_support import (
+    CAMERAS,
+    assert_same_centroids,
+    assert_same_frame_set,
+    centroids,
+    frame_set,
+    manifest,
+    published,
+    pulse,
+)
 
-from mocapd.daemon.record.recorder import Recorder
-from mocapd.daemon.record.records import CentroidsRecord, FrameSetRecord
-from mocapd.daemon.record.session import SessionReader
+from mocapd.daemon.io.record.records import CentroidsRecord, FrameSetRecord
+from mocapd.daemon.io.record.session import SessionReader
+from mocapd.daemon.service.recorder import Recorder
 from mocapd.drivers.trigger import Pulse
-from record_support import (CAMERAS, assert_same_centroids, assert_same_frame_set, centroids, frame_set, manifest,
-                            published, pulse)
 
 TESTS = Path(__file__).resolve().parent
 
@@ -138,7 +146,7 @@ CHILD = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from record_support import centroids, manifest
-from mocapd.daemon.record.recorder import Recorder
+from mocapd.daemon.service.recorder import Recorder
 rec = Recorder({session!r}, manifest(), fsync_interval_ms=20)
 last, i = -1, 0
 while True:

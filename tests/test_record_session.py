@@ -9,16 +9,26 @@ import json
 
 import numpy as np
 import pytest
+from record_support import (
+    CAMERAS,
+    assert_same_centroids,
+    assert_same_frame_set,
+    centroids,
+    frame_set,
+    manifest,
+    published,
+    pulse,
+    sim_capture,
+)
 
-from mocapd.daemon import cli, messages
-from mocapd.daemon.errors import SessionError
-from mocapd.daemon.record.container import FILE_HEADER_BYTES, SYNC
-from mocapd.daemon.record.records import CentroidsRecord, End, FrameSetRecord
-from mocapd.daemon.record.session import DATA, MANIFEST, SessionReader, SessionWriter
+from mocapd.daemon.cli import main as cli
+from mocapd.daemon.core.errors import SessionError
+from mocapd.daemon.io.record.container import FILE_HEADER_BYTES, SYNC
+from mocapd.daemon.io.record.records import CentroidsRecord, End, FrameSetRecord
+from mocapd.daemon.io.record.session import DATA, MANIFEST, SessionReader, SessionWriter
+from mocapd.daemon.wire import messages
 from mocapd.drivers.camera import FrameStatus
 from mocapd.drivers.trigger import Pulse
-from record_support import (CAMERAS, assert_same_centroids, assert_same_frame_set, centroids, frame_set, manifest,
-                            published, pulse, sim_capture)
 
 
 def record(directory, n: int = 6):
@@ -165,7 +175,7 @@ def test_a_session_cut_at_a_chunk_boundary_is_read_with_a_warning_that_it_was_cu
     path = tmp_path / "s" / DATA
     data = path.read_bytes()
     path.write_bytes(data[:data.rindex(SYNC)])      # the end record, whole, taken away
-    with caplog.at_level("WARNING", logger="mocapd.daemon.record.session"):
+    with caplog.at_level("WARNING", logger="mocapd.daemon.io.record.session"):
         rebuilt = list(SessionReader(tmp_path / "s").frame_sets())
     assert len(rebuilt) == len(sets)
     assert any("session.mcr: no end record: the recording was cut" in r.getMessage() for r in caplog.records)

@@ -13,14 +13,15 @@ import cv2
 import ezc3d
 import numpy as np
 import pytest
-
 from daemon_support import SMALL, keep_frame_sets
-from mocapd.daemon import config, run
-from mocapd.daemon.calibration.calfile import Calibration, dumps
-from mocapd.daemon.config import DaemonConfig
-from mocapd.daemon.errors import ConfigError, DeviceError
-from mocapd.daemon.process_cmd import process
-from mocapd.drivers import file as file_camera
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.cli.process import process
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.core.errors import ConfigError, DeviceError
+from mocapd.daemon.io import files as file_camera
+from mocapd.daemon.rig.calfile import Calibration, dumps
 from mocapd.sim.world import SimWorld, load_spec
 
 pytestmark = pytest.mark.slow

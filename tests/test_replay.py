@@ -10,11 +10,12 @@ import time
 
 import pytest
 import zmq
-
 from daemon_support import SMALL, SYNC, DaemonProcess
-from mocapd.daemon import messages, replay
-from mocapd.daemon.record.session import SessionReader
 from zmq_support import probed
+
+from mocapd.daemon.cli import replay
+from mocapd.daemon.io.record.session import SessionReader
+from mocapd.daemon.wire import messages
 
 pytestmark = pytest.mark.slow
 
@@ -116,7 +117,7 @@ def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays
     assert durable > 100 and len(records) >= durable
     assert reader.end is None and "the recording was cut" in reader.report()
     caplog.clear()
-    with caplog.at_level("WARNING", logger="mocapd.daemon.record.session"):
+    with caplog.at_level("WARNING", logger="mocapd.daemon.io.record.session"):
         got, _ = _replayed(reader.directory, tmp_path / "mocapd.toml")
     assert sum(m[0] == messages.POSE for m in got) > 0
     assert any("no end record: the recording was cut" in r.getMessage() for r in caplog.records)

@@ -6,7 +6,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from mocapd.daemon.model import rigid
+from mocapd.daemon.stages.model import rigid
 
 seeds = st.integers(0, 2**32 - 1)
 

@@ -6,12 +6,13 @@ from __future__ import annotations
 import time
 
 import pytest
-
 from daemon_support import RATE_HZ, SMALL, SYNC, keep_frame_sets
-from mocapd.daemon import config, run
-from mocapd.daemon.config import DaemonConfig
-from mocapd.sim import world as sim_world
 from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.cli import run
+from mocapd.daemon.core import config
+from mocapd.daemon.core.config import DaemonConfig
+from mocapd.sim import world as sim_world
 
 pytestmark = pytest.mark.slow
 

@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapd.daemon.model import segments
-from mocapd.daemon.model.angles import joint_angles_deg
-from mocapd.daemon.model.rigid import Pose
+from mocapd.daemon.stages.model import segments
+from mocapd.daemon.stages.model.angles import joint_angles_deg
+from mocapd.daemon.stages.model.rigid import Pose
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])   # the sagittal plane x = 0
 

@@ -13,10 +13,10 @@ import sys
 import uuid
 
 import pytest
-
 from conftest import ROOT
-from mocapd.daemon.config import DaemonConfig, load
-from mocapd.daemon.notify import Notifier, status_line
+
+from mocapd.daemon.core.config import DaemonConfig, load
+from mocapd.daemon.service.notify import Notifier, status_line
 
 SYSTEMD = ROOT / "systemd"
 
@@ -66,7 +66,7 @@ def test_the_abstract_namespace_and_the_environment(monkeypatch):
 
 def test_a_daemon_process_notifies_the_socket_it_was_given(notify_socket):
     sock, path = notify_socket
-    code = "from mocapd.daemon.notify import Notifier; import time; n = Notifier(); n.ready('up'); " \
+    code = "from mocapd.daemon.service.notify import Notifier; import time; n = Notifier(); n.ready('up'); " \
            "n.alive(now_s=time.monotonic())"
     env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"}
     env.pop("WATCHDOG_PID", None)
@@ -128,7 +128,7 @@ def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     assert settings["DeviceAllow"] == ["char-video4linux rw", "char-ttyACM rw", "char-ttyUSB rw", "char-usb_device rw",
                                        "/dev/cpu_dma_latency w"]        # cameras, trigger, libusb cameras, QoS
     assert example.pipeline.cpu_latency_us == 0
-    from mocapd.daemon import token_file
+    from mocapd.daemon.wire import token_file
     assert token_file.default_path({"RUNTIME_DIRECTORY": "/run/mocapd"}) == token_file.SERVICE_PATH
     assert example.control.token_file in (None, str(token_file.SERVICE_PATH))
     sysusers = (SYSTEMD / "mocapd.sysusers").read_text()
@@ -189,7 +189,7 @@ os.execv(sys.executable, [sys.executable, *sys.argv[1:]])
 LIBRARIES = """
 import ctypes, mmap
 import numpy as np, scipy.optimize, cv2, zmq, orjson
-from mocapd.daemon import _blobscan
+from mocapd.daemon.stages import _blobscan
 try:
     mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
     raise SystemExit("a writable executable mapping was allowed: no MDWE")
@@ -246,7 +246,6 @@ def test_the_sim_daemon_runs_without_writable_executable_memory(tmp_path):
     """The whole daemon (its processing worker and the simulator's render workers too) streams poses and answers
     its control socket with writable executable memory refused."""
     import zmq
-
     from daemon_support import RATE_HZ, SMALL, DaemonProcess, collect
 
     launcher = _mdwe_launcher(tmp_path)

@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mocapd.daemon.detect import Detector
-from mocapd.daemon.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
-from mocapd.daemon.model.angles import all_joint_angles_deg
-from mocapd.daemon.model.markerset import load_markerset
+from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
+from mocapd.daemon.stages.detect import Detector
+from mocapd.daemon.stages.model.angles import all_joint_angles_deg
+from mocapd.daemon.stages.model.markerset import load_markerset
 from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim import _boxes, occlusion, rig, world
@@ -80,7 +80,7 @@ def test_rig_toml_with_explicit_cameras_and_errors(tmp_path):
 
 
 def test_the_rig_writes_its_calibration_as_a_real_rig_would(tmp_path):
-    from mocapd.daemon.calibration import calfile
+    from mocapd.daemon.rig import calfile
 
     cams = rig.build(rig.RigSpec(cameras=3, distortion=(-0.1, 0.02, 0.0, 0.0, 0.0)))
     path = tmp_path / "calibration.toml"
@@ -185,7 +185,7 @@ def test_the_walk_loops_without_a_jump(quiet_world):
 
 
 def test_a_walk_in_any_direction_is_turned_to_face_plus_y(quiet_world):
-    from mocapd.daemon.trials import Trial
+    from mocapd.daemon.io.trials import Trial
     from mocapd.sim import motion
     from mocapd.sim.bundled import open_trial
 

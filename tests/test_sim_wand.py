@@ -4,8 +4,8 @@ path as the offline capture, rendered by the cameras and found again by the dete
 import numpy as np
 import pytest
 
-from mocapd.daemon.detect import Detector
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.stages.detect import Detector
 from mocapd.drivers.camera import Frame, FrameStatus
 from mocapd.sim import wand as simwand
 from mocapd.sim.world import SimSpec, SimWorld, load_spec

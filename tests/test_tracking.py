@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon.identify import tracking
-from mocapd.daemon.identify.geometry import GroupFit, match_rigid, rigid_matches
-from mocapd.daemon.identify.tracking import SwapCounts, Tracker
-from mocapd.daemon.model.pose import SegmentModel
-from mocapd.daemon.model.subject import calibrate
-from mocapd.daemon.reconstruct.correspond import Markers3D
+from mocapd.daemon.stages.identify import tracking
+from mocapd.daemon.stages.identify.tracking import SwapCounts, Tracker
+from mocapd.daemon.stages.model.geometry import GroupFit, match_rigid, rigid_matches
+from mocapd.daemon.stages.model.pose import SegmentModel
+from mocapd.daemon.stages.model.subject import calibrate
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D
 from mocapd.sim.world import SimSpec, SimWorld
 
 

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
-
 from conftest import shared_file
-from mocapd.daemon.errors import TrialError
+
+from mocapd.daemon.core.errors import TrialError
+from mocapd.daemon.io.trials import Trial, read_trial, write_trial
+from mocapd.daemon.stages.model.markerset import axis_map
 from mocapd.sim.bundled import bundled_trial
-from mocapd.daemon.trials import Trial, axis_map, read_trial, write_trial
 
 
 @pytest.fixture(scope="module")

@@ -15,9 +15,8 @@ from collections.abc import Iterator, Sequence
 import pytest
 import serial
 
-from mocapd.drivers.trigger import PROTOCOL_VERSION, BoardRefused, TriggerBoard, TriggerSettings
+from mocapd.drivers.trigger import PROTOCOL_VERSION, BoardRefused, TriggerBoard, TriggerSettings, simavr
 from mocapd.drivers.trigger import protocol as proto
-from mocapd.drivers.trigger import simavr
 from mocapd.drivers.trigger.protocol import ErrorCode
 from mocapd.drivers.trigger.simavr import CPU_HZ, Edge
 from mocapd.sim.trigger_emulator import TriggerEmulator, timer_settings

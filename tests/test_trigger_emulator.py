@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from mocapd.daemon.errors import ConfigError, DeviceLost, DeviceTimeout, ProtocolError
+from mocapd.daemon.core.errors import ConfigError, DeviceLost, DeviceTimeout, ProtocolError
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 from mocapd.sim.pulses import PulseLine
 from mocapd.sim.trigger_emulator import Faults, TriggerEmulator

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mocapd.daemon.errors import ProtocolError
+from mocapd.daemon.core.errors import ProtocolError
 from mocapd.drivers.trigger import protocol as proto
 from mocapd.drivers.trigger.protocol import ErrorCode
 from mocapd.sim.trigger_emulator import timer_settings

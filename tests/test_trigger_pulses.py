@@ -5,7 +5,7 @@ import threading
 
 import pytest
 
-from mocapd.daemon.errors import DeviceTimeout
+from mocapd.daemon.core.errors import DeviceTimeout
 from mocapd.drivers.trigger.pulses import Pulse, PulseStream, Report, RunTracker
 
 PERIOD_US = 5000

@@ -20,16 +20,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-
 from daemon_support import RATE_HZ, SMALL, SYNC, DaemonProcess
 from message_support import validate
-from mocapd.daemon import messages
-from mocapd.daemon.calibration import calfile
-from mocapd.daemon.calibration.calfile import GCS, Calibration, Provenance
-from mocapd.daemon.calibration.ground import transform
-from mocapd.sim.wand import WandScene
 from wand_support import pose_errors
 from zmq_support import subscriber
+
+from mocapd.daemon.calibration.ground import transform
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.rig.calfile import GCS, Calibration, Provenance
+from mocapd.daemon.wire import messages
+from mocapd.sim.wand import WandScene
 
 pytestmark = pytest.mark.slow
 
@@ -121,7 +121,7 @@ def _old_calibration(tmp_path, world_cameras) -> Path:
 
 
 def _mocapctl(daemon: DaemonProcess, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mocapd.daemon.mocapctl", "--config", str(daemon.config_path),
+    return subprocess.run([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--config", str(daemon.config_path),
                            "--control", daemon.endpoints["control"], "--publish", daemon.endpoints["publish"], *args], capture_output=True, text=True,
                           timeout=180)
 

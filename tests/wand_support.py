@@ -6,8 +6,8 @@ import dataclasses
 
 import numpy as np
 
-from mocapd.daemon.calibration.cameras import Camera
 from mocapd.daemon.calibration.wand import Wand, WandSamples, label
+from mocapd.daemon.rig.cameras import Camera
 from mocapd.sim import rig
 from mocapd.sim import wand as simwand
 

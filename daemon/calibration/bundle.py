@@ -28,10 +28,11 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse
 
-from ..errors import CalibrationError
-from ..reconstruct.triangulate import Triangulator
-from .calfile import Calibration
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.rig.cameras import Camera
+from mocapd.daemon.stages.reconstruct.triangulate import Triangulator
+
 from .wand import WandSamples
 
 log = logging.getLogger(__name__)

@@ -20,8 +20,8 @@ import logging
 import cv2
 import numpy as np
 
-from ..errors import CalibrationError
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.cameras import Camera
 
 log = logging.getLogger(__name__)
 

@@ -29,8 +29,9 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from ..errors import CalibrationError
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.cameras import Camera
+
 from .wand import WandSamples
 
 log = logging.getLogger(__name__)

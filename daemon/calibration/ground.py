@@ -7,7 +7,7 @@ Z up, Y anterior and X to the right (DESIGN.md), so an L-frame laid with its lon
 
 In every L-frame frame the markers are triangulated by the correspondence stage (:mod:`..reconstruct.correspond`)
 and matched to the geometry by their distances; the median over the frames of each marker's position is fitted to the
-geometry (:func:`mocapd.daemon.model.rigid.fit`, a proper rotation), and the cameras are moved into that frame.
+geometry (:func:`mocapd.daemon.stages.model.rigid.fit`, a proper rotation), and the cameras are moved into that frame.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ import logging
 
 import numpy as np
 
-from ..errors import CalibrationError
-from ..model import rigid
-from ..reconstruct.correspond import Reconstructor
-from .calfile import Calibration
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.rig.cameras import Camera
+from mocapd.daemon.stages.model import rigid
+from mocapd.daemon.stages.reconstruct.correspond import Reconstructor
 
 log = logging.getLogger(__name__)
 

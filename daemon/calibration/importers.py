@@ -26,9 +26,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import CalibrationError, ConfigError
-from .calfile import GCS, Calibration, Provenance
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError, ConfigError
+from mocapd.daemon.rig.calfile import GCS, Calibration, Provenance
+from mocapd.daemon.rig.cameras import Camera
 
 log = logging.getLogger(__name__)
 

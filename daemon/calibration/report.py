@@ -21,12 +21,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import ConfigError
-from .command import RELATIVE_WARNING
+from mocapd.daemon.core.errors import ConfigError
+
 from .wandcal import WandCalibration
 
 log = logging.getLogger(__name__)
 
+RELATIVE_WARNING = 2.0
+"""A camera whose RMS is this many times the median of the cameras' is flagged (with three or more cameras)."""
 COVERAGE_GRID = (8, 6)
 """Columns and rows of the coverage grid over each image."""
 MIN_SAMPLES = 200

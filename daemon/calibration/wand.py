@@ -24,8 +24,8 @@ import logging
 
 import numpy as np
 
-from ..errors import CalibrationError
-from .cameras import Camera
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.cameras import Camera
 
 log = logging.getLogger(__name__)
 

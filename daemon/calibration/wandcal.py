@@ -25,10 +25,11 @@ from importlib.metadata import version
 import cv2
 import numpy as np
 
-from ..errors import CalibrationError
+from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import GCS, Calibration, Provenance
+from mocapd.daemon.rig.cameras import Camera
+
 from . import bundle, extrinsics, ground
-from .calfile import GCS, Calibration, Provenance
-from .cameras import Camera
 from .wand import WandSamples
 
 log = logging.getLogger(__name__)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import serial
 import serial.threaded
 
-from mocapd.daemon.errors import DeviceError, DeviceLost, DeviceTimeout, ProtocolError
+from mocapd.daemon.core.errors import DeviceError, DeviceLost, DeviceTimeout, ProtocolError
 
 from . import protocol as proto
 from .clock import ClockMapper

@@ -16,7 +16,7 @@ import re
 from dataclasses import dataclass
 from typing import ClassVar
 
-from mocapd.daemon.errors import ProtocolError
+from mocapd.daemon.core.errors import ProtocolError
 
 PROTOCOL_VERSION = 1
 BAUD_RATE = 115200

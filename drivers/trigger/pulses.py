@@ -16,7 +16,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from mocapd.daemon.errors import DeviceTimeout
+from mocapd.daemon.core.errors import DeviceTimeout
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mocapd.daemon.errors import DeviceError, DeviceTimeout
+from mocapd.daemon.core.errors import DeviceError, DeviceTimeout
 
 FIRMWARE_DIR = Path(__file__).with_name("firmware")
 CPU_HZ = 16_000_000

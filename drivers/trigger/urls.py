@@ -6,20 +6,20 @@
   board emulator of :mod:`mocapd.sim.trigger_emulator`, on a real pseudo-terminal.
 
 A *port source* opens the port, and opens it again after the device was lost; closing the source releases what it
-owns (the emulator for ``sim-trigger://``). Other schemes can be added with :func:`register_scheme`.
+owns (the emulator for ``sim-trigger://``). A scheme is an entry point of the group ``mocapd.triggers``
+(:mod:`mocapd.drivers.registry`): ``serial`` is :func:`open_serial`; the simulator declares ``sim-trigger``.
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
 from typing import Protocol
 from urllib.parse import SplitResult, parse_qs, urlsplit
 
 import serial
 
-from mocapd.daemon.errors import ConfigError, DeviceLost
+from mocapd.daemon.core.errors import ConfigError, DeviceLost
 
+from ..registry import TRIGGERS, registered
 from .protocol import BAUD_RATE
 
 
@@ -33,16 +33,6 @@ class PortSource(Protocol):
 
     def close(self) -> None:
         """Release whatever the source owns."""
-
-
-Opener = Callable[[SplitResult], PortSource]
-
-_schemes: dict[str, Opener | str] = {}
-
-
-def register_scheme(scheme: str, opener: Opener | str) -> None:
-    """Make ``scheme://`` URLs open with ``opener``, or with ``"module:function"`` imported on first use."""
-    _schemes[scheme] = opener
 
 
 def url_query(url: SplitResult, allowed: dict[str, type]) -> dict[str, object]:
@@ -66,14 +56,10 @@ def url_query(url: SplitResult, allowed: dict[str, type]) -> dict[str, object]:
 def port_source(url: str) -> PortSource:
     """The port source for a trigger board URL. Raises :class:`ConfigError` for an unknown scheme or a bad URL."""
     parts = urlsplit(url)
-    opener = _schemes.get(parts.scheme)
-    if opener is None:
-        raise ConfigError(f"{url}: unknown trigger board scheme {parts.scheme!r} (known: {sorted(_schemes)})")
-    if isinstance(opener, str):
-        module, _, function = opener.partition(":")
-        opener = getattr(importlib.import_module(module), function)
-        _schemes[parts.scheme] = opener
-    return opener(parts)
+    schemes = registered(TRIGGERS)
+    if parts.scheme not in schemes:
+        raise ConfigError(f"{url}: unknown trigger board scheme {parts.scheme!r} (known: {sorted(schemes)})")
+    return schemes[parts.scheme].load()(parts)
 
 
 class SerialDeviceSource:
@@ -94,7 +80,8 @@ class SerialDeviceSource:
         """Nothing to release: the port itself is closed by its reader."""
 
 
-def _open_serial(url: SplitResult) -> PortSource:
+def open_serial(url: SplitResult) -> PortSource:
+    """``serial:///path/to/device`` (optionally ``?baudrate=N``): a board on a serial device node."""
     if url.netloc or not url.path:
         raise ConfigError(f"{url.geturl()}: expected serial:///path/to/device (three slashes)")
     query = url_query(url, {"baudrate": int})
@@ -103,6 +90,3 @@ def _open_serial(url: SplitResult) -> PortSource:
         raise ConfigError(f"{url.geturl()}: baudrate must be a positive integer")
     return SerialDeviceSource(url.path, baudrate)
 
-
-register_scheme("serial", _open_serial)
-register_scheme("sim-trigger", "mocapd.sim.trigger_emulator:open_source")

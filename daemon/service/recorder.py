@@ -1,0 +1,244 @@
+"""The recorder sink: a :class:`~.session.SessionWriter` in its own thread behind a bounded queue.
+
+The runtime's threads call the ``add_*`` methods; they never block on the disk and never raise (a full queue
+drops the record and counts it). The thread writes the records in the order they were queued, fsyncs on the
+policy (every ``fsync_interval_ms``, so that a power cut loses at most that much plus what was queued), and stops
+cleanly on an error of the disk (full, failing) or when the disk is too slow (records kept being dropped for
+``stall_s``): the state becomes ``failed``, :meth:`Recorder.stats` says why, and what was written up to then
+stays readable. Calling the ``add_*`` methods after that is harmless.
+
+Raw frames are recorded for the cameras in ``raw_cameras``, every ``raw_every``-th frame id; the camera thread
+asks :meth:`Recorder.wants_raw` first so as not to hand over frames that would be left out. The pixels are not
+copied: a :class:`~mocapd.drivers.camera.Frame`'s pixels are read-only and owned by the frame. PNG encoding runs in
+the recorder's thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Collection, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mocapd.daemon.core import realtime
+from mocapd.daemon.io.record.session import Manifest, SessionWriter
+from mocapd.daemon.stages.assemble import FrameSet
+from mocapd.daemon.stages.detect import Centroids
+from mocapd.drivers.camera import FrameStatus
+from mocapd.drivers.trigger import Pulse
+
+log = logging.getLogger(__name__)
+
+State = Literal["recording", "stopped", "failed"]
+_RECORD_OVERHEAD_BYTES = 64
+"""What a queued record is counted as besides its arrays, for the queue's byte budget."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RecorderStats:
+    """What the daemon's ``status`` reports of the recorder."""
+    state: State
+    directory: str
+    bytes_written: int
+    """Bytes handed to the files (a little ahead of the disk until the next fsync)."""
+    chunks: int
+    """Records written, in all files."""
+    durable_chunks: int
+    """Records fsynced: those a power cut now would keep."""
+    dropped: int
+    """Records dropped because the queue was full (raw frames included)."""
+    dropped_raw: int
+    """Raw frames among ``dropped``."""
+    rejected: int
+    """Records refused as malformed (an unknown camera, pixels of the wrong shape): a bug of the caller."""
+    queued: int
+    last_fsync_ns: int | None
+    """``time.monotonic_ns()`` of the last fsync, None before the first."""
+    error: str | None
+    """Why the recorder failed, for a person."""
+
+
+class Recorder:
+    """Records a session into ``directory`` (created now; SessionError when it exists or cannot be created) with
+    ``manifest``, until :meth:`stop`.
+
+    ``queue_records`` and ``queue_bytes`` bound the queue (arrays and pixels counted by their size);
+    ``stall_s``: records dropped continuously for this long mean the disk cannot keep up, and the recorder
+    stops."""
+
+    def __init__(self, directory: str | Path, manifest: Manifest, *, fsync_interval_ms: float = 500.0,
+                 queue_records: int = 8192, queue_bytes: int = 64 << 20, raw_cameras: Collection[str] = (),
+                 raw_every: int = 1, stall_s: float = 5.0, png_compression: int = 1):
+        if raw_every < 1 or queue_records < 1 or queue_bytes < 1 or not stall_s > 0:
+            raise ValueError("recorder: raw_every, queue_records, queue_bytes and stall_s must be positive")
+        unknown = set(raw_cameras) - set(manifest.cameras)
+        if unknown:
+            raise ValueError(f"recorder: raw_cameras {sorted(unknown)} are not among the cameras "
+                             f"{list(manifest.cameras)}")
+        self._writer = SessionWriter(directory, manifest, fsync_interval_ms=fsync_interval_ms,
+                                     png_compression=png_compression)
+        self.directory = self._writer.directory
+        self.manifest = self._writer.manifest
+        self._raw_cameras = frozenset(raw_cameras)
+        self._raw_every = raw_every
+        self._max_records, self._max_bytes = queue_records, queue_bytes
+        self._stall_ns = int(stall_s * 1e9)
+        self._cond = threading.Condition()
+        self._queue: collections.deque[tuple[Callable[..., Any], tuple, int]] = collections.deque()
+        self._queued_bytes = 0
+        self._state: State = "recording"
+        self._stopping = False
+        self._error: str | None = None
+        self._dropped = self._dropped_raw = self._rejected = 0
+        self._dropped_since_take = 0
+        self._first_drop_ns: int | None = None
+        self._durable = 0
+        self._last_fsync_ns: int | None = None
+        self._thread = threading.Thread(target=self._run, name=f"recorder {self.directory.name}", daemon=True)
+        self._thread.start()
+
+    # --- the runtime's side (any thread, never blocks on the disk, never raises) -----------------------------------
+
+    @property
+    def recording(self) -> bool:
+        """Whether records are still being taken (not stopped, not failed)."""
+        return self._state == "recording"
+
+    def wants_raw(self, camera_id: str, frame_id: int) -> bool:
+        """Whether :meth:`add_raw` would record this frame."""
+        return self._state == "recording" and camera_id in self._raw_cameras and frame_id % self._raw_every == 0
+
+    def add_centroids(self, c: Centroids, status: FrameStatus = FrameStatus.OK) -> None:
+        """One camera frame's centroids (and the frame's status)."""
+        self._put(self._writer.write_centroids, (c, status), lambda: 7 * 8 * len(c))
+
+    def add_pulse(self, p: Pulse) -> None:
+        """One trigger pulse, as the board's stream gave it."""
+        self._put(self._writer.write_pulse, (p,), lambda: 0)
+
+    def add_frame_set(self, fs: FrameSet, published: Sequence[Sequence[bytes]]) -> None:
+        """One frame set (which camera frames made it) and the multipart messages published for it."""
+        self._put(self._writer.write_frame_set, (fs, published),
+                  lambda: sum(len(part) for message in published for part in message))
+
+    def add_raw(self, camera_id: str, frame_id: int, pixels: np.ndarray) -> None:
+        """One camera frame's pixels ``(H, W)`` uint8/uint16 (read-only, not copied); ignored unless
+        :meth:`wants_raw`."""
+        if self.wants_raw(camera_id, frame_id):
+            self._put(self._writer.write_raw, (camera_id, frame_id, pixels), lambda: pixels.nbytes, raw=True)
+
+    def _put(self, write: Callable[..., Any], args: tuple, size: Callable[[], int], *, raw: bool = False) -> None:
+        try:
+            nbytes = _RECORD_OVERHEAD_BYTES + size()
+        except (TypeError, AttributeError):
+            log.exception("recorder: a malformed record for %s", write.__name__)
+            with self._cond:
+                self._rejected += 1
+            return
+        with self._cond:
+            if self._state != "recording" or self._stopping:
+                return
+            if len(self._queue) >= self._max_records or self._queued_bytes + nbytes > self._max_bytes:
+                self._dropped += 1
+                self._dropped_raw += raw
+                self._dropped_since_take += 1
+                if self._first_drop_ns is None:
+                    self._first_drop_ns = time.monotonic_ns()
+                return
+            self._queue.append((write, args, nbytes))
+            self._queued_bytes += nbytes
+            self._cond.notify()
+
+    def stats(self) -> RecorderStats:
+        with self._cond:
+            return RecorderStats(self._state, str(self.directory), self._writer.bytes, self._writer.chunks,
+                                 self._durable, self._dropped, self._dropped_raw, self._rejected,
+                                 len(self._queue), self._last_fsync_ns, self._error)
+
+    def stop(self, *, timeout_s: float = 10.0) -> RecorderStats:
+        """Write what is queued, the end record, fsync and close; returns the final stats. Safe to call twice.
+        When the disk does not finish within ``timeout_s`` the thread is left to it and the stats say so."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.error("recorder %s: the disk did not finish writing within %s s", self.directory, timeout_s)
+        return self.stats()
+
+    # --- the recorder's thread -------------------------------------------------------------------------------------
+
+    def _take(self) -> tuple[list, bool]:
+        with self._cond:
+            while not self._queue and not self._stopping:
+                wait_ns = self._writer.sync_due(time.monotonic_ns())
+                if wait_ns <= 0:
+                    break
+                self._cond.wait(wait_ns / 1e9)
+            batch = list(self._queue)
+            self._queue.clear()
+            self._queued_bytes = 0
+            if not self._dropped_since_take:
+                self._first_drop_ns = None
+            self._dropped_since_take = 0
+            return batch, self._stopping and not batch
+
+    def _run(self) -> None:
+        realtime.normal()                           # encoding and fsync, off the frame path
+        try:
+            while True:
+                batch, done = self._take()
+                if done:
+                    break
+                for write, args, _ in batch:
+                    try:
+                        write(*args)
+                    except ValueError as e:
+                        log.error("recorder: %s refused: %s", write.__name__, e)
+                        with self._cond:
+                            self._rejected += 1
+                now = time.monotonic_ns()
+                if self._writer.sync_due(now) <= 0:
+                    self._sync()
+                first_drop = self._first_drop_ns
+                if first_drop is not None and now - first_drop > self._stall_ns:
+                    self._fail(f"the disk is too slow: records were dropped for more than "
+                               f"{self._stall_ns / 1e9:g} s ({self._dropped} so far)")
+                    return
+            self._writer.close(self._summary())
+            with self._cond:
+                self._durable, self._last_fsync_ns = self._writer.chunks, self._writer.last_sync_ns
+                self._state = "stopped"
+            log.info("recorder: %s stopped, %d records, %d bytes", self.directory, self._writer.chunks,
+                     self._writer.bytes)
+        except OSError as e:
+            self._fail(f"{e.filename or self.directory}: {e.strerror or e}")
+
+    def _sync(self) -> None:
+        self._writer.sync()
+        with self._cond:
+            self._durable, self._last_fsync_ns = self._writer.chunks, self._writer.last_sync_ns
+
+    def _summary(self) -> dict[str, int]:
+        with self._cond:
+            return {"records": self._writer.chunks, "dropped": self._dropped, "dropped_raw": self._dropped_raw,
+                    "rejected": self._rejected}
+
+    def _fail(self, reason: str) -> None:
+        """Stop recording: close what can be closed, keep what was written, and say why."""
+        with self._cond:
+            self._state = "failed"
+            self._error = f"recording stopped: {reason}"
+            self._queue.clear()
+            self._queued_bytes = 0
+        log.error("recorder %s: %s", self.directory, self._error)
+        try:
+            self._writer.close(self._summary() | {"failed": reason})
+        except OSError:
+            log.debug("recorder %s: closing after the failure failed too", self.directory, exc_info=True)

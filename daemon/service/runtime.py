@@ -1,0 +1,1031 @@
+"""The live runtime: the threads, queues and sockets that wire the stages together (DESIGN.md, "Data flow")::
+
+    camera threads (one per camera: capture, detect) ──┐
+    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame set ──▶ processing worker
+                                                                            │ the frame set              (a process: reconstruct,
+                                                                            ▼                            identify, poses, angles;
+                                                                   processing thread ◀── its messages ── the PUB socket)
+    control thread (the ROUTER socket): answers at once; long work becomes a job (:mod:`.jobs`) for the others
+
+Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
+item and counts it — per camera for the inbox, per stage after it — so capture never waits for what comes after it.
+A camera that vanishes is reported lost (the assembler stops waiting for it) and is opened again every
+``capture.reopen_interval_s``; one that stalls is reported, not closed. An error in one frame set's processing is
+logged and counted, and the next frame set goes on.
+
+The assembler sends each frame set to the processing worker (:mod:`.process_worker`) without waiting, and the
+processing thread takes what came of it, in order: the messages for the recorder, and the outcome of a static
+capture. The subject is labelled and calibrated in the worker, from the frame sets a static capture asks for: at start
+(``pipeline.calibrate_subject``), and on the control socket's ``calibrate-subject``; a subject loaded from its file is
+identified from its own geometry in any posture instead (:mod:`.identify.acquire`). The processing thread is where a
+live wand calibration (``calibrate-wand``, :mod:`.calibration.live`) captures its frame sets' centroids, publishing its progress on the ``calibration`` topic,
+before a thread of its own solves it, and loads the result as ``load-calibration`` does while the frame sets go on.
+The control thread never waits for any of that: ``calibrate-subject``, ``calibrate-wand``, ``load-subject`` and
+``load-calibration`` start a job in the runtime's job table (:attr:`Runtime.jobs`) and are answered with it; a file
+load reads its file in a thread of its own. A job that is cancelled or times out (the processing thread expires them)
+gives up its static capture in the worker, drops its wand capture, or drops the solve's result unloaded.
+Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
+set as it makes them, it publishes ``status`` every second and the ``description``; and it tells systemd
+(``daemon/service/notify.py``) it is ready at the first complete frame set, and alive while frame sets come. With
+``pipeline.realtime_priority`` the worker runs under SCHED_FIFO at that priority and the runtime's threads one below
+(:mod:`.realtime`).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import logging
+import os
+import queue
+import re
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zmq
+
+from mocapd.daemon.core import realtime
+from mocapd.daemon.core.config import DaemonConfig, DetectConfig, dumps
+from mocapd.daemon.core.errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
+from mocapd.daemon.core.worker import WorkerLost
+from mocapd.daemon.io.record.records import RawFrame
+from mocapd.daemon.io.record.session import Manifest, SessionReader
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet, make_assembler
+from mocapd.daemon.stages.detect import Centroids, Detector
+from mocapd.daemon.stages.model.markerset import MarkerSet, markerset_text
+from mocapd.daemon.stages.model.subject import Subject, dumps_subject, load_subject, save_subject
+from mocapd.daemon.wire import messages
+from mocapd.drivers.camera import Camera, Frame, FrameStatus, TriggerMode
+from mocapd.drivers.trigger import Pulse, TriggerBoard
+
+from . import wand_capture as live
+from .control import CommandError, ControlServer, attach
+from .jobs import Jobs
+from .notify import Notifier, status_line
+from .process_worker import ProcessWorker, StaticOutcome
+from .recorder import Recorder
+
+log = logging.getLogger(__name__)
+
+STATUS_INTERVAL_S = 1.0
+"""The ``status`` message is published this often."""
+PROGRESS_INTERVAL_S = 0.25
+"""A live calibration publishes its progress this often while it captures (every ``STATUS_INTERVAL_S`` while it
+solves)."""
+CAPTURE_GRACE_S = 1.0
+"""A live capture's last frame sets may still be in the pipeline when its time is up: it waits for one triggered
+after its end, or for the sync deadline and this long, whichever comes first."""
+TICK_S = 0.1
+"""The processing thread wakes at least this often (status, description, control requests) when no frame set comes."""
+REQUEST_TIMEOUT_S = 30.0
+"""What is handed to the processing thread to run there fails after this long without an answer."""
+JOB_TIMEOUT_S = 30.0
+"""A job's default timeout (a request's ``job_timeout_s`` instead): a file load's whole, a static capture's beyond
+the time its frames take."""
+SOLVE_TIMEOUT_S = 600.0
+"""A ``calibrate-wand`` job's default time for its solve, beyond its capture (``mocapctl calibrate wand``'s
+``--outcome-timeout-s`` too)."""
+STATIC_REQUEST_MAX_S = 30.0
+"""``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): a subject stands still
+for no longer."""
+JOIN_TIMEOUT_S = 5.0
+SESSION_NAME = re.compile(r"(?!\.+$)[A-Za-z0-9_.-]{1,200}")
+"""A session's name: one folder inside ``record.directory`` (not ``.`` nor ``..``)."""
+END = object()
+"""Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
+
+T = TypeVar("T")
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraEvent:
+    """A camera came (``opened``) or went (``ended``: at the end of its recording, for good): it goes through the
+    inbox so that the assembler sees it in order."""
+    camera_id: str
+    opened: bool
+    ended: bool = False
+
+
+@dataclasses.dataclass
+class CaptureCounters:
+    """One camera thread's counters."""
+    frames: int = 0
+    """Frames detected and handed on."""
+    incomplete: int = 0
+    """Frames the camera delivered incomplete, discarded (a frame set never holds a partial image's centroids)."""
+    dropped: int = 0
+    """Centroid sets dropped because the inbox was full."""
+    errors: int = 0
+    """Times the camera failed (vanished, errored) and was closed to be opened again."""
+    stalls: int = 0
+    """Times the camera delivered nothing for ``capture.frame_timeout_s``."""
+    detect_us: int = 0
+    """Time spent detecting, in all (µs of this thread's CPU) ..."""
+    cpu_us: int = 0
+    """... and all the CPU time of the thread (the rest is the camera's driver: for the simulator, its rendering)."""
+
+
+class _CameraThread(threading.Thread):
+    """Capture and detection of one camera; hands centroids (and its comings and goings) to ``emit``."""
+
+    def __init__(self, camera: Camera, camera_id: str, detector: Detector, runtime: Runtime):
+        super().__init__(name=f"camera-{camera_id}", daemon=True)
+        self.camera = camera
+        self.camera_id = camera_id
+        self.detector = detector
+        """Replaced by the runtime when a new calibration is loaded (read once per frame)."""
+        self.counters = CaptureCounters()
+        self.lost = not camera.is_open
+        self._runtime = runtime
+
+    def run(self) -> None:
+        rt, cam, cfg = self._runtime, self.camera, self._runtime.config.capture
+        while not rt.stopping.is_set():
+            if not cam.is_open:
+                try:
+                    cam.open()
+                except DeviceError as e:
+                    log.debug("%s: not back yet: %s", self.camera_id, e)
+                    rt.stopping.wait(cfg.reopen_interval_s)
+                    continue
+                log.info("%s: camera open again", self.camera_id)
+                self.lost = False
+                rt.event(CameraEvent(self.camera_id, opened=True))
+            try:
+                for frame in cam.frames(timeout_s=cfg.frame_timeout_s):
+                    with frame:                         # its pixels go back to the camera once detected
+                        if rt.stopping.is_set():
+                            return
+                        if frame.status is not FrameStatus.OK:
+                            self.counters.incomplete += 1
+                            continue
+                        started_ns = time.thread_time_ns()
+                        centroids = self.detector.process(frame)
+                        done_ns = time.thread_time_ns()
+                        self.counters.detect_us += (done_ns - started_ns) // 1000
+                        self.counters.cpu_us = done_ns // 1000
+                        self.counters.frames += 1
+                        recorder = rt.recorder
+                        if recorder is not None:
+                            recorder.add_centroids(centroids)
+                            if recorder.wants_raw(self.camera_id, frame.frame_id):   # a copy: kept past the release
+                                recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
+                    if not rt.offer(centroids):
+                        self.counters.dropped += 1
+                if cam.finite:
+                    log.info("%s: the end of its recording (%d frames)", self.camera_id, self.counters.frames)
+                    rt.event(CameraEvent(self.camera_id, opened=False, ended=True))
+                    return
+            except DeviceTimeout:
+                if not rt.stopping.is_set():
+                    self.counters.stalls += 1
+                    log.warning("%s: no frame for %.1f s", self.camera_id, cfg.frame_timeout_s)
+            except Exception as e:                  # a camera that fails never takes the daemon with it
+                if rt.stopping.is_set():
+                    return
+                self.counters.errors += 1
+                (log.warning if isinstance(e, MocapError) else log.exception)("%s: lost: %s", self.camera_id, e)
+                cam.close()
+                self.lost = True
+                rt.event(CameraEvent(self.camera_id, opened=False, ended=cam.finite))
+                if cam.finite:                      # a recording that fails would fail again where it stopped
+                    log.error("%s: the rest of its recording is left out", self.camera_id)
+                    return
+
+
+@dataclasses.dataclass
+class _StaticCapture:
+    """A static capture asked of the processing worker (its number there, ``run``), for the ``calibrate-subject``
+    job ``job`` (None: an automatic one, tried again until it succeeds)."""
+    run: int
+    frames: int
+    calibrate: bool
+    path: str | None
+    job: int | None
+    failures: int = 0
+    """Automatic attempts that failed so far (the first is a warning, the next ones are logged at debug level)."""
+
+
+@dataclasses.dataclass
+class _WandRun:
+    """A live wand calibration, for the ``calibrate-wand`` job ``job``: its capture (fed and counted in the
+    processing thread), then the solve's ``outcome`` (the solving thread's: the summary and the calibration solved,
+    written but not loaded yet), and when its progress is next due."""
+    capture: live.WandCapture
+    earlier: Calibration
+    job: int
+    phase: messages.Phase = "capturing"
+    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    due_s: float = 0.0
+    last_trigger_ns: int = 0
+
+
+class Runtime:
+    """The running daemon. ``calibration`` lists the cameras in frame-set order and ``cameras`` gives their
+    devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
+    of hardware sync, None in software sync. ``mode`` is what the messages say (``live`` or ``replay``).
+
+    :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
+    (from a signal handler, the control socket or another thread) and everything is closed."""
+
+    def __init__(self, config: DaemonConfig, calibration: Calibration, cameras: Sequence[Camera], markerset: MarkerSet,
+                 *, board: TriggerBoard | None = None, subject: Subject | None = None,
+                 replay: SessionReader | None = None, speed: float | None = 1.0, redetect: bool = False,
+                 notifier: Notifier | None = None, context: zmq.Context | None = None):
+        if replay is None and len(cameras) != len(calibration.cameras):
+            raise ValueError("one camera device per calibrated camera")
+        if replay is None and config.sync.mode == "hardware" and board is None:
+            raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
+        realtime.use(config.pipeline.thread_priority)       # before any thread of the runtime starts
+        self.replay = replay
+        """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
+        fast as the processing goes)."""
+        self.speed = speed
+        self.redetect = redetect
+        """Replay: detect the recorded raw frames again (where there are any) instead of taking their centroids."""
+        self.mode: messages.Mode = "live" if replay is None else "replay"
+        self.recorder: Recorder | None = None
+        self._record_lock = threading.Lock()
+        self.config = config
+        self.calibration = calibration
+        self.markerset = markerset
+        self.board = board
+        self.notifier = notifier or Notifier()
+        self.camera_ids = calibration.ids
+        self.recorded = bool(cameras) and all(c.finite for c in cameras)
+        """Every camera is a recording (``file://``): nothing is dropped (the threads wait for room instead), and the
+        run stops once every recording has ended and its frame sets are processed."""
+        self.stopping = threading.Event()
+        self.assembler = make_assembler(self.camera_ids, config.sync)
+        self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
+        self.frame_sets: queue.Queue[tuple[FrameSet, Recorder | None]] = queue.Queue(config.pipeline.frame_sets)
+        """The frame sets submitted to the processing worker, for the processing thread, each with the recorder it
+        was submitted for (the one recording then)."""
+        self.cameras = [_CameraThread(cam, cid, Detector.configured(config.detect, calibration.camera(cid)), self)
+                        for cam, cid in zip(cameras, self.camera_ids)]
+        self._own_context = context is None
+        self._context = zmq.Context() if context is None else context
+        self.control = ControlServer(config.control, context=self._context)
+        attach(self.control, self)
+        try:
+            self.processor = ProcessWorker(calibration, markerset, subject=subject,
+                                           min_markers=config.model.min_tracking_markers,
+                                           correspond=config.correspond, labelling=config.labelling,
+                                           tracking=config.tracking, publish=config.publish,
+                                           realtime_priority=config.pipeline.realtime_priority,
+                                           template=config.model.template)
+            """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
+        except BaseException:
+            self.control.close()
+            raise
+        self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
+        self._static: _StaticCapture | None = None
+        self.jobs = Jobs()
+        """The control socket's jobs (:mod:`.jobs`): each command that starts work answers with one at once."""
+        self._wand: _WandRun | None = None
+        """The live wand calibration under way (processing thread)."""
+        self._wand_runs = 0
+        self.calibration_progress: messages.CalibrationProgress | None = None
+        """The latest progress (or outcome) of a live calibration that was published, for ``status``."""
+        self._threads: list[threading.Thread] = []
+        self._pulse_stream = None
+        self._cpu_latency: int | None = None
+        """The file descriptor of the daemon's CPU latency request while it holds one (``pipeline.cpu_latency_us``)."""
+        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0,
+                        "publish_us": 0, "assemble_us": 0}
+        self._latency_ns: deque[int] = deque(maxlen=100_000)
+        self._latency = messages.Latency()
+        self._rate_hz = 0.0
+        self._frames = 0
+        self._ready = False
+        self._closed = False
+        self.failed = False
+        """Whether a thread of the runtime failed (the daemon then stops, and ``mocapd run`` exits with 3)."""
+
+    # --- life cycle ---------------------------------------------------------------------------------------------
+
+    def start(self) -> Runtime:
+        """Open the board and the cameras, start the threads and the trigger. DeviceError when a camera or the
+        board cannot be opened at start (nothing is left open)."""
+        cfg = self.config.capture
+        hardware = self.replay is None and self.config.sync.mode == "hardware"
+        try:
+            if hardware:
+                self.board.open()
+                self._pulse_stream = self.board.subscribe()
+            for t in self.cameras:
+                t.camera.configure(exposure_us=cfg.exposure_us, gain_db=cfg.gain_db, rate_hz=cfg.rate_hz,
+                                   trigger_mode=TriggerMode.EXTERNAL if hardware else TriggerMode.FREE_RUN)
+                t.camera.open()                     # armed before the trigger starts (docs/trigger-protocol.md)
+                t.lost = False
+                if t.camera.camera_id != t.camera_id:
+                    raise DeviceError(f"{t.camera.url}: its frames are named {t.camera.camera_id!r}, not "
+                                      f"{t.camera_id!r} as the calibration's camera in its place "
+                                      "(mocapd.drivers.registry.camera_for_url names them)")
+        except BaseException:
+            self._close_devices()
+            raise
+        if self.config.pipeline.calibrate_subject:          # (a subject file's subject is identified in any posture)
+            self._capture_static(self.config.pipeline.static_frames, calibrate=True, path=self.config.model.subject,
+                                 job=None)                                           # from the first frame set
+        if self.config.pipeline.cpu_latency_us is not None:
+            self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
+        loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
+        loops |= {"processing": self._process, "control": lambda: self.control.serve(self.stopping)}
+        if hardware:
+            loops["trigger"] = self._forward_pulses
+        self._threads = [*self.cameras, *(threading.Thread(target=self._guarded, args=(loop,), name=name, daemon=True)
+                                          for name, loop in loops.items())]
+        for t in self._threads:
+            t.start()
+        if hardware:
+            self.board.arm()
+            self.board.start()
+        if self.replay is not None:
+            log.info("replaying %s at %s; publishing on %s, control on %s", self.replay.directory,
+                     "full speed" if self.speed is None else f"{self.speed:g}x", self.processor.endpoint,
+                     self.control.endpoint)
+        else:
+            log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
+                     self.config.sync.mode, cfg.rate_hz, self.processor.endpoint, self.control.endpoint)
+        log.info("control requests may write sessions in %s, subjects in %s, calibrations in %s",
+                 Path(self.config.record.directory).resolve(), self.subjects_folder.resolve(),
+                 self.calibrations_folder.resolve())
+        return self
+
+    def _guarded(self, loop: Callable[[], None]) -> None:
+        """Run one of the runtime's loops; if it fails (a bug), stop the daemon rather than run on without it."""
+        try:
+            loop()
+        except BaseException as e:
+            if isinstance(e, WorkerLost) and self.stopping.is_set():
+                return                              # the worker was stopped under it, as the daemon stops
+            log.critical("thread %s failed; stopping", threading.current_thread().name, exc_info=True)
+            self.failed = True
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        """Begin stopping (safe from a signal handler and from any thread)."""
+        self.stopping.set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for :meth:`shutdown`, then stop and close everything; False if ``timeout_s`` passed first."""
+        if not self.stopping.wait(timeout_s):
+            return False
+        self.close()
+        return True
+
+    def close(self) -> None:
+        """Stop the threads, the trigger and the cameras, and close the sockets."""
+        if self._closed:
+            return
+        self._closed = True
+        self.stopping.set()
+        self.notifier.stopping()
+        if self._pulse_stream is not None:         # the board was opened
+            try:
+                self.board.stop()
+            except MocapError as e:
+                log.warning("trigger: %s", e)
+        for t in self._threads:
+            t.join(JOIN_TIMEOUT_S)
+            if t.is_alive():
+                log.error("thread %s did not stop within %.0f s", t.name, JOIN_TIMEOUT_S)
+        self._close_devices()
+        self.processor.close()
+        if self.recorder is not None:
+            self.recorder.stop()
+        self.control.close()
+        if self._own_context:
+            self._context.term()
+        if self._cpu_latency is not None:
+            os.close(self._cpu_latency)
+            self._cpu_latency = None
+        self.notifier.close()
+
+    def _close_devices(self) -> None:
+        for t in self.cameras:
+            t.camera.close()
+        if self._pulse_stream is not None:
+            self._pulse_stream.close()
+        if self.board is not None:
+            self.board.close()
+
+    def __enter__(self) -> Runtime:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- the inbox (camera and trigger threads) -----------------------------------------------------------------
+
+    def offer(self, item: Centroids | Pulse) -> bool:
+        """Hand a camera's centroids or a pulse to the assembler without waiting (recordings: once there is room);
+        False when the inbox is full (recordings: when the daemon stops first)."""
+        if self.recorded:
+            return self._wait_room(self.inbox, item)
+        try:
+            self.inbox.put_nowait(item)
+            return True
+        except queue.Full:
+            return False
+
+    def event(self, event: CameraEvent) -> None:
+        """A camera came or went: this one waits for room (it is rare, and must not be lost)."""
+        self._wait_room(self.inbox, event)
+
+    def _wait_room(self, into: queue.Queue, item: object) -> bool:
+        """Put ``item`` in ``into`` once there is room; False when the daemon stops first."""
+        while not self.stopping.is_set():
+            try:
+                into.put(item, timeout=TICK_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _forward_pulses(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                pulse = self._pulse_stream.get(timeout_s=TICK_S)
+            except DeviceTimeout:
+                continue
+            if not self.offer(pulse):
+                self._counts["trigger"] += 1
+
+    # --- the assembler thread -----------------------------------------------------------------------------------
+
+    def _assemble(self) -> None:
+        assembler, ended = self.assembler, set()
+        while not self.stopping.is_set():
+            due = assembler.next_deadline_ns
+            timeout_s = TICK_S if due is None else min(TICK_S, max(0.0, (due - time.monotonic_ns()) / 1e9))
+            try:
+                item = self.inbox.get(timeout=timeout_s)
+            except queue.Empty:
+                item = None
+            now_ns = time.monotonic_ns()
+            if isinstance(item, CameraEvent):
+                (assembler.camera_opened if item.opened else assembler.camera_lost)(item.camera_id)
+                if item.ended:
+                    ended.add(item.camera_id)
+                item = None
+            started_ns = time.thread_time_ns()
+            if isinstance(item, Pulse):
+                self._counts["pulses"] += 1
+                recorder = self.recorder
+                if recorder is not None:
+                    recorder.add_pulse(item)
+            for frame_set in assembler.process(item, now_ns=now_ns):
+                if not self._dispatch(frame_set, assembler.stats, wait=self.recorded):
+                    self._counts["frame_sets"] += 1
+            self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
+            if ended and len(ended) == len(self.cameras) and self.inbox.empty():
+                log.info("every recording has ended: %d frame sets", assembler.released)
+                self._put(END)
+                return
+
+    # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
+
+    def _feed(self) -> None:
+        """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
+        are processed; none is dropped. When they are all out, :data:`END` follows."""
+        start_ns, first_ns, sent = time.monotonic_ns(), None, 0
+        raw = _RawFrames(self.replay, self.calibration, self.config.detect) if self.redetect else None
+        for frame_set, record in self.replay.frame_sets():
+            if raw is not None:
+                frame_set = raw.redetected(frame_set)
+            first_ns = frame_set.t_trigger_ns if first_ns is None else first_ns
+            if self.speed is not None:
+                due_ns = start_ns + (frame_set.t_trigger_ns - first_ns) / self.speed
+                if self.stopping.wait(max(0.0, (due_ns - time.monotonic_ns()) / 1e9)):
+                    return
+            if not self._dispatch(frame_set, _recorded_counters(record.published, self.camera_ids), wait=True):
+                return
+            sent += 1
+        self._put(END)
+        log.info("replay: all %d frame sets of %s sent", sent, self.replay.directory)
+
+    def _dispatch(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, wait: bool = False) -> bool:
+        """Submit ``frame_set`` to the processing worker, and queue it, with the recorder it was submitted for, for
+        the processing thread; False, and neither done, when the queue or the worker's link is full (``wait``: wait
+        for room instead, and False only when the daemon stops first, the set sent but not queued)."""
+        if not wait and self.frame_sets.full():     # this thread alone fills it
+            return False
+        recorder = self.recorder
+        recording = recorder is not None and recorder.recording
+        if not self.processor.submit(frame_set, counters, mode=self.mode, recording=recording, wait=wait):
+            return False
+        item = (frame_set, recorder if recording else None)
+        if wait:
+            return self._put(item)
+        self.frame_sets.put_nowait(item)
+        return True
+
+    def _put(self, item: tuple[FrameSet, Recorder | None] | object) -> bool:
+        return self._wait_room(self.frame_sets, item)
+
+    # --- the processing thread ----------------------------------------------------------------------------------
+
+    def _process(self) -> None:
+        status_due_s = time.monotonic() + STATUS_INTERVAL_S
+        self.processor.describe(self.description())
+        period_start_s, period_frames = time.monotonic(), 0
+        while not self.stopping.is_set():
+            try:
+                item = self.frame_sets.get(timeout=TICK_S)
+            except queue.Empty:
+                item = None
+            if item is END:
+                log.info("finished: %d frame sets processed", self._frames)
+                self.shutdown()
+                return
+            if item is not None:
+                self._one(*item)
+                period_frames += 1
+                self.notifier.alive(now_s=time.monotonic())
+            while True:
+                try:
+                    job, outcome = self._requests.get_nowait()
+                except queue.Empty:
+                    break
+                self._run(job, outcome)
+            self.jobs.expire()
+            now_s = time.monotonic()
+            if self._wand is not None:
+                self._wand_tick(now_s)
+            if now_s >= status_due_s:
+                self._rate_hz = period_frames / (now_s - period_start_s)
+                self._latency = _percentiles(self._latency_ns)
+                self._latency_ns.clear()
+                period_start_s, period_frames, status_due_s = now_s, 0, now_s + STATUS_INTERVAL_S
+                status = self.status()
+                self.processor.publish(messages.status(status, t_publish_ns=time.monotonic_ns()))
+                self.notifier.status(status_line(rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(),
+                                                 lost_cameras=len(status.lost)))
+
+    def _one(self, frame_set: FrameSet, recorder: Recorder | None) -> None:
+        """What the processing thread does with a frame set submitted (for ``recorder``, if not None)."""
+        started_ns = time.thread_time_ns()
+        wand = self._wand
+        if wand is not None and wand.phase == "capturing":
+            wand.capture.add(frame_set)
+            wand.last_trigger_ns = max(wand.last_trigger_ns, frame_set.t_trigger_ns)
+        try:
+            processed = self.processor.collect()
+        except WorkerLost:
+            raise
+        except Exception:                           # one bad frame set never stops the stream
+            self._counts["errors"] += 1
+            if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
+                log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
+            return
+        self._counts["processed"] += 1
+        self._frames += 1
+        if self.replay is None:
+            self._latency_ns.append(processed.t_published_ns - frame_set.t_complete_ns)
+        if recorder is not None:
+            recorder.add_frame_set(frame_set, processed.messages)
+        self._counts["publish_us"] += (time.thread_time_ns() - started_ns) // 1000
+        if not self._ready and frame_set.complete:
+            self._ready = True
+            self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
+            log.info("ready: first complete frame set (frame %d)", frame_set.frame)
+        if processed.static is not None:
+            self._static_outcome(processed.static)
+
+    def _capture_static(self, frames: int, *, calibrate: bool, path: str | None, job: int | None) -> None:
+        """Have the processing worker label the static pose (and with ``calibrate``, calibrate the subject and save
+        it at ``path``) from the next ``frames`` frame sets, for the ``calibrate-subject`` job ``job`` (None: an
+        automatic capture, until it succeeds). A capture under way is given up for it."""
+        run = self.processor.capture_static(frames, calibrate=calibrate, retry=job is None)
+        self._static = _StaticCapture(run, frames, calibrate, path, job)
+
+    def _static_outcome(self, outcome: StaticOutcome) -> None:
+        capture = self._static
+        if capture is None or capture.run != outcome.run:
+            return                                  # a capture given up for another (its labels stand)
+        if isinstance(outcome.labelled, Exception):
+            if capture.job is not None:
+                self._static = None
+                self.jobs.fail(capture.job, outcome.labelled)
+                return
+            (log.warning if capture.failures == 0 else log.debug)(
+                "static pose not labelled yet (%s); trying again on the next %d frame sets%s", outcome.labelled,
+                capture.frames, " (until it is, further attempts are logged at debug level)" if capture.failures == 0
+                else "")
+            capture.failures += 1
+            return
+        self._static = None
+        if capture.job is None:
+            try:
+                self._static_labelled(capture, outcome)
+            except MocapError as e:
+                log.warning("subject calibrated but not saved: %s", e)
+        elif self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
+            log.warning("job %d: its static pose was labelled after it had ended: the subject is not saved",
+                        capture.job)
+
+    def _static_labelled(self, capture: _StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
+        """Save the subject of a static capture that succeeded (with ``calibrate`` and a ``path``: a MocapError when
+        that fails); its summary."""
+        subject, missing = outcome.labelled
+        if capture.calibrate and capture.path:
+            save_subject(subject, capture.path)
+        result = {"frames": outcome.frames, "first_frame": outcome.first_frame,
+                  "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
+                  "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
+        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, outcome.last_frame,
+                 result["markers"], len(self.markerset.names), "; subject calibrated" if capture.calibrate else "")
+        return result
+
+    def _begin_static(self, job_id: int, frames: int, path: str | None) -> None:
+        """Start the static capture of ``calibrate-subject`` job ``job_id``, unless the job has ended already
+        (processing thread)."""
+        if self.jobs.running(job_id):
+            self._capture_static(frames, calibrate=True, path=path, job=job_id)
+
+    def _end_static(self, job: messages.Job) -> None:
+        """Give up the static capture of ``calibrate-subject`` job ``job`` (cancelled, timed out), in the worker
+        too, so that it keeps no more frame sets (processing thread)."""
+        capture = self._static
+        if capture is not None and capture.job == job.id:
+            self._static = None
+            self.processor.end_static(capture.run)
+            log.info("job %d: static capture %d given up (%s)", job.id, capture.run, job.state)
+
+    def _wand_tick(self, now_s: float) -> None:
+        """Move the live wand calibration on: publish its progress when due; end its capture when its time is up and
+        start the solving thread; when that thread is done, end the job, loading the calibration, and publish the
+        outcome (processing thread)."""
+        wand, now_ns = self._wand, time.monotonic_ns()
+        capture = wand.capture
+        if wand.phase == "capturing":
+            grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
+            if wand.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
+                wand.phase = "solving"
+                log.info("calibrate-wand: run %d captured %d frame sets in %g s; solving", capture.run,
+                         len(capture.frames), capture.request.seconds)
+                threading.Thread(target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}",
+                                 daemon=True).start()
+                wand.due_s = 0.0
+        elif wand.outcome.done():
+            self._wand = None
+            error = wand.outcome.exception()
+            if error is None:
+                result, calibration = wand.outcome.result()
+                job = self.jobs.settle(wand.job, lambda: self._wand_loaded(result, calibration))
+            else:
+                job = self.jobs.fail(wand.job, error)
+            if job is None:                         # it ended meanwhile: its release found the run solving still
+                progress = capture.progress("failed", now_ns, error=f"job {wand.job} had ended before the solve: its "
+                                                                    "calibration is not loaded")
+            elif job.state == "done":
+                progress = capture.progress("done", now_ns, result=job.result)
+            else:
+                progress = capture.progress("failed", now_ns, error=job.error[1])
+            self._publish_progress(progress)
+            return
+        if now_s >= wand.due_s:
+            self._publish_progress(capture.progress(wand.phase, now_ns))
+            wand.due_s = now_s + (PROGRESS_INTERVAL_S if wand.phase == "capturing" else STATUS_INTERVAL_S)
+
+    def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
+        self.calibration_progress = progress
+        self.processor.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
+
+    def _solve_wand(self, wand: _WandRun) -> None:
+        """The solving thread of a live wand calibration: solve, write the files and read the calibration back; the
+        outcome goes to ``wand.outcome``, for the processing thread to load it. The running calibration stays until
+        then, and on any failure."""
+        capture = wand.capture
+        realtime.normal()                           # seconds of work, off the frame path
+        try:
+            result = live.solve(capture.request, capture.cameras, capture.frames, capture.centroids,
+                                earlier=wand.earlier)
+            wand.outcome.set_result((result, self._read_calibration(result["path"])))
+            log.info("calibrate-wand: run %d: calibration solved in %.1f s, written to %s", capture.run,
+                     result["solve_s"], result["path"])
+        except Exception as e:                      # reported to the client; the daemon goes on either way
+            if isinstance(e, MocapError):
+                log.warning("calibrate-wand: run %d failed: %s; the running calibration stays", capture.run, e)
+            else:
+                log.exception("calibrate-wand: run %d failed", capture.run)
+            wand.outcome.set_exception(e)
+
+    def _wand_loaded(self, result: dict[str, Any], calibration: Calibration) -> dict[str, Any]:
+        self._calibration_loaded(result["path"], calibration)
+        return {**result, "loaded": True}
+
+    def _begin_wand(self, job_id: int, run: int, request: live.WandRequest) -> None:
+        """Start capturing live wand calibration ``run`` of ``calibrate-wand`` job ``job_id``, unless the job has
+        ended already (processing thread)."""
+        if self.jobs.running(job_id):
+            capture = live.WandCapture(request, self.calibration.cameras, run=run, start_ns=time.monotonic_ns())
+            self._wand = _WandRun(capture, self.calibration, job_id)
+
+    def _end_wand(self, job: messages.Job) -> None:
+        """Drop the live wand calibration of ``calibrate-wand`` job ``job`` (cancelled, timed out): its capture, or
+        the solve's outcome when it comes, which is not loaded; its outcome is published as ``failed`` (processing
+        thread)."""
+        wand = self._wand
+        if wand is not None and wand.job == job.id:
+            self._wand = None
+            error = f"job {job.id} {'was cancelled' if job.state == 'cancelled' else 'timed out'}" + (
+                ": the solve's result is not loaded" if wand.phase == "solving" else "")
+            self._publish_progress(wand.capture.progress("failed", time.monotonic_ns(), error=error))
+            log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, error)
+
+    def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
+        try:
+            outcome.set_result(job())
+        except Exception as e:
+            outcome.set_exception(e)
+
+    def _in_processing(self, job: Callable[[], T], *, timeout_s: float = REQUEST_TIMEOUT_S) -> T:
+        """Run ``job`` in the processing thread, between two frame sets, and return its result."""
+        outcome: concurrent.futures.Future = concurrent.futures.Future()
+        self._requests.put((job, outcome))
+        return _wait(outcome, timeout_s)
+
+    def _later(self, job: Callable[[], Any]) -> None:
+        """Have ``job`` run in the processing thread, between two frame sets, without waiting for it (what it
+        raises is logged)."""
+        def logged() -> None:
+            try:
+                job()
+            except Exception:
+                log.exception("the processing thread's %s failed", getattr(job, "__qualname__", "job"))
+        self._requests.put((logged, concurrent.futures.Future()))
+
+    # --- what the control socket asks (control thread) ----------------------------------------------------------
+
+    def status(self) -> messages.Status:
+        stages: dict[str, dict[str, int]] = {}
+        for t in self.cameras:
+            stages[f"capture.{t.camera_id}"] = {**dataclasses.asdict(t.counters), "late": t.camera.stats.late}
+        stages["trigger"] = {"dropped": self._counts["trigger"], "pulses": self._counts["pulses"],
+                             "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0}
+        stages["inbox"] = {"dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
+                           "queued": self.inbox.qsize()}
+        stages["assembler"] = {"dropped": 0, "busy_us": self._counts["assemble_us"]}
+        stages["processing"] = {"dropped": self._counts["frame_sets"], "queued": self.frame_sets.qsize(),
+                                "processed": self._counts["processed"], "errors": self._counts["errors"],
+                                "labelled": int(self.processor.labelled),
+                                "subject": int(self.processor.subject is not None),
+                                "static_frames": self.processor.static_frames, "busy_us": self.processor.cpu_us}
+        stages["control"] = {"dropped": 0, "requests": self.control.requests, "errors": self.control.errors,
+                             "unauthorized": self.control.unauthorized}
+        published = self.processor.published
+        stages["publish"] = {"dropped": published.dropped, "sent": published.sent,
+                             "busy_us": self._counts["publish_us"]}
+        recorder = self.recorder
+        if recorder is not None:
+            r = recorder.stats()
+            stages["recorder"] = {"dropped": r.dropped, "dropped_raw": r.dropped_raw, "bytes": r.bytes_written,
+                                  "chunks": r.chunks, "durable_chunks": r.durable_chunks, "queued": r.queued,
+                                  "failed": int(r.state == "failed")}
+        cameras = self.assembler.stats if self.replay is None else {cid: CameraSyncStats() for cid in self.camera_ids}
+        return messages.Status(
+            mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
+            frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
+            lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
+            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress,
+            jobs=self.jobs.jobs(), identification=self.processor.identification)
+
+    def _dropped_sets(self) -> int:
+        return self._counts["frame_sets"] + self._counts["errors"]
+
+    def description(self) -> messages.Description:
+        return messages.Description(self.markerset, self.camera_ids)
+
+    @property
+    def subjects_folder(self) -> Path:
+        """Where ``calibrate-subject`` may write: ``model.subjects``, else the folder of ``model.subject``."""
+        return _folder(self.config.model.subjects, self.config.model.subject)
+
+    @property
+    def calibrations_folder(self) -> Path:
+        """Where ``calibrate-wand`` may write: ``capture.calibrations``, else the folder of ``capture.calibration``."""
+        return _folder(self.config.capture.calibrations, self.config.capture.calibration)
+
+    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
+                          job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of capturing ``frames`` frame sets of the subject standing still,
+        labelling them, calibrating the subject and saving it at ``path`` (default ``model.subject``; not saved
+        when neither is set); its result is the capture's summary. The capture runs in the processing worker."""
+        frames = frames or self.config.pipeline.static_frames
+        rate = self._rate_hz or self.config.capture.rate_hz
+        if frames / rate > STATIC_REQUEST_MAX_S:
+            raise CommandError("bad-args", f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
+                                           f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
+                                           f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)")
+        path = path or self.config.model.subject
+        job = self.jobs.start("calibrate-subject", {"frames": frames, "path": path},
+                              timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
+                              release=lambda ended: self._later(lambda: self._end_static(ended)), exclusive=True)
+        self._later(lambda: self._begin_static(job.id, frames, path))
+        return {"job": messages.job_body(job)}
+
+    def calibrate_wand(self, args: dict[str, Any], job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the
+        ``calibrate-wand`` command's) as a job; answer at once with it, the run number and the request. The capture
+        runs in the processing thread, the solve in a thread of its own; the progress and the outcome are
+        published, and the outcome is the job's too."""
+        if self.replay is not None:
+            raise MocapError("calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
+                             "(mocapd calibrate wand SESSION)")
+        wand_request = live.request(args, directory=self.calibrations_folder)
+        timeout_s = job_timeout_s or (wand_request.seconds + self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S
+                                      + SOLVE_TIMEOUT_S)
+        job = self.jobs.start("calibrate-wand", wand_request.describe(), timeout_s=timeout_s,
+                              release=lambda ended: self._later(lambda: self._end_wand(ended)), exclusive=True)
+        self._wand_runs += 1                        # (the control thread's alone)
+        run = self._wand_runs
+        self._later(lambda: self._begin_wand(job.id, run, wand_request))
+        log.info("calibrate-wand: run %d (job %d): capturing for %g s", run, job.id, wand_request.seconds)
+        return {"job": messages.job_body(job), "run": run, "cameras": list(self.camera_ids), **wand_request.describe()}
+
+    def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of loading the subject file ``path`` and tracking on with it."""
+        return self._load("load-subject", path, self._read_subject, self._subject_loaded, job_timeout_s)
+
+    def load_calibration(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
+        """Start the job (answered at once) of loading the calibration file ``path`` and going on with it."""
+        return self._load("load-calibration", path, self._read_calibration, self._calibration_loaded, job_timeout_s)
+
+    def _load(self, kind: str, path: str, read: Callable[[str], T], use: Callable[[str, T], dict[str, Any]],
+              job_timeout_s: float | None) -> dict[str, Any]:
+        """Start job ``kind``: in a thread of its own, ``read(path)`` (its error fails the job), then ``use(path,
+        what was read)`` in the processing thread, which gives the job's result."""
+        job = self.jobs.start(kind, {"path": path}, timeout_s=job_timeout_s or JOB_TIMEOUT_S, exclusive=True)
+
+        def load() -> None:
+            try:
+                loaded = read(path)
+            except Exception as e:
+                self.jobs.fail(job.id, e)
+                return
+            self.jobs.settle(job.id, lambda: self._in_processing(lambda: use(path, loaded)))
+
+        try:
+            threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
+        except RuntimeError as e:                   # no thread to be had: answered as an error, the job failed
+            self.jobs.fail(job.id, e)
+            raise
+        return {"job": messages.job_body(job)}
+
+    def _read_subject(self, path: str) -> Subject:
+        return load_subject(path, self.markerset)
+
+    def _subject_loaded(self, path: str, subject: Subject) -> dict[str, Any]:
+        """Go on with ``subject``, read from ``path`` (processing thread)."""
+        self.processor.replace(subject=subject)
+        log.info("subject loaded from %s", path)
+        return {"path": path, "segments": list(subject.segments), "labelled": self.processor.labelled}
+
+    def _read_calibration(self, path: str) -> Calibration:
+        return running_cameras(calfile.load(path), self.camera_ids, path)
+
+    def _calibration_loaded(self, path: str, calibration: Calibration) -> dict[str, Any]:
+        """Go on with ``calibration``, read from ``path`` (processing thread)."""
+        self.processor.replace(calibration=calibration)
+        for t in self.cameras:
+            t.detector = Detector(t.detector.settings, camera=calibration.camera(t.camera_id), mask=t.detector.mask)
+        self.calibration = calibration
+        log.info("calibration loaded from %s", path)
+        return {"path": path, "cameras": list(calibration.ids)}
+
+    def job(self, job_id: int) -> dict[str, Any]:
+        return {"job": messages.job_body(self.jobs.get(job_id))}
+
+    def cancel(self, job_id: int) -> dict[str, Any]:
+        return {"job": messages.job_body(self.jobs.cancel(job_id))}
+
+    def reload(self) -> None:
+        """SIGHUP: load the calibration and subject files of the configuration again (errors are logged; the
+        daemon goes on with what it had)."""
+        for what, path, read, use in (
+                ("calibration", self.config.capture.calibration, self._read_calibration, self._calibration_loaded),
+                ("subject", self.config.model.subject, self._read_subject, self._subject_loaded)):
+            if path is None:
+                continue
+            try:
+                loaded = read(path)
+                self._in_processing(lambda: use(path, loaded))
+            except MocapError as e:
+                log.error("reload: %s not loaded: %s", what, e)
+
+    # --- recording (control thread) ------------------------------------------------------------------------------
+
+    def record_start(self, name: str | None = None) -> dict[str, Any]:
+        """Record from now into ``record.directory``/``name`` (default: the local date and time)."""
+        cfg = self.config.record
+        name = name or time.strftime("%Y%m%d-%H%M%S")
+        if not SESSION_NAME.fullmatch(name):
+            raise SessionError(f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
+                               f"only dots): a folder inside {cfg.directory} (record.directory)")
+        with self._record_lock:
+            if self.recorder is not None and self.recorder.recording:
+                raise SessionError(f"already recording into {self.recorder.directory}")
+            if self.recorder is not None:
+                self.recorder.stop()
+            subject = self.processor.subject
+            manifest = Manifest(
+                cameras=self.camera_ids, rate_hz=self.config.capture.rate_hz, config=dumps(self.config),
+                calibration=calfile.dumps(self.calibration), markerset=markerset_text(self.config.model.markerset),
+                subject=None if subject is None else dumps_subject(subject),
+                camera_info={t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url}
+                             for t in self.cameras}, name=name)
+            self.recorder = Recorder(Path(cfg.directory) / name, manifest, fsync_interval_ms=cfg.fsync_interval_ms,
+                                     raw_cameras=[c for c in cfg.raw_cameras if c in self.camera_ids],
+                                     raw_every=cfg.raw_every)
+        log.info("recording into %s", self.recorder.directory)
+        return {"directory": str(self.recorder.directory)}
+
+    def record_stop(self) -> dict[str, Any]:
+        """Stop recording; the recorder's final counters."""
+        with self._record_lock:
+            if self.recorder is None:
+                raise SessionError("record-stop: not recording")
+            stats = self.recorder.stop()
+            self.recorder = None
+        log.info("recorded %s: %d chunks, %d bytes, %d dropped", stats.directory, stats.chunks, stats.bytes_written,
+                 stats.dropped)
+        return dataclasses.asdict(stats)
+
+
+class _RawFrames:
+    """A session's raw frames, read along with its frame sets (in frame-id order per camera), and detected again as
+    ``detect`` (the session's ``[detect]``) has it."""
+
+    def __init__(self, session: SessionReader, calibration: Calibration, detect: DetectConfig):
+        self._frames = {cid: session.raw_frames(cid) for cid in session.raw_cameras()}
+        self._next: dict[str, RawFrame | None] = {cid: next(it, None) for cid, it in self._frames.items()}
+        self._detectors = {cid: Detector.configured(detect, calibration.camera(cid)) for cid in self._frames}
+
+    def _frame(self, camera_id: str, frame_id: int) -> RawFrame | None:
+        if camera_id not in self._frames:
+            return None
+        raw = self._next[camera_id]
+        while raw is not None and raw.frame_id < frame_id:
+            raw = self._next[camera_id] = next(self._frames[camera_id], None)
+        return raw if raw is not None and raw.frame_id == frame_id else None
+
+    def redetected(self, frame_set: FrameSet) -> FrameSet:
+        """``frame_set`` with the centroids of every member that has a raw frame found in it again."""
+        centroids = []
+        for cid, c in zip(frame_set.camera_ids, frame_set.centroids):
+            raw = None if c is None else self._frame(cid, c.frame_id)
+            if raw is not None:
+                frame = Frame(cid, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, FrameStatus.OK,
+                              raw.pixels())
+                c = self._detectors[cid].process(frame)
+            centroids.append(c)
+        return dataclasses.replace(frame_set, centroids=tuple(centroids))
+
+
+def _recorded_counters(published: Sequence[Sequence[bytes]], camera_ids: Sequence[str]) -> dict[str, CameraSyncStats]:
+    """The per-camera counters a recorded ``pose`` message carried (zeros when the set had no pose)."""
+    stats = {cid: CameraSyncStats() for cid in camera_ids}
+    for topic, body in published:
+        if topic == messages.POSE:
+            for cid, c in json.loads(body)["cameras"].items():
+                stats[cid] = CameraSyncStats(dropped=c["dropped"], out_of_sync=c["out_of_sync"])
+    return stats
+
+
+def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | Path) -> Calibration:
+    """``calibration`` reduced to the cameras ``ids``, in that order; CalibrationError naming any it lacks."""
+    missing = [cid for cid in ids if cid not in calibration.ids]
+    if missing:
+        raise CalibrationError(f"{source}: no camera {', '.join(missing)} in the calibration "
+                               f"(it has {', '.join(calibration.ids)})")
+    return dataclasses.replace(calibration, cameras=tuple(calibration.camera(cid) for cid in ids))
+
+
+def _folder(folder: str | None, file: str | None) -> Path:
+    """``folder``, else the folder of ``file``, else the working directory."""
+    return Path(folder) if folder is not None else Path(file).parent if file is not None else Path(".")
+
+
+def _wait(outcome: concurrent.futures.Future, timeout_s: float) -> Any:
+    try:
+        return outcome.result(timeout=timeout_s)
+    except concurrent.futures.TimeoutError:
+        raise MocapError(f"no answer from the processing thread within {timeout_s:.0f} s") from None
+
+
+def _percentiles(latency_ns: Sequence[int]) -> messages.Latency:
+    if not latency_ns:
+        return messages.Latency()
+    ms = sorted(x / 1e6 for x in latency_ns)
+    return messages.Latency(p50=statistics.median(ms), p99=ms[min(len(ms) - 1, int(0.99 * len(ms)))], max=ms[-1])

@@ -1,0 +1,393 @@
+"""Centroids → labelled 3-D markers: the correspondence and identification stages wired together, the same for the
+live daemon and the offline ``mocapd reconstruct`` command.
+
+The tracker's predictions for a frame go to the correspondence stage with that frame's centroids, which is how a
+prediction resolves what two cameras alone cannot (:mod:`mocapd.daemon.stages.reconstruct.correspond`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from mocapd.daemon.core.config import CorrespondConfig, LabellingConfig, TrackingConfig
+from mocapd.daemon.core.worker import WorkerLost
+from mocapd.daemon.rig.calfile import Calibration
+from mocapd.daemon.stages.model.markerset import MarkerSet
+from mocapd.daemon.stages.model.subject import Subject, calibrate
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D, Reconstructor
+
+from .acquire import Identification, SubjectIdentifier
+from .background import Ask, Identifiers, InProcess
+from .labelling import StaticLabeller, StaticLabels
+from .template import SelfCalibration
+from .tracking import LabelledMarkers, Tracker, sources
+
+log = logging.getLogger(__name__)
+
+LABEL_FROM_FRAMES = 10
+"""The static pose is labelled in the frame with the most points among its first frames, this many."""
+LOST_FRACTION = 0.5
+"""With a subject, a frame set in which fewer than this fraction of its segments are tracked is identified from
+nothing (:mod:`.acquire`): at start, when the subject walks in, after a loss."""
+MIN_SEGMENTS = 2
+"""An identification is taken when it finds at least this many segments, and more labels than the tracker has."""
+RETRY_FRAMES = 5
+"""While the subject is tracked but some of its segments are not, they are identified every this many frame sets
+(their labels taken where the tracker has left the points free)."""
+FROM_NOTHING_CAMERAS = 3
+"""With a subject's own geometry, the subject is identified from nothing among the points this many cameras or more
+see: two cameras place a point along their rays only as well as the angle between them allows (walk2's LTH2, seen
+by two cameras 2.8 m out of the middle, was 12 mm off, within the subject's tolerances, and wrong); the tracker then
+labels the points of two cameras by the segments' poses. From the template (tolerances of centimetres, labels
+published once identifications in other postures agree), from all points: it needs them to see every marker the
+subject is calibrated from."""
+ANSWER_WAIT_S = 5.0
+"""An identifier that has not answered this long after the answer's frame set is taken for gone."""
+
+
+@dataclasses.dataclass(eq=False)
+class _Question:
+    """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
+    (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
+    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
+    tag: int
+    tracker: Tracker
+    labelled: LabelledMarkers
+    lost: list[str] | None
+    since: list[Markers3D] = dataclasses.field(default_factory=list)
+
+
+class MarkerPipeline:
+    """``process(centroids) -> LabelledMarkers`` for one frame set (per camera, a
+    :class:`~mocapd.daemon.stages.detect.Centroids` or its ``uv_px``, in the calibration's camera order).
+
+    Start it with a subject (an earlier static calibration), or with :meth:`calibrate_static` on the frame sets of a
+    static trial. With a subject, a frame set in which the subject is not tracked (:data:`LOST_FRACTION`) is
+    identified from the subject's own geometry in any posture (:class:`.acquire.SubjectIdentifier`), and tracking
+    goes on from there: no standing start is needed.
+
+    The identification is asked of ``identifiers(markerset, subject)`` (:mod:`.background`; default:
+    :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An
+    identifier in a worker process answers its ``delay_frames`` frame sets later, while these go on being tracked
+    (waited for if it is slower: the labels then depend on the frame sets alone, and a replay gives the live run's):
+    the answer is then taken in the frame it was asked for, and the frame sets since are tracked again from there.
+    The next question waits as many frame sets again.
+
+    Without a subject, with ``template``: the subject is identified from the marker set's template, tracked, and
+    calibrated from its own walking, then identified and tracked with its own geometry (:mod:`.template`;
+    :attr:`template` holds the state)."""
+
+    def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
+                 correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
+                 tracking: TrackingConfig = TrackingConfig(),
+                 identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess, template: bool = False):
+        self.markerset = markerset
+        self.reconstructor = Reconstructor(calibration, correspond)
+        self.labeller = StaticLabeller(markerset, labelling)
+        self.tracker = Tracker(markerset, subject, tracking)
+        self.subject = subject
+        self.static_labels: StaticLabels | None = None
+        """The labels of the static pose, after :meth:`calibrate_static` ..."""
+        self.static_positions = np.zeros((0, len(markerset.names), 3))
+        """... and the labelled markers (F, M, 3) mm of its frames."""
+        self.acquisitions = 0
+        """How many times the subject was identified from nothing (:attr:`identifier`) ..."""
+        self.reacquisitions = 0
+        """... of them after it had been identified (after a loss) ..."""
+        self.segments_reacquired = 0
+        """... and how many times a segment lost while others were tracked was identified again."""
+        self.source: str | None = None
+        """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`), ``subject`` (from the
+        subject's geometry), ``template`` (from the marker set's template, :attr:`template`) or ``self-calibrated``
+        (from the subject's geometry calibrated from its walking, then); None before."""
+        self.last_identification: Identification | None = None
+        self._since_try = 0
+        self._frame = 0
+        self._question: _Question | None = None
+        self._rest = 0
+        """Frame sets to go before the next question: as many as were tracked while the last one was out (its
+        identifier's ``delay_frames`` less one), so that a worker identifies at most half the time (and leaves the
+        rest of its core to the others)."""
+        self._new_source: str | None = None
+        """The source of the labels the next frame set carries over from outside it (``static``)."""
+        self._identifiers = identifiers
+        self.identifiers: Identifiers | None = None
+        """Who identifies the subject (:mod:`.background`), once there is one."""
+        self.identifier: SubjectIdentifier | None = None
+        self._use(subject)
+        self.template: SelfCalibration | None = None
+        """With ``template`` and no subject: the template identification and self-calibration, whose ``source``,
+        ``frames`` and ``waiting_for`` say where the subject's geometry comes from."""
+        if template and subject is None:
+            self.template = SelfCalibration(markerset)
+            self.tracker = Tracker(markerset, self.template.subject, tracking)
+            self.identifier, self.identifiers = self.template.identifiers.identifier, self.template.identifiers
+
+    def _use(self, subject: Subject | None) -> None:
+        """Identify ``subject`` from now on (the joint tree of :attr:`identifier`, the questions to
+        :attr:`identifiers`)."""
+        if subject is None:
+            return
+        self.identifier = SubjectIdentifier(self.markerset, subject)
+        if self.identifiers is None:
+            self.identifiers = self._identifiers(self.markerset, subject)
+        else:
+            self.identifiers.use(subject)
+        self._question = None
+
+    @property
+    def identified(self) -> bool:
+        """Whether there are labels to track: the static pose labelled, or the subject identified."""
+        return self.static_labels is not None or self.acquisitions > 0
+
+    @property
+    def held(self) -> bool:
+        """Whether the subject's labels are held now: identified (:attr:`identified`), and with a subject, a segment
+        of it tracked in the last frame set."""
+        return self.identified and (self.subject is None or bool(self.tracker.tracked.any()))
+
+    def process(self, centroids: Sequence) -> LabelledMarkers:
+        if self.template is None or self.template.settled(self._frame):
+            return self._process(centroids)
+        return self._from_template(centroids)
+
+    def _process(self, centroids: Sequence) -> LabelledMarkers:
+        self._frame += 1
+        markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
+        try:
+            taken = self._answered()
+        except WorkerLost as e:                     # (its question is forgotten: asked again in process)
+            self._in_process(e)
+            taken = None
+        if taken is not None:                       # found with the predictions of the tracker replaced
+            markers = _unhinted(markers)
+        labelled = self.tracker.process(markers)
+        if taken is not None:
+            where, source = taken
+            where = where & (labelled.point >= 0)
+            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(source,
+                                                                                                              where)
+        if self._new_source is not None:
+            labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
+            self._new_source = None
+        if self._question is not None:
+            self._question.since.append(markers)
+            return labelled
+        try:
+            if self.identifier is None or len(markers) < 3 or self.identifiers.busy:    # (busy: a worker starting)
+                return labelled
+        except WorkerLost as e:
+            self._in_process(e)
+        if self._rest:
+            self._rest -= 1
+            return labelled
+        tracked = self.tracker.tracked
+        self._since_try += 1
+        if tracked.sum() < LOST_FRACTION * len(tracked):
+            return self._ask(labelled, None)
+        if not tracked.all() and self._since_try >= RETRY_FRAMES:
+            return self._ask(labelled, [s for s, t in zip(self.tracker.segments, tracked) if not t])
+        return labelled
+
+    def _ask(self, labelled: LabelledMarkers, lost: list[str] | None) -> LabelledMarkers:
+        """Ask for this frame's identification: of every point (``lost`` None; with a subject, those
+        :data:`FROM_NOTHING_CAMERAS` see), or of the free points and those of the ``lost`` segments' chains to the
+        root (the chain must be found for a segment to be labelled; the other points would only cost time). The
+        frame's labels: with the answer, when it is taken at once."""
+        self._since_try = 0
+        points = labelled.markers.points_mm
+        if lost is None and self.subject is not None:
+            points = np.where((labelled.markers.n_cameras >= FROM_NOTHING_CAMERAS)[:, None], points, np.nan)
+        if lost is not None:
+            chain = set(lost)                           # the lost segments and their chains to the pelvis
+            for s in lost:
+                while s in self.identifier.parents:
+                    s = self.identifier.parents[s]
+                    chain.add(s)
+            held = [self.markerset.index(m) for s in chain for m in self.identifier.subject.segments[s].markers_mm]
+            near = np.ones(len(points), bool)           # the free points, and those of the chains' markers
+            near[labelled.point[labelled.point >= 0]] = False
+            near[labelled.point[held][labelled.point[held] >= 0]] = True
+            points = np.where(near[:, None], points, np.nan)
+        try:
+            self.identifiers.ask(Ask(self._frame, points))
+        except WorkerLost as e:
+            self._in_process(e).ask(Ask(self._frame, points))
+        question = _Question(self._frame, self.tracker, labelled, lost)
+        if not self.identifiers.delay_frames and (answer := self.identifiers.answer()) is not None:
+            return self._take(question, answer.found)[0]
+        question.tracker = self.tracker.copy()      # as it is now, to take the answer in when it comes
+        self._question = question
+        return labelled
+
+    def _answered(self) -> tuple[np.ndarray, str] | None:
+        """Take the answer to the question out in the frame set :attr:`~.background.Identifiers.delay_frames`
+        after it was asked, waiting for it if it has not come yet (the same frame set live and in a replay, however
+        fast each identifier was): in the frame it was asked for, on the tracker as it was then, which then tracks
+        the frames since again and replaces :attr:`tracker`. The markers labelled by the answer (M,) bool and how
+        (their ``source``); None when none was due or taken. WorkerLost when none comes in :data:`ANSWER_WAIT_S`."""
+        question = self._question
+        if question is None or self._frame - question.tag < self.identifiers.delay_frames:
+            return None
+        answer = self.identifiers.answer(wait_s=ANSWER_WAIT_S)
+        if answer is None:
+            raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
+        self._question = None
+        self._rest = len(question.since)
+        if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
+            log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
+            return None
+        _, taken, source = self._take(question, answer.found)
+        if not taken.any():
+            return None
+        for markers in question.since:
+            question.tracker.process(_unhinted(markers))
+        self.tracker = question.tracker
+        return taken, source
+
+    def _in_process(self, lost: WorkerLost) -> InProcess:
+        """The identification worker has gone (``lost``): identify in this process from now on (the question out,
+        if any, is forgotten); the identifier."""
+        log.error("%s; the subject is identified in the processing stage itself from now on", lost)
+        self.identifiers, self._question = InProcess(self.markerset, self.subject), None
+        return self.identifiers
+
+    def _take(self, question: _Question, found: Identification) -> tuple[LabelledMarkers, np.ndarray, str]:
+        """Take ``found`` (the answer to ``question``) into the question's tracker (as it was after that frame): the
+        frame's labels, which markers the answer labelled (M,) bool (none when it was not taken), and how they were
+        obtained (their ``source``).
+
+        The whole subject: taken when it finds :data:`MIN_SEGMENTS` segments and more labels than the tracker had,
+        and tracked on from. Lost segments: the labels of the segments the tracker had no pose for, where it left
+        both the marker and its point free."""
+        labelled = question.labelled
+        points = labelled.markers.points_mm
+        none = np.zeros(len(found.point), bool)
+        if question.lost is None:
+            self.last_identification = found
+            if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
+                return labelled, none, ""
+            positions = found.positions(points)
+            question.tracker.restart(positions)
+            source = "reacquired" if self.identified else "subject"
+            self.acquisitions += 1
+            self.reacquisitions += source == "reacquired"
+            self.source = "template" if self.template is not None and self.subject is None else "subject"
+            log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
+                     (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
+                     f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
+            free = np.ones(len(points), bool)
+            free[found.point[found.point >= 0]] = False
+            return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
+                                   labelled.markers, sources(found.point, source), labelled.segments,
+                                   question.tracker.confidence(positions)), found.point >= 0, source
+        mine = np.zeros(len(found.point), bool)
+        for s in question.lost:
+            if s in found.segments:
+                mine[[self.markerset.index(m) for m in self.identifier.subject.segments[s].markers_mm]] = True
+        busy = np.zeros(len(points), bool)
+        busy[labelled.point[labelled.point >= 0]] = True
+        take = mine & (found.point >= 0) & (labelled.point < 0)
+        take[take] = ~busy[found.point[take]]
+        if not take.any():
+            return labelled, none, ""
+        point = np.where(take, found.point, labelled.point)
+        positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
+        question.tracker.adopt(np.where(take[:, None], positions, np.nan))
+        found_again = [s for s in question.lost if s in found.segments and take[
+            [self.markerset.index(m) for m in self.subject.segments[s].markers_mm]].any()]
+        self.segments_reacquired += len(found_again)
+        log.debug("segments %s identified again (%d markers)", ", ".join(found_again), take.sum())
+        free = np.ones(len(points), bool)
+        free[point[point >= 0]] = False
+        return dataclasses.replace(labelled, positions_mm=positions, point=point,
+                                   reidentified=labelled.reidentified | take, unlabelled=np.flatnonzero(free),
+                                   confidence=question.tracker.confidence(positions)).with_source("reacquired", take), \
+            take, "reacquired"
+
+    def _from_template(self, centroids: Sequence) -> LabelledMarkers:
+        """:meth:`process` while the subject's geometry comes from the template (:mod:`.template`), and for a few
+        frame sets after it is calibrated."""
+        self._calibrate_self()
+        labelled = self._process(centroids)
+        if self.subject is not None:                # just calibrated: a segment the new start lost (no velocity yet)
+            lost = [s for s, t in zip(self.tracker.segments, self.tracker.tracked) if not t]
+            if not lost:                            # is found again at once, from all the points
+                return labelled
+            return self._take(_Question(self._frame, self.tracker, labelled, lost),
+                              self.identifier.process(labelled.markers.points_mm))[0]
+        checked = self.template.check(self._frame, labelled)
+        if checked is not None:                     # identified from the template again: start from it, or take
+            found, again = checked                  # the markers the tracker had not labelled
+            if again:
+                self.tracker.restart(found)
+            else:
+                self.tracker.adopt(found)
+        return self.template.published(labelled)    # from the template: the confirmed labels only
+
+    def _calibrate_self(self) -> None:
+        """Give the last frame set's labels to the self-calibration (:mod:`.template`); track with the geometry it
+        gives (the template's, grown by the markers seen so far), and once it has calibrated the subject, track and
+        identify with the subject's own, the labels kept."""
+        seen = self.tracker.age == 0
+        positions = np.where(seen[:, None], self.tracker.position, np.nan)
+        subject = self.template.add(self._frame, positions, self.acquisitions)
+        if subject is None:
+            return
+        if self.template.source == "self-calibrated":
+            self.subject, self.identifiers, self.source = subject, None, "self-calibrated"
+            self._use(subject)
+        self.tracker.start(positions, subject)
+
+    def label_static(self, frame_sets: Sequence[Sequence]) -> np.ndarray:
+        """Label the static pose without help (:mod:`.labelling`) and track it through ``frame_sets``; returns the
+        labelled markers (F, M, 3) mm (also :attr:`static_positions`), and tracking goes on from the last of them,
+        with the subject's geometry when there is one. CalibrationError when the pose cannot be labelled
+        unambiguously (naming the markers in doubt)."""
+        candidates = [self.reconstructor.process(fs) for fs in frame_sets[:LABEL_FROM_FRAMES]]
+        first = max(candidates, key=len)
+        labels = self.labeller.process(first.points_mm)
+        labels.check()
+        self.static_labels = labels
+        guess = np.where((labels.point >= 0)[:, None], labels.positions(first.points_mm), labels.expected_mm)
+        self.tracker = Tracker(self.markerset, None, self.tracker.settings)
+        self.tracker.start(guess)
+        positions = np.stack([self.process(fs).positions_mm for fs in frame_sets])
+        self.static_positions = positions
+        self._go_on(positions)
+        return positions
+
+    def calibrate_static(self, frame_sets: Sequence[Sequence], *, static: str = "") -> Subject:
+        """:meth:`label_static`, then calibrate the subject from the labelled frames
+        (:func:`mocapd.daemon.stages.model.subject.calibrate`) and track with it. CalibrationError when the pose cannot be
+        labelled or the calibration fails."""
+        self.subject = None
+        if self.template is not None:               # a static trial: its subject's geometry, not the template's
+            self.template = self.identifier = self.identifiers = None
+        positions = self.label_static(frame_sets)
+        self.subject = calibrate(self.markerset, positions, static=static)
+        self._use(self.subject)
+        self._go_on(positions)
+        seen = np.isfinite(positions).all(axis=2)
+        log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),
+                 len(self.markerset.names))
+        return self.subject
+
+    def _go_on(self, positions: np.ndarray) -> None:
+        """Track on from each marker's last labelled place in ``positions`` (F, M, 3), with the subject's
+        geometry when there is one."""
+        seen = np.isfinite(positions).all(axis=2)
+        last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
+                                                             np.arange(positions.shape[1])], np.nan)
+        self.tracker.start(last, self.subject)
+        self.source = self._new_source = "static"
+
+
+def _unhinted(markers: Markers3D) -> Markers3D:
+    """``markers`` as if found without predictions: those that found them were another tracker's, whose rows mean
+    nothing to the one that takes the points now."""
+    return dataclasses.replace(markers, predicted=np.full(len(markers), -1))

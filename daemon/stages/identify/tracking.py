@@ -1,0 +1,740 @@
+"""Frame-to-frame tracking of labelled markers: ``process(Markers3D) -> LabelledMarkers``.
+
+Each frame:
+
+1. **Prediction** (:meth:`Tracker.predict`, also handed to the correspondence stage). A marker carried by a segment
+   that was tracked in the last frame is placed by the segment's pose extrapolated at constant velocity (``O``
+   linearly, ``R`` by repeating the last rotation step), with the marker's coordinates in the segment (the
+   subject's static calibration), plus the marker's last deviation from that rigid geometry (skin moves). So a
+   rigid cluster predicts its hidden members. Its gate is ``gate_mm`` plus twice the running RMS of the deviation.
+   Other markers coast on their own last velocity for ``coast_frames`` frames, gated at ``coast_gate_mm``, growing
+   by ``coast_growth_mm`` per frame unseen.
+2. **Assignment**: a label takes the point its own prediction found in the correspondence stage, when within its
+   gate; the other labels take points by a global optimal matching of squared distances
+   (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate, leaving alone the points
+   that an unlabelled trajectory's prediction found.
+3. **Swap check** (:meth:`Tracker._check_swaps`): the segments are fitted to their assigned markers
+   (:func:`mocapd.daemon.stages.model.rigid.fit`, all segments in one batched call), and each segment's labelled markers are
+   checked against its rigid geometry (the subject's, with each marker's last deviation): each marker's distance
+   from its place by the fit, and every distance between two of its markers. A segment off in either by more than
+   :data:`QUESTION_FRACTION` of ``rigid_mm`` is in question (:data:`SWAP_SEGMENTS` of them at most in a frame):
+   every way its labelled markers fit within ``rigid_mm`` among the points they hold and those within their gates
+   (:func:`.geometry.rigid_matches`, other segments' points included) is found. Each way, and the labels the
+   segment has, is fitted again and costed alike (:func:`_way_costs`: a marker not found or beyond ``rigid_mm``
+   counts as one at ``rigid_mm``). When the best way gives a label another point, and beats the labels the segment
+   has by ``DOUBT_SIGMAS``² in units of its own RMS error (at least ``NOISE_FLOOR_MM``), or leaves out one that is
+   more than ``rigid_mm`` off, a swap is detected (:class:`SwapCounts`): it is corrected (the labels moved to the
+   best way's points, a label of another segment on one of them released) when the best way beats every other way
+   by as much, as a lost cluster must to be found again, and places every label in question; otherwise those
+   labels and those the near ways give other points are dropped, and not given a point again in that frame. A
+   way that fits no better than the labels the segment has is no evidence against them: they were assigned by
+   prediction, and a segment whose markers fit another way about as well (cadop's forefoot, three markers in a
+   line with the heel as far from each: shifted one place, or its ends exchanged) keeps them.
+4. **Rigid check**: a marker that moved more than ``rigid_mm`` from its place by the fit (and its last deviation) is
+   released, the worst first, while its segment keeps three markers.
+5. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
+   pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
+   segment with no pose this frame is searched for among the free points near where it was last, together with
+   those of its markers still labelled (:func:`.geometry.rigid_matches` on the inter-marker distances of its
+   tracking cluster, the markers worn in dynamic trials), found when :data:`REACQUIRE_MARKERS` of them match in one
+   way only (a symmetric cluster that fits its points either way, with no held marker to tell, waits), and
+   its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
+   frame it reappears.
+6. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
+   gate grown, is not evidence enough for a label.
+7. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
+   too), and published as unlabelled, never forced onto a label.
+
+Without a subject (the static trial, before it is calibrated) steps 3 to 6 are skipped: predictions come from
+each marker's own motion.
+
+Each frame's labels say how each was obtained (``source``, one of :data:`SOURCES`), and each segment how far its
+labels are to be trusted (``confidence``, :meth:`Tracker._confidence`).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from mocapd.daemon.core.config import TrackingConfig
+from mocapd.daemon.stages.model import rigid
+from mocapd.daemon.stages.model.geometry import GroupFit, rigid_matches
+from mocapd.daemon.stages.model.markerset import MarkerSet
+from mocapd.daemon.stages.model.rigid import Pose
+from mocapd.daemon.stages.model.subject import Subject
+from mocapd.daemon.stages.reconstruct.correspond import Markers3D
+
+from . import atlas
+
+log = logging.getLogger(__name__)
+
+_UNMATCHED = 1e12
+"""Assignment cost of a pair beyond its gate (such pairs are dropped)."""
+NEVER = 1 << 30
+"""The age of a marker never seen."""
+REACQUIRE_POINTS = 10
+"""A lost segment is searched for among at most this many points (its held ones and the nearest free ones): the
+search tries every ordered triple of them, so that its cost stays bounded in a frame crowded with points."""
+REACQUIRE_SEGMENTS = 2
+"""At most this many lost segments are searched for in a frame, in turn. A search costs milliseconds when much is
+lost, and a daemon that falls behind drops frame sets, then loses labels: searching for every lost segment in every
+frame would make it fall further behind (processing every other set of a live 50 Hz walk, 14 ms a set; so bounded,
+6 ms)."""
+REACQUIRE_MARKERS = 4
+"""A lost segment is found again when this many markers of its tracking cluster match: three agree with some triple
+of unrelated points too often (ten stray points near a hidden pelvis gave it a false pose), and three markers fit
+their own mirror image (a left foot of three tracking markers fits the right foot). A segment of fewer tracking
+markers is left to the identification from the subject's geometry (:mod:`.acquire`), which checks it against the
+chain."""
+DOUBT_SIGMAS = 3.0
+NOISE_FLOOR_MM = 1.0
+"""A lost cluster found among free points is taken only when its fit beats every other way the cluster fits them
+by ``DOUBT_SIGMAS``² in units of its markers' spread (their running RMS deviation from the rigid geometry, at least
+``NOISE_FLOOR_MM``): the sum of squared errors of the other way exceeds the best's by that much."""
+SPREAD_RATE = 0.05
+"""Weight of a new frame in the running RMS of a marker's deviation from its segment's rigid geometry."""
+QUESTION_FRACTION = 0.5
+"""A segment is in question (checked for a swap) when a marker is more than this fraction of ``rigid_mm`` from its
+place by the fit, or two markers' distance is off by as much. Less than the rigid check's ``rigid_mm``: a cluster
+whose two markers are exchanged may fit its points almost as well as their mirror image (the CAST thigh plate, its
+front and rear markers exchanged, with the epicondyle in its plane of symmetry: 9 mm at most), and a segment in
+question whose labels fit best costs only the search."""
+SWAP_SEGMENTS = 3
+"""At most this many segments in question are checked for a swap in a frame, those whose markers are the furthest
+off first (each search costs about as much as a lost segment's); the others' markers off their geometry by more
+than ``rigid_mm`` are released by the rigid check."""
+
+SOURCES = ("tracked", "static", "subject", "template", "reacquired", "corrected")
+"""How a label was obtained (``LabelledMarkers.source``; the ``markers`` message's ``source``): ``tracked`` from the
+frame before (re-identified by its segment's pose after frames unseen included); in this frame by the standing-pose
+labeller (``static``), by the identification from the subject's geometry (``subject``: the subject's first), from
+the marker set's template (``template``), again after its subject or segment was lost (``reacquired``: an
+identification after the first, a lost segment's, a lost cluster found again), or by the swap check
+(``corrected``)."""
+
+
+_SOURCE_DTYPE = f"U{max(map(len, SOURCES))}"
+
+
+@dataclasses.dataclass
+class SwapCounts:
+    """The swap check's counters since the tracker was made: segments whose labels were found swapped
+    (``detected``: the best way its markers fit the points gives a label another point, or leaves out one that is
+    off), then ``corrected`` or their doubtful labels ``dropped``; ``detected = corrected + dropped``."""
+    detected: int = 0
+    corrected: int = 0
+    dropped: int = 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LabelledMarkers:
+    """The labelled markers of one frame set. ``names`` (M,) the marker set's markers; ``positions_mm`` (M, 3), NaN
+    where a marker is not seen; ``point`` (M,) each marker's point in ``markers`` (−1: not seen); ``reidentified``
+    (M,) markers labelled in this frame after one or more frames unseen; ``unlabelled`` (U,) the points that have
+    no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals; ``source`` (M,) str how
+    each label was obtained (one of :data:`SOURCES`; "" where not labelled); ``confidence`` (S,) per segment of
+    ``segments`` (the subject's; none without one), in [0, 1] (:meth:`Tracker._confidence`)."""
+
+    names: tuple[str, ...]
+    positions_mm: np.ndarray
+    point: np.ndarray
+    reidentified: np.ndarray
+    unlabelled: np.ndarray
+    markers: Markers3D
+    source: np.ndarray
+    segments: tuple[str, ...] = ()
+    confidence: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    def with_source(self, source: str, where: np.ndarray) -> LabelledMarkers:
+        """These labels, the source of those labelled ``where`` (M,) bool set to ``source``."""
+        return dataclasses.replace(self, source=np.where(where & (self.point >= 0), source, self.source))
+
+
+def sources(point: np.ndarray, source: str = "tracked") -> np.ndarray:
+    """(M,) str: ``source`` for each marker labelled in ``point`` (M,), "" for the others (room for any of
+    :data:`SOURCES`)."""
+    out = np.full(len(point), "", dtype=_SOURCE_DTYPE)
+    out[point >= 0] = source
+    return out
+
+
+class Tracker:
+    """The identification stage (module docstring). ``subject``: the static calibration whose per-segment marker
+    coordinates give the rigid geometry (None: own-motion prediction only). Start it with :meth:`start`."""
+
+    def __init__(self, markerset: MarkerSet, subject: Subject | None = None,
+                 settings: TrackingConfig = TrackingConfig()):
+        self.markerset = markerset
+        self.settings = settings
+        self.names = markerset.names
+        M = len(self.names)
+        self.position = np.full((M, 3), np.nan)
+        self.velocity = np.zeros((M, 3))
+        self.age = np.full(M, NEVER)
+        self._tracks = np.zeros((0, 3))                      # anonymous trajectories: position, velocity, age
+        self._track_velocity = np.zeros((0, 3))
+        self._track_age = np.zeros(0, int)
+        self._predicted = np.full((M, 3), np.nan)
+        self._gate = np.full(M, np.nan)
+        self._prediction = np.zeros((0, 3))
+        self._prediction_gate_mm = np.zeros(0)
+        self._stale = False
+        """Whether a frame has been processed since the last :meth:`predict`."""
+        self.swaps = SwapCounts()
+        self.reacquired = 0
+        """Lost segments found again by their clusters (:meth:`_reacquire`) since the tracker was made."""
+        self._segments: list[str] = []
+        if subject is not None:
+            self._use(subject)
+
+    # --- set-up -------------------------------------------------------------------------------------------------
+
+    def _use(self, subject: Subject) -> None:
+        """Take the rigid geometry of ``subject``: per segment, its markers' coordinates in the segment's LCS."""
+        subject.check(self.markerset, "subject")
+        names = self.names
+        owner = atlas.owners(self.markerset)
+        self._segments = list(subject.segments)
+        rows = [[names.index(m) for m in names if m in cal.markers_mm] for cal in subject.segments.values()]
+        self._row_marker = np.concatenate([np.array(r, dtype=int) for r in rows])
+        self._row_segment = np.repeat(np.arange(len(rows)), [len(r) for r in rows])
+        self._tracking_row = np.array([names[m] in subject.segments[self._segments[s]].tracking
+                                       for s, m in zip(self._row_segment, self._row_marker)], dtype=bool)
+        reference = np.array([subject.segments[self._segments[s]].markers_mm[names[m]]
+                              for s, m in zip(self._row_segment, self._row_marker)], dtype=float)
+        starts = np.cumsum([0] + [len(r) for r in rows])
+        self._fitter = GroupFit([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])], reference)
+        self._reference = reference
+        a, b = np.triu_indices(len(reference), 1)
+        same = self._row_segment[a] == self._row_segment[b]
+        self._pairs = (a[same], b[same])
+        """Every two rows of one segment."""
+        self._segment_rows = (self._row_segment[None] == np.arange(len(rows))[:, None]).astype(float)
+        """(S, R) 1 where a row is the segment's: sums over each segment's rows are one product."""
+        self._segment_tracking = self._segment_rows * self._tracking_row
+        self._tracking_rows = np.maximum(self._segment_tracking.sum(axis=1), 1)
+        # Which rows place each marker, best first: its owner segment's row, then the other segments carrying it.
+        rank = np.array([0 if owner.get(names[m]) == self._segments[s] else 1
+                         for s, m in zip(self._row_segment, self._row_marker)])
+        by_rank = np.lexsort((rank, self._row_marker))
+        per_marker = np.bincount(self._row_marker, minlength=len(names))
+        self._marker_rows = np.full((len(names), max(per_marker.max(initial=0), 1)), -1)
+        slot = np.arange(len(by_rank)) - np.repeat(np.cumsum(per_marker) - per_marker, per_marker)
+        self._marker_rows[self._row_marker[by_rank], slot] = by_rank
+        self._has_row = self._marker_rows >= 0
+        self._on_segment = self._has_row.any(axis=1)
+        self._marker_segments = np.where(self._has_row, self._row_segment[self._marker_rows], len(rows))
+        """(M, k) the segments carrying each marker; ``len(rows)`` (no segment) pads."""
+        self._pose = self._no_pose()
+        self._previous = self._no_pose()
+        self._last_origin = np.full((len(self._segments), 3), np.nan)
+        self._reacquire_turn = 0
+        self._deviation = np.zeros((len(reference), 3))
+        self._spread = np.zeros(len(reference))
+
+    def _no_pose(self) -> Pose:
+        S = len(self._segments)
+        return Pose(np.full((S, 3, 3), np.nan), np.full((S, 3), np.nan))
+
+    def start(self, positions_mm: np.ndarray, subject: Subject | None = None) -> None:
+        """Begin with the markers at ``positions_mm`` (M, 3) (NaN: unknown), at rest; optionally take a subject's
+        geometry now (after the static calibration), keeping the labels."""
+        if subject is not None:
+            self._use(subject)
+        self.position = np.array(positions_mm, dtype=float)
+        self.velocity = np.zeros_like(self.position)
+        self.age = np.where(np.isfinite(self.position).all(axis=1), 0, NEVER)
+        if self._segments:
+            self._previous = self._no_pose()
+            self._pose = self._fit(self.position)[0]
+            self._remember_origins()
+        self.predict()
+
+    def restart(self, positions_mm: np.ndarray) -> None:
+        """Begin again with the markers at ``positions_mm`` (M, 3) (NaN: unknown), as :meth:`start` does, but with the
+        motion of the unlabelled trajectories their points had, and forget the others (their points are labelled
+        now): after an identification from nothing, so that a foot identified in swing is predicted where it swings
+        to, not where it was (at rest, its next point is beyond its gate, and a ghost within it may take the label)."""
+        new = np.isfinite(positions_mm).all(axis=1)
+        velocity = self._followed(positions_mm, new)
+        self._tracks = np.zeros((0, 3))
+        self._track_velocity = np.zeros((0, 3))
+        self._track_age = np.zeros(0, int)
+        self.start(positions_mm)
+        self.velocity = velocity
+        if self._segments:
+            self._previous = self._fit(self.position - velocity)[0]            # a frame ago, by their own motion
+        self._stale = True
+
+    def adopt(self, positions_mm: np.ndarray) -> None:
+        """Take the markers with finite ``positions_mm`` (M, 3) as seen in the last frame (their labels found by an
+        identification, for segments the tracker had lost), keeping the others' state; the segments' poses are
+        fitted again. Call it after :meth:`process`, before the next prediction."""
+        new = np.isfinite(positions_mm).all(axis=1)
+        velocity = self._followed(positions_mm, new)
+        self.position = np.where(new[:, None], positions_mm, self.position)
+        self.velocity = np.where(new[:, None], velocity, self.velocity)
+        self.age = np.where(new, 0, self.age)
+        if self._segments:
+            seen = np.where((self.age == 0)[:, None], self.position, np.nan)
+            pose = self._fit(seen)[0]
+            before = self._fit(seen - self.velocity)[0]             # a frame ago, by the markers' own motion
+            fresh = _posed(pose) & ~_posed(self._pose)
+            self._previous = Pose(np.where(fresh[:, None, None], before.R, self._previous.R),
+                                  np.where(fresh[:, None], before.O, self._previous.O))
+            self._pose = pose
+            self._remember_origins()
+        self._stale = True
+
+    def _followed(self, positions_mm: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """(M, 3) mm/frame: for each ``new`` (M,) marker, the velocity of the unlabelled trajectory its point in
+        ``positions_mm`` (M, 3) was followed on in the last frame (0 where none was), those trajectories taken out."""
+        velocity = np.zeros((len(new), 3))
+        if not len(self._tracks) or not new.any():
+            return velocity
+        d = np.linalg.norm(positions_mm[new][:, None] - self._tracks[None], axis=2)
+        nearest = np.argmin(d, axis=1)
+        same = d[np.arange(len(nearest)), nearest] < 1e-6
+        velocity[np.flatnonzero(new)[same]] = self._track_velocity[nearest[same]]
+        keep = np.ones(len(self._tracks), bool)
+        keep[nearest[same]] = False
+        self._tracks, self._track_velocity = self._tracks[keep], self._track_velocity[keep]
+        self._track_age = self._track_age[keep]
+        return velocity
+
+    def copy(self) -> Tracker:
+        """A tracker in this one's state that goes on on its own: what changes in place is copied (the learnt
+        deviations and their spread, the unlabelled trajectories, the swap counts); the rest is replaced, never
+        changed, from frame to frame, and shared (the subject's geometry above all)."""
+        other = copy.copy(self)
+        for name in ("_deviation", "_spread", "_tracks", "_track_velocity"):
+            if name in vars(self):                  # (the first two once there is a subject)
+                setattr(other, name, getattr(self, name).copy())
+        other.swaps = dataclasses.replace(self.swaps)
+        return other
+
+    def confidence(self, positions_mm: np.ndarray) -> np.ndarray:
+        """(S,) each segment's confidence (:meth:`_confidence`) with the markers at ``positions_mm`` (M, 3) (NaN:
+        not labelled): for labels found outside :meth:`process` (an identification)."""
+        return self._confidence(*self._fit(positions_mm)) if self._segments else np.zeros(0)
+
+    @property
+    def segments(self) -> tuple[str, ...]:
+        """The subject's segments, in the order of :attr:`tracked`."""
+        return tuple(self._segments)
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """(S,) bool: the segments of the subject with a pose in the last frame (none without a subject)."""
+        return _posed(self._pose) if self._segments else np.zeros(0, bool)
+
+    # --- prediction -----------------------------------------------------------------------------------------------
+
+    @property
+    def prediction(self) -> np.ndarray:
+        """The predicted positions (M + T, 3) mm for the next frame (:meth:`predict`), for the correspondence
+        stage ..."""
+        return self.predict() if self._stale else self._prediction
+
+    @property
+    def prediction_gate_mm(self) -> np.ndarray:
+        """... and how far (M + T,) mm the markers may be from them."""
+        if self._stale:
+            self.predict()
+        return self._prediction_gate_mm
+
+    def predict(self) -> np.ndarray:
+        """The predicted positions (M + T, 3) mm for the next frame: the M labels in marker-set order, then the T
+        unlabelled trajectories; NaN where there is none. A frame's :meth:`process` leaves it to be made when it is
+        first needed (:attr:`prediction`, or the next frame's :meth:`process`): called between frames, it is off
+        the next frame's time, as the live worker does once a frame's messages are out."""
+        s = self.settings
+        coast = self.age <= s.coast_frames
+        pred = np.where(coast[:, None], self.position + self.velocity * (self.age[:, None] + 1), np.nan)
+        gate = np.where(coast, s.coast_gate_mm + s.coast_growth_mm * self.age, np.nan)
+        if self._segments:
+            placed, spread = self._placed(self._extrapolated())
+            by_segment = np.isfinite(placed[:, 0])
+            pred = np.where(by_segment[:, None], placed, pred)
+            gate = np.where(by_segment, s.gate_mm + 2 * spread, gate)
+        self._predicted, self._gate = pred, gate
+        tracks = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
+        self._prediction = np.concatenate([pred, tracks])
+        self._prediction_gate_mm = np.concatenate([gate, s.coast_gate_mm + s.coast_growth_mm * self._track_age])
+        self._stale = False
+        return self._prediction
+
+    def _extrapolated(self) -> Pose:
+        """The segments' poses one frame on, at constant velocity (the current pose where the last is unknown)."""
+        R, O = self._pose.R, self._pose.O
+        both = (_posed(self._pose) & _posed(self._previous))[:, None]
+        R_next = np.where(both[:, :, None], R @ np.swapaxes(self._previous.R, 1, 2) @ R, R)
+        return Pose(R_next, np.where(both, 2 * O - self._previous.O, O))
+
+    def _placed(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) mm: each marker placed by the first segment carrying it whose pose is known (NaN: none), plus its
+        last deviation from that segment's rigid geometry (skin moves); and (M,) the spread of that deviation."""
+        at = self._fitter.place(pose) + self._deviation                         # (R, 3) each row by its segment
+        usable = np.isfinite(at[:, 0])[self._marker_rows] & self._has_row       # (M, k)
+        row = self._marker_rows[np.arange(len(usable)), usable.argmax(axis=1)]
+        has = usable.any(axis=1)
+        out = np.full(self.position.shape, np.nan)
+        out[has] = at[row[has]]
+        return out, np.where(has, self._spread[row], 0.0)
+
+    # --- one frame ------------------------------------------------------------------------------------------------
+
+    def process(self, markers: Markers3D) -> LabelledMarkers:
+        """Label one frame's points (module docstring), given the prediction of the last :meth:`predict` (made now
+        if it is due)."""
+        if self._stale:
+            self.predict()
+        X = markers.points_mm
+        point = self._assign(markers)
+        source = np.full(len(point), "tracked", dtype=_SOURCE_DTYPE)
+        confidence = np.zeros(0)
+        if self._segments:
+            pose, departure = self._fit(_at(X, point))
+            doubt = np.zeros(len(point), bool)
+            pose, departure = self._check_swaps(point, X, pose, departure, source, doubt)
+            pose, departure = self._check_rigid(point, X, pose, departure)
+            free = _free(point, len(X))
+            if free.any():
+                taken = self._reidentify(point, X, pose, free, doubt)
+                found = self._reacquire(point, X, pose, free, doubt)
+                if taken.any() or found.any():
+                    pose, departure = self._fit(_at(X, point))
+                if found.any() and self._reidentify(point, X, pose, free, doubt).any():   # placed by the new poses
+                    pose, departure = self._fit(_at(X, point))
+                source[found] = "reacquired"
+            self._release_unconfirmed(point, pose)
+            confidence = self._confidence(pose, departure)
+            self._learn(departure)
+            self._previous, self._pose = self._pose, pose
+            self._remember_origins()
+        reidentified = (point >= 0) & (self.age > 0)
+        unlabelled = np.flatnonzero(_free(point, len(X)))
+        measured = _at(X, point)
+        self._update(measured)
+        self._follow(X[unlabelled])
+        self._stale = True
+        source[point < 0] = ""
+        return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers, source, self.segments,
+                               confidence)
+
+    def _assign(self, markers: Markers3D) -> np.ndarray:
+        """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
+        gate; the other labels and points by the optimal assignment, except points an unlabelled trajectory's
+        prediction found (those stay unlabelled here; the segments' geometry may label them next)."""
+        X, M = markers.points_mm, len(self.names)
+        point = np.full(M, -1)
+        hinted = np.flatnonzero((markers.predicted >= 0) & (markers.predicted < M))
+        label = markers.predicted[hinted]
+        near = ((X[hinted] - self._predicted[label]) ** 2).sum(axis=1) <= self._gate[label] ** 2
+        point[label[near]] = hinted[near]
+        free = markers.predicted < M
+        free[hinted[near]] = False
+        if free.any():
+            rest = _assign(np.where((point < 0)[:, None], self._predicted, np.nan), X, self._gate, free)
+            point = np.where(rest >= 0, rest, point)
+        return point
+
+    def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """The segments' poses (S frames) and each row's departure (R, 3) mm from its fit and last deviation (NaN:
+        unmeasured or no pose), from the markers ``measured`` (M, 3)."""
+        rows = measured[self._row_marker]
+        pose, _ = self._fitter.fit(rows)
+        return pose, rows - self._fitter.place(pose)
+
+    def _check_swaps(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray, source: np.ndarray,
+                     doubt: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
+        X (N, 3): ``point`` corrected or its doubtful labels dropped (in place), the labels corrected marked in
+        ``source`` (M,) and those dropped in ``doubt`` (M,) bool; the fit again when anything changed."""
+        tol = QUESTION_FRACTION * self.settings.rigid_mm
+        off = departure - self._deviation
+        error = np.sqrt(np.einsum("ri,ri->r", off, off))                        # (R,) NaN: unmeasured or no pose
+        if not np.any(error > tol / 2):             # two markers' distance is off by at most the sum of their errors
+            return pose, departure
+        rows = departure + self._fitter.place(pose)
+        expected = rows - off                                   # each row's place by the fit, and its last deviation
+        a, b = self._pairs
+        stretch = np.abs(np.sqrt(np.einsum("pi,pi->p", rows[a] - rows[b], rows[a] - rows[b]))
+                         - np.sqrt(np.einsum("pi,pi->p", expected[a] - expected[b], expected[a] - expected[b])))
+        bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
+        if not len(bad):
+            return pose, departure
+        worst = np.zeros(len(self._segments))
+        np.maximum.at(worst, self._row_segment, np.nan_to_num(error))
+        bad = np.unique(bad)
+        changed = False
+        for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:         # the worst first
+            changed |= self._resolve_swap(int(s), point, X, error, source, doubt)
+        return self._fit(_at(X, point)) if changed else (pose, departure)
+
+    def _resolve_swap(self, s: int, point: np.ndarray, X: np.ndarray, error: np.ndarray, source: np.ndarray,
+                      doubt: np.ndarray) -> bool:
+        """Check segment ``s``'s labels (in question) against every way its markers fit among the points its labels
+        hold and those within its markers' gates, and correct them or drop the doubtful ones (:meth:`_check_swaps`;
+        ``error`` (R,) mm each row's distance from its place by the fit and its last deviation); whether ``point``
+        changed. A label the best way leaves out is wrong when the rigid check would release it (``error`` beyond
+        ``rigid_mm``) and the re-identification not take it back (its point beyond ``rigid_mm`` plus twice its
+        spread from its place by the best way): a way of three markers holds a marker whose skin moves to less than
+        the fit of all does, and a marker seen again after frames unseen is off by its stale deviation. The labels it
+        has are one of the ways, and a label is moved only when a way beats them clearly: a malleolus back from a
+        dropout, off by its stale deviation, was in every reference triple :func:`.geometry.rigid_matches` tried,
+        so that the one way found was cadop's forefoot shifted one place along its line."""
+        rows = np.flatnonzero(self._row_segment == s)
+        rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
+        if len(rows) < 3:
+            return False
+        members = self._row_marker[rows]
+        held = point[members]
+        predicted, gate = self._predicted[members], self._gate[members]
+        with np.errstate(invalid="ignore"):
+            reach = np.nanmin(np.linalg.norm(X[None] - predicted[:, None], axis=2) - gate[:, None], axis=0) \
+                if np.isfinite(gate).any() else np.full(len(X), np.inf)
+        near = np.flatnonzero(reach <= 0)
+        near = near[np.argsort(reach[near], kind="stable")]
+        candidates = np.concatenate([held[held >= 0], near[~np.isin(near, held)]])[:REACQUIRE_POINTS]
+        reference = self._reference[rows]
+        if _posed(self._pose)[s]:                                   # with their last deviations, in the segment
+            reference = reference + (self._deviation[rows] @ self._pose.R[s].T)
+        ways = rigid_matches(reference, X[candidates], self.settings.rigid_mm)
+        if not ways:
+            return False                                            # nothing fits: left to the rigid check
+        way = [np.where(found >= 0, candidates[np.maximum(found, 0)], -1) for found, _ in ways]
+        cost, rms = _way_costs(reference, X, np.array([held, *way]), self.settings.rigid_mm)
+        held_cost, order = cost[0], 1 + np.argsort(cost[1:], kind="stable")     # the labels it has, then the ways
+        way, cost, rms = [way[i - 1] for i in order], cost[order], rms[order]
+        best = way[0]
+        moved = (best >= 0) & (best != held)                        # labels the best way gives another point
+        far = (best < 0) & (error[rows] > self.settings.rigid_mm)
+        if far.any():                                               # ... or leaves out, beyond re-identification
+            pose, _ = rigid.fit(reference, np.where((best >= 0)[:, None], X[np.maximum(best, 0)], np.nan)[None])
+            away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
+            far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
+        differs = moved | far
+        margin = DOUBT_SIGMAS ** 2 * max(rms[0], NOISE_FLOOR_MM) ** 2    # in the best way's own RMS error
+        if not differs.any() or (moved.any() and held_cost - cost[0] < margin):
+            return False            # no way beats the labels it has clearly: an outlier at most, for the rigid check
+        self.swaps.detected += 1
+        near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
+        if not near_ways and not far.any():
+            point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
+            point[members[moved]] = best[moved]
+            source[members[moved]] = "corrected"
+            self.swaps.corrected += 1
+            log.debug("segment %s: labels swapped, corrected: %s", self._segments[s],
+                      ", ".join(self.names[m] for m in members[moved]))
+            return True
+        unsure = differs | np.any([(w >= 0) & (w != held) for w in near_ways], axis=0) if near_ways else differs
+        point[members[unsure]] = -1
+        doubt[members[unsure]] = True
+        self.swaps.dropped += 1
+        log.debug("segment %s: labels swapped, dropped: %s", self._segments[s],
+                  ", ".join(self.names[m] for m in members[unsure]))
+        return True
+
+    def _check_rigid(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray
+                     ) -> tuple[Pose, np.ndarray]:
+        """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
+        worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
+        last deviation from it), while the segment keeps three; fit again after a release. Returns the fit."""
+        for _ in range(2):
+            off = departure - self._deviation
+            error = np.sqrt(np.einsum("ri,ri->r", off, off))
+            bad = error > self.settings.rigid_mm                                # (NaN: unmeasured, not bad)
+            if not bad.any():
+                break
+            released = False
+            for s in np.unique(self._row_segment[bad]):
+                mine = self._row_segment == s
+                if (mine & np.isfinite(error)).sum() > 3:
+                    worst = np.flatnonzero(mine)[np.nanargmax(error[mine])]
+                    point[self._row_marker[worst]] = -1
+                    released = True
+            if not released:
+                break
+            pose, departure = self._fit(_at(X, point))
+        return pose, departure
+
+    def _release_unconfirmed(self, point: np.ndarray, pose: Pose) -> None:
+        """Release from ``point`` (in place) the markers labelled after frames unseen by their own motion alone:
+        every segment carrying them is without a pose, so nothing but their coasting placed them."""
+        posed = np.append(_posed(pose), False)[self._marker_segments]                    # (M, k)
+        unconfirmed = (point >= 0) & (self.age > 0) & self._on_segment & ~posed.any(axis=1)
+        point[unconfirmed] = -1
+
+    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+                    ) -> np.ndarray:
+        """Give the unassigned markers of tracked segments, but those in ``doubt`` (M,), the ``free`` points (N,)
+        within ``rigid_mm`` (plus twice the spread of their deviation) of their place (``point`` and ``free``
+        updated); returns (M,) the markers so labelled."""
+        expected, spread = self._placed(pose)
+        missing = (point < 0) & ~doubt & np.isfinite(expected).all(axis=1)
+        gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
+        found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
+        taken = found >= 0
+        point[taken] = found[taken]
+        free[found[taken]] = False
+        return taken
+
+    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+                   ) -> np.ndarray:
+        """Find segments that have no pose (:data:`REACQUIRE_SEGMENTS` of them at most, in turn) among the ``free``
+        points (N,) near their last place, by their tracking clusters, together with those of the clusters' markers
+        still labelled, which keep their points (``point`` and ``free`` updated), and label their markers but those
+        in ``doubt`` (M,); returns (M,) the markers labelled so."""
+        taken = np.zeros(len(point), bool)
+        if not free.any():
+            return taken
+        lost = np.flatnonzero(~_posed(pose) & np.isfinite(self._last_origin[:, 0]))
+        if len(lost) > REACQUIRE_SEGMENTS:
+            lost = np.roll(lost, -(self._reacquire_turn % len(lost)))[:REACQUIRE_SEGMENTS]
+            self._reacquire_turn += REACQUIRE_SEGMENTS
+        for s in lost:
+            rows = np.flatnonzero((self._row_segment == s) & self._tracking_row)
+            members = self._row_marker[rows]
+            held = point[members] >= 0
+            need = REACQUIRE_MARKERS
+            if len(rows) < need:
+                continue        # three markers fit their mirror image too (the other foot): left to the identifier
+            distance = np.linalg.norm(X - self._last_origin[s], axis=1)
+            near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
+            near = near[np.argsort(distance[near], kind="stable")[:REACQUIRE_POINTS - held.sum()]]
+            if not len(near) or len(near) + held.sum() < need:
+                continue
+            candidates = np.concatenate([point[members[held]], near])          # the held points first
+            tol = self.settings.rigid_mm + 2 * self._spread[rows].max()
+            own = np.flatnonzero(held)
+            ways = [(found, (found >= 0).sum() * rms ** 2) for found, rms in
+                    rigid_matches(self._reference[rows], X[candidates], tol) if (found >= 0).sum() >= need
+                    and not np.any((found[own] >= 0) & (found[own] != np.arange(len(own))))]
+            if not ways:
+                continue
+            found, best = ways[0]
+            noise2 = max(float(self._spread[rows].max()), NOISE_FLOOR_MM) ** 2
+            if any(np.any(w != found) and sse - best < DOUBT_SIGMAS ** 2 * noise2 for w, sse in ways[1:]):
+                continue            # a cluster that fits about as well another way (symmetric): left unlabelled
+            new = ~held & (found >= held.sum()) & ~doubt[members]             # only free points, to lost markers
+            point[members[new]] = candidates[found[new]]
+            taken[members[new]] = True
+            free[candidates[found[new]]] = False
+            self.reacquired += 1
+        return taken
+
+    def _confidence(self, pose: Pose, departure: np.ndarray) -> np.ndarray:
+        """(S,) each segment's confidence in [0, 1]: the fraction of its tracking markers labelled, times
+        ``max(0, 1 − rms / rigid_mm)``, rms the RMS distance (mm) of its labelled markers from their places by its
+        rigid fit and their last deviations (``departure`` (R, 3) mm, :meth:`_fit`; the rigid check's measure); 0
+        without a pose."""
+        off = departure - self._deviation
+        square = np.einsum("ri,ri->r", off, off)
+        seen = (square == square).astype(float)                                # not NaN
+        rms = np.sqrt(self._segment_rows @ np.where(seen > 0, square, 0.0) / np.maximum(self._segment_rows @ seen, 1))
+        fit = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
+        return np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
+
+    def _learn(self, departure: np.ndarray) -> None:
+        """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread."""
+        seen = np.isfinite(departure).all(axis=1)
+        self._deviation[seen] = departure[seen]
+        size2 = (departure[seen] ** 2).sum(axis=1)
+        self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
+
+    def _remember_origins(self) -> None:
+        self._last_origin = np.where(_posed(self._pose)[:, None], self._pose.O, self._last_origin)
+
+    # --- state --------------------------------------------------------------------------------------------------
+
+    def _update(self, measured: np.ndarray) -> None:
+        """The markers' positions, velocities (mm/frame) and ages after a frame."""
+        seen = np.isfinite(measured[:, 0])
+        recent = (seen & (self.age <= self.settings.coast_frames))[:, None]
+        step = (measured - self.position) / (self.age[:, None] + 1)
+        self.velocity = np.where(seen[:, None], np.where(recent, step, 0.0), self.velocity)
+        self.position = np.where(seen[:, None], measured, self.position)
+        self.age = np.where(seen, 0, np.minimum(self.age + 1, NEVER))
+
+    def _follow(self, points: np.ndarray) -> None:
+        """Continue the unlabelled trajectories with the unlabelled ``points`` (K, 3); start new ones."""
+        if not len(points) and not len(self._tracks):
+            return
+        pred = self._tracks + self._track_velocity * (self._track_age[:, None] + 1)
+        gate = self.settings.coast_gate_mm + self.settings.coast_growth_mm * self._track_age
+        j = _assign(pred, points, gate, np.ones(len(points), bool))
+        seen = j >= 0
+        new = np.setdiff1d(np.arange(len(points)), j[seen])
+        step = (points[j[seen]] - self._tracks[seen]) / (self._track_age[seen, None] + 1)
+        self._track_velocity[seen] = step
+        self._tracks[seen] = points[j[seen]]
+        self._track_age = np.where(seen, 0, self._track_age + 1)
+        keep = self._track_age <= self.settings.track_frames
+        self._tracks = np.concatenate([self._tracks[keep], points[new]])
+        self._track_velocity = np.concatenate([self._track_velocity[keep], np.zeros((len(new), 3))])
+        self._track_age = np.concatenate([self._track_age[keep], np.zeros(len(new), int)])
+
+
+def _posed(pose: Pose) -> np.ndarray:
+    """(S,) the segments whose pose is known (a fit that failed is NaN throughout)."""
+    return np.isfinite(pose.O[:, 0])
+
+
+def _free(point: np.ndarray, n: int) -> np.ndarray:
+    """(n,) the points that no label's ``point`` (M,) takes."""
+    free = np.ones(n, bool)
+    free[point[point >= 0]] = False
+    return free
+
+
+def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(M, 3) the points ``point`` (M,) of X, NaN where −1."""
+    out = np.full((len(point), 3), np.nan)
+    out[point >= 0] = X[point[point >= 0]]
+    return out
+
+
+def _way_costs(reference: np.ndarray, X: np.ndarray, ways: np.ndarray, limit_mm: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """How well each way (W, k) of labelling the points X (N, 3) mm with the k markers at ``reference`` (k, 3) mm
+    (each marker's point, −1: none) fits: refitted on its points, the worst of them left out while one is more than
+    ``limit_mm`` from its place and more than three are left, as the rigid check releases them (a marker seen again
+    after frames unseen is off by its stale deviation, and would tilt the fit of the others); (W,) the squared
+    errors (mm²) of its markers within ``limit_mm`` of the last fit, plus ``limit_mm``² for each other marker (not
+    found, or beyond), so that ways of different markers compare; and (W,) the RMS error (mm) of those within."""
+    measured = np.where((ways >= 0)[..., None], X[np.maximum(ways, 0)], np.nan)      # (W, k, 3)
+    use = ways >= 0
+    while True:
+        pose, _ = rigid.fit(reference, np.where(use[..., None], measured, np.nan))
+        err2 = np.nan_to_num(((pose.to_gcs(reference[None]) - measured) ** 2).sum(axis=2), nan=np.inf)
+        used = np.where(use, err2, -1.0)
+        drop = np.flatnonzero((used.max(axis=1) > limit_mm ** 2) & (use.sum(axis=1) > 3))
+        if not len(drop):
+            break
+        use[drop, used[drop].argmax(axis=1)] = False
+    inside = err2 <= limit_mm ** 2
+    within = np.where(inside, err2, 0.0)
+    return (within.sum(axis=1) + limit_mm ** 2 * (~inside).sum(axis=1),
+            np.sqrt(within.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)))
+
+
+def _assign(expected: np.ndarray, X: np.ndarray, gate_mm: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """(M,) the point of X (N, 3) each expected position (M, 3) takes (−1: none), by the optimal assignment of
+    squared distances, a pair allowed within its row's ``gate_mm`` (M,) and to ``usable`` (N,) points."""
+    point = np.full(len(expected), -1)
+    rows = np.flatnonzero(np.isfinite(expected).all(axis=1) & np.isfinite(gate_mm))
+    cols = np.flatnonzero(usable)
+    if not len(rows) or not len(cols):
+        return point
+    d2 = ((expected[rows, None, :] - X[None, cols, :]) ** 2).sum(axis=2)
+    d2 = np.where(d2 <= gate_mm[rows, None] ** 2, d2, _UNMATCHED)
+    r, c = linear_sum_assignment(d2)
+    ok = d2[r, c] < _UNMATCHED
+    point[rows[r[ok]]] = cols[c[ok]]
+    return point
