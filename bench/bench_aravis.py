@@ -42,17 +42,25 @@ def measure(url: str, seconds: float, *, rate_hz: float, mode: TriggerMode, trig
     with camera:
         if trigger_hz is not None:
             camera.aravis_camera.get_device().get_fake_camera().set_trigger_frequency(trigger_hz)
-        run_for(camera, 0.2)                                                # warm up
+        run_for(camera, 0.2)  # warm up
         stats = camera.stats
         start = stats.frames, stats.dropped, stats.incomplete
         elapsed = run_for(camera, seconds)
-        frames, dropped, incomplete = (now - then for now, then in zip(
-            (stats.frames, stats.dropped, stats.incomplete), start))
+        frames, dropped, incomplete = (
+            now - then for now, then in zip((stats.frames, stats.dropped, stats.incomplete), start)
+        )
         width, height = camera.info.resolution
-    asked = ("software trigger round trips" if mode is TriggerMode.SOFTWARE else
-             f"external line at {trigger_hz:g} Hz" if mode is TriggerMode.EXTERNAL else f"free run at {rate_hz:g} Hz")
-    return (f"{url:44s} {width}x{height} Mono8, {asked}: {frames / elapsed:7.1f} frames/s "
-            f"({frames} in {elapsed:.1f} s, {dropped} dropped, {incomplete} incomplete)")
+    asked = (
+        "software trigger round trips"
+        if mode is TriggerMode.SOFTWARE
+        else f"external line at {trigger_hz:g} Hz"
+        if mode is TriggerMode.EXTERNAL
+        else f"free run at {rate_hz:g} Hz"
+    )
+    return (
+        f"{url:44s} {width}x{height} Mono8, {asked}: {frames / elapsed:7.1f} frames/s "
+        f"({frames} in {elapsed:.1f} s, {dropped} dropped, {incomplete} incomplete)"
+    )
 
 
 def main() -> None:
@@ -63,14 +71,16 @@ def main() -> None:
     if not gv_fake.is_running():
         raise SystemExit("the GigE Vision fake could not bind 127.0.0.1:3956 (is another one running?)")
     gv_fake.get_fake_camera().set_trigger_frequency(5000.0)
-    full, small = "?roi=0,0,512,512", "?roi=0,0,128,128"      # the fakes keep the last region they were given
-    cases = [("aravis://Fake_1" + full, 1000.0, TriggerMode.FREE_RUN, None),
-             ("aravis://Fake_1" + small, 1000.0, TriggerMode.FREE_RUN, None),
-             ("aravis://Fake_1" + full, 1000.0, TriggerMode.EXTERNAL, 1000.0),
-             ("aravis://127.0.0.1" + full, 1000.0, TriggerMode.FREE_RUN, None),
-             ("aravis://127.0.0.1" + small, 1000.0, TriggerMode.FREE_RUN, None),
-             ("aravis://127.0.0.1" + full, 200.0, TriggerMode.FREE_RUN, None),
-             ("aravis://127.0.0.1" + full, 1000.0, TriggerMode.SOFTWARE, None)]
+    full, small = "?roi=0,0,512,512", "?roi=0,0,128,128"  # the fakes keep the last region they were given
+    cases = [
+        ("aravis://Fake_1" + full, 1000.0, TriggerMode.FREE_RUN, None),
+        ("aravis://Fake_1" + small, 1000.0, TriggerMode.FREE_RUN, None),
+        ("aravis://Fake_1" + full, 1000.0, TriggerMode.EXTERNAL, 1000.0),
+        ("aravis://127.0.0.1" + full, 1000.0, TriggerMode.FREE_RUN, None),
+        ("aravis://127.0.0.1" + small, 1000.0, TriggerMode.FREE_RUN, None),
+        ("aravis://127.0.0.1" + full, 200.0, TriggerMode.FREE_RUN, None),
+        ("aravis://127.0.0.1" + full, 1000.0, TriggerMode.SOFTWARE, None),
+    ]
     for url, rate_hz, mode, trigger_hz in cases:
         print(measure(url, seconds, rate_hz=rate_hz, mode=mode, trigger_hz=trigger_hz), flush=True)
 

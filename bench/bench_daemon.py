@@ -94,8 +94,11 @@ def cpu_latency() -> str:
         us = realtime.cpu_latency_bound_us()
     except OSError as e:
         return f"processors' wake-up bound unknown ({e.strerror})"
-    return "processors sleep as deep as they like" if us == realtime.NO_CPU_LATENCY_BOUND_US else \
-        f"processors wake within {us} µs"
+    return (
+        "processors sleep as deep as they like"
+        if us == realtime.NO_CPU_LATENCY_BOUND_US
+        else f"processors wake within {us} µs"
+    )
 
 
 WORKERS = {b"render_workers": "render", b"process_worker": "processing", b"identify.background": "identification"}
@@ -106,7 +109,7 @@ def processes(pid: int) -> list[tuple[str, int]]:
     """The daemon (``pid``) and its worker processes and theirs, by kind: ``daemon``, ``render`` (the simulator's
     render workers), ``processing`` (the processing worker), ``identification`` (the processing worker's)."""
     out = [("daemon", pid)]
-    for _, parent in out:                           # the workers found are looked into in their turn
+    for _, parent in out:  # the workers found are looked into in their turn
         for task in Path(f"/proc/{parent}/task").iterdir():
             for child in (task / "children").read_text().split():
                 command = Path(f"/proc/{child}/cmdline").read_bytes()
@@ -132,11 +135,27 @@ class Daemon:
     def __init__(self, rate_hz: float, tmp: Path, scenario: Path | None = None, pipeline: str = "", extra: str = ""):
         cfg = tmp / "mocapd.toml"
         self.token_path = tmp / "control.token"
-        cfg.write_text('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
-                       f'token_file = "{self.token_path}"\n[pipeline]\n{pipeline}'
-                       + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else "") + extra)
-        self.process = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config",
-                                         str(cfg), "--rate", str(rate_hz)], stderr=subprocess.PIPE, text=True)
+        cfg.write_text(
+            '[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
+            f'token_file = "{self.token_path}"\n[pipeline]\n{pipeline}'
+            + (f'[capture]\nsim = "{scenario.resolve()}"\n' if scenario else "")
+            + extra
+        )
+        self.process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "mocapd.daemon.cli.main",
+                "run",
+                "--sim",
+                "--config",
+                str(cfg),
+                "--rate",
+                str(rate_hz),
+            ],
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self.endpoints: dict[str, str] = {}
         for line in self.process.stderr:
             if m := BOUND.search(line):
@@ -159,8 +178,14 @@ class Daemon:
         self.process.wait(30)
 
 
-def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | None = None, pipeline: str = "",
-            walk_in_mm: float = 0.0) -> dict:
+def measure(
+    rate_hz: float,
+    seconds: float,
+    ctx: zmq.Context,
+    scenario: Path | None = None,
+    pipeline: str = "",
+    walk_in_mm: float = 0.0,
+) -> dict:
     """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement. With
     ``walk_in_mm``, the subject walks in from that far behind the middle of the volume (and out again), and the
     daemon is given its subject file: it is identified in any posture while the frame sets go on (and again after it
@@ -178,7 +203,7 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         try:
             deadline = time.monotonic() + 30
             while not sub.poll(100) and time.monotonic() < deadline:
-                pass                                 # the subject is calibrated first (when the sets allow it)
+                pass  # the subject is calibrated first (when the sets allow it)
             warm = time.monotonic() + 3.0
             while time.monotonic() < warm:
                 if sub.poll(100):
@@ -205,15 +230,22 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
         finally:
             sub.close()
             daemon.stop()
+
     def share(stage: str, key: str = "busy_us") -> float:
         """One core's share of the stages whose name starts with ``stage``, over the measurement."""
-        return sum(after["stages"][k][key] - before["stages"][k][key]
-                   for k in after["stages"] if k.startswith(stage)) / 1e6 / elapsed
+        return (
+            sum(after["stages"][k][key] - before["stages"][k][key] for k in after["stages"] if k.startswith(stage))
+            / 1e6
+            / elapsed
+        )
 
     def delta(stage: str, key: str) -> int:
         """The growth over the measurement of the counter ``key`` of the stages whose name starts with ``stage``."""
-        return sum(after["stages"][k].get(key, 0) - before["stages"][k].get(key, 0)
-                   for k in after["stages"] if k.startswith(stage))
+        return sum(
+            after["stages"][k].get(key, 0) - before["stages"][k].get(key, 0)
+            for k in after["stages"]
+            if k.startswith(stage)
+        )
 
     detect, cameras = share("capture.", "detect_us"), share("capture.", "cpu_us")
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
@@ -225,23 +257,40 @@ def measure(rate_hz: float, seconds: float, ctx: zmq.Context, scenario: Path | N
     return {
         "rate_hz": rate_hz,
         "world": f"8 cameras 1280x1024, the subject walking in from {walk_in_mm / 1000:g} m, identified from its file"
-        if walk_in_mm else f"scenario {scenario.name}" if scenario else "8 cameras 1280x1024",
-        "pulses": pulses, "poses": len(frames),
+        if walk_in_mm
+        else f"scenario {scenario.name}"
+        if scenario
+        else "8 cameras 1280x1024",
+        "pulses": pulses,
+        "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
-        "incomplete": incomplete, "tracked": float(np.median(tracked)) if tracked else float("nan"),
+        "incomplete": incomplete,
+        "tracked": float(np.median(tracked)) if tracked else float("nan"),
         "some_tracked": float(np.mean(np.array(tracked) > 0)) if tracked else float("nan"),
-        "mid_p50": float(np.percentile(from_mid, 50)), "mid_p99": float(np.percentile(from_mid, 99)),
-        "mid_max": float(np.max(from_mid)), "over_20": int(np.sum(from_mid > 20.0)),
-        "late": delta("capture.", "late"), "detect_ms": delta("capture.", "detect_us") / 1e3 /
-        max(delta("capture.", "frames"), 1),
-        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(np.max(lat)),
-        "made_p50": float(np.percentile(made, 50)), "made_p99": float(np.percentile(made, 99)),
-        "sent_p50": float(np.percentile(lat - made, 50)), "sent_p99": float(np.percentile(lat - made, 99)),
-        "exposed_p50": float(np.percentile(exposed, 50)), "exposed_p99": float(np.percentile(exposed, 99)),
+        "mid_p50": float(np.percentile(from_mid, 50)),
+        "mid_p99": float(np.percentile(from_mid, 99)),
+        "mid_max": float(np.max(from_mid)),
+        "over_20": int(np.sum(from_mid > 20.0)),
+        "late": delta("capture.", "late"),
+        "detect_ms": delta("capture.", "detect_us") / 1e3 / max(delta("capture.", "frames"), 1),
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "max": float(np.max(lat)),
+        "made_p50": float(np.percentile(made, 50)),
+        "made_p99": float(np.percentile(made, 99)),
+        "sent_p50": float(np.percentile(lat - made, 50)),
+        "sent_p99": float(np.percentile(lat - made, 99)),
+        "exposed_p50": float(np.percentile(exposed, 50)),
+        "exposed_p99": float(np.percentile(exposed, 99)),
         **{f"cpu_{kind}": (cpu1[kind] - cpu0[kind]) / elapsed for kind in cpu0},
-        "cameras": cameras - detect, "detect": detect, "scheduled": scheduled, "cpu_latency": latency_bound,
+        "cameras": cameras - detect,
+        "detect": detect,
+        "scheduled": scheduled,
+        "cpu_latency": latency_bound,
         "subscriber": "normal" if os.sched_getscheduler(0) == os.SCHED_OTHER else "real-time",
-        "assemble": share("assembler"), "process": share("processing"), "publish": share("publish"),
+        "assemble": share("assembler"),
+        "process": share("processing"),
+        "publish": share("publish"),
     }
 
 
@@ -253,32 +302,38 @@ def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, P
     from mocapd.sim.world import SimWorld, load_spec
 
     scenario, subject = tmp / "walk-in.toml", tmp / "subject.toml"
-    scenario.write_text(f"frame_buffers = {run.SIM_FRAME_BUFFERS}\nrender_processes = {run.SIM_RENDER_PROCESSES}\n"
-                        f"walk_speed = {min(1.0, rate_hz / run.SIM_WALK_RATE_HZ)}\nwalk_in_mm = {walk_in_mm}\n")
+    scenario.write_text(
+        f"frame_buffers = {run.SIM_FRAME_BUFFERS}\nrender_processes = {run.SIM_RENDER_PROCESSES}\n"
+        f"walk_speed = {min(1.0, rate_hz / run.SIM_WALK_RATE_HZ)}\nwalk_in_mm = {walk_in_mm}\n"
+    )
     world = SimWorld(dataclasses.replace(load_spec(scenario), render_processes=0))
     save_subject(calibrate(world.markerset, world.standing[None]), subject)
     return scenario, subject
 
 
 def line(r: dict) -> str:
-    return (f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency mid-exposure->pose received ({r['subscriber']} "
-            f"subscriber) p50 {r['mid_p50']:.2f} ms, p99 {r['mid_p99']:.2f} ms, max {r['mid_max']:.1f} ms, "
-            f"{r['over_20']} later than 20 ms; of it, p50: mid-exposure->delivered {DELIVERED_MS:.2f} (the simulated "
-            f"cameras' timing; {r['late']} frames late), delivered->complete "
-            f"{r['exposed_p50'] - EXPOSURE_US / 2e3 - DELIVERED_MS:.2f} (detection {r['detect_ms']:.3f} a frame), "
-            f"complete->made {r['made_p50']:.2f}, made->received {r['sent_p50']:.2f}; "
-            f"complete->pose received p50 {r['p50']:.2f} ms, "
-            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p99 "
-            f"{r['made_p99']:.2f}, made->received p99 {r['sent_p99']:.2f}; before it, trigger->"
-            f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
-            f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, some in {r['some_tracked']:.0%} of the poses); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
-            f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
-            f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} (its calls {r['process']:.2f}; its "
-            f"identification worker {r['cpu_identification']:.2f}), "
-            f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
-            f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, identification worker "
-            f"{r['scheduled'].get('identification', 'none')}, render workers {r['scheduled']['render']}; "
-            f"{r['cpu_latency']}")
+    return (
+        f"{r['rate_hz']:5.0f} Hz, {r['world']}: latency mid-exposure->pose received ({r['subscriber']} "
+        f"subscriber) p50 {r['mid_p50']:.2f} ms, p99 {r['mid_p99']:.2f} ms, max {r['mid_max']:.1f} ms, "
+        f"{r['over_20']} later than 20 ms; of it, p50: mid-exposure->delivered {DELIVERED_MS:.2f} (the simulated "
+        f"cameras' timing; {r['late']} frames late), delivered->complete "
+        f"{r['exposed_p50'] - EXPOSURE_US / 2e3 - DELIVERED_MS:.2f} (detection {r['detect_ms']:.3f} a frame), "
+        f"complete->made {r['made_p50']:.2f}, made->received {r['sent_p50']:.2f}; "
+        f"complete->pose received p50 {r['p50']:.2f} ms, "
+        f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms (complete->made p99 "
+        f"{r['made_p99']:.2f}, made->received p99 {r['sent_p99']:.2f}; before it, trigger->"
+        f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
+        f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, "
+        f"some in {r['some_tracked']:.0%} of the poses); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
+        f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
+        f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} "
+        f"(its calls {r['process']:.2f}; its "
+        f"identification worker {r['cpu_identification']:.2f}), "
+        f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
+        f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, identification worker "
+        f"{r['scheduled'].get('identification', 'none')}, render workers {r['scheduled']['render']}; "
+        f"{r['cpu_latency']}"
+    )
 
 
 def stability(runs: list[dict]) -> str:
@@ -286,10 +341,12 @@ def stability(runs: list[dict]) -> str:
     sets later than 20 ms in all (the goal: at most 1 in 10,000)."""
     p99 = sorted(r["mid_p99"] for r in runs)
     late, poses = sum(r["over_20"] for r in runs), sum(r["poses"] for r in runs)
-    return (f"{runs[0]['rate_hz']:5.0f} Hz, {len(runs)} runs: mid-exposure->pose received p99 median "
-            f"{float(np.median(p99)):.2f} ms, worst {p99[-1]:.2f} ms (each: {', '.join(f'{v:.2f}' for v in p99)}); "
-            f"{late} of {poses} poses later than 20 ms ({late / max(poses, 1) * 1e4:.1f} in 10,000); "
-            f"{sum(r['lost'] for r in runs)} lost, {sum(r['late'] for r in runs)} frames late at the cameras")
+    return (
+        f"{runs[0]['rate_hz']:5.0f} Hz, {len(runs)} runs: mid-exposure->pose received p99 median "
+        f"{float(np.median(p99)):.2f} ms, worst {p99[-1]:.2f} ms (each: {', '.join(f'{v:.2f}' for v in p99)}); "
+        f"{late} of {poses} poses later than 20 ms ({late / max(poses, 1) * 1e4:.1f} in 10,000); "
+        f"{sum(r['lost'] for r in runs)} lost, {sum(r['late'] for r in runs)} frames late at the cameras"
+    )
 
 
 def main() -> None:
@@ -297,27 +354,56 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="measurement per rate (s)")
     p.add_argument("--sustain", type=float, default=60.0, help="length of the sustained-rate runs (s)")
     p.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0, 200.0, 250.0])
-    p.add_argument("--scenario", type=Path, metavar="TOML",
-                   help="another simulated world (docs/simulator.md), e.g. fewer pixels: its cost apart from the daemon's")
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        metavar="TOML",
+        help="another simulated world (docs/simulator.md), e.g. fewer pixels: its cost apart from the daemon's",
+    )
     p.add_argument("--sustain-rates", type=float, nargs="+", default=[200.0, 150.0, 100.0, 80.0, 60.0, 50.0])
-    p.add_argument("--realtime-priority", type=int, default=20, metavar="N",
-                   help="the daemon's pipeline.realtime_priority (default 20, as systemd/mocapd.toml; 0: normal)")
-    p.add_argument("--subscriber-priority", type=int, default=0, metavar="N",
-                   help="run this process, the subscriber, under SCHED_FIFO at N, as a real-time client would "
-                        "(default 0: normal)")
-    p.add_argument("--walk-in", type=float, default=0.0, metavar="MM",
-                   help="the subject walks in from MM behind the middle of the volume, and the daemon identifies it "
-                        "from its subject file while the frame sets go on (default 0: calibrated standing at start)")
-    p.add_argument("--runs", type=int, default=3, metavar="N",
-                   help="runs of --seconds at each rate, for their median and worst (default 3)")
-    p.add_argument("--cpu-latency-us", type=int, default=0, metavar="US",
-                   help="the daemon's pipeline.cpu_latency_us (default 0, as systemd/mocapd.toml; -1: none)")
+    p.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=20,
+        metavar="N",
+        help="the daemon's pipeline.realtime_priority (default 20, as systemd/mocapd.toml; 0: normal)",
+    )
+    p.add_argument(
+        "--subscriber-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run this process, the subscriber, under SCHED_FIFO at N, as a real-time client would (default 0: normal)",
+    )
+    p.add_argument(
+        "--walk-in",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="the subject walks in from MM behind the middle of the volume, and the daemon identifies it "
+        "from its subject file while the frame sets go on (default 0: calibrated standing at start)",
+    )
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=3,
+        metavar="N",
+        help="runs of --seconds at each rate, for their median and worst (default 3)",
+    )
+    p.add_argument(
+        "--cpu-latency-us",
+        type=int,
+        default=0,
+        metavar="US",
+        help="the daemon's pipeline.cpu_latency_us (default 0, as systemd/mocapd.toml; -1: none)",
+    )
     args = p.parse_args()
-    pipeline = f"realtime_priority = {args.realtime_priority}\n" + \
-        (f"cpu_latency_us = {args.cpu_latency_us}\n" if args.cpu_latency_us >= 0 else "")
+    pipeline = f"realtime_priority = {args.realtime_priority}\n" + (
+        f"cpu_latency_us = {args.cpu_latency_us}\n" if args.cpu_latency_us >= 0 else ""
+    )
     if args.subscriber_priority and not realtime.use(args.subscriber_priority, who="the subscriber"):
         raise SystemExit("bench_daemon: the subscriber may not use real-time scheduling here")
-    ctx = zmq.Context()                             # after: libzmq's threads inherit the scheduling
+    ctx = zmq.Context()  # after: libzmq's threads inherit the scheduling
     for rate in args.rates:
         runs = []
         for _ in range(args.runs):
@@ -329,9 +415,12 @@ def main() -> None:
         for rate in args.sustain_rates:
             r = measure(rate, args.sustain, ctx, args.scenario, pipeline)
             kept, whole = r["lost"] == 0, r["lost"] == r["incomplete"] == 0
-            print(f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "
-                  f"none incomplete either {'yes' if whole else 'no'} ({r['lost']} lost, {r['incomplete']} "
-                  f"incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)", flush=True)
+            print(
+                f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "
+                f"none incomplete either {'yes' if whole else 'no'} ({r['lost']} lost, {r['incomplete']} "
+                f"incomplete of {r['pulses']}; p99 {r['p99']:.2f} ms)",
+                flush=True,
+            )
             if whole:
                 break
     ctx.destroy(linger=0)

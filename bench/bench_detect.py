@@ -51,9 +51,11 @@ def main() -> None:
     copy_s = median_s(image.copy, runs=RUNS, calls=CALLS)
     ours_s = median_s(lambda: detector.blobs(image), runs=RUNS, calls=CALLS)
     sbd_s = median_s(lambda: sbd.detect(image), runs=RUNS, calls=CALLS)
-    print(f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
-          f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
-          f"({sbd_s * 1e3:.2f} ms; target >= 15x)")
+    print(
+        f"detect 40 markers in 1280x1024: {ours_s * 1e3:.3f} ms = {ours_s / copy_s:.1f}x a plain copy "
+        f"({copy_s * 1e3:.3f} ms; target <= 3x) and {sbd_s / ours_s:.1f}x faster than SimpleBlobDetector "
+        f"({sbd_s * 1e3:.2f} ms; target >= 15x)"
+    )
     print(" | ".join(f"{name} {t * 1e3:.3f} ms = {t / copy_s:.2f}x" for name, t in stages(detector, image).items()))
     print("frames/s detected by threads at once: " + ", ".join(f"{n}: {frames_per_s(image, n):.0f}" for n in (1, 2, 8)))
 
@@ -71,6 +73,7 @@ def stages(detector: Detector, image: np.ndarray) -> dict[str, float]:
 def frames_per_s(image: np.ndarray, threads: int, frames: int = 2400) -> float:
     """Frames per second detected by ``threads`` threads at once, each with its own detector, ``frames`` in all
     (the median of 3 runs)."""
+
     def work(detector: Detector) -> None:
         for _ in range(frames // threads):
             detector.blobs(image)

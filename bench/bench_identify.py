@@ -49,12 +49,17 @@ def main() -> None:
     found_standing = (identifier.process(standing).point >= 0).sum()
     found_walking = (identifier.process(walking).point >= 0).sum()
     found_static = (labeller.process(standing).point >= 0).sum()
-    ident_s, static_s, walk_s = medians_s([lambda: identifier.process(standing), lambda: labeller.process(standing),
-                                           lambda: identifier.process(walking)], runs=RUNS, calls=CALLS)
-    print(f"identification from nothing, {len(standing)} markers standing: {1e3 * ident_s:.1f} ms "
-          f"({found_standing} labelled) vs the static labeller {1e3 * static_s:.1f} ms ({found_static} labelled) on "
-          f"the same frame: {ident_s / static_s:.2f}x; walking, {len(walking)} markers: {1e3 * walk_s:.1f} ms "
-          f"({found_walking} labelled); median of {RUNS} runs")
+    ident_s, static_s, walk_s = medians_s(
+        [lambda: identifier.process(standing), lambda: labeller.process(standing), lambda: identifier.process(walking)],
+        runs=RUNS,
+        calls=CALLS,
+    )
+    print(
+        f"identification from nothing, {len(standing)} markers standing: {1e3 * ident_s:.1f} ms "
+        f"({found_standing} labelled) vs the static labeller {1e3 * static_s:.1f} ms ({found_static} labelled) on "
+        f"the same frame: {ident_s / static_s:.2f}x; walking, {len(walking)} markers: {1e3 * walk_s:.1f} ms "
+        f"({found_walking} labelled); median of {RUNS} runs"
+    )
 
 
 if __name__ == "__main__":

@@ -1,17 +1,18 @@
-"""The processing worker's cost per frame set (daemon/service/process_worker.py), while tracking the walking subject of the
-default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends it:
+"""The processing worker's cost per frame set (daemon/service/process_worker.py), while tracking the walking subject of
+the default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends
+it:
 
 - transfer: the request's round trip (the frame set packed and the per-camera counters, as the daemon pickles them,
-  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.service.process_worker.pack`) and the reply's (the two
-  messages);
+  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.service.process_worker.pack`) and the reply's (the
+  two messages);
 - pipeline: correspondence, triangulation, tracking and identification (``MarkerPipeline.process``);
 - segment model: segment poses and joint angles (``SegmentModel.process``);
 - messages: the ``pose`` and ``markers`` messages (``messages.of_result``);
 
-and their sum; then a real worker (:class:`~mocapd.daemon.service.process_worker.ProcessWorker`, publishing on a loopback
-port nobody subscribes to): the CPU it reports per call (its ``cpu_us``: the request's work, publishing included,
-without the link), the worker process's whole CPU per frame set (from /proc: with the link's receiving, unpickling
-and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
+and their sum; then a real worker (:class:`~mocapd.daemon.service.process_worker.ProcessWorker`, publishing on a
+loopback port nobody subscribes to): the CPU it reports per call (its ``cpu_us``: the request's work, publishing
+included, without the link), the worker process's whole CPU per frame set (from /proc: with the link's receiving,
+unpickling and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
 
     .venv/bin/python bench/bench_process.py [--passes 5] [--seconds 4]
 
@@ -29,7 +30,7 @@ from __future__ import annotations
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")                                        # one core, as in the worker
+    os.environ.setdefault(_var, "1")  # one core, as in the worker
 
 import argparse  # noqa: E402
 import gc  # noqa: E402
@@ -76,9 +77,21 @@ class Frames:
             ids = self._rng.permutation(np.flatnonzero(truth.visible[c]))
             raw = truth.projections_px[c, ids] + self._rng.normal(0.0, NOISE_PX, (len(ids), 2))
             diameter = truth.diameters_px[c, ids]
-            members.append(Centroids(cam.id, k, k, t_ns, t_ns + 2_000_000, cam.undistort(raw), raw,
-                                     np.pi / 4 * diameter ** 2, diameter, np.full(len(ids), 0.95),
-                                     np.zeros(len(ids), np.uint8)))
+            members.append(
+                Centroids(
+                    cam.id,
+                    k,
+                    k,
+                    t_ns,
+                    t_ns + 2_000_000,
+                    cam.undistort(raw),
+                    raw,
+                    np.pi / 4 * diameter**2,
+                    diameter,
+                    np.full(len(ids), 0.95),
+                    np.zeros(len(ids), np.uint8),
+                )
+            )
         return FrameSet(k, 1, k, k * 10_000, t_ns, t_ns + 3_000_000, self.calibration.ids, tuple(members))
 
     def static(self) -> list[FrameSet]:
@@ -134,8 +147,9 @@ def in_worker(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> t
     the worker process's whole CPU per timed frame set (s)."""
     counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
     cpu, trips = [], []
-    remote = ProcessWorker(frames.calibration, frames.world.markerset,
-                           publish=PublishConfig(endpoint="tcp://127.0.0.1:*"))
+    remote = ProcessWorker(
+        frames.calibration, frames.world.markerset, publish=PublishConfig(endpoint="tcp://127.0.0.1:*")
+    )
     try:
         remote.capture_static(len(static), calibrate=True, retry=False)
         for fs in static:
@@ -164,8 +178,10 @@ def line(label: str, passes: list[np.ndarray], references: list[float]) -> str:
     every = np.concatenate(passes)
     p50, p99 = float(np.median(every)), float(np.percentile(every, 99))
     ratio = float(np.median([np.median(t) / r for t, r in zip(passes, references)]))
-    return (f"{label:46s} p50 {p50 * 1e3:6.3f} ms  p99 {p99 * 1e3:6.3f} ms  = {ratio:5.2f}x the reference "
-            f"(over {len(every)} frame sets)")
+    return (
+        f"{label:46s} p50 {p50 * 1e3:6.3f} ms  p99 {p99 * 1e3:6.3f} ms  = {ratio:5.2f}x the reference "
+        f"(over {len(every)} frame sets)"
+    )
 
 
 def main() -> None:
@@ -176,25 +192,32 @@ def main() -> None:
     frames = Frames(SimWorld(SimSpec()))
     static, walk = frames.static(), frames.walk(args.seconds)
     markers = np.mean([max(len(c) for c in fs.centroids) for fs in walk])
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {len(frames.calibration.ids)} cameras, "
-          f"{markers:.1f} centroids per camera on average")
+    print(
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {len(frames.calibration.ids)} cameras, "
+        f"{markers:.1f} centroids per camera on average"
+    )
     local, remote, local_refs, remote_refs = [], [], [], []
-    for _ in range(args.passes):                          # in process and in the worker in turn, each after the job
+    for _ in range(args.passes):  # in process and in the worker in turn, each after the job
         local_refs.append(reference_s())
         local.append(in_process(frames, static, walk))
         remote_refs.append(reference_s())
         remote.append(in_worker(frames, static, walk))
     references = local_refs + remote_refs
-    print(f"{'reference job, before each pass':46s} p50 {np.median(references) * 1e3:6.3f} ms  (from "
-          f"{min(references) * 1e3:.3f} to {max(references) * 1e3:.3f} ms)")
+    print(
+        f"{'reference job, before each pass':46s} p50 {np.median(references) * 1e3:6.3f} ms  (from "
+        f"{min(references) * 1e3:.3f} to {max(references) * 1e3:.3f} ms)"
+    )
     for i, name in enumerate(STEPS):
         print(line(f"in process: {name}", [steps[:, i] for steps in local], local_refs))
     print(line("in process: sum", [steps.sum(axis=1) for steps in local], local_refs))
     print(line("worker: its CPU per call (cpu_us)", [cpu for cpu, _, _ in remote], remote_refs))
     whole = [w for _, _, w in remote]
-    print(f"{'worker: process CPU per frame set (/proc)':46s} p50 {np.median(whole) * 1e3:6.3f} ms  "
-          f"= {np.median([w / r for w, r in zip(whole, remote_refs)]):5.2f}x the reference (per pass: "
-          + " ".join(f"{w * 1e3:.2f}" for w in whole) + " ms)")
+    print(
+        f"{'worker: process CPU per frame set (/proc)':46s} p50 {np.median(whole) * 1e3:6.3f} ms  "
+        f"= {np.median([w / r for w, r in zip(whole, remote_refs)]):5.2f}x the reference (per pass: "
+        + " ".join(f"{w * 1e3:.2f}" for w in whole)
+        + " ms)"
+    )
     print(line("worker: round trip seen by the daemon", [trips for _, trips, _ in remote], remote_refs))
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")                                        # one core
+    os.environ.setdefault(_var, "1")  # one core
 
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -52,8 +52,9 @@ def pipeline_for(session: support.Session, settings: CorrespondConfig = Correspo
     return pipeline
 
 
-def timed(session: support.Session, *, predictions: bool = True, settings: CorrespondConfig = CorrespondConfig()
-          ) -> tuple[np.ndarray, int]:
+def timed(
+    session: support.Session, *, predictions: bool = True, settings: CorrespondConfig = CorrespondConfig()
+) -> tuple[np.ndarray, int]:
     """Per-frame times (s) over :data:`PASSES` passes of the walk, and the markers worn per frame (the most seen
     by two cameras)."""
     frames = list(session.walk(WALK_S))

@@ -41,13 +41,24 @@ def one_second(raw: list[np.ndarray] | None) -> list[tuple[str, tuple]]:
     for k in range(RATE_HZ):
         t_ns = 10**12 + k * 4_000_000
         calls.append(("write_pulse", (Pulse(1, k, k * 4000, t_ns, 0xFF, True),)))
-        members = tuple(Centroids(cid, k, None, t_ns, t_ns + 2_000_000, uv, uv, one, one, one,
-                                  np.zeros(MARKERS, np.uint8)) for cid in ids)
+        members = tuple(
+            Centroids(cid, k, None, t_ns, t_ns + 2_000_000, uv, uv, one, one, one, np.zeros(MARKERS, np.uint8))
+            for cid in ids
+        )
         calls += [("write_centroids", (c,)) for c in members]
         fs = FrameSet(k, 1, k, k * 4000, t_ns, t_ns + 3_000_000, ids, members)
-        calls.append(("write_frame_set", (fs, [
-            messages.pose(fs, kin, stats_by_camera(ids), t_publish_ns=t_ns + 4_000_000),
-            messages.markers(fs, labelled_markers(), t_publish_ns=t_ns + 4_000_000)])))
+        calls.append(
+            (
+                "write_frame_set",
+                (
+                    fs,
+                    [
+                        messages.pose(fs, kin, stats_by_camera(ids), t_publish_ns=t_ns + 4_000_000),
+                        messages.markers(fs, labelled_markers(), t_publish_ns=t_ns + 4_000_000),
+                    ],
+                ),
+            )
+        )
         if raw is not None and k % RAW_EVERY == 0:
             calls += [("write_raw", (cid, k, pixels)) for cid, pixels in zip(ids, raw)]
     return calls
@@ -79,9 +90,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name, frames in (("centroids only", None), (f"raw frames every {RAW_EVERY}th", raw)):
             size, cpu_s = write(Path(tmp) / name.replace(" ", "-"), seconds, frames)
-            print(f"record {CAMERAS} cameras x {MARKERS} centroids @ {RATE_HZ} Hz, {name}: "
-                  f"{size / seconds / 1e6:.2f} MB/s, writer CPU {100 * cpu_s / seconds:.1f}% of one core "
-                  f"({seconds:g} s of capture)")
+            print(
+                f"record {CAMERAS} cameras x {MARKERS} centroids @ {RATE_HZ} Hz, {name}: "
+                f"{size / seconds / 1e6:.2f} MB/s, writer CPU {100 * cpu_s / seconds:.1f}% of one core "
+                f"({seconds:g} s of capture)"
+            )
 
 
 if __name__ == "__main__":

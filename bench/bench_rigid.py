@@ -33,10 +33,14 @@ RUNS = 9
 def module_at(rev: str) -> types.ModuleType:
     """daemon/stages/model/rigid.py as it was at ``rev``."""
     root = pathlib.Path(__file__).resolve().parent.parent
-    shown = subprocess.run(["git", "show", f"{rev}:daemon/stages/model/rigid.py"], cwd=root, capture_output=True, text=True)
+    shown = subprocess.run(
+        ["git", "show", f"{rev}:daemon/stages/model/rigid.py"], cwd=root, capture_output=True, text=True
+    )
     if shown.returncode:
-        raise SystemExit(f"bench_rigid: git cannot show daemon/stages/model/rigid.py at {rev} ({shown.stderr.strip()}); "
-                         "it needs the repository's history: in a shallow clone, `git fetch --unshallow` first")
+        raise SystemExit(
+            f"bench_rigid: git cannot show daemon/stages/model/rigid.py at {rev} ({shown.stderr.strip()}); "
+            "it needs the repository's history: in a shallow clone, `git fetch --unshallow` first"
+        )
     source = shown.stdout
     module = types.ModuleType(f"rigid_at_{rev[:8]}")
     exec(compile(source, module.__name__, "exec"), module.__dict__)
@@ -48,7 +52,7 @@ def segments_case(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     sizes = [4, 5, 6, 7, 4, 5, 6, 7]
     reference = rng.uniform(-120, 120, (sum(sizes), 3))
     group = np.repeat(np.arange(len(sizes)), sizes)
-    R = Rotation.random(len(sizes), random_state=rng).as_matrix()[group]          # (44, 3, 3) each row's segment
+    R = Rotation.random(len(sizes), random_state=rng).as_matrix()[group]  # (44, 3, 3) each row's segment
     placed = np.einsum("ni,nij->nj", reference, R) + rng.uniform(-1500, 1500, (len(sizes), 3))[group]
     measured = np.where(group[None, :, None] == np.arange(len(sizes))[:, None, None], placed[None], np.nan)
     return reference, measured + rng.normal(0, 0.5, measured.shape)
@@ -68,10 +72,13 @@ def main() -> None:
     args = parser.parse_args()
     before = module_at(args.before)
     rng = np.random.default_rng(0)
-    for name, (reference, measured), calls in (("8 segments of 4-7 markers (F = 8)", segments_case(rng), 2000),
-                                               ("10 000 frames of 6 markers", batch_case(rng), 3)):
-        old_s, new_s = medians_s([lambda: before.fit(reference, measured), lambda: rigid.fit(reference, measured)],
-                                 runs=RUNS, calls=calls)
+    for name, (reference, measured), calls in (
+        ("8 segments of 4-7 markers (F = 8)", segments_case(rng), 2000),
+        ("10 000 frames of 6 markers", batch_case(rng), 3),
+    ):
+        old_s, new_s = medians_s(
+            [lambda: before.fit(reference, measured), lambda: rigid.fit(reference, measured)], runs=RUNS, calls=calls
+        )
         print(f"{name}: NumPy {old_s * 1e6:.1f} µs, C {new_s * 1e6:.1f} µs per call: {old_s / new_s:.1f}× faster")
 
 

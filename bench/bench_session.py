@@ -29,16 +29,33 @@ from mocapd.daemon.io.trials import read_trial
 from mocapd.sim.world import SimWorld, load_spec
 
 SCENARIO = "walk_speed = {speed}\nframe_buffers = 4\n"
-CONFIG = ('[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
-          '[capture]\nsim = "{scenario}"\n[sync]\ndeadline_ms = 500.0\n[record]\ndirectory = "{sessions}"\n')
+CONFIG = (
+    '[publish]\nendpoint = "tcp://127.0.0.1:*"\n[control]\nendpoint = "tcp://127.0.0.1:*"\n'
+    '[capture]\nsim = "{scenario}"\n[sync]\ndeadline_ms = 500.0\n[record]\ndirectory = "{sessions}"\n'
+)
 
 
 def record(tmp: Path, *, seconds: float, rate_hz: float) -> tuple[Path, Path, Path]:
     scenario, cfg = tmp / "scenario.toml", tmp / "mocapd.toml"
     scenario.write_text(SCENARIO.format(speed=rate_hz / 50.0))
     cfg.write_text(CONFIG.format(scenario=scenario, sessions=tmp / "sessions"))
-    daemon = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config", str(cfg),
-                               "--rate", str(rate_hz), "--record", "bench"], stderr=subprocess.PIPE, text=True)
+    daemon = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mocapd.daemon.cli.main",
+            "run",
+            "--sim",
+            "--config",
+            str(cfg),
+            "--rate",
+            str(rate_hz),
+            "--record",
+            "bench",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     for line in daemon.stderr:
         if re.search("running:", line):
             break
@@ -85,23 +102,36 @@ def main() -> None:
         reader = SessionReader(session)
         sets = sum(1 for _ in reader.frame_sets())
         size = sum(f.stat().st_size for f in session.rglob("*") if f.is_file())
-        print(f"recorded {sets} frame sets of 8 cameras at {args.rate:g} Hz: {size / 1e6:.1f} MB "
-              f"({size / sets / 1e3:.1f} kB per frame set, {size / sets * 250 / 1e6:.2f} MB/s at 250 Hz)")
+        print(
+            f"recorded {sets} frame sets of 8 cameras at {args.rate:g} Hz: {size / 1e6:.1f} MB "
+            f"({size / sets / 1e3:.1f} kB per frame set, {size / sets * 250 / 1e6:.2f} MB/s at 250 Hz)"
+        )
         elapsed = replay_s(session, cfg)
-        print(f"replay --speed max: {sets / elapsed:.0f} frame sets/s ({sets / elapsed / args.rate:.1f}x the "
-              f"recorded pace; a 10-minute 250 Hz session would take {150_000 / (sets / elapsed) / 60:.1f} min)")
+        print(
+            f"replay --speed max: {sets / elapsed:.0f} frame sets/s ({sets / elapsed / args.rate:.1f}x the "
+            f"recorded pace; a 10-minute 250 Hz session would take {150_000 / (sets / elapsed) / 60:.1f} min)"
+        )
         results = export.read_results(SessionReader(session))
         out = Path(tmp)
-        times = {kind: median_s(lambda: write(results, out / f"bench.{kind}"), runs=3, calls=1) for kind, write in
-                 (("c3d", lambda r, o: export.write_c3d(r, o, source=session)),
-                  ("trc", lambda r, o: export.write_trc(r, o, source=session)),
-                  ("csv", export.write_csv))}
+        times = {
+            kind: median_s(lambda: write(results, out / f"bench.{kind}"), runs=3, calls=1)
+            for kind, write in (
+                ("c3d", lambda r, o: export.write_c3d(r, o, source=session)),
+                ("trc", lambda r, o: export.write_trc(r, o, source=session)),
+                ("csv", export.write_csv),
+            )
+        }
         read_s = median_s(lambda: export.read_results(SessionReader(session)), runs=3, calls=1)
-        print("export per 1000 frame sets: reading " + f"{read_s / sets * 1e3:.2f} s, " +
-              ", ".join(f"{k} {t / sets * 1e3:.2f} s" for k, t in times.items()))
+        print(
+            "export per 1000 frame sets: reading "
+            + f"{read_s / sets * 1e3:.2f} s, "
+            + ", ".join(f"{k} {t / sets * 1e3:.2f} s" for k, t in times.items())
+        )
         rms, seen = marker_rms_mm(out / "bench.c3d", SessionReader(session), scenario)
-        print(f"exported C3D against the simulator's truth: marker RMS {rms:.3f} mm over the {seen:.1%} of markers "
-              f"labelled")
+        print(
+            f"exported C3D against the simulator's truth: marker RMS {rms:.3f} mm over the {seen:.1%} of markers "
+            f"labelled"
+        )
 
 
 if __name__ == "__main__":

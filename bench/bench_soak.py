@@ -151,15 +151,16 @@ def soak(args: argparse.Namespace) -> str:
             readers.start()
             if not measured.first.wait(60):
                 raise SystemExit("bench_soak: no pose within 60 s")
-            time.sleep(3.0)                            # the warm-up: first allocations, the subject identified
+            time.sleep(3.0)  # the warm-up: first allocations, the subject identified
             before, rss_start, t0 = daemon.status(ctx), rss_kb(daemon.process.pid), time.monotonic()
             kinds = {pid: kind for kind, pid in processes(daemon.process.pid)}
             measured.measuring.set()
             abuser = Abuser(ctx, daemon.endpoints["control"], reply_s=REPLY_S)
             token = token_file.read(daemon.token_path)
-            threads = [threading.Thread(target=_fuzz, args=(abuser, token, args.fuzz_rate, stop, failure),
-                                        daemon=True),
-                       threading.Thread(target=_probe, args=(daemon, ctx, stop, status_s), daemon=True)]
+            threads = [
+                threading.Thread(target=_fuzz, args=(abuser, token, args.fuzz_rate, stop, failure), daemon=True),
+                threading.Thread(target=_probe, args=(daemon, ctx, stop, status_s), daemon=True),
+            ]
             for t in threads:
                 t.start()
             rss_settled = rss_start
@@ -193,15 +194,18 @@ def soak(args: argparse.Namespace) -> str:
     memory = ", ".join(
         f"{kinds.get(pid, name)} {_mb(rss_start, pid):.0f} → {_mb(rss_settled, pid):.0f} → {_mb(rss_end, pid):.0f} MB "
         f"({(_mb(rss_end, pid) / max(_mb(rss_settled, pid), 1e-9) - 1):+.1%} after {settled_s:.0f} s)"
-        for pid, (name, _) in rss_start.items())
-    return (f"soak {elapsed:.0f} s at {args.rate:.0f} Hz, 8 simulated cameras, daemon {'up' if alive else 'DEAD'}: "
-            f"{lost} frame sets lost of {pulses} pulses; latency complete->pose received p50 "
-            f"{np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; {args.subscribers} subscribers "
-            f"(the other {args.subscribers - 1}: {sum(readers.received)} poses, at most {max(readers.missed, default=0)}"
-            f" missed by one); status answered {status_ms.size} times: p50 {np.median(status_ms):.1f} ms, p99 "
-            f"{np.percentile(status_ms, 99):.1f} ms, max {status_ms.max():.1f} ms (bound 50 ms); fuzzer: "
-            f"{abuser.sent} broken requests all answered {dict(sorted(abuser.codes.items()))}; memory at warm-up → "
-            f"{settled_s:.0f} s → end: {memory}")
+        for pid, (name, _) in rss_start.items()
+    )
+    return (
+        f"soak {elapsed:.0f} s at {args.rate:.0f} Hz, 8 simulated cameras, daemon {'up' if alive else 'DEAD'}: "
+        f"{lost} frame sets lost of {pulses} pulses; latency complete->pose received p50 "
+        f"{np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; {args.subscribers} subscribers "
+        f"(the other {args.subscribers - 1}: {sum(readers.received)} poses, at most {max(readers.missed, default=0)}"
+        f" missed by one); status answered {status_ms.size} times: p50 {np.median(status_ms):.1f} ms, p99 "
+        f"{np.percentile(status_ms, 99):.1f} ms, max {status_ms.max():.1f} ms (bound 50 ms); fuzzer: "
+        f"{abuser.sent} broken requests all answered {dict(sorted(abuser.codes.items()))}; memory at warm-up → "
+        f"{settled_s:.0f} s → end: {memory}"
+    )
 
 
 def main() -> None:

@@ -79,8 +79,12 @@ def exact_linear(points2d: np.ndarray, P: np.ndarray) -> np.ndarray:
     secular equation with Cramer's rule, all in long double. A reference for both float64 methods."""
     ld = np.longdouble
     u, v = points2d[..., 0].astype(ld), points2d[..., 1].astype(ld)
-    rows = np.concatenate([u[..., None] * P[:, None, 2].astype(ld) - P[:, None, 0].astype(ld),
-                           v[..., None] * P[:, None, 2].astype(ld) - P[:, None, 1].astype(ld)])  # (2C, N, 4)
+    rows = np.concatenate(
+        [
+            u[..., None] * P[:, None, 2].astype(ld) - P[:, None, 0].astype(ld),
+            v[..., None] * P[:, None, 2].astype(ld) - P[:, None, 1].astype(ld),
+        ]
+    )  # (2C, N, 4)
     B = np.einsum("kni,knj->nij", rows, rows)
     M, m, beta = B[:, :3, :3], B[:, :3, 3], B[:, 3, 3]
 
@@ -114,22 +118,30 @@ def main() -> None:
     t_refined, ours_refined = timed(lambda: refined.process(frame), 15, 200)
     t_loop, loop = timed(lambda: svd_loop(frame, P), 7, 10)
     t_ls, reference = timed(lambda: least_squares_loop(frame, P, loop), 5)
-    print(f"frame set 40 markers x 8 cameras, linear: batched {t_linear * 1e6:.1f} us, per-point SVD loop "
-          f"{t_loop * 1e6:.0f} us ({t_loop / t_linear:.1f}x); max relative difference "
-          f"{relative(ours.points_mm, loop):.1e}")
-    print(f"frame set 40 markers x 8 cameras, linear + refinement: batched {t_refined * 1e6:.1f} us "
-          f"(target < 200 us), per-point SVD loop + least_squares {t_ls * 1e3:.1f} ms ({t_ls / t_refined:.0f}x); "
-          f"max difference {np.abs(ours_refined.points_mm - reference).max():.1e} mm")
+    print(
+        f"frame set 40 markers x 8 cameras, linear: batched {t_linear * 1e6:.1f} us, per-point SVD loop "
+        f"{t_loop * 1e6:.0f} us ({t_loop / t_linear:.1f}x); max relative difference "
+        f"{relative(ours.points_mm, loop):.1e}"
+    )
+    print(
+        f"frame set 40 markers x 8 cameras, linear + refinement: batched {t_refined * 1e6:.1f} us "
+        f"(target < 200 us), per-point SVD loop + least_squares {t_ls * 1e3:.1f} ms ({t_ls / t_refined:.0f}x); "
+        f"max difference {np.abs(ours_refined.points_mm - reference).max():.1e} mm"
+    )
 
     _, recording = scene(P, 100_000, rng)
     t_linear, ours = timed(lambda: linear.process(recording), 5)
     t_refined, _ = timed(lambda: refined.process(recording), 5)
     t_loop, loop = timed(lambda: svd_loop(recording, P), 3)
-    print(f"recording 100000 points x 8 cameras, linear: batched {t_linear * 1e3:.1f} ms, per-point SVD loop "
-          f"{t_loop:.2f} s ({t_loop / t_linear:.0f}x faster, target >= 20x); max relative difference "
-          f"{relative(ours.points_mm, loop):.1e} (target <= 1e-9)")
-    print(f"recording 100000 points x 8 cameras, linear + refinement: batched {t_refined * 1e3:.1f} ms "
-          f"({t_refined / 1e5 * 1e9:.0f} ns a point)")
+    print(
+        f"recording 100000 points x 8 cameras, linear: batched {t_linear * 1e3:.1f} ms, per-point SVD loop "
+        f"{t_loop:.2f} s ({t_loop / t_linear:.0f}x faster, target >= 20x); max relative difference "
+        f"{relative(ours.points_mm, loop):.1e} (target <= 1e-9)"
+    )
+    print(
+        f"recording 100000 points x 8 cameras, linear + refinement: batched {t_refined * 1e3:.1f} ms "
+        f"({t_refined / 1e5 * 1e9:.0f} ns a point)"
+    )
 
     for n, runs, calls, unit, scale in ((40, 15, 200, "us", 1e6), (100_000, 5, 1, "ms", 1e3)):
         pair = recording[:2, :n]
@@ -141,9 +153,11 @@ def main() -> None:
             return (X[:3] / X[3]).T
 
         (t_ours, ours), (t_cv, theirs) = timed(lambda: two.process(pair), runs, calls), timed(opencv, runs, calls)
-        print(f"two views, {n} points, linear: batched {t_ours * scale:.1f} {unit}, cv2.triangulatePoints "
-              f"{t_cv * scale:.1f} {unit} ({t_cv / t_ours:.2f}x); max relative difference "
-              f"{relative(ours.points_mm, theirs):.1e}")
+        print(
+            f"two views, {n} points, linear: batched {t_ours * scale:.1f} {unit}, cv2.triangulatePoints "
+            f"{t_cv * scale:.1f} {unit} ({t_cv / t_ours:.2f}x); max relative difference "
+            f"{relative(ours.points_mm, theirs):.1e}"
+        )
 
     for unseen in (0.0, 0.3):
         xyz, points2d = scene(P, 2000, np.random.default_rng(1))
@@ -151,18 +165,24 @@ def main() -> None:
         lin, ref = linear.process(points2d), refined.process(points2d)
         ok = lin.n_cameras >= 2
         reference = least_squares_loop(points2d[:, ok], P, lin.points_mm[ok])
-        rms = {name: float(np.sqrt(np.mean(np.sum((x - xyz[ok]) ** 2, axis=1)))) for name, x in
-               (("linear", lin.points_mm[ok]), ("refined", ref.points_mm[ok]), ("least_squares", reference))}
-        print(f"accuracy, 2000 points, {100 * unseen:.0f} % of views unseen: RMS 3-D error linear "
-              f"{rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, per-point least_squares "
-              f"{rms['least_squares']:.4f} mm (refined/least_squares {rms['refined'] / rms['least_squares']:.4f}, "
-              f"target within 2 %); the linear estimate's excess "
-              f"{100 * (rms['linear'] / rms['least_squares'] - 1):.1f} %")
+        rms = {
+            name: float(np.sqrt(np.mean(np.sum((x - xyz[ok]) ** 2, axis=1))))
+            for name, x in (("linear", lin.points_mm[ok]), ("refined", ref.points_mm[ok]), ("least_squares", reference))
+        }
+        print(
+            f"accuracy, 2000 points, {100 * unseen:.0f} % of views unseen: RMS 3-D error linear "
+            f"{rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, per-point least_squares "
+            f"{rms['least_squares']:.4f} mm (refined/least_squares {rms['refined'] / rms['least_squares']:.4f}, "
+            f"target within 2 %); the linear estimate's excess "
+            f"{100 * (rms['linear'] / rms['least_squares'] - 1):.1f} %"
+        )
     full = recording[:, :2000]
     exact = exact_linear(full, P).astype(float)
-    print(f"accuracy of the linear solution against an 80-bit reference, 2000 points x 8 cameras: batched "
-          f"{relative(linear.process(full).points_mm, exact):.1e}, per-point SVD loop "
-          f"{relative(svd_loop(full, P), exact):.1e} relative")
+    print(
+        f"accuracy of the linear solution against an 80-bit reference, 2000 points x 8 cameras: batched "
+        f"{relative(linear.process(full).points_mm, exact):.1e}, per-point SVD loop "
+        f"{relative(svd_loop(full, P), exact):.1e} relative"
+    )
 
 
 if __name__ == "__main__":

@@ -42,10 +42,12 @@ def main() -> None:
         parts.append((time.perf_counter() - start, labelled, result.init_s, result.bundle_s))
     total, labelled, init, bundle = np.median(parts, axis=0)
     a = result.adjustment
-    print(f"wand calibration, 8 cameras × 2000 frames: {total:.1f} s from nothing (median of {args.runs}; target "
-          f"≤ 30 s): labelling {labelled:.2f} s, initialisation {init:.2f} s ({100 * init / total:.0f} %), bundle "
-          f"adjustment {bundle:.1f} s ({100 * bundle / total:.0f} %, {a.parameters} unknowns, {a.observations} "
-          f"observations); RMS {a.rms_px:.3f} px = {a.rms_px / a.noise_floor_px(spec.noise_px):.3f} × the noise floor")
+    print(
+        f"wand calibration, 8 cameras × 2000 frames: {total:.1f} s from nothing (median of {args.runs}; target "
+        f"≤ 30 s): labelling {labelled:.2f} s, initialisation {init:.2f} s ({100 * init / total:.0f} %), bundle "
+        f"adjustment {bundle:.1f} s ({100 * bundle / total:.0f} %, {a.parameters} unknowns, {a.observations} "
+        f"observations); RMS {a.rms_px:.3f} px = {a.rms_px / a.noise_floor_px(spec.noise_px):.3f} × the noise floor"
+    )
 
 
 if __name__ == "__main__":

@@ -11,8 +11,9 @@ def median_s(fn: Callable[[], object], *, runs: int, calls: int) -> float:
     return medians_s([fn], runs=runs, calls=calls)[0]
 
 
-def medians_s(fns: list[Callable[[], object]], *, runs: int, calls: int,
-              clock: Callable[[], float] = time.perf_counter) -> list[float]:
+def medians_s(
+    fns: list[Callable[[], object]], *, runs: int, calls: int, clock: Callable[[], float] = time.perf_counter
+) -> list[float]:
     """:func:`median_s` of each of ``fns``, taking turns in each run, so that each is measured under the same load of
     a shared machine; ``clock`` is the time measured (``time.thread_time``: this thread's CPU)."""
     times: list[list[float]] = [[] for _ in fns]

@@ -54,8 +54,14 @@ log = logging.getLogger(__name__)
 GVSP_BLOCK_ID_PERIOD = 65535
 """GigE Vision 1.x block ids run 1..65535 and skip 0 when they wrap."""
 
-PARTIAL = frozenset({Aravis.BufferStatus.MISSING_PACKETS, Aravis.BufferStatus.TIMEOUT,
-                     Aravis.BufferStatus.WRONG_PACKET_ID, Aravis.BufferStatus.SIZE_MISMATCH})
+PARTIAL = frozenset(
+    {
+        Aravis.BufferStatus.MISSING_PACKETS,
+        Aravis.BufferStatus.TIMEOUT,
+        Aravis.BufferStatus.WRONG_PACKET_ID,
+        Aravis.BufferStatus.SIZE_MISMATCH,
+    }
+)
 """Failed buffer statuses where part of a frame arrived, so that its frame id is valid."""
 
 
@@ -74,12 +80,22 @@ def _unpack_12_packed(b: np.ndarray) -> np.ndarray:
 def _unpack_10p(b: np.ndarray) -> np.ndarray:
     """Mono10p (PFNC): 4 px in 5 bytes, least significant bits first."""
     b = b.reshape(-1, 5).astype(np.uint16)
-    return np.stack([b[:, 0] | (b[:, 1] & 0x3) << 8, b[:, 1] >> 2 | (b[:, 2] & 0xF) << 6,
-                     b[:, 2] >> 4 | (b[:, 3] & 0x3F) << 4, b[:, 3] >> 6 | b[:, 4] << 2], axis=1)
+    return np.stack(
+        [
+            b[:, 0] | (b[:, 1] & 0x3) << 8,
+            b[:, 1] >> 2 | (b[:, 2] & 0xF) << 6,
+            b[:, 2] >> 4 | (b[:, 3] & 0x3F) << 4,
+            b[:, 3] >> 6 | b[:, 4] << 2,
+        ],
+        axis=1,
+    )
 
 
 PACKED: dict[str, tuple[int, int, Callable[[np.ndarray], np.ndarray]]] = {
-    "Mono10p": (4, 5, _unpack_10p), "Mono12p": (2, 3, _unpack_12p), "Mono12Packed": (2, 3, _unpack_12_packed)}
+    "Mono10p": (4, 5, _unpack_10p),
+    "Mono12p": (2, 3, _unpack_12p),
+    "Mono12Packed": (2, 3, _unpack_12_packed),
+}
 """Packed format → (pixels, bytes) of a group, unpacker."""
 UNPACKED = {"Mono8": np.dtype(np.uint8), **{f"Mono{n}": np.dtype("<u2") for n in (10, 12, 14, 16)}}
 
@@ -92,11 +108,11 @@ def decode_pixels(data: bytes, pixel_format: str, width: int, height: int, row_p
         dtype = UNPACKED[pixel_format]
         row = width * dtype.itemsize + row_padding
         rows = np.frombuffer(data.ljust(height * row, b"\0"), np.uint8, count=height * row).reshape(height, row)
-        return rows[:, :width * dtype.itemsize].view(dtype)
+        return rows[:, : width * dtype.itemsize].view(dtype)
     group_px, group_bytes, unpack = PACKED[pixel_format]
     size = -(-width * height // group_px) * group_bytes
     packed = np.frombuffer(data.ljust(size, b"\0"), np.uint8, count=size)
-    return unpack(packed).reshape(-1)[:width * height].reshape(height, width)
+    return unpack(packed).reshape(-1)[: width * height].reshape(height, width)
 
 
 def _roi(text: str) -> tuple[int, int, int, int]:
@@ -115,8 +131,15 @@ def _pixel_format(text: str) -> str:
     return text
 
 
-PARAMS = {"roi": _roi, "pixel_format": _pixel_format, "trigger_source": str, "buffers": positive_int,
-          "packet_size": positive_int, "socket_buffer_bytes": positive_int, "packet_socket": flag}
+PARAMS = {
+    "roi": _roi,
+    "pixel_format": _pixel_format,
+    "trigger_source": str,
+    "buffers": positive_int,
+    "packet_size": positive_int,
+    "socket_buffer_bytes": positive_int,
+    "packet_socket": flag,
+}
 
 
 def _is_loopback(device_id: str) -> bool:
@@ -188,8 +211,9 @@ class AravisCamera(Camera):
     def _configure_format(self, camera: Aravis.Camera) -> None:
         available = camera.dup_available_pixel_formats_as_strings()
         if self.pixel_format not in available:
-            raise ConfigError(f"{self.url}: pixel format {self.pixel_format} not offered "
-                              f"(the camera has {', '.join(available)})")
+            raise ConfigError(
+                f"{self.url}: pixel format {self.pixel_format} not offered (the camera has {', '.join(available)})"
+            )
         camera.set_acquisition_mode(Aravis.AcquisitionMode.CONTINUOUS)
         camera.set_pixel_format_from_string(self.pixel_format)
         if "roi" in self.params:
@@ -198,30 +222,40 @@ class AravisCamera(Camera):
         lines = [s for s in sources if s.startswith("Line")]
         self._trigger_source = self.params.get("trigger_source", lines[0] if lines else "")
         if self._trigger_source and self._trigger_source not in sources:
-            raise ConfigError(f"{self.url}: no trigger source {self._trigger_source!r} "
-                              f"(the camera has {', '.join(sources)})")
+            raise ConfigError(
+                f"{self.url}: no trigger source {self._trigger_source!r} (the camera has {', '.join(sources)})"
+            )
         modes = [TriggerMode.FREE_RUN]
         if self._trigger_source:
             modes.append(TriggerMode.EXTERNAL)
         if camera.is_software_trigger_supported():
             modes.append(TriggerMode.SOFTWARE)
         region = camera.get_region()
-        self._info = CameraInfo(self.device_id, self.url, (region.width, region.height), self.pixel_format,
-                                tuple(modes), vendor=camera.get_vendor_name() or "",
-                                model=camera.get_model_name() or "",
-                                serial=camera.get_device_serial_number() or "")
+        self._info = CameraInfo(
+            self.device_id,
+            self.url,
+            (region.width, region.height),
+            self.pixel_format,
+            tuple(modes),
+            vendor=camera.get_vendor_name() or "",
+            model=camera.get_model_name() or "",
+            serial=camera.get_device_serial_number() or "",
+        )
 
     def _set_region(self, camera: Aravis.Camera, x: int, y: int, width: int, height: int) -> None:
         sensor = camera.get_sensor_size()
         for name, value, start, bounds, step in (
-                ("width", width, 0, camera.get_width_bounds(), camera.get_width_increment()),
-                ("height", height, 0, camera.get_height_bounds(), camera.get_height_increment())):
+            ("width", width, 0, camera.get_width_bounds(), camera.get_width_increment()),
+            ("height", height, 0, camera.get_height_bounds(), camera.get_height_increment()),
+        ):
             if not bounds.min <= value <= bounds.max or (value - bounds.min) % max(step, 1):
-                raise ConfigError(f"{self.url}: roi {name} {value} px: expected {bounds.min}..{bounds.max} "
-                                  f"in steps of {step}")
+                raise ConfigError(
+                    f"{self.url}: roi {name} {value} px: expected {bounds.min}..{bounds.max} in steps of {step}"
+                )
         if x + width > sensor.width or y + height > sensor.height:
-            raise ConfigError(f"{self.url}: roi {x},{y},{width},{height} lies outside the "
-                              f"{sensor.width}x{sensor.height} px sensor")
+            raise ConfigError(
+                f"{self.url}: roi {x},{y},{width},{height} lies outside the {sensor.width}x{sensor.height} px sensor"
+            )
         camera.set_region(x, y, width, height)
 
     def _create_stream(self, camera: Aravis.Camera) -> Aravis.Stream:
@@ -232,15 +266,14 @@ class AravisCamera(Camera):
             if "packet_size" in self.params:
                 camera.gv_set_packet_size(self.params["packet_size"])
         elif camera.is_uv_device():
-            self._counter = FrameCounter(None)          # USB3 Vision block ids are 64-bit
+            self._counter = FrameCounter(None)  # USB3 Vision block ids are 64-bit
         stream = camera.create_stream(None, None)
         if stream is None:
             raise DeviceError(f"{self.url}: Aravis could not create a stream")
         payload = camera.get_payload()
         if gv:
             stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.FIXED)
-            stream.set_property("socket-buffer-size",
-                                self.params.get("socket_buffer_bytes", min(16 * payload, 2**28)))
+            stream.set_property("socket-buffer-size", self.params.get("socket_buffer_bytes", min(16 * payload, 2**28)))
         for _ in range(self.params.get("buffers", 16)):
             stream.push_buffer(Aravis.Buffer.new_allocate(payload))
         return stream
@@ -339,12 +372,13 @@ class AravisCamera(Camera):
         if frame_id is None:
             return None
         width, height = self.info.resolution
-        if not ok:                          # Aravis tells the geometry of complete buffers only: it is the region's
+        if not ok:  # Aravis tells the geometry of complete buffers only: it is the region's
             pixels = decode_pixels(buffer.get_data(), self.pixel_format, width, height)
         elif (buffer.get_image_width(), buffer.get_image_height()) == (width, height):
-            pixels = decode_pixels(buffer.get_data(), self.pixel_format, width, height,
-                                   buffer.get_image_padding().x_padding)
-        else:                               # the camera's region changed under us
+            pixels = decode_pixels(
+                buffer.get_data(), self.pixel_format, width, height, buffer.get_image_padding().x_padding
+            )
+        else:  # the camera's region changed under us
             self.buffer_errors["wrong-size"] += 1
             ok = False
             pixels = np.zeros((height, width), np.uint8 if self.pixel_format == "Mono8" else np.uint16)
@@ -353,8 +387,15 @@ class AravisCamera(Camera):
         now_ns = time.monotonic_ns()
         arrived_ns = buffer.get_system_timestamp()
         t_host_ns = min(now_ns, arrived_ns - (time.time_ns() - now_ns)) if arrived_ns else now_ns
-        return Frame(self.camera_id, frame_id, None, t_device_ns, t_host_ns,
-                     FrameStatus.OK if ok else FrameStatus.INCOMPLETE, pixels)
+        return Frame(
+            self.camera_id,
+            frame_id,
+            None,
+            t_device_ns,
+            t_host_ns,
+            FrameStatus.OK if ok else FrameStatus.INCOMPLETE,
+            pixels,
+        )
 
 
 def from_url(url: str) -> AravisCamera:
@@ -367,8 +408,12 @@ def discover() -> list[Found]:
     found = []
     for i in range(Aravis.get_n_devices()):
         device_id = Aravis.get_device_id(i)
-        found.append(Found(f"aravis://{quote(device_id, safe='')}",
-                           f"{Aravis.get_device_vendor(i)} {Aravis.get_device_model(i)}, serial "
-                           f"{Aravis.get_device_serial_nbr(i)}, {Aravis.get_device_protocol(i)} "
-                           f"{Aravis.get_device_address(i)}"))
+        found.append(
+            Found(
+                f"aravis://{quote(device_id, safe='')}",
+                f"{Aravis.get_device_vendor(i)} {Aravis.get_device_model(i)}, serial "
+                f"{Aravis.get_device_serial_nbr(i)}, {Aravis.get_device_protocol(i)} "
+                f"{Aravis.get_device_address(i)}",
+            )
+        )
     return found

@@ -17,6 +17,7 @@ log = logging.getLogger(__name__)
 @dataclasses.dataclass(frozen=True)
 class Found:
     """A device that a backend's ``discover()`` found."""
+
     url: str
     """The URL that opens it, e.g. ``aravis://Basler-21234567``."""
     description: str

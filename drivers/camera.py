@@ -82,15 +82,17 @@ class Frame:
     def __getattr__(self, name: str) -> object:
         # Called only for an attribute that is not there: the pixels, once release() has taken them.
         if name == "pixels":
-            raise FrameReleased(f"{self.camera_id}: frame {self.frame_id} was released, its pixels are gone "
-                                "(keep frame.copy() to read them after the release)")
+            raise FrameReleased(
+                f"{self.camera_id}: frame {self.frame_id} was released, its pixels are gone "
+                "(keep frame.copy() to read them after the release)"
+            )
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def release(self) -> None:
         """Give the pixels back to the camera, which may fill their buffer with another frame: reading
         :attr:`pixels` raises :class:`FrameReleased` from now on. Safe to call twice."""
         if "pixels" in self.__dict__:
-            object.__delattr__(self, "pixels")          # a frozen dataclass's own __delattr__ refuses
+            object.__delattr__(self, "pixels")  # a frozen dataclass's own __delattr__ refuses
             if self.on_release is not None:
                 self.on_release()
 
@@ -109,6 +111,7 @@ class Frame:
 class CameraInfo:
     """What the device says it is. ``device_id`` is its own name (``Fake_1``, ``video0``, an OAK's mxid and
     socket), which is not the id the configuration gives it (:attr:`Camera.camera_id`)."""
+
     device_id: str
     url: str
     resolution: tuple[int, int]
@@ -123,6 +126,7 @@ class CameraInfo:
 @dataclasses.dataclass
 class CameraStats:
     """Counters a camera keeps from ``open()`` on; read by the runtime's status reports."""
+
     frames: int = 0
     """Frames yielded, incomplete ones included."""
     dropped: int = 0
@@ -208,13 +212,27 @@ class Camera(abc.ABC):
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def configure(self, *, exposure_us: float | None = None, gain_db: float | None = None,
-                  rate_hz: float | None = None, trigger_mode: TriggerMode | None = None) -> CameraSettings:
+    def configure(
+        self,
+        *,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        rate_hz: float | None = None,
+        trigger_mode: TriggerMode | None = None,
+    ) -> CameraSettings:
         """Change some settings (the others keep their values); applied now if open, else at ``open()`` (where a
         value the device refuses raises, and the camera stays closed). A refused value leaves the settings as they
         were."""
-        changes = {k: v for k, v in (("exposure_us", exposure_us), ("gain_db", gain_db), ("rate_hz", rate_hz),
-                                     ("trigger_mode", trigger_mode)) if v is not None}
+        changes = {
+            k: v
+            for k, v in (
+                ("exposure_us", exposure_us),
+                ("gain_db", gain_db),
+                ("rate_hz", rate_hz),
+                ("trigger_mode", trigger_mode),
+            )
+            if v is not None
+        }
         new = dataclasses.replace(self.settings, **changes)
         if new.exposure_us <= 0 or new.rate_hz <= 0:
             raise ValueError(f"{self.url}: exposure_us and rate_hz must be positive, got {new}")

@@ -80,6 +80,7 @@ def exposure_control(settings: CameraSettings) -> dai.CameraControl:
 @dataclasses.dataclass
 class Sensor:
     """What a running pipeline gives the camera: the GRAY8 frames and the sensor's control input."""
+
     frames: dai.MessageQueue
     controls: dai.InputQueue
     stop: Callable[[], None]
@@ -110,9 +111,16 @@ class OakCamera(Camera):
 
     @property
     def info(self) -> CameraInfo:
-        return CameraInfo(f"{self.mxid}-{self.socket.name}", self.url, self.size, "Mono8",
-                          (TriggerMode.FREE_RUN, TriggerMode.EXTERNAL), vendor="Luxonis", model="OAK",
-                          serial=self.mxid)
+        return CameraInfo(
+            f"{self.mxid}-{self.socket.name}",
+            self.url,
+            self.size,
+            "Mono8",
+            (TriggerMode.FREE_RUN, TriggerMode.EXTERNAL),
+            vendor="Luxonis",
+            model="OAK",
+            serial=self.mxid,
+        )
 
     # --- lifecycle -----------------------------------------------------------------------------------------------
 
@@ -128,11 +136,13 @@ class OakCamera(Camera):
     def _apply(self, settings: CameraSettings) -> None:
         lo, hi = ISO_RANGE
         if not lo <= iso_for_gain(settings.gain_db) <= hi:
-            raise ValueError(f"{self.url}: gain_db {settings.gain_db:g} out of the sensor's range 0..24 "
-                             f"(ISO {lo}..{hi})")
+            raise ValueError(
+                f"{self.url}: gain_db {settings.gain_db:g} out of the sensor's range 0..24 (ISO {lo}..{hi})"
+            )
         if settings.exposure_us > 1e6 / settings.rate_hz:
-            raise ValueError(f"{self.url}: exposure_us {settings.exposure_us:g} is longer than a frame at "
-                             f"{settings.rate_hz:g} Hz")
+            raise ValueError(
+                f"{self.url}: exposure_us {settings.exposure_us:g} is longer than a frame at {settings.rate_hz:g} Hz"
+            )
         if settings.trigger_mode not in self.info.trigger_modes:
             raise ValueError(f"{self.url}: trigger mode {settings.trigger_mode.value} is not supported")
         try:
@@ -152,7 +162,7 @@ class OakCamera(Camera):
         while (sensor := self._sensor) is not None:
             try:
                 message = sensor.frames.get(datetime.timedelta(seconds=timeout_s))
-            except dai.MessageQueue.QueueException as e:      # the queue closed: the device went away
+            except dai.MessageQueue.QueueException as e:  # the queue closed: the device went away
                 if self._sensor is None:
                     return
                 self.stats.lost += 1
@@ -178,12 +188,18 @@ class OakCamera(Camera):
         complete = (img.getWidth(), img.getHeight()) == (width, height) and stride >= width
         data = img.getData()
         if complete and data.size >= height * stride:
-            pixels = data[:height * stride].reshape(height, stride)[:, :width].copy()
+            pixels = data[: height * stride].reshape(height, stride)[:, :width].copy()
         else:
             complete, pixels = False, np.zeros((height, width), np.uint8)
-        return Frame(self.camera_id, frame_id, None,
-                     timedelta_ns(img.getTimestampDevice(dai.CameraExposureOffset.MIDDLE)), time.monotonic_ns(),
-                     FrameStatus.OK if complete else FrameStatus.INCOMPLETE, pixels)
+        return Frame(
+            self.camera_id,
+            frame_id,
+            None,
+            timedelta_ns(img.getTimestampDevice(dai.CameraExposureOffset.MIDDLE)),
+            time.monotonic_ns(),
+            FrameStatus.OK if complete else FrameStatus.INCOMPLETE,
+            pixels,
+        )
 
 
 def device_sensor(camera: OakCamera, settings: CameraSettings) -> Sensor:
@@ -191,8 +207,9 @@ def device_sensor(camera: OakCamera, settings: CameraSettings) -> Sensor:
     exposure, FSIN sync for :attr:`TriggerMode.EXTERNAL`, a GRAY8 output of ``camera.size``."""
     found, info = dai.Device.getDeviceById(camera.mxid)
     if not found:
-        raise DeviceError(f"{camera.url}: no OAK device {camera.mxid} (DEPTHAI_SEARCH_TIMEOUT sets how long "
-                          f"depthai looks, in ms)")
+        raise DeviceError(
+            f"{camera.url}: no OAK device {camera.mxid} (DEPTHAI_SEARCH_TIMEOUT sets how long depthai looks, in ms)"
+        )
     device = dai.Device(info)
     try:
         pipeline = dai.Pipeline(device)
@@ -226,6 +243,11 @@ def from_url(url: str) -> OakCamera:
 
 def discover() -> list[Found]:
     """The OAK devices depthai finds (within ``DEPTHAI_SEARCH_TIMEOUT`` ms), booted or not."""
-    return [Found(f"oak://{info.deviceId}", f"{info.platform.name} over {info.protocol.name}, {info.state.name}"
-                  + (f" ({info.name})" if info.name else ""))
-            for info in dai.Device.getAllAvailableDevices()]
+    return [
+        Found(
+            f"oak://{info.deviceId}",
+            f"{info.platform.name} over {info.protocol.name}, {info.state.name}"
+            + (f" ({info.name})" if info.name else ""),
+        )
+        for info in dai.Device.getAllAvailableDevices()
+    ]

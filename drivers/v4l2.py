@@ -39,8 +39,13 @@ from .camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, Trig
 log = logging.getLogger(__name__)
 
 CAPTURE = v4l2.BufferType.VIDEO_CAPTURE
-MONO_FORMATS = {"GREY": np.dtype(np.uint8), "YUYV": np.dtype(np.uint8), "Y16": np.dtype("<u2"),
-                "Y12": np.dtype("<u2"), "Y10": np.dtype("<u2")}
+MONO_FORMATS = {
+    "GREY": np.dtype(np.uint8),
+    "YUYV": np.dtype(np.uint8),
+    "Y16": np.dtype("<u2"),
+    "Y12": np.dtype("<u2"),
+    "Y10": np.dtype("<u2"),
+}
 """Pixel formats this backend reduces to mono, in order of preference → the pixels' dtype."""
 EXPOSURE_UNIT_US = 100
 """``exposure_time_absolute`` counts 100 µs steps."""
@@ -62,12 +67,13 @@ PARAMS = {"size": size_px, "pixel_format": _pixel_format, "buffers": positive_in
 def mono(data: bytes, pixel_format: str, width: int, height: int, bytes_per_line: int) -> np.ndarray:
     """The ``(height, width)`` mono image in a V4L2 buffer of ``pixel_format``: a read-only view of ``data``
     (zero-padded when the buffer is short). YUYV keeps its luma, the even bytes."""
-    rows = np.frombuffer(data.ljust(height * bytes_per_line, b"\0"), np.uint8,
-                         count=height * bytes_per_line).reshape(height, bytes_per_line)
+    rows = np.frombuffer(data.ljust(height * bytes_per_line, b"\0"), np.uint8, count=height * bytes_per_line).reshape(
+        height, bytes_per_line
+    )
     if pixel_format == "YUYV":
-        return rows[:, :2 * width:2]
+        return rows[:, : 2 * width : 2]
     dtype = MONO_FORMATS[pixel_format]
-    return rows[:, :width * dtype.itemsize].view(dtype)
+    return rows[:, : width * dtype.itemsize].view(dtype)
 
 
 class V4L2Camera(Camera):
@@ -119,19 +125,30 @@ class V4L2Camera(Camera):
         offered = [f.pixel_format.name for f in device.info.formats if f.type == CAPTURE]
         wanted = self.params.get("pixel_format") or next((f for f in MONO_FORMATS if f in offered), None)
         if wanted not in offered:
-            raise ConfigError(f"{self.url}: no {wanted or 'mono or YUYV'} format (the device offers "
-                              f"{', '.join(offered) or 'none'})")
+            raise ConfigError(
+                f"{self.url}: no {wanted or 'mono or YUYV'} format (the device offers {', '.join(offered) or 'none'})"
+            )
         current = device.get_format(CAPTURE)
         width, height = self.params.get("size", (current.width, current.height))
         device.set_format(CAPTURE, width, height, v4l2.PixelFormat[wanted])
         fmt = device.get_format(CAPTURE)
         if (fmt.width, fmt.height, fmt.pixel_format.name) != (width, height, wanted):
-            raise ConfigError(f"{self.url}: asked for {width}x{height} {wanted}, the device gives "
-                              f"{fmt.width}x{fmt.height} {fmt.pixel_format.name}")
+            raise ConfigError(
+                f"{self.url}: asked for {width}x{height} {wanted}, the device gives "
+                f"{fmt.width}x{fmt.height} {fmt.pixel_format.name}"
+            )
         self._format = fmt
         info = device.info
-        self._info = CameraInfo(Path(self.path).name, self.url, (fmt.width, fmt.height), wanted,
-                                (TriggerMode.FREE_RUN,), vendor=info.driver, model=info.card, serial=info.bus_info)
+        self._info = CameraInfo(
+            Path(self.path).name,
+            self.url,
+            (fmt.width, fmt.height),
+            wanted,
+            (TriggerMode.FREE_RUN,),
+            vendor=info.driver,
+            model=info.card,
+            serial=info.bus_info,
+        )
 
     def _close(self) -> None:
         device, capture, self._device, self._capture = self._device, self._capture, None, None
@@ -166,12 +183,15 @@ class V4L2Camera(Camera):
         try:
             auto, absolute = controls[v4l2.ControlID.EXPOSURE_AUTO], controls[v4l2.ControlID.EXPOSURE_ABSOLUTE]
         except KeyError:
-            raise DeviceError(f"{self.url}: the device has no manual exposure (auto_exposure and "
-                              f"exposure_time_absolute)") from None
+            raise DeviceError(
+                f"{self.url}: the device has no manual exposure (auto_exposure and exposure_time_absolute)"
+            ) from None
         steps = round(exposure_us / EXPOSURE_UNIT_US)
         if not absolute.minimum <= steps <= absolute.maximum:
-            raise ValueError(f"{self.url}: exposure_us {exposure_us:g} out of the device's range "
-                             f"{absolute.minimum * EXPOSURE_UNIT_US}..{absolute.maximum * EXPOSURE_UNIT_US}")
+            raise ValueError(
+                f"{self.url}: exposure_us {exposure_us:g} out of the device's range "
+                f"{absolute.minimum * EXPOSURE_UNIT_US}..{absolute.maximum * EXPOSURE_UNIT_US}"
+            )
         auto.value = MANUAL_EXPOSURE
         absolute.value = steps
 
@@ -201,7 +221,7 @@ class V4L2Camera(Camera):
                     raw = source.raw_read()
                     break
             except BlockingIOError:
-                pass                              # woken, but the buffer was not done yet
+                pass  # woken, but the buffer was not done yet
             except OSError as e:
                 if e.errno not in GONE:
                     raise DeviceError(f"{self.url}: reading a frame failed: {e.strerror}") from e
@@ -219,9 +239,16 @@ class V4L2Camera(Camera):
             return None
         fmt, (width, height) = self._format, self.info.resolution
         complete = buff.bytesused >= height * fmt.bytes_per_line and not buff.flags & v4l2.BufferFlag.ERROR
-        pixels = mono(bytes(data), self.info.pixel_format, width, height, fmt.bytes_per_line)   # bytes: a copy
-        return Frame(self.camera_id, frame_id, None, self._mid_exposure_ns(buff), time.monotonic_ns(),
-                     FrameStatus.OK if complete else FrameStatus.INCOMPLETE, pixels)
+        pixels = mono(bytes(data), self.info.pixel_format, width, height, fmt.bytes_per_line)  # bytes: a copy
+        return Frame(
+            self.camera_id,
+            frame_id,
+            None,
+            self._mid_exposure_ns(buff),
+            time.monotonic_ns(),
+            FrameStatus.OK if complete else FrameStatus.INCOMPLETE,
+            pixels,
+        )
 
     def _mid_exposure_ns(self, buff: v4l2.raw.v4l2_buffer) -> int:
         stamp_ns = buff.timestamp.secs * 1_000_000_000 + buff.timestamp.usecs * 1000
@@ -246,10 +273,10 @@ def discover(root: str = "/dev") -> list[Found]:
             with v4l2.Device(path) as device:
                 info = device.info
                 if v4l2.Capability.VIDEO_CAPTURE not in info.device_capabilities:
-                    continue                                 # an output or metadata node
+                    continue  # an output or metadata node
                 offered = [f.pixel_format.name for f in info.formats if f.type == CAPTURE]
         except OSError as e:
-            if e.errno != errno.ENOTTY:                      # ENOTTY: not a V4L2 device at all
+            if e.errno != errno.ENOTTY:  # ENOTTY: not a V4L2 device at all
                 found.append(Found(f"v4l2://{path}", f"cannot be opened: {e.strerror}"))
             continue
         usable = [f for f in MONO_FORMATS if f in offered]

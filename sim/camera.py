@@ -13,9 +13,10 @@ A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timi
 exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
 With render workers, a triggered camera in step with its pulses asks for the frames of the next ones as soon as it
 has handed one on (:data:`RENDER_AHEAD`: the pulses come at the board's period, and the subject's motion is known
-ahead), so that each is rendered by the time its pulse comes. A pulse that is not the one foreseen (the first of a run, another rate, a frame pushed out) throws that
-render away: its noise draws go with it, so the frames after differ from those of a camera that did not look ahead.
-A frame rendered after its delivery time is counted late (``stats.late``) and delivered at once.
+ahead), so that each is rendered by the time its pulse comes. A pulse that is not the one foreseen (the first of a run,
+another rate, a frame pushed out) throws that render away: its noise draws go with it, so the frames after differ from
+those of a camera that did not look ahead. A frame rendered after its delivery time is counted late (``stats.late``) and
+delivered at once.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ _NO_FAULT = [1.0] * 4
 
 class Exposure(NamedTuple):
     """What the simulator knows of one frame: its session time and the pulse that fired it (None in free run)."""
+
     t_s: float
     pulse: int | None
 
@@ -91,8 +93,9 @@ class SimCamera(Camera):
         self.clock_drift = float(clock.uniform(-1, 1) * world.spec.clock_drift_ppm * 1e-6)
         self._faults = world.faults(model.id)
         f = self._faults
-        self._fault_rng = np.random.default_rng(seed + [2]) if f.drop or f.incomplete or f.late or f.miss_trigger \
-            else None
+        self._fault_rng = (
+            np.random.default_rng(seed + [2]) if f.drop or f.incomplete or f.late or f.miss_trigger else None
+        )
         """The random numbers of the faults (None: the camera has no random fault, so they would change nothing)."""
         self._fault_numbers: list[list[float]] = []
         self._lending = _lending(world, index)
@@ -116,9 +119,16 @@ class SimCamera(Camera):
 
     @property
     def info(self) -> CameraInfo:
-        return CameraInfo(self.model.id, self.url, self.model.resolution, "Mono8",
-                          (TriggerMode.FREE_RUN, TriggerMode.EXTERNAL, TriggerMode.SOFTWARE),
-                          vendor="mocapd", model="simulated camera", serial=self.model.id)
+        return CameraInfo(
+            self.model.id,
+            self.url,
+            self.model.resolution,
+            "Mono8",
+            (TriggerMode.FREE_RUN, TriggerMode.EXTERNAL, TriggerMode.SOFTWARE),
+            vendor="mocapd",
+            model="simulated camera",
+            serial=self.model.id,
+        )
 
     # --- lifecycle -----------------------------------------------------------------------------------------------
 
@@ -212,15 +222,15 @@ class SimCamera(Camera):
                     self.close()
                     raise DeviceLost(f"{self.url}: camera vanished at {shot.mid_s:.3f} s")
                 if shot.develop is None:
-                    continue                       # exposed but lost: the counter shows the gap
+                    continue  # exposed but lost: the counter shows the gap
                 pixels, give_back = self._lend(shot.develop(), shot.incomplete)
                 if shot.due_ns is not None and self.world.painted_ns(self.index) > shot.due_ns:
                     self.stats.late += 1
                 handed = False
-                try:                                # lent first: the next exposure is rendered into another buffer
+                try:  # lent first: the next exposure is rendered into another buffer
                     if self._pulses is not None and self._pulses.waiting():
                         ahead = self._shoot(timeout_s)
-                    else:                           # behind, the frames foreseen would be pushed out unseen
+                    else:  # behind, the frames foreseen would be pushed out unseen
                         self._foresee()
                     due_ns = shot.due_ns
                     if shot.late:
@@ -234,8 +244,9 @@ class SimCamera(Camera):
                 status = FrameStatus.INCOMPLETE if shot.incomplete else FrameStatus.OK
                 t_device_ns = self.clock_offset_ns + int(round(shot.mid_s * (1 + self.clock_drift) * 1e9))
                 trigger = shot.pulse if self.world.spec.knows_trigger_index else None
-                yield Frame(self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels,
-                            give_back)
+                yield Frame(
+                    self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels, give_back
+                )
         finally:
             if ahead is not None and ahead.develop is not None:
                 _drop(ahead.develop)
@@ -246,8 +257,8 @@ class SimCamera(Camera):
         its own, a copy or a new array). A buffer is lent while another stays free for the next frame."""
         lending = self._lending
         if incomplete:
-            pixels = pixels.copy()                  # not in the pool's buffer, whose background must stay whole
-            pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)):] = 0
+            pixels = pixels.copy()  # not in the pool's buffer, whose background must stay whole
+            pixels[int(len(pixels) * (1 - INCOMPLETE_FRACTION)) :] = 0
             return pixels, None
         if lending is None:
             return pixels, None
@@ -256,8 +267,12 @@ class SimCamera(Camera):
             lending.held.add(lending.latest)
             return pixels, functools.partial(lending.held.discard, lending.latest)
         if not self._dry:
-            log.warning("%s: its frames hold %d of its %d buffers: the next ones come as copies until frames are "
-                        "released", self.url, len(lending.held), lending.size)
+            log.warning(
+                "%s: its frames hold %d of its %d buffers: the next ones come as copies until frames are released",
+                self.url,
+                len(lending.held),
+                lending.size,
+            )
         self._dry = True
         self.stats.dry_copies += 1
         return pixels.copy(), None
@@ -276,13 +291,19 @@ class SimCamera(Camera):
             self._frame_id += 1
             self.exposures.add(self._frame_id, mid_s, pulse)
             exposure_us = self.settings.exposure_us
-            due_ns = None if t_host_ns is None else t_host_ns + round(exposure_us * 500) + \
-                self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
+            due_ns = (
+                None
+                if t_host_ns is None
+                else t_host_ns
+                + round(exposure_us * 500)
+                + self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
+            )
             if drop < f.drop or not kept:
                 self._render(mid_s, wanted=False)
                 return _Shot(mid_s, pulse, self._frame_id, due_ns)
-            return _Shot(mid_s, pulse, self._frame_id, due_ns, self._render(mid_s), incomplete < f.incomplete,
-                         late < f.late)
+            return _Shot(
+                mid_s, pulse, self._frame_id, due_ns, self._render(mid_s), incomplete < f.incomplete, late < f.late
+            )
 
     def _render(self, mid_s: float, *, wanted: bool = True) -> Callable[[], np.ndarray] | None:
         """What gives the frame exposed at ``mid_s`` (session time): the first render asked for ahead, if it was of
@@ -321,8 +342,14 @@ class SimCamera(Camera):
             if drop < self._faults.drop or miss < self._faults.miss_trigger:
                 return
             mid_s = (self._last_pulse.t_board_us + (j + 1) * self._period_us) / 1e6 + exposure_us / 2e6
-            self._foreseen.append(_Render(mid_s, exposure_us, gain_db, self.world.expose(
-                self.index, mid_s, exposure_us=exposure_us, gain_db=gain_db)))
+            self._foreseen.append(
+                _Render(
+                    mid_s,
+                    exposure_us,
+                    gain_db,
+                    self.world.expose(self.index, mid_s, exposure_us=exposure_us, gain_db=gain_db),
+                )
+            )
 
 
 def _drop(develop: Callable[[], np.ndarray]) -> None:
@@ -338,6 +365,7 @@ class _Shot:
     """One exposure of a camera: at ``mid_s`` (session time), fired by ``pulse``, counted as ``frame_id``, due at
     the host at ``due_ns`` (None: when the consumer asks); ``develop`` gives its frame (None: exposed but lost),
     which is ``incomplete`` or ``late`` by the faults; or the camera ``vanished`` before it."""
+
     mid_s: float
     pulse: int | None
     frame_id: int
@@ -352,6 +380,7 @@ class _Shot:
 class _Render:
     """A frame asked of the renderer: of the instant ``mid_s`` (session time) at these settings; ``develop`` gives
     it."""
+
     mid_s: float
     exposure_us: float
     gain_db: float
@@ -379,5 +408,6 @@ def from_url(url: str) -> SimCamera:
     try:
         return world.camera(name)
     except ValueError:
-        raise DeviceError(f"{url}: no camera {name!r} in the simulated rig "
-                          f"({', '.join(c.id for c in world.cameras)})") from None
+        raise DeviceError(
+            f"{url}: no camera {name!r} in the simulated rig ({', '.join(c.id for c in world.cameras)})"
+        ) from None

@@ -68,7 +68,7 @@ class Tap:
     def get(self, *, timeout: float) -> tuple[Pulse, bool]:
         """The next pulse, and whether its frame was kept; queue.Empty when none comes within ``timeout`` s."""
         with self._ready:
-            if not self._pending and not self._ready.wait(timeout):   # only put() notifies, once it has put
+            if not self._pending and not self._ready.wait(timeout):  # only put() notifies, once it has put
                 raise queue.Empty
             pulse, kept = self._pending.popleft()
             self._kept -= kept

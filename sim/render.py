@@ -81,8 +81,17 @@ class SpotRenderer:
     lens blur. Deterministic given ``seed``, which picks the windows of the noise buffers (shared by all renderers,
     so that many cameras stay in the processor's cache)."""
 
-    def __init__(self, resolution: tuple[int, int], *, dark_dn: float = 6.0, read_noise_dn: float = 1.5,
-                 shot_noise: float = 0.3, psf_sigma_px: float = 0.7, seed: int = 0, pad_rows: int = 256):
+    def __init__(
+        self,
+        resolution: tuple[int, int],
+        *,
+        dark_dn: float = 6.0,
+        read_noise_dn: float = 1.5,
+        shot_noise: float = 0.3,
+        psf_sigma_px: float = 0.7,
+        seed: int = 0,
+        pad_rows: int = 256,
+    ):
         w, h = resolution
         self.resolution = (w, h)
         self.psf_sigma_px = psf_sigma_px
@@ -96,8 +105,9 @@ class SpotRenderer:
         self.seed = seed
         self._rng = np.random.default_rng(seed)
 
-    def render(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
-               *, noise: bool = True) -> np.ndarray:
+    def render(
+        self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, *, noise: bool = True
+    ) -> np.ndarray:
         """A new ``(h, w)`` uint8 frame with a spot per row of ``centres_px`` ``(N, 2)`` (u, v) px, of
         ``diameters_px`` ``(N,)`` and peak brightness ``peaks_dn`` ``(N,)`` DN. Spots off the image, or with NaN
         centres, are skipped; spots cut by the edge are drawn in part. ``noise=False`` gives a black background
@@ -116,18 +126,26 @@ class SpotRenderer:
 
     def background(self, offset: int) -> np.ndarray:
         """The read-only ``(h, w)`` noise background whose rows start ``offset`` (< ``pad_rows``) down the buffer."""
-        return self._background[offset:offset + self.resolution[1]]
+        return self._background[offset : offset + self.resolution[1]]
 
-    def paint(self, frame: np.ndarray, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
-              *, noise: bool = True) -> Boxes:
+    def paint(
+        self,
+        frame: np.ndarray,
+        centres_px: np.ndarray,
+        diameters_px: np.ndarray,
+        peaks_dn: np.ndarray,
+        *,
+        noise: bool = True,
+    ) -> Boxes:
         """Add the spots (as :meth:`render` describes them) to ``frame`` ``(h, w)`` uint8 in place, saturating
         at 255; returns the boxes painted (:meth:`spots`, then :func:`paint`)."""
         spots = self.spots(centres_px, diameters_px, peaks_dn, noise=noise)
         paint([Job(rows(frame), spots)])
         return spots.boxes
 
-    def spots(self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
-              *, noise: bool = True) -> Spots:
+    def spots(
+        self, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, *, noise: bool = True
+    ) -> Spots:
         """The spots of one frame (as :meth:`render` describes them), ready for :func:`paint` (:meth:`layout`,
         then :meth:`spots_in`)."""
         c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
@@ -145,7 +163,7 @@ class SpotRenderer:
         it still holds its spot's part in the frame)."""
         c, d = centres_px, diameters_px
         reach = d / 2 + MARGIN_PX * self.psf_sigma_px
-        keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)   # NaN: False
+        keep = (np.abs(c - self._middle) < self._half + reach[:, None]).all(axis=1) & (d > 0)  # NaN: False
         if len(counts) == 1:
             starts = [0, int(np.count_nonzero(keep))]
         else:
@@ -159,11 +177,11 @@ class SpotRenderer:
         full = [f for f in range(len(counts)) if starts[f + 1] > starts[f]]
         if not full:
             return Layout(keep, c, d, starts, boxes)
-        if len(full) == 1:                          # one frame's spots: one size, one room for all
+        if len(full) == 1:  # one frame's spots: one size, one room for all
             sizes = [math.ceil(2 * reach.max()) + 1]
             shapes = [(min(sizes[0], h), min(sizes[0], w))]
             half, room = (sizes[0] - 1) / 2, (w - shapes[0][1], h - shapes[0][0])
-        else:                                       # each spot's frame's
+        else:  # each spot's frame's
             sizes = [math.ceil(2 * m) + 1 for m in np.maximum.reduceat(reach, [starts[f] for f in full]).tolist()]
             shapes = [(min(size, h), min(size, w)) for size in sizes]
             lengths = [starts[f + 1] - starts[f] for f in full]
@@ -171,11 +189,18 @@ class SpotRenderer:
             room = np.repeat([(w - box_w, h - box_h) for box_h, box_w in shapes], lengths, axis=0)
         corners = np.minimum(np.maximum(np.ceil(c - half).astype(np.int64), 0), room)
         for f, shape in zip(full, shapes):
-            boxes[f] = Boxes(corners[starts[f]:starts[f + 1]], shape)
+            boxes[f] = Boxes(corners[starts[f] : starts[f + 1]], shape)
         return Layout(keep, c, d, starts, boxes)
 
-    def spots_in(self, boxes: Boxes, centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray,
-                 *, noise: bool = True) -> Spots:
+    def spots_in(
+        self,
+        boxes: Boxes,
+        centres_px: np.ndarray,
+        diameters_px: np.ndarray,
+        peaks_dn: np.ndarray,
+        *,
+        noise: bool = True,
+    ) -> Spots:
         """The spots of one frame, one per box of ``boxes`` (of :meth:`layout`), of ``centres_px`` ``(N, 2)``,
         ``diameters_px`` and ``peaks_dn`` ``(N,)``, ready for :func:`paint`. With noise, the shot noise's random
         numbers are drawn here: one draw of this renderer's generator per frame with spots."""
@@ -191,7 +216,7 @@ class SpotRenderer:
         if size > len(self._shot_noise):
             return self.shot_noise * self._rng.standard_normal(size, dtype=np.float32)
         start = int(self._rng.random() * (len(self._shot_noise) - size))
-        return self._shot_noise[start:start + size]
+        return self._shot_noise[start : start + size]
 
 
 class Layout(NamedTuple):
@@ -305,18 +330,25 @@ def _row_of_each(boxes: Sequence[Boxes], rows: Sequence[int]) -> np.ndarray | in
     return np.repeat(rows, [len(b.corners) for b in boxes])
 
 
-def _spots(centres_px: np.ndarray, diameters_px: np.ndarray, peaks_dn: np.ndarray, corners: np.ndarray,
-           size: tuple[int, int], scale: float, shot: np.ndarray | None) -> np.ndarray:
+def _spots(
+    centres_px: np.ndarray,
+    diameters_px: np.ndarray,
+    peaks_dn: np.ndarray,
+    corners: np.ndarray,
+    size: tuple[int, int],
+    scale: float,
+    shot: np.ndarray | None,
+) -> np.ndarray:
     """``(N, h, w)`` float32 DN ≥ 0: the spots of ``centres_px`` ``(N, 2)`` (u, v) px, ``diameters_px`` and
     ``peaks_dn`` ``(N,)`` sampled at the pixel centres of their boxes of ``size`` at ``corners`` ``(N, 2)``, with
     the edge profile's table at ``scale`` steps per px, and the shot noise ``shot`` ``(N·h·w,)`` (as
     :class:`Spots` has them) unless None."""
     box_h, box_w = size
     steps = _steps(max(box_h, box_w), scale)
-    offsets = ((corners - centres_px) * scale).astype(np.float32)[:, :, None] + steps   # (N, 2, max(h, w))
-    np.square(offsets, out=offsets)                 # (u, v)² of the boxes' pixels from their spots' centres, steps²
+    offsets = ((corners - centres_px) * scale).astype(np.float32)[:, :, None] + steps  # (N, 2, max(h, w))
+    np.square(offsets, out=offsets)  # (u, v)² of the boxes' pixels from their spots' centres, steps²
     arg = offsets[:, 1, :box_h, None] + offsets[:, 0, None, :box_w]
-    np.sqrt(arg, out=arg)                           # ρ in steps: rows v, columns u
+    np.sqrt(arg, out=arg)  # ρ in steps: rows v, columns u
     arg += (_TABLE_REACH * _TABLE_STEPS - scale / 2 * diameters_px).astype(np.float32)[:, None, None]
     spots = _EDGE.take(arg.astype(np.intp), mode="clip")
     spots *= peaks_dn.astype(np.float32)[:, None, None]
@@ -375,7 +407,7 @@ class FramePool:
         """The next buffer, with these spots (as :meth:`SpotRenderer.render`, with noise)."""
         frame, job = self.take(self.renderer.spots(centres_px, diameters_px, peaks_dn))
         paint([job])
-        return frame.view()                         # the consumer's Frame makes its view read-only, not the buffer
+        return frame.view()  # the consumer's Frame makes its view read-only, not the buffer
 
     def take(self, spots: Spots) -> tuple[np.ndarray, Job]:
         """The next frame's buffer (it becomes ``lending.latest``), and the job that paints ``spots`` into it once
@@ -386,7 +418,7 @@ class FramePool:
         self._painted[i] = self._rendered
         self._rendered += 1
         restore = (self._background_rows[turn], self._boxes[i])
-        if self._windows[i] != turn:                # off its turn: the background of this frame's, whole
+        if self._windows[i] != turn:  # off its turn: the background of this frame's, whole
             self._frames[i][:] = self._backgrounds[turn]
             self._windows[i], restore = turn, None
         self._boxes[i] = spots.boxes

@@ -59,14 +59,15 @@ class RenderWorkers:
     own link to its worker, so a worker that gets its turn on a core renders every camera waiting on it in one batch,
     and no camera waits for another's reply. :meth:`expose` is for one thread per camera; :meth:`close` stops the
     workers and frees the shared memory. The workers run under ``SCHED_IDLE`` with ``idle``, at nice 10
-    otherwise (:func:`mocapd.daemon.core.realtime.background`), whatever the scheduling of the thread that starts them."""
+    otherwise (:func:`mocapd.daemon.core.realtime.background`), whatever the scheduling of the thread that starts
+    them."""
 
     def __init__(self, spec, cameras: int, *, idle: bool = False):
         w, h = spec.rig.resolution
         n = spec.render_processes
         shape = (spec.frame_buffers, h, w)
         self._files = [os.memfd_create(f"mocapd-sim-render-worker-{k}") for k in range(n)]
-        for k, fd in enumerate(self._files):        # the pools of worker k's cameras, in one block
+        for k, fd in enumerate(self._files):  # the pools of worker k's cameras, in one block
             os.ftruncate(fd, max(len(range(k, cameras, n)), 1) * int(np.prod(shape)))
         blocks = [np.frombuffer(mmap.mmap(fd, 0), np.uint8).reshape(-1, *shape) for fd in self._files]
         self._buffers = [blocks[i % n][i // n] for i in range(cameras)]
@@ -106,7 +107,7 @@ class RenderWorkers:
         read-only view of its buffer in shared memory (the interpreter lock is free while the worker renders). Each
         camera's frames come in the order asked. DeviceError when its worker has gone."""
         try:
-            held = sum(1 << i for i in tuple(self.lending[camera].held))   # tuple(): in one step, whatever is released
+            held = sum(1 << i for i in tuple(self.lending[camera].held))  # tuple(): in one step, whatever is released
             self._links[camera].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
         except OSError as e:
             raise DeviceError(f"sim: render worker {camera % len(self._control)} has gone ({e})") from e
@@ -124,7 +125,7 @@ class RenderWorkers:
             raise DeviceError(f"sim: render worker {k} has gone (its end of the link closed)")
         index, painted_ns = REPLY.unpack_from(reply)
         if index < 0:
-            raise DeviceError(f"sim: render worker {k}: {reply[REPLY.size:size].decode(errors='replace')}")
+            raise DeviceError(f"sim: render worker {k}: {reply[REPLY.size : size].decode(errors='replace')}")
         self.lending[camera].latest, self.painted_ns[camera] = index, painted_ns
         frame = self._buffers[camera][index].view()
         frame.flags.writeable = False
@@ -137,7 +138,7 @@ class RenderWorkers:
         for process, control in zip(self._processes, self._control):
             worker.stop(process, control)
         self._control, self._links, self._processes = [], [], []
-        self._buffers = []                          # the mappings go with the last frame a consumer holds
+        self._buffers = []  # the mappings go with the last frame a consumer holds
         for fd in self._files:
             os.close(fd)
         self._files = []
@@ -154,18 +155,18 @@ def _serve(control: Connection) -> None:
     from .world import RenderRequest, SimWorld
 
     spec, memory, cameras, idle = control.recv()
-    (realtime.idle if idle else realtime.background)()     # the cameras' electronics, not the daemon's frame path
+    (realtime.idle if idle else realtime.background)()  # the cameras' electronics, not the daemon's frame path
 
     def make() -> tuple[SimWorld, dict[socket.socket, int]]:
         w, h = spec.rig.resolution
         block = np.frombuffer(mmap.mmap(memory, 0), np.uint8).reshape(-1, spec.frame_buffers, h, w)
-        buffers = {i: block[place] for i, (place, _) in cameras.items()}   # one block: painted together
+        buffers = {i: block[place] for i, (place, _) in cameras.items()}  # one block: painted together
         return SimWorld(spec, buffers=buffers), {socket.socket(fileno=fd): i for i, (_, fd) in cameras.items()}
 
     world, links = worker.set_up(control, make) or (None, {})
-    message = bytearray(REQUEST.size + 1)           # a longer message shows as one, and is answered as wrong
+    message = bytearray(REQUEST.size + 1)  # a longer message shows as one, and is answered as wrong
 
-    def drop(link: socket.socket) -> None:          # the camera's end has closed
+    def drop(link: socket.socket) -> None:  # the camera's end has closed
         selector.unregister(link)
         del links[link]
         link.close()
@@ -209,8 +210,8 @@ def _serve(control: Connection) -> None:
                 continue
             for t_s in {r.t_s for r in batch.values() if isinstance(r, RenderRequest)}:
                 try:
-                    world.prepare(t_s)              # cached for render_many; meanwhile more requests come
-                except Exception:                   # answered by render_many, which meets it again
+                    world.prepare(t_s)  # cached for render_many; meanwhile more requests come
+                except Exception:  # answered by render_many, which meets it again
                     pass
             if not receive(selector.select(0), batch):
                 return
@@ -228,7 +229,7 @@ def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[
     valid = [r for r in requests if not isinstance(r, Exception)]
     try:
         frames = iter(world.render_many(valid))
-    except Exception as e:                          # painting them together failed: none is rendered
+    except Exception as e:  # painting them together failed: none is rendered
         frames = iter([e] * len(valid))
     painted_ns = time.monotonic_ns()
     replies = []

@@ -2,8 +2,8 @@
 
 A rig is described in TOML (``docs/simulator.md``) and built into calibrated cameras
 (:class:`mocapd.daemon.rig.cameras.Camera`: K, world → camera R, t in mm, OpenCV distortion), exactly what a
-calibration of a real rig gives. The default is 8 cameras of 1280×1024 px around a 4 m × 3 m × 2 m volume, Z up, at two heights, with
-1200 px focal length (a 6 mm lens on 5 µm pixels: about 56° across).
+calibration of a real rig gives. The default is 8 cameras of 1280×1024 px around a 4 m × 3 m × 2 m volume, Z up, at two
+heights, with 1200 px focal length (a 6 mm lens on 5 µm pixels: about 56° across).
 
 Rig TOML::
 
@@ -56,9 +56,17 @@ class RigSpec:
 def build(spec: RigSpec) -> list[Camera]:
     """The cameras of ``spec``: its explicit ``[[camera]]`` list, or a ring of ``spec.cameras``. Each looks at its
     target level (its image rows horizontal), with the principal point at the image centre."""
-    return [look_at(p.id, spec.resolution, np.array(p.position_mm), np.array(p.look_at_mm),
-                    f_px=p.focal_px or spec.focal_px, dist=np.array(spec.distortion))
-            for p in (spec.camera or ring(spec))]
+    return [
+        look_at(
+            p.id,
+            spec.resolution,
+            np.array(p.position_mm),
+            np.array(p.look_at_mm),
+            f_px=p.focal_px or spec.focal_px,
+            dist=np.array(spec.distortion),
+        )
+        for p in (spec.camera or ring(spec))
+    ]
 
 
 def ring(spec: RigSpec) -> tuple[CameraPlacement, ...]:
@@ -82,5 +90,8 @@ def load_rig(path: str | Path | None = None) -> list[Camera]:
 def calibration(cameras: list[Camera], *, notes: str = "") -> Calibration:
     """The calibration of a simulated rig, as a calibration of a real rig would give it (write it with
     ``mocapd.daemon.rig.calfile.save``: DLT coefficients plus K, R, t and distortion for every camera)."""
-    return Calibration(tuple(cameras), GCS(origin="the centre of the capture volume, on the floor"),
-                       Provenance(method="simulated", software="mocapd sim", notes=notes))
+    return Calibration(
+        tuple(cameras),
+        GCS(origin="the centre of the capture volume, on the floor"),
+        Provenance(method="simulated", software="mocapd sim", notes=notes),
+    )

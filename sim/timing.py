@@ -31,6 +31,7 @@ from mocapd.daemon.core import config
 @dataclasses.dataclass(frozen=True)
 class CameraTiming:
     """How long a simulated camera takes from its exposure to the host (``[timing]`` of a scenario)."""
+
     row_us: float = config.setting(2.7, ge=0)
     """Sensor readout, per row (µs)."""
     link_mb_s: float = config.setting(1150.0, gt=0)

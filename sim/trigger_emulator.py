@@ -118,9 +118,7 @@ class _Board:
     """The firmware's state machine against a board clock in microseconds; no I/O. ``advance(t)`` runs it up to
     board time ``t`` and returns the unsolicited lines due; ``command`` answers one command line."""
 
-    def __init__(
-        self, t_us: int, on_pulse: TriggerListener, version: proto.Version, stall_after: int | None
-    ) -> None:
+    def __init__(self, t_us: int, on_pulse: TriggerListener, version: proto.Version, stall_after: int | None) -> None:
         self._on_pulse = on_pulse
         self.version = version
         self.stall_after = stall_after  # the board falls silent once this pulse's report is out
@@ -199,8 +197,11 @@ class _Board:
         if self.window is not None and self._pulse_time(self.window) + self.period_us <= t_us:
             self._record(self.window, self.exposed)  # the window closes at the next rising-edge time
             self.window = None
-        elif self.done_at_us is not None and self.done_at_us <= t_us and self.window is None and not (
-            self.last_index is not None and self.fired <= self.last_index
+        elif (
+            self.done_at_us is not None
+            and self.done_at_us <= t_us
+            and self.window is None
+            and not (self.last_index is not None and self.fired <= self.last_index)
         ):
             self.done_at_us = None
             self.ended = True
@@ -607,6 +608,7 @@ def open_source(url: SplitResult) -> EmulatorSource:
     except ValueError as e:
         raise ConfigError(f"{url.geturl()}: {e}") from e
     emulator = TriggerEmulator(seed=seed, faults=faults)
-    emulator.add_trigger_listener(lambda index, t_board_us: fire_installed(index, t_board_us,
-                                                                       emulator.host_ns(t_board_us)))
+    emulator.add_trigger_listener(
+        lambda index, t_board_us: fire_installed(index, t_board_us, emulator.host_ns(t_board_us))
+    )
     return EmulatorSource(emulator.start())

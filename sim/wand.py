@@ -77,8 +77,9 @@ class _Smooth:
     def __call__(self, t_s: np.ndarray) -> np.ndarray:
         """(T,) the signal at the times ``t_s`` (T,) s."""
         t_s = np.asarray(t_s, dtype=float)
-        return (self.weights[:, None] * np.sin(2 * np.pi * t_s[None] / self.periods[:, None]
-                                               + self.phases[:, None])).sum(axis=0)
+        return (
+            self.weights[:, None] * np.sin(2 * np.pi * t_s[None] / self.periods[:, None] + self.phases[:, None])
+        ).sum(axis=0)
 
 
 class WandPath:
@@ -100,12 +101,14 @@ class WandPath:
         spec, t = self.spec, np.asarray(t_s, dtype=float)
         half = np.array(spec.volume_mm) / 2
         middle = np.column_stack([half[i] * self._middle[i](t) for i in range(3)])
-        middle[:, 2] = spec.floor_clearance_mm + (spec.volume_mm[2] - spec.floor_clearance_mm) * (middle[:, 2]
-                                                                                                  / half[2] + 1) / 2
+        middle[:, 2] = (
+            spec.floor_clearance_mm + (spec.volume_mm[2] - spec.floor_clearance_mm) * (middle[:, 2] / half[2] + 1) / 2
+        )
         azimuth = 2 * np.pi * t / self._azimuth_period_s + self._azimuth_phase
         elevation = np.radians(70) * self._elevation(t)
-        direction = np.column_stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
-                                     np.sin(elevation)])
+        direction = np.column_stack(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
         offsets = np.array(spec.offsets_mm) - np.mean([min(spec.offsets_mm), max(spec.offsets_mm)])
         return middle[:, None] + offsets[None, :, None] * direction[:, None]
 
@@ -115,8 +118,9 @@ def wand_path(spec: WandSpec) -> np.ndarray:
     return WandPath(spec).at(np.arange(spec.frames) / spec.rate_hz)
 
 
-def observe(cameras: list[Camera], markers_mm: np.ndarray, *, noise_px: float, wrong: float = 0.0,
-            seed: int = 0) -> list[list[np.ndarray]]:
+def observe(
+    cameras: list[Camera], markers_mm: np.ndarray, *, noise_px: float, wrong: float = 0.0, seed: int = 0
+) -> list[list[np.ndarray]]:
     """The centroids ``[f][c]`` (n, 2) px of the markers ``markers_mm`` (F, M, 3) in ``cameras``: projected,
     noisy, cut by the image, a fraction ``wrong`` replaced by random points, shuffled (module docstring)."""
     rng = np.random.default_rng([seed, 2])
@@ -126,8 +130,13 @@ def observe(cameras: list[Camera], markers_mm: np.ndarray, *, noise_px: float, w
         w, h = camera.resolution
         uv = camera.project(markers_mm.reshape(-1, 3)).reshape(F, M, 2)
         uv = uv + rng.normal(0.0, noise_px, uv.shape)
-        seen = (np.isfinite(uv).all(axis=2) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5)
-                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
+        seen = (
+            np.isfinite(uv).all(axis=2)
+            & (uv[..., 0] >= -0.5)
+            & (uv[..., 0] <= w - 0.5)
+            & (uv[..., 1] >= -0.5)
+            & (uv[..., 1] <= h - 0.5)
+        )
         stray = seen & (rng.random((F, M)) < wrong)
         uv[stray] = rng.uniform((-0.5, -0.5), (w - 0.5, h - 0.5), (int(stray.sum()), 2))
         for f in range(F):
@@ -138,16 +147,21 @@ def observe(cameras: list[Camera], markers_mm: np.ndarray, *, noise_px: float, w
 def wand_capture(cameras: list[Camera], spec: WandSpec = WandSpec()) -> Capture:
     """The wand capture of ``spec`` seen by ``cameras``."""
     markers = wand_path(spec)
-    return Capture(tuple(c.id for c in cameras),
-                   observe(cameras, markers, noise_px=spec.noise_px, wrong=spec.wrong, seed=spec.seed), markers)
+    return Capture(
+        tuple(c.id for c in cameras),
+        observe(cameras, markers, noise_px=spec.noise_px, wrong=spec.wrong, seed=spec.seed),
+        markers,
+    )
 
 
-def lframe_capture(cameras: list[Camera], *, markers_mm=DEFAULT_LFRAME_MM, frames: int = 50, noise_px: float = 0.1,
-                   seed: int = 0) -> Capture:
+def lframe_capture(
+    cameras: list[Camera], *, markers_mm=DEFAULT_LFRAME_MM, frames: int = 50, noise_px: float = 0.1, seed: int = 0
+) -> Capture:
     """``frames`` frames of the static L-frame with markers at ``markers_mm`` (M, 3) in the GCS."""
     markers = np.broadcast_to(np.asarray(markers_mm, dtype=float), (frames, len(markers_mm), 3))
-    return Capture(tuple(c.id for c in cameras), observe(cameras, markers, noise_px=noise_px, seed=seed + 1),
-                   markers.copy())
+    return Capture(
+        tuple(c.id for c in cameras), observe(cameras, markers, noise_px=noise_px, seed=seed + 1), markers.copy()
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,11 +191,18 @@ class LiveWand:
         except CalibrationError as e:
             raise ConfigError(f"sim: wand.offsets_mm: {e}") from e
         if len(scene.lframe_mm) < 3:
-            raise ConfigError(f"sim: wand.lframe_mm: expected 3 or more markers [x, y, z] (mm), got "
-                              f"{len(scene.lframe_mm)}")
+            raise ConfigError(
+                f"sim: wand.lframe_mm: expected 3 or more markers [x, y, z] (mm), got {len(scene.lframe_mm)}"
+            )
         self.scene = scene
-        self.path = WandPath(WandSpec(offsets_mm=scene.offsets_mm, volume_mm=scene.volume_mm,
-                                      floor_clearance_mm=scene.floor_clearance_mm, seed=seed))
+        self.path = WandPath(
+            WandSpec(
+                offsets_mm=scene.offsets_mm,
+                volume_mm=scene.volume_mm,
+                floor_clearance_mm=scene.floor_clearance_mm,
+                seed=seed,
+            )
+        )
         self.lframe_mm = np.array(scene.lframe_mm, dtype=float)
         n, m = len(scene.lframe_mm), len(scene.offsets_mm)
         self.names = tuple(f"lframe{i}" for i in range(n)) + tuple(f"wand{i}" for i in range(m))

@@ -47,6 +47,7 @@ REFERENCE_EXPOSURE_US = 500.0
 @dataclasses.dataclass(frozen=True)
 class FaultSpec:
     """Faults of one camera. Probabilities are per frame (per pulse for ``miss_trigger``)."""
+
     camera: str
     drop: float = config.setting(0.0, ge=0, le=1)
     """The frame is exposed (the counter advances) but never delivered."""
@@ -66,6 +67,7 @@ class FaultSpec:
 @dataclasses.dataclass(frozen=True)
 class StraySpec:
     """A static reflection: a bright spot fixed in one camera's image."""
+
     camera: str
     u_px: float
     v_px: float
@@ -79,6 +81,7 @@ class StrayMarkerSpec:
     (hidden by the body and occluders as markers are): fixed on a segment of the subject (``segment``: a marker on a
     shoe, moving with the foot), at ``position_mm`` in that segment's anatomical frame, or fixed in the lab
     (``segment`` None: a reflection on the floor, say), at ``position_mm`` in the GCS."""
+
     position_mm: tuple[float, float, float]
     segment: str | None = None
     diameter_mm: float | None = config.setting(None, gt=0)
@@ -222,8 +225,14 @@ class SimWorld:
     the CPU it leaves) and at nice 10 otherwise (beside a daemon at normal priority, whose threads would starve
     them under ``SCHED_IDLE``)."""
 
-    def __init__(self, spec: SimSpec = SimSpec(), *, realtime: bool = False,
-                 buffers: Mapping[int, np.ndarray] | None = None, idle_workers: bool = False):
+    def __init__(
+        self,
+        spec: SimSpec = SimSpec(),
+        *,
+        realtime: bool = False,
+        buffers: Mapping[int, np.ndarray] | None = None,
+        idle_workers: bool = False,
+    ):
         self.spec = spec
         self.realtime = realtime
         self.cameras = rig.build(spec.rig)
@@ -235,8 +244,10 @@ class SimWorld:
         carried = [s for s in spec.stray_markers if s.segment is not None]
         unknown = sorted({s.segment for s in carried} - set(self.markerset.segments))
         if unknown:
-            raise ConfigError(f"sim: stray_markers: no segment {', '.join(map(repr, unknown))} in the marker set "
-                              f"{self.markerset.name!r} (its segments: {', '.join(self.markerset.segments)})")
+            raise ConfigError(
+                f"sim: stray_markers: no segment {', '.join(map(repr, unknown))} in the marker set "
+                f"{self.markerset.name!r} (its segments: {', '.join(self.markerset.segments)})"
+            )
 
         def figure(positions: np.ndarray) -> np.ndarray:
             capsules = self.body.capsules(positions)
@@ -250,11 +261,14 @@ class SimWorld:
         ``(F, M + 2K + S', 3)``: the capsules and those strays are interpolated with the markers."""
         lab = [s for s in spec.stray_markers if s.segment is None]
         self._lab_strays = np.array([s.position_mm for s in lab], float).reshape(-1, 3)
-        self._stray_order = np.argsort([i for on in (True, False) for i, s in enumerate(spec.stray_markers)
-                                        if (s.segment is not None) == on])
+        self._stray_order = np.argsort(
+            [i for on in (True, False) for i, s in enumerate(spec.stray_markers) if (s.segment is not None) == on]
+        )
         """Where each of ``spec.stray_markers`` is among the carried ones, then those fixed in the lab."""
-        self._point_radius_mm = 0.5 * np.array([spec.marker_diameter_mm] * len(self.markerset.names) + [
-            spec.marker_diameter_mm if s.diameter_mm is None else s.diameter_mm for s in spec.stray_markers])
+        self._point_radius_mm = 0.5 * np.array(
+            [spec.marker_diameter_mm] * len(self.markerset.names)
+            + [spec.marker_diameter_mm if s.diameter_mm is None else s.diameter_mm for s in spec.stray_markers]
+        )
         """The radius of each marker, then of each stray marker, mm."""
         self.line = PulseLine()
         self._worn_after = np.array([n not in spec.remove_after_static for n in self.markerset.names])
@@ -267,19 +281,29 @@ class SimWorld:
             raise ConfigError('sim: stray_markers and occluders are for the walk scene, not scene = "wand"')
         for i, o in enumerate(spec.occluders):
             if o.height_mm < 2 * o.radius_mm:
-                raise ConfigError(f"sim: occluders[{i}]: height_mm {o.height_mm:g} is less than twice its "
-                                  f"radius_mm {o.radius_mm:g}")
+                raise ConfigError(
+                    f"sim: occluders[{i}]: height_mm {o.height_mm:g} is less than twice its radius_mm {o.radius_mm:g}"
+                )
         if spec.render_processes and not (spec.frame_buffers >= 2 and spec.noise):
-            raise ConfigError("sim: render_processes needs frame_buffers >= 2 and noise (the workers render into "
-                              "buffer pools)")
+            raise ConfigError(
+                "sim: render_processes needs frame_buffers >= 2 and noise (the workers render into buffer pools)"
+            )
         ids = [c.id for c in self.cameras]
         for item in (*spec.faults, *spec.strays):
             if item.camera not in ids:
-                raise ConfigError(f"sim: camera {item.camera!r} of a fault or stray is not in the rig "
-                                         f"({', '.join(ids)})")
-        self.renderers = [SpotRenderer(c.resolution, read_noise_dn=spec.read_noise_dn, shot_noise=spec.shot_noise,
-                                       psf_sigma_px=spec.psf_sigma_px, seed=spec.seed * 1000 + i)
-                          for i, c in enumerate(self.cameras)]
+                raise ConfigError(
+                    f"sim: camera {item.camera!r} of a fault or stray is not in the rig ({', '.join(ids)})"
+                )
+        self.renderers = [
+            SpotRenderer(
+                c.resolution,
+                read_noise_dn=spec.read_noise_dn,
+                shot_noise=spec.shot_noise,
+                psf_sigma_px=spec.psf_sigma_px,
+                seed=spec.seed * 1000 + i,
+            )
+            for i, c in enumerate(self.cameras)
+        ]
         self._every = tuple(range(len(self.cameras)))
         if buffers is not None:
             self.renders = tuple(sorted(buffers))
@@ -288,7 +312,7 @@ class SimWorld:
         """The indices of the cameras whose frames this world renders, in this process."""
         self.pools = None
         if spec.frame_buffers:
-            if buffers is None:                     # one block: the boxes of its frames are painted together
+            if buffers is None:  # one block: the boxes of its frames are painted together
                 w, h = spec.rig.resolution
                 buffers = dict(zip(self.renders, np.empty((len(self.renders), spec.frame_buffers, h, w), np.uint8)))
             self.pools = {i: FramePool(self.renderers[i], spec.frame_buffers, buffers=buffers[i]) for i in self.renders}
@@ -302,10 +326,16 @@ class SimWorld:
         self._rows = {camera: row for row, camera in enumerate(self.renders)}
         """Camera index → its row in the truth of the cameras this world renders."""
         strays = [[s for s in spec.strays if s.camera == self.cameras[i].id] for i in self.renders]
-        self._strays = None if not any(strays) else (
-            np.array([len(s) for s in strays]), np.array([(s.u_px, s.v_px) for each in strays for s in each]),
-            np.array([s.diameter_px for each in strays for s in each]),
-            np.array([s.peak_dn for each in strays for s in each]))
+        self._strays = (
+            None
+            if not any(strays)
+            else (
+                np.array([len(s) for s in strays]),
+                np.array([(s.u_px, s.v_px) for each in strays for s in each]),
+                np.array([s.diameter_px for each in strays for s in each]),
+                np.array([s.peak_dn for each in strays for s in each]),
+            )
+        )
         """The strays of the cameras this world renders: how many each, their centres, diameters and peaks."""
         self._lock = threading.Lock()
         self._rendering = threading.Lock()
@@ -336,7 +366,7 @@ class SimWorld:
         and the wand's: :meth:`LiveWand.markers_at`)."""
         if self.wand is not None:
             return self.wand.markers_at(t_s)
-        return self._figure_at(t_s)[:len(self.markerset.names)]
+        return self._figure_at(t_s)[: len(self.markerset.names)]
 
     def _figure_at(self, t_s: float) -> np.ndarray:
         """A new ``(M + 2K, 3)`` mm: the subject's markers and its capsules' axes (as ``_walking_figure``) at
@@ -351,7 +381,7 @@ class SimWorld:
         walk = self.motion.sample(self._walking_figure, (t_s - s.static_s) * s.walk_speed)
         if t_s < s.static_s + s.blend_s:
             w = (t_s - s.static_s) / s.blend_s
-            w = w * w * (3 - 2 * w)                      # smooth start and end of the blend
+            w = w * w * (3 - 2 * w)  # smooth start and end of the blend
             return (1 - w) * self._standing_figure + w * walk
         return walk
 
@@ -378,30 +408,53 @@ class SimWorld:
         else:
             figure, m, k = self._figure_at(t_s), len(self.markerset.names), len(self.body.names)
             points = figure[:m]
-            if self.spec.stray_markers:             # then the strays: those carried, those in the lab, in order
-                strays = np.concatenate([figure[m + 2 * k:], self._lab_strays])[self._stray_order]
+            if self.spec.stray_markers:  # then the strays: those carried, those in the lab, in order
+                strays = np.concatenate([figure[m + 2 * k :], self._lab_strays])[self._stray_order]
                 points = np.concatenate([points, strays])
             worn = self._worn_after if t_s >= self.spec.static_s or self.spec.walk_in_mm else np.ones(m, bool)
-            worn = np.append(worn, np.ones(len(points) - m, bool))       # strays are always there
+            worn = np.append(worn, np.ones(len(points) - m, bool))  # strays are always there
         radius = self.spec.marker_diameter_mm / 2 if self.wand is not None else self._point_radius_mm
         proj, depth = self._project(points, cameras)
         focal = self._focal[list(cameras), None]
         with np.errstate(invalid="ignore", divide="ignore"):
             diameters = np.where(depth > 0, focal * 2 * radius / depth, np.nan)
         w, h = self.spec.rig.resolution
-        inside = ((depth > 0) & (proj[..., 0] >= -0.5) & (proj[..., 0] <= w - 0.5)
-                  & (proj[..., 1] >= -0.5) & (proj[..., 1] <= h - 0.5))
+        inside = (
+            (depth > 0)
+            & (proj[..., 0] >= -0.5)
+            & (proj[..., 0] <= w - 0.5)
+            & (proj[..., 1] >= -0.5)
+            & (proj[..., 1] <= h - 0.5)
+        )
         seen = inside & worn[None, :]
         if self.wand is None and (self.spec.occlusion or self.spec.occluders):
-            capsules = [occlusion.Capsules(self.body.names, figure[None, m:m + k], figure[None, m + k:m + 2 * k],
-                                           self.body.radius_mm)] if self.spec.occlusion else []
+            capsules = (
+                [
+                    occlusion.Capsules(
+                        self.body.names, figure[None, m : m + k], figure[None, m + k : m + 2 * k], self.body.radius_mm
+                    )
+                ]
+                if self.spec.occlusion
+                else []
+            )
             if self.spec.occluders:
                 capsules.append(occlusion.occluders_at(self.spec.occluders, t_s))
-            seen &= occlusion.visible(self._centres[list(cameras)], points, occlusion.joined(*capsules), 0,
-                                      marker_radius_mm=radius)
+            seen &= occlusion.visible(
+                self._centres[list(cameras)], points, occlusion.joined(*capsules), 0, marker_radius_mm=radius
+            )
         strays = StrayTruth(points[m:], proj[:, m:], seen[:, m:], diameters[:, m:], depth[:, m:])
-        return Truth(t_s, self.markerset, points[:m], proj[:, :m], seen[:, :m], diameters[:, :m], depth[:, :m],
-                     cameras, strays, names=None if self.wand is None else self.wand.names)
+        return Truth(
+            t_s,
+            self.markerset,
+            points[:m],
+            proj[:, :m],
+            seen[:, :m],
+            diameters[:, :m],
+            depth[:, :m],
+            cameras,
+            strays,
+            names=None if self.wand is None else self.wand.names,
+        )
 
     def _project(self, markers: np.ndarray, cameras: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
         """The image points ``(C, M, 2)`` px of ``markers`` ``(M, 3)`` mm in the cameras of indices ``cameras`` (NaN
@@ -411,7 +464,7 @@ class SimWorld:
             models = [self.cameras[i] for i in cameras]
             return np.stack([c.project(markers) for c in models]), np.stack([c.depth_mm(markers) for c in models])
         P = self._P[list(cameras)]
-        image = markers @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]     # (C, M, 3): (z·u, z·v, z)
+        image = markers @ P[:, :, :3].transpose(0, 2, 1) + P[:, None, :, 3]  # (C, M, 3): (z·u, z·v, z)
         depth = image[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(depth[..., None] > 0, image[..., :2] / image[..., 2:], np.nan), depth
@@ -456,7 +509,7 @@ class SimWorld:
         cameras: set[int] = set()
         with self._rendering:
             for r in requests:
-                if r.camera in cameras:             # its second frame here: the first painted before, into its buffer
+                if r.camera in cameras:  # its second frame here: the first painted before, into its buffer
                     paint(jobs)
                     jobs, cameras = [], set()
                 try:
@@ -466,7 +519,7 @@ class SimWorld:
                     continue
                 jobs.append(job)
                 cameras.add(r.camera)
-                frames.append(frame.view())         # the consumer's Frame makes its view read-only, not the buffer
+                frames.append(frame.view())  # the consumer's Frame makes its view read-only, not the buffer
             paint(jobs)
         return frames
 
@@ -483,16 +536,22 @@ class SimWorld:
             return scene
         truth = self.truth(t_s, self.renders)
         seen, centres, diameters, depth = truth.visible, truth.projections_px, truth.diameters_px, truth.depth_mm
-        if self.spec.stray_markers:                 # drawn as markers are, each camera's after its markers
+        if self.spec.stray_markers:  # drawn as markers are, each camera's after its markers
             more = truth.strays
-            seen, centres, diameters, depth = (np.concatenate(pair, axis=1) for pair in (
-                (seen, more.visible), (centres, more.projections_px), (diameters, more.diameters_px),
-                (depth, more.depth_mm)))
+            seen, centres, diameters, depth = (
+                np.concatenate(pair, axis=1)
+                for pair in (
+                    (seen, more.visible),
+                    (centres, more.projections_px),
+                    (diameters, more.diameters_px),
+                    (depth, more.depth_mm),
+                )
+            )
         centres, diameters = centres[seen], diameters[seen]
         factors = (REFERENCE_DEPTH_MM / depth[seen]) ** 2
         counts = seen.sum(axis=1)
         stray = None
-        if self._strays is not None:                # each camera's strays after its markers
+        if self._strays is not None:  # each camera's strays after its markers
             per_camera, stray_centres, stray_diameters, stray_peaks = self._strays
             at = np.repeat(np.cumsum(counts), per_camera)
             stray = np.insert(np.zeros(len(factors), bool), at, True)
@@ -518,9 +577,10 @@ class SimWorld:
         marker = self.spec.brightness_dn * scale
         peaks = factors[a:b] * (marker if stray is None else np.where(stray[a:b], scale, marker))
         renderer, pooled = self.renderers[r.camera], self.pools is not None and self.spec.noise
-        frame = None if pooled else renderer.blank(noise=self.spec.noise)   # its draw first, as in render
-        spots = renderer.spots_in(where.boxes[row], where.centres_px[a:b], where.diameters_px[a:b], peaks,
-                                  noise=self.spec.noise)
+        frame = None if pooled else renderer.blank(noise=self.spec.noise)  # its draw first, as in render
+        spots = renderer.spots_in(
+            where.boxes[row], where.centres_px[a:b], where.diameters_px[a:b], peaks, noise=self.spec.noise
+        )
         return self.pools[r.camera].take(spots) if pooled else (frame, Job(rows(frame), spots))
 
     def camera(self, camera_id: str):

@@ -22,8 +22,24 @@ MAX_REQUEST_BYTES = 65536
 
 
 def _bad_values(rng: random.Random) -> list:
-    return [None, True, -1, 0, -5, 10 ** 9, 99999999999999999999999, 10 ** 300, 1e308, -1e-300, "", "x" * 5000,
-            [], {}, [[[[1]]]], rng.random() * 1e6]
+    return [
+        None,
+        True,
+        -1,
+        0,
+        -5,
+        10**9,
+        99999999999999999999999,
+        10**300,
+        1e308,
+        -1e-300,
+        "",
+        "x" * 5000,
+        [],
+        {},
+        [[[[1]]]],
+        rng.random() * 1e6,
+    ]
 
 
 def broken_requests(rng: random.Random, token: str) -> list[list[bytes]]:
@@ -39,7 +55,7 @@ def broken_requests(rng: random.Random, token: str) -> list[list[bytes]]:
         if not command.act:
             out.append(body(command.name, {"verbose": 1}))
             continue
-        if not command.args:                           # record-stop (not recording: failed), shutdown: skipped
+        if not command.args:  # record-stop (not recording: failed), shutdown: skipped
             if command.name == "record-stop":
                 out.append(body(command.name, {}))
             out.append(body(command.name, {"x": 1}))
@@ -47,7 +63,7 @@ def broken_requests(rng: random.Random, token: str) -> list[list[bytes]]:
         for name, arg in command.args.items():
             for value in _bad_values(rng):
                 if arg.of_type(value) and arg.within(value):
-                    continue                           # a valid value would start the command
+                    continue  # a valid value would start the command
                 args = {"seconds": 5.0} if command.name == "calibrate-wand" and name != "seconds" else {}
                 out.append(body(command.name, {**args, name: value}))
         out.append(body(command.name, {"nope": 1}))
@@ -56,20 +72,32 @@ def broken_requests(rng: random.Random, token: str) -> list[list[bytes]]:
     signed = token.encode()
     deep = b'{"cmd": "status", "args": {"a": ' + b"[" * 2000 + b"]" * 2000 + b"}}"
     out += [
-        [deep], [b"[" * 50000], [b'{"cmd": "calibrate-subject", "args": {"frames": NaN}}'],
+        [deep],
+        [b"[" * 50000],
+        [b'{"cmd": "calibrate-subject", "args": {"frames": NaN}}'],
         [b'{"cmd": "record-start", "args": {"name": ' + b"9" * 5000 + b"}}"],
         [b'{"cmd": "status", "pad": "' + b"x" * (MAX_REQUEST_BYTES + 1) + b'"}'],
         [b'{"cmd": "status", "pad": "' + b"x" * (3 << 20) + b'"}'],
-        [b""], [b"\xff\xfe\x00garbage"], [bytes(rng.getrandbits(8) for _ in range(300))], [b"null"], [b'"status"'],
-        [b'{"cmd": 7}'], [b'{"cmd": "status", "args": []}'], [b'{"cmd": "status", "schema_version": "9.0"}'],
-        [b'{"cmd": "reboot"}'], [messages.request("status"), b"junk"], [b"a", b"b", b"c"],
-        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}, "token": "%s"}' % signed],   # a lone surrogate
+        [b""],
+        [b"\xff\xfe\x00garbage"],
+        [bytes(rng.getrandbits(8) for _ in range(300))],
+        [b"null"],
+        [b'"status"'],
+        [b'{"cmd": 7}'],
+        [b'{"cmd": "status", "args": []}'],
+        [b'{"cmd": "status", "schema_version": "9.0"}'],
+        [b'{"cmd": "reboot"}'],
+        [messages.request("status"), b"junk"],
+        [b"a", b"b", b"c"],
+        [b'{"cmd": "load-subject", "args": {"path": "\\udbff"}, "token": "%s"}' % signed],  # a lone surrogate
         [b'{"cmd": "load-calibration", "args": {"path": "a\\u0000b"}, "token": "%s"}' % signed],  # a NUL in a path
-        [b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}, "token": "%s"}'
-         % signed],                                                                              # echoed back
+        [
+            b'{"cmd": "calibrate-wand", "args": {"seconds": 5, "output": "\\udbff/c.toml"}, "token": "%s"}' % signed
+        ],  # echoed back
         [messages.request("load-subject", {"path": "/dev/zero"}, token=token)],
         [messages.request("load-calibration", {"path": "/nonexistent/c.toml"}, token=token)],
-        [messages.request("shutdown")], [messages.request("shutdown", token=token[::-1])],     # unauthorized
+        [messages.request("shutdown")],
+        [messages.request("shutdown", token=token[::-1])],  # unauthorized
         [messages.request("record-start", {"name": "fuzz"}, token="")],
         [messages.request("calibrate-wand", {"seconds": 5, "output": "../up.toml"}, token=token)],
         [messages.request("calibrate-wand", {"seconds": 5, "output": "/etc/mocapd-fuzz.toml"}, token=token)],
@@ -97,7 +125,7 @@ class Abuser:
     def send(self, body: list[bytes]) -> messages.Reply:
         """Send ``body`` the next way round; its reply, which must be an error other than ``internal``."""
         self.sent += 1
-        bare = b"" not in body                          # an empty frame would be the delimiter
+        bare = b"" not in body  # an empty frame would be the delimiter
         kind = ("req", "dealer", "dealer-bare")[self.sent % 3] if bare else ("req", "dealer")[self.sent % 2]
         if kind == "req":
             with self.ctx.socket(zmq.REQ) as req:
@@ -110,14 +138,16 @@ class Abuser:
             self.dealer.send_multipart([b"", *body])
             empty, *reply = self._reply(self.dealer, body)
             assert empty == b"" and len(reply) == 1
-        else:                                           # no delimiter: answered as one frame
+        else:  # no delimiter: answered as one frame
             self.dealer.send_multipart(body)
             reply = self._reply(self.dealer, body)
             assert len(reply) == 1
             assert "no empty delimiter frame" in messages.parse_reply(reply[0]).message
         answer = messages.parse_reply(reply[0])
-        assert not answer.ok and answer.code in messages.ERROR_CODES and answer.code != "internal", \
-            (body[0][:80], answer)
+        assert not answer.ok and answer.code in messages.ERROR_CODES and answer.code != "internal", (
+            body[0][:80],
+            answer,
+        )
         self.codes[answer.code] = self.codes.get(answer.code, 0) + 1
         return answer
 

@@ -23,10 +23,10 @@ class GvFake:
     def start(self) -> None:
         self.camera = Aravis.GvFakeCamera.new("127.0.0.1", "GV01")
         assert self.camera.is_running(), "the GigE Vision fake camera could not bind 127.0.0.1"
-        self.camera.get_fake_camera().set_trigger_frequency(1000.0)   # it polls for software triggers this often
+        self.camera.get_fake_camera().set_trigger_frequency(1000.0)  # it polls for software triggers this often
 
     def stop(self) -> None:
-        self.camera = None                             # the last reference: Aravis stops its threads
+        self.camera = None  # the last reference: Aravis stops its threads
 
 
 @pytest.fixture

@@ -28,11 +28,18 @@ def random_rig(rng: np.random.Generator, n: int, *, skew: bool = False, dist: bo
         azimuth = 2 * np.pi * i / n + rng.uniform(-0.3, 0.3) * (2 * np.pi / n) / 2
         elevation = np.radians(rng.uniform(5, 50))
         distance = rng.uniform(3500, 5000)
-        centre = CENTRE_MM + distance * np.array([np.cos(azimuth) * np.cos(elevation),
-                                                  np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        centre = CENTRE_MM + distance * np.array(
+            [np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)]
+        )
         f = rng.uniform(800, 2500)
-        base = look_at(f"cam{i}", (1920, 1080), centre, CENTRE_MM + rng.uniform(-200, 200, 3), f_px=f,
-                       principal_point_px=np.array([959.5, 539.5]) + rng.uniform(-40, 40, 2))
+        base = look_at(
+            f"cam{i}",
+            (1920, 1080),
+            centre,
+            CENTRE_MM + rng.uniform(-200, 200, 3),
+            f_px=f,
+            principal_point_px=np.array([959.5, 539.5]) + rng.uniform(-40, 40, 2),
+        )
         roll = rng.uniform(-0.3, 0.3)
         Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
         K = base.K.copy()
@@ -41,8 +48,15 @@ def random_rig(rng: np.random.Generator, n: int, *, skew: bool = False, dist: bo
             K[0, 1] = rng.uniform(-0.02, 0.02) * f
         coefficients = np.zeros(0)
         if dist:
-            coefficients = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.1, 0.1), rng.uniform(-2e-3, 2e-3),
-                                     rng.uniform(-2e-3, 2e-3), rng.uniform(-0.02, 0.02)])
+            coefficients = np.array(
+                [
+                    rng.uniform(-0.3, 0.3),
+                    rng.uniform(-0.1, 0.1),
+                    rng.uniform(-2e-3, 2e-3),
+                    rng.uniform(-2e-3, 2e-3),
+                    rng.uniform(-0.02, 0.02),
+                ]
+            )
         cameras.append(Camera(base.id, base.resolution, K, Rz @ base.R, Rz @ base.t_mm, dist=coefficients))
     return cameras
 

@@ -97,9 +97,9 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | 
     t0_ns = time.monotonic_ns()
     with camera as same:
         assert same is camera and camera.is_open
-        first = read(camera, n)                       # none released: a pool runs dry
+        first = read(camera, n)  # none released: a pool runs dry
         kept = [np.array(f.pixels) for f in first]
-        later = read(camera, n)                       # the backend fills its buffers meanwhile
+        later = read(camera, n)  # the backend fills its buffers meanwhile
         assert_unchanged(first, kept)
         check_frames(camera, first + later, t0_ns)
         assert camera.stats.frames == 2 * n
@@ -107,15 +107,15 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | 
 
         copies = [f.copy() for f in first]
         assert not any(np.shares_memory(c.pixels, f.pixels) for c, f in zip(copies, first))
-        for f in first + later + first[:1]:           # twice is fine
+        for f in first + later + first[:1]:  # twice is fine
             f.release()
         assert_released(first + later)
         dry = camera.stats.dry_copies
         check_frames(camera, read(camera, ROUND, release=True), t0_ns)
-        assert camera.stats.dry_copies == dry         # a consumer that releases each frame never runs a pool dry
+        assert camera.stats.dry_copies == dry  # a consumer that releases each frame never runs a pool dry
         assert_unchanged(copies, kept)
 
-        (held,) = read(camera, 1)                     # held while more than a pool come, across a close and an open
+        (held,) = read(camera, 1)  # held while more than a pool come, across a close and an open
         held_pixels = np.array(held.pixels)
         camera.configure(exposure_us=1200.0)
         assert camera.settings.exposure_us == 1200.0
@@ -135,7 +135,7 @@ def check_camera(camera: Camera, *, quiet: Callable[[Camera], ContextManager] | 
                 assert time.monotonic() - start < 0.3 + TIMEOUT_S
         camera.configure(trigger_mode=TriggerMode.FREE_RUN)
     assert not camera.is_open
-    camera.close()                                    # twice is fine
+    camera.close()  # twice is fine
 
     camera.open()
     try:

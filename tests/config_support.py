@@ -22,8 +22,12 @@ def leaves(cls: type, prefix: str = "") -> Iterator[tuple[str, type, str]]:
         tp, args = hints[field.name], typing.get_args(hints[field.name])
         if dataclasses.is_dataclass(tp):
             yield from leaves(tp, f"{path}.")
-        elif typing.get_origin(tp) is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(
-                args[0]):
+        elif (
+            typing.get_origin(tp) is tuple
+            and len(args) == 2
+            and args[1] is Ellipsis
+            and dataclasses.is_dataclass(args[0])
+        ):
             yield from leaves(args[0], f"{path}[].")
         elif typing.get_origin(tp) in (dict, collections.abc.Mapping) and dataclasses.is_dataclass(args[1]):
             yield from leaves(args[1], f"{path}.{CAMERA}.")

@@ -51,18 +51,37 @@ class DaemonProcess:
     also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into. The log
     goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
 
-    def __init__(self, tmp: Path, *, scenario: str = SCENARIO, extra: str = SYNC, rate_hz: float = RATE_HZ,
-                 trigger: str | None = None):
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        scenario: str = SCENARIO,
+        extra: str = SYNC,
+        rate_hz: float = RATE_HZ,
+        trigger: str | None = None,
+    ):
         self.scenario_path = tmp / "scenario.toml"
         self.scenario_path.write_text(scenario)
         self.config_path = tmp / "mocapd.toml"
         self.token_path = tmp / TOKEN_NAME
-        self.config_path.write_text(f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
-                                    f'token_file = "{self.token_path}"\n'
-                                    f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
-                                    + (f'trigger = "{trigger}"\n' if trigger else "") + extra)
-        self.args = [sys.executable, "-m", "mocapd.daemon.cli.main", "run", "--sim", "--config", str(self.config_path),
-                     "--rate", str(rate_hz)]
+        self.config_path.write_text(
+            f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+            f'token_file = "{self.token_path}"\n'
+            f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
+            + (f'trigger = "{trigger}"\n' if trigger else "")
+            + extra
+        )
+        self.args = [
+            sys.executable,
+            "-m",
+            "mocapd.daemon.cli.main",
+            "run",
+            "--sim",
+            "--config",
+            str(self.config_path),
+            "--rate",
+            str(rate_hz),
+        ]
         self.endpoints: dict[str, str] = {}
         self.log_lines: list[str] = []
         self._lines: queue.SimpleQueue[str] = queue.SimpleQueue()
@@ -73,17 +92,24 @@ class DaemonProcess:
         return SimWorld(dataclasses.replace(load_spec(self.scenario_path), render_processes=0))
 
     def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
-        self.process = subprocess.Popen(self.args, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
+        self.process = subprocess.Popen(
+            self.args,
+            stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,
+        )
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + timeout_s
-        token = False                                  # written once the sockets are bound
+        token = False  # written once the sockets are bound
         while len(self.endpoints) < 2 or not token:
             try:
                 line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
-                raise TimeoutError(f"mocapd did not bind its sockets and write its token within {timeout_s} s:\n"
-                                   + self.log()) from None
+                raise TimeoutError(
+                    f"mocapd did not bind its sockets and write its token within {timeout_s} s:\n" + self.log()
+                ) from None
             if self.process.poll() is not None:
                 raise RuntimeError(f"mocapd exited with {self.process.returncode}:\n" + self.log())
             if m := _BOUND.search(line):
@@ -99,8 +125,15 @@ class DaemonProcess:
     def log(self) -> str:
         return "".join(self.log_lines[-60:])
 
-    def request(self, ctx: zmq.Context, cmd: str, args: dict | None = None, *, token: str | bool | None = True,
-                timeout_s: float = 30.0) -> messages.Reply:
+    def request(
+        self,
+        ctx: zmq.Context,
+        cmd: str,
+        args: dict | None = None,
+        *,
+        token: str | bool | None = True,
+        timeout_s: float = 30.0,
+    ) -> messages.Reply:
         """One control request, and its reply. It carries ``token``: by default (True) the daemon's when ``cmd``
         acts, read from its token file as mocapctl does; None: no token."""
         if token is True:
@@ -142,8 +175,8 @@ class DaemonProcess:
 
 
 def keep_frame_sets(runtime) -> list:
-    """The frame sets ``runtime`` (a :class:`~mocapd.daemon.service.runtime.Runtime`) submits to its processing worker from
-    now on: the list grows as they go."""
+    """The frame sets ``runtime`` (a :class:`~mocapd.daemon.service.runtime.Runtime`) submits to its processing worker
+    from now on: the list grows as they go."""
     kept = []
     submit = runtime.processor.submit
 
@@ -158,7 +191,7 @@ def keep_frame_sets(runtime) -> list:
 def collect(ctx: zmq.Context, endpoint: str, *, until, timeout_s: float) -> dict[bytes, list[dict]]:
     """Subscribe to every topic and keep each message (checked against its schema) until ``until(got)`` is true."""
     got: dict[bytes, list[dict]] = {t: [] for t in messages.TOPICS}
-    sub = subscriber(ctx, endpoint, RCVHWM=0)          # the checks are slower than the stream: queue it all
+    sub = subscriber(ctx, endpoint, RCVHWM=0)  # the checks are slower than the stream: queue it all
     deadline = time.monotonic() + timeout_s
     try:
         while not until(got):

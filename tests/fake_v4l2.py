@@ -23,8 +23,11 @@ from linuxpy.video import device as v4l2
 from linuxpy.video import raw
 
 IOC = v4l2.IOC
-EXPOSURE_AUTO, EXPOSURE_ABSOLUTE, GAIN = (v4l2.ControlID.EXPOSURE_AUTO, v4l2.ControlID.EXPOSURE_ABSOLUTE,
-                                          v4l2.ControlID.GAIN)
+EXPOSURE_AUTO, EXPOSURE_ABSOLUTE, GAIN = (
+    v4l2.ControlID.EXPOSURE_AUTO,
+    v4l2.ControlID.EXPOSURE_ABSOLUTE,
+    v4l2.ControlID.GAIN,
+)
 BYTES_PER_PIXEL = {"GREY": 1, "YUYV": 2, "Y16": 2, "Y12": 2, "Y10": 2, "MJPG": 2}
 PAGE = 4096
 
@@ -57,12 +60,16 @@ class FakeKernel:
         self.formats = list(formats)
         self.width, self.height = size
         self.fourcc = formats[0]
-        self.fps = (1, 30)                                      # timeperframe
-        self.controls = {c.id: c for c in (
-            Control(EXPOSURE_AUTO, b"Auto Exposure", v4l2.ControlType.MENU, 0, 3, 3, menu=(1, 3)),
-            Control(EXPOSURE_ABSOLUTE, b"Exposure Time, Absolute", v4l2.ControlType.INTEGER, 1, 5000, 156),
-            Control(GAIN, b"Gain", v4l2.ControlType.INTEGER, 0, 255, 32))}
-        self.buffers: list[int] = []                            # their offsets in the file
+        self.fps = (1, 30)  # timeperframe
+        self.controls = {
+            c.id: c
+            for c in (
+                Control(EXPOSURE_AUTO, b"Auto Exposure", v4l2.ControlType.MENU, 0, 3, 3, menu=(1, 3)),
+                Control(EXPOSURE_ABSOLUTE, b"Exposure Time, Absolute", v4l2.ControlType.INTEGER, 1, 5000, 156),
+                Control(GAIN, b"Gain", v4l2.ControlType.INTEGER, 0, 255, 32),
+            )
+        }
+        self.buffers: list[int] = []  # their offsets in the file
         self.queued: collections.deque[int] = collections.deque()
         self.streaming = False
         self.gone = False
@@ -88,7 +95,7 @@ class FakeKernel:
             flags |= v4l2.BufferFlag.TIMESTAMP_MONOTONIC
         with self._ready:
             if len(self._frames) >= len(self.queued):
-                self.dropped += 1                       # no buffer free: the driver drops it, as real ones do
+                self.dropped += 1  # no buffer free: the driver drops it, as real ones do
                 return
             self._frames.append(Captured(data, sequence, timestamp_ns, flags))
             self._ready.notify_all()
@@ -114,7 +121,7 @@ class FakeKernel:
 
     def ioctl(self, fd, request, *args):
         if os.readlink(f"/proc/self/fd/{to_fd(fd)}") != str(self.path):
-            raise OSError(errno.ENOTTY, os.strerror(errno.ENOTTY))      # another file: not a V4L2 device
+            raise OSError(errno.ENOTTY, os.strerror(errno.ENOTTY))  # another file: not a V4L2 device
         self.ioctls[request.name] += 1
         if self.gone:
             raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
@@ -149,7 +156,7 @@ class FakeKernel:
         name = v4l2.PixelFormat(pix.pixelformat).name
         if name in self.formats:
             self.fourcc = name
-        self.width, self.height = min(pix.width, 640), min(pix.height, 480)   # as drivers do: the nearest
+        self.width, self.height = min(pix.width, 640), min(pix.height, 480)  # as drivers do: the nearest
         self._g_fmt(fmt)
 
     def _g_parm(self, parm: raw.v4l2_streamparm) -> None:

@@ -41,8 +41,11 @@ def _registry() -> Registry:
 
 
 _REGISTRY = _registry()
-SCHEMAS = {p.stem: Draft202012Validator(json.loads(p.read_text()), registry=_REGISTRY)
-           for p in SCHEMA_DIR.glob("*.json") if p.stem != "common"}
+SCHEMAS = {
+    p.stem: Draft202012Validator(json.loads(p.read_text()), registry=_REGISTRY)
+    for p in SCHEMA_DIR.glob("*.json")
+    if p.stem != "common"
+}
 
 
 def validate(name: str, message: dict) -> None:
@@ -51,8 +54,16 @@ def validate(name: str, message: dict) -> None:
 
 
 def frame_set(frame: int = 7, *, missing: str | None = "cam2") -> FrameSet:
-    return FrameSet(frame, 1, 100 + frame, 5_000 * frame, 10**12 + frame * 5_000_000, 10**12 + frame * 5_000_000 +
-                    3_000_000, CAMERAS, tuple(None if cid == missing else object() for cid in CAMERAS))
+    return FrameSet(
+        frame,
+        1,
+        100 + frame,
+        5_000 * frame,
+        10**12 + frame * 5_000_000,
+        10**12 + frame * 5_000_000 + 3_000_000,
+        CAMERAS,
+        tuple(None if cid == missing else object() for cid in CAMERAS),
+    )
 
 
 def stats() -> dict[str, CameraSyncStats]:
@@ -70,10 +81,15 @@ def kinematics(*, untracked: str = "l_foot", seed: int = 0) -> tuple[Kinematics,
         if name == untracked:
             R, O = np.full((3, 3), np.nan), np.full(3, np.nan)
         Rs[name] = R
-        fits[name] = SegmentFit(rigid.Pose(R[None], O[None]), np.array([0.4 if name != untracked else np.nan]),
-                                np.array([4 if name != untracked else 1]))
-    angles = {j: np.array([[10.0, -2.5, np.nan if untracked in (d.proximal, d.distal) else 3.0]])
-              for j, d in MARKERSET.joints.items()}
+        fits[name] = SegmentFit(
+            rigid.Pose(R[None], O[None]),
+            np.array([0.4 if name != untracked else np.nan]),
+            np.array([4 if name != untracked else 1]),
+        )
+    angles = {
+        j: np.array([[10.0, -2.5, np.nan if untracked in (d.proximal, d.distal) else 3.0]])
+        for j, d in MARKERSET.joints.items()
+    }
     return Kinematics(fits, angles), Rs
 
 
@@ -82,9 +98,15 @@ def labelled_markers() -> LabelledMarkers:
     this frame, the second tracked and found from a prediction), the third unlabelled; every other marker unseen;
     two segments, the second untracked."""
     names = MARKERSET.names
-    m3 = Markers3D(CAMERAS, np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]]),
-                   np.array([[0, 3, -1], [1, -1, 2], [-1, 0, 1]]), np.array([2, 2, 2]), np.array([0.1, 0.2, 0.3]),
-                   np.array([0.5, 0.6, 0.7]), np.array([-1, 4, -1]))
+    m3 = Markers3D(
+        CAMERAS,
+        np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]]),
+        np.array([[0, 3, -1], [1, -1, 2], [-1, 0, 1]]),
+        np.array([2, 2, 2]),
+        np.array([0.1, 0.2, 0.3]),
+        np.array([0.5, 0.6, 0.7]),
+        np.array([-1, 4, -1]),
+    )
     point = np.full(len(names), -1)
     point[:2] = [0, 1]
     reid = np.zeros(len(names), bool)
@@ -93,8 +115,9 @@ def labelled_markers() -> LabelledMarkers:
     positions[:2] = m3.points_mm[:2]
     source = sources(point)
     source[0] = "subject"
-    return LabelledMarkers(names, positions, point, reid, np.array([2]), m3, source, ("pelvis", "r_thigh"),
-                           np.array([0.97654, 0.0]))
+    return LabelledMarkers(
+        names, positions, point, reid, np.array([2]), m3, source, ("pelvis", "r_thigh"), np.array([0.97654, 0.0])
+    )
 
 
 def calibration_progress(phase: str = "capturing", *, run: int = 1) -> messages.CalibrationProgress:
@@ -103,29 +126,64 @@ def calibration_progress(phase: str = "capturing", *, run: int = 1) -> messages.
     cells = np.zeros((6, 8), int)
     cells[2:4, 1:7] = 12
     cells[0, 0] = 3
-    cameras = {"cam0": messages.CameraCoverage(140, 30, cells), "cam1": messages.CameraCoverage(120, 30, cells // 2),
-               "cam2": messages.CameraCoverage(0, 0, np.zeros((6, 8), int))}
+    cameras = {
+        "cam0": messages.CameraCoverage(140, 30, cells),
+        "cam1": messages.CameraCoverage(120, 30, cells // 2),
+        "cam2": messages.CameraCoverage(0, 0, np.zeros((6, 8), int)),
+    }
     result = error = None
     if phase == "done":
-        result = {"path": "/cal/wand.toml", "report": "/cal/wand-report", "files": ["report.txt", "coverage.png"],
-                  "frames": 900, "cameras": {cid: {"samples": c.samples, "rms_px": 0.125 if c.samples else None,
-                                                   "coverage": c.coverage} for cid, c in cameras.items()},
-                  "wand_length_mm": 500.0, "wand_mean_mm": 500.012, "wand_sd_mm": 0.241, "wand_frames": 700,
-                  "sigma_px": 0.11, "outliers": 4, "lframe_rms_mm": 0.42, "lframe_frames": 60,
-                  "gcs": {"origin": "the L-frame's origin", "up": "+Z", "anterior": "+Y"},
-                  "moved": {"cam1": {"mm": 40.1, "deg": 10.01}}, "init_s": 0.5, "bundle_s": 3.1, "solve_s": 3.9,
-                  "warnings": ["camera cam2: only 0 wand samples"], "loaded": True}
+        result = {
+            "path": "/cal/wand.toml",
+            "report": "/cal/wand-report",
+            "files": ["report.txt", "coverage.png"],
+            "frames": 900,
+            "cameras": {
+                cid: {"samples": c.samples, "rms_px": 0.125 if c.samples else None, "coverage": c.coverage}
+                for cid, c in cameras.items()
+            },
+            "wand_length_mm": 500.0,
+            "wand_mean_mm": 500.012,
+            "wand_sd_mm": 0.241,
+            "wand_frames": 700,
+            "sigma_px": 0.11,
+            "outliers": 4,
+            "lframe_rms_mm": 0.42,
+            "lframe_frames": 60,
+            "gcs": {"origin": "the L-frame's origin", "up": "+Z", "anterior": "+Y"},
+            "moved": {"cam1": {"mm": 40.1, "deg": 10.01}},
+            "init_s": 0.5,
+            "bundle_s": 3.1,
+            "solve_s": 3.9,
+            "warnings": ["camera cam2: only 0 wand samples"],
+            "loaded": True,
+        }
     elif phase == "failed":
         error = "too few wand samples in 20 frame sets: cam2 0"
-    return messages.CalibrationProgress(run, phase, 10.0, 10.0 if phase != "capturing" else 4.5,
-                                        900 if phase != "capturing" else 405, cameras, result, error)
+    return messages.CalibrationProgress(
+        run,
+        phase,
+        10.0,
+        10.0 if phase != "capturing" else 4.5,
+        900 if phase != "capturing" else 405,
+        cameras,
+        result,
+        error,
+    )
 
 
 def status(**changes) -> messages.Status:
-    base = dict(mode="live", recording=False, rate_hz=199.5, frames=1234, cameras=stats(),
-                stages={"assembler": {"dropped": 0}, "publish": {"dropped": 3, "sent": 99}},
-                latency_ms=messages.Latency(0.8, 2.5, 3.1), lost=frozenset({"cam2"}),
-                trigger=TriggerStats(pulses=1234, garbled=2, missed_exposures=(0, 1, 0, 0), connected=True))
+    base = dict(
+        mode="live",
+        recording=False,
+        rate_hz=199.5,
+        frames=1234,
+        cameras=stats(),
+        stages={"assembler": {"dropped": 0}, "publish": {"dropped": 3, "sent": 99}},
+        latency_ms=messages.Latency(0.8, 2.5, 3.1),
+        lost=frozenset({"cam2"}),
+        trigger=TriggerStats(pulses=1234, garbled=2, missed_exposures=(0, 1, 0, 0), connected=True),
+    )
     base.update(changes)
     return messages.Status(**base)
 
@@ -163,12 +221,17 @@ class FakeDaemon:
     subject_path: str | None = None
     """Where the latest ``calibrate-subject`` was to write."""
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
-                          job_timeout_s: float | None = None) -> dict:
+    def calibrate_subject(
+        self, frames: int | None = None, path: str | None = None, job_timeout_s: float | None = None
+    ) -> dict:
         self.subject_path = path
         frames = frames or 200
-        return self._job("calibrate-subject", {"frames": frames, "path": path},
-                         None if frames >= 1000 else lambda: {"frames": frames}, job_timeout_s)
+        return self._job(
+            "calibrate-subject",
+            {"frames": frames, "path": path},
+            None if frames >= 1000 else lambda: {"frames": frames},
+            job_timeout_s,
+        )
 
     def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict:
         def load() -> dict:
@@ -177,6 +240,7 @@ class FakeDaemon:
             if path.endswith("/bug"):
                 raise RuntimeError("a bug")
             return {"loaded": path}
+
         return self._job("load-subject", {"path": path}, load, job_timeout_s)
 
     def load_calibration(self, path: str, job_timeout_s: float | None = None) -> dict:
@@ -191,8 +255,11 @@ class FakeDaemon:
             raise messages.RequestError("bad-args", "calibrate-wand: seconds: expected more than 0")
         self.wand_args = args
         run = 1 if self.calibration is None else self.calibration.run
-        return {**self._job("calibrate-wand", args, lambda: {"run": run}, job_timeout_s), "run": run,
-                "seconds": args["seconds"]}
+        return {
+            **self._job("calibrate-wand", args, lambda: {"run": run}, job_timeout_s),
+            "run": run,
+            "seconds": args["seconds"],
+        }
 
     def job(self, job_id: int) -> dict:
         return {"job": messages.job_body(self.jobs.get(job_id))}
@@ -214,8 +281,9 @@ class FakeDaemon:
         self.stopping.set()
 
 
-def job_outcome(request: Callable[[str, dict], messages.Reply], reply: messages.Reply, *,
-                timeout_s: float = 60.0) -> dict:
+def job_outcome(
+    request: Callable[[str, dict], messages.Reply], reply: messages.Reply, *, timeout_s: float = 60.0
+) -> dict:
     """The job that ``reply`` (a command's ``{"job": ...}``) started, once it has ended, asked for with
     ``request(cmd, args)`` every 0.05 s; AssertionError when the reply is an error or the job runs on past
     ``timeout_s``."""

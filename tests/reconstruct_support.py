@@ -54,10 +54,12 @@ TRUE_RAY_PX = 1.0
 SUBJECT_SPACING_MM = 1600.0
 DROPOUT_SPAN_S = 120.0
 """Dropouts are drawn for this long into the walk."""
-TRIALS = {"walk1": ("walk1", "bmc-cortex", MARKERSET_40, None, ()),
-          "walk2": ("bmc_duarte/walk2.trc", "bmc-cortex", MARKERSET_40, ("Z", "X", "Y"), (("L.MT1", "L.MT2"),)),
-          "c3d.org sample03": ("c3dorg_samples/sample03/gait-pig.c3d", "plug-in gait", "lower-extremity", None, ()),
-          "c3d.org sample09": ("c3dorg_samples/sample09/PlugInC3D.c3d", "plug-in gait", "lower-extremity", None, ())}
+TRIALS = {
+    "walk1": ("walk1", "bmc-cortex", MARKERSET_40, None, ()),
+    "walk2": ("bmc_duarte/walk2.trc", "bmc-cortex", MARKERSET_40, ("Z", "X", "Y"), (("L.MT1", "L.MT2"),)),
+    "c3d.org sample03": ("c3dorg_samples/sample03/gait-pig.c3d", "plug-in gait", "lower-extremity", None, ()),
+    "c3d.org sample09": ("c3dorg_samples/sample09/PlugInC3D.c3d", "plug-in gait", "lower-extremity", None, ()),
+}
 """The real trials the identification is scored on: the trial (a bundled name or a path in shared/data), the
 marker set it is read with, the marker set the simulated subject wears, the trial's own lab axes where they are
 not its marker set's, and pairs of labels the trial has exchanged.
@@ -68,8 +70,10 @@ backwards. Its L.MT1 lies 26 mm lateral of its L.MT2 (on its right foot, and in 
 medial one): the static labelling labels them the other way round, by anatomy, so they are exchanged back. The
 c3d.org gaits are Plug-in Gait trials: :func:`pig_trial` turns them into landmarks first (sample09 is
 VER4C3D.c3d; its processed twin PlugInC3D.c3d holds the same markers plus Plug-in Gait's joint centres)."""
-SCENARIO_TRIALS = {**TRIALS, "cadop step descent": ("pycgm_cadop_vicon_pig/Movement_trial.c3d", "plug-in gait",
-                                                    "lower-extremity", None, ())}
+SCENARIO_TRIALS = {
+    **TRIALS,
+    "cadop step descent": ("pycgm_cadop_vicon_pig/Movement_trial.c3d", "plug-in gait", "lower-extremity", None, ()),
+}
 """The trials the identification scenarios of tests/test_acquire.py run on, as :data:`TRIALS`: those, and cadop's
 Movement_trial.c3d, a Plug-in Gait descent from a platform at 120 Hz with PSIS markers and a right heel marker
 only. The treadmill loops 1.05 s of it (frames 56-182 of 323, in which the pelvis drops 380 mm) at 486 mm/s, the
@@ -100,19 +104,21 @@ def session_for(trial: str, folder: Path, *, markerset: str | Path | None = None
         source, read_with = str(pig_trial(SHARED_DATA / source, folder)), "bmc-cortex"
     elif source != "walk1":
         source = str(bmc_trial(SHARED_DATA / source, folder, axes, exchanged))
-    return Session(trial=source, trial_markerset=read_with, markerset=worn if markerset is None else markerset,
-                   **kwargs)
+    return Session(
+        trial=source, trial_markerset=read_with, markerset=worn if markerset is None else markerset, **kwargs
+    )
 
 
-def bmc_trial(path: Path, folder: Path, axes: tuple[str, str, str] | None,
-              exchanged: tuple[tuple[str, str], ...] = ()) -> Path:
+def bmc_trial(
+    path: Path, folder: Path, axes: tuple[str, str, str] | None, exchanged: tuple[tuple[str, str], ...] = ()
+) -> Path:
     """A copy of the Cortex TRC file ``path`` in ``folder`` that the simulator can read with ``bmc-cortex``: only
     the markers its header counts (NumMarkers: walk2.trc names 27 more, empty V_* virtual markers, and has their
     columns, which ``read_trial`` refuses), the labels of each ``exchanged`` pair swapped, and, when the file has
     its own lab ``axes``, in ``bmc-cortex``'s."""
     lines = path.read_text(encoding="utf-8").splitlines()
     count = int(dict(zip(lines[1].split("\t"), lines[2].split("\t")))["NumMarkers"])
-    keep = [*lines[:3]] + ["\t".join(line.split("\t")[:2 + 3 * count]) for line in lines[3:]]
+    keep = [*lines[:3]] + ["\t".join(line.split("\t")[: 2 + 3 * count]) for line in lines[3:]]
     names = keep[3].split("\t")
     for a, b in exchanged:
         i, j = names.index(a), names.index(b)
@@ -121,7 +127,7 @@ def bmc_trial(path: Path, folder: Path, axes: tuple[str, str, str] | None,
     trimmed = folder / ("trimmed-" + path.name)
     trimmed.write_text("\n".join(keep) + "\n", encoding="utf-8")
     trial = read_trial(trimmed)
-    if axes is not None:                                 # file → GCS by its own axes, GCS → bmc-cortex's file axes
+    if axes is not None:  # file → GCS by its own axes, GCS → bmc-cortex's file axes
         gcs = trial.markers @ axis_map(axes).T
         trial = dataclasses.replace(trial, markers=gcs @ axis_map(load_markerset("bmc-cortex").lab_axes))
     target = folder / path.name
@@ -163,36 +169,59 @@ def pig_trial(path: Path, folder: Path) -> Path:
         lateral = ankle - ajc
         lateral = _unit(lateral - (lateral * along).sum(axis=1, keepdims=True) * along)
         up = sign * np.cross(lateral, along)
-        heel = get(side + "HEE") if side + "HEE" in index and np.isfinite(get(side + "HEE")).any() \
+        heel = (
+            get(side + "HEE")
+            if side + "HEE" in index and np.isfinite(get(side + "HEE")).any()
             else ajc - 55.0 * along - 45.0 * up
-        out.update({side + "ASIS": get(side + "ASI"), side + "LK": knee, side + "MK": 2 * kjc - knee,
-                    side + "LA": ankle, side + "MA": 2 * ajc - ankle, side + "MT1": toe - 30.0 * lateral,
-                    side + "MT5": toe + 30.0 * lateral, side + "MT2": toe, side + "HEEL": heel})
+        )
+        out.update(
+            {
+                side + "ASIS": get(side + "ASI"),
+                side + "LK": knee,
+                side + "MK": 2 * kjc - knee,
+                side + "LA": ankle,
+                side + "MA": 2 * ajc - ankle,
+                side + "MT1": toe - 30.0 * lateral,
+                side + "MT5": toe + 30.0 * lateral,
+                side + "MT2": toe,
+                side + "HEEL": heel,
+            }
+        )
     labels = tuple(out)
     markers = np.stack([out[n] for n in labels], axis=1)
     complete = np.concatenate([[0], np.isfinite(markers).all(axis=(1, 2)).astype(int), [0]])
     starts, ends = np.flatnonzero(np.diff(complete) == 1), np.flatnonzero(np.diff(complete) == -1)
     longest = np.argmax(ends - starts)
-    first, last = starts[longest], ends[longest]                              # the longest run of whole frames
-    cortex = axis_map(load_markerset("bmc-cortex").lab_axes)                 # its file → GCS map (a reflection)
+    first, last = starts[longest], ends[longest]  # the longest run of whole frames
+    cortex = axis_map(load_markerset("bmc-cortex").lab_axes)  # its file → GCS map (a reflection)
     target = folder / (path.stem + "-as-bmc-cortex.trc")
-    write_trial(Trial(labels, markers[first:last] @ cortex, trial.rate_hz, trial.first_frame + int(first),
-                      str(path)), target)
+    write_trial(
+        Trial(labels, markers[first:last] @ cortex, trial.rate_hz, trial.first_frame + int(first), str(path)), target
+    )
     return target
 
 
 def prefixed(markerset: MarkerSet, copies: int) -> MarkerSet:
     """``copies`` subjects wearing ``markerset``, in one marker set: names prefixed ``S1_``, ``S2_``..."""
+
     def p(k: int, name: str) -> str:
         return f"S{k + 1}_{name}"
 
     markers, segments, joints = {}, {}, {}
     for k in range(copies):
         markers.update({p(k, n): MarkerDef(m.description, (), m.position_mm) for n, m in markerset.markers.items()})
-        segments.update({p(k, n): SegmentDef(s.builder, {r: p(k, m) for r, m in s.landmarks.items()},
-                                             tuple(p(k, m) for m in s.tracking), s.side,
-                                             tuple(p(k, m) for m in s.markers))
-                         for n, s in markerset.segments.items()})
+        segments.update(
+            {
+                p(k, n): SegmentDef(
+                    s.builder,
+                    {r: p(k, m) for r, m in s.landmarks.items()},
+                    tuple(p(k, m) for m in s.tracking),
+                    s.side,
+                    tuple(p(k, m) for m in s.markers),
+                )
+                for n, s in markerset.segments.items()
+            }
+        )
         joints.update({p(k, n): JointDef(p(k, j.proximal), p(k, j.distal)) for n, j in markerset.joints.items()})
     return MarkerSet(f"{copies}x {markerset.name}", markers, segments, joints)
 
@@ -203,21 +232,43 @@ class Session:
     ``noise`` times the simulator's sensor noise (rendered) or ``pixel_noise_px`` (projected); ``spec``: further keys
     of :class:`~mocapd.sim.world.SimSpec` (``walk_in_mm``, ``occluders``, ``stray_markers``...)."""
 
-    def __init__(self, *, cameras: int = 8, subjects: int = 1, render: bool = True, noise: float = 1.0,
-                 pixel_noise_px: float = 0.05, markerset: str | Path = MARKERSET_40, trial: str = "walk1",
-                 trial_markerset: str = "bmc-cortex", occlusion_on: bool = True, dropouts_per_s: float = 0.0,
-                 seed: int = 0, rate_hz: float = RATE_HZ, remove_after_static: tuple[str, ...] | None = None,
-                 **spec):
+    def __init__(
+        self,
+        *,
+        cameras: int = 8,
+        subjects: int = 1,
+        render: bool = True,
+        noise: float = 1.0,
+        pixel_noise_px: float = 0.05,
+        markerset: str | Path = MARKERSET_40,
+        trial: str = "walk1",
+        trial_markerset: str = "bmc-cortex",
+        occlusion_on: bool = True,
+        dropouts_per_s: float = 0.0,
+        seed: int = 0,
+        rate_hz: float = RATE_HZ,
+        remove_after_static: tuple[str, ...] | None = None,
+        **spec,
+    ):
         if render and subjects != 1:
             raise ValueError("rendered sessions have one subject")
         grid = int(np.ceil(np.sqrt(subjects)))
         volume = (4000.0 + SUBJECT_SPACING_MM * (grid - 1), 3000.0 + SUBJECT_SPACING_MM * (grid - 1), 2000.0)
-        if remove_after_static is not None:                  # (a marker set of other names than the default's)
+        if remove_after_static is not None:  # (a marker set of other names than the default's)
             spec["remove_after_static"] = remove_after_static
-        self.world = SimWorld(SimSpec(seed=seed, rig=RigSpec(cameras=cameras, volume_mm=volume), trial=str(trial),
-                                      trial_markerset=str(trial_markerset), markerset=str(markerset),
-                                      occlusion=occlusion_on, read_noise_dn=1.5 * noise, shot_noise=0.3 * noise,
-                                      **spec))
+        self.world = SimWorld(
+            SimSpec(
+                seed=seed,
+                rig=RigSpec(cameras=cameras, volume_mm=volume),
+                trial=str(trial),
+                trial_markerset=str(trial_markerset),
+                markerset=str(markerset),
+                occlusion=occlusion_on,
+                read_noise_dn=1.5 * noise,
+                shot_noise=0.3 * noise,
+                **spec,
+            )
+        )
         self.calibration = self.world.calibration()
         self.render = render
         self.rate_hz = rate_hz
@@ -228,10 +279,17 @@ class Session:
         self._detectors = [Detector(camera=c) for c in self.world.cameras]
         self._triangulator = Triangulator(self.calibration.P)
         headings = np.pi / 2 * np.arange(subjects)
-        self._turns = [np.array([[np.cos(h), -np.sin(h), 0], [np.sin(h), np.cos(h), 0], [0, 0, 1]])
-                       for h in headings]
-        self._offsets = [np.array([(k % grid - (grid - 1) / 2) * SUBJECT_SPACING_MM,
-                                   (k // grid - (grid - 1) / 2) * SUBJECT_SPACING_MM, 0.0]) for k in range(subjects)]
+        self._turns = [np.array([[np.cos(h), -np.sin(h), 0], [np.sin(h), np.cos(h), 0], [0, 0, 1]]) for h in headings]
+        self._offsets = [
+            np.array(
+                [
+                    (k % grid - (grid - 1) / 2) * SUBJECT_SPACING_MM,
+                    (k // grid - (grid - 1) / 2) * SUBJECT_SPACING_MM,
+                    0.0,
+                ]
+            )
+            for k in range(subjects)
+        ]
         self._dropouts = self._schedule(dropouts_per_s)
 
     def _schedule(self, per_s: float) -> list[np.ndarray]:
@@ -288,8 +346,13 @@ class Session:
         markers, visible = [], []
         for turn, offset in zip(self._turns, self._offsets):
             m = (one.markers_mm - mean) @ turn.T + mean + offset
-            seen = occlusion.visible(centres, m, self.world.body.capsules(m[None]), 0,
-                                     marker_radius_mm=self.world.spec.marker_diameter_mm / 2)
+            seen = occlusion.visible(
+                centres,
+                m,
+                self.world.body.capsules(m[None]),
+                0,
+                marker_radius_mm=self.world.spec.marker_diameter_mm / 2,
+            )
             proj = self.calibration.project(m)
             w, h = self.world.spec.rig.resolution
             inside = (proj[..., 0] >= 0) & (proj[..., 0] <= w - 1) & (proj[..., 1] >= 0) & (proj[..., 1] <= h - 1)
@@ -311,7 +374,7 @@ class Session:
                 near = d.min(axis=1) <= TRUE_RAY_PX
                 ids[near] = seen[d.argmin(axis=1)[near]]
             keep = ids < 0
-            keep[ids >= 0] = ~hidden[ids[ids >= 0]]                  # a hidden marker's spot is taken out
+            keep[ids >= 0] = ~hidden[ids[ids >= 0]]  # a hidden marker's spot is taken out
             centroids.append(cam.undistort(raw[keep]))
             marker_of.append(ids[keep])
         return FrameSet(t_s, tuple(centroids), tuple(marker_of), truth.markers_mm, truth.visible & ~hidden)
@@ -389,11 +452,13 @@ class PointScore:
         return float(np.sqrt(self.optimal2 / max(self.compared, 1)))
 
     def line(self) -> str:
-        return (f"recall {100 * self.recall3:.3f} % of {self.seen3} markers seen by 3+ cameras "
-                f"({100 * self.found_detected3 / max(self.detected3, 1):.3f} % of those detected in 3+), ghosts "
-                f"{self.ghosts} of {self.points} points ({100 * self.ghost_rate:.3f} %), 3-D RMS {self.rms_mm:.4f} "
-                f"mm vs {self.optimal_rms_mm:.4f} mm from the true correspondences "
-                f"({self.rms_mm / max(self.optimal_rms_mm, 1e-12):.3f}x)")
+        return (
+            f"recall {100 * self.recall3:.3f} % of {self.seen3} markers seen by 3+ cameras "
+            f"({100 * self.found_detected3 / max(self.detected3, 1):.3f} % of those detected in 3+), ghosts "
+            f"{self.ghosts} of {self.points} points ({100 * self.ghost_rate:.3f} %), 3-D RMS {self.rms_mm:.4f} "
+            f"mm vs {self.optimal_rms_mm:.4f} mm from the true correspondences "
+            f"({self.rms_mm / max(self.optimal_rms_mm, 1e-12):.3f}x)"
+        )
 
 
 @dataclasses.dataclass
@@ -424,9 +489,9 @@ class LabelScore:
         if self._hidden_for is None:
             self._hidden_for = np.zeros(len(visible), int)
             self._waiting = np.full(len(visible), -1)
-        back = visible & (self._hidden_for > 0)                  # visible again after a frame or more unseen
+        back = visible & (self._hidden_for > 0)  # visible again after a frame or more unseen
         self.reappeared += int(back.sum())
-        self._waiting[back] = 0                                  # frames since it came back, not yet labelled
+        self._waiting[back] = 0  # frames since it came back, not yet labelled
         done = (self._waiting >= 0) & right
         self.worst_delay = max(self.worst_delay, int(self._waiting[done].max(initial=0)))
         self._waiting[done | ~visible] = -1
@@ -441,9 +506,11 @@ class LabelScore:
         return self.labelled / max(self.visible, 1)
 
     def line(self) -> str:
-        return (f"labelled {100 * self.labelled_rate:.3f} % of {self.visible} visible markers, wrong labels "
-                f"{self.wrong}, reappearances {self.reappeared} ({self.late} not labelled within 1 frame, worst "
-                f"{self.worst_delay} frames)")
+        return (
+            f"labelled {100 * self.labelled_rate:.3f} % of {self.visible} visible markers, wrong labels "
+            f"{self.wrong}, reappearances {self.reappeared} ({self.late} not labelled within 1 frame, worst "
+            f"{self.worst_delay} frames)"
+        )
 
 
 DROPOUTS_PER_S = 0.3
@@ -451,8 +518,9 @@ DROPOUTS_PER_S = 0.3
 WALK_S = 10.0
 
 
-def run(session: Session, seconds: float = WALK_S, *, start_s: float | None = None
-        ) -> tuple[PointScore, LabelScore, MarkerPipeline]:
+def run(
+    session: Session, seconds: float = WALK_S, *, start_s: float | None = None
+) -> tuple[PointScore, LabelScore, MarkerPipeline]:
     """Calibrate a pipeline on the session's standing phase, then score ``seconds`` of walking."""
     pipeline = MarkerPipeline(session.calibration, session.markerset)
     pipeline.calibrate_static([f.centroids for f in session.static()])
@@ -464,8 +532,9 @@ def run(session: Session, seconds: float = WALK_S, *, start_s: float | None = No
     return points, labels, pipeline
 
 
-def quality(cameras: int = 8, noise: float = 1.0, render: bool = True, trial: str = "walk1"
-            ) -> tuple[PointScore, LabelScore]:
+def quality(
+    cameras: int = 8, noise: float = 1.0, render: bool = True, trial: str = "walk1"
+) -> tuple[PointScore, LabelScore]:
     """The scores of a standard quality run (docs/reconstruction.md): walking, the body's occlusion and
     :data:`DROPOUTS_PER_S`, :data:`WALK_S` at 100 Hz after the static; cached, so that the tests that look at the
     same run share it."""
@@ -475,18 +544,25 @@ def quality(cameras: int = 8, noise: float = 1.0, render: bool = True, trial: st
 @functools.lru_cache(maxsize=None)
 def _quality(cameras: int, noise: float, render: bool, trial: str) -> tuple[PointScore, LabelScore]:
     with tempfile.TemporaryDirectory() as folder:
-        session = session_for(trial, Path(folder), cameras=cameras, noise=noise, render=render,
-                              dropouts_per_s=DROPOUTS_PER_S)
+        session = session_for(
+            trial, Path(folder), cameras=cameras, noise=noise, render=render, dropouts_per_s=DROPOUTS_PER_S
+        )
         points, labels, _ = run(session)
     return points, labels
 
 
 def main() -> None:
     """The figures of docs/reconstruction.md."""
-    print(f"walking, occlusion by the body and {DROPOUTS_PER_S}/s hand-over-marker dropouts per marker, "
-          f"{WALK_S:g} s at {RATE_HZ:g} Hz after a {STATIC_FRAMES}-frame static; rendered and detected frames")
-    for label, kwargs in (("8 cameras", {}), ("4 cameras", {"cameras": 4}), ("16 cameras", {"cameras": 16}),
-                          ("8 cameras, 2x noise", {"noise": 2.0})):
+    print(
+        f"walking, occlusion by the body and {DROPOUTS_PER_S}/s hand-over-marker dropouts per marker, "
+        f"{WALK_S:g} s at {RATE_HZ:g} Hz after a {STATIC_FRAMES}-frame static; rendered and detected frames"
+    )
+    for label, kwargs in (
+        ("8 cameras", {}),
+        ("4 cameras", {"cameras": 4}),
+        ("16 cameras", {"cameras": 16}),
+        ("8 cameras, 2x noise", {"noise": 2.0}),
+    ):
         points, labels = quality(**kwargs)
         print(f"{label:20s} {points.line()}\n{'':20s} {labels.line()}")
     for trial in TRIALS:

@@ -21,33 +21,47 @@ PERIOD_US = 10_000
 
 
 def manifest(cameras: tuple[str, ...] = CAMERAS, *, rate_hz: float = 100.0, **changes) -> Manifest:
-    return Manifest(cameras, rate_hz, config="[sync]\nmode = \"hardware\"\n", name="test", **changes)
+    return Manifest(cameras, rate_hz, config='[sync]\nmode = "hardware"\n', name="test", **changes)
 
 
 def centroids(camera_id: str, frame_id: int, *, trigger_index: int | None = None) -> Centroids:
     """Centroids whose every value follows from ``(camera_id, frame_id)``: 0 to 5 of them."""
     rng = np.random.default_rng([*camera_id.encode(), frame_id])
     n = int(rng.integers(0, 6))
-    return Centroids(camera_id, frame_id, trigger_index, 10**12 + frame_id * 10_007, 10**9 + frame_id * 9_999,
-                     rng.uniform(0, 1280, (n, 2)), rng.uniform(0, 1280, (n, 2)), rng.uniform(3, 40, n),
-                     rng.uniform(2, 7, n), rng.uniform(0.7, 1, n), rng.integers(0, 4, n).astype(np.uint8))
+    return Centroids(
+        camera_id,
+        frame_id,
+        trigger_index,
+        10**12 + frame_id * 10_007,
+        10**9 + frame_id * 9_999,
+        rng.uniform(0, 1280, (n, 2)),
+        rng.uniform(0, 1280, (n, 2)),
+        rng.uniform(3, 40, n),
+        rng.uniform(2, 7, n),
+        rng.uniform(0.7, 1, n),
+        rng.integers(0, 4, n).astype(np.uint8),
+    )
 
 
 def pulse(k: int, *, exposed: int | None = 0b111) -> Pulse:
     return Pulse(1, k, 1_000_000 + k * PERIOD_US, 10**9 + k * PERIOD_US * 1000, exposed, exposed is not None)
 
 
-def frame_set(k: int, members: tuple[Centroids | None, ...], cameras: tuple[str, ...] = CAMERAS, *,
-              skew_ns: int | None = None) -> FrameSet:
-    return FrameSet(k, 1, k, 1_000_000 + k * PERIOD_US, 10**9 + k * 10**7, 10**9 + k * 10**7 + 2_000_000, cameras,
-                    members, skew_ns)
+def frame_set(
+    k: int, members: tuple[Centroids | None, ...], cameras: tuple[str, ...] = CAMERAS, *, skew_ns: int | None = None
+) -> FrameSet:
+    return FrameSet(
+        k, 1, k, 1_000_000 + k * PERIOD_US, 10**9 + k * 10**7, 10**9 + k * 10**7 + 2_000_000, cameras, members, skew_ns
+    )
 
 
 def published(fs: FrameSet, seed: int = 0) -> list[list[bytes]]:
     """The pose and markers messages of ``fs`` as the publisher would send them (example stage outputs)."""
     kin, _ = kinematics(seed=seed)
-    return [messages.pose(fs, kin, stats(), t_publish_ns=fs.t_complete_ns + 500_000),
-            messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000)]
+    return [
+        messages.pose(fs, kin, stats(), t_publish_ns=fs.t_complete_ns + 500_000),
+        messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
+    ]
 
 
 def assert_same_centroids(a: Centroids | None, b: Centroids | None) -> None:
@@ -75,12 +89,15 @@ def sim_capture(n: int, *, cameras: int = 3, seed: int = 1):
     from mocapd.sim import rig
     from mocapd.sim.world import SimSpec, SimWorld
 
-    world = SimWorld(SimSpec(seed=seed, rig=rig.RigSpec(cameras=cameras, resolution=(320, 256), focal_px=300.0),
-                             knows_trigger_index=True))
+    world = SimWorld(
+        SimSpec(
+            seed=seed, rig=rig.RigSpec(cameras=cameras, resolution=(320, 256), focal_px=300.0), knows_trigger_index=True
+        )
+    )
     cams = [world.camera(f"cam{i}") for i in range(cameras)]
     ids = tuple(c.camera_id for c in cams)
     detector = Detector()
-    assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=1000.0))   # a slow frame on a busy machine is not late
+    assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=1000.0))  # a slow frame on a busy machine is not late
     events: list[Pulse | Centroids] = []
     sets: list[FrameSet] = []
     frames: dict[str, list[Frame]] = {cid: [] for cid in ids}

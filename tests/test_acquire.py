@@ -1,12 +1,13 @@
-"""Identification in any posture from the subject's own geometry (issue 22, :mod:`mocapd.daemon.stages.identify.acquire`):
-walking frames at any heading labelled from nothing, with 0 swaps; a cluster that fits either way left unlabelled;
-a calibrated subject who walks in from outside the volume, with no standing start, labelled within 0.25 s of being
-in view, and kept labelled while a person crosses between it and three cameras and beside two stray markers near
-its feet, which take no label (rendered frames, 8 cameras), for the 40-marker set and a CAST-style set of other
-names; and the walk-in and the mid-stride start driven by the real trials of ../shared/data (BMC walk2, the c3d.org
-Plug-in Gait gaits, cadop's Plug-in Gait step descent), each with the set it is replayed with, where the goals the
-pipeline does not meet yet are expected failures that name what it got. ``pytest -s -m slow tests/test_acquire.py
--k "crossing or stray or real_trial"`` prints the rows of docs/reconstruction.md of those."""
+"""Identification in any posture from the subject's own geometry (issue 22,
+:mod:`mocapd.daemon.stages.identify.acquire`): walking frames at any heading labelled from nothing, with 0 swaps; a
+cluster that fits either way left unlabelled; a calibrated subject who walks in from outside the volume, with no
+standing start, labelled within 0.25 s of being in view, and kept labelled while a person crosses between it and three
+cameras and beside two stray markers near its feet, which take no label (rendered frames, 8 cameras), for the 40-marker
+set and a CAST-style set of other names; and the walk-in and the mid-stride start driven by the real trials of
+../shared/data (BMC walk2, the c3d.org Plug-in Gait gaits, cadop's Plug-in Gait step descent), each with the set it is
+replayed with, where the goals the pipeline does not meet yet are expected failures that name what it got. ``pytest -s
+-m slow tests/test_acquire.py -k "crossing or stray or real_trial"`` prints the rows of docs/reconstruction.md of
+those."""
 
 from __future__ import annotations
 
@@ -43,8 +44,7 @@ IDENTIFIED = 0.95
 
 def world_of(key: str, **spec) -> SimWorld:
     path, medial = SETS[key]
-    return SimWorld(SimSpec(markerset=str(path), **({} if medial is None else {"remove_after_static": medial}),
-                            **spec))
+    return SimWorld(SimSpec(markerset=str(path), **({} if medial is None else {"remove_after_static": medial}), **spec))
 
 
 @pytest.fixture(scope="module", params=sorted(SETS))
@@ -78,7 +78,7 @@ def test_walking_frames_at_any_heading_are_labelled_from_nothing_without_a_swap(
         points, where = turned(markers, rng)
         found = identifier.process(points)
         ok = found.point >= 0
-        np.testing.assert_array_equal(found.point[ok], where[ok])                     # 0 swaps
+        np.testing.assert_array_equal(found.point[ok], where[ok])  # 0 swaps
         labelled, seen = labelled + ok.sum(), seen + (where >= 0).sum()
     assert labelled / seen >= 0.9
 
@@ -93,9 +93,17 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
     assert (found.point < 0).all()
 
 
-def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, start_s: float = 0.0,
-             seconds: float | None = None, blackout_s: tuple[float, float] | None = None,
-             occluders: tuple[OccluderSpec, ...] = (), stray_markers: tuple[StrayMarkerSpec, ...] = ()) -> dict:
+def scenario(
+    key: str,
+    *,
+    trial: str = "walk1",
+    walk_in_mm: float = 3000.0,
+    start_s: float = 0.0,
+    seconds: float | None = None,
+    blackout_s: tuple[float, float] | None = None,
+    occluders: tuple[OccluderSpec, ...] = (),
+    stray_markers: tuple[StrayMarkerSpec, ...] = (),
+) -> dict:
     """A subject wearing the set ``key`` of :data:`WORN`, calibrated from a rendered static trial, then a session with
     no standing start given to a pipeline with the subject file's geometry (rendered frames, 8 cameras, 100 Hz, 0.3/s
     hand-over-marker dropouts), both driven by ``trial`` (a key of reconstruct_support.SCENARIO_TRIALS; skipped when it
@@ -114,16 +122,26 @@ def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, star
     extra = {} if medial is None else {"remove_after_static": medial}
     if trial != "walk1":
         support.shared_file(support.SCENARIO_TRIALS[trial][0])
-    with tempfile.TemporaryDirectory() as folder:                 # (the sessions read a derived trial file here)
+    with tempfile.TemporaryDirectory() as folder:  # (the sessions read a derived trial file here)
         static = support.session_for(trial, Path(folder), markerset=path, **extra)
-        session = support.session_for(trial, Path(folder), markerset=path, walk_in_mm=walk_in_mm,
-                                      dropouts_per_s=0.3, occluders=occluders, stray_markers=stray_markers, **extra)
+        session = support.session_for(
+            trial,
+            Path(folder),
+            markerset=path,
+            walk_in_mm=walk_in_mm,
+            dropouts_per_s=0.3,
+            occluders=occluders,
+            stray_markers=stray_markers,
+            **extra,
+        )
     if seconds is None:
         world = session.world
-        seconds = ((walk_in_mm + world.spec.rig.volume_mm[1] / 2)
-                   / (world.motion.progression_mm_s * world.spec.walk_speed))
+        seconds = (walk_in_mm + world.spec.rig.volume_mm[1] / 2) / (
+            world.motion.progression_mm_s * world.spec.walk_speed
+        )
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
-        [f.centroids for f in static.static()])
+        [f.centroids for f in static.static()]
+    )
     pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject)
     model = SegmentModel(session.markerset, subject)
     worn = np.array([n not in session.world.spec.remove_after_static for n in session.markerset.names])
@@ -137,9 +155,12 @@ def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, star
     for k, frame in enumerate(session.walk(seconds, start_s=start_s)):
         dark = blackout_s is not None and blackout_s[0] <= k / support.RATE_HZ < blackout_s[1]
         if dark:
-            frame = dataclasses.replace(frame, centroids=tuple(np.zeros((0, 2)) for _ in frame.centroids),
-                                        marker_of=tuple(np.zeros(0, int) for _ in frame.marker_of),
-                                        visible=np.zeros_like(frame.visible))
+            frame = dataclasses.replace(
+                frame,
+                centroids=tuple(np.zeros((0, 2)) for _ in frame.centroids),
+                marker_of=tuple(np.zeros(0, int) for _ in frame.marker_of),
+                visible=np.zeros_like(frame.visible),
+            )
         result = pipeline.process(frame.centroids)
         if stray_markers:
             near = support.match(result.markers.points_mm, session.world.truth(frame.t_s).strays.positions_mm)
@@ -173,11 +194,22 @@ def scenario(key: str, *, trial: str = "walk1", walk_in_mm: float = 3000.0, star
                     angle_deg.append(float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1)))))
         if first is not None and any(a <= frame.t_s <= b + 0.25 for a, b in crossings):
             crossed.add(result, frame)
-    return {"in_view": in_view, "first": first, "back": back, "again": again, "score": score,
-            "wrong_before": len(before), "swaps_before": before, "acquisitions": pipeline.acquisitions,
-            "crossed": crossed, "on_strays": on_strays, "stray_points": stray_points, "sources": sources,
-            "pipeline": pipeline,
-            "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None}
+    return {
+        "in_view": in_view,
+        "first": first,
+        "back": back,
+        "again": again,
+        "score": score,
+        "wrong_before": len(before),
+        "swaps_before": before,
+        "acquisitions": pipeline.acquisitions,
+        "crossed": crossed,
+        "on_strays": on_strays,
+        "stray_points": stray_points,
+        "sources": sources,
+        "pipeline": pipeline,
+        "pose_error": (float(np.median(origin_mm)), float(np.median(angle_deg))) if origin_mm else None,
+    }
 
 
 KINDS = {"walks in": {}, "mid-stride": {"walk_in_mm": 0.0, "start_s": 4.0, "seconds": 2.0}}
@@ -209,7 +241,7 @@ def test_a_calibrated_subject_walking_in_is_labelled_within_a_quarter_second_of_
     assert figures["wrong_before"] == 0 and score.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= 0.99, score.line()
     assert figures["pose_error"][0] <= 2.0 and figures["pose_error"][1] <= 1.0, figures["pose_error"]
-    subject = [k for k, given in figures["sources"] if "subject" in given]     # the labels say how they came
+    subject = [k for k, given in figures["sources"] if "subject" in given]  # the labels say how they came
     assert whole(figures, "subject") == subject and len(subject) == 1 and subject[0] <= figures["first"]
     assert figures["pipeline"].source == "subject" and figures["pipeline"].reacquisitions == 0
 
@@ -228,8 +260,8 @@ def test_after_a_second_with_every_camera_blocked_the_labels_come_back_within_a_
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
     assert figures["score"].labelled_rate >= 0.99, figures["score"].line()
     assert len(whole(figures, "subject")) == 1 and whole(figures, "subject")[0] < figures["back"]
-    again = [k for k in whole(figures, "reacquired") if k >= figures["back"]]      # the whole subject, once
-    assert len(again) == 1 and again[0] <= figures["again"], figures["sources"][figures["back"]:]
+    again = [k for k in whole(figures, "reacquired") if k >= figures["back"]]  # the whole subject, once
+    assert len(again) == 1 and again[0] <= figures["again"], figures["sources"][figures["back"] :]
     assert figures["pipeline"].reacquisitions == 1 and figures["pipeline"].source == "subject"
 
 
@@ -249,25 +281,43 @@ def row(label: str, trial: str, key: str, figures: dict, *, again: object = "", 
     """The scenario's row of the table in docs/reconstruction.md (``again``: its frames to re-acquired; ``wrong``:
     said after its wrong labels)."""
     score, error = figures["score"], figures["pose_error"]
-    return (f"| {label} | {trial} | {key} | {figures['first']} (in view: {figures['in_view']}) | {again} | "
-            f"{100 * score.labelled_rate:.2f} % of {score.visible} | {figures['wrong_before'] + score.wrong}{wrong} | "
-            f"{error[0]:.1f} mm, {error[1]:.2f}° | {figures['acquisitions']} |")
+    return (
+        f"| {label} | {trial} | {key} | {figures['first']} (in view: {figures['in_view']}) | {again} | "
+        f"{100 * score.labelled_rate:.2f} % of {score.visible} | {figures['wrong_before'] + score.wrong}{wrong} | "
+        f"{error[0]:.1f} mm, {error[1]:.2f}° | {figures['acquisitions']} |"
+    )
 
 
 @functools.lru_cache(maxsize=None)
 def crossing(key: str) -> dict:
     figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=5.5, occluders=(WALKER,))
-    print("\n" + row("a person crossing between the subject and 3 cameras, mid-walk", "walk1", key, figures,
-                      again=f"{figures['crossed'].worst_delay} (worst marker)"))
+    print(
+        "\n"
+        + row(
+            "a person crossing between the subject and 3 cameras, mid-walk",
+            "walk1",
+            key,
+            figures,
+            again=f"{figures['crossed'].worst_delay} (worst marker)",
+        )
+    )
     return figures
 
 
 @functools.lru_cache(maxsize=None)
 def strays(key: str) -> dict:
     figures = scenario(key, walk_in_mm=0.0, start_s=4.0, seconds=4.0, stray_markers=(SHOE, FLOOR))
-    print("\n" + row("two stray markers near the feet, the whole walk", "walk1", key, figures,
-                      wrong=f" ({figures['on_strays']} on a stray)")
-          + f" stray points {figures['stray_points']} of {2 * 4 * int(support.RATE_HZ)}")
+    print(
+        "\n"
+        + row(
+            "two stray markers near the feet, the whole walk",
+            "walk1",
+            key,
+            figures,
+            wrong=f" ({figures['on_strays']} on a stray)",
+        )
+        + f" stray points {figures['stray_points']} of {2 * 4 * int(support.RATE_HZ)}"
+    )
     return figures
 
 
@@ -277,7 +327,7 @@ def test_a_person_crossing_between_the_subject_and_three_cameras_makes_no_wrong_
     figures = crossing(key)
     assert figures["first"] is not None and figures["first"] <= QUARTER_S, figures
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
-    assert figures["crossed"].reappeared > 0                         # markers did come back while it crossed
+    assert figures["crossed"].reappeared > 0  # markers did come back while it crossed
 
 
 @pytest.mark.slow
@@ -298,7 +348,7 @@ def test_with_a_person_crossing_the_visible_markers_are_labelled_as_the_goal_say
 @pytest.mark.parametrize("key", sorted(SETS))
 def test_two_stray_markers_near_the_feet_never_take_a_label(key):
     figures = strays(key)
-    assert figures["stray_points"] > 4 * support.RATE_HZ              # they are in the pipeline's 3-D points
+    assert figures["stray_points"] > 4 * support.RATE_HZ  # they are in the pipeline's 3-D points
     assert figures["first"] is not None and figures["first"] <= QUARTER_S, figures
     assert figures["on_strays"] == 0
     assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, figures["score"].swaps[:5]
@@ -312,32 +362,40 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
 
 
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
-SHORT = {("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view: its PSIS, "
-                                                          "seen by one camera or none as it walks in towards them "
-                                                          "until 2.46 and 2.63 s (no 3-D point; by three from 2.81 "
-                                                          "and 2.86 s), leave the pelvis (the root of the joint "
-                                                          "tree, without which no segment is labelled) two markers "
-                                                          "until it is identified at 2.81 s; then its left foot, "
-                                                          "whose heel three cameras see in 16 frames of 1.89-2.95 s, "
-                                                          "has its three forefoot markers on one line (no pose) and "
-                                                          "a lateral malleolus whose distances to them are 9-34 mm "
-                                                          "off the calibrated ones as the ankle flexes (beyond the "
-                                                          "12 mm tolerance), and is found at 2.96 s"}
+SHORT = {
+    ("cadop step descent", "walks in", "identified"): "identified 107 frames (1.07 s) after in view: its PSIS, "
+    "seen by one camera or none as it walks in towards them "
+    "until 2.46 and 2.63 s (no 3-D point; by three from 2.81 "
+    "and 2.86 s), leave the pelvis (the root of the joint "
+    "tree, without which no segment is labelled) two markers "
+    "until it is identified at 2.81 s; then its left foot, "
+    "whose heel three cameras see in 16 frames of 1.89-2.95 s, "
+    "has its three forefoot markers on one line (no pose) and "
+    "a lateral malleolus whose distances to them are 9-34 mm "
+    "off the calibrated ones as the ankle flexes (beyond the "
+    "12 mm tolerance), and is found at 2.96 s"
+}
 """Where the pipeline misses a goal of issue 22 on a real trial, (trial, kind, goal): what it got."""
 
 
 def real_cases(goal: str) -> list:
     """:data:`REAL`, the ones in :data:`SHORT` for ``goal`` expected to fail."""
-    return [pytest.param(trial, kind, marks=pytest.mark.xfail(strict=True, reason=SHORT[trial, kind, goal]))
-            if (trial, kind, goal) in SHORT else pytest.param(trial, kind) for trial, kind in REAL]
+    return [
+        pytest.param(trial, kind, marks=pytest.mark.xfail(strict=True, reason=SHORT[trial, kind, goal]))
+        if (trial, kind, goal) in SHORT
+        else pytest.param(trial, kind)
+        for trial, kind in REAL
+    ]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("trial", "kind"), real_cases("wrong"))
 def test_on_a_real_trial_no_label_is_wrong(trial, kind):
     figures = on_trial(trial, kind)
-    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, (figures["swaps_before"][:5],
-                                                                          figures["score"].swaps[:5])
+    assert figures["wrong_before"] == 0 and figures["score"].wrong == 0, (
+        figures["swaps_before"][:5],
+        figures["score"].swaps[:5],
+    )
 
 
 @pytest.mark.slow
@@ -369,13 +427,27 @@ def test_a_processor_with_a_subject_labels_without_a_static_capture():
         for c, cam in enumerate(cal.cameras):
             raw = truth.projections_px[c, truth.visible[c]]
             ones = np.ones(len(raw))
-            members.append(Centroids(cam.id, k, k, k * 10**7, k * 10**7, cam.undistort(raw), raw, ones * 50,
-                                     ones * 8, ones, np.zeros(len(raw), np.uint8)))
+            members.append(
+                Centroids(
+                    cam.id,
+                    k,
+                    k,
+                    k * 10**7,
+                    k * 10**7,
+                    cam.undistort(raw),
+                    raw,
+                    ones * 50,
+                    ones * 8,
+                    ones,
+                    np.zeros(len(raw), np.uint8),
+                )
+            )
         fs = FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
         result = processor.process(fs)
     assert processor.labelled and processor.pipeline.acquisitions == 1
     assert (result.labelled.point >= 0).sum() >= 30 and result.kinematics is not None
-    pipeline = processor.pipeline                  # a static capture then (the daemon's, at start) keeps it
+    pipeline = processor.pipeline  # a static capture then (the daemon's, at start) keeps it
     assert processor.start([fs] * 3, calibrate=False) is subject and processor.pipeline is pipeline
     assert set(processor.unlabelled()) == set(world.spec.remove_after_static) | {
-        n for n, p in zip(world.markerset.names, result.labelled.point) if p < 0}
+        n for n, p in zip(world.markerset.names, result.labelled.point) if p < 0
+    }

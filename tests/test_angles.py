@@ -19,8 +19,8 @@ from mocapd.daemon.stages.model.rigid import Pose, unit
 @given(a=st.floats(-170, 170), b=st.floats(-80, 80), g=st.floats(-170, 170), seed=st.integers(0, 2**32 - 1))
 def test_cardan_angles_of_a_known_relative_rotation_are_recovered(a, b, g, seed):
     prox = Rotation.random(random_state=seed).as_matrix()[None]
-    m = Rotation.from_euler("XYZ", [a, b, g], degrees=True).as_matrix()   # intrinsic X-Y-Z: Rx(a) Ry(b) Rz(g)
-    dist = m.T @ prox                                                       # so that prox @ distᵀ = M
+    m = Rotation.from_euler("XYZ", [a, b, g], degrees=True).as_matrix()  # intrinsic X-Y-Z: Rx(a) Ry(b) Rz(g)
+    dist = m.T @ prox  # so that prox @ distᵀ = M
     np.testing.assert_allclose(np.degrees(cardan_xyz(prox, dist))[0], [a, b, g], atol=1e-7)
 
 
@@ -57,6 +57,7 @@ def test_decomposing_the_wrong_product_gives_wrong_large_angles():
 
 # --- against Vicon Plug-in Gait -------------------------------------------------------------------------------
 
+
 def pig_points(path):
     """All points of a PiG C3D by label, ``(F, 3)``, NaN where invalid, read independently with ezc3d."""
     c3d = ezc3d.c3d(str(path))
@@ -82,8 +83,10 @@ def test_our_cardan_angles_reproduce_plug_in_gait_from_its_own_axes(relative, to
     p = pig_points(shared_file(relative))
     s = side[0].upper()
     pelvis, femur, tibia = pig_frame(p, "PEL"), pig_frame(p, s + "FE"), pig_frame(p, s + "TI")
-    for ours, theirs in ((joint_angles_deg("hip", side, pelvis, femur), p[s + "HipAngles"]),
-                         (joint_angles_deg("knee", side, femur, tibia), p[s + "KneeAngles"])):
+    for ours, theirs in (
+        (joint_angles_deg("hip", side, pelvis, femur), p[s + "HipAngles"]),
+        (joint_angles_deg("knee", side, femur, tibia), p[s + "KneeAngles"]),
+    ):
         ok = np.isfinite(ours).all(axis=1) & np.isfinite(theirs).all(axis=1)
         assert ok.sum() > 100
         rms = np.sqrt(np.mean((ours[ok] - theirs[ok]) ** 2, axis=0))
@@ -112,8 +115,10 @@ def test_marker_built_frames_follow_plug_in_gait_flexion(relative, _, side):
     p = pig_points(path)
     pelvis, thigh, shank = marker_frames(path, side)
     s = side[0].upper()
-    for ours, theirs in ((joint_angles_deg("hip", side, pelvis, thigh), p[s + "HipAngles"]),
-                         (joint_angles_deg("knee", side, thigh, shank), p[s + "KneeAngles"])):
+    for ours, theirs in (
+        (joint_angles_deg("hip", side, pelvis, thigh), p[s + "HipAngles"]),
+        (joint_angles_deg("knee", side, thigh, shank), p[s + "KneeAngles"]),
+    ):
         ok = np.isfinite(ours).all(axis=1) & np.isfinite(theirs).all(axis=1)
         assert ok.sum() > 100
         r = np.corrcoef(ours[ok, 0], theirs[ok, 0])[0, 1]
@@ -124,9 +129,11 @@ def test_marker_built_frames_follow_plug_in_gait_flexion(relative, _, side):
 def test_all_joints_at_once_are_each_joint_on_its_own():
     ms = load_markerset("lower-extremity")
     rng = np.random.default_rng(4)
-    poses = {name: Pose(Rotation.random(5, random_state=rng.integers(1 << 30)).as_matrix(), np.zeros((5, 3)))
-             for name in ms.segments}
-    poses["l_shank"].R[2] = np.nan                                            # unknown in frame 2
+    poses = {
+        name: Pose(Rotation.random(5, random_state=rng.integers(1 << 30)).as_matrix(), np.zeros((5, 3)))
+        for name in ms.segments
+    }
+    poses["l_shank"].R[2] = np.nan  # unknown in frame 2
     angles = all_joint_angles_deg(ms, poses)
     assert list(angles) == list(ms.joints)
     for name, joint in ms.joints.items():

@@ -29,12 +29,14 @@ PERIOD_US = 5000
 HOST0_NS = 10**12
 
 
-def centroids(camera_id: str, frame_id: int, t_device_ns: int, t_host_ns: int, trigger_index: int | None = None
-              ) -> Centroids:
+def centroids(
+    camera_id: str, frame_id: int, t_device_ns: int, t_host_ns: int, trigger_index: int | None = None
+) -> Centroids:
     uv = np.zeros((1, 2))
     one = np.ones(1)
-    return Centroids(camera_id, frame_id, trigger_index, t_device_ns, t_host_ns, uv, uv, one, one, one,
-                     np.zeros(1, np.uint8))
+    return Centroids(
+        camera_id, frame_id, trigger_index, t_device_ns, t_host_ns, uv, uv, one, one, one, np.zeros(1, np.uint8)
+    )
 
 
 @dataclasses.dataclass
@@ -50,6 +52,7 @@ class Cam:
 class Scenario:
     """Events ``(t_host_ns, item)`` (a Pulse, Centroids, or ``("open", camera_id)``) in arrival order, and the
     truth: the pulse ``(run, index)`` of every frame, and per camera the expected counters."""
+
     events: list
     truth: dict
     delivered: dict
@@ -59,20 +62,35 @@ class Scenario:
     pulses: int
 
 
-def make_scenario(seed: int, *, cameras: int = 3, runs: tuple[int, ...] = (40,), drop: float = 0.0,
-                  miss: float = 0.0, reopen: float = 0.0, board_reset_before_run: int | None = None,
-                  jitter_ns: int = 500_000) -> Scenario:
+def make_scenario(
+    seed: int,
+    *,
+    cameras: int = 3,
+    runs: tuple[int, ...] = (40,),
+    drop: float = 0.0,
+    miss: float = 0.0,
+    reopen: float = 0.0,
+    board_reset_before_run: int | None = None,
+    jitter_ns: int = 500_000,
+) -> Scenario:
     rng = np.random.default_rng(seed)
-    cams = [Cam(f"cam{i}", int(rng.integers(0, 10**12)), float(rng.uniform(-50e-6, 50e-6)),
-                int(rng.integers(1_000_000, 3_000_000))) for i in range(cameras)]
+    cams = [
+        Cam(
+            f"cam{i}",
+            int(rng.integers(0, 10**12)),
+            float(rng.uniform(-50e-6, 50e-6)),
+            int(rng.integers(1_000_000, 3_000_000)),
+        )
+        for i in range(cameras)
+    ]
     events, truth = [], {}
     delivered = {c.id: 0 for c in cams}
     gaps, misses, reopens = dict(delivered), dict(delivered), dict(delivered)
-    last: dict[str, tuple[int, int] | None] = {c.id: None for c in cams}    # (counter, seq) of the last delivered
+    last: dict[str, tuple[int, int] | None] = {c.id: None for c in cams}  # (counter, seq) of the last delivered
     true_us, board_offset_us, seq = 0, 1_000_000, 0
     for r, n in enumerate(runs, start=1):
         if board_reset_before_run == r:
-            board_offset_us = 50_000 - true_us                   # the board clock starts again
+            board_offset_us = 50_000 - true_us  # the board clock starts again
             last = {c.id: None for c in cams}
         for k in range(n):
             t = true_us + k * PERIOD_US
@@ -103,7 +121,7 @@ def make_scenario(seed: int, *, cameras: int = 3, runs: tuple[int, ...] = (40,),
                     misses[c.id] += (seq - seq0) - (c.counter - counter0)
                 last[c.id] = (c.counter, seq)
             seq += 1
-        true_us += n * PERIOD_US + 1_000_000             # a second between runs
+        true_us += n * PERIOD_US + 1_000_000  # a second between runs
     events.sort(key=lambda e: e[0])
     return Scenario(events, truth, delivered, gaps, misses, reopens, seq)
 
@@ -169,7 +187,7 @@ def test_runs_restarting_at_index_zero_and_a_board_reset_keep_sets_apart():
     assert [(fs.run, fs.index) for fs in sets] == [(r, k) for r in (1, 2, 3) for k in range(30)]
     assert [fs.frame for fs in sets] == list(range(90))
     assert_never_mixed(sets, sc.truth)
-    assert all(s.anchors == 2 for s in a.stats.values())         # once, and again after the board reset
+    assert all(s.anchors == 2 for s in a.stats.values())  # once, and again after the board reset
 
 
 def test_reopened_cameras_are_anchored_again():
@@ -186,9 +204,14 @@ def test_reopened_cameras_are_anchored_again():
 
 
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), drop=st.floats(0, 0.3), miss=st.floats(0, 0.3),
-       reopen=st.floats(0, 0.05), runs=st.lists(st.integers(1, 40), min_size=1, max_size=3),
-       reset=st.sampled_from([None, 2, 3]))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    drop=st.floats(0, 0.3),
+    miss=st.floats(0, 0.3),
+    reopen=st.floats(0, 0.05),
+    runs=st.lists(st.integers(1, 40), min_size=1, max_size=3),
+    reset=st.sampled_from([None, 2, 3]),
+)
 def test_random_faults_never_mix_or_misplace_frames(seed, drop, miss, reopen, runs, reset):
     sc = make_scenario(seed, runs=tuple(runs), drop=drop, miss=miss, reopen=reopen, board_reset_before_run=reset)
     a = hardware()
@@ -209,7 +232,7 @@ def test_a_clock_that_goes_back_without_notice_reanchors_and_a_counter_wrap_does
     wrapped = []
     for t, e in sc.events:
         if isinstance(e, Centroids):
-            fid = e.frame_id if e.frame_id <= 20 else e.frame_id - 20          # the counter restarts at 1
+            fid = e.frame_id if e.frame_id <= 20 else e.frame_id - 20  # the counter restarts at 1
             dev = e.t_device_ns if e.frame_id <= 30 else e.t_device_ns - 10**11  # the clock steps back at 31
             new = dataclasses.replace(e, frame_id=fid, t_device_ns=dev)
             sc.truth[id(new)] = sc.truth[id(e)]
@@ -228,7 +251,7 @@ def test_frames_between_pulses_are_out_of_sync_and_three_in_a_row_reanchor():
     out = []
     for k, p in enumerate(pulses):
         out += a.process(p, now_ns=p.t_host_ns)
-        shift_us = 2500 if 12 <= k < 15 else 0                              # half a period off, three times
+        shift_us = 2500 if 12 <= k < 15 else 0  # half a period off, three times
         c = centroids("cam0", k + 1, 7 * 10**9 + (k * PERIOD_US + shift_us) * 1000, p.t_host_ns + 2_000_000)
         out += a.process(c, now_ns=c.t_host_ns)
     out += a.poll(now_ns=pulses[-1].t_host_ns + 10**9)
@@ -257,9 +280,8 @@ def test_a_trigger_index_of_a_run_not_heard_of_yet_waits_for_it():
     out = []
     for run_, start_ns in ((1, HOST0_NS), (2, HOST0_NS + 5 * 10**9)):
         for k in range(300 if run_ == 1 else 5):
-            p = Pulse(run_, k, (start_ns - HOST0_NS) // 1000 + k * PERIOD_US, start_ns + k * PERIOD_US * 1000, 0,
-                      True)
-            if run_ == 2 and k == 0:      # the frame of run 2's first pulse comes before any report of run 2
+            p = Pulse(run_, k, (start_ns - HOST0_NS) // 1000 + k * PERIOD_US, start_ns + k * PERIOD_US * 1000, 0, True)
+            if run_ == 2 and k == 0:  # the frame of run 2's first pulse comes before any report of run 2
                 c = centroids("cam0", 400, 9 * 10**9, p.t_host_ns + 100_000, trigger_index=0)
                 out += a.process(c, now_ns=c.t_host_ns)
             out += a.process(p, now_ns=p.t_host_ns)
@@ -273,8 +295,9 @@ def test_deadline_lost_camera_and_late_frames():
     pulses = [Pulse(1, k, k * PERIOD_US, HOST0_NS + k * PERIOD_US * 1000, 0, True) for k in range(3)]
 
     def frame(cid, k, delay_ms=2):
-        return centroids(cid, k + 1, 10**9 + k * PERIOD_US * 1000, pulses[k].t_host_ns + delay_ms * 1_000_000,
-                         trigger_index=k)
+        return centroids(
+            cid, k + 1, 10**9 + k * PERIOD_US * 1000, pulses[k].t_host_ns + delay_ms * 1_000_000, trigger_index=k
+        )
 
     a.process(pulses[0], now_ns=pulses[0].t_host_ns)
     assert a.next_deadline_ns == HOST0_NS + 10_000_000
@@ -283,14 +306,14 @@ def test_deadline_lost_camera_and_late_frames():
     assert fs.complete and fs.t_complete_ns == HOST0_NS + 3_000_000
     a.process(pulses[1], now_ns=pulses[1].t_host_ns)
     a.process(frame("cam0", 1), now_ns=pulses[1].t_host_ns + 2_000_000)
-    (fs,) = a.poll(now_ns=pulses[1].t_host_ns + 10_000_000)                 # cam1 did not make it
+    (fs,) = a.poll(now_ns=pulses[1].t_host_ns + 10_000_000)  # cam1 did not make it
     assert not fs.complete and fs.present == ("cam0",) and fs.t_complete_ns == pulses[1].t_host_ns + 10_000_000
     assert a.process(frame("cam1", 1, 11), now_ns=pulses[1].t_host_ns + 11_000_000) == []
     assert a.stats["cam1"].late == 1 and a.stats["cam1"].dropped == 1
     a.camera_lost("cam1")
     a.process(pulses[2], now_ns=pulses[2].t_host_ns)
     c = frame("cam0", 2)
-    (fs,) = a.process(c, now_ns=c.t_host_ns)                              # no wait for the lost camera
+    (fs,) = a.process(c, now_ns=c.t_host_ns)  # no wait for the lost camera
     assert fs.index == 2 and fs.present == ("cam0",) and fs.t_complete_ns == c.t_host_ns
     with pytest.raises(ValueError, match="unknown camera 'cam9'"):
         a.camera_lost("cam9")
@@ -312,10 +335,13 @@ def _three_pulses_heard():
 
 def test_a_set_does_not_wait_for_a_frame_its_camera_went_past():
     a, pulses, frame = _three_pulses_heard()
-    got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 1), frame("cam0", 2))
-           for fs in a.process(item, now_ns=item.t_host_ns)]
-    assert [fs.index for fs in got] == [0]                  # set 1 waits: cam1 may still bring its frame
-    later = frame("cam1", 2)                                # cam1's frame of pulse 1 was lost (its counter skips)
+    got = [
+        fs
+        for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 1), frame("cam0", 2))
+        for fs in a.process(item, now_ns=item.t_host_ns)
+    ]
+    assert [fs.index for fs in got] == [0]  # set 1 waits: cam1 may still bring its frame
+    later = frame("cam1", 2)  # cam1's frame of pulse 1 was lost (its counter skips)
     got = a.process(later, now_ns=later.t_host_ns + 1000)
     assert [(fs.index, fs.present) for fs in got] == [(1, ("cam0",)), (2, ("cam0", "cam1"))]
     assert got[0].t_complete_ns == later.t_host_ns + 1000 < pulses[1].t_host_ns + 100_000_000
@@ -326,10 +352,13 @@ def test_a_set_no_camera_made_is_final_when_every_camera_went_past_it():
     """Its completion time is when that was known, not its deadline: a time still to come would be a lie (the
     subscriber's latency came out negative)."""
     a, pulses, frame = _three_pulses_heard()
-    got = [fs for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 2)) for fs in
-           a.process(item, now_ns=item.t_host_ns)]
+    got = [
+        fs
+        for item in (frame("cam0", 0), frame("cam1", 0), frame("cam0", 2))
+        for fs in a.process(item, now_ns=item.t_host_ns)
+    ]
     assert [fs.index for fs in got] == [0]
-    later = frame("cam1", 2)                                # neither camera made pulse 1
+    later = frame("cam1", 2)  # neither camera made pulse 1
     now_ns = later.t_host_ns + 1000
     got = a.process(later, now_ns=now_ns)
     assert [(fs.index, fs.present) for fs in got] == [(1, ()), (2, ("cam0", "cam1"))]
@@ -383,9 +412,9 @@ def test_software_sync_groups_by_time_and_reports_the_skew():
     for n in range(100):
         for i, (phase, offset) in enumerate(zip(phases_ns, offsets)):
             if i == 2 and n % 10 == 5:
-                continue                                                  # cam2 drops every tenth frame
+                continue  # cam2 drops every tenth frame
             t_exp = HOST0_NS + n * 10_000_000 + phase
-            arrival = t_exp + 3_000_000 + int(rng.integers(0, 2_000_000))   # one-sided delivery jitter
+            arrival = t_exp + 3_000_000 + int(rng.integers(0, 2_000_000))  # one-sided delivery jitter
             c = centroids(f"cam{i}", n + 1, offset + t_exp - HOST0_NS, arrival)
             events.append((arrival, c))
             truth[id(c)] = n
@@ -427,10 +456,12 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
     from mocapd.sim.world import FaultSpec, SimSpec, SimWorld
 
     # (Seeded: the faults spare pulse 0, which the cameras, armed before START, anchor on.)
-    faults = (FaultSpec("cam0", drop=0.05), FaultSpec("cam1", miss_trigger=0.05),
-              FaultSpec("cam2", late=0.01, late_ms=700.0))
-    w = SimWorld(SimSpec(seed=3, rig=rig.RigSpec(cameras=3, resolution=(320, 256), focal_px=300.0),
-                         faults=faults))
+    faults = (
+        FaultSpec("cam0", drop=0.05),
+        FaultSpec("cam1", miss_trigger=0.05),
+        FaultSpec("cam2", late=0.01, late_ms=700.0),
+    )
+    w = SimWorld(SimSpec(seed=3, rig=rig.RigSpec(cameras=3, resolution=(320, 256), focal_px=300.0), faults=faults))
     ids = ["cam0", "cam1", "cam2"]
     cams = [w.camera(cid) for cid in ids]
     items: queue.SimpleQueue = queue.SimpleQueue()
@@ -443,7 +474,7 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
                 for frame in cam.frames(timeout_s=0.2):
                     with frame:
                         items.put(detector.process(frame))
-            except Exception as e:   # DeviceTimeout between runs ends one frames() call
+            except Exception as e:  # DeviceTimeout between runs ends one frames() call
                 if not stop.is_set() and type(e).__name__ != "DeviceTimeout":
                     raise
 
@@ -452,8 +483,10 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
     assembler = HardwareAssembler(ids, SyncConfig(deadline_ms=500.0))
     with TriggerEmulator() as emulator:
         emulator.add_trigger_listener(w.line.fire)
-        with TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=100)) as board, \
-                board.subscribe() as stream:
+        with (
+            TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=100)) as board,
+            board.subscribe() as stream,
+        ):
             for cam in cams:
                 cam.configure(trigger_mode=TriggerMode.EXTERNAL)
                 cam.open()
@@ -478,8 +511,12 @@ def test_sim_cameras_on_the_emulators_pulses_with_faults():
             for cam in cams:
                 cam.close()
     assert [fs.index for fs in sets] == list(range(n))
-    truth = {id(c): (1, cam.exposures[c.frame_id].pulse) for fs in sets for c, cam in zip(fs.centroids, cams)
-             if c is not None}
+    truth = {
+        id(c): (1, cam.exposures[c.frame_id].pulse)
+        for fs in sets
+        for c, cam in zip(fs.centroids, cams)
+        if c is not None
+    }
     assert_never_mixed(sets, truth)
     s = assembler.stats
     exposed = {cid: [e.pulse for e in cam.exposures.values()] for cid, cam in zip(ids, cams)}
@@ -528,7 +565,7 @@ def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
         cam.close()
     assert len(sets) == 200
 
-    def exposed_ns(cam, c):                   # mid-exposure on the host clock, as the sim paced it
+    def exposed_ns(cam, c):  # mid-exposure on the host clock, as the sim paced it
         return cam._started_ns + int(cam.exposures[c.frame_id].t_s * 1e9)
 
     # The clock envelope (lowest delivery delay seen) needs samples: judge the last 100 of 200 sets (2 s at 100 Hz).
@@ -540,11 +577,12 @@ def test_software_sync_of_free_running_sim_cameras_reports_their_true_skew():
     for fs in settled:
         true_skew = abs(exposed_ns(cams[0], fs.centroids[0]) - exposed_ns(cams[1], fs.centroids[1]))
         assert true_skew <= 4_000_000
-        assert abs(fs.skew_ns - true_skew) < 1_000_000      # the clock envelope is good to a delivery jitter
+        assert abs(fs.skew_ns - true_skew) < 1_000_000  # the clock envelope is good to a delivery jitter
     assert all(s.unmatched == s.out_of_sync == 0 for s in assembler.stats.values())
 
 
 # --- index sync ------------------------------------------------------------------------------------------------
+
 
 @given(st.randoms(use_true_random=False), st.integers(0, 3))
 @settings(max_examples=50, deadline=None)
@@ -555,7 +593,7 @@ def test_index_sync_groups_by_index_whatever_order_and_pace_the_cameras_come_in(
     ids = ("side", "front", "overhead")
     n = 12
     streams = {cid: [k for k in range(n) if not (cid == "front" and k == 5)] for cid in ids}
-    streams["overhead"] = streams["overhead"][:n - lost_at]               # ends early
+    streams["overhead"] = streams["overhead"][: n - lost_at]  # ends early
     assembler = IndexAssembler(ids)
     order = [cid for cid, ks in streams.items() for _ in ks]
     rnd.shuffle(order)
@@ -565,7 +603,7 @@ def test_index_sync_groups_by_index_whatever_order_and_pace_the_cameras_come_in(
         k = streams[cid][position[cid]]
         position[cid] += 1
         sets += assembler.process(centroids(cid, 1000 + k, 0, k, trigger_index=k), now_ns=0)
-    assembler.camera_lost("overhead")                                     # the end of its recording
+    assembler.camera_lost("overhead")  # the end of its recording
     sets += assembler.process(None, now_ns=0)
     assembler.camera_lost("side")
     assembler.camera_lost("front")
@@ -585,7 +623,7 @@ def test_index_sync_gives_an_index_no_recording_has_as_an_empty_set_final_when_k
         for cid in ("a", "b"):
             sets += assembler.process(centroids(cid, k, 0, 10 * k, trigger_index=k), now_ns=1000 + k)
     assert [(fs.index, fs.present) for fs in sets] == [(0, ("a", "b")), (1, ("a", "b")), (2, ()), (3, ("a", "b"))]
-    assert sets[2].t_complete_ns == 1003                    # when index 3 came from both: not a deadline to come
+    assert sets[2].t_complete_ns == 1003  # when index 3 came from both: not a deadline to come
 
 
 def test_index_sync_discards_frames_without_an_index_or_going_back():

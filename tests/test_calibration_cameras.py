@@ -43,8 +43,9 @@ def test_dlt_round_trip(seed):
     np.testing.assert_allclose(back.dlt, camera.dlt, rtol=1e-9, atol=1e-12 * np.abs(camera.dlt).max())
     xyz = random_points(np.random.default_rng(seed), 10)
     np.testing.assert_allclose(dlt.project(camera.dlt, xyz), camera.project(xyz), atol=1e-7)
-    np.testing.assert_allclose(camera.depth_mm(xyz), np.linalg.norm(
-        (xyz - camera.center_mm) @ camera.R.T * [0, 0, 1], axis=1))
+    np.testing.assert_allclose(
+        camera.depth_mm(xyz), np.linalg.norm((xyz - camera.center_mm) @ camera.R.T * [0, 0, 1], axis=1)
+    )
 
 
 @settings(max_examples=50, deadline=None)
@@ -116,20 +117,28 @@ def test_look_at():
         look_at("c", (10, 10), [0.0, 0.0, 5000.0], [0.0, 0.0, 0.0], f_px=100)
 
 
-@pytest.mark.parametrize("change, message", [
-    (dict(R=np.diag([1.0, 1.0, -1.0])), "reflection"),
-    (dict(R=np.eye(3) * 1.01), "not a rotation"),
-    (dict(K=np.array([[1000.0, 0, 500], [0, -1000.0, 500], [0, 0, 1]])), "fx, fy > 0"),
-    (dict(K=np.array([[1000.0, 0, 500], [1.0, 1000.0, 500], [0, 0, 1]])), "expected"),
-    (dict(t_mm=np.array([0.0, np.nan, 0.0])), "t_mm"),
-    (dict(dist=np.zeros(3)), "4, 5, 8, 12 or 14"),
-    (dict(dist=np.array([0.1, 0, 0, 0]), lens=np.ones(5)), "two lens models"),
-    (dict(lens=np.ones(4)), "L12..L16"),
-    (dict(resolution=(0, 480)), "resolution"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(R=np.diag([1.0, 1.0, -1.0])), "reflection"),
+        (dict(R=np.eye(3) * 1.01), "not a rotation"),
+        (dict(K=np.array([[1000.0, 0, 500], [0, -1000.0, 500], [0, 0, 1]])), "fx, fy > 0"),
+        (dict(K=np.array([[1000.0, 0, 500], [1.0, 1000.0, 500], [0, 0, 1]])), "expected"),
+        (dict(t_mm=np.array([0.0, np.nan, 0.0])), "t_mm"),
+        (dict(dist=np.zeros(3)), "4, 5, 8, 12 or 14"),
+        (dict(dist=np.array([0.1, 0, 0, 0]), lens=np.ones(5)), "two lens models"),
+        (dict(lens=np.ones(4)), "L12..L16"),
+        (dict(resolution=(0, 480)), "resolution"),
+    ],
+)
 def test_invalid_cameras(change, message):
-    values = dict(camera_id="c", resolution=(640, 480), K=np.array([[1000.0, 0, 320], [0, 1000.0, 240], [0, 0, 1]]),
-                  R=np.eye(3), t_mm=np.array([0.0, 0.0, 3000.0]))
+    values = dict(
+        camera_id="c",
+        resolution=(640, 480),
+        K=np.array([[1000.0, 0, 320], [0, 1000.0, 240], [0, 0, 1]]),
+        R=np.eye(3),
+        t_mm=np.array([0.0, 0.0, 3000.0]),
+    )
     values.update(change)
     with pytest.raises(CalibrationError, match=message):
         Camera(values.pop("camera_id"), **values)

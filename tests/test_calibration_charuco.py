@@ -31,7 +31,7 @@ def view(board_image: np.ndarray, rvec, t_mm) -> np.ndarray:
 
 def board_image() -> np.ndarray:
     image = SPEC.board().generateImage((7 * 40 * PX_PER_MM, 5 * 40 * PX_PER_MM))
-    return cv2.GaussianBlur(image, (0, 0), 0.8 * PX_PER_MM / 1.3)          # 1.3 view px per board mm
+    return cv2.GaussianBlur(image, (0, 0), 0.8 * PX_PER_MM / 1.3)  # 1.3 view px per board mm
 
 
 def poses(rng: np.random.Generator, n: int, spread: float):
@@ -42,14 +42,14 @@ def poses(rng: np.random.Generator, n: int, spread: float):
         centre = depth * np.array([u / K[0, 0], v / K[1, 1], 1.0])
         rvec = np.radians(rng.uniform(-35, 35, 3) * [1, 1, 0.3])
         R, _ = cv2.Rodrigues(rvec)
-        yield rvec, centre - R @ np.array([140.0, 100.0, 0.0])            # the board's middle at ``centre``
+        yield rvec, centre - R @ np.array([140.0, 100.0, 0.0])  # the board's middle at ``centre``
 
 
 def test_intrinsics_from_charuco_views():
     board, image = SPEC.board(), board_image()
     rng = np.random.default_rng(4)
     views = [charuco.detect(view(image, r, t), board) for r, t in poses(rng, 14, 0.55)]
-    views.append(charuco.detect(np.full((1024, 1280), 255, np.uint8), board))          # no board: left out
+    views.append(charuco.detect(np.full((1024, 1280), 255, np.uint8), board))  # no board: left out
     assert views[-1] is None and sum(v is not None for v in views) >= 12
     camera = charuco.calibrate("cam0", RESOLUTION, views)
     assert camera.rms_px < 0.1
@@ -86,8 +86,19 @@ def test_the_command(tmp_path, capsys):
         paths.append(str(tmp_path / f"view{i}.png"))
         cv2.imwrite(paths[-1], view(image, r, t))
     out = tmp_path / "intrinsics.toml"
-    argv = ["calibrate", "charuco", *paths, "--squares", "7x5", "--square-mm", "40", "--marker-mm", "30", "--out",
-            str(out)]
+    argv = [
+        "calibrate",
+        "charuco",
+        *paths,
+        "--squares",
+        "7x5",
+        "--square-mm",
+        "40",
+        "--marker-mm",
+        "30",
+        "--out",
+        str(out),
+    ]
     assert cli.main([*argv, "--camera", "a"]) == 0 and cli.main([*argv, "--camera", "b"]) == 0
     printed = capsys.readouterr().out
     assert "a: 8 of 8 images used, RMS 0.0" in printed and "corners cover" in printed

@@ -31,10 +31,13 @@ def write_csv(path, header: str, rows) -> str:
 def cube(tmp_path):
     """BMC's cube in mm: the control points and the four views' image points, as CSV files."""
     data = fixture_json("bmc_dlt_cube_4views.json")
-    control = write_csv(tmp_path / "control.csv", "id,x,y,z",
-                        [(f"p{i + 1}", *np.array(p) * 10) for i, p in enumerate(data["xyz"])])
-    images = [write_csv(tmp_path / f"view{v + 1}.csv", "id,u,v", [(f"p{i + 1}", *p) for i, p in enumerate(uv)])
-              for v, uv in enumerate(data["uv"])]
+    control = write_csv(
+        tmp_path / "control.csv", "id,x,y,z", [(f"p{i + 1}", *np.array(p) * 10) for i, p in enumerate(data["xyz"])]
+    )
+    images = [
+        write_csv(tmp_path / f"view{v + 1}.csv", "id,u,v", [(f"p{i + 1}", *p) for i, p in enumerate(uv)])
+        for v, uv in enumerate(data["uv"])
+    ]
     return control, images, data["published"]
 
 
@@ -68,15 +71,29 @@ def test_dlt_with_unseen_points_and_lens_terms(tmp_path, capsys):
     cameras = random_rig(rng, 3)
     xyz = random_points(rng, 30)
     control = write_csv(tmp_path / "control.csv", "id,x,y,z", [(f"m{i}", *p) for i, p in enumerate(xyz)])
-    argv = ["calibrate", "dlt", "--control", control, "--out", str(tmp_path / "c.toml"), "--method", "classic",
-            "--lens", "14"]
+    argv = [
+        "calibrate",
+        "dlt",
+        "--control",
+        control,
+        "--out",
+        str(tmp_path / "c.toml"),
+        "--method",
+        "classic",
+        "--lens",
+        "14",
+    ]
     for camera in cameras:
         uv = camera.project(xyz) + rng.normal(0, 0.2, (30, 2))
         rows = [(f"m{i}", *p) for i, p in enumerate(uv) if i % 5 or camera.id == "cam0"]  # cam1, cam2: 24 points
         if camera.id != "cam0":
             rows.append(("m0", "", ""))  # empty coordinates: unseen, as a missing row is
-        argv += ["--image", f"{camera.id}={write_csv(tmp_path / f'{camera.id}.csv', 'id,u,v', rows)}",
-                 "--resolution", f"{camera.id}=1920x1080"]
+        argv += [
+            "--image",
+            f"{camera.id}={write_csv(tmp_path / f'{camera.id}.csv', 'id,u,v', rows)}",
+            "--resolution",
+            f"{camera.id}=1920x1080",
+        ]
     assert run(*argv) == 0
     text = capsys.readouterr().out
     assert "cam0: 14-parameter DLT" in text and "do not help" in text
@@ -88,8 +105,21 @@ def test_dlt_with_unseen_points_and_lens_terms(tmp_path, capsys):
 
 def cube_argv(cube, tmp_path, *extra: str) -> list[str]:
     control, images, _ = cube
-    return ["calibrate", "dlt", "--control", control, "--image", f"a={images[0]}", "--image", f"b={images[1]}",
-            "--resolution", "2048x1536", "--out", str(tmp_path / "x.toml"), *extra]
+    return [
+        "calibrate",
+        "dlt",
+        "--control",
+        control,
+        "--image",
+        f"a={images[0]}",
+        "--image",
+        f"b={images[1]}",
+        "--resolution",
+        "2048x1536",
+        "--out",
+        str(tmp_path / "x.toml"),
+        *extra,
+    ]
 
 
 def test_dlt_errors(cube, tmp_path):
@@ -122,11 +152,22 @@ def test_dlt_errors(cube, tmp_path):
 def test_image_coordinates_with_v_up_are_refused(cube, tmp_path):
     control, _, _ = cube
     data = fixture_json("bmc_dlt_cube_4views.json")
-    flipped = write_csv(tmp_path / "up.csv", "id,u,v", [(f"p{i + 1}", u, 1535 - v) for i, (u, v) in
-                                                        enumerate(data["uv"][0])])
+    flipped = write_csv(
+        tmp_path / "up.csv", "id,u,v", [(f"p{i + 1}", u, 1535 - v) for i, (u, v) in enumerate(data["uv"][0])]
+    )
     with pytest.raises(CalibrationError, match="behind the camera: image coordinates must have v pointing down"):
-        run("calibrate", "dlt", "--control", control, "--image", f"up={flipped}", "--resolution", "2048x1536",
-            "--out", str(tmp_path / "x.toml"))
+        run(
+            "calibrate",
+            "dlt",
+            "--control",
+            control,
+            "--image",
+            f"up={flipped}",
+            "--resolution",
+            "2048x1536",
+            "--out",
+            str(tmp_path / "x.toml"),
+        )
 
 
 def test_import(tmp_path, capsys):
@@ -134,14 +175,29 @@ def test_import(tmp_path, capsys):
     assert run("calibrate", "import", "qtm", str(FIXTURES / "pose2sim_Calib.qca.txt"), "--out", str(out)) == 0
     assert "cam01: 1088x1920 px" in capsys.readouterr().out
     assert calfile.load(out).provenance.method == "import-qtm"
-    assert run("calibrate", "import", "caliscope", str(FIXTURES / "caliscope_camera_array.toml"),
-               "--out", str(out)) == 0
+    assert (
+        run("calibrate", "import", "caliscope", str(FIXTURES / "caliscope_camera_array.toml"), "--out", str(out)) == 0
+    )
     assert calfile.load(out).ids == ("0", "1", "2", "3")
     coefficients = tmp_path / "two_DLTcoefs.csv"
-    np.savetxt(coefficients, np.stack([c.dlt for c in calfile.load(out).cameras[:2]]).T, delimiter=",",
-               fmt="%.17g")
-    assert run("calibrate", "import", "dlt", str(coefficients), "--resolution", "1280x720", "--id", "x",
-               "--id", "y", "--out", str(out)) == 0
+    np.savetxt(coefficients, np.stack([c.dlt for c in calfile.load(out).cameras[:2]]).T, delimiter=",", fmt="%.17g")
+    assert (
+        run(
+            "calibrate",
+            "import",
+            "dlt",
+            str(coefficients),
+            "--resolution",
+            "1280x720",
+            "--id",
+            "x",
+            "--id",
+            "y",
+            "--out",
+            str(out),
+        )
+        == 0
+    )
     assert calfile.load(out).ids == ("x", "y")
     with pytest.raises(CalibrationError, match="--resolution is required"):
         run("calibrate", "import", "dlt", str(coefficients), "--out", str(out))

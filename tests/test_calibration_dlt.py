@@ -27,10 +27,12 @@ def bmc_cube() -> tuple[np.ndarray, np.ndarray, dict]:
 def vaila(camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The 25 control points (m), their pixel coordinates in ``camera`` and vaila's coefficients for it."""
     xyz = np.loadtxt(shared_file("vaila_dlt3d_8cam/ref3d/ref3d_realworld.csv"), delimiter=",")
-    uv = np.loadtxt(shared_file(f"vaila_dlt3d_8cam/pixelcoords/{camera}_markers_1_line.csv"), delimiter=",",
-                    skiprows=1)[0, 1:].reshape(-1, 2)
-    published = np.loadtxt(shared_file(f"vaila_dlt3d_8cam/dlt3d/{camera}_markers_1_line.dlt3d"), delimiter=",",
-                           skiprows=1)[1:]
+    uv = np.loadtxt(
+        shared_file(f"vaila_dlt3d_8cam/pixelcoords/{camera}_markers_1_line.csv"), delimiter=",", skiprows=1
+    )[0, 1:].reshape(-1, 2)
+    published = np.loadtxt(
+        shared_file(f"vaila_dlt3d_8cam/dlt3d/{camera}_markers_1_line.dlt3d"), delimiter=",", skiprows=1
+    )[1:]
     return xyz, uv, published
 
 
@@ -86,8 +88,9 @@ def test_vaila_reconstruction_of_the_control_points():
     xyz = views[0][0] * 1000
     uvs = np.stack([uv for _, uv, _ in views])
     ours = np.stack([dlt.to_matrix(dlt.calibrate(xyz, uv, "classic").L) for _, uv, _ in views])
-    theirs = np.stack([dlt.to_matrix(np.r_[L[:3] / 1000, L[3], L[4:7] / 1000, L[7], L[8:] / 1000])
-                       for _, _, L in views])
+    theirs = np.stack(
+        [dlt.to_matrix(np.r_[L[:3] / 1000, L[3], L[4:7] / 1000, L[7], L[8:] / 1000]) for _, _, L in views]
+    )
     linear = triangulate(uvs, ours, refine=False)
     np.testing.assert_allclose(linear.points_mm, triangulate(uvs, theirs, refine=False).points_mm, atol=0.05)
     assert np.all(linear.n_cameras == 8)
@@ -96,8 +99,10 @@ def test_vaila_reconstruction_of_the_control_points():
     refined = triangulate(uvs, ours)
     assert np.all(refined.rms_px <= linear.rms_px)  # the refinement minimises the reprojection error
 
-    cameras = [Camera.from_dlt(c, (1920, 1080), fit.L, lens=fit.lens)
-               for c, fit in zip(VAILA_CAMERAS, (dlt.calibrate_extended(xyz, uv, 16) for uv in uvs))]
+    cameras = [
+        Camera.from_dlt(c, (1920, 1080), fit.L, lens=fit.lens)
+        for c, fit in zip(VAILA_CAMERAS, (dlt.calibrate_extended(xyz, uv, 16) for uv in uvs))
+    ]
     extended = Triangulator.from_calibration(Calibration(tuple(cameras))).process(uvs)
     error_16 = np.linalg.norm(extended.points_mm - xyz, axis=1).mean()
     assert error_16 < 0.3 * error_11
@@ -115,15 +120,18 @@ def test_vaila_lens_terms_help_sometimes():
     assert "do not help" in c03.describe()
 
 
-@pytest.mark.parametrize("xyz, uv, message", [
-    (np.zeros((5, 3)) + np.arange(5)[:, None] * [1, 2, 3], np.zeros((5, 2)), "at least 6"),
-    (np.c_[np.arange(8.0), np.arange(8.0) ** 2, np.zeros(8)], np.ones((8, 2)), "coplanar"),
-    (np.arange(8.0)[:, None] * [1.0, 2.0, 3.0], np.ones((8, 2)), "collinear"),
-    (np.ones((8, 3)), np.ones((8, 2)), "coincide"),
-    (np.eye(8, 3), np.ones((7, 2)), "lengths differ"),
-    (np.eye(8, 3), np.ones((8, 3)), "(N, 2)"),
-    (np.eye(8), np.ones((8, 2)), "(N, 3)"),
-])
+@pytest.mark.parametrize(
+    "xyz, uv, message",
+    [
+        (np.zeros((5, 3)) + np.arange(5)[:, None] * [1, 2, 3], np.zeros((5, 2)), "at least 6"),
+        (np.c_[np.arange(8.0), np.arange(8.0) ** 2, np.zeros(8)], np.ones((8, 2)), "coplanar"),
+        (np.arange(8.0)[:, None] * [1.0, 2.0, 3.0], np.ones((8, 2)), "collinear"),
+        (np.ones((8, 3)), np.ones((8, 2)), "coincide"),
+        (np.eye(8, 3), np.ones((7, 2)), "lengths differ"),
+        (np.eye(8, 3), np.ones((8, 3)), "(N, 2)"),
+        (np.eye(8), np.ones((8, 2)), "(N, 3)"),
+    ],
+)
 def test_degenerate_input(xyz, uv, message):
     with pytest.raises(CalibrationError, match=message.replace("(", r"\(").replace(")", r"\)")):
         dlt.calibrate(xyz, uv)

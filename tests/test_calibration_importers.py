@@ -54,13 +54,19 @@ def test_dltdv_columns_of_real_cameras_in_cm(tmp_path):
         importers.read_dlt([path], (1, 1), unit="inch")
 
 
-@pytest.mark.parametrize("text, message", [
-    ("1,2,3\n4,5,6\n", "expected 11 rows"),
-    ("frame,L1\n0,1\n", "rows of 12 numbers"),
-    ("frame,L1,L2,L3,L4,L5,L6,L7,L8,L10,L11,L11\n0" + ",nan" * 11 + "\n", "no row without NaN"),
-    ("frame,L1,L2,L3,L4,L5,L6,L7,L8,L10,L11,L11\n0" + ",1" * 11 + "\n1" + ",2" * 11 + "\n", "different calibrations"),
-    ("a,b\n" * 11, "numbers only"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("1,2,3\n4,5,6\n", "expected 11 rows"),
+        ("frame,L1\n0,1\n", "rows of 12 numbers"),
+        ("frame,L1,L2,L3,L4,L5,L6,L7,L8,L10,L11,L11\n0" + ",nan" * 11 + "\n", "no row without NaN"),
+        (
+            "frame,L1,L2,L3,L4,L5,L6,L7,L8,L10,L11,L11\n0" + ",1" * 11 + "\n1" + ",2" * 11 + "\n",
+            "different calibrations",
+        ),
+        ("a,b\n" * 11, "numbers only"),
+    ],
+)
 def test_bad_dlt_files(tmp_path, text, message):
     path = tmp_path / "bad.csv"
     path.write_text(text)
@@ -73,8 +79,9 @@ def test_qtm_export():
     assert calibration.ids == ("cam01", "cam02", "cam03", "cam04")
     first = calibration.cameras[0]
     assert first.resolution == (1088, 1920)
-    np.testing.assert_allclose(first.K, [[107599.671875 / 64, 0, 34110.316406 / 64],
-                                         [0, 107588.828125 / 64, 60680.792969 / 64], [0, 0, 1]])
+    np.testing.assert_allclose(
+        first.K, [[107599.671875 / 64, 0, 34110.316406 / 64], [0, 107588.828125 / 64, 60680.792969 / 64], [0, 0, 1]]
+    )
     np.testing.assert_array_equal(first.dist, [-0.046183, 0.139983, 0.000608, 0.00069, 0.0])
     np.testing.assert_allclose(first.center_mm, [1460.2323709212087, -1909.1590482454608, 1896.5058524092062])
     assert "0.402" in calibration.provenance.notes and first.rms_px is None
@@ -131,8 +138,13 @@ def test_caliscope_import_projects_as_cv2_does(camera_array):
     for camera in calibration.cameras:
         c = raw[camera.id]
         assert camera.rms_px == c["error"]
-        expected = cv2.projectPoints(xyz_m, cv2.Rodrigues(np.array(c["rotation"]))[0], np.array(c["translation"]),
-                                     np.array(c["matrix"]), np.array(c["distortions"]))[0].reshape(-1, 2)
+        expected = cv2.projectPoints(
+            xyz_m,
+            cv2.Rodrigues(np.array(c["rotation"]))[0],
+            np.array(c["translation"]),
+            np.array(c["matrix"]),
+            np.array(c["distortions"]),
+        )[0].reshape(-1, 2)
         front = camera.depth_mm(xyz_m * 1000) > 0
         np.testing.assert_allclose(camera.project(xyz_m * 1000)[front], expected[front], atol=1e-7)
 
@@ -157,10 +169,13 @@ def test_caliscope_stored_points_reproject_under_a_pixel_in_cameras_0_and_1():
     assert medians["0"] < 1.0 and medians["1"] < 1.0, medians
 
 
-@pytest.mark.xfail(strict=True, reason="caliscope's stored stereotriangulated points reproject through its "
-                   "camera_array.toml with medians of 1.03 px (camera 2) and 3.12 px (camera 3), with cv2 as with "
-                   "mocapd: they are its pairwise stereo estimates, not the final calibration's points "
-                   "(mocapd's own N-camera triangulation of the same detections: 0.36-0.52 px in every camera)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="caliscope's stored stereotriangulated points reproject through its "
+    "camera_array.toml with medians of 1.03 px (camera 2) and 3.12 px (camera 3), with cv2 as with "
+    "mocapd: they are its pairwise stereo estimates, not the final calibration's points "
+    "(mocapd's own N-camera triangulation of the same detections: 0.36-0.52 px in every camera)",
+)
 def test_caliscope_stored_points_reproject_under_a_pixel_in_cameras_2_and_3():
     medians = _stored_point_medians()
     assert medians["2"] < 1.0 and medians["3"] < 1.0, medians

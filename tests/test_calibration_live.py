@@ -26,8 +26,22 @@ def frame_sets(camera_ids, centroids, *, first: int = 0) -> list[FrameSet]:
     out = []
     for f, frame in enumerate(centroids, first):
         t_ns = START_NS + f * PERIOD_NS
-        members = tuple(Centroids(cid, f, f, t_ns, t_ns, uv, uv, np.full(len(uv), 9.0), np.full(len(uv), 3.4),
-                                  np.ones(len(uv)), np.zeros(len(uv), np.uint8)) for cid, uv in zip(camera_ids, frame))
+        members = tuple(
+            Centroids(
+                cid,
+                f,
+                f,
+                t_ns,
+                t_ns,
+                uv,
+                uv,
+                np.full(len(uv), 9.0),
+                np.full(len(uv), 3.4),
+                np.ones(len(uv)),
+                np.zeros(len(uv), np.uint8),
+            )
+            for cid, uv in zip(camera_ids, frame)
+        )
         out.append(FrameSet(f, 1, f, f * 10_000, t_ns, t_ns + 2_000_000, tuple(camera_ids), members))
     return out
 
@@ -47,20 +61,24 @@ def test_the_arguments_are_checked_and_name_what_is_wrong(tmp_path):
     assert r.seconds == 12.0 and r.output.parent == tmp_path and r.output.name.startswith("calibration-wand-")
     assert r.report == r.output.with_name(r.output.stem + "-report") and r.wand.offsets_mm == (0.0, 150.0, 500.0)
     np.testing.assert_array_equal(r.lframe_mm, simwand.DEFAULT_LFRAME_MM)
-    r = live.request({"seconds": 1.5, "output": str(tmp_path / "c.toml"), "wand_mm": "0, 500",
-                      "lframe_mm": "none", "refine": True}, directory=tmp_path)
+    r = live.request(
+        {"seconds": 1.5, "output": str(tmp_path / "c.toml"), "wand_mm": "0, 500", "lframe_mm": "none", "refine": True},
+        directory=tmp_path,
+    )
     assert r.wand.offsets_mm == (0.0, 500.0) and r.lframe_mm is None and r.refine
     assert r.describe()["lframe_mm"] is None and r.describe()["wand_mm"] == [0.0, 500.0]
-    for args, message in [({"seconds": 0}, "seconds: expected more than 0 and at most 600"),
-                          ({"seconds": 601}, "seconds: expected more than 0"),
-                          ({"seconds": 5, "output": str(tmp_path / "nowhere" / "c.toml")}, "the folder .*nowhere"),
-                          ({"seconds": 5, "output": str(tmp_path)}, "is a folder"),
-                          ({"seconds": 5, "wand_mm": "0,500,150"}, "wand_mm: wand: expected 2 or 3 increasing"),
-                          ({"seconds": 5, "wand_mm": "0;150"}, "wand_mm: expected numbers separated by commas"),
-                          ({"seconds": 5, "lframe_mm": "0,0,7;400,0,7"}, "lframe_mm: expected 3 or more markers"),
-                          ({"seconds": 5, "lframe_mm": "0,0,7;400,0;0,300,7"}, "lframe_mm: expected 3 or more"),
-                          ({"seconds": 5, "lframe_mm": "0,0,nan;1,0,0;0,1,0"}, "lframe_mm: expected finite"),
-                          ({"seconds": 5, "warn_px": 0}, "warn_px: expected more than 0")]:
+    for args, message in [
+        ({"seconds": 0}, "seconds: expected more than 0 and at most 600"),
+        ({"seconds": 601}, "seconds: expected more than 0"),
+        ({"seconds": 5, "output": str(tmp_path / "nowhere" / "c.toml")}, "the folder .*nowhere"),
+        ({"seconds": 5, "output": str(tmp_path)}, "is a folder"),
+        ({"seconds": 5, "wand_mm": "0,500,150"}, "wand_mm: wand: expected 2 or 3 increasing"),
+        ({"seconds": 5, "wand_mm": "0;150"}, "wand_mm: expected numbers separated by commas"),
+        ({"seconds": 5, "lframe_mm": "0,0,7;400,0,7"}, "lframe_mm: expected 3 or more markers"),
+        ({"seconds": 5, "lframe_mm": "0,0,7;400,0;0,300,7"}, "lframe_mm: expected 3 or more"),
+        ({"seconds": 5, "lframe_mm": "0,0,nan;1,0,0;0,1,0"}, "lframe_mm: expected finite"),
+        ({"seconds": 5, "warn_px": 0}, "warn_px: expected more than 0"),
+    ]:
         with pytest.raises(RequestError, match=message) as e:
             live.request(args, directory=tmp_path)
         assert e.value.code == "bad-args" and str(e.value).startswith("calibrate-wand: ")
@@ -69,7 +87,7 @@ def test_the_arguments_are_checked_and_name_what_is_wrong(tmp_path):
 def test_the_capture_keeps_its_seconds_and_counts_samples_and_coverage(tmp_path, rig_capture):
     cameras, sets, wand = rig_capture
     request = live.request({"seconds": 2.0}, directory=tmp_path)
-    start = START_NS + 5 * PERIOD_NS                     # the first 5 frame sets came before the capture began
+    start = START_NS + 5 * PERIOD_NS  # the first 5 frame sets came before the capture began
     capture = live.WandCapture(request, cameras, run=3, start_ns=start)
     for fs in sets[:100]:
         capture.add(fs)
@@ -81,8 +99,12 @@ def test_the_capture_keeps_its_seconds_and_counts_samples_and_coverage(tmp_path,
     p = capture.progress("capturing", start + 2 * 10**9)
     assert (p.run, p.frames, p.seconds, p.elapsed_s) == (3, 200, 2.0, 2.0)
     # The same counts as labelling the whole capture at once, wand markers in the cells, the L-frame's 20 frames.
-    expected = label(Wand(simwand.DEFAULT_WAND_MM), cameras, np.arange(200),
-                     [[fs_c.raw_px for fs_c in fs.centroids] for fs in sets[5:205]]).seen.sum(axis=0)
+    expected = label(
+        Wand(simwand.DEFAULT_WAND_MM),
+        cameras,
+        np.arange(200),
+        [[fs_c.raw_px for fs_c in fs.centroids] for fs in sets[5:205]],
+    ).seen.sum(axis=0)
     for c, cam in enumerate(cameras):
         got = p.cameras[cam.id]
         assert got.samples == expected[c] and got.cells.sum() == 3 * got.samples and got.cells.shape == (6, 8)
@@ -126,8 +148,10 @@ def test_solve_errors_name_the_problem(tmp_path, rig_capture):
         live.solve(request, cameras, frames, blind)
     with pytest.raises(CalibrationError, match="L-frame: no frame set in which two or more cameras saw 4 markers"):
         live.solve(request, cameras, frames[20:], centroids[20:])
-    other = live.request({"seconds": 10.0, "output": str(tmp_path / "x.toml"),
-                          "lframe_mm": "0,0,7;500,0,7;0,200,7;0,900,7"}, directory=tmp_path)
+    other = live.request(
+        {"seconds": 10.0, "output": str(tmp_path / "x.toml"), "lframe_mm": "0,0,7;500,0,7;0,200,7;0,900,7"},
+        directory=tmp_path,
+    )
     with pytest.raises(CalibrationError, match="L-frame: its 4 markers were not found in any of the 20 frames"):
         live.solve(other, cameras, frames, centroids)
     refine = live.request({"seconds": 10.0, "output": str(tmp_path / "x.toml"), "refine": True}, directory=tmp_path)

@@ -57,8 +57,7 @@ def test_initialisation_from_nothing():
         centres, angles = relative_errors(cameras, chained, root)
         assert angles.max() < 0.5 and centres.max() < 50.0, (offsets, angles, centres)
         if len(offsets) == 2:
-            truth = np.stack([c.project(capture.markers_mm.reshape(-1, 3)).reshape(400, 2, 2) for c in cameras],
-                             axis=1)
+            truth = np.stack([c.project(capture.markers_mm.reshape(-1, 3)).reshape(400, 2, 2) for c in cameras], axis=1)
             seen = resolved.seen
             same = np.linalg.norm(resolved.uv - truth, axis=3).max(axis=2) < 1.0
             flipped = np.linalg.norm(resolved.uv[:, :, ::-1] - truth, axis=3).max(axis=2) < 1.0
@@ -101,11 +100,21 @@ def _rig_files(tmp_path, cameras, spec):
     lframe = simwand.lframe_capture(cameras, frames=50)
     write_centroids(tmp_path / "lframe.csv", [c.id for c in cameras], range(50), lframe.centroids)
     (tmp_path / "lframe-geometry.csv").write_text(
-        "id,x,y,z\n" + "".join(f"m{i},{x},{y},{z}\n" for i, (x, y, z) in enumerate(LFRAME)))
+        "id,x,y,z\n" + "".join(f"m{i},{x},{y},{z}\n" for i, (x, y, z) in enumerate(LFRAME))
+    )
     blind = [dataclasses.replace(c, R=np.eye(3), t_mm=np.zeros(3)) for c in cameras]
     calfile.save(calfile.Calibration(tuple(blind)), tmp_path / "intrinsics.toml")
-    return [str(tmp_path / "wand.csv"), "--intrinsics", str(tmp_path / "intrinsics.toml"), "--wand", "0,150,500",
-            "--lframe", str(tmp_path / "lframe.csv"), "--lframe-geometry", str(tmp_path / "lframe-geometry.csv")]
+    return [
+        str(tmp_path / "wand.csv"),
+        "--intrinsics",
+        str(tmp_path / "intrinsics.toml"),
+        "--wand",
+        "0,150,500",
+        "--lframe",
+        str(tmp_path / "lframe.csv"),
+        "--lframe-geometry",
+        str(tmp_path / "lframe-geometry.csv"),
+    ]
 
 
 def test_the_command(tmp_path, capsys):
@@ -188,8 +197,7 @@ def test_refine_finds_a_bumped_camera_and_the_intrinsics():
     earlier[3] = dataclasses.replace(cameras[3], R=R @ cameras[3].R, t_mm=R @ cameras[3].t_mm + [40.0, 0, 0])
     found, _ = samples(cameras, simwand.WandSpec(frames=1000, noise_px=0.1, seed=2))
     guess = [dataclasses.replace(c, K=c.K * np.array([[1.01], [1.01], [1]])) for c in cameras]
-    result = wandcal.calibrate(guess, found, refine_from=calfile.Calibration(tuple(earlier)),
-                               refine_intrinsics=True)
+    result = wandcal.calibrate(guess, found, refine_from=calfile.Calibration(tuple(earlier)), refine_intrinsics=True)
     assert list(result.moved) == ["cam3"]
     assert abs(result.moved["cam3"][1] - 10.0) < 0.1
     centres, angles = pose_errors(cameras, list(result.calibration.cameras))
@@ -216,12 +224,24 @@ def test_a_recorded_session_is_read_as_the_same_capture(tmp_path):
         members = []
         for cid, uv in zip(ids, per_camera):
             n = len(uv)
-            c = Centroids(cid, f + 1, f, 10**9 + f * 10**7, 10**9 + f * 10**7, uv + 0.5, uv, np.zeros(n),
-                          np.zeros(n), np.ones(n), np.zeros(n, np.uint8))
+            c = Centroids(
+                cid,
+                f + 1,
+                f,
+                10**9 + f * 10**7,
+                10**9 + f * 10**7,
+                uv + 0.5,
+                uv,
+                np.zeros(n),
+                np.zeros(n),
+                np.ones(n),
+                np.zeros(n, np.uint8),
+            )
             writer.write_centroids(c)
             members.append(c)
-        writer.write_frame_set(FrameSet(f, 1, f, f * 10_000, 10**9 + f * 10**7, 10**9 + f * 10**7 + 1, ids,
-                                        tuple(members)), [])
+        writer.write_frame_set(
+            FrameSet(f, 1, f, f * 10_000, 10**9 + f * 10**7, 10**9 + f * 10**7 + 1, ids, tuple(members)), []
+        )
     writer.close()
     intrinsics = calfile.Calibration(tuple(cameras))
     frames_csv, centroids_csv = read_input(tmp_path / "wand.csv", intrinsics)

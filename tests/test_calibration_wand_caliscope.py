@@ -35,7 +35,7 @@ def reprojection_rms(cameras, samples: WandSamples) -> np.ndarray:
     """Per camera, the RMS (px) of every detection against its corner triangulated by all the cameras."""
     points, use = bundle.triangulate(cameras, samples, samples.observed)
     error = np.where(use, bundle.reprojection(cameras, samples, points), np.nan)
-    return np.sqrt(np.nanmean(error ** 2, axis=(0, 2)))
+    return np.sqrt(np.nanmean(error**2, axis=(0, 2)))
 
 
 def test_caliscope_from_the_detections_alone():
@@ -51,6 +51,6 @@ def test_caliscope_from_the_detections_alone():
     # the same reprojection error as caliscope's calibration: 0.797 px RMS over all detections for both
     ours, theirs = reprojection_rms(found, samples), reprojection_rms(list(reference.cameras), samples)
     assert np.all(ours <= theirs * 1.02), (ours, theirs)
-    assert np.sqrt(np.mean(ours ** 2)) <= np.sqrt(np.mean(theirs ** 2)) * 1.005
+    assert np.sqrt(np.mean(ours**2)) <= np.sqrt(np.mean(theirs**2)) * 1.005
     # the board's corner-to-corner diagonal (194.70 mm) triangulated by the new calibration
     assert abs(np.nanmean(result.lengths_mm) - samples.target.length_mm) < 0.2

@@ -36,6 +36,7 @@ def fake_device(camera: aravis.AravisCamera) -> Aravis.FakeCamera:
 
 # --- the interface, on both fakes and on a real camera ---------------------------------------------------------
 
+
 @contextlib.contextmanager
 def slow_fake_line(camera: aravis.AravisCamera) -> Iterator[None]:
     """External trigger from the fake's line, pulsed at 2 Hz: no frame for 0.5 s. (The fake sleeps a whole
@@ -46,7 +47,7 @@ def slow_fake_line(camera: aravis.AravisCamera) -> Iterator[None]:
 
 
 def test_in_process_fake_passes_the_conformance_check():
-    camera = fake_1("?roi=0,0,256,192&buffers=2")          # a small pool, which the check goes round
+    camera = fake_1("?roi=0,0,256,192&buffers=2")  # a small pool, which the check goes round
     camera.configure(gain_db=2.0)
     check_camera(camera, quiet=slow_fake_line)
 
@@ -55,24 +56,27 @@ def test_gige_vision_fake_passes_the_conformance_check(gv_fake):
     check_camera(camera_for_url(f"{GV_URL}?buffers=2"), quiet=external_trigger)
 
 
-@pytest.mark.skipif("MOCAPD_TEST_ARAVIS" not in os.environ,
-                    reason="no real GenICam camera: set MOCAPD_TEST_ARAVIS=aravis://ID to test one")
+@pytest.mark.skipif(
+    "MOCAPD_TEST_ARAVIS" not in os.environ,
+    reason="no real GenICam camera: set MOCAPD_TEST_ARAVIS=aravis://ID to test one",
+)
 def test_real_camera_passes_the_conformance_check():
     check_camera(camera_for_url(os.environ["MOCAPD_TEST_ARAVIS"]), quiet=external_trigger)
 
 
 # --- settings --------------------------------------------------------------------------------------------------
 
+
 def test_exposure_gain_and_rate_reach_the_camera_and_the_image_shows_the_gain():
     camera = fake_1()
     with camera:
         black = next(camera.frames(timeout_s=2.0))
-        assert black.pixels.max() == 0                       # the fake's image is black at 0 dB
+        assert black.pixels.max() == 0  # the fake's image is black at 0 dB
         camera.configure(exposure_us=1234.0, gain_db=2.0, rate_hz=321.0)
         cam = camera.aravis_camera
         assert cam.get_exposure_time() == pytest.approx(1234.0)
         assert cam.get_gain() == pytest.approx(2.0)
-        assert cam.get_frame_rate() == pytest.approx(321.0, rel=1e-3)     # a period in whole µs
+        assert cam.get_frame_rate() == pytest.approx(321.0, rel=1e-3)  # a period in whole µs
         frames = [f for _, f in zip(range(20), camera.frames(timeout_s=2.0))]
         assert frames[-1].pixels.mean() > 50
         with pytest.raises(ValueError, match=r"exposure_us 1e\+09 out of the camera's range 10\.\.1e\+07"):
@@ -100,7 +104,7 @@ def test_external_trigger_gives_one_frame_per_pulse_of_the_fake_line():
     with camera:
         camera.configure(trigger_mode=TriggerMode.EXTERNAL)
         fake_device(camera).set_trigger_frequency(400.0)
-        frames = [f for _, f in zip(range(5), camera.frames(timeout_s=1.0))]     # settle
+        frames = [f for _, f in zip(range(5), camera.frames(timeout_s=1.0))]  # settle
         start = time.monotonic()
         frames = [f for _, f in zip(range(100), camera.frames(timeout_s=1.0))]
         rate_hz = 99 / (time.monotonic() - start)
@@ -122,7 +126,7 @@ def test_roi_and_16_bit_pixels():
 
 
 def test_frame_id_wraps_from_65535_to_1_and_keeps_growing():
-    camera = fake_1("?roi=0,0,64,64")                     # the fake's block ids start at 65401
+    camera = fake_1("?roi=0,0,64,64")  # the fake's block ids start at 65401
     camera.configure(rate_hz=1000.0)
     with camera:
         frames = [f for _, f in zip(range(300), camera.frames(timeout_s=2.0))]
@@ -133,6 +137,7 @@ def test_frame_id_wraps_from_65535_to_1_and_keeps_growing():
 
 
 # --- GigE Vision: buffer statuses, timestamps, loss ------------------------------------------------------------
+
 
 def test_buffers_with_missing_packets_are_counted_yielded_incomplete_and_requeued(gv_fake):
     # A receive buffer far smaller than a frame makes the kernel drop the fake's packets: real GVSP losses.
@@ -145,7 +150,7 @@ def test_buffers_with_missing_packets_are_counted_yielded_incomplete_and_requeue
             try:
                 for frame in camera.frames(timeout_s=0.5):
                     statuses.append(frame.status)
-                    break                                  # abandon the iterator each time: nothing leaks
+                    break  # abandon the iterator each time: nothing leaks
             except DeviceTimeout:
                 pass
     assert len(statuses) == 12, "a pool of 2 buffers ran dry: some path did not give its buffer back"
@@ -160,7 +165,7 @@ def test_device_time_is_mid_exposure_and_host_time_is_monotonic_arrival(gv_fake)
     camera.configure(exposure_us=100_000.0, trigger_mode=TriggerMode.SOFTWARE)
     delays_ns = []
     with camera:
-        camera.software_trigger()                        # the fake's first frame after a start comes late
+        camera.software_trigger()  # the fake's first frame after a start comes late
         next(camera.frames(timeout_s=2.0))
         for _ in range(4):
             before_real_ns, before_ns = time.time_ns(), time.monotonic_ns()
@@ -197,12 +202,12 @@ def test_a_vanished_gige_camera_raises_device_lost_and_can_be_opened_again(gv_fa
     device.emit("control-lost")
     wait_for_loss(camera, within_s=2)
     gv_fake.start()
-    with camera:                                        # the fake's first frame after a start lacks its leader
+    with camera:  # the fake's first frame after a start lacks its leader
         statuses = [f.status for _, f in zip(range(3), camera.frames(timeout_s=2.0))]
     assert statuses[-1] is FrameStatus.OK
 
 
-@pytest.mark.slow                                          # Aravis's heartbeat takes 5-11 s to notice
+@pytest.mark.slow  # Aravis's heartbeat takes 5-11 s to notice
 def test_aravis_heartbeat_notices_a_vanished_gige_camera(gv_fake):
     camera = camera_for_url(GV_URL)
     camera.open()
@@ -223,24 +228,31 @@ def test_discovery_lists_both_fakes(gv_fake):
 
 # --- URLs --------------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("url, error, message", [
-    ("aravis://", ConfigError, "expected aravis://ID"),
-    ("aravis://Fake_1?exposure=3", ConfigError, "unknown parameter 'exposure'"),
-    ("aravis://Fake_1?roi=0,0,64", ConfigError, "roi='0,0,64': expected X,Y,WIDTH,HEIGHT"),
-    ("aravis://Fake_1?pixel_format=RGB8", ConfigError, "pixel_format='RGB8': expected one of Mono8"),
-    ("aravis://Fake_1?buffers=0", ConfigError, "buffers='0': expected a positive integer"),
-])
+
+@pytest.mark.parametrize(
+    "url, error, message",
+    [
+        ("aravis://", ConfigError, "expected aravis://ID"),
+        ("aravis://Fake_1?exposure=3", ConfigError, "unknown parameter 'exposure'"),
+        ("aravis://Fake_1?roi=0,0,64", ConfigError, "roi='0,0,64': expected X,Y,WIDTH,HEIGHT"),
+        ("aravis://Fake_1?pixel_format=RGB8", ConfigError, "pixel_format='RGB8': expected one of Mono8"),
+        ("aravis://Fake_1?buffers=0", ConfigError, "buffers='0': expected a positive integer"),
+    ],
+)
 def test_bad_urls_are_config_errors(url, error, message):
     with pytest.raises(error, match=message):
         camera_for_url(url)
 
 
-@pytest.mark.parametrize("url, message", [
-    ("aravis://No-Such-Camera", "cannot open camera 'No-Such-Camera'"),
-    ("aravis://Fake_1?pixel_format=Mono12", "pixel format Mono12 not offered"),
-    ("aravis://Fake_1?roi=0,0,9999,64", "roi width 9999 px: expected"),
-    ("aravis://Fake_1?trigger_source=Line7", "no trigger source 'Line7'"),
-])
+@pytest.mark.parametrize(
+    "url, message",
+    [
+        ("aravis://No-Such-Camera", "cannot open camera 'No-Such-Camera'"),
+        ("aravis://Fake_1?pixel_format=Mono12", "pixel format Mono12 not offered"),
+        ("aravis://Fake_1?roi=0,0,9999,64", "roi width 9999 px: expected"),
+        ("aravis://Fake_1?trigger_source=Line7", "no trigger source 'Line7'"),
+    ],
+)
 def test_what_the_camera_cannot_do_is_an_error_at_open(url, message):
     with pytest.raises((ConfigError, DeviceError), match=message):
         camera_for_url(url).open()
@@ -248,13 +260,14 @@ def test_what_the_camera_cannot_do_is_an_error_at_open(url, message):
 
 # --- pixel formats -------------------------------------------------------------------------------------------------
 
+
 def pack(values: np.ndarray, pixel_format: str) -> bytes:
     """Pack pixel values as the format's spec says, one pixel at a time (the slow, obvious way)."""
     bits = {"Mono10p": 10, "Mono12p": 12}.get(pixel_format)
-    if bits:                                  # PFNC: a little-endian bit stream, least significant bit first
+    if bits:  # PFNC: a little-endian bit stream, least significant bit first
         stream = sum(int(v) << (bits * i) for i, v in enumerate(values.ravel()))
         return stream.to_bytes(-(-values.size * bits // 8), "little")
-    out = bytearray()                         # Mono12Packed (GigE Vision): per pair, high bytes around a nibble pair
+    out = bytearray()  # Mono12Packed (GigE Vision): per pair, high bytes around a nibble pair
     for a, b in values.reshape(-1, 2):
         out += bytes([a >> 4, (b & 0xF) << 4 | (a & 0xF), b >> 4])
     return bytes(out)

@@ -31,8 +31,9 @@ def session(path, *, n: int = N, every: int = 2):
     w = SessionWriter(path, manifest(rate_hz=SESSION_RATE_HZ))
     for i in range(n):
         fid = 100 + every * i
-        w.write_centroids(centroids("cam1", fid, trigger_index=fid - 100),
-                          FrameStatus.INCOMPLETE if fid == 104 else FrameStatus.OK)
+        w.write_centroids(
+            centroids("cam1", fid, trigger_index=fid - 100), FrameStatus.INCOMPLETE if fid == 104 else FrameStatus.OK
+        )
         w.write_raw("cam1", fid, picture(fid))
     w.close()
     return path
@@ -61,7 +62,7 @@ def test_a_session_camera_gives_the_recorded_frames_ids_and_timing(tmp_path):
         assert cam.camera_id == cam.info.device_id == "cam1" and cam.info.resolution == (32, 24)
         frames = read(cam, 5)
     assert [f.frame_id for f in frames] == [100, 102, 104, 106, 108]
-    assert cam.stats.dropped == 4                          # the frames the session did not keep
+    assert cam.stats.dropped == 4  # the frames the session did not keep
     for f in frames:
         assert np.array_equal(f.pixels, picture(f.frame_id))
         c = centroids("cam1", f.frame_id)
@@ -70,15 +71,17 @@ def test_a_session_camera_gives_the_recorded_frames_ids_and_timing(tmp_path):
 
 
 def test_an_image_sequence_and_a_video_are_lossless_in_name_and_frame_order(tmp_path):
-    for url, dtype in ((f"file://{images(tmp_path / 'seq16', dtype=np.uint16)}", np.uint16),
-                       (f"file://{video(tmp_path / 'clip.avi')}", np.uint8)):
+    for url, dtype in (
+        (f"file://{images(tmp_path / 'seq16', dtype=np.uint16)}", np.uint16),
+        (f"file://{video(tmp_path / 'clip.avi')}", np.uint8),
+    ):
         cam = camera_for_url(url)
         with cam:
             frames = read(cam, 6)
         assert [f.frame_id for f in frames] == list(range(6))
         for f in frames:
             assert f.pixels.dtype == dtype and np.array_equal(f.pixels, picture(f.frame_id, dtype))
-    assert cam.info.device_id == "clip" and frames[1].t_device_ns == 20_000_000     # 50 frames/s
+    assert cam.info.device_id == "clip" and frames[1].t_device_ns == 20_000_000  # 50 frames/s
 
 
 def test_a_recording_ends_its_frames_at_its_end_and_loop_goes_on_with_growing_ids(tmp_path):
@@ -86,7 +89,7 @@ def test_a_recording_ends_its_frames_at_its_end_and_loop_goes_on_with_growing_id
     cam = camera_for_url(f"file://{path}", camera_id="side")
     assert cam.finite
     with cam:
-        frames = list(cam.frames(timeout_s=TIMEOUT_S))      # ends, without waiting for the timeout
+        frames = list(cam.frames(timeout_s=TIMEOUT_S))  # ends, without waiting for the timeout
         assert [(f.camera_id, f.frame_id, f.trigger_index) for f in frames] == [("side", i, i) for i in range(3)]
         assert list(cam.frames(timeout_s=TIMEOUT_S)) == []
     assert cam.camera_id == "side" and cam.info.device_id == "seq"
@@ -151,8 +154,12 @@ def test_an_unreadable_image_in_a_sequence_is_an_incomplete_frame_and_the_sequen
     with camera_for_url(f"file://{path}") as cam:
         frames = list(cam.frames(timeout_s=TIMEOUT_S))
         assert [(f.frame_id, f.status) for f in frames] == [
-            (0, FrameStatus.OK), (1, FrameStatus.OK), (2, FrameStatus.INCOMPLETE), (3, FrameStatus.OK),
-            (4, FrameStatus.OK)]
+            (0, FrameStatus.OK),
+            (1, FrameStatus.OK),
+            (2, FrameStatus.INCOMPLETE),
+            (3, FrameStatus.OK),
+            (4, FrameStatus.OK),
+        ]
         assert cam.stats.incomplete == 1 and np.array_equal(frames[3].pixels, picture(3))
     assert "img0002.png: OpenCV cannot read this image: frame 2 is incomplete" in caplog.text
     (path / "img0000.png").write_bytes(b"")

@@ -9,7 +9,7 @@ import datetime
 import os
 import time
 
-os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")     # ms: a missing device fails fast (read once)
+os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")  # ms: a missing device fails fast (read once)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -45,7 +45,7 @@ class HostSensor(dai.node.ThreadedHostNode):
         try:
             while self.isRunning():
                 due += period_s
-                while (left_s := due - time.monotonic()) > 0:     # the sensor's clock; controls wake it
+                while (left_s := due - time.monotonic()) > 0:  # the sensor's clock; controls wake it
                     control = self.control.get(datetime.timedelta(seconds=left_s))
                     if control is not None:
                         self.exposure_us = control.getExposureTime() // datetime.timedelta(microseconds=1)
@@ -54,14 +54,15 @@ class HostSensor(dai.node.ThreadedHostNode):
                     self.out.send(self.frame(sequence, stamp))
                 sequence, stamp = sequence + 1, stamp + datetime.timedelta(seconds=period_s)
         except dai.MessageQueue.QueueException:
-            pass                                                    # the pipeline stopped
+            pass  # the pipeline stopped
 
     def frame(self, sequence: int, stamp: datetime.timedelta) -> dai.ImgFrame:
         return gray_frame(sequence, stamp, self.size, self.exposure_us, self.iso)
 
 
-def gray_frame(sequence: int, stamp: datetime.timedelta, size: tuple[int, int], exposure_us: int = 1000,
-               iso: int = 100) -> dai.ImgFrame:
+def gray_frame(
+    sequence: int, stamp: datetime.timedelta, size: tuple[int, int], exposure_us: int = 1000, iso: int = 100
+) -> dai.ImgFrame:
     """A GRAY8 ImgFrame as a mono sensor sends it: every pixel ``sequence % 256``."""
     width, height = size
     img = dai.ImgFrame()
@@ -88,7 +89,7 @@ def host_sensor(camera: oak.OakCamera, settings: CameraSettings, skip: frozenset
 
     def stop() -> None:
         pipeline.stop()
-        pipeline.wait()              # the node's thread has ended: dropping the pipeline will not wait for it
+        pipeline.wait()  # the node's thread has ended: dropping the pipeline will not wait for it
 
     return oak.Sensor(frames, controls, stop)
 
@@ -105,7 +106,7 @@ def test_the_frame_consuming_side_passes_the_conformance_check():
 
 def test_frames_carry_the_configured_id_and_the_info_the_devices():
     camera = host_camera(f"?size={W}x{H}")
-    camera.configured_id = "front-left"                   # as camera_for_url(url, camera_id=...) names it
+    camera.configured_id = "front-left"  # as camera_for_url(url, camera_id=...) names it
     camera.configure(rate_hz=500.0, exposure_us=1000.0)
     with camera:
         frames = [f for f, _ in zip(camera.frames(timeout_s=5.0), range(3))]
@@ -113,12 +114,14 @@ def test_frames_carry_the_configured_id_and_the_info_the_devices():
     assert camera.info.device_id == "HOST-CAM_B" and camera.info.serial == "HOST"
 
 
-@pytest.mark.skipif("MOCAPD_TEST_OAK" not in os.environ,
-                    reason="no OAK device here: set MOCAPD_TEST_OAK=MXID to test one (it must run free)")
+@pytest.mark.skipif(
+    "MOCAPD_TEST_OAK" not in os.environ,
+    reason="no OAK device here: set MOCAPD_TEST_OAK=MXID to test one (it must run free)",
+)
 def test_real_oak_passes_the_conformance_check():
     camera = camera_for_url(f"oak://{os.environ['MOCAPD_TEST_OAK']}?size=640x400")
     camera.configure(rate_hz=60.0, exposure_us=2000.0)
-    check_camera(camera, quiet=external_trigger)          # no pulses on FSIN: no frame
+    check_camera(camera, quiet=external_trigger)  # no pulses on FSIN: no frame
 
 
 def test_frames_carry_sequence_numbers_mid_exposure_device_time_and_owned_pixels():
@@ -128,7 +131,7 @@ def test_frames_carry_sequence_numbers_mid_exposure_device_time_and_owned_pixels
         frames = [f for _, f in zip(range(6), camera.frames(timeout_s=2.0))]
     assert [f.frame_id for f in frames] == [0, 1, 2, 5, 6, 7]
     assert camera.stats.dropped == 2
-    stamps = [100_000_000_000 + k * 5_000_000 - 2_000_000 for k in (0, 1, 2, 5, 6, 7)]   # end − exposure / 2
+    stamps = [100_000_000_000 + k * 5_000_000 - 2_000_000 for k in (0, 1, 2, 5, 6, 7)]  # end − exposure / 2
     assert [f.t_device_ns for f in frames] == stamps
     for f in frames:
         assert f.pixels.shape == (H, W) and f.pixels.flags.owndata and not f.pixels.flags.writeable
@@ -141,12 +144,12 @@ def test_exposure_and_iso_go_to_the_running_sensor():
     camera.configure(rate_hz=200.0, exposure_us=1000.0)
     with camera:
         before = next(camera.frames(timeout_s=2.0))
-        camera.configure(exposure_us=3000.0, gain_db=12.0)          # sent as a CameraControl, no restart
+        camera.configure(exposure_us=3000.0, gain_db=12.0)  # sent as a CameraControl, no restart
         after = [f for _, f in zip(range(4), camera.frames(timeout_s=2.0))]
     # Frames end every 5 ms from 100 s on; mid-exposure is half the exposure before the end.
     assert (before.t_device_ns - 100_000_000_000) % 5_000_000 == 5_000_000 - 500_000
     assert (after[-1].t_device_ns - 100_000_000_000) % 5_000_000 == 5_000_000 - 1_500_000
-    assert after[-1].frame_id > before.frame_id                      # the same pipeline went on
+    assert after[-1].frame_id > before.frame_id  # the same pipeline went on
     assert oak.iso_for_gain(12.0) == 398 and oak.iso_for_gain(0.0) == 100
 
 
@@ -166,11 +169,11 @@ def test_a_closed_queue_is_a_lost_device_and_no_frame_a_timeout():
     camera.configure(rate_hz=200.0, exposure_us=1000.0)
     with camera:
         next(camera.frames(timeout_s=2.0))
-        camera.configure(trigger_mode=TriggerMode.EXTERNAL)      # restarts the pipeline: no pulse, no frame
+        camera.configure(trigger_mode=TriggerMode.EXTERNAL)  # restarts the pipeline: no pulse, no frame
         with pytest.raises(DeviceTimeout, match="no frame within 0.2 s"):
             next(camera.frames(timeout_s=0.2))
         assert camera.stats.timeouts == 1
-        camera._sensor.stop()                                     # what unplugging does to the queues
+        camera._sensor.stop()  # what unplugging does to the queues
         with pytest.raises(DeviceLost, match="the device is gone"):
             next(camera.frames(timeout_s=2.0))
         assert camera.stats.lost == 1 and not camera.is_open
@@ -186,11 +189,14 @@ def test_frames_of_another_type_are_refused_and_short_ones_incomplete():
         camera.frame(nv12)
 
 
-@pytest.mark.parametrize("url, message", [
-    ("oak://", "expected oak://MXID"),
-    ("oak://X?socket=CAM_Z", "socket='CAM_Z': expected a board socket"),
-    ("oak://X?sync=later", "sync='later': expected one of snapshot, fsin"),
-])
+@pytest.mark.parametrize(
+    "url, message",
+    [
+        ("oak://", "expected oak://MXID"),
+        ("oak://X?socket=CAM_Z", "socket='CAM_Z': expected a board socket"),
+        ("oak://X?sync=later", "sync='later': expected one of snapshot, fsin"),
+    ],
+)
 def test_bad_urls_are_config_errors(url, message):
     with pytest.raises(ConfigError, match=message):
         camera_for_url(url)

@@ -78,19 +78,22 @@ def test_v4l2_camera_passes_the_conformance_check(kernel, feeder):
     check_camera(camera_for_url(url(kernel, "?buffers=2")), quiet=feeder.paused)
 
 
-@pytest.mark.skipif("MOCAPD_TEST_V4L2" not in os.environ,
-                    reason="no video device here: set MOCAPD_TEST_V4L2=/dev/videoN to test a real one")
+@pytest.mark.skipif(
+    "MOCAPD_TEST_V4L2" not in os.environ,
+    reason="no video device here: set MOCAPD_TEST_V4L2=/dev/videoN to test a real one",
+)
 def test_real_device_passes_the_conformance_check():
     check_camera(camera_for_url(f"v4l2://{os.environ['MOCAPD_TEST_V4L2']}"), quiet=None)
 
 
 # --- formats, rate, exposure ---------------------------------------------------------------------------------------
 
+
 def test_yuyv_is_reduced_to_its_luma(tmp_path, monkeypatch):
     kernel = FakeKernel(tmp_path / "video3", formats=("YUYV",), size=(W, H))
     kernel.install(monkeypatch)
     luma = np.random.default_rng(1).integers(0, 256, (H, W), dtype=np.uint8)
-    yuyv = np.stack([luma, np.full_like(luma, 128)], axis=2).tobytes()   # Y0 U Y1 V ...: chroma 128
+    yuyv = np.stack([luma, np.full_like(luma, 128)], axis=2).tobytes()  # Y0 U Y1 V ...: chroma 128
     with camera_for_url(url(kernel)) as camera:
         assert camera.info.pixel_format == "YUYV" and kernel.fourcc == "YUYV"
         kernel.capture(yuyv, sequence=0, timestamp_ns=1)
@@ -102,7 +105,7 @@ def test_yuyv_is_reduced_to_its_luma(tmp_path, monkeypatch):
 def test_y16_gives_uint16_pixels(tmp_path, monkeypatch):
     kernel = FakeKernel(tmp_path / "video4", formats=("GREY", "Y16"), size=(W, H))
     kernel.install(monkeypatch)
-    image = (np.arange(W * H, dtype="<u2").reshape(H, W) * 13)
+    image = np.arange(W * H, dtype="<u2").reshape(H, W) * 13
     with camera_for_url(url(kernel, "?pixel_format=Y16")) as camera:
         kernel.capture(image.tobytes(), sequence=0, timestamp_ns=1)
         frame = next(camera.frames(timeout_s=1.0))
@@ -116,7 +119,7 @@ def test_size_and_rate_reach_the_driver(kernel):
     with camera:
         assert (kernel.width, kernel.height) == (320, 240) and camera.info.resolution == (320, 240)
         assert kernel.fps == (1, 60) and kernel.streaming
-        camera.configure(rate_hz=90.0)                  # the rate changes only with the stream stopped
+        camera.configure(rate_hz=90.0)  # the rate changes only with the stream stopped
         assert kernel.fps == (1, 90) and kernel.streaming
         assert kernel.ioctls["STREAMOFF"] == 1
     assert not kernel.streaming and not kernel.buffers
@@ -134,17 +137,21 @@ def test_exposure_is_set_in_100_us_steps_with_auto_exposure_off(kernel, caplog):
             camera.configure(exposure_us=500.0, gain_db=6.0)
             camera.configure(gain_db=3.0)
         assert [r.message for r in caplog.records].count(
-            f"{camera.url}: V4L2 gains have no unit: gain_db 6 is not applied") == 1
-        assert kernel.controls[v4l2.v4l2.ControlID.GAIN].value == 32        # untouched
+            f"{camera.url}: V4L2 gains have no unit: gain_db 6 is not applied"
+        ) == 1
+        assert kernel.controls[v4l2.v4l2.ControlID.GAIN].value == 32  # untouched
         with pytest.raises(ValueError, match="trigger mode external is not supported"):
             camera.configure(trigger_mode=TriggerMode.EXTERNAL)
 
 
-@pytest.mark.parametrize("formats, query, message", [
-    (("GREY", "YUYV"), "?pixel_format=Y16", "no Y16 format .the device offers GREY, YUYV."),
-    (("MJPG",), "", "no mono or YUYV format .the device offers MJPEG."),
-    (("GREY",), "?size=1920x1080", "asked for 1920x1080 GREY, the device gives 640x480 GREY"),
-])
+@pytest.mark.parametrize(
+    "formats, query, message",
+    [
+        (("GREY", "YUYV"), "?pixel_format=Y16", "no Y16 format .the device offers GREY, YUYV."),
+        (("MJPG",), "", "no mono or YUYV format .the device offers MJPEG."),
+        (("GREY",), "?size=1920x1080", "asked for 1920x1080 GREY, the device gives 640x480 GREY"),
+    ],
+)
 def test_what_the_device_cannot_do_is_a_config_error_at_open(tmp_path, monkeypatch, formats, query, message):
     kernel = FakeKernel(tmp_path / "video5", formats=formats)
     kernel.install(monkeypatch)
@@ -152,11 +159,14 @@ def test_what_the_device_cannot_do_is_a_config_error_at_open(tmp_path, monkeypat
         camera_for_url(url(kernel, query)).open()
 
 
-@pytest.mark.parametrize("bad, message", [
-    ("v4l2://dev/video0", "expected v4l2:///dev/videoN"),
-    ("v4l2:///dev/video0?pixel_format=MJPG", "pixel_format='MJPG': expected one of GREY"),
-    ("v4l2:///dev/video0?size=big", "size='big': expected WIDTHxHEIGHT"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        ("v4l2://dev/video0", "expected v4l2:///dev/videoN"),
+        ("v4l2:///dev/video0?pixel_format=MJPG", "pixel_format='MJPG': expected one of GREY"),
+        ("v4l2:///dev/video0?size=big", "size='big': expected WIDTHxHEIGHT"),
+    ],
+)
 def test_bad_urls_are_config_errors(bad, message):
     with pytest.raises(ConfigError, match=message):
         camera_for_url(bad)
@@ -169,10 +179,11 @@ def test_a_missing_device_is_a_device_error(tmp_path):
 
 # --- frames: sequence, timestamps, status, loss ------------------------------------------------------------------
 
+
 def test_sequence_gaps_are_dropped_frames_and_the_32_bit_counter_wraps(kernel):
     with camera_for_url(url(kernel)) as camera:
         ids = []
-        for sequence in (2**32 - 3, 2**32 - 2, 1, 2):   # 2**32 - 1 and 0 were dropped by the driver
+        for sequence in (2**32 - 3, 2**32 - 2, 1, 2):  # 2**32 - 1 and 0 were dropped by the driver
             kernel.capture(grey(sequence), sequence=sequence, timestamp_ns=sequence)
             frame = next(camera.frames(timeout_s=1.0))
             ids.append(frame.frame_id)
@@ -214,11 +225,11 @@ def test_erroneous_and_short_buffers_are_incomplete_and_every_buffer_is_queued_a
             kernel.capture(data, sequence=sequence, timestamp_ns=1, flags=flags)
             frame = next(camera.frames(timeout_s=1.0))
             statuses.append(frame.status)
-            assert len(kernel.queued) == 2                 # the buffer went back before the frame came out
+            assert len(kernel.queued) == 2  # the buffer went back before the frame came out
         short = frame.pixels
     assert statuses == [FrameStatus.OK, FrameStatus.INCOMPLETE, FrameStatus.INCOMPLETE] * 3
     assert camera.stats.incomplete == 6
-    assert (short[: H // 2] == 7).all() and (short[H // 2:] == 0).all()
+    assert (short[: H // 2] == 7).all() and (short[H // 2 :] == 0).all()
 
 
 def test_no_frame_is_a_timeout_and_an_unplugged_device_is_lost_not_fatal(kernel):

@@ -32,7 +32,7 @@ def test_gaps_survive_any_number_of_wraps(start, steps):
 def test_a_repeat_is_none_a_restart_goes_on_by_one_and_a_reopen_continues():
     counter = FrameCounter(2**32)
     assert [counter.unwrap(r) for r in (10, 11, 11, 12)] == [10, 11, None, 12]
-    assert counter.unwrap(3) == 13                      # far behind: the device restarted its counter
+    assert counter.unwrap(3) == 13  # far behind: the device restarted its counter
     counter.restart()
     assert [counter.unwrap(r) for r in (0, 1)] == [14, 15]
 
@@ -48,10 +48,12 @@ def test_url_params_are_typed_and_checked():
     parsers = {"size": size_px, "n": positive_int, "on": flag}
     assert url_params("x://a?size=640x480&n=3&on=no", parsers) == {"size": (640, 480), "n": 3, "on": False}
     assert url_params("x://a", parsers) == {}
-    for url, message in [("x://a?colour=red", "unknown parameter 'colour' .known: n, on, size"),
-                         ("x://a?n=1&n=2", "'n' is given twice"),
-                         ("x://a?size=640", "size='640': expected WIDTHxHEIGHT"),
-                         ("x://a?n=-2", "n='-2': expected a positive integer"),
-                         ("x://a?on=maybe", "on='maybe': expected 1 or 0")]:
+    for url, message in [
+        ("x://a?colour=red", "unknown parameter 'colour' .known: n, on, size"),
+        ("x://a?n=1&n=2", "'n' is given twice"),
+        ("x://a?size=640", "size='640': expected WIDTHxHEIGHT"),
+        ("x://a?n=-2", "n='-2': expected a positive integer"),
+        ("x://a?on=maybe", "on='maybe': expected 1 or 0"),
+    ]:
         with pytest.raises(ConfigError, match=message):
             url_params(url, parsers)

@@ -8,13 +8,21 @@ from mocapd.sim.rig import RigSpec
 from mocapd.sim.world import SimSpec, SimWorld
 
 
-@pytest.mark.parametrize("frame_buffers, render_processes", [(0, 0), (3, 0), (2, 1)],
-                         ids=["new arrays", "a pool of 3", "a pool of 2 in a render worker"])
+@pytest.mark.parametrize(
+    "frame_buffers, render_processes",
+    [(0, 0), (3, 0), (2, 1)],
+    ids=["new arrays", "a pool of 3", "a pool of 2 in a render worker"],
+)
 def test_simulated_camera_passes_the_conformance_check(frame_buffers, render_processes):
     """Each frame a new array, or lent from a pool of buffers, which the check runs dry (then frames come as
     copies)."""
-    world = SimWorld(SimSpec(rig=RigSpec(cameras=1, resolution=(320, 240)), frame_buffers=frame_buffers,
-                             render_processes=render_processes))
+    world = SimWorld(
+        SimSpec(
+            rig=RigSpec(cameras=1, resolution=(320, 240)),
+            frame_buffers=frame_buffers,
+            render_processes=render_processes,
+        )
+    )
     try:
         camera = world.camera("cam0")
         check_camera(camera, quiet=external_trigger)
@@ -38,6 +46,9 @@ def test_recorded_file_cameras_pass_the_conformance_check(tmp_path):
         camera.configure(trigger_mode=TriggerMode.SOFTWARE)
         yield
 
-    for url in (f"file://{session(tmp_path / 's')}/cam1", f"file://{video(tmp_path / 'clip.avi')}",
-                f"file://{images(tmp_path / 'seq')}"):
+    for url in (
+        f"file://{session(tmp_path / 's')}/cam1",
+        f"file://{video(tmp_path / 'clip.avi')}",
+        f"file://{images(tmp_path / 'seq')}",
+    ):
         check_camera(camera_for_url(url), quiet=untriggered)

@@ -46,7 +46,7 @@ def test_a_refused_setting_leaves_the_settings_as_they_were():
 
 def test_an_open_that_fails_to_apply_the_settings_closes_the_device():
     cam = Picky()
-    cam.configure(exposure_us=5000)              # closed: checked at open()
+    cam.configure(exposure_us=5000)  # closed: checked at open()
     with pytest.raises(DeviceError):
         cam.open()
     assert not cam.is_open and cam.calls == ["open", "close"]
@@ -62,7 +62,7 @@ def test_a_frame_lends_its_pixels_until_it_is_released_and_gives_them_back_once(
     with frame as same:
         assert same is frame and frame.pixels is pixels and not pixels.flags.writeable and not given_back
     frame.release()
-    assert given_back == [7]                                # once, however often it is released
+    assert given_back == [7]  # once, however often it is released
     for read in (lambda: frame.pixels, frame.copy):
         with pytest.raises(FrameReleased, match=r"c: frame 7 was released"):
             read()

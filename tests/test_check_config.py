@@ -21,8 +21,7 @@ def test_a_wildcard_endpoint_without_allow_remote_is_refused(tmp_path, capsys, s
 
 
 @pytest.mark.parametrize("section", ["publish", "control"])
-def test_a_network_endpoint_without_curve_is_refused_at_load_unless_insecure_remote_says_so(tmp_path, capsys,
-                                                                                           section):
+def test_a_network_endpoint_without_curve_is_refused_at_load_unless_insecure_remote_says_so(tmp_path, capsys, section):
     from mocapd.daemon.core.config import DaemonConfig, loads
     from mocapd.daemon.core.errors import ConfigError
 
@@ -31,13 +30,15 @@ def test_a_network_endpoint_without_curve_is_refused_at_load_unless_insecure_rem
     path.write_text(remote)
     assert cli.main(["check-config", str(path)]) == 1
     err = capsys.readouterr().err
-    assert f"lab-3.toml: {section}: endpoint tcp://192.168.7.4:6001 is not loopback and has no CURVE key: set " \
-           "curve_secret_key (docs/configuration.md), or insecure_remote = true" in err
+    assert (
+        f"lab-3.toml: {section}: endpoint tcp://192.168.7.4:6001 is not loopback and has no CURVE key: set "
+        "curve_secret_key (docs/configuration.md), or insecure_remote = true" in err
+    )
     with pytest.raises(ConfigError, match=f"^lab-3: {section}: endpoint tcp://192.168.7.4:6001 is not loopback"):
         loads(DaemonConfig, remote, source="lab-3")
     assert loads(DaemonConfig, remote + "insecure_remote = true\n", source="lab-3")
     assert loads(DaemonConfig, remote + f'curve_secret_key = "{tmp_path}/server.key_secret"\n', source="lab-3")
-    for local in ("tcp://127.0.0.2:6001", "ipc:///run/lab-3/pub"):          # loopback needs neither
+    for local in ("tcp://127.0.0.2:6001", "ipc:///run/lab-3/pub"):  # loopback needs neither
         assert loads(DaemonConfig, f'[{section}]\nendpoint = "{local}"\nallow_remote = true\n', source="lab-3")
 
 
@@ -53,5 +54,6 @@ def test_an_unknown_marker_set_is_refused(tmp_path, capsys):
 
 def test_the_example_config_of_the_unit_passes():
     from pathlib import Path
+
     example = Path(__file__).parent.parent / "systemd" / "mocapd.toml"
     assert cli.main(["check-config", str(example)]) == 0

@@ -29,10 +29,10 @@ from mocapd.sim import world as sim_world
 
 UNREACHED = {
     "sync.mode": "mocapd run --sim runs hardware sync, whatever the file says (run.sim_config); tests/test_assemble.py "
-                 "and tests/test_lab_cameras.py (a lab's config, software sync) run the other modes",
+    "and tests/test_lab_cameras.py (a lab's config, software sync) run the other modes",
     "sync.software_tolerance_ms": "read by the software-sync assembler only (see sync.mode)",
     "capture.calibration": "mocapd run --sim uses the simulator's calibration instead (run.sim_config); "
-                           "tests/test_lab_cameras.py runs a lab's calibration file",
+    "tests/test_lab_cameras.py runs a lab's calibration file",
 }
 """Keys the run below cannot reach, and why."""
 
@@ -77,7 +77,9 @@ if os.environ.get("{READS}"):
         _cls.__getattribute__ = _tracer(_cls)
 '''
 
-SCENARIO = SMALL + """
+SCENARIO = (
+    SMALL
+    + """
 [[faults]]
 camera = "cam2"
 vanish_at_s = 4.0
@@ -95,6 +97,7 @@ camera = "cam5"
 vanish_at_s = 4.0
 vanish_for_s = 1.0
 """
+)
 """The small simulated rig, with half its cameras gone for a second while the subject walks: a camera is opened
 again (``capture.reopen_interval_s``), and segments lost are found again (``tracking.reacquire_mm``)."""
 
@@ -109,9 +112,11 @@ def full_config(tmp: Path) -> str:
     mask = np.zeros((512, 640), np.uint8)
     mask[:16, :16] = 255
     cv2.imwrite(str(tmp / "cam1.png"), mask)
-    sockets = {side: f'endpoint = "tcp://0.0.0.0:*"\nallow_remote = true\ninsecure_remote = true\n'
-                     f'curve_secret_key = "{tmp / side / "server.key_secret"}"\ncurve_clients = "{tmp / side / "clients"}"'
-               for side in ("publish", "control")}
+    sockets = {
+        side: f'endpoint = "tcp://0.0.0.0:*"\nallow_remote = true\ninsecure_remote = true\n'
+        f'curve_secret_key = "{tmp / side / "server.key_secret"}"\ncurve_clients = "{tmp / side / "clients"}"'
+        for side in ("publish", "control")
+    }
     return f"""
 [log]
 level = "DEBUG"
@@ -210,17 +215,21 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
     (tmp_path / "hook").mkdir()
     (tmp_path / "hook" / "sitecustomize.py").write_text(HOOK)
     (tmp_path / "reads").mkdir()
-    monkeypatch.setenv("PYTHONPATH", ":".join([str(tmp_path / "hook"), str(ROOT / "tests"),
-                                               *filter(None, [os.environ.get("PYTHONPATH")])]))
+    monkeypatch.setenv(
+        "PYTHONPATH",
+        ":".join([str(tmp_path / "hook"), str(ROOT / "tests"), *filter(None, [os.environ.get("PYTHONPATH")])]),
+    )
     monkeypatch.setenv(READS, str(tmp_path / "reads"))
     keys = {(owner.__qualname__, name): path for path, owner, name in leaves(DaemonConfig)}
     wanted = {key for key, path in keys.items() if path not in UNREACHED}
     daemon = DaemonProcess(tmp_path, scenario=SCENARIO)
     daemon.config_path.write_text(full_config(tmp_path))
-    daemon.args = [*daemon.args[:daemon.args.index("--rate")], "--record", "reach"]
+    daemon.args = [*daemon.args[: daemon.args.index("--rate")], "--record", "reach"]
 
     def read() -> set[tuple[str, str]]:
-        return {tuple(line.split()) for f in (tmp_path / "reads").glob("*.reads") for line in f.read_text().splitlines()}
+        return {
+            tuple(line.split()) for f in (tmp_path / "reads").glob("*.reads") for line in f.read_text().splitlines()
+        }
 
     with daemon:
         deadline = time.monotonic() + 90
@@ -229,7 +238,7 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
         assert daemon.stop() == 0, daemon.log()
     unread = sorted(keys[key] for key in wanted - read())
     assert not unread, f"keys nothing read: {', '.join(unread)}\n{daemon.log()}"
-    assert (tmp_path / "subject.toml").is_file()                       # the subject was calibrated, and saved
+    assert (tmp_path / "subject.toml").is_file()  # the subject was calibrated, and saved
 
 
 def test_a_mask_of_another_size_stops_the_daemon_at_build_before_any_device_or_worker(tmp_path, monkeypatch):
@@ -244,13 +253,18 @@ def test_a_mask_of_another_size_stops_the_daemon_at_build_before_any_device_or_w
 
     monkeypatch.setattr(run, "camera_for_url", camera_for_url)
     monkeypatch.setattr(worker, "spawn", lambda *a, **kw: pytest.fail("a worker was started"))
-    cfg = config.loads(DaemonConfig, '[sync]\nmode = "software"\n'
-                                     '[[capture.cameras]]\nid = "cam0"\nurl = "sim://cam0"\n'
-                                     '[[capture.cameras]]\nid = "cam1"\nurl = "sim://cam1"\n'
-                                     f'[detect.cameras.cam1]\nmask = "{tmp_path / "cam1.png"}"\n', source="mocapd.toml")
+    cfg = config.loads(
+        DaemonConfig,
+        '[sync]\nmode = "software"\n'
+        '[[capture.cameras]]\nid = "cam0"\nurl = "sim://cam0"\n'
+        '[[capture.cameras]]\nid = "cam1"\nurl = "sim://cam1"\n'
+        f'[detect.cameras.cam1]\nmask = "{tmp_path / "cam1.png"}"\n',
+        source="mocapd.toml",
+    )
     try:
-        with pytest.raises(ConfigError, match="^detect.cameras.cam1.mask: .*cam1.png is 100×100 px, expected the "
-                                              "camera's 1280×1024$"):
+        with pytest.raises(
+            ConfigError, match="^detect.cameras.cam1.mask: .*cam1.png is 100×100 px, expected the camera's 1280×1024$"
+        ):
             run.build(cfg, calibration=world.calibration())
     finally:
         sim_world.install(None)

@@ -43,7 +43,7 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
     with daemon:
         poses = _Poses(ctx, daemon.endpoints["publish"])
         assert poses.first.wait(60), "no pose within 60 s:\n" + daemon.log()
-        time.sleep(2.0)                                # past the first allocations
+        time.sleep(2.0)  # past the first allocations
         rss_before = rss_kb(daemon.process.pid)
         start = time.monotonic()
         abuser = Abuser(ctx, daemon.endpoints["control"], reply_s=REPLY_S)
@@ -64,7 +64,7 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
             try:
                 flood.sendall(b"\x00" * (1 << 20))
             except OSError:
-                pass                                   # ZeroMQ may close it mid-way
+                pass  # ZeroMQ may close it mid-way
         t = time.monotonic()
         assert daemon.request(ctx, "status", timeout_s=REPLY_S).ok
         status_s.append(time.monotonic() - t)
@@ -72,10 +72,12 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
         t = time.monotonic()
         reply = daemon.request(ctx, "calibrate-subject", {"frames": 2000}, timeout_s=REPLY_S)
         assert time.monotonic() - t < 1.0 and (reply.ok, reply.code) == (False, "bad-args"), reply
-        assert reply.message.startswith("calibrate-subject: frames: 2000 frame sets take ") and \
-            "at most 30 s of them" in reply.message, reply.message
+        assert (
+            reply.message.startswith("calibrate-subject: frames: 2000 frame sets take ")
+            and "at most 30 s of them" in reply.message
+        ), reply.message
         job = daemon.job(ctx, "calibrate-subject", {"frames": 20})
-        assert job["state"] in ("done", "failed"), job          # one second of a walk: labelled, or said why
+        assert job["state"] in ("done", "failed"), job  # one second of a walk: labelled, or said why
         print(f"\ncalibrate-subject frames=20: {job['result'] or job['error']}")
         after = daemon.request(ctx, "status", timeout_s=REPLY_S).result
         assert after["stages"]["control"]["unauthorized"] == abuser.codes["unauthorized"] > 0 and not after["recording"]
@@ -90,18 +92,24 @@ def test_every_broken_request_is_answered_and_the_daemon_stays_up(tmp_path):
     ctx.destroy(linger=0)
     assert "Traceback" not in "".join(daemon.log_lines), daemon.log()
     status_ms = 1e3 * np.array(status_s)
-    print(f"\n{abuser.sent} broken requests answered in {elapsed:.1f} s: {dict(sorted(abuser.codes.items()))}; "
-          f"status during: median {np.median(status_ms):.1f} ms, p99 {np.percentile(status_ms, 99):.1f} ms, "
-          f"max {status_ms.max():.1f} ms ({len(status_ms)} asked)")
+    print(
+        f"\n{abuser.sent} broken requests answered in {elapsed:.1f} s: {dict(sorted(abuser.codes.items()))}; "
+        f"status during: median {np.median(status_ms):.1f} ms, p99 {np.percentile(status_ms, 99):.1f} ms, "
+        f"max {status_ms.max():.1f} ms ({len(status_ms)} asked)"
+    )
     assert elapsed < 120
     assert np.percentile(status_ms, 99) <= STATUS_MS, "status was slow to answer under the fuzz"
     assert len(frames) > 20 * elapsed / 4, "poses stopped coming"
     gaps = [(a, b) for a, b in zip(frames, frames[1:]) if b != a + 1]
     assert not gaps, f"the subscriber saw gaps in the frame numbers: {gaps[:5]}"
     print(f"an independent subscriber saw {len(frames)} poses, frames {frames[0]}-{frames[-1]}, no gap")
-    print("RSS before → after the fuzz, MB: " + ", ".join(
-        f"{name}[{pid}] {kb / 1024:.0f} → {rss_after.get(pid, ('', 0))[1] / 1024:.0f}"
-        for pid, (name, kb) in rss_before.items()))
+    print(
+        "RSS before → after the fuzz, MB: "
+        + ", ".join(
+            f"{name}[{pid}] {kb / 1024:.0f} → {rss_after.get(pid, ('', 0))[1] / 1024:.0f}"
+            for pid, (name, kb) in rss_before.items()
+        )
+    )
     grown = {pid: rss_after[pid][1] / kb for pid, (_, kb) in rss_before.items() if pid in rss_after}
     assert len(grown) == len(rss_before) and max(grown.values()) <= 1.10, grown
 

@@ -47,8 +47,8 @@ def test_fundamental_matrix_is_the_epipolar_constraint():
     F = fundamental(cal.P[a], cal.P[b])
     residual = np.einsum("pni,pij,pnj->pn", uv[b], F, uv[a])
     scale = np.linalg.norm(np.einsum("pij,pnj->pni", F, uv[a])[..., :2], axis=2)
-    assert np.abs(residual / scale).max() < 1e-6                            # px from the epipolar line
-    moved = uv[b] + np.array([0.0, 3.0, 0.0])                                # 3 px down: off the line
+    assert np.abs(residual / scale).max() < 1e-6  # px from the epipolar line
+    moved = uv[b] + np.array([0.0, 3.0, 0.0])  # 3 px down: off the line
     off = np.abs(np.einsum("pni,pij,pnj->pn", moved, F, uv[a]) / scale)
     assert off.max() <= 3.0 + 1e-6 and np.median(off) > 0.3
 
@@ -60,7 +60,7 @@ def test_unlabelled_points_are_recovered_with_their_rays(seed):
     xyz = random_points(rng, 40)
     uv = project(cal, xyz)
     hide = rng.random(uv.shape[:2]) < 0.3
-    hide[:, (np.isfinite(uv[..., 0]) & ~hide).sum(axis=0) < 3] = False    # every point stays in 3+ cameras
+    hide[:, (np.isfinite(uv[..., 0]) & ~hide).sum(axis=0) < 3] = False  # every point stays in 3+ cameras
     uv[hide] = np.nan
     centroids, ids = shuffled(uv, rng)
     result = Reconstructor(cal).process(centroids)
@@ -68,7 +68,7 @@ def test_unlabelled_points_are_recovered_with_their_rays(seed):
     who = np.argmin(np.linalg.norm(result.points_mm[:, None] - xyz[None], axis=2), axis=1)
     np.testing.assert_allclose(result.points_mm, xyz[who], atol=1e-6)
     assert sorted(who) == list(range(40))
-    for c in range(8):                                                      # each ray is that point's centroid
+    for c in range(8):  # each ray is that point's centroid
         has = result.rays[:, c] >= 0
         np.testing.assert_array_equal(ids[c][result.rays[has, c]], who[has])
         assert has.sum() == np.isfinite(uv[c, :, 0]).sum()
@@ -92,7 +92,7 @@ def ghost_scene():
 def test_two_cameras_alone_cannot_tell_points_from_ghosts_but_a_third_can():
     cal, xyz, uv = ghost_scene()
     two = [uv[0], uv[1], np.zeros((0, 2))]
-    assert len(Reconstructor(cal).process(two)) == 0                        # ambiguous: neither pair accepted
+    assert len(Reconstructor(cal).process(two)) == 0  # ambiguous: neither pair accepted
     three = Reconstructor(cal).process([uv[0], uv[1], uv[2]])
     assert len(three) == 2
     np.testing.assert_allclose(np.sort(three.points_mm, axis=0), np.sort(xyz, axis=0), atol=1e-6)
@@ -113,9 +113,9 @@ def test_a_two_camera_point_needs_every_camera_that_should_see_it():
     cal = rig(6, 5)
     xyz = random_points(rng, 1)
     uv = project(cal, xyz)
-    alone = [uv[0], uv[1]] + [np.zeros((0, 2))] * 4                        # four cameras see nothing there
+    alone = [uv[0], uv[1]] + [np.zeros((0, 2))] * 4  # four cameras see nothing there
     assert len(Reconstructor(cal).process(alone)) == 0
-    pair = Calibration(cal.cameras[:2])                                    # no other camera should see it
+    pair = Calibration(cal.cameras[:2])  # no other camera should see it
     result = Reconstructor(pair).process([uv[0], uv[1]])
     assert len(result) == 1
     np.testing.assert_allclose(result.points_mm, xyz, atol=1e-6)
@@ -126,7 +126,7 @@ def test_a_ray_that_does_not_fit_is_dropped():
     cal = rig(8, 11)
     xyz = random_points(rng, 30)
     uv = project(cal, xyz)
-    uv[3, 0] += [1.2, 0.0]                                  # another marker's spot, 1.2 px off point 0's image
+    uv[3, 0] += [1.2, 0.0]  # another marker's spot, 1.2 px off point 0's image
     result = Reconstructor(cal).process(list(uv))
     who = np.argmin(np.linalg.norm(result.points_mm[:, None] - xyz[None], axis=2), axis=1)
     first = np.flatnonzero(who == 0)[0]
@@ -142,10 +142,10 @@ def merged_scene(merged: bool):
     rng = np.random.default_rng(5)
     cal = rig(6, 5)
     a = random_points(rng, 1)[0]
-    across = np.cross(a - cal.cameras[0].center_mm, a - cal.cameras[1].center_mm)     # square to both their rays
+    across = np.cross(a - cal.cameras[0].center_mm, a - cal.cameras[1].center_mm)  # square to both their rays
     xyz = np.stack([a, a + 12.0 * across / np.linalg.norm(across)])
     uv = project(cal, xyz)
-    uv[2:, 0] = np.nan                                                      # A hidden from cameras 2-5
+    uv[2:, 0] = np.nan  # A hidden from cameras 2-5
     if merged:
         uv[:2, 0] = 0.6 * uv[:2, 0] + 0.4 * uv[:2, 1]
         uv[:2, 1] = np.nan
@@ -162,7 +162,7 @@ def test_a_two_camera_point_of_spots_merged_with_another_markers_is_dropped():
     np.testing.assert_array_equal(result.rays[0, :2], [-1, -1])
     np.testing.assert_allclose(result.points_mm[0], xyz[1], atol=1e-6)
     alone = result.n_cameras[0]
-    cal, xyz, centroids = merged_scene(merged=False)                        # A's own spots: a point of two rays
+    cal, xyz, centroids = merged_scene(merged=False)  # A's own spots: a point of two rays
     result = Reconstructor(cal).process(centroids, predicted, np.full(2, 20.0))
     np.testing.assert_array_equal(result.predicted, [0, 1])
     np.testing.assert_array_equal(result.n_cameras, [2, alone + 2])
@@ -225,8 +225,17 @@ def claims(centroids_px, free, predictions_mm, gate_mm=None, radius_px=10.0):
     P = np.array([[[1000.0, 0.0, 500.0, 0.0], [0.0, 1000.0, 500.0, 0.0], [0.0, 0.0, 1.0, 0.0]]])
     uv = np.array([centroids_px], dtype=float)
     gate = None if gate_mm is None else np.array(gate_mm, dtype=float)
-    out = correspond._claim.claim(uv, np.array([free]), np.array(predictions_mm, dtype=float), P, 3.5,
-                                  np.array([[995.5, 995.5]]), np.array([1000.0]), gate, radius_px)
+    out = correspond._claim.claim(
+        uv,
+        np.array([free]),
+        np.array(predictions_mm, dtype=float),
+        P,
+        3.5,
+        np.array([[995.5, 995.5]]),
+        np.array([1000.0]),
+        gate,
+        radius_px,
+    )
     return np.frombuffer(out, dtype=np.int64).tolist()
 
 
@@ -256,8 +265,26 @@ def test_a_prediction_claims_its_nearest_centroid_only_when_it_is_that_centroids
 
 def test_claims_refuse_arrays_of_the_wrong_shape_or_type():
     with pytest.raises(ValueError, match="shapes disagree"):
-        correspond._claim.claim(np.zeros((2, 3, 2)), np.ones((2, 4), bool), np.zeros((1, 3)), np.zeros((2, 3, 4)),
-                                0.0, np.zeros((2, 2)), np.ones(2), None, 1.0)
+        correspond._claim.claim(
+            np.zeros((2, 3, 2)),
+            np.ones((2, 4), bool),
+            np.zeros((1, 3)),
+            np.zeros((2, 3, 4)),
+            0.0,
+            np.zeros((2, 2)),
+            np.ones(2),
+            None,
+            1.0,
+        )
     with pytest.raises(TypeError, match="uv must be a 3-D C-contiguous array of float64"):
-        correspond._claim.claim(np.zeros((2, 3, 2), np.float32), np.ones((2, 3), bool), np.zeros((1, 3)),
-                                np.zeros((2, 3, 4)), 0.0, np.zeros((2, 2)), np.ones(2), None, 1.0)
+        correspond._claim.claim(
+            np.zeros((2, 3, 2), np.float32),
+            np.ones((2, 3), bool),
+            np.zeros((1, 3)),
+            np.zeros((2, 3, 4)),
+            0.0,
+            np.zeros((2, 2)),
+            np.ones(2),
+            None,
+            1.0,
+        )

@@ -47,28 +47,29 @@ def test_the_sim_daemon_streams_poses_that_match_the_ground_truth(tmp_path, ctx)
     frames = [p["frame"] for p in poses]
     gaps = sorted(set(range(frames[0], frames[-1] + 1)) - set(frames))
     assert not gaps, f"pose frames missing: {gaps[:20]}; stages: {status.result['stages']}"
-    assert [p["trigger_index"] for p in poses] == [p["frame"] + poses[0]["trigger_index"] - frames[0]
-                                                    for p in poses]
+    assert [p["trigger_index"] for p in poses] == [p["frame"] + poses[0]["trigger_index"] - frames[0] for p in poses]
     angle, origin = pose_errors(daemon.world(), poses, exposure_us=EXPOSURE_US)
     walking = [p for p in poses if p["t_board_us"] / 1e6 >= 3.0]
     tracked = len(angle) / (len(walking) * len(poses[0]["segments"]))
-    print(f"\n{len(poses)} poses, {tracked:.1%} of segments tracked: orientation RMS {np.sqrt(np.mean(angle ** 2)):.3f} "
-          f"deg (max {angle.max():.3f}), origin RMS {np.sqrt(np.mean(origin ** 2)):.3f} mm (max {origin.max():.3f})")
+    print(
+        f"\n{len(poses)} poses, {tracked:.1%} of segments tracked: orientation RMS {np.sqrt(np.mean(angle**2)):.3f} "
+        f"deg (max {angle.max():.3f}), origin RMS {np.sqrt(np.mean(origin**2)):.3f} mm (max {origin.max():.3f})"
+    )
     for p in poses:
         assert all(c["present"] and c["dropped"] == 0 and c["out_of_sync"] == 0 for c in p["cameras"].values()), p
         assert p["t_trigger_ns"] <= p["t_complete_ns"] <= p["t_publish_ns"]
     assert status.ok and all(s["dropped"] == 0 for s in status.result["stages"].values()), status
     assert got[b"description"] and got[b"status"] and len(got[b"markers"]) >= len(poses)
-    identification = status.result["identification"]                  # the static capture's labels, tracked since
+    identification = status.result["identification"]  # the static capture's labels, tracked since
     assert identification["identified"] and identification["source"] == "static", identification
     swaps = identification["swaps"]
     assert swaps["detected"] == swaps["corrected"] + swaps["dropped"]
     sources = [{m["source"] for m in markers["labelled"]} - {None} for markers in got[b"markers"]]
     first = next(k for k, s in enumerate(sources) if s)
-    assert sources[first] == {"static"} and {"static"} not in sources[first + 1:]
+    assert sources[first] == {"static"} and {"static"} not in sources[first + 1 :]
     assert tracked > 0.99
-    assert np.sqrt(np.mean(angle ** 2)) <= 0.5
-    assert np.sqrt(np.mean(origin ** 2)) <= 2.0
+    assert np.sqrt(np.mean(angle**2)) <= 0.5
+    assert np.sqrt(np.mean(origin**2)) <= 2.0
 
 
 def _status(daemon: DaemonProcess, ctx) -> dict:
@@ -88,12 +89,12 @@ def _until_status(daemon: DaemonProcess, ctx, predicate, *, timeout_s: float) ->
 
 
 def test_a_camera_that_vanishes_is_reported_lost_and_taken_back(tmp_path, ctx):
-    scenario = SMALL + "[[faults]]\ncamera = \"cam3\"\nvanish_at_s = 4.0\nvanish_for_s = 1.5\n"
+    scenario = SMALL + '[[faults]]\ncamera = "cam3"\nvanish_at_s = 4.0\nvanish_for_s = 1.5\n'
     with DaemonProcess(tmp_path, scenario=scenario, rate_hz=RATE_HZ) as daemon:
         lost = _until_status(daemon, ctx, lambda s: not s["cameras"]["cam3"]["connected"], timeout_s=60)
         assert lost["stages"]["capture.cam3"]["errors"] == 1
         poses = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)[b"pose"]
-        gone = [p for p in poses if 4.1 <= p["t_board_us"] / 1e6 < 5.4]           # exposed while cam3 was away
+        gone = [p for p in poses if 4.1 <= p["t_board_us"] / 1e6 < 5.4]  # exposed while cam3 was away
         assert gone and all(not p["cameras"]["cam3"]["present"] for p in gone)
         _until_status(daemon, ctx, lambda s: s["cameras"]["cam3"]["connected"], timeout_s=30)
         got = collect(ctx, daemon.endpoints["publish"], until=_poses(int(RATE_HZ)), timeout_s=30)
@@ -120,7 +121,7 @@ def test_a_subscriber_that_never_reads_does_not_slow_capture(tmp_path, ctx):
     assert frames == list(range(frames[0], frames[0] + len(frames)))
     pulses = after["trigger"]["pulses"] - before["trigger"]["pulses"]
     processed = after["stages"]["processing"]["processed"] - before["stages"]["processing"]["processed"]
-    assert pulses > 6 * RATE_HZ and processed >= pulses - RATE_HZ      # kept up, but for what was still in flight
+    assert pulses > 6 * RATE_HZ and processed >= pulses - RATE_HZ  # kept up, but for what was still in flight
     stages = after["stages"]
     assert stages["publish"]["dropped"] == stages["inbox"]["dropped"] == stages["processing"]["dropped"] == 0
 
@@ -131,11 +132,14 @@ def test_sighup_reloads_and_ctrl_c_stops_cleanly(tmp_path, ctx):
         daemon.process.send_signal(signal.SIGHUP)
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 25, timeout_s=30)
         assert daemon.process.poll() is None and got[b"markers"]
-        workers = [int(pid) for task in Path(f"/proc/{daemon.process.pid}/task").iterdir()
-                   for pid in (task / "children").read_text().split()]
-        assert len(workers) == 3                                          # two render workers, one processing
-        for pid in workers:                                               # Ctrl-C reaches them too: they wait
-            os.kill(pid, signal.SIGINT)                                   # for the daemon to stop them
+        workers = [
+            int(pid)
+            for task in Path(f"/proc/{daemon.process.pid}/task").iterdir()
+            for pid in (task / "children").read_text().split()
+        ]
+        assert len(workers) == 3  # two render workers, one processing
+        for pid in workers:  # Ctrl-C reaches them too: they wait
+            os.kill(pid, signal.SIGINT)  # for the daemon to stop them
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"markers"]) >= 10, timeout_s=30)
         assert got[b"markers"] and all(Path(f"/proc/{pid}").exists() for pid in workers)
         assert daemon.stop(signal.SIGINT, group=True) == 0
@@ -162,8 +166,8 @@ def test_act_commands_need_the_token_of_the_file_the_daemon_writes_and_removes(t
         status = _status(daemon, ctx)
         assert daemon.process.poll() is None and not status["recording"]
         assert status["stages"]["control"]["unauthorized"] == 4 and status["stages"]["control"]["requests"] >= 5
-        assert not Path("sessions", "intruder-1").exists()                   # record.directory: its default
-        for name in ("..", "."):                                           # with the token: still one folder in it
+        assert not Path("sessions", "intruder-1").exists()  # record.directory: its default
+        for name in ("..", "."):  # with the token: still one folder in it
             reply = daemon.request(ctx, "record-start", {"name": name})
             assert (reply.ok, reply.code) == (False, "failed") and "is not a session name" in reply.message, reply
         assert daemon.request(ctx, "shutdown", token=token).ok

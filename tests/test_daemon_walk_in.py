@@ -31,17 +31,24 @@ def _tracked_in_a_row(got) -> bool:
 def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(tmp_path):
     scenario = f'markerset = "{CAST}"\nremove_after_static = {MEDIAL}\nwalk_in_mm = 1500.0\n' + SMALL
     subject_path = tmp_path / "subject.toml"
-    daemon = DaemonProcess(tmp_path, scenario=scenario,
-                           extra=SYNC + f'[model]\nmarkerset = "{CAST}"\nsubject = "{subject_path}"\n')
+    daemon = DaemonProcess(
+        tmp_path, scenario=scenario, extra=SYNC + f'[model]\nmarkerset = "{CAST}"\nsubject = "{subject_path}"\n'
+    )
     world = daemon.world()
-    save_subject(calibrate(world.markerset, world.standing[None], static="the simulator's standing pose"),
-                 subject_path)
-    walking_s = world.spec.static_s + world.spec.blend_s     # the poses pose_errors scores start here
+    save_subject(calibrate(world.markerset, world.standing[None], static="the simulator's standing pose"), subject_path)
+    walking_s = world.spec.static_s + world.spec.blend_s  # the poses pose_errors scores start here
     ctx = zmq.Context()
     try:
         with daemon:
-            got = collect(ctx, daemon.endpoints["publish"], until=lambda got: _tracked_in_a_row(got) and (
-                got[b"pose"][-1]["t_board_us"] / 1e6 > walking_s + TRACKED_POSES / RATE_HZ), timeout_s=120)
+            got = collect(
+                ctx,
+                daemon.endpoints["publish"],
+                until=lambda got: (
+                    _tracked_in_a_row(got)
+                    and (got[b"pose"][-1]["t_board_us"] / 1e6 > walking_s + TRACKED_POSES / RATE_HZ)
+                ),
+                timeout_s=120,
+            )
             status = daemon.request(ctx, "status").result
             assert daemon.stop() == 0, daemon.log()
     finally:
@@ -61,22 +68,24 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
     sources = {m["source"] for message in got[b"markers"] for m in message["labelled"]}
     assert "subject" in sources and "static" not in sources, sources
     angle, origin = pose_errors(world, poses[first:], exposure_us=500.0)
-    print(f"\nidentified at pose {first} of {len(poses)}; then {len(angle)} segment poses: orientation median "
-          f"{np.median(angle):.2f} deg, origin median {np.median(origin):.2f} mm (max {angle.max():.2f} deg, "
-          f"{origin.max():.2f} mm)")
-    assert np.median(angle) <= 0.5 and np.median(origin) <= 2.0       # a wrong label is tens of mm and degrees
+    print(
+        f"\nidentified at pose {first} of {len(poses)}; then {len(angle)} segment poses: orientation median "
+        f"{np.median(angle):.2f} deg, origin median {np.median(origin):.2f} mm (max {angle.max():.2f} deg, "
+        f"{origin.max():.2f} mm)"
+    )
+    assert np.median(angle) <= 0.5 and np.median(origin) <= 2.0  # a wrong label is tens of mm and degrees
 
 
 def test_a_subject_walking_in_with_no_subject_file_is_identified_from_the_template_and_calibrated(tmp_path):
     """``model.template``: no subject file, no static capture; every marker worn (the segment model needs the
     medial ones). The status says the labels came from the template, then that the subject calibrated itself."""
     scenario = f'markerset = "{CAST}"\nremove_after_static = []\nwalk_in_mm = 1000.0\n' + SMALL
-    daemon = DaemonProcess(tmp_path, scenario=scenario,
-                           extra=SYNC + f'[model]\nmarkerset = "{CAST}"\ntemplate = true\n')
+    daemon = DaemonProcess(
+        tmp_path, scenario=scenario, extra=SYNC + f'[model]\nmarkerset = "{CAST}"\ntemplate = true\n'
+    )
 
     def calibrated(got) -> bool:
-        return bool(got[b"status"]) and (got[b"status"][-1]["identification"] or {}).get("source") == \
-            "self-calibrated"
+        return bool(got[b"status"]) and (got[b"status"][-1]["identification"] or {}).get("source") == "self-calibrated"
 
     ctx = zmq.Context()
     try:

@@ -38,7 +38,7 @@ def centroid_rms(diameter, read_noise_dn, frames=5):
     return float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
 
 
-@pytest.mark.parametrize("read_noise_dn", [1.5, 3.0])        # the sim's default, and twice it
+@pytest.mark.parametrize("read_noise_dn", [1.5, 3.0])  # the sim's default, and twice it
 @pytest.mark.parametrize("diameter", [4.0, 6.0, 10.0, 15.0])
 def test_centroids_are_within_a_twentieth_of_a_pixel(diameter, read_noise_dn):
     assert centroid_rms(diameter, read_noise_dn) <= 0.05
@@ -46,7 +46,7 @@ def test_centroids_are_within_a_twentieth_of_a_pixel(diameter, read_noise_dn):
 
 def test_two_merged_markers_are_split_and_flagged():
     renderer = SpotRenderer((200, 200))
-    truth = np.array([[95.3, 100.2], [104.1, 101.0]])        # 8.8 px apart, 8 px wide: they touch
+    truth = np.array([[95.3, 100.2], [104.1, 101.0]])  # 8.8 px apart, 8 px wide: they touch
     image = renderer.render(truth, np.array([8.0, 8.0]), np.array([200.0, 200.0]), noise=False)
     uv, _, _, roundness, flags = Detector().blobs(image)
     assert len(uv) == 2 and np.all(flags & Flag.SPLIT) and roundness[0] < 0.7
@@ -57,19 +57,20 @@ def test_two_merged_markers_are_split_and_flagged():
 
 def test_a_blob_cut_by_the_image_edge_is_flagged():
     renderer = SpotRenderer((200, 200))
-    image = renderer.render(np.array([[1.0, 100.0], [100.0, 100.0]]), np.array([10.0, 10.0]),
-                            np.array([200.0, 200.0]), noise=False)
+    image = renderer.render(
+        np.array([[1.0, 100.0], [100.0, 100.0]]), np.array([10.0, 10.0]), np.array([200.0, 200.0]), noise=False
+    )
     uv, _, _, _, flags = Detector().blobs(image)
     order = np.argsort(uv[:, 0])
     assert flags[order].tolist() == [Flag.EDGE, 0]
-    assert uv[order[0], 0] > 1.0                             # pulled inwards, as the flag warns
+    assert uv[order[0], 0] > 1.0  # pulled inwards, as the flag warns
 
 
 def test_streaks_and_floods_are_not_markers():
     image = np.zeros((300, 300), np.uint8)
-    image[50:53, 20:200] = 200                               # a cable's glint: a streak
-    image[150:260, 150:260] = 200                            # a window: far too big
-    image[100:106, 100:106] = 200                            # a marker-sized square
+    image[50:53, 20:200] = 200  # a cable's glint: a streak
+    image[150:260, 150:260] = 200  # a window: far too big
+    image[100:106, 100:106] = 200  # a marker-sized square
     uv = Detector().blobs(image)[0]
     np.testing.assert_allclose(uv, [[102.5, 102.5]])
     assert len(Detector(DetectorConfig(max_diameter_px=200.0)).blobs(image)[0]) == 2
@@ -83,11 +84,13 @@ def test_empty_frame_gives_no_centroids():
 def test_a_masked_reflection_is_ignored_and_a_marker_next_to_it_still_found():
     stray = StraySpec("cam0", 500.0, 400.0, diameter_px=8.0)
     w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1), strays=(stray,), static_s=100.0))
-    empty = [w.renderers[0].render(np.array([[stray.u_px, stray.v_px]]), np.array([8.0]), np.array([220.0]))
-             for _ in range(5)]                              # the empty volume: only the reflection
+    empty = [
+        w.renderers[0].render(np.array([[stray.u_px, stray.v_px]]), np.array([8.0]), np.array([220.0]))
+        for _ in range(5)
+    ]  # the empty volume: only the reflection
     mask = reflection_mask(empty)
     assert mask[400, 500] and mask.sum() < 400
-    marker = np.array([[500.0, 400.0], [511.0, 400.0]])     # the reflection, and a marker 11 px from it
+    marker = np.array([[500.0, 400.0], [511.0, 400.0]])  # the reflection, and a marker 11 px from it
     image = w.renderers[0].render(marker, np.array([8.0, 6.0]), np.array([220.0, 200.0]))
     unmasked = Detector().blobs(image)[0]
     masked = Detector(mask=mask).blobs(image)[0]
@@ -98,10 +101,16 @@ def test_a_masked_reflection_is_ignored_and_a_marker_next_to_it_still_found():
 def two_cameras(detect: str) -> tuple[DaemonConfig, list]:
     """A config of cameras ``left`` and ``right`` with ``detect`` (TOML text, from ``[detect]`` on), and the two
     cameras' calibrations (320×240 px)."""
-    cfg = config.loads(DaemonConfig, '[[capture.cameras]]\nid = "left"\nurl = "sim://cam0"\n'
-                                     '[[capture.cameras]]\nid = "right"\nurl = "sim://cam1"\n' + detect, source="t.toml")
-    return cfg, [look_at(cid, (320, 240), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=300.0)
-                 for cid in ("left", "right")]
+    cfg = config.loads(
+        DaemonConfig,
+        '[[capture.cameras]]\nid = "left"\nurl = "sim://cam0"\n'
+        '[[capture.cameras]]\nid = "right"\nurl = "sim://cam1"\n' + detect,
+        source="t.toml",
+    )
+    return cfg, [
+        look_at(cid, (320, 240), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=300.0)
+        for cid in ("left", "right")
+    ]
 
 
 SPOTS = np.array([[60.5, 120.5], [160.5, 120.5], [260.5, 120.5]])
@@ -110,10 +119,12 @@ SPOTS = np.array([[60.5, 120.5], [160.5, 120.5], [260.5, 120.5]])
 
 def test_each_camera_detects_with_the_detect_section_and_its_own_table_and_mask(tmp_path):
     mask = np.zeros((240, 320), np.uint8)
-    mask[100:141, 140:181] = 255                                                 # over the middle marker
+    mask[100:141, 140:181] = 255  # over the middle marker
     cv2.imwrite(str(tmp_path / "left.png"), mask)
-    cfg, (left, right) = two_cameras(f'[detect]\nthreshold_dn = 50\nmax_diameter_px = 30.0\n'
-                                     f'[detect.cameras.left]\nthreshold_dn = 150\nmask = "{tmp_path / "left.png"}"\n')
+    cfg, (left, right) = two_cameras(
+        f"[detect]\nthreshold_dn = 50\nmax_diameter_px = 30.0\n"
+        f'[detect.cameras.left]\nthreshold_dn = 150\nmask = "{tmp_path / "left.png"}"\n'
+    )
     image = SpotRenderer((320, 240)).render(SPOTS, np.full(3, 8.0), np.array([120.0, 220.0, 220.0]), noise=False)
     found = {}
     for camera in (left, right):
@@ -123,18 +134,24 @@ def test_each_camera_detects_with_the_detect_section_and_its_own_table_and_mask(
     assert Detector.configured(cfg.detect, right).settings == DetectorConfig(threshold_dn=50, max_diameter_px=30.0)
     assert Detector.configured(cfg.detect, right).mask is None
     assert Detector.configured(cfg.detect, left).settings == DetectorConfig(threshold_dn=150, max_diameter_px=30.0)
-    np.testing.assert_allclose(found["right"], SPOTS, atol=0.1)                  # all three
-    np.testing.assert_allclose(found["left"], SPOTS[2:], atol=0.1)               # not the dim one, nor the masked one
+    np.testing.assert_allclose(found["right"], SPOTS, atol=0.1)  # all three
+    np.testing.assert_allclose(found["left"], SPOTS[2:], atol=0.1)  # not the dim one, nor the masked one
 
 
-@pytest.mark.parametrize("write, message", [
-    (lambda path: cv2.imwrite(str(path), np.zeros((100, 100), np.uint8)),
-     "is 100×100 px, expected the camera's 320×240"),
-    (lambda path: path.write_text("not an image"), "is not an image (expected a PNG file"),
-    (lambda path: None, ": No such file or directory"),
-])
-def test_a_mask_file_that_is_unreadable_or_of_another_size_is_a_config_error_naming_key_and_file(tmp_path, write,
-                                                                                                 message):
+@pytest.mark.parametrize(
+    "write, message",
+    [
+        (
+            lambda path: cv2.imwrite(str(path), np.zeros((100, 100), np.uint8)),
+            "is 100×100 px, expected the camera's 320×240",
+        ),
+        (lambda path: path.write_text("not an image"), "is not an image (expected a PNG file"),
+        (lambda path: None, ": No such file or directory"),
+    ],
+)
+def test_a_mask_file_that_is_unreadable_or_of_another_size_is_a_config_error_naming_key_and_file(
+    tmp_path, write, message
+):
     path = tmp_path / "right.png"
     write(path)
     cfg, (_, right) = two_cameras(f'[detect.cameras.right]\nmask = "{path}"\n')
@@ -144,8 +161,14 @@ def test_a_mask_file_that_is_unreadable_or_of_another_size_is_a_config_error_nam
 
 
 def test_centroids_are_undistorted_with_the_calibration():
-    cam = look_at("c", (1280, 1024), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=1200.0,
-                  dist=np.array([-0.2, 0.05, 0.0, 0.0, 0.0]))
+    cam = look_at(
+        "c",
+        (1280, 1024),
+        np.array([0.0, -3000.0, 1000.0]),
+        np.array([0.0, 0.0, 1000.0]),
+        f_px=1200.0,
+        dist=np.array([-0.2, 0.05, 0.0, 0.0, 0.0]),
+    )
     truth = np.array([[100.0, 100.0], [640.0, 512.0], [1100.0, 900.0]])
     image = SpotRenderer((1280, 1024)).render(truth, np.full(3, 8.0), np.full(3, 200.0), noise=False)
     frame = Frame("c", 7, 3, 123, 456, FrameStatus.OK, image)
@@ -153,13 +176,13 @@ def test_centroids_are_undistorted_with_the_calibration():
     assert (c.camera_id, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, len(c)) == ("c", 7, 3, 123, 456, 3)
     np.testing.assert_allclose(c.uv_px, cam.undistort(c.raw_px))
     corner = np.argmin(c.raw_px[:, 0])
-    assert np.linalg.norm(c.uv_px[corner] - c.raw_px[corner]) > 5           # the corner moves a lot
+    assert np.linalg.norm(c.uv_px[corner] - c.raw_px[corner]) > 5  # the corner moves a lot
     np.testing.assert_allclose(cam.project(np.zeros((0, 3))).shape, (0, 2))
 
 
 def test_a_blob_near_the_far_edges_is_measured_in_full():
     renderer = SpotRenderer((200, 150))
-    truth = np.array([[100.3, 70.6], [190.2, 141.4]])      # the large spot widens every patch past the small one's
+    truth = np.array([[100.3, 70.6], [190.2, 141.4]])  # the large spot widens every patch past the small one's
     image = renderer.render(truth, np.array([15.0, 6.0]), np.array([200.0, 200.0]), noise=False)
     uv, _, _, _, flags = Detector().blobs(image)
     np.testing.assert_allclose(uv[np.argsort(uv[:, 0])], truth, atol=0.02)
@@ -169,7 +192,7 @@ def test_a_blob_near_the_far_edges_is_measured_in_full():
 def test_a_ring_is_one_blob():
     v, u = np.mgrid[:100, :100]
     r = np.hypot(u - 50.0, v - 40.0)
-    image = np.where((r < 9) & (r > 4), 200, 6).astype(np.uint8)   # a dark hole inside: its rim is no blob of its own
+    image = np.where((r < 9) & (r > 4), 200, 6).astype(np.uint8)  # a dark hole inside: its rim is no blob of its own
     uv = Detector().blobs(image)[0]
     np.testing.assert_allclose(uv, [[50.0, 40.0]], atol=1e-9)
 
@@ -178,18 +201,19 @@ def test_a_ring_is_one_blob():
 @pytest.mark.parametrize("du", [0, 1])
 def test_a_blob_of_2_by_2_pixels_is_found_wherever_it_lies(du, dv):
     image = np.zeros((60, 60), np.uint8)
-    image[30 + dv:32 + dv, 30 + du:32 + du] = 200            # only every second pixel of every second row is sampled
+    image[30 + dv : 32 + dv, 30 + du : 32 + du] = 200  # only every second pixel of every second row is sampled
     np.testing.assert_allclose(Detector().blobs(image)[0], [[30.5 + du, 30.5 + dv]])
 
 
 @pytest.mark.parametrize("centre", [(1.0, 60.0), (198.0, 60.0), (100.0, 1.0), (100.0, 118.0)])
 def test_a_blob_cut_by_any_border_is_flagged_and_kept_whole(centre):
-    image = SpotRenderer((200, 120)).render(np.array([centre, [100.0, 60.0]]), np.array([10.0, 10.0]),
-                                            np.array([200.0, 200.0]), noise=False)
+    image = SpotRenderer((200, 120)).render(
+        np.array([centre, [100.0, 60.0]]), np.array([10.0, 10.0]), np.array([200.0, 200.0]), noise=False
+    )
     uv, area, _, _, flags = Detector().blobs(image)
     cut = np.argmax(flags)
     assert flags.tolist().count(Flag.EDGE) == 1 and len(uv) == 2
-    assert area[cut] < area[1 - cut]                          # what lies beyond the border is missing
+    assert area[cut] < area[1 - cut]  # what lies beyond the border is missing
 
 
 def test_a_view_into_a_frame_gives_the_centroids_of_its_copy():
@@ -213,8 +237,10 @@ def test_a_threshold_of_254_keeps_only_saturated_pixels():
 
 def test_threads_sharing_a_detector_each_get_their_own_frame_s_centroids():
     renderer, detector = SpotRenderer((640, 480)), Detector()
-    frames = [renderer.render(np.array([[100.0 + 30 * k, 200.0]]), np.array([8.0]), np.array([200.0]), noise=False)
-              for k in range(8)]
+    frames = [
+        renderer.render(np.array([[100.0 + 30 * k, 200.0]]), np.array([8.0]), np.array([200.0]), noise=False)
+        for k in range(8)
+    ]
     expected = [detector.blobs(f)[0] for f in frames]
     with ThreadPoolExecutor(4) as pool:
         found = list(pool.map(lambda k: detector.blobs(frames[k % 8])[0], range(400)))
@@ -229,24 +255,35 @@ def reference_blobs(pixels, s: DetectorConfig, keep=None) -> tuple[np.ndarray, .
     centres, area = records[:, :2], records[:, 2]
     suu, svv, suv = records[:, 3], records[:, 4], records[:, 5]
     mean, half_gap = (suu + svv) / 2, np.hypot((suu - svv) / 2, suv)
-    roundness = np.sqrt(np.divide(np.maximum(mean - half_gap, 0), mean + half_gap,
-                                  out=np.zeros(len(records)), where=mean > 0))
+    roundness = np.sqrt(
+        np.divide(np.maximum(mean - half_gap, 0), mean + half_gap, out=np.zeros(len(records)), where=mean > 0)
+    )
     diameter = np.sqrt(area * (4 / np.pi))
     edge = records[:, 10] != 0
-    plausible = ((diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px)
-                 & (roundness >= s.min_split_roundness))
+    plausible = (diameter >= s.min_diameter_px) & (diameter <= s.max_diameter_px) & (roundness >= s.min_split_roundness)
     single = plausible & ((roundness >= s.min_roundness) | edge)
     merged = plausible & ~single
     flags = edge * np.uint8(Flag.EDGE)
     out = [centres[single], area[single], diameter[single], roundness[single], flags[single]]
     if merged.any():
         angle = 0.5 * np.arctan2(2 * suv[merged], suu[merged] - svv[merged])
-        halves = np.frombuffer(_blobscan.split(pixels, s.threshold_dn, records[merged, 6:10], centres[merged],
-                                               angle, keep), np.float64).reshape(-1, 3)
+        halves = np.frombuffer(
+            _blobscan.split(pixels, s.threshold_dn, records[merged, 6:10], centres[merged], angle, keep), np.float64
+        ).reshape(-1, 3)
         areas = halves[:, 2]
-        out = [np.concatenate([a, b]) for a, b in zip(out, (
-            halves[:, :2], areas, np.sqrt(areas * (4 / np.pi)), np.tile(roundness[merged], 2),
-            np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT)))]
+        out = [
+            np.concatenate([a, b])
+            for a, b in zip(
+                out,
+                (
+                    halves[:, :2],
+                    areas,
+                    np.sqrt(areas * (4 / np.pi)),
+                    np.tile(roundness[merged], 2),
+                    np.tile(flags[merged], 2) | np.uint8(Flag.SPLIT),
+                ),
+            )
+        ]
     return tuple(out)
 
 
@@ -263,18 +300,27 @@ def spot_frames():
         rng = np.random.default_rng(seed)
         first = grid(rng, 4, 6, jitter=15)
         second = first + rng.uniform(3, 12, first.shape) * rng.choice([-1, 1], first.shape)
-        border = np.array([[0.5, 300], [1279.2, 600], [640, 0.3], [700, 1023.6], [1, 1], [1278, 1022],
-                           [-3, 500], [400, 1026]]) + rng.uniform(-1, 1, (8, 2))
+        border = np.array(
+            [[0.5, 300], [1279.2, 600], [640, 0.3], [700, 1023.6], [1, 1], [1278, 1022], [-3, 500], [400, 1026]]
+        ) + rng.uniform(-1, 1, (8, 2))
         centres = np.concatenate([first, second, border])
-        frames.append(SpotRenderer((1280, 1024), read_noise_dn=2.0 + seed % 3, seed=seed).render(
-            centres, rng.uniform(1, 20, len(centres)), rng.uniform(60, 255, len(centres)), noise=seed % 4 != 3))
+        frames.append(
+            SpotRenderer((1280, 1024), read_noise_dn=2.0 + seed % 3, seed=seed).render(
+                centres, rng.uniform(1, 20, len(centres)), rng.uniform(60, 255, len(centres)), noise=seed % 4 != 3
+            )
+        )
     return frames
 
 
-SETTINGS = [DetectorConfig(), DetectorConfig(min_split_roundness=0.0), DetectorConfig(threshold_dn=1),
-            DetectorConfig(threshold_dn=128, min_diameter_px=0.5, min_split_roundness=0.0),
-            DetectorConfig(threshold_dn=200, min_roundness=1.0), DetectorConfig(min_roundness=0.0),
-            DetectorConfig(min_diameter_px=1.0, max_diameter_px=1e9, min_roundness=0.9, min_split_roundness=0.05)]
+SETTINGS = [
+    DetectorConfig(),
+    DetectorConfig(min_split_roundness=0.0),
+    DetectorConfig(threshold_dn=1),
+    DetectorConfig(threshold_dn=128, min_diameter_px=0.5, min_split_roundness=0.0),
+    DetectorConfig(threshold_dn=200, min_roundness=1.0),
+    DetectorConfig(min_roundness=0.0),
+    DetectorConfig(min_diameter_px=1.0, max_diameter_px=1e9, min_roundness=0.9, min_split_roundness=0.05),
+]
 
 
 def test_one_call_gives_the_centroids_of_the_numpy_classification():
@@ -284,15 +330,15 @@ def test_one_call_gives_the_centroids_of_the_numpy_classification():
     seen = dict.fromkeys(("centroids", "edge", "split", "unsplittable", "masked"), 0)
     for k, pixels in enumerate(frames):
         keep = None
-        if k % 3 == 1:                                   # masked squares, some across blobs
+        if k % 3 == 1:  # masked squares, some across blobs
             mask = np.zeros(pixels.shape, bool)
             for u, v in rng.uniform(0, 1, (60, 2)) * pixels.shape[::-1]:
-                mask[int(v):int(v) + 9, int(u):int(u) + 5] = True
+                mask[int(v) : int(v) + 9, int(u) : int(u) + 5] = True
             keep = (~mask).view(np.uint8)
         for s in SETTINGS:
             found = Detector(s, mask=None if keep is None else keep == 0).blobs(pixels)
             expected = reference_blobs(pixels, s, keep)
-            for a, b in zip(found, expected):       # bit for bit (NaN where a merged blob could not be cut)
+            for a, b in zip(found, expected):  # bit for bit (NaN where a merged blob could not be cut)
                 assert a.dtype == b.dtype
                 np.testing.assert_array_equal(a, b, strict=True)
             flags = found[4]

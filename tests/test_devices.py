@@ -11,7 +11,7 @@ import os
 import sys
 from importlib.metadata import EntryPoint
 
-os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")     # ms: a missing OAK fails fast (depthai reads it once)
+os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")  # ms: a missing OAK fails fast (depthai reads it once)
 
 import pytest  # noqa: E402
 from serial.tools import list_ports  # noqa: E402
@@ -30,7 +30,7 @@ def sections():
 
 
 def test_each_real_backend_answers_and_the_fake_camera_is_found(sections):
-    assert set(sections) == {"aravis", "oak", "v4l2"}                  # sim:// has nothing to discover
+    assert set(sections) == {"aravis", "oak", "v4l2"}  # sim:// has nothing to discover
     assert all(not s.unavailable for s in sections.values()), sections
     fake = next(f for f in sections["aravis"].found if f.url == "aravis://Fake_1")
     assert fake.description.startswith("Aravis Fake, serial 1")
@@ -49,7 +49,7 @@ def backend(scheme: str, module: str) -> EntryPoint:
 
 
 def test_a_backend_without_its_library_is_unavailable_and_says_how_to_install_it(monkeypatch):
-    monkeypatch.setitem(sys.modules, "depthai", None)                   # as if depthai were not installed
+    monkeypatch.setitem(sys.modules, "depthai", None)  # as if depthai were not installed
     monkeypatch.delitem(sys.modules, "mocapd.drivers.oak", raising=False)
     monkeypatch.setattr(devices.registry, "registered", lambda group: {"oak": backend("oak", "mocapd.drivers.oak")})
     (section,) = devices.camera_sections()
@@ -78,15 +78,21 @@ def port(device: str, vid: int | None, pid: int | None, **fields) -> ListPortInf
 
 
 def test_arduino_like_serial_ports_are_listed_as_trigger_boards(monkeypatch):
-    monkeypatch.setattr(list_ports, "comports", lambda: [
-        port("/dev/ttyUSB0", 0x1A86, 0x7523, product="USB Serial"),
-        port("/dev/ttyACM0", 0x2341, 0x0043, manufacturer="Arduino (www.arduino.cc)", serial_number="8573"),
-        port("/dev/ttyS0", None, None),
-        port("/dev/ttyUSB1", 0x067B, 0x2303)])                          # a Prolific cable: not a board
+    monkeypatch.setattr(
+        list_ports,
+        "comports",
+        lambda: [
+            port("/dev/ttyUSB0", 0x1A86, 0x7523, product="USB Serial"),
+            port("/dev/ttyACM0", 0x2341, 0x0043, manufacturer="Arduino (www.arduino.cc)", serial_number="8573"),
+            port("/dev/ttyS0", None, None),
+            port("/dev/ttyUSB1", 0x067B, 0x2303),
+        ],
+    )  # a Prolific cable: not a board
     section = devices.trigger_section()
     assert [f.url for f in section.found] == ["serial:///dev/ttyACM0", "serial:///dev/ttyUSB0"]
-    assert section.found[0].description == ("Arduino USB serial 2341:0043 on /dev/ttyACM0 "
-                                            "(Arduino (www.arduino.cc), serial 8573)")
+    assert section.found[0].description == (
+        "Arduino USB serial 2341:0043 on /dev/ttyACM0 (Arduino (www.arduino.cc), serial 8573)"
+    )
     assert section.found[1].description == "CH340 USB serial 1a86:7523 on /dev/ttyUSB0 (USB Serial)"
 
 

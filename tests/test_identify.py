@@ -40,7 +40,7 @@ def test_standing_subject_is_labelled_in_any_heading_with_markers_missing(forty,
     markerset, pose = forty
     rng = np.random.default_rng(seed)
     heading = rng.uniform(-np.pi, np.pi)
-    keep = np.sort(rng.choice(len(pose), len(pose) - seed, replace=False))     # seed markers missing
+    keep = np.sort(rng.choice(len(pose), len(pose) - seed, replace=False))  # seed markers missing
     order = rng.permutation(keep)
     points = moved(pose[order], rng, heading)
     labels = StaticLabeller(markerset).process(points)
@@ -54,14 +54,17 @@ def test_standing_subject_is_labelled_in_any_heading_with_markers_missing(forty,
     found = labels.point >= 0
     np.testing.assert_array_equal(labels.positions(points)[found], points[labels.point[found]])
     assert np.isnan(labels.positions(points)[~found]).all()
-    assert np.isfinite(labels.expected_mm).all()                   # a prediction for the missing ones too
+    assert np.isfinite(labels.expected_mm).all()  # a prediction for the missing ones too
 
 
-@pytest.mark.parametrize("markerset, trial, read_with", [
-    ("bmc-cortex", "walk1", "bmc-cortex"),
-    ("lower-extremity", "walk1", "bmc-cortex"),
-    (str(support.TEST_DATA / "reconstruct" / "bmc-cortex-20.toml"), "walk1", "bmc-cortex"),
-])
+@pytest.mark.parametrize(
+    "markerset, trial, read_with",
+    [
+        ("bmc-cortex", "walk1", "bmc-cortex"),
+        ("lower-extremity", "walk1", "bmc-cortex"),
+        (str(support.TEST_DATA / "reconstruct" / "bmc-cortex-20.toml"), "walk1", "bmc-cortex"),
+    ],
+)
 def test_other_marker_sets_are_labelled(markerset, trial, read_with):
     ms, pose = standing(markerset, trial, read_with)
     rng = np.random.default_rng(1)
@@ -77,7 +80,7 @@ def test_a_pose_that_cannot_be_told_apart_is_reported_with_the_markers_in_doubt(
     points = pose.copy()
     hf, tt = names.index("RHF"), names.index("RTT")
     middle = 0.5 * (pose[hf] + pose[tt])
-    points[hf], points[tt] = middle + [0.0, 0.0, 1.0], middle - [0.0, 0.0, 1.0]   # either could be either
+    points[hf], points[tt] = middle + [0.0, 0.0, 1.0], middle - [0.0, 0.0, 1.0]  # either could be either
     labels = StaticLabeller(markerset).process(points)
     assert {"RHF", "RTT"} <= set(labels.in_doubt)
     assert not {"LHF", "LTT", "RASIS", "RTH1"} & set(labels.in_doubt)
@@ -86,10 +89,15 @@ def test_a_pose_that_cannot_be_told_apart_is_reported_with_the_markers_in_doubt(
 
 
 def test_markers_the_atlas_cannot_place_are_in_doubt_when_two_share_a_segment():
-    text = (support.MARKERSET_40.read_text(encoding="utf-8")
-            .replace('RIC = { description = "Right iliac crest" }', 'RIC = { description = "Right iliac crest" }\n'
-                     'RX1 = { description = "a lab marker" }\nRX2 = { description = "another" }')
-            .replace('markers = ["RIC", "LIC"]', 'markers = ["RIC", "LIC", "RX1", "RX2"]'))
+    text = (
+        support.MARKERSET_40.read_text(encoding="utf-8")
+        .replace(
+            'RIC = { description = "Right iliac crest" }',
+            'RIC = { description = "Right iliac crest" }\n'
+            'RX1 = { description = "a lab marker" }\nRX2 = { description = "another" }',
+        )
+        .replace('markers = ["RIC", "LIC"]', 'markers = ["RIC", "LIC", "RX1", "RX2"]')
+    )
     markerset = loads_markerset(text, source="test")
     places, sigma = atlas.template(markerset)
     unplaced = [n for n, p in zip(markerset.names, places) if not np.isfinite(p).all()]
@@ -102,7 +110,8 @@ def test_markers_the_atlas_cannot_place_are_in_doubt_when_two_share_a_segment():
 
 
 def test_the_atlas_knows_the_usual_names():
-    pig = loads_markerset('''
+    pig = loads_markerset(
+        """
 name = "pig"
 [markers]
 RASI = {}
@@ -120,7 +129,9 @@ builder = "pelvis"
 landmarks = { right_asis = "RASI", left_asis = "LASI", right_psis = "SACR", left_psis = "SACR" }
 tracking = ["RASI", "LASI", "SACR"]
 [joints]
-''', source="pig")
+""",
+        source="pig",
+    )
     places, sigma = atlas.template(pig)
     at = dict(zip(pig.names, places))
     assert np.isfinite(places).all()

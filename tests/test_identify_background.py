@@ -1,5 +1,5 @@
-"""Identification off the frame path (:mod:`mocapd.daemon.stages.identify.background`): the worker process gives the same
-labels as the identifier called in process, for a walking frame of the CAST-style set (names with dots), answers
+"""Identification off the frame path (:mod:`mocapd.daemon.stages.identify.background`): the worker process gives the
+same labels as the identifier called in process, for a walking frame of the CAST-style set (names with dots), answers
 one question at a time without making the asker wait, and a worker that has gone is reported, not waited for."""
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def test_the_worker_labels_a_walking_frame_as_the_identifier_in_process_does(cas
     assert answer.tag == ("frame", 7) and not there.busy and answer.seconds > 0
     np.testing.assert_array_equal(answer.found.point, expected.found.point)
     assert answer.found.names == expected.found.names and "Femur.Ep.Lat.R" in answer.found.names
-    assert there.answer() is None                       # nothing asked since
+    assert there.answer() is None  # nothing asked since
 
 
 def test_asking_returns_before_the_answer_is_made(cast, there):
@@ -102,7 +102,8 @@ def walk_in():
     extra = {"markerset": CAST, "render": False, "remove_after_static": CAST_MEDIAL}
     static = support.Session(**extra)
     subject = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
-        [f.centroids for f in static.static()])
+        [f.centroids for f in static.static()]
+    )
     session = support.Session(walk_in_mm=2500.0, **extra)
     return session, subject, list(session.walk(2.5, start_s=0.0))
 
@@ -110,8 +111,12 @@ def walk_in():
 def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
     """The pipeline over ``frames`` (with ``identifiers``, default in process): the first frame with labels, and the
     labels' score from then on."""
-    pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject,
-                              **({} if identifiers is None else {"identifiers": lambda markerset, subject: identifiers}))
+    pipeline = MarkerPipeline(
+        session.calibration,
+        session.markerset,
+        subject=subject,
+        **({} if identifiers is None else {"identifiers": lambda markerset, subject: identifiers}),
+    )
     first, score = None, support.LabelScore()
     for k, frame in enumerate(frames):
         labelled = pipeline.process(frame.centroids)
@@ -127,7 +132,7 @@ def test_a_late_identification_is_taken_in_its_frame_and_tracked_on_to_the_prese
     _, at_once, now = _run(session, subject, frames)
     pipeline, later, score = _run(session, subject, frames, _Later(session.markerset, subject, 6))
     assert at_once is not None and later is not None
-    assert later >= at_once + 6                      # the answer came 6 frame sets after it was asked ...
+    assert later >= at_once + 6  # the answer came 6 frame sets after it was asked ...
     assert score.wrong == 0 and now.wrong == 0, score.swaps[:5]
     assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
     assert pipeline.acquisitions >= 1
@@ -142,10 +147,15 @@ def test_a_worker_slower_than_its_delay_is_waited_for_and_labels_as_one_in_time(
     try:
         assert worker.ready()
         worker.delay_frames = 1
-        live = MarkerPipeline(session.calibration, session.markerset, subject=subject,
-                              identifiers=lambda markerset, subject: worker)
-        here = MarkerPipeline(session.calibration, session.markerset, subject=subject,
-                              identifiers=lambda markerset, subject: _Later(markerset, subject, 1))
+        live = MarkerPipeline(
+            session.calibration, session.markerset, subject=subject, identifiers=lambda markerset, subject: worker
+        )
+        here = MarkerPipeline(
+            session.calibration,
+            session.markerset,
+            subject=subject,
+            identifiers=lambda markerset, subject: _Later(markerset, subject, 1),
+        )
         for frame in frames:
             a, b = live.process(frame.centroids), here.process(frame.centroids)
             np.testing.assert_array_equal(a.point, b.point)
@@ -160,8 +170,9 @@ def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk
     session, subject, frames = walk_in
     worker = InWorker(session.markerset, subject)
     try:
-        pipeline = MarkerPipeline(session.calibration, session.markerset, subject=subject,
-                                  identifiers=lambda markerset, subject: worker)
+        pipeline = MarkerPipeline(
+            session.calibration, session.markerset, subject=subject, identifiers=lambda markerset, subject: worker
+        )
         for frame in frames[:3]:
             assert worker.busy and (pipeline.process(frame.centroids).point < 0).all()
         assert worker.ready() and not worker.busy

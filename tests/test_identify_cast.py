@@ -46,7 +46,7 @@ def turned(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np
 
 def test_a_rhombic_plate_fits_its_points_four_ways_and_an_irregular_one_way():
     ms = load_markerset(CAST)
-    plate = lambda names: np.array([ms.markers[n].position_mm for n in names])      # noqa: E731
+    plate = lambda names: np.array([ms.markers[n].position_mm for n in names])  # noqa: E731
     thigh, shank = plate(ms.segments["r_thigh"].tracking), plate(ms.segments["r_shank"].tracking)
     rng = np.random.default_rng(3)
     assert len(rigid_matches(thigh, rng.permutation(thigh) + rng.normal(0, 0.3, thigh.shape), 8.0)) == 4
@@ -60,17 +60,19 @@ def test_the_cast_set_is_labelled_in_any_heading_without_a_swap(seed):
     points, truth = turned(pose, np.random.default_rng(seed))
     labels = StaticLabeller(without_aliases(ms)).process(points)
     found = labels.point >= 0
-    np.testing.assert_array_equal(labels.point[found], truth[found])                  # 0 swaps
-    assert labels.unambiguous and found.all()       # the body tells the rhombi's markers apart: none in doubt
+    np.testing.assert_array_equal(labels.point[found], truth[found])  # 0 swaps
+    assert labels.unambiguous and found.all()  # the body tells the rhombi's markers apart: none in doubt
 
 
 def test_a_plate_the_body_cannot_orient_is_in_doubt_and_left_unlabelled(tmp_path):
     """Front and rear only 24 mm apart on a rhombus: the plate fits either way and the body cannot tell, so they are
     in doubt and unlabelled, and the static calibration refuses the pose naming them; every other label is right."""
-    text = CAST.read_text(encoding="utf-8").replace('"R.Thigh.Front" = { position_mm = [85.0, 45.0,',
-                                                    '"R.Thigh.Front" = { position_mm = [85.0, 12.0,')
-    text = text.replace('"R.Thigh.Rear" = { position_mm = [85.0, -45.0,',
-                        '"R.Thigh.Rear" = { position_mm = [85.0, -12.0,')
+    text = CAST.read_text(encoding="utf-8").replace(
+        '"R.Thigh.Front" = { position_mm = [85.0, 45.0,', '"R.Thigh.Front" = { position_mm = [85.0, 12.0,'
+    )
+    text = text.replace(
+        '"R.Thigh.Rear" = { position_mm = [85.0, -45.0,', '"R.Thigh.Rear" = { position_mm = [85.0, -12.0,'
+    )
     path = tmp_path / "narrow.toml"
     path.write_text(text, encoding="utf-8")
     ms, pose = standing(path)
@@ -81,7 +83,7 @@ def test_a_plate_the_body_cannot_orient_is_in_doubt_and_left_unlabelled(tmp_path
         np.testing.assert_array_equal(labels.point[found], truth[found])
         assert {"R.Thigh.Front", "R.Thigh.Rear"} <= set(labels.in_doubt)
         assert not found[[ms.index("R.Thigh.Front"), ms.index("R.Thigh.Rear")]].any()
-        assert "R.Thigh.Front" not in labels.missing                # in doubt, not "not found"
+        assert "R.Thigh.Front" not in labels.missing  # in doubt, not "not found"
         with pytest.raises(CalibrationError, match="in doubt are .*R.Thigh.Front"):
             labels.check()
 

@@ -1,9 +1,9 @@
-"""Without a subject file (issue 22, "two sources of geometry", the second; :mod:`mocapd.daemon.stages.identify.template`):
-walking frames at any heading labelled from the marker set's template with no wrong label, for the 40-marker set, a
-CAST-style set of dotted names and a c3d.org Plug-in Gait subject of other proportions; a subject walking in with no
-subject file labelled from the template, calibrated from its own walking, then labelled as with a subject file,
-with the calibrated geometry within skin motion of the static trial's; a marker set the template cannot place
-refused with the markers named.
+"""Without a subject file (issue 22, "two sources of geometry", the second;
+:mod:`mocapd.daemon.stages.identify.template`): walking frames at any heading labelled from the marker set's template
+with no wrong label, for the 40-marker set, a CAST-style set of dotted names and a c3d.org Plug-in Gait subject of other
+proportions; a subject walking in with no subject file labelled from the template, calibrated from its own walking, then
+labelled as with a subject file, with the calibrated geometry within skin motion of the static trial's; a marker set the
+template cannot place refused with the markers named.
 
 ``.venv/bin/python -m pytest -s tests/test_identify_template.py`` prints the figures of
 docs/reconstruction.md ("Without a subject file: the template")."""
@@ -29,8 +29,10 @@ from mocapd.daemon.stages.model.subject import calibrate
 from mocapd.sim.world import SimSpec, SimWorld
 
 CAST = support.TEST_DATA / "markersets" / "cast-clusters.toml"
-MEDIAL = {"40": ("RMK", "LMK", "RMA", "LMA"), "cast": ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R",
-                                                        "Tibia.Mall.L")}
+MEDIAL = {
+    "40": ("RMK", "LMK", "RMA", "LMA"),
+    "cast": ("Femur.Ep.Med.R", "Femur.Ep.Med.L", "Tibia.Mall.R", "Tibia.Mall.L"),
+}
 SETS = {"40": support.MARKERSET_40, "cast": CAST}
 LABELLED = 0.9
 """Template identification of one walking frame labels at least this fraction of the markers seen by 2+ cameras:
@@ -65,8 +67,9 @@ def identify_walking(world: SimWorld, seed: int = 5) -> tuple[int, int, int]:
 def test_walking_frames_at_any_heading_are_labelled_from_the_template_without_a_wrong_label(key):
     world = SimWorld(SimSpec(markerset=str(SETS[key]), remove_after_static=MEDIAL[key]))
     labelled, seen, wrong = identify_walking(world)
-    print(f"\n{key}: template identification labelled {labelled} of {seen} ({100 * labelled / seen:.1f} %), "
-          f"wrong {wrong}")
+    print(
+        f"\n{key}: template identification labelled {labelled} of {seen} ({100 * labelled / seen:.1f} %), wrong {wrong}"
+    )
     assert wrong == 0
     assert labelled / seen >= LABELLED
 
@@ -78,8 +81,10 @@ def test_a_subject_of_other_proportions_is_labelled_from_the_template_without_a_
     with tempfile.TemporaryDirectory() as folder:
         world = support.session_for("c3d.org sample03", Path(folder), render=False).world
         labelled, seen, wrong = identify_walking(world)
-    print(f"\nc3d.org sample03: template identification labelled {labelled} of {seen} "
-          f"({100 * labelled / seen:.1f} %), wrong {wrong}")
+    print(
+        f"\nc3d.org sample03: template identification labelled {labelled} of {seen} "
+        f"({100 * labelled / seen:.1f} %), wrong {wrong}"
+    )
     assert wrong == 0
     assert labelled / seen >= LABELLED
 
@@ -103,9 +108,11 @@ def walk_in(key: str) -> dict:
     path = SETS[key]
     static = support.Session(markerset=path, render=False, remove_after_static=())
     truth = MarkerPipeline(static.calibration, static.markerset).calibrate_static(
-        [f.centroids for f in static.static()])
-    session = support.Session(markerset=path, render=False, walk_in_mm=3000.0, dropouts_per_s=0.3,
-                              remove_after_static=())
+        [f.centroids for f in static.static()]
+    )
+    session = support.Session(
+        markerset=path, render=False, walk_in_mm=3000.0, dropouts_per_s=0.3, remove_after_static=()
+    )
     pipeline = MarkerPipeline(session.calibration, session.markerset, template=True)
     messages, log = Messages(), logging.getLogger("mocapd.daemon.stages.identify.template")
     level = log.level
@@ -126,11 +133,21 @@ def walk_in(key: str) -> dict:
     finally:
         log.removeHandler(messages)
         log.setLevel(level)
-    figures = {"pipeline": pipeline, "truth": truth, "before": before, "after": after, "first": first,
-               "messages": messages.lines, "world": session.world, "template_sources": template_sources}
-    print(f"\n{key}: in view (test_acquire's IN_VIEW) at frame {in_view}, first labels at frame {first}; "
-          f"self-calibrated from frames {pipeline.template.frames} (counted from 1); before: {before.line()}; "
-          f"after: {after.line()}")
+    figures = {
+        "pipeline": pipeline,
+        "truth": truth,
+        "before": before,
+        "after": after,
+        "first": first,
+        "messages": messages.lines,
+        "world": session.world,
+        "template_sources": template_sources,
+    }
+    print(
+        f"\n{key}: in view (test_acquire's IN_VIEW) at frame {in_view}, first labels at frame {first}; "
+        f"self-calibrated from frames {pipeline.template.frames} (counted from 1); before: {before.line()}; "
+        f"after: {after.line()}"
+    )
     return figures
 
 
@@ -145,7 +162,7 @@ def skin_motion_mm(world: SimWorld, subject) -> dict[str, dict[str, float]]:
     out = {}
     for name, cal in subject.segments.items():
         markers = list(cal.markers_mm)
-        local = poses[name].to_lcs(positions[:, [world.markerset.index(m) for m in markers]])    # (F, n, 3)
+        local = poses[name].to_lcs(positions[:, [world.markerset.index(m) for m in markers]])  # (F, n, 3)
         rest = np.array([standing.segments[name].markers_mm[m] for m in markers])
         out[name] = dict(zip(markers, np.nanmax(np.linalg.norm(local - rest, axis=2), axis=0)))
     return out
@@ -158,11 +175,10 @@ def test_a_subject_walking_in_with_no_subject_file_is_labelled_from_the_template
     assert pipeline.template.source == "self-calibrated" and pipeline.subject is not None
     first, last = pipeline.template.frames
     assert last - first + 1 == pipeline.template.window_frames and pipeline.template.waiting_for == ()
-    assert f"subject calibrated from frames {first}-{last} of the walk, template identification" \
-        in figures["messages"]
+    assert f"subject calibrated from frames {first}-{last} of the walk, template identification" in figures["messages"]
     assert pipeline.subject.static.startswith(f"self-calibrated from frames {first}-{last}")
     assert figures["before"].wrong == 0 and figures["before"].labelled > 0, figures["before"].swaps[:5]
-    assert figures["template_sources"] == {"template"}          # the labels published before say where they came from
+    assert figures["template_sources"] == {"template"}  # the labels published before say where they came from
 
 
 @pytest.mark.parametrize("key", sorted(SETS))
@@ -184,20 +200,24 @@ def test_the_self_calibrated_geometry_is_the_static_trials_within_skin_motion(ke
             off = float(np.linalg.norm(np.subtract(p, truth.segments[name].markers_mm[m])))
             offs.append(off)
             assert off <= bound[name][m] + NOISE_MM, (name, m, off, bound[name][m])
-    print(f"\n{key}: self-calibrated vs static trial's marker coordinates: median {np.median(offs):.1f} mm, "
-          f"max {max(offs):.1f} mm (skin motion from standing: up to "
-          f"{max(b for segment in bound.values() for b in segment.values()):.1f} mm)")
+    print(
+        f"\n{key}: self-calibrated vs static trial's marker coordinates: median {np.median(offs):.1f} mm, "
+        f"max {max(offs):.1f} mm (skin motion from standing: up to "
+        f"{max(b for segment in bound.values() for b in segment.values()):.1f} mm)"
+    )
 
 
 def test_a_marker_set_the_template_cannot_place_is_refused_naming_the_markers():
     text = markerset_text(CAST)
-    for old, new in (('"R.Thigh.Front" = { position_mm = [85.0, 45.0, -220.0] }', '"R.Thigh.Front" = {}'),
-                     ('"Calc.L" = { description = "Left calcaneus", aliases = ["LHEEL"] }', '"Calc.L" = {}')):
+    for old, new in (
+        ('"R.Thigh.Front" = { position_mm = [85.0, 45.0, -220.0] }', '"R.Thigh.Front" = {}'),
+        ('"Calc.L" = { description = "Left calcaneus", aliases = ["LHEEL"] }', '"Calc.L" = {}'),
+    ):
         assert old in text
         text = text.replace(old, new)
     markerset = loads_markerset(text, source="unplaced.toml")
     calibration = SimWorld(SimSpec()).calibration()
-    assert MarkerPipeline(calibration, markerset).template is None          # (off by default: nothing asked of it)
+    assert MarkerPipeline(calibration, markerset).template is None  # (off by default: nothing asked of it)
     with pytest.raises(ConfigError, match=r"cannot place R\.Thigh\.Front, Calc\.L, which the segment model needs"):
         MarkerPipeline(calibration, markerset, template=True)
     assert {"R.Thigh.Front", "Calc.L"} <= set(needed(markerset)) and "Calc.L" in needed(load_markerset(CAST))

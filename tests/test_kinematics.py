@@ -52,19 +52,19 @@ def test_tracking_fits_agree_with_anatomical_frames_within_soft_tissue_motion(co
         assert np.median(offset) < 20.0, name
         assert np.median(fit.residual_mm) < 5.0, name
     pelvis = angle_between_deg(anatomical["pelvis"].R, kin.segments["pelvis"].pose.R)
-    assert np.median(pelvis) < 1.0   # the pelvis is tracked by its own landmarks
+    assert np.median(pelvis) < 1.0  # the pelvis is tracked by its own landmarks
 
 
 def test_knee_flexion_has_the_shape_of_normal_gait(fitted):
     _, kin = fitted
     for knee in ("r_knee", "l_knee"):
         flexion = kin.angles_deg[knee][:, 0]
-        assert 48 < flexion.max() < 60            # swing peak, about 53° in this trial
-        assert flexion.min() < 10                 # near-extension at heel strike
+        assert 48 < flexion.max() < 60  # swing peak, about 53° in this trial
+        assert flexion.min() < 10  # near-extension at heel strike
         peak = int(np.argmax(flexion))
         assert 0 < peak < len(flexion) - 1
     hip = kin.angles_deg["r_hip"][:, 0]
-    assert 20 < hip.max() < 35 and -15 < hip.min() < 0   # flexed at heel strike, extended at push-off
+    assert 20 < hip.max() < 35 and -15 < hip.min() < 0  # flexed at heel strike, extended at push-off
 
 
 def test_mirrored_data_are_detected(cortex, walk1, caplog):
@@ -77,7 +77,7 @@ def test_mirrored_data_are_detected(cortex, walk1, caplog):
     assert "look mirrored" in caplog.text
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        assert not check_handedness(cortex, walk1 * [1, -1, -1], "walk1.trc")   # upside down
+        assert not check_handedness(cortex, walk1 * [1, -1, -1], "walk1.trc")  # upside down
     assert "below the feet" in caplog.text
     caplog.clear()
     assert check_handedness(cortex, walk1, "walk1.trc") and not caplog.text
@@ -105,7 +105,7 @@ def test_subject_file_errors_name_the_problem(cortex, fitted, tmp_path):
     save_subject(subject, path)
     with pytest.raises(ConfigError, match="calibrated with 'bmc-cortex', not 'lower-extremity'"):
         load_subject(path, load_markerset("lower-extremity"))
-    path.write_text(path.read_text().replace('RGTR = [', 'RXYZ = ['))
+    path.write_text(path.read_text().replace("RGTR = [", "RXYZ = ["))
     with pytest.raises(ConfigError, match=r"subject.toml: segments.r_thigh: marker 'RXYZ' is not in marker set"):
         load_subject(path, cortex)
 
@@ -124,8 +124,8 @@ def test_static_calibration_refuses_what_it_cannot_calibrate(cortex, walk1):
 def test_segment_is_untracked_with_too_few_markers(cortex, walk1, fitted):
     subject, _ = fitted
     dropped = walk1.copy()
-    dropped[100:110, cortex.index("RMK")] = np.nan        # medial knee gone: thigh keeps 2 of 3
-    dropped[200:205, cortex.index("RHF")] = np.nan        # shank keeps 3 of 4: still tracked
+    dropped[100:110, cortex.index("RMK")] = np.nan  # medial knee gone: thigh keeps 2 of 3
+    dropped[200:205, cortex.index("RHF")] = np.nan  # shank keeps 3 of 4: still tracked
     kin = SegmentModel(cortex, subject).process(dropped)
     thigh, shank = kin.segments["r_thigh"], kin.segments["r_shank"]
     assert not thigh.tracked[100:110].any() and thigh.tracked[:100].all()
@@ -136,8 +136,21 @@ def test_segment_is_untracked_with_too_few_markers(cortex, walk1, fitted):
 
 def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
     out = tmp_path / "walk1.csv"
-    code = cli.main(["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", "walk1",
-                     "--out", str(out), "--subject-out", str(tmp_path / "s.toml")])
+    code = cli.main(
+        [
+            "kinematics",
+            "--markerset",
+            "bmc-cortex",
+            "--static",
+            "1-30",
+            "--trial",
+            "walk1",
+            "--out",
+            str(out),
+            "--subject-out",
+            str(tmp_path / "s.toml"),
+        ]
+    )
     assert code == 0
     printed = capsys.readouterr().out
     assert "364 frames" in printed and "r_knee" in printed and "residual" in printed
@@ -159,20 +172,46 @@ def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
     knee = np.array([float(r[header.index("r_knee_flexion")]) for r in rows[1:]])
     assert 48 < knee.max() < 60
     again = tmp_path / "again.csv"
-    assert cli.main(["kinematics", "--markerset", "bmc-cortex", "--subject", str(tmp_path / "s.toml"),
-                     "--trial", "walk1", "--out", str(again)]) == 0
+    assert (
+        cli.main(
+            [
+                "kinematics",
+                "--markerset",
+                "bmc-cortex",
+                "--subject",
+                str(tmp_path / "s.toml"),
+                "--trial",
+                "walk1",
+                "--out",
+                str(again),
+            ]
+        )
+        == 0
+    )
     with open(again, newline="") as f:
         reused = list(csv.reader(f))
     np.testing.assert_allclose(np.array(reused[1:], dtype=float), np.array(rows[1:], dtype=float), atol=2e-3)
 
 
 def test_kinematics_command_reports_bad_input_without_a_traceback(tmp_path, capsys):
-    code = cli.main(["kinematics", "--markerset", "nope", "--static", "1-3", "--trial", "walk1",
-                     "--out", str(tmp_path / "x.csv")])
+    code = cli.main(
+        ["kinematics", "--markerset", "nope", "--static", "1-3", "--trial", "walk1", "--out", str(tmp_path / "x.csv")]
+    )
     assert code == 1
     assert "mocapd kinematics: error: no marker set 'nope'" in capsys.readouterr().err
-    code = cli.main(["kinematics", "--markerset", "bmc-cortex", "--static", "300-400", "--trial", "walk1",
-                     "--out", str(tmp_path / "x.csv")])
+    code = cli.main(
+        [
+            "kinematics",
+            "--markerset",
+            "bmc-cortex",
+            "--static",
+            "300-400",
+            "--trial",
+            "walk1",
+            "--out",
+            str(tmp_path / "x.csv"),
+        ]
+    )
     assert code == 1 and "outside the trial's 1-364" in capsys.readouterr().err
 
 
@@ -194,7 +233,7 @@ def test_lab_axes_can_be_given_for_a_file_stored_otherwise(tmp_path, capsys):
     out = tmp_path / "walk2.csv"
     command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", trial, "--out", str(out)]
     assert cli.main(command + ["--lab-axes", "Z", "X", "Y"]) == 0
-    assert "look mirrored" not in capsys.readouterr().err      # the entry point logs to stderr
+    assert "look mirrored" not in capsys.readouterr().err  # the entry point logs to stderr
     with open(out, newline="") as f:
         rows = list(csv.DictReader(f))
     knee = np.array([float(r["r_knee_flexion"]) for r in rows])
@@ -213,7 +252,10 @@ def test_lab_axes_take_negative_axes_as_values(tmp_path):
     assert cli.main(command + ["--out", str(tmp_path / "given.csv"), "--lab-axes", "-Z", "X", "Y"]) == 0
     assert (tmp_path / "given.csv").read_text() == (tmp_path / "set.csv").read_text()
     assert cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-x", "-Y", "-z"]).lab_axes == [
-        "-x", "-Y", "-z"]
+        "-x",
+        "-Y",
+        "-z",
+    ]
     with pytest.raises(SystemExit):
         cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-Z", "X"])
 
@@ -228,7 +270,7 @@ def ezc3d_file(trial, path, first_frame):
     c3d["parameters"]["POINT"]["LABELS"]["value"] = list(trial.labels)
     xyz = trial.markers.transpose(2, 1, 0)
     c3d["data"]["points"] = np.concatenate([xyz, np.ones((1, *xyz.shape[1:]))])
-    c3d["header"]["points"]["first_frame"] = first_frame - 1   # ezc3d counts from 0; the file, from 1
+    c3d["header"]["points"]["first_frame"] = first_frame - 1  # ezc3d counts from 0; the file, from 1
     c3d.write(str(path))
 
 
@@ -240,15 +282,31 @@ def test_static_frames_are_the_files_own_frame_numbers(tmp_path, suffix):
     path = tmp_path / f"walk1{suffix}"
     if suffix == ".c3d":
         ezc3d_file(walk1, path, 101)
-        assert struct.unpack_from("<H", path.read_bytes(), 6) == (101,)   # the header's first frame, 1-based
+        assert struct.unpack_from("<H", path.read_bytes(), 6) == (101,)  # the header's first frame, 1-based
     else:
         write_trial(dataclasses.replace(walk1, first_frame=101), path)
     write_trial(walk1, tmp_path / "reference.trc")
     rows = {}
     for name, trial, static in (("file", path, "101-130"), ("reference", tmp_path / "reference.trc", "1-30")):
         out = tmp_path / f"{name}.csv"
-        assert cli.main(["kinematics", "--markerset", "bmc-cortex", "--static", static, "--trial", str(trial),
-                         "--out", str(out), "--subject-out", str(tmp_path / f"{name}.toml")]) == 0
+        assert (
+            cli.main(
+                [
+                    "kinematics",
+                    "--markerset",
+                    "bmc-cortex",
+                    "--static",
+                    static,
+                    "--trial",
+                    str(trial),
+                    "--out",
+                    str(out),
+                    "--subject-out",
+                    str(tmp_path / f"{name}.toml"),
+                ]
+            )
+            == 0
+        )
         with open(out, newline="") as f:
             rows[name] = np.array(list(csv.reader(f))[1:], dtype=float)
     assert load_subject(tmp_path / "file.toml", load_markerset("bmc-cortex")).static == f"walk1{suffix}, frames 101-130"

@@ -37,8 +37,12 @@ def lab_calibration(ids: Sequence[str], resolution: tuple[int, int]) -> Calibrat
     """Pinhole cameras ``ids`` in a row 500 mm apart, 3 m from the origin, looking at it."""
     width, height = resolution
     K = np.array([[400.0, 0, (width - 1) / 2], [0, 400.0, (height - 1) / 2], [0, 0, 1]])
-    return Calibration(tuple(CalibratedCamera(cid, resolution, K, np.eye(3), np.array([-500.0 * i, 0, 3000]))
-                             for i, cid in enumerate(ids)))
+    return Calibration(
+        tuple(
+            CalibratedCamera(cid, resolution, K, np.eye(3), np.array([-500.0 * i, 0, 3000]))
+            for i, cid in enumerate(ids)
+        )
+    )
 
 
 def lab_config(tmp_path, cameras: dict[str, str], resolution: tuple[int, int]) -> DaemonConfig:
@@ -46,9 +50,11 @@ def lab_config(tmp_path, cameras: dict[str, str], resolution: tuple[int, int]) -
     calibration = tmp_path / "lab-calibration.toml"
     calibration.write_text(dumps(lab_calibration(list(cameras), resolution)))
     rows = "".join(f'[[capture.cameras]]\nid = "{cid}"\nurl = "{url}"\n' for cid, url in cameras.items())
-    text = (f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
-            f'[sync]\nmode = "software"\nsoftware_tolerance_ms = {0.5e3 / RATE_HZ}\ndeadline_ms = 500.0\n'
-            f'[capture]\ncalibration = "{calibration}"\nrate_hz = {RATE_HZ}\nexposure_us = 1000.0\n' + rows)
+    text = (
+        f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+        f'[sync]\nmode = "software"\nsoftware_tolerance_ms = {0.5e3 / RATE_HZ}\ndeadline_ms = 500.0\n'
+        f'[capture]\ncalibration = "{calibration}"\nrate_hz = {RATE_HZ}\nexposure_us = 1000.0\n' + rows
+    )
     return config.loads(DaemonConfig, text, source="lab.toml")
 
 
@@ -98,7 +104,7 @@ def test_aravis_fakes_under_the_labs_ids_in_software_sync(tmp_path):
         finally:
             fake.stop()
     check_named(frame_sets, status, list(cameras))
-    assert sum(fs.complete for fs in frame_sets) >= len(frame_sets) // 2      # both fakes run at the same rate
+    assert sum(fs.complete for fs in frame_sets) >= len(frame_sets) // 2  # both fakes run at the same rate
 
 
 def test_a_v4l2_webcam_beside_a_genicam_camera_under_the_labs_ids(tmp_path, monkeypatch):
@@ -111,7 +117,7 @@ def test_a_v4l2_webcam_beside_a_genicam_camera_under_the_labs_ids(tmp_path, monk
     kernel.install(monkeypatch)
     done = threading.Event()
 
-    def feed() -> None:                             # the webcam's own clock
+    def feed() -> None:  # the webcam's own clock
         n = 0
         while not done.wait(1 / RATE_HZ):
             if kernel.streaming:
@@ -135,11 +141,13 @@ def test_a_camera_whose_frames_carry_another_name_is_refused_at_start(tmp_path):
     for name in ("side", "back"):
         (tmp_path / name).mkdir()
         cv2.imwrite(str(tmp_path / name / "0000.png"), np.zeros((48, 64), np.uint8))
-    cfg = lab_config(tmp_path, {"front": f"file://{tmp_path / 'side'}", "back": f"file://{tmp_path / 'back'}"},
-                     (64, 48))
-    unnamed = [camera_for_url(c.url) for c in cfg.capture.cameras]          # the device's own names
-    runtime = Runtime(cfg, lab_calibration(["front", "back"], (64, 48)), unnamed,
-                      run.load_markerset(cfg.model.markerset))
+    cfg = lab_config(
+        tmp_path, {"front": f"file://{tmp_path / 'side'}", "back": f"file://{tmp_path / 'back'}"}, (64, 48)
+    )
+    unnamed = [camera_for_url(c.url) for c in cfg.capture.cameras]  # the device's own names
+    runtime = Runtime(
+        cfg, lab_calibration(["front", "back"], (64, 48)), unnamed, run.load_markerset(cfg.model.markerset)
+    )
     with runtime, pytest.raises(DeviceError, match="its frames are named 'side', not 'front'"):
         runtime.start()
 
@@ -158,8 +166,11 @@ def test_a_simulated_and_a_genicam_camera_under_the_labs_ids_in_hardware_sync_on
     sim_world.install(world)
     cameras = {"left": "sim://cam2", "right": f"aravis://Fake_1?roi=0,0,{size[0]},{size[1]}"}
     cfg = lab_config(tmp_path, cameras, size)
-    cfg = dataclasses.replace(cfg, sync=dataclasses.replace(cfg.sync, mode="hardware", tolerance_us=0.5e6 / RATE_HZ),
-                              capture=dataclasses.replace(cfg.capture, trigger="sim-trigger://"))
+    cfg = dataclasses.replace(
+        cfg,
+        sync=dataclasses.replace(cfg.sync, mode="hardware", tolerance_us=0.5e6 / RATE_HZ),
+        capture=dataclasses.replace(cfg.capture, trigger="sim-trigger://"),
+    )
     try:
         runtime = run.build(cfg)
         kept = keep_frame_sets(runtime)

@@ -79,23 +79,34 @@ def test_a_minimal_set_loads():
     assert loads_markerset(GOOD, source="mini.toml").names == ("A", "B", "C", "D")
 
 
-@pytest.mark.parametrize("text, message", [
-    (bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "X"]'),
-     "mini.toml: segments.pelvis.tracking: unknown marker 'X'"),
-    (bad('right_psis = "C"', 'right_psis = "Q"'), "mini.toml: segments.pelvis.landmarks: unknown marker 'Q'"),
-    (bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "B"]'),
-     "mini.toml: segments.pelvis.tracking: a segment needs at least three distinct tracking markers, got 2"),
-    (bad(', left_psis = "D" }', ' }'), "segments.pelvis.landmarks: the pelvis builder needs exactly the roles"),
-    (bad('builder = "pelvis"', 'builder = "pelvis"\nside = "left"'), "segments.pelvis.side: a pelvis has no side"),
-    (bad('builder = "pelvis"', 'builder = "arm"'), "segments.pelvis.builder: expected one of 'pelvis'"),
-    (bad('D = {}', 'D = { aliases = ["CC"] }'), "markers.D: name or alias 'CC' is also used by marker 'C'"),
-    (bad('[joints]', '[joints]\nhip = { proximal = "pelvis", distal = "thigh" }'),
-     "joints.hip.distal: unknown segment 'thigh'"),
-    (bad('[joints]', '[joints]\nhip = { proximal = "pelvis", distal = "pelvis" }'),
-     "joints.hip.distal: a pelvis cannot be the distal segment of a joint"),
-    (bad('name = "mini"', 'name = "mini"\nlab_axes = ["X", "X", "Z"]'), "lab_axes: axis map"),
-    (bad('A = {}', 'A = { position_mm = [0.0, 0.0, 0.0] }\nE = 1'), "markers.E: expected a table"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (
+            bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "X"]'),
+            "mini.toml: segments.pelvis.tracking: unknown marker 'X'",
+        ),
+        (bad('right_psis = "C"', 'right_psis = "Q"'), "mini.toml: segments.pelvis.landmarks: unknown marker 'Q'"),
+        (
+            bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "B"]'),
+            "mini.toml: segments.pelvis.tracking: a segment needs at least three distinct tracking markers, got 2",
+        ),
+        (bad(', left_psis = "D" }', " }"), "segments.pelvis.landmarks: the pelvis builder needs exactly the roles"),
+        (bad('builder = "pelvis"', 'builder = "pelvis"\nside = "left"'), "segments.pelvis.side: a pelvis has no side"),
+        (bad('builder = "pelvis"', 'builder = "arm"'), "segments.pelvis.builder: expected one of 'pelvis'"),
+        (bad("D = {}", 'D = { aliases = ["CC"] }'), "markers.D: name or alias 'CC' is also used by marker 'C'"),
+        (
+            bad("[joints]", '[joints]\nhip = { proximal = "pelvis", distal = "thigh" }'),
+            "joints.hip.distal: unknown segment 'thigh'",
+        ),
+        (
+            bad("[joints]", '[joints]\nhip = { proximal = "pelvis", distal = "pelvis" }'),
+            "joints.hip.distal: a pelvis cannot be the distal segment of a joint",
+        ),
+        (bad('name = "mini"', 'name = "mini"\nlab_axes = ["X", "X", "Z"]'), "lab_axes: axis map"),
+        (bad("A = {}", "A = { position_mm = [0.0, 0.0, 0.0] }\nE = 1"), "markers.E: expected a table"),
+    ],
+)
 def test_bad_sets_are_rejected_with_the_key_and_reason(text, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         loads_markerset(text, source="mini.toml")
@@ -118,12 +129,15 @@ def test_unknown_bundled_name_lists_the_bundled_ones():
 
 
 CAST = Path(__file__).parent / "data" / "markersets" / "cast-clusters.toml"
-THIGH_LIKE_SHANK = {                  # the right thigh's rhombic plate, moved: the same geometry in another order
+THIGH_LIKE_SHANK = {  # the right thigh's rhombic plate, moved: the same geometry in another order
     f'"R.Shank.{m}" = {{ position_mm = [{old}] }}': f'"R.Shank.{m}" = {{ position_mm = [{new}] }}'
-    for m, old, new in (("Upper", "65.0, 30.0, -110.0", "70.0, 0.0, -100.0"),
-                        ("Rear", "72.0, -38.0, -150.0", "70.0, 45.0, -160.0"),
-                        ("Front", "62.0, 22.0, -205.0", "70.0, -45.0, -160.0"),
-                        ("Lower", "68.0, -25.0, -240.0", "70.0, 0.0, -220.0"))}
+    for m, old, new in (
+        ("Upper", "65.0, 30.0, -110.0", "70.0, 0.0, -100.0"),
+        ("Rear", "72.0, -38.0, -150.0", "70.0, 45.0, -160.0"),
+        ("Front", "62.0, 22.0, -205.0", "70.0, -45.0, -160.0"),
+        ("Lower", "68.0, -25.0, -240.0", "70.0, 0.0, -220.0"),
+    )
+}
 
 
 def cast_with(changes: dict[str, str]) -> str:
@@ -134,8 +148,17 @@ def cast_with(changes: dict[str, str]) -> str:
     return text
 
 
-@pytest.mark.parametrize("name", [*bundled_markersets(), *(str(p) for p in sorted(
-    (Path(__file__).parent / "data").glob("*/*.toml")) if "[segments." in p.read_text(encoding="utf-8"))])
+@pytest.mark.parametrize(
+    "name",
+    [
+        *bundled_markersets(),
+        *(
+            str(p)
+            for p in sorted((Path(__file__).parent / "data").glob("*/*.toml"))
+            if "[segments." in p.read_text(encoding="utf-8")
+        ),
+    ],
+)
 def test_every_bundled_and_test_set_loads(name):
     """Their left and right plates are mirror images (cast-clusters: the same rhombus), told apart by the pelvis;
     lower-extremity's thigh and shank plates differ by 10.7 mm in a distance, beyond the tolerance."""
@@ -151,8 +174,9 @@ def test_two_segments_of_the_same_geometry_are_refused_naming_them_and_their_mar
     with pytest.raises(ConfigError) as err:
         loads_markerset(cast_with(THIGH_LIKE_SHANK), source="lab.toml")
     message = str(err.value)
-    assert message.startswith("lab.toml: segments.r_thigh.tracking: the r_thigh and r_shank segments cannot be "
-                              "told apart")
+    assert message.startswith(
+        "lab.toml: segments.r_thigh.tracking: the r_thigh and r_shank segments cannot be told apart"
+    )
     assert "within 8 mm" in message and "move or add a marker" in message
     pairs = re.findall(r"(R\.Thigh\.\w+) ~ (R\.Shank\.\w+)", message)
     assert sorted(a for a, _ in pairs) == ["R.Thigh.Front", "R.Thigh.Lower", "R.Thigh.Rear", "R.Thigh.Upper"]
@@ -162,12 +186,16 @@ def test_two_segments_of_the_same_geometry_are_refused_naming_them_and_their_mar
 def test_a_distance_beyond_the_tolerance_tells_two_segments_apart():
     apart = dict(THIGH_LIKE_SHANK)
     key = '"R.Shank.Lower" = { position_mm = [68.0, -25.0, -240.0] }'
-    apart[key] = apart[key].replace("-220.0", "-232.0")           # its diagonal 12 mm longer than the thigh's
+    apart[key] = apart[key].replace("-220.0", "-232.0")  # its diagonal 12 mm longer than the thigh's
     assert loads_markerset(cast_with(apart), source="lab.toml").segments["r_shank"]
 
 
 def test_a_segment_with_fewer_than_three_tracking_markers_is_refused_naming_them():
-    with pytest.raises(ConfigError, match=re.escape(
+    with pytest.raises(
+        ConfigError,
+        match=re.escape(
             "mini.toml: segments.pelvis.tracking: a segment needs at least three distinct tracking markers, got 2 "
-            "(A, B): a rigid fit of fewer cannot fix the pelvis segment's pose; list three or more")):
+            "(A, B): a rigid fit of fewer cannot fix the pelvis segment's pose; list three or more"
+        ),
+    ):
         loads_markerset(bad('tracking = ["A", "B", "C", "D"]', 'tracking = ["A", "B", "A"]'), source="mini.toml")

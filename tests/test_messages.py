@@ -41,14 +41,18 @@ def test_the_spec_and_the_code_have_the_same_schema_version():
 def every_message() -> list[list[bytes]]:
     k, _ = kinematics()
     fs = frame_set()
-    return [messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 400_000, recording=True),
-            messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
-            messages.status(status(), t_publish_ns=10**12),
-            messages.description(messages.Description(MARKERSET, CAMERAS)),
-            messages.status(status(calibration=calibration_progress("done")), t_publish_ns=10**12),
-            messages.status(status(identification=identification()), t_publish_ns=10**12),
-            *(messages.calibration(calibration_progress(phase), t_publish_ns=10**12)
-              for phase in ("capturing", "solving", "done", "failed"))]
+    return [
+        messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns + 400_000, recording=True),
+        messages.markers(fs, labelled_markers(), t_publish_ns=fs.t_complete_ns + 500_000),
+        messages.status(status(), t_publish_ns=10**12),
+        messages.description(messages.Description(MARKERSET, CAMERAS)),
+        messages.status(status(calibration=calibration_progress("done")), t_publish_ns=10**12),
+        messages.status(status(identification=identification()), t_publish_ns=10**12),
+        *(
+            messages.calibration(calibration_progress(phase), t_publish_ns=10**12)
+            for phase in ("capturing", "solving", "done", "failed")
+        ),
+    ]
 
 
 @pytest.mark.parametrize("index", range(10))
@@ -69,15 +73,26 @@ def test_pose_carries_timing_counters_and_the_segments_in_the_documented_convent
     assert m["cameras"]["cam0"]["present"] and m["mode"] == "live" and m["recording"] is False
     segs = {s["name"]: s for s in m["segments"]}
     assert set(segs) == set(MARKERSET.segments)
-    assert segs["l_foot"] == {"name": "l_foot", "tracked": False, "origin_mm": None, "R": None,
-                              "quaternion_wxyz": None, "residual_mm": None, "markers_used": 1}
+    assert segs["l_foot"] == {
+        "name": "l_foot",
+        "tracked": False,
+        "origin_mm": None,
+        "R": None,
+        "quaternion_wxyz": None,
+        "residual_mm": None,
+        "markers_used": 1,
+    }
     pelvis = segs["pelvis"]
     np.testing.assert_allclose(pelvis["R"], Rs["pelvis"])
     # The quaternion [w, x, y, z] rotates LCS vectors into the GCS: it is Rᵀ, with w >= 0.
     w, x, y, z = pelvis["quaternion_wxyz"]
-    q = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    q = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     np.testing.assert_allclose(q, Rs["pelvis"].T, atol=1e-12)
     assert w >= 0 and pelvis["residual_mm"] == 0.4 and pelvis["markers_used"] == 4
     assert m["joint_angles_deg"]["r_knee"] == [10.0, -2.5, 3.0]
@@ -87,12 +102,24 @@ def test_pose_carries_timing_counters_and_the_segments_in_the_documented_convent
 def test_markers_carry_residuals_cameras_flags_sources_confidence_and_the_unlabelled():
     _, m = messages.parse(messages.markers(frame_set(), labelled_markers(), t_publish_ns=1))
     first, second, third = m["labelled"][:3]
-    assert first == {"name": MARKERSET.names[0], "xyz_mm": [1.0, 2.0, 3.0], "residual_mm": 0.5,
-                     "cameras": ["cam0", "cam1"], "flags": [], "source": "subject"}
+    assert first == {
+        "name": MARKERSET.names[0],
+        "xyz_mm": [1.0, 2.0, 3.0],
+        "residual_mm": 0.5,
+        "cameras": ["cam0", "cam1"],
+        "flags": [],
+        "source": "subject",
+    }
     assert second["cameras"] == ["cam0", "cam2"] and second["flags"] == ["predicted", "reidentified"]
     assert second["source"] == "tracked"
-    assert third == {"name": MARKERSET.names[2], "xyz_mm": None, "residual_mm": None, "cameras": [],
-                     "flags": ["occluded"], "source": None}
+    assert third == {
+        "name": MARKERSET.names[2],
+        "xyz_mm": None,
+        "residual_mm": None,
+        "cameras": [],
+        "flags": ["occluded"],
+        "source": None,
+    }
     assert m["confidence"] == {"pelvis": 0.977, "r_thigh": 0.0}
     assert len(m["labelled"]) == len(MARKERSET.names)
     assert m["unlabelled"] == [{"xyz_mm": [7.0, 8.0, 9.0], "residual_mm": 0.7, "cameras": ["cam1", "cam2"]}]
@@ -118,9 +145,15 @@ def identification() -> IdentificationStatus:
 
 def test_status_says_how_the_subject_is_identified():
     _, s = messages.parse(messages.status(status(identification=identification()), t_publish_ns=9))
-    assert s["identification"] == {"identified": True, "source": "subject", "acquisitions": 2, "reacquisitions": 1,
-                                   "segments_reacquired": 1, "in_doubt": ["R.Thigh Front"],
-                                   "swaps": {"detected": 3, "corrected": 2, "dropped": 1}}
+    assert s["identification"] == {
+        "identified": True,
+        "source": "subject",
+        "acquisitions": 2,
+        "reacquisitions": 1,
+        "segments_reacquired": 1,
+        "in_doubt": ["R.Thigh Front"],
+        "swaps": {"detected": 3, "corrected": 2, "dropped": 1},
+    }
     _, s = messages.parse(messages.status(status(), t_publish_ns=9))
     assert s["identification"] is None
 
@@ -153,9 +186,13 @@ def test_the_schemas_have_teeth():
         validate("reply", {"schema_version": "1.0", "ok": False, "error": {"code": "oops", "message": ""}})
     _, done = messages.parse(messages.calibration(calibration_progress("done"), t_publish_ns=1))
     _, failed = messages.parse(messages.calibration(calibration_progress("failed"), t_publish_ns=1))
-    for broken in ({**done, "result": None}, {**failed, "error": None}, {**done, "phase": "finished"},
-                   {**done, "result": {k: v for k, v in done["result"].items() if k != "loaded"}},
-                   {**failed, "cameras": {"cam0": {**failed["cameras"]["cam0"], "coverage": 1.5}}}):
+    for broken in (
+        {**done, "result": None},
+        {**failed, "error": None},
+        {**done, "phase": "finished"},
+        {**done, "result": {k: v for k, v in done["result"].items() if k != "loaded"}},
+        {**failed, "cameras": {"cam0": {**failed["cameras"]["cam0"], "coverage": 1.5}}},
+    ):
         with pytest.raises(jsonschema.ValidationError):
             validate("calibration", broken)
 
@@ -172,18 +209,21 @@ def test_round_trip_over_a_real_socket():
             assert topic == frames[0] and message == json.loads(frames[1])
 
 
-@pytest.mark.parametrize("frames, error", [
-    ([b"pose"], "2 frames"),
-    ([b"pose", b"{}", b"{}"], "2 frames"),
-    ([b"posture", b"{}"], "unknown topic"),
-    ([b"pose", b'{"schema_version": "1.0", "frame": 1'], "not valid JSON.*truncated"),
-    ([b"pose", b"\xff\xfe"], "not UTF-8"),
-    ([b"pose", b"[1, 2]"], "not a JSON object"),
-    ([b"pose", b'{"schema_version": "2.0"}'], "schema_version '2.0' is not compatible"),
-    ([b"pose", b'{"frame": 1}'], "schema_version None"),
-    ([b"status", b'{"schema_version": "1.3", "mode": "live"}'], "status message lacks t_publish_ns"),
-    ([b"pose", b" " * (messages.MAX_MESSAGE_BYTES + 1)], "more than"),
-])
+@pytest.mark.parametrize(
+    "frames, error",
+    [
+        ([b"pose"], "2 frames"),
+        ([b"pose", b"{}", b"{}"], "2 frames"),
+        ([b"posture", b"{}"], "unknown topic"),
+        ([b"pose", b'{"schema_version": "1.0", "frame": 1'], "not valid JSON.*truncated"),
+        ([b"pose", b"\xff\xfe"], "not UTF-8"),
+        ([b"pose", b"[1, 2]"], "not a JSON object"),
+        ([b"pose", b'{"schema_version": "2.0"}'], "schema_version '2.0' is not compatible"),
+        ([b"pose", b'{"frame": 1}'], "schema_version None"),
+        ([b"status", b'{"schema_version": "1.3", "mode": "live"}'], "status message lacks t_publish_ns"),
+        ([b"pose", b" " * (messages.MAX_MESSAGE_BYTES + 1)], "more than"),
+    ],
+)
 def test_malformed_truncated_and_oversized_messages_are_protocol_errors(frames, error):
     with pytest.raises(ProtocolError, match=error):
         messages.parse(frames)
@@ -196,16 +236,19 @@ def test_a_newer_minor_version_with_more_keys_is_accepted():
     assert messages.parse([frames[0], json.dumps(body).encode()])[1]["colour"] == "blue"
 
 
-@pytest.mark.parametrize("body, code", [
-    (b"x" * 300, "too-large"),
-    (b"{not json", "bad-json"),
-    (b'"status"', "bad-json"),
-    (b'{"args": {}}', "bad-request"),
-    (b'{"cmd": 3}', "bad-request"),
-    (b'{"cmd": "status", "args": [1]}', "bad-request"),
-    (b'{"cmd": "status", "extra": 1}', "bad-request"),
-    (b'{"cmd": "status", "schema_version": "0.1"}', "bad-request"),
-])
+@pytest.mark.parametrize(
+    "body, code",
+    [
+        (b"x" * 300, "too-large"),
+        (b"{not json", "bad-json"),
+        (b'"status"', "bad-json"),
+        (b'{"args": {}}', "bad-request"),
+        (b'{"cmd": 3}', "bad-request"),
+        (b'{"cmd": "status", "args": [1]}', "bad-request"),
+        (b'{"cmd": "status", "extra": 1}', "bad-request"),
+        (b'{"cmd": "status", "schema_version": "0.1"}', "bad-request"),
+    ],
+)
 def test_bad_requests_get_their_error_codes(body, code):
     with pytest.raises(messages.RequestError) as e:
         messages.parse_request(body, max_bytes=256)
@@ -232,8 +275,8 @@ def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
     from mocapd.daemon.service.control import COMMANDS
 
     doc = (ROOT / "docs" / "protocol.md").read_text()
-    commands = doc[doc.index("### Commands"):doc.index("### Errors")]
-    errors = doc[doc.index("### Errors"):doc.index("## Security")]
+    commands = doc[doc.index("### Commands") : doc.index("### Errors")]
+    errors = doc[doc.index("### Errors") : doc.index("## Security")]
     assert re.findall(r"^\| `([a-z-]+)` \|", commands, re.M) == list(COMMANDS)
     assert re.findall(r"^\| `([a-z-]+)` \|", errors, re.M) == list(messages.ERROR_CODES)
     for name, command in COMMANDS.items():
@@ -243,8 +286,15 @@ def test_the_spec_lists_the_commands_and_error_codes_of_the_code():
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf"), np.float64("nan")])
-@pytest.mark.parametrize("where", [lambda v: {"a": v}, lambda v: {"a": [1.0, [2.0, v]]}, lambda v: {"a": ({"b": v},)},
-                                   lambda v: {"a": [{"b": [None, "x", v]}]}])
+@pytest.mark.parametrize(
+    "where",
+    [
+        lambda v: {"a": v},
+        lambda v: {"a": [1.0, [2.0, v]]},
+        lambda v: {"a": ({"b": v},)},
+        lambda v: {"a": [{"b": [None, "x", v]}]},
+    ],
+)
 def test_a_float_that_json_cannot_carry_is_refused_wherever_it_is(value, where):
     with pytest.raises(ValueError, match="which JSON cannot carry"):
         messages.reply_ok(where(value))
@@ -254,7 +304,7 @@ def test_a_pose_whose_builder_let_a_nan_through_is_refused():
     k, _ = kinematics()
     fs = frame_set()
     ok = messages.pose(fs, k, stats(), t_publish_ns=1)
-    broken = dataclasses.replace(fs, t_trigger_ns=float("nan"))              # no builder checks an int field
+    broken = dataclasses.replace(fs, t_trigger_ns=float("nan"))  # no builder checks an int field
     with pytest.raises(ValueError, match="which JSON cannot carry"):
         messages.pose(broken, k, stats(), t_publish_ns=1)
     assert messages.parse(ok)[1]["t_trigger_ns"] == fs.t_trigger_ns
@@ -262,28 +312,39 @@ def test_a_pose_whose_builder_let_a_nan_through_is_refused():
 
 def test_values_are_written_as_the_json_module_writes_them():
     Point = collections.namedtuple("Point", "x y")
-    result = {"numpy": np.float64(0.25), "named": Point(1, 2.5), "tuple": (1, None), 3: "int key", "text": "µs ±",
-              "tiny": 1e-5, "huge": 1e300, "negative zero": -0.0}
+    result = {
+        "numpy": np.float64(0.25),
+        "named": Point(1, 2.5),
+        "tuple": (1, None),
+        3: "int key",
+        "text": "µs ±",
+        "tiny": 1e-5,
+        "huge": 1e300,
+        "negative zero": -0.0,
+    }
     body = messages.reply_ok(result)
-    assert json.loads(body) == json.loads(json.dumps({"schema_version": messages.SCHEMA_VERSION, "ok": True,
-                                                      "result": result}))
+    assert json.loads(body) == json.loads(
+        json.dumps({"schema_version": messages.SCHEMA_VERSION, "ok": True, "result": result})
+    )
     with pytest.raises(TypeError, match="int64 is not JSON serializable"):
         messages.reply_ok({"count": np.int64(3)})
 
 
 def test_a_job_fits_its_schema_in_every_state_and_the_spec_names_its_keys():
     doc = (ROOT / "docs" / "protocol.md").read_text()
-    jobs = doc[doc.index("### Jobs"):doc.index("### Limits")]
+    jobs = doc[doc.index("### Jobs") : doc.index("### Limits")]
     started = messages.Job(7, "load-calibration", {"path": "/lab/rig-b.toml"}, 10**12, 10**12 + 30 * 10**9)
-    ended = [dataclasses.replace(started, state="done", t_end_ns=10**12 + 5, result={"cameras": ["north", "east"]}),
-             dataclasses.replace(started, state="failed", t_end_ns=10**12 + 5, error=("timeout", "not over")),
-             dataclasses.replace(started, state="cancelled", t_end_ns=10**12 + 5, error=("cancelled", "cancelled"))]
+    ended = [
+        dataclasses.replace(started, state="done", t_end_ns=10**12 + 5, result={"cameras": ["north", "east"]}),
+        dataclasses.replace(started, state="failed", t_end_ns=10**12 + 5, error=("timeout", "not over")),
+        dataclasses.replace(started, state="cancelled", t_end_ns=10**12 + 5, error=("cancelled", "cancelled")),
+    ]
     for job in (started, *ended):
         body = messages.job_body(job)
         validate("job", body)
         assert all(f"`{key}`" in jobs for key in body)
     assert messages.job_body(ended[1])["error"] == {"code": "timeout", "message": "not over"}
     assert all(f"`{code}`" in jobs for code in messages.JOB_ERROR_CODES)
-    with pytest.raises(jsonschema.ValidationError):           # a running job has no outcome yet
+    with pytest.raises(jsonschema.ValidationError):  # a running job has no outcome yet
         validate("job", messages.job_body(dataclasses.replace(started, result={"cameras": []})))
     validate("status", json.loads(messages.status(status(jobs=(started, *ended)), t_publish_ns=1)[1]))

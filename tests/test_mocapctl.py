@@ -107,17 +107,23 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
     subject, calibration = tmp_path / "s.toml", tmp_path / "c.toml"
     subject.write_text("")
     calibration.write_text("")
-    assert run(["--control", endpoint, "load-subject", str(subject)]) == \
-        (0, json.dumps({"loaded": str(subject)}, indent=2) + "\n")
+    assert run(["--control", endpoint, "load-subject", str(subject)]) == (
+        0,
+        json.dumps({"loaded": str(subject)}, indent=2) + "\n",
+    )
     code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
     assert code == 0 and json.loads(out) == {"frames": 50}
     assert run(["--control", endpoint, "record", "stop"])[0] == EXIT_ERROR
     assert "mocapctl record: failed: record-stop: not recording" in capsys.readouterr().err
-    assert run(["--control", endpoint, "record", "start", "walk-3"]) == \
-        (0, json.dumps({"directory": "/sessions/walk-3"}, indent=2) + "\n")
+    assert run(["--control", endpoint, "record", "start", "walk-3"]) == (
+        0,
+        json.dumps({"directory": "/sessions/walk-3"}, indent=2) + "\n",
+    )
     assert run(["--control", endpoint, "record-stop"])[0] == 0 and daemon.recording is None
-    assert run(["--control", endpoint, "load-calibration", str(calibration)]) == \
-        (0, json.dumps({"loaded": str(calibration)}, indent=2) + "\n")
+    assert run(["--control", endpoint, "load-calibration", str(calibration)]) == (
+        0,
+        json.dumps({"loaded": str(calibration)}, indent=2) + "\n",
+    )
     assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate-subject", "--frames", "many"])
@@ -132,12 +138,17 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
     assert run(["--control", endpoint, "load-subject", str(bad)])[0] == EXIT_ERROR
     err = capsys.readouterr().err
     assert re.search(r"job (\d+) started; waiting for it to end", err), err
-    assert err.splitlines()[-1] == f"mocapctl load-subject: job {daemon.jobs.jobs()[-1].id} failed: failed: {bad}: " \
-                                   "no such subject"
+    assert (
+        err.splitlines()[-1] == f"mocapctl load-subject: job {daemon.jobs.jobs()[-1].id} failed: failed: {bad}: "
+        "no such subject"
+    )
     code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "1200", "--no-wait"])
     started = json.loads(out)["job"]
-    assert code == 0 and (started["kind"], started["state"], started["args"]["frames"]) == ("calibrate-subject",
-                                                                                           "running", 1200)
+    assert code == 0 and (started["kind"], started["state"], started["args"]["frames"]) == (
+        "calibrate-subject",
+        "running",
+        1200,
+    )
     code, out = run(["--control", endpoint, "job", str(started["id"])])
     assert code == 0 and json.loads(out)["job"]["state"] == "running"
     code, out = run(["--control", endpoint, "cancel", str(started["id"])])
@@ -152,9 +163,21 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
 def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(control):
     endpoint, daemon = control
     # (SIGINT as at a terminal: a test run in the background of a shell inherits it ignored, and so would mocapctl)
-    waiting = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--control", endpoint,
-                                "calibrate-subject", "--frames", "1500"], stderr=subprocess.PIPE, text=True,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    waiting = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mocapd.daemon.cli.mocapctl",
+            "--control",
+            endpoint,
+            "calibrate-subject",
+            "--frames",
+            "1500",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         first = waiting.stderr.readline()
         job_id = int(re.search(r"job (\d+) started; waiting", first).group(1))
@@ -163,8 +186,10 @@ def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(c
     finally:
         waiting.kill()
     assert waiting.returncode == EXIT_INTERRUPTED, err
-    assert f"interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows it, mocapctl cancel " \
-           f"{job_id} stops it)" in err
+    assert (
+        f"interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows it, mocapctl cancel "
+        f"{job_id} stops it)" in err
+    )
     assert daemon.jobs.get(job_id).state == "running"
     assert run(["--control", endpoint, "cancel", str(job_id)])[0] == 0 and daemon.jobs.get(job_id).state == "cancelled"
 
@@ -172,7 +197,7 @@ def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(c
 def test_no_daemon_is_a_timeout():
     with zmq.Context() as ctx, ctx.socket(zmq.REP) as s:
         s.bind(LOOPBACK_ANY)
-        endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)       # a free port: nobody will answer there
+        endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)  # a free port: nobody will answer there
         s.unbind(endpoint)
         assert run(["--control", endpoint, "--timeout-s", "0.2", "status"])[0] == EXIT_TIMEOUT
 
@@ -189,8 +214,11 @@ def test_tail_prints_json_lines(publishing):
 
 def test_tail_into_a_pipe_closed_early_ends_quietly(publishing):
     """``mocapctl tail pose | head -n 2``: the reader goes, mocapctl ends with 0 and no traceback."""
-    tail = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--publish", publishing, "tail", "pose"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    tail = subprocess.Popen(
+        [sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--publish", publishing, "tail", "pose"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     assert tail.stdout.readline() and tail.stdout.readline()
     tail.stdout.close()
     assert tail.wait(timeout=30) == 0
@@ -213,20 +241,23 @@ def test_the_view_is_a_function_of_the_latest_messages():
     state = WatchState()
     assert "waiting for poses" in render(state, endpoint="tcp://x")
     t0 = 10**12
-    for n in range(11):                                           # 10 ms apart, frame 5 never arrives
+    for n in range(11):  # 10 ms apart, frame 5 never arrives
         if n == 5:
             continue
         fs = frame_set(n)
-        state.update(*parsed(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns)),
-                     t_receive_ns=fs.t_complete_ns + 1_250_000)
+        state.update(
+            *parsed(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns)),
+            t_receive_ns=fs.t_complete_ns + 1_250_000,
+        )
     state.update(*parsed(messages.status(status(), t_publish_ns=t0)), t_receive_ns=t0)
-    state.update(*parsed(messages.description(messages.Description(MARKERSET, ("cam0", "cam1", "cam2")))),
-                 t_receive_ns=t0)
+    state.update(
+        *parsed(messages.description(messages.Description(MARKERSET, ("cam0", "cam1", "cam2")))), t_receive_ns=t0
+    )
     text = render(state, endpoint="tcp://127.0.0.1:5570")
     assert text == render(state, endpoint="tcp://127.0.0.1:5570")
     assert "frame 10" in text and "trigger 1:110" in text
     assert "missed here 1 poses in 1 gaps of 10 received, mocapd dropped" in text
-    assert "rate 180.0 Hz here, 199.5 Hz in mocapd" in text and "latency 1.25 ms" in text   # 9 in 50 ms
+    assert "rate 180.0 Hz here, 199.5 Hz in mocapd" in text and "latency 1.25 ms" in text  # 9 in 50 ms
     assert "p99 2.50" in text and "cam2 lost dropped 2 out-of-sync 4" in text and "cam0 ok" in text
     (l_foot,) = [line for line in text.splitlines() if line.startswith("l_foot")]
     assert l_foot.split() == ["l_foot", "no", "-", "-", "-", "-", "1"]
@@ -239,8 +270,7 @@ def test_the_installed_script(control):
     endpoint, _ = control
     script = shutil.which("mocapctl", path=os.path.dirname(sys.executable))
     assert script, "mocapctl is not installed (pip install -e .)"
-    result = subprocess.run([script, "--control", endpoint, "description"], capture_output=True, text=True,
-                            timeout=60)
+    result = subprocess.run([script, "--control", endpoint, "description"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["markerset"] == MARKERSET.name
 
@@ -252,8 +282,9 @@ def test_curve_keys_reach_a_curve_control_server(tmp_path, capsys):
     (tmp_path / "clients").mkdir()
     server_public, server_secret = zmq.auth.create_certificates(tmp_path / "server", "server")
     _, client_secret = zmq.auth.create_certificates(tmp_path / "clients", "mocapctl")
-    settings = ControlConfig(endpoint=LOOPBACK_ANY, curve_secret_key=server_secret,
-                             curve_clients=str(tmp_path / "clients"))
+    settings = ControlConfig(
+        endpoint=LOOPBACK_ANY, curve_secret_key=server_secret, curve_clients=str(tmp_path / "clients")
+    )
     with ControlServer(settings) as server:
         attach(server, FakeDaemon())
         stop = threading.Event()
@@ -293,8 +324,8 @@ def test_the_calibration_view_shows_samples_time_left_and_where_each_camera_saw_
     assert lines[0] == "mocapd calibrate wand  run 1  capturing: 4.5 of 10 s (5.5 s left), 405 frame sets"
     assert lines[3].split() == ["cam0", "140", "30", "27%"] and lines[5].split() == ["cam2", "0", "0", "0%"]
     grid = lines.index("cam0      cam1      cam2")
-    assert lines[grid + 1] == "+.......  +.......  ........"              # 3 markers in the top left cell
-    assert lines[grid + 3] == ".######.  .++++++.  ........"             # 12 (cam1: 6) in the middle
+    assert lines[grid + 1] == "+.......  +.......  ........"  # 3 markers in the top left cell
+    assert lines[grid + 3] == ".######.  .++++++.  ........"  # 12 (cam1: 6) in the middle
     assert len(lines) == grid + 7
     line = progress_line(progress)
     assert line.startswith("calibrate wand run 1: capturing 4.5/10 s, 5.5 s left, 405 frame sets")
@@ -306,8 +337,23 @@ def test_calibrate_wand_prints_the_summary_and_that_the_calibration_was_loaded(c
     daemon.calibration = calibration_progress("done")
     monkeypatch.chdir(tmp_path)
     try:
-        code, out = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds",
-                         "10", "--output", "wand.toml", "--lframe", "none", "--refine"])
+        code, out = run(
+            [
+                "--control",
+                endpoint,
+                "--publish",
+                _silent_publisher(),
+                "calibrate",
+                "wand",
+                "--seconds",
+                "10",
+                "--output",
+                "wand.toml",
+                "--lframe",
+                "none",
+                "--refine",
+            ]
+        )
     finally:
         daemon.calibration = None
     assert code == 0, out
@@ -320,8 +366,10 @@ def test_calibrate_wand_prints_the_summary_and_that_the_calibration_was_loaded(c
     assert "L-frame found in 60 frame sets, fitted with an RMS of 0.42 mm: up +Z, anterior +Y" in out
     assert "camera cam1 has moved by 40.1 mm and 10.01° since the running calibration" in out
     assert "warning: camera cam2: only 0 wand samples" in out
-    assert lines[-1] == ("calibration written to /cal/wand.toml and loaded by the daemon; the report is in "
-                         "/cal/wand-report (report.txt, coverage.png)")
+    assert lines[-1] == (
+        "calibration written to /cal/wand.toml and loaded by the daemon; the report is in "
+        "/cal/wand-report (report.txt, coverage.png)"
+    )
 
 
 def test_calibrate_wand_on_a_terminal_redraws_in_place(control):
@@ -329,8 +377,9 @@ def test_calibrate_wand_on_a_terminal_redraws_in_place(control):
     daemon.calibration = calibration_progress("done")
     out = Terminal()
     try:
-        code = main(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "10"],
-                    out=out)
+        code = main(
+            ["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "10"], out=out
+        )
     finally:
         daemon.calibration = None
     views = out.getvalue().split(CLEAR)
@@ -343,22 +392,41 @@ def test_calibrate_wand_failures_and_bad_arguments_exit_1_naming_the_problem(con
     endpoint, daemon = control
     daemon.calibration = calibration_progress("failed")
     try:
-        code, out = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "1"])
+        code, out = run(
+            ["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "1"]
+        )
     finally:
         daemon.calibration = None
     assert code == EXIT_ERROR and "summary" not in out
-    assert capsys.readouterr().err == ("mocapctl calibrate wand: failed: too few wand samples in 20 frame sets: cam2 0 "
-                                       "(the daemon keeps its calibration)\n")
+    assert capsys.readouterr().err == (
+        "mocapctl calibrate wand: failed: too few wand samples in 20 frame sets: cam2 0 "
+        "(the daemon keeps its calibration)\n"
+    )
     code, _ = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "0"])
     assert code == EXIT_ERROR
-    assert "mocapctl calibrate wand: bad-args: calibrate-wand: seconds: expected a number more than 0 and at most 600" in capsys.readouterr().err
+    assert (
+        "mocapctl calibrate wand: bad-args: calibrate-wand: seconds: expected a number more than 0 and at most 600"
+        in capsys.readouterr().err
+    )
     with pytest.raises(SystemExit) as e:
         main(["--control", endpoint, "calibrate", "wand"])
     assert e.value.code == 2
     # A daemon that never tells the outcome: given up on after the capture and --outcome-timeout-s.
     started = time.monotonic()
-    code, _ = run(["--control", endpoint, "--publish", _silent_publisher(), "calibrate", "wand", "--seconds", "0.5",
-                   "--outcome-timeout-s", "0.5"])
+    code, _ = run(
+        [
+            "--control",
+            endpoint,
+            "--publish",
+            _silent_publisher(),
+            "calibrate",
+            "wand",
+            "--seconds",
+            "0.5",
+            "--outcome-timeout-s",
+            "0.5",
+        ]
+    )
     assert code == EXIT_TIMEOUT and 1.0 <= time.monotonic() - started < 5
     assert "no outcome within 0.5 s after the capture" in capsys.readouterr().err
 
@@ -435,8 +503,7 @@ def test_status_can_say_what_a_subscriber_received_and_missed(control, publishin
     assert "subscriber" not in json.loads(out)
 
 
-def test_act_commands_find_the_token_by_each_route_and_read_commands_need_none(control, monkeypatch, tmp_path,
-                                                                              capsys):
+def test_act_commands_find_the_token_by_each_route_and_read_commands_need_none(control, monkeypatch, tmp_path, capsys):
     """--token-file, then the control.token_file of --config, then $MOCAPD_TOKEN_FILE, then the defaults
     ($XDG_RUNTIME_DIR/mocapd-control.token, /run/mocapd/control.token); a token file that is missing or holds
     another token is an error naming it, and nothing is done."""
@@ -457,30 +524,34 @@ def test_act_commands_find_the_token_by_each_route_and_read_commands_need_none(c
         return run(["--control", endpoint, *options, "record", "start", "route-3"])[0]
 
     assert record("--token-file", str(right)) == 0 and daemon.recording == "route-3"
-    assert record("--token-file", str(wrong), "--config", str(config)) == EXIT_ERROR      # the option comes first
+    assert record("--token-file", str(wrong), "--config", str(config)) == EXIT_ERROR  # the option comes first
     assert "record-start acts on the daemon and needs its token" in capsys.readouterr().err
     monkeypatch.setenv(TOKEN_FILE_ENV, str(wrong))
-    assert record("--config", str(config)) == 0                         # the config's comes before the variable
-    assert record("--config", str(plain)) == EXIT_ERROR                 # a config without one: the variable's
+    assert record("--config", str(config)) == 0  # the config's comes before the variable
+    assert record("--config", str(plain)) == EXIT_ERROR  # a config without one: the variable's
     assert daemon.recording is None and str(wrong) in capsys.readouterr().err
     monkeypatch.setenv(TOKEN_FILE_ENV, str(right))
     assert record() == 0
     monkeypatch.delenv(TOKEN_FILE_ENV)
-    monkeypatch.setenv("XDG_RUNTIME_DIR", str(session))                  # a daemon run by hand by this user
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(session))  # a daemon run by hand by this user
     monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
     if not token_file.SERVICE_PATH.exists():
         assert record() == EXIT_ERROR
         err = capsys.readouterr().err
-        assert err.startswith("mocapctl record: error: record-start needs the daemon's control token: cannot read "
-                              f"the control token from {session}/mocapd-control.token: No such file or directory")
+        assert err.startswith(
+            "mocapctl record: error: record-start needs the daemon's control token: cannot read "
+            f"the control token from {session}/mocapd-control.token: No such file or directory"
+        )
         assert f"(looked for {session}/mocapd-control.token, /run/mocapd/control.token)" in err
     (session / "mocapd-control.token").write_text(token)
     assert record() == 0 and daemon.recording == "route-3"
     (session / "mocapd-control.token").unlink()
     monkeypatch.setenv(TOKEN_FILE_ENV, str(tmp_path / "missing.token"))
     daemon.stopping.clear()
-    assert run(["--control", endpoint, "status"])[0] == 0                 # status needs none
+    assert run(["--control", endpoint, "status"])[0] == 0  # status needs none
     assert run(["--control", endpoint, "description"])[0] == 0
     assert run(["--control", endpoint, "shutdown"])[0] == EXIT_ERROR and not daemon.stopping.is_set()
-    assert f"shutdown needs the daemon's control token: cannot read the control token from {tmp_path}/missing.token" \
+    assert (
+        f"shutdown needs the daemon's control token: cannot read the control token from {tmp_path}/missing.token"
         in capsys.readouterr().err
+    )

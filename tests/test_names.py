@@ -27,25 +27,45 @@ ODD = {"RIC": "R Iliac-Crest", "LIC": "L.Iliac crest #2", "RMT2": "R.Toe'2\"", "
 
 def _renamed(ms: MarkerSet, rename: dict[str, str], name: str) -> MarkerSet:
     """``ms`` with its markers renamed (the old name kept as an alias, so that the trial's labels still match)."""
-    new = lambda n: rename.get(n, n)                                                   # noqa: E731
-    markers = {new(n): MarkerDef(d.description, (n, *d.aliases) if new(n) != n else d.aliases, d.position_mm)
-               for n, d in ms.markers.items()}
-    segments = {s: dataclasses.replace(d, landmarks={r: new(m) for r, m in d.landmarks.items()},
-                                       tracking=tuple(map(new, d.tracking)), markers=tuple(map(new, d.markers)))
-                for s, d in ms.segments.items()}
+    new = lambda n: rename.get(n, n)  # noqa: E731
+    markers = {
+        new(n): MarkerDef(d.description, (n, *d.aliases) if new(n) != n else d.aliases, d.position_mm)
+        for n, d in ms.markers.items()
+    }
+    segments = {
+        s: dataclasses.replace(
+            d,
+            landmarks={r: new(m) for r, m in d.landmarks.items()},
+            tracking=tuple(map(new, d.tracking)),
+            markers=tuple(map(new, d.markers)),
+        )
+        for s, d in ms.segments.items()
+    }
     return dataclasses.replace(ms, name=name, markers=markers, segments=segments)
 
 
 def _opensim() -> MarkerSet:
     cortex = load_markerset("bmc-cortex")
-    rename = {n: d.aliases[0] for n, d in cortex.markers.items()} | ODD               # R.ASIS, R.Knee.Medial...
+    rename = {n: d.aliases[0] for n, d in cortex.markers.items()} | ODD  # R.ASIS, R.Knee.Medial...
     return _renamed(cortex, rename, "opensim-names")
 
 
 def _vicon() -> MarkerSet:
     cortex = load_markerset("bmc-cortex")
-    rename = {"RASIS": "RASI", "LASIS": "LASI", "RPSIS": "RPSI", "LPSIS": "LPSI", "RLK": "RKNE", "LLK": "LKNE",
-              "RLA": "RANK", "LLA": "LANK", "RHEEL": "RHEE", "LHEEL": "LHEE", "RMT2": "RTOE", "LMT2": "LTOE"}
+    rename = {
+        "RASIS": "RASI",
+        "LASIS": "LASI",
+        "RPSIS": "RPSI",
+        "LPSIS": "LPSI",
+        "RLK": "RKNE",
+        "LLK": "LKNE",
+        "RLA": "RANK",
+        "LLA": "LANK",
+        "RHEEL": "RHEE",
+        "LHEEL": "LHEE",
+        "RMT2": "RTOE",
+        "LMT2": "LTOE",
+    }
     return _renamed(cortex, rename, "vicon-names")
 
 
@@ -89,8 +109,9 @@ tracking = ["R.Thigh", "R.Thigh.Front", "R.Thigh.Rear", "R.Knee.Lat"]
 r_hip = { proximal = "pelvis", distal = "r_thigh" }
 """
     ms = loads_markerset(text, source="dotted.toml")
-    assert sorted(ms.names) == sorted(("R.ASIS", "L.ASIS", "V.Sacral", "R.Thigh", "R.Thigh.Front", "R.Thigh.Rear",
-                                       "R.Knee.Lat", "R.Knee.Med"))       # (grouped by TOML: R.* first)
+    assert sorted(ms.names) == sorted(
+        ("R.ASIS", "L.ASIS", "V.Sacral", "R.Thigh", "R.Thigh.Front", "R.Thigh.Rear", "R.Knee.Lat", "R.Knee.Med")
+    )  # (grouped by TOML: R.* first)
     assert ms.markers["R.ASIS"].description == "right ASIS"
     assert ms.markers["R.Thigh"].description == "a thigh marker"
     assert ms.markers["R.Thigh.Front"].position_mm == (10.0, 40.0, 0.0)
@@ -107,8 +128,11 @@ def test_the_subject_file_the_daemon_writes_reads_back(make):
     for seg, cal in subject.segments.items():
         assert back.segments[seg].tracking == cal.tracking
         assert back.segments[seg].markers_mm.keys() == cal.markers_mm.keys()
-        np.testing.assert_allclose([back.segments[seg].markers_mm[m] for m in cal.markers_mm],
-                                   [cal.markers_mm[m] for m in cal.markers_mm], atol=6e-4)
+        np.testing.assert_allclose(
+            [back.segments[seg].markers_mm[m] for m in cal.markers_mm],
+            [cal.markers_mm[m] for m in cal.markers_mm],
+            atol=6e-4,
+        )
     if make is _opensim:
         assert '"R.ASIS" = [' in text and "V.Sacral" not in text
         assert "R.Knee.Medial" in back.segments["r_thigh"].markers_mm
@@ -142,10 +166,12 @@ def test_a_recording_exports_the_names(make, tmp_path):
     for k, frame in enumerate(xyz, start=10):
         fs = frame_set(k, (centroids("cam0", k),), ("cam0",))
         pose, _ = published(fs, seed=k)
-        m3 = Markers3D(("cam0",), frame, np.zeros((n, 1), int), np.full(n, 2), np.full(n, 0.1), np.full(n, 0.5),
-                       np.full(n, -1))
-        labelled = LabelledMarkers(ms.names, frame, np.arange(n), np.zeros(n, bool), np.arange(0), m3,
-                                   sources(np.arange(n)))
+        m3 = Markers3D(
+            ("cam0",), frame, np.zeros((n, 1), int), np.full(n, 2), np.full(n, 0.1), np.full(n, 0.5), np.full(n, -1)
+        )
+        labelled = LabelledMarkers(
+            ms.names, frame, np.arange(n), np.zeros(n, bool), np.arange(0), m3, sources(np.arange(n))
+        )
         w.write_frame_set(fs, [pose, messages.markers(fs, labelled, t_publish_ns=fs.t_complete_ns)])
     w.close()
     for suffix in (".trc", ".c3d"):

@@ -44,8 +44,21 @@ def frame_set(world: SimWorld, k: int) -> FrameSet:
     for c, cam in enumerate(cal.cameras):
         raw = truth.projections_px[c, truth.visible[c]]
         ones = np.ones(len(raw))
-        members.append(Centroids(cam.id, k, k, k * 10**7, k * 10**7, cam.undistort(raw), raw, ones * 50, ones * 8,
-                                 ones, np.zeros(len(raw), np.uint8)))
+        members.append(
+            Centroids(
+                cam.id,
+                k,
+                k,
+                k * 10**7,
+                k * 10**7,
+                cam.undistort(raw),
+                raw,
+                ones * 50,
+                ones * 8,
+                ones,
+                np.zeros(len(raw), np.uint8),
+            )
+        )
     return FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
 
 
@@ -59,22 +72,22 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
     sub = probed(ctx, remote.endpoint, remote.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     try:
         assert remote.subject is None and not remote.labelled
-        assert remote.identification == IdentificationStatus()          # (the endpoint's answer)
+        assert remote.identification == IdentificationStatus()  # (the endpoint's answer)
         run = remote.capture_static(10, calibrate=True, retry=False)
         for fs in sets[:10]:
             assert remote.submit(fs, counters, mode="live", recording=False)
         processed = [remote.collect() for _ in sets[:10]]
-        assert all(p.messages == [] for p in processed)                         # not recording: not sent back
+        assert all(p.messages == [] for p in processed)  # not recording: not sent back
         outcomes = [p.static for p in processed]
-        assert outcomes[:9] == [None] * 9                                       # the capture ends with its last set
+        assert outcomes[:9] == [None] * 9  # the capture ends with its last set
         assert outcomes[9][:4] == (run, 0, 9, 10)
         subject, missing = outcomes[9].labelled
         assert local.start(sets[:10], calibrate=True).segments.keys() == subject.segments.keys()
         assert remote.subject is subject and remote.labelled and remote.static_missing == missing == ()
         assert remote.identification.source == "static" and remote.identification.acquisitions == 0
-        for _ in sets[:10]:                                                     # not labelled yet: no pose
+        for _ in sets[:10]:  # not labelled yet: no pose
             assert sub.poll(5000) and sub.recv_multipart()[0] == b"markers"
-        for fs in sets[10:]:                                                   # all sent before any is collected
+        for fs in sets[10:]:  # all sent before any is collected
             assert remote.submit(fs, counters, mode="live", recording=True)
         sources = []
         for fs in sets[10:]:
@@ -85,11 +98,11 @@ def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):
             assert fs.t_complete_ns < processed.t_published_ns <= time.monotonic_ns()
             assert [m[0] for m in got] == [b"pose", b"markers"] == [m[0] for m in want]
             for a, b in zip(got, want):
-                assert sub.poll(5000) and sub.recv_multipart() == a                 # published as returned
+                assert sub.poll(5000) and sub.recv_multipart() == a  # published as returned
                 a, b = json.loads(a[1]), json.loads(b[1])
                 a.pop("t_publish_ns"), b.pop("t_publish_ns")
                 assert a == b
-        assert sources[0] == {"static"} and sources[1] == {"tracked"}           # new in the first set after it
+        assert sources[0] == {"static"} and sources[1] == {"tracked"}  # new in the first set after it
         identification = remote.identification
         assert identification.identified and identification.source == "static"
         assert identification == local.identification()
@@ -120,21 +133,27 @@ def processed_locally(cal, markerset, sets: list[FrameSet], counters, **settings
         static = tuple(local.start(sets[:10], calibrate=True).segments)
     except CalibrationError as e:
         static = str(e)
-    return static, _bodies([m for fs in sets[10:] for m in messages.of_result(local.process(fs), counters, mode="live",
-                                                                        recording=True)])
+    return static, _bodies(
+        [m for fs in sets[10:] for m in messages.of_result(local.process(fs), counters, mode="live", recording=True)]
+    )
 
 
-@pytest.mark.parametrize("settings", [{"correspond": CorrespondConfig(refine_steps=0)},
-                                      {"labelling": LabellingConfig(doubt_sigmas=50.0)},
-                                      {"tracking": TrackingConfig(gate_mm=0.5, coast_gate_mm=0.5)}],
-                         ids=["correspond", "labelling", "tracking"])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"correspond": CorrespondConfig(refine_steps=0)},
+        {"labelling": LabellingConfig(doubt_sigmas=50.0)},
+        {"tracking": TrackingConfig(gate_mm=0.5, coast_gate_mm=0.5)},
+    ],
+    ids=["correspond", "labelling", "tracking"],
+)
 def test_the_stages_settings_reach_the_workers_processor(world, settings):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     sets = [frame_set(world, k) for k in range(10)] + [frame_set(world, k) for k in range(150, 156)]  # then walking
     counters = {cid: CameraSyncStats() for cid in cal.ids}
     want = processed_locally(cal, markerset, sets, counters, **settings)
-    assert want != processed_locally(cal, markerset, sets, counters)          # the setting makes a difference here
-    remote = ProcessWorker(cal, markerset, publish=ANY_PORT, identify_in_worker=False, **settings)   # as local
+    assert want != processed_locally(cal, markerset, sets, counters)  # the setting makes a difference here
+    remote = ProcessWorker(cal, markerset, publish=ANY_PORT, identify_in_worker=False, **settings)  # as local
     try:
         remote.capture_static(10, calibrate=True, retry=False)
         for fs in sets:
@@ -149,17 +168,18 @@ def test_the_stages_settings_reach_the_workers_processor(world, settings):
 
 def test_the_worker_resends_the_description_when_due(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
-    remote = ProcessWorker(cal, markerset, publish=PublishConfig(endpoint="tcp://127.0.0.1:*",
-                                                                 description_interval_s=0.2))
+    remote = ProcessWorker(
+        cal, markerset, publish=PublishConfig(endpoint="tcp://127.0.0.1:*", description_interval_s=0.2)
+    )
     ctx = zmq.Context()
     sub = subscriber(ctx, remote.endpoint, messages.DESCRIPTION)
     try:
         description = messages.Description(markerset, cal.ids)
         remote.describe(description)
         want = messages.description(description)
-        assert sub.poll(5000) and sub.recv_multipart() == want                  # the first (or, joined late, the next)
+        assert sub.poll(5000) and sub.recv_multipart() == want  # the first (or, joined late, the next)
         start = time.monotonic()
-        assert sub.poll(5000) and sub.recv_multipart() == want                  # ... with no call in between
+        assert sub.poll(5000) and sub.recv_multipart() == want  # ... with no call in between
         assert 0.1 < time.monotonic() - start < 1.0
     finally:
         sub.close()
@@ -178,19 +198,19 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
             remote.submit(blank, counters, mode="live", recording=False)
         outcomes = [remote.collect().static for _ in range(4)]
         assert outcomes[0] is None is outcomes[2]
-        for outcome in outcomes[1::2]:                                          # failed, and tried again
+        for outcome in outcomes[1::2]:  # failed, and tried again
             assert outcome[:4] == (run, 0, 0, 2) and isinstance(outcome.labelled, CalibrationError)
         assert not remote.labelled
-        with pytest.raises(RuntimeError, match="TypeError"):                     # not one of ours: its text
-            remote._call("messages", None, {}, "live", False)                  # (not a packed frame set)
+        with pytest.raises(RuntimeError, match="TypeError"):  # not one of ours: its text
+            remote._call("messages", None, {}, "live", False)  # (not a packed frame set)
         remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
-        assert [m[0] for m in remote.collect().messages] == [b"markers"]     # the worker went on
+        assert [m[0] for m in remote.collect().messages] == [b"markers"]  # the worker went on
         remote._process.kill()
         remote._process.wait()
         with pytest.raises(WorkerLost, match="the processing worker has gone"):
             remote.submit(frame_set(world, 1), {}, mode="live", recording=False)
             remote.collect()
-        with pytest.raises(WorkerLost, match="the processing worker has gone"):   # and stays gone
+        with pytest.raises(WorkerLost, match="the processing worker has gone"):  # and stays gone
             remote.publish([b"status", b"{}"])
     finally:
         remote.close()
@@ -201,14 +221,14 @@ def test_a_frame_set_beyond_the_links_budget_is_refused_unless_the_caller_waits(
     counters = {cid: CameraSyncStats() for cid in cal.ids}
     remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
     try:
-        assert remote.budget_bytes >= 200_000                                   # the kernel's least, or more
+        assert remote.budget_bytes >= 200_000  # the kernel's least, or more
         budget, remote.budget_bytes = remote.budget_bytes, len(pickle.dumps(pack(frame_set(world, 0)))) // 2
         assert not remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
         assert remote.submit(frame_set(world, 1), counters, mode="live", recording=True, wait=True)
         remote.budget_bytes = budget
         assert remote.submit(frame_set(world, 2), counters, mode="live", recording=True)
         frames = [json.loads(remote.collect().messages[0][1])["frame"] for _ in range(2)]
-        assert frames == [1, 2]                                                 # the refused one was never sent
+        assert frames == [1, 2]  # the refused one was never sent
     finally:
         remote.close()
 
@@ -216,7 +236,7 @@ def test_a_frame_set_beyond_the_links_budget_is_refused_unless_the_caller_waits(
 def test_closing_a_worker_that_no_longer_reads_does_not_wait_for_ever(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
-    remote._process.send_signal(signal.SIGSTOP)                                # alive, but reading nothing
+    remote._process.send_signal(signal.SIGSTOP)  # alive, but reading nothing
     failed = []
 
     def publish_more_than_the_link_holds():
@@ -227,7 +247,7 @@ def test_closing_a_worker_that_no_longer_reads_does_not_wait_for_ever(world):
 
     sender = threading.Thread(target=publish_more_than_the_link_holds, daemon=True)
     sender.start()
-    time.sleep(0.5)                                                              # blocked in its send, holding the link
+    time.sleep(0.5)  # blocked in its send, holding the link
     start = time.monotonic()
     remote.close()
     sender.join(10)
@@ -238,7 +258,7 @@ def test_closing_a_worker_that_no_longer_reads_does_not_wait_for_ever(world):
 def test_a_worker_that_cannot_set_up_says_why(world):
     cal, markerset = world.calibration(), load_markerset(world.spec.markerset)
     subject = Processor(cal, markerset).start([frame_set(world, k) for k in range(10)], calibrate=True)
-    with pytest.raises(ConfigError, match="subject"):                        # raised as it was in the worker
+    with pytest.raises(ConfigError, match="subject"):  # raised as it was in the worker
         ProcessWorker(cal, load_markerset("bmc-cortex"), subject=subject, publish=ANY_PORT)
     with zmq.Context() as ctx, ctx.socket(zmq.PUB) as taken:
         taken.bind("tcp://127.0.0.1:*")
@@ -249,14 +269,20 @@ def test_a_worker_that_cannot_set_up_says_why(world):
 def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
     fs = frame_set(world, 3)
     cams = list(fs.centroids)
-    cams[1] = None                                                               # a camera missing
-    cams[2] = dataclasses.replace(cams[2], **{name: getattr(cams[2], name)[:0] for name in  # one that saw nothing
-                                              ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags")})
+    cams[1] = None  # a camera missing
+    cams[2] = dataclasses.replace(
+        cams[2],
+        **{
+            name: getattr(cams[2], name)[:0]
+            for name in ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags")  # one that saw nothing
+        },
+    )
     cams[3] = dataclasses.replace(cams[3], flags=np.arange(len(cams[3]), dtype=np.uint8), trigger_index=None)
     fs = dataclasses.replace(fs, centroids=tuple(cams), skew_ns=1234)
     back = unpack(pickle.loads(pickle.dumps(pack(fs))))
-    assert [getattr(back, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"] == \
-        [getattr(fs, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"]
+    assert [getattr(back, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"] == [
+        getattr(fs, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"
+    ]
     assert [c is None for c in back.centroids] == [False, True, False, False]
     for got, want in zip(back.centroids, fs.centroids):
         if want is None:
@@ -267,5 +293,5 @@ def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
                 assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), field.name
             else:
                 assert a == b, field.name
-    nobody = unpack(pack(dataclasses.replace(fs, centroids=(None,) * 4)))               # every camera missing
+    nobody = unpack(pack(dataclasses.replace(fs, centroids=(None,) * 4)))  # every camera missing
     assert nobody.centroids == (None,) * 4 and [len(uv) for uv in nobody.uv_px()] == [0, 0, 0, 0]

@@ -53,13 +53,13 @@ def test_description_is_sent_on_change_and_every_interval(ctx):
         while sub.poll(50):
             sub.recv_multipart()
         sent = pub.sent
-        pub.describe(DESCRIPTION, now_s=100.0)             # new: sent at once
-        pub.tick(now_s=100.5)                              # not due
-        pub.describe(DESCRIPTION, now_s=100.6)             # unchanged: not sent
+        pub.describe(DESCRIPTION, now_s=100.0)  # new: sent at once
+        pub.tick(now_s=100.5)  # not due
+        pub.describe(DESCRIPTION, now_s=100.6)  # unchanged: not sent
         assert pub.sent == sent + 1
-        pub.tick(now_s=101.0)                              # due
+        pub.tick(now_s=101.0)  # due
         assert pub.sent == sent + 2
-        pub.describe(messages.Description(MARKERSET, CAMERAS[:2]), now_s=101.2)   # changed: sent at once
+        pub.describe(messages.Description(MARKERSET, CAMERAS[:2]), now_s=101.2)  # changed: sent at once
         pub.tick(now_s=101.9)
         assert pub.sent == sent + 3
         got = [messages.parse(sub.recv_multipart())[1] for _ in range(3)]
@@ -75,26 +75,35 @@ def test_a_subscriber_that_never_reads_blocks_nothing_and_costs_the_others_nothi
         until_subscribed(lambda: pub.publish([messages.STATUS, b"ping"]), stuck, timeout_s=5)
         until_subscribed(lambda: pub.publish([messages.STATUS, b"ping"]), reader, timeout_s=5)
         while reader.poll(100):
-            reader.recv_multipart()                    # the other pings
+            reader.recv_multipart()  # the other pings
         body = b"x" * 100_000
         start = time.monotonic()
         got = []
-        for n in range(500):                  # 50 MB for the stuck subscriber: far beyond its queues
+        for n in range(500):  # 50 MB for the stuck subscriber: far beyond its queues
             pub.publish([messages.POSE, n.to_bytes(4, "big") + body])
             assert reader.poll(2000), f"the reader got nothing after message {n}"
             got.append(int.from_bytes(reader.recv_multipart()[1][:4], "big"))
         elapsed = time.monotonic() - start
-        assert got == list(range(500))         # the reader lost nothing because of the stuck one
+        assert got == list(range(500))  # the reader lost nothing because of the stuck one
         assert elapsed < 5.0, f"publishing took {elapsed:.1f} s"
         assert pub.dropped == 0
 
 
-@pytest.mark.parametrize("endpoint, local", [
-    ("tcp://127.0.0.1:5570", True), ("tcp://127.1.2.3:*", True), ("tcp://localhost:5570", True),
-    ("tcp://[::1]:5570", True), ("ipc:///run/mocapd/pub", True), ("inproc://x", True),
-    ("tcp://0.0.0.0:5570", False), ("tcp://*:5570", False), ("tcp://192.168.1.2:5570", False),
-    ("tcp://eth0:5570", False),
-])
+@pytest.mark.parametrize(
+    "endpoint, local",
+    [
+        ("tcp://127.0.0.1:5570", True),
+        ("tcp://127.1.2.3:*", True),
+        ("tcp://localhost:5570", True),
+        ("tcp://[::1]:5570", True),
+        ("ipc:///run/mocapd/pub", True),
+        ("inproc://x", True),
+        ("tcp://0.0.0.0:5570", False),
+        ("tcp://*:5570", False),
+        ("tcp://192.168.1.2:5570", False),
+        ("tcp://eth0:5570", False),
+    ],
+)
 def test_which_endpoints_are_local(endpoint, local):
     assert is_local(endpoint) is local
 
@@ -117,8 +126,7 @@ def test_curve_encrypts_and_admits_only_known_clients(ctx, tmp_path):
     _, client_secret = zmq.auth.create_certificates(clients_dir, "display")
     _, stranger_secret = zmq.auth.create_certificates(strangers, "stranger")
     server_public, _ = zmq.auth.load_certificate(server_secret)
-    settings = PublishConfig(endpoint=LOOPBACK_ANY, curve_secret_key=str(server_secret),
-                             curve_clients=str(clients_dir))
+    settings = PublishConfig(endpoint=LOOPBACK_ANY, curve_secret_key=str(server_secret), curve_clients=str(clients_dir))
 
     def curve_subscriber(secret_file) -> zmq.Socket:
         sub = ctx.socket(zmq.SUB)
@@ -130,13 +138,15 @@ def test_curve_encrypts_and_admits_only_known_clients(ctx, tmp_path):
         return sub
 
     with Publisher(settings, context=ctx) as pub:
-        friend, stranger, plain = (curve_subscriber(client_secret), curve_subscriber(stranger_secret),
-                                   subscriber(ctx, pub.endpoint))
+        friend, stranger, plain = (
+            curve_subscriber(client_secret),
+            curve_subscriber(stranger_secret),
+            subscriber(ctx, pub.endpoint),
+        )
         until_subscribed(lambda: pub.publish(pose_frames(1)), friend, timeout_s=5)
         for _ in range(20):
             pub.publish(pose_frames(2))
         assert friend.poll(1000)
         assert not stranger.poll(300) and not plain.poll(10)
     with pytest.raises(ConfigError, match="holds no secret key"):
-        Publisher(PublishConfig(endpoint=LOOPBACK_ANY, curve_secret_key=str(clients_dir / "display.key")),
-                  context=ctx)
+        Publisher(PublishConfig(endpoint=LOOPBACK_ANY, curve_secret_key=str(clients_dir / "display.key")), context=ctx)

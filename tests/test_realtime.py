@@ -39,8 +39,10 @@ def in_thread(job):
     return out[0]
 
 
-needs_rt = pytest.mark.skipif(not realtime.permitted(5), reason="real-time scheduling is not permitted here (no "
-                                                                "CAP_SYS_NICE, and RLIMIT_RTPRIO is below 5)")
+needs_rt = pytest.mark.skipif(
+    not realtime.permitted(5),
+    reason="real-time scheduling is not permitted here (no CAP_SYS_NICE, and RLIMIT_RTPRIO is below 5)",
+)
 
 
 @needs_rt
@@ -49,8 +51,12 @@ def test_the_thread_and_what_it_starts_go_fifo_and_normal_takes_it_back():
         assert realtime.use(5)
         mine = policy_of(os.getpid(), threading.get_native_id())
         started = in_thread(lambda: policy_of(os.getpid(), threading.get_native_id()))
-        child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
-                               capture_output=True, text=True, check=True).stdout.strip()
+        child = subprocess.run(
+            [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         realtime.normal()
         back = policy_of(os.getpid(), threading.get_native_id())
         return mine, started, int(child), back
@@ -58,19 +64,23 @@ def test_the_thread_and_what_it_starts_go_fifo_and_normal_takes_it_back():
     mine, started, child, back = in_thread(job)
     assert mine == started == (os.SCHED_FIFO, 5) and child == os.SCHED_FIFO
     assert back == (os.SCHED_OTHER, 0)
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER                  # pytest's own thread untouched
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # pytest's own thread untouched
 
 
 def test_priority_0_leaves_the_thread_as_it_is():
     assert in_thread(lambda: (realtime.use(0), os.sched_getscheduler(0))) == (False, os.SCHED_OTHER)
 
 
-@pytest.mark.skipif(os.geteuid() == 0 and not shutil.which("setpriv"),
-                    reason="no setpriv (util-linux), to take CAP_SYS_NICE away from root")
+@pytest.mark.skipif(
+    os.geteuid() == 0 and not shutil.which("setpriv"),
+    reason="no setpriv (util-linux), to take CAP_SYS_NICE away from root",
+)
 def test_where_it_is_not_permitted_a_warning_says_what_would_permit_it():
-    code = ("import logging, os, resource; from mocapd.daemon.core import realtime; logging.basicConfig(); "
-            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
-            "print(realtime.permitted(7), realtime.use(7), os.sched_getscheduler(0))")
+    code = (
+        "import logging, os, resource; from mocapd.daemon.core import realtime; logging.basicConfig(); "
+        "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); "
+        "print(realtime.permitted(7), realtime.use(7), os.sched_getscheduler(0))"
+    )
     without_cap = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice"] if os.geteuid() == 0 else []
     result = subprocess.run([*without_cap, sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
@@ -88,15 +98,22 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
         while time.monotonic() < deadline and not any("running:" in line for line in daemon.log_lines):
             time.sleep(0.1)
         assert any("the daemon runs under SCHED_FIFO at priority 2" in line for line in daemon.log_lines)
-        threads = {Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip() + f" {tid}": policy_of(pid, int(tid))
-                   for tid in os.listdir(f"/proc/{pid}/task")}
-        children = [int(c) for t in os.listdir(f"/proc/{pid}/task")
-                    for c in Path(f"/proc/{pid}/task/{t}/children").read_text().split()]
+        threads = {
+            Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip() + f" {tid}": policy_of(pid, int(tid))
+            for tid in os.listdir(f"/proc/{pid}/task")
+        }
+        children = [
+            int(c)
+            for t in os.listdir(f"/proc/{pid}/task")
+            for c in Path(f"/proc/{pid}/task/{t}/children").read_text().split()
+        ]
         kinds = {c: Path(f"/proc/{c}/cmdline").read_bytes() for c in children}
         workers = [c for c, cmd in kinds.items() if b"process_worker" in cmd]
         renderers = [c for c, cmd in kinds.items() if b"render_workers" in cmd]
-        worker_threads = {Path(f"/proc/{workers[0]}/task/{t}/comm").read_text().strip() + f" {t}":
-                          policy_of(workers[0], int(t)) for t in os.listdir(f"/proc/{workers[0]}/task")}
+        worker_threads = {
+            Path(f"/proc/{workers[0]}/task/{t}/comm").read_text().strip() + f" {t}": policy_of(workers[0], int(t))
+            for t in os.listdir(f"/proc/{workers[0]}/task")
+        }
         renderer_policies = [policy_of(c) for c in renderers]
     fifo = [name for name, policy in threads.items() if policy == (os.SCHED_FIFO, 2)]
     assert set(threads.values()) <= {(os.SCHED_FIFO, 2), (os.SCHED_OTHER, 0)}
@@ -108,8 +125,9 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
     # started at import, before it raised its own priority, stay at the daemon's, and idle
     assert len(workers) == 1 and set(worker_threads.values()) <= {(os.SCHED_FIFO, 2), (os.SCHED_FIFO, 3)}
     raised = [name for name, policy in worker_threads.items() if policy == (os.SCHED_FIFO, 3)]
-    assert len(raised) == 1 + 2 and sum(name.startswith("ZMQbg") for name in raised) == 2, \
-        sorted(worker_threads.items())
+    assert len(raised) == 1 + 2 and sum(name.startswith("ZMQbg") for name in raised) == 2, sorted(
+        worker_threads.items()
+    )
     assert len(renderers) == 2 and set(renderer_policies) == {(os.SCHED_IDLE, 0)}
 
 
@@ -124,7 +142,7 @@ def test_render_workers_run_idle_or_in_the_background_as_asked_whoever_starts_th
 
     workers = in_thread(job)
     try:
-        frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()    # set up and serving
+        frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()  # set up and serving
         assert frame.shape == (48, 64)
         assert [policy_of(p.pid) for p in workers._processes] == [(policy, 0)]
         assert [os.getpriority(os.PRIO_PROCESS, p.pid) for p in workers._processes] == [nice]
@@ -132,17 +150,31 @@ def test_render_workers_run_idle_or_in_the_background_as_asked_whoever_starts_th
         workers.close()
 
 
-@pytest.mark.parametrize("priority, policy", [
-    pytest.param(20, os.SCHED_IDLE, marks=pytest.mark.skipif(not realtime.permitted(20), reason="real-time "
-                 "scheduling at 20 is not permitted here (no CAP_SYS_NICE, and RLIMIT_RTPRIO is below 20)")),
-    (0, os.SCHED_OTHER)])
+@pytest.mark.parametrize(
+    "priority, policy",
+    [
+        pytest.param(
+            20,
+            os.SCHED_IDLE,
+            marks=pytest.mark.skipif(
+                not realtime.permitted(20),
+                reason="real-time "
+                "scheduling at 20 is not permitted here (no CAP_SYS_NICE, and RLIMIT_RTPRIO is below 20)",
+            ),
+        ),
+        (0, os.SCHED_OTHER),
+    ],
+)
 def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only(tmp_path, priority, policy):
     """Beside a daemon at normal priority, SCHED_IDLE render workers would wait for its threads and lose frames:
     they run at nice 10 (and a priority that is not permitted leaves the daemon at normal priority:
     realtime.permitted)."""
     (tmp_path / "scenario.toml").write_text(SMALL)
-    cfg = config.loads(DaemonConfig, f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
-                                     f'[pipeline]\nrealtime_priority = {priority}\n', source="test")
+    cfg = config.loads(
+        DaemonConfig,
+        f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n[pipeline]\nrealtime_priority = {priority}\n',
+        source="test",
+    )
     _, world = run.sim_config(cfg, rate_hz=20.0)
     try:
         assert [policy_of(p.pid) for p in world._workers._processes] == [(policy, 0)] * 2
@@ -151,6 +183,7 @@ def test_the_sim_runs_its_render_workers_idle_beside_a_real_time_frame_path_only
 
 
 # --- the CPU latency QoS (pipeline.cpu_latency_us) -------------------------------------------------------------
+
 
 def loosest_held() -> int:
     """:func:`realtime.cpu_latency_bound_us`, skipping the test when another process already holds the processors
@@ -161,9 +194,11 @@ def loosest_held() -> int:
     return before
 
 
-needs_qos = pytest.mark.skipif(not os.access(realtime.CPU_LATENCY, os.R_OK | os.W_OK),
-                               reason=f"{realtime.CPU_LATENCY} is missing or not this user's to read and write "
-                                      "(root's, unless a udev rule says otherwise)")
+needs_qos = pytest.mark.skipif(
+    not os.access(realtime.CPU_LATENCY, os.R_OK | os.W_OK),
+    reason=f"{realtime.CPU_LATENCY} is missing or not this user's to read and write "
+    "(root's, unless a udev rule says otherwise)",
+)
 
 
 @needs_qos

@@ -21,9 +21,19 @@ from mocapd.daemon.stages.model.subject import load_subject
 
 
 def two_cameras(dist=()) -> Calibration:
-    return Calibration(tuple(look_at(f"cam{i}", (1280, 1024), np.array([x, -3000.0, 2000.0]),
-                                     np.array([0.0, 0.0, 900.0]), f_px=1200.0, dist=np.array(dist))
-                             for i, x in enumerate((-1500.0, 1500.0))))
+    return Calibration(
+        tuple(
+            look_at(
+                f"cam{i}",
+                (1280, 1024),
+                np.array([x, -3000.0, 2000.0]),
+                np.array([0.0, 0.0, 900.0]),
+                f_px=1200.0,
+                dist=np.array(dist),
+            )
+            for i, x in enumerate((-1500.0, 1500.0))
+        )
+    )
 
 
 def command(*argv: str) -> int:
@@ -40,19 +50,22 @@ def test_centroid_file_round_trip(tmp_path):
     path = tmp_path / "c.csv"
     reconstruct_cmd.write_centroids(path, cal.ids, [7, 8, 10], [[a, empty], [empty, empty], [empty, b]])
     numbers, read = reconstruct_cmd.read_centroids(path, cal)
-    np.testing.assert_array_equal(numbers, [7, 8, 9, 10])                  # frame 9: nobody saw anything
+    np.testing.assert_array_equal(numbers, [7, 8, 9, 10])  # frame 9: nobody saw anything
     assert [[len(c) for c in fs] for fs in read] == [[3, 0], [0, 0], [0, 0], [0, 2]]
-    np.testing.assert_allclose(read[0][0], cal.cameras[0].undistort(a), atol=1e-9)   # undistorted, in order
+    np.testing.assert_allclose(read[0][0], cal.cameras[0].undistort(a), atol=1e-9)  # undistorted, in order
     np.testing.assert_allclose(read[3][1], cal.cameras[1].undistort(b), atol=1e-9)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("camera,frame,u_px\ncam0,1,2\n", "header: expected the columns"),
-    ("camera,frame,u_px,v_px\ncam9,1,2,3\n", "line 2: camera 'cam9' is not in the calibration"),
-    ("camera,frame,u_px,v_px\ncam0,1,2,3\ncam1,x,2,3\n", "line 3: expected an integer frame"),
-    ("camera,frame,u_px,v_px\ncam0,1,2,inf\n", "line 2: a coordinate is not a finite number"),
-    ("camera,frame,u_px,v_px\n", "no centroids"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("camera,frame,u_px\ncam0,1,2\n", "header: expected the columns"),
+        ("camera,frame,u_px,v_px\ncam9,1,2,3\n", "line 2: camera 'cam9' is not in the calibration"),
+        ("camera,frame,u_px,v_px\ncam0,1,2,3\ncam1,x,2,3\n", "line 3: expected an integer frame"),
+        ("camera,frame,u_px,v_px\ncam0,1,2,inf\n", "line 2: a coordinate is not a finite number"),
+        ("camera,frame,u_px,v_px\n", "no centroids"),
+    ],
+)
 def test_bad_centroid_files_name_the_line(tmp_path, text, message):
     path = tmp_path / "c.csv"
     path.write_text(text, encoding="utf-8")
@@ -81,13 +94,26 @@ def test_command_writes_labelled_markers(tmp_path, session, capsys, suffix):
     s, frames = session
     distorted = Calibration(tuple(with_distortion(c) for c in s.calibration.cameras))
     calfile.save(distorted, tmp_path / "cal.toml")
-    observed = [[cam.project(on_rays(cam, uv)) for cam, uv in zip(distorted.cameras, f.centroids)]
-                for f in frames]
+    observed = [[cam.project(on_rays(cam, uv)) for cam, uv in zip(distorted.cameras, f.centroids)] for f in frames]
     reconstruct_cmd.write_centroids(tmp_path / "c.csv", distorted.ids, range(101, 101 + len(frames)), observed)
     out = tmp_path / f"markers{suffix}"
-    assert command("--calibration", str(tmp_path / "cal.toml"), "--centroids", str(tmp_path / "c.csv"),
-                   "--markerset", str(support.MARKERSET_40), "--static", "101-120", "--out", str(out),
-                   "--subject-out", str(tmp_path / "subject.toml")) == 0
+    assert (
+        command(
+            "--calibration",
+            str(tmp_path / "cal.toml"),
+            "--centroids",
+            str(tmp_path / "c.csv"),
+            "--markerset",
+            str(support.MARKERSET_40),
+            "--static",
+            "101-120",
+            "--out",
+            str(out),
+            "--subject-out",
+            str(tmp_path / "subject.toml"),
+        )
+        == 0
+    )
     trial = read_trial(out)
     markerset = load_markerset(support.MARKERSET_40)
     assert trial.labels == markerset.names and trial.first_frame == 101 and trial.n_frames == len(frames)

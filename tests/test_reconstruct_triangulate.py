@@ -26,8 +26,12 @@ def svd_loop(points2d: np.ndarray, P: np.ndarray) -> np.ndarray:
     """The common per-point way (aniposelib's triangulate_simple): stack the DLT rows, take the last singular vector."""
     out = np.full((points2d.shape[1], 3), np.nan)
     for n in range(points2d.shape[1]):
-        rows = [r for c in range(len(P)) if np.isfinite(points2d[c, n]).all()
-                for r in (points2d[c, n, 0] * P[c, 2] - P[c, 0], points2d[c, n, 1] * P[c, 2] - P[c, 1])]
+        rows = [
+            r
+            for c in range(len(P))
+            if np.isfinite(points2d[c, n]).all()
+            for r in (points2d[c, n, 0] * P[c, 2] - P[c, 0], points2d[c, n, 1] * P[c, 2] - P[c, 1])
+        ]
         if len(rows) >= 4:
             x = np.linalg.svd(np.array(rows))[2][-1]
             out[n] = x[:3] / x[3]
@@ -48,8 +52,13 @@ def noisy_scene(seed: int, n_cameras: int, n_points: int, sigma_px: float, unsee
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n_cameras=st.integers(2, 8), n_points=st.integers(1, 60),
-       unseen=st.sampled_from([0.0, 0.3]), refine=st.booleans())
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n_cameras=st.integers(2, 8),
+    n_points=st.integers(1, 60),
+    unseen=st.sampled_from([0.0, 0.3]),
+    refine=st.booleans(),
+)
 def test_noiseless_projections_are_recovered(seed, n_cameras, n_points, unseen, refine):
     P, xyz, uv = noisy_scene(seed, n_cameras, n_points, 0.0, unseen)
     result = triangulate(uv, P, refine=refine)
@@ -72,9 +81,17 @@ def test_fewer_than_two_cameras_is_nan():
     assert triangulate(np.zeros((4, 0, 2)), P).points_mm.shape == (0, 3)
 
 
-@pytest.mark.parametrize("n_cameras, unseen, noise_px, dlt_scale", [
-    (8, 0.2, 0.5, False), (3, 0.0, 0.5, False), (2, 0.0, 0.5, False), (8, 0.2, 0.5, True), (8, 0.0, 8.0, False),
-    (4, 0.2, 30.0, True)])
+@pytest.mark.parametrize(
+    "n_cameras, unseen, noise_px, dlt_scale",
+    [
+        (8, 0.2, 0.5, False),
+        (3, 0.0, 0.5, False),
+        (2, 0.0, 0.5, False),
+        (8, 0.2, 0.5, True),
+        (8, 0.0, 8.0, False),
+        (4, 0.2, 30.0, True),
+    ],
+)
 def test_linear_solution_is_the_per_point_svd(n_cameras, unseen, noise_px, dlt_scale, monkeypatch):
     """Also where the Newton solution is not trusted (large residuals) and the batched SVD takes over."""
     P, _, uv = noisy_scene(2, n_cameras, 300, noise_px, unseen)
@@ -115,17 +132,26 @@ def test_refinement_is_the_maximum_likelihood_estimate():
         seen = np.isfinite(uv[:, n, 0])
         return (pinhole(P[seen], x[None])[:, 0] - uv[seen, n]).ravel()
 
-    reference = np.array([scipy.optimize.least_squares(residuals, linear.points_mm[n], args=(n,), method="lm",
-                                                       xtol=1e-15, ftol=1e-15, gtol=1e-15).x
-                          for n in range(uv.shape[1])])
-    rms = {name: np.sqrt(np.mean(np.sum((x - xyz) ** 2, axis=1)))
-           for name, x in (("linear", linear.points_mm), ("refined", refined.points_mm), ("least_squares", reference))}
+    reference = np.array(
+        [
+            scipy.optimize.least_squares(
+                residuals, linear.points_mm[n], args=(n,), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15
+            ).x
+            for n in range(uv.shape[1])
+        ]
+    )
+    rms = {
+        name: np.sqrt(np.mean(np.sum((x - xyz) ** 2, axis=1)))
+        for name, x in (("linear", linear.points_mm), ("refined", refined.points_mm), ("least_squares", reference))
+    }
     assert abs(rms["refined"] / rms["least_squares"] - 1) < 0.02
     np.testing.assert_allclose(refined.points_mm, reference, atol=1e-4)
     assert np.all(refined.rms_px <= linear.rms_px + 1e-12)
     excess = rms["linear"] / rms["least_squares"] - 1
-    print(f"RMS 3-D error: linear {rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, least_squares "
-          f"{rms['least_squares']:.4f} mm; the linear estimate's excess {100 * excess:.2f} %")
+    print(
+        f"RMS 3-D error: linear {rms['linear']:.4f} mm, refined {rms['refined']:.4f} mm, least_squares "
+        f"{rms['least_squares']:.4f} mm; the linear estimate's excess {100 * excess:.2f} %"
+    )
     assert excess > 0
 
 
@@ -151,8 +177,10 @@ def test_scale_of_the_camera_matrices_only_weights_the_linear_solution():
     scaled = P * np.array([1.0, -3.0, 1e3, 1e-3])[:, None, None]
     np.testing.assert_allclose(triangulate(uv, scaled).points_mm, triangulate(uv, P).points_mm, atol=1e-4)
     np.testing.assert_allclose(triangulate(uv, scaled).ray_mm, triangulate(uv, P).ray_mm, rtol=1e-6)
-    assert np.abs(triangulate(uv, scaled, refine=False).points_mm - triangulate(uv, P, refine=False).points_mm
-                  ).max() > 1e-3
+    assert (
+        np.abs(triangulate(uv, scaled, refine=False).points_mm - triangulate(uv, P, refine=False).points_mm).max()
+        > 1e-3
+    )
 
 
 def test_large_inputs_equal_their_parts():
@@ -160,7 +188,7 @@ def test_large_inputs_equal_their_parts():
     P, xyz, uv = noisy_scene(8, 3, 1000, 0.0)
     triangulator = Triangulator(P)
     whole = triangulator.process(uv)
-    parts = [triangulator.process(uv[:, i:i + 64]) for i in range(0, 1000, 64)]
+    parts = [triangulator.process(uv[:, i : i + 64]) for i in range(0, 1000, 64)]
     np.testing.assert_array_equal(np.concatenate([p.points_mm for p in parts]), whole.points_mm)
     np.testing.assert_array_equal(np.concatenate([p.n_cameras for p in parts]), whole.n_cameras)
 
@@ -175,12 +203,15 @@ def test_calibration_with_distortion_undistorts_first():
     assert np.abs(triangulate(observed, calibration.P).points_mm - xyz).max() > 1.0  # without undistorting
 
 
-@pytest.mark.parametrize("P, points2d, message", [
-    (np.zeros((1, 3, 4)), np.zeros((1, 1, 2)), "two or more cameras"),
-    (np.full((2, 3, 4), np.nan), np.zeros((2, 1, 2)), "NaN"),
-    (None, np.zeros((3, 1, 2)), r"expected \(2, N, 2\)"),
-    (None, np.zeros((2, 1, 3)), r"expected \(2, N, 2\)"),
-])
+@pytest.mark.parametrize(
+    "P, points2d, message",
+    [
+        (np.zeros((1, 3, 4)), np.zeros((1, 1, 2)), "two or more cameras"),
+        (np.full((2, 3, 4), np.nan), np.zeros((2, 1, 2)), "NaN"),
+        (None, np.zeros((3, 1, 2)), r"expected \(2, N, 2\)"),
+        (None, np.zeros((2, 1, 3)), r"expected \(2, N, 2\)"),
+    ],
+)
 def test_bad_shapes(P, points2d, message):
     if P is None:
         P = noisy_scene(0, 2, 1, 0.0)[0]
@@ -197,7 +228,9 @@ def caliscope_observations(calibration: Calibration, path) -> np.ndarray:
     points2d = np.full((len(calibration.cameras), len(keys), 2), np.nan)
     for r in rows:
         points2d[calibration.ids.index(r["cam_id"]), index[int(r["sync_index"]), int(r["keypoint_id"])]] = (
-            float(r["img_loc_x"]), float(r["img_loc_y"]))
+            float(r["img_loc_x"]),
+            float(r["img_loc_y"]),
+        )
     return points2d
 
 
@@ -274,8 +307,9 @@ def assert_residuals_of(P: np.ndarray, uv: np.ndarray, X: np.ndarray, rms_px: np
     the camera. 16 ulps of the largest of those covers both ways."""
     error = np.linalg.norm(pinhole(P, X) - uv, axis=-1)
     eps = np.finfo(float).eps
-    np.testing.assert_allclose(rms_px, np.sqrt(np.nanmean(error ** 2, axis=0)), rtol=0,
-                               atol=16 * eps * np.nanmax(np.abs(uv)))
+    np.testing.assert_allclose(
+        rms_px, np.sqrt(np.nanmean(error**2, axis=0)), rtol=0, atol=16 * eps * np.nanmax(np.abs(uv))
+    )
     centres = np.stack([-np.linalg.solve(p[:, :3], p[:, 3]) for p in P])
     far = np.nanmax(np.linalg.norm(X - centres[:, None], axis=-1))
     np.testing.assert_allclose(ray_mm, np.nanmean(ray_distances(P, uv, X), axis=0), rtol=0, atol=16 * eps * far)
@@ -307,7 +341,7 @@ def test_refinement_steps_are_those_of_a_per_point_reference(n_cameras, skew):
         # Steps of up to 9 m through 3×3 normal matrices of condition up to 1e3 (two cameras): either solver rounds
         # a step by about 1e3 · eps · 9e3 mm = 2e-9 mm.
         np.testing.assert_allclose(X, reference, rtol=0, atol=1e-8)
-        assert_residuals_of(P, uv[:, ok], X[ok], rms[ok], ray[ok])   # at the points returned
+        assert_residuals_of(P, uv[:, ok], X[ok], rms[ok], ray[ok])  # at the points returned
         assert undone.sum() >= 10  # damped steps were taken
         if steps == 1:
             np.testing.assert_array_equal(X[undone], start[undone])
@@ -387,8 +421,10 @@ def test_the_c_solve_checks_its_buffers():
         (dict(tol=np.nan), ValueError, "tol must be a number >= 0"),
     ]
     for change, error, message in bad:
-        arguments = dict(points2d=uv, cameras=cameras, out=out, counts=counts, homogeneous=False, max_iterations=1,
-                         tol=1e-3) | change
+        arguments = (
+            dict(points2d=uv, cameras=cameras, out=out, counts=counts, homogeneous=False, max_iterations=1, tol=1e-3)
+            | change
+        )
         with pytest.raises(error, match=message):
             _triangulate.solve(**arguments)
     read_only = np.empty((5, 4))
@@ -410,9 +446,18 @@ def ring(n_cameras: int) -> np.ndarray:
     """P (C, 3, 4) of ``n_cameras`` evenly round the volume, 4 m from its centre and 30° up, aimed at it, f 1400 px:
     a rig like the daemon's, whose cameras weigh alike in the triangulation."""
     up = np.radians(30)
-    return np.stack([look_at(f"cam{i}", (1920, 1080), CENTRE_MM + 4000 * np.array(
-        [np.cos(a) * np.cos(up), np.sin(a) * np.cos(up), np.sin(up)]), CENTRE_MM, f_px=1400).P
-                     for i, a in enumerate(2 * np.pi * np.arange(n_cameras) / n_cameras)])
+    return np.stack(
+        [
+            look_at(
+                f"cam{i}",
+                (1920, 1080),
+                CENTRE_MM + 4000 * np.array([np.cos(a) * np.cos(up), np.sin(a) * np.cos(up), np.sin(up)]),
+                CENTRE_MM,
+                f_px=1400,
+            ).P
+            for i, a in enumerate(2 * np.pi * np.arange(n_cameras) / n_cameras)
+        ]
+    )
 
 
 def planted_outliers(seed: int, n_cameras: int, n_points: int, most: int):
@@ -437,7 +482,7 @@ def test_planted_outlier_rays_are_dropped(n_cameras, most, refine):
     pull the first solution so far that a good ray is the worst: the rule is greedy.) The limit, 2.5 px, is above
     the RMS residual of many points with an outlier: the points looked at are those whose RMS × √n exceeds it."""
     P, uv, planted = planted_outliers(20 + n_cameras, n_cameras, 300, most)
-    triangulator = Triangulator(P, refine=refine, max_iterations=2, tol=0.0)   # no early stop: per point as batched
+    triangulator = Triangulator(P, refine=refine, max_iterations=2, tol=0.0)  # no early stop: per point as batched
     tri = triangulator.process(uv)
     result, dropped = triangulator.drop_outliers(uv, tri, 2.5)
     np.testing.assert_array_equal(dropped, planted)
@@ -455,7 +500,7 @@ def test_dropping_stops_after_c_minus_2_rays_or_below_two():
     cameras keeps 2 (after C − 2 = 6 drops) and is their two-view triangulation; one seen by 3 is dropped to 1 and
     is NaN. A limit no ray exceeds drops nothing and changes nothing."""
     P, xyz, uv = noisy_scene(31, 8, 40, 0.5)
-    uv[3:, 20:] = np.nan                                                   # points 20-39: cameras 0-2 only
+    uv[3:, 20:] = np.nan  # points 20-39: cameras 0-2 only
     triangulator = Triangulator(P, max_iterations=2, tol=0.0)
     tri = triangulator.process(uv)
     result, dropped = triangulator.drop_outliers(uv, tri, 1e-6)
@@ -479,11 +524,11 @@ def drop_reference(triangulator: Triangulator, P: np.ndarray, uv: np.ndarray, li
     C, N = uv.shape[:2]
     X, rms, dropped = np.full((N, 3), np.nan), np.full(N, np.nan), np.zeros((N, C), bool)
     for n in range(N):
-        part = uv[:, n:n + 1].copy()
+        part = uv[:, n : n + 1].copy()
         for drops in range(C - 1):
             tri = triangulator.process(part)
             X[n], rms[n] = tri.points_mm[0], tri.rms_px[0]
-            error = np.linalg.norm(pinhole(P, X[n:n + 1]) - part, axis=-1)[:, 0]
+            error = np.linalg.norm(pinhole(P, X[n : n + 1]) - part, axis=-1)[:, 0]
             if drops == C - 2 or not np.isfinite(X[n]).all() or not np.nanmax(error) > limit_px:
                 break
             worst = np.nanargmax(error)
@@ -518,7 +563,7 @@ def test_dropping_is_the_per_point_reference(refine, monkeypatch):
     assert relative.max() < 1e-12
     np.testing.assert_allclose(result.rms_px, rms, rtol=1e-9, atol=0)
     assert 50 < dropped.sum() < 400 and (~ok).sum() > 0
-    assert (calls.count(10) > 0) == (not refine), calls       # the resumed call, with the points to look at again
+    assert (calls.count(10) > 0) == (not refine), calls  # the resumed call, with the points to look at again
 
 
 def test_the_c_drop_checks_its_buffers():
@@ -539,8 +584,20 @@ def test_the_c_drop_checks_its_buffers():
         (dict(max_iterations=-1), ValueError, "drop: max_iterations must be >= 0"),
     ]
     for change, error, message in bad:
-        arguments = dict(points2d=uv, cameras=cameras, out=out, counts=counts, dropped=dropped, homogeneous=False,
-                         max_iterations=1, tol=1e-3, limit=1.0) | change
+        arguments = (
+            dict(
+                points2d=uv,
+                cameras=cameras,
+                out=out,
+                counts=counts,
+                dropped=dropped,
+                homogeneous=False,
+                max_iterations=1,
+                tol=1e-3,
+                limit=1.0,
+            )
+            | change
+        )
         with pytest.raises(error, match=message):
             _triangulate.drop(**arguments)
     with pytest.raises(ValueError, match="a triangulation of 1 points for 4 points"):

@@ -44,8 +44,9 @@ def test_chunks_round_trip_and_a_clean_report(tmp_path):
     items = payloads()
     offsets = write(tmp_path / "a.mcr", items)
     chunks, rec = read(tmp_path / "a.mcr")
-    assert [(c.kind, c.seq, c.offset, c.payload) for c in chunks] == \
-        [(100 + i, i, offsets[i], p) for i, p in enumerate(items)]
+    assert [(c.kind, c.seq, c.offset, c.payload) for c in chunks] == [
+        (100 + i, i, offsets[i], p) for i, p in enumerate(items)
+    ]
     assert rec.clean and rec.chunks == len(items) and "intact" in str(rec)
 
 
@@ -56,8 +57,7 @@ def test_an_empty_container_reads_as_no_chunks(tmp_path):
     assert chunks == [] and rec.clean
 
 
-@pytest.mark.parametrize("keep", [1, 3, 4, CHUNK_HEADER_BYTES - 1, CHUNK_HEADER_BYTES, CHUNK_HEADER_BYTES + 5,
-                                  -4, -1])
+@pytest.mark.parametrize("keep", [1, 3, 4, CHUNK_HEADER_BYTES - 1, CHUNK_HEADER_BYTES, CHUNK_HEADER_BYTES + 5, -4, -1])
 def test_a_cut_inside_the_last_chunk_keeps_every_chunk_before_it(tmp_path, keep):
     path = tmp_path / "a.mcr"
     items = payloads()
@@ -72,12 +72,15 @@ def test_a_cut_inside_the_last_chunk_keeps_every_chunk_before_it(tmp_path, keep)
     assert f"the last {cut - last} bytes are an unfinished chunk" in str(rec)
 
 
-@pytest.mark.parametrize("where, reason", [
-    (lambda off: off + CHUNK_HEADER_BYTES + 3, "payload of a"),        # in the payload
-    (lambda off: off + CHUNK_HEADER_BYTES - 1, "header is corrupt"),   # in the header CRC
-    (lambda off: off + 14, "header is corrupt"),                       # in the length
-    (lambda off: off + 1, "no sync marker"),                           # in the sync marker
-])
+@pytest.mark.parametrize(
+    "where, reason",
+    [
+        (lambda off: off + CHUNK_HEADER_BYTES + 3, "payload of a"),  # in the payload
+        (lambda off: off + CHUNK_HEADER_BYTES - 1, "header is corrupt"),  # in the header CRC
+        (lambda off: off + 14, "header is corrupt"),  # in the length
+        (lambda off: off + 1, "no sync marker"),  # in the sync marker
+    ],
+)
 def test_a_flipped_byte_is_detected_and_only_its_chunk_is_lost(tmp_path, where, reason):
     path = tmp_path / "a.mcr"
     items = payloads()
@@ -98,8 +101,10 @@ def test_a_flipped_byte_is_detected_and_only_its_chunk_is_lost(tmp_path, where, 
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)), min_size=1, max_size=4),
-       cut=st.one_of(st.none(), st.floats(0, 1)))
+@given(
+    flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)), min_size=1, max_size=4),
+    cut=st.one_of(st.none(), st.floats(0, 1)),
+)
 def test_damage_anywhere_never_yields_a_chunk_that_was_not_written(tmp_path, flips, cut):
     path = tmp_path / "h.mcr"
     path.unlink(missing_ok=True)
@@ -111,13 +116,13 @@ def test_damage_anywhere_never_yields_a_chunk_that_was_not_written(tmp_path, fli
     for at, mask in flips:
         data[FILE_HEADER_BYTES + int(at * body)] ^= mask
     if cut is not None:
-        data = data[:FILE_HEADER_BYTES + int(cut * body)]
+        data = data[: FILE_HEADER_BYTES + int(cut * body)]
     path.write_bytes(bytes(data))
     chunks, rec = read(path)
     for c in chunks:
         assert c.payload == items[c.seq] and c.kind == 100 + c.seq
     assert rec.chunks == len(chunks)
-    if cut is None and data != original:             # a flip is always noticed (a cut at a boundary is not)
+    if cut is None and data != original:  # a flip is always noticed (a cut at a boundary is not)
         assert not rec.clean and len(chunks) < len(items)
 
 

@@ -54,8 +54,8 @@ def test_what_the_runtime_gives_is_recorded_and_stop_flushes_it(tmp_path):
     assert final.state == "stopped" and final.error is None and final.dropped == final.rejected == 0
     assert final.chunks == 20 * 5 + 10 + 1 and final.durable_chunks == final.chunks and final.queued == 0
     assert final.bytes_written == sum(p.stat().st_size for p in (tmp_path / "s").rglob("*.mcr"))
-    assert final.last_fsync_ns is not None and rec.stop() == final              # twice is fine
-    rec.add_pulse(pulse(99))                                                    # after stop: ignored, no raise
+    assert final.last_fsync_ns is not None and rec.stop() == final  # twice is fine
+    rec.add_pulse(pulse(99))  # after stop: ignored, no raise
     assert not rec.wants_raw("cam1", 100)
 
     r = SessionReader(tmp_path / "s")
@@ -69,8 +69,8 @@ def test_what_the_runtime_gives_is_recorded_and_stop_flushes_it(tmp_path):
 
 def test_a_full_queue_drops_and_counts_without_blocking_and_bad_records_are_rejected(tmp_path):
     rec = Recorder(tmp_path / "s", manifest(), queue_records=4, raw_cameras=("cam0",))
-    rec.add_centroids(object())                           # not Centroids: rejected at once
-    rec.add_centroids(centroids("nobody", 1))             # an unknown camera: queued, rejected by the writer
+    rec.add_centroids(object())  # not Centroids: rejected at once
+    rec.add_centroids(centroids("nobody", 1))  # an unknown camera: queued, rejected by the writer
     given = 3000
     slowest = 0.0
     for i in range(given):
@@ -79,8 +79,7 @@ def test_a_full_queue_drops_and_counts_without_blocking_and_bad_records_are_reje
         slowest = max(slowest, time.perf_counter() - start)
     final = rec.stop()
     assert final.state == "stopped" and final.dropped > 0 and final.rejected == 2
-    recorded = [r.centroids.frame_id for r in SessionReader(tmp_path / "s").records()
-                if isinstance(r, CentroidsRecord)]
+    recorded = [r.centroids.frame_id for r in SessionReader(tmp_path / "s").records() if isinstance(r, CentroidsRecord)]
     assert len(recorded) + final.dropped == given
     assert recorded == sorted(recorded)
     assert slowest < 0.5, f"an add_centroids call took {slowest * 1e3:.0f} ms"
@@ -89,8 +88,9 @@ def test_a_full_queue_drops_and_counts_without_blocking_and_bad_records_are_reje
 @contextlib.contextmanager
 def tmpfs(path: Path, size: str):
     path.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                          text=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True
+    )
     if done.returncode:
         pytest.skip(f"cannot mount a tmpfs to fill (needs root and mount rights): {done.stderr.strip()}")
     try:
@@ -101,7 +101,7 @@ def tmpfs(path: Path, size: str):
 
 def test_a_full_disk_stops_the_recorder_cleanly_and_keeps_what_was_written(tmp_path):
     rng = np.random.default_rng(0)
-    noise = [rng.integers(0, 256, (128, 160), dtype=np.uint8) for _ in range(4)]   # 20 kB of PNG each
+    noise = [rng.integers(0, 256, (128, 160), dtype=np.uint8) for _ in range(4)]  # 20 kB of PNG each
     with tmpfs(tmp_path / "small", "1m") as disk:
         rec = Recorder(disk / "s", manifest(), raw_cameras=CAMERAS, fsync_interval_ms=20)
         deadline = time.monotonic() + 20
@@ -112,9 +112,8 @@ def test_a_full_disk_stops_the_recorder_cleanly_and_keeps_what_was_written(tmp_p
             k += 1
             time.sleep(0.001)
         s = rec.stats()
-        assert s.state == "failed" and "No space left on device" in s.error and s.error.startswith(
-            "recording stopped")
-        rec.add_centroids(centroids("cam0", k))                  # harmless afterwards
+        assert s.state == "failed" and "No space left on device" in s.error and s.error.startswith("recording stopped")
+        rec.add_centroids(centroids("cam0", k))  # harmless afterwards
         assert rec.stop().state == "failed"
         r = SessionReader(disk / "s")
         ids = [x.centroids.frame_id for x in r.records() if isinstance(x, CentroidsRecord)]
@@ -127,9 +126,8 @@ def test_a_full_disk_stops_the_recorder_cleanly_and_keeps_what_was_written(tmp_p
 
 def test_a_disk_too_slow_for_the_stream_stops_the_recorder(tmp_path):
     rng = np.random.default_rng(1)
-    noise = rng.integers(0, 256, (480, 640), dtype=np.uint8)    # slow to compress at level 9
-    rec = Recorder(tmp_path / "s", manifest(), raw_cameras=("cam0",), queue_records=2, stall_s=0.3,
-                   png_compression=9)
+    noise = rng.integers(0, 256, (480, 640), dtype=np.uint8)  # slow to compress at level 9
+    rec = Recorder(tmp_path / "s", manifest(), raw_cameras=("cam0",), queue_records=2, stall_s=0.3, png_compression=9)
     deadline = time.monotonic() + 10
     k = 0
     while rec.stats().state == "recording" and time.monotonic() < deadline:
@@ -139,7 +137,7 @@ def test_a_disk_too_slow_for_the_stream_stops_the_recorder(tmp_path):
         time.sleep(0.0005)
     s = rec.stop()
     assert s.state == "failed" and "the disk is too slow" in s.error and s.dropped > 0 and s.dropped_raw > 0
-    assert list(SessionReader(tmp_path / "s").records())                   # what was written is readable
+    assert list(SessionReader(tmp_path / "s").records())  # what was written is readable
 
 
 CHILD = """
@@ -163,8 +161,12 @@ while True:
 @pytest.mark.slow
 def test_a_recording_killed_with_sigkill_keeps_every_chunk_fsynced_before_the_kill(tmp_path):
     session = tmp_path / f"s-{uuid.uuid4().hex[:6]}"
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(tests=str(TESTS), session=str(session))],
-                             stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD.format(tests=str(TESTS), session=str(session))],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     durable = 0
     try:
         for line in child.stdout:
@@ -178,10 +180,10 @@ def test_a_recording_killed_with_sigkill_keeps_every_chunk_fsynced_before_the_ki
     r = SessionReader(session)
     got = [x.centroids for x in r.records() if isinstance(x, CentroidsRecord)]
     assert len(got) >= durable and r.end is None
-    for c in got:                                           # each record intact: what the child made of its id
+    for c in got:  # each record intact: what the child made of its id
         assert_same_centroids(c, centroids("cam0", c.frame_id))
     assert [c.frame_id for c in got[:durable]] == sorted(c.frame_id for c in got[:durable])
     rec = r.recovery["session.mcr"]
-    assert not rec.damaged and rec.missing_seq == 0        # at most the tail was cut
+    assert not rec.damaged and rec.missing_seq == 0  # at most the tail was cut
     assert "no end record: the recording was cut" in r.report()
     assert not any(isinstance(x, (Pulse, FrameSetRecord)) for x in r.records())

@@ -73,8 +73,9 @@ def test_every_record_round_trips_in_order(tmp_path):
         else:
             assert isinstance(have, FrameSetRecord)
             assert_same_frame_set(have.frame_set, dataclasses.replace(want, centroids=(None,) * len(CAMERAS)))
-            assert have.members == {cid: None if c is None else c.frame_id
-                                    for cid, c in zip(want.camera_ids, want.centroids)}
+            assert have.members == {
+                cid: None if c is None else c.frame_id for cid, c in zip(want.camera_ids, want.centroids)
+            }
     assert "stopped cleanly" in r.report() and "intact" in r.report()
 
 
@@ -101,10 +102,10 @@ def test_sets_recorded_before_their_centroids_wait_for_them_and_lost_centroids_a
         members = (centroids("a", k), centroids("b", k))
         fs = frame_set(k, members, ("a", "b"))
         sets.append(fs)
-        w.write_frame_set(fs, [])                  # the set first, as racing threads may give them
+        w.write_frame_set(fs, [])  # the set first, as racing threads may give them
         w.write_centroids(members[0])
         if k != 2:
-            w.write_centroids(members[1])           # b's frame 2 was never recorded
+            w.write_centroids(members[1])  # b's frame 2 was never recorded
     w.close()
     r = SessionReader(tmp_path / "s")
     rebuilt = [fs for fs, _ in r.frame_sets(window=10)]
@@ -118,8 +119,10 @@ def test_sets_recorded_before_their_centroids_wait_for_them_and_lost_centroids_a
 def test_raw_frames_are_lossless_8_and_16_bit(tmp_path):
     w = SessionWriter(tmp_path / "s", manifest())
     rng = np.random.default_rng(5)
-    frames = {"cam0": [rng.integers(0, 256, (48, 64), dtype=np.uint8) for _ in range(3)],
-              "cam2": [rng.integers(0, 4096, (48, 64), dtype=np.uint16) for _ in range(2)]}
+    frames = {
+        "cam0": [rng.integers(0, 256, (48, 64), dtype=np.uint8) for _ in range(3)],
+        "cam2": [rng.integers(0, 4096, (48, 64), dtype=np.uint16) for _ in range(2)],
+    }
     for cid, pixels in frames.items():
         for i, p in enumerate(pixels):
             w.write_raw(cid, 100 + 10 * i, p)
@@ -141,7 +144,7 @@ def test_raw_frames_are_lossless_8_and_16_bit(tmp_path):
 def test_a_capture_of_the_simulator_is_rebuilt_exactly(tmp_path):
     events, sets, frames = sim_capture(12)
     assert len(sets) >= 10 and all(fs.complete for fs in sets)
-    assert sum(len(c) for fs in sets for c in fs.centroids) > 10 * 3 * 5     # markers were seen
+    assert sum(len(c) for fs in sets for c in fs.centroids) > 10 * 3 * 5  # markers were seen
     w = SessionWriter(tmp_path / "s", manifest())
     for e in events:
         (w.write_pulse if isinstance(e, Pulse) else w.write_centroids)(e)
@@ -159,7 +162,7 @@ def test_a_session_cut_short_keeps_what_was_written(tmp_path):
     path = tmp_path / "s" / DATA
     size = path.stat().st_size
     with open(path, "r+b") as f:
-        f.truncate(size - 40)                       # the end record and a little of the last frame set
+        f.truncate(size - 40)  # the end record and a little of the last frame set
     r = SessionReader(tmp_path / "s")
     got = list(r.records())
     assert len(got) == len(written) - 1 and r.end is None
@@ -174,7 +177,7 @@ def test_a_session_cut_at_a_chunk_boundary_is_read_with_a_warning_that_it_was_cu
     sets, written = record(tmp_path / "s")
     path = tmp_path / "s" / DATA
     data = path.read_bytes()
-    path.write_bytes(data[:data.rindex(SYNC)])      # the end record, whole, taken away
+    path.write_bytes(data[: data.rindex(SYNC)])  # the end record, whole, taken away
     with caplog.at_level("WARNING", logger="mocapd.daemon.io.record.session"):
         rebuilt = list(SessionReader(tmp_path / "s").frame_sets())
     assert len(rebuilt) == len(sets)
@@ -214,14 +217,16 @@ def test_a_flipped_byte_in_a_centroid_record_is_reported_and_that_record_skipped
     sets, written = record(tmp_path / "s")
     path = tmp_path / "s" / DATA
     data = bytearray(path.read_bytes())
-    at = data.index(np.float64(written[2].centroids.uv_px[0, 0]).tobytes())     # inside cam1's frame 0
+    at = data.index(np.float64(written[2].centroids.uv_px[0, 0]).tobytes())  # inside cam1's frame 0
     data[at] ^= 0xFF
     path.write_bytes(bytes(data))
     r = SessionReader(tmp_path / "s")
     got = list(r.records())
-    assert len(got) == len(written)                                  # one fewer (+ the end record)
-    assert all(not (isinstance(g, CentroidsRecord) and g.centroids.camera_id == "cam1" and
-                    g.centroids.frame_id == 10) for g in got)
+    assert len(got) == len(written)  # one fewer (+ the end record)
+    assert all(
+        not (isinstance(g, CentroidsRecord) and g.centroids.camera_id == "cam1" and g.centroids.frame_id == 10)
+        for g in got
+    )
     assert "corrupt (CRC mismatch)" in r.report() and "1 chunks lost" in r.report()
     rebuilt = [fs for fs, _ in SessionReader(tmp_path / "s").frame_sets(window=8)]
     assert rebuilt[0].centroids[1] is None and rebuilt[0].centroids[0] is not None

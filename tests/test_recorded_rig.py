@@ -57,17 +57,22 @@ def lab_config(tmp_path, recordings, **url_params: str) -> DaemonConfig:
     dirs, calibration = recordings
     query = "?" + "&".join(f"{k}={v}" for k, v in {"rate_hz": f"{RATE_HZ:g}", **url_params}.items())
     rows = "".join(f'[[capture.cameras]]\nid = "{cid}"\nurl = "file://{d}{query}"\n' for cid, d in dirs)
-    return config.loads(DaemonConfig, f'[record]\ndirectory = "{tmp_path / "sessions"}"\n'
-                                      '[pipeline]\ncalibrate_subject = true\nstatic_frames = 25\n'
-                                      f'[capture]\ncalibration = "{calibration}"\n' + rows, source="lab.toml")
+    return config.loads(
+        DaemonConfig,
+        f'[record]\ndirectory = "{tmp_path / "sessions"}"\n'
+        "[pipeline]\ncalibrate_subject = true\nstatic_frames = 25\n"
+        f'[capture]\ncalibration = "{calibration}"\n' + rows,
+        source="lab.toml",
+    )
 
 
 def test_process_groups_by_index_drops_nothing_and_gives_the_same_files_however_the_cameras_are_read(
-        tmp_path, recordings, monkeypatch):
+    tmp_path, recordings, monkeypatch
+):
     cfg = lab_config(tmp_path, recordings)
     outputs = []
     for lagging in (None, LAB_IDS[0]):
-        if lagging is not None:                    # one camera far behind the others: 5 ms a frame
+        if lagging is not None:  # one camera far behind the others: 5 ms a frame
             read_next = file_camera.FileCamera._next
 
             def late(self, _next=read_next):
@@ -82,30 +87,33 @@ def test_process_groups_by_index_drops_nothing_and_gives_the_same_files_however_
         outputs.append(files)
     first, second = outputs
     trc = [o["trc"].read_text().splitlines() for o in outputs]
-    assert trc[0][1:] == trc[1][1:]                        # all but the first line, which names the file
+    assert trc[0][1:] == trc[1][1:]  # all but the first line, which names the file
     assert first["csv"].read_text() == second["csv"].read_text()
     points = [ezc3d.c3d(str(o["c3d"]))["data"]["points"] for o in outputs]
     assert np.array_equal(points[0], points[1], equal_nan=True)
     header = first["trc"].read_text().splitlines()
     assert header[1].split("\t")[:3] == ["DataRate", "CameraRate", "NumFrames"]
     rate, _, frames = header[2].split("\t")[:3]
-    assert float(rate) == RATE_HZ and int(frames) == FRAMES        # the images' rate, every frame
+    assert float(rate) == RATE_HZ and int(frames) == FRAMES  # the images' rate, every frame
     c3d = ezc3d.c3d(str(first["c3d"]))
     assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == RATE_HZ
-    seen = np.isfinite(points[0][:3]).all(axis=0)          # (points, frames): markers, segment axes, angles
+    seen = np.isfinite(points[0][:3]).all(axis=0)  # (points, frames): markers, segment axes, angles
     assert not seen[:, :25].any() and seen[:, 25:].all()  # the static capture, then every point of every frame
 
 
 def test_run_on_recordings_ends_by_itself_with_every_frame_set_complete(tmp_path, recordings):
-    cfg = lab_config(tmp_path, recordings, realtime="1")                      # at the recordings' own pace
-    cfg = dataclasses.replace(cfg, publish=dataclasses.replace(cfg.publish, endpoint="tcp://127.0.0.1:*"),
-                              control=dataclasses.replace(cfg.control, endpoint="tcp://127.0.0.1:*"))
+    cfg = lab_config(tmp_path, recordings, realtime="1")  # at the recordings' own pace
+    cfg = dataclasses.replace(
+        cfg,
+        publish=dataclasses.replace(cfg.publish, endpoint="tcp://127.0.0.1:*"),
+        control=dataclasses.replace(cfg.control, endpoint="tcp://127.0.0.1:*"),
+    )
     runtime = run.build(cfg)
     assert runtime.recorded and runtime.config.sync.mode == "index" and runtime.config.capture.rate_hz == RATE_HZ
     sets = keep_frame_sets(runtime)
     started = time.monotonic()
-    assert run.serve(runtime) == 0                                     # returns at the end of the recordings
-    assert time.monotonic() - started >= (FRAMES - 1) / RATE_HZ * 0.95   # paced, not as fast as read
+    assert run.serve(runtime) == 0  # returns at the end of the recordings
+    assert time.monotonic() - started >= (FRAMES - 1) / RATE_HZ * 0.95  # paced, not as fast as read
     assert [fs.index for fs in sets] == list(range(FRAMES)) and all(fs.complete for fs in sets)
     for fs in sets:
         assert {c.frame_id for c in fs.centroids} == {fs.index}
@@ -123,11 +131,13 @@ def test_recordings_beside_a_live_camera_or_at_other_rates_are_refused(tmp_path,
         run.build(dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, cameras=tuple(other))))
 
 
-def test_a_recording_that_fails_midway_leaves_the_rest_out_and_the_run_still_ends(tmp_path, recordings,
-                                                                                   monkeypatch):
+def test_a_recording_that_fails_midway_leaves_the_rest_out_and_the_run_still_ends(tmp_path, recordings, monkeypatch):
     cfg = lab_config(tmp_path, recordings)
-    cfg = dataclasses.replace(cfg, publish=dataclasses.replace(cfg.publish, endpoint="tcp://127.0.0.1:*"),
-                              control=dataclasses.replace(cfg.control, endpoint="tcp://127.0.0.1:*"))
+    cfg = dataclasses.replace(
+        cfg,
+        publish=dataclasses.replace(cfg.publish, endpoint="tcp://127.0.0.1:*"),
+        control=dataclasses.replace(cfg.control, endpoint="tcp://127.0.0.1:*"),
+    )
     read_next = file_camera.FileCamera._next
 
     def failing(self):
@@ -138,7 +148,7 @@ def test_a_recording_that_fails_midway_leaves_the_rest_out_and_the_run_still_end
     monkeypatch.setattr(file_camera.FileCamera, "_next", failing)
     runtime = run.build(cfg)
     sets = keep_frame_sets(runtime)
-    watchdog = threading.Timer(60.0, runtime.shutdown)      # a run that waits for the failed camera for ever
+    watchdog = threading.Timer(60.0, runtime.shutdown)  # a run that waits for the failed camera for ever
     watchdog.start()
     assert run.serve(runtime) == 0
     assert watchdog.is_alive(), "the run did not end by itself"

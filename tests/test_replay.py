@@ -26,8 +26,11 @@ VARYING = ("t_publish_ns", "mode", "recording")
 def _record(tmp, *, seconds: float) -> SessionReader:
     """A session recorded from the start of a run of the simulator, with the raw frames of two cameras, every
     third, detected at a threshold of the lab's (which a re-detection must use too)."""
-    extra = SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\nraw_cameras = ["cam1", "cam6"]\nraw_every = 3\n' \
+    extra = (
+        SYNC
+        + f'[record]\ndirectory = "{tmp / "sessions"}"\nraw_cameras = ["cam1", "cam6"]\nraw_every = 3\n'
         + "[detect]\nthreshold_dn = 55\n"
+    )
     daemon = DaemonProcess(tmp, scenario=SMALL, extra=extra)
     daemon.args += ["--record", "walk"]
     with daemon:
@@ -38,12 +41,12 @@ def _record(tmp, *, seconds: float) -> SessionReader:
 
 def _replayed(session_dir, config_path, *, speed: str = "max", frames: bool = False) -> tuple[list[list[bytes]], float]:
     """Replay in this process; every message published, and how long it took (s)."""
-    args = argparse.Namespace(session=session_dir, speed=speed, config=config_path, calibration=None,
-                              subject=None, frames=frames)
+    args = argparse.Namespace(
+        session=session_dir, speed=speed, config=config_path, calibration=None, subject=None, frames=frames
+    )
     runtime = replay.build(args)
     ctx = zmq.Context()
-    sub = probed(ctx, runtime.processor.endpoint, runtime.processor.publish, messages.POSE, messages.MARKERS,
-                 RCVHWM=0)
+    sub = probed(ctx, runtime.processor.endpoint, runtime.processor.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
     got: list[list[bytes]] = []
     start = time.monotonic()
     runtime.start()
@@ -64,7 +67,7 @@ def _content(frames: list[bytes]) -> tuple[bytes, dict]:
     for key in VARYING:
         body.pop(key, None)
     if topic == messages.POSE:
-        body.pop("cameras")                              # the counters are the recorded ones, checked below
+        body.pop("cameras")  # the counters are the recorded ones, checked below
     return topic, body
 
 
@@ -85,8 +88,10 @@ def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
     assert all(p["mode"] == "replay" for p in replayed_pose)
     live_pose = [json.loads(m[1]) for m in live if m[0] == messages.POSE]
     assert [p["cameras"] for p in replayed_pose] == [p["cameras"] for p in live_pose]
-    print(f"\nreplayed {len(live)} messages of {len(live_pose)} frame sets in {elapsed:.2f} s "
-          f"({len(live_pose) / elapsed:.0f} frame sets/s)")
+    print(
+        f"\nreplayed {len(live)} messages of {len(live_pose)} frame sets in {elapsed:.2f} s "
+        f"({len(live_pose) / elapsed:.0f} frame sets/s)"
+    )
 
 
 def test_a_replay_from_the_raw_frames_detects_them_again_to_the_same_results(recorded):

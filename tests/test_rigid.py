@@ -29,9 +29,9 @@ def random_cloud(rng, n):
 def test_random_rigid_motion_is_recovered(seed, n, frames):
     rng = np.random.default_rng(seed)
     cloud = random_cloud(rng, n)
-    R = Rotation.random(frames, random_state=seed).as_matrix()          # GCS → LCS
+    R = Rotation.random(frames, random_state=seed).as_matrix()  # GCS → LCS
     O = rng.uniform(-2000, 2000, size=(frames, 3))
-    measured = cloud @ R + O[:, None, :]                                  # Rᵀ p' + O, per frame
+    measured = cloud @ R + O[:, None, :]  # Rᵀ p' + O, per frame
     pose, residual = rigid.fit(cloud, measured)
     np.testing.assert_allclose(pose.R, R, atol=1e-9)
     np.testing.assert_allclose(pose.O, O, atol=1e-9)
@@ -44,14 +44,14 @@ def test_random_rigid_motion_is_recovered(seed, n, frames):
 def test_fit_with_missing_markers_uses_the_visible_ones(seed):
     rng = np.random.default_rng(seed)
     cloud = random_cloud(rng, 5)
-    assume_not_collinear(cloud[2:])                  # the three that frame 1 sees
+    assume_not_collinear(cloud[2:])  # the three that frame 1 sees
     R = Rotation.random(5, random_state=seed).as_matrix()
     O = rng.uniform(-500, 500, size=(5, 3))
     measured = cloud @ R + O[:, None, :]
-    measured[0, 1] = np.nan                      # 4 of 5 seen
-    measured[1, :2] = np.nan                     # 3 of 5 seen
-    measured[2, :3] = np.nan                     # 2 of 5: untracked
-    measured[4] = np.nan                         # none seen: untracked, not an error
+    measured[0, 1] = np.nan  # 4 of 5 seen
+    measured[1, :2] = np.nan  # 3 of 5 seen
+    measured[2, :3] = np.nan  # 2 of 5: untracked
+    measured[4] = np.nan  # none seen: untracked, not an error
     pose, residual = rigid.fit(cloud, measured)
     np.testing.assert_allclose(pose.R[[0, 1, 3]], R[[0, 1, 3]], atol=1e-9)
     assert np.isnan(pose.R[2]).all() and np.isnan(pose.O[2]).all() and np.isnan(residual[2])
@@ -72,7 +72,7 @@ def test_fit_refuses_collinear_markers_and_honours_min_markers():
 def test_residual_is_the_rms_distance_in_mm():
     cloud = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]])
     measured = cloud.copy()[None]
-    measured[0, :, 2] += np.array([1.0, -1.0, 1.0, -1.0]) * 2.0   # ±2 mm, mean-free along z: not absorbed by O
+    measured[0, :, 2] += np.array([1.0, -1.0, 1.0, -1.0]) * 2.0  # ±2 mm, mean-free along z: not absorbed by O
     pose, residual = rigid.fit(cloud, measured)
     assert 0 < residual[0] <= 2.0
     expected = np.sqrt(np.mean(np.sum((pose.to_gcs(cloud[None]) - measured) ** 2, axis=2)))
@@ -98,7 +98,7 @@ def test_eq_2_10_by_hand():
     # A segment turned 90° about Z: its i' is the GCS Y axis, j' is −X, k' is Z.
     R = np.array([[[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]]])
     pose = rigid.Pose(R, np.array([[10.0, 20, 30]]))
-    np.testing.assert_allclose(pose.to_gcs([1.0, 0, 0]), [[10, 21, 30]])      # 1 mm along i' is +Y
+    np.testing.assert_allclose(pose.to_gcs([1.0, 0, 0]), [[10, 21, 30]])  # 1 mm along i' is +Y
     np.testing.assert_allclose(pose.to_lcs(np.array([[10.0, 20, 35]])), [[0, 0, 5]])
     assert np.isnan(rigid.Pose(np.full((1, 3, 3), np.nan), np.full((1, 3), np.nan)).quaternion_wxyz()).all()
 
@@ -106,15 +106,23 @@ def test_eq_2_10_by_hand():
 def test_quaternion_takes_each_of_shepperds_four_pivots_as_scipy_does():
     # Half turns about x, y and z make x, y or z the largest component (the pivot), a small turn w; near a half
     # turn the pivot's neighbours are tiny, where a pivot chosen badly would lose digits.
-    turns = [[0.1, 0.2, -0.3], [np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [np.pi - 1e-6, 1e-7, 0],
-             [0, -np.pi + 1e-9, 1e-9], [1, 1, 1], [-2, 1.5, 0.5]]
-    to_gcs = Rotation.from_rotvec(turns).as_matrix()                          # Rᵀ, LCS → GCS
+    turns = [
+        [0.1, 0.2, -0.3],
+        [np.pi, 0, 0],
+        [0, np.pi, 0],
+        [0, 0, np.pi],
+        [np.pi - 1e-6, 1e-7, 0],
+        [0, -np.pi + 1e-9, 1e-9],
+        [1, 1, 1],
+        [-2, 1.5, 0.5],
+    ]
+    to_gcs = Rotation.from_rotvec(turns).as_matrix()  # Rᵀ, LCS → GCS
     pose = rigid.Pose(np.swapaxes(to_gcs, 1, 2), np.zeros((len(turns), 3)))
     q = pose.quaternion_wxyz()
     expected = Rotation.from_matrix(to_gcs).as_quat(scalar_first=True)
     expected *= np.where(expected[:, :1] < 0, -1.0, 1.0)
     np.testing.assert_allclose(q, expected, rtol=0, atol=2e-16 * 4)
-    assert {int(np.argmax(np.abs(row))) for row in q} == {0, 1, 2, 3}       # every pivot was taken
+    assert {int(np.argmax(np.abs(row))) for row in q} == {0, 1, 2, 3}  # every pivot was taken
 
 
 def test_quaternion_is_nan_where_the_pose_is_unknown():
@@ -165,15 +173,15 @@ def kabsch(reference, measured):
     to a proper rotation, batched with ``np.linalg.svd``. ``reference`` (N, 3), ``measured`` (F, N, 3) NaN where
     unseen → R (F, 3, 3) GCS → LCS, O (F, 3) and the RMS residual (F,) over the seen markers."""
     seen = np.isfinite(measured).all(axis=2)
-    w = seen / np.maximum(seen.sum(axis=1, keepdims=True), 1)                 # (F, N) weights summing to 1
+    w = seen / np.maximum(seen.sum(axis=1, keepdims=True), 1)  # (F, N) weights summing to 1
     p = np.where(seen[..., None], measured, 0.0)
     c_ref, c_meas = w @ reference, np.einsum("fn,fni->fi", w, p)
     q = reference[None] - c_ref[:, None]
     d = np.where(seen[..., None], p - c_meas[:, None], 0.0)
-    U, _, Vt = np.linalg.svd(np.einsum("fn,fni,fnj->fij", w, q, d))           # Σ q dᵀ = U S Vᵀ; d ≈ Q q, Q = V Uᵀ
+    U, _, Vt = np.linalg.svd(np.einsum("fn,fni,fnj->fij", w, q, d))  # Σ q dᵀ = U S Vᵀ; d ≈ Q q, Q = V Uᵀ
     D = np.ones((len(U), 3))
     D[:, 2] = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
-    R = (U * D[:, None, :]) @ Vt                                               # R = Qᵀ = U D Vᵀ
+    R = (U * D[:, None, :]) @ Vt  # R = Qᵀ = U D Vᵀ
     O = c_meas - np.einsum("fi,fij->fj", c_ref, R)
     error = np.einsum("ni,fij->fnj", reference, R) + O[:, None] - p
     residual = np.sqrt(np.einsum("fn,fni,fni->f", w, error, error))
@@ -203,14 +211,14 @@ def test_a_large_batch_matches_kabsch_with_noise_gaps_and_half_turns():
     turns[: F // 10] = axes * np.pi
     R = Rotation.from_rotvec(turns).as_matrix()
     mirror = np.ones((F, 1, 3))
-    mirror[F // 10: F // 5, :, 2] = -1.0
+    mirror[F // 10 : F // 5, :, 2] = -1.0
     measured = (cloud * mirror) @ R + rng.uniform(-2000, 2000, size=(F, 1, 3)) + rng.normal(0, 1.0, (F, n, 3))
     measured[rng.random((F, n)) < 0.35] = np.nan
-    measured[::97, 0, 2] = np.nan                                              # one coordinate lost: unseen too
+    measured[::97, 0, 2] = np.nan  # one coordinate lost: unseen too
     seen = np.isfinite(measured).all(axis=2).sum(axis=1)
     assert {0, 1, 2} <= set(seen.tolist())
     assert_fits_like_kabsch(cloud, measured, seen >= 3)
-    exact = cloud @ R[: F // 10] + 5.0                                         # the half turns, without noise
+    exact = cloud @ R[: F // 10] + 5.0  # the half turns, without noise
     pose, residual = rigid.fit(cloud, exact)
     np.testing.assert_allclose(pose.R, R[: F // 10], rtol=0, atol=1e-12)
     assert np.all(residual < 1e-9)
@@ -220,7 +228,7 @@ def test_min_markers_below_three_still_needs_three():
     cloud = np.array([[0.0, 0, 0], [80, 0, 0], [0, 90, 0], [10, 20, 70]])
     measured = np.repeat(cloud[None], 4, axis=0)
     for f in range(3):
-        measured[f, f + 1:] = np.nan                                          # 1, 2 and 3 markers seen
+        measured[f, f + 1 :] = np.nan  # 1, 2 and 3 markers seen
     measured[3] = np.nan
     pose, residual = rigid.fit(cloud, measured, min_markers=1)
     assert pose.valid.tolist() == [False, False, True, False]
@@ -240,7 +248,7 @@ def test_the_collinear_threshold_on_both_sides(side):
 def test_fit_names_bad_shapes_and_a_reference_that_is_not_finite():
     cloud = np.zeros((4, 3))
     with pytest.raises(ValueError, match=r"measured \(F, N, 3\).*\(4, 3\) and \(4, 3\)"):
-        rigid.fit(cloud, cloud)                                               # one frame without its axis
+        rigid.fit(cloud, cloud)  # one frame without its axis
     with pytest.raises(ValueError, match=r"\(4, 3\) and \(2, 5, 3\)"):
         rigid.fit(cloud, np.zeros((2, 5, 3)))
     with pytest.raises(ValueError, match=r"\(4, 2\)"):

@@ -22,10 +22,13 @@ def sim_runtime(tmp_path):
     """A runtime of ``mocapd run --sim`` (the small rig) with a trigger line that garbles 5 % of its lines and
     stalls for 1.5 s after 60 pulses; every frame set it processes is kept."""
     (tmp_path / "scenario.toml").write_text(SMALL)
-    cfg = config.loads(DaemonConfig, f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
-                                     f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
-                                     'trigger = "sim-trigger://?seed=2&garble=0.05&stall_after=60&stall_s=1.5"\n' + SYNC,
-                       source="test")
+    cfg = config.loads(
+        DaemonConfig,
+        f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+        f'[capture]\nsim = "{tmp_path / "scenario.toml"}"\n'
+        'trigger = "sim-trigger://?seed=2&garble=0.05&stall_after=60&stall_s=1.5"\n' + SYNC,
+        source="test",
+    )
     cfg, world = run.sim_config(cfg, rate_hz=RATE_HZ)
     runtime = run.build(cfg, calibration=world.calibration())
     sets = keep_frame_sets(runtime)
@@ -46,7 +49,9 @@ def test_a_garbled_and_stalling_trigger_line_is_counted_and_never_mixes_frame_se
     runtime.close()
     trigger = status.trigger
     assert trigger.stalls == 1 and trigger.garbled > 0 and trigger.lost_reports > 0, trigger
-    assert len(sets) > 8 * RATE_HZ and [fs.frame for fs in sets] == list(range(sets[0].frame, sets[0].frame + len(sets)))
+    assert len(sets) > 8 * RATE_HZ and [fs.frame for fs in sets] == list(
+        range(sets[0].frame, sets[0].frame + len(sets))
+    )
     members = 0
     for fs in sets:
         for cid, c in zip(fs.camera_ids, fs.centroids):

@@ -41,7 +41,7 @@ def test_ready_status_watchdog_and_stopping_arrive(notify_socket):
     assert n.status(status_line(rate_hz=150.0, dropped_sets=3, lost_cameras=1))
     assert sock.recv(4096) == b"STATUS=150.0 Hz, 3 frame sets dropped, 1 camera lost\n"
     # The watchdog is pinged at most twice per interval, however often the loop calls alive().
-    sent = [n.alive(now_s=t / 10) for t in range(0, 25)]           # 0.0 .. 2.4 s
+    sent = [n.alive(now_s=t / 10) for t in range(0, 25)]  # 0.0 .. 2.4 s
     assert [t / 10 for t, ok in enumerate(sent) if ok] == [0.0, 1.0, 2.0]
     assert [sock.recv(4096) for _ in range(3)] == [b"WATCHDOG=1\n"] * 3
     assert n.stopping() and sock.recv(4096) == b"STOPPING=1\n"
@@ -60,14 +60,16 @@ def test_the_abstract_namespace_and_the_environment(monkeypatch):
         n = Notifier()
         assert n.watchdog_interval_s == 4.0 and n.ready()
         assert sock.recv(4096) == b"READY=1\n"
-        monkeypatch.setenv("WATCHDOG_PID", "1")                      # the watchdog is another process's
+        monkeypatch.setenv("WATCHDOG_PID", "1")  # the watchdog is another process's
         assert Notifier().watchdog_interval_s is None
 
 
 def test_a_daemon_process_notifies_the_socket_it_was_given(notify_socket):
     sock, path = notify_socket
-    code = "from mocapd.daemon.service.notify import Notifier; import time; n = Notifier(); n.ready('up'); " \
-           "n.alive(now_s=time.monotonic())"
+    code = (
+        "from mocapd.daemon.service.notify import Notifier; import time; n = Notifier(); n.ready('up'); "
+        "n.alive(now_s=time.monotonic())"
+    )
     env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"}
     env.pop("WATCHDOG_PID", None)
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=30)
@@ -79,7 +81,7 @@ def test_without_notify_socket_nothing_is_sent(monkeypatch, tmp_path):
     monkeypatch.delenv("WATCHDOG_USEC", raising=False)
     n = Notifier()
     assert not n.enabled and not n.ready() and not n.alive(now_s=0.0) and not n.status("x")
-    gone = Notifier(socket_path=str(tmp_path / "gone"))             # a socket that is not there: logged, not raised
+    gone = Notifier(socket_path=str(tmp_path / "gone"))  # a socket that is not there: logged, not raised
     assert not gone.ready() and not gone.ready()
 
 
@@ -97,8 +99,10 @@ def unit_settings(text: str) -> dict[str, list[str]]:
     return settings
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None,
-                    reason="systemd-analyze is not installed (Debian package systemd; .ci/setup installs it)")
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None,
+    reason="systemd-analyze is not installed (Debian package systemd; .ci/setup installs it)",
+)
 def test_the_unit_passes_systemd_analyze_verify(tmp_path):
     # verify checks that ExecStart exists: point it at this checkout's mocapd, everything else as shipped.
     mocapd = shutil.which("mocapd", path=os.path.dirname(sys.executable))
@@ -114,21 +118,37 @@ def test_the_unit_passes_systemd_analyze_verify(tmp_path):
 
 def test_the_unit_is_a_hardened_notify_service_with_a_watchdog():
     settings = unit_settings(unit_text())
-    expected = {"Type": "notify", "Restart": "on-failure", "User": "mocapd", "ProtectSystem": "strict",
-                "NoNewPrivileges": "true", "ReadWritePaths": "/var/lib/mocapd", "StateDirectory": "mocapd",
-                "DevicePolicy": "closed", "PrivateUsers": "true", "MemoryDenyWriteExecute": "true",
-                "RuntimeDirectory": "mocapd", "RuntimeDirectoryMode": "0750"}
+    expected = {
+        "Type": "notify",
+        "Restart": "on-failure",
+        "User": "mocapd",
+        "ProtectSystem": "strict",
+        "NoNewPrivileges": "true",
+        "ReadWritePaths": "/var/lib/mocapd",
+        "StateDirectory": "mocapd",
+        "DevicePolicy": "closed",
+        "PrivateUsers": "true",
+        "MemoryDenyWriteExecute": "true",
+        "RuntimeDirectory": "mocapd",
+        "RuntimeDirectoryMode": "0750",
+    }
     for key, value in expected.items():
         assert settings.get(key) == [value], key
     assert float(settings["WatchdogSec"][0]) > 0
-    example = load(DaemonConfig, SYSTEMD / "mocapd.toml")                  # the real-time priority it may take
+    example = load(DaemonConfig, SYSTEMD / "mocapd.toml")  # the real-time priority it may take
     assert int(settings["LimitRTPRIO"][0]) >= example.pipeline.realtime_priority > 0
     assert "RestrictRealtime" not in settings
     assert set(settings["SupplementaryGroups"][0].split()) == {"video", "dialout"}
-    assert settings["DeviceAllow"] == ["char-video4linux rw", "char-ttyACM rw", "char-ttyUSB rw", "char-usb_device rw",
-                                       "/dev/cpu_dma_latency w"]        # cameras, trigger, libusb cameras, QoS
+    assert settings["DeviceAllow"] == [
+        "char-video4linux rw",
+        "char-ttyACM rw",
+        "char-ttyUSB rw",
+        "char-usb_device rw",
+        "/dev/cpu_dma_latency w",
+    ]  # cameras, trigger, libusb cameras, QoS
     assert example.pipeline.cpu_latency_us == 0
     from mocapd.daemon.wire import token_file
+
     assert token_file.default_path({"RUNTIME_DIRECTORY": "/run/mocapd"}) == token_file.SERVICE_PATH
     assert example.control.token_file in (None, str(token_file.SERVICE_PATH))
     sysusers = (SYSTEMD / "mocapd.sysusers").read_text()
@@ -140,8 +160,12 @@ def _allowed(settings: list[str]) -> list:
     import ipaddress
 
     loopback = [ipaddress.ip_network("127.0.0.0/8"), ipaddress.ip_network("::1/128")]
-    return [net for line in settings for a in line.split()
-            for net in (loopback if a == "localhost" else [ipaddress.ip_network(a)])]
+    return [
+        net
+        for line in settings
+        for a in line.split()
+        for net in (loopback if a == "localhost" else [ipaddress.ip_network(a)])
+    ]
 
 
 def test_the_ip_allow_list_is_this_host_and_the_network_drop_in_holds_the_example_configs_hosts():
@@ -162,14 +186,19 @@ def test_the_ip_allow_list_is_this_host_and_the_network_drop_in_holds_the_exampl
         assert any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"])), host
     for host in cameras + ["255.255.255.255"]:
         assert not any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"])), host
-        assert any(ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"]
-                                                                          + drop_in["IPAddressAllow"])), host
+        assert any(
+            ipaddress.ip_address(host) in net for net in _allowed(unit["IPAddressAllow"] + drop_in["IPAddressAllow"])
+        ), host
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
 def test_the_unit_exposure_is_at_most_1_4():
-    result = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "mocapd.service")],
-                            capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "mocapd.service")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     level = re.search(r"Overall exposure level for mocapd.service: ([0-9.]+)", result.stdout)
     assert level and float(level.group(1)) <= 1.4, result.stdout[-2000:]
 
@@ -254,8 +283,9 @@ def test_the_sim_daemon_runs_without_writable_executable_memory(tmp_path):
     ctx = zmq.Context()
     try:
         with daemon:
-            got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 2 * RATE_HZ,
-                          timeout_s=90)
+            got = collect(
+                ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 2 * RATE_HZ, timeout_s=90
+            )
             status = daemon.request(ctx, "status")
             assert daemon.request(ctx, "shutdown").ok
             assert daemon.process.wait(30) == 0, daemon.log()
@@ -265,8 +295,10 @@ def test_the_sim_daemon_runs_without_writable_executable_memory(tmp_path):
     assert all(p["segments"] for p in got[b"pose"]) and "Traceback" not in "".join(daemon.log_lines)
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None or shutil.which("unshare") is None,
-                    reason="needs root, setpriv and unshare (util-linux) to make the service's user namespace")
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None or shutil.which("unshare") is None,
+    reason="needs root, setpriv and unshare (util-linux) to make the service's user namespace",
+)
 def test_a_private_user_namespace_keeps_the_devices_of_the_supplementary_groups():
     """PrivateUsers=true: the daemon's user, in the groups of a device (video), in a user namespace that maps only
     its own user and group (as systemd makes it, after setting the groups), still opens the device's node (here a
@@ -278,7 +310,7 @@ def test_a_private_user_namespace_keeps_the_devices_of_the_supplementary_groups(
 
     nobody, nogroup = pwd.getpwnam("nobody").pw_uid, grp.getgrnam("nogroup").gr_gid
     device_group = grp.getgrnam("video").gr_gid
-    folder = Path(tempfile.mkdtemp(prefix="mocapd-userns-"))          # pytest's own folder is root's alone
+    folder = Path(tempfile.mkdtemp(prefix="mocapd-userns-"))  # pytest's own folder is root's alone
     folder.chmod(0o755)
     node = folder / "video-node"
     node.write_text("frame\n")
@@ -286,9 +318,23 @@ def test_a_private_user_namespace_keeps_the_devices_of_the_supplementary_groups(
     node.chmod(0o660)
 
     def read(*groups: str) -> subprocess.CompletedProcess:
-        return subprocess.run(["setpriv", f"--reuid={nobody}", f"--regid={nogroup}", *groups, "unshare", "--user",
-                               f"--map-user={nobody}", f"--map-group={nogroup}", "cat", str(node)],
-                              capture_output=True, text=True, timeout=30)
+        return subprocess.run(
+            [
+                "setpriv",
+                f"--reuid={nobody}",
+                f"--regid={nogroup}",
+                *groups,
+                "unshare",
+                "--user",
+                f"--map-user={nobody}",
+                f"--map-group={nogroup}",
+                "cat",
+                str(node),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
 
     try:
         inside, without = read(f"--groups={device_group}"), read("--clear-groups")
@@ -310,16 +356,35 @@ def test_the_udev_rules_parse_and_name_the_trigger_board_and_the_cameras():
         parsed = [RULE_ITEM.fullmatch(item) for item in items]
         assert all(parsed), f"line {n}: cannot parse {items[[p is None for p in parsed].index(True)]!r}"
         keys = {p["key"] for p in parsed}
-        assert keys <= {"SUBSYSTEM", "KERNEL", "ATTR", "ATTRS", "ENV", "SYMLINK", "GROUP", "MODE", "IMPORT",
-                        "ACTION", "TAG"}, f"line {n}: {keys}"
+        assert keys <= {
+            "SUBSYSTEM",
+            "KERNEL",
+            "ATTR",
+            "ATTRS",
+            "ENV",
+            "SYMLINK",
+            "GROUP",
+            "MODE",
+            "IMPORT",
+            "ACTION",
+            "TAG",
+        }, f"line {n}: {keys}"
         assert any(p["op"] in ("==", "!=") for p in parsed) and any(p["op"] in ("=", "+=", ":=") for p in parsed)
         rules.append({(p["key"], p["attr"]): (p["op"], p["value"]) for p in parsed})
     trigger = [r for r in rules if r.get(("SYMLINK", None)) == ("+=", "mocapd/trigger")]
-    assert len(trigger) >= 2 and all(r[("ENV", "ID_MM_DEVICE_IGNORE")] == ("=", "1") and
-                                     r[("GROUP", None)] == ("=", "dialout") for r in trigger)
-    assert any(r.get(("SUBSYSTEM", None)) == ("==", "video4linux") and
-               r[("SYMLINK", None)][1].startswith("mocapd/v4l2-$env{ID_SERIAL_SHORT}") for r in rules)
+    assert len(trigger) >= 2 and all(
+        r[("ENV", "ID_MM_DEVICE_IGNORE")] == ("=", "1") and r[("GROUP", None)] == ("=", "dialout") for r in trigger
+    )
+    assert any(
+        r.get(("SUBSYSTEM", None)) == ("==", "video4linux")
+        and r[("SYMLINK", None)][1].startswith("mocapd/v4l2-$env{ID_SERIAL_SHORT}")
+        for r in rules
+    )
     cameras = [r for r in rules if r.get(("GROUP", None)) == ("=", "video")]
     assert len(cameras) >= 3 and all(r[("MODE", None)] == ("=", "0660") for r in cameras)
-    assert {"KERNEL": ("==", "cpu_dma_latency"), "SUBSYSTEM": ("==", "misc"), "GROUP": ("=", "mocapd"),
-            "MODE": ("=", "0660")} in [{key: value for (key, _), value in r.items()} for r in rules]
+    assert {
+        "KERNEL": ("==", "cpu_dma_latency"),
+        "SUBSYSTEM": ("==", "misc"),
+        "GROUP": ("=", "mocapd"),
+        "MODE": ("=", "0660"),
+    } in [{key: value for (key, _), value in r.items()} for r in rules]

@@ -28,8 +28,8 @@ def quiet_world():
 
 def centroid(image, u, v, half=10):
     x0, y0 = int(round(u)) - half, int(round(v)) - half
-    patch = image[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1].astype(float)
-    ys, xs = np.mgrid[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1]
+    patch = image[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1].astype(float)
+    ys, xs = np.mgrid[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
     return np.array([(patch * xs).sum(), (patch * ys).sum()]) / patch.sum()
 
 
@@ -53,6 +53,7 @@ def pixels_of(stream):
 
 # --- rig ----------------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("n", [2, 8, 16])
 def test_rigs_of_2_8_and_16_cameras_all_look_into_the_volume(n):
     cams = rig.build(rig.RigSpec(cameras=n))
@@ -60,17 +61,19 @@ def test_rigs_of_2_8_and_16_cameras_all_look_into_the_volume(n):
     corners = np.array([[x, y, z] for x in (-2000, 2000) for y in (-1500, 1500) for z in (0, 2000)], float)
     for c in cams:
         uv = c.project(np.array([[0.0, 0.0, 900.0]]))[0]
-        assert np.allclose(uv, (np.array(c.resolution) - 1) / 2, atol=1e-6)     # the target is at the centre
-        assert np.all(c.depth_mm(corners) > 500)                                  # the volume is in front
-        assert np.any(np.abs(c.center_mm[:2]) > [2000, 1500])                     # from outside it
-        assert abs(c.R[0, 2]) < 1e-12                                             # level: image rows horizontal
+        assert np.allclose(uv, (np.array(c.resolution) - 1) / 2, atol=1e-6)  # the target is at the centre
+        assert np.all(c.depth_mm(corners) > 500)  # the volume is in front
+        assert np.any(np.abs(c.center_mm[:2]) > [2000, 1500])  # from outside it
+        assert abs(c.R[0, 2]) < 1e-12  # level: image rows horizontal
         assert min(abs(c.center_mm[2] - h) for h in (2200.0, 2800.0)) < 1e-9
 
 
 def test_rig_toml_with_explicit_cameras_and_errors(tmp_path):
     path = tmp_path / "rig.toml"
-    path.write_text('resolution = [640, 480]\n[[camera]]\nid = "front"\nposition_mm = [0.0, 3000.0, 1000.0]\n'
-                    'look_at_mm = [0.0, 0.0, 1000.0]\nfocal_px = 500.0\n')
+    path.write_text(
+        'resolution = [640, 480]\n[[camera]]\nid = "front"\nposition_mm = [0.0, 3000.0, 1000.0]\n'
+        "look_at_mm = [0.0, 0.0, 1000.0]\nfocal_px = 500.0\n"
+    )
     (cam,) = rig.load_rig(path)
     assert cam.id == "front" and cam.resolution == (640, 480) and cam.K[0, 0] == 500.0
     np.testing.assert_allclose(cam.center_mm, [0, 3000, 1000], atol=1e-9)
@@ -96,6 +99,7 @@ def test_the_rig_writes_its_calibration_as_a_real_rig_would(tmp_path):
 
 # --- rendering ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("diameter", [4.0, 6.0, 10.0, 15.0])
 def test_rendered_spot_centroid_is_the_projected_point(diameter):
     renderer = SpotRenderer((200, 200))
@@ -107,15 +111,18 @@ def test_rendered_spot_centroid_is_the_projected_point(diameter):
 
 def test_spots_grow_with_diameter_clip_at_the_edge_and_merge():
     renderer = SpotRenderer((100, 80))
-    small, large = (renderer.render(np.array([[50.0, 40.0]]), np.array([d]), np.array([150.0]), noise=False)
-                    for d in (4.0, 12.0))
+    small, large = (
+        renderer.render(np.array([[50.0, 40.0]]), np.array([d]), np.array([150.0]), noise=False) for d in (4.0, 12.0)
+    )
     assert (large > 75).sum() > 4 * (small > 75).sum()
-    cut = renderer.render(np.array([[1.0, 40.0], [200.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2),
-                          noise=False)
-    assert cut[:, :6].max() > 100 and cut[:, 10:].max() == 0          # drawn in part; off-image skipped
-    pair = renderer.render(np.array([[45.0, 40.0], [52.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2),
-                           noise=False)
-    assert pair[40, 45:53].min() > 100                                 # two touching markers merge
+    cut = renderer.render(
+        np.array([[1.0, 40.0], [200.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2), noise=False
+    )
+    assert cut[:, :6].max() > 100 and cut[:, 10:].max() == 0  # drawn in part; off-image skipped
+    pair = renderer.render(
+        np.array([[45.0, 40.0], [52.0, 40.0]]), np.array([8.0, 8.0]), np.array([150.0] * 2), noise=False
+    )
+    assert pair[40, 45:53].min() > 100  # two touching markers merge
     assert pair.max() <= 255
 
 
@@ -129,9 +136,10 @@ def test_overlapping_spots_add_as_light_does_and_saturate():
     renderer = SpotRenderer((120, 100))
     rng = np.random.default_rng(3)
     centres = np.vstack([rng.uniform(45, 60, size=(12, 2)), [[1.0, 3.0], [-2.0, 5.0], [4.0, -1.0]]])
-    peaks = rng.uniform(40, 120, len(centres))          # a cluster where most spots overlap, and three at a corner
-    alone = sum(renderer.render(c[None], np.array([6.0]), p[None], noise=False).astype(int)
-                for c, p in zip(centres, peaks))
+    peaks = rng.uniform(40, 120, len(centres))  # a cluster where most spots overlap, and three at a corner
+    alone = sum(
+        renderer.render(c[None], np.array([6.0]), p[None], noise=False).astype(int) for c, p in zip(centres, peaks)
+    )
     together = renderer.render(centres, np.full(len(centres), 6.0), peaks, noise=False)
     assert alone.max() > 255 and together[:8, :8].max() > 100
     np.testing.assert_array_equal(together, np.minimum(alone, 255))
@@ -139,12 +147,13 @@ def test_overlapping_spots_add_as_light_does_and_saturate():
 
 def test_many_large_spots_are_drawn_with_their_shot_noise_deterministically():
     centres = np.stack(np.meshgrid(np.arange(40, 1280, 100), np.arange(40, 1024, 100)), -1).reshape(-1, 2)
-    frames = [SpotRenderer((1280, 1024), seed=5).render(centres, np.full(len(centres), 30.0), np.full(len(centres),
-                                                                                                    150.0))
-              for _ in range(2)]                       # more patch pixels than the shared shot noise buffer holds
+    frames = [
+        SpotRenderer((1280, 1024), seed=5).render(centres, np.full(len(centres), 30.0), np.full(len(centres), 150.0))
+        for _ in range(2)
+    ]  # more patch pixels than the shared shot noise buffer holds
     np.testing.assert_array_equal(frames[0], frames[1])
     top = frames[0][30:50, 30:50]
-    assert (top > 120).all() and top.std() > 2.0          # shot noise 0.3·√150 ≈ 3.7 DN (0.9 without noise)
+    assert (top > 120).all() and top.std() > 2.0  # shot noise 0.3·√150 ≈ 3.7 DN (0.9 without noise)
 
 
 def test_a_frame_pool_gives_back_the_background_its_spots_covered():
@@ -173,12 +182,13 @@ def test_projection_matches_the_calibration_and_spots_land_there(quiet_world):
 
 # --- subject --------------------------------------------------------------------------------------------------
 
+
 def test_the_walk_loops_without_a_jump(quiet_world):
     motion = quiet_world.motion
     t = np.arange(0, 3 * motion.period_s, 1 / RATE_HZ)
-    steps = np.linalg.norm(np.diff(motion.at(t), axis=0), axis=2).max(axis=1)   # fastest marker, mm per frame
+    steps = np.linalg.norm(np.diff(motion.at(t), axis=0), axis=2).max(axis=1)  # fastest marker, mm per frame
     wrap = np.searchsorted(t, motion.period_s)
-    assert steps[wrap - 2:wrap + 2].max() < 1.5 * np.percentile(steps, 99)
+    assert steps[wrap - 2 : wrap + 2].max() < 1.5 * np.percentile(steps, 99)
     # A treadmill walk: the pelvis stays within a stride of where it starts.
     pelvis = motion.at(t)[:, quiet_world.markerset.index("RASIS")]
     assert np.ptp(pelvis[:, 1]) < 300
@@ -195,9 +205,9 @@ def test_a_walk_in_any_direction_is_turned_to_face_plus_y(quiet_world):
     turned = Trial(walk1.labels, walk1.markers @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]).T, walk1.rate_hz)
     ms, source = quiet_world.markerset, load_markerset("bmc-cortex")
     walk = motion.from_trial(turned, source, ms)
-    pelvis = ms.build(walk.positions[walk.loop[0]:walk.loop[1]])["pelvis"]
-    heading = np.nanmean(pelvis.R[:, 1, :2], axis=0)                     # the pelvis's anterior axis, level
-    assert abs(np.degrees(np.arctan2(heading[0], heading[1]))) < 1e-6     # faces +Y
+    pelvis = ms.build(walk.positions[walk.loop[0] : walk.loop[1]])["pelvis"]
+    heading = np.nanmean(pelvis.R[:, 1, :2], axis=0)  # the pelvis's anterior axis, level
+    assert abs(np.degrees(np.arctan2(heading[0], heading[1]))) < 1e-6  # faces +Y
     np.testing.assert_allclose(walk.positions, quiet_world.motion.positions, atol=1e-6)
 
 
@@ -208,8 +218,8 @@ def test_standing_pose_is_upright_with_feet_on_the_floor(quiet_world):
         np.testing.assert_allclose(angles[joint][0], 0.0, atol=1e-6)
     feet = [ms.index(m) for m in ("RHEEL", "RMT1", "RMT5", "LHEEL", "LMT1", "LMT5")]
     assert pose[feet, 2].min() == pytest.approx(7.0) and pose[feet, 2].max() < 60
-    assert pose[ms.index("RASIS"), 0] > pose[ms.index("LASIS"), 0]               # right is +X
-    assert pose[ms.index("RASIS"), 1] > pose[ms.index("RPSIS"), 1]               # facing +Y
+    assert pose[ms.index("RASIS"), 0] > pose[ms.index("LASIS"), 0]  # right is +X
+    assert pose[ms.index("RASIS"), 1] > pose[ms.index("RPSIS"), 1]  # facing +Y
 
 
 def test_clusters_ride_rigidly_on_their_segments(quiet_world):
@@ -229,6 +239,7 @@ def test_medial_markers_are_removed_after_the_static_trial(quiet_world):
 
 # --- occlusion ------------------------------------------------------------------------------------------------
 
+
 def test_a_marker_behind_the_pelvis_is_hidden_from_a_camera_behind_the_subject():
     behind = rig.CameraPlacement("behind", (0.0, -3000.0, 1000.0), (0.0, 0.0, 1000.0))
     front = rig.CameraPlacement("front", (0.0, 3000.0, 1000.0), (0.0, 0.0, 1000.0))
@@ -244,15 +255,22 @@ def test_a_marker_behind_the_pelvis_is_hidden_from_a_camera_behind_the_subject()
 def test_closest_approach_of_two_segments_is_the_least_distance_between_their_points():
     rng = np.random.default_rng(4)
     p0, p1, q0, q1 = rng.normal(0, 100, size=(4, 200, 3))
-    q1[:50] = q0[:50] + 0.5 * (p1[:50] - p0[:50])                # parallel pairs too
+    q1[:50] = q0[:50] + 0.5 * (p1[:50] - p0[:50])  # parallel pairs too
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
-    got = np.sqrt(occlusion.closest_approach_sq(
-        a=np.sum(d1 * d1, -1), b=np.sum(d1 * d2, -1), c=np.sum(d1 * r, -1), e=np.sum(d2 * d2, -1),
-        f=np.sum(d2 * r, -1), rr=np.sum(r * r, -1)))
+    got = np.sqrt(
+        occlusion.closest_approach_sq(
+            a=np.sum(d1 * d1, -1),
+            b=np.sum(d1 * d2, -1),
+            c=np.sum(d1 * r, -1),
+            e=np.sum(d2 * d2, -1),
+            f=np.sum(d2 * r, -1),
+            rr=np.sum(r * r, -1),
+        )
+    )
     s = np.linspace(0, 1, 401)
     points_p, points_q = p0[:, None] + s[:, None] * d1[:, None], q0[:, None] + s[:, None] * d2[:, None]
     brute = np.linalg.norm(points_p[:, :, None] - points_q[:, None], axis=-1).min(axis=(1, 2))
-    assert np.all(got <= brute + 1e-9) and np.all(brute - got < 1.0)   # the grid's step is under 2 mm
+    assert np.all(got <= brute + 1e-9) and np.all(brute - got < 1.0)  # the grid's step is under 2 mm
 
 
 def test_occlusion_hides_some_markers_while_walking(quiet_world):
@@ -264,29 +282,38 @@ def test_occlusion_hides_some_markers_while_walking(quiet_world):
 def test_an_occluder_hides_markers_from_the_cameras_behind_it_and_only_while_it_crosses(quiet_world):
     """A person crossing 1 m in front of the subject (+Y), from +X to −X, at a pace of its own: between the subject
     and cam3, cam4, cam5 of the default ring in turn, never between it and the others."""
-    walker = occlusion.OccluderSpec(start_s=4.0, from_mm=(2400.0, 1000.0), to_mm=(-2400.0, 1000.0),
-                                    speed_mm_s=1600.0, radius_mm=230.0, height_mm=1750.0)
+    walker = occlusion.OccluderSpec(
+        start_s=4.0,
+        from_mm=(2400.0, 1000.0),
+        to_mm=(-2400.0, 1000.0),
+        speed_mm_s=1600.0,
+        radius_mm=230.0,
+        height_mm=1750.0,
+    )
     w = SimWorld(SimSpec(noise=False, occluders=(walker,)))
     first, last = walker.window_s
     assert (first, last) == (4.0, pytest.approx(7.0))
-    for t in (first - 0.01, last + 0.01, last + 1.0):                 # not in the volume before and after
+    for t in (first - 0.01, last + 0.01, last + 1.0):  # not in the volume before and after
         np.testing.assert_array_equal(w.truth(t).visible, quiet_world.truth(t).visible)
     lost = []
     for t in np.arange(first, last, 0.05):
         clear, seen = quiet_world.truth(t).visible, w.truth(t).visible
-        assert not (seen & ~clear).any()                               # it never shows a hidden marker
+        assert not (seen & ~clear).any()  # it never shows a hidden marker
         lost.append((clear & ~seen).sum(axis=1) / clear.sum(axis=1))
     most = np.max(lost, axis=0)
     assert (most[[3, 4, 5]] > 0.8).all() and (most[[0, 1, 2, 6, 7]] == 0).all(), most
-    middle = first + 0.5 * (last - first)                              # in front of cam4, which sees little
+    middle = first + 0.5 * (last - first)  # in front of cam4, which sees little
     truth = w.truth(middle)
     assert truth.visible[4].sum() < 0.2 * quiet_world.truth(middle).visible[4].sum()
-    for c in (3, 4, 5, 0):                                             # what it hides is not drawn, and it
-        lit = np.argwhere(w.render(c, middle, exposure_us=500.0, gain_db=0.0) > 20)[:, ::-1]   # reflects nothing
+    for c in (3, 4, 5, 0):  # what it hides is not drawn, and it
+        lit = np.argwhere(w.render(c, middle, exposure_us=500.0, gain_db=0.0) > 20)[:, ::-1]  # reflects nothing
         spots = truth.projections_px[c, truth.visible[c]]
-        assert len(lit) == 0 if not len(spots) else (
-            np.linalg.norm(lit[:, None] - spots[None], axis=2).min(axis=1) < 6).all()
-    assert truth.visible[0].sum() > 20                               # (cam0 drew its markers)
+        assert (
+            len(lit) == 0
+            if not len(spots)
+            else (np.linalg.norm(lit[:, None] - spots[None], axis=2).min(axis=1) < 6).all()
+        )
+    assert truth.visible[0].sum() > 20  # (cam0 drew its markers)
 
 
 def test_an_occluder_must_be_taller_than_it_is_wide_and_walk_where_a_subject_is():
@@ -298,39 +325,43 @@ def test_an_occluder_must_be_taller_than_it_is_wide_and_walk_where_a_subject_is(
 
 def test_stray_markers_are_drawn_where_they_are_seen_and_are_not_markers_of_the_set(quiet_world):
     """A marker on the left shoe that the set does not have, and a small reflection on the floor."""
-    shoe = StrayMarkerSpec((-50.0, -30.0, -70.0), segment="l_foot")   # the left foot's i is medial: lateral
+    shoe = StrayMarkerSpec((-50.0, -30.0, -70.0), segment="l_foot")  # the left foot's i is medial: lateral
     floor = StrayMarkerSpec((300.0, 200.0, 5.0), diameter_mm=10.0)
     w = SimWorld(SimSpec(noise=False, stray_markers=(floor, shoe)))
     assert w.markerset.names == quiet_world.markerset.names
     path = []
-    for t in (0.5, 2.5, 3.0, 3.37, 4.0):                              # standing, blending, walking
+    for t in (0.5, 2.5, 3.0, 3.37, 4.0):  # standing, blending, walking
         truth = w.truth(t)
         np.testing.assert_array_equal(truth.markers_mm, quiet_world.truth(t).markers_mm)
-        np.testing.assert_array_equal(truth.visible, quiet_world.truth(t).visible)   # the set's arrays as before
+        np.testing.assert_array_equal(truth.visible, quiet_world.truth(t).visible)  # the set's arrays as before
         assert truth.strays.positions_mm.shape == (2, 3) and truth.strays.visible.shape == (8, 2)
         np.testing.assert_array_equal(truth.strays.positions_mm[0], floor.position_mm)
         on_foot = truth.poses["l_foot"].to_lcs(truth.strays.positions_mm[None, 1])[0]
-        np.testing.assert_allclose(on_foot, shoe.position_mm, atol=1.0)   # it moves with the foot ...
+        np.testing.assert_allclose(on_foot, shoe.position_mm, atol=1.0)  # it moves with the foot ...
         path.append(truth.strays.positions_mm[1])
-    assert np.ptp(np.array(path)[:, 1]) > 300                          # ... which walks
+    assert np.ptp(np.array(path)[:, 1]) > 300  # ... which walks
     truth = w.truth(4.0)
     for c, camera in enumerate(w.cameras):
         found = Detector(camera=camera).blobs(w.render(c, 4.0, exposure_us=500.0, gain_db=0.0))[0]
         gap = np.linalg.norm(found[:, None] - truth.strays.projections_px[c][None], axis=2).min(axis=0)
         seen = truth.strays.visible[c]
         assert (gap[seen] < 0.25).all() and (gap[~seen] > 2.0).all(), (camera.id, gap, seen)
-    assert truth.strays.visible.any(axis=1).all() and not truth.strays.visible.all()   # some hidden by the body
+    assert truth.strays.visible.any(axis=1).all() and not truth.strays.visible.all()  # some hidden by the body
     dot = w.cameras[0].K[0, 0] * np.array([10.0, 14.0]) / truth.strays.depth_mm[0]
     np.testing.assert_allclose(truth.strays.diameters_px[0], dot)
 
 
 def test_a_stray_marker_on_a_segment_the_set_does_not_have_is_an_error():
-    with pytest.raises(ConfigError, match=r"stray_markers: no segment 'r_shoe' in the marker set 'lower-extremity' "
-                                          r"\(its segments: pelvis, "):
+    with pytest.raises(
+        ConfigError,
+        match=r"stray_markers: no segment 'r_shoe' in the marker set 'lower-extremity' "
+        r"\(its segments: pelvis, ",
+    ):
         SimWorld(SimSpec(stray_markers=(StrayMarkerSpec((0.0, 0.0, 0.0), segment="r_shoe"),)))
 
 
 # --- cameras, trigger, determinism ----------------------------------------------------------------------------
+
 
 def test_triggered_cameras_expose_on_every_pulse_with_their_own_clocks():
     w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3)))
@@ -346,7 +377,7 @@ def test_triggered_cameras_expose_on_every_pulse_with_their_own_clocks():
         dev = np.array([f[c].t_device_ns for f in frames])
         expected = cam.clock_offset_ns + ((np.arange(10) / RATE_HZ + 250e-6) * (1 + cam.clock_drift) * 1e9)
         np.testing.assert_allclose(dev, np.round(expected), atol=1)
-        assert all(f[c].trigger_index is None for f in frames)     # like a GigE camera: the assembler maps k
+        assert all(f[c].trigger_index is None for f in frames)  # like a GigE camera: the assembler maps k
         assert [cam.exposures[i].pulse for i in ids] == list(range(10))
     assert len({c.clock_offset_ns for c in cams}) == 3 and len({c.clock_drift for c in cams}) == 3
     with pytest.raises(DeviceTimeout):
@@ -366,8 +397,7 @@ def test_free_run_camera_runs_on_its_own_drifting_clock():
 
 def test_same_seed_same_frames_bit_for_bit():
     def capture(seed):
-        w = SimWorld(SimSpec(seed=seed, rig=rig.RigSpec(cameras=2),
-                             faults=(FaultSpec("cam1", drop=0.3),)))
+        w = SimWorld(SimSpec(seed=seed, rig=rig.RigSpec(cameras=2), faults=(FaultSpec("cam1", drop=0.3),)))
         cams = triggered(w, ["cam0", "cam1"])
         streams = [c.frames(timeout_s=0.2) for c in cams]
         out = []
@@ -403,6 +433,7 @@ def test_sim_urls_resolve_through_the_registry():
 
 # --- faults ---------------------------------------------------------------------------------------------------
 
+
 def run_faulty(fault, pulses=40, **spec):
     w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2), faults=(fault,), **spec))
     cams = triggered(w, ["cam0", "cam1"])
@@ -437,7 +468,7 @@ def test_missed_trigger_pulses_give_no_frame():
     _, (_, bad), got = run_faulty(FaultSpec("cam1", miss_trigger=0.2))
     pulses = [bad.exposures[f.frame_id].pulse for f in got[1]]
     assert 20 < len(pulses) < 40 and pulses == sorted(pulses)
-    assert [f.frame_id for f in got[1]] == list(range(1, len(pulses) + 1))   # no exposure, no counter step
+    assert [f.frame_id for f in got[1]] == list(range(1, len(pulses) + 1))  # no exposure, no counter step
     assert bad.stats.dropped == 0
 
 
@@ -472,12 +503,13 @@ def test_stray_reflections_are_fixed_in_the_image():
 
 # --- ground truth ---------------------------------------------------------------------------------------------
 
+
 def test_the_truth_of_some_cameras_is_their_rows_of_the_truth_of_all(quiet_world):
     every, some = quiet_world.truth(4.2), quiet_world.truth(4.2, (5, 2))
     assert every.cameras == tuple(range(8)) and some.cameras == (5, 2)
     for name in ("projections_px", "visible", "diameters_px", "depth_mm"):
         np.testing.assert_array_equal(getattr(some, name), getattr(every, name)[[5, 2]])
-    assert (~every.visible).any()                      # some markers hidden: the rows say something
+    assert (~every.visible).any()  # some markers hidden: the rows say something
 
 
 def test_ground_truth_poses_are_the_model_of_the_noise_free_markers(quiet_world):
@@ -499,7 +531,7 @@ def test_each_frame_has_its_ground_truth():
     assert truth.t_s == pytest.approx(700 / RATE_HZ + 250e-6)
     uv = truth.projections_px[0, truth.visible[0]]
     bright = frame.pixels[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
-    assert bright.min() > 50                                    # every visible marker is drawn where it projects
+    assert bright.min() > 50  # every visible marker is drawn where it projects
 
 
 def test_lens_distortion_is_rendered_as_the_calibration_says():
@@ -515,10 +547,12 @@ def test_lens_distortion_is_rendered_as_the_calibration_says():
 
 def test_scenario_toml_loads_and_names_its_errors(tmp_path):
     path = tmp_path / "scene.toml"
-    path.write_text('seed = 5\nstatic_s = 1.0\n[rig]\ncameras = 4\n[[faults]]\ncamera = "cam2"\ndrop = 0.1\n'
-                    '[[strays]]\ncamera = "cam0"\nu_px = 10.0\nv_px = 20.0\n'
-                    '[[stray_markers]]\nsegment = "r_foot"\nposition_mm = [50.0, -30.0, -70.0]\n'
-                    '[[occluders]]\nstart_s = 3.0\nfrom_mm = [0.0, -2000.0]\nto_mm = [0.0, 2000.0]\n')
+    path.write_text(
+        'seed = 5\nstatic_s = 1.0\n[rig]\ncameras = 4\n[[faults]]\ncamera = "cam2"\ndrop = 0.1\n'
+        '[[strays]]\ncamera = "cam0"\nu_px = 10.0\nv_px = 20.0\n'
+        '[[stray_markers]]\nsegment = "r_foot"\nposition_mm = [50.0, -30.0, -70.0]\n'
+        "[[occluders]]\nstart_s = 3.0\nfrom_mm = [0.0, -2000.0]\nto_mm = [0.0, 2000.0]\n"
+    )
     spec = world.load_spec(path)
     assert spec.seed == 5 and spec.rig.cameras == 4 and spec.faults[0].drop == 0.1 and spec.strays[0].v_px == 20.0
     assert spec.stray_markers == (StrayMarkerSpec((50.0, -30.0, -70.0), "r_foot"),)
@@ -539,8 +573,10 @@ def test_sim_cameras_expose_on_the_trigger_emulators_pulses():
     cams = triggered(w, ["cam0", "cam1"])
     with TriggerEmulator() as emulator:
         emulator.add_trigger_listener(w.line.fire)
-        with TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=200)) as board, \
-                board.subscribe() as stream:
+        with (
+            TriggerBoard(f"serial://{emulator.port_path}", TriggerSettings(rate_hz=200)) as board,
+            board.subscribe() as stream,
+        ):
             board.arm()
             board.start(20)
             board.wait_run_end(timeout_s=5.0)
@@ -551,26 +587,28 @@ def test_sim_cameras_expose_on_the_trigger_emulators_pulses():
         exposures = [cam.exposures[f.frame_id] for f in frames]
         assert [e.pulse for e in exposures] == list(range(20))
         # The camera exposes at the board's pulse time (mid-exposure: half of 500 µs later).
-        np.testing.assert_allclose([e.t_s for e in exposures], [p.t_board_us / 1e6 + 250e-6 for p in pulses],
-                                   atol=1e-9)
+        np.testing.assert_allclose([e.t_s for e in exposures], [p.t_board_us / 1e6 + 250e-6 for p in pulses], atol=1e-9)
 
 
 def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_first():
     from mocapd.sim.pulses import RUN_GAP_US, Pulse, Tap
 
     def pulse(k: int, t_board_us: int) -> Pulse:
-        return Pulse(k, t_board_us, 7_000_000_000 + t_board_us * 1000)      # the host clock: another origin
+        return Pulse(k, t_board_us, 7_000_000_000 + t_board_us * 1000)  # the host clock: another origin
 
     tap = Tap(2)
     for k in range(5):
         tap.put(pulse(k, 1_000_000 + 5_000 * k))
     assert [tap.get(timeout=0.1)[1] for _ in range(5)] == [True, False, False, False, True]
-    start = 1_000_000 + RUN_GAP_US + 20_000                    # a new run after a pause
+    start = 1_000_000 + RUN_GAP_US + 20_000  # a new run after a pause
     for k in range(4):
         tap.put(pulse(k, start + 5_000 * k))
-    assert [tap.get(timeout=0.1) for _ in range(4)] == [(pulse(0, start), True), (pulse(1, start + 5_000), False),
-                                                        (pulse(2, start + 10_000), False),
-                                                        (pulse(3, start + 15_000), True)]
+    assert [tap.get(timeout=0.1) for _ in range(4)] == [
+        (pulse(0, start), True),
+        (pulse(1, start + 5_000), False),
+        (pulse(2, start + 10_000), False),
+        (pulse(3, start + 15_000), True),
+    ]
     unbounded = Tap()
     for k in range(50):
         unbounded.put(pulse(k, 5_000 * k))
@@ -580,25 +618,24 @@ def test_a_camera_with_buffers_loses_its_oldest_waiting_frames_but_not_a_runs_fi
 def test_a_triggered_camera_delivers_at_its_timing_and_counts_a_frame_it_could_not_render_in_time_as_late():
     from mocapd.sim.timing import CameraTiming
 
-    timing = CameraTiming(row_us=40.0, host_us=300.0, jitter_us=0.0)       # a slow sensor: 41 ms to read out
+    timing = CameraTiming(row_us=40.0, host_us=300.0, jitter_us=0.0)  # a slow sensor: 41 ms to read out
     delay_ns = round((400.0 / 2 + 1024 * 40.0 + 300.0) * 1000)
     assert timing.delay_ns((1280, 1024), 400.0, np.random.default_rng(0)) == delay_ns
     for processes in (0, 2):
-        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=4, render_processes=processes,
-                             timing=timing))
+        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=4, render_processes=processes, timing=timing))
         try:
             cam = w.camera("cam2")
             cam.configure(trigger_mode=TriggerMode.EXTERNAL, exposure_us=400.0)
             cam.open()
             stream = cam.frames(timeout_s=1.0)
             edges = []
-            for k in range(3):                  # pulses whose edges are 20 ms ahead of the host's clock
+            for k in range(3):  # pulses whose edges are 20 ms ahead of the host's clock
                 edges.append(time.monotonic_ns() + 20_000_000)
                 w.line.fire(k, 3_000_000 + 5_000 * k, edges[-1])
                 with next(stream) as frame:
-                    assert frame.t_host_ns >= edges[-1] + 400 * 1000 // 2 + delay_ns   # from mid-exposure
+                    assert frame.t_host_ns >= edges[-1] + 400 * 1000 // 2 + delay_ns  # from mid-exposure
             assert cam.stats.late == 0
-            w.line.fire(3, 3_015_000, time.monotonic_ns() - 10**9)   # its frame was due nearly a second ago
+            w.line.fire(3, 3_015_000, time.monotonic_ns() - 10**9)  # its frame was due nearly a second ago
             with next(stream) as frame:
                 assert frame.frame_id == 4
             assert cam.stats.late == 1, processes
@@ -612,8 +649,8 @@ def test_the_camera_timing_of_a_scenario_is_read_and_says_what_a_1_gige_link_cos
     path = tmp_path / "scenario.toml"
     path.write_text("[timing]\nlink_mb_s = 124.0\njitter_us = 0\n")
     timing = load_spec(path).timing
-    assert timing.readout_us((1280, 1024)) == pytest.approx(1280 * 1024 / 124.0)   # the transfer, not the rows
-    assert SimSpec().timing.readout_us((1280, 1024)) == pytest.approx(1024 * 2.7)   # 10GigE: the rows
+    assert timing.readout_us((1280, 1024)) == pytest.approx(1280 * 1024 / 124.0)  # the transfer, not the rows
+    assert SimSpec().timing.readout_us((1280, 1024)) == pytest.approx(1024 * 2.7)  # 10GigE: the rows
     path.write_text("[timing]\nrow_us = -1\n")
     with pytest.raises(ConfigError, match="row_us"):
         load_spec(path)
@@ -621,17 +658,25 @@ def test_the_camera_timing_of_a_scenario_is_read_and_says_what_a_1_gige_link_cos
 
 # --- render processes -----------------------------------------------------------------------------------------
 
+
 def test_render_processes_give_the_frames_of_the_camera_threads_bit_for_bit():
     def capture(processes):
-        w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2, render_processes=processes,
-                             strays=(StraySpec("cam2", 300.0, 200.0),), occluders=(occlusion.OccluderSpec(2.0),),
-                             stray_markers=(StrayMarkerSpec((0.0, 0.0, 0.0), segment="r_foot"),)))
+        w = SimWorld(
+            SimSpec(
+                rig=rig.RigSpec(cameras=3),
+                frame_buffers=2,
+                render_processes=processes,
+                strays=(StraySpec("cam2", 300.0, 200.0),),
+                occluders=(occlusion.OccluderSpec(2.0),),
+                stray_markers=(StrayMarkerSpec((0.0, 0.0, 0.0), segment="r_foot"),),
+            )
+        )
         try:
             cams = triggered(w, ["cam0", "cam1", "cam2"])
             streams = [c.frames(timeout_s=1.0) for c in cams]
             out = []
             for k in range(5):
-                w.line.fire(k, 3_000_000 + 10_000 * k)                         # walking: the spots move
+                w.line.fire(k, 3_000_000 + 10_000 * k)  # walking: the spots move
                 out.append([pixels_of(s) for s in streams])
             return out
         finally:
@@ -648,16 +693,16 @@ def test_frames_rendered_ahead_of_pulses_that_come_otherwise_are_thrown_away_and
     try:
         (cam,) = triggered(w, ["cam1"])
         stream = cam.frames(timeout_s=1.0)
-        t_us = [3_000_000 + 10_000 * k for k in range(4)]            # a run at 100 Hz,
-        t_us += [t_us[-1] + 300_000 + 5_000 * k for k in range(4)]   # a pause, then 200 Hz,
-        t_us += [t_us[-1] + 7_000, t_us[-1] + 14_000]                # then 143 Hz
+        t_us = [3_000_000 + 10_000 * k for k in range(4)]  # a run at 100 Hz,
+        t_us += [t_us[-1] + 300_000 + 5_000 * k for k in range(4)]  # a pause, then 200 Hz,
+        t_us += [t_us[-1] + 7_000, t_us[-1] + 14_000]  # then 143 Hz
         for k, t in enumerate(t_us):
             w.line.fire(k, t)
             with next(stream) as frame:
                 mid_s = t / 1e6 + 500.0 / 2e6
                 assert cam.exposures[frame.frame_id].t_s == mid_s
                 expected = alone.render(1, mid_s, exposure_us=500.0, gain_db=0.0)
-                if k < 4:                       # before any render ahead was thrown away: the same noise too
+                if k < 4:  # before any render ahead was thrown away: the same noise too
                     assert np.array_equal(frame.pixels, expected), k
                 # after: the same spots in other noise, which moves a tenth of their pixels across 100 DN at most;
                 # the instant foreseen instead (10 ms on, 300 ms early) would move twice as many as there are
@@ -676,11 +721,11 @@ def test_render_processes_need_buffer_pools_and_a_dead_worker_is_a_device_error(
         frame = w.render(1, 3.0, exposure_us=500, gain_db=0)
         assert frame.shape == (1024, 1280) and frame.max() > 100 and not frame.flags.writeable
         with pytest.raises(DeviceError, match="render worker 1: IndexError"):
-            w.render(1, float("inf"), exposure_us=500, gain_db=0)           # the worker answers its error ...
-        assert w.render(1, 3.0, exposure_us=500, gain_db=0).max() > 100       # ... and goes on
+            w.render(1, float("inf"), exposure_us=500, gain_db=0)  # the worker answers its error ...
+        assert w.render(1, 3.0, exposure_us=500, gain_db=0).max() > 100  # ... and goes on
         w._workers._processes[1].kill()
         w._workers._processes[1].wait()
-        assert w.render(0, 3.0, exposure_us=500, gain_db=0).max() > 100       # the other worker goes on
+        assert w.render(0, 3.0, exposure_us=500, gain_db=0).max() > 100  # the other worker goes on
         with pytest.raises(DeviceError, match="render worker 1 has gone"):
             w.render(1, 3.01, exposure_us=500, gain_db=0)
     finally:
@@ -697,7 +742,7 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
             stream = cam.frames(timeout_s=1.0)
             frames, seen = [], []
             for k in range(4):
-                for j in ([k] if not behind else range(4) if k == 0 else []):   # behind: all four pulses first
+                for j in [k] if not behind else range(4) if k == 0 else []:  # behind: all four pulses first
                     w.line.fire(j, 3_000_000 + 10_000 * j)
                 frames.append(pixels_of(stream))
                 seen.append(len(exposed))
@@ -708,14 +753,14 @@ def test_a_camera_whose_consumer_is_behind_exposes_its_next_frame_while_the_last
     in_step, _ = capture(0, behind=False)
     for processes in (0, 1):
         frames, seen = capture(processes, behind=True)
-        assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))      # the same frames, in order
+        assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))  # the same frames, in order
         # the next one exposed before this one is handed out, while any waits; with render workers, once none
         # waits, the frames of the pulses foreseen too, as many as the pool of 4 has room for beside the frame
         # handed out and one free
         assert seen == [2, 3, 4, 4 + 2 * processes]
     frames, seen = capture(1, behind=False)
-    assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))          # the renders asked ahead were used
-    assert seen == [1, 4, 5, 6]                 # in step: the first on its pulse, then each two pulses ahead
+    assert all(np.array_equal(a, b) for a, b in zip(in_step, frames))  # the renders asked ahead were used
+    assert seen == [1, 4, 5, 6]  # in step: the first on its pulse, then each two pulses ahead
 
 
 def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_render_worker():
@@ -726,12 +771,12 @@ def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_rende
         for j in range(2):
             w.line.fire(j, 3_000_000 + 10_000 * j)
         stream = cam.frames(timeout_s=1.0)
-        next(stream).release()                  # pulse 1's frame is exposed meanwhile ...
-        stream.close()                          # ... and lost with the stream: counted, never handed out
+        next(stream).release()  # pulse 1's frame is exposed meanwhile ...
+        stream.close()  # ... and lost with the stream: counted, never handed out
         w.line.fire(2, 3_020_000)
         frame = next(cam.frames(timeout_s=1.0))
         rendered = [alone.render(0, cam.exposures[i].t_s, exposure_us=500.0, gain_db=0.0) for i in (1, 2, 3)]
-        assert frame.frame_id == 3 and np.array_equal(frame.pixels, rendered[2])   # not pulse 1's, left behind
+        assert frame.frame_id == 3 and np.array_equal(frame.pixels, rendered[2])  # not pulse 1's, left behind
         assert not np.array_equal(rendered[1], rendered[2])
     finally:
         w.close()
@@ -739,13 +784,15 @@ def test_a_camera_closed_with_a_frame_exposed_ahead_stays_in_step_with_its_rende
 
 # --- lending the buffers of a pool ----------------------------------------------------------------------------
 
+
 def lent_capture(processes, keep):
     """12 frames of a camera with a pool of 3 buffers (rendered in ``processes`` render workers), two pulses fired
     at a time (so that, with a worker, the next frame is rendered while one is handed out): a copy of each one's
     pixels, the address of the pixels it was handed, and the camera's dry copies. The frames whose places are in
     ``keep`` are held to the end, the others released at once."""
-    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=1, resolution=(320, 240)), frame_buffers=3,
-                         render_processes=processes))
+    w = SimWorld(
+        SimSpec(rig=rig.RigSpec(cameras=1, resolution=(320, 240)), frame_buffers=3, render_processes=processes)
+    )
     try:
         (cam,) = triggered(w, ["cam0"])
         stream = cam.frames(timeout_s=1.0)
@@ -771,15 +818,15 @@ def lent_capture(processes, keep):
 def test_a_pool_lends_its_buffers_until_the_frames_are_released_whatever_the_consumer_holds(processes):
     alone, _, _ = lent_capture(0, keep=())
     pixels, where, dry = lent_capture(processes, keep=())
-    assert len(set(where)) == 3 and dry == 0                      # released at once: round the pool, no copy
+    assert len(set(where)) == 3 and dry == 0  # released at once: round the pool, no copy
     assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
     pixels, where, dry = lent_capture(processes, keep={1})
-    assert where[1] not in where[2:] and len(set(where)) == 3 and dry == 0     # one held: round the other two
+    assert where[1] not in where[2:] and len(set(where)) == 3 and dry == 0  # one held: round the other two
     assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
     pixels, where, dry = lent_capture(processes, keep=set(range(12)))
-    assert len(set(where)) == 12 and dry == 10                    # all held: two lent, then copies
+    assert len(set(where)) == 12 and dry == 10  # all held: two lent, then copies
     assert all(np.array_equal(a, b) for a, b in zip(alone, pixels))
-    assert not any(np.array_equal(a, b) for a, b in zip(pixels, pixels[3:]))   # each frame its own noise
+    assert not any(np.array_equal(a, b) for a, b in zip(pixels, pixels[3:]))  # each frame its own noise
 
 
 def dry_warnings(caplog) -> list[str]:
@@ -794,14 +841,15 @@ def test_a_camera_whose_frames_hold_its_pool_warns_once_and_lends_again_once_the
         held = [next(stream) for _ in range(4)]
         assert cam.stats.dry_copies == 3
         assert dry_warnings(caplog) == [
-            "sim://cam0: its frames hold 1 of its 2 buffers: the next ones come as copies until frames are released"]
-        held[0].release()                                          # the lent one: its buffer comes back ...
+            "sim://cam0: its frames hold 1 of its 2 buffers: the next ones come as copies until frames are released"
+        ]
+        held[0].release()  # the lent one: its buffer comes back ...
         for _ in range(3):
             pixels_of(stream)
-        assert cam.stats.dry_copies == 3                           # ... and is lent again, and again
+        assert cam.stats.dry_copies == 3  # ... and is lent again, and again
         held.append(next(stream))
         next(stream).release()
-        assert cam.stats.dry_copies == 4 and len(dry_warnings(caplog)) == 2      # dry again: warned again
+        assert cam.stats.dry_copies == 4 and len(dry_warnings(caplog)) == 2  # dry again: warned again
 
 
 def test_boxes_add_patches_one_after_another_as_cv2_add_rounds_and_saturates():
@@ -809,12 +857,12 @@ def test_boxes_add_patches_one_after_another_as_cv2_add_rounds_and_saturates():
     frame = rng.integers(0, 256, (40, 50), dtype=np.uint8)
     patches = (rng.standard_normal((30, 7, 9)) * 100).astype(np.float32)
     patches.reshape(-1)[:12] = [0.5, 1.5, 2.5, -0.5, 254.5, 300, -300, 0.49999997, 1e9, -1e9, 255.5, -0.0]
-    corners = np.column_stack([rng.integers(0, 50 - 9, 30), rng.integers(0, 40 - 7, 30)])   # many overlap
+    corners = np.column_stack([rng.integers(0, 50 - 9, 30), rng.integers(0, 40 - 7, 30)])  # many overlap
     expected = frame.copy()
     for (x, y), patch in zip(corners, patches):
-        box = expected[y:y + 7, x:x + 9].copy()
+        box = expected[y : y + 7, x : x + 9].copy()
         cv2.add(box, patch, dst=box, dtype=cv2.CV_8U)
-        expected[y:y + 7, x:x + 9] = box
+        expected[y : y + 7, x : x + 9] = box
     _boxes.add(frame, corners, patches)
     np.testing.assert_array_equal(frame, expected)
 
@@ -829,7 +877,7 @@ def test_boxes_copy_and_refuse_a_box_outside_or_arrays_of_the_wrong_kind():
         _boxes.copy(target, np.array([[0, 0], [8, 2]]), source, np.array([[0, 0], [0, 0]]), (2, 3))
     with pytest.raises(ValueError, match="box 0 at .* not inside the frame"):
         _boxes.add(target, np.array([[-1, 0]]), np.ones((1, 2, 2), np.float32))
-    np.testing.assert_array_equal(target, before)                 # nothing written
+    np.testing.assert_array_equal(target, before)  # nothing written
     with pytest.raises(TypeError, match="patches must be \\(N, h, w\\) float32"):
         _boxes.add(target, np.array([[0, 0]]), np.ones((1, 2, 2)))
     with pytest.raises(TypeError, match="frame must be a 2-D uint8 image"):
@@ -841,23 +889,25 @@ def test_boxes_copy_and_refuse_a_box_outside_or_arrays_of_the_wrong_kind():
 def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
     spec = SimSpec(rig=rig.RigSpec(cameras=4), frame_buffers=2, strays=(StraySpec("cam2", 300.0, 200.0),))
     alone, together = SimWorld(spec), SimWorld(spec)
-    batches = [[(0, 3.0, 500.0, 0.0), (1, 3.0, 800.0, 6.0), (2, 3.0, 200.0, 0.0), (3, 3.005, 500.0, 3.0)],
-               [(3, 3.01, 500.0, 0.0), (1, float("inf"), 500.0, 0.0), (0, 1.0, 500.0, 0.0), (2, 3.01, 500.0, 0.0)],
-               [(2, 3.02, 500.0, 0.0), (2, 3.025, 500.0, 0.0), (1, 3.02, 300.0, 12.0)]]   # a camera twice
+    batches = [
+        [(0, 3.0, 500.0, 0.0), (1, 3.0, 800.0, 6.0), (2, 3.0, 200.0, 0.0), (3, 3.005, 500.0, 3.0)],
+        [(3, 3.01, 500.0, 0.0), (1, float("inf"), 500.0, 0.0), (0, 1.0, 500.0, 0.0), (2, 3.01, 500.0, 0.0)],
+        [(2, 3.02, 500.0, 0.0), (2, 3.025, 500.0, 0.0), (1, 3.02, 300.0, 12.0)],
+    ]  # a camera twice
     twice = batches[2]
-    batches += [[(c, 3.03 + k / 100, 500.0, 0.0) for c in range(4)] for k in range(3)]   # each buffer restored
+    batches += [[(c, 3.03 + k / 100, 500.0, 0.0) for c in range(4)] for k in range(3)]  # each buffer restored
     for batch in batches:
         frames = together.render_many([world.RenderRequest(*r) for r in batch])
         for (camera, t_s, exposure_us, gain_db), frame in zip(batch, frames):
             if t_s == float("inf"):
-                assert isinstance(frame, Exception)             # its error, and the others rendered
+                assert isinstance(frame, Exception)  # its error, and the others rendered
                 with pytest.raises(type(frame)):
                     alone.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
                 continue
             expected = alone.render(camera, t_s, exposure_us=exposure_us, gain_db=gain_db)
             assert np.array_equal(frame, expected), (camera, t_s)
     frames = together.render_many([world.RenderRequest(*r) for r in twice])
-    assert not np.array_equal(frames[0], frames[1])              # the camera's two frames: two buffers
+    assert not np.array_equal(frames[0], frames[1])  # the camera's two frames: two buffers
 
 
 def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_others_alone():
@@ -865,15 +915,22 @@ def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_other
 
     spec = SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2)
     alone = SimWorld(spec)
-    worker = SimWorld(spec, buffers=dict(zip(range(3), np.zeros((3, 2, 1024, 1280), np.uint8))))   # one block
+    worker = SimWorld(spec, buffers=dict(zip(range(3), np.zeros((3, 2, 1024, 1280), np.uint8))))  # one block
     for k, t_bad in enumerate([float("inf"), 3.0]):
         asked_ns = time.monotonic_ns()
-        replies = _answer(worker, [world.RenderRequest(0, 3.0 + k / 100, 500.0, 0.0),
-                                   world.RenderRequest(1, t_bad, 700.0, 0.0), ValueError("not a request")])
+        replies = _answer(
+            worker,
+            [
+                world.RenderRequest(0, 3.0 + k / 100, 500.0, 0.0),
+                world.RenderRequest(1, t_bad, 700.0, 0.0),
+                ValueError("not a request"),
+            ],
+        )
         index, painted_ns = REPLY.unpack_from(replies[0])
-        assert index == k and np.array_equal(worker.pools[0]._frames[index],
-                                             alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0))
-        assert asked_ns < painted_ns <= time.monotonic_ns()       # when it was painted, for the camera's timing
+        assert index == k and np.array_equal(
+            worker.pools[0]._frames[index], alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0)
+        )
+        assert asked_ns < painted_ns <= time.monotonic_ns()  # when it was painted, for the camera's timing
         assert replies[2] == REPLY.pack(-1, 0) + b"ValueError: not a request"
         # camera 1's first frame comes at its second request
         assert replies[1].startswith(REPLY.pack(-1, 0)) if k == 0 else replies[1] == REPLY.pack(0, painted_ns)
@@ -889,13 +946,14 @@ def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
         workers = w._workers
         for k in range(4):
             requests = [(c, 3.0 + k / 100 + c / 1000, 300.0 + 100 * c, 2.0 * c) for c in range(4)]
-            held = 1 << k % 2 if k >= 2 else 0                      # then the buffer of its turn is held
-            for c, t_s, exposure_us, gain_db in requests:           # all four sent before any reply is read
+            held = 1 << k % 2 if k >= 2 else 0  # then the buffer of its turn is held
+            for c, t_s, exposure_us, gain_db in requests:  # all four sent before any reply is read
                 workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
             for c, t_s, exposure_us, gain_db in requests:
                 index, _ = REPLY.unpack(workers._links[c].recv(64))
-                assert index == (k + (k >= 2)) % 2                  # not into a held one, the same pixels
-                assert np.array_equal(workers._buffers[c][index],
-                                      alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db))
+                assert index == (k + (k >= 2)) % 2  # not into a held one, the same pixels
+                assert np.array_equal(
+                    workers._buffers[c][index], alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db)
+                )
     finally:
         w.close()

@@ -23,7 +23,7 @@ def test_the_lframe_lies_on_the_floor_and_then_the_wand_is_waved_along_the_offli
     assert early.labels == ("lframe0", "lframe1", "lframe2", "lframe3", "wand0", "wand1", "wand2")
     assert early.poses == {}
     np.testing.assert_array_equal(early.markers_mm[lframe], simwand.DEFAULT_LFRAME_MM)
-    assert early.visible[:, lframe].all() and not early.visible[:, wand].any()     # the default rig sees the floor
+    assert early.visible[:, lframe].all() and not early.visible[:, wand].any()  # the default rig sees the floor
     assert not late.visible[:, lframe].any() and late.visible[:, wand].sum() >= 3 * 6
     # The same wand along the same path as sim/wand.py's offline capture, from when the L-frame was taken away.
     offline = simwand.wand_path(simwand.WandSpec(frames=1001, rate_hz=100.0, seed=4))
@@ -50,8 +50,10 @@ def test_the_cameras_render_the_wand_where_it_projects(wand_world):
         for c, camera in enumerate(wand_world.cameras):
             seen = truth.visible[c]
             uv = truth.projections_px[c, seen]
-            if seen.sum() != 3 or np.min(np.linalg.norm(uv[:, None] - uv[None] + 100 * np.eye(3)[..., None],
-                                                        axis=2)) < 8:
+            if (
+                seen.sum() != 3
+                or np.min(np.linalg.norm(uv[:, None] - uv[None] + 100 * np.eye(3)[..., None], axis=2)) < 8
+            ):
                 continue
             image = wand_world.render(c, t, exposure_us=500.0, gain_db=0.0)
             found = Detector(camera=camera).process(Frame(camera.id, 0, None, 0, 0, FrameStatus.OK, image)).raw_px
@@ -62,8 +64,10 @@ def test_the_cameras_render_the_wand_where_it_projects(wand_world):
 
 def test_the_scenario_file_names_the_wand_scene_and_its_errors(tmp_path):
     path = tmp_path / "wand.toml"
-    path.write_text('scene = "wand"\n[wand]\nlframe_s = 1.5\noffsets_mm = [0.0, 500.0]\n'
-                    'lframe_mm = [[0.0, 0.0, 7.0], [400.0, 0.0, 7.0], [0.0, 750.0, 7.0]]\n')
+    path.write_text(
+        'scene = "wand"\n[wand]\nlframe_s = 1.5\noffsets_mm = [0.0, 500.0]\n'
+        "lframe_mm = [[0.0, 0.0, 7.0], [400.0, 0.0, 7.0], [0.0, 750.0, 7.0]]\n"
+    )
     world = SimWorld(load_spec(path))
     assert world.truth(0.0).labels == ("lframe0", "lframe1", "lframe2", "wand0", "wand1")
     path.write_text('scene = "wand"\n[wand]\noffsets_mm = [0.0, 500.0, 150.0]\n')

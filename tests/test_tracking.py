@@ -32,8 +32,9 @@ def walk():
     return world.markerset, standing, walking
 
 
-def points(positions: np.ndarray, rng: np.random.Generator, extra: np.ndarray = np.zeros((0, 3))
-           ) -> tuple[Markers3D, np.ndarray]:
+def points(
+    positions: np.ndarray, rng: np.random.Generator, extra: np.ndarray = np.zeros((0, 3))
+) -> tuple[Markers3D, np.ndarray]:
     """The seen markers of ``positions`` (M, 3) (NaN: unseen) plus ``extra`` points, shuffled, with 0.1 mm noise,
     as a frame's unlabelled points; and the marker of each point (−1: extra)."""
     seen = np.flatnonzero(np.isfinite(positions).all(axis=1))
@@ -41,8 +42,15 @@ def points(positions: np.ndarray, rng: np.random.Generator, extra: np.ndarray = 
     who = np.concatenate([seen, np.full(len(extra), -1)])
     order = rng.permutation(len(xyz))
     n = len(xyz)
-    markers = Markers3D((), xyz[order] + rng.normal(0.0, 0.1, (n, 3)), np.zeros((n, 0), int), np.zeros(n, int),
-                        np.zeros(n), np.zeros(n), np.full(n, -1))
+    markers = Markers3D(
+        (),
+        xyz[order] + rng.normal(0.0, 0.1, (n, 3)),
+        np.zeros((n, 0), int),
+        np.zeros(n, int),
+        np.zeros(n),
+        np.zeros(n),
+        np.full(n, -1),
+    )
     return markers, who[order]
 
 
@@ -67,10 +75,10 @@ def test_a_cluster_predicts_its_hidden_member_and_it_is_labelled_when_it_returns
         markers, who = points(positions, rng)
         result = t.process(markers)
         labelled = result.point >= 0
-        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))  # no wrong label
         if frame == 60:
             assert result.point[k] >= 0 and result.reidentified[k]
-    assert max(errors) < 3.0                                        # mm: the plate's other three place it
+    assert max(errors) < 3.0  # mm: the plate's other three place it
 
 
 def test_a_whole_cluster_is_found_again_in_the_frame_it_returns(walk):
@@ -81,7 +89,7 @@ def test_a_whole_cluster_is_found_again_in_the_frame_it_returns(walk):
     for frame in range(100):
         positions = walking[frame].copy()
         if 10 <= frame < 50:
-            positions[plate] = np.nan                               # the whole shank plate behind the other leg
+            positions[plate] = np.nan  # the whole shank plate behind the other leg
         markers, who = points(positions, rng)
         result = t.process(markers)
         labelled = result.point >= 0
@@ -119,20 +127,41 @@ def test_lost_segments_are_searched_for_a_few_at_a_time_in_turn(walk, monkeypatc
     markerset, standing, walking = walk
     rng = np.random.default_rng(4)
     t = tracker(markerset, standing)
-    lost = [markerset.index(n) for n in ("RLK", "RTH1", "RTH2", "RTH3", "RTH4", "RGTR", "LLK", "LTH1", "LTH2", "LTH3",
-                                          "LTH4", "LGTR", "RASIS", "LASIS", "RPSIS", "LPSIS", "RIC", "LIC")]
+    lost = [
+        markerset.index(n)
+        for n in (
+            "RLK",
+            "RTH1",
+            "RTH2",
+            "RTH3",
+            "RTH4",
+            "RGTR",
+            "LLK",
+            "LTH1",
+            "LTH2",
+            "LTH3",
+            "LTH4",
+            "LGTR",
+            "RASIS",
+            "LASIS",
+            "RPSIS",
+            "LPSIS",
+            "RIC",
+            "LIC",
+        )
+    ]
     searches: list[int] = []
     monkeypatch.setattr(tracking, "rigid_matches", lambda *a: searches.append(frame) or rigid_matches(*a))
-    monkeypatch.setattr(tracking, "SWAP_SEGMENTS", 0)             # the swap check's searches are not counted here
+    monkeypatch.setattr(tracking, "SWAP_SEGMENTS", 0)  # the swap check's searches are not counted here
     found = {}
     for frame in range(53):
         positions = walking[frame].copy()
         if 35 <= frame < 50:
-            positions[lost] = np.nan                                # both thighs and the pelvis
+            positions[lost] = np.nan  # both thighs and the pelvis
         markers, who = points(positions, rng)
         result = t.process(markers)
         labelled = result.point >= 0
-        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))  # no wrong label
         found[frame] = int(labelled[lost].sum())
     assert np.bincount(searches).tolist()[50:] == [tracking.REACQUIRE_SEGMENTS, 1] and tracking.REACQUIRE_SEGMENTS == 2
     assert found[49] == 0 and 0 < found[50] < len(lost) and found[51] == found[52] == len(lost)
@@ -149,8 +178,10 @@ def test_segments_hidden_among_stray_points_get_no_wrong_label_and_are_found_aga
     rng = np.random.default_rng(0)
     t = tracker(markerset, standing)
     subject = calibrate(markerset, standing)
-    hidden = sorted({markerset.index(m) for seg in segments for m in subject.segments[seg].markers_mm}
-                    & set(np.flatnonzero(np.isfinite(walking[0, :, 0])).tolist()))
+    hidden = sorted(
+        {markerset.index(m) for seg in segments for m in subject.segments[seg].markers_mm}
+        & set(np.flatnonzero(np.isfinite(walking[0, :, 0])).tolist())
+    )
     for frame in range(60):
         positions, strays = walking[frame].copy(), np.zeros((0, 3))
         if 20 <= frame < 35:
@@ -161,7 +192,7 @@ def test_segments_hidden_among_stray_points_get_no_wrong_label_and_are_found_aga
         markers, who = points(positions, rng, strays)
         result = t.process(markers)
         labelled = result.point >= 0
-        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))  # no wrong label
     assert labelled[np.isfinite(walking[59, :, 0])].all()
 
 
@@ -170,11 +201,11 @@ def test_the_next_prediction_made_between_frames_is_the_one_made_when_needed(wal
     markerset, standing, walking = walk
     rng = np.random.default_rng(4)
     between, when_needed = tracker(markerset, standing), tracker(markerset, standing)
-    for frame in range(0, 120, 2):                                  # every other frame: larger steps to predict
+    for frame in range(0, 120, 2):  # every other frame: larger steps to predict
         positions = walking[frame].copy()
         positions[rng.random(len(positions)) < 0.1] = np.nan
         markers, _ = points(positions, rng, extra=rng.uniform(-500, 500, (3, 3)) + walking[frame, 0])
-        a, b = between.process(markers), when_needed.process(markers)          # b's is made here, when needed
+        a, b = between.process(markers), when_needed.process(markers)  # b's is made here, when needed
         np.testing.assert_array_equal(a.point, b.point)
         assert (a.point >= 0).sum() >= 30
         between.predict()
@@ -190,20 +221,20 @@ def test_a_copy_goes_on_on_its_own_as_the_tracker_would_have(walk):
     frames = []
     for frame in range(100):
         positions = walking[frame].copy()
-        positions[rng.random(len(positions)) < 0.15] = np.nan          # dropouts: the deviations and tracks move
+        positions[rng.random(len(positions)) < 0.15] = np.nan  # dropouts: the deviations and tracks move
         frames.append(points(positions, rng, extra=rng.uniform(-300, 300, (2, 3)) + walking[frame, 0])[0])
     t = tracker(markerset, standing)
     for markers in frames[:40]:
         t.process(markers)
     kept, twin = t.copy(), copy.deepcopy(t)
-    for markers in frames[40:70]:                                         # the tracker goes on meanwhile
+    for markers in frames[40:70]:  # the tracker goes on meanwhile
         t.process(markers)
     for markers in frames[40:]:
         a, b = kept.process(markers), twin.process(markers)
         np.testing.assert_array_equal(a.point, b.point)
         np.testing.assert_array_equal(a.positions_mm, b.positions_mm)
     np.testing.assert_array_equal(kept.prediction, twin.prediction)
-    np.testing.assert_array_equal(kept.prediction_gate_mm, twin.prediction_gate_mm)     # (the markers' spread)
+    np.testing.assert_array_equal(kept.prediction_gate_mm, twin.prediction_gate_mm)  # (the markers' spread)
     assert kept.swaps == twin.swaps
 
 
@@ -215,7 +246,7 @@ def test_unlabelled_points_are_kept_unlabelled(walk):
     for frame in range(60):
         positions = walking[frame].copy()
         positions[k] = np.nan
-        stray = np.array([walking[frame, k] + [0.0, 0.0, 45.0], [2000.0, 0.0, 500.0]])   # near a lost marker; far
+        stray = np.array([walking[frame, k] + [0.0, 0.0, 45.0], [2000.0, 0.0, 500.0]])  # near a lost marker; far
         markers, who = points(positions, rng, stray)
         result = t.process(markers)
         assert set(result.unlabelled) == set(np.flatnonzero(who < 0))
@@ -246,7 +277,7 @@ def test_group_fit_leaves_groups_without_three_points_unposed():
     reference = rng.normal(0.0, 100.0, (7, 3))
     fit = GroupFit([np.arange(4), np.arange(4, 7)], reference)
     measured = reference + 5.0
-    measured[4:] = np.nan                                           # the second group sees nothing
+    measured[4:] = np.nan  # the second group sees nothing
     pose, rms = fit.fit(measured)
     assert pose.valid.tolist() == [True, False] and np.isnan(rms[1])
     np.testing.assert_allclose(fit.place(pose)[:4], measured[:4], atol=1e-9)
@@ -261,7 +292,7 @@ def test_a_rigid_cluster_is_found_among_other_points(seed):
     q *= np.sign(np.linalg.det(q))
     placed = cluster @ q.T + rng.uniform(-500, 500, 3) + rng.normal(0.0, 0.5, cluster.shape)
     others = placed.mean(axis=0) + rng.uniform(-200, 200, (8, 3))
-    pts = np.concatenate([others[:4], placed[[2, 0, 3]], others[4:]])   # the second marker is hidden
+    pts = np.concatenate([others[:4], placed[[2, 0, 3]], others[4:]])  # the second marker is hidden
     found, rms = match_rigid(cluster, pts, 3.0)
     np.testing.assert_array_equal(found, [5, -1, 4, 6])
     assert rms < 1.5
@@ -289,12 +320,12 @@ def test_the_swap_check_costs_a_marker_beyond_rigid_mm_as_one_missing():
     neither tilts the others nor costs more than one missing; a forefoot of three markers in a line, shifted one place
     along it, then costs more than the labels it has."""
     foot = np.array([[0.0, 0.0, 0.0], [-30.0, 240.0, 0.0], [0.0, 240.0, 0.0], [30.0, 240.0, 0.0], [40.0, 60.0, 80.0]])
-    X = foot + [100.0, 200.0, 50.0]                 # heel, MT1, TOE, MT5 on their places, the malleolus 25 mm off
+    X = foot + [100.0, 200.0, 50.0]  # heel, MT1, TOE, MT5 on their places, the malleolus 25 mm off
     X[4] += [0.0, 25.0, 0.0]
     held, shifted, without = [0, 1, 2, 3, 4], [0, -1, 1, 2, 4], [0, 1, 2, 3, -1]
     cost, rms = tracking._way_costs(foot, X, np.array([held, shifted, without]), 10.0)
     assert cost[0] == pytest.approx(100.0) and cost[2] == pytest.approx(100.0) and rms[0] < 1e-6
-    assert cost[1] > cost[0] + tracking.DOUBT_SIGMAS ** 2
+    assert cost[1] > cost[0] + tracking.DOUBT_SIGMAS**2
 
 
 @pytest.mark.slow
@@ -362,15 +393,18 @@ def track_with_faults(cast_walk, faults: dict, stray_mm: float) -> tuple[list, S
         positions = positions.copy()
         positions[ms.index("Calc.L")] = np.nan if frame == 90 else positions[ms.index("Calc.L")]
         near = {70: "R.Shank.Front", 90: "Calc.L"}.get(frame)
-        extra = np.zeros((0, 3)) if near is None else \
-            world.markers_at(times[frame])[[ms.index(near)]] + [0.0, stray_mm, 0.0]
+        extra = (
+            np.zeros((0, 3))
+            if near is None
+            else world.markers_at(times[frame])[[ms.index(near)]] + [0.0, stray_mm, 0.0]
+        )
         markers, who = points(positions, rng, extra)
         before = dataclasses.replace(t.swaps)
         fault, outcome = faults.get(frame, (None, None))
         t.fault = None if fault is None else functools.partial(fault, ms, who)
         result = t.process(markers)
         labelled = result.point >= 0
-        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))   # no wrong label
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))  # no wrong label
         counted = dataclasses.astuple(t.swaps)
         counted = tuple(a - b for a, b in zip(counted, dataclasses.astuple(before)))
         assert counted == ((0, 0, 0) if outcome is None else (1, outcome == "corrected", outcome == "dropped")), frame
@@ -379,23 +413,35 @@ def track_with_faults(cast_walk, faults: dict, stray_mm: float) -> tuple[list, S
         assert (result.source == "corrected").any() == (outcome == "corrected"), frame
         truth = ms.build(world.markers_at(times[frame])[None])
         fits = model.process(result.positions_mm[None]).segments
-        errors.append((np.array([np.linalg.norm(fit.pose.O[0] - truth[name].O[0]) for name, fit in fits.items()]),
-                       np.array([np.degrees(np.arccos(np.clip((np.trace(fit.pose.R[0] @ truth[name].R[0].T) - 1) / 2,
-                                                              -1, 1))) for name, fit in fits.items()])))
+        errors.append(
+            (
+                np.array([np.linalg.norm(fit.pose.O[0] - truth[name].O[0]) for name, fit in fits.items()]),
+                np.array(
+                    [
+                        np.degrees(np.arccos(np.clip((np.trace(fit.pose.R[0] @ truth[name].R[0].T) - 1) / 2, -1, 1)))
+                        for name, fit in fits.items()
+                    ]
+                ),
+            )
+        )
     return errors, t.swaps
 
 
 def exchanged(a: str, b: str):
     """A fault: labels ``a`` and ``b`` exchange their points."""
+
     def fault(ms, who, point):
         point[[ms.index(a), ms.index(b)]] = point[[ms.index(b), ms.index(a)]]
+
     return fault
 
 
 def onto_stray(name: str):
     """A fault: label ``name`` takes the frame's stray point."""
+
     def fault(ms, who, point):
         point[ms.index(name)] = np.flatnonzero(who < 0)[0]
+
     return fault
 
 
@@ -411,10 +457,12 @@ def test_a_swap_that_appears_is_detected_corrected_or_dropped_and_counted(cast_w
     clean, counts = track_with_faults(cast_walk, {}, 2000.0)
     assert counts == SwapCounts()
     assert np.nanmedian([e[0] for e in clean]) <= 2.0 and np.nanmedian([e[1] for e in clean]) <= 1.0
-    faults = {30: (exchanged("R.Thigh.Front", "R.Thigh.Rear"), "corrected"),
-              50: (exchanged("L.Thigh.Lower", "L.Shank.Upper"), "corrected"),
-              70: (onto_stray("R.Shank.Front"), "corrected"),
-              90: (None, "dropped")}
+    faults = {
+        30: (exchanged("R.Thigh.Front", "R.Thigh.Rear"), "corrected"),
+        50: (exchanged("L.Thigh.Lower", "L.Shank.Upper"), "corrected"),
+        70: (onto_stray("R.Shank.Front"), "corrected"),
+        90: (None, "dropped"),
+    }
     faulty, counts = track_with_faults(cast_walk, faults, 40.0)
     assert counts == SwapCounts(detected=4, corrected=3, dropped=1)
     for (mm, deg), (clean_mm, clean_deg) in zip(faulty, clean):
@@ -434,14 +482,14 @@ def test_each_segments_confidence_is_the_share_of_its_tracking_markers_labelled_
     for frame, positions in enumerate(walking[:40]):
         positions = positions.copy()
         if frame >= 30:
-            positions[ms.index(plate[0])] = np.nan                  # one of the thigh's tracking markers hidden
-            positions[[ms.index(m) for m in shank]] = np.nan        # the whole shank hidden
+            positions[ms.index(plate[0])] = np.nan  # one of the thigh's tracking markers hidden
+            positions[[ms.index(m) for m in shank]] = np.nan  # the whole shank hidden
         result = t.process(points(positions, rng)[0])
         confidence = dict(zip(result.segments, result.confidence))
         assert result.segments == tuple(subject.segments) and all(0.0 <= c <= 1.0 for c in confidence.values())
         if frame == 29:
             seen = confidence
     f = (len(plate) - 1) / len(plate)
-    assert min(seen.values()) > 0.8, seen                           # every marker seen, fitting within 2 mm
+    assert min(seen.values()) > 0.8, seen  # every marker seen, fitting within 2 mm
     assert confidence["l_shank"] == 0.0 and 0.6 * f < confidence["r_thigh"] <= f
     assert abs(confidence["pelvis"] - seen["pelvis"]) < 0.2

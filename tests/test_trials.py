@@ -41,7 +41,7 @@ def test_write_then_read_round_trips_with_gaps(walk1, tmp_path, suffix):
     assert back.labels == original.labels
     assert back.first_frame == 7 and back.rate_hz == pytest.approx(150.0)
     np.testing.assert_array_equal(np.isnan(back.markers), np.isnan(original.markers))
-    tolerance = 1e-5 if suffix == ".trc" else 1e-3   # TRC keeps 5 decimals; C3D stores float32
+    tolerance = 1e-5 if suffix == ".trc" else 1e-3  # TRC keeps 5 decimals; C3D stores float32
     np.testing.assert_allclose(back.markers, original.markers, atol=tolerance, rtol=0)
 
 
@@ -63,8 +63,10 @@ def test_trc_in_metres_is_converted_to_mm(walk1, tmp_path):
     write_trial(walk1.frames(1, 5), path)
     text = path.read_text().splitlines()
     text[2] = text[2].replace("\tmm\t", "\tm\t")
-    rows = ["\t".join(f if i < 2 or not f else repr(float(f) / 1000) for i, f in enumerate(line.split("\t")))
-            for line in text[6:]]
+    rows = [
+        "\t".join(f if i < 2 or not f else repr(float(f) / 1000) for i, f in enumerate(line.split("\t")))
+        for line in text[6:]
+    ]
     path.write_text("\n".join(text[:6] + rows) + "\n")
     np.testing.assert_allclose(read_trial(path).markers, walk1.markers[:5], atol=1e-6)
 
@@ -108,8 +110,13 @@ def test_trc_cut_after_its_third_line_is_reported_as_cut(walk1, tmp_path):
         read_trial(path)
 
 
-@pytest.mark.parametrize("name", ["pycgm_cadop_vicon_pig/Movement_trial.c3d",   # Intel, float
-                                  "c3dorg_samples/sample03/gait-raw.c3d"])       # DEC, 16-bit integers
+@pytest.mark.parametrize(
+    "name",
+    [
+        "pycgm_cadop_vicon_pig/Movement_trial.c3d",  # Intel, float
+        "c3dorg_samples/sample03/gait-raw.c3d",
+    ],
+)  # DEC, 16-bit integers
 @pytest.mark.parametrize("cut", ["half", "5 KB"])
 def test_real_c3d_cut_is_an_error_naming_the_file_and_what_is_missing(tmp_path, name, cut):
     """ezc3d reads a cut C3D as fewer frames (and rewrites its header to match): the reader checks the size its
@@ -179,4 +186,4 @@ def test_integer_c3d_is_scaled_to_mm():
     sacr = trial.marker("SACR")
     ok = np.isfinite(sacr).all(axis=1)
     assert ok.sum() > 200
-    assert 700 < np.median(sacr[ok, 2]) < 1200     # a sacrum about a metre up: the integer scale was applied
+    assert 700 < np.median(sacr[ok, 2]) < 1200  # a sacrum about a metre up: the integer scale was applied

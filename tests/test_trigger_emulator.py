@@ -180,8 +180,15 @@ def test_bad_urls_are_config_errors(bad_url, message):
 
 
 def test_settings_are_checked_before_any_hardware():
-    for bad in ({"rate_hz": 0.5}, {"rate_hz": 2001}, {"width_us": 5}, {"rate_hz": 200, "width_us": 4990},
-                {"inputs": 16}, {"batch": 0}, {"heartbeat_ms": 20}):
+    for bad in (
+        {"rate_hz": 0.5},
+        {"rate_hz": 2001},
+        {"width_us": 5},
+        {"rate_hz": 200, "width_us": 4990},
+        {"inputs": 16},
+        {"batch": 0},
+        {"heartbeat_ms": 20},
+    ):
         with pytest.raises(ValueError):
             TriggerSettings(**bad)
 

@@ -46,8 +46,18 @@ def test_firmware_constants_are_the_protocols():
     assert number("PROTOCOL_VERSION") == proto.PROTOCOL_VERSION
     assert number("UART_BAUD") == proto.BAUD_RATE
     assert number("INPUT_COUNT") == proto.INPUT_COUNT
-    for name in ("RATE_MIN_MHZ", "RATE_MAX_MHZ", "WIDTH_MIN_US", "GAP_MIN_US", "HEARTBEAT_MIN_MS",
-                 "HEARTBEAT_MAX_MS", "BATCH_MAX", "DEFAULT_RATE_MHZ", "DEFAULT_WIDTH_US", "DEFAULT_HEARTBEAT_MS"):
+    for name in (
+        "RATE_MIN_MHZ",
+        "RATE_MAX_MHZ",
+        "WIDTH_MIN_US",
+        "GAP_MIN_US",
+        "HEARTBEAT_MIN_MS",
+        "HEARTBEAT_MAX_MS",
+        "BATCH_MAX",
+        "DEFAULT_RATE_MHZ",
+        "DEFAULT_WIDTH_US",
+        "DEFAULT_HEARTBEAT_MS",
+    ):
         assert number(name) == getattr(proto, name), name
 
 

@@ -38,8 +38,11 @@ def test_a_gap_is_filled_from_the_exact_period():
 def test_lost_first_reports_are_filled_once_a_later_one_arrives():
     run = tracker()
     pulses = run.report(Report(2, 20_000, 0))
-    assert [(p.index, p.t_board_us, p.reported) for p in pulses] == [(0, 10_000, False), (1, 15_000, False),
-                                                                      (2, 20_000, True)]
+    assert [(p.index, p.t_board_us, p.reported) for p in pulses] == [
+        (0, 10_000, False),
+        (1, 15_000, False),
+        (2, 20_000, True),
+    ]
 
 
 def test_lost_last_reports_are_filled_at_the_end():

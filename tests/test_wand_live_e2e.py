@@ -94,9 +94,12 @@ class Collector(threading.Thread):
     def markers_after(self, index: int, *, seconds: float) -> list[dict]:
         """The ``markers`` messages after message ``index``, once ``seconds`` of frame sets have come after it."""
         first = self.got[self.wait_for(lambda t, m: t == messages.MARKERS, timeout_s=10, after=index)][1]["frame"]
-        self.wait_for(lambda t, m: t == messages.MARKERS and m["frame"] >= first + seconds * RATE_HZ,
-                      timeout_s=seconds + 20, after=index)
-        return [m for t, m, _ in self.got[index + 1:] if t == messages.MARKERS]
+        self.wait_for(
+            lambda t, m: t == messages.MARKERS and m["frame"] >= first + seconds * RATE_HZ,
+            timeout_s=seconds + 20,
+            after=index,
+        )
+        return [m for t, m, _ in self.got[index + 1 :] if t == messages.MARKERS]
 
     def markers(self) -> list[dict]:
         return [m for t, m, _ in self.got if t == messages.MARKERS]
@@ -114,16 +117,35 @@ def _points(markers: list[dict]) -> np.ndarray:
 def _old_calibration(tmp_path, world_cameras) -> Path:
     """The truth's calibration with its origin moved by :data:`OFFSET_MM`, written in ``tmp_path``."""
     old = tmp_path / "old.toml"
-    calfile.save(Calibration(tuple(transform(world_cameras, np.eye(3), OFFSET_MM)),
-                             GCS(origin="2 m right, 1 m forward, 2.5 m up of the volume's floor centre"),
-                             Provenance(method="simulated", notes="the truth, its origin moved")), old)
+    calfile.save(
+        Calibration(
+            tuple(transform(world_cameras, np.eye(3), OFFSET_MM)),
+            GCS(origin="2 m right, 1 m forward, 2.5 m up of the volume's floor centre"),
+            Provenance(method="simulated", notes="the truth, its origin moved"),
+        ),
+        old,
+    )
     return old
 
 
 def _mocapctl(daemon: DaemonProcess, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mocapd.daemon.cli.mocapctl", "--config", str(daemon.config_path),
-                           "--control", daemon.endpoints["control"], "--publish", daemon.endpoints["publish"], *args], capture_output=True, text=True,
-                          timeout=180)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mocapd.daemon.cli.mocapctl",
+            "--config",
+            str(daemon.config_path),
+            "--control",
+            daemon.endpoints["control"],
+            "--publish",
+            daemon.endpoints["publish"],
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
 
 
 def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publishes(tmp_path, ctx):
@@ -141,18 +163,19 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
         assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
         collector = Collector(ctx, daemon.endpoints["publish"])
         try:
-            run = _mocapctl(daemon, "calibrate", "wand", "--seconds", str(SECONDS), "--output",
-                            str(tmp_path / "live.toml"))
+            run = _mocapctl(
+                daemon, "calibrate", "wand", "--seconds", str(SECONDS), "--output", str(tmp_path / "live.toml")
+            )
             assert run.returncode == 0, f"{run.stdout}\n{run.stderr}\n{daemon.log()}"
-            done_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["phase"] == "done",
-                                         timeout_s=10)
+            done_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["phase"] == "done", timeout_s=10)
             after_load = collector.markers_after(done_at, seconds=2.0)
 
             # The error case: the old calibration again, and a capture too short for any camera to be calibrated.
             assert daemon.job(ctx, "load-calibration", {"path": str(old)})["state"] == "done"
             short = _mocapctl(daemon, "calibrate", "wand", "--seconds", "0.3", "--output", str(tmp_path / "no.toml"))
-            failed_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["phase"] == "failed",
-                                           timeout_s=10)
+            failed_at = collector.wait_for(
+                lambda t, m: t == messages.CALIBRATION and m["phase"] == "failed", timeout_s=10
+            )
             after_failure = collector.markers_after(failed_at, seconds=1.0)
             status = daemon.request(ctx, "status").result
         finally:
@@ -174,11 +197,13 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
     centres, angles = pose_errors(world_cameras, list(calfile.load(tmp_path / "live.toml").cameras))
     progress = collector.progress()
     result = collector.got[done_at][1]["result"]
-    print(f"\nlive wand calibration: {result['frames']} frame sets in {SECONDS:g} s, "
-          f"samples {min(n for n, _, _ in cameras.values())}–{max(n for n, _, _ in cameras.values())} per camera, "
-          f"L-frame in {result['lframe_frames']} frame sets; solved in {result['solve_s']} s "
-          f"(bundle adjustment {result['bundle_s']} s); centres within {centres.max():.2f} mm, orientations within "
-          f"{angles.max():.4f}° of the truth; wand {mean:.3f} ± {sd:.3f} mm")
+    print(
+        f"\nlive wand calibration: {result['frames']} frame sets in {SECONDS:g} s, "
+        f"samples {min(n for n, _, _ in cameras.values())}–{max(n for n, _, _ in cameras.values())} per camera, "
+        f"L-frame in {result['lframe_frames']} frame sets; solved in {result['solve_s']} s "
+        f"(bundle adjustment {result['bundle_s']} s); centres within {centres.max():.2f} mm, orientations within "
+        f"{angles.max():.4f}° of the truth; wand {mean:.3f} ± {sd:.3f} mm"
+    )
     assert centres.max() <= CENTRE_MM and angles.max() <= ANGLE_DEG, (centres, angles)
 
     # The progress: the capture counted down a few times a second, then the solve, then the outcome.
@@ -208,7 +233,7 @@ def test_mocapctl_calibrates_the_rig_live_and_the_daemon_loads_it_while_it_publi
 
     # The daemon reconstructs with what it loaded: the wand in its volume then, below the floor before.
     scene = WandScene()
-    reach = np.array(scene.volume_mm) / 2 + 250 + 30                   # the middle's box, half the wand, 30 mm
+    reach = np.array(scene.volume_mm) / 2 + 250 + 30  # the middle's box, half the wand, 30 mm
     before = _points([m for t, m, _ in got[:start] if t == messages.MARKERS])
     assert len(before) and before[:, 2].max() < -400, before[:, 2].max()
     new = _points(after_load)
@@ -238,14 +263,19 @@ def test_a_wand_calibration_cancelled_while_it_solves_is_not_loaded(tmp_path, ct
             reply = daemon.request(ctx, "calibrate-wand", {"seconds": SECONDS, "output": str(output)})
             assert reply.ok, reply
             job, run = reply.result["job"]["id"], reply.result["run"]
-            solving = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["run"] == run
-                                         and m["phase"] == "solving", timeout_s=SECONDS + 30)
+            solving = collector.wait_for(
+                lambda t, m: t == messages.CALIBRATION and m["run"] == run and m["phase"] == "solving",
+                timeout_s=SECONDS + 30,
+            )
             cancelled = daemon.request(ctx, "cancel", {"id": job})
             assert cancelled.ok and cancelled.result["job"]["state"] == "cancelled", cancelled
-            failed_at = collector.wait_for(lambda t, m: t == messages.CALIBRATION and m["run"] == run
-                                           and m["phase"] != "solving", timeout_s=10, after=solving)
+            failed_at = collector.wait_for(
+                lambda t, m: t == messages.CALIBRATION and m["run"] == run and m["phase"] != "solving",
+                timeout_s=10,
+                after=solving,
+            )
             deadline = time.monotonic() + 120
-            while f"written to {output}" not in "".join(daemon.log_lines):      # the solve went on to its end
+            while f"written to {output}" not in "".join(daemon.log_lines):  # the solve went on to its end
                 assert time.monotonic() < deadline, "the solve did not end within 120 s:\n" + daemon.log()
                 time.sleep(0.2)
             after_solve = collector.markers_after(len(collector.got) - 1, seconds=2.0)
@@ -255,9 +285,13 @@ def test_a_wand_calibration_cancelled_while_it_solves_is_not_loaded(tmp_path, ct
         assert daemon.request(ctx, "shutdown").ok
         assert daemon.process.wait(30) == 0, daemon.log()
     outcome = collector.got[failed_at][1]
-    assert (outcome["phase"], outcome["error"]) == ("failed", f"job {job} was cancelled: the solve's result is not "
-                                                              "loaded")
-    assert status["calibration"]["phase"] == "failed" and \
-        next(j for j in status["jobs"] if j["id"] == job)["state"] == "cancelled"
+    assert (outcome["phase"], outcome["error"]) == (
+        "failed",
+        f"job {job} was cancelled: the solve's result is not loaded",
+    )
+    assert (
+        status["calibration"]["phase"] == "failed"
+        and next(j for j in status["jobs"] if j["id"] == job)["state"] == "cancelled"
+    )
     kept = _points(after_solve)
     assert len(kept) and kept[:, 2].max() < -400, kept[:, 2].max()

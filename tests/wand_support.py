@@ -43,7 +43,9 @@ def pose_errors(truth: list[Camera], found: list[Camera]) -> tuple[np.ndarray, n
 
 def relative_errors(truth: list[Camera], found: list[Camera], root: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`pose_errors` with both rigs seen from camera ``root`` (for calibrations in a camera's frame)."""
+
     def from_root(cameras: list[Camera]) -> list[Camera]:
         R0, t0 = cameras[root].R, cameras[root].t_mm
         return [dataclasses.replace(c, R=c.R @ R0.T, t_mm=c.t_mm - c.R @ R0.T @ t0) for c in cameras]
+
     return pose_errors(from_root(truth), from_root(found))

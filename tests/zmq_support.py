@@ -35,8 +35,9 @@ PROBE = b"probe"
 """A topic of the tests' own, published until a subscription has reached the publisher (:func:`probed`)."""
 
 
-def probed(ctx: zmq.Context, endpoint: str, publish, *topics: bytes, timeout_s: float = 30.0,
-           **options: int) -> zmq.Socket:
+def probed(
+    ctx: zmq.Context, endpoint: str, publish, *topics: bytes, timeout_s: float = 30.0, **options: int
+) -> zmq.Socket:
     """A :func:`subscriber` to ``topics`` whose subscription has reached the publisher at ``endpoint``: probe
     messages go out through ``publish(message)`` until one arrives, then the probe topic is dropped and the probes
     still on their way are read, so that what comes next is the publisher's own (a publisher that starts at once, as

@@ -81,18 +81,25 @@ class Adjustment:
     @property
     def rms_px(self) -> float:
         """The RMS reprojection distance over the observations kept, px."""
-        return float(np.sqrt(np.nanmean(self.residuals_px ** 2)))
+        return float(np.sqrt(np.nanmean(self.residuals_px**2)))
 
 
 class _Problem:
     """The least-squares problem of one pass (see the module docstring)."""
 
-    def __init__(self, cameras: list[Camera], samples: WandSamples, points: np.ndarray, use: np.ndarray,
-                 fixed: int, intrinsics: bool):
+    def __init__(
+        self,
+        cameras: list[Camera],
+        samples: WandSamples,
+        points: np.ndarray,
+        use: np.ndarray,
+        fixed: int,
+        intrinsics: bool,
+    ):
         F, C, M = use.shape
         self.cameras, self.fixed, self.intrinsics = cameras, fixed, intrinsics
         self.n_point = F * M
-        self.columns = []                                  # per camera: (extrinsic columns or None, intrinsic ones)
+        self.columns = []  # per camera: (extrinsic columns or None, intrinsic ones)
         n = 0
         for c in range(C):
             ext = None if c == fixed else np.arange(n, n + 6)
@@ -107,7 +114,7 @@ class _Problem:
         self.obs_uv = samples.uv[f, c, m]
         self.by_camera = [np.flatnonzero(c == k) for k in range(C)]
         a, b, d = samples.target.pairs
-        placed = np.isfinite(points).all(axis=2)                                   # (F, M)
+        placed = np.isfinite(points).all(axis=2)  # (F, M)
         frames, pair = np.nonzero(placed[:, a] & placed[:, b])
         self.len_a, self.len_b, self.len_d = frames * M + a[pair], frames * M + b[pair], d[pair]
         self.x0 = np.concatenate([self._pack(cameras), np.nan_to_num(points.reshape(-1))])
@@ -134,12 +141,12 @@ class _Problem:
                 K = np.array([[fx, camera.K[0, 1], cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
                 dist = np.concatenate([[k1, k2], (camera.dist[2:] if len(camera.dist) else np.zeros(3))])
             cameras.append(dataclasses.replace(camera, K=K, R=R, t_mm=t, dist=dist))
-        return cameras, x[self.n_camera_params:].reshape(-1, 3)
+        return cameras, x[self.n_camera_params :].reshape(-1, 3)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         try:
             cameras, X = self.unpack(x)
-        except CalibrationError:              # a step to a focal length ≤ 0: far off, the trust region shrinks
+        except CalibrationError:  # a step to a focal length ≤ 0: far off, the trust region shrinks
             return np.full(2 * len(self.obs_uv) + len(self.len_d), UNUSABLE_PX)
         r = np.empty((len(self.obs_uv), 2))
         for camera, rows in zip(cameras, self.by_camera):
@@ -156,7 +163,7 @@ class _Problem:
             for axis in (0, 1):
                 rows.append(np.repeat(2 * obs + axis, len(own)))
                 cols.append(np.tile(own, len(obs)))
-        point_cols = self.n_camera_params + 3 * self.obs_point[:, None] + np.arange(3)     # (n_obs, 3)
+        point_cols = self.n_camera_params + 3 * self.obs_point[:, None] + np.arange(3)  # (n_obs, 3)
         for axis in (0, 1):
             rows.append(np.repeat(2 * np.arange(n_obs) + axis, 3))
             cols.append(point_cols.ravel())
@@ -176,8 +183,9 @@ def reprojection(cameras: list[Camera], samples: WandSamples, points: np.ndarray
     return np.linalg.norm(projected - samples.uv, axis=3)
 
 
-def triangulate(cameras: list[Camera], samples: WandSamples, use: np.ndarray, *, gate_px: float = np.inf
-                ) -> tuple[np.ndarray, np.ndarray]:
+def triangulate(
+    cameras: list[Camera], samples: WandSamples, use: np.ndarray, *, gate_px: float = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """The wand markers (F, M, 3) mm triangulated from the observations ``use`` (F, C, M) of ``cameras``, and the
     observations used: while a marker's worst observation is further than ``gate_px`` from its projection, that
     observation is dropped and the marker triangulated again (NaN with fewer than two left)."""
@@ -188,7 +196,7 @@ def triangulate(cameras: list[Camera], samples: WandSamples, use: np.ndarray, *,
         uv = np.where(use[..., None], samples.uv, np.nan).transpose(1, 0, 2, 3).reshape(C, F * M, 2)
         points = triangulator.process(uv).points_mm.reshape(F, M, 3)
         error = np.where(use, reprojection(cameras, samples, points), -1.0)
-        worst = np.argmax(error, axis=1)                                               # (F, M) camera
+        worst = np.argmax(error, axis=1)  # (F, M) camera
         bad = np.take_along_axis(error, worst[:, None], axis=1)[:, 0] > gate_px
         if not bad.any():
             return points, use & np.isfinite(points).all(axis=2)[:, None, :]
@@ -196,21 +204,40 @@ def triangulate(cameras: list[Camera], samples: WandSamples, use: np.ndarray, *,
         use[f, worst[f, m], m] = False
 
 
-def _pass(cameras: list[Camera], samples: WandSamples, use: np.ndarray, fixed: int, intrinsics: bool, *,
-          gate_px: float, f_scale: float) -> tuple[list[Camera], np.ndarray, np.ndarray, int]:
+def _pass(
+    cameras: list[Camera],
+    samples: WandSamples,
+    use: np.ndarray,
+    fixed: int,
+    intrinsics: bool,
+    *,
+    gate_px: float,
+    f_scale: float,
+) -> tuple[list[Camera], np.ndarray, np.ndarray, int]:
     """One least-squares pass from ``cameras`` over the observations ``use`` (F, C, M) that survive ``gate_px``:
     the cameras, the residual distances (F, C, M) px (NaN where unused), the points (F, M, 3) mm and the number of
     unknowns."""
     points, use = triangulate(cameras, samples, use, gate_px=gate_px)
     problem = _Problem(cameras, samples, points, use, fixed, intrinsics)
-    result = scipy.optimize.least_squares(problem.residuals, problem.x0, jac_sparsity=problem.sparsity(),
-                                          loss="soft_l1", f_scale=f_scale, x_scale="jac", method="trf",
-                                          tr_solver="lsmr", tr_options=LSMR_TOLERANCES, ftol=1e-8, xtol=1e-8,
-                                          gtol=1e-10, max_nfev=MAX_NFEV)
+    result = scipy.optimize.least_squares(
+        problem.residuals,
+        problem.x0,
+        jac_sparsity=problem.sparsity(),
+        loss="soft_l1",
+        f_scale=f_scale,
+        x_scale="jac",
+        method="trf",
+        tr_solver="lsmr",
+        tr_options=LSMR_TOLERANCES,
+        ftol=1e-8,
+        xtol=1e-8,
+        gtol=1e-10,
+        max_nfev=MAX_NFEV,
+    )
     log.debug("bundle pass: %s, %d evaluations, cost %.4g", result.message, result.nfev, result.cost)
     cameras, X = problem.unpack(result.x)
     residuals = np.full(use.shape, np.nan)
-    residuals[use] = np.linalg.norm(result.fun[:2 * len(problem.obs_uv)].reshape(-1, 2), axis=1)
+    residuals[use] = np.linalg.norm(result.fun[: 2 * len(problem.obs_uv)].reshape(-1, 2), axis=1)
     return cameras, residuals, X.reshape(points.shape), len(problem.x0)
 
 
@@ -227,19 +254,28 @@ def adjust(cameras: list[Camera], samples: WandSamples, *, fixed: int, intrinsic
     start = time.perf_counter()
     seen = samples.observed
     if seen.sum() < 10 * len(cameras):
-        raise CalibrationError(f"bundle adjustment: only {int(seen.sum())} wand observations for {len(cameras)} "
-                               "cameras")
+        raise CalibrationError(
+            f"bundle adjustment: only {int(seen.sum())} wand observations for {len(cameras)} cameras"
+        )
     points, use = triangulate(cameras, samples, seen)
     gate = GATE_MEDIANS * float(np.nanmedian(np.where(use, reprojection(cameras, samples, points), np.nan)))
-    cameras, residuals, _, parameters = _pass(cameras, samples, seen, fixed, intrinsics, gate_px=gate,
-                                              f_scale=FIRST_SCALE_PX)
+    cameras, residuals, _, parameters = _pass(
+        cameras, samples, seen, fixed, intrinsics, gate_px=gate, f_scale=FIRST_SCALE_PX
+    )
     sigma = _sigma(residuals, parameters)
-    cameras, residuals, points, parameters = _pass(cameras, samples, seen, fixed, intrinsics,
-                                                   gate_px=OUTLIER_SIGMAS * sigma, f_scale=3 * sigma)
+    cameras, residuals, points, parameters = _pass(
+        cameras, samples, seen, fixed, intrinsics, gate_px=OUTLIER_SIGMAS * sigma, f_scale=3 * sigma
+    )
     sigma = _sigma(residuals, parameters)
     kept = np.isfinite(residuals)
     points[~kept.any(axis=1)] = np.nan
-    log.info("bundle adjustment: %d observations (%d dropped as outliers), σ %.3f px, %.1f s", kept.sum(),
-             (seen & ~kept).sum(), sigma, time.perf_counter() - start)
-    return Adjustment(cameras, points, residuals, seen & ~kept, sigma, parameters, int(kept.sum()),
-                      time.perf_counter() - start)
+    log.info(
+        "bundle adjustment: %d observations (%d dropped as outliers), σ %.3f px, %.1f s",
+        kept.sum(),
+        (seen & ~kept).sum(),
+        sigma,
+        time.perf_counter() - start,
+    )
+    return Adjustment(
+        cameras, points, residuals, seen & ~kept, sigma, parameters, int(kept.sum()), time.perf_counter() - start
+    )

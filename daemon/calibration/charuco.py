@@ -49,13 +49,18 @@ class BoardSpec:
     def board(self) -> cv2.aruco.CharucoBoard:
         name = getattr(cv2.aruco, self.dictionary, None)
         if not self.dictionary.startswith("DICT_") or not isinstance(name, int):
-            raise CalibrationError(f"ChArUco board: unknown ArUco dictionary {self.dictionary!r} (expected a cv2.aruco "
-                                   "name such as DICT_4X4_50)")
+            raise CalibrationError(
+                f"ChArUco board: unknown ArUco dictionary {self.dictionary!r} (expected a cv2.aruco "
+                "name such as DICT_4X4_50)"
+            )
         if not 0 < self.marker_mm < self.square_mm or min(self.squares) < 2:
-            raise CalibrationError(f"ChArUco board: expected 2 or more squares each way and 0 < marker < square, got "
-                                   f"{self.squares} squares of {self.square_mm} mm, markers {self.marker_mm} mm")
-        board = cv2.aruco.CharucoBoard(self.squares, self.square_mm, self.marker_mm,
-                                       cv2.aruco.getPredefinedDictionary(name))
+            raise CalibrationError(
+                f"ChArUco board: expected 2 or more squares each way and 0 < marker < square, got "
+                f"{self.squares} squares of {self.square_mm} mm, markers {self.marker_mm} mm"
+            )
+        board = cv2.aruco.CharucoBoard(
+            self.squares, self.square_mm, self.marker_mm, cv2.aruco.getPredefinedDictionary(name)
+        )
         board.setLegacyPattern(self.legacy)
         return board
 
@@ -107,11 +112,18 @@ def calibrate(camera_id: str, resolution: tuple[int, int], views: list[View | No
     views."""
     used = [v for v in views if v is not None]
     if len(used) < MIN_VIEWS:
-        raise CalibrationError(f"camera {camera_id}: the ChArUco board was found in {len(used)} of {len(views)} "
-                               f"images; at least {MIN_VIEWS} are needed (with {MIN_CORNERS} or more corners each)")
-    rms, K, dist, _, _ = cv2.calibrateCamera([v.board_mm.astype(np.float32) for v in used],
-                                             [v.image_px.astype(np.float32) for v in used], tuple(resolution),
-                                             None, None)
-    log.info("camera %s: %d views, RMS %.3f px; %s", camera_id, len(used), rms,
-             coverage_feedback(coverage(used, resolution)))
+        raise CalibrationError(
+            f"camera {camera_id}: the ChArUco board was found in {len(used)} of {len(views)} "
+            f"images; at least {MIN_VIEWS} are needed (with {MIN_CORNERS} or more corners each)"
+        )
+    rms, K, dist, _, _ = cv2.calibrateCamera(
+        [v.board_mm.astype(np.float32) for v in used],
+        [v.image_px.astype(np.float32) for v in used],
+        tuple(resolution),
+        None,
+        None,
+    )
+    log.info(
+        "camera %s: %d views, RMS %.3f px; %s", camera_id, len(used), rms, coverage_feedback(coverage(used, resolution))
+    )
     return Camera(camera_id, tuple(resolution), K, np.eye(3), np.zeros(3), dist=dist.ravel()[:5], rms_px=float(rms))

@@ -92,15 +92,15 @@ def essential(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def pair_pose(samples: WandSamples, x: np.ndarray, a: int, b: int, focal_px: float) -> PairPose | None:
     """The relative pose of cameras ``a`` and ``b`` from the normalised samples ``x`` (F, C, M, 2), or None when
     they share too few consistent frames. ``focal_px`` scales the RANSAC threshold."""
-    common = samples.observed[:, a] & samples.observed[:, b]                    # (F, M)
+    common = samples.observed[:, a] & samples.observed[:, b]  # (F, M)
     both = np.flatnonzero(common.any(axis=1))
     if common.sum() < MIN_PAIR_POINTS:
         return None
-    xa, xb, common = x[both, a], x[both, b], common[both]                       # (N, M, 2), (N, M)
+    xa, xb, common = x[both, a], x[both, b], common[both]  # (N, M, 2), (N, M)
     ambiguous = samples.target.ambiguous
     pick = np.linspace(0, len(both) - 1, min(len(both), RANSAC_FRAMES)).astype(int)
     pa, pb = xa[pick][common[pick]], xb[pick][common[pick]]
-    if ambiguous:                                   # wand samples: every marker of the frame, in both cameras
+    if ambiguous:  # wand samples: every marker of the frame, in both cameras
         pa, pb = np.concatenate([pa, pa]), np.concatenate([pb, _flip(xb[pick]).reshape(-1, 2)])
     threshold = RANSAC_PX / focal_px
     E, _ = cv2.findEssentialMat(pa, pb, np.eye(3), method=cv2.USAC_ACCURATE, prob=0.9999, threshold=threshold)
@@ -109,7 +109,7 @@ def pair_pose(samples: WandSamples, x: np.ndarray, a: int, b: int, focal_px: flo
     if ambiguous:
         keep = sampson(E, xa, xb).sum(axis=1) <= sampson(E, xa, _flip(xb)).sum(axis=1)
         xb = np.where(keep[:, None, None], xb, _flip(xb))
-    fits = np.where(common, sampson(E, xa, xb) <= threshold ** 2, True).all(axis=1)
+    fits = np.where(common, sampson(E, xa, xb) <= threshold**2, True).all(axis=1)
     use = common & fits[:, None]
     if use.sum() < MIN_PAIR_POINTS:
         return None
@@ -119,7 +119,7 @@ def pair_pose(samples: WandSamples, x: np.ndarray, a: int, b: int, focal_px: flo
     X[use] = (h[:3] / h[3]).T
     first, second, known = samples.target.pairs
     with np.errstate(invalid="ignore"):
-        ratio = known / np.linalg.norm(X[:, first] - X[:, second], axis=2)               # (N, P) mm per unit
+        ratio = known / np.linalg.norm(X[:, first] - X[:, second], axis=2)  # (N, P) mm per unit
     scale = np.nanmedian(ratio) if np.isfinite(ratio).any() else np.nan
     if not scale > 0:
         return None
@@ -142,15 +142,18 @@ def initialise(samples: WandSamples, cameras: list[Camera]) -> tuple[list[Camera
     for (a, b), pose in pairs.items():
         weight[a, b] = weight[b, a] = pose.inliers
     root = int(np.argmax(weight.sum(axis=1)))
-    tree = scipy.sparse.csgraph.minimum_spanning_tree(scipy.sparse.csr_matrix(
-        np.where(weight > 0, 1.0 / np.maximum(weight, 1), 0.0)))
+    tree = scipy.sparse.csgraph.minimum_spanning_tree(
+        scipy.sparse.csr_matrix(np.where(weight > 0, 1.0 / np.maximum(weight, 1), 0.0))
+    )
     order, parent = scipy.sparse.csgraph.breadth_first_order(tree, root, directed=False)
     lost = sorted(set(range(C)) - set(order.tolist()))
     if lost:
         names = ", ".join(cameras[c].id for c in lost)
-        raise CalibrationError(f"cameras {names}: no camera shares {MIN_PAIR_POINTS} or more consistent wand marker "
-                               "observations with them (or with the cameras they do share them with): wave the wand "
-                               "where they see it together with other cameras")
+        raise CalibrationError(
+            f"cameras {names}: no camera shares {MIN_PAIR_POINTS} or more consistent wand marker "
+            "observations with them (or with the cameras they do share them with): wave the wand "
+            "where they see it together with other cameras"
+        )
     R, t = [None] * C, [None] * C
     R[root], t[root] = np.eye(3), np.zeros(3)
     for b in order[1:]:
@@ -169,7 +172,7 @@ def resolve_flips(samples: WandSamples, x: np.ndarray, cameras: list[Camera]) ->
     """The samples with each camera's end order made consistent, frame by frame, with the frame's reference camera
     (the first that saw it) under the poses of ``cameras`` (see the module docstring)."""
     seen = samples.seen
-    reference = np.argmax(seen, axis=1)                                          # (F,)
+    reference = np.argmax(seen, axis=1)  # (F,)
     uv = samples.uv.copy()
     for r in range(len(cameras)):
         for c in range(r + 1, len(cameras)):

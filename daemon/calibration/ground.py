@@ -72,7 +72,7 @@ def match(points_mm: np.ndarray, geometry_mm: np.ndarray) -> np.ndarray | None:
     n = len(geometry_mm)
     if len(points_mm) < n or len(points_mm) > MAX_POINTS:
         return None
-    options = np.array(list(itertools.permutations(range(len(points_mm)), n)))      # (P, N)
+    options = np.array(list(itertools.permutations(range(len(points_mm)), n)))  # (P, N)
     error = np.abs(_distances(points_mm[options]) - _distances(geometry_mm)[None]).max(axis=(1, 2))
     best = int(np.argmin(error))
     return options[best] if error[best] <= MATCH_MM else None
@@ -86,24 +86,32 @@ def lframe(cameras: list[Camera], centroids: list[list[np.ndarray]], geometry_mm
         raise CalibrationError(f"L-frame: expected 3 or more markers (x, y, z mm), got shape {geometry.shape}")
     d = _distances(geometry)[np.triu_indices(len(geometry), 1)]
     if np.min(np.abs(d[:, None] - d[None])[np.triu_indices(len(d), 1)], initial=np.inf) <= MATCH_MM:
-        raise CalibrationError(f"L-frame: two of its marker distances differ by {MATCH_MM} mm or less: the markers "
-                               "cannot be told apart")
+        raise CalibrationError(
+            f"L-frame: two of its marker distances differ by {MATCH_MM} mm or less: the markers cannot be told apart"
+        )
     reconstructor = Reconstructor(Calibration(tuple(cameras)))
     found = []
     for frame in centroids:
-        points = reconstructor.process([c.undistort(np.asarray(uv, dtype=float).reshape(-1, 2))
-                                        for c, uv in zip(cameras, frame)]).points_mm
+        points = reconstructor.process(
+            [c.undistort(np.asarray(uv, dtype=float).reshape(-1, 2)) for c, uv in zip(cameras, frame)]
+        ).points_mm
         rows = match(points, geometry)
         if rows is not None:
             found.append(points[rows])
     if not found:
-        raise CalibrationError(f"L-frame: its {len(geometry)} markers were not found in any of the {len(centroids)} "
-                               f"frames (no {len(geometry)} points seen by two or more cameras with its distances, "
-                               f"within {MATCH_MM} mm)")
+        raise CalibrationError(
+            f"L-frame: its {len(geometry)} markers were not found in any of the {len(centroids)} "
+            f"frames (no {len(geometry)} points seen by two or more cameras with its distances, "
+            f"within {MATCH_MM} mm)"
+        )
     measured = np.median(np.array(found), axis=0)
     R, O, residuals = fit_frame(geometry, measured)
     moved = transform(cameras, R, O)
-    log.info("L-frame found in %d of %d frames, RMS %.2f mm from its geometry", len(found), len(centroids),
-             np.sqrt(np.mean(residuals ** 2)))
+    log.info(
+        "L-frame found in %d of %d frames, RMS %.2f mm from its geometry",
+        len(found),
+        len(centroids),
+        np.sqrt(np.mean(residuals**2)),
+    )
     markers = (measured - O) @ R.T
-    return Grounding(moved, markers, float(np.sqrt(np.mean(residuals ** 2))), len(found))
+    return Grounding(moved, markers, float(np.sqrt(np.mean(residuals**2))), len(found))

@@ -40,8 +40,13 @@ _SUBPIXELS = 64.0
 
 
 def _provenance(method: str, sources: list[Path], notes: str) -> Provenance:
-    return Provenance(method=method, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                      software=f"mocapd {version('mocapd')}", sources=tuple(str(p) for p in sources), notes=notes)
+    return Provenance(
+        method=method,
+        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        software=f"mocapd {version('mocapd')}",
+        sources=tuple(str(p) for p in sources),
+        notes=notes,
+    )
 
 
 def _scale(unit: str) -> float:
@@ -66,8 +71,10 @@ def read_dlt_coefficients(path: str | Path) -> list[np.ndarray]:
     except ValueError as e:
         raise ConfigError(f"{path}: expected numbers only (DLTdv: 11 rows, one column per camera) ({e})") from e
     if table.ndim != 2 or table.shape[0] != 11:
-        raise ConfigError(f"{path}: expected 11 rows of DLT coefficients, one column per camera (DLTdv), or vaila's "
-                          f"'frame,L1,...,L11' rows; got {len(rows)} rows")
+        raise ConfigError(
+            f"{path}: expected 11 rows of DLT coefficients, one column per camera (DLTdv), or vaila's "
+            f"'frame,L1,...,L11' rows; got {len(rows)} rows"
+        )
     return list(table.T)
 
 
@@ -86,8 +93,13 @@ def _vaila_row(path: Path, rows: list[list[str]]) -> np.ndarray:
     return values[0]
 
 
-def read_dlt(paths: list[str | Path], resolution: dict[str, tuple[int, int]] | tuple[int, int], *,
-             unit: str = "mm", ids: list[str] | None = None) -> Calibration:
+def read_dlt(
+    paths: list[str | Path],
+    resolution: dict[str, tuple[int, int]] | tuple[int, int],
+    *,
+    unit: str = "mm",
+    ids: list[str] | None = None,
+) -> Calibration:
     """A calibration from DLT coefficient files whose world unit is ``unit`` (mm, cm or m). Cameras are named
     ``ids`` if given, else after the file (with ``_1``, ``_2``... for DLTdv's several cameras per file).
     ``resolution``: (w, h) px for every camera, or camera id → (w, h)."""
@@ -109,9 +121,11 @@ def read_dlt(paths: list[str | Path], resolution: dict[str, tuple[int, int]] | t
         if size is None:
             raise CalibrationError(f"camera {camera_id}: no resolution given (DLT files do not hold it)")
         cameras.append(Camera.from_dlt(camera_id, size, L))
-    return Calibration(tuple(cameras), GCS(origin="the control points' frame of the imported DLT calibration",
-                                           up="unknown", anterior="unknown"),
-                       _provenance("import-dlt", [Path(p) for p in paths], f"DLT coefficients, world in {unit}"))
+    return Calibration(
+        tuple(cameras),
+        GCS(origin="the control points' frame of the imported DLT calibration", up="unknown", anterior="unknown"),
+        _provenance("import-dlt", [Path(p) for p in paths], f"DLT coefficients, world in {unit}"),
+    )
 
 
 def _attributes(element: ET.Element | None, names: tuple[str, ...], where: str) -> list[float]:
@@ -140,21 +154,42 @@ def read_qca(path: str | Path) -> Calibration:
             log.info("%s: inactive, left out", where)
             continue
         if element.get("viewrotation", "0") != "0":
-            raise CalibrationError(f"{where}: viewrotation {element.get('viewrotation')} (a rotated image) is not "
-                                   "supported")
-        left, top, right, bottom = _attributes(element.find("fov_video"), ("left", "top", "right", "bottom"),
-                                               f"{where}: fov_video")
-        fu, fv, cu, cv, skew = _attributes(element.find("intrinsic"), (
-            "focalLengthU", "focalLengthV", "centerPointU", "centerPointV", "skew"), f"{where}: intrinsic")
+            raise CalibrationError(
+                f"{where}: viewrotation {element.get('viewrotation')} (a rotated image) is not supported"
+            )
+        left, top, right, bottom = _attributes(
+            element.find("fov_video"), ("left", "top", "right", "bottom"), f"{where}: fov_video"
+        )
+        fu, fv, cu, cv, skew = _attributes(
+            element.find("intrinsic"),
+            ("focalLengthU", "focalLengthV", "centerPointU", "centerPointV", "skew"),
+            f"{where}: intrinsic",
+        )
         if skew != 0:
             raise CalibrationError(f"{where}: a non-zero skew is not supported")
-        dist = _attributes(element.find("intrinsic"), ("radialDistortion1", "radialDistortion2",
-                                                       "tangentalDistortion1", "tangentalDistortion2",
-                                                       "radialDistortion3"), f"{where}: intrinsic")
-        transform = _attributes(element.find("transform"), ("x", "y", "z") + tuple(
-            f"r{r}{c}" for r in "123" for c in "123"), f"{where}: transform")
-        K = np.array([[fu / _SUBPIXELS, 0.0, cu / _SUBPIXELS - left], [0.0, fv / _SUBPIXELS, cv / _SUBPIXELS - top],
-                      [0.0, 0.0, 1.0]])
+        dist = _attributes(
+            element.find("intrinsic"),
+            (
+                "radialDistortion1",
+                "radialDistortion2",
+                "tangentalDistortion1",
+                "tangentalDistortion2",
+                "radialDistortion3",
+            ),
+            f"{where}: intrinsic",
+        )
+        transform = _attributes(
+            element.find("transform"),
+            ("x", "y", "z") + tuple(f"r{r}{c}" for r in "123" for c in "123"),
+            f"{where}: transform",
+        )
+        K = np.array(
+            [
+                [fu / _SUBPIXELS, 0.0, cu / _SUBPIXELS - left],
+                [0.0, fv / _SUBPIXELS, cv / _SUBPIXELS - top],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         R = _QTM_TO_OPENCV @ np.array(transform[3:]).reshape(3, 3)
         resolution = (int(right - left + 1), int(bottom - top + 1))
         try:
@@ -165,8 +200,11 @@ def read_qca(path: str | Path) -> Calibration:
     if not cameras:
         raise ConfigError(f"{path}: no active camera in cameras/camera")
     notes = "QTM avg-residual per camera (QTM's figure, not px): " + ", ".join(residuals)
-    return Calibration(tuple(cameras), GCS(origin="QTM's global coordinate system", up="+Z", anterior="unknown"),
-                       _provenance("import-qtm", [path], notes))
+    return Calibration(
+        tuple(cameras),
+        GCS(origin="QTM's global coordinate system", up="+Z", anterior="unknown"),
+        _provenance("import-qtm", [path], notes),
+    )
 
 
 def read_camera_toml(path: str | Path, *, unit: str = "m") -> Calibration:
@@ -203,11 +241,23 @@ def read_camera_toml(path: str | Path, *, unit: str = "m") -> Calibration:
             rotation = cv2.Rodrigues(rotation)[0]
         error = table.get("error")
         try:
-            cameras.append(Camera(camera_id, (int(size[0]), int(size[1])), K, rotation, translation * mm,
-                                  dist=np.array(dist, dtype=float), rms_px=None if error is None else float(error)))
+            cameras.append(
+                Camera(
+                    camera_id,
+                    (int(size[0]), int(size[1])),
+                    K,
+                    rotation,
+                    translation * mm,
+                    dist=np.array(dist, dtype=float),
+                    rms_px=None if error is None else float(error),
+                )
+            )
         except CalibrationError as e:
             raise CalibrationError(f"{where}: {e}") from e
     if not cameras:
         raise ConfigError(f"{path}: no camera table (expected [cameras.N] or [cam_N] tables with a 'matrix')")
-    return Calibration(tuple(cameras), GCS(origin=f"the world frame of {path.name}", up="unknown", anterior="unknown"),
-                       _provenance(method, [path], f"OpenCV camera model, lengths in {unit}"))
+    return Calibration(
+        tuple(cameras),
+        GCS(origin=f"the world frame of {path.name}", up="unknown", anterior="unknown"),
+        _provenance(method, [path], f"OpenCV camera model, lengths in {unit}"),
+    )

@@ -46,8 +46,9 @@ class Wand:
     def __post_init__(self) -> None:
         s = np.asarray(self.offsets_mm, dtype=float)
         if len(s) not in (2, 3) or not np.all(np.isfinite(s)) or not np.all(np.diff(s) > 0):
-            raise CalibrationError(f"wand: expected 2 or 3 increasing marker positions along it (mm), got "
-                                   f"{list(self.offsets_mm)}")
+            raise CalibrationError(
+                f"wand: expected 2 or 3 increasing marker positions along it (mm), got {list(self.offsets_mm)}"
+            )
 
     @property
     def length_mm(self) -> float:
@@ -145,7 +146,7 @@ def label_camera(wand: Wand, camera: Camera, centroids: list[np.ndarray]) -> np.
     rows = [f for f in range(len(centroids)) if len(centroids[f]) == M]
     if not rows:
         return uv
-    observed = np.stack([np.asarray(centroids[f], dtype=float) for f in rows])          # (K, M, 2)
+    observed = np.stack([np.asarray(centroids[f], dtype=float) for f in rows])  # (K, M, 2)
     order, ok = _order(wand, camera.undistort(observed.reshape(-1, 2)).reshape(observed.shape))
     picked = np.take_along_axis(observed, order[..., None], axis=1)
     uv[np.array(rows)[ok]] = picked[ok]
@@ -158,8 +159,8 @@ def _order(wand: Wand, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     K = len(ideal)
     if wand.n_markers == 2:
         return np.tile([0, 1], (K, 1)), np.ones(K, bool)
-    d = np.linalg.norm(ideal[:, :, None] - ideal[:, None], axis=3)                        # (K, 3, 3)
-    i, j = np.unravel_index(np.argmax(d.reshape(K, 9), axis=1), (3, 3))       # the ends: the farthest pair
+    d = np.linalg.norm(ideal[:, :, None] - ideal[:, None], axis=3)  # (K, 3, 3)
+    i, j = np.unravel_index(np.argmax(d.reshape(K, 9), axis=1), (3, 3))  # the ends: the farthest pair
     ends = np.sort(np.column_stack([i, j]), axis=1)
     middle = 3 - i - j
     rows = np.arange(K)
@@ -168,11 +169,11 @@ def _order(wand: Wand, ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     span = np.linalg.norm(axis, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         off = np.abs(axis[:, 0] * (m - a)[:, 1] - axis[:, 1] * (m - a)[:, 0]) / span
-        along = np.einsum("ki,ki->k", m - a, axis) / span ** 2
+        along = np.einsum("ki,ki->k", m - a, axis) / span**2
     ok = (span > 0) & (off <= COLLINEAR_PX) & (along > 0) & (along < 1)
     s = np.asarray(wand.offsets_mm)
-    near_first = (s[1] - s[0]) < (s[2] - s[1])          # the wand's marker 0 is the end nearer the middle one
-    a_near = along < 0.5                                  # in the image, end a is nearer the middle centroid
+    near_first = (s[1] - s[0]) < (s[2] - s[1])  # the wand's marker 0 is the end nearer the middle one
+    a_near = along < 0.5  # in the image, end a is nearer the middle centroid
     first = np.where(a_near == near_first, ends[:, 0], ends[:, 1])
     last = np.where(a_near == near_first, ends[:, 1], ends[:, 0])
     return np.column_stack([first, middle, last]), ok

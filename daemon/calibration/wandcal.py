@@ -81,24 +81,34 @@ def _place(cameras: list[Camera], samples: WandSamples, c: int, others: list[int
     points, _ = bundle.triangulate(cameras, samples, seen)
     ok = np.isfinite(points).all(axis=2) & samples.observed[:, c]
     if ok.sum() < 6:
-        raise CalibrationError(f"camera {cameras[c].id} has moved, and shares too few wand samples with the other "
-                               "cameras to be placed again")
+        raise CalibrationError(
+            f"camera {cameras[c].id} has moved, and shares too few wand samples with the other "
+            "cameras to be placed again"
+        )
     K, dist, rvec, tvec = cameras[c].opencv()
-    found, rvec, tvec, _ = cv2.solvePnPRansac(points[ok], samples.uv[:, c][ok], K, dist, rvec.copy(), tvec.copy(),
-                                              useExtrinsicGuess=False, reprojectionError=PNP_PX)
+    found, rvec, tvec, _ = cv2.solvePnPRansac(
+        points[ok],
+        samples.uv[:, c][ok],
+        K,
+        dist,
+        rvec.copy(),
+        tvec.copy(),
+        useExtrinsicGuess=False,
+        reprojectionError=PNP_PX,
+    )
     if not found:
         raise CalibrationError(f"camera {cameras[c].id} has moved, and could not be placed again (PnP failed)")
     return Camera.from_opencv(cameras[c].id, cameras[c].resolution, K, dist, rvec, tvec, rms_px=cameras[c].rms_px)
 
 
-def _start(intrinsics: list[Camera], samples: WandSamples, refine_from: Calibration | None
-           ) -> tuple[list[Camera], WandSamples, int]:
+def _start(
+    intrinsics: list[Camera], samples: WandSamples, refine_from: Calibration | None
+) -> tuple[list[Camera], WandSamples, int]:
     """The starting cameras, the samples with their flips resolved, and the camera to hold."""
     if refine_from is None:
         return extrinsics.initialise(samples, intrinsics)
     try:
-        cameras = [dataclasses.replace(refine_from.camera(c.id), K=c.K, dist=c.dist, lens=c.lens)
-                   for c in intrinsics]
+        cameras = [dataclasses.replace(refine_from.camera(c.id), K=c.K, dist=c.dist, lens=c.lens) for c in intrinsics]
     except CalibrationError as e:
         raise CalibrationError(f"refine: the earlier calibration lacks a camera of the wand samples: {e}") from e
     if samples.target.ambiguous:
@@ -114,9 +124,15 @@ def _start(intrinsics: list[Camera], samples: WandSamples, refine_from: Calibrat
     return cameras, samples, max(still, key=lambda c: counts[c])
 
 
-def calibrate(intrinsics: list[Camera], samples: WandSamples, *, lframe: tuple[list, np.ndarray] | None = None,
-              refine_from: Calibration | None = None, refine_intrinsics: bool = False,
-              sources: tuple[str, ...] = ()) -> WandCalibration:
+def calibrate(
+    intrinsics: list[Camera],
+    samples: WandSamples,
+    *,
+    lframe: tuple[list, np.ndarray] | None = None,
+    refine_from: Calibration | None = None,
+    refine_intrinsics: bool = False,
+    sources: tuple[str, ...] = (),
+) -> WandCalibration:
     """The calibration of the cameras ``intrinsics`` (their K, distortion and resolution; poses ignored) from the
     wand ``samples``; ``lframe``: the L-frame's centroids ``[f][c]`` (n, 2) px and geometry (N, 3) mm GCS;
     ``refine_from``: an earlier calibration to start from (module docstring)."""
@@ -137,23 +153,40 @@ def calibrate(intrinsics: list[Camera], samples: WandSamples, *, lframe: tuple[l
     kept = np.isfinite(adjustment.residuals_px)
     points, _ = bundle.triangulate(cameras, samples, kept)
     lengths = np.linalg.norm(points[:, -1] - points[:, 0], axis=1)
-    rms = [float(np.sqrt(np.nanmean(adjustment.residuals_px[:, c] ** 2))) if kept[:, c].any() else None
-           for c in range(len(cameras))]
+    rms = [
+        float(np.sqrt(np.nanmean(adjustment.residuals_px[:, c] ** 2))) if kept[:, c].any() else None
+        for c in range(len(cameras))
+    ]
     cameras = [dataclasses.replace(c, rms_px=r) for c, r in zip(cameras, rms)]
     moved = {} if refine_from is None else movements(refine_from, cameras)
     method = "wand-refine" if refine_from is not None else "wand"
-    notes = (f"{type(samples.target).__name__.lower()} {samples.target.length_mm:g} mm ({samples.target.n_markers} "
-             f"markers); triangulated length "
-             f"{np.nanmean(lengths):.3f} ± {np.nanstd(lengths):.3f} mm; σ {adjustment.sigma_px:.3f} px"
-             + ("; intrinsics refined" if refine_intrinsics else "")
-             + (f"; moved since the earlier calibration: {', '.join(moved)}" if moved else ""))
+    notes = (
+        f"{type(samples.target).__name__.lower()} {samples.target.length_mm:g} mm ({samples.target.n_markers} "
+        f"markers); triangulated length "
+        f"{np.nanmean(lengths):.3f} ± {np.nanstd(lengths):.3f} mm; σ {adjustment.sigma_px:.3f} px"
+        + ("; intrinsics refined" if refine_intrinsics else "")
+        + (f"; moved since the earlier calibration: {', '.join(moved)}" if moved else "")
+    )
     for camera_id, (mm, deg) in moved.items():
         log.warning("camera %s has moved by %.1f mm and %.2f° since the earlier calibration", camera_id, mm, deg)
-    provenance = Provenance(method=method,
-                            date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                            software=f"mocapd {version('mocapd')}", sources=sources, notes=notes)
-    return WandCalibration(Calibration(tuple(cameras), gcs, provenance), adjustment, samples, grounding, lengths,
-                           points, moved, init_s, adjustment.seconds)
+    provenance = Provenance(
+        method=method,
+        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        software=f"mocapd {version('mocapd')}",
+        sources=sources,
+        notes=notes,
+    )
+    return WandCalibration(
+        Calibration(tuple(cameras), gcs, provenance),
+        adjustment,
+        samples,
+        grounding,
+        lengths,
+        points,
+        moved,
+        init_s,
+        adjustment.seconds,
+    )
 
 
 def movements(earlier: Calibration, cameras: list[Camera]) -> dict[str, tuple[float, float]]:

@@ -21,17 +21,23 @@ from mocapd.drivers.backend import Found
 
 log = logging.getLogger(__name__)
 
-KINDS = {"aravis": "GenICam cameras (GigE Vision, USB3 Vision), through Aravis",
-         "oak": "Luxonis OAK cameras, through depthai",
-         "v4l2": "V4L2 cameras (UVC webcams, USB cameras), through linuxpy"}
-INSTALL = {"aravis": "pip install 'mocapd[aravis]' and Debian's gir1.2-aravis-0.8",
-           "oak": "pip install 'mocapd[oak]'", "v4l2": "pip install 'mocapd[v4l2]'"}
+KINDS = {
+    "aravis": "GenICam cameras (GigE Vision, USB3 Vision), through Aravis",
+    "oak": "Luxonis OAK cameras, through depthai",
+    "v4l2": "V4L2 cameras (UVC webcams, USB cameras), through linuxpy",
+}
+INSTALL = {
+    "aravis": "pip install 'mocapd[aravis]' and Debian's gir1.2-aravis-0.8",
+    "oak": "pip install 'mocapd[oak]'",
+    "v4l2": "pip install 'mocapd[v4l2]'",
+}
 ARDUINO_USB_VENDORS = {0x2341: "Arduino", 0x2A03: "Arduino", 0x1A86: "CH340", 0x0403: "FTDI", 0x10C4: "CP210x"}
 
 
 @dataclasses.dataclass(frozen=True)
 class Section:
     """One backend's answer: what it found, or why it could not look."""
+
     name: str
     kind: str
     found: tuple[Found, ...] = ()
@@ -50,7 +56,7 @@ def camera_sections() -> list[Section]:
             sections.append(Section(scheme, kind, unavailable=f"missing library: {e}{hint}"))
             continue
         if not hasattr(module, "discover"):
-            continue                                          # the simulator: nothing to look for
+            continue  # the simulator: nothing to look for
         try:
             sections.append(Section(scheme, kind, tuple(module.discover())))
         except Exception as e:  # noqa: BLE001 -- any library's failure to look is reported, not raised
@@ -73,11 +79,16 @@ def trigger_section() -> Section:
         chip = ARDUINO_USB_VENDORS.get(port.vid)
         if chip is None:
             continue
-        details = ", ".join(x for x in (port.manufacturer, port.product, port.serial_number and
-                                        f"serial {port.serial_number}") if x)
-        found.append(Found(f"serial://{_stable_path(port.device)}",
-                           f"{chip} USB serial {port.vid:04x}:{port.pid:04x} on {port.device}"
-                           + (f" ({details})" if details else "")))
+        details = ", ".join(
+            x for x in (port.manufacturer, port.product, port.serial_number and f"serial {port.serial_number}") if x
+        )
+        found.append(
+            Found(
+                f"serial://{_stable_path(port.device)}",
+                f"{chip} USB serial {port.vid:04x}:{port.pid:04x} on {port.device}"
+                + (f" ({details})" if details else ""),
+            )
+        )
     return Section("serial", "trigger boards (ATmega328P: Arduino Uno, Nano)", tuple(found))
 
 
@@ -102,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("devices", help="list the cameras and trigger boards present, with their URLs",
-                            description=__doc__.split("\n\n")[0])
+    p = commands.add_parser(
+        "devices",
+        help="list the cameras and trigger boards present, with their URLs",
+        description=__doc__.split("\n\n")[0],
+    )
     p.set_defaults(func=run)

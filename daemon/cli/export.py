@@ -44,6 +44,7 @@ AXIS_MM = 100.0
 class Results:
     """The published results of a session, F rows (one per frame set from the first to the last recorded; NaN,
     or False, in rows of sets not recorded)."""
+
     frames: np.ndarray
     """(F,) the sets' ``frame`` numbers (consecutive)."""
     rate_hz: float
@@ -97,8 +98,9 @@ def _messages(reader: SessionReader) -> list[tuple[int, dict, dict]]:
             try:
                 topic, body = messages.parse(message)
             except ProtocolError as e:
-                raise SessionError(f"{reader.directory / DATA}: frame set {frame}: a recorded message is not "
-                                   f"valid: {e}") from e
+                raise SessionError(
+                    f"{reader.directory / DATA}: frame set {frame}: a recorded message is not valid: {e}"
+                ) from e
             got[topic] = body
         out.append((frame, got.get(messages.POSE, {}), got.get(messages.MARKERS, {})))
     return out
@@ -142,10 +144,25 @@ def read_results(reader: SessionReader) -> Results:
             angles[row, j_at[name]] = _values(values, (3,))
     if not np.isfinite(xyz).any():
         unlabelled = sum(len(mk.get("unlabelled", ())) for _, _, mk in rows)
-        raise SessionError(f"{reader.directory}: no marker was labelled in its {len(rows)} frame sets with results "
-                           f"({unlabelled} unlabelled points): nothing to export")
-    return Results(frames, reader.manifest.rate_hz, tuple(markers), xyz, tuple(segments), tracked, origin, R,
-                   quat, residual, tuple(joints), angles, len(rows))
+        raise SessionError(
+            f"{reader.directory}: no marker was labelled in its {len(rows)} frame sets with results "
+            f"({unlabelled} unlabelled points): nothing to export"
+        )
+    return Results(
+        frames,
+        reader.manifest.rate_hz,
+        tuple(markers),
+        xyz,
+        tuple(segments),
+        tracked,
+        origin,
+        R,
+        quat,
+        residual,
+        tuple(joints),
+        angles,
+        len(rows),
+    )
 
 
 def segment_points(r: Results) -> tuple[list[str], np.ndarray]:
@@ -172,8 +189,17 @@ def write_trc(r: Results, path: str | Path, *, source: Path) -> None:
 def csv_columns(r: Results) -> list[str]:
     cols = ["frame", "time_s"]
     for s in r.segments:
-        cols += [f"{s}_tracked", f"{s}_x_mm", f"{s}_y_mm", f"{s}_z_mm", f"{s}_qw", f"{s}_qx", f"{s}_qy", f"{s}_qz",
-                 f"{s}_residual_mm"]
+        cols += [
+            f"{s}_tracked",
+            f"{s}_x_mm",
+            f"{s}_y_mm",
+            f"{s}_z_mm",
+            f"{s}_qw",
+            f"{s}_qx",
+            f"{s}_qy",
+            f"{s}_qz",
+            f"{s}_residual_mm",
+        ]
     for j in r.joints:
         cols += [f"{j}_{a}_deg" for a in messages.ANGLE_ORDER]
     return cols
@@ -182,7 +208,7 @@ def csv_columns(r: Results) -> list[str]:
 def write_csv(r: Results, path: str | Path) -> None:
     """The poses, :func:`csv_columns`; empty fields for gaps."""
     F = len(r.frames)
-    numbers = np.concatenate([r.origin_mm, r.quaternion_wxyz, r.residual_mm[:, :, None]], axis=2)   # (F, S, 8)
+    numbers = np.concatenate([r.origin_mm, r.quaternion_wxyz, r.residual_mm[:, :, None]], axis=2)  # (F, S, 8)
     times = (r.frames - r.frames[0]) / r.rate_hz
     try:
         with open(path, "w", newline="", encoding="utf-8") as f:
@@ -207,31 +233,39 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def export(session: str | Path, *, c3d: str | Path | None = None, trc: str | Path | None = None,
-           csv: str | Path | None = None) -> None:
+def export(
+    session: str | Path, *, c3d: str | Path | None = None, trc: str | Path | None = None, csv: str | Path | None = None
+) -> None:
     """Write the results of the session at ``session`` to the files named, and say what they hold."""
     if not (c3d or trc or csv):
         raise SessionError("export: name at least one output: --c3d, --trc or --csv")
     reader = SessionReader(session)
     results = read_results(reader)
     source = Path(session)
-    for path, write in ((c3d, lambda p: write_c3d(results, p, source=source)),
-                        (trc, lambda p: write_trc(results, p, source=source)),
-                        (csv, lambda p: write_csv(results, p))):
+    for path, write in (
+        (c3d, lambda p: write_c3d(results, p, source=source)),
+        (trc, lambda p: write_trc(results, p, source=source)),
+        (csv, lambda p: write_csv(results, p)),
+    ):
         if path:
             write(path)
             print(f"wrote {path}")
     seen = np.isfinite(results.markers_mm).all(axis=2)
-    print(f"{source}: {len(results.frames)} frames ({results.first_frame}-{results.first_frame + len(results.frames) - 1}"
-          f" @ {results.rate_hz:g} Hz), {results.recorded} with results; {len(results.marker_names)} markers "
-          f"({100 * seen.mean() if seen.size else 0:.0f} % seen), {len(results.segments)} segments, "
-          f"{len(results.joints)} joints")
+    print(
+        f"{source}: {len(results.frames)} frames ({results.first_frame}-{results.first_frame + len(results.frames) - 1}"
+        f" @ {results.rate_hz:g} Hz), {results.recorded} with results; {len(results.marker_names)} markers "
+        f"({100 * seen.mean() if seen.size else 0:.0f} % seen), {len(results.segments)} segments, "
+        f"{len(results.joints)} joints"
+    )
     print(reader.report())
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("export", help="a recorded session's markers, poses and angles to C3D, TRC or CSV",
-                            description=__doc__.split("\n\n")[0])
+    p = commands.add_parser(
+        "export",
+        help="a recorded session's markers, poses and angles to C3D, TRC or CSV",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("session", help="the session directory")
     p.add_argument("--c3d", help="write markers, segment origins and axes, and joint angles to this C3D file")
     p.add_argument("--trc", help="write the markers to this TRC file (OpenSim)")

@@ -46,18 +46,26 @@ def check_handedness(markerset: MarkerSet, positions: np.ndarray, source: str) -
     right = lm["right_asis"] - lm["left_asis"]
     anterior = 0.5 * (lm["right_asis"] + lm["left_asis"] - lm["right_psis"] - lm["left_psis"])
     chirality = np.nanmean(np.einsum("fi,fi->f", right, np.cross(anterior, [0.0, 0.0, 1.0])))
-    feet = [markerset.index(m) for s in markerset.segments.values() if s.builder == "foot"
-            for m in s.landmarks.values()]
+    feet = [
+        markerset.index(m) for s in markerset.segments.values() if s.builder == "foot" for m in s.landmarks.values()
+    ]
     height = np.nanmean(lm["right_asis"][:, 2]) - (np.nanmean(positions[:, feet, 2]) if feet else -np.inf)
     ok = True
     if not chirality > 0:
-        log.warning("%s: the right ASIS is on the subject's left in the GCS: the data look mirrored "
-                    "(a left-handed lab frame, or R/L labels swapped). Hip angles will be near ±180°. "
-                    "Check the marker set's lab_axes %s.", source, markerset.lab_axes)
+        log.warning(
+            "%s: the right ASIS is on the subject's left in the GCS: the data look mirrored "
+            "(a left-handed lab frame, or R/L labels swapped). Hip angles will be near ±180°. "
+            "Check the marker set's lab_axes %s.",
+            source,
+            markerset.lab_axes,
+        )
         ok = False
     if not height > 0:
-        log.warning("%s: the pelvis is below the feet in the GCS (Z up): check the marker set's lab_axes %s.",
-                    source, markerset.lab_axes)
+        log.warning(
+            "%s: the pelvis is below the feet in the GCS (Z up): check the marker set's lab_axes %s.",
+            source,
+            markerset.lab_axes,
+        )
         ok = False
     return ok
 
@@ -88,8 +96,13 @@ def table(trial: Trial, kin: Kinematics, subject: Subject) -> np.ndarray:
     """``(F, C)`` float rows in :func:`csv_columns` order; NaN where untracked."""
     blocks = [trial.frame_numbers[:, None].astype(float), trial.times_s[:, None]]
     for fit in kin.segments.values():
-        blocks += [fit.pose.O, fit.pose.R.reshape(-1, 9), fit.pose.quaternion_wxyz(),
-                   fit.residual_mm[:, None], fit.tracked[:, None].astype(float)]
+        blocks += [
+            fit.pose.O,
+            fit.pose.R.reshape(-1, 9),
+            fit.pose.quaternion_wxyz(),
+            fit.residual_mm[:, None],
+            fit.tracked[:, None].astype(float),
+        ]
     for joint, angles in kin.angles_deg.items():
         blocks += [angles, angles - np.asarray(subject.neutral_deg[joint])]
     return np.hstack(blocks)
@@ -114,9 +127,11 @@ def write_csv(path: Path, columns: list[str], rows: np.ndarray) -> None:
 
 def summary(trial: Trial, kin: Kinematics, subject: Subject) -> str:
     """A few lines for a person: frames, tracking, residuals, angle ranges."""
-    lines = [f"{Path(trial.source).name}: {trial.n_frames} frames at {trial.rate_hz:g} Hz "
-             f"(static: {subject.static}, {subject.static_frames} frames)",
-             f"{'segment':10s} {'tracked':>8s} {'residual mm: median':>20s} {'max':>6s}"]
+    lines = [
+        f"{Path(trial.source).name}: {trial.n_frames} frames at {trial.rate_hz:g} Hz "
+        f"(static: {subject.static}, {subject.static_frames} frames)",
+        f"{'segment':10s} {'tracked':>8s} {'residual mm: median':>20s} {'max':>6s}",
+    ]
     for seg, fit in kin.segments.items():
         tracked = fit.tracked.mean() * 100
         res = fit.residual_mm[fit.tracked]
@@ -125,14 +140,22 @@ def summary(trial: Trial, kin: Kinematics, subject: Subject) -> str:
     lines.append(f"{'joint':10s} {'flexion °':>14s} {'adduction °':>14s} {'rotation °':>14s}")
     for joint, angles in kin.angles_deg.items():
         ok = np.isfinite(angles).all(axis=1)
-        cells = [f"{lo:6.1f}..{hi:5.1f}" for lo, hi in zip(angles[ok].min(axis=0), angles[ok].max(axis=0))] \
-            if ok.any() else ["untracked"] * 3
+        cells = (
+            [f"{lo:6.1f}..{hi:5.1f}" for lo, hi in zip(angles[ok].min(axis=0), angles[ok].max(axis=0))]
+            if ok.any()
+            else ["untracked"] * 3
+        )
         lines.append(f"{joint:10s} " + " ".join(f"{c:>14s}" for c in cells))
     ankles = [j for j in kin.angles_deg if subject.neutral_deg.get(j) and "ankle" in j]
     if ankles:
-        lines.append("ankle flexion has a constant offset in standing; relative to the static pose: " + ", ".join(
-            f"{j} {np.nanmin(kin.angles_deg[j][:, 0]) - subject.neutral_deg[j][0]:.1f}.."
-            f"{np.nanmax(kin.angles_deg[j][:, 0]) - subject.neutral_deg[j][0]:.1f}" for j in ankles))
+        lines.append(
+            "ankle flexion has a constant offset in standing; relative to the static pose: "
+            + ", ".join(
+                f"{j} {np.nanmin(kin.angles_deg[j][:, 0]) - subject.neutral_deg[j][0]:.1f}.."
+                f"{np.nanmax(kin.angles_deg[j][:, 0]) - subject.neutral_deg[j][0]:.1f}"
+                for j in ankles
+            )
+        )
     return "\n".join(lines)
 
 
@@ -170,25 +193,37 @@ def _at_least_3(text: str) -> int:
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("kinematics", help="segment poses and joint angles of a trial, offline, to CSV",
-                            description=__doc__.split("\n\n")[0])
+    p = commands.add_parser(
+        "kinematics",
+        help="segment poses and joint angles of a trial, offline, to CSV",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--markerset", required=True, help="a bundled marker set name or a marker set TOML file")
     source = p.add_mutually_exclusive_group(required=True)
-    source.add_argument("--static", help="the static (standing) trial, .trc/.c3d, or FIRST-LAST frame numbers of "
-                                         "--trial, to calibrate the subject from: the file's own numbers (TRC: its "
-                                         "Frame# column; C3D: from its header's first frame, 1-based, as Mokka and "
-                                         "Nexus number them)")
+    source.add_argument(
+        "--static",
+        help="the static (standing) trial, .trc/.c3d, or FIRST-LAST frame numbers of "
+        "--trial, to calibrate the subject from: the file's own numbers (TRC: its "
+        "Frame# column; C3D: from its header's first frame, 1-based, as Mokka and "
+        "Nexus number them)",
+    )
     source.add_argument("--subject", help="a subject file from an earlier static calibration, instead of --static")
     p.add_argument("--trial", required=True, help="the trial, .trc/.c3d, or a bundled trial name (walk1)")
     p.add_argument("--out", required=True, help="the CSV to write")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
-    p.add_argument("--lab-axes", nargs=3, metavar=("X", "Y", "Z"),
-                   help="the trial files' axes that become GCS X, Y, Z (for example -Z X Y), instead of the marker "
-                        "set's lab_axes")
+    p.add_argument(
+        "--lab-axes",
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="the trial files' axes that become GCS X, Y, Z (for example -Z X Y), instead of the marker set's lab_axes",
+    )
     # argparse takes a value such as -Y for an option, and has no public switch against it: it is told that -X, -Y
     # and -Z look like negative numbers, which it takes as values where the parser has no option that looks so.
     p._negative_number_matcher = re.compile(rf"{p._negative_number_matcher.pattern}|^-[XYZxyz]$")
-    p.add_argument("--min-markers", type=_at_least_3, default=3,
-                   help="tracking markers a segment needs in a frame to be tracked (default 3)")
+    p.add_argument(
+        "--min-markers",
+        type=_at_least_3,
+        default=3,
+        help="tracking markers a segment needs in a frame to be tracked (default 3)",
+    )
     p.set_defaults(func=run)
-

@@ -33,8 +33,10 @@ def _check_config(args: argparse.Namespace) -> int:
     cfg = config.load(config.DaemonConfig, args.file)
     for section, settings in (("publish", cfg.publish), ("control", cfg.control)):
         if not config.is_local(settings.endpoint) and not settings.allow_remote:
-            raise ConfigError(f"{args.file}: {section}.endpoint: {settings.endpoint} is not loopback; set "
-                              f"{section}.allow_remote = true to expose it (and use CURVE: docs/configuration.md)")
+            raise ConfigError(
+                f"{args.file}: {section}.endpoint: {settings.endpoint} is not loopback; set "
+                f"{section}.allow_remote = true to expose it (and use CURVE: docs/configuration.md)"
+            )
         if settings.curve_clients is not None and settings.curve_secret_key is None:
             raise ConfigError(f"{args.file}: {section}.curve_clients needs {section}.curve_secret_key")
     try:
@@ -49,8 +51,11 @@ def _check_config(args: argparse.Namespace) -> int:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mocapd", description="Live marker-based motion capture (mocapd).")
     p.add_argument("--version", action="version", version=f"mocapd {version('mocapd')}")
-    p.add_argument("--log-level", choices=typing.get_args(typing.get_type_hints(config.LogConfig)["level"]),
-                   help="the log level (default: the [log] level of the config file, else INFO)")
+    p.add_argument(
+        "--log-level",
+        choices=typing.get_args(typing.get_type_hints(config.LogConfig)["level"]),
+        help="the log level (default: the [log] level of the config file, else INFO)",
+    )
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMANDS:
         module.register(commands)

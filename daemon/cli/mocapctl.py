@@ -77,10 +77,12 @@ class NoAnswer(MocapError):
 
 # --- sockets ------------------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class Connection:
     """Where the daemon is, the CURVE keys to reach it (None: plain), and where its control token may be (the
     first of ``token_files`` that exists)."""
+
     control: str
     publish: str
     timeout_s: float
@@ -100,8 +102,10 @@ class Connection:
             return token_file.read(self.token_file)
         except MocapError as e:
             tried = f" (looked for {', '.join(map(str, self.token_files))})" if len(self.token_files) > 1 else ""
-            raise MocapError(f"{cmd} needs the daemon's control token: {e}{tried}; is mocapd running, and may you "
-                             f"read it (the mocapd group)? Or give --token-file, or ${TOKEN_FILE_ENV}") from e
+            raise MocapError(
+                f"{cmd} needs the daemon's control token: {e}{tried}; is mocapd running, and may you "
+                f"read it (the mocapd group)? Or give --token-file, or ${TOKEN_FILE_ENV}"
+            ) from e
 
     def socket(self, ctx: zmq.Context, kind: int) -> zmq.Socket:
         s = ctx.socket(kind)
@@ -136,9 +140,12 @@ def wait_job(conn: Connection, ctx: zmq.Context, job: dict[str, Any], *, command
     :data:`JOB_POLL_S` (each request waits ``conn.timeout_s`` at most: NoAnswer); the job as it ended. None when
     interrupted (Ctrl-C), having said on stderr that the job goes on and how to cancel it."""
     job_id = job["id"]
-    try:                                            # (from the line that says Ctrl-C may be pressed on)
-        print(f"mocapctl {command}: job {job_id} started; waiting for it to end (Ctrl-C leaves it running)",
-              file=sys.stderr, flush=True)
+    try:  # (from the line that says Ctrl-C may be pressed on)
+        print(
+            f"mocapctl {command}: job {job_id} started; waiting for it to end (Ctrl-C leaves it running)",
+            file=sys.stderr,
+            flush=True,
+        )
         while job["state"] == "running":
             time.sleep(JOB_POLL_S)
             reply = call(conn, ctx, "job", {"id": job_id})
@@ -146,8 +153,12 @@ def wait_job(conn: Connection, ctx: zmq.Context, job: dict[str, Any], *, command
                 raise MocapError(f"job {job_id}: {refusal(conn, reply)}")
             job = reply.result["job"]
     except KeyboardInterrupt:
-        print(f"\nmocapctl {command}: interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows "
-              f"it, mocapctl cancel {job_id} stops it)", file=sys.stderr, flush=True)
+        print(
+            f"\nmocapctl {command}: interrupted; job {job_id} goes on in the daemon (mocapctl job {job_id} shows "
+            f"it, mocapctl cancel {job_id} stops it)",
+            file=sys.stderr,
+            flush=True,
+        )
         return None
     return job
 
@@ -167,6 +178,7 @@ def subscribe(conn: Connection, ctx: zmq.Context, topics: Sequence[bytes]) -> It
 
 # --- gaps: what this subscriber lost -------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class FrameGaps:
     """The frame numbers of one topic (``pose`` or ``markers``) as this subscriber received them. The daemon numbers
@@ -175,6 +187,7 @@ class FrameGaps:
     ZeroMQ for this subscriber alone, when it fell ``publish.send_hwm`` messages behind (which only the subscriber
     can count: the daemon's ``publish.dropped`` does not see it, docs/protocol.md). A lower number is a new run of
     the daemon (counted in ``restarts``; not a gap)."""
+
     received: int = 0
     missed: int = 0
     """Frames never received between two that were."""
@@ -198,15 +211,18 @@ class FrameGaps:
         return {"received": self.received, "missed": self.missed, "gaps": self.gaps, "restarts": self.restarts}
 
     def line(self, topic: str) -> str:
-        return (f"{topic}: {self.received} received here, {self.missed} missed in {self.gaps} gaps"
-                + (f", {self.restarts} restarts of the frame numbers" if self.restarts else ""))
+        return f"{topic}: {self.received} received here, {self.missed} missed in {self.gaps} gaps" + (
+            f", {self.restarts} restarts of the frame numbers" if self.restarts else ""
+        )
 
 
 # --- the watch view -----------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class WatchState:
     """What ``watch`` shows: the latest message of each topic, and what the client measured of the poses."""
+
     pose: dict | None = None
     status: dict | None = None
     description: dict | None = None
@@ -264,18 +280,29 @@ def render(state: WatchState, *, endpoint: str) -> str:
         ]
         if status is not None:
             lat = status["latency_ms"]
-            lines.append(f"mocapd latency p50 {_f(lat['p50'], '.2f')}  p99 {_f(lat['p99'], '.2f')}  "
-                         f"max {_f(lat['max'], '.2f')} ms")
+            lines.append(
+                f"mocapd latency p50 {_f(lat['p50'], '.2f')}  p99 {_f(lat['p99'], '.2f')}  "
+                f"max {_f(lat['max'], '.2f')} ms"
+            )
         cams = status["cameras"] if status else {}
-        lines.append("cameras  " + "  ".join(
-            f"{cid} {'lost' if not cams.get(cid, {}).get('connected', True) else 'ok'} "
-            f"dropped {c['dropped']} out-of-sync {c['out_of_sync']}" for cid, c in pose["cameras"].items()))
-        lines += ["", f"{'segment':<10} {'tracked':>7} {'x mm':>8} {'y mm':>8} {'z mm':>8} {'resid mm':>8} "
-                      f"{'markers':>7}"]
+        lines.append(
+            "cameras  "
+            + "  ".join(
+                f"{cid} {'lost' if not cams.get(cid, {}).get('connected', True) else 'ok'} "
+                f"dropped {c['dropped']} out-of-sync {c['out_of_sync']}"
+                for cid, c in pose["cameras"].items()
+            )
+        )
+        lines += [
+            "",
+            f"{'segment':<10} {'tracked':>7} {'x mm':>8} {'y mm':>8} {'z mm':>8} {'resid mm':>8} {'markers':>7}",
+        ]
         for seg in pose["segments"]:
             o = seg["origin_mm"] or [None] * 3
-            lines.append(f"{seg['name']:<10} {'yes' if seg['tracked'] else 'no':>7} {_f(o[0])} {_f(o[1])} "
-                         f"{_f(o[2])} {_f(seg['residual_mm'], '8.2f')} {seg['markers_used']:>7}")
+            lines.append(
+                f"{seg['name']:<10} {'yes' if seg['tracked'] else 'no':>7} {_f(o[0])} {_f(o[1])} "
+                f"{_f(o[2])} {_f(seg['residual_mm'], '8.2f')} {seg['markers_used']:>7}"
+            )
         order = state.description["angle_order"] if state.description else list(messages.ANGLE_ORDER)
         lines += ["", f"{'joint (deg)':<10} " + " ".join(f"{name:>9}" for name in order)]
         for joint, angles in pose["joint_angles_deg"].items():
@@ -317,13 +344,17 @@ def tail(conn: Connection, ctx: zmq.Context, out: TextIO, topic: str, *, count: 
             if gaps is not None:
                 missed = gaps.see(message["frame"])
                 if missed:
-                    print(f"mocapctl tail: {topic}: frames {message['frame'] - missed}-{message['frame'] - 1} "
-                          f"missed here ({missed})", file=sys.stderr, flush=True)
+                    print(
+                        f"mocapctl tail: {topic}: frames {message['frame'] - missed}-{message['frame'] - 1} "
+                        f"missed here ({missed})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             out.write(json.dumps(message, separators=(",", ":")) + "\n")
             out.flush()
             if n == count:
                 break
-    except KeyboardInterrupt:                        # (a BrokenPipeError, ``| head``, ends quietly: main)
+    except KeyboardInterrupt:  # (a BrokenPipeError, ``| head``, ends quietly: main)
         pass
     if gaps is not None:
         print(f"mocapctl tail: {gaps.line(topic)}", file=sys.stderr, flush=True)
@@ -346,6 +377,7 @@ def listen(conn: Connection, ctx: zmq.Context, seconds: float) -> dict[str, int]
 
 # --- calibrate wand ---------------------------------------------------------------------------------------------
 
+
 def _cell(count: int) -> str:
     return "." if count == 0 else "+" if count < 10 else "#"
 
@@ -355,28 +387,36 @@ def render_calibration(progress: dict) -> str:
     left, per camera its wand samples, L-frame frames and coverage, and the coverage grids side by side."""
     phase = progress["phase"]
     if phase == "capturing":
-        state = (f"capturing: {progress['elapsed_s']:.1f} of {progress['seconds']:g} s "
-                 f"({progress['seconds_left']:.1f} s left), {progress['frames']} frame sets")
+        state = (
+            f"capturing: {progress['elapsed_s']:.1f} of {progress['seconds']:g} s "
+            f"({progress['seconds_left']:.1f} s left), {progress['frames']} frame sets"
+        )
     elif phase == "solving":
         state = f"solving {progress['frames']} frame sets (the daemon goes on publishing)"
     else:
         state = f"{phase} after {progress['frames']} frame sets"
-    lines = [f"mocapd calibrate wand  run {progress['run']}  {state}", "",
-             f"{'camera':<10} {'samples':>7} {'L-frame':>7} {'coverage':>8}"]
+    lines = [
+        f"mocapd calibrate wand  run {progress['run']}  {state}",
+        "",
+        f"{'camera':<10} {'samples':>7} {'L-frame':>7} {'coverage':>8}",
+    ]
     cameras = progress["cameras"]
     for cid, c in cameras.items():
         lines.append(f"{cid:<10} {c['samples']:>7} {c['lframe']:>7} {100 * c['coverage']:>7.0f}%")
     columns, rows = progress["grid"]
-    lines += ["", f"where each camera saw the wand ({columns}×{rows} cells of its image: . none, + fewer than 10, "
-                  "# 10 or more)"]
+    lines += [
+        "",
+        f"where each camera saw the wand ({columns}×{rows} cells of its image: . none, + fewer than 10, # 10 or more)",
+    ]
     width = max(columns, max((len(cid) for cid in cameras), default=0)) + 2
     ids = list(cameras)
     for first in range(0, len(ids), 4):
-        group = ids[first:first + 4]
+        group = ids[first : first + 4]
         lines.append("".join(f"{cid:<{width}}" for cid in group).rstrip())
         for r in range(rows):
-            lines.append("".join(f"{''.join(_cell(n) for n in cameras[cid]['cells'][r]):<{width}}"
-                                 for cid in group).rstrip())
+            lines.append(
+                "".join(f"{''.join(_cell(n) for n in cameras[cid]['cells'][r]):<{width}}" for cid in group).rstrip()
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -387,8 +427,9 @@ def progress_line(progress: dict) -> str:
         head = f"capturing {progress['elapsed_s']:.1f}/{progress['seconds']:g} s, {progress['seconds_left']:.1f} s left"
     else:
         head = progress["phase"]
-    return (f"calibrate wand run {progress['run']}: {head}, {progress['frames']} frame sets; samples (coverage): "
-            f"{cams}\n")
+    return (
+        f"calibrate wand run {progress['run']}: {head}, {progress['frames']} frame sets; samples (coverage): {cams}\n"
+    )
 
 
 def summary_text(result: dict) -> str:
@@ -397,29 +438,40 @@ def summary_text(result: dict) -> str:
     for cid, c in result["cameras"].items():
         coverage = None if c["coverage"] is None else 100 * c["coverage"]
         lines.append(f"{cid:<12} {c['samples']:>7} {_f(c['rms_px'], '8.3f')} {_f(coverage, '7.0f')}%")
-    lines.append(f"wand length {_f(result['wand_mean_mm'], '.3f')} ± {_f(result['wand_sd_mm'], '.3f')} mm (SD) over "
-                 f"{result['wand_frames']} frames, nominal {result['wand_length_mm']:g} mm; noise σ "
-                 f"{_f(result['sigma_px'], '.3f')} px; {result['outliers']} observations dropped as outliers")
+    lines.append(
+        f"wand length {_f(result['wand_mean_mm'], '.3f')} ± {_f(result['wand_sd_mm'], '.3f')} mm (SD) over "
+        f"{result['wand_frames']} frames, nominal {result['wand_length_mm']:g} mm; noise σ "
+        f"{_f(result['sigma_px'], '.3f')} px; {result['outliers']} observations dropped as outliers"
+    )
     gcs = result["gcs"]
     if result["lframe_rms_mm"] is not None:
-        lines.append(f"L-frame found in {result['lframe_frames']} frame sets, fitted with an RMS of "
-                     f"{result['lframe_rms_mm']:.2f} mm: up {gcs['up']}, anterior {gcs['anterior']}")
+        lines.append(
+            f"L-frame found in {result['lframe_frames']} frame sets, fitted with an RMS of "
+            f"{result['lframe_rms_mm']:.2f} mm: up {gcs['up']}, anterior {gcs['anterior']}"
+        )
     else:
         lines.append(f"without an L-frame: origin: {gcs['origin']}; up: {gcs['up']}, anterior: {gcs['anterior']}")
     for cid, m in result["moved"].items():
-        lines.append(f"camera {cid} has moved by {_f(m['mm'], '.1f')} mm and {_f(m['deg'], '.2f')}° since the "
-                     "running calibration")
-    lines.append(f"solved {result['frames']} frame sets in {_f(result['solve_s'], '.1f')} s (initialisation "
-                 f"{_f(result['init_s'], '.1f')} s, bundle adjustment {_f(result['bundle_s'], '.1f')} s)")
+        lines.append(
+            f"camera {cid} has moved by {_f(m['mm'], '.1f')} mm and {_f(m['deg'], '.2f')}° since the "
+            "running calibration"
+        )
+    lines.append(
+        f"solved {result['frames']} frame sets in {_f(result['solve_s'], '.1f')} s (initialisation "
+        f"{_f(result['init_s'], '.1f')} s, bundle adjustment {_f(result['bundle_s'], '.1f')} s)"
+    )
     lines += [f"warning: {w}" for w in result["warnings"]]
     loaded = "loaded by the daemon" if result["loaded"] else "NOT loaded"
-    lines.append(f"calibration written to {result['path']} and {loaded}; the report is in {result['report']} "
-                 f"({', '.join(result['files'])})")
+    lines.append(
+        f"calibration written to {result['path']} and {loaded}; the report is in {result['report']} "
+        f"({', '.join(result['files'])})"
+    )
     return "\n".join(lines) + "\n"
 
 
-def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[str, Any], *, tty: bool,
-                   outcome_timeout_s: float) -> int:
+def calibrate_wand(
+    conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[str, Any], *, tty: bool, outcome_timeout_s: float
+) -> int:
     """Start ``calibrate-wand`` with ``args``, show its progress until its outcome (redrawn in place when ``tty``,
     else a plain line every :data:`PLAIN_EVERY_S`), print the summary; the exit code (0 when the calibration was
     solved and loaded, 1 when it failed, 3 when the daemon stopped answering or no outcome came within
@@ -432,31 +484,35 @@ def calibrate_wand(conn: Connection, ctx: zmq.Context, out: TextIO, args: dict[s
             print(f"mocapctl calibrate wand: {refusal(conn, reply)}", file=sys.stderr)
             return EXIT_ERROR
         run, seconds = reply.result["run"], reply.result["seconds"]
-        out.write(f"calibrate wand run {run}: capturing for {seconds:g} s: lay the L-frame on the floor, take it "
-                  "away, wave the wand through the volume\n")
+        out.write(
+            f"calibrate wand run {run}: capturing for {seconds:g} s: lay the L-frame on the floor, take it "
+            "away, wave the wand through the volume\n"
+        )
         out.flush()
         try:
-            latest = _follow(conn, ctx, out, sub, run, tty=tty,
-                             deadline=time.monotonic() + seconds + outcome_timeout_s)
+            latest = _follow(conn, ctx, out, sub, run, tty=tty, deadline=time.monotonic() + seconds + outcome_timeout_s)
         except KeyboardInterrupt:
             job = reply.result["job"]["id"]
-            print(f"\nmocapctl calibrate wand: interrupted; the daemon goes on with run {run}, job {job} (its outcome "
-                  f"will be in mocapctl job {job}; mocapctl cancel {job} stops it)", file=sys.stderr)
+            print(
+                f"\nmocapctl calibrate wand: interrupted; the daemon goes on with run {run}, job {job} (its outcome "
+                f"will be in mocapctl job {job}; mocapctl cancel {job} stops it)",
+                file=sys.stderr,
+            )
             raise
     if latest is None:
         print(f"mocapctl calibrate wand: no outcome within {outcome_timeout_s:g} s after the capture", file=sys.stderr)
         return EXIT_TIMEOUT
     if latest["phase"] == "failed":
-        print(f"mocapctl calibrate wand: failed: {latest['error']} (the daemon keeps its calibration)",
-              file=sys.stderr)
+        print(f"mocapctl calibrate wand: failed: {latest['error']} (the daemon keeps its calibration)", file=sys.stderr)
         return EXIT_ERROR
     out.write(summary_text(latest["result"]))
     out.flush()
     return 0
 
 
-def _follow(conn: Connection, ctx: zmq.Context, out: TextIO, sub: zmq.Socket, run: int, *, tty: bool,
-            deadline: float) -> dict | None:
+def _follow(
+    conn: Connection, ctx: zmq.Context, out: TextIO, sub: zmq.Socket, run: int, *, tty: bool, deadline: float
+) -> dict | None:
     """Show the progress of calibration ``run`` until its outcome (the last progress, ``done`` or ``failed``), from
     the ``calibration`` messages and the status; None when ``deadline`` (monotonic s) passes first."""
     latest: dict | None = None
@@ -471,13 +527,12 @@ def _follow(conn: Connection, ctx: zmq.Context, out: TextIO, sub: zmq.Socket, ru
             _, message = messages.parse(sub.recv_multipart())
             if message["run"] == run:
                 latest, changed = message, True
-        if now >= next_poll:                       # the outcome, even if its message was missed
+        if now >= next_poll:  # the outcome, even if its message was missed
             status = call(conn, ctx, "status", {})
             if not status.ok:
                 raise MocapError(f"status: {status.code}: {status.message}")
             progress = status.result.get("calibration")
-            if progress is not None and progress["run"] == run and (latest is None
-                                                                    or progress["phase"] in TERMINAL):
+            if progress is not None and progress["run"] == run and (latest is None or progress["phase"] in TERMINAL):
                 latest, changed = progress, True
             next_poll = now + STATUS_POLL_S
         if latest is None or not changed:
@@ -508,21 +563,33 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=5.0, help="how long to wait for a reply (s)")
     p.add_argument("--curve-server-key", help="the server's public CURVE key file")
     p.add_argument("--curve-key", help="this client's secret CURVE key file")
-    p.add_argument("--token-file", type=Path, help="the daemon's control token, which the commands that act need "
-                                                   f"(default: the config's control.token_file, ${TOKEN_FILE_ENV}, "
-                                                   "else the first of $XDG_RUNTIME_DIR/mocapd-control.token (or "
-                                                   "/tmp/mocapd-control-<uid>.token) and "
-                                                   f"{token_file.SERVICE_PATH} that exists)")
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        help="the daemon's control token, which the commands that act need "
+        f"(default: the config's control.token_file, ${TOKEN_FILE_ENV}, "
+        "else the first of $XDG_RUNTIME_DIR/mocapd-control.token (or "
+        "/tmp/mocapd-control-<uid>.token) and "
+        f"{token_file.SERVICE_PATH} that exists)",
+    )
     commands = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS.values():
         sub = commands.add_parser(command.name, help=command.help)
         if command.name == "status":
-            sub.add_argument("--listen-s", type=float, default=0.0, metavar="S",
-                             help="also subscribe to pose for S seconds first, and add what arrived here as "
-                                  "\"subscriber\": received, missed (gaps in frame), gaps (default 0: not)")
+            sub.add_argument(
+                "--listen-s",
+                type=float,
+                default=0.0,
+                metavar="S",
+                help="also subscribe to pose for S seconds first, and add what arrived here as "
+                '"subscriber": received, missed (gaps in frame), gaps (default 0: not)',
+            )
         if command.name in JOB_COMMANDS:
-            sub.add_argument("--no-wait", action="store_true",
-                             help="print the job as started and return, instead of waiting for it to end")
+            sub.add_argument(
+                "--no-wait",
+                action="store_true",
+                help="print the job as started and return, instead of waiting for it to end",
+            )
         for name, arg in command.args.items():
             flag, kind = name.replace("_", "-"), arg.type
             if kind is bool:
@@ -540,33 +607,62 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--count", type=int, default=0, help="stop after this many (0: never)")
     w = commands.add_parser("watch", help="a live view of segments, joint angles, rate, drops and latency")
     w.add_argument("--count", type=int, default=0, help="stop after this many views (0: never)")
-    c = commands.add_parser("calibrate", help="calibrate wand: the rig's calibration, live (the calibrate-wand "
-                                              "command, with its progress shown)")
+    c = commands.add_parser(
+        "calibrate",
+        help="calibrate wand: the rig's calibration, live (the calibrate-wand command, with its progress shown)",
+    )
     methods = c.add_subparsers(dest="method", required=True, metavar="METHOD")
-    cw = methods.add_parser("wand", help="capture the wand live, solve the rig's calibration and load it",
-                            description="The daemon captures the L-frame on the floor and the wand waved through "
-                                        "the volume for --seconds, showing each camera's samples and coverage, then "
-                                        "solves the rig's calibration (docs/calibration.md), writes it and the report, "
-                                        "and loads it without restarting.")
+    cw = methods.add_parser(
+        "wand",
+        help="capture the wand live, solve the rig's calibration and load it",
+        description="The daemon captures the L-frame on the floor and the wand waved through "
+        "the volume for --seconds, showing each camera's samples and coverage, then "
+        "solves the rig's calibration (docs/calibration.md), writes it and the report, "
+        "and loads it without restarting.",
+    )
     cw.add_argument("--seconds", type=float, required=True, help="how long to capture (s)")
-    cw.add_argument("--output", help="the calibration file to write, in the daemon's capture.calibrations folder "
-                                     "(a relative path is taken there; default: calibration-wand-<date>-<time>.toml)")
-    cw.add_argument("--report", help="the report's folder, in the same folder (default: beside --output, named "
-                                     "after it)")
-    cw.add_argument("--wand", dest="wand_mm", metavar="MM,MM[,MM]",
-                    help="the wand's 2 or 3 marker positions along it, mm (default 0,150,500)")
-    cw.add_argument("--lframe", dest="lframe_mm", metavar="X,Y,Z;X,Y,Z;...",
-                    help="the L-frame's marker centres in the GCS, mm (default 0,0,7;400,0,7;0,300,7;0,750,7), or "
-                         "none")
-    cw.add_argument("--refine", action="store_true", default=None,
-                    help="start from the running calibration (and keep its frame without an L-frame)")
-    cw.add_argument("--warn-px", dest="warn_px", type=float, help="warn about cameras whose RMS is above this (px, "
-                                                                   "default 1)")
-    cw.add_argument("--overwrite", action="store_true", default=None,
-                    help="replace --output (and --report) if they exist (without it, an existing one is refused)")
+    cw.add_argument(
+        "--output",
+        help="the calibration file to write, in the daemon's capture.calibrations folder "
+        "(a relative path is taken there; default: calibration-wand-<date>-<time>.toml)",
+    )
+    cw.add_argument(
+        "--report", help="the report's folder, in the same folder (default: beside --output, named after it)"
+    )
+    cw.add_argument(
+        "--wand",
+        dest="wand_mm",
+        metavar="MM,MM[,MM]",
+        help="the wand's 2 or 3 marker positions along it, mm (default 0,150,500)",
+    )
+    cw.add_argument(
+        "--lframe",
+        dest="lframe_mm",
+        metavar="X,Y,Z;X,Y,Z;...",
+        help="the L-frame's marker centres in the GCS, mm (default 0,0,7;400,0,7;0,300,7;0,750,7), or none",
+    )
+    cw.add_argument(
+        "--refine",
+        action="store_true",
+        default=None,
+        help="start from the running calibration (and keep its frame without an L-frame)",
+    )
+    cw.add_argument(
+        "--warn-px", dest="warn_px", type=float, help="warn about cameras whose RMS is above this (px, default 1)"
+    )
+    cw.add_argument(
+        "--overwrite",
+        action="store_true",
+        default=None,
+        help="replace --output (and --report) if they exist (without it, an existing one is refused)",
+    )
     cw.add_argument("--plain", action="store_true", help="plain progress lines even on a terminal")
-    cw.add_argument("--outcome-timeout-s", type=float, default=600.0,
-                    help="how long to wait for the solve after the capture (s, default 600)")
+    cw.add_argument(
+        "--outcome-timeout-s",
+        type=float,
+        default=600.0,
+        help="how long to wait for the solve after the capture (s, default 600)",
+    )
     return p
 
 
@@ -584,12 +680,19 @@ def connection(args: argparse.Namespace) -> Connection:
         if secret is None:
             raise MocapError(f"{args.curve_key} holds no secret key (the *.key_secret file is needed)")
         client_keys = (public, secret)
-    return Connection(args.control or cfg.control.endpoint, args.publish or cfg.publish.endpoint, args.timeout_s,
-                      server_key, client_keys, token_files(args.token_file, cfg.control.token_file))
+    return Connection(
+        args.control or cfg.control.endpoint,
+        args.publish or cfg.publish.endpoint,
+        args.timeout_s,
+        server_key,
+        client_keys,
+        token_files(args.token_file, cfg.control.token_file),
+    )
 
 
-def token_files(given: Path | None, configured: str | None,
-                environ: Mapping[str, str] = os.environ) -> tuple[Path, ...]:
+def token_files(
+    given: Path | None, configured: str | None, environ: Mapping[str, str] = os.environ
+) -> tuple[Path, ...]:
     """Where to look for the token (the module's docstring): ``given`` (``--token-file``), else ``configured`` (the
     ``control.token_file`` of ``--config``), else ``$MOCAPD_TOKEN_FILE``, else the defaults."""
     chosen = given or configured or environ.get(TOKEN_FILE_ENV)
@@ -607,10 +710,14 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
         if args.command == "watch":
             return watch(conn, ctx, out, count=args.count)
         if args.command == "calibrate":
-            wanted = {name: getattr(args, name) for name in COMMANDS["calibrate-wand"].args
-                      if getattr(args, name, None) is not None}
-            return calibrate_wand(conn, ctx, out, wanted, tty=out.isatty() and not args.plain,
-                                  outcome_timeout_s=args.outcome_timeout_s)
+            wanted = {
+                name: getattr(args, name)
+                for name in COMMANDS["calibrate-wand"].args
+                if getattr(args, name, None) is not None
+            }
+            return calibrate_wand(
+                conn, ctx, out, wanted, tty=out.isatty() and not args.plain, outcome_timeout_s=args.outcome_timeout_s
+            )
         if args.command == "record":
             cmd = COMMANDS[f"record-{args.action}"]
             if args.name is not None and args.action == "stop":
@@ -629,8 +736,11 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
             if job is None:
                 return EXIT_INTERRUPTED
             if job["state"] != "done":
-                print(f"mocapctl {args.command}: job {job['id']} {job['state']}: {job['error']['code']}: "
-                      f"{job['error']['message']}", file=sys.stderr)
+                print(
+                    f"mocapctl {args.command}: job {job['id']} {job['state']}: {job['error']['code']}: "
+                    f"{job['error']['message']}",
+                    file=sys.stderr,
+                )
                 return EXIT_ERROR
             result = job["result"]
         out.write(json.dumps(result, indent=2) + "\n")
@@ -638,13 +748,13 @@ def main(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
     except NoAnswer as e:
         print(f"mocapctl {args.command}: {e}", file=sys.stderr)
         return EXIT_TIMEOUT
-    except MocapError as e:                          # a ProtocolError included
+    except MocapError as e:  # a ProtocolError included
         print(f"mocapctl {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         return 0
-    except BrokenPipeError:                         # `mocapctl tail pose | head`: the reader has all it wanted
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # nothing more to flush at exit
+    except BrokenPipeError:  # `mocapctl tail pose | head`: the reader has all it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to flush at exit
         return 0
     finally:
         ctx.destroy(linger=0)

@@ -27,11 +27,15 @@ from .run import build, serve
 PRIVATE = "tcp://127.0.0.1:*"
 
 
-def process(cfg: DaemonConfig, session: str, *, c3d: Path | None = None, trc: Path | None = None,
-            csv: Path | None = None) -> int:
+def process(
+    cfg: DaemonConfig, session: str, *, c3d: Path | None = None, trc: Path | None = None, csv: Path | None = None
+) -> int:
     """Process the recordings of ``cfg`` into session ``session`` (and the files named); the exit code."""
-    cfg = dataclasses.replace(cfg, publish=dataclasses.replace(cfg.publish, endpoint=PRIVATE),
-                              control=dataclasses.replace(cfg.control, endpoint=PRIVATE))
+    cfg = dataclasses.replace(
+        cfg,
+        publish=dataclasses.replace(cfg.publish, endpoint=PRIVATE),
+        control=dataclasses.replace(cfg.control, endpoint=PRIVATE),
+    )
     runtime = build(cfg)
     if not runtime.recorded:
         runtime.close()
@@ -43,15 +47,29 @@ def process(cfg: DaemonConfig, session: str, *, c3d: Path | None = None, trc: Pa
 
 
 def _run(args: argparse.Namespace) -> int:
-    return process(config.load(DaemonConfig, args.config), args.session or time.strftime("%Y%m%d-%H%M%S"),
-                   c3d=args.c3d, trc=args.trc, csv=args.csv)
+    return process(
+        config.load(DaemonConfig, args.config),
+        args.session or time.strftime("%Y%m%d-%H%M%S"),
+        c3d=args.c3d,
+        trc=args.trc,
+        csv=args.csv,
+    )
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("process", help="process recorded images or videos offline into a session, C3D, TRC, CSV",
-                            description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, metavar="FILE", required=True,
-                   help="the daemon's TOML file, whose cameras are recordings (file://...)")
+    p = commands.add_parser(
+        "process",
+        help="process recorded images or videos offline into a session, C3D, TRC, CSV",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        required=True,
+        help="the daemon's TOML file, whose cameras are recordings (file://...)",
+    )
     p.add_argument("--session", metavar="NAME", help="the session to record into (default: the date and time)")
     p.add_argument("--c3d", type=Path, help="then write markers, segments and joint angles to this C3D file")
     p.add_argument("--trc", type=Path, help="then write the markers to this TRC file (OpenSim)")

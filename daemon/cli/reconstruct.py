@@ -51,19 +51,23 @@ def read_centroids(path: str | Path, calibration: Calibration) -> tuple[np.ndarr
             reader = csv.DictReader(f)
             header = tuple(reader.fieldnames or ())
             if sorted(header) != sorted(COLUMNS):
-                raise ConfigError(f"{path}: header: expected the columns {', '.join(COLUMNS)}, got "
-                                  f"{', '.join(header) or 'none'}")
+                raise ConfigError(
+                    f"{path}: header: expected the columns {', '.join(COLUMNS)}, got {', '.join(header) or 'none'}"
+                )
             for row in reader:
                 line = reader.line_num
                 if row["camera"] not in ids:
-                    raise ConfigError(f"{path}: line {line}: camera {row['camera']!r} is not in the calibration "
-                                      f"(cameras: {', '.join(calibration.ids)})")
+                    raise ConfigError(
+                        f"{path}: line {line}: camera {row['camera']!r} is not in the calibration "
+                        f"(cameras: {', '.join(calibration.ids)})"
+                    )
                 try:
                     frames.append(int(row["frame"]))
                     uv.append((float(row["u_px"]), float(row["v_px"])))
                 except (TypeError, ValueError) as e:
-                    raise ConfigError(f"{path}: line {line}: expected an integer frame and two numbers (px): "
-                                      f"{e}") from e
+                    raise ConfigError(
+                        f"{path}: line {line}: expected an integer frame and two numbers (px): {e}"
+                    ) from e
                 cameras.append(ids[row["camera"]])
     except OSError as e:
         raise ConfigError(f"{path}: cannot read the centroids: {e.strerror}") from e
@@ -71,8 +75,10 @@ def read_centroids(path: str | Path, calibration: Calibration) -> tuple[np.ndarr
         raise ConfigError(f"{path}: no centroids")
     frames, cameras, uv = np.array(frames), np.array(cameras), np.array(uv)
     if not np.isfinite(uv).all():
-        raise ConfigError(f"{path}: line {int(np.flatnonzero(~np.isfinite(uv).all(axis=1))[0]) + 2}: "
-                          "a coordinate is not a finite number")
+        raise ConfigError(
+            f"{path}: line {int(np.flatnonzero(~np.isfinite(uv).all(axis=1))[0]) + 2}: "
+            "a coordinate is not a finite number"
+        )
     numbers = np.arange(frames.min(), frames.max() + 1)
     order = np.lexsort((cameras, frames))
     frames, cameras, uv = frames[order], cameras[order], uv[order]
@@ -80,14 +86,15 @@ def read_centroids(path: str | Path, calibration: Calibration) -> tuple[np.ndarr
     for c, camera in enumerate(calibration.cameras):
         mine = cameras == c
         undistorted[mine] = camera.undistort(uv[mine])
-    key = (frames - numbers[0]) * len(ids) + cameras                            # one block per frame and camera
+    key = (frames - numbers[0]) * len(ids) + cameras  # one block per frame and camera
     bounds = np.searchsorted(key, np.arange(len(numbers) * len(ids) + 1))
     blocks = [undistorted[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-    return numbers, [blocks[k * len(ids):(k + 1) * len(ids)] for k in range(len(numbers))]
+    return numbers, [blocks[k * len(ids) : (k + 1) * len(ids)] for k in range(len(numbers))]
 
 
-def write_centroids(path: str | Path, camera_ids: Sequence[str], frames: Sequence[int],
-                    centroids: Sequence[Sequence[np.ndarray]]) -> None:
+def write_centroids(
+    path: str | Path, camera_ids: Sequence[str], frames: Sequence[int], centroids: Sequence[Sequence[np.ndarray]]
+) -> None:
     """Write centroids in the format :func:`read_centroids` reads: per frame number of ``frames``, per camera of
     ``camera_ids``, the observed centroids (n, 2) px."""
     try:
@@ -105,8 +112,9 @@ def static_range(spec: str, numbers: np.ndarray) -> tuple[int, int]:
     """``FIRST-LAST`` frame numbers (inclusive) within ``numbers``; ConfigError otherwise."""
     m = re.fullmatch(r"\s*(\d+)\s*-\s*(\d+)\s*", spec)
     if not m or not numbers[0] <= int(m.group(1)) <= int(m.group(2)) <= numbers[-1]:
-        raise ConfigError(f"--static: expected FIRST-LAST frame numbers within {numbers[0]}-{numbers[-1]}, "
-                          f"got {spec!r}")
+        raise ConfigError(
+            f"--static: expected FIRST-LAST frame numbers within {numbers[0]}-{numbers[-1]}, got {spec!r}"
+        )
     return int(m.group(1)), int(m.group(2))
 
 
@@ -121,36 +129,46 @@ def run(args: argparse.Namespace) -> int:
         log.info("frames %d-%d come before the static frames and are not written", numbers[0], first - 1)
     pipeline = MarkerPipeline(calibration, markerset)
     start, stop = first - numbers[0], last - numbers[0] + 1
-    subject = pipeline.calibrate_static(framesets[start:stop],
-                                        static=f"{Path(args.centroids).name}, frames {first}-{last}")
+    subject = pipeline.calibrate_static(
+        framesets[start:stop], static=f"{Path(args.centroids).name}, frames {first}-{last}"
+    )
     if args.subject_out:
         save_subject(subject, args.subject_out)
     results = [pipeline.process(fs) for fs in framesets[stop:]]
-    positions = np.concatenate([pipeline.static_positions, np.array([r.positions_mm for r in results])
-                                .reshape(-1, len(markerset.names), 3)])
+    positions = np.concatenate(
+        [pipeline.static_positions, np.array([r.positions_mm for r in results]).reshape(-1, len(markerset.names), 3)]
+    )
     trial = Trial(markerset.names, positions, args.rate_hz, first, str(args.centroids))
     write_trial(trial, args.out)
     seen = np.isfinite(positions).all(axis=2)
     unlabelled = [len(r.unlabelled) for r in results]
-    print(f"{Path(args.centroids).name}: {len(positions)} frames ({first}-{numbers[-1]}), "
-          f"{len(calibration.cameras)} cameras; static frames {first}-{last}, "
-          f"{len(markerset.names) - len(pipeline.static_labels.missing)} of {len(markerset.names)} markers labelled "
-          "in the static pose")
-    print(f"markers seen per frame: median {np.median(seen.sum(axis=1)):.0f} of {len(markerset.names)}; "
-          f"unlabelled points per frame after the static: median "
-          f"{np.median(unlabelled) if unlabelled else 0:.0f}, most {max(unlabelled, default=0)}")
+    print(
+        f"{Path(args.centroids).name}: {len(positions)} frames ({first}-{numbers[-1]}), "
+        f"{len(calibration.cameras)} cameras; static frames {first}-{last}, "
+        f"{len(markerset.names) - len(pipeline.static_labels.missing)} of {len(markerset.names)} markers labelled "
+        "in the static pose"
+    )
+    print(
+        f"markers seen per frame: median {np.median(seen.sum(axis=1)):.0f} of {len(markerset.names)}; "
+        f"unlabelled points per frame after the static: median "
+        f"{np.median(unlabelled) if unlabelled else 0:.0f}, most {max(unlabelled, default=0)}"
+    )
     print(f"wrote {args.out}")
     return 0
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("reconstruct", help="labelled 3-D markers from recorded centroids, offline, to C3D",
-                            description=__doc__.split("\n\n")[0])
+    p = commands.add_parser(
+        "reconstruct",
+        help="labelled 3-D markers from recorded centroids, offline, to C3D",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--calibration", required=True, help="the calibration file (TOML) of the cameras")
     p.add_argument("--centroids", required=True, help="the centroid file (CSV: camera,frame,u_px,v_px)")
     p.add_argument("--markerset", required=True, help="a bundled marker set name or a marker set TOML file")
-    p.add_argument("--static", required=True,
-                   help="FIRST-LAST: the frames in which the subject stands still in the standard pose")
+    p.add_argument(
+        "--static", required=True, help="FIRST-LAST: the frames in which the subject stands still in the standard pose"
+    )
     p.add_argument("--out", required=True, help="the C3D (or .trc) file to write")
     p.add_argument("--rate-hz", type=float, default=100.0, help="the frame rate (default 100 Hz)")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")

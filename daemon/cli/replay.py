@@ -6,8 +6,8 @@ configuration, or another calibration or subject (``--calibration``, ``--subject
 sockets are those of ``--config`` (or the defaults), not the recorded ones. It stops at the end of the session.
 
 A session recorded from the start of a run (``mocapd run --record NAME``) replays to the same poses and markers,
-bit for bit, from its centroids or its raw frames (they are lossless): the frame sets are rebuilt exactly and go through the same stages in the same order, from the same
-start (the static calibration included).
+bit for bit, from its centroids or its raw frames (they are lossless): the frame sets are rebuilt exactly and go through
+the same stages in the same order, from the same start (the static calibration included).
 """
 
 from __future__ import annotations
@@ -41,9 +41,13 @@ def build(args: argparse.Namespace) -> Runtime:
     where = f"{args.session}/manifest.json"
     recorded = config.loads(DaemonConfig, m.config, source=f"{where}: config")
     base = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
-    cfg = dataclasses.replace(recorded, log=base.log, publish=base.publish, control=base.control,
-                              pipeline=dataclasses.replace(recorded.pipeline,
-                                                           realtime_priority=base.pipeline.realtime_priority))
+    cfg = dataclasses.replace(
+        recorded,
+        log=base.log,
+        publish=base.publish,
+        control=base.control,
+        pipeline=dataclasses.replace(recorded.pipeline, realtime_priority=base.pipeline.realtime_priority),
+    )
     if args.calibration:
         calibration = calfile.load(args.calibration)
     elif m.calibration:
@@ -51,8 +55,11 @@ def build(args: argparse.Namespace) -> Runtime:
     else:
         raise SessionError(f"{where}: the session holds no calibration; give one with --calibration")
     calibration = running_cameras(calibration, m.cameras, args.calibration or where)
-    markerset = (loads_markerset(m.markerset, source=f"{where}: markerset") if m.markerset
-                 else load_markerset(cfg.model.markerset))
+    markerset = (
+        loads_markerset(m.markerset, source=f"{where}: markerset")
+        if m.markerset
+        else load_markerset(cfg.model.markerset)
+    )
     subject = None
     if args.subject:
         subject = load_subject(args.subject, markerset)
@@ -60,8 +67,7 @@ def build(args: argparse.Namespace) -> Runtime:
     elif m.subject and not cfg.pipeline.calibrate_subject:
         subject = loads_subject(m.subject, markerset, source=f"{where}: subject")
     speed = None if args.speed == "max" else float(args.speed)
-    return Runtime(cfg, calibration, (), markerset, subject=subject, replay=reader, speed=speed,
-                   redetect=args.frames)
+    return Runtime(cfg, calibration, (), markerset, subject=subject, replay=reader, speed=speed, redetect=args.frames)
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -80,15 +86,26 @@ def _speed(text: str) -> str:
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("replay", help="replay a recorded session through the pipeline and publish it",
-                            description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = commands.add_parser(
+        "replay",
+        help="replay a recorded session through the pipeline and publish it",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("session", type=Path, help="the session directory")
     p.add_argument("--speed", type=_speed, default="1", help="times the recorded pace, or 'max' (default 1)")
-    p.add_argument("--config", type=Path, metavar="FILE", help="where to publish and listen (its [publish] and "
-                                                               "[control]; the rest comes from the session)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="where to publish and listen (its [publish] and [control]; the rest comes from the session)",
+    )
     p.add_argument("--calibration", type=Path, metavar="FILE", help="process with this calibration instead")
     p.add_argument("--subject", type=Path, metavar="FILE", help="process with this subject instead")
-    p.add_argument("--frames", action="store_true",
-                   help="detect the markers in the recorded raw frames again, where there are any, instead of "
-                        "taking the recorded centroids")
+    p.add_argument(
+        "--frames",
+        action="store_true",
+        help="detect the markers in the recorded raw frames again, where there are any, instead of "
+        "taking the recorded centroids",
+    )
     p.set_defaults(func=_replay)

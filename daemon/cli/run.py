@@ -1,5 +1,5 @@
-"""``mocapd run``: the daemon (:mod:`mocapd.daemon.service.runtime`), with what a config file names (``--config FILE``) or
-with the embedded simulator (``--sim``: 8 simulated 1280×1024 cameras on the emulated trigger board at 200 Hz, the
+"""``mocapd run``: the daemon (:mod:`mocapd.daemon.service.runtime`), with what a config file names (``--config FILE``)
+or with the embedded simulator (``--sim``: 8 simulated 1280×1024 cameras on the emulated trigger board at 200 Hz, the
 bundled walking trial looping, and the subject calibrated from its static pose at start; no hardware, no file).
 
 Signals: SIGTERM and SIGINT stop cleanly (the trigger stops, the cameras close, the sockets close); SIGHUP loads the
@@ -74,22 +74,35 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
 
     rate_hz = rate_hz or base.capture.rate_hz
     trigger = base.capture.trigger if (base.capture.trigger or "").startswith(SIM_TRIGGER) else SIM_TRIGGER
-    spec = load_spec(base.capture.sim) if base.capture.sim else SimSpec(
-        frame_buffers=SIM_FRAME_BUFFERS, render_processes=SIM_RENDER_PROCESSES,
-        walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ))
+    spec = (
+        load_spec(base.capture.sim)
+        if base.capture.sim
+        else SimSpec(
+            frame_buffers=SIM_FRAME_BUFFERS,
+            render_processes=SIM_RENDER_PROCESSES,
+            walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ),
+        )
+    )
     world = SimWorld(spec, realtime=True, idle_workers=realtime.permitted(base.pipeline.realtime_priority))
     unknown = [cid for cid in base.detect.cameras if cid not in [c.id for c in world.cameras]]
     if unknown:
         world.close()
-        raise ConfigError(f"detect.cameras.{unknown[0]}: the simulator has no camera {unknown[0]!r} (it has "
-                          f"{', '.join(c.id for c in world.cameras)})")
+        raise ConfigError(
+            f"detect.cameras.{unknown[0]}: the simulator has no camera {unknown[0]!r} (it has "
+            f"{', '.join(c.id for c in world.cameras)})"
+        )
     install(world)
     capture = dataclasses.replace(
-        base.capture, cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
-        trigger=trigger, rate_hz=rate_hz, calibration=None)
+        base.capture,
+        cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
+        trigger=trigger,
+        rate_hz=rate_hz,
+        calibration=None,
+    )
     static_frames = max(10, round(SIM_STATIC_S * rate_hz))
-    calibrate = spec.scene == "walk" and (base.pipeline.calibrate_subject
-                                          or not (base.model.subject or base.model.template))
+    calibrate = spec.scene == "walk" and (
+        base.pipeline.calibrate_subject or not (base.model.subject or base.model.template)
+    )
     pipeline = dataclasses.replace(base.pipeline, calibrate_subject=calibrate, static_frames=static_frames)
     sync = dataclasses.replace(base.sync, mode="hardware", deadline_ms=max(base.sync.deadline_ms, SIM_DEADLINE_MS))
     return dataclasses.replace(base, capture=capture, pipeline=pipeline, sync=sync), world
@@ -127,19 +140,22 @@ def recorded_rig(cfg: DaemonConfig, cameras: Sequence[Camera]) -> DaemonConfig:
     give none). ConfigError when live cameras are among them, or when the recordings' rates differ."""
     live = [c.url for c in cameras if not c.finite]
     if live:
-        raise ConfigError(f"capture.cameras: recordings (file://, without loop) cannot run beside live cameras: "
-                          f"{', '.join(live)}")
+        raise ConfigError(
+            f"capture.cameras: recordings (file://, without loop) cannot run beside live cameras: {', '.join(live)}"
+        )
     for c in cameras:
         c.configure(rate_hz=cfg.capture.rate_hz)
     rates = {c.camera_id: c.rate_hz for c in cameras}
     if len(set(rates.values())) > 1:
-        raise ConfigError("capture.cameras: the recordings' rates differ: "
-                          + ", ".join(f"{cid} {rate:g} Hz" for cid, rate in rates.items()))
+        raise ConfigError(
+            "capture.cameras: the recordings' rates differ: "
+            + ", ".join(f"{cid} {rate:g} Hz" for cid, rate in rates.items())
+        )
     rate_hz = rates[cameras[0].camera_id]
-    log.info("%d recordings at %g Hz: frame sets by their frames' index (sync.mode = \"index\")", len(cameras),
-             rate_hz)
-    return dataclasses.replace(cfg, sync=dataclasses.replace(cfg.sync, mode="index"),
-                               capture=dataclasses.replace(cfg.capture, rate_hz=rate_hz))
+    log.info('%d recordings at %g Hz: frame sets by their frames\' index (sync.mode = "index")', len(cameras), rate_hz)
+    return dataclasses.replace(
+        cfg, sync=dataclasses.replace(cfg.sync, mode="index"), capture=dataclasses.replace(cfg.capture, rate_hz=rate_hz)
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -192,12 +208,22 @@ def serve(runtime: Runtime, *, record: str | None = None) -> int:
 
 
 def register(commands: argparse._SubParsersAction) -> None:
-    p = commands.add_parser("run", help="run the daemon: capture, reconstruct, publish",
-                            description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = commands.add_parser(
+        "run",
+        help="run the daemon: capture, reconstruct, publish",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--config", type=Path, metavar="FILE", help="the daemon's TOML file (docs/configuration.md)")
-    p.add_argument("--sim", action="store_true",
-                   help="run the embedded simulator instead of the cameras and board the config names")
+    p.add_argument(
+        "--sim",
+        action="store_true",
+        help="run the embedded simulator instead of the cameras and board the config names",
+    )
     p.add_argument("--rate", type=float, metavar="HZ", help="trigger rate, overriding capture.rate_hz")
-    p.add_argument("--record", metavar="NAME",
-                   help="record from the start into record.directory/NAME (replays it exactly: docs/recording.md)")
+    p.add_argument(
+        "--record",
+        metavar="NAME",
+        help="record from the start into record.directory/NAME (replays it exactly: docs/recording.md)",
+    )
     p.set_defaults(func=_run)

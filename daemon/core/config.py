@@ -12,7 +12,8 @@ file, and its message names the known key: ``camera[0].dsit: unknown key (did yo
 
 A dataclass field may carry limits in its metadata with :func:`setting`. Supported field types: ``bool``, ``int``,
 ``float`` (an integer is accepted), ``str``, ``Literal[...]``, ``tuple[T, ...]``, fixed ``tuple[T1, T2]``,
-``dict[str, T]`` / ``Mapping[str, T]`` (read-only), ``T | None`` and nested dataclasses (TOML tables; arrays of tables for ``tuple[D, ...]``).
+``dict[str, T]`` / ``Mapping[str, T]`` (read-only), ``T | None`` and nested dataclasses (TOML tables; arrays of tables
+for ``tuple[D, ...]``).
 """
 
 from __future__ import annotations
@@ -52,8 +53,9 @@ copyreg.pickle(types.MappingProxyType, lambda proxy: (_read_only, (dict(proxy),)
 T = TypeVar("T")
 
 
-def setting(default: Any = dataclasses.MISSING, *, ge: float | None = None, le: float | None = None,
-            gt: float | None = None) -> Any:
+def setting(
+    default: Any = dataclasses.MISSING, *, ge: float | None = None, le: float | None = None, gt: float | None = None
+) -> Any:
     """A dataclass field with a default and optional numeric limits (``ge`` ≤ value ≤ ``le``, value > ``gt``)."""
     limits = {k: v for k, v in (("ge", ge), ("le", le), ("gt", gt)) if v is not None}
     if isinstance(default, (list, dict)):
@@ -225,11 +227,17 @@ def _check_limits(limits: dict[str, float], value: Any, source: str, path: str, 
         return
     numbers = value if isinstance(value, tuple) else (value,)
     for number in numbers:
-        ok = (number >= limits.get("ge", -math.inf) and number <= limits.get("le", math.inf)
-              and number > limits.get("gt", -math.inf))
+        ok = (
+            number >= limits.get("ge", -math.inf)
+            and number <= limits.get("le", math.inf)
+            and number > limits.get("gt", -math.inf)
+        )
         if not ok:
-            bounds = [f">= {limits['ge']:g}" if "ge" in limits else "", f"> {limits['gt']:g}" if "gt" in limits else "",
-                      f"<= {limits['le']:g}" if "le" in limits else ""]
+            bounds = [
+                f">= {limits['ge']:g}" if "ge" in limits else "",
+                f"> {limits['gt']:g}" if "gt" in limits else "",
+                f"<= {limits['le']:g}" if "le" in limits else "",
+            ]
             kind = "an integer" if int in (tp, *typing.get_args(tp)) else "a number"
             _fail(source, path, f"{kind} " + " and ".join(b for b in bounds if b), number)
 
@@ -273,9 +281,10 @@ def toml_value(value: Any) -> str:
         return toml_value(value.tolist())
     if isinstance(value, (dict, types.MappingProxyType)):
         return "{ " + ", ".join(f"{_key(k)} = {toml_value(v)}" for k, v in value.items()) + " }"
-    if dataclasses.is_dataclass(value):              # an element of an array of tables, written inline
-        return toml_value({f.name: getattr(value, f.name) for f in dataclasses.fields(value)
-                           if getattr(value, f.name) is not None})
+    if dataclasses.is_dataclass(value):  # an element of an array of tables, written inline
+        return toml_value(
+            {f.name: getattr(value, f.name) for f in dataclasses.fields(value) if getattr(value, f.name) is not None}
+        )
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
 
 
@@ -293,15 +302,18 @@ _key = toml_key
 
 # --- the daemon's own configuration -------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class LogConfig:
     """``[log]``: the level of the entry point's log handler."""
+
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """``[model]``: the marker set, the subject file and how strict the pose fit is."""
+
     markerset: str = "lower-extremity"
     """A bundled marker set name or a path to a marker set TOML file."""
     subject: str | None = None
@@ -320,6 +332,7 @@ class ModelConfig:
 @dataclasses.dataclass(frozen=True)
 class SyncConfig:
     """``[sync]``: how the frame-set assembler (``daemon/stages/assemble.py``) groups the cameras' frames."""
+
     mode: Literal["hardware", "software", "index"] = "hardware"
     """``hardware``: by trigger pulse; ``software``: by timestamp (cameras without a trigger input); ``index``: by
     the frames' index in their recordings (``file://`` cameras; a rig of recordings always runs so)."""
@@ -348,12 +361,13 @@ def is_local(endpoint: str) -> bool:
     try:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False                                  # a wildcard, an interface name or another host
+        return False  # a wildcard, an interface name or another host
 
 
 @dataclasses.dataclass(frozen=True)
 class SocketConfig:
     """What a ZeroMQ socket of the daemon binds to, and how it is secured (``docs/configuration.md``)."""
+
     endpoint: str
     allow_remote: bool = False
     """An endpoint that is not loopback (nor ipc:// or inproc://) is refused unless this is true."""
@@ -368,16 +382,23 @@ class SocketConfig:
     unencrypted, to anyone who can reach it."""
 
     def __post_init__(self) -> None:
-        if self.allow_remote and not is_local(self.endpoint) and self.curve_secret_key is None \
-                and not self.insecure_remote:
-            raise ValueError(f"endpoint {self.endpoint} is not loopback and has no CURVE key: set curve_secret_key "
-                             "(docs/configuration.md), or insecure_remote = true to serve it unencrypted to anyone "
-                             "who can reach it")
+        if (
+            self.allow_remote
+            and not is_local(self.endpoint)
+            and self.curve_secret_key is None
+            and not self.insecure_remote
+        ):
+            raise ValueError(
+                f"endpoint {self.endpoint} is not loopback and has no CURVE key: set curve_secret_key "
+                "(docs/configuration.md), or insecure_remote = true to serve it unencrypted to anyone "
+                "who can reach it"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
 class PublishConfig(SocketConfig):
     """``[publish]``: the ZeroMQ PUB socket (topics ``pose``, ``markers``, ``status``, ``description``)."""
+
     endpoint: str = "tcp://127.0.0.1:5570"
     send_hwm: int = setting(256, ge=1, le=1_000_000)
     """Messages queued per subscriber; beyond this, messages to a slow subscriber are dropped and counted."""
@@ -388,6 +409,7 @@ class PublishConfig(SocketConfig):
 @dataclasses.dataclass(frozen=True)
 class ControlConfig(SocketConfig):
     """``[control]``: the ZeroMQ control socket (JSON requests and replies)."""
+
     endpoint: str = "tcp://127.0.0.1:5571"
     max_request_bytes: int = setting(65536, ge=256, le=16 * 1024 * 1024)
     """Longer requests are answered with an error, unread."""
@@ -401,6 +423,7 @@ class ControlConfig(SocketConfig):
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """``[[capture.cameras]]``: one camera, by its id in the calibration file and the URL of its device."""
+
     id: str
     url: str
 
@@ -408,6 +431,7 @@ class CameraConfig:
 @dataclasses.dataclass(frozen=True)
 class CaptureConfig:
     """``[capture]``: the calibration, the cameras and the trigger board, and how the cameras expose."""
+
     calibration: str | None = None
     """Path of the calibration file (``docs/calibration.md``); its camera ids name the cameras below."""
     calibrations: str | None = None
@@ -431,6 +455,7 @@ class CaptureConfig:
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     """``[pipeline]``: the bounded queues between the threads, and the static subject calibration."""
+
     inbox: int = setting(1024, ge=16, le=1_000_000)
     """Centroid sets and pulses waiting for the assembler; beyond this, new ones are dropped and counted."""
     frame_sets: int = setting(64, ge=1, le=100_000)
@@ -449,8 +474,10 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         if self.realtime_priority == 1:
-            raise ValueError("realtime_priority = 1: expected 0 (the normal scheduler) or 2–99 (the processing "
-                             "worker's priority; the daemon's threads run one below it, and SCHED_FIFO starts at 1)")
+            raise ValueError(
+                "realtime_priority = 1: expected 0 (the normal scheduler) or 2–99 (the processing "
+                "worker's priority; the daemon's threads run one below it, and SCHED_FIFO starts at 1)"
+            )
 
     @property
     def thread_priority(self) -> int:
@@ -462,6 +489,7 @@ class PipelineConfig:
 @dataclasses.dataclass(frozen=True)
 class RecordConfig:
     """``[record]``: where sessions are recorded and what they hold besides the centroids (``docs/recording.md``)."""
+
     directory: str = "sessions"
     """Sessions are directories in here (relative to the daemon's working directory unless absolute); the control
     socket's ``record-start`` writes nowhere else."""
@@ -476,6 +504,7 @@ class RecordConfig:
 @dataclasses.dataclass(frozen=True)
 class DetectorConfig:
     """How the detector (:mod:`.detect`) reduces a camera's frames to marker centroids."""
+
     threshold_dn: int = setting(40, ge=1, le=254)
     """Pixels brighter than this belong to a marker; they weigh their brightness above it."""
     min_diameter_px: float = setting(2.0, gt=0)
@@ -493,14 +522,17 @@ def _overrides(cls: type) -> type:
     within the same limits."""
     hints = typing.get_type_hints(cls)
     return dataclasses.make_dataclass(
-        f"{cls.__name__}Overrides", [(f.name, hints[f.name] | None, setting(None, **f.metadata["limits"]))
-                                      for f in dataclasses.fields(cls)], frozen=True)
+        f"{cls.__name__}Overrides",
+        [(f.name, hints[f.name] | None, setting(None, **f.metadata["limits"])) for f in dataclasses.fields(cls)],
+        frozen=True,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class CameraDetectConfig(_overrides(DetectorConfig)):
     """``[detect.cameras.<id>]``: what differs for one camera, by its id in ``capture.cameras``: any key of
     ``[detect]`` (absent: as there), and its mask."""
+
     mask: str | None = None
     """Path of an image of the camera's resolution (PNG, 8-bit grey), white (≥ 128) where reflections that do not
     move are to be ignored: the camera finds no marker there."""
@@ -509,13 +541,16 @@ class CameraDetectConfig(_overrides(DetectorConfig)):
 @dataclasses.dataclass(frozen=True)
 class DetectConfig(DetectorConfig):
     """``[detect]``: the detection settings of every camera, and per camera what differs."""
+
     cameras: collections.abc.Mapping[str, CameraDetectConfig] = dataclasses.field(
-        default_factory=lambda: _read_only({}))
+        default_factory=lambda: _read_only({})
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class CorrespondConfig:
     """``[correspond]``: how the cameras' centroids are matched into 3-D points (:mod:`.reconstruct.correspond`)."""
+
     epipolar_px: float = setting(2.0, gt=0)
     """Two centroids of two cameras may be one marker when each lies within this of the other's epipolar line."""
     reprojection_px: float = setting(2.0, gt=0)
@@ -538,6 +573,7 @@ class CorrespondConfig:
 @dataclasses.dataclass(frozen=True)
 class LabellingConfig:
     """``[labelling]``: how the static pose is labelled without help (:mod:`.identify.labelling`)."""
+
     gate_mm: float = setting(150.0, gt=0)
     """In the whole-body stage, a template marker matches points within this (of the reference subject's size)."""
     gate_sigmas: float = setting(3.0, gt=0)
@@ -551,6 +587,7 @@ class LabellingConfig:
 @dataclasses.dataclass(frozen=True)
 class TrackingConfig:
     """``[tracking]``: how labelled markers are followed from frame to frame (:mod:`.identify.tracking`)."""
+
     gate_mm: float = setting(25.0, gt=0)
     """A marker predicted by its segment takes a point within this of the prediction (plus twice the spread of its
     deviation from the segment's rigid geometry)."""
@@ -571,6 +608,7 @@ class TrackingConfig:
 @dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
+
     log: LogConfig = LogConfig()
     model: ModelConfig = ModelConfig()
     sync: SyncConfig = SyncConfig()
@@ -587,6 +625,8 @@ class DaemonConfig:
     def __post_init__(self) -> None:
         configured = [c.id for c in self.capture.cameras]
         unknown = [cid for cid in self.detect.cameras if cid not in configured]
-        if configured and unknown:              # none configured: the simulator's (mocapd run --sim) are checked there
-            raise ValueError(f"detect.cameras.{unknown[0]}: no camera {unknown[0]!r} in capture.cameras "
-                             f"(configured: {', '.join(configured) or 'none'})")
+        if configured and unknown:  # none configured: the simulator's (mocapd run --sim) are checked there
+            raise ValueError(
+                f"detect.cameras.{unknown[0]}: no camera {unknown[0]!r} in capture.cameras "
+                f"(configured: {', '.join(configured) or 'none'})"
+            )

@@ -60,9 +60,13 @@ def use(priority: int, *, who: str = "the daemon") -> bool:
     if priority == 0:
         return False
     if not _fifo(priority):
-        log.warning("pipeline.realtime_priority = %d: %s may not use real-time scheduling (it needs CAP_SYS_NICE, "
-                    "or an RLIMIT_RTPRIO of at least %d: LimitRTPRIO= under systemd); it runs at normal priority",
-                    priority, who, priority)
+        log.warning(
+            "pipeline.realtime_priority = %d: %s may not use real-time scheduling (it needs CAP_SYS_NICE, "
+            "or an RLIMIT_RTPRIO of at least %d: LimitRTPRIO= under systemd); it runs at normal priority",
+            priority,
+            who,
+            priority,
+        )
         return False
     log.info("%s runs under SCHED_FIFO at priority %d", who, priority)
     return True
@@ -84,8 +88,13 @@ def hold_cpu_latency(us: int, *, device: str = CPU_LATENCY) -> int | None:
     try:
         fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
     except OSError as e:
-        log.warning("pipeline.cpu_latency_us = %d: cannot open %s (%s; a udev rule gives it to the daemon's group: "
-                    "systemd/99-mocapd.rules); the processors sleep as deep as they like", us, device, e.strerror)
+        log.warning(
+            "pipeline.cpu_latency_us = %d: cannot open %s (%s; a udev rule gives it to the daemon's group: "
+            "systemd/99-mocapd.rules); the processors sleep as deep as they like",
+            us,
+            device,
+            e.strerror,
+        )
         return None
     try:
         os.write(fd, struct.pack("=i", us))

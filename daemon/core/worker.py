@@ -41,8 +41,9 @@ def spawn(module: str, *, inherit: Sequence[int] = ()) -> tuple[subprocess.Popen
     (under the same numbers); the process and the parent's end of the link."""
     mine, theirs = socket.socketpair()
     try:
-        process = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno())],
-                                   pass_fds=[theirs.fileno(), *inherit])
+        process = subprocess.Popen(
+            [sys.executable, "-m", module, str(theirs.fileno())], pass_fds=[theirs.fileno(), *inherit]
+        )
     finally:
         theirs.close()
     return process, Connection(mine.detach())
@@ -93,10 +94,10 @@ def set_up(link: Connection, make: Callable[[], T]) -> T | None:
     fails, tell the parent why instead and return None (the worker then ends)."""
     try:
         made = make()
-    except MocapError as e:                         # the parent raises it again
+    except MocapError as e:  # the parent raises it again
         link.send(e)
         return None
-    except Exception as e:                          # the parent raises WorkerLost with this text
+    except Exception as e:  # the parent raises WorkerLost with this text
         link.send(f"{type(e).__name__}: {e}")
         return None
     settled()

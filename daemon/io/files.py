@@ -81,16 +81,25 @@ def _session(path: Path) -> _Recording:
 
     reader = SessionReader(path.parent)
     camera = path.name
-    reader.raw_frames(camera)                          # SessionError when the camera has no frames
-    timing = {r.centroids.frame_id: r for r in reader.records()
-              if isinstance(r, CentroidsRecord) and r.centroids.camera_id == camera}
+    reader.raw_frames(camera)  # SessionError when the camera has no frames
+    timing = {
+        r.centroids.frame_id: r
+        for r in reader.records()
+        if isinstance(r, CentroidsRecord) and r.centroids.camera_id == camera
+    }
 
     def frames(start: int) -> Iterator[_Item]:
         for raw in itertools.islice(reader.raw_frames(camera), start, None):
             t = timing.get(raw.frame_id)
             c = None if t is None else t.centroids
-            yield _Item(raw.frame_id, None if c is None else c.trigger_index, 0 if c is None else c.t_device_ns,
-                        FrameStatus.OK if t is None else t.status, raw.pixels())
+            yield _Item(
+                raw.frame_id,
+                None if c is None else c.trigger_index,
+                0 if c is None else c.t_device_ns,
+                FrameStatus.OK if t is None else t.status,
+                raw.pixels(),
+            )
+
     return _Recording(frames, camera, reader.manifest.rate_hz)
 
 
@@ -110,10 +119,11 @@ def _video(path: Path) -> _Recording:
                 ok, pixels = capture.read()
                 if not ok:
                     return
-                t_ms = capture.get(cv2.CAP_PROP_POS_MSEC)          # after a read: that frame's time
+                t_ms = capture.get(cv2.CAP_PROP_POS_MSEC)  # after a read: that frame's time
                 yield _Item(index, index, int(round(t_ms * 1e6)), FrameStatus.OK, _grey(pixels))
         finally:
             capture.release()
+
     return _Recording(frames, path.stem, rate_hz if rate_hz > 0 else None)
 
 
@@ -128,13 +138,14 @@ def _images(path: Path, period_ns: Callable[[], int]) -> _Recording:
             pixels = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             if pixels is None and shape is None:
                 raise DeviceError(f"{file}: OpenCV cannot read this image")
-            if pixels is None:              # a frame that did not arrive: the recording goes on without it
+            if pixels is None:  # a frame that did not arrive: the recording goes on without it
                 log.warning("%s: OpenCV cannot read this image: frame %d is incomplete", file, index)
                 yield _Item(index, index, index * period_ns(), FrameStatus.INCOMPLETE, np.zeros(*shape))
                 continue
             pixels = _grey(pixels)
             shape = (pixels.shape, pixels.dtype)
             yield _Item(index, index, index * period_ns(), FrameStatus.OK, pixels)
+
     return _Recording(frames, path.name, None)
 
 
@@ -187,8 +198,9 @@ class FileCamera(Camera):
             elif path.parent.is_dir() and (path.parent / "manifest.json").is_file():
                 recording = _session(path)
             else:
-                raise DeviceError(f"{self.url}: {path} is neither a video, an image directory nor a camera of a "
-                                  "recorded session")
+                raise DeviceError(
+                    f"{self.url}: {path} is neither a video, an image directory nor a camera of a recorded session"
+                )
             first = next(recording.frames(0), None)
         except DeviceError:
             raise
@@ -199,9 +211,15 @@ class FileCamera(Camera):
         height, width = first.pixels.shape
         pixel_format = "Mono16" if first.pixels.dtype == np.uint16 else "Mono8"
         self._recording = recording
-        self._info = CameraInfo(recording.name, self.url, (width, height), pixel_format,
-                                (TriggerMode.FREE_RUN, TriggerMode.SOFTWARE), model="recorded file",
-                                serial=str(path))
+        self._info = CameraInfo(
+            recording.name,
+            self.url,
+            (width, height),
+            pixel_format,
+            (TriggerMode.FREE_RUN, TriggerMode.SOFTWARE),
+            model="recorded file",
+            serial=str(path),
+        )
 
     def _open(self) -> None:
         if self._recording is None:
@@ -256,8 +274,15 @@ class FileCamera(Camera):
             item = self._next()
             if item is None:
                 return
-            yield Frame(self.camera_id, self._offset + item.frame_id, item.trigger_index, item.t_device_ns,
-                        time.monotonic_ns(), item.status, item.pixels)
+            yield Frame(
+                self.camera_id,
+                self._offset + item.frame_id,
+                item.trigger_index,
+                item.t_device_ns,
+                time.monotonic_ns(),
+                item.status,
+                item.pixels,
+            )
 
 
 def from_url(url: str) -> FileCamera:

@@ -8,9 +8,9 @@ empty. Only position points are read from a C3D; the points that its ``POINT:ANG
 A file cut short is an error naming what is missing, for TRC (rows, or header lines) as for C3D (fewer bytes than
 its header's frames need, which ezc3d would read as fewer frames).
 
-Trial files come in their lab's axes. :func:`~mocapd.daemon.stages.model.markerset.axis_map` turns a spec such as ``("-Z", "X", "Y")`` ("GCS X is the
-file's −Z, GCS Y is its X, GCS Z is its Y") into the matrix that takes them to the seed's GCS (Z up, Y anterior,
-X right); :meth:`Trial.to_gcs` applies it.
+Trial files come in their lab's axes. :func:`~mocapd.daemon.stages.model.markerset.axis_map` turns a spec such as
+``("-Z", "X", "Y")`` ("GCS X is the file's −Z, GCS Y is its X, GCS Z is its Y") into the matrix that takes them to the
+seed's GCS (Z up, Y anterior, X right); :meth:`Trial.to_gcs` applies it.
 """
 
 from __future__ import annotations
@@ -81,8 +81,10 @@ class Trial:
         """The frames numbered ``first`` to ``last`` inclusive (file frame numbers)."""
         lo, hi = first - self.first_frame, last - self.first_frame + 1
         if not (0 <= lo < hi <= self.n_frames):
-            raise TrialError(f"{self.source or 'trial'}: frames {first}-{last} are outside the trial's "
-                             f"{self.first_frame}-{self.first_frame + self.n_frames - 1}")
+            raise TrialError(
+                f"{self.source or 'trial'}: frames {first}-{last} are outside the trial's "
+                f"{self.first_frame}-{self.first_frame + self.n_frames - 1}"
+            )
         return dataclasses.replace(self, markers=self.markers[lo:hi], first_frame=first)
 
     def to_gcs(self, axes: np.ndarray) -> Trial:
@@ -120,6 +122,7 @@ def write_trial(trial: Trial, path: str | Path, *, angles: Mapping[str, np.ndarr
 
 # --- TRC ----------------------------------------------------------------------------------------------------------
 
+
 def _read_trc(path: Path) -> Trial:
     try:
         lines = path.read_text(encoding="utf-8", errors="strict").splitlines()
@@ -128,8 +131,10 @@ def _read_trc(path: Path) -> Trial:
     if not lines or not lines[0].startswith("PathFileType"):
         raise TrialError(f"{path}: not a TRC file (no PathFileType header)")
     if len(lines) < 5:
-        raise TrialError(f"{path}: the file is cut after line {len(lines)}: a TRC file has 5 header lines, then "
-                         "its rows (truncated?)")
+        raise TrialError(
+            f"{path}: the file is cut after line {len(lines)}: a TRC file has 5 header lines, then "
+            "its rows (truncated?)"
+        )
     keys, values = lines[1].split("\t"), lines[2].split("\t")
     header = {k.strip(): v.strip() for k, v in zip(keys, values)}
     try:
@@ -146,7 +151,7 @@ def _read_trc(path: Path) -> Trial:
     declared = n_markers
     if len(names) < n_markers:
         raise TrialError(f"{path}: header says {n_markers} markers, line 4 names {len(names)}")
-    n_markers = len(names)   # parse every named column; empty extra ones are dropped below
+    n_markers = len(names)  # parse every named column; empty extra ones are dropped below
     rows = [(i + 1, ln) for i, ln in enumerate(lines[5:], start=5) if ln.strip()]
     width = 2 + 3 * n_markers
     data = np.full((len(rows), n_markers * 3), np.nan)
@@ -159,8 +164,9 @@ def _read_trc(path: Path) -> Trial:
             # Trailing empty fields (missing markers at the end of the row) may be dropped by some writers, but a
             # row cut inside a number is a truncated file.
             if r == len(rows) - 1:
-                raise TrialError(f"{path}: line {line_no} is cut short ({len(fields)} of {width} fields): "
-                                 "the file is truncated")
+                raise TrialError(
+                    f"{path}: line {line_no} is cut short ({len(fields)} of {width} fields): the file is truncated"
+                )
             fields += [""] * (width - len(fields))
         try:
             frame_numbers[r] = int(float(fields[0]))
@@ -176,8 +182,13 @@ def _read_trc(path: Path) -> Trial:
     if n_markers > declared:
         # Cortex leaves its empty virtual markers out of NumMarkers (BMC walk2.trc: 28 declared, 55 named).
         extra_has_data = not np.isnan(markers[:, declared:]).all()
-        log.warning("%s: header says %d markers, line 4 names %d: %s", path, declared, n_markers,
-                    "reading them all" if extra_has_data else "the extra columns are empty and left out")
+        log.warning(
+            "%s: header says %d markers, line 4 names %d: %s",
+            path,
+            declared,
+            n_markers,
+            "reading them all" if extra_has_data else "the extra columns are empty and left out",
+        )
         if not extra_has_data:
             names, markers = names[:declared], markers[:, :declared]
     first = int(frame_numbers[0]) if n_frames else 1
@@ -198,7 +209,7 @@ def _write_trc(trial: Trial, path: Path) -> None:
     flat = trial.markers.reshape(trial.n_frames, 3 * m)
     body = []
     for frame, t, row in zip(trial.frame_numbers, trial.times_s, flat):
-        values = "\t".join(f"{v:.5f}" for v in row)      # a gap is "nan", as OpenSim writes it
+        values = "\t".join(f"{v:.5f}" for v in row)  # a gap is "nan", as OpenSim writes it
         body.append(f"{frame}\t{t:.6f}\t{values}")
     try:
         path.write_text("\n".join(head + body) + "\n", encoding="utf-8")
@@ -207,6 +218,7 @@ def _write_trc(trial: Trial, path: Path) -> None:
 
 
 # --- C3D ----------------------------------------------------------------------------------------------------------
+
 
 def _read_c3d(path: Path) -> Trial:
     import ezc3d
@@ -274,11 +286,15 @@ def _c3d_cut(path: Path) -> str:
     if size >= need or not frame_bytes:
         return ""
     if size <= data_start:
-        return (f"it is {size} bytes and ends before its frame data (at byte {data_start}): none of the "
-                f"{frames} frames of its header is there")
+        return (
+            f"it is {size} bytes and ends before its frame data (at byte {data_start}): none of the "
+            f"{frames} frames of its header is there"
+        )
     whole = (size - data_start) // frame_bytes
-    return (f"it is {size} bytes, its header's {frames} frames ({first}-{last}) of {n_points} points and {analog} "
-            f"analog samples need {need}: only {whole} whole frames are there")
+    return (
+        f"it is {size} bytes, its header's {frames} frames ({first}-{last}) of {n_points} points and {analog} "
+        f"analog samples need {need}: only {whole} whole frames are there"
+    )
 
 
 def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:
@@ -286,8 +302,9 @@ def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:
 
     c3d = ezc3d.c3d()
     labels = list(trial.labels) + list(angles)
-    xyz = np.concatenate([trial.markers, *(np.asarray(a, float).reshape(trial.n_frames, 1, 3)
-                                           for a in angles.values())], axis=1)
+    xyz = np.concatenate(
+        [trial.markers, *(np.asarray(a, float).reshape(trial.n_frames, 1, 3) for a in angles.values())], axis=1
+    )
     c3d["parameters"]["POINT"]["RATE"]["value"] = [trial.rate_hz]
     c3d["parameters"]["POINT"]["LABELS"]["value"] = labels
     c3d.add_parameter("POINT", "UNITS", ["mm"])

@@ -75,7 +75,8 @@ class Provenance:
     sources: tuple[str, ...] = ()
     notes: str = ""
     residuals_px: Mapping[str, Mapping[str, float]] = dataclasses.field(
-        default_factory=lambda: types.MappingProxyType({}))
+        default_factory=lambda: types.MappingProxyType({})
+    )
 
     def __post_init__(self) -> None:
         if self.date:
@@ -118,13 +119,23 @@ class CameraTable:
         if self.dlt is None and not given:
             raise CalibrationError("expected dlt (the 11 DLT coefficients) or K, R and t")
         K, R, t = (self.K, self.R, self.t) if given else decompose(dltmath.to_matrix(self.dlt))
-        camera = Camera(self.id, self.resolution, K, R, t, dist=np.array(self.dist, dtype=float),
-                        lens=None if self.lens is None else np.array(self.lens), rms_px=self.rms_px)
+        camera = Camera(
+            self.id,
+            self.resolution,
+            K,
+            R,
+            t,
+            dist=np.array(self.dist, dtype=float),
+            lens=None if self.lens is None else np.array(self.lens),
+            rms_px=self.rms_px,
+        )
         if given and self.dlt is not None:
             error = disagreement_px(camera, np.array(self.dlt))
             if not error <= AGREEMENT_PX:
-                raise CalibrationError(f"dlt and K, R, t describe different cameras: they project points up to "
-                                       f"{error:.3g} px apart (expected ≤ {AGREEMENT_PX} px)")
+                raise CalibrationError(
+                    f"dlt and K, R, t describe different cameras: they project points up to "
+                    f"{error:.3g} px apart (expected ≤ {AGREEMENT_PX} px)"
+                )
         return camera
 
 
@@ -201,14 +212,16 @@ class Calibration:
 
 def load(path: str | Path) -> Calibration:
     """Read a calibration file; ConfigError naming the file and key when it is invalid."""
-    return _calibration(functools.partial(config.load, CalibrationTable, path), str(path),
-                        lambda: Path(path).read_text(encoding="utf-8"))
+    return _calibration(
+        functools.partial(config.load, CalibrationTable, path),
+        str(path),
+        lambda: Path(path).read_text(encoding="utf-8"),
+    )
 
 
 def loads(text: str, *, source: str) -> Calibration:
     """Parse calibration TOML ``text``; ``source`` names it in error messages."""
-    return _calibration(functools.partial(config.loads, CalibrationTable, text, source=source), source,
-                        lambda: text)
+    return _calibration(functools.partial(config.loads, CalibrationTable, text, source=source), source, lambda: text)
 
 
 def _non_finite(value: object, path: str = "") -> tuple[str, float] | None:
@@ -237,8 +250,9 @@ def _calibration(read: Callable[..., CalibrationTable], source: str, text: Calla
             found = None
         if found is None:
             raise
-        raise ConfigError(f"{source}: {found[0]}: {found[1]} is not a finite number (a calibration holds finite "
-                          "numbers only)") from e
+        raise ConfigError(
+            f"{source}: {found[0]}: {found[1]} is not a finite number (a calibration holds finite numbers only)"
+        ) from e
     finally:
         if ignored:
             log.warning("%s: ignoring keys mocapd does not use: %s", source, ", ".join(ignored))
@@ -268,19 +282,28 @@ def _matrix(name: str, rows: np.ndarray) -> list[str]:
 def dumps(calibration: Calibration) -> str:
     """The calibration as TOML text; every float is written exactly, so :func:`loads` gives the same cameras."""
     g, p = calibration.gcs, calibration.provenance
-    lines = ["# mocapd calibration (docs/calibration.md). Lengths in mm; image coordinates in px, (0, 0) at the",
-             "# centre of the top-left pixel, u right, v down. x_cam = R X + t (R world -> camera), [u v 1] ~ K x_cam.",
-             "version = 1", "", "[gcs]"]
+    lines = [
+        "# mocapd calibration (docs/calibration.md). Lengths in mm; image coordinates in px, (0, 0) at the",
+        "# centre of the top-left pixel, u right, v down. x_cam = R X + t (R world -> camera), [u v 1] ~ K x_cam.",
+        "version = 1",
+        "",
+        "[gcs]",
+    ]
     lines += [f"{f.name} = {config.toml_value(getattr(g, f.name))}" for f in dataclasses.fields(g)]
     lines += ["", "[provenance]"]
-    lines += [f"{name} = {config.toml_value(getattr(p, name))}" for name in ("method", "date", "software", "sources",
-                                                                            "notes")]
+    lines += [
+        f"{name} = {config.toml_value(getattr(p, name))}" for name in ("method", "date", "software", "sources", "notes")
+    ]
     for camera_id, residuals in p.residuals_px.items():
         lines += ["", f"[provenance.residuals_px.{_key(camera_id)}]"]
         lines += [f"{_key(point)} = {config.toml_value(float(px))}" for point, px in residuals.items()]
     for c in calibration.cameras:
-        lines += ["", "[[camera]]", f"id = {config.toml_value(c.id)}",
-                  f"resolution = {config.toml_value(list(c.resolution))}"]
+        lines += [
+            "",
+            "[[camera]]",
+            f"id = {config.toml_value(c.id)}",
+            f"resolution = {config.toml_value(list(c.resolution))}",
+        ]
         if c.rms_px is not None:
             lines.append(f"rms_px = {config.toml_value(float(c.rms_px))}")
         try:

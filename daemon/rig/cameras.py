@@ -50,8 +50,9 @@ def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     P = np.asarray(P, dtype=float)
     M = P[:, :3]
     if not np.all(np.isfinite(P)) or not abs(np.linalg.det(M)) > 1e-12 * np.abs(M).max() ** 3:
-        raise CalibrationError("the camera matrix's left 3×3 block is singular: these DLT coefficients do not "
-                               "describe a camera")
+        raise CalibrationError(
+            "the camera matrix's left 3×3 block is singular: these DLT coefficients do not describe a camera"
+        )
     K, R = scipy.linalg.rq(M)
     signs = np.sign(np.diag(K))
     K, R = K * signs, signs[:, None] * R
@@ -63,9 +64,17 @@ def decompose(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, R, t
 
 
-def look_at(camera_id: str, resolution: tuple[int, int], center_mm: np.ndarray, target_mm: np.ndarray, *,
-            f_px: float, up: np.ndarray = (0.0, 0.0, 1.0), principal_point_px: np.ndarray | None = None,
-            dist: np.ndarray = ()) -> Camera:
+def look_at(
+    camera_id: str,
+    resolution: tuple[int, int],
+    center_mm: np.ndarray,
+    target_mm: np.ndarray,
+    *,
+    f_px: float,
+    up: np.ndarray = (0.0, 0.0, 1.0),
+    principal_point_px: np.ndarray | None = None,
+    dist: np.ndarray = (),
+) -> Camera:
     """A camera at ``center_mm`` (3,) looking at ``target_mm`` (3,), with the image's v axis pointing away from ``up``
     (the GCS's Z by default), focal length ``f_px`` and the principal point at the image centre unless given."""
     center, target = np.asarray(center_mm, dtype=float), np.asarray(target_mm, dtype=float)
@@ -113,8 +122,9 @@ class Camera:
             object.__setattr__(self, name, value)
         K, R = self.K, self.R
         if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1 or not (K[0, 0] > 0 and K[1, 1] > 0):
-            raise CalibrationError(f"camera {self.id}: K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with "
-                                   f"fx, fy > 0, got {K.tolist()}")
+            raise CalibrationError(
+                f"camera {self.id}: K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}"
+            )
         error = np.abs(R.T @ R - np.eye(3)).max()
         if error > ROTATION_TOL:
             raise CalibrationError(f"camera {self.id}: R: not a rotation matrix (RᵀR differs from I by {error:.2g})")
@@ -122,10 +132,12 @@ class Camera:
             raise CalibrationError(f"camera {self.id}: R: det R = −1, a reflection: expected a rotation (det +1)")
         dist = _readonly(self.dist)
         if dist.ndim != 1 or len(dist) not in DIST_LENGTHS or not np.all(np.isfinite(dist)):
-            raise CalibrationError(f"camera {self.id}: dist: expected 4, 5, 8, 12 or 14 numbers in OpenCV's order "
-                                   f"(k1, k2, p1, p2, k3, ...) or none, got {dist.tolist()}")
+            raise CalibrationError(
+                f"camera {self.id}: dist: expected 4, 5, 8, 12 or 14 numbers in OpenCV's order "
+                f"(k1, k2, p1, p2, k3, ...) or none, got {dist.tolist()}"
+            )
         object.__setattr__(self, "dist", dist)
-        object.__setattr__(self, "_has_dist", bool(np.any(dist)))     # asked per frame: np.any costs 2 µs
+        object.__setattr__(self, "_has_dist", bool(np.any(dist)))  # asked per frame: np.any costs 2 µs
         if self.lens is not None:
             lens = _readonly(self.lens)
             if lens.shape != (5,) or not np.all(np.isfinite(lens)):
@@ -138,26 +150,50 @@ class Camera:
             raise CalibrationError(f"camera {self.id}: resolution: expected [width, height] in px, got {[w, h]}")
 
     @classmethod
-    def from_dlt(cls, camera_id: str, resolution: tuple[int, int], L: np.ndarray, *, lens: np.ndarray | None = None,
-                 rms_px: float | None = None) -> Camera:
+    def from_dlt(
+        cls,
+        camera_id: str,
+        resolution: tuple[int, int],
+        L: np.ndarray,
+        *,
+        lens: np.ndarray | None = None,
+        rms_px: float | None = None,
+    ) -> Camera:
         """The camera of the DLT coefficients ``L`` (11,) (and lens terms L12..L16, if any)."""
         K, R, t = decompose(dlt.to_matrix(L))
         return cls(camera_id, tuple(resolution), K, R, t, lens=lens, rms_px=rms_px)
 
     @classmethod
-    def from_opencv(cls, camera_id: str, resolution: tuple[int, int], K: np.ndarray, dist: np.ndarray,
-                    rvec: np.ndarray, tvec_mm: np.ndarray, *, rms_px: float | None = None) -> Camera:
+    def from_opencv(
+        cls,
+        camera_id: str,
+        resolution: tuple[int, int],
+        K: np.ndarray,
+        dist: np.ndarray,
+        rvec: np.ndarray,
+        tvec_mm: np.ndarray,
+        *,
+        rms_px: float | None = None,
+    ) -> Camera:
         """The camera of OpenCV's model: camera matrix ``K``, ``dist``, Rodrigues ``rvec`` and ``tvec_mm``."""
         R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3, 1))
-        return cls(camera_id, tuple(resolution), K, R, np.asarray(tvec_mm, dtype=float).ravel(),
-                   dist=np.asarray(dist, dtype=float).ravel(), rms_px=rms_px)
+        return cls(
+            camera_id,
+            tuple(resolution),
+            K,
+            R,
+            np.asarray(tvec_mm, dtype=float).ravel(),
+            dist=np.asarray(dist, dtype=float).ravel(),
+            rms_px=rms_px,
+        )
 
     def opencv(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """OpenCV's model of this camera: (camera matrix (3, 3), dist, rvec (3,), tvec (3,) mm). The camera matrix
         keeps the skew K[0, 1], which cv2.projectPoints ignores; Marzan & Karara lens terms have no OpenCV form."""
         if self.lens is not None:
-            raise CalibrationError(f"camera {self.id}: its lens model is the DLT's L12..L16, which OpenCV cannot "
-                                   "represent")
+            raise CalibrationError(
+                f"camera {self.id}: its lens model is the DLT's L12..L16, which OpenCV cannot represent"
+            )
         rvec, _ = cv2.Rodrigues(self.R)
         return self.K.copy(), self.dist.copy(), rvec.ravel(), self.t_mm.copy()
 
@@ -211,8 +247,9 @@ class Camera:
         out = np.full_like(uv, np.nan)
         if seen.any():
             x = self.normalize(uv[seen])
-            x = cv2.undistortPoints(x.reshape(-1, 1, 2), np.eye(3), self.dist,
-                                    criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+            x = cv2.undistortPoints(x.reshape(-1, 1, 2), np.eye(3), self.dist, criteria=_UNDISTORT_CRITERIA).reshape(
+                -1, 2
+            )
             out[seen] = x @ self.K[:2, :2].T + self.K[:2, 2]
         return out
 

@@ -80,12 +80,12 @@ class DLTFit:
     @property
     def rms_px(self) -> float:
         """The RMS of the per-point residuals, px."""
-        return float(np.sqrt(np.mean(self.residuals_px ** 2)))
+        return float(np.sqrt(np.mean(self.residuals_px**2)))
 
     @property
     def ssr_px2(self) -> float:
         """The sum of squared residuals over both image coordinates, px²."""
-        return float(np.sum(self.residuals_px ** 2))
+        return float(np.sum(self.residuals_px**2))
 
 
 def to_matrix(L: np.ndarray) -> np.ndarray:
@@ -103,8 +103,10 @@ def from_matrix(P: np.ndarray) -> np.ndarray:
     principal plane (the plane through its centre, parallel to the image): the DLT's L12 = 1 cannot represent that."""
     P = np.asarray(P, dtype=float)
     if not abs(P[2, 3]) > 1e-12 * np.abs(P[2, :3]).max():
-        raise CalibrationError("the world origin lies in the camera's principal plane (its depth is 0), which the "
-                               "11-parameter DLT (L12 = 1) cannot represent: put the origin in front of the camera")
+        raise CalibrationError(
+            "the world origin lies in the camera's principal plane (its depth is 0), which the "
+            "11-parameter DLT (L12 = 1) cannot represent: put the origin in front of the camera"
+        )
     return (P / P[2, 3]).ravel()[:11]
 
 
@@ -128,12 +130,23 @@ def lens_offset(uv: np.ndarray, principal_point_px: np.ndarray, lens: np.ndarray
     xi, eta = (np.asarray(uv, dtype=float) - principal_point_px).T
     r2 = xi * xi + eta * eta
     radial = r2 * (lens[0] + r2 * (lens[1] + r2 * lens[2]))
-    return np.stack([xi * radial + lens[3] * (r2 + 2 * xi * xi) + lens[4] * xi * eta,
-                     eta * radial + lens[3] * xi * eta + lens[4] * (r2 + 2 * eta * eta)], axis=-1)
+    return np.stack(
+        [
+            xi * radial + lens[3] * (r2 + 2 * xi * xi) + lens[4] * xi * eta,
+            eta * radial + lens[3] * xi * eta + lens[4] * (r2 + 2 * eta * eta),
+        ],
+        axis=-1,
+    )
 
 
-def apply_lens(uv_ideal: np.ndarray, principal_point_px: np.ndarray, lens: np.ndarray, *, tol_px: float = 1e-9,
-               max_iterations: int = 100) -> np.ndarray:
+def apply_lens(
+    uv_ideal: np.ndarray,
+    principal_point_px: np.ndarray,
+    lens: np.ndarray,
+    *,
+    tol_px: float = 1e-9,
+    max_iterations: int = 100,
+) -> np.ndarray:
     """The observed image points (N, 2) px whose Marzan & Karara correction gives ``uv_ideal`` (N, 2) px: the inverse
     of :func:`lens_offset`, by fixed-point iteration. Points where it does not converge to ``tol_px`` are NaN."""
     uv_ideal = np.asarray(uv_ideal, dtype=float)
@@ -164,8 +177,9 @@ def check_control(xyz: np.ndarray, uv: np.ndarray, *, min_points: int = MIN_POIN
         raise CalibrationError(f"{len(xyz)} control points but {len(uv)} image points: the lengths differ")
     bad = ~(np.isfinite(xyz).all(axis=1) & np.isfinite(uv).all(axis=1))
     if bad.any():
-        raise CalibrationError(f"control points {np.flatnonzero(bad).tolist()} have NaN or infinite coordinates "
-                               "(leave unseen points out)")
+        raise CalibrationError(
+            f"control points {np.flatnonzero(bad).tolist()} have NaN or infinite coordinates (leave unseen points out)"
+        )
     if len(xyz) < min_points:
         raise CalibrationError(f"needs at least {min_points} control points, got {len(xyz)}")
     spread = np.linalg.svd(xyz - xyz.mean(axis=0), compute_uv=False)
@@ -174,8 +188,10 @@ def check_control(xyz: np.ndarray, uv: np.ndarray, *, min_points: int = MIN_POIN
     if spread[1] <= MIN_THICKNESS * spread[0]:
         raise CalibrationError("the control points are collinear: the DLT needs points spread in 3-D")
     if spread[2] <= MIN_THICKNESS * spread[0]:
-        raise CalibrationError(f"the control points are coplanar (their spread off the best-fitting plane is "
-                               f"{spread[2] / spread[0]:.1e} of their extent): the DLT needs points off one plane")
+        raise CalibrationError(
+            f"the control points are coplanar (their spread off the best-fitting plane is "
+            f"{spread[2] / spread[0]:.1e} of their extent): the DLT needs points off one plane"
+        )
     if np.all(uv == uv[0]):
         raise CalibrationError("the image points all coincide")
     return xyz, uv
@@ -187,7 +203,7 @@ def _design(xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
     A = np.zeros((2 * n, 12))
     for row, coord in ((0, 0), (1, 1)):
         block = A[row::2]
-        block[:, 4 * row:4 * row + 3] = xyz
+        block[:, 4 * row : 4 * row + 3] = xyz
         block[:, 4 * row + 3] = 1.0
         block[:, 8:11] = -uv[:, coord, None] * xyz
         block[:, 11] = -uv[:, coord]
@@ -208,8 +224,10 @@ def _residuals(L: np.ndarray, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.linalg.norm(project(L, xyz) - uv, axis=1)
 
 
-_UNDETERMINED = ("the image points do not determine the camera (the equations are degenerate: are the image points "
-                 "collinear or coincident?)")
+_UNDETERMINED = (
+    "the image points do not determine the camera (the equations are degenerate: are the image points "
+    "collinear or coincident?)"
+)
 
 
 def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -247,8 +265,7 @@ _LENS_POWERS = np.array([2, 4, 6, 1, 1])
 """The power of a pixel length in each lens term's unit (L12 is px⁻², L15 px⁻¹...)."""
 
 
-def calibrate_extended(xyz: np.ndarray, uv: np.ndarray, parameters: int = 16, *, start: DLTFit | None = None
-                       ) -> DLTFit:
+def calibrate_extended(xyz: np.ndarray, uv: np.ndarray, parameters: int = 16, *, start: DLTFit | None = None) -> DLTFit:
     """The DLT with Marzan & Karara's lens terms: ``parameters`` is 12, 14 or 16 (11 gives the same least squares
     without lens terms, the baseline :func:`compare_lens` tests against). ``xyz`` (N, 3), ``uv`` (N, 2) px as for
     :func:`calibrate`; it needs more equations than parameters, ``N > parameters / 2``.
@@ -273,14 +290,20 @@ def calibrate_extended(xyz: np.ndarray, uv: np.ndarray, parameters: int = 16, *,
         L, lens = unpack(x)
         return (uv + lens_offset(uv, principal_point(L), lens) - project(L, xyz)).ravel()
 
-    solution = scipy.optimize.least_squares(residuals, np.append(L0, np.zeros(len(terms))), method="lm",
-                                            x_scale="jac", ftol=1e-14, xtol=1e-14, gtol=1e-14)
+    solution = scipy.optimize.least_squares(
+        residuals, np.append(L0, np.zeros(len(terms))), method="lm", x_scale="jac", ftol=1e-14, xtol=1e-14, gtol=1e-14
+    )
     if solution.status <= 0 or not np.all(np.isfinite(solution.x)):
         raise CalibrationError(f"the {parameters}-parameter DLT did not converge: {solution.message}")
     L, lens = unpack(solution.x)
-    return DLTFit(L=L, residuals_px=np.linalg.norm(residuals(solution.x).reshape(-1, 2), axis=1),
-                  method=f"extended-{parameters}", lens=lens if terms else None, n_parameters=parameters,
-                  evaluations=int(solution.nfev))
+    return DLTFit(
+        L=L,
+        residuals_px=np.linalg.norm(residuals(solution.x).reshape(-1, 2), axis=1),
+        method=f"extended-{parameters}",
+        lens=lens if terms else None,
+        n_parameters=parameters,
+        evaluations=int(solution.nfev),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,15 +328,18 @@ class LensComparison:
     def describe(self) -> str:
         e, b = self.extended, self.base
         verdict = "help" if self.helps else "do not help"
-        return (f"{e.n_parameters}-parameter DLT: RMS {e.rms_px:.3f} px (σ {self.sigma_px(e):.3f} px per coordinate) "
-                f"against {b.rms_px:.3f} px (σ {self.sigma_px(b):.3f} px) without lens terms: the lens terms {verdict} "
-                f"(F = {self.f_statistic:.3g}, p = {self.p_value:.2g})")
+        return (
+            f"{e.n_parameters}-parameter DLT: RMS {e.rms_px:.3f} px (σ {self.sigma_px(e):.3f} px per coordinate) "
+            f"against {b.rms_px:.3f} px (σ {self.sigma_px(b):.3f} px) without lens terms: the lens terms {verdict} "
+            f"(F = {self.f_statistic:.3g}, p = {self.p_value:.2g})"
+        )
 
 
-def compare_lens(xyz: np.ndarray, uv: np.ndarray, parameters: int = 16, *, start: DLTFit | None = None
-                 ) -> LensComparison:
-    """Fit the ``parameters``-parameter DLT (12, 14 or 16) and the same least squares without lens terms, and test whether
-    the lens terms reduce the residuals more than their number of parameters explains."""
+def compare_lens(
+    xyz: np.ndarray, uv: np.ndarray, parameters: int = 16, *, start: DLTFit | None = None
+) -> LensComparison:
+    """Fit the ``parameters``-parameter DLT (12, 14 or 16) and the same least squares without lens terms, and test
+    whether the lens terms reduce the residuals more than their number of parameters explains."""
     if parameters == 11:
         raise CalibrationError("compare_lens: 11 parameters have no lens terms to compare")
     base = calibrate_extended(xyz, uv, 11, start=start)

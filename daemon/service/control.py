@@ -50,6 +50,7 @@ class Arg:
     """A command's argument: the Python type of its JSON value (``str``, ``int``, ``float`` (an integer is
     accepted) or ``bool``) and its limits, checked before any handler runs: a number from ``low`` (excluded when
     ``low_open``) to ``high``; a string of ``low`` to ``high`` characters."""
+
     type: type
     low: float | None = None
     high: float | None = None
@@ -82,7 +83,7 @@ PATH = Arg(str, 1, MAX_PATH_CHARS)
 """A path argument."""
 JOB_TIMEOUT = Arg(float, 0, 3600, low_open=True)
 """A job's ``job_timeout_s``: it fails with ``timeout`` when it is not over this long after it started."""
-JOB_ID = Arg(int, 1, 10 ** 15)
+JOB_ID = Arg(int, 1, 10**15)
 """A job's ``id``."""
 
 
@@ -91,6 +92,7 @@ class Command:
     """A control command: its arguments (name → :class:`Arg`), which of them are required, a line of help, and
     whether it acts on the daemon (``act``: it needs the token; a command that only reports, ``act=False``, needs
     none)."""
+
     name: str
     help: str
     args: Mapping[str, Arg] = dataclasses.field(default_factory=dict)
@@ -120,29 +122,61 @@ def _shown(value: int | float | str) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-COMMANDS = {c.name: c for c in (
-    Command("status", "the daemon's status (rates, drops, latency, cameras)", act=False),
-    Command("description", "segment, joint, marker and camera names", act=False),
-    Command("calibrate-subject", "capture static frames, auto-label them and store the subject (a job)",
+COMMANDS = {
+    c.name: c
+    for c in (
+        Command("status", "the daemon's status (rates, drops, latency, cameras)", act=False),
+        Command("description", "segment, joint, marker and camera names", act=False),
+        Command(
+            "calibrate-subject",
+            "capture static frames, auto-label them and store the subject (a job)",
             {"frames": Arg(int, 1, 2000), "path": PATH, "overwrite": Arg(bool), "job_timeout_s": JOB_TIMEOUT},
-            act=True),
-    Command("load-subject", "load a subject file (a job)", {"path": PATH, "job_timeout_s": JOB_TIMEOUT}, ("path",),
-            act=True),
-    Command("load-calibration", "load a camera calibration file (a job)", {"path": PATH, "job_timeout_s": JOB_TIMEOUT},
-            ("path",), act=True),
-    Command("calibrate-wand", "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
-                              "load it (a job; progress on the calibration topic)",
-            {"seconds": Arg(float, 0, 600, low_open=True), "output": PATH, "report": PATH,
-             "wand_mm": Arg(str, 1, 1000), "lframe_mm": Arg(str, 1, 1000), "refine": Arg(bool),
-             "warn_px": Arg(float, 0, 1000, low_open=True), "overwrite": Arg(bool), "job_timeout_s": JOB_TIMEOUT},
-            ("seconds",), act=True),
-    Command("job", "a job: its state, and once it is over its result or error", {"id": JOB_ID}, ("id",), act=False),
-    Command("cancel", "cancel a running job, releasing what it holds", {"id": JOB_ID}, ("id",), act=True),
-    Command("record-start", "start recording a session (named by the date and time unless given a name)",
-            {"name": Arg(str, 1, 255)}, act=True),
-    Command("record-stop", "stop recording", act=True),
-    Command("shutdown", "stop the daemon", act=True),
-)}
+            act=True,
+        ),
+        Command(
+            "load-subject",
+            "load a subject file (a job)",
+            {"path": PATH, "job_timeout_s": JOB_TIMEOUT},
+            ("path",),
+            act=True,
+        ),
+        Command(
+            "load-calibration",
+            "load a camera calibration file (a job)",
+            {"path": PATH, "job_timeout_s": JOB_TIMEOUT},
+            ("path",),
+            act=True,
+        ),
+        Command(
+            "calibrate-wand",
+            "capture the wand (and the L-frame) for some seconds, solve the rig's calibration and "
+            "load it (a job; progress on the calibration topic)",
+            {
+                "seconds": Arg(float, 0, 600, low_open=True),
+                "output": PATH,
+                "report": PATH,
+                "wand_mm": Arg(str, 1, 1000),
+                "lframe_mm": Arg(str, 1, 1000),
+                "refine": Arg(bool),
+                "warn_px": Arg(float, 0, 1000, low_open=True),
+                "overwrite": Arg(bool),
+                "job_timeout_s": JOB_TIMEOUT,
+            },
+            ("seconds",),
+            act=True,
+        ),
+        Command("job", "a job: its state, and once it is over its result or error", {"id": JOB_ID}, ("id",), act=False),
+        Command("cancel", "cancel a running job, releasing what it holds", {"id": JOB_ID}, ("id",), act=True),
+        Command(
+            "record-start",
+            "start recording a session (named by the date and time unless given a name)",
+            {"name": Arg(str, 1, 255)},
+            act=True,
+        ),
+        Command("record-stop", "stop recording", act=True),
+        Command("shutdown", "stop the daemon", act=True),
+    )
+}
 """Every command of the protocol, by name (docs/protocol.md, "Commands")."""
 JOB_COMMANDS = ("calibrate-subject", "calibrate-wand", "load-subject", "load-calibration")
 """The commands that start a job and answer with it at once (``{"job": ...}``; docs/protocol.md, "Jobs")."""
@@ -160,8 +194,10 @@ class CommandError(MocapError):
 
 def not_available(name: str) -> Handler:
     """A handler that answers ``not-available``."""
+
     def handler(args: dict[str, Any]) -> Any:
         raise CommandError("not-available", f"{name} is not available in this daemon yet")
+
     return handler
 
 
@@ -179,30 +215,38 @@ def readable_file(path: str, *, what: str, max_bytes: int = MAX_FILE_BYTES) -> s
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
     except OSError as e:
         raise CommandError("failed", f"{path}: cannot open the {what}: {e.strerror}") from e
-    except ValueError as e:                              # a NUL, or a lone surrogate that names no file
+    except ValueError as e:  # a NUL, or a lone surrogate that names no file
         raise CommandError("failed", f"{path!r}: not a file name: {e}") from e
     try:
         info = os.fstat(fd)
     finally:
         os.close(fd)
     if not stat.S_ISREG(info.st_mode):
-        kind = ("a folder" if stat.S_ISDIR(info.st_mode) else "a named pipe" if stat.S_ISFIFO(info.st_mode) else
-                "a socket" if stat.S_ISSOCK(info.st_mode) else "a device")
+        kind = (
+            "a folder"
+            if stat.S_ISDIR(info.st_mode)
+            else "a named pipe"
+            if stat.S_ISFIFO(info.st_mode)
+            else "a socket"
+            if stat.S_ISSOCK(info.st_mode)
+            else "a device"
+        )
         raise CommandError("failed", f"{path}: the {what} is {kind}, not a regular file")
     if info.st_size > max_bytes:
         raise CommandError("failed", f"{path}: the {what} is {info.st_size} bytes, more than {max_bytes}")
     return path
 
 
-def new_path(command: str, name: str, path: str, *, within: Path, setting: str, overwrite: bool,
-             folder: bool = False) -> str:
+def new_path(
+    command: str, name: str, path: str, *, within: Path, setting: str, overwrite: bool, folder: bool = False
+) -> str:
     """Where the command may write for ``path`` (the argument ``name`` of ``command``): ``path`` taken inside the
     folder ``within`` (the setting ``setting``) when relative, once it is known to have no ``..`` in it, a folder
     that exists (nothing is created above it) and resolves (symbolic links followed) inside ``within``, and nothing
     there yet, unless ``overwrite``; then what is there must be a regular file (with ``folder``: a folder), not a
     symbolic link. RequestError ``bad-args`` otherwise. The daemon then writes by the path: a folder swapped for a
     symbolic link in between (by someone who may write in ``within``) is not caught."""
-    where = within / path                              # an absolute path stays as it is
+    where = within / path  # an absolute path stays as it is
     problem = None
     if ".." in Path(path).parts:
         problem = f"{path} goes up a folder ('..'): give it without"
@@ -234,8 +278,13 @@ class ControlServer(BoundSocket):
     ``replay`` do, :func:`~mocapd.daemon.cli.run.serve`)."""
 
     def __init__(self, settings: ControlConfig = ControlConfig(), *, context: zmq.Context | None = None):
-        super().__init__(zmq.ROUTER, settings, section="control", context=context,
-                         options={zmq.MAXMSGSIZE: max(16 * settings.max_request_bytes, MAX_FRAME_BYTES)})
+        super().__init__(
+            zmq.ROUTER,
+            settings,
+            section="control",
+            context=context,
+            options={zmq.MAXMSGSIZE: max(16 * settings.max_request_bytes, MAX_FRAME_BYTES)},
+        )
         self.max_request_bytes = settings.max_request_bytes
         self._handlers: dict[str, Handler] = {name: not_available(name) for name in COMMANDS}
         self.token = token_file.new_token()
@@ -259,8 +308,9 @@ class ControlServer(BoundSocket):
             request = messages.parse_request(body, max_bytes=self.max_request_bytes)
             command = COMMANDS.get(request.cmd)
             if command is None:
-                raise RequestError("unknown-command", f"unknown command {request.cmd[:40]!r} (commands: "
-                                                      f"{', '.join(COMMANDS)})")
+                raise RequestError(
+                    "unknown-command", f"unknown command {request.cmd[:40]!r} (commands: {', '.join(COMMANDS)})"
+                )
             if command.act:
                 self._authorise(command, request.token)
             result = self._handlers[command.name](command.check(request.args))
@@ -271,7 +321,7 @@ class ControlServer(BoundSocket):
             return self._error(e.code, str(e))
         except MocapError as e:
             return self._error("failed", str(e))
-        except Exception as e:                        # a bug in a handler: answer, log, and stay up
+        except Exception as e:  # a bug in a handler: answer, log, and stay up
             log.exception("control: %s failed", body[:80])
             return self._error("internal", f"internal error: {type(e).__name__}: {e}")
 
@@ -281,9 +331,12 @@ class ControlServer(BoundSocket):
             return
         self.unauthorized += 1
         given = "has no token" if token is None else "has another token than the daemon's"
-        raise RequestError("unauthorized", f"{command.name} acts on the daemon and needs its token: the request "
-                                           f"{given}; send \"token\": the contents of {self.token_file} (mocapctl "
-                                           "reads it)")
+        raise RequestError(
+            "unauthorized",
+            f"{command.name} acts on the daemon and needs its token: the request "
+            f'{given}; send "token": the contents of {self.token_file} (mocapctl '
+            "reads it)",
+        )
 
     def _error(self, code: str, message: str) -> bytes:
         self.errors += 1
@@ -305,8 +358,14 @@ class ControlServer(BoundSocket):
         peer, *frames = self.socket.recv_multipart(copy=True)
         if b"" not in frames:
             self.requests += 1
-            envelope, reply = [], self._error("bad-request", "the request has no empty delimiter frame before it "
-                                                             "(a DEALER sends an empty frame, then the request)")
+            envelope, reply = (
+                [],
+                self._error(
+                    "bad-request",
+                    "the request has no empty delimiter frame before it "
+                    "(a DEALER sends an empty frame, then the request)",
+                ),
+            )
         else:
             split = frames.index(b"") + 1
             envelope, body = frames[:split], frames[split:]
@@ -331,8 +390,9 @@ class Daemon(Protocol):
 
     def description(self) -> messages.Description: ...
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
-                          job_timeout_s: float | None = None) -> Any:
+    def calibrate_subject(
+        self, frames: int | None = None, path: str | None = None, job_timeout_s: float | None = None
+    ) -> Any:
         """Start the job of capturing ``frames`` static frame sets, labelling them, calibrating and storing the
         subject; return ``{"job": ...}`` at once."""
 
@@ -369,12 +429,19 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
     """Register every command against ``daemon``."""
     server.register("status", lambda args: messages.status_body(daemon.status(), t_publish_ns=time.monotonic_ns()))
     server.register("description", lambda args: messages.description_body(daemon.description()))
+
     def calibrate_subject(args: dict[str, Any]) -> Any:
         args = dict(args)
         overwrite = args.pop("overwrite", False)
-        if "path" in args:                 # the configured model.subject is the daemon's own to replace
-            args["path"] = new_path("calibrate-subject", "path", args["path"], within=daemon.subjects_folder,
-                                    setting="model.subjects", overwrite=overwrite)
+        if "path" in args:  # the configured model.subject is the daemon's own to replace
+            args["path"] = new_path(
+                "calibrate-subject",
+                "path",
+                args["path"],
+                within=daemon.subjects_folder,
+                setting="model.subjects",
+                overwrite=overwrite,
+            )
         return daemon.calibrate_subject(**args)
 
     def calibrate_wand(args: dict[str, Any]) -> Any:
@@ -382,15 +449,30 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
         overwrite, timeout_s = args.pop("overwrite", False), args.pop("job_timeout_s", None)
         for name, folder in (("output", False), ("report", True)):
             if name in args:
-                args[name] = new_path("calibrate-wand", name, args[name], within=daemon.calibrations_folder,
-                                      setting="capture.calibrations", overwrite=overwrite, folder=folder)
+                args[name] = new_path(
+                    "calibrate-wand",
+                    name,
+                    args[name],
+                    within=daemon.calibrations_folder,
+                    setting="capture.calibrations",
+                    overwrite=overwrite,
+                    folder=folder,
+                )
         return daemon.calibrate_wand(args, job_timeout_s=timeout_s)
 
     server.register("calibrate-subject", calibrate_subject)
-    server.register("load-subject", lambda args: daemon.load_subject(
-        readable_file(args["path"], what="subject file"), job_timeout_s=args.get("job_timeout_s")))
-    server.register("load-calibration", lambda args: daemon.load_calibration(
-        readable_file(args["path"], what="calibration file"), job_timeout_s=args.get("job_timeout_s")))
+    server.register(
+        "load-subject",
+        lambda args: daemon.load_subject(
+            readable_file(args["path"], what="subject file"), job_timeout_s=args.get("job_timeout_s")
+        ),
+    )
+    server.register(
+        "load-calibration",
+        lambda args: daemon.load_calibration(
+            readable_file(args["path"], what="calibration file"), job_timeout_s=args.get("job_timeout_s")
+        ),
+    )
     server.register("calibrate-wand", calibrate_wand)
     server.register("job", lambda args: daemon.job(args["id"]))
     server.register("cancel", lambda args: daemon.cancel(args["id"]))

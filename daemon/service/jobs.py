@@ -56,16 +56,26 @@ class Jobs:
         self._ids = itertools.count(1)
         self._last = 0
 
-    def start(self, kind: str, args: Mapping[str, Any], *, timeout_s: float, release: Release | None = None,
-              exclusive: bool = False) -> Job:
+    def start(
+        self,
+        kind: str,
+        args: Mapping[str, Any],
+        *,
+        timeout_s: float,
+        release: Release | None = None,
+        exclusive: bool = False,
+    ) -> Job:
         """A new running job of ``kind`` (the command's name) and ``args`` (JSON values), failed with ``timeout``
         after ``timeout_s``; ``exclusive``: CommandError ``failed`` instead while another of its kind runs."""
         with self._lock:
             if exclusive:
                 other = next((r.job for r in self._running.values() if r.job.kind == kind), None)
                 if other is not None:
-                    raise CommandError("failed", f"{kind}: job {other.id} is running already: wait for it to end, "
-                                                 f"or cancel it (cancel id={other.id})")
+                    raise CommandError(
+                        "failed",
+                        f"{kind}: job {other.id} is running already: wait for it to end, "
+                        f"or cancel it (cancel id={other.id})",
+                    )
             now_ns = time.monotonic_ns()
             job = Job(next(self._ids), kind, dict(args), now_ns, now_ns + round(timeout_s * 1e9))
             self._last = job.id
@@ -113,8 +123,11 @@ class Jobs:
             if running is None:
                 raise CommandError("failed", f"cancel: {self._not_running(job_id)}")
             if running.settling:
-                raise CommandError("failed", f"cancel: job {job_id} ({running.job.kind}) is being finished: its "
-                                             "outcome is being applied, too late to cancel")
+                raise CommandError(
+                    "failed",
+                    f"cancel: job {job_id} ({running.job.kind}) is being finished: its "
+                    "outcome is being applied, too late to cancel",
+                )
             job = self._finish(job_id, "cancelled", error=("cancelled", "cancelled by the cancel command"))
         self._release(running, job)
         return job
@@ -125,9 +138,21 @@ class Jobs:
         now_ns = time.monotonic_ns()
         with self._lock:
             due = [r for r in self._running.values() if not r.settling and now_ns >= r.job.t_deadline_ns]
-            ended = [(r, self._finish(r.job.id, "failed", error=(
-                "timeout", f"{r.job.kind}: not over within its timeout of "
-                           f"{(r.job.t_deadline_ns - r.job.t_start_ns) / 1e9:g} s"))) for r in due]
+            ended = [
+                (
+                    r,
+                    self._finish(
+                        r.job.id,
+                        "failed",
+                        error=(
+                            "timeout",
+                            f"{r.job.kind}: not over within its timeout of "
+                            f"{(r.job.t_deadline_ns - r.job.t_start_ns) / 1e9:g} s",
+                        ),
+                    ),
+                )
+                for r in due
+            ]
         for running, job in ended:
             log.warning("job %d: %s", job.id, job.error[1])
             self._release(running, job)
@@ -173,12 +198,14 @@ class Jobs:
         """(Under the lock.) Why job ``job_id`` is not running, in words."""
         job = self._finished_job(job_id)
         if job is not None:
-            return f"job {job_id} ({job.kind}) is over: {job.state}" + ("" if job.error is None else
-                                                                       f" ({job.error[0]})")
+            return f"job {job_id} ({job.kind}) is over: {job.state}" + (
+                "" if job.error is None else f" ({job.error[0]})"
+            )
         if 0 < job_id <= self._last:
             return f"job {job_id} ended long ago: only the last {self._finished.maxlen} finished jobs are kept"
-        return f"no job {job_id}" + (f": the last one started is job {self._last}" if self._last else
-                                     ": none has been started")
+        return f"no job {job_id}" + (
+            f": the last one started is job {self._last}" if self._last else ": none has been started"
+        )
 
     @staticmethod
     def _release(running: _Running, job: Job) -> None:
@@ -186,7 +213,7 @@ class Jobs:
             return
         try:
             running.release(job)
-        except Exception:                           # a bug in a release: logged, the table goes on
+        except Exception:  # a bug in a release: logged, the table goes on
             log.exception("job %d: releasing %s failed", job.id, job.kind)
 
 

@@ -24,8 +24,11 @@ class Notifier:
     def __init__(self, *, socket_path: str | None = None, watchdog_usec: int | None = None):
         env = os.environ
         self.socket_path = (env.get("NOTIFY_SOCKET") or None) if socket_path is None else socket_path
-        if watchdog_usec is None and env.get("WATCHDOG_USEC", "").isdigit() and \
-                env.get("WATCHDOG_PID", str(os.getpid())) == str(os.getpid()):
+        if (
+            watchdog_usec is None
+            and env.get("WATCHDOG_USEC", "").isdigit()
+            and env.get("WATCHDOG_PID", str(os.getpid())) == str(os.getpid())
+        ):
             watchdog_usec = int(env["WATCHDOG_USEC"])
         self.watchdog_interval_s = watchdog_usec / 1e6 if watchdog_usec else None
         """``WatchdogSec`` of the service, None when the watchdog is off."""

@@ -65,6 +65,7 @@ MESSAGE_OVERHEAD_BYTES = 1024
 @dataclasses.dataclass(frozen=True)
 class Published:
     """The worker's publisher's counters (:class:`~mocapd.daemon.service.publish.Publisher`)."""
+
     sent: int = 0
     dropped: int = 0
 
@@ -73,6 +74,7 @@ class StaticOutcome(NamedTuple):
     """How static capture ``run`` (:meth:`ProcessWorker.capture_static`) ended, on the ``frames`` frame sets from
     frame ``first_frame`` to ``last_frame``: the subject and the markers not found, or the error (the pose was not
     labelled: a MocapError, or a RuntimeError with the text of another)."""
+
     run: int
     first_frame: int
     last_frame: int
@@ -85,6 +87,7 @@ class Processed(NamedTuple):
     the messages (``[topic, json]``) for the recorder when it was submitted ``recording`` (none otherwise: they
     would cross the link for nothing), the outcome of the static capture it ended, if any, and the frame sets the
     static capture under way holds after it (0: none is)."""
+
     t_published_ns: int
     messages: list[list[bytes]]
     static: StaticOutcome | None = None
@@ -92,9 +95,10 @@ class Processed(NamedTuple):
 
 
 class ProcessWorker:
-    """A :class:`~mocapd.daemon.stages.process.Processor` of ``calibration``, ``markerset``, ``subject``, ``min_markers``
-    and the stages' settings ``correspond``, ``labelling`` and ``tracking``, and a
-    :class:`~mocapd.daemon.service.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO at
+    """A :class:`~mocapd.daemon.stages.process.Processor` of ``calibration``, ``markerset``, ``subject``,
+    ``min_markers`` and the stages' settings ``correspond``, ``labelling`` and ``tracking``, and a
+    :class:`~mocapd.daemon.service.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO
+    at
     ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
     :attr:`subject`, :attr:`labelled`, :attr:`static_missing` and :attr:`static_frames` mirror the worker's,
     :attr:`published` its publisher's counters and :attr:`identification` its processor's
@@ -111,11 +115,21 @@ class ProcessWorker:
     labels a :class:`~mocapd.daemon.stages.process.Processor` in this process would give); without a subject, with
     ``template``, from the marker set's template until it is calibrated from its walking (``model.template``)."""
 
-    def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
-                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
-                 publish: PublishConfig, realtime_priority: int = 0, identify_in_worker: bool = True,
-                 template: bool = False):
+    def __init__(
+        self,
+        calibration: Calibration,
+        markerset: MarkerSet,
+        *,
+        subject: Subject | None = None,
+        min_markers: int = 3,
+        correspond: CorrespondConfig = CorrespondConfig(),
+        labelling: LabellingConfig = LabellingConfig(),
+        tracking: TrackingConfig = TrackingConfig(),
+        publish: PublishConfig,
+        realtime_priority: int = 0,
+        identify_in_worker: bool = True,
+        template: bool = False,
+    ):
         self._process, self._link = worker.spawn(__name__)
         self.budget_bytes = 0
         """The bytes of frame sets not answered yet that the link may hold, each counted with
@@ -144,17 +158,28 @@ class ProcessWorker:
                 end.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, LINK_BUFFER_BYTES)
                 self.budget_bytes = end.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
             finally:
-                end.detach()                        # the link keeps the descriptor
-            self._link.send(((calibration, markerset), {"subject": subject, "min_markers": min_markers,
-                                                        "correspond": correspond, "labelling": labelling,
-                                                        "tracking": tracking,
-                                                        "identify_in_worker": identify_in_worker,
-                                                        "template": template},
-                             publish, realtime_priority,
-                             logging.getLevelName(logging.getLogger().getEffectiveLevel())))
+                end.detach()  # the link keeps the descriptor
+            self._link.send(
+                (
+                    (calibration, markerset),
+                    {
+                        "subject": subject,
+                        "min_markers": min_markers,
+                        "correspond": correspond,
+                        "labelling": labelling,
+                        "tracking": tracking,
+                        "identify_in_worker": identify_in_worker,
+                        "template": template,
+                    },
+                    publish,
+                    realtime_priority,
+                    logging.getLevelName(logging.getLogger().getEffectiveLevel()),
+                )
+            )
             worker.started(self._link, NAME)
-            self._reader = threading.Thread(target=self._read, args=(self._link,), name="processing-answers",
-                                            daemon=True)
+            self._reader = threading.Thread(
+                target=self._read, args=(self._link,), name="processing-answers", daemon=True
+            )
             self._reader.start()
             self.endpoint: str = self._call("endpoint")
         except BaseException:
@@ -167,12 +192,19 @@ class ProcessWorker:
         """The frame sets the worker's static capture under way holds, as of the last frame set collected (0: no
         capture is under way)."""
 
-    def submit(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, mode: str, recording: bool,
-               wait: bool = False) -> bool:
-        """Send ``frame_set`` to be processed and its messages published (:func:`~mocapd.daemon.wire.messages.of_result`),
-        without waiting for that; :meth:`collect` gives what came of it. False, and nothing sent, when the worker
-        has :attr:`budget_bytes` of frame sets to answer already (``wait``: send anyway, waiting for room on the
-        link if need be, as a replay does)."""
+    def submit(
+        self,
+        frame_set: FrameSet,
+        counters: Mapping[str, CameraSyncStats],
+        *,
+        mode: str,
+        recording: bool,
+        wait: bool = False,
+    ) -> bool:
+        """Send ``frame_set`` to be processed and its messages published
+        (:func:`~mocapd.daemon.wire.messages.of_result`), without waiting for that; :meth:`collect` gives what came of
+        it. False, and nothing sent, when the worker has :attr:`budget_bytes` of frame sets to answer already (``wait``:
+        send anyway, waiting for room on the link if need be, as a replay does)."""
         return self._send("messages", (pack(frame_set), counters, mode, recording), frame_set=True, wait=wait)
 
     def collect(self) -> Processed:
@@ -216,7 +248,7 @@ class ProcessWorker:
 
     def close(self) -> None:
         if not self._send_lock.acquire(timeout=worker.STOP_TIMEOUT_S):
-            self._process.kill()                    # a send waits on a worker that does not read: it fails now
+            self._process.kill()  # a send waits on a worker that does not read: it fails now
             self._send_lock.acquire()
         link, self._link = self._link, None
         self._send_lock.release()
@@ -253,16 +285,21 @@ class ProcessWorker:
                     answer = link.recv()
                 except (EOFError, OSError):
                     raise
-                except Exception as e:              # read whole, but did not unpickle: that request failed
-                    answer = (False, RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"), 0,
-                              tuple(dataclasses.astuple(self.published)), self.identification)
+                except Exception as e:  # read whole, but did not unpickle: that request failed
+                    answer = (
+                        False,
+                        RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"),
+                        0,
+                        tuple(dataclasses.astuple(self.published)),
+                        self.identification,
+                    )
                 size = self._sent.popleft()
                 self._answered_bytes += size
                 self.cpu_us += answer[2]
                 self.published = Published(*answer[3])
                 if answer[4] is not None:
                     self.identification = answer[4]
-                    self.labelled = self.labelled or answer[4].acquisitions > 0     # identified in its own posture
+                    self.labelled = self.labelled or answer[4].acquisitions > 0  # identified in its own posture
                 (self._answers if size else self._replies).put(answer)
         except Exception as e:
             lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
@@ -284,7 +321,7 @@ class ProcessWorker:
 
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(Centroids))
-_SCALARS, _ARRAYS = _FIELDS[:_FIELDS.index("uv_px")], _FIELDS[_FIELDS.index("uv_px"):]
+_SCALARS, _ARRAYS = _FIELDS[: _FIELDS.index("uv_px")], _FIELDS[_FIELDS.index("uv_px") :]
 """A :class:`~mocapd.daemon.stages.detect.Centroids` lists the frame's identity and timing first, then its arrays, from
 ``uv_px`` on: :func:`pack` sends each array field as one array over the cameras."""
 _HEADER = tuple(f.name for f in dataclasses.fields(FrameSet) if f.name != "centroids")
@@ -295,19 +332,22 @@ def pack(frame_set: FrameSet) -> tuple:
     (bool per camera); per present camera, its centroids' other fields (:data:`_SCALARS`) and count; and per array
     field (:data:`_ARRAYS`), the present cameras' arrays end to end. :func:`unpack` makes the frame set again."""
     members = [c for c in frame_set.centroids if c is not None]
-    return (tuple(getattr(frame_set, name) for name in _HEADER),
-            tuple(c is not None for c in frame_set.centroids),
-            tuple(tuple(getattr(c, name) for name in _SCALARS) for c in members),
-            tuple(len(c) for c in members),
-            tuple(np.concatenate([getattr(c, name) for c in members]) for name in _ARRAYS) if members else ())
+    return (
+        tuple(getattr(frame_set, name) for name in _HEADER),
+        tuple(c is not None for c in frame_set.centroids),
+        tuple(tuple(getattr(c, name) for name in _SCALARS) for c in members),
+        tuple(len(c) for c in members),
+        tuple(np.concatenate([getattr(c, name) for c in members]) for name in _ARRAYS) if members else (),
+    )
 
 
 def unpack(packed: tuple) -> FrameSet:
     """The frame set of :func:`pack`, with the same values; each camera's arrays are views into the packed ones."""
     header, present, scalars, counts, arrays = packed
     ends = list(itertools.accumulate(counts))
-    members = iter([Centroids(*values, *[a[end - n:end] for a in arrays])
-                    for values, n, end in zip(scalars, counts, ends)])
+    members = iter(
+        [Centroids(*values, *[a[end - n : end] for a in arrays]) for values, n, end in zip(scalars, counts, ends)]
+    )
     return FrameSet(**dict(zip(_HEADER, header)), centroids=tuple(next(members) if p else None for p in present))
 
 
@@ -316,6 +356,7 @@ class _Capture:
     """A static capture under way in the worker: the next ``frames`` frame sets, labelled (and with ``calibrate``,
     the subject calibrated from them) once they are all in; tried again on the next ones when that fails (``retry``).
     ``run`` names it in the outcome."""
+
     run: int
     frames: int
     calibrate: bool
@@ -331,8 +372,9 @@ class _Worker:
         self.processor, self.publisher = processor, publisher
         self.capture: _Capture | None = None
 
-    def messages(self, frame_set: tuple, counters: Mapping[str, CameraSyncStats], mode: str, recording: bool
-                 ) -> tuple[int, list[list[bytes]], tuple | None, int]:
+    def messages(
+        self, frame_set: tuple, counters: Mapping[str, CameraSyncStats], mode: str, recording: bool
+    ) -> tuple[int, list[list[bytes]], tuple | None, int]:
         """The fields of a :class:`Processed` (this module is ``__main__`` here: the daemon makes it)."""
         fs = unpack(frame_set)
         made, t_published_ns = [], 0
@@ -357,15 +399,16 @@ class _Worker:
         if not capture.retry:
             self.capture = None
         try:
-            subject = self.processor.start(sets, calibrate=capture.calibrate,
-                                           static=f"{len(sets)} live frame sets from frame {first}")
+            subject = self.processor.start(
+                sets, calibrate=capture.calibrate, static=f"{len(sets)} live frame sets from frame {first}"
+            )
         except MocapError as e:
             return capture.run, first, last, len(sets), e
-        except Exception as e:                      # a bug: the capture ends all the same, and says why
+        except Exception as e:  # a bug: the capture ends all the same, and says why
             log.exception("static capture %d failed", capture.run)
             return capture.run, first, last, len(sets), RuntimeError(f"{type(e).__name__}: {e}")
         self.capture = None
-        labels = self.processor.pipeline.static_labels          # (None: identified in its own posture already)
+        labels = self.processor.pipeline.static_labels  # (None: identified in its own posture already)
         missing = tuple(labels.missing) if labels is not None else self.processor.unlabelled()
         return capture.run, first, last, len(sets), (subject, missing)
 
@@ -399,7 +442,7 @@ def _serve(link) -> None:
     description is re-sent when due."""
     args, kwargs, publish, priority, level = link.recv()
     logs.configure(level)
-    realtime.use(priority, who=NAME)                # before the publisher's socket starts libzmq's threads
+    realtime.use(priority, who=NAME)  # before the publisher's socket starts libzmq's threads
     served = worker.set_up(link, lambda: _Worker(Processor(*args, **kwargs), Publisher(publish)))
     if served is None:
         return
@@ -427,11 +470,17 @@ def _answer(link, served: _Worker, name: str, args: tuple) -> None:
         reply = (True, getattr(served, name)(*args))
     except MocapError as e:
         reply = (False, e)
-    except Exception as e:                          # the daemon counts it and goes on; it may not unpickle, so text
+    except Exception as e:  # the daemon counts it and goes on; it may not unpickle, so text
         reply = (False, RuntimeError(f"{type(e).__name__}: {e}"))
     publisher = served.publisher
-    link.send((*reply, (time.thread_time_ns() - started_ns) // 1000, (publisher.sent, publisher.dropped),
-               served.processor.identification()))
+    link.send(
+        (
+            *reply,
+            (time.thread_time_ns() - started_ns) // 1000,
+            (publisher.sent, publisher.dropped),
+            served.processor.identification(),
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -29,8 +29,7 @@ class Publisher(BoundSocket):
     thread-safe: one thread publishes."""
 
     def __init__(self, settings: PublishConfig = PublishConfig(), *, context: zmq.Context | None = None):
-        super().__init__(zmq.PUB, settings, section="publish", context=context,
-                         options={zmq.SNDHWM: settings.send_hwm})
+        super().__init__(zmq.PUB, settings, section="publish", context=context, options={zmq.SNDHWM: settings.send_hwm})
         self.settings = settings
         self.sent = 0
         """Messages handed to ZeroMQ."""

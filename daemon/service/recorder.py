@@ -43,6 +43,7 @@ _RECORD_OVERHEAD_BYTES = 64
 @dataclasses.dataclass(frozen=True)
 class RecorderStats:
     """What the daemon's ``status`` reports of the recorder."""
+
     state: State
     directory: str
     bytes_written: int
@@ -72,17 +73,29 @@ class Recorder:
     ``stall_s``: records dropped continuously for this long mean the disk cannot keep up, and the recorder
     stops."""
 
-    def __init__(self, directory: str | Path, manifest: Manifest, *, fsync_interval_ms: float = 500.0,
-                 queue_records: int = 8192, queue_bytes: int = 64 << 20, raw_cameras: Collection[str] = (),
-                 raw_every: int = 1, stall_s: float = 5.0, png_compression: int = 1):
+    def __init__(
+        self,
+        directory: str | Path,
+        manifest: Manifest,
+        *,
+        fsync_interval_ms: float = 500.0,
+        queue_records: int = 8192,
+        queue_bytes: int = 64 << 20,
+        raw_cameras: Collection[str] = (),
+        raw_every: int = 1,
+        stall_s: float = 5.0,
+        png_compression: int = 1,
+    ):
         if raw_every < 1 or queue_records < 1 or queue_bytes < 1 or not stall_s > 0:
             raise ValueError("recorder: raw_every, queue_records, queue_bytes and stall_s must be positive")
         unknown = set(raw_cameras) - set(manifest.cameras)
         if unknown:
-            raise ValueError(f"recorder: raw_cameras {sorted(unknown)} are not among the cameras "
-                             f"{list(manifest.cameras)}")
-        self._writer = SessionWriter(directory, manifest, fsync_interval_ms=fsync_interval_ms,
-                                     png_compression=png_compression)
+            raise ValueError(
+                f"recorder: raw_cameras {sorted(unknown)} are not among the cameras {list(manifest.cameras)}"
+            )
+        self._writer = SessionWriter(
+            directory, manifest, fsync_interval_ms=fsync_interval_ms, png_compression=png_compression
+        )
         self.directory = self._writer.directory
         self.manifest = self._writer.manifest
         self._raw_cameras = frozenset(raw_cameras)
@@ -124,8 +137,11 @@ class Recorder:
 
     def add_frame_set(self, fs: FrameSet, published: Sequence[Sequence[bytes]]) -> None:
         """One frame set (which camera frames made it) and the multipart messages published for it."""
-        self._put(self._writer.write_frame_set, (fs, published),
-                  lambda: sum(len(part) for message in published for part in message))
+        self._put(
+            self._writer.write_frame_set,
+            (fs, published),
+            lambda: sum(len(part) for message in published for part in message),
+        )
 
     def add_raw(self, camera_id: str, frame_id: int, pixels: np.ndarray) -> None:
         """One camera frame's pixels ``(H, W)`` uint8/uint16 (read-only, not copied); ignored unless
@@ -157,9 +173,19 @@ class Recorder:
 
     def stats(self) -> RecorderStats:
         with self._cond:
-            return RecorderStats(self._state, str(self.directory), self._writer.bytes, self._writer.chunks,
-                                 self._durable, self._dropped, self._dropped_raw, self._rejected,
-                                 len(self._queue), self._last_fsync_ns, self._error)
+            return RecorderStats(
+                self._state,
+                str(self.directory),
+                self._writer.bytes,
+                self._writer.chunks,
+                self._durable,
+                self._dropped,
+                self._dropped_raw,
+                self._rejected,
+                len(self._queue),
+                self._last_fsync_ns,
+                self._error,
+            )
 
     def stop(self, *, timeout_s: float = 10.0) -> RecorderStats:
         """Write what is queued, the end record, fsync and close; returns the final stats. Safe to call twice.
@@ -190,7 +216,7 @@ class Recorder:
             return batch, self._stopping and not batch
 
     def _run(self) -> None:
-        realtime.normal()                           # encoding and fsync, off the frame path
+        realtime.normal()  # encoding and fsync, off the frame path
         try:
             while True:
                 batch, done = self._take()
@@ -208,15 +234,18 @@ class Recorder:
                     self._sync()
                 first_drop = self._first_drop_ns
                 if first_drop is not None and now - first_drop > self._stall_ns:
-                    self._fail(f"the disk is too slow: records were dropped for more than "
-                               f"{self._stall_ns / 1e9:g} s ({self._dropped} so far)")
+                    self._fail(
+                        f"the disk is too slow: records were dropped for more than "
+                        f"{self._stall_ns / 1e9:g} s ({self._dropped} so far)"
+                    )
                     return
             self._writer.close(self._summary())
             with self._cond:
                 self._durable, self._last_fsync_ns = self._writer.chunks, self._writer.last_sync_ns
                 self._state = "stopped"
-            log.info("recorder: %s stopped, %d records, %d bytes", self.directory, self._writer.chunks,
-                     self._writer.bytes)
+            log.info(
+                "recorder: %s stopped, %d records, %d bytes", self.directory, self._writer.chunks, self._writer.bytes
+            )
         except OSError as e:
             self._fail(f"{e.filename or self.directory}: {e.strerror or e}")
 
@@ -227,8 +256,12 @@ class Recorder:
 
     def _summary(self) -> dict[str, int]:
         with self._cond:
-            return {"records": self._writer.chunks, "dropped": self._dropped, "dropped_raw": self._dropped_raw,
-                    "rejected": self._rejected}
+            return {
+                "records": self._writer.chunks,
+                "dropped": self._dropped,
+                "dropped_raw": self._dropped_raw,
+                "rejected": self._rejected,
+            }
 
     def _fail(self, reason: str) -> None:
         """Stop recording: close what can be closed, keep what was written, and say why."""

@@ -1,10 +1,9 @@
-"""The live runtime: the threads, queues and sockets that wire the stages together (DESIGN.md, "Data flow")::
+"""The live runtime: the threads, queues and sockets that wire the stages together (docs/architecture.md)::
 
     camera threads (one per camera: capture, detect) ──┐
-    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame set ──▶ processing worker
-                                                                            │ the frame set              (a process: reconstruct,
-                                                                            ▼                            identify, poses, angles;
-                                                                   processing thread ◀── its messages ── the PUB socket)
+    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame set
+        ──▶ processing worker (a process: reconstruct, identify, poses, angles; the PUB socket)
+        ──▶ its messages ──▶ processing thread (recorder, jobs, status)
     control thread (the ROUTER socket): answers at once; long work becomes a job (:mod:`.jobs`) for the others
 
 Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
@@ -17,10 +16,11 @@ The assembler sends each frame set to the processing worker (:mod:`.process_work
 processing thread takes what came of it, in order: the messages for the recorder, and the outcome of a static
 capture. The subject is labelled and calibrated in the worker, from the frame sets a static capture asks for: at start
 (``pipeline.calibrate_subject``), and on the control socket's ``calibrate-subject``; a subject loaded from its file is
-identified from its own geometry in any posture instead (:mod:`.identify.acquire`). The processing thread is where a
-live wand calibration (``calibrate-wand``, :mod:`.calibration.live`) captures its frame sets' centroids, publishing its progress on the ``calibration`` topic,
-before a thread of its own solves it, and loads the result as ``load-calibration`` does while the frame sets go on.
-The control thread never waits for any of that: ``calibrate-subject``, ``calibrate-wand``, ``load-subject`` and
+identified from its own geometry in any posture instead (:mod:`mocapd.daemon.stages.identify.acquire`). The processing
+thread is where a live wand calibration (``calibrate-wand``, :mod:`.wand_capture`) captures its frame sets' centroids,
+publishing its progress on the ``calibration`` topic, before a thread of its own solves it, and loads the result as
+``load-calibration`` does while the frame sets go on. The control thread never waits for any of that:
+``calibrate-subject``, ``calibrate-wand``, ``load-subject`` and
 ``load-calibration`` start a job in the runtime's job table (:attr:`Runtime.jobs`) and are answered with it; a file
 load reads its file in a thread of its own. A job that is cancelled or times out (the processing thread expires them)
 gives up its static capture in the worker, drops its wand capture, or drops the solve's result unloaded.
@@ -109,6 +109,7 @@ T = TypeVar("T")
 class CameraEvent:
     """A camera came (``opened``) or went (``ended``: at the end of its recording, for good): it goes through the
     inbox so that the assembler sees it in order."""
+
     camera_id: str
     opened: bool
     ended: bool = False
@@ -117,6 +118,7 @@ class CameraEvent:
 @dataclasses.dataclass
 class CaptureCounters:
     """One camera thread's counters."""
+
     frames: int = 0
     """Frames detected and handed on."""
     incomplete: int = 0
@@ -161,7 +163,7 @@ class _CameraThread(threading.Thread):
                 rt.event(CameraEvent(self.camera_id, opened=True))
             try:
                 for frame in cam.frames(timeout_s=cfg.frame_timeout_s):
-                    with frame:                         # its pixels go back to the camera once detected
+                    with frame:  # its pixels go back to the camera once detected
                         if rt.stopping.is_set():
                             return
                         if frame.status is not FrameStatus.OK:
@@ -176,7 +178,7 @@ class _CameraThread(threading.Thread):
                         recorder = rt.recorder
                         if recorder is not None:
                             recorder.add_centroids(centroids)
-                            if recorder.wants_raw(self.camera_id, frame.frame_id):   # a copy: kept past the release
+                            if recorder.wants_raw(self.camera_id, frame.frame_id):  # a copy: kept past the release
                                 recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
                     if not rt.offer(centroids):
                         self.counters.dropped += 1
@@ -188,7 +190,7 @@ class _CameraThread(threading.Thread):
                 if not rt.stopping.is_set():
                     self.counters.stalls += 1
                     log.warning("%s: no frame for %.1f s", self.camera_id, cfg.frame_timeout_s)
-            except Exception as e:                  # a camera that fails never takes the daemon with it
+            except Exception as e:  # a camera that fails never takes the daemon with it
                 if rt.stopping.is_set():
                     return
                 self.counters.errors += 1
@@ -196,7 +198,7 @@ class _CameraThread(threading.Thread):
                 cam.close()
                 self.lost = True
                 rt.event(CameraEvent(self.camera_id, opened=False, ended=cam.finite))
-                if cam.finite:                      # a recording that fails would fail again where it stopped
+                if cam.finite:  # a recording that fails would fail again where it stopped
                     log.error("%s: the rest of its recording is left out", self.camera_id)
                     return
 
@@ -205,6 +207,7 @@ class _CameraThread(threading.Thread):
 class _StaticCapture:
     """A static capture asked of the processing worker (its number there, ``run``), for the ``calibrate-subject``
     job ``job`` (None: an automatic one, tried again until it succeeds)."""
+
     run: int
     frames: int
     calibrate: bool
@@ -219,6 +222,7 @@ class _WandRun:
     """A live wand calibration, for the ``calibrate-wand`` job ``job``: its capture (fed and counted in the
     processing thread), then the solve's ``outcome`` (the solving thread's: the summary and the calibration solved,
     written but not loaded yet), and when its progress is next due."""
+
     capture: live.WandCapture
     earlier: Calibration
     job: int
@@ -236,15 +240,26 @@ class Runtime:
     :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
     (from a signal handler, the control socket or another thread) and everything is closed."""
 
-    def __init__(self, config: DaemonConfig, calibration: Calibration, cameras: Sequence[Camera], markerset: MarkerSet,
-                 *, board: TriggerBoard | None = None, subject: Subject | None = None,
-                 replay: SessionReader | None = None, speed: float | None = 1.0, redetect: bool = False,
-                 notifier: Notifier | None = None, context: zmq.Context | None = None):
+    def __init__(
+        self,
+        config: DaemonConfig,
+        calibration: Calibration,
+        cameras: Sequence[Camera],
+        markerset: MarkerSet,
+        *,
+        board: TriggerBoard | None = None,
+        subject: Subject | None = None,
+        replay: SessionReader | None = None,
+        speed: float | None = 1.0,
+        redetect: bool = False,
+        notifier: Notifier | None = None,
+        context: zmq.Context | None = None,
+    ):
         if replay is None and len(cameras) != len(calibration.cameras):
             raise ValueError("one camera device per calibrated camera")
         if replay is None and config.sync.mode == "hardware" and board is None:
             raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
-        realtime.use(config.pipeline.thread_priority)       # before any thread of the runtime starts
+        realtime.use(config.pipeline.thread_priority)  # before any thread of the runtime starts
         self.replay = replay
         """The session replayed instead of live cameras (``mode`` ``replay``), at ``speed`` × recorded (None: as
         fast as the processing goes)."""
@@ -269,19 +284,27 @@ class Runtime:
         self.frame_sets: queue.Queue[tuple[FrameSet, Recorder | None]] = queue.Queue(config.pipeline.frame_sets)
         """The frame sets submitted to the processing worker, for the processing thread, each with the recorder it
         was submitted for (the one recording then)."""
-        self.cameras = [_CameraThread(cam, cid, Detector.configured(config.detect, calibration.camera(cid)), self)
-                        for cam, cid in zip(cameras, self.camera_ids)]
+        self.cameras = [
+            _CameraThread(cam, cid, Detector.configured(config.detect, calibration.camera(cid)), self)
+            for cam, cid in zip(cameras, self.camera_ids)
+        ]
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self.control = ControlServer(config.control, context=self._context)
         attach(self.control, self)
         try:
-            self.processor = ProcessWorker(calibration, markerset, subject=subject,
-                                           min_markers=config.model.min_tracking_markers,
-                                           correspond=config.correspond, labelling=config.labelling,
-                                           tracking=config.tracking, publish=config.publish,
-                                           realtime_priority=config.pipeline.realtime_priority,
-                                           template=config.model.template)
+            self.processor = ProcessWorker(
+                calibration,
+                markerset,
+                subject=subject,
+                min_markers=config.model.min_tracking_markers,
+                correspond=config.correspond,
+                labelling=config.labelling,
+                tracking=config.tracking,
+                publish=config.publish,
+                realtime_priority=config.pipeline.realtime_priority,
+                template=config.model.template,
+            )
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
             self.control.close()
@@ -299,8 +322,15 @@ class Runtime:
         self._pulse_stream = None
         self._cpu_latency: int | None = None
         """The file descriptor of the daemon's CPU latency request while it holds one (``pipeline.cpu_latency_us``)."""
-        self._counts = {"trigger": 0, "frame_sets": 0, "processed": 0, "errors": 0, "pulses": 0,
-                        "publish_us": 0, "assemble_us": 0}
+        self._counts = {
+            "trigger": 0,
+            "frame_sets": 0,
+            "processed": 0,
+            "errors": 0,
+            "pulses": 0,
+            "publish_us": 0,
+            "assemble_us": 0,
+        }
         self._latency_ns: deque[int] = deque(maxlen=100_000)
         self._latency = messages.Latency()
         self._rate_hz = 0.0
@@ -322,43 +352,68 @@ class Runtime:
                 self.board.open()
                 self._pulse_stream = self.board.subscribe()
             for t in self.cameras:
-                t.camera.configure(exposure_us=cfg.exposure_us, gain_db=cfg.gain_db, rate_hz=cfg.rate_hz,
-                                   trigger_mode=TriggerMode.EXTERNAL if hardware else TriggerMode.FREE_RUN)
-                t.camera.open()                     # armed before the trigger starts (docs/trigger-protocol.md)
+                t.camera.configure(
+                    exposure_us=cfg.exposure_us,
+                    gain_db=cfg.gain_db,
+                    rate_hz=cfg.rate_hz,
+                    trigger_mode=TriggerMode.EXTERNAL if hardware else TriggerMode.FREE_RUN,
+                )
+                t.camera.open()  # armed before the trigger starts (docs/trigger-protocol.md)
                 t.lost = False
                 if t.camera.camera_id != t.camera_id:
-                    raise DeviceError(f"{t.camera.url}: its frames are named {t.camera.camera_id!r}, not "
-                                      f"{t.camera_id!r} as the calibration's camera in its place "
-                                      "(mocapd.drivers.registry.camera_for_url names them)")
+                    raise DeviceError(
+                        f"{t.camera.url}: its frames are named {t.camera.camera_id!r}, not "
+                        f"{t.camera_id!r} as the calibration's camera in its place "
+                        "(mocapd.drivers.registry.camera_for_url names them)"
+                    )
         except BaseException:
             self._close_devices()
             raise
-        if self.config.pipeline.calibrate_subject:          # (a subject file's subject is identified in any posture)
-            self._capture_static(self.config.pipeline.static_frames, calibrate=True, path=self.config.model.subject,
-                                 job=None)                                           # from the first frame set
+        if self.config.pipeline.calibrate_subject:  # (a subject file's subject is identified in any posture)
+            self._capture_static(
+                self.config.pipeline.static_frames, calibrate=True, path=self.config.model.subject, job=None
+            )  # from the first frame set
         if self.config.pipeline.cpu_latency_us is not None:
             self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
         loops |= {"processing": self._process, "control": lambda: self.control.serve(self.stopping)}
         if hardware:
             loops["trigger"] = self._forward_pulses
-        self._threads = [*self.cameras, *(threading.Thread(target=self._guarded, args=(loop,), name=name, daemon=True)
-                                          for name, loop in loops.items())]
+        self._threads = [
+            *self.cameras,
+            *(
+                threading.Thread(target=self._guarded, args=(loop,), name=name, daemon=True)
+                for name, loop in loops.items()
+            ),
+        ]
         for t in self._threads:
             t.start()
         if hardware:
             self.board.arm()
             self.board.start()
         if self.replay is not None:
-            log.info("replaying %s at %s; publishing on %s, control on %s", self.replay.directory,
-                     "full speed" if self.speed is None else f"{self.speed:g}x", self.processor.endpoint,
-                     self.control.endpoint)
+            log.info(
+                "replaying %s at %s; publishing on %s, control on %s",
+                self.replay.directory,
+                "full speed" if self.speed is None else f"{self.speed:g}x",
+                self.processor.endpoint,
+                self.control.endpoint,
+            )
         else:
-            log.info("running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s", len(self.cameras),
-                     self.config.sync.mode, cfg.rate_hz, self.processor.endpoint, self.control.endpoint)
-        log.info("control requests may write sessions in %s, subjects in %s, calibrations in %s",
-                 Path(self.config.record.directory).resolve(), self.subjects_folder.resolve(),
-                 self.calibrations_folder.resolve())
+            log.info(
+                "running: %d cameras, %s sync at %g Hz; publishing on %s, control on %s",
+                len(self.cameras),
+                self.config.sync.mode,
+                cfg.rate_hz,
+                self.processor.endpoint,
+                self.control.endpoint,
+            )
+        log.info(
+            "control requests may write sessions in %s, subjects in %s, calibrations in %s",
+            Path(self.config.record.directory).resolve(),
+            self.subjects_folder.resolve(),
+            self.calibrations_folder.resolve(),
+        )
         return self
 
     def _guarded(self, loop: Callable[[], None]) -> None:
@@ -367,7 +422,7 @@ class Runtime:
             loop()
         except BaseException as e:
             if isinstance(e, WorkerLost) and self.stopping.is_set():
-                return                              # the worker was stopped under it, as the daemon stops
+                return  # the worker was stopped under it, as the daemon stops
             log.critical("thread %s failed; stopping", threading.current_thread().name, exc_info=True)
             self.failed = True
             self.shutdown()
@@ -390,7 +445,7 @@ class Runtime:
         self._closed = True
         self.stopping.set()
         self.notifier.stopping()
-        if self._pulse_stream is not None:         # the board was opened
+        if self._pulse_stream is not None:  # the board was opened
             try:
                 self.board.stop()
             except MocapError as e:
@@ -518,7 +573,7 @@ class Runtime:
         """Submit ``frame_set`` to the processing worker, and queue it, with the recorder it was submitted for, for
         the processing thread; False, and neither done, when the queue or the worker's link is full (``wait``: wait
         for room instead, and False only when the daemon stops first, the set sent but not queued)."""
-        if not wait and self.frame_sets.full():     # this thread alone fills it
+        if not wait and self.frame_sets.full():  # this thread alone fills it
             return False
         recorder = self.recorder
         recording = recorder is not None and recorder.recording
@@ -569,8 +624,11 @@ class Runtime:
                 period_start_s, period_frames, status_due_s = now_s, 0, now_s + STATUS_INTERVAL_S
                 status = self.status()
                 self.processor.publish(messages.status(status, t_publish_ns=time.monotonic_ns()))
-                self.notifier.status(status_line(rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(),
-                                                 lost_cameras=len(status.lost)))
+                self.notifier.status(
+                    status_line(
+                        rate_hz=status.rate_hz, dropped_sets=self._dropped_sets(), lost_cameras=len(status.lost)
+                    )
+                )
 
     def _one(self, frame_set: FrameSet, recorder: Recorder | None) -> None:
         """What the processing thread does with a frame set submitted (for ``recorder``, if not None)."""
@@ -583,7 +641,7 @@ class Runtime:
             processed = self.processor.collect()
         except WorkerLost:
             raise
-        except Exception:                           # one bad frame set never stops the stream
+        except Exception:  # one bad frame set never stops the stream
             self._counts["errors"] += 1
             if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
                 log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
@@ -612,16 +670,18 @@ class Runtime:
     def _static_outcome(self, outcome: StaticOutcome) -> None:
         capture = self._static
         if capture is None or capture.run != outcome.run:
-            return                                  # a capture given up for another (its labels stand)
+            return  # a capture given up for another (its labels stand)
         if isinstance(outcome.labelled, Exception):
             if capture.job is not None:
                 self._static = None
                 self.jobs.fail(capture.job, outcome.labelled)
                 return
             (log.warning if capture.failures == 0 else log.debug)(
-                "static pose not labelled yet (%s); trying again on the next %d frame sets%s", outcome.labelled,
-                capture.frames, " (until it is, further attempts are logged at debug level)" if capture.failures == 0
-                else "")
+                "static pose not labelled yet (%s); trying again on the next %d frame sets%s",
+                outcome.labelled,
+                capture.frames,
+                " (until it is, further attempts are logged at debug level)" if capture.failures == 0 else "",
+            )
             capture.failures += 1
             return
         self._static = None
@@ -631,8 +691,9 @@ class Runtime:
             except MocapError as e:
                 log.warning("subject calibrated but not saved: %s", e)
         elif self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
-            log.warning("job %d: its static pose was labelled after it had ended: the subject is not saved",
-                        capture.job)
+            log.warning(
+                "job %d: its static pose was labelled after it had ended: the subject is not saved", capture.job
+            )
 
     def _static_labelled(self, capture: _StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
         """Save the subject of a static capture that succeeded (with ``calibrate`` and a ``path``: a MocapError when
@@ -640,11 +701,22 @@ class Runtime:
         subject, missing = outcome.labelled
         if capture.calibrate and capture.path:
             save_subject(subject, capture.path)
-        result = {"frames": outcome.frames, "first_frame": outcome.first_frame,
-                  "markers": len(self.markerset.names) - len(missing), "missing": list(missing),
-                  "calibrated": capture.calibrate, "path": capture.path if capture.calibrate else None}
-        log.info("static pose labelled from frames %d-%d: %d of %d markers%s", outcome.first_frame, outcome.last_frame,
-                 result["markers"], len(self.markerset.names), "; subject calibrated" if capture.calibrate else "")
+        result = {
+            "frames": outcome.frames,
+            "first_frame": outcome.first_frame,
+            "markers": len(self.markerset.names) - len(missing),
+            "missing": list(missing),
+            "calibrated": capture.calibrate,
+            "path": capture.path if capture.calibrate else None,
+        }
+        log.info(
+            "static pose labelled from frames %d-%d: %d of %d markers%s",
+            outcome.first_frame,
+            outcome.last_frame,
+            result["markers"],
+            len(self.markerset.names),
+            "; subject calibrated" if capture.calibrate else "",
+        )
         return result
 
     def _begin_static(self, job_id: int, frames: int, path: str | None) -> None:
@@ -672,10 +744,15 @@ class Runtime:
             grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
             if wand.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
                 wand.phase = "solving"
-                log.info("calibrate-wand: run %d captured %d frame sets in %g s; solving", capture.run,
-                         len(capture.frames), capture.request.seconds)
-                threading.Thread(target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}",
-                                 daemon=True).start()
+                log.info(
+                    "calibrate-wand: run %d captured %d frame sets in %g s; solving",
+                    capture.run,
+                    len(capture.frames),
+                    capture.request.seconds,
+                )
+                threading.Thread(
+                    target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}", daemon=True
+                ).start()
                 wand.due_s = 0.0
         elif wand.outcome.done():
             self._wand = None
@@ -685,9 +762,10 @@ class Runtime:
                 job = self.jobs.settle(wand.job, lambda: self._wand_loaded(result, calibration))
             else:
                 job = self.jobs.fail(wand.job, error)
-            if job is None:                         # it ended meanwhile: its release found the run solving still
-                progress = capture.progress("failed", now_ns, error=f"job {wand.job} had ended before the solve: its "
-                                                                    "calibration is not loaded")
+            if job is None:  # it ended meanwhile: its release found the run solving still
+                progress = capture.progress(
+                    "failed", now_ns, error=f"job {wand.job} had ended before the solve: its calibration is not loaded"
+                )
             elif job.state == "done":
                 progress = capture.progress("done", now_ns, result=job.result)
             else:
@@ -707,14 +785,19 @@ class Runtime:
         outcome goes to ``wand.outcome``, for the processing thread to load it. The running calibration stays until
         then, and on any failure."""
         capture = wand.capture
-        realtime.normal()                           # seconds of work, off the frame path
+        realtime.normal()  # seconds of work, off the frame path
         try:
-            result = live.solve(capture.request, capture.cameras, capture.frames, capture.centroids,
-                                earlier=wand.earlier)
+            result = live.solve(
+                capture.request, capture.cameras, capture.frames, capture.centroids, earlier=wand.earlier
+            )
             wand.outcome.set_result((result, self._read_calibration(result["path"])))
-            log.info("calibrate-wand: run %d: calibration solved in %.1f s, written to %s", capture.run,
-                     result["solve_s"], result["path"])
-        except Exception as e:                      # reported to the client; the daemon goes on either way
+            log.info(
+                "calibrate-wand: run %d: calibration solved in %.1f s, written to %s",
+                capture.run,
+                result["solve_s"],
+                result["path"],
+            )
+        except Exception as e:  # reported to the client; the daemon goes on either way
             if isinstance(e, MocapError):
                 log.warning("calibrate-wand: run %d failed: %s; the running calibration stays", capture.run, e)
             else:
@@ -740,7 +823,8 @@ class Runtime:
         if wand is not None and wand.job == job.id:
             self._wand = None
             error = f"job {job.id} {'was cancelled' if job.state == 'cancelled' else 'timed out'}" + (
-                ": the solve's result is not loaded" if wand.phase == "solving" else "")
+                ": the solve's result is not loaded" if wand.phase == "solving" else ""
+            )
             self._publish_progress(wand.capture.progress("failed", time.monotonic_ns(), error=error))
             log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, error)
 
@@ -759,11 +843,13 @@ class Runtime:
     def _later(self, job: Callable[[], Any]) -> None:
         """Have ``job`` run in the processing thread, between two frame sets, without waiting for it (what it
         raises is logged)."""
+
         def logged() -> None:
             try:
                 job()
             except Exception:
                 log.exception("the processing thread's %s failed", getattr(job, "__qualname__", "job"))
+
         self._requests.put((logged, concurrent.futures.Future()))
 
     # --- what the control socket asks (control thread) ----------------------------------------------------------
@@ -772,34 +858,65 @@ class Runtime:
         stages: dict[str, dict[str, int]] = {}
         for t in self.cameras:
             stages[f"capture.{t.camera_id}"] = {**dataclasses.asdict(t.counters), "late": t.camera.stats.late}
-        stages["trigger"] = {"dropped": self._counts["trigger"], "pulses": self._counts["pulses"],
-                             "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0}
-        stages["inbox"] = {"dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
-                           "queued": self.inbox.qsize()}
+        stages["trigger"] = {
+            "dropped": self._counts["trigger"],
+            "pulses": self._counts["pulses"],
+            "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0,
+        }
+        stages["inbox"] = {
+            "dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
+            "queued": self.inbox.qsize(),
+        }
         stages["assembler"] = {"dropped": 0, "busy_us": self._counts["assemble_us"]}
-        stages["processing"] = {"dropped": self._counts["frame_sets"], "queued": self.frame_sets.qsize(),
-                                "processed": self._counts["processed"], "errors": self._counts["errors"],
-                                "labelled": int(self.processor.labelled),
-                                "subject": int(self.processor.subject is not None),
-                                "static_frames": self.processor.static_frames, "busy_us": self.processor.cpu_us}
-        stages["control"] = {"dropped": 0, "requests": self.control.requests, "errors": self.control.errors,
-                             "unauthorized": self.control.unauthorized}
+        stages["processing"] = {
+            "dropped": self._counts["frame_sets"],
+            "queued": self.frame_sets.qsize(),
+            "processed": self._counts["processed"],
+            "errors": self._counts["errors"],
+            "labelled": int(self.processor.labelled),
+            "subject": int(self.processor.subject is not None),
+            "static_frames": self.processor.static_frames,
+            "busy_us": self.processor.cpu_us,
+        }
+        stages["control"] = {
+            "dropped": 0,
+            "requests": self.control.requests,
+            "errors": self.control.errors,
+            "unauthorized": self.control.unauthorized,
+        }
         published = self.processor.published
-        stages["publish"] = {"dropped": published.dropped, "sent": published.sent,
-                             "busy_us": self._counts["publish_us"]}
+        stages["publish"] = {
+            "dropped": published.dropped,
+            "sent": published.sent,
+            "busy_us": self._counts["publish_us"],
+        }
         recorder = self.recorder
         if recorder is not None:
             r = recorder.stats()
-            stages["recorder"] = {"dropped": r.dropped, "dropped_raw": r.dropped_raw, "bytes": r.bytes_written,
-                                  "chunks": r.chunks, "durable_chunks": r.durable_chunks, "queued": r.queued,
-                                  "failed": int(r.state == "failed")}
+            stages["recorder"] = {
+                "dropped": r.dropped,
+                "dropped_raw": r.dropped_raw,
+                "bytes": r.bytes_written,
+                "chunks": r.chunks,
+                "durable_chunks": r.durable_chunks,
+                "queued": r.queued,
+                "failed": int(r.state == "failed"),
+            }
         cameras = self.assembler.stats if self.replay is None else {cid: CameraSyncStats() for cid in self.camera_ids}
         return messages.Status(
-            mode=self.mode, recording=recorder is not None and recorder.recording, rate_hz=self._rate_hz,
-            frames=self._frames, cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()}, stages=stages,
-            lost=frozenset(t.camera_id for t in self.cameras if t.lost), latency_ms=self._latency,
-            trigger=self.board.stats if self.board is not None else None, calibration=self.calibration_progress,
-            jobs=self.jobs.jobs(), identification=self.processor.identification)
+            mode=self.mode,
+            recording=recorder is not None and recorder.recording,
+            rate_hz=self._rate_hz,
+            frames=self._frames,
+            cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()},
+            stages=stages,
+            lost=frozenset(t.camera_id for t in self.cameras if t.lost),
+            latency_ms=self._latency,
+            trigger=self.board.stats if self.board is not None else None,
+            calibration=self.calibration_progress,
+            jobs=self.jobs.jobs(),
+            identification=self.processor.identification,
+        )
 
     def _dropped_sets(self) -> int:
         return self._counts["frame_sets"] + self._counts["errors"]
@@ -817,21 +934,29 @@ class Runtime:
         """Where ``calibrate-wand`` may write: ``capture.calibrations``, else the folder of ``capture.calibration``."""
         return _folder(self.config.capture.calibrations, self.config.capture.calibration)
 
-    def calibrate_subject(self, frames: int | None = None, path: str | None = None,
-                          job_timeout_s: float | None = None) -> dict[str, Any]:
+    def calibrate_subject(
+        self, frames: int | None = None, path: str | None = None, job_timeout_s: float | None = None
+    ) -> dict[str, Any]:
         """Start the job (answered at once) of capturing ``frames`` frame sets of the subject standing still,
         labelling them, calibrating the subject and saving it at ``path`` (default ``model.subject``; not saved
         when neither is set); its result is the capture's summary. The capture runs in the processing worker."""
         frames = frames or self.config.pipeline.static_frames
         rate = self._rate_hz or self.config.capture.rate_hz
         if frames / rate > STATIC_REQUEST_MAX_S:
-            raise CommandError("bad-args", f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
-                                           f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
-                                           f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)")
+            raise CommandError(
+                "bad-args",
+                f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
+                f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
+                f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)",
+            )
         path = path or self.config.model.subject
-        job = self.jobs.start("calibrate-subject", {"frames": frames, "path": path},
-                              timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
-                              release=lambda ended: self._later(lambda: self._end_static(ended)), exclusive=True)
+        job = self.jobs.start(
+            "calibrate-subject",
+            {"frames": frames, "path": path},
+            timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
+            release=lambda ended: self._later(lambda: self._end_static(ended)),
+            exclusive=True,
+        )
         self._later(lambda: self._begin_static(job.id, frames, path))
         return {"job": messages.job_body(job)}
 
@@ -841,14 +966,22 @@ class Runtime:
         runs in the processing thread, the solve in a thread of its own; the progress and the outcome are
         published, and the outcome is the job's too."""
         if self.replay is not None:
-            raise MocapError("calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
-                             "(mocapd calibrate wand SESSION)")
+            raise MocapError(
+                "calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
+                "(mocapd calibrate wand SESSION)"
+            )
         wand_request = live.request(args, directory=self.calibrations_folder)
-        timeout_s = job_timeout_s or (wand_request.seconds + self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S
-                                      + SOLVE_TIMEOUT_S)
-        job = self.jobs.start("calibrate-wand", wand_request.describe(), timeout_s=timeout_s,
-                              release=lambda ended: self._later(lambda: self._end_wand(ended)), exclusive=True)
-        self._wand_runs += 1                        # (the control thread's alone)
+        timeout_s = job_timeout_s or (
+            wand_request.seconds + self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S + SOLVE_TIMEOUT_S
+        )
+        job = self.jobs.start(
+            "calibrate-wand",
+            wand_request.describe(),
+            timeout_s=timeout_s,
+            release=lambda ended: self._later(lambda: self._end_wand(ended)),
+            exclusive=True,
+        )
+        self._wand_runs += 1  # (the control thread's alone)
         run = self._wand_runs
         self._later(lambda: self._begin_wand(job.id, run, wand_request))
         log.info("calibrate-wand: run %d (job %d): capturing for %g s", run, job.id, wand_request.seconds)
@@ -862,8 +995,14 @@ class Runtime:
         """Start the job (answered at once) of loading the calibration file ``path`` and going on with it."""
         return self._load("load-calibration", path, self._read_calibration, self._calibration_loaded, job_timeout_s)
 
-    def _load(self, kind: str, path: str, read: Callable[[str], T], use: Callable[[str, T], dict[str, Any]],
-              job_timeout_s: float | None) -> dict[str, Any]:
+    def _load(
+        self,
+        kind: str,
+        path: str,
+        read: Callable[[str], T],
+        use: Callable[[str, T], dict[str, Any]],
+        job_timeout_s: float | None,
+    ) -> dict[str, Any]:
         """Start job ``kind``: in a thread of its own, ``read(path)`` (its error fails the job), then ``use(path,
         what was read)`` in the processing thread, which gives the job's result."""
         job = self.jobs.start(kind, {"path": path}, timeout_s=job_timeout_s or JOB_TIMEOUT_S, exclusive=True)
@@ -878,7 +1017,7 @@ class Runtime:
 
         try:
             threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
-        except RuntimeError as e:                   # no thread to be had: answered as an error, the job failed
+        except RuntimeError as e:  # no thread to be had: answered as an error, the job failed
             self.jobs.fail(job.id, e)
             raise
         return {"job": messages.job_body(job)}
@@ -914,8 +1053,9 @@ class Runtime:
         """SIGHUP: load the calibration and subject files of the configuration again (errors are logged; the
         daemon goes on with what it had)."""
         for what, path, read, use in (
-                ("calibration", self.config.capture.calibration, self._read_calibration, self._calibration_loaded),
-                ("subject", self.config.model.subject, self._read_subject, self._subject_loaded)):
+            ("calibration", self.config.capture.calibration, self._read_calibration, self._calibration_loaded),
+            ("subject", self.config.model.subject, self._read_subject, self._subject_loaded),
+        ):
             if path is None:
                 continue
             try:
@@ -931,8 +1071,10 @@ class Runtime:
         cfg = self.config.record
         name = name or time.strftime("%Y%m%d-%H%M%S")
         if not SESSION_NAME.fullmatch(name):
-            raise SessionError(f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
-                               f"only dots): a folder inside {cfg.directory} (record.directory)")
+            raise SessionError(
+                f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
+                f"only dots): a folder inside {cfg.directory} (record.directory)"
+            )
         with self._record_lock:
             if self.recorder is not None and self.recorder.recording:
                 raise SessionError(f"already recording into {self.recorder.directory}")
@@ -940,14 +1082,24 @@ class Runtime:
                 self.recorder.stop()
             subject = self.processor.subject
             manifest = Manifest(
-                cameras=self.camera_ids, rate_hz=self.config.capture.rate_hz, config=dumps(self.config),
-                calibration=calfile.dumps(self.calibration), markerset=markerset_text(self.config.model.markerset),
+                cameras=self.camera_ids,
+                rate_hz=self.config.capture.rate_hz,
+                config=dumps(self.config),
+                calibration=calfile.dumps(self.calibration),
+                markerset=markerset_text(self.config.model.markerset),
                 subject=None if subject is None else dumps_subject(subject),
-                camera_info={t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url}
-                             for t in self.cameras}, name=name)
-            self.recorder = Recorder(Path(cfg.directory) / name, manifest, fsync_interval_ms=cfg.fsync_interval_ms,
-                                     raw_cameras=[c for c in cfg.raw_cameras if c in self.camera_ids],
-                                     raw_every=cfg.raw_every)
+                camera_info={
+                    t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url} for t in self.cameras
+                },
+                name=name,
+            )
+            self.recorder = Recorder(
+                Path(cfg.directory) / name,
+                manifest,
+                fsync_interval_ms=cfg.fsync_interval_ms,
+                raw_cameras=[c for c in cfg.raw_cameras if c in self.camera_ids],
+                raw_every=cfg.raw_every,
+            )
         log.info("recording into %s", self.recorder.directory)
         return {"directory": str(self.recorder.directory)}
 
@@ -958,8 +1110,13 @@ class Runtime:
                 raise SessionError("record-stop: not recording")
             stats = self.recorder.stop()
             self.recorder = None
-        log.info("recorded %s: %d chunks, %d bytes, %d dropped", stats.directory, stats.chunks, stats.bytes_written,
-                 stats.dropped)
+        log.info(
+            "recorded %s: %d chunks, %d bytes, %d dropped",
+            stats.directory,
+            stats.chunks,
+            stats.bytes_written,
+            stats.dropped,
+        )
         return dataclasses.asdict(stats)
 
 
@@ -986,8 +1143,9 @@ class _RawFrames:
         for cid, c in zip(frame_set.camera_ids, frame_set.centroids):
             raw = None if c is None else self._frame(cid, c.frame_id)
             if raw is not None:
-                frame = Frame(cid, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, FrameStatus.OK,
-                              raw.pixels())
+                frame = Frame(
+                    cid, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, FrameStatus.OK, raw.pixels()
+                )
                 c = self._detectors[cid].process(frame)
             centroids.append(c)
         return dataclasses.replace(frame_set, centroids=tuple(centroids))
@@ -1007,8 +1165,9 @@ def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | 
     """``calibration`` reduced to the cameras ``ids``, in that order; CalibrationError naming any it lacks."""
     missing = [cid for cid in ids if cid not in calibration.ids]
     if missing:
-        raise CalibrationError(f"{source}: no camera {', '.join(missing)} in the calibration "
-                               f"(it has {', '.join(calibration.ids)})")
+        raise CalibrationError(
+            f"{source}: no camera {', '.join(missing)} in the calibration (it has {', '.join(calibration.ids)})"
+        )
     return dataclasses.replace(calibration, cameras=tuple(calibration.camera(cid) for cid in ids))
 
 

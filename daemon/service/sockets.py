@@ -24,11 +24,16 @@ def bind(socket: zmq.Socket, settings: SocketConfig, *, section: str) -> tuple[s
     (one without CURVE is refused as the config is loaded, unless ``insecure_remote``: :class:`SocketConfig`)."""
     if not is_local(settings.endpoint):
         if not settings.allow_remote:
-            raise ConfigError(f"{section}.endpoint: {settings.endpoint} is not loopback; set {section}.allow_remote "
-                              "= true to expose it (and use CURVE: docs/configuration.md)")
+            raise ConfigError(
+                f"{section}.endpoint: {settings.endpoint} is not loopback; set {section}.allow_remote "
+                "= true to expose it (and use CURVE: docs/configuration.md)"
+            )
         if settings.insecure_remote and settings.curve_secret_key is None:
-            log.warning("%s: %s is reachable from the network without CURVE encryption (insecure_remote)", section,
-                        settings.endpoint)
+            log.warning(
+                "%s: %s is reachable from the network without CURVE encryption (insecure_remote)",
+                section,
+                settings.endpoint,
+            )
     if settings.curve_clients is not None and settings.curve_secret_key is None:
         raise ConfigError(f"{section}.curve_clients needs {section}.curve_secret_key")
     auth = _curve_server(socket, settings, section) if settings.curve_secret_key is not None else None
@@ -49,8 +54,10 @@ def _curve_server(socket: zmq.Socket, settings: SocketConfig, section: str) -> T
     except (OSError, ValueError) as e:
         raise ConfigError(f"{section}.curve_secret_key: cannot read {settings.curve_secret_key}: {e}") from e
     if secret is None:
-        raise ConfigError(f"{section}.curve_secret_key: {settings.curve_secret_key} holds no secret key "
-                          "(the *.key_secret file is needed)")
+        raise ConfigError(
+            f"{section}.curve_secret_key: {settings.curve_secret_key} holds no secret key "
+            "(the *.key_secret file is needed)"
+        )
     socket.curve_secretkey = secret
     socket.curve_publickey = public
     socket.curve_server = True
@@ -70,8 +77,15 @@ class BoundSocket:
     goes with it. ``context``: the ZeroMQ context to use; by default a new one, owned and terminated with the
     socket. ``options``: socket options set before binding. Not thread-safe: one thread uses it."""
 
-    def __init__(self, socket_type: int, settings: SocketConfig, *, section: str,
-                 context: zmq.Context | None = None, options: dict[int, int] | None = None):
+    def __init__(
+        self,
+        socket_type: int,
+        settings: SocketConfig,
+        *,
+        section: str,
+        context: zmq.Context | None = None,
+        options: dict[int, int] | None = None,
+    ):
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self.socket = self._context.socket(socket_type)

@@ -58,6 +58,7 @@ class WandRequest:
     """What ``calibrate-wand`` was asked: capture ``seconds``, write the calibration to ``output`` and the report in
     ``report``, for the ``wand``, the L-frame's markers ``lframe_mm`` (N, 3) mm GCS (None: no ground frame),
     ``refine`` (start from the running calibration), ``warn_px`` (the report's RMS warning)."""
+
     seconds: float
     output: Path
     report: Path
@@ -68,10 +69,15 @@ class WandRequest:
 
     def describe(self) -> dict[str, Any]:
         """The request as the command's reply gives it."""
-        return {"seconds": self.seconds, "output": str(self.output), "report": str(self.report),
-                "wand_mm": list(self.wand.offsets_mm),
-                "lframe_mm": None if self.lframe_mm is None else self.lframe_mm.tolist(), "refine": self.refine,
-                "warn_px": self.warn_px}
+        return {
+            "seconds": self.seconds,
+            "output": str(self.output),
+            "report": str(self.report),
+            "wand_mm": list(self.wand.offsets_mm),
+            "lframe_mm": None if self.lframe_mm is None else self.lframe_mm.tolist(),
+            "refine": self.refine,
+            "warn_px": self.warn_px,
+        }
 
 
 def _bad(message: str) -> RequestError:
@@ -170,7 +176,7 @@ class WandCapture:
 
     def _count(self) -> None:
         """Label the frames captured since the last count, and add them to the per-camera figures."""
-        new = self.centroids[self._counted:]
+        new = self.centroids[self._counted :]
         self._counted = len(self.centroids)
         if not new:
             return
@@ -178,25 +184,30 @@ class WandCapture:
         n_lframe = None if self.request.lframe_mm is None else len(self.request.lframe_mm)
         for c, camera in enumerate(self.cameras):
             views = [frame[c] for frame in new]
-            uv = label_camera(self.request.wand, camera, views)                          # (K, M, 2)
+            uv = label_camera(self.request.wand, camera, views)  # (K, M, 2)
             seen = np.isfinite(uv).all(axis=2).any(axis=1)
             self._samples[c] += int(seen.sum())
             if n_lframe is not None:
                 self._lframe[c] += sum(len(v) == n_lframe for v in views)
             points = uv[seen].reshape(-1, 2)
             w, h = camera.resolution
-            counts, _, _ = np.histogram2d(points[:, 1], points[:, 0], bins=(rows, columns),
-                                          range=((-0.5, h - 0.5), (-0.5, w - 0.5)))
+            counts, _, _ = np.histogram2d(
+                points[:, 1], points[:, 0], bins=(rows, columns), range=((-0.5, h - 0.5), (-0.5, w - 0.5))
+            )
             self._cells[c] += counts.astype(int)
 
-    def progress(self, phase: Phase, now_ns: int, *, result: Mapping[str, Any] | None = None,
-                 error: str | None = None) -> CalibrationProgress:
+    def progress(
+        self, phase: Phase, now_ns: int, *, result: Mapping[str, Any] | None = None, error: str | None = None
+    ) -> CalibrationProgress:
         """The capture's progress at host time ``now_ns`` (labelling what came since the last call)."""
         self._count()
-        cameras = {cam.id: CameraCoverage(int(self._samples[c]), int(self._lframe[c]), self._cells[c].copy())
-                   for c, cam in enumerate(self.cameras)}
-        return CalibrationProgress(self.run, phase, self.request.seconds, self.elapsed_s(now_ns), len(self.frames),
-                                   cameras, result, error)
+        cameras = {
+            cam.id: CameraCoverage(int(self._samples[c]), int(self._lframe[c]), self._cells[c].copy())
+            for c, cam in enumerate(self.cameras)
+        }
+        return CalibrationProgress(
+            self.run, phase, self.request.seconds, self.elapsed_s(now_ns), len(self.frames), cameras, result, error
+        )
 
 
 def _finite(x: float | None, digits: int = 4) -> float | None:
@@ -210,8 +221,14 @@ def _spread(rows: Sequence[int], most: int) -> list[int]:
     return [rows[i] for i in np.linspace(0, len(rows) - 1, most).round().astype(int)]
 
 
-def solve(request: WandRequest, cameras: Sequence[Camera], frames: Sequence[int],
-          centroids: list[list[np.ndarray]], *, earlier: Calibration | None = None) -> dict[str, Any]:
+def solve(
+    request: WandRequest,
+    cameras: Sequence[Camera],
+    frames: Sequence[int],
+    centroids: list[list[np.ndarray]],
+    *,
+    earlier: Calibration | None = None,
+) -> dict[str, Any]:
     """Calibrate ``cameras`` (their intrinsics; their poses too when ``request.refine``, from ``earlier``) from a
     capture's ``frames`` (F,) and observed ``centroids[f][c]`` (n, 2) px; write the calibration file and the report.
     The summary (the ``result`` of the outcome, JSON values). CalibrationError naming the problem: no frame, a
@@ -225,9 +242,11 @@ def solve(request: WandRequest, cameras: Sequence[Camera], frames: Sequence[int]
     counts = samples.seen.sum(axis=0)
     few = [f"{cid} {n}" for cid, n in zip(ids, counts) if n < MIN_SAMPLES]
     if few:
-        raise CalibrationError(f"too few wand samples in {F} frame sets: {', '.join(few)} (each camera needs "
-                               f"{MIN_SAMPLES} or more frames in which it sees the wand's {request.wand.n_markers} "
-                               "markers and nothing else: wave it longer, or where those cameras see it)")
+        raise CalibrationError(
+            f"too few wand samples in {F} frame sets: {', '.join(few)} (each camera needs "
+            f"{MIN_SAMPLES} or more frames in which it sees the wand's {request.wand.n_markers} "
+            "markers and nothing else: wave it longer, or where those cameras see it)"
+        )
     rows = np.flatnonzero(samples.seen.any(axis=1))
     if len(rows) > MAX_WAND_FRAMES:
         keep = np.array(_spread(list(rows), MAX_WAND_FRAMES))
@@ -237,15 +256,22 @@ def solve(request: WandRequest, cameras: Sequence[Camera], frames: Sequence[int]
         n = len(request.lframe_mm)
         candidates = [f for f in range(F) if sum(len(c) == n for c in centroids[f]) >= 2]
         if not candidates:
-            raise CalibrationError(f"L-frame: no frame set in which two or more cameras saw {n} markers (lay the "
-                                   f"L-frame on the floor during the capture, or calibrate without it: lframe_mm "
-                                   f"none)")
+            raise CalibrationError(
+                f"L-frame: no frame set in which two or more cameras saw {n} markers (lay the "
+                f"L-frame on the floor during the capture, or calibrate without it: lframe_mm "
+                f"none)"
+            )
         lframe = ([centroids[f] for f in _spread(candidates, MAX_LFRAME_FRAMES)], request.lframe_mm)
     if request.refine and earlier is None:
         raise CalibrationError("refine: there is no running calibration to start from")
     seconds = request.seconds
-    result = wandcal.calibrate(list(cameras), samples, lframe=lframe, refine_from=earlier if request.refine else None,
-                               sources=(f"live capture of {seconds:g} s: {F} frame sets, from frame {frames[0]}",))
+    result = wandcal.calibrate(
+        list(cameras),
+        samples,
+        lframe=lframe,
+        refine_from=earlier if request.refine else None,
+        sources=(f"live capture of {seconds:g} s: {F} frame sets, from frame {frames[0]}",),
+    )
     summary = report.build(result, warn_px=request.warn_px)
     written = report.write(result, request.report, summary)
     calfile.save(result.calibration, request.output)
@@ -256,8 +282,10 @@ def solve(request: WandRequest, cameras: Sequence[Camera], frames: Sequence[int]
         "report": str(request.report),
         "files": [p.name for p in written],
         "frames": F,
-        "cameras": {c.id: {"samples": c.samples, "rms_px": _finite(c.rms_px), "coverage": _finite(c.coverage, 3)}
-                    for c in summary.cameras},
+        "cameras": {
+            c.id: {"samples": c.samples, "rms_px": _finite(c.rms_px), "coverage": _finite(c.coverage, 3)}
+            for c in summary.cameras
+        },
         "wand_length_mm": summary.wand_length_mm,
         "wand_mean_mm": _finite(summary.wand_mean_mm),
         "wand_sd_mm": _finite(summary.wand_sd_mm),
@@ -266,8 +294,11 @@ def solve(request: WandRequest, cameras: Sequence[Camera], frames: Sequence[int]
         "outliers": summary.outliers,
         "lframe_rms_mm": _finite(summary.lframe_rms_mm),
         "lframe_frames": None if result.grounding is None else result.grounding.frames,
-        "gcs": {"origin": result.calibration.gcs.origin, "up": result.calibration.gcs.up,
-                "anterior": result.calibration.gcs.anterior},
+        "gcs": {
+            "origin": result.calibration.gcs.origin,
+            "up": result.calibration.gcs.up,
+            "anterior": result.calibration.gcs.anterior,
+        },
         "moved": {cid: {"mm": _finite(mm, 2), "deg": _finite(deg, 3)} for cid, (mm, deg) in result.moved.items()},
         "init_s": _finite(summary.init_s, 2),
         "bundle_s": _finite(summary.bundle_s, 2),

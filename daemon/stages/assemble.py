@@ -51,11 +51,12 @@ recording as ``trigger_index``: set k holds every camera's frame of index k, whe
 read. It goes out once every camera that is not lost has delivered index k or a later one (a camera's frames come
 in order), with no deadline: a recording loses nothing by being waited for, and a camera at its end is lost.
 
-In hardware and software sync a set goes out, in order, as soon as every camera that is not lost (:meth:`~_Assembler.camera_lost`) has
-its frame, or at its deadline (``sync.deadline_ms`` after its trigger) with the cameras that made it. In hardware
-sync a set also goes out as soon as each camera it lacks has a frame on a later pulse (a camera's frames come in
-order: the frame it lacks was lost), so that a dropped frame costs one trigger period, not the deadline. A frame for a
-set already gone out is counted ``late``. Every set a camera misses counts in its ``dropped``.
+In hardware and software sync a set goes out, in order, as soon as every camera that is not lost
+(:meth:`~_Assembler.camera_lost`) has its frame, or at its deadline (``sync.deadline_ms`` after its trigger) with the
+cameras that made it. In hardware sync a set also goes out as soon as each camera it lacks has a frame on a later pulse
+(a camera's frames come in order: the frame it lacks was lost), so that a dropped frame costs one trigger period, not
+the deadline. A frame for a set already gone out is counted ``late``. Every set a camera misses counts in its
+``dropped``.
 """
 
 from __future__ import annotations
@@ -131,6 +132,7 @@ class FrameSet:
 @dataclasses.dataclass
 class CameraSyncStats:
     """Counters of one camera, from the assembler's start."""
+
     frames: int = 0
     """Frames received."""
     matched: int = 0
@@ -199,9 +201,18 @@ class _Assembler:
         if camera_id not in self.stats:
             raise ValueError(f"assembler: unknown camera {camera_id!r} (cameras: {', '.join(self.camera_ids)})")
 
-    def _frame_set(self, members: dict[str, Centroids], *, run: int | None, index: int | None,
-                   t_board_us: int | None, t_trigger_ns: int, by_deadline: bool, skew_ns: int | None = None,
-                   t_final_ns: int | None = None) -> FrameSet:
+    def _frame_set(
+        self,
+        members: dict[str, Centroids],
+        *,
+        run: int | None,
+        index: int | None,
+        t_board_us: int | None,
+        t_trigger_ns: int,
+        by_deadline: bool,
+        skew_ns: int | None = None,
+        t_final_ns: int | None = None,
+    ) -> FrameSet:
         """The set of ``members``, final at its deadline (``by_deadline``), at ``t_final_ns`` (when it was known
         that the missing cameras' frames would not come: given for a set with no member that is not final by its
         deadline), or else at its last member's arrival."""
@@ -214,10 +225,19 @@ class _Assembler:
             t_complete = t_trigger_ns + self._deadline_ns
         elif t_final_ns is not None:
             t_complete = t_final_ns
-        else:                                       # (a set with no member is final by its deadline or at a time)
+        else:  # (a set with no member is final by its deadline or at a time)
             t_complete = max(c.t_host_ns for c in members.values())
-        fs = FrameSet(self.released, run, index, t_board_us, t_trigger_ns, t_complete, self.camera_ids,
-                      tuple(members.get(cid) for cid in self.camera_ids), skew_ns)
+        fs = FrameSet(
+            self.released,
+            run,
+            index,
+            t_board_us,
+            t_trigger_ns,
+            t_complete,
+            self.camera_ids,
+            tuple(members.get(cid) for cid in self.camera_ids),
+            skew_ns,
+        )
         self.released += 1
         return fs
 
@@ -227,9 +247,11 @@ class _Assembler:
 
 # --- hardware sync ------------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass
 class _Slot:
     """An open frame set: its pulse and the frames so far."""
+
     pulse: Pulse
     deadline_ns: int
     members: dict[str, Centroids]
@@ -290,12 +312,12 @@ class HardwareAssembler(_Assembler):
         self._pulses: list[Pulse] = []
         self._board_us: list[int] = []
         self._host_ns: list[int] = []
-        self._first_seq = 0                           # sequence number of self._pulses[0]
-        self._slots: deque[_Slot] = deque()          # open sets, oldest first; the first is sequence self.released
+        self._first_seq = 0  # sequence number of self._pulses[0]
+        self._slots: deque[_Slot] = deque()  # open sets, oldest first; the first is sequence self.released
         self._tolerance_us = settings.tolerance_us
         self._latency_ns = int(settings.latency_ms * 1e6)
         self._max_wait_ns = int(max(settings.deadline_ms * 1e6, 1e9))
-        self._period_ns: float | None = None          # the trigger period, from the last run with two pulses
+        self._period_ns: float | None = None  # the trigger period, from the last run with two pulses
 
     @property
     def next_deadline_ns(self) -> int | None:
@@ -338,9 +360,17 @@ class HardwareAssembler(_Assembler):
                 break
             self._slots.popleft()
             p = slot.pulse
-            out.append(self._frame_set(slot.members, run=p.run, index=p.index, t_board_us=p.t_board_us,
-                                       t_trigger_ns=p.t_host_ns, by_deadline=bool(waiting),
-                                       t_final_ns=now_ns if missing else None))
+            out.append(
+                self._frame_set(
+                    slot.members,
+                    run=p.run,
+                    index=p.index,
+                    t_board_us=p.t_board_us,
+                    t_trigger_ns=p.t_host_ns,
+                    by_deadline=bool(waiting),
+                    t_final_ns=now_ns if missing else None,
+                )
+            )
         return out
 
     def _past(self, camera_id: str, seq: int) -> bool:
@@ -358,8 +388,11 @@ class HardwareAssembler(_Assembler):
                 log.debug("pulse %d of run %d again: ignored", p.index, p.run)
                 return
             if p.t_board_us <= last.t_board_us:
-                log.info("trigger board clock went back (%d → %d µs): every camera is anchored again",
-                         last.t_board_us, p.t_board_us)
+                log.info(
+                    "trigger board clock went back (%d → %d µs): every camera is anchored again",
+                    last.t_board_us,
+                    p.t_board_us,
+                )
                 for cid, track in self._tracks.items():
                     track.unanchor()
                     self.stats[cid].unmatched += len(track.pending)
@@ -402,8 +435,9 @@ class HardwareAssembler(_Assembler):
             track.unanchor()
             track.opened(self._first_seq + len(self._pulses))
         elif track.last_frame_id is not None and c.frame_id <= track.last_frame_id:
-            log.info("%s: frame counter went back (%d → %d): counter anchored again", cid, track.last_frame_id,
-                     c.frame_id)
+            log.info(
+                "%s: frame counter went back (%d → %d): counter anchored again", cid, track.last_frame_id, c.frame_id
+            )
             track.last_frame_id = None
         i = self._find(track, c)
         if i is _WAIT:
@@ -416,12 +450,13 @@ class HardwareAssembler(_Assembler):
         seq, pulse = self._first_seq + i, self._pulses[i]
         if track.last_seq is not None:
             if seq <= track.last_seq:
-                return self._misfit(cid, track)           # a pulse the camera already had a frame for
+                return self._misfit(cid, track)  # a pulse the camera already had a frame for
             if track.last_frame_id is not None:
                 pulses_step, counter_step = seq - track.last_seq, c.frame_id - track.last_frame_id
                 if counter_step > pulses_step:
-                    log.warning("%s: frame counter stepped %d over %d pulses: anchored again", cid, counter_step,
-                                pulses_step)
+                    log.warning(
+                        "%s: frame counter stepped %d over %d pulses: anchored again", cid, counter_step, pulses_step
+                    )
                     stats.out_of_sync += 1
                     track.unanchor()
                     return None
@@ -471,16 +506,16 @@ class HardwareAssembler(_Assembler):
         for later in itertools.islice(track.pending, 1, ANCHOR_FRAMES):
             gap_ns = later.t_device_ns - last.t_device_ns
             if not 0 < gap_ns <= ANCHOR_GAP_PERIODS * period_ns:
-                break                              # the trigger paused (or the clock reset): not in phase
+                break  # the trigger paused (or the clock reset): not in phase
             paced = later.t_host_ns - last.t_host_ns >= gap_ns - period_ns / 2
             last, used = later, used + 1
             step = round((later.t_device_ns - c.t_device_ns) / period_ns)
             earliest = min(earliest, later.t_host_ns - step * period_ns)
         else:
             if used < ANCHOR_FRAMES:
-                return _WAIT                       # more frames in phase may come
+                return _WAIT  # more frames in phase may come
             if not paced:
-                return None                        # still a burst after a stall: not yet caught up
+                return None  # still a burst after a stall: not yet caught up
         return _nearest(self._host_ns, earliest - self._shortest_latency_ns(track), period_ns / 2)
 
     def _run_start(self, track: _Track, c: Centroids) -> int | None:
@@ -489,19 +524,20 @@ class HardwareAssembler(_Assembler):
         was opened, and ``c`` arrived within the run's first ``ANCHOR_FRAMES`` pulses; None otherwise."""
         period_ns = self._period_ns or 0.0
         idle = track.seen_device_ns is None or (
-            period_ns and c.t_device_ns - track.seen_device_ns >= ANCHOR_GAP_PERIODS * period_ns)
+            period_ns and c.t_device_ns - track.seen_device_ns >= ANCHOR_GAP_PERIODS * period_ns
+        )
         if not idle:
             return None
         for i in range(len(self._pulses) - 1, -1, -1):
             p = self._pulses[i]
             if self._first_seq + i < track.opened_seq:
-                return None                            # the run began before the camera was opened
+                return None  # the run began before the camera was opened
             if p.t_host_ns > c.t_host_ns + period_ns / 2:
-                continue                               # a pulse after the frame arrived
+                continue  # a pulse after the frame arrived
             if p.index == 0:
                 return i
             if p.index >= ANCHOR_FRAMES:
-                return None                            # the run was well under way when the frame arrived
+                return None  # the run was well under way when the frame arrived
         return None
 
     def _shortest_latency_ns(self, track: _Track) -> float:
@@ -525,11 +561,12 @@ def _nearest(times: list[int], t: float, tolerance: float) -> int | None | objec
 
 # --- software sync ------------------------------------------------------------------------------------------------
 
+
 class _Envelope:
     """A camera's device → host offset: the minimum of ``t_host − t_device`` over its last frames."""
 
     def __init__(self) -> None:
-        self._window: deque[tuple[int, int]] = deque()   # (frame number, offset), offsets increasing
+        self._window: deque[tuple[int, int]] = deque()  # (frame number, offset), offsets increasing
         self._n = 0
 
     def host_ns(self, c: Centroids) -> int:
@@ -587,7 +624,7 @@ class SoftwareAssembler(_Assembler):
                 return out
             t0 = min(t for t, _ in heads.values())
             members = {cid: (t, c) for cid, (t, c) in heads.items() if t - t0 <= self._tolerance_ns}
-            decided = self.expected <= set(heads)             # a later head: that camera has no frame for this set
+            decided = self.expected <= set(heads)  # a later head: that camera has no frame for this set
             by_deadline = now_ns >= t0 + self._deadline_ns
             if not (decided or by_deadline):
                 return out
@@ -595,12 +632,21 @@ class SoftwareAssembler(_Assembler):
                 self._pending[cid].popleft()
             times = [t for t, _ in members.values()]
             self._released_until_ns = t0 + self._tolerance_ns
-            out.append(self._frame_set({cid: c for cid, (_, c) in members.items()}, run=None, index=None,
-                                       t_board_us=None, t_trigger_ns=t0, by_deadline=not decided,
-                                       skew_ns=max(times) - min(times)))
+            out.append(
+                self._frame_set(
+                    {cid: c for cid, (_, c) in members.items()},
+                    run=None,
+                    index=None,
+                    t_board_us=None,
+                    t_trigger_ns=t0,
+                    by_deadline=not decided,
+                    skew_ns=max(times) - min(times),
+                )
+            )
 
 
 # --- index sync ---------------------------------------------------------------------------------------------------
+
 
 class IndexAssembler(_Assembler):
     """Index sync (module docstring): ``process(centroids, now_ns=...) -> [FrameSet, ...]``. A frame without a
@@ -623,8 +669,11 @@ class IndexAssembler(_Assembler):
         stats = self.stats[c.camera_id]
         stats.frames += 1
         last = self._last.get(c.camera_id)
-        if c.trigger_index is None or (last is not None and c.trigger_index <= last) or \
-                (self._next_index is not None and c.trigger_index < self._next_index):
+        if (
+            c.trigger_index is None
+            or (last is not None and c.trigger_index <= last)
+            or (self._next_index is not None and c.trigger_index < self._next_index)
+        ):
             stats.out_of_sync += 1
             return
         if last is not None:
@@ -638,18 +687,28 @@ class IndexAssembler(_Assembler):
             heads = [q[0].trigger_index for q in self._pending.values() if q]
             if not heads:
                 return out
-            k = min(heads) if self._next_index is None else self._next_index     # an index no camera has: a set
+            k = min(heads) if self._next_index is None else self._next_index  # an index no camera has: a set
             if any(self._last.get(cid, -1) < k for cid in self.expected):
-                return out                          # a camera has yet to deliver index k (or past it)
+                return out  # a camera has yet to deliver index k (or past it)
             members = {cid: q.popleft() for cid, q in self._pending.items() if q and q[0].trigger_index == k}
             self._next_index = k + 1
             t_trigger_ns = min((c.t_host_ns for c in members.values()), default=now_ns)
-            out.append(self._frame_set(members, run=None, index=k, t_board_us=None, t_trigger_ns=t_trigger_ns,
-                                       by_deadline=False, t_final_ns=None if members else now_ns))
+            out.append(
+                self._frame_set(
+                    members,
+                    run=None,
+                    index=k,
+                    t_board_us=None,
+                    t_trigger_ns=t_trigger_ns,
+                    by_deadline=False,
+                    t_final_ns=None if members else now_ns,
+                )
+            )
 
 
-def make_assembler(camera_ids: Sequence[str],
-                   settings: SyncConfig) -> HardwareAssembler | SoftwareAssembler | IndexAssembler:
+def make_assembler(
+    camera_ids: Sequence[str], settings: SyncConfig
+) -> HardwareAssembler | SoftwareAssembler | IndexAssembler:
     """The assembler of ``settings.mode`` (``[sync]`` of the daemon's config)."""
     cls = {"hardware": HardwareAssembler, "software": SoftwareAssembler, "index": IndexAssembler}[settings.mode]
     return cls(camera_ids, settings)

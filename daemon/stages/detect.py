@@ -63,6 +63,7 @@ MASK_WHITE = 128
 
 class Flag(enum.IntFlag):
     """Per-centroid flags."""
+
     EDGE = 1
     """The blob touches the image border: it may be cut, and its centroid biased inwards."""
     SPLIT = 2
@@ -100,8 +101,13 @@ class Detector:
     :func:`read_mask` for a mask file). :meth:`configured` makes a camera's detector as the daemon's config sets it.
     A detector keeps nothing from frame to frame: threads may share one."""
 
-    def __init__(self, settings: DetectorConfig = DetectorConfig(), *, camera: Camera | None = None,
-                 mask: np.ndarray | None = None):
+    def __init__(
+        self,
+        settings: DetectorConfig = DetectorConfig(),
+        *,
+        camera: Camera | None = None,
+        mask: np.ndarray | None = None,
+    ):
         self.settings = settings
         self.camera = camera
         self.mask = None if mask is None else np.ascontiguousarray(mask, dtype=bool)
@@ -113,18 +119,34 @@ class Detector:
         ``[detect.cameras.<camera id>]`` sets, and the mask file named there. ConfigError for a mask file that
         cannot be read or is not of the camera's resolution."""
         own = detect.cameras.get(camera.id, CameraDetectConfig())
-        settings = DetectorConfig(**{f.name: getattr(detect, f.name) if getattr(own, f.name) is None
-                                     else getattr(own, f.name) for f in dataclasses.fields(DetectorConfig)})
-        mask = None if own.mask is None else read_mask(own.mask, camera.resolution,
-                                                       key=f"detect.cameras.{camera.id}.mask")
+        settings = DetectorConfig(
+            **{
+                f.name: getattr(detect, f.name) if getattr(own, f.name) is None else getattr(own, f.name)
+                for f in dataclasses.fields(DetectorConfig)
+            }
+        )
+        mask = (
+            None if own.mask is None else read_mask(own.mask, camera.resolution, key=f"detect.cameras.{camera.id}.mask")
+        )
         return cls(settings, camera=camera, mask=mask)
 
     def process(self, frame) -> Centroids:
         """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
         raw, area, diameter, roundness, flags = self.blobs(frame.pixels)
         uv = self.camera.undistort(raw) if self.camera is not None else raw
-        return Centroids(frame.camera_id, frame.frame_id, frame.trigger_index, frame.t_device_ns, frame.t_host_ns,
-                         uv, raw, area, diameter, roundness, flags)
+        return Centroids(
+            frame.camera_id,
+            frame.frame_id,
+            frame.trigger_index,
+            frame.t_device_ns,
+            frame.t_host_ns,
+            uv,
+            raw,
+            area,
+            diameter,
+            roundness,
+            flags,
+        )
 
     def blobs(self, pixels: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(raw_px (N, 2), area (N,), diameter (N,), roundness (N,), flags (N,))`` of the ``(H, W)`` uint8 image
@@ -137,8 +159,15 @@ class Detector:
         if self.mask is not None and self.mask.shape != pixels.shape:
             raise CalibrationError(f"detector: the mask is {self.mask.shape[::-1]} px, the frame {pixels.shape[::-1]}")
         s = self.settings
-        return _blobscan.detect(pixels, s.threshold_dn, s.min_diameter_px, s.max_diameter_px, s.min_roundness,
-                                s.min_split_roundness, self._keep)
+        return _blobscan.detect(
+            pixels,
+            s.threshold_dn,
+            s.min_diameter_px,
+            s.max_diameter_px,
+            s.min_roundness,
+            s.min_split_roundness,
+            self._keep,
+        )
 
 
 def centroid_views(found: bytes) -> tuple[np.ndarray, ...]:
@@ -149,14 +178,19 @@ def centroid_views(found: bytes) -> tuple[np.ndarray, ...]:
     blobs, then their other halves (NaN, NaN, 0 px where a blob had nothing to cut)."""
     n = len(found) // (_CENTROID_FLOATS * 8 + 1)
     fields = np.frombuffer(found, np.float64, _CENTROID_FLOATS * n)
-    return (fields[:2 * n].reshape(n, 2), fields[2 * n:3 * n], fields[3 * n:4 * n], fields[4 * n:],
-            np.frombuffer(found, np.uint8, n, fields.nbytes))
+    return (
+        fields[: 2 * n].reshape(n, 2),
+        fields[2 * n : 3 * n],
+        fields[3 * n : 4 * n],
+        fields[4 * n :],
+        np.frombuffer(found, np.uint8, n, fields.nbytes),
+    )
 
 
 def read_mask(path: str, resolution: tuple[int, int], *, key: str) -> np.ndarray:
     """The mask in the image file at ``path`` (PNG, grey or colour, read as 8-bit grey), ``(H, W)`` bool, True where
-    it is white (:data:`MASK_WHITE` or brighter), for a camera of ``resolution`` ``(W, H)`` px. ConfigError naming the config ``key`` and the
-    file when it cannot be read, is not an image or has another size."""
+    it is white (:data:`MASK_WHITE` or brighter), for a camera of ``resolution`` ``(W, H)`` px. ConfigError naming the
+    config ``key`` and the file when it cannot be read, is not an image or has another size."""
     try:
         data = Path(path).read_bytes()
     except OSError as e:
@@ -165,8 +199,10 @@ def read_mask(path: str, resolution: tuple[int, int], *, key: str) -> np.ndarray
     if image is None:
         raise ConfigError(f"{key}: {path} is not an image (expected a PNG file, white where to ignore)")
     if image.shape[::-1] != tuple(resolution):
-        raise ConfigError(f"{key}: {path} is {image.shape[1]}×{image.shape[0]} px, expected the camera's "
-                          f"{resolution[0]}×{resolution[1]}")
+        raise ConfigError(
+            f"{key}: {path} is {image.shape[1]}×{image.shape[0]} px, expected the camera's "
+            f"{resolution[0]}×{resolution[1]}"
+        )
     return image >= MASK_WHITE
 
 

@@ -1,6 +1,6 @@
 """The processing stage: one :class:`~mocapd.daemon.stages.assemble.FrameSet` → labelled 3-D markers, segment poses and
-joint angles (DESIGN.md: reconstructor → identifier → segment model). A plain object: the runtime runs it in a process of its own
-(:mod:`.process_worker`), live and in a replay, with the same results for the same frame sets.
+joint angles (DESIGN.md: reconstructor → identifier → segment model). A plain object: the runtime runs it in a process
+of its own (:mod:`.process_worker`), live and in a replay, with the same results for the same frame sets.
 
 Until a subject is calibrated (or loaded) the markers are reconstructed and tracked but not labelled, and there are
 no poses: :attr:`Result.kinematics` is None. A loaded subject is identified in whatever posture it is in.
@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 @dataclasses.dataclass(frozen=True, eq=False)
 class Result:
     """What one frame set became. ``kinematics`` has one row (the live frame), None without a subject."""
+
     frame_set: FrameSet
     labelled: LabelledMarkers
     kinematics: Kinematics | None
@@ -45,6 +46,7 @@ class IdentificationStatus:
     had been identified (``reacquisitions``: after a loss), lost segments found again while others were tracked
     (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), and the
     tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``)."""
+
     identified: bool = False
     source: str | None = None
     acquisitions: int = 0
@@ -68,10 +70,19 @@ class Processor:
     (:mod:`.identify.background`: the live daemon, whose frame sets do not wait for it; :meth:`close` stops it);
     without, in the frame set that asks for it (the same labels for the same frame sets, every time)."""
 
-    def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 min_markers: int = 3, correspond: CorrespondConfig = CorrespondConfig(),
-                 labelling: LabellingConfig = LabellingConfig(), tracking: TrackingConfig = TrackingConfig(),
-                 identify_in_worker: bool = False, template: bool = False):
+    def __init__(
+        self,
+        calibration: Calibration,
+        markerset: MarkerSet,
+        *,
+        subject: Subject | None = None,
+        min_markers: int = 3,
+        correspond: CorrespondConfig = CorrespondConfig(),
+        labelling: LabellingConfig = LabellingConfig(),
+        tracking: TrackingConfig = TrackingConfig(),
+        identify_in_worker: bool = False,
+        template: bool = False,
+    ):
         self.identify_in_worker = identify_in_worker
         self.template = template
         """Without a subject, identify it from the marker set's template and calibrate it from its walking
@@ -97,9 +108,14 @@ class Processor:
         return self.pipeline.subject
 
     def _pipeline(self, calibration: Calibration, subject: Subject | None) -> MarkerPipeline:
-        return MarkerPipeline(calibration, self.markerset, subject=subject, **self.stages,
-                              identifiers=self._worker if self.identify_in_worker else InProcess,
-                              template=self.template)
+        return MarkerPipeline(
+            calibration,
+            self.markerset,
+            subject=subject,
+            **self.stages,
+            identifiers=self._worker if self.identify_in_worker else InProcess,
+            template=self.template,
+        )
 
     def _worker(self, markerset: MarkerSet, subject: Subject) -> InWorker:
         """The identification worker, told of ``subject`` (:mod:`.identify.background`; started again if it has
@@ -132,7 +148,7 @@ class Processor:
 
     def process(self, frame_set: FrameSet) -> Result:
         labelled = self.pipeline.process(frame_set.uv_px())
-        self.labelled = self.labelled or self.pipeline.identified       # (a subject identified in any posture)
+        self.labelled = self.labelled or self.pipeline.identified  # (a subject identified in any posture)
         kinematics = None if self.model is None else self.model.process(labelled.positions_mm[None])
         return Result(frame_set, labelled, kinematics)
 
@@ -170,9 +186,17 @@ class Processor:
         p = self.pipeline
         swaps = p.tracker.swaps
         doubt = p.last_identification.in_doubt if p.last_identification is not None else ()
-        return IdentificationStatus(p.held, p.source, p.acquisitions, p.reacquisitions,
-                                             p.segments_reacquired + p.tracker.reacquired, doubt, swaps.detected,
-                                             swaps.corrected, swaps.dropped)
+        return IdentificationStatus(
+            p.held,
+            p.source,
+            p.acquisitions,
+            p.reacquisitions,
+            p.segments_reacquired + p.tracker.reacquired,
+            doubt,
+            swaps.detected,
+            swaps.corrected,
+            swaps.dropped,
+        )
 
     def unlabelled(self) -> tuple[str, ...]:
         """The markers without a label in the last frame set."""
@@ -183,8 +207,10 @@ class Processor:
         calibration = calibration or self.calibration
         subject = subject or self.subject
         if calibration.ids != self.calibration.ids:
-            raise CalibrationError(f"the new calibration's cameras ({', '.join(calibration.ids)}) are not the "
-                                   f"running ones ({', '.join(self.calibration.ids)})")
+            raise CalibrationError(
+                f"the new calibration's cameras ({', '.join(calibration.ids)}) are not the "
+                f"running ones ({', '.join(self.calibration.ids)})"
+            )
         model = self._model(subject)
         pipeline = self._pipeline(calibration, subject)
         if self.labelled:

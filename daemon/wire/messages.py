@@ -8,7 +8,8 @@ mocapd sends carries ``schema_version`` (:data:`SCHEMA_VERSION`, not the package
 same major version and ignores keys it does not know.
 
 The builders take the stages' own outputs (:class:`~mocapd.daemon.stages.assemble.FrameSet`, the assembler's
-:class:`~mocapd.daemon.stages.assemble.CameraSyncStats`, :class:`~mocapd.daemon.stages.model.pose.Kinematics`, the identifier's
+:class:`~mocapd.daemon.stages.assemble.CameraSyncStats`, :class:`~mocapd.daemon.stages.model.pose.Kinematics`, the
+identifier's
 ``LabelledMarkers``, the :class:`~mocapd.daemon.stages.model.markerset.MarkerSet`) and return bytes; the parsers take
 bytes and return plain JSON values, raising :class:`~mocapd.daemon.core.errors.ProtocolError` for anything malformed,
 truncated or too long. Positions are mm, angles degrees, times integer ns of the host's ``CLOCK_MONOTONIC``
@@ -31,7 +32,7 @@ import orjson
 from mocapd.daemon.core.errors import ProtocolError
 from mocapd.daemon.stages.model.rigid import Pose
 
-if TYPE_CHECKING:                                   # the stages' types: a client (mocapctl) needs none of them
+if TYPE_CHECKING:  # the stages' types: a client (mocapctl) needs none of them
     from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
     from mocapd.daemon.stages.identify.tracking import LabelledMarkers
     from mocapd.daemon.stages.model.markerset import MarkerSet
@@ -56,17 +57,40 @@ JOB_ERROR_CODES = ("failed", "internal", "timeout", "cancelled")
 passed, it was cancelled."""
 
 _REQUIRED = {
-    POSE: ("frame", "trigger_index", "t_trigger_ns", "t_complete_ns", "t_publish_ns", "mode", "recording",
-           "cameras", "segments", "joint_angles_deg"),
+    POSE: (
+        "frame",
+        "trigger_index",
+        "t_trigger_ns",
+        "t_complete_ns",
+        "t_publish_ns",
+        "mode",
+        "recording",
+        "cameras",
+        "segments",
+        "joint_angles_deg",
+    ),
     MARKERS: ("frame", "trigger_index", "t_trigger_ns", "t_publish_ns", "labelled", "unlabelled"),
     STATUS: ("t_publish_ns", "mode", "recording", "rate_hz", "frames", "cameras", "stages", "latency_ms"),
     DESCRIPTION: ("markerset", "segments", "joints", "markers", "cameras", "angle_order"),
-    CALIBRATION: ("t_publish_ns", "run", "method", "phase", "seconds", "elapsed_s", "seconds_left", "frames", "grid",
-                  "cameras", "result", "error"),
+    CALIBRATION: (
+        "t_publish_ns",
+        "run",
+        "method",
+        "phase",
+        "seconds",
+        "elapsed_s",
+        "seconds_left",
+        "frames",
+        "grid",
+        "cameras",
+        "result",
+        "error",
+    ),
 }
 
 
 # --- values ---------------------------------------------------------------------------------------------------
+
 
 def _num(x: float) -> float | None:
     x = float(x)
@@ -84,7 +108,7 @@ def _points(m3: Markers3D) -> tuple[list, list, list]:
     finite = np.isfinite(m3.points_mm).all(axis=1).tolist()
     xyz = [p if ok else None for p, ok in zip(m3.points_mm.tolist(), finite)]
     residual = [r if math.isfinite(r) else None for r in m3.ray_mm.tolist()]
-    codes = ((m3.rays >= 0) << np.arange(m3.rays.shape[1])).sum(axis=1).tolist()          # a bit per camera
+    codes = ((m3.rays >= 0) << np.arange(m3.rays.shape[1])).sum(axis=1).tolist()  # a bit per camera
     named = {code: _cameras_of(m3.camera_ids, code) for code in set(codes)}
     return xyz, residual, [named[code] for code in codes]
 
@@ -105,7 +129,7 @@ def _dump(obj: dict[str, Any], *, finite: tuple[str, ...] = ()) -> bytes:
     message = {"schema_version": SCHEMA_VERSION, **obj}
     try:
         out = orjson.dumps(message, default=_plain, option=orjson.OPT_NON_STR_KEYS)
-    except TypeError as e:                                    # what _plain refused, in its words
+    except TypeError as e:  # what _plain refused, in its words
         raise (e.__cause__ or e) from None
     if b"null" in out:
         _refuse_non_finite([v for k, v in message.items() if k not in finite])
@@ -120,7 +144,7 @@ def _refuse_non_finite(obj: Any) -> None:
     while stack:
         x = pop()
         kind = type(x)
-        if kind is str:                                       # the commonest first: camera and marker names
+        if kind is str:  # the commonest first: camera and marker names
             continue
         if kind is float:
             if not isfinite(x):
@@ -148,8 +172,16 @@ _POSE_BLOCKS = np.array([0, 3, 12, 16])
 """Where a segment's origin (3), R (9), quaternion (4) and residual (1) start in its row of :func:`pose`'s numbers."""
 
 
-def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, CameraSyncStats], *, t_publish_ns: int,
-         mode: Mode = "live", recording: bool = False, row: int = 0) -> list[bytes]:
+def pose(
+    frame_set: FrameSet,
+    kinematics: Kinematics,
+    stats: Mapping[str, CameraSyncStats],
+    *,
+    t_publish_ns: int,
+    mode: Mode = "live",
+    recording: bool = False,
+    row: int = 0,
+) -> list[bytes]:
     """The ``pose`` message of one frame set: its timing, per-camera counters (``stats``, the assembler's), and
     frame ``row`` of ``kinematics`` (segment poses and joint angles; the live pipeline's has one row)."""
     present = set(frame_set.present)
@@ -158,36 +190,53 @@ def pose(frame_set: FrameSet, kinematics: Kinematics, stats: Mapping[str, Camera
     residual = np.array([f.residual_mm[row] for f in fits.values()], dtype=float)
     numbers = np.concatenate([poses.O, poses.R.reshape(-1, 9), poses.quaternion_wxyz(), residual[:, None]], axis=1)
     tracked = poses.valid
-    shown = np.logical_and.reduceat(np.isfinite(numbers), _POSE_BLOCKS, axis=1) & tracked[:, None]     # (S, 4)
+    shown = np.logical_and.reduceat(np.isfinite(numbers), _POSE_BLOCKS, axis=1) & tracked[:, None]  # (S, 4)
     segments = []
-    for (name, fit), is_tracked, v, (origin, rot, quaternion, rms) in zip(fits.items(), tracked.tolist(),
-                                                                         numbers.tolist(), shown.tolist()):
-        segments.append({
-            "name": name,
-            "tracked": is_tracked,
-            "origin_mm": v[0:3] if origin else None,
-            "R": [v[3:6], v[6:9], v[9:12]] if rot else None,
-            "quaternion_wxyz": v[12:16] if quaternion else None,
-            "residual_mm": v[16] if rms else None,
-            "markers_used": int(fit.markers_used[row]),
-        })
+    for (name, fit), is_tracked, v, (origin, rot, quaternion, rms) in zip(
+        fits.items(), tracked.tolist(), numbers.tolist(), shown.tolist()
+    ):
+        segments.append(
+            {
+                "name": name,
+                "tracked": is_tracked,
+                "origin_mm": v[0:3] if origin else None,
+                "R": [v[3:6], v[6:9], v[9:12]] if rot else None,
+                "quaternion_wxyz": v[12:16] if quaternion else None,
+                "residual_mm": v[16] if rms else None,
+                "markers_used": int(fit.markers_used[row]),
+            }
+        )
     angles = kinematics.angles_deg
-    return [POSE, _dump({
-        "frame": frame_set.frame,
-        "run": frame_set.run,
-        "trigger_index": frame_set.index,
-        "t_board_us": frame_set.t_board_us,
-        "t_trigger_ns": frame_set.t_trigger_ns,
-        "t_complete_ns": frame_set.t_complete_ns,
-        "t_publish_ns": t_publish_ns,
-        "skew_ns": frame_set.skew_ns,
-        "mode": mode,
-        "recording": recording,
-        "cameras": {cid: {"present": cid in present, "dropped": stats[cid].dropped,
-                          "out_of_sync": stats[cid].out_of_sync} for cid in frame_set.camera_ids},
-        "segments": segments,
-        "joint_angles_deg": dict(zip(angles, _nums(np.array([a[row] for a in angles.values()]).reshape(-1, 3)))),
-    }, finite=("segments", "joint_angles_deg"))]
+    return [
+        POSE,
+        _dump(
+            {
+                "frame": frame_set.frame,
+                "run": frame_set.run,
+                "trigger_index": frame_set.index,
+                "t_board_us": frame_set.t_board_us,
+                "t_trigger_ns": frame_set.t_trigger_ns,
+                "t_complete_ns": frame_set.t_complete_ns,
+                "t_publish_ns": t_publish_ns,
+                "skew_ns": frame_set.skew_ns,
+                "mode": mode,
+                "recording": recording,
+                "cameras": {
+                    cid: {
+                        "present": cid in present,
+                        "dropped": stats[cid].dropped,
+                        "out_of_sync": stats[cid].out_of_sync,
+                    }
+                    for cid in frame_set.camera_ids
+                },
+                "segments": segments,
+                "joint_angles_deg": dict(
+                    zip(angles, _nums(np.array([a[row] for a in angles.values()]).reshape(-1, 3)))
+                ),
+            },
+            finite=("segments", "joint_angles_deg"),
+        ),
+    ]
 
 
 CONFIDENCE_DECIMALS = 3
@@ -197,7 +246,8 @@ CONFIDENCE_DECIMALS = 3
 def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int) -> list[bytes]:
     """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``,
     ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), ``markers``, the
-    frame's :class:`~mocapd.daemon.stages.reconstruct.correspond.Markers3D`, ``source`` (M,), and ``segments`` with their
+    frame's :class:`~mocapd.daemon.stages.reconstruct.correspond.Markers3D`, ``source`` (M,), and ``segments`` with
+    their
     ``confidence`` (S,)). Each marker carries its residual (the mean distance from the point to its rays, mm), the
     cameras whose rays made it, flags: ``occluded`` (not seen), ``predicted`` (found from the tracker's
     prediction), ``reidentified`` (labelled again after one or more frames unseen), and how its label was obtained
@@ -206,28 +256,58 @@ def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int
     xyz, residual, seen_by = _points(labelled.markers)
     predicted = (labelled.markers.predicted >= 0).tolist()
     out = []
-    for name, i, again, source in zip(labelled.names, labelled.point.tolist(), labelled.reidentified.tolist(),
-                                      labelled.source.tolist()):
+    for name, i, again, source in zip(
+        labelled.names, labelled.point.tolist(), labelled.reidentified.tolist(), labelled.source.tolist()
+    ):
         if i < 0:
-            out.append({"name": name, "xyz_mm": None, "residual_mm": None, "cameras": [], "flags": ["occluded"],
-                        "source": None})
+            out.append(
+                {
+                    "name": name,
+                    "xyz_mm": None,
+                    "residual_mm": None,
+                    "cameras": [],
+                    "flags": ["occluded"],
+                    "source": None,
+                }
+            )
             continue
         flags = (["predicted"] if predicted[i] else []) + (["reidentified"] if again else [])
-        out.append({"name": name, "xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i], "flags": flags,
-                    "source": source})
-    unlabelled = [{"xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i]}
-                  for i in np.asarray(labelled.unlabelled, dtype=int).tolist()]
+        out.append(
+            {
+                "name": name,
+                "xyz_mm": xyz[i],
+                "residual_mm": residual[i],
+                "cameras": seen_by[i],
+                "flags": flags,
+                "source": source,
+            }
+        )
+    unlabelled = [
+        {"xyz_mm": xyz[i], "residual_mm": residual[i], "cameras": seen_by[i]}
+        for i in np.asarray(labelled.unlabelled, dtype=int).tolist()
+    ]
     confidence = np.round(labelled.confidence, CONFIDENCE_DECIMALS).tolist()
-    return [MARKERS, _dump({"frame": frame_set.frame, "trigger_index": frame_set.index,
-                            "t_trigger_ns": frame_set.t_trigger_ns, "t_publish_ns": t_publish_ns,
-                            "labelled": out, "unlabelled": unlabelled,
-                            "confidence": dict(zip(labelled.segments, confidence))},
-                           finite=("labelled", "unlabelled"))]
+    return [
+        MARKERS,
+        _dump(
+            {
+                "frame": frame_set.frame,
+                "trigger_index": frame_set.index,
+                "t_trigger_ns": frame_set.t_trigger_ns,
+                "t_publish_ns": t_publish_ns,
+                "labelled": out,
+                "unlabelled": unlabelled,
+                "confidence": dict(zip(labelled.segments, confidence)),
+            },
+            finite=("labelled", "unlabelled"),
+        ),
+    ]
 
 
 @dataclasses.dataclass(frozen=True)
 class Latency:
     """Frames-complete → publish latency over the last status period, ms (None before the first frame)."""
+
     p50: float | None = None
     p99: float | None = None
     max: float | None = None
@@ -238,6 +318,7 @@ class Status:
     """What the ``status`` message reports (about once a second). ``cameras``: the assembler's counters per
     camera, and ``lost`` the cameras that are not connected; ``stages``: per pipeline stage or sink, its counters
     (``dropped`` at least)."""
+
     mode: Mode
     recording: bool
     rate_hz: float
@@ -258,10 +339,15 @@ class Status:
 
 def identification_body(i: IdentificationStatus) -> dict[str, Any]:
     """The ``status``'s ``identification``."""
-    return {"identified": i.identified, "source": i.source, "acquisitions": i.acquisitions,
-            "reacquisitions": i.reacquisitions, "segments_reacquired": i.segments_reacquired,
-            "in_doubt": list(i.in_doubt),
-            "swaps": {"detected": i.swaps_detected, "corrected": i.swaps_corrected, "dropped": i.swaps_dropped}}
+    return {
+        "identified": i.identified,
+        "source": i.source,
+        "acquisitions": i.acquisitions,
+        "reacquisitions": i.reacquisitions,
+        "segments_reacquired": i.segments_reacquired,
+        "in_doubt": list(i.in_doubt),
+        "swaps": {"detected": i.swaps_detected, "corrected": i.swaps_corrected, "dropped": i.swaps_dropped},
+    }
 
 
 def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
@@ -272,8 +358,9 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
         "recording": s.recording,
         "rate_hz": _num(s.rate_hz),
         "frames": s.frames,
-        "cameras": {cid: {"connected": cid not in s.lost, **dataclasses.asdict(stats)}
-                    for cid, stats in s.cameras.items()},
+        "cameras": {
+            cid: {"connected": cid not in s.lost, **dataclasses.asdict(stats)} for cid, stats in s.cameras.items()
+        },
         "stages": {name: dict(counters) for name, counters in s.stages.items()},
         "latency_ms": {k: None if v is None else _num(v) for k, v in dataclasses.asdict(s.latency_ms).items()},
         "trigger": None if s.trigger is None else dataclasses.asdict(s.trigger),
@@ -291,6 +378,7 @@ def status(s: Status, *, t_publish_ns: int) -> list[bytes]:
 @dataclasses.dataclass(frozen=True)
 class Description:
     """What the ``description`` message describes: the marker set and the cameras, in frame-set order."""
+
     markerset: MarkerSet
     camera_ids: tuple[str, ...]
 
@@ -322,6 +410,7 @@ class CameraCoverage:
     markers labelled), ``lframe`` (frames in which it saw as many centroids as the L-frame has markers) and
     ``cells`` ``(rows, columns)`` int, the labelled wand markers it saw in each cell of a grid over its image (row 0
     at the top, column 0 on the left)."""
+
     samples: int
     lframe: int
     cells: np.ndarray
@@ -338,6 +427,7 @@ class CalibrationProgress:
     ``phase``, the ``seconds`` of capture asked for and the ``elapsed_s`` of it, the frame sets captured (``frames``),
     per camera its :class:`CameraCoverage`, and once over the ``result`` (``done``, a JSON object) or the ``error``
     (``failed``, a message naming the problem)."""
+
     run: int
     phase: Phase
     seconds: float
@@ -362,8 +452,15 @@ def calibration_body(p: CalibrationProgress) -> dict[str, Any]:
         "seconds_left": _num(max(0.0, p.seconds - p.elapsed_s)) if p.phase == "capturing" else 0.0,
         "frames": p.frames,
         "grid": [columns, rows],
-        "cameras": {cid: {"samples": c.samples, "lframe": c.lframe, "coverage": c.coverage,
-                          "cells": np.asarray(c.cells, dtype=int).tolist()} for cid, c in p.cameras.items()},
+        "cameras": {
+            cid: {
+                "samples": c.samples,
+                "lframe": c.lframe,
+                "coverage": c.coverage,
+                "cells": np.asarray(c.cells, dtype=int).tolist(),
+            }
+            for cid, c in p.cameras.items()
+        },
         "result": None if p.result is None else dict(p.result),
         "error": p.error,
     }
@@ -382,6 +479,7 @@ class Job:
     timeout passes (``t_start_ns``, ``t_deadline_ns``: host ``CLOCK_MONOTONIC`` ns), its ``state``, and once it is
     over, when it ended (``t_end_ns``) and its ``result`` (``done``: a JSON value) or its ``error`` ``(code,
     message)``, ``code`` one of :data:`JOB_ERROR_CODES`."""
+
     id: int
     kind: str
     args: Mapping[str, Any]
@@ -395,12 +493,21 @@ class Job:
 
 def job_body(j: Job) -> dict[str, Any]:
     """The job's object (the ``job`` command's ``job``, an item of the ``status``'s ``jobs``)."""
-    return {"id": j.id, "kind": j.kind, "state": j.state, "args": dict(j.args), "t_start_ns": j.t_start_ns,
-            "t_deadline_ns": j.t_deadline_ns, "t_end_ns": j.t_end_ns, "result": j.result,
-            "error": None if j.error is None else {"code": j.error[0], "message": j.error[1]}}
+    return {
+        "id": j.id,
+        "kind": j.kind,
+        "state": j.state,
+        "args": dict(j.args),
+        "t_start_ns": j.t_start_ns,
+        "t_deadline_ns": j.t_deadline_ns,
+        "t_end_ns": j.t_end_ns,
+        "result": j.result,
+        "error": None if j.error is None else {"code": j.error[0], "message": j.error[1]},
+    }
 
 
 # --- publishing: parser ---------------------------------------------------------------------------------------
+
 
 def parse(frames: Sequence[bytes]) -> tuple[bytes, dict[str, Any]]:
     """A received PUB message → ``(topic, message)``. ProtocolError when it is not two frames, the topic is
@@ -410,8 +517,7 @@ def parse(frames: Sequence[bytes]) -> tuple[bytes, dict[str, Any]]:
         raise ProtocolError(f"a published message has 2 frames [topic, json], got {len(frames)}")
     topic, body = bytes(frames[0]), frames[1]
     if topic not in _REQUIRED:
-        raise ProtocolError(f"unknown topic {topic[:40]!r} (expected one of "
-                            f"{', '.join(t.decode() for t in TOPICS)})")
+        raise ProtocolError(f"unknown topic {topic[:40]!r} (expected one of {', '.join(t.decode() for t in TOPICS)})")
     message = _load(body, MAX_MESSAGE_BYTES, what=f"{topic.decode()} message")
     check_version(message, what=f"{topic.decode()} message")
     missing = [k for k in _REQUIRED[topic] if k not in message]
@@ -439,9 +545,11 @@ def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{what} is not UTF-8 ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
-        raise ProtocolError(f"{what} is not valid JSON: {e.msg} at character {e.pos}"
-                            + (" (truncated?)" if e.pos >= len(body) - 1 else "")) from e
-    except (ValueError, RecursionError) as e:           # NaN, an integer of more than 4300 digits, deep nesting
+        raise ProtocolError(
+            f"{what} is not valid JSON: {e.msg} at character {e.pos}"
+            + (" (truncated?)" if e.pos >= len(body) - 1 else "")
+        ) from e
+    except (ValueError, RecursionError) as e:  # NaN, an integer of more than 4300 digits, deep nesting
         raise ProtocolError(f"{what} is not valid JSON: {str(e)[:200]}") from e
     if not isinstance(value, dict):
         raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
@@ -450,8 +558,17 @@ def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
 
 # --- control ----------------------------------------------------------------------------------------------------
 
-ERROR_CODES = ("too-large", "bad-json", "bad-request", "unknown-command", "unauthorized", "bad-args", "not-available",
-               "failed", "internal")
+ERROR_CODES = (
+    "too-large",
+    "bad-json",
+    "bad-request",
+    "unknown-command",
+    "unauthorized",
+    "bad-args",
+    "not-available",
+    "failed",
+    "internal",
+)
 """The ``error.code`` of a failed reply (docs/protocol.md, "Errors")."""
 
 
@@ -474,6 +591,7 @@ class Request:
 @dataclasses.dataclass(frozen=True)
 class Reply:
     """A control reply: ``ok`` and a ``result``, or ``code`` and ``message`` of the error."""
+
     ok: bool
     result: Any = None
     code: str | None = None
@@ -512,13 +630,14 @@ def parse_request(body: bytes, *, max_bytes: int) -> Request:
         message = _load(body, max_bytes, what="request")
     except ProtocolError as e:
         if isinstance(e.__cause__, RecursionError):
-            raise RequestError("bad-json", f"request nests arrays and objects deeper than {MAX_REQUEST_DEPTH} "
-                                           "(deeper than the parser goes)") from e
+            raise RequestError(
+                "bad-json",
+                f"request nests arrays and objects deeper than {MAX_REQUEST_DEPTH} (deeper than the parser goes)",
+            ) from e
         raise RequestError("bad-json", str(e)) from e
     depth = json_depth(message)
     if depth > MAX_REQUEST_DEPTH:
-        raise RequestError("bad-json", f"request nests arrays and objects {depth} deep, more than "
-                                       f"{MAX_REQUEST_DEPTH}")
+        raise RequestError("bad-json", f"request nests arrays and objects {depth} deep, more than {MAX_REQUEST_DEPTH}")
     if "schema_version" in message:
         try:
             check_version(message, what="request")
@@ -555,19 +674,23 @@ def parse_reply(body: bytes) -> Reply:
     if ok is True:
         return Reply(True, message.get("result"))
     error = message.get("error")
-    if ok is not False or not isinstance(error, dict) or not isinstance(error.get("code"), str) \
-            or not isinstance(error.get("message"), str):
+    if (
+        ok is not False
+        or not isinstance(error, dict)
+        or not isinstance(error.get("code"), str)
+        or not isinstance(error.get("message"), str)
+    ):
         raise ProtocolError('reply is neither {"ok": true, "result": ...} nor {"ok": false, "error": {...}}')
     return Reply(False, code=error["code"], message=error["message"])
 
 
-def of_result(result: Result, counters: Mapping[str, CameraSyncStats], *, mode: Mode,
-                recording: bool) -> Iterator[list[bytes]]:
+def of_result(
+    result: Result, counters: Mapping[str, CameraSyncStats], *, mode: Mode, recording: bool
+) -> Iterator[list[bytes]]:
     """The messages of ``result``, ready to publish, each made when the one before has been taken (so that the
     ``pose`` can go out before the ``markers`` are made): ``pose`` (with the per-camera ``counters``; once there is
     a subject) and ``markers``, stamped with the time they are made."""
     fs = result.frame_set
     if result.kinematics is not None:
-        yield pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(), mode=mode,
-                  recording=recording)
+        yield pose(fs, result.kinematics, counters, t_publish_ns=time.monotonic_ns(), mode=mode, recording=recording)
     yield markers(fs, result.labelled, t_publish_ns=time.monotonic_ns())

@@ -72,8 +72,10 @@ def create(path: Path, token: str) -> None:
             os.unlink(temporary)
             raise
     except OSError as e:
-        raise ConfigError(f"control.token_file: cannot write {path}: {e.strerror} (its folder must exist and be "
-                          "the daemon's to write; docs/configuration.md)") from e
+        raise ConfigError(
+            f"control.token_file: cannot write {path}: {e.strerror} (its folder must exist and be "
+            "the daemon's to write; docs/configuration.md)"
+        ) from e
 
 
 def remove(path: Path, token: str) -> None:
@@ -83,7 +85,7 @@ def remove(path: Path, token: str) -> None:
         if read(path) == token:
             path.unlink()
     except MocapError:
-        pass                                        # gone already, or no longer ours to read
+        pass  # gone already, or no longer ours to read
 
 
 def read(path: Path) -> str:

@@ -89,4 +89,3 @@ def open_serial(url: SplitResult) -> PortSource:
     if not isinstance(baudrate, int) or baudrate <= 0:
         raise ConfigError(f"{url.geturl()}: baudrate must be a positive integer")
     return SerialDeviceSource(url.path, baudrate)
-

@@ -14,9 +14,12 @@ METHODS = (command.add, charuco.add, wand.add)
 
 def register(commands: argparse._SubParsersAction) -> None:
     """Add ``calibrate`` and its methods to the ``mocapd`` command line."""
-    p = commands.add_parser("calibrate", help="make or import a camera calibration file",
-                            description="Make a camera calibration file (docs/calibration.md) from control points, "
-                                        "or import one made by another tool.")
+    p = commands.add_parser(
+        "calibrate",
+        help="make or import a camera calibration file",
+        description="Make a camera calibration file (docs/calibration.md) from control points, "
+        "or import one made by another tool.",
+    )
     methods = p.add_subparsers(dest="calibration", required=True, metavar="METHOD")
     for add in METHODS:
         add(methods)

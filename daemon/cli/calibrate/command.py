@@ -32,6 +32,7 @@ from .inputs import positive, read_points
 
 log = logging.getLogger(__name__)
 
+
 def _assignment(text: str) -> tuple[str, str]:
     name, sep, value = text.partition("=")
     if not sep or not name or not value:
@@ -61,13 +62,23 @@ def _resolution(specs: list[str], where: str) -> dict[str, tuple[int, int]] | tu
 
 
 def _provenance(method: str, sources: list[str], residuals: dict[str, dict[str, float]], notes: str) -> Provenance:
-    return Provenance(method=method, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                      software=f"mocapd {version('mocapd')}", sources=tuple(sources), notes=notes,
-                      residuals_px=residuals)
+    return Provenance(
+        method=method,
+        date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        software=f"mocapd {version('mocapd')}",
+        sources=tuple(sources),
+        notes=notes,
+        residuals_px=residuals,
+    )
 
 
-def _calibrate_camera(name: str, size: tuple[int, int], control: dict[str, np.ndarray], image: dict[str, np.ndarray],
-                      args: argparse.Namespace) -> tuple[Camera, dlt.DLTFit, list[str], str | None]:
+def _calibrate_camera(
+    name: str,
+    size: tuple[int, int],
+    control: dict[str, np.ndarray],
+    image: dict[str, np.ndarray],
+    args: argparse.Namespace,
+) -> tuple[Camera, dlt.DLTFit, list[str], str | None]:
     ids = [i for i in control if i in image]
     xyz, uv = np.array([control[i] for i in ids]).reshape(-1, 3), np.array([image[i] for i in ids]).reshape(-1, 2)
     try:
@@ -81,9 +92,11 @@ def _calibrate_camera(name: str, size: tuple[int, int], control: dict[str, np.nd
         raise CalibrationError(f"camera {name}: {e}") from e
     behind = [i for i, d in zip(ids, camera.depth_mm(xyz)) if not d > 0]
     if behind:
-        raise CalibrationError(f"camera {name}: control points {', '.join(behind)} come out behind the camera: "
-                               "image coordinates must have v pointing down (from the top-left pixel); if yours "
-                               "point up, use v' = height − 1 − v")
+        raise CalibrationError(
+            f"camera {name}: control points {', '.join(behind)} come out behind the camera: "
+            "image coordinates must have v pointing down (from the top-left pixel); if yours "
+            "point up, use v' = height − 1 − v"
+        )
     return camera, fit, ids, lens_report
 
 
@@ -112,8 +125,11 @@ def run_dlt(args: argparse.Namespace) -> int:
         if lens_report:
             print(f"{name}: {lens_report}")
     method = f"dlt-{args.method}" if not args.lens else f"dlt-{args.method}+extended-{args.lens}"
-    calibration = Calibration(tuple(cameras), GCS(origin=f"the frame of the control points in {args.control}"),
-                              _provenance(method, sources, residuals, ""))
+    calibration = Calibration(
+        tuple(cameras),
+        GCS(origin=f"the frame of the control points in {args.control}"),
+        _provenance(method, sources, residuals, ""),
+    )
     print(_table(fits))
     _warn(fits, args.warn_px)
     if len(cameras) >= 2:
@@ -127,8 +143,9 @@ def _table(fits: dict[str, tuple[dlt.DLTFit, list[str]]]) -> str:
     lines = [f"{'camera':12s} {'points':>6s} {'method':12s} {'rms px':>8s} {'max px':>8s}  point"]
     for name, (fit, ids) in fits.items():
         worst = int(np.argmax(fit.residuals_px))
-        lines.append(f"{name:12s} {len(ids):6d} {fit.method:12s} {fit.rms_px:8.3f} {fit.residuals_px[worst]:8.3f}  "
-                     f"{ids[worst]}")
+        lines.append(
+            f"{name:12s} {len(ids):6d} {fit.method:12s} {fit.rms_px:8.3f} {fit.residuals_px[worst]:8.3f}  {ids[worst]}"
+        )
     return "\n".join(lines)
 
 
@@ -139,14 +156,21 @@ def _warn(fits: dict[str, tuple[dlt.DLTFit, list[str]]], warn_px: float) -> None
         worst = int(np.argmax(fit.residuals_px))
         hint = f"check its image points (largest residual: point {ids[worst]}, {fit.residuals_px[worst]:.2f} px)"
         if len(fits) >= 3 and fit.rms_px > RELATIVE_WARNING * median:
-            log.warning("camera %s: RMS %.2f px is %.1f times the median of the cameras (%.2f px): %s",
-                        name, fit.rms_px, fit.rms_px / median, median, hint)
+            log.warning(
+                "camera %s: RMS %.2f px is %.1f times the median of the cameras (%.2f px): %s",
+                name,
+                fit.rms_px,
+                fit.rms_px / median,
+                median,
+                hint,
+            )
         elif fit.rms_px > warn_px:
             log.warning("camera %s: RMS %.2f px is above --warn-px %g px: %s", name, fit.rms_px, warn_px, hint)
 
 
-def _reconstruction(calibration: Calibration, control: dict[str, np.ndarray], views: list[dict[str, np.ndarray]]
-                    ) -> str:
+def _reconstruction(
+    calibration: Calibration, control: dict[str, np.ndarray], views: list[dict[str, np.ndarray]]
+) -> str:
     """The control points triangulated from every camera that sees them (``views``: each camera's image points, in
     the calibration's order), against their coordinates."""
     ids = list(control)
@@ -157,9 +181,11 @@ def _reconstruction(calibration: Calibration, control: dict[str, np.ndarray], vi
     if not ok.any():
         return "no control point is seen by two cameras: no 3-D check"
     worst = int(np.nanargmax(errors))
-    return (f"control points triangulated from the cameras ({ok.sum()} seen by 2 or more): 3-D error mean "
-            f"{errors[ok].mean():.3f} mm, max {errors[worst]:.3f} mm (point {ids[worst]}); reprojection RMS median "
-            f"{np.nanmedian(result.rms_px):.3f} px, ray distance median {np.nanmedian(result.ray_mm):.3f} mm")
+    return (
+        f"control points triangulated from the cameras ({ok.sum()} seen by 2 or more): 3-D error mean "
+        f"{errors[ok].mean():.3f} mm, max {errors[worst]:.3f} mm (point {ids[worst]}); reprojection RMS median "
+        f"{np.nanmedian(result.rms_px):.3f} px, ray distance median {np.nanmedian(result.ray_mm):.3f} mm"
+    )
 
 
 def run_import(args: argparse.Namespace) -> int:
@@ -168,50 +194,85 @@ def run_import(args: argparse.Namespace) -> int:
     if args.format == "dlt":
         if not args.resolution:
             raise CalibrationError("calibrate import dlt: --resolution is required (DLT files do not hold it)")
-        calibration = importers.read_dlt(args.files, _resolution(args.resolution, "calibrate import"),
-                                         unit=args.unit or "mm", ids=args.id)
+        calibration = importers.read_dlt(
+            args.files, _resolution(args.resolution, "calibrate import"), unit=args.unit or "mm", ids=args.id
+        )
     elif args.format == "qtm":
         calibration = importers.read_qca(args.files[0])
     else:
         calibration = importers.read_camera_toml(args.files[0], unit=args.unit or "m")
     for c in calibration.cameras:
         x, y, z = c.center_mm
-        print(f"{c.id}: {c.resolution[0]}x{c.resolution[1]} px, f {c.K[0, 0]:.1f} px, centre "
-              f"({x:.1f}, {y:.1f}, {z:.1f}) mm" + ("" if c.rms_px is None else f", rms {c.rms_px:.3f} px"))
+        print(
+            f"{c.id}: {c.resolution[0]}x{c.resolution[1]} px, f {c.K[0, 0]:.1f} px, centre "
+            f"({x:.1f}, {y:.1f}, {z:.1f}) mm" + ("" if c.rms_px is None else f", rms {c.rms_px:.3f} px")
+        )
     calfile.save(calibration, args.out)
     print(f"wrote {args.out}")
     return 0
 
 
 def _add_dlt(methods: argparse._SubParsersAction) -> None:
-    p = methods.add_parser("dlt", help="the DLT of each camera from control points with known coordinates",
-                           description="Calibrate each camera by the DLT from control points (CSV id,x,y,z in mm) "
-                                       "and its image points (CSV id,u,v in px).")
+    p = methods.add_parser(
+        "dlt",
+        help="the DLT of each camera from control points with known coordinates",
+        description="Calibrate each camera by the DLT from control points (CSV id,x,y,z in mm) "
+        "and its image points (CSV id,u,v in px).",
+    )
     p.add_argument("--control", required=True, help="control points, CSV id,x,y,z (mm)")
-    p.add_argument("--image", required=True, action="append", type=_assignment, metavar="CAM=IMAGEPOINTS.csv",
-                   help="a camera's image points, CSV id,u,v (px); give one per camera")
-    p.add_argument("--resolution", required=True, action="append", metavar="[CAM=]WxH",
-                   help="image size in px: WxH for every camera, or CAM=WxH for each")
-    p.add_argument("--method", choices=dlt.METHODS, default="normalized",
-                   help="normalized: homogeneous SVD (BMC, default); classic: L12 = 1 least squares (vaila)")
-    p.add_argument("--lens", type=int, choices=(12, 14, 16),
-                   help="fit Marzan & Karara's lens terms (12, 14 or 16 parameters) and report whether they help")
-    p.add_argument("--warn-px", type=positive, default=1.0,
-                   help="warn about cameras whose RMS residual is above this (px, default 1)")
+    p.add_argument(
+        "--image",
+        required=True,
+        action="append",
+        type=_assignment,
+        metavar="CAM=IMAGEPOINTS.csv",
+        help="a camera's image points, CSV id,u,v (px); give one per camera",
+    )
+    p.add_argument(
+        "--resolution",
+        required=True,
+        action="append",
+        metavar="[CAM=]WxH",
+        help="image size in px: WxH for every camera, or CAM=WxH for each",
+    )
+    p.add_argument(
+        "--method",
+        choices=dlt.METHODS,
+        default="normalized",
+        help="normalized: homogeneous SVD (BMC, default); classic: L12 = 1 least squares (vaila)",
+    )
+    p.add_argument(
+        "--lens",
+        type=int,
+        choices=(12, 14, 16),
+        help="fit Marzan & Karara's lens terms (12, 14 or 16 parameters) and report whether they help",
+    )
+    p.add_argument(
+        "--warn-px",
+        type=positive,
+        default=1.0,
+        help="warn about cameras whose RMS residual is above this (px, default 1)",
+    )
     p.add_argument("--out", required=True, help="the calibration file to write (TOML)")
     p.set_defaults(func=run_dlt)
 
 
 def _add_import(methods: argparse._SubParsersAction) -> None:
-    p = methods.add_parser("import", help="convert another tool's calibration into a mocapd calibration file",
-                           description="dlt: DLTdv or vaila coefficient files; qtm: a Qualisys .qca export; "
-                                       "caliscope: caliscope's camera_array.toml or an anipose / Pose2Sim TOML.")
+    p = methods.add_parser(
+        "import",
+        help="convert another tool's calibration into a mocapd calibration file",
+        description="dlt: DLTdv or vaila coefficient files; qtm: a Qualisys .qca export; "
+        "caliscope: caliscope's camera_array.toml or an anipose / Pose2Sim TOML.",
+    )
     p.add_argument("format", choices=("dlt", "qtm", "caliscope"))
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--out", required=True, help="the calibration file to write (TOML)")
     p.add_argument("--resolution", action="append", metavar="[CAM=]WxH", help="image size (dlt only)")
-    p.add_argument("--unit", choices=tuple(importers.MM_PER_UNIT),
-                   help="the files' length unit (default: mm for dlt, m for caliscope)")
+    p.add_argument(
+        "--unit",
+        choices=tuple(importers.MM_PER_UNIT),
+        help="the files' length unit (default: mm for dlt, m for caliscope)",
+    )
     p.add_argument("--id", action="append", help="camera ids, in the files' order (dlt only)")
     p.set_defaults(func=run_import)
 

@@ -20,8 +20,11 @@ def read_points(path: str | Path, columns: tuple[str, ...], *, missing_ok: bool)
     points: dict[str, np.ndarray] = {}
     try:
         with open(path, newline="", encoding="utf-8") as f:
-            rows = [(n, row) for n, row in enumerate(csv.reader(f), 1)
-                    if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")]
+            rows = [
+                (n, row)
+                for n, row in enumerate(csv.reader(f), 1)
+                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+            ]
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{path}: cannot read: {e}") from e
     if not rows or tuple(c.strip().lower() for c in rows[0][1]) != header:

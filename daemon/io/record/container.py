@@ -123,6 +123,7 @@ class Chunk:
 @dataclasses.dataclass(frozen=True)
 class Damage:
     """A byte range the reader skipped: ``offset`` and ``length`` bytes, and why."""
+
     offset: int
     length: int
     reason: str
@@ -131,6 +132,7 @@ class Damage:
 @dataclasses.dataclass
 class Recovery:
     """What reading a file found besides its intact chunks."""
+
     path: Path
     chunks: int = 0
     """Intact chunks read."""
@@ -171,11 +173,13 @@ class ChunkReader:
         except OSError as e:
             raise SessionError(f"{self.path}: cannot read: {e.strerror}") from e
         if len(head) < FILE_HEADER_BYTES or not head.startswith(MAGIC):
-            raise SessionError(f"{self.path}: not a mocapd session file (no {MAGIC!r} header"
-                               f"{', the file is ' + str(len(head)) + ' bytes' if len(head) < FILE_HEADER_BYTES else ''})")
-        if _crc(head[:_FILE_HEADER.size]) != head[_FILE_HEADER.size:]:
+            raise SessionError(
+                f"{self.path}: not a mocapd session file (no {MAGIC!r} header"
+                f"{', the file is ' + str(len(head)) + ' bytes' if len(head) < FILE_HEADER_BYTES else ''})"
+            )
+        if _crc(head[: _FILE_HEADER.size]) != head[_FILE_HEADER.size :]:
             raise SessionError(f"{self.path}: the file header is corrupt (CRC mismatch)")
-        _, version, _ = _FILE_HEADER.unpack(head[:_FILE_HEADER.size])
+        _, version, _ = _FILE_HEADER.unpack(head[: _FILE_HEADER.size])
         if version != VERSION:
             raise SessionError(f"{self.path}: container version {version}, this mocapd reads {VERSION}")
 
@@ -210,7 +214,7 @@ class ChunkReader:
             expected_seq = seq + 1
             start = pos + CHUNK_HEADER_BYTES
             rec.chunks += 1
-            yield Chunk(kind, seq, pos, m[start:start + length])
+            yield Chunk(kind, seq, pos, m[start : start + length])
             pos = end
 
     @staticmethod
@@ -223,11 +227,12 @@ class ChunkReader:
         """``(problem, end)`` of the chunk at ``pos``: problem ``""`` for an intact chunk, ``"cut"`` when the file
         ends inside it, else what is wrong; ``end`` the offset after it when its header can be trusted."""
         if size - pos < CHUNK_HEADER_BYTES:
-            return ("cut", None) if SYNC.startswith(m[pos:pos + len(SYNC)][:size - pos]) else \
-                ("no sync marker", None)
-        if m[pos:pos + len(SYNC)] != SYNC:
+            return (
+                ("cut", None) if SYNC.startswith(m[pos : pos + len(SYNC)][: size - pos]) else ("no sync marker", None)
+            )
+        if m[pos : pos + len(SYNC)] != SYNC:
             return "no sync marker", None
-        if _crc(m[pos:pos + _CHUNK_HEADER.size]) != m[pos + _CHUNK_HEADER.size:pos + CHUNK_HEADER_BYTES]:
+        if _crc(m[pos : pos + _CHUNK_HEADER.size]) != m[pos + _CHUNK_HEADER.size : pos + CHUNK_HEADER_BYTES]:
             return "the chunk header is corrupt (CRC mismatch)", None
         _, _, length = ChunkReader._header(m, pos)
         end = pos + CHUNK_OVERHEAD_BYTES + length
@@ -236,6 +241,6 @@ class ChunkReader:
         if end > size:
             return "cut", None
         start = pos + CHUNK_HEADER_BYTES
-        if _crc(m[start:start + length]) != m[end - _CRC.size:end]:
+        if _crc(m[start : start + length]) != m[end - _CRC.size : end]:
             return f"the payload of a {length}-byte chunk is corrupt (CRC mismatch)", end
         return "", end

@@ -63,6 +63,7 @@ def _unopt(value: int) -> int | None:
 @dataclasses.dataclass(frozen=True)
 class CentroidsRecord:
     """One camera frame's centroids, and the frame's status."""
+
     centroids: Centroids
     status: FrameStatus
 
@@ -73,6 +74,7 @@ class FrameSetRecord:
     (:meth:`~.session.SessionReader.frame_sets` puts them back), ``members`` which camera frames made it (camera
     id → frame_id, None where missing, in the set's camera order), and the multipart messages published for it
     (each a list of frames: ``[topic, json]``)."""
+
     frame_set: FrameSet
     members: dict[str, int | None]
     published: list[list[bytes]]
@@ -81,6 +83,7 @@ class FrameSetRecord:
 @dataclasses.dataclass(frozen=True)
 class End:
     """The last record of a session stopped cleanly: what the writer counted (``summary``, JSON)."""
+
     summary: dict
 
 
@@ -108,8 +111,12 @@ def encode_png(pixels: np.ndarray, *, compression: int = 1) -> bytes:
         raise ValueError(f"raw frames are (H, W) uint8 or uint16, got {pixels.shape} {pixels.dtype}")
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
     if compression <= 1:
-        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-                   cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+        params += [
+            cv2.IMWRITE_PNG_STRATEGY,
+            cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+            cv2.IMWRITE_PNG_FILTER,
+            cv2.IMWRITE_PNG_FILTER_NONE,
+        ]
     ok, png = cv2.imencode(".png", pixels, params)
     if not ok:
         raise ValueError("OpenCV could not encode the frame as PNG")
@@ -118,8 +125,9 @@ def encode_png(pixels: np.ndarray, *, compression: int = 1) -> bytes:
 
 def pack_centroids(c: Centroids, status: FrameStatus, camera: int) -> bytes:
     n = len(c)
-    head = _CENTROIDS.pack(camera, STATUS_CODES[status], c.frame_id, _opt(c.trigger_index), c.t_device_ns,
-                           c.t_host_ns, n)
+    head = _CENTROIDS.pack(
+        camera, STATUS_CODES[status], c.frame_id, _opt(c.trigger_index), c.t_device_ns, c.t_host_ns, n
+    )
     floats = [np.asarray(a, "<f8").reshape(-1) for a in (c.uv_px, c.raw_px, c.area_px, c.diameter_px, c.roundness)]
     return b"".join([head, *(a.tobytes() for a in floats), np.asarray(c.flags, np.uint8).tobytes()])
 
@@ -130,11 +138,12 @@ def unpack_centroids(payload: bytes, cameras: Sequence[str]) -> CentroidsRecord:
     if len(payload) != expected:
         raise ValueError(f"a centroids record of {n} centroids is {expected} bytes, not {len(payload)}")
     floats = np.frombuffer(payload, "<f8", n * _FLOATS_PER_CENTROID, _CENTROIDS.size)
-    uv, raw = floats[:2 * n].reshape(n, 2), floats[2 * n:4 * n].reshape(n, 2)
-    area, diameter, roundness = floats[4 * n:5 * n], floats[5 * n:6 * n], floats[6 * n:]
+    uv, raw = floats[: 2 * n].reshape(n, 2), floats[2 * n : 4 * n].reshape(n, 2)
+    area, diameter, roundness = floats[4 * n : 5 * n], floats[5 * n : 6 * n], floats[6 * n :]
     flags = np.frombuffer(payload, np.uint8, n, _CENTROIDS.size + 8 * n * _FLOATS_PER_CENTROID)
-    c = Centroids(cameras[camera], frame_id, _unopt(trigger), t_device, t_host, uv, raw, area, diameter, roundness,
-                  flags)
+    c = Centroids(
+        cameras[camera], frame_id, _unopt(trigger), t_device, t_host, uv, raw, area, diameter, roundness, flags
+    )
     return CentroidsRecord(c, _STATUSES[status])
 
 
@@ -170,7 +179,7 @@ def _unpack_messages(payload: bytes, pos: int) -> list[list[bytes]]:
             length = take(_LENGTH)
             if pos + length > len(payload):
                 raise ValueError("a published message runs past the end of its record")
-            parts.append(payload[pos:pos + length])
+            parts.append(payload[pos : pos + length])
             pos += length
         messages.append(parts)
     if pos != len(payload):
@@ -179,8 +188,16 @@ def _unpack_messages(payload: bytes, pos: int) -> list[list[bytes]]:
 
 
 def pack_frame_set(fs: FrameSet, published: Sequence[Sequence[bytes]], index: dict[str, int]) -> bytes:
-    head = _FRAME_SET.pack(fs.frame, _opt(fs.run), _opt(fs.index), _opt(fs.t_board_us), fs.t_trigger_ns,
-                           fs.t_complete_ns, _opt(fs.skew_ns), len(fs.camera_ids))
+    head = _FRAME_SET.pack(
+        fs.frame,
+        _opt(fs.run),
+        _opt(fs.index),
+        _opt(fs.t_board_us),
+        fs.t_trigger_ns,
+        fs.t_complete_ns,
+        _opt(fs.skew_ns),
+        len(fs.camera_ids),
+    )
     cams = np.array([index[cid] for cid in fs.camera_ids], "<u2")
     ids = np.array([NONE if c is None else c.frame_id for c in fs.centroids], "<i8")
     return b"".join((head, cams.tobytes(), ids.tobytes(), _pack_messages(published)))
@@ -192,8 +209,17 @@ def unpack_frame_set(payload: bytes, cameras: Sequence[str]) -> FrameSetRecord:
     cams = np.frombuffer(payload, "<u2", n, pos)
     ids = np.frombuffer(payload, "<i8", n, pos + 2 * n)
     members = {cameras[c]: _unopt(int(i)) for c, i in zip(cams, ids)}
-    fs = FrameSet(frame, _unopt(run), _unopt(index), _unopt(t_board_us), t_trigger, t_complete, tuple(members),
-                  (None,) * n, _unopt(skew))
+    fs = FrameSet(
+        frame,
+        _unopt(run),
+        _unopt(index),
+        _unopt(t_board_us),
+        t_trigger,
+        t_complete,
+        tuple(members),
+        (None,) * n,
+        _unopt(skew),
+    )
     return FrameSetRecord(fs, members, _unpack_messages(payload, pos + 10 * n))
 
 
@@ -203,7 +229,7 @@ def pack_raw(frame_id: int, png: bytes) -> bytes:
 
 def unpack_raw(payload: bytes, camera_id: str) -> RawFrame:
     (frame_id,) = _RAW.unpack_from(payload)
-    return RawFrame(camera_id, frame_id, payload[_RAW.size:])
+    return RawFrame(camera_id, frame_id, payload[_RAW.size :])
 
 
 def pack_end(summary: dict) -> bytes:

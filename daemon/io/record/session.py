@@ -99,8 +99,9 @@ class Manifest:
         object.__setattr__(self, "camera_info", _jsonable(self.camera_info))
         bad = [c for c in cameras if not isinstance(c, str) or not CAMERA_ID.fullmatch(c)]
         if not cameras or bad or len(set(cameras)) != len(cameras):
-            raise ValueError(f"manifest: cameras must be unique ids of letters, digits, '_', '.', '-', got "
-                             f"{list(cameras)}")
+            raise ValueError(
+                f"manifest: cameras must be unique ids of letters, digits, '_', '.', '-', got {list(cameras)}"
+            )
         if not (isinstance(self.rate_hz, (int, float)) and 0 < self.rate_hz < float("inf")):
             raise ValueError(f"manifest: rate_hz must be a positive number, got {self.rate_hz!r}")
 
@@ -122,8 +123,9 @@ class Manifest:
         if missing:
             raise SessionError(f"{source}: lacks {', '.join(missing)}")
         if not isinstance(data["format_version"], int) or data["format_version"] > FORMAT_VERSION:
-            raise SessionError(f"{source}: session format {data['format_version']!r}; this mocapd reads up to "
-                               f"{FORMAT_VERSION}")
+            raise SessionError(
+                f"{source}: session format {data['format_version']!r}; this mocapd reads up to {FORMAT_VERSION}"
+            )
         if unknown:
             log.warning("%s: keys unknown to this mocapd, ignored: %s", source, ", ".join(unknown))
         try:
@@ -156,8 +158,9 @@ class SessionWriter:
     wants :meth:`sync`. OSError from the disk is raised as it comes (the caller stops); SessionError when the
     directory cannot be created."""
 
-    def __init__(self, directory: str | Path, manifest: Manifest, *, fsync_interval_ms: float = 500.0,
-                 png_compression: int = 1):
+    def __init__(
+        self, directory: str | Path, manifest: Manifest, *, fsync_interval_ms: float = 500.0, png_compression: int = 1
+    ):
         if not fsync_interval_ms > 0:
             raise ValueError(f"fsync_interval_ms must be positive, got {fsync_interval_ms}")
         self.directory = Path(directory)
@@ -168,8 +171,9 @@ class SessionWriter:
         except OSError as e:
             raise SessionError(f"{self.directory}: cannot create the session directory: {e.strerror}") from e
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
-        self.manifest = dataclasses.replace(manifest, start_utc=now, start_host_ns=time.monotonic_ns(),
-                                            mocapd_version=version("mocapd"))
+        self.manifest = dataclasses.replace(
+            manifest, start_utc=now, start_host_ns=time.monotonic_ns(), mocapd_version=version("mocapd")
+        )
         try:
             _write_durably(self.directory / MANIFEST, self.manifest.to_json())
         except OSError as e:
@@ -199,8 +203,9 @@ class SessionWriter:
         try:
             return self._index[camera_id]
         except KeyError:
-            raise ValueError(f"camera {camera_id!r} is not in the session's cameras "
-                             f"({', '.join(self.manifest.cameras)})") from None
+            raise ValueError(
+                f"camera {camera_id!r} is not in the session's cameras ({', '.join(self.manifest.cameras)})"
+            ) from None
 
     def write_centroids(self, c: Centroids, status: FrameStatus = FrameStatus.OK) -> int:
         """Returns the chunk's seq in ``session.mcr`` (as the other ``write_*`` of that file do)."""
@@ -270,8 +275,10 @@ class SessionReader:
         self.manifest = Manifest.from_json(text, source=str(path))
         self._data = ChunkReader(self.directory / DATA)
         if (self.directory / DATA).stat().st_size == FILE_HEADER_BYTES:
-            raise SessionError(f"{self.directory / DATA}: holds no record, only its file header (the recording was "
-                               "cut before its first write reached the disk): nothing to read")
+            raise SessionError(
+                f"{self.directory / DATA}: holds no record, only its file header (the recording was "
+                "cut before its first write reached the disk): nothing to read"
+            )
         self.recovery: dict[str, Recovery] = {}
         """Relative path → what reading it found, for the files read so far."""
         self.unmatched_members = 0
@@ -288,14 +295,20 @@ class SessionReader:
         try:
             return decode(*args)
         except (ValueError, IndexError, KeyError, UnicodeDecodeError, struct.error) as e:
-            raise SessionError(f"{self.directory / name}: the {Kind(kind).name.lower()} record at byte {offset} "
-                               f"is intact but cannot be decoded: {e}") from e
+            raise SessionError(
+                f"{self.directory / name}: the {Kind(kind).name.lower()} record at byte {offset} "
+                f"is intact but cannot be decoded: {e}"
+            ) from e
 
     def records(self) -> Iterator[Record]:
         """The records of ``session.mcr`` in the order they were written (raw frames: :meth:`raw_frames`)."""
         cams = self.manifest.cameras
-        decoders = {Kind.CENTROIDS: lambda p: records.unpack_centroids(p, cams), Kind.PULSE: records.unpack_pulse,
-                    Kind.FRAME_SET: lambda p: records.unpack_frame_set(p, cams), Kind.END: records.unpack_end}
+        decoders = {
+            Kind.CENTROIDS: lambda p: records.unpack_centroids(p, cams),
+            Kind.PULSE: records.unpack_pulse,
+            Kind.FRAME_SET: lambda p: records.unpack_frame_set(p, cams),
+            Kind.END: records.unpack_end,
+        }
         for kind, payload, offset in self._chunks(self._data, DATA):
             if kind not in decoders:
                 log.warning("%s: skipping a chunk of unknown type %d at byte %d", self.directory / DATA, kind, offset)
@@ -305,16 +318,19 @@ class SessionReader:
                 self.end = record
             yield record
         if self.end is None:
-            log.warning("%s: no end record: the recording was cut (a crash or power cut); read up to its last "
-                        "durable record", self.directory / DATA)
+            log.warning(
+                "%s: no end record: the recording was cut (a crash or power cut); read up to its last durable record",
+                self.directory / DATA,
+            )
 
     def frame_sets(self, *, window: int = 4096) -> Iterator[tuple[FrameSet, FrameSetRecord]]:
         """Every recorded frame set rebuilt with its cameras' recorded Centroids, in recorded order, with its
         record (timing, members, published messages). A set whose centroids come later in the file (the
         runtime's threads race) waits for them up to ``window`` records; a member whose centroids never come is
         None in the set and counted in :attr:`unmatched_members`."""
-        frames: dict[str, collections.OrderedDict[int, Centroids]] = \
-            {cid: collections.OrderedDict() for cid in self.manifest.cameras}
+        frames: dict[str, collections.OrderedDict[int, Centroids]] = {
+            cid: collections.OrderedDict() for cid in self.manifest.cameras
+        }
         pending: collections.deque[tuple[int, FrameSetRecord]] = collections.deque()
 
         def ready(r: FrameSetRecord) -> bool:
@@ -340,8 +356,9 @@ class SessionReader:
         while pending:
             yield build(pending.popleft()[1])
         if self.unmatched_members:
-            log.warning("%s: %d frame-set members have no recorded centroids", self.directory / DATA,
-                        self.unmatched_members)
+            log.warning(
+                "%s: %d frame-set members have no recorded centroids", self.directory / DATA, self.unmatched_members
+            )
 
     def raw_cameras(self) -> list[str]:
         """The cameras with recorded raw frames."""
@@ -351,8 +368,10 @@ class SessionReader:
         """The recorded raw frames of one camera, in order. SessionError when it has none."""
         name = f"{FRAMES}/{camera_id}.mcr"
         if camera_id not in self.manifest.cameras or not (self.directory / name).is_file():
-            raise SessionError(f"{self.directory / name}: no raw frames of camera {camera_id!r} in this session "
-                               f"(cameras with frames: {', '.join(self.raw_cameras()) or 'none'})")
+            raise SessionError(
+                f"{self.directory / name}: no raw frames of camera {camera_id!r} in this session "
+                f"(cameras with frames: {', '.join(self.raw_cameras()) or 'none'})"
+            )
         return self._raw_frames(ChunkReader(self.directory / name), name, camera_id)
 
     def _raw_frames(self, reader: ChunkReader, name: str, camera_id: str) -> Iterator[RawFrame]:
@@ -364,8 +383,11 @@ class SessionReader:
         """What reading found, for a person: one line per file read, and whether the session ended cleanly."""
         lines = [str(r) for r in self.recovery.values()]
         if DATA in self.recovery:
-            lines.append("stopped cleanly" if self.end is not None else
-                         "no end record: the recording was cut (a crash or power cut); everything before is kept")
+            lines.append(
+                "stopped cleanly"
+                if self.end is not None
+                else "no end record: the recording was cut (a crash or power cut); everything before is kept"
+            )
         if self.unmatched_members:
             lines.append(f"{self.unmatched_members} frame-set members have no recorded centroids")
         return "\n".join(lines)

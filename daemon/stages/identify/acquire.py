@@ -102,18 +102,28 @@ class _Ways:
 class SubjectIdentifier:
     """``process(points_mm (N, 3)) -> Identification`` from ``subject``'s marker geometry (module docstring)."""
 
-    def __init__(self, markerset: MarkerSet, subject: Subject, *, tol_mm: float = TOL_MM,
-                 sigma_mm: float = SIGMA_MM, joint_mm: float = JOINT_MM):
+    def __init__(
+        self,
+        markerset: MarkerSet,
+        subject: Subject,
+        *,
+        tol_mm: float = TOL_MM,
+        sigma_mm: float = SIGMA_MM,
+        joint_mm: float = JOINT_MM,
+    ):
         subject.check(markerset, "subject")
         self.markerset, self.subject = markerset, subject
         self.tol_mm, self.sigma_mm, self.joint_mm = tol_mm, sigma_mm, joint_mm
         names = markerset.names
         self.segments = [s for s in markerset.order() if s in subject.segments]
         self._markers = {s: np.array([names.index(m) for m in subject.segments[s].markers_mm]) for s in self.segments}
-        self._reference = {s: np.array(list(subject.segments[s].markers_mm.values()), dtype=float)
-                           for s in self.segments}
-        self._tracking = {s: np.array([m in subject.segments[s].tracking for m in subject.segments[s].markers_mm])
-                          for s in self.segments}
+        self._reference = {
+            s: np.array(list(subject.segments[s].markers_mm.values()), dtype=float) for s in self.segments
+        }
+        self._tracking = {
+            s: np.array([m in subject.segments[s].tracking for m in subject.segments[s].markers_mm])
+            for s in self.segments
+        }
         """Per segment, which of its markers are its tracking markers: those worn in dynamic trials, whose
         triples find it (a medial marker of the static trial is often off)."""
         self._parent: dict[str, tuple[str, np.ndarray]] = {}
@@ -125,9 +135,9 @@ class SubjectIdentifier:
         self._children = {s: [c for c, (p, _) in self._parent.items() if p == s] for s in self.segments}
         self._roots = [s for s in self.segments if s not in self._parent]
         order = list(self._roots)
-        for s in order:                                          # breadth first: parents before children
+        for s in order:  # breadth first: parents before children
             order += [c for c in self._children[s] if c not in order]
-        self.segments = order + [s for s in self.segments if s not in order]   # (a cycle: no joint tie)
+        self.segments = order + [s for s in self.segments if s not in order]  # (a cycle: no joint tie)
 
     @property
     def parents(self) -> dict[str, str]:
@@ -144,10 +154,12 @@ class SubjectIdentifier:
             if ra not in local or la not in local:
                 return None
             width = np.linalg.norm(np.subtract(local[ra], local[la]))
-            mid = 0.5 * (np.array(local[ra]) + np.array(local[la]))         # the pelvis's origin (≈ 0)
+            mid = 0.5 * (np.array(local[ra]) + np.array(local[la]))  # the pelvis's origin (≈ 0)
             return mid + width * BELL_HIP_CENTRE * np.array([side_sign(seg.side), 1.0, 1.0])
-        roles = {"shank": ("lateral_epicondyle", "medial_epicondyle"),
-                 "foot": ("lateral_malleolus", "medial_malleolus")}.get(seg.builder)
+        roles = {
+            "shank": ("lateral_epicondyle", "medial_epicondyle"),
+            "foot": ("lateral_malleolus", "medial_malleolus"),
+        }.get(seg.builder)
         if roles is None:
             return None
         ends = [seg.landmarks[r] for r in roles]
@@ -166,12 +178,12 @@ class SubjectIdentifier:
         ways = {s: self._ways(s, X, D) for s in self.segments}
         pair = {c: self._pair(p, c, place, ways, X) for c, (p, place) in self._parent.items()}
         up = {}
-        for s in reversed(self.segments):                       # children before parents
+        for s in reversed(self.segments):  # children before parents
             up[s] = ways[s].cost + sum(np.min(pair[c] + up[c][None, :], axis=1) for c in self._children[s])
         down = {s: np.zeros(len(ways[s].cost)) for s in self._roots}
-        for s in self.segments:                                  # parents before children
+        for s in self.segments:  # parents before children
             for c in self._children[s]:
-                rest = up[s] - np.min(pair[c] + up[c][None, :], axis=1) + down[s]   # s's side without c
+                rest = up[s] - np.min(pair[c] + up[c][None, :], axis=1) + down[s]  # s's side without c
                 down[c] = np.min(rest[:, None] + pair[c], axis=0)
         names = self.markerset.names
         point = np.full(len(names), -1)
@@ -185,7 +197,7 @@ class SubjectIdentifier:
             if count[c] and count[p] and np.isfinite(pair[c][best[p], best[c]]):
                 joined[c] = joined[p] = True
         accepted = {}
-        for s in self.segments:                                  # parents before children
+        for s in self.segments:  # parents before children
             if s in self._roots:
                 accepted[s] = count[s] >= SUPPORTED_MARKERS or joined[s]
             else:
@@ -197,9 +209,9 @@ class SubjectIdentifier:
             if not accepted[s]:
                 continue
             chosen = ways[s].point[best[s]]
-            close = marginal - marginal[best[s]] < DOUBT_SIGMAS ** 2
+            close = marginal - marginal[best[s]] < DOUBT_SIGMAS**2
             close[best[s]] = False
-            other = ways[s].point[close]                    # (a way that finds fewer markers is no other point)
+            other = ways[s].point[close]  # (a way that finds fewer markers is no other point)
             differs = ((other >= 0) & (other != chosen[None, :])).any(axis=0)
             members = self._markers[s]
             doubt[members[differs & (chosen >= 0)]] = True
@@ -213,68 +225,76 @@ class SubjectIdentifier:
                 point[m] = p
         point[doubt | clash] = -1
         taken = point[point >= 0]
-        shared = np.flatnonzero(np.bincount(taken, minlength=len(X)) > 1)      # one point, two markers
+        shared = np.flatnonzero(np.bincount(taken, minlength=len(X)) > 1)  # one point, two markers
         point[np.isin(point, shared)] = -1
         in_doubt = tuple(n for n, d in zip(names, doubt | clash) if d)
         if in_doubt:
             log.debug("identification: in doubt: %s", ", ".join(in_doubt))
-        return Identification(names, np.where(point >= 0, rows[np.maximum(point, 0)], -1), in_doubt,
-                              tuple(found), total)
+        return Identification(
+            names, np.where(point >= 0, rows[np.maximum(point, 0)], -1), in_doubt, tuple(found), total
+        )
 
     def _ways(self, segment: str, X: np.ndarray, D: np.ndarray) -> _Ways:
         """The segment's candidate ways among the points X (N, 3) (their distances D (N, N) mm), the cheapest
         :data:`MAX_WAYS`, then "not found"."""
         ref, tracking = self._reference[segment], self._tracking[segment]
         k = len(ref)
-        missing = MISSING_SIGMAS ** 2
-        nothing = (np.full((1, k), -1), np.array([k * missing]), np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan),
-                   np.full((1, k, 3), np.nan))
+        missing = MISSING_SIGMAS**2
+        nothing = (
+            np.full((1, k), -1),
+            np.array([k * missing]),
+            np.full((1, 3), np.nan),
+            np.full((1, 3, 3), np.nan),
+            np.full((1, k, 3), np.nan),
+        )
         ways = []
         for use in (tracking, np.ones(k, bool)) if not tracking.all() else (tracking,):
-            for found, _ in rigid_matches(ref[use], X, self.tol_mm, reference_triples=REFERENCE_TRIPLES,
-                                          distances=D):
+            for found, _ in rigid_matches(ref[use], X, self.tol_mm, reference_triples=REFERENCE_TRIPLES, distances=D):
                 # by the tracking markers (worn in dynamic trials), and by all (a tracking marker hidden)
                 way = np.full(k, -1)
                 way[use] = found
                 ways.append(way)
         if not ways:
             return _Ways(*nothing)
-        point = np.unique(np.array(ways), axis=0)                               # (W, k)
+        point = np.unique(np.array(ways), axis=0)  # (W, k)
         measured = np.where((point >= 0)[..., None], X[np.maximum(point, 0)], np.nan)
         pose, _ = rigid.fit(ref, measured)
-        placed = pose.to_gcs(ref[None])                                         # (W, k, 3)
-        d2 = ((placed[:, :, None, :] - X[None, None]) ** 2).sum(axis=3)         # (W, k, N)
-        nearest = d2.argmin(axis=2)                                             # the other markers: nearest points
+        placed = pose.to_gcs(ref[None])  # (W, k, 3)
+        d2 = ((placed[:, :, None, :] - X[None, None]) ** 2).sum(axis=3)  # (W, k, N)
+        nearest = d2.argmin(axis=2)  # the other markers: nearest points
         point = np.where(point >= 0, point, nearest)
         measured = X[point]
-        err2 = ((placed - measured) ** 2).sum(axis=2) / self.sigma_mm ** 2
-        point = np.where(err2 <= missing, point, -1)                           # too far off its place: not it
+        err2 = ((placed - measured) ** 2).sum(axis=2) / self.sigma_mm**2
+        point = np.where(err2 <= missing, point, -1)  # too far off its place: not it
         cost = np.where(point >= 0, err2, missing).sum(axis=1)
         cost = np.where(pose.valid, cost, np.inf)
         keep = np.argsort(cost, kind="stable")[:MAX_WAYS]
         keep = keep[np.isfinite(cost[keep])]
-        return _Ways(np.concatenate([point[keep], nothing[0]]), np.concatenate([cost[keep], nothing[1]]),
-                     np.concatenate([pose.O[keep], nothing[2]]), np.concatenate([pose.R[keep], nothing[3]]),
-                     np.concatenate([placed[keep], nothing[4]]))
+        return _Ways(
+            np.concatenate([point[keep], nothing[0]]),
+            np.concatenate([cost[keep], nothing[1]]),
+            np.concatenate([pose.O[keep], nothing[2]]),
+            np.concatenate([pose.R[keep], nothing[3]]),
+            np.concatenate([placed[keep], nothing[4]]),
+        )
 
-    def _pair(self, proximal: str, distal: str, place: np.ndarray, ways: dict[str, _Ways], X: np.ndarray
-              ) -> np.ndarray:
+    def _pair(self, proximal: str, distal: str, place: np.ndarray, ways: dict[str, _Ways], X: np.ndarray) -> np.ndarray:
         """(Wp, Wd) the joint's cost of each pair of ways (σ²; inf: impossible); "not found" pairs with anything at
         no cost. A marker the two segments share must be on one point by both, and where one gives it a point the
         other places it near, counted as the joint is (a flat cluster's mirror image, on the other leg, places it
         elsewhere)."""
         p, d = ways[proximal], ways[distal]
-        at = np.einsum("j,wjk->wk", place, p.R) + p.origin                    # (Wp, 3) Rᵀ place + O
-        gap2 = ((at[:, None, :] - d.origin[None, :, :]) ** 2).sum(axis=2) / self.joint_mm ** 2
-        cost = np.where(gap2 <= JOINT_GATE ** 2, gap2, np.inf)
+        at = np.einsum("j,wjk->wk", place, p.R) + p.origin  # (Wp, 3) Rᵀ place + O
+        gap2 = ((at[:, None, :] - d.origin[None, :, :]) ** 2).sum(axis=2) / self.joint_mm**2
+        cost = np.where(gap2 <= JOINT_GATE**2, gap2, np.inf)
         pm, dm = self._markers[proximal], self._markers[distal]
-        for i, j in zip(*np.nonzero(pm[:, None] == dm[None, :])):            # markers the two segments share
+        for i, j in zip(*np.nonzero(pm[:, None] == dm[None, :])):  # markers the two segments share
             a, b = p.point[:, i][:, None], d.point[:, j][None, :]
             cost = np.where((a >= 0) & (b >= 0) & (a != b), np.inf, cost)
-            for got, placed in ((a, d.placed[None, :, j]), (b, p.placed[:, None, i])):    # (Wp, Wd) each
-                off2 = np.nan_to_num(((X[np.maximum(got, 0)] - placed) ** 2).sum(axis=2)) / self.joint_mm ** 2
-                off2 = np.where(got >= 0, off2, 0.0)            # one way's point, where the other places it
-                cost = np.where(off2 <= JOINT_GATE ** 2, cost + off2, np.inf)
+            for got, placed in ((a, d.placed[None, :, j]), (b, p.placed[:, None, i])):  # (Wp, Wd) each
+                off2 = np.nan_to_num(((X[np.maximum(got, 0)] - placed) ** 2).sum(axis=2)) / self.joint_mm**2
+                off2 = np.where(got >= 0, off2, 0.0)  # one way's point, where the other places it
+                cost = np.where(off2 <= JOINT_GATE**2, cost + off2, np.inf)
         cost[-1, :] = 0.0
         cost[:, -1] = 0.0
         return cost

@@ -55,13 +55,34 @@ CLUSTER_SIGMA_MM = 30.0
 place varies between people; the cluster's shape does not)."""
 UNPLACED_SIGMA_MM = 100.0
 """The spread given to a marker the atlas cannot place (put at its segment's centre)."""
-SYNONYMS = {"KNE": "LK", "KNEE": "LK", "ANK": "LA", "ANKLE": "LA", "HEE": "HEEL", "ASI": "ASIS", "PSI": "PSIS",
-            "TOE": "MT2", "ILIACCREST": "IC", "KNEEMEDIAL": "MK", "ANKLEMEDIAL": "MA", "MKNE": "MK", "MED": "MA"}
+SYNONYMS = {
+    "KNE": "LK",
+    "KNEE": "LK",
+    "ANK": "LA",
+    "ANKLE": "LA",
+    "HEE": "HEEL",
+    "ASI": "ASIS",
+    "PSI": "PSIS",
+    "TOE": "MT2",
+    "ILIACCREST": "IC",
+    "KNEEMEDIAL": "MK",
+    "ANKLEMEDIAL": "MA",
+    "MKNE": "MK",
+    "MED": "MA",
+}
 """Other names of the landmarks above (upper case, punctuation removed)."""
-ROLES = {"right_asis": ("ASIS", "right"), "left_asis": ("ASIS", "left"), "right_psis": ("PSIS", "right"),
-         "left_psis": ("PSIS", "left"), "lateral_epicondyle": ("LK", None), "medial_epicondyle": ("MK", None),
-         "lateral_malleolus": ("LA", None), "medial_malleolus": ("MA", None), "first_metatarsal": ("MT1", None),
-         "fifth_metatarsal": ("MT5", None)}
+ROLES = {
+    "right_asis": ("ASIS", "right"),
+    "left_asis": ("ASIS", "left"),
+    "right_psis": ("PSIS", "right"),
+    "left_psis": ("PSIS", "left"),
+    "lateral_epicondyle": ("LK", None),
+    "medial_epicondyle": ("MK", None),
+    "lateral_malleolus": ("LA", None),
+    "medial_malleolus": ("MA", None),
+    "first_metatarsal": ("MT1", None),
+    "fifth_metatarsal": ("MT5", None),
+}
 """The landmark of each builder role (``segments.ROLES``), and its side where the role says it."""
 _SIDE = re.compile(r"^(?P<side>[RL])(?:[._\s-]?)(?P<rest>.+)$", re.IGNORECASE)
 
@@ -137,9 +158,13 @@ def template(markerset: MarkerSet) -> tuple[np.ndarray, np.ndarray]:
         if marker.position_mm is not None and seg is not None and name in segdef.tracking:
             out[i], sigma[i] = poses[seg].to_gcs(np.array(marker.position_mm))[0], CLUSTER_SIGMA_MM
             continue
-        roles = [(ROLES[r][0], ROLES[r][1] or s.side) for s in markerset.segments.values()
-                 for r, m in s.landmarks.items() if m == name]
-        if roles:                              # (a marker given two roles, both PSIS say, sits between them)
+        roles = [
+            (ROLES[r][0], ROLES[r][1] or s.side)
+            for s in markerset.segments.values()
+            for r, m in s.landmarks.items()
+            if m == name
+        ]
+        if roles:  # (a marker given two roles, both PSIS say, sits between them)
             out[i] = np.mean([landmark_mm(landmark, side) for landmark, side in roles], axis=0)
             sigma[i] = max(LANDMARKS_MM[landmark][2] for landmark, _ in roles)
             continue

@@ -37,6 +37,7 @@ identification of 40 markers takes on one core (10-20 ms), so that the processin
 @dataclasses.dataclass(frozen=True, eq=False)
 class Ask:
     """Identify ``points_mm`` (N, 3) mm (NaN rows: left out), for the frame the asker calls ``tag``."""
+
     tag: Any
     points_mm: np.ndarray
 
@@ -44,6 +45,7 @@ class Ask:
 @dataclasses.dataclass(frozen=True, eq=False)
 class Answer:
     """The labels of :class:`Ask` ``tag``, found in ``seconds`` of the identifier's time."""
+
     tag: Any
     found: Identification
     seconds: float
@@ -107,7 +109,7 @@ class InWorker:
 
     def __init__(self, markerset: MarkerSet, subject: Subject | None):
         self.process, self.link = worker.spawn(__name__)
-        realtime.normal(self.process.pid)          # spawned by a real-time process: behind the frame path
+        realtime.normal(self.process.pid)  # spawned by a real-time process: behind the frame path
         self._starting, self._out = True, False
         self.delay_frames = DELAY_FRAMES
         try:
@@ -181,9 +183,10 @@ def _serve(link) -> None:
             continue
         start = time.perf_counter()
         try:
-            reply: Answer | Exception = Answer(question.tag, identifier.process(question.points_mm),
-                                               time.perf_counter() - start)
-        except Exception as e:                      # the pipeline stops asking; the daemon says why
+            reply: Answer | Exception = Answer(
+                question.tag, identifier.process(question.points_mm), time.perf_counter() - start
+            )
+        except Exception as e:  # the pipeline stops asking; the daemon says why
             log.exception("identification failed")
             reply = RuntimeError(f"{type(e).__name__}: {e}")
         link.send(reply)

@@ -83,9 +83,10 @@ class StaticLabels:
     def check(self) -> None:
         """CalibrationError naming the markers in doubt, when there are any."""
         if self.in_doubt:
-            raise CalibrationError(f"the static pose cannot be labelled unambiguously: in doubt are "
-                                   f"{', '.join(self.in_doubt)}" + (f"; not found: {', '.join(self.missing)}"
-                                                                    if self.missing else ""))
+            raise CalibrationError(
+                f"the static pose cannot be labelled unambiguously: in doubt are "
+                f"{', '.join(self.in_doubt)}" + (f"; not found: {', '.join(self.missing)}" if self.missing else "")
+            )
 
 
 class StaticLabeller:
@@ -94,7 +95,7 @@ class StaticLabeller:
     def __init__(self, markerset: MarkerSet, settings: LabellingConfig = LabellingConfig()):
         self.markerset = markerset
         self.settings = settings
-        self.template, self.sigma = atlas.template(markerset)                  # (M, 3) NaN: unplaced; (M,) mm
+        self.template, self.sigma = atlas.template(markerset)  # (M, 3) NaN: unplaced; (M,) mm
         owner = atlas.owners(markerset)
         names = markerset.names
         self._segments = list(markerset.segments)
@@ -104,15 +105,19 @@ class StaticLabeller:
         self._placer = np.array([self._segments.index(placer[n]) if n in placer else -1 for n in names])
         """The segment whose fit places each marker (:func:`.atlas.placers`)."""
         self._placed = np.isfinite(self.template).all(axis=1)
-        self._clusters = [(s, np.array([names.index(m) for m in d.tracking]))
-                          for s, d in enumerate(markerset.segments.values())
-                          if all(markerset.markers[m].position_mm is not None for m in d.tracking)]
+        self._clusters = [
+            (s, np.array([names.index(m) for m in d.tracking]))
+            for s, d in enumerate(markerset.segments.values())
+            if all(markerset.markers[m].position_mm is not None for m in d.tracking)
+        ]
         """(segment, its tracking markers) of the rigid clusters: segments whose tracking markers all have
         position_mm."""
         unplaced = [n for n, ok in zip(names, self._placed) if not ok]
         if unplaced:
-            log.info("static labelling: no template place for %s (labelled by elimination in their segment)",
-                     ", ".join(unplaced))
+            log.info(
+                "static labelling: no template place for %s (labelled by elimination in their segment)",
+                ", ".join(unplaced),
+            )
 
     def process(self, points_mm: np.ndarray) -> StaticLabels:
         """Label the points (N, 3) mm (NaN rows are ignored); the labels index ``points_mm``."""
@@ -134,7 +139,7 @@ class StaticLabeller:
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
         rest = _assign(np.where((point < 0)[:, None], expected, np.nan), points, 1.0, coarse, free)
-        point = np.where(rest >= 0, rest, point)          # markers still unmatched: the points left, coarsely
+        point = np.where(rest >= 0, rest, point)  # markers still unmatched: the points left, coarsely
         return self._labels(points, expected, sigma, point, heading, ambiguous)
 
     # --- stage 1: the whole body ------------------------------------------------------------------------------
@@ -168,16 +173,20 @@ class StaticLabeller:
         """Markers without a template place, put at the centre of their segment's placed markers."""
         out = expected.copy()
         for i in np.flatnonzero(~self._placed):
-            placed = self._members[self._owner[i]][self._placed[self._members[self._owner[i]]]] \
-                if self._owner[i] >= 0 else []
-            if len(placed):                                  # (a segment of unplaced markers only: nowhere)
+            placed = (
+                self._members[self._owner[i]][self._placed[self._members[self._owner[i]]]]
+                if self._owner[i] >= 0
+                else []
+            )
+            if len(placed):  # (a segment of unplaced markers only: nowhere)
                 out[i] = expected[placed].mean(axis=0)
         return out
 
     # --- stage 2: segment by segment --------------------------------------------------------------------------
 
-    def _segments_fitted(self, expected: np.ndarray, points: np.ndarray, point: np.ndarray, radius_mm: np.ndarray,
-                         body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _segments_fitted(
+        self, expected: np.ndarray, points: np.ndarray, point: np.ndarray, radius_mm: np.ndarray, body: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every segment's template markers moved by the rigid fit of its matched ones (rigid clusters: found
         whole among the points within ``radius_mm`` (M,) of their places, the way that fits ``body`` (M, 3) mm,
         the whole-body fit, clearly best; see the module docstring). Returns the places (M, 3) mm, their σ (M,)
@@ -187,14 +196,16 @@ class StaticLabeller:
         measured[point >= 0] = points[point[point >= 0]]
         rows = [m[self._placed[m]] for m in self._members]
         table = np.concatenate(rows)
-        fitter = GroupFit([np.arange(len(r)) + o for r, o in zip(rows, np.cumsum([0] + [len(r) for r in rows]))],
-                          expected[table])
+        fitter = GroupFit(
+            [np.arange(len(r)) + o for r, o in zip(rows, np.cumsum([0] + [len(r) for r in rows]))], expected[table]
+        )
         fit_rows = measured[table]
         sigma = self.sigma.copy()
         ambiguous = np.zeros(len(expected), bool)
-        for s, members in self._clusters:                                      # found whole, near their place
-            near = np.flatnonzero((np.linalg.norm(points[:, None] - expected[members][None], axis=2)
-                                   <= radius_mm[members]).any(axis=1))
+        for s, members in self._clusters:  # found whole, near their place
+            near = np.flatnonzero(
+                (np.linalg.norm(points[:, None] - expected[members][None], axis=2) <= radius_mm[members]).any(axis=1)
+            )
             found, doubt = self._cluster(members, points[near], body)
             ambiguous[members] = doubt
             if (found >= 0).sum() >= 3:
@@ -204,7 +215,7 @@ class StaticLabeller:
                 fit_rows[cluster] = measured[table[cluster]]
                 sigma[members] = self.settings.cluster_mm
         pose, _ = fitter.fit(fit_rows)
-        placed = fitter.place(pose)                                            # (R, 3)
+        placed = fitter.place(pose)  # (R, 3)
         mine = (self._placer[table] == fitter.group) & pose.valid[fitter.group]  # each by its placing segment
         out = expected.copy()
         out[table[mine]] = placed[mine]
@@ -237,63 +248,86 @@ class StaticLabeller:
         def score(found: np.ndarray) -> float:
             ok = found >= 0
             d2 = ((body[members[ok]] - points[found[ok]]) ** 2).sum(axis=1) / sigma[ok] ** 2
-            return float(np.nansum(d2) + self.settings.gate_sigmas ** 2 * (~ok).sum())
+            return float(np.nansum(d2) + self.settings.gate_sigmas**2 * (~ok).sum())
 
         costs = np.array([score(found) for found, _ in matches])
         order = np.argsort(costs, kind="stable")
         best = matches[order[0]][0]
         for other in order[1:]:
-            if costs[other] - costs[order[0]] < self.settings.doubt_sigmas ** 2:
+            if costs[other] - costs[order[0]] < self.settings.doubt_sigmas**2:
                 doubt |= matches[other][0] != best
         if doubt.any():
-            log.debug("static labelling: the cluster %s fits its points %d ways; in doubt: %s",
-                      ", ".join(self.markerset.names[m] for m in members), len(matches),
-                      ", ".join(self.markerset.names[m] for m in members[doubt]))
+            log.debug(
+                "static labelling: the cluster %s fits its points %d ways; in doubt: %s",
+                ", ".join(self.markerset.names[m] for m in members),
+                len(matches),
+                ", ".join(self.markerset.names[m] for m in members[doubt]),
+            )
         return best, doubt
 
     # --- assignment and doubt ---------------------------------------------------------------------------------
 
-    def _labels(self, points: np.ndarray, expected: np.ndarray, sigma: np.ndarray, point: np.ndarray,
-                heading: float, ambiguous: np.ndarray) -> StaticLabels:
+    def _labels(
+        self,
+        points: np.ndarray,
+        expected: np.ndarray,
+        sigma: np.ndarray,
+        point: np.ndarray,
+        heading: float,
+        ambiguous: np.ndarray,
+    ) -> StaticLabels:
         names = self.markerset.names
-        d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)   # (M, N) mm², NaN: unplaced
-        cost = d2 / sigma[:, None] ** 2                                        # in σ²
+        d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)  # (M, N) mm², NaN: unplaced
+        cost = d2 / sigma[:, None] ** 2  # in σ²
         found = np.flatnonzero(point >= 0)
         own = cost[found, point[found]]
-        swap = cost[found][:, point[found]]                                    # marker i on marker j's point
-        gain = swap + swap.T - own[:, None] - own[None, :]                     # exchanging i and j
+        swap = cost[found][:, point[found]]  # marker i on marker j's point
+        gain = swap + swap.T - own[:, None] - own[None, :]  # exchanging i and j
         np.fill_diagonal(gain, np.inf)
         free = np.setdiff1d(np.arange(len(points)), point[found])
         other = cost[found][:, free] - own[:, None] if len(free) else np.full((len(found), 1), np.inf)
         missing = np.flatnonzero((point < 0) & self._placed)
-        instead = cost[missing][:, point[found]] - own[None, :]                # a missing marker on i's point
-        limit = self.settings.doubt_sigmas ** 2
+        instead = cost[missing][:, point[found]] - own[None, :]  # a missing marker on i's point
+        limit = self.settings.doubt_sigmas**2
         doubt = np.zeros(len(names), bool)
         doubt[found] = (gain < limit).any(axis=1) | (other < limit).any(axis=1) | (instead < limit).any(axis=0)
         doubt[missing] = (instead < limit).any(axis=1)
-        for s, members in enumerate(self._members):                            # two unplaced markers of a segment
+        for s, members in enumerate(self._members):  # two unplaced markers of a segment
             lost = members[~self._placed[members] & (self._owner[members] == s)]
             if len(lost) > 1:
                 doubt[lost] = True
         doubt |= ambiguous
-        point = np.where(ambiguous, -1, point)          # a cluster that fits either way: left unlabelled
+        point = np.where(ambiguous, -1, point)  # a cluster that fits either way: left unlabelled
         found = np.flatnonzero(point >= 0)
         error = np.full(len(names), np.nan)
         error[found] = np.sqrt(d2[found, point[found]])
-        labels = StaticLabels(names, point, expected, error, tuple(n for n, d in zip(names, doubt) if d),
-                              tuple(n for n, p, a in zip(names, point, ambiguous) if p < 0 and not a), heading)
-        log.debug("static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s", len(found),
-                 len(names), heading, np.median(error[found]) if len(found) else np.nan,
-                 f"; in doubt: {', '.join(labels.in_doubt)}" if labels.in_doubt else "")
+        labels = StaticLabels(
+            names,
+            point,
+            expected,
+            error,
+            tuple(n for n, d in zip(names, doubt) if d),
+            tuple(n for n, p, a in zip(names, point, ambiguous) if p < 0 and not a),
+            heading,
+        )
+        log.debug(
+            "static labelling: %d of %d markers found (heading %.0f°), median error %.1f mm%s",
+            len(found),
+            len(names),
+            heading,
+            np.median(error[found]) if len(found) else np.nan,
+            f"; in doubt: {', '.join(labels.in_doubt)}" if labels.in_doubt else "",
+        )
         return labels
 
 
-def _assign(expected: np.ndarray, points: np.ndarray, scale: np.ndarray | float, gate: float,
-            usable: np.ndarray | None = None) -> np.ndarray:
+def _assign(
+    expected: np.ndarray, points: np.ndarray, scale: np.ndarray | float, gate: float, usable: np.ndarray | None = None
+) -> np.ndarray:
     """(M,) the point each marker takes (−1: none) by the optimal assignment of squared distances in units of
     ``scale`` ((M,) or one, mm), within ``gate`` (same units), among the ``usable`` (N,) points (default all)."""
     d2 = ((expected[:, None, :] - points[None, :, :]) ** 2).sum(axis=2) / np.reshape(scale, (-1, 1)) ** 2
-    d2 = np.where(np.isfinite(d2) & (d2 <= gate ** 2), d2, _UNMATCHED)
+    d2 = np.where(np.isfinite(d2) & (d2 <= gate**2), d2, _UNMATCHED)
     if usable is not None:
         d2[:, ~usable] = _UNMATCHED
     rows, cols = linear_sum_assignment(d2)
@@ -307,7 +341,7 @@ def _cost(expected: np.ndarray, points: np.ndarray, point: np.ndarray, gate_mm: 
     """Matching cost: squared distances of the matched markers, ``gate_mm``² for each one not matched."""
     ok = point >= 0
     placed = np.isfinite(expected).all(axis=1)
-    return float(((expected[ok] - points[point[ok]]) ** 2).sum() + gate_mm ** 2 * (placed & ~ok).sum())
+    return float(((expected[ok] - points[point[ok]]) ** 2).sum() + gate_mm**2 * (placed & ~ok).sum())
 
 
 def _similar(template: np.ndarray, scale: float, heading: float, shift: np.ndarray) -> np.ndarray:
@@ -325,5 +359,8 @@ def _fit_similar(template: np.ndarray, points: np.ndarray) -> tuple[float, float
     c, s = np.cos(heading), np.sin(heading)
     turned = a @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
     scale = float((turned * b).sum() / (turned * turned).sum())
-    return scale, float(heading), points.mean(axis=0) - scale * template.mean(axis=0) @ np.array(
-        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    return (
+        scale,
+        float(heading),
+        points.mean(axis=0) - scale * template.mean(axis=0) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T,
+    )

@@ -54,6 +54,7 @@ class _Question:
     """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
     (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
     subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
+
     tag: int
     tracker: Tracker
     labelled: LabelledMarkers
@@ -81,10 +82,18 @@ class MarkerPipeline:
     calibrated from its own walking, then identified and tracked with its own geometry (:mod:`.template`;
     :attr:`template` holds the state)."""
 
-    def __init__(self, calibration: Calibration, markerset: MarkerSet, *, subject: Subject | None = None,
-                 correspond: CorrespondConfig = CorrespondConfig(), labelling: LabellingConfig = LabellingConfig(),
-                 tracking: TrackingConfig = TrackingConfig(),
-                 identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess, template: bool = False):
+    def __init__(
+        self,
+        calibration: Calibration,
+        markerset: MarkerSet,
+        *,
+        subject: Subject | None = None,
+        correspond: CorrespondConfig = CorrespondConfig(),
+        labelling: LabellingConfig = LabellingConfig(),
+        tracking: TrackingConfig = TrackingConfig(),
+        identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess,
+        template: bool = False,
+    ):
         self.markerset = markerset
         self.reconstructor = Reconstructor(calibration, correspond)
         self.labeller = StaticLabeller(markerset, labelling)
@@ -160,17 +169,18 @@ class MarkerPipeline:
         markers = self.reconstructor.process(centroids, self.tracker.prediction, self.tracker.prediction_gate_mm)
         try:
             taken = self._answered()
-        except WorkerLost as e:                     # (its question is forgotten: asked again in process)
+        except WorkerLost as e:  # (its question is forgotten: asked again in process)
             self._in_process(e)
             taken = None
-        if taken is not None:                       # found with the predictions of the tracker replaced
+        if taken is not None:  # found with the predictions of the tracker replaced
             markers = _unhinted(markers)
         labelled = self.tracker.process(markers)
         if taken is not None:
             where, source = taken
             where = where & (labelled.point >= 0)
-            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(source,
-                                                                                                              where)
+            labelled = dataclasses.replace(labelled, reidentified=labelled.reidentified | where).with_source(
+                source, where
+            )
         if self._new_source is not None:
             labelled = labelled.with_source(self._new_source, labelled.source == "tracked")
             self._new_source = None
@@ -178,7 +188,7 @@ class MarkerPipeline:
             self._question.since.append(markers)
             return labelled
         try:
-            if self.identifier is None or len(markers) < 3 or self.identifiers.busy:    # (busy: a worker starting)
+            if self.identifier is None or len(markers) < 3 or self.identifiers.busy:  # (busy: a worker starting)
                 return labelled
         except WorkerLost as e:
             self._in_process(e)
@@ -203,13 +213,13 @@ class MarkerPipeline:
         if lost is None and self.subject is not None:
             points = np.where((labelled.markers.n_cameras >= FROM_NOTHING_CAMERAS)[:, None], points, np.nan)
         if lost is not None:
-            chain = set(lost)                           # the lost segments and their chains to the pelvis
+            chain = set(lost)  # the lost segments and their chains to the pelvis
             for s in lost:
                 while s in self.identifier.parents:
                     s = self.identifier.parents[s]
                     chain.add(s)
             held = [self.markerset.index(m) for s in chain for m in self.identifier.subject.segments[s].markers_mm]
-            near = np.ones(len(points), bool)           # the free points, and those of the chains' markers
+            near = np.ones(len(points), bool)  # the free points, and those of the chains' markers
             near[labelled.point[labelled.point >= 0]] = False
             near[labelled.point[held][labelled.point[held] >= 0]] = True
             points = np.where(near[:, None], points, np.nan)
@@ -220,7 +230,7 @@ class MarkerPipeline:
         question = _Question(self._frame, self.tracker, labelled, lost)
         if not self.identifiers.delay_frames and (answer := self.identifiers.answer()) is not None:
             return self._take(question, answer.found)[0]
-        question.tracker = self.tracker.copy()      # as it is now, to take the answer in when it comes
+        question.tracker = self.tracker.copy()  # as it is now, to take the answer in when it comes
         self._question = question
         return labelled
 
@@ -238,7 +248,7 @@ class MarkerPipeline:
             raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
         self._question = None
         self._rest = len(question.since)
-        if answer.tag != question.tag:              # (not asked by this pipeline: dropped)
+        if answer.tag != question.tag:  # (not asked by this pipeline: dropped)
             log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
             return None
         _, taken, source = self._take(question, answer.found)
@@ -277,14 +287,30 @@ class MarkerPipeline:
             self.acquisitions += 1
             self.reacquisitions += source == "reacquired"
             self.source = "template" if self.template is not None and self.subject is None else "subject"
-            log.info("subject identified from its own geometry (%d of %d markers, segments %s)%s",
-                     (found.point >= 0).sum(), len(found.point), ", ".join(found.segments),
-                     f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "")
+            log.info(
+                "subject identified from its own geometry (%d of %d markers, segments %s)%s",
+                (found.point >= 0).sum(),
+                len(found.point),
+                ", ".join(found.segments),
+                f"; in doubt: {', '.join(found.in_doubt)}" if found.in_doubt else "",
+            )
             free = np.ones(len(points), bool)
             free[found.point[found.point >= 0]] = False
-            return LabelledMarkers(labelled.names, positions, found.point, found.point >= 0, np.flatnonzero(free),
-                                   labelled.markers, sources(found.point, source), labelled.segments,
-                                   question.tracker.confidence(positions)), found.point >= 0, source
+            return (
+                LabelledMarkers(
+                    labelled.names,
+                    positions,
+                    found.point,
+                    found.point >= 0,
+                    np.flatnonzero(free),
+                    labelled.markers,
+                    sources(found.point, source),
+                    labelled.segments,
+                    question.tracker.confidence(positions),
+                ),
+                found.point >= 0,
+                source,
+            )
         mine = np.zeros(len(found.point), bool)
         for s in question.lost:
             if s in found.segments:
@@ -298,36 +324,50 @@ class MarkerPipeline:
         point = np.where(take, found.point, labelled.point)
         positions = np.where(take[:, None], points[np.maximum(found.point, 0)], labelled.positions_mm)
         question.tracker.adopt(np.where(take[:, None], positions, np.nan))
-        found_again = [s for s in question.lost if s in found.segments and take[
-            [self.markerset.index(m) for m in self.subject.segments[s].markers_mm]].any()]
+        found_again = [
+            s
+            for s in question.lost
+            if s in found.segments
+            and take[[self.markerset.index(m) for m in self.subject.segments[s].markers_mm]].any()
+        ]
         self.segments_reacquired += len(found_again)
         log.debug("segments %s identified again (%d markers)", ", ".join(found_again), take.sum())
         free = np.ones(len(points), bool)
         free[point[point >= 0]] = False
-        return dataclasses.replace(labelled, positions_mm=positions, point=point,
-                                   reidentified=labelled.reidentified | take, unlabelled=np.flatnonzero(free),
-                                   confidence=question.tracker.confidence(positions)).with_source("reacquired", take), \
-            take, "reacquired"
+        return (
+            dataclasses.replace(
+                labelled,
+                positions_mm=positions,
+                point=point,
+                reidentified=labelled.reidentified | take,
+                unlabelled=np.flatnonzero(free),
+                confidence=question.tracker.confidence(positions),
+            ).with_source("reacquired", take),
+            take,
+            "reacquired",
+        )
 
     def _from_template(self, centroids: Sequence) -> LabelledMarkers:
         """:meth:`process` while the subject's geometry comes from the template (:mod:`.template`), and for a few
         frame sets after it is calibrated."""
         self._calibrate_self()
         labelled = self._process(centroids)
-        if self.subject is not None:                # just calibrated: a segment the new start lost (no velocity yet)
+        if self.subject is not None:  # just calibrated: a segment the new start lost (no velocity yet)
             lost = [s for s, t in zip(self.tracker.segments, self.tracker.tracked) if not t]
-            if not lost:                            # is found again at once, from all the points
+            if not lost:  # is found again at once, from all the points
                 return labelled
-            return self._take(_Question(self._frame, self.tracker, labelled, lost),
-                              self.identifier.process(labelled.markers.points_mm))[0]
+            return self._take(
+                _Question(self._frame, self.tracker, labelled, lost),
+                self.identifier.process(labelled.markers.points_mm),
+            )[0]
         checked = self.template.check(self._frame, labelled)
-        if checked is not None:                     # identified from the template again: start from it, or take
-            found, again = checked                  # the markers the tracker had not labelled
+        if checked is not None:  # identified from the template again: start from it, or take
+            found, again = checked  # the markers the tracker had not labelled
             if again:
                 self.tracker.restart(found)
             else:
                 self.tracker.adopt(found)
-        return self.template.published(labelled)    # from the template: the confirmed labels only
+        return self.template.published(labelled)  # from the template: the confirmed labels only
 
     def _calibrate_self(self) -> None:
         """Give the last frame set's labels to the self-calibration (:mod:`.template`); track with the geometry it
@@ -363,26 +403,33 @@ class MarkerPipeline:
 
     def calibrate_static(self, frame_sets: Sequence[Sequence], *, static: str = "") -> Subject:
         """:meth:`label_static`, then calibrate the subject from the labelled frames
-        (:func:`mocapd.daemon.stages.model.subject.calibrate`) and track with it. CalibrationError when the pose cannot be
-        labelled or the calibration fails."""
+        (:func:`mocapd.daemon.stages.model.subject.calibrate`) and track with it. CalibrationError when the pose cannot
+        be labelled or the calibration fails."""
         self.subject = None
-        if self.template is not None:               # a static trial: its subject's geometry, not the template's
+        if self.template is not None:  # a static trial: its subject's geometry, not the template's
             self.template = self.identifier = self.identifiers = None
         positions = self.label_static(frame_sets)
         self.subject = calibrate(self.markerset, positions, static=static)
         self._use(self.subject)
         self._go_on(positions)
         seen = np.isfinite(positions).all(axis=2)
-        log.info("static calibration: %d frames, %d of %d markers labelled", len(positions), seen.any(axis=0).sum(),
-                 len(self.markerset.names))
+        log.info(
+            "static calibration: %d frames, %d of %d markers labelled",
+            len(positions),
+            seen.any(axis=0).sum(),
+            len(self.markerset.names),
+        )
         return self.subject
 
     def _go_on(self, positions: np.ndarray) -> None:
         """Track on from each marker's last labelled place in ``positions`` (F, M, 3), with the subject's
         geometry when there is one."""
         seen = np.isfinite(positions).all(axis=2)
-        last = np.where(seen.any(axis=0)[:, None], positions[np.argmax(np.cumsum(seen, axis=0), axis=0),
-                                                             np.arange(positions.shape[1])], np.nan)
+        last = np.where(
+            seen.any(axis=0)[:, None],
+            positions[np.argmax(np.cumsum(seen, axis=0), axis=0), np.arange(positions.shape[1])],
+            np.nan,
+        )
         self.tracker.start(last, self.subject)
         self.source = self._new_source = "static"
 

@@ -40,8 +40,8 @@ template identification again every few frame sets; a label is published only on
 posture, not in the next), and an identification that disagrees starts its confirmation again. As soon as
 :data:`WINDOW_FRAMES` frame sets have every marker the segment model needs (:func:`needed`: each segment's landmarks
 and tracking markers) confirmed and labelled in most of them (:data:`SEEN_FRACTION`), the subject is calibrated from
-that window (:func:`mocapd.daemon.stages.model.subject.calibrate`), checked for rigidity (:data:`RIGID_MM`), and tracking
-and identification go on with its own geometry, the labels kept.
+that window (:func:`mocapd.daemon.stages.model.subject.calibrate`), checked for rigidity (:data:`RIGID_MM`), and
+tracking and identification go on with its own geometry, the labels kept.
 
 The template identification is answered in process (:class:`TemplateIdentifiers`: 20-45 ms a frame set for 34-44
 markers), and only until the subject is calibrated.
@@ -119,15 +119,19 @@ def template_subject(markerset: MarkerSet, scale: float = 1.0) -> Subject:
     places, _ = atlas.template(markerset)
     unplaced = [n for n, p in zip(markerset.names, places) if n in needed(markerset) and not np.isfinite(p).all()]
     if unplaced:
-        raise ConfigError(f"marker set {markerset.name!r}: the template cannot place {', '.join(unplaced)}, which "
-                          f"the segment model needs: give each a position_mm on the segment it tracks, or a "
-                          f"landmark role or name (docs/markersets.md), or calibrate the subject from a static trial")
+        raise ConfigError(
+            f"marker set {markerset.name!r}: the template cannot place {', '.join(unplaced)}, which "
+            f"the segment model needs: give each a position_mm on the segment it tracks, or a "
+            f"landmark role or name (docs/markersets.md), or calibrate the subject from a static trial"
+        )
     subject = calibrate(markerset, places[None], static="template")
     segments = {}
     for name, cal in subject.segments.items():
         cluster = {m for m in markerset.segments[name].tracking if markerset.markers[m].position_mm is not None}
-        segments[name] = SegmentCalibration(cal.tracking, {
-            m: p if m in cluster else tuple(float(v) * scale for v in p) for m, p in cal.markers_mm.items()})
+        segments[name] = SegmentCalibration(
+            cal.tracking,
+            {m: p if m in cluster else tuple(float(v) * scale for v in p) for m, p in cal.markers_mm.items()},
+        )
     return dataclasses.replace(subject, segments=segments)
 
 
@@ -149,15 +153,15 @@ class TemplateIdentifier(SubjectIdentifier):
     def __init__(self, markerset: MarkerSet, scale: float = 1.0):
         subject = template_subject(markerset, scale)
         super().__init__(markerset, subject, tol_mm=TOL_MM, sigma_mm=SIGMA_MM, joint_mm=JOINT_MM)
-        poses = markerset.build(atlas.template(markerset)[0][None])       # the LCS the template is calibrated in
+        poses = markerset.build(atlas.template(markerset)[0][None])  # the LCS the template is calibrated in
         self._neutral = {c: poses[c].R[0] @ poses[p].R[0].T for c, p in self.parents.items()}
         """(3, 3) per child: its standing rotation relative to its parent (parent LCS → child LCS)."""
 
     def _pair(self, proximal: str, distal: str, place: np.ndarray, ways, X: np.ndarray) -> np.ndarray:
         cost = super()._pair(proximal, distal, place, ways, X)
         relative = ways[distal].R[None] @ np.swapaxes(ways[proximal].R, 1, 2)[:, None] @ self._neutral[distal].T
-        cos = np.clip((np.trace(relative, axis1=2, axis2=3) - 1) / 2, -1.0, 1.0)            # (Wp, Wd)
-        turned = ~(cos >= np.cos(np.radians(MAX_TURN_DEG)))                             # (NaN: "not found")
+        cos = np.clip((np.trace(relative, axis1=2, axis2=3) - 1) / 2, -1.0, 1.0)  # (Wp, Wd)
+        turned = ~(cos >= np.cos(np.radians(MAX_TURN_DEG)))  # (NaN: "not found")
         turned[-1, :] = turned[:, -1] = False
         return np.where(turned, np.inf, cost)
 
@@ -194,12 +198,14 @@ class TemplateIdentifiers:
         its chain to the root, and the root only when found with :data:`ROOT_MARKERS` markers (in doubt or not) or
         with two of its children kept: with the template's tolerances a segment's way fits wrongly more often."""
         names, parents = self.markerset.names, self.identifier.parents
-        members = {s: [names.index(m) for m in self.identifier.subject.segments[s].markers_mm]
-                   for s in self.identifier.segments}
+        members = {
+            s: [names.index(m) for m in self.identifier.subject.segments[s].markers_mm]
+            for s in self.identifier.segments
+        }
         labelled = {s: int((found.point[members[s]] >= 0).sum()) for s in members}
         fits = {s: s in found.segments and labelled[s] >= SUPPORTED_MARKERS for s in members}
         kept: list[str] = []
-        for s in self.identifier.segments:                       # parents before children
+        for s in self.identifier.segments:  # parents before children
             if s in parents:
                 ok = fits[s] and parents[s] in kept
             else:
@@ -257,7 +263,7 @@ class SelfCalibration:
         if self.source != "template" or acquisition == 0:
             return None
         positions = np.array(positions_mm, dtype=float)
-        if acquisition != self._acquisition:      # identified from nothing again: other labels, none confirmed
+        if acquisition != self._acquisition:  # identified from nothing again: other labels, none confirmed
             self._acquisition, self._window = acquisition, []
             self._agreed[:] = -1
         if not self._window:
@@ -273,8 +279,11 @@ class SelfCalibration:
         if len(window) < self.window_frames or self.waiting_for:
             return self._grown(positions)
         try:
-            subject = calibrate(self.markerset, window,
-                                static=f"self-calibrated from frames {self._first}-{frame}, template identification")
+            subject = calibrate(
+                self.markerset,
+                window,
+                static=f"self-calibrated from frames {self._first}-{frame}, template identification",
+            )
         except CalibrationError as e:
             log.debug("self-calibration from frames %d-%d: %s", self._first, frame, e)
             return self._grown(positions)
@@ -304,9 +313,14 @@ class SelfCalibration:
         point = np.where(ok, labelled.point, -1)
         free = np.ones(len(labelled.markers), bool)
         free[point[ok]] = False
-        return dataclasses.replace(labelled, positions_mm=np.where(ok[:, None], labelled.positions_mm, np.nan),
-                                   point=point, reidentified=labelled.reidentified & ok, unlabelled=np.flatnonzero(free),
-                                   source=sources(point, "template"))
+        return dataclasses.replace(
+            labelled,
+            positions_mm=np.where(ok[:, None], labelled.positions_mm, np.nan),
+            point=point,
+            reidentified=labelled.reidentified & ok,
+            unlabelled=np.flatnonzero(free),
+            source=sources(point, "template"),
+        )
 
     def check(self, frame: int, labelled: LabelledMarkers) -> tuple[np.ndarray, bool] | None:
         """Every :data:`CHECK_FRAMES` frame sets, identify frame set ``frame`` from the template again and compare
@@ -323,9 +337,9 @@ class SelfCalibration:
         found = self.identifiers.answer().found
         ours, theirs = labelled.point, found.point
         same = (ours >= 0) & (ours == theirs)
-        taken = np.zeros(len(points) + 1, int)              # the tracker's marker on each point, +1 (0: none)
+        taken = np.zeros(len(points) + 1, int)  # the tracker's marker on each point, +1 (0: none)
         taken[ours[ours >= 0]] = np.flatnonzero(ours >= 0) + 1
-        other = np.where(theirs >= 0, taken[np.maximum(theirs, 0)] - 1, -1)          # (M,) the tracker's marker there
+        other = np.where(theirs >= 0, taken[np.maximum(theirs, 0)] - 1, -1)  # (M,) the tracker's marker there
         differs = ((ours >= 0) & (theirs >= 0) & ~same) | ((other >= 0) & (other != np.arange(len(ours))))
         differs[other[(other >= 0) & (other != np.arange(len(ours)))]] = True
         self._agreed[same & (self._agreed[:, 0] < 0), 0] = frame
@@ -335,8 +349,11 @@ class SelfCalibration:
             self._agreed[differs] = -1
             self._window = []
             self._seen = {(s, m) for s, m in self._seen if m not in names}
-            log.info("template identification of frame %d disagrees with the labels of %s: not confirmed", frame,
-                     ", ".join(names))
+            log.info(
+                "template identification of frame %d disagrees with the labels of %s: not confirmed",
+                frame,
+                ", ".join(names),
+            )
             return found.positions(points), True
         new = (ours < 0) & (theirs >= 0) & (other < 0)
         return (np.where(new[:, None], found.positions(points), np.nan), False) if new.any() else None

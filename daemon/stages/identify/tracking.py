@@ -14,8 +14,8 @@ Each frame:
    (:func:`scipy.optimize.linear_sum_assignment`), each pair gated by its marker's gate, leaving alone the points
    that an unlabelled trajectory's prediction found.
 3. **Swap check** (:meth:`Tracker._check_swaps`): the segments are fitted to their assigned markers
-   (:func:`mocapd.daemon.stages.model.rigid.fit`, all segments in one batched call), and each segment's labelled markers are
-   checked against its rigid geometry (the subject's, with each marker's last deviation): each marker's distance
+   (:func:`mocapd.daemon.stages.model.rigid.fit`, all segments in one batched call), and each segment's labelled markers
+   are checked against its rigid geometry (the subject's, with each marker's last deviation): each marker's distance
    from its place by the fit, and every distance between two of its markers. A segment off in either by more than
    :data:`QUESTION_FRACTION` of ``rigid_mm`` is in question (:data:`SWAP_SEGMENTS` of them at most in a frame):
    every way its labelled markers fit within ``rigid_mm`` among the points they hold and those within their gates
@@ -126,6 +126,7 @@ class SwapCounts:
     """The swap check's counters since the tracker was made: segments whose labels were found swapped
     (``detected``: the best way its markers fit the points gives a label another point, or leaves out one that is
     off), then ``corrected`` or their doubtful labels ``dropped``; ``detected = corrected + dropped``."""
+
     detected: int = 0
     corrected: int = 0
     dropped: int = 0
@@ -167,8 +168,9 @@ class Tracker:
     """The identification stage (module docstring). ``subject``: the static calibration whose per-segment marker
     coordinates give the rigid geometry (None: own-motion prediction only). Start it with :meth:`start`."""
 
-    def __init__(self, markerset: MarkerSet, subject: Subject | None = None,
-                 settings: TrackingConfig = TrackingConfig()):
+    def __init__(
+        self, markerset: MarkerSet, subject: Subject | None = None, settings: TrackingConfig = TrackingConfig()
+    ):
         self.markerset = markerset
         self.settings = settings
         self.names = markerset.names
@@ -176,7 +178,7 @@ class Tracker:
         self.position = np.full((M, 3), np.nan)
         self.velocity = np.zeros((M, 3))
         self.age = np.full(M, NEVER)
-        self._tracks = np.zeros((0, 3))                      # anonymous trajectories: position, velocity, age
+        self._tracks = np.zeros((0, 3))  # anonymous trajectories: position, velocity, age
         self._track_velocity = np.zeros((0, 3))
         self._track_age = np.zeros(0, int)
         self._predicted = np.full((M, 3), np.nan)
@@ -203,10 +205,20 @@ class Tracker:
         rows = [[names.index(m) for m in names if m in cal.markers_mm] for cal in subject.segments.values()]
         self._row_marker = np.concatenate([np.array(r, dtype=int) for r in rows])
         self._row_segment = np.repeat(np.arange(len(rows)), [len(r) for r in rows])
-        self._tracking_row = np.array([names[m] in subject.segments[self._segments[s]].tracking
-                                       for s, m in zip(self._row_segment, self._row_marker)], dtype=bool)
-        reference = np.array([subject.segments[self._segments[s]].markers_mm[names[m]]
-                              for s, m in zip(self._row_segment, self._row_marker)], dtype=float)
+        self._tracking_row = np.array(
+            [
+                names[m] in subject.segments[self._segments[s]].tracking
+                for s, m in zip(self._row_segment, self._row_marker)
+            ],
+            dtype=bool,
+        )
+        reference = np.array(
+            [
+                subject.segments[self._segments[s]].markers_mm[names[m]]
+                for s, m in zip(self._row_segment, self._row_marker)
+            ],
+            dtype=float,
+        )
         starts = np.cumsum([0] + [len(r) for r in rows])
         self._fitter = GroupFit([np.arange(a, b) for a, b in zip(starts[:-1], starts[1:])], reference)
         self._reference = reference
@@ -219,8 +231,9 @@ class Tracker:
         self._segment_tracking = self._segment_rows * self._tracking_row
         self._tracking_rows = np.maximum(self._segment_tracking.sum(axis=1), 1)
         # Which rows place each marker, best first: its owner segment's row, then the other segments carrying it.
-        rank = np.array([0 if owner.get(names[m]) == self._segments[s] else 1
-                         for s, m in zip(self._row_segment, self._row_marker)])
+        rank = np.array(
+            [0 if owner.get(names[m]) == self._segments[s] else 1 for s, m in zip(self._row_segment, self._row_marker)]
+        )
         by_rank = np.lexsort((rank, self._row_marker))
         per_marker = np.bincount(self._row_marker, minlength=len(names))
         self._marker_rows = np.full((len(names), max(per_marker.max(initial=0), 1)), -1)
@@ -268,7 +281,7 @@ class Tracker:
         self.start(positions_mm)
         self.velocity = velocity
         if self._segments:
-            self._previous = self._fit(self.position - velocity)[0]            # a frame ago, by their own motion
+            self._previous = self._fit(self.position - velocity)[0]  # a frame ago, by their own motion
         self._stale = True
 
     def adopt(self, positions_mm: np.ndarray) -> None:
@@ -283,10 +296,12 @@ class Tracker:
         if self._segments:
             seen = np.where((self.age == 0)[:, None], self.position, np.nan)
             pose = self._fit(seen)[0]
-            before = self._fit(seen - self.velocity)[0]             # a frame ago, by the markers' own motion
+            before = self._fit(seen - self.velocity)[0]  # a frame ago, by the markers' own motion
             fresh = _posed(pose) & ~_posed(self._pose)
-            self._previous = Pose(np.where(fresh[:, None, None], before.R, self._previous.R),
-                                  np.where(fresh[:, None], before.O, self._previous.O))
+            self._previous = Pose(
+                np.where(fresh[:, None, None], before.R, self._previous.R),
+                np.where(fresh[:, None], before.O, self._previous.O),
+            )
             self._pose = pose
             self._remember_origins()
         self._stale = True
@@ -313,7 +328,7 @@ class Tracker:
         changed, from frame to frame, and shared (the subject's geometry above all)."""
         other = copy.copy(self)
         for name in ("_deviation", "_spread", "_tracks", "_track_velocity"):
-            if name in vars(self):                  # (the first two once there is a subject)
+            if name in vars(self):  # (the first two once there is a subject)
                 setattr(other, name, getattr(self, name).copy())
         other.swaps = dataclasses.replace(self.swaps)
         return other
@@ -379,8 +394,8 @@ class Tracker:
     def _placed(self, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         """(M, 3) mm: each marker placed by the first segment carrying it whose pose is known (NaN: none), plus its
         last deviation from that segment's rigid geometry (skin moves); and (M,) the spread of that deviation."""
-        at = self._fitter.place(pose) + self._deviation                         # (R, 3) each row by its segment
-        usable = np.isfinite(at[:, 0])[self._marker_rows] & self._has_row       # (M, k)
+        at = self._fitter.place(pose) + self._deviation  # (R, 3) each row by its segment
+        usable = np.isfinite(at[:, 0])[self._marker_rows] & self._has_row  # (M, k)
         row = self._marker_rows[np.arange(len(usable)), usable.argmax(axis=1)]
         has = usable.any(axis=1)
         out = np.full(self.position.shape, np.nan)
@@ -409,7 +424,7 @@ class Tracker:
                 found = self._reacquire(point, X, pose, free, doubt)
                 if taken.any() or found.any():
                     pose, departure = self._fit(_at(X, point))
-                if found.any() and self._reidentify(point, X, pose, free, doubt).any():   # placed by the new poses
+                if found.any() and self._reidentify(point, X, pose, free, doubt).any():  # placed by the new poses
                     pose, departure = self._fit(_at(X, point))
                 source[found] = "reacquired"
             self._release_unconfirmed(point, pose)
@@ -424,8 +439,9 @@ class Tracker:
         self._follow(X[unlabelled])
         self._stale = True
         source[point < 0] = ""
-        return LabelledMarkers(self.names, measured, point, reidentified, unlabelled, markers, source, self.segments,
-                               confidence)
+        return LabelledMarkers(
+            self.names, measured, point, reidentified, unlabelled, markers, source, self.segments, confidence
+        )
 
     def _assign(self, markers: Markers3D) -> np.ndarray:
         """(M,) each label's point: the point its own prediction found in the correspondence stage, when within its
@@ -451,21 +467,24 @@ class Tracker:
         pose, _ = self._fitter.fit(rows)
         return pose, rows - self._fitter.place(pose)
 
-    def _check_swaps(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray, source: np.ndarray,
-                     doubt: np.ndarray) -> tuple[Pose, np.ndarray]:
+    def _check_swaps(
+        self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray, source: np.ndarray, doubt: np.ndarray
+    ) -> tuple[Pose, np.ndarray]:
         """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
         X (N, 3): ``point`` corrected or its doubtful labels dropped (in place), the labels corrected marked in
         ``source`` (M,) and those dropped in ``doubt`` (M,) bool; the fit again when anything changed."""
         tol = QUESTION_FRACTION * self.settings.rigid_mm
         off = departure - self._deviation
-        error = np.sqrt(np.einsum("ri,ri->r", off, off))                        # (R,) NaN: unmeasured or no pose
-        if not np.any(error > tol / 2):             # two markers' distance is off by at most the sum of their errors
+        error = np.sqrt(np.einsum("ri,ri->r", off, off))  # (R,) NaN: unmeasured or no pose
+        if not np.any(error > tol / 2):  # two markers' distance is off by at most the sum of their errors
             return pose, departure
         rows = departure + self._fitter.place(pose)
-        expected = rows - off                                   # each row's place by the fit, and its last deviation
+        expected = rows - off  # each row's place by the fit, and its last deviation
         a, b = self._pairs
-        stretch = np.abs(np.sqrt(np.einsum("pi,pi->p", rows[a] - rows[b], rows[a] - rows[b]))
-                         - np.sqrt(np.einsum("pi,pi->p", expected[a] - expected[b], expected[a] - expected[b])))
+        stretch = np.abs(
+            np.sqrt(np.einsum("pi,pi->p", rows[a] - rows[b], rows[a] - rows[b]))
+            - np.sqrt(np.einsum("pi,pi->p", expected[a] - expected[b], expected[a] - expected[b]))
+        )
         bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
         if not len(bad):
             return pose, departure
@@ -473,12 +492,13 @@ class Tracker:
         np.maximum.at(worst, self._row_segment, np.nan_to_num(error))
         bad = np.unique(bad)
         changed = False
-        for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:         # the worst first
+        for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:  # the worst first
             changed |= self._resolve_swap(int(s), point, X, error, source, doubt)
         return self._fit(_at(X, point)) if changed else (pose, departure)
 
-    def _resolve_swap(self, s: int, point: np.ndarray, X: np.ndarray, error: np.ndarray, source: np.ndarray,
-                      doubt: np.ndarray) -> bool:
+    def _resolve_swap(
+        self, s: int, point: np.ndarray, X: np.ndarray, error: np.ndarray, source: np.ndarray, doubt: np.ndarray
+    ) -> bool:
         """Check segment ``s``'s labels (in question) against every way its markers fit among the points its labels
         hold and those within its markers' gates, and correct them or drop the doubtful ones (:meth:`_check_swaps`;
         ``error`` (R,) mm each row's distance from its place by the fit and its last deviation); whether ``point``
@@ -490,66 +510,76 @@ class Tracker:
         dropout, off by its stale deviation, was in every reference triple :func:`.geometry.rigid_matches` tried,
         so that the one way found was cadop's forefoot shifted one place along its line."""
         rows = np.flatnonzero(self._row_segment == s)
-        rows = rows[point[self._row_marker[rows]] >= 0]             # its labelled markers
+        rows = rows[point[self._row_marker[rows]] >= 0]  # its labelled markers
         if len(rows) < 3:
             return False
         members = self._row_marker[rows]
         held = point[members]
         predicted, gate = self._predicted[members], self._gate[members]
         with np.errstate(invalid="ignore"):
-            reach = np.nanmin(np.linalg.norm(X[None] - predicted[:, None], axis=2) - gate[:, None], axis=0) \
-                if np.isfinite(gate).any() else np.full(len(X), np.inf)
+            reach = (
+                np.nanmin(np.linalg.norm(X[None] - predicted[:, None], axis=2) - gate[:, None], axis=0)
+                if np.isfinite(gate).any()
+                else np.full(len(X), np.inf)
+            )
         near = np.flatnonzero(reach <= 0)
         near = near[np.argsort(reach[near], kind="stable")]
         candidates = np.concatenate([held[held >= 0], near[~np.isin(near, held)]])[:REACQUIRE_POINTS]
         reference = self._reference[rows]
-        if _posed(self._pose)[s]:                                   # with their last deviations, in the segment
+        if _posed(self._pose)[s]:  # with their last deviations, in the segment
             reference = reference + (self._deviation[rows] @ self._pose.R[s].T)
         ways = rigid_matches(reference, X[candidates], self.settings.rigid_mm)
         if not ways:
-            return False                                            # nothing fits: left to the rigid check
+            return False  # nothing fits: left to the rigid check
         way = [np.where(found >= 0, candidates[np.maximum(found, 0)], -1) for found, _ in ways]
         cost, rms = _way_costs(reference, X, np.array([held, *way]), self.settings.rigid_mm)
-        held_cost, order = cost[0], 1 + np.argsort(cost[1:], kind="stable")     # the labels it has, then the ways
+        held_cost, order = cost[0], 1 + np.argsort(cost[1:], kind="stable")  # the labels it has, then the ways
         way, cost, rms = [way[i - 1] for i in order], cost[order], rms[order]
         best = way[0]
-        moved = (best >= 0) & (best != held)                        # labels the best way gives another point
+        moved = (best >= 0) & (best != held)  # labels the best way gives another point
         far = (best < 0) & (error[rows] > self.settings.rigid_mm)
-        if far.any():                                               # ... or leaves out, beyond re-identification
+        if far.any():  # ... or leaves out, beyond re-identification
             pose, _ = rigid.fit(reference, np.where((best >= 0)[:, None], X[np.maximum(best, 0)], np.nan)[None])
             away = np.linalg.norm(X[held] - pose.to_gcs(reference[None])[0], axis=1)
             far &= away > self.settings.rigid_mm + 2 * self._spread[rows]
         differs = moved | far
-        margin = DOUBT_SIGMAS ** 2 * max(rms[0], NOISE_FLOOR_MM) ** 2    # in the best way's own RMS error
+        margin = DOUBT_SIGMAS**2 * max(rms[0], NOISE_FLOOR_MM) ** 2  # in the best way's own RMS error
         if not differs.any() or (moved.any() and held_cost - cost[0] < margin):
-            return False            # no way beats the labels it has clearly: an outlier at most, for the rigid check
+            return False  # no way beats the labels it has clearly: an outlier at most, for the rigid check
         self.swaps.detected += 1
         near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
         if not near_ways and not far.any():
-            point[np.isin(point, best[moved])] = -1                 # other labels on those points (another segment's)
+            point[np.isin(point, best[moved])] = -1  # other labels on those points (another segment's)
             point[members[moved]] = best[moved]
             source[members[moved]] = "corrected"
             self.swaps.corrected += 1
-            log.debug("segment %s: labels swapped, corrected: %s", self._segments[s],
-                      ", ".join(self.names[m] for m in members[moved]))
+            log.debug(
+                "segment %s: labels swapped, corrected: %s",
+                self._segments[s],
+                ", ".join(self.names[m] for m in members[moved]),
+            )
             return True
         unsure = differs | np.any([(w >= 0) & (w != held) for w in near_ways], axis=0) if near_ways else differs
         point[members[unsure]] = -1
         doubt[members[unsure]] = True
         self.swaps.dropped += 1
-        log.debug("segment %s: labels swapped, dropped: %s", self._segments[s],
-                  ", ".join(self.names[m] for m in members[unsure]))
+        log.debug(
+            "segment %s: labels swapped, dropped: %s",
+            self._segments[s],
+            ", ".join(self.names[m] for m in members[unsure]),
+        )
         return True
 
-    def _check_rigid(self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray
-                     ) -> tuple[Pose, np.ndarray]:
+    def _check_rigid(
+        self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray
+    ) -> tuple[Pose, np.ndarray]:
         """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
         worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
         last deviation from it), while the segment keeps three; fit again after a release. Returns the fit."""
         for _ in range(2):
             off = departure - self._deviation
             error = np.sqrt(np.einsum("ri,ri->r", off, off))
-            bad = error > self.settings.rigid_mm                                # (NaN: unmeasured, not bad)
+            bad = error > self.settings.rigid_mm  # (NaN: unmeasured, not bad)
             if not bad.any():
                 break
             released = False
@@ -567,12 +597,13 @@ class Tracker:
     def _release_unconfirmed(self, point: np.ndarray, pose: Pose) -> None:
         """Release from ``point`` (in place) the markers labelled after frames unseen by their own motion alone:
         every segment carrying them is without a pose, so nothing but their coasting placed them."""
-        posed = np.append(_posed(pose), False)[self._marker_segments]                    # (M, k)
+        posed = np.append(_posed(pose), False)[self._marker_segments]  # (M, k)
         unconfirmed = (point >= 0) & (self.age > 0) & self._on_segment & ~posed.any(axis=1)
         point[unconfirmed] = -1
 
-    def _reidentify(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
-                    ) -> np.ndarray:
+    def _reidentify(
+        self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+    ) -> np.ndarray:
         """Give the unassigned markers of tracked segments, but those in ``doubt`` (M,), the ``free`` points (N,)
         within ``rigid_mm`` (plus twice the spread of their deviation) of their place (``point`` and ``free``
         updated); returns (M,) the markers so labelled."""
@@ -585,8 +616,9 @@ class Tracker:
         free[found[taken]] = False
         return taken
 
-    def _reacquire(self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
-                   ) -> np.ndarray:
+    def _reacquire(
+        self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+    ) -> np.ndarray:
         """Find segments that have no pose (:data:`REACQUIRE_SEGMENTS` of them at most, in turn) among the ``free``
         points (N,) near their last place, by their tracking clusters, together with those of the clusters' markers
         still labelled, which keep their points (``point`` and ``free`` updated), and label their markers but those
@@ -604,25 +636,27 @@ class Tracker:
             held = point[members] >= 0
             need = REACQUIRE_MARKERS
             if len(rows) < need:
-                continue        # three markers fit their mirror image too (the other foot): left to the identifier
+                continue  # three markers fit their mirror image too (the other foot): left to the identifier
             distance = np.linalg.norm(X - self._last_origin[s], axis=1)
             near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
-            near = near[np.argsort(distance[near], kind="stable")[:REACQUIRE_POINTS - held.sum()]]
+            near = near[np.argsort(distance[near], kind="stable")[: REACQUIRE_POINTS - held.sum()]]
             if not len(near) or len(near) + held.sum() < need:
                 continue
-            candidates = np.concatenate([point[members[held]], near])          # the held points first
+            candidates = np.concatenate([point[members[held]], near])  # the held points first
             tol = self.settings.rigid_mm + 2 * self._spread[rows].max()
             own = np.flatnonzero(held)
-            ways = [(found, (found >= 0).sum() * rms ** 2) for found, rms in
-                    rigid_matches(self._reference[rows], X[candidates], tol) if (found >= 0).sum() >= need
-                    and not np.any((found[own] >= 0) & (found[own] != np.arange(len(own))))]
+            ways = [
+                (found, (found >= 0).sum() * rms**2)
+                for found, rms in rigid_matches(self._reference[rows], X[candidates], tol)
+                if (found >= 0).sum() >= need and not np.any((found[own] >= 0) & (found[own] != np.arange(len(own))))
+            ]
             if not ways:
                 continue
             found, best = ways[0]
             noise2 = max(float(self._spread[rows].max()), NOISE_FLOOR_MM) ** 2
-            if any(np.any(w != found) and sse - best < DOUBT_SIGMAS ** 2 * noise2 for w, sse in ways[1:]):
-                continue            # a cluster that fits about as well another way (symmetric): left unlabelled
-            new = ~held & (found >= held.sum()) & ~doubt[members]             # only free points, to lost markers
+            if any(np.any(w != found) and sse - best < DOUBT_SIGMAS**2 * noise2 for w, sse in ways[1:]):
+                continue  # a cluster that fits about as well another way (symmetric): left unlabelled
+            new = ~held & (found >= held.sum()) & ~doubt[members]  # only free points, to lost markers
             point[members[new]] = candidates[found[new]]
             taken[members[new]] = True
             free[candidates[found[new]]] = False
@@ -636,7 +670,7 @@ class Tracker:
         without a pose."""
         off = departure - self._deviation
         square = np.einsum("ri,ri->r", off, off)
-        seen = (square == square).astype(float)                                # not NaN
+        seen = (square == square).astype(float)  # not NaN
         rms = np.sqrt(self._segment_rows @ np.where(seen > 0, square, 0.0) / np.maximum(self._segment_rows @ seen, 1))
         fit = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
         return np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
@@ -700,28 +734,31 @@ def _at(X: np.ndarray, point: np.ndarray) -> np.ndarray:
     return out
 
 
-def _way_costs(reference: np.ndarray, X: np.ndarray, ways: np.ndarray, limit_mm: float
-               ) -> tuple[np.ndarray, np.ndarray]:
+def _way_costs(
+    reference: np.ndarray, X: np.ndarray, ways: np.ndarray, limit_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
     """How well each way (W, k) of labelling the points X (N, 3) mm with the k markers at ``reference`` (k, 3) mm
     (each marker's point, −1: none) fits: refitted on its points, the worst of them left out while one is more than
     ``limit_mm`` from its place and more than three are left, as the rigid check releases them (a marker seen again
     after frames unseen is off by its stale deviation, and would tilt the fit of the others); (W,) the squared
     errors (mm²) of its markers within ``limit_mm`` of the last fit, plus ``limit_mm``² for each other marker (not
     found, or beyond), so that ways of different markers compare; and (W,) the RMS error (mm) of those within."""
-    measured = np.where((ways >= 0)[..., None], X[np.maximum(ways, 0)], np.nan)      # (W, k, 3)
+    measured = np.where((ways >= 0)[..., None], X[np.maximum(ways, 0)], np.nan)  # (W, k, 3)
     use = ways >= 0
     while True:
         pose, _ = rigid.fit(reference, np.where(use[..., None], measured, np.nan))
         err2 = np.nan_to_num(((pose.to_gcs(reference[None]) - measured) ** 2).sum(axis=2), nan=np.inf)
         used = np.where(use, err2, -1.0)
-        drop = np.flatnonzero((used.max(axis=1) > limit_mm ** 2) & (use.sum(axis=1) > 3))
+        drop = np.flatnonzero((used.max(axis=1) > limit_mm**2) & (use.sum(axis=1) > 3))
         if not len(drop):
             break
         use[drop, used[drop].argmax(axis=1)] = False
-    inside = err2 <= limit_mm ** 2
+    inside = err2 <= limit_mm**2
     within = np.where(inside, err2, 0.0)
-    return (within.sum(axis=1) + limit_mm ** 2 * (~inside).sum(axis=1),
-            np.sqrt(within.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)))
+    return (
+        within.sum(axis=1) + limit_mm**2 * (~inside).sum(axis=1),
+        np.sqrt(within.sum(axis=1) / np.maximum(inside.sum(axis=1), 1)),
+    )
 
 
 def _assign(expected: np.ndarray, X: np.ndarray, gate_mm: np.ndarray, usable: np.ndarray) -> np.ndarray:

@@ -60,8 +60,8 @@ class JointAngles:
         self._proximal = np.array([order.index(j.proximal) for j in joints.values()], dtype=int)
         self._distal = np.array([order.index(j.distal) for j in joints.values()], dtype=int)
         distal = [markerset.segments[j.distal] for j in joints.values()]
-        signed = np.array([signs(JOINT_KIND[d.builder], d.side) for d in distal]).reshape(-1, 3)   # (J, 3)
-        self._degrees = np.degrees(signed)                                     # radians to signed degrees
+        signed = np.array([signs(JOINT_KIND[d.builder], d.side) for d in distal]).reshape(-1, 3)  # (J, 3)
+        self._degrees = np.degrees(signed)  # radians to signed degrees
 
     def __call__(self, R: np.ndarray) -> dict[str, np.ndarray]:
         F, J = len(R), len(self.names)

@@ -24,8 +24,8 @@ class GroupFit:
 
     def __init__(self, groups: list[np.ndarray], reference: np.ndarray):
         self.reference = np.asarray(reference, dtype=float)
-        self.mask = np.zeros((len(groups), len(self.reference)), bool)          # (G, R)
-        self.group = np.full(len(self.reference), -1)                            # (R,) each row's group
+        self.mask = np.zeros((len(groups), len(self.reference)), bool)  # (G, R)
+        self.group = np.full(len(self.reference), -1)  # (R,) each row's group
         for g, rows in enumerate(groups):
             self.mask[g, rows] = True
             self.group[rows] = g
@@ -53,9 +53,14 @@ def match_rigid(reference: np.ndarray, points: np.ndarray, tol_mm: float) -> tup
     return matches[0] if matches else (np.full(len(reference), -1), float("inf"))
 
 
-def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float, *,
-                  reference_triples: int = REFERENCE_TRIPLES,
-                  distances: np.ndarray | None = None) -> list[tuple[np.ndarray, float]]:
+def rigid_matches(
+    reference: np.ndarray,
+    points: np.ndarray,
+    tol_mm: float,
+    *,
+    reference_triples: int = REFERENCE_TRIPLES,
+    distances: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, float]]:
     """Every way a rigid cluster fits among unlabelled points, best first.
 
     ``reference`` (k, 3) mm: the cluster's markers in its own frame (k ≥ 3); ``points`` (U, 3) mm. Each of the
@@ -72,29 +77,29 @@ def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float, *,
     if len(ref) < 3 or len(pts) < 3:
         return []
     side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
-    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))           # reference triples, unordered
-    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:reference_triples]]   # the least slender
+    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))  # reference triples, unordered
+    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:reference_triples]]  # the least slender
     r, found = _agreeing_triples(side(ref, rt), pts, tol_mm, distances)
     if not len(r):
         return []
-    measured = np.full((len(r), len(ref), 3), np.nan)                        # each hypothesis sees its triple
+    measured = np.full((len(r), len(ref), 3), np.nan)  # each hypothesis sees its triple
     measured[np.arange(len(r))[:, None], rt[r]] = pts[found]
     pose, _ = rigid.fit(ref, measured)
-    placed = pose.to_gcs(ref[None])                                            # (H, k, 3); NaN: collinear triple
+    placed = pose.to_gcs(ref[None])  # (H, k, 3); NaN: collinear triple
     flat = placed.reshape(-1, 3)
     ok = np.isfinite(flat).all(axis=1)
     dist = np.full(len(flat), np.inf)
     nearest = np.zeros(len(flat), int)
-    dist[ok], nearest[ok] = cKDTree(pts).query(flat[ok], distance_upper_bound=tol_mm)   # (each placed marker's
+    dist[ok], nearest[ok] = cKDTree(pts).query(flat[ok], distance_upper_bound=tol_mm)  # (each placed marker's
     dist, nearest = dist.reshape(placed.shape[:2]), np.minimum(nearest, len(pts) - 1).reshape(placed.shape[:2])
-    hit = dist <= tol_mm                                                       # nearest point, within tol_mm)
-    idx = np.where(hit, nearest, -1)                                           # (H, k)
+    hit = dist <= tol_mm  # nearest point, within tol_mm)
+    idx = np.where(hit, nearest, -1)  # (H, k)
     found = np.sort(np.where(hit, nearest, -1 - np.arange(len(ref))), axis=1)
-    hit &= (np.diff(found, axis=1) != 0).all(axis=1)[:, None]                  # two markers on one point: no match
+    hit &= (np.diff(found, axis=1) != 0).all(axis=1)[:, None]  # two markers on one point: no match
     count = hit.sum(axis=1)
     if count.max() < 3:
         return []
-    rms = np.sqrt(np.where(hit, dist ** 2, 0.0).sum(axis=1) / np.maximum(count, 1))
+    rms = np.sqrt(np.where(hit, dist**2, 0.0).sum(axis=1) / np.maximum(count, 1))
     best = np.flatnonzero(count == count.max())
     best = best[np.argsort(rms[best], kind="stable")]
     out, seen = [], set()
@@ -106,8 +111,9 @@ def rigid_matches(reference: np.ndarray, points: np.ndarray, tol_mm: float, *,
     return out
 
 
-def _agreeing_triples(sides: np.ndarray, pts: np.ndarray, tol_mm: float,
-                      distances: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _agreeing_triples(
+    sides: np.ndarray, pts: np.ndarray, tol_mm: float, distances: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The ordered triples (i, j, k) of ``pts`` (U, 3) whose sides |ij|, |jk|, |ki| agree within ``tol_mm`` with
     those of a reference triple, for each row of ``sides`` (T, 3) mm: (H,) the reference triple of each match and
     (H, 3) its points. By pairs first (the pairs of points as far apart as a triple's first side), then the third
@@ -115,7 +121,7 @@ def _agreeing_triples(sides: np.ndarray, pts: np.ndarray, tol_mm: float,
     ``distances`` (U, U) mm: the points' distances, when the caller has them."""
     D = np.linalg.norm(pts[:, None] - pts[None], axis=2) if distances is None else distances.copy()
     np.fill_diagonal(D, np.inf)
-    t, i, j = np.nonzero(np.abs(D[None] - sides[:, 0, None, None]) <= tol_mm)     # (P,) pairs per triple
-    ok = (np.abs(D[j] - sides[t, 1, None]) <= tol_mm) & (np.abs(D[i] - sides[t, 2, None]) <= tol_mm)   # (P, U)
+    t, i, j = np.nonzero(np.abs(D[None] - sides[:, 0, None, None]) <= tol_mm)  # (P,) pairs per triple
+    ok = (np.abs(D[j] - sides[t, 1, None]) <= tol_mm) & (np.abs(D[i] - sides[t, 2, None]) <= tol_mm)  # (P, U)
     p, k = np.nonzero(ok)
     return t[p], np.column_stack([i[p], j[p], k])

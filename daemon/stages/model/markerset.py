@@ -2,7 +2,8 @@
 
 A marker set is a TOML file (format in ``docs/markersets.md``). Two are bundled as package data,
 ``lower-extremity`` (the seed's names) and ``bmc-cortex`` (the Cortex names of the BMC walking trials). A marker
-set's markers are the model's marker order: :meth:`MarkerSet.positions` turns a :class:`~mocapd.daemon.io.trials.Trial` into an
+set's markers are the model's marker order: :meth:`MarkerSet.positions` turns a :class:`~mocapd.daemon.io.trials.Trial`
+into an
 ``(F, M, 3)`` array in that order, whatever the file called them.
 """
 
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 
 class Trajectories(Protocol):
     """Named marker trajectories, as a :class:`~mocapd.daemon.io.trials.Trial` holds them."""
+
     labels: tuple[str, ...]
     markers: np.ndarray
     """``(F, M, 3)`` mm, NaN for gaps."""
@@ -153,11 +155,14 @@ class MarkerSet:
         where = self.match(trial.labels)
         missing = [n for n in self.names if n not in where]
         if len(missing) == len(self.names):
-            raise ConfigError(f"marker set {self.name!r} matches none of the markers of {trial.source or 'the trial'}"
-                              f" (it has {', '.join(trial.labels[:8])}...)")
+            raise ConfigError(
+                f"marker set {self.name!r} matches none of the markers of {trial.source or 'the trial'}"
+                f" (it has {', '.join(trial.labels[:8])}...)"
+            )
         if missing:
-            log.info("%s lacks %d markers of %s: %s", trial.source or "trial", len(missing), self.name,
-                     ", ".join(missing))
+            log.info(
+                "%s lacks %d markers of %s: %s", trial.source or "trial", len(missing), self.name, ", ".join(missing)
+            )
         out = np.full((trial.n_frames, len(self.names), 3), np.nan)
         for name, idx in where.items():
             out[:, self.index(name)] = trial.markers[:, idx]
@@ -166,6 +171,7 @@ class MarkerSet:
     def build(self, positions: np.ndarray) -> dict[str, Pose]:
         """Every segment's anatomical LCS from the landmarks: ``positions`` ``(F, M, 3)`` mm in this set's order →
         a :class:`~.rigid.Pose` per segment (NaN in frames that lack a landmark)."""
+
         def at(name: str) -> np.ndarray:
             return positions[:, self.index(name)]
 
@@ -205,37 +211,51 @@ def _validate(ms: MarkerSet, source: str) -> None:
         path = f"segments.{seg_name}"
         roles = ROLES[seg.builder]
         if set(seg.landmarks) != set(roles):
-            fail(f"{path}.landmarks", f"the {seg.builder} builder needs exactly the roles {', '.join(roles)}; "
-                                      f"got {', '.join(seg.landmarks) or 'none'}")
+            fail(
+                f"{path}.landmarks",
+                f"the {seg.builder} builder needs exactly the roles {', '.join(roles)}; "
+                f"got {', '.join(seg.landmarks) or 'none'}",
+            )
         if (seg.builder == "pelvis") != (seg.side is None):
-            fail(f"{path}.side", "a pelvis has no side" if seg.side else f"a {seg.builder} needs side = "
-                                                                        "\"right\" or \"left\"")
-        for key, names in (("landmarks", seg.landmarks.values()), ("tracking", seg.tracking),
-                           ("markers", seg.markers)):
+            fail(
+                f"{path}.side",
+                "a pelvis has no side" if seg.side else f'a {seg.builder} needs side = "right" or "left"',
+            )
+        for key, names in (("landmarks", seg.landmarks.values()), ("tracking", seg.tracking), ("markers", seg.markers)):
             for n in names:
                 if n not in ms.markers:
                     fail(f"{path}.{key}", f"unknown marker {n!r} (not in [markers])")
         if len(set(seg.tracking)) < 3:
             distinct = tuple(dict.fromkeys(seg.tracking))
-            fail(f"{path}.tracking", f"a segment needs at least three distinct tracking markers, got "
-                                     f"{len(distinct)} ({', '.join(distinct) or 'none'}): a rigid fit of fewer "
-                                     f"cannot fix the {seg_name} segment's pose; list three or more markers it "
-                                     f"carries (not collinear) in tracking")
+            fail(
+                f"{path}.tracking",
+                f"a segment needs at least three distinct tracking markers, got "
+                f"{len(distinct)} ({', '.join(distinct) or 'none'}): a rigid fit of fewer "
+                f"cannot fix the {seg_name} segment's pose; list three or more markers it "
+                f"carries (not collinear) in tracking",
+            )
         nominal = [ms.markers[n].position_mm for n in seg.tracking]
         if all(p is not None for p in nominal):
             pts = np.array(nominal) - np.mean(nominal, axis=0)
             off_line = np.sqrt(np.linalg.eigvalsh(pts.T @ pts)[:2].sum() / len(pts))
             if off_line < COLLINEAR_MM:
-                fail(f"{path}.tracking", f"the tracking markers {', '.join(seg.tracking)} are collinear "
-                                         f"({off_line:.2f} mm off their line): they cannot fix a rotation")
+                fail(
+                    f"{path}.tracking",
+                    f"the tracking markers {', '.join(seg.tracking)} are collinear "
+                    f"({off_line:.2f} mm off their line): they cannot fix a rotation",
+                )
     for first, second, pairs in _confusable(ms):
-        fail(f"segments.{first}.tracking", f"the {first} and {second} segments cannot be told apart: their tracking "
-                                           f"markers have the same geometry within {CONFUSABLE_MM:g} mm ("
-                                           + ", ".join(f"{a} ~ {b}" for a, b in pairs) + "), so the "
-                                           f"identification cannot tell by their geometry which cluster is which "
-                                           f"segment (each fits the other's points as well as its own); move "
-                                           f"or add a marker on one of the two plates so that some inter-marker "
-                                           f"distance differs by more than {CONFUSABLE_MM:g} mm")
+        fail(
+            f"segments.{first}.tracking",
+            f"the {first} and {second} segments cannot be told apart: their tracking "
+            f"markers have the same geometry within {CONFUSABLE_MM:g} mm ("
+            + ", ".join(f"{a} ~ {b}" for a, b in pairs)
+            + "), so the "
+            f"identification cannot tell by their geometry which cluster is which "
+            f"segment (each fits the other's points as well as its own); move "
+            f"or add a marker on one of the two plates so that some inter-marker "
+            f"distance differs by more than {CONFUSABLE_MM:g} mm",
+        )
     for joint_name, joint in ms.joints.items():
         path = f"joints.{joint_name}"
         for end in ("proximal", "distal"):
@@ -258,12 +278,15 @@ def _confusable(ms: MarkerSet) -> list[tuple[str, str, tuple[tuple[str, str], ..
     (its marker, the other's marker) each). Not counted: a segment and its other-side counterpart (same builder,
     opposite side), which the joint to the pelvis tells apart by design (a flat plate fits its mirror image), and
     a correspondence of each marker with itself (two segments tracked by the same markers)."""
-    clusters = {name: tuple(dict.fromkeys(seg.tracking)) for name, seg in ms.segments.items()
-                if all(ms.markers[m].position_mm is not None for m in seg.tracking)}
+    clusters = {
+        name: tuple(dict.fromkeys(seg.tracking))
+        for name, seg in ms.segments.items()
+        if all(ms.markers[m].position_mm is not None for m in seg.tracking)
+    }
     out = []
     names = list(clusters)
     for i, first in enumerate(names):
-        for second in names[i + 1:]:
+        for second in names[i + 1 :]:
             a, b = ms.segments[first], ms.segments[second]
             if len(clusters[first]) != len(clusters[second]) or (a.builder == b.builder and a.side != b.side):
                 continue
@@ -288,8 +311,10 @@ def markerset_text(name_or_path: str | Path) -> str:
     if path.suffix != ".toml" and not path.exists():
         bundled = importlib.resources.files(__package__) / "markersets" / f"{name_or_path}.toml"
         if not bundled.is_file():
-            raise ConfigError(f"no marker set {str(name_or_path)!r}: not a file, and the bundled ones are "
-                              f"{', '.join(bundled_markersets())}")
+            raise ConfigError(
+                f"no marker set {str(name_or_path)!r}: not a file, and the bundled ones are "
+                f"{', '.join(bundled_markersets())}"
+            )
         return bundled.read_text(encoding="utf-8")
     try:
         return path.read_text(encoding="utf-8")
@@ -311,8 +336,9 @@ def loads_markerset(text: str, *, source: str) -> MarkerSet:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from e
     if isinstance(data.get("markers"), dict):
-        data["markers"] = dotted_names(data["markers"], leaf=lambda v: any(not isinstance(x, dict)
-                                                                             for x in v.values()) or not v)
+        data["markers"] = dotted_names(
+            data["markers"], leaf=lambda v: any(not isinstance(x, dict) for x in v.values()) or not v
+        )
     ms = config.from_dict(MarkerSet, data, source=source)
     _validate(ms, source)
     return ms
@@ -328,10 +354,9 @@ def dotted_names(table: dict, *, leaf) -> dict:
             for sub, inner in dotted_names(value, leaf=leaf).items():
                 out[f"{key}.{sub}"] = inner
         elif isinstance(value, dict) and any(isinstance(x, dict) for x in value.values()):
-            own = {k: v for k, v in value.items() if not isinstance(v, dict)}       # a marker, and markers below it
+            own = {k: v for k, v in value.items() if not isinstance(v, dict)}  # a marker, and markers below it
             out[key] = own
-            for sub, inner in dotted_names({k: v for k, v in value.items() if isinstance(v, dict)},
-                                           leaf=leaf).items():
+            for sub, inner in dotted_names({k: v for k, v in value.items() if isinstance(v, dict)}, leaf=leaf).items():
                 out[f"{key}.{sub}"] = inner
         else:
             out[key] = value

@@ -52,22 +52,24 @@ class SegmentModel:
         self._names = list(subject.segments)
         cals = [subject.segments[seg] for seg in self._names]
         self._rows = np.concatenate([[markerset.index(m) for m in cal.tracking] for cal in cals]).astype(int)
-        self._reference = np.concatenate([cal.reference() for cal in cals])           # (R, 3) in each LCS
+        self._reference = np.concatenate([cal.reference() for cal in cals])  # (R, 3) in each LCS
         sizes = [len(cal.tracking) for cal in cals]
-        self._member = np.repeat(np.eye(len(cals), dtype=bool), sizes, axis=1)         # (G, R)
+        self._member = np.repeat(np.eye(len(cals), dtype=bool), sizes, axis=1)  # (G, R)
         self._angles = JointAngles(markerset, self._names)
 
     def process(self, positions: np.ndarray) -> Kinematics:
         """All segments in all frames in one batched fit: each segment is a "frame" that sees only its own
         tracking markers."""
-        measured = np.asarray(positions, dtype=float)[:, self._rows]                   # (F, R, 3)
+        measured = np.asarray(positions, dtype=float)[:, self._rows]  # (F, R, 3)
         F, G = len(measured), len(self._names)
         stacked = np.where(self._member[None, :, :, None], measured[:, None], np.nan)  # (F, G, R, 3)
         pose, residual = rigid.fit(self._reference, stacked.reshape(F * G, -1, 3), min_markers=self.min_markers)
         R, O = pose.R.reshape(F, G, 3, 3), pose.O.reshape(F, G, 3)
         residual = residual.reshape(F, G)
-        seen = np.isfinite(measured.sum(axis=2)).astype(float)                         # (F, R)
+        seen = np.isfinite(measured.sum(axis=2)).astype(float)  # (F, R)
         used = np.where(np.isfinite(residual), seen @ self._member.T, 0).astype(int)  # (F, G); NaN: no pose
-        fits = {seg: SegmentFit(rigid.Pose(R[:, g], O[:, g]), residual[:, g], used[:, g])
-                for g, seg in enumerate(self._names)}
+        fits = {
+            seg: SegmentFit(rigid.Pose(R[:, g], O[:, g]), residual[:, g], used[:, g])
+            for g, seg in enumerate(self._names)
+        }
         return Kinematics(fits, self._angles(R))

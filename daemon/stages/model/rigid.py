@@ -91,5 +91,5 @@ def fit(reference: np.ndarray, measured: np.ndarray, *, min_markers: int = 3) ->
     if ref.ndim != 2 or ref.shape[1] != 3 or meas.ndim != 3 or meas.shape[1:] != ref.shape:
         raise ValueError(f"fit: reference must be (N, 3) and measured (F, N, 3) mm, not {ref.shape} and {meas.shape}")
     F = len(meas)
-    out = np.frombuffer(_rigidfit.fit(ref, meas, min_markers, COLLINEAR_MM))        # R, O, residual, field by field
-    return Pose(out[:9 * F].reshape(F, 3, 3), out[9 * F:12 * F].reshape(F, 3)), out[12 * F:]
+    out = np.frombuffer(_rigidfit.fit(ref, meas, min_markers, COLLINEAR_MM))  # R, O, residual, field by field
+    return Pose(out[: 9 * F].reshape(F, 3, 3), out[9 * F : 12 * F].reshape(F, 3)), out[12 * F :]

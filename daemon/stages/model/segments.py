@@ -43,34 +43,34 @@ def side_sign(side: Side) -> float:
 
 
 def _pose(i: np.ndarray, j: np.ndarray, k: np.ndarray, origin: np.ndarray) -> Pose:
-    rot = np.stack([i, j, k], axis=1)   # rows are i', j', k' (eq 2.8 / 2.16)
+    rot = np.stack([i, j, k], axis=1)  # rows are i', j', k' (eq 2.8 / 2.16)
     bad = ~np.isfinite(rot).all(axis=(1, 2)) | ~np.isfinite(origin).all(axis=1)
     rot[bad] = np.nan
     origin = np.where(bad[:, None], np.nan, origin)
     return Pose(rot, origin)
 
 
-def pelvis(right_asis: np.ndarray, left_asis: np.ndarray, right_psis: np.ndarray,
-           left_psis: np.ndarray) -> Pose:
+def pelvis(right_asis: np.ndarray, left_asis: np.ndarray, right_psis: np.ndarray, left_psis: np.ndarray) -> Pose:
     """Pelvis LCS (eqs 2.11–2.16): origin midway between the ASIS, i towards the right ASIS, k normal to the plane
     of i and the PSIS-midpoint-to-origin vector, j = k × i. Inputs ``(F, 3)`` mm."""
-    origin = 0.5 * (right_asis + left_asis)                       # eq 2.11
-    i = unit(right_asis - origin)                                 # eq 2.12
-    v = unit(origin - 0.5 * (right_psis + left_psis))             # eq 2.13
-    k = unit(np.cross(i, v))                                      # eq 2.14, normalised
-    j = np.cross(k, i)                                            # eq 2.15
+    origin = 0.5 * (right_asis + left_asis)  # eq 2.11
+    i = unit(right_asis - origin)  # eq 2.12
+    v = unit(origin - 0.5 * (right_psis + left_psis))  # eq 2.13
+    k = unit(np.cross(i, v))  # eq 2.14, normalised
+    j = np.cross(k, i)  # eq 2.15
     return _pose(i, j, k, origin)
 
 
 def hip_centre(pelvis_pose: Pose, right_asis: np.ndarray, left_asis: np.ndarray, side: Side) -> np.ndarray:
     """Bell's hip joint centre in the GCS (eqs 2.17–2.18): ``(F, 3)`` mm."""
-    width = np.linalg.norm(right_asis - left_asis, axis=-1)       # PW = |RASIS − LASIS|
+    width = np.linalg.norm(right_asis - left_asis, axis=-1)  # PW = |RASIS − LASIS|
     local = width[:, None] * BELL_HIP_CENTRE * np.array([side_sign(side), 1.0, 1.0])
-    return pelvis_pose.to_gcs(local)                               # P = Rᵀ P' + O
+    return pelvis_pose.to_gcs(local)  # P = Rᵀ P' + O
 
 
-def _axial(origin: np.ndarray, proximal: np.ndarray, distal: np.ndarray, lateral: np.ndarray,
-           medial: np.ndarray, side: Side) -> Pose:
+def _axial(
+    origin: np.ndarray, proximal: np.ndarray, distal: np.ndarray, lateral: np.ndarray, medial: np.ndarray, side: Side
+) -> Pose:
     """The recipe shared by thigh, shank and foot (NOTES.md): k from the distal to the proximal point, v from the
     medial to the lateral landmark on the right (lateral to medial on the left), j = unit(k × v), i = j × k."""
     k = unit(proximal - distal)
@@ -86,8 +86,13 @@ def thigh(hip: np.ndarray, lateral_epicondyle: np.ndarray, medial_epicondyle: np
     return _axial(hip, hip, knee, lateral_epicondyle, medial_epicondyle, side)
 
 
-def shank(lateral_epicondyle: np.ndarray, medial_epicondyle: np.ndarray, lateral_malleolus: np.ndarray,
-          medial_malleolus: np.ndarray, side: Side) -> Pose:
+def shank(
+    lateral_epicondyle: np.ndarray,
+    medial_epicondyle: np.ndarray,
+    lateral_malleolus: np.ndarray,
+    medial_malleolus: np.ndarray,
+    side: Side,
+) -> Pose:
     """Proximal-biased shank LCS (eq 2.24 ff.): origin at the epicondyle midpoint, k from the malleolus midpoint,
     v along the epicondyles."""
     knee = 0.5 * (lateral_epicondyle + medial_epicondyle)
@@ -95,8 +100,13 @@ def shank(lateral_epicondyle: np.ndarray, medial_epicondyle: np.ndarray, lateral
     return _axial(knee, knee, ankle, lateral_epicondyle, medial_epicondyle, side)
 
 
-def foot(lateral_malleolus: np.ndarray, medial_malleolus: np.ndarray, first_metatarsal: np.ndarray,
-         fifth_metatarsal: np.ndarray, side: Side) -> Pose:
+def foot(
+    lateral_malleolus: np.ndarray,
+    medial_malleolus: np.ndarray,
+    first_metatarsal: np.ndarray,
+    fifth_metatarsal: np.ndarray,
+    side: Side,
+) -> Pose:
     """Foot LCS (NOTES.md): origin at the ankle centre, k from the metatarsal-head midpoint to the ankle, v from the
     first to the fifth metatarsal head (on the right)."""
     ankle = 0.5 * (lateral_malleolus + medial_malleolus)

@@ -66,19 +66,22 @@ class Subject:
         here is one of its markers."""
         absent = [s for s in markerset.segments if s not in self.segments]
         if absent:
-            raise ConfigError(f"{source}: segments: no calibration for segment {absent[0]!r} of marker set "
-                              f"{markerset.name!r}")
+            raise ConfigError(
+                f"{source}: segments: no calibration for segment {absent[0]!r} of marker set {markerset.name!r}"
+            )
         for seg, cal in self.segments.items():
             if seg not in markerset.segments:
                 raise ConfigError(f"{source}: segments.{seg}: not a segment of marker set {markerset.name!r}")
             for marker in (*cal.tracking, *cal.markers_mm):
                 if marker not in markerset.markers:
-                    raise ConfigError(f"{source}: segments.{seg}: marker {marker!r} is not in marker set "
-                                      f"{markerset.name!r}")
+                    raise ConfigError(
+                        f"{source}: segments.{seg}: marker {marker!r} is not in marker set {markerset.name!r}"
+                    )
             missing = [m for m in cal.tracking if m not in cal.markers_mm]
             if missing:
-                raise ConfigError(f"{source}: segments.{seg}.markers_mm: no coordinates for tracking marker "
-                                  f"{missing[0]!r}")
+                raise ConfigError(
+                    f"{source}: segments.{seg}.markers_mm: no coordinates for tracking marker {missing[0]!r}"
+                )
 
 
 def calibrate(markerset: MarkerSet, positions: np.ndarray, *, static: str = "") -> Subject:
@@ -92,27 +95,36 @@ def calibrate(markerset: MarkerSet, positions: np.ndarray, *, static: str = "") 
     for name in markerset.segments:
         pose = poses[name]
         if not pose.valid.any():
-            lacking = [m for m in markerset.segments[name].landmarks.values()
-                       if np.isnan(positions[:, markerset.index(m)]).all()]
-            raise CalibrationError(f"static calibration: segment {name}: its landmarks are never all seen "
-                                   f"together in the {len(positions)} static frames"
-                                   + (f" (never seen: {', '.join(lacking)})" if lacking else ""))
+            lacking = [
+                m
+                for m in markerset.segments[name].landmarks.values()
+                if np.isnan(positions[:, markerset.index(m)]).all()
+            ]
+            raise CalibrationError(
+                f"static calibration: segment {name}: its landmarks are never all seen "
+                f"together in the {len(positions)} static frames"
+                + (f" (never seen: {', '.join(lacking)})" if lacking else "")
+            )
         carried = markerset.segment_markers(name)
-        local = pose.to_lcs(positions[:, [markerset.index(m) for m in carried]])   # (F, n, 3)
+        local = pose.to_lcs(positions[:, [markerset.index(m) for m in carried]])  # (F, n, 3)
         seen = np.isfinite(local).all(axis=2)
         counts = seen.sum(axis=0)
         sums = np.where(seen[..., None], local, 0.0).sum(axis=0)
         mean = {m: tuple(float(v) for v in sums[i] / counts[i]) for i, m in enumerate(carried) if counts[i]}
         tracking = tuple(m for m in markerset.segments[name].tracking if m in mean)
         if len(tracking) < 3:
-            raise CalibrationError(f"static calibration: segment {name}: only {len(tracking)} of its tracking "
-                                   f"markers ({', '.join(markerset.segments[name].tracking)}) were seen")
+            raise CalibrationError(
+                f"static calibration: segment {name}: only {len(tracking)} of its tracking "
+                f"markers ({', '.join(markerset.segments[name].tracking)}) were seen"
+            )
         ref = np.array([mean[m] for m in tracking])
         centred = ref - ref.mean(axis=0)
         off_line = float(np.sqrt(np.linalg.eigvalsh(centred.T @ centred)[:2].sum() / len(ref)))
         if off_line < COLLINEAR_MM:
-            raise CalibrationError(f"static calibration: segment {name}: the tracking markers "
-                                   f"{', '.join(tracking)} are collinear ({off_line:.2f} mm off their line)")
+            raise CalibrationError(
+                f"static calibration: segment {name}: the tracking markers "
+                f"{', '.join(tracking)} are collinear ({off_line:.2f} mm off their line)"
+            )
         segments[name] = SegmentCalibration(tracking, mean)
     angles = all_joint_angles_deg(markerset, poses)
     neutral = {}
@@ -124,17 +136,23 @@ def calibrate(markerset: MarkerSet, positions: np.ndarray, *, static: str = "") 
 
 def dumps_subject(subject: Subject) -> str:
     """``subject`` as the TOML of a subject file (positions to 1 µm)."""
-    lines = ["# mocapd subject file: static calibration (docs/subject.md). LCS coordinates in mm, angles in degrees.",
-             f"markerset = {config.toml_value(subject.markerset)}",
-             f"static = {config.toml_value(subject.static)}",
-             f"static_frames = {subject.static_frames}",
-             "", "[neutral_deg]"]
-    key = config.toml_key                                   # names are data: R.ASIS is one key, not a path
-    lines += [f"{key(j)} = {config.toml_value([round(v, 4) + 0.0 for v in a])}"
-              for j, a in subject.neutral_deg.items()]
+    lines = [
+        "# mocapd subject file: static calibration (docs/subject.md). LCS coordinates in mm, angles in degrees.",
+        f"markerset = {config.toml_value(subject.markerset)}",
+        f"static = {config.toml_value(subject.static)}",
+        f"static_frames = {subject.static_frames}",
+        "",
+        "[neutral_deg]",
+    ]
+    key = config.toml_key  # names are data: R.ASIS is one key, not a path
+    lines += [f"{key(j)} = {config.toml_value([round(v, 4) + 0.0 for v in a])}" for j, a in subject.neutral_deg.items()]
     for seg, cal in subject.segments.items():
-        lines += ["", f"[segments.{key(seg)}]", f"tracking = {config.toml_value(cal.tracking)}",
-                  f"[segments.{key(seg)}.markers_mm]"]
+        lines += [
+            "",
+            f"[segments.{key(seg)}]",
+            f"tracking = {config.toml_value(cal.tracking)}",
+            f"[segments.{key(seg)}.markers_mm]",
+        ]
         lines += [f"{key(m)} = {config.toml_value([round(v, 3) + 0.0 for v in p])}" for m, p in cal.markers_mm.items()]
     return "\n".join(lines) + "\n"
 
@@ -175,7 +193,8 @@ def loads_subject(text: str, markerset: MarkerSet, *, source: str) -> Subject:
 
 def _checked(subject: Subject, markerset: MarkerSet, source: str) -> Subject:
     if subject.markerset != markerset.name:
-        raise ConfigError(f"{source}: markerset: the subject was calibrated with {subject.markerset!r}, "
-                          f"not {markerset.name!r}")
+        raise ConfigError(
+            f"{source}: markerset: the subject was calibrated with {subject.markerset!r}, not {markerset.name!r}"
+        )
     subject.check(markerset, source)
     return subject

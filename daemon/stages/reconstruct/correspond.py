@@ -117,25 +117,27 @@ class Reconstructor:
         self.camera_ids = calibration.ids
         P = calibration.P
         self.n_cameras = len(P)
-        self._P = np.ascontiguousarray(P, dtype=float)                                  # as _claim reads it
+        self._P = np.ascontiguousarray(P, dtype=float)  # as _claim reads it
         self._linear = Triangulator(P, refine=False)
-        self._triangulator = (Triangulator(P, max_iterations=settings.refine_steps) if settings.refine_steps
-                              else self._linear)
+        self._triangulator = (
+            Triangulator(P, max_iterations=settings.refine_steps) if settings.refine_steps else self._linear
+        )
         size = np.array([c.resolution for c in calibration.cameras], dtype=float)
         self._lo = settings.border_px - 0.5
-        self._hi = size - 0.5 - settings.border_px                                     # (C, 2) px
-        self._focal = np.array([c.K[0, 0] for c in calibration.cameras])               # (C,) px
-        self._Pt = P.reshape(-1, 4).T.copy()                                           # (4, 3C): X̃ → all h
-        self._Minv = np.linalg.inv(P[:, :, :3])                                     # pixel → ray direction
-        self._centre = -np.einsum("cij,cj->ci", self._Minv, P[:, :, 3])            # (C, 3) mm
+        self._hi = size - 0.5 - settings.border_px  # (C, 2) px
+        self._focal = np.array([c.K[0, 0] for c in calibration.cameras])  # (C,) px
+        self._Pt = P.reshape(-1, 4).T.copy()  # (4, 3C): X̃ → all h
+        self._Minv = np.linalg.inv(P[:, :, :3])  # pixel → ray direction
+        self._centre = -np.einsum("cij,cj->ci", self._Minv, P[:, :, 3])  # (C, 3) mm
         a, b = np.triu_indices(self.n_cameras, 1)
         self._pair_a, self._pair_b = a, b
         self._F = fundamental(P[a], P[b])
 
     # --- public ------------------------------------------------------------------------------------------------
 
-    def process(self, centroids: Sequence, predicted_mm: np.ndarray | None = None,
-                predicted_gate_mm: np.ndarray | None = None) -> Markers3D:
+    def process(
+        self, centroids: Sequence, predicted_mm: np.ndarray | None = None, predicted_gate_mm: np.ndarray | None = None
+    ) -> Markers3D:
         """``centroids``: per camera, a :class:`~mocapd.daemon.stages.detect.Centroids` or its ``uv_px`` (n_c, 2) px
         (undistorted); ``predicted_mm`` (L, 3) mm, NaN rows for markers without a prediction, and
         ``predicted_gate_mm`` (L,) their uncertainty (mm; default ``prediction_px`` in every image) → Markers3D."""
@@ -151,8 +153,15 @@ class Reconstructor:
         keep = (rays >= 0).sum(axis=1) >= 2
         keep &= ~self._duplicate(tri.points_mm, origin, keep)
         keep &= ~self._merged(uv, tri.points_mm, rays, keep)
-        return Markers3D(self.camera_ids, tri.points_mm[keep], rays[keep], tri.n_cameras[keep], tri.rms_px[keep],
-                         tri.ray_mm[keep], origin[keep])
+        return Markers3D(
+            self.camera_ids,
+            tri.points_mm[keep],
+            rays[keep],
+            tri.n_cameras[keep],
+            tri.rms_px[keep],
+            tri.ray_mm[keep],
+            origin[keep],
+        )
 
     # --- helpers -----------------------------------------------------------------------------------------------
 
@@ -163,7 +172,7 @@ class Reconstructor:
         arrays = [np.asarray(getattr(c, "uv_px", c), dtype=float).reshape(-1, 2) for c in centroids]
         out = np.full((self.n_cameras, max(len(a) for a in arrays) + 1, 2), np.nan)
         for c, a in enumerate(arrays):
-            out[c, :len(a)] = a
+            out[c, : len(a)] = a
         return out
 
     def _project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -192,14 +201,15 @@ class Reconstructor:
         du += dv
         return du
 
-    def _nearest(self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
-                 ) -> np.ndarray:
+    def _nearest(
+        self, proj: np.ndarray, usable: np.ndarray, uv: np.ndarray, free: np.ndarray, radius_px: float
+    ) -> np.ndarray:
         """(C, K): for each projection (C, K, 2) where ``usable`` (C, K), the nearest ``free`` (C, n) centroid within
         ``radius_px`` (−1: none)."""
         d2 = self._distance2(proj, usable, uv, free)
         best = d2.argmin(axis=2)
         C, K = best.shape
-        near = d2[np.arange(C)[:, None], np.arange(K), best] <= radius_px ** 2
+        near = d2[np.arange(C)[:, None], np.arange(K), best] <= radius_px**2
         return np.where(near, best, -1)
 
     def _solve(self, uv: np.ndarray, rays: np.ndarray, triangulator: Triangulator):
@@ -220,8 +230,9 @@ class Reconstructor:
 
     # --- pass 1: predictions ----------------------------------------------------------------------------------
 
-    def _predicted(self, uv: np.ndarray, free: np.ndarray, predicted: np.ndarray, gate_mm: np.ndarray | None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def _predicted(
+        self, uv: np.ndarray, free: np.ndarray, predicted: np.ndarray, gate_mm: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Ray sets (K, C) of the predictions that claimed two or more centroids, and their rows in
         ``predicted``; takes their centroids out of ``free``. In every camera a prediction claims the free centroid
         nearest to its projection, within its gate (``gate_mm`` (L,) projected at the prediction's depth, or
@@ -231,8 +242,9 @@ class Reconstructor:
         if not len(origin):
             return np.zeros((0, self.n_cameras), int), origin
         gate = None if gate_mm is None else np.asarray(gate_mm, dtype=float)[origin]
-        claimed = _claim.claim(uv, free, predicted[origin], self._P, self._lo, self._hi, self._focal, gate,
-                               self.settings.prediction_px)
+        claimed = _claim.claim(
+            uv, free, predicted[origin], self._P, self._lo, self._hi, self._focal, gate, self.settings.prediction_px
+        )
         rays = np.frombuffer(claimed, dtype=np.int64).reshape(len(origin), self.n_cameras)
         found = (rays >= 0).sum(axis=1) >= 2
         rays, origin = rays[found], origin[found]
@@ -268,19 +280,18 @@ class Reconstructor:
 
     def _candidates(self, uv: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Candidate centroid pairs of every camera pair: (pair index, centroid in a, centroid in b), each (K,)."""
-        x = np.concatenate([np.nan_to_num(uv), np.ones(uv.shape[:2] + (1,))], axis=2)   # (C, n, 3)
+        x = np.concatenate([np.nan_to_num(uv), np.ones(uv.shape[:2] + (1,))], axis=2)  # (C, n, 3)
         a, b = self._pair_a, self._pair_b
-        lines_b = x[a] @ self._F.transpose(0, 2, 1)                                      # a's points' lines in b
-        lines_a = x[b] @ self._F                                                         # b's points' lines in a
-        num = np.abs(lines_b @ x[b].transpose(0, 2, 1))                                  # (P, n_a, n_b)
+        lines_b = x[a] @ self._F.transpose(0, 2, 1)  # a's points' lines in b
+        lines_a = x[b] @ self._F  # b's points' lines in a
+        num = np.abs(lines_b @ x[b].transpose(0, 2, 1))  # (P, n_a, n_b)
         norm_b = np.hypot(lines_b[..., 0], lines_b[..., 1])
         norm_a = np.hypot(lines_a[..., 0], lines_a[..., 1])
         limit = self.settings.epipolar_px * np.minimum(norm_b[:, :, None], norm_a[:, None, :])
         ok = (num <= limit) & free[a][:, :, None] & free[b][:, None, :]
         return np.nonzero(ok)
 
-    def _seeds(self, uv: np.ndarray, pair: np.ndarray, i: np.ndarray, j: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def _seeds(self, uv: np.ndarray, pair: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The midpoints (K, 3) mm of the closest approach of the candidates' two rays, and whether both rays
         reach it forwards (K,)."""
         a, b = self._pair_a[pair], self._pair_b[pair]
@@ -302,7 +313,7 @@ class Reconstructor:
         C = self.n_cameras
         if (free.sum(axis=1) > 0).sum() < 2:
             return np.zeros((0, C), int)
-        index = np.argsort(~free, axis=1, kind="stable")[:, :free.sum(axis=1).max() + 1]   # free ones first
+        index = np.argsort(~free, axis=1, kind="stable")[:, : free.sum(axis=1).max() + 1]  # free ones first
         sub = np.take_along_axis(uv, index[..., None], axis=1)
         sub_free = np.take_along_axis(free, index, axis=1)
         sub[~sub_free] = np.nan
@@ -321,9 +332,9 @@ class Reconstructor:
         if not len(X):
             return np.zeros((0, C), int)
         _, first = np.unique(np.floor(X / SEED_VOXEL_MM).astype(np.int64) @ _VOXEL_KEY, return_index=True)
-        pair, i, j, X = pair[first], i[first], j[first], X[first]      # one seed per voxel: a marker's pairs agree
+        pair, i, j, X = pair[first], i[first], j[first], X[first]  # one seed per voxel: a marker's pairs agree
         proj, inside, _ = self._project(X)
-        support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px).T    # (K, C)
+        support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px).T  # (K, C)
         k = np.arange(len(X))
         support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
         tri, hyp = self._solve(uv, np.unique(support, axis=0), self._linear)
@@ -331,7 +342,7 @@ class Reconstructor:
         fits = count >= 2
         hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
         explained = count >= 3
-        two = ~explained                                                   # only two-ray ones need the test
+        two = ~explained  # only two-ray ones need the test
         proj, inside, _ = self._project(X[two])
         explained[two] = self._explained(proj, inside, everything, hyp[two])
         quality = -0.5 * rms / self.settings.reprojection_px - 1e-9 * np.arange(len(hyp))
@@ -352,7 +363,7 @@ class Reconstructor:
         hyp = hyp.copy()
         alive = np.ones(len(hyp), bool)
         accepted = []
-        slot = hyp + slots * np.arange(C)                                  # (K, C) a centroid's id over all cameras
+        slot = hyp + slots * np.arange(C)  # (K, C) a centroid's id over all cameras
         for _ in range(MAX_ROUNDS):
             ray = hyp >= 0
             count = ray.sum(axis=1)
@@ -385,7 +396,7 @@ class Reconstructor:
         out = np.zeros(len(X), bool)
         if cold.any() and warm.any():
             d2 = ((X[cold][:, None] - X[warm][None]) ** 2).sum(axis=2)
-            out[cold] = d2.min(axis=1) < self.settings.separation_mm ** 2
+            out[cold] = d2.min(axis=1) < self.settings.separation_mm**2
         return out
 
     def _merged(self, uv: np.ndarray, X: np.ndarray, rays: np.ndarray, keep: np.ndarray) -> np.ndarray:
@@ -398,12 +409,12 @@ class Reconstructor:
         if not len(two):
             return out
         proj, inside, depth = self._project(X)
-        unseen = inside & keep & (rays.T < 0)                      # (C, K): in the image, and no ray from it
-        camera = np.nonzero(rays[two] >= 0)[1].reshape(len(two), 2)                                    # (T, 2)
-        centroid = uv[camera, rays[two[:, None], camera]]                                              # (T, 2, 2)
+        unseen = inside & keep & (rays.T < 0)  # (C, K): in the image, and no ray from it
+        camera = np.nonzero(rays[two] >= 0)[1].reshape(len(two), 2)  # (T, 2)
+        centroid = uv[camera, rays[two[:, None], camera]]  # (T, 2, 2)
         with np.errstate(invalid="ignore", divide="ignore"):
-            reach = self.settings.separation_mm * self._focal[camera][..., None] / depth[camera]      # (T, 2, K) px
-        near = ((proj[camera] - centroid[:, :, None]) ** 2).sum(axis=3) <= reach ** 2
+            reach = self.settings.separation_mm * self._focal[camera][..., None] / depth[camera]  # (T, 2, K) px
+        near = ((proj[camera] - centroid[:, :, None]) ** 2).sum(axis=3) <= reach**2
         out[two] = (near & unseen[camera]).any(axis=2).all(axis=1)
         return out
 

@@ -95,8 +95,15 @@ class Triangulator:
     maximum-likelihood refinement. It stops when no point moves by more than ``tol`` (world units of P: 1e-3 mm), or
     after ``max_iterations`` steps (0: the inhomogeneous linear solution, with its residuals)."""
 
-    def __init__(self, P: np.ndarray, *, undistort: Callable[[np.ndarray], np.ndarray] | None = None,
-                 refine: bool = True, max_iterations: int = 10, tol: float = 1e-3) -> None:
+    def __init__(
+        self,
+        P: np.ndarray,
+        *,
+        undistort: Callable[[np.ndarray], np.ndarray] | None = None,
+        refine: bool = True,
+        max_iterations: int = 10,
+        tol: float = 1e-3,
+    ) -> None:
         P = np.asarray(P, dtype=float)
         if P.ndim != 3 or P.shape[1:] != (3, 4) or len(P) < 2:
             raise CalibrationError(f"triangulation needs the matrices (C, 3, 4) of two or more cameras, got {P.shape}")
@@ -117,8 +124,17 @@ class Triangulator:
         K = np.stack([decompose(p)[0] for p in P])  # the intrinsics, for the ray distance
         # One row per camera for the C code: P row after row, 1/fx, 1/fy, skew, cx, cy, and 1/|p3'| (1/λ for
         # P = λ K [R | t], which turns the homogeneous coordinate into the depth).
-        self._cameras = np.column_stack([P.reshape(-1, 12), 1 / K[:, 0, 0], 1 / K[:, 1, 1], K[:, 0, 1], K[:, 0, 2],
-                                         K[:, 1, 2], 1 / np.linalg.norm(P[:, 2, :3], axis=1)])
+        self._cameras = np.column_stack(
+            [
+                P.reshape(-1, 12),
+                1 / K[:, 0, 0],
+                1 / K[:, 1, 1],
+                K[:, 0, 1],
+                K[:, 0, 2],
+                K[:, 1, 2],
+                1 / np.linalg.norm(P[:, 2, :3], axis=1),
+            ]
+        )
 
     @classmethod
     def from_calibration(cls, calibration: Calibration, **options) -> Triangulator:
@@ -131,8 +147,9 @@ class Triangulator:
         out, n_cameras = self._solve(self._ideal(points2d))
         return Triangulation(out[:3].T, n_cameras, out[3], out[4])
 
-    def drop_outliers(self, points2d: np.ndarray, triangulation: Triangulation, limit_px: float
-                      ) -> tuple[Triangulation, np.ndarray]:
+    def drop_outliers(
+        self, points2d: np.ndarray, triangulation: Triangulation, limit_px: float
+    ) -> tuple[Triangulation, np.ndarray]:
         """Drop outlier rays from ``triangulation``, :meth:`process`'s of ``points2d`` (C, N, 2) px: point by point,
         while the largest reprojection error of its rays exceeds ``limit_px``, at most C − 2 times, that ray is
         dropped and the point triangulated again from the others (NaN when fewer than two are left). Returns the
@@ -140,8 +157,10 @@ class Triangulator:
         homogeneous solution from fewer rays is not trusted are solved by the SVD and then looked at again."""
         points2d = self._ideal(points2d)
         if len(triangulation.points_mm) != points2d.shape[1]:
-            raise ValueError(f"drop_outliers: a triangulation of {len(triangulation.points_mm)} points for "
-                             f"{points2d.shape[1]} points")
+            raise ValueError(
+                f"drop_outliers: a triangulation of {len(triangulation.points_mm)} points for "
+                f"{points2d.shape[1]} points"
+            )
         out = np.vstack([triangulation.points_mm.T, triangulation.rms_px, triangulation.ray_mm])
         counts = np.array(triangulation.n_cameras, dtype=np.int64)
         dropped = np.zeros((points2d.shape[1], self.n_cameras), bool)
@@ -159,8 +178,9 @@ class Triangulator:
         if points2d.dtype.kind not in "iuf":
             raise CalibrationError(f"points2d: expected real numbers (px), got an array of {points2d.dtype}")
         if points2d.ndim != 3 or points2d.shape[0] != self.n_cameras or points2d.shape[2] != 2:
-            raise CalibrationError(f"points2d: expected ({self.n_cameras}, N, 2) for {self.n_cameras} cameras, "
-                                   f"got {points2d.shape}")
+            raise CalibrationError(
+                f"points2d: expected ({self.n_cameras}, N, 2) for {self.n_cameras} cameras, got {points2d.shape}"
+            )
         points2d = points2d.astype(float, copy=False)
         return points2d if self.undistort is None else self.undistort(points2d)
 
