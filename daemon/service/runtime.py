@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import json
 import logging
 import os
 import queue
@@ -51,10 +50,9 @@ from typing import Any, TypeVar
 import zmq
 
 from mocapd.daemon.core import realtime
-from mocapd.daemon.core.config import DaemonConfig, DetectConfig, dumps
+from mocapd.daemon.core.config import DaemonConfig, dumps
 from mocapd.daemon.core.errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
 from mocapd.daemon.core.worker import WorkerLost
-from mocapd.daemon.io.record.records import RawFrame
 from mocapd.daemon.io.record.session import Manifest, SessionReader
 from mocapd.daemon.rig import calfile
 from mocapd.daemon.rig.calfile import Calibration
@@ -63,23 +61,23 @@ from mocapd.daemon.stages.detect import Centroids, Detector
 from mocapd.daemon.stages.model.markerset import MarkerSet, markerset_text
 from mocapd.daemon.stages.model.subject import Subject, dumps_subject, load_subject, save_subject
 from mocapd.daemon.wire import messages
-from mocapd.drivers.camera import Camera, Frame, FrameStatus, TriggerMode
+from mocapd.drivers.camera import Camera, Frame, TriggerMode
 from mocapd.drivers.trigger import Pulse, TriggerBoard
 
 from . import wand_capture as live
+from .capture import CameraEvent, CameraThread
 from .control import CommandError, ControlServer, attach
 from .jobs import Jobs
 from .notify import Notifier, status_line
 from .process_worker import ProcessWorker, StaticOutcome
 from .recorder import Recorder
+from .replay_source import frame_sets
+from .static_capture import StaticCapture, StaticCaptures, Verdict, summary
 
 log = logging.getLogger(__name__)
 
 STATUS_INTERVAL_S = 1.0
 """The ``status`` message is published this often."""
-PROGRESS_INTERVAL_S = 0.25
-"""A live calibration publishes its progress this often while it captures (every ``STATUS_INTERVAL_S`` while it
-solves)."""
 CAPTURE_GRACE_S = 1.0
 """A live capture's last frame sets may still be in the pipeline when its time is up: it waits for one triggered
 after its end, or for the sync deadline and this long, whichever comes first."""
@@ -103,133 +101,6 @@ END = object()
 """Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
 
 T = TypeVar("T")
-
-
-@dataclasses.dataclass(frozen=True)
-class CameraEvent:
-    """A camera came (``opened``) or went (``ended``: at the end of its recording, for good): it goes through the
-    inbox so that the assembler sees it in order."""
-
-    camera_id: str
-    opened: bool
-    ended: bool = False
-
-
-@dataclasses.dataclass
-class CaptureCounters:
-    """One camera thread's counters."""
-
-    frames: int = 0
-    """Frames detected and handed on."""
-    incomplete: int = 0
-    """Frames the camera delivered incomplete, discarded (a frame set never holds a partial image's centroids)."""
-    dropped: int = 0
-    """Centroid sets dropped because the inbox was full."""
-    errors: int = 0
-    """Times the camera failed (vanished, errored) and was closed to be opened again."""
-    stalls: int = 0
-    """Times the camera delivered nothing for ``capture.frame_timeout_s``."""
-    detect_us: int = 0
-    """Time spent detecting, in all (µs of this thread's CPU) ..."""
-    cpu_us: int = 0
-    """... and all the CPU time of the thread (the rest is the camera's driver: for the simulator, its rendering)."""
-
-
-class _CameraThread(threading.Thread):
-    """Capture and detection of one camera; hands centroids (and its comings and goings) to ``emit``."""
-
-    def __init__(self, camera: Camera, camera_id: str, detector: Detector, runtime: Runtime):
-        super().__init__(name=f"camera-{camera_id}", daemon=True)
-        self.camera = camera
-        self.camera_id = camera_id
-        self.detector = detector
-        """Replaced by the runtime when a new calibration is loaded (read once per frame)."""
-        self.counters = CaptureCounters()
-        self.lost = not camera.is_open
-        self._runtime = runtime
-
-    def run(self) -> None:
-        rt, cam, cfg = self._runtime, self.camera, self._runtime.config.capture
-        while not rt.stopping.is_set():
-            if not cam.is_open:
-                try:
-                    cam.open()
-                except DeviceError as e:
-                    log.debug("%s: not back yet: %s", self.camera_id, e)
-                    rt.stopping.wait(cfg.reopen_interval_s)
-                    continue
-                log.info("%s: camera open again", self.camera_id)
-                self.lost = False
-                rt.event(CameraEvent(self.camera_id, opened=True))
-            try:
-                for frame in cam.frames(timeout_s=cfg.frame_timeout_s):
-                    with frame:  # its pixels go back to the camera once detected
-                        if rt.stopping.is_set():
-                            return
-                        if frame.status is not FrameStatus.OK:
-                            self.counters.incomplete += 1
-                            continue
-                        started_ns = time.thread_time_ns()
-                        centroids = self.detector.process(frame)
-                        done_ns = time.thread_time_ns()
-                        self.counters.detect_us += (done_ns - started_ns) // 1000
-                        self.counters.cpu_us = done_ns // 1000
-                        self.counters.frames += 1
-                        recorder = rt.recorder
-                        if recorder is not None:
-                            recorder.add_centroids(centroids)
-                            if recorder.wants_raw(self.camera_id, frame.frame_id):  # a copy: kept past the release
-                                recorder.add_raw(self.camera_id, frame.frame_id, frame.pixels.copy())
-                    if not rt.offer(centroids):
-                        self.counters.dropped += 1
-                if cam.finite:
-                    log.info("%s: the end of its recording (%d frames)", self.camera_id, self.counters.frames)
-                    rt.event(CameraEvent(self.camera_id, opened=False, ended=True))
-                    return
-            except DeviceTimeout:
-                if not rt.stopping.is_set():
-                    self.counters.stalls += 1
-                    log.warning("%s: no frame for %.1f s", self.camera_id, cfg.frame_timeout_s)
-            except Exception as e:  # a camera that fails never takes the daemon with it
-                if rt.stopping.is_set():
-                    return
-                self.counters.errors += 1
-                (log.warning if isinstance(e, MocapError) else log.exception)("%s: lost: %s", self.camera_id, e)
-                cam.close()
-                self.lost = True
-                rt.event(CameraEvent(self.camera_id, opened=False, ended=cam.finite))
-                if cam.finite:  # a recording that fails would fail again where it stopped
-                    log.error("%s: the rest of its recording is left out", self.camera_id)
-                    return
-
-
-@dataclasses.dataclass
-class _StaticCapture:
-    """A static capture asked of the processing worker (its number there, ``run``), for the ``calibrate-subject``
-    job ``job`` (None: an automatic one, tried again until it succeeds)."""
-
-    run: int
-    frames: int
-    calibrate: bool
-    path: str | None
-    job: int | None
-    failures: int = 0
-    """Automatic attempts that failed so far (the first is a warning, the next ones are logged at debug level)."""
-
-
-@dataclasses.dataclass
-class _WandRun:
-    """A live wand calibration, for the ``calibrate-wand`` job ``job``: its capture (fed and counted in the
-    processing thread), then the solve's ``outcome`` (the solving thread's: the summary and the calibration solved,
-    written but not loaded yet), and when its progress is next due."""
-
-    capture: live.WandCapture
-    earlier: Calibration
-    job: int
-    phase: messages.Phase = "capturing"
-    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
-    due_s: float = 0.0
-    last_trigger_ns: int = 0
 
 
 class Runtime:
@@ -285,7 +156,16 @@ class Runtime:
         """The frame sets submitted to the processing worker, for the processing thread, each with the recorder it
         was submitted for (the one recording then)."""
         self.cameras = [
-            _CameraThread(cam, cid, Detector.configured(config.detect, calibration.camera(cid)), self)
+            CameraThread(
+                cam,
+                cid,
+                Detector.configured(config.detect, calibration.camera(cid)),
+                settings=config.capture,
+                stopping=self.stopping,
+                emit=self.offer,
+                event=self.event,
+                keep=self._keep,
+            )
             for cam, cid in zip(cameras, self.camera_ids)
         ]
         self._own_context = context is None
@@ -310,10 +190,10 @@ class Runtime:
             self.control.close()
             raise
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
-        self._static: _StaticCapture | None = None
+        self._static = StaticCaptures()
         self.jobs = Jobs()
         """The control socket's jobs (:mod:`.jobs`): each command that starts work answers with one at once."""
-        self._wand: _WandRun | None = None
+        self._wand: live.WandRun | None = None
         """The live wand calibration under way (processing thread)."""
         self._wand_runs = 0
         self.calibration_progress: messages.CalibrationProgress | None = None
@@ -493,6 +373,15 @@ class Runtime:
         except queue.Full:
             return False
 
+    def _keep(self, frame: Frame, centroids: Centroids) -> None:
+        """The capture threads' tap while recording: every frame's centroids, and a copy of the raw frames the
+        recorder asks for (its pixels go back to the camera when this returns)."""
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.add_centroids(centroids)
+            if recorder.wants_raw(centroids.camera_id, frame.frame_id):
+                recorder.add_raw(centroids.camera_id, frame.frame_id, frame.pixels.copy())
+
     def event(self, event: CameraEvent) -> None:
         """A camera came or went: this one waits for room (it is rare, and must not be lost)."""
         self._wait_room(self.inbox, event)
@@ -551,23 +440,18 @@ class Runtime:
     # --- the replay thread (instead of cameras and assembler) ---------------------------------------------------
 
     def _feed(self) -> None:
-        """Put the session's frame sets in the queue at the recorded pace (times ``speed``), or as fast as they
-        are processed; none is dropped. When they are all out, :data:`END` follows."""
-        start_ns, first_ns, sent = time.monotonic_ns(), None, 0
-        raw = _RawFrames(self.replay, self.calibration, self.config.detect) if self.redetect else None
-        for frame_set, record in self.replay.frame_sets():
-            if raw is not None:
-                frame_set = raw.redetected(frame_set)
-            first_ns = frame_set.t_trigger_ns if first_ns is None else first_ns
-            if self.speed is not None:
-                due_ns = start_ns + (frame_set.t_trigger_ns - first_ns) / self.speed
-                if self.stopping.wait(max(0.0, (due_ns - time.monotonic_ns()) / 1e9)):
-                    return
-            if not self._dispatch(frame_set, _recorded_counters(record.published, self.camera_ids), wait=True):
+        """Put the session's frame sets in the queue as :func:`.replay_source.frame_sets` paces them; none is
+        dropped. When they are all out, :data:`END` follows."""
+        sent = 0
+        redetect = (self.calibration, self.config.detect) if self.redetect else None
+        paced = frame_sets(self.replay, self.camera_ids, speed=self.speed, stopping=self.stopping, redetect=redetect)
+        for frame_set, counters in paced:
+            if not self._dispatch(frame_set, counters, wait=True):
                 return
             sent += 1
-        self._put(END)
-        log.info("replay: all %d frame sets of %s sent", sent, self.replay.directory)
+        if not self.stopping.is_set():
+            self._put(END)
+            log.info("replay: all %d frame sets of %s sent", sent, self.replay.directory)
 
     def _dispatch(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, wait: bool = False) -> bool:
         """Submit ``frame_set`` to the processing worker, and queue it, with the recorder it was submitted for, for
@@ -616,7 +500,7 @@ class Runtime:
             self.jobs.expire()
             now_s = time.monotonic()
             if self._wand is not None:
-                self._wand_tick(now_s)
+                self._wand_tick()
             if now_s >= status_due_s:
                 self._rate_hz = period_frames / (now_s - period_start_s)
                 self._latency = _percentiles(self._latency_ns)
@@ -633,10 +517,8 @@ class Runtime:
     def _one(self, frame_set: FrameSet, recorder: Recorder | None) -> None:
         """What the processing thread does with a frame set submitted (for ``recorder``, if not None)."""
         started_ns = time.thread_time_ns()
-        wand = self._wand
-        if wand is not None and wand.phase == "capturing":
-            wand.capture.add(frame_set)
-            wand.last_trigger_ns = max(wand.last_trigger_ns, frame_set.t_trigger_ns)
+        if self._wand is not None:
+            self._wand.add(frame_set)
         try:
             processed = self.processor.collect()
         except WorkerLost:
@@ -665,50 +547,36 @@ class Runtime:
         it at ``path``) from the next ``frames`` frame sets, for the ``calibrate-subject`` job ``job`` (None: an
         automatic capture, until it succeeds). A capture under way is given up for it."""
         run = self.processor.capture_static(frames, calibrate=calibrate, retry=job is None)
-        self._static = _StaticCapture(run, frames, calibrate, path, job)
+        self._static.begin(StaticCapture(run, frames, calibrate, path, job))
 
     def _static_outcome(self, outcome: StaticOutcome) -> None:
-        capture = self._static
-        if capture is None or capture.run != outcome.run:
-            return  # a capture given up for another (its labels stand)
-        if isinstance(outcome.labelled, Exception):
-            if capture.job is not None:
-                self._static = None
-                self.jobs.fail(capture.job, outcome.labelled)
-                return
-            (log.warning if capture.failures == 0 else log.debug)(
+        verdict, capture = self._static.judge(outcome)
+        if verdict is Verdict.FAILED:
+            self.jobs.fail(capture.job, outcome.labelled)
+        elif verdict is Verdict.RETRY:
+            (log.warning if capture.failures == 1 else log.debug)(
                 "static pose not labelled yet (%s); trying again on the next %d frame sets%s",
                 outcome.labelled,
                 capture.frames,
-                " (until it is, further attempts are logged at debug level)" if capture.failures == 0 else "",
+                " (until it is, further attempts are logged at debug level)" if capture.failures == 1 else "",
             )
-            capture.failures += 1
-            return
-        self._static = None
-        if capture.job is None:
+        elif verdict is Verdict.LABELLED and capture.job is None:
             try:
                 self._static_labelled(capture, outcome)
             except MocapError as e:
                 log.warning("subject calibrated but not saved: %s", e)
-        elif self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
-            log.warning(
-                "job %d: its static pose was labelled after it had ended: the subject is not saved", capture.job
-            )
+        elif verdict is Verdict.LABELLED:
+            if self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
+                log.warning(
+                    "job %d: its static pose was labelled after it had ended: the subject is not saved", capture.job
+                )
 
-    def _static_labelled(self, capture: _StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
+    def _static_labelled(self, capture: StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
         """Save the subject of a static capture that succeeded (with ``calibrate`` and a ``path``: a MocapError when
         that fails); its summary."""
-        subject, missing = outcome.labelled
         if capture.calibrate and capture.path:
-            save_subject(subject, capture.path)
-        result = {
-            "frames": outcome.frames,
-            "first_frame": outcome.first_frame,
-            "markers": len(self.markerset.names) - len(missing),
-            "missing": list(missing),
-            "calibrated": capture.calibrate,
-            "path": capture.path if capture.calibrate else None,
-        }
+            save_subject(outcome.labelled[0], capture.path)
+        result = summary(capture, outcome, len(self.markerset.names))
         log.info(
             "static pose labelled from frames %d-%d: %d of %d markers%s",
             outcome.first_frame,
@@ -728,33 +596,17 @@ class Runtime:
     def _end_static(self, job: messages.Job) -> None:
         """Give up the static capture of ``calibrate-subject`` job ``job`` (cancelled, timed out), in the worker
         too, so that it keeps no more frame sets (processing thread)."""
-        capture = self._static
-        if capture is not None and capture.job == job.id:
-            self._static = None
+        capture = self._static.end(job.id)
+        if capture is not None:
             self.processor.end_static(capture.run)
             log.info("job %d: static capture %d given up (%s)", job.id, capture.run, job.state)
 
-    def _wand_tick(self, now_s: float) -> None:
-        """Move the live wand calibration on: publish its progress when due; end its capture when its time is up and
-        start the solving thread; when that thread is done, end the job, loading the calibration, and publish the
-        outcome (processing thread)."""
+    def _wand_tick(self) -> None:
+        """Move the live wand calibration on (:class:`~.wand_capture.WandRun`): start the solving thread when its
+        capture is over, publish its progress when due, and once the solve has ended, end the job (loading the
+        calibration) and publish the outcome (processing thread)."""
         wand, now_ns = self._wand, time.monotonic_ns()
-        capture = wand.capture
-        if wand.phase == "capturing":
-            grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
-            if wand.last_trigger_ns >= capture.end_ns or now_ns >= capture.end_ns + grace_ns:
-                wand.phase = "solving"
-                log.info(
-                    "calibrate-wand: run %d captured %d frame sets in %g s; solving",
-                    capture.run,
-                    len(capture.frames),
-                    capture.request.seconds,
-                )
-                threading.Thread(
-                    target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}", daemon=True
-                ).start()
-                wand.due_s = 0.0
-        elif wand.outcome.done():
+        if wand.solved:
             self._wand = None
             error = wand.outcome.exception()
             if error is None:
@@ -762,25 +614,28 @@ class Runtime:
                 job = self.jobs.settle(wand.job, lambda: self._wand_loaded(result, calibration))
             else:
                 job = self.jobs.fail(wand.job, error)
-            if job is None:  # it ended meanwhile: its release found the run solving still
-                progress = capture.progress(
-                    "failed", now_ns, error=f"job {wand.job} had ended before the solve: its calibration is not loaded"
-                )
-            elif job.state == "done":
-                progress = capture.progress("done", now_ns, result=job.result)
-            else:
-                progress = capture.progress("failed", now_ns, error=job.error[1])
-            self._publish_progress(progress)
+            self._publish_progress(wand.ended(job, now_ns))
             return
-        if now_s >= wand.due_s:
-            self._publish_progress(capture.progress(wand.phase, now_ns))
-            wand.due_s = now_s + (PROGRESS_INTERVAL_S if wand.phase == "capturing" else STATUS_INTERVAL_S)
+        solve, progress = wand.tick(now_ns)
+        if solve:
+            capture = wand.capture
+            log.info(
+                "calibrate-wand: run %d captured %d frame sets in %g s; solving",
+                capture.run,
+                len(capture.frames),
+                capture.request.seconds,
+            )
+            threading.Thread(
+                target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}", daemon=True
+            ).start()
+        if progress is not None:
+            self._publish_progress(progress)
 
     def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
         self.calibration_progress = progress
         self.processor.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
 
-    def _solve_wand(self, wand: _WandRun) -> None:
+    def _solve_wand(self, wand: live.WandRun) -> None:
         """The solving thread of a live wand calibration: solve, write the files and read the calibration back; the
         outcome goes to ``wand.outcome``, for the processing thread to load it. The running calibration stays until
         then, and on any failure."""
@@ -813,7 +668,8 @@ class Runtime:
         ended already (processing thread)."""
         if self.jobs.running(job_id):
             capture = live.WandCapture(request, self.calibration.cameras, run=run, start_ns=time.monotonic_ns())
-            self._wand = _WandRun(capture, self.calibration, job_id)
+            grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
+            self._wand = live.WandRun(capture, self.calibration, job_id, grace_ns)
 
     def _end_wand(self, job: messages.Job) -> None:
         """Drop the live wand calibration of ``calibrate-wand`` job ``job`` (cancelled, timed out): its capture, or
@@ -822,11 +678,9 @@ class Runtime:
         wand = self._wand
         if wand is not None and wand.job == job.id:
             self._wand = None
-            error = f"job {job.id} {'was cancelled' if job.state == 'cancelled' else 'timed out'}" + (
-                ": the solve's result is not loaded" if wand.phase == "solving" else ""
-            )
-            self._publish_progress(wand.capture.progress("failed", time.monotonic_ns(), error=error))
-            log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, error)
+            progress = wand.dropped(job, time.monotonic_ns())
+            self._publish_progress(progress)
+            log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, progress.error)
 
     def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
         try:
@@ -1118,47 +972,6 @@ class Runtime:
             stats.dropped,
         )
         return dataclasses.asdict(stats)
-
-
-class _RawFrames:
-    """A session's raw frames, read along with its frame sets (in frame-id order per camera), and detected again as
-    ``detect`` (the session's ``[detect]``) has it."""
-
-    def __init__(self, session: SessionReader, calibration: Calibration, detect: DetectConfig):
-        self._frames = {cid: session.raw_frames(cid) for cid in session.raw_cameras()}
-        self._next: dict[str, RawFrame | None] = {cid: next(it, None) for cid, it in self._frames.items()}
-        self._detectors = {cid: Detector.configured(detect, calibration.camera(cid)) for cid in self._frames}
-
-    def _frame(self, camera_id: str, frame_id: int) -> RawFrame | None:
-        if camera_id not in self._frames:
-            return None
-        raw = self._next[camera_id]
-        while raw is not None and raw.frame_id < frame_id:
-            raw = self._next[camera_id] = next(self._frames[camera_id], None)
-        return raw if raw is not None and raw.frame_id == frame_id else None
-
-    def redetected(self, frame_set: FrameSet) -> FrameSet:
-        """``frame_set`` with the centroids of every member that has a raw frame found in it again."""
-        centroids = []
-        for cid, c in zip(frame_set.camera_ids, frame_set.centroids):
-            raw = None if c is None else self._frame(cid, c.frame_id)
-            if raw is not None:
-                frame = Frame(
-                    cid, c.frame_id, c.trigger_index, c.t_device_ns, c.t_host_ns, FrameStatus.OK, raw.pixels()
-                )
-                c = self._detectors[cid].process(frame)
-            centroids.append(c)
-        return dataclasses.replace(frame_set, centroids=tuple(centroids))
-
-
-def _recorded_counters(published: Sequence[Sequence[bytes]], camera_ids: Sequence[str]) -> dict[str, CameraSyncStats]:
-    """The per-camera counters a recorded ``pose`` message carried (zeros when the set had no pose)."""
-    stats = {cid: CameraSyncStats() for cid in camera_ids}
-    for topic, body in published:
-        if topic == messages.POSE:
-            for cid, c in json.loads(body)["cameras"].items():
-                stats[cid] = CameraSyncStats(dropped=c["dropped"], out_of_sync=c["out_of_sync"])
-    return stats
 
 
 def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | Path) -> Calibration:

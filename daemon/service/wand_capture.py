@@ -17,6 +17,7 @@ in a thread of its own, then loads the file as ``load-calibration`` does.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import logging
 import math
@@ -36,10 +37,14 @@ from mocapd.daemon.rig import calfile
 from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.rig.cameras import Camera
 from mocapd.daemon.stages.assemble import FrameSet
-from mocapd.daemon.wire.messages import CalibrationProgress, CameraCoverage, Phase, RequestError
+from mocapd.daemon.wire.messages import CalibrationProgress, CameraCoverage, Job, Phase, RequestError
 
 log = logging.getLogger(__name__)
 
+PROGRESS_INTERVAL_S = 0.25
+"""A live calibration publishes its progress this often while it captures ..."""
+SOLVING_PROGRESS_S = 1.0
+"""... and this often while it solves."""
 MAX_SECONDS = 600.0
 """The longest capture ``calibrate-wand`` takes (s): 10 minutes, 120 000 frame sets at 200 Hz."""
 MIN_SAMPLES = 20
@@ -208,6 +213,68 @@ class WandCapture:
         return CalibrationProgress(
             self.run, phase, self.request.seconds, self.elapsed_s(now_ns), len(self.frames), cameras, result, error
         )
+
+
+@dataclasses.dataclass
+class WandRun:
+    """A live wand calibration for the ``calibrate-wand`` job ``job``, as a state machine of no threads or clocks
+    (the processing thread drives it with its frame sets and the host time): its capture, then its solve, whose
+    ``outcome`` the solving thread sets (the summary and the calibration solved, written but not loaded yet).
+    ``earlier`` is the calibration running when it began. The capture is over at its end time once a frame set
+    triggered after it has come, or ``grace_ns`` later (its last frame sets may still be in the pipeline)."""
+
+    capture: WandCapture
+    earlier: Calibration
+    job: int
+    grace_ns: int
+    phase: Phase = "capturing"
+    outcome: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+    due_ns: int = 0
+    """When the progress is next due (host ns)."""
+    last_trigger_ns: int = 0
+
+    def add(self, frame_set: FrameSet) -> None:
+        """A frame set processed: captured while the capture lasts."""
+        if self.phase == "capturing":
+            self.capture.add(frame_set)
+            self.last_trigger_ns = max(self.last_trigger_ns, frame_set.t_trigger_ns)
+
+    @property
+    def solved(self) -> bool:
+        """Whether the solve has ended (its ``outcome`` is set)."""
+        return self.phase == "solving" and self.outcome.done()
+
+    def tick(self, now_ns: int) -> tuple[bool, CalibrationProgress | None]:
+        """At host time ``now_ns``: whether the capture is over now (the solve is to start), and the progress to
+        publish when it is due (every :data:`PROGRESS_INTERVAL_S` while capturing, :data:`SOLVING_PROGRESS_S` while
+        solving, and at once when the solve starts), else None."""
+        over = self.phase == "capturing" and (
+            self.last_trigger_ns >= self.capture.end_ns or now_ns >= self.capture.end_ns + self.grace_ns
+        )
+        if over:
+            self.phase, self.due_ns = "solving", 0
+        if now_ns < self.due_ns:
+            return over, None
+        interval_s = PROGRESS_INTERVAL_S if self.phase == "capturing" else SOLVING_PROGRESS_S
+        self.due_ns = now_ns + round(interval_s * 1e9)
+        return over, self.capture.progress(self.phase, now_ns)
+
+    def ended(self, job: Job | None, now_ns: int) -> CalibrationProgress:
+        """The outcome to publish once the solve's result was given to the job ``job`` (as it ended; None: it had
+        ended before the solve, and the calibration is not loaded)."""
+        if job is None:
+            error = f"job {self.job} had ended before the solve: its calibration is not loaded"
+            return self.capture.progress("failed", now_ns, error=error)
+        if job.state == "done":
+            return self.capture.progress("done", now_ns, result=job.result)
+        return self.capture.progress("failed", now_ns, error=job.error[1])
+
+    def dropped(self, job: Job, now_ns: int) -> CalibrationProgress:
+        """The outcome to publish when the job ``job`` was cancelled or timed out under it."""
+        error = f"job {job.id} {'was cancelled' if job.state == 'cancelled' else 'timed out'}" + (
+            ": the solve's result is not loaded" if self.phase == "solving" else ""
+        )
+        return self.capture.progress("failed", now_ns, error=error)
 
 
 def _finite(x: float | None, digits: int = 4) -> float | None:
