@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import re
 import threading
 import time
 from collections.abc import Callable, Collection, Sequence
@@ -27,6 +28,8 @@ from typing import Any, Literal
 import numpy as np
 
 from mocapd.daemon.core import realtime
+from mocapd.daemon.core.config import RecordConfig
+from mocapd.daemon.core.errors import SessionError
 from mocapd.daemon.io.record.session import Manifest, SessionWriter
 from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.detect import Centroids
@@ -275,3 +278,59 @@ class Recorder:
             self._writer.close(self._summary() | {"failed": reason})
         except OSError:
             log.debug("recorder %s: closing after the failure failed too", self.directory, exc_info=True)
+
+
+SESSION_NAME = re.compile(r"(?!\.+$)[A-Za-z0-9_.-]{1,200}")
+"""A session's name: one folder inside ``record.directory`` (not ``.`` nor ``..``)."""
+
+
+class Recording:
+    """The daemon's recording: at most one :class:`Recorder` at a time, into ``settings.directory``, of the cameras
+    ``camera_ids`` (the raw frames of those of ``settings.raw_cameras``), with the manifest ``manifest(name)`` makes.
+    :meth:`start` and :meth:`stop` come from the control thread; the other threads read :attr:`recorder`."""
+
+    def __init__(self, settings: RecordConfig, camera_ids: Sequence[str], manifest: Callable[[str], Manifest]):
+        self.recorder: Recorder | None = None
+        """The recorder of the session being recorded or last recorded, None before and after :meth:`stop`."""
+        self._settings, self._camera_ids, self._manifest = settings, tuple(camera_ids), manifest
+        self._lock = threading.Lock()
+
+    def start(self, name: str | None = None) -> Recorder:
+        """Record from now into ``record.directory``/``name`` (default: the local date and time). SessionError
+        when ``name`` is not one folder's name, when a session is being recorded already, or when the folder cannot
+        be made."""
+        cfg = self._settings
+        name = name or time.strftime("%Y%m%d-%H%M%S")
+        if not SESSION_NAME.fullmatch(name):
+            raise SessionError(
+                f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
+                f"only dots): a folder inside {cfg.directory} (record.directory)"
+            )
+        with self._lock:
+            if self.recorder is not None and self.recorder.recording:
+                raise SessionError(f"already recording into {self.recorder.directory}")
+            if self.recorder is not None:
+                self.recorder.stop()
+            self.recorder = Recorder(
+                Path(cfg.directory) / name,
+                self._manifest(name),
+                fsync_interval_ms=cfg.fsync_interval_ms,
+                raw_cameras=[c for c in cfg.raw_cameras if c in self._camera_ids],
+                raw_every=cfg.raw_every,
+            )
+            return self.recorder
+
+    def stop(self) -> RecorderStats:
+        """Stop recording; the recorder's final counters. SessionError when not recording."""
+        with self._lock:
+            if self.recorder is None:
+                raise SessionError("record-stop: not recording")
+            stats = self.recorder.stop()
+            self.recorder = None
+            return stats
+
+    def close(self) -> None:
+        """Stop the recorder, if any (the daemon stops)."""
+        with self._lock:
+            if self.recorder is not None:
+                self.recorder.stop()

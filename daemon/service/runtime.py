@@ -38,7 +38,6 @@ import dataclasses
 import logging
 import os
 import queue
-import re
 import statistics
 import threading
 import time
@@ -51,7 +50,7 @@ import zmq
 
 from mocapd.daemon.core import realtime
 from mocapd.daemon.core.config import DaemonConfig, dumps
-from mocapd.daemon.core.errors import CalibrationError, DeviceError, DeviceTimeout, MocapError, SessionError
+from mocapd.daemon.core.errors import CalibrationError, DeviceError, DeviceTimeout, MocapError
 from mocapd.daemon.core.worker import WorkerLost
 from mocapd.daemon.io.record.session import Manifest, SessionReader
 from mocapd.daemon.rig import calfile
@@ -70,7 +69,7 @@ from .control import CommandError, ControlServer, attach
 from .jobs import Jobs
 from .notify import Notifier, status_line
 from .process_worker import ProcessWorker, StaticOutcome
-from .recorder import Recorder
+from .recorder import Recorder, Recording
 from .replay_source import frame_sets
 from .static_capture import StaticCapture, StaticCaptures, Verdict, summary
 
@@ -95,8 +94,6 @@ STATIC_REQUEST_MAX_S = 30.0
 """``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): a subject stands still
 for no longer."""
 JOIN_TIMEOUT_S = 5.0
-SESSION_NAME = re.compile(r"(?!\.+$)[A-Za-z0-9_.-]{1,200}")
-"""A session's name: one folder inside ``record.directory`` (not ``.`` nor ``..``)."""
 END = object()
 """Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
 
@@ -138,8 +135,6 @@ class Runtime:
         self.redetect = redetect
         """Replay: detect the recorded raw frames again (where there are any) instead of taking their centroids."""
         self.mode: messages.Mode = "live" if replay is None else "replay"
-        self.recorder: Recorder | None = None
-        self._record_lock = threading.Lock()
         self.config = config
         self.calibration = calibration
         self.markerset = markerset
@@ -150,6 +145,8 @@ class Runtime:
         """Every camera is a recording (``file://``): nothing is dropped (the threads wait for room instead), and the
         run stops once every recording has ended and its frame sets are processed."""
         self.stopping = threading.Event()
+        self.recording = Recording(config.record, self.camera_ids, self._manifest)
+        """The session being recorded (control thread), and its recorder (read by the others)."""
         self.assembler = make_assembler(self.camera_ids, config.sync)
         self.inbox: queue.Queue[Centroids | Pulse | CameraEvent] = queue.Queue(config.pipeline.inbox)
         self.frame_sets: queue.Queue[tuple[FrameSet, Recorder | None]] = queue.Queue(config.pipeline.frame_sets)
@@ -336,8 +333,7 @@ class Runtime:
                 log.error("thread %s did not stop within %.0f s", t.name, JOIN_TIMEOUT_S)
         self._close_devices()
         self.processor.close()
-        if self.recorder is not None:
-            self.recorder.stop()
+        self.recording.close()
         self.control.close()
         if self._own_context:
             self._context.term()
@@ -376,7 +372,7 @@ class Runtime:
     def _keep(self, frame: Frame, centroids: Centroids) -> None:
         """The capture threads' tap while recording: every frame's centroids, and a copy of the raw frames the
         recorder asks for (its pixels go back to the camera when this returns)."""
-        recorder = self.recorder
+        recorder = self.recording.recorder
         if recorder is not None:
             recorder.add_centroids(centroids)
             if recorder.wants_raw(centroids.camera_id, frame.frame_id):
@@ -425,7 +421,7 @@ class Runtime:
             started_ns = time.thread_time_ns()
             if isinstance(item, Pulse):
                 self._counts["pulses"] += 1
-                recorder = self.recorder
+                recorder = self.recording.recorder
                 if recorder is not None:
                     recorder.add_pulse(item)
             for frame_set in assembler.process(item, now_ns=now_ns):
@@ -459,7 +455,7 @@ class Runtime:
         for room instead, and False only when the daemon stops first, the set sent but not queued)."""
         if not wait and self.frame_sets.full():  # this thread alone fills it
             return False
-        recorder = self.recorder
+        recorder = self.recording.recorder
         recording = recorder is not None and recorder.recording
         if not self.processor.submit(frame_set, counters, mode=self.mode, recording=recording, wait=wait):
             return False
@@ -744,7 +740,7 @@ class Runtime:
             "sent": published.sent,
             "busy_us": self._counts["publish_us"],
         }
-        recorder = self.recorder
+        recorder = self.recording.recorder
         if recorder is not None:
             r = recorder.stats()
             stages["recorder"] = {
@@ -921,49 +917,30 @@ class Runtime:
     # --- recording (control thread) ------------------------------------------------------------------------------
 
     def record_start(self, name: str | None = None) -> dict[str, Any]:
-        """Record from now into ``record.directory``/``name`` (default: the local date and time)."""
-        cfg = self.config.record
-        name = name or time.strftime("%Y%m%d-%H%M%S")
-        if not SESSION_NAME.fullmatch(name):
-            raise SessionError(
-                f"record-start: {name!r} is not a session name (letters, digits, '_', '.', '-'; not "
-                f"only dots): a folder inside {cfg.directory} (record.directory)"
-            )
-        with self._record_lock:
-            if self.recorder is not None and self.recorder.recording:
-                raise SessionError(f"already recording into {self.recorder.directory}")
-            if self.recorder is not None:
-                self.recorder.stop()
-            subject = self.processor.subject
-            manifest = Manifest(
-                cameras=self.camera_ids,
-                rate_hz=self.config.capture.rate_hz,
-                config=dumps(self.config),
-                calibration=calfile.dumps(self.calibration),
-                markerset=markerset_text(self.config.model.markerset),
-                subject=None if subject is None else dumps_subject(subject),
-                camera_info={
-                    t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url} for t in self.cameras
-                },
-                name=name,
-            )
-            self.recorder = Recorder(
-                Path(cfg.directory) / name,
-                manifest,
-                fsync_interval_ms=cfg.fsync_interval_ms,
-                raw_cameras=[c for c in cfg.raw_cameras if c in self.camera_ids],
-                raw_every=cfg.raw_every,
-            )
-        log.info("recording into %s", self.recorder.directory)
-        return {"directory": str(self.recorder.directory)}
+        """Record from now into ``record.directory``/``name`` (:meth:`.recorder.Recording.start`)."""
+        recorder = self.recording.start(name)
+        log.info("recording into %s", recorder.directory)
+        return {"directory": str(recorder.directory)}
+
+    def _manifest(self, name: str) -> Manifest:
+        """The manifest of session ``name``, recorded from now."""
+        subject = self.processor.subject
+        return Manifest(
+            cameras=self.camera_ids,
+            rate_hz=self.config.capture.rate_hz,
+            config=dumps(self.config),
+            calibration=calfile.dumps(self.calibration),
+            markerset=markerset_text(self.config.model.markerset),
+            subject=None if subject is None else dumps_subject(subject),
+            camera_info={
+                t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url} for t in self.cameras
+            },
+            name=name,
+        )
 
     def record_stop(self) -> dict[str, Any]:
         """Stop recording; the recorder's final counters."""
-        with self._record_lock:
-            if self.recorder is None:
-                raise SessionError("record-stop: not recording")
-            stats = self.recorder.stop()
-            self.recorder = None
+        stats = self.recording.stop()
         log.info(
             "recorded %s: %d chunks, %d bytes, %d dropped",
             stats.directory,
