@@ -100,6 +100,26 @@ END = object()
 T = TypeVar("T")
 
 
+@dataclasses.dataclass
+class PipelineCounters:
+    """The runtime's own counters after the cameras (``status``'s ``stages``)."""
+
+    trigger: int = 0
+    """Pulses dropped because the inbox was full."""
+    pulses: int = 0
+    """Pulses the assembler received."""
+    frame_sets: int = 0
+    """Frame sets dropped because the processing queue or the worker's link was full."""
+    processed: int = 0
+    """Frame sets processed."""
+    errors: int = 0
+    """Frame sets whose processing failed."""
+    assemble_us: int = 0
+    """CPU time of the assembler thread's work, µs."""
+    publish_us: int = 0
+    """CPU time of the processing thread's work on the results, µs."""
+
+
 class Runtime:
     """The running daemon. ``calibration`` lists the cameras in frame-set order and ``cameras`` gives their
     devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
@@ -199,15 +219,7 @@ class Runtime:
         self._pulse_stream = None
         self._cpu_latency: int | None = None
         """The file descriptor of the daemon's CPU latency request while it holds one (``pipeline.cpu_latency_us``)."""
-        self._counts = {
-            "trigger": 0,
-            "frame_sets": 0,
-            "processed": 0,
-            "errors": 0,
-            "pulses": 0,
-            "publish_us": 0,
-            "assemble_us": 0,
-        }
+        self._counts = PipelineCounters()
         self._latency_ns: deque[int] = deque(maxlen=100_000)
         self._latency = messages.Latency()
         self._rate_hz = 0.0
@@ -399,7 +411,7 @@ class Runtime:
             except DeviceTimeout:
                 continue
             if not self.offer(pulse):
-                self._counts["trigger"] += 1
+                self._counts.trigger += 1
 
     # --- the assembler thread -----------------------------------------------------------------------------------
 
@@ -420,14 +432,14 @@ class Runtime:
                 item = None
             started_ns = time.thread_time_ns()
             if isinstance(item, Pulse):
-                self._counts["pulses"] += 1
+                self._counts.pulses += 1
                 recorder = self.recording.recorder
                 if recorder is not None:
                     recorder.add_pulse(item)
             for frame_set in assembler.process(item, now_ns=now_ns):
                 if not self._dispatch(frame_set, assembler.stats, wait=self.recorded):
-                    self._counts["frame_sets"] += 1
-            self._counts["assemble_us"] += (time.thread_time_ns() - started_ns) // 1000
+                    self._counts.frame_sets += 1
+            self._counts.assemble_us += (time.thread_time_ns() - started_ns) // 1000
             if ended and len(ended) == len(self.cameras) and self.inbox.empty():
                 log.info("every recording has ended: %d frame sets", assembler.released)
                 self._put(END)
@@ -520,17 +532,17 @@ class Runtime:
         except WorkerLost:
             raise
         except Exception:  # one bad frame set never stops the stream
-            self._counts["errors"] += 1
-            if self._counts["errors"] <= 10 or self._counts["errors"] % 1000 == 0:
-                log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts["errors"])
+            self._counts.errors += 1
+            if self._counts.errors <= 10 or self._counts.errors % 1000 == 0:
+                log.exception("frame %d: processing failed (%d so far)", frame_set.frame, self._counts.errors)
             return
-        self._counts["processed"] += 1
+        self._counts.processed += 1
         self._frames += 1
         if self.replay is None:
             self._latency_ns.append(processed.t_published_ns - frame_set.t_complete_ns)
         if recorder is not None:
             recorder.add_frame_set(frame_set, processed.messages)
-        self._counts["publish_us"] += (time.thread_time_ns() - started_ns) // 1000
+        self._counts.publish_us += (time.thread_time_ns() - started_ns) // 1000
         if not self._ready and frame_set.complete:
             self._ready = True
             self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
@@ -709,20 +721,20 @@ class Runtime:
         for t in self.cameras:
             stages[f"capture.{t.camera_id}"] = {**dataclasses.asdict(t.counters), "late": t.camera.stats.late}
         stages["trigger"] = {
-            "dropped": self._counts["trigger"],
-            "pulses": self._counts["pulses"],
+            "dropped": self._counts.trigger,
+            "pulses": self._counts.pulses,
             "stream_dropped": self._pulse_stream.dropped if self._pulse_stream else 0,
         }
         stages["inbox"] = {
-            "dropped": sum(t.counters.dropped for t in self.cameras) + self._counts["trigger"],
+            "dropped": sum(t.counters.dropped for t in self.cameras) + self._counts.trigger,
             "queued": self.inbox.qsize(),
         }
-        stages["assembler"] = {"dropped": 0, "busy_us": self._counts["assemble_us"]}
+        stages["assembler"] = {"dropped": 0, "busy_us": self._counts.assemble_us}
         stages["processing"] = {
-            "dropped": self._counts["frame_sets"],
+            "dropped": self._counts.frame_sets,
             "queued": self.frame_sets.qsize(),
-            "processed": self._counts["processed"],
-            "errors": self._counts["errors"],
+            "processed": self._counts.processed,
+            "errors": self._counts.errors,
             "labelled": int(self.processor.labelled),
             "subject": int(self.processor.subject is not None),
             "static_frames": self.processor.static_frames,
@@ -738,7 +750,7 @@ class Runtime:
         stages["publish"] = {
             "dropped": published.dropped,
             "sent": published.sent,
-            "busy_us": self._counts["publish_us"],
+            "busy_us": self._counts.publish_us,
         }
         recorder = self.recording.recorder
         if recorder is not None:
@@ -769,7 +781,7 @@ class Runtime:
         )
 
     def _dropped_sets(self) -> int:
-        return self._counts["frame_sets"] + self._counts["errors"]
+        return self._counts.frame_sets + self._counts.errors
 
     def description(self) -> messages.Description:
         return messages.Description(self.markerset, self.camera_ids)
