@@ -58,20 +58,20 @@ from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet, make_assembler
 from mocapd.daemon.stages.detect import Centroids, Detector
 from mocapd.daemon.stages.model.markerset import MarkerSet, markerset_text
-from mocapd.daemon.stages.model.subject import Subject, dumps_subject, load_subject, save_subject
+from mocapd.daemon.stages.model.subject import Subject, dumps_subject, load_subject
 from mocapd.daemon.wire import messages
 from mocapd.drivers.camera import Camera, Frame, TriggerMode
 from mocapd.drivers.trigger import Pulse, TriggerBoard
 
-from . import wand_capture as live
 from .capture import CameraEvent, CameraThread
-from .control import CommandError, ControlServer, attach
+from .control import ControlServer, attach
 from .jobs import Jobs
 from .notify import Notifier, status_line
-from .process_worker import ProcessWorker, StaticOutcome
+from .process_worker import ProcessWorker
 from .recorder import Recorder, Recording
 from .replay_source import frame_sets
-from .static_capture import StaticCapture, StaticCaptures, Verdict, summary
+from .static_job import StaticJobs
+from .wand_job import WandJobs
 
 log = logging.getLogger(__name__)
 
@@ -85,14 +85,7 @@ TICK_S = 0.1
 REQUEST_TIMEOUT_S = 30.0
 """What is handed to the processing thread to run there fails after this long without an answer."""
 JOB_TIMEOUT_S = 30.0
-"""A job's default timeout (a request's ``job_timeout_s`` instead): a file load's whole, a static capture's beyond
-the time its frames take."""
-SOLVE_TIMEOUT_S = 600.0
-"""A ``calibrate-wand`` job's default time for its solve, beyond its capture (``mocapctl calibrate wand``'s
-``--outcome-timeout-s`` too)."""
-STATIC_REQUEST_MAX_S = 30.0
-"""``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): a subject stands still
-for no longer."""
+"""A file load's default timeout (a request's ``job_timeout_s`` instead)."""
 JOIN_TIMEOUT_S = 5.0
 END = object()
 """Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
@@ -207,12 +200,29 @@ class Runtime:
             self.control.close()
             raise
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], concurrent.futures.Future]] = queue.SimpleQueue()
-        self._static = StaticCaptures()
         self.jobs = Jobs()
         """The control socket's jobs (:mod:`.jobs`): each command that starts work answers with one at once."""
-        self._wand: live.WandRun | None = None
-        """The live wand calibration under way (processing thread)."""
-        self._wand_runs = 0
+        self.static = StaticJobs(
+            worker=self.processor,
+            jobs=self.jobs,
+            later=self._later,
+            markers=len(markerset.names),
+            frames=config.pipeline.static_frames,
+            path=config.model.subject,
+            rate_hz=lambda: self._rate_hz or config.capture.rate_hz,
+        )
+        """The static captures (``calibrate-subject``, and the automatic one at start)."""
+        self.wand = WandJobs(
+            jobs=self.jobs,
+            later=self._later,
+            calibration=lambda: self.calibration,
+            read=self._read_calibration,
+            load=self._calibration_loaded,
+            publish=self._publish_progress,
+            folder=self.calibrations_folder,
+            grace_s=config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S,
+        )
+        """The live wand calibrations (``calibrate-wand``)."""
         self.calibration_progress: messages.CalibrationProgress | None = None
         """The latest progress (or outcome) of a live calibration that was published, for ``status``."""
         self._threads: list[threading.Thread] = []
@@ -259,9 +269,7 @@ class Runtime:
             self._close_devices()
             raise
         if self.config.pipeline.calibrate_subject:  # (a subject file's subject is identified in any posture)
-            self._capture_static(
-                self.config.pipeline.static_frames, calibrate=True, path=self.config.model.subject, job=None
-            )  # from the first frame set
+            self.static.automatic()  # from the first frame set
         if self.config.pipeline.cpu_latency_us is not None:
             self._cpu_latency = realtime.hold_cpu_latency(self.config.pipeline.cpu_latency_us)
         loops = {"assembler": self._assemble} if self.replay is None else {"replay": self._feed}
@@ -507,8 +515,7 @@ class Runtime:
                 self._run(job, outcome)
             self.jobs.expire()
             now_s = time.monotonic()
-            if self._wand is not None:
-                self._wand_tick()
+            self.wand.tick()
             if now_s >= status_due_s:
                 self._rate_hz = period_frames / (now_s - period_start_s)
                 self._latency = _percentiles(self._latency_ns)
@@ -525,8 +532,7 @@ class Runtime:
     def _one(self, frame_set: FrameSet, recorder: Recorder | None) -> None:
         """What the processing thread does with a frame set submitted (for ``recorder``, if not None)."""
         started_ns = time.thread_time_ns()
-        if self._wand is not None:
-            self._wand.add(frame_set)
+        self.wand.add(frame_set)
         try:
             processed = self.processor.collect()
         except WorkerLost:
@@ -548,147 +554,11 @@ class Runtime:
             self.notifier.ready(f"{len(self.cameras)} cameras, first frame set complete")
             log.info("ready: first complete frame set (frame %d)", frame_set.frame)
         if processed.static is not None:
-            self._static_outcome(processed.static)
-
-    def _capture_static(self, frames: int, *, calibrate: bool, path: str | None, job: int | None) -> None:
-        """Have the processing worker label the static pose (and with ``calibrate``, calibrate the subject and save
-        it at ``path``) from the next ``frames`` frame sets, for the ``calibrate-subject`` job ``job`` (None: an
-        automatic capture, until it succeeds). A capture under way is given up for it."""
-        run = self.processor.capture_static(frames, calibrate=calibrate, retry=job is None)
-        self._static.begin(StaticCapture(run, frames, calibrate, path, job))
-
-    def _static_outcome(self, outcome: StaticOutcome) -> None:
-        verdict, capture = self._static.judge(outcome)
-        if verdict is Verdict.FAILED:
-            self.jobs.fail(capture.job, outcome.labelled)
-        elif verdict is Verdict.RETRY:
-            (log.warning if capture.failures == 1 else log.debug)(
-                "static pose not labelled yet (%s); trying again on the next %d frame sets%s",
-                outcome.labelled,
-                capture.frames,
-                " (until it is, further attempts are logged at debug level)" if capture.failures == 1 else "",
-            )
-        elif verdict is Verdict.LABELLED and capture.job is None:
-            try:
-                self._static_labelled(capture, outcome)
-            except MocapError as e:
-                log.warning("subject calibrated but not saved: %s", e)
-        elif verdict is Verdict.LABELLED:
-            if self.jobs.settle(capture.job, lambda: self._static_labelled(capture, outcome)) is None:
-                log.warning(
-                    "job %d: its static pose was labelled after it had ended: the subject is not saved", capture.job
-                )
-
-    def _static_labelled(self, capture: StaticCapture, outcome: StaticOutcome) -> dict[str, Any]:
-        """Save the subject of a static capture that succeeded (with ``calibrate`` and a ``path``: a MocapError when
-        that fails); its summary."""
-        if capture.calibrate and capture.path:
-            save_subject(outcome.labelled[0], capture.path)
-        result = summary(capture, outcome, len(self.markerset.names))
-        log.info(
-            "static pose labelled from frames %d-%d: %d of %d markers%s",
-            outcome.first_frame,
-            outcome.last_frame,
-            result["markers"],
-            len(self.markerset.names),
-            "; subject calibrated" if capture.calibrate else "",
-        )
-        return result
-
-    def _begin_static(self, job_id: int, frames: int, path: str | None) -> None:
-        """Start the static capture of ``calibrate-subject`` job ``job_id``, unless the job has ended already
-        (processing thread)."""
-        if self.jobs.running(job_id):
-            self._capture_static(frames, calibrate=True, path=path, job=job_id)
-
-    def _end_static(self, job: messages.Job) -> None:
-        """Give up the static capture of ``calibrate-subject`` job ``job`` (cancelled, timed out), in the worker
-        too, so that it keeps no more frame sets (processing thread)."""
-        capture = self._static.end(job.id)
-        if capture is not None:
-            self.processor.end_static(capture.run)
-            log.info("job %d: static capture %d given up (%s)", job.id, capture.run, job.state)
-
-    def _wand_tick(self) -> None:
-        """Move the live wand calibration on (:class:`~.wand_capture.WandRun`): start the solving thread when its
-        capture is over, publish its progress when due, and once the solve has ended, end the job (loading the
-        calibration) and publish the outcome (processing thread)."""
-        wand, now_ns = self._wand, time.monotonic_ns()
-        if wand.solved:
-            self._wand = None
-            error = wand.outcome.exception()
-            if error is None:
-                result, calibration = wand.outcome.result()
-                job = self.jobs.settle(wand.job, lambda: self._wand_loaded(result, calibration))
-            else:
-                job = self.jobs.fail(wand.job, error)
-            self._publish_progress(wand.ended(job, now_ns))
-            return
-        solve, progress = wand.tick(now_ns)
-        if solve:
-            capture = wand.capture
-            log.info(
-                "calibrate-wand: run %d captured %d frame sets in %g s; solving",
-                capture.run,
-                len(capture.frames),
-                capture.request.seconds,
-            )
-            threading.Thread(
-                target=self._solve_wand, args=(wand,), name=f"calibrate-wand-{capture.run}", daemon=True
-            ).start()
-        if progress is not None:
-            self._publish_progress(progress)
+            self.static.outcome(processed.static)
 
     def _publish_progress(self, progress: messages.CalibrationProgress) -> None:
         self.calibration_progress = progress
         self.processor.publish(messages.calibration(progress, t_publish_ns=time.monotonic_ns()))
-
-    def _solve_wand(self, wand: live.WandRun) -> None:
-        """The solving thread of a live wand calibration: solve, write the files and read the calibration back; the
-        outcome goes to ``wand.outcome``, for the processing thread to load it. The running calibration stays until
-        then, and on any failure."""
-        capture = wand.capture
-        realtime.normal()  # seconds of work, off the frame path
-        try:
-            result = live.solve(
-                capture.request, capture.cameras, capture.frames, capture.centroids, earlier=wand.earlier
-            )
-            wand.outcome.set_result((result, self._read_calibration(result["path"])))
-            log.info(
-                "calibrate-wand: run %d: calibration solved in %.1f s, written to %s",
-                capture.run,
-                result["solve_s"],
-                result["path"],
-            )
-        except Exception as e:  # reported to the client; the daemon goes on either way
-            if isinstance(e, MocapError):
-                log.warning("calibrate-wand: run %d failed: %s; the running calibration stays", capture.run, e)
-            else:
-                log.exception("calibrate-wand: run %d failed", capture.run)
-            wand.outcome.set_exception(e)
-
-    def _wand_loaded(self, result: dict[str, Any], calibration: Calibration) -> dict[str, Any]:
-        self._calibration_loaded(result["path"], calibration)
-        return {**result, "loaded": True}
-
-    def _begin_wand(self, job_id: int, run: int, request: live.WandRequest) -> None:
-        """Start capturing live wand calibration ``run`` of ``calibrate-wand`` job ``job_id``, unless the job has
-        ended already (processing thread)."""
-        if self.jobs.running(job_id):
-            capture = live.WandCapture(request, self.calibration.cameras, run=run, start_ns=time.monotonic_ns())
-            grace_ns = round((self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S) * 1e9)
-            self._wand = live.WandRun(capture, self.calibration, job_id, grace_ns)
-
-    def _end_wand(self, job: messages.Job) -> None:
-        """Drop the live wand calibration of ``calibrate-wand`` job ``job`` (cancelled, timed out): its capture, or
-        the solve's outcome when it comes, which is not loaded; its outcome is published as ``failed`` (processing
-        thread)."""
-        wand = self._wand
-        if wand is not None and wand.job == job.id:
-            self._wand = None
-            progress = wand.dropped(job, time.monotonic_ns())
-            self._publish_progress(progress)
-            log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, progress.error)
 
     def _run(self, job: Callable[[], Any], outcome: concurrent.futures.Future) -> None:
         try:
@@ -799,55 +669,18 @@ class Runtime:
     def calibrate_subject(
         self, frames: int | None = None, path: str | None = None, job_timeout_s: float | None = None
     ) -> dict[str, Any]:
-        """Start the job (answered at once) of capturing ``frames`` frame sets of the subject standing still,
-        labelling them, calibrating the subject and saving it at ``path`` (default ``model.subject``; not saved
-        when neither is set); its result is the capture's summary. The capture runs in the processing worker."""
-        frames = frames or self.config.pipeline.static_frames
-        rate = self._rate_hz or self.config.capture.rate_hz
-        if frames / rate > STATIC_REQUEST_MAX_S:
-            raise CommandError(
-                "bad-args",
-                f"calibrate-subject: frames: {frames} frame sets take {frames / rate:.0f} s "
-                f"at {rate:g} Hz; at most {STATIC_REQUEST_MAX_S:g} s of them "
-                f"({int(STATIC_REQUEST_MAX_S * rate)} at this rate)",
-            )
-        path = path or self.config.model.subject
-        job = self.jobs.start(
-            "calibrate-subject",
-            {"frames": frames, "path": path},
-            timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
-            release=lambda ended: self._later(lambda: self._end_static(ended)),
-            exclusive=True,
-        )
-        self._later(lambda: self._begin_static(job.id, frames, path))
-        return {"job": messages.job_body(job)}
+        """Start the job of a static capture (:meth:`.static_job.StaticJobs.start`); answer at once."""
+        return self.static.start(frames, path, job_timeout_s)
 
     def calibrate_wand(self, args: dict[str, Any], job_timeout_s: float | None = None) -> dict[str, Any]:
-        """Start a live wand calibration (:mod:`.calibration.live`) of ``args`` (``seconds``, ``output``, ...: the
-        ``calibrate-wand`` command's) as a job; answer at once with it, the run number and the request. The capture
-        runs in the processing thread, the solve in a thread of its own; the progress and the outcome are
-        published, and the outcome is the job's too."""
+        """Start a live wand calibration of ``args`` (the ``calibrate-wand`` command's) as a job
+        (:meth:`.wand_job.WandJobs.start`); answer at once."""
         if self.replay is not None:
             raise MocapError(
                 "calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
                 "(mocapd calibrate wand SESSION)"
             )
-        wand_request = live.request(args, directory=self.calibrations_folder)
-        timeout_s = job_timeout_s or (
-            wand_request.seconds + self.config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S + SOLVE_TIMEOUT_S
-        )
-        job = self.jobs.start(
-            "calibrate-wand",
-            wand_request.describe(),
-            timeout_s=timeout_s,
-            release=lambda ended: self._later(lambda: self._end_wand(ended)),
-            exclusive=True,
-        )
-        self._wand_runs += 1  # (the control thread's alone)
-        run = self._wand_runs
-        self._later(lambda: self._begin_wand(job.id, run, wand_request))
-        log.info("calibrate-wand: run %d (job %d): capturing for %g s", run, job.id, wand_request.seconds)
-        return {"job": messages.job_body(job), "run": run, "cameras": list(self.camera_ids), **wand_request.describe()}
+        return self.wand.start(args, job_timeout_s=job_timeout_s)
 
     def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
         """Start the job (answered at once) of loading the subject file ``path`` and tracking on with it."""
