@@ -128,7 +128,7 @@ def cpu_by_process(pid: int) -> dict[str, float]:
 
 
 class Daemon:
-    """``mocapd run --sim --rate RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
+    """``mocapd run --sim --rate-hz RATE`` on ports the system picks, in the simulated world of ``scenario`` (a SimSpec
     TOML file; None: ``--sim``'s own), with the ``[pipeline]`` settings ``pipeline`` (TOML lines) and the config
     tables ``extra`` (TOML)."""
 
@@ -150,7 +150,7 @@ class Daemon:
                 "--sim",
                 "--config",
                 str(cfg),
-                "--rate",
+                "--rate-hz",
                 str(rate_hz),
             ],
             stderr=subprocess.PIPE,

@@ -48,7 +48,7 @@ def record(tmp: Path, *, seconds: float, rate_hz: float) -> tuple[Path, Path, Pa
             "--sim",
             "--config",
             str(cfg),
-            "--rate",
+            "--rate-hz",
             str(rate_hz),
             "--record",
             "bench",

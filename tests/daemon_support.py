@@ -79,7 +79,7 @@ class DaemonProcess:
             "--sim",
             "--config",
             str(self.config_path),
-            "--rate",
+            "--rate-hz",
             str(rate_hz),
         ]
         self.endpoints: dict[str, str] = {}

@@ -224,7 +224,7 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
     wanted = {key for key, path in keys.items() if path not in UNREACHED}
     daemon = DaemonProcess(tmp_path, scenario=SCENARIO)
     daemon.config_path.write_text(full_config(tmp_path))
-    daemon.args = [*daemon.args[: daemon.args.index("--rate")], "--record", "reach"]
+    daemon.args = [*daemon.args[: daemon.args.index("--rate-hz")], "--record", "reach"]
 
     def read() -> set[tuple[str, str]]:
         return {

@@ -145,7 +145,7 @@ def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
             "1-30",
             "--trial",
             "walk1",
-            "--out",
+            "--csv",
             str(out),
             "--subject-out",
             str(tmp_path / "s.toml"),
@@ -182,7 +182,7 @@ def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
                 str(tmp_path / "s.toml"),
                 "--trial",
                 "walk1",
-                "--out",
+                "--csv",
                 str(again),
             ]
         )
@@ -195,7 +195,7 @@ def test_kinematics_command_writes_the_documented_csv(tmp_path, capsys):
 
 def test_kinematics_command_reports_bad_input_without_a_traceback(tmp_path, capsys):
     code = cli.main(
-        ["kinematics", "--markerset", "nope", "--static", "1-3", "--trial", "walk1", "--out", str(tmp_path / "x.csv")]
+        ["kinematics", "--markerset", "nope", "--static", "1-3", "--trial", "walk1", "--csv", str(tmp_path / "x.csv")]
     )
     assert code == 1
     assert "mocapd kinematics: error: no marker set 'nope'" in capsys.readouterr().err
@@ -208,7 +208,7 @@ def test_kinematics_command_reports_bad_input_without_a_traceback(tmp_path, caps
             "300-400",
             "--trial",
             "walk1",
-            "--out",
+            "--csv",
             str(tmp_path / "x.csv"),
         ]
     )
@@ -231,7 +231,7 @@ def test_lab_axes_can_be_given_for_a_file_stored_otherwise(tmp_path, capsys):
 
     trial = str(shared_file("bmc_duarte/walk2.trc"))
     out = tmp_path / "walk2.csv"
-    command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", trial, "--out", str(out)]
+    command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", trial, "--csv", str(out)]
     assert cli.main(command + ["--lab-axes", "Z", "X", "Y"]) == 0
     assert "look mirrored" not in capsys.readouterr().err  # the entry point logs to stderr
     with open(out, newline="") as f:
@@ -248,16 +248,16 @@ def test_lab_axes_take_negative_axes_as_values(tmp_path):
     """``--lab-axes -Z X Y`` is bmc-cortex's own map spelled out: the same CSV as without it (argparse alone would
     take -Z for an option and refuse the three values)."""
     command = ["kinematics", "--markerset", "bmc-cortex", "--static", "1-30", "--trial", "walk1"]
-    assert cli.main(command + ["--out", str(tmp_path / "set.csv")]) == 0
-    assert cli.main(command + ["--out", str(tmp_path / "given.csv"), "--lab-axes", "-Z", "X", "Y"]) == 0
+    assert cli.main(command + ["--csv", str(tmp_path / "set.csv")]) == 0
+    assert cli.main(command + ["--csv", str(tmp_path / "given.csv"), "--lab-axes", "-Z", "X", "Y"]) == 0
     assert (tmp_path / "given.csv").read_text() == (tmp_path / "set.csv").read_text()
-    assert cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-x", "-Y", "-z"]).lab_axes == [
+    assert cli.parser().parse_args(command + ["--csv", "x.csv", "--lab-axes", "-x", "-Y", "-z"]).lab_axes == [
         "-x",
         "-Y",
         "-z",
     ]
     with pytest.raises(SystemExit):
-        cli.parser().parse_args(command + ["--out", "x.csv", "--lab-axes", "-Z", "X"])
+        cli.parser().parse_args(command + ["--csv", "x.csv", "--lab-axes", "-Z", "X"])
 
 
 def ezc3d_file(trial, path, first_frame):
@@ -299,7 +299,7 @@ def test_static_frames_are_the_files_own_frame_numbers(tmp_path, suffix):
                     static,
                     "--trial",
                     str(trial),
-                    "--out",
+                    "--csv",
                     str(out),
                     "--subject-out",
                     str(tmp_path / f"{name}.toml"),

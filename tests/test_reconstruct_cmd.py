@@ -89,8 +89,9 @@ def session():
     return s, frames
 
 
-@pytest.mark.parametrize("suffix", [".c3d", ".trc"])
-def test_command_writes_labelled_markers(tmp_path, session, capsys, suffix):
+@pytest.mark.parametrize(("option", "suffix"), [("--c3d", ".c3d"), ("--trc", ".trc"), ("--out", ".trc")])
+def test_command_writes_labelled_markers(tmp_path, session, capsys, option, suffix):
+    """Into a C3D or a TRC file; ``--out``, the former spelling of ``--c3d``, writes the format of its suffix."""
     s, frames = session
     distorted = Calibration(tuple(with_distortion(c) for c in s.calibration.cameras))
     calfile.save(distorted, tmp_path / "cal.toml")
@@ -107,7 +108,7 @@ def test_command_writes_labelled_markers(tmp_path, session, capsys, suffix):
             str(support.MARKERSET_40),
             "--static",
             "101-120",
-            "--out",
+            option,
             str(out),
             "--subject-out",
             str(tmp_path / "subject.toml"),

@@ -1,10 +1,10 @@
-"""The ``mocapd devices`` command: the cameras (per backend) and trigger boards that are present, with their URLs,
-and, for a backend that cannot look, why (a library that is not installed, an error while looking).
+"""mocapd devices: the cameras (per backend) and trigger boards that are present, with their URLs, and, for a
+backend that cannot look, why (a library that is not installed, an error while looking).
 
-Each camera backend of ``mocapd.drivers.registry`` that has a ``discover()`` function is asked in turn (Aravis's
-GigE Vision discovery takes about a second; depthai looks for ``DEPTHAI_SEARCH_TIMEOUT`` ms). Trigger boards are
-the serial ports whose USB vendor is one of the Arduino boards' (Arduino, and the CH340, FTDI and CP210x
-USB-serial chips of the clones): the trigger driver has no discovery of its own yet.
+Each camera backend of mocapd.drivers.registry that has a discover() function is asked in turn (Aravis's GigE
+Vision discovery takes about a second; depthai looks for DEPTHAI_SEARCH_TIMEOUT ms). Trigger boards are the serial
+ports whose USB vendor is one of the Arduino boards' (Arduino, and the CH340, FTDI and CP210x USB-serial chips of
+the clones): the trigger driver has no discovery of its own yet.
 """
 
 from __future__ import annotations

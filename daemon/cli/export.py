@@ -1,19 +1,18 @@
-"""``mocapd export SESSION --c3d OUT.c3d --trc OUT.trc --csv OUT.csv``: a recorded session's published results as
+"""mocapd export SESSION --c3d OUT.c3d --trc OUT.trc --csv OUT.csv: a recorded session's published results as
 files other tools read (docs/recording.md, "Export").
 
-The results are the ``pose`` and ``markers`` messages recorded with each frame set, exactly as published. One row
-per frame set from the first recorded to the last; a frame set that was not recorded (dropped, or lost to damage)
-is a row of gaps. The first frame is the first set's ``frame`` + 1 (C3D and TRC count frames from 1); the frame
-rate is the manifest's ``rate_hz``.
+The results are the pose and markers messages recorded with each frame set, exactly as published. One row per
+frame set from the first recorded to the last; a frame set that was not recorded (dropped, or lost to damage) is a
+row of gaps. The first frame is the first set's frame + 1 (C3D and TRC count frames from 1); the frame rate is the
+manifest's rate_hz.
 
-- C3D: the labelled markers; per segment its origin ``<segment>_O`` and the ends of its unit axes scaled to
-  :data:`AXIS_MM`, ``<segment>_X``, ``_Y``, ``_Z`` (``O + AXIS_MM · i'``...), all mm; the joint angles as points
-  ``<joint>_angles`` (flexion, adduction, rotation, degrees) listed in ``POINT:ANGLES``. Gaps: residual −1 and
-  coordinates 0, as the C3D format says.
-- TRC: the labelled markers (mm), for OpenSim. Gaps are ``nan``, as OpenSim writes them: its reader drops
-  trailing empty fields, so a row ending in a gap written empty has too few columns for it.
-- CSV: the poses, one row per frame: ``frame, time_s``, then per segment ``tracked``, the origin, the quaternion
-  ``[w, x, y, z]`` of ``R.T`` and the residual, then per joint the three angles. Gaps are empty fields.
+- C3D: the labelled markers; per segment its origin <segment>_O and the ends of its unit axes scaled to AXIS_MM
+  (100 mm), <segment>_X, _Y, _Z (O + AXIS_MM · i'...), all mm; the joint angles as points <joint>_angles (flexion,
+  adduction, rotation, degrees) listed in POINT:ANGLES. Gaps: residual −1 and coordinates 0, as the C3D format says.
+- TRC: the labelled markers (mm), for OpenSim. Gaps are nan, as OpenSim writes them: its reader drops trailing empty
+  fields, so a row ending in a gap written empty has too few columns for it.
+- CSV: the poses, one row per frame: frame, time_s, then per segment tracked, the origin, the quaternion [w, x, y, z]
+  of R.T and the residual, then per joint the three angles. Gaps are empty fields.
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
-"""The offline kinematics command: a static calibration and a trial in, segment poses and joint angles out (CSV).
+"""mocapd kinematics: a static calibration and a trial in, segment poses and joint angles out (CSV), offline.
 
-``mocapd kinematics --markerset NAME|FILE --static STATIC|FIRST-LAST --trial TRIAL --out OUT.csv``
-(or ``--subject SUBJECT.toml`` instead of ``--static``, to reuse an earlier static calibration)
+mocapd kinematics --markerset NAME|FILE --static STATIC|FIRST-LAST --trial TRIAL --csv OUT.csv
+(or --subject SUBJECT.toml instead of --static, to reuse an earlier static calibration)
 
-The CSV has one row per frame. Columns (``docs/kinematics.md``): ``frame``, ``time_s`` (s since the trial's first
-frame); per segment ``SEG_ox SEG_oy SEG_oz`` (origin, mm, GCS), ``SEG_ix … SEG_kz`` (the rows i', j', k' of R),
-``SEG_qw SEG_qx SEG_qy SEG_qz`` (quaternion of Rᵀ, LCS → GCS), ``SEG_residual_mm`` and ``SEG_tracked`` (0/1); per
-joint ``JOINT_flexion JOINT_adduction JOINT_rotation`` (degrees), then the same three relative to the static pose,
-``JOINT_flexion_neutral`` and so on. Untracked values are empty.
+The CSV has one row per frame. Columns (docs/kinematics.md): frame, time_s (s since the trial's first frame); per
+segment SEG_ox SEG_oy SEG_oz (origin, mm, GCS), SEG_ix … SEG_kz (the rows i', j', k' of R), SEG_qw SEG_qx SEG_qy
+SEG_qz (quaternion of Rᵀ, LCS → GCS), SEG_residual_mm and SEG_tracked (0/1); per joint JOINT_flexion
+JOINT_adduction JOINT_rotation (degrees), then the same three relative to the static pose, JOINT_flexion_neutral and
+so on. Untracked values are empty.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from mocapd.daemon.stages.model.markerset import MarkerSet, axis_map, load_marke
 from mocapd.daemon.stages.model.pose import Kinematics, SegmentModel
 from mocapd.daemon.stages.model.subject import Subject, calibrate, load_subject, save_subject
 from mocapd.sim.bundled import open_trial
+
+from .options import renamed
 
 log = logging.getLogger(__name__)
 
@@ -180,9 +182,9 @@ def run(args: argparse.Namespace) -> int:
     if args.subject_out:
         save_subject(subject, args.subject_out)
     kin = SegmentModel(markerset, subject, min_markers=args.min_markers).process(positions)
-    write_csv(Path(args.out), csv_columns(markerset), table(trial, kin, subject))
+    write_csv(Path(args.csv), csv_columns(markerset), table(trial, kin, subject))
     print(summary(trial, kin, subject))
-    print(f"wrote {args.out}")
+    print(f"wrote {args.csv}")
     return 0
 
 
@@ -209,7 +211,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     source.add_argument("--subject", help="a subject file from an earlier static calibration, instead of --static")
     p.add_argument("--trial", required=True, help="the trial, .trc/.c3d, or a bundled trial name (walk1)")
-    p.add_argument("--out", required=True, help="the CSV to write")
+    renamed(p, "--csv", "--out", required=True, help="the CSV file to write")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
     p.add_argument(
         "--lab-axes",

@@ -1,13 +1,12 @@
-"""``mocapd process --config FILE``: a lab's recordings (the config's ``file://`` cameras: image sequences, videos,
-a session's raw frames) through the daemon's whole pipeline, as fast as the machine goes, into a session
-(``record.directory``/``--session``) and, if asked, C3D, TRC and CSV files, as Anipose or freemocap users process
-their footage offline.
+"""mocapd process --config FILE: a lab's recordings (the config's file:// cameras: image sequences, videos, a
+session's raw frames) through the daemon's whole pipeline, as fast as the machine goes, into a session
+(record.directory/--session) and, if asked, C3D, TRC and CSV files, as Anipose or freemocap users process their
+footage offline.
 
-The frames of the recordings are grouped by their index in them (index sync), at the recordings' own rate
-(:func:`mocapd.daemon.cli.run.recorded_rig`), and nothing is dropped: the cameras' threads wait for the pipeline. So two
-runs give the same session results and the same files, whatever order the cameras happened to be read in. The
-config's publishing and control sockets are not used (a daemon may be running): this run binds loopback ports the
-system chooses. Exit codes as ``mocapd run``'s.
+The frames of the recordings are grouped by their index in them (index sync), at the recordings' own rate, and
+nothing is dropped: the cameras' threads wait for the pipeline. So two runs give the same session results and the
+same files, whatever order the cameras happened to be read in. The config's publishing and control sockets are not
+used (a daemon may be running): this run binds loopback ports the system chooses. Exit codes as mocapd run's.
 """
 
 from __future__ import annotations

@@ -1,18 +1,18 @@
-"""The offline reconstruction command: a calibration and recorded centroids in, labelled 3-D markers out (C3D).
+"""mocapd reconstruct: a calibration and recorded centroids in, labelled 3-D markers out (C3D, TRC), offline.
 
-``mocapd reconstruct --calibration CAL.toml --centroids CENTROIDS.csv --markerset NAME|FILE --static FIRST-LAST
---out OUT.c3d``
+mocapd reconstruct --calibration CAL.toml --centroids CENTROIDS.csv --markerset NAME|FILE --static FIRST-LAST
+--c3d OUT.c3d [--trc OUT.trc]
 
-It runs the live pipeline (:class:`mocapd.daemon.stages.identify.pipeline.MarkerPipeline`) frame by frame: the static
-frames ``FIRST-LAST`` (the subject standing in the standard pose) are labelled without help and calibrate the
-subject, then every frame from ``FIRST`` to the end is reconstructed and labelled. The output has one trajectory
-per marker of the marker set (gaps where a marker is not seen), from frame ``FIRST``; ``.trc`` writes TRC instead.
+It runs the live pipeline frame by frame: the static frames FIRST-LAST (the subject standing in the standard pose)
+are labelled without help and calibrate the subject, then every frame from FIRST to the end is reconstructed and
+labelled. The output has one trajectory per marker of the marker set (gaps where a marker is not seen), from frame
+FIRST.
 
-Centroid file (CSV, ``docs/reconstruction.md``): a header ``camera,frame,u_px,v_px`` (in any order), then one row
-per centroid: the camera's id in the calibration, the frame number (an integer, the trigger index: rows of one
-frame set share it), and the centroid as observed, in px (OpenCV's convention, (0, 0) the centre of the top-left
-pixel; the command undistorts it with the calibration). A frame number with no rows is a frame set in which no
-camera saw anything.
+Centroid file (CSV, docs/reconstruction.md): a header camera,frame,u_px,v_px (in any order), then one row per
+centroid: the camera's id in the calibration, the frame number (an integer, the trigger index: rows of one frame
+set share it), and the centroid as observed, in px (OpenCV's convention, (0, 0) the centre of the top-left pixel;
+the command undistorts it with the calibration). A frame number with no rows is a frame set in which no camera saw
+anything.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
 from mocapd.daemon.stages.model.markerset import load_markerset
 from mocapd.daemon.stages.model.subject import save_subject
+
+from .options import renamed
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +123,9 @@ def static_range(spec: str, numbers: np.ndarray) -> tuple[int, int]:
 def run(args: argparse.Namespace) -> int:
     if not (args.rate_hz > 0 and np.isfinite(args.rate_hz)):
         raise ConfigError(f"--rate-hz: expected a positive frame rate, got {args.rate_hz}")
+    outputs = [path for path in (args.c3d, args.trc) if path]
+    if not outputs:
+        raise ConfigError("name at least one output: --c3d or --trc")
     calibration = calfile.load(args.calibration)
     markerset = load_markerset(args.markerset)
     numbers, framesets = read_centroids(args.centroids, calibration)
@@ -139,7 +144,8 @@ def run(args: argparse.Namespace) -> int:
         [pipeline.static_positions, np.array([r.positions_mm for r in results]).reshape(-1, len(markerset.names), 3)]
     )
     trial = Trial(markerset.names, positions, args.rate_hz, first, str(args.centroids))
-    write_trial(trial, args.out)
+    for path in outputs:
+        write_trial(trial, path)
     seen = np.isfinite(positions).all(axis=2)
     unlabelled = [len(r.unlabelled) for r in results]
     print(
@@ -153,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         f"unlabelled points per frame after the static: median "
         f"{np.median(unlabelled) if unlabelled else 0:.0f}, most {max(unlabelled, default=0)}"
     )
-    print(f"wrote {args.out}")
+    for path in outputs:
+        print(f"wrote {path}")
     return 0
 
 
@@ -169,7 +176,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--static", required=True, help="FIRST-LAST: the frames in which the subject stands still in the standard pose"
     )
-    p.add_argument("--out", required=True, help="the C3D (or .trc) file to write")
-    p.add_argument("--rate-hz", type=float, default=100.0, help="the frame rate (default 100 Hz)")
+    renamed(p, "--c3d", "--out", help="write the labelled markers to this C3D file")
+    p.add_argument("--trc", help="write the labelled markers to this TRC file (OpenSim)")
+    p.add_argument("--rate-hz", type=float, default=100.0, metavar="HZ", help="the frame rate (default 100 Hz)")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
     p.set_defaults(func=run)

@@ -1,13 +1,13 @@
-"""``mocapd replay SESSION``: a recorded session (docs/recording.md) through the same processing and onto the same
-sockets as a live run, with ``mode`` ``replay`` in every message. At the recorded pace (``--speed 1``, the default),
-another (``--speed 4``) or as fast as it goes (``--speed max``); with the session's own calibration, subject and
-configuration, or another calibration or subject (``--calibration``, ``--subject``); from the recorded centroids, or
-(``--frames``) from the recorded raw frames where there are any, detected again. The publishing and control
-sockets are those of ``--config`` (or the defaults), not the recorded ones. It stops at the end of the session.
+"""mocapd replay SESSION: a recorded session (docs/recording.md) through the same processing and onto the same
+sockets as a live run, with mode "replay" in every message. At the recorded pace (--speed 1, the default), another
+(--speed 4) or as fast as it goes (--speed max); with the session's own calibration, subject and configuration, or
+another calibration or subject (--calibration, --subject); from the recorded centroids, or (--frames) from the
+recorded raw frames where there are any, detected again. The publishing and control sockets are those of --config
+(or the defaults), not the recorded ones. It stops at the end of the session.
 
-A session recorded from the start of a run (``mocapd run --record NAME``) replays to the same poses and markers,
-bit for bit, from its centroids or its raw frames (they are lossless): the frame sets are rebuilt exactly and go through
-the same stages in the same order, from the same start (the static calibration included).
+A session recorded from the start of a run (mocapd run --record NAME) replays to the same poses and markers, bit for
+bit, from its centroids or its raw frames (they are lossless): the frame sets are rebuilt exactly and go through the
+same stages in the same order, from the same start (the static calibration included).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
-"""``mocapd run``: the daemon (:mod:`mocapd.daemon.service.runtime`), with what a config file names (``--config FILE``)
-or with the embedded simulator (``--sim``: 8 simulated 1280×1024 cameras on the emulated trigger board at 200 Hz, the
-bundled walking trial looping, and the subject calibrated from its static pose at start; no hardware, no file).
+"""mocapd run: the daemon, with the cameras and trigger board a config file names (--config FILE), or with the
+embedded simulator (--sim: 8 simulated 1280×1024 cameras on the emulated trigger board at 200 Hz, the bundled
+walking trial looping, and the subject calibrated from its static pose at start; no hardware, no file).
 
 Signals: SIGTERM and SIGINT stop cleanly (the trigger stops, the cameras close, the sockets close); SIGHUP loads the
-calibration and subject files of the configuration again. Exit codes: 0 after a clean stop (signal or the
-``shutdown`` command), 1 when the daemon cannot start (a bad config, a device that is not there: the message names
+calibration and subject files of the configuration again. Exit codes: 0 after a clean stop (a signal or the
+shutdown command), 1 when the daemon cannot start (a bad config, a device that is not there: the message names
 it), 2 for bad command-line usage, 3 when an internal error stopped it (systemd restarts it).
 """
 
@@ -31,6 +31,8 @@ from mocapd.drivers.camera import Camera
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
+from .options import renamed
+
 log = logging.getLogger(__name__)
 
 SWITCH_INTERVAL_S = 0.0005
@@ -40,22 +42,22 @@ SIM_TRIGGER = "sim-trigger://"
 SIM_STATIC_S = 0.5
 """The simulated subject stands still for its first 2 s; the static calibration takes this much of it."""
 SIM_DEADLINE_MS = 250.0
-"""The simulator's frames of one pulse come one camera after another (it renders and detects them all on this
-machine's cores), the last one well after the 20 ms a set of real cameras waits: the deadline is at least this."""
+"""The least frame-set deadline under the simulator, ms. Its frames of one pulse come one camera after another (one
+process renders them all, on the host's cores, and the camera threads detect them there too), the last one well
+after the 20 ms a set of real cameras waits for."""
 SIM_WALK_RATE_HZ = 50.0
 """Below this rate the simulated subject walks proportionally slower (``SimSpec.walk_speed``), so that it moves no
 further between two frames than at this rate: tracking a walk needs 50 Hz or more, and the simulator keeps up with
-fewer on a small machine."""
+less on a small machine."""
 SIM_FRAME_BUFFERS = 16
 """Each simulated camera renders into a pool of this many buffers (``SimSpec.frame_buffers``), as drivers do (the
-Aravis driver's default is 16 too): enough for a camera thread to fall 80 ms behind at 200 Hz without losing a frame
-(with 4, a 40 s run at 100 Hz lost 189 frames to the machine's hiccups; with 8, none; at 200 Hz, four 30 s runs
-alternated with 8 and 16 sent 2-992 frame sets out with a camera missing with 8, 0-496 with 16)."""
+Aravis driver's default is 16 too): a camera thread may fall 80 ms behind at 200 Hz without losing a frame
+(docs/simulator.md)."""
 SIM_RENDER_PROCESSES = 1
 """The simulated cameras' frames are rendered by this many worker processes (``SimSpec.render_processes``), as a
-real camera's are made outside the daemon's interpreter. One: it computes each instant's truth once for all the
-cameras and renders the requests waiting for it together (two, each with half the cameras, took 0.56-0.65 cores at
-150-200 Hz here, against 0.39-0.50 for one, in alternated runs of ``bench/bench_daemon.py``)."""
+real camera's are made outside the daemon's interpreter. One computes each instant's truth once for all the cameras
+and renders the requests waiting for it together, for less CPU than two (docs/simulator.md, "When a frame is
+delivered")."""
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
@@ -163,10 +165,10 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError("mocapd run needs --config FILE or --sim")
     cfg = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
     if not args.sim:
-        if args.rate:
-            cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate))
+        if args.rate_hz:
+            cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate_hz))
         return serve(build(cfg), record=args.record)
-    cfg, world = sim_config(cfg, rate_hz=args.rate)
+    cfg, world = sim_config(cfg, rate_hz=args.rate_hz)
     try:
         return serve(build(cfg, calibration=world.calibration()), record=args.record)
     finally:
@@ -220,7 +222,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         action="store_true",
         help="run the embedded simulator instead of the cameras and board the config names",
     )
-    p.add_argument("--rate", type=float, metavar="HZ", help="trigger rate, overriding capture.rate_hz")
+    renamed(p, "--rate-hz", "--rate", type=float, metavar="HZ", help="the trigger rate, overriding capture.rate_hz")
     p.add_argument(
         "--record",
         metavar="NAME",

@@ -251,6 +251,7 @@ def _add_dlt(methods: argparse._SubParsersAction) -> None:
         "--warn-px",
         type=positive,
         default=1.0,
+        metavar="PX",
         help="warn about cameras whose RMS residual is above this (px, default 1)",
     )
     p.add_argument("--out", required=True, help="the calibration file to write (TOML)")

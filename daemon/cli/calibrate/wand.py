@@ -142,8 +142,12 @@ def add(methods: argparse._SubParsersAction) -> None:
     p.add_argument("--refine", metavar="EARLIER.toml", help="start from this calibration of the same cameras")
     p.add_argument("--refine-intrinsics", action="store_true", help="also refine each camera's fx, fy, cx, cy, k1, k2")
     p.add_argument(
-        "--warn-px", type=positive, default=1.0, help="warn about cameras whose RMS is above this (px, default 1)"
+        "--warn-px",
+        type=positive,
+        default=1.0,
+        metavar="PX",
+        help="warn about cameras whose RMS is above this (px, default 1)",
     )
-    p.add_argument("--report", help="the folder of the report (default: beside --out, named after it)")
+    p.add_argument("--report", metavar="DIR", help="the folder of the report (default: beside --out, named after it)")
     p.add_argument("--out", required=True, help="the calibration file to write (TOML)")
     p.set_defaults(func=run)
