@@ -1,17 +1,12 @@
-"""Real-time scheduling for the daemon's threads and its processing worker (``pipeline.realtime_priority``), and a bound
-on the processors' wake-up from idle (``pipeline.cpu_latency_us``).
+"""Real-time scheduling for the daemon's threads and its processing worker (``pipeline.realtime_priority``), and a
+bound on the processors' wake-up from idle (``pipeline.cpu_latency_us``). Why, and what each does to the latency:
+docs/daemon.md, "Real-time scheduling", with the figures of ``bench/bench_daemon.py``.
 
-On a loaded machine the kernel's fair scheduler lets other work run between a frame set's last frame and its pose:
-at 200 Hz on this 2-core machine the simulator's rendering of the next pulse, the next frames' detection and the
-worker's processing take about 1.5 cores, and the pose's 99th percentile was 7–10 ms against 1.6–2.2 ms for its
-median. Under ``SCHED_FIFO`` the daemon's threads and the worker run as soon as they are woken, ahead of every
-normal process, until they wait again (``bench/bench_daemon.py --realtime-priority``; docs/daemon.md).
-
-The processing worker runs one priority above the daemon's threads (``PipelineConfig.thread_priority``): a frame
-set's last stage goes first, so that its pose, and the worker's libzmq thread that sends it, do not wait behind the
-next pulse's detection, which has a whole trigger period for itself. In alternated 20 s runs at 200 and 250 Hz the
-99th percentile fell from 4.3–6.2 to 3.4–4.7 ms (three pairs of four), most of it in the pose's hop to the
-subscriber (docs/daemon.md).
+Under the kernel's fair scheduler, on a loaded machine, other work runs between a frame set's last frame and its
+pose. Under ``SCHED_FIFO`` (:func:`use`) the daemon's threads and the worker run as soon as they are woken, ahead of
+every normal process, until they wait again. The processing worker runs one priority above the daemon's threads
+(``PipelineConfig.thread_priority``): a frame set's last stage goes first, so that its pose, and the worker's libzmq
+thread that sends it, do not wait behind the next pulse's detection, which has a whole trigger period for itself.
 
 The policy is set on the calling thread, and threads and processes inherit it from the thread that starts them
 (libzmq's I/O threads too, and the pools a worker's native libraries start at import), so :func:`use` comes first,
@@ -30,12 +25,12 @@ each second for normal processes whatever real-time threads do (``kernel.sched_r
 
 A processor with nothing to run sleeps, and the deeper it sleeps the longer it takes to wake, and the colder its
 caches are then (a lab PC's deepest C-states take 100 µs and more to leave; a virtual machine's processor may be
-handed to another guest meanwhile). The frame path sleeps and wakes several times per frame set, on both cores.
+handed to another guest meanwhile); the frame path sleeps and wakes several times per frame set.
 :func:`hold_cpu_latency` asks the kernel's CPU latency QoS (``/dev/cpu_dma_latency``, as ``cyclictest`` and tuned's
 latency-performance profile do) to keep every processor's wake-up within a bound while the daemon runs; 0 keeps
-them polling when idle, at the cost of their power (``pipeline.cpu_latency_us``; the figures are in
-docs/daemon.md). The device is root's alone unless a udev rule gives it to the daemon's group
-(``systemd/99-mocapd.rules``); without it the daemon says so and runs on.
+them polling when idle, at the cost of their power (``pipeline.cpu_latency_us``). The device is root's alone unless
+a udev rule gives it to the daemon's group (``systemd/99-mocapd.rules``); without it the daemon says so and runs
+on.
 """
 
 from __future__ import annotations

@@ -1,36 +1,30 @@
 """Marker detection: a camera frame → sub-pixel marker centroids. Runs in each camera's own thread; pixels go no
 further (DESIGN.md, "Data flow").
 
-The method, chosen for speed (``bench/bench_detect.py``), is one call in C (``_blobscan.detect``) that lets the
-interpreter lock go once, for the whole frame, and returns the final centroids:
+Detection is one call in C (``_blobscan.detect``) that lets the interpreter lock go once, for the whole frame, and
+returns the final centroids, so that camera threads detecting at once do not hand the lock to each other between
+small steps (what it costs, and what it replaced: docs/daemon.md, "What runs where"; ``bench/bench_detect.py``):
 
 1. One pass over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are skipped 64
-   bytes at a time (SSE2, 16 bytes at once; 0.036 ms for a frame the cache holds, against 0.068 ms with word
-   arithmetic, 8 bytes at once), the runs of pixels above ``threshold_dn`` (and outside the static-reflection mask)
-   on each row are joined to those they touch on the row above, diagonals included (8-connectivity), by union-find,
-   so that a blob whose branches meet only lower down (a U, a ring around a dark hole) is one. Each blob accumulates
-   its weighted moments (w = I − threshold) exactly, in integers about a local origin, with its pixel count and
-   bounding box: its intensity-weighted centroid (px), its area (px), its weighted central second moments (px²), its
-   box and whether it touches the image border (``_blobscan.scan`` gives these records alone).
+   bytes at a time (their bytewise maximum in four SSE2 registers; without SSE2, 8 words at a time), the runs of
+   pixels above ``threshold_dn`` (and outside the static-reflection mask) on each row are joined to those they touch
+   on the row above, diagonals included (8-connectivity), by union-find, so that a blob whose branches meet only
+   lower down (a U, a ring around a dark hole) is one. Each blob accumulates its weighted moments
+   (w = I − threshold) exactly, in integers about a local origin, with its pixel count and bounding box: its
+   intensity-weighted centroid (px), its area (px), its weighted central second moments (px²), its box and whether
+   it touches the image border (``_blobscan.scan`` gives these records alone).
 2. Each blob's equivalent diameter √(4·area/π), its roundness √(λ₂/λ₁) of the second moments (0 for a single
    pixel), and the filters: blobs outside the size limits, or not round enough to be one or two markers
    (``min_split_roundness``), are dropped.
-3. A blob much longer than wide (below ``min_roundness``) is two markers merged (in the simulator's walk, 55 % of
-   the camera frames have one): its box is read again, its pixels projected on the long axis and cut at the exact
-   weighted 2-means of those positions (the pixels sorted along the axis, every cut scored, no iterations;
-   ``_blobscan.split`` does this alone); both halves are flagged ``SPLIT`` and keep the blob's roundness. A blob
-   touching the image border is flagged ``EDGE`` (its centroid is pulled inwards) and never split.
+3. A blob much longer than wide (below ``min_roundness``) is two markers merged: its box is read again, its pixels
+   projected on the long axis and cut at the exact weighted 2-means of those positions (the pixels sorted along the
+   axis, every cut scored, no iterations; ``_blobscan.split`` does this alone); both halves are flagged ``SPLIT``
+   and keep the blob's roundness. A blob touching the image border is flagged ``EDGE`` (its centroid is pulled
+   inwards) and never split.
 4. The result, one buffer (the markers in the order their first pixel is met, then the merged blobs' halves on the
    positive side of the axis, then their other halves), is wrapped as numpy arrays without a copy
    (:func:`centroid_views`), and the centroids are undistorted with the camera's calibration before they leave
    the camera thread.
-
-Why one call in C: OpenCV's and numpy's stages were each fast, but putting them together took some 80 small calls,
-most of the time (6× a copy of the frame), and each handed the interpreter lock over, so camera threads detecting
-at once slowed each other down. The pass alone costs about a copy, but the 20 numpy calls that then classified its
-records, 0.02 ms a frame alone, took 0.10–0.14 ms a frame in the daemon (8 camera threads at 100 Hz), each of them
-taking the lock back from the other threads. In the one call they cost nothing beside the pass, and what Python
-remains (the views, the undistortion, the :class:`Centroids`) is some 0.04 ms a frame in the daemon.
 
 Pixel (u, v) has its centre at integer coordinates (OpenCV).
 """
