@@ -3,11 +3,11 @@
 ``mocapd calibrate wand INPUT --intrinsics CAL.toml --wand 0,150,500 [--lframe CENTROIDS.csv --lframe-geometry
 LFRAME.csv] [--refine EARLIER.toml] [--refine-intrinsics] [--warn-px PX] [--report DIR] --out calibration.toml``
 
-INPUT is a centroid file as ``mocapd reconstruct`` reads it (CSV ``camera,frame,u_px,v_px``, observed px), of the
-wand waved through the volume; :func:`read_input` is the one place that reads it, so that other inputs (a recorded
-session) can be added there. The intrinsics (K, distortion, resolution) come from a calibration file; its poses are
-not used. The L-frame's geometry is CSV ``id,x,y,z`` (mm, marker centres in the GCS: Z up, Y anterior, X right).
-It prints the report's summary and writes the calibration and the report (text and PNG pictures).
+INPUT is the wand waved through the volume: a recorded session (docs/recording.md), or a centroid file as ``mocapd
+reconstruct`` reads it (CSV ``camera,frame,u_px,v_px``, observed px); :func:`read_input` is the one place that reads
+it. The intrinsics (K, distortion, resolution) come from a calibration file; its poses are not used. The L-frame's
+geometry is CSV ``id,x,y,z`` (mm, marker centres in the GCS: Z up, Y anterior, X right). It prints the report's
+summary and writes the calibration and the report (text and PNG pictures).
 """
 
 from __future__ import annotations
