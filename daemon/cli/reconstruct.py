@@ -177,7 +177,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--static", required=True, help="FIRST-LAST: the frames in which the subject stands still in the standard pose"
     )
     renamed(p, "--c3d", "--out", help="write the labelled markers to this C3D file")
-    p.add_argument("--trc", help="write the labelled markers to this TRC file (OpenSim)")
+    p.add_argument("--trc", help="write the labelled markers to this TRC file (OpenSim); give --c3d, --trc or both")
     p.add_argument("--rate-hz", type=float, default=100.0, metavar="HZ", help="the frame rate (default 100 Hz)")
     p.add_argument("--subject-out", help="also write the subject file (TOML) of the static calibration")
     p.set_defaults(func=run)
