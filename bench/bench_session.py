@@ -3,7 +3,7 @@ the daemon keeps up with here, the walk slowed to match), then the replay at ``-
 second, and against the recorded pace), the export to C3D, TRC and CSV (seconds per 1000 frame sets), and the
 exported C3D's markers against the simulator's ground truth (RMS mm).
 
-    .venv/bin/python bench/bench_session.py [--seconds 30] [--rate 20]
+    .venv/bin/python bench/bench_session.py [--seconds 30] [--rate-hz 20]
 
 The writer's own speed and share of the CPU, at 8 cameras × 40 markers × 250 Hz with and without raw frames, is
 bench/bench_record.py's.
@@ -24,6 +24,7 @@ import numpy as np
 from timing import median_s
 
 from mocapd.daemon.cli import export, replay
+from mocapd.daemon.cli.options import renamed
 from mocapd.daemon.io.record.session import SessionReader
 from mocapd.daemon.io.trials import read_trial
 from mocapd.sim.world import SimWorld, load_spec
@@ -95,20 +96,20 @@ def marker_rms_mm(c3d: Path, reader: SessionReader, scenario: Path) -> tuple[flo
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--rate", type=float, default=20.0)
+    renamed(p, "--rate-hz", "--rate", type=float, default=20.0, help="the trigger rate (default 20 Hz)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        session, cfg, scenario = record(Path(tmp), seconds=args.seconds, rate_hz=args.rate)
+        session, cfg, scenario = record(Path(tmp), seconds=args.seconds, rate_hz=args.rate_hz)
         reader = SessionReader(session)
         sets = sum(1 for _ in reader.frame_sets())
         size = sum(f.stat().st_size for f in session.rglob("*") if f.is_file())
         print(
-            f"recorded {sets} frame sets of 8 cameras at {args.rate:g} Hz: {size / 1e6:.1f} MB "
+            f"recorded {sets} frame sets of 8 cameras at {args.rate_hz:g} Hz: {size / 1e6:.1f} MB "
             f"({size / sets / 1e3:.1f} kB per frame set, {size / sets * 250 / 1e6:.2f} MB/s at 250 Hz)"
         )
         elapsed = replay_s(session, cfg)
         print(
-            f"replay --speed max: {sets / elapsed:.0f} frame sets/s ({sets / elapsed / args.rate:.1f}x the "
+            f"replay --speed max: {sets / elapsed:.0f} frame sets/s ({sets / elapsed / args.rate_hz:.1f}x the "
             f"recorded pace; a 10-minute 250 Hz session would take {150_000 / (sets / elapsed) / 60:.1f} min)"
         )
         results = export.read_results(SessionReader(session))

@@ -11,7 +11,7 @@ the end (the growth from the three-minute mark on is what a leak would show). Th
 scheduling as the example configuration has it (bench_daemon.py); the subscribers, the fuzzer and the prober share
 this one normal process, as clients on the daemon's host would.
 
-    .venv/bin/python bench/bench_soak.py [--seconds 600] [--rate 200] [--subscribers 20] [--fuzz-rate 100]
+    .venv/bin/python bench/bench_soak.py [--seconds 600] [--rate-hz 200] [--subscribers 20] [--fuzz-rate-hz 100]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from bench_daemon import Daemon, processes  # noqa: E402  (bench/ is on the path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from abuse_support import Abuser, broken_requests, rss_kb  # noqa: E402
 
+from mocapd.daemon.cli.options import renamed  # noqa: E402
 from mocapd.daemon.wire import messages, token_file  # noqa: E402
 
 REPLY_S = 5.0
@@ -142,7 +143,7 @@ def _mb(rss: dict[int, tuple[str, int]], pid: int) -> float:
 def soak(args: argparse.Namespace) -> str:
     ctx = zmq.Context()
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(args.rate, Path(tmp), pipeline="realtime_priority = 20\ncpu_latency_us = 0\n")
+        daemon = Daemon(args.rate_hz, Path(tmp), pipeline="realtime_priority = 20\ncpu_latency_us = 0\n")
         measured = _Measured(ctx, daemon.endpoints["publish"])
         readers = _Readers(ctx, daemon.endpoints["publish"], args.subscribers - 1)
         stop, failure, status_s = threading.Event(), [], []
@@ -158,7 +159,7 @@ def soak(args: argparse.Namespace) -> str:
             abuser = Abuser(ctx, daemon.endpoints["control"], reply_s=REPLY_S)
             token = token_file.read(daemon.token_path)
             threads = [
-                threading.Thread(target=_fuzz, args=(abuser, token, args.fuzz_rate, stop, failure), daemon=True),
+                threading.Thread(target=_fuzz, args=(abuser, token, args.fuzz_rate_hz, stop, failure), daemon=True),
                 threading.Thread(target=_probe, args=(daemon, ctx, stop, status_s), daemon=True),
             ]
             for t in threads:
@@ -197,7 +198,7 @@ def soak(args: argparse.Namespace) -> str:
         for pid, (name, _) in rss_start.items()
     )
     return (
-        f"soak {elapsed:.0f} s at {args.rate:.0f} Hz, 8 simulated cameras, daemon {'up' if alive else 'DEAD'}: "
+        f"soak {elapsed:.0f} s at {args.rate_hz:.0f} Hz, 8 simulated cameras, daemon {'up' if alive else 'DEAD'}: "
         f"{lost} frame sets lost of {pulses} pulses; latency complete->pose received p50 "
         f"{np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms; {args.subscribers} subscribers "
         f"(the other {args.subscribers - 1}: {sum(readers.received)} poses, at most {max(readers.missed, default=0)}"
@@ -211,9 +212,9 @@ def soak(args: argparse.Namespace) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=600.0, help="length of the soak (s)")
-    p.add_argument("--rate", type=float, default=200.0, help="trigger rate (Hz)")
+    renamed(p, "--rate-hz", "--rate", type=float, default=200.0, help="the trigger rate (Hz)")
     p.add_argument("--subscribers", type=int, default=20, help="subscribers to pose, the measuring one included")
-    p.add_argument("--fuzz-rate", type=float, default=100.0, help="broken requests a second, about")
+    renamed(p, "--fuzz-rate-hz", "--fuzz-rate", type=float, default=100.0, help="broken requests a second, about")
     print(soak(p.parse_args()), flush=True)
 
 
