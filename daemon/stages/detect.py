@@ -3,7 +3,7 @@ further (DESIGN.md, "Data flow").
 
 Detection is one call in C (``_blobscan.detect``) that lets the interpreter lock go once, for the whole frame, and
 returns the final centroids, so that camera threads detecting at once do not hand the lock to each other between
-small steps (what it costs, and what it replaced: docs/daemon.md, "What runs where"; ``bench/bench_detect.py``):
+small steps (what it costs, and what it replaced: docs/daemon.md; ``bench/bench_detect.py``):
 
 1. One pass over the ``(H, W)`` uint8 frame (``_blobscan.c``), reading each pixel once: dark stretches are skipped 64
    bytes at a time (their bytewise maximum in four SSE2 registers; without SSE2, 8 words at a time), the runs of
