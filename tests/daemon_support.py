@@ -20,10 +20,10 @@ import zmq
 from message_support import job_outcome, validate
 from zmq_support import LOOPBACK_ANY, subscriber
 
-from mocapd.daemon.service.control import COMMANDS
 from mocapd.daemon.stages.model.pose import SegmentModel
 from mocapd.daemon.stages.model.subject import calibrate
 from mocapd.daemon.wire import messages, token_file
+from mocapd.daemon.wire.commands import COMMANDS
 from mocapd.sim.world import SimWorld, load_spec
 
 SCENARIO = "walk_speed = 0.4\nframe_buffers = 4\nrender_processes = 2\n"

@@ -16,7 +16,6 @@ from referencing import Registry, Resource
 from scipy.spatial.transform import Rotation
 
 from mocapd.daemon.core.errors import CalibrationError, SessionError
-from mocapd.daemon.service.control import COMMANDS
 from mocapd.daemon.service.jobs import Jobs
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.stages.identify.tracking import LabelledMarkers, sources
@@ -25,6 +24,7 @@ from mocapd.daemon.stages.model.markerset import load_markerset
 from mocapd.daemon.stages.model.pose import Kinematics, SegmentFit
 from mocapd.daemon.stages.reconstruct.correspond import Markers3D
 from mocapd.daemon.wire import messages
+from mocapd.daemon.wire.commands import COMMANDS
 from mocapd.drivers.trigger import TriggerStats
 
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "docs" / "schema"
