@@ -25,18 +25,18 @@ from mocapd.daemon.cli.mocapctl import (
     EXIT_ERROR,
     EXIT_INTERRUPTED,
     EXIT_TIMEOUT,
-    TOKEN_FILE_ENV,
-    FrameGaps,
     WatchState,
     main,
     progress_line,
     render,
     render_calibration,
 )
+from mocapd.daemon.client import TOKEN_FILE_ENV, FrameGaps, parse
 from mocapd.daemon.core.config import ControlConfig, PublishConfig
 from mocapd.daemon.service.control import ControlServer, attach
 from mocapd.daemon.service.publish import Publisher
 from mocapd.daemon.wire import messages, token_file
+from mocapd.daemon.wire.commands import COMMANDS
 
 
 @pytest.fixture(scope="module")
@@ -107,27 +107,61 @@ def test_one_subcommand_per_control_command_with_typed_arguments(control, capsys
     subject, calibration = tmp_path / "s.toml", tmp_path / "c.toml"
     subject.write_text("")
     calibration.write_text("")
-    assert run(["--control", endpoint, "load-subject", str(subject)]) == (
+    assert run(["--control", endpoint, "load", "subject", str(subject)]) == (
         0,
         json.dumps({"loaded": str(subject)}, indent=2) + "\n",
     )
-    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50"])
+    code, out = run(["--control", endpoint, "calibrate", "subject", "--frames", "50"])
     assert code == 0 and json.loads(out) == {"frames": 50}
     assert run(["--control", endpoint, "record", "stop"])[0] == EXIT_ERROR
-    assert "mocapctl record: failed: record-stop: not recording" in capsys.readouterr().err
+    assert "mocapctl record stop: failed: record-stop: not recording" in capsys.readouterr().err
     assert run(["--control", endpoint, "record", "start", "walk-3"]) == (
         0,
         json.dumps({"directory": "/sessions/walk-3"}, indent=2) + "\n",
     )
-    assert run(["--control", endpoint, "record-stop"])[0] == 0 and daemon.recording is None
-    assert run(["--control", endpoint, "load-calibration", str(calibration)]) == (
+    assert run(["--control", endpoint, "record", "stop"])[0] == 0 and daemon.recording is None
+    assert run(["--control", endpoint, "load", "calibration", str(calibration)]) == (
         0,
         json.dumps({"loaded": str(calibration)}, indent=2) + "\n",
     )
     assert run(["--control", endpoint, "shutdown"])[0] == 0 and daemon.stopping.is_set()
     with pytest.raises(SystemExit) as e:
-        main(["--control", endpoint, "calibrate-subject", "--frames", "many"])
+        main(["--control", endpoint, "calibrate", "subject", "--frames", "many"])
     assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["--control", endpoint, "record", "stop", "walk-4"])  # stop takes no name
+    assert e.value.code == 2
+
+
+def test_the_dashed_spellings_still_work_and_are_not_listed(control, capsys, tmp_path):
+    """The protocol's names (``record-start``...) are hidden aliases of the grouped spellings for one release: they
+    do the same, and --help lists only the grouped ones."""
+    endpoint, daemon = control
+    subject = tmp_path / "s.toml"
+    subject.write_text("")
+    assert run(["--control", endpoint, "record-start", "--name", "walk-5"])[0] == 0 and daemon.recording == "walk-5"
+    assert run(["--control", endpoint, "record-stop"])[0] == 0 and daemon.recording is None
+    assert run(["--control", endpoint, "load-subject", str(subject)]) == (
+        0,
+        json.dumps({"loaded": str(subject)}, indent=2) + "\n",
+    )
+    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "50", "--no-wait"])
+    assert code == 0 and json.loads(out)["job"]["kind"] == "calibrate-subject"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    listed = capsys.readouterr().out
+    for group in ("record", "calibrate", "load", "status", "job", "cancel", "shutdown", "tail", "watch"):
+        assert re.search(rf"^    {group} ", listed, re.M), listed
+    for name in COMMANDS:
+        if "-" in name:
+            assert name not in listed
+    assert "``" not in listed and ":mod:" not in listed
+    for group, words in (("record", ("start", "stop")), ("calibrate", ("subject", "wand")), ("load", ("subject",))):
+        with pytest.raises(SystemExit):
+            main([group, "--help"])
+        text = capsys.readouterr().out
+        assert all(re.search(rf"^    {word} ", text, re.M) for word in words), text
 
 
 def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, capsys, tmp_path):
@@ -135,14 +169,14 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
     bad = tmp_path / "lab" / "bad"
     bad.parent.mkdir()
     bad.write_text("")
-    assert run(["--control", endpoint, "load-subject", str(bad)])[0] == EXIT_ERROR
+    assert run(["--control", endpoint, "load", "subject", str(bad)])[0] == EXIT_ERROR
     err = capsys.readouterr().err
     assert re.search(r"job (\d+) started; waiting for it to end", err), err
     assert (
-        err.splitlines()[-1] == f"mocapctl load-subject: job {daemon.jobs.jobs()[-1].id} failed: failed: {bad}: "
+        err.splitlines()[-1] == f"mocapctl load subject: job {daemon.jobs.jobs()[-1].id} failed: failed: {bad}: "
         "no such subject"
     )
-    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "1200", "--no-wait"])
+    code, out = run(["--control", endpoint, "calibrate", "subject", "--frames", "1200", "--no-wait"])
     started = json.loads(out)["job"]
     assert code == 0 and (started["kind"], started["state"], started["args"]["frames"]) == (
         "calibrate-subject",
@@ -155,7 +189,7 @@ def test_a_job_is_waited_for_or_not_and_its_failure_names_the_file(control, caps
     assert code == 0 and json.loads(out)["job"]["state"] == "cancelled" and started["id"] in daemon.released
     assert run(["--control", endpoint, "cancel", str(started["id"])])[0] == EXIT_ERROR
     assert f"cancel: job {started['id']} (calibrate-subject) is over: cancelled" in capsys.readouterr().err
-    code, out = run(["--control", endpoint, "calibrate-subject", "--frames", "1100", "--job-timeout-s", "0.3"])
+    code, out = run(["--control", endpoint, "calibrate", "subject", "--frames", "1100", "--job-timeout-s", "0.3"])
     assert code == EXIT_ERROR and out == ""
     assert "failed: timeout: calibrate-subject: not over within its timeout of 0.3 s" in capsys.readouterr().err
 
@@ -170,7 +204,8 @@ def test_ctrl_c_while_waiting_leaves_the_job_running_and_says_how_to_cancel_it(c
             "mocapd.daemon.cli.mocapctl",
             "--control",
             endpoint,
-            "calibrate-subject",
+            "calibrate",
+            "subject",
             "--frames",
             "1500",
         ],
@@ -232,10 +267,6 @@ def test_watch_redraws_in_place(publishing):
     assert "pelvis" in views[-1] and "r_knee" in views[-1] and "flexion" in views[-1]
 
 
-def parsed(frames: list[bytes]) -> tuple[bytes, dict]:
-    return messages.parse(frames)
-
-
 def test_the_view_is_a_function_of_the_latest_messages():
     k, _ = kinematics()
     state = WatchState()
@@ -245,14 +276,9 @@ def test_the_view_is_a_function_of_the_latest_messages():
         if n == 5:
             continue
         fs = frame_set(n)
-        state.update(
-            *parsed(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns)),
-            t_receive_ns=fs.t_complete_ns + 1_250_000,
-        )
-    state.update(*parsed(messages.status(status(), t_publish_ns=t0)), t_receive_ns=t0)
-    state.update(
-        *parsed(messages.description(messages.Description(MARKERSET, ("cam0", "cam1", "cam2")))), t_receive_ns=t0
-    )
+        state.update(parse(messages.pose(fs, k, stats(), t_publish_ns=fs.t_complete_ns), fs.t_complete_ns + 1_250_000))
+    state.update(parse(messages.status(status(), t_publish_ns=t0), t0))
+    state.update(parse(messages.description(messages.Description(MARKERSET, ("cam0", "cam1", "cam2"))), t0))
     text = render(state, endpoint="tcp://127.0.0.1:5570")
     assert text == render(state, endpoint="tcp://127.0.0.1:5570")
     assert "frame 10" in text and "trigger 1:110" in text
@@ -539,7 +565,7 @@ def test_act_commands_find_the_token_by_each_route_and_read_commands_need_none(c
         assert record() == EXIT_ERROR
         err = capsys.readouterr().err
         assert err.startswith(
-            "mocapctl record: error: record-start needs the daemon's control token: cannot read "
+            "mocapctl record start: error: record-start needs the daemon's control token: cannot read "
             f"the control token from {session}/mocapd-control.token: No such file or directory"
         )
         assert f"(looked for {session}/mocapd-control.token, /run/mocapd/control.token)" in err
