@@ -129,12 +129,13 @@ def test_poses_are_typed_and_the_frames_missed_are_counted(poses_with_a_gap):
 
 def test_several_topics_and_a_timeout(poses_with_a_gap):
     with Subscriber(poses_with_a_gap, ["pose", "status"], timeout_s=5) as sub:
-        kinds = set()
+        latest = {}
         for message in sub:
-            kinds.add(type(message))
-            if isinstance(message, client.Status):
+            latest[type(message)] = message
+            if len(latest) == 2:
                 break
-    assert kinds == {Pose, client.Status}
+    assert set(latest) == {Pose, client.Status}
+    message = latest[client.Status]
     assert (message.rate_hz, message.frames, message.latency_p99_ms) == (199.5, 1234, 2.5)
     assert message.calibration is None and message.raw["cameras"]["cam2"]["connected"] is False
     # Nowhere publishing: receive gives None, iteration NoAnswer, once the timeout has passed.
