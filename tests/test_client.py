@@ -361,7 +361,14 @@ def test_no_daemon_is_no_answer():
         s.bind(LOOPBACK_ANY)
         endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)
         s.unbind(endpoint)
-    with Control(endpoint, timeout_s=0.2) as c, pytest.raises(NoAnswer, match="no reply from .* within 0.2 s"):
+    with Control(endpoint, timeout_s=0.2) as c:
+        with pytest.raises(NoAnswer, match="no reply from .* within 0.2 s"):
+            c.status()
+        with pytest.raises(client.MocapError, match="unknown command 'record'"):
+            c.call("record")
+    with pytest.raises(client.MocapError, match="cannot connect to 'nowhere'"):
+        Subscriber("nowhere")
+    with Control("nowhere") as c, pytest.raises(client.MocapError, match="cannot connect to 'nowhere'"):
         c.status()
 
 

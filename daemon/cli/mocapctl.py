@@ -64,8 +64,6 @@ from mocapd.daemon.core.errors import MocapError
 from mocapd.daemon.wire import messages, token_file
 from mocapd.daemon.wire.commands import COMMANDS, JOB_COMMANDS, Command
 
-__all__ = ["TOKEN_FILE_ENV", "FrameGaps", "NoAnswer", "main"]
-
 EXIT_ERROR, EXIT_USAGE, EXIT_TIMEOUT, EXIT_INTERRUPTED = 1, 2, 3, 130
 TERMINAL = ("done", "failed")
 """The phases of a live calibration that end it."""

@@ -103,10 +103,16 @@ class Control:
 
     def request(self, cmd: str, args: Mapping[str, Any] | None = None) -> messages.Reply:
         """Send one request (with the token, for a command that acts) and return the reply, ok or not; NoAnswer
-        after :attr:`timeout_s`, ProtocolError when the reply is malformed."""
+        after :attr:`timeout_s`, ProtocolError when the reply is malformed, MocapError for a command that is not one
+        of the protocol's or an endpoint that is not one."""
+        if cmd not in COMMANDS:
+            raise MocapError(f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})")
         token = self.token(cmd) if COMMANDS[cmd].act else None
         with socket(self._ctx, zmq.REQ, *self._keys) as s:
-            s.connect(self.endpoint)
+            try:
+                s.connect(self.endpoint)
+            except zmq.ZMQError as e:
+                raise MocapError(f"cannot connect to {self.endpoint!r}: {e}") from e
             s.send(messages.request(cmd, dict(args or {}), token=token))
             if not s.poll(int(self.timeout_s * 1000)):
                 raise NoAnswer(f"no reply from {self.endpoint} within {self.timeout_s} s (is mocapd running?)")

@@ -122,11 +122,15 @@ class Subscriber:
         self._own_context = context is None
         self._ctx = zmq.Context() if context is None else context
         self._socket = socket(self._ctx, zmq.SUB, server_key, client_keys)
-        if rcvhwm is not None:
-            self._socket.setsockopt(zmq.RCVHWM, rcvhwm)
-        for topic in self.topics:
-            self._socket.setsockopt(zmq.SUBSCRIBE, topic.encode())
-        self._socket.connect(endpoint)
+        try:
+            if rcvhwm is not None:
+                self._socket.setsockopt(zmq.RCVHWM, rcvhwm)
+            for topic in self.topics:
+                self._socket.setsockopt(zmq.SUBSCRIBE, topic.encode())
+            self._socket.connect(endpoint)
+        except zmq.ZMQError as e:
+            self.close()
+            raise MocapError(f"cannot connect to {endpoint!r}: {e}") from e
 
     def receive(self, timeout_s: float | None = None) -> typed.Message | None:
         """The next message, waiting ``timeout_s`` at most (None: as long as it takes); None when none came."""
@@ -148,7 +152,7 @@ class Subscriber:
 
     def close(self) -> None:
         self._socket.close(linger=0)
-        if self._own_context:
+        if self._own_context and not self._ctx.closed:
             self._ctx.term()
 
     def __enter__(self) -> Subscriber:
