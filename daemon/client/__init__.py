@@ -29,8 +29,8 @@ from .typed import (
     Segment,
     SegmentInfo,
     Status,
+    from_json,
     parse,
-    typed,
 )
 
 __all__ = [
@@ -58,7 +58,7 @@ __all__ = [
     "Status",
     "Subscriber",
     "curve_keys",
+    "from_json",
     "parse",
     "token_paths",
-    "typed",
 ]

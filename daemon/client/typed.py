@@ -1,6 +1,6 @@
 """The published messages as frozen dataclasses (docs/protocol.md, "Publishing socket"; docs/schema/ has every key).
 
-Each is built by :func:`typed` from what :func:`mocapd.daemon.wire.messages.parse` returns (which checks the topic,
+Each is built by :func:`from_json` from what :func:`mocapd.daemon.wire.messages.parse` returns (which checks the topic,
 the major version and the top-level keys) and keeps that JSON object as ``raw``, for the keys not typed here.
 Positions are mm in the global coordinate system, angles degrees, times integer ns of the host's
 ``CLOCK_MONOTONIC`` (``time.monotonic_ns()``); a value the daemon does not know is None. ``t_receive_ns`` is when
@@ -76,8 +76,9 @@ class Pose:
 
 @dataclasses.dataclass(frozen=True)
 class Marker:
-    """A labelled marker: ``xyz_mm`` (None when occluded), its residual (mm), the cameras whose rays made it, its
-    ``flags`` (``occluded``, ``predicted``, ``reidentified``) and how its label was obtained (``source``)."""
+    """A labelled marker: ``xyz_mm`` ``(x, y, z)`` mm (None when occluded), its residual (mm), the cameras whose
+    rays made it, its ``flags`` (``occluded``, ``predicted``, ``reidentified``) and how its label was obtained
+    (``source``)."""
 
     name: str
     xyz_mm: Vector | None
@@ -90,7 +91,7 @@ class Marker:
 @dataclasses.dataclass(frozen=True)
 class Markers:
     """A ``markers`` message: the labelled markers by name (in the marker set's order), the unlabelled points
-    (``xyz_mm`` each) and each segment's identification confidence (0 to 1)."""
+    (``(x, y, z)`` mm each) and each segment's identification confidence (0 to 1)."""
 
     frame: int
     trigger_index: int | None
@@ -288,7 +289,7 @@ _BUILDERS = {
 }
 
 
-def typed(topic: bytes, message: Mapping[str, Any], t_receive_ns: int | None = None) -> Message:
+def from_json(topic: bytes, message: Mapping[str, Any], t_receive_ns: int | None = None) -> Message:
     """The dataclass of a parsed message of ``topic``; ProtocolError naming the topic when a key it needs is
     missing or of the wrong shape."""
     try:
@@ -301,4 +302,4 @@ def parse(frames: Sequence[bytes], t_receive_ns: int | None = None) -> Message:
     """A received PUB message (``[topic, json]``) → its dataclass; ProtocolError when it is malformed, of another
     major version or of an unknown topic."""
     topic, message = messages.parse(frames)
-    return typed(topic, message, t_receive_ns)
+    return from_json(topic, message, t_receive_ns)
