@@ -2,8 +2,8 @@
 
 1. **Pairs.** For every two cameras, the wand markers both saw (normalised image coordinates, K⁻¹ of the undistorted
    centroids) give the essential matrix by OpenCV's USAC with local optimisation (``cv2.findEssentialMat``,
-   ``USAC_ACCURATE``, threshold :data:`RANSAC_PX` at the cameras' focal length: ten times closer to the truth than
-   plain RANSAC's best minimal sample, 0.015° against 0.19° on the sim's 8 cameras) and the relative pose
+   ``USAC_ACCURATE``, threshold :data:`RANSAC_PX` at the cameras' focal length: closer to the truth than plain RANSAC's
+   best minimal sample) and the relative pose
    ``x_b = R x_a + t`` (``cv2.recoverPose``, the cheirality test).
    With an ambiguous wand (:mod:`.wand`) both orders of b's ends are offered to RANSAC, and each frame keeps the
    order with the smaller Sampson error. The wand is triangulated in the pair's frame: the known distances between

@@ -137,7 +137,7 @@ class Camera:
                 f"(k1, k2, p1, p2, k3, ...) or none, got {dist.tolist()}"
             )
         object.__setattr__(self, "dist", dist)
-        object.__setattr__(self, "_has_dist", bool(np.any(dist)))  # asked per frame: np.any costs 2 µs
+        object.__setattr__(self, "_has_dist", bool(np.any(dist)))  # asked per frame: computed once
         if self.lens is not None:
             lens = _readonly(self.lens)
             if lens.shape != (5,) or not np.all(np.isfinite(lens)):

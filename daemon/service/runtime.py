@@ -1,34 +1,15 @@
-"""The live runtime: the threads, queues and sockets that wire the stages together (docs/architecture.md)::
+"""The live runtime: it makes the daemon's parts, starts their threads and hands each what it takes
+(docs/architecture.md draws the threads and processes).
 
-    camera threads (one per camera: capture, detect) ──┐
-    trigger thread (the board's pulses) ───────────────┴──▶ inbox ──▶ assembler thread ──▶ frame set
-        ──▶ processing worker (a process: reconstruct, identify, poses, angles; the PUB socket)
-        ──▶ its messages ──▶ processing thread (recorder, jobs, status)
-    control thread (the ROUTER socket): answers at once; long work becomes a job (:mod:`.jobs`) for the others
-
-Pixels stay in their camera's thread: only centroids go on. Every queue is bounded, and a full queue drops the new
-item and counts it — per camera for the inbox, per stage after it — so capture never waits for what comes after it.
-A camera that vanishes is reported lost (the assembler stops waiting for it) and is opened again every
-``capture.reopen_interval_s``; one that stalls is reported, not closed. An error in one frame set's processing is
-logged and counted, and the next frame set goes on.
-
-The assembler sends each frame set to the processing worker (:mod:`.process_worker`) without waiting, and the
-processing thread takes what came of it, in order: the messages for the recorder, and the outcome of a static
-capture. The subject is labelled and calibrated in the worker, from the frame sets a static capture asks for: at start
-(``pipeline.calibrate_subject``), and on the control socket's ``calibrate-subject``; a subject loaded from its file is
-identified from its own geometry in any posture instead (:mod:`mocapd.daemon.stages.identify.acquire`). The processing
-thread is where a live wand calibration (``calibrate-wand``, :mod:`.wand_capture`) captures its frame sets' centroids,
-publishing its progress on the ``calibration`` topic, before a thread of its own solves it, and loads the result as
-``load-calibration`` does while the frame sets go on. The control thread never waits for any of that:
-``calibrate-subject``, ``calibrate-wand``, ``load-subject`` and
-``load-calibration`` start a job in the runtime's job table (:attr:`Runtime.jobs`) and are answered with it; a file
-load reads its file in a thread of its own. A job that is cancelled or times out (the processing thread expires them)
-gives up its static capture in the worker, drops its wand capture, or drops the solve's result unloaded.
-Through the processing worker, which publishes ``pose`` (once there is a subject) and ``markers`` for every frame
-set as it makes them, it publishes ``status`` every second and the ``description``; and it tells systemd
-(``daemon/service/notify.py``) it is ready at the first complete frame set, and alive while frame sets come. With
-``pipeline.realtime_priority`` the worker runs under SCHED_FIFO at that priority and the runtime's threads one below
-(:mod:`.realtime`).
+The camera threads (:mod:`.capture`) and the trigger thread put centroids and pulses in a bounded inbox; the
+assembler thread makes frame sets of them (a replay: :mod:`.replay_source` instead) and sends each to the processing
+worker (:mod:`.process_worker`) without waiting; the processing thread takes what came of each, in order: the
+messages for the recorder, the outcomes for the jobs (:mod:`.static_job`, :mod:`.wand_job`), and between frame sets
+the work handed to it, the ``status`` every second and systemd's notifications. The control thread answers at once;
+long work becomes a job in :attr:`Runtime.jobs`. A full queue drops the new item and counts it, so capture never
+waits for what comes after it; an error in one frame set's processing is logged and counted, and the next goes on.
+With ``pipeline.realtime_priority`` the worker runs under SCHED_FIFO at that priority and the runtime's threads one
+below (:mod:`mocapd.daemon.core.realtime`).
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ MAX_LFRAME_FRAMES = 200
 """At most this many of the frames that may show the L-frame are triangulated to find it (evenly spread)."""
 MAX_WAND_FRAMES = 4000
 """At most this many of the frames with wand samples go to the bundle adjustment (evenly spread): its time grows
-with the frames (8 cameras × 2000 frames: about 10 s on this machine), and more than this adds little."""
+with the frames (seconds for 8 cameras × 2000 frames), and more than this adds little."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,9 +104,8 @@ class RawFrame:
 
 def encode_png(pixels: np.ndarray, *, compression: int = 1) -> bytes:
     """A lossless PNG of ``(H, W)`` uint8 or uint16 ``pixels``. ``compression`` 1 (the default) is Huffman coding
-    alone with no row filter, the fastest coding that still shrinks a dark, noisy camera frame (about 11 ms and
-    0.45 MB for a 1280×1024 sim frame, against 28 ms and 0.61 MB for OpenCV's default level-1 deflate); 2 to 9
-    are deflate at that level with the default filters (smaller, much slower)."""
+    alone with no row filter, the fastest coding that still shrinks a dark, noisy camera frame; 2 to 9 are deflate at
+    that level with the default filters (smaller, much slower)."""
     if pixels.ndim != 2 or pixels.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"raw frames are (H, W) uint8 or uint16, got {pixels.shape} {pixels.dtype}")
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]

@@ -43,8 +43,8 @@ and tracking markers) confirmed and labelled in most of them (:data:`SEEN_FRACTI
 that window (:func:`mocapd.daemon.stages.model.subject.calibrate`), checked for rigidity (:data:`RIGID_MM`), and
 tracking and identification go on with its own geometry, the labels kept.
 
-The template identification is answered in process (:class:`TemplateIdentifiers`: 20-45 ms a frame set for 34-44
-markers), and only until the subject is calibrated.
+The template identification is answered in process (:class:`TemplateIdentifiers`), and only until the subject is
+calibrated.
 """
 
 from __future__ import annotations

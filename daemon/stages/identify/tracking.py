@@ -83,8 +83,7 @@ search tries every ordered triple of them, so that its cost stays bounded in a f
 REACQUIRE_SEGMENTS = 2
 """At most this many lost segments are searched for in a frame, in turn. A search costs milliseconds when much is
 lost, and a daemon that falls behind drops frame sets, then loses labels: searching for every lost segment in every
-frame would make it fall further behind (processing every other set of a live 50 Hz walk, 14 ms a set; so bounded,
-6 ms)."""
+frame would make it fall further behind."""
 REACQUIRE_MARKERS = 4
 """A lost segment is found again when this many markers of its tracking cluster match: three agree with some triple
 of unrelated points too often (ten stray points near a hidden pelvis gave it a false pose), and three markers fit

@@ -8,10 +8,7 @@ OptiTrack report. A point seen by fewer than two cameras is NaN.
 
 The work is per point, a few dozen operations per camera, and is done in C (``_triangulate.c``, one call per
 :meth:`Triangulator.process`, without the interpreter lock; the camera constants it needs are one (C, 18) table made
-here). As batched numpy it was over a hundred small array operations a call, whose fixed cost outweighed the
-arithmetic at the daemon's 40 points × 8 cameras, the more so on a vCPU whose caches went cold while it idled between
-frame sets: in C a call of that size is about 8× faster than that numpy code was, and 1.7–2× at 100 000 points. Only
-the SVD fallback below stays in numpy.
+here). Only the SVD fallback below stays in numpy.
 
 Linear solution. Each camera c that sees point n at (u, v) gives two homogeneous equations in X̃ = (X, 1)::
 
