@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import pickle
 import signal
 import threading
 import time
@@ -15,11 +14,17 @@ import pytest
 import zmq
 from zmq_support import probed, subscriber
 
-from mocapd.daemon.core import worker
+from mocapd.daemon.core import link, worker
 from mocapd.daemon.core.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
 from mocapd.daemon.core.errors import CalibrationError, ConfigError
 from mocapd.daemon.core.worker import WorkerLost
-from mocapd.daemon.service.process_worker import ProcessWorker, pack, unpack
+from mocapd.daemon.service.process_worker import (
+    PROCESSING,
+    ProcessFrameSet,
+    ProcessWorker,
+    decode_frame_set,
+    encode_frame_set,
+)
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.stages.detect import Centroids
 from mocapd.daemon.stages.model.markerset import load_markerset
@@ -201,8 +206,24 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
         for outcome in outcomes[1::2]:  # failed, and tried again
             assert outcome[:4] == (run, 0, 0, 2) and isinstance(outcome.labelled, CalibrationError)
         assert not remote.labelled
-        with pytest.raises(RuntimeError, match="TypeError"):  # not one of ours: its text
-            remote._call("messages", None, {}, "live", False)  # (not a packed frame set)
+        fs = frame_set(world, 0)
+        words = dataclasses.replace(fs.centroids[0], uv_px=np.full((len(fs.centroids[0]), 2), "abc"))
+        with pytest.raises(RuntimeError, match="ValueError: could not convert"):  # not one of ours: its text
+            remote._call(
+                ProcessFrameSet(dataclasses.replace(fs, centroids=(words, *fs.centroids[1:])), counters, "live", False)
+            )
+        request = PROCESSING.encode(ProcessFrameSet(frame_set(world, 0), counters, "live", False))
+        for garbled, error in [
+            (request[:-3], "ProcessFrameSet of .* bytes that does not read"),  # truncated
+            (request[:20] + b"\xff" * (len(request) - 20), "does not read"),  # garbled
+            (request + b"\0", "1 bytes beyond its fields"),
+            (request[:6] + b"\x63\x00" + request[8:], "no message of type 99"),
+            (request[:4] + b"\x02\x00" + request[6:], "version 2 .* this end speaks version 1"),
+            (b"GARBAGE!", "not one of its messages"),
+        ]:
+            remote._send(garbled, frame_set=False, wait=True)
+            with pytest.raises(link.LinkError, match=error):  # the worker's: raised again here
+                remote._reply(remote._replies)
         remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
         assert [m[0] for m in remote.collect().messages] == [b"markers"]  # the worker went on
         remote._process.kill()
@@ -222,7 +243,7 @@ def test_a_frame_set_beyond_the_links_budget_is_refused_unless_the_caller_waits(
     remote = ProcessWorker(cal, markerset, publish=ANY_PORT)
     try:
         assert remote.budget_bytes >= 200_000  # the kernel's least, or more
-        budget, remote.budget_bytes = remote.budget_bytes, len(pickle.dumps(pack(frame_set(world, 0)))) // 2
+        budget, remote.budget_bytes = remote.budget_bytes, len(encode_frame_set(frame_set(world, 0))) // 2
         assert not remote.submit(frame_set(world, 0), counters, mode="live", recording=True)
         assert remote.submit(frame_set(world, 1), counters, mode="live", recording=True, wait=True)
         remote.budget_bytes = budget
@@ -266,7 +287,7 @@ def test_a_worker_that_cannot_set_up_says_why(world):
             ProcessWorker(cal, markerset, publish=PublishConfig(endpoint=taken.getsockopt_string(zmq.LAST_ENDPOINT)))
 
 
-def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
+def test_a_frame_set_encoded_for_the_link_decodes_to_the_same_values(world):
     fs = frame_set(world, 3)
     cams = list(fs.centroids)
     cams[1] = None  # a camera missing
@@ -279,7 +300,7 @@ def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
     )
     cams[3] = dataclasses.replace(cams[3], flags=np.arange(len(cams[3]), dtype=np.uint8), trigger_index=None)
     fs = dataclasses.replace(fs, centroids=tuple(cams), skew_ns=1234)
-    back = unpack(pickle.loads(pickle.dumps(pack(fs))))
+    back = decode_frame_set(encode_frame_set(fs))
     assert [getattr(back, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"] == [
         getattr(fs, f.name) for f in dataclasses.fields(FrameSet) if f.name != "centroids"
     ]
@@ -293,5 +314,5 @@ def test_a_frame_set_packed_for_the_link_unpacks_to_the_same_values(world):
                 assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), field.name
             else:
                 assert a == b, field.name
-    nobody = unpack(pack(dataclasses.replace(fs, centroids=(None,) * 4)))  # every camera missing
+    nobody = decode_frame_set(encode_frame_set(dataclasses.replace(fs, centroids=(None,) * 4)))  # every camera missing
     assert nobody.centroids == (None,) * 4 and [len(uv) for uv in nobody.uv_px()] == [0, 0, 0, 0]

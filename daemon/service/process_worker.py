@@ -3,15 +3,11 @@
 Processor itself, makes the frame set's messages and publishes them on the PUB socket
 (:class:`~mocapd.daemon.service.publish.Publisher`), which it binds.
 
-Why: processing a frame set is about 1.4 ms of Python and small numpy calls (``bench/bench_process.py``). In the
-daemon's process it shares one interpreter lock with eight camera threads, the trigger's threads and the assembler,
-each waking hundreds of times a second; on this 2-core machine at 100 Hz that left it a tenth of a core, 19 frame
-sets a second, while the same work (then 2.7 ms) in a process of its own, on the same loaded machine, took 3.7 ms a
-set. Only frame sets (centroids) go to the worker: pixels never leave the camera threads. The messages go out from
-where they are made: handing them back to the daemon's processing thread to publish cost 1.2 ms of the latency
-(median, at 50 Hz), the time that thread took to get the interpreter lock back from the camera threads. The daemon's
-own messages (``status``, ``description``, ``calibration``) go to the worker to be published; the worker re-sends
-the description when due.
+The worker has an interpreter lock of its own: the daemon's camera threads, trigger threads and assembler do not take
+it from the processing stage. Only frame sets (centroids) go to the worker: pixels never leave the camera threads.
+The messages go out from where they are made, the worker, not handed back to the daemon to publish. The daemon's own
+messages (``status``, ``description``, ``calibration``) go to the worker to be published; the worker re-sends the
+description when due. (What this costs and saves: ``docs/daemon.md``, "The processing worker".)
 
 Frame sets go to the worker without waiting (:meth:`ProcessWorker.submit`, from the assembler thread): the worker
 takes each as soon as it is free, so neither the processing thread's wake-up nor the answer's trip back stands
@@ -19,19 +15,23 @@ between a frame set and its pose. Their answers (:class:`Processed`) are collect
 (:meth:`ProcessWorker.collect`, by the processing thread). Every other call sends its arguments and waits for its
 answer, which comes after those of the frame sets sent before it: it applies from the next frame set on. An error
 raised by the stage comes back and is raised again; a worker that has gone is
-:class:`~mocapd.daemon.core.worker.WorkerLost`. Frame sets cross the link packed (:func:`pack`, :func:`unpack`), each
-field of the centroids as one array over all cameras: eight cameras' frame set is packed and pickled in 0.035 ms
-instead of 0.09 (eight Centroids of six arrays each), and unpickled and unpacked in 0.035 ms instead of 0.06.
+:class:`~mocapd.daemon.core.worker.WorkerLost`.
+
+The link's messages (:data:`PROCESSING`, :mod:`mocapd.daemon.core.link`): the worker is set up from a :class:`Start`,
+and each request (:class:`ProcessFrameSet`, :class:`CaptureStatic`, :class:`EndStatic`, :class:`Replace`,
+:class:`Publish`, :class:`Describe`, :class:`AskEndpoint`) has one reply, in order: :class:`FrameSetProcessed`,
+:class:`Done`, :class:`EndpointIs`, or :class:`Failed` with the error. A request the worker cannot read (another
+version of the protocol, say) is answered with that error, and the worker goes on. A frame set crosses the link as
+:class:`FrameSets` writes it: each field of the centroids as one array over all the cameras.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
-import pickle
 import queue
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -40,8 +40,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from mocapd.daemon.core import link, realtime, worker
 from mocapd.daemon.core import log as logs
-from mocapd.daemon.core import realtime, worker
 from mocapd.daemon.core.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
 from mocapd.daemon.core.errors import MocapError
 from mocapd.daemon.rig.calfile import Calibration
@@ -60,6 +60,10 @@ LINK_BUFFER_BYTES = 4 << 20
 """The send buffer asked for on the daemon's end of the link (the kernel grants at most ``net.core.wmem_max``)."""
 MESSAGE_OVERHEAD_BYTES = 1024
 """What the kernel charges a message on the link beyond its bytes (its buffer's bookkeeping), at most."""
+
+PROCESSING = link.Protocol("the processing link", b"MPRC", 1)
+"""The messages between the daemon and its processing worker. Its version changes whenever one of them does (the
+frame sets' and counters' codecs, :class:`FrameSets` and :class:`Counters`, included)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,12 +98,329 @@ class Processed(NamedTuple):
     static_frames: int = 0
 
 
+# --- the link's codecs -------------------------------------------------------------------------------------------
+
+_SET_FIELDS = ("frame", "run", "index", "t_board_us", "t_trigger_ns", "t_complete_ns", "camera_ids", "centroids")
+_SET_FIELDS += ("skew_ns",)
+_CENTROID_SCALARS = ("camera_id", "frame_id", "trigger_index", "t_device_ns", "t_host_ns")
+_CENTROID_ARRAYS = ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags")
+for _cls, _names in ((FrameSet, _SET_FIELDS), (Centroids, _CENTROID_SCALARS + _CENTROID_ARRAYS)):
+    if tuple(f.name for f in dataclasses.fields(_cls)) != _names:  # a field the codec would leave out
+        raise TypeError(
+            f"{PROCESSING.name}: FrameSets writes the {_cls.__name__} fields {', '.join(_names)}, and it has "
+            f"{', '.join(f.name for f in dataclasses.fields(_cls))}: update FrameSets and the protocol's version"
+        )
+_SET = struct.Struct("<7qB")
+"""A frame set's numbers: ``frame``, ``run``, ``index``, ``t_board_us``, ``t_trigger_ns``, ``t_complete_ns``,
+``skew_ns`` (0 for None), then which of ``run``, ``index``, ``t_board_us`` and ``skew_ns`` are None (bits 0 to 3)."""
+_MEMBER = "qqqqq?"
+"""A present camera's numbers (one :mod:`struct` of them all, ``<`` and these items per camera): ``frame_id``,
+``trigger_index`` (0 for None), ``t_device_ns``, ``t_host_ns``, its centroids' count, and whether ``trigger_index``
+is None."""
+
+
+_LAYOUTS: dict[int, struct.Struct] = {}
+
+
+def _members(n: int) -> struct.Struct:
+    """The numbers of ``n`` present cameras (:data:`_MEMBER`)."""
+    layout = _LAYOUTS.get(n)
+    if layout is None:
+        layout = struct.Struct("<" + _MEMBER * n)
+        if n <= 64:
+            _LAYOUTS[n] = layout
+    return layout
+
+
+class FrameSets(link.Codec):
+    """A :class:`~mocapd.daemon.stages.assemble.FrameSet`: its numbers (:data:`_SET`), its camera ids, whether each
+    camera is present (a byte each), the present cameras' ids and numbers (:data:`_MEMBER`), and per array field of
+    the centroids (``uv_px`` ... ``flags``) the present cameras' arrays end to end (:class:`~.link.Array`: each
+    field's dtype and shape as they are). Read back with the same values; each camera's arrays are views into the
+    message's."""
+
+    def write(self, fs: FrameSet, out: list) -> None:
+        nones = (fs.run is None) | (fs.index is None) << 1 | (fs.t_board_us is None) << 2 | (fs.skew_ns is None) << 3
+        out.append(
+            _SET.pack(
+                fs.frame,
+                fs.run or 0,
+                fs.index or 0,
+                fs.t_board_us or 0,
+                fs.t_trigger_ns,
+                fs.t_complete_ns,
+                fs.skew_ns or 0,
+                nones,
+            )
+        )
+        link.TEXTS.write(fs.camera_ids, out)
+        link.BYTES.write(bytes(c is not None for c in fs.centroids), out)
+        members = [c for c in fs.centroids if c is not None]
+        link.TEXTS.write([c.camera_id for c in members], out)
+        numbers = []
+        for c in members:
+            trigger = c.trigger_index
+            numbers += (c.frame_id, trigger or 0, c.t_device_ns, c.t_host_ns, len(c), trigger is None)
+        out.append(_members(len(members)).pack(*numbers))
+        if members:
+            for name in _CENTROID_ARRAYS:
+                link.ARRAY.write(np.concatenate([getattr(c, name) for c in members]), out)
+
+    def read(self, buf: memoryview, at: int) -> tuple[FrameSet, int]:
+        frame, run, index, t_board_us, t_trigger_ns, t_complete_ns, skew_ns, nones = _SET.unpack_from(buf, at)
+        camera_ids, at = link.TEXTS.read(buf, at + _SET.size)
+        present, at = link.BYTES.read(buf, at)
+        member_ids, at = link.TEXTS.read(buf, at)
+        layout = _members(len(member_ids))
+        numbers = layout.unpack_from(buf, at)
+        at += layout.size
+        members = []
+        if member_ids:
+            arrays = []
+            for _ in _CENTROID_ARRAYS:
+                array, at = link.ARRAY.read(buf, at)
+                arrays.append(array)
+            uv, raw, area, diameter, roundness, flags = arrays
+            end, each = 0, iter(numbers)
+            for camera_id, frame_id, trigger, t_device_ns, t_host_ns, n, no_trigger in zip(member_ids, *[each] * 6):
+                start, end = end, end + n
+                members.append(
+                    Centroids(
+                        camera_id,
+                        frame_id,
+                        None if no_trigger else trigger,
+                        t_device_ns,
+                        t_host_ns,
+                        uv[start:end],
+                        raw[start:end],
+                        area[start:end],
+                        diameter[start:end],
+                        roundness[start:end],
+                        flags[start:end],
+                    )
+                )
+            if any(len(a) != end for a in arrays):
+                raise ValueError(f"arrays of {[len(a) for a in arrays]} centroids for {end}")
+        if len(present) != len(camera_ids) or sum(present) != len(members) or max(present, default=0) > 1:
+            raise ValueError(f"{len(camera_ids)} cameras, {bytes(present)} present, {len(members)} with centroids")
+        members = iter(members)
+        fs = FrameSet(
+            frame,
+            None if nones & 1 else run,
+            None if nones & 2 else index,
+            None if nones & 4 else t_board_us,
+            t_trigger_ns,
+            t_complete_ns,
+            camera_ids,
+            tuple(next(members) if p else None for p in present),
+            None if nones & 8 else skew_ns,
+        )
+        return fs, at
+
+
+_STATS = tuple(f.name for f in dataclasses.fields(CameraSyncStats))
+
+
+class Counters(link.Codec):
+    """The per-camera counters (camera id → :class:`~mocapd.daemon.stages.assemble.CameraSyncStats`): the camera
+    ids, then each camera's counters as int64s, in the order of the dataclass's fields. Read back as a dict."""
+
+    def write(self, counters: Mapping[str, CameraSyncStats], out: list) -> None:
+        link.TEXTS.write(tuple(counters), out)
+        values = [getattr(stats, name) for stats in counters.values() for name in _STATS]
+        out.append(struct.pack(f"<{len(values)}q", *values))
+
+    def read(self, buf: memoryview, at: int) -> tuple[dict[str, CameraSyncStats], int]:
+        ids, at = link.TEXTS.read(buf, at)
+        n = len(_STATS)
+        values = struct.unpack_from(f"<{len(ids) * n}q", buf, at)
+        counters = {cid: CameraSyncStats(*values[k * n : (k + 1) * n]) for k, cid in enumerate(ids)}
+        return counters, at + 8 * len(values)
+
+
+class StaticOutcomes(link.Codec):
+    """A :class:`StaticOutcome`: its four numbers, then what it labelled or the error, pickled."""
+
+    _NUMBERS = struct.Struct("<4q")
+
+    def write(self, outcome: StaticOutcome, out: list) -> None:
+        out.append(self._NUMBERS.pack(outcome.run, outcome.first_frame, outcome.last_frame, outcome.frames))
+        link.PICKLED.write(outcome.labelled, out)
+
+    def read(self, buf: memoryview, at: int) -> tuple[StaticOutcome, int]:
+        numbers = self._NUMBERS.unpack_from(buf, at)
+        labelled, at = link.PICKLED.read(buf, at + self._NUMBERS.size)
+        return StaticOutcome(*numbers, labelled), at
+
+
+FRAME_SETS = FrameSets()
+COUNTERS = Counters()
+MESSAGES = link.Many(link.Many(link.BYTES, list), list)
+"""Multipart messages, each a list of frames (``[topic, json]``), in a list."""
+
+
+def encode_frame_set(frame_set: FrameSet) -> bytes:
+    """``frame_set`` as the link writes it (:class:`FrameSets`)."""
+    out: list = []
+    FRAME_SETS.write(frame_set, out)
+    return b"".join(out)
+
+
+def decode_frame_set(data: bytes | bytearray | memoryview) -> FrameSet:
+    """The frame set of :func:`encode_frame_set`; ValueError (struct.error) for bytes that are not one, whole."""
+    fs, end = FRAME_SETS.read(memoryview(data), 0)
+    if end != len(data):
+        raise ValueError(f"a frame set with {len(data) - end} bytes beyond its end")
+    return fs
+
+
+# --- the link's messages: the requests ---------------------------------------------------------------------------
+
+
+@PROCESSING.message(16)
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """What the worker sets up from: the Processor's arguments, the publisher's settings, the real-time priority and
+    the daemon's log level (:class:`ProcessWorker`)."""
+
+    calibration: Calibration = link.field(link.PICKLED)
+    markerset: MarkerSet = link.field(link.PICKLED)
+    subject: Subject | None = link.field(link.PICKLED)
+    min_markers: int
+    correspond: CorrespondConfig = link.field(link.PICKLED)
+    labelling: LabellingConfig = link.field(link.PICKLED)
+    tracking: TrackingConfig = link.field(link.PICKLED)
+    identify_in_worker: bool
+    template: bool
+    publish: PublishConfig = link.field(link.PICKLED)
+    realtime_priority: int
+    log_level: str
+
+
+@PROCESSING.message(17)
+@dataclasses.dataclass(frozen=True)
+class ProcessFrameSet:
+    """Process ``frame_set`` and publish its messages (:meth:`ProcessWorker.submit`)."""
+
+    frame_set: FrameSet = link.field(FRAME_SETS)
+    counters: Mapping[str, CameraSyncStats] = link.field(COUNTERS)
+    mode: str
+    recording: bool
+
+
+@PROCESSING.message(18)
+@dataclasses.dataclass(frozen=True)
+class CaptureStatic:
+    """:meth:`ProcessWorker.capture_static`."""
+
+    run: int
+    frames: int
+    calibrate: bool
+    retry: bool
+
+
+@PROCESSING.message(19)
+@dataclasses.dataclass(frozen=True)
+class EndStatic:
+    """:meth:`ProcessWorker.end_static`."""
+
+    run: int
+
+
+@PROCESSING.message(20)
+@dataclasses.dataclass(frozen=True)
+class Replace:
+    """:meth:`ProcessWorker.replace` (None: keep it)."""
+
+    calibration: Calibration | None = link.field(link.PICKLED)
+    subject: Subject | None = link.field(link.PICKLED)
+
+
+@PROCESSING.message(21)
+@dataclasses.dataclass(frozen=True)
+class Publish:
+    """Publish one of the daemon's messages (``[topic, json]``)."""
+
+    message: list[bytes] = link.field(link.Many(link.BYTES, list))
+
+
+@PROCESSING.message(22)
+@dataclasses.dataclass(frozen=True)
+class Describe:
+    """Set the description the worker publishes."""
+
+    description: messages.Description = link.field(link.PICKLED)
+
+
+@PROCESSING.message(23)
+@dataclasses.dataclass(frozen=True)
+class AskEndpoint:
+    """The endpoint of the worker's PUB socket (:class:`EndpointIs`)."""
+
+
+# --- the replies -------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerState:
+    """What every reply carries: the worker's CPU time on the request (µs), its publisher's counters, and its
+    processor's identification (:meth:`~mocapd.daemon.stages.process.Processor.identification`)."""
+
+    cpu_us: int
+    published: Published = link.field(link.Record(Published))
+    identification: IdentificationStatus = link.field(link.Record(IdentificationStatus))
+
+
+_STATE = link.Record(WorkerState)
+
+
+@PROCESSING.message(32)
+@dataclasses.dataclass(frozen=True)
+class FrameSetProcessed:
+    """The reply to a :class:`ProcessFrameSet`: the fields of a :class:`Processed`."""
+
+    t_published_ns: int
+    messages: list[list[bytes]] = link.field(MESSAGES)
+    static: StaticOutcome | None = link.field(link.Maybe(StaticOutcomes()))
+    static_frames: int
+    state: WorkerState = link.field(_STATE)
+
+
+@PROCESSING.message(33)
+@dataclasses.dataclass(frozen=True)
+class Done:
+    """The reply to a request that gives nothing back."""
+
+    state: WorkerState = link.field(_STATE)
+
+
+@PROCESSING.message(34)
+@dataclasses.dataclass(frozen=True)
+class EndpointIs:
+    """The reply to :class:`AskEndpoint`."""
+
+    endpoint: str
+    state: WorkerState = link.field(_STATE)
+
+
+@PROCESSING.message(35)
+@dataclasses.dataclass(frozen=True)
+class Failed:
+    """The reply to a request that failed: one of mocapd's errors, or a RuntimeError with the text of another.
+    ``state`` is None when the daemon could not read the reply, and made this one in its place."""
+
+    error: Exception = link.field(link.PICKLED)
+    state: WorkerState | None = link.field(link.Maybe(_STATE))
+
+
+_REPLIES = (FrameSetProcessed, Done, EndpointIs, Failed)
+
+
 class ProcessWorker:
     """A :class:`~mocapd.daemon.stages.process.Processor` of ``calibration``, ``markerset``, ``subject``,
     ``min_markers`` and the stages' settings ``correspond``, ``labelling`` and ``tracking``, and a
     :class:`~mocapd.daemon.service.publish.Publisher` bound as ``publish`` says, in a worker process (under SCHED_FIFO
-    at
-    ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
+    at ``realtime_priority`` when that is not 0 and is permitted: :mod:`.realtime`).
     :attr:`subject`, :attr:`labelled`, :attr:`static_missing` and :attr:`static_frames` mirror the worker's,
     :attr:`published` its publisher's counters and :attr:`identification` its processor's
     (:meth:`Processor.identification`, None before the first answer) as of the last answer. :attr:`endpoint` is the
@@ -130,7 +451,7 @@ class ProcessWorker:
         identify_in_worker: bool = True,
         template: bool = False,
     ):
-        self._process, self._link = worker.spawn(__name__)
+        self._process, self._link = worker.spawn(__name__, PROCESSING)
         self.budget_bytes = 0
         """The bytes of frame sets not answered yet that the link may hold, each counted with
         :data:`MESSAGE_OVERHEAD_BYTES`: half its send buffer, so that a frame set's send does not wait for the
@@ -142,10 +463,10 @@ class ProcessWorker:
         under the send lock, taken by the reader)."""
         self._sent_bytes = self._answered_bytes = 0
         """The frame sets' bytes sent (under the send lock) and answered (by the reader)."""
-        self._answers: queue.SimpleQueue[tuple | worker.WorkerLost] = queue.SimpleQueue()
-        """The frame sets' answers, for :meth:`collect`."""
-        self._replies: queue.SimpleQueue[tuple | worker.WorkerLost] = queue.SimpleQueue()
-        """The other calls' answers."""
+        self._answers: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        """The frame sets' replies (or WorkerLost), for :meth:`collect`."""
+        self._replies: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        """The other calls' replies (or WorkerLost)."""
         self._captures = 0
         self.cpu_us = 0
         self.published = Published()
@@ -160,17 +481,16 @@ class ProcessWorker:
             finally:
                 end.detach()  # the link keeps the descriptor
             self._link.send(
-                (
-                    (calibration, markerset),
-                    {
-                        "subject": subject,
-                        "min_markers": min_markers,
-                        "correspond": correspond,
-                        "labelling": labelling,
-                        "tracking": tracking,
-                        "identify_in_worker": identify_in_worker,
-                        "template": template,
-                    },
+                Start(
+                    calibration,
+                    markerset,
+                    subject,
+                    min_markers,
+                    correspond,
+                    labelling,
+                    tracking,
+                    identify_in_worker,
+                    template,
                     publish,
                     realtime_priority,
                     logging.getLevelName(logging.getLogger().getEffectiveLevel()),
@@ -181,7 +501,7 @@ class ProcessWorker:
                 target=self._read, args=(self._link,), name="processing-answers", daemon=True
             )
             self._reader.start()
-            self.endpoint: str = self._call("endpoint")
+            self.endpoint: str = self._call(AskEndpoint()).endpoint
         except BaseException:
             self.close()
             raise
@@ -205,26 +525,25 @@ class ProcessWorker:
         (:func:`~mocapd.daemon.wire.messages.of_result`), without waiting for that; :meth:`collect` gives what came of
         it. False, and nothing sent, when the worker has :attr:`budget_bytes` of frame sets to answer already (``wait``:
         send anyway, waiting for room on the link if need be, as a replay does)."""
-        return self._send("messages", (pack(frame_set), counters, mode, recording), frame_set=True, wait=wait)
+        request = PROCESSING.encode(ProcessFrameSet(frame_set, counters, mode, recording))
+        return self._send(request, frame_set=True, wait=wait)
 
     def collect(self) -> Processed:
         """What came of the oldest frame set submitted and not collected yet (waiting for it); its processing error
         raised again."""
-        t_published_ns, made, static, self.static_frames = self._value(self._answers)
-        if static is None:
-            return Processed(t_published_ns, made, None, self.static_frames)
-        static = StaticOutcome(*static)
-        if not isinstance(static.labelled, Exception):
+        reply: FrameSetProcessed = self._reply(self._answers)
+        self.static_frames, static = reply.static_frames, reply.static
+        if static is not None and not isinstance(static.labelled, Exception):
             (self.subject, self.static_missing), self.labelled = static.labelled, True
-        return Processed(t_published_ns, made, static, self.static_frames)
+        return Processed(reply.t_published_ns, reply.messages, static, self.static_frames)
 
     def publish(self, message: list[bytes]) -> None:
         """Publish one of the daemon's own messages (``[topic, json]``)."""
-        self._call("publish", message)
+        self._call(Publish(message))
 
     def describe(self, description: messages.Description) -> None:
         """Set the description the worker publishes (:meth:`~mocapd.daemon.service.publish.Publisher.describe`)."""
-        self._call("describe", description)
+        self._call(Describe(description))
 
     def capture_static(self, frames: int, *, calibrate: bool, retry: bool) -> int:
         """Label the static pose from the next ``frames`` frame sets submitted (the subject standing still), and
@@ -232,17 +551,17 @@ class ProcessWorker:
         with ``retry``, on the next ones again until that succeeds. Another capture under way is given up. The
         capture's number: the :class:`StaticOutcome` of the frame set that ends it says how it went."""
         self._captures += 1
-        self._call("capture_static", self._captures, frames, calibrate, retry)
+        self._call(CaptureStatic(self._captures, frames, calibrate, retry))
         return self._captures
 
     def end_static(self, run: int) -> None:
         """Give up static capture ``run`` (:meth:`capture_static`) if it is still under way: from the next frame set
         submitted, none is kept for it, and it has no outcome."""
-        self._call("end_static", run)
+        self._call(EndStatic(run))
 
     def replace(self, *, calibration: Calibration | None = None, subject: Subject | None = None) -> None:
         """As :meth:`Processor.replace`, from the next frame set submitted."""
-        self._call("replace", calibration, subject)
+        self._call(Replace(calibration, subject))
         if subject is not None:
             self.subject = subject
 
@@ -250,17 +569,18 @@ class ProcessWorker:
         if not self._send_lock.acquire(timeout=worker.STOP_TIMEOUT_S):
             self._process.kill()  # a send waits on a worker that does not read: it fails now
             self._send_lock.acquire()
-        link, self._link = self._link, None
+        link_, self._link = self._link, None
         self._send_lock.release()
-        if link is not None:
-            worker.stop(self._process, link, reader=self._reader)
+        if link_ is not None:
+            worker.stop(self._process, link_, reader=self._reader)
 
-    def _call(self, request: str, *args: Any) -> Any:
-        self._send(request, args, frame_set=False, wait=True)
-        return self._value(self._replies)
+    def _call(self, request: Any) -> Any:
+        """Send ``request`` and wait for its reply (its error raised again)."""
+        self._send(PROCESSING.encode(request), frame_set=False, wait=True)
+        return self._reply(self._replies)
 
-    def _send(self, request: str, args: tuple, *, frame_set: bool, wait: bool) -> bool:
-        data = pickle.dumps((request, args), pickle.HIGHEST_PROTOCOL)
+    def _send(self, data: bytes, *, frame_set: bool, wait: bool) -> bool:
+        """Send the request encoded as ``data``: a frame set's (counted in the budget) or a call's."""
         with self._send_lock:
             if self._link is None:
                 raise worker.WorkerLost(f"{NAME} was stopped")
@@ -276,79 +596,45 @@ class ProcessWorker:
                 raise worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})") from e
         return True
 
-    def _read(self, link) -> None:
-        """The reader thread: each answer to the queue of its kind, until the link ends, or anything else stops it;
-        then WorkerLost to both queues."""
+    def _read(self, link_: link.Link) -> None:
+        """The reader thread: each reply to the queue of its kind, until the link ends, or anything else stops it;
+        then WorkerLost to both queues. A reply that cannot be read (or is not a reply) is a :class:`Failed` of
+        that request."""
         try:
             while True:
                 try:
-                    answer = link.recv()
+                    reply = link_.recv()
                 except (EOFError, OSError):
                     raise
-                except Exception as e:  # read whole, but did not unpickle: that request failed
-                    answer = (
-                        False,
-                        RuntimeError(f"its answer did not load: {type(e).__name__}: {e}"),
-                        0,
-                        tuple(dataclasses.astuple(self.published)),
-                        self.identification,
-                    )
+                except link.LinkError as e:  # read whole, but not readable: that request failed
+                    reply = Failed(RuntimeError(f"its answer did not load: {e}"), None)
+                if not isinstance(reply, _REPLIES):
+                    reply = Failed(RuntimeError(f"it answered with a {type(reply).__name__}"), None)
                 size = self._sent.popleft()
                 self._answered_bytes += size
-                self.cpu_us += answer[2]
-                self.published = Published(*answer[3])
-                if answer[4] is not None:
-                    self.identification = answer[4]
-                    self.labelled = self.labelled or answer[4].acquisitions > 0  # identified in its own posture
-                (self._answers if size else self._replies).put(answer)
+                state = reply.state
+                if state is not None:
+                    self.cpu_us += state.cpu_us
+                    self.published = state.published
+                    self.identification = state.identification
+                    self.labelled = self.labelled or state.identification.acquisitions > 0  # in its own posture
+                (self._answers if size else self._replies).put(reply)
         except Exception as e:
             lost = worker.WorkerLost(f"{NAME} has gone ({e or type(e).__name__})")
             self._answers.put(lost)
             self._replies.put(lost)
 
     @staticmethod
-    def _value(answers: queue.SimpleQueue) -> Any:
-        """The next answer's value (waiting for it); the error it carries raised again. WorkerLost stays in the
+    def _reply(replies: queue.SimpleQueue) -> Any:
+        """The next reply (waiting for it); the error of a :class:`Failed` raised again. WorkerLost stays in the
         queue, for whoever waits next."""
-        answer = answers.get()
-        if isinstance(answer, worker.WorkerLost):
-            answers.put(answer)
-            raise answer
-        ok, value = answer[:2]
-        if not ok:
-            raise value
-        return value
-
-
-_FIELDS = tuple(f.name for f in dataclasses.fields(Centroids))
-_SCALARS, _ARRAYS = _FIELDS[: _FIELDS.index("uv_px")], _FIELDS[_FIELDS.index("uv_px") :]
-"""A :class:`~mocapd.daemon.stages.detect.Centroids` lists the frame's identity and timing first, then its arrays, from
-``uv_px`` on: :func:`pack` sends each array field as one array over the cameras."""
-_HEADER = tuple(f.name for f in dataclasses.fields(FrameSet) if f.name != "centroids")
-
-
-def pack(frame_set: FrameSet) -> tuple:
-    """``frame_set`` as plain values for the link: its own fields but the centroids; whether each camera is present
-    (bool per camera); per present camera, its centroids' other fields (:data:`_SCALARS`) and count; and per array
-    field (:data:`_ARRAYS`), the present cameras' arrays end to end. :func:`unpack` makes the frame set again."""
-    members = [c for c in frame_set.centroids if c is not None]
-    return (
-        tuple(getattr(frame_set, name) for name in _HEADER),
-        tuple(c is not None for c in frame_set.centroids),
-        tuple(tuple(getattr(c, name) for name in _SCALARS) for c in members),
-        tuple(len(c) for c in members),
-        tuple(np.concatenate([getattr(c, name) for c in members]) for name in _ARRAYS) if members else (),
-    )
-
-
-def unpack(packed: tuple) -> FrameSet:
-    """The frame set of :func:`pack`, with the same values; each camera's arrays are views into the packed ones."""
-    header, present, scalars, counts, arrays = packed
-    ends = list(itertools.accumulate(counts))
-    members = iter(
-        [Centroids(*values, *[a[end - n : end] for a in arrays]) for values, n, end in zip(scalars, counts, ends)]
-    )
-    return FrameSet(**dict(zip(_HEADER, header)), centroids=tuple(next(members) if p else None for p in present))
+        reply = replies.get()
+        if isinstance(reply, worker.WorkerLost):
+            replies.put(reply)
+            raise reply
+        if isinstance(reply, Failed):
+            raise reply.error
+        return reply
 
 
 @dataclasses.dataclass
@@ -365,31 +651,39 @@ class _Capture:
 
 
 class _Worker:
-    """What the worker serves: a Processor, a Publisher and the static capture under way, if any. Each request
-    (:data:`REQUESTS`) is the method of its name."""
+    """What the worker serves: a Processor, a Publisher and the static capture under way, if any; each request is
+    answered by the method of its type (:attr:`handlers`), which gives its reply but for the worker's state."""
 
-    def __init__(self, processor: Processor, publisher: Publisher):
+    def __init__(self, processor: Processor, publisher: Publisher, description_interval_s: float):
         self.processor, self.publisher = processor, publisher
+        self.description_interval_s = description_interval_s
         self.capture: _Capture | None = None
+        self.handlers = {
+            ProcessFrameSet: self.process,
+            CaptureStatic: self.capture_static,
+            EndStatic: self.end_static,
+            Replace: self.replace,
+            Publish: self.publish,
+            Describe: self.describe,
+            AskEndpoint: self.endpoint,
+        }
 
-    def messages(
-        self, frame_set: tuple, counters: Mapping[str, CameraSyncStats], mode: str, recording: bool
-    ) -> tuple[int, list[list[bytes]], tuple | None, int]:
-        """The fields of a :class:`Processed` (this module is ``__main__`` here: the daemon makes it)."""
-        fs = unpack(frame_set)
+    def process(self, request: ProcessFrameSet) -> FrameSetProcessed:
+        fs, recording = request.frame_set, request.recording
         made, t_published_ns = [], 0
-        for message in messages.of_result(self.processor.process(fs), counters, mode=mode, recording=recording):
+        for message in messages.of_result(
+            self.processor.process(fs), request.counters, mode=request.mode, recording=recording
+        ):
             self.publisher.publish(message)
             made.append(message)
             t_published_ns = t_published_ns or time.monotonic_ns()
         static = None if self.capture is None else self._static(fs)
         self.processor.predict()
         held = 0 if self.capture is None else len(self.capture.sets)
-        return t_published_ns, made if recording else [], static, held
+        return FrameSetProcessed(t_published_ns, made if recording else [], static, held, None)
 
-    def _static(self, frame_set: FrameSet) -> tuple | None:
-        """Add ``frame_set`` to the capture; once it has them all, label them: the fields of a
-        :class:`StaticOutcome`."""
+    def _static(self, frame_set: FrameSet) -> StaticOutcome | None:
+        """Add ``frame_set`` to the capture; once it has them all, label them."""
         capture = self.capture
         capture.sets.append(frame_set)
         if len(capture.sets) < capture.frames:
@@ -403,85 +697,109 @@ class _Worker:
                 sets, calibrate=capture.calibrate, static=f"{len(sets)} live frame sets from frame {first}"
             )
         except MocapError as e:
-            return capture.run, first, last, len(sets), e
+            return StaticOutcome(capture.run, first, last, len(sets), e)
         except Exception as e:  # a bug: the capture ends all the same, and says why
             log.exception("static capture %d failed", capture.run)
-            return capture.run, first, last, len(sets), RuntimeError(f"{type(e).__name__}: {e}")
+            return StaticOutcome(capture.run, first, last, len(sets), RuntimeError(f"{type(e).__name__}: {e}"))
         self.capture = None
         labels = self.processor.pipeline.static_labels  # (None: identified in its own posture already)
         missing = tuple(labels.missing) if labels is not None else self.processor.unlabelled()
-        return capture.run, first, last, len(sets), (subject, missing)
+        return StaticOutcome(capture.run, first, last, len(sets), (subject, missing))
 
-    def capture_static(self, run: int, frames: int, calibrate: bool, retry: bool) -> None:
-        self.capture = _Capture(run, frames, calibrate, retry)
+    def capture_static(self, request: CaptureStatic) -> Done:
+        self.capture = _Capture(request.run, request.frames, request.calibrate, request.retry)
+        return Done(None)
 
-    def end_static(self, run: int) -> None:
-        if self.capture is not None and self.capture.run == run:
+    def end_static(self, request: EndStatic) -> Done:
+        if self.capture is not None and self.capture.run == request.run:
             self.capture = None
+        return Done(None)
 
-    def replace(self, calibration: Calibration | None, subject: Subject | None) -> None:
-        self.processor.replace(calibration=calibration, subject=subject)
+    def replace(self, request: Replace) -> Done:
+        self.processor.replace(calibration=request.calibration, subject=request.subject)
+        return Done(None)
 
-    def publish(self, message: list[bytes]) -> None:
-        self.publisher.publish(message)
+    def publish(self, request: Publish) -> Done:
+        self.publisher.publish(request.message)
+        return Done(None)
 
-    def describe(self, description: messages.Description) -> None:
-        self.publisher.describe(description, now_s=time.monotonic())
+    def describe(self, request: Describe) -> Done:
+        self.publisher.describe(request.description, now_s=time.monotonic())
+        return Done(None)
 
-    def endpoint(self) -> str:
-        return self.publisher.endpoint
-
-
-REQUESTS = frozenset({"messages", "capture_static", "end_static", "replace", "publish", "describe", "endpoint"})
+    def endpoint(self, request: AskEndpoint) -> EndpointIs:
+        return EndpointIs(self.publisher.endpoint, None)
 
 
-def _serve(link) -> None:
-    """The worker: a Processor and a Publisher of what the first message gives (the Processor's arguments, the
-    publisher's settings, the priority and the daemon's log level), answering ``(request, args)`` with ``(ok, value,
-    cpu_us, (sent, dropped), identification)`` until told to stop (None) or the link closes; between requests, the
+def _set_up(start: Start) -> _Worker:
+    logs.configure(start.log_level)
+    realtime.use(start.realtime_priority, who=NAME)  # before the publisher's socket starts libzmq's threads
+    processor = Processor(
+        start.calibration,
+        start.markerset,
+        subject=start.subject,
+        min_markers=start.min_markers,
+        correspond=start.correspond,
+        labelling=start.labelling,
+        tracking=start.tracking,
+        identify_in_worker=start.identify_in_worker,
+        template=start.template,
+    )
+    return _Worker(processor, Publisher(start.publish), start.publish.description_interval_s)
+
+
+def _serve(link_: link.Link) -> None:
+    """The worker: a Processor and a Publisher of the :class:`Start` it is sent first, answering each request with
+    its reply until told to stop (:class:`~mocapd.daemon.core.link.Stop`) or the link closes; between requests, the
     description is re-sent when due."""
-    args, kwargs, publish, priority, level = link.recv()
-    logs.configure(level)
-    realtime.use(priority, who=NAME)  # before the publisher's socket starts libzmq's threads
-    served = worker.set_up(link, lambda: _Worker(Processor(*args, **kwargs), Publisher(publish)))
+    served = worker.set_up(link_, Start, _set_up)
     if served is None:
         return
     try:
         while True:
             try:
-                request = link.recv() if link.poll(publish.description_interval_s) else ()
+                request = link_.recv() if link_.poll(served.description_interval_s) else None
             except (EOFError, OSError):
                 return
-            if request is None:
+            except link.LinkError as e:  # read whole: answered with its error, and the next one read
+                request = e
+            if isinstance(request, link.Stop):
                 return
-            if request:
-                _answer(link, served, *request)
+            if request is not None:
+                _answer(link_, served, request)
             served.publisher.tick(now_s=time.monotonic())
     finally:
         served.publisher.close()
         served.processor.close()
 
 
-def _answer(link, served: _Worker, name: str, args: tuple) -> None:
+def _answer(link_: link.Link, served: _Worker, request: Any) -> None:
+    """Answer ``request`` (a LinkError: the request that could not be read) with its reply and the worker's state;
+    an error as :class:`Failed`, whatever it is, and also a reply that cannot be encoded."""
     started_ns = time.thread_time_ns()
     try:
-        if name not in REQUESTS:
-            raise ValueError(f"no request {name!r}")
-        reply = (True, getattr(served, name)(*args))
+        if isinstance(request, Exception):
+            raise request
+        handler = served.handlers.get(type(request))
+        if handler is None:
+            raise link.LinkError(f"{PROCESSING.name}: a {type(request).__name__} is not a request")
+        reply = handler(request)
     except MocapError as e:
-        reply = (False, e)
+        reply = Failed(e, None)
     except Exception as e:  # the daemon counts it and goes on; it may not unpickle, so text
-        reply = (False, RuntimeError(f"{type(e).__name__}: {e}"))
+        reply = Failed(RuntimeError(f"{type(e).__name__}: {e}"), None)
     publisher = served.publisher
-    link.send(
-        (
-            *reply,
-            (time.thread_time_ns() - started_ns) // 1000,
-            (publisher.sent, publisher.dropped),
-            served.processor.identification(),
-        )
+    state = WorkerState(
+        (time.thread_time_ns() - started_ns) // 1000,
+        Published(publisher.sent, publisher.dropped),
+        served.processor.identification(),
     )
+    try:
+        data = PROCESSING.encode(dataclasses.replace(reply, state=state))
+    except Exception as e:  # a value that does not encode (pickle)
+        data = PROCESSING.encode(Failed(RuntimeError(f"its answer did not encode: {type(e).__name__}: {e}"), state))
+    link_.send_bytes(data)
 
 
 if __name__ == "__main__":
-    _serve(worker.parent_link())
+    _serve(worker.parent_link(PROCESSING))

@@ -8,6 +8,9 @@ labels and the result is the same for the same frames), :class:`InWorker` from `
 request at a time, under the normal scheduler (its work is behind the frame path's, never before it), its answer
 taken :data:`DELAY_FRAMES` frame sets after the question. The pipeline (:class:`.pipeline.MarkerPipeline`) takes it
 on to the frame it has reached by tracking the frames in between again.
+
+The worker's link (:data:`IDENTIFICATION`, :mod:`mocapd.daemon.core.link`): it is set up from a :class:`Start`, then
+each :class:`Ask` has one reply, its :class:`Answer` or :class:`Failed`; a :class:`UseSubject` has none.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from mocapd.daemon.core import realtime, worker
+from mocapd.daemon.core import link, realtime, worker
 from mocapd.daemon.stages.model.markerset import MarkerSet
 from mocapd.daemon.stages.model.subject import Subject
 
@@ -34,6 +37,20 @@ DELAY_FRAMES = 4
 identification of 40 markers takes on one core (10-20 ms), so that the processing stage seldom waits for it."""
 
 
+IDENTIFICATION = link.Protocol("the identification link", b"MIDN", 1)
+"""The messages between the processing stage and its identification worker."""
+
+
+@IDENTIFICATION.message(16, markerset=link.PICKLED, subject=link.PICKLED)
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """What the worker sets up from: the marker set, and the subject (None: none until a :class:`UseSubject`)."""
+
+    markerset: MarkerSet
+    subject: Subject | None
+
+
+@IDENTIFICATION.message(17, tag=link.PICKLED, points_mm=link.Array(ndim=2))
 @dataclasses.dataclass(frozen=True, eq=False)
 class Ask:
     """Identify ``points_mm`` (N, 3) mm (NaN rows: left out), for the frame the asker calls ``tag``."""
@@ -42,6 +59,15 @@ class Ask:
     points_mm: np.ndarray
 
 
+@IDENTIFICATION.message(18, subject=link.PICKLED)
+@dataclasses.dataclass(frozen=True)
+class UseSubject:
+    """Identify ``subject`` from now on."""
+
+    subject: Subject
+
+
+@IDENTIFICATION.message(32, tag=link.PICKLED, found=link.PICKLED)
 @dataclasses.dataclass(frozen=True, eq=False)
 class Answer:
     """The labels of :class:`Ask` ``tag``, found in ``seconds`` of the identifier's time."""
@@ -49,6 +75,14 @@ class Answer:
     tag: Any
     found: Identification
     seconds: float
+
+
+@IDENTIFICATION.message(33)
+@dataclasses.dataclass(frozen=True)
+class Failed:
+    """The reply to an :class:`Ask` that failed (or to a message the worker could not read): the text of why."""
+
+    reason: str
 
 
 class Identifiers(Protocol):
@@ -108,12 +142,12 @@ class InWorker:
     asked. :class:`~mocapd.daemon.core.worker.WorkerLost` when the worker has gone or could not start."""
 
     def __init__(self, markerset: MarkerSet, subject: Subject | None):
-        self.process, self.link = worker.spawn(__name__)
+        self.process, self.link = worker.spawn(__name__, IDENTIFICATION)
         realtime.normal(self.process.pid)  # spawned by a real-time process: behind the frame path
         self._starting, self._out = True, False
         self.delay_frames = DELAY_FRAMES
         try:
-            self._send((markerset, subject))
+            self._send(Start(markerset, subject))
         except BaseException:
             self.close()
             raise
@@ -138,7 +172,7 @@ class InWorker:
     def use(self, subject: Subject) -> None:
         if self._out and self.link.poll(worker.START_TIMEOUT_S):
             self.answer()
-        self._send(subject)
+        self._send(UseSubject(subject))
 
     def answer(self, wait_s: float = 0.0) -> Answer | None:
         try:
@@ -147,12 +181,16 @@ class InWorker:
             reply = self.link.recv()
         except (EOFError, OSError) as e:
             raise worker.WorkerLost(f"{NAME} has gone") from e
+        except link.LinkError as e:
+            raise worker.WorkerLost(f"{NAME} answered what does not read: {e}") from e
         self._out = False
-        if isinstance(reply, Exception):
-            raise worker.WorkerLost(f"{NAME} failed: {reply}")
+        if isinstance(reply, Failed):
+            raise worker.WorkerLost(f"{NAME} failed: {reply.reason}")
+        if not isinstance(reply, Answer):
+            raise worker.WorkerLost(f"{NAME} answered with a {type(reply).__name__}")
         return reply
 
-    def _send(self, message: tuple[MarkerSet, Subject] | Ask | Subject) -> None:
+    def _send(self, message: Start | Ask | UseSubject) -> None:
         try:
             self.link.send(message)
         except OSError as e:
@@ -162,36 +200,55 @@ class InWorker:
         worker.stop(self.process, self.link)
 
 
-def _serve(link) -> None:
-    """The worker: a SubjectIdentifier of the first message's (marker set, subject; None: none until one is sent),
-    answering each :class:`Ask` with its :class:`Answer` (or the text of what failed, as a RuntimeError),
-    identifying the subject of each Subject sent from then on, until None or the link closes."""
-    markerset, subject = link.recv()
-    made = worker.set_up(link, lambda: [None if subject is None else SubjectIdentifier(markerset, subject)])
+def _serve(link_: link.Link) -> None:
+    """The worker: a SubjectIdentifier of the :class:`Start` it is sent first (none while its subject is None),
+    answering each :class:`Ask` with its :class:`Answer` (or :class:`Failed` with the text of what failed),
+    identifying the subject of each :class:`UseSubject` from then on, until :class:`~mocapd.daemon.core.link.Stop`
+    or the link closes. A message it cannot read is answered with :class:`Failed`."""
+    made = worker.set_up(
+        link_,
+        Start,
+        lambda start: [
+            start.markerset,
+            None if start.subject is None else SubjectIdentifier(start.markerset, start.subject),
+        ],
+    )
     if made is None:
         return
-    identifier = made[0]
+    markerset, identifier = made
     while True:
         try:
-            question = link.recv()
+            message = link_.recv()
         except (EOFError, OSError):
             return
-        if question is None:
+        except link.LinkError as e:
+            log.error("%s", e)
+            link_.send(Failed(str(e)))
+            continue
+        if isinstance(message, link.Stop):
             return
-        if isinstance(question, Subject):
-            identifier = SubjectIdentifier(markerset, question)
+        if isinstance(message, UseSubject):
+            identifier = SubjectIdentifier(markerset, message.subject)
             continue
         start = time.perf_counter()
         try:
-            reply: Answer | Exception = Answer(
-                question.tag, identifier.process(question.points_mm), time.perf_counter() - start
+            if not isinstance(message, Ask):
+                raise TypeError(f"a {type(message).__name__} is not a question")
+            reply: Answer | Failed = Answer(
+                message.tag, identifier.process(message.points_mm), time.perf_counter() - start
             )
         except Exception as e:  # the pipeline stops asking; the daemon says why
             log.exception("identification failed")
-            reply = RuntimeError(f"{type(e).__name__}: {e}")
-        link.send(reply)
+            reply = Failed(f"{type(e).__name__}: {e}")
+        try:
+            data = IDENTIFICATION.encode(reply)
+        except Exception as e:  # labels that do not pickle
+            data = IDENTIFICATION.encode(Failed(f"its answer did not encode: {type(e).__name__}: {e}"))
+        link_.send_bytes(data)
 
 
 if __name__ == "__main__":
-    # Served by the module imported under its own name: an Answer pickles by that name, which the parent knows.
-    importlib.import_module(__spec__.name)._serve(worker.parent_link())
+    # Served by the module imported under its own name: what its messages pickle (a tag, the labels found) is
+    # then of the modules the parent knows.
+    _module = importlib.import_module(__spec__.name)
+    _module._serve(worker.parent_link(_module.IDENTIFICATION))
