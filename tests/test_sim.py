@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mocapd.daemon.core import link
 from mocapd.daemon.core.errors import ConfigError, DeviceError, DeviceLost, DeviceTimeout
 from mocapd.daemon.stages.detect import Detector
 from mocapd.daemon.stages.model.angles import all_joint_angles_deg
@@ -15,6 +16,8 @@ from mocapd.drivers.camera import FrameStatus, TriggerMode
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim import _boxes, occlusion, rig, world
 from mocapd.sim.render import FramePool, SpotRenderer
+from mocapd.sim.render_workers import MAX_MESSAGE, RENDER, RenderAsk, Rendered, RenderFailed, failed
+from mocapd.sim.render_workers_child import _answer
 from mocapd.sim.world import FaultSpec, SimSpec, SimWorld, StrayMarkerSpec, StraySpec
 
 RATE_HZ = 200
@@ -831,7 +834,7 @@ def test_a_pool_lends_its_buffers_until_the_frames_are_released_whatever_the_con
 
 def dry_warnings(caplog) -> list[str]:
     """What the simulated cameras warned (the world's own log, of the trial it loads, is left out)."""
-    return [r.getMessage() for r in caplog.records if r.name == "mocapd.sim.camera"]
+    return [r.getMessage() for r in caplog.records if r.name == "mocapd.sim.device"]
 
 
 def test_a_camera_whose_frames_hold_its_pool_warns_once_and_lends_again_once_they_are_released(caplog):
@@ -911,8 +914,6 @@ def test_a_batch_of_cameras_is_rendered_as_each_camera_alone_bit_for_bit():
 
 
 def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_others_alone():
-    from mocapd.sim.render_workers import REPLY, _answer
-
     spec = SimSpec(rig=rig.RigSpec(cameras=3), frame_buffers=2)
     alone = SimWorld(spec)
     worker = SimWorld(spec, buffers=dict(zip(range(3), np.zeros((3, 2, 1024, 1280), np.uint8))))  # one block
@@ -926,20 +927,21 @@ def test_a_render_worker_answers_a_batch_and_a_request_it_fails_leaves_the_other
                 ValueError("not a request"),
             ],
         )
-        index, painted_ns = REPLY.unpack_from(replies[0])
-        assert index == k and np.array_equal(
-            worker.pools[0]._frames[index], alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0)
+        assert isinstance(replies[0], Rendered) and replies[0].buffer == k
+        assert np.array_equal(
+            worker.pools[0]._frames[k], alone.render(0, 3.0 + k / 100, exposure_us=500.0, gain_db=0.0)
         )
+        painted_ns = replies[0].painted_ns
         assert asked_ns < painted_ns <= time.monotonic_ns()  # when it was painted, for the camera's timing
-        assert replies[2] == REPLY.pack(-1, 0) + b"ValueError: not a request"
-        # camera 1's first frame comes at its second request
-        assert replies[1].startswith(REPLY.pack(-1, 0)) if k == 0 else replies[1] == REPLY.pack(0, painted_ns)
+        assert RENDER.decode(replies[2]) == RenderFailed("ValueError: not a request")
+        if k == 0:  # camera 1's first frame comes at its second request
+            assert isinstance(RENDER.decode(replies[1]), RenderFailed)
+        else:
+            assert replies[1] == Rendered(0, painted_ns)
     assert np.array_equal(worker.pools[1]._frames[0], alone.render(1, 3.0, exposure_us=700.0, gain_db=0.0))
 
 
 def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
-    from mocapd.sim.render_workers import REPLY, REQUEST
-
     spec = SimSpec(rig=rig.RigSpec(cameras=4), frame_buffers=2, render_processes=1)
     w, alone = SimWorld(spec), SimWorld(dataclasses.replace(spec, render_processes=0))
     try:
@@ -948,12 +950,45 @@ def test_render_workers_render_the_requests_waiting_together_bit_for_bit():
             requests = [(c, 3.0 + k / 100 + c / 1000, 300.0 + 100 * c, 2.0 * c) for c in range(4)]
             held = 1 << k % 2 if k >= 2 else 0  # then the buffer of its turn is held
             for c, t_s, exposure_us, gain_db in requests:  # all four sent before any reply is read
-                workers._links[c].send(REQUEST.pack(t_s, exposure_us, gain_db, held))
+                workers._links[c].send(RENDER.encode(RenderAsk(t_s, exposure_us, gain_db, held)))
             for c, t_s, exposure_us, gain_db in requests:
-                index, _ = REPLY.unpack(workers._links[c].recv(64))
-                assert index == (k + (k >= 2)) % 2  # not into a held one, the same pixels
+                reply = RENDER.decode(workers._links[c].recv(MAX_MESSAGE))
+                assert reply.buffer == (k + (k >= 2)) % 2  # not into a held one, the same pixels
                 assert np.array_equal(
-                    workers._buffers[c][index], alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db)
+                    workers._buffers[c][reply.buffer], alone.render(c, t_s, exposure_us=exposure_us, gain_db=gain_db)
                 )
     finally:
         w.close()
+
+
+def test_a_render_worker_answers_what_is_not_a_request_with_its_error_and_goes_on():
+    spec = SimSpec(rig=rig.RigSpec(cameras=2), frame_buffers=2, render_processes=1)
+    w = SimWorld(spec)
+    try:
+        end = w._workers._links[1]
+        ask = RENDER.encode(RenderAsk(3.0, 500.0, 0.0, 0))
+        for wrong, error in [
+            (ask[:-2], "RenderAsk of 38 bytes that does not read"),  # truncated
+            (ask + b"\0", "1 bytes beyond its fields"),
+            (ask[:4] + b"\x07\x00" + ask[6:], "version 7 of the protocol, and this end speaks version 1"),
+            (ask[:6] + b"\x63\x00" + ask[8:], "no message of type 99"),
+            (RENDER.encode(Rendered(0, 0)), "a Rendered is not a request"),
+            (b"\xff" * 64, "not one of its messages"),
+        ]:
+            end.send(wrong)
+            with pytest.raises(DeviceError, match=f"render worker 0: .*{error}"):
+                w._workers._frame(1)
+        assert w.render(1, 3.0, exposure_us=500, gain_db=0).max() > 100  # the worker went on
+        assert w._workers._processes[0].poll() is None
+    finally:
+        w.close()
+
+
+def test_a_render_workers_error_is_cut_to_one_message():
+    data = failed("é" * MAX_MESSAGE)
+    reply = RENDER.decode(data)
+    assert (
+        isinstance(reply, RenderFailed) and set(reply.reason) == {"é"} and MAX_MESSAGE - 1 <= len(data) <= MAX_MESSAGE
+    )
+    with pytest.raises(link.LinkError):
+        RENDER.decode(b"MRND")
