@@ -43,7 +43,9 @@ from bench_daemon import process_cpu_s  # noqa: E402
 from timing import median_s  # noqa: E402
 
 from mocapd.daemon.core.config import PublishConfig  # noqa: E402
-from mocapd.daemon.service.process_worker import ProcessWorker, pack, unpack  # noqa: E402
+from mocapd.daemon.service.process_worker import ProcessWorker  # noqa: E402
+from mocapd.daemon.service.process_worker import decode_frame_set as unpack  # noqa: E402
+from mocapd.daemon.service.process_worker import encode_frame_set as pack  # noqa: E402
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet  # noqa: E402
 from mocapd.daemon.stages.detect import Centroids  # noqa: E402
 from mocapd.daemon.stages.process import Processor, Result  # noqa: E402

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import pickle
 import struct
 from collections.abc import Callable, Sequence
@@ -333,17 +334,45 @@ class Record(Codec):
             self.fields.append((f.name, codec))
         if codecs:
             raise TypeError(f"{cls.__name__} has no field {', '.join(codecs)}")
+        self._steps: list[tuple[Callable[[Any], Any], Codec | struct.Struct]] = []
+        """The fields in turn: each run of :class:`Scalar` fields as one struct (its values, a tuple, taken at
+        once), each other field by its codec."""
+        run: list[tuple[str, Scalar]] = []
+        for name, codec in [*self.fields, ("", None)]:
+            if isinstance(codec, Scalar):
+                run.append((name, codec))
+                continue
+            if run:
+                names = [n for n, _ in run]
+                layout = struct.Struct("<" + "".join(c.struct.format[1:] for _, c in run))
+                self._steps.append((operator.attrgetter(*names) if len(names) > 1 else _one(names[0]), layout))
+                run = []
+            if codec is not None:
+                self._steps.append((operator.attrgetter(name), codec))
 
     def write(self, value: Any, out: list) -> None:
-        for name, codec in self.fields:
-            codec.write(getattr(value, name), out)
+        for get, step in self._steps:
+            if isinstance(step, struct.Struct):
+                out.append(step.pack(*get(value)))
+            else:
+                step.write(get(value), out)
 
     def read(self, buf: memoryview, at: int) -> tuple[Any, int]:
-        values = []
-        for _, codec in self.fields:
-            value, at = codec.read(buf, at)
-            values.append(value)
+        values: list = []
+        for _, step in self._steps:
+            if isinstance(step, struct.Struct):
+                values += step.unpack_from(buf, at)
+                at += step.size
+            else:
+                value, at = step.read(buf, at)
+                values.append(value)
         return self.cls(*values), at
+
+
+def _one(name: str) -> Callable[[Any], tuple]:
+    """The value of attribute ``name``, in a tuple of one."""
+    get = operator.attrgetter(name)
+    return lambda value: (get(value),)
 
 
 @dataclasses.dataclass(frozen=True)
