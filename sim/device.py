@@ -92,8 +92,8 @@ KEPT_EXPOSURES = 10_000
 
 class Exposures(collections.OrderedDict):
     """frame_id → :class:`Exposure` of a camera's latest :data:`KEPT_EXPOSURES` frames. Each is kept as a plain
-    tuple of numbers, which the collector of reference cycles stops tracking (a named tuple it tracks for ever):
-    eight cameras' worth of objects it tracked made each full collection hold the daemon's threads for 15-27 ms."""
+    tuple of numbers, which the collector of reference cycles stops tracking (a named tuple it tracks for ever), so
+    that eight cameras' worth of them do not lengthen each full collection, which holds the daemon's threads."""
 
     def add(self, frame_id: int, t_s: float, pulse: int | None) -> None:
         self[frame_id] = (t_s, pulse)
