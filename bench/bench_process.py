@@ -2,9 +2,9 @@
 the default simulated world (8 cameras, the ``lower-extremity`` set, 32 markers worn), broken down as the worker spends
 it:
 
-- transfer: the request's round trip (the frame set packed and the per-camera counters, as the daemon pickles them,
-  and the worker unpickles and unpacks them: :func:`~mocapd.daemon.service.process_worker.pack`) and the reply's (the
-  two messages);
+- transfer: the request's round trip (the frame set and the per-camera counters encoded as the daemon sends them on
+  the processing link, and decoded as the worker reads them:
+  :class:`~mocapd.daemon.service.process_worker.ProcessFrameSet`) and the reply's (the two messages);
 - pipeline: correspondence, triangulation, tracking and identification (``MarkerPipeline.process``);
 - segment model: segment poses and joint angles (``SegmentModel.process``);
 - messages: the ``pose`` and ``markers`` messages (``messages.of_result``);
@@ -12,7 +12,7 @@ it:
 and their sum; then a real worker (:class:`~mocapd.daemon.service.process_worker.ProcessWorker`, publishing on a
 loopback port nobody subscribes to): the CPU it reports per call (its ``cpu_us``: the request's work, publishing
 included, without the link), the worker process's whole CPU per frame set (from /proc: with the link's receiving,
-unpickling and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
+decoding and sending, and ZeroMQ's own thread), and the round trip seen by the daemon.
 
     .venv/bin/python bench/bench_process.py [--passes 5] [--seconds 4]
 
@@ -35,7 +35,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
-import pickle  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -43,12 +42,17 @@ from bench_daemon import process_cpu_s  # noqa: E402
 from timing import median_s  # noqa: E402
 
 from mocapd.daemon.core.config import PublishConfig  # noqa: E402
-from mocapd.daemon.service.process_worker import ProcessWorker  # noqa: E402
-from mocapd.daemon.service.process_worker import decode_frame_set as unpack  # noqa: E402
-from mocapd.daemon.service.process_worker import encode_frame_set as pack  # noqa: E402
+from mocapd.daemon.service.process_worker import (  # noqa: E402
+    PROCESSING,
+    FrameSetProcessed,
+    ProcessFrameSet,
+    ProcessWorker,
+    Published,
+    WorkerState,
+)
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet  # noqa: E402
 from mocapd.daemon.stages.detect import Centroids  # noqa: E402
-from mocapd.daemon.stages.process import Processor, Result  # noqa: E402
+from mocapd.daemon.stages.process import IdentificationStatus, Processor, Result  # noqa: E402
 from mocapd.daemon.wire import messages  # noqa: E402
 from mocapd.sim.world import SimSpec, SimWorld  # noqa: E402
 
@@ -118,11 +122,15 @@ def reference_s(runs: int = 9, calls: int = 200) -> float:
     return median_s(job, runs=runs, calls=calls)
 
 
+STATE = WorkerState(0, Published(), IdentificationStatus())
+"""What a reply carries besides its messages."""
+
+
 def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncStats]) -> tuple[float, ...]:
     """Seconds of each of :data:`STEPS` for one frame set."""
     t0 = time.perf_counter()
-    request = pickle.loads(pickle.dumps(("messages", (pack(fs), counters, "live", False)), pickle.HIGHEST_PROTOCOL))
-    fs, counters = unpack(request[1][0]), request[1][1]
+    request = PROCESSING.decode(PROCESSING.encode(ProcessFrameSet(fs, counters, "live", False)))
+    fs, counters = request.frame_set, request.counters
     t1 = time.perf_counter()
     labelled = processor.pipeline.process(fs.uv_px())
     t2 = time.perf_counter()
@@ -130,7 +138,7 @@ def steps_of(processor: Processor, fs: FrameSet, counters: dict[str, CameraSyncS
     t3 = time.perf_counter()
     out = list(messages.of_result(Result(fs, labelled, kinematics), counters, mode="live", recording=False))
     t4 = time.perf_counter()
-    pickle.loads(pickle.dumps((True, out, 0), pickle.HIGHEST_PROTOCOL))
+    PROCESSING.decode(PROCESSING.encode(FrameSetProcessed(0, out, None, 0, STATE)))
     t5 = time.perf_counter()
     return t1 - t0 + t5 - t4, t2 - t1, t3 - t2, t4 - t3
 
