@@ -38,6 +38,8 @@ import cv2
 import numpy as np
 
 from mocapd.daemon.core.errors import DeviceError, DeviceLost, DeviceTimeout, MocapError
+from mocapd.daemon.io.record.records import CentroidsRecord
+from mocapd.daemon.io.record.session import SessionReader
 from mocapd.drivers.backend import flag, positive_number, url_params
 from mocapd.drivers.camera import Camera, CameraInfo, CameraSettings, Frame, FrameStatus, TriggerMode
 
@@ -76,9 +78,6 @@ def _grey(pixels: np.ndarray) -> np.ndarray:
 
 
 def _session(path: Path) -> _Recording:
-    from mocapd.daemon.io.record.records import CentroidsRecord
-    from mocapd.daemon.io.record.session import SessionReader
-
     reader = SessionReader(path.parent)
     camera = path.name
     reader.raw_frames(camera)  # SessionError when the camera has no frames

@@ -45,18 +45,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mocapd.daemon.core.config import CorrespondConfig
 from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
 
 from . import _claim
 from .triangulate import Triangulator
-
-if TYPE_CHECKING:
-    from mocapd.daemon.rig.calfile import Calibration
 
 log = logging.getLogger(__name__)
 

@@ -57,17 +57,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.rig.cameras import decompose
 
 from . import _triangulate
-
-if TYPE_CHECKING:
-    from mocapd.daemon.rig.calfile import Calibration
 
 log = logging.getLogger(__name__)
 
