@@ -22,7 +22,7 @@ from mocapd.daemon.core.errors import SessionError
 from mocapd.daemon.io.record.records import FrameSetRecord
 from mocapd.daemon.io.record.session import DATA, SessionReader
 from mocapd.daemon.rig import calfile
-from mocapd.daemon.service.runtime import Runtime, running_cameras
+from mocapd.daemon.service.runtime import Runtime
 from mocapd.daemon.stages.model.markerset import load_markerset, loads_markerset
 from mocapd.daemon.stages.model.subject import load_subject, loads_subject
 
@@ -54,7 +54,7 @@ def build(args: argparse.Namespace) -> Runtime:
         calibration = calfile.loads(m.calibration, source=f"{where}: calibration")
     else:
         raise SessionError(f"{where}: the session holds no calibration; give one with --calibration")
-    calibration = running_cameras(calibration, m.cameras, args.calibration or where)
+    calibration = calibration.running(m.cameras, args.calibration or where)
     markerset = (
         loads_markerset(m.markerset, source=f"{where}: markerset")
         if m.markerset

@@ -23,7 +23,7 @@ from mocapd.daemon.core import config, realtime, worker
 from mocapd.daemon.core.config import CameraConfig, DaemonConfig
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.rig import calfile
-from mocapd.daemon.service.runtime import Runtime, running_cameras
+from mocapd.daemon.service.runtime import Runtime
 from mocapd.daemon.stages.model.markerset import load_markerset
 from mocapd.daemon.stages.model.subject import load_subject
 from mocapd.daemon.wire import token_file
@@ -120,7 +120,7 @@ def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) 
         if cap.calibration is None:
             raise ConfigError("capture.calibration: no calibration file configured")
         calibration = calfile.load(cap.calibration)
-    calibration = running_cameras(calibration, [c.id for c in cap.cameras], cap.calibration or "the calibration")
+    calibration = calibration.running([c.id for c in cap.cameras], cap.calibration or "the calibration")
     markerset = load_markerset(cfg.model.markerset)
     subject = None
     if cfg.model.subject and not cfg.pipeline.calibrate_subject:

@@ -25,7 +25,7 @@ import math
 import re
 import tomllib
 import types
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -195,6 +195,16 @@ class Calibration:
             if c.id == camera_id:
                 return c
         raise CalibrationError(f"no camera {camera_id!r} in the calibration (cameras: {', '.join(self.ids)})")
+
+    def running(self, ids: Sequence[str], source: str | Path) -> Calibration:
+        """This calibration reduced to the cameras ``ids``, in that order (the cameras a daemon runs); a
+        CalibrationError naming ``source`` and the cameras it lacks."""
+        missing = [cid for cid in ids if cid not in self.ids]
+        if missing:
+            raise CalibrationError(
+                f"{source}: no camera {', '.join(missing)} in the calibration (it has {', '.join(self.ids)})"
+            )
+        return dataclasses.replace(self, cameras=tuple(self.camera(cid) for cid in ids))
 
     @property
     def P(self) -> np.ndarray:

@@ -23,7 +23,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, TypeVar
 
 from mocapd.daemon.core.errors import MocapError
 from mocapd.daemon.wire.messages import Job
@@ -31,6 +31,8 @@ from mocapd.daemon.wire.messages import Job
 from .control import CommandError
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 HISTORY = 16
 """The finished jobs kept, for ``job`` and ``status``."""
@@ -81,6 +83,27 @@ class Jobs:
             self._last = job.id
             self._running[job.id] = _Running(job, release)
         log.info("job %d: %s started (timeout %g s)", job.id, kind, timeout_s)
+        return job
+
+    def load(self, kind: str, path: str, read: Callable[[str], T], use: Callable[[T], Any], *, timeout_s: float) -> Job:
+        """Start the job ``kind`` (exclusive) of loading the file ``path``: ``read(path)`` in a thread of its own (its
+        error fails the job), then ``use`` of what was read, whose result is the job's. RuntimeError, and the job
+        failed, when no thread can be started."""
+        job = self.start(kind, {"path": path}, timeout_s=timeout_s, exclusive=True)
+
+        def load() -> None:
+            try:
+                loaded = read(path)
+            except Exception as e:
+                self.fail(job.id, e)
+                return
+            self.settle(job.id, lambda: use(loaded))
+
+        try:
+            threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
+        except RuntimeError as e:
+            self.fail(job.id, e)
+            raise
         return job
 
     def running(self, job_id: int) -> bool:

@@ -31,7 +31,7 @@ import zmq
 
 from mocapd.daemon.core import realtime
 from mocapd.daemon.core.config import DaemonConfig, dumps
-from mocapd.daemon.core.errors import CalibrationError, DeviceError, DeviceTimeout, MocapError
+from mocapd.daemon.core.errors import DeviceError, DeviceTimeout, MocapError
 from mocapd.daemon.core.worker import WorkerLost
 from mocapd.daemon.io.record.session import Manifest, SessionReader
 from mocapd.daemon.rig import calfile
@@ -679,23 +679,15 @@ class Runtime:
         use: Callable[[str, T], dict[str, Any]],
         job_timeout_s: float | None,
     ) -> dict[str, Any]:
-        """Start job ``kind``: in a thread of its own, ``read(path)`` (its error fails the job), then ``use(path,
-        what was read)`` in the processing thread, which gives the job's result."""
-        job = self.jobs.start(kind, {"path": path}, timeout_s=job_timeout_s or JOB_TIMEOUT_S, exclusive=True)
-
-        def load() -> None:
-            try:
-                loaded = read(path)
-            except Exception as e:
-                self.jobs.fail(job.id, e)
-                return
-            self.jobs.settle(job.id, lambda: self._in_processing(lambda: use(path, loaded)))
-
-        try:
-            threading.Thread(target=load, name=f"job-{job.id}-{kind}", daemon=True).start()
-        except RuntimeError as e:  # no thread to be had: answered as an error, the job failed
-            self.jobs.fail(job.id, e)
-            raise
+        """Start job ``kind`` (:meth:`.jobs.Jobs.load`): ``read(path)``, then ``use(path, what was read)`` in the
+        processing thread, which gives the job's result."""
+        job = self.jobs.load(
+            kind,
+            path,
+            read,
+            lambda loaded: self._in_processing(lambda: use(path, loaded)),
+            timeout_s=job_timeout_s or JOB_TIMEOUT_S,
+        )
         return {"job": messages.job_body(job)}
 
     def _read_subject(self, path: str) -> Subject:
@@ -708,7 +700,7 @@ class Runtime:
         return {"path": path, "segments": list(subject.segments), "labelled": self.processor.labelled}
 
     def _read_calibration(self, path: str) -> Calibration:
-        return running_cameras(calfile.load(path), self.camera_ids, path)
+        return calfile.load(path).running(self.camera_ids, path)
 
     def _calibration_loaded(self, path: str, calibration: Calibration) -> dict[str, Any]:
         """Go on with ``calibration``, read from ``path`` (processing thread)."""
@@ -775,16 +767,6 @@ class Runtime:
             stats.dropped,
         )
         return dataclasses.asdict(stats)
-
-
-def running_cameras(calibration: Calibration, ids: Sequence[str], source: str | Path) -> Calibration:
-    """``calibration`` reduced to the cameras ``ids``, in that order; CalibrationError naming any it lacks."""
-    missing = [cid for cid in ids if cid not in calibration.ids]
-    if missing:
-        raise CalibrationError(
-            f"{source}: no camera {', '.join(missing)} in the calibration (it has {', '.join(calibration.ids)})"
-        )
-    return dataclasses.replace(calibration, cameras=tuple(calibration.camera(cid) for cid in ids))
 
 
 def _folder(folder: str | None, file: str | None) -> Path:
