@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+TIMEOUT_S = 30.0
+"""A job's default timeout (a request's ``job_timeout_s`` instead): a file load's whole, a static capture's beyond
+the time its frames take."""
+
 HISTORY = 16
 """The finished jobs kept, for ``job`` and ``status``."""
 

@@ -46,7 +46,7 @@ from mocapd.drivers.trigger import Pulse, TriggerBoard
 
 from .capture import CameraEvent, CameraThread
 from .control import ControlServer, attach
-from .jobs import Jobs
+from .jobs import TIMEOUT_S, Jobs
 from .notify import Notifier, status_line
 from .process_worker import ProcessWorker
 from .recorder import Recorder, Recording
@@ -65,8 +65,6 @@ TICK_S = 0.1
 """The processing thread wakes at least this often (status, description, control requests) when no frame set comes."""
 REQUEST_TIMEOUT_S = 30.0
 """What is handed to the processing thread to run there fails after this long without an answer."""
-JOB_TIMEOUT_S = 30.0
-"""A file load's default timeout (a request's ``job_timeout_s`` instead)."""
 JOIN_TIMEOUT_S = 5.0
 END = object()
 """Put in the frame-set queue after the last frame set of a replay, or of a rig of recordings."""
@@ -686,7 +684,7 @@ class Runtime:
             path,
             read,
             lambda loaded: self._in_processing(lambda: use(path, loaded)),
-            timeout_s=job_timeout_s or JOB_TIMEOUT_S,
+            timeout_s=job_timeout_s or TIMEOUT_S,
         )
         return {"job": messages.job_body(job)}
 

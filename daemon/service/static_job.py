@@ -18,14 +18,12 @@ from mocapd.daemon.stages.model.subject import save_subject
 from mocapd.daemon.wire import messages
 
 from .control import CommandError
-from .jobs import Jobs
+from .jobs import TIMEOUT_S, Jobs
 from .process_worker import ProcessWorker, StaticOutcome
 from .static_capture import StaticCapture, StaticCaptures, Verdict, summary
 
 log = logging.getLogger(__name__)
 
-JOB_TIMEOUT_S = 30.0
-"""A ``calibrate-subject`` job's default time beyond the time its frames take."""
 STATIC_REQUEST_MAX_S = 30.0
 """``calibrate-subject`` captures at most this long (its ``frames`` at the frame-set rate): a subject stands still
 for no longer."""
@@ -77,7 +75,7 @@ class StaticJobs:
         job = self._jobs.start(
             "calibrate-subject",
             {"frames": frames, "path": path},
-            timeout_s=job_timeout_s or frames / rate + JOB_TIMEOUT_S,
+            timeout_s=job_timeout_s or frames / rate + TIMEOUT_S,
             release=lambda ended: self._later(lambda: self._end(ended)),
             exclusive=True,
         )
