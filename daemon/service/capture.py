@@ -79,6 +79,10 @@ class CameraThread(threading.Thread):
         self._settings, self._stopping = settings, stopping
         self._emit, self._event, self._keep = emit, event, keep
 
+    def stages(self) -> dict[str, dict[str, int]]:
+        """``status``'s ``capture.ID`` stage: the counters, and the frames the camera itself reports late."""
+        return {f"capture.{self.camera_id}": {**dataclasses.asdict(self.counters), "late": self.camera.stats.late}}
+
     def run(self) -> None:
         cam, cfg, stopping = self.camera, self._settings, self._stopping
         while not stopping.is_set():

@@ -28,13 +28,19 @@ from typing import Any, Literal
 import numpy as np
 
 from mocapd.daemon.core import realtime
-from mocapd.daemon.core.config import RecordConfig
+from mocapd.daemon.core.config import DaemonConfig, RecordConfig, dumps
 from mocapd.daemon.core.errors import SessionError
 from mocapd.daemon.io.record.session import Manifest, SessionWriter
+from mocapd.daemon.rig import calfile
+from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.detect import Centroids
-from mocapd.drivers.camera import FrameStatus
+from mocapd.daemon.stages.model.markerset import markerset_text
+from mocapd.daemon.stages.model.subject import Subject, dumps_subject
+from mocapd.drivers.camera import Frame, FrameStatus
 from mocapd.drivers.trigger import Pulse
+
+from .capture import CameraThread
 
 log = logging.getLogger(__name__)
 
@@ -329,8 +335,57 @@ class Recording:
             self.recorder = None
             return stats
 
+    def keep(self, frame: Frame, centroids: Centroids) -> None:
+        """The capture threads' tap (:class:`.capture.CameraThread`'s ``keep``): while recording, every frame's
+        centroids, and a copy of the raw frames the recorder asks for (the pixels go back to the camera after)."""
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.add_centroids(centroids)
+            if recorder.wants_raw(centroids.camera_id, frame.frame_id):
+                recorder.add_raw(centroids.camera_id, frame.frame_id, frame.pixels.copy())
+
+    def stages(self) -> dict[str, dict[str, int]]:
+        """``status``'s ``recorder`` stage while there is a recorder, else nothing."""
+        recorder = self.recorder
+        if recorder is None:
+            return {}
+        r = recorder.stats()
+        return {
+            "recorder": {
+                "dropped": r.dropped,
+                "dropped_raw": r.dropped_raw,
+                "bytes": r.bytes_written,
+                "chunks": r.chunks,
+                "durable_chunks": r.durable_chunks,
+                "queued": r.queued,
+                "failed": int(r.state == "failed"),
+            }
+        }
+
     def close(self) -> None:
         """Stop the recorder, if any (the daemon stops)."""
         with self._lock:
             if self.recorder is not None:
                 self.recorder.stop()
+
+
+def manifest(
+    name: str,
+    *,
+    config: DaemonConfig,
+    calibration: Calibration,
+    subject: Subject | None,
+    threads: Sequence[CameraThread],
+) -> Manifest:
+    """The manifest of session ``name``, recorded from now by the daemon of ``config`` with ``calibration`` (its
+    cameras in frame-set order) and ``subject``, the devices those of the camera ``threads`` (none in a replay)."""
+    return Manifest(
+        cameras=calibration.ids,
+        rate_hz=config.capture.rate_hz,
+        config=dumps(config),
+        calibration=calfile.dumps(calibration),
+        markerset=markerset_text(config.model.markerset),
+        subject=None if subject is None else dumps_subject(subject),
+        camera_info={t.camera_id: t.camera.info if t.camera.is_open else {"url": t.camera.url} for t in threads},
+        name=name,
+    )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -21,6 +22,10 @@ from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
 from mocapd.daemon.stages.detect import Detector
 from mocapd.daemon.wire import messages
 from mocapd.drivers.camera import Frame, FrameStatus
+
+from .processing import Processing
+
+log = logging.getLogger(__name__)
 
 
 def frame_sets(
@@ -47,6 +52,27 @@ def frame_sets(
         elif stopping.is_set():
             return
         yield frame_set, recorded_counters(record.published, camera_ids)
+
+
+def feed(
+    session: SessionReader,
+    camera_ids: Sequence[str],
+    processing: Processing,
+    *,
+    speed: float | None,
+    stopping: threading.Event,
+    redetect: tuple[Calibration, DetectConfig] | None = None,
+) -> None:
+    """The replay thread: the session's frame sets (:func:`frame_sets` of the cameras ``camera_ids``) to
+    ``processing``, none dropped, then :meth:`.Processing.end` (unless the daemon stopped first)."""
+    sent = 0
+    for frame_set, counters in frame_sets(session, camera_ids, speed=speed, stopping=stopping, redetect=redetect):
+        if not processing.submit(frame_set, counters, wait=True):
+            return
+        sent += 1
+    if not stopping.is_set():
+        processing.end()
+        log.info("replay: all %d frame sets of %s sent", sent, session.directory)
 
 
 class RawFrames:

@@ -14,12 +14,13 @@ from collections.abc import Callable
 from typing import Any
 
 from mocapd.daemon.core.errors import MocapError
+from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.model.subject import save_subject
 from mocapd.daemon.wire import messages
 
 from .control import CommandError
 from .jobs import TIMEOUT_S, Jobs
-from .process_worker import ProcessWorker, StaticOutcome
+from .process_worker import Processed, ProcessWorker, StaticOutcome
 from .static_capture import StaticCapture, StaticCaptures, Verdict, summary
 
 log = logging.getLogger(__name__)
@@ -81,6 +82,11 @@ class StaticJobs:
         )
         self._later(lambda: self._begin(job.id, frames, path))
         return {"job": messages.job_body(job)}
+
+    def seen(self, frame_set: FrameSet, processed: Processed | None) -> None:
+        """A frame set through the processing worker (processing thread): what came of the capture, if it ended."""
+        if processed is not None and processed.static is not None:
+            self.outcome(processed.static)
 
     def outcome(self, outcome: StaticOutcome) -> None:
         """What came of a capture in the worker (processing thread)."""

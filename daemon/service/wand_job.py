@@ -26,6 +26,7 @@ from mocapd.daemon.wire import messages
 
 from . import wand_capture
 from .jobs import Jobs
+from .process_worker import Processed
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,8 @@ class WandJobs:
         """Runs started (control thread)."""
         self.run: wand_capture.WandRun | None = None
         """The run under way (processing thread)."""
+        self.progress: messages.CalibrationProgress | None = None
+        """The latest progress (or outcome) of a run that was published, for ``status``."""
 
     def start(self, args: dict[str, Any], *, job_timeout_s: float | None = None) -> dict[str, Any]:
         """Start the job of a live wand calibration of ``args`` (``seconds``, ``output``, ...: the command's;
@@ -83,8 +86,8 @@ class WandJobs:
         cameras = list(self._calibration().ids)
         return {"job": messages.job_body(job), "run": run, "cameras": cameras, **request.describe()}
 
-    def add(self, frame_set: FrameSet) -> None:
-        """A frame set processed (processing thread)."""
+    def seen(self, frame_set: FrameSet, processed: Processed | None) -> None:
+        """A frame set through the processing worker (processing thread): the run under way takes its centroids."""
         if self.run is not None:
             self.run.add(frame_set)
 
@@ -109,7 +112,7 @@ class WandJobs:
                 job = self._jobs.settle(wand.job, loaded)
             else:
                 job = self._jobs.fail(wand.job, error)
-            self._publish(wand.ended(job, now_ns))
+            self._report(wand.ended(job, now_ns))
             return
         solve, progress = wand.tick(now_ns)
         if solve:
@@ -124,7 +127,11 @@ class WandJobs:
                 target=self._solve, args=(wand,), name=f"calibrate-wand-{capture.run}", daemon=True
             ).start()
         if progress is not None:
-            self._publish(progress)
+            self._report(progress)
+
+    def _report(self, progress: messages.CalibrationProgress) -> None:
+        self.progress = progress
+        self._publish(progress)
 
     def _begin(self, job_id: int, run: int, request: wand_capture.WandRequest) -> None:
         """Start capturing run ``run`` of job ``job_id``, unless the job has ended already (processing thread)."""
@@ -140,7 +147,7 @@ class WandJobs:
         if wand is not None and wand.job == job.id:
             self.run = None
             progress = wand.dropped(job, time.monotonic_ns())
-            self._publish(progress)
+            self._report(progress)
             log.info("calibrate-wand: run %d dropped: %s", wand.capture.run, progress.error)
 
     def _solve(self, wand: wand_capture.WandRun) -> None:
