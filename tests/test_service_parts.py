@@ -1,21 +1,26 @@
 """The runtime's parts that run without a daemon: the capture thread on a real recorded camera (images written
-here, read by the file:// backend) with the callables it is given, and the static and wand captures as state
-machines driven by outcomes and host times chosen here (camera ids and marker names not the simulator's)."""
+here, read by the file:// backend) with the callables it is given, the intake's assembler thread and the processing
+thread's requests, and the static and wand captures as state machines driven by outcomes and host times chosen
+here (camera ids and marker names not the simulator's)."""
 
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from mocapd.daemon.core.config import CaptureConfig, DetectConfig
-from mocapd.daemon.core.errors import CalibrationError
+from mocapd.daemon.core.config import CaptureConfig, DetectConfig, RecordConfig, SyncConfig
+from mocapd.daemon.core.errors import CalibrationError, MocapError
 from mocapd.daemon.rig.cameras import look_at
 from mocapd.daemon.service.capture import CameraEvent, CameraThread
+from mocapd.daemon.service.intake import Intake
 from mocapd.daemon.service.process_worker import StaticOutcome
+from mocapd.daemon.service.processing import Requests
+from mocapd.daemon.service.recorder import Recording
 from mocapd.daemon.service.static_capture import StaticCapture, StaticCaptures, Verdict, summary
 from mocapd.daemon.service.wand_capture import (
     PROGRESS_INTERVAL_S,
@@ -25,7 +30,7 @@ from mocapd.daemon.service.wand_capture import (
     WandRun,
 )
 from mocapd.daemon.stages.assemble import FrameSet
-from mocapd.daemon.stages.detect import Detector
+from mocapd.daemon.stages.detect import Centroids, Detector
 from mocapd.daemon.wire.messages import Job
 from mocapd.drivers.registry import camera_for_url
 
@@ -188,3 +193,73 @@ def test_a_wand_run_publishes_progress_at_its_intervals(tmp_path, seconds):
     published = [t for t in times if run.tick(t)[1] is not None]
     step = round(PROGRESS_INTERVAL_S * 1e9)
     assert published == [t for t in times if (t - 1000 * MS) % step == 0]
+
+
+class _Submitted:
+    """What the intake's assembler thread hands on, kept: the frame sets it submits, and whether it ended."""
+
+    def __init__(self):
+        self.frame_sets: list[FrameSet] = []
+        self.ended = threading.Event()
+
+    def submit(self, frame_set: FrameSet, counters) -> bool:
+        self.frame_sets.append(frame_set)
+        return True
+
+    def end(self) -> None:
+        self.ended.set()
+
+
+def _centroids(camera_id: str, k: int) -> Centroids:
+    uv = np.array([[10.0 + k, 20.0]])
+    one = np.ones(1)
+    return Centroids(camera_id, 100 + k, k, 1000 * k, 1000 * k, uv, uv, one, one, one, np.zeros(1, np.uint8))
+
+
+def _intake(cameras: tuple[str, ...], *, size: int, recorded: bool, stopping: threading.Event) -> Intake:
+    """An intake of ``cameras`` in index sync, with a recording that never starts."""
+    recording = Recording(RecordConfig(), cameras, None)
+    return Intake(cameras, SyncConfig(mode="index"), recording, size=size, recorded=recorded, stopping=stopping)
+
+
+def test_the_intake_assembles_a_rig_of_recordings_and_ends_after_their_last_frame_sets():
+    cameras = ("wall-left", "ceiling-2")
+    stopping = threading.Event()
+    intake = _intake(cameras, size=4, recorded=True, stopping=stopping)
+    submitted = _Submitted()
+    thread = threading.Thread(target=intake.run, args=(submitted,), daemon=True)
+    thread.start()
+    for k in range(12):  # three times the inbox: a recording's frames wait for room, never dropped
+        for cid in cameras:
+            assert intake.offer(_centroids(cid, k))
+    for cid in cameras:
+        intake.event(CameraEvent(cid, opened=False, ended=True))
+    assert submitted.ended.wait(10.0)
+    thread.join(5.0)
+    stopping.set()
+    assert [fs.index for fs in submitted.frame_sets] == list(range(12))
+    assert all(fs.complete and [c.camera_id for c in fs.centroids if c] == list(cameras) for fs in submitted.frame_sets)
+    assert intake.stages(0)["inbox"] == {"dropped": 0, "queued": 0}
+
+
+def test_a_live_intake_drops_what_finds_the_inbox_full():
+    intake = _intake(("north",), size=2, recorded=False, stopping=threading.Event())
+    assert [intake.offer(_centroids("north", k)) for k in range(3)] == [True, True, False]
+    assert intake.stages(cameras_dropped=1)["inbox"] == {"dropped": 1, "queued": 2}
+
+
+def test_work_handed_to_the_processing_thread_runs_there_and_its_errors_come_back():
+    requests = Requests()
+    ran_in: list[str] = []
+    worker = threading.Thread(
+        target=lambda: [requests.run() or time.sleep(0.01) for _ in range(100)], name="processing", daemon=True
+    )
+    worker.start()
+    assert requests.call(lambda: ran_in.append(threading.current_thread().name) or 7) == 7
+    with pytest.raises(CalibrationError, match="not this one"):
+        requests.call(lambda: (_ for _ in ()).throw(CalibrationError("not this one")))
+    requests.later(lambda: ran_in.append("later"))
+    worker.join(5.0)
+    assert ran_in == ["processing", "later"]
+    with pytest.raises(MocapError, match="no answer from the processing thread"):
+        requests.call(lambda: None, timeout_s=0.05)  # nothing runs the queue any more

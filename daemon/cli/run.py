@@ -189,14 +189,14 @@ def serve(runtime: Runtime, *, record: str | None = None) -> int:
         token_file.create(control.token_file, control.token)
         log.info("control token in %s", control.token_file)
         if record:
-            runtime.record_start(record)
+            runtime.commands.record_start(record)
         runtime.start()
         worker.settled()
         while not runtime.wait(timeout_s=0.2):
             if hangup.is_set():
                 hangup.clear()
                 log.info("SIGHUP: loading the calibration and the subject again")
-                runtime.reload()
+                runtime.loading.reload()
     finally:
         runtime.close()
         token_file.remove(control.token_file, control.token)

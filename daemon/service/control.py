@@ -207,6 +207,17 @@ class ControlServer(BoundSocket):
         log.debug("control: %s: %s", code, message)
         return messages.reply_error(code, message)
 
+    def stages(self) -> dict[str, dict[str, int]]:
+        """``status``'s ``control`` stage."""
+        return {
+            "control": {
+                "dropped": 0,
+                "requests": self.requests,
+                "errors": self.errors,
+                "unauthorized": self.unauthorized,
+            }
+        }
+
     def serve_once(self, *, timeout_s: float) -> bool:
         """Answer one request if one comes within ``timeout_s``; False when none came.
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from mocapd.daemon.core import link, realtime, worker
 from mocapd.daemon.core import log as logs
-from mocapd.daemon.core.config import CorrespondConfig, LabellingConfig, PublishConfig, TrackingConfig
+from mocapd.daemon.core.config import CorrespondConfig, DaemonConfig, LabellingConfig, PublishConfig, TrackingConfig
 from mocapd.daemon.core.errors import MocapError
 from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.stages.assemble import CameraSyncStats, FrameSet
@@ -511,6 +511,25 @@ class ProcessWorker:
         self.static_frames = 0
         """The frame sets the worker's static capture under way holds, as of the last frame set collected (0: no
         capture is under way)."""
+
+    @classmethod
+    def configured(
+        cls, config: DaemonConfig, calibration: Calibration, markerset: MarkerSet, subject: Subject | None
+    ) -> ProcessWorker:
+        """The worker of a daemon configured by ``config`` (its ``[model]``, ``[correspond]``, ``[labelling]``,
+        ``[tracking]``, ``[publish]`` and ``pipeline.realtime_priority``)."""
+        return cls(
+            calibration,
+            markerset,
+            subject=subject,
+            min_markers=config.model.min_tracking_markers,
+            correspond=config.correspond,
+            labelling=config.labelling,
+            tracking=config.tracking,
+            publish=config.publish,
+            realtime_priority=config.pipeline.realtime_priority,
+            template=config.model.template,
+        )
 
     def submit(
         self,

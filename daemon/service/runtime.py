@@ -21,13 +21,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import zmq
 
 from mocapd.daemon.core import realtime
 from mocapd.daemon.core.config import DaemonConfig
-from mocapd.daemon.core.errors import DeviceError, MocapError
+from mocapd.daemon.core.errors import DeviceError
 from mocapd.daemon.core.worker import WorkerLost
 from mocapd.daemon.io.record.session import SessionReader
 from mocapd.daemon.rig.calfile import Calibration
@@ -40,6 +39,7 @@ from mocapd.drivers.camera import Camera
 from mocapd.drivers.trigger import TriggerBoard
 
 from .capture import CameraThread
+from .commands import Commands, calibrations_folder
 from .control import ControlServer, attach
 from .devices import Devices
 from .intake import Intake
@@ -66,7 +66,7 @@ class Runtime:
     devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
     of hardware sync, None in software sync. ``replay``: a recorded session instead of cameras (``mode``
     ``replay``), at ``speed`` × recorded (None: as fast as the processing goes), with ``redetect`` its raw frames
-    detected again. The control commands are this object's methods (:func:`.control.attach`).
+    detected again.
 
     :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
     (from a signal handler, the control socket or another thread) and everything is closed."""
@@ -102,7 +102,13 @@ class Runtime:
         self.stopping = threading.Event()
         self.failed = False
         """Whether a thread of the runtime failed (the daemon then stops, and ``mocapd run`` exits with 3)."""
-        self.recording = Recording(config.record, self.camera_ids, self._manifest)
+        self.recording = Recording(
+            config.record,
+            self.camera_ids,
+            lambda name: manifest(
+                name, config=config, calibration=self.calibration, subject=self.processor.subject, threads=self.cameras
+            ),
+        )
         self.intake = Intake(
             self.camera_ids,
             config.sync,
@@ -128,20 +134,8 @@ class Runtime:
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self.control = ControlServer(config.control, context=self._context)
-        attach(self.control, self)
         try:
-            self.processor = ProcessWorker(
-                calibration,
-                markerset,
-                subject=subject,
-                min_markers=config.model.min_tracking_markers,
-                correspond=config.correspond,
-                labelling=config.labelling,
-                tracking=config.tracking,
-                publish=config.publish,
-                realtime_priority=config.pipeline.realtime_priority,
-                template=config.model.template,
-            )
+            self.processor = ProcessWorker.configured(config, calibration, markerset, subject)
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
             self.control.close()
@@ -169,7 +163,7 @@ class Runtime:
             read=self.loading.read_calibration,
             load=self.loading.use_calibration,
             publish=lambda p: self.processor.publish(messages.calibration(p, t_publish_ns=time.monotonic_ns())),
-            folder=self.calibrations_folder,
+            folder=calibrations_folder(config),
             grace_s=config.sync.deadline_ms / 1e3 + CAPTURE_GRACE_S,
         )
         """The live wand calibrations (``calibrate-wand``)."""
@@ -188,6 +182,20 @@ class Runtime:
             status=self.status,
             description=self.description,
         )
+        self.commands = Commands(
+            config,
+            self.jobs,
+            self.static,
+            self.wand,
+            self.loading,
+            self.recording,
+            replaying=replay is not None,
+            status=self.status,
+            description=self.description,
+            shutdown=self.shutdown,
+        )
+        """What the control commands do (:mod:`.commands`)."""
+        attach(self.control, self.commands)
         self._source: Callable[[], None] = (
             (lambda: self.intake.run(self.processing))
             if replay is None
@@ -229,19 +237,18 @@ class Runtime:
         for t in self._threads:
             t.start()
         self.devices.start_trigger()
-        if self.replay is not None:
-            source = (
-                f"replaying {self.replay.directory} at {'full speed' if self.speed is None else f'{self.speed:g}x'}"
-            )
-        else:
-            cfg = self.config
-            source = f"running: {len(self.cameras)} cameras, {cfg.sync.mode} sync at {cfg.capture.rate_hz:g} Hz"
+        cfg, speed = self.config, "full speed" if self.speed is None else f"{self.speed:g}x"
+        source = (
+            f"running: {len(self.cameras)} cameras, {cfg.sync.mode} sync at {cfg.capture.rate_hz:g} Hz"
+            if self.replay is None
+            else f"replaying {self.replay.directory} at {speed}"
+        )
         log.info("%s; publishing on %s, control on %s", source, self.processor.endpoint, self.control.endpoint)
         log.info(
             "control requests may write sessions in %s, subjects in %s, calibrations in %s",
             Path(self.config.record.directory).resolve(),
-            self.subjects_folder.resolve(),
-            self.calibrations_folder.resolve(),
+            self.commands.subjects_folder.resolve(),
+            self.commands.calibrations_folder.resolve(),
         )
         return self
 
@@ -304,14 +311,7 @@ class Runtime:
             stages |= t.stages()
         stages |= self.intake.stages(sum(t.counters.dropped for t in self.cameras))
         stages |= self.processing.stages()
-        control = self.control
-        stages["control"] = {
-            "dropped": 0,
-            "requests": control.requests,
-            "errors": control.errors,
-            "unauthorized": control.unauthorized,
-        }
-        stages |= self.recording.stages()
+        stages |= self.control.stages() | self.recording.stages()
         recorder = self.recording.recorder
         cameras = self.intake.stats if self.replay is None else {cid: CameraSyncStats() for cid in self.camera_ids}
         return messages.Status(
@@ -331,75 +331,3 @@ class Runtime:
 
     def description(self) -> messages.Description:
         return messages.Description(self.markerset, self.camera_ids)
-
-    @property
-    def subjects_folder(self) -> Path:
-        """Where ``calibrate-subject`` may write: ``model.subjects``, else the folder of ``model.subject``."""
-        return _folder(self.config.model.subjects, self.config.model.subject)
-
-    @property
-    def calibrations_folder(self) -> Path:
-        """Where ``calibrate-wand`` may write: ``capture.calibrations``, else the folder of ``capture.calibration``."""
-        return _folder(self.config.capture.calibrations, self.config.capture.calibration)
-
-    def calibrate_subject(
-        self, frames: int | None = None, path: str | None = None, job_timeout_s: float | None = None
-    ) -> dict[str, Any]:
-        """Start the job of a static capture (:meth:`.static_job.StaticJobs.start`); answer at once."""
-        return self.static.start(frames, path, job_timeout_s)
-
-    def calibrate_wand(self, args: dict[str, Any], job_timeout_s: float | None = None) -> dict[str, Any]:
-        """Start a live wand calibration of ``args`` (the ``calibrate-wand`` command's) as a job
-        (:meth:`.wand_job.WandJobs.start`); answer at once."""
-        if self.replay is not None:
-            raise MocapError(
-                "calibrate-wand: the daemon is replaying a session: calibrate from the session itself "
-                "(mocapd calibrate wand SESSION)"
-            )
-        return self.wand.start(args, job_timeout_s=job_timeout_s)
-
-    def load_subject(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
-        """Start the job of loading a subject file (:meth:`.loading.Loading.load_subject`); answer at once."""
-        return self.loading.load_subject(path, job_timeout_s)
-
-    def load_calibration(self, path: str, job_timeout_s: float | None = None) -> dict[str, Any]:
-        """Start the job of loading a calibration file (:meth:`.loading.Loading.load_calibration`); answer at once."""
-        return self.loading.load_calibration(path, job_timeout_s)
-
-    def reload(self) -> None:
-        """SIGHUP: load the configuration's calibration and subject files again (:meth:`.loading.Loading.reload`)."""
-        self.loading.reload()
-
-    def job(self, job_id: int) -> dict[str, Any]:
-        return {"job": messages.job_body(self.jobs.get(job_id))}
-
-    def cancel(self, job_id: int) -> dict[str, Any]:
-        return {"job": messages.job_body(self.jobs.cancel(job_id))}
-
-    def record_start(self, name: str | None = None) -> dict[str, Any]:
-        """Record from now into ``record.directory``/``name`` (:meth:`.recorder.Recording.start`)."""
-        recorder = self.recording.start(name)
-        log.info("recording into %s", recorder.directory)
-        return {"directory": str(recorder.directory)}
-
-    def record_stop(self) -> dict[str, Any]:
-        """Stop recording; the recorder's final counters."""
-        stats = self.recording.stop()
-        log.info(
-            "recorded %s: %d chunks, %d bytes, %d dropped",
-            stats.directory,
-            stats.chunks,
-            stats.bytes_written,
-            stats.dropped,
-        )
-        return dataclasses.asdict(stats)
-
-    def _manifest(self, name: str) -> Any:
-        return manifest(
-            name, config=self.config, calibration=self.calibration, subject=self.processor.subject, threads=self.cameras
-        )
-
-
-def _folder(folder: str | None, file: str | None) -> Path:
-    """``folder``, else the folder of ``file``, else the working directory."""
-    return Path(folder) if folder is not None else Path(file).parent if file is not None else Path(".")
