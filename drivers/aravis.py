@@ -155,6 +155,18 @@ def _enable_fake_interface(device_id: str) -> None:
         Aravis.enable_interface("Fake")
 
 
+def realtime_offset_ns(tries: int = 3) -> int:
+    """CLOCK_REALTIME minus CLOCK_MONOTONIC now, ns, from the tightest of ``tries`` monotonic reads bracketing a
+    real-time read: a thread preempted between two reads would otherwise shift the offset by the time it was away,
+    and two frames' host times converted with it could come out of order."""
+    best_ns, offset_ns = None, 0
+    for _ in range(tries):
+        before_ns, real_ns, after_ns = time.monotonic_ns(), time.time_ns(), time.monotonic_ns()
+        if best_ns is None or after_ns - before_ns < best_ns:
+            best_ns, offset_ns = after_ns - before_ns, real_ns - (before_ns + after_ns) // 2
+    return offset_ns
+
+
 class AravisCamera(Camera):
     """One GenICam camera. See the module's docstring for the URL and what each frame holds."""
 
@@ -386,7 +398,7 @@ class AravisCamera(Camera):
         t_device_ns = stamp_ns + int(self.settings.exposure_us * 500) if stamp_ns else 0
         now_ns = time.monotonic_ns()
         arrived_ns = buffer.get_system_timestamp()
-        t_host_ns = min(now_ns, arrived_ns - (time.time_ns() - now_ns)) if arrived_ns else now_ns
+        t_host_ns = min(now_ns, arrived_ns - realtime_offset_ns()) if arrived_ns else now_ns
         return Frame(
             self.camera_id,
             frame_id,

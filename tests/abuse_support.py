@@ -1,4 +1,4 @@
-"""Abuse of the control socket, for the fuzz test (tests/test_control_fuzz.py) and the soak benchmark
+"""Abuse of the control socket, for the fuzz test (tests/wire/test_control_fuzz.py) and the soak benchmark
 (bench/bench_soak.py): every command of protocol.md with wrong types, numbers out of range, huge and deeply nested
 JSON, garbage bytes and multipart junk, wrong tokens and writes outside the daemon's folders, sent from REQ and
 DEALER clients (and DEALERs that leave out the delimiter), and raw TCP clients that do not speak ZMTP; and the memory

@@ -1,4 +1,4 @@
-"""Aravis's GigE Vision fake camera, served over 127.0.0.1 by the test process (tests/test_cam_aravis.py and the
+"""Aravis's GigE Vision fake camera, served over 127.0.0.1 by the test process (tests/drivers/test_cam_aravis.py and the
 lab-rig tests). Import only after ``pytest.importorskip`` of ``mocapd.drivers.aravis``."""
 
 from __future__ import annotations

@@ -74,7 +74,7 @@ SCENARIO_TRIALS = {
     **TRIALS,
     "cadop step descent": ("pycgm_cadop_vicon_pig/Movement_trial.c3d", "plug-in gait", "lower-extremity", None, ()),
 }
-"""The trials the identification scenarios of tests/test_acquire.py run on, as :data:`TRIALS`: those, and cadop's
+"""The trials the identification scenarios of tests/stages/test_acquire.py run on, as :data:`TRIALS`: those, and cadop's
 Movement_trial.c3d, a Plug-in Gait descent from a platform at 120 Hz with PSIS markers and a right heel marker
 only. The treadmill loops 1.05 s of it (frames 56-182 of 323, in which the pelvis drops 380 mm) at 486 mm/s, the
 drop taken out of the loop, so that the subject steps down on the spot about 0.6 m above the simulator's floor. It

@@ -106,7 +106,11 @@ class Runtime:
             config.record,
             self.camera_ids,
             lambda name: manifest(
-                name, config=config, calibration=self.calibration, subject=self.processor.subject, threads=self.cameras
+                name,
+                config=config,
+                calibration=self.loading.calibration,
+                subject=self.processor.subject,
+                threads=self.cameras,
             ),
         )
         self.intake = Intake(
@@ -212,11 +216,6 @@ class Runtime:
         self._cpu_latency: int | None = None
         """The file descriptor of the daemon's CPU latency request while it holds one (``pipeline.cpu_latency_us``)."""
         self._closed = False
-
-    @property
-    def calibration(self) -> Calibration:
-        """The calibration in use (a new one may be loaded while the daemon runs)."""
-        return self.loading.calibration
 
     def start(self) -> Runtime:
         """Open the board and the cameras, start the threads and the trigger. DeviceError when a camera or the

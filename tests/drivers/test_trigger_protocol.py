@@ -12,7 +12,7 @@ from mocapd.drivers.trigger import protocol as proto
 from mocapd.drivers.trigger.protocol import ErrorCode
 from mocapd.sim.trigger_emulator import timer_settings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPEC = ROOT / "docs" / "trigger-protocol.md"
 CONFIG_H = ROOT / "drivers" / "trigger" / "firmware" / "config.h"
 

@@ -31,7 +31,7 @@ from mocapd.daemon.io.record.session import SessionReader
 from mocapd.daemon.service.recorder import Recorder
 from mocapd.drivers.trigger import Pulse
 
-TESTS = Path(__file__).resolve().parent
+TESTS = Path(__file__).resolve().parents[1]
 
 
 def test_what_the_runtime_gives_is_recorded_and_stop_flushes_it(tmp_path):

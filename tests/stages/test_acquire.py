@@ -6,7 +6,7 @@ cameras and beside two stray markers near its feet, which take no label (rendere
 set and a CAST-style set of other names; and the walk-in and the mid-stride start driven by the real trials of
 ../shared/data (BMC walk2, the c3d.org Plug-in Gait gaits, cadop's Plug-in Gait step descent), each with the set it is
 replayed with, where the goals the pipeline does not meet yet are expected failures that name what it got. ``pytest -s
--m slow tests/test_acquire.py -k "crossing or stray or real_trial"`` prints the rows of docs/reconstruction.md of
+-m slow tests/stages/test_acquire.py -k "crossing or stray or real_trial"`` prints the rows of docs/reconstruction.md of
 those."""
 
 from __future__ import annotations

@@ -55,5 +55,5 @@ def test_an_unknown_marker_set_is_refused(tmp_path, capsys):
 def test_the_example_config_of_the_unit_passes():
     from pathlib import Path
 
-    example = Path(__file__).parent.parent / "systemd" / "mocapd.toml"
+    example = Path(__file__).parents[2] / "systemd" / "mocapd.toml"
     assert cli.main(["check-config", str(example)]) == 0

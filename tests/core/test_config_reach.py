@@ -28,16 +28,16 @@ from mocapd.sim import rig
 from mocapd.sim import world as sim_world
 
 UNREACHED = {
-    "sync.mode": "mocapd run --sim runs hardware sync, whatever the file says (run.sim_config); tests/test_assemble.py "
-    "and tests/test_lab_cameras.py (a lab's config, software sync) run the other modes",
+    "sync.mode": "mocapd run --sim runs hardware sync, whatever the file says (run.sim_config); tests/stages/test_assemble.py "
+    "and tests/service/test_lab_cameras.py (a lab's config, software sync) run the other modes",
     "sync.software_tolerance_ms": "read by the software-sync assembler only (see sync.mode)",
     "capture.calibration": "mocapd run --sim uses the simulator's calibration instead (run.sim_config); "
-    "tests/test_lab_cameras.py runs a lab's calibration file",
+    "tests/service/test_lab_cameras.py runs a lab's calibration file",
 }
 """Keys the run below cannot reach, and why."""
 
 READS = "MOCAPD_TEST_CONFIG_READS"
-HOOK = f'''"""Installed by tests/test_config_reach.py: record in {READS} the config keys whose value mocapd's code
+HOOK = f'''"""Installed by tests/core/test_config_reach.py: record in {READS} the config keys whose value mocapd's code
 reads where it is not the key's default (so that a default object handed on instead of the config's is not taken
 for it)."""
 import os

@@ -128,7 +128,7 @@ def test_unknown_bundled_name_lists_the_bundled_ones():
         load_markerset("nonexistent")
 
 
-CAST = Path(__file__).parent / "data" / "markersets" / "cast-clusters.toml"
+CAST = Path(__file__).parents[1] / "data" / "markersets" / "cast-clusters.toml"
 THIGH_LIKE_SHANK = {  # the right thigh's rhombic plate, moved: the same geometry in another order
     f'"R.Shank.{m}" = {{ position_mm = [{old}] }}': f'"R.Shank.{m}" = {{ position_mm = [{new}] }}'
     for m, old, new in (
@@ -154,7 +154,7 @@ def cast_with(changes: dict[str, str]) -> str:
         *bundled_markersets(),
         *(
             str(p)
-            for p in sorted((Path(__file__).parent / "data").glob("*/*.toml"))
+            for p in sorted((Path(__file__).parents[1] / "data").glob("*/*.toml"))
             if "[segments." in p.read_text(encoding="utf-8")
         ),
     ],

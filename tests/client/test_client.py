@@ -47,7 +47,7 @@ from mocapd.daemon.service.control import ControlServer, attach
 from mocapd.daemon.wire import messages, token_file
 from mocapd.daemon.wire.commands import COMMANDS
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 # --- a publisher of our own ------------------------------------------------------------------------------------

@@ -348,7 +348,7 @@ def test_a_job_past_its_timeout_is_failed_with_timeout_and_released(served):
 
 
 def test_the_spec_gives_the_limits_of_every_argument():
-    doc = (Path(__file__).parent.parent / "docs" / "protocol.md").read_text()
+    doc = (Path(__file__).parents[2] / "docs" / "protocol.md").read_text()
     table = doc[doc.index("### Limits") : doc.index("### Errors")]
     for command in COMMANDS.values():
         for name, arg in command.args.items():

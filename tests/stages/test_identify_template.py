@@ -5,7 +5,7 @@ proportions; a subject walking in with no subject file labelled from the templat
 labelled as with a subject file, with the calibrated geometry within skin motion of the static trial's; a marker set the
 template cannot place refused with the markers named.
 
-``.venv/bin/python -m pytest -s tests/test_identify_template.py`` prints the figures of
+``.venv/bin/python -m pytest -s tests/stages/test_identify_template.py`` prints the figures of
 docs/reconstruction.md ("Without a subject file: the template")."""
 
 from __future__ import annotations
