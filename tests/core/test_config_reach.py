@@ -28,8 +28,9 @@ from mocapd.sim import rig
 from mocapd.sim import world as sim_world
 
 UNREACHED = {
-    "sync.mode": "mocapd run --sim runs hardware sync, whatever the file says (run.sim_config); tests/stages/test_assemble.py "
-    "and tests/service/test_lab_cameras.py (a lab's config, software sync) run the other modes",
+    "sync.mode": "mocapd run --sim runs hardware sync, whatever the file says (run.sim_config); "
+    "tests/stages/test_assemble.py and tests/service/test_lab_cameras.py (a lab's config, software sync) run the "
+    "other modes",
     "sync.software_tolerance_ms": "read by the software-sync assembler only (see sync.mode)",
     "capture.calibration": "mocapd run --sim uses the simulator's calibration instead (run.sim_config); "
     "tests/service/test_lab_cameras.py runs a lab's calibration file",
