@@ -25,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from conftest import SHARED_DATA, TEST_DATA, shared_file  # noqa: E402,F401
 
 from mocapd.daemon.io.trials import Trial, read_trial, write_trial  # noqa: E402
-from mocapd.daemon.stages.detect import Detector  # noqa: E402
+from mocapd.daemon.stages import assemble  # noqa: E402
+from mocapd.daemon.stages.detect import Centroids, Detector  # noqa: E402
 from mocapd.daemon.stages.identify.pipeline import MarkerPipeline  # noqa: E402
 from mocapd.daemon.stages.identify.tracking import LabelledMarkers  # noqa: E402
 from mocapd.daemon.stages.model.markerset import (  # noqa: E402
@@ -572,3 +573,30 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def true_frame_set(world: SimWorld, k: int, t_s: float) -> assemble.FrameSet:
+    """Frame set ``k`` (1 run, trigger index ``k``, 100 Hz stamps) of the true projections of the markers
+    ``world``'s cameras see at ``t_s``, as the cameras' centroids (50 px, 8 px across, round)."""
+    truth, cal = world.truth(t_s), world.calibration()
+    members = []
+    for c, cam in enumerate(cal.cameras):
+        raw = truth.projections_px[c, truth.visible[c]]
+        ones = np.ones(len(raw))
+        t_ns = k * 10**7
+        members.append(
+            Centroids(
+                cam.id,
+                k,
+                k,
+                t_ns,
+                t_ns,
+                cam.undistort(raw),
+                raw,
+                ones * 50,
+                ones * 8,
+                ones,
+                np.zeros(len(raw), np.uint8),
+            )
+        )
+    return assemble.FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))

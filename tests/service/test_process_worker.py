@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from reconstruct_support import true_frame_set
 from zmq_support import probed, subscriber
 
 from mocapd.daemon.core import link, worker
@@ -43,28 +44,7 @@ def world():
 
 def frame_set(world: SimWorld, k: int) -> FrameSet:
     """The true projections of the markers the cameras see at 1.0 + k/100 s, as the cameras' centroids."""
-    truth = world.truth(1.0 + k / 100)
-    cal = world.calibration()
-    members = []
-    for c, cam in enumerate(cal.cameras):
-        raw = truth.projections_px[c, truth.visible[c]]
-        ones = np.ones(len(raw))
-        members.append(
-            Centroids(
-                cam.id,
-                k,
-                k,
-                k * 10**7,
-                k * 10**7,
-                cam.undistort(raw),
-                raw,
-                ones * 50,
-                ones * 8,
-                ones,
-                np.zeros(len(raw), np.uint8),
-            )
-        )
-    return FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
+    return true_frame_set(world, k, 1.0 + k / 100)
 
 
 def test_the_worker_publishes_and_returns_the_messages_the_stage_makes(world):

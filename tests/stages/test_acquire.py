@@ -20,8 +20,6 @@ import numpy as np
 import pytest
 import reconstruct_support as support
 
-from mocapd.daemon.stages.assemble import FrameSet
-from mocapd.daemon.stages.detect import Centroids
 from mocapd.daemon.stages.identify.acquire import SubjectIdentifier
 from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
 from mocapd.daemon.stages.model.pose import SegmentModel
@@ -422,27 +420,7 @@ def test_a_processor_with_a_subject_labels_without_a_static_capture():
     processor = Processor(cal, world.markerset, subject=subject)
     assert not processor.labelled
     for k in range(5):
-        truth = world.truth(5.0 + k / 100)
-        members = []
-        for c, cam in enumerate(cal.cameras):
-            raw = truth.projections_px[c, truth.visible[c]]
-            ones = np.ones(len(raw))
-            members.append(
-                Centroids(
-                    cam.id,
-                    k,
-                    k,
-                    k * 10**7,
-                    k * 10**7,
-                    cam.undistort(raw),
-                    raw,
-                    ones * 50,
-                    ones * 8,
-                    ones,
-                    np.zeros(len(raw), np.uint8),
-                )
-            )
-        fs = FrameSet(k, 1, k, k * 10_000, k * 10**7, k * 10**7 + 1, cal.ids, tuple(members))
+        fs = support.true_frame_set(world, k, 5.0 + k / 100)
         result = processor.process(fs)
     assert processor.labelled and processor.pipeline.acquisitions == 1
     assert (result.labelled.point >= 0).sum() >= 30 and result.kinematics is not None
