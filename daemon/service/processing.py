@@ -139,6 +139,7 @@ class Processing:
         self.worker, self.recording, self.requests, self.notifier = worker, recording, requests, notifier
         self.queue: queue.Queue[tuple[FrameSet, Recorder | None] | object] = queue.Queue(size)
         self._wait, self._live, self._cameras, self._stopping = wait, live, cameras, stopping
+        self._mode: messages.Mode = "live" if live else "replay"
         self._seen, self._ticks, self._status, self._description = seen, ticks, status, description
         self.counters = ProcessingCounters()
         self.frames = 0
@@ -156,19 +157,16 @@ class Processing:
         the ``wait`` given at construction) waits for room instead, and is False only when the daemon stops first
         (the set sent but not queued). One thread submits."""
         wait = self._wait if wait is None else wait
-        if not wait and self.queue.full():  # only the submitting thread fills it
-            self.counters.dropped += 1
-            return False
         recorder = self.recording.recorder
         recording = recorder is not None and recorder.recording
-        mode = "live" if self._live else "replay"
-        if not self.worker.submit(frame_set, counters, mode=mode, recording=recording, wait=wait):
-            self.counters.dropped += not wait
-            return False
-        item = (frame_set, recorder if recording else None)
         if wait:
-            return wait_room(self.queue, item, self._stopping)
-        self.queue.put_nowait(item)
+            sent = self.worker.submit(frame_set, counters, mode=self._mode, recording=recording, wait=True)
+            return sent and wait_room(self.queue, (frame_set, recorder if recording else None), self._stopping)
+        # only the submitting thread fills the queue: not full now, it has room after the send
+        if self.queue.full() or not self.worker.submit(frame_set, counters, mode=self._mode, recording=recording):
+            self.counters.dropped += 1
+            return False
+        self.queue.put_nowait((frame_set, recorder if recording else None))
         return True
 
     def end(self) -> None:
