@@ -17,10 +17,23 @@ from mocapd.daemon.stages.model.markerset import load_markerset
 
 from . import calibrate, devices, kinematics, replay, run
 from . import export as export_command
+from . import lsl as lsl_command
 from . import process as process_cmd
+from . import qtm_rt as qtm_rt_command
 from . import reconstruct as reconstruct_cmd
 
-COMMANDS = (run, replay, process_cmd, kinematics, calibrate, devices, reconstruct_cmd, export_command)
+COMMANDS = (
+    run,
+    replay,
+    process_cmd,
+    kinematics,
+    calibrate,
+    devices,
+    reconstruct_cmd,
+    export_command,
+    qtm_rt_command,
+    lsl_command,
+)
 
 _log = logging.getLogger(__name__)
 

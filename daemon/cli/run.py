@@ -31,6 +31,7 @@ from mocapd.drivers.camera import Camera
 from mocapd.drivers.registry import camera_for_url
 from mocapd.drivers.trigger import TriggerBoard, TriggerSettings
 
+from . import bridges
 from .options import renamed
 
 log = logging.getLogger(__name__)
@@ -167,30 +168,32 @@ def _run(args: argparse.Namespace) -> int:
     if not args.sim:
         if args.rate_hz:
             cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate_hz))
-        return serve(build(cfg), record=args.record)
+        return serve(build(cfg), record=args.record, config_path=args.config)
     cfg, world = sim_config(cfg, rate_hz=args.rate_hz)
     try:
-        return serve(build(cfg, calibration=world.calibration()), record=args.record)
+        return serve(build(cfg, calibration=world.calibration()), record=args.record, config_path=args.config)
     finally:
         world.close()
 
 
-def serve(runtime: Runtime, *, record: str | None = None) -> int:
+def serve(runtime: Runtime, *, record: str | None = None, config_path: Path | None = None) -> int:
     """Start ``runtime`` (recording from the start into session ``record``, if given) and run it until a signal,
     the ``shutdown`` command or (a replay) its end; the exit code. SIGHUP reloads the calibration and subject
     files. The control token is in ``control.token_file`` from before the control socket answers until the daemon
-    has stopped."""
+    has stopped. The bridges the configuration enables run beside it, reading ``config_path``."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     hangup = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: runtime.shutdown()) for sig in (signal.SIGTERM, signal.SIGINT)}
     previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, lambda *_: hangup.set())
     control = runtime.control
+    children = []
     try:
         token_file.create(control.token_file, control.token)
         log.info("control token in %s", control.token_file)
         if record:
             runtime.record_start(record)
         runtime.start()
+        children = bridges.start(runtime.config, config_path, runtime.processor.endpoint)
         worker.settled()
         while not runtime.wait(timeout_s=0.2):
             if hangup.is_set():
@@ -198,6 +201,7 @@ def serve(runtime: Runtime, *, record: str | None = None) -> int:
                 log.info("SIGHUP: loading the calibration and the subject again")
                 runtime.reload()
     finally:
+        bridges.stop(children)
         runtime.close()
         token_file.remove(control.token_file, control.token)
         for sig, handler in previous.items():

@@ -420,6 +420,49 @@ class ControlConfig(SocketConfig):
     ``/tmp/mocapd-control-<uid>.token`` (:mod:`.token_file`)."""
 
 
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` (an address to bind to) is loopback: 127.0.0.0/8, ``::1`` or ``localhost``."""
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a wildcard, a name or another host's address
+
+
+@dataclasses.dataclass(frozen=True)
+class QtmRtConfig:
+    """``[qtm_rt]``: the QTM real-time protocol server (``mocapd qtm-rt``, docs/qtm-rt.md)."""
+
+    enabled: bool = False
+    """``mocapd run`` starts the server beside the daemon (as ``mocapd qtm-rt``), and stops it with it."""
+    address: str = "127.0.0.1"
+    port: int = setting(22223, ge=0, le=65535)
+    """QTM's little-endian port by default; 0: one the system chooses (logged)."""
+    allow_remote: bool = False
+    """An ``address`` that is not loopback is refused unless this is true."""
+    max_clients: int = setting(32, ge=1, le=1024)
+    send_buffer_kib: int = setting(1024, ge=4, le=65536)
+    """A client that leaves more than this unread is dropped (the others are not held back)."""
+
+    def __post_init__(self) -> None:
+        if not self.allow_remote and not is_loopback_host(self.address):
+            raise ValueError(f"address {self.address} is not loopback; set allow_remote = true to serve it")
+
+
+@dataclasses.dataclass(frozen=True)
+class LslConfig:
+    """``[lsl]``: the Lab Streaming Layer outlets (``mocapd lsl``, docs/lsl.md)."""
+
+    enabled: bool = False
+    """``mocapd run`` starts the outlets beside the daemon (as ``mocapd lsl``), and stops them with it."""
+    name: str = "mocapd"
+    """The streams are ``NAME-markers`` and ``NAME-segments``."""
+    source_id: str = "mocapd"
+    """The streams' source ids are ``SOURCE_ID-markers`` and ``SOURCE_ID-segments`` (a recorder that lost them
+    finds them again by it)."""
+    allow_remote: bool = False
+    """False: liblsl answers discovery on this host only (its ``ResolveScope = machine``); true: on the network."""
+
+
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """``[[capture.cameras]]``: one camera, by its id in the calibration file and the URL of its device."""
@@ -621,6 +664,8 @@ class DaemonConfig:
     correspond: CorrespondConfig = CorrespondConfig()
     labelling: LabellingConfig = LabellingConfig()
     tracking: TrackingConfig = TrackingConfig()
+    qtm_rt: QtmRtConfig = QtmRtConfig()
+    lsl: LslConfig = LslConfig()
 
     def __post_init__(self) -> None:
         configured = [c.id for c in self.capture.cameras]

@@ -1,0 +1,127 @@
+"""The LSL outlets (``mocapd lsl``) against a real ``pylsl`` inlet on this machine (discovery kept on loopback, in a
+session of this test's own), beside a real ``mocapd run --sim``: the streams resolve by type, their metadata
+parses, their rate is the daemon's, and every sample is the daemon's ZeroMQ message of the same frame, stamped
+with its trigger time on LSL's clock."""
+
+from __future__ import annotations
+
+import os
+import time
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from bridge_support import BridgeProcess, Recorder
+from daemon_support import RATE_HZ, SMALL, SYNC, DaemonProcess
+
+F32 = np.finfo(np.float32).eps / 2
+"""A float64 rounded to float32 moves by at most this times its magnitude (round to nearest)."""
+CLOCK_TOLERANCE_S = 1e-4
+"""The trigger time → LSL time offset holds to 0.1 ms (it is one constant: docs/lsl.md)."""
+PULL_S = 5.0
+
+
+@pytest.fixture(scope="module")
+def lsl_config(tmp_path_factory):
+    """A liblsl configuration for this test's process and the bridge: discovery on this host, in a session of its
+    own (others on the machine do not see these streams, nor these inlets theirs)."""
+    path = tmp_path_factory.mktemp("lsl") / "lsl_api.cfg"
+    path.write_text(f"[multicast]\nResolveScope = machine\n[lab]\nSessionID = mocapd-test-{os.getpid()}\n")
+    os.environ["LSLAPICFG"] = str(path)  # read by liblsl on first use, in this process too
+    return path
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory, lsl_config):
+    tmp = tmp_path_factory.mktemp("lsl_rig")
+    with DaemonProcess(tmp, scenario=SMALL, extra=SYNC) as daemon:
+        with BridgeProcess("lsl", daemon, ready=r"outlets \S+-markers", env={"LSLAPICFG": str(lsl_config)}) as b:
+            yield daemon, b
+
+
+def _f32(received, sent) -> np.ndarray:
+    sent, received = np.asarray(sent, float), np.asarray(received, float)
+    return np.where(np.isnan(sent), np.isnan(received), np.abs(received - sent) <= F32 * np.abs(sent) + 1e-300)
+
+
+def _pull(seconds: float):
+    import pylsl
+
+    infos = pylsl.resolve_byprop("type", "MoCap", minimum=2, timeout=10.0)
+    by_name = {i.name(): i for i in infos}
+    assert {"mocapd-markers", "mocapd-segments"} <= set(by_name), sorted(by_name)
+    inlets = {n: pylsl.StreamInlet(by_name[f"mocapd-{n}"]) for n in ("markers", "segments")}
+    meta = {n: ET.fromstring(inlet.info(timeout=5.0).as_xml()) for n, inlet in inlets.items()}
+    for inlet in inlets.values():
+        inlet.open_stream(timeout=5.0)
+    got = {n: [] for n in inlets}
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for n, inlet in inlets.items():
+            samples, stamps = inlet.pull_chunk(timeout=0.05)
+            got[n] += zip(stamps, samples)
+    for inlet in inlets.values():
+        inlet.close_stream()
+    return meta, got
+
+
+def _check(daemon, seconds: float):
+    recorder = Recorder(daemon.endpoints["publish"]).start()
+    try:
+        time.sleep(0.5)
+        meta, got = _pull(seconds)
+        time.sleep(0.3)
+    finally:
+        recorder.stop()
+    poses = sorted(recorder.poses.values(), key=lambda p: p.t_trigger_ns)
+    triggers = np.array([p.t_trigger_ns for p in poses])
+    offsets = {}
+    for n, samples in got.items():
+        assert len(samples) >= 0.8 * seconds * RATE_HZ, f"{n}: {len(samples)} samples in {seconds} s"
+        stamps = np.array([t for t, _ in samples])
+        nearest = np.abs(stamps[:, None] * 1e9 - triggers[None, :]).argmin(axis=1)
+        frames = [poses[i].frame for i in nearest]
+        assert frames == list(range(frames[0], frames[0] + len(frames))), f"{n}: samples missing"
+        offsets[n] = stamps - triggers[nearest] / 1e9
+        for (_, sample), i in zip(samples, nearest):
+            pose = poses[i]
+            if n == "markers":
+                sent = [m.xyz_mm or [np.nan] * 3 for m in recorder.markers[pose.frame].labelled.values()]
+            else:
+                sent = [v for s in pose.raw["segments"] for v in (s["origin_mm"] or [None] * 3)
+                        + (s["quaternion_wxyz"] or [None] * 4)]  # fmt: skip
+                sent += [v for a in pose.raw["joint_angles_deg"].values() for v in a]
+            assert _f32(sample, np.array(sent, dtype=float).ravel()).all(), (n, pose.frame)
+    all_offsets = np.concatenate(list(offsets.values()))
+    assert np.ptp(all_offsets) <= CLOCK_TOLERANCE_S, f"offset spread {np.ptp(all_offsets) * 1e3:.3f} ms"
+    return meta, recorder.description
+
+
+def test_an_inlet_resolves_both_streams_by_type_and_pulls_the_daemons_frames_on_its_trigger_clock(rig):
+    daemon, _ = rig
+    meta, d = _check(daemon, PULL_S)
+    markers, segments = meta["markers"], meta["segments"]
+    for info in (markers, segments):
+        assert info.findtext("type") == "MoCap"
+        assert float(info.findtext("nominal_srate")) == RATE_HZ
+        assert info.findtext("channel_format") == "float32"
+        assert info.findtext("desc/acquisition/manufacturer") == "mocapd"
+    assert [m.findtext("label") for m in markers.findall("desc/setup/markers/marker")] == list(d.markers)
+    channels = markers.findall("desc/channels/channel")
+    assert int(markers.findtext("channel_count")) == len(channels) == 3 * len(d.markers)
+    assert [(c.findtext("marker"), c.findtext("type"), c.findtext("unit")) for c in channels[:3]] == [
+        (d.markers[0], "PositionX", "mm"), (d.markers[0], "PositionY", "mm"), (d.markers[0], "PositionZ", "mm")
+    ]  # fmt: skip
+    objects = [o.findtext("label") for o in segments.findall("desc/setup/objects/object")]
+    assert objects == [s.name for s in d.segments] + [j.name for j in d.joints]
+    channels = segments.findall("desc/channels/channel")
+    assert len(channels) == 7 * len(d.segments) + 3 * len(d.joints)
+    assert [c.findtext("type") for c in channels[:7]] == [
+        "PositionX", "PositionY", "PositionZ", "OrientationA", "OrientationB", "OrientationC", "OrientationD"
+    ]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_lsl_time_minus_the_trigger_time_is_constant_over_a_minute(rig):
+    daemon, _ = rig
+    _check(daemon, 60.0)
