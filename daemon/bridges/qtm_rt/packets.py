@@ -127,9 +127,6 @@ def event(e: Event) -> bytes:
     return packet(PacketType.EVENT, bytes([e]))
 
 
-NO_MORE_DATA = packet(PacketType.NO_MORE_DATA, b"")
-
-
 def parse_header(header: bytes) -> tuple[int, int]:
     """``(body_size, type)`` of a received packet's 8-byte header; ProtocolError naming the problem when its size is
     below the header's or above :data:`MAX_RECEIVED_BYTES` (a big-endian client reads so), or its type unknown."""

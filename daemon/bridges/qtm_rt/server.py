@@ -198,10 +198,10 @@ class Server:
     # --- the clients' side ---------------------------------------------------------------------------------------
 
     def data(self, components: tuple[Component, ...]) -> bytes:
-        """The data packet of the latest frame with ``components`` (encoded once per frame for all clients);
-        ``NoMoreData`` before the first frame."""
+        """The data packet of the latest frame with ``components`` (encoded once per frame for all clients); an
+        error packet before the first frame (a client waiting for data would wait on ``NoMoreData``)."""
         if self.frame is None:
-            return packets.NO_MORE_DATA
+            return packets.error("no frame yet: the daemon has published none since this server started")
         out = self._encoded.get(components)
         if out is None:
             f = self.frame
