@@ -6,12 +6,17 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import sys
 from importlib.metadata import version
 
 from ..feed import Feed
 from .server import Server
 
 log = logging.getLogger(__name__)
+
+SWITCH_INTERVAL_S = 0.0005
+"""How long a thread may hold the GIL while another waits (Python's default is 5 ms): the feed thread parses each
+message while the event loop waits to send the frame before."""
 
 
 async def _serve(server: Server, publish: str, host: str, port: int) -> None:
@@ -35,6 +40,7 @@ async def _serve(server: Server, publish: str, host: str, port: int) -> None:
 
 def run(*, publish: str, host: str, port: int, rate_hz: float, max_clients: int, send_buffer_bytes: int) -> int:
     """Serve the daemon publishing on ``publish`` to QTM RT clients on ``host``:``port`` until a signal; 0."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     server = Server(
         rate_hz=rate_hz,
         max_clients=max_clients,
