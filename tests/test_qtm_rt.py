@@ -39,7 +39,8 @@ def close_f32(received, sent) -> np.ndarray:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("qtm_rt")
-    with DaemonProcess(tmp, scenario=SMALL, extra=SYNC + f"[qtm_rt]\nsend_buffer_kib = {SEND_BUFFER_KIB}\n") as daemon:
+    extra = SYNC + f'[qtm_rt]\nsend_buffer_kib = {SEND_BUFFER_KIB}\n[record]\ndirectory = "{tmp}"\n'
+    with DaemonProcess(tmp, scenario=SMALL, extra=extra) as daemon:
         with BridgeProcess("qtm-rt", daemon, "--port", "0", ready=READY) as bridge:
             bridge.wait_for("description: ")
             yield daemon, bridge, int(bridge.ready.group(2))
@@ -234,3 +235,27 @@ def test_bad_clients_get_the_protocols_error_or_are_dropped_and_the_daemon_does_
     lazy.close()
     assert bridge.process.poll() is None
     assert _daemon_figures(daemon) == before
+
+
+async def _events_while_recording(daemon, port: int) -> list:
+    from mocapd.daemon.client import Control
+
+    events = []
+    connection = await qtm_rt.connect("127.0.0.1", port=port, on_event=events.append)
+    with Control(daemon.endpoints["control"], token_files=(daemon.token_path,)) as control:
+        control.record_start("qtm-events")
+        await connection.await_event(qtm_rt.QRTEvent.EventCaptureStarted, timeout=10)
+        assert await connection.get_state() == qtm_rt.QRTEvent.EventCaptureStarted
+        control.record_stop()
+        await connection.await_event(qtm_rt.QRTEvent.EventCaptureStopped, timeout=10)
+    connection.disconnect()
+    return events
+
+
+def test_recording_in_mocapd_is_a_capture_started_then_stopped_for_the_clients(rig):
+    daemon, _, port = rig
+    events = asyncio.run(_events_while_recording(daemon, port))
+    E = qtm_rt.QRTEvent
+    # GetState's answer is an event packet too, which the SDK hands its callback as well: CaptureStarted twice
+    capture = [e for e in events if e in (E.EventCaptureStarted, E.EventCaptureStopped)]
+    assert capture == [E.EventCaptureStarted, E.EventCaptureStarted, E.EventCaptureStopped]
