@@ -32,6 +32,7 @@ import qtm_rt
 import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_daemon import process_cpu_s  # noqa: E402
 from daemon_support import SMALL, SYNC, DaemonProcess  # noqa: E402
 
@@ -62,7 +63,7 @@ def capture(tmp: Path) -> tuple[list[tuple[dict, dict]], dict]:
 
 class Publisher:
     """Publishes the captured frames again, round and round, at ``rate`` Hz, renumbered; :attr:`sent` has each
-    frame's ``t_publish_ns``."""
+    frame's ``t_publish_ns`` (of its ``markers`` message), :attr:`triggers` each frame's ``t_trigger_ns``."""
 
     def __init__(self, ctx: zmq.Context, pairs, description, rate: float):
         self.socket = ctx.socket(zmq.PUB)
@@ -70,6 +71,7 @@ class Publisher:
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.pairs, self.description, self.period_ns = pairs, orjson.dumps(description), int(1e9 / rate)
         self.sent: dict[int, int] = {}
+        self.triggers: dict[int, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -91,7 +93,7 @@ class Publisher:
             for topic, message in ((b"pose", pose), (b"markers", markers)):
                 message = {**message, "frame": n, "t_trigger_ns": next_ns, "t_publish_ns": time.monotonic_ns()}
                 self.socket.send_multipart([topic, orjson.dumps(message)])
-            self.sent[n] = message["t_publish_ns"]
+            self.sent[n], self.triggers[n] = message["t_publish_ns"], next_ns
             n += 1
             next_ns += self.period_ns
 

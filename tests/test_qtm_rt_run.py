@@ -1,6 +1,5 @@
-"""The QTM RT server beside a daemon that comes and goes: started by ``mocapd run`` from its config (and stopped
-with it), and, run on its own, following the daemon through a restart with the protocol's events while a client
-streams."""
+"""The QTM RT server beside a daemon that comes and goes: run on its own, it follows the daemon through a restart
+with the protocol's events while a client streams; started by ``mocapd run`` from its config, it stops with it."""
 
 from __future__ import annotations
 
@@ -38,18 +37,6 @@ async def _one_frame(port: int):
     raise AssertionError("no frame")
 
 
-@pytest.mark.slow
-def test_mocapd_run_starts_the_enabled_server_and_stops_it_when_it_stops(tmp_path):
-    daemon = DaemonProcess(tmp_path, scenario=SMALL, extra=SYNC + "[qtm_rt]\nenabled = true\nport = 0\n")
-    with daemon:
-        port = _bound_port(daemon)
-        frame = asyncio.run(_one_frame(port))
-        assert frame.get_6d()[0].body_count > 0
-        assert daemon.stop() == 0, daemon.log()
-    with pytest.raises(OSError):
-        asyncio.run(asyncio.open_connection("127.0.0.1", port))
-
-
 async def _through_a_restart(port: int, restart) -> tuple[list, list]:
     events, frames = [], []
     connection = await qtm_rt.connect("127.0.0.1", port=port, on_event=events.append)
@@ -62,11 +49,13 @@ async def _through_a_restart(port: int, restart) -> tuple[list, list]:
 
 
 @pytest.mark.slow
-def test_a_restart_of_the_daemon_is_connection_closed_then_connected_and_the_stream_goes_on(tmp_path):
+def test_a_restart_of_the_daemon_is_connection_closed_then_connected_and_mocapd_run_starts_its_own_server(tmp_path):
+    """A server on its own follows the daemon through a restart while a client streams; the daemon that comes
+    back starts a server of its own from its config ([qtm_rt] enabled), which it stops when it stops."""
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     first = DaemonProcess(tmp_path / "a", scenario=SMALL, extra=SYNC).start()
-    second = DaemonProcess(tmp_path / "b", scenario=SMALL, extra=SYNC)
+    second = DaemonProcess(tmp_path / "b", scenario=SMALL, extra=SYNC + "[qtm_rt]\nenabled = true\nport = 0\n")
     try:
         endpoint = first.endpoints["publish"]
         text = second.config_path.read_text()
@@ -80,6 +69,12 @@ def test_a_restart_of_the_daemon_is_connection_closed_then_connected_and_the_str
                 second.start()
 
             events, frames = asyncio.run(_through_a_restart(int(bridge.ready.group(2)), restart))
+        port = _bound_port(second)
+        frame = asyncio.run(_one_frame(port))
+        assert frame.get_6d()[0].body_count > 0
+        assert second.stop() == 0, second.log()
+        with pytest.raises(OSError):
+            asyncio.run(asyncio.open_connection("127.0.0.1", port))
     finally:
         first.__exit__()
         second.__exit__()

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 
 from mocapd.daemon.client import Description
-from mocapd.daemon.core.errors import ProtocolError
+from mocapd.daemon.core.errors import MocapError, ProtocolError
 
 from ..feed import Frame
 from . import packets, parameters
@@ -102,8 +102,11 @@ class Server:
 
     async def start(self, host: str, port: int) -> tuple[str, int]:
         """Listen on ``host``:``port`` (0: a port the system chooses) for TCP, and open the UDP socket; the TCP
-        address bound."""
-        self._server = await asyncio.start_server(self._accept, host, port)
+        address bound; MocapError naming the address when it cannot be listened on (taken, not this host's)."""
+        try:
+            self._server = await asyncio.start_server(self._accept, host, port)
+        except OSError as e:
+            raise MocapError(f"cannot listen on {host}:{port}: {e.strerror or e}") from e
         bound = self._server.sockets[0].getsockname()[:2]
         loop = asyncio.get_running_loop()
         self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=(host, 0))
