@@ -84,13 +84,16 @@ def _check(daemon, seconds: float):
         assert frames == list(range(frames[0], frames[0] + len(frames))), f"{n}: samples missing"
         offsets[n] = stamps - triggers[nearest] / 1e9
         for (_, sample), i in zip(samples, nearest):
-            pose = poses[i]
+            pose, d = poses[i], recorder.description
+            # by the description's names: before the subject is identified a frame has none (all NaN here)
             if n == "markers":
-                sent = [m.xyz_mm or [np.nan] * 3 for m in recorder.markers[pose.frame].labelled.values()]
+                labelled = recorder.markers[pose.frame].labelled
+                sent = [getattr(labelled.get(m), "xyz_mm", None) or [np.nan] * 3 for m in d.markers]
             else:
-                sent = [v for s in pose.raw["segments"] for v in (s["origin_mm"] or [None] * 3)
-                        + (s["quaternion_wxyz"] or [None] * 4)]  # fmt: skip
-                sent += [v for a in pose.raw["joint_angles_deg"].values() for v in a]
+                segments = {s["name"]: s for s in pose.raw["segments"]}
+                sent = [v for g in d.segments for v in (segments.get(g.name, {}).get("origin_mm") or [None] * 3)
+                        + (segments.get(g.name, {}).get("quaternion_wxyz") or [None] * 4)]  # fmt: skip
+                sent += [v for j in d.joints for v in pose.raw["joint_angles_deg"].get(j.name, [None] * 3)]
             assert _f32(sample, np.array(sent, dtype=float).ravel()).all(), (n, pose.frame)
     all_offsets = np.concatenate(list(offsets.values()))
     assert np.ptp(all_offsets) <= CLOCK_TOLERANCE_S, f"offset spread {np.ptp(all_offsets) * 1e3:.3f} ms"

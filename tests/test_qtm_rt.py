@@ -42,7 +42,7 @@ def rig(tmp_path_factory):
     extra = SYNC + f'[qtm_rt]\nsend_buffer_kib = {SEND_BUFFER_KIB}\n[record]\ndirectory = "{tmp}"\n'
     with DaemonProcess(tmp, scenario=SMALL, extra=extra) as daemon:
         with BridgeProcess("qtm-rt", daemon, "--port", "0", ready=READY) as bridge:
-            bridge.wait_for("description: ")
+            bridge.wait_for("event CONNECTED")  # the description came, then a frame
             yield daemon, bridge, int(bridge.ready.group(2))
 
 
@@ -83,13 +83,16 @@ def test_the_qualisys_sdk_reads_the_parameters_and_every_frame_as_zeromq_has_it(
         pose, markers = recorder.poses[p.framenumber], recorder.markers[p.framenumber]
         assert p.timestamp == pose.t_trigger_ns // 1000
         _, points = p.get_3d_markers()
-        sent = [m.xyz_mm if m.xyz_mm is not None else [np.nan] * 3 for m in markers.labelled.values()]
+        # by the description's names: before the subject is identified a frame has none (all NaN here)
+        sent = [getattr(markers.labelled.get(n), "xyz_mm", None) or [np.nan] * 3 for n in d.markers]
         assert close_f32([(q.x, q.y, q.z) for q in points], sent).all(), p.framenumber
         _, bodies = p.get_6d()
-        assert len(bodies) == len(pose.segments)
-        for (position, rotation), segment in zip(bodies, pose.segments.values()):
-            origin = segment.origin_mm if segment.tracked else [np.nan] * 3
-            R = np.array(segment.R if segment.tracked else np.full((3, 3), np.nan))
+        assert len(bodies) == len(d.segments)
+        for (position, rotation), info in zip(bodies, d.segments):
+            segment = pose.segments.get(info.name)
+            tracked = segment is not None and segment.tracked
+            origin = segment.origin_mm if tracked else [np.nan] * 3
+            R = np.array(segment.R if tracked else np.full((3, 3), np.nan))
             assert close_f32(tuple(position), origin).all()
             # QTM's matrix takes the body's coordinates to the global ones (mocapd's Rᵀ), column by column
             assert close_f32(np.array(rotation.matrix).reshape(3, 3).T, R.T).all()

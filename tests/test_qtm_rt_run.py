@@ -61,7 +61,7 @@ def test_a_restart_of_the_daemon_is_connection_closed_then_connected_and_mocapd_
         text = second.config_path.read_text()
         second.config_path.write_text(text.replace("tcp://127.0.0.1:*", endpoint, 1))  # the same publish endpoint
         with BridgeProcess("qtm-rt", first, "--port", "0", ready=READY) as bridge:
-            bridge.wait_for("description: ")
+            bridge.wait_for("event CONNECTED")  # the description came, then a frame
 
             def restart():
                 assert first.stop() == 0

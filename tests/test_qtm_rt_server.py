@@ -40,7 +40,7 @@ def frame(number: int, rng: np.random.Generator, *, recording: bool = False, mod
     markers[1] = np.nan  # a marker not seen
     unlabelled = rng.uniform(-1000, 1000, (3, 3))
     return Frame(
-        frame=number, t_trigger_ns=10**12 + number * 5_000_000, t_publish_ns=0, mode=mode, recording=recording,
+        frame=number, t_trigger_ns=10**12 + number * 5_000_000, mode=mode, recording=recording,
         marker_names=MARKERS, markers_mm=markers, marker_residual_mm=rng.uniform(0, 2, len(MARKERS)),
         unlabelled_mm=unlabelled, unlabelled_residual_mm=rng.uniform(0, 2, 3),
         segment_names=tuple(n for n, _ in BODIES), origin_mm=origin, R=R,
@@ -121,3 +121,58 @@ def test_every_component_and_the_parameters_of_another_rig_reach_the_sdk(version
     E = qtm_rt.QRTEvent
     assert events == [E.EventConnected, E.EventCaptureStarted, E.EventCaptureStopped, E.EventConnected,
                       E.EventRTfromFileStarted, E.EventQTMShuttingDown][: len(events)] and len(events) >= 5  # fmt: skip
+
+
+def _frame_number(packet: bytes) -> int:
+    return packets.DATA_HEADER.unpack_from(packet, packets.HEADER.size)[1]
+
+
+async def _rates() -> dict[str, list[int]]:
+    """The frame numbers a client receives for each kind of ``StreamFrames``, at 200 Hz (TCP, and UDP)."""
+    import socket
+
+    server = Server(rate_hz=200.0, max_clients=4, send_buffer_bytes=1 << 20, software="mocapd test")
+    _, port = await server.start("127.0.0.1", 0)
+    server.on_description(description())
+    rng = np.random.default_rng(3)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.settimeout(2.0)
+    got = {}
+    try:
+        for rate in ("AllFrames", "Frequency:50", "FrequencyDivisor:3", "UDP"):
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            await reader.readexactly(8 + len(b"QTM RT Interface connected\0"))
+            target = f"AllFrames UDP:{udp.getsockname()[1]}" if rate == "UDP" else rate
+            writer.write(packets.command(f"StreamFrames {target} 3D 6D"))
+            await writer.drain()
+            await asyncio.sleep(0.1)
+            for n in range(12):
+                server.on_frame(frame(n, rng))
+            await asyncio.sleep(0.1)
+            numbers = []
+            if rate == "UDP":
+                numbers = [_frame_number(udp.recv(65536)) for _ in range(12)]
+            else:
+                while True:
+                    try:
+                        size, kind = packets.HEADER.unpack(await asyncio.wait_for(reader.readexactly(8), 0.3))
+                    except TimeoutError:
+                        break
+                    body = await reader.readexactly(size - 8)
+                    if kind == packets.PacketType.DATA:  # not the events (Connected, at the first frame)
+                        numbers.append(_frame_number(packets.HEADER.pack(size, kind) + body))
+            got[rate] = numbers
+            writer.close()
+    finally:
+        udp.close()
+        await server.close()
+    return got
+
+
+def test_the_stream_rates_and_udp_send_the_frames_they_name():
+    got = asyncio.run(_rates())
+    assert got["AllFrames"] == list(range(12))
+    assert got["Frequency:50"] == [0, 4, 8]  # 200 Hz / 50 Hz: every 4th frame
+    assert got["FrequencyDivisor:3"] == [0, 3, 6, 9]
+    assert got["UDP"] == list(range(12))

@@ -29,7 +29,9 @@ RECEIVE_TIMEOUT_S = 0.2
 
 @dataclasses.dataclass(frozen=True)
 class Frame:
-    """One frame set, from its ``pose`` and ``markers`` messages. Positions mm in the GCS, NaN where unknown.
+    """One frame set, from its ``pose`` and ``markers`` messages. Positions mm in the GCS, NaN where unknown. The
+    names are the messages' own: a bridge puts the frame in the names of the ``description`` it serves
+    (:func:`conform`).
 
     - ``marker_names`` (M,), ``markers_mm`` (M, 3), ``marker_residual_mm`` (M,): the labelled markers;
     - ``unlabelled_mm`` (U, 3), ``unlabelled_residual_mm`` (U,): the points without a label;
@@ -41,8 +43,6 @@ class Frame:
 
     frame: int
     t_trigger_ns: int
-    t_publish_ns: int
-    """The later of the two messages' ``t_publish_ns``."""
     mode: str
     recording: bool
     marker_names: tuple[str, ...]
@@ -57,6 +57,42 @@ class Frame:
     segment_residual_mm: np.ndarray
     joint_names: tuple[str, ...]
     angles_deg: np.ndarray
+
+
+def _reindex(values: np.ndarray, names: tuple[str, ...], to: tuple[str, ...]) -> np.ndarray:
+    """``values`` (one row per name of ``names``) in the order of ``to``, NaN rows for the names ``names`` lacks."""
+    if names == to:
+        return values
+    where = {n: i for i, n in enumerate(names)}
+    out = np.full((len(to), *values.shape[1:]), np.nan)
+    for i, n in enumerate(to):
+        if n in where:
+            out[i] = values[where[n]]
+    return out
+
+
+def conform(frame: Frame, markers: tuple[str, ...], segments: tuple[str, ...], joints: tuple[str, ...]) -> Frame | None:
+    """``frame`` with the labelled markers, segments and joints of a ``description`` (``markers``, ``segments``,
+    ``joints``), in its order: NaN for a name the frame lacks (the daemon's first frames, before the subject is
+    identified, have none). None when the frame has a name the description has not (the daemon's names changed,
+    and its new description has not come yet)."""
+    if not (set(frame.marker_names) <= set(markers) and set(frame.segment_names) <= set(segments)
+            and set(frame.joint_names) <= set(joints)):  # fmt: skip
+        return None
+    m, s = (frame.marker_names, markers), (frame.segment_names, segments)
+    return dataclasses.replace(
+        frame,
+        marker_names=markers,
+        markers_mm=_reindex(frame.markers_mm, *m),
+        marker_residual_mm=_reindex(frame.marker_residual_mm, *m),
+        segment_names=segments,
+        origin_mm=_reindex(frame.origin_mm, *s),
+        R=_reindex(frame.R, *s),
+        quaternion_wxyz=_reindex(frame.quaternion_wxyz, *s),
+        segment_residual_mm=_reindex(frame.segment_residual_mm, *s),
+        joint_names=joints,
+        angles_deg=_reindex(frame.angles_deg, frame.joint_names, joints),
+    )
 
 
 def _floats(values: Sequence, shape: tuple[int, ...]) -> np.ndarray:
@@ -79,7 +115,6 @@ def join(pose: Pose, markers: Markers) -> Frame:
     return Frame(
         frame=pose.frame,
         t_trigger_ns=pose.t_trigger_ns,
-        t_publish_ns=max(pose.t_publish_ns, markers.t_publish_ns),
         mode=pose.mode,
         recording=pose.recording,
         marker_names=tuple(k["name"] for k in labelled),

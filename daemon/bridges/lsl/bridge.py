@@ -16,7 +16,7 @@ import pylsl
 
 from mocapd.daemon.client import Description
 
-from ..feed import Feed, Frame
+from ..feed import Feed, Frame, conform
 from . import clock, streams
 
 log = logging.getLogger(__name__)
@@ -70,8 +70,11 @@ class Outlets:
         )
 
     def on_frame(self, frame: Frame) -> None:
-        if self.outlets is None or frame.marker_names != self.layout.markers:
-            return  # before the description, or of another one than the outlets'
+        if self.outlets is None:
+            return  # before the description
+        frame = conform(frame, self.layout.markers, self.layout.segments, self.layout.joints)
+        if frame is None:
+            return  # of another description than the outlets'
         t = clock.lsl_time_s(frame.t_trigger_ns, self.offset_s)
         markers, segments = self.outlets
         markers.push_sample(streams.markers_sample(frame), t)

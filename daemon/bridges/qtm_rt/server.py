@@ -21,7 +21,7 @@ from collections.abc import Callable
 from mocapd.daemon.client import Description
 from mocapd.daemon.core.errors import MocapError, ProtocolError
 
-from ..feed import Frame
+from ..feed import Frame, conform
 from . import packets, parameters
 from .packets import Component, Event, PacketType
 
@@ -94,7 +94,15 @@ class Server:
         self.frame: Frame | None = None
         self.names: parameters.Names | None = None
         self.state = Event.CONNECTION_CLOSED
-        self.counters = {"clients": 0, "refused": 0, "dropped_slow": 0, "bad_packets": 0, "frames": 0, "packets": 0}
+        self.counters = {
+            "clients": 0,
+            "refused": 0,
+            "dropped_slow": 0,
+            "bad_packets": 0,
+            "frames": 0,
+            "unnamed": 0,
+            "packets": 0,
+        }
         self._encoded: dict[tuple[Component, ...], bytes] = {}
         self._last_frame_s = 0.0
         self._udp: asyncio.DatagramTransport | None = None
@@ -156,8 +164,15 @@ class Server:
             self.names = names
 
     def on_frame(self, frame: Frame) -> None:
-        """A frame from the daemon: events for what changed (the names, the run, recording, replay), then the
-        frame to every client streaming it."""
+        """A frame from the daemon: events for what changed (the run, recording, replay), then the frame to every
+        client streaming it, in the names of the description (:func:`~mocapd.daemon.bridges.feed.conform`). A frame
+        with a name the description has not (the daemon's names changed, and its new description has not come yet)
+        is skipped and counted (``unnamed``): the parameters would not fit it."""
+        names = self.names
+        frame = None if names is None else conform(frame, names.markers, names.segments, frame.joint_names)
+        if frame is None:
+            self.counters["unnamed"] += 1
+            return
         previous, self.frame = self.frame, frame
         self._encoded = {}
         self._last_frame_s = time.monotonic()
@@ -187,6 +202,7 @@ class Server:
         elif was_recording and not frame.recording:
             events.append(Event.CAPTURE_STOPPED)
         for e in events:
+            log.info("event %s (frame %d)", e.name, frame.frame)
             self.state = e
             self.broadcast(packets.event(e))
 
