@@ -11,6 +11,7 @@ from pathlib import Path
 
 from mocapd.daemon.core import config
 from mocapd.daemon.core.config import DaemonConfig
+from mocapd.daemon.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +34,14 @@ def add_options(p: argparse.ArgumentParser) -> None:
 
 
 def settings(args: argparse.Namespace) -> tuple[DaemonConfig, str, float]:
-    """The daemon's config of ``args.config`` (or the defaults), the publishing endpoint and the rate to use."""
+    """The daemon's config of ``args.config`` (or the defaults), the publishing endpoint and the rate to use;
+    ConfigError when the daemon publishes with CURVE, which the bridges do not speak (they would hear nothing)."""
     cfg = config.load(DaemonConfig, args.config) if args.config else DaemonConfig()
+    if cfg.publish.curve_secret_key is not None and not args.publish:
+        raise ConfigError(
+            f"{args.config}: publish.curve_secret_key: the daemon publishes with CURVE, which the bridges do not "
+            "speak; give --publish an endpoint without it"
+        )
     return cfg, args.publish or cfg.publish.endpoint, args.rate_hz or cfg.capture.rate_hz
 
 
