@@ -107,6 +107,7 @@ class Server:
         self._last_frame_s = 0.0
         self._udp: asyncio.DatagramTransport | None = None
         self._server: asyncio.Server | None = None
+        self._watcher: asyncio.Task | None = None
 
     async def start(self, host: str, port: int) -> tuple[str, int]:
         """Listen on ``host``:``port`` (0: a port the system chooses) for TCP, and open the UDP socket; the TCP
@@ -118,11 +119,14 @@ class Server:
         bound = self._server.sockets[0].getsockname()[:2]
         loop = asyncio.get_running_loop()
         self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, local_addr=(host, 0))
-        loop.create_task(self._watch())
+        self._watcher = loop.create_task(self._watch())
         log.info("qtm-rt bound to %s:%d", *bound)
         return bound
 
     async def close(self) -> None:
+        """``QTMShuttingDown`` to every client, then close them, the listening socket and the UDP socket."""
+        if self._watcher is not None:
+            self._watcher.cancel()
         self.broadcast(packets.event(Event.QTM_SHUTTING_DOWN))
         for s in list(self.sessions):
             s.close()
