@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from mocapd.daemon.bridges.feed import Frame
 from mocapd.daemon.bridges.qtm_rt import packets
 from mocapd.daemon.bridges.qtm_rt.server import Server
-from mocapd.daemon.client import Description, SegmentInfo
+from mocapd.daemon.client import Description, SegmentInfo, Status
 
 F32 = np.finfo(np.float32).eps / 2
 MARKERS = ("tip", "Wand 2", "wand<3>", "elbow")
@@ -49,6 +49,12 @@ def frame(number: int, rng: np.random.Generator, *, recording: bool = False, mod
     )  # fmt: skip
 
 
+def status(jobs: list[tuple[int, str, str]]) -> Status:
+    """A ``status`` with only the jobs ``(id, kind, state)`` in it."""
+    raw = {"jobs": [{"id": i, "kind": kind, "state": state} for i, kind, state in jobs]}
+    return Status(0, None, "live", False, 200.0, 0, None, None, None, None, raw)
+
+
 def close_f32(received, sent) -> bool:
     sent, received = np.asarray(sent, float), np.asarray(received, float)
     ok = np.where(np.isnan(sent), np.isnan(received), np.abs(received - sent) <= F32 * np.abs(sent) + 1e-300)
@@ -72,6 +78,8 @@ async def _session(version: str):
         server.on_frame(frame(41, rng, recording=True))
         server.on_frame(frame(42, rng, recording=False))
         server.on_frame(frame(0, rng, mode="replay"))  # the daemon again, replaying
+        server.on_status(status([(1, "load-calibration", "done"), (2, "calibrate-wand", "running")]))  # before
+        server.on_status(status([(2, "calibrate-wand", "done"), (3, "load-subject", "done")]))
         await asyncio.sleep(0.2)
         return sent, xml, got, events
     finally:
@@ -119,8 +127,11 @@ def test_every_component_and_the_parameters_of_another_rig_reach_the_sdk(version
     _, euler_res = got.get_6d_euler_residual()
     assert close_f32([r.residual for _, _, r in euler_res], sent.segment_residual_mm)
     E = qtm_rt.QRTEvent
-    assert events == [E.EventConnected, E.EventCaptureStarted, E.EventCaptureStopped, E.EventConnected,
-                      E.EventRTfromFileStarted, E.EventQTMShuttingDown][: len(events)] and len(events) >= 5  # fmt: skip
+    # the wand calibration done after the server's first status is a change of the camera settings; the load
+    # done before it, and a subject loaded, are not
+    expected = [E.EventConnected, E.EventCaptureStarted, E.EventCaptureStopped, E.EventConnected,
+                E.EventRTfromFileStarted, E.EventCameraSettingsChanged, E.EventQTMShuttingDown]  # fmt: skip
+    assert len(events) >= 6 and events == expected[: len(events)], events
 
 
 def _frame_number(packet: bytes) -> int:

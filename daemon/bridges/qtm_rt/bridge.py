@@ -29,6 +29,7 @@ async def _serve(server: Server, publish: str, host: str, port: int) -> None:
         publish,
         on_frame=lambda f: loop.call_soon_threadsafe(server.on_frame, f),
         on_description=lambda d: loop.call_soon_threadsafe(server.on_description, d),
+        on_status=lambda s: loop.call_soon_threadsafe(server.on_status, s),
     ).start()
     try:
         await stop.wait()

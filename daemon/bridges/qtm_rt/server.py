@@ -18,7 +18,7 @@ import socket
 import time
 from collections.abc import Callable
 
-from mocapd.daemon.client import Description
+from mocapd.daemon.client import Description, Status
 from mocapd.daemon.core.errors import MocapError, ProtocolError
 
 from ..feed import Frame, conform
@@ -33,6 +33,8 @@ DEFAULT_VERSION = (1, 1)
 """A client's version until it sets one, as QTM has it."""
 STALE_S = 2.0
 """No frame from the daemon for this long: the clients get the ``ConnectionClosed`` event."""
+CALIBRATION_JOBS = ("load-calibration", "calibrate-wand")
+"""The daemon's jobs that change its calibration: once one is ``done``, the clients get ``CameraSettingsChanged``."""
 UNSUPPORTED = (
     "takecontrol", "releasecontrol", "new", "close", "start", "stop", "load", "save", "loadproject", "trig",
     "setqtmevent", "event", "calibrate", "reprocess", "getcapturec3d", "getcaptureqtm", "getcapture", "led",
@@ -108,6 +110,7 @@ class Server:
         self._udp: asyncio.DatagramTransport | None = None
         self._server: asyncio.Server | None = None
         self._watcher: asyncio.Task | None = None
+        self._jobs_seen: set[int] | None = None
 
     async def start(self, host: str, port: int) -> tuple[str, int]:
         """Listen on ``host``:``port`` (0: a port the system chooses) for TCP, and open the UDP socket; the TCP
@@ -166,6 +169,15 @@ class Server:
             if self.names is not None:
                 self.broadcast(packets.event(Event.CAMERA_SETTINGS_CHANGED))
             self.names = names
+
+    def on_status(self, status: Status) -> None:
+        """``CameraSettingsChanged`` to every client when a job that changes the calibration (a calibration loaded,
+        a wand calibration solved and loaded) is ``done``; those over before this server's first status are not."""
+        done = {j["id"] for j in status.raw.get("jobs", ()) if j["kind"] in CALIBRATION_JOBS and j["state"] == "done"}
+        if self._jobs_seen is not None and done - self._jobs_seen:
+            log.info("event CAMERA_SETTINGS_CHANGED (calibration changed)")
+            self.broadcast(packets.event(Event.CAMERA_SETTINGS_CHANGED))
+        self._jobs_seen = done | (self._jobs_seen or set())
 
     def on_frame(self, frame: Frame) -> None:
         """A frame from the daemon: events for what changed (the run, recording, replay), then the frame to every
