@@ -199,6 +199,18 @@ coast_frames = 12
 rigid_mm = 11.0
 reacquire_mm = 420.0
 track_frames = 12
+[qtm_rt]
+enabled = true
+address = "127.0.0.2"
+port = 0
+allow_remote = true
+max_clients = 8
+send_buffer_kib = 512
+[lsl]
+enabled = true
+name = "reach"
+source_id = "reach"
+allow_remote = true
 """
 
 
@@ -221,6 +233,8 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
         ":".join([str(tmp_path / "hook"), str(ROOT / "tests"), *filter(None, [os.environ.get("PYTHONPATH")])]),
     )
     monkeypatch.setenv(READS, str(tmp_path / "reads"))
+    (tmp_path / "lsl_api.cfg").write_text("[multicast]\nResolveScope = machine\n")  # liblsl reads it: on this host
+    monkeypatch.setenv("LSLAPICFG", str(tmp_path / "lsl_api.cfg"))
     keys = {(owner.__qualname__, name): path for path, owner, name in leaves(DaemonConfig)}
     wanted = {key for key, path in keys.items() if path not in UNREACHED}
     daemon = DaemonProcess(tmp_path, scenario=SCENARIO)
