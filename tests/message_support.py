@@ -205,6 +205,7 @@ class FakeDaemon:
         self.subjects_folder = self.calibrations_folder = folder
         self.jobs = Jobs()
         self.released: list[int] = []
+        self.events = []
 
     def _job(self, kind: str, args: dict, outcome: Callable[[], Any] | None, timeout_s: float | None) -> dict:
         job = self.jobs.start(kind, args, timeout_s=timeout_s or 60.0, release=lambda j: self.released.append(j.id))
@@ -276,6 +277,13 @@ class FakeDaemon:
             raise SessionError("record-stop: not recording")
         self.recording = None
         return {"state": "stopped"}
+
+    events: list[tuple[str, int | None, str | None]]
+    """The ``event`` commands answered, in order."""
+
+    def event(self, label: str, t_ns: int | None = None, source: str | None = None) -> dict:
+        self.events.append((label, t_ns, source))
+        return {"t_ns": 7 if t_ns is None else t_ns, "recorded": self.recording is not None}
 
     def shutdown(self) -> None:
         self.stopping.set()

@@ -45,9 +45,10 @@ def settings(args: argparse.Namespace) -> tuple[DaemonConfig, str, float]:
     return cfg, args.publish or cfg.publish.endpoint, args.rate_hz or cfg.capture.rate_hz
 
 
-def start(cfg: DaemonConfig, config_path: Path | None, publish: str) -> list[subprocess.Popen]:
+def start(cfg: DaemonConfig, config_path: Path | None, publish: str, control: str) -> list[subprocess.Popen]:
     """The bridges ``cfg`` enables (``[qtm_rt] enabled``, ``[lsl] enabled``), started as ``mocapd`` child processes
-    reading ``config_path`` and the daemon's bound ``publish`` endpoint at its rate."""
+    reading ``config_path`` and the daemon's bound ``publish`` endpoint at its rate (the LSL bridge, which sends
+    events, its bound ``control`` endpoint too)."""
     children = []
     for command, section in (("qtm-rt", cfg.qtm_rt), ("lsl", cfg.lsl)):
         if section.enabled:
@@ -60,7 +61,9 @@ def start(cfg: DaemonConfig, config_path: Path | None, publish: str) -> list[sub
                 publish,
                 "--rate-hz",
                 str(cfg.capture.rate_hz),
-            ] + (["--config", str(config_path)] if config_path else [])
+                *(["--control", control] if command == "lsl" else []),
+                *(["--config", str(config_path)] if config_path else []),
+            ]
             log.info("starting the %s bridge", command)
             children.append(subprocess.Popen(args))
     return children

@@ -9,6 +9,7 @@ manifest's rate_hz.
 - C3D: the labelled markers; per segment its origin <segment>_O and the ends of its unit axes scaled to AXIS_MM
   (100 mm), <segment>_X, _Y, _Z (O + AXIS_MM · i'...), all mm; the joint angles as points <joint>_angles (flexion,
   adduction, rotation, degrees) listed in POINT:ANGLES. Gaps: residual −1 and coordinates 0, as the C3D format says.
+  The event markers recorded (the ``event`` command's) as the C3D's events (EVENT:LABELS, EVENT:TIMES).
 - TRC: the labelled markers (mm), for OpenSim. Gaps are nan, as OpenSim writes them: its reader drops trailing empty
   fields, so a row ending in a gap written empty has too few columns for it.
 - CSV: the poses, one row per frame: frame, time_s, then per segment tracked, the origin, the quaternion [w, x, y, z]
@@ -66,6 +67,8 @@ class Results:
     """(F, J, 3) flexion, adduction, rotation."""
     recorded: int
     """Frame sets with results in the session."""
+    events: tuple[tuple[str, float], ...] = ()
+    """The event markers recorded: label and time, s, on the C3D's clock (frame n at (n − 1) / rate)."""
 
     @property
     def first_frame(self) -> int:
@@ -85,8 +88,9 @@ def _values(value: Any, shape: tuple[int, ...]) -> np.ndarray:
     return np.array(value, dtype=float).reshape(shape)
 
 
-def _messages(reader: SessionReader) -> list[tuple[int, dict, dict]]:
-    """``(frame, pose, markers)`` per recorded frame set with results (an empty dict where one is missing)."""
+def _messages(reader: SessionReader) -> list[tuple[int, int, dict, dict]]:
+    """``(frame, t_trigger_ns, pose, markers)`` per recorded frame set with results (an empty dict where one is
+    missing)."""
     out = []
     for record in reader.records():
         if not isinstance(record, FrameSetRecord) or not record.published:
@@ -101,7 +105,7 @@ def _messages(reader: SessionReader) -> list[tuple[int, dict, dict]]:
                     f"{reader.directory / DATA}: frame set {frame}: a recorded message is not valid: {e}"
                 ) from e
             got[topic] = body
-        out.append((frame, got.get(messages.POSE, {}), got.get(messages.MARKERS, {})))
+        out.append((frame, record.frame_set.t_trigger_ns, got.get(messages.POSE, {}), got.get(messages.MARKERS, {})))
     return out
 
 
@@ -115,12 +119,12 @@ def read_results(reader: SessionReader) -> Results:
     markers: dict[str, None] = {}
     segments: dict[str, None] = {}
     joints: dict[str, None] = {}
-    for _, pose, mk in rows:
+    for _, _, pose, mk in rows:
         _names(markers, (m["name"] for m in mk.get("labelled", ())))
         _names(segments, (s["name"] for s in pose.get("segments", ())))
         _names(joints, pose.get("joint_angles_deg", {}))
-    first = min(f for f, _, _ in rows)
-    frames = np.arange(first, max(f for f, _, _ in rows) + 1)
+    first, t_first_ns = min((f, t) for f, t, _, _ in rows)
+    frames = np.arange(first, max(f for f, _, _, _ in rows) + 1)
     F, M, S, J = len(frames), len(markers), len(segments), len(joints)
     m_at = {n: i for i, n in enumerate(markers)}
     s_at = {n: i for i, n in enumerate(segments)}
@@ -128,7 +132,7 @@ def read_results(reader: SessionReader) -> Results:
     xyz, tracked = np.full((F, M, 3), np.nan), np.zeros((F, S), bool)
     origin, R, quat = np.full((F, S, 3), np.nan), np.full((F, S, 3, 3), np.nan), np.full((F, S, 4), np.nan)
     residual, angles = np.full((F, S), np.nan), np.full((F, J, 3), np.nan)
-    for frame, pose, mk in rows:
+    for frame, _, pose, mk in rows:
         row = frame - first
         for m in mk.get("labelled", ()):
             xyz[row, m_at[m["name"]]] = _values(m["xyz_mm"], (3,))
@@ -142,7 +146,7 @@ def read_results(reader: SessionReader) -> Results:
         for name, values in pose.get("joint_angles_deg", {}).items():
             angles[row, j_at[name]] = _values(values, (3,))
     if not np.isfinite(xyz).any():
-        unlabelled = sum(len(mk.get("unlabelled", ())) for _, _, mk in rows)
+        unlabelled = sum(len(mk.get("unlabelled", ())) for _, _, _, mk in rows)
         raise SessionError(
             f"{reader.directory}: no marker was labelled in its {len(rows)} frame sets with results "
             f"({unlabelled} unlabelled points): nothing to export"
@@ -161,6 +165,7 @@ def read_results(reader: SessionReader) -> Results:
         tuple(joints),
         angles,
         len(rows),
+        tuple((e.label, first / reader.manifest.rate_hz + (e.t_ns - t_first_ns) / 1e9) for e in reader.events()),
     )
 
 
@@ -178,7 +183,8 @@ def _trial(r: Results, labels: Sequence[str], points: np.ndarray, source: Path) 
 def write_c3d(r: Results, path: str | Path, *, source: Path) -> None:
     seg_labels, seg_points = segment_points(r)
     trial = _trial(r, [*r.marker_names, *seg_labels], np.concatenate([r.markers_mm, seg_points], axis=1), source)
-    write_trial(trial, path, angles={f"{j}_angles": r.angles_deg[:, i] for i, j in enumerate(r.joints)})
+    angles = {f"{j}_angles": r.angles_deg[:, i] for i, j in enumerate(r.joints)}
+    write_trial(trial, path, angles=angles, events=r.events)
 
 
 def write_trc(r: Results, path: str | Path, *, source: Path) -> None:

@@ -193,7 +193,7 @@ def serve(runtime: Runtime, *, record: str | None = None, config_path: Path | No
         if record:
             runtime.commands.record_start(record)
         runtime.start()
-        children = bridges.start(runtime.config, config_path, runtime.processor.endpoint)
+        children = bridges.start(runtime.config, config_path, runtime.processor.endpoint, runtime.control.endpoint)
         worker.settled()
         while not runtime.wait(timeout_s=0.2):
             if hangup.is_set():

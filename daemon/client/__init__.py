@@ -4,7 +4,7 @@ to send commands (docs/protocol.md is the spec; ``mocapctl`` is built on it).
 - :class:`Subscriber` connects to the publishing socket and yields the messages of the topics it asks for as
   frozen dataclasses: :class:`Pose` (segment poses: ``origin_mm`` (3,) mm, ``R`` 3×3; joint angles in degrees,
   ``pose.angles("knee", "right").flexion``), :class:`Markers`, :class:`Status`, :class:`Description` and
-  :class:`Calibration`, each with its JSON object as ``raw``; it counts the frames it missed
+  :class:`Calibration` and :class:`Event`, each with its JSON object as ``raw``; it counts the frames it missed
   (:class:`FrameGaps`).
 - :class:`Control` sends the control commands, one method each (``status()``, ``record_start(name)``...), and
   raises :class:`Refused` (a :class:`~mocapd.daemon.core.errors.MocapError`) naming the daemon's refusal;
@@ -21,6 +21,7 @@ from .typed import (
     Angles,
     Calibration,
     Description,
+    Event,
     Joint,
     Marker,
     Markers,
@@ -42,6 +43,7 @@ __all__ = [
     "Calibration",
     "Control",
     "Description",
+    "Event",
     "FrameGaps",
     "Joint",
     "JobFailed",

@@ -181,6 +181,11 @@ class Control:
         """Stop recording."""
         return self.call("record-stop")
 
+    def event(self, label: str, *, t_ns: int | None = None, source: str | None = None) -> dict[str, Any]:
+        """Mark an event ``label`` at ``t_ns`` (the daemon's clock, CLOCK_MONOTONIC ns; default: when the daemon
+        gets it), from ``source``: ``{"t_ns": ..., "recorded": ...}`` (whether a session being recorded keeps it)."""
+        return self.call("event", {"label": label, "t_ns": t_ns, "source": source})
+
     def shutdown(self) -> Any:
         """Stop the daemon."""
         return self.call("shutdown")

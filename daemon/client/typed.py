@@ -177,7 +177,20 @@ class Calibration:
         return self.phase in ("done", "failed")
 
 
-Message = Pose | Markers | Status | Description | Calibration
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """An ``event`` message: an event marker ``label`` at ``t_ns`` (the daemon's clock, as ``t_trigger_ns``), from
+    ``source`` (None when not said), published when the daemon was told of it (``t_publish_ns``)."""
+
+    label: str
+    t_ns: int
+    source: str | None
+    t_publish_ns: int
+    t_receive_ns: int | None
+    raw: Mapping[str, Any] = dataclasses.field(repr=False, compare=False)
+
+
+Message = Pose | Markers | Status | Description | Calibration | Event
 
 
 def _vector(v: Sequence[float] | None) -> Vector | None:
@@ -280,12 +293,17 @@ def calibration(m: Mapping[str, Any], t_receive_ns: int | None = None) -> Calibr
     )
 
 
+def event(m: Mapping[str, Any], t_receive_ns: int | None = None) -> Event:
+    return Event(m["label"], int(m["t_ns"]), m["source"], int(m["t_publish_ns"]), t_receive_ns, m)
+
+
 _BUILDERS = {
     messages.POSE: pose,
     messages.MARKERS: markers,
     messages.STATUS: status,
     messages.DESCRIPTION: description,
     messages.CALIBRATION: calibration,
+    messages.EVENT: event,
 }
 
 

@@ -461,6 +461,9 @@ class LslConfig:
     finds them again by it)."""
     allow_remote: bool = False
     """False: liblsl answers discovery on this host only (its ``ResolveScope = machine``); true: on the network."""
+    events: bool = True
+    """Read other programs' LSL ``Markers`` streams and send each marker to the daemon as an event (published on
+    its ``event`` topic and kept with the session being recorded); it needs the control token."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ import logging
 import math
 import os
 import struct
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -104,18 +104,26 @@ def read_trial(path: str | Path) -> Trial:
     raise TrialError(f"{path}: unknown trial format {suffix!r} (expected .trc or .c3d)")
 
 
-def write_trial(trial: Trial, path: str | Path, *, angles: Mapping[str, np.ndarray] | None = None) -> None:
+def write_trial(
+    trial: Trial,
+    path: str | Path,
+    *,
+    angles: Mapping[str, np.ndarray] | None = None,
+    events: Sequence[tuple[str, float]] = (),
+) -> None:
     """Write ``trial`` as TRC or C3D, by the suffix of ``path``. Gaps: ``nan`` in TRC, residual −1 in C3D.
     ``angles`` (C3D only): name → ``(F, 3)`` degrees (NaN for gaps), written after the markers as points that
-    ``POINT:ANGLES`` lists, as Plug-in Gait does (and :func:`read_trial` leaves out)."""
+    ``POINT:ANGLES`` lists, as Plug-in Gait does (and :func:`read_trial` leaves out). ``events`` (C3D only):
+    label and time (s; frame n at (n − 1) / rate), as ``EVENT:LABELS`` and ``EVENT:TIMES`` (minutes 0, seconds),
+    context ``General``."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".trc":
-        if angles:
-            raise TrialError(f"{path}: a TRC file holds markers only, not angles")
+        if angles or events:
+            raise TrialError(f"{path}: a TRC file holds markers only, not angles or events")
         _write_trc(trial, path)
     elif suffix == ".c3d":
-        _write_c3d(trial, path, dict(angles or {}))
+        _write_c3d(trial, path, dict(angles or {}), events)
     else:
         raise TrialError(f"{path}: unknown trial format {suffix!r} (expected .trc or .c3d)")
 
@@ -297,7 +305,7 @@ def _c3d_cut(path: Path) -> str:
     )
 
 
-def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:
+def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray], events: Sequence[tuple[str, float]]) -> None:
     import ezc3d
 
     c3d = ezc3d.c3d()
@@ -320,6 +328,11 @@ def _write_c3d(trial: Trial, path: Path, angles: dict[str, np.ndarray]) -> None:
     residuals[0, gaps] = -1.0
     c3d["data"]["meta_points"]["residuals"] = residuals
     c3d["header"]["points"]["first_frame"] = trial.first_frame - 1
+    if events:
+        c3d.add_parameter("EVENT", "USED", [len(events)])
+        c3d.add_parameter("EVENT", "LABELS", [label for label, _ in events])
+        c3d.add_parameter("EVENT", "CONTEXTS", ["General"] * len(events))
+        c3d.add_parameter("EVENT", "TIMES", np.array([[0.0] * len(events), [t for _, t in events]]))
     try:
         c3d.write(str(path))
     except (RuntimeError, TypeError, ValueError) as e:

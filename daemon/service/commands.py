@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ def calibrations_folder(config: DaemonConfig) -> Path:
 class Commands:
     """The :class:`.control.Daemon` of a daemon configured by ``config``, made of its parts; ``replaying``: it
     replays a session (no live wand calibration then). ``status``, ``description`` and ``shutdown`` are the
-    runtime's own."""
+    runtime's own; ``publish`` publishes a message."""
 
     config: dataclasses.InitVar[DaemonConfig]
     jobs: Jobs
@@ -49,6 +50,8 @@ class Commands:
     status: Callable[[], messages.Status]
     description: Callable[[], messages.Description]
     shutdown: Callable[[], None]
+    publish: Callable[[list[bytes]], None]
+    """Publish a message (from the processing thread, which the worker's calls are made from)."""
 
     def __post_init__(self, config: DaemonConfig):
         self.subjects_folder = subjects_folder(config)
@@ -101,6 +104,17 @@ class Commands:
             stats.dropped,
         )
         return dataclasses.asdict(stats)
+
+    def event(self, label: str, t_ns: int | None = None, source: str | None = None) -> dict[str, Any]:
+        """Publish the event marker ``label`` at ``t_ns`` (CLOCK_MONOTONIC ns; default now), from ``source``, on
+        the ``event`` topic, and keep it with the session being recorded, if any."""
+        e = messages.Event(label, time.monotonic_ns() if t_ns is None else t_ns, source)
+        recorder = self.recording.recorder
+        recorded = recorder is not None and recorder.recording
+        if recorded:
+            recorder.add_event(e)
+        self.publish(messages.event(e, t_publish_ns=time.monotonic_ns()))
+        return {"t_ns": e.t_ns, "recorded": recorded}
 
 
 def _folder(folder: str | None, file: str | None) -> Path:

@@ -294,6 +294,10 @@ class Daemon(Protocol):
 
     def record_stop(self) -> Any: ...
 
+    def event(self, label: str, t_ns: int | None = None, source: str | None = None) -> Any:
+        """Publish the event marker ``label`` (at ``t_ns``, default now) and keep it with the session being
+        recorded; return ``{"t_ns": ..., "recorded": ...}``."""
+
     def shutdown(self) -> None:
         """Begin stopping, as on SIGTERM (return at once: the reply goes out first)."""
 
@@ -351,6 +355,7 @@ def attach(server: ControlServer, daemon: Daemon) -> None:
     server.register("cancel", lambda args: daemon.cancel(args["id"]))
     server.register("record-start", lambda args: daemon.record_start(**args))
     server.register("record-stop", lambda args: daemon.record_stop())
+    server.register("event", lambda args: daemon.event(**args))
 
     def shutdown(args: dict[str, Any]) -> dict[str, bool]:
         daemon.shutdown()

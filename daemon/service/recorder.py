@@ -37,6 +37,7 @@ from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.detect import Centroids
 from mocapd.daemon.stages.model.markerset import markerset_text
 from mocapd.daemon.stages.model.subject import Subject, dumps_subject
+from mocapd.daemon.wire.messages import Event
 from mocapd.drivers.camera import Frame, FrameStatus
 from mocapd.drivers.trigger import Pulse
 
@@ -151,6 +152,10 @@ class Recorder:
             (fs, published),
             lambda: sum(len(part) for message in published for part in message),
         )
+
+    def add_event(self, e: Event) -> None:
+        """One event marker (the ``event`` command's)."""
+        self._put(self._writer.write_event, (e,), lambda: len(e.label))
 
     def add_raw(self, camera_id: str, frame_id: int, pixels: np.ndarray) -> None:
         """One camera frame's pixels ``(H, W)`` uint8/uint16 (read-only, not copied); ignored unless

@@ -197,6 +197,7 @@ class Runtime:
             status=self.status,
             description=self.description,
             shutdown=self.shutdown,
+            publish=lambda message: requests.later(lambda: self.processor.publish(message)),
         )
         """What the control commands do (:mod:`.commands`)."""
         attach(self.control, self.commands)

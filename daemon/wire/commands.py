@@ -146,6 +146,14 @@ COMMANDS = {
             act=True,
         ),
         Command("record-stop", "stop recording", act=True),
+        Command(
+            "event",
+            "mark an event (a label, at t_ns on the daemon's clock, default now): published on the event topic, and "
+            "kept with the session being recorded",
+            {"label": Arg(str, 1, 255), "t_ns": Arg(int, 0, 2**63 - 1), "source": Arg(str, 1, 255)},
+            ("label",),
+            act=True,
+        ),
         Command("shutdown", "stop the daemon", act=True),
     )
 }

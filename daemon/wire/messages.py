@@ -41,11 +41,12 @@ if TYPE_CHECKING:  # the stages' types: a client (mocapctl) needs none of them
     from mocapd.daemon.stages.reconstruct.correspond import Markers3D
     from mocapd.drivers.trigger import TriggerStats
 
-SCHEMA_VERSION = "1.2"
+SCHEMA_VERSION = "1.3"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
-TOPICS = (POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION)
+EVENT = b"event"
+TOPICS = (POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION, EVENT)
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 """A published message longer than this is refused by :func:`parse` (a marker cloud is far smaller)."""
 ANGLE_ORDER = ("flexion", "adduction", "rotation")
@@ -86,6 +87,7 @@ _REQUIRED = {
         "result",
         "error",
     ),
+    EVENT: ("t_publish_ns", "label", "t_ns", "source"),
 }
 
 
@@ -470,6 +472,21 @@ def calibration(p: CalibrationProgress, *, t_publish_ns: int) -> list[bytes]:
     """The ``calibration`` message: a live calibration's progress (a few times a second while it captures, every
     second while it solves) and its outcome (once, when it is over)."""
     return [CALIBRATION, _dump({"t_publish_ns": t_publish_ns, **calibration_body(p)})]
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    """An event marker (the ``event`` command's): its ``label``, its time ``t_ns`` on the daemon's clock
+    (CLOCK_MONOTONIC, as ``t_trigger_ns``) and what sent it (``source``, None when not said)."""
+
+    label: str
+    t_ns: int
+    source: str | None = None
+
+
+def event(e: Event, *, t_publish_ns: int) -> list[bytes]:
+    """The ``event`` message: an event marker, published once, when the daemon was told of it."""
+    return [EVENT, _dump({"t_publish_ns": t_publish_ns, "label": e.label, "t_ns": e.t_ns, "source": e.source})]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,8 +34,10 @@ def lsl_config(tmp_path_factory):
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory, lsl_config):
     tmp = tmp_path_factory.mktemp("lsl_rig")
-    with DaemonProcess(tmp, scenario=SMALL, extra=SYNC) as daemon:
-        with BridgeProcess("lsl", daemon, ready=r"outlets \S+-markers", env={"LSLAPICFG": str(lsl_config)}) as b:
+    with DaemonProcess(tmp, scenario=SMALL, extra=SYNC + f'[record]\ndirectory = "{tmp / "sessions"}"\n') as daemon:
+        control = ("--control", daemon.endpoints["control"])
+        env = {"LSLAPICFG": str(lsl_config)}
+        with BridgeProcess("lsl", daemon, *control, ready=r"outlets \S+-markers", env=env) as b:
             yield daemon, b
 
 
@@ -128,3 +130,55 @@ def test_an_inlet_resolves_both_streams_by_type_and_pulls_the_daemons_frames_on_
 def test_the_lsl_time_minus_the_trigger_time_is_constant_over_a_minute(rig):
     daemon, _ = rig
     _check(daemon, 60.0)
+
+
+EVENT_CLOCK_S = 1e-3
+"""An event's time reaches the daemon through liblsl's clock correction of the marker stream, which on one host is
+the estimate of a zero offset from probes that go over loopback: its error is under half a probe's round trip,
+well under 1 ms on a loaded machine (the daemon's ``t_ns`` is the marker's LSL time minus the bridge's offset)."""
+
+
+def test_another_programs_markers_are_the_daemons_events_published_recorded_and_exported(rig, tmp_path):
+    import ezc3d
+    import pylsl
+
+    from mocapd.daemon.bridges.lsl import clock
+    from mocapd.daemon.cli.export import export
+    from mocapd.daemon.client import Control, Event, Subscriber
+    from mocapd.daemon.io.record.session import SessionReader
+
+    daemon, bridge = rig
+    info = pylsl.StreamInfo("stimulus-7", "Markers", 1, pylsl.IRREGULAR_RATE, pylsl.cf_string, "stim-7")
+    outlet = pylsl.StreamOutlet(info)
+    bridge.wait_for(r"reading the Markers stream 'stimulus-7'", timeout_s=15.0)
+    assert outlet.wait_for_consumers(timeout=10.0)
+    offset_s = clock.offset_s()
+    labels = ["go, left foot", "Stop ✋", "trial 3: start"]
+    with (
+        Control(daemon.endpoints["control"], token_files=(daemon.token_path,)) as control,
+        Subscriber(daemon.endpoints["publish"], topics=["event"], timeout_s=10.0) as events,
+    ):
+        time.sleep(0.3)  # subscribed before the first event
+        session = control.record_start("with-events")["directory"]
+        pushed = []
+        for label in labels:
+            pushed.append(pylsl.local_clock())
+            outlet.push_sample([label], pushed[-1])
+            time.sleep(0.2)
+        got = [events.receive() for _ in labels]
+        time.sleep(0.2)
+        control.record_stop()
+    assert all(isinstance(e, Event) for e in got)
+    assert [(e.label, e.source) for e in got] == [(label, "stimulus-7") for label in labels]
+    expected_ns = np.array([(t - offset_s) * 1e9 for t in pushed])
+    assert np.abs(np.array([e.t_ns for e in got]) - expected_ns).max() <= EVENT_CLOCK_S * 1e9
+    recorded = SessionReader(session).events()
+    assert [(e.label, e.t_ns, e.source) for e in recorded] == [(e.label, e.t_ns, e.source) for e in got]
+    export(session, c3d=tmp_path / "events.c3d")
+    c3d = ezc3d.c3d(str(tmp_path / "events.c3d"))
+    first = next(fs for fs, _ in SessionReader(session).frame_sets())  # the first frame set recorded: C3D frame 1 + it
+    rate = float(c3d["parameters"]["POINT"]["RATE"]["value"][0])
+    times = np.array(c3d["parameters"]["EVENT"]["TIMES"]["value"][1], float)
+    want = np.array([first.frame / rate + (e.t_ns - first.t_trigger_ns) / 1e9 for e in got])
+    assert c3d["parameters"]["EVENT"]["LABELS"]["value"] == labels
+    assert np.allclose(times, want, rtol=np.finfo(np.float32).eps, atol=1e-6)  # stored as float32

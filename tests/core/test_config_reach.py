@@ -211,6 +211,7 @@ enabled = true
 name = "reach"
 source_id = "reach"
 allow_remote = true
+events = false
 """
 
 

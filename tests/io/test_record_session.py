@@ -54,6 +54,10 @@ def record(directory, n: int = 6):
         w.write_frame_set(fs, published(fs, seed=k))
         written.append(fs)
         sets.append(fs)
+        if k in (1, 4):  # event markers among the frame sets, as the control thread records them
+            e = messages.Event(f"R.Heel strike #{k} ✓", fs.t_trigger_ns + 17, None if k == 1 else "EMG, box 2")
+            w.write_event(e)
+            written.append(e)
     w.close({"note": "done"})
     return sets, written
 
@@ -65,7 +69,7 @@ def test_every_record_round_trips_in_order(tmp_path):
     assert isinstance(got[-1], End) and got[-1].summary == {"note": "done"} and r.end is got[-1]
     assert len(got) == len(written) + 1
     for want, have in zip(written, got):
-        if isinstance(want, Pulse):
+        if isinstance(want, (Pulse, messages.Event)):
             assert have == want
         elif isinstance(want, CentroidsRecord):
             assert have.status is want.status
@@ -77,6 +81,8 @@ def test_every_record_round_trips_in_order(tmp_path):
                 cid: None if c is None else c.frame_id for cid, c in zip(want.camera_ids, want.centroids)
             }
     assert "stopped cleanly" in r.report() and "intact" in r.report()
+    assert r.events() == [w for w in written if isinstance(w, messages.Event)] and len(r.events()) == 2
+    assert [fs.frame for fs, _ in r.frame_sets()] == [fs.frame for fs in sets]  # the events are not frame sets
 
 
 def test_frame_sets_are_rebuilt_with_their_centroids_and_published_messages(tmp_path):

@@ -82,7 +82,7 @@ def outcome(client: zmq.Socket, token: str, cmd: str, args: dict | None = None) 
 
 
 def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files):
-    server, _, client = served
+    server, daemon, client = served
     token = server.token
     for cmd, name in (("load-calibration", "c.toml"), ("load-subject", "s.toml")):
         path = str(files / name)
@@ -95,6 +95,10 @@ def test_the_other_commands_reach_the_daemon_with_their_arguments(served, files)
         "directory": "/sessions/walk-3"
     }
     assert ask(client, request("record-stop", token=token)).result == {"state": "stopped"}
+    event = {"label": "heel strike, left", "t_ns": 12_345, "source": "EMG box"}
+    assert ask(client, request("event", event, token=token)).result == {"t_ns": 12_345, "recorded": False}
+    assert not ask(client, messages.request("event", {"label": "x"})).ok  # it acts: the token is needed
+    assert daemon.events == [("heel strike, left", 12_345, "EMG box")]
 
 
 def test_commands_without_a_handler_are_not_available():
@@ -183,6 +187,7 @@ def test_only_protocol_commands_and_codes_can_be_registered():
         "cancel",
         "record-start",
         "record-stop",
+        "event",
         "shutdown",
     }
 

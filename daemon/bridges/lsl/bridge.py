@@ -1,7 +1,8 @@
 """The ``mocapd lsl`` process: a :class:`~mocapd.daemon.bridges.feed.Feed` in the main thread pushing each frame
 into the two outlets (:mod:`.streams`), stamped with its trigger time on liblsl's clock (:mod:`.clock`), until
-SIGTERM or SIGINT. The outlets are made once the daemon's ``description`` is in, and made again when its names
-change (a stream's channels cannot change)."""
+SIGTERM or SIGINT; beside it a thread sending other programs' event markers to the daemon (:mod:`.events`). The
+outlets are made once the daemon's ``description`` is in, and made again when its names change (a stream's channels
+cannot change)."""
 
 from __future__ import annotations
 
@@ -9,15 +10,17 @@ import logging
 import os
 import signal
 import tempfile
+import threading
 from importlib.metadata import version
 from pathlib import Path
 
 import pylsl
 
-from mocapd.daemon.client import Description
+from mocapd.daemon.client import Control, Description
 
 from ..feed import Feed, Frame, conform
 from . import clock, streams
+from .events import EventInlets
 
 log = logging.getLogger(__name__)
 
@@ -82,17 +85,26 @@ class Outlets:
         self.pushed += 1
 
 
-def run(*, publish: str, name: str, source_id: str, rate_hz: float, allow_remote: bool) -> int:
-    """Push the daemon publishing on ``publish`` into LSL until a signal; 0."""
+def run(*, publish: str, name: str, source_id: str, rate_hz: float, allow_remote: bool, control: Control | None) -> int:
+    """Push the daemon publishing on ``publish`` into LSL until a signal, and with ``control`` send the event
+    markers of other programs' Markers streams to it (:mod:`.events`); 0."""
     if not allow_remote:
         _local_only()
     outlets = Outlets(name=name, source_id=source_id, rate_hz=rate_hz)
     feed = Feed(publish, on_frame=outlets.on_frame, on_description=outlets.on_description)
+    inlets = None if control is None else EventInlets(control, offset_s=outlets.offset_s)
+    reader = None if inlets is None else threading.Thread(target=inlets.run, name="lsl-events", daemon=True)
     previous = {sig: signal.signal(sig, lambda *_: feed.halt()) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
+        if reader is not None:
+            reader.start()
         feed.run()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    log.info("stopped after %d samples pushed", outlets.pushed)
+        if reader is not None:
+            inlets.halt()
+            reader.join(5.0)
+    events = "" if inlets is None else f", {inlets.sent} events sent ({inlets.failed} not taken)"
+    log.info("stopped after %d samples pushed%s", outlets.pushed, events)
     return 0

@@ -19,6 +19,7 @@ import numpy as np
 
 from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.wire.messages import Event
 from mocapd.drivers.camera import FrameStatus
 from mocapd.drivers.trigger import Pulse
 
@@ -32,6 +33,7 @@ class Kind(enum.IntEnum):
     FRAME_SET = 3
     RAW_FRAME = 4
     END = 5
+    EVENT = 6
 
 
 STATUS_CODES = {FrameStatus.OK: 0, FrameStatus.INCOMPLETE: 1}
@@ -48,6 +50,8 @@ _FRAME_SET = struct.Struct("<qqqqqqqH")
 frame ids int64; then the published messages (:func:`_pack_messages`)."""
 _RAW = struct.Struct("<q")
 """frame_id; then the PNG."""
+_EVENT = struct.Struct("<q")
+"""t_ns; then ``{"label": ..., "source": ...}`` as UTF-8 JSON."""
 _COUNT = struct.Struct("<H")
 _LENGTH = struct.Struct("<I")
 
@@ -229,6 +233,19 @@ def pack_raw(frame_id: int, png: bytes) -> bytes:
 def unpack_raw(payload: bytes, camera_id: str) -> RawFrame:
     (frame_id,) = _RAW.unpack_from(payload)
     return RawFrame(camera_id, frame_id, payload[_RAW.size :])
+
+
+def pack_event(e: Event) -> bytes:
+    return _EVENT.pack(e.t_ns) + json.dumps({"label": e.label, "source": e.source}, separators=(",", ":")).encode()
+
+
+def unpack_event(payload: bytes) -> Event:
+    (t_ns,) = _EVENT.unpack_from(payload)
+    what = json.loads(payload[_EVENT.size :].decode())
+    if not isinstance(what, dict) or not isinstance(what.get("label"), str):
+        raise ValueError("the event record has no label")
+    source = what.get("source")
+    return Event(what["label"], t_ns, source if isinstance(source, str) else None)
 
 
 def pack_end(summary: dict) -> bytes:

@@ -31,7 +31,7 @@ import numpy as np
 from mocapd.daemon.core.errors import SessionError
 from mocapd.daemon.stages.assemble import FrameSet
 from mocapd.daemon.stages.detect import Centroids
-from mocapd.daemon.wire.messages import SCHEMA_VERSION
+from mocapd.daemon.wire.messages import SCHEMA_VERSION, Event
 from mocapd.drivers.camera import FrameStatus
 from mocapd.drivers.trigger import Pulse
 
@@ -48,7 +48,7 @@ FORMAT_VERSION = 1
 """The session format (manifest and records); a reader refuses a newer one."""
 CAMERA_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 """Camera ids name files (``frames/<id>.mcr``), so they are restricted to these characters."""
-Record = CentroidsRecord | Pulse | FrameSetRecord | End
+Record = CentroidsRecord | Pulse | FrameSetRecord | Event | End
 
 
 def _jsonable(value: Any) -> Any:
@@ -219,6 +219,9 @@ class SessionWriter:
             self._camera(cid)
         return self._data.append(Kind.FRAME_SET, records.pack_frame_set(fs, published, self._index))
 
+    def write_event(self, e: Event) -> int:
+        return self._data.append(Kind.EVENT, records.pack_event(e))
+
     def write_raw(self, camera_id: str, frame_id: int, pixels: np.ndarray) -> int:
         """``pixels`` ``(H, W)`` uint8 or uint16, stored as PNG; returns the chunk's seq in the camera's file."""
         self._camera(camera_id)
@@ -307,6 +310,7 @@ class SessionReader:
             Kind.CENTROIDS: lambda p: records.unpack_centroids(p, cams),
             Kind.PULSE: records.unpack_pulse,
             Kind.FRAME_SET: lambda p: records.unpack_frame_set(p, cams),
+            Kind.EVENT: records.unpack_event,
             Kind.END: records.unpack_end,
         }
         for kind, payload, offset in self._chunks(self._data, DATA):
@@ -359,6 +363,10 @@ class SessionReader:
             log.warning(
                 "%s: %d frame-set members have no recorded centroids", self.directory / DATA, self.unmatched_members
             )
+
+    def events(self) -> list[Event]:
+        """The event markers recorded (the ``event`` command's), in the order they came."""
+        return [r for r in self.records() if isinstance(r, Event)]
 
     def raw_cameras(self) -> list[str]:
         """The cameras with recorded raw frames."""
