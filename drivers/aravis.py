@@ -22,7 +22,9 @@ INCOMPLETE frame (its missing parts hold whatever the buffer held before).
 
 The frame id is the GVSP block id, which wraps from 65535 to 1 (0 is skipped), unwrapped. ``t_device_ns`` is the
 buffer's device timestamp plus half the exposure (GenICam cameras stamp the start of exposure); ``t_host_ns`` is
-Aravis's system timestamp of the frame's arrival, moved from the real-time clock to ``time.monotonic_ns()``.
+Aravis's system timestamp of the frame's arrival, moved from the real-time clock to ``time.monotonic_ns()`` (a
+frame Aravis did not stamp, which keeps its buffer's last stamp, has the previous frame's host time + 1 ns: it came
+after it).
 """
 
 from __future__ import annotations
@@ -187,6 +189,11 @@ class AravisCamera(Camera):
         self._streaming: tuple[TriggerMode, float] | None = None
         self._control_lost = threading.Event()
         self._counter = FrameCounter(GVSP_BLOCK_ID_PERIOD)
+        self._last_arrival_ns = 0
+        """The latest buffer arrival time (CLOCK_REALTIME ns) taken as a frame's: a recycled buffer that comes back
+        with it again was not stamped by Aravis this time."""
+        self._last_host_ns = 0
+        """The host time of the latest frame."""
 
     @property
     def info(self) -> CameraInfo:
@@ -398,7 +405,12 @@ class AravisCamera(Camera):
         t_device_ns = stamp_ns + int(self.settings.exposure_us * 500) if stamp_ns else 0
         now_ns = time.monotonic_ns()
         arrived_ns = buffer.get_system_timestamp()
-        t_host_ns = min(now_ns, arrived_ns - realtime_offset_ns()) if arrived_ns else now_ns
+        if arrived_ns > self._last_arrival_ns:
+            self._last_arrival_ns = arrived_ns
+            t_host_ns = min(now_ns, arrived_ns - realtime_offset_ns())
+        else:  # no arrival time, or the buffer's stale one (an incomplete frame on the GigE Vision fake under load):
+            t_host_ns = min(now_ns, self._last_host_ns + 1) if self._last_host_ns else now_ns  # after the last
+        self._last_host_ns = t_host_ns
         return Frame(
             self.camera_id,
             frame_id,
