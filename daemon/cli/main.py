@@ -15,12 +15,12 @@ from mocapd.daemon.core import config, log
 from mocapd.daemon.core.errors import ConfigError, MocapError
 from mocapd.daemon.stages.model.markerset import load_markerset
 
-from . import calibrate, devices, kinematics, replay, run
+from . import calibrate, devices, kinematics, node, replay, run
 from . import export as export_command
 from . import process as process_cmd
 from . import reconstruct as reconstruct_cmd
 
-COMMANDS = (run, replay, process_cmd, kinematics, calibrate, devices, reconstruct_cmd, export_command)
+COMMANDS = (run, node, replay, process_cmd, kinematics, calibrate, devices, reconstruct_cmd, export_command)
 
 _log = logging.getLogger(__name__)
 
@@ -67,11 +67,13 @@ def parser() -> argparse.ArgumentParser:
 
 def log_level(args: argparse.Namespace) -> str:
     """The level of the log handler: ``--log-level`` if given, else the ``[log] level`` of the daemon's config file
-    when the command reads one (``--config FILE``: run, replay, process), else that section's default."""
+    when the command reads one (``--config FILE``: run, replay, process; a node's file for node, whose parser sets
+    ``config_type``), else that section's default."""
     if args.log_level is not None:
         return args.log_level
     path = getattr(args, "config", None)
-    return config.load(config.DaemonConfig, path).log.level if path else config.LogConfig().level
+    kind = getattr(args, "config_type", config.DaemonConfig)
+    return config.load(kind, path).log.level if path else config.LogConfig().level
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,10 +19,13 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+import zmq
+
 from mocapd.daemon.core import config, realtime, worker
 from mocapd.daemon.core.config import CameraConfig, DaemonConfig
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.rig import calfile
+from mocapd.daemon.service.nodes import parse_node_url
 from mocapd.daemon.service.runtime import Runtime
 from mocapd.daemon.stages.model.markerset import load_markerset
 from mocapd.daemon.stages.model.subject import load_subject
@@ -61,17 +64,18 @@ delivered")."""
 
 
 def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[DaemonConfig, object]:
-    """``base`` with the simulator's cameras, board (``capture.trigger`` if it is a ``sim-trigger://`` URL, which may
-    inject faults) and calibration (at ``rate_hz``, default ``capture.rate_hz``), a deadline of at least
-    :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in the walk, and written to ``model.subject`` when
-    it is set, unless ``model.subject`` is set without ``pipeline.calibrate_subject``: then it names the subject
-    file to identify the subject by; nor with ``model.template``; the wand scene has no subject);
-    without a scenario file (``capture.sim``), the default world with buffer pools, render processes and a walk
-    slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed, so that ``sim://`` and ``sim-trigger://``
-    resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after use), whose render workers run under
-    ``SCHED_IDLE`` when the frame path is real-time (``pipeline.realtime_priority``, if it is permitted), and at
-    nice 10 beside a daemon at normal priority, whose threads would starve them under ``SCHED_IDLE``
-    (docs/daemon.md)."""
+    """``base`` with the simulator's cameras (but those ``capture.cameras`` names as camera nodes', which stay
+    theirs: the nodes simulate them, wired to the board by ``capture.sim_cable``), board (``capture.trigger`` if it
+    is a ``sim-trigger://`` URL, which may inject faults) and calibration (at ``rate_hz``, default
+    ``capture.rate_hz``), a deadline of at least :data:`SIM_DEADLINE_MS`, and the subject calibrated at start (in
+    the walk, and written to ``model.subject`` when it is set, unless ``model.subject`` is set without
+    ``pipeline.calibrate_subject``: then it names the subject file to identify the subject by; nor with
+    ``model.template``; the wand scene has no subject); without a scenario file (``capture.sim``), the default world
+    with buffer pools, render processes and a walk slowed below :data:`SIM_WALK_RATE_HZ`; and the world (installed,
+    so that ``sim://`` and ``sim-trigger://`` resolve to it; :meth:`~mocapd.sim.world.SimWorld.close` it after
+    use), whose render workers run under ``SCHED_IDLE`` when the frame path is real-time
+    (``pipeline.realtime_priority``, if it is permitted), and at nice 10 beside a daemon at normal priority, whose
+    threads would starve them under ``SCHED_IDLE`` (docs/daemon.md)."""
     from mocapd.sim.world import SimSpec, SimWorld, install, load_spec
 
     rate_hz = rate_hz or base.capture.rate_hz
@@ -94,9 +98,10 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
             f"{', '.join(c.id for c in world.cameras)})"
         )
     install(world)
+    remote = {c.id: c.url for c in base.capture.cameras if parse_node_url(c.url) is not None}
     capture = dataclasses.replace(
         base.capture,
-        cameras=tuple(CameraConfig(c.id, f"sim://{c.id}") for c in world.cameras),
+        cameras=tuple(CameraConfig(c.id, remote.get(c.id, f"sim://{c.id}")) for c in world.cameras),
         trigger=trigger,
         rate_hz=rate_hz,
         calibration=None,
@@ -111,7 +116,8 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
 
 
 def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) -> Runtime:
-    """The runtime for ``cfg`` (nothing opened yet). ConfigError for a config that names no cameras or no
+    """The runtime for ``cfg`` (nothing opened yet): its cameras opened by URL, but the camera nodes'
+    (``node://NODE/CAMID``), which their nodes serve. ConfigError for a config that names no cameras or no
     calibration; the calibration, marker set and subject files are read here, so that their errors come first."""
     cap = cfg.capture
     if not cap.cameras:
@@ -125,7 +131,8 @@ def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) 
     subject = None
     if cfg.model.subject and not cfg.pipeline.calibrate_subject:
         subject = load_subject(cfg.model.subject, markerset)
-    cameras = [camera_for_url(c.url, camera_id=c.id) for c in cap.cameras]
+    remote = {c.id: node for c in cap.cameras if (node := parse_node_url(c.url)) is not None}
+    cameras = [camera_for_url(c.url, camera_id=c.id) for c in cap.cameras if c.id not in remote]
     if any(c.finite for c in cameras):
         cfg = recorded_rig(cfg, cameras)
     board = None
@@ -133,7 +140,7 @@ def build(cfg: DaemonConfig, *, calibration: calfile.Calibration | None = None) 
         if cap.trigger is None:
             raise ConfigError("capture.trigger: hardware sync needs the trigger board's URL")
         board = TriggerBoard(cap.trigger, TriggerSettings(rate_hz=cap.rate_hz))
-    return Runtime(cfg, calibration, cameras, markerset, board=board, subject=subject)
+    return Runtime(cfg, calibration, cameras, markerset, board=board, subject=subject, remote=remote)
 
 
 def recorded_rig(cfg: DaemonConfig, cameras: Sequence[Camera]) -> DaemonConfig:
@@ -168,10 +175,19 @@ def _run(args: argparse.Namespace) -> int:
         if args.rate_hz:
             cfg = dataclasses.replace(cfg, capture=dataclasses.replace(cfg.capture, rate_hz=args.rate_hz))
         return serve(build(cfg), record=args.record)
+    from mocapd.sim.trigger_cable import CableOut
+
     cfg, world = sim_config(cfg, rate_hz=args.rate_hz)
+    context = zmq.Context()
+    cable = None
     try:
+        if cfg.capture.sim_cable:
+            cable = CableOut(world, cfg.capture.sim_cable, context=context)
         return serve(build(cfg, calibration=world.calibration()), record=args.record)
     finally:
+        if cable is not None:
+            cable.close()
+        context.term()
         world.close()
 
 

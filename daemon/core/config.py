@@ -421,6 +421,15 @@ class ControlConfig(SocketConfig):
 
 
 @dataclasses.dataclass(frozen=True)
+class NodesConfig(SocketConfig):
+    """``[nodes]``: the ZeroMQ ROUTER socket the camera nodes (``mocapd node``) connect to, bound only when a camera
+    is a node's (``url = "node://NODE/CAMID"``); off loopback it needs CURVE: ``curve_secret_key`` and
+    ``curve_clients``, the allow-list of the nodes' public keys (docs/nodes.md)."""
+
+    endpoint: str = "tcp://127.0.0.1:5572"
+
+
+@dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """``[[capture.cameras]]``: one camera, by its id in the calibration file and the URL of its device."""
 
@@ -450,6 +459,10 @@ class CaptureConfig:
     """A camera that vanished is tried again this often."""
     sim: str | None = None
     """A simulator scenario file (``docs/simulator.md``) that ``sim://`` cameras and ``sim-trigger://`` live in."""
+    sim_cable: str | None = None
+    """The simulated trigger cable's ZeroMQ endpoint (docs/nodes.md): ``mocapd run --sim`` binds it and publishes
+    its board's pulses on it, a node serving ``sim://`` cameras connects to it and fires them on its world's
+    trigger line. For tests on one host only."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -606,6 +619,59 @@ class TrackingConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class CentralConfig:
+    """``[central]`` of a node's TOML file: where the central daemon's ``[nodes]`` socket is, and the CURVE keys
+    to reach it (needed off loopback: ``curve_server_key``, the central daemon's public key file, and
+    ``curve_secret_key``, the node's own key file, whose public key is in the central daemon's ``curve_clients``)."""
+
+    endpoint: str = "tcp://127.0.0.1:5572"
+    curve_server_key: str | None = None
+    curve_secret_key: str | None = None
+    insecure_remote: bool = False
+    """A non-loopback endpoint without CURVE keys is refused unless this is true (the centroids then cross the
+    network unencrypted, and anyone may pose as the node)."""
+    queue: int = setting(64, ge=1, le=100_000)
+    """Centroid frames waiting for the link; beyond this, new ones are dropped and counted."""
+
+    def __post_init__(self) -> None:
+        keys = (self.curve_server_key is None, self.curve_secret_key is None)
+        if keys[0] != keys[1]:
+            raise ValueError("curve_server_key and curve_secret_key go together (docs/nodes.md)")
+        if not is_local(self.endpoint) and keys[0] and not self.insecure_remote:
+            raise ValueError(
+                f"endpoint {self.endpoint} is not loopback and has no CURVE keys: set curve_server_key and "
+                "curve_secret_key (docs/nodes.md), or insecure_remote = true to send unencrypted"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeConfig:
+    """A camera node's TOML file (``mocapd node --config NODE.toml``, docs/nodes.md): its name (the NODE of its
+    cameras' ``node://NODE/CAMID`` URLs in the central daemon's config), its cameras and how they expose
+    (``[capture]``: ``cameras``, ``rate_hz``, ``exposure_us``, ``gain_db``, the timeouts, ``sim``), their detection
+    (``[detect]``, masks included) and where the central daemon is (``[central]``)."""
+
+    name: str
+    sync: Literal["hardware", "software"] = "hardware"
+    """``hardware``: the cameras expose on the trigger board's pulses (wired to them); ``software``: they run free
+    at ``capture.rate_hz``. As the central daemon's ``sync.mode``."""
+    log: LogConfig = LogConfig()
+    central: CentralConfig = CentralConfig()
+    capture: CaptureConfig = CaptureConfig()
+    detect: DetectConfig = DetectConfig()
+
+    def __post_init__(self) -> None:
+        if not self.name or "/" in self.name:
+            raise ValueError(f"name: {self.name!r} is not a node's name (no '/', not empty)")
+        configured = [c.id for c in self.capture.cameras]
+        if not configured:
+            raise ValueError("capture.cameras: a node needs cameras ([[capture.cameras]] with id and url)")
+        unknown = [cid for cid in self.detect.cameras if cid not in configured]
+        if unknown:
+            raise ValueError(f"detect.cameras.{unknown[0]}: no camera {unknown[0]!r} in capture.cameras")
+
+
+@dataclasses.dataclass(frozen=True)
 class DaemonConfig:
     """The daemon's TOML file (``/etc/mocapd/mocapd.toml``). Sections are documented in ``docs/configuration.md``."""
 
@@ -618,6 +684,7 @@ class DaemonConfig:
     pipeline: PipelineConfig = PipelineConfig()
     record: RecordConfig = RecordConfig()
     detect: DetectConfig = DetectConfig()
+    nodes: NodesConfig = NodesConfig()
     correspond: CorrespondConfig = CorrespondConfig()
     labelling: LabellingConfig = LabellingConfig()
     tracking: TrackingConfig = TrackingConfig()

@@ -18,17 +18,27 @@ log = logging.getLogger(__name__)
 
 class Devices:
     """The cameras of ``threads`` and the trigger ``board`` (None in software sync or a replay), set as
-    ``capture`` says. :meth:`open` opens them all or none; :meth:`close` closes whatever is open."""
+    ``capture`` says, in ``trigger_mode`` (by default external with a board, free-running without; a camera node's
+    cameras are wired to a board it does not hold). :meth:`open` opens them all or none; :meth:`close` closes
+    whatever is open."""
 
-    def __init__(self, threads: Sequence[CameraThread], board: TriggerBoard | None, capture: CaptureConfig):
+    def __init__(
+        self,
+        threads: Sequence[CameraThread],
+        board: TriggerBoard | None,
+        capture: CaptureConfig,
+        *,
+        trigger_mode: TriggerMode | None = None,
+    ):
         self.threads, self.board, self._capture = threads, board, capture
+        self._trigger_mode = trigger_mode or (TriggerMode.EXTERNAL if board is not None else TriggerMode.FREE_RUN)
         self.pulses: PulseStream | None = None
         """The board's pulses, once it is open."""
 
     def open(self) -> None:
-        """Open the board (subscribing to its pulses), then configure and open each camera, armed for the board's
-        pulses (or free-running without one). DeviceError when one cannot be opened, or when a camera's frames
-        are named otherwise than its calibrated camera; nothing is left open then."""
+        """Open the board (subscribing to its pulses), then configure and open each camera in its trigger mode.
+        DeviceError when one cannot be opened, or when a camera's frames are named otherwise than its calibrated
+        camera; nothing is left open then."""
         cfg = self._capture
         try:
             if self.board is not None:
@@ -39,7 +49,7 @@ class Devices:
                     exposure_us=cfg.exposure_us,
                     gain_db=cfg.gain_db,
                     rate_hz=cfg.rate_hz,
-                    trigger_mode=TriggerMode.EXTERNAL if self.board is not None else TriggerMode.FREE_RUN,
+                    trigger_mode=self._trigger_mode,
                 )
                 t.camera.open()  # armed before the trigger starts
                 t.lost = False

@@ -19,7 +19,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import zmq
@@ -45,6 +45,7 @@ from .devices import Devices
 from .intake import Intake
 from .jobs import Jobs
 from .loading import Loading
+from .nodes import NodeReceiver
 from .notify import Notifier
 from .process_worker import ProcessWorker
 from .processing import Processing, Requests
@@ -66,7 +67,8 @@ class Runtime:
     devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
     of hardware sync, None in software sync. ``replay``: a recorded session instead of cameras (``mode``
     ``replay``), at ``speed`` × recorded (None: as fast as the processing goes), with ``redetect`` its raw frames
-    detected again.
+    detected again. ``remote``: the calibrated cameras that camera nodes serve instead (camera id → the node's
+    name and its camera id: :mod:`.nodes`), which ``cameras`` leaves out.
 
     :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
     (from a signal handler, the control socket or another thread) and everything is closed."""
@@ -85,9 +87,11 @@ class Runtime:
         redetect: bool = False,
         notifier: Notifier | None = None,
         context: zmq.Context | None = None,
+        remote: Mapping[str, tuple[str, str]] | None = None,
     ):
-        if replay is None and len(cameras) != len(calibration.cameras):
-            raise ValueError("one camera device per calibrated camera")
+        remote = remote or {}
+        if replay is None and len(cameras) + len(remote) != len(calibration.cameras):
+            raise ValueError("one camera device or node camera per calibrated camera")
         hardware = replay is None and config.sync.mode == "hardware"
         if hardware and board is None:
             raise DeviceError("hardware sync needs a trigger board (capture.trigger)")
@@ -96,7 +100,7 @@ class Runtime:
         self.mode: messages.Mode = "live" if replay is None else "replay"
         self.camera_ids = calibration.ids
         self.notifier = notifier or Notifier()
-        self.recorded = bool(cameras) and all(c.finite for c in cameras)
+        self.recorded = bool(cameras) and not remote and all(c.finite for c in cameras)
         """Every camera is a recording (``file://``): nothing is dropped (the threads wait for room instead), and the
         run stops once every recording has ended and its frame sets are processed."""
         self.stopping = threading.Event()
@@ -132,16 +136,30 @@ class Runtime:
                 event=self.intake.event,
                 keep=self.recording.keep,
             )
-            for cam, cid in zip(cameras, self.camera_ids)
+            for cam, cid in zip(cameras, [cid for cid in self.camera_ids if cid not in remote])
         ]
         self.devices = Devices(self.cameras, board if hardware else None, config.capture)
         self._own_context = context is None
         self._context = zmq.Context() if context is None else context
         self.control = ControlServer(config.control, context=self._context)
+        self.nodes: NodeReceiver | None = None
+        """The camera nodes' links (:mod:`.nodes`), when a camera is a node's."""
         try:
+            if remote:
+                self.nodes = NodeReceiver(
+                    remote,
+                    config.nodes,
+                    offer=self.intake.offer,
+                    event=self.intake.event,
+                    calibration=lambda: self.loading.calibration,
+                    stopping=self.stopping,
+                    context=self._context,
+                )
             self.processor = ProcessWorker.configured(config, calibration, markerset, subject)
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
+            if self.nodes is not None:
+                self.nodes.close()
             self.control.close()
             raise
         self.jobs = Jobs()
@@ -229,6 +247,9 @@ class Runtime:
         loops["control"] = lambda: self.control.serve(self.stopping)
         if self.devices.pulses is not None:
             loops["trigger"] = lambda: self.intake.forward(self.devices.pulses)
+        if self.nodes is not None:
+            self.nodes.start()
+            loops["nodes"] = self.nodes.run
         self._threads = [
             *self.cameras,
             *(threading.Thread(target=self._guarded, args=(f,), name=name, daemon=True) for name, f in loops.items()),
@@ -289,6 +310,8 @@ class Runtime:
         self.processor.close()
         self.recording.close()
         self.control.close()
+        if self.nodes is not None:
+            self.nodes.close()
         if self._own_context:
             self._context.term()
         if self._cpu_latency is not None:
@@ -311,6 +334,10 @@ class Runtime:
         stages |= self.intake.stages(sum(t.counters.dropped for t in self.cameras))
         stages |= self.processing.stages()
         stages |= self.control.stages() | self.recording.stages()
+        remote_lost = set()
+        if self.nodes is not None:
+            stages |= self.nodes.stages()
+            remote_lost = self.nodes.lost()
         recorder = self.recording.recorder
         cameras = self.intake.stats if self.replay is None else {cid: CameraSyncStats() for cid in self.camera_ids}
         return messages.Status(
@@ -320,7 +347,7 @@ class Runtime:
             frames=self.processing.frames,
             cameras={cid: dataclasses.replace(s) for cid, s in cameras.items()},
             stages=stages,
-            lost=frozenset(t.camera_id for t in self.cameras if t.lost),
+            lost=frozenset({t.camera_id for t in self.cameras if t.lost} | remote_lost),
             latency_ms=self.processing.latency,
             trigger=self.board.stats if self.board is not None else None,
             calibration=self.wand.progress,

@@ -368,7 +368,7 @@ class HardwareAssembler(_Assembler):
                     t_board_us=p.t_board_us,
                     t_trigger_ns=p.t_host_ns,
                     by_deadline=bool(waiting),
-                    t_final_ns=now_ns if missing else None,
+                    t_final_ns=now_ns if missing or not slot.members else None,  # (every camera lost: now)
                 )
             )
         return out

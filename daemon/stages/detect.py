@@ -109,19 +109,26 @@ class Detector:
 
     @classmethod
     def configured(cls, detect: DetectConfig, camera: Camera) -> Detector:
-        """The detector of ``camera`` (its calibration) as ``[detect]`` sets it: the settings there, but those
-        ``[detect.cameras.<camera id>]`` sets, and the mask file named there. ConfigError for a mask file that
-        cannot be read or is not of the camera's resolution."""
-        own = detect.cameras.get(camera.id, CameraDetectConfig())
+        """The detector of ``camera`` (its calibration) as ``[detect]`` sets it: :meth:`of_camera` with the
+        calibration's id and resolution, undistorting with it."""
+        return cls.of_camera(detect, camera.id, camera.resolution, camera=camera)
+
+    @classmethod
+    def of_camera(
+        cls, detect: DetectConfig, camera_id: str, resolution: tuple[int, int], *, camera: Camera | None = None
+    ) -> Detector:
+        """The detector of camera ``camera_id`` of ``resolution`` ``(W, H)`` px as ``[detect]`` sets it: the settings
+        there, but those ``[detect.cameras.<camera id>]`` sets, and the mask file named there; undistorting with
+        ``camera`` (its calibration) when given (a camera node's detector has none: the central daemon undistorts).
+        ConfigError for a mask file that cannot be read or is not of that resolution."""
+        own = detect.cameras.get(camera_id, CameraDetectConfig())
         settings = DetectorConfig(
             **{
                 f.name: getattr(detect, f.name) if getattr(own, f.name) is None else getattr(own, f.name)
                 for f in dataclasses.fields(DetectorConfig)
             }
         )
-        mask = (
-            None if own.mask is None else read_mask(own.mask, camera.resolution, key=f"detect.cameras.{camera.id}.mask")
-        )
+        mask = None if own.mask is None else read_mask(own.mask, resolution, key=f"detect.cameras.{camera_id}.mask")
         return cls(settings, camera=camera, mask=mask)
 
     def process(self, frame) -> Centroids:

@@ -319,6 +319,18 @@ def test_deadline_lost_camera_and_late_frames():
         a.camera_lost("cam9")
 
 
+def test_a_pulse_while_every_camera_is_lost_is_an_empty_set_at_once():
+    """Every camera lost (a rig of camera nodes none of which is admitted yet): each pulse is a set of no camera,
+    released when it is polled, and the cameras' dropped counters count it."""
+    a = HardwareAssembler(["cam0", "cam1"], SyncConfig(deadline_ms=10.0))
+    a.camera_lost("cam0")
+    a.camera_lost("cam1")
+    pulse = Pulse(1, 0, 0, HOST0_NS, 0, True)
+    (fs,) = a.process(pulse, now_ns=HOST0_NS + 1000)
+    assert fs.present == () and fs.t_complete_ns == HOST0_NS + 1000
+    assert a.stats["cam0"].dropped == a.stats["cam1"].dropped == 1
+
+
 def _three_pulses_heard():
     """Two cameras whose three pulses the assembler has heard (deadline 100 ms); the pulses; and each camera's frame
     of pulse k, 2 ms after it."""

@@ -1,0 +1,256 @@
+"""The node link in one process, over real ZeroMQ sockets on loopback: a node's link (:class:`NodeLink`) and the
+central daemon's receiver (:class:`NodeReceiver`) with the intake's callables recorded; the messages' encoding;
+the clock estimator on synthetic exchanges."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.core.config import CentralConfig, NodesConfig
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.core.link import LinkError
+from mocapd.daemon.service.capture import CameraEvent
+from mocapd.daemon.service.node import NodeLink
+from mocapd.daemon.service.node_clock import CHUNK, CHUNKS, ClockEstimator, NodeClock
+from mocapd.daemon.service.node_link import NODE, CameraCounters, CentroidFrame, NodeStatus, Ping, Pong, Refusal
+from mocapd.daemon.service.nodes import NodeReceiver, parse_node_url
+from mocapd.daemon.stages.detect import Centroids
+from mocapd.sim.rig import CameraPlacement, RigSpec, build, calibration
+
+OFFSET_NS = 37_000_000
+DRIFT_PPM = 100.0
+
+
+def _centroids(camera_id: str, frame_id: int, t_host_ns: int, n: int = 3) -> Centroids:
+    raw = np.arange(2 * n, dtype=float).reshape(n, 2) * 100 + 50
+    return Centroids(
+        camera_id, frame_id, None, 10**9 + frame_id, t_host_ns, raw, raw, np.ones(n), np.ones(n), np.ones(n),
+        np.zeros(n, np.uint8),
+    )  # fmt: skip
+
+
+def test_every_message_reads_back_and_bytes_that_are_not_one_are_refused():
+    c = _centroids("left", 7, 123)
+    for message in (
+        NodeStatus("a", 2**62, ("left", "right"), 3, 64, 10, 1, (CameraCounters("left", 5, 1, 0, 2, True),)),
+        Ping(4, 99),
+        Pong(4, 99, 100, 101),
+        Refusal("no node 'z'"),
+    ):
+        assert NODE.decode(NODE.encode(message)) == message
+    got = NODE.decode(NODE.encode(CentroidFrame(5, dataclasses.replace(c, trigger_index=9)))).centroids
+    assert (got.camera_id, got.frame_id, got.trigger_index, got.t_host_ns) == ("left", 7, 9, 123)
+    for name in ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags"):
+        assert (
+            np.array_equal(getattr(got, name), getattr(c, name)) and getattr(got, name).dtype == getattr(c, name).dtype
+        )
+    data = NODE.encode(CentroidFrame(5, c))
+    with pytest.raises(LinkError, match="does not read"):
+        NODE.decode(data[:-5])
+    with pytest.raises(LinkError, match="beyond its fields"):
+        NODE.decode(data + b"\0")
+    with pytest.raises(LinkError, match="version 2 of the protocol"):
+        NODE.decode(data[:4] + (2).to_bytes(2, "little") + data[6:])
+
+
+def test_node_urls_name_the_node_and_its_camera():
+    assert parse_node_url("node://gait-a/cam3") == ("gait-a", "cam3")
+    assert parse_node_url("node://10.0.0.5:5590/left") == ("10.0.0.5:5590", "left")
+    assert parse_node_url("sim://cam3") is None
+    with pytest.raises(ConfigError, match="node://NODE/CAMID"):
+        parse_node_url("node://gait-a")
+
+
+def test_a_node_off_loopback_needs_curve_keys():
+    with pytest.raises(ValueError, match="not loopback and has no CURVE keys"):
+        CentralConfig(endpoint="tcp://10.0.0.1:5572")
+    with pytest.raises(ValueError, match="go together"):
+        CentralConfig(curve_server_key="server.key")
+
+
+def _exchanges(estimator, *, offset_ns, drift, rng, n, period_ns=100_000_000, t0_ns=5 * 10**12):
+    """``n`` exchanges, ``period_ns`` apart, with a node clock ``offset_ns`` ahead at ``t0_ns`` and ``drift`` fast;
+    one-way delays of 30 µs plus an exponential queueing of mean 50 µs each way, drawn apart (a switched LAN
+    under load)."""
+    for k in range(n):
+        t1 = t0_ns + k * period_ns
+        there, back = 30_000 + rng.exponential(50_000, 2)
+        t2c = t1 + there  # the central clock when the node receives
+        t3c = t2c + 20_000
+        node = lambda t: t + offset_ns + drift * (t - t0_ns)  # noqa: E731
+        estimator.add(t1, round(node(t2c)), round(node(t3c)), round(t3c + back))
+    return t0_ns + (n - 1) * period_ns
+
+
+def test_the_clock_estimate_follows_an_offset_and_a_drift_to_within_its_stated_uncertainty():
+    """+37 ms and 100 ppm, delays that are not symmetric: the offset now, and the drift, within what the estimate
+    says (its uncertainty: half the worst round trip it used, plus its residual), and that within 0.2 ms."""
+    rng = np.random.default_rng(3)
+    estimator = ClockEstimator()
+    now = _exchanges(estimator, offset_ns=OFFSET_NS, drift=DRIFT_PPM * 1e-6, rng=rng, n=CHUNK * CHUNKS * 2)
+    e = estimator.estimate
+    truth = OFFSET_NS + DRIFT_PPM * 1e-6 * (now - 5 * 10**12)
+    assert abs(e.offset_at(now) - truth) <= e.uncertainty_ns <= 200_000
+    assert abs(e.drift - DRIFT_PPM * 1e-6) < 20e-6  # the offsets' errors (≤ 0.1 ms) over the window's 6.4 s
+    t_node = round(now + truth)
+    assert abs(e.to_central(t_node) - now) <= e.uncertainty_ns
+
+
+def test_the_first_exchange_gives_an_offset_and_a_negative_round_trip_is_ignored():
+    estimator = ClockEstimator()
+    e = estimator.add(1000, 1000 + OFFSET_NS + 40, 1000 + OFFSET_NS + 60, 1100)
+    assert e.offset_ns == OFFSET_NS and e.drift == 0 and e.uncertainty_ns == 40
+    assert estimator.add(2000, 10, 20, 2001) is e and estimator.exchanges == 1
+
+
+class Intake:
+    """The intake's callables, recorded."""
+
+    def __init__(self):
+        self.offered: list[Centroids] = []
+        self.events: list[CameraEvent] = []
+        self.room = True
+
+    def offer(self, c: Centroids) -> bool:
+        if self.room:
+            self.offered.append(c)
+        return self.room
+
+    def event(self, e: CameraEvent) -> None:
+        self.events.append(e)
+
+
+def _until(condition, *, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("not within the time")
+        time.sleep(0.01)
+
+
+@pytest.fixture
+def central():
+    """A receiver for cameras ``left`` and ``right`` (node ``a``'s ``c1`` and ``c2``) of a rig with lens distortion,
+    its thread running; and the recorded intake."""
+    places = (CameraPlacement("left", (-3000.0, -3000.0, 2200.0)), CameraPlacement("right", (3000.0, -3000.0, 2200.0)))
+    cal = calibration(build(RigSpec(camera=places, distortion=(-0.1, 0.02, 0.0, 0.0, 0.0))))
+    intake, stopping, ctx = Intake(), threading.Event(), zmq.Context()
+    receiver = NodeReceiver(
+        {"left": ("a", "c1"), "right": ("a", "c2")},
+        NodesConfig(endpoint=LOOPBACK_ANY),
+        offer=intake.offer,
+        event=intake.event,
+        calibration=lambda: cal,
+        stopping=stopping,
+        context=ctx,
+    )
+    receiver.start()
+    thread = threading.Thread(target=receiver.run, daemon=True)
+    thread.start()
+    yield receiver, intake, cal, ctx
+    stopping.set()
+    thread.join()
+    receiver.close()
+    ctx.term()
+
+
+def _node(receiver, ctx, name="a", cameras=("c1", "c2"), clock=None):
+    stopping = threading.Event()
+    link = NodeLink(
+        name,
+        cameras,
+        CentralConfig(endpoint=receiver.endpoint),
+        clock=clock or NodeClock(),
+        cameras=lambda: tuple(CameraCounters(c, 0, 0, 0, 0, False) for c in cameras),
+        stopping=stopping,
+        context=ctx,
+    )
+    thread = threading.Thread(target=link.run, daemon=True)
+    thread.start()
+    return link, lambda: (stopping.set(), thread.join(), link.close())
+
+
+def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_central_daemon_names_them(central):
+    """A node whose clock is 37 ms ahead and 100 ppm fast: admitted, its frames' host times in the central clock
+    to within the estimate's uncertainty, their centroids undistorted with the central calibration, their cameras
+    named as the central config names them; silent, its cameras lost."""
+    receiver, intake, cal, ctx = central
+    assert {e.camera_id for e in intake.events if not e.opened} == {"left", "right"}
+    clock = NodeClock(offset_ns=OFFSET_NS, drift_ppm=DRIFT_PPM)
+    link, stop = _node(receiver, ctx, clock=clock)
+    try:
+        _until(lambda: receiver.nodes["a"].clock.exchanges >= 5)
+        sent_ns = {}
+        for k in range(20):
+            t = time.monotonic_ns()
+            sent_ns[k] = t
+            assert link.offer(_centroids("c1" if k % 2 else "c2", k, t))
+        _until(lambda: len(intake.offered) == 20)
+        estimate = receiver.nodes["a"].clock.estimate
+        assert (
+            abs(estimate.offset_at(time.monotonic_ns()) - clock.now() + time.monotonic_ns()) < estimate.uncertainty_ns
+        )
+        for c in intake.offered:
+            assert c.camera_id == ("left" if c.frame_id % 2 else "right")
+            assert abs(c.t_host_ns - sent_ns[c.frame_id]) <= estimate.uncertainty_ns + 1000
+            assert np.allclose(c.uv_px, cal.camera(c.camera_id).undistort(c.raw_px))
+            assert not np.allclose(c.uv_px, c.raw_px)  # (the rig's lenses do distort)
+        assert [e.opened for e in intake.events[2:]] == [True, True]
+        stage = receiver.stages()["node.a"]
+        assert stage["connected"] == 1 and stage["frames"] == 20 and stage["clock_behind"] == 0
+        assert abs(stage["clock_offset_us"] - OFFSET_NS / 1e3) < 200  # (+100 ppm for the seconds it has run)
+    finally:
+        stop()
+    _until(lambda: not receiver.nodes["a"].admitted, timeout_s=3.0)
+    assert receiver.lost() == {"left", "right"}
+    assert [e.opened for e in intake.events[-2:]] == [False, False]
+
+
+def test_a_node_with_other_cameras_or_another_name_is_refused_and_counted_and_garbage_is_counted(central):
+    receiver, intake, _, ctx = central
+    link, stop = _node(receiver, ctx, cameras=("c1", "c3"))
+    other, stop_other = _node(receiver, ctx, name="z", cameras=("c1",))
+    try:
+        _until(lambda: link.counters.refused and other.counters.refused)
+        assert receiver.stages()["nodes"]["refused"] >= 2 and not receiver.nodes["a"].admitted
+        assert link.offer(_centroids("c1", 0, time.monotonic_ns()))
+        _until(lambda: receiver.strangers >= 1)
+    finally:
+        stop()
+        stop_other()
+    with ctx.socket(zmq.DEALER) as garbage:
+        garbage.connect(receiver.endpoint)
+        garbage.send(b"MNOD\x01\x00\x11\x00 not a frame")
+        garbage.send(b"hello")
+        _until(lambda: receiver.garbled >= 2)
+    assert intake.offered == [] and receiver.stages()["nodes"]["garbled"] == 2
+
+
+def test_a_full_queue_drops_the_new_frame_and_counts_it():
+    """No central daemon: the first frame waits at the head, those behind it fill the queue, the rest are
+    dropped."""
+    ctx, stopping = zmq.Context(), threading.Event()
+    link = NodeLink(
+        "a",
+        ("c1",),
+        CentralConfig(endpoint="tcp://127.0.0.1:9", queue=4),
+        clock=NodeClock(),
+        cameras=lambda: (),
+        stopping=stopping,
+        context=ctx,
+    )
+    try:
+        accepted = [link.offer(_centroids("c1", k, 0)) for k in range(6)]
+        assert accepted == [True] * 4 + [False] * 2 and link.counters.dropped == 2 and link.queued == 4
+        link.event(CameraEvent("c1", opened=False))  # never dropped
+        assert link.queued == 4 and link.status().dropped == 2
+    finally:
+        link.close()
+        ctx.term()
