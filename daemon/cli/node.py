@@ -52,6 +52,13 @@ def _run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
     clock = NodeClock(offset_ns=round(args.clock_offset_ms * 1e6), drift_ppm=args.clock_drift_ppm)
+    if clock.offset_ns or clock.drift_ppm:
+        log.warning(
+            "the node's clock is CLOCK_MONOTONIC %+d ns and %+g ppm from CLOCK_MONOTONIC %d ns on (--clock-*)",
+            clock.offset_ns,
+            clock.drift_ppm,
+            clock.origin_ns,
+        )
     node = None
     try:
         cameras = [camera_for_url(c.url, camera_id=c.id) for c in cfg.capture.cameras]

@@ -5,16 +5,17 @@ shares). The central daemon estimates how that clock stands to its own from NTP-
 (:class:`ClockEstimator`): it sends a ping at t1 (its clock), the node receives it at t2 and answers at t3 (the
 node's clock), the answer arrives at t4 (its clock). Each exchange gives an offset, node − central,
 θ = ((t2 − t1) + (t3 − t4)) / 2, at central time (t1 + t4) / 2, true to within half its round trip
-δ = (t4 − t1) − (t3 − t2) however the delay splits between the two ways. The estimate is a straight line through the
-exchange of least round trip in each of the last :data:`CHUNKS` chunks of :data:`CHUNK` exchanges (a queue on the
-way or a preempted thread only ever lengthens a round trip, so the shortest is the truest): its offset and drift,
-and an uncertainty of the half round trip of the worst exchange it went through, plus the line's residual.
+δ = (t4 − t1) − (t3 − t2) however the delay splits between the two ways. A queue on the way or a thread that
+wakes late only ever lengthens a round trip, so the shortest are the truest: the estimate is a straight line
+(offset and drift) through the exchange of least round trip of each of the last :data:`CHUNKS` chunks of
+:data:`CHUNK` exchanges, fitted by least squares weighted by 1/δ². The estimate at the latest of them is a
+weighted sum Σ hᵢ θᵢ of their offsets, so that its error is at most Σ |hᵢ| δᵢ / 2 while the drift is constant over
+the window: that is its stated uncertainty.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections import deque
 
@@ -22,8 +23,11 @@ import numpy as np
 
 CHUNK = 8
 """Exchanges per chunk: the line goes through the one of least round trip of each."""
-CHUNKS = 8
-"""Chunks in the window: the line is fitted to the last ``CHUNKS`` chunks' best exchanges."""
+CHUNKS = 32
+"""Chunks in the window: the line is fitted to the last ``CHUNKS`` chunks' best exchanges (at 20 exchanges a
+second, 12.8 s: a drift error of 10 ppm moves the offset 0.1 ms in 10 s)."""
+MIN_SPAN_NS = 10**9
+"""The exchanges of a drift lie this far apart at least (before, the offset alone is estimated)."""
 
 
 class NodeClock:
@@ -32,13 +36,14 @@ class NodeClock:
 
     def __init__(self, *, offset_ns: int = 0, drift_ppm: float = 0.0):
         self.offset_ns, self.drift_ppm = offset_ns, drift_ppm
-        self._origin_ns = time.monotonic_ns()
+        self.origin_ns = time.monotonic_ns()
+        """CLOCK_MONOTONIC when it was made (ns): the clock is ``offset_ns`` ahead then."""
 
     def of(self, t_monotonic_ns: int) -> int:
         """This clock's reading when CLOCK_MONOTONIC read ``t_monotonic_ns``."""
         if not (self.offset_ns or self.drift_ppm):
             return t_monotonic_ns
-        return t_monotonic_ns + self.offset_ns + round((t_monotonic_ns - self._origin_ns) * self.drift_ppm * 1e-6)
+        return t_monotonic_ns + self.offset_ns + round((t_monotonic_ns - self.origin_ns) * self.drift_ppm * 1e-6)
 
     def now(self) -> int:
         return self.of(time.monotonic_ns())
@@ -46,8 +51,8 @@ class NodeClock:
 
 @dataclasses.dataclass(frozen=True)
 class ClockEstimate:
-    """A node's clock, node − central: ``offset_ns`` at central time ``t_ref_ns``, changing by ``drift`` ns per ns
-    of central time (1e-6: 1 ppm), to within ``uncertainty_ns``; from ``exchanges`` exchanges."""
+    """A node's clock, node − central: ``offset_ns`` at central time ``t_ref_ns`` to within ``uncertainty_ns``,
+    changing by ``drift`` ns per ns of central time (1e-6: 1 ppm); from ``exchanges`` exchanges."""
 
     offset_ns: float
     drift: float
@@ -94,16 +99,18 @@ class ClockEstimator:
 
 
 def _fit(best: list[tuple[float, float, float]], exchanges: int) -> ClockEstimate:
-    """The line through ``best`` (round trip, central time, offset) by least squares; with one point, or points
-    too close in time for a drift, the offset of the one of least round trip and no drift."""
+    """The line through ``best`` (round trip, central time, offset), weighted by 1/round trip², at the latest time;
+    with points too close in time for a drift, the weighted mean offset at the weighted mean time, and no drift.
+    Its uncertainty: Σ |hᵢ| δᵢ/2 of the weights hᵢ that the estimate gives each offset."""
     trips, times, offsets = (np.array(v) for v in zip(*best))
-    bound = trips.max() / 2
     t_ref = int(times[-1])
-    span = times.max() - times.min()
-    if len(best) < 3 or span < 1e8:  # under 0.1 s: no drift to tell
-        k = int(np.argmin(trips))
-        return ClockEstimate(float(offsets[k]), 0.0, int(times[k]), float(trips[k] / 2), exchanges)
-    x = times - t_ref
-    drift, offset = np.polyfit(x, offsets, 1)
-    residual = offsets - (offset + drift * x)
-    return ClockEstimate(float(offset), float(drift), t_ref, float(bound + math.sqrt(np.mean(residual**2))), exchanges)
+    x = (times - t_ref) / 1e9  # s
+    w = 1.0 / np.maximum(trips, 1.0) ** 2
+    if times.max() - times.min() < MIN_SPAN_NS:  # at their weighted mean time, where a drift cancels out
+        h = w / w.sum()
+        return ClockEstimate(float(h @ offsets), 0.0, round(h @ times), float(h @ trips / 2), exchanges)
+    X = np.stack([np.ones_like(x), x], axis=1)
+    A = np.linalg.inv(X.T @ (w[:, None] * X))
+    h = (A @ (X * w[:, None]).T)[0]  # the estimate at x = 0, as Σ hᵢ θᵢ
+    drift = float((A @ (X * w[:, None]).T)[1] @ offsets) / 1e9
+    return ClockEstimate(float(h @ offsets), drift, t_ref, float(np.abs(h) @ trips / 2), exchanges)

@@ -45,7 +45,7 @@ from .sockets import BoundSocket
 log = logging.getLogger(__name__)
 
 SCHEME = "node"
-PING_INTERVAL_S = 0.1
+PING_INTERVAL_S = 0.05
 """Each admitted node's clock is asked this often."""
 TICK_MS = 20
 """The receiver's thread wakes at least this often (pings, silences, stopping)."""
@@ -108,7 +108,8 @@ class NodeState:
 
 class NodeReceiver:
     """The cameras ``remote`` (the config's camera id → the node's name and its camera id) fed by their nodes over
-    the ROUTER socket ``settings`` binds, to ``offer`` (False: no room, counted) and ``event``; undistorted with
+    the ROUTER socket ``settings`` binds, to ``offer`` (False: no room, counted) and ``event``, each frame's
+    centroids shown to ``keep`` first (the recorder's tap), as a camera thread does; undistorted with
     ``calibration()``. :meth:`run` is the receiver's thread, until ``stopping`` is set."""
 
     def __init__(
@@ -118,6 +119,7 @@ class NodeReceiver:
         *,
         offer: Callable[[Centroids], bool],
         event: Callable[[CameraEvent], None],
+        keep: Callable[[Centroids], None],
         calibration: Callable[[], Calibration],
         stopping: threading.Event,
         context: zmq.Context,
@@ -126,7 +128,8 @@ class NodeReceiver:
         for camera_id, (node, node_camera) in remote.items():
             by_node.setdefault(node, {})[node_camera] = camera_id
         self.nodes = {name: NodeState(name, cameras) for name, cameras in by_node.items()}
-        self._offer, self._event, self._calibration, self._stopping = offer, event, calibration, stopping
+        self._offer, self._event, self._keep = offer, event, keep
+        self._calibration, self._stopping = calibration, stopping
         self.garbled = 0
         """Messages that did not read as the link's (another version, bytes that do not, a message for a node)."""
         self.strangers = 0
@@ -295,6 +298,7 @@ class NodeReceiver:
         ours = dataclasses.replace(
             c, camera_id=camera_id, t_host_ns=clock.to_central(c.t_host_ns), uv_px=camera.undistort(c.raw_px)
         )
+        self._keep(ours)
         if self._offer(ours):
             node.counters.frames += 1
         else:

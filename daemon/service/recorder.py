@@ -344,6 +344,13 @@ class Recording:
             if recorder.wants_raw(centroids.camera_id, frame.frame_id):
                 recorder.add_raw(centroids.camera_id, frame.frame_id, frame.pixels.copy())
 
+    def keep_centroids(self, centroids: Centroids) -> None:
+        """The camera nodes' tap (:class:`.nodes.NodeReceiver`'s ``keep``): while recording, every frame's
+        centroids (a node's pixels never reach this host: its raw frames are not recorded)."""
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.add_centroids(centroids)
+
     def stages(self) -> dict[str, dict[str, int]]:
         """``status``'s ``recorder`` stage while there is a recorder, else nothing."""
         recorder = self.recorder

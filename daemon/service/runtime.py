@@ -151,6 +151,7 @@ class Runtime:
                     config.nodes,
                     offer=self.intake.offer,
                     event=self.intake.event,
+                    keep=self.recording.keep_centroids,
                     calibration=lambda: self.loading.calibration,
                     stopping=self.stopping,
                     context=self._context,

@@ -75,38 +75,35 @@ def test_a_node_off_loopback_needs_curve_keys():
         CentralConfig(curve_server_key="server.key")
 
 
-def _exchanges(estimator, *, offset_ns, drift, rng, n, period_ns=100_000_000, t0_ns=5 * 10**12):
-    """``n`` exchanges, ``period_ns`` apart, with a node clock ``offset_ns`` ahead at ``t0_ns`` and ``drift`` fast;
-    one-way delays of 30 µs plus an exponential queueing of mean 50 µs each way, drawn apart (a switched LAN
-    under load)."""
-    for k in range(n):
-        t1 = t0_ns + k * period_ns
-        there, back = 30_000 + rng.exponential(50_000, 2)
-        t2c = t1 + there  # the central clock when the node receives
-        t3c = t2c + 20_000
-        node = lambda t: t + offset_ns + drift * (t - t0_ns)  # noqa: E731
-        estimator.add(t1, round(node(t2c)), round(node(t3c)), round(t3c + back))
-    return t0_ns + (n - 1) * period_ns
-
-
-def test_the_clock_estimate_follows_an_offset_and_a_drift_to_within_its_stated_uncertainty():
-    """+37 ms and 100 ppm, delays that are not symmetric: the offset now, and the drift, within what the estimate
-    says (its uncertainty: half the worst round trip it used, plus its residual), and that within 0.2 ms."""
+def test_the_clock_estimate_follows_an_offset_and_a_drift_within_its_stated_uncertainty():
+    """A node clock +37 ms and 100 ppm fast, one-way delays of 30 µs plus an exponential queueing of mean 50 µs
+    each way, drawn apart (a switched LAN under load), an exchange every 0.1 s for twice the window: after every
+    exchange the estimate (at its latest exchange) is within its stated uncertainty of the truth, and once the
+    window is full within 0.2 ms, its drift within 10 ppm (the best exchanges' errors, tens of µs, over the
+    window's 25.6 s), its conversion of a node time back to the central one within the uncertainty too."""
     rng = np.random.default_rng(3)
     estimator = ClockEstimator()
-    now = _exchanges(estimator, offset_ns=OFFSET_NS, drift=DRIFT_PPM * 1e-6, rng=rng, n=CHUNK * CHUNKS * 2)
-    e = estimator.estimate
-    truth = OFFSET_NS + DRIFT_PPM * 1e-6 * (now - 5 * 10**12)
-    assert abs(e.offset_at(now) - truth) <= e.uncertainty_ns <= 200_000
-    assert abs(e.drift - DRIFT_PPM * 1e-6) < 20e-6  # the offsets' errors (≤ 0.1 ms) over the window's 6.4 s
-    t_node = round(now + truth)
-    assert abs(e.to_central(t_node) - now) <= e.uncertainty_ns
+    t0, period = 5 * 10**12, 100_000_000
+
+    def node(t):
+        return t + OFFSET_NS + DRIFT_PPM * 1e-6 * (t - t0)
+
+    for k in range(CHUNK * CHUNKS * 2):
+        t1 = t0 + k * period
+        there, back = 30_000 + rng.exponential(50_000, 2)
+        t2 = t1 + there  # (central time when the node receives the ping)
+        t3 = t2 + 20_000
+        e = estimator.add(t1, round(node(t2)), round(node(t3)), round(t3 + back))
+        assert abs(e.offset_ns - (node(e.t_ref_ns) - e.t_ref_ns)) <= e.uncertainty_ns, (k, e)
+    assert e.uncertainty_ns < 200_000 and e.exchanges == CHUNK * CHUNKS * 2
+    assert abs(e.drift - DRIFT_PPM * 1e-6) < 10e-6
+    assert abs(e.to_central(round(node(e.t_ref_ns))) - e.t_ref_ns) <= e.uncertainty_ns
 
 
 def test_the_first_exchange_gives_an_offset_and_a_negative_round_trip_is_ignored():
     estimator = ClockEstimator()
     e = estimator.add(1000, 1000 + OFFSET_NS + 40, 1000 + OFFSET_NS + 60, 1100)
-    assert e.offset_ns == OFFSET_NS and e.drift == 0 and e.uncertainty_ns == 40
+    assert e.offset_ns == OFFSET_NS and e.drift == 0 and e.uncertainty_ns == 40 and e.t_ref_ns == 1050
     assert estimator.add(2000, 10, 20, 2001) is e and estimator.exchanges == 1
 
 
@@ -116,6 +113,7 @@ class Intake:
     def __init__(self):
         self.offered: list[Centroids] = []
         self.events: list[CameraEvent] = []
+        self.kept: list[Centroids] = []
         self.room = True
 
     def offer(self, c: Centroids) -> bool:
@@ -147,6 +145,7 @@ def central():
         NodesConfig(endpoint=LOOPBACK_ANY),
         offer=intake.offer,
         event=intake.event,
+        keep=intake.kept.append,
         calibration=lambda: cal,
         stopping=stopping,
         context=ctx,
@@ -193,6 +192,7 @@ def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_cent
             sent_ns[k] = t
             assert link.offer(_centroids("c1" if k % 2 else "c2", k, t))
         _until(lambda: len(intake.offered) == 20)
+        assert intake.kept == intake.offered
         estimate = receiver.nodes["a"].clock.estimate
         assert (
             abs(estimate.offset_at(time.monotonic_ns()) - clock.now() + time.monotonic_ns()) < estimate.uncertainty_ns

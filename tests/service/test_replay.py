@@ -3,24 +3,18 @@ markers, bit for bit."""
 
 from __future__ import annotations
 
-import argparse
 import json
-import threading
 import time
 
 import pytest
 import zmq
 from daemon_support import SMALL, SYNC, DaemonProcess
-from zmq_support import probed
+from replay_support import content, replayed
 
-from mocapd.daemon.cli import replay
 from mocapd.daemon.io.record.session import SessionReader
 from mocapd.daemon.wire import messages
 
 pytestmark = pytest.mark.slow
-
-VARYING = ("t_publish_ns", "mode", "recording")
-"""What a replay may say differently: when, and that it is a replay."""
 
 
 def _record(tmp, *, seconds: float) -> SessionReader:
@@ -39,38 +33,6 @@ def _record(tmp, *, seconds: float) -> SessionReader:
     return SessionReader(tmp / "sessions" / "walk")
 
 
-def _replayed(session_dir, config_path, *, speed: str = "max", frames: bool = False) -> tuple[list[list[bytes]], float]:
-    """Replay in this process; every message published, and how long it took (s)."""
-    args = argparse.Namespace(
-        session=session_dir, speed=speed, config=config_path, calibration=None, subject=None, frames=frames
-    )
-    runtime = replay.build(args)
-    ctx = zmq.Context()
-    sub = probed(ctx, runtime.processor.endpoint, runtime.processor.publish, messages.POSE, messages.MARKERS, RCVHWM=0)
-    got: list[list[bytes]] = []
-    start = time.monotonic()
-    runtime.start()
-    done = threading.Event()
-    threading.Thread(target=lambda: (runtime.wait(), done.set()), daemon=True).start()
-    while not done.is_set() or sub.poll(200):
-        if sub.poll(50):
-            got.append(sub.recv_multipart())
-    elapsed = time.monotonic() - start
-    sub.close()
-    ctx.destroy(linger=0)
-    assert not runtime.failed
-    return got, elapsed
-
-
-def _content(frames: list[bytes]) -> tuple[bytes, dict]:
-    topic, body = frames[0], json.loads(frames[1])
-    for key in VARYING:
-        body.pop(key, None)
-    if topic == messages.POSE:
-        body.pop("cameras")  # the counters are the recorded ones, checked below
-    return topic, body
-
-
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replay")
@@ -82,8 +44,8 @@ def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
     tmp, reader = recorded
     live = [m for _, r in reader.frame_sets() for m in r.published]
     assert sum(m[0] == messages.POSE for m in live) > 100, reader.report()
-    got, elapsed = _replayed(reader.directory, tmp / "mocapd.toml")
-    assert [_content(m) for m in got] == [_content(m) for m in live]
+    got, elapsed = replayed(reader.directory, tmp / "mocapd.toml")
+    assert [content(m) for m in got] == [content(m) for m in live]
     replayed_pose = [json.loads(m[1]) for m in got if m[0] == messages.POSE]
     assert all(p["mode"] == "replay" for p in replayed_pose)
     live_pose = [json.loads(m[1]) for m in live if m[0] == messages.POSE]
@@ -99,8 +61,8 @@ def test_a_replay_from_the_raw_frames_detects_them_again_to_the_same_results(rec
     raw = {cid: [f.frame_id for f in reader.raw_frames(cid)] for cid in reader.raw_cameras()}
     assert sorted(raw) == ["cam1", "cam6"] and all(len(ids) > 30 for ids in raw.values())
     live = [m for _, r in reader.frame_sets() for m in r.published]
-    got, _ = _replayed(reader.directory, tmp / "mocapd.toml", frames=True)
-    assert [_content(m) for m in got] == [_content(m) for m in live]
+    got, _ = replayed(reader.directory, tmp / "mocapd.toml", frames=True)
+    assert [content(m) for m in got] == [content(m) for m in live]
 
 
 def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays(tmp_path, caplog):
@@ -123,6 +85,6 @@ def test_a_daemon_killed_while_recording_leaves_a_session_that_opens_and_replays
     assert reader.end is None and "the recording was cut" in reader.report()
     caplog.clear()
     with caplog.at_level("WARNING", logger="mocapd.daemon.io.record.session"):
-        got, _ = _replayed(reader.directory, tmp_path / "mocapd.toml")
+        got, _ = replayed(reader.directory, tmp_path / "mocapd.toml")
     assert sum(m[0] == messages.POSE for m in got) > 0
     assert any("no end record: the recording was cut" in r.getMessage() for r in caplog.records)
