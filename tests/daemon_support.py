@@ -46,6 +46,18 @@ TOKEN_NAME = "lab-control.secret"
 """The daemons of the tests write their control token into ``tmp/TOKEN_NAME`` (not the default place)."""
 
 
+def spawn(args: list[str]) -> subprocess.Popen:
+    """A mocapd command in a session of its own (this environment, unbuffered), its log on a pipe (text)."""
+    return subprocess.Popen(
+        args,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=True,
+    )
+
+
 class DaemonProcess:
     """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``, which is
     also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into. The log
@@ -92,14 +104,7 @@ class DaemonProcess:
         return SimWorld(dataclasses.replace(load_spec(self.scenario_path), render_processes=0))
 
     def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
-        self.process = subprocess.Popen(
-            self.args,
-            stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True,
-        )
+        self.process = spawn(self.args)
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + timeout_s
         token = False  # written once the sockets are bound

@@ -15,7 +15,7 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from daemon_support import SMALL
+from daemon_support import SMALL, spawn
 
 NODE_SCENARIO = SMALL.replace("render_processes = 2", "render_processes = 1")
 """The tests' small world (daemon_support.SMALL) rendered by one worker process per node and the central daemon:
@@ -75,14 +75,7 @@ class NodeProcess:
 
     def start(self) -> NodeProcess:
         self.log_lines, self._lines = [], queue.SimpleQueue()  # (a restarted node's log is its own)
-        self.process = subprocess.Popen(
-            self.args,
-            stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True,
-        )
+        self.process = spawn(self.args)
         threading.Thread(target=self._read, args=(self.process,), daemon=True).start()
         return self
 

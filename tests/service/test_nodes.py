@@ -7,10 +7,12 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
+import zmq.auth
 from zmq_support import LOOPBACK_ANY
 
 from mocapd.daemon.core.config import CentralConfig, NodesConfig
@@ -133,16 +135,16 @@ def _until(condition, *, timeout_s: float = 5.0) -> None:
         time.sleep(0.01)
 
 
-@pytest.fixture
-def central():
-    """A receiver for cameras ``left`` and ``right`` (node ``a``'s ``c1`` and ``c2``) of a rig with lens distortion,
-    its thread running; and the recorded intake."""
-    places = (CameraPlacement("left", (-3000.0, -3000.0, 2200.0)), CameraPlacement("right", (3000.0, -3000.0, 2200.0)))
+def _central(**socket):
+    """A receiver for cameras ``left`` and ``right`` (node ``a``'s ``c1`` and ``c2``) and ``far`` (node ``b``'s
+    ``c1``) of a rig with lens distortion, its thread running, its socket as ``socket`` (NodesConfig's arguments)
+    says; and the recorded intake."""
+    places = tuple(CameraPlacement(n, (x, -3000.0, 2200.0)) for n, x in (("left", -3e3), ("right", 3e3), ("far", 0.0)))
     cal = calibration(build(RigSpec(camera=places, distortion=(-0.1, 0.02, 0.0, 0.0, 0.0))))
     intake, stopping, ctx = Intake(), threading.Event(), zmq.Context()
     receiver = NodeReceiver(
-        {"left": ("a", "c1"), "right": ("a", "c2")},
-        NodesConfig(endpoint=LOOPBACK_ANY),
+        {"left": ("a", "c1"), "right": ("a", "c2"), "far": ("b", "c1")},
+        NodesConfig(endpoint=LOOPBACK_ANY, **socket),
         offer=intake.offer,
         event=intake.event,
         keep=intake.kept.append,
@@ -160,12 +162,17 @@ def central():
     ctx.term()
 
 
-def _node(receiver, ctx, name="a", cameras=("c1", "c2"), clock=None):
+@pytest.fixture
+def central():
+    yield from _central()
+
+
+def _node(receiver, ctx, name="a", cameras=("c1", "c2"), clock=None, **keys):
     stopping = threading.Event()
     link = NodeLink(
         name,
         cameras,
-        CentralConfig(endpoint=receiver.endpoint),
+        CentralConfig(endpoint=receiver.endpoint, **keys),
         clock=clock or NodeClock(),
         cameras=lambda: tuple(CameraCounters(c, 0, 0, 0, 0, False) for c in cameras),
         stopping=stopping,
@@ -181,7 +188,7 @@ def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_cent
     to within the estimate's uncertainty, their centroids undistorted with the central calibration, their cameras
     named as the central config names them; silent, its cameras lost."""
     receiver, intake, cal, ctx = central
-    assert {e.camera_id for e in intake.events if not e.opened} == {"left", "right"}
+    assert {e.camera_id for e in intake.events if not e.opened} == {"left", "right", "far"}
     clock = NodeClock(offset_ns=OFFSET_NS, drift_ppm=DRIFT_PPM)
     link, stop = _node(receiver, ctx, clock=clock)
     try:
@@ -202,14 +209,14 @@ def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_cent
             assert abs(c.t_host_ns - sent_ns[c.frame_id]) <= estimate.uncertainty_ns + 1000
             assert np.allclose(c.uv_px, cal.camera(c.camera_id).undistort(c.raw_px))
             assert not np.allclose(c.uv_px, c.raw_px)  # (the rig's lenses do distort)
-        assert [e.opened for e in intake.events[2:]] == [True, True]
+        assert [e.opened for e in intake.events[3:]] == [True, True]
         stage = receiver.stages()["node.a"]
         assert stage["connected"] == 1 and stage["frames"] == 20 and stage["clock_behind"] == 0
         assert abs(stage["clock_offset_us"] - OFFSET_NS / 1e3) < 200  # (+100 ppm for the seconds it has run)
     finally:
         stop()
     _until(lambda: not receiver.nodes["a"].admitted, timeout_s=3.0)
-    assert receiver.lost() == {"left", "right"}
+    assert receiver.lost() == {"left", "right", "far"}
     assert [e.opened for e in intake.events[-2:]] == [False, False]
 
 
@@ -254,3 +261,46 @@ def test_a_full_queue_drops_the_new_frame_and_counts_it():
     finally:
         link.close()
         ctx.term()
+
+
+def _keys(folder) -> dict[str, str]:
+    """CURVE key files in ``folder``: the server's, node ``a``'s and a stranger's (node ``b`` with a key the
+    allow-list, ``folder/allowed``, does not have)."""
+    allowed = folder / "allowed"
+    allowed.mkdir()
+    files = {}
+    for name in ("server", "a", "stranger"):
+        public, secret = zmq.auth.create_certificates(folder, name)
+        files[name], files[f"{name}_secret"] = public, secret
+    (allowed / "a.key").write_bytes(Path(files["a"]).read_bytes())
+    files["allowed"] = str(allowed)
+    return files
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory):
+    return _keys(tmp_path_factory.mktemp("curve"))
+
+
+@pytest.fixture
+def curve_central(keys):
+    yield from _central(curve_secret_key=keys["server_secret"], curve_clients=keys["allowed"])
+
+
+def test_over_curve_a_node_with_an_allowed_key_is_admitted_and_one_with_another_is_refused_and_counted(
+    curve_central, keys
+):
+    receiver, intake, _, ctx = curve_central
+    good, stop_good = _node(receiver, ctx, curve_server_key=keys["server"], curve_secret_key=keys["a_secret"])
+    stranger = {"curve_server_key": keys["server"], "curve_secret_key": keys["stranger_secret"]}
+    bad, stop_bad = _node(receiver, ctx, name="b", cameras=("c1",), **stranger)
+    try:
+        _until(lambda: receiver.nodes["a"].admitted and receiver.auth_failed >= 1)
+        assert bad.offer(_centroids("c1", 0, time.monotonic_ns()))
+        time.sleep(0.5)
+        assert not receiver.nodes["b"].admitted and receiver.strangers == 0 and receiver.garbled == 0
+        assert receiver.stages()["nodes"]["auth_failed"] == receiver.auth_failed >= 1
+        assert bad.queued == 1 and bad.counters.sent == 0  # (the frame waits: the handshake never completes)
+    finally:
+        stop_good()
+        stop_bad()
