@@ -60,7 +60,8 @@ def spawn(args: list[str]) -> subprocess.Popen:
 
 class DaemonProcess:
     """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``, which is
-    also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into. The log
+    also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into; its
+    ``publish`` and ``control`` sockets bound there (by default on loopback ports the system chooses). The log
     goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
 
     def __init__(
@@ -71,13 +72,15 @@ class DaemonProcess:
         extra: str = SYNC,
         rate_hz: float = RATE_HZ,
         trigger: str | None = None,
+        publish: str = LOOPBACK_ANY,
+        control: str = LOOPBACK_ANY,
     ):
         self.scenario_path = tmp / "scenario.toml"
         self.scenario_path.write_text(scenario)
         self.config_path = tmp / "mocapd.toml"
         self.token_path = tmp / TOKEN_NAME
         self.config_path.write_text(
-            f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+            f'[publish]\nendpoint = "{publish}"\n[control]\nendpoint = "{control}"\n'
             f'token_file = "{self.token_path}"\n'
             f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
             + (f'trigger = "{trigger}"\n' if trigger else "")

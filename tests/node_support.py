@@ -32,15 +32,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def central_extra(nodes: Mapping[str, Sequence[tuple[str, str]]], *, endpoint: str, cable: str) -> str:
+def central_extra(
+    nodes: Mapping[str, Sequence[tuple[str, str]]], *, endpoint: str, cable: str, secure: str = ""
+) -> str:
     """The central daemon's config, after ``[capture]``'s own keys (daemon_support.DaemonProcess's ``extra``): the
     simulated cable ``cable``, each node's cameras (``nodes``: node name → (the central id, the node's id)) as
-    ``node://`` cameras, the nodes' socket at ``endpoint``, and a deadline for the simulator."""
+    ``node://`` cameras, the nodes' socket at ``endpoint`` with the keys ``secure`` gives (TOML text: CURVE...), and a
+    deadline for the simulator."""
     text = f'sim_cable = "{cable}"\n'
     for name, cameras in nodes.items():
         for central_id, node_id in cameras:
             text += f'[[capture.cameras]]\nid = "{central_id}"\nurl = "node://{name}/{node_id}"\n'
-    return text + f'[nodes]\nendpoint = "{endpoint}"\n[sync]\ndeadline_ms = 500.0\n'
+    return text + f'[nodes]\nendpoint = "{endpoint}"\n{secure}[sync]\ndeadline_ms = 500.0\n'
 
 
 class NodeProcess:
