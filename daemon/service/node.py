@@ -7,8 +7,9 @@ one drops the new frame and counts it), and their comings and goings to :meth:`N
 owns the DEALER socket: it answers the central daemon's pings first (their times are the clock estimate's), then
 sends what is queued, and its status every :data:`~.node_link.STATUS_INTERVAL_S`. ZeroMQ connects and reconnects by
 itself (every :data:`RECONNECT_MS`); a frame the socket cannot take (no central daemon, or its queue full) waits at
-the head of the queue, and those behind it are dropped once the queue is full, so a node that lost its central
-daemon holds at most ``central.queue`` frames, the newest of them when it comes back.
+the head of the queue, and new frames are dropped once the queue is full, so a node that lost its central daemon
+holds at most ``central.queue`` frames when it comes back (the first of the outage: the assembler counts them
+late, or unmatched).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from .capture import CameraEvent, CameraThread
 from .devices import Devices
 from .node_clock import NodeClock
 from .node_link import (
+    LOG_EVERY,
     NODE,
     STATUS_INTERVAL_S,
     CameraChange,
@@ -196,7 +198,8 @@ class NodeLink:
                 message = NODE.decode(data)
             except LinkError as e:
                 self.counters.garbled += 1
-                log.warning("%s: %s", self.endpoint, e)
+                if self.counters.garbled % LOG_EVERY == 1:
+                    log.warning("%s: %s (%d such messages so far)", self.endpoint, e, self.counters.garbled)
                 continue
             if isinstance(message, Ping):
                 self._send(NODE.encode(Pong(message.seq, message.t_sent_ns, t_received, self.clock.now())))

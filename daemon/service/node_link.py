@@ -18,6 +18,9 @@ clock, which the assembler maps itself, as it does a local camera's.
 from __future__ import annotations
 
 import dataclasses
+import struct
+
+import numpy as np
 
 from mocapd.daemon.core import link
 from mocapd.daemon.stages.detect import Centroids
@@ -28,16 +31,56 @@ centroids' codec, :data:`CENTROIDS`, included)."""
 
 STATUS_INTERVAL_S = 0.2
 """A node sends its :class:`NodeStatus` this often."""
+LOG_EVERY = 1000
+"""Of the messages an end cannot read, the first and then one in this many are logged (all are counted)."""
 SILENT_S = 1.0
 """A node the central daemon has heard nothing from for this long is gone: its cameras are lost, until it is heard
 again (and admitted again, by its next :class:`NodeStatus`)."""
 
-_ARRAYS = ("uv_px", "raw_px", "area_px", "diameter_px", "roundness", "flags")
-CENTROIDS = link.Record(Centroids, **{name: link.ARRAY for name in _ARRAYS})
-"""One camera's :class:`~mocapd.daemon.stages.detect.Centroids`: ``camera_id`` (text), ``frame_id`` (int64),
-``trigger_index`` (a flag byte, then an int64 when there is one), ``t_device_ns``, ``t_host_ns`` (int64), then
-``uv_px`` ... ``flags`` each as :class:`~mocapd.daemon.core.link.Array` writes it (dtype, shape, items). Read back
-as views into the message."""
+_NUMBERS = struct.Struct("<qBqqqI")
+"""A frame's numbers: ``frame_id``, whether ``trigger_index`` is given (0/1), ``trigger_index`` (0 when not),
+``t_device_ns``, ``t_host_ns``, and its centroids' count N."""
+_FLOAT = np.dtype("<f8")
+_FLAGS = np.dtype("u1")
+
+
+class CentroidsCodec(link.Codec):
+    """One camera's :class:`~mocapd.daemon.stages.detect.Centroids`, in a fixed layout (the node link's is the one
+    message sent a thousand times a second per host): ``camera_id`` (:data:`~mocapd.daemon.core.link.TEXT`), the
+    numbers (:data:`_NUMBERS`), then N × 7 float64 (``uv_px`` N×2, ``raw_px`` N×2, ``area_px``, ``diameter_px``,
+    ``roundness``, one block after the other) and N uint8 ``flags``, little-endian. Read back as contiguous views
+    into the message; written from arrays of any real dtype (converted)."""
+
+    def write(self, c: Centroids, out: list) -> None:
+        n = len(c.uv_px)
+        shapes = [(n, 2), (n, 2), (n,), (n,), (n,), (n,)]
+        arrays = (c.uv_px, c.raw_px, c.area_px, c.diameter_px, c.roundness, c.flags)
+        if any(np.shape(a) != shape for a, shape in zip(arrays, shapes)):
+            raise ValueError(f"{c.camera_id}: centroid arrays of shapes {[np.shape(a) for a in arrays]} for {n}")
+        link.TEXT.write(c.camera_id, out)
+        trigger = c.trigger_index
+        out.append(_NUMBERS.pack(c.frame_id, trigger is not None, trigger or 0, c.t_device_ns, c.t_host_ns, n))
+        for a in arrays[:5]:
+            out.append(np.ascontiguousarray(a, _FLOAT))
+        out.append(np.ascontiguousarray(c.flags, _FLAGS))
+
+    def read(self, buf: memoryview, at: int) -> tuple[Centroids, int]:
+        camera_id, at = link.TEXT.read(buf, at)
+        frame_id, given, trigger, t_device_ns, t_host_ns, n = _NUMBERS.unpack_from(buf, at)
+        at += _NUMBERS.size
+        end = at + 57 * n
+        if end > len(buf) or given > 1:
+            raise ValueError(f"{n} centroids beyond the message's end" if given <= 1 else f"a flag of {given}")
+        floats = np.frombuffer(buf, _FLOAT, 7 * n, at)
+        flags = np.frombuffer(buf, _FLAGS, n, at + 56 * n)
+        uv, raw = floats[: 2 * n].reshape(n, 2), floats[2 * n : 4 * n].reshape(n, 2)
+        area, diameter, roundness = floats[4 * n : 5 * n], floats[5 * n : 6 * n], floats[6 * n :]
+        c = Centroids(camera_id, frame_id, trigger if given else None, t_device_ns, t_host_ns, uv, raw, area,
+                      diameter, roundness, flags)  # fmt: skip
+        return c, end
+
+
+CENTROIDS = CentroidsCodec()
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,7 +39,7 @@ from mocapd.daemon.stages.detect import Centroids
 
 from .capture import CameraEvent
 from .node_clock import ClockEstimator
-from .node_link import NODE, SILENT_S, CameraChange, CentroidFrame, NodeStatus, Ping, Pong, Refusal
+from .node_link import LOG_EVERY, NODE, SILENT_S, CameraChange, CentroidFrame, NodeStatus, Ping, Pong, Refusal
 from .sockets import BoundSocket
 
 log = logging.getLogger(__name__)
@@ -192,14 +192,13 @@ class NodeReceiver:
             except zmq.Again:
                 return
             except ValueError:  # not two frames: not a DEALER's message
-                self.garbled += 1
+                self._garbled("a message that is not one frame")
                 continue
             now_ns = time.monotonic_ns()
             try:
                 message = NODE.decode(data)
             except LinkError as e:
-                self.garbled += 1
-                log.warning("nodes: %s", e)
+                self._garbled(str(e))
                 continue
             if isinstance(message, NodeStatus):
                 self._status(identity, message, now_ns)
@@ -218,8 +217,13 @@ class NodeReceiver:
             elif isinstance(message, CameraChange):
                 self._change(node, message)
             else:
-                self.garbled += 1
-                log.warning("nodes: node %s sent a %s (the central daemon's)", node.name, type(message).__name__)
+                self._garbled(f"node {node.name} sent a {type(message).__name__} (the central daemon's)")
+
+    def _garbled(self, what: str) -> None:
+        """Count a message that is not the link's, and log it: the first, then one in :data:`LOG_EVERY`."""
+        self.garbled += 1
+        if self.garbled % LOG_EVERY == 1:
+            log.warning("nodes: %s (%d such messages so far)", what, self.garbled)
 
     def _sender(self, identity: bytes) -> NodeState | None:
         for node in self.nodes.values():
@@ -275,7 +279,7 @@ class NodeReceiver:
     def _change(self, node: NodeState, change: CameraChange) -> None:
         camera_id = node.cameras.get(change.camera_id)
         if camera_id is None:
-            self.garbled += 1
+            self._garbled(f"node {node.name} has no camera {change.camera_id!r}")
             return
         (node.lost.discard if change.opened else node.lost.add)(camera_id)
         self._event(CameraEvent(camera_id, opened=change.opened, ended=change.ended))
@@ -284,7 +288,7 @@ class NodeReceiver:
         c = frame.centroids
         camera_id = node.cameras.get(c.camera_id)
         if camera_id is None:
-            self.garbled += 1
+            self._garbled(f"node {node.name} has no camera {c.camera_id!r}")
             return
         clock = node.clock.estimate
         if clock is None:
@@ -295,9 +299,9 @@ class NodeReceiver:
             self._event(CameraEvent(camera_id, opened=True))
         node.latencies_ns.append(now_ns - clock.to_central(frame.t_sent_ns))
         camera = self._calibration().camera(camera_id)
-        ours = dataclasses.replace(
-            c, camera_id=camera_id, t_host_ns=clock.to_central(c.t_host_ns), uv_px=camera.undistort(c.raw_px)
-        )
+        t_host_ns, uv = clock.to_central(c.t_host_ns), camera.undistort(c.raw_px)
+        ours = Centroids(camera_id, c.frame_id, c.trigger_index, c.t_device_ns, t_host_ns, uv, c.raw_px, c.area_px,
+                         c.diameter_px, c.roundness, c.flags)  # fmt: skip
         self._keep(ours)
         if self._offer(ours):
             node.counters.frames += 1

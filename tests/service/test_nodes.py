@@ -53,6 +53,8 @@ def test_every_message_reads_back_and_bytes_that_are_not_one_are_refused():
         assert (
             np.array_equal(getattr(got, name), getattr(c, name)) and getattr(got, name).dtype == getattr(c, name).dtype
         )
+    with pytest.raises(ValueError, match="shapes"):
+        NODE.encode(CentroidFrame(5, dataclasses.replace(c, flags=c.flags[:2])))
     data = NODE.encode(CentroidFrame(5, c))
     with pytest.raises(LinkError, match="does not read"):
         NODE.decode(data[:-5])
