@@ -24,7 +24,13 @@ from mocapd.daemon.io.record.session import SessionReader
 
 pytestmark = pytest.mark.slow
 
-SPLIT = {"a": ("cam0", "cam1", "cam2"), "b": ("cam3", "cam4", "cam5"), "c": ("cam6", "cam7")}
+SPLIT = {
+    "a": (("cam0", "east0"), ("cam1", "east1"), ("cam2", "east2")),
+    "b": (("cam3", "west0"), ("cam4", "west1"), ("cam5", "west2")),
+    "c": (("cam6", "north"),),
+}
+"""Each node's cameras: (the central daemon's id, the node's own). The central daemon's cam7 is its own (a local
+simulated camera beside the nodes')."""
 CENTRAL_ADDRESS = "10.77.0.1"
 PORT = 5572
 READMITTED_S = 1.0
@@ -97,10 +103,11 @@ NETEM = ("delay", "2ms", "1ms", "loss", "1%")
 
 @pytest.mark.parametrize("impaired", [False, True], ids=["clean", "netem"])
 def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, network, impaired):
-    """Clean: the rig runs, and a node with a key not allowed (in node c's place) is refused at its handshake and
-    counted. Impaired (``tc netem`` on node a's veth): no set mixes pulses, node a's clock estimate stays within
-    its stated bound though its delays are not symmetric, and node a killed and started again is re-admitted
-    within 1 s of its link's start."""
+    """Three nodes (3/3/1, their cameras named otherwise than the central daemon names them) and a camera of the
+    central daemon's own. Clean: the rig runs, and a node with a key not allowed (in node c's place) is refused at
+    its handshake and counted. Impaired (``tc netem`` on node a's veth): no set mixes pulses, node a's clock
+    estimate stays within its stated bound though its delays are not symmetric, and node a killed and started
+    again is re-admitted within 1 s of its link's start."""
     central_ns, node_ns = network
     if impaired:
         try:
@@ -117,9 +124,7 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
     daemon = DaemonProcess(
         tmp_path,
         scenario=NODE_SCENARIO,
-        extra=central_extra(
-            {n: [(c, c) for c in ids] for n, ids in SPLIT.items()}, endpoint=endpoint, cable=cable, secure=secure
-        )
+        extra=central_extra(SPLIT, endpoint=endpoint, cable=cable, secure=secure)
         + f'[record]\ndirectory = "{tmp_path / "sessions"}"\n',
         publish=f"ipc://{tmp_path}/publish",
         control=f"ipc://{tmp_path}/control",
@@ -131,7 +136,7 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
         p = NodeProcess(
             tmp_path,
             name,
-            [(c, c) for c in SPLIT[name]],
+            [(own, central_id) for central_id, own in SPLIT[name]],
             endpoint=endpoint,
             cable=cable,
             scenario=scenario,
@@ -194,4 +199,4 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
             last_frame[c.camera_id] = c.frame_id
             # no set mixes pulses: a camera's frames keep their distance to the pulses' index
             assert distance.setdefault(c.camera_id, fs.index - c.frame_id) == fs.index - c.frame_id, (fs.index, c)
-    assert set(last_frame) == {c for ids in SPLIT.values() for c in ids}
+    assert set(last_frame) == {f"cam{i}" for i in range(8)}
