@@ -139,14 +139,14 @@ def _until(condition, *, timeout_s: float = 5.0) -> None:
 
 def _central(**socket):
     """A receiver for cameras ``left`` and ``right`` (node ``a``'s ``c1`` and ``c2``) and ``far`` (node ``b``'s
-    ``c1``) of a rig with lens distortion, its thread running, its socket as ``socket`` (NodesConfig's arguments)
-    says; and the recorded intake."""
+    ``c1``) of a rig with lens distortion, its thread running, its socket as ``socket`` (NodesConfig's arguments;
+    by default on a loopback port the system chooses) says; and the recorded intake."""
     places = tuple(CameraPlacement(n, (x, -3000.0, 2200.0)) for n, x in (("left", -3e3), ("right", 3e3), ("far", 0.0)))
     cal = calibration(build(RigSpec(camera=places, distortion=(-0.1, 0.02, 0.0, 0.0, 0.0))))
     intake, stopping, ctx = Intake(), threading.Event(), zmq.Context()
     receiver = NodeReceiver(
         {"left": ("a", "c1"), "right": ("a", "c2"), "far": ("b", "c1")},
-        NodesConfig(endpoint=LOOPBACK_ANY, **socket),
+        NodesConfig(**{"endpoint": LOOPBACK_ANY, **socket}),
         offer=intake.offer,
         event=intake.event,
         keep=intake.kept.append,
@@ -240,6 +240,35 @@ def test_a_node_with_other_cameras_or_another_name_is_refused_and_counted_and_ga
         garbage.send(b"hello")
         _until(lambda: receiver.garbled >= 2)
     assert intake.offered == [] and receiver.stages()["nodes"]["garbled"] == 2
+
+
+def test_a_node_is_admitted_again_by_a_central_daemon_started_again_on_its_endpoint():
+    """The central daemon stops and starts again on the same endpoint: the node reconnects by itself, is admitted
+    by its next status within a second, and its new frames are taken (those sent meanwhile went with the closed
+    connection, which ZeroMQ drops, or come before the node is admitted again: a stranger's, counted)."""
+    first = _central()
+    receiver, _, _, _ = next(first)
+    endpoint = receiver.endpoint
+    node_ctx = zmq.Context()
+    link, stop = _node(receiver, node_ctx)
+    try:
+        _until(lambda: receiver.nodes["a"].clock.exchanges >= 1)
+        next(first, None)  # the central daemon stops
+        for k in range(3):
+            assert link.offer(_centroids("c1", k, time.monotonic_ns()))
+        again = _central(endpoint=endpoint)
+        receiver, intake, _, _ = next(again)
+        started = time.monotonic()
+        _until(lambda: receiver.nodes["a"].clock.exchanges >= 1, timeout_s=3.0)
+        assert time.monotonic() - started < 1.0  # (reconnected within 0.1 s, admitted by its next status)
+        assert link.offer(_centroids("c1", 10, time.monotonic_ns()))
+        _until(lambda: any(c.frame_id == 10 for c in intake.offered))
+        node = receiver.nodes["a"]
+        assert node.counters.admissions == 1 and len(intake.offered) <= 4 and intake.offered[-1].frame_id == 10
+    finally:
+        stop()
+        next(again, None)
+        node_ctx.term()
 
 
 def test_a_full_queue_drops_the_new_frame_and_counts_it():
