@@ -197,7 +197,7 @@ def send(endpoint: str, keys: str, seconds: float) -> None:
         ids,
         central,
         clock=NodeClock(),
-        cameras=lambda: tuple(CameraCounters(c, 0, 0, 0, 0, False) for c in ids),
+        cameras=lambda: tuple(CameraCounters(c, 0, 0, 0, 0, 0, False) for c in ids),
         stopping=stopping,
         context=ctx,
     )

@@ -286,7 +286,7 @@ class Node:
 
     def _camera_counters(self) -> tuple[CameraCounters, ...]:
         return tuple(
-            CameraCounters(t.camera_id, c.frames, c.incomplete, c.errors, c.stalls, t.lost)
+            CameraCounters(t.camera_id, c.frames, c.incomplete, c.dropped, c.errors, c.stalls, t.lost)
             for t, c in ((t, t.counters) for t in self.cameras)
         )
 

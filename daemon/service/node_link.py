@@ -93,6 +93,8 @@ class CameraCounters:
     """Frames detected and handed to the link."""
     incomplete: int
     """Frames the camera delivered incomplete, discarded."""
+    dropped: int
+    """Centroid frames the link's queue had no room for."""
     errors: int
     """Times the camera failed and was opened again."""
     stalls: int

@@ -309,10 +309,11 @@ class NodeReceiver:
             node.counters.inbox_dropped += 1
 
     def stages(self) -> dict[str, dict[str, int]]:
-        """``status``'s ``nodes`` stage (what no one node is counted for) and a ``node.NAME`` stage per node: whether
+        """``status``'s ``nodes`` stage (what no one node is counted for), a ``node.NAME`` stage per node: whether
         it is connected, its clock (offset node − central and drift, as magnitudes with their signs as flags, and the
         offset's uncertainty), its link's latency (node send → here, p50 and p99, µs), its queue and what it
-        dropped (there and here), and the counters of :class:`NodeCounters`."""
+        dropped (there and here), and the counters of :class:`NodeCounters`; and a ``capture.ID`` stage per camera
+        of a node, as the node last reported it (:class:`~.node_link.CameraCounters`), as a local camera's."""
         stages = {
             "nodes": {
                 "dropped": self.strangers + self.garbled,
@@ -346,6 +347,10 @@ class NodeReceiver:
                 "node_dropped": status.dropped if status is not None else 0,
                 **dataclasses.asdict(c),
             }
+            for camera in status.cameras if status is not None else ():
+                counters = dataclasses.asdict(camera)
+                del counters["camera_id"]
+                stages[f"capture.{node.cameras[camera.camera_id]}"] = {**counters, "lost": int(camera.lost)}
         return stages
 
     def close(self) -> None:

@@ -41,7 +41,7 @@ def _centroids(camera_id: str, frame_id: int, t_host_ns: int, n: int = 3) -> Cen
 def test_every_message_reads_back_and_bytes_that_are_not_one_are_refused():
     c = _centroids("left", 7, 123)
     for message in (
-        NodeStatus("a", 2**62, ("left", "right"), 3, 64, 10, 1, (CameraCounters("left", 5, 1, 0, 2, True),)),
+        NodeStatus("a", 2**62, ("left", "right"), 3, 64, 10, 1, (CameraCounters("left", 5, 1, 3, 0, 2, True),)),
         Ping(4, 99),
         Pong(4, 99, 100, 101),
         Refusal("no node 'z'"),
@@ -176,7 +176,7 @@ def _node(receiver, ctx, name="a", cameras=("c1", "c2"), clock=None, **keys):
         cameras,
         CentralConfig(endpoint=receiver.endpoint, **keys),
         clock=clock or NodeClock(),
-        cameras=lambda: tuple(CameraCounters(c, 0, 0, 0, 0, False) for c in cameras),
+        cameras=lambda: tuple(CameraCounters(c, 7, 1, 0, 0, 2, False) for c in cameras),
         stopping=stopping,
         context=ctx,
     )
@@ -215,6 +215,9 @@ def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_cent
         stage = receiver.stages()["node.a"]
         assert stage["connected"] == 1 and stage["frames"] == 20 and stage["clock_behind"] == 0
         assert abs(stage["clock_offset_us"] - OFFSET_NS / 1e3) < 200  # (+100 ppm for the seconds it has run)
+        assert receiver.stages()["capture.left"] == {
+            "frames": 7, "incomplete": 1, "dropped": 0, "errors": 0, "stalls": 2, "lost": 0
+        }  # (node a's c1, as it reports it)  # fmt: skip
     finally:
         stop()
     _until(lambda: not receiver.nodes["a"].admitted, timeout_s=3.0)
