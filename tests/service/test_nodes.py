@@ -1,6 +1,6 @@
-"""The node link in one process, over real ZeroMQ sockets on loopback: a node's link (:class:`NodeLink`) and the
-central daemon's receiver (:class:`NodeReceiver`) with the intake's callables recorded; the messages' encoding;
-the clock estimator on synthetic exchanges."""
+"""The node link in one process, over real ZeroMQ sockets on loopback: a node's link (:class:`NodeLink`), or a
+whole node with simulated cameras (:class:`Node`), and the central daemon's receiver (:class:`NodeReceiver`) with
+the intake's callables recorded; the messages' encoding; the clock estimator on synthetic exchanges."""
 
 from __future__ import annotations
 
@@ -9,22 +9,33 @@ import threading
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import zmq
 import zmq.auth
 from zmq_support import LOOPBACK_ANY
 
-from mocapd.daemon.core.config import CentralConfig, NodesConfig
+from mocapd.daemon.core.config import (
+    CameraConfig,
+    CameraDetectConfig,
+    CaptureConfig,
+    CentralConfig,
+    DetectConfig,
+    NodeConfig,
+    NodesConfig,
+)
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.core.link import LinkError
 from mocapd.daemon.service.capture import CameraEvent
-from mocapd.daemon.service.node import NodeLink
+from mocapd.daemon.service.node import Node, NodeLink
 from mocapd.daemon.service.node_clock import CHUNK, CHUNKS, ClockEstimator, NodeClock
 from mocapd.daemon.service.node_link import NODE, CameraCounters, CentroidFrame, NodeStatus, Ping, Pong, Refusal
 from mocapd.daemon.service.nodes import NodeReceiver, parse_node_url
 from mocapd.daemon.stages.detect import Centroids
+from mocapd.drivers.registry import camera_for_url
 from mocapd.sim.rig import CameraPlacement, RigSpec, build, calibration
+from mocapd.sim.world import SimSpec, SimWorld, install
 
 OFFSET_NS = 37_000_000
 DRIFT_PPM = 100.0
@@ -338,3 +349,51 @@ def test_over_curve_a_node_with_an_allowed_key_is_admitted_and_one_with_another_
     finally:
         stop_good()
         stop_bad()
+
+
+def test_a_node_runs_its_cameras_threads_with_its_own_detection_settings_and_masks(tmp_path):
+    """``Node`` with two free-running simulated cameras named otherwise than the central daemon names them, one of
+    them masked whole by a ``[detect.cameras.<id>]`` mask file: the receiver takes both cameras' frames, those of the
+    masked one without a centroid, the other's with the markers it sees."""
+    world = SimWorld(SimSpec(rig=RigSpec(cameras=2, resolution=(320, 256), focal_px=300.0)), realtime=True)
+    mask = tmp_path / "all.png"
+    cv2.imwrite(str(mask), np.full((256, 320), 255, np.uint8))
+    intake, stopping, ctx = Intake(), threading.Event(), zmq.Context()
+    receiver = NodeReceiver(
+        {"cam0": ("lab", "masked"), "cam1": ("lab", "clear")},
+        NodesConfig(endpoint=LOOPBACK_ANY),
+        offer=intake.offer,
+        event=intake.event,
+        keep=intake.kept.append,
+        calibration=world.calibration,
+        stopping=stopping,
+        context=ctx,
+    )
+    thread = threading.Thread(target=receiver.run, daemon=True)
+    thread.start()
+    config = NodeConfig(
+        name="lab",
+        sync="software",
+        central=CentralConfig(endpoint=receiver.endpoint),
+        capture=CaptureConfig(
+            cameras=(CameraConfig("masked", "sim://cam0"), CameraConfig("clear", "sim://cam1")), rate_hz=20.0
+        ),
+        detect=DetectConfig(cameras={"masked": CameraDetectConfig(mask=str(mask))}),
+    )
+    install(world)
+    node = None
+    try:
+        cameras = [camera_for_url(c.url, camera_id=c.id) for c in config.capture.cameras]
+        node = Node(config, cameras, context=ctx).start()
+        _until(lambda: {c.camera_id for c in intake.offered} == {"cam0", "cam1"} and len(intake.offered) >= 10)
+    finally:
+        if node is not None:
+            node.close()
+        install(None)
+        stopping.set()
+        thread.join()
+        receiver.close()
+        ctx.term()
+        world.close()
+    by_camera = {cid: [len(c) for c in intake.offered if c.camera_id == cid] for cid in ("cam0", "cam1")}
+    assert set(by_camera["cam0"]) == {0} and min(by_camera["cam1"]) > 10, by_camera
