@@ -8,8 +8,8 @@ markers and 8 stray markers fixed in the lab (40 in all) each camera sees as the
 centroids only, nothing rendered), with 0.05 px of noise, at 200 Hz. Per frame set, each of its two processes:
 
 - the daemon's (its node receiver's and assembler's threads): each camera's ``CentroidFrame`` decoded as it comes
-  off the link, taken by the receiver (host time to the central clock, undistorted, recorded: ``NodeReceiver``'s
-  frame path) and handed to the hardware assembler, which releases the set when the last camera's frame is in;
+  off the link, taken by the receiver (``NodeReceiver.take``: host time to the central clock, undistorted,
+  recorded) and handed to the hardware assembler, which releases the set when the last camera's frame is in;
 - the processing worker's (``bench_process.steps_of``): the request over the processing link, correspondence,
   triangulation, tracking and identification, the segment model, the messages;
 
@@ -132,7 +132,7 @@ def cost(cameras: int, seconds: float, rng) -> dict[str, np.ndarray]:
                 if i == len(data) - 1:
                     last = time.perf_counter()
                 frame = NODE.decode(message)
-                receiver._frame(receiver.nodes[nodes[frame.centroids.camera_id][0]], frame, t_ns)
+                receiver.take(receiver.nodes[nodes[frame.centroids.camera_id][0]], frame, t_ns)
             end = time.perf_counter()
             (fs,) = released
             released.clear()

@@ -209,7 +209,7 @@ class NodeReceiver:
                 continue
             node.heard_ns = now_ns
             if isinstance(message, CentroidFrame):
-                self._frame(node, message, now_ns)
+                self.take(node, message, now_ns)
             elif isinstance(message, Pong):
                 t1 = node.pings.pop(message.seq, None)
                 if t1 is not None:
@@ -284,7 +284,11 @@ class NodeReceiver:
         (node.lost.discard if change.opened else node.lost.add)(camera_id)
         self._event(CameraEvent(camera_id, opened=change.opened, ended=change.ended))
 
-    def _frame(self, node: NodeState, frame: CentroidFrame, now_ns: int) -> None:
+    def take(self, node: NodeState, frame: CentroidFrame, now_ns: int) -> None:
+        """A frame of admitted ``node``, arrived at ``now_ns`` (the receiver's thread; ``bench/bench_nodes.py``
+        times it): counted unsynced before the node's clock has an estimate, else its host time converted, its
+        centroids undistorted, named as the config names its camera, kept and offered (a camera of the node's that
+        was lost is opened first)."""
         c = frame.centroids
         camera_id = node.cameras.get(c.camera_id)
         if camera_id is None:
