@@ -62,7 +62,8 @@ def _run(args: argparse.Namespace) -> int:
     node = None
     try:
         cameras = [camera_for_url(c.url, camera_id=c.id) for c in cfg.capture.cameras]
-        node = Node(cfg, cameras, clock=clock, context=context).start()
+        node = Node(cfg, cameras, clock=clock, context=context)
+        node.start()
         stop.wait()
     finally:
         if node is not None:
