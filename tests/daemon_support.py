@@ -46,9 +46,22 @@ TOKEN_NAME = "lab-control.secret"
 """The daemons of the tests write their control token into ``tmp/TOKEN_NAME`` (not the default place)."""
 
 
+def spawn(args: list[str]) -> subprocess.Popen:
+    """A mocapd command in a session of its own (this environment, unbuffered), its log on a pipe (text)."""
+    return subprocess.Popen(
+        args,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        start_new_session=True,
+    )
+
+
 class DaemonProcess:
     """``mocapd run --sim`` with ``scenario`` (TOML text) and ``extra`` config (TOML text), in ``tmp``, which is
-    also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into. The log
+    also the folder its control token (:attr:`token_path`) and the calibrations it is asked for go into; its
+    ``publish`` and ``control`` sockets bound there (by default on loopback ports the system chooses). The log
     goes to :attr:`log_lines`; :attr:`endpoints` has the bound sockets once :meth:`start` returns."""
 
     def __init__(
@@ -59,13 +72,15 @@ class DaemonProcess:
         extra: str = SYNC,
         rate_hz: float = RATE_HZ,
         trigger: str | None = None,
+        publish: str = LOOPBACK_ANY,
+        control: str = LOOPBACK_ANY,
     ):
         self.scenario_path = tmp / "scenario.toml"
         self.scenario_path.write_text(scenario)
         self.config_path = tmp / "mocapd.toml"
         self.token_path = tmp / TOKEN_NAME
         self.config_path.write_text(
-            f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+            f'[publish]\nendpoint = "{publish}"\n[control]\nendpoint = "{control}"\n'
             f'token_file = "{self.token_path}"\n'
             f'[capture]\nsim = "{self.scenario_path}"\ncalibrations = "{tmp}"\n'
             + (f'trigger = "{trigger}"\n' if trigger else "")
@@ -92,14 +107,7 @@ class DaemonProcess:
         return SimWorld(dataclasses.replace(load_spec(self.scenario_path), render_processes=0))
 
     def start(self, *, timeout_s: float = 60.0) -> DaemonProcess:
-        self.process = subprocess.Popen(
-            self.args,
-            stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            start_new_session=True,
-        )
+        self.process = spawn(self.args)
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + timeout_s
         token = False  # written once the sockets are bound

@@ -34,6 +34,21 @@ UNREACHED = {
     "sync.software_tolerance_ms": "read by the software-sync assembler only (see sync.mode)",
     "capture.calibration": "mocapd run --sim uses the simulator's calibration instead (run.sim_config); "
     "tests/service/test_lab_cameras.py runs a lab's calibration file",
+    **{
+        f"{section}.{key}": "read by the bridge (mocapd qtm-rt, mocapd lsl), which this run does not start: two more "
+        "processes starting beside the daemon delay the simulator's idle render workers past the standing start on "
+        "a 2-core machine; tests/bridges/ run them from these sections (test_qtm_rt_run.py starts them from mocapd run)"
+        for section, keys in (
+            ("qtm_rt", ("enabled", "address", "port", "allow_remote", "max_clients", "send_buffer_kib")),
+            ("lsl", ("enabled", "name", "source_id", "allow_remote", "events")),
+        )
+        for key in keys
+    },
+    **{
+        f"nodes.{key}": "the nodes' socket is bound only when a camera is a node's (node://); "
+        "tests/service/test_nodes_e2e.py and test_nodes_netns.py run them, with CURVE"
+        for key in ("endpoint", "allow_remote", "insecure_remote", "curve_secret_key", "curve_clients")
+    },
 }
 """Keys the run below cannot reach, and why."""
 
@@ -103,9 +118,9 @@ vanish_for_s = 1.0
 again (``capture.reopen_interval_s``), and segments lost are found again (``tracking.reacquire_mm``)."""
 
 
-def full_config(tmp: Path) -> str:
+def full_config(tmp: Path, *, bridges: bool = True) -> str:
     """A config (TOML text) that sets every key to a valid value other than its default, for ``mocapd run --sim``
-    in ``tmp`` (its files there)."""
+    in ``tmp`` (its files there); without ``bridges``, the QTM RT and LSL bridges are not enabled."""
     for side in ("publish", "control"):
         (tmp / side / "clients").mkdir(parents=True)
         zmq.auth.create_certificates(tmp / side, "server")
@@ -153,6 +168,7 @@ gain_db = 1.0
 frame_timeout_s = 2.0
 reopen_interval_s = 0.3
 sim = "{tmp / "scenario.toml"}"
+sim_cable = "ipc://{tmp / "cable"}"
 [pipeline]
 inbox = 2048
 frame_sets = 128
@@ -199,15 +215,21 @@ coast_frames = 12
 rigid_mm = 11.0
 reacquire_mm = 420.0
 track_frames = 12
+[nodes]
+endpoint = "tcp://0.0.0.0:*"
+allow_remote = true
+insecure_remote = true
+curve_secret_key = "{tmp / "publish" / "server.key_secret"}"
+curve_clients = "{tmp / "publish" / "clients"}"
 [qtm_rt]
-enabled = true
+enabled = {str(bridges).lower()}
 address = "127.0.0.2"
 port = 0
 allow_remote = true
 max_clients = 8
 send_buffer_kib = 512
 [lsl]
-enabled = true
+enabled = {str(bridges).lower()}
 name = "reach"
 source_id = "reach"
 allow_remote = true
@@ -234,12 +256,10 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
         ":".join([str(tmp_path / "hook"), str(ROOT / "tests"), *filter(None, [os.environ.get("PYTHONPATH")])]),
     )
     monkeypatch.setenv(READS, str(tmp_path / "reads"))
-    (tmp_path / "lsl_api.cfg").write_text("[multicast]\nResolveScope = machine\n")  # liblsl reads it: on this host
-    monkeypatch.setenv("LSLAPICFG", str(tmp_path / "lsl_api.cfg"))
     keys = {(owner.__qualname__, name): path for path, owner, name in leaves(DaemonConfig)}
     wanted = {key for key, path in keys.items() if path not in UNREACHED}
     daemon = DaemonProcess(tmp_path, scenario=SCENARIO)
-    daemon.config_path.write_text(full_config(tmp_path))
+    daemon.config_path.write_text(full_config(tmp_path, bridges=False))
     daemon.args = [*daemon.args[: daemon.args.index("--rate-hz")], "--record", "reach"]
 
     def read() -> set[tuple[str, str]]:
@@ -249,12 +269,15 @@ def test_every_key_is_read_by_the_daemon_or_its_worker(tmp_path, monkeypatch):
 
     with daemon:
         deadline = time.monotonic() + 90
-        while not wanted <= read() and time.monotonic() < deadline and daemon.process.poll() is None:
+        subject = tmp_path / "subject.toml"  # the automatic static capture's, once it is saved
+        while not (wanted <= read() and subject.is_file()) and time.monotonic() < deadline:
+            if daemon.process.poll() is not None:
+                break
             time.sleep(0.5)
         assert daemon.stop() == 0, daemon.log()
     unread = sorted(keys[key] for key in wanted - read())
     assert not unread, f"keys nothing read: {', '.join(unread)}\n{daemon.log()}"
-    assert (tmp_path / "subject.toml").is_file()  # the subject was calibrated, and saved
+    assert subject.is_file(), daemon.log()  # the subject was calibrated, and saved
 
 
 def test_a_mask_of_another_size_stops_the_daemon_at_build_before_any_device_or_worker(tmp_path, monkeypatch):
