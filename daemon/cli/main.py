@@ -15,12 +15,12 @@ from mocapd.daemon.core import config, log
 from mocapd.daemon.core.errors import ConfigError, MocapError
 from mocapd.daemon.stages.model.markerset import load_markerset
 
-from . import calibrate, devices, kinematics, replay, run
+from . import calibrate, devices, kinematics, replay, run, web
 from . import export as export_command
 from . import process as process_cmd
 from . import reconstruct as reconstruct_cmd
 
-COMMANDS = (run, replay, process_cmd, kinematics, calibrate, devices, reconstruct_cmd, export_command)
+COMMANDS = (run, replay, process_cmd, kinematics, calibrate, devices, reconstruct_cmd, export_command, web)
 
 _log = logging.getLogger(__name__)
 

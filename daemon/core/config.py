@@ -421,6 +421,33 @@ class ControlConfig(SocketConfig):
 
 
 @dataclasses.dataclass(frozen=True)
+class WebConfig:
+    """``[web]``: the browser display (``mocapd web``, docs/web.md), a process beside the daemon that reads the
+    daemon's ``publish`` and ``control`` endpoints."""
+
+    bind: str = "127.0.0.1"
+    """The address the HTTP server listens on; one that is not loopback is refused unless ``allow_remote``."""
+    port: int = setting(8080, ge=0, le=65535)
+    """The HTTP port (0: one the system chooses, written in the log)."""
+    rate_hz: float = setting(60.0, gt=0, le=1000)
+    """The display's rate: each browser is sent the latest pose and markers at most this often."""
+    allow_remote: bool = False
+    """A ``bind`` address that is not loopback is refused unless this is true."""
+    token_file: str | None = None
+    """The file holding the operator token the display's controls need (its first line); None: a fresh token,
+    printed at start."""
+    calibration: str | None = None
+    """The calibration file whose cameras the 3-D view shows; None: ``capture.calibration``."""
+
+    def __post_init__(self) -> None:
+        host = f"[{self.bind}]" if ":" in self.bind else self.bind
+        if not self.allow_remote and not is_local(f"tcp://{host}:0"):
+            raise ValueError(
+                f"bind: {self.bind} is not loopback; set allow_remote = true to serve the display to others"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
 class CameraConfig:
     """``[[capture.cameras]]``: one camera, by its id in the calibration file and the URL of its device."""
 
@@ -621,6 +648,7 @@ class DaemonConfig:
     correspond: CorrespondConfig = CorrespondConfig()
     labelling: LabellingConfig = LabellingConfig()
     tracking: TrackingConfig = TrackingConfig()
+    web: WebConfig = WebConfig()
 
     def __post_init__(self) -> None:
         configured = [c.id for c in self.capture.cameras]

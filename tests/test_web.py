@@ -1,0 +1,442 @@
+"""``mocapd web``, the browser display: its server through aiohttp's test client against a real ``mocapd run --sim``
+(every WebSocket message valid by the schemas, the pacing, a browser that never reads, the operator token), then
+the page in Debian's chromium driven by Playwright, against the real ``mocapd web`` process (skipped without
+/usr/bin/chromium; .ci/setup installs it). One daemon serves the whole module; the last test kills and restarts it."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zmq
+from aiohttp import WSMsgType
+from aiohttp.test_utils import TestClient, TestServer
+from daemon_support import SMALL, SYNC, DaemonProcess
+from message_support import validate
+from zmq_support import LOOPBACK_ANY
+
+from mocapd.daemon.bridges.web.pacing import Pacer
+from mocapd.daemon.bridges.web.relay import TOPICS
+from mocapd.daemon.bridges.web.server import BROWSERS, Settings, application
+from mocapd.daemon.cli import main as mocapd_main
+from mocapd.daemon.core import config
+from mocapd.daemon.core.errors import ConfigError
+from mocapd.daemon.rig import calfile
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+OPERATOR = "operator-token-of-the-tests"
+RECORD = '[record]\ndirectory = "{}"\n'
+
+
+def topic_of(message: dict) -> str:
+    """The topic of a WebSocket message by the key only its topic has (docs/web.md, as the page tells them)."""
+    for key, topic in (("markerset", "description"), ("joint_angles_deg", "pose"), ("labelled", "markers")):
+        if key in message:
+            return topic
+    return "status" if "rate_hz" in message else "reply" if "ok" in message else "calibration"
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("web")
+    (tmp / "sessions").mkdir()
+    d = DaemonProcess(tmp, scenario=SMALL, extra=SYNC + RECORD.format(tmp / "sessions")).start()
+    calfile.save(d.world().calibration(), tmp / "calibration.toml")
+    yield d
+    if d.process.poll() is None:
+        d.stop()
+
+
+def settings_of(d: DaemonProcess, **overrides) -> Settings:
+    return Settings(
+        publish=d.endpoints["publish"],
+        control=d.endpoints["control"],
+        daemon_token_files=(d.token_path,),
+        **{"token": OPERATOR, **overrides},
+    )
+
+
+def serve(settings: Settings, body):
+    """Run ``await body(client)`` against the application of ``settings`` on aiohttp's test server."""
+
+    async def run():
+        async with TestClient(TestServer(application(settings))) as client:
+            return await body(client)
+
+    return asyncio.run(run())
+
+
+async def receive_for(ws, seconds: float) -> list[dict]:
+    out, deadline = [], time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            message = await ws.receive(timeout=left)
+        except asyncio.TimeoutError:
+            break
+        assert message.type == WSMsgType.TEXT, message
+        out.append(json.loads(message.data))
+    return out
+
+
+# --- the server ---------------------------------------------------------------------------------------------------
+
+
+def received(settings: Settings, seconds: float) -> list[dict]:
+    """What a browser connected to the application of ``settings`` receives in ``seconds``."""
+
+    async def body(client):
+        ws = await client.ws_connect("/ws")
+        got = await receive_for(ws, seconds)
+        await ws.close()
+        return got
+
+    return serve(settings, body)
+
+
+def test_every_websocket_message_is_the_protocols_and_valid(daemon):
+    got = received(settings_of(daemon), 2.5)
+    topics = [topic_of(m) for m in got]
+    for message, topic in zip(got, topics):
+        validate(topic, message)
+    assert topics[0] == "description", "the description comes first, as the browser connects"
+    assert topics.count("description") == 1, "the daemon re-sends an unchanged description; the display does not"
+    assert topics.count("status") >= 2
+    poses = [m["frame"] for m in got if topic_of(m) == "pose"]
+    markers = [m["frame"] for m in got if topic_of(m) == "markers"]
+    # At 20 Hz, below the display's 60 Hz, every frame set goes out, each pose with its markers.
+    assert len(poses) >= 30 and poses == list(range(poses[0], poses[0] + len(poses)))
+    assert set(poses) <= set(markers) | {markers[-1] + 1}
+
+
+def test_the_display_rate_takes_the_latest_frame_sets():
+    pacer, period = Pacer(60.0), 5_000_000  # frame sets at 200 Hz, 5 ms apart
+    taken = [f for f in range(2000) if pacer.take(f, f * period) | pacer.take(f, f * period + 1000)]
+    assert len(taken) == pytest.approx(2000 * 60 / 200, abs=1)  # 60 a second on average, each at once
+    assert max(b - a for a, b in zip(taken, taken[1:])) == 4  # 16.7 ms: at most 4 periods of 5 ms apart
+    # After a pause the next frame set goes at once, and the one after it waits: no burst to catch up.
+    assert pacer.take(10_000, 2000 * period + 10**9) and not pacer.take(10_001, 2001 * period + 10**9)
+    with pytest.raises(ValueError):
+        Pacer(0)
+
+
+def test_a_slow_display_rate_still_pairs_each_pose_with_its_markers(daemon):
+    got = received(settings_of(daemon, rate_hz=5.0), 2.0)
+    poses = [m["frame"] for m in got if topic_of(m) == "pose"]
+    markers = [m["frame"] for m in got if topic_of(m) == "markers"]
+    # The n-th taken is the first to arrive after the pacer's first due time + n × 200 ms: frame set k + 4n of the
+    # daemon's 20 Hz, or k + 4n + 1 when that one came a little early (its jitter, less than the 50 ms between sets).
+    offsets = {f - 4 * i for i, f in enumerate(poses)}
+    assert len(poses) >= 4 and max(offsets) - min(offsets) <= 1, poses
+    assert set(markers) - {markers[0]} <= set(poses) and set(poses) - {poses[-1]} <= set(markers)
+
+
+def test_a_browser_that_never_reads_holds_one_message_per_topic():
+    """A WebSocket that is opened and never read (a raw socket: nothing reads its end) is offered 100 MB; the
+    server keeps at most one message per topic for it, and a browser beside it still gets the latest."""
+    text = json.dumps({"labelled": [], "pad": "x" * 20_000})
+    offers = 5000
+
+    async def body(client):
+        browsers = client.server.app[BROWSERS]
+        reader, writer = await asyncio.open_connection(client.host, client.port)
+        writer.write(
+            f"GET /ws HTTP/1.1\r\nHost: {client.host}:{client.port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+        )
+        assert (await reader.readuntil(b"\r\n\r\n")).startswith(b"HTTP/1.1 101")
+        while not browsers.connected:
+            await asyncio.sleep(0.01)
+        (stalled,) = browsers.connected
+        reading = await client.ws_connect("/ws")
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        browsers.deliver("description", "{}", {})
+        for i in range(offers):
+            browsers.deliver("markers", text.replace('"pad"', f'"n": {i}, "pad"'), {})
+            await asyncio.sleep(0)
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        last = -1
+        while last < offers - 1:
+            last = json.loads((await reading.receive(timeout=10)).data).get("n", -1)
+        waiting, replaced = stalled.waiting, stalled.replaced
+        writer.close()
+        await reading.close()
+        return grown, waiting, replaced
+
+    grown, waiting, replaced = serve(Settings("tcp://127.0.0.1:1", "tcp://127.0.0.1:1", (Path("/nonexistent"),)), body)
+    assert waiting <= len(TOPICS)
+    assert replaced > offers * 0.9  # its socket's buffers took the first few, then it fell behind for good
+    # What the server holds for each: its slots and its transport's buffer (aiohttp's 64 KiB high-water mark), and
+    # the reading client's bounded buffer, not the 100 MB offered.
+    assert grown < 2 * 2**20, grown
+
+
+def control_requests(d: DaemonProcess) -> int:
+    """The requests the daemon has answered so far (this one included)."""
+    with zmq.Context() as ctx:
+        return d.request(ctx, "status").result["stages"]["control"]["requests"]
+
+
+def test_control_needs_the_operator_token(daemon):
+    async def body(client):
+        ws = await client.ws_connect("/ws")
+        replies = []
+
+        async def ask(request) -> dict:
+            await ws.send_str(request if isinstance(request, str) else json.dumps(request))
+            while True:
+                message = json.loads((await ws.receive(timeout=30)).data)
+                if topic_of(message) == "reply":
+                    validate("reply", message)
+                    replies.append(message)
+                    return message
+
+        s0 = control_requests(daemon)
+        no_token = await ask({"cmd": "record-start", "args": {"name": "refused"}})
+        wrong = await ask({"cmd": "record-start", "args": {"name": "refused"}, "token": "guess"})
+        s1 = control_requests(daemon)
+        shutdown = await ask({"cmd": "shutdown", "token": OPERATOR})
+        garbled = await ask("{not json")
+        unknown = await ask({"cmd": "dance"})
+        started = await ask({"cmd": "record-start", "args": {"name": "with-token"}, "token": OPERATOR})
+        stopped = await ask({"cmd": "record-stop", "token": OPERATOR})
+        job = await ask({"cmd": "job", "args": {"id": 10**6}})
+        await ws.close()
+        return no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job
+
+    no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job = serve(settings_of(daemon), body)
+    assert no_token["error"]["code"] == wrong["error"]["code"] == "unauthorized"
+    assert "operator token" in no_token["error"]["message"]
+    assert s1 - s0 == 1, "only the status request after them reached the daemon"
+    assert shutdown["error"]["code"] == "not-available" and "record-start" in shutdown["error"]["message"]
+    assert garbled["error"]["code"] == "bad-json"
+    assert unknown["error"]["code"] == "unknown-command"
+    assert started["ok"] and started["result"]["directory"].endswith("with-token")
+    assert stopped["ok"] and stopped["result"]["state"]
+    assert job["error"]["code"] == "failed"  # a read command needs no token; the daemon knows no such job
+
+
+def test_a_display_without_a_token_is_view_only(daemon):
+    async def body(client):
+        ws = await client.ws_connect("/ws")
+        await ws.send_str(json.dumps({"cmd": "record-start", "token": ""}))
+        while topic_of(reply := json.loads((await ws.receive(timeout=30)).data)) != "reply":
+            pass
+        await ws.close()
+        return reply
+
+    assert serve(settings_of(daemon, token=None), body)["error"]["code"] == "unauthorized"
+
+
+def test_a_page_of_another_site_may_not_open_the_websocket(daemon):
+    async def body(client):
+        other = await client.get("/ws", headers={"Origin": "http://elsewhere.example", "Upgrade": "websocket"})
+        page = await client.get("/")
+        cameras = await (await client.get("/cameras")).json()
+        return other.status, page.status, cameras
+
+    calibration = str(daemon.token_path.parent / "calibration.toml")
+    status, page, cameras = serve(settings_of(daemon, calibration=calibration), body)
+    assert (status, page) == (403, 200)
+    world = daemon.world().calibration()
+    assert [c["id"] for c in cameras["cameras"]] == list(world.ids)
+    for c, truth in zip(cameras["cameras"], world.cameras):
+        assert c["position_mm"] == pytest.approx(truth.center_mm, abs=0.05)
+
+
+def test_the_web_section_refuses_a_network_address_without_allow_remote(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="web: bind: 0.0.0.0 is not loopback; set allow_remote"):
+        config.loads(config.DaemonConfig, '[web]\nbind = "0.0.0.0"\n', source="mocapd.toml")
+    assert config.loads(config.DaemonConfig, '[web]\nbind = "0.0.0.0"\nallow_remote = true\n', source="x").web.port
+    assert mocapd_main.main(["web", "--bind", "192.168.1.20", "--port", "0"]) == 1
+    assert "not loopback" in capsys.readouterr().err
+    assert mocapd_main.main(["web", "--operator-token-file", str(tmp_path / "none")]) == 1
+    assert f"cannot read the control token from {tmp_path / 'none'}" in capsys.readouterr().err
+
+
+# --- the page in a real browser -----------------------------------------------------------------------------------
+
+needs_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is absent")
+
+
+@pytest.fixture(scope="module")
+def web(daemon):
+    """``mocapd web`` for the daemon, on a port the system chooses; its view-only URL."""
+    tmp = daemon.token_path.parent
+    (tmp / "operator.token").write_text(OPERATOR + "\n")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "mocapd.daemon.cli.main", "web", "--config", str(daemon.config_path), "--port", "0"]
+        + ["--publish", daemon.endpoints["publish"], "--control", daemon.endpoints["control"]]
+        + ["--operator-token-file", str(tmp / "operator.token"), "--calibration", str(tmp / "calibration.toml")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    url = re.search(r"view at (\S+)", process.stdout.readline()).group(1)
+    yield url
+    process.terminate()
+    process.wait(10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not CHROMIUM.exists():
+        pytest.skip("Debian's chromium (/usr/bin/chromium) is absent")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url: str, query: str = "", *, size=(800, 500)):
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    errors = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url + query)
+    page.wait_for_function("window.mocapdDisplay && mocapdDisplay.state.pose && mocapdDisplay.state.markers")
+    return page, errors
+
+
+def drawn_per_second(page, seconds: float = 2.0) -> float:
+    d0, t0 = page.evaluate("mocapdDisplay.state.drawn"), time.monotonic()
+    time.sleep(seconds)
+    return (page.evaluate("mocapdDisplay.state.drawn") - d0) / (time.monotonic() - t0)
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, web):
+    page, errors = open_page(browser, web, size=(640, 400))
+    fps = drawn_per_second(page)
+    assert 45 <= fps <= 66, f"{fps:.1f} frames drawn a second (the browser's 60 Hz)"
+    page.check("#freeze")
+    page.wait_for_timeout(200)
+    points = page.evaluate(
+        "mocapdDisplay.state.markers.labelled.filter((m) => m.xyz_mm).map((m) => mocapdDisplay.view.project(m.xyz_mm))"
+    )
+    canvas = page.locator("#scene")
+    shot = canvas.screenshot(path=str(Path(os.environ.get("MOCAPD_WEB_SHOTS", "/tmp")) / "mocapd-web-3d.png"))
+    image = cv2.cvtColor(cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    box = canvas.bounding_box()
+    scale = image.shape[1] / box["width"]
+    marker = (0xFF, 0xD0, 0x00)
+
+    is_marker = np.all(np.abs(image.astype(int) - marker) <= 8, axis=2)  # (H, W)
+
+    def near_marker_colour(x: float, y: float) -> bool:
+        col, row = round(x * scale), round(y * scale)
+        return bool(is_marker[max(0, row - 3) : row + 4, max(0, col - 3) : col + 4].any())
+
+    inside = [(x, y) for x, y in points if 3 < x < box["width"] - 3 and 3 < y < box["height"] - 3]
+    hits = sum(near_marker_colour(x, y) for x, y in inside)
+    assert len(inside) >= 20 and hits >= 0.8 * len(inside), (hits, len(inside))  # some are hidden by others
+    # Elsewhere, no marker colour: the pixels of that colour are all within the markers' drawn radius of a point.
+    rows, cols = np.nonzero(is_marker)
+    projected = np.array(inside) * scale
+    distance = np.min(np.hypot(cols[:, None] - projected[:, 0], rows[:, None] - projected[:, 1]), axis=1)
+    assert rows.size and np.all(distance < 20 * scale), np.max(distance)
+    page.uncheck("#freeze")
+    last = page.evaluate(
+        "mocapdDisplay.charts.draw(), [mocapdDisplay.charts.last('knee', 'right'), "
+        "mocapdDisplay.state.pose.joint_angles_deg.r_knee[0]]"
+    )
+    assert last[0] == pytest.approx(last[1], abs=0.1)
+    assert not errors, errors
+    page.close()
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_the_feedback_bar_turns_green_inside_the_band_and_amber_outside(browser, web):
+    lo, hi = 20.0, 45.0  # the simulated walk's right knee flexes from about 0 to 55 degrees
+    page, errors = open_page(browser, web, f"?joint=r_knee&angle=0&lo={lo:g}&hi={hi:g}&full=1", size=(800, 500))
+    seen = []
+    for _ in range(80):
+        seen.append(page.evaluate("[mocapdDisplay.feedback.shown, mocapdDisplay.feedback.colour()]"))
+        page.wait_for_timeout(40)
+    green, amber = "rgb(47, 191, 79)", "rgb(240, 160, 32)"
+    for value, colour in seen:
+        assert colour == (green if lo <= value <= hi else amber), (value, colour)
+    assert {green, amber} <= {colour for _, colour in seen}
+    shots = Path(os.environ.get("MOCAPD_WEB_SHOTS", "/tmp"))
+    page.screenshot(path=str(shots / "mocapd-web-feedback.png"))
+    assert page.evaluate("location.search").count("lo=20") == 1  # the settings stay in the URL
+    assert not errors, errors
+    page.close()
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_the_record_button_makes_a_session_that_export_reads(browser, web, daemon, tmp_path):
+    viewer, _ = open_page(browser, web)
+    assert viewer.locator("#controls").is_hidden()
+    refused = viewer.evaluate("mocapdDisplay.stream.request('record-start', {name: 'viewer'})")
+    assert refused["error"]["code"] == "unauthorized"
+    viewer.close()
+    page, errors = open_page(browser, web, f"?token={OPERATOR}")
+    page.fill("#record-name", "from-the-page")
+    page.click("#record-start")
+    page.wait_for_function("mocapdDisplay.controls.last?.cmd === 'record-start'")
+    assert page.evaluate("mocapdDisplay.controls.last.reply.ok"), page.evaluate("mocapdDisplay.controls.last")
+    page.wait_for_timeout(1500)
+    page.click("#record-stop")
+    page.wait_for_function("mocapdDisplay.controls.last?.cmd === 'record-stop'")
+    assert page.evaluate("mocapdDisplay.controls.last.reply.ok")
+    session = daemon.token_path.parent / "sessions" / "from-the-page"
+    out = tmp_path / "poses.csv"
+    subprocess.run(
+        [sys.executable, "-m", "mocapd.daemon.cli.main", "export", str(session), "--csv", str(out)], check=True
+    )
+    rows = out.read_text().splitlines()
+    assert len(rows) > 1 + 20  # 1.5 s at 20 Hz
+    assert not errors, errors
+    page.close()
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_the_banner_shows_when_the_daemon_goes_and_the_page_reconnects_when_it_returns(browser, web, daemon):
+    page, errors = open_page(browser, web)
+    page.evaluate("window.notReloaded = true")
+    daemon.stop()
+    page.wait_for_function("!document.getElementById('banner').hidden", timeout=10_000)
+    assert "daemon" in page.inner_text("#banner")
+    tmp = daemon.token_path.parent
+    again = DaemonProcess(tmp, scenario=SMALL, extra=SYNC + RECORD.format(tmp / "sessions"))
+    text = again.config_path.read_text()
+    for name in ("publish", "control"):  # the same endpoints as before: the display's subscriber reconnects
+        text = text.replace(
+            f'[{name}]\nendpoint = "{LOOPBACK_ANY}"', f'[{name}]\nendpoint = "{daemon.endpoints[name]}"'
+        )
+    again.config_path.write_text(text)
+    daemon.process = again.start().process
+    frame = page.evaluate("mocapdDisplay.state.pose.frame")
+    page.wait_for_function(f"mocapdDisplay.state.pose.frame < {frame}", timeout=30_000)  # the new run's frames
+    page.wait_for_function("document.getElementById('banner').hidden", timeout=10_000)
+    assert page.evaluate("window.notReloaded === true")
+    assert not errors, errors
+    page.close()
