@@ -9,6 +9,7 @@ import asyncio
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -142,10 +143,10 @@ def test_a_slow_display_rate_still_pairs_each_pose_with_its_markers(daemon):
     got = received(settings_of(daemon, rate_hz=5.0), 2.0)
     poses = [m["frame"] for m in got if topic_of(m) == "pose"]
     markers = [m["frame"] for m in got if topic_of(m) == "markers"]
-    # The n-th taken is the first to arrive after the pacer's first due time + n × 200 ms: frame set k + 4n of the
-    # daemon's 20 Hz, or k + 4n + 1 when that one came a little early (its jitter, less than the 50 ms between sets).
-    offsets = {f - 4 * i for i, f in enumerate(poses)}
-    assert len(poses) >= 4 and max(offsets) - min(offsets) <= 1, poses
+    # At most one frame set a period (200 ms) of the 2 s, and one at either end; the daemon's others (20 Hz) were not
+    # sent. (Which ones were taken depends on when they arrived: test_the_display_rate_takes_the_latest_frame_sets.)
+    assert 2 <= len(poses) <= 2.0 * 5 + 2 and poses == sorted(set(poses)), poses
+    # Each pose with its markers (but at the ends of the window: the first markers may be of a pose before it).
     assert set(markers) - {markers[0]} <= set(poses) and set(poses) - {poses[-1]} <= set(markers)
 
 
@@ -221,10 +222,16 @@ def test_control_needs_the_operator_token(daemon):
         started = await ask({"cmd": "record-start", "args": {"name": "with-token"}, "token": OPERATOR})
         stopped = await ask({"cmd": "record-stop", "token": OPERATOR})
         job = await ask({"cmd": "job", "args": {"id": 10**6}})
+        static = (await ask({"cmd": "calibrate-subject", "args": {"frames": 5}, "token": OPERATOR}))["result"]["job"]
+        while static["state"] == "running":
+            await asyncio.sleep(0.1)
+            static = (await ask({"cmd": "job", "args": {"id": static["id"]}}))["result"]["job"]
         await ws.close()
-        return no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job
+        return no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job, static
 
-    no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job = serve(settings_of(daemon), body)
+    no_token, wrong, s0, s1, shutdown, garbled, unknown, started, stopped, job, static = serve(
+        settings_of(daemon), body
+    )
     assert no_token["error"]["code"] == wrong["error"]["code"] == "unauthorized"
     assert "operator token" in no_token["error"]["message"]
     assert s1 - s0 == 1, "only the status request after them reached the daemon"
@@ -234,6 +241,8 @@ def test_control_needs_the_operator_token(daemon):
     assert started["ok"] and started["result"]["directory"].endswith("with-token")
     assert stopped["ok"] and stopped["result"]["state"]
     assert job["error"]["code"] == "failed"  # a read command needs no token; the daemon knows no such job
+    validate("job", static)  # the daemon's job, followed to its end (done, unless the walking subject fails it)
+    assert static["kind"] == "calibrate-subject" and static["args"]["frames"] == 5 and static["t_end_ns"], static
 
 
 def test_a_display_without_a_token_is_view_only(daemon):
@@ -274,6 +283,22 @@ def test_the_web_section_refuses_a_network_address_without_allow_remote(tmp_path
     assert f"cannot read the control token from {tmp_path / 'none'}" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None,
+    reason="systemd-analyze is not installed (Debian package systemd; .ci/setup installs it)",
+)
+def test_the_web_unit_passes_systemd_analyze_verify(tmp_path):
+    mocapd = shutil.which("mocapd", path=os.path.dirname(sys.executable))
+    assert mocapd, "mocapd is not installed in this environment"
+    text = (Path(__file__).resolve().parents[1] / "systemd" / "mocapd-web.service").read_text()
+    assert "/opt/mocapd/bin/mocapd web --config /etc/mocapd/mocapd.toml" in text
+    unit = tmp_path / "mocapd-web.service"
+    unit.write_text(text.replace("/opt/mocapd/bin/mocapd", mocapd))
+    result = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+    complaints = [line for line in (result.stdout + result.stderr).splitlines() if "mocapd" in line]
+    assert result.returncode == 0 and not complaints, result.stdout + result.stderr
+
+
 # --- the page in a real browser -----------------------------------------------------------------------------------
 
 needs_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium (/usr/bin/chromium) is absent")
@@ -311,6 +336,13 @@ def browser():
         b.close()
 
 
+@pytest.fixture
+def shots(tmp_path) -> Path:
+    """Where the browser tests save their screenshots: ``$MOCAPD_WEB_SHOTS`` (docs/img for the README's), else a
+    temporary folder."""
+    return Path(os.environ.get("MOCAPD_WEB_SHOTS", tmp_path))
+
+
 def open_page(browser, url: str, query: str = "", *, size=(800, 500)):
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     errors = []
@@ -329,17 +361,20 @@ def drawn_per_second(page, seconds: float = 2.0) -> float:
 
 @needs_chromium
 @pytest.mark.slow
-def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, web):
+def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, web, shots):
     page, errors = open_page(browser, web, size=(640, 400))
     fps = drawn_per_second(page)
     assert 45 <= fps <= 66, f"{fps:.1f} frames drawn a second (the browser's 60 Hz)"
+    page.set_viewport_size({"width": 1280, "height": 800})
+    page.wait_for_timeout(500)
     page.check("#freeze")
     page.wait_for_timeout(200)
+    page.screenshot(path=str(shots / "web-3d.png"))
     points = page.evaluate(
         "mocapdDisplay.state.markers.labelled.filter((m) => m.xyz_mm).map((m) => mocapdDisplay.view.project(m.xyz_mm))"
     )
     canvas = page.locator("#scene")
-    shot = canvas.screenshot(path=str(Path(os.environ.get("MOCAPD_WEB_SHOTS", "/tmp")) / "mocapd-web-3d.png"))
+    shot = canvas.screenshot()
     image = cv2.cvtColor(cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     box = canvas.bounding_box()
     scale = image.shape[1] / box["width"]
@@ -371,7 +406,7 @@ def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, 
 
 @needs_chromium
 @pytest.mark.slow
-def test_the_feedback_bar_turns_green_inside_the_band_and_amber_outside(browser, web):
+def test_the_feedback_bar_turns_green_inside_the_band_and_amber_outside(browser, web, shots):
     lo, hi = 20.0, 45.0  # the simulated walk's right knee flexes from about 0 to 55 degrees
     page, errors = open_page(browser, web, f"?joint=r_knee&angle=0&lo={lo:g}&hi={hi:g}&full=1", size=(800, 500))
     seen = []
@@ -382,8 +417,7 @@ def test_the_feedback_bar_turns_green_inside_the_band_and_amber_outside(browser,
     for value, colour in seen:
         assert colour == (green if lo <= value <= hi else amber), (value, colour)
     assert {green, amber} <= {colour for _, colour in seen}
-    shots = Path(os.environ.get("MOCAPD_WEB_SHOTS", "/tmp"))
-    page.screenshot(path=str(shots / "mocapd-web-feedback.png"))
+    page.screenshot(path=str(shots / "web-feedback.png"))
     assert page.evaluate("location.search").count("lo=20") == 1  # the settings stay in the URL
     assert not errors, errors
     page.close()
