@@ -8,7 +8,11 @@ from typing import Any
 
 from aiohttp import web
 
-from .relay import TOPICS
+from .relay import FRAME_TOPICS, TOPICS
+
+SLOTS = ("description", "frame") + tuple(t for t in TOPICS if t not in FRAME_TOPICS and t != "description")
+"""A browser's slots, in the order they are sent: the frame set's (its ``pose``, then its ``markers``) after the
+description."""
 
 log = logging.getLogger(__name__)
 
@@ -16,25 +20,36 @@ log = logging.getLogger(__name__)
 class Browser:
     """One WebSocket: :meth:`offer` puts the latest message of a topic in its slot (replacing one not sent yet, which
     :attr:`replaced` counts), and :meth:`run` sends what the slots hold, in the order of :data:`~.relay.TOPICS`, as
-    fast as the browser reads. A browser that reads slowly or not at all holds at most one message per topic here
-    (and what its socket's buffers take), whatever the daemon's rate."""
+    fast as the browser reads. The ``pose`` and ``markers`` of one frame set share a slot, so that what goes out is
+    always both of the same frame set (the latest). A browser that reads slowly or not at all holds at most one
+    message per topic here (and what its socket's buffers take), whatever the daemon's rate."""
 
     def __init__(self, ws: web.WebSocketResponse):
         self.ws = ws
         self.sent = self.replaced = 0
-        self._waiting: dict[str, str] = {}
+        self._waiting: dict[str, list[str]] = {}
+        self._frame: int | None = None
+        """The frame set whose messages the ``frame`` slot holds."""
         self._wake = asyncio.Event()
         self._sending = asyncio.Lock()
 
-    def offer(self, topic: str, text: str) -> None:
-        self.replaced += topic in self._waiting
-        self._waiting[topic] = text
+    def offer(self, topic: str, text: str, frame: int | None = None) -> None:
+        """The latest message of ``topic``; for a frame set's (``frame`` given), the slot holds its messages as they
+        come, and a new frame set's replaces them."""
+        slot = "frame" if frame is not None else topic
+        if frame is not None and frame == self._frame and slot in self._waiting:
+            self._waiting[slot].append(text)
+        else:
+            self.replaced += slot in self._waiting
+            self._waiting[slot] = [text]
+        if frame is not None:
+            self._frame = frame
         self._wake.set()
 
     @property
     def waiting(self) -> int:
         """Messages waiting for this browser (at most one per topic)."""
-        return len(self._waiting)
+        return sum(map(len, self._waiting.values()))
 
     async def send(self, text: str) -> None:
         """Send ``text`` now (a reply), between two of the stream's messages."""
@@ -47,9 +62,8 @@ class Browser:
             while not self.ws.closed:
                 await self._wake.wait()
                 self._wake.clear()
-                for topic in TOPICS:
-                    text = self._waiting.pop(topic, None)
-                    if text is not None:
+                for slot in SLOTS:
+                    for text in self._waiting.pop(slot, ()):
                         await self.send(text)
                         self.sent += 1
         except ConnectionError:
@@ -77,5 +91,6 @@ class Browsers:
             self.description = text
         elif self.description is None:
             return  # a browser learns the names first (the daemon sends them every second)
+        frame = message["frame"] if topic in FRAME_TOPICS else None
         for browser in self.connected:
-            browser.offer(topic, text)
+            browser.offer(topic, text, frame)

@@ -11,7 +11,7 @@ import { View3D } from "/static/view3d.js";
 const $ = (id) => document.getElementById(id);
 const settings = readSettings();
 const view = new View3D($("scene"));
-const charts = new Charts($("charts"), settings.charts.split(",").filter(Boolean), Number(settings.angle));
+const charts = new Charts($("charts"), settings.charts.split(",").filter(Boolean), Number(settings.chart_angle));
 const feedback = new Feedback({ root: $("feedback"), value: $("fb-value"), bar: $("fb-bar"), band: $("fb-band"),
   title: $("fb-title") });
 // pose: the last received; markers: the last drawn (the same while frozen).

@@ -1,7 +1,8 @@
 // The display's settings, kept in the page's URL (?joint=r_knee&angle=0&lo=55&hi=65&mode=live&charts=hip,knee,ankle
-// &full=1&token=...), so that a display can be bookmarked as it is set up.
+// &chart_angle=0&full=1&token=...), so that a display can be bookmarked as it is set up.
 
-const DEFAULTS = { joint: "r_knee", angle: "0", mode: "live", lo: "", hi: "", charts: "hip,knee,ankle", full: "" };
+const DEFAULTS = { joint: "r_knee", angle: "0", mode: "live", lo: "", hi: "", charts: "hip,knee,ankle", chart_angle: "0",
+  full: "" };
 
 export function readSettings() {
   const params = new URLSearchParams(location.search);
