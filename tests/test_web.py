@@ -282,6 +282,8 @@ def test_the_web_section_refuses_a_network_address_without_allow_remote(tmp_path
     assert config.loads(config.DaemonConfig, '[web]\nbind = "0.0.0.0"\nallow_remote = true\n', source="x").web.port
     assert mocapd_main.main(["web", "--bind", "192.168.1.20", "--port", "0"]) == 1
     assert "not loopback" in capsys.readouterr().err
+    assert mocapd_main.main(["web", "--port", "70000"]) == 1
+    assert "web.port: expected an integer >= 0 and <= 65535, got 70000" in capsys.readouterr().err
     assert mocapd_main.main(["web", "--operator-token-file", str(tmp_path / "none")]) == 1
     assert f"cannot read the control token from {tmp_path / 'none'}" in capsys.readouterr().err
 
