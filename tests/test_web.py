@@ -30,6 +30,7 @@ from mocapd.daemon.bridges.web.pacing import Pacer
 from mocapd.daemon.bridges.web.relay import TOPICS
 from mocapd.daemon.bridges.web.server import BROWSERS, Settings, application
 from mocapd.daemon.cli import main as mocapd_main
+from mocapd.daemon.cli import web as web_cli
 from mocapd.daemon.core import config
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.rig import calfile
@@ -276,12 +277,18 @@ def test_a_page_of_another_site_may_not_open_the_websocket(daemon):
         assert c["position_mm"] == pytest.approx(truth.center_mm, abs=0.05)
 
 
-def test_the_web_section_refuses_a_network_address_without_allow_remote(tmp_path, capsys):
+def test_the_web_section_and_the_command_line(tmp_path, capsys):
     with pytest.raises(ConfigError, match="web: bind: 0.0.0.0 is not loopback; set allow_remote"):
         config.loads(config.DaemonConfig, '[web]\nbind = "0.0.0.0"\n', source="mocapd.toml")
     assert config.loads(config.DaemonConfig, '[web]\nbind = "0.0.0.0"\nallow_remote = true\n', source="x").web.port
     assert mocapd_main.main(["web", "--bind", "192.168.1.20", "--port", "0"]) == 1
     assert "not loopback" in capsys.readouterr().err
+    (tmp_path / "mocapd.toml").write_text("[web]\nport = 8091\nrate_hz = 30.0\n")
+    file_only = web_cli.settings(mocapd_main.parser().parse_args(["web", "--config", str(tmp_path / "mocapd.toml")]))
+    both = web_cli.settings(
+        mocapd_main.parser().parse_args(["web", "--config", str(tmp_path / "mocapd.toml"), "--rate-hz", "10"])
+    )
+    assert (file_only[0].port, file_only[1].rate_hz, both[0].port, both[1].rate_hz) == (8091, 30.0, 8091, 10.0)
     assert mocapd_main.main(["web", "--port", "70000"]) == 1
     assert "web.port: expected an integer >= 0 and <= 65535, got 70000" in capsys.readouterr().err
     assert mocapd_main.main(["web", "--operator-token-file", str(tmp_path / "none")]) == 1
@@ -373,7 +380,6 @@ def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, 
     fps = []
     while len(fps) < 3 and not (fps and 45 <= max(fps) <= 66):
         fps.append(drawn_per_second(page))
-    assert 45 <= max(fps) <= 66, f"{', '.join(f'{f:.1f}' for f in fps)} frames drawn a second (the browser's 60 Hz)"
     page.set_viewport_size({"width": 1280, "height": 800})
     page.wait_for_timeout(500)
     page.check("#freeze")
@@ -411,6 +417,7 @@ def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, 
     assert last[0] == pytest.approx(last[1], abs=0.1)
     assert not errors, errors
     page.close()
+    assert 45 <= max(fps) <= 66, f"{', '.join(f'{f:.1f}' for f in fps)} frames drawn a second (the browser's 60 Hz)"
 
 
 @needs_chromium

@@ -73,7 +73,8 @@ def settings(args: argparse.Namespace) -> tuple[config.WebConfig, Settings]:
     cfg = config.load(config.DaemonConfig, args.config) if args.config else config.DaemonConfig()
     overrides = {"bind": args.bind, "port": args.port, "rate_hz": args.rate_hz}
     source = f"{args.config} and the command line" if args.config else "the command line"
-    given = {k: v for k, v in {**dataclasses.asdict(cfg.web), **overrides}.items() if v is not None}
+    given = {k: v for k, v in dataclasses.asdict(cfg.web).items() if v is not None}
+    given.update((k, v) for k, v in overrides.items() if v is not None)
     web_cfg = config.from_dict(config.WebConfig, given, source=source, path="web")
     operator_file = args.operator_token_file or web_cfg.token_file
     try:

@@ -35,11 +35,11 @@ export class Charts {
     }
   }
 
-  // Add a pose's joint angles at its trigger time; drop what is older than WINDOW_S.
+  // Add a pose's joint angles at its trigger time (s since the first pose charted); drop what is older than WINDOW_S.
   add(pose) {
-    const t = pose.t_trigger_ns / 1e9;
+    this.t0 ??= pose.t_trigger_ns / 1e9;
+    const t = pose.t_trigger_ns / 1e9 - this.t0;
     for (const [kind, { data }] of this.charts) {
-      if (data[0].length && t < data[0][data[0].length - 1]) data.forEach((column) => (column.length = 0)); // a new run
       data[0].push(t);
       SIDES.forEach(([prefix], i) => data[i + 1].push(pose.joint_angles_deg[`${prefix}_${kind}`]?.[this.angle] ?? null));
       let old = 0;

@@ -44,7 +44,7 @@ export class View3D {
     this.scene.background = new THREE.Color(0x101418);
     this.camera = new THREE.PerspectiveCamera(50, 1, 10, 100000);
     this.camera.up.set(0, 0, 1);
-    this.camera.position.set(4500, -4500, 2600);
+    this.camera.position.set(2600, -2800, 1700);
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.set(0, 0, 900);
     this.controls.update();
