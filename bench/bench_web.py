@@ -1,5 +1,6 @@
 """The browser display's cost (issue 25). ``mocapd run --sim`` runs at ``--rate-hz`` (200) in its own process, and
-``mocapd web`` beside it at its default display rate (60 Hz), each as bench_daemon.py starts them.
+``mocapd web`` beside it at its default display rate (60 Hz), each as bench_daemon.py starts them (the daemon with
+``pipeline.realtime_priority`` 20 and ``cpu_latency_us`` 0, as bench_daemon.py has them by default).
 
 1. Latency added by the display path: WebSocket clients in this process (``--browsers``, 3) read every message, as
    a page does, and each pose's latency is its arrival here minus its ``t_publish_ns`` (both CLOCK_MONOTONIC, one
@@ -47,6 +48,8 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+PIPELINE = "realtime_priority = 20\ncpu_latency_us = 0\n"
+"""The daemon's [pipeline] as bench_daemon.py runs it by default (and systemd/mocapd.toml has it)."""
 WARM_S = 3.0
 """After the first pose, the runs wait this long (the subject calibrated, the caches warm)."""
 
@@ -203,16 +206,23 @@ def frames_drawn(url: str, viewport: str, seconds: float = 5.0) -> float:
 
 class DaemonWithDisplay(Daemon):
     """bench_daemon's daemon, with ``mocapd web`` beside it and :data:`CLIENTS` WebSocket clients, one of which
-    never reads, from the moment its sockets are bound until it stops."""
+    never reads, from its first pose (the subject calibrated standing at start, undisturbed) until it stops."""
 
     CLIENTS = 10
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
+        first = Direct(zmq.Context.instance(), self.endpoints["publish"])
+        first.measuring = True
+        first.start()
+        deadline = time.monotonic() + 60
+        while not first.latency_ns and time.monotonic() < deadline:
+            time.sleep(0.1)
+        first.stopping.set()
         self.web = Web(self)
         self.clients = Clients(self.web, self.CLIENTS - 1, stalled=True)
         self.clients.start()
-        self.clients.ready.wait(30)
+        wait_for_poses(self.clients)
 
     def stop(self) -> None:
         self.clients.stop()
@@ -232,7 +242,7 @@ def main() -> None:
     p.add_argument("--parts", type=int, nargs="+", default=[1, 2, 3], help="which parts to run (default all)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(args.rate_hz, Path(tmp), args.scenario)
+        daemon = Daemon(args.rate_hz, Path(tmp), args.scenario, PIPELINE)
         web = Web(daemon)
         try:
             if 1 in args.parts:
@@ -281,7 +291,7 @@ def main() -> None:
             bench_daemon.Daemon = cls  # measure() starts the daemon it names
             figures[label] = []
             for _ in range(args.runs):
-                r = measure(args.rate_hz, args.seconds, ctx, args.scenario)
+                r = measure(args.rate_hz, args.seconds, ctx, args.scenario, PIPELINE)
                 figures[label].append(r)
                 print(f"{label}: {line(r)}", flush=True)
         bench_daemon.Daemon = Daemon
