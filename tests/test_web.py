@@ -124,8 +124,9 @@ def test_every_websocket_message_is_the_protocols_and_valid(daemon):
     assert topics.count("status") >= 2
     poses = [m["frame"] for m in got if topic_of(m) == "pose"]
     markers = [m["frame"] for m in got if topic_of(m) == "markers"]
-    # At 20 Hz, below the display's 60 Hz, every frame set goes out, each pose with its markers.
-    assert len(poses) >= 30 and poses == list(range(poses[0], poses[0] + len(poses)))
+    # At 20 Hz, below the display's 60 Hz, the frame sets go out as they come (but one that the daemon dropped, or
+    # that a processor taken away delayed until the next replaced it: latest wins), each pose with its markers.
+    assert len(poses) >= 30 and poses == sorted(set(poses))
     assert set(poses) <= set(markers) | {markers[-1] + 1}
 
 
@@ -406,10 +407,12 @@ def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, 
     assert len(inside) >= 20 and hits >= 0.8 * len(inside), (hits, len(inside))  # some are hidden by others
     # Elsewhere, no marker colour: the pixels of that colour are all within the markers' drawn radius of a point.
     rows, cols = np.nonzero(is_marker)
-    projected = np.array(inside) * scale
+    projected = np.array(points) * scale  # a marker just outside the canvas may show a few of its pixels
     distance = np.min(np.hypot(cols[:, None] - projected[:, 0], rows[:, None] - projected[:, 1]), axis=1)
     assert rows.size and np.all(distance < 20 * scale), np.max(distance)
     page.uncheck("#freeze")
+    frame = page.evaluate("mocapdDisplay.state.pose.frame")  # received while frozen: not charted
+    page.wait_for_function(f"mocapdDisplay.state.pose.frame > {frame}")
     last = page.evaluate(
         "mocapdDisplay.charts.draw(), [mocapdDisplay.charts.last('knee', 'right'), "
         "mocapdDisplay.state.pose.joint_angles_deg.r_knee[0]]"

@@ -22,6 +22,11 @@ function markerMesh(colour) {
   return mesh;
 }
 
+// x red, y green, z blue, each of one colour (three's own fade to orange and lime, near the markers' yellow).
+function axesHelper(length) {
+  return new THREE.AxesHelper(length).setColors(0xff2020, 0x20ff20, 0x4060ff);
+}
+
 function textSprite(text) {
   const canvas = document.createElement("canvas");
   canvas.width = 128;
@@ -53,7 +58,7 @@ export class View3D {
     const grid = new THREE.GridHelper(8000, 16, 0x556070, 0x303840);
     grid.rotation.x = Math.PI / 2; // the helper lies in XZ; the GCS floor is XY
     this.scene.add(grid);
-    this.scene.add(new THREE.AxesHelper(500));
+    this.scene.add(axesHelper(500));
 
     this.labelled = markerMesh(LABELLED_COLOUR);
     this.unlabelled = markerMesh(UNLABELLED_COLOUR);
@@ -137,7 +142,7 @@ export class View3D {
     for (const s of pose.segments) {
       let axes = this.axes.get(s.name);
       if (!axes) {
-        axes = new THREE.AxesHelper(AXIS_MM);
+        axes = axesHelper(AXIS_MM);
         axes.matrixAutoUpdate = false;
         this.scene.add(axes);
         this.axes.set(s.name, axes);
