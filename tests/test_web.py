@@ -119,7 +119,7 @@ def test_every_websocket_message_is_the_protocols_and_valid(daemon):
     topics = [topic_of(m) for m in got]
     for message, topic in zip(got, topics):
         validate(topic, message)
-    assert topics[0] == "description", "the description comes first, as the browser connects"
+    assert topics.index("description") < topics.index("pose"), "the names come before the frame sets"
     assert topics.count("description") == 1, "the daemon re-sends an unchanged description; the display does not"
     assert topics.count("status") >= 2
     poses = [m["frame"] for m in got if topic_of(m) == "pose"]
@@ -127,7 +127,7 @@ def test_every_websocket_message_is_the_protocols_and_valid(daemon):
     # At 20 Hz, below the display's 60 Hz, the frame sets go out as they come (but one that the daemon dropped, or
     # that a processor taken away delayed until the next replaced it: latest wins), each pose with its markers.
     assert len(poses) >= 30 and poses == sorted(set(poses))
-    assert set(poses) <= set(markers) | {markers[-1] + 1}
+    assert set(poses) - {poses[-1]} <= set(markers)  # the last pose's markers may come after the window
 
 
 def test_the_display_rate_takes_the_latest_frame_sets():
@@ -248,6 +248,33 @@ def test_control_needs_the_operator_token(daemon):
     assert job["error"]["code"] == "failed"  # a read command needs no token; the daemon knows no such job
     validate("job", static)  # the daemon's job, followed to its end (done, unless the walking subject fails it)
     assert static["kind"] == "calibrate-subject" and static["args"]["frames"] == 5 and static["t_end_ns"], static
+
+
+def test_a_live_wand_calibration_reaches_the_browser_as_it_runs(daemon):
+    """The wand calibration started through the display: its reply, then its ``calibration`` messages to the end
+    (the simulated subject is no wand: it fails, naming why, after its capture)."""
+
+    async def body(client):
+        ws = await client.ws_connect("/ws")
+        await ws.send_str(json.dumps({"cmd": "calibrate-wand", "args": {"seconds": 0.5}, "token": OPERATOR}))
+        reply, progress, deadline = None, [], time.monotonic() + 30
+        while not (progress and progress[-1]["phase"] in ("done", "failed")) and time.monotonic() < deadline:
+            message = json.loads((await ws.receive(timeout=30)).data)
+            if topic_of(message) == "reply":
+                reply = message
+            elif topic_of(message) == "calibration":
+                progress.append(message)
+        await ws.close()
+        return reply, progress
+
+    reply, progress = serve(settings_of(daemon), body)
+    validate("reply", reply)
+    assert reply["ok"] and reply["result"]["job"]["kind"] == "calibrate-wand", reply
+    for message in progress:
+        validate("calibration", message)
+        assert message["run"] == reply["result"]["run"]
+    assert progress[0]["phase"] == "capturing" and progress[-1]["phase"] in ("done", "failed")
+    assert progress[-1]["phase"] == "done" or progress[-1]["error"]
 
 
 def test_a_display_without_a_token_is_view_only(daemon):

@@ -72,7 +72,7 @@ class Browser:
 
 class Browsers:
     """Every browser connected; :meth:`deliver` offers a message of the stream to each. The latest ``description``
-    is kept and offered to a browser as it connects; nothing goes out before the first."""
+    is kept and offered to a browser as it connects; no frame set goes out before the first."""
 
     def __init__(self) -> None:
         self.connected: set[Browser] = set()
@@ -89,8 +89,8 @@ class Browsers:
     def deliver(self, topic: str, text: str, message: dict[str, Any]) -> None:
         if topic == "description":
             self.description = text
-        elif self.description is None:
-            return  # a browser learns the names first (the daemon sends them every second)
+        elif self.description is None and topic in FRAME_TOPICS:
+            return  # a browser learns the names before the frame sets (the daemon sends them every second)
         frame = message["frame"] if topic in FRAME_TOPICS else None
         for browser in self.connected:
             browser.offer(topic, text, frame)
