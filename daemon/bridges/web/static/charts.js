@@ -6,6 +6,20 @@ export const WINDOW_S = 10;
 const SIDES = [["r", "right", "#ff6060"], ["l", "left", "#60a0ff"]];
 const ANGLES = ["flexion", "adduction", "rotation"];
 
+// make() with the 2-D canvases it creates drawn by the CPU (willReadFrequently): chromium would draw them on the
+// GPU, which on a machine without one is SwiftShader, and redrawing the charts then costs several times as much.
+function onCpuCanvases(make) {
+  const getContext = HTMLCanvasElement.prototype.getContext;
+  HTMLCanvasElement.prototype.getContext = function (type, options) {
+    return getContext.call(this, type, type === "2d" ? { willReadFrequently: true, ...options } : options);
+  };
+  try {
+    return make();
+  } finally {
+    HTMLCanvasElement.prototype.getContext = getContext;
+  }
+}
+
 export class Charts {
   // kinds: the joint kinds to chart ("knee" charts r_knee and l_knee); angle: 0, 1 or 2 (ANGLES).
   constructor(element, kinds, angle) {
@@ -18,7 +32,7 @@ export class Charts {
       const box = document.createElement("div");
       element.append(box);
       const data = [[], [], []];
-      const plot = new uPlot(
+      const plot = onCpuCanvases(() => new uPlot(
         {
           title: `${kind} ${ANGLES[angle]} (°)`,
           width,
@@ -30,7 +44,7 @@ export class Charts {
         },
         data,
         box,
-      );
+      ));
       this.charts.set(kind, { plot, data });
     }
   }

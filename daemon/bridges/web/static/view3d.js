@@ -6,6 +6,7 @@ import { OrbitControls } from "/static/vendor/OrbitControls.js";
 export const LABELLED_COLOUR = 0xffd000;
 export const UNLABELLED_COLOUR = 0xff30ff;
 const MAX_MARKERS = 256;
+const MAX_SEGMENTS = 64;
 const MARKER_RADIUS_MM = 14;
 const AXIS_MM = 120;
 const CAMERA_COLOUR = 0x70a0ff;
@@ -64,10 +65,9 @@ export class View3D {
     this.unlabelled = markerMesh(UNLABELLED_COLOUR);
     this.scene.add(this.labelled, this.unlabelled);
 
-    this.sticks = new THREE.LineSegments(
-      new THREE.BufferGeometry(),
-      new THREE.LineBasicMaterial({ color: 0xffffff }),
-    );
+    const sticks = new THREE.BufferGeometry(); // one line per segment with a parent: MAX_SEGMENTS × 2 ends × xyz
+    sticks.setAttribute("position", new THREE.BufferAttribute(new Float32Array(MAX_SEGMENTS * 6), 3));
+    this.sticks = new THREE.LineSegments(sticks, new THREE.LineBasicMaterial({ color: 0xffffff }));
     this.sticks.frustumCulled = false;
     this.scene.add(this.sticks);
     this.axes = new Map();
@@ -155,12 +155,14 @@ export class View3D {
         R[0][2], R[1][2], R[2][2], o[2], 0, 0, 0, 1);
       origins.set(s.name, o);
     }
-    const points = [];
+    const position = this.sticks.geometry.getAttribute("position");
+    let n = 0;
     for (const [name, origin] of origins) {
       const parent = origins.get(this.parents.get(name));
-      if (parent) points.push(...parent, ...origin);
+      if (parent && n < MAX_SEGMENTS) position.array.set([...parent, ...origin], 6 * n++);
     }
-    this.sticks.geometry.setAttribute("position", new THREE.Float32BufferAttribute(points, 3));
+    position.needsUpdate = true;
+    this.sticks.geometry.setDrawRange(0, 2 * n);
     const root = [...this.parents].find(([, parent]) => parent === null)?.[0];
     const centre = origins.get(root);
     if (this.follow && centre) {
