@@ -151,6 +151,19 @@ class Direct(threading.Thread):
         self.sub.close()
 
 
+def first_pose(daemon: Daemon, timeout_s: float = 90.0) -> None:
+    """Wait until ``daemon`` publishes a pose (its subject calibrated); SystemExit when it does not in time."""
+    first = Direct(zmq.Context.instance(), daemon.endpoints["publish"])
+    first.measuring = True
+    first.start()
+    deadline = time.monotonic() + timeout_s
+    while not first.latency_ns and time.monotonic() < deadline:
+        time.sleep(0.1)
+    first.stopping.set()
+    if not first.latency_ns:
+        raise SystemExit(f"bench_web: the daemon published no pose within {timeout_s} s")
+
+
 def wait_for_poses(clients: Clients, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not all(clients.poses) and time.monotonic() < deadline:
@@ -212,13 +225,7 @@ class DaemonWithDisplay(Daemon):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        first = Direct(zmq.Context.instance(), self.endpoints["publish"])
-        first.measuring = True
-        first.start()
-        deadline = time.monotonic() + 60
-        while not first.latency_ns and time.monotonic() < deadline:
-            time.sleep(0.1)
-        first.stopping.set()
+        first_pose(self)
         self.web = Web(self)
         self.clients = Clients(self.web, self.CLIENTS - 1, stalled=True)
         self.clients.start()
@@ -245,6 +252,7 @@ def main() -> None:
         daemon = Daemon(args.rate_hz, Path(tmp), args.scenario, PIPELINE)
         web = Web(daemon)
         try:
+            first_pose(daemon)
             if 1 in args.parts:
                 direct = Direct(zmq.Context.instance(), daemon.endpoints["publish"])
                 direct.start()
