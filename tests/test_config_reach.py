@@ -33,6 +33,10 @@ UNREACHED = {
     "sync.software_tolerance_ms": "read by the software-sync assembler only (see sync.mode)",
     "capture.calibration": "mocapd run --sim uses the simulator's calibration instead (run.sim_config); "
     "tests/test_lab_cameras.py runs a lab's calibration file",
+    **{
+        f"web.{key}": "read by mocapd web, the browser display, not the daemon (tests/test_web.py)"
+        for key in ("bind", "port", "rate_hz", "allow_remote", "token_file", "calibration")
+    },
 }
 """Keys the run below cannot reach, and why."""
 
@@ -198,6 +202,13 @@ coast_frames = 12
 rigid_mm = 11.0
 reacquire_mm = 420.0
 track_frames = 12
+[web]
+bind = "0.0.0.0"
+port = 8081
+rate_hz = 30.0
+allow_remote = true
+token_file = "{tmp / "web.token"}"
+calibration = "{tmp / "web-calibration.toml"}"
 """
 
 

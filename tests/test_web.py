@@ -6,6 +6,7 @@ the page in Debian's chromium driven by Playwright, against the real ``mocapd we
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import os
 import re
@@ -321,6 +322,28 @@ def test_the_web_section_and_the_command_line(tmp_path, capsys):
     assert "web.port: expected an integer >= 0 and <= 65535, got 70000" in capsys.readouterr().err
     assert mocapd_main.main(["web", "--operator-token-file", str(tmp_path / "none")]) == 1
     assert f"cannot read the control token from {tmp_path / 'none'}" in capsys.readouterr().err
+
+
+def test_every_key_of_the_web_section_reaches_mocapd_web(tmp_path):
+    """The counterpart, for ``[web]``, of tests/test_config_reach.py (whose daemon reads none of it): each key set to
+    another value than its default shows in what ``mocapd web`` serves with."""
+    (tmp_path / "web.token").write_text("from-the-file\n")
+    (tmp_path / "mocapd.toml").write_text(
+        '[web]\nbind = "0.0.0.0"\nport = 8081\nrate_hz = 30.0\nallow_remote = true\n'
+        f'token_file = "{tmp_path / "web.token"}"\ncalibration = "{tmp_path / "cal.toml"}"\n'
+    )
+    web_cfg, served = web_cli.settings(
+        mocapd_main.parser().parse_args(["web", "--config", str(tmp_path / "mocapd.toml")])
+    )
+    seen = {
+        "bind": web_cfg.bind == "0.0.0.0",
+        "port": web_cfg.port == 8081,
+        "rate_hz": served.rate_hz == 30.0,
+        "allow_remote": web_cfg.allow_remote,  # else the bind address would have been refused
+        "token_file": served.token == "from-the-file",
+        "calibration": served.calibration == str(tmp_path / "cal.toml"),
+    }
+    assert set(seen) == {f.name for f in dataclasses.fields(config.WebConfig)} and all(seen.values()), seen
 
 
 @pytest.mark.skipif(
