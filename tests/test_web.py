@@ -149,9 +149,9 @@ def test_a_slow_display_rate_still_pairs_each_pose_with_its_markers(daemon):
     # At most one frame set a period (200 ms) of the 2 s, and one at either end; the daemon's others (20 Hz) were not
     # sent. (Which ones were taken depends on when they arrived: test_the_display_rate_takes_the_latest_frame_sets.)
     assert 2 <= len(poses) <= 2.0 * 5 + 2 and poses == sorted(set(poses)), poses
-    # Each pose with its markers, however late the client reads (but at the ends of the window: the first markers may
-    # be of a pose before it, the last pose's markers after it).
-    assert set(markers) - {markers[0]} <= set(poses) and set(poses) - {poses[-1]} <= set(markers)
+    # Each pose with its markers, however late the client reads (but the last pose's markers may come after the
+    # window; a frame set may have markers and no pose: the daemon publishes none while no segment is known).
+    assert set(poses) - {poses[-1]} <= set(markers)
 
 
 def test_a_browser_that_never_reads_holds_one_message_per_topic():
