@@ -15,7 +15,7 @@ from mocapd.daemon.core import config, log
 from mocapd.daemon.core.errors import ConfigError, MocapError
 from mocapd.daemon.stages.model.markerset import load_markerset
 
-from . import calibrate, devices, kinematics, node, replay, run
+from . import calibrate, devices, kinematics, node, replay, run, web
 from . import export as export_command
 from . import lsl as lsl_command
 from . import process as process_cmd
@@ -34,6 +34,7 @@ COMMANDS = (
     export_command,
     qtm_rt_command,
     lsl_command,
+    web,
 )
 
 _log = logging.getLogger(__name__)

@@ -49,6 +49,10 @@ UNREACHED = {
         "tests/service/test_nodes_e2e.py and test_nodes_netns.py run them, with CURVE"
         for key in ("endpoint", "allow_remote", "insecure_remote", "curve_secret_key", "curve_clients")
     },
+    **{
+        f"web.{key}": "read by mocapd web, the browser display, not the daemon (tests/bridges/test_web.py)"
+        for key in ("bind", "port", "rate_hz", "allow_remote", "token_file", "calibration")
+    },
 }
 """Keys the run below cannot reach, and why."""
 
@@ -234,6 +238,13 @@ name = "reach"
 source_id = "reach"
 allow_remote = true
 events = false
+[web]
+bind = "0.0.0.0"
+port = 8081
+rate_hz = 30.0
+allow_remote = true
+token_file = "{tmp / "web.token"}"
+calibration = "{tmp / "web-calibration.toml"}"
 """
 
 
