@@ -1,13 +1,13 @@
 """The LSL bridge's cost: the latency it adds and the CPU it takes, at 200 Hz.
 
 As ``bench/bench_qtm_rt.py`` does for the QTM RT bridge: the daemon's own messages of ``mocapd run --sim``, captured
-once, are published again from this process at ``--rate`` Hz; ``mocapd lsl`` pushes them into its two outlets, and
+once, are published again from this process at ``--rate-hz`` Hz; ``mocapd lsl`` pushes them into its two outlets, and
 a ``pylsl`` inlet in this process pulls the markers stream (discovery on this host, in a session of the
 benchmark's own). The latency is from the ``markers`` message's ``t_publish_ns`` to the sample pulled (the sample
 is found by its timestamp, the frame's trigger time on LSL's clock). The bridge's CPU (cores) is read from /proc
 over the run. One line per run, then the medians.
 
-    .venv/bin/python bench/bench_lsl.py [--rate 200] [--seconds 10] [--runs 3]
+    .venv/bin/python bench/bench_lsl.py [--rate-hz 200] [--seconds 10] [--runs 3]
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def run_once(pairs, description, rate: float, seconds: float) -> tuple[float, fl
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--rate", type=float, default=200.0)
+    p.add_argument("--rate-hz", type=float, default=200.0)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--runs", type=int, default=3)
     args = p.parse_args()
@@ -90,12 +90,12 @@ def main() -> None:
         pairs, description = capture(Path(tmp))
         results = []
         for i in range(args.runs):
-            r = run_once(pairs, description, args.rate, args.seconds)
+            r = run_once(pairs, description, args.rate_hz, args.seconds)
             results.append(r)
             print(f"run {i + 1}: latency p50 {r[0]:.3f} ms, p99 {r[1]:.3f} ms; bridge CPU {r[2]:.2f} cores; "
                   f"{r[3]} of {r[4]} samples pulled")  # fmt: skip
     p50, p99, cpu = (float(np.median([r[k] for r in results])) for k in range(3))
-    print(f"lsl bridge at {args.rate:g} Hz ({len(pairs[0][1]['labelled'])} markers, {len(pairs[0][0]['segments'])} "
+    print(f"lsl bridge at {args.rate_hz:g} Hz ({len(pairs[0][1]['labelled'])} markers, {len(pairs[0][0]['segments'])} "
           f"segments, two outlets): t_publish → markers sample pulled p50 {p50:.3f} ms, p99 {p99:.3f} ms (medians "
           f"of {args.runs} runs of {args.seconds:g} s); bridge CPU {cpu:.2f} cores")  # fmt: skip
 

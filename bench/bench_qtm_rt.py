@@ -2,7 +2,7 @@
 
 The daemon's own messages (``pose``, ``markers``, ``description`` of ``mocapd run --sim``: the bundled walk, about
 40 labelled markers and 10 segments) are captured once, then published again from this process on a PUB socket at
-``--rate`` Hz, each with its frame number and ``t_publish_ns`` of the moment it is sent, so that the bridge sees a
+``--rate-hz`` Hz, each with its frame number and ``t_publish_ns`` of the moment it is sent, so that the bridge sees a
 200 Hz stream without a 200 Hz daemon on the machine. ``mocapd qtm-rt`` subscribes to it, and Qualisys's Python
 SDK (``qtm-rt``) streams 3D and 6D at all frames from it, and a plain ZeroMQ subscriber in this process
 receives the same messages meanwhile (what the ZeroMQ hop alone costs here, for comparison). The latency is from
@@ -10,7 +10,7 @@ the ``markers`` message's ``t_publish_ns`` (the later of a frame's two) to the d
 callback: the ZeroMQ hop to the bridge, the bridge's parse, encode and send, and the SDK's own parse. The bridge's
 CPU (cores: 1.00 is one core busy) is read from /proc over the run. One line per run, then the medians.
 
-    .venv/bin/python bench/bench_qtm_rt.py [--rate 200] [--seconds 10] [--runs 3]
+    .venv/bin/python bench/bench_qtm_rt.py [--rate-hz 200] [--seconds 10] [--runs 3]
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def run_once(pairs, description, rate: float, seconds: float) -> tuple[float, ..
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--rate", type=float, default=200.0)
+    p.add_argument("--rate-hz", type=float, default=200.0)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--runs", type=int, default=3)
     args = p.parse_args()
@@ -179,13 +179,13 @@ def main() -> None:
         pairs, description = capture(Path(tmp))
     results = []
     for i in range(args.runs):
-        r = run_once(pairs, description, args.rate, args.seconds)
+        r = run_once(pairs, description, args.rate_hz, args.seconds)
         results.append(r)
         print(f"run {i + 1}: latency p50 {r[0]:.3f} ms, p99 {r[1]:.3f} ms (a plain subscriber's meanwhile: "
               f"p50 {r[5]:.3f} ms, p99 {r[6]:.3f} ms); bridge CPU {r[2]:.2f} cores; "
               f"{r[3]} of {r[4]} frames received")  # fmt: skip
     p50, p99, cpu, _, _, d50, d99 = (float(np.median([r[k] for r in results])) for k in range(7))
-    print(f"qtm-rt bridge at {args.rate:g} Hz (3D + 6D, {len(pairs[0][1]['labelled'])} markers, "
+    print(f"qtm-rt bridge at {args.rate_hz:g} Hz (3D + 6D, {len(pairs[0][1]['labelled'])} markers, "
           f"{len(pairs[0][0]['segments'])} segments): t_publish → SDK callback p50 {p50:.3f} ms, p99 {p99:.3f} ms "
           f"(a plain ZeroMQ subscriber's p50 {d50:.3f} ms, p99 {d99:.3f} ms; medians of {args.runs} runs of "
           f"{args.seconds:g} s); bridge CPU {cpu:.2f} cores")  # fmt: skip

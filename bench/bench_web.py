@@ -32,22 +32,15 @@ import threading
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # its browser_support
+
 import aiohttp
 import bench_daemon  # noqa: E402  (bench/ is on the path when run as a script)
 import numpy as np
 import zmq
 from bench_daemon import Daemon, line, measure, process_cpu_s
+from browser_support import launch
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 PIPELINE = "realtime_priority = 20\ncpu_latency_us = 0\n"
 """The daemon's [pipeline] as bench_daemon.py runs it by default (and systemd/mocapd.toml has it)."""
 WARM_S = 3.0
@@ -205,7 +198,7 @@ def frames_drawn(url: str, viewport: str, seconds: float = 5.0) -> float:
 
     width, height = map(int, viewport.split("x"))
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        browser = launch(p)
         page = browser.new_page(viewport={"width": width, "height": height})
         page.goto(url)
         page.wait_for_function("window.mocapdDisplay && mocapdDisplay.state.pose", timeout=30_000)

@@ -23,6 +23,7 @@ import pytest
 import zmq
 from aiohttp import WSMsgType
 from aiohttp.test_utils import TestClient, TestServer
+from browser_support import CHROMIUM, launch
 from daemon_support import SMALL, SYNC, DaemonProcess
 from message_support import validate
 from zmq_support import LOOPBACK_ANY
@@ -36,16 +37,6 @@ from mocapd.daemon.core import config
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.rig import calfile
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 OPERATOR = "operator-token-of-the-tests"
 RECORD = '[record]\ndirectory = "{}"\n'
 
@@ -394,7 +385,7 @@ def browser():
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        b = launch(p)
         yield b
         b.close()
 
