@@ -9,6 +9,7 @@ never in the daemon.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import logging
 import threading
@@ -151,9 +152,10 @@ class Joiner:
 
 
 class Feed:
-    """Reads the daemon's publishing ``endpoint`` in a thread (:meth:`start`) and calls ``on_frame`` with each
-    :class:`Frame`, ``on_description`` with each ``description`` and ``on_status`` with each ``status``, from that
-    thread (:meth:`start`), or from the caller's (:meth:`run`). A malformed message is logged and skipped."""
+    """Reads the daemon's publishing ``endpoint`` and calls ``on_frame`` with each :class:`Frame`, ``on_description``
+    with each ``description`` and ``on_status`` with each ``status``: from a thread of its own (:meth:`start`), from
+    the caller's (:meth:`run`), or from an asyncio loop's, as the messages come (:meth:`attach`: no hand-over
+    between threads, for a bridge whose clients the loop serves). A malformed message is logged and skipped."""
 
     def __init__(
         self,
@@ -166,31 +168,61 @@ class Feed:
         self.endpoint = endpoint
         self.on_frame, self.on_description, self.on_status = on_frame, on_description, on_status
         self.frames = 0
+        self._joiner = Joiner()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.run, name="feed", daemon=True)
+        self._attached: tuple[asyncio.AbstractEventLoop, Subscriber] | None = None
+
+    def _subscriber(self) -> Subscriber:
+        return Subscriber(self.endpoint, ("pose", "markers", "description", "status"), rcvhwm=1000)
 
     def start(self) -> Feed:
         self._thread.start()
         return self
 
     def run(self) -> None:
-        joiner = Joiner()
-        with Subscriber(self.endpoint, ("pose", "markers", "description", "status"), rcvhwm=1000) as sub:
+        with self._subscriber() as sub:
             while not self._stop.is_set():
-                try:
-                    message = sub.receive(RECEIVE_TIMEOUT_S)
-                except MocapError as e:
-                    log.warning("skipped a message: %s", e)
-                    continue
-                if isinstance(message, (Pose, Markers)):
-                    frame = joiner.add(message)
-                    if frame is not None:
-                        self.frames += 1
-                        self.on_frame(frame)
-                elif isinstance(message, Description):
-                    self.on_description(message)
-                elif isinstance(message, Status):
-                    self.on_status(message)
+                self._take(sub, RECEIVE_TIMEOUT_S)
+
+    def attach(self, loop: asyncio.AbstractEventLoop) -> Feed:
+        """Read in ``loop``, which must be running in this thread, until :meth:`detach`."""
+        sub = self._subscriber()
+        self._attached = loop, sub
+        loop.add_reader(sub.fileno(), self._drain)
+        loop.call_soon(self._drain)  # what came before the reader was added signals no edge
+        return self
+
+    def detach(self) -> None:
+        if self._attached is not None:
+            loop, sub = self._attached
+            loop.remove_reader(sub.fileno())
+            sub.close()
+            self._attached = None
+
+    def _drain(self) -> None:
+        if self._attached is not None:
+            sub = self._attached[1]
+            while self._take(sub, 0):
+                pass
+
+    def _take(self, sub: Subscriber, timeout_s: float) -> bool:
+        """Receive one message (waiting ``timeout_s`` at most) and hand it on; whether one came."""
+        try:
+            message = sub.receive(timeout_s)
+        except MocapError as e:
+            log.warning("skipped a message: %s", e)
+            return True
+        if isinstance(message, (Pose, Markers)):
+            frame = self._joiner.add(message)
+            if frame is not None:
+                self.frames += 1
+                self.on_frame(frame)
+        elif isinstance(message, Description):
+            self.on_description(message)
+        elif isinstance(message, Status):
+            self.on_status(message)
+        return message is not None
 
     def halt(self) -> None:
         """Make :meth:`run` return within :data:`RECEIVE_TIMEOUT_S` (safe in a signal handler)."""

@@ -143,6 +143,11 @@ class Subscriber:
             gaps.see(message.frame)
         return message
 
+    def fileno(self) -> int:
+        """The socket's file descriptor, for an event loop's ``add_reader``: it becomes readable when messages may
+        have come, and stays quiet until :meth:`receive` has taken every message waiting (ZeroMQ signals edges)."""
+        return self._socket.getsockopt(zmq.FD)
+
     def __iter__(self) -> Iterator[typed.Message]:
         while True:
             message = self.receive(self.timeout_s)

@@ -555,10 +555,23 @@ def _not_json(constant: str) -> None:
 
 
 def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
+    """The JSON object ``body``, parsed by orjson (a quarter of :mod:`json`'s time for a ``markers`` message; an
+    integer beyond 64 bits becomes the nearest float). What orjson refuses is parsed again by :mod:`json`, whose
+    verdict stands: it accepts a lone surrogate, and it names where a text that is not JSON fails."""
     if len(body) > max_bytes:
         raise ProtocolError(f"{what} is {len(body)} bytes, more than {max_bytes}")
     try:
-        value = json.loads(bytes(body).decode("utf-8"), parse_constant=_not_json)
+        value = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        value = _load_slowly(body, what=what)
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
+    return value
+
+
+def _load_slowly(body: bytes, *, what: str) -> Any:
+    try:
+        return json.loads(bytes(body).decode("utf-8"), parse_constant=_not_json)
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{what} is not UTF-8 ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
@@ -568,9 +581,6 @@ def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
         ) from e
     except (ValueError, RecursionError) as e:  # NaN, an integer of more than 4300 digits, deep nesting
         raise ProtocolError(f"{what} is not valid JSON: {str(e)[:200]}") from e
-    if not isinstance(value, dict):
-        raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
-    return value
 
 
 # --- control ----------------------------------------------------------------------------------------------------

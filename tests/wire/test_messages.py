@@ -229,6 +229,29 @@ def test_malformed_truncated_and_oversized_messages_are_protocol_errors(frames, 
         messages.parse(frames)
 
 
+@pytest.mark.parametrize(
+    "args",
+    [
+        b'{"name": "\\ud800"}',  # a lone surrogate, which orjson refuses
+        b'{"xyz_mm": [1.5e300, -0.0, 5e-324], "n": 18446744073709551615}',
+    ],
+)
+def test_what_json_allows_is_parsed_as_the_standard_library_parses_it(args):
+    request = messages.parse_request(b'{"cmd": "status", "args": ' + args + b"}", max_bytes=1024)
+    assert request.args == json.loads(args)
+
+
+def test_an_integer_beyond_64_bits_is_read_as_the_nearest_float():
+    request = messages.parse_request(b'{"cmd": "status", "args": {"n": 123456789012345678901234567890}}', max_bytes=99)
+    assert request.args["n"] == pytest.approx(1.2345678901234568e29, rel=1e-15)
+
+
+@pytest.mark.parametrize("constant", [b"NaN", b"Infinity", b"-Infinity"])
+def test_a_number_that_is_not_finite_is_refused_by_name(constant):
+    with pytest.raises(messages.RequestError, match=f"{constant.decode()} is not JSON"):
+        messages.parse_request(b'{"cmd": "status", "args": {"n": ' + constant + b"}}", max_bytes=99)
+
+
 def test_a_newer_minor_version_with_more_keys_is_accepted():
     frames = messages.description(messages.Description(MARKERSET, CAMERAS))
     body = json.loads(frames[1])

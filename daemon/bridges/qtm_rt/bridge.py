@@ -1,22 +1,18 @@
 """The ``mocapd qtm-rt`` process: the :class:`~.server.Server` in an asyncio loop in the main thread, fed by a
-:class:`~mocapd.daemon.bridges.feed.Feed` thread, until SIGTERM or SIGINT."""
+:class:`~mocapd.daemon.bridges.feed.Feed` attached to the same loop (each frame is parsed, encoded and sent in one
+thread, as it comes), until SIGTERM or SIGINT."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
 import signal
-import sys
 from importlib.metadata import version
 
 from ..feed import Feed
 from .server import Server
 
 log = logging.getLogger(__name__)
-
-SWITCH_INTERVAL_S = 0.0005
-"""How long a thread may hold the GIL while another waits (Python's default is 5 ms): the feed thread parses each
-message while the event loop waits to send the frame before."""
 
 
 async def _serve(server: Server, publish: str, host: str, port: int) -> None:
@@ -26,22 +22,18 @@ async def _serve(server: Server, publish: str, host: str, port: int) -> None:
         loop.add_signal_handler(sig, stop.set)
     await server.start(host, port)
     feed = Feed(
-        publish,
-        on_frame=lambda f: loop.call_soon_threadsafe(server.on_frame, f),
-        on_description=lambda d: loop.call_soon_threadsafe(server.on_description, d),
-        on_status=lambda s: loop.call_soon_threadsafe(server.on_status, s),
-    ).start()
+        publish, on_frame=server.on_frame, on_description=server.on_description, on_status=server.on_status
+    ).attach(loop)
     try:
         await stop.wait()
     finally:
-        feed.stop()
+        feed.detach()
         await server.close()
         log.info("stopped after %s", ", ".join(f"{k} {v}" for k, v in server.counters.items()))
 
 
 def run(*, publish: str, host: str, port: int, rate_hz: float, max_clients: int, send_buffer_bytes: int) -> int:
     """Serve the daemon publishing on ``publish`` to QTM RT clients on ``host``:``port`` until a signal; 0."""
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
     server = Server(
         rate_hz=rate_hz,
         max_clients=max_clients,
