@@ -8,7 +8,8 @@
    ``--runs`` runs of ``--seconds``, and the web process's CPU over each (cores, from /proc): the goals are p99 at
    most 5 ms and at most 0.15 core with 3 browsers.
 2. Frames drawn per second by the page in headless Chromium (Debian's, with SwiftShader's WebGL), at
-   ``--viewport`` sizes: the page's own counter of animation frames drawn, over 5 s (the goal: the display's 60 Hz).
+   ``--viewport`` sizes: the page's own counter of animation frames drawn, over 5 s (the goal: the display's 60 Hz),
+   beside the animation frames a blank page gets in the same browser (what the machine allows at that moment).
 3. The daemon's own figures (bench_daemon.py's measure and line) without a display, and with ``mocapd web`` and
    ``--clients`` (10) WebSocket clients, one of which never reads (a raw socket that opened the WebSocket): they
    should not change, since the daemon's PUB socket never waits for anyone.
@@ -192,8 +193,17 @@ def display_path(web: Web, clients: Clients, direct: Direct, seconds: float) -> 
     }
 
 
-def frames_drawn(url: str, viewport: str, seconds: float = 5.0) -> float:
-    """Frames drawn per second by the page at ``viewport`` (``WxH``), by its own counter."""
+def per_second(page, counter: str, seconds: float) -> float:
+    """How fast the page's ``counter`` (a JavaScript expression) grows, per second over ``seconds``."""
+    d0, t0 = page.evaluate(counter), time.monotonic()
+    page.wait_for_timeout(seconds * 1000)
+    return (page.evaluate(counter) - d0) / (time.monotonic() - t0)
+
+
+def frames_drawn(url: str, viewport: str, seconds: float = 5.0) -> tuple[float, float]:
+    """Frames drawn per second by the page at ``viewport`` (``WxH``), by its own counter, and the animation frames
+    a blank page of the same size gets in the same browser just after (what the machine gives now: 60 a second in
+    headless chromium on free processors)."""
     from playwright.sync_api import sync_playwright
 
     width, height = map(int, viewport.split("x"))
@@ -203,11 +213,13 @@ def frames_drawn(url: str, viewport: str, seconds: float = 5.0) -> float:
         page.goto(url)
         page.wait_for_function("window.mocapdDisplay && mocapdDisplay.state.pose", timeout=30_000)
         page.wait_for_timeout(1000)
-        d0, t0 = page.evaluate("mocapdDisplay.state.drawn"), time.monotonic()
-        page.wait_for_timeout(seconds * 1000)
-        drawn = (page.evaluate("mocapdDisplay.state.drawn") - d0) / (time.monotonic() - t0)
+        drawn = per_second(page, "mocapdDisplay.state.drawn", seconds)
+        page.close()
+        blank = browser.new_page(viewport={"width": width, "height": height})
+        blank.set_content("<script>window.n = 0; (function f() { n++; requestAnimationFrame(f); })();</script>")
+        baseline = per_second(blank, "n", seconds)
         browser.close()
-    return drawn
+    return drawn, baseline
 
 
 class DaemonWithDisplay(Daemon):
@@ -273,10 +285,12 @@ def main() -> None:
                 )
             if 2 in args.parts:
                 for viewport in args.viewport:
-                    drawn = [frames_drawn(web.url, viewport) for _ in range(args.runs)]
+                    drawn, blank = zip(*(frames_drawn(web.url, viewport) for _ in range(args.runs)))
                     print(
                         f"chromium (SwiftShader) at {viewport}: frames drawn per second median {np.median(drawn):.1f} "
-                        f"(each: {', '.join(f'{d:.1f}' for d in drawn)}; goal: the display's 60)",
+                        f"(each: {', '.join(f'{d:.1f}' for d in drawn)}; goal: the display's 60), a blank page's "
+                        f"{np.median(blank):.1f} in the same browsers; the page's ratio to it, median "
+                        f"{np.median(np.divide(drawn, blank)):.2f}",
                         flush=True,
                     )
         finally:

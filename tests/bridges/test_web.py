@@ -28,6 +28,7 @@ from daemon_support import SMALL, SYNC, DaemonProcess
 from message_support import validate
 from zmq_support import LOOPBACK_ANY
 
+from mocapd.daemon.bridges.web.browsers import Waiting
 from mocapd.daemon.bridges.web.pacing import Pacer
 from mocapd.daemon.bridges.web.relay import TOPICS
 from mocapd.daemon.bridges.web.server import BROWSERS, Settings, application
@@ -143,6 +144,24 @@ def test_a_slow_display_rate_still_pairs_each_pose_with_its_markers(daemon):
     # Each pose with its markers, however late the client reads (but the last pose's markers may come after the
     # window; a frame set may have markers and no pose: the daemon publishes none while no segment is known).
     assert set(poses) - {poses[-1]} <= set(markers)
+
+
+def test_a_frame_set_begun_is_sent_whole_though_a_newer_one_comes():
+    w = Waiting()
+    w.offer("description", "d")
+    w.offer("pose", "pose 7", 7)
+    assert w.take() == ["d", "pose 7"]  # sending; the browser reads slowly
+    w.offer("markers", "markers 7", 7)
+    w.offer("pose", "pose 8", 8)
+    w.offer("markers", "markers 8", 8)
+    w.offer("status", "s1")
+    w.offer("pose", "pose 9", 9)  # frame set 8, not begun, is replaced; 7's markers are not
+    w.offer("status", "s2")
+    assert (len(w), w.replaced) == (3, 3)
+    assert w.take() == ["markers 7", "pose 9", "s2"]
+    w.offer("markers", "markers 9", 9)
+    w.offer("markers", "markers 10", 10)  # 10 came without its pose (no segment known yet)
+    assert w.take() == ["markers 9", "markers 10"] and w.take() == []
 
 
 def test_a_browser_that_never_reads_holds_one_message_per_topic():
@@ -413,25 +432,14 @@ def drawn_per_second(page, seconds: float = 2.0, counter: str = "mocapdDisplay.s
     return (page.evaluate(counter) - d0) / (time.monotonic() - t0)
 
 
-def browser_frames_per_second(browser) -> float:
-    """What this browser's animation frames come at now on this machine: the best of three 1 s windows of a blank
-    page that counts them and draws nothing (60 a second in headless chromium when the processors are free)."""
-    page = browser.new_page(viewport={"width": 640, "height": 400})
-    page.set_content("<script>window.n = 0; (function f() { n++; requestAnimationFrame(f); })();</script>")
-    best = max(drawn_per_second(page, 1.0, "n") for _ in range(3))
-    page.close()
-    return best
-
-
 @needs_chromium
 @pytest.mark.slow
-def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, web, shots):
-    # The page draws every animation frame the browser gives it: as many as a blank page gets, measured here, in this
-    # run (60 a second in headless chromium on free processors; fewer while the machine's other work takes them).
-    # The best of three 2 s windows is the page's.
-    baseline = browser_frames_per_second(browser)
+def test_the_page_keeps_drawing_the_markers_and_charts_the_latest_pose(browser, web, shots):
+    # The page draws once per animation frame the browser gives it, and goes on drawing (a script error would end
+    # its loop) in each of three 1 s windows. How many frames a second it reaches against a blank page's is a
+    # benchmark's (bench/bench_web.py, part 2), not a test's: it is the machine's, as much as the page's.
     page, errors = open_page(browser, web, size=(640, 400))
-    fps = [drawn_per_second(page) for _ in range(3)]
+    assert all(drawn_per_second(page, 1.0) > 0 for _ in range(3))
     page.set_viewport_size({"width": 1280, "height": 800})
     page.wait_for_timeout(500)
     page.check("#freeze")
@@ -471,8 +479,6 @@ def test_the_page_draws_the_markers_and_the_charts_at_the_display_rate(browser, 
     assert last[0] == pytest.approx(last[1], abs=0.1)
     assert not errors, errors
     page.close()
-    drawn = ", ".join(f"{f:.1f}" for f in fps)
-    assert 0.75 * baseline <= max(fps) <= 66, f"{drawn} frames drawn a second; a blank page's {baseline:.1f}"
 
 
 @needs_chromium

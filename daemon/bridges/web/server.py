@@ -81,7 +81,7 @@ async def _disconnect(app: web.Application) -> None:
 
 
 async def _unsubscribe(app: web.Application) -> None:
-    await asyncio.to_thread(app[RELAY].stop)
+    app[RELAY].stop()
 
 
 async def _page(request: web.Request) -> web.FileResponse:
