@@ -1,16 +1,21 @@
-"""The browser display's cost (issue 25). ``mocapd run --sim`` runs at ``--rate-hz`` (200) in its own process, and
-``mocapd web`` beside it at its default display rate (60 Hz), each as bench_daemon.py starts them (the daemon with
-``pipeline.realtime_priority`` 20 and ``cpu_latency_us`` 0, as bench_daemon.py has them by default).
+"""The browser display's cost (issue 25), with ``mocapd web`` at its default display rate (60 Hz).
 
-1. Latency added by the display path: WebSocket clients in this process (``--browsers``, 3) read every message, as
-   a page does, and each pose's latency is its arrival here minus its ``t_publish_ns`` (both CLOCK_MONOTONIC, one
-   host): the daemon's PUB socket, the web process's subscriber, its pacing and JSON, the WebSocket. p50 and p99 of
-   ``--runs`` runs of ``--seconds``, and the web process's CPU over each (cores, from /proc): the goals are p99 at
-   most 5 ms and at most 0.15 core with 3 browsers.
+1. Latency added by the display path, as bench_qtm_rt.py and bench_lsl.py measure their bridges': the daemon's own
+   messages (``pose``, ``markers``, ``description`` of ``mocapd run --sim``) captured once, then published again
+   from this process at ``--rate-hz`` (200) Hz, each with the ``t_publish_ns`` of the moment it is sent, so that
+   the display sees a 200 Hz daemon without the simulator's rendering on the machine. WebSocket clients in this
+   process (``--browsers``, 3) read every message, as a page does, and each pose's latency is its arrival here
+   minus its ``t_publish_ns`` (both CLOCK_MONOTONIC, one host): the PUB socket, the web process's subscriber, its
+   pacing and JSON, the WebSocket. Beside them, a plain ZeroMQ subscriber receives the same poses (what the hop
+   alone costs here). p50 and p99 of ``--runs`` runs of ``--seconds``, and the web process's CPU over each (cores,
+   from /proc): the goals are p99 at most 5 ms and at most 0.15 core with 3 browsers.
 2. Frames drawn per second by the page in headless Chromium (Debian's, with SwiftShader's WebGL), at
-   ``--viewport`` sizes: the page's own counter of animation frames drawn, over 5 s (the goal: the display's 60 Hz),
-   beside the animation frames a blank page gets in the same browser (what the machine allows at that moment).
-3. The daemon's own figures (bench_daemon.py's measure and line) without a display, and with ``mocapd web`` and
+   ``--viewport`` sizes, on the same stream as part 1: the page's own counter of animation frames drawn, over 5 s
+   (the goal: the display's 60 Hz), beside the animation frames a blank page gets in the same browser (what the
+   machine allows at that moment).
+3. The daemon's own figures (bench_daemon.py's measure and line: ``mocapd run --sim`` at ``--rate-hz`` in its own
+   process, with ``pipeline.realtime_priority`` 20 and ``cpu_latency_us`` 0, as bench_daemon.py has them by
+   default) without a display, and with ``mocapd web`` and
    ``--clients`` (10) WebSocket clients, one of which never reads (a raw socket that opened the WebSocket): they
    should not change, since the daemon's PUB socket never waits for anyone.
 
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import re
 import subprocess
@@ -31,6 +37,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # its browser_support
@@ -40,6 +47,7 @@ import bench_daemon  # noqa: E402  (bench/ is on the path when run as a script)
 import numpy as np
 import zmq
 from bench_daemon import Daemon, line, measure, process_cpu_s
+from bench_qtm_rt import Publisher, capture
 from browser_support import launch
 
 PIPELINE = "realtime_priority = 20\ncpu_latency_us = 0\n"
@@ -49,13 +57,13 @@ WARM_S = 3.0
 
 
 class Web:
-    """``mocapd web`` for ``daemon`` on a port the system chooses, with a fresh operator token; :attr:`url`."""
+    """``mocapd web`` of the daemon publishing at ``publish`` (and, for the controls, at ``control`` with its control
+    token in ``token_path``), on a port the system chooses, with a fresh operator token; :attr:`url`."""
 
-    def __init__(self, daemon: Daemon):
+    def __init__(self, publish: str, control: str | None = None, token_path: Path | None = None):
+        controls = ["--control", control, "--token-file", str(token_path)] if control else []
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "mocapd.daemon.cli.main", "web", "--port", "0"]
-            + ["--publish", daemon.endpoints["publish"], "--control", daemon.endpoints["control"]]
-            + ["--token-file", str(daemon.token_path)],
+            [sys.executable, "-m", "mocapd.daemon.cli.main", "web", "--port", "0", "--publish", publish] + controls,
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,
@@ -231,7 +239,7 @@ class DaemonWithDisplay(Daemon):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         first_pose(self)
-        self.web = Web(self)
+        self.web = Web(self.endpoints["publish"], self.endpoints["control"], self.token_path)
         self.clients = Clients(self.web, self.CLIENTS - 1, stalled=True)
         self.clients.start()
         wait_for_poses(self.clients)
@@ -240,6 +248,64 @@ class DaemonWithDisplay(Daemon):
         self.clients.stop()
         self.web.stop()
         super().stop()
+
+
+@contextlib.contextmanager
+def replayed(rate_hz: float) -> Iterator[tuple[Web, str]]:
+    """``mocapd web`` on the daemon's captured frames published again at ``rate_hz``, and their endpoint."""
+    with tempfile.TemporaryDirectory() as tmp:
+        pairs, description = capture(Path(tmp))
+    publisher = Publisher(zmq.Context.instance(), pairs, description, rate_hz).start()
+    web = Web(publisher.endpoint)
+    try:
+        yield web, publisher.endpoint
+    finally:
+        web.stop()
+        publisher.stop()
+
+
+def display_path_runs(web: Web, endpoint: str, args: argparse.Namespace) -> None:
+    """Part 1: ``args.browsers`` clients of ``web`` and a plain subscriber of ``endpoint``, ``args.runs`` runs."""
+    direct = Direct(zmq.Context.instance(), endpoint)
+    direct.start()
+    clients = Clients(web, args.browsers)
+    try:
+        clients.start()
+        wait_for_poses(clients)
+        runs = [display_path(web, clients, direct, args.seconds) for _ in range(args.runs)]
+    finally:
+        clients.stop()
+        direct.stopping.set()
+    for r in runs:
+        print(
+            f"display path at {args.rate_hz:.0f} Hz ({r['daemon_rate']:.0f} poses/s published), "
+            f"{args.browsers} browsers: t_publish_ns -> WebSocket message received p50 {r['p50']:.2f} ms, "
+            f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; the same poses at a plain subscriber p50 "
+            f"{r['direct_p50']:.2f} ms, p99 {r['direct_p99']:.2f} ms; added by the display path p50 "
+            f"{r['added_p50']:.2f} ms, p99 {r['added_p99']:.2f} ms; {r['rate']:.1f} poses/s to each "
+            f"browser; web process CPU {r['cpu']:.3f} cores",
+            flush=True,
+        )
+    print(
+        f"display path, {len(runs)} runs: p99 median {np.median([r['p99'] for r in runs]):.2f} ms (goal "
+        f"<= 5; added by the display p99 median {np.median([r['added_p99'] for r in runs]):.2f} ms), web "
+        f"CPU median {np.median([r['cpu'] for r in runs]):.3f} cores (goal <= 0.15)",
+        flush=True,
+    )
+
+
+def page_runs(web: Web, args: argparse.Namespace) -> None:
+    """Part 2: the page's frames drawn per second at each of ``args.viewport``, ``args.runs`` runs, beside a blank
+    page's."""
+    for viewport in args.viewport:
+        drawn, blank = zip(*(frames_drawn(web.url, viewport) for _ in range(args.runs)))
+        print(
+            f"chromium (SwiftShader) at {viewport}: frames drawn per second median {np.median(drawn):.1f} "
+            f"(each: {', '.join(f'{d:.1f}' for d in drawn)}; goal: the display's 60), a blank page's "
+            f"{np.median(blank):.1f} in the same browsers; the page's ratio to it, median "
+            f"{np.median(np.divide(drawn, blank)):.2f}",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -253,49 +319,13 @@ def main() -> None:
     p.add_argument("--scenario", type=Path, metavar="TOML", help="another simulated world (docs/simulator.md)")
     p.add_argument("--parts", type=int, nargs="+", default=[1, 2, 3], help="which parts to run (default all)")
     args = p.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        daemon = Daemon(args.rate_hz, Path(tmp), args.scenario, PIPELINE)
-        web = Web(daemon)
-        try:
-            first_pose(daemon)
+    sys.setswitchinterval(0.0005)  # the publisher, the clients and the plain subscriber share this process
+    if {1, 2} & set(args.parts):
+        with replayed(args.rate_hz) as (web, endpoint):
             if 1 in args.parts:
-                direct = Direct(zmq.Context.instance(), daemon.endpoints["publish"])
-                direct.start()
-                clients = Clients(web, args.browsers)
-                clients.start()
-                wait_for_poses(clients)
-                runs = [display_path(web, clients, direct, args.seconds) for _ in range(args.runs)]
-                clients.stop()
-                direct.stopping.set()
-                for r in runs:
-                    print(
-                        f"display path at {args.rate_hz:.0f} Hz ({r['daemon_rate']:.0f} poses/s published), "
-                        f"{args.browsers} browsers: t_publish_ns -> WebSocket message received p50 {r['p50']:.2f} ms, "
-                        f"p99 {r['p99']:.2f} ms, max {r['max']:.1f} ms; the same poses at a plain subscriber p50 "
-                        f"{r['direct_p50']:.2f} ms, p99 {r['direct_p99']:.2f} ms; added by the display path p50 "
-                        f"{r['added_p50']:.2f} ms, p99 {r['added_p99']:.2f} ms; {r['rate']:.1f} poses/s to each "
-                        f"browser; web process CPU {r['cpu']:.3f} cores",
-                        flush=True,
-                    )
-                print(
-                    f"display path, {len(runs)} runs: p99 median {np.median([r['p99'] for r in runs]):.2f} ms (goal "
-                    f"<= 5; added by the display p99 median {np.median([r['added_p99'] for r in runs]):.2f} ms), web "
-                    f"CPU median {np.median([r['cpu'] for r in runs]):.3f} cores (goal <= 0.15)",
-                    flush=True,
-                )
+                display_path_runs(web, endpoint, args)
             if 2 in args.parts:
-                for viewport in args.viewport:
-                    drawn, blank = zip(*(frames_drawn(web.url, viewport) for _ in range(args.runs)))
-                    print(
-                        f"chromium (SwiftShader) at {viewport}: frames drawn per second median {np.median(drawn):.1f} "
-                        f"(each: {', '.join(f'{d:.1f}' for d in drawn)}; goal: the display's 60), a blank page's "
-                        f"{np.median(blank):.1f} in the same browsers; the page's ratio to it, median "
-                        f"{np.median(np.divide(drawn, blank)):.2f}",
-                        flush=True,
-                    )
-        finally:
-            web.stop()
-            daemon.stop()
+                page_runs(web, args)
     if 3 in args.parts:
         DaemonWithDisplay.CLIENTS = args.clients
         ctx, figures = zmq.Context(), {}
