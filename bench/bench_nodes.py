@@ -253,7 +253,7 @@ def report_veth(seconds: float) -> None:
                 ["ip", "netns", "exec", NS, sys.executable, __file__, "--send", receiver.endpoint, keys, str(seconds)]
             )
             node.wait()
-            stage = receiver.stages()["node.n0"]
+            report = receiver.reports()["n0"]
             stopping.set()
             thread.join()
             receiver.close()
@@ -262,8 +262,8 @@ def report_veth(seconds: float) -> None:
             subprocess.run(["ip", "netns", "del", NS], capture_output=True)
             subprocess.run(["ip", "link", "del", f"{NS}a"], capture_output=True)
     print(
-        f"veth, CURVE, 8 cameras × 40 centroids at 200 Hz: node send → receiver p50 {stage['latency_p50_us']} µs, "
-        f"p99 {stage['latency_p99_us']} µs ({stage['frames']} frames; clock ± {stage['clock_uncertainty_us']} µs)"
+        f"veth, CURVE, 8 cameras × 40 centroids at 200 Hz: node send → receiver p50 {report.latency_p50_us:.0f} µs, "
+        f"p99 {report.latency_p99_us:.0f} µs ({report.frames} frames; clock ± {report.clock_uncertainty_us:.0f} µs)"
     )
 
 

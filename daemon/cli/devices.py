@@ -4,7 +4,9 @@ backend that cannot look, why (a library that is not installed, an error while l
 Each camera backend of mocapd.drivers.registry that has a discover() function is asked in turn (Aravis's GigE
 Vision discovery takes about a second; depthai looks for DEPTHAI_SEARCH_TIMEOUT ms). Trigger boards are the serial
 ports whose USB vendor is one of the Arduino boards' (Arduino, and the CH340, FTDI and CP210x USB-serial chips of
-the clones): the trigger driver has no discovery of its own yet.
+the clones): the trigger driver has no discovery of its own yet. The cameras of camera nodes (docs/nodes.md) are
+what the running central daemon says its nodes report (its ``status``, asked on its control socket): each as its
+``node://NODE/CAMID`` URL, whether its node is connected and the camera delivering.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from pathlib import Path
 
 from serial.tools import list_ports
 
+from mocapd.daemon.client import Control, MocapError
+from mocapd.daemon.core import config
 from mocapd.drivers import registry
 from mocapd.drivers.backend import Found
 
@@ -92,6 +96,38 @@ def trigger_section() -> Section:
     return Section("serial", "trigger boards (ATmega328P: Arduino Uno, Nano)", tuple(found))
 
 
+def node_section(status: dict) -> Section:
+    """The cameras of the camera nodes a central daemon's ``status`` (its result, docs/protocol.md) reports."""
+    found = []
+    for name, node in status["nodes"].items():
+        for node_id, camera_id in node["cameras"].items():
+            camera = status["cameras"].get(camera_id, {})
+            frames = status["stages"].get(f"capture.{camera_id}", {}).get("frames")
+            state = "delivering" if camera.get("connected") else "not delivering"
+            found.append(
+                Found(
+                    f"node://{name}/{node_id}",
+                    f"camera {camera_id} of the central daemon, node {name} "
+                    f"{'connected' if node['connected'] else 'not connected'}, {state}"
+                    + (f", {frames} frames" if frames is not None else ""),
+                )
+            )
+    return Section("node", NODE_KIND, tuple(found))
+
+
+NODE_KIND = "camera nodes' cameras, as the running central daemon reports them"
+
+
+def daemon_node_section(endpoint: str, *, timeout_s: float) -> Section:
+    """:func:`node_section` of the daemon whose control socket is ``endpoint``; unavailable when none answers
+    within ``timeout_s`` or it answers otherwise."""
+    try:
+        with Control(endpoint, timeout_s=timeout_s) as control:
+            return node_section(control.call("status"))
+    except MocapError as e:
+        return Section("node", NODE_KIND, unavailable=f"no status from the daemon at {endpoint}: {e}")
+
+
 def report(sections: list[Section]) -> str:
     """The listing for a person: one block per section, one line per device with its URL."""
     lines = []
@@ -108,14 +144,21 @@ def report(sections: list[Section]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    print(report(camera_sections() + [trigger_section()]))
+    cfg = config.load(config.DaemonConfig, args.config) if args.config else config.DaemonConfig()
+    nodes = daemon_node_section(args.control or cfg.control.endpoint, timeout_s=args.timeout_s)
+    print(report(camera_sections() + [trigger_section(), nodes]))
     return 0
 
 
 def register(commands: argparse._SubParsersAction) -> None:
     p = commands.add_parser(
         "devices",
-        help="list the cameras and trigger boards present, with their URLs",
+        help="list the cameras and trigger boards present, and the camera nodes' cameras, with their URLs",
         description=__doc__.split("\n\n")[0],
     )
+    p.add_argument("--config", help="the central daemon's config file, for its control endpoint")
+    p.add_argument(
+        "--control", help=f"the central daemon's control endpoint (default {config.DaemonConfig().control.endpoint})"
+    )
+    p.add_argument("--timeout-s", type=float, default=1.0, help="how long to wait for its status (s, default 1)")
     p.set_defaults(func=run)

@@ -36,6 +36,7 @@ from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.core.link import LinkError
 from mocapd.daemon.rig.calfile import Calibration
 from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.wire.messages import NodeReport
 
 from .capture import CameraEvent
 from .node_clock import ClockEstimator
@@ -313,11 +314,8 @@ class NodeReceiver:
             node.counters.inbox_dropped += 1
 
     def stages(self) -> dict[str, dict[str, int]]:
-        """``status``'s ``nodes`` stage (what no one node is counted for), a ``node.NAME`` stage per node: whether
-        it is connected, its clock (offset node − central and drift, as magnitudes with their signs as flags, and the
-        offset's uncertainty), its link's latency (node send → here, p50 and p99, µs), its queue and what it
-        dropped (there and here), and the counters of :class:`NodeCounters`; and a ``capture.ID`` stage per camera
-        of a node, as the node last reported it (:class:`~.node_link.CameraCounters`), as a local camera's."""
+        """``status``'s ``nodes`` stage (what no one node is counted for), and a ``capture.ID`` stage per camera of
+        a node, as the node last reported it (:class:`~.node_link.CameraCounters`), as a local camera's."""
         stages = {
             "nodes": {
                 "dropped": self.strangers + self.garbled,
@@ -327,35 +325,39 @@ class NodeReceiver:
                 "auth_failed": self.auth_failed,
             }
         }
-        now_ns = time.monotonic_ns()
         for node in self.nodes.values():
-            clock, status = node.clock.estimate, node.status
-            offset = clock.offset_at(now_ns) if clock is not None else 0.0
-            drift = clock.drift if clock is not None else 0.0
-            latencies = np.array(list(node.latencies_ns) or [0]) / 1e3
-            c = node.counters
-            stages[f"node.{node.name}"] = {
-                "connected": int(node.admitted),
-                "dropped": c.inbox_dropped + (status.dropped if status is not None else 0),
-                "clock_exchanges": clock.exchanges if clock is not None else 0,
-                "clock_offset_us": round(abs(offset) / 1e3),
-                "clock_behind": int(offset < 0),
-                "clock_uncertainty_us": round(clock.uncertainty_ns / 1e3) if clock is not None else 0,
-                "clock_drift_ppb": round(abs(drift) * 1e9),
-                "clock_slow": int(drift < 0),
-                "latency_p50_us": round(float(np.percentile(latencies, 50))),
-                "latency_p99_us": round(float(np.percentile(latencies, 99))),
-                "queued": status.queued if status is not None else 0,
-                "queue_capacity": status.capacity if status is not None else 0,
-                "node_sent": status.sent if status is not None else 0,
-                "node_dropped": status.dropped if status is not None else 0,
-                **dataclasses.asdict(c),
-            }
-            for camera in status.cameras if status is not None else ():
+            for camera in node.status.cameras if node.status is not None else ():
                 counters = dataclasses.asdict(camera)
                 del counters["camera_id"]
                 stages[f"capture.{node.cameras[camera.camera_id]}"] = {**counters, "lost": int(camera.lost)}
         return stages
+
+    def reports(self) -> dict[str, NodeReport]:
+        """``status``'s ``nodes``: each node, whether it is connected, its clock now (offset node − central, its
+        uncertainty, drift), its link's latency (node send → here, p50 and p99 of the last :data:`LATENCIES`
+        frames), its queue and what it dropped, and its counters (:class:`NodeCounters`)."""
+        now_ns = time.monotonic_ns()
+        reports = {}
+        for node in self.nodes.values():
+            clock, status, c = node.clock.estimate, node.status, node.counters
+            p50, p99 = np.percentile(node.latencies_ns, (50, 99)) / 1e3 if node.latencies_ns else (None, None)
+            node_dropped = status.dropped if status is not None else 0
+            reports[node.name] = NodeReport(
+                connected=node.admitted,
+                cameras=dict(node.cameras),
+                clock_offset_us=None if clock is None else clock.offset_at(now_ns) / 1e3,
+                clock_uncertainty_us=None if clock is None else clock.uncertainty_ns / 1e3,
+                clock_drift_ppm=None if clock is None else clock.drift * 1e6,
+                clock_exchanges=0 if clock is None else clock.exchanges,
+                latency_p50_us=None if p50 is None else float(p50),
+                latency_p99_us=None if p99 is None else float(p99),
+                queued=status.queued if status is not None else 0,
+                queue_capacity=status.capacity if status is not None else 0,
+                sent=status.sent if status is not None else 0,
+                dropped=node_dropped + c.inbox_dropped,
+                **dataclasses.asdict(c),
+            )
+        return reports
 
     def close(self) -> None:
         self.socket.disable_monitor()

@@ -355,6 +355,7 @@ class Runtime:
             calibration=self.wand.progress,
             jobs=self.jobs.jobs(),
             identification=self.processor.identification,
+            nodes=self.nodes.reports() if self.nodes is not None else {},
         )
 
     def description(self) -> messages.Description:

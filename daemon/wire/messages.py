@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # the stages' types: a client (mocapctl) needs none of them
     from mocapd.daemon.stages.reconstruct.correspond import Markers3D
     from mocapd.drivers.trigger import TriggerStats
 
-SCHEMA_VERSION = "1.3"
+SCHEMA_VERSION = "1.4"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
@@ -316,6 +316,40 @@ class Latency:
 
 
 @dataclasses.dataclass(frozen=True)
+class NodeReport:
+    """One camera node as the central daemon sees it (``status``'s ``nodes``, docs/nodes.md)."""
+
+    connected: bool
+    """Admitted, and not silent."""
+    cameras: Mapping[str, str]
+    """Its cameras: the node's id (``node://NODE/ID``) → the central daemon's."""
+    clock_offset_us: float | None
+    """The node's clock minus the central daemon's, now, µs (None before its first exchange)."""
+    clock_uncertainty_us: float | None
+    """The bound on the offset's error the estimate states, µs."""
+    clock_drift_ppm: float | None
+    """How much faster the node's clock runs, ppm (0 until the exchanges span a second)."""
+    clock_exchanges: int
+    latency_p50_us: float | None
+    """The link's latency (the node's send time, converted, to its arrival here) over its last frames, µs."""
+    latency_p99_us: float | None
+    queued: int
+    """Frames in the node's queue at its last status, of ``queue_capacity``."""
+    queue_capacity: int
+    sent: int
+    """Frames the node has sent (its count)."""
+    dropped: int
+    """Frames lost on the way: the node's queue full, and the central daemon's inbox full (``inbox_dropped``)."""
+    inbox_dropped: int
+    frames: int
+    """Frames handed to the assembler."""
+    unsynced: int
+    """Frames that came before the node's clock was estimated, left out."""
+    admissions: int
+    refused: int
+
+
+@dataclasses.dataclass(frozen=True)
 class Status:
     """What the ``status`` message reports (about once a second). ``cameras``: the assembler's counters per
     camera, and ``lost`` the cameras that are not connected; ``stages``: per pipeline stage or sink, its counters
@@ -337,6 +371,8 @@ class Status:
     """The running jobs and the latest finished ones, by id."""
     identification: IdentificationStatus | None = None
     """The subject's identification (None before the processing stage has answered)."""
+    nodes: Mapping[str, NodeReport] = dataclasses.field(default_factory=dict)
+    """The camera nodes, by name (none without ``[nodes]``)."""
 
 
 def identification_body(i: IdentificationStatus) -> dict[str, Any]:
@@ -369,7 +405,14 @@ def status_body(s: Status, *, t_publish_ns: int) -> dict[str, Any]:
         "calibration": None if s.calibration is None else calibration_body(s.calibration),
         "jobs": [job_body(j) for j in s.jobs],
         "identification": None if s.identification is None else identification_body(s.identification),
+        "nodes": {name: node_body(n) for name, n in s.nodes.items()},
     }
+
+
+def node_body(n: NodeReport) -> dict[str, Any]:
+    """A node of the ``status``'s ``nodes`` (its floats not finite as null)."""
+    body = dataclasses.asdict(n)
+    return body | {"cameras": dict(n.cameras)} | {k: _num(v) for k, v in body.items() if isinstance(v, float)}
 
 
 def status(s: Status, *, t_publish_ns: int) -> list[bytes]:

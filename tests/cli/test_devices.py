@@ -7,6 +7,7 @@ this machine has no USB serial device."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from importlib.metadata import EntryPoint
@@ -14,10 +15,12 @@ from importlib.metadata import EntryPoint
 os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", "500")  # ms: a missing OAK fails fast (depthai reads it once)
 
 import pytest  # noqa: E402
+from message_support import stats, status, validate  # noqa: E402
 from serial.tools import list_ports  # noqa: E402
 from serial.tools.list_ports_common import ListPortInfo  # noqa: E402
 
 from mocapd.daemon.cli import devices  # noqa: E402
+from mocapd.daemon.wire import messages  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -96,13 +99,43 @@ def test_arduino_like_serial_ports_are_listed_as_trigger_boards(monkeypatch):
     assert section.found[1].description == "CH340 USB serial 1a86:7523 on /dev/ttyUSB0 (USB Serial)"
 
 
-def test_the_command_registers_and_prints_the_listing(monkeypatch, capsys, sections):
+def test_the_command_registers_and_prints_the_listing(monkeypatch, capsys, sections, tmp_path):
     monkeypatch.setattr(devices, "camera_sections", lambda: list(sections.values()))
     monkeypatch.setattr(list_ports, "comports", lambda: [])
     parser = argparse.ArgumentParser(prog="mocapd")
     devices.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["devices"])
+    args = parser.parse_args(["devices", "--control", f"ipc://{tmp_path}/control", "--timeout-s", "0.2"])
     assert args.func(args) == 0
     out = capsys.readouterr().out
     assert "  aravis://Fake_1 " in out
-    assert out.rstrip().endswith("serial: trigger boards (ATmega328P: Arduino Uno, Nano): no device found")
+    assert "\nserial: trigger boards (ATmega328P: Arduino Uno, Nano): no device found\n" in out
+    assert out.rstrip().endswith(
+        f"node: {devices.NODE_KIND}: unavailable: no status from the daemon at ipc://{tmp_path}/control: no reply "
+        f"from ipc://{tmp_path}/control within 0.2 s (is mocapd running?)"
+    )
+
+
+def _report(name: str, cameras: dict[str, str], *, connected: bool) -> messages.NodeReport:
+    return messages.NodeReport(
+        connected, cameras, 37e3, 0.4e3, 100.0, 40, 650.0, 4100.0, 3, 64, 1000, 2, 0, 998, 0, 1, 0
+    )  # fmt: skip
+
+
+def test_the_nodes_cameras_are_listed_by_their_node_urls_as_the_central_daemon_reports_them():
+    """Node ``gait-a`` connected, its ``east0`` the daemon's ``left`` (delivering) and ``east1`` its ``right`` (lost);
+    node ``b`` not connected, its ``c0`` the daemon's ``far``; the daemon's own ``cam0`` is no node's."""
+    cameras = {cid: stats()["cam0"] for cid in ("left", "right", "far", "cam0")}
+    nodes = {"gait-a": _report("gait-a", {"east0": "left", "east1": "right"}, connected=True),
+             "b": _report("b", {"c0": "far"}, connected=False)}  # fmt: skip
+    body = messages.status_body(
+        status(cameras=cameras, lost=frozenset({"right", "far"}), nodes=nodes,
+               stages={"capture.left": {"dropped": 0, "frames": 998}}),
+        t_publish_ns=1,
+    )  # fmt: skip
+    validate("status", {"schema_version": messages.SCHEMA_VERSION, **json.loads(json.dumps(body))})
+    section = devices.node_section(body)
+    assert [(f.url, f.description) for f in section.found] == [
+        ("node://gait-a/east0", "camera left of the central daemon, node gait-a connected, delivering, 998 frames"),
+        ("node://gait-a/east1", "camera right of the central daemon, node gait-a connected, not delivering"),
+        ("node://b/c0", "camera far of the central daemon, node b not connected, not delivering"),
+    ]

@@ -5,6 +5,7 @@ the intake's callables recorded; the messages' encoding; the clock estimator on 
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 import zmq
 import zmq.auth
+from message_support import status, validate
 from zmq_support import LOOPBACK_ANY
 
 from mocapd.daemon.core.config import (
@@ -33,6 +35,7 @@ from mocapd.daemon.service.node_clock import CHUNK, CHUNKS, ClockEstimator, Node
 from mocapd.daemon.service.node_link import NODE, CameraCounters, CentroidFrame, NodeStatus, Ping, Pong, Refusal
 from mocapd.daemon.service.nodes import NodeReceiver, parse_node_url
 from mocapd.daemon.stages.detect import Centroids
+from mocapd.daemon.wire import messages
 from mocapd.drivers.registry import camera_for_url
 from mocapd.sim.rig import CameraPlacement, RigSpec, build, calibration
 from mocapd.sim.world import SimSpec, SimWorld, install
@@ -223,9 +226,12 @@ def test_a_node_is_admitted_its_clock_estimated_and_its_frames_taken_as_the_cent
             assert np.allclose(c.uv_px, cal.camera(c.camera_id).undistort(c.raw_px))
             assert not np.allclose(c.uv_px, c.raw_px)  # (the rig's lenses do distort)
         assert [e.opened for e in intake.events[3:]] == [True, True]
-        stage = receiver.stages()["node.a"]
-        assert stage["connected"] == 1 and stage["frames"] == 20 and stage["clock_behind"] == 0
-        assert abs(stage["clock_offset_us"] - OFFSET_NS / 1e3) < 200  # (+100 ppm for the seconds it has run)
+        report = receiver.reports()["a"]
+        assert report.connected and report.frames == 20 and report.cameras == {"c1": "left", "c2": "right"}
+        truth_us = (clock.now() - time.monotonic_ns()) / 1e3
+        assert abs(report.clock_offset_us - truth_us) < report.clock_uncertainty_us + 1  # (+ the µs between the two)
+        assert 0 < report.latency_p50_us <= report.latency_p99_us and report.dropped == 0
+        validate("status", json.loads(messages.status(status(nodes=receiver.reports()), t_publish_ns=1)[1]))
         assert receiver.stages()["capture.left"] == {
             "frames": 7, "incomplete": 1, "dropped": 0, "errors": 0, "stalls": 2, "lost": 0
         }  # (node a's c1, as it reports it)  # fmt: skip

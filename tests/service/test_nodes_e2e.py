@@ -10,9 +10,11 @@ import time
 import pytest
 import zmq
 from daemon_support import RATE_HZ, DaemonProcess, collect
+from message_support import validate
 from node_support import NODE_SCENARIO, NodeProcess, central_extra, free_port
 from replay_support import content, replayed
 
+from mocapd.daemon.cli import devices
 from mocapd.daemon.io.record.session import SessionReader
 from mocapd.daemon.wire import messages
 
@@ -28,8 +30,8 @@ READMITTED_S = 1.0
 """A node is admitted by its first status, sent as its link starts; the status interval is 0.2 s."""
 
 
-def _stage(daemon, ctx, name: str) -> dict:
-    return daemon.request(ctx, "status").result["stages"][name]
+def _node(daemon, ctx, name: str) -> dict:
+    return daemon.request(ctx, "status").result["nodes"][name]
 
 
 def _until(condition, *, timeout_s: float, what: str):
@@ -72,42 +74,51 @@ def test_three_nodes_serve_the_rig_and_its_session_replays_to_the_same_poses(tmp
             node.start()
         daemon.start()
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 5 * RATE_HZ, timeout_s=90)
-        assert all(_stage(daemon, ctx, f"node.{name}")["connected"] for name in nodes), daemon.log()
+        assert all(_node(daemon, ctx, name)["connected"] for name in nodes), daemon.log()
 
         # the skewed node's clock, as estimated, against the one it logged
         offset_ns, drift_ppm, origin_ns = nodes[SKEWED].clock()
         before = time.monotonic_ns()
-        stages = daemon.request(ctx, "status").result["stages"]
+        status = daemon.request(ctx, "status").result
         at = (before + time.monotonic_ns()) / 2
+        validate("status", {"schema_version": messages.SCHEMA_VERSION, **status})
         truth_us = (offset_ns + drift_ppm * 1e-6 * (at - origin_ns)) / 1e3
-        skewed = stages[f"node.{SKEWED}"]
+        skewed = status["nodes"][SKEWED]
         error_us = abs(skewed["clock_offset_us"] - truth_us)
-        assert skewed["clock_behind"] == 0 and error_us <= skewed["clock_uncertainty_us"] + 1, (skewed, truth_us)
+        assert error_us <= skewed["clock_uncertainty_us"] + 1, (skewed, truth_us)
         assert error_us < CLOCK_TOLERANCE_US, (skewed, truth_us)
-        assert abs(skewed["clock_drift_ppb"] / 1e3 - DRIFT_PPM) < 50, skewed  # (over a window of a few s)
+        assert abs(skewed["clock_drift_ppm"] - DRIFT_PPM) < 50, skewed  # (over a window of a few s)
         for name in set(nodes) - {SKEWED}:
-            other = stages[f"node.{name}"]
-            assert other["clock_offset_us"] <= min(other["clock_uncertainty_us"] + 1, CLOCK_TOLERANCE_US), other
+            other = status["nodes"][name]
+            assert abs(other["clock_offset_us"]) <= min(other["clock_uncertainty_us"] + 1, CLOCK_TOLERANCE_US), other
         print(
-            f"\nclock of node {SKEWED}: estimated {skewed['clock_offset_us']} µs ± {skewed['clock_uncertainty_us']}, "
-            f"true {truth_us:.0f} µs; link latency p50/p99 {skewed['latency_p50_us']}/{skewed['latency_p99_us']} µs"
+            f"\nclock of node {SKEWED}: estimated {skewed['clock_offset_us']:.0f} µs "
+            f"± {skewed['clock_uncertainty_us']:.0f}, true {truth_us:.0f} µs; link latency p50/p99 "
+            f"{skewed['latency_p50_us']:.0f}/{skewed['latency_p99_us']:.0f} µs"
         )
+
+        # mocapd devices lists the nodes' cameras, as the daemon reports them
+        listed = devices.daemon_node_section(daemon.endpoints["control"], timeout_s=5)
+        assert [f.url for f in listed.found] == [f"node://{name}/{cid}" for name, ids in SPLIT.items() for cid in ids]
+        assert all("connected, delivering" in f.description for f in listed.found), listed
 
         # node c killed, then started again
         dropped_before = {cid: c["dropped"] for cid, c in daemon.request(ctx, "status").result["cameras"].items()}
         nodes["c"].kill()
-        _until(lambda: not _stage(daemon, ctx, "node.c")["connected"], timeout_s=5, what="node c gone")
+        _until(lambda: not _node(daemon, ctx, "c")["connected"], timeout_s=5, what="node c gone")
         time.sleep(1.0)
         status = daemon.request(ctx, "status").result
         assert not status["cameras"]["cam6"]["connected"] and not status["cameras"]["cam7"]["connected"]
+        gone = [f.description for f in devices.node_section(status).found if f.url.startswith("node://c/")]
+        assert len(gone) == 2 and all("node c not connected, not delivering" in d for d in gone), gone
         nodes["c"].start()
         linked = nodes["c"].wait_for("sending to", timeout_s=60)
-        _until(lambda: _stage(daemon, ctx, "node.c")["connected"], timeout_s=10, what="node c back")
+        _until(lambda: _node(daemon, ctx, "c")["connected"], timeout_s=10, what="node c back")
         assert time.monotonic() - linked < READMITTED_S + 0.2, "node c was not re-admitted within 1 s"
         _until(lambda: daemon.request(ctx, "status").result["cameras"]["cam6"]["connected"], timeout_s=5, what="cam6")
         time.sleep(1.0)
         status = daemon.request(ctx, "status").result
-        assert status["stages"]["node.c"]["admissions"] == 2
+        assert status["nodes"]["c"]["admissions"] == 2
         missed = {cid: c["dropped"] - dropped_before[cid] for cid, c in status["cameras"].items()}
         assert missed["cam6"] >= RATE_HZ and missed["cam7"] >= RATE_HZ, missed  # (a second and more without them)
         assert daemon.request(ctx, "shutdown").ok

@@ -153,15 +153,15 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
             p.start()
         daemon.start()
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 4 * RATE_HZ, timeout_s=90)
-        stages = daemon.request(ctx, "status").result["stages"]
-        assert all(stages[f"node.{name}"]["connected"] for name in SPLIT), stages
+        reports = daemon.request(ctx, "status").result["nodes"]
+        assert all(reports[name]["connected"] for name in SPLIT), reports
         if impaired:
-            a = stages["node.a"]
-            assert a["clock_offset_us"] <= a["clock_uncertainty_us"] + 1, a
+            a = reports["a"]
+            assert abs(a["clock_offset_us"]) <= a["clock_uncertainty_us"] + 1, a
             nodes[0].kill()
             nodes[0] = node("a", "a_secret").start()
             linked = nodes[0].wait_for("sending to", timeout_s=60)
-            while not daemon.request(ctx, "status").result["stages"]["node.a"]["connected"]:
+            while not daemon.request(ctx, "status").result["nodes"]["a"]["connected"]:
                 assert time.monotonic() - linked < READMITTED_S + 0.2, "node a was not re-admitted within 1 s"
                 time.sleep(0.05)
         else:
@@ -170,12 +170,10 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
             nodes[2] = rogue.start()
             rogue.wait_for("sending to", timeout_s=60)
             time.sleep(1.5)
-        stages = daemon.request(ctx, "status").result["stages"]
+        status = daemon.request(ctx, "status").result
         if not impaired:
-            assert stages["nodes"]["auth_failed"] >= 1 and not stages["node.c"]["connected"], stages["nodes"]
-        latency = {
-            name: (stages[f"node.{name}"]["latency_p50_us"], stages[f"node.{name}"]["latency_p99_us"]) for name in SPLIT
-        }
+            assert status["stages"]["nodes"]["auth_failed"] >= 1 and not status["nodes"]["c"]["connected"], status
+        latency = {name: (n["latency_p50_us"], n["latency_p99_us"]) for name, n in status["nodes"].items()}
         print(f"\nnode → central latency over veth (p50, p99 µs): {latency}")
         assert daemon.request(ctx, "shutdown").ok
         assert daemon.process.wait(30) == 0, daemon.log()

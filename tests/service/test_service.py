@@ -15,7 +15,7 @@ import uuid
 import pytest
 from conftest import ROOT
 
-from mocapd.daemon.core.config import DaemonConfig, load
+from mocapd.daemon.core.config import DaemonConfig, NodeConfig, load
 from mocapd.daemon.service.notify import Notifier, status_line
 
 SYSTEMD = ROOT / "systemd"
@@ -103,13 +103,20 @@ def unit_settings(text: str) -> dict[str, list[str]]:
     shutil.which("systemd-analyze") is None,
     reason="systemd-analyze is not installed (Debian package systemd; .ci/setup installs it)",
 )
-def test_the_unit_passes_systemd_analyze_verify(tmp_path):
+@pytest.mark.parametrize(
+    ("name", "command"),
+    [
+        ("mocapd.service", "run --config /etc/mocapd/mocapd.toml"),
+        ("mocapd-node.service", "node --config /etc/mocapd/node.toml"),
+    ],
+)
+def test_the_unit_passes_systemd_analyze_verify(tmp_path, name, command):
     # verify checks that ExecStart exists: point it at this checkout's mocapd, everything else as shipped.
     mocapd = shutil.which("mocapd", path=os.path.dirname(sys.executable))
     assert mocapd, "mocapd is not installed in this environment"
-    text = unit_text()
-    assert "/opt/mocapd/bin/mocapd run" in text
-    unit = tmp_path / "mocapd.service"
+    text = (SYSTEMD / name).read_text()
+    assert f"/opt/mocapd/bin/mocapd {command}" in text
+    unit = tmp_path / name
     unit.write_text(text.replace("/opt/mocapd/bin/mocapd", mocapd))
     result = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
     complaints = [line for line in (result.stdout + result.stderr).splitlines() if "mocapd" in line]
@@ -192,15 +199,39 @@ def test_the_ip_allow_list_is_this_host_and_the_network_drop_in_holds_the_exampl
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
-def test_the_unit_exposure_is_at_most_1_4():
+@pytest.mark.parametrize("name", ["mocapd.service", "mocapd-node.service"])
+def test_the_unit_exposure_is_at_most_1_4(name):
     result = subprocess.run(
-        ["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / "mocapd.service")],
+        ["systemd-analyze", "security", "--offline=yes", str(SYSTEMD / name)],
         capture_output=True,
         text=True,
         timeout=60,
     )
-    level = re.search(r"Overall exposure level for mocapd.service: ([0-9.]+)", result.stdout)
+    level = re.search(rf"Overall exposure level for {name}: ([0-9.]+)", result.stdout)
     assert level and float(level.group(1)) <= 1.4, result.stdout[-2000:]
+
+
+def test_the_node_unit_reaches_its_example_configs_central_daemon_and_cameras_and_no_serial_port():
+    """systemd/mocapd-node.service runs systemd/mocapd-node.toml's node (it loads), as the mocapd user with the
+    cameras' devices and not the trigger board's, and lets through the central daemon's endpoint and the cameras'
+    hosts (and their discovery broadcast), not a public address."""
+    import ipaddress
+    from urllib.parse import urlsplit
+
+    unit = unit_settings((SYSTEMD / "mocapd-node.service").read_text())
+    expected = {"Type": "exec", "Restart": "on-failure", "User": "mocapd", "DevicePolicy": "closed",
+                "SupplementaryGroups": "video", "PrivateUsers": "true", "IPAddressDeny": "any"}  # fmt: skip
+    for key, value in expected.items():
+        assert unit.get(key) == [value], key
+    assert unit["DeviceAllow"] == ["char-video4linux rw", "char-usb_device rw"]
+    example = load(NodeConfig, SYSTEMD / "mocapd-node.toml")
+    hosts = [urlsplit(example.central.endpoint).hostname, "255.255.255.255"]
+    hosts += [urlsplit(c.url).netloc for c in example.capture.cameras if c.url.startswith("aravis://")]
+    allowed = _allowed(a for a in unit["IPAddressAllow"][0].split() if a != "link-local")
+    assert len(hosts) == 4 and example.central.curve_secret_key is not None
+    for host in hosts:
+        assert any(ipaddress.ip_address(host) in net for net in allowed), host
+    assert not any(ipaddress.ip_address("8.8.8.8") in net for net in allowed)
 
 
 MDWE = """# Runs the rest of the command line with no writable executable memory (the kernel's PR_SET_MDWE, which

@@ -220,7 +220,7 @@ def test_round_trip_over_a_real_socket():
         ([b"pose", b"[1, 2]"], "not a JSON object"),
         ([b"pose", b'{"schema_version": "2.0"}'], "schema_version '2.0' is not compatible"),
         ([b"pose", b'{"frame": 1}'], "schema_version None"),
-        ([b"status", b'{"schema_version": "1.3", "mode": "live"}'], "status message lacks t_publish_ns"),
+        ([b"status", b'{"schema_version": "1.4", "mode": "live"}'], "status message lacks t_publish_ns"),
         ([b"pose", b" " * (messages.MAX_MESSAGE_BYTES + 1)], "more than"),
     ],
 )
