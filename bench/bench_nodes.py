@@ -20,7 +20,7 @@ p99 of the last frame's share plus the worker's p99, an upper bound.
 
 ``--veth``: a node in a network namespace of its own (``ip netns``, root), on a veth pair, sending 8 cameras × 40
 centroids at 200 Hz over CURVE to a node receiver here; the link's latency, node send → receiver, p50 and p99, as
-the central daemon's ``status`` shows it (``stages.node.<name>.latency_*``).
+the central daemon's ``status`` shows it (its ``nodes.<name>.latency_*``).
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ from mocapd.daemon.core.config import (
     DetectConfig,
     NodeConfig,
     NodesConfig,
+    SyncConfig,
 )
 from mocapd.daemon.core.errors import ConfigError
 from mocapd.daemon.core.link import LinkError
@@ -34,6 +35,7 @@ from mocapd.daemon.service.node import Node, NodeLink
 from mocapd.daemon.service.node_clock import CHUNK, CHUNKS, ClockEstimator, NodeClock
 from mocapd.daemon.service.node_link import NODE, CameraCounters, CentroidFrame, NodeStatus, Ping, Pong, Refusal
 from mocapd.daemon.service.nodes import NodeReceiver, parse_node_url
+from mocapd.daemon.stages.assemble import SoftwareAssembler
 from mocapd.daemon.stages.detect import Centroids
 from mocapd.daemon.wire import messages
 from mocapd.drivers.registry import camera_for_url
@@ -403,3 +405,70 @@ def test_a_node_runs_its_cameras_threads_with_its_own_detection_settings_and_mas
         world.close()
     by_camera = {cid: [len(c) for c in intake.offered if c.camera_id == cid] for cid in ("cam0", "cam1")}
     assert set(by_camera["cam0"]) == {0} and min(by_camera["cam1"]) > 10, by_camera
+
+
+def _assembled(frames: list[Centroids], tolerance_ms: float) -> list:
+    """The frame sets the software assembler makes of ``frames`` taken in the order of their host times, each at
+    its host time (as if each had come without delay: which node's link thread ran first on a loaded machine is
+    not what is tested), and the rest at the end."""
+    assembler = SoftwareAssembler(
+        ("left", "right", "far"), SyncConfig(mode="software", software_tolerance_ms=tolerance_ms)
+    )
+    frames = sorted(frames, key=lambda c: c.t_host_ns)
+    sets = [fs for c in frames for fs in assembler.process(c, now_ns=c.t_host_ns)]
+    return sets + assembler.poll(now_ns=frames[-1].t_host_ns + 10**9)
+
+
+def test_software_sync_across_two_nodes_assembles_each_set_of_one_instant_by_the_corrected_times(central):
+    """Two nodes in software sync (no trigger board), each with a clock of its own: node a's (cameras c1, c2: the
+    central ``left`` and ``right``) 37 ms ahead and 100 ppm fast, node b's (c1: ``far``) 21 ms behind and 50 ppm
+    slow; each camera with its own device clock, all exposing at the same instants 5 ms apart and delivering 3 ms
+    after. The receiver's corrected host times put the three cameras' frames of each instant in one set (skew
+    within the clock estimates' stated bounds, far below the tolerance of half a period); the node times as
+    sent would not: 58 ms apart, 11.6 periods, they put node a's frames with node b's of 12 periods later (2 ms
+    apart, within the tolerance)."""
+    receiver, intake, _, ctx = central
+    clocks = {
+        "a": NodeClock(offset_ns=OFFSET_NS, drift_ppm=DRIFT_PPM),
+        "b": NodeClock(offset_ns=-21_000_000, drift_ppm=-50.0),
+    }
+    cameras = {"a": ("c1", "c2"), "b": ("c1",)}
+    t_start = time.monotonic_ns()
+    links = {name: _node(receiver, ctx, name, cameras[name], clock=clocks[name], queue=200) for name in clocks}
+    period_ns, count, tolerance_ms = 5_000_000, 60, 2.5
+    device_origin = {("a", "c1"): 7 * 10**9, ("a", "c2"): 123_456_789, ("b", "c1"): 4 * 10**12}
+    try:
+        _until(lambda: all(receiver.nodes[name].clock.exchanges >= 5 for name in clocks))
+        t0 = time.monotonic_ns()
+        sent, bounds = [], []  # (the estimates' stated bounds while the frames were converted)
+        for k in range(count):
+            bounds += [receiver.nodes[name].clock.estimate.uncertainty_ns for name in clocks]
+            delivered_ns = t0 + k * period_ns + 3_000_000
+            time.sleep(max(0.0, (delivered_ns - time.monotonic_ns()) / 1e9))  # in real time, as cameras deliver
+            for name, (link, _) in links.items():
+                for camera in cameras[name]:
+                    c = dataclasses.replace(
+                        _centroids(camera, k, delivered_ns),  # (the link reads it on its clock)
+                        t_device_ns=device_origin[name, camera] + k * period_ns,
+                    )
+                    assert link.offer(c)
+                    central_id = receiver.nodes[name].cameras[camera]
+                    sent.append(dataclasses.replace(c, camera_id=central_id, t_host_ns=clocks[name].of(c.t_host_ns)))
+        _until(lambda: len(intake.offered) == 3 * count)
+        bounds += [receiver.nodes[name].clock.estimate.uncertainty_ns for name in clocks]
+        # Each camera's time is off by its clock's stated bound, and by the drift its estimate does not know yet
+        # (none before the exchanges span a second): the two nodes' drifts apart, over the time since the first.
+        drifts_apart = sum(abs(clock.drift_ppm) for clock in clocks.values()) * 1e-6
+        slack_ns = 2 * max(bounds) + drifts_apart * (time.monotonic_ns() - t_start) + 1000
+    finally:
+        for _, stop in links.values():
+            stop()
+    sets = _assembled(intake.offered, tolerance_ms)
+    assert len(sets) == count and all(fs.complete for fs in sets), [fs.present for fs in sets]
+    for fs in sets:
+        assert len({c.frame_id for c in fs.centroids}) == 1, [c.frame_id for c in fs.centroids]
+        assert fs.skew_ns <= slack_ns, (fs.skew_ns, slack_ns)
+    mixed = [
+        fs for fs in _assembled(sent, tolerance_ms) if len({c.frame_id for c in fs.centroids if c is not None}) > 1
+    ]
+    assert len(mixed) > count // 2, len(mixed)  # (the 48 instants that both nodes' raw times cover)
