@@ -73,6 +73,11 @@ class Frame:
     on_release: Callable[[], object] | None = dataclasses.field(default=None, repr=False)
     """What :meth:`release` calls, once: the backend re-queues the buffer of the pixels (None: they are the
     frame's own)."""
+    blobs: tuple[np.ndarray, ...] | None = dataclasses.field(default=None, repr=False)
+    """The markers the camera found itself, as a camera that detects on board sends them instead of its image
+    (Vicon's, Qualisys'): ``raw_px`` (N, 2), ``area_px``, ``diameter_px``, ``roundness`` (N,) float64 and
+    ``flags`` (N,) uint8, as :meth:`mocapd.daemon.stages.detect.Detector.blobs` gives them, which its detector then
+    passes on without reading the pixels (None: the detector finds them in the pixels)."""
 
     def __post_init__(self) -> None:
         if self.pixels.ndim != 2:

@@ -10,6 +10,10 @@ With ``SimSpec.frame_buffers``, the camera lends the buffers of its pool (render
 worker) until its frames are released, as :mod:`mocapd.drivers.camera` says: while its frames hold all of them but
 one, each frame comes as a copy. Without, each frame is a new array of its own.
 
+With ``SimSpec.centroids_only`` the camera renders nothing: each frame carries the centroids its world projects for
+the instant (``Frame.blobs``, :meth:`~mocapd.sim.world.SimWorld.centroids`) and a blank image, as a camera that
+detects on board sends them; its faults and timing are the same.
+
 A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timing`): from the host time of its
 exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
 With render workers, a triggered camera in step with its pulses asks for the frames of the next ones as soon as it
@@ -57,8 +61,9 @@ _NO_FAULT = [1.0] * 4
 class World(Protocol):
     """What a simulated camera needs of its world (:class:`~mocapd.sim.world.SimWorld` has it): the spec, the rig's
     camera models, the trigger line, the latest session time reached, whether free-running cameras keep real time,
-    and whether render workers render the frames; a camera's faults, the truth of an instant, a frame exposed and
-    when the last one given was painted, and how a camera's buffers are lent (None: each frame a new array)."""
+    and whether render workers render the frames; a camera's faults, the truth of an instant, a frame exposed (or,
+    ``centroids_only``, what a camera sees of an instant), when the last one given was painted, and how a camera's
+    buffers are lent (None: each frame a new array)."""
 
     spec: SimSpec
     cameras: Sequence[CameraModel]
@@ -74,6 +79,8 @@ class World(Protocol):
     def truth(self, t_s: float) -> Truth: ...
 
     def expose(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> Callable[[], np.ndarray]: ...
+
+    def centroids(self, camera: int, t_s: float) -> tuple[np.ndarray, ...]: ...
 
     def painted_ns(self, camera: int) -> int: ...
 
@@ -128,6 +135,9 @@ class SimCamera(Camera):
         """The random numbers of the faults (None: the camera has no random fault, so they would change nothing)."""
         self._fault_numbers: list[list[float]] = []
         self._lending = world.lending(index)
+        w, h = model.resolution
+        self._blank = np.broadcast_to(np.uint8(0), (h, w))
+        """The image of a frame with ``centroids_only``: dark, and no memory of its own."""
         self._dry = False
         """Whether the last frame came as a copy, its frames holding all of the pool's buffers but one."""
         self._pulses: Tap | None = None
@@ -252,7 +262,10 @@ class SimCamera(Camera):
                     raise DeviceLost(f"{self.url}: camera vanished at {shot.mid_s:.3f} s")
                 if shot.develop is None:
                     continue  # exposed but lost: the counter shows the gap
-                pixels, give_back = self._lend(shot.develop(), shot.incomplete)
+                if self.world.spec.centroids_only:  # the camera's own blobs, and no image
+                    blobs, pixels, give_back = shot.develop(), self._blank, None
+                else:
+                    blobs, (pixels, give_back) = None, self._lend(shot.develop(), shot.incomplete)
                 if shot.due_ns is not None and self.world.painted_ns(self.index) > shot.due_ns:
                     self.stats.late += 1
                 handed = False
@@ -274,7 +287,15 @@ class SimCamera(Camera):
                 t_device_ns = self.clock_offset_ns + int(round(shot.mid_s * (1 + self.clock_drift) * 1e9))
                 trigger = shot.pulse if self.world.spec.knows_trigger_index else None
                 yield Frame(
-                    self.camera_id, shot.frame_id, trigger, t_device_ns, time.monotonic_ns(), status, pixels, give_back
+                    self.camera_id,
+                    shot.frame_id,
+                    trigger,
+                    t_device_ns,
+                    time.monotonic_ns(),
+                    status,
+                    pixels,
+                    give_back,
+                    blobs=blobs,
                 )
         finally:
             if ahead is not None and ahead.develop is not None:
@@ -348,6 +369,8 @@ class SimCamera(Camera):
         self._forget()
         if not wanted:
             return None
+        if self.world.spec.centroids_only:
+            return functools.partial(self.world.centroids, self.index, mid_s)
         return self.world.expose(self.index, mid_s, exposure_us=instant[1], gain_db=instant[2])
 
     def _forget(self) -> None:

@@ -72,10 +72,11 @@ class _Scene(NamedTuple):
 class SimWorld:
     """The world of ``spec``. ``buffers`` (camera index → its pool's ``(frame_buffers, h, w)`` uint8 buffers, in
     shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
-    it renders every camera (into pools of its own with ``frame_buffers``), or none when render workers do, which
-    run under ``SCHED_IDLE`` with ``idle_workers`` (for a daemon whose frame path is real-time: they then take only
-    the CPU it leaves) and at nice 10 otherwise (beside a daemon at normal priority, whose threads would starve
-    them under ``SCHED_IDLE``)."""
+    it renders every camera (into pools of its own with ``frame_buffers``), or none with ``centroids_only`` (its
+    cameras' frames carry :meth:`centroids` instead) or when render workers do, which run under ``SCHED_IDLE``
+    with ``idle_workers`` (for a daemon whose frame path is real-time: they then take only the CPU it leaves) and
+    at nice 10 otherwise (beside a daemon at normal priority, whose threads would starve them under
+    ``SCHED_IDLE``)."""
 
     def __init__(
         self,
@@ -136,6 +137,8 @@ class SimWorld:
                 raise ConfigError(
                     f"sim: occluders[{i}]: height_mm {o.height_mm:g} is less than twice its radius_mm {o.radius_mm:g}"
                 )
+        if spec.render_processes and spec.centroids_only:
+            raise ConfigError("sim: centroids_only renders nothing: render_processes must be 0")
         if spec.render_processes and not (spec.frame_buffers >= 2 and spec.noise):
             raise ConfigError(
                 "sim: render_processes needs frame_buffers >= 2 and noise (the workers render into buffer pools)"
@@ -155,12 +158,13 @@ class SimWorld:
                 seed=spec.seed * 1000 + i,
             )
             for i, c in enumerate(self.cameras)
+            if not spec.centroids_only  # (each has a background of its camera's size, noise drawn)
         ]
         self._every = tuple(range(len(self.cameras)))
         if buffers is not None:
             self.renders = tuple(sorted(buffers))
         else:
-            self.renders = () if spec.render_processes else self._every
+            self.renders = () if spec.render_processes or spec.centroids_only else self._every
         """The indices of the cameras whose frames this world renders, in this process."""
         self.pools = None
         if spec.frame_buffers:
@@ -210,7 +214,7 @@ class SimWorld:
     def lending(self, camera: int) -> Lending | None:
         """How camera ``camera``'s pool of buffers is lent (in this process, or in its render worker), None when
         each of its frames is a new array (no ``frame_buffers``, or no noise)."""
-        if not (self.spec.frame_buffers and self.spec.noise):
+        if not (self.spec.frame_buffers and self.spec.noise) or self.spec.centroids_only:
             return None
         return self.pools[camera].lending if self._workers is None else self._workers.lending[camera]
 
@@ -328,6 +332,37 @@ class SimWorld:
         depth = image[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(depth[..., None] > 0, image[..., :2] / image[..., 2:], np.nan), depth
+
+    def centroids(self, camera: int, t_s: float) -> tuple[np.ndarray, ...]:
+        """What camera ``camera`` (its index) sees at ``t_s`` as a detector gives it, without an image (for
+        ``centroids_only``): ``raw_px`` (N, 2) px, ``area_px``, ``diameter_px``, ``roundness`` (N,) float64 and
+        ``flags`` (N,) uint8 of the markers and stray markers it sees and of its static reflections, row by row as
+        a detector meets them. Each centroid is the projection moved by a normal noise of ``centroid_noise_px``
+        drawn from the seed, the camera and the instant (µs) alone; its area that of a disk of its projected
+        diameter, its roundness 1, no flags. Unlike an image's, markers never merge and none is too faint or too
+        small to be found."""
+        truth = self.truth(t_s)  # (every camera's: the cameras exposed on one pulse share it)
+        seen, more = truth.visible[camera], truth.strays
+        own = [s for s in self.spec.strays if s.camera == self.cameras[camera].id]
+        uv = np.concatenate(
+            [
+                truth.projections_px[camera, seen],
+                more.projections_px[camera, more.visible[camera]],
+                np.array([(s.u_px, s.v_px) for s in own], float).reshape(-1, 2),
+            ]
+        )
+        d = np.concatenate(
+            [
+                truth.diameters_px[camera, seen],
+                more.diameters_px[camera, more.visible[camera]],
+                np.array([s.diameter_px for s in own], float),
+            ]
+        )
+        noise = np.random.default_rng([self.spec.seed, camera, 4, round(t_s * 1e6)])  # (4: the cameras use 1–3)
+        raw = uv + noise.normal(0.0, self.spec.centroid_noise_px, uv.shape)
+        order = np.lexsort((raw[:, 0], raw[:, 1]))
+        raw, d = raw[order], d[order]
+        return raw, np.pi / 4 * d**2, d, np.ones(len(d)), np.zeros(len(d), np.uint8)
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is

@@ -132,8 +132,9 @@ class Detector:
         return cls(settings, camera=camera, mask=mask)
 
     def process(self, frame) -> Centroids:
-        """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`)."""
-        raw, area, diameter, roundness, flags = self.blobs(frame.pixels)
+        """Centroids of ``frame`` (a :class:`mocapd.drivers.camera.Frame`): those found in its pixels, or the ones
+        its camera found itself (``frame.blobs``), which no setting or mask of this detector changes."""
+        raw, area, diameter, roundness, flags = self.blobs(frame.pixels) if frame.blobs is None else frame.blobs
         uv = self.camera.undistort(raw) if self.camera is not None else raw
         return Centroids(
             frame.camera_id,

@@ -434,6 +434,82 @@ def test_sim_urls_resolve_through_the_registry():
         camera_for_url("nope://x")
 
 
+CENTROIDS_ONLY = """
+seed = 7
+centroids_only = true
+centroid_noise_px = 0.2
+[rig]
+resolution = [800, 600]
+focal_px = 700.0
+[[rig.camera]]
+id = "north"
+position_mm = [0.0, 5000.0, 2200.0]
+[[rig.camera]]
+id = "south-east"
+position_mm = [3500.0, -3500.0, 2800.0]
+[[rig.camera]]
+id = "west"
+position_mm = [-5000.0, 0.0, 2200.0]
+[[stray_markers]]
+position_mm = [400.0, 300.0, 5.0]
+[[strays]]
+camera = "west"
+u_px = 100.0
+v_px = 80.0
+diameter_px = 5.0
+"""
+
+
+def test_centroids_only_cameras_render_nothing_and_deliver_the_centroids_their_scenario_projects(tmp_path):
+    """A scenario file of its own (three cameras with ids and places of their own, 800×600, a stray marker on the
+    floor, a static reflection in camera ``west``, 0.2 px of noise): nothing is rendered; each frame is a blank
+    image without memory of its own and carries, row by row, the markers and strays its camera sees, each within
+    5σ of its projection, which the camera's detector passes on as they are (its mask, which covers the whole
+    image, reads no pixels). The noise is the instant's: another world of the scenario whose camera is fired on
+    the third pulse only gives that frame the same centroids, and the standing subject's next frame moves them."""
+    path = tmp_path / "centroids.toml"
+    path.write_text(CENTROIDS_ONLY)
+    spec = world.load_spec(path)
+    w, again = SimWorld(spec), SimWorld(spec)
+    for each in (w, again):
+        each.render_many = lambda *_: pytest.fail("a centroids_only world rendered")
+    cams = triggered(w, ["north", "south-east", "west"])
+    streams = [c.frames(timeout_s=1.0) for c in cams]
+    detector = Detector(mask=np.ones((600, 800), bool))
+    got = []
+    for k in range(3):
+        fire(w, k)
+        got.append([next(s) for s in streams])
+    for k, frames in enumerate(got):
+        mid_s = k / RATE_HZ + 500.0 / 2e6
+        truth = w.truth(mid_s)
+        assert truth.visible.sum(axis=1).min() >= 10 and truth.strays.visible.any()
+        for c, frame in enumerate(frames):
+            assert frame.pixels.shape == (600, 800) and frame.pixels.strides == (0, 0) and not frame.pixels.any()
+            expected = np.concatenate(
+                [truth.projections_px[c, truth.visible[c]], truth.strays.projections_px[c, truth.strays.visible[c]]]
+                + ([[(100.0, 80.0)]] if frame.camera_id == "west" else [])
+            )
+            centroids = detector.process(frame)
+            raw = centroids.raw_px
+            assert raw is frame.blobs[0] and centroids.camera_id == frame.camera_id and len(raw) == len(expected)
+            assert np.all(np.diff(raw[:, 1]) >= 0)  # row by row
+            apart = np.linalg.norm(raw[:, None] - expected[None], axis=2)
+            assert apart.min(axis=0).max() < 1.0 and apart.min(axis=1).max() < 1.0, frame.camera_id
+            assert np.array_equal(centroids.diameter_px**2 * np.pi / 4, centroids.area_px)
+            frame.release()
+    north = [frames[0].blobs[0] for frames in got]
+    assert north[0].shape == north[1].shape and not np.array_equal(north[0], north[1])  # (standing: only the noise)
+    (west,) = triggered(again, ["west"])
+    fire(again, 2)
+    with next(west.frames(timeout_s=1.0)) as frame:
+        assert frame.frame_id == 1 and all(np.array_equal(a, b) for a, b in zip(frame.blobs, got[2][2].blobs))
+    for c in (*cams, west):
+        c.close()
+    with pytest.raises(ConfigError, match="centroids_only renders nothing"):
+        SimWorld(dataclasses.replace(spec, render_processes=1, frame_buffers=2))
+
+
 # --- faults ---------------------------------------------------------------------------------------------------
 
 
