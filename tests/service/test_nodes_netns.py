@@ -1,7 +1,8 @@
 """Camera nodes on a network of their own: the central daemon and three nodes each in a network namespace this test
 creates (``ip netns``), the nodes' veth pairs on a bridge in the central daemon's, addresses of their own
-(10.77.0.0/24), the link encrypted and its nodes allowed by key (CURVE, as any link off loopback must be). The test
-reaches the central daemon's publish and control sockets by ``ipc://`` (a socket file, which network namespaces do
+(10.77.0.0/24), the link encrypted and its nodes allowed by key (CURVE, as any link off loopback must be): 7 of the 8
+cameras split 3/3/1 beside one of the central daemon's own, then 24 centroid-only cameras split 8/8/8. The tests
+reach the central daemon's publish and control sockets by ``ipc://`` (a socket file, which network namespaces do
 not separate), as the simulated trigger cable does; CLOCK_MONOTONIC is shared too, so that the simulated cameras
 of the nodes expose on the central daemon's pulses. Skipped where network namespaces cannot be made (not root, a
 container without CAP_NET_ADMIN); the impaired link (``tc netem``) where the kernel has no netem queueing
@@ -9,18 +10,26 @@ discipline."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import time
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zmq
 import zmq.auth
 from daemon_support import RATE_HZ, DaemonProcess, collect
 from node_support import NODE_SCENARIO, NodeProcess, central_extra
+from replay_support import content, replayed
+from zmq_support import LOOPBACK_ANY
 
+from mocapd.daemon.core.config import CaptureConfig
 from mocapd.daemon.io.record.session import SessionReader
+from mocapd.daemon.wire import messages
+from mocapd.sim.world import SimWorld, load_spec
 
 pytestmark = pytest.mark.slow
 
@@ -32,8 +41,9 @@ SPLIT = {
 """Each node's cameras: (the central daemon's id, the node's own). The central daemon's cam7 is its own (a local
 simulated camera beside the nodes')."""
 CENTRAL_ADDRESS = "10.77.0.1"
-PORT = 5572
+ENDPOINT = f"tcp://{CENTRAL_ADDRESS}:5572"
 READMITTED_S = 1.0
+SESSION = "netns"
 
 
 def _command(*args: str) -> None:
@@ -97,8 +107,100 @@ def _in(ns: str, args: list[str]) -> None:
     args[:0] = ["ip", "netns", "exec", ns]
 
 
+def _daemon(
+    tmp_path: Path, central_ns: str, keys: dict[str, str], split: Mapping[str, Sequence[tuple[str, str]]], scenario: str
+) -> DaemonProcess:
+    """The central daemon in its namespace, simulating ``scenario`` (TOML text): the nodes' cameras as ``split``
+    names them, its nodes' socket at :data:`ENDPOINT` over CURVE (the nodes allowed by key), its board's pulses on
+    the simulated cable, its publish and control sockets on ``ipc://``, recording session :data:`SESSION`."""
+    secure = (
+        f'allow_remote = true\ncurve_secret_key = "{keys["central_secret"]}"\ncurve_clients = "{keys["allowed"]}"\n'
+    )
+    daemon = DaemonProcess(
+        tmp_path,
+        scenario=scenario,
+        extra=central_extra(split, endpoint=ENDPOINT, cable=f"ipc://{tmp_path}/cable", secure=secure)
+        + f'[record]\ndirectory = "{tmp_path / "sessions"}"\n',
+        publish=f"ipc://{tmp_path}/publish",
+        control=f"ipc://{tmp_path}/control",
+    )
+    daemon.args += ["--record", SESSION]
+    _in(central_ns, daemon.args)
+    return daemon
+
+
+def _node(
+    tmp_path: Path, ns: str, keys: dict[str, str], name: str, cameras: Sequence[tuple[str, str]], *, key: str
+) -> NodeProcess:
+    """Node ``name`` in namespace ``ns``, serving ``cameras`` ((the central daemon's id, its own)) of the world of
+    the central daemon's scenario, its CURVE secret key ``keys[key]``."""
+    p = NodeProcess(
+        tmp_path,
+        name,
+        [(own, central_id) for central_id, own in cameras],
+        endpoint=ENDPOINT,
+        cable=f"ipc://{tmp_path}/cable",
+        scenario=tmp_path / "scenario.toml",  # (the central daemon's, which DaemonProcess writes)
+        rate_hz=RATE_HZ,
+        extra=f'curve_server_key = "{keys["central"]}"\ncurve_secret_key = "{keys[key]}"\n',
+    )
+    _in(ns, p.args)
+    return p
+
+
+@contextlib.contextmanager
+def _running(daemon: DaemonProcess, nodes: list[NodeProcess]) -> Iterator[zmq.Context]:
+    """The nodes started, then the central daemon; a context for the test's sockets; all of them killed after
+    (``nodes`` as it is then: a node the test started again in its place included)."""
+    ctx = zmq.Context()
+    try:
+        for p in nodes:
+            p.start()
+        daemon.start()
+        yield ctx
+    finally:
+        ctx.destroy(linger=0)
+        for p in nodes:
+            p.__exit__()
+        daemon.__exit__()
+
+
+def _pulses_kept(reader: SessionReader) -> dict[str, int]:
+    """Check that no recorded frame set mixes pulses: each camera's frames keep their distance to the pulses'
+    index (anew where its node started again); each camera's last frame id."""
+    distance: dict[str, int] = {}
+    last_frame: dict[str, int] = {}
+    for fs, _ in reader.frame_sets():
+        for c in fs.centroids:
+            if c is None:
+                continue
+            if c.frame_id < last_frame.get(c.camera_id, -1):  # its node started again: its frames count anew
+                distance.pop(c.camera_id)
+            last_frame[c.camera_id] = c.frame_id
+            assert distance.setdefault(c.camera_id, fs.index - c.frame_id) == fs.index - c.frame_id, (fs.index, c)
+    return last_frame
+
+
+def _print_latency(status: dict) -> None:
+    latency = {name: (round(n["latency_p50_us"]), round(n["latency_p99_us"])) for name, n in status["nodes"].items()}
+    print(f"\nnode → central latency over veth (p50, p99 µs): {latency}")
+
+
 NETEM = ("delay", "2ms", "1ms", "loss", "1%")
 """Node a's link, impaired: 2 ms ± 1 ms more on the way to the central daemon, and 1 % of its packets lost."""
+
+
+@contextlib.contextmanager
+def _impaired(ns: str) -> Iterator[None]:
+    """:data:`NETEM` on the veth of namespace ``ns`` (the test skipped where the kernel has no netem), and off after."""
+    try:
+        _command("tc", "-n", ns, "qdisc", "add", "dev", "eth0", "root", "netem", *NETEM)
+    except RuntimeError as e:
+        pytest.skip(f"no netem queueing discipline in this kernel (sch_netem): {e}")
+    try:
+        yield
+    finally:
+        _command("tc", "-n", ns, "qdisc", "del", "dev", "eth0", "root")
 
 
 @pytest.mark.parametrize("impaired", [False, True], ids=["clean", "netem"])
@@ -109,49 +211,14 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
     estimate stays within its stated bound though its delays are not symmetric, and node a killed and started
     again is re-admitted within 1 s of its link's start."""
     central_ns, node_ns = network
-    if impaired:
-        try:
-            _command("tc", "-n", node_ns["a"], "qdisc", "add", "dev", "eth0", "root", "netem", *NETEM)
-        except RuntimeError as e:
-            pytest.skip(f"no netem queueing discipline in this kernel (sch_netem): {e}")
     keys = _keys(tmp_path / "keys")
-    endpoint, cable = f"tcp://{CENTRAL_ADDRESS}:{PORT}", f"ipc://{tmp_path}/cable"
-    scenario = tmp_path / "node-scenario.toml"
-    scenario.write_text(NODE_SCENARIO)
-    secure = (
-        f'allow_remote = true\ncurve_secret_key = "{keys["central_secret"]}"\ncurve_clients = "{keys["allowed"]}"\n'
-    )
-    daemon = DaemonProcess(
-        tmp_path,
-        scenario=NODE_SCENARIO,
-        extra=central_extra(SPLIT, endpoint=endpoint, cable=cable, secure=secure)
-        + f'[record]\ndirectory = "{tmp_path / "sessions"}"\n',
-        publish=f"ipc://{tmp_path}/publish",
-        control=f"ipc://{tmp_path}/control",
-    )
-    daemon.args += ["--record", "netns"]
-    _in(central_ns, daemon.args)
+    daemon = _daemon(tmp_path, central_ns, keys, SPLIT, NODE_SCENARIO)
 
     def node(name: str, key: str) -> NodeProcess:
-        p = NodeProcess(
-            tmp_path,
-            name,
-            [(own, central_id) for central_id, own in SPLIT[name]],
-            endpoint=endpoint,
-            cable=cable,
-            scenario=scenario,
-            rate_hz=RATE_HZ,
-            extra=f'curve_server_key = "{keys["central"]}"\ncurve_secret_key = "{keys[key]}"\n',
-        )
-        _in(node_ns[name], p.args)
-        return p
+        return _node(tmp_path, node_ns[name], keys, name, SPLIT[name], key=key)
 
     nodes = [node(name, f"{name}_secret") for name in SPLIT]
-    ctx = zmq.Context()
-    try:
-        for p in nodes:
-            p.start()
-        daemon.start()
+    with _impaired(node_ns["a"]) if impaired else contextlib.nullcontext(), _running(daemon, nodes) as ctx:
         got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 4 * RATE_HZ, timeout_s=90)
         reports = daemon.request(ctx, "status").result["nodes"]
         assert all(reports[name]["connected"] for name in SPLIT), reports
@@ -173,28 +240,58 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
         status = daemon.request(ctx, "status").result
         if not impaired:
             assert status["stages"]["nodes"]["auth_failed"] >= 1 and not status["nodes"]["c"]["connected"], status
-        latency = {name: (n["latency_p50_us"], n["latency_p99_us"]) for name, n in status["nodes"].items()}
-        print(f"\nnode → central latency over veth (p50, p99 µs): {latency}")
+        _print_latency(status)
         assert daemon.request(ctx, "shutdown").ok
         assert daemon.process.wait(30) == 0, daemon.log()
-    finally:
-        ctx.destroy(linger=0)
-        for p in nodes:
-            p.__exit__()
-        daemon.__exit__()
-        if impaired:
-            _command("tc", "-n", node_ns["a"], "qdisc", "del", "dev", "eth0", "root")
     assert len(got[b"pose"]) >= 4 * RATE_HZ
-    reader = SessionReader(tmp_path / "sessions" / "netns")
-    distance: dict[str, int] = {}
-    last_frame: dict[str, int] = {}
-    for fs, _ in reader.frame_sets():
+    assert set(_pulses_kept(SessionReader(tmp_path / "sessions" / SESSION))) == {f"cam{i}" for i in range(8)}
+
+
+WIDE = {name: tuple((f"cam{8 * i + j}", f"{name}{j}") for j in range(8)) for i, name in enumerate(SPLIT)}
+"""24 cameras, 8/8/8: node a serves the central daemon's cam0–cam7 as a0–a7, and so on."""
+CENTROIDS_ONLY = NODE_SCENARIO.replace("render_processes = 1", "centroids_only = true") + "cameras = 24\n"
+"""The nodes' small world with 24 cameras on its ring that render nothing: they deliver the centroids it projects
+(docs/simulator.md, "Centroids only")."""
+
+
+def test_24_centroids_only_cameras_on_three_nodes_give_the_poses_of_one_host_frame_for_frame(tmp_path, network):
+    """24 centroid-only simulated cameras, 8/8/8 on the three nodes under names of their own, and none of the
+    central daemon's own: from the first frame set that has them all, every set has every camera, each with the
+    centroids that the world of the same scenario gives for the set's pulse on this host, bit for bit
+    (``SimWorld.centroids``; undistorted as the calibration undistorts them); no set mixes pulses; and the session
+    replays, on this host, to the poses published from the nodes, frame for frame."""
+    central_ns, node_ns = network
+    keys = _keys(tmp_path / "keys")
+    daemon = _daemon(tmp_path, central_ns, keys, WIDE, CENTROIDS_ONLY)
+    nodes = [_node(tmp_path, node_ns[name], keys, name, WIDE[name], key=f"{name}_secret") for name in WIDE]
+    with _running(daemon, nodes) as ctx:
+        got = collect(ctx, daemon.endpoints["publish"], until=lambda g: len(g[b"pose"]) >= 4 * RATE_HZ, timeout_s=90)
+        status = daemon.request(ctx, "status").result
+        assert all(status["nodes"][name]["connected"] for name in WIDE), status["nodes"]
+        _print_latency(status)
+        assert daemon.request(ctx, "shutdown").ok
+        assert daemon.process.wait(30) == 0, daemon.log()
+    reader = SessionReader(tmp_path / "sessions" / SESSION)
+    assert set(_pulses_kept(reader)) == {f"cam{i}" for i in range(24)}
+
+    world = SimWorld(load_spec(daemon.scenario_path))  # (this host's: it renders nothing)
+    calibration, exposure_s = world.calibration(), CaptureConfig().exposure_us / 1e6
+    sets = [fs for fs, _ in reader.frame_sets()]
+    whole = next(i for i, fs in enumerate(sets) if fs.complete)
+    assert whole < len(sets) - 4 * RATE_HZ and all(fs.complete for fs in sets[whole:]), [fs.present for fs in sets]
+    for fs in sets[whole:]:
         for c in fs.centroids:
-            if c is None:
-                continue
-            if c.frame_id < last_frame.get(c.camera_id, -1):  # its node started again: its frames count anew
-                distance.pop(c.camera_id)
-            last_frame[c.camera_id] = c.frame_id
-            # no set mixes pulses: a camera's frames keep their distance to the pulses' index
-            assert distance.setdefault(c.camera_id, fs.index - c.frame_id) == fs.index - c.frame_id, (fs.index, c)
-    assert set(last_frame) == {f"cam{i}" for i in range(8)}
+            raw = world.centroids(world.index(c.camera_id), fs.t_board_us / 1e6 + exposure_s / 2)[0]
+            assert np.array_equal(c.raw_px, raw), (fs.index, c.camera_id)
+            assert np.array_equal(c.uv_px, calibration.camera(c.camera_id).undistort(raw)), (fs.index, c.camera_id)
+
+    live = [m for _, r in reader.frame_sets() for m in r.published]
+    assert sum(m[0] == messages.POSE for m in live) >= 4 * RATE_HZ and len(got[b"pose"]) >= 4 * RATE_HZ
+    config = tmp_path / "replay.toml"
+    config.write_text(
+        f'[publish]\nendpoint = "{LOOPBACK_ANY}"\n[control]\nendpoint = "{LOOPBACK_ANY}"\n'
+        f'token_file = "{tmp_path / "replay.token"}"\n'
+    )
+    again, _ = replayed(reader.directory, config)
+    assert [content(m) for m in again] == [content(m) for m in live]
+    print(f"\n24 cameras: {len(sets)} frame sets, {len(sets) - whole} with every camera, {len(live)} messages replayed")
