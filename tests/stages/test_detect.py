@@ -180,6 +180,33 @@ def test_centroids_are_undistorted_with_the_calibration():
     np.testing.assert_allclose(cam.project(np.zeros((0, 3))).shape, (0, 2))
 
 
+def test_the_blobs_a_camera_found_itself_are_passed_on_undistorted_without_reading_its_image():
+    """A frame whose camera detected on board (``Frame.blobs``): its detector's settings and mask change nothing,
+    its image (bright all over, which would be one flood) is not read, and its centroids are undistorted as found
+    ones are."""
+    cam = look_at(
+        "c", (640, 480), np.array([0.0, -3000.0, 1000.0]), np.array([0.0, 0.0, 1000.0]), f_px=600.0,
+        dist=np.array([-0.2, 0.05, 0.0, 0.0, 0.0]),
+    )  # fmt: skip
+    raw = np.array([[20.0, 30.0], [320.5, 240.25], [600.0, 450.0]])
+    blobs = (
+        raw,
+        np.array([12.0, 20.0, 9.0]),
+        np.array([4.0, 5.0, 3.4]),
+        np.array([1.0, 0.9, 0.8]),
+        np.uint8([0, 2, 1]),
+    )
+    frame = Frame("c", 7, None, 123, 456, FrameStatus.OK, np.full((480, 640), 255, np.uint8), blobs=blobs)
+    detector = Detector(
+        DetectorConfig(threshold_dn=250, min_diameter_px=10.0), camera=cam, mask=np.ones((480, 640), bool)
+    )
+    got = detector.process(frame)
+    assert (got.camera_id, got.frame_id, got.trigger_index, got.t_host_ns, len(got)) == ("c", 7, None, 456, 3)
+    assert all(a is b for a, b in zip((got.raw_px, got.area_px, got.diameter_px, got.roundness, got.flags), blobs))
+    np.testing.assert_array_equal(got.uv_px, cam.undistort(raw))
+    assert not np.allclose(got.uv_px, raw)
+
+
 def test_a_blob_near_the_far_edges_is_measured_in_full():
     renderer = SpotRenderer((200, 150))
     truth = np.array([[100.3, 70.6], [190.2, 141.4]])  # the large spot widens every patch past the small one's
