@@ -110,8 +110,8 @@ class SimSpec:
     centroids_only: bool = False
     """The cameras render nothing: each frame carries the centroids the scenario projects
     (:meth:`~mocapd.sim.world.SimWorld.centroids`) as a camera that detects on board sends them
-    (``Frame.blobs``), with a blank image, and the detector reads no pixels. For rigs of many cameras (camera nodes,
-    the central daemon's benchmarks), where rendering and detecting would be the cost; no render processes."""
+    (``Frame.blobs``), with a blank image, and the detector reads no pixels. For rigs of many cameras (camera nodes'
+    tests), where rendering and detecting would be the cost; no render processes."""
     centroid_noise_px: float = config.setting(0.05, ge=0)
     """With ``centroids_only``: each centroid's noise, px (the standard deviation on each axis), drawn from the seed,
     the camera and the instant alone, whatever the camera exposed before."""
