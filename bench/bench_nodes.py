@@ -1,7 +1,7 @@
 """The central daemon's cost per frame set with camera nodes, against the number of cameras, and the node link's
 latency on a veth pair (docs/nodes.md, "What it costs").
 
-    .venv/bin/python bench/bench_nodes.py [--cameras 8 16 32 64] [--seconds 3] [--veth]
+    .venv/bin/python bench/bench_nodes.py [--cameras 8 16 32 64] [--seconds 3] [--runs 3] [--veth]
 
 Cost: rigs of N cameras (a ring, ``sim/rig.py``) around the walking subject of the simulated world, whose 32 worn
 markers and 8 stray markers fixed in the lab (40 in all) each camera sees as they are (the body's occlusion on;
@@ -13,10 +13,11 @@ centroids only, nothing rendered), with 0.05 px of noise, at 200 Hz. Per frame s
 - the processing worker's (``bench_process.steps_of``): the request over the processing link, correspondence,
   triangulation, tracking and identification, the segment model, the messages;
 
-each p50 and p99 over the sets of the walk after a warm-up. At 200 Hz each process has 5 ms a set, on a core of its
-own; the latency from the last node's frame to the pose is that frame's own share of the daemon's cost (its
-decoding and the set's release), the processing link's hop and the worker's cost: the figures give its p99 as the
-p99 of the last frame's share plus the worker's p99, an upper bound.
+each p50 and p99 over the sets of the walk after a warm-up, the medians of ``--runs`` runs. At 200 Hz each process
+has 5 ms a set, on a core of its own. The latency from the last node's frame to the pose is that frame's own share of
+the daemon's cost (its decoding and the set's release), then the worker's cost (with the processing link's
+encoding and decoding; not the sockets' own hop, which bench_process.py's worker pass measures), begun once the
+worker is done with the set before: each set's, its sets 5 ms apart, and their p99.
 
 ``--veth``: a node in a network namespace of its own (``ip netns``, root), on a veth pair, sending 8 cameras × 40
 centroids at 200 Hz over CURVE to a node receiver here; the link's latency, node send → receiver, p50 and p99, as
@@ -45,6 +46,7 @@ import zmq.auth  # noqa: E402
 from bench_process import NOISE_PX, STATIC_SETS, WARM_UP, steps_of  # noqa: E402
 
 from mocapd.daemon.core.config import CentralConfig, NodesConfig, SyncConfig  # noqa: E402
+from mocapd.daemon.core.worker import settled  # noqa: E402
 from mocapd.daemon.service.node import NodeLink  # noqa: E402
 from mocapd.daemon.service.node_clock import NodeClock  # noqa: E402
 from mocapd.daemon.service.node_link import NODE, CameraCounters, CentroidFrame  # noqa: E402
@@ -122,6 +124,7 @@ def cost(cameras: int, seconds: float, rng) -> dict[str, np.ndarray]:
         node.clock.add(0, 0, 0, 0)
     counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in cal.ids}
     processor = Processor(cal, world.markerset)
+    settled()  # as a worker is at its set-up: the benchmark's world and frames are not the worker's to scan
     static, daemon_s, last_s, worker_s = [], [], [], []
     try:
         for k, data in enumerate(messages_of):
@@ -152,26 +155,46 @@ def cost(cameras: int, seconds: float, rng) -> dict[str, np.ndarray]:
     return {"daemon": np.array(daemon_s[cut]), "last": np.array(last_s[cut]), "worker": np.array(worker_s[cut])}
 
 
+def latencies(last: np.ndarray, worker: np.ndarray) -> np.ndarray:
+    """Each set's latency (s) from its last frame to its pose, the sets 1/RATE_HZ apart: its last frame's share
+    (``last``, s), then its worker's time (``worker``, s) from when the worker is done with the set before."""
+    out, free = np.empty(len(last)), -np.inf
+    for i, (share, work) in enumerate(zip(last, worker)):
+        t = i / RATE_HZ
+        free = max(t + share, free) + work
+        out[i] = free - t
+    return out
+
+
 def ms(v: np.ndarray, q: float) -> float:
     return float(np.percentile(v, q)) * 1e3
 
 
-def report_cost(camera_counts: list[int], seconds: float) -> None:
+def report_cost(camera_counts: list[int], seconds: float, runs: int) -> None:
+    """Each rig ``runs`` times: the medians of the runs' figures, each run's latency p99, and whether the rig
+    holds 200 Hz within the budget in the median run."""
     rng = np.random.default_rng(0)
     held = None
     for n in camera_counts:
-        r = cost(n, seconds, rng)
-        latency_p99 = ms(r["last"], 99) + ms(r["worker"], 99)
-        holds = max(ms(r["daemon"], 99), ms(r["worker"], 99)) < 1e3 / RATE_HZ and latency_p99 <= LATENCY_BUDGET_S * 1e3
+        figures = []
+        for _ in range(runs):
+            r = cost(n, seconds, rng)
+            figures.append(
+                {f"{part}{q}": ms(r[part], q) for part in ("daemon", "worker") for q in (50, 99)}
+                | {"latency": ms(latencies(r["last"], r["worker"]), 99), "sets": len(r["daemon"])}
+            )
+        m = {key: float(np.median([f[key] for f in figures])) for key in figures[0]}
+        holds = max(m["daemon99"], m["worker99"]) < 1e3 / RATE_HZ and m["latency"] <= LATENCY_BUDGET_S * 1e3
         held = n if holds else held
+        each = ", ".join(f"{f['latency']:.2f}" for f in figures)
         print(
-            f"{n:3d} cameras: daemon p50 {ms(r['daemon'], 50):6.3f} p99 {ms(r['daemon'], 99):6.3f} ms | "
-            f"worker p50 {ms(r['worker'], 50):6.3f} p99 {ms(r['worker'], 99):6.3f} ms | "
-            f"last frame → pose p99 ≤ {latency_p99:6.3f} ms | {'holds' if holds else 'does not hold'} 200 Hz "
-            f"(over {len(r['daemon'])} sets)",
+            f"{n:3d} cameras: daemon p50 {m['daemon50']:6.3f} p99 {m['daemon99']:6.3f} ms | "
+            f"worker p50 {m['worker50']:6.3f} p99 {m['worker99']:6.3f} ms | "
+            f"last frame → pose p99 {m['latency']:6.3f} ms (runs: {each}) "
+            f"| {'holds' if holds else 'does not hold'} 200 Hz (medians of {runs} runs of {m['sets']:.0f} sets)",
             flush=True,
         )
-    print(f"the most cameras of these at which one host holds 200 Hz with p99 ≤ 4 ms: {held}")
+    print(f"the most cameras of these at which one host holds 200 Hz with p99 ≤ 4 ms (in the median run): {held}")
 
 
 # --- the link's latency on a veth pair --------------------------------------------------------------------------
@@ -271,13 +294,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cameras", type=int, nargs="+", default=[8, 16, 32, 64])
     parser.add_argument("--seconds", type=float, default=3.0, help="of walk per rig, at 200 Hz (default 3)")
+    parser.add_argument("--runs", type=int, default=3, help="of each rig (default 3): the medians are reported")
     parser.add_argument("--veth", action="store_true", help="the link's latency on a veth pair (root)")
     parser.add_argument("--send", nargs=3, metavar=("ENDPOINT", "KEYS", "SECONDS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.send:
         send(args.send[0], args.send[1], float(args.send[2]))
         return
-    report_cost(args.cameras, args.seconds)
+    report_cost(args.cameras, args.seconds, args.runs)
     if args.veth:
         report_veth(args.seconds * 2)
 

@@ -42,6 +42,7 @@ from bench_daemon import process_cpu_s  # noqa: E402
 from timing import median_s  # noqa: E402
 
 from mocapd.daemon.core.config import PublishConfig  # noqa: E402
+from mocapd.daemon.core.worker import settled  # noqa: E402
 from mocapd.daemon.service.process_worker import (  # noqa: E402
     PROCESSING,
     FrameSetProcessed,
@@ -147,6 +148,7 @@ def in_process(frames: Frames, static: list[FrameSet], walk: list[FrameSet]) -> 
     """One pass: (timed frame sets, len(STEPS)) seconds."""
     counters = {cid: CameraSyncStats(frames=1000, matched=990, dropped=3) for cid in frames.calibration.ids}
     processor = Processor(frames.calibration, frames.world.markerset)
+    settled()  # as a worker is at its set-up: the benchmark's world and frames are not the worker's to scan
     processor.start(static, calibrate=True)
     gc.collect()
     return np.array([steps_of(processor, fs, counters) for fs in walk])[WARM_UP:]
