@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import subprocess
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -188,28 +189,46 @@ def _print_latency(status: dict) -> None:
 
 NETEM = ("delay", "2ms", "1ms", "loss", "1%")
 """Node a's link, impaired: 2 ms ± 1 ms more on the way to the central daemon, and 1 % of its packets lost."""
+LOSS = ("oifname", "eth0", "numgen", "random", "mod", "100", "<", "1", "counter", "drop")
+"""Where the kernel has no netem: 1 % of the packets node a sends lost, by an nftables rule (no delay added)."""
 
 
 @contextlib.contextmanager
 def _impaired(ns: str) -> Iterator[None]:
-    """:data:`NETEM` on the veth of namespace ``ns`` (the test skipped where the kernel has no netem), and off after."""
+    """:data:`NETEM` on the veth of namespace ``ns``, or where the kernel has no netem queueing discipline (as on
+    the firecracker kernels this project's machines have), its loss alone by nftables (:data:`LOSS`, checked to
+    have lost packets); the test skipped where neither can be had; off after."""
+    nft = None
     try:
         _command("tc", "-n", ns, "qdisc", "add", "dev", "eth0", "root", "netem", *NETEM)
-    except RuntimeError as e:
-        pytest.skip(f"no netem queueing discipline in this kernel (sch_netem): {e}")
+    except RuntimeError as netem:
+        nft = ("ip", "netns", "exec", ns, "nft")
+        try:
+            _command(*nft, "add", "table", "inet", "impair")
+            _command(*nft, "add", "chain", "inet", "impair", "out", "{ type filter hook output priority 0 ; }")
+            _command(*nft, "add", "rule", "inet", "impair", "out", *LOSS)
+        except (RuntimeError, FileNotFoundError) as e:
+            pytest.skip(f"no netem queueing discipline in this kernel ({netem}), and no nftables either ({e})")
     try:
         yield
+        if nft is not None:
+            rules = subprocess.run([*nft, "list", "table", "inet", "impair"], capture_output=True, text=True).stdout
+            assert int(re.search(r"counter packets (\d+)", rules).group(1)) > 0, rules
     finally:
-        _command("tc", "-n", ns, "qdisc", "del", "dev", "eth0", "root")
+        if nft is None:
+            _command("tc", "-n", ns, "qdisc", "del", "dev", "eth0", "root")
+        else:
+            _command(*nft, "delete", "table", "inet", "impair")
 
 
 @pytest.mark.parametrize("impaired", [False, True], ids=["clean", "netem"])
 def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, network, impaired):
     """Three nodes (3/3/1, their cameras named otherwise than the central daemon names them) and a camera of the
     central daemon's own. Clean: the rig runs, and a node with a key not allowed (in node c's place) is refused at
-    its handshake and counted. Impaired (``tc netem`` on node a's veth): no set mixes pulses, node a's clock
-    estimate stays within its stated bound though its delays are not symmetric, and node a killed and started
-    again is re-admitted within 1 s of its link's start."""
+    its handshake and counted. Impaired (``tc netem`` on node a's veth, or its loss alone: :func:`_impaired`): no
+    set mixes pulses, node a's clock estimate stays within its stated bound though its delays are not symmetric,
+    and node a killed and started again is re-admitted within 1 s of its link's start, the sets without its
+    cameras counted meanwhile."""
     central_ns, node_ns = network
     keys = _keys(tmp_path / "keys")
     daemon = _daemon(tmp_path, central_ns, keys, SPLIT, NODE_SCENARIO)
@@ -225,12 +244,16 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
         if impaired:
             a = reports["a"]
             assert abs(a["clock_offset_us"]) <= a["clock_uncertainty_us"] + 1, a
+            before = daemon.request(ctx, "status").result["cameras"]
             nodes[0].kill()
             nodes[0] = node("a", "a_secret").start()
             linked = nodes[0].wait_for("sending to", timeout_s=60)
             while not daemon.request(ctx, "status").result["nodes"]["a"]["connected"]:
                 assert time.monotonic() - linked < READMITTED_S + 0.2, "node a was not re-admitted within 1 s"
                 time.sleep(0.05)
+            after = daemon.request(ctx, "status").result["cameras"]
+            missed = {cid: after[cid]["dropped"] - before[cid]["dropped"] for cid, _ in SPLIT["a"]}
+            assert all(m > 0 for m in missed.values()), missed  # the sets while node a was away: without its cameras
         else:
             nodes[2].kill()  # node c, and a rogue in its place: its key is not allowed
             rogue = node("c", "rogue_secret")
