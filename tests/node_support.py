@@ -17,6 +17,8 @@ from pathlib import Path
 
 from daemon_support import SMALL, spawn
 
+from mocapd.daemon.io.record.session import SessionReader
+
 NODE_SCENARIO = SMALL.replace("render_processes = 2", "render_processes = 1")
 """The tests' small world (daemon_support.SMALL) rendered by one worker process per node and the central daemon:
 three nodes and a daemon are already four processes rendering on two cores."""
@@ -129,3 +131,19 @@ class NodeProcess:
     def __exit__(self, *exc: object) -> None:
         if self.process is not None and self.process.poll() is None:
             self.kill()
+
+
+def pulses_kept(reader: SessionReader) -> dict[str, int]:
+    """Check that no recorded frame set mixes pulses: each camera's frames keep their distance to the pulses'
+    index (anew where its node started again); each camera's last frame id."""
+    distance: dict[str, int] = {}
+    last_frame: dict[str, int] = {}
+    for fs, _ in reader.frame_sets():
+        for c in fs.centroids:
+            if c is None:
+                continue
+            if c.frame_id < last_frame.get(c.camera_id, -1):  # its node started again: its frames count anew
+                distance.pop(c.camera_id)
+            last_frame[c.camera_id] = c.frame_id
+            assert distance.setdefault(c.camera_id, fs.index - c.frame_id) == fs.index - c.frame_id, (fs.index, c)
+    return last_frame

@@ -11,7 +11,7 @@ import pytest
 import zmq
 from daemon_support import RATE_HZ, DaemonProcess, collect
 from message_support import validate
-from node_support import NODE_SCENARIO, NodeProcess, central_extra, free_port
+from node_support import NODE_SCENARIO, NodeProcess, central_extra, free_port, pulses_kept
 from replay_support import content, replayed
 
 from mocapd.daemon.cli import devices
@@ -130,20 +130,13 @@ def test_three_nodes_serve_the_rig_and_its_session_replays_to_the_same_poses(tmp
         daemon.__exit__()
     assert len(got[b"pose"]) >= 5 * RATE_HZ
 
-    # no frame set mixes pulses: each camera's frames keep their distance to the pulses' index in a run of its node
+    # no frame set mixes pulses (each camera's frames keep their distance to the pulses' index in a run of its node)
     reader = SessionReader(tmp_path / "sessions" / "nodes")
-    sets = [fs for fs, _ in reader.frame_sets()]
-    distance: dict[str, int] = {}
-    last_frame: dict[str, int] = {}
+    assert set(pulses_kept(reader)) == {f"cam{i}" for i in range(8)}
     without_c = 0
-    for fs in sets:
-        present = {c.camera_id: c for c in fs.centroids if c is not None}
+    for fs, _ in reader.frame_sets():
+        present = {c.camera_id for c in fs.centroids if c is not None}
         without_c += "cam6" not in present and "cam7" not in present and len(present) == 6
-        for cid, c in present.items():
-            if c.frame_id < last_frame.get(cid, -1):  # the node's camera opened again: its frames count anew
-                distance.pop(cid)
-            last_frame[cid] = c.frame_id
-            assert distance.setdefault(cid, fs.index - c.frame_id) == fs.index - c.frame_id, (cid, fs.index, c)
     assert without_c >= RATE_HZ  # the sets while node c was away: the other six cameras, counted incomplete
 
     # the session replays, on one host, to what was published from the nodes' centroids

@@ -23,7 +23,7 @@ import pytest
 import zmq
 import zmq.auth
 from daemon_support import RATE_HZ, DaemonProcess, collect
-from node_support import NODE_SCENARIO, NodeProcess, central_extra
+from node_support import NODE_SCENARIO, NodeProcess, central_extra, pulses_kept
 from replay_support import content, replayed
 from zmq_support import LOOPBACK_ANY
 
@@ -166,22 +166,6 @@ def _running(daemon: DaemonProcess, nodes: list[NodeProcess]) -> Iterator[zmq.Co
         daemon.__exit__()
 
 
-def _pulses_kept(reader: SessionReader) -> dict[str, int]:
-    """Check that no recorded frame set mixes pulses: each camera's frames keep their distance to the pulses'
-    index (anew where its node started again); each camera's last frame id."""
-    distance: dict[str, int] = {}
-    last_frame: dict[str, int] = {}
-    for fs, _ in reader.frame_sets():
-        for c in fs.centroids:
-            if c is None:
-                continue
-            if c.frame_id < last_frame.get(c.camera_id, -1):  # its node started again: its frames count anew
-                distance.pop(c.camera_id)
-            last_frame[c.camera_id] = c.frame_id
-            assert distance.setdefault(c.camera_id, fs.index - c.frame_id) == fs.index - c.frame_id, (fs.index, c)
-    return last_frame
-
-
 def _print_latency(status: dict) -> None:
     latency = {name: (round(n["latency_p50_us"]), round(n["latency_p99_us"])) for name, n in status["nodes"].items()}
     print(f"\nnode → central latency over veth (p50, p99 µs): {latency}")
@@ -267,7 +251,7 @@ def test_nodes_in_namespaces_of_their_own_serve_the_rig_over_curve(tmp_path, net
         assert daemon.request(ctx, "shutdown").ok
         assert daemon.process.wait(30) == 0, daemon.log()
     assert len(got[b"pose"]) >= 4 * RATE_HZ
-    assert set(_pulses_kept(SessionReader(tmp_path / "sessions" / SESSION))) == {f"cam{i}" for i in range(8)}
+    assert set(pulses_kept(SessionReader(tmp_path / "sessions" / SESSION))) == {f"cam{i}" for i in range(8)}
 
 
 WIDE = {name: tuple((f"cam{8 * i + j}", f"{name}{j}") for j in range(8)) for i, name in enumerate(SPLIT)}
@@ -295,7 +279,7 @@ def test_24_centroids_only_cameras_on_three_nodes_give_the_poses_of_one_host_fra
         assert daemon.request(ctx, "shutdown").ok
         assert daemon.process.wait(30) == 0, daemon.log()
     reader = SessionReader(tmp_path / "sessions" / SESSION)
-    assert set(_pulses_kept(reader)) == {f"cam{i}" for i in range(24)}
+    assert set(pulses_kept(reader)) == {f"cam{i}" for i in range(24)}
 
     world = SimWorld(load_spec(daemon.scenario_path))  # (this host's: it renders nothing)
     calibration, exposure_s = world.calibration(), CaptureConfig().exposure_us / 1e6
