@@ -597,16 +597,28 @@ def _not_json(constant: str) -> None:
     raise ValueError(f"{constant} is not JSON (a number that is not finite is sent as null)")
 
 
+_DIGITS_AS_ZERO = bytes.maketrans(b"123456789", b"000000000")
+_LONG_DIGITS = b"0" * 19
+"""A run of digits (every digit made a ``0`` by :data:`_DIGITS_AS_ZERO`) that may be an integer beyond 64 bits,
+which orjson would read as the nearest float; the messages mocapd writes have none (their floats have at most 17
+digits). Found by ``bytes.translate`` and ``bytes.find`` in a quarter of orjson's time for the text (a regular
+expression took several times orjson's)."""
+
+
 def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
-    """The JSON object ``body``, parsed by orjson (a quarter of :mod:`json`'s time for a ``markers`` message; an
-    integer beyond 64 bits becomes the nearest float). What orjson refuses is parsed again by :mod:`json`, whose
-    verdict stands: it accepts a lone surrogate, and it names where a text that is not JSON fails."""
+    """The JSON object ``body``, as :mod:`json` parses it: by orjson (a quarter of :mod:`json`'s time for a
+    ``markers`` message), and by :mod:`json` itself where orjson refuses the text or could read an integer
+    otherwise (:data:`_LONG_DIGITS`). Its verdict stands: it accepts a lone surrogate, keeps an integer of any
+    size exact, and names where a text that is not JSON fails."""
     if len(body) > max_bytes:
         raise ProtocolError(f"{what} is {len(body)} bytes, more than {max_bytes}")
-    try:
-        value = orjson.loads(body)
-    except orjson.JSONDecodeError:
+    if bytes(body).translate(_DIGITS_AS_ZERO).find(_LONG_DIGITS) >= 0:
         value = _load_slowly(body, what=what)
+    else:
+        try:
+            value = orjson.loads(body)
+        except orjson.JSONDecodeError:
+            value = _load_slowly(body, what=what)
     if not isinstance(value, dict):
         raise ProtocolError(f"{what} is not a JSON object, but {type(value).__name__}")
     return value

@@ -241,9 +241,11 @@ def test_what_json_allows_is_parsed_as_the_standard_library_parses_it(args):
     assert request.args == json.loads(args)
 
 
-def test_an_integer_beyond_64_bits_is_read_as_the_nearest_float():
-    request = messages.parse_request(b'{"cmd": "status", "args": {"n": 123456789012345678901234567890}}', max_bytes=99)
-    assert request.args["n"] == pytest.approx(1.2345678901234568e29, rel=1e-15)
+@pytest.mark.parametrize("n", [123456789012345678901234567890, 18446744073709551616, -9223372036854775809])
+def test_an_integer_beyond_64_bits_stays_exact(n):
+    # (orjson, which reads the messages, would make each the nearest float)
+    request = messages.parse_request(b'{"cmd": "status", "args": {"n": %d}}' % n, max_bytes=99)
+    assert type(request.args["n"]) is int and request.args["n"] == n
 
 
 @pytest.mark.parametrize("constant", [b"NaN", b"Infinity", b"-Infinity"])
