@@ -316,7 +316,7 @@ def main() -> None:
     p.add_argument("--browsers", type=int, default=3, help="WebSocket clients of part 1 (default 3)")
     p.add_argument("--clients", type=int, default=10, help="WebSocket clients of part 3, one never reading")
     p.add_argument("--viewport", nargs="+", default=["800x500", "1280x800"], help="page sizes of part 2 (WxH)")
-    p.add_argument("--scenario", type=Path, metavar="TOML", help="another simulated world (docs/simulator.md)")
+    p.add_argument("--scenario", type=Path, metavar="TOML", help="part 3's simulated world (docs/simulator.md)")
     p.add_argument("--parts", type=int, nargs="+", default=[1, 2, 3], help="which parts to run (default all)")
     args = p.parse_args()
     sys.setswitchinterval(0.0005)  # the publisher, the clients and the plain subscriber share this process
