@@ -96,6 +96,9 @@ def trigger_section() -> Section:
     return Section("serial", "trigger boards (ATmega328P: Arduino Uno, Nano)", tuple(found))
 
 
+NODE_KIND = "camera nodes' cameras, as the running central daemon reports them"
+
+
 def node_section(status: dict) -> Section:
     """The cameras of the camera nodes a central daemon's ``status`` (its result, docs/protocol.md) reports."""
     found = []
@@ -113,9 +116,6 @@ def node_section(status: dict) -> Section:
                 )
             )
     return Section("node", NODE_KIND, tuple(found))
-
-
-NODE_KIND = "camera nodes' cameras, as the running central daemon reports them"
 
 
 def daemon_node_section(endpoint: str, *, timeout_s: float) -> Section:
