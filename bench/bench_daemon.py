@@ -331,7 +331,7 @@ def line(r: dict) -> str:
         f"identification worker {r['cpu_identification']:.2f}), "
         f"simulator's render workers {r['cpu_render']:.2f}; scheduling: daemon and processing worker "
         f"{r['scheduled']['daemon']}/{r['scheduled']['processing']}, identification worker "
-        f"{r['scheduled'].get('identification', 'none')}, render workers {r['scheduled']['render']}; "
+        f"{r['scheduled'].get('identification', 'none')}, render workers {r['scheduled'].get('render', 'none')}; "
         f"{r['cpu_latency']}"
     )
 

@@ -91,6 +91,14 @@ def test_a_cluster_that_fits_either_way_with_nothing_to_tell_is_left_unlabelled(
     assert (found.point < 0).all()
 
 
+@pytest.mark.parametrize("points", [np.empty((0, 3)), np.full((3, 3), np.nan)], ids=["none", "all NaN"])
+def test_a_frame_without_points_labels_nothing(walking, points):
+    """(As a frame set in which no camera pair sees a marker: the identification worker raised IndexError.)"""
+    world, subject = walking
+    found = SubjectIdentifier(world.markerset, subject).process(points)
+    assert len(found.point) == len(world.markerset.names) and (found.point < 0).all()
+
+
 def scenario(
     key: str,
     *,

@@ -173,6 +173,9 @@ class SubjectIdentifier:
         """Label the points (N, 3) mm (NaN rows are ignored); the labels index ``points_mm``."""
         points = np.asarray(points_mm, dtype=float).reshape(-1, 3)
         rows = np.flatnonzero(np.isfinite(points).all(axis=1))
+        names = self.markerset.names
+        if not len(rows):  # (a frame set in which no two cameras saw a marker)
+            return Identification(names, np.full(len(names), -1), (), (), 0.0)
         X = points[rows]
         D = np.linalg.norm(X[:, None] - X[None], axis=2)
         ways = {s: self._ways(s, X, D) for s in self.segments}
@@ -185,7 +188,6 @@ class SubjectIdentifier:
             for c in self._children[s]:
                 rest = up[s] - np.min(pair[c] + up[c][None, :], axis=1) + down[s]  # s's side without c
                 down[c] = np.min(rest[:, None] + pair[c], axis=0)
-        names = self.markerset.names
         point = np.full(len(names), -1)
         doubt = np.zeros(len(names), bool)
         clash = np.zeros(len(names), bool)
