@@ -601,8 +601,8 @@ _DIGITS_AS_ZERO = bytes.maketrans(b"123456789", b"000000000")
 _LONG_DIGITS = b"0" * 19
 """A run of digits (every digit made a ``0`` by :data:`_DIGITS_AS_ZERO`) that may be an integer beyond 64 bits,
 which orjson would read as the nearest float; the messages mocapd writes have none (their floats have at most 17
-digits). Found by ``bytes.translate`` and ``bytes.find`` in a quarter of orjson's time for the text (a regular
-expression took several times orjson's)."""
+digits). Found by ``bytes.translate`` and ``bytes.find`` in a quarter to a half of orjson's time for the text (a
+regular expression took several times orjson's)."""
 
 
 def _load(body: bytes, max_bytes: int, *, what: str) -> dict[str, Any]:
