@@ -183,36 +183,33 @@ class Feed:
     def run(self) -> None:
         with self._subscriber() as sub:
             while not self._stop.is_set():
-                self._take(sub, RECEIVE_TIMEOUT_S)
+                try:
+                    message = sub.receive(RECEIVE_TIMEOUT_S)
+                except MocapError as e:
+                    self._skipped(e)
+                    continue
+                if message is not None:
+                    self._hand_on(message)
 
     def attach(self, loop: asyncio.AbstractEventLoop) -> Feed:
         """Read in ``loop``, which must be running in this thread, until :meth:`detach`."""
         sub = self._subscriber()
+        sub.attach(loop, self._hand_on, self._skipped)
         self._attached = loop, sub
-        loop.add_reader(sub.fileno(), self._drain)
-        loop.call_soon(self._drain)  # what came before the reader was added signals no edge
         return self
 
     def detach(self) -> None:
         if self._attached is not None:
             loop, sub = self._attached
-            loop.remove_reader(sub.fileno())
+            sub.detach(loop)
             sub.close()
             self._attached = None
 
-    def _drain(self) -> None:
-        if self._attached is not None:
-            sub = self._attached[1]
-            while self._take(sub, 0):
-                pass
+    @staticmethod
+    def _skipped(e: MocapError) -> None:
+        log.warning("skipped a message: %s", e)
 
-    def _take(self, sub: Subscriber, timeout_s: float) -> bool:
-        """Receive one message (waiting ``timeout_s`` at most) and hand it on; whether one came."""
-        try:
-            message = sub.receive(timeout_s)
-        except MocapError as e:
-            log.warning("skipped a message: %s", e)
-            return True
+    def _hand_on(self, message) -> None:
         if isinstance(message, (Pose, Markers)):
             frame = self._joiner.add(message)
             if frame is not None:
@@ -222,7 +219,6 @@ class Feed:
             self.on_description(message)
         elif isinstance(message, Status):
             self.on_status(message)
-        return message is not None
 
     def halt(self) -> None:
         """Make :meth:`run` return within :data:`RECEIVE_TIMEOUT_S` (safe in a signal handler)."""

@@ -3,9 +3,10 @@ it missed (:class:`FrameGaps`)."""
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import zmq
@@ -147,6 +148,33 @@ class Subscriber:
         """The socket's file descriptor, for an event loop's ``add_reader``: it becomes readable when messages may
         have come, and stays quiet until :meth:`receive` has taken every message waiting (ZeroMQ signals edges)."""
         return self._socket.getsockopt(zmq.FD)
+
+    def attach(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_message: Callable[[typed.Message], object],
+        on_error: Callable[[MocapError], object],
+    ) -> None:
+        """Read in ``loop`` (running in this thread) until :meth:`detach`: ``on_message`` with each message as it
+        comes, ``on_error`` with the error of each that cannot be read (the next is read then)."""
+        loop.add_reader(self.fileno(), self._drain, on_message, on_error)
+        loop.call_soon(self._drain, on_message, on_error)  # what came before the reader was added signals no edge
+
+    def detach(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Stop reading in ``loop`` (:meth:`attach`)."""
+        loop.remove_reader(self.fileno())
+
+    def _drain(self, on_message: Callable[[typed.Message], object], on_error: Callable[[MocapError], object]) -> None:
+        """Every message waiting (ZeroMQ signals its socket once for all of them)."""
+        while True:
+            try:
+                message = self.receive(0)
+            except MocapError as e:
+                on_error(e)
+                continue
+            if message is None:
+                return
+            on_message(message)
 
     def __iter__(self) -> Iterator[typed.Message]:
         while True:

@@ -5,6 +5,7 @@ the README's example."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
@@ -261,6 +262,32 @@ def test_messages_of_another_marker_set_over_a_real_socket():
     assert (
         m.labelled["HEAD"].flags == ("occluded",) and m.unlabelled == ((7.0, 8.0, 9.0),) and m.confidence["head"] == 0
     )
+
+
+def test_a_subscriber_attached_to_an_event_loop_hands_on_every_message_and_each_garbled_one_as_an_error():
+    description, pose, _ = _other_markerset()
+    good = [messages.POSE, json.dumps(pose).encode()]
+    frames = [good, [messages.POSE, b"{not json"], [messages.DESCRIPTION, json.dumps(description).encode()]]
+    p = Publishing(lambda: iter(frames * 10_000))
+
+    async def attached() -> tuple[list, list]:
+        got, errors = [], []
+        loop = asyncio.get_running_loop()
+        with Subscriber(p.endpoint, ["pose", "description"]) as sub:
+            sub.attach(loop, got.append, errors.append)
+            deadline = loop.time() + 10
+            while len(got) < 20 and loop.time() < deadline:
+                await asyncio.sleep(0.01)
+            sub.detach(loop)
+        return got, errors
+
+    try:
+        got, errors = asyncio.run(attached())
+    finally:
+        p.close()
+    kinds = {type(m) for m in got}
+    assert len(got) >= 20 and kinds == {Pose, client.Description}, kinds
+    assert errors and all(isinstance(e, ProtocolError) and "pose message" in str(e) for e in errors), errors[:1]
 
 
 def test_each_topic_from_the_daemons_own_builders():

@@ -11,7 +11,7 @@ from typing import Any
 import orjson
 
 from mocapd.daemon.client import Calibration, Description, Markers, Message, Pose, Status, Subscriber
-from mocapd.daemon.core.errors import ProtocolError
+from mocapd.daemon.core.errors import MocapError
 
 from .pacing import Pacer
 
@@ -43,22 +43,12 @@ class Relay:
 
     def start(self) -> Relay:
         """Read in the loop, which must be running in this thread."""
-        self._loop.add_reader(self._subscriber.fileno(), self._drain)
-        self._loop.call_soon(self._drain)  # what came before the reader was added signals no edge
+        self._subscriber.attach(self._loop, self._hand_over, self._skipped)
         return self
 
-    def _drain(self) -> None:
-        """Take every message waiting (ZeroMQ signals its socket once for all of them)."""
-        while True:
-            try:
-                message = self._subscriber.receive(0)
-            except ProtocolError as e:
-                self.malformed += 1
-                log.warning("skipped a message from %s: %s", self.endpoint, e)
-                continue
-            if message is None:
-                return
-            self._hand_over(message)
+    def _skipped(self, e: MocapError) -> None:
+        self.malformed += 1
+        log.warning("skipped a message from %s: %s", self.endpoint, e)
 
     def _hand_over(self, message: Message) -> None:
         self.received += 1
@@ -73,7 +63,7 @@ class Relay:
 
     def stop(self) -> None:
         """Stop reading and close the subscriber."""
-        self._loop.remove_reader(self._subscriber.fileno())
+        self._subscriber.detach(self._loop)
         self._subscriber.close()
 
 
