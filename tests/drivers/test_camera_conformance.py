@@ -36,7 +36,7 @@ def test_recorded_file_cameras_pass_the_conformance_check(tmp_path):
     with no trigger."""
     import contextlib
 
-    from test_cam_file import images, session, video
+    from file_camera_support import images, session, video
 
     from mocapd.drivers.camera import TriggerMode
     from mocapd.drivers.registry import camera_for_url
