@@ -17,7 +17,7 @@ the subject. Then, from the highest of ``--sustain-rates`` down, whether each ra
 seconds with no frame set dropped, and with none incomplete either (no frame of any camera lost), until one is both.
 
     .venv/bin/python bench/bench_daemon.py [--seconds 20] [--runs 3] [--sustain 60] [--rates 50 100 200 250]
-        [--realtime-priority 20] [--cpu-latency-us 0] [--subscriber-priority 0]
+        [--realtime-priority 20] [--cpu-latency-us 0] [--subscriber-priority 0] [--walk-in MM] [--onboard]
 
 The daemon runs with ``pipeline.realtime_priority`` 20 and ``pipeline.cpu_latency_us`` 0, as the example
 configuration has them (docs/daemon.md, "Real-time scheduling"; ``--realtime-priority 0``: the normal scheduler;
@@ -26,6 +26,10 @@ processors' wake-up had during the run (read from the kernel: another process ma
 The subscriber runs at normal priority, as a display in a desktop session does, unless ``--subscriber-priority``
 puts it under SCHED_FIFO too: on a machine of few cores a normal process waits, now and then, for the daemon's
 threads.
+
+With ``--onboard`` the simulated cameras detect on board, as Vicon's and Qualisys' do (``centroids_only``): their
+frames carry the centroids, computed by the simulator's render worker, and no image is rendered or detected on the
+host, which at 200 Hz takes more of a 2-core machine than it can spare beside the daemon (docs/daemon.md).
 
 CPU is in cores (1.00: one core busy all the time): the daemon process's, its processing
 worker's and the simulator's render workers' from /proc, and within the daemon each stage's from its own counters
@@ -185,15 +189,18 @@ def measure(
     scenario: Path | None = None,
     pipeline: str = "",
     walk_in_mm: float = 0.0,
+    onboard: bool = False,
 ) -> dict:
     """One run: warm up until poses come (the subject is calibrated), then ``seconds`` of measurement. With
     ``walk_in_mm``, the subject walks in from that far behind the middle of the volume (and out again), and the
     daemon is given its subject file: it is identified in any posture while the frame sets go on (and again after it
-    has left), instead of being calibrated standing at start."""
+    has left), instead of being calibrated standing at start. With ``onboard``, the cameras detect on board
+    (:func:`sim_world`)."""
     with tempfile.TemporaryDirectory() as tmp:
         extra = ""
+        if walk_in_mm or onboard:
+            scenario, subject = sim_world(Path(tmp), rate_hz, walk_in_mm=walk_in_mm, onboard=onboard)
         if walk_in_mm:
-            scenario, subject = walk_in_world(Path(tmp), rate_hz, walk_in_mm)
             extra = f'[model]\nsubject = "{subject}"\n'
         daemon = Daemon(rate_hz, Path(tmp), scenario, pipeline, extra)
         sub = ctx.socket(zmq.SUB)
@@ -256,11 +263,11 @@ def measure(
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
     return {
         "rate_hz": rate_hz,
-        "world": f"8 cameras 1280x1024, the subject walking in from {walk_in_mm / 1000:g} m, identified from its file"
-        if walk_in_mm
-        else f"scenario {scenario.name}"
-        if scenario
-        else "8 cameras 1280x1024",
+        "world": f"scenario {scenario.name}"
+        if scenario and not (walk_in_mm or onboard)
+        else "8 cameras 1280x1024"
+        + (", detecting on board" if onboard else "")
+        + (f", the subject walking in from {walk_in_mm / 1000:g} m, identified from its file" if walk_in_mm else ""),
         "pulses": pulses,
         "poses": len(frames),
         "lost": (int(np.sum(np.diff(frames) - 1)) if frames else pulses) + dropped,
@@ -294,17 +301,20 @@ def measure(
     }
 
 
-def walk_in_world(tmp: Path, rate_hz: float, walk_in_mm: float) -> tuple[Path, Path]:
-    """A scenario file of ``--sim``'s world at ``rate_hz`` in which the subject walks in from ``walk_in_mm``, and
-    the subject's file (calibrated from the world's standing pose)."""
+def sim_world(tmp: Path, rate_hz: float, *, walk_in_mm: float = 0.0, onboard: bool = False) -> tuple[Path, Path]:
+    """A scenario file of ``--sim``'s world at ``rate_hz``, and the subject's file (calibrated from the world's
+    standing pose). With ``walk_in_mm``, the subject walks in from that far; with ``onboard``, the cameras detect on
+    board as Vicon's and Qualisys' do (``centroids_only``, computed by ``--sim``'s render worker,
+    docs/simulator.md): the daemon's latency without the images' rendering and detection on the host."""
     from mocapd.daemon.cli import run
     from mocapd.daemon.stages.model.subject import calibrate, save_subject
     from mocapd.sim.world import SimWorld, load_spec
 
-    scenario, subject = tmp / "walk-in.toml", tmp / "subject.toml"
+    scenario, subject = tmp / "scenario.toml", tmp / "subject.toml"
     scenario.write_text(
         f"frame_buffers = {run.SIM_FRAME_BUFFERS}\nrender_processes = {run.SIM_RENDER_PROCESSES}\n"
         f"walk_speed = {min(1.0, rate_hz / run.SIM_WALK_RATE_HZ)}\nwalk_in_mm = {walk_in_mm}\n"
+        f"centroids_only = {str(onboard).lower()}\n"
     )
     world = SimWorld(dataclasses.replace(load_spec(scenario), render_processes=0))
     save_subject(calibrate(world.markerset, world.standing[None]), subject)
@@ -384,6 +394,11 @@ def main() -> None:
         "from its subject file while the frame sets go on (default 0: calibrated standing at start)",
     )
     p.add_argument(
+        "--onboard",
+        action="store_true",
+        help="the simulated cameras detect on board (centroids_only): no images rendered or detected on the host",
+    )
+    p.add_argument(
         "--runs",
         type=int,
         default=3,
@@ -407,13 +422,13 @@ def main() -> None:
     for rate in args.rates:
         runs = []
         for _ in range(args.runs):
-            runs.append(measure(rate, args.seconds, ctx, args.scenario, pipeline, args.walk_in))
+            runs.append(measure(rate, args.seconds, ctx, args.scenario, pipeline, args.walk_in, args.onboard))
             print(line(runs[-1]), flush=True)
         if args.runs > 1:
             print(stability(runs), flush=True)
     if args.sustain > 0:
         for rate in args.sustain_rates:
-            r = measure(rate, args.sustain, ctx, args.scenario, pipeline)
+            r = measure(rate, args.sustain, ctx, args.scenario, pipeline, onboard=args.onboard)
             kept, whole = r["lost"] == 0, r["lost"] == r["incomplete"] == 0
             print(
                 f"sustained {args.sustain:.0f} s at {rate:.0f} Hz: no frame set dropped {'yes' if kept else 'no'}, "

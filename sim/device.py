@@ -12,7 +12,8 @@ one, each frame comes as a copy. Without, each frame is a new array of its own.
 
 With ``SimSpec.centroids_only`` the camera renders nothing: each frame carries the centroids its world projects for
 the instant (``Frame.blobs``, :meth:`~mocapd.sim.world.SimWorld.centroids`) and a blank image, as a camera that
-detects on board sends them; its faults and timing are the same.
+detects on board sends them; its faults and timing are the same, and render workers compute them (ahead of the
+pulses, as they render frames) when there are any.
 
 A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timing`): from the host time of its
 exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
@@ -52,6 +53,9 @@ RENDER_AHEAD = 3
 """A triggered camera with render workers asks for the frames of this many pulses ahead of them (three periods for
 the renderer to meet each frame's time, 15 ms at 200 Hz), fewer when its pool has no room for them
 (:meth:`SimCamera._foresee`)."""
+CENTROIDS_AHEAD = 40
+"""A triggered camera with ``centroids_only`` and render workers asks for the centroids of this many pulses ahead
+(200 ms at 200 Hz): they take no buffer, and a worker kept from the CPU for a while still meets each frame's time."""
 INCOMPLETE_FRACTION = 0.4
 """An incomplete frame lacks this lower fraction of its rows."""
 _NO_FAULT = [1.0] * 4
@@ -62,8 +66,8 @@ class World(Protocol):
     """What a simulated camera needs of its world (:class:`~mocapd.sim.world.SimWorld` has it): the spec, the rig's
     camera models, the trigger line, the latest session time reached, whether free-running cameras keep real time,
     and whether render workers render the frames; a camera's faults, the truth of an instant, a frame exposed (or,
-    ``centroids_only``, what a camera sees of an instant), when the last one given was painted, and how a camera's
-    buffers are lent (None: each frame a new array)."""
+    ``centroids_only``, the centroids a camera sees at an instant), when the last one given was painted, and how a
+    camera's buffers are lent (None: each frame a new array)."""
 
     spec: SimSpec
     cameras: Sequence[CameraModel]
@@ -80,7 +84,7 @@ class World(Protocol):
 
     def expose(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> Callable[[], np.ndarray]: ...
 
-    def centroids(self, camera: int, t_s: float) -> tuple[np.ndarray, ...]: ...
+    def sense(self, camera: int, t_s: float) -> Callable[[], tuple[np.ndarray, ...]]: ...
 
     def painted_ns(self, camera: int) -> int: ...
 
@@ -369,9 +373,14 @@ class SimCamera(Camera):
         self._forget()
         if not wanted:
             return None
+        return self._ask(*instant)
+
+    def _ask(self, mid_s: float, exposure_us: float, gain_db: float) -> Callable[[], np.ndarray | tuple]:
+        """Start the frame of ``mid_s`` at these settings (with ``centroids_only``, its centroids), in process or
+        in the render workers: what gives it."""
         if self.world.spec.centroids_only:
-            return functools.partial(self.world.centroids, self.index, mid_s)
-        return self.world.expose(self.index, mid_s, exposure_us=instant[1], gain_db=instant[2])
+            return self.world.sense(self.index, mid_s)
+        return self.world.expose(self.index, mid_s, exposure_us=exposure_us, gain_db=gain_db)
 
     def _forget(self) -> None:
         """Throw away the renders asked for ahead (their answers come first on the link: taken, and dropped)."""
@@ -386,22 +395,18 @@ class SimCamera(Camera):
         call that takes them)."""
         if self._period_us is None or self._pulses is None or not self.world.in_workers:
             return
-        room = self.world.spec.frame_buffers - len(self._lending.held) - 1
+        if self._lending is None:  # centroids, in no buffer
+            ahead = CENTROIDS_AHEAD
+        else:
+            ahead = min(RENDER_AHEAD, self.world.spec.frame_buffers - len(self._lending.held) - 1)
         exposure_us, gain_db = self.settings.exposure_us, self.settings.gain_db
-        while len(self._foreseen) < min(RENDER_AHEAD, room):
+        while len(self._foreseen) < ahead:
             j = len(self._foreseen)
             drop, _, _, miss = self._fault_draws(peek=j)
             if drop < self._faults.drop or miss < self._faults.miss_trigger:
                 return
             mid_s = (self._last_pulse.t_board_us + (j + 1) * self._period_us) / 1e6 + exposure_us / 2e6
-            self._foreseen.append(
-                _Render(
-                    mid_s,
-                    exposure_us,
-                    gain_db,
-                    self.world.expose(self.index, mid_s, exposure_us=exposure_us, gain_db=gain_db),
-                )
-            )
+            self._foreseen.append(_Render(mid_s, exposure_us, gain_db, self._ask(mid_s, exposure_us, gain_db)))
 
 
 def _drop(develop: Callable[[], np.ndarray]) -> None:

@@ -14,9 +14,18 @@ import numpy as np
 
 from mocapd.daemon.core import link, realtime, worker
 
-from .render_workers import MAX_MESSAGE, RENDER, RenderAsk, Rendered, RenderSetup, failed
+from .render_workers import MAX_MESSAGE, RENDER, RenderAsk, Rendered, RenderSetup, Sensed, failed
 from .spec import RenderRequest
 from .world import SimWorld
+
+
+def _schedule(setup: RenderSetup) -> None:
+    """Schedule this worker as :class:`~mocapd.sim.render_workers.RenderWorkers` says: rendering, under
+    ``SCHED_IDLE`` beside a real-time frame path and at nice 10 otherwise; computing centroids, at normal priority."""
+    if setup.spec.centroids_only:
+        realtime.normal()
+    else:
+        (realtime.idle if setup.beside_realtime else realtime.background)()
 
 
 def _serve(control: link.Link) -> None:
@@ -28,11 +37,14 @@ def _serve(control: link.Link) -> None:
     on a camera's link that is not a :class:`~mocapd.sim.render_workers.RenderAsk` is answered with its error."""
 
     def make(setup: RenderSetup) -> tuple[RenderSetup, SimWorld, dict[socket.socket, int]]:
-        (realtime.idle if setup.idle else realtime.background)()  # the cameras' electronics, not the frame path
+        _schedule(setup)  # the cameras' electronics, not the frame path
         spec = setup.spec
-        w, h = spec.rig.resolution
-        block = np.frombuffer(mmap.mmap(setup.memory, 0), np.uint8).reshape(-1, spec.frame_buffers, h, w)
-        buffers = {i: block[place] for i, (place, _) in setup.cameras.items()}  # one block: painted together
+        if setup.memory is None:  # centroids_only: nothing rendered
+            buffers = dict.fromkeys(setup.cameras)
+        else:
+            w, h = spec.rig.resolution
+            block = np.frombuffer(mmap.mmap(setup.memory, 0), np.uint8).reshape(-1, spec.frame_buffers, h, w)
+            buffers = {i: block[place] for i, (place, _) in setup.cameras.items()}  # one block: painted together
         links = {socket.socket(fileno=fd): i for i, (_, fd) in setup.cameras.items()}
         return setup, SimWorld(spec, buffers=buffers), links
 
@@ -75,8 +87,9 @@ def _serve(control: link.Link) -> None:
                     batch[end] = e
                     continue
                 batch[end] = RenderRequest(key.data, ask.t_s, ask.exposure_us, ask.gain_db)
-                lending = world.pools[key.data].lending
-                lending.held = {i for i in range(setup.spec.frame_buffers) if ask.held >> i & 1}
+                if world.pools is not None:
+                    lending = world.pools[key.data].lending
+                    lending.held = {i for i in range(setup.spec.frame_buffers) if ask.held >> i & 1}
         return True
 
     with selectors.DefaultSelector() as selector:
@@ -105,9 +118,12 @@ def _serve(control: link.Link) -> None:
 
 def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[Rendered | bytes]:
     """The reply to each request of ``requests`` (one per camera; an error: a message that was not a request), once
-    their frames are rendered together: its :class:`~mocapd.sim.render_workers.Rendered`, or the encoded
+    their frames are rendered together: its :class:`~mocapd.sim.render_workers.Rendered` (with ``centroids_only``,
+    its encoded :class:`~mocapd.sim.render_workers.Sensed`), or the encoded
     :class:`~mocapd.sim.render_workers.RenderFailed` of its error (:func:`~mocapd.sim.render_workers.failed`). A
     request that fails is answered with its error, and the others as if it had not come."""
+    if world.spec.centroids_only:
+        return [r if isinstance(r, Exception) else _sensed(world, r) for r in requests]
     valid = [r for r in requests if not isinstance(r, Exception)]
     try:
         frames = iter(world.render_many(valid))
@@ -122,6 +138,19 @@ def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[
         else:
             replies.append(Rendered(world.pools[r.camera].lending.latest, painted_ns))
     return replies
+
+
+def _sensed(world: SimWorld, r: RenderRequest) -> bytes:
+    """The encoded :class:`~mocapd.sim.render_workers.Sensed` of request ``r``'s centroids, or the
+    :class:`~mocapd.sim.render_workers.RenderFailed` of its error, or of more of them than a message holds."""
+    try:
+        found = world.centroids(r.camera, r.t_s)
+        reply = RENDER.encode(Sensed(time.monotonic_ns(), *found))
+    except Exception as e:
+        return failed(e)
+    if len(reply) > MAX_MESSAGE:
+        return failed(f"camera {r.camera} sees {len(found[0])} centroids at {r.t_s} s, more than a message holds")
+    return reply
 
 
 if __name__ == "__main__":

@@ -106,12 +106,13 @@ class SimSpec:
     """0: each camera renders its frames in the thread that reads them. N: N worker processes render them into
     buffer pools in shared memory (:mod:`~mocapd.sim.render_workers`; needs ``frame_buffers`` ≥ 2), so that
     rendering, like a real camera's sensor and driver, takes no time from the daemon's interpreter: what ``mocapd run
-    --sim`` uses."""
+    --sim`` uses. With ``centroids_only``, the workers compute the centroids instead."""
     centroids_only: bool = False
     """The cameras render nothing: each frame carries the centroids the scenario projects
     (:meth:`~mocapd.sim.world.SimWorld.centroids`) as a camera that detects on board sends them
     (``Frame.blobs``), with a blank image, and the detector reads no pixels. For rigs of many cameras (camera nodes'
-    tests), where rendering and detecting would be the cost; no render processes."""
+    tests), where rendering and detecting would be the cost, and for the latency of a rig that detects on board;
+    computed in the render processes when there are any (``render_processes``), in the camera threads otherwise."""
     centroid_noise_px: float = config.setting(0.05, ge=0)
     """With ``centroids_only``: each centroid's noise, px (the standard deviation on each axis), drawn from the seed,
     the camera and the instant alone, whatever the camera exposed before."""

@@ -71,12 +71,11 @@ class _Scene(NamedTuple):
 
 class SimWorld:
     """The world of ``spec``. ``buffers`` (camera index → its pool's ``(frame_buffers, h, w)`` uint8 buffers, in
-    shared memory say) makes it render those cameras only, into those buffers: a render worker's world. Otherwise
-    it renders every camera (into pools of its own with ``frame_buffers``), or none with ``centroids_only`` (its
-    cameras' frames carry :meth:`centroids` instead) or when render workers do, which run under ``SCHED_IDLE``
-    with ``idle_workers`` (for a daemon whose frame path is real-time: they then take only the CPU it leaves) and
-    at nice 10 otherwise (beside a daemon at normal priority, whose threads would starve them under
-    ``SCHED_IDLE``)."""
+    shared memory say; None with ``centroids_only``) makes it render those cameras only, into those buffers: a render
+    worker's world. Otherwise it renders every camera (into pools of its own with ``frame_buffers``; with
+    ``centroids_only``, its cameras' frames carry :meth:`centroids` instead of an image), or none when render
+    workers do, scheduled for a daemon whose frame path is real-time with ``beside_realtime``
+    (:class:`~mocapd.sim.render_workers.RenderWorkers`)."""
 
     def __init__(
         self,
@@ -84,7 +83,7 @@ class SimWorld:
         *,
         realtime: bool = False,
         buffers: Mapping[int, np.ndarray] | None = None,
-        idle_workers: bool = False,
+        beside_realtime: bool = False,
     ):
         self.spec = spec
         self.realtime = realtime
@@ -137,9 +136,7 @@ class SimWorld:
                 raise ConfigError(
                     f"sim: occluders[{i}]: height_mm {o.height_mm:g} is less than twice its radius_mm {o.radius_mm:g}"
                 )
-        if spec.render_processes and spec.centroids_only:
-            raise ConfigError("sim: centroids_only renders nothing: render_processes must be 0")
-        if spec.render_processes and not (spec.frame_buffers >= 2 and spec.noise):
+        if spec.render_processes and not spec.centroids_only and not (spec.frame_buffers >= 2 and spec.noise):
             raise ConfigError(
                 "sim: render_processes needs frame_buffers >= 2 and noise (the workers render into buffer pools)"
             )
@@ -164,10 +161,10 @@ class SimWorld:
         if buffers is not None:
             self.renders = tuple(sorted(buffers))
         else:
-            self.renders = () if spec.render_processes or spec.centroids_only else self._every
-        """The indices of the cameras whose frames this world renders, in this process."""
+            self.renders = () if spec.render_processes else self._every
+        """The indices of the cameras whose frames (or centroids) this world makes, in this process."""
         self.pools = None
-        if spec.frame_buffers:
+        if spec.frame_buffers and not spec.centroids_only:
             if buffers is None:  # one block: the boxes of its frames are painted together
                 w, h = spec.rig.resolution
                 buffers = dict(zip(self.renders, np.empty((len(self.renders), spec.frame_buffers, h, w), np.uint8)))
@@ -193,13 +190,21 @@ class SimWorld:
             )
         )
         """The strays of the cameras this world renders: how many each, their centres, diameters and peaks."""
+        self._reflections = [
+            np.array([(s.u_px, s.v_px, s.diameter_px) for s in spec.strays if s.camera == c.id], float).reshape(-1, 3)
+            for c in self.cameras
+        ]
+        """Each camera's static reflections: ``(K, 3)`` u, v px and diameter px (for :meth:`centroids`)."""
+        self._noises: OrderedDict[float, np.ndarray] = OrderedDict()
         self._lock = threading.Lock()
         self._rendering = threading.Lock()
         self._sim_cameras: dict[str, SimCamera] = {}
         self.now_s = 0.0
         """The latest session time any camera or pulse has reached."""
         self._painted_ns: dict[int, int] = {}
-        self._workers = RenderWorkers(spec, len(self.cameras), idle=idle_workers) if spec.render_processes else None
+        self._workers = (
+            RenderWorkers(spec, len(self.cameras), beside_realtime=beside_realtime) if spec.render_processes else None
+        )
 
     def close(self) -> None:
         """Stop the render workers, if any (the world renders no more)."""
@@ -337,32 +342,51 @@ class SimWorld:
         """What camera ``camera`` (its index) sees at ``t_s`` as a detector gives it, without an image (for
         ``centroids_only``): ``raw_px`` (N, 2) px, ``area_px``, ``diameter_px``, ``roundness`` (N,) float64 and
         ``flags`` (N,) uint8 of the markers and stray markers it sees and of its static reflections, row by row as
-        a detector meets them. Each centroid is the projection moved by a normal noise of ``centroid_noise_px``
-        drawn from the seed, the camera and the instant (µs) alone; its area that of a disk of its projected
-        diameter, its roundness 1, no flags. Unlike an image's, markers never merge and none is too faint or too
-        small to be found."""
-        truth = self.truth(t_s)  # (every camera's: the cameras exposed on one pulse share it)
-        seen, more = truth.visible[camera], truth.strays
-        own = [s for s in self.spec.strays if s.camera == self.cameras[camera].id]
-        uv = np.concatenate(
-            [
-                truth.projections_px[camera, seen],
-                more.projections_px[camera, more.visible[camera]],
-                np.array([(s.u_px, s.v_px) for s in own], float).reshape(-1, 2),
-            ]
-        )
-        d = np.concatenate(
-            [
-                truth.diameters_px[camera, seen],
-                more.diameters_px[camera, more.visible[camera]],
-                np.array([s.diameter_px for s in own], float),
-            ]
-        )
-        noise = np.random.default_rng([self.spec.seed, camera, 4, round(t_s * 1e6)])  # (4: the cameras use 1–3)
-        raw = uv + noise.normal(0.0, self.spec.centroid_noise_px, uv.shape)
+        a detector meets them. Each centroid is the projection moved by a normal noise of ``centroid_noise_px``,
+        the instant's draw for that camera and point (:meth:`_centroid_noise`); its area that of a disk of its
+        projected diameter, its roundness 1, no flags. Unlike an image's, markers never merge and none is too faint
+        or too small to be found. The truth is that of the cameras this world makes (:attr:`renders`; every
+        camera's in a world whose workers make them): the cameras exposed on one pulse share it."""
+        row = self._rows.get(camera)
+        truth = self.truth(t_s, self._every if row is None else self.renders)
+        row = camera if row is None else row
+        more, own = truth.strays, self._reflections[camera]
+        points = np.concatenate([truth.projections_px[row], more.projections_px[row], own[:, :2]])
+        diameters = np.concatenate([truth.diameters_px[row], more.diameters_px[row], own[:, 2]])
+        seen = np.concatenate([truth.visible[row], more.visible[row], np.ones(len(own), bool)])
+        raw = points[seen] + self._centroid_noise(t_s, len(points) - len(own))[camera, : len(points)][seen]
         order = np.lexsort((raw[:, 0], raw[:, 1]))
-        raw, d = raw[order], d[order]
+        raw, d = raw[order], diameters[seen][order]
         return raw, np.pi / 4 * d**2, d, np.ones(len(d)), np.zeros(len(d), np.uint8)
+
+    def _centroid_noise(self, t_s: float, points: int) -> np.ndarray:
+        """The centroids' noise at ``t_s``: ``(C, P, 2)`` px for each camera of the rig and each point a camera can
+        see (the ``points`` in the world, markers then stray markers, then its static reflections), drawn from the
+        seed and the instant (µs) alone: the same in any world of the scenario, whatever its cameras exposed before
+        or which of them it makes. Cached (the cameras exposed on one pulse share it)."""
+        with self._lock:
+            noise = self._noises.get(t_s)
+            if noise is None:
+                shape = (len(self.cameras), points + max(len(r) for r in self._reflections), 2)
+                rng = np.random.default_rng([self.spec.seed, 4, round(t_s * 1e6)])  # (4: the cameras use 1–3)
+                noise = self._noises[t_s] = rng.normal(0.0, self.spec.centroid_noise_px, shape)
+                while len(self._noises) > 16:
+                    self._noises.popitem(last=False)
+            return noise
+
+    def sense(self, camera: int, t_s: float) -> Callable[[], tuple[np.ndarray, ...]]:
+        """:meth:`centroids` in two steps, as :meth:`expose` gives a frame: this call starts them, and calling what it
+        returns gives them (with render workers, they are computed in between, outside this process). The
+        centroids of one camera are given in the order asked."""
+        if self._workers is not None:
+            self.now_s = max(self.now_s, t_s)
+            return self._workers.sense(camera, t_s)
+        return functools.partial(self._sense_here, camera, t_s)
+
+    def _sense_here(self, camera: int, t_s: float) -> tuple[np.ndarray, ...]:
+        found = self.centroids(camera, t_s)
+        self._painted_ns[camera] = time.monotonic_ns()
+        return found
 
     def render(self, camera: int, t_s: float, *, exposure_us: float, gain_db: float) -> np.ndarray:
         """Camera ``camera``'s ``(h, w)`` uint8 image of the world at ``t_s`` (a buffer of its pool, when there is
@@ -388,8 +412,8 @@ class SimWorld:
         return frame
 
     def painted_ns(self, camera: int) -> int:
-        """When the frame that camera ``camera`` was given last (by what :meth:`expose` returned) was painted (host
-        ``time.monotonic_ns``; 0: none yet)."""
+        """When the frame that camera ``camera`` was given last (by what :meth:`expose` or :meth:`sense` returned)
+        was painted or its centroids computed (host ``time.monotonic_ns``; 0: none yet)."""
         return self._painted_ns.get(camera, 0) if self._workers is None else self._workers.painted_ns[camera]
 
     def render_many(self, requests: Sequence[RenderRequest]) -> list[np.ndarray | Exception]:
@@ -420,7 +444,11 @@ class SimWorld:
 
     def prepare(self, t_s: float) -> None:
         """Lay out the spots of every camera this world renders at ``t_s`` in their frames (cached: all that their
-        frames need but the brightness, from the exposure and gain, and the noise)."""
+        frames need but the brightness, from the exposure and gain, and the noise); with ``centroids_only``, compute
+        the truth their centroids come from (cached)."""
+        if self.spec.centroids_only:
+            self.truth(t_s, self.renders)
+            return
         with self._rendering:
             self._scene(t_s)
 

@@ -90,7 +90,7 @@ def sim_config(base: DaemonConfig, *, rate_hz: float | None = None) -> tuple[Dae
             walk_speed=min(1.0, rate_hz / SIM_WALK_RATE_HZ),
         )
     )
-    world = SimWorld(spec, realtime=True, idle_workers=realtime.permitted(base.pipeline.realtime_priority))
+    world = SimWorld(spec, realtime=True, beside_realtime=realtime.permitted(base.pipeline.realtime_priority))
     unknown = [cid for cid in base.detect.cameras if cid not in [c.id for c in world.cameras]]
     if unknown:
         world.close()

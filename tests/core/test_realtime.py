@@ -132,19 +132,39 @@ def test_a_daemon_runs_its_processing_worker_fifo_its_threads_one_below_and_the_
 
 
 @pytest.mark.parametrize("priority", [0, pytest.param(4, marks=needs_rt)])
-@pytest.mark.parametrize("idle, policy, nice", [(True, os.SCHED_IDLE, 0), (False, os.SCHED_OTHER, 10)])
-def test_render_workers_run_idle_or_in_the_background_as_asked_whoever_starts_them(priority, idle, policy, nice):
-    spec = SimSpec(rig=rig.RigSpec(cameras=2, resolution=(64, 48)), render_processes=1, frame_buffers=2)
+@pytest.mark.parametrize(
+    "centroids_only, beside_realtime, policy, nice",
+    [
+        (False, True, (os.SCHED_IDLE, 0), 0),
+        (False, False, (os.SCHED_OTHER, 0), 10),
+        (True, True, (os.SCHED_OTHER, 0), 0),
+        (True, False, (os.SCHED_OTHER, 0), 0),
+    ],
+)
+def test_render_workers_are_scheduled_for_what_they_stand_in_for_whoever_starts_them(
+    priority, centroids_only, beside_realtime, policy, nice
+):
+    """Rendering (the cameras' sensors): idle beside a real-time frame path, in the background beside a normal one;
+    computing centroids (the cameras' own processors): at normal priority, whatever the thread that starts them runs
+    at (real-time at 4, say)."""
+    spec = SimSpec(
+        rig=rig.RigSpec(cameras=2, resolution=(64, 48)),
+        render_processes=1,
+        frame_buffers=2,
+        centroids_only=centroids_only,
+    )
 
     def job():
         assert realtime.use(priority) == bool(priority)
-        return RenderWorkers(spec, 2, idle=idle)
+        return RenderWorkers(spec, 2, beside_realtime=beside_realtime)
 
     workers = in_thread(job)
     try:
-        frame = workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)()  # set up and serving
-        assert frame.shape == (48, 64)
-        assert [policy_of(p.pid) for p in workers._processes] == [(policy, 0)]
+        if centroids_only:  # set up and serving
+            assert workers.sense(0, 1.0)()[0].shape[1] == 2
+        else:
+            assert workers.expose(0, 1.0, exposure_us=500.0, gain_db=0.0)().shape == (48, 64)
+        assert [policy_of(p.pid) for p in workers._processes] == [policy]
         assert [os.getpriority(os.PRIO_PROCESS, p.pid) for p in workers._processes] == [nice]
     finally:
         workers.close()

@@ -506,8 +506,38 @@ def test_centroids_only_cameras_render_nothing_and_deliver_the_centroids_their_s
         assert frame.frame_id == 1 and all(np.array_equal(a, b) for a, b in zip(frame.blobs, got[2][2].blobs))
     for c in (*cams, west):
         c.close()
-    with pytest.raises(ConfigError, match="centroids_only renders nothing"):
-        SimWorld(dataclasses.replace(spec, render_processes=1, frame_buffers=2))
+    for processes in (1, 2):  # computed by render workers (the west camera alone on the second of two): the same
+        workers = SimWorld(dataclasses.replace(spec, render_processes=processes))
+        try:
+            assert workers.in_workers and workers.renders == ()
+            streams = [c.frames(timeout_s=5.0) for c in triggered(workers, ["north", "south-east", "west"])]
+            for k, frames in enumerate(got):  # (the third pulse's asked for ahead, once the period is known)
+                fire(workers, k)
+                for frame, stream in zip(frames, streams):
+                    with next(stream) as sensed:
+                        assert sensed.frame_id == frame.frame_id and not sensed.pixels.any()
+                        for a, b in zip(sensed.blobs, frame.blobs):
+                            assert a.dtype == b.dtype and np.array_equal(a, b) and not a.flags.writeable
+        finally:
+            workers.close()
+
+
+def test_centroids_too_many_for_a_render_workers_message_are_a_device_error_naming_them():
+    """A camera that sees more centroids than a render worker's answer holds (2,000 static reflections) gets a
+    DeviceError that says so; the other camera of its worker is served as before."""
+    glare = tuple(StraySpec("cam0", float(10 + i % 1000), float(10 + 2 * (i // 1000)), 3.0) for i in range(2000))
+    spec = SimSpec(rig=rig.RigSpec(cameras=2), centroids_only=True, render_processes=1, strays=glare)
+    w = SimWorld(spec)
+    try:
+        flooded, fine = (c.frames(timeout_s=5.0) for c in triggered(w, ["cam0", "cam1"]))
+        fire(w, 0)
+        with pytest.raises(DeviceError, match=r"camera 0 sees 20\d\d centroids at .* more than a message holds"):
+            next(flooded)
+        here = SimWorld(dataclasses.replace(spec, render_processes=0)).centroids(1, 500.0 / 2e6)
+        with next(fine) as frame:
+            assert len(here[0]) >= 10 and all(np.array_equal(a, b) for a, b in zip(frame.blobs, here))
+    finally:
+        w.close()
 
 
 # --- faults ---------------------------------------------------------------------------------------------------
@@ -1046,7 +1076,10 @@ def test_a_render_worker_answers_what_is_not_a_request_with_its_error_and_goes_o
         for wrong, error in [
             (ask[:-2], "RenderAsk of 38 bytes that does not read"),  # truncated
             (ask + b"\0", "1 bytes beyond its fields"),
-            (ask[:4] + b"\x07\x00" + ask[6:], "version 7 of the protocol, and this end speaks version 1"),
+            (
+                ask[:4] + b"\x07\x00" + ask[6:],
+                f"version 7 of the protocol, and this end speaks version {RENDER.version}",
+            ),
             (ask[:6] + b"\x63\x00" + ask[8:], "no message of type 99"),
             (RENDER.encode(Rendered(0, 0)), "a Rendered is not a request"),
             (b"\xff" * 64, "not one of its messages"),
