@@ -132,8 +132,17 @@ EXAMPLES = {
     ],
     rw.RENDER: [
         rw.RenderSetup(SimSpec(), 5, {0: (0, 7), 2: (1, 8)}, True),
+        rw.RenderSetup(SimSpec(centroids_only=True), None, {1: (0, 9)}, False),
         rw.RenderAsk(3.25, 500.0, -1.5, 0b101),
         rw.Rendered(1, 1234),
+        rw.Sensed(
+            5678,
+            np.arange(6.0).reshape(3, 2),
+            np.full(3, 12.5),
+            np.full(3, 4.0),
+            np.ones(3),
+            np.array([0, 1, 2], np.uint8),
+        ),
         rw.RenderFailed("IndexError: é"),
     ],
 }
@@ -207,9 +216,14 @@ def test_another_version_an_unknown_type_a_truncated_or_garbled_message_is_refus
     class RenderAsk:  # as a later version might have it
         t_s: float
 
-    with pytest.raises(link.VersionMismatch, match=r"version 2 of the protocol, and this end speaks version 1"):
+    ours, theirs = rw.RENDER.version, newer.version
+    with pytest.raises(
+        link.VersionMismatch, match=rf"version {theirs} of the protocol, and this end speaks version {ours}"
+    ):
         rw.RENDER.decode(newer.encode(RenderAsk(3.0)))
-    with pytest.raises(link.VersionMismatch, match=r"version 1 of the protocol, and this end speaks version 2"):
+    with pytest.raises(
+        link.VersionMismatch, match=rf"version {ours} of the protocol, and this end speaks version {theirs}"
+    ):
         newer.decode(data)  # checked on both ends
     with pytest.raises(link.LinkError, match="no message of type 40"):
         rw.RENDER.decode(data[:6] + struct.pack("<H", 40) + data[8:])
