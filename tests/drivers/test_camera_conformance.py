@@ -9,24 +9,31 @@ from mocapd.sim.world import SimSpec, SimWorld
 
 
 @pytest.mark.parametrize(
-    "frame_buffers, render_processes",
-    [(0, 0), (3, 0), (2, 1)],
-    ids=["new arrays", "a pool of 3", "a pool of 2 in a render worker"],
+    "frame_buffers, render_processes, centroids_only",
+    [(0, 0, False), (3, 0, False), (2, 1, False), (4, 0, True), (4, 1, True)],
+    ids=[
+        "new arrays",
+        "a pool of 3",
+        "a pool of 2 in a render worker",
+        "centroids only",
+        "centroids only from a render worker",
+    ],
 )
-def test_simulated_camera_passes_the_conformance_check(frame_buffers, render_processes):
+def test_simulated_camera_passes_the_conformance_check(frame_buffers, render_processes, centroids_only):
     """Each frame a new array, or lent from a pool of buffers, which the check runs dry (then frames come as
-    copies)."""
+    copies); or, detecting on board, a blank image and its centroids."""
     world = SimWorld(
         SimSpec(
             rig=RigSpec(cameras=1, resolution=(320, 240)),
             frame_buffers=frame_buffers,
             render_processes=render_processes,
+            centroids_only=centroids_only,
         )
     )
     try:
         camera = world.camera("cam0")
         check_camera(camera, quiet=external_trigger)
-        assert (camera.stats.dry_copies > 0) == (frame_buffers > 0)
+        assert (camera.stats.dry_copies > 0) == (frame_buffers > 0 and not centroids_only)
     finally:
         world.close()
 
