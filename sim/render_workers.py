@@ -14,7 +14,8 @@ are bit for bit those rendered in process. The messages are those of :data:`REND
 the worker is set up from a :class:`RenderSetup` on its control link; each camera has its own link to its worker, a
 ``SOCK_SEQPACKET`` socket pair, on which a frame is one message each way, a :class:`RenderAsk` and its
 :class:`Rendered` or :class:`RenderFailed` (at most :data:`MAX_MESSAGE` bytes). The pixels stay in the shared memory.
-A worker renders the requests waiting for it in one batch (:meth:`~mocapd.sim.world.SimWorld.render_many`).
+A worker renders the requests waiting for it in one batch (:meth:`~mocapd.sim.world.SimWorld.render_many`), and
+keeps the answers that a camera's socket has no room for until it reads, serving the other cameras meanwhile.
 
 With ``SimSpec.centroids_only`` the workers render nothing and share no memory: a worker answers each request with
 the centroids its camera sees (:meth:`~mocapd.sim.world.SimWorld.centroids`, bit for bit those computed in

@@ -5,6 +5,7 @@ into their buffers in shared memory as their links ask (the messages of :data:`~
 
 from __future__ import annotations
 
+import collections
 import mmap
 import selectors
 import socket
@@ -54,14 +55,39 @@ def _serve(control: link.Link) -> None:
     setup, world, links = made
     message = bytearray(MAX_MESSAGE)
 
+    outbox: dict[socket.socket, collections.deque[bytes]] = {end: collections.deque() for end in links}
+    """Each link's answers that its socket had no room for yet, oldest first."""
+
     def drop(end: socket.socket) -> None:  # the camera's end has closed
         selector.unregister(end)
-        del links[end]
+        del links[end], outbox[end]
         end.close()
 
+    def flush(end: socket.socket) -> None:
+        """Send the link's waiting answers, as many as its socket takes; the link is watched for room while some
+        are left, so that a camera that does not read holds up none of the others."""
+        waiting = outbox[end]
+        was_full = selector.get_key(end).events & selectors.EVENT_WRITE
+        try:
+            while waiting:
+                end.send(waiting[0], socket.MSG_DONTWAIT)
+                waiting.popleft()
+        except BlockingIOError:
+            pass
+        except OSError:
+            drop(end)
+            return
+        if bool(waiting) != bool(was_full):
+            selector.modify(end, selectors.EVENT_READ | (selectors.EVENT_WRITE if waiting else 0), links[end])
+
     def receive(events, batch: dict[socket.socket, RenderRequest | Exception]) -> bool:
-        """Add the requests of the links among ``events`` to ``batch`` (one per link); False: stop."""
-        for key, _ in events:
+        """Add the requests of the links among ``events`` to ``batch`` (one per link), and send the answers of those
+        with room for them again; False: stop."""
+        for key, mask in events:
+            if mask & selectors.EVENT_WRITE and key.fileobj in outbox:
+                flush(key.fileobj)
+            if not mask & selectors.EVENT_READ or key.fileobj not in links and key.fileobj is not control:
+                continue
             if key.fileobj is control:
                 try:
                     if isinstance(control.recv(), link.Stop):
@@ -110,10 +136,9 @@ def _serve(control: link.Link) -> None:
             if not receive(selector.select(0), batch):
                 return
             for end, reply in zip(list(batch), _answer(world, list(batch.values()))):
-                try:
-                    end.send(reply if isinstance(reply, bytes) else RENDER.encode(reply))
-                except OSError:
-                    drop(end)
+                if end in outbox:  # (not closed meanwhile)
+                    outbox[end].append(reply if isinstance(reply, bytes) else RENDER.encode(reply))
+                    flush(end)
 
 
 def _answer(world: SimWorld, requests: list[RenderRequest | Exception]) -> list[Rendered | bytes]:

@@ -522,6 +522,26 @@ def test_centroids_only_cameras_render_nothing_and_deliver_the_centroids_their_s
             workers.close()
 
 
+def test_a_camera_that_reads_none_of_its_centroids_asked_ahead_holds_up_no_other_camera_of_its_worker():
+    """The answers asked ahead wait in the link's socket: 40 asked of a camera with 400 static reflections (18 KB
+    each, more than its socket holds) and not read leave the worker serving the other camera, and come, in order,
+    once read."""
+    glare = tuple(StraySpec("cam0", float(10 + 3 * (i % 400)), 10.0, 2.0) for i in range(400))
+    spec = SimSpec(rig=rig.RigSpec(cameras=2), centroids_only=True, render_processes=1, strays=glare)
+    w, here = SimWorld(spec), SimWorld(dataclasses.replace(spec, render_processes=0))
+    try:
+        w._workers._links[1].settimeout(10.0)  # (a worker held up: a DeviceError, not a test that hangs)
+        asked = [w.sense(0, 2.0 + k / RATE_HZ) for k in range(40)]
+        time.sleep(1.0)  # (the worker answers them meanwhile, as far as the socket takes them)
+        for a, b in zip(w.sense(1, 2.5)(), here.centroids(1, 2.5)):
+            assert np.array_equal(a, b)
+        for k, develop in enumerate(asked):
+            got, expected = develop(), here.centroids(0, 2.0 + k / RATE_HZ)
+            assert len(got[0]) > 400 and all(np.array_equal(a, b) for a, b in zip(got, expected)), k
+    finally:
+        w.close()
+
+
 def test_centroids_too_many_for_a_render_workers_message_are_a_device_error_naming_them():
     """A camera that sees more centroids than a render worker's answer holds (2,000 static reflections) gets a
     DeviceError that says so; the other camera of its worker is served as before."""
