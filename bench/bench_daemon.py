@@ -301,9 +301,9 @@ def measure(
     }
 
 
-def sim_world(tmp: Path, rate_hz: float, *, walk_in_mm: float = 0.0, onboard: bool = False) -> tuple[Path, Path]:
+def sim_world(tmp: Path, rate_hz: float, *, walk_in_mm: float = 0.0, onboard: bool = False) -> tuple[Path, Path | None]:
     """A scenario file of ``--sim``'s world at ``rate_hz``, and the subject's file (calibrated from the world's
-    standing pose). With ``walk_in_mm``, the subject walks in from that far; with ``onboard``, the cameras detect on
+    standing pose) when it walks in, from ``walk_in_mm`` (None otherwise). With ``onboard``, the cameras detect on
     board as Vicon's and Qualisys' do (``centroids_only``, computed by ``--sim``'s render worker,
     docs/simulator.md): the daemon's latency without the images' rendering and detection on the host."""
     from mocapd.daemon.cli import run
@@ -316,6 +316,8 @@ def sim_world(tmp: Path, rate_hz: float, *, walk_in_mm: float = 0.0, onboard: bo
         f"walk_speed = {min(1.0, rate_hz / run.SIM_WALK_RATE_HZ)}\nwalk_in_mm = {walk_in_mm}\n"
         f"centroids_only = {str(onboard).lower()}\n"
     )
+    if not walk_in_mm:
+        return scenario, None
     world = SimWorld(dataclasses.replace(load_spec(scenario), render_processes=0))
     save_subject(calibrate(world.markerset, world.standing[None]), subject)
     return scenario, subject

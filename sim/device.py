@@ -390,7 +390,8 @@ class SimCamera(Camera):
     def _foresee(self) -> None:
         """Ask the render workers for the frames of the next :data:`RENDER_AHEAD` pulses that should come (the last
         one plus the board's period, and so on), as far as the faults' next draws would expose and keep them, and
-        as the pool has room: a buffer for each, beside those its consumer's frames hold, and one free. None when no
+        as the pool has room: a buffer for each, beside those its consumer's frames hold, and one free (with
+        ``centroids_only``, for the centroids of the next :data:`CENTROIDS_AHEAD`, which take no buffer). None when no
         pulse is foreseen (none yet, or the last one began a run) or frames are rendered in this process (on the
         call that takes them)."""
         if self._period_us is None or self._pulses is None or not self.world.in_workers:

@@ -114,8 +114,8 @@ class SimSpec:
     tests), where rendering and detecting would be the cost, and for the latency of a rig that detects on board;
     computed in the render processes when there are any (``render_processes``), in the camera threads otherwise."""
     centroid_noise_px: float = config.setting(0.05, ge=0)
-    """With ``centroids_only``: each centroid's noise, px (the standard deviation on each axis), drawn from the seed,
-    the camera and the instant alone, whatever the camera exposed before."""
+    """With ``centroids_only``: each centroid's noise, px (the standard deviation on each axis), drawn from the seed
+    and the instant alone (every camera's at once), whatever the camera exposed before."""
     knows_trigger_index: bool = False
     """Whether frames carry the trigger pulse index (like depthai) or not (like GigE cameras)."""
     walk_in_mm: float = config.setting(0.0, ge=0)

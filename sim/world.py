@@ -195,7 +195,8 @@ class SimWorld:
             for c in self.cameras
         ]
         """Each camera's static reflections: ``(K, 3)`` u, v px and diameter px (for :meth:`centroids`)."""
-        self._noises: OrderedDict[float, np.ndarray] = OrderedDict()
+        self._centroid_noise = functools.lru_cache(maxsize=16)(self._draw_centroid_noise)
+        """:meth:`_draw_centroid_noise`, cached: the cameras exposed on one pulse share it."""
         self._lock = threading.Lock()
         self._rendering = threading.Lock()
         self._sim_cameras: dict[str, SimCamera] = {}
@@ -359,20 +360,16 @@ class SimWorld:
         raw, d = raw[order], diameters[seen][order]
         return raw, np.pi / 4 * d**2, d, np.ones(len(d)), np.zeros(len(d), np.uint8)
 
-    def _centroid_noise(self, t_s: float, points: int) -> np.ndarray:
+    def _draw_centroid_noise(self, t_s: float, points: int) -> np.ndarray:
         """The centroids' noise at ``t_s``: ``(C, P, 2)`` px for each camera of the rig and each point a camera can
         see (the ``points`` in the world, markers then stray markers, then its static reflections), drawn from the
         seed and the instant (µs) alone: the same in any world of the scenario, whatever its cameras exposed before
-        or which of them it makes. Cached (the cameras exposed on one pulse share it)."""
-        with self._lock:
-            noise = self._noises.get(t_s)
-            if noise is None:
-                shape = (len(self.cameras), points + max(len(r) for r in self._reflections), 2)
-                rng = np.random.default_rng([self.spec.seed, 4, round(t_s * 1e6)])  # (4: the cameras use 1–3)
-                noise = self._noises[t_s] = rng.normal(0.0, self.spec.centroid_noise_px, shape)
-                while len(self._noises) > 16:
-                    self._noises.popitem(last=False)
-            return noise
+        or which of them it makes. Read-only (shared by the cameras)."""
+        shape = (len(self.cameras), points + max(len(r) for r in self._reflections), 2)
+        rng = np.random.default_rng([self.spec.seed, 4, round(t_s * 1e6)])  # (4: the cameras use 1–3)
+        noise = rng.normal(0.0, self.spec.centroid_noise_px, shape)
+        noise.flags.writeable = False
+        return noise
 
     def sense(self, camera: int, t_s: float) -> Callable[[], tuple[np.ndarray, ...]]:
         """:meth:`centroids` in two steps, as :meth:`expose` gives a frame: this call starts them, and calling what it

@@ -510,6 +510,8 @@ def test_centroids_only_cameras_render_nothing_and_deliver_the_centroids_their_s
         workers = SimWorld(dataclasses.replace(spec, render_processes=processes))
         try:
             assert workers.in_workers and workers.renders == ()
+            for c in range(3):  # (a world whose workers make them computes them in process all the same)
+                assert all(np.array_equal(a, b) for a, b in zip(workers.centroids(c, 0.01), w.centroids(c, 0.01)))
             streams = [c.frames(timeout_s=5.0) for c in triggered(workers, ["north", "south-east", "west"])]
             for k, frames in enumerate(got):  # (the third pulse's asked for ahead, once the period is known)
                 fire(workers, k)
