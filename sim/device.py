@@ -16,7 +16,9 @@ detects on board sends them; its faults and timing are the same, and render work
 pulses, as they render frames) when there are any.
 
 A frame is delivered when a real camera would deliver it (:mod:`~mocapd.sim.timing`): from the host time of its
-exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing.
+exposure (the pulse's edge; in free run, the camera's own schedule, in real time), whatever the renderer is doing,
+and taken from the renderer halfway through its readout (:meth:`~mocapd.sim.timing.CameraTiming.taken_us`), when a
+real camera's frame reaches the host, not on the pulse.
 With render workers, a triggered camera in step with its pulses asks for the frames of the next ones as soon as it
 has handed one on (:data:`RENDER_AHEAD`: the pulses come at the board's period, and the subject's motion is known
 ahead), so that each is rendered by the time its pulse comes. A pulse that is not the one foreseen (the first of a run,
@@ -266,6 +268,9 @@ class SimCamera(Camera):
                     raise DeviceLost(f"{self.url}: camera vanished at {shot.mid_s:.3f} s")
                 if shot.develop is None:
                     continue  # exposed but lost: the counter shows the gap
+                if shot.taken_ns is not None and self._stop.wait(max(0, shot.taken_ns - time.monotonic_ns()) / 1e9):
+                    _drop(shot.develop)  # (the next answer on the link stays the next frame's)
+                    return
                 if self.world.spec.centroids_only:  # the camera's own blobs, and no image
                     blobs, pixels, give_back = shot.develop(), self._blank, None
                 else:
@@ -344,19 +349,23 @@ class SimCamera(Camera):
                 continue
             self._frame_id += 1
             self.exposures.add(self._frame_id, mid_s, pulse)
-            exposure_us = self.settings.exposure_us
-            due_ns = (
-                None
-                if t_host_ns is None
-                else t_host_ns
-                + round(exposure_us * 500)
-                + self.world.spec.timing.delay_ns(self.model.resolution, exposure_us, self._delays)
-            )
+            exposure_us, timing, resolution = self.settings.exposure_us, self.world.spec.timing, self.model.resolution
+            due_ns = taken_ns = None
+            if t_host_ns is not None:
+                due_ns = t_host_ns + round(exposure_us * 500) + timing.delay_ns(resolution, exposure_us, self._delays)
+                taken_ns = t_host_ns + round(timing.taken_us(resolution, exposure_us) * 1000)
             if drop < f.drop or not kept:
                 self._render(mid_s, wanted=False)
                 return _Shot(mid_s, pulse, self._frame_id, due_ns)
             return _Shot(
-                mid_s, pulse, self._frame_id, due_ns, self._render(mid_s), incomplete < f.incomplete, late < f.late
+                mid_s,
+                pulse,
+                self._frame_id,
+                due_ns,
+                self._render(mid_s),
+                incomplete < f.incomplete,
+                late < f.late,
+                taken_ns=taken_ns,
             )
 
     def _render(self, mid_s: float, *, wanted: bool = True) -> Callable[[], np.ndarray] | None:
@@ -422,7 +431,8 @@ def _drop(develop: Callable[[], np.ndarray]) -> None:
 class _Shot:
     """One exposure of a camera: at ``mid_s`` (session time), fired by ``pulse``, counted as ``frame_id``, due at
     the host at ``due_ns`` (None: when the consumer asks); ``develop`` gives its frame (None: exposed but lost),
-    which is ``incomplete`` or ``late`` by the faults; or the camera ``vanished`` before it."""
+    which is ``incomplete`` or ``late`` by the faults, and is taken from the renderer at ``taken_ns`` (None: at
+    once; :meth:`~mocapd.sim.timing.CameraTiming.taken_us`); or the camera ``vanished`` before it."""
 
     mid_s: float
     pulse: int | None
@@ -432,6 +442,7 @@ class _Shot:
     incomplete: bool = False
     late: bool = False
     vanished: bool = False
+    taken_ns: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)

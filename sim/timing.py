@@ -50,6 +50,14 @@ class CameraTiming:
         """From the exposure's middle to the frame's delivery (µs), on average."""
         return exposure_us / 2 + self.readout_us(resolution) + self.host_us + self.jitter_us * np.sqrt(2 / np.pi)
 
+    def taken_us(self, resolution: tuple[int, int], exposure_us: float) -> float:
+        """From the exposure's start to when the simulated camera takes its frame from the renderer (µs): the
+        readout's middle. The host receives a real camera's frame while the sensor is read out (the transfer
+        overlaps the readout), so the simulator does its own work of handing the frame over then, and not on the
+        pulse: at 200 Hz the pulse comes as the frame before's pose goes to the subscribers, whose processes would
+        wait behind it."""
+        return exposure_us + self.readout_us(resolution) / 2
+
     def delay_ns(self, resolution: tuple[int, int], exposure_us: float, rng: np.random.Generator) -> int:
         """From the exposure's middle to the frame's delivery (ns), one draw of ``rng`` for the jitter."""
         jitter = abs(rng.normal(0.0, self.jitter_us)) if self.jitter_us else 0.0

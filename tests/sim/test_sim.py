@@ -774,6 +774,30 @@ def test_a_triggered_camera_delivers_at_its_timing_and_counts_a_frame_it_could_n
             w.close()
 
 
+@pytest.mark.parametrize("centroids_only", [False, True], ids=["image", "centroids"])
+def test_a_triggered_camera_takes_its_frame_from_the_renderer_halfway_through_the_readout(centroids_only):
+    """Not on the pulse (at 200 Hz the frame before's pose is going out then): the frame of a pulse whose edge is
+    now is painted (rendered in process, or its centroids computed) no sooner than exposure + readout/2 later."""
+    from mocapd.sim.timing import CameraTiming
+
+    timing = CameraTiming(row_us=20.0, host_us=300.0, jitter_us=0.0)  # 20.5 ms to read 1024 rows out
+    w = SimWorld(SimSpec(rig=rig.RigSpec(cameras=2), centroids_only=centroids_only, timing=timing))
+    cam = w.camera("cam1")
+    cam.configure(trigger_mode=TriggerMode.EXTERNAL, exposure_us=300.0)
+    cam.open()
+    stream = cam.frames(timeout_s=1.0)
+    taken_ns = round(timing.taken_us((1280, 1024), 300.0) * 1000)
+    assert taken_ns == round((300.0 + 1024 * 20.0 / 2) * 1000)
+    for k in range(3):
+        edge_ns = time.monotonic_ns()
+        w.line.fire(k, 2_000_000 + 5_000 * k, edge_ns)
+        with next(stream) as frame:
+            painted_ns = w.painted_ns(1)
+            assert edge_ns + taken_ns <= painted_ns <= frame.t_host_ns
+    assert cam.stats.late == 0
+    cam.close()
+
+
 def test_the_camera_timing_of_a_scenario_is_read_and_says_what_a_1_gige_link_costs(tmp_path):
     from mocapd.sim.world import load_spec
 
