@@ -82,12 +82,13 @@ class TriggerSettings:
         return round(self.rate_hz * 1000)
 
 
-@dataclass(frozen=True)
+@dataclass
 class TriggerStats:
     """Counters since the driver was opened. ``lost_reports`` counts pulses whose report never arrived (they are
     still delivered, as ``reported=False``); ``board_dropped`` is the board's own count of reports it could not
     queue in the current run; ``missed_exposures[j]`` counts reported pulses on which enabled input j saw no
-    exposure."""
+    exposure. :attr:`TriggerBoard.stats` gives a copy; the driver counts in its own, under its lock (not a new
+    frozen one per pulse line: three of those were a sixth of the reader's time at 200 Hz)."""
 
     lines: int = 0
     garbled: int = 0
@@ -291,7 +292,7 @@ class TriggerBoard:
     @property
     def stats(self) -> TriggerStats:
         with self._lock:
-            return self._stats
+            return dataclasses.replace(self._stats)
 
     @property
     def settings(self) -> TriggerSettings:
@@ -412,7 +413,7 @@ class TriggerBoard:
         heartbeats = self._settle(deadline)
         self._wait_heartbeat(heartbeats, deadline)  # HB made the board send one at once
         with self._lock:
-            self._stats = dataclasses.replace(self._stats, connected=True, stalled=False)
+            self._stats.connected, self._stats.stalled = True, False
             self._reset_seen = False
         logger.info(
             "%s: %s, protocol %d, %d µs period, %d µs pulses",
@@ -470,7 +471,7 @@ class TriggerBoard:
         if reader is not None:
             reader.close(timeout_s=2.0)
         with self._lock:
-            self._stats = dataclasses.replace(self._stats, connected=False)
+            self._stats.connected = False
 
     def _resume(self) -> None:
         """After a reconnect or a board reset, with the settings sent again: the wanted run, if it was unlimited."""
@@ -512,7 +513,7 @@ class TriggerBoard:
         self._disconnect()
         self._connect(timeout_s=max(2.0, 2 * self._command_timeout_s))
         with self._lock:
-            self._stats = dataclasses.replace(self._stats, reconnects=self._stats.reconnects + 1)
+            self._stats.reconnects += 1
         logger.info("%s: reconnected", self.url)
         self._resume()
 
@@ -521,7 +522,8 @@ class TriggerBoard:
         with self._lock:
             if silent_s < stall_timeout_s or self._stats.stalled:
                 return
-            self._stats = dataclasses.replace(self._stats, stalls=self._stats.stalls + 1, stalled=True)
+            self._stats.stalls += 1
+            self._stats.stalled = True
         logger.warning("%s: stalled: nothing received for %.2f s", self.url, silent_s)
 
     # --- the handler: called in the reader thread ---
@@ -536,7 +538,8 @@ class TriggerBoard:
         logger.warning("%s: connection lost: %s", self.url, exc)
         with self._lock:
             self._end_run(None)
-            self._stats = dataclasses.replace(self._stats, connected=False, disconnects=self._stats.disconnects + 1)
+            self._stats.connected = False
+            self._stats.disconnects += 1
         self._replies.put(_LOST)
         self._wake.set()
 
@@ -546,7 +549,7 @@ class TriggerBoard:
             logger.debug("%s: partial first line dropped: %r", self.url, line)
             return
         with self._lock:
-            self._stats = dataclasses.replace(self._stats, garbled=self._stats.garbled + 1)
+            self._stats.garbled += 1
             garbled = self._stats.garbled
         now = time.monotonic_ns()
         if now - self._garbled_logged_ns > 1e9:  # at most one warning a second
@@ -560,7 +563,8 @@ class TriggerBoard:
             stats = self._stats
             if stats.stalled:
                 logger.info("%s: the board speaks again", self.url)
-            self._stats = dataclasses.replace(stats, lines=stats.lines + 1, stalled=False)
+            stats.lines += 1
+            stats.stalled = False
             if isinstance(message, (proto.PulseReport, proto.PulseBatch)):
                 self._reports(message)
             elif isinstance(message, proto.Heartbeat):
@@ -581,31 +585,25 @@ class TriggerBoard:
     # The helpers below run with self._lock held.
 
     def _deliver(self, pulses: list[Pulse]) -> None:
-        inputs = self._settings.inputs
-        missed = list(self._stats.missed_exposures)
+        inputs, stats = self._settings.inputs, self._stats
         for pulse in pulses:
-            if pulse.exposed is not None:
-                for j in range(proto.INPUT_COUNT):
-                    if inputs & ~pulse.exposed & (1 << j):
-                        missed[j] += 1
+            if pulse.exposed is not None and inputs & ~pulse.exposed:
+                stats.missed_exposures = tuple(
+                    n + bool(inputs & ~pulse.exposed & (1 << j)) for j, n in enumerate(stats.missed_exposures)
+                )
             for stream in self._streams:
                 stream.put(pulse)
-        self._stats = dataclasses.replace(
-            self._stats, pulses=self._stats.pulses + len(pulses), missed_exposures=tuple(missed)
-        )
+        stats.pulses += len(pulses)
 
     def _tracked(self, update: list[Pulse], tracker: RunTracker, lost_before: int, order_before: int) -> None:
         self._deliver(update)
-        self._stats = dataclasses.replace(
-            self._stats,
-            lost_reports=self._stats.lost_reports + tracker.lost - lost_before,
-            out_of_order=self._stats.out_of_order + tracker.out_of_order - order_before,
-        )
+        self._stats.lost_reports += tracker.lost - lost_before
+        self._stats.out_of_order += tracker.out_of_order - order_before
 
     def _reports(self, message: proto.PulseReport | proto.PulseBatch) -> None:
         tracker = self._tracker
         if tracker is None:  # a run started before we connected: its start time and number are unknown
-            self._stats = dataclasses.replace(self._stats, out_of_order=self._stats.out_of_order + 1)
+            self._stats.out_of_order += 1
             return
         if isinstance(message, proto.PulseReport):
             reports = [Report(message.index, message.t_board_us, message.exposed)]
@@ -625,9 +623,8 @@ class TriggerBoard:
         self._last_board_us = message.t_board_us
         self.clock.observe(message.t_board_us, t_host_ns)
         self._state = message.state
-        self._stats = dataclasses.replace(
-            self._stats, heartbeats=self._stats.heartbeats + 1, board_dropped=message.dropped
-        )
+        self._stats.heartbeats += 1
+        self._stats.board_dropped = message.dropped
 
     def _end_run(self, message: proto.RunEnded | None) -> None:
         """The run is over: with the board's count (``D``), or unknown (connection lost, board reset)."""
@@ -637,7 +634,7 @@ class TriggerBoard:
         lost, order = tracker.lost, tracker.out_of_order
         if message is not None:
             self._tracked(tracker.end(message.fired), tracker, lost, order)
-            self._stats = dataclasses.replace(self._stats, board_dropped=message.dropped)
+            self._stats.board_dropped = message.dropped
             fired = message.fired
         else:
             fired = tracker.next_index
@@ -649,6 +646,6 @@ class TriggerBoard:
         logger.warning("%s: the board reset itself (%s): restoring its settings", self.url, version.firmware)
         self._end_run(None)
         self.clock.reset()
-        self._stats = dataclasses.replace(self._stats, board_resets=self._stats.board_resets + 1)
+        self._stats.board_resets += 1
         self._reset_seen = True
         self._wake.set()
