@@ -88,7 +88,7 @@ class TriggerStats:
     still delivered, as ``reported=False``); ``board_dropped`` is the board's own count of reports it could not
     queue in the current run; ``missed_exposures[j]`` counts reported pulses on which enabled input j saw no
     exposure. :attr:`TriggerBoard.stats` gives a copy; the driver counts in its own, under its lock (not a new
-    frozen one per pulse line: three of those were a sixth of the reader's time at 200 Hz)."""
+    frozen one per pulse line: three of those were a fifth of the reader's time at 200 Hz)."""
 
     lines: int = 0
     garbled: int = 0
