@@ -36,7 +36,7 @@ def points(
     positions: np.ndarray, rng: np.random.Generator, extra: np.ndarray = np.zeros((0, 3))
 ) -> tuple[Markers3D, np.ndarray]:
     """The seen markers of ``positions`` (M, 3) (NaN: unseen) plus ``extra`` points, shuffled, with 0.1 mm noise,
-    as a frame's unlabelled points; and the marker of each point (−1: extra)."""
+    as a frame's unlabelled points, each seen by three cameras; and the marker of each point (−1: extra)."""
     seen = np.flatnonzero(np.isfinite(positions).all(axis=1))
     xyz = np.concatenate([positions[seen], extra])
     who = np.concatenate([seen, np.full(len(extra), -1)])
@@ -46,7 +46,7 @@ def points(
         (),
         xyz[order] + rng.normal(0.0, 0.1, (n, 3)),
         np.zeros((n, 0), int),
-        np.zeros(n, int),
+        np.full(n, 3),
         np.zeros(n),
         np.zeros(n),
         np.full(n, -1),

@@ -34,7 +34,14 @@ LOST_FRACTION = 0.5
 """With a subject, a frame set in which fewer than this fraction of its segments are tracked is identified from
 nothing (:mod:`.acquire`): at start, when the subject walks in, after a loss."""
 MIN_SEGMENTS = 2
-"""An identification is taken when it finds at least this many segments, and more labels than the tracker has."""
+"""An identification is taken when it finds at least this many segments, its labels give the tracker a pose of all
+the subject's but :data:`UNPOSED_SEGMENTS`, and more labels than the tracker has."""
+UNPOSED_SEGMENTS = 1
+"""... all but this many: a segment the tracker cannot pose is labelled by its markers' own motion, and one whose
+markers are not in the identification's points (3+ cameras) waits for the next identification of the segments lost
+(:data:`RETRY_FRAMES`; the next question, after the whole subject is taken): taken with the subject half in view,
+the CAST walk-in's labels were 97.6 % of those visible from then (99.7 % taken with one segment left out; walk1's
+walk-in was re-acquired each time its labels grew)."""
 RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
@@ -207,13 +214,15 @@ class MarkerPipeline:
         """Ask for this frame's identification: of every point (``lost`` None; with a subject, those
         :data:`FROM_NOTHING_CAMERAS` see), or of the free points and those of the ``lost`` segments' chains to the
         root (the chain must be found for a segment to be labelled; the other points would only cost time). The
-        frame's labels: with the answer, when it is taken at once."""
+        frame's labels: with the answer, when it is taken at once. The lost segments' children are asked with
+        them: the points of a neighbour left out are others' to fit (the thighs fitted three of the pelvis's four
+        points, cadop walking in, and no pelvis beat a pelvis not found beside them)."""
         self._since_try = 0
         points = labelled.markers.points_mm
         if lost is None and self.subject is not None:
             points = np.where((labelled.markers.n_cameras >= FROM_NOTHING_CAMERAS)[:, None], points, np.nan)
-        if lost is not None:
-            chain = set(lost)  # the lost segments and their chains to the pelvis
+        if lost is not None:  # the lost segments, their children and their chains to the pelvis
+            chain = set(lost) | {c for c, p in self.identifier.parents.items() if p in lost}
             for s in lost:
                 while s in self.identifier.parents:
                     s = self.identifier.parents[s]
@@ -271,7 +280,8 @@ class MarkerPipeline:
         frame's labels, which markers the answer labelled (M,) bool (none when it was not taken), and how they were
         obtained (their ``source``).
 
-        The whole subject: taken when it finds :data:`MIN_SEGMENTS` segments and more labels than the tracker had,
+        The whole subject: taken when it finds :data:`MIN_SEGMENTS` segments (and gives a pose of all but
+        :data:`UNPOSED_SEGMENTS` of the subject's) and more labels than the tracker had,
         and tracked on from. Lost segments: the labels of the segments the tracker had no pose for, where it left
         both the marker and its point free."""
         labelled = question.labelled
@@ -279,13 +289,16 @@ class MarkerPipeline:
         none = np.zeros(len(found.point), bool)
         if question.lost is None:
             self.last_identification = found
-            if len(found.segments) < MIN_SEGMENTS or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
-                return labelled, none, ""
             positions = found.positions(points)
+            posed = question.tracker.posed(positions).sum()
+            few = len(found.segments) < MIN_SEGMENTS or posed < len(question.tracker.segments) - UNPOSED_SEGMENTS
+            if few or (found.point >= 0).sum() <= (labelled.point >= 0).sum():
+                return labelled, none, ""
             question.tracker.restart(positions)
             source = "reacquired" if self.identified else "subject"
             self.acquisitions += 1
             self.reacquisitions += source == "reacquired"
+            self._since_try = RETRY_FRAMES  # (its segments left out: asked for at the next question)
             self.source = "template" if self.template is not None and self.subject is None else "subject"
             log.info(
                 "subject identified from its own geometry (%d of %d markers, segments %s)%s",
@@ -328,7 +341,7 @@ class MarkerPipeline:
             s
             for s in question.lost
             if s in found.segments
-            and take[[self.markerset.index(m) for m in self.subject.segments[s].markers_mm]].any()
+            and take[[self.markerset.index(m) for m in self.identifier.subject.segments[s].markers_mm]].any()
         ]
         self.segments_reacquired += len(found_again)
         log.debug("segments %s identified again (%d markers)", ", ".join(found_again), take.sum())

@@ -145,25 +145,24 @@ def scale_of(points_mm: np.ndarray, template_mm: np.ndarray) -> float:
 
 
 class TemplateIdentifier(SubjectIdentifier):
-    """A :class:`.acquire.SubjectIdentifier` of the template subject, with the template's tolerances and one more
-    test of two neighbouring segments' ways: the child turned by at most :data:`MAX_TURN_DEG` from its standing
-    orientation relative to the parent. With the template's wide joint gate (4 × :data:`JOINT_MM`), a foot turned
-    heel for toe still puts its ankle near the shank's; no joint turns a segment half round."""
+    """A :class:`.acquire.SubjectIdentifier` of the template subject, with the template's tolerances and a tighter
+    limit on the turn of two neighbouring segments' ways: the child turned by at most :data:`MAX_TURN_DEG` from its
+    standing orientation relative to the parent. With the template's wide joint gate (4 × :data:`JOINT_MM`), a foot
+    turned heel for toe still puts its ankle near the shank's; no joint turns a segment half round. Segments seen in
+    part are not sought (``in_part``): within the template's centimetres, a segment posed by two markers and a
+    joint, or found by three on points of its own beside a better way elsewhere, fits by chance."""
 
     def __init__(self, markerset: MarkerSet, scale: float = 1.0):
         subject = template_subject(markerset, scale)
-        super().__init__(markerset, subject, tol_mm=TOL_MM, sigma_mm=SIGMA_MM, joint_mm=JOINT_MM)
-        poses = markerset.build(atlas.template(markerset)[0][None])  # the LCS the template is calibrated in
-        self._neutral = {c: poses[c].R[0] @ poses[p].R[0].T for c, p in self.parents.items()}
-        """(3, 3) per child: its standing rotation relative to its parent (parent LCS → child LCS)."""
-
-    def _pair(self, proximal: str, distal: str, place: np.ndarray, ways, X: np.ndarray) -> np.ndarray:
-        cost = super()._pair(proximal, distal, place, ways, X)
-        relative = ways[distal].R[None] @ np.swapaxes(ways[proximal].R, 1, 2)[:, None] @ self._neutral[distal].T
-        cos = np.clip((np.trace(relative, axis1=2, axis2=3) - 1) / 2, -1.0, 1.0)  # (Wp, Wd)
-        turned = ~(cos >= np.cos(np.radians(MAX_TURN_DEG)))  # (NaN: "not found")
-        turned[-1, :] = turned[:, -1] = False
-        return np.where(turned, np.inf, cost)
+        super().__init__(
+            markerset,
+            subject,
+            tol_mm=TOL_MM,
+            sigma_mm=SIGMA_MM,
+            joint_mm=JOINT_MM,
+            max_turn_deg=MAX_TURN_DEG,
+            in_part=False,
+        )
 
 
 class TemplateIdentifiers:

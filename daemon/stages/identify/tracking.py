@@ -31,7 +31,8 @@ Each frame:
    prediction, and a segment whose markers fit another way about as well (cadop's forefoot, three markers in a
    line with the heel as far from each: shifted one place, or its ends exchanged) keeps them.
 4. **Rigid check**: a marker that moved more than ``rigid_mm`` from its place by the fit (and its last deviation) is
-   released, the worst first, while its segment keeps three markers.
+   released, the worst first, while its segment keeps three markers; of a segment's three, the one whose two
+   distances to the others are both more than ``rigid_mm`` off.
 5. **Re-identification**, in the same frame: a missing marker of a segment tracked now is placed by the segment's
    pose and takes a free point within ``rigid_mm`` (plus twice its spread) of that place, by optimal matching. A
    segment with no pose this frame is searched for among the free points near where it was last, together with
@@ -40,8 +41,12 @@ Each frame:
    way only (a symmetric cluster that fits its points either way, with no held marker to tell, waits), and
    its other markers are placed by its new pose: a cluster coming back from behind the body is labelled in the
    frame it reappears.
-6. A marker labelled after frames unseen whose segments all lack a pose is released: coasting alone, with its
-   gate grown, is not evidence enough for a label.
+6. A marker whose segments all lack a pose is released when it is labelled after frames unseen, on a point of two
+   cameras, or on one further from its prediction than half its distance to a neighbour marker: coasting alone, with
+   its gate grown, is not evidence enough for a label, the point of two rays its own prediction made may be two
+   markers' rays crossing (a shank marker coasted on such points 13-18 mm off it for frames, cadop walking in), and
+   a forefoot of three markers 30 mm apart on one line, identified in swing with no velocity yet, took its
+   neighbours' points 40 mm on (sample03 walking in).
 7. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
    too), and published as unlabelled, never forced onto a label.
 
@@ -56,6 +61,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 import logging
 
 import numpy as np
@@ -103,6 +109,16 @@ place by the fit, or two markers' distance is off by as much. Less than the rigi
 whose two markers are exchanged may fit its points almost as well as their mirror image (the CAST thigh plate, its
 front and rear markers exchanged, with the epicondyle in its plane of symmetry: 9 mm at most), and a segment in
 question whose labels fit best costs only the search."""
+SOLID_CAMERAS = 3
+"""The swap check corrects labels only onto points this many cameras see, by a way of :data:`REACQUIRE_MARKERS`
+markers or more (otherwise it drops them): a point of two rays is one a prediction made, and may be two markers'
+rays crossing (cadop walking in: its forefoot "corrected" onto two such points 22 mm off, and a shank of three
+markers, one a ghost, that fitted its knee marker's point to the malleolus)."""
+TWO_RAYS_FRACTION = 0.7
+"""A marker on a point of two cameras is released by the rigid check beyond this fraction of ``rigid_mm`` from its
+place, and re-identified on one within this fraction of its gate: two rays that cross near a prediction may be
+two markers' (walk2's LSK4 on such a point 17 mm from it, 7.7 mm from its place by its shank of six; 99 % of the
+right ones within 6-10 mm)."""
 SWAP_SEGMENTS = 3
 """At most this many segments in question are checked for a swap in a frame, those whose markers are the furthest
 off first (each search costs about as much as a lost segment's); the others' markers off their geometry by more
@@ -225,9 +241,23 @@ class Tracker:
         same = self._row_segment[a] == self._row_segment[b]
         self._pairs = (a[same], b[same])
         """Every two rows of one segment."""
+        apart = np.linalg.norm(reference[a[same]] - reference[b[same]], axis=1)
+        self._spacing = np.full(len(names), np.inf)
+        np.minimum.at(self._spacing, self._row_marker[a[same]], apart)
+        np.minimum.at(self._spacing, self._row_marker[b[same]], apart)
+        """(M,) mm: each marker's distance to the nearest other marker of a segment carrying it."""
         self._segment_rows = (self._row_segment[None] == np.arange(len(rows))[:, None]).astype(float)
         """(S, R) 1 where a row is the segment's: sums over each segment's rows are one product."""
         self._segment_tracking = self._segment_rows * self._tracking_row
+        self._lined = np.array(
+            [
+                _three_in_line(reference[(self._row_segment == g) & self._tracking_row], self.settings.rigid_mm)
+                for g in range(len(rows))
+            ]
+        )
+        """(S,) the segments three of whose tracking markers are on one line (within ``rigid_mm``): a fourth marker
+        off it fixes the pose, but any point as far from the line fits it (cadop's forefoot and heel: the heel on a
+        shank marker), so the tracker does not search for them (:meth:`_reacquire`)."""
         self._tracking_rows = np.maximum(self._segment_tracking.sum(axis=1), 1)
         # Which rows place each marker, best first: its owner segment's row, then the other segments carrying it.
         rank = np.array(
@@ -337,6 +367,11 @@ class Tracker:
         not labelled): for labels found outside :meth:`process` (an identification)."""
         return self._confidence(*self._fit(positions_mm)) if self._segments else np.zeros(0)
 
+    def posed(self, positions_mm: np.ndarray) -> np.ndarray:
+        """(S,) bool: the segments whose pose the markers at ``positions_mm`` (M, 3) (NaN: not labelled) fix (none
+        without a subject)."""
+        return _posed(self._fit(positions_mm)[0]) if self._segments else np.zeros(0, bool)
+
     @property
     def segments(self) -> tuple[str, ...]:
         """The subject's segments, in the order of :attr:`tracked`."""
@@ -415,18 +450,21 @@ class Tracker:
         if self._segments:
             pose, departure = self._fit(_at(X, point))
             doubt = np.zeros(len(point), bool)
-            pose, departure = self._check_swaps(point, X, pose, departure, source, doubt)
-            pose, departure = self._check_rigid(point, X, pose, departure)
+            solid = markers.n_cameras >= SOLID_CAMERAS
+            pose, departure = self._check_swaps(point, X, solid, pose, departure, source, doubt)
+            pose, departure = self._check_rigid(point, X, solid, pose, departure)
             free = _free(point, len(X))
             if free.any():
-                taken = self._reidentify(point, X, pose, free, doubt)
+                taken = self._reidentify(point, X, solid, pose, free, doubt)
                 found = self._reacquire(point, X, pose, free, doubt)
                 if taken.any() or found.any():
                     pose, departure = self._fit(_at(X, point))
-                if found.any() and self._reidentify(point, X, pose, free, doubt).any():  # placed by the new poses
+                if (
+                    found.any() and self._reidentify(point, X, solid, pose, free, doubt).any()
+                ):  # placed by the new poses
                     pose, departure = self._fit(_at(X, point))
                 source[found] = "reacquired"
-            self._release_unconfirmed(point, pose)
+            self._release_unconfirmed(point, X, pose, solid)
             confidence = self._confidence(pose, departure)
             self._learn(departure)
             self._previous, self._pose = self._pose, pose
@@ -467,10 +505,18 @@ class Tracker:
         return pose, rows - self._fitter.place(pose)
 
     def _check_swaps(
-        self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray, source: np.ndarray, doubt: np.ndarray
+        self,
+        point: np.ndarray,
+        X: np.ndarray,
+        solid: np.ndarray,
+        pose: Pose,
+        departure: np.ndarray,
+        source: np.ndarray,
+        doubt: np.ndarray,
     ) -> tuple[Pose, np.ndarray]:
         """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
-        X (N, 3): ``point`` corrected or its doubtful labels dropped (in place), the labels corrected marked in
+        X (N, 3) (``solid`` (N,): those :data:`SOLID_CAMERAS` see): ``point`` corrected or its doubtful labels
+        dropped (in place), the labels corrected marked in
         ``source`` (M,) and those dropped in ``doubt`` (M,) bool; the fit again when anything changed."""
         tol = QUESTION_FRACTION * self.settings.rigid_mm
         off = departure - self._deviation
@@ -492,11 +538,18 @@ class Tracker:
         bad = np.unique(bad)
         changed = False
         for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:  # the worst first
-            changed |= self._resolve_swap(int(s), point, X, error, source, doubt)
+            changed |= self._resolve_swap(int(s), point, X, solid, error, source, doubt)
         return self._fit(_at(X, point)) if changed else (pose, departure)
 
     def _resolve_swap(
-        self, s: int, point: np.ndarray, X: np.ndarray, error: np.ndarray, source: np.ndarray, doubt: np.ndarray
+        self,
+        s: int,
+        point: np.ndarray,
+        X: np.ndarray,
+        solid: np.ndarray,
+        error: np.ndarray,
+        source: np.ndarray,
+        doubt: np.ndarray,
     ) -> bool:
         """Check segment ``s``'s labels (in question) against every way its markers fit among the points its labels
         hold and those within its markers' gates, and correct them or drop the doubtful ones (:meth:`_check_swaps`;
@@ -547,7 +600,9 @@ class Tracker:
             return False  # no way beats the labels it has clearly: an outlier at most, for the rigid check
         self.swaps.detected += 1
         near_ways = [w for w, c in zip(way[1:], cost[1:]) if c - cost[0] < margin]
-        if not near_ways and not far.any():
+        noise = max(float(self._spread[rows].max()), NOISE_FLOOR_MM)
+        sure = (best >= 0).sum() >= REACQUIRE_MARKERS and solid[best[moved]].all()
+        if not near_ways and not far.any() and sure and not _self_similar(reference, held, best, noise):
             point[np.isin(point, best[moved])] = -1  # other labels on those points (another segment's)
             point[members[moved]] = best[moved]
             source[members[moved]] = "corrected"
@@ -570,47 +625,78 @@ class Tracker:
         return True
 
     def _check_rigid(
-        self, point: np.ndarray, X: np.ndarray, pose: Pose, departure: np.ndarray
+        self, point: np.ndarray, X: np.ndarray, solid: np.ndarray, pose: Pose, departure: np.ndarray
     ) -> tuple[Pose, np.ndarray]:
         """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
         worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
-        last deviation from it), while the segment keeps three; fit again after a release. Returns the fit."""
+        last deviation from it; :data:`TWO_RAYS_FRACTION` of it on a point that is not ``solid`` (N,)), while the
+        segment keeps three (of three, :meth:`_odd_one`); fit again after a release. Returns the fit."""
         for _ in range(2):
             off = departure - self._deviation
-            error = np.sqrt(np.einsum("ri,ri->r", off, off))
-            bad = error > self.settings.rigid_mm  # (NaN: unmeasured, not bad)
+            held = np.append(solid, True)[point[self._row_marker]]  # (−1, not labelled: the last)
+            limit = np.where(held, 1.0, TWO_RAYS_FRACTION) * self.settings.rigid_mm
+            error = np.sqrt(np.einsum("ri,ri->r", off, off)) / limit  # (in units of the row's limit)
+            bad = error > 1.0  # (NaN: unmeasured, not bad)
             if not bad.any():
                 break
             released = False
             for s in np.unique(self._row_segment[bad]):
                 mine = self._row_segment == s
-                if (mine & np.isfinite(error)).sum() > 3:
+                measured = np.flatnonzero(mine & np.isfinite(error))
+                if len(measured) > 3:
                     worst = np.flatnonzero(mine)[np.nanargmax(error[mine])]
-                    point[self._row_marker[worst]] = -1
-                    released = True
+                elif len(measured) == 3 and (worst := self._odd_one(measured, pose, departure)) is not None:
+                    pass  # (three fix the pose however far one is: their distances tell which)
+                else:
+                    continue
+                point[self._row_marker[worst]] = -1
+                released = True
             if not released:
                 break
             pose, departure = self._fit(_at(X, point))
         return pose, departure
 
-    def _release_unconfirmed(self, point: np.ndarray, pose: Pose) -> None:
-        """Release from ``point`` (in place) the markers labelled after frames unseen by their own motion alone:
-        every segment carrying them is without a pose, so nothing but their coasting placed them."""
+    def _odd_one(self, rows: np.ndarray, pose: Pose, departure: np.ndarray) -> int | None:
+        """Of a segment's three measured ``rows`` (3,), the one both of whose distances to the other two are more
+        than ``rigid_mm`` off the rigid geometry's (with the last deviations), the third distance within it; None
+        when no one is. A segment held by three markers fits them whatever one of them is: a ghost 39 mm from a
+        shank marker (cadop walking in, the marker's own point not made) tilted the fit, and kept its label."""
+        measured = departure[rows] + self._fitter.place(pose)[rows]
+        expected = measured - departure[rows] + self._deviation[rows]
+        pairs = np.array([[1, 2], [0, 2], [0, 1]])  # the pair without each row
+        stretch = np.abs(
+            np.linalg.norm(measured[pairs[:, 0]] - measured[pairs[:, 1]], axis=1)
+            - np.linalg.norm(expected[pairs[:, 0]] - expected[pairs[:, 1]], axis=1)
+        )  # (3,) the distance of the two rows other than each
+        off = stretch > self.settings.rigid_mm
+        odd = np.flatnonzero(~off & (off.sum() == 2))
+        return int(rows[odd[0]]) if len(odd) else None
+
+    def _release_unconfirmed(self, point: np.ndarray, X: np.ndarray, pose: Pose, solid: np.ndarray) -> None:
+        """Release from ``point`` (in place) the markers labelled by their own motion alone, every segment carrying
+        them without a pose, after frames unseen, on a point that is not ``solid`` (N,) (seen by fewer than
+        :data:`SOLID_CAMERAS`), or on one further from their prediction than half their distance to a neighbour
+        (:attr:`_spacing`): nothing but their coasting placed them, and the point may be the neighbour's."""
         posed = np.append(_posed(pose), False)[self._marker_segments]  # (M, k)
-        unconfirmed = (point >= 0) & (self.age > 0) & self._on_segment & ~posed.any(axis=1)
+        moved = np.linalg.norm(_at(X, point) - self._predicted, axis=1)
+        weak = (self.age > 0) | ~np.append(solid, True)[point] | ~(moved <= self._spacing / 2)
+        unconfirmed = (point >= 0) & weak & self._on_segment & ~posed.any(axis=1)
         point[unconfirmed] = -1
 
     def _reidentify(
-        self, point: np.ndarray, X: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
+        self, point: np.ndarray, X: np.ndarray, solid: np.ndarray, pose: Pose, free: np.ndarray, doubt: np.ndarray
     ) -> np.ndarray:
         """Give the unassigned markers of tracked segments, but those in ``doubt`` (M,), the ``free`` points (N,)
-        within ``rigid_mm`` (plus twice the spread of their deviation) of their place (``point`` and ``free``
-        updated); returns (M,) the markers so labelled."""
+        within ``rigid_mm`` (plus twice the spread of their deviation) of their place, :data:`TWO_RAYS_FRACTION` of
+        that for a point that is not ``solid`` (N,) (``point`` and ``free`` updated); returns (M,) the markers so
+        labelled."""
         expected, spread = self._placed(pose)
         missing = (point < 0) & ~doubt & np.isfinite(expected).all(axis=1)
         gate = np.where(missing, self.settings.rigid_mm + 2 * spread, np.nan)
         found = _assign(np.where(missing[:, None], expected, np.nan), X, gate, free)
         taken = found >= 0
+        off = np.linalg.norm(X[np.maximum(found, 0)] - expected, axis=1)  # (called with free points only)
+        taken &= solid[np.maximum(found, 0)] | (off <= TWO_RAYS_FRACTION * gate)
         point[taken] = found[taken]
         free[found[taken]] = False
         return taken
@@ -634,7 +720,7 @@ class Tracker:
             members = self._row_marker[rows]
             held = point[members] >= 0
             need = REACQUIRE_MARKERS
-            if len(rows) < need:
+            if len(rows) < need or self._lined[s]:
                 continue  # three markers fit their mirror image too (the other foot): left to the identifier
             distance = np.linalg.norm(X - self._last_origin[s], axis=1)
             near = np.flatnonzero(free & (distance <= self.settings.reacquire_mm))
@@ -717,6 +803,32 @@ class Tracker:
 def _posed(pose: Pose) -> np.ndarray:
     """(S,) the segments whose pose is known (a fit that failed is NaN throughout)."""
     return np.isfinite(pose.O[:, 0])
+
+
+def _three_in_line(reference: np.ndarray, tol_mm: float) -> bool:
+    """Whether three of the markers at ``reference`` (k, 3) mm lie on one line: one within ``tol_mm`` of the line
+    through two others."""
+    for a, b, c in itertools.permutations(range(len(reference)), 3):
+        along = rigid.unit(reference[b] - reference[a])
+        off = reference[c] - reference[a]
+        if np.linalg.norm(off - (off @ along) * along) <= tol_mm:
+            return True
+    return False
+
+
+def _self_similar(reference: np.ndarray, held: np.ndarray, way: np.ndarray, noise_mm: float) -> bool:
+    """Whether the markers at ``reference`` (k, 3) mm fit themselves relabelled as ``way`` (k,) relabels the points
+    ``held`` (k,) (−1: none) among themselves within ``DOUBT_SIGMAS`` times ``noise_mm`` RMS: a segment whose
+    geometry a relabelling maps onto itself cannot tell the two (cadop's forefoot of three markers on one line, with
+    the heel as far from either end: its ends exchanged fit to 1.3 mm, against 5.4 mm for the CAST thigh plate's
+    front and rear markers beside its epicondyle)."""
+    moved = (way >= 0) & (way != held)
+    if not np.isin(way[moved], held).all():  # (a point new to the segment: no relabelling of its own)
+        return False
+    found = np.flatnonzero(way >= 0)
+    was = np.array([np.flatnonzero(held == way[i])[0] if (held == way[i]).any() else i for i in found])
+    _, rms = rigid.fit(reference[found], reference[was][None])
+    return bool(rms[0] < DOUBT_SIGMAS * noise_mm)
 
 
 def _free(point: np.ndarray, n: int) -> np.ndarray:

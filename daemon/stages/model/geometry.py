@@ -60,6 +60,7 @@ def rigid_matches(
     *,
     reference_triples: int = REFERENCE_TRIPLES,
     distances: np.ndarray | None = None,
+    least: int | None = None,
 ) -> list[tuple[np.ndarray, float]]:
     """Every way a rigid cluster fits among unlabelled points, best first.
 
@@ -68,7 +69,8 @@ def rigid_matches(
     ordered triple of points whose three distances agree within ``tol_mm``; each such match fixes a rigid motion,
     which places the whole cluster. The matches that place the most markers within ``tol_mm`` of a point (each on
     its own point) are returned, each once: the point index of each reference marker (k,) (−1: not found) and the
-    RMS error (mm), by increasing RMS (``distances`` (U, U) mm: the points' distances, when the caller has them).
+    RMS error (mm), by increasing RMS (``distances`` (U, U) mm: the points' distances, when the caller has them;
+    ``least``: the matches that place this many markers or more instead, three or more, the most first).
     More than one means the cluster fits its points in more than one way within
     the tolerance (a symmetric plate: a half turn exchanges its markers): its geometry alone cannot tell which
     marker is which."""
@@ -100,8 +102,8 @@ def rigid_matches(
     if count.max() < 3:
         return []
     rms = np.sqrt(np.where(hit, dist**2, 0.0).sum(axis=1) / np.maximum(count, 1))
-    best = np.flatnonzero(count == count.max())
-    best = best[np.argsort(rms[best], kind="stable")]
+    best = np.flatnonzero(count >= (count.max() if least is None else least))
+    best = best[np.lexsort((rms[best], -count[best]))]
     out, seen = [], set()
     for h in best:
         key = tuple(idx[h].tolist())
