@@ -289,7 +289,7 @@ class SubjectIdentifier:
             matches = rigid_matches(
                 ref[use], X, self.tol_mm, reference_triples=REFERENCE_TRIPLES, distances=D, least=least
             )
-            for found in _elsewhere([found for found, _ in matches]):
+            for found in _elsewhere([found for found, _ in matches], len(X)):
                 # by the tracking markers (worn in dynamic trials), and by all (a tracking marker hidden)
                 way = np.full(k, -1)
                 way[use] = found
@@ -433,15 +433,19 @@ class SubjectIdentifier:
         return cost
 
 
-def _elsewhere(matches: list[np.ndarray]) -> list[np.ndarray]:
-    """Of a segment's matches (each (k,) its markers' points, −1: none; the most markers first), those that find
+def _elsewhere(matches: list[np.ndarray], n: int) -> np.ndarray:
+    """Of a segment's matches (each (k,) its markers' points among n, −1: none; the most markers first), (W, k) those
+    that find
     the most markers, and those that find fewer on none of their points: a segment's geometry may fit another
     segment's markers with more of its own than it finds of itself (the left foot's, a mirror image of a nearly flat
     foot, fits the right foot's four markers, and hid its own three with its malleolus off: cadop's step descent),
     while fewer of the same points are the same segment turned to fit a part of it."""
     if not matches:
-        return []
-    most = (matches[0] >= 0).sum()
-    top = [m for m in matches if (m >= 0).sum() == most]
-    taken = np.concatenate([m[m >= 0] for m in top])
-    return top + [m for m in matches if (m >= 0).sum() < most and not np.isin(m[m >= 0], taken).any()]
+        return np.zeros((0, 0), int)
+    found = np.array(matches)
+    count = (found >= 0).sum(axis=1)
+    top = count == count[0]
+    taken = np.zeros(n + 1, bool)  # (the last: −1, no point)
+    taken[found[top]] = True
+    taken[-1] = False
+    return found[top | ~taken[found].any(axis=1)]

@@ -104,13 +104,8 @@ def rigid_matches(
     rms = np.sqrt(np.where(hit, dist**2, 0.0).sum(axis=1) / np.maximum(count, 1))
     best = np.flatnonzero(count >= (count.max() if least is None else least))
     best = best[np.lexsort((rms[best], -count[best]))]
-    out, seen = [], set()
-    for h in best:
-        key = tuple(idx[h].tolist())
-        if key not in seen:
-            seen.add(key)
-            out.append((idx[h].copy(), float(rms[h])))
-    return out
+    _, first = np.unique(idx[best], axis=0, return_index=True)  # each way once, where it comes first
+    return [(idx[h].copy(), float(rms[h])) for h in best[np.sort(first)]]
 
 
 def _agreeing_triples(
