@@ -47,7 +47,7 @@ import logging
 import numpy as np
 
 from mocapd.daemon.stages.model import rigid
-from mocapd.daemon.stages.model.geometry import rigid_matches
+from mocapd.daemon.stages.model.geometry import first_rows, nearest, rigid_matches
 from mocapd.daemon.stages.model.markerset import MarkerSet
 from mocapd.daemon.stages.model.segments import BELL_HIP_CENTRE, side_sign
 from mocapd.daemon.stages.model.subject import Subject
@@ -294,7 +294,8 @@ class SubjectIdentifier:
                 way = np.full(k, -1)
                 way[use] = found
                 ways.append(way)
-        point = np.unique(np.array(ways, dtype=int).reshape(-1, k), axis=0)  # (W, k)
+        point = np.array(ways, dtype=int).reshape(-1, k)
+        point = point[first_rows(point)]  # (W, k)
         measured = np.where((point >= 0)[..., None], X[np.maximum(point, 0)], np.nan)
         pose, _ = rigid.fit(ref, measured)
         return self._select(segment, X, pose, point, np.zeros(len(point), bool))
@@ -327,8 +328,7 @@ class SubjectIdentifier:
         not found given their nearest point, and (W, k) every marker's squared error in σ²; a marker further than
         ``MISSING_SIGMAS`` σ from its place is not found (−1)."""
         placed = pose.to_gcs(ref[None])  # (W, k, 3)
-        d2 = ((placed[:, :, None, :] - X[None, None]) ** 2).sum(axis=3)  # (W, k, N)
-        point = np.where(point >= 0, point, d2.argmin(axis=2))
+        point = np.where(point >= 0, point, nearest(placed.reshape(-1, 3), X)[1].reshape(point.shape))
         err2 = ((placed - X[point]) ** 2).sum(axis=2) / self.sigma_mm**2
         return placed, np.where(err2 <= MISSING_SIGMAS**2, point, -1), err2
 

@@ -3,10 +3,10 @@ marker cluster among unlabelled points."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from . import rigid
 
@@ -78,25 +78,19 @@ def rigid_matches(
     pts = np.asarray(points, dtype=float)
     if len(ref) < 3 or len(pts) < 3:
         return []
-    side = lambda a, t: np.linalg.norm(a[t[:, [0, 1, 2]]] - a[t[:, [1, 2, 0]]], axis=2)  # noqa: E731 (T, 3)
-    rt = np.array(list(itertools.combinations(range(len(ref)), 3)))  # reference triples, unordered
-    rt = rt[np.argsort(-side(ref, rt).min(axis=1), kind="stable")[:reference_triples]]  # the least slender
-    r, found = _agreeing_triples(side(ref, rt), pts, tol_mm, distances)
+    rt, sides = _least_slender(ref.tobytes(), len(ref), reference_triples)
+    r, found = _agreeing_triples(sides, pts, tol_mm, distances)
     if not len(r):
         return []
     measured = np.full((len(r), len(ref), 3), np.nan)  # each hypothesis sees its triple
     measured[np.arange(len(r))[:, None], rt[r]] = pts[found]
     pose, _ = rigid.fit(ref, measured)
     placed = pose.to_gcs(ref[None])  # (H, k, 3); NaN: collinear triple
-    flat = placed.reshape(-1, 3)
-    ok = np.isfinite(flat).all(axis=1)
-    dist = np.full(len(flat), np.inf)
-    nearest = np.zeros(len(flat), int)
-    dist[ok], nearest[ok] = cKDTree(pts).query(flat[ok], distance_upper_bound=tol_mm)  # (each placed marker's
-    dist, nearest = dist.reshape(placed.shape[:2]), np.minimum(nearest, len(pts) - 1).reshape(placed.shape[:2])
-    hit = dist <= tol_mm  # nearest point, within tol_mm)
-    idx = np.where(hit, nearest, -1)  # (H, k)
-    found = np.sort(np.where(hit, nearest, -1 - np.arange(len(ref))), axis=1)
+    dist, near = nearest(placed.reshape(-1, 3), pts)
+    dist, near = dist.reshape(placed.shape[:2]), near.reshape(placed.shape[:2])
+    hit = dist <= tol_mm  # each placed marker's nearest point, within tol_mm
+    idx = np.where(hit, near, -1)  # (H, k)
+    found = np.sort(np.where(hit, near, -1 - np.arange(len(ref))), axis=1)
     hit &= (np.diff(found, axis=1) != 0).all(axis=1)[:, None]  # two markers on one point: no match
     count = hit.sum(axis=1)
     if count.max() < 3:
@@ -104,8 +98,43 @@ def rigid_matches(
     rms = np.sqrt(np.where(hit, dist**2, 0.0).sum(axis=1) / np.maximum(count, 1))
     best = np.flatnonzero(count >= (count.max() if least is None else least))
     best = best[np.lexsort((rms[best], -count[best]))]
-    _, first = np.unique(idx[best], axis=0, return_index=True)  # each way once, where it comes first
-    return [(idx[h].copy(), float(rms[h])) for h in best[np.sort(first)]]
+    return [(idx[h].copy(), float(rms[h])) for h in best[first_rows(idx[best])]]  # each way once, where first
+
+
+def nearest(queries: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each of ``queries`` (Q, 3) mm's nearest among ``points`` (U, 3) mm (U ≥ 1): its distance (Q,) mm (NaN for
+    a NaN query) and index (Q,). By all the squared distances at once through one matrix product, then the chosen
+    pairs' distances again exactly: for the tens of points of a frame several times quicker than building a k-d tree
+    at each call."""
+    d2 = (queries**2).sum(axis=1)[:, None] - 2 * queries @ points.T + (points**2).sum(axis=1)[None]
+    index = np.argmin(d2, axis=1)  # (a NaN query: any)
+    return np.linalg.norm(queries - points[index], axis=1), index
+
+
+def first_rows(rows: np.ndarray) -> np.ndarray:
+    """The indices of the distinct rows of ``rows`` (R, k), each where it first comes, in the order they come (as
+    ``np.unique(rows, axis=0, return_index=True)`` sorted, without its structured-array cost)."""
+    if not len(rows):
+        return np.zeros(0, int)
+    order = np.lexsort(rows.T[::-1])  # (stable: equal rows in their order)
+    ordered = rows[order]
+    new = np.ones(len(rows), bool)
+    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    return np.sort(order[new])
+
+
+@functools.lru_cache(maxsize=1024)
+def _least_slender(reference: bytes, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` unordered triples (T, 3) of the ``k`` reference markers (their coordinates (k, 3) mm as the bytes
+    of a float array) whose shortest side is longest, and their sides (T, 3) mm |ij|, |jk|, |ki|: the same for every
+    frame a cluster is sought in, so kept."""
+    ref = np.frombuffer(reference).reshape(k, 3)
+    rt = np.array(list(itertools.combinations(range(k), 3)))
+    sides = np.linalg.norm(ref[rt[:, [0, 1, 2]]] - ref[rt[:, [1, 2, 0]]], axis=2)
+    keep = np.argsort(-sides.min(axis=1), kind="stable")[:n]
+    rt, sides = rt[keep], sides[keep]
+    rt.flags.writeable = sides.flags.writeable = False  # (shared by every call)
+    return rt, sides
 
 
 def _agreeing_triples(
