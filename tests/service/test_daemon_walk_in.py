@@ -28,6 +28,10 @@ def _tracked_in_a_row(got) -> bool:
     return len(poses) == TRACKED_POSES and all(s["tracked"] for p in poses for s in p["segments"])
 
 
+def _identified(status: dict) -> bool:
+    return bool((status["identification"] or {}).get("identified"))
+
+
 def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(tmp_path):
     scenario = f'markerset = "{CAST}"\nremove_after_static = {MEDIAL}\nwalk_in_mm = 1500.0\n' + SMALL
     subject_path = tmp_path / "subject.toml"
@@ -46,6 +50,7 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
                 until=lambda got: (
                     _tracked_in_a_row(got)
                     and (got[b"pose"][-1]["t_board_us"] / 1e6 > walking_s + TRACKED_POSES / RATE_HZ)
+                    and any(_identified(s) for s in got[b"status"])
                 ),
                 timeout_s=120,
             )
@@ -62,8 +67,10 @@ def test_a_subject_walking_in_is_identified_from_its_file_without_a_static_pose(
     frames = [p["frame"] for p in poses]
     assert frames == list(range(frames[0], frames[0] + len(frames))), "a frame set was dropped"
     assert status["stages"]["processing"]["dropped"] == 0 and status["stages"]["processing"]["errors"] == 0
-    identification = status["identification"]
-    assert identification["identified"] and identification["source"] == "subject", identification
+    # (the status published while the subject was tracked: the one asked for after the run says now, and the
+    # checks of the stream above lag it by seconds on a loaded machine, by when the subject may have walked out)
+    identification = next(s["identification"] for s in got[b"status"] if _identified(s))
+    assert identification["source"] == "subject", identification
     assert identification["acquisitions"] >= 1 and status["stages"]["processing"]["labelled"] == 1
     sources = {m["source"] for message in got[b"markers"] for m in message["labelled"]}
     assert "subject" in sources and "static" not in sources, sources

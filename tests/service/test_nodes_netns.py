@@ -173,15 +173,18 @@ def _print_latency(status: dict) -> None:
 
 NETEM = ("delay", "2ms", "1ms", "loss", "1%")
 """Node a's link, impaired: 2 ms ± 1 ms more on the way to the central daemon, and 1 % of its packets lost."""
-LOSS = ("oifname", "eth0", "numgen", "random", "mod", "100", "<", "1", "counter", "drop")
-"""Where the kernel has no netem: 1 % of the packets node a sends lost, by an nftables rule (no delay added)."""
+SENT = ("oifname", "eth0", "counter")
+LOSS = ("oifname", "eth0", "numgen", "inc", "mod", "100", "<", "1", "counter", "drop")
+"""Where the kernel has no netem: 1 % of the packets node a sends lost, by nftables rules (no delay added): one of
+each 100 (by a count, not at random: a slow run's 300 packets lost none at random one time in 20), after a rule that
+counts them all (:data:`SENT`)."""
 
 
 @contextlib.contextmanager
 def _impaired(ns: str) -> Iterator[None]:
     """:data:`NETEM` on the veth of namespace ``ns``, or where the kernel has no netem queueing discipline (as on
     the firecracker kernels this project's machines have), its loss alone by nftables (:data:`LOSS`, checked to
-    have lost packets); the test skipped where neither can be had; off after."""
+    have lost its share of the packets); the test skipped where neither can be had; off after."""
     nft = None
     try:
         _command("tc", "-n", ns, "qdisc", "add", "dev", "eth0", "root", "netem", *NETEM)
@@ -190,6 +193,7 @@ def _impaired(ns: str) -> Iterator[None]:
         try:
             _command(*nft, "add", "table", "inet", "impair")
             _command(*nft, "add", "chain", "inet", "impair", "out", "{ type filter hook output priority 0 ; }")
+            _command(*nft, "add", "rule", "inet", "impair", "out", *SENT)
             _command(*nft, "add", "rule", "inet", "impair", "out", *LOSS)
         except (RuntimeError, FileNotFoundError) as e:
             pytest.skip(f"no netem queueing discipline in this kernel ({netem}), and no nftables either ({e})")
@@ -197,7 +201,9 @@ def _impaired(ns: str) -> Iterator[None]:
         yield
         if nft is not None:
             rules = subprocess.run([*nft, "list", "table", "inet", "impair"], capture_output=True, text=True).stdout
-            assert int(re.search(r"counter packets (\d+)", rules).group(1)) > 0, rules
+            sent, lost = (int(n) for n in re.findall(r"counter packets (\d+)", rules))
+            print(f"\nnode a's link: {lost} of {sent} packets lost by nftables")
+            assert sent > 0 and lost >= max(1, sent // 100), rules
     finally:
         if nft is None:
             _command("tc", "-n", ns, "qdisc", "del", "dev", "eth0", "root")
