@@ -49,10 +49,10 @@ import numpy as np
 from mocapd.daemon.stages.model import rigid
 from mocapd.daemon.stages.model.geometry import first_rows, nearest, rigid_matches
 from mocapd.daemon.stages.model.markerset import MarkerSet
-from mocapd.daemon.stages.model.segments import BELL_HIP_CENTRE, side_sign
 from mocapd.daemon.stages.model.subject import Subject
 
 from . import atlas
+from .joints import anchored_fit, joint_tree, joint_weight
 
 log = logging.getLogger(__name__)
 
@@ -156,12 +156,8 @@ class SubjectIdentifier:
         }
         """Per segment, which of its markers are its tracking markers: those worn in dynamic trials, whose
         triples find it (a medial marker of the static trial is often off)."""
-        self._parent: dict[str, tuple[str, np.ndarray]] = {}
+        self._parent = joint_tree(markerset, subject)
         """Distal segment → (proximal segment, the distal origin's place in the proximal LCS, mm)."""
-        for joint in markerset.joints.values():
-            place = self._joint_place(joint.proximal, joint.distal)
-            if place is not None and joint.distal not in self._parent:
-                self._parent[joint.distal] = (joint.proximal, place)
         self._children = {s: [c for c, (p, _) in self._parent.items() if p == s] for s in self.segments}
         self._roots = [s for s in self.segments if s not in self._parent]
         order = list(self._roots)
@@ -177,29 +173,6 @@ class SubjectIdentifier:
     def parents(self) -> dict[str, str]:
         """Each segment's parent on the joint tree (the root has none)."""
         return {c: p for c, (p, _) in self._parent.items()}
-
-    def _joint_place(self, proximal: str, distal: str) -> np.ndarray | None:
-        """Where the distal segment's origin sits in the proximal segment's LCS (mm), or None when the subject does
-        not tell."""
-        seg, prox = self.markerset.segments[distal], self.markerset.segments[proximal]
-        local = self.subject.segments[proximal].markers_mm
-        if seg.builder == "thigh" and prox.builder == "pelvis":
-            ra, la = prox.landmarks["right_asis"], prox.landmarks["left_asis"]
-            if ra not in local or la not in local:
-                return None
-            width = np.linalg.norm(np.subtract(local[ra], local[la]))
-            mid = 0.5 * (np.array(local[ra]) + np.array(local[la]))  # the pelvis's origin (≈ 0)
-            return mid + width * BELL_HIP_CENTRE * np.array([side_sign(seg.side), 1.0, 1.0])
-        roles = {
-            "shank": ("lateral_epicondyle", "medial_epicondyle"),
-            "foot": ("lateral_malleolus", "medial_malleolus"),
-        }.get(seg.builder)
-        if roles is None:
-            return None
-        ends = [seg.landmarks[r] for r in roles]
-        if not all(e in local for e in ends):
-            return None
-        return np.mean([local[e] for e in ends], axis=0)
 
     # --- one frame ------------------------------------------------------------------------------------------------
 
@@ -400,13 +373,8 @@ class SubjectIdentifier:
         """H poses fitted on the markers ``ref`` (k, 3) at their points (``point`` (H, k), −1: none) and the
         ``anchors`` (H, n, 3) at ``local`` (n, 3), each marker weighted (joint_mm / σ)² times an anchor (as
         repeated rows)."""
-        weight = max(1, round((self.joint_mm / self.sigma_mm) ** 2))
         measured = np.where((point >= 0)[..., None], X[np.maximum(point, 0)], np.nan)
-        pose, _ = rigid.fit(
-            np.concatenate([np.tile(ref, (weight, 1)), local]),
-            np.concatenate([np.tile(measured, (1, weight, 1)), anchors], axis=1),
-        )
-        return pose
+        return anchored_fit(ref, local, measured, anchors, joint_weight(self.joint_mm, self.sigma_mm))
 
     def _pair(self, proximal: str, distal: str, place: np.ndarray, ways: dict[str, _Ways], X: np.ndarray) -> np.ndarray:
         """(Wp, Wd) the joint's cost of each pair of ways (σ²; inf: impossible); "not found" pairs with anything at

@@ -222,11 +222,13 @@ class MarkerPipeline:
         if lost is None and self.subject is not None:
             points = np.where((labelled.markers.n_cameras >= FROM_NOTHING_CAMERAS)[:, None], points, np.nan)
         if lost is not None:  # the lost segments, their children and their chains to the pelvis
-            chain = set(lost) | {c for c, p in self.identifier.parents.items() if p in lost}
+            parents = self.identifier.parents
+            chain = set(lost) | {c for c, p in parents.items() if p in lost}
             for s in lost:
-                while s in self.identifier.parents:
-                    s = self.identifier.parents[s]
+                while s in parents:
+                    s = parents[s]
                     chain.add(s)
+            chain |= {c for c, p in parents.items() if p not in parents}  # the root's children: its joints
             held = [self.markerset.index(m) for s in chain for m in self.identifier.subject.segments[s].markers_mm]
             near = np.ones(len(points), bool)  # the free points, and those of the chains' markers
             near[labelled.point[labelled.point >= 0]] = False

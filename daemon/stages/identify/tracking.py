@@ -76,6 +76,8 @@ from mocapd.daemon.stages.model.subject import Subject
 from mocapd.daemon.stages.reconstruct.correspond import Markers3D
 
 from . import atlas
+from .acquire import ANCHORED_POINTS, JOINT_GATE, JOINT_MM, SIGMA_MM, SUPPORTED_MARKERS
+from .joints import anchored_fit, joint_tree, joint_weight
 
 log = logging.getLogger(__name__)
 
@@ -272,6 +274,21 @@ class Tracker:
         self._on_segment = self._has_row.any(axis=1)
         self._marker_segments = np.where(self._has_row, self._row_segment[self._marker_rows], len(rows))
         """(M, k) the segments carrying each marker; ``len(rows)`` (no segment) pads."""
+        index = {name: i for i, name in enumerate(self._segments)}
+        tree = {c: (p, place) for c, (p, place) in joint_tree(self.markerset, subject).items() if c in index}
+        anchors = [  # (segment, neighbour, the point in the neighbour's LCS, the same point in the segment's)
+            (index[p], index[c], np.zeros(3), place) for c, (p, place) in tree.items() if p not in tree
+        ]  # the root's, by its children's origins
+        self._anchor_segment = np.array([a[0] for a in anchors], dtype=int)
+        self._anchor_neighbour = np.array([a[1] for a in anchors], dtype=int)
+        self._anchor_from = np.array([a[2] for a in anchors], dtype=float).reshape(-1, 3)
+        self._anchor_at = np.array([a[3] for a in anchors], dtype=float).reshape(-1, 3)
+        """The joints that pose a segment seen in part (:meth:`_by_joints`), each a point fixed in the neighbour's
+        LCS (``_anchor_from``) and in the segment's (``_anchor_at``): the root's, by its children's origins
+        (:mod:`.joints`). Not a child's by its origin where its parent places it: one joint and markers on a line
+        fit the segment shifted one place along it (cadop's forefoot, three markers 30 mm apart, posed by its ankle
+        as the identification poses it, took its neighbours' labels walking in: 2 wrong labels at 2.14 s, then 1064
+        once the question for it found the pelvis)."""
         self._pose = self._no_pose()
         self._previous = self._no_pose()
         self._last_origin = np.full((len(self._segments), 3), np.nan)
@@ -448,25 +465,25 @@ class Tracker:
         source = np.full(len(point), "tracked", dtype=_SOURCE_DTYPE)
         confidence = np.zeros(0)
         if self._segments:
-            pose, departure = self._fit(_at(X, point))
+            pose, departure, anchored = self._fit(_at(X, point))
             doubt = np.zeros(len(point), bool)
             solid = markers.n_cameras >= SOLID_CAMERAS
-            pose, departure = self._check_swaps(point, X, solid, pose, departure, source, doubt)
-            pose, departure = self._check_rigid(point, X, solid, pose, departure)
+            pose, departure, anchored = self._check_swaps(point, X, solid, pose, departure, anchored, source, doubt)
+            pose, departure, anchored = self._check_rigid(point, X, solid, pose, departure, anchored)
             free = _free(point, len(X))
             if free.any():
                 taken = self._reidentify(point, X, solid, pose, free, doubt)
                 found = self._reacquire(point, X, pose, free, doubt)
                 if taken.any() or found.any():
-                    pose, departure = self._fit(_at(X, point))
+                    pose, departure, anchored = self._fit(_at(X, point))
                 if (
                     found.any() and self._reidentify(point, X, solid, pose, free, doubt).any()
                 ):  # placed by the new poses
-                    pose, departure = self._fit(_at(X, point))
+                    pose, departure, anchored = self._fit(_at(X, point))
                 source[found] = "reacquired"
             self._release_unconfirmed(point, X, pose, solid)
-            confidence = self._confidence(pose, departure)
-            self._learn(departure)
+            confidence = self._confidence(pose, departure, anchored)
+            self._learn(departure, anchored)
             self._previous, self._pose = self._pose, pose
             self._remember_origins()
         reidentified = (point >= 0) & (self.age > 0)
@@ -497,12 +514,56 @@ class Tracker:
             point = np.where(rest >= 0, rest, point)
         return point
 
-    def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray]:
-        """The segments' poses (S frames) and each row's departure (R, 3) mm from its fit and last deviation (NaN:
-        unmeasured or no pose), from the markers ``measured`` (M, 3)."""
+    def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray, np.ndarray]:
+        """The segments' poses (S frames), each row's departure (R, 3) mm from its fit (NaN: unmeasured or no pose),
+        and (S,) bool the segments posed with their neighbours' joints (:meth:`_by_joints`), from the markers
+        ``measured`` (M, 3)."""
         rows = measured[self._row_marker]
         pose, _ = self._fitter.fit(rows)
-        return pose, rows - self._fitter.place(pose)
+        pose, anchored = self._by_joints(pose, rows)
+        return pose, rows - self._fitter.place(pose), anchored
+
+    def _by_joints(self, pose: Pose, rows: np.ndarray) -> tuple[Pose, np.ndarray]:
+        """``pose`` (S frames) with the segments its fit of the rows ``rows`` (R, 3) mm could not pose, but which
+        have two labelled markers or more, posed by them and their neighbours' joints (:mod:`.joints`,
+        :attr:`_anchor_segment`): the root by its children's origins (a pelvis whose PSIS no two cameras see, by its
+        two ASIS and the hip centres), :data:`~.acquire.ANCHORED_POINTS` points in all, each marker weighted against
+        a joint as the identification weighs them (:data:`~.acquire.JOINT_MM` against :data:`~.acquire.SIGMA_MM`).
+        Only neighbours posed by :data:`~.acquire.SUPPORTED_MARKERS` of their own markers pose another (no chain of
+        joints alone), and a pose that places a marker more than ``rigid_mm``, or a joint more than
+        :data:`~.acquire.JOINT_GATE` spreads, from where it is seen is no pose: the segment stays untracked. Also
+        (S,) bool the segments so posed."""
+        own = _posed(pose)
+        anchored = np.zeros(len(own), bool)
+        if own.all() or not len(self._anchor_segment):
+            return pose, anchored
+        seen = self._segment_rows @ np.isfinite(rows[:, 0])  # (S,) each segment's rows measured
+        usable = (~own & (seen >= 2))[self._anchor_segment] & (own & (seen >= SUPPORTED_MARKERS))[
+            self._anchor_neighbour
+        ]
+        if not usable.any():
+            return pose, anchored
+        R, O = pose.R.copy(), pose.O.copy()
+        weight = joint_weight(JOINT_MM, SIGMA_MM)
+        for s in np.unique(self._anchor_segment[usable]):
+            use = usable & (self._anchor_segment == s)
+            if seen[s] + use.sum() < ANCHORED_POINTS:
+                continue
+            n = self._anchor_neighbour[use]
+            anchors = np.einsum("ai,aij->aj", self._anchor_from[use], R[n]) + O[n]  # in the GCS
+            mine = self._row_segment == s
+            reference, at = self._reference[mine], self._anchor_at[use]
+            fitted = anchored_fit(reference, at, rows[mine][None], anchors[None], weight)
+            if not fitted.valid[0]:
+                continue
+            with np.errstate(invalid="ignore"):
+                marker_off = np.linalg.norm(fitted.to_gcs(reference[None])[0] - rows[mine], axis=1)
+                joint_off = np.linalg.norm(fitted.to_gcs(at[None])[0] - anchors, axis=1)
+            if np.nanmax(marker_off) > self.settings.rigid_mm or joint_off.max() > JOINT_GATE * JOINT_MM:
+                continue
+            R[s], O[s] = fitted.R[0], fitted.O[0]
+            anchored[s] = True
+        return Pose(R, O), anchored
 
     def _check_swaps(
         self,
@@ -511,9 +572,10 @@ class Tracker:
         solid: np.ndarray,
         pose: Pose,
         departure: np.ndarray,
+        anchored: np.ndarray,
         source: np.ndarray,
         doubt: np.ndarray,
-    ) -> tuple[Pose, np.ndarray]:
+    ) -> tuple[Pose, np.ndarray, np.ndarray]:
         """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
         X (N, 3) (``solid`` (N,): those :data:`SOLID_CAMERAS` see): ``point`` corrected or its doubtful labels
         dropped (in place), the labels corrected marked in
@@ -522,7 +584,7 @@ class Tracker:
         off = departure - self._deviation
         error = np.sqrt(np.einsum("ri,ri->r", off, off))  # (R,) NaN: unmeasured or no pose
         if not np.any(error > tol / 2):  # two markers' distance is off by at most the sum of their errors
-            return pose, departure
+            return pose, departure, anchored
         rows = departure + self._fitter.place(pose)
         expected = rows - off  # each row's place by the fit, and its last deviation
         a, b = self._pairs
@@ -532,14 +594,14 @@ class Tracker:
         )
         bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
         if not len(bad):
-            return pose, departure
+            return pose, departure, anchored
         worst = np.zeros(len(self._segments))
         np.maximum.at(worst, self._row_segment, np.nan_to_num(error))
         bad = np.unique(bad)
         changed = False
         for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:  # the worst first
             changed |= self._resolve_swap(int(s), point, X, solid, error, source, doubt)
-        return self._fit(_at(X, point)) if changed else (pose, departure)
+        return self._fit(_at(X, point)) if changed else (pose, departure, anchored)
 
     def _resolve_swap(
         self,
@@ -625,8 +687,14 @@ class Tracker:
         return True
 
     def _check_rigid(
-        self, point: np.ndarray, X: np.ndarray, solid: np.ndarray, pose: Pose, departure: np.ndarray
-    ) -> tuple[Pose, np.ndarray]:
+        self,
+        point: np.ndarray,
+        X: np.ndarray,
+        solid: np.ndarray,
+        pose: Pose,
+        departure: np.ndarray,
+        anchored: np.ndarray,
+    ) -> tuple[Pose, np.ndarray, np.ndarray]:
         """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
         worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
         last deviation from it; :data:`TWO_RAYS_FRACTION` of it on a point that is not ``solid`` (N,)), while the
@@ -653,8 +721,8 @@ class Tracker:
                 released = True
             if not released:
                 break
-            pose, departure = self._fit(_at(X, point))
-        return pose, departure
+            pose, departure, anchored = self._fit(_at(X, point))
+        return pose, departure, anchored
 
     def _odd_one(self, rows: np.ndarray, pose: Pose, departure: np.ndarray) -> int | None:
         """Of a segment's three measured ``rows`` (3,), the one both of whose distances to the other two are more
@@ -748,7 +816,7 @@ class Tracker:
             self.reacquired += 1
         return taken
 
-    def _confidence(self, pose: Pose, departure: np.ndarray) -> np.ndarray:
+    def _confidence(self, pose: Pose, departure: np.ndarray, anchored: np.ndarray) -> np.ndarray:
         """(S,) each segment's confidence in [0, 1]: the fraction of its tracking markers labelled, times
         ``max(0, 1 − rms / rigid_mm)``, rms the RMS distance (mm) of its labelled markers from their places by its
         rigid fit and their last deviations (``departure`` (R, 3) mm, :meth:`_fit`; the rigid check's measure); 0
@@ -758,11 +826,18 @@ class Tracker:
         seen = (square == square).astype(float)  # not NaN
         rms = np.sqrt(self._segment_rows @ np.where(seen > 0, square, 0.0) / np.maximum(self._segment_rows @ seen, 1))
         fit = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
-        return np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
+        confidence = np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
+        if anchored.any():  # no more than the neighbours whose joints pose it
+            held = np.where(_posed(pose) & ~anchored, confidence, 1.0)
+            least = np.ones(len(confidence))
+            np.minimum.at(least, self._anchor_segment, held[self._anchor_neighbour])
+            confidence = np.where(anchored, confidence * least, confidence)
+        return confidence
 
-    def _learn(self, departure: np.ndarray) -> None:
-        """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread."""
-        seen = np.isfinite(departure).all(axis=1)
+    def _learn(self, departure: np.ndarray, anchored: np.ndarray) -> None:
+        """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread; not from
+        the poses of the ``anchored`` (S,) segments, which their joints fix only within their spread."""
+        seen = np.isfinite(departure).all(axis=1) & ~anchored[self._row_segment]
         self._deviation[seen] = departure[seen]
         size2 = (departure[seen] ** 2).sum(axis=1)
         self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
