@@ -368,14 +368,7 @@ def test_with_two_stray_markers_near_the_feet_the_visible_markers_are_labelled_a
 
 
 REAL = [(trial, kind) for trial in support.SCENARIO_TRIALS if trial != "walk1" for kind in KINDS]
-SHORT = {
-    ("cadop step descent", "walks in", "identified"): "identified 33 frames (0.33 s) after in view: its PSIS, seen "
-    "by one camera or none as it walks in towards them until 2.46 and 2.63 s, leave the pelvis its two ASIS, posed "
-    "in the identification with the thighs' hip centres but not by the tracker, and its left foot, whose heel three "
-    "cameras see in 16 frames of 1.89-2.95 s, has its three forefoot markers on one line (no pose for the tracker) "
-    "and a lateral malleolus 9-34 mm off the calibrated distances as the ankle flexes: the subject is taken when the "
-    "tracker can pose all its segments but one, from 2.20 s"
-}
+SHORT: dict[tuple[str, str, str], str] = {}
 """Where the pipeline misses a goal of issue 22 on a real trial, (trial, kind, goal): what it got."""
 
 

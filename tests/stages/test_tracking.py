@@ -253,6 +253,51 @@ def test_unlabelled_points_are_kept_unlabelled(walk):
         assert result.point[k] == -1
 
 
+def turned(positions: np.ndarray, heading_deg: float, offset_mm: np.ndarray) -> np.ndarray:
+    """``positions`` (..., 3) mm turned by ``heading_deg`` about the vertical and moved by ``offset_mm`` (3,)."""
+    c, s = np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))
+    return positions @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) + offset_mm
+
+
+def test_a_pelvis_seen_by_its_two_asis_alone_is_posed_by_the_hip_centres_of_its_tracked_thighs(walk):
+    """Walking at a heading of 130°, 1.2 m off the middle, the pelvis seen by its two ASIS alone (its PSIS and iliac
+    crests hidden) is posed by them and both thighs' hip centres: its hidden markers are predicted, its confidence
+    is lower than with its own four and no more than the thighs', and its PSIS are labelled in the frame they come
+    back; with a thigh unposed too (three points), it is not tracked, never guessed."""
+    markerset, standing, walking = walk
+    rng = np.random.default_rng(7)
+    offset = np.array([1200.0, -400.0, 0.0])
+    standing, walking = turned(standing, 130.0, offset), turned(walking, 130.0, offset)
+    t = tracker(markerset, standing)
+    hidden = [markerset.index(n) for n in ("RPSIS", "LPSIS", "RIC", "LIC")]
+    thigh = [markerset.index(n) for n in ("LTH1", "LTH2", "LTH3", "LTH4", "LLK", "LGTR")]
+    pelvis, l_thigh = t.segments.index("pelvis"), t.segments.index("l_thigh")
+    errors = []
+    for frame in range(110):
+        positions = walking[frame].copy()
+        if 20 <= frame < 90:
+            positions[hidden] = np.nan
+            errors.append(np.linalg.norm(t.prediction[hidden[:2]] - walking[frame, hidden[:2]], axis=1).max())
+        if 60 <= frame < 70:
+            positions[thigh] = np.nan
+        markers, who = points(positions, rng)
+        result = t.process(markers)
+        labelled = result.point >= 0
+        np.testing.assert_array_equal(who[result.point[labelled]], np.flatnonzero(labelled))  # no wrong label
+        confidence = result.confidence
+        if frame == 19:
+            whole = confidence[pelvis]
+        elif 30 <= frame < 60 or 75 <= frame < 90:
+            assert t.tracked[pelvis], frame
+            assert 0.0 < confidence[pelvis] < 0.6 * whole and confidence[pelvis] <= confidence[l_thigh], frame
+        elif 60 <= frame < 70:
+            assert not t.tracked[pelvis] and confidence[pelvis] == 0.0, frame
+        if frame == 90:
+            assert labelled[hidden].all() and result.reidentified[hidden].all()
+    during = np.array(errors)
+    assert np.nanmax(np.r_[during[10:40], during[55:]]) < 25.0, during  # mm: placed by the pelvis's pose
+
+
 def test_walking_with_dropouts_through_the_whole_pipeline():
     points_, labels, _ = support.run(support.Session(render=False, dropouts_per_s=0.5), 3.0)
     assert labels.reappeared > 30

@@ -37,11 +37,12 @@ MIN_SEGMENTS = 2
 """An identification is taken when it finds at least this many segments, its labels give the tracker a pose of all
 the subject's but :data:`UNPOSED_SEGMENTS`, and more labels than the tracker has."""
 UNPOSED_SEGMENTS = 1
-"""... all but this many: a segment the tracker cannot pose is labelled by its markers' own motion, and one whose
-markers are not in the identification's points (3+ cameras) waits for the next identification of the segments lost
-(:data:`RETRY_FRAMES`; the next question, after the whole subject is taken): taken with the subject half in view,
-the CAST walk-in's labels were 97.6 % of those visible from then (99.7 % taken with one segment left out; walk1's
-walk-in was re-acquired each time its labels grew)."""
+"""... all but this many (a segment the tracker poses by its neighbours' joints counts as posed,
+:meth:`.tracking.Tracker._by_joints`): a segment the tracker cannot pose is labelled by its markers' own motion,
+and one whose markers are not in the identification's points (3+ cameras) waits for the next identification of the
+segments lost (:data:`RETRY_FRAMES`; the next question, after the whole subject is taken): taken with the subject
+half in view, the CAST walk-in's labels were 97.6 % of those visible from then (99.7 % taken with one segment left
+out; walk1's walk-in was re-acquired each time its labels grew)."""
 RETRY_FRAMES = 5
 """While the subject is tracked but some of its segments are not, they are identified every this many frame sets
 (their labels taken where the tracker has left the points free)."""
@@ -216,7 +217,9 @@ class MarkerPipeline:
         root (the chain must be found for a segment to be labelled; the other points would only cost time). The
         frame's labels: with the answer, when it is taken at once. The lost segments' children are asked with
         them: the points of a neighbour left out are others' to fit (the thighs fitted three of the pelvis's four
-        points, cadop walking in, and no pelvis beat a pelvis not found beside them)."""
+        points, cadop walking in, and no pelvis beat a pelvis not found beside them); and the root's children, whose
+        hip centres pose a pelvis seen by its two ASIS (without the right thigh's points, cadop's left foot, lost
+        walking in, was not found again for 0.9 s: no pelvis, so no chain to it)."""
         self._since_try = 0
         points = labelled.markers.points_mm
         if lost is None and self.subject is not None:

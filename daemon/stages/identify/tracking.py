@@ -50,6 +50,11 @@ Each frame:
 7. Points left are **unlabelled**: they are kept, followed as anonymous trajectories (so that they are predicted
    too), and published as unlabelled, never forced onto a label.
 
+In every fit, the root seen in part (a pelvis of two labelled markers: its PSIS hidden walking in towards the
+cameras) is posed by its markers and its children's origins, the hip centres, where the thighs posed by their own
+markers place them (:meth:`Tracker._by_joints`), as the identification poses it (:mod:`.joints`); it is then
+tracked, its hidden markers predicted and re-identified, its confidence no more than its children's.
+
 Without a subject (the static trial, before it is calibrated) steps 3 to 6 are skipped: predictions come from
 each marker's own motion.
 
@@ -820,7 +825,8 @@ class Tracker:
         """(S,) each segment's confidence in [0, 1]: the fraction of its tracking markers labelled, times
         ``max(0, 1 − rms / rigid_mm)``, rms the RMS distance (mm) of its labelled markers from their places by its
         rigid fit and their last deviations (``departure`` (R, 3) mm, :meth:`_fit`; the rigid check's measure); 0
-        without a pose."""
+        without a pose. A segment posed with its neighbours' joints (``anchored`` (S,)) has that times the least
+        confidence of the neighbours that pose it: its pose is no surer than theirs."""
         off = departure - self._deviation
         square = np.einsum("ri,ri->r", off, off)
         seen = (square == square).astype(float)  # not NaN
