@@ -843,7 +843,9 @@ class Tracker:
     def _learn(self, departure: np.ndarray, anchored: np.ndarray) -> None:
         """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread; not from
         the poses of the ``anchored`` (S,) segments, which their joints fix only within their spread."""
-        seen = np.isfinite(departure).all(axis=1) & ~anchored[self._row_segment]
+        seen = np.isfinite(departure).all(axis=1)
+        if anchored.any():
+            seen &= ~anchored[self._row_segment]
         self._deviation[seen] = departure[seen]
         size2 = (departure[seen] ** 2).sum(axis=1)
         self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
