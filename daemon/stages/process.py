@@ -44,8 +44,10 @@ class IdentificationStatus:
     tracked in the last frame set), how they were obtained at first (``source``: ``static``, ``subject`` or
     ``template``; None before), the identifications from nothing (``acquisitions``), those of them after the subject
     had been identified (``reacquisitions``: after a loss), lost segments found again while others were tracked
-    (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), and the
-    tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``)."""
+    (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), the
+    tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``), and the answers of the
+    identification worker the frame sets waited for (``waits``, ``waited_ms`` in all, ``longest_wait_ms``: the
+    worker slower than its delay, :mod:`.identify.background`)."""
 
     identified: bool = False
     source: str | None = None
@@ -56,6 +58,9 @@ class IdentificationStatus:
     swaps_detected: int = 0
     swaps_corrected: int = 0
     swaps_dropped: int = 0
+    waits: int = 0
+    waited_ms: float = 0.0
+    longest_wait_ms: float = 0.0
 
 
 class Processor:
@@ -196,6 +201,9 @@ class Processor:
             swaps.detected,
             swaps.corrected,
             swaps.dropped,
+            p.waits,
+            1e3 * p.waited_s,
+            1e3 * p.longest_wait_s,
         )
 
     def unlabelled(self) -> tuple[str, ...]:

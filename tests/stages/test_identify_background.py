@@ -161,6 +161,9 @@ def test_a_worker_slower_than_its_delay_is_waited_for_and_labels_as_one_in_time(
             np.testing.assert_array_equal(a.point, b.point)
             np.testing.assert_array_equal(a.source, b.source)
         assert live.acquisitions == here.acquisitions >= 1
+        # the waits are counted (the status's): the worker's, not the answers there in time
+        assert here.waits == 0 and here.waited_s == 0.0
+        assert live.waits >= 1 and 0 < live.longest_wait_s <= live.waited_s
     finally:
         worker.close()
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -117,6 +118,12 @@ class MarkerPipeline:
         """... of them after it had been identified (after a loss) ..."""
         self.segments_reacquired = 0
         """... and how many times a segment lost while others were tracked was identified again."""
+        self.waits = 0
+        """How many answers the frame sets waited for (an identifier slower than its ``delay_frames``) ..."""
+        self.waited_s = 0.0
+        """... how long in all (s) ..."""
+        self.longest_wait_s = 0.0
+        """... and at most (s): the frame path's stall while a subject is identified."""
         self.source: str | None = None
         """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`), ``subject`` (from the
         subject's geometry), ``template`` (from the marker set's template, :attr:`template`) or ``self-calibrated``
@@ -253,11 +260,19 @@ class MarkerPipeline:
         after it was asked, waiting for it if it has not come yet (the same frame set live and in a replay, however
         fast each identifier was): in the frame it was asked for, on the tracker as it was then, which then tracks
         the frames since again and replaces :attr:`tracker`. The markers labelled by the answer (M,) bool and how
-        (their ``source``); None when none was due or taken. WorkerLost when none comes in :data:`ANSWER_WAIT_S`."""
+        (their ``source``); None when none was due or taken. WorkerLost when none comes in :data:`ANSWER_WAIT_S`. A
+        wait is counted (:attr:`waits`, :attr:`waited_s`, :attr:`longest_wait_s`)."""
         question = self._question
         if question is None or self._frame - question.tag < self.identifiers.delay_frames:
             return None
-        answer = self.identifiers.answer(wait_s=ANSWER_WAIT_S)
+        answer = self.identifiers.answer()
+        if answer is None:  # not there yet: waited for, and counted
+            started = time.monotonic()
+            answer = self.identifiers.answer(wait_s=ANSWER_WAIT_S)
+            waited = time.monotonic() - started
+            self.waits += 1
+            self.waited_s += waited
+            self.longest_wait_s = max(self.longest_wait_s, waited)
         if answer is None:
             raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
         self._question = None
