@@ -109,11 +109,9 @@ def walk_in():
     return session, subject, list(session.walk(2.5, start_s=0.0))
 
 
-def _run(
-    session, subject, frames, identifiers=None, rate_hz: float | None = None
-) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
-    """The pipeline over ``frames`` (with ``identifiers``, default in process; given at ``rate_hz`` as the daemon
-    receives them, or as fast as it goes): the first frame with labels, and the labels' score from then on."""
+def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
+    """The pipeline over ``frames`` (with ``identifiers``, default in process): the first frame with labels, and the
+    labels' score from then on."""
     pipeline = MarkerPipeline(
         session.calibration,
         session.markerset,
@@ -121,10 +119,7 @@ def _run(
         **({} if identifiers is None else {"identifiers": lambda markerset, subject: identifiers}),
     )
     first, score = None, support.LabelScore()
-    start = time.monotonic()
     for k, frame in enumerate(frames):
-        if rate_hz is not None:
-            time.sleep(max(0.0, start + k / rate_hz - time.monotonic()))
         labelled = pipeline.process(frame.centroids)
         if first is None and (labelled.point >= 0).any():
             first = k
@@ -213,9 +208,7 @@ def test_a_worker_slower_than_its_delay_is_counted_late_and_labels_the_walk_in(w
 
 
 def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):
-    """The worker is not asked while it starts (the frame sets go on unlabelled), and labels the walk once it has,
-    the frame sets given at the walk's rate as the daemon receives them (as fast as the loop goes, every answer comes
-    late by as many frame sets as the loop is quicker than the worker: 96.5 % labelled, once)."""
+    """The worker is not asked while it starts (the frame sets go on unlabelled), and labels the walk once it has."""
     session, subject, frames = walk_in
     worker = InWorker(session.markerset, subject)
     try:
@@ -225,7 +218,7 @@ def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk
         for frame in frames[:3]:
             assert worker.busy and (pipeline.process(frame.centroids).point < 0).all()
         assert worker.ready() and not worker.busy
-        pipeline, first, score = _run(session, subject, frames, worker, rate_hz=session.rate_hz)
+        pipeline, first, score = _run(session, subject, frames, worker)
     finally:
         worker.close()
     assert first is not None and pipeline.acquisitions >= 1
