@@ -46,8 +46,8 @@ class IdentificationStatus:
     had been identified (``reacquisitions``: after a loss), lost segments found again while others were tracked
     (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), the
     tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``), and the answers of the
-    identification worker that came after their frame set (``late_answers``, the worker slower than its delay,
-    :mod:`.identify.background`; not waited for) and the most frame sets one came after it (``longest_late``)."""
+    identification worker the frame sets waited for (``waits``, ``waited_ms`` in all, ``longest_wait_ms``: the
+    worker slower than its delay, :mod:`.identify.background`)."""
 
     identified: bool = False
     source: str | None = None
@@ -58,8 +58,9 @@ class IdentificationStatus:
     swaps_detected: int = 0
     swaps_corrected: int = 0
     swaps_dropped: int = 0
-    late_answers: int = 0
-    longest_late: int = 0
+    waits: int = 0
+    waited_ms: float = 0.0
+    longest_wait_ms: float = 0.0
 
 
 class Processor:
@@ -200,8 +201,9 @@ class Processor:
             swaps.detected,
             swaps.corrected,
             swaps.dropped,
-            p.late_answers,
-            p.longest_late,
+            p.waits,
+            1e3 * p.waited_s,
+            1e3 * p.longest_wait_s,
         )
 
     def unlabelled(self) -> tuple[str, ...]:

@@ -385,7 +385,7 @@ def identification_body(i: IdentificationStatus) -> dict[str, Any]:
         "segments_reacquired": i.segments_reacquired,
         "in_doubt": list(i.in_doubt),
         "swaps": {"detected": i.swaps_detected, "corrected": i.swaps_corrected, "dropped": i.swaps_dropped},
-        "late": {"answers": i.late_answers, "longest_frame_sets": i.longest_late},
+        "waits": {"count": i.waits, "total_ms": round(i.waited_ms, 3), "longest_ms": round(i.longest_wait_ms, 3)},
     }
 
 

@@ -63,7 +63,7 @@ FRAME_SET = FrameSet(
     skew_ns=None,
 )
 STATE = pw.WorkerState(
-    17, pw.Published(5, 1), IdentificationStatus(True, "static", 2, 1, 3, ("RASIS", "LASIS"), 4, 3, 1, 2, 5)
+    17, pw.Published(5, 1), IdentificationStatus(True, "static", 2, 1, 3, ("RASIS", "LASIS"), 4, 3, 1, 2, 7.25, 5.5)
 )
 
 

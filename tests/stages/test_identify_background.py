@@ -13,8 +13,7 @@ from test_acquire import CAST, CAST_MEDIAL, turned, world_of
 
 from mocapd.daemon.core.worker import WorkerLost
 from mocapd.daemon.stages.identify.background import Ask, InProcess, InWorker
-from mocapd.daemon.stages.identify.pipeline import CATCH_UP_FRAMES, MarkerPipeline
-from mocapd.daemon.stages.identify.tracking import Tracker
+from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
 from mocapd.daemon.stages.model.subject import calibrate
 
 
@@ -139,72 +138,34 @@ def test_a_late_identification_is_taken_in_its_frame_and_tracked_on_to_the_prese
     assert pipeline.acquisitions >= 1
 
 
-class _Late(_Later):
-    """:class:`_Later`, each answer there only ``late`` frame sets after its own (a worker slower than its delay:
-    looked for once a frame set, never waited for)."""
-
-    def __init__(self, markerset, subject, frames: int, late: int):
-        super().__init__(markerset, subject, frames)
-        self.late, self._looked = late, 0
-
-    def answer(self, wait_s: float = 0.0):
-        self._looked += 1
-        if self._looked <= self.late:
-            return None
-        self._looked = 0
-        return super().answer()
-
-
-def test_a_late_answer_is_not_waited_for_and_its_backlog_is_caught_up_a_few_frame_sets_at_a_time(walk_in, monkeypatch):
-    """Every answer 9 frame sets after its due one: the frame sets go on meanwhile, the answer is taken in its frame
-    when it comes, and the 12 frame sets since are tracked again over the next ones, at most CATCH_UP_FRAMES in one;
-    counted late, and the labels as good as in time."""
-    session, subject, frames = walk_in
-    _, in_time, now = _run(session, subject, frames, _Later(session.markerset, subject, 4))
-    calls: list[int] = [0]
-    process = Tracker.process
-
-    def counted(self, markers):
-        calls[-1] += 1
-        return process(self, markers)
-
-    monkeypatch.setattr(Tracker, "process", counted)
-    pipeline = MarkerPipeline(
-        session.calibration,
-        session.markerset,
-        subject=subject,
-        identifiers=lambda markerset, subject: _Late(markerset, subject, 4, 9),
-    )
-    first, score = None, support.LabelScore()
-    for k, frame in enumerate(frames):
-        calls.append(0)
-        labelled = pipeline.process(frame.centroids)
-        if first is None and (labelled.point >= 0).any():
-            first = k
-        if first is not None:
-            score.add(labelled, frame)
-    assert in_time is not None and first is not None and first >= in_time + 9
-    assert pipeline.late_answers >= pipeline.acquisitions >= 1 and pipeline.longest_late == 9
-    assert max(calls) <= 1 + CATCH_UP_FRAMES < 12  # (the backlog of 12 in more than one frame set)
-    assert score.wrong == 0, score.swaps[:5]
-    assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
-
-
-def test_a_worker_slower_than_its_delay_is_counted_late_and_labels_the_walk_in(walk_in):
-    """A worker asked to answer in the next frame set, which takes far longer than the loop here: its answers are
-    late (counted), taken when they come, and label the walk without a wrong label. (How many it labels depends on
-    how late they come, here as fast as the loop runs, not the frame rate: the test above holds the labels of
-    answers late by a known count to those of answers in time.)"""
+def test_a_worker_slower_than_its_delay_is_waited_for_and_labels_as_one_in_time(walk_in):
+    """The answer is taken in the frame set its delay says, however long the worker took: the labels depend on the
+    frame sets alone (a replay gives the live run's). A worker asked to answer in the next frame set, which takes
+    far longer than the loop here, labels every frame set as an identifier in process taken a frame set later."""
     session, subject, frames = walk_in
     worker = InWorker(session.markerset, subject)
     try:
         assert worker.ready()
         worker.delay_frames = 1
-        pipeline, first, score = _run(session, subject, frames, worker)
+        live = MarkerPipeline(
+            session.calibration, session.markerset, subject=subject, identifiers=lambda markerset, subject: worker
+        )
+        here = MarkerPipeline(
+            session.calibration,
+            session.markerset,
+            subject=subject,
+            identifiers=lambda markerset, subject: _Later(markerset, subject, 1),
+        )
+        for frame in frames:
+            a, b = live.process(frame.centroids), here.process(frame.centroids)
+            np.testing.assert_array_equal(a.point, b.point)
+            np.testing.assert_array_equal(a.source, b.source)
+        assert live.acquisitions == here.acquisitions >= 1
+        # the waits are counted (the status's): the worker's, not the answers there in time
+        assert here.waits == 0 and here.waited_s == 0.0
+        assert live.waits >= 1 and 0 < live.longest_wait_s <= live.waited_s
     finally:
         worker.close()
-    assert first is not None and pipeline.acquisitions >= 1 and pipeline.late_answers >= 1
-    assert score.wrong == 0, score.swaps[:5]
 
 
 def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):

@@ -139,8 +139,8 @@ def test_status_and_description():
 
 def identification() -> IdentificationStatus:
     """A subject identified from its geometry twice (once after a loss), a segment found again, a marker in doubt,
-    three swaps (two corrected), two answers of the identification worker late (one by 5 frame sets)."""
-    return IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1, 2, 5)
+    three swaps (two corrected), two answers of the identification worker waited for."""
+    return IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1, 2, 7.25049, 5.5)
 
 
 def test_status_says_how_the_subject_is_identified():
@@ -153,7 +153,7 @@ def test_status_says_how_the_subject_is_identified():
         "segments_reacquired": 1,
         "in_doubt": ["R.Thigh Front"],
         "swaps": {"detected": 3, "corrected": 2, "dropped": 1},
-        "late": {"answers": 2, "longest_frame_sets": 5},
+        "waits": {"count": 2, "total_ms": 7.25, "longest_ms": 5.5},
     }
     _, s = messages.parse(messages.status(status(), t_publish_ns=9))
     assert s["identification"] is None
