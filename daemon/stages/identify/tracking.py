@@ -68,6 +68,7 @@ import copy
 import dataclasses
 import itertools
 import logging
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -141,6 +142,14 @@ identification after the first, a lost segment's, a lost cluster found again), o
 
 
 _SOURCE_DTYPE = f"U{max(map(len, SOURCES))}"
+
+
+class _Fit(NamedTuple):
+    """The segments' fit to one frame's labels (:meth:`Tracker._fit`)."""
+
+    pose: Pose  # S frames (NaN: no pose)
+    departure: np.ndarray  # (R, 3) mm each row's offset from its place by the pose (NaN: unmeasured or no pose)
+    anchored: np.ndarray  # (S,) bool the segments posed with their neighbours' joints (Tracker._by_joints)
 
 
 @dataclasses.dataclass
@@ -315,7 +324,7 @@ class Tracker:
         self.age = np.where(np.isfinite(self.position).all(axis=1), 0, NEVER)
         if self._segments:
             self._previous = self._no_pose()
-            self._pose = self._fit(self.position)[0]
+            self._pose = self._fit(self.position).pose
             self._remember_origins()
         self.predict()
 
@@ -332,7 +341,7 @@ class Tracker:
         self.start(positions_mm)
         self.velocity = velocity
         if self._segments:
-            self._previous = self._fit(self.position - velocity)[0]  # a frame ago, by their own motion
+            self._previous = self._fit(self.position - velocity).pose  # a frame ago, by their own motion
         self._stale = True
 
     def adopt(self, positions_mm: np.ndarray) -> None:
@@ -346,8 +355,8 @@ class Tracker:
         self.age = np.where(new, 0, self.age)
         if self._segments:
             seen = np.where((self.age == 0)[:, None], self.position, np.nan)
-            pose = self._fit(seen)[0]
-            before = self._fit(seen - self.velocity)[0]  # a frame ago, by the markers' own motion
+            pose = self._fit(seen).pose
+            before = self._fit(seen - self.velocity).pose  # a frame ago, by the markers' own motion
             fresh = _posed(pose) & ~_posed(self._pose)
             self._previous = Pose(
                 np.where(fresh[:, None, None], before.R, self._previous.R),
@@ -387,12 +396,12 @@ class Tracker:
     def confidence(self, positions_mm: np.ndarray) -> np.ndarray:
         """(S,) each segment's confidence (:meth:`_confidence`) with the markers at ``positions_mm`` (M, 3) (NaN:
         not labelled): for labels found outside :meth:`process` (an identification)."""
-        return self._confidence(*self._fit(positions_mm)) if self._segments else np.zeros(0)
+        return self._confidence(self._fit(positions_mm)) if self._segments else np.zeros(0)
 
     def posed(self, positions_mm: np.ndarray) -> np.ndarray:
         """(S,) bool: the segments whose pose the markers at ``positions_mm`` (M, 3) (NaN: not labelled) fix (none
         without a subject)."""
-        return _posed(self._fit(positions_mm)[0]) if self._segments else np.zeros(0, bool)
+        return _posed(self._fit(positions_mm).pose) if self._segments else np.zeros(0, bool)
 
     @property
     def segments(self) -> tuple[str, ...]:
@@ -470,26 +479,26 @@ class Tracker:
         source = np.full(len(point), "tracked", dtype=_SOURCE_DTYPE)
         confidence = np.zeros(0)
         if self._segments:
-            pose, departure, anchored = self._fit(_at(X, point))
+            fit = self._fit(_at(X, point))
             doubt = np.zeros(len(point), bool)
             solid = markers.n_cameras >= SOLID_CAMERAS
-            pose, departure, anchored = self._check_swaps(point, X, solid, pose, departure, anchored, source, doubt)
-            pose, departure, anchored = self._check_rigid(point, X, solid, pose, departure, anchored)
+            fit = self._check_swaps(point, X, solid, fit, source, doubt)
+            fit = self._check_rigid(point, X, solid, fit)
             free = _free(point, len(X))
             if free.any():
-                taken = self._reidentify(point, X, solid, pose, free, doubt)
-                found = self._reacquire(point, X, pose, free, doubt)
+                taken = self._reidentify(point, X, solid, fit.pose, free, doubt)
+                found = self._reacquire(point, X, fit.pose, free, doubt)
                 if taken.any() or found.any():
-                    pose, departure, anchored = self._fit(_at(X, point))
+                    fit = self._fit(_at(X, point))
                 if (
-                    found.any() and self._reidentify(point, X, solid, pose, free, doubt).any()
+                    found.any() and self._reidentify(point, X, solid, fit.pose, free, doubt).any()
                 ):  # placed by the new poses
-                    pose, departure, anchored = self._fit(_at(X, point))
+                    fit = self._fit(_at(X, point))
                 source[found] = "reacquired"
-            self._release_unconfirmed(point, X, pose, solid)
-            confidence = self._confidence(pose, departure, anchored)
-            self._learn(departure, anchored)
-            self._previous, self._pose = self._pose, pose
+            self._release_unconfirmed(point, X, fit.pose, solid)
+            confidence = self._confidence(fit)
+            self._learn(fit)
+            self._previous, self._pose = self._pose, fit.pose
             self._remember_origins()
         reidentified = (point >= 0) & (self.age > 0)
         unlabelled = np.flatnonzero(_free(point, len(X)))
@@ -519,14 +528,13 @@ class Tracker:
             point = np.where(rest >= 0, rest, point)
         return point
 
-    def _fit(self, measured: np.ndarray) -> tuple[Pose, np.ndarray, np.ndarray]:
-        """The segments' poses (S frames), each row's departure (R, 3) mm from its fit (NaN: unmeasured or no pose),
-        and (S,) bool the segments posed with their neighbours' joints (:meth:`_by_joints`), from the markers
-        ``measured`` (M, 3)."""
+    def _fit(self, measured: np.ndarray) -> _Fit:
+        """The segments' fit to the markers ``measured`` (M, 3) mm (NaN: not labelled), those its rigid fit cannot
+        pose posed by their neighbours' joints where they can be (:meth:`_by_joints`)."""
         rows = measured[self._row_marker]
         pose, _ = self._fitter.fit(rows)
         pose, anchored = self._by_joints(pose, rows)
-        return pose, rows - self._fitter.place(pose), anchored
+        return _Fit(pose, rows - self._fitter.place(pose), anchored)
 
     def _by_joints(self, pose: Pose, rows: np.ndarray) -> tuple[Pose, np.ndarray]:
         """``pose`` (S frames) with the segments its fit of the rows ``rows`` (R, 3) mm could not pose, but which
@@ -575,22 +583,20 @@ class Tracker:
         point: np.ndarray,
         X: np.ndarray,
         solid: np.ndarray,
-        pose: Pose,
-        departure: np.ndarray,
-        anchored: np.ndarray,
+        fit: _Fit,
         source: np.ndarray,
         doubt: np.ndarray,
-    ) -> tuple[Pose, np.ndarray, np.ndarray]:
-        """Step 3 of the module docstring, given the fit (:meth:`_fit`) of the labels ``point`` (M,) among the points
-        X (N, 3) (``solid`` (N,): those :data:`SOLID_CAMERAS` see): ``point`` corrected or its doubtful labels
-        dropped (in place), the labels corrected marked in
-        ``source`` (M,) and those dropped in ``doubt`` (M,) bool; the fit again when anything changed."""
+    ) -> _Fit:
+        """Step 3 of the module docstring, given the ``fit`` (:meth:`_fit`) of the labels ``point`` (M,) among the
+        points X (N, 3) (``solid`` (N,): those :data:`SOLID_CAMERAS` see): ``point`` corrected or its doubtful labels
+        dropped (in place), the labels corrected marked in ``source`` (M,) and those dropped in ``doubt`` (M,) bool;
+        the fit again when anything changed."""
         tol = QUESTION_FRACTION * self.settings.rigid_mm
-        off = departure - self._deviation
+        off = fit.departure - self._deviation
         error = np.sqrt(np.einsum("ri,ri->r", off, off))  # (R,) NaN: unmeasured or no pose
         if not np.any(error > tol / 2):  # two markers' distance is off by at most the sum of their errors
-            return pose, departure, anchored
-        rows = departure + self._fitter.place(pose)
+            return fit
+        rows = fit.departure + self._fitter.place(fit.pose)
         expected = rows - off  # each row's place by the fit, and its last deviation
         a, b = self._pairs
         stretch = np.abs(
@@ -599,14 +605,14 @@ class Tracker:
         )
         bad = np.concatenate([self._row_segment[error > tol], self._row_segment[a[stretch > tol]]])
         if not len(bad):
-            return pose, departure, anchored
+            return fit
         worst = np.zeros(len(self._segments))
         np.maximum.at(worst, self._row_segment, np.nan_to_num(error))
         bad = np.unique(bad)
         changed = False
         for s in bad[np.argsort(-worst[bad], kind="stable")][:SWAP_SEGMENTS]:  # the worst first
             changed |= self._resolve_swap(int(s), point, X, solid, error, source, doubt)
-        return self._fit(_at(X, point)) if changed else (pose, departure, anchored)
+        return self._fit(_at(X, point)) if changed else fit
 
     def _resolve_swap(
         self,
@@ -696,16 +702,14 @@ class Tracker:
         point: np.ndarray,
         X: np.ndarray,
         solid: np.ndarray,
-        pose: Pose,
-        departure: np.ndarray,
-        anchored: np.ndarray,
-    ) -> tuple[Pose, np.ndarray, np.ndarray]:
-        """Given the fit (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
+        fit: _Fit,
+    ) -> _Fit:
+        """Given the ``fit`` (:meth:`_fit`) of ``point``, release from ``point`` (in place), segment by segment and the
         worst first, markers that moved more than ``rigid_mm`` from their place by their segment's fit (and their
         last deviation from it; :data:`TWO_RAYS_FRACTION` of it on a point that is not ``solid`` (N,)), while the
         segment keeps three (of three, :meth:`_odd_one`); fit again after a release. Returns the fit."""
         for _ in range(2):
-            off = departure - self._deviation
+            off = fit.departure - self._deviation
             held = np.append(solid, True)[point[self._row_marker]]  # (−1, not labelled: the last)
             limit = np.where(held, 1.0, TWO_RAYS_FRACTION) * self.settings.rigid_mm
             error = np.sqrt(np.einsum("ri,ri->r", off, off)) / limit  # (in units of the row's limit)
@@ -718,7 +722,7 @@ class Tracker:
                 measured = np.flatnonzero(mine & np.isfinite(error))
                 if len(measured) > 3:
                     worst = np.flatnonzero(mine)[np.nanargmax(error[mine])]
-                elif len(measured) == 3 and (worst := self._odd_one(measured, pose, departure)) is not None:
+                elif len(measured) == 3 and (worst := self._odd_one(measured, fit)) is not None:
                     pass  # (three fix the pose however far one is: their distances tell which)
                 else:
                     continue
@@ -726,16 +730,16 @@ class Tracker:
                 released = True
             if not released:
                 break
-            pose, departure, anchored = self._fit(_at(X, point))
-        return pose, departure, anchored
+            fit = self._fit(_at(X, point))
+        return fit
 
-    def _odd_one(self, rows: np.ndarray, pose: Pose, departure: np.ndarray) -> int | None:
+    def _odd_one(self, rows: np.ndarray, fit: _Fit) -> int | None:
         """Of a segment's three measured ``rows`` (3,), the one both of whose distances to the other two are more
         than ``rigid_mm`` off the rigid geometry's (with the last deviations), the third distance within it; None
         when no one is. A segment held by three markers fits them whatever one of them is: a ghost 39 mm from a
         shank marker (cadop walking in, the marker's own point not made) tilted the fit, and kept its label."""
-        measured = departure[rows] + self._fitter.place(pose)[rows]
-        expected = measured - departure[rows] + self._deviation[rows]
+        measured = fit.departure[rows] + self._fitter.place(fit.pose)[rows]
+        expected = measured - fit.departure[rows] + self._deviation[rows]
         pairs = np.array([[1, 2], [0, 2], [0, 1]])  # the pair without each row
         stretch = np.abs(
             np.linalg.norm(measured[pairs[:, 0]] - measured[pairs[:, 1]], axis=1)
@@ -821,18 +825,19 @@ class Tracker:
             self.reacquired += 1
         return taken
 
-    def _confidence(self, pose: Pose, departure: np.ndarray, anchored: np.ndarray) -> np.ndarray:
+    def _confidence(self, fit: _Fit) -> np.ndarray:
         """(S,) each segment's confidence in [0, 1]: the fraction of its tracking markers labelled, times
         ``max(0, 1 − rms / rigid_mm)``, rms the RMS distance (mm) of its labelled markers from their places by its
-        rigid fit and their last deviations (``departure`` (R, 3) mm, :meth:`_fit`; the rigid check's measure); 0
-        without a pose. A segment posed with its neighbours' joints (``anchored`` (S,)) has that times the least
+        rigid fit and their last deviations (``fit``'s departures, :meth:`_fit`; the rigid check's measure); 0 without
+        a pose. A segment posed with its neighbours' joints (``fit.anchored``) has that times the least
         confidence of the neighbours that pose it: its pose is no surer than theirs."""
-        off = departure - self._deviation
+        pose, anchored = fit.pose, fit.anchored
+        off = fit.departure - self._deviation
         square = np.einsum("ri,ri->r", off, off)
         seen = (square == square).astype(float)  # not NaN
         rms = np.sqrt(self._segment_rows @ np.where(seen > 0, square, 0.0) / np.maximum(self._segment_rows @ seen, 1))
-        fit = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
-        confidence = np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * fit, 0.0)
+        quality = np.maximum(1.0 - rms / self.settings.rigid_mm, 0.0)
+        confidence = np.where(_posed(pose), self._segment_tracking @ seen / self._tracking_rows * quality, 0.0)
         if anchored.any():  # no more than the neighbours whose joints pose it
             held = np.where(_posed(pose) & ~anchored, confidence, 1.0)
             least = np.ones(len(confidence))
@@ -840,12 +845,14 @@ class Tracker:
             confidence = np.where(anchored, confidence * least, confidence)
         return confidence
 
-    def _learn(self, departure: np.ndarray, anchored: np.ndarray) -> None:
-        """Keep each row's deviation from its segment's rigid geometry (R, 3), and its running RMS spread; not from
-        the poses of the ``anchored`` (S,) segments, which their joints fix only within their spread."""
+    def _learn(self, fit: _Fit) -> None:
+        """Keep each row's deviation from its segment's rigid geometry (R, 3) in ``fit``, and its running RMS spread;
+        not from the poses of the segments posed by their neighbours' joints, which fix them only within their
+        spread."""
+        departure = fit.departure
         seen = np.isfinite(departure).all(axis=1)
-        if anchored.any():
-            seen &= ~anchored[self._row_segment]
+        if fit.anchored.any():
+            seen &= ~fit.anchored[self._row_segment]
         self._deviation[seen] = departure[seen]
         size2 = (departure[seen] ** 2).sum(axis=1)
         self._spread[seen] = np.sqrt((1 - SPREAD_RATE) * self._spread[seen] ** 2 + SPREAD_RATE * size2)
