@@ -261,7 +261,7 @@ def measure(
     made = np.array(made_ns or [np.nan]) / 1e6
     exposed = np.array(exposed_ns or [np.nan]) / 1e6
     dropped = sum(after["stages"]["trigger"][k] - before["stages"]["trigger"][k] for k in ("dropped", "stream_dropped"))
-    waits = [(s["identification"] or {}).get("waits", {}) for s in (before, after)]
+    late = [(s["identification"] or {}).get("late", {}) for s in (before, after)]
     return {
         "rate_hz": rate_hz,
         "world": f"scenario {scenario.name}"
@@ -280,9 +280,8 @@ def measure(
         "mid_max": float(np.max(from_mid)),
         "over_20": int(np.sum(from_mid > 20.0)),
         "late": delta("capture.", "late"),
-        "waits": waits[1].get("count", 0) - waits[0].get("count", 0),
-        "waited_ms": waits[1].get("total_ms", 0.0) - waits[0].get("total_ms", 0.0),
-        "longest_wait_ms": waits[1].get("longest_ms", 0.0),
+        "late_answers": late[1].get("answers", 0) - late[0].get("answers", 0),
+        "longest_late": late[1].get("longest_frame_sets", 0),
         "detect_ms": delta("capture.", "detect_us") / 1e3 / max(delta("capture.", "frames"), 1),
         "p50": float(np.percentile(lat, 50)),
         "p99": float(np.percentile(lat, 99)),
@@ -340,9 +339,8 @@ def line(r: dict) -> str:
         f"{r['made_p99']:.2f}, made->received p99 {r['sent_p99']:.2f}; before it, trigger->"
         f"complete p50 {r['exposed_p50']:.1f} p99 {r['exposed_p99']:.1f}); {r['poses']} poses of {r['pulses']} pulses "
         f"({r['lost']} lost, {r['incomplete']} incomplete; segments tracked p50 {r['tracked']:.0%}, "
-        f"some in {r['some_tracked']:.0%} of the poses; the frame sets waited for {r['waits']} identification "
-        f"answers, {r['waited_ms']:.0f} ms in all, at most {r['longest_wait_ms']:.1f} ms); CPU, in cores: daemon "
-        f"{r['cpu_daemon']:.2f} "
+        f"some in {r['some_tracked']:.0%} of the poses; {r['late_answers']} identification answers late, at most "
+        f"{r['longest_late']} frame sets); CPU, in cores: daemon {r['cpu_daemon']:.2f} "
         f"(detection {r['detect']:.2f}, camera threads' other work {r['cameras']:.2f}, assembler "
         f"{r['assemble']:.2f}, publishing {r['publish']:.2f}), processing worker {r['cpu_processing']:.2f} "
         f"(its calls {r['process']:.2f}; its "

@@ -95,8 +95,8 @@ def kinematics(*, untracked: str = "l_foot", seed: int = 0) -> tuple[Kinematics,
 
 def labelled_markers() -> LabelledMarkers:
     """An identifier output: 3 points, the first two labelled (the first identified from the subject's geometry in
-    this frame, the second tracked and found from a prediction), the third unlabelled; every other marker unseen;
-    two segments, the second untracked."""
+    this frame, by an identification asked 4 frame sets before, the second tracked and found from a prediction),
+    the third unlabelled; every other marker unseen; two segments, the second untracked."""
     names = MARKERSET.names
     m3 = Markers3D(
         CAMERAS,
@@ -116,7 +116,16 @@ def labelled_markers() -> LabelledMarkers:
     source = sources(point)
     source[0] = "subject"
     return LabelledMarkers(
-        names, positions, point, reid, np.array([2]), m3, source, ("pelvis", "r_thigh"), np.array([0.97654, 0.0])
+        names,
+        positions,
+        point,
+        reid,
+        np.array([2]),
+        m3,
+        source,
+        ("pelvis", "r_thigh"),
+        np.array([0.97654, 0.0]),
+        identification_age=4,
     )
 
 

@@ -91,7 +91,9 @@ class Marker:
 @dataclasses.dataclass(frozen=True)
 class Markers:
     """A ``markers`` message: the labelled markers by name (in the marker set's order), the unlabelled points
-    (``(x, y, z)`` mm each) and each segment's identification confidence (0 to 1)."""
+    (``(x, y, z)`` mm each), each segment's identification confidence (0 to 1), and when an identification of the
+    subject was answered in this frame set, how many frame sets after its question (``identification_age``; None
+    otherwise, and from a daemon older than wire protocol 1.5)."""
 
     frame: int
     trigger_index: int | None
@@ -101,6 +103,7 @@ class Markers:
     labelled: Mapping[str, Marker]
     unlabelled: tuple[Vector, ...]
     confidence: Mapping[str, float]
+    identification_age: int | None
     raw: Mapping[str, Any] = dataclasses.field(repr=False, compare=False)
 
 
@@ -242,6 +245,7 @@ def markers(m: Mapping[str, Any], t_receive_ns: int | None = None) -> Markers:
         labelled,
         tuple(_vector(u["xyz_mm"]) for u in m["unlabelled"]),
         dict(m.get("confidence", {})),
+        m.get("identification_age"),
         m,
     )
 

@@ -292,6 +292,7 @@ class Start:
     tracking: TrackingConfig = link.field(link.PICKLED)
     identify_in_worker: bool
     template: bool
+    recorded: bool
     publish: PublishConfig = link.field(link.PICKLED)
     realtime_priority: int
     log_level: str
@@ -306,6 +307,7 @@ class ProcessFrameSet:
     counters: Mapping[str, CameraSyncStats] = link.field(COUNTERS)
     mode: str
     recording: bool
+    identification_age: int | None = link.field(link.Maybe(link.INT))
 
 
 @PROCESSING.message(18)
@@ -434,7 +436,9 @@ class ProcessWorker:
     The subject is identified from its geometry in a worker of the worker's (``identify_in_worker``, the daemon's
     way: the frame sets do not wait for it; :mod:`.identify.background`), or in the frame set that asks for it (the
     labels a :class:`~mocapd.daemon.stages.process.Processor` in this process would give); without a subject, with
-    ``template``, from the marker set's template until it is calibrated from its walking (``model.template``)."""
+    ``template``, from the marker set's template until it is calibrated from its walking (``model.template``). With
+    ``recorded``, the frame sets are a recording's (a replay): identified in the frame set that asks, each answer
+    taken in the frame set the recording took it in (:meth:`submit`'s ``identification_age``)."""
 
     def __init__(
         self,
@@ -450,6 +454,7 @@ class ProcessWorker:
         realtime_priority: int = 0,
         identify_in_worker: bool = True,
         template: bool = False,
+        recorded: bool = False,
     ):
         self._process, self._link = worker.spawn(__name__, PROCESSING)
         self.budget_bytes = 0
@@ -491,6 +496,7 @@ class ProcessWorker:
                     tracking,
                     identify_in_worker,
                     template,
+                    recorded,
                     publish,
                     realtime_priority,
                     logging.getLevelName(logging.getLogger().getEffectiveLevel()),
@@ -514,10 +520,17 @@ class ProcessWorker:
 
     @classmethod
     def configured(
-        cls, config: DaemonConfig, calibration: Calibration, markerset: MarkerSet, subject: Subject | None
+        cls,
+        config: DaemonConfig,
+        calibration: Calibration,
+        markerset: MarkerSet,
+        subject: Subject | None,
+        *,
+        recorded: bool = False,
     ) -> ProcessWorker:
         """The worker of a daemon configured by ``config`` (its ``[model]``, ``[correspond]``, ``[labelling]``,
-        ``[tracking]``, ``[publish]`` and ``pipeline.realtime_priority``)."""
+        ``[tracking]``, ``[publish]`` and ``pipeline.realtime_priority``); ``recorded``: of a replay whose session
+        says where each identification's answer was taken."""
         return cls(
             calibration,
             markerset,
@@ -529,6 +542,7 @@ class ProcessWorker:
             publish=config.publish,
             realtime_priority=config.pipeline.realtime_priority,
             template=config.model.template,
+            recorded=recorded,
         )
 
     def submit(
@@ -539,12 +553,14 @@ class ProcessWorker:
         mode: str,
         recording: bool,
         wait: bool = False,
+        identification_age: int | None = None,
     ) -> bool:
         """Send ``frame_set`` to be processed and its messages published
         (:func:`~mocapd.daemon.wire.messages.of_result`), without waiting for that; :meth:`collect` gives what came of
         it. False, and nothing sent, when the worker has :attr:`budget_bytes` of frame sets to answer already (``wait``:
-        send anyway, waiting for room on the link if need be, as a replay does)."""
-        request = PROCESSING.encode(ProcessFrameSet(frame_set, counters, mode, recording))
+        send anyway, waiting for room on the link if need be, as a replay does). ``identification_age``: the
+        recording's for ``frame_set``, when ``recorded``."""
+        request = PROCESSING.encode(ProcessFrameSet(frame_set, counters, mode, recording, identification_age))
         return self._send(request, frame_set=True, wait=wait)
 
     def collect(self) -> Processed:
@@ -691,7 +707,10 @@ class _Worker:
         fs, recording = request.frame_set, request.recording
         made, t_published_ns = [], 0
         for message in messages.of_result(
-            self.processor.process(fs), request.counters, mode=request.mode, recording=recording
+            self.processor.process(fs, request.identification_age),
+            request.counters,
+            mode=request.mode,
+            recording=recording,
         ):
             self.publisher.publish(message)
             made.append(message)
@@ -763,6 +782,7 @@ def _set_up(start: Start) -> _Worker:
         tracking=start.tracking,
         identify_in_worker=start.identify_in_worker,
         template=start.template,
+        recorded=start.recorded,
     )
     return _Worker(processor, Publisher(start.publish), start.publish.description_interval_s)
 

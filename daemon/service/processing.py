@@ -151,16 +151,31 @@ class Processing:
         self._latency_ns: deque[int] = deque(maxlen=100_000)
         self._ready = False
 
-    def submit(self, frame_set: FrameSet, counters: Mapping[str, CameraSyncStats], *, wait: bool | None = None) -> bool:
-        """Send ``frame_set`` (with the cameras' ``counters``) to the worker and queue it for the processing thread;
-        False, and neither done, when the queue or the worker's link is full (counted dropped). ``wait`` (default:
-        the ``wait`` given at construction) waits for room instead, and is False only when the daemon stops first
-        (the set sent but not queued). One thread submits."""
+    def submit(
+        self,
+        frame_set: FrameSet,
+        counters: Mapping[str, CameraSyncStats],
+        *,
+        wait: bool | None = None,
+        identification_age: int | None = None,
+    ) -> bool:
+        """Send ``frame_set`` (with the cameras' ``counters``; a replay's: with the ``identification_age`` its
+        recorded labels had) to the worker and queue it for the processing thread; False, and neither done, when the
+        queue or the worker's link is full (counted dropped). ``wait`` (default: the ``wait`` given at
+        construction) waits for room instead, and is False only when the daemon stops first (the set sent but not
+        queued). One thread submits."""
         wait = self._wait if wait is None else wait
         recorder = self.recording.recorder
         recording = recorder is not None and recorder.recording
         if wait:
-            sent = self.worker.submit(frame_set, counters, mode=self._mode, recording=recording, wait=True)
+            sent = self.worker.submit(
+                frame_set,
+                counters,
+                mode=self._mode,
+                recording=recording,
+                wait=True,
+                identification_age=identification_age,
+            )
             return sent and wait_room(self.queue, (frame_set, recorder if recording else None), self._stopping)
         # only the submitting thread fills the queue: not full now, it has room after the send
         if self.queue.full() or not self.worker.submit(frame_set, counters, mode=self._mode, recording=recording):

@@ -1,8 +1,9 @@
 """A recorded session as a source of frame sets, in place of the cameras and the assembler (``mocapd replay``).
 
 The frame sets are the session's own, rebuilt exactly (docs/recording.md), each with the per-camera counters its
-recorded ``pose`` carried; with ``redetect``, the centroids of every member whose raw frame the session kept are
-detected again as the session's ``[detect]`` has it.
+recorded ``pose`` carried and the ``identification_age`` its recorded ``markers`` had (where the live run took an
+identification's answer; :func:`records_identification`); with ``redetect``, the centroids of every member whose
+raw frame the session kept are detected again as the session's ``[detect]`` has it.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ from .processing import Processing
 
 log = logging.getLogger(__name__)
 
+IDENTIFICATION_AGE_SCHEMA = (1, 5)
+"""The wire protocol whose ``markers`` first had ``identification_age``."""
+
 
 def frame_sets(
     session: SessionReader,
@@ -35,8 +39,9 @@ def frame_sets(
     speed: float | None,
     stopping: threading.Event,
     redetect: tuple[Calibration, DetectConfig] | None = None,
-) -> Iterator[tuple[FrameSet, dict[str, CameraSyncStats]]]:
-    """The session's frame sets and their counters (cameras ``camera_ids``), each when it is due: at the recorded
+) -> Iterator[tuple[FrameSet, dict[str, CameraSyncStats], int | None]]:
+    """The session's frame sets, their counters (cameras ``camera_ids``) and their recorded ``identification_age``
+    (:func:`recorded_identification_age`), each when it is due: at the recorded
     pace times ``speed`` from the first (None: at once). Ends early, with nothing more, once ``stopping`` is set.
     ``redetect``: the calibration and detector settings that detect the raw frames again."""
     start_ns, first_ns = time.monotonic_ns(), None
@@ -51,7 +56,7 @@ def frame_sets(
                 return
         elif stopping.is_set():
             return
-        yield frame_set, recorded_counters(record.published, camera_ids)
+        yield frame_set, recorded_counters(record.published, camera_ids), recorded_identification_age(record.published)
 
 
 def feed(
@@ -66,8 +71,8 @@ def feed(
     """The replay thread: the session's frame sets (:func:`frame_sets` of the cameras ``camera_ids``) to
     ``processing``, none dropped, then :meth:`.Processing.end` (unless the daemon stopped first)."""
     sent = 0
-    for frame_set, counters in frame_sets(session, camera_ids, speed=speed, stopping=stopping, redetect=redetect):
-        if not processing.submit(frame_set, counters, wait=True):
+    for frame_set, counters, age in frame_sets(session, camera_ids, speed=speed, stopping=stopping, redetect=redetect):
+        if not processing.submit(frame_set, counters, wait=True, identification_age=age):
             return
         sent += 1
     if not stopping.is_set():
@@ -104,6 +109,23 @@ class RawFrames:
                 c = self._detectors[cid].process(frame)
             centroids.append(c)
         return dataclasses.replace(frame_set, centroids=tuple(centroids))
+
+
+def records_identification(session: SessionReader) -> bool:
+    """Whether ``session``'s ``markers`` say where each identification's answer was taken (``identification_age``,
+    wire protocol 1.5 on): then a replay takes each there, and labels as the live run did. An older session's are
+    taken as they come, as live."""
+    major, minor = (int(v) for v in session.manifest.schema_version.split(".")[:2])
+    return (major, minor) >= IDENTIFICATION_AGE_SCHEMA
+
+
+def recorded_identification_age(published: Sequence[Sequence[bytes]]) -> int | None:
+    """The ``identification_age`` of a recorded ``markers`` message (None when it had none, or none was
+    recorded)."""
+    for topic, body in published:
+        if topic == messages.MARKERS:
+            return json.loads(body).get("identification_age")
+    return None
 
 
 def recorded_counters(published: Sequence[Sequence[bytes]], camera_ids: Sequence[str]) -> dict[str, CameraSyncStats]:

@@ -50,7 +50,7 @@ from .notify import Notifier
 from .process_worker import ProcessWorker
 from .processing import Processing, Requests
 from .recorder import Recording, manifest
-from .replay_source import feed
+from .replay_source import feed, records_identification
 from .static_job import StaticJobs
 from .wand_job import WandJobs
 
@@ -156,7 +156,9 @@ class Runtime:
                     stopping=self.stopping,
                     context=self._context,
                 )
-            self.processor = ProcessWorker.configured(config, calibration, markerset, subject)
+            self.processor = ProcessWorker.configured(
+                config, calibration, markerset, subject, recorded=replay is not None and records_identification(replay)
+            )
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
             if self.nodes is not None:

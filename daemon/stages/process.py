@@ -46,8 +46,8 @@ class IdentificationStatus:
     had been identified (``reacquisitions``: after a loss), lost segments found again while others were tracked
     (``segments_reacquired``), the markers the last identification left in doubt (``in_doubt``), the
     tracker's swap check (``swaps_detected`` = ``swaps_corrected`` + ``swaps_dropped``), and the answers of the
-    identification worker the frame sets waited for (``waits``, ``waited_ms`` in all, ``longest_wait_ms``: the
-    worker slower than its delay, :mod:`.identify.background`)."""
+    identification worker that came after their frame set (``late_answers``, the worker slower than its delay,
+    :mod:`.identify.background`; not waited for) and the most frame sets one came after it (``longest_late``)."""
 
     identified: bool = False
     source: str | None = None
@@ -58,9 +58,8 @@ class IdentificationStatus:
     swaps_detected: int = 0
     swaps_corrected: int = 0
     swaps_dropped: int = 0
-    waits: int = 0
-    waited_ms: float = 0.0
-    longest_wait_ms: float = 0.0
+    late_answers: int = 0
+    longest_late: int = 0
 
 
 class Processor:
@@ -73,7 +72,10 @@ class Processor:
     been identified in any posture from its own geometry (:mod:`.identify.acquire`, in the frame sets as they come);
     until then they are tracked unlabelled. With ``identify_in_worker`` that identification runs in a worker process
     (:mod:`.identify.background`: the live daemon, whose frame sets do not wait for it; :meth:`close` stops it);
-    without, in the frame set that asks for it (the same labels for the same frame sets, every time)."""
+    without, in the frame set that asks for it (the same labels for the same frame sets, every time). With
+    ``recorded`` (a replay), in the frame set that asks for it too, but its answer taken in the frame set the
+    recording says (``process``'s ``identification_age``, :class:`~.identify.pipeline.MarkerPipeline`): the labels of
+    the live run, whichever way it identified."""
 
     def __init__(
         self,
@@ -87,8 +89,10 @@ class Processor:
         tracking: TrackingConfig = TrackingConfig(),
         identify_in_worker: bool = False,
         template: bool = False,
+        recorded: bool = False,
     ):
-        self.identify_in_worker = identify_in_worker
+        self.identify_in_worker = identify_in_worker and not recorded
+        self.recorded = recorded
         self.template = template
         """Without a subject, identify it from the marker set's template and calibrate it from its walking
         (``model.template``, :mod:`.identify.template`)."""
@@ -96,7 +100,7 @@ class Processor:
         """The worker that identifies the subject when :attr:`identify_in_worker` (one for every pipeline the
         processor makes), started here and waited for: it is ready before the first frame set (a worker that became
         ready in the middle of the frame sets would make their labels depend on when)."""
-        if identify_in_worker:
+        if self.identify_in_worker:
             self._identification_worker = self._started(markerset, subject)
         self.calibration = calibration
         self.markerset = markerset
@@ -120,6 +124,7 @@ class Processor:
             **self.stages,
             identifiers=self._worker if self.identify_in_worker else InProcess,
             template=self.template,
+            recorded=self.recorded,
         )
 
     def _worker(self, markerset: MarkerSet, subject: Subject) -> InWorker:
@@ -151,8 +156,9 @@ class Processor:
     def _model(self, subject: Subject | None) -> SegmentModel | None:
         return None if subject is None else SegmentModel(self.markerset, subject, min_markers=self.min_markers)
 
-    def process(self, frame_set: FrameSet) -> Result:
-        labelled = self.pipeline.process(frame_set.uv_px())
+    def process(self, frame_set: FrameSet, identification_age: int | None = None) -> Result:
+        """What ``frame_set`` becomes; ``identification_age``: with ``recorded``, the recording's for it."""
+        labelled = self.pipeline.process(frame_set.uv_px(), identification_age)
         self.labelled = self.labelled or self.pipeline.identified  # (a subject identified in any posture)
         kinematics = None if self.model is None else self.model.process(labelled.positions_mm[None])
         return Result(frame_set, labelled, kinematics)
@@ -201,9 +207,8 @@ class Processor:
             swaps.detected,
             swaps.corrected,
             swaps.dropped,
-            p.waits,
-            1e3 * p.waited_s,
-            1e3 * p.longest_wait_s,
+            p.late_answers,
+            p.longest_late,
         )
 
     def unlabelled(self) -> tuple[str, ...]:

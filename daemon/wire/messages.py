@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # the stages' types: a client (mocapctl) needs none of them
     from mocapd.daemon.stages.reconstruct.correspond import Markers3D
     from mocapd.drivers.trigger import TriggerStats
 
-SCHEMA_VERSION = "1.4"
+SCHEMA_VERSION = "1.5"
 """``MAJOR.MINOR`` of the wire protocol: MINOR grows when keys are added, MAJOR when a key changes meaning."""
 
 POSE, MARKERS, STATUS, DESCRIPTION, CALIBRATION = b"pose", b"markers", b"status", b"description", b"calibration"
@@ -246,15 +246,15 @@ CONFIDENCE_DECIMALS = 3
 
 
 def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int) -> list[bytes]:
-    """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``,
-    ``positions_mm`` (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), ``markers``, the
-    frame's :class:`~mocapd.daemon.stages.reconstruct.correspond.Markers3D`, ``source`` (M,), and ``segments`` with
-    their
-    ``confidence`` (S,)). Each marker carries its residual (the mean distance from the point to its rays, mm), the
-    cameras whose rays made it, flags: ``occluded`` (not seen), ``predicted`` (found from the tracker's
-    prediction), ``reidentified`` (labelled again after one or more frames unseen), and how its label was obtained
-    (``source``, :data:`~mocapd.daemon.stages.identify.tracking.SOURCES`; None when not seen); each segment its
-    confidence."""
+    """The ``markers`` message: the identifier's ``LabelledMarkers`` of one frame set (``names``, ``positions_mm``
+    (M, 3), ``point`` (M,), ``reidentified`` (M,), ``unlabelled`` (U,), ``markers``, the frame's
+    :class:`~mocapd.daemon.stages.reconstruct.correspond.Markers3D`, ``source`` (M,), ``segments`` with their
+    ``confidence`` (S,), and ``identification_age``). Each marker carries its residual (the mean distance from the
+    point to its rays, mm), the cameras whose rays made it, flags: ``occluded`` (not seen), ``predicted`` (found
+    from the tracker's prediction), ``reidentified`` (labelled again after one or more frames unseen), and how its
+    label was obtained (``source``, :data:`~mocapd.daemon.stages.identify.tracking.SOURCES`; None when not seen);
+    each segment its confidence; and, when an identification of the subject was answered in this frame set, how
+    many frame sets after its question (null otherwise)."""
     xyz, residual, seen_by = _points(labelled.markers)
     predicted = (labelled.markers.predicted >= 0).tolist()
     out = []
@@ -300,6 +300,7 @@ def markers(frame_set: FrameSet, labelled: LabelledMarkers, *, t_publish_ns: int
                 "labelled": out,
                 "unlabelled": unlabelled,
                 "confidence": dict(zip(labelled.segments, confidence)),
+                "identification_age": labelled.identification_age,
             },
             finite=("labelled", "unlabelled"),
         ),
@@ -385,7 +386,7 @@ def identification_body(i: IdentificationStatus) -> dict[str, Any]:
         "segments_reacquired": i.segments_reacquired,
         "in_doubt": list(i.in_doubt),
         "swaps": {"detected": i.swaps_detected, "corrected": i.swaps_corrected, "dropped": i.swaps_dropped},
-        "waits": {"count": i.waits, "total_ms": round(i.waited_ms, 3), "longest_ms": round(i.longest_wait_ms, 3)},
+        "late": {"answers": i.late_answers, "longest_frame_sets": i.longest_late},
     }
 
 

@@ -118,8 +118,11 @@ def test_every_websocket_message_is_the_protocols_and_valid(daemon):
     poses = [m["frame"] for m in got if topic_of(m) == "pose"]
     markers = [m["frame"] for m in got if topic_of(m) == "markers"]
     # At 20 Hz, below the display's 60 Hz, the frame sets go out as they come (but one that the daemon dropped, or
-    # that a processor taken away delayed until the next replaced it: latest wins), each pose with its markers.
-    assert len(poses) >= 30 and poses == sorted(set(poses))
+    # that a processor taken away delayed until the next replaced it: latest wins), each pose with its markers. (Of
+    # the frame sets between the first and the last received, not of the window's 50: a loaded machine's daemon
+    # made 29 in it, once.)
+    assert len(poses) >= 10 and poses == sorted(set(poses))
+    assert len(poses) >= 0.8 * (poses[-1] - poses[0] + 1), poses
     assert set(poses) - {poses[-1]} <= set(markers)  # the last pose's markers may come after the window
 
 

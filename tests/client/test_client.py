@@ -227,6 +227,7 @@ def _other_markerset() -> tuple[dict, dict, dict]:
         ],
         "unlabelled": [{"xyz_mm": [7.0, 8.0, 9.0], "residual_mm": 0.5, "cameras": ["north", "south"]}],
         "confidence": {"thorax": 0.9, "head": 0.0},
+        "identification_age": 6,
     }
     for name, m in (("description", description), ("pose", pose), ("markers", markers)):
         validate(name, m)
@@ -262,6 +263,7 @@ def test_messages_of_another_marker_set_over_a_real_socket():
     assert (
         m.labelled["HEAD"].flags == ("occluded",) and m.unlabelled == ((7.0, 8.0, 9.0),) and m.confidence["head"] == 0
     )
+    assert m.identification_age == 6
 
 
 def test_a_subscriber_attached_to_an_event_loop_hands_on_every_message_and_each_garbled_one_as_an_error():
@@ -296,6 +298,7 @@ def test_each_topic_from_the_daemons_own_builders():
     first, second = list(m.labelled.values())[:2]
     assert first.source == "subject" and second.flags == ("predicted", "reidentified") and second.xyz_mm == (4, 5, 6)
     assert m.unlabelled == ((7.0, 8.0, 9.0),) and m.confidence == {"pelvis": 0.977, "r_thigh": 0.0}
+    assert m.identification_age == 4
     c = client.parse(messages.calibration(calibration_progress("failed"), t_publish_ns=1))
     assert isinstance(c, client.Calibration) and c.over and c.phase == "failed" and "too few wand samples" in c.error
     assert not client.parse(messages.calibration(calibration_progress(), t_publish_ns=1)).over

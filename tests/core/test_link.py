@@ -63,7 +63,7 @@ FRAME_SET = FrameSet(
     skew_ns=None,
 )
 STATE = pw.WorkerState(
-    17, pw.Published(5, 1), IdentificationStatus(True, "static", 2, 1, 3, ("RASIS", "LASIS"), 4, 3, 1, 2, 7.25, 5.5)
+    17, pw.Published(5, 1), IdentificationStatus(True, "static", 2, 1, 3, ("RASIS", "LASIS"), 4, 3, 1, 2, 5)
 )
 
 
@@ -104,12 +104,15 @@ EXAMPLES = {
             TrackingConfig(),
             True,
             False,
+            False,
             PublishConfig(endpoint="tcp://127.0.0.1:*"),
             0,
             "INFO",
         ),
-        pw.ProcessFrameSet(FRAME_SET, {"cam0": CameraSyncStats(1, 2, 3, 4, 5, 6, 7, 8, 9)}, "live", True),
-        pw.ProcessFrameSet(dataclasses.replace(FRAME_SET, centroids=(None,) * 4, run=None, index=None), {}, "x", False),
+        pw.ProcessFrameSet(FRAME_SET, {"cam0": CameraSyncStats(1, 2, 3, 4, 5, 6, 7, 8, 9)}, "live", True, None),
+        pw.ProcessFrameSet(
+            dataclasses.replace(FRAME_SET, centroids=(None,) * 4, run=None, index=None), {}, "replay", False, 7
+        ),
         pw.CaptureStatic(4, 100, True, False),
         pw.EndStatic(4),
         pw.Replace(CALIBRATION, None),
@@ -164,7 +167,7 @@ def _type_id(protocol: link.Protocol, cls: type) -> int:
 
 
 def test_a_frame_set_keeps_its_values_and_dtypes_and_none_where_a_camera_is_missing():
-    back = pw.PROCESSING.decode(pw.PROCESSING.encode(pw.ProcessFrameSet(FRAME_SET, {}, "live", False))).frame_set
+    back = pw.PROCESSING.decode(pw.PROCESSING.encode(pw.ProcessFrameSet(FRAME_SET, {}, "live", False, None))).frame_set
     assert same(back, FRAME_SET)
     assert back.centroids[1] is None and back.centroids[3].trigger_index is None and len(back.centroids[2]) == 0
     assert back.centroids[0].flags.dtype == np.uint8 and back.centroids[0].uv_px.shape == (40, 2)
@@ -234,7 +237,7 @@ def test_another_version_an_unknown_type_a_truncated_or_garbled_message_is_refus
         rw.RENDER.decode(data + bytes(8))
     with pytest.raises(link.LinkError, match="not one of its messages"):
         pw.PROCESSING.decode(data)  # another link's
-    request = pw.PROCESSING.encode(pw.ProcessFrameSet(FRAME_SET, {}, "live", False))
+    request = pw.PROCESSING.encode(pw.ProcessFrameSet(FRAME_SET, {}, "live", False, None))
     rng = np.random.default_rng(1)
     for _ in range(300):  # bytes changed anywhere after the header: refused, or read as some message, never a crash
         garbled = bytearray(request)

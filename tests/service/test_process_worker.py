@@ -190,9 +190,11 @@ def test_the_stages_errors_come_back_and_a_worker_that_has_gone_is_lost(world):
         words = dataclasses.replace(fs.centroids[0], uv_px=np.full((len(fs.centroids[0]), 2), "abc"))
         with pytest.raises(RuntimeError, match="ValueError: could not convert"):  # not one of ours: its text
             remote._call(
-                ProcessFrameSet(dataclasses.replace(fs, centroids=(words, *fs.centroids[1:])), counters, "live", False)
+                ProcessFrameSet(
+                    dataclasses.replace(fs, centroids=(words, *fs.centroids[1:])), counters, "live", False, None
+                )
             )
-        request = PROCESSING.encode(ProcessFrameSet(frame_set(world, 0), counters, "live", False))
+        request = PROCESSING.encode(ProcessFrameSet(frame_set(world, 0), counters, "live", False, None))
         for garbled, error in [
             (request[:-3], "ProcessFrameSet of .* bytes that does not read"),  # truncated
             (request[:20] + b"\xff" * (len(request) - 20), "does not read"),  # garbled

@@ -44,6 +44,8 @@ def test_a_replay_gives_what_was_published_live_bit_for_bit(recorded):
     tmp, reader = recorded
     live = [m for _, r in reader.frame_sets() for m in r.published]
     assert sum(m[0] == messages.POSE for m in live) > 100, reader.report()
+    ages = [json.loads(m[1])["identification_age"] for m in live if m[0] == messages.MARKERS]
+    assert any(age is not None and age > 0 for age in ages)  # the identification worker's answers, as they came
     got, elapsed = replayed(reader.directory, tmp / "mocapd.toml")
     assert [content(m) for m in got] == [content(m) for m in live]
     replayed_pose = [json.loads(m[1]) for m in got if m[0] == messages.POSE]

@@ -13,7 +13,8 @@ from test_acquire import CAST, CAST_MEDIAL, turned, world_of
 
 from mocapd.daemon.core.worker import WorkerLost
 from mocapd.daemon.stages.identify.background import Ask, InProcess, InWorker
-from mocapd.daemon.stages.identify.pipeline import MarkerPipeline
+from mocapd.daemon.stages.identify.pipeline import CATCH_UP_FRAMES, MarkerPipeline
+from mocapd.daemon.stages.identify.tracking import Tracker
 from mocapd.daemon.stages.model.subject import calibrate
 
 
@@ -108,9 +109,11 @@ def walk_in():
     return session, subject, list(session.walk(2.5, start_s=0.0))
 
 
-def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
-    """The pipeline over ``frames`` (with ``identifiers``, default in process): the first frame with labels, and the
-    labels' score from then on."""
+def _run(
+    session, subject, frames, identifiers=None, rate_hz: float | None = None
+) -> tuple[MarkerPipeline, int | None, support.LabelScore]:
+    """The pipeline over ``frames`` (with ``identifiers``, default in process; given at ``rate_hz`` as the daemon
+    receives them, or as fast as it goes): the first frame with labels, and the labels' score from then on."""
     pipeline = MarkerPipeline(
         session.calibration,
         session.markerset,
@@ -118,7 +121,10 @@ def _run(session, subject, frames, identifiers=None) -> tuple[MarkerPipeline, in
         **({} if identifiers is None else {"identifiers": lambda markerset, subject: identifiers}),
     )
     first, score = None, support.LabelScore()
+    start = time.monotonic()
     for k, frame in enumerate(frames):
+        if rate_hz is not None:
+            time.sleep(max(0.0, start + k / rate_hz - time.monotonic()))
         labelled = pipeline.process(frame.centroids)
         if first is None and (labelled.point >= 0).any():
             first = k
@@ -138,38 +144,93 @@ def test_a_late_identification_is_taken_in_its_frame_and_tracked_on_to_the_prese
     assert pipeline.acquisitions >= 1
 
 
-def test_a_worker_slower_than_its_delay_is_waited_for_and_labels_as_one_in_time(walk_in):
-    """The answer is taken in the frame set its delay says, however long the worker took: the labels depend on the
-    frame sets alone (a replay gives the live run's). A worker asked to answer in the next frame set, which takes
-    far longer than the loop here, labels every frame set as an identifier in process taken a frame set later."""
+class _Late(_Later):
+    """:class:`_Later`, each answer there only ``late`` frame sets after its own (a worker slower than its delay:
+    looked for once a frame set, never waited for)."""
+
+    def __init__(self, markerset, subject, frames: int, late: int):
+        super().__init__(markerset, subject, frames)
+        self.late, self._looked = late, 0
+
+    def answer(self, wait_s: float = 0.0):
+        self._looked += 1
+        if self._looked <= self.late:
+            return None
+        self._looked = 0
+        return super().answer()
+
+
+def test_a_late_answer_is_not_waited_for_and_its_backlog_is_caught_up_a_few_frame_sets_at_a_time(walk_in, monkeypatch):
+    """Every answer 9 frame sets after its due one: the frame sets go on meanwhile, the answer is taken in its frame
+    when it comes, and the 12 frame sets since are tracked again over the next ones, at most CATCH_UP_FRAMES in one;
+    counted late, and the labels as good as in time."""
+    session, subject, frames = walk_in
+    _, in_time, now = _run(session, subject, frames, _Later(session.markerset, subject, 4))
+    calls: list[int] = [0]
+    process = Tracker.process
+
+    def counted(self, markers):
+        calls[-1] += 1
+        return process(self, markers)
+
+    monkeypatch.setattr(Tracker, "process", counted)
+    pipeline = MarkerPipeline(
+        session.calibration,
+        session.markerset,
+        subject=subject,
+        identifiers=lambda markerset, subject: _Late(markerset, subject, 4, 9),
+    )
+    first, score = None, support.LabelScore()
+    for k, frame in enumerate(frames):
+        calls.append(0)
+        labelled = pipeline.process(frame.centroids)
+        if first is None and (labelled.point >= 0).any():
+            first = k
+        if first is not None:
+            score.add(labelled, frame)
+    assert in_time is not None and first is not None and first >= in_time + 9
+    assert pipeline.late_answers >= pipeline.acquisitions >= 1 and pipeline.longest_late == 9
+    assert max(calls) <= 1 + CATCH_UP_FRAMES < 12  # (the backlog of 12 in more than one frame set)
+    assert score.wrong == 0, score.swaps[:5]
+    assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
+
+
+def test_a_slow_worker_is_counted_late_and_a_replay_takes_its_answers_where_the_live_run_did(walk_in):
+    """A real worker asked to answer in the next frame set, which takes far longer than the loop here: its answers
+    are late (counted; by as many frame sets as this machine makes them), taken when they come, and label the walk
+    without a wrong label. A pipeline given the same frame sets as a recording (``recorded``: each with the
+    ``identification_age`` its labels had) labels every one of them as the live run did, identifying in process."""
     session, subject, frames = walk_in
     worker = InWorker(session.markerset, subject)
     try:
         assert worker.ready()
         worker.delay_frames = 1
-        live = MarkerPipeline(
+        pipeline = MarkerPipeline(
             session.calibration, session.markerset, subject=subject, identifiers=lambda markerset, subject: worker
         )
-        here = MarkerPipeline(
-            session.calibration,
-            session.markerset,
-            subject=subject,
-            identifiers=lambda markerset, subject: _Later(markerset, subject, 1),
-        )
-        for frame in frames:
-            a, b = live.process(frame.centroids), here.process(frame.centroids)
-            np.testing.assert_array_equal(a.point, b.point)
-            np.testing.assert_array_equal(a.source, b.source)
-        assert live.acquisitions == here.acquisitions >= 1
-        # the waits are counted (the status's): the worker's, not the answers there in time
-        assert here.waits == 0 and here.waited_s == 0.0
-        assert live.waits >= 1 and 0 < live.longest_wait_s <= live.waited_s
+        live = [pipeline.process(frame.centroids) for frame in frames]
     finally:
         worker.close()
+    score = support.LabelScore()
+    for labelled, frame in zip(live, frames):
+        score.add(labelled, frame)
+    ages = [labelled.identification_age for labelled in live if labelled.identification_age is not None]
+    assert pipeline.acquisitions >= 1 and pipeline.late_answers >= 1 and max(ages) > 1, ages
+    assert score.wrong == 0, score.swaps[:5]
+    replay = MarkerPipeline(session.calibration, session.markerset, subject=subject, recorded=True)
+    for k, (labelled, frame) in enumerate(zip(live, frames)):
+        again = replay.process(frame.centroids, labelled.identification_age)
+        assert again.identification_age == labelled.identification_age, k
+        np.testing.assert_array_equal(again.point, labelled.point, err_msg=f"frame set {k}")
+        np.testing.assert_array_equal(again.source, labelled.source, err_msg=f"frame set {k}")
+        np.testing.assert_array_equal(again.positions_mm, labelled.positions_mm, err_msg=f"frame set {k}")
+    assert replay.acquisitions == pipeline.acquisitions and isinstance(replay.identifiers, InProcess)
 
 
 def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):
-    """The worker is not asked while it starts (the frame sets go on unlabelled), and labels the walk once it has."""
+    """The worker is not asked while it starts (the frame sets go on unlabelled), and labels the walk once it has,
+    the frame sets given at the walk's rate as the daemon receives them (as fast as the loop goes, every answer comes
+    late by as many frame sets as the loop is quicker than the worker: 96.5 % labelled, once)."""
     session, subject, frames = walk_in
     worker = InWorker(session.markerset, subject)
     try:
@@ -179,7 +240,7 @@ def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk
         for frame in frames[:3]:
             assert worker.busy and (pipeline.process(frame.centroids).point < 0).all()
         assert worker.ready() and not worker.busy
-        pipeline, first, score = _run(session, subject, frames, worker)
+        pipeline, first, score = _run(session, subject, frames, worker, rate_hz=session.rate_hz)
     finally:
         worker.close()
     assert first is not None and pipeline.acquisitions >= 1

@@ -121,6 +121,11 @@ def test_markers_carry_residuals_cameras_flags_sources_confidence_and_the_unlabe
         "source": None,
     }
     assert m["confidence"] == {"pelvis": 0.977, "r_thigh": 0.0}
+    assert m["identification_age"] == 4
+    _, tracked = messages.parse(
+        messages.markers(frame_set(), dataclasses.replace(labelled_markers(), identification_age=None), t_publish_ns=1)
+    )
+    assert tracked["identification_age"] is None
     assert len(m["labelled"]) == len(MARKERSET.names)
     assert m["unlabelled"] == [{"xyz_mm": [7.0, 8.0, 9.0], "residual_mm": 0.7, "cameras": ["cam1", "cam2"]}]
 
@@ -139,8 +144,8 @@ def test_status_and_description():
 
 def identification() -> IdentificationStatus:
     """A subject identified from its geometry twice (once after a loss), a segment found again, a marker in doubt,
-    three swaps (two corrected), two answers of the identification worker waited for."""
-    return IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1, 2, 7.25049, 5.5)
+    three swaps (two corrected), two answers of the identification worker late (one by 5 frame sets)."""
+    return IdentificationStatus(True, "subject", 2, 1, 1, ("R.Thigh Front",), 3, 2, 1, 2, 5)
 
 
 def test_status_says_how_the_subject_is_identified():
@@ -153,7 +158,7 @@ def test_status_says_how_the_subject_is_identified():
         "segments_reacquired": 1,
         "in_doubt": ["R.Thigh Front"],
         "swaps": {"detected": 3, "corrected": 2, "dropped": 1},
-        "waits": {"count": 2, "total_ms": 7.25, "longest_ms": 5.5},
+        "late": {"answers": 2, "longest_frame_sets": 5},
     }
     _, s = messages.parse(messages.status(status(), t_publish_ns=9))
     assert s["identification"] is None

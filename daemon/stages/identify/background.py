@@ -6,8 +6,9 @@ processing worker keeps publishing every frame set while a subject is acquired.
 what was asked: :class:`InProcess` at once (the offline commands and the tests, where every frame set waits for its
 labels and the result is the same for the same frames), :class:`InWorker` from ``python -m`` this module, one
 request at a time, under the normal scheduler (its work is behind the frame path's, never before it), its answer
-taken :data:`DELAY_FRAMES` frame sets after the question. The pipeline (:class:`.pipeline.MarkerPipeline`) takes it
-on to the frame it has reached by tracking the frames in between again.
+taken :data:`DELAY_FRAMES` frame sets after the question, or as soon after as it comes (never waited for). The
+pipeline (:class:`.pipeline.MarkerPipeline`) takes it on to the frame it has reached by tracking the frames in
+between again.
 
 The worker's link (:data:`IDENTIFICATION`, :mod:`mocapd.daemon.core.link`): it is set up from a :class:`Start`, then
 each :class:`Ask` has one reply, its :class:`Answer` or :class:`Failed`; a :class:`UseSubject` has none.
@@ -33,8 +34,9 @@ log = logging.getLogger(__name__)
 
 NAME = "the identification worker"
 DELAY_FRAMES = 4
-"""A worker's answer is taken this many frame sets after its question: at 200 Hz 20 ms, about what an
-identification of 40 markers takes on one core (10-20 ms), so that the processing stage seldom waits for it."""
+"""A worker's answer is taken this many frame sets after its question at the earliest: at 200 Hz 20 ms, about what
+an identification of 40 markers takes on one core (10-20 ms), so that it is seldom late (a late answer is taken
+when it comes: the frame sets go on meanwhile)."""
 
 
 IDENTIFICATION = link.Protocol("the identification link", b"MIDN", 1)

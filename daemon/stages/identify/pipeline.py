@@ -22,7 +22,7 @@ from mocapd.daemon.stages.model.subject import Subject, calibrate
 from mocapd.daemon.stages.reconstruct.correspond import Markers3D, Reconstructor
 
 from .acquire import Identification, SubjectIdentifier
-from .background import Ask, Identifiers, InProcess
+from .background import Answer, Ask, Identifiers, InProcess
 from .labelling import StaticLabeller, StaticLabels
 from .template import SelfCalibration
 from .tracking import LabelledMarkers, Tracker, sources
@@ -56,19 +56,29 @@ published once identifications in other postures agree), from all points: it nee
 subject is calibrated from."""
 ANSWER_WAIT_S = 5.0
 """An identifier that has not answered this long after the answer's frame set is taken for gone."""
+CATCH_UP_FRAMES = 4
+"""Of the frame sets tracked since a question, at most this many are tracked again in one frame set once its answer
+is taken: as many as an answer in time needs (its identifier's ``delay_frames`` less one, :mod:`.background`), so
+that a late answer's longer backlog is caught up over the next frame sets, a few at a time, and never holds one
+frame set up."""
 
 
 @dataclasses.dataclass(eq=False)
 class _Question:
     """An identification asked for frame ``tag`` (:meth:`MarkerPipeline._ask`): the tracker as it was after that frame
     (``tracker``, a copy) and the frame's labels (``labelled``), which segments were lost (``lost``; None: the whole
-    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes."""
+    subject), and the 3-D points of the frames tracked since (``since``), to track again once the answer comes.
+    Once it has come: the markers it labelled and how (``taken``), and how many of ``since`` are tracked again
+    (``caught``); until then, when it was first due (``due_s``, monotonic s)."""
 
     tag: int
     tracker: Tracker
     labelled: LabelledMarkers
     lost: list[str] | None
     since: list[Markers3D] = dataclasses.field(default_factory=list)
+    taken: tuple[np.ndarray, str] | None = None
+    caught: int = 0
+    due_s: float | None = None
 
 
 class MarkerPipeline:
@@ -82,10 +92,15 @@ class MarkerPipeline:
 
     The identification is asked of ``identifiers(markerset, subject)`` (:mod:`.background`; default:
     :class:`.background.InProcess`, which answers at once: each frame set is labelled as if it waited for it). An
-    identifier in a worker process answers its ``delay_frames`` frame sets later, while these go on being tracked
-    (waited for if it is slower: the labels then depend on the frame sets alone, and a replay gives the live run's):
-    the answer is then taken in the frame it was asked for, and the frame sets since are tracked again from there.
-    The next question waits as many frame sets again.
+    identifier in a worker process answers its ``delay_frames`` frame sets later, while these go on being tracked:
+    the answer is then taken in the frame it was asked for, and the frame sets since are tracked again from there
+    (:data:`CATCH_UP_FRAMES` of them in a frame set at most). A slower identifier is not waited for: the frame sets
+    go on being tracked until its answer comes, and each one late is counted (:attr:`late_answers`). The next
+    question waits as many frame sets again. Each frame set's labels say how many frame sets after its question an
+    answer taken in it came (``identification_age``): the labels depend on it, not on the frame sets alone, and a
+    recording keeps it. With ``recorded``, the frame sets are a recording's, and each answer is taken in the frame
+    set whose recorded ``identification_age`` (:meth:`process`) says so (the identifier must have it then: an
+    :class:`~.background.InProcess`), so that a replay labels as the live run did however fast each identifier was.
 
     Without a subject, with ``template``: the subject is identified from the marker set's template, tracked, and
     calibrated from its own walking, then identified and tracked with its own geometry (:mod:`.template`;
@@ -102,8 +117,10 @@ class MarkerPipeline:
         tracking: TrackingConfig = TrackingConfig(),
         identifiers: Callable[[MarkerSet, Subject], Identifiers] = InProcess,
         template: bool = False,
+        recorded: bool = False,
     ):
         self.markerset = markerset
+        self.recorded = recorded
         self.reconstructor = Reconstructor(calibration, correspond)
         self.labeller = StaticLabeller(markerset, labelling)
         self.tracker = Tracker(markerset, subject, tracking)
@@ -118,12 +135,10 @@ class MarkerPipeline:
         """... of them after it had been identified (after a loss) ..."""
         self.segments_reacquired = 0
         """... and how many times a segment lost while others were tracked was identified again."""
-        self.waits = 0
-        """How many answers the frame sets waited for (an identifier slower than its ``delay_frames``) ..."""
-        self.waited_s = 0.0
-        """... how long in all (s) ..."""
-        self.longest_wait_s = 0.0
-        """... and at most (s): the frame path's stall while a subject is identified."""
+        self.late_answers = 0
+        """How many answers came after their frame set (an identifier slower than its ``delay_frames``) ..."""
+        self.longest_late = 0
+        """... and the most frame sets one came after it."""
         self.source: str | None = None
         """How the labels tracked were obtained at first: ``static`` (:meth:`label_static`), ``subject`` (from the
         subject's geometry), ``template`` (from the marker set's template, :attr:`template`) or ``self-calibrated``
@@ -133,6 +148,10 @@ class MarkerPipeline:
         self._frame = 0
         self._question: _Question | None = None
         self._rest = 0
+        self._age: int | None = None
+        """The ``identification_age`` of the frame set being processed: of the answer taken in it, as it came
+        (live) or as recorded (``recorded``)."""
+        self._recorded_age: int | None = None
         """Frame sets to go before the next question: as many as were tracked while the last one was out (its
         identifier's ``delay_frames`` less one), so that a worker identifies at most half the time (and leaves the
         rest of its core to the others)."""
@@ -174,10 +193,22 @@ class MarkerPipeline:
         of it tracked in the last frame set."""
         return self.identified and (self.subject is None or bool(self.tracker.tracked.any()))
 
-    def process(self, centroids: Sequence) -> LabelledMarkers:
+    def process(self, centroids: Sequence, identification_age: int | None = None) -> LabelledMarkers:
+        """The labels of one frame set; with ``recorded``, ``identification_age`` is what the recording's labels of
+        it said (:class:`MarkerPipeline`), and ignored otherwise."""
+        self._recorded_age, self._age = identification_age, None
         if self.template is None or self.template.settled(self._frame):
-            return self._process(centroids)
-        return self._from_template(centroids)
+            labelled = self._process(centroids)
+        else:
+            labelled = self._from_template(centroids)
+        if self.recorded and self._age != identification_age:
+            log.warning(
+                "replay: frame set %d took an identification asked %s frame sets before, the recording %s",
+                self._frame,
+                self._age,
+                identification_age,
+            )
+        return dataclasses.replace(labelled, identification_age=self._age)
 
     def _process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
@@ -249,44 +280,68 @@ class MarkerPipeline:
         except WorkerLost as e:
             self._in_process(e).ask(Ask(self._frame, points))
         question = _Question(self._frame, self.tracker, labelled, lost)
-        if not self.identifiers.delay_frames and (answer := self.identifiers.answer()) is not None:
+        at_once = self._recorded_age == 0 if self.recorded else not self.identifiers.delay_frames
+        if at_once and (answer := self.identifiers.answer()) is not None:
+            self._age = 0
             return self._take(question, answer.found)[0]
         question.tracker = self.tracker.copy()  # as it is now, to take the answer in when it comes
         self._question = question
         return labelled
 
     def _answered(self) -> tuple[np.ndarray, str] | None:
-        """Take the answer to the question out in the frame set :attr:`~.background.Identifiers.delay_frames`
-        after it was asked, waiting for it if it has not come yet (the same frame set live and in a replay, however
-        fast each identifier was): in the frame it was asked for, on the tracker as it was then, which then tracks
-        the frames since again and replaces :attr:`tracker`. The markers labelled by the answer (M,) bool and how
-        (their ``source``); None when none was due or taken. WorkerLost when none comes in :data:`ANSWER_WAIT_S`. A
-        wait is counted (:attr:`waits`, :attr:`waited_s`, :attr:`longest_wait_s`)."""
+        """Take the answer to the question out in the frame set :meth:`_received` gives it (never waited for): in the
+        frame it was asked for, on the tracker as it was then, which then tracks the frames since again,
+        :data:`CATCH_UP_FRAMES` a frame set, and replaces :attr:`tracker` once it has caught up. The markers
+        labelled by the answer (M,) bool and how (their ``source``) in the frame set that replaces it; None
+        otherwise."""
         question = self._question
-        if question is None or self._frame - question.tag < self.identifiers.delay_frames:
+        if question is None:
+            return None
+        if question.taken is None:
+            answer = self._received(question)
+            if answer is None:
+                return None
+            self._age = self._frame - question.tag
+            if answer.tag != question.tag:  # (not asked by this pipeline: dropped)
+                log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
+                return self._done(question)
+            _, taken, source = self._take(question, answer.found)
+            if not taken.any():
+                return self._done(question)
+            question.taken = taken, source
+        for markers in question.since[question.caught : question.caught + CATCH_UP_FRAMES]:
+            question.tracker.process(_unhinted(markers))
+        question.caught = min(question.caught + CATCH_UP_FRAMES, len(question.since))
+        if question.caught < len(question.since):
+            return None
+        self.tracker = question.tracker
+        self._done(question)
+        return question.taken
+
+    def _received(self, question: _Question) -> Answer | None:
+        """The answer to ``question`` when it is taken in this frame set: live, once it has come,
+        :attr:`~.background.Identifiers.delay_frames` after the question or later (counted late; WorkerLost when
+        none comes in :data:`ANSWER_WAIT_S` from when it was due); ``recorded``, where the recording took it."""
+        age = self._frame - question.tag
+        if self.recorded:
+            return self.identifiers.answer() if age == self._recorded_age else None
+        if age < self.identifiers.delay_frames:
             return None
         answer = self.identifiers.answer()
-        if answer is None:  # not there yet: waited for, and counted
-            started = time.monotonic()
-            answer = self.identifiers.answer(wait_s=ANSWER_WAIT_S)
-            waited = time.monotonic() - started
-            self.waits += 1
-            self.waited_s += waited
-            self.longest_wait_s = max(self.longest_wait_s, waited)
-        if answer is None:
-            raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
+        if answer is None:  # late: tracked on, looked for again in the next frame set
+            question.due_s = time.monotonic() if question.due_s is None else question.due_s
+            if time.monotonic() - question.due_s > ANSWER_WAIT_S:
+                raise WorkerLost(f"the identifier did not answer within {ANSWER_WAIT_S:g} s")
+            return None
+        late = age - self.identifiers.delay_frames
+        self.late_answers += late > 0
+        self.longest_late = max(self.longest_late, late)
+        return answer
+
+    def _done(self, question: _Question) -> None:
+        """No question out from now on; the next one after as many frame sets as this one took."""
         self._question = None
         self._rest = len(question.since)
-        if answer.tag != question.tag:  # (not asked by this pipeline: dropped)
-            log.warning("identification: the answer to frame %s came for frame %d", answer.tag, question.tag)
-            return None
-        _, taken, source = self._take(question, answer.found)
-        if not taken.any():
-            return None
-        for markers in question.since:
-            question.tracker.process(_unhinted(markers))
-        self.tracker = question.tracker
-        return taken, source
 
     def _in_process(self, lost: WorkerLost) -> InProcess:
         """The identification worker has gone (``lost``): identify in this process from now on (the question out,

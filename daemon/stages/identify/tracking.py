@@ -170,7 +170,9 @@ class LabelledMarkers:
     (M,) markers labelled in this frame after one or more frames unseen; ``unlabelled`` (U,) the points that have
     no label; ``markers`` the frame's unlabelled 3-D points, with their rays and residuals; ``source`` (M,) str how
     each label was obtained (one of :data:`SOURCES`; "" where not labelled); ``confidence`` (S,) per segment of
-    ``segments`` (the subject's; none without one), in [0, 1] (:meth:`Tracker._confidence`)."""
+    ``segments`` (the subject's; none without one), in [0, 1] (:meth:`Tracker._confidence`);
+    ``identification_age`` when an identification of the subject was answered in this frame set, how many frame sets
+    before it the question was asked (0: in this one; None: no answer; :mod:`.pipeline`)."""
 
     names: tuple[str, ...]
     positions_mm: np.ndarray
@@ -181,6 +183,7 @@ class LabelledMarkers:
     source: np.ndarray
     segments: tuple[str, ...] = ()
     confidence: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    identification_age: int | None = None
 
     def with_source(self, source: str, where: np.ndarray) -> LabelledMarkers:
         """These labels, the source of those labelled ``where`` (M,) bool set to ``source``."""
