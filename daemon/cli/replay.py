@@ -67,7 +67,17 @@ def build(args: argparse.Namespace) -> Runtime:
     elif m.subject and not cfg.pipeline.calibrate_subject:
         subject = loads_subject(m.subject, markerset, source=f"{where}: subject")
     speed = None if args.speed == "max" else float(args.speed)
-    return Runtime(cfg, calibration, (), markerset, subject=subject, replay=reader, speed=speed, redetect=args.frames)
+    return Runtime(
+        cfg,
+        calibration,
+        (),
+        markerset,
+        subject=subject,
+        replay=reader,
+        speed=speed,
+        redetect=args.frames,
+        as_recorded=not (args.calibration or args.subject),
+    )
 
 
 def _replay(args: argparse.Namespace) -> int:

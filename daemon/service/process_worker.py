@@ -526,11 +526,13 @@ class ProcessWorker:
         markerset: MarkerSet,
         subject: Subject | None,
         *,
+        replay: bool = False,
         recorded: bool = False,
     ) -> ProcessWorker:
         """The worker of a daemon configured by ``config`` (its ``[model]``, ``[correspond]``, ``[labelling]``,
-        ``[tracking]``, ``[publish]`` and ``pipeline.realtime_priority``); ``recorded``: of a replay whose session
-        says where each identification's answer was taken."""
+        ``[tracking]``, ``[publish]`` and ``pipeline.realtime_priority``). A ``replay``'s identifies in the worker
+        itself: each answer taken where the session says (``recorded``), or at once (each frame set waits for its
+        labels, the same every time)."""
         return cls(
             calibration,
             markerset,
@@ -541,6 +543,7 @@ class ProcessWorker:
             tracking=config.tracking,
             publish=config.publish,
             realtime_priority=config.pipeline.realtime_priority,
+            identify_in_worker=not replay,
             template=config.model.template,
             recorded=recorded,
         )

@@ -114,7 +114,7 @@ class RawFrames:
 def records_identification(session: SessionReader) -> bool:
     """Whether ``session``'s ``markers`` say where each identification's answer was taken (``identification_age``,
     wire protocol 1.5 on): then a replay takes each there, and labels as the live run did. An older session's are
-    taken as they come, as live."""
+    taken at once (each frame set waits for its labels)."""
     major, minor = (int(v) for v in session.manifest.schema_version.split(".")[:2])
     return (major, minor) >= IDENTIFICATION_AGE_SCHEMA
 

@@ -67,7 +67,9 @@ class Runtime:
     devices in that order (closed; the runtime configures and opens them). ``board`` (closed) is the trigger board
     of hardware sync, None in software sync. ``replay``: a recorded session instead of cameras (``mode``
     ``replay``), at ``speed`` × recorded (None: as fast as the processing goes), with ``redetect`` its raw frames
-    detected again. ``remote``: the calibrated cameras that camera nodes serve instead (camera id → the node's
+    detected again, and each identification's answer taken in the frame set the session took it in when it says
+    so (:func:`.replay_source.records_identification`; not ``as_recorded``, with another calibration or subject: at
+    once). ``remote``: the calibrated cameras that camera nodes serve instead (camera id → the node's
     name and its camera id: :mod:`.nodes`), which ``cameras`` leaves out.
 
     :meth:`start` opens everything and starts the threads; :meth:`wait` returns once :meth:`shutdown` was called
@@ -88,6 +90,7 @@ class Runtime:
         notifier: Notifier | None = None,
         context: zmq.Context | None = None,
         remote: Mapping[str, tuple[str, str]] | None = None,
+        as_recorded: bool = True,
     ):
         remote = remote or {}
         if replay is None and len(cameras) + len(remote) != len(calibration.cameras):
@@ -157,7 +160,12 @@ class Runtime:
                     context=self._context,
                 )
             self.processor = ProcessWorker.configured(
-                config, calibration, markerset, subject, recorded=replay is not None and records_identification(replay)
+                config,
+                calibration,
+                markerset,
+                subject,
+                replay=replay is not None,
+                recorded=replay is not None and as_recorded and records_identification(replay),
             )
             """The processing stage and the publisher, in a worker process of their own (:mod:`.process_worker`)."""
         except BaseException:
