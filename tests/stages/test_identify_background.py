@@ -4,6 +4,7 @@ one question at a time without making the asker wait, and a worker that has gone
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ import reconstruct_support as support
 from test_acquire import CAST, CAST_MEDIAL, turned, world_of
 
 from mocapd.daemon.core.worker import WorkerLost
+from mocapd.daemon.stages.identify import pipeline as pipeline_module
 from mocapd.daemon.stages.identify.background import Ask, InProcess, InWorker
 from mocapd.daemon.stages.identify.pipeline import CATCH_UP_FRAMES, MarkerPipeline
 from mocapd.daemon.stages.identify.tracking import Tracker
@@ -225,6 +227,50 @@ def test_a_slow_worker_is_counted_late_and_a_replay_takes_its_answers_where_the_
         np.testing.assert_array_equal(again.source, labelled.source, err_msg=f"frame set {k}")
         np.testing.assert_array_equal(again.positions_mm, labelled.positions_mm, err_msg=f"frame set {k}")
     assert replay.acquisitions == pipeline.acquisitions and isinstance(replay.identifiers, InProcess)
+
+
+@pytest.mark.parametrize("shift", [3, -2])
+def test_a_replay_out_of_step_with_its_recording_identifies_at_once(walk_in, caplog, shift):
+    """The recorded ages of a run whose answers came 6 frame sets after their questions, given ``shift`` frame sets
+    off (a recording started in the middle of a run is not in step with a replay, which starts afresh): the first
+    recorded answer that meets no question of its age puts the replay out of step, said in the log, and it then
+    labels the walk as the identifier in process does, at once."""
+    session, subject, frames = walk_in
+    live = MarkerPipeline(
+        session.calibration,
+        session.markerset,
+        subject=subject,
+        identifiers=lambda markerset, subject: _Later(markerset, subject, 6),
+    )
+    ages = [live.process(frame.centroids).identification_age for frame in frames]
+    assert set(ages) == {None, 6}
+    ages = ages[-shift:] + ages[:-shift]
+    _, at_once, now = _run(session, subject, frames)
+    replay = MarkerPipeline(session.calibration, session.markerset, subject=subject, recorded=True)
+    first, score = None, support.LabelScore()
+    for k, (frame, age) in enumerate(zip(frames, ages)):
+        labelled = replay.process(frame.centroids, age)
+        if first is None and (labelled.point >= 0).any():
+            first = k
+        if first is not None:
+            score.add(labelled, frame)
+    assert not replay.recorded and "not in step with the recording" in caplog.text
+    assert first is not None and score.wrong == 0, score.swaps[:5]
+    assert score.labelled_rate >= now.labelled_rate - 0.005, (score.labelled_rate, now.labelled_rate)
+
+
+def test_a_replay_whose_recording_never_answers_identifies_at_once_after_a_wait(walk_in, monkeypatch, caplog):
+    """No answer recorded at all (a recording started in the middle of a run, while its subject was tracked): the
+    replay's first question waits RECORDED_WAIT_FRAMES frame sets, then its answers are taken at once, and it labels
+    the walk-in (no earlier than the identifier in process, which answers at once from the first question)."""
+    session, subject, frames = walk_in
+    monkeypatch.setattr(pipeline_module, "RECORDED_WAIT_FRAMES", 20)
+    _, at_once, _ = _run(session, subject, frames)
+    replay = MarkerPipeline(session.calibration, session.markerset, subject=subject, recorded=True)
+    first = next(k for k, frame in enumerate(frames) if (replay.process(frame.centroids, None).point >= 0).any())
+    waited = re.search(r"frame set (\d+): no answer was recorded 20 frame sets after its question", caplog.text)
+    assert waited is not None and not replay.recorded, caplog.text
+    assert at_once is not None and first >= max(at_once, int(waited.group(1)) - 1)
 
 
 def test_the_identification_worker_labels_the_walk_in_without_a_wrong_label(walk_in):

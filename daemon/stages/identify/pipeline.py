@@ -56,6 +56,11 @@ published once identifications in other postures agree), from all points: it nee
 subject is calibrated from."""
 ANSWER_WAIT_S = 5.0
 """An identifier that has not answered this long after the answer's frame set is taken for gone."""
+RECORDED_WAIT_FRAMES = 200
+"""With ``recorded`` (:class:`MarkerPipeline`): a question out this many frame sets with no answer recorded for it
+means that the replay is not in step with the recording (one started in the middle of a run, whose pipeline was
+tracking before): its answers are taken at once from then on. (Live, the identification worker has answered 19
+frame sets late at most: 97 ms at 200 Hz.)"""
 CATCH_UP_FRAMES = 4
 """Of the frame sets tracked since a question, at most this many are tracked again in one frame set once its answer
 is taken: as many as an answer in time needs (its identifier's ``delay_frames`` less one, :mod:`.background`), so
@@ -202,13 +207,21 @@ class MarkerPipeline:
         else:
             labelled = self._from_template(centroids)
         if self.recorded and self._age != identification_age:
-            log.warning(
-                "replay: frame set %d took an identification asked %s frame sets before, the recording %s",
-                self._frame,
-                self._age,
-                identification_age,
+            self._out_of_step(
+                f"the recording's answer was {identification_age} frame sets after its question, this replay's "
+                f"{self._age}"
             )
         return dataclasses.replace(labelled, identification_age=self._age)
+
+    def _out_of_step(self, why: str) -> None:
+        """The replay's labels are not the recording's (``why``): identify at once from now on."""
+        log.warning(
+            "replay, frame set %d: %s; it is not in step with the recording (one started in the middle of a run?): "
+            "its identifications are taken at once from now on",
+            self._frame,
+            why,
+        )
+        self.recorded = False
 
     def _process(self, centroids: Sequence) -> LabelledMarkers:
         self._frame += 1
@@ -321,10 +334,15 @@ class MarkerPipeline:
     def _received(self, question: _Question) -> Answer | None:
         """The answer to ``question`` when it is taken in this frame set: live, once it has come,
         :attr:`~.background.Identifiers.delay_frames` after the question or later (counted late; WorkerLost when
-        none comes in :data:`ANSWER_WAIT_S` from when it was due); ``recorded``, where the recording took it."""
+        none comes in :data:`ANSWER_WAIT_S` from when it was due); ``recorded``, where the recording took it (out of
+        step after :data:`RECORDED_WAIT_FRAMES` without: at once)."""
         age = self._frame - question.tag
         if self.recorded:
-            return self.identifiers.answer() if age == self._recorded_age else None
+            if age == self._recorded_age:
+                return self.identifiers.answer()
+            if age < RECORDED_WAIT_FRAMES:
+                return None
+            self._out_of_step(f"no answer was recorded {age} frame sets after its question")
         if age < self.identifiers.delay_frames:
             return None
         answer = self.identifiers.answer()
