@@ -8,6 +8,8 @@ import itertools
 
 import numpy as np
 
+from mocapd.daemon.core.arrays import distinct_rows
+
 from . import rigid
 
 REFERENCE_TRIPLES = 4
@@ -114,13 +116,7 @@ def nearest(queries: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.nda
 def first_rows(rows: np.ndarray) -> np.ndarray:
     """The indices of the distinct rows of ``rows`` (R, k), each where it first comes, in the order they come (as
     ``np.unique(rows, axis=0, return_index=True)`` sorted, without its structured-array cost)."""
-    if not len(rows):
-        return np.zeros(0, int)
-    order = np.lexsort(rows.T[::-1])  # (stable: equal rows in their order)
-    ordered = rows[order]
-    new = np.ones(len(rows), bool)
-    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
-    return np.sort(order[new])
+    return np.sort(distinct_rows(rows))
 
 
 @functools.lru_cache(maxsize=1024)

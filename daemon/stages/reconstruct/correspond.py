@@ -48,6 +48,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mocapd.daemon.core.arrays import distinct_rows
 from mocapd.daemon.core.config import CorrespondConfig
 from mocapd.daemon.core.errors import CalibrationError
 from mocapd.daemon.rig.calfile import Calibration
@@ -277,7 +278,7 @@ class Reconstructor:
 
     def _candidates(self, uv: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Candidate centroid pairs of every camera pair: (pair index, centroid in a, centroid in b), each (K,)."""
-        x = np.concatenate([np.nan_to_num(uv), np.ones(uv.shape[:2] + (1,))], axis=2)  # (C, n, 3)
+        x = np.concatenate([np.where(np.isnan(uv), 0.0, uv), np.ones(uv.shape[:2] + (1,))], axis=2)  # (C, n, 3)
         a, b = self._pair_a, self._pair_b
         lines_b = x[a] @ self._F.transpose(0, 2, 1)  # a's points' lines in b
         lines_a = x[b] @ self._F  # b's points' lines in a
@@ -334,7 +335,7 @@ class Reconstructor:
         support = self._nearest(proj, inside, uv, free, self.settings.reprojection_px).T  # (K, C)
         k = np.arange(len(X))
         support[k, self._pair_a[pair]], support[k, self._pair_b[pair]] = i, j
-        tri, hyp = self._solve(uv, np.unique(support, axis=0), self._linear)
+        tri, hyp = self._solve(uv, support[distinct_rows(support)], self._linear)
         count = (hyp >= 0).sum(axis=1)
         fits = count >= 2
         hyp, count, rms, X = hyp[fits], count[fits], tri.rms_px[fits], tri.points_mm[fits]
