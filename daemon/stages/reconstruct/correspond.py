@@ -343,6 +343,8 @@ class Reconstructor:
         two = ~explained  # only two-ray ones need the test
         proj, inside, _ = self._project(X[two])
         explained[two] = self._explained(proj, inside, everything, hyp[two])
+        if not explained.any():  # neither three rays nor a two-ray one explained: none would be accepted
+            return np.zeros((0, C), int)
         quality = -0.5 * rms / self.settings.reprojection_px - 1e-9 * np.arange(len(hyp))
         return hyp[self._select(hyp, quality, explained=explained, slots=free.shape[1])]
 
