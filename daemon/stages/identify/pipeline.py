@@ -153,13 +153,13 @@ class MarkerPipeline:
         self._frame = 0
         self._question: _Question | None = None
         self._rest = 0
-        self._age: int | None = None
-        """The ``identification_age`` of the frame set being processed: of the answer taken in it, as it came
-        (live) or as recorded (``recorded``)."""
-        self._recorded_age: int | None = None
         """Frame sets to go before the next question: as many as were tracked while the last one was out (its
         identifier's ``delay_frames`` less one), so that a worker identifies at most half the time (and leaves the
         rest of its core to the others)."""
+        self._age: int | None = None
+        """The ``identification_age`` of the frame set being processed: of the answer taken in it (None: none) ..."""
+        self._recorded_age: int | None = None
+        """... and, with ``recorded``, the recording's for it."""
         self._new_source: str | None = None
         """The source of the labels the next frame set carries over from outside it (``static``)."""
         self._identifiers = identifiers
