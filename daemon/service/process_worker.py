@@ -307,7 +307,8 @@ class ProcessFrameSet:
     counters: Mapping[str, CameraSyncStats] = link.field(COUNTERS)
     mode: str
     recording: bool
-    identification_age: int | None = link.field(link.Maybe(link.INT))
+    identification_age: int | None = link.field(link.Maybe(link.INT), default=None)
+    """A replay's: the ``identification_age`` the frame set's recorded labels had (:meth:`ProcessWorker.submit`)."""
 
 
 @PROCESSING.message(18)
