@@ -390,7 +390,7 @@ class Tracker:
         deviations and their spread, the unlabelled trajectories, the swap counts); the rest is replaced, never
         changed, from frame to frame, and shared (the subject's geometry above all)."""
         other = copy.copy(self)
-        for name in ("_deviation", "_spread", "_tracks", "_track_velocity"):
+        for name in ("_deviation", "_spread", "_tracks", "_track_velocity", "_track_age"):
             if name in vars(self):  # (the first two once there is a subject)
                 setattr(other, name, getattr(self, name).copy())
         other.swaps = dataclasses.replace(self.swaps)
