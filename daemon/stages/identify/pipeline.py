@@ -211,7 +211,7 @@ class MarkerPipeline:
                 f"the recording's answer was {identification_age} frame sets after its question, this replay's "
                 f"{self._age}"
             )
-        return dataclasses.replace(labelled, identification_age=self._age)
+        return labelled if self._age is None else dataclasses.replace(labelled, identification_age=self._age)
 
     def _out_of_step(self, why: str) -> None:
         """The replay's labels are not the recording's (``why``): identify at once from now on."""

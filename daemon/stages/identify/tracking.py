@@ -127,6 +127,9 @@ TWO_RAYS_FRACTION = 0.7
 place, and re-identified on one within this fraction of its gate: two rays that cross near a prediction may be
 two markers' (walk2's LSK4 on such a point 17 mm from it, 7.7 mm from its place by its shank of six; 99 % of the
 right ones within 6-10 mm)."""
+JOINT_WEIGHT = joint_weight(JOINT_MM, SIGMA_MM)
+"""How many times a marker counts against a joint when a segment seen in part is posed by its neighbours' joints
+(:meth:`Tracker._by_joints`), as in the identification (:mod:`.joints`)."""
 SWAP_SEGMENTS = 3
 """At most this many segments in question are checked for a swap in a frame, those whose markers are the furthest
 off first (each search costs about as much as a lost segment's); the others' markers off their geometry by more
@@ -560,7 +563,6 @@ class Tracker:
         if not usable.any():
             return pose, anchored
         R, O = pose.R.copy(), pose.O.copy()
-        weight = joint_weight(JOINT_MM, SIGMA_MM)
         for s in np.unique(self._anchor_segment[usable]):
             use = usable & (self._anchor_segment == s)
             if seen[s] + use.sum() < ANCHORED_POINTS:
@@ -569,7 +571,7 @@ class Tracker:
             anchors = np.einsum("ai,aij->aj", self._anchor_from[use], R[n]) + O[n]  # in the GCS
             mine = self._row_segment == s
             reference, at = self._reference[mine], self._anchor_at[use]
-            fitted = anchored_fit(reference, at, rows[mine][None], anchors[None], weight)
+            fitted = anchored_fit(reference, at, rows[mine][None], anchors[None], JOINT_WEIGHT)
             if not fitted.valid[0]:
                 continue
             with np.errstate(invalid="ignore"):
